@@ -1,0 +1,197 @@
+"""The transport seam: what node logic needs from a network, and an in-memory implementation.
+
+Node logic (robot, base station, target, recorder) is written *sans I/O*: a node says which key
+expressions it listens to, and each handler returns the messages it wants published. A
+:class:`NodeHost` binds a node to a :class:`Transport`; the transport decides how messages travel.
+
+Two transports implement the seam:
+
+* :class:`InMemoryBus` / :class:`InMemoryTransport` here: one process, one FIFO queue,
+  deterministic delivery order; used by tests and fast experiments.
+* ``common.zenoh_transport.ZenohTransport``: one Zenoh session per process.
+
+Contract of a transport
+-----------------------
+* ``publish(key, msg)`` sends a message object (a :mod:`common.messages` dataclass).
+* ``subscribe(keyexpr, handler)`` registers ``handler(key, msg)``. Handlers are never called
+  from a foreign thread: incoming messages are queued and dispatched by ``poll`` in the
+  caller's thread (the zenoh callback thread only decodes and enqueues).
+* ``declare_liveliness(key)`` holds a liveliness token until ``close``;
+  ``watch_liveliness(keyexpr, handler)`` calls ``handler(key, alive)`` on changes.
+* ``poll(timeout)`` dispatches what has arrived, waiting at most ``timeout`` seconds for the
+  first message; returns how many were dispatched.
+* ``now()`` is the transport's clock in seconds (virtual in memory, monotonic over a network).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Protocol
+
+from common.keys import key_matches
+
+log = logging.getLogger(__name__)
+
+Handler = Callable[[str, Any], None]
+LivelinessHandler = Callable[[str, bool], None]
+Outgoing = list[tuple[str, Any]]
+
+
+class Transport(Protocol):
+    def publish(self, key: str, msg: Any) -> None: ...
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> None: ...
+
+    def declare_liveliness(self, key: str) -> None: ...
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None: ...
+
+    def poll(self, timeout: float | None = 0.0) -> int: ...
+
+    def now(self) -> float: ...
+
+    def close(self) -> None: ...
+
+
+class Node(Protocol):
+    """Sans-I/O node logic: handlers take the time and return messages to publish."""
+
+    def subscriptions(self) -> list[str]: ...
+
+    def on_message(self, key: str, msg: Any, now: float) -> Outgoing: ...
+
+    def on_tick(self, now: float) -> Outgoing: ...
+
+
+class NodeHost:
+    """Binds a sans-I/O node to a transport: routes messages in and publishes what comes out."""
+
+    def __init__(self, node: Node, transport: Transport, liveliness_key: str | None = None,
+                 watch: str | None = None):
+        self.node = node
+        self.transport = transport
+        for keyexpr in node.subscriptions():
+            transport.subscribe(keyexpr, self._deliver)
+        if watch is not None and hasattr(node, "on_liveliness"):
+            transport.watch_liveliness(watch, self._liveliness)
+        if liveliness_key is not None:
+            transport.declare_liveliness(liveliness_key)
+
+    def _publish_all(self, out: Iterable[tuple[str, Any]] | None) -> None:
+        for key, msg in out or ():
+            self.transport.publish(key, msg)
+
+    def _deliver(self, key: str, msg: Any) -> None:
+        self._publish_all(self.node.on_message(key, msg, self.transport.now()))
+
+    def _liveliness(self, key: str, alive: bool) -> None:
+        self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
+
+    def start(self) -> None:
+        """Let the node publish what it publishes before any message arrives."""
+        if hasattr(self.node, "on_start"):
+            self._publish_all(self.node.on_start(self.transport.now()))  # type: ignore[attr-defined]
+
+    def tick(self) -> None:
+        self._publish_all(self.node.on_tick(self.transport.now()))
+
+
+@dataclass
+class TransportStats:
+    published: int = 0
+    delivered: int = 0
+    malformed: int = 0
+    dropped: int = 0  # lost by link emulation
+    delayed: int = 0  # held back by link emulation
+    by_reason: dict = field(default_factory=collections.Counter)
+
+
+class InMemoryBus:
+    """A deterministic in-process message bus shared by every :class:`InMemoryTransport`.
+
+    Deliveries are queued in one FIFO in publish order and dispatched by :meth:`run_until_idle`
+    (or any endpoint's ``poll``). With ``roundtrip=True`` every message goes through the wire
+    codec on the way, which proves it is encodable and costs about as much as a real network.
+    """
+
+    def __init__(self, roundtrip: bool = False):
+        self._subs: list[tuple[str, Handler]] = []
+        self._live_watch: list[tuple[str, LivelinessHandler]] = []
+        self._alive: set[str] = set()
+        self._queue: collections.deque = collections.deque()
+        self.roundtrip = roundtrip
+        self.clock = 0.0
+        self.stats = TransportStats()
+        if roundtrip:
+            from common import codec  # local import: the codec is optional for the bus
+
+            self._codec = codec
+
+    def endpoint(self) -> "InMemoryTransport":
+        return InMemoryTransport(self)
+
+    def _publish(self, key: str, msg: Any) -> None:
+        self.stats.published += 1
+        if self.roundtrip:
+            msg = self._codec.decode(self._codec.encode(msg))
+        for keyexpr, handler in self._subs:
+            if key_matches(keyexpr, key):
+                self._queue.append((handler, key, msg))
+
+    def _set_alive(self, key: str, alive: bool) -> None:
+        if alive == (key in self._alive):
+            return
+        (self._alive.add if alive else self._alive.discard)(key)
+        for keyexpr, handler in self._live_watch:
+            if key_matches(keyexpr, key):
+                self._queue.append((lambda k, m, h=handler: h(k, m), key, alive))
+
+    def run_until_idle(self, max_messages: int | None = None) -> int:
+        done = 0
+        while self._queue and (max_messages is None or done < max_messages):
+            handler, key, msg = self._queue.popleft()
+            handler(key, msg)
+            done += 1
+        self.stats.delivered += done
+        return done
+
+    @property
+    def idle(self) -> bool:
+        return not self._queue
+
+
+class InMemoryTransport:
+    """One node's endpoint on an :class:`InMemoryBus`."""
+
+    def __init__(self, bus: InMemoryBus):
+        self.bus = bus
+        self._tokens: list[str] = []
+
+    def publish(self, key: str, msg: Any) -> None:
+        self.bus._publish(key, msg)
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+        self.bus._subs.append((keyexpr, handler))
+
+    def declare_liveliness(self, key: str) -> None:
+        self._tokens.append(key)
+        self.bus._set_alive(key, True)
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None:
+        self.bus._live_watch.append((keyexpr, handler))
+        for key in sorted(self.bus._alive):
+            if key_matches(keyexpr, key):
+                self.bus._queue.append((lambda k, m, h=handler: h(k, m), key, True))
+
+    def poll(self, timeout: float | None = 0.0) -> int:
+        return self.bus.run_until_idle()
+
+    def now(self) -> float:
+        return self.bus.clock
+
+    def close(self) -> None:
+        for key in self._tokens:
+            self.bus._set_alive(key, False)
+        self._tokens.clear()

@@ -11,6 +11,7 @@ key                                        publisher       message
 ``{p}/robot/{i}/heartbeat``                robot i         :class:`Heartbeat`
 ``{p}/plan``                               base station    :class:`Plan`
 ``{p}/bs/ack``                             base station    :class:`EpochAck`
+``{p}/bs/event``                           base station    :class:`EventReport`
 ``{p}/ctl``                                launcher        :class:`Control`
 ``{p}/alive/{role}/{id}``                  every node      liveliness token
 =========================================  ==============  ==========================
@@ -50,6 +51,10 @@ class Keys:
     @property
     def ack(self) -> str:
         return f"{self.prefix}/bs/ack"
+
+    @property
+    def event(self) -> str:
+        return f"{self.prefix}/bs/event"
 
     @property
     def control(self) -> str:

@@ -105,6 +105,27 @@ class EpochAck:
 
 
 @dataclass(frozen=True)
+class EventReport:
+    """Base station's record of one detected deterioration event and what it did about it.
+
+    ``status`` is the strategy's result status (optimal, feasible, infeasible, unchanged, error)
+    or ``none`` for the no-reconfiguration strategy; ``plan_ver`` is the plan it published, -1 if
+    it kept the current one.
+    """
+
+    k: int
+    robot: int
+    trace_R_before: float
+    trace_R_after: float
+    strategy: str
+    status: str
+    plan_ver: int
+    objective: float
+    solve_time: float
+    message: str = ""
+
+
+@dataclass(frozen=True)
 class Control:
     """Launcher / operator commands: 'go', 'stop', 'deteriorate' (robot, scale)."""
 
@@ -114,4 +135,4 @@ class Control:
     args: dict = field(default_factory=dict)
 
 
-MESSAGE_TYPES = (Truth, Measurement, Consensus, Heartbeat, Plan, EpochAck, Control)
+MESSAGE_TYPES = (Truth, Measurement, Consensus, Heartbeat, Plan, EpochAck, EventReport, Control)

@@ -1,0 +1,298 @@
+"""The wire codec: exact round trips, and strict rejection of everything malformed."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import codec
+from common.codec import DecodeError, EncodeError
+from common.graphs import line_graph
+from common.messages import (
+    MESSAGE_TYPES,
+    Consensus,
+    Control,
+    EpochAck,
+    EventReport,
+    Heartbeat,
+    Measurement,
+    Plan,
+    Truth,
+)
+
+
+def _spd(rng: np.random.Generator, s: int) -> np.ndarray:
+    a = rng.standard_normal((s, s))
+    return a @ a.T + s * np.eye(s)
+
+
+def sample_messages(seed: int = 0) -> list:
+    """One or more instances of every message type, with awkward floats (tiny, huge, -0.0)."""
+    rng = np.random.default_rng(seed)
+    s = 4
+    x = rng.standard_normal(s) * 1e-300
+    x[0] = -0.0
+    om = _spd(rng, s) * 1e200
+    adj = line_graph(5)
+    adj[0, 4] = adj[4, 0] = True
+    w = rng.random((5, 5))
+    return [
+        Truth(k=0, x=rng.standard_normal(4), position=np.array([1.0, 2.0, 0.0])),
+        Measurement(k=3, robot=2, z=rng.standard_normal(4), R=_spd(rng, 4), plan_ver=1),
+        Measurement(k=4, robot=0, z=None, R=_spd(rng, 4)),
+        Measurement(k=4, robot=1, z=rng.standard_normal(2), R=_spd(rng, 2), plan_ver=-1),
+        Consensus(plan_ver=0, k=7, l=3, sender=1, receiver=2, omega=om, q=x, sent_at=12.25),
+        Consensus(plan_ver=-1, k=0, l=0, sender=0, receiver=1, omega=np.eye(1), q=np.zeros(1)),
+        Heartbeat(k=9, robot=4, trace_R=3.5, omega0=_spd(rng, s), x=rng.standard_normal(s),
+                  P=_spd(rng, s), pose=rng.standard_normal(3), plan_ver=2, sensed=True, missing=3),
+        Heartbeat(k=0, robot=0, trace_R=0.0, omega0=np.eye(s), x=np.zeros(s), P=np.eye(s),
+                  pose=np.zeros(3), plan_ver=0, sensed=False),
+        Plan(ver=1, activate_at=12, adjacency=adj, weights=w, positions=rng.random((5, 3)),
+             strategy="greedy", robot=3, epoch=10),
+        Plan(ver=0, activate_at=0, adjacency=line_graph(3), weights=np.full((3, 3), 1 / 3)),
+        EpochAck(k=5, plan_ver=2),
+        EpochAck(k=0, plan_ver=-1),
+        EventReport(k=10, robot=3, trace_R_before=1.0, trace_R_after=7.5, strategy="tccg",
+                    status="optimal", plan_ver=2, objective=0.125, solve_time=0.5, message="ok"),
+        EventReport(k=11, robot=0, trace_R_before=1.0, trace_R_after=2.0, strategy="accg",
+                    status="infeasible", plan_ver=-1, objective=float("inf"), solve_time=0.0),
+        Control(command="go"),
+        Control(command="deteriorate", robot=2, value=4.0,
+                args={"scale": 2.5, "tags": ["a", 1, None, True], "nested": {"x": b"\x00"}}),
+    ]
+
+
+# --- round trips ------------------------------------------------------------------------------
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
+def test_round_trip_is_exact(msg):
+    back = codec.decode(codec.encode(msg))
+    assert codec.messages_equal(msg, back)
+    for f in dataclasses.fields(back):
+        v = getattr(back, f.name)
+        if isinstance(v, np.ndarray):
+            assert v.flags.writeable
+            assert v.dtype == (bool if f.name == "adjacency" else np.float64)
+
+
+def test_every_message_type_has_a_sample():
+    assert {type(m) for m in sample_messages()} == set(MESSAGE_TYPES)
+
+
+def test_schemas_match_the_dataclasses():
+    for cls in MESSAGE_TYPES:
+        tag, fields = codec._SCHEMAS[cls]
+        assert [name for name, _, _ in fields] == [f.name for f in dataclasses.fields(cls)], cls
+
+
+def test_nan_objective_of_an_event_report_round_trips():
+    msg = EventReport(k=1, robot=0, trace_R_before=1.0, trace_R_after=2.0, strategy="tccg",
+                      status="error", plan_ver=-1, objective=float("nan"), solve_time=0.1)
+    back = codec.decode(codec.encode(msg))
+    assert np.isnan(back.objective) and back.status == "error"
+
+
+def test_round_trip_random_values_bit_for_bit():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        s = int(rng.integers(1, 7))
+        bits = rng.integers(0, 2**63, size=s * s + s, dtype=np.uint64)
+        vals = bits.view(np.float64)
+        vals = np.where(np.isfinite(vals), vals, 1.0)
+        msg = Consensus(plan_ver=int(rng.integers(0, 9)), k=int(rng.integers(0, 10**9)),
+                        l=int(rng.integers(0, 20)), sender=0, receiver=1,
+                        omega=vals[: s * s].reshape(s, s), q=vals[s * s:], sent_at=float(rng.random()))
+        back = codec.decode(codec.encode(msg))
+        assert back.omega.tobytes() == msg.omega.tobytes() and back.q.tobytes() == msg.q.tobytes()
+
+
+def test_encoder_accepts_numpy_scalars_and_other_dtypes():
+    msg = Consensus(plan_ver=np.int64(1), k=np.int32(2), l=np.int64(0), sender=np.int64(3),
+                    receiver=np.int64(4), omega=np.eye(2, dtype=np.float32), q=np.arange(2),
+                    sent_at=np.float64(1.5))
+    back = codec.decode(codec.encode(msg))
+    assert type(back.k) is int and back.k == 2 and type(back.sent_at) is float
+    assert back.omega.dtype == np.float64 and np.array_equal(back.omega, np.eye(2))
+
+
+def test_encoder_rejects_non_messages_and_mistyped_fields():
+    with pytest.raises(EncodeError):
+        codec.encode({"t": "cons"})
+    with pytest.raises(EncodeError):
+        codec.encode(EpochAck(k=1.5, plan_ver=0))
+    with pytest.raises(EncodeError):
+        codec.encode(Heartbeat(k=0, robot=0, trace_R=1.0, omega0=np.eye(2), x=np.zeros(2), P=np.eye(2),
+                               pose=np.zeros(3), plan_ver=0, sensed=1))
+    with pytest.raises(EncodeError):
+        codec.encode(Control(command="go", args={1: 2}))
+
+
+# --- malformed input ---------------------------------------------------------------------------
+def _cons_wire(**over):
+    w = codec.to_wire(Consensus(plan_ver=0, k=1, l=0, sender=0, receiver=1, omega=np.eye(4), q=np.zeros(4)))
+    w.update(over)
+    return w
+
+
+def _plan_wire(adj=None, weights=None, **over):
+    adj = line_graph(3) if adj is None else adj
+    weights = np.full(adj.shape, 1 / 3) if weights is None else weights
+    w = codec.to_wire(Plan(ver=1, activate_at=2, adjacency=adj, weights=weights))
+    w.update(over)
+    return w
+
+
+def _arr(a):
+    a = np.ascontiguousarray(a, dtype="<f8")
+    return [list(a.shape), a.tobytes()]
+
+
+NAN_OMEGA = np.eye(4)
+NAN_OMEGA[1, 2] = np.nan
+INF_Q = np.array([0.0, np.inf, 0.0, 0.0])
+ASYM = line_graph(3)
+ASYM[0, 1] = False
+LOOP = line_graph(3)
+LOOP[1, 1] = True
+
+MALFORMED = {
+    # not msgpack / not a map
+    "empty": b"",
+    "truncated": codec.encode(EpochAck(k=1, plan_ver=0))[:-1],
+    "trailing-bytes": codec.encode(EpochAck(k=1, plan_ver=0)) + b"\x00",
+    "reserved-byte": b"\xc1",
+    "list": codec.pack([1, 2, 3]),
+    "int": codec.pack(7),
+    "string": codec.pack("cons"),
+    "int-keys": msgpack.packb({1: 2}),
+    # unknown tag / version
+    "no-tag": codec.pack({"v": 1, "k": 1, "plan_ver": 0}),
+    "unknown-tag": codec.pack({"t": "bogus", "v": 1}),
+    "tag-not-str": codec.pack({"t": [1], "v": 1}),
+    "unknown-version": codec.pack(_cons_wire(v=2)),
+    "version-missing": codec.pack({k: v for k, v in _cons_wire().items() if k != "v"}),
+    "version-bool": codec.pack(_cons_wire(v=True)),
+    # missing / extra fields
+    "missing-field": codec.pack({k: v for k, v in _cons_wire().items() if k != "q"}),
+    "extra-field": codec.pack(_cons_wire(extra=1)),
+    "renamed-field": codec.pack({("Q" if k == "q" else k): v for k, v in _cons_wire().items()}),
+    # wrong types
+    "int-as-float": codec.pack(_cons_wire(k=1.0)),
+    "int-as-bool": codec.pack(_cons_wire(k=True)),
+    "int-as-str": codec.pack(_cons_wire(k="1")),
+    "float-as-str": codec.pack(_cons_wire(sent_at="now")),
+    "float-nan": codec.pack(_cons_wire(sent_at=float("nan"))),
+    "float-inf": codec.pack(_cons_wire(sent_at=float("inf"))),
+    "bool-as-int": codec.pack({**codec.to_wire(sample_messages()[6]), "sensed": 1}),
+    "str-as-bytes": codec.pack({**codec.to_wire(Control(command="go")), "command": b"go"}),
+    "args-not-map": codec.pack({**codec.to_wire(Control(command="go")), "args": [1]}),
+    "args-nan": codec.pack({**codec.to_wire(Control(command="go")), "args": {"a": [float("nan")]}}),
+    "args-ext": codec.pack({**codec.to_wire(Control(command="go")), "args": {"a": msgpack.ExtType(5, b"x")}}),
+    "array-as-list": codec.pack(_cons_wire(q=[0.0, 0.0, 0.0, 0.0])),
+    "array-data-str": codec.pack(_cons_wire(q=[[4], "abcdefgh" * 4])),
+    "array-one-element": codec.pack(_cons_wire(q=[[4]])),
+    "array-none": codec.pack(_cons_wire(omega=None)),
+    # negative indices
+    "negative-k": codec.pack(_cons_wire(k=-1)),
+    "negative-round": codec.pack(_cons_wire(l=-3)),
+    "negative-sender": codec.pack(_cons_wire(sender=-1)),
+    "plan-ver-below-sentinel": codec.pack(_cons_wire(plan_ver=-2)),
+    "negative-robot": codec.pack(codec.to_wire(Measurement(k=0, robot=0, z=None, R=np.eye(2))) | {"robot": -1}),
+    "sender-is-receiver": codec.pack(_cons_wire(receiver=0)),
+    # wrong shapes
+    "omega-not-square": codec.pack(_cons_wire(omega=_arr(np.ones((4, 3))))),
+    "omega-1d": codec.pack(_cons_wire(omega=_arr(np.ones(16)))),
+    "q-wrong-length": codec.pack(_cons_wire(q=_arr(np.ones(3)))),
+    "q-2d": codec.pack(_cons_wire(q=_arr(np.ones((4, 1))))),
+    "shape-zero": codec.pack(_cons_wire(q=[[0], b""], omega=[[0, 0], b""])),
+    "shape-negative": codec.pack(_cons_wire(q=[[-4], b""])),
+    "shape-float": codec.pack(_cons_wire(q=[[4.0], bytes(32)])),
+    "bytes-too-short": codec.pack(_cons_wire(q=[[4], bytes(31)])),
+    "bytes-too-long": codec.pack(_cons_wire(q=[[4], bytes(40)])),
+    "shape-huge": codec.pack(_cons_wire(q=[[2**62], bytes(32)])),
+    "z-mismatch-R": codec.pack(codec.to_wire(Measurement(k=0, robot=0, z=np.zeros(3), R=np.eye(2)))),
+    "heartbeat-P-shape": codec.pack({**codec.to_wire(sample_messages()[6]), "P": _arr(np.eye(3))}),
+    "truth-position-2d": codec.pack(codec.to_wire(Truth(k=0, x=np.zeros(4), position=np.zeros(2)))),
+    "plan-adjacency-not-square": codec.pack(_plan_wire(adjacency=[[3, 2], bytes(6)])),
+    "plan-adjacency-asymmetric": codec.pack(_plan_wire(adj=ASYM)),
+    "plan-adjacency-self-loop": codec.pack(_plan_wire(adj=LOOP)),
+    "plan-adjacency-not-bool": codec.pack(_plan_wire(adjacency=[[3, 3], bytes([0, 2, 0, 2, 0, 0, 0, 0, 0])])),
+    "plan-weights-shape": codec.pack(_plan_wire(weights=np.eye(4))),
+    "plan-positions-shape": codec.pack(_plan_wire(positions=_arr(np.zeros((3, 2))))),
+    "plan-robot-out-of-team": codec.pack(_plan_wire(robot=3)),
+    # NaN / inf in arrays
+    "omega-nan": codec.pack(_cons_wire(omega=_arr(NAN_OMEGA))),
+    "q-inf": codec.pack(_cons_wire(q=_arr(INF_Q))),
+    "weights-nan": codec.pack(_plan_wire(weights=np.full((3, 3), np.nan))),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MALFORMED))
+def test_malformed_is_rejected_with_decode_error(name):
+    with pytest.raises(DecodeError) as info:
+        codec.decode(MALFORMED[name])
+    assert str(info.value)  # a message that says what is wrong
+
+
+def test_decode_error_is_a_value_error_and_names_the_field():
+    assert issubclass(DecodeError, ValueError)
+    with pytest.raises(DecodeError, match="'omega'.*NaN"):
+        codec.decode(MALFORMED["omega-nan"])
+    with pytest.raises(DecodeError, match="unknown schema version 2"):
+        codec.decode(MALFORMED["unknown-version"])
+    with pytest.raises(DecodeError, match="not msgpack"):
+        codec.decode(b"")
+
+
+def test_decode_rejects_non_bytes():
+    with pytest.raises(DecodeError):
+        codec.decode("not bytes")  # type: ignore[arg-type]
+
+
+def test_fuzz_random_bytes_and_mutations_raise_only_decode_error():
+    rng = np.random.default_rng(20240601)
+    seeds = [codec.encode(m) for m in sample_messages()]
+    outcomes = {"ok": 0, "rejected": 0}
+
+    def attempt(data: bytes) -> None:
+        try:
+            msg = codec.decode(data)
+        except DecodeError:
+            outcomes["rejected"] += 1
+            return
+        outcomes["ok"] += 1
+        assert type(msg) in MESSAGE_TYPES
+        # whatever decodes must re-encode to a message that decodes the same
+        assert codec.messages_equal(codec.decode(codec.encode(msg)), msg)
+
+    for _ in range(3000):  # random bytes
+        attempt(rng.bytes(int(rng.integers(0, 64))))
+    for _ in range(6000):  # mutations of valid messages
+        data = bytearray(seeds[int(rng.integers(len(seeds)))])
+        op = int(rng.integers(4))
+        if op == 0:  # flip bytes
+            for _ in range(int(rng.integers(1, 4))):
+                data[int(rng.integers(len(data)))] = int(rng.integers(256))
+        elif op == 1:  # truncate
+            del data[int(rng.integers(len(data))):]
+        elif op == 2:  # insert
+            pos = int(rng.integers(len(data) + 1))
+            data[pos:pos] = rng.bytes(int(rng.integers(1, 9)))
+        else:  # delete a slice
+            a = int(rng.integers(len(data)))
+            del data[a:a + int(rng.integers(1, 9))]
+        attempt(bytes(data))
+    assert outcomes["rejected"] > 0
+
+
+def test_decode_is_fast_enough_for_the_consensus_hot_path():
+    import time
+
+    data = codec.encode(sample_messages()[4])
+    t0 = time.perf_counter()
+    for _ in range(5000):
+        codec.decode(data)
+    per_msg = (time.perf_counter() - t0) / 5000
+    assert per_msg < 200e-6  # thousands per second with a wide margin for slow CI

@@ -134,3 +134,17 @@ def check_weights(weights: np.ndarray, adj: np.ndarray, tol: float = 1e-8) -> li
     if np.any(np.abs(w[off & ~adj]) > tol):
         problems.append("weight on a non-edge")
     return problems
+
+
+def clean_weights(weights: np.ndarray, adj: np.ndarray) -> np.ndarray:
+    """Project solver weights onto the graph's support exactly.
+
+    Off-support entries (solver round-off) become 0, the matrix is symmetrized, and the
+    diagonal takes what makes every row sum to one, so the weights are exactly doubly
+    stochastic on the graph and no tracker ever waits on a non-neighbour.
+    """
+    w = np.where(np.asarray(adj, bool), np.asarray(weights, float), 0.0)
+    w = np.clip(0.5 * (w + w.T), 0.0, None)
+    np.fill_diagonal(w, 0.0)
+    np.fill_diagonal(w, 1.0 - w.sum(axis=1))
+    return w

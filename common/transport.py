@@ -118,6 +118,7 @@ class InMemoryBus:
 
     def __init__(self, roundtrip: bool = False):
         self._subs: list[tuple[str, Handler]] = []
+        self._route_cache: dict[str, list[Handler]] = {}
         self._live_watch: list[tuple[str, LivelinessHandler]] = []
         self._alive: set[str] = set()
         self._queue: collections.deque = collections.deque()
@@ -132,13 +133,19 @@ class InMemoryBus:
     def endpoint(self) -> "InMemoryTransport":
         return InMemoryTransport(self)
 
+    def _handlers(self, key: str) -> list[Handler]:
+        handlers = self._route_cache.get(key)
+        if handlers is None:
+            handlers = [h for keyexpr, h in self._subs if key_matches(keyexpr, key)]
+            self._route_cache[key] = handlers
+        return handlers
+
     def _publish(self, key: str, msg: Any) -> None:
         self.stats.published += 1
         if self.roundtrip:
             msg = self._codec.decode(self._codec.encode(msg))
-        for keyexpr, handler in self._subs:
-            if key_matches(keyexpr, key):
-                self._queue.append((handler, key, msg))
+        for handler in self._handlers(key):
+            self._queue.append((handler, key, msg))
 
     def _set_alive(self, key: str, alive: bool) -> None:
         if alive == (key in self._alive):
@@ -174,6 +181,7 @@ class InMemoryTransport:
 
     def subscribe(self, keyexpr: str, handler: Handler) -> None:
         self.bus._subs.append((keyexpr, handler))
+        self.bus._route_cache.clear()
 
     def declare_liveliness(self, key: str) -> None:
         self._tokens.append(key)

@@ -1,0 +1,61 @@
+"""Consensus on information (eqs. 7 and 8 of the paper).
+
+Omega_i(l+1) = sum_{j in N_i u {i}} A_ij Omega_j(l)      (7)
+q_i(l+1)     = sum_{j in N_i u {i}} A_ij q_j(l)          (8)
+
+``combine`` is what one tracker computes from what it holds and what it received;
+``consensus_rounds`` runs L rounds for the whole team at once (the matrix form used by tests
+and by the experiment tools; the distributed run uses ``combine``).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+
+def combine(i: int, weights_row: np.ndarray, own: tuple[np.ndarray, np.ndarray],
+            received: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """One tracker's step of eqs. (7)-(8).
+
+    Parameters
+    ----------
+    i : int
+        This tracker's label.
+    weights_row : (n,) array
+        Row i of the consensus weights A.
+    own : (Omega_i(l), q_i(l))
+    received : {j: (Omega_j(l), q_j(l))}
+        The neighbours' values. A neighbour with positive weight but no value (lost or late at a
+        deadline) is replaced by the tracker's own value: its weight moves onto the diagonal, so
+        the step stays a convex combination.
+
+    The sum runs over labels in increasing order so that every implementation of the team
+    (in memory, over Zenoh) adds in the same order and gets the same bits.
+    """
+    omega_i, q_i = own
+    omega = np.zeros_like(omega_i)
+    q = np.zeros_like(q_i)
+    for j in np.flatnonzero(weights_row).tolist():
+        a = weights_row[j]
+        om_j, q_j = own if j == i else received.get(j, own)
+        omega += a * om_j
+        q += a * q_j
+    return 0.5 * (omega + omega.T), q
+
+
+def consensus_rounds(weights: np.ndarray, omegas: np.ndarray, qs: np.ndarray,
+                     L: int) -> tuple[np.ndarray, np.ndarray]:
+    """L rounds for the whole team: Omega(l+1) = (A kron I) Omega(l), likewise q.
+
+    Parameters
+    ----------
+    weights : (n, n)
+    omegas : (n, s, s)
+    qs : (n, s)
+    """
+    for _ in range(L):
+        omegas = np.einsum("ij,jab->iab", weights, omegas)
+        qs = weights @ qs
+    return omegas, qs

@@ -1,0 +1,147 @@
+"""Recorder node: listens to everything and writes the run database; runs the centralized filter.
+
+Sans I/O like the other nodes. An epoch is written once its truth, every measurement and
+every heartbeat are in (or at :meth:`close`, with whatever arrived), in epoch order, so the
+centralized filter fuses each epoch's measurements exactly once and in order.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from common import kalman
+from common.centralized import CentralizedFilter
+from common.config import Scenario
+from common.keys import Keys
+from common.messages import Control, EpochAck, EventReport, Heartbeat, Measurement, Plan, Truth
+from common.rundb import RunDatabase, dumps
+from common.transport import Outgoing
+
+log = logging.getLogger(__name__)
+
+
+class RecorderNode:
+    def __init__(self, scenario: Scenario, db: RunDatabase, keys: Keys | None = None):
+        self.scenario = scenario
+        self.db = db
+        self.keys = keys or Keys()
+        self.n = scenario.team.n
+        self.H = scenario.sensing.H_matrix
+        self.central = CentralizedFilter(scenario.prior.x0, scenario.prior.P0_matrix, scenario.target.Q_matrix,
+                                         scenario.target.u, scenario.time.dt)
+        self.truth: dict[int, Truth] = {}
+        self.meas: dict[int, dict[int, Measurement]] = {}
+        self.hbs: dict[int, dict[int, Heartbeat]] = {}
+        self.next_k = 0
+        self.last_ack = -1
+        self.ended = False
+        self.plan_count = 0
+        self.event_count = 0
+        self.stats = {"ignored": 0}
+        db.set_meta("scenario", scenario.to_json())
+        db.set_meta("n", self.n)
+        db.set_meta("T", scenario.time.T)
+
+    def subscriptions(self) -> list[str]:
+        k = self.keys
+        return [k.truth, k.all_measurements, k.all_heartbeats, k.plan, k.event, k.ack, k.control]
+
+    def on_message(self, key: str, msg, now: float) -> Outgoing:
+        if isinstance(msg, Heartbeat):
+            if 0 <= msg.robot < self.n:
+                self.hbs.setdefault(msg.k, {})[msg.robot] = msg
+        elif isinstance(msg, Measurement):
+            if 0 <= msg.robot < self.n:
+                self.meas.setdefault(msg.k, {})[msg.robot] = msg
+        elif isinstance(msg, Truth):
+            self.truth[msg.k] = msg
+        elif isinstance(msg, Plan):
+            self._write_plan(msg)
+        elif isinstance(msg, EventReport):
+            self._write_event(msg)
+        elif isinstance(msg, EpochAck):
+            self.last_ack = max(self.last_ack, msg.k)
+        elif isinstance(msg, Control):
+            if msg.command == "end":
+                self.ended = True
+        else:
+            self.stats["ignored"] += 1
+        self._flush_complete()
+        return []
+
+    def on_tick(self, now: float) -> Outgoing:
+        return []
+
+    @property
+    def epochs_written(self) -> int:
+        return self.next_k
+
+    def done(self) -> bool:
+        """Every epoch of the scenario is written and acknowledged by the base station."""
+        T = self.scenario.time.T
+        return self.next_k >= T and self.last_ack >= T - 1
+
+    # --- writing -----------------------------------------------------------------------
+    def _complete(self, k: int) -> bool:
+        return (k in self.truth and len(self.meas.get(k, {})) == self.n and len(self.hbs.get(k, {})) == self.n)
+
+    def _flush_complete(self) -> None:
+        while self._complete(self.next_k):
+            self._write_epoch(self.next_k)
+
+    def close(self, counters: dict | None = None) -> None:
+        """Write what is left (incomplete epochs included, in order) and commit."""
+        last = max([self.next_k - 1, *self.truth, *self.meas, *self.hbs], default=-1)
+        while self.next_k <= last:
+            self._write_epoch(self.next_k)
+        if counters:
+            self.db.add_counters(counters)
+        self.db.commit()
+
+    def _write_epoch(self, k: int) -> None:
+        truth = self.truth.pop(k, None)
+        meas = self.meas.pop(k, {})
+        hbs = self.hbs.pop(k, {})
+        c = self.db.conn
+        x_true = None if truth is None else truth.x
+        if truth is not None:
+            c.execute("INSERT INTO truth VALUES (?, ?, ?, ?, ?)", (k, dumps(truth.x), *map(float, truth.position)))
+        c.executemany("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
+                      [(k, i, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R)))
+                       for i, m in sorted(meas.items())])
+        rows = []
+        for i, hb in sorted(hbs.items()):
+            err = nees = None
+            if x_true is not None:
+                err = float(np.linalg.norm(hb.x[:2] - x_true[:2]))
+                nees = kalman.nees(hb.x, hb.P, x_true)
+            rows.append((k, i, dumps(hb.x), dumps(hb.P), float(np.trace(hb.P)), err, nees, hb.trace_R,
+                         int(hb.sensed), hb.plan_ver, *map(float, hb.pose), hb.missing))
+        c.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+        if len(meas) == self.n:
+            x, P = self.central.step([(m.z, self.H, m.R) for _, m in sorted(meas.items()) if m.z is not None])
+            err = nees = None
+            if x_true is not None:
+                err = float(np.linalg.norm(x[:2] - x_true[:2]))
+                nees = kalman.nees(x, P, x_true)
+            c.execute("INSERT INTO centralized VALUES (?, ?, ?, ?, ?, ?)", (k, dumps(x), dumps(P), float(np.trace(P)), err, nees))
+        self.next_k = k + 1
+        if k % 50 == 0:
+            self.db.commit()
+
+    def _write_plan(self, p: Plan) -> None:
+        self.db.conn.execute("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                             (p.ver, p.activate_at, p.epoch, p.robot, p.strategy, dumps(p.adjacency.astype(int)),
+                              dumps(p.weights), dumps(p.positions)))
+        self.plan_count += 1
+
+    def _write_event(self, e: EventReport) -> None:
+        self.db.conn.execute("INSERT OR REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             (e.k, e.robot, e.trace_R_before, e.trace_R_after, e.strategy, e.status, e.plan_ver,
+                              None if np.isnan(e.objective) else e.objective, e.solve_time, e.message))
+        self.event_count += 1
+
+    def write_initial_plan(self, p: Plan) -> None:
+        self._write_plan(p)

@@ -1,0 +1,81 @@
+"""The in-memory engine: a whole scenario with every node in one process.
+
+Deterministic for a seed: one FIFO bus, lockstep epochs, no clock. The nodes are exactly the
+ones that run in separate processes over Zenoh.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from base_station.node import BaseStationNode
+from common.config import Scenario
+from common.errors import TrackingError
+from common.keys import Keys
+from common.messages import Control
+from common.recorder import RecorderNode
+from common.rundb import RunDatabase
+from common.summary import RunSummary, summarize
+from common.transport import InMemoryBus, NodeHost
+from robot_agent.node import RobotNode
+from target_sim.node import TargetNode
+
+
+@dataclass
+class InMemoryRun:
+    scenario: Scenario
+    db: RunDatabase
+    target: TargetNode
+    base: BaseStationNode
+    robots: list[RobotNode]
+    recorder: RecorderNode
+    bus: InMemoryBus
+    wall_time: float = 0.0
+
+    def summary(self) -> RunSummary:
+        return summarize(self.db)
+
+
+def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtrip: bool = False,
+                  on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None) -> InMemoryRun:
+    """Run ``scenario`` to the end in this process and record it into ``db_path``.
+
+    ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
+    each epoch is written (for progress bars). ``strategy`` / ``formation`` override the base
+    station's (for experiments).
+    """
+    if scenario.run.mode != "lockstep":
+        raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
+    t0 = time.perf_counter()
+    keys = Keys()
+    bus = InMemoryBus(roundtrip=roundtrip)
+    db = RunDatabase(db_path)
+    recorder = RecorderNode(scenario, db, keys)
+    base = BaseStationNode(scenario, keys, strategy=strategy, formation=formation)
+    target = TargetNode(scenario, keys)
+    robots = [RobotNode(i, scenario, keys) for i in range(scenario.team.n)]
+    recorder.write_initial_plan(base.plan)
+    hosts = [NodeHost(recorder, bus.endpoint()), NodeHost(base, bus.endpoint()), NodeHost(target, bus.endpoint())]
+    hosts += [NodeHost(r, bus.endpoint()) for r in robots]
+    ctl = bus.endpoint()
+    ctl.publish(keys.control, Control("go"))
+    written = 0
+    while not bus.idle:
+        bus.run_until_idle(max_messages=2000)
+        if on_epoch is not None:
+            while written < recorder.epochs_written:
+                on_epoch(written)
+                written += 1
+    counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
+    counters["messages_published"] = bus.stats.published
+    recorder.close(counters)
+    run = InMemoryRun(scenario, db, target, base, robots, recorder, bus, time.perf_counter() - t0)
+    db.set_meta("wall_time", run.wall_time)
+    db.set_meta("engine", "in-memory")
+    db.commit()
+    if not recorder.done():
+        raise TrackingError(f"in-memory run stalled after {recorder.epochs_written} of {scenario.time.T} epochs")
+    return run

@@ -1,0 +1,69 @@
+"""The run summary, computed from the run database (so it always agrees with the record)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from common.rundb import RunDatabase
+
+
+@dataclass
+class RunSummary:
+    epochs: int
+    n: int
+    final_max_trace_P: float
+    max_max_trace_P: float
+    mean_max_trace_P: float
+    max_error: float
+    final_max_error: float
+    centralized_mean_trace_P: float
+    ratio_to_centralized: float  # mean over epochs of max_i Tr(P_i) / Tr(P_central)
+    centralized_mean_nees: float
+    events: int
+    plans: int
+    plan_versions: list
+    event_statuses: dict
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def format(self) -> str:
+        lines = [
+            f"epochs: {self.epochs}   trackers: {self.n}",
+            f"max Tr(P) over trackers: final {self.final_max_trace_P:.4g}, worst {self.max_max_trace_P:.4g}, "
+            f"mean {self.mean_max_trace_P:.4g}",
+            f"centralized filter Tr(P): mean {self.centralized_mean_trace_P:.4g}  "
+            f"(team / centralized: {self.ratio_to_centralized:.3g}x)",
+            f"max position error: worst {self.max_error:.4g} m, final {self.final_max_error:.4g} m",
+            f"deterioration events handled: {self.events}  ({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",
+            f"plans published: {self.plans}   plan versions: {self.plan_versions}",
+        ]
+        return "\n".join(lines)
+
+
+def summarize(db: RunDatabase) -> RunSummary:
+    tr = db.per_epoch("trace_P")
+    err = db.per_epoch("err")
+    max_tr = np.nanmax(tr, axis=1)
+    max_err = np.nanmax(err, axis=1)
+    ctr = db.centralized_column("trace_P")
+    cnees = db.centralized_column("nees")
+    m = min(len(ctr), len(max_tr))
+    events = db.events()
+    statuses: dict = {}
+    for e in events:
+        statuses[e["status"]] = statuses.get(e["status"], 0) + 1
+    plans = db.plans()
+    return RunSummary(
+        epochs=int(tr.shape[0]), n=int(tr.shape[1]),
+        final_max_trace_P=float(max_tr[-1]), max_max_trace_P=float(np.max(max_tr)),
+        mean_max_trace_P=float(np.mean(max_tr)),
+        max_error=float(np.max(max_err)), final_max_error=float(max_err[-1]),
+        centralized_mean_trace_P=float(np.mean(ctr)) if len(ctr) else float("nan"),
+        ratio_to_centralized=float(np.mean(max_tr[:m] / ctr[:m])) if m else float("nan"),
+        centralized_mean_nees=float(np.mean(cnees)) if len(cnees) else float("nan"),
+        events=len(events), plans=sum(1 for p in plans if p["ver"] > 0),
+        plan_versions=[p["ver"] for p in plans], event_statuses=statuses,
+    )

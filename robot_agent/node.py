@@ -1,0 +1,245 @@
+"""Robot (tracker) node logic: local Kalman update, then L consensus rounds with its neighbours.
+
+Sans I/O: handlers return the messages to publish, so the same code runs in memory and in its
+own process over Zenoh.
+
+Epoch k on tracker i
+--------------------
+1. Wait for its measurement of epoch k (``z`` may be None: the target is out of range). In
+   lockstep the measurement names a plan version; the epoch waits until that plan is known.
+2. Adopt the newest plan whose ``activate_at`` <= k; move one step toward its positions.
+3. Predict (eqs. 2-3, G at its own heading estimate); update with z if there is one (eqs. 4-6).
+4. Omega_i(0) = P^-1, q_i(0) = P^-1 x. For l = 0 .. L-1: send (Omega_i(l), q_i(l)) on the link
+   to every neighbour, wait for every neighbour's round-l values (or the round's deadline, when
+   the robot's own value stands in), combine (eqs. 7-8).
+5. x = Omega(L)^-1 q(L), P = Omega(L)^-1; publish the heartbeat.
+
+Messages are tagged (plan version, epoch, round, sender). Ones that arrive early are buffered;
+stale ones, ones from a non-neighbour, and ones for another plan version are dropped and
+counted.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from common import consensus, dynamics, kalman
+from common.config import Scenario
+from common.keys import Keys
+from common.layout import initial_adjacency, initial_positions, initial_weights
+from common.messages import Consensus, Control, Heartbeat, Measurement, Plan
+from common.transport import Outgoing
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ActivePlan:
+    ver: int
+    activate_at: int
+    adjacency: np.ndarray
+    weights: np.ndarray
+    positions: np.ndarray | None
+
+
+class RobotNode:
+    def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None):
+        n = scenario.team.n
+        if not 0 <= robot_id < n:
+            raise ValueError(f"robot id {robot_id} outside the team [0, {n - 1}]")
+        self.id = robot_id
+        self.n = n
+        self.scenario = scenario
+        self.keys = keys or Keys()
+        self.L = scenario.team.L
+        self.H = scenario.sensing.H_matrix
+        self.Q = scenario.target.Q_matrix
+        self.u = scenario.target.u
+        self.dt = scenario.time.dt
+        self.x = np.array(scenario.prior.x0, dtype=float)
+        self.P = scenario.prior.P0_matrix.copy()
+        self.pose = initial_positions(scenario)[robot_id].copy()
+        self.plan = ActivePlan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None)
+        self.pending_plans: dict[int, ActivePlan] = {}
+        self.known_ver = 0
+        self.lockstep = scenario.run.mode == "lockstep"
+        self.round_timeout = scenario.run.round_timeout
+        # the epoch in progress
+        self.k = -1  # last epoch started
+        self.in_epoch = False
+        self.l = 0
+        self.omega = self.q = None
+        self.omega0 = None
+        self.trace_R = float("nan")
+        self.sensed = False
+        self.deadline = float("inf")
+        self.missing = 0
+        self.neigh: list[int] = []
+        self._queued_measurements: dict[int, Measurement] = {}
+        self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
+        self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
+                      "missing": 0, "ignored": 0, "aborted_epochs": 0}
+
+    def subscriptions(self) -> list[str]:
+        return [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
+
+    # --- handlers ----------------------------------------------------------------------
+    def on_message(self, key: str, msg, now: float) -> Outgoing:
+        if isinstance(msg, Consensus):
+            return self._on_consensus(msg, now)
+        if isinstance(msg, Measurement):
+            if msg.robot != self.id or msg.k <= self.k:
+                self.stats["ignored"] += 1
+                return []
+            self._queued_measurements[msg.k] = msg
+            return self._try_start(now)
+        if isinstance(msg, Plan):
+            return self._on_plan(msg, now)
+        if isinstance(msg, Control):
+            return []
+        self.stats["ignored"] += 1
+        return []
+
+    def on_tick(self, now: float) -> Outgoing:
+        if self.in_epoch and now >= self.deadline:
+            return self._advance(now, force=True)
+        return []
+
+    def _on_plan(self, msg: Plan, now: float) -> Outgoing:
+        if msg.ver <= self.plan.ver or msg.ver in self.pending_plans:
+            return []
+        if msg.adjacency.shape != (self.n, self.n) or msg.weights.shape != (self.n, self.n):
+            self.stats["ignored"] += 1
+            log.warning("robot %d: plan %d has the wrong team size, dropped", self.id, msg.ver)
+            return []
+        self.pending_plans[msg.ver] = ActivePlan(msg.ver, msg.activate_at, msg.adjacency, msg.weights, msg.positions)
+        self.known_ver = max(self.known_ver, msg.ver)
+        return self._try_start(now)
+
+    # --- the epoch ---------------------------------------------------------------------
+    def _try_start(self, now: float) -> Outgoing:
+        out: Outgoing = []
+        while self._queued_measurements:
+            k = min(self._queued_measurements)
+            meas = self._queued_measurements[k]
+            if self.lockstep and meas.plan_ver > self.known_ver:
+                break  # the plan this epoch needs is still on its way
+            if self.in_epoch:
+                if self.lockstep:
+                    break
+                # realtime: the next epoch is here; close this one with what we have
+                self.stats["aborted_epochs"] += 1
+                out += self._finish(now)
+            del self._queued_measurements[k]
+            out += self._start_epoch(meas, now)
+        return out
+
+    def _adopt_plan(self, k: int) -> None:
+        ready = [p for p in self.pending_plans.values() if p.activate_at <= k]
+        if not ready:
+            return
+        newest = max(ready, key=lambda p: p.ver)
+        self.plan = newest
+        for ver in [v for v in self.pending_plans if v <= newest.ver]:
+            del self.pending_plans[ver]
+
+    def _move(self) -> None:
+        target = self.plan.positions
+        if target is None:
+            return
+        self.pose = np.array(target[self.id], dtype=float)
+
+    def _start_epoch(self, meas: Measurement, now: float) -> Outgoing:
+        k = meas.k
+        self.k = k
+        self._adopt_plan(k)
+        self._move()
+        # eqs. (2)-(3): prediction with G at this tracker's own heading estimate
+        Bu = dynamics.input_matrix(float(self.x[2]), self.dt) @ self.u
+        x, P = kalman.predict(self.x, self.P, dynamics.F_DUBINS, self.Q, Bu)
+        self.sensed = meas.z is not None
+        if self.sensed:
+            # eqs. (4)-(6): local innovation
+            x, P = kalman.update(x, P, meas.z, self.H, meas.R)
+        self.trace_R = float(np.trace(meas.R))
+        self.omega, self.q = kalman.to_information(x, P)
+        self.omega0 = self.omega
+        self.x, self.P = x, P
+        self.neigh = np.flatnonzero(self.plan.adjacency[self.id]).tolist()
+        self.l = 0
+        self.missing = 0
+        self.in_epoch = True
+        # drop buffered messages of epochs that are over
+        for key in [key for key in self._buffer if key[0] < k]:
+            self.stats["stale"] += len(self._buffer.pop(key))
+        if self.L == 0:
+            return self._finish(now)  # the caller (_try_start) goes on with the next epoch
+        out = self._send_round(now)
+        return out + self._advance(now)
+
+    def _send_round(self, now: float) -> Outgoing:
+        self.deadline = now + self.round_timeout if not self.lockstep else float("inf")
+        return [(self.keys.link(self.id, j),
+                 Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now))
+                for j in self.neigh]
+
+    def _on_consensus(self, msg: Consensus, now: float) -> Outgoing:
+        if msg.receiver != self.id:
+            self.stats["wrong_receiver"] += 1
+            return []
+        if msg.k < self.k or (msg.k == self.k and (msg.l < self.l or not self.in_epoch)):
+            self.stats["stale"] += 1
+            return []
+        if msg.k == self.k:
+            if msg.sender not in self.neigh:
+                self.stats["non_neighbour"] += 1
+                return []
+            if msg.plan_ver != self.plan.ver:
+                self.stats["wrong_plan"] += 1
+                return []
+        self._buffer.setdefault((msg.k, msg.l), {})[msg.sender] = msg
+        if msg.k == self.k and msg.l == self.l:
+            return self._advance(now)
+        return []
+
+    def _advance(self, now: float, force: bool = False) -> Outgoing:
+        """Run every round whose neighbour values are all in (or whose deadline has passed)."""
+        out: Outgoing = []
+        while self.in_epoch:
+            got = self._buffer.get((self.k, self.l), {})
+            # validate what was buffered before this epoch's plan was known
+            for j in [j for j, m in got.items() if j not in self.neigh or m.plan_ver != self.plan.ver]:
+                self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
+                del got[j]
+            complete = all(j in got for j in self.neigh)
+            if not complete and not force:
+                break
+            if not complete:
+                lost = sum(1 for j in self.neigh if j not in got)
+                self.missing += lost
+                self.stats["missing"] += lost
+            force = False
+            received = {j: (m.omega, m.q) for j, m in got.items()}
+            # eqs. (7)-(8)
+            self.omega, self.q = consensus.combine(self.id, self.plan.weights[self.id], (self.omega, self.q), received)
+            self._buffer.pop((self.k, self.l), None)
+            self.l += 1
+            if self.l < self.L:
+                out += self._send_round(now)
+            else:
+                out += self._finish(now)
+                # a measurement may already be waiting (realtime, or buffered): go on with it
+                out += self._try_start(now)
+                break
+        return out
+
+    def _finish(self, now: float) -> Outgoing:
+        self.in_epoch = False
+        self.deadline = float("inf")
+        self.x, self.P = kalman.from_information(self.omega, self.q)
+        hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
+                       self.pose.copy(), self.plan.ver, self.sensed, self.missing)
+        return [(self.keys.heartbeat(self.id), hb)]

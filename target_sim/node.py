@@ -1,0 +1,126 @@
+"""Target node logic: the ground truth, every robot's measurement, and the epoch clock.
+
+Sans I/O: handlers return the messages to publish. In **lockstep** the target starts epoch 0
+on the launcher's ``go`` and epoch k+1 when the base station acknowledges epoch k (its
+``EpochAck`` carries the newest plan version, which the measurements of k+1 then require). In
+**realtime** it starts an epoch every 1 / rate_hz seconds, whatever the team is doing.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from common import dynamics, randomness, sensing
+from common.config import Scenario
+from common.keys import Keys
+from common.layout import initial_positions
+from common.messages import Control, EpochAck, Heartbeat, Measurement, Truth
+from common.transport import Outgoing
+from target_sim.schedule import deterioration_schedule
+
+log = logging.getLogger(__name__)
+
+
+class TargetNode:
+    def __init__(self, scenario: Scenario, keys: Keys | None = None):
+        self.scenario = scenario
+        self.keys = keys or Keys()
+        n = scenario.team.n
+        seed = scenario.run.seed
+        self.H = scenario.sensing.H_matrix
+        self.R = [scenario.sensing.R0_matrix.copy() for _ in range(n)]
+        self.d_sen = scenario.sensing.d_sen_vector(n)
+        self.Q = scenario.target.Q_matrix
+        self.u = scenario.target.u
+        self.x = np.array(scenario.target.x0, dtype=float)  # truth at epoch -1
+        self.poses = initial_positions(scenario)
+        self._process_rng = randomness.stream(seed, "process")
+        self._det_rng = randomness.stream(seed, "deterioration")
+        self._meas_rng = [randomness.robot_stream(seed, i) for i in range(n)]
+        self.schedule = deterioration_schedule(scenario, randomness.stream(seed, "schedule"))
+        self._events_by_epoch: dict[int, list[int]] = {}
+        for k, r in self.schedule:
+            self._events_by_epoch.setdefault(k, []).append(r)
+        self._injected: list[tuple[int, float]] = []  # operator-requested deteriorations
+        self.k = -1  # last epoch emitted
+        self.plan_ver = 0
+        self.running = False
+        self.finished = False
+        self.lockstep = scenario.run.mode == "lockstep"
+        self.period = 1.0 / scenario.run.rate_hz
+        self._next_epoch_at = 0.0
+        self.stats = {"ignored": 0}
+
+    def subscriptions(self) -> list[str]:
+        return [self.keys.control, self.keys.ack, self.keys.all_heartbeats]
+
+    # --- handlers ----------------------------------------------------------------------
+    def on_message(self, key: str, msg, now: float) -> Outgoing:
+        if isinstance(msg, Control):
+            return self._on_control(msg, now)
+        if isinstance(msg, EpochAck):
+            self.plan_ver = max(self.plan_ver, msg.plan_ver)
+            if self.lockstep and self.running and msg.k == self.k:
+                return self._advance(now)
+            return []
+        if isinstance(msg, Heartbeat):
+            if 0 <= msg.robot < len(self.poses) and msg.pose.shape == (3,):
+                self.poses[msg.robot] = msg.pose
+            else:
+                self.stats["ignored"] += 1
+            return []
+        self.stats["ignored"] += 1
+        return []
+
+    def on_tick(self, now: float) -> Outgoing:
+        if self.running and not self.lockstep and now >= self._next_epoch_at:
+            return self._advance(now)
+        return []
+
+    def _on_control(self, msg: Control, now: float) -> Outgoing:
+        if msg.command == "go" and not self.running and not self.finished:
+            self.running = True
+            self._next_epoch_at = now
+            return self._advance(now)
+        if msg.command == "deteriorate" and 0 <= msg.robot < len(self.R):
+            self._injected.append((msg.robot, msg.value if msg.value > 0 else self.scenario.deterioration.scale))
+            return []
+        if msg.command == "stop":
+            self.running = False
+            return []
+        self.stats["ignored"] += 1
+        return []
+
+    # --- the epoch ---------------------------------------------------------------------
+    def _advance(self, now: float) -> Outgoing:
+        if self.k + 1 >= self.scenario.time.T:
+            self.running = False
+            self.finished = True
+            return [(self.keys.control, Control("end", value=float(self.k)))]
+        self.k += 1
+        self._next_epoch_at += self.period
+        return self.emit_epoch(self.k)
+
+    def emit_epoch(self, k: int) -> Outgoing:
+        """Step the truth to epoch k, apply k's deterioration events, emit truth and measurements."""
+        dt = self.scenario.time.dt
+        # eq. (1) with the true heading
+        self.x = dynamics.step(self.x, self.u, dt, self.Q, self._process_rng)
+        scale = self.scenario.deterioration.scale
+        for r in self._events_by_epoch.get(k, []):
+            self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, scale)
+        for r, s in self._injected:
+            self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, s)
+        self._injected.clear()
+        position = dynamics.position3d(self.x, self.scenario.target.altitude)
+        out: Outgoing = [(self.keys.truth, Truth(k, self.x.copy(), position))]
+        plan_ver = self.plan_ver if self.lockstep else -1
+        for i in range(len(self.R)):
+            # the noise is drawn whether or not the robot senses, so every robot's stream stays
+            # aligned across runs whose formations differ
+            z = sensing.measure(self.x, self.H, self.R[i], self._meas_rng[i])
+            seen = sensing.in_range(self.poses[i], position, self.d_sen[i])
+            out.append((self.keys.measurement(i), Measurement(k, i, z if seen else None, self.R[i].copy(), plan_ver)))
+        return out

@@ -1,0 +1,232 @@
+"""Zenoh's raw consensus round rate: the baseline the emulation's epoch rate is compared to.
+
+n client processes and one router, each client a node of a graph (a line graph for degree 2; for
+degree d every node linked to the d/2 nearest on each side). Each client does synchronous rounds
+with no filter work: publish a consensus-sized payload (Omega 4x4 and q, 160 bytes plus a header)
+to each neighbour on its link key, then wait until every neighbour's message of that round
+has arrived. Messages are handled as the project's transport handles them (zenoh callback
+enqueues, the main thread dequeues), without the codec or any maths.
+
+    python bench/bench_zenoh_raw.py --n 7 --degree 2 --rounds 2000
+
+prints rounds/s (the slowest client's). Startup barrier: every client's liveliness token, then
+a 'go' from the launcher, then a short settle (see DESIGN.md: messages right after joining can
+be lost). Results travel back over Zenoh, never over stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from common.cli import StopFlag, ZenohOptions  # noqa: E402
+
+PREFIX = "bench"
+_HEADER = struct.Struct("<IH")  # round, sender
+_PAD = bytes(160)  # 4x4 + 4 float64, the size of an information pair with s = 4
+
+
+def neighbours(i: int, n: int, degree: int) -> list[int]:
+    """Line graph (degree 2) or its power: every node within degree // 2 hops of i on the line."""
+    h = max(1, degree // 2)
+    return [j for j in range(max(0, i - h), min(n, i + h + 1)) if j != i]
+
+
+# --- worker -----------------------------------------------------------------------------------
+def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
+           round_timeout: float) -> int:
+    import zenoh
+
+    from common.zenoh_transport import open_session
+
+    stop = StopFlag()
+    nbrs = neighbours(i, n, degree)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    session = open_session(opts)
+    entities = []
+    try:
+        def on_link(sample: zenoh.Sample) -> None:
+            inbox.put(_HEADER.unpack_from(sample.payload.to_bytes())[0])
+
+        go = queue.SimpleQueue()
+        entities.append(session.declare_subscriber(f"{PREFIX}/link/*/{i}", on_link))
+        entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
+        pubs = [session.declare_publisher(f"{PREFIX}/link/{i}/{j}",
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+                for j in nbrs]
+        entities += pubs
+        entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
+        while not stop.is_set():
+            try:
+                go.get(timeout=0.1)
+                break
+            except queue.Empty:
+                continue
+        time.sleep(settle)
+        received: dict[int, int] = {}
+        need = len(nbrs)
+        total = warmup + rounds
+        t0 = time.perf_counter()
+        t_start = t0
+        ok = True
+        for r in range(total):
+            if r == warmup:
+                t_start = time.perf_counter()
+            payload = _HEADER.pack(r, i) + _PAD
+            for p in pubs:
+                p.put(payload)
+            deadline = time.monotonic() + round_timeout
+            while received.get(r, 0) < need:
+                try:
+                    got = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    if stop.is_set() or time.monotonic() > deadline:
+                        ok = False
+                        break
+                    continue
+                received[got] = received.get(got, 0) + 1
+            if not ok:
+                break
+            received.pop(r, None)
+        elapsed = time.perf_counter() - t_start
+        result = {"id": i, "ok": ok, "rounds": rounds if ok else r - warmup, "elapsed": elapsed,
+                  "pid": os.getpid()}
+        session.put(f"{PREFIX}/result/{i}", json.dumps(result).encode(),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.2)  # let the result leave before the session closes
+        return 0 if ok else 1
+    finally:
+        for e in entities:
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        session.close()
+
+
+# --- launcher ---------------------------------------------------------------------------------
+def _kill(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + 5
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100, port: int = 17447,
+              settle: float = 0.5, timeout: float = 300.0, round_timeout: float = 10.0,
+              quiet: bool = True) -> dict:
+    """Start a router and n clients, run the rounds, return {'rounds_per_s', ...}; kills everything."""
+    import zenoh
+
+    from common.zenoh_transport import open_session
+
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = subprocess.DEVNULL if quiet else None
+    procs: list[subprocess.Popen] = []
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    try:
+        procs.append(subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint],
+                                      cwd=ROOT, env=env, stdout=out, stderr=out, start_new_session=True))
+        for i in range(n):
+            procs.append(subprocess.Popen(
+                [sys.executable, str(Path(__file__).resolve()), "--worker", str(i), "--n", str(n),
+                 "--degree", str(degree), "--rounds", str(rounds), "--warmup", str(warmup),
+                 "--port", str(port), "--settle", str(settle), "--round-timeout", str(round_timeout)],
+                cwd=ROOT, env=env, stdout=out, stderr=out, start_new_session=True))
+        opts = ZenohOptions(connect=(endpoint,), open_timeout=20.0)
+        session = open_session(opts)
+        alive: set[str] = set()
+        results: queue.SimpleQueue = queue.SimpleQueue()
+        ents = []
+        try:
+            events: queue.SimpleQueue = queue.SimpleQueue()
+            ents.append(session.liveliness().declare_subscriber(
+                f"{PREFIX}/alive/*", lambda s: events.put((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)),
+                history=True))
+            ents.append(session.declare_subscriber(
+                f"{PREFIX}/result/*", lambda s: results.put(json.loads(s.payload.to_bytes()))))
+            deadline = time.monotonic() + 60
+            while len(alive) < n:
+                if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                    raise RuntimeError(f"startup barrier: {len(alive)}/{n} clients alive")
+                try:
+                    key, up = events.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                (alive.add if up else alive.discard)(key)
+            time.sleep(settle)
+            session.put(f"{PREFIX}/go", b"go", congestion_control=zenoh.CongestionControl.BLOCK)
+            got: list[dict] = []
+            deadline = time.monotonic() + timeout
+            while len(got) < n:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"timed out with {len(got)}/{n} results")
+                try:
+                    got.append(results.get(timeout=0.2))
+                except queue.Empty:
+                    if all(p.poll() is not None for p in procs[1:]):
+                        break
+        finally:
+            for e in ents:
+                e.undeclare()
+            session.close()
+        if len(got) < n or not all(r["ok"] for r in got):
+            raise RuntimeError(f"raw bench failed: {got}")
+        rates = sorted(r["rounds"] / r["elapsed"] for r in got)
+        return {"n": n, "degree": degree, "rounds": rounds, "rounds_per_s": rates[0],
+                "rounds_per_s_median": rates[len(rates) // 2],
+                "messages_per_s": rates[0] * sum(len(neighbours(i, n, degree)) for i in range(n))}
+    finally:
+        _kill(procs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=7)
+    ap.add_argument("--degree", type=int, default=2, help="2: line graph; d: d/2 nearest on each side")
+    ap.add_argument("--rounds", type=int, default=2000)
+    ap.add_argument("--warmup", type=int, default=100)
+    ap.add_argument("--port", type=int, default=17447)
+    ap.add_argument("--settle", type=float, default=0.5)
+    ap.add_argument("--round-timeout", type=float, default=10.0)
+    ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker is not None:
+        opts = ZenohOptions(connect=(f"tcp/127.0.0.1:{args.port}",), open_timeout=20.0)
+        return worker(args.worker, args.n, args.degree, args.rounds, args.warmup, opts, args.settle,
+                      args.round_timeout)
+    res = run_bench(args.n, args.degree, args.rounds, args.warmup, args.port, args.settle,
+                    round_timeout=args.round_timeout)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"zenoh raw consensus rounds: n={res['n']} degree={res['degree']}: "
+              f"{res['rounds_per_s']:.0f} rounds/s (median client {res['rounds_per_s_median']:.0f}), "
+              f"{res['messages_per_s']:.0f} messages/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

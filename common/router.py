@@ -1,0 +1,48 @@
+"""The Zenoh router shell: a Python session in router mode (zenohd is not installable here).
+
+    python -m common.router --listen tcp/127.0.0.1:7447
+
+Every node is a client of it. It runs until SIGINT or SIGTERM, then closes its session and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import replace
+
+from common.cli import StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
+
+log = logging.getLogger("router")
+
+
+def main(opts: ZenohOptions, stop: StopFlag | None = None) -> int:
+    from common.zenoh_transport import open_session  # zenoh only once we run
+
+    stop = stop or StopFlag()
+    session = open_session(opts)
+    try:
+        log.info("router %s listening on %s", session.info.zid(), list(opts.effective_listen()))
+        while not stop.wait(0.2):
+            pass
+    finally:
+        session.close()
+    log.info("router stopped")
+    return 0
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m common.router", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_zenoh_args(parser, mode="router")
+    return parser.parse_args(argv)
+
+
+if __name__ == "__main__":
+    args = parse_args()
+    setup_logging(args.log_level, "router")
+    opts = zenoh_options(args)
+    if opts.mode != "router":
+        opts = replace(opts, mode="router")
+    sys.exit(main(opts))

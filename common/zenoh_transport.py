@@ -1,0 +1,397 @@
+"""The Zenoh transport: one Zenoh session per process, behind the :class:`common.transport.Transport` seam.
+
+Threads
+-------
+Zenoh runs subscriber callbacks on its own threads. Those callbacks only decode, validate and
+enqueue (a malformed payload is logged, counted in ``stats.malformed`` and dropped); they never
+call node logic and never call zenoh. :meth:`ZenohTransport.poll`, in the caller's thread, moves
+queued messages through the optional link emulation and dispatches them to the handlers.
+
+Validation
+----------
+Beyond the codec's schema checks, a message must fit the key it arrived on (see
+:func:`check_key`): a :class:`Consensus` on ``{p}/link/{i}/{j}`` must say sender i and receiver
+j, a :class:`Measurement` on ``{p}/target/meas/{i}`` must be for robot i, and so on. So a node
+never sees a message of the wrong type on one of its keys.
+
+Link emulation
+--------------
+Linux netem is not available here, so per-link delay and loss are applied on the receiving
+side, in the application: a ``link`` object with ``decide(key, msg) -> float | None`` returns a
+delay in seconds (0 to deliver at once) or None to drop; the transport holds delayed messages
+until arrival + delay and counts ``stats.delayed`` and ``stats.dropped``. ``decide`` runs in the
+caller's thread, so it may use its own random generator.
+
+Publishing
+----------
+One publisher per key, declared on first use and cached, with ``CongestionControl.BLOCK``: in
+lockstep a dropped measurement, ack or consensus message would stall or change the run, so no
+protocol message is ever dropped by congestion control.
+"""
+
+from __future__ import annotations
+
+import atexit
+import heapq
+import itertools
+import json
+import logging
+import queue
+import threading
+import time
+import weakref
+from typing import Any
+
+import zenoh
+
+from common import codec
+from common.cli import ZenohOptions
+from common.keys import DEFAULT_PREFIX
+from common.messages import (
+    Consensus,
+    Control,
+    EpochAck,
+    EventReport,
+    Heartbeat,
+    Measurement,
+    Plan,
+    Truth,
+)
+from common.transport import Handler, LivelinessHandler, TransportStats
+
+log = logging.getLogger(__name__)
+
+_MAX_WAIT = 0.1  # longest single blocking wait inside poll, so a stop flag is seen promptly
+_LOG_FIRST = 20  # malformed messages logged per key before logging only every _LOG_EVERY-th
+_LOG_EVERY = 1000
+
+
+# --- configuration --------------------------------------------------------------------------
+def make_config(opts: ZenohOptions) -> zenoh.Config:
+    """A Zenoh config from options: file first, then mode, endpoints and scouting on top."""
+    conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(opts.mode))
+    connect = opts.effective_connect()
+    listen = opts.effective_listen()
+    if connect or not opts.config_file:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen or not opts.config_file:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(opts.multicast_scouting)))
+    return conf
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session, retrying for ``opts.open_timeout`` seconds while the router is not up yet."""
+    deadline = time.monotonic() + opts.open_timeout
+    delay = 0.02
+    while True:
+        try:
+            return zenoh.open(make_config(opts))
+        except zenoh.ZError as exc:
+            if time.monotonic() + delay > deadline:
+                raise ConnectionError(
+                    f"could not open a zenoh session ({opts.mode}, connect={list(opts.effective_connect())}, "
+                    f"listen={list(opts.effective_listen())}) within {opts.open_timeout} s: {exc}") from exc
+            time.sleep(delay)
+            delay = min(delay * 2, 0.5)
+
+
+# --- key / message consistency ----------------------------------------------------------------
+def _int_chunk(s: str) -> int | None:
+    return int(s) if s.isdigit() and (s == "0" or not s.startswith("0")) else None
+
+
+def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
+    """Raise :class:`codec.DecodeError` if ``msg`` does not belong on ``key`` of the key layout.
+
+    Keys outside the run prefix, or not in the layout of :mod:`common.keys`, are not checked.
+    """
+    if not key.startswith(prefix + "/"):
+        return
+    parts = key[len(prefix) + 1:].split("/")
+    expected: type | None = None
+    ids: dict[str, int | None] = {}
+    if parts == ["target", "truth"]:
+        expected = Truth
+    elif len(parts) == 3 and parts[:2] == ["target", "meas"]:
+        expected, ids = Measurement, {"robot": _int_chunk(parts[2])}
+    elif len(parts) == 3 and parts[0] == "link":
+        expected, ids = Consensus, {"sender": _int_chunk(parts[1]), "receiver": _int_chunk(parts[2])}
+    elif len(parts) == 3 and parts[0] == "robot" and parts[2] == "heartbeat":
+        expected, ids = Heartbeat, {"robot": _int_chunk(parts[1])}
+    elif parts == ["plan"]:
+        expected = Plan
+    elif parts == ["bs", "ack"]:
+        expected = EpochAck
+    elif parts == ["bs", "event"]:
+        expected = EventReport
+    elif parts == ["ctl"]:
+        expected = Control
+    if expected is None:
+        return
+    if type(msg) is not expected:
+        raise codec.DecodeError(f"{type(msg).__name__} on key {key!r}, expected {expected.__name__}")
+    for name, value in ids.items():
+        if value is None or getattr(msg, name) != value:
+            raise codec.DecodeError(f"{name}={getattr(msg, name)} does not match key {key!r}")
+
+
+# --- the transport --------------------------------------------------------------------------
+_OPEN: "weakref.WeakSet[ZenohTransport]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    """A session left open with a callback subscriber hangs the interpreter at exit: close them."""
+    for t in list(_OPEN):
+        try:
+            t.close()
+        except Exception:  # pragma: no cover - best effort at exit
+            pass
+
+
+class ZenohTransport:
+    """A :class:`common.transport.Transport` over one Zenoh session (a client of a router by default).
+
+    Parameters
+    ----------
+    opts : how to reach the network (ignored when ``session`` is given).
+    session : an already open session to use; the transport then closes it on :meth:`close`
+        only if ``own_session`` is true.
+    name : for log messages.
+    link : optional link emulation, ``decide(key, msg) -> delay seconds | None (drop)``.
+    validate_keys : check that each message fits its key (:func:`check_key`).
+    """
+
+    def __init__(self, opts: ZenohOptions | None = None, *, session: zenoh.Session | None = None,
+                 own_session: bool = True, name: str = "node", link: Any = None,
+                 validate_keys: bool = True):
+        self.opts = opts or ZenohOptions()
+        self.name = name
+        self.link = link
+        self.validate_keys = validate_keys
+        self.stats = TransportStats()
+        self.malformed_log: list[tuple[str, str]] = []  # the last (key, reason) pairs, bounded
+        self._lock = threading.Lock()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._held: list[tuple[float, int, Handler, str, Any]] = []  # heap of delayed messages
+        self._seq = itertools.count()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[Any] = []
+        self._tokens: dict[str, zenoh.LivelinessToken] = {}
+        self._queryables: dict[str, Any] = {}
+        self._replies: dict[str, bytes] = {}
+        self._malformed_per_key: dict[str, int] = {}
+        self._closed = False
+        if session is None:
+            self.session = open_session(self.opts)
+            self._own_session = True
+        else:
+            self.session = session
+            self._own_session = own_session
+        _OPEN.add(self)
+
+    # --- context manager -------------------------------------------------------------------
+    def __enter__(self) -> "ZenohTransport":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- Transport protocol ------------------------------------------------------------------
+    def now(self) -> float:
+        return time.monotonic()
+
+    def publish(self, key: str, msg: Any) -> None:
+        self.publish_raw(key, codec.encode(msg))
+
+    def publish_raw(self, key: str, data: bytes) -> None:
+        """Put bytes on a key as they are (tests use it to send garbage)."""
+        if self._closed:
+            raise RuntimeError(f"{self.name}: transport is closed")
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[key] = pub
+        pub.put(data)
+        self.stats.published += 1
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+        prefix = self.opts.prefix
+        enqueue = self._queue.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            # zenoh thread: decode, validate, enqueue; nothing else
+            if self._closed:
+                return
+            key = str(sample.key_expr)
+            try:
+                msg = codec.decode(sample.payload.to_bytes())
+                if self.validate_keys:
+                    check_key(key, msg, prefix)
+            except codec.DecodeError as exc:
+                self._count_malformed(key, str(exc))
+                return
+            except Exception as exc:  # never let anything escape into zenoh's thread
+                self._count_malformed(key, f"{type(exc).__name__}: {exc}")
+                return
+            enqueue((0, handler, key, msg, time.monotonic()))
+
+        self._subscribers.append(self.session.declare_subscriber(keyexpr, on_sample))
+
+    def declare_liveliness(self, key: str) -> None:
+        if key not in self._tokens:
+            self._tokens[key] = self.session.liveliness().declare_token(key)
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None:
+        enqueue = self._queue.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if self._closed:
+                return
+            enqueue((1, handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, 0.0))
+
+        self._subscribers.append(
+            self.session.liveliness().declare_subscriber(keyexpr, on_sample, history=True))
+
+    def poll(self, timeout: float | None = 0.0) -> int:
+        """Dispatch what has arrived (and delayed messages now due), waiting up to ``timeout``
+        seconds for the first one (None: until one arrives). Returns how many were dispatched."""
+        if self._closed:
+            return 0
+        end = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        done = 0
+        while True:
+            while True:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                done += self._admit(item)
+            done += self._release_due()
+            if done or self._closed:
+                return done
+            now = time.monotonic()
+            wait = _MAX_WAIT if end is None else min(_MAX_WAIT, end - now)
+            if self._held:
+                wait = min(wait, self._held[0][0] - now)
+            if wait <= 0:
+                if end is not None and now >= end:
+                    return done
+                continue
+            try:
+                item = self._queue.get(timeout=wait)
+            except queue.Empty:
+                continue
+            done += self._admit(item)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        _OPEN.discard(self)
+        entities = (list(self._subscribers) + list(self._queryables.values())
+                    + list(self._tokens.values()) + list(self._publishers.values()))
+        self._subscribers.clear()
+        self._queryables.clear()
+        self._tokens.clear()
+        self._publishers.clear()
+        for e in entities:
+            try:
+                e.undeclare()
+            except Exception as exc:  # the session may already be gone
+                log.debug("%s: undeclare failed: %s", self.name, exc)
+        if self._own_session:
+            try:
+                self.session.close()
+            except Exception as exc:
+                log.debug("%s: session close failed: %s", self.name, exc)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    # --- plan queries (a late joiner asks for the current plan) --------------------------------
+    def serve(self, key: str, msg: Any) -> None:
+        """Answer queries on ``key`` with ``msg`` from now on (replaces the previous answer).
+
+        The reply bytes are prepared here, in the caller's thread; the queryable callback only
+        sends them, so node logic never runs on a zenoh thread.
+        """
+        self._replies[key] = codec.encode(msg)
+        if key in self._queryables:
+            return
+
+        def on_query(query: zenoh.Query) -> None:
+            data = self._replies.get(key)
+            if data is not None and not self._closed:
+                try:
+                    query.reply(key, data)
+                except Exception as exc:
+                    log.debug("%s: reply on %s failed: %s", self.name, key, exc)
+
+        self._queryables[key] = self.session.declare_queryable(key, on_query)
+
+    def query(self, selector: str, timeout: float = 1.0) -> list[tuple[str, Any]]:
+        """Ask every queryable on ``selector``; returns the valid (key, message) replies."""
+        out = []
+        for reply in self.session.get(selector, timeout=timeout):
+            sample = reply.ok
+            if sample is None:
+                continue
+            key = str(sample.key_expr)
+            try:
+                msg = codec.decode(sample.payload.to_bytes())
+                if self.validate_keys:
+                    check_key(key, msg, self.opts.prefix)
+            except codec.DecodeError as exc:
+                self._count_malformed(key, str(exc))
+                continue
+            out.append((key, msg))
+        return out
+
+    # --- internals ------------------------------------------------------------------------------
+    def _count_malformed(self, key: str, reason: str) -> None:
+        with self._lock:
+            self.stats.malformed += 1
+            self.stats.by_reason["malformed"] += 1
+            n = self._malformed_per_key.get(key, 0) + 1
+            self._malformed_per_key[key] = n
+            self.malformed_log.append((key, reason))
+            del self.malformed_log[:-100]
+        if n <= _LOG_FIRST or n % _LOG_EVERY == 0:
+            log.warning("%s: dropped malformed message #%d on %s: %s", self.name, n, key, reason)
+
+    def _admit(self, item: tuple) -> int:
+        kind, handler, key, payload, arrival = item
+        if kind == 1:  # liveliness change
+            handler(key, payload)
+            return 1
+        if self.link is not None:
+            delay = self.link.decide(key, payload)
+            if delay is None:
+                self.stats.dropped += 1
+                return 0
+            if delay > 0:
+                self.stats.delayed += 1
+                heapq.heappush(self._held, (arrival + delay, next(self._seq), handler, key, payload))
+                return 0
+        self.stats.delivered += 1
+        handler(key, payload)
+        return 1
+
+    def _release_due(self) -> int:
+        done = 0
+        now = time.monotonic()
+        while self._held and self._held[0][0] <= now:
+            _, _, handler, key, msg = heapq.heappop(self._held)
+            self.stats.delivered += 1
+            handler(key, msg)
+            done += 1
+        return done
+
+    def malformed_by_key(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._malformed_per_key)

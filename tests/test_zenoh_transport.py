@@ -1,0 +1,351 @@
+"""The Zenoh transport over a real router on loopback (multicast scouting off, one port per test)."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from common import codec  # noqa: E402
+from common.cli import ZenohOptions  # noqa: E402
+from common.keys import Keys  # noqa: E402
+from common.messages import Consensus, EpochAck, Measurement, Plan  # noqa: E402
+from common.zenoh_transport import ZenohTransport, check_key, open_session  # noqa: E402
+from tests.test_codec import MALFORMED, sample_messages  # noqa: E402
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(60)]
+
+ROOT = Path(__file__).resolve().parents[1]
+_used_ports: set[int] = set()
+
+
+def free_port() -> int:
+    """A loopback TCP port below the ephemeral range (32768) that nobody is listening on."""
+    rng = random.Random(os.getpid() * 7919 + time.monotonic_ns())
+    for _ in range(200):
+        port = rng.randrange(20000, 32000)
+        if port in _used_ports:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _used_ports.add(port)
+        return port
+    raise RuntimeError("no free port")
+
+
+@pytest.fixture
+def endpoint():
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def router(endpoint):
+    """An in-process router session (the same thing common.router runs)."""
+    session = open_session(ZenohOptions(mode="router", listen=(endpoint,)))
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture
+def pair(router):
+    opts = ZenohOptions(connect=(router,))
+    a = ZenohTransport(opts, name="a")
+    b = ZenohTransport(opts, name="b")
+    yield a, b
+    a.close()
+    b.close()
+
+
+def poll_until(transports, cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for t in transports:
+            t.poll(0.02)
+        if cond():
+            return True
+    return False
+
+
+def settle_subscription(a: ZenohTransport, b: ZenohTransport, key_b: str, got: list) -> None:
+    """Joining is racy (DESIGN.md): ping until b's subscription demonstrably receives a's puts."""
+    probe = EpochAck(k=0, plan_ver=-1)
+    deadline = time.monotonic() + 5
+    while not got and time.monotonic() < deadline:
+        a.publish(key_b, probe)
+        poll_until([b], lambda: bool(got), 0.1)
+    assert got, "subscription never became live"
+    time.sleep(0.05)
+    b.poll(0.0)
+    got.clear()
+
+
+# --- pure checks --------------------------------------------------------------------------------
+def test_check_key_matches_layout():
+    k = Keys("rt")
+    cons = Consensus(plan_ver=0, k=1, l=0, sender=2, receiver=3, omega=np.eye(2), q=np.zeros(2))
+    check_key(k.link(2, 3), cons)
+    with pytest.raises(codec.DecodeError, match="sender"):
+        check_key(k.link(1, 3), cons)
+    with pytest.raises(codec.DecodeError, match="expected Plan"):
+        check_key(k.plan, cons)
+    meas = Measurement(k=0, robot=4, z=None, R=np.eye(2))
+    check_key(k.measurement(4), meas)
+    with pytest.raises(codec.DecodeError):
+        check_key(k.measurement(5), meas)
+    with pytest.raises(codec.DecodeError):
+        check_key("rt/target/meas/04", meas)
+    check_key("other/anything", meas)  # outside the prefix: not checked
+    check_key("rt/unknown/key", meas)  # not in the layout: not checked
+
+
+def test_options_defaults_and_argv_round_trip():
+    import argparse
+
+    from common.cli import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_options
+
+    assert ZenohOptions().effective_connect() == (DEFAULT_ENDPOINT,)
+    assert ZenohOptions(mode="router").effective_listen() == (DEFAULT_ENDPOINT,)
+    opts = ZenohOptions(connect=("tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"), prefix="run7",
+                        open_timeout=3.0)
+    parser = add_zenoh_args(argparse.ArgumentParser())
+    assert zenoh_options(parser.parse_args(opts.to_argv())) == opts
+    with pytest.raises(ValueError):
+        ZenohOptions(mode="bogus")
+
+
+# --- over a router ------------------------------------------------------------------------------
+def test_open_fails_clearly_without_router(endpoint):
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match="could not open"):
+        ZenohTransport(ZenohOptions(connect=(endpoint,), open_timeout=0.3))
+    assert time.monotonic() - t0 < 5
+
+
+def test_client_waits_for_a_late_router(endpoint):
+    """Nodes may start before the router: opening retries until it is up."""
+    proc = subprocess.Popen([sys.executable, "-c", (
+        "import time, sys; time.sleep(0.8); "
+        "from common.router import main; from common.cli import ZenohOptions, StopFlag; "
+        f"sys.exit(main(ZenohOptions(mode='router', listen=('{endpoint}',))))")],
+        cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        t = ZenohTransport(ZenohOptions(connect=(endpoint,), open_timeout=15))
+        t.close()
+    finally:
+        _stop(proc)
+
+
+def test_every_message_type_round_trips(pair):
+    a, b = pair
+    keys = Keys("rt")
+    got: list = []
+    b.subscribe("raw/**", lambda k, m: got.append((k, m)))
+    settle_subscription(a, b, "raw/probe", got)
+    sent = [(f"raw/{i}", m) for i, m in enumerate(sample_messages())]
+    for key, msg in sent:
+        a.publish(key, msg)
+    assert poll_until([b], lambda: len(got) >= len(sent))
+    assert [k for k, _ in got] == [k for k, _ in sent]  # one publisher session: in order
+    for (_, m), (_, back) in zip(sent, got):
+        assert codec.messages_equal(m, back)
+    assert b.stats.malformed == 0
+    # the same through the real key layout (type and id checks on)
+    got.clear()
+    b.subscribe(keys.links_to(1), lambda k, m: got.append((k, m)))
+    settle_subscription(a, b, "raw/probe", got)
+    cons = Consensus(plan_ver=0, k=3, l=1, sender=0, receiver=1, omega=np.eye(4), q=np.ones(4))
+    a.publish(keys.link(0, 1), cons)
+    assert poll_until([b], lambda: any(k == keys.link(0, 1) for k, _ in got))
+    assert codec.messages_equal([m for k, m in got if k == keys.link(0, 1)][0], cons)
+
+
+def test_malformed_bytes_are_counted_not_fatal(pair):
+    a, b = pair
+    keys = Keys("rt")
+    got: list = []
+    b.subscribe("rt/**", lambda k, m: got.append((k, m)))
+    settle_subscription(a, b, keys.ack, got)
+    for name, data in sorted(MALFORMED.items()):
+        a.publish_raw(keys.link(0, 1), data)
+    a.publish(keys.plan, EpochAck(k=1, plan_ver=0))  # valid message, wrong key
+    a.publish(keys.link(0, 1), Consensus(plan_ver=0, k=1, l=0, sender=2, receiver=1,
+                                         omega=np.eye(2), q=np.zeros(2)))  # spoofed sender
+    a.publish(keys.ack, EpochAck(k=9, plan_ver=1))  # and a good one afterwards
+    expected = len(MALFORMED) + 2
+    assert poll_until([b], lambda: b.stats.malformed >= expected and got)
+    assert b.stats.malformed == expected
+    assert b.malformed_by_key() == {keys.link(0, 1): len(MALFORMED) + 1, keys.plan: 1}
+    assert [m for _, m in got] == [EpochAck(k=9, plan_ver=1)]
+
+
+def test_liveliness_appears_and_disappears(router):
+    opts = ZenohOptions(connect=(router,))
+    watcher = ZenohTransport(opts, name="watcher")
+    events: list = []
+    try:
+        early = ZenohTransport(opts, name="early")
+        early.declare_liveliness("rt/alive/robot/0")
+        time.sleep(0.2)
+        watcher.watch_liveliness("rt/alive/**", lambda k, alive: events.append((k, alive)))
+        assert poll_until([watcher], lambda: ("rt/alive/robot/0", True) in events)  # history
+        late = ZenohTransport(opts, name="late")
+        late.declare_liveliness("rt/alive/robot/1")
+        assert poll_until([watcher], lambda: ("rt/alive/robot/1", True) in events)
+        late.close()
+        assert poll_until([watcher], lambda: ("rt/alive/robot/1", False) in events)
+        early.close()
+        assert poll_until([watcher], lambda: ("rt/alive/robot/0", False) in events)
+    finally:
+        watcher.close()
+
+
+def test_poll_waits_and_dispatches_in_the_callers_thread(pair):
+    import threading
+
+    a, b = pair
+    threads: list = []
+    b.subscribe("t/x", lambda k, m: threads.append(threading.current_thread()))
+    settle_subscription(a, b, "t/x", threads)
+    t0 = time.monotonic()
+    assert b.poll(0.2) == 0
+    assert 0.15 < time.monotonic() - t0 < 1.0
+    a.publish("t/x", EpochAck(k=1, plan_ver=0))
+    assert b.poll(2.0) == 1
+    assert threads == [threading.main_thread()]
+
+
+def test_link_emulation_delays_and_drops(pair):
+    a, b = pair
+
+    class Link:
+        def decide(self, key, msg):
+            return None if msg.k % 2 else 0.15
+
+    got: list = []
+    b.subscribe("t/link", lambda k, m: got.append((m.k, time.monotonic())))
+    settle_subscription(a, b, "t/link", got)
+    b.link = Link()
+    t0 = time.monotonic()
+    for k in range(6):
+        a.publish("t/link", EpochAck(k=k, plan_ver=0))
+    assert poll_until([b], lambda: len(got) == 3)
+    assert [k for k, _ in got] == [0, 2, 4]
+    assert all(t - t0 >= 0.149 for _, t in got)
+    assert b.stats.dropped == 3 and b.stats.delayed == 3
+
+
+def test_plan_query_for_a_late_joiner(pair):
+    a, b = pair
+    keys = Keys("rt")
+    from common.graphs import line_graph
+
+    plan = Plan(ver=2, activate_at=5, adjacency=line_graph(3), weights=np.full((3, 3), 1 / 3))
+    a.serve(keys.plan, plan)
+    time.sleep(0.2)
+    replies = b.query(keys.plan, timeout=2.0)
+    assert len(replies) == 1 and codec.messages_equal(replies[0][1], plan)
+    plan3 = Plan(ver=3, activate_at=9, adjacency=line_graph(3), weights=np.eye(3))
+    a.serve(keys.plan, plan3)
+    assert codec.messages_equal(b.query(keys.plan, timeout=2.0)[0][1], plan3)
+
+
+def test_close_is_idempotent_and_rejects_publish(router):
+    t = ZenohTransport(ZenohOptions(connect=(router,)))
+    t.subscribe("x/**", lambda k, m: None)
+    t.watch_liveliness("x/alive/**", lambda k, a: None)
+    t.declare_liveliness("x/alive/me")
+    t.publish("x/y", EpochAck(k=0, plan_ver=0))
+    t.close()
+    t.close()
+    assert t.closed
+    with pytest.raises(RuntimeError):
+        t.publish("x/y", EpochAck(k=0, plan_ver=0))
+    assert t.poll(0.0) == 0
+
+
+# --- processes -----------------------------------------------------------------------------------
+def _stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout=5.0) -> float:
+    """Signal the process group, wait; SIGKILL and fail if it does not exit in time."""
+    t0 = time.monotonic()
+    if proc.poll() is None:
+        os.killpg(proc.pid, sig)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out = proc.communicate()[0]
+        pytest.fail(f"pid {proc.pid} ignored signal {sig} for {timeout} s; output:\n{out!r}")
+    return time.monotonic() - t0
+
+
+_CLIENT = """
+import sys, time
+from common.cli import StopFlag, ZenohOptions
+from common.zenoh_transport import ZenohTransport
+stop = StopFlag()
+t = ZenohTransport(ZenohOptions(connect=(sys.argv[1],)), name="child")
+t.subscribe("x/**", lambda k, m: None)
+t.declare_liveliness("x/alive/child")
+try:
+    while not stop.is_set():
+        t.poll(0.1)
+finally:
+    t.close()
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_router_shell_and_client_exit_cleanly_on_signal(endpoint, sig):
+    procs = []
+    try:
+        procs.append(subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint],
+                                      cwd=ROOT, start_new_session=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+        procs.append(subprocess.Popen([sys.executable, "-c", _CLIENT, endpoint], cwd=ROOT,
+                                      start_new_session=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+        watcher = ZenohTransport(ZenohOptions(connect=(endpoint,), open_timeout=15))
+        events: list = []
+        try:
+            watcher.watch_liveliness("x/alive/**", lambda k, a: events.append((k, a)))
+            ok = poll_until([watcher], lambda: ("x/alive/child", True) in events, 15)
+            if not ok:
+                for p in procs:
+                    _stop(p, signal.SIGKILL)
+                pytest.fail("child never came alive:\n" + "\n".join(
+                    repr(p.communicate()[0]) for p in procs))
+            assert _stop(procs[1], sig) < 5
+            assert procs[1].returncode == 0, procs[1].communicate()[0]
+            assert poll_until([watcher], lambda: ("x/alive/child", False) in events)
+        finally:
+            watcher.close()
+        assert _stop(procs[0], sig) < 5
+        assert procs[0].returncode == 0, procs[0].communicate()[0]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def test_raw_bench_runs_and_leaves_nothing_behind():
+    sys.path.insert(0, str(ROOT / "bench"))
+    from bench_zenoh_raw import run_bench
+
+    res = run_bench(n=3, degree=2, rounds=200, warmup=20, port=free_port(), settle=0.2, timeout=30)
+    assert res["rounds_per_s"] > 50
+    out = subprocess.run(["pgrep", "-f", "bench_zenoh_raw.py --worker"], capture_output=True, text=True)
+    assert out.stdout.strip() == ""

@@ -1,0 +1,78 @@
+"""Scenario configuration: presets, TOML files, and errors that name the field."""
+
+import numpy as np
+import pytest
+
+from common import config
+from common.errors import ConfigError
+
+
+def test_presets_hold_the_papers_settings():
+    for n in (5, 6, 7):
+        s = config.load(f"paper-n{n}")
+        assert s.team.n == n and s.team.L == 15 and s.reconfig.n_e == 1
+        assert (s.formation.d_s, s.formation.d_mc) == (5.0, 10.0)
+        assert np.all(s.sensing.d_sen_vector(n) == 20.0)
+        assert s.formation.box_min == (-100.0, -100.0, -100.0) and s.formation.box_max == (100.0, 100.0, 100.0)
+        assert s.team.initial_graph == "line"
+    assert config.load().team.n == 6
+
+
+def test_toml_file_overrides_a_preset(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text('preset = "paper-n7"\n[reconfig]\nstrategy = "tccg"\n[target]\nQ = [0.1, 0.1, 0.01, 0.1]\n'
+                 '[deterioration]\nmode = "list"\nevents = [[10, 2], [20, 3]]\n')
+    s = config.load(f)
+    assert s.team.n == 7 and s.reconfig.strategy == "tccg"
+    assert s.deterioration.events == ((10, 2), (20, 3))
+    np.testing.assert_allclose(np.diag(s.target.Q_matrix), [0.1, 0.1, 0.01, 0.1])
+    assert config.Scenario.from_dict(s.to_dict(), name=s.name) == s
+
+
+@pytest.mark.parametrize("overrides,field,words", [
+    ({"team": {"n": 1}}, "team.n", ">= 2"),
+    ({"team": {"n": "six"}}, "team.n", "type int"),
+    ({"team": {"L": -1}}, "team.L", ">= 0"),
+    ({"team": {"colour": 1}}, "team.colour", "unknown field"),
+    ({"teams": {}}, "teams", "unknown section"),
+    ({"time": {"dt": 0}}, "time.dt", "positive"),
+    ({"target": {"Q": [1, 2, 3]}}, "target.Q", "4 entries"),
+    ({"target": {"Q": [[1, 2, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}}, "target.Q", "symmetric"),
+    ({"sensing": {"R0": [1, 1, -1, 1]}}, "sensing.R0", "positive definite"),
+    ({"sensing": {"H": [[1, 0, 0]]}}, "sensing.H", "m x 4"),
+    ({"sensing": {"d_sen": [1, 2]}}, "sensing.d_sen", "6 numbers"),
+    ({"reconfig": {"strategy": "magic"}}, "reconfig.strategy", "one of"),
+    ({"reconfig": {"n_e": 0}}, "reconfig.n_e", ">= 1"),
+    ({"formation": {"d_mc": 1.0}}, "formation.d_mc", ">= d_s"),
+    ({"formation": {"box_max": [-200, 0, 0]}}, "formation.box_max", "greater than box_min"),
+    ({"deterioration": {"mode": "list"}}, "deterioration.events", "at least one"),
+    ({"deterioration": {"mode": "list", "events": [[500, 1]]}}, "deterioration.events[0]", "epoch"),
+    ({"deterioration": {"robot": 9}}, "deterioration.robot", "robot label"),
+    ({"run": {"mode": "fast"}}, "run.mode", "lockstep or realtime"),
+    ({"link": {"loss": 1.5}}, "link.loss", "[0, 1)"),
+])
+def test_bad_values_name_the_field_and_the_reason(overrides, field, words):
+    with pytest.raises(ConfigError) as exc:
+        config.load(overrides=overrides)
+    assert exc.value.field == field
+    assert words in str(exc.value)
+
+
+def test_bad_files_are_refused_clearly(tmp_path):
+    with pytest.raises(ConfigError, match="neither a preset"):
+        config.load(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[team\nn = 3")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config.load(bad)
+    other = tmp_path / "other.toml"
+    other.write_text('preset = "paper-n9"\n')
+    with pytest.raises(ConfigError, match="unknown preset"):
+        config.load(other)
+
+
+def test_cli_reports_a_bad_configuration(capsys):
+    import run_cluster
+
+    assert run_cluster.main(["--in-memory", "--n", "1", "--quiet"]) == 2
+    assert "team.n" in capsys.readouterr().err

@@ -1,0 +1,123 @@
+"""Consensus on information (eqs. 7-8) and the graph utilities it relies on."""
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import connected_components
+
+from common import consensus, graphs
+from tests.conftest import random_connected_graph, random_spd
+
+
+def team_values(rng, n, s=4):
+    omegas = np.stack([random_spd(rng, s, scale=10 ** rng.uniform(-1, 1)) for _ in range(n)])
+    qs = rng.normal(size=(n, s))
+    return omegas, qs
+
+
+@pytest.mark.parametrize("n", [3, 5, 8, 12])
+def test_doubly_stochastic_consensus_keeps_averages_and_converges_at_lambda2(rng, n):
+    adj = random_connected_graph(rng, n)
+    A = graphs.metropolis_weights(adj)
+    lam2 = graphs.second_largest_eigenvalue(A)
+    assert lam2 < 1
+    omegas, qs = team_values(rng, n)
+    avg_om, avg_q = omegas.mean(axis=0), qs.mean(axis=0)
+    dev0 = np.linalg.norm(omegas - avg_om)
+    devq0 = np.linalg.norm(qs - avg_q)
+    for L in (1, 2, 5, 10, 20, 40):
+        om, q = consensus.consensus_rounds(A, omegas, qs, L)
+        # averages are invariant under a doubly stochastic A
+        np.testing.assert_allclose(om.mean(axis=0), avg_om, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(q.mean(axis=0), avg_q, rtol=1e-10, atol=1e-10)
+        # and the disagreement shrinks no slower than lambda_2^L (symmetric A: exact bound)
+        assert np.linalg.norm(om - avg_om) <= lam2 ** L * dev0 * (1 + 1e-9) + 1e-12
+        assert np.linalg.norm(q - avg_q) <= lam2 ** L * devq0 * (1 + 1e-9) + 1e-12
+    om, q = consensus.consensus_rounds(A, omegas, qs, 2000)
+    np.testing.assert_allclose(om, np.broadcast_to(avg_om, om.shape), rtol=1e-6, atol=1e-8)
+
+
+def test_complete_graph_uniform_weights_average_in_one_round(rng):
+    n = 6
+    A = np.full((n, n), 1.0 / n)
+    omegas, qs = team_values(rng, n)
+    om, q = consensus.consensus_rounds(A, omegas, qs, 1)
+    for i in range(n):
+        np.testing.assert_allclose(om[i], omegas.mean(axis=0), rtol=1e-12)
+        np.testing.assert_allclose(q[i], qs.mean(axis=0), rtol=1e-12)
+    # the per-tracker rule gives the same
+    for i in range(n):
+        got = consensus.combine(i, A[i], (omegas[i], qs[i]), {j: (omegas[j], qs[j]) for j in range(n) if j != i})
+        np.testing.assert_allclose(got[0], omegas.mean(axis=0), rtol=1e-12)
+
+
+def test_per_tracker_combine_equals_matrix_form(rng):
+    n = 7
+    adj = random_connected_graph(rng, n, 0.3)
+    A = graphs.metropolis_weights(adj)
+    omegas, qs = team_values(rng, n)
+    om_m, q_m = consensus.consensus_rounds(A, omegas, qs, 1)
+    for i in range(n):
+        rec = {j: (omegas[j], qs[j]) for j in graphs.neighbours(adj, i)}
+        om_i, q_i = consensus.combine(i, A[i], (omegas[i], qs[i]), rec)
+        np.testing.assert_allclose(om_i, om_m[i], rtol=1e-12)
+        np.testing.assert_allclose(q_i, q_m[i], rtol=1e-12)
+
+
+def test_missing_neighbour_moves_its_weight_to_the_diagonal(rng):
+    n = 4
+    adj = graphs.complete_graph(n)
+    A = graphs.metropolis_weights(adj)
+    omegas, qs = team_values(rng, n)
+    rec = {1: (omegas[1], qs[1]), 3: (omegas[3], qs[3])}  # 2 is missing
+    om, q = consensus.combine(0, A[0], (omegas[0], qs[0]), rec)
+    w = A[0].copy()
+    w[0] += w[2]
+    w[2] = 0
+    np.testing.assert_allclose(om, np.einsum("j,jab->ab", w, omegas), rtol=1e-12)
+    np.testing.assert_allclose(q, w @ qs, rtol=1e-12)
+
+
+def test_metropolis_weights_are_symmetric_doubly_stochastic_and_on_the_graph(rng):
+    for n in range(2, 15):
+        adj = random_connected_graph(rng, n, 0.35)
+        A = graphs.metropolis_weights(adj)
+        assert np.allclose(A, A.T)
+        assert np.allclose(A.sum(axis=0), 1) and np.allclose(A.sum(axis=1), 1)
+        assert np.all(np.diag(A) > 0)
+        off = ~np.eye(n, dtype=bool)
+        assert np.all((A[off] > 0) == adj[off])
+        assert graphs.check_weights(A, adj) == []
+
+
+def test_connectivity_against_scipy(rng):
+    for _ in range(200):
+        n = int(rng.integers(1, 12))
+        adj = np.triu(rng.random((n, n)) < 0.25, 1)
+        adj = adj | adj.T
+        ncomp, _ = connected_components(adj.astype(int), directed=False)
+        assert graphs.is_connected(adj) == (ncomp == 1)
+
+
+def test_edge_changes_is_the_papers_frobenius_budget(rng):
+    n = 6
+    for _ in range(50):
+        a = random_connected_graph(rng, n)
+        b = random_connected_graph(rng, n)
+        pa, pb = a | np.eye(n, dtype=bool), b | np.eye(n, dtype=bool)
+        assert graphs.edge_changes(a, b) * 2 == int(np.sum((pa.astype(int) - pb.astype(int)) ** 2))
+
+
+def test_second_largest_eigenvalue_closed_forms():
+    n = 5
+    assert graphs.second_largest_eigenvalue(np.full((n, n), 1 / n)) == pytest.approx(0.0, abs=1e-12)
+    # two nodes with weight a on the edge: eigenvalues 1 and 1 - 2a
+    assert graphs.second_largest_eigenvalue(np.array([[0.7, 0.3], [0.3, 0.7]])) == pytest.approx(0.4)
+    # a disconnected graph keeps a second eigenvalue of one
+    assert graphs.second_largest_eigenvalue(np.eye(3)) == pytest.approx(1.0)
+
+
+def test_clean_weights_projects_onto_the_graph(rng):
+    adj = graphs.line_graph(4)
+    noisy = graphs.metropolis_weights(adj) + 1e-9 * rng.normal(size=(4, 4))
+    w = graphs.clean_weights(noisy, adj)
+    assert graphs.check_weights(w, adj, tol=1e-12) == []

@@ -1,0 +1,22 @@
+"""The numerical core and the node logic import no middleware; robots never import cvxpy."""
+
+import subprocess
+import sys
+
+CORE = ["common.kalman", "common.consensus", "common.graphs", "common.dynamics", "common.sensing",
+        "common.centralized", "common.metrics", "common.config", "common.transport", "common.runner",
+        "robot_agent.node", "target_sim.node", "base_station.node", "base_station.strategies"]
+
+
+def imported_after(modules):
+    code = ("import sys\n" + "".join(f"import {m}\n" for m in modules)
+            + "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'cvxpy'))))")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+
+
+def test_core_imports_neither_zenoh_nor_msgpack():
+    assert imported_after(CORE) == []
+
+
+def test_robot_logic_never_imports_cvxpy():
+    assert not [m for m in imported_after(["robot_agent.node", "target_sim.node"]) if m.startswith("cvxpy")]

@@ -1,0 +1,85 @@
+"""Robot node logic on its own: message filtering, buffering and round deadlines."""
+
+import numpy as np
+
+from common import config
+from common.keys import Keys
+from common.messages import Consensus, Heartbeat, Measurement, Plan
+from robot_agent.node import RobotNode
+
+KEYS = Keys()
+
+
+def realtime(n=4, L=2):
+    return config.load(overrides={"team": {"n": n, "L": L}, "run": {"mode": "realtime", "round_timeout": 0.05}})
+
+
+def measurement(k, robot, plan_ver=-1, s=None):
+    return Measurement(k, robot, np.array([10.0, 0.0, 1.57, 2.0]), np.diag([0.5, 0.5, 0.05, 0.2]), plan_ver)
+
+
+def cons(node, sender, l, k=0, ver=0, receiver=None):
+    return Consensus(ver, k, l, sender, node.id if receiver is None else receiver, np.eye(4), np.zeros(4))
+
+
+def test_robot_sends_only_to_neighbours_and_drops_non_neighbours():
+    node = RobotNode(1, realtime())  # line 0-1-2-3: neighbours 0 and 2
+    out = node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
+    assert sorted(k for k, _ in out) == [KEYS.link(1, 0), KEYS.link(1, 2)]
+    assert node.on_message(KEYS.link(3, 1), cons(node, 3, 0), 0.0) == []
+    assert node.stats["non_neighbour"] == 1
+    assert node.on_message(KEYS.link(0, 2), cons(node, 0, 0, receiver=2), 0.0) == []
+    assert node.stats["wrong_receiver"] == 1
+
+
+def test_round_waits_for_every_neighbour_then_advances():
+    node = RobotNode(1, realtime())
+    node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
+    assert node.on_message(KEYS.link(0, 1), cons(node, 0, 0), 0.001) == []
+    out = node.on_message(KEYS.link(2, 1), cons(node, 2, 0), 0.002)
+    assert node.l == 1 and {m.l for _, m in out} == {1}
+
+
+def test_early_messages_are_buffered_and_stale_ones_dropped():
+    node = RobotNode(1, realtime())
+    node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
+    node.on_message(KEYS.link(0, 1), cons(node, 0, 1), 0.0)  # round 1 before round 0 is done
+    assert node.l == 0
+    node.on_message(KEYS.link(0, 1), cons(node, 0, 0), 0.0)
+    out = node.on_message(KEYS.link(2, 1), cons(node, 2, 0), 0.0)
+    assert node.l == 1  # round 1 from 0 was buffered; still waiting for 2
+    out = node.on_message(KEYS.link(2, 1), cons(node, 2, 1), 0.0)
+    assert any(isinstance(m, Heartbeat) for _, m in out) and not node.in_epoch
+    node.on_message(KEYS.link(2, 1), cons(node, 2, 0), 0.0)
+    assert node.stats["stale"] == 1
+
+
+def test_deadline_uses_own_value_for_a_missing_neighbour():
+    node = RobotNode(1, realtime(L=1))
+    node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
+    om0, q0 = node.omega.copy(), node.q.copy()
+    node.on_message(KEYS.link(0, 1), Consensus(0, 0, 0, 0, 1, 2 * np.eye(4), np.ones(4)), 0.01)
+    assert node.on_tick(0.02) == []  # before the deadline nothing happens
+    out = node.on_tick(0.06)
+    hb = [m for _, m in out if isinstance(m, Heartbeat)][0]
+    assert hb.missing == 1 and node.stats["missing"] == 1
+    w = node.plan.weights[1]
+    om_expected = (w[1] + w[2]) * om0 + w[0] * 2 * np.eye(4)
+    np.testing.assert_allclose(np.linalg.inv(hb.P), om_expected, rtol=1e-10)
+
+
+def test_plan_activates_at_its_epoch_and_lockstep_waits_for_it():
+    s = config.load(overrides={"team": {"n": 4, "L": 1}})
+    node = RobotNode(0, s)
+    adj = np.array([[0, 1, 1, 0], [1, 0, 1, 0], [1, 1, 0, 1], [0, 0, 1, 0]], bool)
+    from common import graphs
+
+    plan = Plan(1, 1, adj, graphs.metropolis_weights(adj), None, "greedy", 0, 0)
+    # epoch 0 needs plan 0 only
+    out = node.on_message(KEYS.measurement(0), measurement(0, 0, plan_ver=0), 0.0)
+    assert [k for k, _ in out] == [KEYS.link(0, 1)]
+    node.on_message(KEYS.link(1, 0), Consensus(0, 0, 0, 1, 0, np.eye(4), np.zeros(4)), 0.0)
+    # epoch 1 requires plan 1: the robot waits until it has it
+    assert node.on_message(KEYS.measurement(0), measurement(1, 0, plan_ver=1), 0.0) == []
+    out = node.on_message(KEYS.plan, plan, 0.0)
+    assert node.plan.ver == 1 and sorted(k for k, _ in out) == [KEYS.link(0, 1), KEYS.link(0, 2)]

@@ -63,7 +63,7 @@ _E_CAP = math.exp(_Z_CAP)
 _Z_SKIP = -40.0
 #: Team size from which the vectorized numpy delta beats the plain-Python loop (measured, see
 #: bench/bench_formation.py).
-NUMPY_FROM_N = 40
+NUMPY_FROM_N = 90
 
 
 # --------------------------------------------------------------------------------------------

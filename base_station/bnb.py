@@ -1,0 +1,217 @@
+"""Exact branch-and-bound for the ACCG and TCCG MISDPs of :mod:`base_station.misdp`.
+
+Three facts make the search small.
+
+1. Only additions matter. For a fixed Pi the SDP over A only gets more room when an edge is
+   added (A_ij <= Pi_ij loosens), so the optimum over supports is monotone in Pi: Pi = G - R + D
+   is never better than G + D, which is within the budget too and connected whenever
+   G - R + D is. Hence an optimum is attained at G + D with D a set of k = min(n_e, #non-edges)
+   added edges (ties are resolved towards fewer changes). The tests check this against
+   enumeration over every Pi within the budget, removals included.
+2. Every search node F (a set of added edges) is itself a feasible configuration G + F when it
+   is connected: its fixed-support SDP gives an incumbent and, through the multipliers
+   lambda_e >= 0 of A_e <= U_e = 0, a bound for every child. The optimal value v(U) of the
+   support SDP is convex in U (perturbation function of a convex program) with subgradient
+   -lambda, and A_e <= 1/2 holds for every feasible A (2x2 minors of A >= 0 with unit row
+   sums: A_e <= (A_aa + A_bb)/2 <= 1 - A_e), so for any completion D of F
+       v(G + F + D) >= v(G + F) - (1/2) sum_{e in D} lambda_e.
+   One SDP therefore bounds all children at once; with n_e = 1 the children are the leaves.
+3. Where no multipliers exist (G + F disconnected) the node is bounded by the continuous
+   relaxation of the MISDP (Pi relaxed to [0, 1], the budget kept), and subtrees that cannot
+   become connected are cut combinatorially (Theorem 1 makes their SDPs infeasible).
+
+Search: best-first on the bound, children in lexicographic order of the candidate edges so
+every k-subset appears once. Both SDPs are compiled once per (n, s, kind, form) with cvxpy
+parameters and re-solved by Clarabel (which has no warm start through cvxpy).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import time
+
+import numpy as np
+
+from base_station.misdp import (ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, Formulation, Instance,
+                                MISDPResult, clean_weights, finish, objective)
+from common import graphs
+
+A_EDGE_MAX = 0.5  # every feasible A has A_ij <= 1/2 off the diagonal (see the module docstring)
+
+
+def _components(adj: np.ndarray) -> int:
+    n = adj.shape[0]
+    label = -np.ones(n, dtype=int)
+    c = 0
+    for start in range(n):
+        if label[start] >= 0:
+            continue
+        label[start] = c
+        frontier = [start]
+        while frontier:
+            nxt = np.flatnonzero(np.any(adj[frontier], axis=0) & (label < 0))
+            label[nxt] = c
+            frontier = nxt.tolist()
+        c += 1
+    return c
+
+
+class BranchAndBound:
+    """Exact solver; keeps compiled formulations per problem shape.
+
+    Parameters
+    ----------
+    tccg_form : {"small", "big"}
+        TCCG LMI form used by every SDP.
+    """
+
+    def __init__(self, tccg_form: str = "small"):
+        self.tccg_form = tccg_form
+        self._forms: dict[tuple, Formulation] = {}
+
+    def formulation(self, inst: Instance, relaxed: bool) -> Formulation:
+        key = (inst.n, inst.s, inst.kind, self.tccg_form, relaxed)
+        if key not in self._forms:
+            self._forms[key] = Formulation(inst.n, inst.s, inst.kind, self.tccg_form, relaxed)
+        return self._forms[key]
+
+    def solve(self, inst: Instance, time_limit: float = 30.0, node_limit: int = 100_000,
+              rel_tol: float = 1e-6) -> MISDPResult:
+        """Solve ``inst`` to proven optimality (within ``rel_tol``) or until a limit.
+
+        Returns
+        -------
+        MISDPResult
+            A (n, n) and Pi (n, n) bool of the best configuration found.
+        """
+        t0 = time.perf_counter()
+        n = inst.n
+        sign = inst.minimize_sign()
+        prev = np.asarray(inst.adjacency, bool)
+        iu, ju = np.triu_indices(n, 1)
+        u_prev = prev[iu, ju].astype(float)
+        cand = np.flatnonzero(u_prev == 0)  # candidate additions, as pair indices
+        k = min(inst.n_e, len(cand))
+        support = self.formulation(inst, relaxed=False)
+        support.set_instance(inst)
+        relaxed = None
+
+        def pi_of(F) -> np.ndarray:
+            Pi = prev.copy()
+            for c in F:
+                p = cand[c]
+                Pi[iu[p], ju[p]] = Pi[ju[p], iu[p]] = True
+            return Pi
+
+        if _components(pi_of(range(len(cand)))) > 1 or _components(prev) - 1 > k:
+            return finish(inst, INFEASIBLE, None, None, float("nan"), 0, 0, t0, "bnb",
+                          message=f"no connected graph within {inst.n_e} edge changes of the "
+                                  f"previous one ({_components(prev)} components)")
+
+        best_val, best_A, best_Pi = float("inf"), None, None
+        nodes = solves = 0
+        pruned_min = float("inf")
+        tie = itertools.count()
+        # heap of (bound, -depth, tie, F, start)
+        heap = [(-float("inf"), 0, next(tie), (), 0)]
+        status, message = OPTIMAL, ""
+        while heap:
+            bound, negdepth, _, F, start = heapq.heappop(heap)
+            tol = rel_tol * max(1.0, abs(best_val)) if np.isfinite(best_val) else 0.0
+            if bound >= best_val - tol:
+                pruned_min = min(pruned_min, bound)
+                pruned_min = min(pruned_min, min(h[0] for h in heap)) if heap else pruned_min
+                heap = []
+                break
+            if nodes >= node_limit or time.perf_counter() - t0 > time_limit:
+                heapq.heappush(heap, (bound, negdepth, next(tie), F, start))
+                status = FEASIBLE
+                message = "node limit reached" if nodes >= node_limit else "time limit reached"
+                break
+            nodes += 1
+            Pi = pi_of(F)
+            r = k - len(F)
+            connected = graphs.is_connected(Pi)
+            lam = None
+            value = float("inf")
+            if connected:
+                U = u_prev.copy()
+                U[cand[list(F)]] = 1.0
+                sol = support.solve_support(U)
+                solves += 1
+                if sol.status == "error":
+                    return finish(inst, ERROR, best_A, best_Pi, float("nan"), nodes, solves, t0,
+                                  "bnb", message=sol.message)
+                if sol.status == "optimal":
+                    value, lam = sol.value, sol.duals
+                    val = sign * objective(inst, clean_weights(sol.A, Pi))
+                    if val < best_val - rel_tol * max(1.0, abs(val)):
+                        best_val, best_A, best_Pi = val, sol.A, Pi
+            if r == 0:
+                continue
+            first, last = start, len(cand) - r  # child j must leave r - 1 candidates after it
+            if first > last:
+                continue
+            js = np.arange(first, last + 1)
+            if lam is not None:
+                lc = lam[cand]
+                child = value - A_EDGE_MAX * (lc[js] + _suffix_top_sums(lc, r - 1)[js])
+                child = np.maximum(child, bound)
+            else:
+                # No multipliers: bound the whole subtree by the continuous relaxation.
+                if relaxed is None:
+                    relaxed = self.formulation(inst, relaxed=True)
+                    relaxed.set_instance(inst)
+                lo = u_prev.copy()
+                lo[cand[list(F)]] = 1.0
+                hi = lo.copy()
+                hi[cand[start:]] = 1.0
+                rel = relaxed.solve_relaxed(lo, hi)
+                solves += 1
+                if rel.status == "error":
+                    return finish(inst, ERROR, best_A, best_Pi, float("nan"), nodes, solves, t0,
+                                  "bnb", message=rel.message)
+                if rel.status == "infeasible":
+                    continue
+                child = np.full(len(js), max(rel.value, bound))
+            for j, b in zip(js.tolist(), child.tolist()):
+                if b >= best_val - rel_tol * max(1.0, abs(best_val)) if np.isfinite(best_val) else False:
+                    pruned_min = min(pruned_min, b)
+                    continue
+                G = F + (j,)
+                if not connected:
+                    # the subtree must be able to become connected (Theorem 1)
+                    if (_components(pi_of(G)) - 1 > r - 1
+                            or _components(pi_of(G + tuple(range(j + 1, len(cand))))) > 1):
+                        continue
+                heapq.heappush(heap, (b, negdepth - 1, next(tie), G, j + 1))
+
+        if best_A is None:
+            if status == FEASIBLE:
+                return finish(inst, ERROR, None, None, float("nan"), nodes, solves, t0, "bnb",
+                              message=f"{message} before any configuration was found")
+            return finish(inst, INFEASIBLE, None, None, float("nan"), nodes, solves, t0, "bnb",
+                          message="every connected candidate SDP was infeasible")
+        open_min = min((h[0] for h in heap), default=float("inf"))
+        bound_min = min(best_val, pruned_min, open_min)
+        return finish(inst, status, best_A, best_Pi, sign * bound_min, nodes, solves, t0, "bnb",
+                      message=message, extra={"candidates": int(len(cand)), "k": int(k)})
+
+
+def _suffix_top_sums(x: np.ndarray, q: int) -> np.ndarray:
+    """out[j] = sum of the q largest entries of x[j+1:] (0 when q == 0 or too few)."""
+    m = len(x)
+    out = np.zeros(m)
+    if q <= 0:
+        return out
+    top: list[float] = []  # min-heap of the q largest seen so far, scanning from the end
+    total = 0.0
+    for j in range(m - 1, -1, -1):
+        out[j] = total
+        if len(top) < q:
+            heapq.heappush(top, x[j])
+            total += x[j]
+        elif x[j] > top[0]:
+            total += x[j] - heapq.heapreplace(top, x[j])
+    return out

@@ -1,0 +1,63 @@
+"""In-memory engine speed: epochs per second for n = 7 and n = 50 with L = 15.
+
+Baseline, measured in the same run: the same team filter written as matrix operations (one
+einsum per consensus round, no nodes, no messages). The ratio engine / baseline says what the
+node logic and message passing cost on top of the maths.
+
+    python bench/bench_memory.py [--T 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import numpy as np
+
+from common import config, consensus, dynamics, graphs, kalman
+from common.runner import run_in_memory
+
+
+def matrix_form_epochs_per_s(s: config.Scenario, T: int) -> float:
+    n, L = s.team.n, s.team.L
+    rng = np.random.default_rng(0)
+    A = graphs.metropolis_weights(graphs.line_graph(n))
+    x = np.tile(np.array(s.prior.x0, float), (n, 1))
+    P = np.tile(s.prior.P0_matrix, (n, 1, 1))
+    H, Q, u, R = s.sensing.H_matrix, s.target.Q_matrix, s.target.u, s.sensing.R0_matrix
+    t0 = time.perf_counter()
+    for _ in range(T):
+        oms, qs = [], []
+        for i in range(n):
+            Bu = dynamics.input_matrix(x[i, 2], s.time.dt) @ u
+            xp, Pp = kalman.predict(x[i], P[i], dynamics.F_DUBINS, Q, Bu)
+            xp, Pp = kalman.update(xp, Pp, rng.normal(size=4), H, R)
+            om, q = kalman.to_information(xp, Pp)
+            oms.append(om)
+            qs.append(q)
+        oms, qs = consensus.consensus_rounds(A, np.stack(oms), np.stack(qs), L)
+        for i in range(n):
+            x[i], P[i] = kalman.from_information(oms[i], qs[i])
+    return T / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--T", type=int, default=100)
+    args = p.parse_args()
+    print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}")
+    print("| n | L | engine epochs/s | matrix-form epochs/s | ratio | messages/s |")
+    print("|---|---|---|---|---|---|")
+    for n in (7, 50):
+        s = config.load(overrides={"team": {"n": n, "L": 15}, "time": {"T": args.T},
+                                   "deterioration": {"every": 25}})
+        run = run_in_memory(s)
+        eng = args.T / run.wall_time
+        msgs = run.bus.stats.published / run.wall_time
+        base = matrix_form_epochs_per_s(s, args.T)
+        print(f"| {n} | 15 | {eng:.1f} | {base:.1f} | {eng / base:.2f} | {msgs:.0f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -33,8 +33,9 @@ import time
 
 import numpy as np
 
-from base_station.misdp import (ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, Formulation, Instance,
-                                MISDPResult, clean_weights, finish, objective)
+from base_station.misdp import (ACCG, ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, Formulation, Instance,
+                                MISDPResult, clean_weights, connectivity_margin, finish,
+                                objective)
 from common import graphs
 
 A_EDGE_MAX = 0.5  # every feasible A has A_ij <= 1/2 off the diagonal (see the module docstring)
@@ -70,10 +71,11 @@ class BranchAndBound:
         self.tccg_form = tccg_form
         self._forms: dict[tuple, Formulation] = {}
 
-    def formulation(self, inst: Instance, relaxed: bool) -> Formulation:
-        key = (inst.n, inst.s, inst.kind, self.tccg_form, relaxed)
+    def formulation(self, inst: Instance, relaxed: bool, connectivity: bool = True) -> Formulation:
+        key = (inst.n, inst.s, inst.kind, self.tccg_form, relaxed, connectivity)
         if key not in self._forms:
-            self._forms[key] = Formulation(inst.n, inst.s, inst.kind, self.tccg_form, relaxed)
+            self._forms[key] = Formulation(inst.n, inst.s, inst.kind, self.tccg_form, relaxed,
+                                           connectivity)
         return self._forms[key]
 
     def solve(self, inst: Instance, time_limit: float = 30.0, node_limit: int = 100_000,
@@ -83,8 +85,16 @@ class BranchAndBound:
         Returns
         -------
         MISDPResult
-            A (n, n) and Pi (n, n) bool of the best configuration found.
+            A (n, n) and Pi (n, n) bool of the best configuration found; ``nodes`` counts the
+            evaluated search nodes, ``solves`` the SDPs.
         """
+        try:
+            return self._solve(inst, time_limit, node_limit, rel_tol)
+        except _Abort as exc:
+            return finish(inst, ERROR, None, None, float("nan"), exc.nodes, exc.solves,
+                          exc.t0, "bnb", message=exc.message)
+
+    def _solve(self, inst, time_limit, node_limit, rel_tol) -> MISDPResult:
         t0 = time.perf_counter()
         n = inst.n
         sign = inst.minimize_sign()
@@ -93,16 +103,33 @@ class BranchAndBound:
         u_prev = prev[iu, ju].astype(float)
         cand = np.flatnonzero(u_prev == 0)  # candidate additions, as pair indices
         k = min(inst.n_e, len(cand))
-        support = self.formulation(inst, relaxed=False)
-        support.set_instance(inst)
-        relaxed = None
+        # TCCG: the connectivity LMI is a lazy constraint (solve without it, check, re-solve if
+        # violated); its objective spreads weight, so it is rarely active. ACCG only cares about
+        # row i and leaves the rest degenerate, so it keeps the LMI in every solve.
+        lazy = self.formulation(inst, relaxed=False, connectivity=inst.kind == ACCG)
+        lazy.set_instance(inst)
+        stats = {"solves": 0, "nodes": 0, "lazy_resolves": 0}
 
         def pi_of(F) -> np.ndarray:
             Pi = prev.copy()
-            for c in F:
-                p = cand[c]
-                Pi[iu[p], ju[p]] = Pi[ju[p], iu[p]] = True
+            p = cand[list(F)]
+            Pi[iu[p], ju[p]] = Pi[ju[p], iu[p]] = True
             return Pi
+
+        def support_sdp(F):
+            U = u_prev.copy()
+            U[cand[list(F)]] = 1.0
+            sol = lazy.solve_support(U)
+            stats["solves"] += 1
+            if sol.status == "optimal" and connectivity_margin(sol.A, inst.mu) < -1e-9:
+                full = self.formulation(inst, relaxed=False, connectivity=True)
+                full.set_instance(inst)
+                sol = full.solve_support(U)
+                stats["solves"] += 1
+                stats["lazy_resolves"] += 1
+            if sol.status == "error":
+                raise _Abort(sol.message, stats["nodes"], stats["solves"], t0)
+            return sol
 
         if _components(pi_of(range(len(cand)))) > 1 or _components(prev) - 1 > k:
             return finish(inst, INFEASIBLE, None, None, float("nan"), 0, 0, t0, "bnb",
@@ -110,44 +137,68 @@ class BranchAndBound:
                                   f"previous one ({_components(prev)} components)")
 
         best_val, best_A, best_Pi = float("inf"), None, None
-        nodes = solves = 0
+        # Evaluated supports H (connected, with multipliers): v(H) and lambda^H on the
+        # candidates (0 where the candidate is in H). Any of them bounds any subtree:
+        # v(G + F + D) >= v(H + F + D) >= v(H) - (1/2) sum_{e in (F + D) - H} lambda^H_e.
+        v_hist: list[float] = []
+        lam_hist: list[np.ndarray] = []
+        lam_mat = np.zeros((0, len(cand)))
+
+        def history_bound(F, start, r) -> float:
+            if not v_hist:
+                return -float("inf")
+            fsum = lam_mat[:, list(F)].sum(axis=1) if F else 0.0
+            suffix = lam_mat[:, start:]
+            if r == 0 or suffix.shape[1] == 0:
+                top = 0.0
+            elif suffix.shape[1] <= r:
+                top = suffix.sum(axis=1)
+            else:
+                top = np.partition(suffix, suffix.shape[1] - r, axis=1)[:, -r:].sum(axis=1)
+            return float(np.max(np.asarray(v_hist) - A_EDGE_MAX * (fsum + top)))
+
+        def cut(b: float) -> bool:
+            return np.isfinite(best_val) and b >= best_val - rel_tol * max(1.0, abs(best_val))
+
+        relaxed = None
         pruned_min = float("inf")
         tie = itertools.count()
-        # heap of (bound, -depth, tie, F, start)
-        heap = [(-float("inf"), 0, next(tie), (), 0)]
+        heap = [(-float("inf"), 0, next(tie), (), 0)]  # (bound, -depth, tie, F, start)
         status, message = OPTIMAL, ""
         while heap:
-            bound, negdepth, _, F, start = heapq.heappop(heap)
-            tol = rel_tol * max(1.0, abs(best_val)) if np.isfinite(best_val) else 0.0
-            if bound >= best_val - tol:
-                pruned_min = min(pruned_min, bound)
-                pruned_min = min(pruned_min, min(h[0] for h in heap)) if heap else pruned_min
+            if cut(heap[0][0]):  # best-first: everything left is pruned
+                pruned_min = min(pruned_min, heap[0][0])
                 heap = []
                 break
-            if nodes >= node_limit or time.perf_counter() - t0 > time_limit:
+            bound, negdepth, _, F, start = heapq.heappop(heap)
+            r = k - len(F)
+            bound = max(bound, history_bound(F, start, r))
+            if cut(bound):
+                pruned_min = min(pruned_min, bound)
+                continue
+            if stats["nodes"] >= node_limit or time.perf_counter() - t0 > time_limit:
                 heapq.heappush(heap, (bound, negdepth, next(tie), F, start))
                 status = FEASIBLE
-                message = "node limit reached" if nodes >= node_limit else "time limit reached"
+                message = "node limit reached" if stats["nodes"] >= node_limit else "time limit reached"
                 break
-            nodes += 1
+            stats["nodes"] += 1
             Pi = pi_of(F)
-            r = k - len(F)
             connected = graphs.is_connected(Pi)
             lam = None
             value = float("inf")
             if connected:
-                U = u_prev.copy()
-                U[cand[list(F)]] = 1.0
-                sol = support.solve_support(U)
-                solves += 1
-                if sol.status == "error":
-                    return finish(inst, ERROR, best_A, best_Pi, float("nan"), nodes, solves, t0,
-                                  "bnb", message=sol.message)
+                sol = support_sdp(F)
                 if sol.status == "optimal":
                     value, lam = sol.value, sol.duals
                     val = sign * objective(inst, clean_weights(sol.A, Pi))
                     if val < best_val - rel_tol * max(1.0, abs(val)):
                         best_val, best_A, best_Pi = val, sol.A, Pi
+                    if lam is not None:
+                        lc = lam[cand].copy()
+                        lc[list(F)] = 0.0
+                        v_hist.append(value)
+                        lam_hist.append(lc)
+                        lam_mat = np.vstack([lam_mat, lc])
             if r == 0:
                 continue
             first, last = start, len(cand) - r  # child j must leave r - 1 candidates after it
@@ -155,7 +206,7 @@ class BranchAndBound:
                 continue
             js = np.arange(first, last + 1)
             if lam is not None:
-                lc = lam[cand]
+                lc = lam_hist[-1]
                 child = value - A_EDGE_MAX * (lc[js] + _suffix_top_sums(lc, r - 1)[js])
                 child = np.maximum(child, bound)
             else:
@@ -168,15 +219,14 @@ class BranchAndBound:
                 hi = lo.copy()
                 hi[cand[start:]] = 1.0
                 rel = relaxed.solve_relaxed(lo, hi)
-                solves += 1
+                stats["solves"] += 1
                 if rel.status == "error":
-                    return finish(inst, ERROR, best_A, best_Pi, float("nan"), nodes, solves, t0,
-                                  "bnb", message=rel.message)
+                    raise _Abort(rel.message, stats["nodes"], stats["solves"], t0)
                 if rel.status == "infeasible":
                     continue
                 child = np.full(len(js), max(rel.value, bound))
             for j, b in zip(js.tolist(), child.tolist()):
-                if b >= best_val - rel_tol * max(1.0, abs(best_val)) if np.isfinite(best_val) else False:
+                if cut(b):
                     pruned_min = min(pruned_min, b)
                     continue
                 G = F + (j,)
@@ -187,6 +237,8 @@ class BranchAndBound:
                         continue
                 heapq.heappush(heap, (b, negdepth - 1, next(tie), G, j + 1))
 
+        nodes, solves = stats["nodes"], stats["solves"]
+        extra = {"candidates": int(len(cand)), "k": int(k), "lazy_resolves": stats["lazy_resolves"]}
         if best_A is None:
             if status == FEASIBLE:
                 return finish(inst, ERROR, None, None, float("nan"), nodes, solves, t0, "bnb",
@@ -196,7 +248,13 @@ class BranchAndBound:
         open_min = min((h[0] for h in heap), default=float("inf"))
         bound_min = min(best_val, pruned_min, open_min)
         return finish(inst, status, best_A, best_Pi, sign * bound_min, nodes, solves, t0, "bnb",
-                      message=message, extra={"candidates": int(len(cand)), "k": int(k)})
+                      message=message, extra=extra)
+
+
+class _Abort(Exception):
+    def __init__(self, message, nodes, solves, t0):
+        super().__init__(message)
+        self.message, self.nodes, self.solves, self.t0 = message, nodes, solves, t0
 
 
 def _suffix_top_sums(x: np.ndarray, q: int) -> np.ndarray:

@@ -167,7 +167,7 @@ def clean_weights(A: np.ndarray, Pi: np.ndarray) -> np.ndarray:
 @dataclass
 class Solve:
     """Outcome of one SDP solve: status in {"optimal", "infeasible", "error"}, value (minimized
-    sign convention), A, and the multipliers of A_ij <= U_ij (upper triangle order)."""
+    sign convention), A, and the net multipliers of A_ij <= U_ij (upper triangle order)."""
 
     status: str
     value: float = float("inf")
@@ -176,15 +176,23 @@ class Solve:
     message: str = ""
 
 
-def _consensus_constraints(A, n, mu, eps):
+def _consensus_constraints(A, n, mu, eps, connectivity=True):
     """Constraints on A shared by every formulation (see the module docstring)."""
-    ones = np.ones((n, n)) / n
-    return [
+    cons = [
         cp.sum(A, axis=1) == 1,  # (eqn:cons:unity sum); A symmetric by declaration (eqn:cons:adj sym)
         A >> 0,  # A in S^n_+
-        ones + np.eye(n) - mu * np.eye(n) - A >> 0,  # (eqn:cons:connectivity), as a matrix inequality
         cp.diag(A) >= eps,  # (eqn:cons:adj diag)
     ]
+    if connectivity:
+        # (eqn:cons:connectivity), as a matrix inequality
+        cons.append(np.ones((n, n)) / n + np.eye(n) - mu * np.eye(n) - A >> 0)
+    return cons
+
+
+def connectivity_margin(A: np.ndarray, mu: float) -> float:
+    """Smallest eigenvalue of (1/n) 1 1^T + (1 - mu) I - A   (eqn:cons:connectivity); >= 0 when met."""
+    n = A.shape[0]
+    return float(np.linalg.eigvalsh(np.ones((n, n)) / n + (1.0 - mu) * np.eye(n) - (A + A.T) / 2)[0])
 
 
 def _objective(kind, form, A, n, s, data):
@@ -243,10 +251,16 @@ class Formulation:
     form : {"small", "big"}
         TCCG LMI form (ignored for ACCG).
     relaxed : bool
+    connectivity : bool
+        Include the connectivity LMI. Without it the SDP is a relaxation (a valid bound); a
+        caller that drops it must check :func:`connectivity_margin` of the answer and re-solve
+        with it when violated (lazy constraint: one dense n x n cone fewer on most solves).
     """
 
-    def __init__(self, n: int, s: int, kind: str, form: str = "small", relaxed: bool = False):
+    def __init__(self, n: int, s: int, kind: str, form: str = "small", relaxed: bool = False,
+                 connectivity: bool = True):
         self.n, self.s, self.kind, self.form, self.relaxed = n, s, kind, form, relaxed
+        self.connectivity = connectivity
         self.iu, self.ju = np.triu_indices(n, 1)
         m = len(self.iu)
         A = cp.Variable((n, n), symmetric=True)
@@ -255,8 +269,9 @@ class Formulation:
         self.eps = cp.Parameter(nonneg=True, value=1e-3)
         self.data = cp.Parameter((n, n) if kind == ACCG else (n, s * s))
         a = A[self.iu, self.ju]
-        cons = _consensus_constraints(A, n, self.mu, self.eps)
-        cons.append(a >= 0)  # (eqn:cons:adj off diag min)
+        cons = _consensus_constraints(A, n, self.mu, self.eps, connectivity)
+        self.lower = a >= 0  # (eqn:cons:adj off diag min)
+        cons.append(self.lower)
         if relaxed:
             self.Pi = cp.Variable(m)
             self.lo = cp.Parameter(m, nonneg=True)
@@ -308,7 +323,12 @@ class Formulation:
             return Solve("error", message=f"solver status {status}")
         lam = None
         if duals and self.upper is not None and self.upper.dual_value is not None:
-            lam = np.maximum(np.asarray(self.upper.dual_value, float).reshape(-1), 0.0)
+            # With A_e = 0 both 0 <= A_e and A_e <= U_e are active and an interior-point method
+            # splits the multiplier between them; (lam_up - lam_low, 0) is dual feasible too and
+            # gives the tightest bound on raising U_e.
+            up = np.asarray(self.upper.dual_value, float).reshape(-1)
+            low = np.asarray(self.lower.dual_value, float).reshape(-1)
+            lam = np.maximum(up - low, 0.0)
         return Solve("optimal", float(self.problem.value), np.array(self.A.value), lam)
 
 

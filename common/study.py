@@ -1,0 +1,317 @@
+"""The paper's simulation study (Section VI), reproduced: runs, table, claims, plots, report.
+
+    python -m common.study --out runs/study            # the whole study (in memory)
+    python -m common.study --smoke --out /tmp/s         # a few sequences, short T
+
+Design
+------
+* Team sizes n in {5, 6, 7}; for each, ``sequences`` deterioration sequences of two kinds:
+  ``random`` (a random robot every f epochs) and ``same`` (one robot, drawn per sequence, at
+  every event: the paper's worst case). Every strategy (none, greedy, accg, tccg) runs on the
+  *same* sequence: the scenario seed is the sequence's, so schedule, deterioration matrices and
+  noise are identical and the comparison is paired.
+* One run database per (n, kind, sequence, strategy), in ``<out>/runs/``. A run whose database
+  is marked complete is not run again: a rerun resumes.
+* Runs go to a process pool on the available cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common import config
+
+STRATEGIES = ("none", "greedy", "accg", "tccg")
+KINDS = ("random", "same")
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    sizes: tuple = (5, 6, 7)
+    sequences: int = 20
+    strategies: tuple = STRATEGIES
+    kinds: tuple = KINDS
+    T: int = 300
+    every: int = 50
+    L: int = 15
+    n_e: int = 1
+    base_seed: int = 1000
+    fusion: str = "paper"
+
+
+@dataclass(frozen=True)
+class Job:
+    n: int
+    kind: str
+    seq: int
+    strategy: str
+
+    @property
+    def name(self) -> str:
+        return f"n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}"
+
+
+def jobs(cfg: StudyConfig) -> list[Job]:
+    return [Job(n, kind, seq, strat) for n in cfg.sizes for kind in cfg.kinds
+            for seq in range(cfg.sequences) for strat in cfg.strategies]
+
+
+def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
+    seed = cfg.base_seed + 100 * job.n + job.seq
+    det: dict = {"mode": job.kind, "every": cfg.every}
+    if job.kind == "same":
+        det["robot"] = int(np.random.default_rng(seed).integers(job.n))
+    overrides = {"team": {"n": job.n, "L": cfg.L}, "time": {"T": cfg.T}, "deterioration": det,
+                 "reconfig": {"strategy": job.strategy, "n_e": cfg.n_e}, "run": {"seed": seed}}
+    if cfg.fusion != "paper":
+        overrides["team"]["fusion"] = cfg.fusion
+    return config.load(f"paper-n{job.n}", overrides)
+
+
+def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
+    """Run one job unless its database is complete; return its per-epoch metrics."""
+    from common.rundb import open_existing
+    from common.runner import run_in_memory
+
+    path = out / "runs" / f"{job.name}.sqlite"
+    if path.exists():
+        db = open_existing(path)
+        if db.meta().get("complete") == "1":
+            metrics = job_metrics(db)
+            db.conn.close()
+            return metrics
+        db.conn.close()
+    tmp = path.with_suffix(".partial")
+    run = run_in_memory(job_scenario(cfg, job), tmp)
+    run.db.set_meta("complete", "1")
+    run.db.set_meta("job", json.dumps(asdict(job)))
+    metrics = job_metrics(run.db)
+    run.db.close()
+    os.replace(tmp, path)
+    return metrics
+
+
+def coverage_series(db) -> np.ndarray:
+    """Coverage of eq. (obj-coverage) of the robots' poses at every epoch."""
+    from base_station.formation import FormationProblem, coverage
+
+    px, py, pz = db.per_epoch("px"), db.per_epoch("py"), db.per_epoch("pz")
+    scenario = json.loads(db.meta()["scenario"])
+    n = px.shape[1]
+    d_sen = scenario["sensing"]["d_sen"]
+    prob = FormationProblem(adjacency=np.zeros((n, n), bool), d_s=scenario["formation"]["d_s"],
+                            d_mc=scenario["formation"]["d_mc"], d_sen=np.broadcast_to(np.asarray(d_sen, float), (n,)),
+                            box_min=np.asarray(scenario["formation"]["box_min"], float),
+                            box_max=np.asarray(scenario["formation"]["box_max"], float),
+                            target=np.zeros(3), must_see=np.zeros(n, bool))
+    return np.array([coverage(prob, np.column_stack([px[k], py[k], pz[k]])) for k in range(px.shape[0])])
+
+
+def job_metrics(db) -> dict:
+    tr = db.per_epoch("trace_P")
+    err = db.per_epoch("err")
+    return {
+        "max_trace_P": np.nanmax(tr, axis=1).tolist(),
+        "max_error": np.nanmax(err, axis=1).tolist(),
+        "central_trace_P": db.centralized_column("trace_P").tolist(),
+        "coverage": coverage_series(db).tolist(),
+        "events": [(e["k"], e["robot"], e["status"]) for e in db.events()],
+        "solve_times": [e["solve_time"] for e in db.events()],
+    }
+
+
+def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True) -> dict:
+    """Run (or load) every job; returns {job name: metrics}."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "runs").mkdir(exist_ok=True)
+    todo = jobs(cfg)
+    results: dict = {}
+    workers = workers or os.cpu_count() or 1
+    with tqdm(total=len(todo), unit="run", desc="study", disable=not progress) as bar:
+        if workers == 1:
+            for job in todo:
+                results[job.name] = run_job(cfg, job, out)
+                bar.update(1)
+        else:
+            # spawn, not fork: a parent that has a Zenoh session open must never fork
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
+                for fut in as_completed(futures):
+                    results[futures[fut].name] = fut.result()
+                    bar.update(1)
+    return results
+
+
+# --- analysis --------------------------------------------------------------------------
+def _mean_ci(values: np.ndarray) -> tuple[float, float]:
+    """Mean and the half width of its 95 % t confidence interval."""
+    from scipy import stats
+
+    values = np.asarray(values, float)
+    if len(values) < 2:
+        return float(values.mean()), float("nan")
+    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values))
+    return float(values.mean()), float(half)
+
+
+def series(results: dict, cfg: StudyConfig, n: int, kind: str, strategy: str, metric: str) -> np.ndarray:
+    """(sequences, T) array of one metric."""
+    return np.array([results[Job(n, kind, s, strategy).name][metric] for s in range(cfg.sequences)])
+
+
+def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> list[dict]:
+    """Mean improvement over no reconfiguration, per strategy and team size, with 95 % CIs.
+
+    Per sequence: improvement = (mean over epochs of max Tr P without reconfiguration) / (the
+    same with the strategy); likewise max error; coverage is strategy / none (higher is better).
+    """
+    rows = []
+    for n in cfg.sizes:
+        base_tr = series(results, cfg, n, kind, "none", "max_trace_P").mean(axis=1)
+        base_err = series(results, cfg, n, kind, "none", "max_error").mean(axis=1)
+        base_cov = series(results, cfg, n, kind, "none", "coverage").mean(axis=1)
+        for strat in cfg.strategies:
+            if strat == "none":
+                continue
+            tr = series(results, cfg, n, kind, strat, "max_trace_P").mean(axis=1)
+            err = series(results, cfg, n, kind, strat, "max_error").mean(axis=1)
+            cov = series(results, cfg, n, kind, strat, "coverage").mean(axis=1)
+            rows.append({"n": n, "kind": kind, "strategy": strat,
+                         "trace_P": _mean_ci(base_tr / tr), "error": _mean_ci(base_err / err),
+                         "coverage": _mean_ci(cov / base_cov),
+                         "mean_max_trace_P": float(tr.mean())})
+    return rows
+
+
+def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
+    """The paper's three claims, measured."""
+    claims = []
+    present = [s for s in ("greedy", "accg", "tccg") if s in cfg.strategies]
+    if "tccg" not in present or len(present) < 2:
+        return claims
+
+    def mean_tr(n, kind, strat, window=None):
+        a = series(results, cfg, n, kind, strat, "max_trace_P")
+        if window is not None:
+            a = a[:, window[0]:window[1]]
+        return float(a.mean())
+
+    # 1. TCCG has the lowest max Tr(P) for every team size (random sequences, whole run)
+    details, holds = [], True
+    for n in cfg.sizes:
+        vals = {s: mean_tr(n, "random", s) for s in present}
+        best_other = min(v for s, v in vals.items() if s != "tccg")
+        ok = vals["tccg"] <= best_other
+        holds &= ok
+        details.append(f"n={n}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
+                       + ("" if ok else f" (TCCG {100 * (vals['tccg'] / best_other - 1):.1f} % above the best)"))
+    claims.append({"claim": "TCCG has the lowest max Tr(P) for every team size", "holds": holds, "details": details})
+
+    # 2. greedy is best early (between the first and the second event)
+    if "greedy" in present and "random" in cfg.kinds:
+        details, holds = [], True
+        window = (cfg.every, min(2 * cfg.every, cfg.T))
+        for n in cfg.sizes:
+            vals = {s: mean_tr(n, "random", s, window) for s in present}
+            best = min(vals, key=vals.get)
+            ok = best == "greedy"
+            holds &= ok
+            details.append(f"n={n}, epochs {window[0]}-{window[1] - 1}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
+                           + ("" if ok else f" (greedy {100 * (vals['greedy'] / vals[best] - 1):.1f} % above {best})"))
+        claims.append({"claim": "greedy is best early in a run", "holds": holds, "details": details})
+
+    # 3. TCCG is best in the single-robot worst case
+    if "same" in cfg.kinds:
+        details, holds = [], True
+        for n in cfg.sizes:
+            vals = {s: mean_tr(n, "same", s) for s in present}
+            best_other = min(v for s, v in vals.items() if s != "tccg")
+            ok = vals["tccg"] <= best_other
+            holds &= ok
+            details.append(f"n={n}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
+                           + ("" if ok else f" (TCCG {100 * (vals['tccg'] / best_other - 1):.1f} % above the best)"))
+        claims.append({"claim": "TCCG is best in the single-robot worst case", "holds": holds, "details": details})
+    return claims
+
+
+def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -> Path:
+    from common import plots
+
+    figures = plots.study_figures(results, cfg, out)
+    lines = ["# Simulation study (Section VI of the paper)", "",
+             f"Team sizes {list(cfg.sizes)}, {cfg.sequences} deterioration sequences each, T = {cfg.T} epochs, "
+             f"an event every f = {cfg.every} epochs, L = {cfg.L}, n_e = {cfg.n_e}, line graph at the start, "
+             f"fusion rule `{cfg.fusion}`. Every strategy sees the same sequences (paired). "
+             f"{len(results)} runs, wall time {wall_time:.0f} s.", "",
+             "## Mean improvement over no reconfiguration", "",
+             "Ratio per sequence (none / strategy for max Tr(P) and max error, strategy / none for coverage: "
+             "above 1 is better), averaged over epochs, then mean ± 95 % CI over sequences. For comparison, the "
+             "authors' journal version reports ACCG 2.012, TCCG 2.369 and greedy 1.884 on max Tr(P) in its own setting.", ""]
+    for kind in cfg.kinds:
+        if "none" not in cfg.strategies:
+            break
+        lines += [f"### {kind} sequences", "", "| n | strategy | max Tr(P) | max error | coverage | mean max Tr(P) |",
+                  "|---|---|---|---|---|---|"]
+        for r in improvement_table(results, cfg, kind):
+            f = lambda mc: f"{mc[0]:.3f} ± {mc[1]:.3f}"  # noqa: E731
+            lines.append(f"| {r['n']} | {r['strategy']} | {f(r['trace_P'])} | {f(r['error'])} | {f(r['coverage'])} | "
+                         f"{r['mean_max_trace_P']:.4g} |")
+        lines.append("")
+    lines += ["## The paper's claims, checked", ""]
+    for c in check_claims(results, cfg):
+        lines.append(f"- **{c['claim']}**: {'holds' if c['holds'] else 'does not hold'} here.")
+        lines += [f"  - {d}" for d in c["details"]]
+    solve = [t for r in results.values() for t in r["solve_times"] if t]
+    if solve:
+        lines += ["", f"Strategy solve time per event: median {np.median(solve) * 1e3:.1f} ms, "
+                      f"max {np.max(solve) * 1e3:.1f} ms over {len(solve)} events."]
+    lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    (out / "table.json").write_text(json.dumps({k: improvement_table(results, cfg, k) for k in cfg.kinds
+                                                if "none" in cfg.strategies}, indent=1))
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="Reproduce the paper's simulation study.")
+    p.add_argument("--out", default="runs/study")
+    p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60")
+    p.add_argument("--sequences", type=int)
+    p.add_argument("--sizes", type=int, nargs="+")
+    p.add_argument("--T", type=int)
+    p.add_argument("--every", type=int)
+    p.add_argument("--strategies", nargs="+", choices=STRATEGIES)
+    p.add_argument("--workers", type=int)
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    cfg = StudyConfig(sizes=(5,), sequences=2, T=60, every=20) if args.smoke else StudyConfig()
+    changes = {k: v for k, v in {"sequences": args.sequences, "T": args.T, "every": args.every}.items() if v}
+    if args.sizes:
+        changes["sizes"] = tuple(args.sizes)
+    if args.strategies:
+        changes["strategies"] = tuple(args.strategies)
+    cfg = StudyConfig(**{**asdict(cfg), **changes})
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    results = run_all(cfg, out, args.workers, progress=not args.quiet)
+    report = write_report(results, cfg, out, time.perf_counter() - t0)
+    print(f"report: {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""The study's smoke version: every artefact is produced and the table agrees with the runs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from common import study
+from common.rundb import open_existing
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    cfg = study.StudyConfig(sizes=(5,), sequences=2, T=40, every=15)
+    assert study.main(["--out", str(out), "--sizes", "5", "--sequences", "2", "--T", "40", "--every", "15",
+                       "--workers", "2", "--quiet"]) == 0
+    return cfg, out
+
+
+def test_every_artefact_is_produced(smoke):
+    cfg, out = smoke
+    assert len(list((out / "runs").glob("*.sqlite"))) == len(study.jobs(cfg)) == 16
+    report = (out / "report.md").read_text()
+    for name in ("performance_random.png", "performance_same.png", "trajectories.png", "formations.png"):
+        assert (out / name).stat().st_size > 10_000
+        assert f"({name})" in report
+    assert "The paper's claims, checked" in report
+    assert report.count("holds here") + report.count("does not hold here") == 3
+
+
+def test_table_agrees_with_the_run_databases(smoke):
+    cfg, out = smoke
+    table = json.loads((out / "table.json").read_text())
+    for row in table["random"]:
+        ratios = []
+        for seq in range(cfg.sequences):
+            vals = {}
+            for strat in ("none", row["strategy"]):
+                db = open_existing(out / "runs" / f"{study.Job(5, 'random', seq, strat).name}.sqlite")
+                vals[strat] = np.nanmax(db.per_epoch("trace_P"), axis=1).mean()
+                db.conn.close()
+            ratios.append(vals["none"] / vals[row["strategy"]])
+        assert row["trace_P"][0] == pytest.approx(np.mean(ratios), rel=1e-12)
+
+
+def test_rerun_resumes_from_the_cache(smoke):
+    cfg, out = smoke
+    before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")}
+    results = study.run_all(cfg, out, workers=1, progress=False)
+    assert len(results) == 16
+    assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")} == before
+
+
+def test_paired_sequences_share_schedule_and_noise(smoke):
+    cfg, out = smoke
+    rows = {}
+    for strat in cfg.strategies:
+        db = open_existing(out / "runs" / f"{study.Job(5, 'random', 0, strat).name}.sqlite")
+        rows[strat] = (db.table("truth"), [(e["k"], e["robot"]) for e in db.events()])
+        db.conn.close()
+    assert all(v == rows["none"] for v in rows.values())

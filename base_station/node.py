@@ -12,6 +12,7 @@ deadline has passed (realtime). Closing epoch k:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -40,6 +41,10 @@ class BaseStationNode:
         self.strategy_name = rc.strategy
         self.strategy = strategy if strategy is not None else make_strategy(rc.strategy, **_strategy_options(rc))
         #: optional formation synthesizer: callable(plan_adjacency, heartbeats, k) -> positions or None
+        if formation is None and scenario.formation.synthesize:
+            from base_station.formation_planner import FormationPlanner
+
+            formation = FormationPlanner(scenario)
         self.formation = formation
         self.plan = Plan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None, "initial")
         self.plans: list[Plan] = [self.plan]
@@ -140,6 +145,9 @@ class BaseStationNode:
                 result = ReconfigResult("error", self.strategy_name, message="rejected plan: " + "; ".join(problems))
             else:
                 positions = self.formation(result.adjacency, hbs, k) if self.formation else None
+                note = getattr(self.formation, "last_message", "")
+                if note:
+                    result = dataclasses.replace(result, message=f"{result.message}; {note}" if result.message else note)
                 weights = graphs.clean_weights(result.weights, result.adjacency)
                 self.plan = Plan(self.plan.ver + 1, k + rc.plan_lead, result.adjacency, weights,
                                  positions, self.strategy_name, robot, k)

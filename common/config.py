@@ -236,6 +236,14 @@ class Formation:
     box_max: tuple = (100.0, 100.0, 100.0)
     altitude: float = 5.0  # z of the initial line of robots
     spacing: float = 7.5  # spacing of the initial line
+    # formation synthesis (Problem 2, base_station/formation.py) and robots that move
+    synthesize: bool = False  # after each reconfiguration, plan positions by formation synthesis
+    initial: str = "line"  # start positions: "line" (above) or "synthesized" (annealed for the initial graph)
+    max_speed: float = 5.0  # m/s: a robot moves at most max_speed * dt toward its planned position per epoch
+    steps: int = 20000  # annealing steps per attempt
+    max_restarts: int = 4  # attempts after the first when the annealed formation is infeasible
+    w_centroid: float = 0.0  # beyond the paper: keep the formation's horizontal centroid over the target
+    w_motion: float = 0.0  # beyond the paper: keep the movement from the current positions small
 
     def validate(self) -> None:
         _require("formation.d_s", _pos(self.d_s), f"must be a positive number, got {self.d_s!r}")
@@ -246,6 +254,17 @@ class Formation:
         _require("formation.box_max", bool(np.all(hi > lo)), "must be greater than box_min in every coordinate")
         _require("formation.spacing", _pos(self.spacing) and self.d_s <= self.spacing <= self.d_mc,
                  f"must lie in [d_s, d_mc] = [{self.d_s}, {self.d_mc}], got {self.spacing!r}")
+        _require("formation.synthesize", isinstance(self.synthesize, bool), f"must be true or false, got {self.synthesize!r}")
+        _require("formation.initial", self.initial in ("line", "synthesized"),
+                 f"must be line or synthesized; got {self.initial!r}")
+        _require("formation.max_speed", _pos(self.max_speed), f"must be a positive number, got {self.max_speed!r}")
+        _require("formation.steps", isinstance(self.steps, int) and not isinstance(self.steps, bool) and self.steps >= 1,
+                 f"must be an integer >= 1, got {self.steps!r}")
+        _require("formation.max_restarts", isinstance(self.max_restarts, int) and not isinstance(self.max_restarts, bool)
+                 and self.max_restarts >= 0, f"must be an integer >= 0, got {self.max_restarts!r}")
+        for name in ("w_centroid", "w_motion"):
+            v = getattr(self, name)
+            _require(f"formation.{name}", _num(v) and v >= 0, f"must be a number >= 0, got {v!r}")
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,11 @@ Epoch k on tracker i
 --------------------
 1. Wait for its measurement of epoch k (``z`` may be None: the target is out of range). In
    lockstep the measurement names a plan version; the epoch waits until that plan is known.
-2. Adopt the newest plan whose ``activate_at`` <= k; move one step toward its positions.
+2. Adopt the newest plan whose ``activate_at`` <= k; move one step toward its positions: at
+   most ``formation.max_speed * dt`` per epoch, straight toward the goal. A plan without
+   positions keeps the current goal (robots at rest stay where they are; robots still on their
+   way to a feasible formation finish the trip instead of stopping half-way). The pose in the
+   heartbeat of k is where the robot is after this move; the target senses k + 1 from it.
 3. Predict (eqs. 2-3, G at its own heading estimate); update with z if there is one (eqs. 4-6).
 4. Omega_i(0) = P^-1, q_i(0) = P^-1 x. For l = 0 .. L-1: send (Omega_i(l), q_i(l)) on the link
    to every neighbour, wait for every neighbour's round-l values (or the round's deadline, when
@@ -62,6 +66,8 @@ class RobotNode:
         self.x = np.array(scenario.prior.x0, dtype=float)
         self.P = scenario.prior.P0_matrix.copy()
         self.pose = initial_positions(scenario)[robot_id].copy()
+        self.goal: np.ndarray | None = None  # the planned position being approached
+        self.max_step = scenario.formation.max_speed * scenario.time.dt  # metres per epoch
         self.plan = ActivePlan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None)
         self.pending_plans: dict[int, ActivePlan] = {}
         self.known_ver = 0
@@ -143,14 +149,21 @@ class RobotNode:
             return
         newest = max(ready, key=lambda p: p.ver)
         self.plan = newest
+        if newest.positions is not None:
+            self.goal = np.array(newest.positions[self.id], dtype=float)
         for ver in [v for v in self.pending_plans if v <= newest.ver]:
             del self.pending_plans[ver]
 
     def _move(self) -> None:
-        target = self.plan.positions
-        if target is None:
+        """One epoch's motion: straight toward the goal, at most ``max_step``."""
+        if self.goal is None:
             return
-        self.pose = np.array(target[self.id], dtype=float)
+        gap = self.goal - self.pose
+        dist = float(np.linalg.norm(gap))
+        if dist <= self.max_step:
+            self.pose = self.goal.copy()
+        else:
+            self.pose = self.pose + gap * (self.max_step / dist)
 
     def _start_epoch(self, meas: Measurement, now: float) -> Outgoing:
         k = meas.k

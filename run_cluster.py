@@ -4,6 +4,11 @@
     python run_cluster.py                      # the default paper scenario on a local cluster
     python run_cluster.py --in-memory          # the same scenario, every node in this process
     python run_cluster.py --scenario my.toml --strategy tccg --seed 3 --out runs/x
+    python run_cluster.py --mode realtime --rate-hz 10 --delay-ms 20 --jitter-ms 5 --loss 0.05
+    python run_cluster.py --connect tcp/10.0.0.1:7447 --no-spawn   # nodes started on other hosts
+
+The local cluster is one router, the target, the base station and n robots, each its own OS
+process with its own Zenoh session; this process records the run (see common/cluster.py).
 """
 
 from __future__ import annotations
@@ -33,6 +38,11 @@ def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
     put("reconfig", "n_e", args.n_e)
     put("run", "seed", args.seed)
     put("run", "mode", getattr(args, "mode", None))
+    put("run", "rate_hz", getattr(args, "rate_hz", None))
+    put("run", "round_timeout", getattr(args, "round_timeout", None))
+    put("link", "delay_ms", getattr(args, "delay_ms", None))
+    put("link", "jitter_ms", getattr(args, "jitter_ms", None))
+    put("link", "loss", getattr(args, "loss", None))
     return config.load(args.scenario, overrides)
 
 
@@ -46,6 +56,13 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--strategy", choices=["none", "greedy", "accg", "tccg"])
     g.add_argument("--n-e", dest="n_e", type=int, help="edge budget")
     g.add_argument("--seed", type=int)
+    g.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (default) or realtime")
+    g.add_argument("--rate-hz", dest="rate_hz", type=float, help="realtime epoch rate")
+    g.add_argument("--round-timeout", dest="round_timeout", type=float,
+                   help="realtime deadline of one consensus round, seconds")
+    g.add_argument("--delay-ms", dest="delay_ms", type=float, help="emulated delay of every link")
+    g.add_argument("--jitter-ms", dest="jitter_ms", type=float, help="emulated jitter (uniform +-) of every link")
+    g.add_argument("--loss", type=float, help="emulated loss probability of every link")
 
 
 def default_out() -> Path:
@@ -73,6 +90,43 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     return 0
 
 
+def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
+    from tqdm import tqdm
+
+    from common.cluster import ClusterOptions, run_cluster
+    from common.summary import summarize
+    from common.rundb import open_existing
+
+    out = Path(args.out) if args.out else default_out()
+    opts = ClusterOptions(out=out, port=args.port, connect=tuple(args.connect), zenoh_config=args.zenoh_config,
+                          spawn=not args.no_spawn, prefix=args.prefix, link_specs=tuple(args.link),
+                          settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
+                          stall_timeout=args.stall_timeout)
+    with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
+              disable=args.quiet or None) as bar:
+        result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
+    print(f"engine: zenoh ({scenario.team.n + 2} node processes)   mode: {scenario.run.mode}   "
+          f"strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
+          f"run time: {result.run_time:.2f} s ({result.epoch_rate:.1f} epochs/s), wall {result.wall_time:.1f} s")
+    c = result.counters
+    if c:
+        malformed = sum(v for k, v in c.items() if k.startswith("malformed_"))
+        print(f"messages: {c.get('messages_published', 0)} published, link emulation: "
+              f"{c.get('link_delayed', 0)} delayed, {c.get('link_lost', 0)} lost; "
+              f"replaced at deadlines: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
+    if result.epochs:
+        db = open_existing(result.db_path)
+        summary = summarize(db)
+        db.close()
+        print(summary.format())
+        (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
+    print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
+    if not result.ok:
+        print("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_args(p)
@@ -80,6 +134,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder for the run database and summary (default runs/<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true")
+    z = p.add_argument_group("zenoh cluster")
+    z.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one below 32768)")
+    z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="use this (external) router instead of starting one; repeatable")
+    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config for every node")
+    z.add_argument("--no-spawn", action="store_true",
+                   help="start no nodes here: they run elsewhere (other hosts) against the same router")
+    z.add_argument("--prefix", default="rt", help="key prefix of this run (default rt)")
+    z.add_argument("--link", action="append", default=[], metavar="I-J=DELAY_MS[,JITTER_MS[,LOSS]]",
+                   help="emulated quality of one link (repeatable); others use --delay-ms/--jitter-ms/--loss")
+    z.add_argument("--settle", type=float, default=0.5, help="seconds between the startup barrier and 'go'")
+    z.add_argument("--stall-timeout", type=float, default=60.0, help="fail after this long without a new epoch")
+    z.add_argument("--garbage", type=int, default=0, metavar="ROUNDS",
+                   help="publish malformed messages on every node key ROUNDS times during the run (a test)")
+    z.add_argument("--node-log-level", default="WARNING", help="log level of the node processes")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -91,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.in_memory:
             return run_memory(args, scenario)
-        print("the Zenoh cluster is not wired in yet; use --in-memory", file=sys.stderr)
-        return 2
+        return run_zenoh(args, scenario)
     except TrackingError as exc:
         print(f"run failed: {exc}", file=sys.stderr)
         return 1

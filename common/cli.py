@@ -6,7 +6,7 @@ build the flags of its children without opening a session.
 
 Flags (every shell)::
 
-    --mode {client,peer,router}   Zenoh mode (default: client; the router shell: router)
+    --zenoh-mode {client,peer,router}   Zenoh mode (default: client; the router shell: router)
     --connect ENDPOINT            repeatable; default tcp/127.0.0.1:7447 for a client
     --listen ENDPOINT             repeatable; default tcp/127.0.0.1:7447 for the router
     --zenoh-config FILE           a Zenoh JSON5 config file; the flags above override it
@@ -63,7 +63,7 @@ class ZenohOptions:
 
     def to_argv(self) -> list[str]:
         """The flags that reproduce these options (for a launcher starting a child shell)."""
-        argv = ["--mode", self.mode, "--prefix", self.prefix, "--open-timeout", repr(self.open_timeout)]
+        argv = ["--zenoh-mode", self.mode, "--prefix", self.prefix, "--open-timeout", repr(self.open_timeout)]
         for e in self.connect:
             argv += ["--connect", e]
         for e in self.listen:
@@ -77,13 +77,14 @@ class ZenohOptions:
 
 def add_zenoh_args(parser: argparse.ArgumentParser, mode: str = "client") -> argparse.ArgumentParser:
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=MODES, default=mode, help=f"Zenoh mode (default {mode})")
+    g.add_argument("--zenoh-mode", dest="zenoh_mode", choices=MODES, default=mode,
+                   help=f"Zenoh mode (default {mode})")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help=f"endpoint to connect to, repeatable (client default {DEFAULT_ENDPOINT})")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help=f"endpoint to listen on, repeatable (router default {DEFAULT_ENDPOINT})")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="Zenoh JSON5 config file; --connect/--listen/--mode override it")
+                   help="Zenoh JSON5 config file; --connect/--listen/--zenoh-mode override it")
     g.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key prefix of the run (default {DEFAULT_PREFIX})")
     g.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting (off by default)")
     g.add_argument("--open-timeout", type=float, default=10.0, metavar="SECONDS",
@@ -93,7 +94,7 @@ def add_zenoh_args(parser: argparse.ArgumentParser, mode: str = "client") -> arg
 
 
 def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
-    return ZenohOptions(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
+    return ZenohOptions(mode=args.zenoh_mode, connect=tuple(args.connect), listen=tuple(args.listen),
                         config_file=args.zenoh_config, prefix=args.prefix,
                         multicast_scouting=args.multicast_scouting, open_timeout=args.open_timeout)
 

@@ -1,0 +1,359 @@
+"""The Zenoh cluster launcher behind ``run_cluster.py``: one OS process per node, a recorder here.
+
+1. Write the exact scenario to ``<out>/scenario.json`` (every process reads the same one).
+2. Start a router (``python -m common.router``) unless an external one is given, then the target,
+   the base station and n robots, each ``python -m <pkg>`` in its own session and process group,
+   output to ``<out>/logs/<node>.log`` (read by humans only, never parsed).
+3. Open this process's transport and host the recorder on it (it writes the run database).
+4. Startup barrier: every node's liveliness token, then a settle, then ``Control('go')`` (sent
+   again if the first epoch does not appear).
+5. Run until the recorder has every epoch (lockstep) or the target has ended and the stragglers
+   are in (realtime). Fail on a dead node, a stall, or the time limit.
+6. Ask every node for its counters (``report`` on ``{p}/shell``), SIGTERM every process group,
+   wait at most 5 s each (then SIGKILL, a failure), stop the router last.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from common import garbage
+from common.cli import ZenohOptions
+from common.config import Scenario
+from common.keys import Keys
+from common.messages import Control
+from common.recorder import RecorderNode
+from common.rundb import RunDatabase
+from common.shell import shell_key
+from common.transport import NodeHost
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[1]
+STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
+
+
+def free_port(low: int = 20000, high: int = 32000) -> int:
+    """A loopback TCP port below the ephemeral range (32768) that nobody is listening on."""
+    rng = random.Random(os.getpid() ^ time.monotonic_ns())
+    for _ in range(500):
+        port = rng.randrange(low, high)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free port below 32768")
+
+
+@dataclass
+class ClusterOptions:
+    out: Path
+    port: int | None = None  # router port on 127.0.0.1 (None: a free one)
+    connect: tuple[str, ...] = ()  # an external router: start none
+    zenoh_config: str | None = None
+    spawn: bool = True  # start the nodes (False: they are started elsewhere, e.g. other hosts)
+    prefix: str = "rt"
+    link_specs: tuple[str, ...] = ()  # I-J=DELAY_MS[,JITTER_MS[,LOSS]]
+    settle: float = 0.5
+    startup_timeout: float = 90.0
+    stall_timeout: float = 60.0
+    garbage_rounds: int = 0  # inject the garbage set this many times during the run
+    log_level: str = "WARNING"
+    python: str = sys.executable
+
+
+@dataclass
+class NodeProcess:
+    name: str  # e.g. robot/3
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    exit_code: int | None = None
+    stop_time: float | None = None  # seconds from SIGTERM to exit
+
+    def tail(self, lines: int = 20) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class ClusterResult:
+    db_path: Path
+    epochs: int
+    run_time: float  # seconds from 'go' to the last epoch recorded
+    wall_time: float  # everything, start-up and shutdown included
+    failures: list[str] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)  # node name -> its counters (from 'report')
+    processes: dict = field(default_factory=dict)  # node name -> {pid, exit_code, stop_time}
+    counters: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+    @property
+    def epoch_rate(self) -> float:
+        return self.epochs / self.run_time if self.run_time > 0 else float("nan")
+
+
+def node_names(n: int) -> list[str]:
+    return ["target/0", "base/0"] + [f"robot/{i}" for i in range(n)]
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, python: str, log_level: str,
+              link_specs: tuple[str, ...] = ()) -> list[str]:
+    role, node_id = name.split("/")
+    pkg = {"target": "target_sim", "base": "base_station", "robot": "robot_agent"}[role]
+    argv = [python, "-m", pkg, "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
+            "--log-level", log_level]
+    if role == "robot":
+        argv += ["--id", node_id]
+        for spec in link_specs:
+            argv += ["--link", spec]
+    return argv
+
+
+def run_cluster(scenario: Scenario, opts: ClusterOptions,
+                on_epoch: Callable[[int], None] | None = None) -> ClusterResult:
+    from common.zenoh_transport import ZenohTransport  # zenoh only when a cluster runs
+
+    t_wall = time.perf_counter()
+    out = Path(opts.out)
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    scenario_json = out / "scenario.json"
+    scenario_json.write_text(json.dumps(scenario.to_dict(), indent=1))
+    keys = Keys(opts.prefix)
+    n = scenario.team.n
+    names = node_names(n)
+    failures: list[str] = []
+
+    if opts.connect:
+        connect = tuple(opts.connect)
+        router: NodeProcess | None = None
+    else:
+        port = opts.port or free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        connect = (endpoint,)
+        router = NodeProcess("router", [opts.python, "-m", "common.router", "--listen", endpoint,
+                                        "--log-level", opts.log_level], logs / "router.log")
+    node_opts = ZenohOptions(connect=connect, config_file=opts.zenoh_config, prefix=opts.prefix,
+                             open_timeout=opts.startup_timeout)
+    nodes = [NodeProcess(name, node_argv(name, scenario_json, node_opts, opts.python, opts.log_level,
+                                         opts.link_specs), logs / f"{name.replace('/', '_')}.log")
+             for name in names] if opts.spawn else []
+    everything = ([router] if router else []) + nodes
+    transport = None
+    db = RunDatabase(out / "run.sqlite")
+    recorder = RecorderNode(scenario, db, keys)
+    stats: dict[str, dict] = {}
+    epochs_seen = 0
+    run_time = 0.0
+    try:
+        # every process is started before this process opens a session (never fork after open)
+        for p in everything:
+            with open(p.log_path, "wb") as fh:
+                p.proc = subprocess.Popen(p.argv, cwd=ROOT, env=_env(), stdout=fh, stderr=subprocess.STDOUT,
+                                          stdin=subprocess.DEVNULL, start_new_session=True)
+        from base_station.node import BaseStationNode
+
+        recorder.write_initial_plan(BaseStationNode(scenario, keys).plan)
+        transport = ZenohTransport(node_opts, name="launcher")
+        alive: set[str] = set()
+
+        def on_alive(key: str, up: bool) -> None:
+            name = key[len(keys.prefix) + len("/alive/"):]
+            (alive.add if up else alive.discard)(name)
+
+        def on_stats(key: str, msg) -> None:
+            if isinstance(msg, Control) and msg.command == "stats":
+                a = msg.args
+                stats[f"{a.get('role')}/{a.get('id')}"] = a
+
+        transport.watch_liveliness(keys.all_alive, on_alive)
+        transport.subscribe(f"{keys.prefix}/shell/stats/**", on_stats)
+        host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
+
+        def dead() -> list[str]:
+            return [f"{p.name} exited early with code {p.proc.returncode}:\n{p.tail()}"
+                    for p in everything if p.proc is not None and p.proc.poll() is not None]
+
+        # --- startup barrier -------------------------------------------------------------
+        deadline = time.monotonic() + opts.startup_timeout
+        while not set(names) <= alive:
+            transport.poll(0.05)
+            if dead():
+                raise _Abort(dead())
+            if time.monotonic() > deadline:
+                raise _Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])
+        settle_end = time.monotonic() + opts.settle
+        while time.monotonic() < settle_end:
+            transport.poll(0.02)
+        t_go = time.perf_counter()
+        transport.publish(keys.control, Control("go"))
+        last_go = run_start = time.monotonic()
+
+        # --- the run -----------------------------------------------------------------------
+        garbage_at = sorted({int(scenario.time.T * (g + 1) / (opts.garbage_rounds + 1))
+                             for g in range(opts.garbage_rounds)})
+        junk = garbage.payloads(keys, n, s=len(scenario.prior.x0), seed=scenario.run.seed) if garbage_at else []
+        garbage_sent: dict[str, int] = {}
+        realtime = scenario.run.mode == "realtime"
+        time_limit = (scenario.time.T / scenario.run.rate_hz + 60.0) if realtime else float("inf")
+        last_progress = time.monotonic()
+        ended_at = None
+        while True:
+            transport.poll(0.02)
+            host.tick()
+            now = time.monotonic()
+            if recorder.epochs_written > epochs_seen:
+                for k in range(epochs_seen, recorder.epochs_written):
+                    if on_epoch is not None:
+                        on_epoch(k)
+                epochs_seen = recorder.epochs_written
+                last_progress = now
+            while garbage_at and epochs_seen >= garbage_at[0]:
+                garbage_at.pop(0)
+                for key, data in junk:
+                    transport.publish_raw(key, data)
+                    garbage_sent[key] = garbage_sent.get(key, 0) + 1
+            if recorder.done():
+                break
+            if recorder.ended and ended_at is None:
+                ended_at = now
+            if realtime and ended_at is not None and now - ended_at > 2.0:
+                break  # realtime: the target has ended; whatever is missing by now stays missing
+            if epochs_seen == 0 and now - last_go > 3.0:
+                transport.publish(keys.control, Control("go"))  # the target ignores a second go
+                last_go = now
+            if dead():
+                raise _Abort(dead())
+            if now - last_progress > opts.stall_timeout:
+                raise _Abort([f"stalled at epoch {epochs_seen} of {scenario.time.T} for {opts.stall_timeout} s"])
+            if now - run_start > time_limit:
+                raise _Abort([f"realtime run exceeded its time limit of {time_limit:.0f} s"])
+        run_time = time.perf_counter() - t_go
+        # let the stragglers in (heartbeats of the last epoch in realtime, acks)
+        tail_end = time.monotonic() + (0.5 if realtime else 0.0)
+        while time.monotonic() < tail_end:
+            transport.poll(0.02)
+        # --- counters from every node ---------------------------------------------------------
+        expected = set(names)
+        transport.publish(shell_key(keys), Control("report"))
+        report_end = time.monotonic() + 5.0
+        while not expected <= set(stats) and time.monotonic() < report_end:
+            transport.poll(0.05)
+        missing = expected - set(stats)
+        if missing:
+            failures.append(f"no counters from {sorted(missing)}")
+        if not opts.spawn:
+            transport.publish(shell_key(keys), Control("exit"))
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                transport.poll(0.05)
+        counters = _counters(stats, transport, garbage_sent)
+    except _Abort as exc:
+        failures.extend(exc.reasons)
+        counters = _counters(stats, transport, {}) if transport is not None else {}
+    finally:
+        # nodes first (so they never see the launcher vanish), then this session, then the router
+        _stop_all(nodes, failures)
+        if transport is not None:
+            transport.close()
+        if router is not None:
+            _stop_all([router], failures)
+    recorder.close(counters)
+    processes = {p.name: {"pid": p.proc.pid if p.proc else None, "exit_code": p.exit_code,
+                          "stop_time": p.stop_time} for p in everything}
+    db.set_meta("engine", "zenoh")
+    db.set_meta("wall_time", time.perf_counter() - t_wall)
+    db.set_meta("wall_run_time", run_time)
+    db.set_meta("wall_processes", processes)
+    db.set_meta("wall_node_stats", stats)
+    db.set_meta("launcher_pid", os.getpid())
+    db.set_meta("endpoints", list(connect))
+    db.set_meta("failures", failures)
+    db.commit()
+    if not recorder.done() and not failures:
+        if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
+            failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
+    result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
+                           failures, stats, processes, counters)
+    db.close()
+    return result
+
+
+class _Abort(Exception):
+    def __init__(self, reasons: list[str]):
+        super().__init__("; ".join(reasons))
+        self.reasons = reasons
+
+
+def _counters(stats: dict, transport, garbage_sent: dict) -> dict:
+    """The run record's counters: robot node counters summed (as in memory), link emulation,
+    malformed messages per node and the messages published."""
+    c: dict[str, int] = {}
+    robots = [a for name, a in stats.items() if name.startswith("robot/")]
+    names = sorted({k for a in robots for k in a.get("node", {})})
+    for k in names:
+        c[f"robot_{k}"] = sum(int(a["node"].get(k, 0)) for a in robots)
+    c["link_lost"] = sum(int(a.get("link_lost", 0)) for a in robots)
+    c["link_delayed"] = sum(int(a.get("link_delayed", 0)) for a in robots)
+    c["messages_published"] = sum(int(a["transport"]["published"]) for a in stats.values())
+    for name, a in sorted(stats.items()):
+        c[f"malformed_{name.replace('/', '_')}"] = int(a["transport"]["malformed"])
+    if transport is not None:
+        c["malformed_launcher"] = int(transport.stats.malformed)
+    c["garbage_sent"] = sum(garbage_sent.values())
+    return c
+
+
+def _stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
+    """SIGTERM every running process group, wait up to STOP_GRACE s, SIGKILL what is left."""
+    t0 = time.monotonic()
+    for p in procs:
+        if p.proc is not None and p.proc.poll() is None:
+            try:
+                os.killpg(p.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    for p in procs:
+        if p.proc is None:
+            continue
+        try:
+            p.proc.wait(max(0.05, t0 + STOP_GRACE - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            failures.append(f"{p.name} did not exit within {STOP_GRACE} s of SIGTERM; killed:\n{p.tail()}")
+            try:
+                os.killpg(p.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.proc.wait()
+        p.stop_time = time.monotonic() - t0
+        p.exit_code = p.proc.returncode
+        if p.exit_code not in (0, -signal.SIGTERM) and not any(p.name in f for f in failures):
+            failures.append(f"{p.name} exited with code {p.exit_code}:\n{p.tail()}")
+        elif p.exit_code == -signal.SIGTERM:
+            failures.append(f"{p.name} was killed by SIGTERM instead of exiting cleanly:\n{p.tail()}")

@@ -1,0 +1,93 @@
+"""Per-link delay and loss, applied by the receiving robot in the application (no netem here).
+
+A :class:`LinkEmulator` belongs to one receiver. For every consensus message that arrives on a
+link it decides, with its own seeded generator, whether the message is lost and otherwise how
+long to hold it: ``delay + U(-jitter, +jitter)`` milliseconds after arrival (never negative).
+Other messages pass untouched. Pure: no transport, no clock.
+
+Link specs on the command line: ``I-J=DELAY_MS[,JITTER_MS[,LOSS]]`` sets the undirected link
+between robots I and J (both directions); links not named use the scenario's ``[link]`` table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import numpy as np
+
+from common import randomness
+from common.config import Scenario
+from common.messages import Consensus
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.delay_ms >= 0 and self.jitter_ms >= 0 and 0 <= self.loss < 1):
+            raise ValueError(f"link spec {self}: need delay >= 0, jitter >= 0, 0 <= loss < 1")
+
+    @property
+    def active(self) -> bool:
+        return self.delay_ms > 0 or self.jitter_ms > 0 or self.loss > 0
+
+
+def parse_link_spec(text: str) -> tuple[tuple[int, int], LinkSpec]:
+    """``"0-1=20,5,0.05"`` -> ((0, 1), LinkSpec(20, 5, 0.05))."""
+    try:
+        pair, _, values = text.partition("=")
+        i, j = (int(v) for v in pair.split("-"))
+        nums = [float(v) for v in values.split(",")] if values else []
+        if not 1 <= len(nums) <= 3 or i == j or min(i, j) < 0:
+            raise ValueError
+        return (min(i, j), max(i, j)), LinkSpec(*nums)
+    except ValueError:
+        raise ValueError(f"link spec {text!r}: expected I-J=DELAY_MS[,JITTER_MS[,LOSS]]") from None
+
+
+class LinkEmulator:
+    """The receiving side of every link into robot ``receiver``."""
+
+    def __init__(self, receiver: int, default: LinkSpec, per_link: dict[tuple[int, int], LinkSpec] | None = None,
+                 rng: np.random.Generator | None = None):
+        self.receiver = receiver
+        self.default = default
+        self.per_link = dict(per_link or {})
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.lost = 0
+        self.delayed = 0
+
+    @classmethod
+    def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = ()) -> "LinkEmulator | None":
+        """The emulator of robot ``robot`` (None when every link is perfect)."""
+        link = scenario.link
+        default = LinkSpec(link.delay_ms, link.jitter_ms, link.loss)
+        per_link = dict(parse_link_spec(s) for s in specs)
+        if not default.active and not any(s.active for s in per_link.values()):
+            return None
+        # one generator per receiver, spawned from the scenario's "links" stream
+        rng = randomness.stream(scenario.run.seed, "links").spawn(scenario.team.n)[robot]
+        return cls(robot, default, per_link, rng)
+
+    def spec(self, sender: int) -> LinkSpec:
+        return self.per_link.get((min(sender, self.receiver), max(sender, self.receiver)), self.default)
+
+    def decide(self, key: str, msg: Any) -> float | None:
+        """Seconds to hold ``msg`` (0: deliver now), or None to lose it."""
+        if type(msg) is not Consensus:
+            return 0.0
+        spec = self.spec(msg.sender)
+        if spec.loss > 0 and self.rng.random() < spec.loss:
+            self.lost += 1
+            return None
+        delay = spec.delay_ms
+        if spec.jitter_ms > 0:
+            delay += self.rng.uniform(-spec.jitter_ms, spec.jitter_ms)
+        if delay <= 0:
+            return 0.0
+        self.delayed += 1
+        return delay / 1000.0

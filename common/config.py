@@ -244,6 +244,7 @@ class Formation:
     max_restarts: int = 4  # attempts after the first when the annealed formation is infeasible
     w_centroid: float = 0.0  # beyond the paper: keep the formation's horizontal centroid over the target
     w_motion: float = 0.0  # beyond the paper: keep the movement from the current positions small
+    refuse_long_links: bool = False  # a link longer than d_mc carries nothing that epoch (radio range)
 
     def validate(self) -> None:
         _require("formation.d_s", _pos(self.d_s), f"must be a positive number, got {self.d_s!r}")
@@ -255,6 +256,8 @@ class Formation:
         _require("formation.spacing", _pos(self.spacing) and self.d_s <= self.spacing <= self.d_mc,
                  f"must lie in [d_s, d_mc] = [{self.d_s}, {self.d_mc}], got {self.spacing!r}")
         _require("formation.synthesize", isinstance(self.synthesize, bool), f"must be true or false, got {self.synthesize!r}")
+        _require("formation.refuse_long_links", isinstance(self.refuse_long_links, bool),
+                 f"must be true or false, got {self.refuse_long_links!r}")
         _require("formation.initial", self.initial in ("line", "synthesized"),
                  f"must be line or synthesized; got {self.initial!r}")
         _require("formation.max_speed", _pos(self.max_speed), f"must be a positive number, got {self.max_speed!r}")

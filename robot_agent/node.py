@@ -12,6 +12,11 @@ Epoch k on tracker i
    positions keeps the current goal (robots at rest stay where they are; robots still on their
    way to a feasible formation finish the trip instead of stopping half-way). The pose in the
    heartbeat of k is where the robot is after this move; the target senses k + 1 from it.
+   Every robot applies the same motion law to the whole team (same plans, same epochs, same
+   speed), so it knows where every teammate is without a message. With
+   ``formation.refuse_long_links`` a link longer than d_mc at this epoch carries nothing (a model
+   of the radio range): both ends see the same distance, so neither sends nor waits, and the
+   link's weight moves onto the diagonal as for a lost message (``consensus.combine``).
 3. Predict (eqs. 2-3, G at its own heading estimate); update with z if there is one (eqs. 4-6).
 4. Omega_i(0) = P^-1, q_i(0) = P^-1 x. For l = 0 .. L-1: send (Omega_i(l), q_i(l)) on the link
    to every neighbour, wait for every neighbour's round-l values (or the round's deadline, when
@@ -65,9 +70,12 @@ class RobotNode:
         self.dt = scenario.time.dt
         self.x = np.array(scenario.prior.x0, dtype=float)
         self.P = scenario.prior.P0_matrix.copy()
-        self.pose = initial_positions(scenario)[robot_id].copy()
-        self.goal: np.ndarray | None = None  # the planned position being approached
+        self.team_pose = initial_positions(scenario).copy()  # (n, 3): every teammate, dead-reckoned
+        self.pose = self.team_pose[robot_id].copy()
+        self.team_goal: np.ndarray | None = None  # (n, 3) the planned positions being approached
         self.max_step = scenario.formation.max_speed * scenario.time.dt  # metres per epoch
+        self.refuse_long_links = scenario.formation.refuse_long_links
+        self.d_mc = scenario.formation.d_mc
         self.plan = ActivePlan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None)
         self.pending_plans: dict[int, ActivePlan] = {}
         self.known_ver = 0
@@ -87,7 +95,7 @@ class RobotNode:
         self._queued_measurements: dict[int, Measurement] = {}
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
-                      "missing": 0, "ignored": 0, "aborted_epochs": 0}
+                      "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
@@ -150,20 +158,20 @@ class RobotNode:
         newest = max(ready, key=lambda p: p.ver)
         self.plan = newest
         if newest.positions is not None:
-            self.goal = np.array(newest.positions[self.id], dtype=float)
+            self.team_goal = np.array(newest.positions, dtype=float)
         for ver in [v for v in self.pending_plans if v <= newest.ver]:
             del self.pending_plans[ver]
 
     def _move(self) -> None:
-        """One epoch's motion: straight toward the goal, at most ``max_step``."""
-        if self.goal is None:
+        """One epoch's motion of every teammate: straight toward its goal, at most ``max_step``."""
+        if self.team_goal is None:
             return
-        gap = self.goal - self.pose
-        dist = float(np.linalg.norm(gap))
-        if dist <= self.max_step:
-            self.pose = self.goal.copy()
-        else:
-            self.pose = self.pose + gap * (self.max_step / dist)
+        gap = self.team_goal - self.team_pose
+        dist = np.linalg.norm(gap, axis=1)
+        arrived = dist <= self.max_step
+        frac = np.where(arrived, 1.0, self.max_step / np.where(arrived, 1.0, dist))
+        self.team_pose = np.where(arrived[:, None], self.team_goal, self.team_pose + gap * frac[:, None])
+        self.pose = self.team_pose[self.id].copy()
 
     def _start_epoch(self, meas: Measurement, now: float) -> Outgoing:
         k = meas.k
@@ -182,6 +190,11 @@ class RobotNode:
         self.omega0 = self.omega
         self.x, self.P = x, P
         self.neigh = np.flatnonzero(self.plan.adjacency[self.id]).tolist()
+        if self.refuse_long_links:
+            here = self.team_pose[self.id]
+            near = [j for j in self.neigh if float(np.linalg.norm(self.team_pose[j] - here)) <= self.d_mc]
+            self.stats["refused"] += len(self.neigh) - len(near)
+            self.neigh = near
         self.l = 0
         self.missing = 0
         self.in_epoch = True

@@ -52,7 +52,8 @@ def test_formation_config_defaults_and_errors():
     assert (f.synthesize, f.initial, f.max_speed, f.steps, f.w_centroid, f.w_motion) == (False, "line", 5.0, 20000, 0.0, 0.0)
     for over, field in [({"initial": "circle"}, "formation.initial"), ({"max_speed": 0.0}, "formation.max_speed"),
                         ({"steps": 0}, "formation.steps"), ({"max_restarts": -1}, "formation.max_restarts"),
-                        ({"w_motion": -1.0}, "formation.w_motion"), ({"synthesize": 1}, "formation.synthesize")]:
+                        ({"w_motion": -1.0}, "formation.w_motion"), ({"synthesize": 1}, "formation.synthesize"),
+                        ({"refuse_long_links": "yes"}, "formation.refuse_long_links")]:
         with pytest.raises(ConfigError) as err:
             config.load(overrides={"formation": over})
         assert err.value.field == field
@@ -218,3 +219,31 @@ def test_planner_returns_none_and_says_why():
     assert "formation infeasible" in planner.last_message and "no formation exists" in planner.last_message
     assert planner(graphs.line_graph(4), {0: hbs[0]}, 4) is None  # missing heartbeats
     assert "unusable" in planner.last_message
+
+
+# ---------------------------------------------------------------- links longer than d_mc
+
+
+def test_links_longer_than_d_mc_are_refused():
+    """Greedy adds an edge between two robots of the initial line, >= 15 m > d_mc = 10 m apart."""
+    base = {"time": {"T": 60}, "deterioration": {"every": 30}, "reconfig": {"strategy": "greedy"}}
+    free = run_in_memory(config.load(overrides=base))
+    cut = run_in_memory(config.load(overrides={**base, "formation": {"refuse_long_links": True}}))
+    (plan,) = [p for p in cut.db.plans() if p["ver"] == 1]
+    added = np.argwhere(np.triu(loads(plan["adjacency"]).astype(bool) & ~graphs.line_graph(6)))
+    (i, j), = added.tolist()
+    k0 = plan["activate_at"]
+    assert cut.db.counters()["robot_refused"] == 2 * (60 - k0)  # both ends, every epoch from k0
+    assert free.db.counters()["robot_refused"] == 0
+    assert j not in cut.robots[i].neigh and i not in cut.robots[j].neigh
+    a, b = free.db.per_epoch("trace_P"), cut.db.per_epoch("trace_P")
+    np.testing.assert_array_equal(a[:k0], b[:k0])
+    assert not np.allclose(a[k0:], b[k0:])
+    assert cut.db.counters()["robot_missing"] == 0  # nobody waited for a refused link
+
+
+def test_synthesized_formations_keep_every_link_in_range():
+    s = moving(T=100, every=30, speed=1000.0, refuse_long_links=True)  # robots jump in one epoch
+    run = run_in_memory(s)
+    assert len(run.db.plans()) == 4 and all(p["positions"] is not None for p in run.db.plans()[1:])
+    assert run.db.counters()["robot_refused"] == 0

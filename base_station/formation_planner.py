@@ -102,8 +102,9 @@ class FormationPlanner:
             log.warning("epoch %d: %s", k, self.last_message)
             return None
         move = float(np.max(np.linalg.norm(result.positions - poses, axis=1)))
-        self.last_message = (f"formation feasible: coverage {result.objective:.4g}, longest move {move:.3g}, "
-                             f"{result.restarts} restart(s), {result.solve_time:.3f} s")
+        # no wall time here: the message goes into the run record, which must not depend on the clock
+        self.last_message = (f"formation feasible: coverage {result.objective:.6g}, longest move {move:.4g}, "
+                             f"{result.restarts} restart(s)")
         return result.positions
 
 

@@ -20,7 +20,7 @@ from common.errors import ConfigError
 from common.keys import Keys
 from common.layout import initial_positions, line_positions
 from common.messages import Heartbeat, Measurement, Plan
-from common.rundb import loads
+from common.rundb import deterministic_contents, loads
 from common.runner import run_in_memory
 from robot_agent.node import RobotNode
 
@@ -155,12 +155,13 @@ def test_sensing_follows_the_reported_poses(greedy_run):
     np.testing.assert_array_equal(db.per_epoch("sensed").astype(bool), sensed)
 
 
-def test_moving_run_is_reproducible_and_survives_the_wire_codec():
+def test_moving_run_is_reproducible_and_survives_the_wire_codec(tmp_path):
     s = moving(T=90, every=30)
-    a = run_in_memory(s)
-    b = run_in_memory(s, roundtrip=True)
+    a = run_in_memory(s, tmp_path / "a.db")
+    b = run_in_memory(s, tmp_path / "b.db", roundtrip=True)
     np.testing.assert_array_equal(poses(a.db), poses(b.db))
-    np.testing.assert_allclose(a.db.per_epoch("trace_P"), b.db.per_epoch("trace_P"), rtol=1e-12)
+    a.db.commit(), b.db.commit()
+    assert deterministic_contents(tmp_path / "a.db") == deterministic_contents(tmp_path / "b.db")
 
 
 def test_infeasible_formation_is_never_sent():

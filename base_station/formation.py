@@ -34,6 +34,10 @@ the 1 m one: y is measured in units of L, moves are at most L / 10, and the cove
 counted in units of one mean sensing disc (pi * mean(d_sen^2)), so that every term is O(1) per
 robot whatever the units.
 
+Because p_H is a smooth barrier rather than a wall, the annealed formation ends slightly inside
+every active constraint (about ln(H) / H * L = 0.007 L at H = 1e3), which is why the final exact
+check almost never fails on feasible instances.
+
 Cost. A move changes one robot, so the energy change involves only that robot's n - 1 pair terms
 and its own box, target and motion terms, plus an O(1) centroid update: O(n) per step instead of
 the O(n^2) of recomputing the energy (:func:`energy` is that full recomputation, the oracle of
@@ -267,6 +271,13 @@ def coverage(problem: FormationProblem, X: np.ndarray) -> float:
     -------
     float
         C(X), in squared length units; at most pi * sum_i d_sen_i^2 (no overlap at all).
+
+    Notes
+    -----
+    This is the paper's score, not an exact area: a pair's overlap term (2 d_sen - d)^2 / 2 can
+    exceed d_sen^2, so C is negative for dense teams. In the paper's setting (d_sen = 20 >
+    d_mc = 10) every linked pair overlaps, and maximizing C stretches links toward d_mc and
+    pushes unlinked robots toward 2 d_sen apart.
     """
     X = np.asarray(X, dtype=float)
     r = problem.d_sen

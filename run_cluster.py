@@ -148,12 +148,18 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--stall-timeout", type=float, default=60.0, help="fail after this long without a new epoch")
     z.add_argument("--garbage", type=int, default=0, metavar="ROUNDS",
                    help="publish malformed messages on every node key ROUNDS times during the run (a test)")
+    z.add_argument("--scenario-json", default=None, metavar="FILE",
+                   help="the exact scenario as JSON (as written to <out>/scenario.json); overrides --scenario")
     z.add_argument("--node-log-level", default="WARNING", help="log level of the node processes")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        scenario = scenario_from_args(args)
+        if getattr(args, "scenario_json", None):
+            data = json.loads(Path(args.scenario_json).read_text())
+            scenario = config.Scenario.from_dict(data, name=data.get("name", "custom"))
+        else:
+            scenario = scenario_from_args(args)
     except ConfigError as exc:
         print(f"bad configuration: {exc}", file=sys.stderr)
         return 2

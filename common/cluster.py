@@ -171,6 +171,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     stats: dict[str, dict] = {}
     epochs_seen = 0
     run_time = 0.0
+    previous_handlers = _abort_on_signals()
     try:
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
@@ -278,12 +279,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         failures.extend(exc.reasons)
         counters = _counters(stats, transport, {}) if transport is not None else {}
     finally:
+        for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
+            signal.signal(sig, signal.SIG_IGN)
         # nodes first (so they never see the launcher vanish), then this session, then the router
         _stop_all(nodes, failures)
         if transport is not None:
             transport.close()
         if router is not None:
             _stop_all([router], failures)
+        _restore_signals(previous_handlers)
     recorder.close(counters)
     processes = {p.name: {"pid": p.proc.pid if p.proc else None, "exit_code": p.exit_code,
                           "stop_time": p.stop_time} for p in everything}
@@ -309,6 +313,24 @@ class _Abort(Exception):
     def __init__(self, reasons: list[str]):
         super().__init__("; ".join(reasons))
         self.reasons = reasons
+
+
+def _abort_on_signals() -> dict:
+    """SIGINT/SIGTERM abort the run through the normal path, so every child is still stopped."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def handler(signum, frame):
+        raise _Abort([f"interrupted by signal {signal.Signals(signum).name}"])
+
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _restore_signals(previous: dict) -> None:
+    for s, h in previous.items():
+        signal.signal(s, h)
 
 
 def _counters(stats: dict, transport, garbage_sent: dict) -> dict:

@@ -8,6 +8,7 @@ Every node is a client of it. It runs until SIGINT or SIGTERM, then closes its s
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import sys
 from dataclasses import replace
@@ -27,7 +28,9 @@ def main(opts: ZenohOptions, stop: StopFlag | None = None) -> int:
         while not stop.wait(0.2):
             pass
     finally:
+        faulthandler.dump_traceback_later(3.0, exit=True)  # a close that hangs must not keep us
         session.close()
+        faulthandler.cancel_dump_traceback_later()
     log.info("router stopped")
     return 0
 

@@ -10,9 +10,11 @@ of lingering. SIGINT and SIGTERM end the loop; the session is always closed.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -31,6 +33,7 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_ORPHANED = 3
+CLOSE_WATCHDOG = 3.0  # seconds a session close may take before the process exits anyway
 
 
 def shell_key(keys: Keys) -> str:
@@ -126,7 +129,11 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         log.exception("%s failed", name)
         return EXIT_FAILED
     finally:
+        # A zenoh close that never returns must not keep the process: faulthandler's watchdog
+        # runs in C without the GIL, dumps every stack to the log and exits (code 1).
+        faulthandler.dump_traceback_later(CLOSE_WATCHDOG, exit=True)
         transport.close()
+        faulthandler.cancel_dump_traceback_later()
 
 
 def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
@@ -152,6 +159,7 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
              after_open=None, after_step=None, argv: list[str] | None = None) -> int:
     """The ``__main__`` of a node package."""
     stop = StopFlag()  # first, so a signal during start-up is a clean exit too
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid>: stacks to the log
     p = node_parser(f"python -m {role}", doc)
     if extra_args is not None:
         extra_args(p)

@@ -163,8 +163,25 @@ def pack(wire: Any) -> bytes:
     return msgpack.packb(wire, use_bin_type=True)
 
 
+def _encode_consensus_fast(m: Consensus) -> bytes | None:
+    """The hot path (thousands per second): the same bytes as the generic encoder, or None
+    when a field is not of the plain type the fast path expects."""
+    om, q = m.omega, m.q
+    if not (type(om) is np.ndarray and type(q) is np.ndarray and om.dtype == _F64 and q.dtype == _F64
+            and type(m.plan_ver) is int and type(m.k) is int and type(m.l) is int and type(m.sender) is int
+            and type(m.receiver) is int and type(m.sent_at) is float):
+        return None
+    return msgpack.packb({"t": "cons", "v": SCHEMA_VERSION, "plan_ver": m.plan_ver, "k": m.k, "l": m.l,
+                          "sender": m.sender, "receiver": m.receiver, "omega": [list(om.shape), om.tobytes()],
+                          "q": [list(q.shape), q.tobytes()], "sent_at": m.sent_at}, use_bin_type=True)
+
+
 def encode(msg: Any) -> bytes:
     """Bytes of a message. Raises :class:`EncodeError` for a non-message or a mistyped field."""
+    if type(msg) is Consensus:
+        data = _encode_consensus_fast(msg)
+        if data is not None:
+            return data
     try:
         return msgpack.packb(to_wire(msg), use_bin_type=True)
     except EncodeError:
@@ -325,8 +342,38 @@ _CHECKS: dict[str, Callable[[dict], None]] = {
 }
 
 
+def _decode_consensus_fast(w: dict) -> Consensus | None:
+    """The hot path: a valid consensus message, or None to let the generic decoder decide
+    (and word the error). Every check of the generic path is made here too."""
+    if len(w) != 10:
+        return None
+    pv, k, l, snd, rcv = w.get("plan_ver"), w.get("k"), w.get("l"), w.get("sender"), w.get("receiver")
+    sa, om, q = w.get("sent_at"), w.get("omega"), w.get("q")
+    if not (type(pv) is int and type(k) is int and type(l) is int and type(snd) is int and type(rcv) is int
+            and pv >= -1 and k >= 0 and l >= 0 and snd >= 0 and rcv >= 0 and snd != rcv
+            and type(sa) is float and math.isfinite(sa)
+            and type(om) is list and type(q) is list and len(om) == 2 and len(q) == 2):
+        return None
+    (oshape, odata), (qshape, qdata) = om, q
+    if not (type(oshape) is list and type(qshape) is list and len(oshape) == 2 and len(qshape) == 1):
+        return None
+    s, s0, s1 = qshape[0], oshape[0], oshape[1]
+    if not (type(s) is int and type(s0) is int and type(s1) is int and s >= 1 and s0 == s and s1 == s
+            and type(odata) is bytes and type(qdata) is bytes and len(odata) == 8 * s * s and len(qdata) == 8 * s):
+        return None
+    values = np.frombuffer(odata + qdata, dtype=_F64).astype(np.float64)  # one writeable copy
+    if not np.isfinite(values).all():
+        return None
+    return Consensus(pv, k, l, snd, rcv, values[: s * s].reshape(s, s), values[s * s:], sa)
+
+
 def from_wire(wire: Any) -> Any:
     """The message of a decoded msgpack value; raises :class:`DecodeError` if it does not fit."""
+    if type(wire) is dict and wire.get("t") == "cons" and wire.get("v") == SCHEMA_VERSION \
+            and type(wire.get("v")) is int:
+        msg = _decode_consensus_fast(wire)
+        if msg is not None:
+            return msg
     if type(wire) is not dict:
         raise DecodeError(f"message is a msgpack {type(wire).__name__}, expected a map")
     tag = wire.get("t")

@@ -173,9 +173,19 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         return EXIT_USAGE
     opts = zenoh_options(args)
     link = link_for(args, scenario, node_id) if link_for is not None else None
+    profile_dir = os.environ.get("RT_PROFILE_DIR")  # developer aid: cProfile every node process
+    if profile_dir:
+        import cProfile
+
+        prof = cProfile.Profile()
+        prof.enable()
     try:
         return run_node(role, node_id, node, scenario, opts, link=link, stop=stop,
                         after_open=after_open, after_step=after_step)
     except ConnectionError as exc:
         print(f"{role}: {exc}", file=sys.stderr)
         return EXIT_FAILED
+    finally:
+        if profile_dir:
+            prof.disable()
+            prof.dump_stats(str(Path(profile_dir) / f"{role}_{node_id}.prof"))

@@ -296,3 +296,21 @@ def test_decode_is_fast_enough_for_the_consensus_hot_path():
         codec.decode(data)
     per_msg = (time.perf_counter() - t0) / 5000
     assert per_msg < 200e-6  # thousands per second with a wide margin for slow CI
+
+
+def test_consensus_fast_path_agrees_with_the_generic_path():
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        s = int(rng.integers(1, 6))
+        msg = Consensus(plan_ver=int(rng.integers(-1, 5)), k=int(rng.integers(0, 1000)), l=int(rng.integers(0, 20)),
+                        sender=0, receiver=int(rng.integers(1, 9)), omega=rng.standard_normal((s, s)),
+                        q=rng.standard_normal(s), sent_at=float(rng.random()))
+        data = codec.encode(msg)
+        assert data == codec.pack(codec.to_wire(msg))  # the fast encoder writes the generic bytes
+        wire = msgpack.unpackb(data, raw=False)
+        fast = codec._decode_consensus_fast(wire)
+        assert fast is not None and codec.messages_equal(fast, msg)
+        assert fast.omega.flags.writeable and fast.q.flags.writeable
+    # whatever the fast path declines, the generic path rejects with a precise message
+    for name in ("omega-nan", "q-inf", "sender-is-receiver", "negative-round", "int-as-bool", "shape-float"):
+        assert codec._decode_consensus_fast(msgpack.unpackb(MALFORMED[name], raw=False)) is None

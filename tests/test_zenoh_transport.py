@@ -345,7 +345,9 @@ def test_raw_bench_runs_and_leaves_nothing_behind():
     sys.path.insert(0, str(ROOT / "bench"))
     from bench_zenoh_raw import run_bench
 
-    res = run_bench(n=3, degree=2, rounds=200, warmup=20, port=free_port(), settle=0.2, timeout=30)
+    port = free_port()
+    res = run_bench(n=3, degree=2, rounds=200, warmup=20, port=port, settle=0.2, timeout=30)
     assert res["rounds_per_s"] > 50
-    out = subprocess.run(["pgrep", "-f", "bench_zenoh_raw.py --worker"], capture_output=True, text=True)
+    out = subprocess.run(["pgrep", "-f", f"bench_zenoh_raw.py --worker .* --port {port} "], capture_output=True,
+                         text=True)
     assert out.stdout.strip() == ""

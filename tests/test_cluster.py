@@ -347,8 +347,7 @@ def test_cluster_across_network_namespaces_matches_in_memory(tmp_path, memory_ru
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
-def test_no_node_process_left_behind():
-    """Runs last in this module: nothing started by these tests is still running."""
-    out = subprocess.run(["pgrep", "-af", NODE_PATTERN], capture_output=True, text=True).stdout
-    leftovers = [line for line in out.splitlines() if "pgrep" not in line and "/pytest-" in line]
-    assert leftovers == []
+def test_no_node_process_left_behind(tmp_path_factory):
+    """Runs last in this module: nothing started by these tests (their run folders are all under
+    this session's base temp) is still running."""
+    assert _ours(str(tmp_path_factory.getbasetemp())) == []

@@ -35,7 +35,8 @@ import numpy as np
 
 from base_station.misdp import (ACCG, ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, Formulation, Instance,
                                 MISDPResult, clean_weights, connectivity_margin, finish,
-                                objective)
+                                objective, solve_fixed_fresh)
+from base_station.laplacian import LaplacianLeaf, LeafSolution
 from common import graphs
 
 A_EDGE_MAX = 0.5  # every feasible A has A_ij <= 1/2 off the diagonal (see the module docstring)
@@ -67,8 +68,16 @@ class BranchAndBound:
         TCCG LMI form used by every SDP.
     """
 
-    def __init__(self, tccg_form: str = "small"):
+    def __init__(self, tccg_form: str = "small", leaf: str | None = None):
         self.tccg_form = tccg_form
+        if leaf is None:
+            leaf = "barrier" if tccg_form == "small" else "cvxpy"
+        if leaf not in ("barrier", "cvxpy"):
+            raise ValueError(f"unknown leaf solver {leaf!r}; use 'barrier' or 'cvxpy'")
+        if leaf == "barrier" and tccg_form != "small":
+            raise ValueError("the barrier leaf solves the small (Schur complement) TCCG form; "
+                             "use leaf='cvxpy' for tccg_form='big'")
+        self.leaf = leaf
         self._forms: dict[tuple, Formulation] = {}
 
     def formulation(self, inst: Instance, relaxed: bool, connectivity: bool = True) -> Formulation:
@@ -89,6 +98,8 @@ class BranchAndBound:
             evaluated search nodes, ``solves`` the SDPs.
         """
         try:
+            if self.leaf == "barrier":
+                return self._solve_barrier(inst, time_limit, node_limit, rel_tol)
             return self._solve(inst, time_limit, node_limit, rel_tol)
         except _Abort as exc:
             return finish(inst, ERROR, None, None, float("nan"), exc.nodes, exc.solves,
@@ -249,6 +260,202 @@ class BranchAndBound:
         bound_min = min(best_val, pruned_min, open_min)
         return finish(inst, status, best_A, best_Pi, sign * bound_min, nodes, solves, t0, "bnb",
                       message=message, extra=extra)
+
+
+    def _solve_barrier(self, inst, time_limit, node_limit, rel_tol) -> MISDPResult:
+        """Best-first search with the numpy barrier leaf (:mod:`base_station.laplacian`).
+
+        Same tree as the Clarabel search (node F = set of added candidate edges, children add
+        candidates after the last one), but every bound and every pruning decision comes from
+        Lagrangian certificates that hold for ANY support S (see base_station.laplacian):
+
+            v(S) >= const_H + (1/2) sum_{e in S} min(0, rho^H_e)      (every evaluated H)
+            S infeasible if cert0_H + (1/2) sum_{e in S} max(0, cert^H_e) < 0   (every
+                                                                     infeasible H)
+
+        For the subtree of F (supports G + F + D, D within the remaining candidates, |D| <= r)
+        the worst case over D is the sum of the r largest terms, so one vector per evaluated
+        support bounds every subtree, and the leaves stop early once their certified lower
+        bound reaches the incumbent.
+        """
+        t0 = time.perf_counter()
+        n = inst.n
+        sign = inst.minimize_sign()
+        prev = np.asarray(inst.adjacency, bool)
+        iu, ju = np.triu_indices(n, 1)
+        u_prev = prev[iu, ju]
+        g_pairs = np.flatnonzero(u_prev)
+        cand = np.flatnonzero(~u_prev)  # candidate additions, as pair indices
+        nc = len(cand)
+        k = min(inst.n_e, nc)
+        stats = {"solves": 0, "nodes": 0, "newton": 0, "pruned_leaves": 0, "infeasible": 0,
+                 "certified_infeasible": 0}
+        if _components(pi_of_pairs(prev, iu, ju, cand)) > 1 or _components(prev) - 1 > k:
+            return finish(inst, INFEASIBLE, None, None, float("nan"), 0, 0, t0, "bnb",
+                          message=f"no connected graph within {inst.n_e} edge changes of the "
+                                  f"previous one ({_components(prev)} components)")
+        leaf = LaplacianLeaf(inst.kind, inst.omega0, inst.robot, inst.mu, inst.eps)
+
+        def pi_of(F) -> np.ndarray:
+            Pi = prev.copy()
+            p = cand[list(F)]
+            Pi[iu[p], ju[p]] = Pi[ju[p], iu[p]] = True
+            return Pi
+
+        # certificate history: bounds v >= V - sum(LAM over the support's candidates)
+        V = np.zeros(0)
+        LAM = np.zeros((0, nc))
+        # infeasibility: S infeasible if C0 + sum(CM over the support's candidates) < 0
+        C0 = np.zeros(0)
+        CM = np.zeros((0, nc))
+
+        def subtree_sum(M, F, start, r):
+            """Row-wise sum over F plus the r largest entries of M[:, start:]."""
+            fsum = M[:, list(F)].sum(axis=1) if F else np.zeros(M.shape[0])
+            suffix = M[:, start:]
+            if r == 0 or suffix.shape[1] == 0:
+                return fsum
+            if suffix.shape[1] <= r:
+                return fsum + suffix.sum(axis=1)
+            return fsum + np.partition(suffix, suffix.shape[1] - r, axis=1)[:, -r:].sum(axis=1)
+
+        def bound_of(F, start, r) -> float:
+            if not len(V):
+                return -float("inf")
+            return float(np.max(V - subtree_sum(LAM, F, start, r)))
+
+        def certified_infeasible(F, start, r) -> bool:
+            return bool(len(C0)) and bool(np.any(C0 + subtree_sum(CM, F, start, r) < 0))
+
+        def feas_slack(F) -> float:
+            """Heuristic order when no bound exists yet: most 'feasible-looking' first."""
+            if not len(C0):
+                return 0.0
+            return float(np.min(C0 + subtree_sum(CM, F, len(cand), 0)))
+
+        best_val, best_A, best_Pi = float("inf"), None, None
+        starts: dict[tuple, tuple] = {}  # F -> (pairs, warm start) of evaluated feasible nodes
+        low_eval = float("inf")  # min certified lower bound over evaluated (not pruned) leaves
+
+        def tol_of(v):
+            return rel_tol * max(1.0, abs(v))
+
+        def cut(b: float) -> bool:
+            return np.isfinite(best_val) and b >= best_val - tol_of(best_val)
+
+        pruned_min = float("inf")
+        tie = itertools.count()
+        heap = [(-float("inf"), 0, 0.0, next(tie), (), 0)]  # (bound, -depth, key, tie, F, start)
+        status, message = OPTIMAL, ""
+        while heap:
+            if cut(heap[0][0]):  # best-first: everything left is pruned
+                pruned_min = min(pruned_min, heap[0][0])
+                heap = []
+                break
+            bound, negdepth, key, _, F, start = heapq.heappop(heap)
+            r = k - len(F)
+            bound = max(bound, bound_of(F, start, r))
+            if cut(bound):
+                pruned_min = min(pruned_min, bound)
+                continue
+            if certified_infeasible(F, start, r):
+                stats["certified_infeasible"] += 1
+                continue
+            if stats["nodes"] >= node_limit or time.perf_counter() - t0 > time_limit:
+                heapq.heappush(heap, (bound, negdepth, key, next(tie), F, start))
+                status = FEASIBLE
+                message = "node limit reached" if stats["nodes"] >= node_limit else "time limit reached"
+                break
+            stats["nodes"] += 1
+            Pi = pi_of(F)
+            connected = graphs.is_connected(Pi)
+            own = max(bound_of(F, start, 0), bound)
+            if connected and not cut(own) and not certified_infeasible(F, len(cand), 0):
+                pairs = np.sort(np.concatenate([g_pairs, cand[list(F)]]))
+                warm = None
+                parent = starts.get(F[:-1]) if F else None
+                if parent is not None and parent[1] is not None:
+                    warm = np.zeros(len(pairs))
+                    warm[np.isin(pairs, parent[0])] = parent[1]
+                cutoff = best_val - tol_of(best_val) if np.isfinite(best_val) else float("inf")
+                sol = leaf.solve_support(leaf._setup(pairs), warm, cutoff)
+                stats["solves"] += 1
+                stats["newton"] += sol.newton
+                if sol.status == "error":
+                    sol = self._fallback(inst, Pi, sol)
+                if sol.status in ("optimal", "pruned") and sol.rho is not None:
+                    rho = sol.rho
+                    v = sol.const + A_EDGE_MAX * float(np.sum(np.minimum(0.0, rho[g_pairs])))
+                    V = np.append(V, v)
+                    LAM = np.vstack([LAM, A_EDGE_MAX * np.maximum(0.0, -rho[cand])])
+                if sol.status == "optimal":
+                    low_eval = min(low_eval, sol.lower)
+                    starts[F] = (pairs, sol.start)
+                    val = sign * objective(inst, clean_weights(sol.A, Pi))
+                    if val < best_val - tol_of(val) * 1e-3:
+                        best_val, best_A, best_Pi = val, sol.A, Pi
+                elif sol.status == "pruned":
+                    stats["pruned_leaves"] += 1
+                    pruned_min = min(pruned_min, sol.lower)
+                    starts[F] = (pairs, sol.start)
+                elif sol.status == "infeasible":
+                    stats["infeasible"] += 1
+                    if sol.cert is not None:
+                        c = sol.cert0 + A_EDGE_MAX * float(np.sum(np.maximum(0.0, sol.cert[g_pairs])))
+                        C0 = np.append(C0, c)
+                        CM = np.vstack([CM, A_EDGE_MAX * np.maximum(0.0, sol.cert[cand])])
+                elif sol.status == "error":
+                    raise _Abort(sol.message, stats["nodes"], stats["solves"], t0)
+            elif connected and cut(own):
+                pruned_min = min(pruned_min, own)
+            if r == 0:
+                continue
+            last = nc - 1
+            for j in range(start, last + 1):
+                G = F + (j,)
+                if not connected:
+                    # the subtree must be able to become connected (Theorem 1)
+                    if (_components(pi_of(G)) - 1 > r - 1
+                            or _components(pi_of(G + tuple(range(j + 1, nc)))) > 1):
+                        continue
+                b = max(bound, bound_of(G, j + 1, r - 1))
+                if cut(b):
+                    pruned_min = min(pruned_min, b)
+                    continue
+                if certified_infeasible(G, j + 1, r - 1):
+                    stats["certified_infeasible"] += 1
+                    continue
+                key2 = -feas_slack(G) if not np.isfinite(b) else 0.0
+                heapq.heappush(heap, (b, negdepth - 1, key2, next(tie), G, j + 1))
+
+        nodes, solves = stats["nodes"], stats["solves"]
+        extra = {"candidates": int(nc), "k": int(k), **stats}
+        if best_A is None:
+            if status == FEASIBLE:
+                return finish(inst, ERROR, None, None, float("nan"), nodes, solves, t0, "bnb",
+                              message=f"{message} before any configuration was found")
+            return finish(inst, INFEASIBLE, None, None, float("nan"), nodes, solves, t0, "bnb",
+                          message="every connected candidate within the budget is infeasible "
+                                  f"(lambda_2 >= mu = {inst.mu:g} cannot be met)")
+        open_min = min((h[0] for h in heap), default=float("inf"))
+        bound_min = min(best_val, low_eval, pruned_min, open_min)
+        return finish(inst, status, best_A, best_Pi, sign * bound_min, nodes, solves, t0, "bnb",
+                      message=message, extra=extra)
+
+    def _fallback(self, inst, Pi, sol):
+        """A barrier failure on one support: solve that support with cvxpy + Clarabel instead."""
+        ref = solve_fixed_fresh(inst, Pi)
+        if ref.status == "optimal":
+            return LeafSolution("optimal", ref.value, ref.value, ref.A, message="cvxpy fallback")
+        if ref.status == "infeasible":
+            return LeafSolution("infeasible", message="cvxpy fallback: infeasible")
+        return LeafSolution("error", message=f"{sol.message}; cvxpy fallback: {ref.message}")
+
+
+def pi_of_pairs(prev, iu, ju, pairs):
+    Pi = prev.copy()
+    Pi[iu[pairs], ju[pairs]] = Pi[ju[pairs], iu[pairs]] = True
+    return Pi
 
 
 class _Abort(Exception):

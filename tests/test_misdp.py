@@ -204,3 +204,156 @@ def test_strategy_interface(name):
 def test_common_does_not_import_cvxpy():
     code = "import sys, common.graphs, base_station.strategies; assert 'cvxpy' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Laplacian barrier leaf (base_station.laplacian) against the cvxpy + Clarabel formulation
+# ----------------------------------------------------------------------------------------------
+
+LEAF_TOL = 1e-6  # relative agreement of the barrier leaf with cvxpy + Clarabel
+
+
+def random_support(rng: np.random.Generator, n: int, extra: int) -> np.ndarray:
+    adj = random_connected(rng, n)
+    i, j = np.nonzero(np.triu(~adj & ~np.eye(n, dtype=bool), 1))
+    for p in rng.choice(len(i), size=min(extra, len(i)), replace=False):
+        adj[i[p], j[p]] = adj[j[p], i[p]] = True
+    return adj
+
+
+@pytest.mark.parametrize("kind", ["accg", "tccg"])
+def test_barrier_leaf_matches_cvxpy(kind):
+    """Fixed-support optimum, feasibility and certified lower bound on random supports."""
+    from base_station.laplacian import LaplacianLeaf
+    rng = np.random.default_rng([21, kind == "tccg"])
+    for trial in range(8):
+        n = int(rng.integers(4, 9))
+        bad = int(rng.integers(n))
+        Pi = random_support(rng, n, int(rng.integers(0, 4)))
+        inst = misdp.Instance(kind, Pi, random_omegas(rng, n, bad=bad), robot=bad)
+        ref = misdp.solve_fixed_fresh(inst, Pi)
+        sol = LaplacianLeaf(kind, inst.omega0, bad, inst.mu, inst.eps).solve(Pi)
+        assert ref.status == sol.status == "optimal", (trial, sol.message)
+        assert sol.value == pytest.approx(ref.value, rel=LEAF_TOL, abs=1e-9)
+        assert sol.lower <= sol.value
+        assert sol.lower <= ref.value + LEAF_TOL * abs(ref.value)
+        # the certificate is limited by round-off of inv(M) near the boundary (about 1e-7 to
+        # 1e-6 relative on degenerate ACCG optima); the primal value is far more accurate
+        assert (sol.value - sol.lower) <= 1e-5 * abs(sol.value)
+        assert misdp.violations(inst, sol.A, Pi, tol=1e-9) == []
+        check_feasible(inst, sol.A, Pi)
+        assert inst.minimize_sign() * misdp.objective(inst, sol.A) == pytest.approx(sol.value, rel=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["accg", "tccg"])
+def test_barrier_certificate_bounds_other_supports(kind):
+    """const + 0.5 sum_{e in S} min(0, rho_e) from one support H bounds v(S) for any S."""
+    from base_station.laplacian import LaplacianLeaf
+    rng = np.random.default_rng([22, kind == "tccg"])
+    n = 6
+    iu, ju = np.triu_indices(n, 1)
+    for _ in range(3):
+        bad = int(rng.integers(n))
+        H = random_support(rng, n, 1)
+        inst = misdp.Instance(kind, H, random_omegas(rng, n, bad=bad), robot=bad)
+        leaf = LaplacianLeaf(kind, inst.omega0, bad, inst.mu, inst.eps)
+        sol = leaf.solve(H)
+        assert sol.status == "optimal"
+        for _ in range(4):
+            S = random_support(rng, n, int(rng.integers(0, 5)))
+            ref = misdp.solve_fixed_fresh(inst, S)
+            bound = sol.const + 0.5 * np.minimum(0.0, sol.rho[S[iu, ju]]).sum()
+            assert bound <= ref.value + 1e-7 * max(1.0, abs(ref.value))
+        # on H itself the bound is the leaf's lower bound
+        assert sol.const + 0.5 * np.minimum(0.0, sol.rho[H[iu, ju]]).sum() == pytest.approx(sol.lower)
+
+
+def test_barrier_infeasibility_certificate():
+    """A support whose best lambda_2 is below mu: phase 1 proves it, cvxpy agrees, and the
+    certificate also rules out the subgraphs (and says nothing wrong about a feasible one)."""
+    from base_station.laplacian import LaplacianLeaf
+    rng = np.random.default_rng(23)
+    n = 8
+    om = random_omegas(rng, n, bad=2)
+    path = graphs.line_graph(n)
+    lam2_max = np.tan(np.pi / (2 * n)) ** 2  # best lambda_2 of a path with lambda_max <= 1
+    iu, ju = np.triu_indices(n, 1)
+    for kind in ("accg", "tccg"):
+        inst = misdp.Instance(kind, path, om, robot=2, mu=1.2 * lam2_max)
+        leaf = LaplacianLeaf(kind, om, 2, inst.mu, inst.eps)
+        sol = leaf.solve(path)
+        assert sol.status == "infeasible"
+        assert misdp.solve_fixed_fresh(inst, path).status == "infeasible"
+        assert sol.cert0 + 0.5 * np.maximum(0.0, sol.cert[path[iu, ju]]).sum() < 0
+        # just below the path's limit it is feasible, and agrees with cvxpy
+        ok = misdp.Instance(kind, path, om, robot=2, mu=0.9 * lam2_max)
+        sol = LaplacianLeaf(kind, om, 2, ok.mu, ok.eps).solve(path)
+        ref = misdp.solve_fixed_fresh(ok, path)
+        assert sol.status == ref.status == "optimal"
+        assert sol.value == pytest.approx(ref.value, rel=LEAF_TOL, abs=1e-9)
+        check_feasible(ok, sol.A, path)
+
+
+@pytest.mark.parametrize("kind", ["accg", "tccg"])
+def test_bnb_root_infeasible_by_margin(kind):
+    """The previous line graph violates the connectivity margin (mu above its best lambda_2),
+    some one-edge additions meet it: B&B == enumeration (cvxpy), and a margin no graph within
+    the budget meets gives INFEASIBLE from both."""
+    rng = np.random.default_rng([24, kind == "tccg"])
+    n = 8
+    mu = 1.3 * np.tan(np.pi / (2 * n)) ** 2
+    om = random_omegas(rng, n, bad=5)
+    inst = misdp.Instance(kind, graphs.line_graph(n), om, robot=5, n_e=1, mu=mu)
+    ref = misdp.enumerate_solve(inst, fresh=False)
+    res = BranchAndBound().solve(inst)
+    assert ref.status == res.status == misdp.OPTIMAL, res.message
+    assert res.objective == pytest.approx(ref.objective, rel=1e-5)
+    check_feasible(inst, res.A, res.Pi)
+    hard = misdp.Instance(kind, graphs.line_graph(n), om, robot=5, n_e=1, mu=0.3)
+    assert BranchAndBound().solve(hard).status == misdp.INFEASIBLE
+    assert misdp.enumerate_solve(hard, fresh=False).status == misdp.INFEASIBLE
+
+
+@pytest.mark.parametrize("kind", ["accg", "tccg"])
+def test_barrier_bnb_equals_cvxpy_bnb(kind):
+    """The two leaf solvers inside the same search give the same optimum (n = 8, n_e = 1, 2)."""
+    rng = np.random.default_rng([25, kind == "tccg"])
+    for n_e in (1, 2):
+        n = 8
+        bad = int(rng.integers(n))
+        inst = misdp.Instance(kind, random_connected(rng, n), random_omegas(rng, n, bad=bad),
+                              robot=bad, n_e=n_e)
+        a = BranchAndBound(leaf="barrier").solve(inst)
+        b = BranchAndBound(leaf="cvxpy").solve(inst)
+        assert a.status == b.status == misdp.OPTIMAL
+        assert a.objective == pytest.approx(b.objective, rel=1e-5)
+        # bound: lower for TCCG (minimized), upper for ACCG (maximized)
+        assert inst.minimize_sign() * (a.objective - a.bound) >= -1e-9 * abs(a.objective)
+        assert a.gap <= 1e-5
+        check_feasible(inst, a.A, a.Pi)
+
+
+def test_bnb_n_e_1_equals_leaf_enumeration_larger_n():
+    """n = 12 and 16, n_e = 1: B&B == the best of every one-edge addition solved by the
+    barrier leaf (the optimum itself is cross-checked against cvxpy)."""
+    from base_station.laplacian import LaplacianLeaf
+    rng = np.random.default_rng(26)
+    for n in (12, 16):
+        bad = int(rng.integers(n))
+        om = random_omegas(rng, n, bad=bad)
+        inst = misdp.Instance("tccg", graphs.line_graph(n), om, robot=bad, n_e=1)
+        leaf = LaplacianLeaf("tccg", om, bad, inst.mu, inst.eps)
+        best = min(leaf.solve(Pi).value for Pi in misdp.candidate_adjacencies(inst.adjacency, 1)
+                   if graphs.edge_changes(inst.adjacency, Pi) == 1 and graphs.is_connected(Pi))
+        res = BranchAndBound().solve(inst)
+        assert res.status == misdp.OPTIMAL
+        assert res.objective == pytest.approx(best, rel=1e-6)
+        assert misdp.solve_fixed_fresh(inst, res.Pi).value == pytest.approx(res.objective, rel=1e-5)
+        check_feasible(inst, res.A, res.Pi)
+        assert res.nodes < len(list(misdp.candidate_adjacencies(inst.adjacency, 1)))
+
+
+def test_barrier_leaf_rejects_big_form():
+    with pytest.raises(ValueError):
+        BranchAndBound("big", leaf="barrier")
+    assert BranchAndBound("big").leaf == "cvxpy"

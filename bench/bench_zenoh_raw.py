@@ -116,6 +116,54 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
         session.close()
 
 
+def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
+                     round_timeout: float) -> int:
+    """The same rounds through the project's transport layer: ZenohTransport (decode and key
+    checks in the callback, dispatch in poll) and codec-encoded Consensus messages; no maths."""
+    import numpy as np
+
+    from common.messages import Consensus
+    from common.zenoh_transport import ZenohTransport
+
+    stop = StopFlag()
+    nbrs = neighbours(i, n, degree)
+    received: dict[int, int] = {}
+    go: list = []
+    t = ZenohTransport(opts, name=f"bench-{i}")
+    try:
+        t.subscribe(f"{PREFIX}/link/*/{i}", lambda k, m: received.__setitem__(m.l, received.get(m.l, 0) + 1))
+        t.subscribe(f"{PREFIX}/go", lambda k, m: go.append(1))
+        t.declare_liveliness(f"{PREFIX}/alive/{i}")
+        while not go and not stop.is_set():
+            t.poll(0.1)
+        time.sleep(settle)
+        omega, q = np.eye(4), np.zeros(4)
+        keys = [f"{PREFIX}/link/{i}/{j}" for j in nbrs]
+        ok = True
+        t_start = time.perf_counter()
+        for r in range(warmup + rounds):
+            if r == warmup:
+                t_start = time.perf_counter()
+            for j, key in zip(nbrs, keys):
+                t.publish(key, Consensus(0, 0, r, i, j, omega, q))
+            deadline = time.monotonic() + round_timeout
+            while received.get(r, 0) < len(nbrs):
+                t.poll(0.1)
+                if stop.is_set() or time.monotonic() > deadline:
+                    ok = False
+                    break
+            if not ok:
+                break
+            received.pop(r, None)
+        elapsed = time.perf_counter() - t_start
+        result = {"id": i, "ok": ok, "rounds": rounds if ok else r - warmup, "elapsed": elapsed, "pid": os.getpid()}
+        t.publish_raw(f"{PREFIX}/result/{i}", json.dumps(result).encode())
+        time.sleep(0.2)
+        return 0 if ok else 1
+    finally:
+        t.close()
+
+
 # --- launcher ---------------------------------------------------------------------------------
 def _kill(procs: list[subprocess.Popen]) -> None:
     for p in procs:
@@ -135,7 +183,7 @@ def _kill(procs: list[subprocess.Popen]) -> None:
 
 def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100, port: int = 17447,
               settle: float = 0.5, timeout: float = 300.0, round_timeout: float = 10.0,
-              quiet: bool = True) -> dict:
+              quiet: bool = True, layer: str = "raw") -> dict:
     """Start a router and n clients, run the rounds, return {'rounds_per_s', ...}; kills everything."""
     import zenoh
 
@@ -152,7 +200,8 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
             procs.append(subprocess.Popen(
                 [sys.executable, str(Path(__file__).resolve()), "--worker", str(i), "--n", str(n),
                  "--degree", str(degree), "--rounds", str(rounds), "--warmup", str(warmup),
-                 "--port", str(port), "--settle", str(settle), "--round-timeout", str(round_timeout)],
+                 "--port", str(port), "--settle", str(settle), "--round-timeout", str(round_timeout),
+                 "--layer", layer],
                 cwd=ROOT, env=env, stdout=out, stderr=out, start_new_session=True))
         opts = ZenohOptions(connect=(endpoint,), open_timeout=20.0)
         session = open_session(opts)
@@ -176,7 +225,11 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                     continue
                 (alive.add if up else alive.discard)(key)
             time.sleep(settle)
-            session.put(f"{PREFIX}/go", b"go", congestion_control=zenoh.CongestionControl.BLOCK)
+            from common import codec
+            from common.messages import Control
+
+            # a real Control message: the transport-layer workers decode it, raw workers ignore it
+            session.put(f"{PREFIX}/go", codec.encode(Control("go")), congestion_control=zenoh.CongestionControl.BLOCK)
             got: list[dict] = []
             deadline = time.monotonic() + timeout
             while len(got) < n:
@@ -194,7 +247,7 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
         if len(got) < n or not all(r["ok"] for r in got):
             raise RuntimeError(f"raw bench failed: {got}")
         rates = sorted(r["rounds"] / r["elapsed"] for r in got)
-        return {"n": n, "degree": degree, "rounds": rounds, "rounds_per_s": rates[0],
+        return {"n": n, "degree": degree, "rounds": rounds, "layer": layer, "rounds_per_s": rates[0],
                 "rounds_per_s_median": rates[len(rates) // 2],
                 "messages_per_s": rates[0] * sum(len(neighbours(i, n, degree)) for i in range(n))}
     finally:
@@ -210,19 +263,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=17447)
     ap.add_argument("--settle", type=float, default=0.5)
     ap.add_argument("--round-timeout", type=float, default=10.0)
+    ap.add_argument("--layer", choices=["raw", "transport"], default="raw",
+                    help="raw: zenoh publish/subscribe only (the baseline); transport: through ZenohTransport "
+                         "and the codec with Consensus messages")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker is not None:
         opts = ZenohOptions(connect=(f"tcp/127.0.0.1:{args.port}",), open_timeout=20.0)
-        return worker(args.worker, args.n, args.degree, args.rounds, args.warmup, opts, args.settle,
-                      args.round_timeout)
+        fn = worker if args.layer == "raw" else worker_transport
+        return fn(args.worker, args.n, args.degree, args.rounds, args.warmup, opts, args.settle, args.round_timeout)
     res = run_bench(args.n, args.degree, args.rounds, args.warmup, args.port, args.settle,
-                    round_timeout=args.round_timeout)
+                    round_timeout=args.round_timeout, layer=args.layer)
     if args.json:
         print(json.dumps(res))
     else:
-        print(f"zenoh raw consensus rounds: n={res['n']} degree={res['degree']}: "
+        print(f"zenoh {args.layer} consensus rounds: n={res['n']} degree={res['degree']}: "
               f"{res['rounds_per_s']:.0f} rounds/s (median client {res['rounds_per_s_median']:.0f}), "
               f"{res['messages_per_s']:.0f} messages/s")
     return 0

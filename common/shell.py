@@ -55,6 +55,13 @@ def rss_kb() -> int:
     return 0
 
 
+def _cpu_seconds() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def add_scenario_source_args(p: argparse.ArgumentParser) -> None:
     """Scenario flags of a node shell: the launcher's JSON file, or the same flags as run_cluster."""
     from run_cluster import add_scenario_args
@@ -142,7 +149,7 @@ def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
     link = transport.link
     args = {
         "role": role, "id": node_id, "pid": os.getpid(), "zid": str(transport.session.info.zid()),
-        "rss_kb": rss_kb(), "cvxpy": any(m.split(".")[0] == "cvxpy" for m in sys.modules),
+        "rss_kb": rss_kb(), "cpu_s": _cpu_seconds(), "cvxpy": any(m.split(".")[0] == "cvxpy" for m in sys.modules),
         "node": node_stats,
         "transport": {"published": t.published, "delivered": t.delivered, "malformed": t.malformed,
                       "dropped": t.dropped, "delayed": t.delayed},

@@ -351,3 +351,10 @@ def test_no_node_process_left_behind(tmp_path_factory):
     """Runs last in this module: nothing started by these tests (their run folders are all under
     this session's base temp) is still running."""
     assert _ours(str(tmp_path_factory.getbasetemp())) == []
+
+
+def test_robot_shell_imports_neither_cvxpy_nor_the_solvers():
+    code = ("import sys, robot_agent.__main__, common.zenoh_transport\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('cvxpy', 'clarabel'))))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == []

@@ -36,7 +36,7 @@ import numpy as np
 from base_station.misdp import (ACCG, ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, Formulation, Instance,
                                 MISDPResult, clean_weights, connectivity_margin, finish,
                                 objective, solve_fixed_fresh)
-from base_station.laplacian import LaplacianLeaf, LeafSolution
+from base_station.laplacian import LaplacianLeaf, LeafSolution, single_thread_blas
 from common import graphs
 
 A_EDGE_MAX = 0.5  # every feasible A has A_ij <= 1/2 off the diagonal (see the module docstring)
@@ -99,7 +99,8 @@ class BranchAndBound:
         """
         try:
             if self.leaf == "barrier":
-                return self._solve_barrier(inst, time_limit, node_limit, rel_tol)
+                with single_thread_blas():
+                    return self._solve_barrier(inst, time_limit, node_limit, rel_tol)
             return self._solve(inst, time_limit, node_limit, rel_tol)
         except _Abort as exc:
             return finish(inst, ERROR, None, None, float("nan"), exc.nodes, exc.solves,

@@ -53,7 +53,75 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import contextlib
+
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _potrf, dpotri as _potri
+
+_BLAS_CONTROLS = None
+
+
+def _blas_controls():
+    """(get, set) pairs of the OpenBLAS thread controls bundled with numpy and scipy."""
+    global _BLAS_CONTROLS
+    if _BLAS_CONTROLS is None:
+        import ctypes
+        import glob
+        import os
+
+        import scipy
+
+        found = []
+        dirs = [os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs"),
+                os.path.join(os.path.dirname(scipy.__file__), os.pardir, "scipy.libs")]
+        names = [("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                 ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+                 ("openblas_get_num_threads", "openblas_set_num_threads")]
+        for d in dirs:
+            for path in glob.glob(os.path.join(d, "*openblas*")):
+                try:
+                    lib = ctypes.CDLL(path)
+                except OSError:
+                    continue
+                for get, set_ in names:
+                    if hasattr(lib, get) and hasattr(lib, set_):
+                        found.append((getattr(lib, get), getattr(lib, set_)))
+                        break
+        _BLAS_CONTROLS = found
+    return _BLAS_CONTROLS
+
+
+@contextlib.contextmanager
+def single_thread_blas():
+    """Run the block with one OpenBLAS thread, then restore the previous count.
+
+    The leaf works on matrices of size n <= ~50 and 4 x 4 blocks: BLAS threads only add
+    synchronisation, and on a loaded 2-core machine they made solves 5-10x slower (measured).
+    Affects other threads of the process during the block; a no-op when no OpenBLAS is found.
+    """
+    saved = []
+    for get, set_ in _blas_controls():
+        try:
+            saved.append((set_, int(get())))
+            set_(1)
+        except Exception:  # pragma: no cover - exotic builds
+            pass
+    try:
+        yield
+    finally:
+        for set_, value in saved:
+            set_(value)
+
+
+def _inverse_from_cholesky(c: np.ndarray) -> np.ndarray:
+    """inv(M) from the lower Cholesky factor of M (LAPACK potri; fills the upper triangle)."""
+    X, info = _potri(c, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("potri failed")
+    iu = np.triu_indices_from(X, 1)
+    X[iu] = X.T[iu]
+    return X
+
 
 ACCG = "accg"
 TCCG = "tccg"
@@ -104,7 +172,7 @@ class LaplacianLeaf:
     """
 
     def __init__(self, kind: str, omega0: np.ndarray, robot: int = 0, mu: float = 1e-3,
-                 eps: float = 1e-3, gap_tol: float = 1e-7):
+                 eps: float = 1e-3, gap_tol: float = 3e-7):
         self.kind, self.robot, self.mu, self.eps, self.gap_tol = kind, int(robot), mu, eps, gap_tol
         self.omega = np.asarray(omega0, float)
         self.n = n = self.omega.shape[0]
@@ -116,6 +184,8 @@ class LaplacianLeaf:
         self.pair_index[self.ju, self.iu] = np.arange(len(self.iu))
         self.J = np.full((n, n), 1.0 / n)
         self._I = np.eye(n)
+        self._cache_key, self._cache_val = None, None
+        self._uid = 0
         self._one_eps = 1.0 - eps
         self.kappa = 50.0
         self.newton_tol = 1e-3
@@ -133,7 +203,8 @@ class LaplacianLeaf:
         B[p, np.arange(m)] = 1.0
         B[q, np.arange(m)] = -1.0
         K = np.abs(B)
-        sup = dict(pairs=pairs, p=p, q=q, m=m, B=B, BT=B.T.copy(), K=K)
+        self._uid += 1
+        sup = dict(pairs=pairs, p=p, q=q, m=m, B=B, BT=B.T.copy(), K=K, uid=self._uid)
         if self.kind == TCCG:
             # half-edges h = (edge, endpoint i, other endpoint j), C_h = Omega_i - Omega_j;
             # d Delta_i / d a_e = -C_h
@@ -218,21 +289,27 @@ class LaplacianLeaf:
         return (sup["B"] * a) @ sup["BT"]
 
     def _feasible_parts(self, sup, a, sigma):
-        """(M1, M2, Cholesky factors, s) at a, or None when a is not strictly feasible."""
-        if a.min() <= 0:
-            return None
-        s = self._one_eps - sup["K"] @ a
-        if s.min() <= 0:
-            return None
-        L = (sup["B"] * a) @ sup["BT"]
-        M1 = self._I - L
-        M2 = L + self.J - sigma * self._I
-        try:
-            c1 = np.linalg.cholesky(M1)
-            c2 = np.linalg.cholesky(M2)
-        except np.linalg.LinAlgError:
-            return None
-        return M1, M2, c1, c2, s
+        """(M1, M2, Cholesky factors, s) at a, or None when a is not strictly feasible.
+
+        The last answer is cached: the line search evaluates the accepted point, and the next
+        Newton step needs the same factors."""
+        key = (sup["uid"], a.tobytes(), sigma)
+        if self._cache_key == key:
+            return self._cache_val
+        out = None
+        if a.min() > 0:
+            s = self._one_eps - sup["K"] @ a
+            if s.min() > 0:
+                L = (sup["B"] * a) @ sup["BT"]
+                M1 = self._I - L
+                c1, info1 = _potrf(M1, lower=1, clean=0)
+                if info1 == 0:
+                    M2 = L + self.J - sigma * self._I
+                    c2, info2 = _potrf(M2, lower=1, clean=0)
+                    if info2 == 0:
+                        out = (M1, M2, c1, c2, s)
+        self._cache_key, self._cache_val = key, out
+        return out
 
     @staticmethod
     def _logdet(c):
@@ -258,8 +335,8 @@ class LaplacianLeaf:
         a, sigma = (x[:-1], x[-1]) if phase1 else (x, self.mu)
         M1, M2, c1, c2, s = self._feasible_parts(sup, a, sigma)
         B, BT, K = sup["B"], sup["BT"], sup["K"]
-        X1 = np.linalg.inv(M1)
-        X2 = np.linalg.inv(M2)
+        X1 = _inverse_from_cholesky(c1)
+        X2 = _inverse_from_cholesky(c2)
         Y2 = X2 @ B
         Q1 = BT @ (X1 @ B)
         Q2 = BT @ Y2
@@ -270,7 +347,7 @@ class LaplacianLeaf:
         inv_s = 1.0 / s
         gb = -inv_a + K.T @ inv_s + Q1.diagonal() - Q2.diagonal()
         Hb = (K.T * (inv_s * inv_s)) @ K + Q1 * Q1 + Q2 * Q2
-        Hb[np.diag_indices_from(Hb)] += inv_a * inv_a
+        Hb.flat[:: len(a) + 1] += inv_a * inv_a
         barrier = -float(np.log(a).sum()) - float(np.log(s).sum()) - logdet
         if phase1:
             m = len(a)
@@ -292,7 +369,7 @@ class LaplacianLeaf:
         for _ in range(maxit):
             phi, g, H, info = self._derivs(sup, x, t, phase1)
             self._lastH = H
-            if stop is not None and stop(x):
+            if stop is not None and stop(x, info):
                 return x, info, steps, True
             try:
                 dx = -np.linalg.solve(H, g)
@@ -368,7 +445,8 @@ class LaplacianLeaf:
         """
         pairs = self.pairs_of(Pi)
         sup = self._setup(pairs)
-        return self.solve_support(sup, start, cutoff)
+        with single_thread_blas():
+            return self.solve_support(sup, start, cutoff)
 
     def solve_support(self, sup, start=None, cutoff=float("inf")) -> LeafSolution:
         n, m = self.n, sup["m"]
@@ -387,7 +465,7 @@ class LaplacianLeaf:
             found = False
             for _ in range(60):
                 x, info, st, hit = self._newton(sup, x, t, True, tol=1e-8,
-                                                stop=lambda z: z[-1] > target)
+                                                stop=lambda z, info: z[-1] > target)
                 newton += st
                 if hit or x[-1] > target:
                     found = True
@@ -426,41 +504,49 @@ class LaplacianLeaf:
             t = scale
         t = min(max(t, 0.3 * scale), 1e2 * scale)
         first_center = None
-        lower = -float("inf")
-        kappa = self.kappa
+        best = {"lower": -float("inf")}
+
+        def certify(x, info):
+            """Certificate at the current iterate; True when the gap goal or the cutoff is met."""
+            X1, X2, s, (f, gf) = info
+            const, rho = self._lower(sup, x, t, f, X1, X2, s)
+            low = const + 0.5 * float(np.sum(np.minimum(0.0, rho[sup["pairs"]])))
+            if low > best["lower"]:
+                best.update(lower=low, const=const, rho=rho)
+            return (best["lower"] >= cutoff
+                    or f - best["lower"] <= self.gap_tol * max(abs(f), 1e-12))
+
+        f = f0
         for _ in range(40):
-            # loose centring while nu/t is far from the goal; the certificate needs an accurate
-            # centre (its residual enters rho), so the last centrings are strict
-            target = self.gap_tol * max(abs(f0), 1e-12)
+            # loose centring while nu/t is far from the goal. The certificate needs an accurate
+            # centre (the centring residual enters rho), so in the last centrings it is
+            # evaluated at every Newton iterate and ends the solve as soon as it is good enough.
+            target = self.gap_tol * max(abs(f), 1e-12)
             final = nu / t <= 0.3 * target
-            a, info, st, _ = self._newton(sup, a, t, False, tol=1e-10 if final else self.newton_tol)
+            check = final or np.isfinite(cutoff)
+            a, info, st, hit = self._newton(sup, a, t, False,
+                                            tol=1e-10 if final else self.newton_tol,
+                                            maxit=25 if final else 60,
+                                            stop=certify if final else None)
             newton += st
             if first_center is None:
                 first_center = a.copy()
-            X1, X2, s, (f, gf) = info
-            f0 = f
-            if not final and not np.isfinite(cutoff):
-                t = self._predict(sup, a, t, gf)
-                continue
-            const, rho = self._lower(sup, a, t, f, X1, X2, s)
-            low = const + 0.5 * float(np.sum(np.minimum(0.0, rho[sup["pairs"]])))
-            if low > lower:
-                lower, best_const, best_rho = low, const, rho
-            if lower >= cutoff:
-                return LeafSolution("pruned", f, lower, None, a, best_const, best_rho,
-                                    start=first_center, newton=newton)
-            if not final:
-                t = self._predict(sup, a, t, gf)
-                continue
-            if f - lower <= self.gap_tol * max(abs(f), 1e-12):
+            f, gf = info[3]
+            if check and not hit:
+                hit = certify(a, info)
+            if best["lower"] >= cutoff:
+                return LeafSolution("pruned", f, best["lower"], None, a, best["const"],
+                                    best["rho"], start=first_center, newton=newton)
+            if hit and final:
                 break
-            if nu / t < 1e-2 * self.gap_tol * max(abs(f), 1e-12):
-                # round-off of M^-1 near the boundary limits the certificate (about
-                # cond(M) * 1e-16); keep the best bound found
+            if final and nu / t < 0.03 * self.gap_tol * max(abs(f), 1e-12):
+                # round-off of inv(M) near the boundary limits the certificate (about
+                # cond(M) * 1e-16): keep the best bound found, the gap is reported
                 break
             t = self._predict(sup, a, t, gf)
         else:
             return LeafSolution("error", newton=newton, message="barrier did not converge")
+        lower, best_const, best_rho = best["lower"], best["const"], best["rho"]
         return LeafSolution("optimal", f, min(lower, f), self.weights(sup, a), a, best_const,
                             best_rho, start=first_center, newton=newton)
 

@@ -21,8 +21,20 @@ Three facts make the search small.
    become connected are cut combinatorially (Theorem 1 makes their SDPs infeasible).
 
 Search: best-first on the bound, children in lexicographic order of the candidate edges so
-every k-subset appears once. Both SDPs are compiled once per (n, s, kind, form) with cvxpy
-parameters and re-solved by Clarabel (which has no warm start through cvxpy).
+every k-subset appears once.
+
+Two leaf solvers (``BranchAndBound(leaf=...)``):
+
+* ``"barrier"`` (default; small TCCG form and ACCG): :class:`base_station.laplacian.LaplacianLeaf`,
+  the fixed-support SDP over the m edge weights (A = I - L(a)) by a numpy log-barrier Newton
+  method, warm-started from the parent. Its Lagrangian certificates bound every support, not
+  only supersets: v(S) >= const_H + (1/2) sum_{e in S} min(0, rho^H_e) for every evaluated H,
+  and phase-1 certificates prove whole families of supports infeasible (lambda_2 >= mu cannot
+  be met). Point 3 above is replaced by these certificates: nodes without one inherit their
+  parent's bound. A leaf stops as soon as its certified lower bound reaches the incumbent.
+* ``"cvxpy"`` (tccg_form="big", or on request): both SDPs compiled once per
+  (n, s, kind, form) with cvxpy parameters and re-solved by Clarabel (no warm start through
+  cvxpy), with the continuous relaxation for nodes without multipliers.
 """
 
 from __future__ import annotations

@@ -118,9 +118,8 @@ def _inverse_from_cholesky(c: np.ndarray) -> np.ndarray:
     X, info = _potri(c, lower=1)
     if info != 0:
         raise np.linalg.LinAlgError("potri failed")
-    iu = np.triu_indices_from(X, 1)
-    X[iu] = X.T[iu]
-    return X
+    low = np.tril(X)
+    return low + np.tril(low, -1).T
 
 
 ACCG = "accg"

@@ -17,7 +17,9 @@ by Lemma 1 and the Schur complement both equal (1/n) sum_j Tr(inv(Delta_j)) at t
 
 This module holds the formulations (compiled once per problem shape with cvxpy parameters),
 the result type, the reference enumeration and the ``accg``/``tccg`` strategies. The
-branch-and-bound is in :mod:`base_station.bnb`. cvxpy is imported here only: the base station
+branch-and-bound is in :mod:`base_station.bnb`; by default its leaves are solved by the numpy
+barrier method of :mod:`base_station.laplacian` (the SDP for a fixed Pi written over the edge
+weights, A = I - L(a)), and the cvxpy formulations here are its oracle in the tests. cvxpy is imported here only: the base station
 may import this module, robot processes must not.
 """
 
@@ -521,13 +523,18 @@ class MISDPStrategy:
         n small LMIs or one big LMI (TCCG only).
     rel_tol : float
         Relative optimality tolerance of the pruning.
+    leaf : {None, "barrier", "cvxpy"}
+        Fixed-support solver of the branch-and-bound: the numpy barrier of
+        :mod:`base_station.laplacian` (default for the small TCCG form and ACCG) or the compiled
+        cvxpy + Clarabel formulation (default for tccg_form="big").
 
     The compiled formulations are kept per (n, s) shape inside the instance, so a base station
     that keeps one strategy object pays the cvxpy compilation once per team size.
     """
 
     def __init__(self, kind: str, method: str = "bnb", time_limit: float = 30.0,
-                 node_limit: int = 100_000, tccg_form: str = "small", rel_tol: float = 1e-6):
+                 node_limit: int = 100_000, tccg_form: str = "small", rel_tol: float = 1e-6,
+                 leaf: str | None = None):
         if kind not in (ACCG, TCCG):
             raise ValueError(f"unknown MISDP kind {kind!r}")
         if method not in ("bnb", "enumerate"):
@@ -537,6 +544,9 @@ class MISDPStrategy:
         self.name = kind
         self.kind, self.method, self.time_limit, self.node_limit = kind, method, time_limit, node_limit
         self.tccg_form, self.rel_tol = tccg_form, rel_tol
+        if leaf not in (None, "barrier", "cvxpy"):
+            raise ValueError(f"unknown leaf solver {leaf!r}; use 'barrier' or 'cvxpy'")
+        self.leaf = leaf
         self._solver = None
 
     def instance(self, req: ReconfigRequest) -> Instance:
@@ -548,7 +558,7 @@ class MISDPStrategy:
             return enumerate_solve(inst, self.tccg_form, fresh=False, time_limit=self.time_limit)
         from base_station.bnb import BranchAndBound
         if self._solver is None:
-            self._solver = BranchAndBound(self.tccg_form)
+            self._solver = BranchAndBound(self.tccg_form, leaf=self.leaf)
         return self._solver.solve(inst, time_limit=self.time_limit, node_limit=self.node_limit,
                                   rel_tol=self.rel_tol)
 

@@ -357,3 +357,20 @@ def test_barrier_leaf_rejects_big_form():
     with pytest.raises(ValueError):
         BranchAndBound("big", leaf="barrier")
     assert BranchAndBound("big").leaf == "cvxpy"
+
+
+def test_strategy_leaf_option():
+    rng = np.random.default_rng(27)
+    n = 6
+    adj = graphs.line_graph(n)
+    req = strategies.ReconfigRequest(robot=2, epoch=3, adjacency=adj,
+                                     weights=graphs.metropolis_weights(adj),
+                                     omega0=random_omegas(rng, n, bad=2),
+                                     trace_P_prev=rng.uniform(1, 2, n), n_e=2)
+    a = strategies.make_strategy("tccg", leaf="barrier").reconfigure(req)
+    b = strategies.make_strategy("tccg", leaf="cvxpy").reconfigure(req)
+    assert a.status == b.status == strategies.OPTIMAL
+    assert a.objective == pytest.approx(b.objective, rel=1e-5)
+    assert a.extra["method"] == "bnb" and a.gap <= 1e-5
+    with pytest.raises(ValueError):
+        strategies.make_strategy("tccg", leaf="mosek")

@@ -36,6 +36,7 @@ from common.cli import StopFlag, ZenohOptions  # noqa: E402
 PREFIX = "bench"
 _HEADER = struct.Struct("<IH")  # round, sender
 _PAD = bytes(160)  # 4x4 + 4 float64, the size of an information pair with s = 4
+GO_TIMEOUT = 120.0  # a worker that sees no 'go' for this long exits
 
 
 def neighbours(i: int, n: int, degree: int) -> list[int]:
@@ -68,12 +69,14 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
                 for j in nbrs]
         entities += pubs
         entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
-        while not stop.is_set():
+        go_deadline = time.monotonic() + GO_TIMEOUT
+        while True:
             try:
                 go.get(timeout=0.1)
                 break
             except queue.Empty:
-                continue
+                if stop.is_set() or time.monotonic() > go_deadline:
+                    return 1  # the launcher is gone or never got going: do not linger
         time.sleep(settle)
         received: dict[int, int] = {}
         need = len(nbrs)
@@ -134,8 +137,11 @@ def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts
         t.subscribe(f"{PREFIX}/link/*/{i}", lambda k, m: received.__setitem__(m.l, received.get(m.l, 0) + 1))
         t.subscribe(f"{PREFIX}/go", lambda k, m: go.append(1))
         t.declare_liveliness(f"{PREFIX}/alive/{i}")
-        while not go and not stop.is_set():
+        go_deadline = time.monotonic() + GO_TIMEOUT
+        while not go:
             t.poll(0.1)
+            if stop.is_set() or time.monotonic() > go_deadline:
+                return 1
         time.sleep(settle)
         omega, q = np.eye(4), np.zeros(4)
         keys = [f"{PREFIX}/link/{i}/{j}" for j in nbrs]
@@ -181,6 +187,18 @@ def _kill(procs: list[subprocess.Popen]) -> None:
             p.wait()
 
 
+def _sigterm_interrupts() -> None:
+    """SIGTERM ends the launcher like Ctrl-C, so its finally still stops every child."""
+    import threading
+
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the cleanup must not be interrupted
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, handler)
+
+
 def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100, port: int = 17447,
               settle: float = 0.5, timeout: float = 300.0, round_timeout: float = 10.0,
               quiet: bool = True, layer: str = "raw") -> dict:
@@ -191,6 +209,7 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
 
     endpoint = f"tcp/127.0.0.1:{port}"
     out = subprocess.DEVNULL if quiet else None
+    _sigterm_interrupts()
     procs: list[subprocess.Popen] = []
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     try:
@@ -242,7 +261,10 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                         break
         finally:
             for e in ents:
-                e.undeclare()
+                try:
+                    e.undeclare()
+                except Exception:
+                    pass
             session.close()
         if len(got) < n or not all(r["ok"] for r in got):
             raise RuntimeError(f"raw bench failed: {got}")

@@ -158,7 +158,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         endpoint = f"tcp/127.0.0.1:{port}"
         connect = (endpoint,)
         router = NodeProcess("router", [opts.python, "-m", "common.router", "--listen", endpoint,
-                                        "--log-level", opts.log_level], logs / "router.log")
+                                        "--log-level", opts.log_level, "--exit-with-parent"], logs / "router.log")
     node_opts = ZenohOptions(connect=connect, config_file=opts.zenoh_config, prefix=opts.prefix,
                              open_timeout=opts.startup_timeout)
     nodes = [NodeProcess(name, node_argv(name, scenario_json, node_opts, opts.python, opts.log_level,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
+import os
 import sys
 from dataclasses import replace
 
@@ -18,15 +19,20 @@ from common.cli import StopFlag, ZenohOptions, add_zenoh_args, setup_logging, ze
 log = logging.getLogger("router")
 
 
-def main(opts: ZenohOptions, stop: StopFlag | None = None) -> int:
+def main(opts: ZenohOptions, stop: StopFlag | None = None, exit_with_parent: bool = False) -> int:
+    """Run the router until a signal (or, with ``exit_with_parent``, until the process that
+    started it is gone: a launcher killed with SIGKILL leaves no router behind)."""
     from common.zenoh_transport import open_session  # zenoh only once we run
 
     stop = stop or StopFlag()
+    parent = os.getppid()
     session = open_session(opts)
     try:
         log.info("router %s listening on %s", session.info.zid(), list(opts.effective_listen()))
         while not stop.wait(0.2):
-            pass
+            if exit_with_parent and os.getppid() != parent:
+                log.warning("router: the launcher (pid %d) is gone; stopping", parent)
+                break
     finally:
         faulthandler.dump_traceback_later(3.0, exit=True)  # a close that hangs must not keep us
         session.close()
@@ -39,6 +45,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m common.router", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_zenoh_args(parser, mode="router")
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="stop when the process that started this router exits")
     return parser.parse_args(argv)
 
 
@@ -48,4 +56,4 @@ if __name__ == "__main__":
     opts = zenoh_options(args)
     if opts.mode != "router":
         opts = replace(opts, mode="router")
-    sys.exit(main(opts))
+    sys.exit(main(opts, exit_with_parent=args.exit_with_parent))

@@ -208,6 +208,37 @@ def test_run_cluster_sigterm_stops_every_child(tmp_path):
             proc.wait()
 
 
+def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path):
+    """Nodes watch the launcher's liveliness token and the router its parent: both go away."""
+    out = tmp_path / "run"
+    port = free_port()
+    router = f"common.router --listen tcp/127.0.0.1:{port} "
+    proc = subprocess.Popen([sys.executable, "run_cluster.py", "--scenario", "paper-n5", "--T", "100000",
+                             "--out", str(out), "--quiet", "--port", str(port)], cwd=ROOT, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def routers() -> list[str]:
+        return subprocess.run(["pgrep", "-f", router], capture_output=True, text=True).stdout.split()
+
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(_ours(str(out))) < 7:
+            time.sleep(0.2)
+        time.sleep(2.0)
+        assert proc.poll() is None and len(routers()) == 1
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and (_ours(str(out)) or routers()):
+            time.sleep(0.2)
+        assert _ours(str(out)) == []
+        assert routers() == []
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
 # --- acceptance: delay and loss -------------------------------------------------------------------
 def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_factory):
     """Realtime, 20 ms +- 5 ms on every link, 5 % loss.

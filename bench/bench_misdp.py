@@ -1,13 +1,15 @@
 """Benchmark of the exact ACCG/TCCG solvers (issue 4). Run by hand:
 
-    python bench/bench_misdp.py [--sizes 5 7 10 20 50] [--budgets 1 2 3] [--cap 60]
+    python bench/bench_misdp.py [--sizes 5 7 10 20 50] [--budgets 1 2 3] [--cap 60] [--mu 1e-3]
 
 For each kind, n_e and n (from a line graph, one deteriorated robot) it times the
-branch-and-bound (formulations compiled once per shape, compile time reported apart) and the
-naive enumeration (one fresh cvxpy problem per candidate Pi) on the same instances, and prints a
-markdown table. Enumeration that would exceed ``--enum-cap`` seconds is stopped and extrapolated
-from its mean time per candidate ("est."). A row stops growing n once the branch-and-bound no
-longer proves optimality within ``--cap`` seconds.
+branch-and-bound (default leaf: the numpy barrier of base_station.laplacian; "first call" is the
+first solve in the process) and the naive enumeration (one fresh cvxpy problem per candidate Pi)
+on the same instances, and prints a markdown table. Enumeration that would exceed
+``--enum-cap`` seconds is stopped and extrapolated from its mean time per candidate ("est.");
+it runs on at most ``--enum-reps`` instances per row. A row stops growing n once the
+branch-and-bound no longer proves optimality within ``--cap`` seconds. ``--extra-mu`` adds rows
+at n = 50 with mu = tan^2(pi / 2n) / 2, a margin the line graph itself meets.
 """
 
 from __future__ import annotations
@@ -39,11 +41,17 @@ def random_omegas(rng: np.random.Generator, n: int, s: int = 4, bad: int = 0) ->
     return np.array(out)
 
 
-def instance(kind: str, n: int, n_e: int, seed: int) -> misdp.Instance:
+def instance(kind: str, n: int, n_e: int, seed: int, mu: float = 1e-3) -> misdp.Instance:
     rng = np.random.default_rng([seed, n, n_e])
     bad = int(rng.integers(n))
     return misdp.Instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=bad), robot=bad,
-                          n_e=n_e)
+                          n_e=n_e, mu=mu)
+
+
+def path_lambda2_max(n: int) -> float:
+    """Best lambda_2(L) of a path on n nodes with lambda_max(L) <= 1: tan^2(pi / 2n)
+    (uniform weights 1 / (2 (1 + cos(pi / n))))."""
+    return math.tan(math.pi / (2 * n)) ** 2
 
 
 def n_candidates(n: int, n_e: int) -> int:
@@ -60,48 +68,68 @@ def n_candidates(n: int, n_e: int) -> int:
 def naive(inst: misdp.Instance, cap: float) -> tuple[float, bool, float]:
     """(seconds, finished, objective) of fresh-problem enumeration, extrapolated past ``cap``."""
     res = misdp.enumerate_solve(inst, fresh=True, time_limit=cap)
+    if res.status == misdp.ERROR and not res.message.startswith("time limit"):
+        return float("nan"), False, float("nan")
     if res.message.startswith("time limit"):
         per = res.solve_time / max(res.solves, 1)
         return per * n_candidates(inst.n, inst.n_e), False, float("nan")
     return res.solve_time, True, res.objective
 
 
-def main(sizes, budgets, kinds, cap, enum_cap, reps) -> str:
+def row(kind, n, n_e, mu, cap, enum_cap, reps, enum_reps):
+    solver = BranchAndBound("small")
+    t = time.perf_counter()
+    solver.solve(instance(kind, n, n_e, seed=999, mu=mu), time_limit=cap)  # first call
+    first = time.perf_counter() - t
+    times, nodes, newton, statuses, ratios, enum_t, agree = [], [], [], [], [], [], True
+    r = reps if n <= 10 else 1
+    for seed in range(r):
+        inst = instance(kind, n, n_e, seed, mu)
+        res = solver.solve(inst, time_limit=cap)
+        times.append(res.solve_time)
+        nodes.append(res.nodes)
+        newton.append(res.extra.get("newton", 0))
+        statuses.append(res.status)
+        if seed < enum_reps:
+            te, done, obj = naive(inst, enum_cap)
+            enum_t.append((te, done))
+            ratios.append(te / res.solve_time)
+            if done and res.status == misdp.OPTIMAL:
+                agree &= abs(obj - res.objective) <= 1e-5 * max(1.0, abs(obj))
+    med = float(np.median(times))
+    if enum_t and all(np.isfinite(e) for e, _ in enum_t):
+        et = float(np.median([e for e, _ in enum_t]))
+        est = "" if all(d for _, d in enum_t) else " est."
+        enum_s, ratio_s = f"{et:.2f}{est}", f"{np.median(ratios):.0f}x"
+    else:
+        enum_s, ratio_s = "failed (Clarabel)", "–"
+    same = "yes" if agree and any(d for _, d in enum_t) else ("NO" if not agree else "–")
+    line = (f"| {kind.upper()} | {n_e} | {n} | {mu:.3g} | {r} | {med * 1e3:.0f} | "
+            f"{max(times) * 1e3:.0f} | {int(np.median(nodes))} | {int(np.median(newton))} | "
+            f"{n_candidates(n, n_e)} | {first:.2f} | {enum_s} | {ratio_s} | "
+            f"{'/'.join(sorted(set(statuses)))} | {same} |")
+    print(line, flush=True)
+    ok = all(s == misdp.OPTIMAL for s in statuses) and first <= cap
+    return line, ok
+
+
+def main(sizes, budgets, kinds, cap, enum_cap, reps, enum_reps, mu, extra_mu) -> str:
     rows = []
     for kind in kinds:
         for n_e in budgets:
             for n in sizes:
-                solver = BranchAndBound("small")
-                t = time.perf_counter()
-                solver.solve(instance(kind, n, n_e, seed=999), time_limit=cap)  # compiles
-                first = time.perf_counter() - t
-                times, nodes, statuses, ratios, enum_t, agree = [], [], [], [], [], True
-                r = reps if n <= 10 else 1
-                for seed in range(r):
-                    inst = instance(kind, n, n_e, seed)
-                    res = solver.solve(inst, time_limit=cap)
-                    times.append(res.solve_time)
-                    nodes.append(res.nodes)
-                    statuses.append(res.status)
-                    te, done, obj = naive(inst, enum_cap)
-                    enum_t.append((te, done))
-                    ratios.append(te / res.solve_time)
-                    if done and res.status == misdp.OPTIMAL:
-                        agree &= abs(obj - res.objective) <= 1e-5 * max(1.0, abs(obj))
-                med = float(np.median(times))
-                et = float(np.median([e for e, _ in enum_t]))
-                est = "" if all(d for _, d in enum_t) else " est."
-                row = (f"| {kind.upper()} | {n_e} | {n} | {r} | {med * 1e3:.0f} | {max(times) * 1e3:.0f} | "
-                       f"{int(np.median(nodes))} | {n_candidates(n, n_e)} | {first:.1f} | "
-                       f"{et:.2f}{est} | {np.median(ratios):.1f}x | "
-                       f"{'/'.join(sorted(set(statuses)))} | {'yes' if agree else 'NO'} |")
-                print(row, flush=True)
-                rows.append(row)
-                if any(s != misdp.OPTIMAL for s in statuses) or first > cap:
+                line, ok = row(kind, n, n_e, mu, cap, enum_cap, reps, enum_reps)
+                rows.append(line)
+                if not ok:
                     break
-    head = ("| kind | n_e | n | instances | B&B median ms | B&B max ms | nodes (median) | "
-            "candidate Pi | first call incl. compile s | naive enumeration s | speed-up | "
-            "status | same optimum |\n|" + " --- |" * 13)
+    if extra_mu:
+        for kind in kinds:
+            n = 50
+            rows.append(row(kind, n, 1, 0.5 * path_lambda2_max(n), cap, enum_cap, reps,
+                            enum_reps)[0])
+    head = ("| kind | n_e | n | mu | instances | B&B median ms | B&B max ms | nodes (median) | "
+            "Newton steps (median) | candidate Pi | first call s | naive enumeration s | "
+            "speed-up | status | same optimum |\n|" + " --- |" * 15)
     return head + "\n" + "\n".join(rows)
 
 
@@ -113,5 +141,9 @@ if __name__ == "__main__":
     ap.add_argument("--cap", type=float, default=60.0)
     ap.add_argument("--enum-cap", type=float, default=10.0)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--enum-reps", type=int, default=3)
+    ap.add_argument("--mu", type=float, default=1e-3)
+    ap.add_argument("--extra-mu", action="store_true")
     a = ap.parse_args()
-    print(main(a.sizes, a.budgets, a.kinds, a.cap, a.enum_cap, a.reps))
+    print(main(a.sizes, a.budgets, a.kinds, a.cap, a.enum_cap, a.reps, a.enum_reps, a.mu,
+               a.extra_mu))

@@ -64,6 +64,15 @@ class Instance:
         Edge budget.
     mu, eps : float
         Connectivity margin and lower bound on diag(A).
+
+    Choosing mu: the connectivity LMI is lambda_2(L) >= mu with lambda_max(L) <= 1 (A = I - L
+    PSD), and a path on n nodes reaches at most lambda_2 = tan^2(pi / 2n) ~ (pi / 2n)^2 under
+    that cap (9.9e-4 at n = 50). The default mu = 1e-3 (the paper only says mu << 1) is kept:
+    up to n = 49 every supergraph of the initial line graph is feasible; from n = 50 on the line
+    graph itself violates the margin and only additions that shorten the graph enough are
+    feasible (for larger n and small n_e the instance may be INFEASIBLE, which the solvers
+    report). A caller that wants every connected supergraph of the line graph to stay feasible
+    can pass mu <= tan^2(pi / 2n).
     """
 
     kind: str

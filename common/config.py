@@ -214,6 +214,7 @@ class Reconfig:
     plan_lead: int = 1  # a plan computed at epoch k activates at k + plan_lead
     time_limit: float = 30.0  # solver time limit, seconds
     node_limit: int = 100000  # solver node limit
+    repair_budget: int = 2  # edges a repair plan may add to reconnect the team around a dead robot
 
     def validate(self) -> None:
         _require("reconfig.strategy", self.strategy in ("none", "greedy", "accg", "tccg"),
@@ -223,6 +224,8 @@ class Reconfig:
         _require("reconfig.eps", _pos(self.eps) and self.eps < 1, f"must be in (0, 1), got {self.eps!r}")
         _require("reconfig.plan_lead", isinstance(self.plan_lead, int) and self.plan_lead >= 1,
                  f"must be an integer >= 1, got {self.plan_lead!r}")
+        _require("reconfig.repair_budget", isinstance(self.repair_budget, int) and self.repair_budget >= 0,
+                 f"must be an integer >= 0, got {self.repair_budget!r}")
         _require("reconfig.time_limit", _pos(self.time_limit), f"must be a positive number, got {self.time_limit!r}")
         _require("reconfig.node_limit", isinstance(self.node_limit, int) and self.node_limit >= 1,
                  f"must be an integer >= 1, got {self.node_limit!r}")
@@ -276,12 +279,17 @@ class Run:
     mode: str = "lockstep"  # lockstep | realtime
     rate_hz: float = 10.0  # realtime epoch rate
     round_timeout: float = 0.02  # realtime: deadline of one consensus round, seconds
+    # lockstep: deadline of a consensus round, of the base station's epoch and of the target's
+    # wait for the ack; only a dead or frozen node ever reaches it (a round takes ~1 ms)
+    lockstep_timeout: float = 5.0
 
     def validate(self) -> None:
         _require("run.seed", isinstance(self.seed, int) and self.seed >= 0, f"must be an integer >= 0, got {self.seed!r}")
         _require("run.mode", self.mode in ("lockstep", "realtime"), f"must be lockstep or realtime; got {self.mode!r}")
         _require("run.rate_hz", _pos(self.rate_hz), f"must be a positive number, got {self.rate_hz!r}")
         _require("run.round_timeout", _pos(self.round_timeout), f"must be a positive number, got {self.round_timeout!r}")
+        _require("run.lockstep_timeout", _pos(self.lockstep_timeout),
+                 f"must be a positive number, got {self.lockstep_timeout!r}")
 
 
 @dataclass(frozen=True)
@@ -431,7 +439,11 @@ def _thaw(v: Any) -> Any:
 
 # --- presets ---------------------------------------------------------------------------
 def _paper(n: int) -> Scenario:
-    return Scenario.from_dict({"team": {"n": n}}, name=f"paper-n{n}")
+    # the paper's product: a formation synthesized after every reconfiguration. The team starts on
+    # the line above the target's circle (so someone always sees it), not on a formation
+    # annealed around the target's start, which the target soon leaves.
+    return Scenario.from_dict({"team": {"n": n}, "formation": {"synthesize": True}},
+                              name=f"paper-n{n}")
 
 
 PRESETS = {

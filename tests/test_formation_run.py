@@ -48,8 +48,10 @@ def greedy_run():
 
 
 def test_formation_config_defaults_and_errors():
-    f = config.load().formation
-    assert (f.synthesize, f.initial, f.max_speed, f.steps, f.w_centroid, f.w_motion) == (False, "line", 5.0, 20000, 0.0, 0.0)
+    f = config.load().formation  # the paper presets synthesize formations
+    assert (f.synthesize, f.initial, f.max_speed, f.steps, f.w_centroid, f.w_motion) == (True, "line", 5.0, 20000, 0.0, 0.0)
+    f = config.Scenario().formation  # the bare defaults do not
+    assert (f.synthesize, f.initial) == (False, "line")
     for over, field in [({"initial": "circle"}, "formation.initial"), ({"max_speed": 0.0}, "formation.max_speed"),
                         ({"steps": 0}, "formation.steps"), ({"max_restarts": -1}, "formation.max_restarts"),
                         ({"w_motion": -1.0}, "formation.w_motion"), ({"synthesize": 1}, "formation.synthesize"),
@@ -178,8 +180,9 @@ def test_infeasible_formation_is_never_sent():
     assert k == 30 and res.status == fm.INFEASIBLE and res.violations
 
 
-def test_static_team_by_default():
-    s = config.load(overrides={"time": {"T": 40}, "deterioration": {"every": 20}})
+def test_static_team_without_synthesis():
+    s = config.load(overrides={"time": {"T": 40}, "deterioration": {"every": 20},
+                               "formation": {"synthesize": False, "initial": "line"}})
     run = run_in_memory(s)
     assert run.base.formation is None
     assert all(p["positions"] is None for p in run.db.plans())
@@ -227,9 +230,10 @@ def test_planner_returns_none_and_says_why():
 
 def test_links_longer_than_d_mc_are_refused():
     """Greedy adds an edge between two robots of the initial line, >= 15 m > d_mc = 10 m apart."""
-    base = {"time": {"T": 60}, "deterioration": {"every": 30}, "reconfig": {"strategy": "greedy"}}
+    static = {"synthesize": False, "initial": "line"}
+    base = {"time": {"T": 60}, "deterioration": {"every": 30}, "reconfig": {"strategy": "greedy"}, "formation": static}
     free = run_in_memory(config.load(overrides=base))
-    cut = run_in_memory(config.load(overrides={**base, "formation": {"refuse_long_links": True}}))
+    cut = run_in_memory(config.load(overrides={**base, "formation": {**static, "refuse_long_links": True}}))
     (plan,) = [p for p in cut.db.plans() if p["ver"] == 1]
     added = np.argwhere(np.triu(loads(plan["adjacency"]).astype(bool) & ~graphs.line_graph(6)))
     (i, j), = added.tolist()

@@ -1,6 +1,6 @@
 """Wire codec: every :mod:`common.messages` dataclass to msgpack bytes and back, with validation.
 
-Wire format (schema version 1)
+Wire format (schema version 2)
 ------------------------------
 A message is one msgpack *map*::
 
@@ -40,7 +40,8 @@ from common.messages import (
     Truth,
 )
 
-SCHEMA_VERSION = 1
+#: 2: Consensus carries the hybrid fusion rule's d_omega, d_q and indicator (nil under the paper's rule)
+SCHEMA_VERSION = 2
 
 _F64 = np.dtype("<f8")
 _U8 = np.dtype("u1")
@@ -74,6 +75,7 @@ _SCHEMAS: dict[type, tuple[str, tuple[tuple[str, str, Any], ...]]] = {
     Consensus: ("cons", (
         ("plan_ver", "int", -1), ("k", "int", 0), ("l", "int", 0), ("sender", "int", 0),
         ("receiver", "int", 0), ("omega", "arr", 2), ("q", "arr", 1), ("sent_at", "float", None),
+        ("d_omega", "arr?", 2), ("d_q", "arr?", 1), ("indicator", "arr?", 1),
     )),
     Heartbeat: ("hb", (
         ("k", "int", 0), ("robot", "int", 0), ("trace_R", "float", None), ("omega0", "arr", 2),
@@ -165,15 +167,17 @@ def pack(wire: Any) -> bytes:
 
 def _encode_consensus_fast(m: Consensus) -> bytes | None:
     """The hot path (thousands per second): the same bytes as the generic encoder, or None
-    when a field is not of the plain type the fast path expects."""
+    when a field is not of the plain type the fast path expects. Paper-rule messages only (the
+    hybrid rule's d_omega, d_q, indicator nil); hybrid messages take the generic path."""
     om, q = m.omega, m.q
-    if not (type(om) is np.ndarray and type(q) is np.ndarray and om.dtype == _F64 and q.dtype == _F64
+    if not (m.d_omega is None and m.d_q is None and m.indicator is None and type(om) is np.ndarray and type(q) is np.ndarray and om.dtype == _F64 and q.dtype == _F64
             and type(m.plan_ver) is int and type(m.k) is int and type(m.l) is int and type(m.sender) is int
             and type(m.receiver) is int and type(m.sent_at) is float):
         return None
     return msgpack.packb({"t": "cons", "v": SCHEMA_VERSION, "plan_ver": m.plan_ver, "k": m.k, "l": m.l,
                           "sender": m.sender, "receiver": m.receiver, "omega": [list(om.shape), om.tobytes()],
-                          "q": [list(q.shape), q.tobytes()], "sent_at": m.sent_at}, use_bin_type=True)
+                          "q": [list(q.shape), q.tobytes()], "sent_at": m.sent_at,
+                          "d_omega": None, "d_q": None, "indicator": None}, use_bin_type=True)
 
 
 def encode(msg: Any) -> bytes:
@@ -306,6 +310,17 @@ def _check_consensus(f: dict) -> None:
         raise DecodeError(f"field 'q': shape {f['q'].shape} does not match omega {f['omega'].shape}")
     if f["sender"] == f["receiver"]:
         raise DecodeError(f"sender and receiver are both {f['sender']}")
+    # hybrid rule: the measurement pair travels whole, with the indicator, or not at all
+    present = [f[name] is not None for name in ("d_omega", "d_q", "indicator")]
+    if any(present) and not all(present):
+        raise DecodeError("fields 'd_omega', 'd_q', 'indicator': all three or none")
+    if all(present):
+        if f["d_omega"].shape != (s, s):
+            raise DecodeError(f"field 'd_omega': shape {f['d_omega'].shape} does not match omega {f['omega'].shape}")
+        if f["d_q"].shape != (s,):
+            raise DecodeError(f"field 'd_q': shape {f['d_q'].shape} does not match omega {f['omega'].shape}")
+        if f["receiver"] >= f["indicator"].shape[0] or f["sender"] >= f["indicator"].shape[0]:
+            raise DecodeError(f"field 'indicator': length {f['indicator'].shape[0]} is smaller than the team")
 
 
 def _check_heartbeat(f: dict) -> None:
@@ -345,7 +360,8 @@ _CHECKS: dict[str, Callable[[dict], None]] = {
 def _decode_consensus_fast(w: dict) -> Consensus | None:
     """The hot path: a valid consensus message, or None to let the generic decoder decide
     (and word the error). Every check of the generic path is made here too."""
-    if len(w) != 10:
+    if len(w) != 13 or w.get("d_omega", 0) is not None or w.get("d_q", 0) is not None \
+            or w.get("indicator", 0) is not None:
         return None
     pv, k, l, snd, rcv = w.get("plan_ver"), w.get("k"), w.get("l"), w.get("sender"), w.get("receiver")
     sa, om, q = w.get("sent_at"), w.get("omega"), w.get("q")

@@ -46,6 +46,10 @@ class Consensus:
 
     ``l`` is the round index of the values carried: Omega_i(l), q_i(l). ``sent_at`` is the
     sender's clock in seconds (used by link emulation to apply a delay); 0 in lockstep.
+
+    Under the hybrid fusion rule (:mod:`common.fusion`) ``omega``/``q`` carry the *prior*
+    information and the message carries the measurement information ``d_omega``/``d_q`` and
+    the sensed-indicator vector as well; under the paper's rule those three are None.
     """
 
     plan_ver: int
@@ -56,6 +60,9 @@ class Consensus:
     omega: np.ndarray  # (s, s)
     q: np.ndarray  # (s,)
     sent_at: float = 0.0
+    d_omega: np.ndarray | None = None  # (s, s) hybrid rule: measurement information H^T R^-1 H after l rounds
+    d_q: np.ndarray | None = None  # (s,) hybrid rule: H^T R^-1 z after l rounds
+    indicator: np.ndarray | None = None  # (n,) hybrid rule: weights with which each sensor's measurement arrived
 
 
 @dataclass(frozen=True)

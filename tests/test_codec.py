@@ -62,6 +62,11 @@ def sample_messages(seed: int = 0) -> list:
         Control(command="go"),
         Control(command="deteriorate", robot=2, value=4.0,
                 args={"scale": 2.5, "tags": ["a", 1, None, True], "nested": {"x": b"\x00"}}),
+        # hybrid fusion rule: prior pair, measurement pair and the sensed indicator
+        Consensus(plan_ver=1, k=8, l=2, sender=3, receiver=4, omega=om, q=x, d_omega=_spd(rng, s) * 1e-300,
+                  d_q=-x, indicator=np.array([0.0, 0.25, -0.0, 1e-300, 0.5])),
+        Consensus(plan_ver=0, k=8, l=0, sender=0, receiver=1, omega=np.eye(s), q=np.zeros(s),
+                  d_omega=np.zeros((s, s)), d_q=np.zeros(s), indicator=np.zeros(2)),
     ]
 
 
@@ -171,7 +176,8 @@ MALFORMED = {
     "no-tag": codec.pack({"v": 1, "k": 1, "plan_ver": 0}),
     "unknown-tag": codec.pack({"t": "bogus", "v": 1}),
     "tag-not-str": codec.pack({"t": [1], "v": 1}),
-    "unknown-version": codec.pack(_cons_wire(v=2)),
+    "unknown-version": codec.pack(_cons_wire(v=codec.SCHEMA_VERSION + 1)),
+    "previous-version": codec.pack(_cons_wire(v=codec.SCHEMA_VERSION - 1)),
     "version-missing": codec.pack({k: v for k, v in _cons_wire().items() if k != "v"}),
     "version-bool": codec.pack(_cons_wire(v=True)),
     # missing / extra fields
@@ -226,6 +232,19 @@ MALFORMED = {
     "omega-nan": codec.pack(_cons_wire(omega=_arr(NAN_OMEGA))),
     "q-inf": codec.pack(_cons_wire(q=_arr(INF_Q))),
     "weights-nan": codec.pack(_plan_wire(weights=np.full((3, 3), np.nan))),
+    # hybrid fusion fields of a consensus message
+    "hybrid-d-omega-only": codec.pack(_cons_wire(d_omega=_arr(np.eye(4)))),
+    "hybrid-no-indicator": codec.pack(_cons_wire(d_omega=_arr(np.eye(4)), d_q=_arr(np.zeros(4)))),
+    "hybrid-d-omega-shape": codec.pack(_cons_wire(d_omega=_arr(np.eye(3)), d_q=_arr(np.zeros(4)),
+                                                  indicator=_arr(np.zeros(2)))),
+    "hybrid-d-q-shape": codec.pack(_cons_wire(d_omega=_arr(np.eye(4)), d_q=_arr(np.zeros(3)),
+                                              indicator=_arr(np.zeros(2)))),
+    "hybrid-indicator-short": codec.pack(_cons_wire(d_omega=_arr(np.eye(4)), d_q=_arr(np.zeros(4)),
+                                                    indicator=_arr(np.zeros(1)))),
+    "hybrid-indicator-2d": codec.pack(_cons_wire(d_omega=_arr(np.eye(4)), d_q=_arr(np.zeros(4)),
+                                                 indicator=_arr(np.zeros((2, 1))))),
+    "hybrid-d-q-nan": codec.pack(_cons_wire(d_omega=_arr(np.eye(4)), d_q=_arr(np.full(4, np.nan)),
+                                            indicator=_arr(np.zeros(2)))),
 }
 
 
@@ -240,7 +259,7 @@ def test_decode_error_is_a_value_error_and_names_the_field():
     assert issubclass(DecodeError, ValueError)
     with pytest.raises(DecodeError, match="'omega'.*NaN"):
         codec.decode(MALFORMED["omega-nan"])
-    with pytest.raises(DecodeError, match="unknown schema version 2"):
+    with pytest.raises(DecodeError, match=f"unknown schema version {codec.SCHEMA_VERSION + 1}"):
         codec.decode(MALFORMED["unknown-version"])
     with pytest.raises(DecodeError, match="not msgpack"):
         codec.decode(b"")

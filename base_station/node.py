@@ -39,7 +39,7 @@ class BaseStationNode:
         self.n = scenario.team.n
         rc = scenario.reconfig
         self.strategy_name = rc.strategy
-        self.strategy = strategy if strategy is not None else make_strategy(rc.strategy, **_strategy_options(rc))
+        self.strategy = strategy if strategy is not None else make_strategy(rc.strategy, **_strategy_options(rc, scenario.team))
         #: optional formation synthesizer: callable(plan_adjacency, heartbeats, k) -> positions or None
         if formation is None and scenario.formation.synthesize:
             from base_station.formation_planner import FormationPlanner
@@ -164,9 +164,11 @@ class BaseStationNode:
         return out
 
 
-def _strategy_options(rc) -> dict:
+def _strategy_options(rc, team) -> dict:
     if rc.strategy in ("accg", "tccg"):
         return {"time_limit": rc.time_limit, "node_limit": rc.node_limit}
+    if rc.strategy == "greedy":
+        return {"weights": team.weights}
     return {}
 
 

@@ -6,7 +6,8 @@ consensus weights. Strategies are pure: no transport, no clock, no global random
 
 ``none``    never changes the configuration (the base station does not call it).
 ``greedy``  the paper's baseline: one edge between the deteriorated robot and the robot with the
-            lowest Tr(P) at f_p - 1, Metropolis weights on the new graph.
+            lowest Tr(P) at f_p - 1, Metropolis weights on the new graph (or the fastest-mixing
+            ones with ``team.weights = "fastest"``).
 ``accg``    agent-centric MISDP, ``tccg`` team-centric MISDP (see :mod:`base_station.misdp`).
 """
 
@@ -104,6 +105,12 @@ class GreedyStrategy:
 
     name = "greedy"
 
+    def __init__(self, weights: str = "metropolis"):
+        """``weights``: "metropolis" (the paper's) or "fastest" (:mod:`base_station.weights`)."""
+        if weights not in ("metropolis", "fastest"):
+            raise ValueError(f"unknown weights {weights!r}; use 'metropolis' or 'fastest'")
+        self.weights = weights
+
     def reconfigure(self, req: ReconfigRequest) -> ReconfigResult:
         t0 = time.perf_counter()
         i = req.robot
@@ -115,7 +122,12 @@ class GreedyStrategy:
                                   solve_time=time.perf_counter() - t0)
         j = min(candidates, key=lambda c: (req.trace_P_prev[c], c))
         adj[i, j] = adj[j, i] = True
-        weights = graphs.metropolis_weights(adj)
+        if self.weights == "fastest":
+            from base_station.weights import fastest_mixing_weights  # cvxpy: base station only
+
+            weights = fastest_mixing_weights(adj, eps=req.eps).weights
+        else:
+            weights = graphs.metropolis_weights(adj)
         return ReconfigResult(OPTIMAL, self.name, adj, weights, objective=float(req.trace_P_prev[j]),
                               message=f"added edge ({i}, {j})", extra={"added": [(i, j)]},
                               solve_time=time.perf_counter() - t0)

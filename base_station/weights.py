@@ -133,3 +133,18 @@ def weights_for(adj: np.ndarray, kind: str, eps: float = DIAG_EPS) -> np.ndarray
     if kind == "fastest":
         return fastest_mixing_weights(adj, eps).weights
     raise ValueError(f"unknown weights {kind!r}; use 'metropolis' or 'fastest'")
+
+
+def resolve_initial_weights(scenario):
+    """The scenario with ``team.initial_weights`` filled when ``team.weights = "fastest"``.
+
+    Called by the launchers (in-memory runner, cluster) before any node starts, so every node,
+    robots included, reads the same matrix from the scenario and no robot ever imports cvxpy.
+    A scenario that needs nothing is returned unchanged.
+    """
+    from common.layout import initial_adjacency, needs_weights
+
+    if not needs_weights(scenario):
+        return scenario
+    res = fastest_mixing_weights(initial_adjacency(scenario))
+    return scenario.replace(team={"initial_weights": res.weights.tolist()})

@@ -32,6 +32,7 @@ from common import garbage
 from common.cli import ZenohOptions
 from common.config import Scenario
 from common.keys import Keys
+from common.layout import needs_weights
 from common.messages import Control
 from common.recorder import RecorderNode
 from common.rundb import RunDatabase
@@ -144,6 +145,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     scenario_json = out / "scenario.json"
+    if needs_weights(scenario):  # fastest-mixing weights: solved here, read by every node from the file
+        from base_station.weights import resolve_initial_weights
+
+        scenario = resolve_initial_weights(scenario)
     scenario_json.write_text(json.dumps(scenario.to_dict(), indent=1))
     keys = Keys(opts.prefix)
     n = scenario.team.n

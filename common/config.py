@@ -76,14 +76,33 @@ class Team:
     n: int = 6  # number of trackers
     L: int = 15  # consensus rounds per epoch
     initial_graph: str = "line"  # line | ring | star | complete
-    fusion: str = "paper"  # consensus fusion rule: paper (consensus on information)
+    fusion: str = "paper"  # consensus fusion rule: paper (consensus on information) | hybrid (HCMCI, common.fusion)
+    measurement_scale: str = "n"  # hybrid rule: w_i = n | capped (1 / max_j c_ij, provably consistent)
+    weights: str = "metropolis"  # consensus weights of the initial graph and of greedy plans: metropolis | fastest
+    initial_weights: tuple = ()  # explicit (n x n) weights of the initial graph; the launcher fills it for "fastest"
 
     def validate(self) -> None:
         _require("team.n", isinstance(self.n, int) and self.n >= 2, f"must be an integer >= 2, got {self.n!r}")
         _require("team.L", isinstance(self.L, int) and self.L >= 0, f"must be an integer >= 0, got {self.L!r}")
         _require("team.initial_graph", self.initial_graph in ("line", "ring", "star", "complete"),
                  f"must be one of line, ring, star, complete; got {self.initial_graph!r}")
-        _require("team.fusion", self.fusion in ("paper",), f"must be 'paper'; got {self.fusion!r}")
+        _require("team.fusion", self.fusion in ("paper", "hybrid"), f"must be 'paper' or 'hybrid'; got {self.fusion!r}")
+        _require("team.measurement_scale", self.measurement_scale in ("n", "capped"),
+                 f"must be 'n' or 'capped'; got {self.measurement_scale!r}")
+        _require("team.L", not (self.fusion == "hybrid" and self.measurement_scale == "n" and self.L < 1),
+                 "the hybrid rule with measurement_scale 'n' needs L >= 1 (with no consensus round it would "
+                 "count the robot's own measurement n times); use measurement_scale 'capped'")
+        _require("team.weights", self.weights in ("metropolis", "fastest"),
+                 f"must be 'metropolis' or 'fastest'; got {self.weights!r}")
+        if len(self.initial_weights):
+            from common import graphs
+
+            make = {"line": graphs.line_graph, "ring": graphs.ring_graph, "star": graphs.star_graph,
+                    "complete": graphs.complete_graph}[self.initial_graph]
+            W = _matrix("team.initial_weights", self.initial_weights, (self.n, self.n))
+            problems = graphs.check_weights(W, make(self.n), tol=1e-9)
+            _require("team.initial_weights", not problems,
+                     f"not valid consensus weights for the initial {self.initial_graph} graph: {'; '.join(problems)}")
 
 
 @dataclass(frozen=True)

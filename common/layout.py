@@ -8,11 +8,13 @@ import numpy as np
 
 from common import graphs
 from common.config import Scenario
+from common.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-_GRAPHS = {"line": graphs.line_graph, "ring": graphs.ring_graph, "star": graphs.star_graph,
-           "complete": graphs.complete_graph}
+GRAPHS = {"line": graphs.line_graph, "ring": graphs.ring_graph, "star": graphs.star_graph,
+          "complete": graphs.complete_graph}
+_GRAPHS = GRAPHS
 
 
 def initial_positions(scenario: Scenario) -> np.ndarray:
@@ -47,4 +49,22 @@ def initial_adjacency(scenario: Scenario) -> np.ndarray:
 
 
 def initial_weights(scenario: Scenario) -> np.ndarray:
+    """(n, n) consensus weights of the initial graph.
+
+    ``team.initial_weights`` when given; else Metropolis for ``team.weights = "metropolis"``.
+    Fastest-mixing weights need an SDP (cvxpy), which robot processes must not import: the
+    launcher resolves them into ``team.initial_weights`` (:func:`base_station.weights.resolve_initial_weights`)
+    before any node starts, and every node reads the same matrix from the scenario.
+    """
+    team = scenario.team
+    if len(team.initial_weights):
+        return np.array(team.initial_weights, dtype=float)
+    if team.weights == "fastest":
+        raise ConfigError("team.weights", "'fastest' weights are not resolved: the launcher must fill "
+                          "team.initial_weights (base_station.weights.resolve_initial_weights) before the nodes start")
     return graphs.metropolis_weights(initial_adjacency(scenario))
+
+
+def needs_weights(scenario: Scenario) -> bool:
+    """Whether the initial weights still have to be computed by the launcher."""
+    return scenario.team.weights == "fastest" and not len(scenario.team.initial_weights)

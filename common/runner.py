@@ -15,6 +15,7 @@ from base_station.node import BaseStationNode
 from common.config import Scenario
 from common.errors import TrackingError
 from common.keys import Keys
+from common.layout import needs_weights
 from common.messages import Control
 from common.recorder import RecorderNode
 from common.rundb import RunDatabase
@@ -50,6 +51,10 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
     t0 = time.perf_counter()
+    if needs_weights(scenario):  # fastest-mixing weights: solved once, read by every node from the scenario
+        from base_station.weights import resolve_initial_weights
+
+        scenario = resolve_initial_weights(scenario)
     keys = Keys()
     bus = InMemoryBus(roundtrip=roundtrip)
     db = RunDatabase(db_path)

@@ -45,10 +45,26 @@ sum_j c_ij^2 M_j, is then below the claimed sum_j c_ij M_j. With c_ij > 1 it is 
   on an indicator vector (row j of it is 1[j sensed] e_j at round 0): no knowledge of A, L or of
   who sensed is needed. It pays for that with a lot of information: on a line of 7 with L = 15 a
   tracker keeps only about half of what the team measured.
-* ``w = n`` is a doubly-stochastic *unbiased* estimate of the sum; ``capped`` a guaranteed
-  under-estimate. Both were measured on the engine (n = 7, line, L = 15, 20 seeds) and the
-  default is chosen from those numbers (``DEFAULT_SCALE``): see the module constants and
-  BENCHMARKS.md.
+* Measured on the engine (bench/bench_fusion.py; line graph, L = 15, Metropolis weights,
+  Monte-Carlo ANEES over seeds; the centralized filter's own ANEES is the reference, above 4
+  because G depends on the estimated heading):
+
+  ======  =======  ==============  ====================  ==================
+  n       scale    ratio Tr(P)     ANEES per tracker     centralized ANEES
+  ======  =======  ==============  ====================  ==================
+  7       n        1.027           4.38 - 4.43           4.38
+  7       capped   1.171           4.05 - 4.09           4.38
+  20      n        1.468           3.98 - 5.06           4.16
+  20      capped   1.508           3.52 - 3.75           4.16
+  ======  =======  ==============  ====================  ==================
+
+  So w = n is the default (``DEFAULT_SCALE``): where L rounds mix the graph reasonably (n = 5, 7)
+  it is as consistent as the centralized filter itself and within 3 % of its Tr(P); the
+  per-epoch over-count is repaired by the prior consensus of the following epochs. Where they do
+  not (n = 20 on a line: diameter 19 > L) the trackers next to the sensors become overconfident
+  (ANEES up to 22 % above the centralized one; worse with fastest-mixing weights, whose rows of
+  A^L are even more uneven there), and ``capped`` is the consistent choice at almost the same
+  accuracy.
 
 The one-step information used by ACCG/TCCG under the hybrid rule is linear in A as well
 (:func:`one_step_information`), so the same exact MISDP solver applies when the heartbeat sends

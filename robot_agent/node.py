@@ -23,6 +23,13 @@ Epoch k on tracker i
    the robot's own value stands in), combine (eqs. 7-8).
 5. x = Omega(L)^-1 q(L), P = Omega(L)^-1; publish the heartbeat.
 
+With ``team.fusion = "hybrid"`` (HCMCI, :mod:`common.fusion`) steps 3-5 change: round 0 holds
+the *prior* information P_pred^-1, P_pred^-1 x_pred, the measurement information H^T R^-1 H,
+H^T R^-1 z (zero when not sensed) and the sensed indicator; the rounds combine all of them with
+the same weights; the posterior is Omega = Omega^p(L) + w dOmega(L), q likewise. The heartbeat's
+omega0 is then Omega^p + n dOmega, the hybrid rule's contribution to the one-step information
+that ACCG/TCCG optimize.
+
 Messages are tagged (plan version, epoch, round, sender). Ones that arrive early are buffered;
 stale ones, ones from a non-neighbour, and ones for another plan version are dropped and
 counted.
@@ -35,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import consensus, dynamics, kalman
+from common import consensus, dynamics, fusion, kalman
 from common.config import Scenario
 from common.keys import Keys
 from common.layout import initial_adjacency, initial_positions, initial_weights
@@ -64,6 +71,8 @@ class RobotNode:
         self.scenario = scenario
         self.keys = keys or Keys()
         self.L = scenario.team.L
+        self.hybrid = scenario.team.fusion == fusion.HYBRID
+        self.scale = scenario.team.measurement_scale
         self.H = scenario.sensing.H_matrix
         self.Q = scenario.target.Q_matrix
         self.u = scenario.target.u
@@ -86,6 +95,7 @@ class RobotNode:
         self.in_epoch = False
         self.l = 0
         self.omega = self.q = None
+        self.d_omega = self.d_q = self.indicator = None  # hybrid rule only
         self.omega0 = None
         self.trace_R = float("nan")
         self.sensed = False
@@ -95,7 +105,7 @@ class RobotNode:
         self._queued_measurements: dict[int, Measurement] = {}
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
-                      "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0}
+                      "missing": 0, "ignored": 0, "aborted_epochs": 0, "wrong_rule": 0, "refused": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
@@ -182,12 +192,20 @@ class RobotNode:
         Bu = dynamics.input_matrix(float(self.x[2]), self.dt) @ self.u
         x, P = kalman.predict(self.x, self.P, dynamics.F_DUBINS, self.Q, Bu)
         self.sensed = meas.z is not None
-        if self.sensed:
-            # eqs. (4)-(6): local innovation
-            x, P = kalman.update(x, P, meas.z, self.H, meas.R)
+        if self.hybrid:
+            # HCMCI (Battistelli et al. 2015): consensus on the prior information and, separately,
+            # on the new measurement information and the sensed indicator (common.fusion)
+            self.omega, self.q = kalman.to_information(x, P)
+            self.d_omega, self.d_q = fusion.measurement_information(meas.z, self.H, meas.R, len(x))
+            self.indicator = fusion.sensed_indicator(self.id, self.n, self.sensed)
+            self.omega0 = fusion.design_information(self.omega, self.d_omega, float(self.n))
+        else:
+            if self.sensed:
+                # eqs. (4)-(6): local innovation
+                x, P = kalman.update(x, P, meas.z, self.H, meas.R)
+            self.omega, self.q = kalman.to_information(x, P)
+            self.omega0 = self.omega
         self.trace_R = float(np.trace(meas.R))
-        self.omega, self.q = kalman.to_information(x, P)
-        self.omega0 = self.omega
         self.x, self.P = x, P
         self.neigh = np.flatnonzero(self.plan.adjacency[self.id]).tolist()
         if self.refuse_long_links:
@@ -209,12 +227,16 @@ class RobotNode:
     def _send_round(self, now: float) -> Outgoing:
         self.deadline = now + self.round_timeout if not self.lockstep else float("inf")
         return [(self.keys.link(self.id, j),
-                 Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now))
+                 Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
+                           self.d_omega, self.d_q, self.indicator))
                 for j in self.neigh]
 
     def _on_consensus(self, msg: Consensus, now: float) -> Outgoing:
         if msg.receiver != self.id:
             self.stats["wrong_receiver"] += 1
+            return []
+        if not self._fits_rule(msg):
+            self.stats["wrong_rule"] += 1
             return []
         if msg.k < self.k or (msg.k == self.k and (msg.l < self.l or not self.in_epoch)):
             self.stats["stale"] += 1
@@ -230,6 +252,12 @@ class RobotNode:
         if msg.k == self.k and msg.l == self.l:
             return self._advance(now)
         return []
+
+    def _fits_rule(self, msg: Consensus) -> bool:
+        """Whether ``msg`` was built by this fusion rule (the codec has checked the shapes)."""
+        if not self.hybrid:
+            return msg.d_omega is None
+        return msg.d_omega is not None and msg.indicator is not None and msg.indicator.shape == (self.n,)
 
     def _advance(self, now: float, force: bool = False) -> Outgoing:
         """Run every round whose neighbour values are all in (or whose deadline has passed)."""
@@ -248,9 +276,16 @@ class RobotNode:
                 self.missing += lost
                 self.stats["missing"] += lost
             force = False
-            received = {j: (m.omega, m.q) for j, m in got.items()}
-            # eqs. (7)-(8)
-            self.omega, self.q = consensus.combine(self.id, self.plan.weights[self.id], (self.omega, self.q), received)
+            if self.hybrid:
+                # eqs. (7)-(8) on the prior pair, the measurement pair and the indicator
+                received = {j: (m.omega, m.q, m.d_omega, m.d_q, m.indicator) for j, m in got.items()}
+                own = (self.omega, self.q, self.d_omega, self.d_q, self.indicator)
+                (self.omega, self.q, self.d_omega, self.d_q,
+                 self.indicator) = fusion.combine_hybrid(self.id, self.plan.weights[self.id], own, received)
+            else:
+                received = {j: (m.omega, m.q) for j, m in got.items()}
+                # eqs. (7)-(8)
+                self.omega, self.q = consensus.combine(self.id, self.plan.weights[self.id], (self.omega, self.q), received)
             self._buffer.pop((self.k, self.l), None)
             self.l += 1
             if self.l < self.L:
@@ -265,7 +300,13 @@ class RobotNode:
     def _finish(self, now: float) -> Outgoing:
         self.in_epoch = False
         self.deadline = float("inf")
-        self.x, self.P = kalman.from_information(self.omega, self.q)
+        if self.hybrid:
+            # HCMCI read-out: Omega = Omega^p(L) + w dOmega(L), q likewise (common.fusion)
+            w = fusion.measurement_scale(self.scale, self.n, self.indicator)
+            omega, q = fusion.hybrid_posterior((self.omega, self.q), (self.d_omega, self.d_q), w)
+            self.x, self.P = kalman.from_information(omega, q)
+        else:
+            self.x, self.P = kalman.from_information(self.omega, self.q)
         hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
                        self.pose.copy(), self.plan.ver, self.sensed, self.missing)
         return [(self.keys.heartbeat(self.id), hb)]

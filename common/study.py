@@ -13,6 +13,11 @@ Design
 * One run database per (n, kind, sequence, strategy), in ``<out>/runs/``. A run whose database
   is marked complete is not run again: a rerun resumes.
 * Runs go to a process pool on the available cores.
+* Fusion rule (issue 8): ``fusion`` is the rule of the tables, claims and figures (the paper's by
+  default, or ``hybrid``); ``compare_fusion`` runs every job again under a second rule on the same
+  sequences, and the report gets a section comparing the two (max Tr(P), ratio to the
+  centralized filter, NEES). Jobs of the paper's rule keep their file names, so a cache of a
+  paper-only study is reused.
 """
 
 from __future__ import annotations
@@ -47,7 +52,12 @@ class StudyConfig:
     L: int = 15
     n_e: int = 1
     base_seed: int = 1000
-    fusion: str = "paper"
+    fusion: str = "paper"  # the rule of the tables and claims: paper | hybrid
+    compare_fusion: str = ""  # a second rule run on the same sequences and compared in the report
+
+    @property
+    def fusions(self) -> tuple:
+        return (self.fusion,) + ((self.compare_fusion,) if self.compare_fusion and self.compare_fusion != self.fusion else ())
 
 
 @dataclass(frozen=True)
@@ -56,14 +66,16 @@ class Job:
     kind: str
     seq: int
     strategy: str
+    fusion: str = "paper"
 
     @property
     def name(self) -> str:
-        return f"n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}"
+        suffix = "" if self.fusion == "paper" else f"-{self.fusion}"
+        return f"n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}{suffix}"
 
 
 def jobs(cfg: StudyConfig) -> list[Job]:
-    return [Job(n, kind, seq, strat) for n in cfg.sizes for kind in cfg.kinds
+    return [Job(n, kind, seq, strat, fusion) for fusion in cfg.fusions for n in cfg.sizes for kind in cfg.kinds
             for seq in range(cfg.sequences) for strat in cfg.strategies]
 
 
@@ -74,8 +86,8 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
         det["robot"] = int(np.random.default_rng(seed).integers(job.n))
     overrides = {"team": {"n": job.n, "L": cfg.L}, "time": {"T": cfg.T}, "deterioration": det,
                  "reconfig": {"strategy": job.strategy, "n_e": cfg.n_e}, "run": {"seed": seed}}
-    if cfg.fusion != "paper":
-        overrides["team"]["fusion"] = cfg.fusion
+    if job.fusion != "paper":
+        overrides["team"]["fusion"] = job.fusion
     return config.load(f"paper-n{job.n}", overrides)
 
 
@@ -125,6 +137,8 @@ def job_metrics(db) -> dict:
         "max_trace_P": np.nanmax(tr, axis=1).tolist(),
         "max_error": np.nanmax(err, axis=1).tolist(),
         "central_trace_P": db.centralized_column("trace_P").tolist(),
+        "mean_nees": np.nanmean(db.per_epoch("nees"), axis=1).tolist(),
+        "central_nees": db.centralized_column("nees").tolist(),
         "coverage": coverage_series(db).tolist(),
         "events": [(e["k"], e["robot"], e["status"]) for e in db.events()],
         "solve_times": [e["solve_time"] for e in db.events()],
@@ -167,9 +181,33 @@ def _mean_ci(values: np.ndarray) -> tuple[float, float]:
     return float(values.mean()), float(half)
 
 
-def series(results: dict, cfg: StudyConfig, n: int, kind: str, strategy: str, metric: str) -> np.ndarray:
-    """(sequences, T) array of one metric."""
-    return np.array([results[Job(n, kind, s, strategy).name][metric] for s in range(cfg.sequences)])
+def series(results: dict, cfg: StudyConfig, n: int, kind: str, strategy: str, metric: str,
+           fusion: str | None = None) -> np.ndarray:
+    """(sequences, T) array of one metric (of the study's fusion rule unless ``fusion`` is given)."""
+    fusion = cfg.fusion if fusion is None else fusion
+    return np.array([results[Job(n, kind, s, strategy, fusion).name][metric] for s in range(cfg.sequences)])
+
+
+def fusion_table(results: dict, cfg: StudyConfig) -> list[dict]:
+    """Both fusion rules on the same sequences: per (n, kind, strategy) and rule, the mean over
+    sequences of the run-averaged max Tr(P), of its ratio to the centralized filter, and of the
+    team's NEES (mean over trackers and epochs); the centralized NEES for reference."""
+    rows = []
+    for n in cfg.sizes:
+        for kind in cfg.kinds:
+            for strat in cfg.strategies:
+                row = {"n": n, "kind": kind, "strategy": strat}
+                for fusion in cfg.fusions:
+                    tr = series(results, cfg, n, kind, strat, "max_trace_P", fusion)
+                    central = series(results, cfg, n, kind, strat, "central_trace_P", fusion)
+                    nees = series(results, cfg, n, kind, strat, "mean_nees", fusion)
+                    row[fusion] = {"mean_max_trace_P": float(tr.mean()),
+                                   "ratio": _mean_ci((tr / central).mean(axis=1)),
+                                   "nees": float(np.nanmean(nees)),
+                                   "central_nees": float(np.nanmean(series(results, cfg, n, kind, strat,
+                                                                           "central_nees", fusion)))}
+                rows.append(row)
+    return rows
 
 
 def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> list[dict]:
@@ -278,9 +316,27 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
     if solve:
         lines += ["", f"Strategy solve time per event: median {np.median(solve) * 1e3:.1f} ms, "
                       f"max {np.max(solve) * 1e3:.1f} ms over {len(solve)} events."]
+    if len(cfg.fusions) > 1:
+        a, b = cfg.fusions
+        lines += ["", "## Fusion rules compared", "",
+                  f"The same sequences under the `{a}` and the `{b}` fusion rule (`hybrid`: consensus on the prior "
+                  "and, separately, on the measurement information, Battistelli et al. 2015; see common/fusion.py). "
+                  "Ratio: max Tr(P) / Tr(P) of the centralized filter, averaged over the run, mean ± 95 % CI over "
+                  "sequences. NEES: mean over trackers, epochs and sequences (4 for a consistent filter; the "
+                  "centralized filter's, shown last, is the reference).", "",
+                  f"| n | kind | strategy | mean max Tr(P) {a} | mean max Tr(P) {b} | ratio {a} | ratio {b} | "
+                  f"NEES {a} | NEES {b} | NEES central |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in fusion_table(results, cfg):
+            ra, rb = r[a], r[b]
+            lines.append(f"| {r['n']} | {r['kind']} | {r['strategy']} | {ra['mean_max_trace_P']:.4g} | "
+                         f"{rb['mean_max_trace_P']:.4g} | {ra['ratio'][0]:.3f} ± {ra['ratio'][1]:.3f} | "
+                         f"{rb['ratio'][0]:.3f} ± {rb['ratio'][1]:.3f} | {ra['nees']:.2f} | {rb['nees']:.2f} | "
+                         f"{ra['central_nees']:.2f} |")
     lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
+    if len(cfg.fusions) > 1:
+        (out / "fusion.json").write_text(json.dumps(fusion_table(results, cfg), indent=1))
     (out / "table.json").write_text(json.dumps({k: improvement_table(results, cfg, k) for k in cfg.kinds
                                                 if "none" in cfg.strategies}, indent=1))
     return path
@@ -295,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--T", type=int)
     p.add_argument("--every", type=int)
     p.add_argument("--strategies", nargs="+", choices=STRATEGIES)
+    p.add_argument("--fusion", choices=("paper", "hybrid"), help="fusion rule of the tables and claims")
+    p.add_argument("--compare-fusion", choices=("paper", "hybrid"),
+                   help="also run every job under this rule and compare the two in the report")
     p.add_argument("--workers", type=int)
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -304,6 +363,10 @@ def main(argv: list[str] | None = None) -> int:
         changes["sizes"] = tuple(args.sizes)
     if args.strategies:
         changes["strategies"] = tuple(args.strategies)
+    if args.fusion:
+        changes["fusion"] = args.fusion
+    if args.compare_fusion:
+        changes["compare_fusion"] = args.compare_fusion
     cfg = StudyConfig(**{**asdict(cfg), **changes})
     out = Path(args.out)
     t0 = time.perf_counter()

@@ -291,3 +291,136 @@ def test_solver_optimizes_the_hybrid_one_step_information(kind):
             W = graphs.metropolis_weights(Pi)
             if not misdp.violations(inst, W, Pi):
                 assert sign * misdp.objective(inst, W) >= sign * res.objective - 1e-6
+
+
+# --- the engine (phase 2): the node code is the matrix-form filter ------------------------------
+@pytest.mark.parametrize("scale,weights", [("n", "metropolis"), ("capped", "fastest")])
+def test_engine_hybrid_team_equals_matrix_form_filter(scale, weights):
+    """The message-passing nodes (in memory) against :class:`common.fusion.TeamFilter` fed the
+    recorded measurements and plans (greedy reconfigurations included)."""
+    from common import config
+    from common.rundb import loads
+    from common.runner import run_in_memory
+
+    s = config.load("paper-n5", {"time": {"T": 70}, "deterioration": {"every": 25},
+                                 "team": {"fusion": "hybrid", "measurement_scale": scale, "weights": weights}})
+    run = run_in_memory(s)
+    db = run.db
+    n, L = s.n, s.team.L
+    meas = {(k, i): (sensed, z, R) for k, i, sensed, z, R, _ in db.table("measurements")}
+    plans = db.plans()
+    assert len(plans) == 3
+    A = loads(plans[0]["weights"])
+    if weights == "fastest":
+        from base_station.weights import fastest_mixing_weights
+
+        np.testing.assert_allclose(A, fastest_mixing_weights(graphs.line_graph(n)).weights, atol=1e-12)
+        for p in plans[1:]:  # greedy plans use the selected weights too
+            adj = loads(p["adjacency"]).astype(bool)
+            np.testing.assert_allclose(loads(p["weights"]), fastest_mixing_weights(adj).weights, atol=1e-9)
+    tf = fusion.TeamFilter(n, s.prior.x0, s.prior.P0_matrix, s.target.Q_matrix, s.target.u, s.time.dt,
+                           s.sensing.H_matrix, "hybrid", scale)
+    est = db.estimates()
+    for k in range(s.time.T):
+        for p in plans:
+            if p["ver"] > 0 and p["activate_at"] == k:
+                A = loads(p["weights"])
+        zs = [loads(meas[(k, i)][1]) if meas[(k, i)][0] else None for i in range(n)]
+        x, _ = tf.step(A, L, zs, [loads(meas[(k, i)][2]) for i in range(n)])
+        np.testing.assert_allclose(est[k], x, rtol=1e-9, atol=1e-9)
+    assert run.db.counters()["robot_wrong_rule"] == 0
+    # the codec's round trip changes nothing
+    b = run_in_memory(s, roundtrip=True).db.estimates()
+    assert np.array_equal(est, b)
+
+
+def test_robot_drops_consensus_messages_of_the_other_rule():
+    from common import config
+    from common.messages import Consensus
+    from robot_agent.node import RobotNode
+
+    s = config.load("paper-n5", {"team": {"fusion": "hybrid"}})
+    r = RobotNode(1, s)
+    paper_msg = Consensus(0, 0, 0, 0, 1, np.eye(S), np.zeros(S))
+    assert r.on_message("x", paper_msg, 0.0) == [] and r.stats["wrong_rule"] == 1
+    short = Consensus(0, 0, 0, 0, 1, np.eye(S), np.zeros(S), 0.0, np.eye(S), np.zeros(S), np.zeros(3))
+    assert r.on_message("x", short, 0.0) == [] and r.stats["wrong_rule"] == 2
+    p = RobotNode(1, config.load("paper-n5"))
+    hybrid_msg = Consensus(0, 0, 0, 0, 1, np.eye(S), np.zeros(S), 0.0, np.eye(S), np.zeros(S), np.zeros(5))
+    assert p.on_message("x", hybrid_msg, 0.0) == [] and p.stats["wrong_rule"] == 1
+
+
+def test_heartbeat_omega0_is_the_hybrid_design_information():
+    """What ACCG/TCCG receive: Omega^p_j + n dOmega_j of the epoch of the event."""
+    from common import config
+    from common.rundb import loads
+    from common.runner import run_in_memory
+
+    s = config.load("paper-n5", {"time": {"T": 30}, "deterioration": {"every": 20},
+                                 "team": {"fusion": "hybrid"}, "reconfig": {"strategy": "accg"}})
+    run = run_in_memory(s)
+    ev = run.db.events()
+    assert len(ev) == 1 and ev[0]["status"] == "optimal"
+    k, robot = ev[0]["k"], ev[0]["robot"]
+    est = run.db.estimates()
+    Ps = {(kk, i): loads(P) for kk, i, _, P, *_ in run.db.table("estimates")}
+    meas = {(kk, i): (sensed, z, R) for kk, i, sensed, z, R, _ in run.db.table("measurements")}
+    design = []
+    for i in range(s.n):
+        Bu = dynamics.input_matrix(float(est[k - 1, i, 2]), s.time.dt) @ s.target.u
+        xp, Pp = kalman.predict(est[k - 1, i], Ps[(k - 1, i)], dynamics.F_DUBINS, s.target.Q_matrix, Bu)
+        po, _ = kalman.to_information(xp, Pp)
+        sensed, z, R = meas[(k, i)]
+        d_om, _ = fusion.measurement_information(loads(z) if sensed else None, H, loads(R))
+        design.append(fusion.design_information(po, d_om, float(s.n)))
+    plan = run.db.plans()[1]
+    A = loads(plan["weights"])
+    om1 = np.einsum("ij,jab->iab", A, np.stack(design))
+    assert ev[0]["objective"] == pytest.approx(float(np.trace(om1[robot])), rel=1e-6)
+
+
+def test_config_fusion_and_weights_fields():
+    from common import config, layout
+    from common.errors import ConfigError
+
+    s = config.load("paper-n5", {"team": {"fusion": "hybrid", "measurement_scale": "capped", "weights": "fastest"}})
+    assert (s.team.fusion, s.team.measurement_scale, s.team.weights) == ("hybrid", "capped", "fastest")
+    for bad in ({"fusion": "average"}, {"measurement_scale": "2n"}, {"weights": "slowest"},
+                {"fusion": "hybrid", "L": 0}, {"initial_weights": np.eye(5).tolist()[:4]},
+                {"initial_weights": (0.5 * np.eye(5)).tolist()}):
+        with pytest.raises(ConfigError):
+            config.load("paper-n5", {"team": bad})
+    assert config.load("paper-n5", {"team": {"fusion": "hybrid", "measurement_scale": "capped", "L": 0}}).team.L == 0
+    # robots never solve the SDP: unresolved fastest weights are an error, resolved ones are read
+    assert layout.needs_weights(s)
+    with pytest.raises(ConfigError, match="not resolved"):
+        layout.initial_weights(s)
+    from base_station.weights import fastest_mixing_weights, resolve_initial_weights
+
+    r = resolve_initial_weights(s)
+    assert not layout.needs_weights(r) and resolve_initial_weights(r) is r
+    back = config.Scenario.from_dict(__import__("json").loads(r.to_json()))  # what the robots read
+    np.testing.assert_array_equal(layout.initial_weights(back), fastest_mixing_weights(graphs.line_graph(5)).weights)
+
+
+def test_study_runs_both_rules_and_compares_them(tmp_path):
+    from common import study
+
+    cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none", "greedy"), kinds=("random",),
+                            T=30, every=12, compare_fusion="hybrid")
+    assert len(study.jobs(cfg)) == 4
+    assert {j.name for j in study.jobs(cfg)} >= {"n5-random-s00-none", "n5-random-s00-none-hybrid"}
+    results = study.run_all(cfg, tmp_path, workers=1, progress=False)
+    rows = study.fusion_table(results, cfg)
+    for r in rows:
+        assert r["paper"]["ratio"][0] > 1.5 and r["hybrid"]["ratio"][0] < 1.1
+    report = study.write_report(results, cfg, tmp_path, 0.0).read_text()
+    assert "## Fusion rules compared" in report and "ratio hybrid" in report
+    # the same sequences: identical truth under both rules
+    from common.rundb import open_existing
+
+    a = open_existing(tmp_path / "runs" / "n5-random-s00-greedy.sqlite")
+    b = open_existing(tmp_path / "runs" / "n5-random-s00-greedy-hybrid.sqlite")
+    assert a.table("truth") == b.table("truth")
+    a.conn.close()
+    b.conn.close()

@@ -27,6 +27,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -161,11 +162,19 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                 bar.update(1)
         else:
             # spawn, not fork: a parent that has a Zenoh session open must never fork
-            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+            try:
                 futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
                 for fut in as_completed(futures):
                     results[futures[fut].name] = fut.result()
                     bar.update(1)
+            except BaseException:
+                # interrupted or a run failed: stop the workers now, keep what is cached
+                pool.shutdown(wait=False, cancel_futures=True)
+                for child in multiprocessing.active_children():
+                    child.terminate()
+                raise
+            pool.shutdown()
     return results
 
 
@@ -342,6 +351,10 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
     return path
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Reproduce the paper's simulation study.")
     p.add_argument("--out", default="runs/study")
@@ -369,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         changes["compare_fusion"] = args.compare_fusion
     cfg = StudyConfig(**{**asdict(cfg), **changes})
     out = Path(args.out)
+    signal.signal(signal.SIGTERM, _interrupt)
     t0 = time.perf_counter()
     results = run_all(cfg, out, args.workers, progress=not args.quiet)
     report = write_report(results, cfg, out, time.perf_counter() - t0)

@@ -65,6 +65,13 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--loss", type=float, help="emulated loss probability of every link")
 
 
+def _fault_file(path: str | None) -> list[str]:
+    if not path:
+        return []
+    lines = [line.split("#", 1)[0].strip() for line in Path(path).read_text().splitlines()]
+    return [line for line in lines if line]
+
+
 def default_out() -> Path:
     return Path("runs") / time.strftime("%Y%m%d-%H%M%S")
 
@@ -101,7 +108,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     opts = ClusterOptions(out=out, port=args.port, connect=tuple(args.connect), zenoh_config=args.zenoh_config,
                           spawn=not args.no_spawn, prefix=args.prefix, link_specs=tuple(args.link),
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
-                          stall_timeout=args.stall_timeout)
+                          stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
+                          faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)))
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -120,6 +128,11 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         db.close()
         print(summary.format())
         (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
+    for rec in result.faults:
+        times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
+        print(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
+    for note in result.notes:
+        print(note)
     print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
     if not result.ok:
         print("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
@@ -151,6 +164,14 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--scenario-json", default=None, metavar="FILE",
                    help="the exact scenario as JSON (as written to <out>/scenario.json); overrides --scenario")
     z.add_argument("--node-log-level", default="WARNING", help="log level of the node processes")
+    f = p.add_argument_group("faults and security (issue 7)")
+    f.add_argument("--fault", action="append", default=[], metavar="LINE",
+                   help="a fault to inject, e.g. 'at=5s kill robot 3', 'at=40 restart base' (repeatable; "
+                        "see python -m common.faults --help)")
+    f.add_argument("--faults-file", default=None, metavar="FILE", help="fault lines, one per line (# comments)")
+    f.add_argument("--no-auth", action="store_true",
+                   help="no per-run credentials and ACL on the launcher's router (on by default)")
+    f.add_argument("--tls", action="store_true", help="TLS on the launcher's router (throwaway CA)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -170,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     except TrackingError as exc:
         print(f"run failed: {exc}", file=sys.stderr)
         return 1
+    except ValueError as exc:  # a fault line that does not parse
+        print(f"bad option: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

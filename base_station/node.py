@@ -8,6 +8,17 @@ deadline has passed (realtime). Closing epoch k:
    and Tr(P_j) at k-1. A usable answer becomes plan ``ver + 1`` with ``activate_at = k +
    plan_lead``; an unusable one (infeasible, error) keeps the current plan and says why.
 2. Publish an :class:`EventReport` per event and an :class:`EpochAck` for k.
+
+Faults (issue 7). The base station follows the robots' liveliness tokens. A robot whose token
+vanishes is taken out of the graph at once (``base_station.repair``: isolated row with weight 1
+on its diagonal, the survivors reconnected with at most ``reconfig.repair_budget`` new edges,
+Metropolis weights), and epochs close without it; one that comes back is linked to its nearest
+teammate by a new plan. In lockstep an epoch also closes ``run.lockstep_timeout`` after its
+first heartbeat (a frozen robot), and the robots missing then are not waited for again until
+they are heard from. A base station started with ``recover=True`` (a restart mid-run) takes the
+newest plan the robots report (their plan queryables, delivered as :class:`Plan` messages), never
+issues a version at or below any version seen in a heartbeat, and closes epochs from the first
+heartbeat it hears.
 """
 
 from __future__ import annotations
@@ -18,6 +29,7 @@ import time
 
 import numpy as np
 
+from base_station import repair as graph_repair
 from base_station.strategies import ReconfigRequest, ReconfigResult, make_strategy
 from common import graphs
 from common.config import Scenario
@@ -33,7 +45,8 @@ _TRACE_TOL = 1e-12
 
 
 class BaseStationNode:
-    def __init__(self, scenario: Scenario, keys: Keys | None = None, strategy=None, formation=None):
+    def __init__(self, scenario: Scenario, keys: Keys | None = None, strategy=None, formation=None,
+                 recover: bool = False):
         self.scenario = scenario
         self.keys = keys or Keys()
         self.n = scenario.team.n
@@ -53,48 +66,142 @@ class BaseStationNode:
         self.last_trace_P = np.full(self.n, float(np.trace(scenario.prior.P0_matrix)))
         self.closed_k = -1
         self.lockstep = scenario.run.mode == "lockstep"
-        self.epoch_deadline = 1.0 / scenario.run.rate_hz
+        self.epoch_deadline = 1.0 / scenario.run.rate_hz if not self.lockstep else scenario.run.lockstep_timeout
+        # faults: robots whose token vanished (out of the graph), robots that missed an epoch
+        # deadline (not waited for until their next heartbeat); empty in a run without faults
+        self.seen_alive: set[int] = set()
+        self.lost: set[int] = set()
+        self.silent: set[int] = set()
+        self.recovering = recover
+        self.ended = False
+        self.ver_floor = 0  # the highest plan version any heartbeat has named
+        self.max_k_seen = -1
+        self.poses = np.zeros((self.n, 3))
         self._first_seen: dict[int, float] = {}
         self.events: list[EventReport] = []
         self.latencies: list[float] = []  # seconds from the heartbeat that closed an epoch to its plan
-        self.stats = {"ignored": 0, "late": 0}
+        self.stats = {"ignored": 0, "late": 0, "closed_at_deadline": 0, "repairs": 0, "recovered_ver": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.all_heartbeats, self.keys.control]
 
+    def liveliness_watch(self) -> str:
+        return self.keys.alive("robot", "*")
+
     def on_message(self, key: str, msg, now: float) -> Outgoing:
         if isinstance(msg, Heartbeat):
             return self._on_heartbeat(msg, now)
+        if isinstance(msg, Plan):
+            return self._on_recovered_plan(msg)
         if isinstance(msg, Control):
+            if msg.command == "end":
+                self.ended = True  # the team is going home: no more repairs
             return []
         self.stats["ignored"] += 1
         return []
 
     def on_tick(self, now: float) -> Outgoing:
         out: Outgoing = []
-        if not self.lockstep:
-            for k in sorted(self.heartbeats):
-                if k > self.closed_k and now - self._first_seen[k] >= self.epoch_deadline:
-                    out += self._close_epoch(k, now)
+        for k in sorted(self.heartbeats):
+            if k > self.closed_k and now - self._first_seen[k] >= self.epoch_deadline:
+                if self.lockstep:
+                    # a frozen robot: close without it, and do not wait for it again until heard from
+                    self.silent.update(i for i in range(self.n) if i not in self.heartbeats[k])
+                    self.stats["closed_at_deadline"] += 1
+                out += self._close_epoch(k, now)
+        return out
+
+    # --- faults -----------------------------------------------------------------------------
+    def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
+        try:
+            i = int(key.rsplit("/", 1)[1])
+        except ValueError:
+            return []
+        if not 0 <= i < self.n or self.ended:
+            return []
+        if alive:
+            self.seen_alive.add(i)
+            if i in self.lost:
+                self.lost.discard(i)
+                self.silent.add(i)  # expected again from its first heartbeat on
+                return self._publish_repair(i, "robot_rejoined", now)
+            return []
+        if i not in self.seen_alive or i in self.lost:
+            return []
+        self.lost.add(i)
+        out = self._publish_repair(i, "robot_lost", now)
+        return out + self._close_ready(now)
+
+    def _activation_epoch(self) -> int:
+        """The first epoch a plan published now can reach every robot before it starts: in
+        lockstep the next epoch's measurements wait for it; in realtime the robots may be ahead."""
+        latest = self.closed_k if self.lockstep else max(self.closed_k, self.max_k_seen)
+        return latest + 1 + self.scenario.reconfig.plan_lead
+
+    def _publish_repair(self, robot: int, status: str, now: float) -> Outgoing:
+        t0 = time.perf_counter()
+        if status == "robot_lost":
+            r = graph_repair.repair(self.plan.adjacency, self.lost, self.poses, self.scenario.reconfig.repair_budget)
+        else:
+            r = graph_repair.rejoin(self.plan.adjacency, robot, self.lost, self.poses)
+        k = self.closed_k + 1
+        ver = max(self.plan.ver, self.ver_floor) + 1
+        self.plan = Plan(ver, self._activation_epoch(), r.adjacency, r.weights, None, "repair", robot, k)
+        self.plans.append(self.plan)
+        self.stats["repairs"] += 1
+        note = (f"added {list(r.added)}, removed {list(r.removed)}" + ("" if r.connected else
+                f"; still disconnected after {self.scenario.reconfig.repair_budget} added edges"))
+        log.warning("%s: robot %d; plan %d activates at %d (%s)", status, robot, ver, self.plan.activate_at, note)
+        report = EventReport(k, robot, 0.0, 0.0, "repair", status if r.connected else status + "_disconnected",
+                             ver, float(len(r.added)), time.perf_counter() - t0, note)
+        self.events.append(report)
+        return [(self.keys.plan, self.plan), (self.keys.event, report)]
+
+    def _on_recovered_plan(self, msg: Plan) -> Outgoing:
+        """A plan a robot holds (answer to a restarted base station's query): adopt the newest."""
+        if msg.adjacency.shape != (self.n, self.n) or msg.weights.shape != (self.n, self.n) \
+                or graphs.check_weights(msg.weights, msg.adjacency, tol=1e-6):
+            self.stats["ignored"] += 1
+            return []
+        if msg.ver > self.plan.ver:
+            self.plan = msg
+            self.plans.append(msg)
+            self.stats["recovered_ver"] = msg.ver
+            log.warning("recovered plan %d from the team", msg.ver)
+        return []
+
+    def _expected(self) -> set[int]:
+        return {i for i in range(self.n) if i not in self.lost and i not in self.silent}
+
+    def _close_ready(self, now: float) -> Outgoing:
+        """Close the next epochs whose expected heartbeats are all in."""
+        out: Outgoing = []
+        k = self.closed_k + 1
+        while k in self.heartbeats and self._expected() <= set(self.heartbeats[k]):
+            out += self._close_epoch(k, now)
+            k += 1
         return out
 
     def _on_heartbeat(self, hb: Heartbeat, now: float) -> Outgoing:
         if not 0 <= hb.robot < self.n or hb.omega0.shape[0] != hb.P.shape[0]:
             self.stats["ignored"] += 1
             return []
+        self.silent.discard(hb.robot)
+        self.ver_floor = max(self.ver_floor, hb.plan_ver)
+        self.max_k_seen = max(self.max_k_seen, hb.k)
+        self.poses[hb.robot] = hb.pose
+        if self.recovering:
+            # a restarted base station: the team is at epoch hb.k; take up from there
+            self.recovering = False
+            self.closed_k = max(self.closed_k, hb.k - 1)
         if hb.k <= self.closed_k:
             self.stats["late"] += 1
             return []
         self.heartbeats.setdefault(hb.k, {})[hb.robot] = hb
         self._first_seen.setdefault(hb.k, now)
-        if len(self.heartbeats[hb.k]) == self.n and hb.k == self.closed_k + 1:
-            out: Outgoing = []
-            k = hb.k
+        if hb.k == self.closed_k + 1:
             # close this epoch and any later complete ones, in order
-            while k in self.heartbeats and len(self.heartbeats[k]) == self.n:
-                out += self._close_epoch(k, now)
-                k += 1
-            return out
+            return self._close_ready(now)
         return []
 
     # --- closing an epoch --------------------------------------------------------------
@@ -122,7 +229,7 @@ class BaseStationNode:
                                  "strategy none: configuration kept")
             self.events.append(report)
             return [(self.keys.event, report)]
-        if len(hbs) < self.n:
+        if len(hbs) < self.n or self.lost:
             report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0,
                                  f"only {len(hbs)} of {self.n} heartbeats: configuration kept")
             self.events.append(report)
@@ -149,7 +256,7 @@ class BaseStationNode:
                 if note:
                     result = dataclasses.replace(result, message=f"{result.message}; {note}" if result.message else note)
                 weights = graphs.clean_weights(result.weights, result.adjacency)
-                self.plan = Plan(self.plan.ver + 1, k + rc.plan_lead, result.adjacency, weights,
+                self.plan = Plan(max(self.plan.ver, self.ver_floor) + 1, k + rc.plan_lead, result.adjacency, weights,
                                  positions, self.strategy_name, robot, k)
                 self.plans.append(self.plan)
                 plan_ver = self.plan.ver

@@ -11,6 +11,16 @@
    are in (realtime). Fail on a dead node, a stall, or the time limit.
 6. Ask every node for its counters (``report`` on ``{p}/shell``), SIGTERM every process group,
    wait at most 5 s each (then SIGKILL, a failure), stop the router last.
+
+Security (issue 7): when the launcher starts the router it generates fresh credentials and an
+ACL for the run (``common.security``): the router refuses sessions without a valid user, and
+each node may publish only its own keys. ``auth=False`` turns that off; ``tls=True`` adds TLS.
+
+Faults (issue 7): ``<out>/cluster.json`` holds the process table (pids, argv, endpoints, prefix,
+the operator's credentials) for ``python -m common.faults``; the launcher applies the faults of
+``ClusterOptions.faults`` on schedule and the ones the command line requests, and times what
+follows (``common.faults.FaultMonitor``, in the run database's ``faults`` meta entry). A node a
+fault killed is not a failure of the run; one that dies on its own still is.
 """
 
 from __future__ import annotations
@@ -74,6 +84,9 @@ class ClusterOptions:
     garbage_rounds: int = 0  # inject the garbage set this many times during the run
     log_level: str = "WARNING"
     python: str = sys.executable
+    auth: bool = True  # per-run usrpwd credentials and a default-deny router ACL (own router only)
+    tls: bool = False  # TLS on the router's endpoint (own router only; needs cryptography or openssl)
+    faults: tuple[str, ...] = ()  # fault lines (common.faults), e.g. "at=5s kill robot 3"
 
 
 @dataclass
@@ -102,6 +115,8 @@ class ClusterResult:
     stats: dict = field(default_factory=dict)  # node name -> its counters (from 'report')
     processes: dict = field(default_factory=dict)  # node name -> {pid, exit_code, stop_time}
     counters: dict = field(default_factory=dict)
+    faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied
+    notes: list = field(default_factory=list)  # what ended a run early on purpose (a killed target)
 
     @property
     def ok(self) -> bool:
@@ -138,7 +153,11 @@ def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, pytho
 
 def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 on_epoch: Callable[[int], None] | None = None) -> ClusterResult:
+    from common import faults as faultlib
+    from common import security
     from common.zenoh_transport import ZenohTransport  # zenoh only when a cluster runs
+
+    schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
 
     t_wall = time.perf_counter()
     out = Path(opts.out)
@@ -155,34 +174,49 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     names = node_names(n)
     failures: list[str] = []
 
+    creds = None
     if opts.connect:
         connect = tuple(opts.connect)
         router: NodeProcess | None = None
     else:
         port = opts.port or free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
+        tls = security.make_tls(out / "zenoh" / "tls") if opts.tls else None
+        endpoint = f"{'tls' if tls else 'tcp'}/{'localhost' if tls else '127.0.0.1'}:{port}"
         connect = (endpoint,)
-        router = NodeProcess("router", [opts.python, "-m", "common.router", "--listen", endpoint,
-                                        "--log-level", opts.log_level, "--exit-with-parent"], logs / "router.log")
-    node_opts = ZenohOptions(connect=connect, config_file=opts.zenoh_config, prefix=opts.prefix,
-                             open_timeout=opts.startup_timeout)
-    nodes = [NodeProcess(name, node_argv(name, scenario_json, node_opts, opts.python, opts.log_level,
+        router_argv = [opts.python, "-m", "common.router", "--listen", endpoint, "--log-level", opts.log_level,
+                       "--exit-with-parent"]
+        if opts.auth or tls:
+            creds = security.make_credentials(out, opts.prefix, n, tls)
+            router_argv += ["--zenoh-config", str(creds.router_config)]
+        router = NodeProcess("router", router_argv, logs / "router.log")
+
+    def opts_for(name: str) -> ZenohOptions:
+        config_file = str(creds.node_configs[name]) if creds else opts.zenoh_config
+        return ZenohOptions(connect=connect, config_file=config_file, prefix=opts.prefix,
+                            open_timeout=opts.startup_timeout)
+
+    node_opts = opts_for("launcher")
+    nodes = [NodeProcess(name, node_argv(name, scenario_json, opts_for(name), opts.python, opts.log_level,
                                          opts.link_specs), logs / f"{name.replace('/', '_')}.log")
              for name in names] if opts.spawn else []
+    by_name = {p.name: p for p in nodes}
+    replaced: list[NodeProcess] = []  # processes a restart took the place of
+    faulted: set[str] = set()  # nodes a fault killed and nobody restarted yet
     everything = ([router] if router else []) + nodes
     transport = None
     db = RunDatabase(out / "run.sqlite")
     recorder = RecorderNode(scenario, db, keys)
     stats: dict[str, dict] = {}
+    notes: list[str] = []
+    monitor = None
     epochs_seen = 0
     run_time = 0.0
     previous_handlers = _abort_on_signals()
     try:
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
-            with open(p.log_path, "wb") as fh:
-                p.proc = subprocess.Popen(p.argv, cwd=ROOT, env=_env(), stdout=fh, stderr=subprocess.STDOUT,
-                                          stdin=subprocess.DEVNULL, start_new_session=True)
+            _spawn(p)
+        _write_state(out, scenario, opts, connect, everything, creds)
         from base_station.node import BaseStationNode
 
         recorder.write_initial_plan(BaseStationNode(scenario, keys).plan)
@@ -200,11 +234,18 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
         transport.watch_liveliness(keys.all_alive, on_alive)
         transport.subscribe(f"{keys.prefix}/shell/stats/**", on_stats)
+        requests: list[Control] = []
+        transport.subscribe(faultlib.request_key(keys), lambda k, m: requests.append(m))
         host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
+        monitor = faultlib.FaultMonitor(keys, n)
+        monitor_host = NodeHost(monitor, transport)
+        injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
+                             out, everything)
 
         def dead() -> list[str]:
             return [f"{p.name} exited early with code {p.proc.returncode}:\n{p.tail()}"
-                    for p in everything if p.proc is not None and p.proc.poll() is not None]
+                    for p in everything if p.proc is not None and p.proc.poll() is not None
+                    and p.name not in faulted]
 
         # --- startup barrier -------------------------------------------------------------
         deadline = time.monotonic() + opts.startup_timeout
@@ -220,6 +261,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         t_go = time.perf_counter()
         transport.publish(keys.control, Control("go"))
         last_go = run_start = time.monotonic()
+        injector.t_go = run_start
 
         # --- the run -----------------------------------------------------------------------
         garbage_at = sorted({int(scenario.time.T * (g + 1) / (opts.garbage_rounds + 1))
@@ -230,10 +272,24 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         time_limit = (scenario.time.T / scenario.run.rate_hz + 60.0) if realtime else float("inf")
         last_progress = time.monotonic()
         ended_at = None
+        target_gone_at = None
         while True:
             transport.poll(0.02)
             host.tick()
+            monitor_host.tick()
             now = time.monotonic()
+            for f in [f for f in schedule if (f.at_s is not None and now - run_start >= f.at_s)
+                      or (f.at_epoch is not None and monitor.epoch >= f.at_epoch)
+                      or (f.at_s is None and f.at_epoch is None)]:
+                schedule.remove(f)
+                injector.apply(f)
+            while requests:
+                injector.request(requests.pop(0))
+            if "target/0" in faulted and target_gone_at is None:
+                target_gone_at = now
+            if target_gone_at is not None and now - target_gone_at > 2.0:
+                notes.append(f"the target was killed by a fault after epoch {monitor.epoch}; run ended there")
+                break
             if recorder.epochs_written > epochs_seen:
                 for k in range(epochs_seen, recorder.epochs_written):
                     if on_epoch is not None:
@@ -249,8 +305,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 break
             if recorder.ended and ended_at is None:
                 ended_at = now
-            if realtime and ended_at is not None and now - ended_at > 2.0:
-                break  # realtime: the target has ended; whatever is missing by now stays missing
+            if ended_at is not None and now - ended_at > 2.0:
+                # the target has ended; whatever is missing by now stays missing (realtime, or a
+                # robot that died in lockstep)
+                break
             if epochs_seen == 0 and now - last_go > 3.0:
                 transport.publish(keys.control, Control("go"))  # the target ignores a second go
                 last_go = now
@@ -266,11 +324,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         while time.monotonic() < tail_end:
             transport.poll(0.02)
         # --- counters from every node ---------------------------------------------------------
-        expected = set(names)
+        expected = set(names) - faulted
         transport.publish(shell_key(keys), Control("report"))
         report_end = time.monotonic() + 5.0
+        asked = time.monotonic()
         while not expected <= set(stats) and time.monotonic() < report_end:
             transport.poll(0.05)
+            if time.monotonic() - asked > 1.0:  # a node restarted late may not have been listening
+                transport.publish(shell_key(keys), Control("report"))
+                asked = time.monotonic()
         missing = expected - set(stats)
         if missing:
             failures.append(f"no counters from {sorted(missing)}")
@@ -287,7 +349,16 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)
         # nodes first (so they never see the launcher vanish), then this session, then the router
-        _stop_all(nodes, failures)
+        for p in replaced:  # what a restart replaced is dead already; reap it quietly
+            if p.proc is not None and p.proc.poll() is None:
+                _signal(p, signal.SIGKILL)
+            if p.proc is not None:
+                p.proc.wait()
+        for p in nodes:  # a frozen process cannot act on SIGTERM
+            if p.proc is not None and p.proc.poll() is None:
+                _signal(p, signal.SIGCONT)
+        _stop_all([p for p in nodes if p.name not in faulted], failures)
+        _stop_all([p for p in nodes if p.name in faulted], [])
         if transport is not None:
             transport.close()
         if router is not None:
@@ -304,12 +375,16 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("launcher_pid", os.getpid())
     db.set_meta("endpoints", list(connect))
     db.set_meta("failures", failures)
+    fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
+    db.set_meta("faults", fault_records)
+    db.set_meta("fault_notes", notes)
+    db.set_meta("recorder_stats", recorder.stats)
     db.commit()
-    if not recorder.done() and not failures:
+    if not recorder.done() and not failures and not notes:
         if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
             failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
-                           failures, stats, processes, counters)
+                           failures, stats, processes, counters, fault_records, notes)
     db.close()
     return result
 
@@ -384,3 +459,154 @@ def _stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
             failures.append(f"{p.name} exited with code {p.exit_code}:\n{p.tail()}")
         elif p.exit_code == -signal.SIGTERM:
             failures.append(f"{p.name} was killed by SIGTERM instead of exiting cleanly:\n{p.tail()}")
+
+
+# --- processes and faults ------------------------------------------------------------------------
+def _spawn(p: NodeProcess) -> None:
+    # subprocess execs at once in the child (no Python runs there), so starting a node after this
+    # process opened its session (a restart) does not fork a live session
+    with open(p.log_path, "ab") as fh:
+        p.proc = subprocess.Popen(p.argv, cwd=ROOT, env=_env(), stdout=fh, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def _signal(p: NodeProcess, sig: int) -> None:
+    try:
+        os.killpg(p.proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _write_state(out: Path, scenario: Scenario, opts: ClusterOptions, connect, procs, creds) -> None:
+    """``<out>/cluster.json``: the process table the fault command line works from."""
+    state = {
+        "launcher_pid": os.getpid(), "n": scenario.team.n, "prefix": opts.prefix, "endpoints": list(connect),
+        "mode": scenario.run.mode,
+        "processes": {p.name: {"pid": p.proc.pid if p.proc else None, "argv": p.argv, "log": str(p.log_path)}
+                      for p in procs},
+        "credentials": creds.to_dict() if creds else None,
+        "operator_config": str(creds.node_configs["operator"]) if creds else opts.zenoh_config,
+    }
+    tmp = out / "cluster.json.tmp"
+    tmp.write_text(json.dumps(state, indent=1))
+    tmp.replace(out / "cluster.json")
+
+
+class _Injector:
+    """Applies faults for the launcher (which owns the processes and a session)."""
+
+    def __init__(self, scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect, out,
+                 everything):
+        self.scenario, self.opts, self.keys, self.transport = scenario, opts, keys, transport
+        self.by_name, self.replaced, self.faulted, self.monitor = by_name, replaced, faulted, monitor
+        self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
+        self.restarts: dict[str, int] = {}
+        self.t_go = time.monotonic()
+
+    def request(self, msg) -> None:
+        from common import faults as faultlib
+
+        spec = str(msg.args.get("spec", "")) if isinstance(msg, Control) and msg.command == "fault" else ""
+        try:
+            fault = faultlib.parse(spec, self.scenario.team.n)
+            rec = self.apply(fault)
+            answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
+        except Exception as exc:  # a bad request must not end the run
+            answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        self.transport.publish(faultlib.log_key(self.keys), Control("fault_done", args=answer))
+
+    def apply(self, fault):
+        from common import faults as faultlib
+
+        log.warning("fault: %s", fault.text)
+        n = self.scenario.team.n
+        result: dict = {}
+        now = time.monotonic()
+        if fault.node is not None:
+            p = self.by_name.get(fault.node)
+            if p is None or p.proc is None:
+                raise ValueError(f"{fault.node}: not started by this launcher")
+            if fault.action == "kill":
+                _signal(p, signal.SIGKILL)
+                p.proc.wait()
+                self.faulted.add(p.name)
+            elif fault.action == "stop":
+                _signal(p, signal.SIGSTOP)
+            elif fault.action == "cont":
+                _signal(p, signal.SIGCONT)
+            elif fault.action == "restart":
+                if p.proc.poll() is None:
+                    _signal(p, signal.SIGKILL)
+                    p.proc.wait()
+                self.replaced.append(NodeProcess(p.name, p.argv, p.log_path, p.proc))
+                count = self.restarts[p.name] = self.restarts.get(p.name, 0) + 1
+                flag = {"robot": ["--rejoin"], "base": ["--recover"]}.get(p.name.split("/")[0], [])
+                base_argv = [a for a in p.argv if a not in ("--rejoin", "--recover")]
+                p.argv = base_argv + flag
+                p.log_path = p.log_path.with_name(f"{p.name.replace('/', '_')}.restart{count}.log")
+                now = time.monotonic()
+                _spawn(p)
+                self.faulted.discard(p.name)
+                _write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
+                result["pid"] = p.proc.pid
+        elif fault.action in ("drop", "restore", "delay", "partition", "heal"):
+            self.transport.publish(faultlib.link_key(self.keys), faultlib.link_control(fault, n))
+        elif fault.action == "deteriorate":
+            scale = float(fault.args[1]) if len(fault.args) > 1 else 0.0
+            self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))
+        elif fault.action == "garbage":
+            junk = garbage.payloads(self.keys, n, s=len(self.scenario.prior.x0), seed=self.scenario.run.seed)
+            for key, data in junk:
+                self.transport.publish_raw(key, data)
+            result["sent"] = len(junk)
+        elif fault.action == "fuzz":
+            from common import fuzz
+
+            junk = fuzz.payloads(self.keys, n, int(fault.args[0]), s=len(self.scenario.prior.x0),
+                                 seed=self.scenario.run.seed + len(self.monitor.records))
+            for key, data in junk:
+                self.transport.publish_raw(key, data)
+            result["sent"] = len(junk)
+        elif fault.action == "rogue":
+            result = self._rogue(fault.robot)
+        return self.monitor.applied(fault, now, result)
+
+    def _rogue(self, robot: int) -> dict:
+        """A team member's forgeries, then a stranger without credentials (ACL and auth at work)."""
+        import numpy as np
+
+        from common.graphs import complete_graph
+        from common.messages import Heartbeat, Measurement, Plan
+        from common.zenoh_transport import ZenohTransport
+
+        n = self.scenario.team.n
+        s = len(self.scenario.prior.x0)
+        result: dict = {"robot": robot}
+        config_file = str(self.creds.node_configs[f"robot/{robot}"]) if self.creds else self.opts.zenoh_config
+        member = ZenohOptions(connect=self.connect, config_file=config_file, prefix=self.opts.prefix, open_timeout=5.0)
+        other = (robot + 1) % n
+        forged = [
+            (self.keys.plan, Plan(ROGUE_PLAN_VER, 0, complete_graph(n).astype(bool), np.full((n, n), 1.0 / n),
+                                  None, "rogue", robot, 0)),
+            (self.keys.heartbeat(other), Heartbeat(0, other, 1.0, np.eye(s), np.zeros(s), np.eye(s), np.zeros(3),
+                                                   ROGUE_PLAN_VER, True)),
+            (self.keys.measurement(other), Measurement(10 ** 6, other, np.zeros(s), np.eye(s))),
+            (self.keys.control, Control("stop")),
+        ]
+        with ZenohTransport(member, name=f"rogue-{robot}") as t:
+            time.sleep(0.2)
+            for key, msg in forged:
+                t.publish(key, msg)
+            time.sleep(0.2)
+        result["forged"] = [k for k, _ in forged]
+        stranger = ZenohOptions(connect=self.connect, prefix=self.opts.prefix, open_timeout=0.3)
+        try:
+            with ZenohTransport(stranger, name="stranger") as t:
+                t.publish(self.keys.plan, forged[0][1])
+            result["anonymous_refused"] = False
+        except ConnectionError:
+            result["anonymous_refused"] = True
+        return result
+
+
+ROGUE_PLAN_VER = 10 ** 6  # the version of a forged plan: no base station ever reaches it

@@ -60,6 +60,25 @@ class LinkEmulator:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.lost = 0
         self.delayed = 0
+        self.blocked: set[int] = set()  # senders whose links are cut by a fault (every message lost)
+        self.fault_delay: dict[int, float] = {}  # sender -> extra delay (ms) set by a fault
+
+    def apply_fault(self, mode: str, pairs, delay_ms: float = 0.0) -> None:
+        """A link fault (``common.faults``): 'drop', 'delay' or 'restore' the links in ``pairs``
+        that end at this receiver."""
+        for i, j in pairs:
+            if self.receiver not in (i, j) or i == j:
+                continue
+            other = j if i == self.receiver else i
+            if mode == "drop":
+                self.blocked.add(other)
+            elif mode == "delay":
+                self.fault_delay[other] = float(delay_ms)
+            elif mode == "restore":
+                self.blocked.discard(other)
+                self.fault_delay.pop(other, None)
+            else:
+                raise ValueError(f"link fault mode {mode!r}: expected drop, delay or restore")
 
     @classmethod
     def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = ()) -> "LinkEmulator | None":
@@ -80,6 +99,9 @@ class LinkEmulator:
         """Seconds to hold ``msg`` (0: deliver now), or None to lose it."""
         if type(msg) is not Consensus:
             return 0.0
+        if msg.sender in self.blocked:
+            self.lost += 1
+            return None
         spec = self.spec(msg.sender)
         if spec.loss > 0 and self.rng.random() < spec.loss:
             self.lost += 1
@@ -87,6 +109,7 @@ class LinkEmulator:
         delay = spec.delay_ms
         if spec.jitter_ms > 0:
             delay += self.rng.uniform(-spec.jitter_ms, spec.jitter_ms)
+        delay += self.fault_delay.get(msg.sender, 0.0)
         if delay <= 0:
             return 0.0
         self.delayed += 1

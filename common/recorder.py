@@ -3,6 +3,10 @@
 Sans I/O like the other nodes. An epoch is written once its truth, every measurement and
 every heartbeat are in (or at :meth:`close`, with whatever arrived), in epoch order, so the
 centralized filter fuses each epoch's measurements exactly once and in order.
+
+Faults: a dead robot sends no heartbeat, so an epoch is also written once the truth of an epoch
+``FLUSH_WINDOW`` later is in; a heartbeat that comes after its epoch was written (a robot that
+was frozen) is still recorded, so no record is lost. In a run without faults neither happens.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from common.rundb import RunDatabase, dumps
 from common.transport import Outgoing
 
 log = logging.getLogger(__name__)
+
+FLUSH_WINDOW = 10  # epochs
 
 
 class RecorderNode:
@@ -39,7 +45,9 @@ class RecorderNode:
         self.ended = False
         self.plan_count = 0
         self.event_count = 0
-        self.stats = {"ignored": 0}
+        self.stats = {"ignored": 0, "late_heartbeats": 0, "flushed_incomplete": 0}
+        self._recent_truth: dict[int, Truth] = {}
+        self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
         db.set_meta("scenario", scenario.to_json())
         db.set_meta("n", self.n)
         db.set_meta("T", scenario.time.T)
@@ -50,15 +58,21 @@ class RecorderNode:
 
     def on_message(self, key: str, msg, now: float) -> Outgoing:
         if isinstance(msg, Heartbeat):
-            if 0 <= msg.robot < self.n:
+            if 0 <= msg.robot < self.n and msg.k < self.next_k:
+                self._write_late_heartbeat(msg)
+            elif 0 <= msg.robot < self.n:
                 self.hbs.setdefault(msg.k, {})[msg.robot] = msg
+                self._last_hb_at[msg.k] = now
         elif isinstance(msg, Measurement):
             if 0 <= msg.robot < self.n:
                 self.meas.setdefault(msg.k, {})[msg.robot] = msg
         elif isinstance(msg, Truth):
             self.truth[msg.k] = msg
         elif isinstance(msg, Plan):
-            self._write_plan(msg)
+            # reconfiguration latency as this node sees it: from the last heartbeat of the event's
+            # epoch (the one that let the base station close it) to the plan's arrival
+            seen = self._last_hb_at.get(msg.epoch)
+            self._write_plan(msg, None if seen is None else now - seen)
         elif isinstance(msg, EventReport):
             self._write_event(msg)
         elif isinstance(msg, EpochAck):
@@ -81,14 +95,16 @@ class RecorderNode:
     def done(self) -> bool:
         """Every epoch of the scenario is written and acknowledged by the base station."""
         T = self.scenario.time.T
-        return self.next_k >= T and self.last_ack >= T - 1
+        return self.next_k >= T and (self.last_ack >= T - 1 or self.ended)
 
     # --- writing -----------------------------------------------------------------------
     def _complete(self, k: int) -> bool:
         return (k in self.truth and len(self.meas.get(k, {})) == self.n and len(self.hbs.get(k, {})) == self.n)
 
     def _flush_complete(self) -> None:
-        while self._complete(self.next_k):
+        while self._complete(self.next_k) or (self.next_k + FLUSH_WINDOW) in self.truth:
+            if not self._complete(self.next_k):
+                self.stats["flushed_incomplete"] += 1
             self._write_epoch(self.next_k)
 
     def close(self, counters: dict | None = None) -> None:
@@ -102,6 +118,8 @@ class RecorderNode:
 
     def _write_epoch(self, k: int) -> None:
         truth = self.truth.pop(k, None)
+        for done in [e for e in self._last_hb_at if e < k - 100]:  # plans come within an epoch or two
+            del self._last_hb_at[done]
         meas = self.meas.pop(k, {})
         hbs = self.hbs.pop(k, {})
         c = self.db.conn
@@ -111,14 +129,10 @@ class RecorderNode:
         c.executemany("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
                       [(k, i, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R)))
                        for i, m in sorted(meas.items())])
-        rows = []
-        for i, hb in sorted(hbs.items()):
-            err = nees = None
-            if x_true is not None:
-                err = float(np.linalg.norm(hb.x[:2] - x_true[:2]))
-                nees = kalman.nees(hb.x, hb.P, x_true)
-            rows.append((k, i, dumps(hb.x), dumps(hb.P), float(np.trace(hb.P)), err, nees, hb.trace_R,
-                         int(hb.sensed), hb.plan_ver, *map(float, hb.pose), hb.missing))
+        if truth is not None:
+            self._recent_truth[k] = truth
+            self._recent_truth.pop(k - 4 * FLUSH_WINDOW, None)
+        rows = [self._estimate_row(hb, x_true) for _, hb in sorted(hbs.items())]
         c.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
         if len(meas) == self.n:
             x, P = self.central.step([(m.z, self.H, m.R) for _, m in sorted(meas.items()) if m.z is not None])
@@ -131,10 +145,25 @@ class RecorderNode:
         if k % 50 == 0:
             self.db.commit()
 
-    def _write_plan(self, p: Plan) -> None:
-        self.db.conn.execute("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+    @staticmethod
+    def _estimate_row(hb: Heartbeat, x_true) -> tuple:
+        err = nees = None
+        if x_true is not None:
+            err = float(np.linalg.norm(hb.x[:2] - x_true[:2]))
+            nees = kalman.nees(hb.x, hb.P, x_true)
+        return (hb.k, hb.robot, dumps(hb.x), dumps(hb.P), float(np.trace(hb.P)), err, nees, hb.trace_R,
+                int(hb.sensed), hb.plan_ver, *map(float, hb.pose), hb.missing)
+
+    def _write_late_heartbeat(self, hb: Heartbeat) -> None:
+        truth = self._recent_truth.get(hb.k)
+        self.db.conn.execute("INSERT OR REPLACE INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             self._estimate_row(hb, None if truth is None else truth.x))
+        self.stats["late_heartbeats"] += 1
+
+    def _write_plan(self, p: Plan, latency: float | None = None) -> None:
+        self.db.conn.execute("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              (p.ver, p.activate_at, p.epoch, p.robot, p.strategy, dumps(p.adjacency.astype(int)),
-                              dumps(p.weights), dumps(p.positions)))
+                              dumps(p.weights), dumps(p.positions), latency))
         self.plan_count += 1
 
     def _write_event(self, e: EventReport) -> None:

@@ -74,6 +74,8 @@ class NodeHost:
         self.transport = transport
         for keyexpr in node.subscriptions():
             transport.subscribe(keyexpr, self._deliver)
+        if watch is None and hasattr(node, "liveliness_watch"):
+            watch = node.liveliness_watch()  # the tokens a node wants to follow (teammates' deaths)
         if watch is not None and hasattr(node, "on_liveliness"):
             transport.watch_liveliness(watch, self._liveliness)
         if liveliness_key is not None:

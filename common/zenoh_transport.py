@@ -120,6 +120,8 @@ def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
         expected, ids = Consensus, {"sender": _int_chunk(parts[1]), "receiver": _int_chunk(parts[2])}
     elif len(parts) == 3 and parts[0] == "robot" and parts[2] == "heartbeat":
         expected, ids = Heartbeat, {"robot": _int_chunk(parts[1])}
+    elif len(parts) == 3 and parts[0] == "robot" and parts[2] == "plan":
+        expected = Plan  # a robot's answer to "which plan do you hold?"
     elif parts == ["plan"]:
         expected = Plan
     elif parts == ["bs", "ack"]:

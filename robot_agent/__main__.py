@@ -13,22 +13,31 @@ from robot_agent.node import RobotNode
 
 def _extra(p) -> None:
     p.add_argument("--id", type=int, required=True, help="this tracker's label, 0 .. n-1")
+    p.add_argument("--rejoin", action="store_true",
+                   help="a restart mid-run: start the filter from a teammate's estimate, not the prior")
     p.add_argument("--link", action="append", default=[], metavar="I-J=DELAY_MS[,JITTER_MS[,LOSS]]",
                    help="emulated quality of the link between robots I and J (repeatable); "
                         "other links use the scenario's [link] table")
 
 
 def _make(args, scenario):
-    return args.id, RobotNode(args.id, scenario, Keys(args.prefix))
+    return args.id, RobotNode(args.id, scenario, Keys(args.prefix), rejoin=args.rejoin)
 
 
 def _link(args, scenario, robot):
     return LinkEmulator.for_robot(scenario, robot, args.link)
 
 
+_link_faults: list = []
+
+
 def _ask_for_plan(transport, host) -> None:
-    """A late joiner asks the base station for the current plan instead of waiting for a push."""
+    """A late joiner asks the base station for the current plan instead of waiting for a push.
+    Also listens for link faults (``common.faults``), applied to this robot's link emulator."""
     keys = host.node.keys
+    from common.faults import link_key
+
+    transport.subscribe(link_key(keys), lambda k, m: _link_faults.append(m))
     try:
         for key, plan in transport.query(keys.plan, timeout=0.5):
             host._deliver(key, plan)
@@ -38,9 +47,43 @@ def _ask_for_plan(transport, host) -> None:
         logging.getLogger("robot_agent").info("plan query failed: %s", exc)
 
 
+_served = {"ver": None}
+
+
+def plan_key(keys, robot: int) -> str:
+    return f"{keys.prefix}/robot/{robot}/plan"
+
+
+def _apply_link_faults(transport, host) -> None:
+    while _link_faults:
+        msg = _link_faults.pop(0)
+        if getattr(msg, "command", None) != "link":
+            continue
+        if transport.link is None:
+            from common.linkemu import LinkSpec
+
+            transport.link = LinkEmulator(host.node.id, LinkSpec())
+        try:
+            transport.link.apply_fault(str(msg.args.get("mode")), msg.args.get("pairs", []),
+                                       float(msg.args.get("delay_ms", 0.0)))
+        except (TypeError, ValueError) as exc:
+            import logging
+
+            logging.getLogger("robot_agent").warning("bad link fault %s: %s", msg.args, exc)
+
+
+def _serve_plan(transport, host) -> None:
+    """Answer a restarted base station's question 'which plan do you hold?'; apply link faults."""
+    _apply_link_faults(transport, host)
+    plan = host.node.latest_plan
+    if plan is not None and _served["ver"] != plan.ver:
+        transport.serve(plan_key(host.node.keys, host.node.id), plan)
+        _served["ver"] = plan.ver
+
+
 def main(argv: list[str] | None = None) -> int:
     return main_for("robot", _make, __doc__, extra_args=_extra, link_for=_link, after_open=_ask_for_plan,
-                    argv=argv)
+                    after_step=_serve_plan, argv=argv)
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import consensus, dynamics, fusion, kalman
+from common import consensus, dynamics, fusion, graphs, kalman
 from common.config import Scenario
 from common.keys import Keys
 from common.layout import initial_adjacency, initial_positions, initial_weights
@@ -50,6 +50,9 @@ from common.messages import Consensus, Control, Heartbeat, Measurement, Plan
 from common.transport import Outgoing
 
 log = logging.getLogger(__name__)
+
+#: a rejoining robot that has heard no teammate by this many measurements starts from the prior
+_REJOIN_PATIENCE = 5
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,10 @@ class ActivePlan:
 
 
 class RobotNode:
-    def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None):
+    """One tracker. ``rejoin=True`` for a robot restarted mid-run: it starts its filter from the
+    first teammate heartbeat it hears (a neighbour's estimate) instead of the prior."""
+
+    def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False):
         n = scenario.team.n
         if not 0 <= robot_id < n:
             raise ValueError(f"robot id {robot_id} outside the team [0, {n - 1}]")
@@ -89,7 +95,16 @@ class RobotNode:
         self.pending_plans: dict[int, ActivePlan] = {}
         self.known_ver = 0
         self.lockstep = scenario.run.mode == "lockstep"
-        self.round_timeout = scenario.run.round_timeout
+        # lockstep rounds wait for every neighbour, but never beyond lockstep_timeout (a frozen one)
+        self.round_timeout = scenario.run.lockstep_timeout if self.lockstep else scenario.run.round_timeout
+        self.latest_plan: Plan | None = None  # the newest plan message received (served to a new base station)
+        # fault tolerance: teammates whose liveliness token vanished, and neighbours that missed a
+        # deadline (not waited for again until they are heard from); both empty in a run without faults
+        self.seen_alive: set[int] = set()
+        self.gone: set[int] = set()
+        self.silent: set[int] = set()
+        self.rejoin = rejoin
+        self.seeded = not rejoin
         # the epoch in progress
         self.k = -1  # last epoch started
         self.in_epoch = False
@@ -105,10 +120,36 @@ class RobotNode:
         self._queued_measurements: dict[int, Measurement] = {}
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
-                      "missing": 0, "ignored": 0, "aborted_epochs": 0, "wrong_rule": 0, "refused": 0}
+                      "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
+                      "wrong_rule": 0}
 
     def subscriptions(self) -> list[str]:
-        return [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
+        subs = [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
+        if self.rejoin:
+            subs.append(self.keys.all_heartbeats)  # a neighbour's estimate to start from
+        return subs
+
+    def liveliness_watch(self) -> str:
+        return self.keys.alive("robot", "*")
+
+    def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
+        """A teammate's token came or went: a dead neighbour is not waited for (its weight moves
+        onto the diagonal, as for a lost message) from the round in progress on."""
+        try:
+            j = int(key.rsplit("/", 1)[1])
+        except ValueError:
+            return []
+        if j == self.id or not 0 <= j < self.n:
+            return []
+        if alive:
+            self.seen_alive.add(j)
+            self.gone.discard(j)
+            return []
+        if j in self.seen_alive:
+            self.gone.add(j)
+            if self.in_epoch and j in self.neigh:
+                return self._advance(now)
+        return []
 
     # --- handlers ----------------------------------------------------------------------
     def on_message(self, key: str, msg, now: float) -> Outgoing:
@@ -122,6 +163,8 @@ class RobotNode:
             return self._try_start(now)
         if isinstance(msg, Plan):
             return self._on_plan(msg, now)
+        if isinstance(msg, Heartbeat):
+            return self._on_teammate_heartbeat(msg, now)
         if isinstance(msg, Control):
             return []
         self.stats["ignored"] += 1
@@ -132,6 +175,18 @@ class RobotNode:
             return self._advance(now, force=True)
         return []
 
+    def _on_teammate_heartbeat(self, hb: Heartbeat, now: float) -> Outgoing:
+        """Rejoining: start the filter from the first teammate's posterior, at its epoch."""
+        if self.seeded or hb.robot == self.id or not 0 <= hb.robot < self.n or hb.x.shape != self.x.shape:
+            return []
+        self.x, self.P = hb.x.copy(), hb.P.copy()
+        self.k = max(self.k, hb.k)
+        self.seeded = True
+        for k in [k for k in self._queued_measurements if k <= self.k]:
+            del self._queued_measurements[k]
+        log.info("robot %d: rejoined from robot %d's estimate of epoch %d", self.id, hb.robot, hb.k)
+        return self._try_start(now)
+
     def _on_plan(self, msg: Plan, now: float) -> Outgoing:
         if msg.ver <= self.plan.ver or msg.ver in self.pending_plans:
             return []
@@ -139,6 +194,12 @@ class RobotNode:
             self.stats["ignored"] += 1
             log.warning("robot %d: plan %d has the wrong team size, dropped", self.id, msg.ver)
             return []
+        if not graphs.is_valid_adjacency(msg.adjacency) or graphs.check_weights(msg.weights, msg.adjacency, tol=1e-6):
+            self.stats["bad_plan"] += 1
+            log.warning("robot %d: plan %d is not a valid configuration, dropped", self.id, msg.ver)
+            return []
+        if self.latest_plan is None or msg.ver > self.latest_plan.ver:
+            self.latest_plan = msg
         self.pending_plans[msg.ver] = ActivePlan(msg.ver, msg.activate_at, msg.adjacency, msg.weights, msg.positions)
         self.known_ver = max(self.known_ver, msg.ver)
         return self._try_start(now)
@@ -146,15 +207,19 @@ class RobotNode:
     # --- the epoch ---------------------------------------------------------------------
     def _try_start(self, now: float) -> Outgoing:
         out: Outgoing = []
+        if not self.seeded:
+            if len(self._queued_measurements) < _REJOIN_PATIENCE:
+                return out  # wait for a teammate's estimate
+            self.seeded = True  # nobody to start from: the prior it is
+            log.warning("robot %d: rejoined without a teammate's estimate", self.id)
         while self._queued_measurements:
             k = min(self._queued_measurements)
             meas = self._queued_measurements[k]
             if self.lockstep and meas.plan_ver > self.known_ver:
                 break  # the plan this epoch needs is still on its way
             if self.in_epoch:
-                if self.lockstep:
-                    break
-                # realtime: the next epoch is here; close this one with what we have
+                # the next epoch is here (realtime; in lockstep only when this robot was frozen or
+                # a teammate died and the epoch was closed without it): close this one with what we have
                 self.stats["aborted_epochs"] += 1
                 out += self._finish(now)
             del self._queued_measurements[k]
@@ -225,7 +290,7 @@ class RobotNode:
         return out + self._advance(now)
 
     def _send_round(self, now: float) -> Outgoing:
-        self.deadline = now + self.round_timeout if not self.lockstep else float("inf")
+        self.deadline = now + self.round_timeout
         return [(self.keys.link(self.id, j),
                  Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
                            self.d_omega, self.d_q, self.indicator))
@@ -241,6 +306,7 @@ class RobotNode:
         if msg.k < self.k or (msg.k == self.k and (msg.l < self.l or not self.in_epoch)):
             self.stats["stale"] += 1
             return []
+        self.silent.discard(msg.sender)
         if msg.k == self.k:
             if msg.sender not in self.neigh:
                 self.stats["non_neighbour"] += 1
@@ -268,11 +334,13 @@ class RobotNode:
             for j in [j for j, m in got.items() if j not in self.neigh or m.plan_ver != self.plan.ver]:
                 self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
                 del got[j]
-            complete = all(j in got for j in self.neigh)
-            if not complete and not force:
+            waiting = [j for j in self.neigh if j not in got and j not in self.gone and j not in self.silent]
+            if waiting and not force:
                 break
-            if not complete:
-                lost = sum(1 for j in self.neigh if j not in got)
+            if force and self.lockstep:
+                self.silent.update(waiting)  # a frozen neighbour: not waited for again until heard from
+            lost = sum(1 for j in self.neigh if j not in got)
+            if lost:
                 self.missing += lost
                 self.stats["missing"] += lost
             force = False

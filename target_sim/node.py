@@ -4,6 +4,12 @@ Sans I/O: handlers return the messages to publish. In **lockstep** the target st
 on the launcher's ``go`` and epoch k+1 when the base station acknowledges epoch k (its
 ``EpochAck`` carries the newest plan version, which the measurements of k+1 then require). In
 **realtime** it starts an epoch every 1 / rate_hz seconds, whatever the team is doing.
+
+Faults (issue 7), lockstep only: when the base station's token has vanished (or it missed a
+deadline and has not acknowledged since), the target paces the epochs itself: epoch k+1 starts
+once every live robot's heartbeat of k is in. Whatever happens, it never waits more than
+``run.lockstep_timeout`` (plus the solver's time limit for the MISDP strategies) after emitting
+an epoch. Neither path is ever taken in a run without faults.
 """
 
 from __future__ import annotations
@@ -51,10 +57,50 @@ class TargetNode:
         self.lockstep = scenario.run.mode == "lockstep"
         self.period = 1.0 / scenario.run.rate_hz
         self._next_epoch_at = 0.0
-        self.stats = {"ignored": 0}
+        rc = scenario.reconfig
+        # twice the base station's own epoch deadline, so that it closes an epoch without a frozen robot first
+        self.ack_timeout = 2 * scenario.run.lockstep_timeout + (rc.time_limit if rc.strategy in ("accg", "tccg") else 0.0)
+        self._emitted_at = float("inf")
+        self._hb_of_k: set[int] = set()  # robots whose heartbeat of epoch self.k is in
+        self.seen_alive: set[str] = set()
+        self.gone: set[str] = set()  # "base" and robot labels whose tokens vanished
+        self.base_silent = False  # missed the ack deadline, no ack since
+        self.stats = {"ignored": 0, "ack_timeouts": 0, "self_paced": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.control, self.keys.ack, self.keys.all_heartbeats]
+
+    def liveliness_watch(self) -> str:
+        return self.keys.alive("*", "*")
+
+    def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
+        parts = key.rsplit("/", 2)
+        name = "base" if parts[-2] == "base" else (parts[-1] if parts[-2] == "robot" else None)
+        if name is None:
+            return []
+        if alive:
+            self.seen_alive.add(name)
+            self.gone.discard(name)
+            if name == "base":
+                self.base_silent = False
+            return []
+        if name in self.seen_alive:
+            self.gone.add(name)
+            return self._maybe_self_pace(now)
+        return []
+
+    def _base_unavailable(self) -> bool:
+        return "base" in self.gone or self.base_silent
+
+    def _maybe_self_pace(self, now: float) -> Outgoing:
+        """Without a base station, epoch k+1 starts when every live robot's heartbeat of k is in."""
+        if not (self.lockstep and self.running and self._base_unavailable()):
+            return []
+        live = {i for i in range(len(self.R)) if str(i) not in self.gone}
+        if live <= self._hb_of_k:
+            self.stats["self_paced"] += 1
+            return self._advance(now)
+        return []
 
     # --- handlers ----------------------------------------------------------------------
     def on_message(self, key: str, msg, now: float) -> Outgoing:
@@ -62,12 +108,16 @@ class TargetNode:
             return self._on_control(msg, now)
         if isinstance(msg, EpochAck):
             self.plan_ver = max(self.plan_ver, msg.plan_ver)
+            self.base_silent = False
             if self.lockstep and self.running and msg.k == self.k:
                 return self._advance(now)
             return []
         if isinstance(msg, Heartbeat):
             if 0 <= msg.robot < len(self.poses) and msg.pose.shape == (3,):
                 self.poses[msg.robot] = msg.pose
+                if msg.k == self.k:
+                    self._hb_of_k.add(msg.robot)
+                    return self._maybe_self_pace(now)
             else:
                 self.stats["ignored"] += 1
             return []
@@ -76,6 +126,11 @@ class TargetNode:
 
     def on_tick(self, now: float) -> Outgoing:
         if self.running and not self.lockstep and now >= self._next_epoch_at:
+            return self._advance(now)
+        if self.running and self.lockstep and now >= self._emitted_at + self.ack_timeout:
+            # no ack, or not every live robot's heartbeat, in time: a frozen base station or robot
+            self.stats["ack_timeouts"] += 1
+            self.base_silent = True
             return self._advance(now)
         return []
 
@@ -101,6 +156,8 @@ class TargetNode:
             return [(self.keys.control, Control("end", value=float(self.k)))]
         self.k += 1
         self._next_epoch_at += self.period
+        self._emitted_at = now
+        self._hb_of_k = set()
         return self.emit_epoch(self.k)
 
     def emit_epoch(self, k: int) -> Outgoing:

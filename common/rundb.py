@@ -31,7 +31,7 @@ CREATE TABLE IF NOT EXISTS events (
     plan_ver INTEGER, objective REAL, solve_time REAL, message TEXT, PRIMARY KEY (k, robot));
 CREATE TABLE IF NOT EXISTS plans (
     ver INTEGER PRIMARY KEY, activate_at INTEGER, epoch INTEGER, robot INTEGER, strategy TEXT,
-    adjacency TEXT, weights TEXT, positions TEXT);
+    adjacency TEXT, weights TEXT, positions TEXT, latency_time REAL);
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER);
 """
 

@@ -25,6 +25,7 @@ class RunSummary:
     plans: int
     plan_versions: list
     event_statuses: dict
+    reconfig_latency_s: list  # per plan: last heartbeat of the event's epoch -> plan received (Zenoh runs)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -40,6 +41,10 @@ class RunSummary:
             f"deterioration events handled: {self.events}  ({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",
             f"plans published: {self.plans}   plan versions: {self.plan_versions}",
         ]
+        if self.reconfig_latency_s:
+            lat = np.array(self.reconfig_latency_s) * 1e3
+            lines.append(f"reconfiguration latency (last heartbeat -> plan received): median {np.median(lat):.0f} ms, "
+                         f"max {np.max(lat):.0f} ms")
         return "\n".join(lines)
 
 
@@ -66,4 +71,5 @@ def summarize(db: RunDatabase) -> RunSummary:
         centralized_mean_nees=float(np.mean(cnees)) if len(cnees) else float("nan"),
         events=len(events), plans=sum(1 for p in plans if p["ver"] > 0),
         plan_versions=[p["ver"] for p in plans], event_statuses=statuses,
+        reconfig_latency_s=[p["latency_time"] for p in plans if p["ver"] > 0 and p.get("latency_time")],
     )

@@ -183,7 +183,7 @@ class BaseStationNode:
         return out
 
     def _on_heartbeat(self, hb: Heartbeat, now: float) -> Outgoing:
-        if not 0 <= hb.robot < self.n or hb.omega0.shape[0] != hb.P.shape[0]:
+        if not 0 <= hb.robot < self.n or hb.omega0.shape[0] != hb.P.shape[0] or hb.k >= self.scenario.time.T:
             self.stats["ignored"] += 1
             return []
         self.silent.discard(hb.robot)

@@ -564,8 +564,10 @@ class _Injector:
 
             junk = fuzz.payloads(self.keys, n, int(fault.args[0]), s=len(self.scenario.prior.x0),
                                  seed=self.scenario.run.seed + len(self.monitor.records))
-            for key, data in junk:
+            for idx, (key, data) in enumerate(junk):
                 self.transport.publish_raw(key, data)
+                if idx % 200 == 199:
+                    self.transport.poll(0.005)  # let the burst drain (and keep recording)
             result["sent"] = len(junk)
         elif fault.action == "rogue":
             result = self._rogue(fault.robot)

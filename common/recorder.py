@@ -57,6 +57,17 @@ class RecorderNode:
         return [k.truth, k.all_measurements, k.all_heartbeats, k.plan, k.event, k.ack, k.control]
 
     def on_message(self, key: str, msg, now: float) -> Outgoing:
+        try:
+            return self._on_message(msg, now)
+        except OverflowError as exc:  # a well-formed message whose numbers SQLite cannot hold (fuzzing)
+            self.stats["unrecordable"] = self.stats.get("unrecordable", 0) + 1
+            log.warning("recorder: dropped an unrecordable %s: %s", type(msg).__name__, exc)
+            return []
+
+    def _on_message(self, msg, now: float) -> Outgoing:
+        if getattr(msg, "k", 0) >= self.scenario.time.T and not isinstance(msg, (EventReport, Plan)):
+            self.stats["ignored"] += 1  # an epoch the scenario does not have (fuzzing, a forgery)
+            return []
         if isinstance(msg, Heartbeat):
             if 0 <= msg.robot < self.n and msg.k < self.next_k:
                 self._write_late_heartbeat(msg)

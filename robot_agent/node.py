@@ -105,6 +105,7 @@ class RobotNode:
         self.silent: set[int] = set()
         self.rejoin = rejoin
         self.seeded = not rejoin
+        self._plan_wait_until: dict[int, float] = {}  # epoch -> when to stop waiting for its plan
         # the epoch in progress
         self.k = -1  # last epoch started
         self.in_epoch = False
@@ -156,7 +157,7 @@ class RobotNode:
         if isinstance(msg, Consensus):
             return self._on_consensus(msg, now)
         if isinstance(msg, Measurement):
-            if msg.robot != self.id or msg.k <= self.k:
+            if msg.robot != self.id or msg.k <= self.k or msg.k >= self.scenario.time.T:
                 self.stats["ignored"] += 1
                 return []
             self._queued_measurements[msg.k] = msg
@@ -173,6 +174,8 @@ class RobotNode:
     def on_tick(self, now: float) -> Outgoing:
         if self.in_epoch and now >= self.deadline:
             return self._advance(now, force=True)
+        if self._plan_wait_until and not self.in_epoch and now >= min(self._plan_wait_until.values()):
+            return self._try_start(now)  # a plan named by a measurement never came
         return []
 
     def _on_teammate_heartbeat(self, hb: Heartbeat, now: float) -> Outgoing:
@@ -215,8 +218,10 @@ class RobotNode:
         while self._queued_measurements:
             k = min(self._queued_measurements)
             meas = self._queued_measurements[k]
-            if self.lockstep and meas.plan_ver > self.known_ver:
-                break  # the plan this epoch needs is still on its way
+            if self.lockstep and meas.plan_ver > self.known_ver and now < self._plan_wait_until.setdefault(
+                    k, now + self.round_timeout):
+                break  # the plan this epoch needs is still on its way (but never wait beyond a deadline)
+            self._plan_wait_until.pop(k, None)
             if self.in_epoch:
                 # the next epoch is here (realtime; in lockstep only when this robot was frozen or
                 # a teammate died and the epoch was closed without it): close this one with what we have

@@ -1,0 +1,415 @@
+"""Faults, bad input and access control (issue 7): pure node logic first, then fuzzing, then a few
+short cluster runs with faults injected on schedule (the same code as ``python -m common.faults``)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from base_station import repair
+from base_station.node import BaseStationNode
+from common import codec, config, faults, fuzz, graphs
+from common.keys import Keys, key_matches
+from common.messages import Consensus, EpochAck, Heartbeat, Measurement, Plan
+from robot_agent.node import RobotNode
+from target_sim.node import TargetNode
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def scen(**over) -> config.Scenario:
+    base = {"time": {"T": 60}, "deterioration": {"mode": "none"}, "reconfig": {"strategy": "greedy"},
+            "formation": {"synthesize": False, "initial": "line"} if "initial" in
+            {f for f in config.Formation.__dataclass_fields__} else {"synthesize": False}}
+    for k, v in over.items():
+        base.setdefault(k, {}).update(v)
+    return config.load("paper-n5", base)
+
+
+# --- pure: graph repair ---------------------------------------------------------------------------
+def test_repair_isolates_the_dead_robot_and_reconnects_the_line():
+    r = repair.repair(graphs.line_graph(5), {2}, budget=2)
+    assert r.connected and r.added == ((1, 3),)
+    assert not r.adjacency[2].any() and r.weights[2, 2] == 1.0
+    assert graphs.check_weights(r.weights, r.adjacency) == []
+    members = [0, 1, 3, 4]
+    assert graphs.is_connected(r.adjacency[np.ix_(members, members)])
+
+
+def test_repair_within_budget_reports_disconnected_when_it_cannot():
+    star = graphs.star_graph(6, center=0)
+    r = repair.repair(star, {0}, budget=2)
+    assert len(r.added) == 2 and not r.connected  # 5 leaves need 4 edges
+    r = repair.repair(star, {0}, budget=4)
+    assert r.connected and len(r.added) == 4
+
+
+def test_rejoin_links_the_robot_to_its_nearest_teammate():
+    r = repair.repair(graphs.line_graph(4), {3})
+    pos = np.array([[0, 0, 0], [10, 0, 0], [20, 0, 0], [21, 0, 0]], float)
+    j = repair.rejoin(r.adjacency, 3, set(), pos)
+    assert j.added == ((2, 3),) and j.connected
+
+
+# --- pure: node logic under faults -----------------------------------------------------------------
+def _meas(k, i, s, plan_ver=0):
+    return Measurement(k, i, None, np.eye(4) * 0.5, plan_ver)
+
+
+def test_robot_does_not_wait_for_a_neighbour_whose_token_vanished():
+    s = scen()
+    keys = Keys()
+    r = RobotNode(1, s, keys)  # line graph: neighbours 0 and 2
+    r.on_liveliness(keys.alive("robot", 2), True, 0.0)
+    out = r.on_message(keys.measurement(1), _meas(0, 1, s), 0.0)
+    assert {k for k, _ in out} == {keys.link(1, 0), keys.link(1, 2)}
+    c = Consensus(0, 0, 0, 0, 1, np.eye(4), np.zeros(4))
+    assert r.on_message(keys.link(0, 1), c, 0.0) == []  # still waiting for robot 2
+    out = r.on_liveliness(keys.alive("robot", 2), False, 0.0)
+    assert r.l == 1 and out  # the round went ahead without it
+    assert r.missing == 1
+
+
+def test_robot_round_deadline_in_lockstep_and_a_silent_neighbour_is_not_waited_for_again():
+    s = scen(run={"lockstep_timeout": 0.5})
+    keys = Keys()
+    r = RobotNode(0, s, keys)  # neighbour 1 only
+    r.on_message(keys.measurement(0), _meas(0, 0, s), 0.0)
+    assert r.on_tick(0.4) == [] and r.l == 0
+    out = r.on_tick(0.6)
+    assert r.l >= 1 and 1 in r.silent
+    assert any(k == keys.heartbeat(0) for k, _ in out)  # the rest of the epoch ran at once
+
+
+def test_robot_ignores_a_plan_that_is_not_a_valid_configuration():
+    s = scen()
+    r = RobotNode(0, s, Keys())
+    n = s.team.n
+    bad = Plan(5, 0, graphs.line_graph(n), np.full((n, n), 0.5))  # rows do not sum to one
+    assert r.on_message("rt/plan", bad, 0.0) == [] and r.known_ver == 0 and r.stats["bad_plan"] == 1
+
+
+def test_rejoining_robot_starts_from_a_teammates_estimate():
+    s = scen()
+    keys = Keys()
+    r = RobotNode(2, s, keys, rejoin=True)
+    assert keys.all_heartbeats in r.subscriptions()
+    assert r.on_message(keys.measurement(2), _meas(7, 2, s), 0.0) == []  # waits for an estimate
+    x = np.array([1.0, 2.0, 0.3, 2.0])
+    hb = Heartbeat(7, 1, 1.0, np.eye(4), x, np.eye(4) * 0.1, np.zeros(3), 0, True)
+    r.on_message(keys.heartbeat(1), hb, 0.0)
+    assert r.seeded and r.k == 7 and np.array_equal(r.x, x)
+    r.on_message(keys.measurement(2), _meas(8, 2, s), 0.0)
+    assert r.k == 8
+
+
+def _hb(k, i, plan_ver=0):
+    return Heartbeat(k, i, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.array([i * 7.5, 0.0, 5.0]), plan_ver, True)
+
+
+def test_base_station_repairs_on_a_lost_token_and_closes_epochs_without_the_robot():
+    s = scen()
+    keys = Keys()
+    bs = BaseStationNode(s, keys)
+    for i in range(5):
+        bs.on_liveliness(keys.alive("robot", i), True, 0.0)
+    for i in range(5):
+        bs.on_message(keys.heartbeat(i), _hb(0, i), 0.0)
+    assert bs.closed_k == 0
+    for i in (0, 1, 3, 4):
+        assert bs.on_message(keys.heartbeat(i), _hb(1, i), 0.0) == []
+    out = bs.on_liveliness(keys.alive("robot", 2), False, 0.0)
+    plans = [m for k, m in out if k == keys.plan]
+    assert len(plans) == 1 and plans[0].ver == 1 and plans[0].activate_at == 2
+    assert plans[0].weights[2, 2] == 1.0 and not plans[0].adjacency[2].any()
+    acks = [m for k, m in out if k == keys.ack]
+    assert acks == [EpochAck(1, 1)]  # epoch 1 closed without robot 2, naming the repair plan
+    out = bs.on_liveliness(keys.alive("robot", 2), True, 0.0)
+    plans = [m for k, m in out if k == keys.plan]
+    assert plans[0].ver == 2 and plans[0].adjacency[2].any()
+
+
+def test_restarted_base_station_never_issues_an_older_plan_version():
+    s = scen()
+    keys = Keys()
+    bs = BaseStationNode(s, keys, recover=True)
+    n = s.team.n
+    adj = graphs.line_graph(n)
+    adj[0, 2] = adj[2, 0] = True
+    held = Plan(4, 30, adj, graphs.metropolis_weights(adj), None, "greedy", 1, 29)
+    bs.on_message(f"{keys.prefix}/robot/3/plan", held, 0.0)
+    assert bs.plan.ver == 4 and np.array_equal(bs.plan.adjacency, adj)
+    for i in range(n):
+        bs.on_liveliness(keys.alive("robot", i), True, 0.0)
+        bs.on_message(keys.heartbeat(i), _hb(40, i, plan_ver=5 if i == 0 else 4), 0.0)
+    assert bs.closed_k == 40
+    out = bs.on_liveliness(keys.alive("robot", 4), False, 0.0)
+    assert [m.ver for k, m in out if k == keys.plan] == [6]  # above every version any robot holds
+
+
+def test_target_paces_lockstep_itself_when_the_base_station_is_gone():
+    s = scen()
+    keys = Keys()
+    t = TargetNode(s, keys)
+    t.on_liveliness(keys.alive("base", 0), True, 0.0)
+    t.on_message(keys.control, __import__("common.messages", fromlist=["Control"]).Control("go"), 0.0)
+    assert t.k == 0
+    t.on_liveliness(keys.alive("base", 0), False, 0.0)
+    for i in range(4):
+        assert t.on_message(keys.heartbeat(i), _hb(0, i), 0.0) == []
+    out = t.on_message(keys.heartbeat(4), _hb(0, 4), 0.0)
+    assert t.k == 1 and any(k == keys.truth for k, _ in out)
+    assert t.on_tick(1.0) == []
+    out = t.on_tick(100.0)  # no heartbeats at all: the deadline
+    assert t.k == 2 and t.stats["ack_timeouts"] == 1
+
+
+def test_fault_lines_parse_and_bad_ones_say_why():
+    f = faults.parse("at=5s kill robot 3", 5)
+    assert (f.action, f.node, f.at_s) == ("kill", "robot/3", 5.0)
+    assert faults.parse("at=40 restart base").at_epoch == 40
+    for bad in ("explode robot 1", "kill robot 9", "stop target", "drop 1-1", "partition 0,1", "at=x kill base"):
+        with pytest.raises(faults.FaultError):
+            faults.parse(bad, 5)
+    c = faults.link_control(faults.parse("partition 0,1/2"), 3)
+    assert c.args["pairs"] == [[0, 2], [1, 2]] and c.args["mode"] == "drop"
+
+
+# --- fuzzing ---------------------------------------------------------------------------------------
+def test_fuzz_10000_messages_on_every_key_no_node_crashes():
+    """10 000 random or mutated payloads on every key, through the codec, the key check and every
+    node subscribed to the key: only DecodeError may come out of decoding, nothing out of a node."""
+    from common.zenoh_transport import check_key
+
+    s = scen()
+    keys = Keys()
+    n = 3
+    s = s.replace(team={"n": n})
+    from common.recorder import RecorderNode
+    from common.rundb import RunDatabase
+
+    nodes = [TargetNode(s, keys), BaseStationNode(s, keys), *[RobotNode(i, s, keys) for i in range(n)],
+             RobotNode(0, s, keys, rejoin=True), RecorderNode(s, RunDatabase(":memory:"), keys)]
+    subs = [(node, node.subscriptions()) for node in nodes]
+    rng_keys = fuzz.templates(keys, n)
+    decoded = delivered = 0
+    per_key = {}
+    for key, data in fuzz.payloads(keys, n, 10_000, seed=7):
+        per_key[key] = per_key.get(key, 0) + 1
+        try:
+            msg = codec.decode(data)
+            check_key(key, msg, keys.prefix)
+        except codec.DecodeError:
+            continue
+        decoded += 1
+        for node, exprs in subs:
+            if any(key_matches(e, key) for e in exprs):
+                node.on_message(key, msg, 0.0)
+                node.on_tick(1.0)
+                delivered += 1
+    assert len(per_key) == len(rng_keys) and set(per_key.values()) == {10_000}
+    assert decoded > 1000 and delivered > 1000  # the mutations do reach the nodes
+
+
+# --- security files ----------------------------------------------------------------------------------
+def test_credentials_are_fresh_private_and_the_acl_denies_by_default(tmp_path):
+    from common import security
+
+    c1 = security.make_credentials(tmp_path / "a", "rt", 3)
+    c2 = security.make_credentials(tmp_path / "b", "rt", 3)
+    assert (c1.folder / "passwords.txt").read_text() != (c2.folder / "passwords.txt").read_text()
+    assert (c1.folder / "passwords.txt").stat().st_mode & 0o077 == 0
+    router = json.loads(c1.router_config.read_text())
+    acl = router["access_control"]
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r.get("messages") == ["put"]}
+    assert puts["own-robot-1-put"] == ["rt/link/1/*", "rt/robot/1/heartbeat", "rt/shell/stats/robot/1"]
+    assert "rt/plan" in puts["own-base-0-put"]
+    assert not any("rt/plan" in v for k, v in puts.items() if k.startswith("own-robot"))
+
+
+# --- over Zenoh: short cluster runs with faults on schedule ------------------------------------------
+def _cluster_scenario(**over) -> config.Scenario:
+    return scen(time={"T": 300}, run={"lockstep_timeout": 1.0}, **over)
+
+
+def _ours(tag: str) -> list[str]:
+    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "pgrep" not in line and any(
+        p in line for p in ("robot_agent", "base_station", "target_sim", "common.router"))]
+
+
+def _fault_run(tmp_path_factory, name: str, scenario: config.Scenario, fault_lines: list[str], **opts):
+    from common.cluster import ClusterOptions, run_cluster
+
+    out = tmp_path_factory.mktemp(name)
+    result = run_cluster(scenario, ClusterOptions(out=out, faults=tuple(fault_lines), **opts))
+    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+                     for p in sorted((out / "logs").glob("*.log")))
+    if not result.ok:
+        pytest.fail("cluster run failed:\n" + "\n".join(result.failures) + "\n" + logs)
+    assert _ours(str(out)) == [], logs
+    assert len(result.faults) == len(fault_lines)
+    return result
+
+
+def _max_err(db_path, k0: int = 0, k1: int | None = None) -> float:
+    from common.rundb import open_existing
+
+    db = open_existing(db_path)
+    try:
+        rows = db.conn.execute("SELECT MAX(err) FROM estimates WHERE k >= ? AND k < ?",
+                               (k0, k1 if k1 is not None else 10 ** 9)).fetchone()
+        return float(rows[0])
+    finally:
+        db.conn.close()
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    from common.runner import run_in_memory
+
+    return run_in_memory(_cluster_scenario())
+
+
+zenoh_cluster = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
+
+
+@pytest.fixture(scope="module")
+def robot_faults_run(tmp_path_factory):
+    pytest.importorskip("zenoh")
+    return _fault_run(tmp_path_factory, "robotfaults", _cluster_scenario(),
+                      ["at=20 kill robot 2", "at=60 restart robot 2", "at=230 rogue 1", "at=240 fuzz 100"])
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_killed_robot_is_repaired_around_and_rejoins(robot_faults_run, baseline):
+    from common.rundb import open_existing
+
+    kill, restart = robot_faults_run.faults[:2]
+    assert kill["detected_s"] is not None and kill["detected_s"] < 1.0
+    assert kill["active_s"] is not None and kill["active_s"] < 2.0
+    assert restart["detected_s"] is not None and restart["active_s"] is not None
+    db = open_existing(robot_faults_run.db_path)
+    try:
+        # (the plans table is checked by the other tests: the fuzz burst below, sent with the
+        # operator's rights, overwrites rows of the plan versions it mimics)
+        ev = [e for e in db.events() if e["plan_ver"] == kill["plan_ver"] and e["strategy"] == "repair"]
+        assert ev and ev[0]["status"] == "robot_lost" and ev[0]["robot"] == 2
+        rows = db.conn.execute("SELECT k, robot FROM estimates").fetchall()
+        by_robot = {i: sorted(k for k, r in rows if r == i) for i in range(5)}
+        assert len(by_robot[0]) == 300 and len(by_robot[4]) == 300  # the survivors never stopped
+        back = [k for k in by_robot[2] if k > kill["epoch"] + 5]
+        assert back and back[-1] == 299  # robot 2 came back and tracked to the end
+    finally:
+        db.conn.close()
+    err_fault = _max_err(robot_faults_run.db_path, kill["epoch"])
+    err_base = float(np.nanmax(baseline.db.per_epoch("err")[kill["epoch"]:]))
+    print(f"kill robot: detected {kill['detected_s'] * 1e3:.0f} ms, repaired plan active "
+          f"{kill['active_s'] * 1e3:.0f} ms; max error {err_fault:.3f} m vs {err_base:.3f} m without the fault")
+    assert err_fault < max(1.0, 3 * err_base)
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_intruders_a_stranger_is_refused_and_a_members_forged_plan_never_arrives(robot_faults_run):
+    from common.cluster import ROGUE_PLAN_VER
+    from common.rundb import open_existing
+
+    rogue = robot_faults_run.faults[2]["result"]
+    assert rogue["anonymous_refused"] is True
+    assert "rt/plan" in rogue["forged"]
+    db = open_existing(robot_faults_run.db_path)
+    try:
+        assert max(p["ver"] for p in db.plans()) < ROGUE_PLAN_VER  # the recorder never saw it
+        assert db.conn.execute("SELECT MAX(plan_ver) FROM estimates").fetchone()[0] < ROGUE_PLAN_VER
+        assert db.conn.execute("SELECT COUNT(*) FROM measurements WHERE k >= 1000000").fetchone()[0] == 0
+    finally:
+        db.conn.close()
+    assert robot_faults_run.epochs == 300  # nor did the forged 'stop' stop the target
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_fuzz_burst_over_zenoh_is_counted_and_crashes_nothing(robot_faults_run):
+    fuzzed = robot_faults_run.faults[3]["result"]["sent"]
+    assert fuzzed == 100 * len(fuzz.templates(Keys(), 5))
+    malformed = sum(v for k, v in robot_faults_run.counters.items() if k.startswith("malformed_"))
+    assert malformed > 500
+    for name, p in robot_faults_run.processes.items():
+        if name != "robot/2":  # the killed one
+            assert p["exit_code"] == 0, (name, p)
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_base_station_dies_team_keeps_tracking_restart_recovers_plan_version(tmp_path_factory, baseline):
+    from common.rundb import open_existing
+
+    scenario = _cluster_scenario(deterioration={"mode": "list", "events": [[10, 1], [200, 3]]})
+    res = _fault_run(tmp_path_factory, "basefaults", scenario,
+                     ["at=20 kill base", "at=60 restart base", "at=240 stop robot 1", "at=250 cont robot 1"])
+    db = open_existing(res.db_path)
+    try:
+        assert res.epochs == 300
+        plans = sorted(db.plans(), key=lambda p: p["ver"])
+        assert [p["ver"] for p in plans] == list(range(len(plans)))  # no version issued twice
+        after = [p for p in plans if p["epoch"] >= 200]
+        assert after and after[0]["ver"] == 2  # the event at 200 built on the recovered plan 1
+        ks = [k for (k,) in db.conn.execute("SELECT DISTINCT k FROM estimates WHERE robot = 0 ORDER BY k")]
+        assert ks == list(range(300))  # tracking went on while the base station was dead
+    finally:
+        db.conn.close()
+    err = _max_err(res.db_path, 20)
+    print(f"base station killed and restarted, robot 1 frozen: max error {err:.3f} m")
+    assert err < 2.0
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
+    scenario = scen(time={"T": 80}, team={"L": 4}, run={"mode": "realtime", "rate_hz": 10.0, "round_timeout": 0.03})
+    res = _fault_run(tmp_path_factory, "linkfaults", scenario,
+                     ["at=10 drop 0-1", "at=20 restore 0-1", "at=25 partition 0,1/2,3,4", "at=35 heal",
+                      "at=40 delay 1-2 50", "at=50 deteriorate 2 3.0", "at=60 kill target"])
+    assert res.counters["link_lost"] > 0 and res.counters["link_delayed"] > 0
+    assert any("target was killed" in note for note in res.notes)
+    assert 55 <= res.epochs <= 75
+    err = _max_err(res.db_path)
+    print(f"realtime link faults: max error {err:.3f} m")
+    assert err < 3.0
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_tls_cluster_run(tmp_path_factory):
+    from common import security
+
+    if security.tls_available() is None:
+        pytest.skip("TLS needs the 'cryptography' package or the openssl command line; neither is here")
+    res = _fault_run(tmp_path_factory, "tls", scen(time={"T": 20}), [], tls=True)
+    assert res.epochs == 20
+
+
+def test_fault_command_line_status_reads_the_state_file(tmp_path):
+    (tmp_path / "cluster.json").write_text(json.dumps({
+        "launcher_pid": 1, "n": 2, "prefix": "rt", "endpoints": ["tcp/127.0.0.1:1"],
+        "processes": {"robot/0": {"pid": None}}}))
+    out = subprocess.run([sys.executable, "-m", "common.faults", "--run", str(tmp_path), "status"], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and "robot/0" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "common.faults", "--run", str(tmp_path), "explode"], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert out.returncode == 2 and "expected one of" in out.stderr

@@ -237,7 +237,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         requests: list[Control] = []
         transport.subscribe(faultlib.request_key(keys), lambda k, m: requests.append(m))
         host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
-        monitor = faultlib.FaultMonitor(keys, n)
+        monitor = faultlib.FaultMonitor(keys, n, scenario.time.T)
         monitor_host = NodeHost(monitor, transport)
         injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)

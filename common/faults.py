@@ -207,9 +207,10 @@ class FaultRecord:
 class FaultMonitor:
     """Sans-I/O: timestamps what the team does after each fault (on the launcher's transport)."""
 
-    def __init__(self, keys: Keys, n: int):
+    def __init__(self, keys: Keys, n: int, T: int | None = None):
         self.keys = keys
         self.n = n
+        self.T = T
         self.records: list[FaultRecord] = []
         self.epoch = -1
         self.plans: dict[int, tuple[float, Plan]] = {}
@@ -227,7 +228,8 @@ class FaultMonitor:
 
     def on_message(self, key: str, msg: Any, now: float) -> Outgoing:
         if isinstance(msg, Truth):
-            self.epoch = max(self.epoch, msg.k)
+            if self.T is None or msg.k < self.T:  # a fuzzed truth must not move the clock
+                self.epoch = max(self.epoch, msg.k)
         elif isinstance(msg, Plan):
             self.plans.setdefault(msg.ver, (now, msg))
         elif isinstance(msg, EventReport) and msg.strategy == "repair":

@@ -1,6 +1,6 @@
 """In-memory engine speed: epochs per second for n = 7 and n = 50 with L = 15.
 
-Baseline, measured in the same run: the same team filter written as matrix operations (one
+Formation synthesis is off (it has its own benchmark). Baseline, measured in the same run: the same team filter written as matrix operations (one
 einsum per consensus round, no nodes, no messages). The ratio engine / baseline says what the
 node logic and message passing cost on top of the maths.
 
@@ -50,8 +50,10 @@ def main() -> None:
     print("| n | L | engine epochs/s | matrix-form epochs/s | ratio | messages/s |")
     print("|---|---|---|---|---|---|")
     for n in (7, 50):
+        # formation synthesis off: this measures the filter, consensus and messages
+        # (bench/bench_formation.py measures the annealing)
         s = config.load(overrides={"team": {"n": n, "L": 15}, "time": {"T": args.T},
-                                   "deterioration": {"every": 25}})
+                                   "deterioration": {"every": 25}, "formation": {"synthesize": False}})
         run = run_in_memory(s)
         eng = args.T / run.wall_time
         msgs = run.bus.stats.published / run.wall_time

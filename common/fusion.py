@@ -36,15 +36,16 @@ sum_j c_ij^2 M_j, is then below the claimed sum_j c_ij M_j. With c_ij > 1 it is 
 * ``w = n`` (the TAC paper's choice). Because A is doubly stochastic, sum_i c_ij = n sum_i
   [A^L]_ij = n for every j: *averaged over the team*, every measurement counts exactly once, so
   the prior consensus of the next epochs spreads exactly the centralized information. For any
-  finite L, though, n [A^L]_ij > 1 for trackers near a sensor (on a line of 7 with L = 15 the
-  diagonal of n A^L reaches about 2), which is a per-epoch overconfidence that the averaging of
-  the priors has to repair.
-* ``w_i = 1 / max_j c'_ij`` ("capped", :func:`measurement_scale`), where c'_ij = [A^L]_ij 1[j sensed]: the largest
-  weight that keeps every c_ij <= 1, i.e. provably consistent at every epoch. Tracker i learns
+  finite L, though, n [A^L]_ij > 1 for trackers near a sensor (on a line of 7 with L = 15 and
+  Metropolis weights the diagonal of n A^L reaches 1.7 at the ends), which is a per-epoch
+  overconfidence that the averaging of the priors has to repair.
+* ``w_i = 1 / max_j c'_ij`` ("capped", :func:`measurement_scale`), where
+  c'_ij = [A^L]_ij 1[j sensed]: the largest weight that keeps every c_ij <= 1, i.e. provably
+  consistent at every epoch. Tracker i learns
   c'_ij *exactly*, including the effect of lost messages, by running the same consensus rounds
   on an indicator vector (row j of it is 1[j sensed] e_j at round 0): no knowledge of A, L or of
-  who sensed is needed. It pays for that with a lot of information: on a line of 7 with L = 15 a
-  tracker keeps only about half of what the team measured.
+  who sensed is needed. It pays for that with information: on a line of 7 with L = 15 a tracker
+  keeps 60-100 % (ends to centre) of what the team measured in the epoch.
 * Measured on the engine (bench/bench_fusion.py; line graph, L = 15, Metropolis weights,
   Monte-Carlo ANEES over seeds; the centralized filter's own ANEES is the reference, above 4
   because G depends on the estimated heading):
@@ -64,7 +65,10 @@ sum_j c_ij^2 M_j, is then below the claimed sum_j c_ij M_j. With c_ij > 1 it is 
   not (n = 20 on a line: diameter 19 > L) the trackers next to the sensors become overconfident
   (ANEES up to 22 % above the centralized one; worse with fastest-mixing weights, whose rows of
   A^L are even more uneven there), and ``capped`` is the consistent choice at almost the same
-  accuracy.
+  accuracy. ``capped`` is also the safe choice when rounds are lost (realtime deadlines, an
+  epoch closed early, a dead neighbour): the indicator records the weights actually used, while
+  w = n assumes L complete rounds. With ACCG/TCCG plans, whose weights mix slowly, w = n was
+  measured overconfident as well (BENCHMARKS.md, "Fusion rules (issue 8)").
 
 The one-step information used by ACCG/TCCG under the hybrid rule is linear in A as well
 (:func:`one_step_information`), so the same exact MISDP solver applies when the heartbeat sends

@@ -237,7 +237,7 @@ class FaultMonitor:
                 self.out.add(msg.robot)
             elif msg.status.startswith("robot_rejoined"):
                 self.out.discard(msg.robot)
-            for rec in self.records:
+            for rec in reversed(self.records):  # the latest fault on that robot
                 wanted = ("kill", "stop") if msg.status.startswith("robot_lost") else ("restart", "cont")
                 if rec.robot == msg.robot and rec.action in wanted and rec.detected_s is None and now >= rec.t:
                     rec.detected_s = now - rec.t

@@ -383,6 +383,7 @@ class BranchAndBound:
             Pi = pi_of(F)
             connected = graphs.is_connected(Pi)
             own = max(bound_of(F, start, 0), bound)
+            own_cert = own_infeas = None
             if connected and not cut(own) and not certified_infeasible(F, len(cand), 0):
                 pairs = np.sort(np.concatenate([g_pairs, cand[list(F)]]))
                 warm = None
@@ -401,6 +402,7 @@ class BranchAndBound:
                     v = sol.const + A_EDGE_MAX * float(np.sum(np.minimum(0.0, rho[g_pairs])))
                     V = np.append(V, v)
                     LAM = np.vstack([LAM, A_EDGE_MAX * np.maximum(0.0, -rho[cand])])
+                    own_cert = (v, LAM[-1])
                 if sol.status == "optimal":
                     low_eval = min(low_eval, sol.lower)
                     starts[F] = (pairs, sol.start)
@@ -417,25 +419,49 @@ class BranchAndBound:
                         c = sol.cert0 + A_EDGE_MAX * float(np.sum(np.maximum(0.0, sol.cert[g_pairs])))
                         C0 = np.append(C0, c)
                         CM = np.vstack([CM, A_EDGE_MAX * np.maximum(0.0, sol.cert[cand])])
+                        own_infeas = (c, CM[-1])
                 elif sol.status == "error":
                     raise _Abort(sol.message, stats["nodes"], stats["solves"], t0)
             elif connected and cut(own):
                 pruned_min = min(pruned_min, own)
             if r == 0:
                 continue
-            last = nc - 1
-            for j in range(start, last + 1):
+            # children bounds at push time from this node's own certificates only (one
+            # O(candidates) pass); the whole history is applied when a child is popped
+            js = np.arange(start, nc)
+            child_b = np.full(len(js), bound)
+            child_bad = np.zeros(len(js), dtype=bool)
+            if len(V) and r - 1 <= 1:
+                # whole history, vectorized: q = r - 1 <= 1 more additions after child j
+                fsum = LAM[:, list(F)].sum(axis=1) if F else np.zeros(len(V))
+                tail = LAM[:, js]
+                if r - 1 == 1:
+                    # max over e after j: reversed running maximum, shifted by one
+                    suf = np.maximum.accumulate(LAM[:, ::-1], axis=1)[:, ::-1]
+                    nxt = np.zeros_like(LAM)
+                    nxt[:, :-1] = suf[:, 1:]
+                    tail = tail + nxt[:, js]
+                hb = np.max(V[:, None] - fsum[:, None] - tail, axis=0)
+                child_b = np.maximum(child_b, hb)
+            if own_cert is not None:
+                v, lam = own_cert
+                fsum = float(lam[list(F)].sum()) if F else 0.0
+                child_b = np.maximum(child_b, v - (fsum + lam[js] + _suffix_top_sums(lam, r - 1)[js]))
+            if own_infeas is not None:
+                c, mu_c = own_infeas
+                fsum = float(mu_c[list(F)].sum()) if F else 0.0
+                child_bad = c + fsum + mu_c[js] + _suffix_top_sums(mu_c, r - 1)[js] < 0
+            for j, b, bad in zip(js.tolist(), child_b.tolist(), child_bad.tolist()):
                 G = F + (j,)
                 if not connected:
                     # the subtree must be able to become connected (Theorem 1)
                     if (_components(pi_of(G)) - 1 > r - 1
                             or _components(pi_of(G + tuple(range(j + 1, nc)))) > 1):
                         continue
-                b = max(bound, bound_of(G, j + 1, r - 1))
                 if cut(b):
                     pruned_min = min(pruned_min, b)
                     continue
-                if certified_infeasible(G, j + 1, r - 1):
+                if bad:
                     stats["certified_infeasible"] += 1
                     continue
                 key2 = -feas_slack(G) if not np.isfinite(b) else 0.0
@@ -450,7 +476,14 @@ class BranchAndBound:
             return finish(inst, INFEASIBLE, None, None, float("nan"), nodes, solves, t0, "bnb",
                           message="every connected candidate within the budget is infeasible "
                                   f"(lambda_2 >= mu = {inst.mu:g} cannot be met)")
+        # open subtrees: every support left has at most k additions, so each certificate gives
+        # one bound for all of them, V_H - (sum of the k largest LAM_H); open nodes pushed
+        # before the first certificate carry -inf otherwise (O(history x candidates), not
+        # O(open nodes x history x candidates), which is too slow at n = 50, n_e = 3)
         open_min = min((h[0] for h in heap), default=float("inf"))
+        if heap and len(V):
+            glob = float(np.max(V - subtree_sum(LAM, (), 0, k)))
+            open_min = min(max(h[0], glob) for h in heap)
         bound_min = min(best_val, low_eval, pruned_min, open_min)
         return finish(inst, status, best_A, best_Pi, sign * bound_min, nodes, solves, t0, "bnb",
                       message=message, extra=extra)

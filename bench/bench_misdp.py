@@ -66,9 +66,12 @@ def n_candidates(n: int, n_e: int) -> int:
 
 
 def naive(inst: misdp.Instance, cap: float) -> tuple[float, bool, float]:
-    """(seconds, finished, objective) of fresh-problem enumeration, extrapolated past ``cap``."""
+    """(seconds, finished, objective) of fresh-problem enumeration, extrapolated past ``cap``.
+    A solver failure gives (nan, False, nan) and is printed to stderr."""
     res = misdp.enumerate_solve(inst, fresh=True, time_limit=cap)
     if res.status == misdp.ERROR and not res.message.startswith("time limit"):
+        print(f"naive enumeration failed after {res.solves} solves, {res.solve_time:.1f} s: "
+              f"{res.message}", file=sys.stderr, flush=True)
         return float("nan"), False, float("nan")
     if res.message.startswith("time limit"):
         per = res.solve_time / max(res.solves, 1)

@@ -74,13 +74,17 @@ class BaseStationNode:
         self.silent: set[int] = set()
         self.recovering = recover
         self.ended = False
-        self.ver_floor = 0  # the highest plan version any heartbeat has named
+        self.ver_floor = 0  # the highest plan version the team runs, learnt after a restart
+        # only a restarted station (recover=True) learns versions from heartbeats, and only until
+        # it has closed its first epoch; later, a version it did not issue is counted, not believed
+        self._learning_versions = recover
         self.max_k_seen = -1
         self.poses = np.zeros((self.n, 3))
         self._first_seen: dict[int, float] = {}
         self.events: list[EventReport] = []
         self.latencies: list[float] = []  # seconds from the heartbeat that closed an epoch to its plan
-        self.stats = {"ignored": 0, "late": 0, "closed_at_deadline": 0, "repairs": 0, "recovered_ver": 0}
+        self.stats = {"ignored": 0, "late": 0, "closed_at_deadline": 0, "repairs": 0, "recovered_ver": 0,
+                      "unknown_plan_ver": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.all_heartbeats, self.keys.control]
@@ -187,7 +191,12 @@ class BaseStationNode:
             self.stats["ignored"] += 1
             return []
         self.silent.discard(hb.robot)
-        self.ver_floor = max(self.ver_floor, hb.plan_ver)
+        if hb.plan_ver > max(self.plan.ver, self.ver_floor):
+            if self._learning_versions:
+                self.ver_floor = hb.plan_ver  # a restarted station learns what the team runs
+            else:
+                # this station authored every version since it started: a higher one is forged
+                self.stats["unknown_plan_ver"] += 1
         self.max_k_seen = max(self.max_k_seen, hb.k)
         self.poses[hb.robot] = hb.pose
         if self.recovering:
@@ -206,6 +215,7 @@ class BaseStationNode:
 
     # --- closing an epoch --------------------------------------------------------------
     def _close_epoch(self, k: int, now: float) -> Outgoing:
+        self._learning_versions = False
         hbs = self.heartbeats.pop(k, {})
         self._first_seen.pop(k, None)
         self.closed_k = k

@@ -39,6 +39,7 @@ import numpy as np
 from common import config
 
 STRATEGIES = ("none", "greedy", "accg", "tccg")
+LABEL = {"none": "none", "greedy": "greedy", "accg": "ACCG", "tccg": "TCCG"}
 KINDS = ("random", "same")
 
 
@@ -256,41 +257,29 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
             a = a[:, window[0]:window[1]]
         return float(a.mean())
 
-    # 1. TCCG has the lowest max Tr(P) for every team size (random sequences, whole run)
-    details, holds = [], True
-    for n in cfg.sizes:
-        vals = {s: mean_tr(n, "random", s) for s in present}
-        best_other = min(v for s, v in vals.items() if s != "tccg")
-        ok = vals["tccg"] <= best_other
-        holds &= ok
-        details.append(f"n={n}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
-                       + ("" if ok else f" (TCCG {100 * (vals['tccg'] / best_other - 1):.1f} % above the best)"))
-    claims.append({"claim": "TCCG has the lowest max Tr(P) for every team size", "holds": holds, "details": details})
-
-    # 2. greedy is best early (between the first and the second event)
-    if "greedy" in present and "random" in cfg.kinds:
+    def lowest(claim: str, winner: str, kind: str, window=None) -> dict:
+        """Whether ``winner`` has the lowest mean max Tr(P) at every team size, and by how much not."""
         details, holds = [], True
-        window = (cfg.every, min(2 * cfg.every, cfg.T))
         for n in cfg.sizes:
-            vals = {s: mean_tr(n, "random", s, window) for s in present}
-            best = min(vals, key=vals.get)
-            ok = best == "greedy"
-            holds &= ok
-            details.append(f"n={n}, epochs {window[0]}-{window[1] - 1}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
-                           + ("" if ok else f" (greedy {100 * (vals['greedy'] / vals[best] - 1):.1f} % above {best})"))
-        claims.append({"claim": "greedy is best early in a run", "holds": holds, "details": details})
+            vals = {s: mean_tr(n, kind, s, window) for s in present}
+            best = min(vals, key=lambda s: (vals[s], s != winner))  # a tie goes to the winner
+            holds &= best == winner
+            span = "" if window is None else f", epochs {window[0]}-{window[1] - 1}"
+            details.append(f"n={n}{span}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
+                           + ("" if best == winner else
+                              f" ({LABEL[winner]} {100 * (vals[winner] / vals[best] - 1):.1f} % above {LABEL[best]})"))
+        return {"claim": claim, "holds": holds, "details": details}
 
+    if "random" in cfg.kinds:
+        # 1. TCCG has the lowest max Tr(P) for every team size (random sequences, whole run)
+        claims.append(lowest("TCCG has the lowest max Tr(P) for every team size", "tccg", "random"))
+        # 2. greedy is best early (between the first and the second event)
+        if "greedy" in present:
+            claims.append(lowest("greedy is best early in a run", "greedy", "random",
+                                 (cfg.every, min(2 * cfg.every, cfg.T))))
     # 3. TCCG is best in the single-robot worst case
     if "same" in cfg.kinds:
-        details, holds = [], True
-        for n in cfg.sizes:
-            vals = {s: mean_tr(n, "same", s) for s in present}
-            best_other = min(v for s, v in vals.items() if s != "tccg")
-            ok = vals["tccg"] <= best_other
-            holds &= ok
-            details.append(f"n={n}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
-                           + ("" if ok else f" (TCCG {100 * (vals['tccg'] / best_other - 1):.1f} % above the best)"))
-        claims.append({"claim": "TCCG is best in the single-robot worst case", "holds": holds, "details": details})
+        claims.append(lowest("TCCG is best in the single-robot worst case", "tccg", "same"))
     return claims
 
 

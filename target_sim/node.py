@@ -62,6 +62,9 @@ class TargetNode:
         self.ack_timeout = 2 * scenario.run.lockstep_timeout + (rc.time_limit if rc.strategy in ("accg", "tccg") else 0.0)
         self._emitted_at = float("inf")
         self._hb_of_k: set[int] = set()  # robots whose heartbeat of epoch self.k is in
+        self._acked_k, self._acked_at = -1, 0.0  # the base station's last ack of the current epoch
+        self._unposed: set[int] = set()  # robots whose heartbeat missed the grace: not waited for
+        self.pose_grace = min(1.0, scenario.run.lockstep_timeout)  # s after the ack
         self.seen_alive: set[str] = set()
         self.gone: set[str] = set()  # "base" and robot labels whose tokens vanished
         self.base_silent = False  # missed the ack deadline, no ack since
@@ -110,13 +113,17 @@ class TargetNode:
             self.plan_ver = max(self.plan_ver, msg.plan_ver)
             self.base_silent = False
             if self.lockstep and self.running and msg.k == self.k:
-                return self._advance(now)
+                self._acked_k, self._acked_at = msg.k, now
+                return self._advance_when_posed(now)
             return []
         if isinstance(msg, Heartbeat):
             if 0 <= msg.robot < len(self.poses) and msg.pose.shape == (3,):
                 self.poses[msg.robot] = msg.pose
+                self._unposed.discard(msg.robot)
                 if msg.k == self.k:
                     self._hb_of_k.add(msg.robot)
+                    if self.lockstep and self._acked_k == self.k:
+                        return self._advance_when_posed(now)
                     return self._maybe_self_pace(now)
             else:
                 self.stats["ignored"] += 1
@@ -124,9 +131,22 @@ class TargetNode:
         self.stats["ignored"] += 1
         return []
 
+    def _advance_when_posed(self, now: float, force: bool = False) -> Outgoing:
+        """Lockstep: start k+1 once the base station has acknowledged k *and* this node holds every
+        live robot's heartbeat of k, so sensing at k+1 uses the poses of k whatever the order in
+        which the ack and the heartbeats arrive (they travel different paths). A robot whose
+        heartbeat misses the grace after the ack is not waited for again until heard from."""
+        waiting = {i for i in range(len(self.R)) if str(i) not in self.gone and i not in self._unposed} - self._hb_of_k
+        if waiting and not force:
+            return []
+        self._unposed |= waiting
+        return self._advance(now)
+
     def on_tick(self, now: float) -> Outgoing:
         if self.running and not self.lockstep and now >= self._next_epoch_at:
             return self._advance(now)
+        if self.running and self.lockstep and self._acked_k == self.k and now >= self._acked_at + self.pose_grace:
+            return self._advance_when_posed(now, force=True)
         if self.running and self.lockstep and now >= self._emitted_at + self.ack_timeout:
             # no ack, or not every live robot's heartbeat, in time: a frozen base station or robot
             self.stats["ack_timeouts"] += 1

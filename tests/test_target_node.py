@@ -1,0 +1,46 @@
+"""Target node logic on its own: lockstep pacing and sensing from the poses of the epoch before."""
+
+import numpy as np
+
+from common import config
+from common.keys import Keys
+from common.messages import Control, EpochAck, Heartbeat, Measurement
+from target_sim.node import TargetNode
+
+KEYS = Keys()
+
+
+def hb(k, i, pose):
+    return Heartbeat(k, i, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.asarray(pose, float), 0, True)
+
+
+def epochs(out):
+    return sorted({m.k for _, m in out if isinstance(m, Measurement)})
+
+
+def test_lockstep_waits_for_the_ack_and_every_heartbeat_in_either_order():
+    s = config.load(overrides={"team": {"n": 3}})
+    node = TargetNode(s)
+    assert epochs(node.on_message(KEYS.control, Control("go"), 0.0)) == [0]
+    far = [500.0, 0.0, 0.0]  # out of every sensing disc
+    # the ack overtakes robot 2's heartbeat: epoch 1 must wait for it (its pose decides sensing)
+    node.on_message(KEYS.heartbeat(0), hb(0, 0, [0, 0, 5]), 0.01)
+    node.on_message(KEYS.heartbeat(1), hb(0, 1, [0, 0, 5]), 0.01)
+    assert node.on_message(KEYS.ack, EpochAck(0, 0), 0.02) == []
+    out = node.on_message(KEYS.heartbeat(2), hb(0, 2, far), 0.03)
+    meas = {m.robot: m for _, m in out if isinstance(m, Measurement)}
+    assert epochs(out) == [1] and meas[2].z is None and meas[0].z is not None
+
+
+def test_a_heartbeat_that_never_comes_costs_one_grace_then_is_not_waited_for():
+    s = config.load(overrides={"team": {"n": 3}, "run": {"lockstep_timeout": 0.5}})
+    node = TargetNode(s)
+    node.on_message(KEYS.control, Control("go"), 0.0)
+    for i in (0, 1):
+        node.on_message(KEYS.heartbeat(i), hb(0, i, [0, 0, 5]), 0.01)
+    node.on_message(KEYS.ack, EpochAck(0, 0), 0.02)
+    assert node.on_tick(0.3) == []
+    assert epochs(node.on_tick(0.6)) == [1]  # grace = min(1 s, lockstep_timeout) after the ack
+    for i in (0, 1):
+        node.on_message(KEYS.heartbeat(i), hb(1, i, [0, 0, 5]), 0.7)
+    assert epochs(node.on_message(KEYS.ack, EpochAck(1, 0), 0.71)) == [2]  # robot 2 no longer awaited

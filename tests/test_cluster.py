@@ -94,6 +94,18 @@ def test_zenoh_run_equals_in_memory_run(lockstep_run, memory_run):
     assert_same_run(lockstep_run.db_path, memory_run.db)
 
 
+@pytest.mark.slow
+def test_default_scenario_over_zenoh_equals_in_memory(tmp_path_factory):
+    """The README's main job (paper-n6, T = 300, formations synthesized) equals its in-memory run.
+
+    Long enough to catch ordering races: the target once started an epoch on the base station's
+    ack before a robot's heartbeat (and pose) had reached it, and diverged at one epoch in 300."""
+    s = config.load()
+    result = _run(tmp_path_factory, "default", s)
+    assert result.epochs == 300
+    assert_same_run(result.db_path, run_in_memory(s).db)
+
+
 # --- acceptance: real processes ----------------------------------------------------------------
 def test_every_tracker_is_its_own_process_with_its_own_session(lockstep_run):
     stats, procs = lockstep_run.stats, lockstep_run.processes

@@ -27,18 +27,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from base_station import misdp  # noqa: E402
 from base_station.bnb import BranchAndBound  # noqa: E402
 from common import graphs  # noqa: E402
-
-
-def random_omegas(rng: np.random.Generator, n: int, s: int = 4, bad: int = 0) -> np.ndarray:
-    out = []
-    for j in range(n):
-        M = rng.standard_normal((s, s))
-        P = M @ M.T / s + rng.uniform(0.2, 2.0) * np.eye(s)
-        P *= 10.0 ** rng.uniform(-0.5, 0.5)
-        if j == bad:
-            P *= rng.uniform(20.0, 100.0)
-        out.append(np.linalg.inv((P + P.T) / 2))
-    return np.array(out)
+from tests.test_misdp import random_omegas  # noqa: E402  (the tests' instance generator)
 
 
 def instance(kind: str, n: int, n_e: int, seed: int, mu: float = 1e-3) -> misdp.Instance:

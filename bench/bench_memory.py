@@ -15,30 +15,22 @@ import time
 
 import numpy as np
 
-from common import config, consensus, dynamics, graphs, kalman
+from common import config, graphs
+from common.fusion import TeamFilter
 from common.runner import run_in_memory
 
 
 def matrix_form_epochs_per_s(s: config.Scenario, T: int) -> float:
+    """The same team filter as matrix operations (common.fusion.TeamFilter, paper rule)."""
     n, L = s.team.n, s.team.L
     rng = np.random.default_rng(0)
     A = graphs.metropolis_weights(graphs.line_graph(n))
-    x = np.tile(np.array(s.prior.x0, float), (n, 1))
-    P = np.tile(s.prior.P0_matrix, (n, 1, 1))
-    H, Q, u, R = s.sensing.H_matrix, s.target.Q_matrix, s.target.u, s.sensing.R0_matrix
+    team = TeamFilter(n, s.prior.x0, s.prior.P0_matrix, s.target.Q_matrix, s.target.u, s.time.dt,
+                      s.sensing.H_matrix)
+    R = s.sensing.R0_matrix
     t0 = time.perf_counter()
     for _ in range(T):
-        oms, qs = [], []
-        for i in range(n):
-            Bu = dynamics.input_matrix(x[i, 2], s.time.dt) @ u
-            xp, Pp = kalman.predict(x[i], P[i], dynamics.F_DUBINS, Q, Bu)
-            xp, Pp = kalman.update(xp, Pp, rng.normal(size=4), H, R)
-            om, q = kalman.to_information(xp, Pp)
-            oms.append(om)
-            qs.append(q)
-        oms, qs = consensus.consensus_rounds(A, np.stack(oms), np.stack(qs), L)
-        for i in range(n):
-            x[i], P[i] = kalman.from_information(oms[i], qs[i])
+        team.step(A, L, [rng.normal(size=4) for _ in range(n)], [R] * n)
     return T / (time.perf_counter() - t0)
 
 

@@ -92,6 +92,10 @@ class TargetNode:
             return self._maybe_self_pace(now)
         return []
 
+    def _live_robots(self) -> set[int]:
+        """Robots whose liveliness token has not vanished."""
+        return {i for i in range(len(self.R)) if str(i) not in self.gone}
+
     def _base_unavailable(self) -> bool:
         return "base" in self.gone or self.base_silent
 
@@ -99,8 +103,7 @@ class TargetNode:
         """Without a base station, epoch k+1 starts when every live robot's heartbeat of k is in."""
         if not (self.lockstep and self.running and self._base_unavailable()):
             return []
-        live = {i for i in range(len(self.R)) if str(i) not in self.gone}
-        if live <= self._hb_of_k:
+        if self._live_robots() <= self._hb_of_k:
             self.stats["self_paced"] += 1
             return self._advance(now)
         return []
@@ -136,7 +139,7 @@ class TargetNode:
         live robot's heartbeat of k, so sensing at k+1 uses the poses of k whatever the order in
         which the ack and the heartbeats arrive (they travel different paths). A robot whose
         heartbeat misses the grace after the ack is not waited for again until heard from."""
-        waiting = {i for i in range(len(self.R)) if str(i) not in self.gone and i not in self._unposed} - self._hb_of_k
+        waiting = self._live_robots() - self._unposed - self._hb_of_k
         if waiting and not force:
             return []
         self._unposed |= waiting

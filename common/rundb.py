@@ -130,9 +130,7 @@ class RunDatabase:
 
 def deterministic_contents(path: str | Path) -> dict:
     """Every table's rows with wall-clock columns left out: equal for equal scenario and seed."""
-    db = RunDatabase.__new__(RunDatabase)
-    db.path = str(path)
-    db.conn = sqlite3.connect(db.path)
+    db = open_existing(path)
     out = {}
     try:
         for name in TABLES:

@@ -38,7 +38,6 @@ import argparse
 import json
 import os
 import re
-import signal
 import sys
 import time
 from dataclasses import dataclass, field

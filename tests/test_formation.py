@@ -212,7 +212,6 @@ def test_motion_term_keeps_robots_near_current_positions():
 
 
 def test_centroid_term_pulls_the_formation_over_the_target():
-    rng = np.random.default_rng(8)
     n = 6
     kw = dict(adjacency=line_graph(n), d_s=0.5, d_mc=1.0, d_sen=1.0, box_min=[-10, -10, 1],
               box_max=[10, 10, 2], target=[4.0, -3.0, 0.0], must_see=np.zeros(n, bool))

@@ -4,7 +4,7 @@ the hybrid rule's one-step information for ACCG/TCCG."""
 import numpy as np
 import pytest
 
-from common import consensus, dynamics, fusion, graphs, kalman, metrics
+from common import dynamics, fusion, graphs, kalman, metrics
 from common.centralized import CentralizedFilter
 
 S = 4

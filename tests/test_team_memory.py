@@ -1,7 +1,6 @@
 """A whole team in memory: accuracy, consistency, reconfiguration, reproducibility."""
 
 import numpy as np
-import pytest
 
 from common import config, consensus, dynamics, graphs, kalman, metrics
 from common.rundb import deterministic_contents, loads

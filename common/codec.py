@@ -1,12 +1,20 @@
 """Wire codec: every :mod:`common.messages` dataclass to msgpack bytes and back, with validation.
 
-Wire format (schema version 2)
+Wire format (schema version 3)
 ------------------------------
 A message is one msgpack *map*::
 
     {"t": <type tag>, "v": <schema version>, <field>: <value>, ...}
 
-with exactly the dataclass's fields (no more, no fewer). Scalars are msgpack ints, floats,
+with exactly the dataclass's fields (no more, no fewer). The exception is :class:`Consensus`,
+fifteen of every sixteen messages of a run: it is written in a compact *array* form, the
+fields in schema order after the tag and version, its arrays as bare float64 bytes (the shapes
+follow from ``q``: s entries, ``omega`` and ``d_omega`` s x s)::
+
+    ["cons", 3, plan_ver, k, l, sender, receiver, sent_at, omega, q, d_omega, d_q, indicator]
+
+which encodes in about a third and decodes in about half the time of the map; the map form of
+a Consensus is still accepted. Scalars are msgpack ints, floats,
 bools and strings; a float field always travels as a msgpack float64. An array travels as a
 two-element list ``[shape, data]``: ``shape`` a list of positive ints and ``data`` the raw
 little-endian float64 bytes (uint8 0/1 for boolean arrays). So decoding returns the sender's
@@ -41,7 +49,8 @@ from common.messages import (
 )
 
 #: 2: Consensus carries the hybrid fusion rule's d_omega, d_q and indicator (nil under the paper's rule)
-SCHEMA_VERSION = 2
+#: 3: Consensus is written in the compact array form (the map form is still read)
+SCHEMA_VERSION = 3
 
 _F64 = np.dtype("<f8")
 _U8 = np.dtype("u1")
@@ -165,27 +174,57 @@ def pack(wire: Any) -> bytes:
     return msgpack.packb(wire, use_bin_type=True)
 
 
-def _encode_consensus_fast(m: Consensus) -> bytes | None:
-    """The hot path (thousands per second): the same bytes as the generic encoder, or None
-    when a field is not of the plain type the fast path expects. Paper-rule messages only (the
-    hybrid rule's d_omega, d_q, indicator nil); hybrid messages take the generic path."""
-    om, q = m.omega, m.q
-    if not (m.d_omega is None and m.d_q is None and m.indicator is None and type(om) is np.ndarray and type(q) is np.ndarray and om.dtype == _F64 and q.dtype == _F64
-            and type(m.plan_ver) is int and type(m.k) is int and type(m.l) is int and type(m.sender) is int
-            and type(m.receiver) is int and type(m.sent_at) is float):
-        return None
-    return msgpack.packb({"t": "cons", "v": SCHEMA_VERSION, "plan_ver": m.plan_ver, "k": m.k, "l": m.l,
-                          "sender": m.sender, "receiver": m.receiver, "omega": [list(om.shape), om.tobytes()],
-                          "q": [list(q.shape), q.tobytes()], "sent_at": m.sent_at,
-                          "d_omega": None, "d_q": None, "indicator": None}, use_bin_type=True)
+
+
+def _f64_bytes(a: Any, name: str, shape: tuple[int, ...] | None) -> bytes:
+    """Raw float64 bytes of an array field of the compact Consensus form. That form carries no
+    shapes, so the shape (None: any 1-d) is checked here, on the way out."""
+    if type(a) is not np.ndarray or a.dtype != _F64:
+        arr = np.asarray(a)
+        if arr.dtype.kind not in "fiu":
+            raise EncodeError(f"field {name!r}: array of dtype {arr.dtype} is not numeric")
+        a = arr.astype(_F64)
+    if a.shape != shape if shape is not None else (a.ndim != 1 or a.shape[0] < 1):
+        raise EncodeError(f"field {name!r}: shape {a.shape}, expected {shape or '(m,) with m >= 1'}")
+    return a.tobytes()
+
+
+def _int_field(v: Any, name: str) -> int:
+    if type(v) is int:
+        return v
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise EncodeError(f"field {name!r}: expected an int, got {type(v).__name__}")
+    return int(v)
+
+
+def _encode_consensus(m: Consensus) -> bytes:
+    """The compact form of a Consensus (thousands per second; see the module docstring)."""
+    q = m.q
+    s = q.shape[0] if type(q) is np.ndarray and q.ndim == 1 else np.size(q)
+    if s < 1:
+        raise EncodeError("field 'q': empty")
+    sa = m.sent_at
+    if type(sa) is not float:
+        if isinstance(sa, (bool, np.bool_)) or not isinstance(sa, (int, float, np.integer, np.floating)):
+            raise EncodeError(f"field 'sent_at': expected a float, got {type(sa).__name__}")
+        sa = float(sa)
+    if m.d_omega is None and m.d_q is None and m.indicator is None:
+        d_om = d_q = ind = None
+    elif m.d_omega is None or m.d_q is None or m.indicator is None:
+        raise EncodeError("fields 'd_omega', 'd_q', 'indicator': all three or none")
+    else:
+        d_om, d_q = _f64_bytes(m.d_omega, "d_omega", (s, s)), _f64_bytes(m.d_q, "d_q", (s,))
+        ind = _f64_bytes(m.indicator, "indicator", None)
+    return msgpack.packb(["cons", SCHEMA_VERSION, _int_field(m.plan_ver, "plan_ver"), _int_field(m.k, "k"),
+                          _int_field(m.l, "l"), _int_field(m.sender, "sender"), _int_field(m.receiver, "receiver"),
+                          sa, _f64_bytes(m.omega, "omega", (s, s)), _f64_bytes(q, "q", (s,)), d_om, d_q, ind],
+                         use_bin_type=True)
 
 
 def encode(msg: Any) -> bytes:
     """Bytes of a message. Raises :class:`EncodeError` for a non-message or a mistyped field."""
     if type(msg) is Consensus:
-        data = _encode_consensus_fast(msg)
-        if data is not None:
-            return data
+        return _encode_consensus(msg)
     try:
         return msgpack.packb(to_wire(msg), use_bin_type=True)
     except EncodeError:
@@ -357,39 +396,64 @@ _CHECKS: dict[str, Callable[[dict], None]] = {
 }
 
 
-def _decode_consensus_fast(w: dict) -> Consensus | None:
-    """The hot path: a valid consensus message, or None to let the generic decoder decide
-    (and word the error). Every check of the generic path is made here too."""
-    if len(w) != 13 or w.get("d_omega", 0) is not None or w.get("d_q", 0) is not None \
-            or w.get("indicator", 0) is not None:
-        return None
-    pv, k, l, snd, rcv = w.get("plan_ver"), w.get("k"), w.get("l"), w.get("sender"), w.get("receiver")
-    sa, om, q = w.get("sent_at"), w.get("omega"), w.get("q")
-    if not (type(pv) is int and type(k) is int and type(l) is int and type(snd) is int and type(rcv) is int
-            and pv >= -1 and k >= 0 and l >= 0 and snd >= 0 and rcv >= 0 and snd != rcv
-            and type(sa) is float and math.isfinite(sa)
-            and type(om) is list and type(q) is list and len(om) == 2 and len(q) == 2):
-        return None
-    (oshape, odata), (qshape, qdata) = om, q
-    if not (type(oshape) is list and type(qshape) is list and len(oshape) == 2 and len(qshape) == 1):
-        return None
-    s, s0, s1 = qshape[0], oshape[0], oshape[1]
-    if not (type(s) is int and type(s0) is int and type(s1) is int and s >= 1 and s0 == s and s1 == s
-            and type(odata) is bytes and type(qdata) is bytes and len(odata) == 8 * s * s and len(qdata) == 8 * s):
-        return None
-    values = np.frombuffer(odata + qdata, dtype=_F64).astype(np.float64)  # one writeable copy
-    if not np.isfinite(values).all():
-        return None
-    return Consensus(pv, k, l, snd, rcv, values[: s * s].reshape(s, s), values[s * s:], sa)
+def _decode_consensus(w: list) -> Consensus:
+    """A Consensus from its compact form. Every check of the map form is made here too; the
+    common case takes a few microseconds, and anything unusual is reworded by the map decoder."""
+    if len(w) == 13:
+        _, v, pv, k, l, snd, rcv, sa, om, q, d_om, d_q, ind = w
+        if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
+                and type(snd) is int and type(rcv) is int and pv >= -1 and k >= 0 and l >= 0 and snd >= 0
+                and rcv >= 0 and snd != rcv and type(sa) is float and math.isfinite(sa)
+                and type(om) is bytes and type(q) is bytes):
+            nq = len(q)
+            s = nq >> 3
+            if s >= 1 and nq == 8 * s and len(om) == 8 * s * s:
+                if d_om is None and d_q is None and ind is None:
+                    values = np.frombuffer(om + q, dtype=_F64).copy()  # one writeable native copy
+                    if np.isfinite(values).all():
+                        return Consensus(pv, k, l, snd, rcv, values[: s * s].reshape(s, s), values[s * s:], sa)
+                elif (type(d_om) is bytes and type(d_q) is bytes and type(ind) is bytes and len(d_om) == 8 * s * s
+                      and len(d_q) == nq and len(ind) >= 8 and len(ind) % 8 == 0 and len(ind) > 8 * max(snd, rcv)):
+                    values = np.frombuffer(om + q + d_om + d_q + ind, dtype=_F64).copy()
+                    if np.isfinite(values).all():
+                        a, b, c = s * s, s * s + s, 2 * s * s + s
+                        return Consensus(pv, k, l, snd, rcv, values[:a].reshape(s, s), values[a:b], sa,
+                                         values[b:c].reshape(s, s), values[c:c + s], values[c + s:])
+    return from_wire(_compact_to_map(w))
+
+
+def _compact_to_map(w: list) -> dict:
+    """The map form of a compact Consensus that the fast path declined, so that the map decoder
+    says what is wrong (byte counts that fit no shape are reported here)."""
+    if len(w) != 13:
+        raise DecodeError(f"cons: the compact form has 13 elements, got {len(w)}")
+    names = ("plan_ver", "k", "l", "sender", "receiver", "sent_at", "omega", "q", "d_omega", "d_q", "indicator")
+    out: dict[str, Any] = {"t": "cons", "v": w[1]}
+    out.update(zip(names, w[2:]))
+    q = out["q"]
+    if type(q) is not bytes:
+        raise DecodeError(f"field 'q': expected float64 bytes, got {type(q).__name__}")
+    s = len(q) // 8
+    for name in ("q", "d_q", "indicator", "omega", "d_omega"):
+        data = out[name]
+        if type(data) is not bytes:
+            continue  # nil or a wrong type: the map decoder words it
+        if name in ("omega", "d_omega"):
+            if s == 0 or len(data) != 8 * s * s:
+                raise DecodeError(f"field {name!r}: {len(data)} bytes are not a {s} x {s} float64 matrix "
+                                  f"(q has {s} entries)")
+            out[name] = [[s, s], data]
+        else:
+            if not data or len(data) % 8:
+                raise DecodeError(f"field {name!r}: {len(data)} bytes are not a float64 vector")
+            out[name] = [[len(data) // 8], data]
+    return out
 
 
 def from_wire(wire: Any) -> Any:
     """The message of a decoded msgpack value; raises :class:`DecodeError` if it does not fit."""
-    if type(wire) is dict and wire.get("t") == "cons" and wire.get("v") == SCHEMA_VERSION \
-            and type(wire.get("v")) is int:
-        msg = _decode_consensus_fast(wire)
-        if msg is not None:
-            return msg
+    if type(wire) is list and wire and wire[0] == "cons":
+        return _decode_consensus(wire)
     if type(wire) is not dict:
         raise DecodeError(f"message is a msgpack {type(wire).__name__}, expected a map")
     tag = wire.get("t")

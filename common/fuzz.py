@@ -56,6 +56,21 @@ def mutate(data: bytes, rng: np.random.Generator) -> bytes:
     import msgpack  # the wire format itself, to mutate fields
 
     wire = msgpack.unpackb(data, raw=False)
+    if type(wire) is list:  # the compact form of a consensus message: tag, version, then the fields
+        if how in (3, 4):
+            i = int(rng.integers(2, len(wire)))
+            if how == 3:
+                wire[i] = _ODD_VALUES[int(rng.integers(len(_ODD_VALUES)))]
+            else:
+                del wire[i]
+        elif how == 5:
+            wire[0] = ["truth", "meas", "cons", "hb", "plan", "ack", "event", "ctl", "?"][int(rng.integers(9))]
+        else:
+            wire[1] = int(rng.integers(-2, 5))
+        try:
+            return codec.pack(wire)
+        except Exception:
+            return rng.bytes(16)
     fields = [k for k in wire if k not in ("t", "v")]
     if how in (3, 4) and fields:
         name = fields[int(rng.integers(len(fields)))]
@@ -66,7 +81,7 @@ def mutate(data: bytes, rng: np.random.Generator) -> bytes:
     elif how == 5:
         wire["t"] = ["truth", "meas", "cons", "hb", "plan", "ack", "event", "ctl", "?"][int(rng.integers(9))]
     else:
-        wire["v"] = int(rng.integers(-2, 4))
+        wire["v"] = int(rng.integers(-2, 5))
     try:
         return codec.pack(wire)
     except Exception:  # a value msgpack cannot carry: send random bytes instead

@@ -40,9 +40,13 @@ class Measurement:
     plan_ver: int = -1
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Consensus:
     """One consensus round's information pair (Omega, q) sent on the link sender -> receiver.
+
+    Not frozen, unlike the other messages: it is built thousands of times per second (twice
+    per link and round), and a frozen dataclass costs eight times as much to build. Treat it
+    as immutable all the same.
 
     ``l`` is the round index of the values carried: Omega_i(l), q_i(l). ``sent_at`` is the
     sender's clock in seconds (used by link emulation to apply a delay); 0 in lockstep.

@@ -141,6 +141,19 @@ def _cons_wire(**over):
     return w
 
 
+_COMPACT = ("t", "v", "plan_ver", "k", "l", "sender", "receiver", "sent_at", "omega", "q", "d_omega", "d_q",
+            "indicator")
+
+
+def _cons_compact(**over):
+    """The compact (array) form of a valid Consensus, with fields replaced by raw wire values."""
+    w = msgpack.unpackb(codec.encode(Consensus(plan_ver=0, k=1, l=0, sender=0, receiver=1, omega=np.eye(4),
+                                               q=np.zeros(4))), raw=False)
+    for name, value in over.items():
+        w[_COMPACT.index(name)] = value
+    return codec.pack(w)
+
+
 def _plan_wire(adj=None, weights=None, **over):
     adj = line_graph(3) if adj is None else adj
     weights = np.full(adj.shape, 1 / 3) if weights is None else weights
@@ -245,6 +258,30 @@ MALFORMED = {
                                                  indicator=_arr(np.zeros((2, 1))))),
     "hybrid-d-q-nan": codec.pack(_cons_wire(d_omega=_arr(np.eye(4)), d_q=_arr(np.full(4, np.nan)),
                                             indicator=_arr(np.zeros(2)))),
+    # the compact (array) form of a consensus message
+    "compact-short": codec.pack(["cons", codec.SCHEMA_VERSION, 0, 1]),
+    "compact-long": codec.pack(msgpack.unpackb(_cons_compact(), raw=False) + [0]),
+    "compact-unknown-version": _cons_compact(v=codec.SCHEMA_VERSION + 1),
+    "compact-version-bool": _cons_compact(v=True),
+    "compact-int-as-bool": _cons_compact(k=True),
+    "compact-int-as-float": _cons_compact(l=0.0),
+    "compact-negative-round": _cons_compact(l=-1),
+    "compact-plan-ver-below-sentinel": _cons_compact(plan_ver=-2),
+    "compact-sender-is-receiver": _cons_compact(receiver=0),
+    "compact-float-nan": _cons_compact(sent_at=float("nan")),
+    "compact-float-as-int": _cons_compact(sent_at=0),
+    "compact-omega-nan": _cons_compact(omega=NAN_OMEGA.tobytes()),
+    "compact-q-inf": _cons_compact(q=INF_Q.tobytes()),
+    "compact-omega-size": _cons_compact(omega=np.eye(3).tobytes()),
+    "compact-q-odd-bytes": _cons_compact(q=bytes(31)),
+    "compact-q-empty": _cons_compact(q=b"", omega=b""),
+    "compact-q-list": _cons_compact(q=[0.0, 0.0, 0.0, 0.0]),
+    "compact-omega-str": _cons_compact(omega="x" * 128),
+    "compact-hybrid-partial": _cons_compact(d_omega=np.eye(4).tobytes()),
+    "compact-hybrid-d-q-size": _cons_compact(d_omega=np.eye(4).tobytes(), d_q=bytes(24), indicator=bytes(16)),
+    "compact-hybrid-indicator-short": _cons_compact(d_omega=np.eye(4).tobytes(), d_q=bytes(32), indicator=bytes(8)),
+    "compact-hybrid-nan": _cons_compact(d_omega=np.full((4, 4), np.nan).tobytes(), d_q=bytes(32),
+                                        indicator=bytes(16)),
 }
 
 
@@ -317,19 +354,37 @@ def test_decode_is_fast_enough_for_the_consensus_hot_path():
     assert per_msg < 200e-6  # thousands per second with a wide margin for slow CI
 
 
-def test_consensus_fast_path_agrees_with_the_generic_path():
+def test_consensus_compact_form_agrees_with_the_map_form():
     rng = np.random.default_rng(5)
-    for _ in range(100):
+    for i in range(200):
         s = int(rng.integers(1, 6))
+        n = int(rng.integers(2, 9))
+        hybrid = i % 2 == 1
         msg = Consensus(plan_ver=int(rng.integers(-1, 5)), k=int(rng.integers(0, 1000)), l=int(rng.integers(0, 20)),
-                        sender=0, receiver=int(rng.integers(1, 9)), omega=rng.standard_normal((s, s)),
-                        q=rng.standard_normal(s), sent_at=float(rng.random()))
-        data = codec.encode(msg)
-        assert data == codec.pack(codec.to_wire(msg))  # the fast encoder writes the generic bytes
-        wire = msgpack.unpackb(data, raw=False)
-        fast = codec._decode_consensus_fast(wire)
-        assert fast is not None and codec.messages_equal(fast, msg)
-        assert fast.omega.flags.writeable and fast.q.flags.writeable
-    # whatever the fast path declines, the generic path rejects with a precise message
-    for name in ("omega-nan", "q-inf", "sender-is-receiver", "negative-round", "int-as-bool", "shape-float"):
-        assert codec._decode_consensus_fast(msgpack.unpackb(MALFORMED[name], raw=False)) is None
+                        sender=0, receiver=int(rng.integers(1, n)), omega=rng.standard_normal((s, s)),
+                        q=rng.standard_normal(s), sent_at=float(rng.random()),
+                        d_omega=rng.standard_normal((s, s)) if hybrid else None,
+                        d_q=rng.standard_normal(s) if hybrid else None,
+                        indicator=rng.random(n) if hybrid else None)
+        compact = codec.encode(msg)
+        mapped = codec.pack(codec.to_wire(msg))
+        assert type(msgpack.unpackb(compact, raw=False)) is list and len(compact) < len(mapped)
+        for data in (compact, mapped):  # both forms decode to the sender's message, bit for bit
+            got = codec.decode(data)
+            assert codec.messages_equal(got, msg)
+            assert got.omega.flags.writeable and got.q.flags.writeable
+            assert got.omega.shape == (s, s) and got.q.shape == (s,)
+
+
+def test_consensus_compact_encoder_checks_shapes():
+    # the compact form carries no shapes, so the encoder refuses arrays that do not fit q
+    with pytest.raises(EncodeError, match="omega"):
+        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(3), q=np.zeros(4)))
+    with pytest.raises(EncodeError, match="d_q"):
+        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2),
+                               d_omega=np.eye(2), d_q=np.zeros(3), indicator=np.ones(2)))
+    with pytest.raises(EncodeError, match="all three"):
+        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2),
+                               d_omega=np.eye(2)))
+    with pytest.raises(EncodeError, match="not numeric"):
+        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.array([["a"]]), q=np.zeros(1)))

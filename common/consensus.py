@@ -34,15 +34,32 @@ def combine(i: int, weights_row: np.ndarray, own: tuple[np.ndarray, np.ndarray],
     The sum runs over labels in increasing order so that every implementation of the team
     (in memory, over Zenoh) adds in the same order and gets the same bits.
     """
+    return combine_terms(i, weight_terms(weights_row), own, received)
+
+
+def weight_terms(weights_row: np.ndarray) -> list[tuple[int, float]]:
+    """The nonzero entries (j, A_ij) of a weights row, in increasing label order. A tracker
+    computes them once per epoch and hands them to :func:`combine_terms` every round."""
+    return [(j, float(weights_row[j])) for j in np.flatnonzero(weights_row).tolist()]
+
+
+def combine_terms(i: int, terms: list[tuple[int, float]], own: tuple[np.ndarray, np.ndarray],
+                  received: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`combine` with the row's terms precomputed (the robot's per-round hot path)."""
     omega_i, q_i = own
-    omega = np.zeros_like(omega_i)
-    q = np.zeros_like(q_i)
-    for j in np.flatnonzero(weights_row).tolist():
-        a = weights_row[j]
+    omega = q = None
+    for j, a in terms:
         om_j, q_j = own if j == i else received.get(j, own)
-        omega += a * om_j
-        q += a * q_j
-    return 0.5 * (omega + omega.T), q
+        if omega is None:
+            omega, q = a * om_j, a * q_j
+        else:
+            omega += a * om_j
+            q += a * q_j
+    if omega is None:  # an all-zero row (never a valid plan): nothing to add
+        return np.zeros_like(omega_i), np.zeros_like(q_i)
+    omega += omega.T  # numpy buffers the overlapping operand: (O + O^T) / 2 elementwise
+    omega *= 0.5
+    return omega, q
 
 
 def consensus_rounds(weights: np.ndarray, omegas: np.ndarray, qs: np.ndarray,

@@ -118,6 +118,8 @@ class RobotNode:
         self.deadline = float("inf")
         self.missing = 0
         self.neigh: list[int] = []
+        self._terms: list[tuple[int, float]] = []  # this epoch's nonzero (j, A_ij), for the rounds
+        self._link_keys: dict[int, str] = {}  # j -> key of the link self -> j
         self._queued_measurements: dict[int, Measurement] = {}
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
@@ -283,6 +285,7 @@ class RobotNode:
             near = [j for j in self.neigh if float(np.linalg.norm(self.team_pose[j] - here)) <= self.d_mc]
             self.stats["refused"] += len(self.neigh) - len(near)
             self.neigh = near
+        self._terms = consensus.weight_terms(self.plan.weights[self.id])
         self.l = 0
         self.missing = 0
         self.in_epoch = True
@@ -294,9 +297,15 @@ class RobotNode:
         out = self._send_round(now)
         return out + self._advance(now)
 
+    def _link_key(self, j: int) -> str:
+        key = self._link_keys.get(j)
+        if key is None:
+            key = self._link_keys[j] = self.keys.link(self.id, j)
+        return key
+
     def _send_round(self, now: float) -> Outgoing:
         self.deadline = now + self.round_timeout
-        return [(self.keys.link(self.id, j),
+        return [(self._link_key(j),
                  Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
                            self.d_omega, self.d_q, self.indicator))
                 for j in self.neigh]
@@ -358,7 +367,7 @@ class RobotNode:
             else:
                 received = {j: (m.omega, m.q) for j, m in got.items()}
                 # eqs. (7)-(8)
-                self.omega, self.q = consensus.combine(self.id, self.plan.weights[self.id], (self.omega, self.q), received)
+                self.omega, self.q = consensus.combine_terms(self.id, self._terms, (self.omega, self.q), received)
             self._buffer.pop((self.k, self.l), None)
             self.l += 1
             if self.l < self.L:

@@ -32,10 +32,12 @@ protocol message is ever dropped by congestion control.
 from __future__ import annotations
 
 import atexit
+import functools
 import heapq
 import itertools
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -81,8 +83,23 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
     return conf
 
 
+#: Zenoh's runtimes with one worker thread each (``ZENOH_RUNTIME``, read when a process opens its
+#: first session). By default every session starts two rx, two app and two acceptor workers;
+#: a cluster is ten or more such processes on a few cores, where each extra thread is extra
+#: context switches (bench/bench_cluster.py: +6 % epochs/s at n = 7 on 2 cores). A
+#: ``ZENOH_RUNTIME`` set in the environment wins.
+SMALL_RUNTIME = ("(app: (worker_threads: 1), tx: (worker_threads: 1), rx: (worker_threads: 1), "
+                 "net: (worker_threads: 1), acc: (worker_threads: 1))")
+
+
+def tune_runtime() -> None:
+    """Use :data:`SMALL_RUNTIME` unless the environment says otherwise (before the first session)."""
+    os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session, retrying for ``opts.open_timeout`` seconds while the router is not up yet."""
+    tune_runtime()
     deadline = time.monotonic() + opts.open_timeout
     delay = 0.02
     while True:
@@ -102,39 +119,44 @@ def _int_chunk(s: str) -> int | None:
     return int(s) if s.isdigit() and (s == "0" or not s.startswith("0")) else None
 
 
+@functools.lru_cache(maxsize=4096)  # keys repeat (one per link and role); bounded against floods
+def _key_rule(key: str, prefix: str) -> tuple[type | None, tuple[tuple[str, int | None], ...]]:
+    """What belongs on ``key``: the expected message type (None: unchecked) and the ids it must carry."""
+    if not key.startswith(prefix + "/"):
+        return None, ()
+    parts = key[len(prefix) + 1:].split("/")
+    if parts == ["target", "truth"]:
+        return Truth, ()
+    if len(parts) == 3 and parts[:2] == ["target", "meas"]:
+        return Measurement, (("robot", _int_chunk(parts[2])),)
+    if len(parts) == 3 and parts[0] == "link":
+        return Consensus, (("sender", _int_chunk(parts[1])), ("receiver", _int_chunk(parts[2])))
+    if len(parts) == 3 and parts[0] == "robot" and parts[2] == "heartbeat":
+        return Heartbeat, (("robot", _int_chunk(parts[1])),)
+    if len(parts) == 3 and parts[0] == "robot" and parts[2] == "plan":
+        return Plan, ()  # a robot's answer to "which plan do you hold?"
+    if parts == ["plan"]:
+        return Plan, ()
+    if parts == ["bs", "ack"]:
+        return EpochAck, ()
+    if parts == ["bs", "event"]:
+        return EventReport, ()
+    if parts == ["ctl"]:
+        return Control, ()
+    return None, ()
+
+
 def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
     """Raise :class:`codec.DecodeError` if ``msg`` does not belong on ``key`` of the key layout.
 
     Keys outside the run prefix, or not in the layout of :mod:`common.keys`, are not checked.
     """
-    if not key.startswith(prefix + "/"):
-        return
-    parts = key[len(prefix) + 1:].split("/")
-    expected: type | None = None
-    ids: dict[str, int | None] = {}
-    if parts == ["target", "truth"]:
-        expected = Truth
-    elif len(parts) == 3 and parts[:2] == ["target", "meas"]:
-        expected, ids = Measurement, {"robot": _int_chunk(parts[2])}
-    elif len(parts) == 3 and parts[0] == "link":
-        expected, ids = Consensus, {"sender": _int_chunk(parts[1]), "receiver": _int_chunk(parts[2])}
-    elif len(parts) == 3 and parts[0] == "robot" and parts[2] == "heartbeat":
-        expected, ids = Heartbeat, {"robot": _int_chunk(parts[1])}
-    elif len(parts) == 3 and parts[0] == "robot" and parts[2] == "plan":
-        expected = Plan  # a robot's answer to "which plan do you hold?"
-    elif parts == ["plan"]:
-        expected = Plan
-    elif parts == ["bs", "ack"]:
-        expected = EpochAck
-    elif parts == ["bs", "event"]:
-        expected = EventReport
-    elif parts == ["ctl"]:
-        expected = Control
+    expected, ids = _key_rule(key, prefix)
     if expected is None:
         return
     if type(msg) is not expected:
         raise codec.DecodeError(f"{type(msg).__name__} on key {key!r}, expected {expected.__name__}")
-    for name, value in ids.items():
+    for name, value in ids:
         if value is None or getattr(msg, name) != value:
             raise codec.DecodeError(f"{name}={getattr(msg, name)} does not match key {key!r}")
 

@@ -89,6 +89,10 @@ class BaseStationNode:
     def subscriptions(self) -> list[str]:
         return [self.keys.all_heartbeats, self.keys.control]
 
+    def hot_subscription(self) -> str:
+        """The busiest key: every robot's heartbeat, every epoch."""
+        return self.keys.all_heartbeats
+
     def liveliness_watch(self) -> str:
         return self.keys.alive("robot", "*")
 

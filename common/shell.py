@@ -106,7 +106,9 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         elif launcher["seen"]:
             launcher["gone"] = True
 
-    transport = ZenohTransport(opts, name=name, link=link)
+    # lockstep: the hot subscription through a FIFO channel (polls may return up to 50 ms late,
+    # which realtime deadlines cannot afford; see common.zenoh_transport)
+    transport = ZenohTransport(opts, name=name, link=link, channel=scenario.run.mode == "lockstep")
     try:
         transport.subscribe(shell_key(keys), lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.alive("launcher", "*"), on_launcher)

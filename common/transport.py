@@ -13,9 +13,10 @@ Two transports implement the seam:
 Contract of a transport
 -----------------------
 * ``publish(key, msg)`` sends a message object (a :mod:`common.messages` dataclass).
-* ``subscribe(keyexpr, handler)`` registers ``handler(key, msg)``. Handlers are never called
-  from a foreign thread: incoming messages are queued and dispatched by ``poll`` in the
-  caller's thread (the zenoh callback thread only decodes and enqueues).
+* ``subscribe(keyexpr, handler, hot=False)`` registers ``handler(key, msg)``. Handlers are
+  never called from a foreign thread: incoming messages are queued and dispatched by ``poll``
+  in the caller's thread (the zenoh callback thread only decodes and enqueues). ``hot`` marks
+  the node's busiest subscription, which a transport may serve on a faster path.
 * ``declare_liveliness(key)`` holds a liveliness token until ``close``;
   ``watch_liveliness(keyexpr, handler)`` calls ``handler(key, alive)`` on changes.
 * ``poll(timeout)`` dispatches what has arrived, waiting at most ``timeout`` seconds for the
@@ -42,7 +43,7 @@ Outgoing = list[tuple[str, Any]]
 class Transport(Protocol):
     def publish(self, key: str, msg: Any) -> None: ...
 
-    def subscribe(self, keyexpr: str, handler: Handler) -> None: ...
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None: ...
 
     def declare_liveliness(self, key: str) -> None: ...
 
@@ -72,8 +73,12 @@ class NodeHost:
                  watch: str | None = None):
         self.node = node
         self.transport = transport
+        hot = node.hot_subscription() if hasattr(node, "hot_subscription") else None
         for keyexpr in node.subscriptions():
-            transport.subscribe(keyexpr, self._deliver)
+            if keyexpr == hot:
+                transport.subscribe(keyexpr, self._deliver, hot=True)
+            else:
+                transport.subscribe(keyexpr, self._deliver)
         if watch is None and hasattr(node, "liveliness_watch"):
             watch = node.liveliness_watch()  # the tokens a node wants to follow (teammates' deaths)
         if watch is not None and hasattr(node, "on_liveliness"):
@@ -181,7 +186,7 @@ class InMemoryTransport:
     def publish(self, key: str, msg: Any) -> None:
         self.bus._publish(key, msg)
 
-    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
         self.bus._subs.append((keyexpr, handler))
         self.bus._route_cache.clear()
 

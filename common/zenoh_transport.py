@@ -4,8 +4,18 @@ Threads
 -------
 Zenoh runs subscriber callbacks on its own threads. Those callbacks only decode, validate and
 enqueue (a malformed payload is logged, counted in ``stats.malformed`` and dropped); they never
-call node logic and never call zenoh. :meth:`ZenohTransport.poll`, in the caller's thread, moves
-queued messages through the optional link emulation and dispatches them to the handlers.
+call node logic. :meth:`ZenohTransport.poll`, in the caller's thread, moves queued messages
+through the optional link emulation and dispatches them to the handlers.
+
+With ``channel=True`` one subscription, the node's hot one (a robot's links, the heartbeats at
+the base station and the target), is served without a Python callback thread: zenoh pushes its
+samples into a FIFO channel that ``poll`` drains and decodes in the caller's thread. That saves
+a thread hand-off (and a GIL hand-off) per message: +15-25 % rounds per second on a 2-core box
+(BENCHMARKS.md). zenoh's ``recv`` has no timeout, so the other subscriptions' callbacks, and a
+ticker thread every ``_TICK`` seconds, wake it with an empty session-local put on a key of the
+hot subscription (``_wake`` in place of its first wildcard chunk); such a put never leaves the
+process. ``poll(timeout)`` may then return up to ``_TICK`` late, which is why the shells use
+the channel only in lockstep mode.
 
 Validation
 ----------
@@ -66,6 +76,9 @@ log = logging.getLogger(__name__)
 _MAX_WAIT = 0.1  # longest single blocking wait inside poll, so a stop flag is seen promptly
 _LOG_FIRST = 20  # malformed messages logged per key before logging only every _LOG_EVERY-th
 _LOG_EVERY = 1000
+_TICK = 0.05  # the channel's longest blocking wait (s): stop flags, deadlines and signals are seen this often
+_CHANNEL_CAPACITY = 4096
+_WAKE = "_wake"
 
 
 # --- configuration --------------------------------------------------------------------------
@@ -161,6 +174,16 @@ def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
             raise codec.DecodeError(f"{name}={getattr(msg, name)} does not match key {key!r}")
 
 
+def wake_key(keyexpr: str) -> str | None:
+    """A key that ``keyexpr`` matches and no node publishes on: its first ``*`` or ``**`` chunk
+    replaced by ``_wake`` (None if it has no wildcard)."""
+    parts = keyexpr.split("/")
+    for i, chunk in enumerate(parts):
+        if chunk in ("*", "**"):
+            return "/".join(parts[:i] + [_WAKE] + parts[i + 1:])
+    return None
+
+
 # --- the transport --------------------------------------------------------------------------
 _OPEN: "weakref.WeakSet[ZenohTransport]" = weakref.WeakSet()
 
@@ -186,11 +209,13 @@ class ZenohTransport:
     name : for log messages.
     link : optional link emulation, ``decide(key, msg) -> delay seconds | None (drop)``.
     validate_keys : check that each message fits its key (:func:`check_key`).
+    channel : serve the first ``subscribe(..., hot=True)`` through a FIFO channel drained by
+        ``poll`` (see the module docstring).
     """
 
     def __init__(self, opts: ZenohOptions | None = None, *, session: zenoh.Session | None = None,
                  own_session: bool = True, name: str = "node", link: Any = None,
-                 validate_keys: bool = True):
+                 validate_keys: bool = True, channel: bool = False):
         self.opts = opts or ZenohOptions()
         self.name = name
         self.link = link
@@ -208,6 +233,11 @@ class ZenohTransport:
         self._replies: dict[str, bytes] = {}
         self._malformed_per_key: dict[str, int] = {}
         self._closed = False
+        self._channel_wanted = channel
+        self._channel: Any = None  # the hot subscription's FIFO handler
+        self._channel_handler: Handler | None = None
+        self._wake_key: str | None = None
+        self._ticker: threading.Thread | None = None
         if session is None:
             self.session = open_session(self.opts)
             self._own_session = True
@@ -241,9 +271,16 @@ class ZenohTransport:
         pub.put(data)
         self.stats.published += 1
 
-    def subscribe(self, keyexpr: str, handler: Handler) -> None:
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
+        if hot and self._channel_wanted and self._channel is None and wake_key(keyexpr) is not None:
+            sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(_CHANNEL_CAPACITY))
+            self._subscribers.append(sub)
+            self._channel, self._channel_handler, self._wake_key = sub.handler, handler, wake_key(keyexpr)
+            self._ticker = threading.Thread(target=self._tick_loop, name=f"{self.name}-ticker", daemon=True)
+            self._ticker.start()
+            return
         prefix = self.opts.prefix
-        enqueue = self._queue.put
+        enqueue = self._enqueue
 
         def on_sample(sample: zenoh.Sample) -> None:
             # zenoh thread: decode, validate, enqueue; nothing else
@@ -269,7 +306,7 @@ class ZenohTransport:
             self._tokens[key] = self.session.liveliness().declare_token(key)
 
     def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None:
-        enqueue = self._queue.put
+        enqueue = self._enqueue
 
         def on_sample(sample: zenoh.Sample) -> None:
             if self._closed:
@@ -284,6 +321,8 @@ class ZenohTransport:
         seconds for the first one (None: until one arrives). Returns how many were dispatched."""
         if self._closed:
             return 0
+        if self._channel is not None:
+            return self._poll_channel(timeout)
         end = None if timeout is None else time.monotonic() + max(0.0, timeout)
         done = 0
         while True:
@@ -309,6 +348,68 @@ class ZenohTransport:
             except queue.Empty:
                 continue
             done += self._admit(item)
+
+    def _poll_channel(self, timeout: float | None) -> int:
+        """:meth:`poll` with a hot channel: drain the callback queue and the channel; if both are
+        empty, block on the channel (a cold message or the ticker wakes it within ``_TICK``)."""
+        end = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        channel = self._channel
+        done = 0
+        while True:
+            while True:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                done += self._admit(item)
+            sample = channel.try_recv()
+            while sample is not None:
+                done += self._take(sample)
+                sample = channel.try_recv()
+            done += self._release_due()
+            if done or self._closed or (end is not None and time.monotonic() >= end):
+                return done
+            try:
+                sample = channel.recv()
+            except Exception:  # the subscriber is gone (closing)
+                return done
+            done += self._take(sample)
+
+    def _take(self, sample: zenoh.Sample) -> int:
+        """Decode, check and dispatch one sample of the hot channel (a wake-up is skipped)."""
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        if not data and key == self._wake_key:
+            return 0
+        try:
+            msg = codec.decode(data)
+            if self.validate_keys:
+                check_key(key, msg, self.opts.prefix)
+        except codec.DecodeError as exc:
+            self._count_malformed(key, str(exc))
+            return 0
+        except Exception as exc:
+            self._count_malformed(key, f"{type(exc).__name__}: {exc}")
+            return 0
+        return self._admit((0, self._channel_handler, key, msg, time.monotonic()))
+
+    def _enqueue(self, item: tuple) -> None:
+        """From a callback thread: queue a message for ``poll`` and wake a ``poll`` blocked on the channel."""
+        self._queue.put(item)
+        if self._wake_key is not None:
+            self._wake()
+
+    def _wake(self) -> None:
+        try:
+            self.session.put(self._wake_key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        except Exception:  # closing
+            pass
+
+    def _tick_loop(self) -> None:
+        while not self._closed:
+            time.sleep(_TICK)
+            if not self._closed:
+                self._wake()
 
     def close(self) -> None:
         """Undeclare everything and close the session; safe to call twice."""

@@ -132,6 +132,10 @@ class RobotNode:
             subs.append(self.keys.all_heartbeats)  # a neighbour's estimate to start from
         return subs
 
+    def hot_subscription(self) -> str:
+        """The busiest key: L messages per neighbour and epoch."""
+        return self.keys.links_to(self.id)
+
     def liveliness_watch(self) -> str:
         return self.keys.alive("robot", "*")
 

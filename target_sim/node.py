@@ -73,6 +73,10 @@ class TargetNode:
     def subscriptions(self) -> list[str]:
         return [self.keys.control, self.keys.ack, self.keys.all_heartbeats]
 
+    def hot_subscription(self) -> str:
+        """The busiest key: every robot's heartbeat, every epoch."""
+        return self.keys.all_heartbeats
+
     def liveliness_watch(self) -> str:
         return self.keys.alive("*", "*")
 

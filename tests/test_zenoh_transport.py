@@ -351,3 +351,57 @@ def test_raw_bench_runs_and_leaves_nothing_behind():
     out = subprocess.run(["pgrep", "-f", f"bench_zenoh_raw.py --worker .* --port {port} "], capture_output=True,
                          text=True)
     assert out.stdout.strip() == ""
+
+
+# --- the hot channel (channel=True) -------------------------------------------------------------
+def test_wake_key_is_matched_by_its_key_expression():
+    from common.keys import key_matches
+    from common.zenoh_transport import wake_key
+
+    for keyexpr in ("rt/link/*/3", "rt/robot/*/heartbeat", "rt/**"):
+        key = wake_key(keyexpr)
+        assert key is not None and "_wake" in key and key_matches(keyexpr, key)
+    assert wake_key("rt/link/2/3") is None
+
+
+def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
+    """The hot subscription goes through zenoh's FIFO channel, the others through callbacks
+    that wake a poll blocked on it; wake-ups are neither messages nor malformed."""
+    opts = ZenohOptions(connect=(router,))
+    with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
+        hot, cold = [], []
+        b.subscribe("rt/link/*/3", lambda k, m: hot.append(m), hot=True)
+        b.subscribe("rt/plan", lambda k, m: cold.append(m))
+        assert b._channel is not None
+        probe = Consensus(plan_ver=0, k=0, l=0, sender=2, receiver=3, omega=np.eye(2), q=np.zeros(2))
+        deadline = time.monotonic() + 5
+        while not hot and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
+            a.publish("rt/link/2/3", probe)
+            b.poll(0.05)
+        assert hot, "hot subscription never became live"
+        time.sleep(0.1)
+        b.poll(0.0)
+        hot.clear()
+        msgs = [Consensus(plan_ver=0, k=1, l=l, sender=2, receiver=3, omega=np.eye(2) * l, q=np.full(2, float(l)))
+                for l in range(50)]
+        for m in msgs:
+            a.publish("rt/link/2/3", m)
+        a.publish_raw("rt/link/2/3", MALFORMED["omega-nan"])  # wrong type for the key, and NaN
+        a.publish_raw("rt/link/2/3", codec.encode(msgs[0]).replace(b"\x02", b"\x05", 1))  # sender 5 on link 2->3
+        a.publish_raw("rt/link/_wake/3", b"")  # a stranger's empty put on the wake key: skipped
+        assert poll_until([b], lambda: len(hot) == 50 and b.stats.malformed >= 2)
+        assert [m.l for m in hot] == list(range(50))  # in order, arrays bit for bit
+        assert all(codec.messages_equal(x, y) for x, y in zip(hot, msgs))
+        assert b.stats.malformed == 2
+        # a cold message wakes a poll that is blocked on the channel, well before the tick
+        plan = Plan(ver=1, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2))
+        deadline = time.monotonic() + 5
+        while not cold and time.monotonic() < deadline:
+            a.publish("rt/plan", plan)
+            b.poll(1.0)
+        assert cold and cold[0].ver == 1
+        # nothing arrives: poll(timeout) returns within the ticker's period of its timeout
+        t0 = time.monotonic()
+        assert b.poll(0.2) == 0
+        assert 0.19 <= time.monotonic() - t0 < 0.2 + 0.2
+        assert b.stats.malformed == 2 and len(hot) == 50

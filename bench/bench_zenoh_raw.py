@@ -4,8 +4,9 @@ n client processes and one router, each client a node of a graph (a line graph f
 degree d every node linked to the d/2 nearest on each side). Each client does synchronous rounds
 with no filter work: publish a consensus-sized payload (Omega 4x4 and q, 160 bytes plus a header)
 to each neighbour on its link key, then wait until every neighbour's message of that round
-has arrived. Messages are handled as the project's transport handles them (zenoh callback
-enqueues, the main thread dequeues), without the codec or any maths.
+has arrived. Messages are handled as the project's transport handles a node's hot subscription
+in lockstep (zenoh pushes them into a FIFO channel that the main thread drains; see
+common.zenoh_transport), without the codec or any maths.
 
     python bench/bench_zenoh_raw.py --n 7 --degree 2 --rounds 2000
 
@@ -47,22 +48,20 @@ def neighbours(i: int, n: int, degree: int) -> list[int]:
 
 # --- worker -----------------------------------------------------------------------------------
 def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
-           round_timeout: float) -> int:
+           round_timeout: float) -> int:  # noqa: ARG001 - the raw loop has no deadline (see below)
     import zenoh
 
     from common.zenoh_transport import open_session
 
     stop = StopFlag()
     nbrs = neighbours(i, n, degree)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
     session = open_session(opts)
     entities = []
     try:
-        def on_link(sample: zenoh.Sample) -> None:
-            inbox.put(_HEADER.unpack_from(sample.payload.to_bytes())[0])
-
         go = queue.SimpleQueue()
-        entities.append(session.declare_subscriber(f"{PREFIX}/link/*/{i}", on_link))
+        links = session.declare_subscriber(f"{PREFIX}/link/*/{i}", zenoh.handlers.FifoChannel(4096))
+        entities.append(links)
+        inbox = links.handler
         entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
         pubs = [session.declare_publisher(f"{PREFIX}/link/{i}/{j}",
                                           congestion_control=zenoh.CongestionControl.BLOCK)
@@ -90,22 +89,13 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
             payload = _HEADER.pack(r, i) + _PAD
             for p in pubs:
                 p.put(payload)
-            deadline = time.monotonic() + round_timeout
+            # zenoh's recv has no timeout: a worker stuck here is killed by the launcher
             while received.get(r, 0) < need:
-                try:
-                    got = inbox.get(timeout=0.1)
-                except queue.Empty:
-                    if stop.is_set() or time.monotonic() > deadline:
-                        ok = False
-                        break
-                    continue
+                got = _HEADER.unpack_from(inbox.recv().payload.to_bytes())[0]
                 received[got] = received.get(got, 0) + 1
-            if not ok:
-                break
             received.pop(r, None)
         elapsed = time.perf_counter() - t_start
-        result = {"id": i, "ok": ok, "rounds": rounds if ok else r - warmup, "elapsed": elapsed,
-                  "pid": os.getpid()}
+        result = {"id": i, "ok": ok, "rounds": rounds, "elapsed": elapsed, "pid": os.getpid()}
         session.put(f"{PREFIX}/result/{i}", json.dumps(result).encode(),
                     congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.2)  # let the result leave before the session closes
@@ -132,9 +122,9 @@ def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts
     nbrs = neighbours(i, n, degree)
     received: dict[int, int] = {}
     go: list = []
-    t = ZenohTransport(opts, name=f"bench-{i}")
+    t = ZenohTransport(opts, name=f"bench-{i}", channel=True)  # as the shells run a lockstep node
     try:
-        t.subscribe(f"{PREFIX}/link/*/{i}", lambda k, m: received.__setitem__(m.l, received.get(m.l, 0) + 1))
+        t.subscribe(f"{PREFIX}/link/*/{i}", lambda k, m: received.__setitem__(m.l, received.get(m.l, 0) + 1), hot=True)
         t.subscribe(f"{PREFIX}/go", lambda k, m: go.append(1))
         t.declare_liveliness(f"{PREFIX}/alive/{i}")
         go_deadline = time.monotonic() + GO_TIMEOUT

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.randomness import gaussian
+
 STATE_DIM = 4
 
 #: F of Section VI: position and heading integrate, velocity is reset by the input each step.
@@ -34,7 +36,7 @@ def drift(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
 
 def step(x: np.ndarray, u: np.ndarray, dt: float, Q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One true step of eq. (1) with process noise drawn from ``rng``."""
-    return drift(x, u, dt) + rng.multivariate_normal(np.zeros(len(x)), Q)
+    return drift(x, u, dt) + gaussian(rng, Q)
 
 
 def position3d(x: np.ndarray, altitude: float = 0.0) -> np.ndarray:

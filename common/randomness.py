@@ -23,3 +23,30 @@ def stream(seed: int, name: str) -> np.random.Generator:
 def robot_stream(seed: int, robot: int) -> np.random.Generator:
     idx = _FIRST_ROBOT + robot
     return np.random.default_rng(np.random.SeedSequence(seed).spawn(idx + 1)[idx])
+
+
+# --- Gaussian draws ------------------------------------------------------------------------------
+_FACTORS: dict[tuple[tuple[int, ...], bytes], np.ndarray] = {}
+_MAX_FACTORS = 256  # a run has Q and one R per robot, R changing only at deterioration events
+
+
+def _factor(cov: np.ndarray) -> np.ndarray:
+    """``u sqrt(s)`` of the SVD ``cov = u diag(s) vh``, cached by the matrix's bytes."""
+    key = (cov.shape, cov.tobytes())
+    f = _FACTORS.get(key)
+    if f is None:
+        u, s, _ = np.linalg.svd(cov)
+        f = (u * np.sqrt(s)).T
+        if len(_FACTORS) >= _MAX_FACTORS:
+            _FACTORS.clear()
+        _FACTORS[key] = f
+    return f
+
+
+def gaussian(rng: np.random.Generator, cov: np.ndarray) -> np.ndarray:
+    """A draw of N(0, cov): bit for bit what ``rng.multivariate_normal(zeros, cov)`` returns (the
+    same standard normals times the same SVD factor), and the same use of the stream, without
+    its SVD and positive-semidefiniteness check on every call (40 us -> 3 us for a 4 x 4 cov)."""
+    cov = np.asarray(cov, dtype=float)
+    d = cov.shape[0]
+    return (np.zeros(d) + rng.standard_normal((1, d)) @ _factor(cov)).reshape(d)

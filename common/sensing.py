@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.randomness import gaussian
+
 
 def in_range(robot_position: np.ndarray, target_position: np.ndarray, d_sen: float) -> bool:
     """Whether the target is inside the robot's sensing disc (closed ball of radius d_sen)."""
@@ -12,7 +14,7 @@ def in_range(robot_position: np.ndarray, target_position: np.ndarray, d_sen: flo
 
 def measure(x: np.ndarray, H: np.ndarray, R: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """z = H x + v, v ~ N(0, R) (the measurement model of Section III.A)."""
-    return H @ x + rng.multivariate_normal(np.zeros(H.shape[0]), R)
+    return H @ x + gaussian(rng, R)
 
 
 def deteriorate(R: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:

@@ -44,3 +44,19 @@ def test_a_heartbeat_that_never_comes_costs_one_grace_then_is_not_waited_for():
     for i in (0, 1):
         node.on_message(KEYS.heartbeat(i), hb(1, i, [0, 0, 5]), 0.7)
     assert epochs(node.on_message(KEYS.ack, EpochAck(1, 0), 0.71)) == [2]  # robot 2 no longer awaited
+
+
+def test_gaussian_draws_equal_numpys_multivariate_normal_bit_for_bit():
+    """The target's fast noise (one cached SVD factor per covariance) is numpy's draw exactly,
+    and it uses the stream exactly as much: runs recorded before it are reproduced."""
+    from common.randomness import gaussian
+
+    rs = np.random.default_rng(3)
+    for t in range(200):
+        d = int(rs.integers(1, 7))
+        a = rs.standard_normal((d, d))
+        cov = a @ a.T + 0.1 * np.eye(d) if t % 5 else np.diag(np.r_[0.0, np.ones(d - 1)])  # PD, or singular PSD
+        r1, r2 = np.random.default_rng(t), np.random.default_rng(t)
+        for _ in range(5):
+            assert np.array_equal(r1.multivariate_normal(np.zeros(d), cov), gaussian(r2, cov))
+        assert r1.random() == r2.random()

@@ -11,13 +11,19 @@ from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # runnable from a checkout without installing, like the other benches
+    sys.path.insert(0, str(ROOT))
 
-from common import config, graphs
-from common.fusion import TeamFilter
-from common.runner import run_in_memory
+import numpy as np  # noqa: E402
+
+from common import config, graphs  # noqa: E402
+from common.fusion import TeamFilter  # noqa: E402
+from common.runner import run_in_memory  # noqa: E402
 
 
 def matrix_form_epochs_per_s(s: config.Scenario, T: int) -> float:

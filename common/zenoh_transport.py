@@ -351,29 +351,27 @@ class ZenohTransport:
 
     def _poll_channel(self, timeout: float | None) -> int:
         """:meth:`poll` with a hot channel: drain the callback queue and the channel; if both are
-        empty, block on the channel (a cold message or the ticker wakes it within ``_TICK``)."""
+        empty, block on the channel (a cold message or the ticker wakes it within ``_TICK``).
+        Once per message or so, so it avoids exceptions and calls it does not need."""
         end = None if timeout is None else time.monotonic() + max(0.0, timeout)
-        channel = self._channel
+        channel, pending, take = self._channel, self._queue, self._take
         done = 0
         while True:
-            while True:
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                done += self._admit(item)
+            while not pending.empty():  # only this thread takes from it
+                done += self._admit(pending.get_nowait())
             sample = channel.try_recv()
             while sample is not None:
-                done += self._take(sample)
+                done += take(sample)
                 sample = channel.try_recv()
-            done += self._release_due()
+            if self._held:
+                done += self._release_due()
             if done or self._closed or (end is not None and time.monotonic() >= end):
                 return done
             try:
                 sample = channel.recv()
             except Exception:  # the subscriber is gone (closing)
                 return done
-            done += self._take(sample)
+            done += take(sample)
 
     def _take(self, sample: zenoh.Sample) -> int:
         """Decode, check and dispatch one sample of the hot channel (a wake-up is skipped)."""
@@ -391,7 +389,7 @@ class ZenohTransport:
         except Exception as exc:
             self._count_malformed(key, f"{type(exc).__name__}: {exc}")
             return 0
-        return self._admit((0, self._channel_handler, key, msg, time.monotonic()))
+        return self._admit((0, self._channel_handler, key, msg, time.monotonic() if self.link is not None else 0.0))
 
     def _enqueue(self, item: tuple) -> None:
         """From a callback thread: queue a message for ``poll`` and wake a ``poll`` blocked on the channel."""

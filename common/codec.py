@@ -207,7 +207,10 @@ def _encode_consensus(m: Consensus) -> bytes:
     if type(sa) is not float:
         if isinstance(sa, (bool, np.bool_)) or not isinstance(sa, (int, float, np.integer, np.floating)):
             raise EncodeError(f"field 'sent_at': expected a float, got {type(sa).__name__}")
-        sa = float(sa)
+        try:
+            sa = float(sa)
+        except OverflowError as exc:
+            raise EncodeError(f"field 'sent_at': {exc}") from exc
     if m.d_omega is None and m.d_q is None and m.indicator is None:
         d_om = d_q = ind = None
     elif m.d_omega is None or m.d_q is None or m.indicator is None:
@@ -215,10 +218,13 @@ def _encode_consensus(m: Consensus) -> bytes:
     else:
         d_om, d_q = _f64_bytes(m.d_omega, "d_omega", (s, s)), _f64_bytes(m.d_q, "d_q", (s,))
         ind = _f64_bytes(m.indicator, "indicator", None)
-    return msgpack.packb(["cons", SCHEMA_VERSION, _int_field(m.plan_ver, "plan_ver"), _int_field(m.k, "k"),
-                          _int_field(m.l, "l"), _int_field(m.sender, "sender"), _int_field(m.receiver, "receiver"),
-                          sa, _f64_bytes(m.omega, "omega", (s, s)), _f64_bytes(q, "q", (s,)), d_om, d_q, ind],
-                         use_bin_type=True)
+    try:
+        return msgpack.packb(["cons", SCHEMA_VERSION, _int_field(m.plan_ver, "plan_ver"), _int_field(m.k, "k"),
+                              _int_field(m.l, "l"), _int_field(m.sender, "sender"),
+                              _int_field(m.receiver, "receiver"), sa, _f64_bytes(m.omega, "omega", (s, s)),
+                              _f64_bytes(q, "q", (s,)), d_om, d_q, ind], use_bin_type=True)
+    except (OverflowError, TypeError, ValueError) as exc:  # an int beyond 64 bits, say
+        raise EncodeError(f"Consensus: cannot encode: {exc}") from exc
 
 
 def encode(msg: Any) -> bytes:

@@ -11,10 +11,11 @@ With ``channel=True`` one subscription, the node's hot one (a robot's links, the
 the base station and the target), is served without a Python callback thread: zenoh pushes its
 samples into a FIFO channel that ``poll`` drains and decodes in the caller's thread. That saves
 a thread hand-off (and a GIL hand-off) per message: +15-25 % rounds per second on a 2-core box
-(BENCHMARKS.md). zenoh's ``recv`` has no timeout, so the other subscriptions' callbacks, and a
-ticker thread every ``_TICK`` seconds, wake it with an empty session-local put on a key of the
-hot subscription (``_wake`` in place of its first wildcard chunk); such a put never leaves the
-process. ``poll(timeout)`` may then return up to ``_TICK`` late, which is why the shells use
+(BENCHMARKS.md). zenoh's ``recv`` has no timeout, so while ``poll`` is blocked on the channel
+the other subscriptions' callbacks, and a ticker thread every ``_TICK`` seconds, wake it with an
+empty session-local put on a key of the hot subscription (``_wake`` in place of its first
+wildcard chunk); such a put never leaves the process, and none is made while ``poll`` runs, so
+wake-ups never pile up in the channel. ``poll(timeout)`` may then return up to ``_TICK`` late, which is why the shells use
 the channel only in lockstep mode.
 
 Validation
@@ -237,6 +238,7 @@ class ZenohTransport:
         self._channel: Any = None  # the hot subscription's FIFO handler
         self._channel_handler: Handler | None = None
         self._wake_key: str | None = None
+        self._sleeping = False  # poll is blocked (or about to block) on the channel
         self._ticker: threading.Thread | None = None
         if session is None:
             self.session = open_session(self.opts)
@@ -367,10 +369,19 @@ class ZenohTransport:
                 done += self._release_due()
             if done or self._closed or (end is not None and time.monotonic() >= end):
                 return done
+            # Block on the channel. Callbacks and the ticker wake it only while _sleeping is set,
+            # so wake-ups never pile up in the channel; the queue is checked again after setting
+            # it, so an item queued since the drain above is never left waiting for a tick.
+            self._sleeping = True
+            if not pending.empty():
+                self._sleeping = False
+                continue
             try:
                 sample = channel.recv()
             except Exception:  # the subscriber is gone (closing)
                 return done
+            finally:
+                self._sleeping = False
             done += take(sample)
 
     def _take(self, sample: zenoh.Sample) -> int:
@@ -394,7 +405,7 @@ class ZenohTransport:
     def _enqueue(self, item: tuple) -> None:
         """From a callback thread: queue a message for ``poll`` and wake a ``poll`` blocked on the channel."""
         self._queue.put(item)
-        if self._wake_key is not None:
+        if self._sleeping:
             self._wake()
 
     def _wake(self) -> None:
@@ -406,7 +417,7 @@ class ZenohTransport:
     def _tick_loop(self) -> None:
         while not self._closed:
             time.sleep(_TICK)
-            if not self._closed:
+            if self._sleeping and not self._closed:
                 self._wake()
 
     def close(self) -> None:
@@ -421,11 +432,21 @@ class ZenohTransport:
         self._queryables.clear()
         self._tokens.clear()
         self._publishers.clear()
+        channel, self._channel = self._channel, None
+        if channel is not None:  # empty it, so that no zenoh thread stays blocked on a full channel
+            try:
+                while channel.try_recv() is not None:
+                    pass
+            except Exception:
+                pass
         for e in entities:
             try:
                 e.undeclare()
             except Exception as exc:  # the session may already be gone
                 log.debug("%s: undeclare failed: %s", self.name, exc)
+        del channel
+        if self._ticker is not None and self._ticker is not threading.current_thread():
+            self._ticker.join(timeout=2 * _TICK)
         if self._own_session:
             try:
                 self.session.close()

@@ -388,3 +388,7 @@ def test_consensus_compact_encoder_checks_shapes():
                                d_omega=np.eye(2)))
     with pytest.raises(EncodeError, match="not numeric"):
         codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.array([["a"]]), q=np.zeros(1)))
+    for over in ({"k": 2 ** 64}, {"plan_ver": -2 ** 63 - 1}, {"sent_at": 10 ** 400}):  # beyond msgpack and float64
+        fields = dict(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2), sent_at=0.0)
+        with pytest.raises(EncodeError):
+            codec.encode(Consensus(**{**fields, **over}))

@@ -405,3 +405,53 @@ def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
         assert b.poll(0.2) == 0
         assert 0.19 <= time.monotonic() - t0 < 0.2 + 0.2
         assert b.stats.malformed == 2 and len(hot) == 50
+
+
+class _FakeSample:
+    def __init__(self, key: str, data: bytes):
+        self.key_expr, self.payload = key, self
+
+    def to_bytes(self) -> bytes:
+        return b""
+
+
+class _RacingChannel:
+    """A channel whose first drain races with a callback: an item is queued and a wake-up
+    consumed after the poll looked at its queue."""
+
+    def __init__(self, transport, item):
+        self.t, self.item, self.calls, self.blocked_with_pending = transport, item, 0, False
+
+    def try_recv(self):
+        self.calls += 1
+        if self.calls == 1:
+            self.t._queue.put(self.item)  # a callback's enqueue ...
+            return _FakeSample(self.t._wake_key, b"")  # ... and its wake-up, eaten by the drain
+        return None
+
+    def recv(self):
+        self.blocked_with_pending = not self.t._queue.empty()
+        return _FakeSample(self.t._wake_key, b"")
+
+
+def test_channel_poll_does_not_block_with_a_queued_message():
+    """A message queued by a callback while poll drained the channel is dispatched at once,
+    not at the next tick; and wake-ups are only sent while poll is blocked."""
+    class _Session:
+        puts: list = []
+
+        def put(self, key, data, **kw):
+            self.puts.append(key)
+
+    session = _Session()
+    t = ZenohTransport(session=session, own_session=False, channel=True, name="fake")
+    got = []
+    t._wake_key = "rt/link/_wake/3"
+    t._channel = _RacingChannel(t, (0, lambda k, m: got.append(m), "rt/plan", "plan", 0.0))
+    try:
+        assert t.poll(1.0) == 1 and got == ["plan"]
+        assert not t._channel.blocked_with_pending
+        t._enqueue((0, lambda k, m: got.append(m), "rt/plan", "again", 0.0))  # poll not blocked: no wake-up
+        assert session.puts == []
+    finally:
+        t.close()

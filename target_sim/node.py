@@ -1,9 +1,16 @@
 """Target node logic: the ground truth, every robot's measurement, and the epoch clock.
 
 Sans I/O: handlers return the messages to publish. In **lockstep** the target starts epoch 0
-on the launcher's ``go`` and epoch k+1 when the base station acknowledges epoch k (its
-``EpochAck`` carries the newest plan version, which the measurements of k+1 then require). In
-**realtime** it starts an epoch every 1 / rate_hz seconds, whatever the team is doing.
+on the launcher's ``go`` and epoch k+1 once every live robot's heartbeat of k is in (the poses
+that k+1 is sensed from) and, when a new plan may follow epoch k, the base station's
+acknowledgement of k: its ``EpochAck`` carries the newest plan version, which the measurements
+of k+1 then require. A plan can only follow an epoch in which a sensor deteriorated (the target
+applies the deteriorations itself, so it knows those epochs) or a node came or went (repairs, a
+restarted base station): only then does the target wait for the ack, and every other epoch
+starts one message hop sooner (heartbeats -> target, instead of heartbeats -> base station ->
+ack -> target). The measurements name the same plan version either way: between two plans every
+ack names the same one. In **realtime** it starts an epoch every 1 / rate_hz seconds, whatever
+the team is doing.
 
 Faults (issue 7), lockstep only: when the base station's token has vanished (or it missed a
 deadline and has not acknowledged since), the target paces the epochs itself: epoch k+1 starts
@@ -27,6 +34,9 @@ from common.transport import Outgoing
 from target_sim.schedule import deterioration_schedule
 
 log = logging.getLogger(__name__)
+
+#: after a node comes or goes, this many epochs wait for the base station's ack as well
+_CAUTIOUS_EPOCHS = 3
 
 
 class TargetNode:
@@ -68,7 +78,9 @@ class TargetNode:
         self.seen_alive: set[str] = set()
         self.gone: set[str] = set()  # "base" and robot labels whose tokens vanished
         self.base_silent = False  # missed the ack deadline, no ack since
-        self.stats = {"ignored": 0, "ack_timeouts": 0, "self_paced": 0}
+        self._deteriorated_k = -1  # the last epoch at which a sensor deteriorated
+        self._liveliness_k: int | None = None  # the epoch at the last node that came or went
+        self.stats = {"ignored": 0, "ack_timeouts": 0, "self_paced": 0, "acks_awaited": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.control, self.keys.ack, self.keys.all_heartbeats]
@@ -85,6 +97,7 @@ class TargetNode:
         name = "base" if parts[-2] == "base" else (parts[-1] if parts[-2] == "robot" else None)
         if name is None:
             return []
+        self._liveliness_k = self.k  # a repair or a restarted base station may publish a plan
         if alive:
             self.seen_alive.add(name)
             self.gone.discard(name)
@@ -129,7 +142,7 @@ class TargetNode:
                 self._unposed.discard(msg.robot)
                 if msg.k == self.k:
                     self._hb_of_k.add(msg.robot)
-                    if self.lockstep and self._acked_k == self.k:
+                    if self.lockstep and (self._acked_k == self.k or not self._ack_required()):
                         return self._advance_when_posed(now)
                     return self._maybe_self_pace(now)
             else:
@@ -137,6 +150,13 @@ class TargetNode:
             return []
         self.stats["ignored"] += 1
         return []
+
+    def _ack_required(self) -> bool:
+        """Lockstep: whether epoch k+1 waits for the base station's ack of k, because a plan may
+        follow k: a sensor deteriorated at k, or a node came or went in the last
+        ``_CAUTIOUS_EPOCHS`` epochs (a repair plan, a restarted base station learning versions)."""
+        return (self.k == self._deteriorated_k
+                or (self._liveliness_k is not None and self.k <= self._liveliness_k + _CAUTIOUS_EPOCHS))
 
     def _advance_when_posed(self, now: float, force: bool = False) -> Outgoing:
         """Lockstep: start k+1 once the base station has acknowledged k *and* this node holds every
@@ -181,6 +201,8 @@ class TargetNode:
             self.running = False
             self.finished = True
             return [(self.keys.control, Control("end", value=float(self.k)))]
+        if self.lockstep and self.k >= 0 and self._ack_required():
+            self.stats["acks_awaited"] += 1
         self.k += 1
         self._next_epoch_at += self.period
         self._emitted_at = now
@@ -195,8 +217,10 @@ class TargetNode:
         scale = self.scenario.deterioration.scale
         for r in self._events_by_epoch.get(k, []):
             self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, scale)
+            self._deteriorated_k = k
         for r, s in self._injected:
             self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, s)
+            self._deteriorated_k = k
         self._injected.clear()
         position = dynamics.position3d(self.x, self.scenario.target.altitude)
         out: Outgoing = [(self.keys.truth, Truth(k, self.x.copy(), position))]

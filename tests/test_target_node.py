@@ -41,9 +41,43 @@ def test_a_heartbeat_that_never_comes_costs_one_grace_then_is_not_waited_for():
     node.on_message(KEYS.ack, EpochAck(0, 0), 0.02)
     assert node.on_tick(0.3) == []
     assert epochs(node.on_tick(0.6)) == [1]  # grace = min(1 s, lockstep_timeout) after the ack
-    for i in (0, 1):
-        node.on_message(KEYS.heartbeat(i), hb(1, i, [0, 0, 5]), 0.7)
-    assert epochs(node.on_message(KEYS.ack, EpochAck(1, 0), 0.71)) == [2]  # robot 2 no longer awaited
+    node.on_message(KEYS.heartbeat(0), hb(1, 0, [0, 0, 5]), 0.7)
+    # robot 2 is no longer awaited, and no plan can follow epoch 1 (no deterioration, nobody came
+    # or went): epoch 2 starts at the last awaited heartbeat, without the ack
+    assert epochs(node.on_message(KEYS.heartbeat(1), hb(1, 1, [0, 0, 5]), 0.71)) == [2]
+
+
+def _run_epoch(node, k, n, t, ack_ver=None):
+    """Every robot's heartbeat of k, then (optionally) the ack; returns what the target emitted."""
+    out = []
+    for i in range(n):
+        out += node.on_message(KEYS.heartbeat(i), hb(k, i, [0, 0, 5]), t)
+    if ack_ver is not None:
+        out += node.on_message(KEYS.ack, EpochAck(k, ack_ver), t + 0.001)
+    return out
+
+
+def test_the_ack_is_awaited_only_after_an_epoch_that_a_plan_may_follow():
+    """A plan follows only a deterioration or a node that came or went: then the next epoch waits
+    for the ack and its measurements name the ack's plan version; otherwise the heartbeats suffice."""
+    s = config.load(overrides={"team": {"n": 3}, "deterioration": {"mode": "none"}})
+    node = TargetNode(s)
+    node.on_message(KEYS.control, Control("go"), 0.0)
+    assert epochs(_run_epoch(node, 0, 3, 0.1)) == [1]  # nothing happened at 0: no ack needed
+    node.on_message(KEYS.control, Control("deteriorate", robot=1, value=1.0), 0.15)
+    assert epochs(_run_epoch(node, 1, 3, 0.2)) == [2]  # applied at 2
+    out = _run_epoch(node, 2, 3, 0.3)
+    assert epochs(out) == []  # robot 1's sensor deteriorated at 2: a plan may follow
+    out = node.on_message(KEYS.ack, EpochAck(2, 1), 0.31)
+    assert epochs(out) == [3] and {m.plan_ver for _, m in out if isinstance(m, Measurement)} == {1}
+    assert epochs(_run_epoch(node, 3, 3, 0.4)) == [4]  # and then the heartbeats suffice again
+    # a robot's token comes and goes: the next epochs wait for the ack (a repair plan may come)
+    node.on_liveliness(KEYS.alive("robot", 2), True, 0.45)
+    for k in range(4, 4 + 4):
+        assert epochs(_run_epoch(node, k, 3, 0.5 + k)) == []
+        assert epochs(node.on_message(KEYS.ack, EpochAck(k, 1), 0.6 + k)) == [k + 1]
+    assert epochs(_run_epoch(node, 8, 3, 9.0)) == [9]
+    assert node.stats["acks_awaited"] == 5
 
 
 def test_gaussian_draws_equal_numpys_multivariate_normal_bit_for_bit():

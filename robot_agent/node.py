@@ -122,6 +122,7 @@ class RobotNode:
         self._link_keys: dict[int, str] = {}  # j -> key of the link self -> j
         self._queued_measurements: dict[int, Measurement] = {}
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
+        self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
                       "wrong_rule": 0}
@@ -296,6 +297,7 @@ class RobotNode:
         # drop buffered messages of epochs that are over
         for key in [key for key in self._buffer if key[0] < k]:
             self.stats["stale"] += len(self._buffer.pop(key))
+            self._early.discard(key)
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch
         out = self._send_round(now)
@@ -332,9 +334,13 @@ class RobotNode:
             if msg.plan_ver != self.plan.ver:
                 self.stats["wrong_plan"] += 1
                 return []
-        self._buffer.setdefault((msg.k, msg.l), {})[msg.sender] = msg
-        if msg.k == self.k and msg.l == self.l:
-            return self._advance(now)
+        slot = (msg.k, msg.l)
+        self._buffer.setdefault(slot, {})[msg.sender] = msg
+        if msg.k == self.k:
+            if msg.l == self.l:
+                return self._advance(now)
+        else:
+            self._early.add(slot)  # an epoch not started yet: checked against its plan when it starts
         return []
 
     def _fits_rule(self, msg: Consensus) -> bool:
@@ -347,17 +353,22 @@ class RobotNode:
         """Run every round whose neighbour values are all in (or whose deadline has passed)."""
         out: Outgoing = []
         while self.in_epoch:
-            got = self._buffer.get((self.k, self.l), {})
-            # validate what was buffered before this epoch's plan was known
-            for j in [j for j, m in got.items() if j not in self.neigh or m.plan_ver != self.plan.ver]:
-                self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
-                del got[j]
-            waiting = [j for j in self.neigh if j not in got and j not in self.gone and j not in self.silent]
+            slot = (self.k, self.l)
+            got = self._buffer.get(slot, {})
+            if slot in self._early:
+                # validate what was buffered before this epoch's plan was known
+                self._early.discard(slot)
+                for j in [j for j, m in got.items() if j not in self.neigh or m.plan_ver != self.plan.ver]:
+                    self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
+                    del got[j]
+            # every message in got is from a neighbour of this epoch's plan: all in when as many
+            waiting = [] if len(got) == len(self.neigh) else [
+                j for j in self.neigh if j not in got and j not in self.gone and j not in self.silent]
             if waiting and not force:
                 break
             if force and self.lockstep:
                 self.silent.update(waiting)  # a frozen neighbour: not waited for again until heard from
-            lost = sum(1 for j in self.neigh if j not in got)
+            lost = len(self.neigh) - len(got)
             if lost:
                 self.missing += lost
                 self.stats["missing"] += lost

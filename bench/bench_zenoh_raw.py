@@ -248,6 +248,12 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                     got.append(results.get(timeout=0.2))
                 except queue.Empty:
                     if all(p.poll() is not None for p in procs[1:]):
+                        # every worker is gone: a result may still be on its way through the router
+                        try:
+                            while len(got) < n:
+                                got.append(results.get(timeout=2.0))
+                        except queue.Empty:
+                            pass
                         break
         finally:
             for e in ents:

@@ -64,7 +64,8 @@ def performance_figure(results: dict, cfg, kind: str, path: Path) -> Path:
         axes[1, col].set_xlabel("epoch k (dt = 0.1 s)")
     axes[1, -1].legend(loc="upper left", fontsize=8)
     title = "random robot at each event" if kind == "random" else "the same robot at every event (worst case)"
-    fig.suptitle(f"Mean over {cfg.sequences} sequences (band: inter-quartile range) — {title}")
+    # two lines: one team size makes the figure narrower than the title on one line
+    fig.suptitle(f"Mean over {cfg.sequences} sequences (band: inter-quartile range)\n{title}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -135,10 +135,7 @@ class BranchAndBound:
         stats = {"solves": 0, "nodes": 0, "lazy_resolves": 0}
 
         def pi_of(F) -> np.ndarray:
-            Pi = prev.copy()
-            p = cand[list(F)]
-            Pi[iu[p], ju[p]] = Pi[ju[p], iu[p]] = True
-            return Pi
+            return pi_of_pairs(prev, iu, ju, cand[list(F)])
 
         def support_sdp(F):
             U = u_prev.copy()
@@ -155,10 +152,9 @@ class BranchAndBound:
                 raise _Abort(sol.message, stats["nodes"], stats["solves"], t0)
             return sol
 
-        if _components(pi_of(range(len(cand)))) > 1 or _components(prev) - 1 > k:
-            return finish(inst, INFEASIBLE, None, None, float("nan"), 0, 0, t0, "bnb",
-                          message=f"no connected graph within {inst.n_e} edge changes of the "
-                                  f"previous one ({_components(prev)} components)")
+        unreachable = _unreachable(inst, prev, pi_of(range(len(cand))), k, t0)
+        if unreachable is not None:
+            return unreachable
 
         best_val, best_A, best_Pi = float("inf"), None, None
         # Evaluated supports H (connected, with multipliers): v(H) and lambda^H on the
@@ -171,15 +167,7 @@ class BranchAndBound:
         def history_bound(F, start, r) -> float:
             if not v_hist:
                 return -float("inf")
-            fsum = lam_mat[:, list(F)].sum(axis=1) if F else 0.0
-            suffix = lam_mat[:, start:]
-            if r == 0 or suffix.shape[1] == 0:
-                top = 0.0
-            elif suffix.shape[1] <= r:
-                top = suffix.sum(axis=1)
-            else:
-                top = np.partition(suffix, suffix.shape[1] - r, axis=1)[:, -r:].sum(axis=1)
-            return float(np.max(np.asarray(v_hist) - A_EDGE_MAX * (fsum + top)))
+            return float(np.max(np.asarray(v_hist) - A_EDGE_MAX * _subtree_sums(lam_mat, F, start, r)))
 
         def cut(b: float) -> bool:
             return np.isfinite(best_val) and b >= best_val - rel_tol * max(1.0, abs(best_val))
@@ -254,11 +242,8 @@ class BranchAndBound:
                     pruned_min = min(pruned_min, b)
                     continue
                 G = F + (j,)
-                if not connected:
-                    # the subtree must be able to become connected (Theorem 1)
-                    if (_components(pi_of(G)) - 1 > r - 1
-                            or _components(pi_of(G + tuple(range(j + 1, len(cand))))) > 1):
-                        continue
+                if not connected and not _can_connect(pi_of, G, r - 1, len(cand)):
+                    continue
                 heapq.heappush(heap, (b, negdepth - 1, next(tie), G, j + 1))
 
         nodes, solves = stats["nodes"], stats["solves"]
@@ -303,17 +288,13 @@ class BranchAndBound:
         k = min(inst.n_e, nc)
         stats = {"solves": 0, "nodes": 0, "newton": 0, "pruned_leaves": 0, "infeasible": 0,
                  "certified_infeasible": 0}
-        if _components(pi_of_pairs(prev, iu, ju, cand)) > 1 or _components(prev) - 1 > k:
-            return finish(inst, INFEASIBLE, None, None, float("nan"), 0, 0, t0, "bnb",
-                          message=f"no connected graph within {inst.n_e} edge changes of the "
-                                  f"previous one ({_components(prev)} components)")
+        unreachable = _unreachable(inst, prev, pi_of_pairs(prev, iu, ju, cand), k, t0)
+        if unreachable is not None:
+            return unreachable
         leaf = LaplacianLeaf(inst.kind, inst.omega0, inst.robot, inst.mu, inst.eps)
 
         def pi_of(F) -> np.ndarray:
-            Pi = prev.copy()
-            p = cand[list(F)]
-            Pi[iu[p], ju[p]] = Pi[ju[p], iu[p]] = True
-            return Pi
+            return pi_of_pairs(prev, iu, ju, cand[list(F)])
 
         # certificate history: bounds v >= V - sum(LAM over the support's candidates)
         V = np.zeros(0)
@@ -322,29 +303,19 @@ class BranchAndBound:
         C0 = np.zeros(0)
         CM = np.zeros((0, nc))
 
-        def subtree_sum(M, F, start, r):
-            """Row-wise sum over F plus the r largest entries of M[:, start:]."""
-            fsum = M[:, list(F)].sum(axis=1) if F else np.zeros(M.shape[0])
-            suffix = M[:, start:]
-            if r == 0 or suffix.shape[1] == 0:
-                return fsum
-            if suffix.shape[1] <= r:
-                return fsum + suffix.sum(axis=1)
-            return fsum + np.partition(suffix, suffix.shape[1] - r, axis=1)[:, -r:].sum(axis=1)
-
         def bound_of(F, start, r) -> float:
             if not len(V):
                 return -float("inf")
-            return float(np.max(V - subtree_sum(LAM, F, start, r)))
+            return float(np.max(V - _subtree_sums(LAM, F, start, r)))
 
         def certified_infeasible(F, start, r) -> bool:
-            return bool(len(C0)) and bool(np.any(C0 + subtree_sum(CM, F, start, r) < 0))
+            return bool(len(C0)) and bool(np.any(C0 + _subtree_sums(CM, F, start, r) < 0))
 
         def feas_slack(F) -> float:
             """Heuristic order when no bound exists yet: most 'feasible-looking' first."""
             if not len(C0):
                 return 0.0
-            return float(np.min(C0 + subtree_sum(CM, F, len(cand), 0)))
+            return float(np.min(C0 + _subtree_sums(CM, F, len(cand), 0)))
 
         best_val, best_A, best_Pi = float("inf"), None, None
         starts: dict[tuple, tuple] = {}  # F -> (pairs, warm start) of evaluated feasible nodes
@@ -453,11 +424,8 @@ class BranchAndBound:
                 child_bad = c + fsum + mu_c[js] + _suffix_top_sums(mu_c, r - 1)[js] < 0
             for j, b, bad in zip(js.tolist(), child_b.tolist(), child_bad.tolist()):
                 G = F + (j,)
-                if not connected:
-                    # the subtree must be able to become connected (Theorem 1)
-                    if (_components(pi_of(G)) - 1 > r - 1
-                            or _components(pi_of(G + tuple(range(j + 1, nc)))) > 1):
-                        continue
+                if not connected and not _can_connect(pi_of, G, r - 1, nc):
+                    continue
                 if cut(b):
                     pruned_min = min(pruned_min, b)
                     continue
@@ -482,7 +450,7 @@ class BranchAndBound:
         # O(open nodes x history x candidates), which is too slow at n = 50, n_e = 3)
         open_min = min((h[0] for h in heap), default=float("inf"))
         if heap and len(V):
-            glob = float(np.max(V - subtree_sum(LAM, (), 0, k)))
+            glob = float(np.max(V - _subtree_sums(LAM, (), 0, k)))
             open_min = min(max(h[0], glob) for h in heap)
         bound_min = min(best_val, low_eval, pruned_min, open_min)
         return finish(inst, status, best_A, best_Pi, sign * bound_min, nodes, solves, t0, "bnb",
@@ -502,6 +470,37 @@ def pi_of_pairs(prev, iu, ju, pairs):
     Pi = prev.copy()
     Pi[iu[pairs], ju[pairs]] = Pi[ju[pairs], iu[pairs]] = True
     return Pi
+
+
+def _subtree_sums(M: np.ndarray, F, start: int, r: int) -> np.ndarray:
+    """Row-wise: the sum of M over the chosen candidates F plus the r largest entries of
+    M[:, start:] (the worst case over the candidates a subtree may still add)."""
+    fsum = M[:, list(F)].sum(axis=1) if F else np.zeros(M.shape[0])
+    suffix = M[:, start:]
+    if r == 0 or suffix.shape[1] == 0:
+        return fsum
+    if suffix.shape[1] <= r:
+        return fsum + suffix.sum(axis=1)
+    return fsum + np.partition(suffix, suffix.shape[1] - r, axis=1)[:, -r:].sum(axis=1)
+
+
+def _can_connect(pi_of, G: tuple, r: int, nc: int) -> bool:
+    """Whether the subtree of G (which may still add r candidates after its last, G[-1]) can
+    reach a connected graph (Theorem 1): its components must be joinable with r additions, and
+    adding every later candidate must connect it."""
+    return (_components(pi_of(G)) - 1 <= r
+            and _components(pi_of(G + tuple(range(G[-1] + 1, nc)))) <= 1)
+
+
+def _unreachable(inst: Instance, prev: np.ndarray, Pi_all: np.ndarray, k: int, t0: float) -> MISDPResult | None:
+    """The INFEASIBLE result when no connected graph is within the budget (Theorem 1), else None:
+    even with every candidate added the graph is disconnected, or joining its components needs
+    more than k additions."""
+    if _components(Pi_all) > 1 or _components(prev) - 1 > k:
+        return finish(inst, INFEASIBLE, None, None, float("nan"), 0, 0, t0, "bnb",
+                      message=f"no connected graph within {inst.n_e} edge changes of the "
+                              f"previous one ({_components(prev)} components)")
+    return None
 
 
 class _Abort(Exception):

@@ -324,6 +324,11 @@ class Link:
         _require("link.jitter_ms", _num(self.jitter_ms) and self.jitter_ms >= 0, f"must be >= 0, got {self.jitter_ms!r}")
         _require("link.loss", _num(self.loss) and 0 <= self.loss < 1, f"must be in [0, 1), got {self.loss!r}")
 
+    @property
+    def active(self) -> bool:
+        """Whether the link is anything but perfect."""
+        return self.delay_ms > 0 or self.jitter_ms > 0 or self.loss > 0
+
 
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,

@@ -11,40 +11,26 @@ between robots I and J (both directions); links not named use the scenario's ``[
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Iterable
 
 import numpy as np
 
 from common import randomness
-from common.config import Scenario
+from common.config import Link, Scenario
 from common.messages import Consensus
 
 
-@dataclass(frozen=True)
-class LinkSpec:
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-    loss: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not (self.delay_ms >= 0 and self.jitter_ms >= 0 and 0 <= self.loss < 1):
-            raise ValueError(f"link spec {self}: need delay >= 0, jitter >= 0, 0 <= loss < 1")
-
-    @property
-    def active(self) -> bool:
-        return self.delay_ms > 0 or self.jitter_ms > 0 or self.loss > 0
-
-
-def parse_link_spec(text: str) -> tuple[tuple[int, int], LinkSpec]:
-    """``"0-1=20,5,0.05"`` -> ((0, 1), LinkSpec(20, 5, 0.05))."""
+def parse_link_spec(text: str) -> tuple[tuple[int, int], Link]:
+    """``"0-1=20,5,0.05"`` -> ((0, 1), Link(20, 5, 0.05)), checked as the scenario's ``[link]`` is."""
     try:
         pair, _, values = text.partition("=")
         i, j = (int(v) for v in pair.split("-"))
         nums = [float(v) for v in values.split(",")] if values else []
         if not 1 <= len(nums) <= 3 or i == j or min(i, j) < 0:
             raise ValueError
-        return (min(i, j), max(i, j)), LinkSpec(*nums)
+        spec = Link(*nums)
+        spec.validate()  # a ConfigError is a ValueError
+        return (min(i, j), max(i, j)), spec
     except ValueError:
         raise ValueError(f"link spec {text!r}: expected I-J=DELAY_MS[,JITTER_MS[,LOSS]]") from None
 
@@ -52,7 +38,7 @@ def parse_link_spec(text: str) -> tuple[tuple[int, int], LinkSpec]:
 class LinkEmulator:
     """The receiving side of every link into robot ``receiver``."""
 
-    def __init__(self, receiver: int, default: LinkSpec, per_link: dict[tuple[int, int], LinkSpec] | None = None,
+    def __init__(self, receiver: int, default: Link, per_link: dict[tuple[int, int], Link] | None = None,
                  rng: np.random.Generator | None = None):
         self.receiver = receiver
         self.default = default
@@ -83,8 +69,7 @@ class LinkEmulator:
     @classmethod
     def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = ()) -> "LinkEmulator | None":
         """The emulator of robot ``robot`` (None when every link is perfect)."""
-        link = scenario.link
-        default = LinkSpec(link.delay_ms, link.jitter_ms, link.loss)
+        default = scenario.link
         per_link = dict(parse_link_spec(s) for s in specs)
         if not default.active and not any(s.active for s in per_link.values()):
             return None
@@ -92,7 +77,7 @@ class LinkEmulator:
         rng = randomness.stream(scenario.run.seed, "links").spawn(scenario.team.n)[robot]
         return cls(robot, default, per_link, rng)
 
-    def spec(self, sender: int) -> LinkSpec:
+    def spec(self, sender: int) -> Link:
         return self.per_link.get((min(sender, self.receiver), max(sender, self.receiver)), self.default)
 
     def decide(self, key: str, msg: Any) -> float | None:

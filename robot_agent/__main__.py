@@ -60,9 +60,9 @@ def _apply_link_faults(transport, host) -> None:
         if getattr(msg, "command", None) != "link":
             continue
         if transport.link is None:
-            from common.linkemu import LinkSpec
+            from common.config import Link
 
-            transport.link = LinkEmulator(host.node.id, LinkSpec())
+            transport.link = LinkEmulator(host.node.id, Link())
         try:
             transport.link.apply_fault(str(msg.args.get("mode")), msg.args.get("pairs", []),
                                        float(msg.args.get("delay_ms", 0.0)))

@@ -273,15 +273,11 @@ def _dec_value(value: Any, kind: str, arg: Any, name: str) -> Any:
         if value < arg:
             raise DecodeError(f"field {name!r}: {value} is below the minimum {arg}")
         return value
-    if kind == "float":
+    if kind == "float" or kind == "float~":
         if type(value) is not float:
             raise DecodeError(f"field {name!r}: expected a float, got {type(value).__name__}")
-        if not math.isfinite(value):
+        if kind == "float" and not math.isfinite(value):
             raise DecodeError(f"field {name!r}: {value} is not finite")
-        return value
-    if kind == "float~":
-        if type(value) is not float:
-            raise DecodeError(f"field {name!r}: expected a float, got {type(value).__name__}")
         return value
     if kind == "bool":
         if type(value) is not bool:

@@ -6,6 +6,7 @@ import pytest
 
 from common import dynamics, fusion, graphs, kalman, metrics
 from common.centralized import CentralizedFilter
+from tests.conftest import random_connected_graph
 
 S = 4
 X0 = np.array([10.0, 0.0, np.pi / 2, 2.0])
@@ -193,21 +194,13 @@ def test_capped_scale_counts_every_measurement_at_most_once():
 
 
 # --- fastest-mixing weights -------------------------------------------------------------------
-def _random_connected(n, rng, p=0.35):
-    while True:
-        upper = np.triu(rng.random((n, n)) < p, 1)
-        adj = upper | upper.T
-        if graphs.is_connected(adj):
-            return adj
-
-
 def test_fastest_mixing_weights_never_slower_than_metropolis():
     from base_station.weights import fastest_mixing_weights
 
     rng = np.random.default_rng(8)
     for n in range(3, 13):
         for name, adj in (("line", graphs.line_graph(n)), ("ring", graphs.ring_graph(n)),
-                          ("star", graphs.star_graph(n)), ("random", _random_connected(n, rng))):
+                          ("star", graphs.star_graph(n)), ("random", random_connected_graph(rng, n, p=0.35))):
             res = fastest_mixing_weights(adj)
             W = res.weights
             assert graphs.check_weights(W, adj) == [], (n, name)

@@ -177,25 +177,28 @@ def test_limits_give_honest_status(solver):
     assert res.bound <= full.objective * (1 + 1e-6) and full.objective <= res.objective * (1 + 1e-6)
 
 
+def _line_request(seed: int, robot: int, epoch: int, n_e: int, n: int = 6) -> strategies.ReconfigRequest:
+    """A reconfiguration request on a line of n robots with Metropolis weights, robot ``robot`` bad."""
+    rng = np.random.default_rng(seed)
+    adj = graphs.line_graph(n)
+    return strategies.ReconfigRequest(robot=robot, epoch=epoch, adjacency=adj, weights=graphs.metropolis_weights(adj),
+                                      omega0=random_omegas(rng, n, bad=robot),
+                                      trace_P_prev=rng.uniform(1, 2, n), n_e=n_e)
+
+
 @pytest.mark.parametrize("name", ["accg", "tccg"])
 def test_strategy_interface(name):
-    rng = np.random.default_rng(13)
-    n = 6
-    adj = graphs.line_graph(n)
-    req = strategies.ReconfigRequest(robot=4, epoch=10, adjacency=adj,
-                                     weights=graphs.metropolis_weights(adj),
-                                     omega0=random_omegas(rng, n, bad=4),
-                                     trace_P_prev=rng.uniform(1, 2, n), n_e=1)
+    req = _line_request(seed=13, robot=4, epoch=10, n_e=1)
     strat = strategies.make_strategy(name, time_limit=10.0, tccg_form="small")
     out = strat.reconfigure(req)
     assert out.status == strategies.OPTIMAL and out.usable
     assert out.adjacency.dtype == bool and not out.adjacency.diagonal().any()
     assert graphs.check_weights(out.weights, out.adjacency) == []
-    assert graphs.edge_changes(adj, out.adjacency) == 1
+    assert graphs.edge_changes(req.adjacency, out.adjacency) == 1
     enum = strategies.make_strategy(name, method="enumerate").reconfigure(req)
     assert out.objective == pytest.approx(enum.objective, rel=1e-5)
     # infeasible request: the result carries no plan
-    bad = graphs.from_edges(n, [(0, 1), (2, 3), (4, 5)])
+    bad = graphs.from_edges(req.n, [(0, 1), (2, 3), (4, 5)])
     out = strat.reconfigure(strategies.ReconfigRequest(4, 10, bad, graphs.metropolis_weights(bad),
                                                        req.omega0, req.trace_P_prev, n_e=1))
     assert out.status == strategies.INFEASIBLE and out.adjacency is None and not out.usable
@@ -360,13 +363,7 @@ def test_barrier_leaf_rejects_big_form():
 
 
 def test_strategy_leaf_option():
-    rng = np.random.default_rng(27)
-    n = 6
-    adj = graphs.line_graph(n)
-    req = strategies.ReconfigRequest(robot=2, epoch=3, adjacency=adj,
-                                     weights=graphs.metropolis_weights(adj),
-                                     omega0=random_omegas(rng, n, bad=2),
-                                     trace_P_prev=rng.uniform(1, 2, n), n_e=2)
+    req = _line_request(seed=27, robot=2, epoch=3, n_e=2)
     a = strategies.make_strategy("tccg", leaf="barrier").reconfigure(req)
     b = strategies.make_strategy("tccg", leaf="cvxpy").reconfigure(req)
     assert a.status == b.status == strategies.OPTIMAL

@@ -10,13 +10,13 @@ through the optional link emulation and dispatches them to the handlers.
 With ``channel=True`` one subscription, the node's hot one (a robot's links, the heartbeats at
 the base station and the target), is served without a Python callback thread: zenoh pushes its
 samples into a FIFO channel that ``poll`` drains and decodes in the caller's thread. That saves
-a thread hand-off (and a GIL hand-off) per message: +15-25 % rounds per second on a 2-core box
-(BENCHMARKS.md). zenoh's ``recv`` has no timeout, so while ``poll`` is blocked on the channel
-the other subscriptions' callbacks, and a ticker thread every ``_TICK`` seconds, wake it with an
-empty session-local put on a key of the hot subscription (``_wake`` in place of its first
-wildcard chunk); such a put never leaves the process, and none is made while ``poll`` runs, so
-wake-ups never pile up in the channel. ``poll(timeout)`` may then return up to ``_TICK`` late, which is why the shells use
-the channel only in lockstep mode.
+a thread hand-off (and a GIL hand-off) per message: +9 % epochs/s at n = 7 on a 2-core box,
++25-30 % for the raw round loop (BENCHMARKS.md). zenoh's ``recv`` has no timeout, so while
+``poll`` is blocked on the channel the other subscriptions' callbacks, and a ticker thread every
+``_TICK`` seconds, wake it with an empty session-local put on a key of the hot subscription
+(``_wake`` in place of its first wildcard chunk); such a put never leaves the process, and none
+is made while ``poll`` runs, so wake-ups never pile up in the channel. ``poll(timeout)`` may
+then return up to ``_TICK`` late, which is why the shells use the channel only in lockstep mode.
 
 Validation
 ----------
@@ -274,32 +274,25 @@ class ZenohTransport:
         self.stats.published += 1
 
     def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
-        if hot and self._channel_wanted and self._channel is None and wake_key(keyexpr) is not None:
+        wake = wake_key(keyexpr)
+        if hot and self._channel_wanted and self._channel is None and wake is not None:
             sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(_CHANNEL_CAPACITY))
             self._subscribers.append(sub)
-            self._channel, self._channel_handler, self._wake_key = sub.handler, handler, wake_key(keyexpr)
+            self._channel, self._channel_handler, self._wake_key = sub.handler, handler, wake
             self._ticker = threading.Thread(target=self._tick_loop, name=f"{self.name}-ticker", daemon=True)
             self._ticker.start()
             return
-        prefix = self.opts.prefix
         enqueue = self._enqueue
+        message_of = self._message_of
 
         def on_sample(sample: zenoh.Sample) -> None:
             # zenoh thread: decode, validate, enqueue; nothing else
             if self._closed:
                 return
             key = str(sample.key_expr)
-            try:
-                msg = codec.decode(sample.payload.to_bytes())
-                if self.validate_keys:
-                    check_key(key, msg, prefix)
-            except codec.DecodeError as exc:
-                self._count_malformed(key, str(exc))
-                return
-            except Exception as exc:  # never let anything escape into zenoh's thread
-                self._count_malformed(key, f"{type(exc).__name__}: {exc}")
-                return
-            enqueue((0, handler, key, msg, time.monotonic()))
+            msg = message_of(key, sample.payload.to_bytes())
+            if msg is not None:
+                enqueue((0, handler, key, msg, time.monotonic()))
 
         self._subscribers.append(self.session.declare_subscriber(keyexpr, on_sample))
 
@@ -390,15 +383,8 @@ class ZenohTransport:
         data = sample.payload.to_bytes()
         if not data and key == self._wake_key:
             return 0
-        try:
-            msg = codec.decode(data)
-            if self.validate_keys:
-                check_key(key, msg, self.opts.prefix)
-        except codec.DecodeError as exc:
-            self._count_malformed(key, str(exc))
-            return 0
-        except Exception as exc:
-            self._count_malformed(key, f"{type(exc).__name__}: {exc}")
+        msg = self._message_of(key, data)
+        if msg is None:
             return 0
         return self._admit((0, self._channel_handler, key, msg, time.monotonic() if self.link is not None else 0.0))
 
@@ -486,17 +472,26 @@ class ZenohTransport:
             if sample is None:
                 continue
             key = str(sample.key_expr)
-            try:
-                msg = codec.decode(sample.payload.to_bytes())
-                if self.validate_keys:
-                    check_key(key, msg, self.opts.prefix)
-            except codec.DecodeError as exc:
-                self._count_malformed(key, str(exc))
-                continue
-            out.append((key, msg))
+            msg = self._message_of(key, sample.payload.to_bytes())
+            if msg is not None:
+                out.append((key, msg))
         return out
 
     # --- internals ------------------------------------------------------------------------------
+    def _message_of(self, key: str, data: bytes) -> Any:
+        """The message in ``data`` if it is valid and fits ``key``; else None, counted and logged
+        as malformed. Never raises (it runs on zenoh's threads too)."""
+        try:
+            msg = codec.decode(data)
+            if self.validate_keys:
+                check_key(key, msg, self.opts.prefix)
+            return msg
+        except codec.DecodeError as exc:
+            self._count_malformed(key, str(exc))
+        except Exception as exc:  # never let anything escape into zenoh's thread
+            self._count_malformed(key, f"{type(exc).__name__}: {exc}")
+        return None
+
     def _count_malformed(self, key: str, reason: str) -> None:
         with self._lock:
             self.stats.malformed += 1

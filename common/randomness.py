@@ -49,4 +49,5 @@ def gaussian(rng: np.random.Generator, cov: np.ndarray) -> np.ndarray:
     its SVD and positive-semidefiniteness check on every call (40 us -> 3 us for a 4 x 4 cov)."""
     cov = np.asarray(cov, dtype=float)
     d = cov.shape[0]
+    # numpy computes mean + x @ factor; adding the zero mean is kept (it turns -0.0 into 0.0)
     return (np.zeros(d) + rng.standard_normal((1, d)) @ _factor(cov)).reshape(d)

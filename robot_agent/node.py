@@ -119,7 +119,6 @@ class RobotNode:
         self.missing = 0
         self.neigh: list[int] = []
         self._terms: list[tuple[int, float]] = []  # this epoch's nonzero (j, A_ij), for the rounds
-        self._link_keys: dict[int, str] = {}  # j -> key of the link self -> j
         self._queued_measurements: dict[int, Measurement] = {}
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
         self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
@@ -303,15 +302,9 @@ class RobotNode:
         out = self._send_round(now)
         return out + self._advance(now)
 
-    def _link_key(self, j: int) -> str:
-        key = self._link_keys.get(j)
-        if key is None:
-            key = self._link_keys[j] = self.keys.link(self.id, j)
-        return key
-
     def _send_round(self, now: float) -> Outgoing:
         self.deadline = now + self.round_timeout
-        return [(self._link_key(j),
+        return [(self.keys.link(self.id, j),
                  Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
                            self.d_omega, self.d_q, self.indicator))
                 for j in self.neigh]
@@ -383,7 +376,7 @@ class RobotNode:
                 received = {j: (m.omega, m.q) for j, m in got.items()}
                 # eqs. (7)-(8)
                 self.omega, self.q = consensus.combine_terms(self.id, self._terms, (self.omega, self.q), received)
-            self._buffer.pop((self.k, self.l), None)
+            self._buffer.pop(slot, None)
             self.l += 1
             if self.l < self.L:
                 out += self._send_round(now)

@@ -159,10 +159,11 @@ class TargetNode:
                 or (self._liveliness_k is not None and self.k <= self._liveliness_k + _CAUTIOUS_EPOCHS))
 
     def _advance_when_posed(self, now: float, force: bool = False) -> Outgoing:
-        """Lockstep: start k+1 once the base station has acknowledged k *and* this node holds every
-        live robot's heartbeat of k, so sensing at k+1 uses the poses of k whatever the order in
-        which the ack and the heartbeats arrive (they travel different paths). A robot whose
-        heartbeat misses the grace after the ack is not waited for again until heard from."""
+        """Lockstep: start k+1 once this node holds every live robot's heartbeat of k (called on
+        the last one, or on the ack when :meth:`_ack_required`), so sensing at k+1 uses the poses
+        of k whatever the order in which the ack and the heartbeats arrive (they travel different
+        paths). A robot whose heartbeat misses the grace after the ack is not waited for again
+        until heard from."""
         waiting = self._live_robots() - self._unposed - self._hb_of_k
         if waiting and not force:
             return []

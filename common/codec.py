@@ -11,7 +11,7 @@ fifteen of every sixteen messages of a run: it is written in a compact *array* f
 fields in schema order after the tag and version, its arrays as bare float64 bytes (the shapes
 follow from ``q``: s entries, ``omega`` and ``d_omega`` s x s)::
 
-    ["cons", 3, plan_ver, k, l, sender, receiver, sent_at, omega, q, d_omega, d_q, indicator]
+    ["cons", 3, plan_ver, k, l, sender, receiver, omega, q, sent_at, d_omega, d_q, indicator]
 
 which encodes in about a third and decodes in about half the time of the map; the map form of
 a Consensus is still accepted. Scalars are msgpack ints, floats,
@@ -184,7 +184,8 @@ def _f64_bytes(a: Any, name: str, shape: tuple[int, ...] | None) -> bytes:
         if arr.dtype.kind not in "fiu":
             raise EncodeError(f"field {name!r}: array of dtype {arr.dtype} is not numeric")
         a = arr.astype(_F64)
-    if a.shape != shape if shape is not None else (a.ndim != 1 or a.shape[0] < 1):
+    fits = a.shape == shape if shape is not None else (a.ndim == 1 and a.shape[0] >= 1)
+    if not fits:
         raise EncodeError(f"field {name!r}: shape {a.shape}, expected {shape or '(m,) with m >= 1'}")
     return a.tobytes()
 
@@ -221,8 +222,8 @@ def _encode_consensus(m: Consensus) -> bytes:
     try:
         return msgpack.packb(["cons", SCHEMA_VERSION, _int_field(m.plan_ver, "plan_ver"), _int_field(m.k, "k"),
                               _int_field(m.l, "l"), _int_field(m.sender, "sender"),
-                              _int_field(m.receiver, "receiver"), sa, _f64_bytes(m.omega, "omega", (s, s)),
-                              _f64_bytes(q, "q", (s,)), d_om, d_q, ind], use_bin_type=True)
+                              _int_field(m.receiver, "receiver"), _f64_bytes(m.omega, "omega", (s, s)),
+                              _f64_bytes(q, "q", (s,)), sa, d_om, d_q, ind], use_bin_type=True)
     except (OverflowError, TypeError, ValueError) as exc:  # an int beyond 64 bits, say
         raise EncodeError(f"Consensus: cannot encode: {exc}") from exc
 
@@ -402,7 +403,7 @@ def _decode_consensus(w: list) -> Consensus:
     """A Consensus from its compact form. Every check of the map form is made here too; the
     common case takes a few microseconds, and anything unusual is reworded by the map decoder."""
     if len(w) == 13:
-        _, v, pv, k, l, snd, rcv, sa, om, q, d_om, d_q, ind = w
+        _, v, pv, k, l, snd, rcv, om, q, sa, d_om, d_q, ind = w
         if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
                 and type(snd) is int and type(rcv) is int and pv >= -1 and k >= 0 and l >= 0 and snd >= 0
                 and rcv >= 0 and snd != rcv and type(sa) is float and math.isfinite(sa)
@@ -429,9 +430,8 @@ def _compact_to_map(w: list) -> dict:
     says what is wrong (byte counts that fit no shape are reported here)."""
     if len(w) != 13:
         raise DecodeError(f"cons: the compact form has 13 elements, got {len(w)}")
-    names = ("plan_ver", "k", "l", "sender", "receiver", "sent_at", "omega", "q", "d_omega", "d_q", "indicator")
     out: dict[str, Any] = {"t": "cons", "v": w[1]}
-    out.update(zip(names, w[2:]))
+    out.update(zip((name for name, _, _ in _SCHEMAS[Consensus][1]), w[2:]))
     q = out["q"]
     if type(q) is not bytes:
         raise DecodeError(f"field 'q': expected float64 bytes, got {type(q).__name__}")

@@ -141,8 +141,7 @@ def _cons_wire(**over):
     return w
 
 
-_COMPACT = ("t", "v", "plan_ver", "k", "l", "sender", "receiver", "sent_at", "omega", "q", "d_omega", "d_q",
-            "indicator")
+_COMPACT = ("t", "v") + tuple(name for name, _, _ in codec._SCHEMAS[Consensus][1])  # the schema's order
 
 
 def _cons_compact(**over):

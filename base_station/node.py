@@ -36,7 +36,7 @@ from common.config import Scenario
 from common.keys import Keys
 from common.layout import initial_adjacency, initial_weights
 from common.messages import Control, EpochAck, EventReport, Heartbeat, Plan
-from common.transport import Outgoing
+from common.transport import Outgoing, Presence
 
 log = logging.getLogger(__name__)
 
@@ -69,8 +69,7 @@ class BaseStationNode:
         self.epoch_deadline = 1.0 / scenario.run.rate_hz if not self.lockstep else scenario.run.lockstep_timeout
         # faults: robots whose token vanished (out of the graph), robots that missed an epoch
         # deadline (not waited for until their next heartbeat); empty in a run without faults
-        self.seen_alive: set[int] = set()
-        self.lost: set[int] = set()
+        self.presence = Presence()  # robots' liveliness tokens; .gone: the robots lost
         self.silent: set[int] = set()
         self.recovering = recover
         self.ended = False
@@ -127,18 +126,14 @@ class BaseStationNode:
             return []
         if not 0 <= i < self.n or self.ended:
             return []
-        if alive:
-            self.seen_alive.add(i)
-            if i in self.lost:
-                self.lost.discard(i)
-                self.silent.add(i)  # expected again from its first heartbeat on
-                return self._publish_repair(i, "robot_rejoined", now)
-            return []
-        if i not in self.seen_alive or i in self.lost:
-            return []
-        self.lost.add(i)
-        out = self._publish_repair(i, "robot_lost", now)
-        return out + self._close_ready(now)
+        change = self.presence.update(i, alive)
+        if change == "returned":
+            self.silent.add(i)  # expected again from its first heartbeat on
+            return self._publish_repair(i, "robot_rejoined", now)
+        if change == "left":
+            out = self._publish_repair(i, "robot_lost", now)
+            return out + self._close_ready(now)
+        return []
 
     def _activation_epoch(self) -> int:
         """The first epoch a plan published now can reach every robot before it starts: in
@@ -149,9 +144,10 @@ class BaseStationNode:
     def _publish_repair(self, robot: int, status: str, now: float) -> Outgoing:
         t0 = time.perf_counter()
         if status == "robot_lost":
-            r = graph_repair.repair(self.plan.adjacency, self.lost, self.poses, self.scenario.reconfig.repair_budget)
+            r = graph_repair.repair(self.plan.adjacency, self.presence.gone, self.poses,
+                                    self.scenario.reconfig.repair_budget)
         else:
-            r = graph_repair.rejoin(self.plan.adjacency, robot, self.lost, self.poses)
+            r = graph_repair.rejoin(self.plan.adjacency, robot, self.presence.gone, self.poses)
         k = self.closed_k + 1
         ver = max(self.plan.ver, self.ver_floor) + 1
         self.plan = Plan(ver, self._activation_epoch(), r.adjacency, r.weights, None, "repair", robot, k)
@@ -179,7 +175,7 @@ class BaseStationNode:
         return []
 
     def _expected(self) -> set[int]:
-        return {i for i in range(self.n) if i not in self.lost and i not in self.silent}
+        return {i for i in range(self.n) if i not in self.presence.gone and i not in self.silent}
 
     def _close_ready(self, now: float) -> Outgoing:
         """Close the next epochs whose expected heartbeats are all in."""
@@ -243,7 +239,7 @@ class BaseStationNode:
                                  "strategy none: configuration kept")
             self.events.append(report)
             return [(self.keys.event, report)]
-        if len(hbs) < self.n or self.lost:
+        if len(hbs) < self.n or self.presence.gone:
             report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0,
                                  f"only {len(hbs)} of {self.n} heartbeats: configuration kept")
             self.events.append(report)

@@ -210,3 +210,29 @@ class InMemoryTransport:
         for key in self._tokens:
             self.bus._set_alive(key, False)
         self._tokens.clear()
+
+
+class Presence:
+    """Which peers' liveliness tokens were seen, and which of those have vanished since.
+
+    A token that vanishes before it was ever seen (a node that died during start-up, or a
+    subscription that joined late) is not a departure. ``update`` says what a change means:
+    ``"left"`` (seen, now gone), ``"returned"`` (gone, now back), ``"joined"`` (alive, not gone
+    before) or None (nothing to act on: gone again, or gone without being seen).
+    """
+
+    def __init__(self) -> None:
+        self.seen: set = set()
+        self.gone: set = set()
+
+    def update(self, name, alive: bool) -> str | None:
+        if alive:
+            self.seen.add(name)
+            if name in self.gone:
+                self.gone.discard(name)
+                return "returned"
+            return "joined"
+        if name not in self.seen or name in self.gone:
+            return None
+        self.gone.add(name)
+        return "left"

@@ -47,7 +47,7 @@ from common.config import Scenario
 from common.keys import Keys
 from common.layout import initial_adjacency, initial_positions, initial_weights
 from common.messages import Consensus, Control, Heartbeat, Measurement, Plan
-from common.transport import Outgoing
+from common.transport import Outgoing, Presence
 
 log = logging.getLogger(__name__)
 
@@ -100,8 +100,7 @@ class RobotNode:
         self.latest_plan: Plan | None = None  # the newest plan message received (served to a new base station)
         # fault tolerance: teammates whose liveliness token vanished, and neighbours that missed a
         # deadline (not waited for again until they are heard from); both empty in a run without faults
-        self.seen_alive: set[int] = set()
-        self.gone: set[int] = set()
+        self.presence = Presence()  # teammates' liveliness tokens: .gone is not waited for
         self.silent: set[int] = set()
         self.rejoin = rejoin
         self.seeded = not rejoin
@@ -148,14 +147,8 @@ class RobotNode:
             return []
         if j == self.id or not 0 <= j < self.n:
             return []
-        if alive:
-            self.seen_alive.add(j)
-            self.gone.discard(j)
-            return []
-        if j in self.seen_alive:
-            self.gone.add(j)
-            if self.in_epoch and j in self.neigh:
-                return self._advance(now)
+        if self.presence.update(j, alive) == "left" and self.in_epoch and j in self.neigh:
+            return self._advance(now)
         return []
 
     # --- handlers ----------------------------------------------------------------------
@@ -356,7 +349,7 @@ class RobotNode:
                     del got[j]
             # every message in got is from a neighbour of this epoch's plan: all in when as many
             waiting = [] if len(got) == len(self.neigh) else [
-                j for j in self.neigh if j not in got and j not in self.gone and j not in self.silent]
+                j for j in self.neigh if j not in got and j not in self.presence.gone and j not in self.silent]
             if waiting and not force:
                 break
             if force and self.lockstep:

@@ -30,7 +30,7 @@ from common.config import Scenario
 from common.keys import Keys
 from common.layout import initial_positions
 from common.messages import Control, EpochAck, Heartbeat, Measurement, Truth
-from common.transport import Outgoing
+from common.transport import Outgoing, Presence
 from target_sim.schedule import deterioration_schedule
 
 log = logging.getLogger(__name__)
@@ -75,8 +75,7 @@ class TargetNode:
         self._acked_k, self._acked_at = -1, 0.0  # the base station's last ack of the current epoch
         self._unposed: set[int] = set()  # robots whose heartbeat missed the grace: not waited for
         self.pose_grace = min(1.0, scenario.run.lockstep_timeout)  # s after the ack
-        self.seen_alive: set[str] = set()
-        self.gone: set[str] = set()  # "base" and robot labels whose tokens vanished
+        self.presence = Presence()  # "base" and robot labels; .gone: their tokens vanished
         self.base_silent = False  # missed the ack deadline, no ack since
         self._deteriorated_k = -1  # the last epoch at which a sensor deteriorated
         self._liveliness_k: int | None = None  # the epoch at the last node that came or went
@@ -98,23 +97,19 @@ class TargetNode:
         if name is None:
             return []
         self._liveliness_k = self.k  # a repair or a restarted base station may publish a plan
+        change = self.presence.update(name, alive)
         if alive:
-            self.seen_alive.add(name)
-            self.gone.discard(name)
             if name == "base":
                 self.base_silent = False
             return []
-        if name in self.seen_alive:
-            self.gone.add(name)
-            return self._maybe_self_pace(now)
-        return []
+        return self._maybe_self_pace(now) if change == "left" else []
 
     def _live_robots(self) -> set[int]:
         """Robots whose liveliness token has not vanished."""
-        return {i for i in range(len(self.R)) if str(i) not in self.gone}
+        return {i for i in range(len(self.R)) if str(i) not in self.presence.gone}
 
     def _base_unavailable(self) -> bool:
-        return "base" in self.gone or self.base_silent
+        return "base" in self.presence.gone or self.base_silent
 
     def _maybe_self_pace(self, now: float) -> Outgoing:
         """Without a base station, epoch k+1 starts when every live robot's heartbeat of k is in."""

@@ -94,3 +94,14 @@ def test_gaussian_draws_equal_numpys_multivariate_normal_bit_for_bit():
         for _ in range(5):
             assert np.array_equal(r1.multivariate_normal(np.zeros(d), cov), gaussian(r2, cov))
         assert r1.random() == r2.random()
+
+
+def test_presence_says_what_a_liveliness_change_means():
+    from common.transport import Presence
+
+    p = Presence()
+    assert p.update("3", False) is None  # gone before ever seen: not a departure
+    assert p.update("3", True) == "joined"
+    assert p.update("3", False) == "left" and p.gone == {"3"}
+    assert p.update("3", False) is None  # already gone
+    assert p.update("3", True) == "returned" and not p.gone

@@ -30,6 +30,7 @@ This module is the only place that knows the wire layout; it imports msgpack and
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from typing import Any, Callable
@@ -38,6 +39,7 @@ import msgpack
 import numpy as np
 
 from common.messages import (
+    FLAT_SIZES,
     Consensus,
     Control,
     EpochAck,
@@ -53,6 +55,7 @@ from common.messages import (
 SCHEMA_VERSION = 3
 
 _F64 = np.dtype("<f8")
+_isfinite = math.isfinite
 _U8 = np.dtype("u1")
 
 
@@ -198,12 +201,32 @@ def _int_field(v: Any, name: str) -> int:
     return int(v)
 
 
+@functools.lru_cache(maxsize=None)
+def _flat_structs(s: int) -> tuple[struct.Struct, struct.Struct, struct.Struct]:
+    """Little-endian float64 structs of Omega (s * s), q (s) and the flat pair (s * s + s)."""
+    return struct.Struct(f"<{s * s}d"), struct.Struct(f"<{s}d"), struct.Struct(f"<{s * s + s}d")
+
+
 def _encode_consensus(m: Consensus) -> bytes:
     """The compact form of a Consensus (thousands per second; see the module docstring)."""
-    q = m.q
-    s = q.shape[0] if type(q) is np.ndarray and q.ndim == 1 else np.size(q)
-    if s < 1:
-        raise EncodeError("field 'q': empty")
+    if m.has_info:
+        # the robots' hot path: the flat pair straight into bytes, no numpy
+        info = m.info
+        s = FLAT_SIZES.get(len(info)) if type(info) is tuple else None
+        if s is None:
+            raise EncodeError(f"field 'info': expected a tuple of s * s + s floats, got {type(info).__name__}"
+                              f" of length {len(info) if hasattr(info, '__len__') else '?'}")
+        om_struct, q_struct, _ = _flat_structs(s)
+        try:
+            om_b, q_b = om_struct.pack(*info[: s * s]), q_struct.pack(*info[s * s:])
+        except struct.error as exc:
+            raise EncodeError(f"field 'info': {exc}") from exc
+    else:
+        q = m.q
+        s = q.shape[0] if type(q) is np.ndarray and q.ndim == 1 else np.size(q)
+        if s < 1:
+            raise EncodeError("field 'q': empty")
+        om_b, q_b = _f64_bytes(m.omega, "omega", (s, s)), _f64_bytes(q, "q", (s,))
     sa = m.sent_at
     if type(sa) is not float:
         if isinstance(sa, (bool, np.bool_)) or not isinstance(sa, (int, float, np.integer, np.floating)):
@@ -222,8 +245,7 @@ def _encode_consensus(m: Consensus) -> bytes:
     try:
         return msgpack.packb(["cons", SCHEMA_VERSION, _int_field(m.plan_ver, "plan_ver"), _int_field(m.k, "k"),
                               _int_field(m.l, "l"), _int_field(m.sender, "sender"),
-                              _int_field(m.receiver, "receiver"), _f64_bytes(m.omega, "omega", (s, s)),
-                              _f64_bytes(q, "q", (s,)), sa, d_om, d_q, ind], use_bin_type=True)
+                              _int_field(m.receiver, "receiver"), om_b, q_b, sa, d_om, d_q, ind], use_bin_type=True)
     except (OverflowError, TypeError, ValueError) as exc:  # an int beyond 64 bits, say
         raise EncodeError(f"Consensus: cannot encode: {exc}") from exc
 
@@ -401,7 +423,8 @@ _CHECKS: dict[str, Callable[[dict], None]] = {
 
 def _decode_consensus(w: list) -> Consensus:
     """A Consensus from its compact form. Every check of the map form is made here too; the
-    common case takes a few microseconds, and anything unusual is reworded by the map decoder."""
+    common case takes a few microseconds and no numpy (the pair comes out flat, as
+    ``Consensus.info``), and anything unusual is reworded by the map decoder."""
     if len(w) == 13:
         _, v, pv, k, l, snd, rcv, om, q, sa, d_om, d_q, ind = w
         if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
@@ -411,17 +434,19 @@ def _decode_consensus(w: list) -> Consensus:
             nq = len(q)
             s = nq >> 3
             if s >= 1 and nq == 8 * s and len(om) == 8 * s * s:
-                if d_om is None and d_q is None and ind is None:
-                    values = np.frombuffer(om + q, dtype=_F64).copy()  # one writeable native copy
-                    if np.isfinite(values).all():
-                        return Consensus(pv, k, l, snd, rcv, values[: s * s].reshape(s, s), values[s * s:], sa)
-                elif (type(d_om) is bytes and type(d_q) is bytes and type(ind) is bytes and len(d_om) == 8 * s * s
-                      and len(d_q) == nq and len(ind) >= 8 and len(ind) % 8 == 0 and len(ind) > 8 * max(snd, rcv)):
-                    values = np.frombuffer(om + q + d_om + d_q + ind, dtype=_F64).copy()
-                    if np.isfinite(values).all():
-                        a, b, c = s * s, s * s + s, 2 * s * s + s
-                        return Consensus(pv, k, l, snd, rcv, values[:a].reshape(s, s), values[a:b], sa,
-                                         values[b:c].reshape(s, s), values[c:c + s], values[c + s:])
+                info = _flat_structs(s)[2].unpack(om + q)
+                # the sum of finite floats is finite unless it overflows: then look at each
+                if _isfinite(sum(info)) or all(map(_isfinite, info)):
+                    if d_om is None and d_q is None and ind is None:
+                        return Consensus(pv, k, l, snd, rcv, None, None, sa, info=info)
+                    if (type(d_om) is bytes and type(d_q) is bytes and type(ind) is bytes
+                            and len(d_om) == 8 * s * s and len(d_q) == nq and len(ind) >= 8 and len(ind) % 8 == 0
+                            and len(ind) > 8 * max(snd, rcv)):
+                        values = np.frombuffer(d_om + d_q + ind, dtype=_F64).copy()
+                        if np.isfinite(values).all():
+                            a, b = s * s, s * s + s
+                            return Consensus(pv, k, l, snd, rcv, None, None, sa, values[:a].reshape(s, s),
+                                             values[a:b], values[b:], info=info)
     return from_wire(_compact_to_map(w))
 
 

@@ -10,6 +10,7 @@ and by the experiment tools; the distributed run uses ``combine``).
 
 from __future__ import annotations
 
+import functools
 from typing import Mapping
 
 import numpy as np
@@ -60,6 +61,42 @@ def combine_terms(i: int, terms: list[tuple[int, float]], own: tuple[np.ndarray,
     omega += omega.T  # numpy buffers the overlapping operand: (O + O^T) / 2 elementwise
     omega *= 0.5
     return omega, q
+
+
+@functools.lru_cache(maxsize=None)
+def _mirror(s: int) -> tuple[int, ...]:
+    """Index of the transposed entry of each entry of a row-major s x s matrix."""
+    return tuple(c * s + r for r in range(s) for c in range(s))
+
+
+def combine_flat(i: int, terms: list[tuple[int, float]], own: tuple, received: Mapping[int, tuple],
+                 s: int) -> tuple:
+    """:func:`combine_terms` on flat pairs (``Consensus.info``: Omega row by row, then q, as
+    Python floats), in plain Python: no numpy call, which in a robot's round is what costs most
+    (see ``Consensus``). Bit for bit the same as :func:`combine_terms`: the same products and
+    sums in the same order, each rounded once, then (Omega + Omega^T) / 2 entry by entry."""
+    acc = None
+    for j, a in terms:
+        v = own if j == i else received.get(j, own)
+        if acc is None:
+            acc = [a * x for x in v]
+        else:
+            acc = [t + a * x for t, x in zip(acc, v)]
+    if acc is None:  # an all-zero row (never a valid plan): nothing to add
+        return (0.0,) * len(own)
+    ss = s * s
+    return tuple([(acc[p] + acc[m]) * 0.5 for p, m in enumerate(_mirror(s))] + acc[ss:])
+
+
+def to_flat(omega: np.ndarray, q: np.ndarray) -> tuple:
+    """The flat form of an information pair (see ``Consensus.info``)."""
+    return tuple(omega.ravel().tolist() + q.tolist())
+
+
+def from_flat(info: tuple, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """The arrays (Omega (s, s), q (s,)) of a flat pair."""
+    a = np.array(info, dtype=np.float64)
+    return a[: s * s].reshape(s, s), a[s * s:]
 
 
 def consensus_rounds(weights: np.ndarray, omegas: np.ndarray, qs: np.ndarray,

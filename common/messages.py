@@ -40,33 +40,99 @@ class Measurement:
     plan_ver: int = -1
 
 
-@dataclass(slots=True)
+#: sizes s of the state by the length s * s + s of a flat information pair
+FLAT_SIZES = {s * s + s: s for s in range(1, 129)}
+
+
+def flat_size(n: int) -> int:
+    """The state size s of a flat information pair of ``n = s * s + s`` floats."""
+    s = FLAT_SIZES.get(n)
+    if s is None:
+        raise ValueError(f"{n} floats are not a flat information pair (s * s + s for some s >= 1)")
+    return s
+
+
 class Consensus:
     """One consensus round's information pair (Omega, q) sent on the link sender -> receiver.
-
-    Not frozen, unlike the other messages: it is built thousands of times per second (twice
-    per link and round), and a frozen dataclass costs eight times as much to build. Treat it
-    as immutable all the same.
 
     ``l`` is the round index of the values carried: Omega_i(l), q_i(l). ``sent_at`` is the
     sender's clock in seconds (used by link emulation to apply a delay); 0 in lockstep.
 
-    Under the hybrid fusion rule (:mod:`common.fusion`) ``omega``/``q`` carry the *prior*
-    information and the message carries the measurement information ``d_omega``/``d_q`` and
-    the sensed-indicator vector as well; under the paper's rule those three are None.
+    The pair is held either as arrays (``omega`` (s, s), ``q`` (s,)) or flat, as ``info``: a
+    tuple of s * s + s Python floats, Omega row by row and then q. Either view is built from the
+    other on first use. The robots' rounds work on the flat form (see
+    :func:`common.consensus.combine_flat`), and the codec writes and reads it without numpy:
+    a round's work is a few dozen microseconds of Python that runs right after a process wakes
+    up, when its caches are cold, and there each numpy call on a 4 x 4 array costs 5-15 us
+    (BENCHMARKS.md, issue 3).
+
+    Under the hybrid fusion rule (:mod:`common.fusion`) the pair is the *prior* information and
+    the message carries the measurement information ``d_omega``/``d_q`` and the sensed-indicator
+    vector as well (arrays); under the paper's rule those three are None.
+
+    A plain class with slots, not a frozen dataclass like the other messages: it is built
+    thousands of times per second. Treat it as immutable all the same.
     """
 
-    plan_ver: int
-    k: int
-    l: int
-    sender: int
-    receiver: int
-    omega: np.ndarray  # (s, s)
-    q: np.ndarray  # (s,)
-    sent_at: float = 0.0
-    d_omega: np.ndarray | None = None  # (s, s) hybrid rule: measurement information H^T R^-1 H after l rounds
-    d_q: np.ndarray | None = None  # (s,) hybrid rule: H^T R^-1 z after l rounds
-    indicator: np.ndarray | None = None  # (n,) hybrid rule: weights with which each sensor's measurement arrived
+    #: the wire fields, in the codec's order (a dataclass would list them in ``dataclasses.fields``)
+    FIELDS = ("plan_ver", "k", "l", "sender", "receiver", "omega", "q", "sent_at", "d_omega", "d_q", "indicator")
+    __slots__ = ("plan_ver", "k", "l", "sender", "receiver", "sent_at", "d_omega", "d_q", "indicator",
+                 "_omega", "_q", "_info")
+
+    def __init__(self, plan_ver: int, k: int, l: int, sender: int, receiver: int,  # noqa: E741
+                 omega: np.ndarray | None = None, q: np.ndarray | None = None, sent_at: float = 0.0,
+                 d_omega: np.ndarray | None = None, d_q: np.ndarray | None = None,
+                 indicator: np.ndarray | None = None, *, info: tuple | None = None):
+        if info is None and (omega is None or q is None):
+            raise TypeError("Consensus needs omega and q, or info")
+        self.plan_ver = plan_ver
+        self.k = k
+        self.l = l
+        self.sender = sender
+        self.receiver = receiver
+        self.sent_at = sent_at
+        self.d_omega = d_omega
+        self.d_q = d_q
+        self.indicator = indicator
+        self._omega = omega
+        self._q = q
+        self._info = info
+
+    @property
+    def omega(self) -> np.ndarray:
+        om = self._omega
+        if om is None:
+            info = self._info
+            s = flat_size(len(info))
+            om = self._omega = np.array(info[: s * s], dtype=np.float64).reshape(s, s)
+        return om
+
+    @property
+    def q(self) -> np.ndarray:
+        q = self._q
+        if q is None:
+            info = self._info
+            s = flat_size(len(info))
+            q = self._q = np.array(info[s * s:], dtype=np.float64)
+        return q
+
+    @property
+    def info(self) -> tuple:
+        """The pair flat: Omega row by row, then q, as Python floats."""
+        info = self._info
+        if info is None:
+            info = self._info = tuple(np.asarray(self._omega, dtype=np.float64).ravel().tolist()
+                                      + np.asarray(self._q, dtype=np.float64).ravel().tolist())
+        return info
+
+    @property
+    def has_info(self) -> bool:
+        """Whether the flat form is at hand (the codec then writes it without numpy)."""
+        return self._info is not None
+
+    def __repr__(self) -> str:
+        return ("Consensus(" + ", ".join(f"{name}={getattr(self, name)!r}" for name in self.FIELDS[:5])
+                + f", s={len(self.q)}, sent_at={self.sent_at!r}, hybrid={self.d_omega is not None})")
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,7 @@ class RobotNode:
         self.u = scenario.target.u
         self.dt = scenario.time.dt
         self.x = np.array(scenario.prior.x0, dtype=float)
+        self.s = len(self.x)  # state size: Omega is s x s
         self.P = scenario.prior.P0_matrix.copy()
         self.team_pose = initial_positions(scenario).copy()  # (n, 3): every teammate, dead-reckoned
         self.pose = self.team_pose[robot_id].copy()
@@ -109,7 +110,10 @@ class RobotNode:
         self.k = -1  # last epoch started
         self.in_epoch = False
         self.l = 0
-        self.omega = self.q = None
+        # the information pair of the round in progress: flat (Consensus.info) under the paper's
+        # rule, whose rounds run in plain Python (consensus.combine_flat); arrays under the hybrid rule
+        self.info: tuple | None = None
+        self.omega = self.q = None  # hybrid rule only
         self.d_omega = self.d_q = self.indicator = None  # hybrid rule only
         self.omega0 = None
         self.trace_R = float("nan")
@@ -272,8 +276,9 @@ class RobotNode:
             if self.sensed:
                 # eqs. (4)-(6): local innovation
                 x, P = kalman.update(x, P, meas.z, self.H, meas.R)
-            self.omega, self.q = kalman.to_information(x, P)
-            self.omega0 = self.omega
+            omega, q = kalman.to_information(x, P)
+            self.info = consensus.to_flat(omega, q)
+            self.omega0 = omega
         self.trace_R = float(np.trace(meas.R))
         self.x, self.P = x, P
         self.neigh = np.flatnonzero(self.plan.adjacency[self.id]).tolist()
@@ -297,10 +302,13 @@ class RobotNode:
 
     def _send_round(self, now: float) -> Outgoing:
         self.deadline = now + self.round_timeout
-        return [(self.keys.link(self.id, j),
-                 Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
-                           self.d_omega, self.d_q, self.indicator))
-                for j in self.neigh]
+        if self.hybrid:
+            return [(self.keys.link(self.id, j),
+                     Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
+                               self.d_omega, self.d_q, self.indicator))
+                    for j in self.neigh]
+        pv, k, l, i, info = self.plan.ver, self.k, self.l, self.id, self.info
+        return [(self.keys.link(i, j), Consensus(pv, k, l, i, j, None, None, now, info=info)) for j in self.neigh]
 
     def _on_consensus(self, msg: Consensus, now: float) -> Outgoing:
         if msg.receiver != self.id:
@@ -328,6 +336,12 @@ class RobotNode:
         else:
             self._early.add(slot)  # an epoch not started yet: checked against its plan when it starts
         return []
+
+    def information(self) -> tuple[np.ndarray, np.ndarray]:
+        """The information pair (Omega, q) of the round in progress (prior pair under the hybrid rule)."""
+        if self.hybrid:
+            return self.omega, self.q
+        return consensus.from_flat(self.info, self.s)
 
     def _fits_rule(self, msg: Consensus) -> bool:
         """Whether ``msg`` was built by this fusion rule (the codec has checked the shapes)."""
@@ -366,9 +380,9 @@ class RobotNode:
                 (self.omega, self.q, self.d_omega, self.d_q,
                  self.indicator) = fusion.combine_hybrid(self.id, self.plan.weights[self.id], own, received)
             else:
-                received = {j: (m.omega, m.q) for j, m in got.items()}
-                # eqs. (7)-(8)
-                self.omega, self.q = consensus.combine_terms(self.id, self._terms, (self.omega, self.q), received)
+                # eqs. (7)-(8), on the flat pairs
+                self.info = consensus.combine_flat(self.id, self._terms, self.info,
+                                                   {j: m.info for j, m in got.items()}, self.s)
             self._buffer.pop(slot, None)
             self.l += 1
             if self.l < self.L:
@@ -389,7 +403,7 @@ class RobotNode:
             omega, q = fusion.hybrid_posterior((self.omega, self.q), (self.d_omega, self.d_q), w)
             self.x, self.P = kalman.from_information(omega, q)
         else:
-            self.x, self.P = kalman.from_information(self.omega, self.q)
+            self.x, self.P = kalman.from_information(*consensus.from_flat(self.info, self.s))
         hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
                        self.pose.copy(), self.plan.ver, self.sensed, self.missing)
         return [(self.keys.heartbeat(self.id), hb)]

@@ -70,16 +70,21 @@ def sample_messages(seed: int = 0) -> list:
     ]
 
 
+def field_names(cls) -> list[str]:
+    """A message type's fields: the dataclass's, or Consensus.FIELDS (a plain class with slots)."""
+    return list(cls.FIELDS) if cls is Consensus else [f.name for f in dataclasses.fields(cls)]
+
+
 # --- round trips ------------------------------------------------------------------------------
 @pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
 def test_round_trip_is_exact(msg):
     back = codec.decode(codec.encode(msg))
     assert codec.messages_equal(msg, back)
-    for f in dataclasses.fields(back):
-        v = getattr(back, f.name)
+    for name in field_names(type(back)):
+        v = getattr(back, name)
         if isinstance(v, np.ndarray):
             assert v.flags.writeable
-            assert v.dtype == (bool if f.name == "adjacency" else np.float64)
+            assert v.dtype == (bool if name == "adjacency" else np.float64)
 
 
 def test_every_message_type_has_a_sample():
@@ -89,7 +94,7 @@ def test_every_message_type_has_a_sample():
 def test_schemas_match_the_dataclasses():
     for cls in MESSAGE_TYPES:
         tag, fields = codec._SCHEMAS[cls]
-        assert [name for name, _, _ in fields] == [f.name for f in dataclasses.fields(cls)], cls
+        assert [name for name, _, _ in fields] == field_names(cls), cls
 
 
 def test_nan_objective_of_an_event_report_round_trips():
@@ -373,6 +378,42 @@ def test_consensus_compact_form_agrees_with_the_map_form():
             assert codec.messages_equal(got, msg)
             assert got.omega.flags.writeable and got.q.flags.writeable
             assert got.omega.shape == (s, s) and got.q.shape == (s,)
+
+
+def test_consensus_flat_and_array_views_agree_and_encode_alike():
+    rng = np.random.default_rng(11)
+    for _ in range(100):
+        s = int(rng.integers(1, 7))
+        om, q = _spd(rng, s), rng.standard_normal(s)
+        arrays = Consensus(2, 9, 4, 1, 0, om, q, 0.25)
+        flat = Consensus(2, 9, 4, 1, 0, None, None, 0.25, info=arrays.info)
+        assert arrays.info == tuple(om.ravel().tolist() + q.tolist())
+        assert flat.omega.tobytes() == om.tobytes() and flat.q.tobytes() == q.tobytes()
+        assert codec.encode(flat) == codec.encode(arrays)  # the same bytes on the wire
+        back = codec.decode(codec.encode(flat))
+        assert back.has_info and back.info == arrays.info and codec.messages_equal(back, arrays)
+
+
+def test_consensus_flat_encoder_refuses_what_is_not_a_flat_pair():
+    for info in [(1.0, 2.0, 3.0), (1.0,) * 5 + ("x",), [1.0, 2.0], ()]:  # 3 or 7 floats fit no s
+        with pytest.raises(EncodeError, match="info"):
+            codec.encode(Consensus(0, 0, 0, 0, 1, None, None, info=info))
+    with pytest.raises(TypeError, match="omega and q, or info"):
+        Consensus(0, 0, 0, 0, 1)
+
+
+def test_consensus_decoder_finiteness_check_is_exact():
+    # finite entries whose sum overflows are still finite: accepted; any NaN or inf is refused
+    big = np.full((2, 2), 1.5e308)
+    back = codec.decode(codec.encode(Consensus(0, 0, 0, 0, 1, big, np.array([1.7e308, 1.7e308]))))
+    assert back.omega.tobytes() == big.tobytes()
+    for bad in (np.nan, np.inf, -np.inf):
+        q = np.array([1.0, bad])
+        wire = codec.encode(Consensus(0, 0, 0, 0, 1, np.eye(2), np.zeros(2)))
+        w = msgpack.unpackb(wire, raw=False)
+        w[8] = q.tobytes()
+        with pytest.raises(DecodeError, match="finite|NaN|nan|inf"):
+            codec.decode(msgpack.packb(w, use_bin_type=True))
 
 
 def test_consensus_compact_encoder_checks_shapes():

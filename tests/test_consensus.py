@@ -77,6 +77,34 @@ def test_missing_neighbour_moves_its_weight_to_the_diagonal(rng):
     np.testing.assert_allclose(q, w @ qs, rtol=1e-12)
 
 
+def test_flat_combine_is_bit_for_bit_the_array_combine(rng):
+    # the robots' rounds run on flat pairs in plain Python; the in-memory matrix code and the
+    # array combine must get the very same bits (random sizes, scales, weights, lost neighbours)
+    for trial in range(300):
+        s, n = int(rng.integers(1, 7)), int(rng.integers(2, 9))
+        i = int(rng.integers(n))
+        adj = random_connected_graph(rng, n, 0.5)
+        terms = consensus.weight_terms(graphs.metropolis_weights(adj)[i])
+        scale = 10.0 ** rng.integers(-8, 8, size=n)
+        vals = {j: (random_spd(rng, s) * scale[j], rng.standard_normal(s) * scale[j]) for j in range(n)}
+        rec = {j: vals[j] for j in graphs.neighbours(adj, i) if rng.random() < 0.8}
+        om, q = consensus.combine_terms(i, terms, vals[i], rec)
+        flat = consensus.combine_flat(i, terms, consensus.to_flat(*vals[i]),
+                                      {j: consensus.to_flat(*v) for j, v in rec.items()}, s)
+        om_f, q_f = consensus.from_flat(flat, s)
+        assert all(type(x) is float for x in flat) and len(flat) == s * s + s
+        assert om_f.tobytes() == om.tobytes() and q_f.tobytes() == q.tobytes(), trial
+        assert np.array_equal(om_f, om_f.T)
+
+
+def test_flat_form_is_omega_by_rows_then_q(rng):
+    om, q = random_spd(rng, 3), rng.standard_normal(3)
+    flat = consensus.to_flat(om, q)
+    assert flat == tuple(om[0]) + tuple(om[1]) + tuple(om[2]) + tuple(q)
+    om2, q2 = consensus.from_flat(flat, 3)
+    assert om2.tobytes() == om.tobytes() and q2.tobytes() == q.tobytes() and om2.flags.writeable
+
+
 def test_metropolis_weights_are_symmetric_doubly_stochastic_and_on_the_graph(rng):
     for n in range(2, 15):
         adj = random_connected_graph(rng, n, 0.35)

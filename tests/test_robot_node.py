@@ -57,7 +57,7 @@ def test_early_messages_are_buffered_and_stale_ones_dropped():
 def test_deadline_uses_own_value_for_a_missing_neighbour():
     node = RobotNode(1, realtime(L=1))
     node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
-    om0 = node.omega.copy()
+    om0 = node.information()[0].copy()
     node.on_message(KEYS.link(0, 1), Consensus(0, 0, 0, 0, 1, 2 * np.eye(4), np.ones(4)), 0.01)
     assert node.on_tick(0.02) == []  # before the deadline nothing happens
     out = node.on_tick(0.06)

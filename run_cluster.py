@@ -109,7 +109,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           spawn=not args.no_spawn, prefix=args.prefix, link_specs=tuple(args.link),
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
-                          faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)))
+                          faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
+                          pin_cpus=args.pin_cpus)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -155,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--no-spawn", action="store_true",
                    help="start no nodes here: they run elsewhere (other hosts) against the same router")
     z.add_argument("--prefix", default="rt", help="key prefix of this run (default rt)")
+    z.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
+                   help="pin each local process to one CPU, neighbours together (auto: only when there are "
+                        "more processes than CPUs, where it is faster; see common/placement.py)")
     z.add_argument("--link", action="append", default=[], metavar="I-J=DELAY_MS[,JITTER_MS[,LOSS]]",
                    help="emulated quality of one link (repeatable); others use --delay-ms/--jitter-ms/--loss")
     z.add_argument("--settle", type=float, default=0.5, help="seconds between the startup barrier and 'go'")

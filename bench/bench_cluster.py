@@ -28,13 +28,15 @@ from common import config  # noqa: E402
 from common.cluster import ClusterOptions, free_port, run_cluster  # noqa: E402
 
 
-def measure(n: int, T: int, L: int = 15, raw_rounds: int = 2000) -> dict:
-    raw = run_bench(n=n, degree=2, rounds=raw_rounds, warmup=100, port=free_port())
-    layer = run_bench(n=n, degree=2, rounds=raw_rounds, warmup=100, port=free_port(), layer="transport")
+def measure(n: int, T: int, L: int = 15, raw_rounds: int = 2000, pin_cpus: str = "auto") -> dict:
+    # every rate with the same placement of processes on CPUs (common.placement)
+    raw = run_bench(n=n, degree=2, rounds=raw_rounds, warmup=100, port=free_port(), pin_cpus=pin_cpus)
+    layer = run_bench(n=n, degree=2, rounds=raw_rounds, warmup=100, port=free_port(), layer="transport",
+                      pin_cpus=pin_cpus)
     # no deterioration: the graph stays the line graph the raw rate is measured on
     scenario = config.load(overrides={"team": {"n": n, "L": L}, "time": {"T": T}, "deterioration": {"mode": "none"}})
     with tempfile.TemporaryDirectory() as tmp:
-        res = run_cluster(scenario, ClusterOptions(out=Path(tmp)))
+        res = run_cluster(scenario, ClusterOptions(out=Path(tmp), pin_cpus=pin_cpus))
     if not res.ok:
         raise RuntimeError("; ".join(res.failures))
     rss = [res.stats[f"robot/{i}"]["rss_kb"] / 1024 for i in range(n)]
@@ -49,13 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, nargs="+", default=[7, 20, 50])
     ap.add_argument("--T", type=int, default=None, help="epochs (default: 200 for n <= 10, 80 up to 30, else 40)")
     ap.add_argument("--L", type=int, default=15)
+    ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
+                    help="placement of every process on CPUs, for all three rates (common.placement)")
     args = ap.parse_args(argv)
     print("| n | epochs/s (lockstep, L = %d) | raw rounds/s (line graph) | ratio (epochs/s x L / raw) "
           "| transport-layer rounds/s (codec, no maths) | robot RSS MB (median / max) | cvxpy in robots |" % args.L)
     print("|---|---|---|---|---|---|---|")
     for n in args.n:
         T = args.T or (200 if n <= 10 else 80 if n <= 30 else 40)
-        r = measure(n, T, args.L)
+        r = measure(n, T, args.L, pin_cpus=args.pin_cpus)
         print(f"| {n} | {r['epochs_per_s']:.1f} | {r['raw_rounds_per_s']:.0f} | {r['ratio']:.2f} | "
               f"{r['transport_rounds_per_s']:.0f} | {r['rss_mb_median']:.0f} / {r['rss_mb_max']:.0f} | {'yes' if r['cvxpy_in_robots'] else 'no'} |",
               flush=True)

@@ -133,7 +133,7 @@ def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts
             if stop.is_set() or time.monotonic() > go_deadline:
                 return 1
         time.sleep(settle)
-        omega, q = np.eye(4), np.zeros(4)
+        info = tuple(np.eye(4).ravel().tolist()) + (0.0,) * 4  # the flat pair, as the robots send it
         keys = [f"{PREFIX}/link/{i}/{j}" for j in nbrs]
         ok = True
         t_start = time.perf_counter()
@@ -141,7 +141,7 @@ def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts
             if r == warmup:
                 t_start = time.perf_counter()
             for j, key in zip(nbrs, keys):
-                t.publish(key, Consensus(0, 0, r, i, j, omega, q))
+                t.publish(key, Consensus(0, 0, r, i, j, None, None, info=info))
             deadline = time.monotonic() + round_timeout
             while received.get(r, 0) < len(nbrs):
                 t.poll(0.1)
@@ -191,11 +191,18 @@ def _sigterm_interrupts() -> None:
 
 def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100, port: int = 17447,
               settle: float = 0.5, timeout: float = 300.0, round_timeout: float = 10.0,
-              quiet: bool = True, layer: str = "raw") -> dict:
-    """Start a router and n clients, run the rounds, return {'rounds_per_s', ...}; kills everything."""
+              quiet: bool = True, layer: str = "raw", pin_cpus: str = "auto") -> dict:
+    """Start a router and n clients, run the rounds, return {'rounds_per_s', ...}; kills everything.
+
+    ``pin_cpus``: the processes are placed on CPUs as the cluster places its own
+    (common.placement: worker i where robot i goes), so both rates are measured alike."""
     import zenoh
 
+    from common import placement
     from common.zenoh_transport import open_session
+
+    cpus = placement.available_cpus()
+    plan = placement.cpu_plan(n, cpus, pin_cpus)
 
     endpoint = f"tcp/127.0.0.1:{port}"
     out = subprocess.DEVNULL if quiet else None
@@ -205,6 +212,7 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
     try:
         procs.append(subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint],
                                       cwd=ROOT, env=env, stdout=out, stderr=out, start_new_session=True))
+        placement.pin(procs[-1].pid, plan.get("router"))
         for i in range(n):
             procs.append(subprocess.Popen(
                 [sys.executable, str(Path(__file__).resolve()), "--worker", str(i), "--n", str(n),
@@ -212,6 +220,8 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                  "--port", str(port), "--settle", str(settle), "--round-timeout", str(round_timeout),
                  "--layer", layer],
                 cwd=ROOT, env=env, stdout=out, stderr=out, start_new_session=True))
+            placement.pin(procs[-1].pid, plan.get(f"robot/{i}"))
+        pinned = placement.pin(0, plan.get("launcher"))
         opts = ZenohOptions(connect=(endpoint,), open_timeout=20.0)
         session = open_session(opts)
         alive: set[str] = set()
@@ -262,6 +272,8 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                 except Exception:
                     pass
             session.close()
+            if pinned:
+                placement.pin_to(0, cpus)
         if len(got) < n or not all(r["ok"] for r in got):
             raise RuntimeError(f"raw bench failed: {got}")
         rates = sorted(r["rounds"] / r["elapsed"] for r in got)
@@ -284,6 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--layer", choices=["raw", "transport"], default="raw",
                     help="raw: zenoh publish/subscribe only (the baseline); transport: through ZenohTransport "
                          "and the codec with Consensus messages")
+    ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
+                    help="place the processes on CPUs as the cluster does (common.placement)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -292,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         fn = worker if args.layer == "raw" else worker_transport
         return fn(args.worker, args.n, args.degree, args.rounds, args.warmup, opts, args.settle, args.round_timeout)
     res = run_bench(args.n, args.degree, args.rounds, args.warmup, args.port, args.settle,
-                    round_timeout=args.round_timeout, layer=args.layer)
+                    round_timeout=args.round_timeout, layer=args.layer, pin_cpus=args.pin_cpus)
     if args.json:
         print(json.dumps(res))
     else:

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Callable
 
 from common import garbage
+from common import placement as placement_lib
 from common.cli import ZenohOptions
 from common.config import Scenario
 from common.keys import Keys
@@ -87,6 +88,7 @@ class ClusterOptions:
     auth: bool = True  # per-run usrpwd credentials and a default-deny router ACL (own router only)
     tls: bool = False  # TLS on the router's endpoint (own router only; needs cryptography or openssl)
     faults: tuple[str, ...] = ()  # fault lines (common.faults), e.g. "at=5s kill robot 3"
+    pin_cpus: str = "auto"  # one CPU per process (common.placement): auto (when oversubscribed), on, off
 
 
 @dataclass
@@ -95,6 +97,7 @@ class NodeProcess:
     argv: list[str]
     log_path: Path
     proc: subprocess.Popen | None = None
+    cpu: int | None = None  # the CPU it is pinned to (common.placement), None: any
     exit_code: int | None = None
     stop_time: float | None = None  # seconds from SIGTERM to exit
 
@@ -189,6 +192,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             creds = security.make_credentials(out, opts.prefix, n, tls)
             router_argv += ["--zenoh-config", str(creds.router_config)]
         router = NodeProcess("router", router_argv, logs / "router.log")
+    placement = placement_lib.cpu_plan(n, placement_lib.available_cpus(), opts.pin_cpus) if opts.spawn else {}
+    if router is not None:
+        router.cpu = placement.get("router")
 
     def opts_for(name: str) -> ZenohOptions:
         config_file = str(creds.node_configs[name]) if creds else opts.zenoh_config
@@ -197,7 +203,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
     node_opts = opts_for("launcher")
     nodes = [NodeProcess(name, node_argv(name, scenario_json, opts_for(name), opts.python, opts.log_level,
-                                         opts.link_specs), logs / f"{name.replace('/', '_')}.log")
+                                         opts.link_specs), logs / f"{name.replace('/', '_')}.log",
+                         cpu=placement.get(name))
              for name in names] if opts.spawn else []
     by_name = {p.name: p for p in nodes}
     replaced: list[NodeProcess] = []  # processes a restart took the place of
@@ -212,6 +219,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     epochs_seen = 0
     run_time = 0.0
     previous_handlers = _abort_on_signals()
+    launcher_cpus = placement_lib.available_cpus()
+    launcher_pinned = False
     try:
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
@@ -220,6 +229,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         from base_station.node import BaseStationNode
 
         recorder.write_initial_plan(BaseStationNode(scenario, keys).plan)
+        # this thread, and the zenoh threads its session starts, on the launcher's CPU (undone at the end)
+        launcher_pinned = placement_lib.pin(0, placement.get("launcher"))
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
@@ -363,10 +374,12 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             transport.close()
         if router is not None:
             _stop_all([router], failures)
+        if launcher_pinned:
+            placement_lib.pin_to(0, launcher_cpus)
         _restore_signals(previous_handlers)
     recorder.close(counters)
     processes = {p.name: {"pid": p.proc.pid if p.proc else None, "exit_code": p.exit_code,
-                          "stop_time": p.stop_time} for p in everything}
+                          "stop_time": p.stop_time, "cpu": p.cpu} for p in everything}
     db.set_meta("engine", "zenoh")
     db.set_meta("wall_time", time.perf_counter() - t_wall)
     db.set_meta("wall_run_time", run_time)
@@ -468,6 +481,9 @@ def _spawn(p: NodeProcess) -> None:
     with open(p.log_path, "ab") as fh:
         p.proc = subprocess.Popen(p.argv, cwd=ROOT, env=_env(), stdout=fh, stderr=subprocess.STDOUT,
                                   stdin=subprocess.DEVNULL, start_new_session=True)
+    # set before the child has started any thread (it is still importing), so all of them inherit it
+    if p.cpu is not None and not placement_lib.pin(p.proc.pid, p.cpu):
+        log.warning("could not pin %s to CPU %d; the kernel places it", p.name, p.cpu)
 
 
 def _signal(p: NodeProcess, sig: int) -> None:
@@ -482,8 +498,8 @@ def _write_state(out: Path, scenario: Scenario, opts: ClusterOptions, connect, p
     state = {
         "launcher_pid": os.getpid(), "n": scenario.team.n, "prefix": opts.prefix, "endpoints": list(connect),
         "mode": scenario.run.mode,
-        "processes": {p.name: {"pid": p.proc.pid if p.proc else None, "argv": p.argv, "log": str(p.log_path)}
-                      for p in procs},
+        "processes": {p.name: {"pid": p.proc.pid if p.proc else None, "argv": p.argv, "log": str(p.log_path),
+                               "cpu": p.cpu} for p in procs},
         "credentials": creds.to_dict() if creds else None,
         "operator_config": str(creds.node_configs["operator"]) if creds else opts.zenoh_config,
     }

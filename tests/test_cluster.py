@@ -18,6 +18,7 @@ import pytest
 pytest.importorskip("zenoh")
 
 from common import config  # noqa: E402
+from common import placement  # noqa: E402
 from common.cluster import ClusterOptions, free_port, node_argv, node_names, run_cluster  # noqa: E402
 from common.cli import ZenohOptions  # noqa: E402
 from common.keys import Keys, key_matches  # noqa: E402
@@ -62,7 +63,8 @@ def memory_run():
 
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory):
-    return _run(tmp_path_factory, "lockstep", scenario_n5())
+    # pinned whatever the machine (on a big one "auto" would not pin): the equivalence holds pinned
+    return _run(tmp_path_factory, "lockstep", scenario_n5(), pin_cpus="on")
 
 
 def assert_same_run(zenoh_db_path: Path, memory_db, tol: float = 1e-9) -> None:
@@ -118,6 +120,17 @@ def test_every_tracker_is_its_own_process_with_its_own_session(lockstep_run):
         assert stats[name]["pid"] == procs[name]["pid"]  # and each is the process the launcher started
     zids = [stats[name]["zid"] for name in names]
     assert len(set(zids)) == len(names)  # one Zenoh session each
+
+
+def test_processes_run_on_the_cpus_of_the_placement(lockstep_run):
+    cpus = placement.available_cpus()
+    if len(cpus) < 2:
+        pytest.skip("one CPU: nothing to place")
+    plan = placement.cpu_plan(5, cpus, "on")
+    for name in node_names(5):  # what each process itself reports from sched_getaffinity
+        assert lockstep_run.stats[name]["cpus"] == [plan[name]], name
+        assert lockstep_run.processes[name]["cpu"] == plan[name]
+    assert os.sched_getaffinity(0) == set(cpus)  # the launcher (this process) got its CPUs back
 
 
 def test_robot_processes_never_import_cvxpy_and_report_their_memory(lockstep_run):
@@ -264,7 +277,9 @@ def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_fact
     scen = scenario_n5(time={"T": 40}, team={"L": 4},
                        run={"mode": "realtime", "rate_hz": 4.0, "round_timeout": 0.04},
                        link={"delay_ms": 20.0, "jitter_ms": 5.0, "loss": 0.05})
-    res = _run(tmp_path_factory, "realtime", scen)
+    res = _run(tmp_path_factory, "realtime", scen, pin_cpus="off")
+    for name in node_names(5):  # not pinned: every process may run anywhere
+        assert res.stats[name]["cpus"] == placement.available_cpus()
     c = res.counters
     assert c["link_lost"] > 0 and c["link_delayed"] > 0
     db = open_existing(res.db_path)

@@ -111,6 +111,39 @@ def tune_runtime() -> None:
     os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
 
 
+#: zenoh's threads that a ``put`` wakes up (by their names under ``ZENOH_RUNTIME``): they run
+#: with the SCHED_BATCH policy, which never preempts a running thread on wake-up. A put wakes
+#: the session's tx thread; as a normal thread it would preempt the very thread that called put
+#: (both on the same CPU when pinned, common.placement), and that thread, mid-round, then waits
+#: behind everything else runnable on its CPU before it can go on. As batch threads they run as
+#: soon as the caller blocks for the next message, a few microseconds later: +12 % epochs/s at
+#: n = 7 on 2 CPUs (three paired runs; BENCHMARKS.md). rx threads stay normal: a message that
+#: arrives should wake its node at once. ``RT_SCHED_BATCH=0`` in the environment turns it off.
+BATCH_THREADS = ("tx-", "app-")
+
+
+def batch_sender_threads() -> int:
+    """Give this process's zenoh tx and app threads the SCHED_BATCH policy (Linux; a no-op
+    elsewhere or with ``RT_SCHED_BATCH=0``). Returns how many threads it changed."""
+    if os.environ.get("RT_SCHED_BATCH", "1") == "0" or not hasattr(os, "SCHED_BATCH"):
+        return 0
+    changed = 0
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as fh:
+                name = fh.read().strip()
+            if name.startswith(BATCH_THREADS):
+                os.sched_setscheduler(int(tid), os.SCHED_BATCH, os.sched_param(0))
+                changed += 1
+        except (OSError, ValueError):  # the thread is gone, or the system refuses: leave it
+            continue
+    return changed
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session, retrying for ``opts.open_timeout`` seconds while the router is not up yet."""
     tune_runtime()
@@ -118,7 +151,9 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
     delay = 0.02
     while True:
         try:
-            return zenoh.open(make_config(opts))
+            session = zenoh.open(make_config(opts))
+            batch_sender_threads()  # its runtimes' threads exist once it is open
+            return session
         except zenoh.ZError as exc:
             if time.monotonic() + delay > deadline:
                 raise ConnectionError(

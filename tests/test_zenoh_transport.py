@@ -455,3 +455,38 @@ def test_channel_poll_does_not_block_with_a_queued_message():
         assert session.puts == []
     finally:
         t.close()
+
+
+_POLICIES = """
+import json, os, sys
+from common.cli import ZenohOptions
+from common.zenoh_transport import open_session
+s = open_session(ZenohOptions(connect=(sys.argv[1],), open_timeout=15))
+out = {}
+for tid in os.listdir("/proc/self/task"):
+    name = open(f"/proc/self/task/{tid}/comm").read().strip()
+    out.setdefault(name, set()).add(os.sched_getscheduler(int(tid)))
+s.close()
+print(json.dumps({k: sorted(v) for k, v in out.items()}))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux only")
+@pytest.mark.parametrize("setting", ["default", "off"])
+def test_sender_threads_run_as_batch_threads_unless_turned_off(router, setting):
+    import json
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("RT_SCHED_BATCH", None)
+    if setting == "off":
+        env["RT_SCHED_BATCH"] = "0"
+    out = subprocess.run([sys.executable, "-c", _POLICIES, router], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    policies = json.loads(out.stdout.strip().splitlines()[-1])
+    senders = {name: p for name, p in policies.items() if name.startswith(("tx-", "app-"))}
+    assert "tx-0" in senders and "app-0" in senders  # zenoh names its runtime threads so (ZENOH_RUNTIME)
+    expected = os.SCHED_BATCH if setting == "default" else os.SCHED_OTHER
+    assert all(p == [expected] for p in senders.values()), policies
+    others = [p for name, ps in policies.items() if not name.startswith(("tx-", "app-")) for p in ps]
+    assert set(others) == {os.SCHED_OTHER}  # the rest (the Python threads, net, rx when up): normal

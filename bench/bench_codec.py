@@ -1,9 +1,16 @@
 """The consensus hot path in one process: codec, combine and one robot's rounds, without a network.
 
 For a Consensus message with s = 4: encode and decode in the compact form the codec writes
-against the map form it still reads (the baseline, measured in the same run), and one
-tracker's rounds on a line graph (two neighbours) through ``RobotNode`` with the messages
-built, encoded and decoded as over Zenoh. Microseconds per call, best of ``--repeat``.
+against the map form it still reads (the baseline, measured in the same run), the flat pair
+(``Consensus.info``, what the robots send) against arrays, ``combine_flat`` against
+``combine_terms``, and one tracker's rounds on a line graph (two neighbours) through
+``RobotNode`` with the messages built, encoded and decoded as over Zenoh.
+
+Two columns, microseconds per call: **warm**, best of ``--repeat`` loops (the classic
+micro-benchmark), and **cold**, the median of single calls each made right after touching
+200 000 random cache lines of an 8 MB buffer (what a node's code meets when its process wakes
+up for a message in a busy cluster: inside a running robot, the codec and combine take about
+the cold figures, not the warm ones; BENCHMARKS.md, issue 3).
 
     python bench/bench_codec.py
 """
@@ -11,7 +18,9 @@ built, encoded and decoded as over Zenoh. Microseconds per call, best of ``--rep
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
+import time
 import timeit
 from pathlib import Path
 
@@ -30,6 +39,25 @@ def best_us(fn, number: int, repeat: int) -> float:
     return min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6
 
 
+_JUNK = np.ones(1 << 20)  # 8 MB
+_LINES = np.random.default_rng(0).integers(0, _JUNK.size, 200_000)
+
+
+def _thrash() -> None:
+    _JUNK[_LINES] += 1.0
+
+
+def cold_us(fn, calls: int = 300) -> float:
+    """Median µs of ``fn`` called once right after evicting the caches (the eviction not timed)."""
+    times = []
+    for _ in range(calls):
+        _thrash()
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1e6
+
+
 def node_rounds(L: int = 15, epochs: int = 200) -> float:
     """µs per round of robot 3 of a 7-robot line: its two neighbours' messages decoded from bytes,
     its own two encoded, as the Zenoh transport does."""
@@ -39,13 +67,14 @@ def node_rounds(L: int = 15, epochs: int = 200) -> float:
     m = sc.sensing.H_matrix.shape[0]
     rng = np.random.default_rng(0)
     R = np.eye(m) * 0.1
+    info = consensus.to_flat(np.eye(s), np.zeros(s))
 
     def epoch(k: int) -> None:
         for key, msg in node.on_message("rt/target/meas/3", Measurement(k, 3, rng.standard_normal(m), R, 0), 0.0):
             codec.encode(msg)
         for l in range(L):
             for j in (2, 4):
-                wire = codec.encode(Consensus(0, k, l, j, 3, np.eye(s), np.zeros(s), 0.0))
+                wire = codec.encode(Consensus(0, k, l, j, 3, None, None, 0.0, info=info))
                 for key, msg in node.on_message(f"rt/link/{j}/3", codec.decode(wire), 0.0):
                     codec.encode(msg)
 
@@ -67,28 +96,37 @@ def main(argv: list[str] | None = None) -> int:
     mapped = codec.pack(codec.to_wire(msg))
     assert codec.messages_equal(codec.decode(compact), msg) and codec.messages_equal(codec.decode(mapped), msg)
     n, r = args.number, args.repeat
-    rows = [
-        ("encode, compact form", best_us(lambda: codec.encode(msg), n, r)),
-        ("encode, map form (baseline)", best_us(lambda: codec.pack(codec.to_wire(msg)), n, r)),
-        ("decode, compact form", best_us(lambda: codec.decode(compact), n, r)),
-        ("decode, map form (baseline)", best_us(lambda: codec.decode(mapped), n, r)),
-        ("build a Consensus", best_us(lambda: Consensus(1, 5, 3, 2, 3, om, q, 12.5), n, r)),
-    ]
+    flat = Consensus(1, 5, 3, 2, 3, None, None, 12.5, info=msg.info)
+    assert codec.encode(flat) == compact
     w = np.zeros(7)
     w[[2, 3, 4]] = [0.3, 0.4, 0.3]
     terms = consensus.weight_terms(w)
     received = {2: (om, q), 4: (om, q)}
-    rows += [
-        ("combine (weights row)", best_us(lambda: consensus.combine(3, w, (om, q), received), n, r)),
-        ("combine_terms (terms of the epoch)", best_us(lambda: consensus.combine_terms(3, terms, (om, q), received), n, r)),
-        ("one robot round, 2 neighbours (node + codec)", node_rounds()),
+    info = msg.info
+    received_flat = {2: info, 4: info}
+    cases = [
+        ("encode, compact form, from the flat pair (robots)", lambda: codec.encode(flat)),
+        ("encode, compact form, from arrays", lambda: codec.encode(msg)),
+        ("encode, map form (baseline)", lambda: codec.pack(codec.to_wire(msg))),
+        ("decode, compact form (to the flat pair)", lambda: codec.decode(compact)),
+        ("decode, map form (baseline, to arrays)", lambda: codec.decode(mapped)),
+        ("build a Consensus", lambda: Consensus(1, 5, 3, 2, 3, None, None, 12.5, info=info)),
+        ("combine (weights row, arrays)", lambda: consensus.combine(3, w, (om, q), received)),
+        ("combine_terms (terms of the epoch, arrays)", lambda: consensus.combine_terms(3, terms, (om, q), received)),
+        ("combine_flat (terms of the epoch, flat pairs)",
+         lambda: consensus.combine_flat(3, terms, info, received_flat, 4)),
     ]
-    print(f"| step (s = 4) | µs | bytes compact / map: {len(compact)} / {len(mapped)} |")
-    print("|---|---:|---|")
-    for name, us in rows:
-        print(f"| {name} | {us:.2f} | |")
-    enc, enc_map, dec, dec_map = rows[0][1], rows[1][1], rows[2][1], rows[3][1]
-    print(f"\ncompact / map: encode {enc / enc_map:.2f}, decode {dec / dec_map:.2f}")
+    rows = [(name, best_us(fn, n, r), cold_us(fn)) for name, fn in cases]
+    rows.append(("one robot round, 2 neighbours (node + codec)", node_rounds(), float("nan")))
+    print(f"| step (s = 4) | warm µs | cold µs | bytes compact / map: {len(compact)} / {len(mapped)} |")
+    print("|---|---:|---:|---|")
+    for name, us, cold in rows:
+        print(f"| {name} | {us:.2f} | {cold:.1f} | |")
+    by = {name: (us, cold) for name, us, cold in rows}
+    print(f"\ncompact / map: encode {by[cases[0][0]][0] / by[cases[2][0]][0]:.2f} warm, "
+          f"decode {by[cases[3][0]][0] / by[cases[4][0]][0]:.2f} warm")
+    print(f"flat / arrays, cold: encode {by[cases[0][0]][1] / by[cases[1][0]][1]:.2f}, "
+          f"combine {by[cases[8][0]][1] / by[cases[7][0]][1]:.2f}")
     return 0
 
 

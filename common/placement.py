@@ -5,7 +5,7 @@ the launcher, each with a few threads, and in lockstep they all wake up many tim
 consensus round. When there are more processes than CPUs the kernel moves them from CPU to
 CPU, and a process that lands on another CPU starts with a cold cache: a round's few dozen
 microseconds of Python then cost several times as much (BENCHMARKS.md, issue 3). Pinning each
-process to one CPU keeps its cache warm between wake-ups: +17 % epochs/s at n = 7 on a 2-CPU
+process to one CPU keeps its cache warm between wake-ups: +16 % epochs/s at n = 7 on a 2-CPU
 machine (seven paired runs, every one faster).
 
 The plan keeps neighbours together: robots in contiguous label blocks, one block per CPU

@@ -208,6 +208,7 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
     out = subprocess.DEVNULL if quiet else None
     _sigterm_interrupts()
     procs: list[subprocess.Popen] = []
+    pinned = False
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     try:
         procs.append(subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint],
@@ -221,7 +222,8 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                  "--layer", layer],
                 cwd=ROOT, env=env, stdout=out, stderr=out, start_new_session=True))
             placement.pin(procs[-1].pid, plan.get(f"robot/{i}"))
-        pinned = placement.pin(0, plan.get("launcher"))
+        if plan:
+            pinned = placement.pin_threads([plan["launcher"]])  # zenoh's threads too (see placement)
         opts = ZenohOptions(connect=(endpoint,), open_timeout=20.0)
         session = open_session(opts)
         alive: set[str] = set()
@@ -272,8 +274,6 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                 except Exception:
                     pass
             session.close()
-            if pinned:
-                placement.pin_to(0, cpus)
         if len(got) < n or not all(r["ok"] for r in got):
             raise RuntimeError(f"raw bench failed: {got}")
         rates = sorted(r["rounds"] / r["elapsed"] for r in got)
@@ -282,6 +282,8 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                 "messages_per_s": rates[0] * sum(len(neighbours(i, n, degree)) for i in range(n))}
     finally:
         _kill(procs)
+        if pinned:
+            placement.pin_threads(cpus)
 
 
 def main(argv: list[str] | None = None) -> int:

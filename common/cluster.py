@@ -229,8 +229,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         from base_station.node import BaseStationNode
 
         recorder.write_initial_plan(BaseStationNode(scenario, keys).plan)
-        # this thread, and the zenoh threads its session starts, on the launcher's CPU (undone at the end)
-        launcher_pinned = placement_lib.pin(0, placement.get("launcher"))
+        # this process's threads (zenoh's included, those of its session to come) on the launcher's
+        # CPU; undone at the end, for every thread
+        if placement.get("launcher") is not None:
+            launcher_pinned = placement_lib.pin_threads([placement["launcher"]])
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
@@ -359,24 +361,26 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     finally:
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)
-        # nodes first (so they never see the launcher vanish), then this session, then the router
-        for p in replaced:  # what a restart replaced is dead already; reap it quietly
-            if p.proc is not None and p.proc.poll() is None:
-                _signal(p, signal.SIGKILL)
-            if p.proc is not None:
-                p.proc.wait()
-        for p in nodes:  # a frozen process cannot act on SIGTERM
-            if p.proc is not None and p.proc.poll() is None:
-                _signal(p, signal.SIGCONT)
-        _stop_all([p for p in nodes if p.name not in faulted], failures)
-        _stop_all([p for p in nodes if p.name in faulted], [])
-        if transport is not None:
-            transport.close()
-        if router is not None:
-            _stop_all([router], failures)
-        if launcher_pinned:
-            placement_lib.pin_to(0, launcher_cpus)
-        _restore_signals(previous_handlers)
+        try:
+            # nodes first (so they never see the launcher vanish), then this session, then the router
+            for p in replaced:  # what a restart replaced is dead already; reap it quietly
+                if p.proc is not None and p.proc.poll() is None:
+                    _signal(p, signal.SIGKILL)
+                if p.proc is not None:
+                    p.proc.wait()
+            for p in nodes:  # a frozen process cannot act on SIGTERM
+                if p.proc is not None and p.proc.poll() is None:
+                    _signal(p, signal.SIGCONT)
+            _stop_all([p for p in nodes if p.name not in faulted], failures)
+            _stop_all([p for p in nodes if p.name in faulted], [])
+            if transport is not None:
+                transport.close()
+            if router is not None:
+                _stop_all([router], failures)
+        finally:
+            if launcher_pinned:
+                placement_lib.pin_threads(launcher_cpus)
+            _restore_signals(previous_handlers)
     recorder.close(counters)
     processes = {p.name: {"pid": p.proc.pid if p.proc else None, "exit_code": p.exit_code,
                           "stop_time": p.stop_time, "cpu": p.cpu} for p in everything}
@@ -484,6 +488,7 @@ def _spawn(p: NodeProcess) -> None:
     # set before the child has started any thread (it is still importing), so all of them inherit it
     if p.cpu is not None and not placement_lib.pin(p.proc.pid, p.cpu):
         log.warning("could not pin %s to CPU %d; the kernel places it", p.name, p.cpu)
+        p.cpu = None
 
 
 def _signal(p: NodeProcess, sig: int) -> None:
@@ -554,7 +559,7 @@ class _Injector:
                 if p.proc.poll() is None:
                     _signal(p, signal.SIGKILL)
                     p.proc.wait()
-                self.replaced.append(NodeProcess(p.name, p.argv, p.log_path, p.proc))
+                self.replaced.append(NodeProcess(p.name, p.argv, p.log_path, p.proc, cpu=p.cpu))
                 count = self.restarts[p.name] = self.restarts.get(p.name, 0) + 1
                 flag = {"robot": ["--rejoin"], "base": ["--recover"]}.get(p.name.split("/")[0], [])
                 base_argv = [a for a in p.argv if a not in ("--rejoin", "--recover")]

@@ -1,4 +1,4 @@
-"""Wire codec: every :mod:`common.messages` dataclass to msgpack bytes and back, with validation.
+"""Wire codec: every :mod:`common.messages` message to msgpack bytes and back, with validation.
 
 Wire format (schema version 3)
 ------------------------------
@@ -6,15 +6,16 @@ A message is one msgpack *map*::
 
     {"t": <type tag>, "v": <schema version>, <field>: <value>, ...}
 
-with exactly the dataclass's fields (no more, no fewer). The exception is :class:`Consensus`,
+with exactly the message type's fields (no more, no fewer). The exception is :class:`Consensus`,
 fifteen of every sixteen messages of a run: it is written in a compact *array* form, the
 fields in schema order after the tag and version, its arrays as bare float64 bytes (the shapes
 follow from ``q``: s entries, ``omega`` and ``d_omega`` s x s)::
 
     ["cons", 3, plan_ver, k, l, sender, receiver, omega, q, sent_at, d_omega, d_q, indicator]
 
-which encodes in about a third and decodes in about half the time of the map; the map form of
-a Consensus is still accepted. Scalars are msgpack ints, floats,
+which encodes in about a third and decodes in a fifth of the time of the map; the map form of
+a Consensus is still accepted. The pair (omega, q) is written from and read into the flat form
+``Consensus.info`` with one ``struct`` call, without numpy (see ``Consensus``). Scalars are msgpack ints, floats,
 bools and strings; a float field always travels as a msgpack float64. An array travels as a
 two-element list ``[shape, data]``: ``shape`` a list of positive ints and ``data`` the raw
 little-endian float64 bytes (uint8 0/1 for boolean arrays). So decoding returns the sender's
@@ -38,8 +39,8 @@ from typing import Any, Callable
 import msgpack
 import numpy as np
 
+from common.messages import flat_size_of
 from common.messages import (
-    FLAT_SIZES,
     Consensus,
     Control,
     EpochAck,
@@ -56,6 +57,7 @@ SCHEMA_VERSION = 3
 
 _F64 = np.dtype("<f8")
 _isfinite = math.isfinite
+_FLOAT_ONLY = {float}
 _U8 = np.dtype("u1")
 
 
@@ -201,7 +203,7 @@ def _int_field(v: Any, name: str) -> int:
     return int(v)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=64)  # bounded: a flood of odd sizes must not grow it
 def _flat_structs(s: int) -> tuple[struct.Struct, struct.Struct, struct.Struct]:
     """Little-endian float64 structs of Omega (s * s), q (s) and the flat pair (s * s + s)."""
     return struct.Struct(f"<{s * s}d"), struct.Struct(f"<{s}d"), struct.Struct(f"<{s * s + s}d")
@@ -212,10 +214,12 @@ def _encode_consensus(m: Consensus) -> bytes:
     if m.has_info:
         # the robots' hot path: the flat pair straight into bytes, no numpy
         info = m.info
-        s = FLAT_SIZES.get(len(info)) if type(info) is tuple else None
+        s = flat_size_of(len(info)) if type(info) is tuple else None
         if s is None:
             raise EncodeError(f"field 'info': expected a tuple of s * s + s floats, got {type(info).__name__}"
                               f" of length {len(info) if hasattr(info, '__len__') else '?'}")
+        if set(map(type, info)) != _FLOAT_ONLY:  # struct would take ints and bools as well
+            raise EncodeError("field 'info': every entry must be a float")
         om_struct, q_struct, _ = _flat_structs(s)
         try:
             om_b, q_b = om_struct.pack(*info[: s * s]), q_struct.pack(*info[s * s:])

@@ -15,6 +15,8 @@ from typing import Mapping
 
 import numpy as np
 
+from common.messages import from_flat, to_flat  # noqa: F401 - the flat form, for callers of this module
+
 
 def combine(i: int, weights_row: np.ndarray, own: tuple[np.ndarray, np.ndarray],
             received: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -81,22 +83,11 @@ def combine_flat(i: int, terms: list[tuple[int, float]], own: tuple, received: M
         if acc is None:
             acc = [a * x for x in v]
         else:
-            acc = [t + a * x for t, x in zip(acc, v)]
+            acc = [t + a * x for t, x in zip(acc, v, strict=True)]  # a pair of another size: ValueError
     if acc is None:  # an all-zero row (never a valid plan): nothing to add
         return (0.0,) * len(own)
     ss = s * s
     return tuple([(acc[p] + acc[m]) * 0.5 for p, m in enumerate(_mirror(s))] + acc[ss:])
-
-
-def to_flat(omega: np.ndarray, q: np.ndarray) -> tuple:
-    """The flat form of an information pair (see ``Consensus.info``)."""
-    return tuple(omega.ravel().tolist() + q.tolist())
-
-
-def from_flat(info: tuple, s: int) -> tuple[np.ndarray, np.ndarray]:
-    """The arrays (Omega (s, s), q (s,)) of a flat pair."""
-    a = np.array(info, dtype=np.float64)
-    return a[: s * s].reshape(s, s), a[s * s:]
 
 
 def consensus_rounds(weights: np.ndarray, omegas: np.ndarray, qs: np.ndarray,

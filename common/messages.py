@@ -1,15 +1,17 @@
-"""Wire messages exchanged by the nodes, as plain frozen dataclasses.
+"""Wire messages exchanged by the nodes: frozen dataclasses, and one plain class (Consensus).
 
 These are the *types*; turning them into bytes and back (with validation) is the job of
 :mod:`common.codec`. Node logic creates and consumes these objects only, so the same node code
 runs over the in-memory transport (which may pass the objects straight through) and over Zenoh
 (which encodes them).
 
-Arrays are numpy float64 arrays. Every message carries a schema version through the codec.
+Arrays are numpy float64 arrays (Consensus may hold its pair as Python floats instead, see
+there). Every message carries a schema version through the codec.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,16 +42,32 @@ class Measurement:
     plan_ver: int = -1
 
 
-#: sizes s of the state by the length s * s + s of a flat information pair
-FLAT_SIZES = {s * s + s: s for s in range(1, 129)}
+def flat_size_of(n: int) -> int | None:
+    """The state size s of a flat information pair of ``n = s * s + s`` floats, or None."""
+    s = (math.isqrt(4 * n + 1) - 1) // 2 if n > 0 else 0
+    return s if s >= 1 and s * s + s == n else None
 
 
 def flat_size(n: int) -> int:
-    """The state size s of a flat information pair of ``n = s * s + s`` floats."""
-    s = FLAT_SIZES.get(n)
+    """:func:`flat_size_of`, raising ValueError for a length that is no flat pair."""
+    s = flat_size_of(n)
     if s is None:
         raise ValueError(f"{n} floats are not a flat information pair (s * s + s for some s >= 1)")
     return s
+
+
+def to_flat(omega: np.ndarray, q: np.ndarray) -> tuple:
+    """The flat form of an information pair: Omega row by row, then q, as Python floats."""
+    return tuple(np.asarray(omega, dtype=np.float64).ravel().tolist()
+                 + np.asarray(q, dtype=np.float64).ravel().tolist())
+
+
+def from_flat(info: tuple, s: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The arrays (Omega (s, s), q (s,)) of a flat pair (fresh, writeable)."""
+    if s is None:
+        s = flat_size(len(info))
+    a = np.array(info, dtype=np.float64)
+    return a[: s * s].reshape(s, s), a[s * s:]
 
 
 class Consensus:
@@ -85,6 +103,8 @@ class Consensus:
                  indicator: np.ndarray | None = None, *, info: tuple | None = None):
         if info is None and (omega is None or q is None):
             raise TypeError("Consensus needs omega and q, or info")
+        if info is not None and (omega is not None or q is not None):
+            raise TypeError("Consensus takes omega and q, or info, not both (they could disagree)")
         self.plan_ver = plan_ver
         self.k = k
         self.l = l
@@ -100,30 +120,22 @@ class Consensus:
 
     @property
     def omega(self) -> np.ndarray:
-        om = self._omega
-        if om is None:
-            info = self._info
-            s = flat_size(len(info))
-            om = self._omega = np.array(info[: s * s], dtype=np.float64).reshape(s, s)
-        return om
+        if self._omega is None:
+            self._omega, self._q = from_flat(self._info)
+        return self._omega
 
     @property
     def q(self) -> np.ndarray:
-        q = self._q
-        if q is None:
-            info = self._info
-            s = flat_size(len(info))
-            q = self._q = np.array(info[s * s:], dtype=np.float64)
-        return q
+        if self._q is None:
+            self._omega, self._q = from_flat(self._info)
+        return self._q
 
     @property
     def info(self) -> tuple:
         """The pair flat: Omega row by row, then q, as Python floats."""
-        info = self._info
-        if info is None:
-            info = self._info = tuple(np.asarray(self._omega, dtype=np.float64).ravel().tolist()
-                                      + np.asarray(self._q, dtype=np.float64).ravel().tolist())
-        return info
+        if self._info is None:
+            self._info = to_flat(self._omega, self._q)
+        return self._info
 
     @property
     def has_info(self) -> bool:
@@ -131,8 +143,9 @@ class Consensus:
         return self._info is not None
 
     def __repr__(self) -> str:
+        s = flat_size_of(len(self._info)) if self._info is not None else np.shape(self._q)
         return ("Consensus(" + ", ".join(f"{name}={getattr(self, name)!r}" for name in self.FIELDS[:5])
-                + f", s={len(self.q)}, sent_at={self.sent_at!r}, hybrid={self.d_omega is not None})")
+                + f", s={s}, sent_at={self.sent_at!r}, hybrid={self.d_omega is not None})")
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,20 @@ def cpu_plan(n: int, cpus: list[int], mode: str = "auto") -> dict[str, int]:
     return plan
 
 
+def pin_threads(cpus: list[int]) -> bool:
+    """Let every thread of this process run on ``cpus`` only (threads started later inherit it
+    from their creator). Zenoh's runtime threads outlive a session, so a launcher that pins
+    itself for a run and restores itself afterwards must do it for all of its threads."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    done = False
+    for tid in tids:
+        done = pin_to(tid, cpus) or done  # a thread may be gone already
+    return done
+
+
 def pin(pid: int, cpu: int | None) -> bool:
     """Pin process ``pid`` (0: the calling thread) to ``cpu``; False if None or the system refused.
     Threads started afterwards inherit it; threads already running keep theirs."""

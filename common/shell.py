@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from common import config
+from common import config, placement
 from common.cli import StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
 from common.errors import ConfigError
 from common.keys import Keys
@@ -145,21 +145,15 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         faulthandler.cancel_dump_traceback_later()
 
 
-def _cpus() -> list[int]:
-    """The CPUs this process may run on (the launcher may have pinned it: common.placement)."""
-    try:
-        return sorted(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return []
-
-
 def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
     t = transport.stats
     node_stats = {k: int(v) for k, v in getattr(node, "stats", {}).items()}
     link = transport.link
     args = {
         "role": role, "id": node_id, "pid": os.getpid(), "zid": str(transport.session.info.zid()),
-        "rss_kb": rss_kb(), "cpu_s": _cpu_seconds(), "cpus": _cpus(), "cvxpy": any(m.split(".")[0] == "cvxpy" for m in sys.modules),
+        "rss_kb": rss_kb(), "cpu_s": _cpu_seconds(),
+        "cpus": placement.available_cpus(),  # the launcher may have pinned it (common.placement)
+        "cvxpy": any(m.split(".")[0] == "cvxpy" for m in sys.modules),
         "node": node_stats,
         "transport": {"published": t.published, "delivered": t.delivered, "malformed": t.malformed,
                       "dropped": t.dropped, "delayed": t.delayed},

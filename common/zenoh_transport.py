@@ -116,9 +116,11 @@ def tune_runtime() -> None:
 #: the session's tx thread; as a normal thread it would preempt the very thread that called put
 #: (both on the same CPU when pinned, common.placement), and that thread, mid-round, then waits
 #: behind everything else runnable on its CPU before it can go on. As batch threads they run as
-#: soon as the caller blocks for the next message, a few microseconds later: +12 % epochs/s at
-#: n = 7 on 2 CPUs (three paired runs; BENCHMARKS.md). rx threads stay normal: a message that
+#: soon as the caller blocks for the next message, a few microseconds later: +8-12 % epochs/s at
+#: n = 7 on 2 CPUs (six paired runs; BENCHMARKS.md). rx threads stay normal: a message that
 #: arrives should wake its node at once. ``RT_SCHED_BATCH=0`` in the environment turns it off.
+#: Zenoh may start a thread only once its link to the router is up, after ``open`` has
+#: returned, so the transport looks again whenever it declares a publisher.
 BATCH_THREADS = ("tx-", "app-")
 
 
@@ -136,7 +138,7 @@ def batch_sender_threads() -> int:
         try:
             with open(f"/proc/self/task/{tid}/comm") as fh:
                 name = fh.read().strip()
-            if name.startswith(BATCH_THREADS):
+            if name.startswith(BATCH_THREADS) and os.sched_getscheduler(int(tid)) != os.SCHED_BATCH:
                 os.sched_setscheduler(int(tid), os.SCHED_BATCH, os.sched_param(0))
                 changed += 1
         except (OSError, ValueError):  # the thread is gone, or the system refuses: leave it
@@ -305,6 +307,7 @@ class ZenohTransport:
         if pub is None:
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             self._publishers[key] = pub
+            batch_sender_threads()  # a tx thread started since the session opened
         pub.put(data)
         self.stats.published += 1
 

@@ -344,10 +344,12 @@ class RobotNode:
         return consensus.from_flat(self.info, self.s)
 
     def _fits_rule(self, msg: Consensus) -> bool:
-        """Whether ``msg`` was built by this fusion rule (the codec has checked the shapes)."""
+        """Whether ``msg`` was built by this fusion rule, for this state size (the codec checks
+        only that a message agrees with itself)."""
         if not self.hybrid:
-            return msg.d_omega is None
-        return msg.d_omega is not None and msg.indicator is not None and msg.indicator.shape == (self.n,)
+            return msg.d_omega is None and len(msg.info) == self.s * self.s + self.s
+        return (msg.d_omega is not None and msg.indicator is not None and msg.indicator.shape == (self.n,)
+                and msg.q.shape == (self.s,))
 
     def _advance(self, now: float, force: bool = False) -> Outgoing:
         """Run every round whose neighbour values are all in (or whose deadline has passed)."""

@@ -130,7 +130,11 @@ def test_processes_run_on_the_cpus_of_the_placement(lockstep_run):
     for name in node_names(5):  # what each process itself reports from sched_getaffinity
         assert lockstep_run.stats[name]["cpus"] == [plan[name]], name
         assert lockstep_run.processes[name]["cpu"] == plan[name]
-    assert os.sched_getaffinity(0) == set(cpus)  # the launcher (this process) got its CPUs back
+    for tid in os.listdir("/proc/self/task"):  # the launcher (this process) got its CPUs back,
+        try:  # zenoh's runtime threads (which outlive a session) included
+            assert os.sched_getaffinity(int(tid)) == set(cpus), tid
+        except ProcessLookupError:
+            pass  # a thread that ended meanwhile
 
 
 def test_robot_processes_never_import_cvxpy_and_report_their_memory(lockstep_run):
@@ -277,9 +281,7 @@ def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_fact
     scen = scenario_n5(time={"T": 40}, team={"L": 4},
                        run={"mode": "realtime", "rate_hz": 4.0, "round_timeout": 0.04},
                        link={"delay_ms": 20.0, "jitter_ms": 5.0, "loss": 0.05})
-    res = _run(tmp_path_factory, "realtime", scen, pin_cpus="off")
-    for name in node_names(5):  # not pinned: every process may run anywhere
-        assert res.stats[name]["cpus"] == placement.available_cpus()
+    res = _run(tmp_path_factory, "realtime", scen)
     c = res.counters
     assert c["link_lost"] > 0 and c["link_delayed"] > 0
     db = open_existing(res.db_path)

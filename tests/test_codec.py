@@ -395,11 +395,24 @@ def test_consensus_flat_and_array_views_agree_and_encode_alike():
 
 
 def test_consensus_flat_encoder_refuses_what_is_not_a_flat_pair():
-    for info in [(1.0, 2.0, 3.0), (1.0,) * 5 + ("x",), [1.0, 2.0], ()]:  # 3 or 7 floats fit no s
-        with pytest.raises(EncodeError, match="info"):
+    for info in [(1.0, 2.0, 3.0), (1.0,) * 5 + ("x",), [1.0, 2.0], (), (True,) * 6, (1,) * 6]:
+        with pytest.raises(EncodeError, match="info"):  # 3 floats fit no s; ints and bools are not floats
             codec.encode(Consensus(0, 0, 0, 0, 1, None, None, info=info))
     with pytest.raises(TypeError, match="omega and q, or info"):
         Consensus(0, 0, 0, 0, 1)
+    with pytest.raises(TypeError, match="not both"):
+        Consensus(0, 0, 0, 0, 1, np.eye(1), np.zeros(1), info=(1.0, 0.0))
+    for odd in (Consensus(0, 0, 0, 0, 1, None, None, info=(1.0, 2.0, 3.0)),
+                Consensus(0, 0, 0, 0, 1, np.eye(2), np.float64(1.0))):
+        assert repr(odd).startswith("Consensus(plan_ver=0")  # never raises, whatever it holds
+
+
+def test_consensus_of_any_state_size_round_trips_flat():
+    for s in (1, 2, 129, 130):
+        om, q = np.arange(s * s, dtype=float).reshape(s, s), -np.arange(s, dtype=float)
+        back = codec.decode(codec.encode(Consensus(0, 1, 2, 0, 1, om, q)))
+        assert back.omega.tobytes() == om.tobytes() and back.q.tobytes() == q.tobytes()
+        assert codec.encode(back) == codec.encode(Consensus(0, 1, 2, 0, 1, om, q))
 
 
 def test_consensus_decoder_finiteness_check_is_exact():

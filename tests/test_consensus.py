@@ -97,6 +97,14 @@ def test_flat_combine_is_bit_for_bit_the_array_combine(rng):
         assert np.array_equal(om_f, om_f.T)
 
 
+def test_flat_combine_refuses_a_pair_of_another_size(rng):
+    terms = [(0, 0.5), (1, 0.5)]
+    own = consensus.to_flat(random_spd(rng, 2), rng.standard_normal(2))
+    for other in (consensus.to_flat(random_spd(rng, 3), rng.standard_normal(3)), own[:-1]):
+        with pytest.raises(ValueError):
+            consensus.combine_flat(0, terms, own, {1: other}, 2)
+
+
 def test_flat_form_is_omega_by_rows_then_q(rng):
     om, q = random_spd(rng, 3), rng.standard_normal(3)
     flat = consensus.to_flat(om, q)

@@ -341,6 +341,13 @@ def test_robot_drops_consensus_messages_of_the_other_rule():
     p = RobotNode(1, config.load("paper-n5"))
     hybrid_msg = Consensus(0, 0, 0, 0, 1, np.eye(S), np.zeros(S), 0.0, np.eye(S), np.zeros(S), np.zeros(5))
     assert p.on_message("x", hybrid_msg, 0.0) == [] and p.stats["wrong_rule"] == 1
+    # a pair of another state size (the codec only checks a message against itself): dropped too
+    for s in (S - 1, S + 1):
+        other = Consensus(0, 0, 0, 0, 1, 2 * np.eye(s), np.ones(s))
+        assert p.on_message("x", other, 0.0) == []
+        wide = Consensus(0, 0, 0, 0, 1, 2 * np.eye(s), np.ones(s), 0.0, np.eye(s), np.zeros(s), np.zeros(5))
+        assert r.on_message("x", wide, 0.0) == []
+    assert p.stats["wrong_rule"] == 3 and r.stats["wrong_rule"] == 4
 
 
 def test_heartbeat_omega0_is_the_hybrid_design_information():

@@ -458,15 +458,22 @@ def test_channel_poll_does_not_block_with_a_queued_message():
 
 
 _POLICIES = """
-import json, os, sys
+import json, os, sys, time
 from common.cli import ZenohOptions
-from common.zenoh_transport import open_session
-s = open_session(ZenohOptions(connect=(sys.argv[1],), open_timeout=15))
+from common.zenoh_transport import ZenohTransport
+t = ZenohTransport(ZenohOptions(connect=(sys.argv[1],), open_timeout=15))
+def names():
+    return {open(f"/proc/self/task/{tid}/comm").read().strip(): int(tid) for tid in os.listdir("/proc/self/task")}
+deadline = time.monotonic() + 5
+key = 0
+while "tx-0" not in names() and time.monotonic() < deadline:  # zenoh may start it after open
+    time.sleep(0.05)
+t.publish_raw(f"x/{key}", b"1")  # declaring a publisher looks at the threads again
 out = {}
 for tid in os.listdir("/proc/self/task"):
     name = open(f"/proc/self/task/{tid}/comm").read().strip()
     out.setdefault(name, set()).add(os.sched_getscheduler(int(tid)))
-s.close()
+t.close()
 print(json.dumps({k: sorted(v) for k, v in out.items()}))
 """
 

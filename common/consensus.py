@@ -42,13 +42,15 @@ def combine(i: int, weights_row: np.ndarray, own: tuple[np.ndarray, np.ndarray],
 
 def weight_terms(weights_row: np.ndarray) -> list[tuple[int, float]]:
     """The nonzero entries (j, A_ij) of a weights row, in increasing label order. A tracker
-    computes them once per epoch and hands them to :func:`combine_terms` every round."""
+    computes them once per epoch and hands them to :func:`combine_flat` (or
+    :func:`combine_terms`) every round."""
     return [(j, float(weights_row[j])) for j in np.flatnonzero(weights_row).tolist()]
 
 
 def combine_terms(i: int, terms: list[tuple[int, float]], own: tuple[np.ndarray, np.ndarray],
                   received: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`combine` with the row's terms precomputed (the robot's per-round hot path)."""
+    """:func:`combine` with the row's terms precomputed, on arrays (the robots' rounds use
+    :func:`combine_flat`, which gives the same bits)."""
     omega_i, q_i = own
     omega = q = None
     for j, a in terms:

@@ -3,9 +3,10 @@
 Omega_i(l+1) = sum_{j in N_i u {i}} A_ij Omega_j(l)      (7)
 q_i(l+1)     = sum_{j in N_i u {i}} A_ij q_j(l)          (8)
 
-``combine`` is what one tracker computes from what it holds and what it received;
+``combine`` is what one tracker computes from what it holds and what it received (on arrays;
+``combine_flat`` is the same on flat pairs, bit for bit, and is what the robots run);
 ``consensus_rounds`` runs L rounds for the whole team at once (the matrix form used by tests
-and by the experiment tools; the distributed run uses ``combine``).
+and by the experiment tools).
 """
 
 from __future__ import annotations

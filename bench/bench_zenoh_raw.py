@@ -51,7 +51,7 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
            round_timeout: float) -> int:  # noqa: ARG001 - the raw loop has no deadline (see below)
     import zenoh
 
-    from common.zenoh_transport import open_session
+    from common.zenoh_transport import batch_sender_threads, open_session
 
     stop = StopFlag()
     nbrs = neighbours(i, n, degree)
@@ -67,6 +67,7 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
                                           congestion_control=zenoh.CongestionControl.BLOCK)
                 for j in nbrs]
         entities += pubs
+        batch_sender_threads()  # as ZenohTransport does on a new publisher (a tx thread may start late)
         entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
         go_deadline = time.monotonic() + GO_TIMEOUT
         while True:

@@ -39,7 +39,6 @@ from typing import Any, Callable
 import msgpack
 import numpy as np
 
-from common.messages import flat_size_of
 from common.messages import (
     Consensus,
     Control,
@@ -49,6 +48,7 @@ from common.messages import (
     Measurement,
     Plan,
     Truth,
+    flat_size_of,
 )
 
 #: 2: Consensus carries the hybrid fusion rule's d_omega, d_q and indicator (nil under the paper's rule)

@@ -13,8 +13,10 @@ The plan keeps neighbours together: robots in contiguous label blocks, one block
 stay on one CPU), the target and the base station on the first CPU, the router and the
 launcher on the last one (the first block gets the extra robot, the last CPU the router).
 
-Pure: it only computes the plan; :mod:`common.cluster` and ``bench/bench_zenoh_raw.py`` apply
-it with ``os.sched_setaffinity``.
+:func:`cpu_plan` only computes the plan; :mod:`common.cluster` and ``bench/bench_zenoh_raw.py``
+apply it with :func:`pin` (a child process) and :func:`pin_threads` (their own process), which
+wrap ``os.sched_setaffinity``. :func:`threads` lists a process's own threads (also for
+:func:`common.zenoh_transport.batch_sender_threads`).
 """
 
 from __future__ import annotations
@@ -59,16 +61,29 @@ def cpu_plan(n: int, cpus: list[int], mode: str = "auto") -> dict[str, int]:
     return plan
 
 
+def threads() -> list[tuple[int, str]]:
+    """(thread id, name) of every thread of this process (Linux ``/proc``; [] elsewhere). A
+    thread that ends while it is listed is left out."""
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return []
+    out = []
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as fh:
+                out.append((int(tid), fh.read().strip()))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
 def pin_threads(cpus: list[int]) -> bool:
     """Let every thread of this process run on ``cpus`` only (threads started later inherit it
     from their creator). Zenoh's runtime threads outlive a session, so a launcher that pins
     itself for a run and restores itself afterwards must do it for all of its threads."""
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
     done = False
-    for tid in tids:
+    for tid, _ in threads() or [(0, "")]:
         done = pin_to(tid, cpus) or done  # a thread may be gone already
     return done
 

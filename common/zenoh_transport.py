@@ -57,7 +57,7 @@ from typing import Any
 
 import zenoh
 
-from common import codec
+from common import codec, placement
 from common.cli import ZenohOptions
 from common.keys import DEFAULT_PREFIX
 from common.messages import (
@@ -130,18 +130,12 @@ def batch_sender_threads() -> int:
     if os.environ.get("RT_SCHED_BATCH", "1") == "0" or not hasattr(os, "SCHED_BATCH"):
         return 0
     changed = 0
-    try:
-        tids = os.listdir("/proc/self/task")
-    except OSError:
-        return 0
-    for tid in tids:
+    for tid, name in placement.threads():
         try:
-            with open(f"/proc/self/task/{tid}/comm") as fh:
-                name = fh.read().strip()
-            if name.startswith(BATCH_THREADS) and os.sched_getscheduler(int(tid)) != os.SCHED_BATCH:
-                os.sched_setscheduler(int(tid), os.SCHED_BATCH, os.sched_param(0))
+            if name.startswith(BATCH_THREADS) and os.sched_getscheduler(tid) != os.SCHED_BATCH:
+                os.sched_setscheduler(tid, os.SCHED_BATCH, os.sched_param(0))
                 changed += 1
-        except (OSError, ValueError):  # the thread is gone, or the system refuses: leave it
+        except OSError:  # the thread is gone, or the system refuses: leave it
             continue
     return changed
 

@@ -209,22 +209,37 @@ def _flat_structs(s: int) -> tuple[struct.Struct, struct.Struct, struct.Struct]:
     return struct.Struct(f"<{s * s}d"), struct.Struct(f"<{s}d"), struct.Struct(f"<{s * s + s}d")
 
 
+#: the flat pair packed last, ``(info, omega bytes, q bytes)``: a robot sends the same pair to
+#: each of its neighbours, so all but the first of a round's messages reuse the bytes. Holding
+#: the tuple keeps its identity from being reused; one slot replaced whole, so threads may share it.
+_last_packed: tuple = (None, b"", b"")
+
+
+def _pack_info(info: Any) -> tuple[bytes, bytes]:
+    """Omega's and q's bytes of a flat pair (``Consensus.info``), checked: a tuple of s * s + s floats."""
+    global _last_packed
+    last = _last_packed
+    if last[0] is info:
+        return last[1], last[2]
+    s = flat_size_of(len(info)) if type(info) is tuple else None
+    if s is None:
+        raise EncodeError(f"field 'info': expected a tuple of s * s + s floats, got {type(info).__name__}"
+                          f" of length {len(info) if hasattr(info, '__len__') else '?'}")
+    if set(map(type, info)) != _FLOAT_ONLY:  # struct would take ints and bools as well
+        raise EncodeError("field 'info': every entry must be a float")
+    om_struct, q_struct, _ = _flat_structs(s)
+    om_b, q_b = om_struct.pack(*info[: s * s]), q_struct.pack(*info[s * s:])
+    _last_packed = (info, om_b, q_b)
+    return om_b, q_b
+
+
 def _encode_consensus(m: Consensus) -> bytes:
     """The compact form of a Consensus (thousands per second; see the module docstring)."""
-    if m.has_info:
+    info = m._info  # noqa: SLF001 - the codec is Consensus's other half
+    if info is not None:
         # the robots' hot path: the flat pair straight into bytes, no numpy
-        info = m.info
-        s = flat_size_of(len(info)) if type(info) is tuple else None
-        if s is None:
-            raise EncodeError(f"field 'info': expected a tuple of s * s + s floats, got {type(info).__name__}"
-                              f" of length {len(info) if hasattr(info, '__len__') else '?'}")
-        if set(map(type, info)) != _FLOAT_ONLY:  # struct would take ints and bools as well
-            raise EncodeError("field 'info': every entry must be a float")
-        om_struct, q_struct, _ = _flat_structs(s)
-        try:
-            om_b, q_b = om_struct.pack(*info[: s * s]), q_struct.pack(*info[s * s:])
-        except struct.error as exc:
-            raise EncodeError(f"field 'info': {exc}") from exc
+        om_b, q_b = _pack_info(info)
+        s = len(q_b) >> 3
     else:
         q = m.q
         s = q.shape[0] if type(q) is np.ndarray and q.ndim == 1 else np.size(q)
@@ -246,10 +261,13 @@ def _encode_consensus(m: Consensus) -> bytes:
     else:
         d_om, d_q = _f64_bytes(m.d_omega, "d_omega", (s, s)), _f64_bytes(m.d_q, "d_q", (s,))
         ind = _f64_bytes(m.indicator, "indicator", None)
+    pv, k, l, snd, rcv = m.plan_ver, m.k, m.l, m.sender, m.receiver
+    if not (type(pv) is int and type(k) is int and type(l) is int and type(snd) is int and type(rcv) is int):
+        pv, k, l = _int_field(pv, "plan_ver"), _int_field(k, "k"), _int_field(l, "l")
+        snd, rcv = _int_field(snd, "sender"), _int_field(rcv, "receiver")
     try:
-        return msgpack.packb(["cons", SCHEMA_VERSION, _int_field(m.plan_ver, "plan_ver"), _int_field(m.k, "k"),
-                              _int_field(m.l, "l"), _int_field(m.sender, "sender"),
-                              _int_field(m.receiver, "receiver"), om_b, q_b, sa, d_om, d_q, ind], use_bin_type=True)
+        return msgpack.packb(["cons", SCHEMA_VERSION, pv, k, l, snd, rcv, om_b, q_b, sa, d_om, d_q, ind],
+                             use_bin_type=True)
     except (OverflowError, TypeError, ValueError) as exc:  # an int beyond 64 bits, say
         raise EncodeError(f"Consensus: cannot encode: {exc}") from exc
 
@@ -523,6 +541,38 @@ def decode(data: bytes) -> Any:
         raise DecodeError(f"not msgpack: {type(exc).__name__}: {exc}"[:200]) from None
     try:
         return from_wire(wire)
+    except DecodeError:
+        raise
+    except Exception as exc:  # defensive: a schema check must never leak another type
+        raise DecodeError(f"malformed message: {type(exc).__name__}: {exc}"[:200]) from None
+
+
+def decode_flat(data: bytes) -> Any:
+    """:func:`decode` for a robot's hot subscription: a Consensus of the paper's fusion rule in
+    the compact form comes back as the tuple ``(plan_ver, k, l, sender, receiver, sent_at, info)``
+    of its fields (``info`` the flat pair, as ``Consensus.info``), without building the message;
+    anything else as :func:`decode` returns it. The same checks either way, and the same
+    :class:`DecodeError` for anything malformed."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise DecodeError(f"expected bytes, got {type(data).__name__}")
+    try:
+        w = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises several unrelated types for bad input
+        raise DecodeError(f"not msgpack: {type(exc).__name__}: {exc}"[:200]) from None
+    if type(w) is list and len(w) == 13 and w[0] == "cons":
+        _, v, pv, k, l, snd, rcv, om, q, sa, d_om, d_q, ind = w
+        if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
+                and type(snd) is int and type(rcv) is int and pv >= -1 and k >= 0 and l >= 0 and snd >= 0
+                and rcv >= 0 and snd != rcv and type(sa) is float and _isfinite(sa)
+                and type(om) is bytes and type(q) is bytes and d_om is None and d_q is None and ind is None):
+            nq = len(q)
+            s = nq >> 3
+            if s >= 1 and nq == 8 * s and len(om) == 8 * s * s:
+                info = _flat_structs(s)[2].unpack(om + q)
+                if _isfinite(sum(info)) or all(map(_isfinite, info)):
+                    return pv, k, l, snd, rcv, sa, info
+    try:
+        return from_wire(w)
     except DecodeError:
         raise
     except Exception as exc:  # defensive: a schema check must never leak another type

@@ -43,7 +43,10 @@ Outgoing = list[tuple[str, Any]]
 class Transport(Protocol):
     def publish(self, key: str, msg: Any) -> None: ...
 
-    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None: ...
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
+                  flat: Callable[[str, tuple], None] | None = None) -> None:
+        """``hot``: the node's busiest key. ``flat``: a transport may hand that key's paper-rule
+        Consensus messages to it as their fields (``codec.decode_flat``) instead of to ``handler``."""
 
     def declare_liveliness(self, key: str) -> None: ...
 
@@ -76,7 +79,8 @@ class NodeHost:
         hot = node.hot_subscription() if hasattr(node, "hot_subscription") else None
         for keyexpr in node.subscriptions():
             if keyexpr == hot:
-                transport.subscribe(keyexpr, self._deliver, hot=True)
+                flat = self._deliver_flat if hasattr(node, "on_consensus_flat") else None
+                transport.subscribe(keyexpr, self._deliver, hot=True, flat=flat)
             else:
                 transport.subscribe(keyexpr, self._deliver)
         if watch is None and hasattr(node, "liveliness_watch"):
@@ -92,6 +96,9 @@ class NodeHost:
 
     def _deliver(self, key: str, msg: Any) -> None:
         self._publish_all(self.node.on_message(key, msg, self.transport.now()))
+
+    def _deliver_flat(self, key: str, fields: tuple) -> None:
+        self._publish_all(self.node.on_consensus_flat(fields, self.transport.now()))  # type: ignore[attr-defined]
 
     def _liveliness(self, key: str, alive: bool) -> None:
         self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
@@ -120,12 +127,14 @@ class InMemoryBus:
 
     Deliveries are queued in one FIFO in publish order and dispatched by :meth:`run_until_idle`
     (or any endpoint's ``poll``). With ``roundtrip=True`` every message goes through the wire
-    codec on the way, which proves it is encodable and costs about as much as a real network.
+    codec on the way, which proves it is encodable and costs about as much as a real network;
+    a subscription with a ``flat`` handler then gets a paper-rule Consensus as its fields
+    (``codec.decode_flat``), as the Zenoh transport's hot channel delivers it.
     """
 
     def __init__(self, roundtrip: bool = False):
-        self._subs: list[tuple[str, Handler]] = []
-        self._route_cache: dict[str, list[Handler]] = {}
+        self._subs: list[tuple[str, Handler, Callable[[str, tuple], None] | None]] = []
+        self._route_cache: dict[str, list[tuple[Handler, Callable[[str, tuple], None] | None]]] = {}
         self._live_watch: list[tuple[str, LivelinessHandler]] = []
         self._alive: set[str] = set()
         self._queue: collections.deque = collections.deque()
@@ -140,19 +149,32 @@ class InMemoryBus:
     def endpoint(self) -> "InMemoryTransport":
         return InMemoryTransport(self)
 
-    def _handlers(self, key: str) -> list[Handler]:
+    def _handlers(self, key: str) -> list[tuple[Handler, Callable[[str, tuple], None] | None]]:
         handlers = self._route_cache.get(key)
         if handlers is None:
-            handlers = [h for keyexpr, h in self._subs if key_matches(keyexpr, key)]
+            handlers = [(h, flat) for keyexpr, h, flat in self._subs if key_matches(keyexpr, key)]
             self._route_cache[key] = handlers
         return handlers
 
     def _publish(self, key: str, msg: Any) -> None:
         self.stats.published += 1
-        if self.roundtrip:
-            msg = self._codec.decode(self._codec.encode(msg))
-        for handler in self._handlers(key):
-            self._queue.append((handler, key, msg))
+        handlers = self._handlers(key)
+        if not self.roundtrip:
+            for handler, _ in handlers:
+                self._queue.append((handler, key, msg))
+            return
+        data = self._codec.encode(msg)
+        decoded = fields = None
+        for handler, flat in handlers:
+            if flat is not None:
+                if fields is None:
+                    fields = self._codec.decode_flat(data)
+                if type(fields) is tuple:
+                    self._queue.append((flat, key, fields))
+                    continue
+            if decoded is None:
+                decoded = self._codec.decode(data)
+            self._queue.append((handler, key, decoded))
 
     def _set_alive(self, key: str, alive: bool) -> None:
         if alive == (key in self._alive):
@@ -186,8 +208,9 @@ class InMemoryTransport:
     def publish(self, key: str, msg: Any) -> None:
         self.bus._publish(key, msg)
 
-    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
-        self.bus._subs.append((keyexpr, handler))
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
+                  flat: Callable[[str, tuple], None] | None = None) -> None:
+        self.bus._subs.append((keyexpr, handler, flat))  # flat: used by a roundtrip bus only
         self.bus._route_cache.clear()
 
     def declare_liveliness(self, key: str) -> None:

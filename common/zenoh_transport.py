@@ -53,7 +53,7 @@ import queue
 import threading
 import time
 import weakref
-from typing import Any
+from typing import Any, Callable
 
 import zenoh
 
@@ -268,6 +268,7 @@ class ZenohTransport:
         self._channel_wanted = channel
         self._channel: Any = None  # the hot subscription's FIFO handler
         self._channel_handler: Handler | None = None
+        self._channel_flat: Callable[[str, tuple], None] | None = None
         self._wake_key: str | None = None
         self._sleeping = False  # poll is blocked (or about to block) on the channel
         self._ticker: threading.Thread | None = None
@@ -305,12 +306,16 @@ class ZenohTransport:
         pub.put(data)
         self.stats.published += 1
 
-    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
+                  flat: Callable[[str, tuple], None] | None = None) -> None:
+        """``flat``, for the hot subscription: called instead of ``handler`` with the fields of
+        a paper-rule Consensus (:func:`codec.decode_flat`), when there is no link emulation."""
         wake = wake_key(keyexpr)
         if hot and self._channel_wanted and self._channel is None and wake is not None:
             sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(_CHANNEL_CAPACITY))
             self._subscribers.append(sub)
             self._channel, self._channel_handler, self._wake_key = sub.handler, handler, wake
+            self._channel_flat = flat
             self._ticker = threading.Thread(target=self._tick_loop, name=f"{self.name}-ticker", daemon=True)
             self._ticker.start()
             return
@@ -377,23 +382,30 @@ class ZenohTransport:
             done += self._admit(item)
 
     def _poll_channel(self, timeout: float | None) -> int:
-        """:meth:`poll` with a hot channel: drain the callback queue and the channel; if both are
-        empty, block on the channel (a cold message or the ticker wakes it within ``_TICK``).
-        Once per message or so, so it avoids exceptions and calls it does not need."""
-        end = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        """:meth:`poll` with a hot channel: dispatch what the callbacks queued, else take the
+        next sample of the channel, blocking for it (a cold message or the ticker wakes it
+        within ``_TICK``). It returns after each dispatched message: a blocking ``recv`` on a
+        channel that holds samples returns at once, so the next poll picks up the rest without
+        a ``try_recv`` that comes back empty. Runs once per message or so, so it makes no call
+        it does not need."""
         channel, pending, take = self._channel, self._queue, self._take
+        end = None
         done = 0
         while True:
             while not pending.empty():  # only this thread takes from it
                 done += self._admit(pending.get_nowait())
-            sample = channel.try_recv()
-            while sample is not None:
-                done += take(sample)
-                sample = channel.try_recv()
             if self._held:
                 done += self._release_due()
-            if done or self._closed or (end is not None and time.monotonic() >= end):
+            if done or self._closed:
                 return done
+            if timeout is not None:
+                now = time.monotonic()
+                if end is None:
+                    end = now + max(0.0, timeout)
+                if now >= end:
+                    # nothing queued and the time is up: only what the channel holds already
+                    sample = channel.try_recv()
+                    return 0 if sample is None else take(sample)
             # Block on the channel. Callbacks and the ticker wake it only while _sleeping is set,
             # so wake-ups never pile up in the channel; the queue is checked again after setting
             # it, so an item queued since the drain above is never left waiting for a tick.
@@ -415,6 +427,31 @@ class ZenohTransport:
         data = sample.payload.to_bytes()
         if not data and key == self._wake_key:
             return 0
+        flat = self._channel_flat
+        if flat is not None and self.link is None:
+            # a robot's rounds: a paper-rule Consensus as its fields, without building a message
+            try:
+                msg = codec.decode_flat(data)
+            except codec.DecodeError as exc:
+                self._count_malformed(key, str(exc))
+                return 0
+            except Exception as exc:  # as _message_of: bad input never escapes
+                self._count_malformed(key, f"{type(exc).__name__}: {exc}")
+                return 0
+            if type(msg) is tuple:
+                rule = _key_rule(key, self.opts.prefix) if self.validate_keys else None
+                if rule is None or (rule[0] is Consensus and msg[3] == rule[1][0][1] and msg[4] == rule[1][1][1]):
+                    self.stats.delivered += 1
+                    flat(key, msg)
+                    return 1
+                msg = Consensus(*msg[:5], None, None, msg[5], info=msg[6])  # check_key says what is wrong
+            if self.validate_keys:
+                try:
+                    check_key(key, msg, self.opts.prefix)
+                except codec.DecodeError as exc:
+                    self._count_malformed(key, str(exc))
+                    return 0
+            return self._admit((0, self._channel_handler, key, msg, 0.0))
         msg = self._message_of(key, data)
         if msg is None:
             return 0

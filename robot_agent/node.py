@@ -123,7 +123,9 @@ class RobotNode:
         self.neigh: list[int] = []
         self._terms: list[tuple[int, float]] = []  # this epoch's nonzero (j, A_ij), for the rounds
         self._queued_measurements: dict[int, Measurement] = {}
-        self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}
+        self._links: list[tuple[int, str]] = []
+        # (epoch, round) -> sender -> (plan version, flat pair; the message under the hybrid rule)
+        self._buffer: dict[tuple[int, int], dict[int, tuple]] = {}
         self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
@@ -288,6 +290,7 @@ class RobotNode:
             self.stats["refused"] += len(self.neigh) - len(near)
             self.neigh = near
         self._terms = consensus.weight_terms(self.plan.weights[self.id])
+        self._links = [(j, self.keys.link(self.id, j)) for j in self.neigh]  # this epoch's (neighbour, key)
         self.l = 0
         self.missing = 0
         self.in_epoch = True
@@ -308,7 +311,7 @@ class RobotNode:
                                self.d_omega, self.d_q, self.indicator))
                     for j in self.neigh]
         pv, k, l, i, info = self.plan.ver, self.k, self.l, self.id, self.info
-        return [(self.keys.link(i, j), Consensus(pv, k, l, i, j, None, None, now, info=info)) for j in self.neigh]
+        return [(key, Consensus(pv, k, l, i, j, None, None, now, info=info)) for j, key in self._links]
 
     def _on_consensus(self, msg: Consensus, now: float) -> Outgoing:
         if msg.receiver != self.id:
@@ -317,21 +320,37 @@ class RobotNode:
         if not self._fits_rule(msg):
             self.stats["wrong_rule"] += 1
             return []
-        if msg.k < self.k or (msg.k == self.k and (msg.l < self.l or not self.in_epoch)):
+        return self._on_round_value(msg.plan_ver, msg.k, msg.l, msg.sender, msg if self.hybrid else msg.info, now)
+
+    def on_consensus_flat(self, fields: tuple, now: float) -> Outgoing:
+        """A paper-rule Consensus as its fields ``(plan_ver, k, l, sender, receiver, sent_at,
+        info)`` (``codec.decode_flat``): the same as :meth:`on_message` with the message."""
+        pv, k, l, sender, receiver, _, info = fields  # noqa: E741
+        if receiver != self.id:
+            self.stats["wrong_receiver"] += 1
+            return []
+        if self.hybrid or len(info) != self.s * self.s + self.s:
+            self.stats["wrong_rule"] += 1
+            return []
+        return self._on_round_value(pv, k, l, sender, info, now)
+
+    def _on_round_value(self, plan_ver: int, k: int, l: int, sender: int, value, now: float) -> Outgoing:  # noqa: E741
+        """A neighbour's round-l value of epoch k: its flat pair (paper's rule) or its message (hybrid)."""
+        if k < self.k or (k == self.k and (l < self.l or not self.in_epoch)):
             self.stats["stale"] += 1
             return []
-        self.silent.discard(msg.sender)
-        if msg.k == self.k:
-            if msg.sender not in self.neigh:
+        self.silent.discard(sender)
+        if k == self.k:
+            if sender not in self.neigh:
                 self.stats["non_neighbour"] += 1
                 return []
-            if msg.plan_ver != self.plan.ver:
+            if plan_ver != self.plan.ver:
                 self.stats["wrong_plan"] += 1
                 return []
-        slot = (msg.k, msg.l)
-        self._buffer.setdefault(slot, {})[msg.sender] = msg
-        if msg.k == self.k:
-            if msg.l == self.l:
+        slot = (k, l)
+        self._buffer.setdefault(slot, {})[sender] = (plan_ver, value)
+        if k == self.k:
+            if l == self.l:
                 return self._advance(now)
         else:
             self._early.add(slot)  # an epoch not started yet: checked against its plan when it starts
@@ -360,7 +379,7 @@ class RobotNode:
             if slot in self._early:
                 # validate what was buffered before this epoch's plan was known
                 self._early.discard(slot)
-                for j in [j for j, m in got.items() if j not in self.neigh or m.plan_ver != self.plan.ver]:
+                for j in [j for j, (ver, _) in got.items() if j not in self.neigh or ver != self.plan.ver]:
                     self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
                     del got[j]
             # every message in got is from a neighbour of this epoch's plan: all in when as many
@@ -377,14 +396,14 @@ class RobotNode:
             force = False
             if self.hybrid:
                 # eqs. (7)-(8) on the prior pair, the measurement pair and the indicator
-                received = {j: (m.omega, m.q, m.d_omega, m.d_q, m.indicator) for j, m in got.items()}
+                received = {j: (m.omega, m.q, m.d_omega, m.d_q, m.indicator) for j, (_, m) in got.items()}
                 own = (self.omega, self.q, self.d_omega, self.d_q, self.indicator)
                 (self.omega, self.q, self.d_omega, self.d_q,
                  self.indicator) = fusion.combine_hybrid(self.id, self.plan.weights[self.id], own, received)
             else:
                 # eqs. (7)-(8), on the flat pairs
                 self.info = consensus.combine_flat(self.id, self._terms, self.info,
-                                                   {j: m.info for j, m in got.items()}, self.s)
+                                                   {j: info for j, (_, info) in got.items()}, self.s)
             self._buffer.pop(slot, None)
             self.l += 1
             if self.l < self.L:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import struct
 
 import msgpack
 import numpy as np
@@ -445,3 +447,52 @@ def test_consensus_compact_encoder_checks_shapes():
         fields = dict(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2), sent_at=0.0)
         with pytest.raises(EncodeError):
             codec.encode(Consensus(**{**fields, **over}))
+
+
+def _decoded_either_way(data: bytes):
+    """(what decode gives, what decode_flat gives): a message, a fields tuple, or the DecodeError text."""
+    out = []
+    for fn in (codec.decode, codec.decode_flat):
+        try:
+            out.append(fn(data))
+        except DecodeError as exc:
+            out.append(f"DecodeError: {exc}")
+    return out
+
+
+def _agree(data: bytes) -> str:
+    full, fast = _decoded_either_way(data)
+    if isinstance(full, str):
+        assert fast == full  # rejected alike, with the same words
+        return "rejected"
+    if type(fast) is tuple:
+        # only a paper-rule Consensus comes back as its fields, and they are the message's
+        assert type(full) is Consensus and full.d_omega is None
+        assert fast[:6] == (full.plan_ver, full.k, full.l, full.sender, full.receiver, full.sent_at)
+        assert struct.pack(f"<{len(fast[6])}d", *fast[6]) == struct.pack(f"<{len(full.info)}d", *full.info)
+        return "flat"
+    assert not (type(full) is Consensus and full.d_omega is None)
+    assert codec.messages_equal(fast, full)
+    return "message"
+
+
+def test_decode_flat_agrees_with_decode_on_valid_malformed_and_fuzzed_bytes():
+    rng = np.random.default_rng(77)
+    seen = collections.Counter()
+    for msg in sample_messages():
+        seen[_agree(codec.encode(msg))] += 1
+    for data in MALFORMED.values():
+        assert _agree(data) == "rejected"
+    seeds = [codec.encode(m) for m in sample_messages() if type(m) is Consensus]
+    assert seeds
+    for _ in range(3000):  # mutations of consensus messages: whatever decode says, decode_flat says
+        data = bytearray(seeds[int(rng.integers(len(seeds)))])
+        for _ in range(int(rng.integers(1, 4))):
+            data[int(rng.integers(len(data)))] = int(rng.integers(256))
+        seen[_agree(bytes(data))] += 1
+    for s in (1, 4, 130):  # any state size; finite entries whose sum overflows are finite
+        om = np.full((s, s), 1.5e308)
+        seen[_agree(codec.encode(Consensus(3, 7, 2, 1, 0, om, np.full(s, 1.7e308), 0.5)))] += 1
+    assert seen["flat"] >= 4 and seen["message"] >= 1 and seen["rejected"] >= 100
+    with pytest.raises(DecodeError, match="expected bytes"):
+        codec.decode_flat("not bytes")

@@ -124,11 +124,27 @@ def test_distributed_team_equals_matrix_form_filter_on_the_same_measurements():
         np.testing.assert_allclose(est[k], x, rtol=1e-9, atol=1e-9)
 
 
-def test_codec_roundtrip_bus_gives_the_same_run():
+def test_codec_roundtrip_bus_gives_the_same_run(monkeypatch):
+    """Through the codec the robots get their neighbours' rounds as fields (codec.decode_flat,
+    RobotNode.on_consensus_flat), as over Zenoh; in memory as messages: the same run."""
+    from common.messages import Consensus
+    from common.transport import InMemoryBus
+    from robot_agent.node import RobotNode
+
     s = scenario(time={"T": 40}, deterioration={"every": 15})
-    a = run_in_memory(s).db.estimates()
-    b = run_in_memory(s, roundtrip=True).db.estimates()
-    assert np.array_equal(a, b)
+    a = run_in_memory(s)
+    sent, flat = [], []
+    publish, on_flat = InMemoryBus._publish, RobotNode.on_consensus_flat
+    monkeypatch.setattr(InMemoryBus, "_publish", lambda bus, key, msg: (
+        sent.append(msg.sender) if type(msg) is Consensus else None, publish(bus, key, msg))[1])
+    monkeypatch.setattr(RobotNode, "on_consensus_flat", lambda node, fields, now: (
+        flat.append(fields[3]), on_flat(node, fields, now))[1])
+    b = run_in_memory(s, roundtrip=True)
+    assert np.array_equal(a.db.estimates(), b.db.estimates())
+    assert [p["ver"] for p in a.db.plans()] == [p["ver"] for p in b.db.plans()] and len(b.db.plans()) > 1
+    assert len(sent) > 1000 and sorted(flat) == sorted(sent)  # every consensus message went the flat way
+    for r in b.robots:
+        assert r.stats["wrong_rule"] == r.stats["wrong_receiver"] == r.stats["non_neighbour"] == 0
 
 
 def test_strategy_none_records_events_but_keeps_the_line():

@@ -407,6 +407,45 @@ def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
         assert b.stats.malformed == 2 and len(hot) == 50
 
 
+def test_channel_hands_paper_rule_rounds_to_the_flat_handler(router):
+    """With a flat handler, a paper-rule Consensus on the hot key arrives as its fields; a
+    hybrid one, or any message while link emulation is on, as a message; one that does not fit
+    its key, or is malformed, is counted and dropped as on the message path."""
+    opts = ZenohOptions(connect=(router,))
+    with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
+        msgs, fields = [], []
+        b.subscribe("rt/link/*/3", lambda k, m: msgs.append(m), hot=True, flat=lambda k, f: fields.append((k, f)))
+        probe = Consensus(0, 0, 0, 2, 3, np.eye(2), np.zeros(2))
+        deadline = time.monotonic() + 5
+        while not fields and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
+            a.publish("rt/link/2/3", probe)
+            b.poll(0.05)
+        assert fields, "hot subscription never became live"
+        time.sleep(0.1)
+        while b.poll(0.0):
+            pass
+        fields.clear()
+        rounds = [Consensus(4, 7, l, 2, 3, np.eye(2) * (l + 1), np.full(2, float(l)), 0.25) for l in range(5)]
+        for m in rounds:
+            a.publish("rt/link/2/3", m)
+        hybrid = Consensus(4, 7, 0, 2, 3, np.eye(2), np.zeros(2), 0.0, np.eye(2), np.ones(2), np.ones(4))
+        a.publish("rt/link/2/3", hybrid)
+        a.publish_raw("rt/link/2/3", codec.encode(Consensus(4, 7, 0, 5, 3, np.eye(2), np.zeros(2))))  # 5 on 2->3
+        a.publish_raw("rt/link/2/3", b"\xc1 not msgpack")
+        assert poll_until([b], lambda: len(fields) == 5 and len(msgs) == 1 and b.stats.malformed == 2)
+        assert [k for k, _ in fields] == ["rt/link/2/3"] * 5
+        assert [f[:6] for _, f in fields] == [(4, 7, l, 2, 3, 0.25) for l in range(5)]
+        assert [f[6] for _, f in fields] == [m.info for m in rounds]
+        assert codec.messages_equal(msgs[0], hybrid)
+        reasons = [r for _, r in b.malformed_log]
+        assert any("sender=5 does not match key" in r for r in reasons) and any("not msgpack" in r for r in reasons)
+        # link emulation decides on messages: then every round goes the message way
+        b.link = type("Perfect", (), {"decide": staticmethod(lambda key, msg: 0.0)})()
+        a.publish("rt/link/2/3", rounds[0])
+        assert poll_until([b], lambda: len(msgs) == 2)
+        assert len(fields) == 5 and codec.messages_equal(msgs[1], rounds[0])
+
+
 class _FakeSample:
     def __init__(self, key: str, data: bytes):
         self.key_expr, self.payload = key, self
@@ -416,27 +455,26 @@ class _FakeSample:
 
 
 class _RacingChannel:
-    """A channel whose first drain races with a callback: an item is queued and a wake-up
-    consumed after the poll looked at its queue."""
+    """A channel on which poll blocks while a callback queues an item: the callback's wake-up
+    is what ``recv`` returns."""
 
     def __init__(self, transport, item):
-        self.t, self.item, self.calls, self.blocked_with_pending = transport, item, 0, False
+        self.t, self.item, self.recv_calls, self.blocked_with_pending = transport, item, 0, False
 
     def try_recv(self):
-        self.calls += 1
-        if self.calls == 1:
-            self.t._queue.put(self.item)  # a callback's enqueue ...
-            return _FakeSample(self.t._wake_key, b"")  # ... and its wake-up, eaten by the drain
         return None
 
     def recv(self):
-        self.blocked_with_pending = not self.t._queue.empty()
+        self.recv_calls += 1
+        self.blocked_with_pending |= not self.t._queue.empty()
+        self.t._enqueue(self.item)  # a callback's enqueue while poll is blocked: it sends a wake-up
         return _FakeSample(self.t._wake_key, b"")
 
 
 def test_channel_poll_does_not_block_with_a_queued_message():
-    """A message queued by a callback while poll drained the channel is dispatched at once,
-    not at the next tick; and wake-ups are only sent while poll is blocked."""
+    """poll never blocks on the channel while a callback's message is queued; a message queued
+    while it is blocked wakes it and is dispatched at once; wake-ups are only sent while poll
+    is blocked."""
     class _Session:
         puts: list = []
 
@@ -450,9 +488,12 @@ def test_channel_poll_does_not_block_with_a_queued_message():
     t._channel = _RacingChannel(t, (0, lambda k, m: got.append(m), "rt/plan", "plan", 0.0))
     try:
         assert t.poll(1.0) == 1 and got == ["plan"]
-        assert not t._channel.blocked_with_pending
+        assert t._channel.recv_calls == 1 and not t._channel.blocked_with_pending
+        assert session.puts == [t._wake_key]  # the callback woke the blocked poll
         t._enqueue((0, lambda k, m: got.append(m), "rt/plan", "again", 0.0))  # poll not blocked: no wake-up
-        assert session.puts == []
+        assert session.puts == [t._wake_key]
+        assert t.poll(1.0) == 1 and got == ["plan", "again"]
+        assert t._channel.recv_calls == 1  # dispatched from the queue, without blocking
     finally:
         t.close()
 

@@ -2,9 +2,11 @@
 
 For a Consensus message with s = 4: encode and decode in the compact form the codec writes
 against the map form it still reads (the baseline, measured in the same run), the flat pair
-(``Consensus.info``, what the robots send) against arrays, ``combine_flat`` against
+(``Consensus.info``, what the robots send) against arrays, ``decode_flat`` (a round as its
+fields, what a robot's hot channel hands over) against ``decode``, ``combine_flat`` against
 ``combine_terms``, and one tracker's rounds on a line graph (two neighbours) through
-``RobotNode`` with the messages built, encoded and decoded as over Zenoh.
+``RobotNode`` with the messages built, encoded and decoded as over Zenoh, its neighbours'
+rounds as fields against as messages.
 
 Two columns, microseconds per call: **warm**, best of ``--repeat`` loops (the classic
 micro-benchmark), and **cold**, the median of single calls each made right after touching
@@ -58,9 +60,11 @@ def cold_us(fn, calls: int = 300) -> float:
     return statistics.median(times) * 1e6
 
 
-def node_rounds(L: int = 15, epochs: int = 200) -> float:
+def node_rounds(L: int = 15, epochs: int = 200, flat: bool = True) -> float:
     """µs per round of robot 3 of a 7-robot line: its two neighbours' messages decoded from bytes,
-    its own two encoded, as the Zenoh transport does."""
+    its own two encoded, as the Zenoh transport does (``flat``: the neighbours' rounds as fields,
+    ``codec.decode_flat`` and ``RobotNode.on_consensus_flat``, as the hot channel hands them over;
+    else as messages, the baseline)."""
     sc = config.load(overrides={"team": {"n": 7, "L": L}, "time": {"T": 10 ** 6}, "deterioration": {"mode": "none"}})
     node = RobotNode(3, sc)
     s = sc.prior.P0_matrix.shape[0]
@@ -75,7 +79,11 @@ def node_rounds(L: int = 15, epochs: int = 200) -> float:
         for l in range(L):
             for j in (2, 4):
                 wire = codec.encode(Consensus(0, k, l, j, 3, None, None, 0.0, info=info))
-                for key, msg in node.on_message(f"rt/link/{j}/3", codec.decode(wire), 0.0):
+                if flat:
+                    out = node.on_consensus_flat(codec.decode_flat(wire), 0.0)
+                else:
+                    out = node.on_message(f"rt/link/{j}/3", codec.decode(wire), 0.0)
+                for key, msg in out:
                     codec.encode(msg)
 
     for k in range(20):
@@ -104,11 +112,20 @@ def main(argv: list[str] | None = None) -> int:
     received = {2: (om, q), 4: (om, q)}
     info = msg.info
     received_flat = {2: info, 4: info}
+    other = Consensus(1, 5, 3, 2, 3, None, None, 12.5, info=tuple(list(msg.info)))  # equal, not the same tuple
+    flip = [flat, other]
+
+    def first_neighbour() -> bytes:  # a pair the codec has not packed just before
+        flip.reverse()
+        return codec.encode(flip[0])
+
     cases = [
-        ("encode, compact form, from the flat pair (robots)", lambda: codec.encode(flat)),
+        ("encode, compact form, flat pair, next neighbours (bytes reused)", lambda: codec.encode(flat)),
+        ("encode, compact form, flat pair, first neighbour (packs it)", first_neighbour),
         ("encode, compact form, from arrays", lambda: codec.encode(msg)),
         ("encode, map form (baseline)", lambda: codec.pack(codec.to_wire(msg))),
         ("decode, compact form (to the flat pair)", lambda: codec.decode(compact)),
+        ("decode_flat, compact form (to its fields, robots)", lambda: codec.decode_flat(compact)),
         ("decode, map form (baseline, to arrays)", lambda: codec.decode(mapped)),
         ("build a Consensus", lambda: Consensus(1, 5, 3, 2, 3, None, None, 12.5, info=info)),
         ("combine (weights row, arrays)", lambda: consensus.combine(3, w, (om, q), received)),
@@ -117,16 +134,25 @@ def main(argv: list[str] | None = None) -> int:
          lambda: consensus.combine_flat(3, terms, info, received_flat, 4)),
     ]
     rows = [(name, best_us(fn, n, r), cold_us(fn)) for name, fn in cases]
-    rows.append(("one robot round, 2 neighbours (node + codec)", node_rounds(), float("nan")))
+    rows.append(("one robot round, 2 neighbours (node + codec), rounds as messages", node_rounds(flat=False),
+                 float("nan")))
+    rows.append(("one robot round, 2 neighbours (node + codec), rounds as fields (robots)", node_rounds(),
+                 float("nan")))
     print(f"| step (s = 4) | warm µs | cold µs | bytes compact / map: {len(compact)} / {len(mapped)} |")
     print("|---|---:|---:|---|")
     for name, us, cold in rows:
         print(f"| {name} | {us:.2f} | {cold:.1f} | |")
     by = {name: (us, cold) for name, us, cold in rows}
-    print(f"\ncompact / map: encode {by[cases[0][0]][0] / by[cases[2][0]][0]:.2f} warm, "
-          f"decode {by[cases[3][0]][0] / by[cases[4][0]][0]:.2f} warm")
-    print(f"flat / arrays, cold: encode {by[cases[0][0]][1] / by[cases[1][0]][1]:.2f}, "
-          f"combine {by[cases[8][0]][1] / by[cases[7][0]][1]:.2f}")
+    name = {key: label for key, label in zip(
+        ("enc_next", "enc_first", "enc_arrays", "enc_map", "dec", "dec_flat", "dec_map", "build", "comb", "terms",
+         "comb_flat"), (c[0] for c in cases))}
+    print(f"\ncompact / map: encode {by[name['enc_first']][0] / by[name['enc_map']][0]:.2f} warm, "
+          f"decode {by[name['dec']][0] / by[name['dec_map']][0]:.2f} warm")
+    print(f"flat / arrays, cold: encode {by[name['enc_first']][1] / by[name['enc_arrays']][1]:.2f}, "
+          f"combine {by[name['comb_flat']][1] / by[name['terms']][1]:.2f}")
+    print(f"decode_flat / decode, cold: {by[name['dec_flat']][1] / by[name['dec']][1]:.2f}; "
+          f"next / first neighbour's encode, cold: {by[name['enc_next']][1] / by[name['enc_first']][1]:.2f}; "
+          f"a round as fields / as messages: {rows[-1][1] / rows[-2][1]:.2f}")
     return 0
 
 

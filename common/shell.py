@@ -119,7 +119,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         timeout = 0.002 if scenario.run.mode == "realtime" else 0.05
         code = EXIT_OK
         while not stop.is_set():
-            transport.poll(timeout)
+            transport.poll(timeout, stay=True)  # hot messages do not return here one by one
             host.tick()
             if after_step is not None:
                 after_step(transport, host)

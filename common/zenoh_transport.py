@@ -80,6 +80,7 @@ _LOG_EVERY = 1000
 _TICK = 0.05  # the channel's longest blocking wait (s): stop flags, deadlines and signals are seen this often
 _CHANNEL_CAPACITY = 4096
 _WAKE = "_wake"
+_STAY_MAX = 256  # hot messages one poll(stay=True) dispatches at most before it returns
 
 
 # --- configuration --------------------------------------------------------------------------
@@ -348,13 +349,20 @@ class ZenohTransport:
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(keyexpr, on_sample, history=True))
 
-    def poll(self, timeout: float | None = 0.0) -> int:
+    def poll(self, timeout: float | None = 0.0, stay: bool = False) -> int:
         """Dispatch what has arrived (and delayed messages now due), waiting up to ``timeout``
-        seconds for the first one (None: until one arrives). Returns how many were dispatched."""
+        seconds for the first one (None: until one arrives). Returns how many were dispatched.
+
+        ``stay`` (hot channel only): go on dispatching the hot subscription's messages as they
+        come instead of returning after the first, and return once a message of another
+        subscription was dispatched, or the ticker's wake-up came (at most ``_TICK`` after the
+        last return while messages keep coming), or after ``_STAY_MAX`` messages. A node shell
+        then does its own periodic work (ticks, commands) every ``_TICK`` instead of after every
+        message of its rounds."""
         if self._closed:
             return 0
         if self._channel is not None:
-            return self._poll_channel(timeout)
+            return self._poll_channel(timeout, stay)
         end = None if timeout is None else time.monotonic() + max(0.0, timeout)
         done = 0
         while True:
@@ -381,24 +389,25 @@ class ZenohTransport:
                 continue
             done += self._admit(item)
 
-    def _poll_channel(self, timeout: float | None) -> int:
+    def _poll_channel(self, timeout: float | None, stay: bool = False) -> int:
         """:meth:`poll` with a hot channel: dispatch what the callbacks queued, else take the
         next sample of the channel, blocking for it (a cold message or the ticker wakes it
-        within ``_TICK``). It returns after each dispatched message: a blocking ``recv`` on a
-        channel that holds samples returns at once, so the next poll picks up the rest without
-        a ``try_recv`` that comes back empty. Runs once per message or so, so it makes no call
-        it does not need."""
+        within ``_TICK``). A blocking ``recv`` on a channel that holds samples returns at once,
+        so there is no ``try_recv`` that comes back empty. Runs once per message or so, so it
+        makes no call it does not need (the time is read only while nothing was dispatched)."""
         channel, pending, take = self._channel, self._queue, self._take
         end = None
         done = 0
         while True:
+            cold = 0
             while not pending.empty():  # only this thread takes from it
-                done += self._admit(pending.get_nowait())
+                cold += self._admit(pending.get_nowait())
             if self._held:
-                done += self._release_due()
-            if done or self._closed:
+                cold += self._release_due()
+            done += cold
+            if self._closed or cold or (done and (not stay or done >= _STAY_MAX)):
                 return done
-            if timeout is not None:
+            if timeout is not None and not done:
                 now = time.monotonic()
                 if end is None:
                     end = now + max(0.0, timeout)
@@ -419,7 +428,10 @@ class ZenohTransport:
                 return done
             finally:
                 self._sleeping = False
-            done += take(sample)
+            got = take(sample)
+            if not got and done:
+                return done  # a wake-up (or a dropped message): the caller's periodic work is due
+            done += got
 
     def _take(self, sample: zenoh.Sample) -> int:
         """Decode, check and dispatch one sample of the hot channel (a wake-up is skipped)."""

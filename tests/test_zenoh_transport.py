@@ -446,6 +446,47 @@ def test_channel_hands_paper_rule_rounds_to_the_flat_handler(router):
         assert len(fields) == 5 and codec.messages_equal(msgs[1], rounds[0])
 
 
+def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(router):
+    """poll(stay=True) goes on with hot messages; it returns for a cold one at once, and within
+    the ticker's period once the hot ones stop."""
+    from common.zenoh_transport import _TICK
+
+    opts = ZenohOptions(connect=(router,))
+    with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
+        hot, cold = [], []
+        b.subscribe("rt/link/*/3", lambda k, m: hot.append(m.l), hot=True)
+        b.subscribe("rt/plan", lambda k, m: cold.append(m))
+        probe = Consensus(0, 0, 0, 2, 3, np.eye(2), np.zeros(2))
+        deadline = time.monotonic() + 5
+        while not hot and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
+            a.publish("rt/link/2/3", probe)
+            b.poll(0.05)
+        plan = Plan(ver=1, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2))
+        while not cold and time.monotonic() < deadline:
+            a.publish("rt/plan", plan)
+            b.poll(0.05)
+        assert hot and cold
+        time.sleep(0.1)
+        while b.poll(0.0):
+            pass
+        hot.clear()
+        cold.clear()
+        for l in range(40):
+            a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
+        time.sleep(0.2)  # all forty are in the channel
+        t0 = time.monotonic()
+        assert b.poll(5.0, stay=True) == 40 and hot == list(range(40))  # one call, then the tick
+        assert time.monotonic() - t0 < 5 * _TICK
+        for l in range(40, 45):
+            a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
+        a.publish("rt/plan", Plan(ver=2, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2)))
+        assert poll_until([b], lambda: len(cold) == 1 and len(hot) == 45)
+        assert hot == list(range(45))
+        t0 = time.monotonic()
+        assert b.poll(0.2, stay=True) == 0  # nothing comes: the timeout holds
+        assert 0.19 <= time.monotonic() - t0 < 0.2 + 0.2
+
+
 class _FakeSample:
     def __init__(self, key: str, data: bytes):
         self.key_expr, self.payload = key, self

@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
+DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has exited, during a run
 
 
 def free_port(low: int = 20000, high: int = 32000) -> int:
@@ -255,7 +256,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)
 
-        def dead() -> list[str]:
+        checked = {"at": 0.0}
+
+        def dead(every: float = 0.0) -> list[str]:
+            """The processes that exited early; with ``every``, looked at no more often than that
+            (each look is a wait system call per process, and the run loop turns per message)."""
+            now = time.monotonic()
+            if now - checked["at"] < every:
+                return []
+            checked["at"] = now
             return [f"{p.name} exited early with code {p.proc.returncode}:\n{p.tail()}"
                     for p in everything if p.proc is not None and p.proc.poll() is not None
                     and p.name not in faulted]
@@ -325,8 +334,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if epochs_seen == 0 and now - last_go > 3.0:
                 transport.publish(keys.control, Control("go"))  # the target ignores a second go
                 last_go = now
-            if dead():
-                raise _Abort(dead())
+            gone = dead(every=DEAD_CHECK_EVERY)
+            if gone:
+                raise _Abort(gone)
             if now - last_progress > opts.stall_timeout:
                 raise _Abort([f"stalled at epoch {epochs_seen} of {scenario.time.T} for {opts.stall_timeout} s"])
             if now - run_start > time_limit:

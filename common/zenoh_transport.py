@@ -261,6 +261,7 @@ class ZenohTransport:
         self._seq = itertools.count()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[Any] = []
+        self._handlers_of: dict[str, list[Handler]] = {}  # callback subscriptions by key expression
         self._tokens: dict[str, zenoh.LivelinessToken] = {}
         self._queryables: dict[str, Any] = {}
         self._replies: dict[str, bytes] = {}
@@ -320,6 +321,13 @@ class ZenohTransport:
             self._ticker = threading.Thread(target=self._tick_loop, name=f"{self.name}-ticker", daemon=True)
             self._ticker.start()
             return
+        handlers = self._handlers_of.get(keyexpr)
+        if handlers is not None:
+            # the same key expression again (two nodes on one transport, as the launcher's
+            # recorder and fault monitor): one subscriber, each message decoded once for all
+            handlers.append(handler)
+            return
+        handlers = self._handlers_of[keyexpr] = [handler]
         enqueue = self._enqueue
         message_of = self._message_of
 
@@ -330,7 +338,9 @@ class ZenohTransport:
             key = str(sample.key_expr)
             msg = message_of(key, sample.payload.to_bytes())
             if msg is not None:
-                enqueue((0, handler, key, msg, time.monotonic()))
+                arrival = time.monotonic()
+                for h in handlers:
+                    enqueue((0, h, key, msg, arrival))
 
         self._subscribers.append(self.session.declare_subscriber(keyexpr, on_sample))
 

@@ -579,3 +579,30 @@ def test_sender_threads_run_as_batch_threads_unless_turned_off(router, setting):
     assert all(p == [expected] for p in senders.values()), policies
     others = [p for name, ps in policies.items() if not name.startswith(("tx-", "app-")) for p in ps]
     assert set(others) == {os.SCHED_OTHER}  # the rest (the Python threads, net, rx when up): normal
+
+
+def test_two_subscriptions_on_one_key_expression_share_one_decode(pair, monkeypatch):
+    """Two nodes on one transport (the launcher's recorder and fault monitor) subscribed to the
+    same key expression: both get every message, decoded once."""
+    a, b = pair
+    first, second, probes = [], [], []
+    b.subscribe("rt/plan", lambda k, m: first.append(m.ver))
+    b.subscribe("rt/plan", lambda k, m: second.append(m.ver))
+    assert len(b._subscribers) == 1
+    plan = Plan(ver=1, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2))
+    deadline = time.monotonic() + 5
+    while not first and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
+        a.publish("rt/plan", plan)
+        b.poll(0.05)
+    assert first and second
+    time.sleep(0.1)
+    while b.poll(0.0):  # the settling loop's extra copies
+        pass
+    decode = codec.decode
+    monkeypatch.setattr(codec, "decode", lambda data: probes.append(1) or decode(data))
+    first.clear()
+    second.clear()
+    for ver in range(2, 7):
+        a.publish("rt/plan", Plan(ver=ver, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2)))
+    assert poll_until([b], lambda: len(first) == 5 and len(second) == 5)
+    assert first == second == [2, 3, 4, 5, 6] and len(probes) == 5

@@ -110,6 +110,79 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
         session.close()
 
 
+def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
+                round_timeout: float) -> int:  # noqa: ARG001 - no deadline, as the raw loop
+    """The raw loop plus the codec's and the maths' work of a robot's round, written out in one
+    function: each received message through ``codec.decode_flat`` and a key check, the round's
+    pairs through ``consensus.combine_flat``, the next round's messages through ``codec.encode``.
+    No ZenohTransport, no node logic: what a round costs with those layers gone (a ceiling)."""
+    import zenoh
+
+    from common import codec, consensus
+    from common.messages import Consensus
+    from common.zenoh_transport import batch_sender_threads, open_session
+
+    stop = StopFlag()
+    nbrs = neighbours(i, n, degree)
+    session = open_session(opts)
+    entities = []
+    try:
+        go = queue.SimpleQueue()
+        links = session.declare_subscriber(f"{PREFIX}/link/*/{i}", zenoh.handlers.FifoChannel(4096))
+        entities.append(links)
+        inbox = links.handler
+        entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
+        pubs = [(j, session.declare_publisher(f"{PREFIX}/link/{i}/{j}",
+                                              congestion_control=zenoh.CongestionControl.BLOCK)) for j in nbrs]
+        entities += [p for _, p in pubs]
+        batch_sender_threads()
+        entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
+        go_deadline = time.monotonic() + GO_TIMEOUT
+        while True:
+            try:
+                go.get(timeout=0.1)
+                break
+            except queue.Empty:
+                if stop.is_set() or time.monotonic() > go_deadline:
+                    return 1
+        time.sleep(settle)
+        sender_of = {f"{PREFIX}/link/{j}/{i}": j for j in nbrs}
+        w = 1.0 / (len(nbrs) + 1)  # equal weights on the closed neighbourhood
+        terms = [(j, w) for j in sorted([i, *nbrs])]
+        info = tuple(float(x) for x in range(20))  # a flat pair of s = 4
+        early: dict[int, dict[int, tuple]] = {}
+        need = len(nbrs)
+        t_start = time.perf_counter()
+        decode_flat, encode, combine_flat = codec.decode_flat, codec.encode, consensus.combine_flat
+        for r in range(warmup + rounds):
+            if r == warmup:
+                t_start = time.perf_counter()
+            for j, p in pubs:
+                p.put(encode(Consensus(0, 0, r, i, j, None, None, 0.0, info=info)))
+            got = early.pop(r, {})
+            while len(got) < need:
+                sample = inbox.recv()
+                key = str(sample.key_expr)
+                f = decode_flat(sample.payload.to_bytes())
+                if type(f) is not tuple or sender_of.get(key) != f[3] or f[4] != i:
+                    raise RuntimeError(f"worker {i}: unexpected message on {key}")
+                (got if f[2] == r else early.setdefault(f[2], {}))[f[3]] = f[6]
+            info = combine_flat(i, terms, info, got, 4)
+        elapsed = time.perf_counter() - t_start
+        result = {"id": i, "ok": True, "rounds": rounds, "elapsed": elapsed, "pid": os.getpid()}
+        session.put(f"{PREFIX}/result/{i}", json.dumps(result).encode(),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.2)
+        return 0
+    finally:
+        for e in entities:
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        session.close()
+
+
 def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
                      round_timeout: float) -> int:
     """The same rounds through the project's transport layer: ZenohTransport (decode and key
@@ -296,9 +369,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=17447)
     ap.add_argument("--settle", type=float, default=0.5)
     ap.add_argument("--round-timeout", type=float, default=10.0)
-    ap.add_argument("--layer", choices=["raw", "transport"], default="raw",
-                    help="raw: zenoh publish/subscribe only (the baseline); transport: through ZenohTransport "
-                         "and the codec with Consensus messages")
+    ap.add_argument("--layer", choices=["raw", "lean", "transport"], default="raw",
+                    help="raw: zenoh publish/subscribe only (the baseline); lean: plus the codec's and the "
+                         "combine's work of a robot's round, in one function; transport: through ZenohTransport "
+                         "and the codec with Consensus messages, no maths")
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                     help="place the processes on CPUs as the cluster does (common.placement)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
@@ -306,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.worker is not None:
         opts = ZenohOptions(connect=(f"tcp/127.0.0.1:{args.port}",), open_timeout=20.0)
-        fn = worker if args.layer == "raw" else worker_transport
+        fn = {"raw": worker, "lean": worker_lean, "transport": worker_transport}[args.layer]
         return fn(args.worker, args.n, args.degree, args.rounds, args.warmup, opts, args.settle, args.round_timeout)
     res = run_bench(args.n, args.degree, args.rounds, args.warmup, args.port, args.settle,
                     round_timeout=args.round_timeout, layer=args.layer, pin_cpus=args.pin_cpus)

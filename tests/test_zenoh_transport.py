@@ -341,13 +341,14 @@ def test_router_shell_and_client_exit_cleanly_on_signal(endpoint, sig):
                 p.wait()
 
 
-def test_raw_bench_runs_and_leaves_nothing_behind():
+@pytest.mark.parametrize("layer", ["raw", "lean", "transport"])
+def test_raw_bench_runs_and_leaves_nothing_behind(layer):
     sys.path.insert(0, str(ROOT / "bench"))
     from bench_zenoh_raw import run_bench
 
     port = free_port()
-    res = run_bench(n=3, degree=2, rounds=200, warmup=20, port=port, settle=0.2, timeout=30)
-    assert res["rounds_per_s"] > 50
+    res = run_bench(n=3, degree=2, rounds=200, warmup=20, port=port, settle=0.2, timeout=30, layer=layer)
+    assert res["rounds_per_s"] > 50 and res["layer"] == layer
     out = subprocess.run(["pgrep", "-f", f"bench_zenoh_raw.py --worker .* --port {port} "], capture_output=True,
                          text=True)
     assert out.stdout.strip() == ""

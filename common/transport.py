@@ -52,7 +52,9 @@ class Transport(Protocol):
 
     def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None: ...
 
-    def poll(self, timeout: float | None = 0.0) -> int: ...
+    def poll(self, timeout: float | None = 0.0, stay: bool = False) -> int:
+        """Dispatch what has arrived, waiting up to ``timeout`` for the first message; ``stay``:
+        a transport may go on with its hot subscription's messages for a while (see ZenohTransport)."""
 
     def now(self) -> float: ...
 
@@ -223,7 +225,7 @@ class InMemoryTransport:
             if key_matches(keyexpr, key):
                 self.bus._queue.append((lambda k, m, h=handler: h(k, m), key, True))
 
-    def poll(self, timeout: float | None = 0.0) -> int:
+    def poll(self, timeout: float | None = 0.0, stay: bool = False) -> int:
         return self.bus.run_until_idle()
 
     def now(self) -> float:

@@ -273,6 +273,7 @@ class ZenohTransport:
         self._channel_flat: Callable[[str, tuple], None] | None = None
         self._wake_key: str | None = None
         self._sleeping = False  # poll is blocked (or about to block) on the channel
+        self._tick_due = False  # the ticker ticked since poll began (ends a poll(stay=True))
         self._ticker: threading.Thread | None = None
         if session is None:
             self.session = open_session(self.opts)
@@ -327,7 +328,7 @@ class ZenohTransport:
             # recorder and fault monitor): one subscriber, each message decoded once for all
             handlers.append(handler)
             return
-        handlers = self._handlers_of[keyexpr] = [handler]
+        handlers = [handler]
         enqueue = self._enqueue
         message_of = self._message_of
 
@@ -343,6 +344,7 @@ class ZenohTransport:
                     enqueue((0, h, key, msg, arrival))
 
         self._subscribers.append(self.session.declare_subscriber(keyexpr, on_sample))
+        self._handlers_of[keyexpr] = handlers  # only once zenoh has taken the subscriber
 
     def declare_liveliness(self, key: str) -> None:
         if key not in self._tokens:
@@ -364,11 +366,12 @@ class ZenohTransport:
         seconds for the first one (None: until one arrives). Returns how many were dispatched.
 
         ``stay`` (hot channel only): go on dispatching the hot subscription's messages as they
-        come instead of returning after the first, and return once a message of another
-        subscription was dispatched, or the ticker's wake-up came (at most ``_TICK`` after the
-        last return while messages keep coming), or after ``_STAY_MAX`` messages. A node shell
-        then does its own periodic work (ticks, commands) every ``_TICK`` instead of after every
-        message of its rounds."""
+        come instead of returning after the first; return once a message of another
+        subscription was dispatched, or the ticker has ticked since this call began (every
+        ``_TICK``: so within about ``_TICK`` while messages keep coming, ``timeout`` being about
+        the wait for the first one only), or after ``_STAY_MAX`` messages. A node shell then
+        does its own periodic work (deadlines, commands) every ``_TICK`` or so instead of after
+        every message of its rounds."""
         if self._closed:
             return 0
         if self._channel is not None:
@@ -403,11 +406,14 @@ class ZenohTransport:
         """:meth:`poll` with a hot channel: dispatch what the callbacks queued, else take the
         next sample of the channel, blocking for it (a cold message or the ticker wakes it
         within ``_TICK``). A blocking ``recv`` on a channel that holds samples returns at once,
-        so there is no ``try_recv`` that comes back empty. Runs once per message or so, so it
-        makes no call it does not need (the time is read only while nothing was dispatched)."""
+        so while it waits for messages it makes no ``try_recv`` that comes back empty; only a
+        poll whose time is up drains the channel with ``try_recv``. Runs once per message or
+        so, so it makes no call it does not need (the time is read only while nothing was
+        dispatched)."""
         channel, pending, take = self._channel, self._queue, self._take
         end = None
         done = 0
+        self._tick_due = False
         while True:
             cold = 0
             while not pending.empty():  # only this thread takes from it
@@ -415,16 +421,19 @@ class ZenohTransport:
             if self._held:
                 cold += self._release_due()
             done += cold
-            if self._closed or cold or (done and (not stay or done >= _STAY_MAX)):
+            if self._closed or cold or (done and (not stay or done >= _STAY_MAX or self._tick_due)):
                 return done
             if timeout is not None and not done:
                 now = time.monotonic()
                 if end is None:
                     end = now + max(0.0, timeout)
                 if now >= end:
-                    # nothing queued and the time is up: only what the channel holds already
+                    # nothing dispatched and the time is up: what the channel holds already, all of it
                     sample = channel.try_recv()
-                    return 0 if sample is None else take(sample)
+                    while sample is not None:
+                        done += take(sample)
+                        sample = channel.try_recv()
+                    return done
             # Block on the channel. Callbacks and the ticker wake it only while _sleeping is set,
             # so wake-ups never pile up in the channel; the queue is checked again after setting
             # it, so an item queued since the drain above is never left waiting for a tick.
@@ -438,10 +447,7 @@ class ZenohTransport:
                 return done
             finally:
                 self._sleeping = False
-            got = take(sample)
-            if not got and done:
-                return done  # a wake-up (or a dropped message): the caller's periodic work is due
-            done += got
+            done += take(sample)  # a wake-up counts 0; the loop's test then ends a stay that is due
 
     def _take(self, sample: zenoh.Sample) -> int:
         """Decode, check and dispatch one sample of the hot channel (a wake-up is skipped)."""
@@ -494,6 +500,7 @@ class ZenohTransport:
     def _tick_loop(self) -> None:
         while not self._closed:
             time.sleep(_TICK)
+            self._tick_due = True  # a poll(stay=True) returns at its next message
             if self._sleeping and not self._closed:
                 self._wake()
 

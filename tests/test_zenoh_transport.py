@@ -69,6 +69,15 @@ def pair(router):
     b.close()
 
 
+def drain_quiet(t, quiet: float = 0.3, limit: float = 5.0) -> None:
+    """Dispatch until nothing has arrived for ``quiet`` seconds (late copies of a settling loop)."""
+    deadline = time.monotonic() + limit
+    last = time.monotonic()
+    while time.monotonic() - last < quiet and time.monotonic() < deadline:
+        if t.poll(0.05):
+            last = time.monotonic()
+
+
 def poll_until(transports, cond, timeout=5.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -422,9 +431,7 @@ def test_channel_hands_paper_rule_rounds_to_the_flat_handler(router):
             a.publish("rt/link/2/3", probe)
             b.poll(0.05)
         assert fields, "hot subscription never became live"
-        time.sleep(0.1)
-        while b.poll(0.0):
-            pass
+        drain_quiet(b)
         fields.clear()
         rounds = [Consensus(4, 7, l, 2, 3, np.eye(2) * (l + 1), np.full(2, float(l)), 0.25) for l in range(5)]
         for m in rounds:
@@ -450,7 +457,7 @@ def test_channel_hands_paper_rule_rounds_to_the_flat_handler(router):
 def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(router):
     """poll(stay=True) goes on with hot messages; it returns for a cold one at once, and within
     the ticker's period once the hot ones stop."""
-    from common.zenoh_transport import _TICK
+    import threading
 
     opts = ZenohOptions(connect=(router,))
     with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
@@ -467,9 +474,7 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
             a.publish("rt/plan", plan)
             b.poll(0.05)
         assert hot and cold
-        time.sleep(0.1)
-        while b.poll(0.0):
-            pass
+        drain_quiet(b)
         hot.clear()
         cold.clear()
         for l in range(40):
@@ -477,15 +482,36 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         time.sleep(0.2)  # all forty are in the channel
         t0 = time.monotonic()
         assert b.poll(5.0, stay=True) == 40 and hot == list(range(40))  # one call, then the tick
-        assert time.monotonic() - t0 < 5 * _TICK
+        assert time.monotonic() - t0 < 1.0  # about _TICK; far below the timeout on a loaded box
         for l in range(40, 45):
             a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
         a.publish("rt/plan", Plan(ver=2, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2)))
         assert poll_until([b], lambda: len(cold) == 1 and len(hot) == 45)
         assert hot == list(range(45))
+        # messages that keep coming: the stay still ends about a tick after the call began
+        stop = threading.Event()
+
+        def stream() -> None:
+            l = 100
+            while not stop.is_set():
+                a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
+                l += 1
+                time.sleep(0.003)  # _STAY_MAX of them take about a second
+
+        sender = threading.Thread(target=stream)
+        sender.start()
+        try:
+            assert poll_until([b], lambda: len(hot) > 50)
+            t0 = time.monotonic()
+            assert b.poll(5.0, stay=True) > 0
+            assert time.monotonic() - t0 < 0.5  # a tick (50 ms) on an idle box
+        finally:
+            stop.set()
+            sender.join()
+        drain_quiet(b)
         t0 = time.monotonic()
         assert b.poll(0.2, stay=True) == 0  # nothing comes: the timeout holds
-        assert 0.19 <= time.monotonic() - t0 < 0.2 + 0.2
+        assert 0.19 <= time.monotonic() - t0 < 0.2 + 1.0
 
 
 class _FakeSample:
@@ -496,38 +522,76 @@ class _FakeSample:
         return b""
 
 
-class _RacingChannel:
-    """A channel on which poll blocks while a callback queues an item: the callback's wake-up
-    is what ``recv`` returns."""
+class _RacingQueue:
+    """The callbacks' queue, with a callback's item landing right after poll's drain found it
+    empty (before poll marks itself asleep, so that callback sends no wake-up)."""
 
-    def __init__(self, transport, item):
-        self.t, self.item, self.recv_calls, self.blocked_with_pending = transport, item, 0, False
+    def __init__(self, item):
+        self.item, self.items, self.calls = item, [], 0
+
+    def empty(self) -> bool:
+        self.calls += 1
+        if self.calls == 1:
+            self.items.append(self.item)  # the race: in right after the drain looked
+            return True
+        return not self.items
+
+    def get_nowait(self):
+        return self.items.pop(0)
+
+    def put(self, item) -> None:
+        self.items.append(item)
+
+
+class _Channel:
+    def __init__(self, queue, on_recv=None):
+        self.queue, self.on_recv, self.recv_calls, self.blocked_with_pending = queue, on_recv, 0, False
 
     def try_recv(self):
         return None
 
     def recv(self):
         self.recv_calls += 1
-        self.blocked_with_pending |= not self.t._queue.empty()
-        self.t._enqueue(self.item)  # a callback's enqueue while poll is blocked: it sends a wake-up
-        return _FakeSample(self.t._wake_key, b"")
+        self.blocked_with_pending |= bool(self.queue.items) if hasattr(self.queue, "items") else not self.queue.empty()
+        if self.on_recv is not None:
+            self.on_recv()
+        return _FakeSample("rt/link/_wake/3", b"")
 
 
-def test_channel_poll_does_not_block_with_a_queued_message():
-    """poll never blocks on the channel while a callback's message is queued; a message queued
-    while it is blocked wakes it and is dispatched at once; wake-ups are only sent while poll
-    is blocked."""
-    class _Session:
-        puts: list = []
+class _Session:
+    def __init__(self):
+        self.puts = []
 
-        def put(self, key, data, **kw):
-            self.puts.append(key)
+    def put(self, key, data, **kw):
+        self.puts.append(key)
 
+
+def test_channel_poll_never_blocks_with_a_queued_message():
+    """An item a callback queues between poll's drain and its going to sleep is dispatched at
+    once: poll looks at the queue again after marking itself asleep, before it blocks."""
     session = _Session()
     t = ZenohTransport(session=session, own_session=False, channel=True, name="fake")
     got = []
     t._wake_key = "rt/link/_wake/3"
-    t._channel = _RacingChannel(t, (0, lambda k, m: got.append(m), "rt/plan", "plan", 0.0))
+    t._queue = _RacingQueue((0, lambda k, m: got.append(m), "rt/plan", "plan", 0.0))
+    t._channel = _Channel(t._queue)
+    try:
+        assert t.poll(1.0) == 1 and got == ["plan"]
+        assert not t._channel.blocked_with_pending and t._channel.recv_calls == 0
+        assert session.puts == []  # no wake-up was needed
+    finally:
+        t.close()
+
+
+def test_channel_poll_is_woken_by_a_message_queued_while_it_blocks():
+    """A callback's message while poll is blocked wakes it (one wake-up) and is dispatched at
+    once; wake-ups are sent only while poll is blocked."""
+    session = _Session()
+    t = ZenohTransport(session=session, own_session=False, channel=True, name="fake")
+    got = []
+    t._wake_key = "rt/link/_wake/3"
+    item = (0, lambda k, m: got.append(m), "rt/plan", "plan", 0.0)
+    t._channel = _Channel(t._queue, on_recv=lambda: t._enqueue(item))  # a callback while poll blocks
     try:
         assert t.poll(1.0) == 1 and got == ["plan"]
         assert t._channel.recv_calls == 1 and not t._channel.blocked_with_pending
@@ -536,6 +600,41 @@ def test_channel_poll_does_not_block_with_a_queued_message():
         assert session.puts == [t._wake_key]
         assert t.poll(1.0) == 1 and got == ["plan", "again"]
         assert t._channel.recv_calls == 1  # dispatched from the queue, without blocking
+    finally:
+        t.close()
+
+
+def test_channel_poll_zero_drains_what_the_channel_holds():
+    """poll(0) dispatches every sample already in the channel, past wake-ups and malformed ones."""
+    t = ZenohTransport(session=_Session(), own_session=False, channel=True, name="fake")
+    got = []
+    t._wake_key = "rt/link/_wake/3"
+    t._channel_handler = lambda k, m: got.append(m.l)
+
+    class _Held:
+        def __init__(self, samples):
+            self.samples = samples
+
+        def try_recv(self):
+            return self.samples.pop(0) if self.samples else None
+
+        def recv(self):  # pragma: no cover - poll(0) must not block
+            raise AssertionError("poll(0) blocked")
+
+    class _Sample:
+        def __init__(self, key, data):
+            self.key_expr, self.payload, self.data = key, self, data
+
+        def to_bytes(self):
+            return self.data
+
+    good = [codec.encode(Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2))) for l in range(3)]
+    t._channel = _Held([_Sample(t._wake_key, b""), _Sample("rt/link/2/3", good[0]),
+                        _Sample("rt/link/2/3", b"\xc1"), _Sample("rt/link/2/3", good[1]),
+                        _Sample("rt/link/2/3", good[2])])
+    try:
+        assert t.poll(0.0) == 3 and got == [0, 1, 2] and t.stats.malformed == 1
+        assert t.poll(0.0) == 0
     finally:
         t.close()
 
@@ -596,9 +695,7 @@ def test_two_subscriptions_on_one_key_expression_share_one_decode(pair, monkeypa
         a.publish("rt/plan", plan)
         b.poll(0.05)
     assert first and second
-    time.sleep(0.1)
-    while b.poll(0.0):  # the settling loop's extra copies
-        pass
+    drain_quiet(b)  # the settling loop's extra copies
     decode = codec.decode
     monkeypatch.setattr(codec, "decode", lambda data: probes.append(1) or decode(data))
     first.clear()

@@ -47,43 +47,68 @@ def neighbours(i: int, n: int, degree: int) -> list[int]:
 
 
 # --- worker -----------------------------------------------------------------------------------
-def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
-           round_timeout: float) -> int:  # noqa: ARG001 - the raw loop has no deadline (see below)
+def _join(session, i: int, nbrs: list[int], entities: list) -> tuple | None:
+    """A worker's zenoh entities (its links' FIFO channel, one publisher per neighbour, its
+    liveliness token; appended to ``entities``), then the launcher's go. Returns (inbox,
+    publishers), or None when the launcher is gone or never got going."""
     import zenoh
 
-    from common.zenoh_transport import batch_sender_threads, open_session
+    from common.zenoh_transport import batch_sender_threads
 
     stop = StopFlag()
+    go = queue.SimpleQueue()
+    links = session.declare_subscriber(f"{PREFIX}/link/*/{i}", zenoh.handlers.FifoChannel(4096))
+    entities.append(links)
+    entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
+    pubs = [session.declare_publisher(f"{PREFIX}/link/{i}/{j}", congestion_control=zenoh.CongestionControl.BLOCK)
+            for j in nbrs]
+    entities += pubs
+    batch_sender_threads()  # as ZenohTransport does on a new publisher (a tx thread may start late)
+    entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
+    go_deadline = time.monotonic() + GO_TIMEOUT
+    while True:
+        try:
+            go.get(timeout=0.1)
+            return links.handler, pubs
+        except queue.Empty:
+            if stop.is_set() or time.monotonic() > go_deadline:
+                return None  # do not linger
+
+
+def _leave(session, entities: list) -> None:
+    for e in entities:
+        try:
+            e.undeclare()
+        except Exception:
+            pass
+    session.close()
+
+
+def _report(session, i: int, rounds: int, elapsed: float, ok: bool = True) -> None:
+    import zenoh
+
+    result = {"id": i, "ok": ok, "rounds": rounds, "elapsed": elapsed, "pid": os.getpid()}
+    session.put(f"{PREFIX}/result/{i}", json.dumps(result).encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(0.2)  # let the result leave before the session closes
+
+
+def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
+           round_timeout: float) -> int:  # noqa: ARG001 - the raw loop has no deadline (see below)
+    from common.zenoh_transport import open_session
+
     nbrs = neighbours(i, n, degree)
     session = open_session(opts)
-    entities = []
+    entities: list = []
     try:
-        go = queue.SimpleQueue()
-        links = session.declare_subscriber(f"{PREFIX}/link/*/{i}", zenoh.handlers.FifoChannel(4096))
-        entities.append(links)
-        inbox = links.handler
-        entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
-        pubs = [session.declare_publisher(f"{PREFIX}/link/{i}/{j}",
-                                          congestion_control=zenoh.CongestionControl.BLOCK)
-                for j in nbrs]
-        entities += pubs
-        batch_sender_threads()  # as ZenohTransport does on a new publisher (a tx thread may start late)
-        entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
-        go_deadline = time.monotonic() + GO_TIMEOUT
-        while True:
-            try:
-                go.get(timeout=0.1)
-                break
-            except queue.Empty:
-                if stop.is_set() or time.monotonic() > go_deadline:
-                    return 1  # the launcher is gone or never got going: do not linger
+        joined = _join(session, i, nbrs, entities)
+        if joined is None:
+            return 1
+        inbox, pubs = joined
         time.sleep(settle)
         received: dict[int, int] = {}
         need = len(nbrs)
         total = warmup + rounds
-        t0 = time.perf_counter()
-        t_start = t0
-        ok = True
+        t_start = time.perf_counter()
         for r in range(total):
             if r == warmup:
                 t_start = time.perf_counter()
@@ -95,19 +120,10 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
                 got = _HEADER.unpack_from(inbox.recv().payload.to_bytes())[0]
                 received[got] = received.get(got, 0) + 1
             received.pop(r, None)
-        elapsed = time.perf_counter() - t_start
-        result = {"id": i, "ok": ok, "rounds": rounds, "elapsed": elapsed, "pid": os.getpid()}
-        session.put(f"{PREFIX}/result/{i}", json.dumps(result).encode(),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.2)  # let the result leave before the session closes
-        return 0 if ok else 1
+        _report(session, i, rounds, time.perf_counter() - t_start)
+        return 0
     finally:
-        for e in entities:
-            try:
-                e.undeclare()
-            except Exception:
-                pass
-        session.close()
+        _leave(session, entities)
 
 
 def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
@@ -116,35 +132,19 @@ def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: Zen
     function: each received message through ``codec.decode_flat`` and a key check, the round's
     pairs through ``consensus.combine_flat``, the next round's messages through ``codec.encode``.
     No ZenohTransport, no node logic: what a round costs with those layers gone (a ceiling)."""
-    import zenoh
-
     from common import codec, consensus
     from common.messages import Consensus
-    from common.zenoh_transport import batch_sender_threads, open_session
+    from common.zenoh_transport import open_session
 
-    stop = StopFlag()
     nbrs = neighbours(i, n, degree)
     session = open_session(opts)
-    entities = []
+    entities: list = []
     try:
-        go = queue.SimpleQueue()
-        links = session.declare_subscriber(f"{PREFIX}/link/*/{i}", zenoh.handlers.FifoChannel(4096))
-        entities.append(links)
-        inbox = links.handler
-        entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
-        pubs = [(j, session.declare_publisher(f"{PREFIX}/link/{i}/{j}",
-                                              congestion_control=zenoh.CongestionControl.BLOCK)) for j in nbrs]
-        entities += [p for _, p in pubs]
-        batch_sender_threads()
-        entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
-        go_deadline = time.monotonic() + GO_TIMEOUT
-        while True:
-            try:
-                go.get(timeout=0.1)
-                break
-            except queue.Empty:
-                if stop.is_set() or time.monotonic() > go_deadline:
-                    return 1
+        joined = _join(session, i, nbrs, entities)
+        if joined is None:
+            return 1
+        inbox, publishers = joined
+        pubs = list(zip(nbrs, publishers))
         time.sleep(settle)
         sender_of = {f"{PREFIX}/link/{j}/{i}": j for j in nbrs}
         w = 1.0 / (len(nbrs) + 1)  # equal weights on the closed neighbourhood
@@ -168,19 +168,10 @@ def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: Zen
                     raise RuntimeError(f"worker {i}: unexpected message on {key}")
                 (got if f[2] == r else early.setdefault(f[2], {}))[f[3]] = f[6]
             info = combine_flat(i, terms, info, got, 4)
-        elapsed = time.perf_counter() - t_start
-        result = {"id": i, "ok": True, "rounds": rounds, "elapsed": elapsed, "pid": os.getpid()}
-        session.put(f"{PREFIX}/result/{i}", json.dumps(result).encode(),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.2)
+        _report(session, i, rounds, time.perf_counter() - t_start)
         return 0
     finally:
-        for e in entities:
-            try:
-                e.undeclare()
-            except Exception:
-                pass
-        session.close()
+        _leave(session, entities)
 
 
 def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,

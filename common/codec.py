@@ -533,18 +533,10 @@ def from_wire(wire: Any) -> Any:
 
 def decode(data: bytes) -> Any:
     """The message encoded in ``data``. Raises :class:`DecodeError` (and nothing else) if malformed."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise DecodeError(f"expected bytes, got {type(data).__name__}")
-    try:
-        wire = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
-    except Exception as exc:  # msgpack raises several unrelated types for bad input
-        raise DecodeError(f"not msgpack: {type(exc).__name__}: {exc}"[:200]) from None
-    try:
-        return from_wire(wire)
-    except DecodeError:
-        raise
-    except Exception as exc:  # defensive: a schema check must never leak another type
-        raise DecodeError(f"malformed message: {type(exc).__name__}: {exc}"[:200]) from None
+    m = decode_flat(data)
+    if type(m) is tuple:
+        return Consensus(m[0], m[1], m[2], m[3], m[4], None, None, m[5], info=m[6])
+    return m
 
 
 def decode_flat(data: bytes) -> Any:

@@ -481,7 +481,11 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
             a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
         time.sleep(0.2)  # all forty are in the channel
         t0 = time.monotonic()
-        assert b.poll(5.0, stay=True) == 40 and hot == list(range(40))  # one call, then the tick
+        calls = []
+        while len(hot) < 40 and len(calls) < 10:
+            calls.append(b.poll(5.0, stay=True))
+        # one call, then the tick (more only if the ticker ticked while they were being dispatched)
+        assert hot == list(range(40)) and sum(calls) == 40 and len(calls) <= 3
         assert time.monotonic() - t0 < 1.0  # about _TICK; far below the timeout on a loaded box
         for l in range(40, 45):
             a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))

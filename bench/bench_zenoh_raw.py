@@ -18,6 +18,7 @@ be lost). Results travel back over Zenoh, never over stdout.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
@@ -47,41 +48,49 @@ def neighbours(i: int, n: int, degree: int) -> list[int]:
 
 
 # --- worker -----------------------------------------------------------------------------------
-def _join(session, i: int, nbrs: list[int], entities: list) -> tuple | None:
-    """A worker's zenoh entities (its links' FIFO channel, one publisher per neighbour, its
-    liveliness token; appended to ``entities``), then the launcher's go. Returns (inbox,
-    publishers), or None when the launcher is gone or never got going."""
+@contextlib.contextmanager
+def _joined(i: int, nbrs: list[int], opts: ZenohOptions, settle: float):
+    """A worker's session and zenoh entities (its links' FIFO channel, one publisher per
+    neighbour, its liveliness token), past the launcher's go and the settle time: yields
+    (session, inbox, publishers), or None when the launcher is gone or never got going.
+    Everything is undeclared and the session closed on the way out."""
     import zenoh
 
-    from common.zenoh_transport import batch_sender_threads
+    from common.zenoh_transport import batch_sender_threads, open_session
 
     stop = StopFlag()
-    go = queue.SimpleQueue()
-    links = session.declare_subscriber(f"{PREFIX}/link/*/{i}", zenoh.handlers.FifoChannel(4096))
-    entities.append(links)
-    entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
-    pubs = [session.declare_publisher(f"{PREFIX}/link/{i}/{j}", congestion_control=zenoh.CongestionControl.BLOCK)
-            for j in nbrs]
-    entities += pubs
-    batch_sender_threads()  # as ZenohTransport does on a new publisher (a tx thread may start late)
-    entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
-    go_deadline = time.monotonic() + GO_TIMEOUT
-    while True:
-        try:
-            go.get(timeout=0.1)
-            return links.handler, pubs
-        except queue.Empty:
-            if stop.is_set() or time.monotonic() > go_deadline:
-                return None  # do not linger
-
-
-def _leave(session, entities: list) -> None:
-    for e in entities:
-        try:
-            e.undeclare()
-        except Exception:
-            pass
-    session.close()
+    session = open_session(opts)
+    entities: list = []
+    try:
+        go = queue.SimpleQueue()
+        links = session.declare_subscriber(f"{PREFIX}/link/*/{i}", zenoh.handlers.FifoChannel(4096))
+        entities.append(links)
+        entities.append(session.declare_subscriber(f"{PREFIX}/go", lambda s: go.put(1)))
+        pubs = [session.declare_publisher(f"{PREFIX}/link/{i}/{j}",
+                                          congestion_control=zenoh.CongestionControl.BLOCK) for j in nbrs]
+        entities += pubs
+        batch_sender_threads()  # as ZenohTransport does on a new publisher (a tx thread may start late)
+        entities.append(session.liveliness().declare_token(f"{PREFIX}/alive/{i}"))
+        go_deadline = time.monotonic() + GO_TIMEOUT
+        going = False
+        while not going:
+            try:
+                going = go.get(timeout=0.1) == 1
+            except queue.Empty:
+                if stop.is_set() or time.monotonic() > go_deadline:
+                    break  # the launcher is gone or never got going: do not linger
+        if not going:
+            yield None
+            return
+        time.sleep(settle)
+        yield session, links.handler, pubs
+    finally:
+        for e in entities:
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        session.close()
 
 
 def _report(session, i: int, rounds: int, elapsed: float, ok: bool = True) -> None:
@@ -94,17 +103,11 @@ def _report(session, i: int, rounds: int, elapsed: float, ok: bool = True) -> No
 
 def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
            round_timeout: float) -> int:  # noqa: ARG001 - the raw loop has no deadline (see below)
-    from common.zenoh_transport import open_session
-
     nbrs = neighbours(i, n, degree)
-    session = open_session(opts)
-    entities: list = []
-    try:
-        joined = _join(session, i, nbrs, entities)
+    with _joined(i, nbrs, opts, settle) as joined:
         if joined is None:
             return 1
-        inbox, pubs = joined
-        time.sleep(settle)
+        session, inbox, pubs = joined
         received: dict[int, int] = {}
         need = len(nbrs)
         total = warmup + rounds
@@ -122,8 +125,6 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
             received.pop(r, None)
         _report(session, i, rounds, time.perf_counter() - t_start)
         return 0
-    finally:
-        _leave(session, entities)
 
 
 def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
@@ -134,18 +135,13 @@ def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: Zen
     No ZenohTransport, no node logic: what a round costs with those layers gone (a ceiling)."""
     from common import codec, consensus
     from common.messages import Consensus
-    from common.zenoh_transport import open_session
 
     nbrs = neighbours(i, n, degree)
-    session = open_session(opts)
-    entities: list = []
-    try:
-        joined = _join(session, i, nbrs, entities)
+    with _joined(i, nbrs, opts, settle) as joined:
         if joined is None:
             return 1
-        inbox, publishers = joined
+        session, inbox, publishers = joined
         pubs = list(zip(nbrs, publishers))
-        time.sleep(settle)
         sender_of = {f"{PREFIX}/link/{j}/{i}": j for j in nbrs}
         w = 1.0 / (len(nbrs) + 1)  # equal weights on the closed neighbourhood
         terms = [(j, w) for j in sorted([i, *nbrs])]
@@ -170,8 +166,6 @@ def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: Zen
             info = combine_flat(i, terms, info, got, 4)
         _report(session, i, rounds, time.perf_counter() - t_start)
         return 0
-    finally:
-        _leave(session, entities)
 
 
 def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,

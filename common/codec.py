@@ -443,10 +443,11 @@ _CHECKS: dict[str, Callable[[dict], None]] = {
 }
 
 
-def _decode_consensus(w: list) -> Consensus:
+def _decode_consensus(w: list, flat: bool = False) -> Any:
     """A Consensus from its compact form. Every check of the map form is made here too; the
     common case takes a few microseconds and no numpy (the pair comes out flat, as
-    ``Consensus.info``), and anything unusual is reworded by the map decoder."""
+    ``Consensus.info``), and anything unusual is reworded by the map decoder. ``flat``: a
+    paper-rule message comes back as its fields (see :func:`decode_flat`)."""
     if len(w) == 13:
         _, v, pv, k, l, snd, rcv, om, q, sa, d_om, d_q, ind = w
         if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
@@ -460,6 +461,8 @@ def _decode_consensus(w: list) -> Consensus:
                 # the sum of finite floats is finite unless it overflows: then look at each
                 if _isfinite(sum(info)) or all(map(_isfinite, info)):
                     if d_om is None and d_q is None and ind is None:
+                        if flat:
+                            return pv, k, l, snd, rcv, sa, info
                         return Consensus(pv, k, l, snd, rcv, None, None, sa, info=info)
                     if (type(d_om) is bytes and type(d_q) is bytes and type(ind) is bytes
                             and len(d_om) == 8 * s * s and len(d_q) == nq and len(ind) >= 8 and len(ind) % 8 == 0
@@ -551,19 +554,9 @@ def decode_flat(data: bytes) -> Any:
         w = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
     except Exception as exc:  # msgpack raises several unrelated types for bad input
         raise DecodeError(f"not msgpack: {type(exc).__name__}: {exc}"[:200]) from None
-    if type(w) is list and len(w) == 13 and w[0] == "cons":
-        _, v, pv, k, l, snd, rcv, om, q, sa, d_om, d_q, ind = w
-        if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
-                and type(snd) is int and type(rcv) is int and pv >= -1 and k >= 0 and l >= 0 and snd >= 0
-                and rcv >= 0 and snd != rcv and type(sa) is float and _isfinite(sa)
-                and type(om) is bytes and type(q) is bytes and d_om is None and d_q is None and ind is None):
-            nq = len(q)
-            s = nq >> 3
-            if s >= 1 and nq == 8 * s and len(om) == 8 * s * s:
-                info = _flat_structs(s)[2].unpack(om + q)
-                if _isfinite(sum(info)) or all(map(_isfinite, info)):
-                    return pv, k, l, snd, rcv, sa, info
     try:
+        if type(w) is list and w and w[0] == "cons":
+            return _decode_consensus(w, flat=True)
         return from_wire(w)
     except DecodeError:
         raise

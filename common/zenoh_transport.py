@@ -455,34 +455,16 @@ class ZenohTransport:
         data = sample.payload.to_bytes()
         if not data and key == self._wake_key:
             return 0
-        flat = self._channel_flat
-        if flat is not None and self.link is None:
-            # a robot's rounds: a paper-rule Consensus as its fields, without building a message
-            try:
-                msg = codec.decode_flat(data)
-            except codec.DecodeError as exc:
-                self._count_malformed(key, str(exc))
-                return 0
-            except Exception as exc:  # as _message_of: bad input never escapes
-                self._count_malformed(key, f"{type(exc).__name__}: {exc}")
-                return 0
-            if type(msg) is tuple:
-                rule = _key_rule(key, self.opts.prefix) if self.validate_keys else None
-                if rule is None or (rule[0] is Consensus and msg[3] == rule[1][0][1] and msg[4] == rule[1][1][1]):
-                    self.stats.delivered += 1
-                    flat(key, msg)
-                    return 1
-                msg = Consensus(*msg[:5], None, None, msg[5], info=msg[6])  # check_key says what is wrong
-            if self.validate_keys:
-                try:
-                    check_key(key, msg, self.opts.prefix)
-                except codec.DecodeError as exc:
-                    self._count_malformed(key, str(exc))
-                    return 0
-            return self._admit((0, self._channel_handler, key, msg, 0.0))
-        msg = self._message_of(key, data)
+        # a robot's rounds (no link emulation, which decides on messages): a paper-rule
+        # Consensus as its fields, without building a message
+        flat = self._channel_flat if self.link is None else None
+        msg = self._message_of(key, data, None if flat is None else codec.decode_flat)
         if msg is None:
             return 0
+        if type(msg) is tuple:
+            self.stats.delivered += 1
+            flat(key, msg)
+            return 1
         return self._admit((0, self._channel_handler, key, msg, time.monotonic() if self.link is not None else 0.0))
 
     def _enqueue(self, item: tuple) -> None:
@@ -576,11 +558,20 @@ class ZenohTransport:
         return out
 
     # --- internals ------------------------------------------------------------------------------
-    def _message_of(self, key: str, data: bytes) -> Any:
+    def _message_of(self, key: str, data: bytes, decode: Callable[[bytes], Any] | None = None) -> Any:
         """The message in ``data`` if it is valid and fits ``key``; else None, counted and logged
-        as malformed. Never raises (it runs on zenoh's threads too)."""
+        as malformed. Never raises (it runs on zenoh's threads too). ``decode`` defaults to
+        ``codec.decode``; with ``codec.decode_flat``, a paper-rule Consensus that fits its key
+        comes back as its fields."""
         try:
-            msg = codec.decode(data)
+            msg = (decode or codec.decode)(data)
+            if type(msg) is tuple:
+                if not self.validate_keys:
+                    return msg
+                rule = _key_rule(key, self.opts.prefix)
+                if rule[0] is Consensus and msg[3] == rule[1][0][1] and msg[4] == rule[1][1][1]:
+                    return msg
+                msg = Consensus(*msg[:5], None, None, msg[5], info=msg[6])  # check_key words what is wrong
             if self.validate_keys:
                 check_key(key, msg, self.opts.prefix)
             return msg

@@ -85,6 +85,7 @@ class RobotNode:
         self.dt = scenario.time.dt
         self.x = np.array(scenario.prior.x0, dtype=float)
         self.s = len(self.x)  # state size: Omega is s x s
+        self._flat_len = self.s * self.s + self.s  # floats in a flat information pair
         self.P = scenario.prior.P0_matrix.copy()
         self.team_pose = initial_positions(scenario).copy()  # (n, 3): every teammate, dead-reckoned
         self.pose = self.team_pose[robot_id].copy()
@@ -306,10 +307,9 @@ class RobotNode:
     def _send_round(self, now: float) -> Outgoing:
         self.deadline = now + self.round_timeout
         if self.hybrid:
-            return [(self.keys.link(self.id, j),
-                     Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
-                               self.d_omega, self.d_q, self.indicator))
-                    for j in self.neigh]
+            return [(key, Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
+                                    self.d_omega, self.d_q, self.indicator))
+                    for j, key in self._links]
         pv, k, l, i, info = self.plan.ver, self.k, self.l, self.id, self.info
         return [(key, Consensus(pv, k, l, i, j, None, None, now, info=info)) for j, key in self._links]
 
@@ -329,7 +329,7 @@ class RobotNode:
         if receiver != self.id:
             self.stats["wrong_receiver"] += 1
             return []
-        if self.hybrid or len(info) != self.s * self.s + self.s:
+        if self.hybrid or len(info) != self._flat_len:
             self.stats["wrong_rule"] += 1
             return []
         return self._on_round_value(pv, k, l, sender, info, now)
@@ -366,7 +366,7 @@ class RobotNode:
         """Whether ``msg`` was built by this fusion rule, for this state size (the codec checks
         only that a message agrees with itself)."""
         if not self.hybrid:
-            return msg.d_omega is None and len(msg.info) == self.s * self.s + self.s
+            return msg.d_omega is None and len(msg.info) == self._flat_len
         return (msg.d_omega is not None and msg.indicator is not None and msg.indicator.shape == (self.n,)
                 and msg.q.shape == (self.s,))
 

@@ -40,7 +40,7 @@ def _target_point(scenario: Scenario, xy) -> np.ndarray:
 
 
 def problem_for(scenario: Scenario, adjacency: np.ndarray, target: np.ndarray, must_see: np.ndarray,
-                current: np.ndarray | None) -> fm.FormationProblem:
+                current: np.ndarray | None, members: list[int] | None = None) -> fm.FormationProblem:
     """Problem 2 with the scenario's distances, box, sensing radii and weights.
 
     Parameters
@@ -56,9 +56,10 @@ def problem_for(scenario: Scenario, adjacency: np.ndarray, target: np.ndarray, m
     FormationProblem
     """
     f = scenario.formation
+    d_sen = scenario.sensing.d_sen_vector(scenario.team.n)
     return fm.FormationProblem(
         adjacency=np.asarray(adjacency, dtype=bool), d_s=f.d_s, d_mc=f.d_mc,
-        d_sen=scenario.sensing.d_sen_vector(scenario.team.n), box_min=f.box_min, box_max=f.box_max,
+        d_sen=d_sen if members is None else d_sen[members], box_min=f.box_min, box_max=f.box_max,
         target=target, must_see=must_see, current=current, w_centroid=f.w_centroid,
         w_motion=f.w_motion if current is not None else 0.0)
 
@@ -81,16 +82,23 @@ class FormationPlanner:
         self.results: list[tuple[int, fm.FormationResult]] = []
         self.last_message = ""
 
-    def __call__(self, adjacency: np.ndarray, heartbeats: dict, k: int) -> np.ndarray | None:
-        """Positions (n, 3) for the configuration ``adjacency`` decided at epoch ``k``, or None."""
+    def __call__(self, adjacency: np.ndarray, heartbeats: dict, k: int, members: list[int] | None = None,
+                 others: np.ndarray | None = None) -> np.ndarray | None:
+        """Positions (n, 3) for the configuration ``adjacency`` decided at epoch ``k``, or None.
+
+        ``members``: the live robots (default all); the formation is synthesized for them alone
+        (the dead ones have no links and sense nothing), and the others keep their rows of
+        ``others`` (n, 3), their last known poses."""
         f = self.scenario.formation
+        ids = list(range(self.n)) if members is None else list(members)
         try:
-            hbs = [heartbeats[i] for i in range(self.n)]
+            hbs = [heartbeats[i] for i in ids]
             poses = np.stack([np.asarray(hb.pose, dtype=float) for hb in hbs])
             must_see = np.array([bool(hb.sensed) for hb in hbs])
-            best = min(range(self.n), key=lambda i: float(np.trace(hbs[i].P)))
+            best = min(range(len(ids)), key=lambda i: float(np.trace(hbs[i].P)))
             target = _target_point(self.scenario, hbs[best].x[:2])
-            problem = problem_for(self.scenario, adjacency, target, must_see, poses)
+            sub = np.asarray(adjacency, dtype=bool)[np.ix_(ids, ids)]
+            problem = problem_for(self.scenario, sub, target, must_see, poses, members=ids)
         except (KeyError, ValueError) as exc:
             self.last_message = f"formation: no positions, the team state is unusable ({exc})"
             log.warning("epoch %d: %s", k, self.last_message)
@@ -105,7 +113,11 @@ class FormationPlanner:
         # no wall time here: the message goes into the run record, which must not depend on the clock
         self.last_message = (f"formation feasible: coverage {result.objective:.6g}, longest move {move:.4g}, "
                              f"{result.restarts} restart(s)")
-        return result.positions
+        if members is None:
+            return result.positions
+        full = np.array(others, dtype=float) if others is not None else np.zeros((self.n, 3))
+        full[ids] = result.positions
+        return full
 
 
 #: initial formations by scenario (JSON): every in-memory node asks for the same one

@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from base_station import live_team
 from base_station import repair as graph_repair
 from base_station.strategies import ReconfigRequest, ReconfigResult, make_strategy
 from common import graphs
@@ -239,29 +240,42 @@ class BaseStationNode:
                                  "strategy none: configuration kept")
             self.events.append(report)
             return [(self.keys.event, report)]
-        if len(hbs) < self.n or self.presence.gone:
-            report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0,
-                                 f"only {len(hbs)} of {self.n} heartbeats: configuration kept")
+        # the live team: robots whose token has not vanished (a dead robot is isolated in the plan)
+        live = [j for j in range(self.n) if j not in self.presence.gone]
+        problem = None
+        if robot not in live:
+            problem = f"robot {robot} is not alive: configuration kept"
+        elif len(live) < 2:
+            problem = "fewer than two live robots: configuration kept"
+        elif not set(live) <= set(hbs):
+            problem = (f"only {len([j for j in live if j in hbs])} of the {len(live)} live robots' heartbeats: "
+                       "configuration kept")
+        if problem is not None:
+            report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0, problem)
             self.events.append(report)
             log.warning("event at %d for robot %d: %s", k, robot, report.message)
             return [(self.keys.event, report)]
-        omega0 = np.stack([hbs[j].omega0 for j in range(self.n)])
+        s = hbs[robot].omega0.shape[0]
+        omega0 = np.stack([hbs[j].omega0 if j in hbs else np.zeros((s, s)) for j in range(self.n)])
         rc = self.scenario.reconfig
         req = ReconfigRequest(robot=robot, epoch=k, adjacency=self.plan.adjacency, weights=self.plan.weights,
                               omega0=omega0, trace_P_prev=self.last_trace_P.copy(), n_e=rc.n_e, mu=rc.mu, eps=rc.eps)
         try:
-            result = self.strategy.reconfigure(req)
+            result = live_team.reconfigure_live(self.strategy, req, live)
         except Exception as exc:  # a solver bug must not take the base station down
             log.exception("strategy %s failed", self.strategy_name)
             result = ReconfigResult("error", self.strategy_name, message=f"{type(exc).__name__}: {exc}")
         out: Outgoing = []
         plan_ver = -1
         if result.usable and not _same_configuration(result, self.plan):
-            problems = _plan_problems(result, self.plan.adjacency, rc.n_e)
+            problems = _plan_problems(result, self.plan.adjacency, rc.n_e, live)
             if problems:
                 result = ReconfigResult("error", self.strategy_name, message="rejected plan: " + "; ".join(problems))
             else:
-                positions = self.formation(result.adjacency, hbs, k) if self.formation else None
+                positions = None
+                if self.formation is not None:
+                    positions = (self.formation(result.adjacency, hbs, k) if len(live) == self.n else
+                                 self.formation(result.adjacency, hbs, k, members=live, others=self.poses))
                 note = getattr(self.formation, "last_message", "")
                 if note:
                     result = dataclasses.replace(result, message=f"{result.message}; {note}" if result.message else note)
@@ -293,14 +307,20 @@ def _same_configuration(result: ReconfigResult, plan: Plan) -> bool:
     return bool(np.array_equal(result.adjacency, plan.adjacency) and np.allclose(result.weights, plan.weights))
 
 
-def _plan_problems(result: ReconfigResult, previous: np.ndarray, n_e: int) -> list[str]:
-    """Why a strategy's configuration must not be sent (empty when it is fine)."""
+def _plan_problems(result: ReconfigResult, previous: np.ndarray, n_e: int, live: list[int]) -> list[str]:
+    """Why a strategy's configuration must not be sent (empty when it is fine): over the ``live``
+    robots it must be connected and change at most ``n_e`` edges; every other robot isolated."""
     adj = np.asarray(result.adjacency)
     if not graphs.is_valid_adjacency(adj):
         return ["adjacency is not a symmetric boolean matrix without self loops"]
     problems = graphs.check_weights(result.weights, adj, tol=1e-6)
-    if not graphs.is_connected(adj):
-        problems.append("graph is not connected")
-    if graphs.edge_changes(previous, adj) > n_e:
-        problems.append(f"{graphs.edge_changes(previous, adj)} edges changed, budget {n_e}")
+    idx = np.ix_(live, live)
+    dead = [j for j in range(adj.shape[0]) if j not in live]
+    if dead and adj[dead].any():
+        problems.append(f"a robot that is not alive ({dead}) keeps a link")
+    if not graphs.is_connected(adj[idx]):
+        problems.append("graph is not connected" + (" over the live robots" if dead else ""))
+    changed = graphs.edge_changes(np.asarray(previous)[idx], adj[idx])
+    if changed > n_e:
+        problems.append(f"{changed} edges changed, budget {n_e}")
     return problems

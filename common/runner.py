@@ -41,12 +41,16 @@ class InMemoryRun:
 
 
 def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtrip: bool = False,
-                  on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None) -> InMemoryRun:
+                  on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None,
+                  deaths: dict[int, list[int]] | None = None) -> InMemoryRun:
     """Run ``scenario`` to the end in this process and record it into ``db_path``.
 
     ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
     each epoch is written (for progress bars). ``strategy`` / ``formation`` override the base
-    station's (for experiments).
+    station's (for experiments). ``deaths`` ``{k: [robot, ...]}``: those robots die as the truth
+    of epoch k goes out (their endpoint leaves the bus, their liveliness token vanishes), as a
+    process killed mid-run does; the robots then hold liveliness tokens, which the other nodes
+    follow (a run without deaths declares none, so its record is unchanged).
     """
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
@@ -64,8 +68,18 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     robots = [RobotNode(i, scenario, keys) for i in range(scenario.team.n)]
     recorder.write_initial_plan(base.plan)
     hosts = [NodeHost(recorder, bus.endpoint()), NodeHost(base, bus.endpoint()), NodeHost(target, bus.endpoint())]
-    hosts += [NodeHost(r, bus.endpoint()) for r in robots]
+    endpoints = [bus.endpoint() for _ in robots]
+    hosts += [NodeHost(r, t, liveliness_key=keys.alive("robot", r.id) if deaths else None)
+              for r, t in zip(robots, endpoints)]
     ctl = bus.endpoint()
+    if deaths:
+        pending = {int(k): list(v) for k, v in deaths.items()}
+
+        def on_truth(key: str, msg) -> None:
+            for i in pending.pop(getattr(msg, "k", -1), []):
+                endpoints[i].close()
+
+        ctl.subscribe(keys.truth, on_truth)
     ctl.publish(keys.control, Control("go"))
     written = 0
     while not bus.idle:

@@ -206,13 +206,19 @@ class InMemoryTransport:
     def __init__(self, bus: InMemoryBus):
         self.bus = bus
         self._tokens: list[str] = []
+        self._subs: list[tuple] = []
+        self._watches: list[tuple] = []
+        self.closed = False
 
     def publish(self, key: str, msg: Any) -> None:
-        self.bus._publish(key, msg)
+        if not self.closed:
+            self.bus._publish(key, msg)
 
     def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
                   flat: Callable[[str, tuple], None] | None = None) -> None:
-        self.bus._subs.append((keyexpr, handler, flat))  # flat: used by a roundtrip bus only
+        entry = (keyexpr, handler, flat)  # flat: used by a roundtrip bus only
+        self._subs.append(entry)
+        self.bus._subs.append(entry)
         self.bus._route_cache.clear()
 
     def declare_liveliness(self, key: str) -> None:
@@ -220,7 +226,8 @@ class InMemoryTransport:
         self.bus._set_alive(key, True)
 
     def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None:
-        self.bus._live_watch.append((keyexpr, handler))
+        self._watches.append((keyexpr, handler))
+        self.bus._live_watch.append(self._watches[-1])
         for key in sorted(self.bus._alive):
             if key_matches(keyexpr, key):
                 self.bus._queue.append((lambda k, m, h=handler: h(k, m), key, True))
@@ -232,9 +239,20 @@ class InMemoryTransport:
         return self.bus.clock
 
     def close(self) -> None:
+        """Leave the bus as a process that dies does: tokens vanish, nothing more is delivered to
+        this endpoint (messages already queued for it included) and nothing more leaves it."""
+        self.closed = True
         for key in self._tokens:
             self.bus._set_alive(key, False)
         self._tokens.clear()
+        self.bus._live_watch = [w for w in self.bus._live_watch if not any(w is v for v in self._watches)]
+        if self._subs:
+            mine = {id(e) for e in self._subs}
+            self.bus._subs = [e for e in self.bus._subs if id(e) not in mine]
+            self.bus._route_cache.clear()
+            handlers = {id(e[1]) for e in self._subs} | {id(e[2]) for e in self._subs if e[2] is not None}
+            self.bus._queue = collections.deque(item for item in self.bus._queue if id(item[0]) not in handlers)
+            self._subs.clear()
 
 
 class Presence:

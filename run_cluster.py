@@ -110,7 +110,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
                           faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
-                          pin_cpus=args.pin_cpus)
+                          pin_cpus=args.pin_cpus, on_death=args.on_death, max_restarts=args.max_restarts)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -130,15 +130,56 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         print(summary.format())
         (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
     for rec in result.faults:
+        if rec["action"] == "died" or rec["fault"].startswith("restart after death"):
+            continue  # listed with the deaths below
         times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
         print(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
+    for line in _death_lines(result.db_path):
+        print(line)
     for note in result.notes:
-        print(note)
+        if not note.startswith(("robot/", "base/", "target/")):  # deaths are listed above
+            print(note)
     print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
     if not result.ok:
         print("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
         return 1
+    if result.ended_early:
+        print(f"run ended early: {result.ended_early}", file=sys.stderr)
+        return EXIT_ENDED_EARLY
     return 0
+
+
+EXIT_ENDED_EARLY = 3  # the run could not go on (the target lost for good); its record is complete up to there
+
+
+def _death_lines(db_path) -> list[str]:
+    """One line per node process that died during the run, and what followed."""
+    from common.rundb import open_existing
+
+    try:
+        db = open_existing(db_path)
+    except FileNotFoundError:
+        return []
+    try:
+        rows = db.deaths()
+    finally:
+        db.conn.close()
+
+    def ms(v):
+        return "-" if v is None else f"{v * 1e3:.0f} ms"
+
+    lines = []
+    for d in rows:
+        how = d["signal"] or f"exit code {d['exit_code']}"
+        line = f"death: {d['node']} (pid {d['pid']}, {how}) after epoch {d['epoch']}, noticed by {d['noticed_by']}: {d['action']}"
+        if d["node"].startswith("robot/"):
+            line += f"; repair plan {d['plan_ver']} after {ms(d['detected_time'])}, held by all after {ms(d['repair_active_time'])}"
+        if d["restarted_pid"] is not None:
+            line += f"; restarted after {d['restart_after_time']:.2f} s as pid {d['restarted_pid']}"
+            if d["node"].startswith("robot/"):
+                line += f", rejoin plan after {ms(d['rejoin_plan_time'])}, held by all after {ms(d['rejoin_active_time'])}"
+        lines.append(line)
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,6 +214,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="a fault to inject, e.g. 'at=5s kill robot 3', 'at=40 restart base' (repeatable; "
                         "see python -m common.faults --help)")
     f.add_argument("--faults-file", default=None, metavar="FILE", help="fault lines, one per line (# comments)")
+    f.add_argument("--on-death", choices=["continue", "restart", "abort"], default="continue",
+                   help="what a node process that exits on its own (a crash, a kill from outside) leads to: the "
+                        "team goes on without it (default), it is started again (rejoin, recover, resume), or "
+                        "the run fails")
+    f.add_argument("--max-restarts", type=int, default=5, metavar="N",
+                   help="with --on-death restart: at most N restarts of one node per minute (default 5)")
     f.add_argument("--no-auth", action="store_true",
                    help="no per-run credentials and ACL on the launcher's router (on by default)")
     f.add_argument("--tls", action="store_true", help="TLS on the launcher's router (throwaway CA)")

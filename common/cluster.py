@@ -55,6 +55,10 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
 DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has exited, during a run
+ON_DEATH = ("continue", "restart", "abort")
+RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
+RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recent restart, capped
+COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
 
 
 def free_port(low: int = 20000, high: int = 32000) -> int:
@@ -90,6 +94,8 @@ class ClusterOptions:
     tls: bool = False  # TLS on the router's endpoint (own router only; needs cryptography or openssl)
     faults: tuple[str, ...] = ()  # fault lines (common.faults), e.g. "at=5s kill robot 3"
     pin_cpus: str = "auto"  # one CPU per process (common.placement): auto (when oversubscribed), on, off
+    on_death: str = "continue"  # a node process that exits on its own: continue | restart | abort
+    max_restarts: int = 5  # restart: at most this many restarts of one node within RESTART_WINDOW s
 
 
 @dataclass
@@ -119,8 +125,9 @@ class ClusterResult:
     stats: dict = field(default_factory=dict)  # node name -> its counters (from 'report')
     processes: dict = field(default_factory=dict)  # node name -> {pid, exit_code, stop_time}
     counters: dict = field(default_factory=dict)
-    faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied
-    notes: list = field(default_factory=list)  # what ended a run early on purpose (a killed target)
+    faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied (deaths too)
+    notes: list = field(default_factory=list)  # what happened on purpose or was survived
+    ended_early: str | None = None  # why the run could not go on (the target lost for good): exit code 3
 
     @property
     def ok(self) -> bool:
@@ -219,6 +226,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     monitor = None
     epochs_seen = 0
     run_time = 0.0
+    ended_early: str | None = None
+    deaths = None
     previous_handlers = _abort_on_signals()
     launcher_cpus = placement_lib.available_cpus()
     launcher_pinned = False
@@ -237,9 +246,17 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
+        token_gone: dict[str, float] = {}  # node -> when its liveliness token vanished (not yet handled)
+        checked = {"at": 0.0}
+
         def on_alive(key: str, up: bool) -> None:
             name = key[len(keys.prefix) + len("/alive/"):]
             (alive.add if up else alive.discard)(name)
+            if up:
+                token_gone.pop(name, None)
+            else:
+                token_gone.setdefault(name, time.monotonic())
+                checked["at"] = 0.0  # look at the processes at once
 
         def on_stats(key: str, msg) -> None:
             if isinstance(msg, Control) and msg.command == "stats":
@@ -255,26 +272,27 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         monitor_host = NodeHost(monitor, transport)
         injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)
+        deaths = _Deaths(opts, monitor, injector, faulted, token_gone)
 
-        checked = {"at": 0.0}
-
-        def dead(every: float = 0.0) -> list[str]:
-            """The processes that exited early; with ``every``, looked at no more often than that
-            (each look is a wait system call per process, and the run loop turns per message)."""
+        def exited(every: float = 0.0) -> list[NodeProcess]:
+            """The processes that exited on their own (not by a fault of ours) and were not handled;
+            with ``every``, looked at no more often than that unless a token just vanished (each
+            look is a wait system call per process)."""
             now = time.monotonic()
             if now - checked["at"] < every:
                 return []
             checked["at"] = now
-            return [f"{p.name} exited early with code {p.proc.returncode}:\n{p.tail()}"
-                    for p in everything if p.proc is not None and p.proc.poll() is not None
+            return [p for p in everything if p.proc is not None and p.proc.poll() is not None
                     and p.name not in faulted]
 
         # --- startup barrier -------------------------------------------------------------
         deadline = time.monotonic() + opts.startup_timeout
         while not set(names) <= alive:
             transport.poll(0.05)
-            if dead():
-                raise _Abort(dead())
+            gone = exited()
+            if gone:
+                raise _Abort([f"{p.name} exited during start-up with code {p.proc.returncode}:\n{p.tail()}"
+                              for p in gone])
             if time.monotonic() > deadline:
                 raise _Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])
         settle_end = time.monotonic() + opts.settle
@@ -292,64 +310,80 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         garbage_sent: dict[str, int] = {}
         realtime = scenario.run.mode == "realtime"
         time_limit = (scenario.time.T / scenario.run.rate_hz + 60.0) if realtime else float("inf")
-        last_progress = time.monotonic()
+        last_progress = last_commit = time.monotonic()
         ended_at = None
         target_gone_at = None
-        while True:
-            transport.poll(0.02)
-            host.tick()
-            monitor_host.tick()
-            now = time.monotonic()
-            for f in [f for f in schedule if (f.at_s is not None and now - run_start >= f.at_s)
-                      or (f.at_epoch is not None and monitor.epoch >= f.at_epoch)
-                      or (f.at_s is None and f.at_epoch is None)]:
-                schedule.remove(f)
-                injector.apply(f)
-            while requests:
-                injector.request(requests.pop(0))
-            if "target/0" in faulted and target_gone_at is None:
-                target_gone_at = now
-            if target_gone_at is not None and now - target_gone_at > 2.0:
-                notes.append(f"the target was killed by a fault after epoch {monitor.epoch}; run ended there")
-                break
-            if recorder.epochs_written > epochs_seen:
-                for k in range(epochs_seen, recorder.epochs_written):
-                    if on_epoch is not None:
-                        on_epoch(k)
-                epochs_seen = recorder.epochs_written
-                last_progress = now
-            while garbage_at and epochs_seen >= garbage_at[0]:
-                garbage_at.pop(0)
-                for key, data in junk:
-                    transport.publish_raw(key, data)
-                    garbage_sent[key] = garbage_sent.get(key, 0) + 1
-            if recorder.done():
-                break
-            if recorder.ended and ended_at is None:
-                ended_at = now
-            if ended_at is not None and now - ended_at > 2.0:
-                # the target has ended; whatever is missing by now stays missing (realtime, or a
-                # robot that died in lockstep)
-                break
-            if epochs_seen == 0 and now - last_go > 3.0:
-                transport.publish(keys.control, Control("go"))  # the target ignores a second go
-                last_go = now
-            gone = dead(every=DEAD_CHECK_EVERY)
-            if gone:
-                raise _Abort(gone)
-            if now - last_progress > opts.stall_timeout:
-                raise _Abort([f"stalled at epoch {epochs_seen} of {scenario.time.T} for {opts.stall_timeout} s"])
-            if now - run_start > time_limit:
-                raise _Abort([f"realtime run exceeded its time limit of {time_limit:.0f} s"])
-        run_time = time.perf_counter() - t_go
+        try:
+            while True:
+                transport.poll(0.02)
+                host.tick()
+                monitor_host.tick()
+                now = time.monotonic()
+                for f in [f for f in schedule if (f.at_s is not None and now - run_start >= f.at_s)
+                          or (f.at_epoch is not None and monitor.epoch >= f.at_epoch)
+                          or (f.at_s is None and f.at_epoch is None)]:
+                    schedule.remove(f)
+                    injector.apply(f)
+                while requests:
+                    injector.request(requests.pop(0))
+                for p in exited(every=DEAD_CHECK_EVERY):
+                    if p is router:
+                        ended_early = f"the Zenoh router exited with code {p.proc.returncode} after epoch {monitor.epoch}"
+                        faulted.add(p.name)
+                        break
+                    deaths.died(p, now)
+                if ended_early:
+                    break
+                deaths.restart_due(now)
+                if "target/0" in faulted and not deaths.pending("target/0"):
+                    target_gone_at = target_gone_at or now
+                    if now - target_gone_at > 2.0:
+                        ended_early = f"the target was lost after epoch {monitor.epoch} and not restarted; run ended there"
+                        break
+                else:
+                    target_gone_at = None
+                if deaths.outage("target/0", now):
+                    last_progress = now  # a target on its way back is not a stall
+                if recorder.epochs_written > epochs_seen:
+                    for k in range(epochs_seen, recorder.epochs_written):
+                        if on_epoch is not None:
+                            on_epoch(k)
+                    epochs_seen = recorder.epochs_written
+                    last_progress = now
+                if now - last_commit >= COMMIT_EVERY:
+                    db.commit()  # a crash of this process keeps what was recorded up to here
+                    last_commit = now
+                while garbage_at and epochs_seen >= garbage_at[0]:
+                    garbage_at.pop(0)
+                    for key, data in junk:
+                        transport.publish_raw(key, data)
+                        garbage_sent[key] = garbage_sent.get(key, 0) + 1
+                if recorder.done():
+                    break
+                if recorder.ended and ended_at is None:
+                    ended_at = now
+                if ended_at is not None and now - ended_at > 2.0:
+                    # the target has ended; whatever is missing by now stays missing (realtime, or a
+                    # robot that died in lockstep)
+                    break
+                if epochs_seen == 0 and now - last_go > 3.0 and "target/0" not in faulted:
+                    transport.publish(keys.control, Control("go"))  # the target ignores a second go
+                    last_go = now
+                if now - last_progress > opts.stall_timeout:
+                    raise _Abort([f"stalled at epoch {epochs_seen} of {scenario.time.T} for {opts.stall_timeout} s"])
+                if now - run_start > time_limit + deaths.target_down:
+                    raise _Abort([f"realtime run exceeded its time limit of {time_limit:.0f} s"])
+        except _Abort as exc:  # the run is over; the nodes' counters are still asked for below
+            failures.extend(exc.reasons)
+        run_time = (last_progress if failures or ended_early else time.monotonic()) - run_start
         # let the stragglers in (heartbeats of the last epoch in realtime, acks)
-        tail_end = time.monotonic() + (0.5 if realtime else 0.0)
+        tail_end = time.monotonic() + (0.5 if realtime and not failures else 0.0)
         while time.monotonic() < tail_end:
             transport.poll(0.02)
         # --- counters from every node ---------------------------------------------------------
-        expected = set(names) - faulted
+        expected = {name for name in names if name not in faulted}
         transport.publish(shell_key(keys), Control("report"))
-        report_end = time.monotonic() + 5.0
+        report_end = time.monotonic() + (2.0 if failures or ended_early else 5.0)
         asked = time.monotonic()
         while not expected <= set(stats) and time.monotonic() < report_end:
             transport.poll(0.05)
@@ -357,7 +391,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 transport.publish(shell_key(keys), Control("report"))
                 asked = time.monotonic()
         missing = expected - set(stats)
-        if missing:
+        if missing and not failures:
             failures.append(f"no counters from {sorted(missing)}")
         if not opts.spawn:
             transport.publish(shell_key(keys), Control("exit"))
@@ -406,12 +440,17 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("faults", fault_records)
     db.set_meta("fault_notes", notes)
     db.set_meta("recorder_stats", recorder.stats)
+    if ended_early:
+        db.set_meta("ended_early", ended_early)
+    if deaths is not None:
+        notes.extend(deaths.notes)
+        db.write_deaths([d.row() for d in deaths.records])
     db.commit()
-    if not recorder.done() and not failures and not notes:
+    if not recorder.done() and not failures and not notes and not ended_early:
         if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
             failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
-                           failures, stats, processes, counters, fault_records, notes)
+                           failures, stats, processes, counters, fault_records, notes, ended_early)
     db.close()
     return result
 
@@ -523,6 +562,130 @@ def _write_state(out: Path, scenario: Scenario, opts: ClusterOptions, connect, p
     tmp.replace(out / "cluster.json")
 
 
+@dataclass
+class Death:
+    """A node process that exited on its own during a run: what the launcher knows of it."""
+
+    node: str
+    pid: int
+    exit_code: int  # the process's exit code; negative: the signal that ended it (Popen's convention)
+    wall_time: float  # time.time() when it was first noticed
+    epoch: int  # the last epoch whose truth the launcher had seen
+    noticed_by: str  # "liveliness" (its token vanished first) or "waitpid" (the launcher saw the exit first)
+    record: object  # its FaultRecord (the monitor times the repair plan on it)
+    action: str = ""  # continue | restart | abort | ended (the target lost for good)
+    restart_after_s: float | None = None  # the backoff before the restart
+    restarted_pid: int | None = None
+    restart: object = None  # the restart's FaultRecord (the monitor times the rejoin on it)
+
+    @property
+    def signal(self) -> str | None:
+        if self.exit_code >= 0:
+            return None
+        try:
+            return signal.Signals(-self.exit_code).name
+        except ValueError:
+            return f"signal {-self.exit_code}"
+
+    def describe(self) -> str:
+        how = self.signal or f"exit code {self.exit_code}"
+        return f"{self.node} (pid {self.pid}) died of {how} after epoch {self.epoch}"
+
+    def row(self) -> dict:
+        rec, rst = self.record, self.restart
+        return {"node": self.node, "pid": self.pid, "exit_code": self.exit_code, "signal": self.signal,
+                "wall_time": self.wall_time, "epoch": self.epoch, "noticed_by": self.noticed_by,
+                "action": self.action, "detected_time": rec.detected_s, "plan_ver": rec.plan_ver,
+                "repair_active_time": rec.active_s, "restart_after_time": self.restart_after_s,
+                "restarted_pid": self.restarted_pid,
+                "rejoin_plan_time": None if rst is None else rst.plan_s,
+                "rejoin_active_time": None if rst is None else rst.active_s}
+
+
+class _Deaths:
+    """What the launcher does when a node process exits on its own (``ClusterOptions.on_death``).
+
+    A death is recorded as a fault (a :class:`Death` and a ``FaultRecord`` with action ``died``,
+    so the monitor times the base station's repair as for an injected kill). ``continue``: the
+    node stays dead. ``restart``: it is started again (:meth:`_Injector.respawn`) after a backoff
+    that doubles with each restart in the last ``RESTART_WINDOW`` s, at most
+    ``opts.max_restarts`` of them; past that it stays dead. ``abort``: the run fails, as before
+    issue 14."""
+
+    def __init__(self, opts: ClusterOptions, monitor, injector: "_Injector", faulted: set[str],
+                 token_gone: dict[str, float]):
+        self.opts, self.monitor, self.injector = opts, monitor, injector
+        self.faulted, self.token_gone = faulted, token_gone
+        self.records: list[Death] = []
+        self.notes: list[str] = []
+        self._due: dict[str, tuple[float, Death]] = {}  # node -> (when to restart, its death)
+        self._restarted_at: dict[str, list[float]] = {}
+        self._down_since: float | None = None
+        self._down = 0.0
+
+    def died(self, p: NodeProcess, now: float) -> None:
+        from common.faults import Fault
+
+        gone = self.token_gone.pop(p.name, None)
+        first = min(gone, now) if gone is not None else now
+        role, node_id = p.name.split("/")
+        robot = int(node_id) if role == "robot" else -1
+        rec = self.monitor.applied(Fault("died", (role, node_id), text=f"died: {p.name}"), first,
+                                   {"node": p.name, "pid": p.proc.pid, "exit_code": p.proc.returncode}, robot=robot)
+        d = Death(p.name, p.proc.pid, p.proc.returncode, time.time() - (now - first), self.monitor.epoch,
+                  "liveliness" if gone is not None and gone < now else "waitpid", rec)
+        self.records.append(d)
+        self.faulted.add(p.name)
+        log.warning("%s", d.describe())
+        if p.name == "target/0":
+            self._down_since = first
+        if self.opts.on_death == "abort":
+            d.action = "abort"
+            raise _Abort([f"{d.describe()}; --on-death abort:\n{p.tail()}"])
+        recent = [t for t in self._restarted_at.get(p.name, []) if now - t < RESTART_WINDOW]
+        if self.opts.on_death == "restart" and len(recent) < self.opts.max_restarts:
+            lo, hi = RESTART_BACKOFF
+            d.action = "restart"
+            d.restart_after_s = min(hi, lo * 2 ** len(recent))
+            self._due[p.name] = (now + d.restart_after_s, d)
+        else:
+            d.action = "continue" if self.opts.on_death == "continue" else "continue (restart cap reached)"
+            if p.name == "target/0":
+                d.action = "ended"
+        self.notes.append(f"{d.describe()}: {d.action}")
+
+    def restart_due(self, now: float) -> None:
+        from common.faults import Fault
+
+        for name, (when, d) in list(self._due.items()):
+            if now < when:
+                continue
+            del self._due[name]
+            p = self.injector.by_name[name]
+            role, node_id = name.split("/")
+            d.restart = self.monitor.applied(Fault("restart", (role, node_id), text=f"restart after death: {name}"),
+                                             now, {"node": name}, robot=int(node_id) if role == "robot" else -1)
+            d.restarted_pid = self.injector.respawn(p)
+            self._restarted_at.setdefault(name, []).append(now)
+            log.warning("%s restarted (pid %d)", name, d.restarted_pid)
+            if name == "target/0" and self._down_since is not None:
+                self._down += now - self._down_since
+                self._down_since = None
+
+    def pending(self, name: str) -> bool:
+        return name in self._due
+
+    def outage(self, name: str, now: float) -> bool:
+        """Whether ``name`` is dead with a restart to come, or was restarted in the last 10 s."""
+        return name in self._due or any(now - t < 10.0 for t in self._restarted_at.get(name, []))
+
+    @property
+    def target_down(self) -> float:
+        """Seconds the target spent dead so far (a realtime run's time limit grows by as much)."""
+        return self._down + (0.0 if self._down_since is None else time.monotonic() - self._down_since) + \
+            5.0 * len(self._restarted_at.get("target/0", []))  # a restarted target's start-up
+
+
 class _Injector:
     """Applies faults for the launcher (which owns the processes and a session)."""
 
@@ -569,17 +732,8 @@ class _Injector:
                 if p.proc.poll() is None:
                     _signal(p, signal.SIGKILL)
                     p.proc.wait()
-                self.replaced.append(NodeProcess(p.name, p.argv, p.log_path, p.proc, cpu=p.cpu))
-                count = self.restarts[p.name] = self.restarts.get(p.name, 0) + 1
-                flag = {"robot": ["--rejoin"], "base": ["--recover"]}.get(p.name.split("/")[0], [])
-                base_argv = [a for a in p.argv if a not in ("--rejoin", "--recover")]
-                p.argv = base_argv + flag
-                p.log_path = p.log_path.with_name(f"{p.name.replace('/', '_')}.restart{count}.log")
                 now = time.monotonic()
-                _spawn(p)
-                self.faulted.discard(p.name)
-                _write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
-                result["pid"] = p.proc.pid
+                result["pid"] = self.respawn(p)
         elif fault.action in ("drop", "restore", "delay", "partition", "heal"):
             self.transport.publish(faultlib.link_key(self.keys), faultlib.link_control(fault, n))
         elif fault.action == "deteriorate":
@@ -603,6 +757,25 @@ class _Injector:
         elif fault.action == "rogue":
             result = self._rogue(fault.robot)
         return self.monitor.applied(fault, now, result)
+
+    def respawn(self, p: NodeProcess) -> int:
+        """Start a dead node again: a robot with ``--rejoin``, the base station with ``--recover``,
+        the target with ``--resume-after`` the last epoch whose truth was seen. Returns the pid."""
+        self.replaced.append(NodeProcess(p.name, p.argv, p.log_path, p.proc, cpu=p.cpu))
+        count = self.restarts[p.name] = self.restarts.get(p.name, 0) + 1
+        role = p.name.split("/")[0]
+        argv = list(p.argv)
+        if "--resume-after" in argv:  # a target restarted before: the new epoch replaces the old
+            at = argv.index("--resume-after")
+            del argv[at:at + 2]
+        flag = {"robot": ["--rejoin"], "base": ["--recover"],
+                "target": ["--resume-after", str(self.monitor.epoch)]}.get(role, [])
+        p.argv = [a for a in argv if a not in ("--rejoin", "--recover")] + flag
+        p.log_path = p.log_path.with_name(f"{p.name.replace('/', '_')}.restart{count}.log")
+        _spawn(p)
+        self.faulted.discard(p.name)
+        _write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
+        return p.proc.pid
 
     def _rogue(self, robot: int) -> dict:
         """A team member's forgeries, then a stranger without credentials (ACL and auth at work)."""

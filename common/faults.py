@@ -11,8 +11,9 @@ an epoch (``40``). Actions:
 ``kill robot I|base|target``     SIGKILL the node's process group
 ``stop robot I|base``            SIGSTOP (a frozen node: its liveliness lasts until the lease ends)
 ``cont robot I|base``            SIGCONT
-``restart robot I|base``         SIGKILL if running, then start it again (a robot with
-                                 ``--rejoin``, the base station with ``--recover``)
+``restart robot I|base|target``  SIGKILL if running, then start it again (a robot with
+                                 ``--rejoin``, the base station with ``--recover``, the target
+                                 with ``--resume-after`` the last epoch it emitted)
 ``drop I-J`` / ``restore I-J``   lose every consensus message on the link between I and J / undo
 ``delay I-J MS``                 hold every consensus message on that link MS milliseconds
 ``partition 0,1,2/3,4``          drop every link between the groups; ``heal`` restores every link
@@ -116,8 +117,8 @@ def parse(text: str, n: int | None = None) -> Fault:
             raise FaultError(f"{text!r}: expected '{action} robot I', '{action} base' or '{action} target'")
         if args[0] == "robot":
             robot_ok(args[1])
-        if args[0] == "target" and action != "kill":
-            raise FaultError(f"{text!r}: the target can only be killed")
+        if args[0] == "target" and action not in ("kill", "restart"):
+            raise FaultError(f"{text!r}: the target can only be killed or restarted")
     elif action in ("drop", "restore"):
         if len(args) != 1:
             raise FaultError(f"{text!r}: expected '{action} I-J'")
@@ -185,6 +186,10 @@ def log_key(keys: Keys) -> str:
 
 
 # --- what follows a fault --------------------------------------------------------------------------
+#: a death is noticed by the launcher's waitpid or the token's vanishing, and the base station's
+#: report may come before either: reports up to this many seconds before the notice still count
+_REPORT_BEFORE_NOTICE = 1.0
+
 @dataclass
 class FaultRecord:
     fault: str
@@ -216,14 +221,33 @@ class FaultMonitor:
         self.plan_ver_of: dict[int, int] = {}  # robot -> latest plan_ver in its heartbeat
         self.out: set[int] = set()  # robots the base station took out
         self.foreign_plans = 0  # plans seen with a version no base station issued (forged)
+        self._repairs: list[tuple[float, EventReport]] = []  # the latest repair reports, with arrival times
 
     def subscriptions(self) -> list[str]:
         return [self.keys.truth, self.keys.all_heartbeats, self.keys.event, self.keys.plan]
 
-    def applied(self, fault: Fault, now: float, result: dict | None = None) -> FaultRecord:
-        rec = FaultRecord(fault.text, fault.action, fault.robot, now, self.epoch, result=dict(result or {}))
+    def applied(self, fault: Fault, now: float, result: dict | None = None, robot: int | None = None) -> FaultRecord:
+        """Record a fault applied at ``now`` (a death: when it was first noticed, which may be after
+        the base station's report of it arrived; that report is matched here)."""
+        rec = FaultRecord(fault.text, fault.action, fault.robot if robot is None else robot, now, self.epoch,
+                          result=dict(result or {}))
         self.records.append(rec)
+        for t, report in self._repairs:
+            if t >= now - _REPORT_BEFORE_NOTICE and self._match(rec, report, t):
+                break
         return rec
+
+    def _match(self, rec: FaultRecord, msg: EventReport, now: float) -> bool:
+        """Time ``rec`` on the base station's repair report ``msg`` if it is the one that follows it."""
+        wanted = ("kill", "stop", "died") if msg.status.startswith("robot_lost") else ("restart", "cont")
+        if rec.robot != msg.robot or rec.action not in wanted or rec.detected_s is not None:
+            return False
+        rec.detected_s = max(0.0, now - rec.t)
+        rec.plan_ver = msg.plan_ver
+        rec.plan_s = rec.detected_s
+        plan = self.plans.get(msg.plan_ver)
+        rec.activate_at = plan[1].activate_at if plan else None
+        return True
 
     def on_message(self, key: str, msg: Any, now: float) -> Outgoing:
         if isinstance(msg, Truth):
@@ -236,14 +260,10 @@ class FaultMonitor:
                 self.out.add(msg.robot)
             elif msg.status.startswith("robot_rejoined"):
                 self.out.discard(msg.robot)
+            self._repairs.append((now, msg))
+            del self._repairs[:-64]
             for rec in reversed(self.records):  # the latest fault on that robot
-                wanted = ("kill", "stop") if msg.status.startswith("robot_lost") else ("restart", "cont")
-                if rec.robot == msg.robot and rec.action in wanted and rec.detected_s is None and now >= rec.t:
-                    rec.detected_s = now - rec.t
-                    rec.plan_ver = msg.plan_ver
-                    rec.plan_s = now - rec.t
-                    plan = self.plans.get(msg.plan_ver)
-                    rec.activate_at = plan[1].activate_at if plan else None
+                if now >= rec.t and self._match(rec, msg, now):
                     break
         elif isinstance(msg, Heartbeat):
             self.plan_ver_of[msg.robot] = max(self.plan_ver_of.get(msg.robot, -1), msg.plan_ver)

@@ -33,8 +33,17 @@ CREATE TABLE IF NOT EXISTS plans (
     ver INTEGER PRIMARY KEY, activate_at INTEGER, epoch INTEGER, robot INTEGER, strategy TEXT,
     adjacency TEXT, weights TEXT, positions TEXT, latency_time REAL);
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER);
+CREATE TABLE IF NOT EXISTS deaths (
+    node TEXT, pid INTEGER, exit_code INTEGER, signal TEXT, wall_time REAL, epoch INTEGER, noticed_by TEXT,
+    action TEXT, detected_time REAL, plan_ver INTEGER, repair_active_time REAL, restart_after_time REAL,
+    restarted_pid INTEGER, rejoin_plan_time REAL, rejoin_active_time REAL, PRIMARY KEY (node, pid));
 """
+DEATH_COLUMNS = ("node", "pid", "exit_code", "signal", "wall_time", "epoch", "noticed_by", "action", "detected_time",
+                 "plan_ver", "repair_active_time", "restart_after_time", "restarted_pid", "rejoin_plan_time",
+                 "rejoin_active_time")
 
+#: the tables of :func:`deterministic_contents`; ``deaths`` (node processes that died during a
+#: Zenoh run: pids, wall times) is left out, it is the one table no seed determines
 TABLES = ("meta", "truth", "measurements", "estimates", "centralized", "events", "plans", "counters")
 
 
@@ -70,6 +79,18 @@ class RunDatabase:
 
     def counters(self) -> dict:
         return dict(self.conn.execute("SELECT name, value FROM counters"))
+
+    def write_deaths(self, rows: list[dict]) -> None:
+        """Node processes that died during the run (``common.cluster.Death.row``)."""
+        self.conn.executemany(f"INSERT OR REPLACE INTO deaths VALUES ({', '.join('?' * len(DEATH_COLUMNS))})",
+                              [tuple(r[c] for c in DEATH_COLUMNS) for r in rows])
+
+    def deaths(self) -> list[dict]:
+        try:
+            rows = self.conn.execute(f"SELECT {', '.join(DEATH_COLUMNS)} FROM deaths ORDER BY wall_time").fetchall()
+        except sqlite3.OperationalError:  # a database written before issue 14
+            return []
+        return [dict(zip(DEATH_COLUMNS, r)) for r in rows]
 
     def commit(self) -> None:
         self.conn.commit()

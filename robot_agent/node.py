@@ -130,7 +130,8 @@ class RobotNode:
         self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
-                      "wrong_rule": 0}
+                      "wrong_rule": 0, "heartbeats_repeated": 0}
+        self.last_heartbeat: Heartbeat | None = None
 
     def subscriptions(self) -> list[str]:
         subs = [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
@@ -173,6 +174,10 @@ class RobotNode:
         if isinstance(msg, Heartbeat):
             return self._on_teammate_heartbeat(msg, now)
         if isinstance(msg, Control):
+            if msg.command == "resume" and self.last_heartbeat is not None:
+                # a restarted target asks where the team is: the latest heartbeat, once more
+                self.stats["heartbeats_repeated"] += 1
+                return [(self.keys.heartbeat(self.id), self.last_heartbeat)]
             return []
         self.stats["ignored"] += 1
         return []
@@ -427,4 +432,5 @@ class RobotNode:
             self.x, self.P = kalman.from_information(*consensus.from_flat(self.info, self.s))
         hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
                        self.pose.copy(), self.plan.ver, self.sensed, self.missing)
+        self.last_heartbeat = hb
         return [(self.keys.heartbeat(self.id), hb)]

@@ -40,7 +40,15 @@ _CAUTIOUS_EPOCHS = 3
 
 
 class TargetNode:
-    def __init__(self, scenario: Scenario, keys: Keys | None = None):
+    """``resume_after=K``: a target restarted after it died mid-run. It replays epochs 0..K from
+    the scenario's seeded streams (the truth, the deteriorations and the measurement noise are
+    drawn whether or not a robot senses, so they do not depend on what the team did), asks the
+    robots to repeat their latest heartbeat (``Control('resume')``: the poses the next epoch is
+    sensed from, and the plan version they hold), and goes on with epoch K+1 without a 'go'. The
+    truth it records is then the truth of a run without the restart. Deteriorations an operator
+    injected (``Control('deteriorate')``) before the restart are not replayed."""
+
+    def __init__(self, scenario: Scenario, keys: Keys | None = None, resume_after: int | None = None):
         self.scenario = scenario
         self.keys = keys or Keys()
         n = scenario.team.n
@@ -79,7 +87,16 @@ class TargetNode:
         self.base_silent = False  # missed the ack deadline, no ack since
         self._deteriorated_k = -1  # the last epoch at which a sensor deteriorated
         self._liveliness_k: int | None = None  # the epoch at the last node that came or went
-        self.stats = {"ignored": 0, "ack_timeouts": 0, "self_paced": 0, "acks_awaited": 0}
+        self.stats = {"ignored": 0, "ack_timeouts": 0, "self_paced": 0, "acks_awaited": 0, "resumed_after": -1}
+        self._resume_started: float | None = None  # resuming: when the first tick came
+        self._resume_asked = -float("inf")
+        self.resuming = resume_after is not None and resume_after >= 0
+        if self.resuming:
+            for k in range(min(resume_after, scenario.time.T - 1) + 1):
+                self.emit_epoch(k)  # the same draws as the first life made; nothing is published
+            self.k = min(resume_after, scenario.time.T - 1)
+            self.running = True
+            self.stats["resumed_after"] = self.k
 
     def subscriptions(self) -> list[str]:
         return [self.keys.control, self.keys.ack, self.keys.all_heartbeats]
@@ -135,6 +152,11 @@ class TargetNode:
             if 0 <= msg.robot < len(self.poses) and msg.pose.shape == (3,):
                 self.poses[msg.robot] = msg.pose
                 self._unposed.discard(msg.robot)
+                if self.resuming:
+                    self.plan_ver = max(self.plan_ver, msg.plan_ver)
+                    if msg.k == self.k:
+                        self._hb_of_k.add(msg.robot)
+                    return self._resume(now)
                 if msg.k == self.k:
                     self._hb_of_k.add(msg.robot)
                     if self.lockstep and (self._acked_k == self.k or not self._ack_required()):
@@ -165,7 +187,30 @@ class TargetNode:
         self._unposed |= waiting
         return self._advance(now)
 
+    def _resume(self, now: float) -> Outgoing:
+        """Resuming: ask for the robots' latest heartbeats (again every 0.5 s, a restarted
+        session's first puts may be lost), and start epoch K+1 once every robot whose token is
+        present has answered with its heartbeat of K, or after ``pose_grace``."""
+        out: Outgoing = []
+        if self._resume_started is None:
+            self._resume_started = now
+        if now - self._resume_asked >= 0.5:
+            self._resume_asked = now
+            out.append((self.keys.control, Control("resume", value=float(self.k))))
+        present = {int(r) for r in self.presence.seen if r != "base" and r not in self.presence.gone}
+        answered = bool(present) and present <= self._hb_of_k
+        if not self.lockstep or answered or now - self._resume_started >= self.pose_grace:
+            self.resuming = False
+            # robots that are not there now (dead before the restart) are not waited for
+            self._unposed |= set(range(len(self.R))) - present
+            self._next_epoch_at = now
+            log.warning("target: resumed after epoch %d (%d robots answered)", self.k, len(self._hb_of_k))
+            out += self._advance(now)
+        return out
+
     def on_tick(self, now: float) -> Outgoing:
+        if self.resuming:
+            return self._resume(now)
         if self.running and not self.lockstep and now >= self._next_epoch_at:
             return self._advance(now)
         if self.running and self.lockstep and self._acked_k == self.k and now >= self._acked_at + self.pose_grace:

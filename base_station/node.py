@@ -128,13 +128,18 @@ class BaseStationNode:
         if not 0 <= i < self.n or self.ended:
             return []
         change = self.presence.update(i, alive)
-        if change == "returned":
+        if change == "returned" or (change == "joined" and self._isolated(i)):
+            # back after a death; or, to a restarted base station, present but out of the plan it holds
             self.silent.add(i)  # expected again from its first heartbeat on
             return self._publish_repair(i, "robot_rejoined", now)
         if change == "left":
             out = self._publish_repair(i, "robot_lost", now)
             return out + self._close_ready(now)
         return []
+
+    def _isolated(self, i: int) -> bool:
+        """Robot i has no link in the current plan (a repair took it out)."""
+        return self.n > 1 and not bool(np.asarray(self.plan.adjacency)[i].any())
 
     def _activation_epoch(self) -> int:
         """The first epoch a plan published now can reach every robot before it starts: in
@@ -173,6 +178,13 @@ class BaseStationNode:
             self.plans.append(msg)
             self.stats["recovered_ver"] = msg.ver
             log.warning("recovered plan %d from the team", msg.ver)
+            # robots that are here but out of that plan (they came back while no base station ran)
+            out: Outgoing = []
+            for i in sorted(self.presence.seen - self.presence.gone):
+                if self._isolated(i):
+                    self.silent.add(i)
+                    out += self._publish_repair(i, "robot_rejoined", 0.0)
+            return out
         return []
 
     def _expected(self) -> set[int]:

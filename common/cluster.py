@@ -246,7 +246,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
-        token_gone: dict[str, float] = {}  # node -> when its liveliness token vanished (not yet handled)
+        token_gone: dict[str, tuple[float, int]] = {}  # node -> when its token vanished, and the epoch then
         checked = {"at": 0.0}
 
         def on_alive(key: str, up: bool) -> None:
@@ -255,7 +255,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if up:
                 token_gone.pop(name, None)
             else:
-                token_gone.setdefault(name, time.monotonic())
+                token_gone.setdefault(name, (time.monotonic(), monitor.epoch if monitor is not None else -1))
                 checked["at"] = 0.0  # look at the processes at once
 
         def on_stats(key: str, msg) -> None:
@@ -613,7 +613,7 @@ class _Deaths:
     issue 14."""
 
     def __init__(self, opts: ClusterOptions, monitor, injector: "_Injector", faulted: set[str],
-                 token_gone: dict[str, float]):
+                 token_gone: dict[str, tuple[float, int]]):
         self.opts, self.monitor, self.injector = opts, monitor, injector
         self.faulted, self.token_gone = faulted, token_gone
         self.records: list[Death] = []
@@ -626,14 +626,15 @@ class _Deaths:
     def died(self, p: NodeProcess, now: float) -> None:
         from common.faults import Fault
 
-        gone = self.token_gone.pop(p.name, None)
-        first = min(gone, now) if gone is not None else now
+        gone_at, epoch = self.token_gone.pop(p.name, (None, self.monitor.epoch))
+        first = min(gone_at, now) if gone_at is not None else now
         role, node_id = p.name.split("/")
         robot = int(node_id) if role == "robot" else -1
         rec = self.monitor.applied(Fault("died", (role, node_id), text=f"died: {p.name}"), first,
                                    {"node": p.name, "pid": p.proc.pid, "exit_code": p.proc.returncode}, robot=robot)
-        d = Death(p.name, p.proc.pid, p.proc.returncode, time.time() - (now - first), self.monitor.epoch,
-                  "liveliness" if gone is not None and gone < now else "waitpid", rec)
+        rec.epoch = epoch
+        d = Death(p.name, p.proc.pid, p.proc.returncode, time.time() - (now - first), epoch,
+                  "liveliness" if gone_at is not None and gone_at < now else "waitpid", rec)
         self.records.append(d)
         self.faulted.add(p.name)
         log.warning("%s", d.describe())

@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import logging
 import sys
+import time
 
 from common.keys import Keys
 from common.linkemu import LinkEmulator
@@ -48,6 +50,8 @@ def _ask_for_plan(transport, host) -> None:
 
 
 _served = {"ver": None}
+_asked = {"at": 0.0}
+REASK_EVERY = 1.0  # s: a robot that holds no plan message asks again (the base station may be restarting)
 
 
 def plan_key(keys, robot: int) -> str:
@@ -73,9 +77,19 @@ def _apply_link_faults(transport, host) -> None:
 
 
 def _serve_plan(transport, host) -> None:
-    """Answer a restarted base station's question 'which plan do you hold?'; apply link faults."""
+    """Answer a restarted base station's question 'which plan do you hold?'; apply link faults. A
+    rejoining robot that has not received a plan yet asks for it again every ``REASK_EVERY`` s:
+    the plan it started with may no longer be the team's."""
     _apply_link_faults(transport, host)
-    plan = host.node.latest_plan
+    node = host.node
+    if node.rejoin and node.latest_plan is None and time.monotonic() - _asked["at"] >= REASK_EVERY:
+        _asked["at"] = time.monotonic()
+        try:
+            for key, plan in transport.query(node.keys.plan, timeout=0.2):
+                host._deliver(key, plan)
+        except Exception as exc:  # no base station yet: ask again later
+            logging.getLogger("robot_agent").info("plan query failed: %s", exc)
+    plan = node.latest_plan
     if plan is not None and _served["ver"] != plan.ver:
         transport.serve(plan_key(host.node.keys, host.node.id), plan)
         _served["ver"] = plan.ver

@@ -384,7 +384,7 @@ def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
                      ["at=10 drop 0-1", "at=20 restore 0-1", "at=25 partition 0,1/2,3,4", "at=35 heal",
                       "at=40 delay 1-2 50", "at=50 deteriorate 2 3.0", "at=60 kill target"])
     assert res.counters["link_lost"] > 0 and res.counters["link_delayed"] > 0
-    assert any("target was killed" in note for note in res.notes)
+    assert res.ended_early and "target was lost" in res.ended_early
     assert 55 <= res.epochs <= 75
     err = _max_err(res.db_path)
     print(f"realtime link faults: max error {err:.3f} m")

@@ -1,0 +1,215 @@
+"""Real crashes (issue 14): a node process killed from outside, by pid, as a user's own script, the
+OOM killer or a segfault would do it, is a fault the run survives (or, with --on-death abort,
+ends cleanly). Each test launches `python run_cluster.py` as a user would and sends SIGKILL to
+pids read from <out>/cluster.json, at epochs read from the run database as it grows."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import config
+from common.messages import Control, Heartbeat, Truth
+from common.runner import run_in_memory
+from target_sim.node import TargetNode
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# --- the target's resume, in memory --------------------------------------------------------------
+def _truths(node: TargetNode, until: int, now: float = 0.0) -> dict[int, np.ndarray]:
+    got = {}
+    while node.k < until and not node.finished:
+        for _, m in node._advance(now):
+            if isinstance(m, Truth):
+                got[m.k] = m.x
+    return got
+
+
+def test_a_resumed_target_emits_the_truth_and_noise_of_the_first_life():
+    sc = config.load("paper", {"time": {"T": 120}})
+    first = TargetNode(sc)
+    first.on_message("ctl", Control("go"), 0.0)
+    whole = _truths(first, 100)
+    again = TargetNode(sc, resume_after=40)
+    assert again.k == 40 and again.resuming
+    out = again.on_tick(0.0)
+    assert [m.command for _, m in out] == ["resume"]  # asks for the robots' latest heartbeats first
+    # a robot answers with its heartbeat of epoch 40: the target goes on with 41 at once
+    again.on_liveliness("rt/alive/robot/0", True, 0.0)
+    s = len(sc.prior.x0)
+    hb = Heartbeat(40, 0, 1.0, np.eye(s), np.zeros(s), np.eye(s), np.zeros(3), 3, True)
+    out = again.on_message("rt/robot/0/heartbeat", hb, 0.1)
+    emitted = [m for _, m in out if isinstance(m, Truth)]
+    assert [m.k for m in emitted] == [41] and np.array_equal(emitted[0].x, whole[41])
+    assert again.plan_ver == 3  # the plan version the team holds, learnt from the heartbeat
+    later = _truths(again, 100, now=0.2)
+    assert all(np.array_equal(later[k], whole[k]) for k in range(42, 101))
+
+
+def test_a_resumed_target_does_not_wait_forever_for_robots_that_do_not_answer():
+    sc = config.load("paper", {"time": {"T": 60}})
+    t = TargetNode(sc, resume_after=10)
+    assert not [m for _, m in t.on_tick(0.0) if isinstance(m, Truth)]
+    out = t.on_tick(t.pose_grace + 0.01)
+    assert [m.k for _, m in out if isinstance(m, Truth)] == [11]
+
+
+# --- real processes, real SIGKILLs ---------------------------------------------------------------
+def _leftovers(tag: str) -> list[str]:
+    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "pgrep" not in line and any(
+        p in line for p in ("robot_agent", "base_station", "target_sim", "common.router"))]
+
+
+def _last_epoch(db_path: Path) -> int:
+    try:
+        with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=0.2) as c:
+            row = c.execute("SELECT max(k) FROM truth").fetchone()
+        return -1 if row is None or row[0] is None else int(row[0])
+    except sqlite3.Error:
+        return -1
+
+
+class Launch:
+    """``python run_cluster.py`` in the background, killed from here by pid."""
+
+    def __init__(self, out: Path, args: list[str]):
+        self.out = out
+        self.proc = subprocess.Popen([sys.executable, "run_cluster.py", "--out", str(out), "--quiet", *args],
+                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     start_new_session=True)
+        self.killed: dict[str, int] = {}
+
+    def pid(self, node: str) -> int:
+        return json.loads((self.out / "cluster.json").read_text())["processes"][node]["pid"]
+
+    def kill_at(self, node: str, epoch: int, timeout: float = 90.0) -> None:
+        end = time.monotonic() + timeout
+        while _last_epoch(self.out / "run.sqlite") < epoch:
+            assert self.proc.poll() is None, self.finish()
+            assert time.monotonic() < end, f"epoch {epoch} not reached"
+            time.sleep(0.05)
+        pid = self.pid(node)
+        os.kill(pid, signal.SIGKILL)  # from outside, by pid: not through the fault path
+        self.killed[node] = pid
+
+    def finish(self, timeout: float = 120.0) -> tuple[int, str, str]:
+        try:
+            stdout, stderr = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            stdout, stderr = self.proc.communicate()
+        assert "Traceback" not in stderr, stderr
+        assert _leftovers(str(self.out)) == []
+        return self.proc.returncode, stdout, stderr
+
+    def db(self) -> sqlite3.Connection:
+        return sqlite3.connect(self.out / "run.sqlite")
+
+
+def _deaths(c: sqlite3.Connection) -> dict[str, dict]:
+    cols = [r[1] for r in c.execute("PRAGMA table_info(deaths)")]
+    return {r[0]: dict(zip(cols, r)) for r in c.execute("SELECT * FROM deaths")}
+
+
+def _epochs_of(c: sqlite3.Connection, robot: int) -> list[int]:
+    return [k for (k,) in c.execute("SELECT k FROM estimates WHERE robot = ? ORDER BY k", (robot,))]
+
+
+LOCKSTEP = ["--n", "5", "--T", "150", "--strategy", "greedy", "--seed", "4"]
+REALTIME = ["--n", "5", "--T", "120", "--L", "4", "--strategy", "greedy", "--seed", "4", "--mode", "realtime",
+            "--rate-hz", "10", "--round-timeout", "0.02"]
+
+
+def _memory_truth(out: Path) -> dict[int, str]:
+    sc = config.Scenario.from_dict(json.loads((out / "scenario.json").read_text()))
+    if sc.run.mode != "lockstep":
+        sc = config.Scenario.from_dict({**sc.to_dict(), "run": {**sc.to_dict()["run"], "mode": "lockstep"}})
+    return dict(run_in_memory(sc).db.conn.execute("SELECT k, state FROM truth").fetchall())
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_continue_a_robot_and_the_base_station_die_the_run_goes_on_then_the_target_ends_it(tmp_path, mode):
+    run = Launch(tmp_path / "run", LOCKSTEP if mode == "lockstep" else REALTIME)
+    run.kill_at("robot/3", 20)
+    run.kill_at("base/0", 50)
+    run.kill_at("target/0", 80)
+    rc, stdout, stderr = run.finish()
+    assert rc == 3, stdout + stderr  # a run that cannot go on: ended early, cleanly
+    assert "run ended early: the target was lost after epoch" in stderr
+    assert "epochs:" in stdout and "nan epochs/s" not in stdout  # a complete summary of what was recorded
+    with run.db() as c:
+        deaths = _deaths(c)
+        assert set(deaths) == {"robot/3", "base/0", "target/0"}
+        for node, d in deaths.items():
+            assert (d["pid"], d["signal"], d["exit_code"]) == (run.killed[node], "SIGKILL", -9)
+            assert d["noticed_by"] in ("liveliness", "waitpid") and d["wall_time"] > 0
+        assert [deaths[x]["action"] for x in ("robot/3", "base/0", "target/0")] == ["continue", "continue", "ended"]
+        assert deaths["robot/3"]["detected_time"] is not None and deaths["robot/3"]["plan_ver"] >= 1
+        last = c.execute("SELECT max(k) FROM truth").fetchone()[0]
+        assert 80 <= last < 150
+        # every epoch of every live robot is in the database
+        for i in (0, 1, 2, 4):
+            got = _epochs_of(c, i)
+            assert got[:last] == list(range(last)), (i, got[-5:])
+        assert deaths["robot/3"]["epoch"] - 2 <= max(_epochs_of(c, 3)) <= deaths["robot/3"]["epoch"] + 2
+    assert "death: robot/3" in stdout and "death: target/0" in stdout
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_restart_every_kind_of_node_comes_back_and_the_run_completes(tmp_path, mode):
+    run = Launch(tmp_path / "run", (LOCKSTEP if mode == "lockstep" else REALTIME) + ["--on-death", "restart"])
+    run.kill_at("robot/2", 20)
+    run.kill_at("base/0", 45)
+    run.kill_at("target/0", 70)
+    rc, stdout, stderr = run.finish()
+    assert rc == 0, stdout + stderr
+    T = 150 if mode == "lockstep" else 120
+    with run.db() as c:
+        deaths = _deaths(c)
+        assert set(deaths) == {"robot/2", "base/0", "target/0"}
+        for node, d in deaths.items():
+            assert d["action"] == "restart" and d["restarted_pid"] not in (None, run.killed[node])
+        assert deaths["robot/2"]["rejoin_plan_time"] is not None  # the base station took it back in
+        truth = dict(c.execute("SELECT k, state FROM truth").fetchall())
+        assert sorted(truth) == list(range(T))
+        # the restarted target resumed the same truth: as in memory, without any fault
+        ref = _memory_truth(run.out)
+        assert all(truth[k] == ref[k] for k in range(T))
+        for i in (0, 1, 3, 4):
+            assert _epochs_of(c, i) == list(range(T)) if mode == "lockstep" else len(_epochs_of(c, i)) >= T - 3
+        back = [k for k in _epochs_of(c, 2) if k > deaths["robot/2"]["epoch"] + 5]
+        assert back and back[-1] >= T - 3  # the restarted robot tracked again to the end
+    assert stdout.count("restarted after") == 3
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("mode,node", [("lockstep", "robot/1"), ("realtime", "base/0")])
+def test_abort_fails_the_run_cleanly_with_its_counters(tmp_path, mode, node):
+    run = Launch(tmp_path / "run", (LOCKSTEP if mode == "lockstep" else REALTIME) + ["--on-death", "abort"])
+    run.kill_at(node, 20)
+    rc, stdout, stderr = run.finish()
+    assert rc == 1
+    assert "run FAILED" in stderr and f"{node} (pid {run.killed[node]}) died of SIGKILL" in stderr
+    assert "0.00 s" not in stdout and "nan epochs/s" not in stdout and "messages: 0 published" not in stdout
+    with run.db() as c:
+        assert _deaths(c)[node]["action"] == "abort"
+        assert c.execute("SELECT max(k) FROM truth").fetchone()[0] >= 20

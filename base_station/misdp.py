@@ -33,7 +33,8 @@ import cvxpy as cp
 import numpy as np
 
 from base_station import strategies
-from base_station.strategies import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, ReconfigRequest, ReconfigResult
+from base_station.strategies import (ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, ReconfigRequest,
+                                     ReconfigResult, invalid_result, validate_request)
 from common import graphs
 
 ACCG = "accg"
@@ -559,7 +560,9 @@ class MISDPStrategy:
         self._solver = None
 
     def instance(self, req: ReconfigRequest) -> Instance:
-        return Instance(self.kind, np.array(req.adjacency, bool), np.asarray(req.omega0, float),
+        """The Instance of a valid request (Omega symmetrized: it is symmetric up to round-off)."""
+        om = np.asarray(req.omega0, float)
+        return Instance(self.kind, np.array(req.adjacency, bool), (om + om.transpose(0, 2, 1)) / 2,
                         int(req.robot), int(req.n_e), float(req.mu), float(req.eps))
 
     def solve(self, inst: Instance) -> MISDPResult:
@@ -572,8 +575,11 @@ class MISDPStrategy:
                                   rel_tol=self.rel_tol)
 
     def reconfigure(self, req: ReconfigRequest) -> ReconfigResult:
-        inst = self.instance(req)
+        problems = validate_request(req, positive_definite=self.kind == TCCG)
+        if problems:
+            return invalid_result(self.name, problems)
         try:
+            inst = self.instance(req)
             res = self.solve(inst)
         except Exception as exc:  # a solver bug must not take the base station down
             return ReconfigResult(ERROR, self.name, message=f"{type(exc).__name__}: {exc}")

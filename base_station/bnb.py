@@ -287,7 +287,7 @@ class BranchAndBound:
         nc = len(cand)
         k = min(inst.n_e, nc)
         stats = {"solves": 0, "nodes": 0, "newton": 0, "pruned_leaves": 0, "infeasible": 0,
-                 "certified_infeasible": 0}
+                 "certified_infeasible": 0, "fallbacks": 0}
         unreachable = _unreachable(inst, prev, pi_of_pairs(prev, iu, ju, cand), k, t0)
         if unreachable is not None:
             return unreachable
@@ -363,10 +363,16 @@ class BranchAndBound:
                     warm = np.zeros(len(pairs))
                     warm[np.isin(pairs, parent[0])] = parent[1]
                 cutoff = best_val - tol_of(best_val) if np.isfinite(best_val) else float("inf")
-                sol = leaf.solve_support(leaf._setup(pairs), warm, cutoff)
+                try:
+                    sol = leaf.solve_support(leaf._setup(pairs), warm, cutoff)
+                except Exception as exc:  # a leaf bug: the fallback below still answers
+                    sol = LeafSolution("error", message=f"barrier leaf raised {type(exc).__name__}: {exc}")
+                if not isinstance(sol, LeafSolution):
+                    sol = LeafSolution("error", message=f"barrier leaf returned {sol!r}")
                 stats["solves"] += 1
                 stats["newton"] += sol.newton
-                if sol.status == "error":
+                if sol.status not in ("optimal", "pruned", "infeasible"):
+                    stats["fallbacks"] += 1
                     sol = self._fallback(inst, Pi, sol)
                 if sol.status in ("optimal", "pruned") and sol.rho is not None:
                     rho = sol.rho
@@ -457,7 +463,10 @@ class BranchAndBound:
                       message=message, extra=extra)
 
     def _fallback(self, inst, Pi, sol):
-        """A barrier failure on one support: solve that support with cvxpy + Clarabel instead."""
+        """A barrier failure on one support (an "error", an exception, a support on the margin with
+        no interior): solve that support with cvxpy + Clarabel instead. The answer carries no
+        certificate, so the node's children keep their parent's bound; only when Clarabel fails
+        too does the search end (ERROR)."""
         ref = solve_fixed_fresh(inst, Pi)
         if ref.status == "optimal":
             return LeafSolution("optimal", ref.value, ref.value, ref.A, message="cvxpy fallback")

@@ -113,6 +113,16 @@ def single_thread_blas():
             set_(value)
 
 
+# Infeasibility (phase-1 certificates and bounds) is proven for the margin lambda_2 >= mu - MU_TOL,
+# not mu itself: a support whose best lambda_2 equals mu exactly (feasible, but with no interior)
+# is then never discarded by round-off, and goes to the cvxpy fallback instead.
+MU_TOL = 1e-8
+
+
+class _NotStrictlyFeasible(ValueError):
+    """A Newton iterate that is not strictly feasible (the barrier is undefined there)."""
+
+
 def _inverse_from_cholesky(c: np.ndarray) -> np.ndarray:
     """inv(M) from the lower Cholesky factor of M (LAPACK potri; fills the upper triangle)."""
     X, info = _potri(c, lower=1)
@@ -166,13 +176,16 @@ class LaplacianLeaf:
     kind : {"accg", "tccg"}
     omega0 : (n, s, s) Omega_j(0), symmetric positive definite
     robot : int, the deteriorated robot (ACCG)
-    mu, eps : connectivity margin and diag(A) lower bound
+    mu, eps : connectivity margin and diag(A) lower bound. Infeasibility is only reported when
+        even lambda_2 >= mu - MU_TOL cannot be met (``self.mu_cert``), so round-off never discards
+        a support whose best lambda_2 is exactly mu (see :mod:`base_station.misdp`).
     gap_tol : relative duality gap at which a solve stops, (f - lower) <= gap_tol * max(|f|, 1e-12)
     """
 
     def __init__(self, kind: str, omega0: np.ndarray, robot: int = 0, mu: float = 1e-3,
                  eps: float = 1e-3, gap_tol: float = 3e-7):
         self.kind, self.robot, self.mu, self.eps, self.gap_tol = kind, int(robot), mu, eps, gap_tol
+        self.mu_cert = max(float(mu) - MU_TOL, 0.0)  # the margin infeasibility is proven for
         self.omega = np.asarray(omega0, float)
         self.n = n = self.omega.shape[0]
         self.s = self.omega.shape[1]
@@ -332,7 +345,10 @@ class LaplacianLeaf:
     def _derivs(self, sup, x, t, phase1):
         """phi_t, gradient, Hessian at a strictly feasible x (a, or (a, sigma) in phase 1)."""
         a, sigma = (x[:-1], x[-1]) if phase1 else (x, self.mu)
-        M1, M2, c1, c2, s = self._feasible_parts(sup, a, sigma)
+        parts = self._feasible_parts(sup, a, sigma)
+        if parts is None:
+            raise _NotStrictlyFeasible("iterate left the interior of the feasible set")
+        M1, M2, c1, c2, s = parts
         B, BT, K = sup["B"], sup["BT"], sup["K"]
         X1 = _inverse_from_cholesky(c1)
         X2 = _inverse_from_cholesky(c2)
@@ -429,8 +445,11 @@ class LaplacianLeaf:
                 a = None
             elif self._feasible_parts(sup, a, self.mu) is not None:
                 return a, True
+        # equal weights c with weighted degrees c deg_p <= min(1/4, (1 - eps)/2): strictly inside
+        # a_e > 0 and deg_p < 1 - eps (A_pp > eps), and lambda_max(L) <= 2 max deg_p <= 1/2 < 1
+        # (I - L > 0). Only the connectivity LMI may fail here; phase 1 then works on it alone.
         deg = np.bincount(np.concatenate([sup["p"], sup["q"]]), minlength=self.n)
-        c = 0.25 / max(int(deg.max()), 1)
+        c = min(0.25, 0.5 * self._one_eps) / max(int(deg.max()), 1)
         a = np.full(sup["m"], c)
         return a, self._feasible_parts(sup, a, self.mu) is not None
 
@@ -448,11 +467,27 @@ class LaplacianLeaf:
             return self.solve_support(sup, start, cutoff)
 
     def solve_support(self, sup, start=None, cutoff=float("inf")) -> LeafSolution:
+        """:meth:`solve` on prepared support data; numerical failures come back as "error"."""
+        if sup["m"] == 0:
+            return LeafSolution("infeasible", message="empty support")
+        if self._one_eps <= 0.0:
+            # eps = 1: A_pp >= 1 with unit row sums forces A = I (every a_e = 0), no interior
+            if self.mu_cert > 0.0:
+                return LeafSolution("infeasible", message="eps = 1 forces A = I, whose lambda_2 = 0 < mu")
+            return LeafSolution("error", message="eps = 1 and mu = 0: only A = I, no interior point")
+        try:
+            sol = self._solve_support(sup, start, cutoff)
+        except (_NotStrictlyFeasible, np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+            return LeafSolution("error", message=f"barrier failed: {type(exc).__name__}: {exc}")
+        if sol.status == "optimal" and (not np.isfinite(sol.value) or sol.A is None
+                                        or not np.all(np.isfinite(sol.A))):
+            return LeafSolution("error", newton=sol.newton, message="barrier: non-finite solution")
+        return sol
+
+    def _solve_support(self, sup, start, cutoff) -> LeafSolution:
         n, m = self.n, sup["m"]
         nu = m + 3 * n
         newton = 0
-        if m == 0:
-            return LeafSolution("infeasible", message="empty support")
         a, ok = self._initial_point(sup, start)
         if not ok:
             # phase 1: maximize sigma s.t. L + J/n - sigma I > 0 and the rest
@@ -479,9 +514,16 @@ class LaplacianLeaf:
                 if own < 0:
                     return LeafSolution("infeasible", cert0=c0, cert=coef, newton=newton,
                                         message="phase 1 certificate: max lambda_2 < mu")
-                if sig_ub < target and nu1 / t < 1e-10:
+                if sig_ub < self.mu_cert:
+                    # duality: max lambda_2 <= sig_ub < mu - MU_TOL
                     return LeafSolution("infeasible", cert0=c0, cert=coef, newton=newton,
-                                        message="phase 1: max lambda_2 within 1e-10 of mu")
+                                        message="phase 1 bound: max lambda_2 < mu")
+                if sig_ub < target and nu1 / t < 1e-10:
+                    # max lambda_2 in [mu - MU_TOL, mu + 1e-9): on the margin (the boundary point
+                    # is feasible), but no point inside to start phase 2 from; the caller falls
+                    # back to cvxpy + Clarabel, which needs no interior
+                    return LeafSolution("error", newton=newton,
+                                        message="no strictly feasible start: max lambda_2 on the margin")
                 t *= 8.0
             if not found:
                 return LeafSolution("error", newton=newton, message="phase 1 did not converge")
@@ -568,10 +610,11 @@ class LaplacianLeaf:
         return t_new
 
     def _cert(self, sup, X1, X2, w):
-        """Infeasibility certificate (c0, coef over all pairs) from Z1 = X1, Z2 = X2, w."""
+        """Infeasibility certificate (c0, coef over all pairs) from Z1 = X1, Z2 = X2, w, for the
+        margin mu - MU_TOL (so it also proves that mu itself cannot be met)."""
         n = self.n
         iu, ju = self.iu, self.ju
-        c0 = np.trace(X1) + X2.sum() / n - self.mu * np.trace(X2) + (1.0 - self.eps) * w.sum()
+        c0 = np.trace(X1) + X2.sum() / n - self.mu_cert * np.trace(X2) + (1.0 - self.eps) * w.sum()
         d1 = np.diag(X1)
         d2 = np.diag(X2)
         bZ1b = d1[iu] + d1[ju] - 2.0 * X1[iu, ju]

@@ -32,6 +32,9 @@ Two leaf solvers (``BranchAndBound(leaf=...)``):
   and phase-1 certificates prove whole families of supports infeasible (lambda_2 >= mu cannot
   be met). Point 3 above is replaced by these certificates: nodes without one inherit their
   parent's bound. A leaf stops as soon as its certified lower bound reaches the incumbent.
+  A leaf that fails (status "error", an exception, anything but a LeafSolution; also a support
+  on the connectivity margin, which has no interior point) is re-solved by cvxpy + Clarabel
+  (``_fallback``, counted in ``extra["fallbacks"]``) and the search goes on.
 * ``"cvxpy"`` (tccg_form="big", or on request): both SDPs compiled once per
   (n, s, kind, form) with cvxpy parameters and re-solved by Clarabel (no warm start through
   cvxpy), with the continuous relaxation for nodes without multipliers.

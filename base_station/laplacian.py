@@ -47,6 +47,11 @@ Certificates (rigorous for any point on the path, not only at exact centering):
       coef_e = -b_e^T Z1 b_e + b_e^T Z2 b_e - w_p - w_q,
   proves that no a on S is feasible (the expression is a sum of nonnegative terms for feasible a).
   Again valid for any support S, so one certificate can discard many candidate supports.
+  The certificates use mu - MU_TOL (MU_TOL = 1e-8) in place of mu: they prove the looser margin
+  cannot be met, so round-off never discards a support whose best lambda_2 is exactly mu.
+
+Starting point: equal weights with weighted degrees <= min(1/4, (1 - eps)/2) are strictly
+inside every constraint but the connectivity LMI, for any eps < 1; eps = 1 forces A = I.
 """
 
 from __future__ import annotations

@@ -21,6 +21,19 @@ branch-and-bound is in :mod:`base_station.bnb`; by default its leaves are solved
 barrier method of :mod:`base_station.laplacian` (the SDP for a fixed Pi written over the edge
 weights, A = I - L(a)), and the cvxpy formulations here are its oracle in the tests. cvxpy is imported here only: the base station
 may import this module, robot processes must not.
+
+The margin is a closed constraint. When mu sits exactly on a graph's best lambda_2 (e.g. a path
+on n robots with mu = tan^2(pi / 2n)), that graph's one extremal weighting meets the LMI with
+equality and the graph is FEASIBLE, for every solver alike: the cvxpy formulations and the
+enumeration enforce the LMI as written (Clarabel needs no interior point), and the barrier leaf,
+which does, proves infeasibility only for the margin mu - 1e-8 (``laplacian.MU_TOL``) and hands a
+support whose best lambda_2 lies in [mu - 1e-8, mu + 1e-9) to the cvxpy fallback. The answer
+meets the LMI within Clarabel's accuracy (~1e-9), far inside the checks' 1e-7 (:func:`violations`).
+Graphs just below the margin are INFEASIBLE for all of them.
+
+Inputs are checked before any solve (:func:`base_station.strategies.validate_request`): Omega_j
+finite, symmetric and positive definite for TCCG (so Delta_j >= eps Omega_j > 0 for every feasible
+A), positive semidefinite for ACCG; a bad request is an ERROR naming the field.
 """
 
 from __future__ import annotations

@@ -228,7 +228,7 @@ class GreedyStrategy:
     """Connect the deteriorated robot to the robot with the lowest Tr(P) at f_p - 1 (Section VI).
 
     Candidates are the robots not yet linked to it; ties go to the lower label. When the robot
-    is already linked to everyone, the configuration is left unchanged.
+    is already linked to everyone, or the edge budget is 0, the configuration is left unchanged.
     """
 
     name = "greedy"
@@ -256,6 +256,10 @@ class GreedyStrategy:
         if not candidates:
             return ReconfigResult(UNCHANGED, self.name, adj, np.array(req.weights, dtype=float),
                                   message=f"robot {i} is already linked to every robot",
+                                  solve_time=time.perf_counter() - t0)
+        if req.n_e < 1:
+            return ReconfigResult(UNCHANGED, self.name, adj, np.array(req.weights, dtype=float),
+                                  message="edge budget n_e = 0: no edge may be added",
                                   solve_time=time.perf_counter() - t0)
         j = min(candidates, key=lambda c: (req.trace_P_prev[c], c))
         adj[i, j] = adj[j, i] = True

@@ -122,6 +122,13 @@ def test_tccg_needs_positive_definite_omegas_accg_and_greedy_semidefinite():
     assert strategy("greedy").reconfigure(req).status == strategies.OPTIMAL
 
 
+def test_greedy_keeps_the_edge_budget():
+    out = strategy("greedy").reconfigure(good_request(n_e=0))
+    assert out.status == strategies.UNCHANGED and not out.usable and "n_e = 0" in out.message
+    out = strategy("greedy").reconfigure(good_request(n_e=1))
+    assert out.status == strategies.OPTIMAL and graphs.edge_changes(graphs.line_graph(N), out.adjacency) == 1
+
+
 def test_several_problems_are_all_named_and_a_valid_request_has_none():
     assert strategies.validate_request(good_request()) == []
     assert strategies.validate_request(good_request(), positive_definite=True) == []

@@ -128,7 +128,10 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         summary = summarize(db)
         db.close()
         print(summary.format())
-        (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
+        record = summary.as_dict()
+        record["deaths"] = _deaths_of(result.db_path)
+        record["ended_early"] = result.ended_early
+        (out / "summary.json").write_text(json.dumps(record, indent=2))
     for rec in result.faults:
         if rec["action"] == "died" or rec["fault"].startswith("restart after death"):
             continue  # listed with the deaths below
@@ -152,8 +155,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
 EXIT_ENDED_EARLY = 3  # the run could not go on (the target lost for good); its record is complete up to there
 
 
-def _death_lines(db_path) -> list[str]:
-    """One line per node process that died during the run, and what followed."""
+def _deaths_of(db_path) -> list[dict]:
     from common.rundb import open_existing
 
     try:
@@ -161,9 +163,14 @@ def _death_lines(db_path) -> list[str]:
     except FileNotFoundError:
         return []
     try:
-        rows = db.deaths()
+        return db.deaths()
     finally:
         db.conn.close()
+
+
+def _death_lines(db_path) -> list[str]:
+    """One line per node process that died during the run, and what followed."""
+    rows = _deaths_of(db_path)
 
     def ms(v):
         return "-" if v is None else f"{v * 1e3:.0f} ms"

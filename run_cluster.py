@@ -6,6 +6,8 @@
     python run_cluster.py --scenario my.toml --strategy tccg --seed 3 --out runs/x
     python run_cluster.py --mode realtime --rate-hz 10 --delay-ms 20 --jitter-ms 5 --loss 0.05
     python run_cluster.py --connect tcp/10.0.0.1:7447 --no-spawn   # nodes started on other hosts
+    python run_cluster.py --view               # watch it in Rerun's native viewer (--view web: a browser)
+    python run_cluster.py --rrd runs/x.rrd     # record it for replay, no viewer (in memory too)
 
 The local cluster is one router, the target, the base station and n robots, each its own OS
 process with its own Zenoh session; this process records the run (see common/cluster.py).
@@ -84,9 +86,10 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     out = Path(args.out) if args.out else default_out()
     out.mkdir(parents=True, exist_ok=True)
     db_path = out / "run.sqlite"
+    observers = _memory_viewer(args, scenario)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
               disable=args.quiet or None) as bar:
-        run = run_in_memory(scenario, db_path, on_epoch=lambda k: bar.update(1))
+        run = run_in_memory(scenario, db_path, on_epoch=lambda k: bar.update(1), observers=observers)
     summary = run.summary()
     print(f"engine: in memory   strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
           f"wall time: {run.wall_time:.2f} s ({scenario.time.T / run.wall_time:.0f} epochs/s)")
@@ -95,6 +98,26 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
     run.db.close()
     return 0
+
+
+def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple:
+    """The viewer node of an in-memory run (issue 17), in this process: ``--rrd`` and/or ``--view``."""
+    if not (args.view or args.rrd):
+        return ()
+    from common.viewer import rerun_sink
+    from common.viewer.node import ViewerNode
+
+    connect = None
+    if args.view:
+        from common.cluster import free_port
+
+        grpc_port, web_port = free_port(), free_port()
+        rerun_sink.start_viewer(args.view, grpc_port, web_port)
+        connect = rerun_sink.grpc_url(grpc_port)
+        if args.view == "web":
+            print(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)}", file=sys.stderr, flush=True)
+    return (ViewerNode(scenario, rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect,
+                                                      name=f"{scenario.name} (in memory)")),)
 
 
 def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
@@ -110,7 +133,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
                           faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
-                          pin_cpus=args.pin_cpus, on_death=args.on_death, max_restarts=args.max_restarts)
+                          pin_cpus=args.pin_cpus, on_death=args.on_death, max_restarts=args.max_restarts,
+                          view=args.view or ("none" if args.rrd else None), rrd=args.rrd)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -142,6 +166,10 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     for note in result.notes:
         if not note.startswith(("robot/", "base/", "target/")):  # deaths are listed above
             print(note)
+    for note in result.viewer.get("notes", []):
+        print(note, file=sys.stderr)
+    if result.viewer.get("url"):
+        print(f"web viewer (still serving): {result.viewer['url']}")
     print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
     if not result.ok:
         print("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
@@ -196,6 +224,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder for the run database and summary (default runs/<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true")
+    w = p.add_argument_group("watching (issue 17; needs the view extra: pip install -e '.[view]')")
+    w.add_argument("--view", nargs="?", const="native", choices=["native", "web"], default=None,
+                   help="watch the run in Rerun: the native viewer (default) or 'web' (prints the URL)")
+    w.add_argument("--rrd", default=None, metavar="PATH", help="record the run for replay to this .rrd file")
     z = p.add_argument_group("zenoh cluster")
     z.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one below 32768)")
     z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",

@@ -96,6 +96,9 @@ class ClusterOptions:
     pin_cpus: str = "auto"  # one CPU per process (common.placement): auto (when oversubscribed), on, off
     on_death: str = "continue"  # a node process that exits on its own: continue | restart | abort
     max_restarts: int = 5  # restart: at most this many restarts of one node within RESTART_WINDOW s
+    view: str | None = None  # a viewer process (issue 17): native | web | none (records only, with rrd)
+    rrd: str | None = None  # the viewer records the run to this .rrd
+    viewer_wait: float = 15.0  # s the launcher waits for the viewer before 'go' (then it joins late)
 
 
 @dataclass
@@ -128,6 +131,7 @@ class ClusterResult:
     faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied (deaths too)
     notes: list = field(default_factory=list)  # what happened on purpose or was survived
     ended_early: str | None = None  # why the run could not go on (the target lost for good): exit code 3
+    viewer: dict = field(default_factory=dict)  # the viewer process, when there was one (never a failure)
 
     @property
     def ok(self) -> bool:
@@ -218,6 +222,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     replaced: list[NodeProcess] = []  # processes a restart took the place of
     faulted: set[str] = set()  # nodes a fault killed and nobody restarted yet
     everything = ([router] if router else []) + nodes
+    viewer = None  # not in `everything`: no barrier, no death watch, no counters (common.viewer.launch)
     transport = None
     db = RunDatabase(out / "run.sqlite")
     recorder = RecorderNode(scenario, db, keys)
@@ -235,6 +240,11 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
             _spawn(p)
+        if opts.view or opts.rrd:
+            from common.viewer import launch as viewer_launch
+
+            viewer = viewer_launch.start(out, opts.python, scenario_json, opts_for("viewer"), opts.view, opts.rrd,
+                                         opts.log_level)
         _write_state(out, scenario, opts, connect, everything, creds)
         from base_station.node import BaseStationNode
 
@@ -295,6 +305,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                               for p in gone])
             if time.monotonic() > deadline:
                 raise _Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])
+        if viewer is not None:
+            viewer_launch.wait_up(viewer, transport, opts.prefix, opts.viewer_wait)
         settle_end = time.monotonic() + opts.settle
         while time.monotonic() < settle_end:
             transport.poll(0.02)
@@ -417,6 +429,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     _signal(p, signal.SIGCONT)
             _stop_all([p for p in nodes if p.name not in faulted], failures)
             _stop_all([p for p in nodes if p.name in faulted], [])
+            if viewer is not None:
+                viewer_launch.stop(viewer)
             if transport is not None:
                 transport.close()
             if router is not None:
@@ -440,6 +454,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("faults", fault_records)
     db.set_meta("fault_notes", notes)
     db.set_meta("recorder_stats", recorder.stats)
+    if viewer is not None:
+        db.set_meta("wall_viewer", viewer.summary())  # wall_: not part of the run's deterministic record
     if ended_early:
         db.set_meta("ended_early", ended_early)
     if deaths is not None:
@@ -450,7 +466,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
             failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
-                           failures, stats, processes, counters, fault_records, notes, ended_early)
+                           failures, stats, processes, counters, fault_records, notes, ended_early,
+                           viewer.summary() if viewer is not None else {})
     db.close()
     return result
 

@@ -42,7 +42,7 @@ class InMemoryRun:
 
 def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtrip: bool = False,
                   on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None,
-                  deaths: dict[int, list[int]] | None = None) -> InMemoryRun:
+                  deaths: dict[int, list[int]] | None = None, observers: tuple = ()) -> InMemoryRun:
     """Run ``scenario`` to the end in this process and record it into ``db_path``.
 
     ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
@@ -50,7 +50,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     station's (for experiments). ``deaths`` ``{k: [robot, ...]}``: those robots die as the truth
     of epoch k goes out (their endpoint leaves the bus, their liveliness token vanishes), as a
     process killed mid-run does; the robots then hold liveliness tokens, which the other nodes
-    follow (a run without deaths declares none, so its record is unchanged).
+    follow (a run without deaths declares none, so its record is unchanged). ``observers``:
+    nodes that listen and publish nothing (the viewer, :mod:`common.viewer`), hosted on the bus
+    after the team; each one's ``close()`` is called at the end.
     """
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
@@ -71,6 +73,7 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     endpoints = [bus.endpoint() for _ in robots]
     hosts += [NodeHost(r, t, liveliness_key=keys.alive("robot", r.id) if deaths else None)
               for r, t in zip(robots, endpoints)]
+    hosts += [NodeHost(o, bus.endpoint()) for o in observers]
     ctl = bus.endpoint()
     if deaths:
         pending = {int(k): list(v) for k, v in deaths.items()}
@@ -91,6 +94,8 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
     counters["messages_published"] = bus.stats.published
     recorder.close(counters)
+    for o in observers:
+        o.close()
     run = InMemoryRun(scenario, db, target, base, robots, recorder, bus, time.perf_counter() - t0)
     db.set_meta("wall_time", run.wall_time)
     db.set_meta("engine", "in-memory")

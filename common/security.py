@@ -8,8 +8,9 @@ The launcher writes, into ``<out>/zenoh/`` (mode 0700, files 0600):
   ACL with ``default_permission: deny``;
 * ``<node>.json5``: one client config per node with its own user and password.
 
-Users: ``robot-<i>``, ``base-0``, ``target-0``, ``launcher`` (the recorder and fault injector)
-and ``operator`` (``python -m common.faults`` against a running cluster). The ACL lets every
+Users: ``robot-<i>``, ``base-0``, ``target-0``, ``launcher`` (the recorder and fault injector),
+``operator`` (``python -m common.faults`` against a running cluster) and ``viewer``
+(``python -m common.viewer live``, read-only). The ACL lets every
 team member read the run's keys and follow liveliness; it lets each one *publish* only its own:
 
 =============  ===========================================================================
@@ -22,6 +23,7 @@ base-0         ``plan``, ``bs/**``, ``shell/stats/base/0``; token ``alive/base/0
 target-0       ``target/**``, ``ctl`` (its 'end'), ``shell/stats/target/0``; token ``alive/target/0``
 launcher       everything under the prefix (it is the operator's own process)
 operator       ``faultreq`` only
+viewer         nothing (issue 17: it reads everything); token ``viewer/up``; asks ``plan``
 =============  ===========================================================================
 
 A session without a valid user and password is refused when it opens; a member's put on a key
@@ -68,7 +70,7 @@ def user_of(name: str) -> str:
 def acl(prefix: str, n: int) -> dict:
     """The router's access control (zenoh 1.x ``access_control`` section): default deny."""
     p = prefix
-    team = [user_of(x) for x in ["target/0", "base/0", "launcher", *[f"robot/{i}" for i in range(n)]]]
+    team = [user_of(x) for x in ["target/0", "base/0", "launcher", "viewer", *[f"robot/{i}" for i in range(n)]]]
     rules = [
         {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": READ_MESSAGES,
          "key_exprs": [f"{p}/**"]},
@@ -112,6 +114,14 @@ def acl(prefix: str, n: int) -> dict:
                   "key_exprs": [f"{p}/faultlog"]})
     subjects.append({"id": "operator", "usernames": ["operator"]})
     policies.append({"rules": ["operator-put", "operator-read", "operator-deliver"], "subjects": ["operator"]})
+    # the viewer (issue 17) reads as the team does (the "team" subject) and puts nothing: only its
+    # token, which no team member follows, and the late joiner's question for the plan in force
+    rules.append({"id": "viewer-token", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],
+                  "key_exprs": [f"{p}/viewer/up"]})
+    rules.append({"id": "viewer-ask", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+                  "key_exprs": [f"{p}/plan"]})
+    subjects.append({"id": "viewer", "usernames": ["viewer"]})
+    policies.append({"rules": ["viewer-token", "viewer-ask"], "subjects": ["viewer"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -126,7 +136,7 @@ def make_credentials(out: Path, prefix: str, n: int, tls: "TlsFiles | None" = No
     folder = Path(out) / "zenoh"
     folder.mkdir(parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
-    names = ["target/0", "base/0", *[f"robot/{i}" for i in range(n)], "launcher", "operator"]
+    names = ["target/0", "base/0", *[f"robot/{i}" for i in range(n)], "launcher", "operator", "viewer"]
     passwords = {name: secrets.token_urlsafe(18) for name in names}
     dict_file = folder / "passwords.txt"
     _write(dict_file, "".join(f"{user_of(name)}:{pw}\n" for name, pw in passwords.items()))

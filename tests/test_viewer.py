@@ -1,0 +1,257 @@
+"""The viewer (issue 17): what it draws against the run database, its recordings read back, the
+database-to-.rrd conversion, and that it costs the team nothing (a killed viewer changes nothing)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from common import config
+from common.messages import Plan
+from common.rundb import RunDatabase, deterministic_contents, open_existing
+from common.runner import run_in_memory
+from common.viewer import node as vn
+from common.viewer.node import ListSink, ViewerNode, active_plan, position_ellipse, weight_colour
+
+T = 30
+SEED_TABLES = ("truth", "measurements", "estimates", "centralized", "events")
+
+
+def scenario(**over) -> config.Scenario:
+    base = {"time": {"T": T}, "deterioration": {"every": 10}, "reconfig": {"strategy": "greedy"}}
+    for k, v in over.items():
+        base.setdefault(k, {}).update(v)
+    return config.load("paper-n5", base)
+
+
+@pytest.fixture(scope="module")
+def watched(tmp_path_factory):
+    """An in-memory run with a viewer drawing into a ListSink, and its database."""
+    path = tmp_path_factory.mktemp("watched") / "run.sqlite"
+    sc = scenario()
+    sink = ListSink()
+    viewer = ViewerNode(sc, sink)
+    run = run_in_memory(sc, path, observers=(viewer,))
+    run.db.close()
+    return sc, sink, viewer, path
+
+
+def rows(path, q):
+    db = open_existing(path)
+    try:
+        return db.conn.execute(q).fetchall()
+    finally:
+        db.conn.close()
+
+
+# --- pure ----------------------------------------------------------------------------------------
+def test_position_ellipse_is_the_rotated_sigma_ellipse():
+    theta, a, b = 0.6, 3.0, 0.5  # standard deviations along the rotated axes
+    R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    P = np.eye(4)
+    P[:2, :2] = R @ np.diag([b ** 2, a ** 2]) @ R.T  # eigh orders the eigenvalues ascending
+    half, angle = position_ellipse(P, sigmas=2.0)
+    assert np.allclose(half, [2 * b, 2 * a])
+    assert math.isclose(math.remainder(angle - theta, math.pi), 0.0, abs_tol=1e-12)  # an axis: up to pi
+
+
+def test_link_colours_and_the_plan_in_force():
+    assert weight_colour(0.0) == (70, 110, 230) and weight_colour(0.5) == (250, 200, 20) == weight_colour(0.9)
+    A, W = np.zeros((2, 2), bool), np.eye(2)
+    plans = {0: Plan(0, 0, A, W), 1: Plan(1, 11, A, W), 2: Plan(2, 21, A, W)}
+    assert [active_plan(plans, k).ver for k in (0, 10, 11, 20, 21, 99)] == [0, 0, 1, 1, 2, 2]
+
+
+# --- the node against the run database (no Rerun) ------------------------------------------------
+def test_every_epoch_is_drawn_with_the_values_of_the_run_database(watched):
+    sc, sink, viewer, path = watched
+    n = sc.team.n
+    assert viewer.epochs_drawn == T and viewer.stats["late"] == 0
+    assert {p for _, p, _, _ in sink.calls} == vn.entity_paths(n, planned=True)
+    assert sink.epochs(vn.TARGET) == [k for (k,) in rows(path, "SELECT k FROM truth ORDER BY k")]
+    for i in range(n):
+        db = rows(path, f"SELECT k, trace_P, trace_R FROM estimates WHERE robot = {i} ORDER BY k")
+        assert [(k, f["value"]) for k, p, _, f in sink.calls if p == vn.robot_p(i)] == [(k, p) for k, p, _ in db]
+        assert [f["value"] for k, p, _, f in sink.calls if p == vn.robot_r(i)] == [r for _, _, r in db]
+    central = rows(path, "SELECT k, trace_P, err FROM centralized ORDER BY k")  # the recorder's own filter
+    assert [(k, f["value"]) for k, p, _, f in sink.calls if p == vn.CENTRAL_P] == [(k, tr) for k, tr, _ in central]
+    assert np.allclose([f["value"] for _, p, _, f in sink.calls if p == vn.CENTRAL_ERR], [e for *_, e in central])
+    worst = rows(path, "SELECT k, MAX(err) FROM estimates GROUP BY k ORDER BY k")
+    assert np.allclose([f["value"] for _, p, _, f in sink.calls if p == vn.MAX_ERR], [e for _, e in worst])
+
+
+def test_links_follow_the_plans_and_events_are_logged(watched):
+    sc, sink, viewer, path = watched
+    db = open_existing(path)
+    plans, events = db.plans(), db.events()
+    db.conn.close()
+    assert len(plans) == 3 and len(events) == 2
+    links = {k: f for k, p, _, f in sink.calls if p == vn.LINKS}
+    for plan in plans:
+        k = plan["activate_at"]
+        A = np.array(json.loads(plan["adjacency"]), bool)
+        assert len(links[k]["strips"]) == int(np.triu(A, 1).sum())  # every link of the plan in force
+        W = np.array(json.loads(plan["weights"]))
+        assert sorted(links[k]["labels"]) == sorted(f"{W[i, j]:.2f}" for i, j in zip(*np.nonzero(np.triu(A, 1))))
+    first_moves = plans[1]["activate_at"]
+    assert min(sink.epochs(vn.PLANNED)) == first_moves  # planned positions from the first plan that has them
+    texts = [f["text"] for _, p, _, f in sink.calls if p == vn.EVENTS]
+    assert sum("deteriorated" in t for t in texts) == len(events)
+    assert [t for t in texts if "plan v" in t and "active from" in t][-1].startswith(f"epoch {plans[2]['epoch']}")
+
+
+def test_the_viewer_changes_nothing_in_the_run(tmp_path, watched):
+    run_in_memory(scenario(), tmp_path / "plain.sqlite").db.close()
+    assert deterministic_contents(tmp_path / "plain.sqlite") == deterministic_contents(watched[3])
+
+
+def test_a_late_viewer_draws_from_where_it_joined_without_a_centralized_filter():
+    sc = scenario()
+    sink = ListSink()
+
+    class Late(ViewerNode):  # what a viewer started at epoch 12 receives
+        def on_message(self, key, msg, now):
+            return [] if getattr(msg, "k", 99) < 12 else super().on_message(key, msg, now)
+
+    viewer = Late(sc, sink)
+    run_in_memory(sc, observers=(viewer,))
+    assert sink.epochs(vn.TARGET) == list(range(12, T))
+    assert vn.CENTRAL_P not in {p for _, p, _, _ in sink.calls}
+    assert any("joined at epoch 12" in f["text"] for _, p, _, f in sink.calls if p == vn.EVENTS)
+
+
+def test_deaths_are_logged_and_every_epoch_still_drawn():
+    sc = scenario(deterioration={"every": 100})
+    sink = ListSink()
+    viewer = ViewerNode(sc, sink)
+    run_in_memory(sc, deaths={8: [2]}, observers=(viewer,))
+    assert sink.epochs(vn.TARGET) == list(range(T))
+    died = [(k, f["text"]) for k, p, _, f in sink.calls if p == vn.EVENTS and "died" in f["text"]]
+    assert len(died) == 1 and "robot 2" in died[0][1] and died[0][0] >= 8
+    assert all(2 not in [int(lbl[1:]) for lbl in f["labels"]]
+               for k, p, _, f in sink.calls if p == vn.ROBOT and k > died[0][0])
+
+
+# --- Rerun recordings ----------------------------------------------------------------------------
+needs_rerun = pytest.mark.skipif(importlib.util.find_spec("rerun") is None,
+                                 reason="the view extra is not installed: pip install -e '.[view]'")
+
+
+def read_rrd(path):
+    from common.viewer.rerun_sink import read_rrd
+
+    return read_rrd(path)
+
+
+def temporal(data: dict) -> dict:
+    """The recording without its text log and its Rerun-side row ids: entity -> epoch -> rows."""
+    return {p: v for p, v in data.items() if p != vn.EVENTS}
+
+
+def assert_recording_is_the_run(rrd, db_path, n: int):
+    from common.viewer.rerun_sink import verify
+
+    v = verify(rrd)
+    assert v.returncode == 0, v.stdout + v.stderr
+    data = read_rrd(rrd)
+    assert set(data) == vn.entity_paths(n, planned=True)
+    truth_k = [k for (k,) in rows(db_path, "SELECT k FROM truth ORDER BY k")]
+    for p in data:
+        if p not in (vn.EVENTS, vn.PLANNED):
+            assert sorted(data[p]) == truth_k, p  # one row per epoch, every epoch of the database
+    for i in range(n):
+        db = rows(db_path, f"SELECT k, trace_P FROM estimates WHERE robot = {i} ORDER BY k")
+        assert [(k, data[vn.robot_p(i)][k][0]["Scalars:scalars"][0]) for k, _ in db] == db
+    central = rows(db_path, "SELECT k, trace_P FROM centralized ORDER BY k")
+    assert [(k, data[vn.CENTRAL_P][k][0]["Scalars:scalars"][0]) for k, _ in central] == central
+    return data
+
+
+@pytest.fixture(scope="module")
+def memory_rrd(tmp_path_factory):
+    from common.viewer.rerun_sink import RerunSink
+
+    out = tmp_path_factory.mktemp("rrd")
+    sc = scenario()
+    run = run_in_memory(sc, out / "run.sqlite", observers=(ViewerNode(sc, RerunSink(sc.team.n, rrd=out / "live.rrd")),))
+    run.db.close()
+    return out
+
+
+@needs_rerun
+def test_an_in_memory_run_recorded_to_rrd_is_the_run(memory_rrd):
+    assert_recording_is_the_run(memory_rrd / "live.rrd", memory_rrd / "run.sqlite", 5)
+
+
+@needs_rerun
+def test_a_run_database_turned_into_rrd_draws_what_the_live_viewer_drew(memory_rrd):
+    from common.viewer.__main__ import main
+
+    assert main(["view", str(memory_rrd), "--out", str(memory_rrd / "replay.rrd")]) == 0
+    replayed = assert_recording_is_the_run(memory_rrd / "replay.rrd", memory_rrd / "run.sqlite", 5)
+    assert temporal(replayed) == temporal(read_rrd(memory_rrd / "live.rrd"))  # value for value
+
+
+@needs_rerun
+def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
+    from common.viewer.__main__ import main
+
+    assert main(["view", str(tmp_path)]) == 2
+    assert "no run database" in capsys.readouterr().err
+    RunDatabase(tmp_path / "run.sqlite").close()  # a database without a scenario
+    assert main(["view", str(tmp_path)]) == 1
+    assert "not a run database" in capsys.readouterr().err
+
+
+# --- over Zenoh: a viewer process next to the cluster --------------------------------------------
+def _cluster(out, sc, on_epoch=None):
+    from common.cluster import ClusterOptions, run_cluster
+
+    result = run_cluster(sc, ClusterOptions(out=out, pin_cpus="on", view="none", rrd=str(out / "live.rrd")),
+                         on_epoch=on_epoch)
+    assert result.ok, "\n".join(result.failures) + (out / "logs" / "viewer.log").read_text(errors="replace")
+    return result
+
+
+def assert_same_tables(a, b):
+    ca, cb = deterministic_contents(a), deterministic_contents(b)
+    for name in SEED_TABLES:
+        assert ca[name] == cb[name], name
+    key = slice(0, 5)  # ver, activate_at, epoch, robot, strategy
+    assert [r[key] for r in ca["plans"]] == [r[key] for r in cb["plans"]]
+
+
+@needs_rerun
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_zenoh_run_recorded_by_the_viewer_process_is_the_run(tmp_path, memory_rrd):
+    result = _cluster(tmp_path, scenario())
+    assert result.viewer["up"] and result.viewer["exit_code"] == 0 and not result.viewer["notes"]
+    assert_recording_is_the_run(tmp_path / "live.rrd", result.db_path, 5)
+    assert_same_tables(result.db_path, memory_rrd / "run.sqlite")
+
+
+@needs_rerun
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_killing_the_viewer_mid_run_changes_nothing_in_the_run_database(tmp_path, memory_rrd):
+    killed = {}
+
+    def on_epoch(k):
+        if k == T // 3 and not killed:
+            pid = json.loads((tmp_path / "viewer.json").read_text())["pid"]
+            os.killpg(pid, signal.SIGKILL)
+            killed["at"] = k
+
+    result = _cluster(tmp_path, scenario(), on_epoch)
+    assert killed and result.epochs == T
+    assert "exited during the run" in result.viewer["notes"][0]
+    assert_same_tables(result.db_path, memory_rrd / "run.sqlite")

@@ -68,6 +68,15 @@ def test_link_colours_and_the_plan_in_force():
     assert [active_plan(plans, k).ver for k in (0, 10, 11, 20, 21, 99)] == [0, 0, 1, 1, 2, 2]
 
 
+def test_the_viewer_logic_imports_neither_zenoh_nor_rerun():
+    import subprocess
+    import sys
+
+    code = ("import sys, common.viewer.node, common.viewer.replay, common.viewer.launch\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'rerun', 'cvxpy')))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+
+
 # --- the node against the run database (no Rerun) ------------------------------------------------
 def test_every_epoch_is_drawn_with_the_values_of_the_run_database(watched):
     sc, sink, viewer, path = watched
@@ -255,3 +264,45 @@ def test_killing_the_viewer_mid_run_changes_nothing_in_the_run_database(tmp_path
     assert killed and result.epochs == T
     assert "exited during the run" in result.viewer["notes"][0]
     assert_same_tables(result.db_path, memory_rrd / "run.sqlite")
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(60)
+def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from common import security
+    from common.cli import ZenohOptions
+    from common.cluster import free_port
+    from common.messages import Control
+    from common.zenoh_transport import ZenohTransport
+
+    creds = security.make_credentials(tmp_path, "rt", 2)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint, "--zenoh-config",
+                               str(creds.router_config)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                              start_new_session=True)
+    try:
+        def session(name):
+            return ZenohTransport(ZenohOptions(connect=(endpoint,), config_file=str(creds.node_configs[name]),
+                                               open_timeout=20.0), name=name)
+
+        with session("viewer") as viewer, session("launcher") as launcher:
+            got = {"viewer": [], "launcher": []}
+            viewer.subscribe("rt/ctl", lambda k, m: got["viewer"].append(m.command))
+            launcher.subscribe("rt/ctl", lambda k, m: got["launcher"].append(m.command))
+            time.sleep(0.5)
+            launcher.publish("rt/ctl", Control("from-launcher"))
+            viewer.publish("rt/ctl", Control("from-viewer"))  # the router drops it
+            end = time.monotonic() + 3.0
+            while time.monotonic() < end and not got["viewer"]:
+                viewer.poll(0.05), launcher.poll(0.05)
+            for _ in range(10):
+                viewer.poll(0.05), launcher.poll(0.05)
+        assert "from-launcher" in got["viewer"]  # (its own put it sees locally, inside its session)
+        assert got["launcher"] == ["from-launcher"]  # never the viewer's: the router dropped it
+    finally:
+        os.killpg(router.pid, signal.SIGTERM)
+        router.wait(10)

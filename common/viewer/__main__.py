@@ -63,8 +63,9 @@ def live(args: argparse.Namespace) -> int:
 
         grpc_port = args.grpc_port or free_port()
         web_port = args.web_port or (free_port() if args.view == "web" else None)
-        logs = Path(args.info).parent if args.info else Path(".")
-        proc = rerun_sink.start_viewer(args.view, grpc_port, web_port, logs / "rerun-viewer.log")
+        logs = Path(args.info).parent / "logs" if args.info else None  # the launcher's run folder
+        proc = rerun_sink.start_viewer(args.view, grpc_port, web_port,
+                                       logs / "rerun-viewer.log" if logs and logs.is_dir() else None)
         connect = rerun_sink.grpc_url(grpc_port)
         info.update(viewer_pid=proc.pid, grpc=connect)
         if args.view == "web":
@@ -74,9 +75,7 @@ def live(args: argparse.Namespace) -> int:
                                 name=f"{scenario.name} (live)")
     node = ViewerNode(scenario, sink, keys)
     if args.info:
-        tmp = Path(args.info).with_suffix(".tmp")
-        tmp.write_text(json.dumps(info))
-        tmp.replace(args.info)
+        _write_info(Path(args.info), info)
     from common.zenoh_transport import ZenohTransport
 
     launcher = {"seen": False, "gone": False}
@@ -115,8 +114,20 @@ def live(args: argparse.Namespace) -> int:
         transport.close()
         faulthandler.cancel_dump_traceback_later()
         node.close()  # draws what is left and flushes the recording
-    log.info("viewer: %d epochs drawn, %s", node.epochs_drawn, node.stats)
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    info.update(epochs_drawn=node.epochs_drawn, cpu_s=round(r.ru_utime + r.ru_stime, 3), **node.stats)
+    print(f"viewer: {node.epochs_drawn} epochs drawn, {info['cpu_s']:.2f} s CPU, {node.stats}", flush=True)
+    if args.info:
+        _write_info(Path(args.info), info)
     return code
+
+
+def _write_info(path: Path, info: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(info))
+    tmp.replace(path)
 
 
 def view(args: argparse.Namespace) -> int:

@@ -19,8 +19,9 @@ path                                    kind          what
 ``world/plan/positions``                points        the active plan's positions, ``r<i>*``
 ``world/links``                         lines         the active plan's links, coloured by weight
 ``world/sensing``                       lines         sensing discs (green: sensed the target)
-``world/estimates/team``                ellipsoids    each robot's estimate, ``SIGMAS``-sigma position
-``world/estimates/centralized``         ellipsoids    the centralized filter's, likewise
+``world/estimates/team``                ellipsoids    each robot's estimate, ``SIGMAS``-sigma position (wire)
+``world/estimates/centralized``         ellipsoids    the centralized filter's, likewise (solid grey)
+``relative/team``, ``relative/centralized``  ellipsoids  the same, minus the true position (a close-up)
 ``plots/trace_P/max``                   scalar        max_i Tr(P_i)
 ``plots/trace_P/robot_<i>``             scalar        Tr(P_i)
 ``plots/trace_P/centralized``           scalar        Tr(P) of the centralized filter
@@ -66,6 +67,9 @@ LINKS = "world/links"
 SENSING = "world/sensing"
 TEAM_EST = "world/estimates/team"
 CENTRAL_EST = "world/estimates/centralized"
+REL_TEAM = "relative/team"
+REL_CENTRAL = "relative/centralized"
+REL_TARGET = "relative/target"  # static: the origin
 EVENTS = "events"
 MAX_P = "plots/trace_P/max"
 CENTRAL_P = "plots/trace_P/centralized"
@@ -119,7 +123,8 @@ PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 1
 SENSED = (40, 200, 80)
 NOT_SENSED = (150, 150, 150)
 TARGET_COLOUR = (230, 30, 30)
-CENTRAL_COLOUR = (20, 20, 20)
+CENTRAL_COLOUR = (160, 160, 160)
+TEAM_MAX_COLOUR = (255, 90, 0)
 WEAK, STRONG = np.array([70, 110, 230.0]), np.array([250, 200, 20.0])  # link colour at weight 0 and 1/2
 
 
@@ -299,7 +304,7 @@ class ViewerNode:
             pos = np.asarray(truth.position, float)
             z = float(pos[2])
             self.trail.append(pos)
-            s.log(TARGET, "points", positions=[pos], colors=[TARGET_COLOUR], radii=[0.8], labels=["target"])
+            s.log(TARGET, "points", positions=[pos], colors=[TARGET_COLOUR], radii=[0.1], labels=["target"])
             s.log(TRAIL_PATH, "lines", strips=[np.array(self.trail)], colors=[TARGET_COLOUR], radii=[0.15])
         central = None  # as the recorder: an epoch without every measurement is not fused (nor predicted)
         if self.central is not None and len(meas) == self.n:
@@ -320,6 +325,9 @@ class ViewerNode:
                 centers.append(c), halves.append(h), angles.append(a)
             s.log(TEAM_EST, "ellipsoids", centers=centers, half_sizes=halves, angles=angles,
                   colors=[robot_colour(i) for i in ids], labels=[f"x{i}" for i in ids])
+            if truth is not None:
+                s.log(REL_TEAM, "ellipsoids", centers=[self._relative(c, truth) for c in centers], half_sizes=halves,
+                      angles=angles, colors=[robot_colour(i) for i in ids], labels=[f"x{i}" for i in ids])
             traces = [float(np.trace(hb.P)) for _, hb in rows]
             s.log(MAX_P, "scalar", value=max(traces))
             for (i, hb), tr in zip(rows, traces):
@@ -332,7 +340,10 @@ class ViewerNode:
             x, P = central
             c, h, a = self._ellipsoid(x, P, z)
             s.log(CENTRAL_EST, "ellipsoids", centers=[c], half_sizes=[h], angles=[a], colors=[CENTRAL_COLOUR],
-                  labels=["centralized"])
+                  labels=["centralized"], solid=True)
+            if truth is not None:
+                s.log(REL_CENTRAL, "ellipsoids", centers=[self._relative(c, truth)], half_sizes=[h], angles=[a],
+                      colors=[CENTRAL_COLOUR], labels=["centralized"], solid=True)
             s.log(CENTRAL_P, "scalar", value=float(np.trace(P)))
             if truth is not None:
                 s.log(CENTRAL_ERR, "scalar", value=float(np.linalg.norm(x[:2] - truth.x[:2])))
@@ -362,6 +373,10 @@ class ViewerNode:
             self._planned_drawn = False
 
     @staticmethod
+    def _relative(center: list, truth: Truth) -> list:
+        return [center[0] - float(truth.x[0]), center[1] - float(truth.x[1]), 0.0]
+
+    @staticmethod
     def _ellipsoid(x: np.ndarray, P: np.ndarray, z: float) -> tuple[list, list, float]:
         half, angle = position_ellipse(P)
         flat = FLAT * float(max(half.max(), 1e-9))
@@ -378,10 +393,10 @@ class ViewerNode:
 
 def entity_paths(n: int, central: bool = True, planned: bool = False) -> set[str]:
     """The entity paths a run of ``n`` robots draws (the fixed ones and one per robot)."""
-    paths = {TARGET, TRAIL_PATH, ROBOT, LINKS, SENSING, TEAM_EST, MAX_P, MAX_ERR, EVENTS}
+    paths = {TARGET, TRAIL_PATH, ROBOT, LINKS, SENSING, TEAM_EST, REL_TEAM, MAX_P, MAX_ERR, EVENTS}
     paths |= {robot_p(i) for i in range(n)} | {robot_r(i) for i in range(n)}
     if central:
-        paths |= {CENTRAL_EST, CENTRAL_P, CENTRAL_ERR}
+        paths |= {CENTRAL_EST, REL_CENTRAL, CENTRAL_P, CENTRAL_ERR}
     if planned:
         paths.add(PLANNED)
     return paths

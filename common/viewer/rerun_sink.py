@@ -65,18 +65,29 @@ def rerun_executable() -> str:
 
 # --- the blueprint -------------------------------------------------------------------------------
 def blueprint(n: int):
-    """3D view on the left; Tr(P), Tr(R), errors and the event log on the right."""
+    """The team in 3D (left, top), the estimates close up around the target and the event log
+    (left, bottom); Tr(P), Tr(R) and the errors (right)."""
     import rerun.blueprint as rrb
 
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop)
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="world", name=f"team ({vn.SIGMAS:g}-sigma position ellipsoids)"),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="plots/trace_P", name="Tr(P): team max, each robot, centralized"),
-                rrb.TimeSeriesView(origin="plots/trace_R", name="Tr(R) of each robot"),
-                rrb.TimeSeriesView(origin="plots/error", name="position error: team max, centralized"),
-                rrb.TextLogView(origin="events", name="events"),
-                row_shares=[3, 2, 2, 2],
+                rrb.Spatial3DView(origin="world", name="team: poses, links (weights), sensing discs"),
+                rrb.Horizontal(
+                    rrb.Spatial3DView(origin="relative",
+                                      name=f"estimates minus the truth ({vn.SIGMAS:g} sigma; target at 0)"),
+                    rrb.TextLogView(origin="events", name="events"),
+                    column_shares=[2, 3],
+                ),
+                row_shares=[3, 2],
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="plots/trace_P", name="Tr(P): team max, each robot, centralized",
+                                   plot_legend=legend),
+                rrb.TimeSeriesView(origin="plots/trace_R", name="Tr(R) of each robot", plot_legend=legend),
+                rrb.TimeSeriesView(origin="plots/error", name="position error: team max, centralized",
+                                   plot_legend=legend),
             ),
             column_shares=[3, 2],
         ),
@@ -119,11 +130,14 @@ class RerunSink:
     def _static(self, n: int) -> None:
         rr, rec = self.rr, self.rec
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log(vn.MAX_P, rr.SeriesLines(names="team max Tr(P)", colors=[(0, 0, 0)], widths=3), static=True)
-        rec.log(vn.CENTRAL_P, rr.SeriesLines(names="centralized Tr(P)", colors=[(120, 120, 120)], widths=2),
-                static=True)
-        rec.log(vn.MAX_ERR, rr.SeriesLines(names="team max error", colors=[(0, 0, 0)], widths=2), static=True)
-        rec.log(vn.CENTRAL_ERR, rr.SeriesLines(names="centralized error", colors=[(120, 120, 120)]), static=True)
+        rec.log("relative", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log(vn.REL_TARGET, rr.Points3D([[0.0, 0.0, 0.0]], colors=[vn.TARGET_COLOUR], radii=[0.01],
+                                           labels=["target"]), static=True)
+        team, central = vn.TEAM_MAX_COLOUR, vn.CENTRAL_COLOUR  # both readable on a dark and a light theme
+        rec.log(vn.MAX_P, rr.SeriesLines(names="team max Tr(P)", colors=[team], widths=3), static=True)
+        rec.log(vn.CENTRAL_P, rr.SeriesLines(names="centralized Tr(P)", colors=[central], widths=2), static=True)
+        rec.log(vn.MAX_ERR, rr.SeriesLines(names="team max error", colors=[team], widths=2), static=True)
+        rec.log(vn.CENTRAL_ERR, rr.SeriesLines(names="centralized error", colors=[central], widths=2), static=True)
         for i in range(n):
             c = vn.robot_colour(i)
             rec.log(vn.robot_p(i), rr.SeriesLines(names=f"r{i}", colors=[c], widths=1), static=True)
@@ -146,7 +160,8 @@ class RerunSink:
             a = rr.Ellipsoids3D(centers=f["centers"], half_sizes=f["half_sizes"],
                                 rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=t)
                                                       for t in f["angles"]],
-                                colors=f.get("colors"), labels=f.get("labels"), fill_mode="solid")
+                                colors=f.get("colors"), labels=f.get("labels"),
+                                fill_mode="solid" if f.get("solid") else "majorwireframe")
         elif kind == "scalar":
             a = rr.Scalars(float(f["value"]))
         elif kind == "text":
@@ -168,7 +183,9 @@ def grpc_url(port: int, host: str = "127.0.0.1") -> str:
 
 
 def web_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
-    return f"http://{host}:{web_port}/?url={grpc_url(grpc_port, host).replace('+', '%2B')}"
+    from urllib.parse import quote
+
+    return f"http://{host}:{web_port}/?url={quote(grpc_url(grpc_port, host), safe='')}"
 
 
 def start_viewer(kind: str, grpc_port: int, web_port: int | None = None, log_path: Path | None = None) -> subprocess.Popen:

@@ -147,10 +147,13 @@ def position_ellipse(P: np.ndarray, sigmas: float = SIGMAS) -> tuple[np.ndarray,
     return half, angle
 
 
-def circle(center: np.ndarray, radius: float, segments: int = 48) -> np.ndarray:
-    t = np.linspace(0.0, 2 * math.pi, segments + 1)
-    c = np.asarray(center, float)
-    return np.column_stack([c[0] + radius * np.cos(t), c[1] + radius * np.sin(t), np.full(t.size, c[2])])
+_UNIT = np.column_stack([np.cos(np.linspace(0.0, 2 * math.pi, 41)), np.sin(np.linspace(0.0, 2 * math.pi, 41)),
+                         np.zeros(41)])
+
+
+def circle(center: np.ndarray, radius: float) -> np.ndarray:
+    """(41, 3): the horizontal circle of ``radius`` around ``center``, closed."""
+    return np.asarray(center, float) + radius * _UNIT
 
 
 def active_plan(plans: dict[int, Plan], k: int) -> Plan | None:
@@ -340,10 +343,10 @@ class ViewerNode:
             x, P = central
             c, h, a = self._ellipsoid(x, P, z)
             s.log(CENTRAL_EST, "ellipsoids", centers=[c], half_sizes=[h], angles=[a], colors=[CENTRAL_COLOUR],
-                  labels=["centralized"], solid=True)
+                  labels=["centralized"])
             if truth is not None:
                 s.log(REL_CENTRAL, "ellipsoids", centers=[self._relative(c, truth)], half_sizes=[h], angles=[a],
-                      colors=[CENTRAL_COLOUR], labels=["centralized"], solid=True)
+                      colors=[CENTRAL_COLOUR], labels=["centralized"])
             s.log(CENTRAL_P, "scalar", value=float(np.trace(P)))
             if truth is not None:
                 s.log(CENTRAL_ERR, "scalar", value=float(np.linalg.norm(x[:2] - truth.x[:2])))

@@ -104,7 +104,15 @@ class RerunSink:
     ``rrd``: write an ``.rrd`` file; ``connect``: stream to a viewer's gRPC URL
     (``rerun+http://host:port/proxy``); both at once is fine. ``wall_clock``: also set a
     ``wall`` timeline (the live view; a replay has no wall time to give).
+
+    Rows are sent in columns (``send_columns``), per entity, every ``BATCH`` epochs or ``LATENCY``
+    seconds, whichever comes first: one ``log`` call per entity and epoch cost ~0.2 ms of Python
+    each, 8 ms an epoch at n = 7, a fifth of the team's CPU time on this host (BENCHMARKS.md).
+    Text entries and clears go out at once (after what is buffered for their entity).
     """
+
+    BATCH = 32  # epochs
+    LATENCY = 0.25  # s: a live view lags at most this much behind what the viewer node has drawn
 
     def __init__(self, n: int, *, rrd: str | Path | None = None, connect: str | None = None,
                  wall_clock: bool = False, recording_id: str | None = None, name: str | None = None):
@@ -125,6 +133,11 @@ class RerunSink:
         self.rec.set_sinks(*sinks, default_blueprint=blueprint(n))
         if name:
             self.rec.send_recording_name(name)
+        self.epoch = 0
+        self.wall = 0.0
+        self._rows: dict[str, tuple[str, list]] = {}  # path -> (kind, [(epoch, wall, fields)])
+        self._epochs_buffered: set[int] = set()
+        self._since: float | None = None
         self._static(n)
 
     def _static(self, n: int) -> None:
@@ -133,6 +146,10 @@ class RerunSink:
         rec.log("relative", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log(vn.REL_TARGET, rr.Points3D([[0.0, 0.0, 0.0]], colors=[vn.TARGET_COLOUR], radii=[0.01],
                                            labels=["target"]), static=True)
+        for path in (vn.TEAM_EST, vn.REL_TEAM):
+            rec.log(path, rr.Ellipsoids3D.from_fields(fill_mode="majorwireframe"), static=True)
+        for path in (vn.CENTRAL_EST, vn.REL_CENTRAL):
+            rec.log(path, rr.Ellipsoids3D.from_fields(fill_mode="solid"), static=True)
         team, central = vn.TEAM_MAX_COLOUR, vn.CENTRAL_COLOUR  # both readable on a dark and a light theme
         rec.log(vn.MAX_P, rr.SeriesLines(names="team max Tr(P)", colors=[team], widths=3), static=True)
         rec.log(vn.CENTRAL_P, rr.SeriesLines(names="centralized Tr(P)", colors=[central], widths=2), static=True)
@@ -144,37 +161,87 @@ class RerunSink:
             rec.log(vn.robot_r(i), rr.SeriesLines(names=f"r{i}", colors=[c], widths=1), static=True)
 
     def set_epoch(self, k: int) -> None:
-        self.rec.set_time("epoch", sequence=int(k))
+        self.epoch = int(k)
         if self.wall_clock:
-            self.rec.set_time("wall", timestamp=time.time())
+            self.wall = time.time()
+        if self._since is not None and (len(self._epochs_buffered) >= self.BATCH
+                                        or time.monotonic() - self._since > self.LATENCY):
+            self.flush()
 
     def log(self, path: str, kind: str, **f: Any) -> None:
-        rr = self.rr
-        if kind == "points":
-            a = rr.Points3D(np.asarray(f["positions"], float), colors=f.get("colors"), radii=f.get("radii"),
-                            labels=f.get("labels"))
-        elif kind == "lines":
-            a = rr.LineStrips3D([np.asarray(s, float) for s in f["strips"]], colors=f.get("colors"),
-                                radii=f.get("radii"), labels=f.get("labels"))
-        elif kind == "ellipsoids":
-            a = rr.Ellipsoids3D(centers=f["centers"], half_sizes=f["half_sizes"],
-                                rotation_axis_angles=[rr.RotationAxisAngle(axis=[0, 0, 1], radians=t)
-                                                      for t in f["angles"]],
-                                colors=f.get("colors"), labels=f.get("labels"),
-                                fill_mode="solid" if f.get("solid") else "majorwireframe")
-        elif kind == "scalar":
-            a = rr.Scalars(float(f["value"]))
-        elif kind == "text":
-            a = rr.TextLog(f["text"], level=f.get("level", "INFO"))
-        elif kind == "clear":
-            a = rr.Clear(recursive=False)
-        else:
+        if kind in ("text", "clear"):
+            self._flush_path(path)
+            self._set_time(self.epoch, self.wall)
+            rr = self.rr
+            self.rec.log(path, rr.TextLog(f["text"], level=f.get("level", "INFO")) if kind == "text"
+                         else rr.Clear(recursive=False))
+            return
+        if kind not in ("points", "lines", "ellipsoids", "scalar"):
             raise ValueError(f"unknown drawing kind {kind!r}")
-        self.rec.log(path, a)
+        held = self._rows.setdefault(path, (kind, []))
+        held[1].append((self.epoch, self.wall, f))
+        self._epochs_buffered.add(self.epoch)
+        if self._since is None:
+            self._since = time.monotonic()
+
+    def flush(self) -> None:
+        for path in list(self._rows):
+            self._flush_path(path)
+        self._epochs_buffered.clear()
+        self._since = None
 
     def close(self) -> None:
+        self.flush()
         self.rec.flush()
         self.rec.disconnect()
+
+    # --- columns ---------------------------------------------------------------------------------
+    def _set_time(self, k: int, wall: float) -> None:
+        self.rec.set_time("epoch", sequence=int(k))
+        if self.wall_clock:
+            self.rec.set_time("wall", timestamp=wall)
+
+    def _flush_path(self, path: str) -> None:
+        held = self._rows.pop(path, None)
+        if not held or not held[1]:
+            return
+        kind, rows = held
+        rr = self.rr
+        indexes = [rr.TimeColumn("epoch", sequence=[k for k, _, _ in rows])]
+        if self.wall_clock:
+            indexes.append(rr.TimeColumn("wall", timestamp=[w for _, w, _ in rows]))
+        fs = [f for _, _, f in rows]
+
+        def flat(name: str) -> list:
+            return [v for f in fs for v in f[name]]
+
+        if kind == "scalar":
+            columns = rr.Scalars.columns(scalars=np.array([f["value"] for f in fs], float))
+        elif kind == "points":
+            lengths = [len(f["positions"]) for f in fs]
+            columns = rr.Points3D.columns(positions=np.asarray(flat("positions"), float).reshape(-1, 3),
+                                          colors=flat("colors"), radii=flat("radii"),
+                                          labels=flat("labels")).partition(lengths)
+        elif kind == "lines":
+            lengths = [len(f["strips"]) for f in fs]
+            columns = rr.LineStrips3D.columns(strips=[np.asarray(s, float) for s in flat("strips")],
+                                              colors=flat("colors"), radii=flat("radii"),
+                                              **({"labels": flat("labels")} if all("labels" in f for f in fs)
+                                                 else {})).partition(lengths)
+        else:  # ellipsoids
+            lengths = [len(f["centers"]) for f in fs]
+            columns = rr.Ellipsoids3D.columns(
+                centers=np.asarray(flat("centers"), float).reshape(-1, 3),
+                half_sizes=np.asarray(flat("half_sizes"), float).reshape(-1, 3),
+                quaternions=z_rotations(flat("angles")),
+                colors=flat("colors"), labels=flat("labels")).partition(lengths)
+        self.rec.send_columns(path, indexes=indexes, columns=columns)
+
+
+def z_rotations(angles) -> np.ndarray:
+    """(m, 4) quaternions (x, y, z, w) of rotations by ``angles`` about z."""
+    half = 0.5 * np.asarray(angles, float)
+    return np.column_stack([np.zeros_like(half), np.zeros_like(half), np.sin(half), np.cos(half)])
 
 
 # --- viewers -------------------------------------------------------------------------------------

@@ -9,7 +9,8 @@
 ``live`` is a Zenoh client like the robots (same --connect / --zenoh-config flags; with the
 launcher's credentials it is the read-only user ``viewer``). It joins a running cluster at any
 time and draws from then on; nobody waits for it. ``run_cluster.py --view`` / ``--rrd`` start
-it for you. Rerun's usage analytics are off in everything this starts.
+it for you. It runs at a lower priority (nice 10) than the team. Rerun's usage analytics are
+off in everything this starts.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ log = logging.getLogger("common.viewer")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 VIEWERS = ("native", "web", "none")
+DRAIN_EVERY = 0.02  # s between the viewer's looks at what has arrived
 
 
 def viewer_token(prefix: str) -> str:
@@ -54,6 +56,8 @@ def live(args: argparse.Namespace) -> int:
         print("viewer: --view none needs --rrd PATH (else nothing would be drawn)", file=sys.stderr)
         return EXIT_USAGE
     rerun_sink.analytics_off()
+    if args.nice:
+        os.nice(args.nice)  # an observer: on a busy host the team's processes go first
     opts = zenoh_options(args)
     keys = Keys(opts.prefix)
     info: dict = {"pid": os.getpid()}
@@ -100,8 +104,8 @@ def live(args: argparse.Namespace) -> int:
         for _, plan in transport.query(keys.plan, timeout=1.0):  # a late joiner: the plan in force
             node.add_plan(plan)
         transport.declare_liveliness(viewer_token(keys.prefix))  # the launcher may wait for this (bounded)
-        while not stop.is_set():
-            transport.poll(0.05)
+        while not stop.wait(DRAIN_EVERY):  # woken per batch, not per message (a tenth of the CPU time)
+            transport.poll(0.0)
             host.tick()
             if launcher["gone"]:
                 log.warning("viewer: the launcher is gone; exiting")
@@ -169,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     lv.add_argument("--grpc-port", type=int, default=None, help="the viewer's gRPC port (default: a free one)")
     lv.add_argument("--web-port", type=int, default=None, help="the web viewer's HTTP port (default: a free one)")
     lv.add_argument("--info", default=None, metavar="FILE", help="write pid and viewer URL here (JSON)")
+    lv.add_argument("--nice", type=int, default=10,
+                    help="lower this process's priority by this much (default 10; 0: as the team's)")
     lv.add_argument("--exit-with-launcher", action="store_true",
                     help="exit when the cluster launcher's liveliness token vanishes")
     vw = sub.add_parser("view", help="turn a recorded run database into an .rrd")
@@ -178,6 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     vw.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)
     setup_logging(args.log_level, "viewer")
+    profile_dir = os.environ.get("RT_PROFILE_DIR")  # developer aid, as the node shells'
+    if profile_dir:
+        import cProfile
+
+        prof = cProfile.Profile()
+        prof.enable()
     try:
         return live(args) if args.command == "live" else view(args)
     except RuntimeError as exc:  # rerun not installed
@@ -186,6 +198,10 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError as exc:
         print(f"viewer: {exc}; install the viewer extra: pip install -e '.[view]'", file=sys.stderr)
         return EXIT_FAILED
+    finally:
+        if profile_dir:
+            prof.disable()
+            prof.dump_stats(str(Path(profile_dir) / f"viewer_{args.command}.prof"))
 
 
 if __name__ == "__main__":

@@ -105,14 +105,15 @@ class RerunSink:
     (``rerun+http://host:port/proxy``); both at once is fine. ``wall_clock``: also set a
     ``wall`` timeline (the live view; a replay has no wall time to give).
 
-    Rows are sent in columns (``send_columns``), per entity, every ``BATCH`` epochs or ``LATENCY``
-    seconds, whichever comes first: one ``log`` call per entity and epoch cost ~0.2 ms of Python
-    each, 8 ms an epoch at n = 7, a fifth of the team's CPU time on this host (BENCHMARKS.md).
+    Rows are sent in columns (``send_columns``), per entity, every ``BATCH`` epochs, and to a
+    live viewer also every ``LATENCY`` seconds: one ``log`` call per entity and epoch cost ~0.2 ms
+    of Python each, 8 ms an epoch at n = 7, a fifth of the team's CPU time on this host, and each
+    ``send_columns`` ~1 ms whatever its length (BENCHMARKS.md).
     Text entries and clears go out at once (after what is buffered for their entity).
     """
 
-    BATCH = 32  # epochs
-    LATENCY = 0.25  # s: a live view lags at most this much behind what the viewer node has drawn
+    BATCH = 64  # epochs
+    LATENCY = 1.0  # s: a live view lags at most this much behind what the viewer node has drawn
 
     def __init__(self, n: int, *, rrd: str | Path | None = None, connect: str | None = None,
                  wall_clock: bool = False, recording_id: str | None = None, name: str | None = None):
@@ -121,6 +122,7 @@ class RerunSink:
 
         self.rr = rr
         self.wall_clock = wall_clock
+        self.latency = self.LATENCY if connect is not None else float("inf")  # a file alone: no hurry
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         sinks = []
         if rrd is not None:
@@ -165,7 +167,7 @@ class RerunSink:
         if self.wall_clock:
             self.wall = time.time()
         if self._since is not None and (len(self._epochs_buffered) >= self.BATCH
-                                        or time.monotonic() - self._since > self.LATENCY):
+                                        or time.monotonic() - self._since > self.latency):
             self.flush()
 
     def log(self, path: str, kind: str, **f: Any) -> None:

@@ -274,6 +274,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"bad configuration: {exc}", file=sys.stderr)
         return 2
+    if args.view == "native":
+        from common.viewer.rerun_sink import no_display
+
+        if no_display(args.view):
+            print(f"bad option: {no_display(args.view)}", file=sys.stderr)
+            return 2
     try:
         if args.in_memory:
             return run_memory(args, scenario)

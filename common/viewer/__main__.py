@@ -52,6 +52,10 @@ def live(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"viewer: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    problem = rerun_sink.no_display(args.view)
+    if problem:
+        print(f"viewer: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     if args.view == "none" and not args.rrd:
         print("viewer: --view none needs --rrd PATH (else nothing would be drawn)", file=sys.stderr)
         return EXIT_USAGE

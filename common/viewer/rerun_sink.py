@@ -54,6 +54,13 @@ def analytics_off(env: dict | None = None) -> dict:
     return env
 
 
+def no_display(view: str | None) -> str | None:
+    """Why ``view`` cannot open here (the native viewer without a display), else None."""
+    if view == "native" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "--view native: no display here (DISPLAY is not set); use --view web or --rrd PATH"
+    return None
+
+
 def rerun_executable() -> str:
     """The ``rerun`` command line that comes with the SDK."""
     here = Path(sys.executable).parent / "rerun"

@@ -36,6 +36,7 @@ class ViewerProcess:
     info_path: Path
     proc: subprocess.Popen | None = None
     up: bool = False
+    lost: bool = False  # its token vanished during the run (killed, or its session dropped by the router)
     exit_code: int | None = None
     notes: list[str] = field(default_factory=list)
 
@@ -50,7 +51,8 @@ class ViewerProcess:
             return {}
 
     def summary(self) -> dict:
-        return {"pid": self.pid, "up": self.up, "exit_code": self.exit_code, "notes": self.notes, **self.info()}
+        return {"pid": self.pid, "up": self.up, "lost": self.lost, "exit_code": self.exit_code, "notes": self.notes,
+                **self.info()}
 
 
 def viewer_argv(python: str, scenario_json: Path, zopts: ZenohOptions, view: str | None, rrd: str | None,
@@ -86,7 +88,10 @@ def wait_up(vp: ViewerProcess, transport, prefix: str, wait: float = WAIT_FOR_VI
     from common.viewer.__main__ import viewer_token
 
     def on_token(key: str, alive: bool) -> None:
-        vp.up = alive
+        if alive:
+            vp.up = True  # it came up (a later loss of its session is seen at stop)
+        elif vp.up:
+            vp.lost = True
 
     transport.watch_liveliness(viewer_token(prefix), on_token)
     end = time.monotonic() + wait

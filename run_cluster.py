@@ -112,10 +112,11 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
         from common.cluster import free_port
 
         grpc_port, web_port = free_port(), free_port()
-        rerun_sink.start_viewer(args.view, grpc_port, web_port)
+        proc = rerun_sink.start_viewer(args.view, grpc_port, web_port)
         connect = rerun_sink.grpc_url(grpc_port)
         if args.view == "web":
-            print(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)}", file=sys.stderr, flush=True)
+            print(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (pid {proc.pid}; it stays up after the run)",
+                  file=sys.stderr, flush=True)
     return (ViewerNode(scenario, rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect,
                                                       name=f"{scenario.name} (in memory)")),)
 
@@ -169,7 +170,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     for note in result.viewer.get("notes", []):
         print(note, file=sys.stderr)
     if result.viewer.get("url"):
-        print(f"web viewer (still serving): {result.viewer['url']}")
+        print(f"web viewer (still serving, pid {result.viewer.get('viewer_pid')}): {result.viewer['url']}")
     print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
     if not result.ok:
         print("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)

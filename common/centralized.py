@@ -2,7 +2,7 @@
 
 It is the physical limit of estimation for the team and the reference the distributed filter
 is measured against. Prediction is the same as a tracker's (eqs. 2-3, G evaluated at its own
-heading estimate); the update adds every measurement's information (information filter form):
+heading estimate, the covariance with the scenario's ``target.model``); the update adds every measurement's information (information filter form):
 Omega = P_pred^-1 + sum_i H_i^T R_i^-1 H_i,   q = P_pred^-1 x_pred + sum_i H_i^T R_i^-1 z_i.
 """
 
@@ -16,7 +16,11 @@ from common import dynamics, kalman
 
 
 class CentralizedFilter:
-    def __init__(self, x0: np.ndarray, P0: np.ndarray, Q: np.ndarray, u: np.ndarray, dt: float):
+    def __init__(self, x0: np.ndarray, P0: np.ndarray, Q: np.ndarray, u: np.ndarray, dt: float,
+                 model: str = dynamics.PAPER):
+        if model not in dynamics.MODELS:
+            raise ValueError(f"unknown prediction model {model!r}; use one of {', '.join(dynamics.MODELS)}")
+        self.model = model
         self.x = np.array(x0, dtype=float)
         self.P = np.array(P0, dtype=float)
         self.Q = np.asarray(Q, float)
@@ -25,8 +29,7 @@ class CentralizedFilter:
 
     def step(self, measurements: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
         """Predict one epoch, then fuse ``(z, H, R)`` of every tracker that sensed the target."""
-        Bu = dynamics.input_matrix(float(self.x[2]), self.dt) @ self.u
-        x, P = kalman.predict(self.x, self.P, dynamics.F_DUBINS, self.Q, Bu)
+        x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
         omega, q = kalman.to_information(x, P)
         for z, H, R in measurements:
             omega, q = kalman.information_update(omega, q, z, H, R)

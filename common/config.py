@@ -9,7 +9,8 @@ paper's setting (Section VI). A wrong value raises :class:`ConfigError` naming t
     strategy = "tccg"
 
 Presets ``paper-n5``, ``paper-n6`` (the default, ``paper``) and ``paper-n7`` are the paper's
-settings for those team sizes. Values the paper does not give (dt, the target input, Q, R, the
+settings for those team sizes; ``unsensed`` is paper-n6 with a short sensing radius and the team
+held on its line, so the target goes unsensed for long stretches (issue 19). Values the paper does not give (dt, the target input, Q, R, the
 deterioration size, T and f) are chosen here and documented in the README.
 """
 
@@ -122,6 +123,9 @@ class Target:
     x0: tuple = (10.0, 0.0, float(np.pi / 2), 2.0)  # initial state [x, y, theta, v]
     altitude: float = 0.0  # z of the target (it moves in a plane)
     Q: tuple = (1e-3, 1e-3, 1e-4, 1e-3)  # process noise covariance (diagonal or matrix)
+    # the filters' prediction: "paper" (F = diag(1, 1, 1, 0)) | "ekf" (the Jacobian of the Dubins
+    # step at each filter's own estimate); see common.dynamics
+    model: str = "paper"
 
     def validate(self) -> None:
         _require("target.v", _num(self.v), f"must be a number, got {self.v!r}")
@@ -129,6 +133,7 @@ class Target:
         _vector("target.x0", self.x0, STATE_DIM)
         _require("target.altitude", _num(self.altitude), f"must be a number, got {self.altitude!r}")
         _matrix("target.Q", self.Q, (STATE_DIM, STATE_DIM), psd=True)
+        _require("target.model", self.model in ("paper", "ekf"), f"must be 'paper' or 'ekf'; got {self.model!r}")
 
     @property
     def u(self) -> np.ndarray:
@@ -330,6 +335,12 @@ class Link:
         return self.delay_ms > 0 or self.jitter_ms > 0 or self.loss > 0
 
 
+#: fields added after run databases were first recorded: left out of :meth:`Scenario.to_dict`
+#: (and so of the scenario stored in a run database's meta table) while at their default, so a
+#: run that does not use them records byte for byte what it recorded before they existed.
+#: ``from_dict`` fills a missing field with its default, so the round trip is exact.
+OMITTED_AT_DEFAULT = frozenset({"target.model"})
+
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,
     "deterioration": Deterioration, "reconfig": Reconfig, "formation": Formation, "run": Run,
@@ -394,10 +405,12 @@ class Scenario:
         return cls(name=str(data.get("name", name)), **sections)
 
     def to_dict(self) -> dict:
+        """Nested dicts of every field, except a field of :data:`OMITTED_AT_DEFAULT` at its default."""
         out: dict = {"name": self.name}
         for sname in SECTIONS:
-            out[sname] = {f.name: _thaw(getattr(getattr(self, sname), f.name))
-                          for f in dataclasses.fields(SECTIONS[sname])}
+            section = getattr(self, sname)
+            out[sname] = {f.name: _thaw(getattr(section, f.name)) for f in dataclasses.fields(SECTIONS[sname])
+                          if not (f"{sname}.{f.name}" in OMITTED_AT_DEFAULT and getattr(section, f.name) == f.default)}
         return out
 
     def to_json(self) -> str:
@@ -470,11 +483,21 @@ def _paper(n: int) -> Scenario:
                               name=f"paper-n{n}")
 
 
+def _unsensed() -> Scenario:
+    # issue 19: the paper's n = 6 scenario with a sensing radius of 8 m (6.2 m on the ground from
+    # the robots' 5 m altitude) and no formation synthesis, so the team stays on its line over the
+    # target's 10 m circle and nobody senses the target for two stretches of about 95 epochs per
+    # lap (epochs ~30-125 and ~190-285): where the prediction model decides consistency.
+    return Scenario.from_dict({"sensing": {"d_sen": 8.0}, "formation": {"synthesize": False}},
+                              name="unsensed")
+
+
 PRESETS = {
     "paper-n5": lambda: _paper(5),
     "paper-n6": lambda: _paper(6),
     "paper-n7": lambda: _paper(7),
     "paper": lambda: _paper(6),
+    "unsensed": _unsensed,
 }
 
 

@@ -267,7 +267,7 @@ class TeamFilter:
     """The whole team's filter in matrix form (for experiments and as a test oracle).
 
     Mirrors the robot node epoch by epoch: prediction with G at each tracker's own heading
-    estimate (eqs. 2-3), then the selected rule with L rounds on ``weights``.
+    estimate (eqs. 2-3; the covariance under ``model``), then the selected rule with L rounds on ``weights``.
 
     Parameters
     ----------
@@ -279,9 +279,15 @@ class TeamFilter:
     rule : {"paper", "hybrid"}
     scale : {"n", "capped"}
         The hybrid rule's w_i.
+    model : {"paper", "ekf"}
+        The prediction's covariance model (:func:`common.dynamics.predict`).
     """
 
-    def __init__(self, n: int, x0, P0, Q, u, dt: float, H, rule: str = PAPER, scale: str = DEFAULT_SCALE):
+    def __init__(self, n: int, x0, P0, Q, u, dt: float, H, rule: str = PAPER, scale: str = DEFAULT_SCALE,
+                 model: str = dynamics.PAPER):
+        if model not in dynamics.MODELS:
+            raise ValueError(f"unknown prediction model {model!r}; use one of {', '.join(dynamics.MODELS)}")
+        self.model = model
         if rule not in RULES:
             raise ValueError(f"unknown fusion rule {rule!r}; use one of {', '.join(RULES)}")
         if scale not in SCALES:
@@ -300,8 +306,7 @@ class TeamFilter:
         xp = np.zeros((n, s))
         Pp = np.zeros((n, s, s))
         for i in range(n):
-            Bu = dynamics.input_matrix(float(self.x[i, 2]), self.dt) @ self.u
-            xp[i], Pp[i] = kalman.predict(self.x[i], self.P[i], dynamics.F_DUBINS, self.Q, Bu)
+            xp[i], Pp[i] = dynamics.predict(self.x[i], self.P[i], self.u, self.dt, self.Q, self.model)
         sensed = np.array([z is not None for z in zs])
         if self.rule == PAPER:
             oms, qs = zip(*[kalman.to_information(*(kalman.update(xp[i], Pp[i], zs[i], self.H, Rs[i])

@@ -20,6 +20,16 @@ def predict(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray,
     return x_pred, 0.5 * (P_pred + P_pred.T)
 
 
+def extended_predict(f_x: np.ndarray, P: np.ndarray, J: np.ndarray,
+                     Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Extended Kalman prediction: the mean ``f_x`` = f(x) is computed by the caller.
+
+    P_{k|k-1} = J P_{k-1} J^T + Q, J = df/dx at the estimate x_{k-1}.
+    """
+    P_pred = J @ P @ J.T + Q
+    return np.array(f_x, dtype=float), 0.5 * (P_pred + P_pred.T)
+
+
 def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray,
            R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Local measurement update.

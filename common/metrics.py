@@ -24,3 +24,23 @@ def nees_band(dim: int, samples: int, confidence: float = 0.95) -> tuple[float, 
     alpha = 1.0 - confidence
     dof = dim * samples
     return (stats.chi2.ppf(alpha / 2, dof) / samples, stats.chi2.ppf(1 - alpha / 2, dof) / samples)
+
+
+def anees(nees: np.ndarray, epochs: np.ndarray | None = None) -> float | np.ndarray:
+    """Monte-Carlo ANEES: NEES averaged over the runs at each epoch, then over the epochs.
+
+    Parameters
+    ----------
+    nees : (runs, T) or (runs, T, n) array
+        One filter's (or each of n trackers') NEES per run and epoch.
+    epochs : (T,) bool array, optional
+        The epochs to average over (default: all).
+
+    Returns a float, or an (n,) array per tracker. Averaging over the runs first keeps the
+    samples independent; compare with :func:`nees_band` (dim, runs).
+    """
+    per_epoch = np.asarray(nees, float).mean(axis=0)
+    if epochs is not None:
+        per_epoch = per_epoch[np.asarray(epochs, bool)]
+    out = per_epoch.mean(axis=0)
+    return float(out) if np.ndim(out) == 0 else out

@@ -27,7 +27,7 @@ def study_figures(results: dict, cfg, out: Path) -> list[Path]:
         figs.append(performance_figure(results, cfg, kind, out / f"performance_{kind}.png"))
     n = cfg.sizes[len(cfg.sizes) // 2]
     strat = "tccg" if "tccg" in cfg.strategies else cfg.strategies[-1]
-    db_path = out / "runs" / f"{Job(n, cfg.kinds[0], 0, strat, cfg.fusion).name}.sqlite"
+    db_path = out / "runs" / f"{Job(n, cfg.kinds[0], 0, strat, cfg.fusion, cfg.model).name}.sqlite"
     figs.append(trajectory_figure(db_path, out / "trajectories.png"))
     figs.append(formation_figure(db_path, out / "formations.png"))
     return figs

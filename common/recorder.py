@@ -36,7 +36,7 @@ class RecorderNode:
         self.n = scenario.team.n
         self.H = scenario.sensing.H_matrix
         self.central = CentralizedFilter(scenario.prior.x0, scenario.prior.P0_matrix, scenario.target.Q_matrix,
-                                         scenario.target.u, scenario.time.dt)
+                                         scenario.target.u, scenario.time.dt, scenario.target.model)
         self.truth: dict[int, Truth] = {}
         self.meas: dict[int, dict[int, Measurement]] = {}
         self.hbs: dict[int, dict[int, Heartbeat]] = {}

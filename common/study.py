@@ -18,6 +18,10 @@ Design
   sequences, and the report gets a section comparing the two (max Tr(P), ratio to the
   centralized filter, NEES). Jobs of the paper's rule keep their file names, so a cache of a
   paper-only study is reused.
+* Prediction model (issue 19): ``model`` (``--model paper|ekf``) is the filters' prediction for
+  every job (``target.model``: the paper's F, or the extended Kalman filter's Jacobian of the
+  Dubins step). Jobs of the paper's model keep their file names; ``ekf`` jobs get an ``-ekf``
+  suffix, so both can share one ``--out``.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ class StudyConfig:
     base_seed: int = 1000
     fusion: str = "paper"  # the rule of the tables and claims: paper | hybrid
     compare_fusion: str = ""  # a second rule run on the same sequences and compared in the report
+    model: str = "paper"  # the filters' prediction model (target.model): paper | ekf
 
     @property
     def fusions(self) -> tuple:
@@ -69,15 +74,16 @@ class Job:
     seq: int
     strategy: str
     fusion: str = "paper"
+    model: str = "paper"
 
     @property
     def name(self) -> str:
-        suffix = "" if self.fusion == "paper" else f"-{self.fusion}"
+        suffix = ("" if self.fusion == "paper" else f"-{self.fusion}") + ("" if self.model == "paper" else f"-{self.model}")
         return f"n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}{suffix}"
 
 
 def jobs(cfg: StudyConfig) -> list[Job]:
-    return [Job(n, kind, seq, strat, fusion) for fusion in cfg.fusions for n in cfg.sizes for kind in cfg.kinds
+    return [Job(n, kind, seq, strat, fusion, cfg.model) for fusion in cfg.fusions for n in cfg.sizes for kind in cfg.kinds
             for seq in range(cfg.sequences) for strat in cfg.strategies]
 
 
@@ -90,6 +96,8 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
                  "reconfig": {"strategy": job.strategy, "n_e": cfg.n_e}, "run": {"seed": seed}}
     if job.fusion != "paper":
         overrides["team"]["fusion"] = job.fusion
+    if job.model != "paper":
+        overrides["target"] = {"model": job.model}
     return config.load(f"paper-n{job.n}", overrides)
 
 
@@ -195,7 +203,7 @@ def series(results: dict, cfg: StudyConfig, n: int, kind: str, strategy: str, me
            fusion: str | None = None) -> np.ndarray:
     """(sequences, T) array of one metric (of the study's fusion rule unless ``fusion`` is given)."""
     fusion = cfg.fusion if fusion is None else fusion
-    return np.array([results[Job(n, kind, s, strategy, fusion).name][metric] for s in range(cfg.sequences)])
+    return np.array([results[Job(n, kind, s, strategy, fusion, cfg.model).name][metric] for s in range(cfg.sequences)])
 
 
 def fusion_table(results: dict, cfg: StudyConfig) -> list[dict]:
@@ -290,7 +298,7 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
     lines = ["# Simulation study (Section VI of the paper)", "",
              f"Team sizes {list(cfg.sizes)}, {cfg.sequences} deterioration sequences each, T = {cfg.T} epochs, "
              f"an event every f = {cfg.every} epochs, L = {cfg.L}, n_e = {cfg.n_e}, line graph at the start, "
-             f"fusion rule `{cfg.fusion}`. Every strategy sees the same sequences (paired). "
+             f"fusion rule `{cfg.fusion}`, prediction model `{cfg.model}`. Every strategy sees the same sequences (paired). "
              f"{len(results)} runs, wall time {wall_time:.0f} s.", "",
              "## Mean improvement over no reconfiguration", "",
              "Ratio per sequence (none / strategy for max Tr(P) and max error, strategy / none for coverage: "
@@ -356,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fusion", choices=("paper", "hybrid"), help="fusion rule of the tables and claims")
     p.add_argument("--compare-fusion", choices=("paper", "hybrid"),
                    help="also run every job under this rule and compare the two in the report")
+    p.add_argument("--model", choices=("paper", "ekf"),
+                   help="the filters' prediction model (target.model): the paper's F or the extended KF's Jacobian")
     p.add_argument("--workers", type=int)
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -369,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
         changes["fusion"] = args.fusion
     if args.compare_fusion:
         changes["compare_fusion"] = args.compare_fusion
+    if args.model:
+        changes["model"] = args.model
     cfg = StudyConfig(**{**asdict(cfg), **changes})
     out = Path(args.out)
     signal.signal(signal.SIGTERM, _interrupt)

@@ -17,7 +17,8 @@ Epoch k on tracker i
    ``formation.refuse_long_links`` a link longer than d_mc at this epoch carries nothing (a model
    of the radio range): both ends see the same distance, so neither sends nor waits, and the
    link's weight moves onto the diagonal as for a lost message (``consensus.combine``).
-3. Predict (eqs. 2-3, G at its own heading estimate); update with z if there is one (eqs. 4-6).
+3. Predict (eqs. 2-3, G at its own heading estimate; with ``target.model = "ekf"`` the covariance
+   with the Jacobian of the Dubins step at its estimate); update with z if there is one (eqs. 4-6).
 4. Omega_i(0) = P^-1, q_i(0) = P^-1 x. For l = 0 .. L-1: send (Omega_i(l), q_i(l)) on the link
    to every neighbour, wait for every neighbour's round-l values (or the round's deadline, when
    the robot's own value stands in), combine (eqs. 7-8).
@@ -82,6 +83,7 @@ class RobotNode:
         self.H = scenario.sensing.H_matrix
         self.Q = scenario.target.Q_matrix
         self.u = scenario.target.u
+        self.model = scenario.target.model  # the prediction's covariance model: paper | ekf
         self.dt = scenario.time.dt
         self.x = np.array(scenario.prior.x0, dtype=float)
         self.s = len(self.x)  # state size: Omega is s x s
@@ -269,9 +271,9 @@ class RobotNode:
         self.k = k
         self._adopt_plan(k)
         self._move()
-        # eqs. (2)-(3): prediction with G at this tracker's own heading estimate
-        Bu = dynamics.input_matrix(float(self.x[2]), self.dt) @ self.u
-        x, P = kalman.predict(self.x, self.P, dynamics.F_DUBINS, self.Q, Bu)
+        # eqs. (2)-(3): prediction with G at this tracker's own heading estimate; the covariance
+        # with F or, under target.model = "ekf", the Jacobian of the step there (common.dynamics)
+        x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
         self.sensed = meas.z is not None
         if self.hybrid:
             # HCMCI (Battistelli et al. 2015): consensus on the prior information and, separately,

@@ -1,0 +1,159 @@
+"""Issue 19: the extended Kalman filter's prediction (``target.model = "ekf"``).
+
+Oracles: a finite-difference Jacobian of the project's own Dubins step; the chi-square band of
+a Monte-Carlo ANEES; run databases recorded by the code before the option existed.
+"""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from common import config, dynamics, fusion, kalman, metrics
+from common.centralized import CentralizedFilter
+from common.errors import ConfigError
+from common.rundb import deterministic_contents
+from common.runner import run_in_memory
+from tests.conftest import random_spd
+
+
+def finite_difference_jacobian(x, u, dt, h=1e-6):
+    """Central differences of dynamics.drift, column by column."""
+    J = np.zeros((len(x), len(x)))
+    for c in range(len(x)):
+        e = np.zeros(len(x))
+        e[c] = h
+        J[:, c] = (dynamics.drift(x + e, u, dt) - dynamics.drift(x - e, u, dt)) / (2 * h)
+    return J
+
+
+def random_states(rng, count=200):
+    for _ in range(count):
+        x = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-4 * np.pi, 4 * np.pi),
+                      rng.uniform(-3, 5)])
+        yield x, np.array([rng.uniform(-5, 5), rng.uniform(-1, 1)]), float(rng.uniform(0.01, 1.0))
+
+
+# --- the Jacobian and the prediction ---------------------------------------------------------
+def test_jacobian_equals_a_finite_difference_jacobian_of_the_dubins_step():
+    rng = np.random.default_rng(19)
+    for x, u, dt in random_states(rng):
+        J = dynamics.jacobian(x, u, dt)
+        np.testing.assert_allclose(J, finite_difference_jacobian(x, u, dt), rtol=0, atol=1e-7)
+        # only the heading column differs from the paper's F
+        assert np.array_equal(np.delete(J, 2, axis=1), np.delete(dynamics.F_DUBINS, 2, axis=1))
+
+
+def test_extended_prediction_uses_the_finite_difference_jacobian_and_the_same_mean():
+    rng = np.random.default_rng(1919)
+    Q = np.diag([1e-3, 1e-3, 1e-4, 1e-3])
+    for x, u, dt in random_states(rng, 100):
+        P = random_spd(rng, 4)
+        xe, Pe = dynamics.predict(x, P, u, dt, Q, "ekf")
+        Jfd = finite_difference_jacobian(x, u, dt)
+        np.testing.assert_allclose(Pe, Jfd @ P @ Jfd.T + Q, rtol=0, atol=1e-7 * max(1.0, np.abs(P).max()))
+        assert np.array_equal(Pe, Pe.T)
+        # the mean is the Dubins step at the estimate under either model, bit for bit
+        xp, Pp = dynamics.predict(x, P, u, dt, Q, "paper")
+        assert np.array_equal(xe, xp) and np.array_equal(xe, dynamics.drift(x, u, dt))
+        # the paper's model is exactly the prediction the filters ran before the option existed
+        xo, Po = kalman.predict(x, P, dynamics.F_DUBINS, Q, dynamics.input_matrix(float(x[2]), dt) @ u)
+        assert np.array_equal(xp, xo) and np.array_equal(Pp, Po)
+    with pytest.raises(ValueError, match="prediction model"):
+        dynamics.predict(x, P, u, dt, Q, "ukf")
+
+
+def test_heading_uncertainty_widens_the_position_covariance_only_with_ekf():
+    """A target nobody senses: m predictions from a heading variance s2 alone. Closed form of the
+    extended prediction (Q = 0, theta_tilde = 0, so the heading stays put): the position error is
+    m v dt (-sin theta, cos theta) times the heading error, so P_xy = s2 (m v dt)^2 n n^T."""
+    theta, v, dt, s2, m = 0.7, 2.0, 0.1, 0.01, 50
+    x = np.array([0.0, 0.0, theta, v])
+    P0 = np.diag([0.0, 0.0, s2, 0.0])
+    u = np.array([v, 0.0])
+    Q = np.zeros((4, 4))
+    out = {}
+    for model in dynamics.MODELS:
+        xm, P = x, P0
+        for _ in range(m):
+            xm, P = dynamics.predict(xm, P, u, dt, Q, model)
+        out[model] = P
+    nrm = np.array([-np.sin(theta), np.cos(theta)])
+    np.testing.assert_allclose(out["ekf"][:2, :2], s2 * (m * v * dt) ** 2 * np.outer(nrm, nrm), atol=1e-12)
+    assert not out["paper"][:2, :2].any()
+
+
+def test_every_filter_takes_the_model():
+    """The centralized filter, the matrix-form team and the robots' scenario all follow target.model."""
+    s = config.load("unsensed", {"target": {"model": "ekf"}})
+    assert s.target.model == "ekf" and config.load("unsensed").target.model == "paper"
+    Q, u, dt = s.target.Q_matrix, s.target.u, s.time.dt
+    x0, P0 = np.array(s.prior.x0), s.prior.P0_matrix
+    for model in dynamics.MODELS:
+        xc, Pc = CentralizedFilter(x0, P0, Q, u, dt, model).step([])
+        team = fusion.TeamFilter(3, x0, P0, Q, u, dt, np.eye(4), model=model)
+        xt, Pt = team.step(np.full((3, 3), 1 / 3), 2, [None] * 3, [np.eye(4)] * 3)
+        xe, Pe = dynamics.predict(x0, P0, u, dt, Q, model)
+        np.testing.assert_allclose(Pc, Pe, rtol=1e-12)
+        np.testing.assert_allclose(Pt[0], Pe, rtol=1e-10)
+        np.testing.assert_allclose(xc, xe, rtol=1e-12)
+    with pytest.raises(ValueError, match="prediction model"):
+        CentralizedFilter(x0, P0, Q, u, dt, "ukf")
+
+
+# --- configuration ---------------------------------------------------------------------------
+@pytest.mark.parametrize("value,words", [("ukf", "'paper' or 'ekf'"), (3, "type str")])
+def test_a_bad_model_names_the_field(value, words):
+    with pytest.raises(ConfigError) as exc:
+        config.load(overrides={"target": {"model": value}})
+    assert exc.value.field == "target.model" and words in str(exc.value)
+
+
+def test_the_stored_scenario_omits_the_default_model_and_round_trips():
+    paper = config.load("paper-n5")
+    assert "model" not in paper.to_dict()["target"]
+    ekf = paper.replace(target={"model": "ekf"})
+    assert ekf.to_dict()["target"]["model"] == "ekf"
+    for s in (paper, ekf):
+        assert config.Scenario.from_dict(json.loads(s.to_json()), name=s.name) == s
+
+
+def test_unsensed_preset_leaves_the_target_unsensed_for_long_stretches():
+    s = config.load("unsensed")
+    assert s.sensing.d_sen == 8.0 and not s.formation.synthesize and s.n == 6
+    db = run_in_memory(s.replace(time={"T": 140}, team={"L": 0})).db
+    nobody = ~db.per_epoch("sensed").any(axis=1)
+    assert nobody[40:120].all() and not nobody[:20].any() and nobody.sum() >= 90
+
+
+# --- the paper's model records exactly what it recorded before --------------------------------
+#: sha256 of json.dumps(deterministic_contents) of these runs, recorded by the code of commit
+#: 9feeae5 (main before issue 19) on this machine (CPython 3.11.7, numpy 2.4.6, OpenBLAS)
+BEFORE_ISSUE_19 = {
+    "paper-greedy": ("paper-n5", {"time": {"T": 60}, "deterioration": {"every": 20}, "run": {"seed": 3}},
+                     "38e0aab54721d6e8492d31d4fe1be65f9899511ad029973116f575a76824c440"),
+    "hybrid-tccg": ("paper-n5", {"time": {"T": 40}, "team": {"fusion": "hybrid"}, "deterioration": {"every": 15},
+                                 "reconfig": {"strategy": "tccg"}, "formation": {"synthesize": False},
+                                 "run": {"seed": 7}},
+                    "2213539d6dea1598246366e4c9f55310455c59e0342cbb5d1d35df73790f9676"),
+    "unsensed-line": ("paper-n6", {"time": {"T": 80}, "sensing": {"d_sen": 8.0}, "formation": {"synthesize": False},
+                                   "run": {"seed": 11}},
+                      "4ebaf092f70d330b4e9558c263a9ff1c3960c2a80c96eb2c718a9c5a33d1e102"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BEFORE_ISSUE_19))
+def test_paper_model_run_database_is_byte_identical_to_before(case, tmp_path):
+    preset, overrides, digest = BEFORE_ISSUE_19[case]
+    path = tmp_path / "run.sqlite"
+    run_in_memory(config.load(preset, overrides), path).db.close()
+    contents = deterministic_contents(path)
+    assert hashlib.sha256(json.dumps(contents).encode()).hexdigest() == digest
+    if case == "unsensed-line":
+        # the same run under ekf differs (it is a real option), in the filters only
+        path = tmp_path / "ekf.sqlite"
+        run_in_memory(config.load(preset, {**overrides, "target": {"model": "ekf"}}), path).db.close()
+        ekf = deterministic_contents(path)
+        assert ekf["truth"] == contents["truth"] and ekf["measurements"] == contents["measurements"]
+        assert ekf["centralized"] != contents["centralized"] and ekf["estimates"] != contents["estimates"]

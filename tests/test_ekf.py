@@ -157,3 +157,124 @@ def test_paper_model_run_database_is_byte_identical_to_before(case, tmp_path):
         ekf = deterministic_contents(path)
         assert ekf["truth"] == contents["truth"] and ekf["measurements"] == contents["measurements"]
         assert ekf["centralized"] != contents["centralized"] and ekf["estimates"] != contents["estimates"]
+
+
+# --- consistency where nobody senses the target ---------------------------------------------
+SEEDS = 20
+T_MC = 130  # the first unsensed stretch: epochs ~30-127
+
+
+def recorded(db, n):
+    """A run's measurements (z or None, R) per epoch and robot, its plans' weights by activation
+    epoch, and its truth, parsed once."""
+    from common.rundb import loads
+
+    zs, Rs = {}, {}
+    for k, i, sensed, z, R, _ in db.table("measurements"):
+        zs.setdefault(k, [None] * n)[i] = loads(z) if sensed else None
+        Rs.setdefault(k, [None] * n)[i] = loads(R)
+    plans = {p["activate_at"]: loads(p["weights"]) for p in db.plans() if p["ver"] > 0}
+    return zs, Rs, loads(db.plans()[0]["weights"]), plans, db.truth_states()
+
+
+def replay_team(s, rec, rule, model):
+    """The matrix-form team filter (common.fusion.TeamFilter, the robots' filter: see
+    test_engine_team_equals_matrix_form_filter_under_ekf) fed a run's recorded measurements and
+    plans (:func:`recorded`), under ``rule`` and ``model``. Returns every tracker's NEES, (T, n)."""
+    zs, Rs, A, plans, truth = rec
+    tf = fusion.TeamFilter(s.n, s.prior.x0, s.prior.P0_matrix, s.target.Q_matrix, s.target.u, s.time.dt,
+                           s.sensing.H_matrix, rule, model=model)
+    out = np.zeros((s.time.T, s.n))
+    for k in range(s.time.T):
+        A = plans.get(k, A)
+        x, P = tf.step(A, s.team.L, zs[k], Rs[k])
+        out[k] = [kalman.nees(x[i], P[i], truth[k]) for i in range(s.n)]
+    return out
+
+
+def replay_central(s, rec, model):
+    """The centralized filter under ``model`` fed a run's recorded measurements: NEES, shape (T,)."""
+    zs, Rs, _, _, truth = rec
+    cf = CentralizedFilter(s.prior.x0, s.prior.P0_matrix, s.target.Q_matrix, s.target.u, s.time.dt, model)
+    H = s.sensing.H_matrix
+    return np.array([kalman.nees(*cf.step([(z, H, R) for z, R in zip(zs[k], Rs[k]) if z is not None]), truth[k])
+                     for k in range(s.time.T)])
+
+
+@pytest.fixture(scope="module")
+def monte_carlo():
+    """20 engine runs of the unsensed preset under ekf (seeds 0..19, T = 130: up to the end of the
+    first unsensed stretch, epochs ~30-127).
+
+    For speed the engine runs with L = 0: the consensus rounds change neither the measurements
+    nor the centralized filter. The paper model's centralized filter and the team's L = 15
+    filters (both rules, both models) are replayed on the recorded measurements and plans; the
+    replays are checked against the engine (the centralized one below, the team's in
+    test_engine_team_equals_matrix_form_filter_under_ekf). bench/bench_ekf.py measures the same
+    from 80 full engine runs of T = 300 (BENCHMARKS.md, "Issue 19: EKF model")."""
+    central = {m: np.zeros((SEEDS, T_MC)) for m in dynamics.MODELS}
+    team = {(m, r): np.zeros((SEEDS, T_MC, 6)) for m in dynamics.MODELS for r in fusion.RULES}
+    sensed = np.zeros((SEEDS, T_MC, 6), bool)
+    replay = config.load("unsensed", {"time": {"T": T_MC}})
+    for seed in range(SEEDS):
+        s = config.load("unsensed", {"target": {"model": "ekf"}, "time": {"T": T_MC}, "team": {"L": 0},
+                                     "run": {"seed": seed}})
+        db = run_in_memory(s).db
+        rec = recorded(db, 6)
+        central["ekf"][seed] = db.centralized_column("nees")
+        central["paper"][seed] = replay_central(replay, rec, "paper")
+        sensed[seed] = db.per_epoch("sensed").astype(bool)
+        for model, rule in team:
+            team[(model, rule)][seed] = replay_team(replay, rec, rule, model)
+        if seed == 0:
+            np.testing.assert_allclose(replay_central(replay, rec, "ekf"), central["ekf"][0], rtol=1e-9)
+            paper = run_in_memory(config.load("unsensed", {"time": {"T": T_MC}, "team": {"L": 0}})).db
+            assert paper.table("measurements") == db.table("measurements")
+            np.testing.assert_allclose(central["paper"][0], paper.centralized_column("nees"), rtol=1e-9)
+    unsensed = ~sensed.any(axis=(0, 2))  # no robot sensed the target in any of the runs
+    assert unsensed.sum() >= 80
+    return central, team, unsensed
+
+
+def test_centralized_filter_is_consistent_unsensed_with_ekf_and_not_with_the_paper_model(monte_carlo):
+    """ANEES (Monte-Carlo mean over 20 runs at each epoch, then over the unsensed epochs) against
+    the chi-square 95 % band of a 20-run average of 4-dof NEES."""
+    central, _, unsensed = monte_carlo
+    lo, hi = metrics.nees_band(4, SEEDS)
+    ekf, paper = metrics.anees(central["ekf"], unsensed), metrics.anees(central["paper"], unsensed)
+    print(f"centralized ANEES unsensed: paper {paper:.2f}, ekf {ekf:.2f}, band [{lo:.2f}, {hi:.2f}]")
+    assert lo <= ekf <= hi
+    assert paper > hi
+
+
+def test_worst_tracker_under_ekf_is_never_overconfident_unsensed_and_the_paper_model_is(monte_carlo):
+    """The worst tracker's ANEES on the unsensed epochs, under both fusion rules.
+
+    hybrid: with ekf inside the band (it follows the centralized filter), above it with the
+    paper's model. paper rule: with ekf *below* the band, i.e. conservative: the paper's consensus
+    on information leaves every tracker about 1/n of the team's measurement information
+    (common.fusion), which no prediction model changes; so for that rule the claim is one-sided
+    (not overconfident). With the paper's model the same conservatism hides part of the
+    overconfidence: over this first stretch the worst tracker is at the band's top (measured
+    5.10), over a whole lap (T = 300, both stretches, bench/bench_ekf.py) above it (6.49); here
+    it must at least be twice ekf's."""
+    _, team, unsensed = monte_carlo
+    lo, hi = metrics.nees_band(4, SEEDS)
+    worst = {key: float(metrics.anees(v, unsensed).max()) for key, v in team.items()}
+    print("worst tracker ANEES unsensed:", {k: round(v, 2) for k, v in worst.items()}, (round(lo, 2), round(hi, 2)))
+    assert lo <= worst[("ekf", "hybrid")] <= hi
+    assert worst[("paper", "hybrid")] > hi
+    assert worst[("ekf", "paper")] <= hi
+    assert worst[("paper", "paper")] > 1.8 * worst[("ekf", "paper")]
+
+
+@pytest.mark.parametrize("rule", fusion.RULES)
+def test_engine_team_equals_matrix_form_filter_under_ekf(rule):
+    """The robots' filter under ekf (in memory, every message through the node code) is the
+    matrix-form filter fed the recorded measurements and plans."""
+    s = config.load("unsensed", {"target": {"model": "ekf"}, "team": {"fusion": rule}, "time": {"T": 70},
+                                 "deterioration": {"every": 25}, "run": {"seed": 4}})
+    db = run_in_memory(s).db
+    assert len(db.plans()) == 3
+    np.testing.assert_allclose(replay_team(s, recorded(db, s.n), rule, "ekf"), db.per_epoch("nees"),
+                               rtol=1e-8, atol=1e-9)

@@ -2,7 +2,8 @@
 
 It is the physical limit of estimation for the team and the reference the distributed filter
 is measured against. Prediction is the same as a tracker's (eqs. 2-3, G evaluated at its own
-heading estimate, the covariance with the scenario's ``target.model``); the update adds every measurement's information (information filter form):
+heading estimate, the covariance under the scenario's ``target.model``); the update adds every
+measurement's information (information filter form):
 Omega = P_pred^-1 + sum_i H_i^T R_i^-1 H_i,   q = P_pred^-1 x_pred + sum_i H_i^T R_i^-1 z_i.
 """
 

@@ -110,7 +110,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
                           faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
-                          pin_cpus=args.pin_cpus)
+                          pin_cpus=args.pin_cpus, keep_credentials=args.keep_credentials)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -176,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--no-auth", action="store_true",
                    help="no per-run credentials and ACL on the launcher's router (on by default)")
     f.add_argument("--tls", action="store_true", help="TLS on the launcher's router (throwaway CA)")
+    f.add_argument("--keep-credentials", action="store_true",
+                   help="keep <out>/zenoh (the run's passwords, configs and plan-signing key) after the run; "
+                        "by default it is removed when the run ends")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")

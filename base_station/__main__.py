@@ -1,5 +1,6 @@
 """The base station in its own process: ``python -m base_station --scenario-json run/scenario.json
---connect tcp/127.0.0.1:7447``. It answers plan queries (late joiners) with the current plan."""
+--connect tcp/127.0.0.1:7447``. It answers plan queries (late joiners) with the current plan.
+With ``--plan-key FILE`` it signs every plan it issues (:mod:`common.signing`)."""
 
 from __future__ import annotations
 
@@ -15,10 +16,19 @@ _served = {"ver": None}
 def _extra(p) -> None:
     p.add_argument("--recover", action="store_true",
                    help="a restart mid-run: recover the current plan from the team before planning")
+    p.add_argument("--plan-key", default=None, metavar="FILE",
+                   help="sign every plan with this Ed25519 private key (PEM, written per run by the "
+                        "launcher; common.signing); without it plans go unsigned")
 
 
 def _make(args, scenario):
-    return 0, BaseStationNode(scenario, Keys(args.prefix), recover=args.recover)
+    signer = verifier = None
+    if args.plan_key:
+        from common import signing
+
+        signer = signing.load_signer(args.plan_key)  # ValueError: one line, exit 2 (common.shell)
+        verifier = signer.verifier()
+    return 0, BaseStationNode(scenario, Keys(args.prefix), recover=args.recover, signer=signer, verifier=verifier)
 
 
 def _recover(transport, host) -> None:

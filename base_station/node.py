@@ -19,6 +19,18 @@ they are heard from. A base station started with ``recover=True`` (a restart mid
 newest plan the robots report (their plan queryables, delivered as :class:`Plan` messages), never
 issues a version at or below any version seen in a heartbeat, and closes epochs from the first
 heartbeat it hears.
+
+Plans (issue 14). With a ``signer`` (built by the shell from ``--plan-key``; :mod:`common.signing`)
+every plan this station issues is signed as it is made, and a plan recovered from the robots is
+adopted only if its signature verifies (``verifier``; counted as ``forged_plan`` otherwise).
+The activation epoch: in lockstep ``k + plan_lead`` (the next measurements wait for the plan).
+In realtime the robots do not wait, so the epoch is chosen when the plan is ready, from the
+epoch clock the heartbeats show: the first heartbeat of epoch k0 arrived at t0, after k0 began,
+so by time t the robots have started at most epoch ``k0 + 1 + floor((t - t0) * rate_hz)``; the
+plan activates ``plan_lead`` epochs after the one that may start next, with a fifth of an epoch
+to spare for the message's trip (:data:`REALTIME_MARGIN`). A solve that takes longer than an
+epoch (the formation synthesis, the MISDP strategies) thus pushes the activation back instead
+of making the plan late.
 """
 
 from __future__ import annotations
@@ -42,11 +54,13 @@ log = logging.getLogger(__name__)
 
 #: Tr(R) must grow by more than this (relative) to count as a deterioration
 _TRACE_TOL = 1e-12
+#: realtime: the part of an epoch a plan is given for its trip to the robots (see the module doc)
+REALTIME_MARGIN = 0.2
 
 
 class BaseStationNode:
     def __init__(self, scenario: Scenario, keys: Keys | None = None, strategy=None, formation=None,
-                 recover: bool = False):
+                 recover: bool = False, signer=None, verifier=None):
         self.scenario = scenario
         self.keys = keys or Keys()
         self.n = scenario.team.n
@@ -59,7 +73,9 @@ class BaseStationNode:
 
             formation = FormationPlanner(scenario)
         self.formation = formation
-        self.plan = Plan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None, "initial")
+        #: Plan -> signed Plan, and Plan -> bool (common.signing); None: plans are not signed
+        self.signer, self.verifier = signer, verifier
+        self.plan = self._signed(Plan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None, "initial"))
         self.plans: list[Plan] = [self.plan]
         self.heartbeats: dict[int, dict[int, Heartbeat]] = {}
         self.last_trace_R: dict[int, float] = {}
@@ -78,12 +94,14 @@ class BaseStationNode:
         # it has closed its first epoch; later, a version it did not issue is counted, not believed
         self._learning_versions = recover
         self.max_k_seen = -1
+        self._max_k_seen_at = 0.0  # when the first heartbeat of epoch max_k_seen arrived
+        self._clock = (0.0, 0.0)  # (now, perf_counter()) at the start of the handler at work
         self.poses = np.zeros((self.n, 3))
         self._first_seen: dict[int, float] = {}
         self.events: list[EventReport] = []
         self.latencies: list[float] = []  # seconds from the heartbeat that closed an epoch to its plan
         self.stats = {"ignored": 0, "late": 0, "closed_at_deadline": 0, "repairs": 0, "recovered_ver": 0,
-                      "unknown_plan_ver": 0}
+                      "unknown_plan_ver": 0, "forged_plan": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.all_heartbeats, self.keys.control]
@@ -126,6 +144,7 @@ class BaseStationNode:
             return []
         if not 0 <= i < self.n or self.ended:
             return []
+        self._clock = (now, time.perf_counter())
         change = self.presence.update(i, alive)
         if change == "returned":
             self.silent.add(i)  # expected again from its first heartbeat on
@@ -135,11 +154,21 @@ class BaseStationNode:
             return out + self._close_ready(now)
         return []
 
-    def _activation_epoch(self) -> int:
-        """The first epoch a plan published now can reach every robot before it starts: in
-        lockstep the next epoch's measurements wait for it; in realtime the robots may be ahead."""
-        latest = self.closed_k if self.lockstep else max(self.closed_k, self.max_k_seen)
-        return latest + 1 + self.scenario.reconfig.plan_lead
+    def _activation_epoch(self, k: int | None = None) -> int:
+        """The epoch a plan published now activates at. Lockstep: ``k + plan_lead`` for a plan
+        made when closing epoch ``k`` (an event), ``closed_k + 1 + plan_lead`` otherwise (a
+        repair): the next epoch's measurements wait for it. Realtime: ``plan_lead`` epochs after
+        the latest one the robots may have started by the time it reaches them (module doc)."""
+        lead = self.scenario.reconfig.plan_lead
+        if self.lockstep:
+            return (k if k is not None else self.closed_k + 1) + lead
+        now, perf = self._clock
+        elapsed = 0.0 if self.max_k_seen < 0 else max(0.0, now + (time.perf_counter() - perf) - self._max_k_seen_at)
+        started = max(self.closed_k, self.max_k_seen) + 1 + int(elapsed * self.scenario.run.rate_hz + REALTIME_MARGIN)
+        return started + lead
+
+    def _signed(self, plan: Plan) -> Plan:
+        return self.signer(plan) if self.signer is not None else plan
 
     def _publish_repair(self, robot: int, status: str, now: float) -> Outgoing:
         t0 = time.perf_counter()
@@ -150,7 +179,7 @@ class BaseStationNode:
             r = graph_repair.rejoin(self.plan.adjacency, robot, self.presence.gone, self.poses)
         k = self.closed_k + 1
         ver = max(self.plan.ver, self.ver_floor) + 1
-        self.plan = Plan(ver, self._activation_epoch(), r.adjacency, r.weights, None, "repair", robot, k)
+        self.plan = self._signed(Plan(ver, self._activation_epoch(), r.adjacency, r.weights, None, "repair", robot, k))
         self.plans.append(self.plan)
         self.stats["repairs"] += 1
         note = (f"added {list(r.added)}, removed {list(r.removed)}" + ("" if r.connected else
@@ -166,6 +195,10 @@ class BaseStationNode:
         if msg.adjacency.shape != (self.n, self.n) or msg.weights.shape != (self.n, self.n) \
                 or graphs.check_weights(msg.weights, msg.adjacency, tol=1e-6):
             self.stats["ignored"] += 1
+            return []
+        if self.verifier is not None and not self.verifier(msg):
+            self.stats["forged_plan"] += 1
+            log.warning("a robot answered with plan %d, which is not signed by this station's key: ignored", msg.ver)
             return []
         if msg.ver > self.plan.ver:
             self.plan = msg
@@ -197,7 +230,8 @@ class BaseStationNode:
             else:
                 # this station authored every version since it started: a higher one is forged
                 self.stats["unknown_plan_ver"] += 1
-        self.max_k_seen = max(self.max_k_seen, hb.k)
+        if hb.k > self.max_k_seen:
+            self.max_k_seen, self._max_k_seen_at = hb.k, now
         self.poses[hb.robot] = hb.pose
         if self.recovering:
             # a restarted base station: the team is at epoch hb.k; take up from there
@@ -216,6 +250,7 @@ class BaseStationNode:
     # --- closing an epoch --------------------------------------------------------------
     def _close_epoch(self, k: int, now: float) -> Outgoing:
         self._learning_versions = False
+        self._clock = (now, time.perf_counter())
         hbs = self.heartbeats.pop(k, {})
         self._first_seen.pop(k, None)
         self.closed_k = k
@@ -266,8 +301,8 @@ class BaseStationNode:
                 if note:
                     result = dataclasses.replace(result, message=f"{result.message}; {note}" if result.message else note)
                 weights = graphs.clean_weights(result.weights, result.adjacency)
-                self.plan = Plan(max(self.plan.ver, self.ver_floor) + 1, k + rc.plan_lead, result.adjacency, weights,
-                                 positions, self.strategy_name, robot, k)
+                self.plan = self._signed(Plan(max(self.plan.ver, self.ver_floor) + 1, self._activation_epoch(k),
+                                              result.adjacency, weights, positions, self.strategy_name, robot, k))
                 self.plans.append(self.plan)
                 plan_ver = self.plan.ver
                 out.append((self.keys.plan, self.plan))

@@ -16,6 +16,12 @@ Security (issue 7): when the launcher starts the router it generates fresh crede
 ACL for the run (``common.security``): the router refuses sessions without a valid user, and
 each node may publish only its own keys. ``auth=False`` turns that off; ``tls=True`` adds TLS.
 
+Signed plans (issue 14): when the launcher starts the nodes it makes a fresh Ed25519 key pair
+(``common.signing``) in ``<out>/zenoh/``: the base station gets the private key's path
+(``--plan-key``), every robot the public key (``--plan-pubkey``), and the recorder here checks
+plans with it too. ``<out>/zenoh/`` (credentials, TLS files, the key) is removed when the run
+ends unless ``keep_credentials``.
+
 Faults (issue 7): ``<out>/cluster.json`` holds the process table (pids, argv, endpoints, prefix,
 the operator's credentials) for ``python -m common.faults``; the launcher applies the faults of
 ``ClusterOptions.faults`` on schedule and the ones the command line requests, and times what
@@ -90,6 +96,7 @@ class ClusterOptions:
     tls: bool = False  # TLS on the router's endpoint (own router only; needs cryptography or openssl)
     faults: tuple[str, ...] = ()  # fault lines (common.faults), e.g. "at=5s kill robot 3"
     pin_cpus: str = "auto"  # one CPU per process (common.placement): auto (when oversubscribed), on, off
+    keep_credentials: bool = False  # keep <out>/zenoh (passwords, configs, plan-signing key) after the run
 
 
 @dataclass
@@ -143,15 +150,20 @@ def _env() -> dict:
 
 
 def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, python: str, log_level: str,
-              link_specs: tuple[str, ...] = ()) -> list[str]:
+              link_specs: tuple[str, ...] = (), plan_key: Path | None = None,
+              plan_pubkey: str | None = None) -> list[str]:
     role, node_id = name.split("/")
     pkg = {"target": "target_sim", "base": "base_station", "robot": "robot_agent"}[role]
     argv = [python, "-m", pkg, "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
             "--log-level", log_level]
+    if role == "base" and plan_key is not None:
+        argv += ["--plan-key", str(plan_key)]
     if role == "robot":
         argv += ["--id", node_id]
         for spec in link_specs:
             argv += ["--link", spec]
+        if plan_pubkey:
+            argv += ["--plan-pubkey", plan_pubkey]
     return argv
 
 
@@ -203,8 +215,14 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                             open_timeout=opts.startup_timeout)
 
     node_opts = opts_for("launcher")
+    plan_key = plan_pubkey = plan_verifier = None
+    if opts.spawn:  # plans signed with a key of this run (nodes started elsewhere bring their own flags)
+        from common import signing
+
+        plan_key, plan_pubkey = signing.make_keypair(out / "zenoh")
+        plan_verifier = signing.verifier_from_hex(plan_pubkey)
     nodes = [NodeProcess(name, node_argv(name, scenario_json, opts_for(name), opts.python, opts.log_level,
-                                         opts.link_specs), logs / f"{name.replace('/', '_')}.log",
+                                         opts.link_specs, plan_key, plan_pubkey), logs / f"{name.replace('/', '_')}.log",
                          cpu=placement.get(name))
              for name in names] if opts.spawn else []
     by_name = {p.name: p for p in nodes}
@@ -213,7 +231,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     everything = ([router] if router else []) + nodes
     transport = None
     db = RunDatabase(out / "run.sqlite")
-    recorder = RecorderNode(scenario, db, keys)
+    recorder = RecorderNode(scenario, db, keys, verifier=plan_verifier)
     stats: dict[str, dict] = {}
     notes: list[str] = []
     monitor = None
@@ -222,6 +240,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     previous_handlers = _abort_on_signals()
     launcher_cpus = placement_lib.available_cpus()
     launcher_pinned = False
+    injector = None
     try:
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
@@ -251,7 +270,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         requests: list[Control] = []
         transport.subscribe(faultlib.request_key(keys), lambda k, m: requests.append(m))
         host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
-        monitor = faultlib.FaultMonitor(keys, n, scenario.time.T)
+        monitor = faultlib.FaultMonitor(keys, n, scenario.time.T, verifier=plan_verifier)
         monitor_host = NodeHost(monitor, transport)
         injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)
@@ -320,8 +339,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 last_progress = now
             while garbage_at and epochs_seen >= garbage_at[0]:
                 garbage_at.pop(0)
-                for key, data in junk:
-                    transport.publish_raw(key, data)
+                injector.publish_junk(junk)
+                for key, _ in junk:
                     garbage_sent[key] = garbage_sent.get(key, 0) + 1
             if recorder.done():
                 break
@@ -383,11 +402,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     _signal(p, signal.SIGCONT)
             _stop_all([p for p in nodes if p.name not in faulted], failures)
             _stop_all([p for p in nodes if p.name in faulted], [])
+            if injector is not None:
+                injector.close()
             if transport is not None:
                 transport.close()
             if router is not None:
                 _stop_all([router], failures)
         finally:
+            if not opts.keep_credentials:
+                _remove_credentials(out / "zenoh", failures)
             if launcher_pinned:
                 placement_lib.pin_threads(launcher_cpus)
             _restore_signals(previous_handlers)
@@ -508,6 +531,17 @@ def _signal(p: NodeProcess, sig: int) -> None:
         pass
 
 
+def _remove_credentials(folder: Path, failures: list[str]) -> None:
+    """The run's passwords, client configs, TLS files and plan-signing key, gone with the run."""
+    import shutil
+
+    if folder.exists():
+        try:
+            shutil.rmtree(folder)
+        except OSError as exc:
+            failures.append(f"could not remove the run's credentials in {folder}: {exc}")
+
+
 def _write_state(out: Path, scenario: Scenario, opts: ClusterOptions, connect, procs, creds) -> None:
     """``<out>/cluster.json``: the process table the fault command line works from."""
     state = {
@@ -533,6 +567,39 @@ class _Injector:
         self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
         self.restarts: dict[str, int] = {}
         self.t_go = time.monotonic()
+        self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
+
+    def publish_junk(self, pairs: list[tuple[str, bytes]]) -> None:
+        """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
+        the node whose key it is, as a member with a bug would (the launcher's own may not put on
+        the team's keys; ``common.security``). Without credentials, from this session."""
+        from common import security
+        from common.zenoh_transport import ZenohTransport
+
+        owner = {}
+        if self.creds is not None:
+            for key, _ in pairs:
+                if key not in owner:
+                    name = security.owner_of(self.keys.prefix, key)
+                    owner[key] = name if name in self.creds.node_configs else "launcher"
+            fresh = False
+            for name in sorted(set(owner.values()) - {"launcher"} - set(self._members)):
+                member = ZenohOptions(connect=self.connect, config_file=str(self.creds.node_configs[name]),
+                                      prefix=self.opts.prefix, open_timeout=5.0)
+                self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
+                fresh = True
+            if fresh:
+                time.sleep(0.3)  # let the new sessions learn the subscribers from the router
+        for idx, (key, data) in enumerate(pairs):
+            name = owner.get(key, "launcher")
+            (self.transport if name == "launcher" else self._members[name]).publish_raw(key, data)
+            if idx % 200 == 199:
+                self.transport.poll(0.005)  # let the burst drain (and keep recording)
+
+    def close(self) -> None:
+        for t in self._members.values():
+            t.close()
+        self._members.clear()
 
     def request(self, msg) -> None:
         from common import faults as faultlib
@@ -587,18 +654,14 @@ class _Injector:
             self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))
         elif fault.action == "garbage":
             junk = garbage.payloads(self.keys, n, s=len(self.scenario.prior.x0), seed=self.scenario.run.seed)
-            for key, data in junk:
-                self.transport.publish_raw(key, data)
+            self.publish_junk(junk)
             result["sent"] = len(junk)
         elif fault.action == "fuzz":
             from common import fuzz
 
             junk = fuzz.payloads(self.keys, n, int(fault.args[0]), s=len(self.scenario.prior.x0),
                                  seed=self.scenario.run.seed + len(self.monitor.records))
-            for idx, (key, data) in enumerate(junk):
-                self.transport.publish_raw(key, data)
-                if idx % 200 == 199:
-                    self.transport.poll(0.005)  # let the burst drain (and keep recording)
+            self.publish_junk(junk)
             result["sent"] = len(junk)
         elif fault.action == "rogue":
             result = self._rogue(fault.robot)

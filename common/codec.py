@@ -1,6 +1,6 @@
 """Wire codec: every :mod:`common.messages` message to msgpack bytes and back, with validation.
 
-Wire format (schema version 3)
+Wire format (schema version 4)
 ------------------------------
 A message is one msgpack *map*::
 
@@ -11,7 +11,7 @@ fifteen of every sixteen messages of a run: it is written in a compact *array* f
 fields in schema order after the tag and version, its arrays as bare float64 bytes (the shapes
 follow from ``q``: s entries, ``omega`` and ``d_omega`` s x s)::
 
-    ["cons", 3, plan_ver, k, l, sender, receiver, omega, q, sent_at, d_omega, d_q, indicator]
+    ["cons", 4, plan_ver, k, l, sender, receiver, omega, q, sent_at, d_omega, d_q, indicator]
 
 which encodes in about a third and decodes in a fifth of the time of the map; the map form of
 a Consensus is still accepted. The pair (omega, q) is written from and read into the flat form
@@ -53,7 +53,11 @@ from common.messages import (
 
 #: 2: Consensus carries the hybrid fusion rule's d_omega, d_q and indicator (nil under the paper's rule)
 #: 3: Consensus is written in the compact array form (the map form is still read)
-SCHEMA_VERSION = 3
+#: 4: Plan carries its signature (common.signing)
+SCHEMA_VERSION = 4
+
+#: the lengths a plan's signature may have on the wire: unsigned, or Ed25519
+_SIGNATURE_SIZES = (0, 64)
 
 _F64 = np.dtype("<f8")
 _isfinite = math.isfinite
@@ -80,6 +84,7 @@ class EncodeError(ValueError):
 #   "arr?"  argument: ndim, or None on the wire (nil)
 #   "barr"  argument: ndim (boolean array)
 #   "dict"  a map with string keys
+#   "sig"   a signature: bytes, empty or 64 long
 _SCHEMAS: dict[type, tuple[str, tuple[tuple[str, str, Any], ...]]] = {
     Truth: ("truth", (("k", "int", 0), ("x", "arr", 1), ("position", "arr", 1))),
     Measurement: ("meas", (
@@ -99,7 +104,7 @@ _SCHEMAS: dict[type, tuple[str, tuple[tuple[str, str, Any], ...]]] = {
     Plan: ("plan", (
         ("ver", "int", 0), ("activate_at", "int", 0), ("adjacency", "barr", 2),
         ("weights", "arr", 2), ("positions", "arr?", 2), ("strategy", "str", None),
-        ("robot", "int", -1), ("epoch", "int", -1),
+        ("robot", "int", -1), ("epoch", "int", -1), ("signature", "sig", None),
     )),
     EpochAck: ("ack", (("k", "int", 0), ("plan_ver", "int", -1))),
     EventReport: ("event", (
@@ -158,6 +163,10 @@ def _enc_value(value: Any, kind: str, name: str) -> Any:
     if kind == "dict":
         if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
             raise EncodeError(f"field {name!r}: expected a dict with str keys")
+        return value
+    if kind == "sig":
+        if type(value) is not bytes or len(value) not in _SIGNATURE_SIZES:
+            raise EncodeError(f"field {name!r}: expected bytes of length 0 or 64")
         return value
     raise AssertionError(kind)  # pragma: no cover
 
@@ -342,6 +351,12 @@ def _dec_value(value: Any, kind: str, arg: Any, name: str) -> Any:
         if type(value) is not dict:
             raise DecodeError(f"field {name!r}: expected a map, got {type(value).__name__}")
         _check_plain(value, name, 0)
+        return value
+    if kind == "sig":
+        if type(value) is not bytes:
+            raise DecodeError(f"field {name!r}: expected bytes, got {type(value).__name__}")
+        if len(value) not in _SIGNATURE_SIZES:
+            raise DecodeError(f"field {name!r}: {len(value)} bytes, expected 0 (unsigned) or 64 (Ed25519)")
         return value
     raise AssertionError(kind)  # pragma: no cover
 

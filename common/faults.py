@@ -206,8 +206,9 @@ class FaultRecord:
 class FaultMonitor:
     """Sans-I/O: timestamps what the team does after each fault (on the launcher's transport)."""
 
-    def __init__(self, keys: Keys, n: int, T: int | None = None):
+    def __init__(self, keys: Keys, n: int, T: int | None = None, verifier=None):
         self.keys = keys
+        self.verifier = verifier  # Plan -> bool (common.signing): a forged plan times nothing
         self.n = n
         self.T = T
         self.records: list[FaultRecord] = []
@@ -230,7 +231,8 @@ class FaultMonitor:
             if self.T is None or msg.k < self.T:  # a fuzzed truth must not move the clock
                 self.epoch = max(self.epoch, msg.k)
         elif isinstance(msg, Plan):
-            self.plans.setdefault(msg.ver, (now, msg))
+            if self.verifier is None or self.verifier(msg):
+                self.plans.setdefault(msg.ver, (now, msg))
         elif isinstance(msg, EventReport) and msg.strategy == "repair":
             if msg.status.startswith("robot_lost"):
                 self.out.add(msg.robot)

@@ -168,8 +168,11 @@ class Heartbeat:
 class Plan:
     """A reconfiguration plan: new graph, consensus weights and (optionally) target positions.
 
-    Takes effect at the start of epoch ``activate_at`` on every robot.
+    Takes effect at the start of epoch ``activate_at`` on every robot (a robot that receives it
+    after starting that epoch counts it as late and switches at the next epoch it starts).
     ``positions`` is an (n, 3) array, or None to keep the robots where they are.
+    ``signature`` is the base station's Ed25519 signature of every other field
+    (:mod:`common.signing`), or empty for an unsigned plan (in-memory runs without a key).
     """
 
     ver: int
@@ -180,6 +183,7 @@ class Plan:
     strategy: str = ""
     robot: int = -1  # the deteriorated robot that triggered it, -1 for the initial plan
     epoch: int = -1  # the epoch at which the triggering event was detected
+    signature: bytes = b""
 
 
 @dataclass(frozen=True)

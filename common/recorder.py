@@ -29,8 +29,9 @@ FLUSH_WINDOW = 10  # epochs
 
 
 class RecorderNode:
-    def __init__(self, scenario: Scenario, db: RunDatabase, keys: Keys | None = None):
+    def __init__(self, scenario: Scenario, db: RunDatabase, keys: Keys | None = None, verifier=None):
         self.scenario = scenario
+        self.verifier = verifier  # Plan -> bool (common.signing): only the base station's plans are recorded
         self.db = db
         self.keys = keys or Keys()
         self.n = scenario.team.n
@@ -45,7 +46,7 @@ class RecorderNode:
         self.ended = False
         self.plan_count = 0
         self.event_count = 0
-        self.stats = {"ignored": 0, "late_heartbeats": 0, "flushed_incomplete": 0}
+        self.stats = {"ignored": 0, "late_heartbeats": 0, "flushed_incomplete": 0, "forged_plans": 0}
         self._recent_truth: dict[int, Truth] = {}
         self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
         db.set_meta("scenario", scenario.to_json())
@@ -79,6 +80,8 @@ class RecorderNode:
                 self.meas.setdefault(msg.k, {})[msg.robot] = msg
         elif isinstance(msg, Truth):
             self.truth[msg.k] = msg
+        elif isinstance(msg, Plan) and self.verifier is not None and not self.verifier(msg):
+            self.stats["forged_plans"] += 1  # not the base station's: it must not overwrite a plan's row
         elif isinstance(msg, Plan):
             # reconfiguration latency as this node sees it: from the last heartbeat of the event's
             # epoch (the one that let the base station close it) to the plan's arrival

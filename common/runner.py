@@ -41,12 +41,15 @@ class InMemoryRun:
 
 
 def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtrip: bool = False,
-                  on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None) -> InMemoryRun:
+                  on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None,
+                  sign: bool = True) -> InMemoryRun:
     """Run ``scenario`` to the end in this process and record it into ``db_path``.
 
     ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
     each epoch is written (for progress bars). ``strategy`` / ``formation`` override the base
-    station's (for experiments).
+    station's (for experiments). ``sign``: the base station signs its plans with a key made for
+    this run and the robots and the recorder check them, as over Zenoh (:mod:`common.signing`;
+    ``cryptography`` is imported here, not by the node logic).
     """
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
@@ -58,10 +61,16 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     keys = Keys()
     bus = InMemoryBus(roundtrip=roundtrip)
     db = RunDatabase(db_path)
-    recorder = RecorderNode(scenario, db, keys)
-    base = BaseStationNode(scenario, keys, strategy=strategy, formation=formation)
+    signer = verifier = None
+    if sign:
+        from common import signing
+
+        signer = signing.new_signer()
+        verifier = signer.verifier()
+    recorder = RecorderNode(scenario, db, keys, verifier=verifier)
+    base = BaseStationNode(scenario, keys, strategy=strategy, formation=formation, signer=signer, verifier=verifier)
     target = TargetNode(scenario, keys)
-    robots = [RobotNode(i, scenario, keys) for i in range(scenario.team.n)]
+    robots = [RobotNode(i, scenario, keys, verifier=verifier) for i in range(scenario.team.n)]
     recorder.write_initial_plan(base.plan)
     hosts = [NodeHost(recorder, bus.endpoint()), NodeHost(base, bus.endpoint()), NodeHost(target, bus.endpoint())]
     hosts += [NodeHost(r, bus.endpoint()) for r in robots]

@@ -20,9 +20,16 @@ robot-i        ``link/i/*``, ``robot/i/heartbeat``, ``shell/stats/robot/i``; tok
 base-0         ``plan``, ``bs/**``, ``shell/stats/base/0``; token ``alive/base/0``; answers ``plan``;
                asks ``robot/*/plan``
 target-0       ``target/**``, ``ctl`` (its 'end'), ``shell/stats/target/0``; token ``alive/target/0``
-launcher       everything under the prefix (it is the operator's own process)
+launcher       ``ctl`` ('go', 'deteriorate'), ``shell`` ('report', 'exit'), ``fault/link`` (link
+               faults), ``faultlog`` (answers to the fault command line); token ``alive/launcher/*``
 operator       ``faultreq`` only
 =============  ===========================================================================
+
+Neither the launcher nor the operator may put on ``plan`` or a link key (issue 14). What the
+launcher injects on the team's keys (``garbage``, ``fuzz``) it puts with the credentials of the
+key's owner (:func:`owner_of`), as a member with a bug would; the ``rogue`` fault opens a
+session as a robot. Plans are signed as well (``common.signing``), so a forged plan put with
+the base station's own zenoh user is still dropped by the robots.
 
 A session without a valid user and password is refused when it opens; a member's put on a key
 it does not own is dropped by the router and never reaches a subscriber.
@@ -103,7 +110,7 @@ def acl(prefix: str, n: int) -> dict:
                serves=[f"robot/{i}/plan"], asks=["plan"])
     member("base-0", ["plan", "bs/**", "shell/stats/base/0"], "alive/base/0", serves=["plan"], asks=["robot/*/plan"])
     member("target-0", ["target/**", "ctl", "shell/stats/target/0"], "alive/target/0")
-    member("launcher", ["**"], "alive/launcher/*", serves=["**"], asks=["**"])
+    member("launcher", ["ctl", "shell", "fault/link", "faultlog"], "alive/launcher/*")
     rules.append({"id": "operator-put", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
                   "key_exprs": [f"{p}/faultreq"]})
     rules.append({"id": "operator-read", "permission": "allow", "flows": ["ingress"], "messages": READ_MESSAGES,
@@ -113,6 +120,19 @@ def acl(prefix: str, n: int) -> dict:
     subjects.append({"id": "operator", "usernames": ["operator"]})
     policies.append({"rules": ["operator-put", "operator-read", "operator-deliver"], "subjects": ["operator"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def owner_of(prefix: str, key: str) -> str:
+    """The node whose credentials may put on ``key`` in :func:`acl` (``robot/3``, ``base/0``,
+    ``target/0``), or ``launcher`` for the launcher's keys and any other."""
+    parts = key[len(prefix) + 1:].split("/") if key.startswith(prefix + "/") else [""]
+    if parts[0] in ("link", "robot") and len(parts) >= 2 and parts[1].isdigit():
+        return f"robot/{int(parts[1])}"
+    if parts[0] in ("plan", "bs"):
+        return "base/0"
+    if parts[0] == "target":
+        return "target/0"
+    return "launcher"
 
 
 def _write(path: Path, text: str) -> None:

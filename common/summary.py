@@ -26,6 +26,15 @@ class RunSummary:
     plan_versions: list
     event_statuses: dict
     reconfig_latency_s: list  # per plan: last heartbeat of the event's epoch -> plan received (Zenoh runs)
+    #: per plan (ver > 0) that took effect: epochs from its activate_at to the last robot's first
+    #: heartbeat under it (0: on time on every robot), from the estimates table
+    plan_effect_delay: dict = None
+    late_plans: int = 0  # plans robots received after starting their activation epoch (their counter)
+    forged_plans: int = 0  # plans robots dropped for a missing or wrong signature (their counter)
+
+    def __post_init__(self):
+        if self.plan_effect_delay is None:
+            self.plan_effect_delay = {}
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -45,6 +54,12 @@ class RunSummary:
             lat = np.array(self.reconfig_latency_s) * 1e3
             lines.append(f"reconfiguration latency (last heartbeat -> plan received): median {np.median(lat):.0f} ms, "
                          f"max {np.max(lat):.0f} ms")
+        if self.plan_effect_delay or self.late_plans or self.forged_plans:
+            late = {v: d for v, d in self.plan_effect_delay.items() if d > 0}
+            lines.append(f"plans on time on every robot: {len(self.plan_effect_delay) - len(late)} of "
+                         f"{len(self.plan_effect_delay)}" + (f" (late by epochs: {late})" if late else "")
+                         + f"; late arrivals counted by the robots: {self.late_plans}; "
+                         f"forged plans dropped: {self.forged_plans}")
         return "\n".join(lines)
 
 
@@ -61,6 +76,7 @@ def summarize(db: RunDatabase) -> RunSummary:
     for e in events:
         statuses[e["status"]] = statuses.get(e["status"], 0) + 1
     plans = db.plans()
+    counters = db.counters()
     return RunSummary(
         epochs=int(tr.shape[0]), n=int(tr.shape[1]),
         final_max_trace_P=float(max_tr[-1]), max_max_trace_P=float(np.max(max_tr)),
@@ -72,4 +88,18 @@ def summarize(db: RunDatabase) -> RunSummary:
         events=len(events), plans=sum(1 for p in plans if p["ver"] > 0),
         plan_versions=[p["ver"] for p in plans], event_statuses=statuses,
         reconfig_latency_s=[p["latency_time"] for p in plans if p["ver"] > 0 and p.get("latency_time")],
+        plan_effect_delay=plan_effect_delay(db), late_plans=int(counters.get("robot_late_plans", 0)),
+        forged_plans=int(counters.get("robot_forged_plan", 0)),
     )
+
+
+def plan_effect_delay(db: RunDatabase) -> dict[int, int]:
+    """Per plan (ver > 0) that took effect on some robot: the largest number of epochs between its
+    ``activate_at`` and a robot's first heartbeat under it (or a later plan)."""
+    out: dict[int, int] = {}
+    for ver, activate_at in db.conn.execute("SELECT ver, activate_at FROM plans WHERE ver > 0 ORDER BY ver"):
+        firsts = [k for (k,) in db.conn.execute(
+            "SELECT MIN(k) FROM estimates WHERE plan_ver >= ? GROUP BY robot", (ver,))]
+        if firsts:
+            out[int(ver)] = int(max(firsts) - activate_at)
+    return out

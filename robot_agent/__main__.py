@@ -1,5 +1,6 @@
 """A tracker in its own process: ``python -m robot_agent --id 3 --scenario-json run/scenario.json
---connect tcp/127.0.0.1:7447``. Never imports cvxpy (the solvers live in the base station)."""
+--connect tcp/127.0.0.1:7447``. Never imports cvxpy (the solvers live in the base station).
+With ``--plan-pubkey HEX`` it drops plans the base station did not sign (:mod:`common.signing`)."""
 
 from __future__ import annotations
 
@@ -18,10 +19,18 @@ def _extra(p) -> None:
     p.add_argument("--link", action="append", default=[], metavar="I-J=DELAY_MS[,JITTER_MS[,LOSS]]",
                    help="emulated quality of the link between robots I and J (repeatable); "
                         "other links use the scenario's [link] table")
+    p.add_argument("--plan-pubkey", default=None, metavar="HEX",
+                   help="the base station's Ed25519 public key (64 hex digits): plans not signed by it "
+                        "are dropped (common.signing); without it plans are not checked")
 
 
 def _make(args, scenario):
-    return args.id, RobotNode(args.id, scenario, Keys(args.prefix), rejoin=args.rejoin)
+    verifier = None
+    if args.plan_pubkey:
+        from common import signing
+
+        verifier = signing.verifier_from_hex(args.plan_pubkey)  # ValueError: one line, exit 2 (common.shell)
+    return args.id, RobotNode(args.id, scenario, Keys(args.prefix), rejoin=args.rejoin, verifier=verifier)
 
 
 def _link(args, scenario, robot):

@@ -33,6 +33,15 @@ that ACCG/TCCG optimize.
 Messages are tagged (plan version, epoch, round, sender). Ones that arrive early are buffered;
 stale ones, ones from a non-neighbour, and ones for another plan version are dropped and
 counted.
+
+Plans (issue 14). A robot given a ``verifier`` (the base station's public key, built by the
+shell from ``--plan-pubkey``; :mod:`common.signing`) drops a plan whose signature is missing or
+wrong before it is looked at any further (counted as ``forged_plan``, logged once): it never
+becomes pending, known or served. A plan that arrives after the robot has started its
+``activate_at`` epoch is *late* (counted as ``late_plans``): it takes effect at the next epoch
+the robot starts, never in the middle of an epoch's consensus rounds (every robot starts its
+epochs on the target's measurements, so the team switches at the same epoch unless a plan lands
+within the few milliseconds between their measurements).
 """
 
 from __future__ import annotations
@@ -68,7 +77,8 @@ class RobotNode:
     """One tracker. ``rejoin=True`` for a robot restarted mid-run: it starts its filter from the
     first teammate heartbeat it hears (a neighbour's estimate) instead of the prior."""
 
-    def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False):
+    def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False,
+                 verifier=None):
         n = scenario.team.n
         if not 0 <= robot_id < n:
             raise ValueError(f"robot id {robot_id} outside the team [0, {n - 1}]")
@@ -100,6 +110,9 @@ class RobotNode:
         # lockstep rounds wait for every neighbour, but never beyond lockstep_timeout (a frozen one)
         self.round_timeout = scenario.run.lockstep_timeout if self.lockstep else scenario.run.round_timeout
         self.latest_plan: Plan | None = None  # the newest plan message received (served to a new base station)
+        #: Plan -> whether the base station signed it (common.signing); None: plans are not signed
+        self.verifier = verifier
+        self._forgery_logged = False
         # fault tolerance: teammates whose liveliness token vanished, and neighbours that missed a
         # deadline (not waited for again until they are heard from); both empty in a run without faults
         self.presence = Presence()  # teammates' liveliness tokens: .gone is not waited for
@@ -130,7 +143,7 @@ class RobotNode:
         self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
-                      "wrong_rule": 0}
+                      "wrong_rule": 0, "forged_plan": 0, "late_plans": 0}
 
     def subscriptions(self) -> list[str]:
         subs = [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
@@ -199,6 +212,13 @@ class RobotNode:
     def _on_plan(self, msg: Plan, now: float) -> Outgoing:
         if msg.ver <= self.plan.ver or msg.ver in self.pending_plans:
             return []
+        if self.verifier is not None and not self.verifier(msg):
+            self.stats["forged_plan"] += 1
+            if not self._forgery_logged:  # once: a flood of forgeries must not flood the log
+                self._forgery_logged = True
+                log.warning("robot %d: plan %d is not signed by the base station, dropped (counted as "
+                            "forged_plan; further ones are not logged)", self.id, msg.ver)
+            return []
         if msg.adjacency.shape != (self.n, self.n) or msg.weights.shape != (self.n, self.n):
             self.stats["ignored"] += 1
             log.warning("robot %d: plan %d has the wrong team size, dropped", self.id, msg.ver)
@@ -209,6 +229,11 @@ class RobotNode:
             return []
         if self.latest_plan is None or msg.ver > self.latest_plan.ver:
             self.latest_plan = msg
+        if msg.activate_at <= self.k:
+            # epoch activate_at has started without it: it takes effect at the next epoch started
+            self.stats["late_plans"] += 1
+            log.info("robot %d: plan %d for epoch %d arrived during epoch %d (late)", self.id, msg.ver,
+                     msg.activate_at, self.k)
         self.pending_plans[msg.ver] = ActivePlan(msg.ver, msg.activate_at, msg.adjacency, msg.weights, msg.positions)
         self.known_ver = max(self.known_ver, msg.ver)
         return self._try_start(now)

@@ -1,16 +1,17 @@
-"""The numerical core and the node logic import no middleware; robots never import cvxpy."""
+"""The numerical core and the node logic import no middleware (nor the signing library); robots
+never import cvxpy."""
 
 import subprocess
 import sys
 
 CORE = ["common.kalman", "common.consensus", "common.graphs", "common.dynamics", "common.sensing",
         "common.centralized", "common.metrics", "common.config", "common.transport", "common.runner",
-        "robot_agent.node", "target_sim.node", "base_station.node", "base_station.strategies"]
+        "robot_agent.node", "target_sim.node", "base_station.node", "base_station.strategies", "common.signing"]
 
 
 def imported_after(modules):
     code = ("import sys\n" + "".join(f"import {m}\n" for m in modules)
-            + "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'cvxpy'))))")
+            + "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'cvxpy', 'cryptography'))))")
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
 
 

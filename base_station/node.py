@@ -27,8 +27,8 @@ The activation epoch: in lockstep ``k + plan_lead`` (the next measurements wait 
 In realtime the robots do not wait, so the epoch is chosen when the plan is ready, from the
 epoch clock the heartbeats show: the first heartbeat of epoch k0 arrived at t0, after k0 began,
 so by time t the robots have started at most epoch ``k0 + 1 + floor((t - t0) * rate_hz)``; the
-plan activates ``plan_lead`` epochs after the one that may start next, with a fifth of an epoch
-to spare for the message's trip (:data:`REALTIME_MARGIN`). A solve that takes longer than an
+plan activates ``plan_lead`` epochs after the latest epoch they may have started by the time it
+is ready, counted with a fifth of an epoch more for the message's trip (:data:`REALTIME_MARGIN`). A solve that takes longer than an
 epoch (the formation synthesis, the MISDP strategies) thus pushes the activation back instead
 of making the plan late.
 """

@@ -27,7 +27,6 @@ import dataclasses
 import os
 import struct
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -37,9 +36,6 @@ SIGNATURE_SIZE = 64  # bytes of an Ed25519 signature
 PUBLIC_KEY_HEX = 64  # hex digits of an Ed25519 public key (32 bytes)
 _DOMAIN = b"rt-plan/1\0"
 _HEAD = struct.Struct("<4q")
-
-Signer = Callable[[Plan], Plan]
-Verifier = Callable[[Plan], bool]
 
 
 def plan_bytes(plan: Plan) -> bytes:

@@ -17,7 +17,7 @@ import pytest
 from base_station.node import BaseStationNode
 from common import codec, config, graphs, security, signing
 from common.keys import Keys, key_matches
-from common.messages import Heartbeat, Measurement, Plan
+from common.messages import Heartbeat, Plan
 from robot_agent.node import RobotNode
 
 ROOT = Path(__file__).resolve().parents[1]

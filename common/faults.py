@@ -18,8 +18,10 @@ an epoch (``40``). Actions:
 ``delay I-J MS``                 hold every consensus message on that link MS milliseconds
 ``partition 0,1,2/3,4``          drop every link between the groups; ``heal`` restores every link
 ``deteriorate I [SCALE]``        the target adds M Mᵀ to R_I now
-``garbage``                      malformed payloads on every node key (``common.garbage``)
-``fuzz COUNT``                   COUNT random or mutated payloads on every key (``common.fuzz``)
+``garbage``                      malformed payloads on every node key (``common.garbage``), each
+                                 put with the credentials of the key's owner
+``fuzz COUNT``                   COUNT random or mutated payloads on every key (``common.fuzz``),
+                                 put the same way
 ``rogue I``                      robot I's credentials try a forged plan, another robot's
                                  heartbeat, a measurement and a 'stop'; then a session without
                                  credentials tries to join

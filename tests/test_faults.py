@@ -299,8 +299,8 @@ def test_killed_robot_is_repaired_around_and_rejoins(robot_faults_run, baseline)
     assert restart["detected_s"] is not None and restart["active_s"] is not None
     db = open_existing(robot_faults_run.db_path)
     try:
-        # (the plans table is checked by the other tests: the fuzz burst below, sent with the
-        # operator's rights, overwrites rows of the plan versions it mimics)
+        # (the plans table is checked by the other tests; the fuzz burst below cannot overwrite
+        # its rows: its plans are not signed, and the recorder checks signatures)
         ev = [e for e in db.events() if e["plan_ver"] == kill["plan_ver"] and e["strategy"] == "repair"]
         assert ev and ev[0]["status"] == "robot_lost" and ev[0]["robot"] == 2
         rows = db.conn.execute("SELECT k, robot FROM estimates").fetchall()

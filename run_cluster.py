@@ -9,6 +9,11 @@
 
 The local cluster is one router, the target, the base station and n robots, each its own OS
 process with its own Zenoh session; this process records the run (see common/cluster.py).
+
+Exit codes: 0 the run completed; 1 the run failed (a node failed, a stall, interrupted);
+2 bad input (an option, the scenario, a file, a port, an unreachable --connect, a team too big
+for this machine without --force), reported on one line before anything starts; 3 the run could
+not go on (the run database could not be written: what was recorded is kept and summarized).
 """
 
 from __future__ import annotations
@@ -20,8 +25,11 @@ import sys
 import time
 from pathlib import Path
 
-from common import config
-from common.errors import ConfigError, TrackingError
+from common import config, preflight
+from common.cli import OneLineParser, endpoint_arg, log_level_arg
+from common.errors import ConfigError, StorageError, TrackingError, UsageError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
 
 
 def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
@@ -66,10 +74,7 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _fault_file(path: str | None) -> list[str]:
-    if not path:
-        return []
-    lines = [line.split("#", 1)[0].strip() for line in Path(path).read_text().splitlines()]
-    return [line for line in lines if line]
+    return preflight.read_lines(path, "--faults-file") if path else []
 
 
 def default_out() -> Path:
@@ -81,12 +86,14 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
     from common.runner import run_in_memory
 
-    out = Path(args.out) if args.out else default_out()
-    out.mkdir(parents=True, exist_ok=True)
+    out = preflight.check_out(Path(args.out) if args.out else default_out())
     db_path = out / "run.sqlite"
-    with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
-              disable=args.quiet or None) as bar:
-        run = run_in_memory(scenario, db_path, on_epoch=lambda k: bar.update(1))
+    try:
+        with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
+                  disable=args.quiet or None) as bar:
+            run = run_in_memory(scenario, db_path, on_epoch=lambda k: bar.update(1))
+    except StorageError as exc:
+        return _stopped(str(exc), db_path)
     summary = run.summary()
     print(f"engine: in memory   strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
           f"wall time: {run.wall_time:.2f} s ({scenario.time.T / run.wall_time:.0f} epochs/s)")
@@ -110,7 +117,11 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
                           faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
-                          pin_cpus=args.pin_cpus)
+                          pin_cpus=args.pin_cpus, force=args.force)
+    preflight.check_cluster_options(scenario, opts)  # run_cluster checks again; here: before the bar
+    preflight.check_out(out)
+    if opts.connect:
+        preflight.check_connect(opts.connect, opts.connect_timeout)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -123,7 +134,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         print(f"messages: {c.get('messages_published', 0)} published, link emulation: "
               f"{c.get('link_delayed', 0)} delayed, {c.get('link_lost', 0)} lost; "
               f"replaced at deadlines: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
-    if result.epochs:
+    if result.epochs and result.storage_error is None:
         db = open_existing(result.db_path)
         summary = summarize(db)
         db.close()
@@ -135,14 +146,38 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     for note in result.notes:
         print(note)
     print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
+    if result.storage_error is not None:
+        return _stopped(f"the run database could not be written: {result.storage_error}", result.db_path)
     if not result.ok:
         print("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
         return 1
     return 0
 
 
+def _stopped(reason: str, db_path: Path) -> int:
+    """A run that could not go on: what the database holds (it is consistent: every write since
+    the last commit was rolled back), then the reason on one line; exit code 3."""
+    from common.rundb import open_existing
+    from common.summary import summarize
+
+    try:
+        db = open_existing(db_path)
+        try:
+            epochs = db.conn.execute("SELECT COUNT(*) FROM truth").fetchone()[0]
+            robots = db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0]
+            if robots:
+                print(summarize(db).format())
+        finally:
+            db.conn.close()
+        print(f"recorded before the stop: {epochs} epochs, {robots} tracker estimates in {db_path}")
+    except Exception as exc:  # the summary is a courtesy; the reason below is what matters
+        print(f"nothing readable was recorded in {db_path}: {exc}")
+    print(f"run stopped: {reason}", file=sys.stderr)
+    return EXIT_STOPPED
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_args(p)
     p.add_argument("--in-memory", action="store_true", help="run every node in this process (deterministic)")
     p.add_argument("--out", help="output folder for the run database and summary (default runs/<time>)")
@@ -150,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-v", "--verbose", action="store_true")
     z = p.add_argument_group("zenoh cluster")
     z.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one below 32768)")
-    z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,
                    help="use this (external) router instead of starting one; repeatable")
     z.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config for every node")
     z.add_argument("--no-spawn", action="store_true",
@@ -167,7 +202,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="publish malformed messages on every node key ROUNDS times during the run (a test)")
     z.add_argument("--scenario-json", default=None, metavar="FILE",
                    help="the exact scenario as JSON (as written to <out>/scenario.json); overrides --scenario")
-    z.add_argument("--node-log-level", default="WARNING", help="log level of the node processes")
+    z.add_argument("--node-log-level", default="WARNING", type=log_level_arg, help="log level of the node processes")
+    z.add_argument("--force", action="store_true",
+                   help="start the team even when its estimated memory exceeds what this machine has available")
     f = p.add_argument_group("faults and security (issue 7)")
     f.add_argument("--fault", action="append", default=[], metavar="LINE",
                    help="a fault to inject, e.g. 'at=5s kill robot 3', 'at=40 restart base' (repeatable; "
@@ -181,23 +218,34 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         if getattr(args, "scenario_json", None):
-            data = json.loads(Path(args.scenario_json).read_text())
-            scenario = config.Scenario.from_dict(data, name=data.get("name", "custom"))
+            scenario = config.load_json(args.scenario_json, "--scenario-json")
         else:
             scenario = scenario_from_args(args)
     except ConfigError as exc:
         print(f"bad configuration: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     try:
         if args.in_memory:
             return run_memory(args, scenario)
         return run_zenoh(args, scenario)
+    except UsageError as exc:
+        print(f"bad option: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ConfigError as exc:
+        print(f"bad configuration: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except StorageError as exc:  # the database could not even be created
+        print(f"run stopped: {exc}", file=sys.stderr)
+        return EXIT_STOPPED
     except TrackingError as exc:
         print(f"run failed: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
+    except ConnectionError as exc:  # this process's session (the router listens, yet refuses it)
+        print(f"run failed: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_FAILED
     except ValueError as exc:  # a fault line that does not parse
         print(f"bad option: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

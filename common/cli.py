@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import signal
 import sys
 import threading
@@ -30,6 +31,77 @@ from common.keys import DEFAULT_PREFIX
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("client", "peer", "router")
+#: Zenoh's link protocols addressed as ``host:port`` (the others take a path or a device name)
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+LOG_LEVELS = ("CRITICAL", "ERROR", "WARNING", "INFO", "DEBUG")
+
+
+def check_endpoint(text: str) -> str:
+    """``text`` if it is a Zenoh endpoint ``<protocol>/<address>[?<metadata>][#<config>]`` whose
+    address fits its protocol (``host:port``, port 0-65535, for the IP ones); else ValueError.
+
+    Zenoh itself checks only the ``<protocol>/`` part when a config is built, so a typo such as
+    ``tcp/127.0.0.1`` or ``tcp/host:99999`` would otherwise surface as a session that never
+    opens."""
+    form = "expected <protocol>/<host>:<port>, e.g. tcp/127.0.0.1:7447"
+    proto, slash, rest = str(text).partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if not slash or not address:
+        raise ValueError(f"endpoint {text!r}: {form}")
+    if proto in OTHER_PROTOCOLS:
+        return text
+    if proto not in IP_PROTOCOLS:
+        raise ValueError(f"endpoint {text!r}: unknown protocol {proto!r} (known: "
+                         f"{', '.join(IP_PROTOCOLS + OTHER_PROTOCOLS)})")
+    host, colon, port = address.rpartition(":")
+    if not colon or not host or host in ("[", "[]"):
+        raise ValueError(f"endpoint {text!r}: {form}")
+    if not (port.isdigit() and 0 <= int(port) <= 65535):
+        raise ValueError(f"endpoint {text!r}: port {port!r} is not a number in 0-65535")
+    return text
+
+
+def check_log_level(level: str) -> str:
+    """The upper-case logging level name, or ValueError naming the known ones."""
+    name = str(level).upper()
+    if name not in LOG_LEVELS:
+        raise ValueError(f"log level {level!r}: expected one of {', '.join(LOG_LEVELS)}")
+    return name
+
+
+def zenoh_words(exc: Exception) -> str:
+    """Zenoh's config error on one line: its message and position, without the Rust source path."""
+    text = str(exc).strip()
+    where = re.search(r"-->\s*(\d+:\d+)", text)
+    said = [line.strip()[2:] for line in text.splitlines() if line.strip().startswith("= ")]
+    words = said[0] if said else (text.splitlines()[0] if text else type(exc).__name__)
+    words = re.sub(r"\s+at\s+\S+\.rs:\d+\.?$", "", words)
+    return words + (f" (at line:column {where.group(1)})" if where else "")
+
+
+def log_level_arg(text: str) -> str:
+    """argparse ``type`` of a log level flag."""
+    try:
+        return check_log_level(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def endpoint_arg(text: str) -> str:
+    """argparse ``type`` of an endpoint flag (``--connect``, ``--listen``)."""
+    try:
+        return check_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argparse parser whose errors are one line on stderr (``prog: error: ...``), exit code 2,
+    instead of the usage block followed by the error."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 @dataclass(frozen=True)
@@ -49,6 +121,8 @@ class ZenohOptions:
             raise ValueError(f"zenoh mode {self.mode!r}: expected one of {MODES}")
         if self.open_timeout < 0:
             raise ValueError("open_timeout must be >= 0")
+        for endpoint in self.connect + self.listen:
+            check_endpoint(endpoint)
 
     def effective_connect(self) -> tuple[str, ...]:
         """Connect endpoints, with the local default router for a client given nothing else."""
@@ -79,9 +153,9 @@ def add_zenoh_args(parser: argparse.ArgumentParser, mode: str = "client") -> arg
     g = parser.add_argument_group("zenoh")
     g.add_argument("--zenoh-mode", dest="zenoh_mode", choices=MODES, default=mode,
                    help=f"Zenoh mode (default {mode})")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,
                    help=f"endpoint to connect to, repeatable (client default {DEFAULT_ENDPOINT})")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,
                    help=f"endpoint to listen on, repeatable (router default {DEFAULT_ENDPOINT})")
     g.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="Zenoh JSON5 config file; --connect/--listen/--zenoh-mode override it")
@@ -89,7 +163,8 @@ def add_zenoh_args(parser: argparse.ArgumentParser, mode: str = "client") -> arg
     g.add_argument("--multicast-scouting", action="store_true", help="enable multicast scouting (off by default)")
     g.add_argument("--open-timeout", type=float, default=10.0, metavar="SECONDS",
                    help="retry reaching the router this long at start (default 10)")
-    parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    parser.add_argument("--log-level", default="WARNING", type=log_level_arg,
+                        help=f"logging level: {', '.join(LOG_LEVELS)} (default WARNING)")
     return parser
 
 
@@ -102,7 +177,7 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
 def setup_logging(level: str = "WARNING", name: str = "") -> None:
     """Log to stderr (stdout is for humans only; no tool parses it)."""
     fmt = f"%(asctime)s {name + ' ' if name else ''}%(levelname)s %(name)s: %(message)s"
-    logging.basicConfig(level=getattr(logging, str(level).upper(), logging.WARNING), format=fmt,
+    logging.basicConfig(level=getattr(logging, check_log_level(level)), format=fmt,
                         stream=sys.stderr)
 
 

@@ -34,11 +34,11 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from common import garbage
+from common import garbage, preflight
 from common import placement as placement_lib
 from common.cli import ZenohOptions
 from common.config import Scenario
@@ -55,6 +55,8 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
 DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has exited, during a run
+ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
+LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
 
 
 def free_port(low: int = 20000, high: int = 32000) -> int:
@@ -90,6 +92,8 @@ class ClusterOptions:
     tls: bool = False  # TLS on the router's endpoint (own router only; needs cryptography or openssl)
     faults: tuple[str, ...] = ()  # fault lines (common.faults), e.g. "at=5s kill robot 3"
     pin_cpus: str = "auto"  # one CPU per process (common.placement): auto (when oversubscribed), on, off
+    force: bool = False  # start even when the team looks too big for this machine's memory (common.preflight)
+    connect_timeout: float = preflight.CONNECT_TIMEOUT  # s for an external router (connect) to answer
 
 
 @dataclass
@@ -121,6 +125,7 @@ class ClusterResult:
     counters: dict = field(default_factory=dict)
     faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied
     notes: list = field(default_factory=list)  # what ended a run early on purpose (a killed target)
+    storage_error: str | None = None  # the run database could not be written: the run stopped there
 
     @property
     def ok(self) -> bool:
@@ -161,6 +166,11 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     from common import security
     from common.zenoh_transport import ZenohTransport  # zenoh only when a cluster runs
 
+    # every option before anything starts (UsageError: one line, exit code 2)
+    preflight.check_cluster_options(scenario, opts)
+    preflight.check_out(opts.out)
+    if opts.connect:
+        preflight.check_connect(opts.connect, opts.connect_timeout)
     schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
 
     t_wall = time.perf_counter()
@@ -202,7 +212,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         return ZenohOptions(connect=connect, config_file=config_file, prefix=opts.prefix,
                             open_timeout=opts.startup_timeout)
 
-    node_opts = opts_for("launcher")
+    node_opts = replace(opts_for("launcher"), open_timeout=min(opts.startup_timeout, LAUNCHER_OPEN_TIMEOUT))
     nodes = [NodeProcess(name, node_argv(name, scenario_json, opts_for(name), opts.python, opts.log_level,
                                          opts.link_specs), logs / f"{name.replace('/', '_')}.log",
                          cpu=placement.get(name))
@@ -226,6 +236,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
             _spawn(p)
+        if router is not None:  # a router that cannot listen is reported now, not after the barrier
+            why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
+            if why is not None:
+                raise _Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
         _write_state(out, scenario, opts, connect, everything, creds)
         from base_station.node import BaseStationNode
 
@@ -323,6 +337,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 for key, data in junk:
                     transport.publish_raw(key, data)
                     garbage_sent[key] = garbage_sent.get(key, 0) + 1
+            if db.failure is not None:  # disk full, read-only: nothing more can be recorded
+                raise _Abort([f"the run database could not be written: {db.failure}"])
             if recorder.done():
                 break
             if recorder.ended and ended_at is None:
@@ -411,7 +427,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
             failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
-                           failures, stats, processes, counters, fault_records, notes)
+                           failures, stats, processes, counters, fault_records, notes, db.failure)
     db.close()
     return result
 

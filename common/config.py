@@ -27,6 +27,7 @@ import numpy as np
 from common.errors import ConfigError
 
 STATE_DIM = 4
+MAX_EPOCHS = 2 ** 63 - 1  # an epoch is a 64-bit signed integer on the wire (msgpack) and in SQLite
 
 
 def _matrix(name: str, value: Any, shape: tuple[int, int], spd: bool = False, psd: bool = False) -> np.ndarray:
@@ -111,7 +112,9 @@ class Clock:
     dt: float = 0.1  # seconds per epoch
 
     def validate(self) -> None:
-        _require("time.T", isinstance(self.T, int) and self.T >= 1, f"must be an integer >= 1, got {self.T!r}")
+        _require("time.T", isinstance(self.T, int) and 1 <= self.T <= MAX_EPOCHS,
+                 f"must be an integer in [1, 2**63 - 1] (epochs are 64-bit integers in messages and the run "
+                 f"database), got {self.T!r}")
         _require("time.dt", _pos(self.dt), f"must be a positive number, got {self.dt!r}")
 
 
@@ -489,7 +492,7 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
         if not path.exists():
             raise ConfigError("scenario", f"{source!r} is neither a preset ({', '.join(PRESETS)}) nor a file")
         try:
-            data = tomllib.loads(path.read_text())
+            data = tomllib.loads(_read_text("scenario", path))
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError("scenario", f"{path}: not valid TOML: {exc}") from None
         preset = data.pop("preset", "paper")
@@ -499,3 +502,32 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
     if overrides:
         scenario = scenario.replace(**overrides)
     return scenario
+
+
+def load_json(path: str | Path, field: str = "scenario-json") -> Scenario:
+    """The exact scenario a launcher wrote (``<out>/scenario.json``): one JSON object of sections.
+    Every problem (missing, unreadable, not JSON, not an object, a bad value) is a
+    :class:`ConfigError` naming ``field``."""
+    text = _read_text(field, Path(path))
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(field, f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(field, f"{path}: must hold a JSON object of sections, got {type(data).__name__}")
+    return Scenario.from_dict(data, name=str(data.get("name", "custom")))
+
+
+def _read_text(field: str, path: Path) -> str:
+    """A scenario file's text, or a ConfigError naming ``field`` (missing, a directory, unreadable,
+    not UTF-8 text)."""
+    if path.is_dir():
+        raise ConfigError(field, f"{path} is a directory, not a file")
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(field, f"{path}: no such file") from None
+    except UnicodeDecodeError:
+        raise ConfigError(field, f"{path}: not a text file (not UTF-8)") from None
+    except OSError as exc:
+        raise ConfigError(field, f"{path}: cannot be read: {exc.strerror or exc}") from None

@@ -18,3 +18,13 @@ class ConfigError(TrackingError, ValueError):
 
 class ProtocolError(TrackingError, ValueError):
     """A message that decodes but does not fit the receiver's state (wrong team size, ...)."""
+
+
+class UsageError(ConfigError):
+    """A command-line option is wrong: ``field`` names the flag (``--port``), ``reason`` says why.
+    The launcher and the node shells exit with code 2 on it."""
+
+
+class StorageError(TrackingError):
+    """The run database cannot be written (disk full, read-only, file size limit): the run cannot
+    go on. What was committed before stays consistent (the launcher exits with code 3)."""

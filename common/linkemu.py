@@ -20,8 +20,9 @@ from common.config import Link, Scenario
 from common.messages import Consensus
 
 
-def parse_link_spec(text: str) -> tuple[tuple[int, int], Link]:
-    """``"0-1=20,5,0.05"`` -> ((0, 1), Link(20, 5, 0.05)), checked as the scenario's ``[link]`` is."""
+def parse_link_spec(text: str, n: int | None = None) -> tuple[tuple[int, int], Link]:
+    """``"0-1=20,5,0.05"`` -> ((0, 1), Link(20, 5, 0.05)), checked as the scenario's ``[link]`` is;
+    with ``n``, both robots must be labels of a team of n."""
     try:
         pair, _, values = text.partition("=")
         i, j = (int(v) for v in pair.split("-"))
@@ -29,10 +30,15 @@ def parse_link_spec(text: str) -> tuple[tuple[int, int], Link]:
         if not 1 <= len(nums) <= 3 or i == j or min(i, j) < 0:
             raise ValueError
         spec = Link(*nums)
-        spec.validate()  # a ConfigError is a ValueError
-        return (min(i, j), max(i, j)), spec
-    except ValueError:
+    except (ValueError, TypeError):
         raise ValueError(f"link spec {text!r}: expected I-J=DELAY_MS[,JITTER_MS[,LOSS]]") from None
+    try:
+        spec.validate()  # a ConfigError names link.delay_ms, link.jitter_ms or link.loss
+    except ValueError as exc:
+        raise ValueError(f"link spec {text!r}: {exc}") from None
+    if n is not None and max(i, j) >= n:
+        raise ValueError(f"link spec {text!r}: robot {max(i, j)} is not in the team (labels 0-{n - 1})")
+    return (min(i, j), max(i, j)), spec
 
 
 class LinkEmulator:
@@ -70,7 +76,7 @@ class LinkEmulator:
     def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = ()) -> "LinkEmulator | None":
         """The emulator of robot ``robot`` (None when every link is perfect)."""
         default = scenario.link
-        per_link = dict(parse_link_spec(s) for s in specs)
+        per_link = dict(parse_link_spec(s, scenario.team.n) for s in specs)
         if not default.active and not any(s.active for s in per_link.values()):
             return None
         # one generator per receiver, spawned from the scenario's "links" stream

@@ -133,25 +133,25 @@ class RecorderNode:
             del self._last_hb_at[done]
         meas = self.meas.pop(k, {})
         hbs = self.hbs.pop(k, {})
-        c = self.db.conn
+        db = self.db
         x_true = None if truth is None else truth.x
         if truth is not None:
-            c.execute("INSERT INTO truth VALUES (?, ?, ?, ?, ?)", (k, dumps(truth.x), *map(float, truth.position)))
-        c.executemany("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
+            db.write("INSERT INTO truth VALUES (?, ?, ?, ?, ?)", (k, dumps(truth.x), *map(float, truth.position)))
+        db.write_many("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
                       [(k, i, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R)))
                        for i, m in sorted(meas.items())])
         if truth is not None:
             self._recent_truth[k] = truth
             self._recent_truth.pop(k - 4 * FLUSH_WINDOW, None)
         rows = [self._estimate_row(hb, x_true) for _, hb in sorted(hbs.items())]
-        c.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+        db.write_many("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
         if len(meas) == self.n:
             x, P = self.central.step([(m.z, self.H, m.R) for _, m in sorted(meas.items()) if m.z is not None])
             err = nees = None
             if x_true is not None:
                 err = float(np.linalg.norm(x[:2] - x_true[:2]))
                 nees = kalman.nees(x, P, x_true)
-            c.execute("INSERT INTO centralized VALUES (?, ?, ?, ?, ?, ?)", (k, dumps(x), dumps(P), float(np.trace(P)), err, nees))
+            db.write("INSERT INTO centralized VALUES (?, ?, ?, ?, ?, ?)", (k, dumps(x), dumps(P), float(np.trace(P)), err, nees))
         self.next_k = k + 1
         if k % 50 == 0:
             self.db.commit()
@@ -167,18 +167,18 @@ class RecorderNode:
 
     def _write_late_heartbeat(self, hb: Heartbeat) -> None:
         truth = self._recent_truth.get(hb.k)
-        self.db.conn.execute("INSERT OR REPLACE INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        self.db.write("INSERT OR REPLACE INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              self._estimate_row(hb, None if truth is None else truth.x))
         self.stats["late_heartbeats"] += 1
 
     def _write_plan(self, p: Plan, latency: float | None = None) -> None:
-        self.db.conn.execute("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        self.db.write("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              (p.ver, p.activate_at, p.epoch, p.robot, p.strategy, dumps(p.adjacency.astype(int)),
                               dumps(p.weights), dumps(p.positions), latency))
         self.plan_count += 1
 
     def _write_event(self, e: EventReport) -> None:
-        self.db.conn.execute("INSERT OR REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        self.db.write("INSERT OR REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              (e.k, e.robot, e.trace_R_before, e.trace_R_after, e.strategy, e.status, e.plan_ver,
                               None if np.isnan(e.objective) else e.objective, e.solve_time, e.message))
         self.event_count += 1

@@ -14,7 +14,7 @@ import os
 import sys
 from dataclasses import replace
 
-from common.cli import StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
+from common.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
 
 log = logging.getLogger("router")
 
@@ -42,7 +42,7 @@ def main(opts: ZenohOptions, stop: StopFlag | None = None, exit_with_parent: boo
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m common.router", description=__doc__,
+    parser = OneLineParser(prog="python -m common.router", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_zenoh_args(parser, mode="router")
     parser.add_argument("--exit-with-parent", action="store_true",
@@ -53,7 +53,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 if __name__ == "__main__":
     args = parse_args()
     setup_logging(args.log_level, "router")
-    opts = zenoh_options(args)
-    if opts.mode != "router":
-        opts = replace(opts, mode="router")
-    sys.exit(main(opts, exit_with_parent=args.exit_with_parent))
+    try:
+        opts = zenoh_options(args)
+        if opts.mode != "router":
+            opts = replace(opts, mode="router")
+        code = main(opts, exit_with_parent=args.exit_with_parent)
+    except ValueError as exc:  # options or a Zenoh config that Zenoh refuses
+        print(f"router: bad configuration: {exc}", file=sys.stderr)
+        code = 2
+    except ConnectionError as exc:  # could not listen (the port is taken) within --open-timeout
+        print(f"router: {' '.join(str(exc).split())}", file=sys.stderr)
+        code = 1
+    sys.exit(code)

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import StorageError
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS truth (
@@ -38,6 +40,16 @@ CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER);
 TABLES = ("meta", "truth", "measurements", "estimates", "centralized", "events", "plans", "counters")
 
 
+#: SQLite errors that say the statement is wrong (a bug, a duplicate row), not that the storage failed
+_NOT_STORAGE = (sqlite3.IntegrityError, sqlite3.ProgrammingError, sqlite3.DataError, sqlite3.NotSupportedError)
+
+
+def _reason(exc: BaseException) -> str:
+    """SQLite's or the OS's words for a failed write, on one line."""
+    text = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+    return " ".join(text.split())
+
+
 def dumps(arr) -> str | None:
     return None if arr is None else json.dumps(np.asarray(arr).tolist())
 
@@ -47,35 +59,88 @@ def loads(text: str | None):
 
 
 class RunDatabase:
+    """The run database being written.
+
+    Writes go through :meth:`write`, :meth:`write_many`, :meth:`set_meta`, :meth:`add_counters`
+    and :meth:`commit`. When SQLite cannot write (disk full, I/O error, a read-only file, the
+    process's file size limit) the open transaction is rolled back, :attr:`failure` says why in
+    one line, and every later write is skipped: the file keeps what was committed (every 50
+    epochs, see the recorder), consistent, and the launcher, which watches :attr:`failure`,
+    stops the run (exit code 3). Reads use :attr:`conn` directly.
+    """
+
+    failure: str | None = None  # why the database can no longer be written (None: it can)
+
     def __init__(self, path: str | Path = ":memory:"):
         self.path = str(path)
-        if self.path != ":memory:":
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            if Path(self.path).exists():
-                Path(self.path).unlink()
-        self.conn = sqlite3.connect(self.path)
-        self.conn.executescript(SCHEMA)
+        try:
+            if self.path != ":memory:":
+                Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+                if Path(self.path).exists():
+                    Path(self.path).unlink()
+            self.conn = sqlite3.connect(self.path)
+            self.conn.executescript(SCHEMA)
+        except (sqlite3.Error, OSError) as exc:
+            raise StorageError(f"the run database {self.path} cannot be created: {_reason(exc)}") from None
+
+    # --- writing (failures end in self.failure, never in an exception) -------------------------
+    def write(self, sql: str, params: tuple = ()) -> bool:
+        """Execute one writing statement; False once the database has failed."""
+        if self.failure is not None:
+            return False
+        try:
+            self.conn.execute(sql, params)
+            return True
+        except sqlite3.DatabaseError as exc:
+            if isinstance(exc, _NOT_STORAGE):
+                raise
+            self._failed(exc)
+            return False
+
+    def write_many(self, sql: str, rows) -> bool:
+        if self.failure is not None:
+            return False
+        try:
+            self.conn.executemany(sql, rows)
+            return True
+        except sqlite3.DatabaseError as exc:
+            if isinstance(exc, _NOT_STORAGE):
+                raise
+            self._failed(exc)
+            return False
+
+    def _failed(self, exc: Exception) -> None:
+        self.failure = f"{_reason(exc)} ({self.path})"
+        try:  # back to the last commit: what the file holds stays consistent
+            self.conn.rollback()
+        except sqlite3.Error:
+            pass
 
     def set_meta(self, key: str, value) -> None:
-        self.conn.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)",
-                          (key, value if isinstance(value, str) else json.dumps(value)))
+        self.write("INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                   (key, value if isinstance(value, str) else json.dumps(value)))
 
     def meta(self) -> dict:
         return dict(self.conn.execute("SELECT key, value FROM meta"))
 
     def add_counters(self, counters: dict) -> None:
         for name, value in counters.items():
-            self.conn.execute("INSERT INTO counters VALUES (?, ?) ON CONFLICT(name) DO UPDATE SET value = value + ?",
-                              (name, int(value), int(value)))
+            self.write("INSERT INTO counters VALUES (?, ?) ON CONFLICT(name) DO UPDATE SET value = value + ?",
+                       (name, int(value), int(value)))
 
     def counters(self) -> dict:
         return dict(self.conn.execute("SELECT name, value FROM counters"))
 
     def commit(self) -> None:
-        self.conn.commit()
+        if self.failure is not None:
+            return
+        try:
+            self.conn.commit()
+        except sqlite3.DatabaseError as exc:
+            self._failed(exc)
 
     def close(self) -> None:
-        self.conn.commit()
+        self.commit()
         self.conn.close()
 
     # --- readers -----------------------------------------------------------------------

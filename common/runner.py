@@ -13,7 +13,7 @@ from typing import Callable
 
 from base_station.node import BaseStationNode
 from common.config import Scenario
-from common.errors import TrackingError
+from common.errors import StorageError, TrackingError
 from common.keys import Keys
 from common.layout import needs_weights
 from common.messages import Control
@@ -70,6 +70,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     written = 0
     while not bus.idle:
         bus.run_until_idle(max_messages=2000)
+        if db.failure is not None:  # disk full, read-only: the file keeps what was committed
+            db.close()
+            raise StorageError(f"the run database could not be written: {db.failure}")
         if on_epoch is not None:
             while written < recorder.epochs_written:
                 on_epoch(written)
@@ -77,6 +80,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
     counters["messages_published"] = bus.stats.published
     recorder.close(counters)
+    if db.failure is not None:
+        db.close()
+        raise StorageError(f"the run database could not be written at the end of the run: {db.failure}")
     run = InMemoryRun(scenario, db, target, base, robots, recorder, bus, time.perf_counter() - t0)
     db.set_meta("wall_time", run.wall_time)
     db.set_meta("engine", "in-memory")

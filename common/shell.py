@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
-import json
 import logging
 import os
 import signal
@@ -21,7 +20,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from common import config, placement
-from common.cli import StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
+from common.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
 from common.errors import ConfigError
 from common.keys import Keys
 from common.messages import Control
@@ -73,15 +72,14 @@ def add_scenario_source_args(p: argparse.ArgumentParser) -> None:
 
 def scenario_from_shell_args(args: argparse.Namespace) -> config.Scenario:
     if args.scenario_json:
-        data = json.loads(Path(args.scenario_json).read_text())
-        return config.Scenario.from_dict(data, name=data.get("name", "custom"))
+        return config.load_json(args.scenario_json, "--scenario-json")
     from run_cluster import scenario_from_args
 
     return scenario_from_args(args)
 
 
 def node_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_source_args(p)
     add_zenoh_args(p)
     return p
@@ -176,14 +174,14 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         extra_args(p)
     args = p.parse_args(argv)
     setup_logging(args.log_level, role)
-    try:
+    try:  # every bad input: one line naming it, exit code 2 (ConfigError is a ValueError)
         scenario = scenario_from_shell_args(args)
         node_id, node = make_node(args, scenario)
+        opts = zenoh_options(args)
+        link = link_for(args, scenario, node_id) if link_for is not None else None
     except (ConfigError, ValueError) as exc:
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    opts = zenoh_options(args)
-    link = link_for(args, scenario, node_id) if link_for is not None else None
     profile_dir = os.environ.get("RT_PROFILE_DIR")  # developer aid: cProfile every node process
     if profile_dir:
         import cProfile
@@ -193,9 +191,12 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
     try:
         return run_node(role, node_id, node, scenario, opts, link=link, stop=stop,
                         after_open=after_open, after_step=after_step)
-    except ConnectionError as exc:
-        print(f"{role}: {exc}", file=sys.stderr)
+    except ConnectionError as exc:  # no router within --open-timeout
+        print(f"{role}: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_FAILED
+    except ValueError as exc:  # a Zenoh config that Zenoh refuses (common.zenoh_transport.open_session)
+        print(f"{role}: bad configuration: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     finally:
         if profile_dir:
             prof.disable()

@@ -58,7 +58,7 @@ from typing import Any, Callable
 import zenoh
 
 from common import codec, placement
-from common.cli import ZenohOptions
+from common.cli import ZenohOptions, zenoh_words
 from common.keys import DEFAULT_PREFIX
 from common.messages import (
     Consensus,
@@ -144,6 +144,11 @@ def batch_sender_threads() -> int:
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session, retrying for ``opts.open_timeout`` seconds while the router is not up yet."""
     tune_runtime()
+    try:  # a config that cannot be built is wrong input, not a router that is not up yet
+        make_config(opts)
+    except zenoh.ZError as exc:
+        raise ValueError(f"zenoh configuration{f' {opts.config_file}' if opts.config_file else ''}: "
+                         f"{zenoh_words(exc)}") from None
     deadline = time.monotonic() + opts.open_timeout
     delay = 0.02
     while True:

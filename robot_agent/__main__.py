@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 
+from common.errors import UsageError
 from common.keys import Keys
 from common.linkemu import LinkEmulator
 from common.shell import main_for
@@ -21,6 +22,8 @@ def _extra(p) -> None:
 
 
 def _make(args, scenario):
+    if not 0 <= args.id < scenario.team.n:
+        raise UsageError("--id", f"{args.id} is not a robot of this team (labels 0-{scenario.team.n - 1})")
     return args.id, RobotNode(args.id, scenario, Keys(args.prefix), rejoin=args.rejoin)
 
 

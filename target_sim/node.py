@@ -31,7 +31,7 @@ from common.keys import Keys
 from common.layout import initial_positions
 from common.messages import Control, EpochAck, Heartbeat, Measurement, Truth
 from common.transport import Outgoing, Presence
-from target_sim.schedule import deterioration_schedule
+from target_sim.schedule import deterioration_events
 
 log = logging.getLogger(__name__)
 
@@ -55,10 +55,9 @@ class TargetNode:
         self._process_rng = randomness.stream(seed, "process")
         self._det_rng = randomness.stream(seed, "deterioration")
         self._meas_rng = [randomness.robot_stream(seed, i) for i in range(n)]
-        self.schedule = deterioration_schedule(scenario, randomness.stream(seed, "schedule"))
-        self._events_by_epoch: dict[int, list[int]] = {}
-        for k, r in self.schedule:
-            self._events_by_epoch.setdefault(k, []).append(r)
+        # drawn as the epochs come (memory does not grow with T); the next event is held here
+        self._events = deterioration_events(scenario, randomness.stream(seed, "schedule"))
+        self._next_event: tuple[int, int] | None = next(self._events, None)
         self._injected: list[tuple[int, float]] = []  # operator-requested deteriorations
         self.k = -1  # last epoch emitted
         self.plan_ver = 0
@@ -205,13 +204,23 @@ class TargetNode:
         self._hb_of_k = set()
         return self.emit_epoch(self.k)
 
+    def _scheduled_at(self, k: int) -> list[int]:
+        """The robots whose sensor the schedule deteriorates at epoch k (in schedule order);
+        events of epochs before k that were never emitted are passed over."""
+        robots = []
+        while self._next_event is not None and self._next_event[0] <= k:
+            if self._next_event[0] == k:
+                robots.append(self._next_event[1])
+            self._next_event = next(self._events, None)
+        return robots
+
     def emit_epoch(self, k: int) -> Outgoing:
         """Step the truth to epoch k, apply k's deterioration events, emit truth and measurements."""
         dt = self.scenario.time.dt
         # eq. (1) with the true heading
         self.x = dynamics.step(self.x, self.u, dt, self.Q, self._process_rng)
         scale = self.scenario.deterioration.scale
-        for r in self._events_by_epoch.get(k, []):
+        for r in self._scheduled_at(k):
             self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, scale)
             self._deteriorated_k = k
         for r, s in self._injected:

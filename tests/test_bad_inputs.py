@@ -1,0 +1,299 @@
+"""Every bad input, as a user gives it on the command line: one line on stderr naming it, exit
+code 2, no traceback, nothing left running; a network problem within 5 s. And a run whose
+database cannot be written (a full file system, a file size limit): the nodes stopped, the
+database consistent, a summary of what was recorded, exit code 3."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from common import config, preflight
+from common.cluster import ClusterOptions, free_port
+from common.errors import UsageError
+
+ROOT = Path(__file__).resolve().parents[1]
+NODES = ("robot_agent", "base_station", "target_sim", "common.router")
+NETWORK_LIMIT = 5.0  # s: a network problem is reported within this
+
+
+def _leftovers(tag: str) -> list[str]:
+    """Node processes still running whose command line names ``tag`` (a run folder)."""
+    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "pgrep" not in line and any(p in line for p in NODES)]
+
+
+@dataclass
+class Outcome:
+    code: int
+    stdout: str
+    stderr: str
+    seconds: float
+
+
+def _run(argv: list[str], timeout: float = 60.0, **kw) -> Outcome:
+    t0 = time.monotonic()
+    res = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)), **kw)
+    return Outcome(res.returncode, res.stdout, res.stderr, time.monotonic() - t0)
+
+
+def _assert_one_line(o: Outcome, names: str) -> None:
+    assert "Traceback" not in o.stderr + o.stdout, o.stderr
+    lines = o.stderr.strip().splitlines()
+    assert len(lines) == 1, o.stderr
+    assert names in lines[0], lines[0]
+
+
+# --- files a case needs ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict:
+    d = tmp_path_factory.mktemp("bad")
+    (d / "binary.toml").write_bytes(bytes(range(256)) * 4)
+    (d / "folder").mkdir()
+    (d / "broken.json").write_text('{"team": {"n": 5')
+    (d / "list.json").write_text("[1, 2, 3]")
+    (d / "a-file").write_text("not a folder")
+    (d / "has-db-folder" / "run.sqlite").mkdir(parents=True)
+    (d / "zenoh.json5").write_text("{mode: 'client'}")
+    good = config.load("paper-n5", {"time": {"T": 5}})
+    (d / "good.json").write_text(json.dumps(good.to_dict()))
+    return {"dir": d, "out": str(d / "out")}
+
+
+def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
+    """name -> (run_cluster.py arguments, what the one line must name)."""
+    d = f["dir"]
+    out = ["--out", f["out"]]
+    return {
+        "scenario binary": (["--scenario", str(d / "binary.toml"), *out], "scenario"),
+        "scenario directory": (["--scenario", str(d / "folder"), *out], "scenario"),
+        "scenario-json missing": (["--scenario-json", str(d / "nope.json"), *out], "--scenario-json"),
+        "scenario-json broken": (["--scenario-json", str(d / "broken.json"), *out], "--scenario-json"),
+        "scenario-json not an object": (["--scenario-json", str(d / "list.json"), *out], "--scenario-json"),
+        "faults-file missing": (["--faults-file", str(d / "nope.txt"), *out], "--faults-file"),
+        "out is a file": (["--out", str(d / "a-file")], "--out"),
+        "out below a file": (["--out", str(d / "a-file" / "run")], "--out"),
+        "out unwritable": (["--out", "/proc/no-such-folder/run"], "--out"),
+        "out holds a folder run.sqlite": (["--out", str(d / "has-db-folder")], "--out"),
+        "out is a file, in memory": (["--in-memory", "--out", str(d / "a-file")], "--out"),
+        "port out of range": (["--port", "99999", *out], "--port"),
+        "connect unparsable": (["--connect", "tcp/127.0.0.1", *out], "--connect"),
+        "link robot out of range": (["--n", "6", "--link", "0-9=5", *out], "--link"),
+        "link bad numbers": (["--link", "0-1=fast", *out], "--link"),
+        "node log level": (["--node-log-level", "BOGUS", *out], "--node-log-level"),
+        "settle negative": (["--settle", "-1", *out], "--settle"),
+        "zenoh-config with auth": (["--zenoh-config", str(d / "zenoh.json5"), *out], "--zenoh-config"),
+        "zenoh-config missing": (["--no-auth", "--zenoh-config", str(d / "nope.json5"), *out], "--zenoh-config"),
+        "zenoh-config broken": (["--no-auth", "--zenoh-config", str(d / "broken.json"), *out], "--zenoh-config"),
+        "n beyond memory": (["--n", "1000", *out], "--force"),
+        "n not a number": (["--n", "many", *out], "--n"),
+        "T too large": (["--T", str(2 ** 63), *out], "time.T"),
+        "fault line": (["--fault", "at=5 explode robot 1", *out], "explode"),
+    }
+
+
+def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
+    d = f["dir"]
+    sj = ["--scenario-json", str(d / "good.json")]
+    return {
+        "robot id out of range": (["-m", "robot_agent", *sj, "--id", "9"], "--id"),
+        "robot scenario-json missing": (["-m", "robot_agent", "--scenario-json", str(d / "nope.json"), "--id", "0"],
+                                        "--scenario-json"),
+        "robot link out of range": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-9=5"], "0-9=5"),
+        "robot connect unparsable": (["-m", "robot_agent", *sj, "--id", "0", "--connect", "garbage"], "--connect"),
+        "base scenario-json broken": (["-m", "base_station", "--scenario-json", str(d / "broken.json")],
+                                      "--scenario-json"),
+        "base log level": (["-m", "base_station", *sj, "--log-level", "LOUD"], "--log-level"),
+        "target scenario directory": (["-m", "target_sim", "--scenario", str(d / "folder")], "scenario"),
+        "target zenoh-config broken": (["-m", "target_sim", *sj, "--zenoh-config", str(d / "broken.json")],
+                                       "zenoh configuration"),
+        "router listen unparsable": (["-m", "common.router", "--listen", "tcp/:x"], "--listen"),
+    }
+
+
+@pytest.fixture(scope="module")
+def outcomes(files) -> dict[str, Outcome]:
+    """Every case run once, three at a time (each is mostly Python's start-up)."""
+    cases = {k: (["run_cluster.py", "--quiet", *a], n) for k, (a, n) in _launcher_cases(files).items()}
+    cases.update(_node_cases(files))
+    with ThreadPoolExecutor(3) as pool:
+        futures = {name: pool.submit(_run, argv) for name, (argv, _) in cases.items()}
+        return {name: fut.result() for name, fut in futures.items()}
+
+
+LAUNCHER_CASES = list(_launcher_cases({"dir": Path("."), "out": "."}))
+NODE_CASES = list(_node_cases({"dir": Path(".")}))
+
+
+@pytest.mark.parametrize("case", LAUNCHER_CASES)
+def test_launcher_bad_input_is_one_line_and_exit_2(case, files, outcomes):
+    _, names = _launcher_cases(files)[case]
+    o = outcomes[case]
+    assert o.code == 2, (o.code, o.stderr)
+    _assert_one_line(o, names)
+    assert _leftovers(str(files["dir"])) == []
+
+
+@pytest.mark.parametrize("case", NODE_CASES)
+def test_node_shell_bad_input_is_one_line_and_exit_2(case, files, outcomes):
+    _, names = _node_cases(files)[case]
+    o = outcomes[case]
+    assert o.code == 2, (o.code, o.stderr)
+    _assert_one_line(o, names)
+
+
+def test_nothing_started_for_a_bad_input(files, outcomes):
+    """No run folder was ever begun: every case stopped before a process or a file was made."""
+    assert not Path(files["out"]).exists() or not (Path(files["out"]) / "logs").exists()
+    assert _leftovers(str(files["dir"])) == []
+
+
+# --- the network: within 5 s, not 90 ----------------------------------------------------------------
+@pytest.mark.zenoh
+def test_port_in_use_is_reported_at_once(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        o = _run(["run_cluster.py", "--quiet", "--T", "5", "--port", str(port), "--out", str(tmp_path / "run")])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "--port")
+    assert "not free" in o.stderr
+    assert o.seconds < NETWORK_LIMIT
+    assert _leftovers(str(tmp_path)) == []
+
+
+@pytest.mark.zenoh
+def test_connect_to_nowhere_is_reported_within_5s(tmp_path):
+    port = free_port()  # nobody listens there
+    o = _run(["run_cluster.py", "--quiet", "--T", "5", "--connect", f"tcp/127.0.0.1:{port}",
+              "--out", str(tmp_path / "run")])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "--connect")
+    assert "no router answers" in o.stderr
+    assert o.seconds < NETWORK_LIMIT
+    assert _leftovers(str(tmp_path)) == []
+
+
+def test_out_on_a_read_only_file_system(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    if os.geteuid() == 0:  # root writes through permissions: a read-only mount is what refuses it
+        res = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)], capture_output=True)
+        if res.returncode != 0:
+            pytest.skip(f"cannot mount a read-only tmpfs here: {res.stderr.decode().strip()}")
+    else:
+        ro.chmod(0o555)
+    try:
+        o = _run(["run_cluster.py", "--quiet", "--in-memory", "--T", "5", "--out", str(ro / "run")])
+        assert o.code == 2, o.stderr
+        _assert_one_line(o, "--out")
+        assert "Read-only file system" in o.stderr or "Permission denied" in o.stderr
+    finally:
+        if os.geteuid() == 0:
+            subprocess.run(["umount", str(ro)], capture_output=True)
+
+
+# --- limits ------------------------------------------------------------------------------------------
+def test_memory_estimate_refuses_a_team_this_machine_cannot_hold():
+    """processes x measured RSS against MemAvailable; --force (opts.force) skips the check."""
+    scen = config.load("paper-n6")
+    processes, mb = preflight.memory_estimate(scen)
+    assert processes == 6 + 4  # robots, target, base station, router, launcher
+    assert mb == 6 * preflight.ROBOT_RSS_MB + preflight.TARGET_RSS_MB + preflight.BASE_RSS_MB \
+        + preflight.ROUTER_RSS_MB + preflight.LAUNCHER_RSS_MB
+    tccg = scen.replace(reconfig={"strategy": "tccg"})
+    assert preflight.memory_estimate(tccg)[1] == mb + preflight.CVXPY_RSS_MB
+    preflight.check_memory(scen, available_mb=2 * mb)  # fits
+    with pytest.raises(UsageError, match="--force") as exc:
+        preflight.check_memory(scen, available_mb=mb)  # over 90 % of it
+    assert exc.value.field == "team.n"
+    big = scen.replace(team={"n": 1000})
+    with pytest.raises(UsageError):
+        preflight.check_memory(big, available_mb=24 * 1024)  # the 12 GB a user saw, and more
+    opts = ClusterOptions(out=Path("unused"), force=True)
+    preflight.check_cluster_options(big, opts)  # forced: no memory check (and nothing else wrong)
+    with pytest.raises(UsageError, match="team.n"):
+        preflight.check_cluster_options(big, ClusterOptions(out=Path("unused")))
+
+
+def test_mem_available_is_read_from_proc_meminfo(tmp_path):
+    f = tmp_path / "meminfo"
+    f.write_text("MemTotal:       24683520 kB\nMemFree:        2000000 kB\nMemAvailable:   20480000 kB\n")
+    assert preflight.mem_available_mb(f) == 20000.0
+    f.write_text("MemTotal: 1 kB\n")
+    assert preflight.mem_available_mb(f) is None
+
+
+# --- a run whose database cannot be written ------------------------------------------------------
+def _check_stopped_run(o: Outcome, db_path: Path, n: int, tag: str) -> int:
+    assert o.code == 3, (o.code, o.stdout[-2000:], o.stderr[-2000:])
+    assert "Traceback" not in o.stderr + o.stdout
+    lines = o.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("run stopped: the run database could not be written"), o.stderr
+    conn = sqlite3.connect(db_path)
+    try:
+        assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+        epochs = conn.execute("SELECT COUNT(*) FROM truth").fetchone()[0]
+        ks = [k for (k,) in conn.execute("SELECT k FROM truth ORDER BY k")]
+        assert ks == list(range(epochs))  # a prefix of the run, no hole
+        # every recorded epoch whole: each tracker's estimate and measurement, the centralized filter
+        assert conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0] == n * epochs
+        assert conn.execute("SELECT COUNT(*) FROM measurements").fetchone()[0] == n * epochs
+        assert conn.execute("SELECT COUNT(*) FROM centralized").fetchone()[0] == epochs
+    finally:
+        conn.close()
+    assert epochs >= 1
+    assert f"recorded before the stop: {epochs} epochs" in o.stdout
+    assert f"epochs: {epochs}   trackers: {n}" in o.stdout  # the summary of what was recorded
+    assert _leftovers(tag) == []
+    return epochs
+
+
+def test_file_size_limit_mid_run_in_memory(tmp_path):
+    """RLIMIT_FSIZE in the child (portable, no root): SQLite's write fails mid-run."""
+    out = tmp_path / "run"
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000))
+
+    o = _run(["run_cluster.py", "--in-memory", "--quiet", "--scenario", "paper-n5", "--T", "2000",
+              "--out", str(out)], preexec_fn=limit)
+    epochs = _check_stopped_run(o, out / "run.sqlite", 5, str(tmp_path))
+    assert epochs < 2000
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_full_disk_mid_run_on_zenoh_stops_the_nodes_and_keeps_the_database(tmp_path):
+    """A real full file system: a 512 KiB tmpfs (root only; skipped where mount is refused)."""
+    pytest.importorskip("zenoh")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(disk)], capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
+    try:
+        out = disk / "run"
+        o = _run(["run_cluster.py", "--quiet", "--scenario", "paper-n5", "--T", "100000", "--out", str(out)],
+                 timeout=100)
+        assert "disk is full" in o.stderr, o.stderr
+        epochs = _check_stopped_run(o, out / "run.sqlite", 5, str(tmp_path))
+        assert epochs < 100000
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)

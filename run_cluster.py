@@ -119,9 +119,9 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
                           pin_cpus=args.pin_cpus, force=args.force)
     preflight.check_cluster_options(scenario, opts)  # run_cluster checks again; here: before the bar
-    preflight.check_out(out)
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
+    preflight.check_out(out)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -136,10 +136,13 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
               f"replaced at deadlines: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
     if result.epochs and result.storage_error is None:
         db = open_existing(result.db_path)
-        summary = summarize(db)
+        # an interrupted run may hold truth but no estimate yet: nothing to summarize
+        has_estimates = db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0] > 0
+        summary = summarize(db) if has_estimates else None
         db.close()
-        print(summary.format())
-        (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
+        if summary is not None:
+            print(summary.format())
+            (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
     for rec in result.faults:
         times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
         print(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
@@ -246,6 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # a fault line that does not parse
         print(f"bad option: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as exc:  # a file the launcher writes besides the database (cluster.json, logs)
+        print(f"run failed: {exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

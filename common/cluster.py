@@ -42,6 +42,7 @@ from common import garbage, preflight
 from common import placement as placement_lib
 from common.cli import ZenohOptions
 from common.config import Scenario
+from common.errors import UsageError
 from common.keys import Keys
 from common.layout import needs_weights
 from common.messages import Control
@@ -168,10 +169,13 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
     # every option before anything starts (UsageError: one line, exit code 2)
     preflight.check_cluster_options(scenario, opts)
-    preflight.check_out(opts.out)
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
-    schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
+    preflight.check_out(opts.out)
+    try:
+        schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
+    except ValueError as exc:
+        raise UsageError("--fault", str(exc)) from None
 
     t_wall = time.perf_counter()
     out = Path(opts.out)
@@ -427,7 +431,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
             failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
-                           failures, stats, processes, counters, fault_records, notes, db.failure)
+                           failures, stats, processes, counters, fault_records, notes, storage_error=db.failure)
     db.close()
     return result
 

@@ -100,7 +100,7 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "n beyond memory": (["--n", "1000", *out], "--force"),
         "n not a number": (["--n", "many", *out], "--n"),
         "T too large": (["--T", str(2 ** 63), *out], "time.T"),
-        "fault line": (["--fault", "at=5 explode robot 1", *out], "explode"),
+        "fault line": (["--fault", "at=5 explode robot 1", *out], "--fault"),
     }
 
 

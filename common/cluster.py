@@ -240,10 +240,6 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
             _spawn(p)
-        if router is not None:  # a router that cannot listen is reported now, not after the barrier
-            why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
-            if why is not None:
-                raise _Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
         _write_state(out, scenario, opts, connect, everything, creds)
         from base_station.node import BaseStationNode
 
@@ -252,6 +248,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         # CPU; undone at the end, for every thread
         if placement.get("launcher") is not None:
             launcher_pinned = placement_lib.pin_threads([placement["launcher"]])
+        if router is not None:  # a router that cannot listen is reported now, not after the barrier
+            why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
+            if why is not None:
+                raise _Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 

@@ -124,13 +124,32 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
 
 
 @pytest.fixture(scope="module")
-def outcomes(files) -> dict[str, Outcome]:
+def busy_port():
+    """A port someone listens on (for the port-in-use case)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield s.getsockname()[1]
+
+
+NETWORK_CASES = ("port in use", "connect to nowhere")
+
+
+@pytest.fixture(scope="module")
+def outcomes(files, busy_port) -> dict[str, Outcome]:
     """Every case run once, three at a time (each is mostly Python's start-up)."""
+    out = ["--out", files["out"]]
     cases = {k: (["run_cluster.py", "--quiet", *a], n) for k, (a, n) in _launcher_cases(files).items()}
     cases.update(_node_cases(files))
+    cases["port in use"] = (["run_cluster.py", "--quiet", "--port", str(busy_port), *out], "--port")
+    cases["connect to nowhere"] = (["run_cluster.py", "--quiet", "--connect", f"tcp/127.0.0.1:{free_port()}", *out],
+                                   "--connect")
+    # the timed ones alone first (their 5 s include Python's start-up), then the rest
+    done = {name: _run(cases.pop(name)[0]) for name in NETWORK_CASES}
     with ThreadPoolExecutor(3) as pool:
         futures = {name: pool.submit(_run, argv) for name, (argv, _) in cases.items()}
-        return {name: fut.result() for name, fut in futures.items()}
+        done.update({name: fut.result() for name, fut in futures.items()})
+    return done
 
 
 LAUNCHER_CASES = list(_launcher_cases({"dir": Path("."), "out": "."}))
@@ -162,29 +181,39 @@ def test_nothing_started_for_a_bad_input(files, outcomes):
 
 # --- the network: within 5 s, not 90 ----------------------------------------------------------------
 @pytest.mark.zenoh
-def test_port_in_use_is_reported_at_once(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen()
-        port = s.getsockname()[1]
-        o = _run(["run_cluster.py", "--quiet", "--T", "5", "--port", str(port), "--out", str(tmp_path / "run")])
+def test_port_in_use_is_reported_at_once(outcomes, files):
+    o = outcomes["port in use"]
     assert o.code == 2, o.stderr
     _assert_one_line(o, "--port")
     assert "not free" in o.stderr
     assert o.seconds < NETWORK_LIMIT
-    assert _leftovers(str(tmp_path)) == []
 
 
 @pytest.mark.zenoh
-def test_connect_to_nowhere_is_reported_within_5s(tmp_path):
-    port = free_port()  # nobody listens there
-    o = _run(["run_cluster.py", "--quiet", "--T", "5", "--connect", f"tcp/127.0.0.1:{port}",
-              "--out", str(tmp_path / "run")])
+def test_connect_to_nowhere_is_reported_within_5s(outcomes, files):
+    o = outcomes["connect to nowhere"]
     assert o.code == 2, o.stderr
     _assert_one_line(o, "--connect")
     assert "no router answers" in o.stderr
     assert o.seconds < NETWORK_LIMIT
-    assert _leftovers(str(tmp_path)) == []
+    assert _leftovers(str(files["dir"])) == []
+
+
+def test_a_router_process_that_exits_is_reported_as_soon_as_it_has():
+    """The launcher's own router that cannot listen: no wait for the listen timeout."""
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(0.3); raise SystemExit(1)"])
+    try:
+        t0 = time.monotonic()
+        why = preflight.reach([f"tcp/127.0.0.1:{free_port()}"], 30.0, proc)
+        assert why == "the router exited with code 1"
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        proc.wait()
+    with socket.socket() as s:  # one that listens is reached at once
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        assert preflight.reach([f"tcp/127.0.0.1:{s.getsockname()[1]}"], 1.0) is None
+    assert preflight.reach(["udp/127.0.0.1:7447"], 1.0) is None  # nothing a TCP probe can tell
 
 
 def test_out_on_a_read_only_file_system(tmp_path):

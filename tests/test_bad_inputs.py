@@ -97,7 +97,7 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "zenoh-config with auth": (["--zenoh-config", str(d / "zenoh.json5"), *out], "--zenoh-config"),
         "zenoh-config missing": (["--no-auth", "--zenoh-config", str(d / "nope.json5"), *out], "--zenoh-config"),
         "zenoh-config broken": (["--no-auth", "--zenoh-config", str(d / "broken.json"), *out], "--zenoh-config"),
-        "n beyond memory": (["--n", "1000", *out], "--force"),
+        "n beyond memory": (["--n", "100000", *out], "--force"),  # 6.6 TB: refused on any machine
         "n not a number": (["--n", "many", *out], "--n"),
         "T too large": (["--T", str(2 ** 63), *out], "time.T"),
         "fault line": (["--fault", "at=5 explode robot 1", *out], "--fault"),
@@ -249,9 +249,9 @@ def test_memory_estimate_refuses_a_team_this_machine_cannot_hold():
     with pytest.raises(UsageError, match="--force") as exc:
         preflight.check_memory(scen, available_mb=mb)  # over 90 % of it
     assert exc.value.field == "team.n"
-    big = scen.replace(team={"n": 1000})
+    big = scen.replace(team={"n": 100_000})
     with pytest.raises(UsageError):
-        preflight.check_memory(big, available_mb=24 * 1024)  # the 12 GB a user saw, and more
+        preflight.check_memory(big, available_mb=24 * 1024)  # 6.6 TB against 24 GB
     opts = ClusterOptions(out=Path("unused"), force=True)
     preflight.check_cluster_options(big, opts)  # forced: no memory check (and nothing else wrong)
     with pytest.raises(UsageError, match="team.n"):

@@ -40,14 +40,15 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from common import garbage
+from common import garbage, preflight
 from common import placement as placement_lib
 from common.cli import ZenohOptions
 from common.config import Scenario
+from common.errors import UsageError
 from common.keys import Keys
 from common.layout import needs_weights
 from common.messages import Control
@@ -65,6 +66,8 @@ ON_DEATH = ("continue", "restart", "abort")
 RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
 RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recent restart, capped
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
+ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
+LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
 
 
 def free_port(low: int = 20000, high: int = 32000) -> int:
@@ -103,6 +106,8 @@ class ClusterOptions:
     on_death: str = "continue"  # a node process that exits on its own: continue | restart | abort
     max_restarts: int = 5  # restart: at most this many restarts of one node within RESTART_WINDOW s
     keep_credentials: bool = False  # keep <out>/zenoh (passwords, configs, plan-signing key) after the run
+    force: bool = False  # start even when the team looks too big for this machine's memory (common.preflight)
+    connect_timeout: float = preflight.CONNECT_TIMEOUT  # s for an external router (connect) to answer
 
 
 @dataclass
@@ -135,6 +140,7 @@ class ClusterResult:
     faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied (deaths too)
     notes: list = field(default_factory=list)  # what happened on purpose or was survived
     ended_early: str | None = None  # why the run could not go on (the target lost for good): exit code 3
+    storage_error: str | None = None  # the run database could not be written: the run stopped there
 
     @property
     def ok(self) -> bool:
@@ -180,7 +186,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     from common import security
     from common.zenoh_transport import ZenohTransport  # zenoh only when a cluster runs
 
-    schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
+    # every option before anything starts (UsageError: one line, exit code 2)
+    preflight.check_cluster_options(scenario, opts)
+    if opts.connect:
+        preflight.check_connect(opts.connect, opts.connect_timeout)
+    preflight.check_out(opts.out)
+    try:
+        schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
+    except ValueError as exc:
+        raise UsageError("--fault", str(exc)) from None
 
     t_wall = time.perf_counter()
     out = Path(opts.out)
@@ -221,7 +235,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         return ZenohOptions(connect=connect, config_file=config_file, prefix=opts.prefix,
                             open_timeout=opts.startup_timeout)
 
-    node_opts = opts_for("launcher")
+    node_opts = replace(opts_for("launcher"), open_timeout=min(opts.startup_timeout, LAUNCHER_OPEN_TIMEOUT))
     plan_key = plan_pubkey = plan_verifier = None
     if opts.spawn:  # plans signed with a key of this run (nodes started elsewhere bring their own flags)
         from common import signing
@@ -262,6 +276,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         # CPU; undone at the end, for every thread
         if placement.get("launcher") is not None:
             launcher_pinned = placement_lib.pin_threads([placement["launcher"]])
+        if router is not None:  # a router that cannot listen is reported now, not after the barrier
+            why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
+            if why is not None:
+                raise _Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
@@ -377,6 +395,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     injector.publish_junk(junk)
                     for key, _ in junk:
                         garbage_sent[key] = garbage_sent.get(key, 0) + 1
+                if db.failure is not None:  # disk full, read-only: nothing more can be recorded
+                    raise _Abort([f"the run database could not be written: {db.failure}"])
                 if recorder.done():
                     break
                 if recorder.ended and ended_at is None:
@@ -473,7 +493,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
             failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
-                           failures, stats, processes, counters, fault_records, notes, ended_early)
+                           failures, stats, processes, counters, fault_records, notes, ended_early, storage_error=db.failure)
     db.close()
     return result
 

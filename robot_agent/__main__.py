@@ -8,6 +8,7 @@ import logging
 import sys
 import time
 
+from common.errors import UsageError
 from common.keys import Keys
 from common.linkemu import LinkEmulator
 from common.shell import main_for
@@ -27,6 +28,8 @@ def _extra(p) -> None:
 
 
 def _make(args, scenario):
+    if not 0 <= args.id < scenario.team.n:
+        raise UsageError("--id", f"{args.id} is not a robot of this team (labels 0-{scenario.team.n - 1})")
     verifier = None
     if args.plan_pubkey:
         from common import signing

@@ -5,7 +5,8 @@ killed from outside, by pid, every 10-30 s; the team must survive every death.
     python bench/chaos.py --minutes 10 --out runs/chaos            # then a run without faults
     python bench/chaos.py --minutes 1 --baseline none --out /tmp/chaos   # a quick look
 
-The victims are drawn (seeded) from the robots, the base station and the target. Each kill is a
+The victims are drawn (seeded): a robot (any of them), the base station or the target, each kind
+with probability 1/3. Each kill is a
 plain ``os.kill(pid, SIGKILL)`` of the pid the launcher wrote into ``<out>/cluster.json``, the
 way a user's script, the OOM killer or a segfault ends a process: the launcher is not told.
 
@@ -56,7 +57,6 @@ def launch(out: Path, extra: list[str]) -> subprocess.Popen:
 
 def chaos(args, out: Path) -> tuple[subprocess.Popen, list[dict], str, str]:
     rng = random.Random(args.seed)
-    victims = ["target/0", "base/0"] + [f"robot/{i}" for i in range(args.n)]
     proc = launch(out, scenario_args(args) + ["--on-death", "restart", "--max-restarts", "10"])
     kills: list[dict] = []
     try:
@@ -71,7 +71,8 @@ def chaos(args, out: Path) -> tuple[subprocess.Popen, list[dict], str, str]:
             if time.monotonic() < next_kill:
                 time.sleep(0.1)
                 continue
-            node = rng.choice(victims)
+            role = rng.choice(("robot", "base", "target"))  # each kind as often: a third of kills hit the target
+            node = f"robot/{rng.randrange(args.n)}" if role == "robot" else f"{role}/0"
             try:
                 pid = json.loads((out / "cluster.json").read_text())["processes"][node]["pid"]
                 os.kill(pid, signal.SIGKILL)

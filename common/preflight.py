@@ -6,7 +6,7 @@ Besides the options' own ranges and formats it checks what the world has to offe
 * ``--out``: a directory this process can create and write a file in (not an existing file, a
   read-only or a full file system);
 * ``--port``: in range and free on 127.0.0.1; ``--connect``: well-formed endpoints, and a router
-  that accepts a TCP connection within ``connect_timeout`` (3 s) instead of a session that
+  that accepts a TCP connection within ``connect_timeout`` (2 s) instead of a session that
   retries for the 90 s of the startup barrier;
 * ``--n``: the processes of the team fit in this machine's available memory
   (:func:`memory_estimate` against ``MemAvailable`` of ``/proc/meminfo``), unless forced.
@@ -46,7 +46,7 @@ LAUNCHER_RSS_MB = 64
 #: start only when the estimate is below this share of MemAvailable (the rest: page cache, peaks)
 MEMORY_SHARE = 0.9
 
-CONNECT_TIMEOUT = 3.0  # s an external router has to accept a TCP connection (the report comes within 5 s)
+CONNECT_TIMEOUT = 2.0  # s an external router has to accept a TCP connection (the report comes within 5 s, start-up included)
 
 
 def mem_available_mb(meminfo: str | Path = "/proc/meminfo") -> float | None:

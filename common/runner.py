@@ -13,7 +13,7 @@ from typing import Callable
 
 from base_station.node import BaseStationNode
 from common.config import Scenario
-from common.errors import TrackingError
+from common.errors import StorageError, TrackingError
 from common.keys import Keys
 from common.layout import needs_weights
 from common.messages import Control
@@ -42,7 +42,7 @@ class InMemoryRun:
 
 def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtrip: bool = False,
                   on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None,
-                  deaths: dict[int, list[int]] | None = None) -> InMemoryRun:
+                  deaths: dict[int, list[int]] | None = None, sign: bool = True) -> InMemoryRun:
     """Run ``scenario`` to the end in this process and record it into ``db_path``.
 
     ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
@@ -50,7 +50,10 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     station's (for experiments). ``deaths`` ``{k: [robot, ...]}``: those robots die as the truth
     of epoch k goes out (their endpoint leaves the bus, their liveliness token vanishes), as a
     process killed mid-run does; the robots then hold liveliness tokens, which the other nodes
-    follow (a run without deaths declares none, so its record is unchanged).
+    follow (a run without deaths declares none, so its record is unchanged). ``sign``: the base
+    station signs its plans with a key made for this run and the robots and the recorder check
+    them, as over Zenoh (:mod:`common.signing`; ``cryptography`` is imported here, not by the
+    node logic).
     """
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
@@ -62,10 +65,16 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     keys = Keys()
     bus = InMemoryBus(roundtrip=roundtrip)
     db = RunDatabase(db_path)
-    recorder = RecorderNode(scenario, db, keys)
-    base = BaseStationNode(scenario, keys, strategy=strategy, formation=formation)
+    signer = verifier = None
+    if sign:
+        from common import signing
+
+        signer = signing.new_signer()
+        verifier = signer.verifier()
+    recorder = RecorderNode(scenario, db, keys, verifier=verifier)
+    base = BaseStationNode(scenario, keys, strategy=strategy, formation=formation, signer=signer, verifier=verifier)
     target = TargetNode(scenario, keys)
-    robots = [RobotNode(i, scenario, keys) for i in range(scenario.team.n)]
+    robots = [RobotNode(i, scenario, keys, verifier=verifier) for i in range(scenario.team.n)]
     recorder.write_initial_plan(base.plan)
     hosts = [NodeHost(recorder, bus.endpoint()), NodeHost(base, bus.endpoint()), NodeHost(target, bus.endpoint())]
     endpoints = [bus.endpoint() for _ in robots]
@@ -84,6 +93,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     written = 0
     while not bus.idle:
         bus.run_until_idle(max_messages=2000)
+        if db.failure is not None:  # disk full, read-only: the file keeps what was committed
+            db.close()
+            raise StorageError(f"the run database could not be written: {db.failure}")
         if on_epoch is not None:
             while written < recorder.epochs_written:
                 on_epoch(written)
@@ -91,6 +103,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
     counters["messages_published"] = bus.stats.published
     recorder.close(counters)
+    if db.failure is not None:
+        db.close()
+        raise StorageError(f"the run database could not be written at the end of the run: {db.failure}")
     run = InMemoryRun(scenario, db, target, base, robots, recorder, bus, time.perf_counter() - t0)
     db.set_meta("wall_time", run.wall_time)
     db.set_meta("engine", "in-memory")

@@ -129,17 +129,19 @@ def test_unsensed_preset_leaves_the_target_unsensed_for_long_stretches():
 
 # --- the paper's model records exactly what it recorded before --------------------------------
 #: sha256 of json.dumps(deterministic_contents) of these runs, recorded by the code of commit
-#: 9feeae5 (main before issue 19) on this machine (CPython 3.11.7, numpy 2.4.6, OpenBLAS)
+#: 74461ed (main before issue 19 was merged) on this machine (CPython 3.11.7, numpy 2.4.6,
+#: OpenBLAS). 9feeae5, where issue 19 branched off, recorded the same tables except two counters
+#: that came later (robot_late_plans, robot_forged_plan); its hashes were equal on the branch too.
 BEFORE_ISSUE_19 = {
     "paper-greedy": ("paper-n5", {"time": {"T": 60}, "deterioration": {"every": 20}, "run": {"seed": 3}},
-                     "38e0aab54721d6e8492d31d4fe1be65f9899511ad029973116f575a76824c440"),
+                     "9c220862b075ed9914ac633692e067648bb3f02fcdf65a72b0ea1b32b8314658"),
     "hybrid-tccg": ("paper-n5", {"time": {"T": 40}, "team": {"fusion": "hybrid"}, "deterioration": {"every": 15},
                                  "reconfig": {"strategy": "tccg"}, "formation": {"synthesize": False},
                                  "run": {"seed": 7}},
-                    "2213539d6dea1598246366e4c9f55310455c59e0342cbb5d1d35df73790f9676"),
+                    "4edb9e311ee7f21680ebe6cb2178e0c4780174f7ef5f190a72cefc783d54a31c"),
     "unsensed-line": ("paper-n6", {"time": {"T": 80}, "sensing": {"d_sen": 8.0}, "formation": {"synthesize": False},
                                    "run": {"seed": 11}},
-                      "4ebaf092f70d330b4e9558c263a9ff1c3960c2a80c96eb2c718a9c5a33d1e102"),
+                      "252c6da1eddf3cea0367c7c8fc6500d008fb8952d4a4e2e1a49d6d84016d8363"),
 }
 
 

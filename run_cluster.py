@@ -10,10 +10,12 @@
 The local cluster is one router, the target, the base station and n robots, each its own OS
 process with its own Zenoh session; this process records the run (see common/cluster.py).
 
-Exit codes: 0 the run completed; 1 the run failed (a node failed, a stall, interrupted);
+Exit codes: 0 the run completed (node deaths survived included); 1 the run failed (a stall, a time
+limit, interrupted, a node's death with --on-death abort);
 2 bad input (an option, the scenario, a file, a port, an unreachable --connect, a team too big
 for this machine without --force), reported on one line before anything starts; 3 the run could
-not go on (the run database could not be written: what was recorded is kept and summarized).
+not go on (the target died and was not restarted, the router died, or the run database could not be
+written): what was recorded is kept and summarized, the reason on one line.
 """
 
 from __future__ import annotations

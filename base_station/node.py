@@ -89,6 +89,8 @@ class BaseStationNode:
         self.presence = Presence()  # robots' liveliness tokens; .gone: the robots lost
         self.silent: set[int] = set()
         self.recovering = recover
+        self.restarted = recover  # for good: robots it never saw (dead before it started) are not live
+        self._heard: set[int] = set()  # robots whose heartbeat a restarted station has had
         self.ended = False
         self.ver_floor = 0  # the highest plan version the team runs, learnt after a restart
         # only a restarted station (recover=True) learns versions from heartbeats, and only until
@@ -181,10 +183,10 @@ class BaseStationNode:
     def _publish_repair(self, robot: int, status: str, now: float) -> Outgoing:
         t0 = time.perf_counter()
         if status == "robot_lost":
-            r = graph_repair.repair(self.plan.adjacency, self.presence.gone, self.poses,
+            r = graph_repair.repair(self.plan.adjacency, self._out(), self.poses,
                                     self.scenario.reconfig.repair_budget)
         else:
-            r = graph_repair.rejoin(self.plan.adjacency, robot, self.presence.gone, self.poses)
+            r = graph_repair.rejoin(self.plan.adjacency, robot, self._out(), self.poses)
         k = self.closed_k + 1
         ver = max(self.plan.ver, self.ver_floor) + 1
         self.plan = self._signed(Plan(ver, self._activation_epoch(), r.adjacency, r.weights, None, "repair", robot, k))
@@ -222,7 +224,18 @@ class BaseStationNode:
             return out
         return []
 
+    def _live(self) -> list[int]:
+        """Robots whose token has not vanished; to a restarted station, only those whose token or
+        heartbeat it has seen (a robot that died before it started never has a token to vanish)."""
+        return [i for i in range(self.n) if i not in self.presence.gone
+                and (not self.restarted or i in self.presence.seen or i in self._heard)]
+
+    def _out(self) -> set[int]:
+        return set(range(self.n)) - set(self._live())
+
     def _expected(self) -> set[int]:
+        """The heartbeats an epoch waits for (a robot a restarted station never heard of is waited
+        for once, until the epoch deadline makes it silent)."""
         return {i for i in range(self.n) if i not in self.presence.gone and i not in self.silent}
 
     def _close_ready(self, now: float) -> Outgoing:
@@ -239,6 +252,7 @@ class BaseStationNode:
             self.stats["ignored"] += 1
             return []
         self.silent.discard(hb.robot)
+        self._heard.add(hb.robot)
         if hb.plan_ver > max(self.plan.ver, self.ver_floor):
             if self._learning_versions:
                 self.ver_floor = hb.plan_ver  # a restarted station learns what the team runs
@@ -289,7 +303,7 @@ class BaseStationNode:
             self.events.append(report)
             return [(self.keys.event, report)]
         # the live team: robots whose token has not vanished (a dead robot is isolated in the plan)
-        live = [j for j in range(self.n) if j not in self.presence.gone]
+        live = self._live()
         problem = None
         if robot not in live:
             problem = f"robot {robot} is not alive: configuration kept"

@@ -62,7 +62,6 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
 DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has exited, during a run
-ON_DEATH = ("continue", "restart", "abort")
 RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
 RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recent restart, capped
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
@@ -139,7 +138,7 @@ class ClusterResult:
     counters: dict = field(default_factory=dict)
     faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied (deaths too)
     notes: list = field(default_factory=list)  # what happened on purpose or was survived
-    ended_early: str | None = None  # why the run could not go on (the target lost for good): exit code 3
+    ended_early: str | None = None  # why the run could not go on (target lost for good, router died): exit 3
     storage_error: str | None = None  # the run database could not be written: the run stopped there
 
     @property
@@ -309,7 +308,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         monitor_host = NodeHost(monitor, transport)
         injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)
-        deaths = _Deaths(opts, monitor, injector, faulted, token_gone)
+        deaths = injector.deaths = _Deaths(opts, monitor, injector, faulted, token_gone)
 
         def exited(every: float = 0.0) -> list[NodeProcess]:
             """The processes that exited on their own (not by a fault of ours) and were not handled;
@@ -363,12 +362,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     injector.apply(f)
                 while requests:
                     injector.request(requests.pop(0))
-                for p in exited(every=DEAD_CHECK_EVERY):
-                    if p is router:
-                        ended_early = f"the Zenoh router exited with code {p.proc.returncode} after epoch {monitor.epoch}"
-                        faulted.add(p.name)
-                        break
-                    deaths.died(p, now)
+                ended_early = deaths.sweep(exited(every=DEAD_CHECK_EVERY), now, router)
                 if ended_early:
                     break
                 deaths.restart_due(now)
@@ -415,6 +409,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         except _Abort as exc:  # the run is over; the nodes' counters are still asked for below
             failures.extend(exc.reasons)
         run_time = (last_progress if failures or ended_early else time.monotonic()) - run_start
+        # a node that died as the run ended is a death like any other, not a failure to stop
+        ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
         # let the stragglers in (heartbeats of the last epoch in realtime, acks)
         tail_end = time.monotonic() + (0.5 if realtime and not failures else 0.0)
         while time.monotonic() < tail_end:
@@ -429,8 +425,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if time.monotonic() - asked > 1.0:  # a node restarted late may not have been listening
                 transport.publish(shell_key(keys), Control("report"))
                 asked = time.monotonic()
-        missing = expected - set(stats)
-        if missing and not failures:
+        deaths.sweep(exited(), time.monotonic(), router, final=True)
+        missing = expected - set(stats) - faulted
+        if missing and not failures and not ended_early:
             failures.append(f"no counters from {sorted(missing)}")
         if not opts.spawn:
             transport.publish(shell_key(keys), Control("exit"))
@@ -461,7 +458,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if transport is not None:
                 transport.close()
             if router is not None:
-                _stop_all([router], failures)
+                _stop_all([router], [] if router.name in faulted else failures)
         finally:
             if not opts.keep_credentials:
                 _remove_credentials(out / "zenoh", failures)
@@ -481,17 +478,17 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("failures", failures)
     fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
     db.set_meta("faults", fault_records)
+    if deaths is not None:
+        notes.extend(deaths.notes)
     db.set_meta("fault_notes", notes)
     db.set_meta("recorder_stats", recorder.stats)
     if ended_early:
         db.set_meta("ended_early", ended_early)
     if deaths is not None:
-        notes.extend(deaths.notes)
         db.write_deaths([d.row() for d in deaths.records])
     db.commit()
-    if not recorder.done() and not failures and not notes and not ended_early:
-        if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
-            failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
+    if not failures and not ended_early and recorder.epochs_written < scenario.time.T:
+        failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
                            failures, stats, processes, counters, fault_records, notes, ended_early, storage_error=db.failure)
     db.close()
@@ -677,7 +674,30 @@ class _Deaths:
         self._down_since: float | None = None
         self._down = 0.0
 
-    def died(self, p: NodeProcess, now: float) -> None:
+    def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
+              final: bool = False) -> str | None:
+        """Record every process in ``gone`` (all of them, before an abort is raised); returns why
+        the run cannot go on when the router is among them. ``final``: the run is over, so nothing
+        is restarted and nothing aborts."""
+        reason, abort = None, []
+        for p in gone:
+            if p is router:
+                self.faulted.add(p.name)
+                reason = f"the Zenoh router exited with code {p.proc.returncode} after epoch {self.monitor.epoch}"
+                continue
+            try:
+                self.died(p, now, final)
+            except _Abort as exc:
+                abort += exc.reasons
+        if abort:
+            raise _Abort(abort)
+        return reason
+
+    def cancel(self, name: str) -> None:
+        """A fault took over the node (killed or restarted it): no restart of ours is due."""
+        self._due.pop(name, None)
+
+    def died(self, p: NodeProcess, now: float, final: bool = False) -> None:
         from common.faults import Fault
 
         gone_at, epoch = self.token_gone.pop(p.name, (None, self.monitor.epoch))
@@ -694,6 +714,10 @@ class _Deaths:
         log.warning("%s", d.describe())
         if p.name == "target/0":
             self._down_since = first
+        if final:
+            d.action = "none (the run was ending)"
+            self.notes.append(f"{d.describe()}: {d.action}")
+            return
         if self.opts.on_death == "abort":
             d.action = "abort"
             raise _Abort([f"{d.describe()}; --on-death abort:\n{p.tail()}"])
@@ -717,6 +741,8 @@ class _Deaths:
                 continue
             del self._due[name]
             p = self.injector.by_name[name]
+            if p.proc is not None and p.proc.poll() is None:
+                continue  # running again already (a fault restarted it)
             role, node_id = name.split("/")
             d.restart = self.monitor.applied(Fault("restart", (role, node_id), text=f"restart after death: {name}"),
                                              now, {"node": name}, robot=int(node_id) if role == "robot" else -1)
@@ -750,6 +776,7 @@ class _Injector:
         self.by_name, self.replaced, self.faulted, self.monitor = by_name, replaced, faulted, monitor
         self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
         self.restarts: dict[str, int] = {}
+        self.deaths: _Deaths | None = None  # set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
 
@@ -808,6 +835,10 @@ class _Injector:
             p = self.by_name.get(fault.node)
             if p is None or p.proc is None:
                 raise ValueError(f"{fault.node}: not started by this launcher")
+            if fault.action in ("kill", "restart") and self.deaths is not None:
+                if p.proc.poll() is not None and p.name not in self.faulted:
+                    self.deaths.died(p, now)  # it had died on its own already: that is a death too
+                self.deaths.cancel(p.name)
             if fault.action == "kill":
                 _signal(p, signal.SIGKILL)
                 p.proc.wait()
@@ -856,6 +887,8 @@ class _Injector:
                 "target": ["--resume-after", str(self.monitor.epoch)]}.get(role, [])
         p.argv = [a for a in argv if a not in ("--rejoin", "--recover")] + flag
         p.log_path = p.log_path.with_name(f"{p.name.replace('/', '_')}.restart{count}.log")
+        if self.deaths is not None:
+            self.deaths.token_gone.pop(p.name, None)  # the old process's token, not the new one's
         _spawn(p)
         self.faulted.discard(p.name)
         _write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)

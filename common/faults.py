@@ -13,7 +13,8 @@ an epoch (``40``). Actions:
 ``cont robot I|base``            SIGCONT
 ``restart robot I|base|target``  SIGKILL if running, then start it again (a robot with
                                  ``--rejoin``, the base station with ``--recover``, the target
-                                 with ``--resume-after`` the last epoch it emitted)
+                                 with ``--resume-after`` the last epoch whose truth
+                                 the launcher saw)
 ``drop I-J`` / ``restore I-J``   lose every consensus message on the link between I and J / undo
 ``delay I-J MS``                 hold every consensus message on that link MS milliseconds
 ``partition 0,1,2/3,4``          drop every link between the groups; ``heal`` restores every link

@@ -218,6 +218,12 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
     from common.linkemu import parse_link_spec
 
     n = scenario.team.n
+    on_death = getattr(opts, "on_death", "continue")
+    if on_death not in ("continue", "restart", "abort"):
+        raise UsageError("--on-death", f"must be continue, restart or abort; got {on_death!r}")
+    max_restarts = getattr(opts, "max_restarts", 0)
+    if isinstance(max_restarts, bool) or not isinstance(max_restarts, int) or max_restarts < 0:
+        raise UsageError("--max-restarts", f"must be an integer >= 0; got {max_restarts!r}")
     if opts.connect and opts.port is not None:
         raise UsageError("--port", "is the port of the launcher's own router; with --connect there is none")
     check_port(opts.port)

@@ -198,7 +198,9 @@ class TargetNode:
             out.append((self.keys.control, Control("resume", value=float(self.k))))
         present = {int(r) for r in self.presence.seen if r != "base" and r not in self.presence.gone}
         answered = bool(present) and present <= self._hb_of_k
-        if not self.lockstep or answered or now - self._resume_started >= self.pose_grace:
+        # realtime: the clock waits one period at most (lockstep: the pose grace)
+        grace = self.pose_grace if self.lockstep else self.period
+        if answered or now - self._resume_started >= grace:
             self.resuming = False
             # robots that are not there now (dead before the restart) are not waited for
             self._unposed |= set(range(len(self.R))) - present

@@ -51,3 +51,25 @@ def test_a_restarted_station_learns_the_teams_version_and_never_goes_below_it():
     out = close_epoch(node, 41, [1, 1, 9, 1], plan_vers=[3, 3, 3, 3])
     (plan,) = [m for _, m in out if isinstance(m, Plan)]
     assert plan.ver == 4
+
+
+def test_a_restarted_station_reconfigures_the_survivors_of_a_death_it_never_saw():
+    """Robot 3 died before the base station was restarted: the new station never sees its token,
+    so it cannot see it vanish; an event must still be solved over the three robots it hears."""
+    from common.graphs import line_graph, metropolis_weights
+
+    node = BaseStationNode(scenario(), recover=True)
+    adj = line_graph(4)
+    adj[3, :] = adj[:, 3] = False  # the repair plan the team holds: robot 3 isolated
+    for i in range(3):
+        node.on_liveliness(KEYS.alive("robot", i), True, 0.0)
+    node.on_message(KEYS.plan, Plan(5, 30, adj, metropolis_weights(adj), None, "repair", 3, 29), 0.0)
+    out = []
+    for k, traces in ((40, [1, 1, 1]), (41, [4, 1, 1])):
+        for i in range(3):
+            out += node.on_message(KEYS.heartbeat(i), heartbeat(k, i, traces[i], 5), 0.0)
+        out += node.on_tick(100.0 * (k - 39))  # the epoch deadline: robot 3 is not waited for
+    (plan,) = [m for _, m in out if isinstance(m, Plan) and m.strategy == "greedy"]
+    assert plan.ver == 6 and not plan.adjacency[3].any() and plan.weights[3, 3] == 1.0
+    assert plan.adjacency[0, 2]  # robot 0 linked to the survivor it was not linked to (not to 3)
+    assert [e.status for e in node.events] == ["optimal"]

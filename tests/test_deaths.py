@@ -89,12 +89,16 @@ class Launch:
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      start_new_session=True)
         self.killed: dict[str, int] = {}
+        self.last_kill_epoch = -10
 
     def pid(self, node: str) -> int:
         return json.loads((self.out / "cluster.json").read_text())["processes"][node]["pid"]
 
     def kill_at(self, node: str, epoch: int, timeout: float = 90.0) -> None:
+        """SIGKILL ``node`` once the database holds ``epoch``, and at least 10 epochs after the
+        previous kill (the database is committed every second: two kills must not coincide)."""
         end = time.monotonic() + timeout
+        epoch = max(epoch, self.last_kill_epoch + 10)
         while _last_epoch(self.out / "run.sqlite") < epoch:
             assert self.proc.poll() is None, self.finish()
             assert time.monotonic() < end, f"epoch {epoch} not reached"
@@ -102,6 +106,7 @@ class Launch:
         pid = self.pid(node)
         os.kill(pid, signal.SIGKILL)  # from outside, by pid: not through the fault path
         self.killed[node] = pid
+        self.last_kill_epoch = _last_epoch(self.out / "run.sqlite")
 
     def finish(self, timeout: float = 120.0) -> tuple[int, str, str]:
         try:
@@ -212,4 +217,18 @@ def test_abort_fails_the_run_cleanly_with_its_counters(tmp_path, mode, node):
     assert "0.00 s" not in stdout and "nan epochs/s" not in stdout and "messages: 0 published" not in stdout
     with run.db() as c:
         assert _deaths(c)[node]["action"] == "abort"
+        assert c.execute("SELECT max(k) FROM truth").fetchone()[0] >= 20
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_the_router_dies_the_run_cannot_go_on_exit_3(tmp_path):
+    run = Launch(tmp_path / "run", LOCKSTEP)
+    run.kill_at("router", 20)
+    rc, stdout, stderr = run.finish()
+    assert rc == 3, stdout + stderr
+    assert "run ended early: the Zenoh router exited with code -9" in stderr
+    assert "run FAILED" not in stderr
+    with run.db() as c:
         assert c.execute("SELECT max(k) FROM truth").fetchone()[0] >= 20

@@ -147,6 +147,7 @@ class RobotNode:
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
                       "wrong_rule": 0, "heartbeats_repeated": 0, "forged_plan": 0, "late_plans": 0}
         self.last_heartbeat: Heartbeat | None = None
+        self._plans_received = 0
 
     def subscriptions(self) -> list[str]:
         subs = [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
@@ -236,8 +237,11 @@ class RobotNode:
             return []
         if self.latest_plan is None or msg.ver > self.latest_plan.ver:
             self.latest_plan = msg
-        if msg.activate_at <= self.k:
+        first = self._plans_received == 0
+        self._plans_received += 1
+        if msg.activate_at <= self.k and not (self.rejoin and first):
             # epoch activate_at has started without it: it takes effect at the next epoch started
+            # (a rejoining robot's first plan is the team's current one, asked for: not late)
             self.stats["late_plans"] += 1
             log.info("robot %d: plan %d for epoch %d arrived during epoch %d (late)", self.id, msg.ver,
                      msg.activate_at, self.k)

@@ -799,8 +799,10 @@ class _Injector:
                                       prefix=self.opts.prefix, open_timeout=5.0)
                 self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
                 fresh = True
-            if fresh:
-                time.sleep(0.3)  # let the new sessions learn the subscribers from the router
+            if fresh:  # let the new sessions learn the subscribers from the router (and keep recording)
+                end = time.monotonic() + 0.3
+                while time.monotonic() < end:
+                    self.transport.poll(0.02)
         for idx, (key, data) in enumerate(pairs):
             name = owner.get(key, "launcher")
             (self.transport if name == "launcher" else self._members[name]).publish_raw(key, data)

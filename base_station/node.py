@@ -19,6 +19,18 @@ they are heard from. A base station started with ``recover=True`` (a restart mid
 newest plan the robots report (their plan queryables, delivered as :class:`Plan` messages), never
 issues a version at or below any version seen in a heartbeat, and closes epochs from the first
 heartbeat it hears.
+
+Plans (issue 14). With a ``signer`` (built by the shell from ``--plan-key``; :mod:`common.signing`)
+every plan this station issues is signed as it is made, and a plan recovered from the robots is
+adopted only if its signature verifies (``verifier``; counted as ``forged_plan`` otherwise).
+The activation epoch: in lockstep ``k + plan_lead`` (the next measurements wait for the plan).
+In realtime the robots do not wait, so the epoch is chosen when the plan is ready, from the
+epoch clock the heartbeats show: the first heartbeat of epoch k0 arrived at t0, after k0 began,
+so by time t the robots have started at most epoch ``k0 + 1 + floor((t - t0) * rate_hz)``; the
+plan activates ``plan_lead`` epochs after the latest epoch they may have started by the time it
+is ready, counted with a fifth of an epoch more for the message's trip (:data:`REALTIME_MARGIN`). A solve that takes longer than an
+epoch (the formation synthesis, the MISDP strategies) thus pushes the activation back instead
+of making the plan late.
 """
 
 from __future__ import annotations
@@ -43,11 +55,13 @@ log = logging.getLogger(__name__)
 
 #: Tr(R) must grow by more than this (relative) to count as a deterioration
 _TRACE_TOL = 1e-12
+#: realtime: the part of an epoch a plan is given for its trip to the robots (see the module doc)
+REALTIME_MARGIN = 0.2
 
 
 class BaseStationNode:
     def __init__(self, scenario: Scenario, keys: Keys | None = None, strategy=None, formation=None,
-                 recover: bool = False):
+                 recover: bool = False, signer=None, verifier=None):
         self.scenario = scenario
         self.keys = keys or Keys()
         self.n = scenario.team.n
@@ -60,7 +74,9 @@ class BaseStationNode:
 
             formation = FormationPlanner(scenario)
         self.formation = formation
-        self.plan = Plan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None, "initial")
+        #: Plan -> signed Plan, and Plan -> bool (common.signing); None: plans are not signed
+        self.signer, self.verifier = signer, verifier
+        self.plan = self._signed(Plan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None, "initial"))
         self.plans: list[Plan] = [self.plan]
         self.heartbeats: dict[int, dict[int, Heartbeat]] = {}
         self.last_trace_R: dict[int, float] = {}
@@ -73,18 +89,22 @@ class BaseStationNode:
         self.presence = Presence()  # robots' liveliness tokens; .gone: the robots lost
         self.silent: set[int] = set()
         self.recovering = recover
+        self.restarted = recover  # for good: robots it never saw (dead before it started) are not live
+        self._heard: set[int] = set()  # robots whose heartbeat a restarted station has had
         self.ended = False
         self.ver_floor = 0  # the highest plan version the team runs, learnt after a restart
         # only a restarted station (recover=True) learns versions from heartbeats, and only until
         # it has closed its first epoch; later, a version it did not issue is counted, not believed
         self._learning_versions = recover
         self.max_k_seen = -1
+        self._max_k_seen_at = 0.0  # when the first heartbeat of epoch max_k_seen arrived
+        self._clock = (0.0, 0.0)  # (now, perf_counter()) at the start of the handler at work
         self.poses = np.zeros((self.n, 3))
         self._first_seen: dict[int, float] = {}
         self.events: list[EventReport] = []
         self.latencies: list[float] = []  # seconds from the heartbeat that closed an epoch to its plan
         self.stats = {"ignored": 0, "late": 0, "closed_at_deadline": 0, "repairs": 0, "recovered_ver": 0,
-                      "unknown_plan_ver": 0}
+                      "unknown_plan_ver": 0, "forged_plan": 0}
 
     def subscriptions(self) -> list[str]:
         return [self.keys.all_heartbeats, self.keys.control]
@@ -97,6 +117,7 @@ class BaseStationNode:
         return self.keys.alive("robot", "*")
 
     def on_message(self, key: str, msg, now: float) -> Outgoing:
+        self._clock = (now, time.perf_counter())
         if isinstance(msg, Heartbeat):
             return self._on_heartbeat(msg, now)
         if isinstance(msg, Plan):
@@ -109,6 +130,7 @@ class BaseStationNode:
         return []
 
     def on_tick(self, now: float) -> Outgoing:
+        self._clock = (now, time.perf_counter())
         out: Outgoing = []
         for k in sorted(self.heartbeats):
             if k > self.closed_k and now - self._first_seen[k] >= self.epoch_deadline:
@@ -127,6 +149,7 @@ class BaseStationNode:
             return []
         if not 0 <= i < self.n or self.ended:
             return []
+        self._clock = (now, time.perf_counter())
         change = self.presence.update(i, alive)
         if change == "returned" or (change == "joined" and self._isolated(i)):
             # back after a death; or, to a restarted base station, present but out of the plan it holds
@@ -141,22 +164,32 @@ class BaseStationNode:
         """Robot i has no link in the current plan (a repair took it out)."""
         return self.n > 1 and not bool(np.asarray(self.plan.adjacency)[i].any())
 
-    def _activation_epoch(self) -> int:
-        """The first epoch a plan published now can reach every robot before it starts: in
-        lockstep the next epoch's measurements wait for it; in realtime the robots may be ahead."""
-        latest = self.closed_k if self.lockstep else max(self.closed_k, self.max_k_seen)
-        return latest + 1 + self.scenario.reconfig.plan_lead
+    def _activation_epoch(self, k: int | None = None) -> int:
+        """The epoch a plan published now activates at. Lockstep: ``k + plan_lead`` for a plan
+        made when closing epoch ``k`` (an event), ``closed_k + 1 + plan_lead`` otherwise (a
+        repair): the next epoch's measurements wait for it. Realtime: ``plan_lead`` epochs after
+        the latest one the robots may have started by the time it reaches them (module doc)."""
+        lead = self.scenario.reconfig.plan_lead
+        if self.lockstep:
+            return (k if k is not None else self.closed_k + 1) + lead
+        now, perf = self._clock
+        elapsed = 0.0 if self.max_k_seen < 0 else max(0.0, now + (time.perf_counter() - perf) - self._max_k_seen_at)
+        started = max(self.closed_k, self.max_k_seen) + 1 + int(elapsed * self.scenario.run.rate_hz + REALTIME_MARGIN)
+        return started + lead
+
+    def _signed(self, plan: Plan) -> Plan:
+        return self.signer(plan) if self.signer is not None else plan
 
     def _publish_repair(self, robot: int, status: str, now: float) -> Outgoing:
         t0 = time.perf_counter()
         if status == "robot_lost":
-            r = graph_repair.repair(self.plan.adjacency, self.presence.gone, self.poses,
+            r = graph_repair.repair(self.plan.adjacency, self._out(), self.poses,
                                     self.scenario.reconfig.repair_budget)
         else:
-            r = graph_repair.rejoin(self.plan.adjacency, robot, self.presence.gone, self.poses)
+            r = graph_repair.rejoin(self.plan.adjacency, robot, self._out(), self.poses)
         k = self.closed_k + 1
         ver = max(self.plan.ver, self.ver_floor) + 1
-        self.plan = Plan(ver, self._activation_epoch(), r.adjacency, r.weights, None, "repair", robot, k)
+        self.plan = self._signed(Plan(ver, self._activation_epoch(), r.adjacency, r.weights, None, "repair", robot, k))
         self.plans.append(self.plan)
         self.stats["repairs"] += 1
         note = (f"added {list(r.added)}, removed {list(r.removed)}" + ("" if r.connected else
@@ -173,6 +206,10 @@ class BaseStationNode:
                 or graphs.check_weights(msg.weights, msg.adjacency, tol=1e-6):
             self.stats["ignored"] += 1
             return []
+        if self.verifier is not None and not self.verifier(msg):
+            self.stats["forged_plan"] += 1
+            log.warning("a robot answered with plan %d, which is not signed by this station's key: ignored", msg.ver)
+            return []
         if msg.ver > self.plan.ver:
             self.plan = msg
             self.plans.append(msg)
@@ -187,7 +224,18 @@ class BaseStationNode:
             return out
         return []
 
+    def _live(self) -> list[int]:
+        """Robots whose token has not vanished; to a restarted station, only those whose token or
+        heartbeat it has seen (a robot that died before it started never has a token to vanish)."""
+        return [i for i in range(self.n) if i not in self.presence.gone
+                and (not self.restarted or i in self.presence.seen or i in self._heard)]
+
+    def _out(self) -> set[int]:
+        return set(range(self.n)) - set(self._live())
+
     def _expected(self) -> set[int]:
+        """The heartbeats an epoch waits for (a robot a restarted station never heard of is waited
+        for once, until the epoch deadline makes it silent)."""
         return {i for i in range(self.n) if i not in self.presence.gone and i not in self.silent}
 
     def _close_ready(self, now: float) -> Outgoing:
@@ -204,13 +252,15 @@ class BaseStationNode:
             self.stats["ignored"] += 1
             return []
         self.silent.discard(hb.robot)
+        self._heard.add(hb.robot)
         if hb.plan_ver > max(self.plan.ver, self.ver_floor):
             if self._learning_versions:
                 self.ver_floor = hb.plan_ver  # a restarted station learns what the team runs
             else:
                 # this station authored every version since it started: a higher one is forged
                 self.stats["unknown_plan_ver"] += 1
-        self.max_k_seen = max(self.max_k_seen, hb.k)
+        if hb.k > self.max_k_seen:
+            self.max_k_seen, self._max_k_seen_at = hb.k, now
         self.poses[hb.robot] = hb.pose
         if self.recovering:
             # a restarted base station: the team is at epoch hb.k; take up from there
@@ -253,7 +303,7 @@ class BaseStationNode:
             self.events.append(report)
             return [(self.keys.event, report)]
         # the live team: robots whose token has not vanished (a dead robot is isolated in the plan)
-        live = [j for j in range(self.n) if j not in self.presence.gone]
+        live = self._live()
         problem = None
         if robot not in live:
             problem = f"robot {robot} is not alive: configuration kept"
@@ -292,8 +342,8 @@ class BaseStationNode:
                 if note:
                     result = dataclasses.replace(result, message=f"{result.message}; {note}" if result.message else note)
                 weights = graphs.clean_weights(result.weights, result.adjacency)
-                self.plan = Plan(max(self.plan.ver, self.ver_floor) + 1, k + rc.plan_lead, result.adjacency, weights,
-                                 positions, self.strategy_name, robot, k)
+                self.plan = self._signed(Plan(max(self.plan.ver, self.ver_floor) + 1, self._activation_epoch(k),
+                                              result.adjacency, weights, positions, self.strategy_name, robot, k))
                 self.plans.append(self.plan)
                 plan_ver = self.plan.ver
                 out.append((self.keys.plan, self.plan))

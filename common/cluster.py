@@ -16,6 +16,12 @@ Security (issue 7): when the launcher starts the router it generates fresh crede
 ACL for the run (``common.security``): the router refuses sessions without a valid user, and
 each node may publish only its own keys. ``auth=False`` turns that off; ``tls=True`` adds TLS.
 
+Signed plans (issue 14): when the launcher starts the nodes it makes a fresh Ed25519 key pair
+(``common.signing``) in ``<out>/zenoh/``: the base station gets the private key's path
+(``--plan-key``), every robot the public key (``--plan-pubkey``), and the recorder here checks
+plans with it too. ``<out>/zenoh/`` (credentials, TLS files, the key) is removed when the run
+ends unless ``keep_credentials``.
+
 Faults (issue 7): ``<out>/cluster.json`` holds the process table (pids, argv, endpoints, prefix,
 the operator's credentials) for ``python -m common.faults``; the launcher applies the faults of
 ``ClusterOptions.faults`` on schedule and the ones the command line requests, and times what
@@ -34,14 +40,15 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from common import garbage
+from common import garbage, preflight
 from common import placement as placement_lib
 from common.cli import ZenohOptions
 from common.config import Scenario
+from common.errors import UsageError
 from common.keys import Keys
 from common.layout import needs_weights
 from common.messages import Control
@@ -55,10 +62,11 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
 DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has exited, during a run
-ON_DEATH = ("continue", "restart", "abort")
 RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
 RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recent restart, capped
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
+ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
+LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
 
 
 def free_port(low: int = 20000, high: int = 32000) -> int:
@@ -96,6 +104,9 @@ class ClusterOptions:
     pin_cpus: str = "auto"  # one CPU per process (common.placement): auto (when oversubscribed), on, off
     on_death: str = "continue"  # a node process that exits on its own: continue | restart | abort
     max_restarts: int = 5  # restart: at most this many restarts of one node within RESTART_WINDOW s
+    keep_credentials: bool = False  # keep <out>/zenoh (passwords, configs, plan-signing key) after the run
+    force: bool = False  # start even when the team looks too big for this machine's memory (common.preflight)
+    connect_timeout: float = preflight.CONNECT_TIMEOUT  # s for an external router (connect) to answer
     view: str | None = None  # a viewer process (issue 17): native | web | none (records only, with rrd)
     rrd: str | None = None  # the viewer records the run to this .rrd
     viewer_wait: float = 15.0  # s the launcher waits for the viewer before 'go' (then it joins late)
@@ -130,7 +141,8 @@ class ClusterResult:
     counters: dict = field(default_factory=dict)
     faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied (deaths too)
     notes: list = field(default_factory=list)  # what happened on purpose or was survived
-    ended_early: str | None = None  # why the run could not go on (the target lost for good): exit code 3
+    ended_early: str | None = None  # why the run could not go on (target lost for good, router died): exit 3
+    storage_error: str | None = None  # the run database could not be written: the run stopped there
     viewer: dict = field(default_factory=dict)  # the viewer process, when there was one (never a failure)
 
     @property
@@ -154,15 +166,20 @@ def _env() -> dict:
 
 
 def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, python: str, log_level: str,
-              link_specs: tuple[str, ...] = ()) -> list[str]:
+              link_specs: tuple[str, ...] = (), plan_key: Path | None = None,
+              plan_pubkey: str | None = None) -> list[str]:
     role, node_id = name.split("/")
     pkg = {"target": "target_sim", "base": "base_station", "robot": "robot_agent"}[role]
     argv = [python, "-m", pkg, "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
             "--log-level", log_level]
+    if role == "base" and plan_key is not None:
+        argv += ["--plan-key", str(plan_key)]
     if role == "robot":
         argv += ["--id", node_id]
         for spec in link_specs:
             argv += ["--link", spec]
+        if plan_pubkey:
+            argv += ["--plan-pubkey", plan_pubkey]
     return argv
 
 
@@ -172,7 +189,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     from common import security
     from common.zenoh_transport import ZenohTransport  # zenoh only when a cluster runs
 
-    schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
+    # every option before anything starts (UsageError: one line, exit code 2)
+    preflight.check_cluster_options(scenario, opts)
+    if opts.connect:
+        preflight.check_connect(opts.connect, opts.connect_timeout)
+    preflight.check_out(opts.out)
+    try:
+        schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
+    except ValueError as exc:
+        raise UsageError("--fault", str(exc)) from None
 
     t_wall = time.perf_counter()
     out = Path(opts.out)
@@ -213,9 +238,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         return ZenohOptions(connect=connect, config_file=config_file, prefix=opts.prefix,
                             open_timeout=opts.startup_timeout)
 
-    node_opts = opts_for("launcher")
+    node_opts = replace(opts_for("launcher"), open_timeout=min(opts.startup_timeout, LAUNCHER_OPEN_TIMEOUT))
+    plan_key = plan_pubkey = plan_verifier = None
+    if opts.spawn:  # plans signed with a key of this run (nodes started elsewhere bring their own flags)
+        from common import signing
+
+        plan_key, plan_pubkey = signing.make_keypair(out / "zenoh")
+        plan_verifier = signing.verifier_from_hex(plan_pubkey)
     nodes = [NodeProcess(name, node_argv(name, scenario_json, opts_for(name), opts.python, opts.log_level,
-                                         opts.link_specs), logs / f"{name.replace('/', '_')}.log",
+                                         opts.link_specs, plan_key, plan_pubkey), logs / f"{name.replace('/', '_')}.log",
                          cpu=placement.get(name))
              for name in names] if opts.spawn else []
     by_name = {p.name: p for p in nodes}
@@ -225,7 +256,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     viewer = None  # not in `everything`: no barrier, no death watch, no counters (common.viewer.launch)
     transport = None
     db = RunDatabase(out / "run.sqlite")
-    recorder = RecorderNode(scenario, db, keys)
+    recorder = RecorderNode(scenario, db, keys, verifier=plan_verifier)
     stats: dict[str, dict] = {}
     notes: list[str] = []
     monitor = None
@@ -236,6 +267,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     previous_handlers = _abort_on_signals()
     launcher_cpus = placement_lib.available_cpus()
     launcher_pinned = False
+    injector = None
     try:
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
@@ -253,6 +285,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         # CPU; undone at the end, for every thread
         if placement.get("launcher") is not None:
             launcher_pinned = placement_lib.pin_threads([placement["launcher"]])
+        if router is not None:  # a router that cannot listen is reported now, not after the barrier
+            why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
+            if why is not None:
+                raise _Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
@@ -278,11 +314,11 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         requests: list[Control] = []
         transport.subscribe(faultlib.request_key(keys), lambda k, m: requests.append(m))
         host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
-        monitor = faultlib.FaultMonitor(keys, n, scenario.time.T)
+        monitor = faultlib.FaultMonitor(keys, n, scenario.time.T, verifier=plan_verifier)
         monitor_host = NodeHost(monitor, transport)
         injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)
-        deaths = _Deaths(opts, monitor, injector, faulted, token_gone)
+        deaths = injector.deaths = _Deaths(opts, monitor, injector, faulted, token_gone)
 
         def exited(every: float = 0.0) -> list[NodeProcess]:
             """The processes that exited on their own (not by a fault of ours) and were not handled;
@@ -338,12 +374,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     injector.apply(f)
                 while requests:
                     injector.request(requests.pop(0))
-                for p in exited(every=DEAD_CHECK_EVERY):
-                    if p is router:
-                        ended_early = f"the Zenoh router exited with code {p.proc.returncode} after epoch {monitor.epoch}"
-                        faulted.add(p.name)
-                        break
-                    deaths.died(p, now)
+                ended_early = deaths.sweep(exited(every=DEAD_CHECK_EVERY), now, router)
                 if ended_early:
                     break
                 deaths.restart_due(now)
@@ -367,9 +398,11 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     last_commit = now
                 while garbage_at and epochs_seen >= garbage_at[0]:
                     garbage_at.pop(0)
-                    for key, data in junk:
-                        transport.publish_raw(key, data)
+                    injector.publish_junk(junk)
+                    for key, _ in junk:
                         garbage_sent[key] = garbage_sent.get(key, 0) + 1
+                if db.failure is not None:  # disk full, read-only: nothing more can be recorded
+                    raise _Abort([f"the run database could not be written: {db.failure}"])
                 if recorder.done():
                     break
                 if recorder.ended and ended_at is None:
@@ -388,6 +421,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         except _Abort as exc:  # the run is over; the nodes' counters are still asked for below
             failures.extend(exc.reasons)
         run_time = (last_progress if failures or ended_early else time.monotonic()) - run_start
+        # a node that died as the run ended is a death like any other, not a failure to stop
+        ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
         # let the stragglers in (heartbeats of the last epoch in realtime, acks)
         tail_end = time.monotonic() + (0.5 if realtime and not failures else 0.0)
         while time.monotonic() < tail_end:
@@ -402,8 +437,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if time.monotonic() - asked > 1.0:  # a node restarted late may not have been listening
                 transport.publish(shell_key(keys), Control("report"))
                 asked = time.monotonic()
-        missing = expected - set(stats)
-        if missing and not failures:
+        deaths.sweep(exited(), time.monotonic(), router, final=True)
+        missing = expected - set(stats) - faulted
+        if missing and not failures and not ended_early:
             failures.append(f"no counters from {sorted(missing)}")
         if not opts.spawn:
             transport.publish(shell_key(keys), Control("exit"))
@@ -431,11 +467,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             _stop_all([p for p in nodes if p.name in faulted], [])
             if viewer is not None:
                 viewer_launch.stop(viewer)
+            if injector is not None:
+                injector.close()
             if transport is not None:
                 transport.close()
             if router is not None:
-                _stop_all([router], failures)
+                _stop_all([router], [] if router.name in faulted else failures)
         finally:
+            if not opts.keep_credentials:
+                _remove_credentials(out / "zenoh", failures)
             if launcher_pinned:
                 placement_lib.pin_threads(launcher_cpus)
             _restore_signals(previous_handlers)
@@ -452,6 +492,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("failures", failures)
     fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
     db.set_meta("faults", fault_records)
+    if deaths is not None:
+        notes.extend(deaths.notes)
     db.set_meta("fault_notes", notes)
     db.set_meta("recorder_stats", recorder.stats)
     if viewer is not None:
@@ -459,15 +501,13 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     if ended_early:
         db.set_meta("ended_early", ended_early)
     if deaths is not None:
-        notes.extend(deaths.notes)
         db.write_deaths([d.row() for d in deaths.records])
     db.commit()
-    if not recorder.done() and not failures and not notes and not ended_early:
-        if scenario.run.mode == "lockstep" or recorder.epochs_written < scenario.time.T:
-            failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
+    if not failures and not ended_early and recorder.epochs_written < scenario.time.T:
+        failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
                            failures, stats, processes, counters, fault_records, notes, ended_early,
-                           viewer.summary() if viewer is not None else {})
+                           storage_error=db.failure, viewer=viewer.summary() if viewer is not None else {})
     db.close()
     return result
 
@@ -564,6 +604,17 @@ def _signal(p: NodeProcess, sig: int) -> None:
         pass
 
 
+def _remove_credentials(folder: Path, failures: list[str]) -> None:
+    """The run's passwords, client configs, TLS files and plan-signing key, gone with the run."""
+    import shutil
+
+    if folder.exists():
+        try:
+            shutil.rmtree(folder)
+        except OSError as exc:
+            failures.append(f"could not remove the run's credentials in {folder}: {exc}")
+
+
 def _write_state(out: Path, scenario: Scenario, opts: ClusterOptions, connect, procs, creds) -> None:
     """``<out>/cluster.json``: the process table the fault command line works from."""
     state = {
@@ -640,7 +691,30 @@ class _Deaths:
         self._down_since: float | None = None
         self._down = 0.0
 
-    def died(self, p: NodeProcess, now: float) -> None:
+    def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
+              final: bool = False) -> str | None:
+        """Record every process in ``gone`` (all of them, before an abort is raised); returns why
+        the run cannot go on when the router is among them. ``final``: the run is over, so nothing
+        is restarted and nothing aborts."""
+        reason, abort = None, []
+        for p in gone:
+            if p is router:
+                self.faulted.add(p.name)
+                reason = f"the Zenoh router exited with code {p.proc.returncode} after epoch {self.monitor.epoch}"
+                continue
+            try:
+                self.died(p, now, final)
+            except _Abort as exc:
+                abort += exc.reasons
+        if abort:
+            raise _Abort(abort)
+        return reason
+
+    def cancel(self, name: str) -> None:
+        """A fault took over the node (killed or restarted it): no restart of ours is due."""
+        self._due.pop(name, None)
+
+    def died(self, p: NodeProcess, now: float, final: bool = False) -> None:
         from common.faults import Fault
 
         gone_at, epoch = self.token_gone.pop(p.name, (None, self.monitor.epoch))
@@ -657,6 +731,10 @@ class _Deaths:
         log.warning("%s", d.describe())
         if p.name == "target/0":
             self._down_since = first
+        if final:
+            d.action = "none (the run was ending)"
+            self.notes.append(f"{d.describe()}: {d.action}")
+            return
         if self.opts.on_death == "abort":
             d.action = "abort"
             raise _Abort([f"{d.describe()}; --on-death abort:\n{p.tail()}"])
@@ -680,6 +758,8 @@ class _Deaths:
                 continue
             del self._due[name]
             p = self.injector.by_name[name]
+            if p.proc is not None and p.proc.poll() is None:
+                continue  # running again already (a fault restarted it)
             role, node_id = name.split("/")
             d.restart = self.monitor.applied(Fault("restart", (role, node_id), text=f"restart after death: {name}"),
                                              now, {"node": name}, robot=int(node_id) if role == "robot" else -1)
@@ -713,7 +793,43 @@ class _Injector:
         self.by_name, self.replaced, self.faulted, self.monitor = by_name, replaced, faulted, monitor
         self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
         self.restarts: dict[str, int] = {}
+        self.deaths: _Deaths | None = None  # set by the launcher once it follows deaths
         self.t_go = time.monotonic()
+        self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
+
+    def publish_junk(self, pairs: list[tuple[str, bytes]]) -> None:
+        """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
+        the node whose key it is, as a member with a bug would (the launcher's own may not put on
+        the team's keys; ``common.security``). Without credentials, from this session."""
+        from common import security
+        from common.zenoh_transport import ZenohTransport
+
+        owner = {}
+        if self.creds is not None:
+            for key, _ in pairs:
+                if key not in owner:
+                    name = security.owner_of(self.keys.prefix, key)
+                    owner[key] = name if name in self.creds.node_configs else "launcher"
+            fresh = False
+            for name in sorted(set(owner.values()) - {"launcher"} - set(self._members)):
+                member = ZenohOptions(connect=self.connect, config_file=str(self.creds.node_configs[name]),
+                                      prefix=self.opts.prefix, open_timeout=5.0)
+                self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
+                fresh = True
+            if fresh:  # let the new sessions learn the subscribers from the router (and keep recording)
+                end = time.monotonic() + 0.3
+                while time.monotonic() < end:
+                    self.transport.poll(0.02)
+        for idx, (key, data) in enumerate(pairs):
+            name = owner.get(key, "launcher")
+            (self.transport if name == "launcher" else self._members[name]).publish_raw(key, data)
+            if idx % 200 == 199:
+                self.transport.poll(0.005)  # let the burst drain (and keep recording)
+
+    def close(self) -> None:
+        for t in self._members.values():
+            t.close()
+        self._members.clear()
 
     def request(self, msg) -> None:
         from common import faults as faultlib
@@ -738,6 +854,10 @@ class _Injector:
             p = self.by_name.get(fault.node)
             if p is None or p.proc is None:
                 raise ValueError(f"{fault.node}: not started by this launcher")
+            if fault.action in ("kill", "restart") and self.deaths is not None:
+                if p.proc.poll() is not None and p.name not in self.faulted:
+                    self.deaths.died(p, now)  # it had died on its own already: that is a death too
+                self.deaths.cancel(p.name)
             if fault.action == "kill":
                 _signal(p, signal.SIGKILL)
                 p.proc.wait()
@@ -759,18 +879,14 @@ class _Injector:
             self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))
         elif fault.action == "garbage":
             junk = garbage.payloads(self.keys, n, s=len(self.scenario.prior.x0), seed=self.scenario.run.seed)
-            for key, data in junk:
-                self.transport.publish_raw(key, data)
+            self.publish_junk(junk)
             result["sent"] = len(junk)
         elif fault.action == "fuzz":
             from common import fuzz
 
             junk = fuzz.payloads(self.keys, n, int(fault.args[0]), s=len(self.scenario.prior.x0),
                                  seed=self.scenario.run.seed + len(self.monitor.records))
-            for idx, (key, data) in enumerate(junk):
-                self.transport.publish_raw(key, data)
-                if idx % 200 == 199:
-                    self.transport.poll(0.005)  # let the burst drain (and keep recording)
+            self.publish_junk(junk)
             result["sent"] = len(junk)
         elif fault.action == "rogue":
             result = self._rogue(fault.robot)
@@ -790,6 +906,8 @@ class _Injector:
                 "target": ["--resume-after", str(self.monitor.epoch)]}.get(role, [])
         p.argv = [a for a in argv if a not in ("--rejoin", "--recover")] + flag
         p.log_path = p.log_path.with_name(f"{p.name.replace('/', '_')}.restart{count}.log")
+        if self.deaths is not None:
+            self.deaths.token_gone.pop(p.name, None)  # the old process's token, not the new one's
         _spawn(p)
         self.faulted.discard(p.name)
         _write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)

@@ -13,13 +13,16 @@ an epoch (``40``). Actions:
 ``cont robot I|base``            SIGCONT
 ``restart robot I|base|target``  SIGKILL if running, then start it again (a robot with
                                  ``--rejoin``, the base station with ``--recover``, the target
-                                 with ``--resume-after`` the last epoch it emitted)
+                                 with ``--resume-after`` the last epoch whose truth
+                                 the launcher saw)
 ``drop I-J`` / ``restore I-J``   lose every consensus message on the link between I and J / undo
 ``delay I-J MS``                 hold every consensus message on that link MS milliseconds
 ``partition 0,1,2/3,4``          drop every link between the groups; ``heal`` restores every link
 ``deteriorate I [SCALE]``        the target adds M Mᵀ to R_I now
-``garbage``                      malformed payloads on every node key (``common.garbage``)
-``fuzz COUNT``                   COUNT random or mutated payloads on every key (``common.fuzz``)
+``garbage``                      malformed payloads on every node key (``common.garbage``), each
+                                 put with the credentials of the key's owner
+``fuzz COUNT``                   COUNT random or mutated payloads on every key (``common.fuzz``),
+                                 put the same way
 ``rogue I``                      robot I's credentials try a forged plan, another robot's
                                  heartbeat, a measurement and a 'stop'; then a session without
                                  credentials tries to join
@@ -211,8 +214,9 @@ class FaultRecord:
 class FaultMonitor:
     """Sans-I/O: timestamps what the team does after each fault (on the launcher's transport)."""
 
-    def __init__(self, keys: Keys, n: int, T: int | None = None):
+    def __init__(self, keys: Keys, n: int, T: int | None = None, verifier=None):
         self.keys = keys
+        self.verifier = verifier  # Plan -> bool (common.signing): a forged plan times nothing
         self.n = n
         self.T = T
         self.records: list[FaultRecord] = []
@@ -254,7 +258,8 @@ class FaultMonitor:
             if self.T is None or msg.k < self.T:  # a fuzzed truth must not move the clock
                 self.epoch = max(self.epoch, msg.k)
         elif isinstance(msg, Plan):
-            self.plans.setdefault(msg.ver, (now, msg))
+            if self.verifier is None or self.verifier(msg):
+                self.plans.setdefault(msg.ver, (now, msg))
         elif isinstance(msg, EventReport) and msg.strategy == "repair":
             if msg.status.startswith("robot_lost"):
                 self.out.add(msg.robot)

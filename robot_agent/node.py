@@ -17,7 +17,8 @@ Epoch k on tracker i
    ``formation.refuse_long_links`` a link longer than d_mc at this epoch carries nothing (a model
    of the radio range): both ends see the same distance, so neither sends nor waits, and the
    link's weight moves onto the diagonal as for a lost message (``consensus.combine``).
-3. Predict (eqs. 2-3, G at its own heading estimate); update with z if there is one (eqs. 4-6).
+3. Predict (eqs. 2-3, G at its own heading estimate; with ``target.model = "ekf"`` the covariance
+   with the Jacobian of the Dubins step at its estimate); update with z if there is one (eqs. 4-6).
 4. Omega_i(0) = P^-1, q_i(0) = P^-1 x. For l = 0 .. L-1: send (Omega_i(l), q_i(l)) on the link
    to every neighbour, wait for every neighbour's round-l values (or the round's deadline, when
    the robot's own value stands in), combine (eqs. 7-8).
@@ -33,6 +34,15 @@ that ACCG/TCCG optimize.
 Messages are tagged (plan version, epoch, round, sender). Ones that arrive early are buffered;
 stale ones, ones from a non-neighbour, and ones for another plan version are dropped and
 counted.
+
+Plans (issue 14). A robot given a ``verifier`` (the base station's public key, built by the
+shell from ``--plan-pubkey``; :mod:`common.signing`) drops a plan whose signature is missing or
+wrong before it is looked at any further (counted as ``forged_plan``, logged once): it never
+becomes pending, known or served. A plan that arrives after the robot has started its
+``activate_at`` epoch is *late* (counted as ``late_plans``): it takes effect at the next epoch
+the robot starts, never in the middle of an epoch's consensus rounds (every robot starts its
+epochs on the target's measurements, so the team switches at the same epoch unless a plan lands
+within the few milliseconds between their measurements).
 """
 
 from __future__ import annotations
@@ -68,7 +78,8 @@ class RobotNode:
     """One tracker. ``rejoin=True`` for a robot restarted mid-run: it starts its filter from the
     first teammate heartbeat it hears (a neighbour's estimate) instead of the prior."""
 
-    def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False):
+    def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False,
+                 verifier=None):
         n = scenario.team.n
         if not 0 <= robot_id < n:
             raise ValueError(f"robot id {robot_id} outside the team [0, {n - 1}]")
@@ -82,6 +93,7 @@ class RobotNode:
         self.H = scenario.sensing.H_matrix
         self.Q = scenario.target.Q_matrix
         self.u = scenario.target.u
+        self.model = scenario.target.model  # the prediction's covariance model: paper | ekf
         self.dt = scenario.time.dt
         self.x = np.array(scenario.prior.x0, dtype=float)
         self.s = len(self.x)  # state size: Omega is s x s
@@ -100,6 +112,9 @@ class RobotNode:
         # lockstep rounds wait for every neighbour, but never beyond lockstep_timeout (a frozen one)
         self.round_timeout = scenario.run.lockstep_timeout if self.lockstep else scenario.run.round_timeout
         self.latest_plan: Plan | None = None  # the newest plan message received (served to a new base station)
+        #: Plan -> whether the base station signed it (common.signing); None: plans are not signed
+        self.verifier = verifier
+        self._forgery_logged = False
         # fault tolerance: teammates whose liveliness token vanished, and neighbours that missed a
         # deadline (not waited for again until they are heard from); both empty in a run without faults
         self.presence = Presence()  # teammates' liveliness tokens: .gone is not waited for
@@ -130,8 +145,9 @@ class RobotNode:
         self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
-                      "wrong_rule": 0, "heartbeats_repeated": 0}
+                      "wrong_rule": 0, "heartbeats_repeated": 0, "forged_plan": 0, "late_plans": 0}
         self.last_heartbeat: Heartbeat | None = None
+        self._plans_received = 0
 
     def subscriptions(self) -> list[str]:
         subs = [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
@@ -204,6 +220,13 @@ class RobotNode:
     def _on_plan(self, msg: Plan, now: float) -> Outgoing:
         if msg.ver <= self.plan.ver or msg.ver in self.pending_plans:
             return []
+        if self.verifier is not None and not self.verifier(msg):
+            self.stats["forged_plan"] += 1
+            if not self._forgery_logged:  # once: a flood of forgeries must not flood the log
+                self._forgery_logged = True
+                log.warning("robot %d: plan %d is not signed by the base station, dropped (counted as "
+                            "forged_plan; further ones are not logged)", self.id, msg.ver)
+            return []
         if msg.adjacency.shape != (self.n, self.n) or msg.weights.shape != (self.n, self.n):
             self.stats["ignored"] += 1
             log.warning("robot %d: plan %d has the wrong team size, dropped", self.id, msg.ver)
@@ -214,6 +237,14 @@ class RobotNode:
             return []
         if self.latest_plan is None or msg.ver > self.latest_plan.ver:
             self.latest_plan = msg
+        first = self._plans_received == 0
+        self._plans_received += 1
+        if msg.activate_at <= self.k and not (self.rejoin and first):
+            # epoch activate_at has started without it: it takes effect at the next epoch started
+            # (a rejoining robot's first plan is the team's current one, asked for: not late)
+            self.stats["late_plans"] += 1
+            log.info("robot %d: plan %d for epoch %d arrived during epoch %d (late)", self.id, msg.ver,
+                     msg.activate_at, self.k)
         self.pending_plans[msg.ver] = ActivePlan(msg.ver, msg.activate_at, msg.adjacency, msg.weights, msg.positions)
         self.known_ver = max(self.known_ver, msg.ver)
         return self._try_start(now)
@@ -269,9 +300,9 @@ class RobotNode:
         self.k = k
         self._adopt_plan(k)
         self._move()
-        # eqs. (2)-(3): prediction with G at this tracker's own heading estimate
-        Bu = dynamics.input_matrix(float(self.x[2]), self.dt) @ self.u
-        x, P = kalman.predict(self.x, self.P, dynamics.F_DUBINS, self.Q, Bu)
+        # eqs. (2)-(3): prediction with G at this tracker's own heading estimate; the covariance
+        # with F or, under target.model = "ekf", the Jacobian of the step there (common.dynamics)
+        x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
         self.sensed = meas.z is not None
         if self.hybrid:
             # HCMCI (Battistelli et al. 2015): consensus on the prior information and, separately,

@@ -207,7 +207,8 @@ def test_restart_every_kind_of_node_comes_back_and_the_run_completes(tmp_path, m
 @pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("mode,node", [("lockstep", "robot/1"), ("realtime", "base/0"), ("lockstep", "target/0")])
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("node", ["robot/1", "base/0", "target/0"])
 def test_abort_fails_the_run_cleanly_with_its_counters(tmp_path, mode, node):
     run = Launch(tmp_path / "run", (LOCKSTEP if mode == "lockstep" else REALTIME) + ["--on-death", "abort"])
     run.kill_at(node, 20)

@@ -171,7 +171,7 @@ def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, pytho
     role, node_id = name.split("/")
     pkg = {"target": "target_sim", "base": "base_station", "robot": "robot_agent"}[role]
     argv = [python, "-m", pkg, "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
-            "--log-level", log_level]
+            "--log-level", log_level, "--parent-pid", str(os.getpid())]
     if role == "base" and plan_key is not None:
         argv += ["--plan-key", str(plan_key)]
     if role == "robot":

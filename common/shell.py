@@ -82,20 +82,25 @@ def node_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_source_args(p)
     add_zenoh_args(p)
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="exit (code 3) once this process's parent is no longer PID, even if this node never "
+                        "saw the launcher's liveliness token (a launcher killed during start-up)")
     return p
 
 
 def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts: ZenohOptions, *,
              link: Any = None, stop: StopFlag | None = None,
              after_open: Callable[[Any, NodeHost], None] | None = None,
-             after_step: Callable[[Any, NodeHost], None] | None = None) -> int:
-    """Run ``node`` until a signal, an ``exit`` command or the launcher's disappearance."""
+             after_step: Callable[[Any, NodeHost], None] | None = None, parent_pid: int | None = None) -> int:
+    """Run ``node`` until a signal, an ``exit`` command or the launcher's disappearance (its token
+    vanishing; with ``parent_pid``, also this process's parent no longer being that process)."""
     from common.zenoh_transport import ZenohTransport  # zenoh only in the shells
 
     stop = stop or StopFlag()
     keys = Keys(opts.prefix)
     name = f"{role}/{node_id}"
     commands: list[Control] = []
+    parent_check = 0.0
     launcher = {"seen": False, "gone": False}
 
     def on_launcher(key: str, alive: bool) -> None:
@@ -131,6 +136,12 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
                 log.warning("%s: the launcher is gone; exiting", name)
                 code = EXIT_ORPHANED
                 break
+            if parent_pid is not None and time.monotonic() >= parent_check:
+                parent_check = time.monotonic() + 0.5
+                if os.getppid() != parent_pid:
+                    log.warning("%s: the process that started it is gone; exiting", name)
+                    code = EXIT_ORPHANED
+                    break
         return code
     except Exception:
         log.exception("%s failed", name)
@@ -190,7 +201,7 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         prof.enable()
     try:
         return run_node(role, node_id, node, scenario, opts, link=link, stop=stop,
-                        after_open=after_open, after_step=after_step)
+                        after_open=after_open, after_step=after_step, parent_pid=args.parent_pid)
     except ConnectionError as exc:  # no router within --open-timeout
         print(f"{role}: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_FAILED

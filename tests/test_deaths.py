@@ -233,3 +233,41 @@ def test_the_router_dies_the_run_cannot_go_on_exit_3(tmp_path):
     assert "run FAILED" not in stderr
     with run.db() as c:
         assert c.execute("SELECT max(k) FROM truth").fetchone()[0] >= 20
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path):
+    """A launcher SIGKILLed during start-up leaves nodes that never saw its token: with
+    --parent-pid (which the launcher passes) they exit instead of waiting for ever."""
+    from common.cluster import free_port
+
+    port = free_port()
+    sc = tmp_path / "scenario.json"
+    sc.write_text(json.dumps(config.load("paper").to_dict()))
+    router = subprocess.Popen([sys.executable, "-m", "common.router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        starter = subprocess.run(
+            [sys.executable, "-c",
+             "import os, subprocess, sys; p = subprocess.Popen(sys.argv[1:] + [str(os.getpid())]); print(p.pid)",
+             sys.executable, "-m", "robot_agent", "--id", "0", "--scenario-json", str(sc),
+             "--connect", f"tcp/127.0.0.1:{port}", "--parent-pid"],
+            cwd=ROOT, capture_output=True, text=True, timeout=30)
+        pid = int(starter.stdout.strip().splitlines()[0])  # the starter has exited: the robot is an orphan
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            try:  # gone, or a zombie that nobody reaps (the orphan's new parent may not)
+                if Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z":
+                    break
+            except (FileNotFoundError, ProcessLookupError):
+                break
+            time.sleep(0.1)
+        else:
+            os.kill(pid, signal.SIGKILL)
+            pytest.fail("the orphaned robot did not exit")
+        # (run() returned once the robot closed the pipes it inherited, i.e. when it exited)
+        assert "the process that started it is gone" in starter.stderr, starter.stderr
+    finally:
+        router.terminate()
+        router.wait(10)

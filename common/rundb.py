@@ -95,22 +95,17 @@ class RunDatabase:
     # --- writing (failures end in self.failure, never in an exception) -------------------------
     def write(self, sql: str, params: tuple = ()) -> bool:
         """Execute one writing statement; False once the database has failed."""
-        if self.failure is not None:
-            return False
-        try:
-            self.conn.execute(sql, params)
-            return True
-        except sqlite3.DatabaseError as exc:
-            if isinstance(exc, _NOT_STORAGE):
-                raise
-            self._failed(exc)
-            return False
+        return self._guarded(self.conn.execute, sql, params)
 
     def write_many(self, sql: str, rows) -> bool:
+        """``write`` for many rows (one ``executemany``)."""
+        return self._guarded(self.conn.executemany, sql, rows)
+
+    def _guarded(self, call, sql: str, args) -> bool:
         if self.failure is not None:
             return False
         try:
-            self.conn.executemany(sql, rows)
+            call(sql, args)
             return True
         except sqlite3.DatabaseError as exc:
             if isinstance(exc, _NOT_STORAGE):

@@ -131,7 +131,7 @@ def _epochs_of(c: sqlite3.Connection, robot: int) -> list[int]:
     return [k for (k,) in c.execute("SELECT k FROM estimates WHERE robot = ? ORDER BY k", (robot,))]
 
 
-LOCKSTEP = ["--n", "5", "--T", "150", "--strategy", "greedy", "--seed", "4"]
+LOCKSTEP = ["--n", "5", "--T", "300", "--strategy", "greedy", "--seed", "4"]
 REALTIME = ["--n", "5", "--T", "120", "--L", "4", "--strategy", "greedy", "--seed", "4", "--mode", "realtime",
             "--rate-hz", "10", "--round-timeout", "0.02"]
 
@@ -165,7 +165,7 @@ def test_continue_a_robot_and_the_base_station_die_the_run_goes_on_then_the_targ
         assert [deaths[x]["action"] for x in ("robot/3", "base/0", "target/0")] == ["continue", "continue", "ended"]
         assert deaths["robot/3"]["detected_time"] is not None and deaths["robot/3"]["plan_ver"] >= 1
         last = c.execute("SELECT max(k) FROM truth").fetchone()[0]
-        assert 80 <= last < 150
+        assert 80 <= last < (300 if mode == "lockstep" else 120)  # ended by the kill
         # every epoch of every live robot is in the database
         for i in (0, 1, 2, 4):
             got = _epochs_of(c, i)
@@ -185,7 +185,7 @@ def test_restart_every_kind_of_node_comes_back_and_the_run_completes(tmp_path, m
     run.kill_at("target/0", 70)
     rc, stdout, stderr = run.finish()
     assert rc == 0, stdout + stderr
-    T = 150 if mode == "lockstep" else 120
+    T = 300 if mode == "lockstep" else 120
     with run.db() as c:
         deaths = _deaths(c)
         assert set(deaths) == {"robot/2", "base/0", "target/0"}

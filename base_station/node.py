@@ -143,11 +143,8 @@ class BaseStationNode:
 
     # --- faults -----------------------------------------------------------------------------
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
-        try:
-            i = int(key.rsplit("/", 1)[1])
-        except ValueError:
-            return []
-        if not 0 <= i < self.n or self.ended:
+        i = self.keys.robot_of_token(key, self.n)
+        if i is None or self.ended:
             return []
         self._clock = (now, time.perf_counter())
         change = self.presence.update(i, alive)

@@ -63,6 +63,15 @@ class Keys:
     def alive(self, role: str, node_id: int | str = 0) -> str:
         return f"{self.prefix}/alive/{role}/{node_id}"
 
+    def robot_of_token(self, key: str, n: int) -> int | None:
+        """The robot label of a liveliness key ``{p}/alive/robot/{i}``, None for any other key or
+        a label outside the team of n."""
+        head, _, label = key.rpartition("/")
+        if head != f"{self.prefix}/alive/robot" or not label.isdigit():
+            return None
+        i = int(label)
+        return i if i < n else None
+
     # --- subscriptions (wildcards) -----------------------------------------------------
     def links_to(self, receiver: int) -> str:
         return f"{self.prefix}/link/*/{receiver}"

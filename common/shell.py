@@ -24,7 +24,7 @@ from common.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, se
 from common.errors import ConfigError
 from common.keys import Keys
 from common.messages import Control
-from common.transport import NodeHost
+from common.transport import NodeHost, Presence
 
 log = logging.getLogger(__name__)
 
@@ -101,13 +101,10 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     name = f"{role}/{node_id}"
     commands: list[Control] = []
     parent_check = 0.0
-    launcher = {"seen": False, "gone": False}
+    launcher = Presence()  # the launcher's token: .gone once it was seen and has vanished
 
     def on_launcher(key: str, alive: bool) -> None:
-        if alive:
-            launcher["seen"] = True
-        elif launcher["seen"]:
-            launcher["gone"] = True
+        launcher.update("launcher", alive)
 
     # lockstep: the hot subscription through a FIFO channel (polls may return up to 50 ms late,
     # which realtime deadlines cannot afford; see common.zenoh_transport)
@@ -132,7 +129,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
                     transport.publish(stats_key(keys, role, node_id), _stats(role, node_id, node, transport))
                 elif isinstance(cmd, Control) and cmd.command == "exit":
                     stop.set()
-            if launcher["gone"]:
+            if launcher.gone:
                 log.warning("%s: the launcher is gone; exiting", name)
                 code = EXIT_ORPHANED
                 break

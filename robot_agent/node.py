@@ -165,11 +165,8 @@ class RobotNode:
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
         """A teammate's token came or went: a dead neighbour is not waited for (its weight moves
         onto the diagonal, as for a lost message) from the round in progress on."""
-        try:
-            j = int(key.rsplit("/", 1)[1])
-        except ValueError:
-            return []
-        if j == self.id or not 0 <= j < self.n:
+        j = self.keys.robot_of_token(key, self.n)
+        if j is None or j == self.id:
             return []
         if self.presence.update(j, alive) == "left" and self.in_epoch and j in self.neigh:
             return self._advance(now)

@@ -42,7 +42,7 @@ def viewer_token(prefix: str) -> str:
 def live(args: argparse.Namespace) -> int:
     from common.keys import Keys
     from common.shell import scenario_from_shell_args
-    from common.transport import NodeHost
+    from common.transport import NodeHost, Presence
     from common.viewer import rerun_sink
     from common.viewer.node import ViewerNode
 
@@ -86,13 +86,10 @@ def live(args: argparse.Namespace) -> int:
         _write_info(Path(args.info), info)
     from common.zenoh_transport import ZenohTransport
 
-    launcher = {"seen": False, "gone": False}
+    launcher = Presence()  # the launcher's token: .gone once it was seen and has vanished
 
     def on_launcher(key: str, alive: bool) -> None:
-        if alive:
-            launcher["seen"] = True
-        elif launcher["seen"]:
-            launcher["gone"] = True
+        launcher.update("launcher", alive)
 
     code = EXIT_OK
     try:
@@ -111,7 +108,7 @@ def live(args: argparse.Namespace) -> int:
         while not stop.wait(DRAIN_EVERY):  # woken per batch, not per message (a tenth of the CPU time)
             transport.poll(0.0)
             host.tick()
-            if launcher["gone"]:
+            if launcher.gone:
                 log.warning("viewer: the launcher is gone; exiting")
                 break
     except Exception:

@@ -192,7 +192,7 @@ class ViewerNode:
         return [k.truth, k.all_measurements, k.all_heartbeats, k.plan, k.event, k.control]
 
     def liveliness_watch(self) -> str:
-        return f"{self.keys.prefix}/alive/robot/*"
+        return self.keys.alive("robot", "*")
 
     def on_message(self, key: str, msg, now: float) -> Outgoing:
         T = self.scenario.time.T
@@ -223,11 +223,8 @@ class ViewerNode:
         return []
 
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
-        try:
-            i = int(key.rsplit("/", 1)[1])
-        except ValueError:
-            return []
-        if not 0 <= i < self.n or self.ended:
+        i = self.keys.robot_of_token(key, self.n)
+        if i is None or self.ended:
             return []
         if alive:
             if i in self.dead:

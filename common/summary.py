@@ -95,11 +95,13 @@ def summarize(db: RunDatabase) -> RunSummary:
 
 def plan_effect_delay(db: RunDatabase) -> dict[int, int]:
     """Per plan (ver > 0) that took effect on some robot: the largest number of epochs between its
-    ``activate_at`` and a robot's first heartbeat under it (or a later plan)."""
+    ``activate_at`` and a robot's first heartbeat under it (or a later plan), over the robots that
+    ran epoch ``activate_at`` (one that was dead then picks the plan up when it comes back: not late)."""
     out: dict[int, int] = {}
     for ver, activate_at in db.conn.execute("SELECT ver, activate_at FROM plans WHERE ver > 0 ORDER BY ver"):
         firsts = [k for (k,) in db.conn.execute(
-            "SELECT MIN(k) FROM estimates WHERE plan_ver >= ? GROUP BY robot", (ver,))]
+            "SELECT MIN(k) FROM estimates WHERE plan_ver >= ? AND robot IN "
+            "(SELECT robot FROM estimates WHERE k = ?) GROUP BY robot", (ver, activate_at))]
         if firsts:
             out[int(ver)] = int(max(firsts) - activate_at)
     return out

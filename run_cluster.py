@@ -10,7 +10,7 @@
     python run_cluster.py --rrd runs/x.rrd     # record it for replay, no viewer (in memory too)
 
 The local cluster is one router, the target, the base station and n robots, each its own OS
-process with its own Zenoh session; this process records the run (see common/cluster.py).
+process with its own Zenoh session; this process records the run (see orchestration/cluster.py).
 
 Exit codes: 0 the run completed (node deaths survived included); 1 the run failed (a stall, a time
 limit, interrupted, a node's death with --on-death abort);
@@ -29,52 +29,14 @@ import sys
 import time
 from pathlib import Path
 
-from common import config, preflight
-from common.cli import OneLineParser, endpoint_arg, log_level_arg
+from common.scenario import config
+
+from orchestration import preflight
+from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg
 from common.errors import ConfigError, StorageError, TrackingError, UsageError
+from common.scenario.flags import add_scenario_args, scenario_from_args
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
-
-
-def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
-    overrides: dict = {}
-
-    def put(section: str, key: str, value) -> None:
-        if value is not None:
-            overrides.setdefault(section, {})[key] = value
-
-    put("team", "n", args.n)
-    put("team", "L", args.L)
-    put("time", "T", args.T)
-    put("reconfig", "strategy", args.strategy)
-    put("reconfig", "n_e", args.n_e)
-    put("run", "seed", args.seed)
-    put("run", "mode", getattr(args, "mode", None))
-    put("run", "rate_hz", getattr(args, "rate_hz", None))
-    put("run", "round_timeout", getattr(args, "round_timeout", None))
-    put("link", "delay_ms", getattr(args, "delay_ms", None))
-    put("link", "jitter_ms", getattr(args, "jitter_ms", None))
-    put("link", "loss", getattr(args, "loss", None))
-    return config.load(args.scenario, overrides)
-
-
-def add_scenario_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("scenario")
-    g.add_argument("--scenario", default=None,
-                   help=f"a preset ({', '.join(config.PRESETS)}) or a TOML file; default: paper (n = 6)")
-    g.add_argument("--n", type=int, help="team size")
-    g.add_argument("--L", type=int, help="consensus rounds per epoch")
-    g.add_argument("--T", type=int, help="epochs")
-    g.add_argument("--strategy", choices=["none", "greedy", "accg", "tccg"])
-    g.add_argument("--n-e", dest="n_e", type=int, help="edge budget")
-    g.add_argument("--seed", type=int)
-    g.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (default) or realtime")
-    g.add_argument("--rate-hz", dest="rate_hz", type=float, help="realtime epoch rate")
-    g.add_argument("--round-timeout", dest="round_timeout", type=float,
-                   help="realtime deadline of one consensus round, seconds")
-    g.add_argument("--delay-ms", dest="delay_ms", type=float, help="emulated delay of every link")
-    g.add_argument("--jitter-ms", dest="jitter_ms", type=float, help="emulated jitter (uniform +-) of every link")
-    g.add_argument("--loss", type=float, help="emulated loss probability of every link")
 
 
 def _fault_file(path: str | None) -> list[str]:
@@ -88,7 +50,7 @@ def default_out() -> Path:
 def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from tqdm import tqdm
 
-    from common.runner import run_in_memory
+    from orchestration.engine import run_in_memory
 
     out = preflight.check_out(Path(args.out) if args.out else default_out())
     db_path = out / "run.sqlite"
@@ -114,12 +76,12 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
     """The viewer node of an in-memory run (issue 17), in this process: ``--rrd`` and/or ``--view``."""
     if not (args.view or args.rrd):
         return ()
-    from common.viewer import rerun_sink
-    from common.viewer.node import ViewerNode
+    from orchestration.viewer import rerun_sink
+    from orchestration.viewer.node import ViewerNode
 
     connect = None
     if args.view:
-        from common.cluster import free_port
+        from orchestration.preflight import free_port
 
         grpc_port, web_port = free_port(), free_port()
         proc = rerun_sink.start_viewer(args.view, grpc_port, web_port)
@@ -134,9 +96,9 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
 def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from tqdm import tqdm
 
-    from common.cluster import ClusterOptions, run_cluster
-    from common.summary import summarize
-    from common.rundb import open_existing
+    from orchestration.cluster import ClusterOptions, run_cluster
+    from orchestration.summary import summarize
+    from orchestration.rundb import open_existing
 
     out = Path(args.out) if args.out else default_out()
     opts = ClusterOptions(out=out, port=args.port, connect=tuple(args.connect), zenoh_config=args.zenoh_config,
@@ -204,8 +166,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
 def _stopped(reason: str, db_path: Path) -> int:
     """A run that could not go on: what the database holds (it is consistent: every write since
     the last commit was rolled back), then the reason on one line; exit code 3."""
-    from common.rundb import open_existing
-    from common.summary import summarize
+    from orchestration.rundb import open_existing
+    from orchestration.summary import summarize
 
     try:
         db = open_existing(db_path)
@@ -224,7 +186,7 @@ def _stopped(reason: str, db_path: Path) -> int:
 
 
 def _deaths_of(db_path) -> list[dict]:
-    from common.rundb import open_existing
+    from orchestration.rundb import open_existing
 
     try:
         db = open_existing(db_path)
@@ -278,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--prefix", default="rt", help="key prefix of this run (default rt)")
     z.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                    help="pin each local process to one CPU, neighbours together (auto: only when there are "
-                        "more processes than CPUs, where it is faster; see common/placement.py)")
+                        "more processes than CPUs, where it is faster; see common/transport/placement.py)")
     z.add_argument("--link", action="append", default=[], metavar="I-J=DELAY_MS[,JITTER_MS[,LOSS]]",
                    help="emulated quality of one link (repeatable); others use --delay-ms/--jitter-ms/--loss")
     z.add_argument("--settle", type=float, default=0.5, help="seconds between the startup barrier and 'go'")
@@ -293,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     f = p.add_argument_group("faults and security (issue 7)")
     f.add_argument("--fault", action="append", default=[], metavar="LINE",
                    help="a fault to inject, e.g. 'at=5s kill robot 3', 'at=40 restart base' (repeatable; "
-                        "see python -m common.faults --help)")
+                        "see python -m orchestration.faults --help)")
     f.add_argument("--faults-file", default=None, metavar="FILE", help="fault lines, one per line (# comments)")
     f.add_argument("--on-death", choices=["continue", "restart", "abort"], default="continue",
                    help="what a node process that exits on its own (a crash, a kill from outside) leads to: the "
@@ -319,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if args.view == "native":
-        from common.viewer.rerun_sink import no_display
+        from orchestration.viewer.rerun_sink import no_display
 
         if no_display(args.view):
             print(f"bad option: {no_display(args.view)}", file=sys.stderr)

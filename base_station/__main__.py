@@ -1,14 +1,14 @@
 """The base station in its own process: ``python -m base_station --scenario-json run/scenario.json
 --connect tcp/127.0.0.1:7447``. It answers plan queries (late joiners) with the current plan.
-With ``--plan-key FILE`` it signs every plan it issues (:mod:`common.signing`)."""
+With ``--plan-key FILE`` it signs every plan it issues (:mod:`common.wire.signing`)."""
 
 from __future__ import annotations
 
 import sys
 
 from base_station.node import BaseStationNode
-from common.keys import Keys
-from common.shell import main_for
+from common.wire.keys import Keys
+from common.transport.shell import main_for
 
 _served = {"ver": None}
 
@@ -18,15 +18,15 @@ def _extra(p) -> None:
                    help="a restart mid-run: recover the current plan from the team before planning")
     p.add_argument("--plan-key", default=None, metavar="FILE",
                    help="sign every plan with this Ed25519 private key (PEM, written per run by the "
-                        "launcher; common.signing); without it plans go unsigned")
+                        "launcher; common.wire.signing); without it plans go unsigned")
 
 
 def _make(args, scenario):
     signer = verifier = None
     if args.plan_key:
-        from common import signing
+        from common.wire import signing
 
-        signer = signing.load_signer(args.plan_key)  # ValueError: one line, exit 2 (common.shell)
+        signer = signing.load_signer(args.plan_key)  # ValueError: one line, exit 2 (common.transport.shell)
         verifier = signer.verifier()
     return 0, BaseStationNode(scenario, Keys(args.prefix), recover=args.recover, signer=signer, verifier=verifier)
 

@@ -52,7 +52,7 @@ from base_station.misdp import (ACCG, ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, Form
                                 MISDPResult, clean_weights, connectivity_margin, finish,
                                 objective, solve_fixed_fresh)
 from base_station.laplacian import LaplacianLeaf, LeafSolution, single_thread_blas
-from common import graphs
+from common.maths import graphs
 
 A_EDGE_MAX = 0.5  # every feasible A has A_ij <= 1/2 off the diagonal (see the module docstring)
 

@@ -998,7 +998,7 @@ def initial_formation(n: int, d_s: float, d_mc: float, d_sen, box_min, box_max, 
     FormationResult
     """
     if adjacency is None:
-        from common.graphs import line_graph
+        from common.maths.graphs import line_graph
 
         adjacency = line_graph(n)
     problem = FormationProblem(adjacency=adjacency, d_s=d_s, d_mc=d_mc, d_sen=d_sen, box_min=box_min,

@@ -29,8 +29,8 @@ import logging
 import numpy as np
 
 from base_station import formation as fm
-from common import randomness
-from common.config import Scenario
+from common.maths import randomness
+from common.scenario.config import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ def initial_formation_positions(scenario: Scenario) -> tuple[np.ndarray | None, 
     """
     key = scenario.to_json()
     if key not in _INITIAL:
-        from common.layout import initial_adjacency
+        from common.scenario.layout import initial_adjacency
 
         n = scenario.team.n
         f = scenario.formation

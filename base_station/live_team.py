@@ -19,7 +19,7 @@ import dataclasses
 import numpy as np
 
 from base_station.strategies import ReconfigRequest, ReconfigResult
-from common import graphs
+from common.maths import graphs
 
 
 def restrict(req: ReconfigRequest, members: list[int]) -> ReconfigRequest:

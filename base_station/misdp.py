@@ -48,7 +48,7 @@ import numpy as np
 from base_station import strategies
 from base_station.strategies import (ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, ReconfigRequest,
                                      ReconfigResult, invalid_result, validate_request)
-from common import graphs
+from common.maths import graphs
 
 ACCG = "accg"
 TCCG = "tccg"

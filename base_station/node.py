@@ -20,7 +20,7 @@ newest plan the robots report (their plan queryables, delivered as :class:`Plan`
 issues a version at or below any version seen in a heartbeat, and closes epochs from the first
 heartbeat it hears.
 
-Plans (issue 14). With a ``signer`` (built by the shell from ``--plan-key``; :mod:`common.signing`)
+Plans (issue 14). With a ``signer`` (built by the shell from ``--plan-key``; :mod:`common.wire.signing`)
 every plan this station issues is signed as it is made, and a plan recovered from the robots is
 adopted only if its signature verifies (``verifier``; counted as ``forged_plan`` otherwise).
 The activation epoch: in lockstep ``k + plan_lead`` (the next measurements wait for the plan).
@@ -44,12 +44,12 @@ import numpy as np
 from base_station import live_team
 from base_station import repair as graph_repair
 from base_station.strategies import ReconfigRequest, ReconfigResult, make_strategy
-from common import graphs
-from common.config import Scenario
-from common.keys import Keys
-from common.layout import initial_adjacency, initial_weights
-from common.messages import Control, EpochAck, EventReport, Heartbeat, Plan
-from common.transport import Outgoing, Presence
+from common.maths import graphs
+from common.scenario.config import Scenario
+from common.wire.keys import Keys
+from common.scenario.layout import initial_adjacency, initial_weights
+from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Plan
+from common.transport.base import Outgoing, Presence
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ class BaseStationNode:
 
             formation = FormationPlanner(scenario)
         self.formation = formation
-        #: Plan -> signed Plan, and Plan -> bool (common.signing); None: plans are not signed
+        #: Plan -> signed Plan, and Plan -> bool (common.wire.signing); None: plans are not signed
         self.signer, self.verifier = signer, verifier
         self.plan = self._signed(Plan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None, "initial"))
         self.plans: list[Plan] = [self.plan]

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import graphs
+from common.maths import graphs
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from common import graphs
+from common.maths import graphs
 
 # Result statuses. Every strategy returns one of these, never a raw solver status.
 OPTIMAL = "optimal"  # proven optimal (exact solvers) or the rule's unique answer (greedy)

@@ -12,10 +12,10 @@ A: the per-round contraction factor of consensus.
 
 Why nonnegative weights and a positive diagonal: both fusion rules need every round to be a
 convex combination (covariance intersection stays consistent, Omega stays positive definite),
-and the rest of the code requires diag(A) > 0 (:func:`common.graphs.check_weights`). Xiao and
+and the rest of the code requires diag(A) > 0 (:func:`common.maths.graphs.check_weights`). Xiao and
 Boyd's FDLA variant with negative weights can mix faster but is not a valid consensus matrix here.
 
-The answer is projected onto the graph's support with :func:`common.graphs.clean_weights`
+The answer is projected onto the graph's support with :func:`common.maths.graphs.clean_weights`
 (exact zeros off the support, unit row sums). Metropolis weights are feasible, so the optimum is
 never worse than them; if round-off makes the cleaned answer worse, the Metropolis weights are
 returned instead (and the result says so).
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from common import graphs
+from common.maths import graphs
 
 #: default lower bound on diag(A); small, so it only excludes a zero diagonal
 DIAG_EPS = 1e-3
@@ -142,7 +142,7 @@ def resolve_initial_weights(scenario):
     robots included, reads the same matrix from the scenario and no robot ever imports cvxpy.
     A scenario that needs nothing is returned unchanged.
     """
-    from common.layout import initial_adjacency, needs_weights
+    from common.scenario.layout import initial_adjacency, needs_weights
 
     if not needs_weights(scenario):
         return scenario

@@ -25,12 +25,13 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_zenoh_raw import run_bench  # noqa: E402
 
-from common import config  # noqa: E402
-from common.cluster import ClusterOptions, free_port, run_cluster  # noqa: E402
+from common.scenario import config  # noqa: E402
+from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
+from orchestration.preflight import free_port  # noqa: E402
 
 
 def measure(n: int, T: int, L: int = 15, raw_rounds: int = 2000, pin_cpus: str = "auto") -> dict:
-    # every rate with the same placement of processes on CPUs (common.placement)
+    # every rate with the same placement of processes on CPUs (common.transport.placement)
     raw = run_bench(n=n, degree=2, rounds=raw_rounds, warmup=100, port=free_port(), pin_cpus=pin_cpus)
     layer = run_bench(n=n, degree=2, rounds=raw_rounds, warmup=100, port=free_port(), layer="transport",
                       pin_cpus=pin_cpus)
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--T", type=int, default=None, help="epochs (default: 200 for n <= 10, 80 up to 30, else 40)")
     ap.add_argument("--L", type=int, default=15)
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
-                    help="placement of every process on CPUs, for all three rates (common.placement)")
+                    help="placement of every process on CPUs, for all three rates (common.transport.placement)")
     args = ap.parse_args(argv)
     print("| n | epochs/s (lockstep, L = %d) | raw rounds/s (line graph) | ratio (epochs/s x L / raw) "
           "| lean rounds/s (codec + combine, one function) | transport-layer rounds/s (codec, no maths) "

@@ -32,8 +32,12 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from common import codec, config, consensus  # noqa: E402
-from common.messages import Consensus, Measurement  # noqa: E402
+from common.wire import codec  # noqa: E402
+
+from common.scenario import config
+
+from common.maths import consensus
+from common.wire.messages import Consensus, Measurement  # noqa: E402
 from robot_agent.node import RobotNode  # noqa: E402
 
 

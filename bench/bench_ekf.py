@@ -3,14 +3,14 @@
     python bench/bench_ekf.py                 # 20 seeds (0..19), T = 300: the acceptance numbers
     python bench/bench_ekf.py --seeds 8 --T 150
 
-Every number comes from the real engine (:func:`common.runner.run_in_memory`). Scenario: the
+Every number comes from the real engine (:func:`orchestration.engine.run_in_memory`). Scenario: the
 ``unsensed`` preset (paper-n6, d_sen = 8, the team held on its line; nobody senses the target for
 two stretches of about 95 epochs per lap), seeds 0..S-1, each seed run under both prediction
 models (``target.model``) and both fusion rules (``team.fusion``).
 
-Consistency, as elsewhere in the repository (:func:`common.metrics.anees`): the NEES averaged
+Consistency, as elsewhere in the repository (:func:`common.maths.metrics.anees`): the NEES averaged
 over the S runs at each epoch (Bar-Shalom's ANEES), then over the epochs, against the chi-square
-95 % band of an S-run average of 4-dof NEES (:func:`common.metrics.nees_band`). Two sets of
+95 % band of an S-run average of 4-dof NEES (:func:`common.maths.metrics.nees_band`). Two sets of
 epochs: the whole run, and the unsensed stretches (the epochs at which no robot sensed the
 target in any of the S runs). "Worst tracker": the tracker with the largest ANEES.
 
@@ -36,7 +36,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import config, metrics  # noqa: E402
+from common.scenario import config  # noqa: E402
+
+from common.maths import metrics
 
 MODELS = ("paper", "ekf")
 RULES = ("paper", "hybrid")
@@ -49,7 +51,7 @@ def scenario(seed: int, model: str, rule: str, T: int) -> config.Scenario:
 
 def one_run(args: tuple) -> dict:
     """One run in memory: its NEES and sensed series (T x n floats)."""
-    from common.runner import run_in_memory
+    from orchestration.engine import run_in_memory
 
     seed, model, rule, T = args
     t0 = time.perf_counter()

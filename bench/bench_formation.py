@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from base_station import formation as fm  # noqa: E402
-from common.graphs import line_graph  # noqa: E402
+from common.maths.graphs import line_graph  # noqa: E402
 
 
 def problem_for(n: int, rng: np.random.Generator) -> fm.FormationProblem:

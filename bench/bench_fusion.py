@@ -3,14 +3,14 @@
     python bench/bench_fusion.py                     # B3 (n = 5, 7, 20) and the n = 7 acceptance
     python bench/bench_fusion.py --quick             # fewer seeds, T = 150
 
-Every number comes from the real engine (:func:`common.runner.run_in_memory`): the same node
+Every number comes from the real engine (:func:`orchestration.engine.run_in_memory`): the same node
 code that runs over Zenoh. Scenario: the paper preset for the team size, line graph, L = 15,
 reconfiguration ``none`` (the graph stays a line), random deterioration every 50 epochs.
 
 Metrics, per run: ratio = mean over epochs of max_i Tr(P_i) / Tr(P_centralized). Consistency:
 per tracker, the Monte-Carlo ANEES (NEES averaged over the seeds at each epoch, Bar-Shalom's
 ANEES), then averaged over the run, against the chi-square 95 % band of an S-seed average
-(:func:`common.metrics.nees_band` with S samples of dimension 4). Averaging over seeds first keeps
+(:func:`common.maths.metrics.nees_band` with S samples of dimension 4). Averaging over seeds first keeps
 the samples independent; epochs of one run are correlated, so a band that counted them as
 independent samples would be far too narrow. The run average of the ANEES is itself less spread
 than one epoch's, so the band is lenient on a small bias: the report gives the pooled mean NEES
@@ -35,7 +35,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import config, metrics  # noqa: E402
+from common.scenario import config  # noqa: E402
+
+from common.maths import metrics
 
 RULES = (("paper", "metropolis"), ("hybrid", "metropolis"), ("hybrid", "fastest"))
 
@@ -52,7 +54,7 @@ def scenario(n: int, seed: int, rule: str, weights: str, T: int, L: int = 15, sc
 
 def one_run(args: tuple) -> dict:
     """Run one scenario in memory; return its per-epoch series (small: T x n floats)."""
-    from common.runner import run_in_memory
+    from orchestration.engine import run_in_memory
 
     n, seed, rule, weights, T, L, scale, strategy = args
     t0 = time.perf_counter()

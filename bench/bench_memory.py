@@ -21,13 +21,15 @@ if str(ROOT) not in sys.path:  # runnable from a checkout without installing, li
 
 import numpy as np  # noqa: E402
 
-from common import config, graphs  # noqa: E402
-from common.fusion import TeamFilter  # noqa: E402
-from common.runner import run_in_memory  # noqa: E402
+from common.scenario import config  # noqa: E402
+
+from common.maths import graphs
+from common.maths.fusion import TeamFilter  # noqa: E402
+from orchestration.engine import run_in_memory  # noqa: E402
 
 
 def matrix_form_epochs_per_s(s: config.Scenario, T: int) -> float:
-    """The same team filter as matrix operations (common.fusion.TeamFilter, paper rule)."""
+    """The same team filter as matrix operations (common.maths.fusion.TeamFilter, paper rule)."""
     n, L = s.team.n, s.team.L
     rng = np.random.default_rng(0)
     A = graphs.metropolis_weights(graphs.line_graph(n))

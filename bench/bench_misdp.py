@@ -26,7 +26,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from base_station import misdp  # noqa: E402
 from base_station.bnb import BranchAndBound  # noqa: E402
-from common import graphs  # noqa: E402
+from common.maths import graphs  # noqa: E402
 from tests.test_misdp import random_omegas  # noqa: E402  (the tests' instance generator)
 
 

@@ -6,7 +6,7 @@ with no filter work: publish a consensus-sized payload (Omega 4x4 and q, 160 byt
 to each neighbour on its link key, then wait until every neighbour's message of that round
 has arrived. Messages are handled as the project's transport handles a node's hot subscription
 in lockstep (zenoh pushes them into a FIFO channel that the main thread drains; see
-common.zenoh_transport), without the codec or any maths.
+common.transport.zenoh_transport), without the codec or any maths.
 
     python bench/bench_zenoh_raw.py --n 7 --degree 2 --rounds 2000
 
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from common.cli import StopFlag, ZenohOptions  # noqa: E402
+from common.transport.cli import StopFlag, ZenohOptions  # noqa: E402
 
 PREFIX = "bench"
 _HEADER = struct.Struct("<IH")  # round, sender
@@ -56,7 +56,7 @@ def _joined(i: int, nbrs: list[int], opts: ZenohOptions, settle: float):
     Everything is undeclared and the session closed on the way out."""
     import zenoh
 
-    from common.zenoh_transport import batch_sender_threads, open_session
+    from common.transport.zenoh_transport import batch_sender_threads, open_session
 
     stop = StopFlag()
     session = open_session(opts)
@@ -133,8 +133,9 @@ def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: Zen
     function: each received message through ``codec.decode_flat`` and a key check, the round's
     pairs through ``consensus.combine_flat``, the next round's messages through ``codec.encode``.
     No ZenohTransport, no node logic: what a round costs with those layers gone (a ceiling)."""
-    from common import codec, consensus
-    from common.messages import Consensus
+    from common.wire import codec
+    from common.maths import consensus
+    from common.wire.messages import Consensus
 
     nbrs = neighbours(i, n, degree)
     with _joined(i, nbrs, opts, settle) as joined:
@@ -174,8 +175,8 @@ def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts
     checks in the callback, dispatch in poll) and codec-encoded Consensus messages; no maths."""
     import numpy as np
 
-    from common.messages import Consensus
-    from common.zenoh_transport import ZenohTransport
+    from common.wire.messages import Consensus
+    from common.transport.zenoh_transport import ZenohTransport
 
     stop = StopFlag()
     nbrs = neighbours(i, n, degree)
@@ -254,11 +255,11 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
     """Start a router and n clients, run the rounds, return {'rounds_per_s', ...}; kills everything.
 
     ``pin_cpus``: the processes are placed on CPUs as the cluster places its own
-    (common.placement: worker i where robot i goes), so both rates are measured alike."""
+    (common.transport.placement: worker i where robot i goes), so both rates are measured alike."""
     import zenoh
 
-    from common import placement
-    from common.zenoh_transport import open_session
+    from common.transport import placement
+    from common.transport.zenoh_transport import open_session
 
     cpus = placement.available_cpus()
     plan = placement.cpu_plan(n, cpus, pin_cpus)
@@ -270,7 +271,7 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
     pinned = False
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     try:
-        procs.append(subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint],
+        procs.append(subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", endpoint],
                                       cwd=ROOT, env=env, stdout=out, stderr=out, start_new_session=True))
         placement.pin(procs[-1].pid, plan.get("router"))
         for i in range(n):
@@ -305,8 +306,8 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
                     continue
                 (alive.add if up else alive.discard)(key)
             time.sleep(settle)
-            from common import codec
-            from common.messages import Control
+            from common.wire import codec
+            from common.wire.messages import Control
 
             # a real Control message: the transport-layer workers decode it, raw workers ignore it
             session.put(f"{PREFIX}/go", codec.encode(Control("go")), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -359,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
                          "combine's work of a robot's round, in one function; transport: through ZenohTransport "
                          "and the codec with Consensus messages, no maths")
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
-                    help="place the processes on CPUs as the cluster does (common.placement)")
+                    help="place the processes on CPUs as the cluster does (common.transport.placement)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)

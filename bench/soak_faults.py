@@ -26,9 +26,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import config  # noqa: E402
-from common.cluster import ClusterOptions, run_cluster  # noqa: E402
-from common.rundb import open_existing  # noqa: E402
+from common.scenario import config  # noqa: E402
+from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
+from orchestration.rundb import open_existing  # noqa: E402
 
 
 def schedule(minutes: float, n: int, seed: int, every: float = 30.0) -> tuple[list[str], list[tuple[int, float, float]]]:

@@ -1,6 +1,6 @@
 """A tracker in its own process: ``python -m robot_agent --id 3 --scenario-json run/scenario.json
 --connect tcp/127.0.0.1:7447``. Never imports cvxpy (the solvers live in the base station).
-With ``--plan-pubkey HEX`` it drops plans the base station did not sign (:mod:`common.signing`)."""
+With ``--plan-pubkey HEX`` it drops plans the base station did not sign (:mod:`common.wire.signing`)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import sys
 import time
 
 from common.errors import UsageError
-from common.keys import Keys
-from common.linkemu import LinkEmulator
-from common.shell import main_for
+from common.wire.keys import Keys
+from common.transport.linkemu import LinkEmulator
+from common.transport.shell import main_for
 from robot_agent.node import RobotNode
 
 
@@ -24,7 +24,7 @@ def _extra(p) -> None:
                         "other links use the scenario's [link] table")
     p.add_argument("--plan-pubkey", default=None, metavar="HEX",
                    help="the base station's Ed25519 public key (64 hex digits): plans not signed by it "
-                        "are dropped (common.signing); without it plans are not checked")
+                        "are dropped (common.wire.signing); without it plans are not checked")
 
 
 def _make(args, scenario):
@@ -32,9 +32,9 @@ def _make(args, scenario):
         raise UsageError("--id", f"{args.id} is not a robot of this team (labels 0-{scenario.team.n - 1})")
     verifier = None
     if args.plan_pubkey:
-        from common import signing
+        from common.wire import signing
 
-        verifier = signing.verifier_from_hex(args.plan_pubkey)  # ValueError: one line, exit 2 (common.shell)
+        verifier = signing.verifier_from_hex(args.plan_pubkey)  # ValueError: one line, exit 2 (common.transport.shell)
     return args.id, RobotNode(args.id, scenario, Keys(args.prefix), rejoin=args.rejoin, verifier=verifier)
 
 
@@ -47,9 +47,9 @@ _link_faults: list = []
 
 def _ask_for_plan(transport, host) -> None:
     """A late joiner asks the base station for the current plan instead of waiting for a push.
-    Also listens for link faults (``common.faults``), applied to this robot's link emulator."""
+    Also listens for link faults (``orchestration.faults``), applied to this robot's link emulator."""
     keys = host.node.keys
-    from common.faults import link_key
+    from orchestration.faults import link_key
 
     transport.subscribe(link_key(keys), lambda k, m: _link_faults.append(m))
     try:
@@ -76,7 +76,7 @@ def _apply_link_faults(transport, host) -> None:
         if getattr(msg, "command", None) != "link":
             continue
         if transport.link is None:
-            from common.config import Link
+            from common.scenario.config import Link
 
             transport.link = LinkEmulator(host.node.id, Link())
         try:

@@ -24,7 +24,7 @@ Epoch k on tracker i
    the robot's own value stands in), combine (eqs. 7-8).
 5. x = Omega(L)^-1 q(L), P = Omega(L)^-1; publish the heartbeat.
 
-With ``team.fusion = "hybrid"`` (HCMCI, :mod:`common.fusion`) steps 3-5 change: round 0 holds
+With ``team.fusion = "hybrid"`` (HCMCI, :mod:`common.maths.fusion`) steps 3-5 change: round 0 holds
 the *prior* information P_pred^-1, P_pred^-1 x_pred, the measurement information H^T R^-1 H,
 H^T R^-1 z (zero when not sensed) and the sensed indicator; the rounds combine all of them with
 the same weights; the posterior is Omega = Omega^p(L) + w dOmega(L), q likewise. The heartbeat's
@@ -36,7 +36,7 @@ stale ones, ones from a non-neighbour, and ones for another plan version are dro
 counted.
 
 Plans (issue 14). A robot given a ``verifier`` (the base station's public key, built by the
-shell from ``--plan-pubkey``; :mod:`common.signing`) drops a plan whose signature is missing or
+shell from ``--plan-pubkey``; :mod:`common.wire.signing`) drops a plan whose signature is missing or
 wrong before it is looked at any further (counted as ``forged_plan``, logged once): it never
 becomes pending, known or served. A plan that arrives after the robot has started its
 ``activate_at`` epoch is *late* (counted as ``late_plans``): it takes effect at the next epoch
@@ -52,12 +52,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import consensus, dynamics, fusion, graphs, kalman
-from common.config import Scenario
-from common.keys import Keys
-from common.layout import initial_adjacency, initial_positions, initial_weights
-from common.messages import Consensus, Control, Heartbeat, Measurement, Plan
-from common.transport import Outgoing, Presence
+from common.maths import consensus, dynamics, fusion, graphs, kalman
+from common.scenario.config import Scenario
+from common.wire.keys import Keys
+from common.scenario.layout import initial_adjacency, initial_positions, initial_weights
+from common.wire.messages import Consensus, Control, Heartbeat, Measurement, Plan
+from common.transport.base import Outgoing, Presence
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ class RobotNode:
         # lockstep rounds wait for every neighbour, but never beyond lockstep_timeout (a frozen one)
         self.round_timeout = scenario.run.lockstep_timeout if self.lockstep else scenario.run.round_timeout
         self.latest_plan: Plan | None = None  # the newest plan message received (served to a new base station)
-        #: Plan -> whether the base station signed it (common.signing); None: plans are not signed
+        #: Plan -> whether the base station signed it (common.wire.signing); None: plans are not signed
         self.verifier = verifier
         self._forgery_logged = False
         # fault tolerance: teammates whose liveliness token vanished, and neighbours that missed a
@@ -298,12 +298,12 @@ class RobotNode:
         self._adopt_plan(k)
         self._move()
         # eqs. (2)-(3): prediction with G at this tracker's own heading estimate; the covariance
-        # with F or, under target.model = "ekf", the Jacobian of the step there (common.dynamics)
+        # with F or, under target.model = "ekf", the Jacobian of the step there (common.maths.dynamics)
         x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
         self.sensed = meas.z is not None
         if self.hybrid:
             # HCMCI (Battistelli et al. 2015): consensus on the prior information and, separately,
-            # on the new measurement information and the sensed indicator (common.fusion)
+            # on the new measurement information and the sensed indicator (common.maths.fusion)
             self.omega, self.q = kalman.to_information(x, P)
             self.d_omega, self.d_q = fusion.measurement_information(meas.z, self.H, meas.R, len(x))
             self.indicator = fusion.sensed_indicator(self.id, self.n, self.sensed)
@@ -452,7 +452,7 @@ class RobotNode:
         self.in_epoch = False
         self.deadline = float("inf")
         if self.hybrid:
-            # HCMCI read-out: Omega = Omega^p(L) + w dOmega(L), q likewise (common.fusion)
+            # HCMCI read-out: Omega = Omega^p(L) + w dOmega(L), q likewise (common.maths.fusion)
             w = fusion.measurement_scale(self.scale, self.n, self.indicator)
             omega, q = fusion.hybrid_posterior((self.omega, self.q), (self.d_omega, self.d_q), w)
             self.x, self.P = kalman.from_information(omega, q)

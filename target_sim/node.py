@@ -25,12 +25,12 @@ import logging
 
 import numpy as np
 
-from common import dynamics, randomness, sensing
-from common.config import Scenario
-from common.keys import Keys
-from common.layout import initial_positions
-from common.messages import Control, EpochAck, Heartbeat, Measurement, Truth
-from common.transport import Outgoing, Presence
+from common.maths import dynamics, randomness, sensing
+from common.scenario.config import Scenario
+from common.wire.keys import Keys
+from common.scenario.layout import initial_positions
+from common.wire.messages import Control, EpochAck, Heartbeat, Measurement, Truth
+from common.transport.base import Outgoing, Presence
 from target_sim.schedule import deterioration_events
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
-from common.config import Scenario
+from common.scenario.config import Scenario
 
 
 def deterioration_events(scenario: Scenario, rng: np.random.Generator) -> Iterator[tuple[int, int]]:

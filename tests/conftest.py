@@ -13,7 +13,7 @@ def random_spd(rng, s, scale=1.0):
 
 
 def random_connected_graph(rng, n, p=0.4):
-    from common import graphs
+    from common.maths import graphs
 
     while True:
         adj = np.triu(rng.random((n, n)) < p, 1)

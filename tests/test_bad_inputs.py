@@ -19,12 +19,15 @@ from pathlib import Path
 
 import pytest
 
-from common import config, preflight
-from common.cluster import ClusterOptions, free_port
+from common.scenario import config
+
+from orchestration import preflight
+from orchestration.cluster import ClusterOptions
+from orchestration.preflight import free_port
 from common.errors import UsageError
 
 ROOT = Path(__file__).resolve().parents[1]
-NODES = ("robot_agent", "base_station", "target_sim", "common.router")
+NODES = ("robot_agent", "base_station", "target_sim", "orchestration.router")
 NETWORK_LIMIT = 5.0  # s: a network problem is reported within this
 
 
@@ -119,7 +122,7 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "target scenario directory": (["-m", "target_sim", "--scenario", str(d / "folder")], "scenario"),
         "target zenoh-config broken": (["-m", "target_sim", *sj, "--zenoh-config", str(d / "broken.json")],
                                        "zenoh configuration"),
-        "router listen unparsable": (["-m", "common.router", "--listen", "tcp/:x"], "--listen"),
+        "router listen unparsable": (["-m", "orchestration.router", "--listen", "tcp/:x"], "--listen"),
     }
 
 

@@ -3,9 +3,9 @@
 import numpy as np
 
 from base_station.node import BaseStationNode
-from common import config
-from common.keys import Keys
-from common.messages import EpochAck, Heartbeat, Plan
+from common.scenario import config
+from common.wire.keys import Keys
+from common.wire.messages import EpochAck, Heartbeat, Plan
 
 KEYS = Keys()
 
@@ -56,7 +56,7 @@ def test_a_restarted_station_learns_the_teams_version_and_never_goes_below_it():
 def test_a_restarted_station_reconfigures_the_survivors_of_a_death_it_never_saw():
     """Robot 3 died before the base station was restarted: the new station never sees its token,
     so it cannot see it vanish; an event must still be solved over the three robots it hears."""
-    from common.graphs import line_graph, metropolis_weights
+    from common.maths.graphs import line_graph, metropolis_weights
 
     node = BaseStationNode(scenario(), recover=True)
     adj = line_graph(4)

@@ -17,18 +17,19 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from common import config  # noqa: E402
-from common import placement  # noqa: E402
-from common.cluster import ClusterOptions, free_port, node_argv, node_names, run_cluster  # noqa: E402
-from common.cli import ZenohOptions  # noqa: E402
-from common.keys import Keys, key_matches  # noqa: E402
-from common.rundb import loads, open_existing  # noqa: E402
-from common.runner import run_in_memory  # noqa: E402
+from common.scenario import config  # noqa: E402
+from common.transport import placement  # noqa: E402
+from orchestration.preflight import free_port  # noqa: E402
+from orchestration.cluster import ClusterOptions, node_argv, node_names, run_cluster  # noqa: E402
+from common.transport.cli import ZenohOptions  # noqa: E402
+from common.wire.keys import Keys, key_matches  # noqa: E402
+from orchestration.rundb import loads, open_existing  # noqa: E402
+from orchestration.engine import run_in_memory  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
 
 ROOT = Path(__file__).resolve().parents[1]
-NODE_PATTERN = "robot_agent|base_station|target_sim|common.router"
+NODE_PATTERN = "robot_agent|base_station|target_sim|orchestration.router"
 
 
 def scenario_n5(**over) -> config.Scenario:
@@ -164,15 +165,15 @@ def test_sigterm_mid_run_every_node_exits_within_5s(tmp_path):
     logs = {}
     try:
         logs["router"] = open(tmp_path / "router.log", "wb")
-        procs["router"] = subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint], cwd=ROOT,
+        procs["router"] = subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", endpoint], cwd=ROOT,
                                            env=env, stdout=logs["router"], stderr=subprocess.STDOUT,
                                            start_new_session=True)
         for name in node_names(5):
             logs[name] = open(tmp_path / f"{name.replace('/', '_')}.log", "wb")
             procs[name] = subprocess.Popen(node_argv(name, sj, opts, sys.executable, "INFO"), cwd=ROOT, env=env,
                                            stdout=logs[name], stderr=subprocess.STDOUT, start_new_session=True)
-        from common.messages import Control
-        from common.zenoh_transport import ZenohTransport
+        from common.wire.messages import Control
+        from common.transport.zenoh_transport import ZenohTransport
 
         keys = Keys()
         t = ZenohTransport(opts, name="test")
@@ -241,7 +242,7 @@ def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path):
     """Nodes watch the launcher's liveliness token and the router its parent: both go away."""
     out = tmp_path / "run"
     port = free_port()
-    router = f"common.router --listen tcp/127.0.0.1:{port} "
+    router = f"orchestration.router --listen tcp/127.0.0.1:{port} "
     proc = subprocess.Popen([sys.executable, "run_cluster.py", "--scenario", "paper-n5", "--T", "100000",
                              "--out", str(out), "--quiet", "--port", str(port)], cwd=ROOT, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -300,7 +301,7 @@ def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_fact
 
 # --- acceptance: malformed messages ---------------------------------------------------------------
 def test_malformed_messages_on_every_key_are_counted_and_change_nothing(tmp_path_factory, memory_run):
-    from common import garbage
+    from orchestration import garbage
     from base_station.node import BaseStationNode
     from robot_agent.node import RobotNode
     from target_sim.node import TargetNode
@@ -376,7 +377,7 @@ def test_cluster_across_network_namespaces_matches_in_memory(tmp_path, memory_ru
             procs.append(subprocess.Popen(["ip", "netns", "exec", ns, *argv], cwd=ROOT, env=env, stdout=fh,
                                           stderr=subprocess.STDOUT, start_new_session=True))
 
-        start(hub, [sys.executable, "-m", "common.router", "--listen", f"tcp/0.0.0.0:{port}"], "router")
+        start(hub, [sys.executable, "-m", "orchestration.router", "--listen", f"tcp/0.0.0.0:{port}"], "router")
         placement = {"robot/0": 1, "robot/1": 1, "robot/2": 2, "robot/3": 2, "robot/4": 2, "target/0": 3, "base/0": 3}
         for name, idx in placement.items():
             opts = ZenohOptions(connect=(f"tcp/10.231.{idx}.1:{port}",), open_timeout=30)
@@ -414,7 +415,7 @@ def test_no_node_process_left_behind(tmp_path_factory):
 
 
 def test_robot_shell_imports_neither_cvxpy_nor_the_solvers():
-    code = ("import sys, robot_agent.__main__, common.zenoh_transport\n"
+    code = ("import sys, robot_agent.__main__, common.transport.zenoh_transport\n"
             "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('cvxpy', 'clarabel'))))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.split() == []

@@ -10,10 +10,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import codec
-from common.codec import DecodeError, EncodeError
-from common.graphs import line_graph
-from common.messages import (
+from common.wire import codec
+from common.wire.codec import DecodeError, EncodeError
+from common.maths.graphs import line_graph
+from common.wire.messages import (
     MESSAGE_TYPES,
     Consensus,
     Control,

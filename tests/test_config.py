@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common import config
+from common.scenario import config
 from common.errors import ConfigError
 
 

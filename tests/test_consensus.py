@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.sparse.csgraph import connected_components
 
-from common import consensus, graphs
+from common.maths import consensus, graphs
 from tests.conftest import random_connected_graph, random_spd
 
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import config
-from common.messages import Control, Heartbeat, Truth
-from common.runner import run_in_memory
+from common.scenario import config
+from common.wire.messages import Control, Heartbeat, Truth
+from orchestration.engine import run_in_memory
 from target_sim.node import TargetNode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,7 +68,7 @@ def test_a_resumed_target_does_not_wait_forever_for_robots_that_do_not_answer():
 def _leftovers(tag: str) -> list[str]:
     out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
     return [line for line in out.splitlines() if "pgrep" not in line and any(
-        p in line for p in ("robot_agent", "base_station", "target_sim", "common.router"))]
+        p in line for p in ("robot_agent", "base_station", "target_sim", "orchestration.router"))]
 
 
 def _last_epoch(db_path: Path) -> int:
@@ -240,12 +240,12 @@ def test_the_router_dies_the_run_cannot_go_on_exit_3(tmp_path):
 def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path):
     """A launcher SIGKILLed during start-up leaves nodes that never saw its token: with
     --parent-pid (which the launcher passes) they exit instead of waiting for ever."""
-    from common.cluster import free_port
+    from orchestration.preflight import free_port
 
     port = free_port()
     sc = tmp_path / "scenario.json"
     sc.write_text(json.dumps(config.load("paper").to_dict()))
-    router = subprocess.Popen([sys.executable, "-m", "common.router", "--listen", f"tcp/127.0.0.1:{port}"],
+    router = subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", f"tcp/127.0.0.1:{port}"],
                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         starter = subprocess.run(

@@ -10,11 +10,13 @@ import json
 import numpy as np
 import pytest
 
-from common import config, dynamics, fusion, kalman, metrics
-from common.centralized import CentralizedFilter
+from common.scenario import config
+
+from common.maths import dynamics, fusion, kalman, metrics
+from common.maths.centralized import CentralizedFilter
 from common.errors import ConfigError
-from common.rundb import deterministic_contents
-from common.runner import run_in_memory
+from orchestration.rundb import deterministic_contents
+from orchestration.engine import run_in_memory
 from tests.conftest import random_spd
 
 
@@ -169,7 +171,7 @@ T_MC = 130  # the first unsensed stretch: epochs ~30-127
 def recorded(db, n):
     """A run's measurements (z or None, R) per epoch and robot, its plans' weights by activation
     epoch, and its truth, parsed once."""
-    from common.rundb import loads
+    from orchestration.rundb import loads
 
     zs, Rs = {}, {}
     for k, i, sensed, z, R, _ in db.table("measurements"):
@@ -180,7 +182,7 @@ def recorded(db, n):
 
 
 def replay_team(s, rec, rule, model):
-    """The matrix-form team filter (common.fusion.TeamFilter, the robots' filter: see
+    """The matrix-form team filter (common.maths.fusion.TeamFilter, the robots' filter: see
     test_engine_team_equals_matrix_form_filter_under_ekf) fed a run's recorded measurements and
     plans (:func:`recorded`), under ``rule`` and ``model``. Returns every tracker's NEES, (T, n)."""
     zs, Rs, A, plans, truth = rec
@@ -256,7 +258,7 @@ def test_worst_tracker_under_ekf_is_never_overconfident_unsensed_and_the_paper_m
     hybrid: with ekf inside the band (it follows the centralized filter), above it with the
     paper's model. paper rule: with ekf *below* the band, i.e. conservative: the paper's consensus
     on information leaves every tracker about 1/n of the team's measurement information
-    (common.fusion), which no prediction model changes; so for that rule the claim is one-sided
+    (common.maths.fusion), which no prediction model changes; so for that rule the claim is one-sided
     (not overconfident). With the paper's model the same conservatism hides part of the
     overconfidence: over this first stretch the worst tracker is at the band's top (measured
     5.10), over a whole lap (T = 300, both stretches, bench/bench_ekf.py) above it (6.49); here
@@ -284,7 +286,7 @@ def test_engine_team_equals_matrix_form_filter_under_ekf(rule):
 
 
 def test_the_study_runs_either_model_under_its_own_file_names():
-    from common import study
+    from orchestration import study
 
     for model in ("paper", "ekf"):
         cfg = study.StudyConfig(sizes=(5,), sequences=1, T=20, model=model, compare_fusion="hybrid")

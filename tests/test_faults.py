@@ -1,5 +1,5 @@
 """Faults, bad input and access control (issue 7): pure node logic first, then fuzzing, then a few
-short cluster runs with faults injected on schedule (the same code as ``python -m common.faults``)."""
+short cluster runs with faults injected on schedule (the same code as ``python -m orchestration.faults``)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,12 @@ import pytest
 
 from base_station import repair
 from base_station.node import BaseStationNode
-from common import codec, config, faults, fuzz, graphs
-from common.keys import Keys, key_matches
-from common.messages import Consensus, EpochAck, Heartbeat, Measurement, Plan
+from common.wire import codec
+from common.scenario import config
+from orchestration import faults, fuzz
+from common.maths import graphs
+from common.wire.keys import Keys, key_matches
+from common.wire.messages import Consensus, EpochAck, Heartbeat, Measurement, Plan
 from robot_agent.node import RobotNode
 from target_sim.node import TargetNode
 
@@ -157,7 +160,7 @@ def test_target_paces_lockstep_itself_when_the_base_station_is_gone():
     keys = Keys()
     t = TargetNode(s, keys)
     t.on_liveliness(keys.alive("base", 0), True, 0.0)
-    t.on_message(keys.control, __import__("common.messages", fromlist=["Control"]).Control("go"), 0.0)
+    t.on_message(keys.control, __import__("common.wire.messages", fromlist=["Control"]).Control("go"), 0.0)
     assert t.k == 0
     t.on_liveliness(keys.alive("base", 0), False, 0.0)
     for i in range(4):
@@ -184,14 +187,14 @@ def test_fault_lines_parse_and_bad_ones_say_why():
 def test_fuzz_10000_messages_on_every_key_no_node_crashes():
     """10 000 random or mutated payloads on every key, through the codec, the key check and every
     node subscribed to the key: only DecodeError may come out of decoding, nothing out of a node."""
-    from common.zenoh_transport import check_key
+    from common.transport.zenoh_transport import check_key
 
     s = scen()
     keys = Keys()
     n = 3
     s = s.replace(team={"n": n})
-    from common.recorder import RecorderNode
-    from common.rundb import RunDatabase
+    from orchestration.recorder import RecorderNode
+    from orchestration.rundb import RunDatabase
 
     nodes = [TargetNode(s, keys), BaseStationNode(s, keys), *[RobotNode(i, s, keys) for i in range(n)],
              RobotNode(0, s, keys, rejoin=True), RecorderNode(s, RunDatabase(":memory:"), keys)]
@@ -218,7 +221,7 @@ def test_fuzz_10000_messages_on_every_key_no_node_crashes():
 
 # --- security files ----------------------------------------------------------------------------------
 def test_credentials_are_fresh_private_and_the_acl_denies_by_default(tmp_path):
-    from common import security
+    from orchestration import security
 
     c1 = security.make_credentials(tmp_path / "a", "rt", 3)
     c2 = security.make_credentials(tmp_path / "b", "rt", 3)
@@ -241,11 +244,11 @@ def _cluster_scenario(**over) -> config.Scenario:
 def _ours(tag: str) -> list[str]:
     out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
     return [line for line in out.splitlines() if "pgrep" not in line and any(
-        p in line for p in ("robot_agent", "base_station", "target_sim", "common.router"))]
+        p in line for p in ("robot_agent", "base_station", "target_sim", "orchestration.router"))]
 
 
 def _fault_run(tmp_path_factory, name: str, scenario: config.Scenario, fault_lines: list[str], **opts):
-    from common.cluster import ClusterOptions, run_cluster
+    from orchestration.cluster import ClusterOptions, run_cluster
 
     out = tmp_path_factory.mktemp(name)
     result = run_cluster(scenario, ClusterOptions(out=out, faults=tuple(fault_lines), **opts))
@@ -259,7 +262,7 @@ def _fault_run(tmp_path_factory, name: str, scenario: config.Scenario, fault_lin
 
 
 def _max_err(db_path, k0: int = 0, k1: int | None = None) -> float:
-    from common.rundb import open_existing
+    from orchestration.rundb import open_existing
 
     db = open_existing(db_path)
     try:
@@ -272,7 +275,7 @@ def _max_err(db_path, k0: int = 0, k1: int | None = None) -> float:
 
 @pytest.fixture(scope="module")
 def baseline():
-    from common.runner import run_in_memory
+    from orchestration.engine import run_in_memory
 
     return run_in_memory(_cluster_scenario())
 
@@ -291,7 +294,7 @@ def robot_faults_run(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_killed_robot_is_repaired_around_and_rejoins(robot_faults_run, baseline):
-    from common.rundb import open_existing
+    from orchestration.rundb import open_existing
 
     kill, restart = robot_faults_run.faults[:2]
     assert kill["detected_s"] is not None and kill["detected_s"] < 1.0
@@ -321,8 +324,8 @@ def test_killed_robot_is_repaired_around_and_rejoins(robot_faults_run, baseline)
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_intruders_a_stranger_is_refused_and_a_members_forged_plan_never_arrives(robot_faults_run):
-    from common.cluster import ROGUE_PLAN_VER
-    from common.rundb import open_existing
+    from orchestration.cluster import ROGUE_PLAN_VER
+    from orchestration.rundb import open_existing
 
     rogue = robot_faults_run.faults[2]["result"]
     assert rogue["anonymous_refused"] is True
@@ -354,7 +357,7 @@ def test_fuzz_burst_over_zenoh_is_counted_and_crashes_nothing(robot_faults_run):
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_base_station_dies_team_keeps_tracking_restart_recovers_plan_version(tmp_path_factory, baseline):
-    from common.rundb import open_existing
+    from orchestration.rundb import open_existing
 
     scenario = _cluster_scenario(deterioration={"mode": "list", "events": [[10, 1], [200, 3]]})
     res = _fault_run(tmp_path_factory, "basefaults", scenario,
@@ -395,7 +398,7 @@ def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_tls_cluster_run(tmp_path_factory):
-    from common import security
+    from orchestration import security
 
     if security.tls_available() is None:
         pytest.skip("TLS needs the 'cryptography' package or the openssl command line; neither is here")
@@ -407,9 +410,9 @@ def test_fault_command_line_status_reads_the_state_file(tmp_path):
     (tmp_path / "cluster.json").write_text(json.dumps({
         "launcher_pid": 1, "n": 2, "prefix": "rt", "endpoints": ["tcp/127.0.0.1:1"],
         "processes": {"robot/0": {"pid": None}}}))
-    out = subprocess.run([sys.executable, "-m", "common.faults", "--run", str(tmp_path), "status"], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "orchestration.faults", "--run", str(tmp_path), "status"], cwd=ROOT,
                          capture_output=True, text=True)
     assert out.returncode == 0 and "robot/0" in out.stdout
-    out = subprocess.run([sys.executable, "-m", "common.faults", "--run", str(tmp_path), "explode"], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "orchestration.faults", "--run", str(tmp_path), "explode"], cwd=ROOT,
                          capture_output=True, text=True)
     assert out.returncode == 2 and "expected one of" in out.stderr

@@ -14,7 +14,7 @@ import pytest
 from base_station import formation as fm
 from base_station.formation import (FormationProblem, coverage, energy, is_feasible, move_delta,
                                     synthesize, violations)
-from common.graphs import line_graph, star_graph
+from common.maths.graphs import line_graph, star_graph
 
 
 def planted(rng: np.random.Generator, n: int, scale: float = 1.0, flat: bool = False,

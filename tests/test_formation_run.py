@@ -15,13 +15,15 @@ import pytest
 
 from base_station import formation as fm
 from base_station.formation_planner import FormationPlanner, initial_formation_positions
-from common import config, graphs
+from common.scenario import config
+from common.maths import graphs
 from common.errors import ConfigError
-from common.keys import Keys
-from common.layout import initial_positions, line_positions
-from common.messages import Heartbeat, Measurement, Plan
-from common.rundb import deterministic_contents, loads
-from common.runner import run_in_memory
+from common.wire.keys import Keys
+from common.scenario.layout import initial_positions, line_positions
+from common.wire.messages import Heartbeat, Measurement, Plan
+from orchestration.rundb import deterministic_contents, loads
+from orchestration.engine import run_in_memory
+from orchestration.resolve import resolve
 from robot_agent.node import RobotNode
 
 KEYS = Keys()
@@ -96,7 +98,9 @@ def test_robot_moves_at_most_max_step_per_epoch_and_stops_at_its_goal():
 
 def test_initial_formation_is_synthesized_for_the_line_graph(greedy_run):
     s, run = greedy_run
-    X = initial_positions(s)
+    with pytest.raises(ConfigError, match="formation.start_positions"):
+        initial_positions(s)  # a node given an unresolved scenario says so instead of annealing
+    X = initial_positions(resolve(s))
     assert not np.allclose(X, line_positions(s))
     f = s.formation
     target = np.array([s.prior.x0[0], s.prior.x0[1], s.target.altitude])
@@ -105,7 +109,7 @@ def test_initial_formation_is_synthesized_for_the_line_graph(greedy_run):
     assert fm.violations(p, X) == []
     np.testing.assert_allclose(poses(run.db)[0], X)  # the robots start there
     again, _ = initial_formation_positions(s)
-    np.testing.assert_array_equal(again, X)  # every node computes the same start
+    np.testing.assert_array_equal(again, X)  # the launcher's resolution is the synthesis itself
 
 
 def test_robots_reach_planned_positions_and_the_record_holds_trajectories(greedy_run):
@@ -150,7 +154,7 @@ def test_sensing_follows_the_reported_poses(greedy_run):
     for k, i, flag, *_ in db.table("measurements"):
         sensed[k, i] = bool(flag)
     # epoch k is sensed from the pose reported at k - 1 (the start formation for k = 0)
-    before = np.concatenate([initial_positions(s)[None], traj[:-1]])
+    before = np.concatenate([initial_positions(resolve(s))[None], traj[:-1]])
     expected = np.linalg.norm(before - truth[:, None, :], axis=2) <= s.sensing.d_sen_vector(s.n)
     np.testing.assert_array_equal(sensed, expected)
     assert 0 < sensed.sum() < sensed.size or sensed.all()

@@ -4,8 +4,8 @@ the hybrid rule's one-step information for ACCG/TCCG."""
 import numpy as np
 import pytest
 
-from common import dynamics, fusion, graphs, kalman, metrics
-from common.centralized import CentralizedFilter
+from common.maths import dynamics, fusion, graphs, kalman, metrics
+from common.maths.centralized import CentralizedFilter
 from tests.conftest import random_connected_graph
 
 S = 4
@@ -289,11 +289,11 @@ def test_solver_optimizes_the_hybrid_one_step_information(kind):
 # --- the engine (phase 2): the node code is the matrix-form filter ------------------------------
 @pytest.mark.parametrize("scale,weights", [("n", "metropolis"), ("capped", "fastest")])
 def test_engine_hybrid_team_equals_matrix_form_filter(scale, weights):
-    """The message-passing nodes (in memory) against :class:`common.fusion.TeamFilter` fed the
+    """The message-passing nodes (in memory) against :class:`common.maths.fusion.TeamFilter` fed the
     recorded measurements and plans (greedy reconfigurations included)."""
-    from common import config
-    from common.rundb import loads
-    from common.runner import run_in_memory
+    from common.scenario import config
+    from orchestration.rundb import loads
+    from orchestration.engine import run_in_memory
 
     s = config.load("paper-n5", {"time": {"T": 70}, "deterioration": {"every": 25},
                                  "team": {"fusion": "hybrid", "measurement_scale": scale, "weights": weights}})
@@ -328,8 +328,8 @@ def test_engine_hybrid_team_equals_matrix_form_filter(scale, weights):
 
 
 def test_robot_drops_consensus_messages_of_the_other_rule():
-    from common import config
-    from common.messages import Consensus
+    from common.scenario import config
+    from common.wire.messages import Consensus
     from robot_agent.node import RobotNode
 
     s = config.load("paper-n5", {"team": {"fusion": "hybrid"}})
@@ -352,9 +352,9 @@ def test_robot_drops_consensus_messages_of_the_other_rule():
 
 def test_heartbeat_omega0_is_the_hybrid_design_information():
     """What ACCG/TCCG receive: Omega^p_j + n dOmega_j of the epoch of the event."""
-    from common import config
-    from common.rundb import loads
-    from common.runner import run_in_memory
+    from common.scenario import config
+    from orchestration.rundb import loads
+    from orchestration.engine import run_in_memory
 
     s = config.load("paper-n5", {"time": {"T": 30}, "deterioration": {"every": 20},
                                  "team": {"fusion": "hybrid"}, "reconfig": {"strategy": "accg"}})
@@ -380,7 +380,7 @@ def test_heartbeat_omega0_is_the_hybrid_design_information():
 
 
 def test_config_fusion_and_weights_fields():
-    from common import config, layout
+    from common.scenario import config, layout
     from common.errors import ConfigError
 
     s = config.load("paper-n5", {"team": {"fusion": "hybrid", "measurement_scale": "capped", "weights": "fastest"}})
@@ -404,7 +404,7 @@ def test_config_fusion_and_weights_fields():
 
 
 def test_study_runs_both_rules_and_compares_them(tmp_path):
-    from common import study
+    from orchestration import study
 
     cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none", "greedy"), kinds=("random",),
                             T=30, every=12, compare_fusion="hybrid")
@@ -417,7 +417,7 @@ def test_study_runs_both_rules_and_compares_them(tmp_path):
     report = study.write_report(results, cfg, tmp_path, 0.0).read_text()
     assert "## Fusion rules compared" in report and "ratio hybrid" in report
     # the same sequences: identical truth under both rules
-    from common.rundb import open_existing
+    from orchestration.rundb import open_existing
 
     a = open_existing(tmp_path / "runs" / "n5-random-s00-greedy.sqlite")
     b = open_existing(tmp_path / "runs" / "n5-random-s00-greedy-hybrid.sqlite")

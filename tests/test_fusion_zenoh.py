@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from common.runner import run_in_memory  # noqa: E402
+from orchestration.engine import run_in_memory  # noqa: E402
 from tests.test_cluster import _run, assert_same_run, scenario_n5  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]

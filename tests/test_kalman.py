@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.linalg import block_diag
 
-from common import dynamics, kalman
-from common.centralized import CentralizedFilter
+from common.maths import dynamics, kalman
+from common.maths.centralized import CentralizedFilter
 from tests.conftest import random_spd
 
 

@@ -9,9 +9,10 @@ import pytest
 from base_station import live_team
 from base_station.misdp import MISDPStrategy, connectivity_margin
 from base_station.strategies import GreedyStrategy, ReconfigRequest
-from common import config, graphs
-from common.rundb import loads
-from common.runner import run_in_memory
+from common.scenario import config
+from common.maths import graphs
+from orchestration.rundb import loads
+from orchestration.engine import run_in_memory
 
 VICTIM = 2
 EVENTS = [[100, 4], [150, 1]]

@@ -14,7 +14,7 @@ import pytest
 
 from base_station import misdp, strategies
 from base_station.bnb import BranchAndBound
-from common import graphs
+from common.maths import graphs
 
 TOL = 1e-7
 
@@ -205,7 +205,7 @@ def test_strategy_interface(name):
 
 
 def test_common_does_not_import_cvxpy():
-    code = "import sys, common.graphs, base_station.strategies; assert 'cvxpy' not in sys.modules"
+    code = "import sys, common.maths.graphs, base_station.strategies; assert 'cvxpy' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

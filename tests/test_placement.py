@@ -1,11 +1,11 @@
-"""Placement of a local cluster's processes on CPUs (common.placement)."""
+"""Placement of a local cluster's processes on CPUs (common.transport.placement)."""
 
 import os
 import threading
 
 import pytest
 
-from common import placement
+from common.transport import placement
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 7, 20, 50])

@@ -9,9 +9,10 @@ import numpy as np
 
 import base_station.node as base_node
 from base_station.node import BaseStationNode
-from common import config, graphs
-from common.keys import Keys
-from common.messages import Heartbeat, Measurement, Plan
+from common.scenario import config
+from common.maths import graphs
+from common.wire.keys import Keys
+from common.wire.messages import Heartbeat, Measurement, Plan
 from robot_agent.node import RobotNode
 
 KEYS = Keys()

@@ -15,14 +15,16 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from common import config, signing  # noqa: E402
-from common.cli import ZenohOptions  # noqa: E402
-from common.cluster import ClusterOptions, run_cluster  # noqa: E402
-from common.graphs import complete_graph  # noqa: E402
-from common.keys import Keys  # noqa: E402
-from common.messages import Plan  # noqa: E402
-from common.rundb import open_existing  # noqa: E402
-from common.summary import summarize  # noqa: E402
+from common.scenario import config  # noqa: E402
+
+from common.wire import signing
+from common.transport.cli import ZenohOptions  # noqa: E402
+from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
+from common.maths.graphs import complete_graph  # noqa: E402
+from common.wire.keys import Keys  # noqa: E402
+from common.wire.messages import Plan  # noqa: E402
+from orchestration.rundb import open_existing  # noqa: E402
+from orchestration.summary import summarize  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -52,7 +54,7 @@ def _forge(out: Path, next_ver: int, activate_at: int) -> None:
     """What somebody holding any one of the run's credential files could try: a well-formed plan
     of the next version (before the base station issues it) and one of version 888, unsigned,
     and one of version 889 signed with a key of their own."""
-    from common.zenoh_transport import ZenohTransport
+    from common.transport.zenoh_transport import ZenohTransport
 
     state = json.loads((out / "cluster.json").read_text())
     keys = Keys(state["prefix"])

@@ -4,9 +4,9 @@ never import cvxpy."""
 import subprocess
 import sys
 
-CORE = ["common.kalman", "common.consensus", "common.graphs", "common.dynamics", "common.sensing",
-        "common.centralized", "common.metrics", "common.config", "common.transport", "common.runner",
-        "robot_agent.node", "target_sim.node", "base_station.node", "base_station.strategies", "common.signing"]
+CORE = ["common.maths.kalman", "common.maths.consensus", "common.maths.graphs", "common.maths.dynamics", "common.maths.sensing",
+        "common.maths.centralized", "common.maths.metrics", "common.scenario.config", "common.transport.base", "orchestration.engine",
+        "robot_agent.node", "target_sim.node", "base_station.node", "base_station.strategies", "common.wire.signing"]
 
 
 def imported_after(modules):

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from common import config
-from common.keys import Keys
-from common.messages import Consensus, Heartbeat, Measurement, Plan
+from common.scenario import config
+from common.wire.keys import Keys
+from common.wire.messages import Consensus, Heartbeat, Measurement, Plan
 from robot_agent.node import RobotNode
 
 KEYS = Keys()
@@ -72,7 +72,7 @@ def test_plan_activates_at_its_epoch_and_lockstep_waits_for_it():
     s = config.load(overrides={"team": {"n": 4, "L": 1}})
     node = RobotNode(0, s)
     adj = np.array([[0, 1, 1, 0], [1, 0, 1, 0], [1, 1, 0, 1], [0, 0, 1, 0]], bool)
-    from common import graphs
+    from common.maths import graphs
 
     plan = Plan(1, 1, adj, graphs.metropolis_weights(adj), None, "greedy", 0, 0)
     # epoch 0 needs plan 0 only
@@ -88,7 +88,7 @@ def test_plan_activates_at_its_epoch_and_lockstep_waits_for_it():
 def test_flat_fields_are_handled_as_the_message_they_come_from():
     """on_consensus_flat (the Zenoh hot path) and on_message(Consensus) agree step by step,
     on good, early, stale, misaddressed and odd-sized values alike."""
-    from common import codec
+    from common.wire import codec
 
     def fields(m):
         return codec.decode_flat(codec.encode(m))

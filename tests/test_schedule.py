@@ -9,10 +9,12 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from common import config, randomness
+from common.scenario import config
+
+from common.maths import randomness
 from common.errors import ConfigError
-from common.keys import Keys
-from common.messages import Control, Measurement
+from common.wire.keys import Keys
+from common.wire.messages import Control, Measurement
 from target_sim.node import TargetNode
 from target_sim.schedule import deterioration_events, deterioration_schedule
 
@@ -72,7 +74,7 @@ def test_target_deteriorates_the_scheduled_sensors_at_the_scheduled_epochs(mode)
     node = TargetNode(s, Keys())
     Rs = _drive(node, 120)
     # oracle: the eager schedule applied with the deterioration stream, epoch by epoch
-    from common import sensing
+    from common.maths import sensing
 
     det_rng = randomness.stream(seed, "deterioration")
     by_epoch: dict[int, list[int]] = {}
@@ -106,7 +108,7 @@ def test_a_target_of_10_to_the_12_epochs_starts_at_once_in_bounded_memory():
 
 def test_an_in_memory_run_of_10_to_the_12_epochs_runs_in_bounded_memory():
     """The whole engine (recorder, base station, robots, target) builds and runs its first epochs."""
-    from common.runner import run_in_memory
+    from orchestration.engine import run_in_memory
 
     class Enough(Exception):
         pass

@@ -15,9 +15,12 @@ import numpy as np
 import pytest
 
 from base_station.node import BaseStationNode
-from common import codec, config, graphs, security, signing
-from common.keys import Keys, key_matches
-from common.messages import Heartbeat, Plan
+from common.wire import codec, signing
+from common.scenario import config
+from common.maths import graphs
+from orchestration import security
+from common.wire.keys import Keys, key_matches
+from common.wire.messages import Heartbeat, Plan
 from robot_agent.node import RobotNode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,7 +167,7 @@ def test_the_base_station_signs_what_it_issues_and_verifies_what_it_recovers(sig
 
 
 def test_an_in_memory_run_signs_and_checks_every_plan():
-    from common.runner import run_in_memory
+    from orchestration.engine import run_in_memory
 
     s = config.load("paper-n5", {"time": {"T": 30}, "deterioration": {"mode": "list", "events": [[5, 1], [15, 3]]},
                                  "reconfig": {"strategy": "greedy"}, "formation": {"synthesize": False}})
@@ -201,7 +204,7 @@ def test_junk_goes_out_with_the_owners_credentials():
     assert security.owner_of("rt", "rt/target/meas/0") == "target/0"
     assert security.owner_of("rt", "rt/ctl") == "launcher"
     acl = security.acl("rt", N)
-    from common import garbage
+    from orchestration import garbage
 
     for key, _ in garbage.payloads(KEYS, N):
         owner = security.owner_of("rt", key)

@@ -15,7 +15,7 @@ import pytest
 from base_station import misdp, strategies
 from base_station.bnb import BranchAndBound
 from base_station.laplacian import LaplacianLeaf, LeafSolution
-from common import graphs
+from common.maths import graphs
 from tests.test_misdp import check_feasible, random_connected, random_omegas
 
 NAMES = ["greedy", "accg", "tccg"]

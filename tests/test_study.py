@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from common import study
-from common.rundb import open_existing
+from orchestration import study
+from orchestration.rundb import open_existing
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from common import config
-from common.keys import Keys
-from common.messages import Control, EpochAck, Heartbeat, Measurement
+from common.scenario import config
+from common.wire.keys import Keys
+from common.wire.messages import Control, EpochAck, Heartbeat, Measurement
 from target_sim.node import TargetNode
 
 KEYS = Keys()
@@ -83,7 +83,7 @@ def test_the_ack_is_awaited_only_after_an_epoch_that_a_plan_may_follow():
 def test_gaussian_draws_equal_numpys_multivariate_normal_bit_for_bit():
     """The target's fast noise (one cached SVD factor per covariance) is numpy's draw exactly,
     and it uses the stream exactly as much: runs recorded before it are reproduced."""
-    from common.randomness import gaussian
+    from common.maths.randomness import gaussian
 
     rs = np.random.default_rng(3)
     for t in range(200):
@@ -97,7 +97,7 @@ def test_gaussian_draws_equal_numpys_multivariate_normal_bit_for_bit():
 
 
 def test_presence_says_what_a_liveliness_change_means():
-    from common.transport import Presence
+    from common.transport.base import Presence
 
     p = Presence()
     assert p.update("3", False) is None  # gone before ever seen: not a departure

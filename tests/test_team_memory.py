@@ -2,9 +2,11 @@
 
 import numpy as np
 
-from common import config, consensus, dynamics, graphs, kalman, metrics
-from common.rundb import deterministic_contents, loads
-from common.runner import run_in_memory
+from common.scenario import config
+
+from common.maths import consensus, dynamics, graphs, kalman, metrics
+from orchestration.rundb import deterministic_contents, loads
+from orchestration.engine import run_in_memory
 
 
 def scenario(**overrides):
@@ -127,8 +129,8 @@ def test_distributed_team_equals_matrix_form_filter_on_the_same_measurements():
 def test_codec_roundtrip_bus_gives_the_same_run(monkeypatch):
     """Through the codec the robots get their neighbours' rounds as fields (codec.decode_flat,
     RobotNode.on_consensus_flat), as over Zenoh; in memory as messages: the same run."""
-    from common.messages import Consensus
-    from common.transport import InMemoryBus
+    from common.wire.messages import Consensus
+    from common.transport.base import InMemoryBus
     from robot_agent.node import RobotNode
 
     s = scenario(time={"T": 40}, deterioration={"every": 15})

@@ -12,12 +12,12 @@ import signal
 import numpy as np
 import pytest
 
-from common import config
-from common.messages import Plan
-from common.rundb import RunDatabase, deterministic_contents, open_existing
-from common.runner import run_in_memory
-from common.viewer import node as vn
-from common.viewer.node import ListSink, ViewerNode, active_plan, position_ellipse, weight_colour
+from common.scenario import config
+from common.wire.messages import Plan
+from orchestration.rundb import RunDatabase, deterministic_contents, open_existing
+from orchestration.engine import run_in_memory
+from orchestration.viewer import node as vn
+from orchestration.viewer.node import ListSink, ViewerNode, active_plan, position_ellipse, weight_colour
 
 T = 30
 SEED_TABLES = ("truth", "measurements", "estimates", "centralized", "events")
@@ -72,7 +72,7 @@ def test_the_viewer_logic_imports_neither_zenoh_nor_rerun():
     import subprocess
     import sys
 
-    code = ("import sys, common.viewer.node, common.viewer.replay, common.viewer.launch\n"
+    code = ("import sys, orchestration.viewer.node, orchestration.viewer.replay, orchestration.viewer.launch\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'rerun', 'cvxpy')))")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
 
@@ -153,7 +153,7 @@ needs_rerun = pytest.mark.skipif(importlib.util.find_spec("rerun") is None,
 
 
 def read_rrd(path):
-    from common.viewer.rerun_sink import read_rrd
+    from orchestration.viewer.rerun_sink import read_rrd
 
     return read_rrd(path)
 
@@ -164,7 +164,7 @@ def temporal(data: dict) -> dict:
 
 
 def assert_recording_is_the_run(rrd, db_path, n: int):
-    from common.viewer.rerun_sink import verify
+    from orchestration.viewer.rerun_sink import verify
 
     v = verify(rrd)
     assert v.returncode == 0, v.stdout + v.stderr
@@ -184,7 +184,7 @@ def assert_recording_is_the_run(rrd, db_path, n: int):
 
 @pytest.fixture(scope="module")
 def memory_rrd(tmp_path_factory):
-    from common.viewer.rerun_sink import RerunSink
+    from orchestration.viewer.rerun_sink import RerunSink
 
     out = tmp_path_factory.mktemp("rrd")
     sc = scenario()
@@ -200,7 +200,7 @@ def test_an_in_memory_run_recorded_to_rrd_is_the_run(memory_rrd):
 
 @needs_rerun
 def test_a_run_database_turned_into_rrd_draws_what_the_live_viewer_drew(memory_rrd):
-    from common.viewer.__main__ import main
+    from orchestration.viewer.__main__ import main
 
     assert main(["view", str(memory_rrd), "--out", str(memory_rrd / "replay.rrd")]) == 0
     replayed = assert_recording_is_the_run(memory_rrd / "replay.rrd", memory_rrd / "run.sqlite", 5)
@@ -209,7 +209,7 @@ def test_a_run_database_turned_into_rrd_draws_what_the_live_viewer_drew(memory_r
 
 @needs_rerun
 def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
-    from common.viewer.__main__ import main
+    from orchestration.viewer.__main__ import main
 
     assert main(["view", str(tmp_path)]) == 2
     assert "no run database" in capsys.readouterr().err
@@ -220,7 +220,7 @@ def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
 
 # --- over Zenoh: a viewer process next to the cluster --------------------------------------------
 def _cluster(out, sc, on_epoch=None):
-    from common.cluster import ClusterOptions, run_cluster
+    from orchestration.cluster import ClusterOptions, run_cluster
 
     result = run_cluster(sc, ClusterOptions(out=out, pin_cpus="on", view="none", rrd=str(out / "live.rrd")),
                          on_epoch=on_epoch)
@@ -273,15 +273,15 @@ def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
     import sys
     import time
 
-    from common import security
-    from common.cli import ZenohOptions
-    from common.cluster import free_port
-    from common.messages import Control
-    from common.zenoh_transport import ZenohTransport
+    from orchestration import security
+    from common.transport.cli import ZenohOptions
+    from orchestration.preflight import free_port
+    from common.wire.messages import Control
+    from common.transport.zenoh_transport import ZenohTransport
 
     creds = security.make_credentials(tmp_path, "rt", 2)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint, "--zenoh-config",
+    router = subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", endpoint, "--zenoh-config",
                                str(creds.router_config)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                               start_new_session=True)
     try:

@@ -16,11 +16,11 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from common import codec  # noqa: E402
-from common.cli import ZenohOptions  # noqa: E402
-from common.keys import Keys  # noqa: E402
-from common.messages import Consensus, EpochAck, Measurement, Plan  # noqa: E402
-from common.zenoh_transport import ZenohTransport, check_key, open_session  # noqa: E402
+from common.wire import codec  # noqa: E402
+from common.transport.cli import ZenohOptions  # noqa: E402
+from common.wire.keys import Keys  # noqa: E402
+from common.wire.messages import Consensus, EpochAck, Measurement, Plan  # noqa: E402
+from common.transport.zenoh_transport import ZenohTransport, check_key, open_session  # noqa: E402
 from tests.test_codec import MALFORMED, sample_messages  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(60)]
@@ -53,7 +53,7 @@ def endpoint():
 
 @pytest.fixture
 def router(endpoint):
-    """An in-process router session (the same thing common.router runs)."""
+    """An in-process router session (the same thing orchestration.router runs)."""
     session = open_session(ZenohOptions(mode="router", listen=(endpoint,)))
     yield endpoint
     session.close()
@@ -123,7 +123,7 @@ def test_check_key_matches_layout():
 def test_options_defaults_and_argv_round_trip():
     import argparse
 
-    from common.cli import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_options
+    from common.transport.cli import DEFAULT_ENDPOINT, add_zenoh_args, zenoh_options
 
     assert ZenohOptions().effective_connect() == (DEFAULT_ENDPOINT,)
     assert ZenohOptions(mode="router").effective_listen() == (DEFAULT_ENDPOINT,)
@@ -147,7 +147,7 @@ def test_client_waits_for_a_late_router(endpoint):
     """Nodes may start before the router: opening retries until it is up."""
     proc = subprocess.Popen([sys.executable, "-c", (
         "import time, sys; time.sleep(0.8); "
-        "from common.router import main; from common.cli import ZenohOptions, StopFlag; "
+        "from orchestration.router import main; from common.transport.cli import ZenohOptions, StopFlag; "
         f"sys.exit(main(ZenohOptions(mode='router', listen=('{endpoint}',))))")],
         cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -259,7 +259,7 @@ def test_link_emulation_delays_and_drops(pair):
 def test_plan_query_for_a_late_joiner(pair):
     a, b = pair
     keys = Keys("rt")
-    from common.graphs import line_graph
+    from common.maths.graphs import line_graph
 
     plan = Plan(ver=2, activate_at=5, adjacency=line_graph(3), weights=np.full((3, 3), 1 / 3))
     a.serve(keys.plan, plan)
@@ -302,8 +302,8 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout=5.0) -> float:
 
 _CLIENT = """
 import sys, time
-from common.cli import StopFlag, ZenohOptions
-from common.zenoh_transport import ZenohTransport
+from common.transport.cli import StopFlag, ZenohOptions
+from common.transport.zenoh_transport import ZenohTransport
 stop = StopFlag()
 t = ZenohTransport(ZenohOptions(connect=(sys.argv[1],)), name="child")
 t.subscribe("x/**", lambda k, m: None)
@@ -320,7 +320,7 @@ finally:
 def test_router_shell_and_client_exit_cleanly_on_signal(endpoint, sig):
     procs = []
     try:
-        procs.append(subprocess.Popen([sys.executable, "-m", "common.router", "--listen", endpoint],
+        procs.append(subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", endpoint],
                                       cwd=ROOT, start_new_session=True,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
         procs.append(subprocess.Popen([sys.executable, "-c", _CLIENT, endpoint], cwd=ROOT,
@@ -365,8 +365,8 @@ def test_raw_bench_runs_and_leaves_nothing_behind(layer):
 
 # --- the hot channel (channel=True) -------------------------------------------------------------
 def test_wake_key_is_matched_by_its_key_expression():
-    from common.keys import key_matches
-    from common.zenoh_transport import wake_key
+    from common.wire.keys import key_matches
+    from common.transport.zenoh_transport import wake_key
 
     for keyexpr in ("rt/link/*/3", "rt/robot/*/heartbeat", "rt/**"):
         key = wake_key(keyexpr)
@@ -645,8 +645,8 @@ def test_channel_poll_zero_drains_what_the_channel_holds():
 
 _POLICIES = """
 import json, os, sys, time
-from common.cli import ZenohOptions
-from common.zenoh_transport import ZenohTransport
+from common.transport.cli import ZenohOptions
+from common.transport.zenoh_transport import ZenohTransport
 t = ZenohTransport(ZenohOptions(connect=(sys.argv[1],), open_timeout=15))
 def names():
     return {open(f"/proc/self/task/{tid}/comm").read().strip(): int(tid) for tid in os.listdir("/proc/self/task")}

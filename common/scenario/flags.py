@@ -1,0 +1,49 @@
+"""The scenario flags every entry point shares (``--scenario``, ``--n``, ``--T``, ...): the flags of
+``run_cluster.py``, which a node shell also accepts instead of the launcher's scenario file."""
+
+from __future__ import annotations
+
+import argparse
+
+from common.scenario import config
+
+
+def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
+    overrides: dict = {}
+
+    def put(section: str, key: str, value) -> None:
+        if value is not None:
+            overrides.setdefault(section, {})[key] = value
+
+    put("team", "n", args.n)
+    put("team", "L", args.L)
+    put("time", "T", args.T)
+    put("reconfig", "strategy", args.strategy)
+    put("reconfig", "n_e", args.n_e)
+    put("run", "seed", args.seed)
+    put("run", "mode", getattr(args, "mode", None))
+    put("run", "rate_hz", getattr(args, "rate_hz", None))
+    put("run", "round_timeout", getattr(args, "round_timeout", None))
+    put("link", "delay_ms", getattr(args, "delay_ms", None))
+    put("link", "jitter_ms", getattr(args, "jitter_ms", None))
+    put("link", "loss", getattr(args, "loss", None))
+    return config.load(args.scenario, overrides)
+
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scenario")
+    g.add_argument("--scenario", default=None,
+                   help=f"a preset ({', '.join(config.PRESETS)}) or a TOML file; default: paper (n = 6)")
+    g.add_argument("--n", type=int, help="team size")
+    g.add_argument("--L", type=int, help="consensus rounds per epoch")
+    g.add_argument("--T", type=int, help="epochs")
+    g.add_argument("--strategy", choices=["none", "greedy", "accg", "tccg"])
+    g.add_argument("--n-e", dest="n_e", type=int, help="edge budget")
+    g.add_argument("--seed", type=int)
+    g.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (default) or realtime")
+    g.add_argument("--rate-hz", dest="rate_hz", type=float, help="realtime epoch rate")
+    g.add_argument("--round-timeout", dest="round_timeout", type=float,
+                   help="realtime deadline of one consensus round, seconds")
+    g.add_argument("--delay-ms", dest="delay_ms", type=float, help="emulated delay of every link")
+    g.add_argument("--jitter-ms", dest="jitter_ms", type=float, help="emulated jitter (uniform +-) of every link")
+    g.add_argument("--loss", type=float, help="emulated loss probability of every link")

@@ -1,0 +1,281 @@
+"""The transport seam: what node logic needs from a network, and an in-memory implementation.
+
+Node logic (robot, base station, target, recorder) is written *sans I/O*: a node says which key
+expressions it listens to, and each handler returns the messages it wants published. A
+:class:`NodeHost` binds a node to a :class:`Transport`; the transport decides how messages travel.
+
+Two transports implement the seam:
+
+* :class:`InMemoryBus` / :class:`InMemoryTransport` here: one process, one FIFO queue,
+  deterministic delivery order; used by tests and fast experiments.
+* ``common.transport.zenoh_transport.ZenohTransport``: one Zenoh session per process.
+
+Contract of a transport
+-----------------------
+* ``publish(key, msg)`` sends a message object (a :mod:`common.wire.messages` dataclass).
+* ``subscribe(keyexpr, handler, hot=False)`` registers ``handler(key, msg)``. Handlers are
+  never called from a foreign thread: incoming messages are queued and dispatched by ``poll``
+  in the caller's thread (the zenoh callback thread only decodes and enqueues). ``hot`` marks
+  the node's busiest subscription, which a transport may serve on a faster path.
+* ``declare_liveliness(key)`` holds a liveliness token until ``close``;
+  ``watch_liveliness(keyexpr, handler)`` calls ``handler(key, alive)`` on changes.
+* ``poll(timeout)`` dispatches what has arrived, waiting at most ``timeout`` seconds for the
+  first message; returns how many were dispatched.
+* ``now()`` is the transport's clock in seconds (virtual in memory, monotonic over a network).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Protocol
+
+from common.wire.keys import key_matches
+
+log = logging.getLogger(__name__)
+
+Handler = Callable[[str, Any], None]
+LivelinessHandler = Callable[[str, bool], None]
+Outgoing = list[tuple[str, Any]]
+
+
+class Transport(Protocol):
+    def publish(self, key: str, msg: Any) -> None: ...
+
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
+                  flat: Callable[[str, tuple], None] | None = None) -> None:
+        """``hot``: the node's busiest key. ``flat``: a transport may hand that key's paper-rule
+        Consensus messages to it as their fields (``codec.decode_flat``) instead of to ``handler``."""
+
+    def declare_liveliness(self, key: str) -> None: ...
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None: ...
+
+    def poll(self, timeout: float | None = 0.0, stay: bool = False) -> int:
+        """Dispatch what has arrived, waiting up to ``timeout`` for the first message; ``stay``:
+        a transport may go on with its hot subscription's messages for a while (see ZenohTransport)."""
+
+    def now(self) -> float: ...
+
+    def close(self) -> None: ...
+
+
+class Node(Protocol):
+    """Sans-I/O node logic: handlers take the time and return messages to publish."""
+
+    def subscriptions(self) -> list[str]: ...
+
+    def on_message(self, key: str, msg: Any, now: float) -> Outgoing: ...
+
+    def on_tick(self, now: float) -> Outgoing: ...
+
+
+class NodeHost:
+    """Binds a sans-I/O node to a transport: routes messages in and publishes what comes out."""
+
+    def __init__(self, node: Node, transport: Transport, liveliness_key: str | None = None,
+                 watch: str | None = None):
+        self.node = node
+        self.transport = transport
+        hot = node.hot_subscription() if hasattr(node, "hot_subscription") else None
+        for keyexpr in node.subscriptions():
+            if keyexpr == hot:
+                flat = self._deliver_flat if hasattr(node, "on_consensus_flat") else None
+                transport.subscribe(keyexpr, self._deliver, hot=True, flat=flat)
+            else:
+                transport.subscribe(keyexpr, self._deliver)
+        if watch is None and hasattr(node, "liveliness_watch"):
+            watch = node.liveliness_watch()  # the tokens a node wants to follow (teammates' deaths)
+        if watch is not None and hasattr(node, "on_liveliness"):
+            transport.watch_liveliness(watch, self._liveliness)
+        if liveliness_key is not None:
+            transport.declare_liveliness(liveliness_key)
+
+    def _publish_all(self, out: Iterable[tuple[str, Any]] | None) -> None:
+        for key, msg in out or ():
+            self.transport.publish(key, msg)
+
+    def _deliver(self, key: str, msg: Any) -> None:
+        self._publish_all(self.node.on_message(key, msg, self.transport.now()))
+
+    def _deliver_flat(self, key: str, fields: tuple) -> None:
+        self._publish_all(self.node.on_consensus_flat(fields, self.transport.now()))  # type: ignore[attr-defined]
+
+    def _liveliness(self, key: str, alive: bool) -> None:
+        self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
+
+    def start(self) -> None:
+        """Let the node publish what it publishes before any message arrives."""
+        if hasattr(self.node, "on_start"):
+            self._publish_all(self.node.on_start(self.transport.now()))  # type: ignore[attr-defined]
+
+    def tick(self) -> None:
+        self._publish_all(self.node.on_tick(self.transport.now()))
+
+
+@dataclass
+class TransportStats:
+    published: int = 0
+    delivered: int = 0
+    malformed: int = 0
+    dropped: int = 0  # lost by link emulation
+    delayed: int = 0  # held back by link emulation
+    by_reason: dict = field(default_factory=collections.Counter)
+
+
+class InMemoryBus:
+    """A deterministic in-process message bus shared by every :class:`InMemoryTransport`.
+
+    Deliveries are queued in one FIFO in publish order and dispatched by :meth:`run_until_idle`
+    (or any endpoint's ``poll``). With ``roundtrip=True`` every message goes through the wire
+    codec on the way, which proves it is encodable and costs about as much as a real network;
+    a subscription with a ``flat`` handler then gets a paper-rule Consensus as its fields
+    (``codec.decode_flat``), as the Zenoh transport's hot channel delivers it.
+    """
+
+    def __init__(self, roundtrip: bool = False):
+        self._subs: list[tuple[str, Handler, Callable[[str, tuple], None] | None]] = []
+        self._route_cache: dict[str, list[tuple[Handler, Callable[[str, tuple], None] | None]]] = {}
+        self._live_watch: list[tuple[str, LivelinessHandler]] = []
+        self._alive: set[str] = set()
+        self._queue: collections.deque = collections.deque()
+        self.roundtrip = roundtrip
+        self.clock = 0.0
+        self.stats = TransportStats()
+        if roundtrip:
+            from common.wire import codec  # local import: the codec is optional for the bus
+
+            self._codec = codec
+
+    def endpoint(self) -> "InMemoryTransport":
+        return InMemoryTransport(self)
+
+    def _handlers(self, key: str) -> list[tuple[Handler, Callable[[str, tuple], None] | None]]:
+        handlers = self._route_cache.get(key)
+        if handlers is None:
+            handlers = [(h, flat) for keyexpr, h, flat in self._subs if key_matches(keyexpr, key)]
+            self._route_cache[key] = handlers
+        return handlers
+
+    def _publish(self, key: str, msg: Any) -> None:
+        self.stats.published += 1
+        handlers = self._handlers(key)
+        if not self.roundtrip:
+            for handler, _ in handlers:
+                self._queue.append((handler, key, msg))
+            return
+        data = self._codec.encode(msg)
+        decoded = fields = None
+        for handler, flat in handlers:
+            if flat is not None:
+                if fields is None:
+                    fields = self._codec.decode_flat(data)
+                if type(fields) is tuple:
+                    self._queue.append((flat, key, fields))
+                    continue
+            if decoded is None:
+                decoded = self._codec.decode(data)
+            self._queue.append((handler, key, decoded))
+
+    def _set_alive(self, key: str, alive: bool) -> None:
+        if alive == (key in self._alive):
+            return
+        (self._alive.add if alive else self._alive.discard)(key)
+        for keyexpr, handler in self._live_watch:
+            if key_matches(keyexpr, key):
+                self._queue.append((lambda k, m, h=handler: h(k, m), key, alive))
+
+    def run_until_idle(self, max_messages: int | None = None) -> int:
+        done = 0
+        while self._queue and (max_messages is None or done < max_messages):
+            handler, key, msg = self._queue.popleft()
+            handler(key, msg)
+            done += 1
+        self.stats.delivered += done
+        return done
+
+    @property
+    def idle(self) -> bool:
+        return not self._queue
+
+
+class InMemoryTransport:
+    """One node's endpoint on an :class:`InMemoryBus`."""
+
+    def __init__(self, bus: InMemoryBus):
+        self.bus = bus
+        self._tokens: list[str] = []
+        self._subs: list[tuple] = []
+        self._watches: list[tuple] = []
+        self.closed = False
+
+    def publish(self, key: str, msg: Any) -> None:
+        if not self.closed:
+            self.bus._publish(key, msg)
+
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
+                  flat: Callable[[str, tuple], None] | None = None) -> None:
+        entry = (keyexpr, handler, flat)  # flat: used by a roundtrip bus only
+        self._subs.append(entry)
+        self.bus._subs.append(entry)
+        self.bus._route_cache.clear()
+
+    def declare_liveliness(self, key: str) -> None:
+        self._tokens.append(key)
+        self.bus._set_alive(key, True)
+
+    def watch_liveliness(self, keyexpr: str, handler: LivelinessHandler) -> None:
+        self._watches.append((keyexpr, handler))
+        self.bus._live_watch.append(self._watches[-1])
+        for key in sorted(self.bus._alive):
+            if key_matches(keyexpr, key):
+                self.bus._queue.append((lambda k, m, h=handler: h(k, m), key, True))
+
+    def poll(self, timeout: float | None = 0.0, stay: bool = False) -> int:
+        return self.bus.run_until_idle()
+
+    def now(self) -> float:
+        return self.bus.clock
+
+    def close(self) -> None:
+        """Leave the bus as a process that dies does: tokens vanish, nothing more is delivered to
+        this endpoint (messages already queued for it included) and nothing more leaves it."""
+        self.closed = True
+        for key in self._tokens:
+            self.bus._set_alive(key, False)
+        self._tokens.clear()
+        self.bus._live_watch = [w for w in self.bus._live_watch if not any(w is v for v in self._watches)]
+        if self._subs:
+            mine = {id(e) for e in self._subs}
+            self.bus._subs = [e for e in self.bus._subs if id(e) not in mine]
+            self.bus._route_cache.clear()
+            handlers = {id(e[1]) for e in self._subs} | {id(e[2]) for e in self._subs if e[2] is not None}
+            self.bus._queue = collections.deque(item for item in self.bus._queue if id(item[0]) not in handlers)
+            self._subs.clear()
+
+
+class Presence:
+    """Which peers' liveliness tokens were seen, and which of those have vanished since.
+
+    A token that vanishes before it was ever seen (a node that died during start-up, or a
+    subscription that joined late) is not a departure. ``update`` says what a change means:
+    ``"left"`` (seen, now gone), ``"returned"`` (gone, now back), ``"joined"`` (alive, not gone
+    before) or None (nothing to act on: gone again, or gone without being seen).
+    """
+
+    def __init__(self) -> None:
+        self.seen: set = set()
+        self.gone: set = set()
+
+    def update(self, name, alive: bool) -> str | None:
+        if alive:
+            self.seen.add(name)
+            if name in self.gone:
+                self.gone.discard(name)
+                return "returned"
+            return "joined"
+        if name not in self.seen or name in self.gone:
+            return None
+        self.gone.add(name)
+        return "left"

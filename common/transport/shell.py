@@ -1,0 +1,213 @@
+"""The loop every node process runs: open a Zenoh transport, host the node, poll and tick, close.
+
+Used by ``python -m robot_agent``, ``python -m base_station`` and ``python -m target_sim``.
+Besides the node's own keys, a shell listens on ``{p}/shell`` for the launcher's commands
+(``report``: publish this process's counters on ``{p}/shell/stats/{role}/{id}``; ``exit``:
+stop), and watches the launcher's liveliness: a node whose launcher has vanished exits instead
+of lingering. SIGINT and SIGTERM end the loop; the session is always closed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from common.scenario import config
+
+from common.transport import placement
+from common.transport.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
+from common.errors import ConfigError
+from common.wire.keys import Keys
+from common.wire.messages import Control
+from common.transport.base import NodeHost, Presence
+
+log = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_ORPHANED = 3
+CLOSE_WATCHDOG = 3.0  # seconds a session close may take before the process exits anyway
+
+
+def shell_key(keys: Keys) -> str:
+    return f"{keys.prefix}/shell"
+
+
+def stats_key(keys: Keys, role: str, node_id: int | str) -> str:
+    return f"{keys.prefix}/shell/stats/{role}/{node_id}"
+
+
+def rss_kb() -> int:
+    """Resident set size of this process, from /proc (0 where unavailable)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def _cpu_seconds() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def add_scenario_source_args(p: argparse.ArgumentParser) -> None:
+    """Scenario flags of a node shell: the launcher's JSON file, or the same flags as run_cluster."""
+    from common.scenario.flags import add_scenario_args
+
+    add_scenario_args(p)
+    p.add_argument("--scenario-json", default=None, metavar="FILE",
+                   help="the exact scenario (as written by run_cluster); overrides the flags above")
+
+
+def scenario_from_shell_args(args: argparse.Namespace) -> config.Scenario:
+    if args.scenario_json:
+        return config.load_json(args.scenario_json, "--scenario-json")
+    from common.scenario.flags import scenario_from_args
+
+    return scenario_from_args(args)
+
+
+def node_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
+    p = OneLineParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_scenario_source_args(p)
+    add_zenoh_args(p)
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="exit (code 3) once this process's parent is no longer PID, even if this node never "
+                        "saw the launcher's liveliness token (a launcher killed during start-up)")
+    return p
+
+
+def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts: ZenohOptions, *,
+             link: Any = None, stop: StopFlag | None = None,
+             after_open: Callable[[Any, NodeHost], None] | None = None,
+             after_step: Callable[[Any, NodeHost], None] | None = None, parent_pid: int | None = None) -> int:
+    """Run ``node`` until a signal, an ``exit`` command or the launcher's disappearance (its token
+    vanishing; with ``parent_pid``, also this process's parent no longer being that process)."""
+    from common.transport.zenoh_transport import ZenohTransport  # zenoh only in the shells
+
+    stop = stop or StopFlag()
+    keys = Keys(opts.prefix)
+    name = f"{role}/{node_id}"
+    commands: list[Control] = []
+    parent_check = 0.0
+    launcher = Presence()  # the launcher's token: .gone once it was seen and has vanished
+
+    def on_launcher(key: str, alive: bool) -> None:
+        launcher.update("launcher", alive)
+
+    # lockstep: the hot subscription through a FIFO channel (polls may return up to 50 ms late,
+    # which realtime deadlines cannot afford; see common.transport.zenoh_transport)
+    transport = ZenohTransport(opts, name=name, link=link, channel=scenario.run.mode == "lockstep")
+    try:
+        transport.subscribe(shell_key(keys), lambda k, m: commands.append(m))
+        transport.watch_liveliness(keys.alive("launcher", "*"), on_launcher)
+        host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id))
+        if after_open is not None:
+            after_open(transport, host)
+        host.start()
+        timeout = 0.002 if scenario.run.mode == "realtime" else 0.05
+        code = EXIT_OK
+        while not stop.is_set():
+            transport.poll(timeout, stay=True)  # hot messages do not return here one by one
+            host.tick()
+            if after_step is not None:
+                after_step(transport, host)
+            while commands:
+                cmd = commands.pop(0)
+                if isinstance(cmd, Control) and cmd.command == "report":
+                    transport.publish(stats_key(keys, role, node_id), _stats(role, node_id, node, transport))
+                elif isinstance(cmd, Control) and cmd.command == "exit":
+                    stop.set()
+            if launcher.gone:
+                log.warning("%s: the launcher is gone; exiting", name)
+                code = EXIT_ORPHANED
+                break
+            if parent_pid is not None and time.monotonic() >= parent_check:
+                parent_check = time.monotonic() + 0.5
+                if os.getppid() != parent_pid:
+                    log.warning("%s: the process that started it is gone; exiting", name)
+                    code = EXIT_ORPHANED
+                    break
+        return code
+    except Exception:
+        log.exception("%s failed", name)
+        return EXIT_FAILED
+    finally:
+        # A zenoh close that never returns must not keep the process: faulthandler's watchdog
+        # runs in C without the GIL, dumps every stack to the log and exits (code 1).
+        faulthandler.dump_traceback_later(CLOSE_WATCHDOG, exit=True)
+        transport.close()
+        faulthandler.cancel_dump_traceback_later()
+
+
+def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
+    t = transport.stats
+    node_stats = {k: int(v) for k, v in getattr(node, "stats", {}).items()}
+    link = transport.link
+    args = {
+        "role": role, "id": node_id, "pid": os.getpid(), "zid": str(transport.session.info.zid()),
+        "rss_kb": rss_kb(), "cpu_s": _cpu_seconds(),
+        "cpus": placement.available_cpus(),  # the launcher may have pinned it (common.transport.placement)
+        "cvxpy": any(m.split(".")[0] == "cvxpy" for m in sys.modules),
+        "node": node_stats,
+        "transport": {"published": t.published, "delivered": t.delivered, "malformed": t.malformed,
+                      "dropped": t.dropped, "delayed": t.delayed},
+        "malformed_by_key": transport.malformed_by_key(),
+        "link_lost": getattr(link, "lost", 0), "link_delayed": getattr(link, "delayed", 0),
+        "time": time.time(),
+    }
+    return Control("stats", robot=node_id if role == "robot" else -1, args=args)
+
+
+def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario], tuple[int, Any]],
+             doc: str | None, extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
+             link_for: Callable[[argparse.Namespace, config.Scenario, int], Any] | None = None,
+             after_open=None, after_step=None, argv: list[str] | None = None) -> int:
+    """The ``__main__`` of a node package."""
+    stop = StopFlag()  # first, so a signal during start-up is a clean exit too
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid>: stacks to the log
+    p = node_parser(f"python -m {role}", doc)
+    if extra_args is not None:
+        extra_args(p)
+    args = p.parse_args(argv)
+    setup_logging(args.log_level, role)
+    try:  # every bad input: one line naming it, exit code 2 (ConfigError is a ValueError)
+        scenario = scenario_from_shell_args(args)
+        node_id, node = make_node(args, scenario)
+        opts = zenoh_options(args)
+        link = link_for(args, scenario, node_id) if link_for is not None else None
+    except (ConfigError, ValueError) as exc:
+        print(f"{role}: bad configuration: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    profile_dir = os.environ.get("RT_PROFILE_DIR")  # developer aid: cProfile every node process
+    if profile_dir:
+        import cProfile
+
+        prof = cProfile.Profile()
+        prof.enable()
+    try:
+        return run_node(role, node_id, node, scenario, opts, link=link, stop=stop,
+                        after_open=after_open, after_step=after_step, parent_pid=args.parent_pid)
+    except ConnectionError as exc:  # no router within --open-timeout
+        print(f"{role}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_FAILED
+    except ValueError as exc:  # a Zenoh config that Zenoh refuses (common.transport.zenoh_transport.open_session)
+        print(f"{role}: bad configuration: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    finally:
+        if profile_dir:
+            prof.disable()
+            prof.dump_stats(str(Path(profile_dir) / f"{role}_{node_id}.prof"))

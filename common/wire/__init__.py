@@ -1,0 +1,1 @@
+"""The wire: the messages nodes exchange, their codec, the key layout and plan signatures."""

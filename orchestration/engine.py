@@ -1,0 +1,118 @@
+"""The in-memory engine: a whole scenario with every node in one process.
+
+Deterministic for a seed: one FIFO bus, lockstep epochs, no clock. The nodes are exactly the
+ones that run in separate processes over Zenoh.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from base_station.node import BaseStationNode
+from common.scenario.config import Scenario
+from common.errors import StorageError, TrackingError
+from common.wire.keys import Keys
+from orchestration.resolve import resolve
+from common.wire.messages import Control
+from orchestration.recorder import RecorderNode
+from orchestration.rundb import RunDatabase
+from orchestration.summary import RunSummary, summarize
+from common.transport.base import InMemoryBus, NodeHost
+from robot_agent.node import RobotNode
+from target_sim.node import TargetNode
+
+
+@dataclass
+class InMemoryRun:
+    scenario: Scenario
+    db: RunDatabase
+    target: TargetNode
+    base: BaseStationNode
+    robots: list[RobotNode]
+    recorder: RecorderNode
+    bus: InMemoryBus
+    wall_time: float = 0.0
+
+    def summary(self) -> RunSummary:
+        return summarize(self.db)
+
+
+def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtrip: bool = False,
+                  on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None,
+                  deaths: dict[int, list[int]] | None = None, sign: bool = True,
+                  observers: tuple = ()) -> InMemoryRun:
+    """Run ``scenario`` to the end in this process and record it into ``db_path``.
+
+    ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
+    each epoch is written (for progress bars). ``strategy`` / ``formation`` override the base
+    station's (for experiments). ``deaths`` ``{k: [robot, ...]}``: those robots die as the truth
+    of epoch k goes out (their endpoint leaves the bus, their liveliness token vanishes), as a
+    process killed mid-run does; the robots then hold liveliness tokens, which the other nodes
+    follow (a run without deaths declares none, so its record is unchanged). ``sign``: the base
+    station signs its plans with a key made for this run and the robots and the recorder check
+    them, as over Zenoh (:mod:`common.wire.signing`; ``cryptography`` is imported here, not by the
+    node logic). ``observers``:
+    nodes that listen and publish nothing (the viewer, :mod:`orchestration.viewer`), hosted on the bus
+    after the team; each one's ``close()`` is called at the end.
+    """
+    if scenario.run.mode != "lockstep":
+        raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
+    t0 = time.perf_counter()
+    scenario = resolve(scenario)  # fastest-mixing weights, synthesized start positions: once, for every node
+    keys = Keys()
+    bus = InMemoryBus(roundtrip=roundtrip)
+    db = RunDatabase(db_path)
+    signer = verifier = None
+    if sign:
+        from common.wire import signing
+
+        signer = signing.new_signer()
+        verifier = signer.verifier()
+    recorder = RecorderNode(scenario, db, keys, verifier=verifier)
+    base = BaseStationNode(scenario, keys, strategy=strategy, formation=formation, signer=signer, verifier=verifier)
+    target = TargetNode(scenario, keys)
+    robots = [RobotNode(i, scenario, keys, verifier=verifier) for i in range(scenario.team.n)]
+    recorder.write_initial_plan(base.plan)
+    hosts = [NodeHost(recorder, bus.endpoint()), NodeHost(base, bus.endpoint()), NodeHost(target, bus.endpoint())]
+    endpoints = [bus.endpoint() for _ in robots]
+    hosts += [NodeHost(r, t, liveliness_key=keys.alive("robot", r.id) if deaths else None)
+              for r, t in zip(robots, endpoints)]
+    hosts += [NodeHost(o, bus.endpoint()) for o in observers]
+    ctl = bus.endpoint()
+    if deaths:
+        pending = {int(k): list(v) for k, v in deaths.items()}
+
+        def on_truth(key: str, msg) -> None:
+            for i in pending.pop(getattr(msg, "k", -1), []):
+                endpoints[i].close()
+
+        ctl.subscribe(keys.truth, on_truth)
+    ctl.publish(keys.control, Control("go"))
+    written = 0
+    while not bus.idle:
+        bus.run_until_idle(max_messages=2000)
+        if db.failure is not None:  # disk full, read-only: the file keeps what was committed
+            db.close()
+            raise StorageError(f"the run database could not be written: {db.failure}")
+        if on_epoch is not None:
+            while written < recorder.epochs_written:
+                on_epoch(written)
+                written += 1
+    counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
+    counters["messages_published"] = bus.stats.published
+    recorder.close(counters)
+    for o in observers:
+        o.close()
+    if db.failure is not None:
+        db.close()
+        raise StorageError(f"the run database could not be written at the end of the run: {db.failure}")
+    run = InMemoryRun(scenario, db, target, base, robots, recorder, bus, time.perf_counter() - t0)
+    db.set_meta("wall_time", run.wall_time)
+    db.set_meta("engine", "in-memory")
+    db.commit()
+    if not recorder.done():
+        raise TrackingError(f"in-memory run stalled after {recorder.epochs_written} of {scenario.time.T} epochs")
+    return run

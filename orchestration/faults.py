@@ -1,0 +1,348 @@
+"""Fault injection: what can go wrong in a run, applied to a running cluster (issue 7).
+
+    python -m orchestration.faults --run runs/x kill robot 3       # against a running cluster
+    python -m orchestration.faults --run runs/x status             # its process table
+    python run_cluster.py --fault "at=5s kill robot 3" --fault "at=12s restart robot 3"
+
+A fault is one line, ``[at=WHEN] ACTION ARGS``; WHEN is seconds after 'go' (``5s``, ``2.5s``) or
+an epoch (``40``). Actions:
+
+===============================  ==============================================================
+``kill robot I|base|target``     SIGKILL the node's process group
+``stop robot I|base``            SIGSTOP (a frozen node: its liveliness lasts until the lease ends)
+``cont robot I|base``            SIGCONT
+``restart robot I|base|target``  SIGKILL if running, then start it again (a robot with
+                                 ``--rejoin``, the base station with ``--recover``, the target
+                                 with ``--resume-after`` the last epoch whose truth
+                                 the launcher saw)
+``drop I-J`` / ``restore I-J``   lose every consensus message on the link between I and J / undo
+``delay I-J MS``                 hold every consensus message on that link MS milliseconds
+``partition 0,1,2/3,4``          drop every link between the groups; ``heal`` restores every link
+``deteriorate I [SCALE]``        the target adds M Mᵀ to R_I now
+``garbage``                      malformed payloads on every node key (``orchestration.garbage``), each
+                                 put with the credentials of the key's owner
+``fuzz COUNT``                   COUNT random or mutated payloads on every key (``orchestration.fuzz``),
+                                 put the same way
+``rogue I``                      robot I's credentials try a forged plan, another robot's
+                                 heartbeat, a measurement and a 'stop'; then a session without
+                                 credentials tries to join
+===============================  ==============================================================
+
+The launcher (``orchestration.cluster``) owns the processes, so it applies every fault, from its
+schedule or from a request of this command line (a :class:`Control` on ``{p}/faultreq``, sent
+with the ``operator`` credentials named in ``<run>/cluster.json``). Link faults travel as
+``Control('link')`` on ``{p}/fault/link`` to the robots' link emulators. The
+:class:`FaultMonitor` (sans I/O, in the launcher) times what follows each fault: when the base
+station reported a lost robot, when the repaired plan was held by every survivor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.wire.keys import Keys
+from common.wire.messages import Control, EventReport, Heartbeat, Plan, Truth
+from common.transport.base import Outgoing
+
+ACTIONS = ("kill", "stop", "cont", "restart", "drop", "restore", "delay", "partition", "heal", "deteriorate",
+           "garbage", "fuzz", "rogue")
+_NODE_ACTIONS = ("kill", "stop", "cont", "restart")
+
+
+class FaultError(ValueError):
+    """A fault line that does not parse."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    action: str
+    args: tuple[str, ...] = ()
+    at_s: float | None = None  # seconds after 'go'
+    at_epoch: int | None = None
+    text: str = ""
+
+    @property
+    def node(self) -> str | None:
+        """``robot/3``, ``base/0``, ``target/0`` for node actions."""
+        if self.action not in _NODE_ACTIONS:
+            return None
+        return f"robot/{self.args[1]}" if self.args[0] == "robot" else f"{self.args[0]}/0"
+
+    @property
+    def robot(self) -> int:
+        if self.action in _NODE_ACTIONS and self.args[0] == "robot":
+            return int(self.args[1])
+        if self.action in ("deteriorate", "rogue"):
+            return int(self.args[0])
+        return -1
+
+
+def _pair(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"(\d+)-(\d+)", text)
+    if not m or m.group(1) == m.group(2):
+        raise FaultError(f"link {text!r}: expected I-J with I != J")
+    i, j = int(m.group(1)), int(m.group(2))
+    return min(i, j), max(i, j)
+
+
+def parse(text: str, n: int | None = None) -> Fault:
+    """One fault line -> :class:`Fault` (raises :class:`FaultError` saying what is wrong)."""
+    words = text.split()
+    at_s = at_epoch = None
+    if words and words[0].startswith("at="):
+        when = words.pop(0)[3:]
+        try:
+            if when.endswith("s"):
+                at_s = float(when[:-1])
+            else:
+                at_epoch = int(when)
+        except ValueError:
+            raise FaultError(f"{text!r}: 'at=' takes seconds (5s) or an epoch (40), got {when!r}") from None
+    if not words or words[0] not in ACTIONS:
+        raise FaultError(f"{text!r}: expected one of {', '.join(ACTIONS)}")
+    action, args = words[0], tuple(words[1:])
+
+    def robot_ok(s: str) -> None:
+        if not s.isdigit() or (n is not None and int(s) >= n):
+            raise FaultError(f"{text!r}: robot {s!r} is not a label in [0, {'n' if n is None else n}-1]")
+
+    if action in _NODE_ACTIONS:
+        if not args or args[0] not in ("robot", "base", "target") or (args[0] == "robot") != (len(args) == 2) \
+                or len(args) > 2:
+            raise FaultError(f"{text!r}: expected '{action} robot I', '{action} base' or '{action} target'")
+        if args[0] == "robot":
+            robot_ok(args[1])
+        if args[0] == "target" and action not in ("kill", "restart"):
+            raise FaultError(f"{text!r}: the target can only be killed or restarted")
+    elif action in ("drop", "restore"):
+        if len(args) != 1:
+            raise FaultError(f"{text!r}: expected '{action} I-J'")
+        _pair(args[0])
+    elif action == "delay":
+        if len(args) != 2:
+            raise FaultError(f"{text!r}: expected 'delay I-J MS'")
+        _pair(args[0])
+        try:
+            if float(args[1]) < 0:
+                raise ValueError
+        except ValueError:
+            raise FaultError(f"{text!r}: delay must be milliseconds >= 0") from None
+    elif action == "partition":
+        groups = args[0].split("/") if len(args) == 1 else []
+        if len(groups) < 2 or not all(re.fullmatch(r"\d+(,\d+)*", g) for g in groups):
+            raise FaultError(f"{text!r}: expected 'partition 0,1/2,3,4'")
+    elif action in ("heal", "garbage"):
+        if args:
+            raise FaultError(f"{text!r}: '{action}' takes no arguments")
+    elif action == "deteriorate":
+        if not 1 <= len(args) <= 2:
+            raise FaultError(f"{text!r}: expected 'deteriorate I [SCALE]'")
+        robot_ok(args[0])
+        if len(args) == 2:
+            try:
+                if float(args[1]) <= 0:
+                    raise ValueError
+            except ValueError:
+                raise FaultError(f"{text!r}: scale must be a positive number") from None
+    elif action == "fuzz":
+        if len(args) != 1 or not args[0].isdigit():
+            raise FaultError(f"{text!r}: expected 'fuzz COUNT'")
+    elif action == "rogue":
+        if len(args) != 1:
+            raise FaultError(f"{text!r}: expected 'rogue I'")
+        robot_ok(args[0])
+    return Fault(action, args, at_s, at_epoch, text.strip())
+
+
+def link_control(fault: Fault, n: int) -> Control:
+    """The ``Control('link')`` a link fault sends to the robots' link emulators."""
+    if fault.action in ("drop", "restore", "delay"):
+        pairs = [list(_pair(fault.args[0]))]
+    elif fault.action == "partition":
+        groups = [[int(v) for v in g.split(",")] for g in fault.args[0].split("/")]
+        pairs = [[min(a, b), max(a, b)] for gi, g in enumerate(groups) for h in groups[gi + 1:] for a in g for b in h]
+    else:  # heal
+        pairs = [[i, j] for i in range(n) for j in range(i + 1, n)]
+    mode = {"drop": "drop", "partition": "drop", "restore": "restore", "heal": "restore", "delay": "delay"}[fault.action]
+    delay = float(fault.args[1]) if fault.action == "delay" else 0.0
+    return Control("link", args={"mode": mode, "pairs": pairs, "delay_ms": delay})
+
+
+def link_key(keys: Keys) -> str:
+    return f"{keys.prefix}/fault/link"
+
+
+def request_key(keys: Keys) -> str:
+    return f"{keys.prefix}/faultreq"
+
+
+def log_key(keys: Keys) -> str:
+    return f"{keys.prefix}/faultlog"
+
+
+# --- what follows a fault --------------------------------------------------------------------------
+#: a death is noticed by the launcher's waitpid or the token's vanishing, and the base station's
+#: report may come before either: reports up to this many seconds before the notice still count
+_REPORT_BEFORE_NOTICE = 1.0
+
+@dataclass
+class FaultRecord:
+    fault: str
+    action: str
+    robot: int
+    t: float  # monotonic time applied
+    epoch: int  # last epoch whose truth the launcher had seen
+    detected_s: float | None = None  # base station's report of the lost robot, after the fault
+    plan_ver: int | None = None  # the repair plan's version
+    plan_s: float | None = None  # repair plan published
+    active_s: float | None = None  # every survivor's heartbeat names the repair plan (or a later one)
+    activate_at: int | None = None
+    result: dict = field(default_factory=dict)  # anything the injector measured (rogue: refused, ...)
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+class FaultMonitor:
+    """Sans-I/O: timestamps what the team does after each fault (on the launcher's transport)."""
+
+    def __init__(self, keys: Keys, n: int, T: int | None = None, verifier=None):
+        self.keys = keys
+        self.verifier = verifier  # Plan -> bool (common.wire.signing): a forged plan times nothing
+        self.n = n
+        self.T = T
+        self.records: list[FaultRecord] = []
+        self.epoch = -1
+        self.plans: dict[int, tuple[float, Plan]] = {}
+        self.plan_ver_of: dict[int, int] = {}  # robot -> latest plan_ver in its heartbeat
+        self.out: set[int] = set()  # robots the base station took out
+        self.foreign_plans = 0  # plans seen with a version no base station issued (forged)
+        self._repairs: list[tuple[float, EventReport]] = []  # the latest repair reports, with arrival times
+
+    def subscriptions(self) -> list[str]:
+        return [self.keys.truth, self.keys.all_heartbeats, self.keys.event, self.keys.plan]
+
+    def applied(self, fault: Fault, now: float, result: dict | None = None, robot: int | None = None) -> FaultRecord:
+        """Record a fault applied at ``now`` (a death: when it was first noticed, which may be after
+        the base station's report of it arrived; that report is matched here)."""
+        rec = FaultRecord(fault.text, fault.action, fault.robot if robot is None else robot, now, self.epoch,
+                          result=dict(result or {}))
+        self.records.append(rec)
+        for t, report in self._repairs:
+            if t >= now - _REPORT_BEFORE_NOTICE and self._match(rec, report, t):
+                break
+        return rec
+
+    def _match(self, rec: FaultRecord, msg: EventReport, now: float) -> bool:
+        """Time ``rec`` on the base station's repair report ``msg`` if it is the one that follows it."""
+        wanted = ("kill", "stop", "died") if msg.status.startswith("robot_lost") else ("restart", "cont")
+        if rec.robot != msg.robot or rec.action not in wanted or rec.detected_s is not None:
+            return False
+        rec.detected_s = max(0.0, now - rec.t)
+        rec.plan_ver = msg.plan_ver
+        rec.plan_s = rec.detected_s
+        plan = self.plans.get(msg.plan_ver)
+        rec.activate_at = plan[1].activate_at if plan else None
+        return True
+
+    def on_message(self, key: str, msg: Any, now: float) -> Outgoing:
+        if isinstance(msg, Truth):
+            if self.T is None or msg.k < self.T:  # a fuzzed truth must not move the clock
+                self.epoch = max(self.epoch, msg.k)
+        elif isinstance(msg, Plan):
+            if self.verifier is None or self.verifier(msg):
+                self.plans.setdefault(msg.ver, (now, msg))
+        elif isinstance(msg, EventReport) and msg.strategy == "repair":
+            if msg.status.startswith("robot_lost"):
+                self.out.add(msg.robot)
+            elif msg.status.startswith("robot_rejoined"):
+                self.out.discard(msg.robot)
+            self._repairs.append((now, msg))
+            del self._repairs[:-64]
+            for rec in reversed(self.records):  # the latest fault on that robot
+                if now >= rec.t and self._match(rec, msg, now):
+                    break
+        elif isinstance(msg, Heartbeat):
+            self.plan_ver_of[msg.robot] = max(self.plan_ver_of.get(msg.robot, -1), msg.plan_ver)
+            for rec in self.records:
+                if rec.plan_ver is not None and rec.active_s is None:
+                    survivors = [i for i in range(self.n) if i not in self.out]
+                    if all(self.plan_ver_of.get(i, -1) >= rec.plan_ver for i in survivors):
+                        rec.active_s = now - rec.t
+        return []
+
+    def on_tick(self, now: float) -> Outgoing:
+        return []
+
+
+# --- the command line ----------------------------------------------------------------------------
+def state_path(run: Path) -> Path:
+    return Path(run) / "cluster.json"
+
+
+def read_state(run: Path) -> dict:
+    return json.loads(state_path(run).read_text())
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m orchestration.faults", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", required=True, help="the run folder of a running cluster (holds cluster.json)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the launcher's answer")
+    p.add_argument("fault", nargs="+", help="a fault line, e.g. 'kill robot 3', or 'status'")
+    args = p.parse_args(argv)
+    try:
+        state = read_state(Path(args.run))
+    except (OSError, ValueError) as exc:
+        print(f"no running cluster in {args.run}: {exc}", file=sys.stderr)
+        return 2
+    text = " ".join(args.fault)
+    if text == "status":
+        for name, proc in sorted(state["processes"].items()):
+            alive = False
+            if proc.get("pid"):
+                try:
+                    os.kill(proc["pid"], 0)
+                    alive = True
+                except OSError:
+                    pass
+            print(f"{name:10s} pid {proc.get('pid')}  {'running' if alive else 'not running'}")
+        print(f"router {state['endpoints']}  prefix {state['prefix']}  launcher pid {state['launcher_pid']}")
+        return 0
+    try:
+        parse(text, state["n"])
+    except FaultError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    from common.transport.cli import ZenohOptions
+    from common.transport.zenoh_transport import ZenohTransport
+
+    keys = Keys(state["prefix"])
+    opts = ZenohOptions(connect=tuple(state["endpoints"]), config_file=state.get("operator_config"),
+                        prefix=state["prefix"], open_timeout=5.0)
+    answers: list[Control] = []
+    with ZenohTransport(opts, name="faults") as t:
+        t.subscribe(log_key(keys), lambda k, m: answers.append(m))
+        time.sleep(0.3)  # let the subscription reach the router
+        t.publish(request_key(keys), Control("fault", args={"spec": text}))
+        end = time.monotonic() + args.timeout
+        while time.monotonic() < end and not any(a.args.get("spec") == text for a in answers):
+            t.poll(0.05)
+    mine = [a for a in answers if a.args.get("spec") == text]
+    if not mine:
+        print(f"no answer from the launcher (pid {state['launcher_pid']}) within {args.timeout} s", file=sys.stderr)
+        return 1
+    print(json.dumps(mine[0].args, indent=1))
+    return 0 if mine[0].args.get("ok") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

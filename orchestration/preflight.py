@@ -1,0 +1,281 @@
+"""Checks a launcher makes before it starts anything: each bad option is one :class:`UsageError`
+naming the flag and the reason (``run_cluster.py`` prints it on one line and exits with code 2).
+
+Besides the options' own ranges and formats it checks what the world has to offer:
+
+* ``--out``: a directory this process can create and write a file in (not an existing file, a
+  read-only or a full file system);
+* ``--port``: in range and free on 127.0.0.1; ``--connect``: well-formed endpoints, and a router
+  that accepts a TCP connection within ``connect_timeout`` (2 s) instead of a session that
+  retries for the 90 s of the startup barrier;
+* ``--n``: the processes of the team fit in this machine's available memory
+  (:func:`memory_estimate` against ``MemAvailable`` of ``/proc/meminfo``), unless forced.
+
+No zenoh import at module level (only :func:`check_zenoh_config` builds a Zenoh config).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import socket
+import subprocess
+import time
+from pathlib import Path
+from typing import Sequence
+
+from common.transport.cli import IP_PROTOCOLS, check_endpoint, check_log_level, zenoh_words
+from common.scenario.config import Scenario
+from common.errors import UsageError
+
+# --- resident memory of each process (MB), measured ------------------------------------------------
+#: a robot shell: 48 MB at n = 7, 67-68 MB at n >= 20 (BENCHMARKS.md, "robot RSS MB (median / max)"
+#: of bench/bench_cluster.py, 2026-12-12); the larger figure, since big teams are what this guards
+ROBOT_RSS_MB = 68
+#: the target shell: 54 MB (``rss_kb`` in ``wall_node_stats`` of a paper-n5 run, 2026-12-16)
+TARGET_RSS_MB = 56
+#: the base station shell without cvxpy (greedy, metropolis weights): 56 MB (same run)
+BASE_RSS_MB = 60
+#: importing cvxpy and the MISDP solvers (accg, tccg, fastest-mixing weights): 34 -> 124 MB in one
+#: process (2026-12-16)
+CVXPY_RSS_MB = 90
+#: the router shell: 46 MB at n = 5 (/proc/<pid>/status VmRSS, 2026-12-16)
+ROUTER_RSS_MB = 48
+#: run_cluster.py itself (recorder, its session, the base station's imports): 59 MB at n = 5
+LAUNCHER_RSS_MB = 64
+#: start only when the estimate is below this share of MemAvailable (the rest: page cache, peaks)
+MEMORY_SHARE = 0.9
+
+CONNECT_TIMEOUT = 2.0  # s an external router has to accept a TCP connection (the report comes within 5 s, start-up included)
+
+
+def mem_available_mb(meminfo: str | Path = "/proc/meminfo") -> float | None:
+    """``MemAvailable`` in MB (None where /proc/meminfo does not say)."""
+    try:
+        for line in Path(meminfo).read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def memory_estimate(scenario: Scenario, own_router: bool = True) -> tuple[int, float]:
+    """(processes, MB) a local cluster of ``scenario`` needs: n robots, the target, the base
+    station (with cvxpy when its strategy or weights need it), the router and this launcher."""
+    n = scenario.team.n
+    cvxpy = scenario.reconfig.strategy in ("accg", "tccg") or scenario.team.weights == "fastest"
+    mb = n * ROBOT_RSS_MB + TARGET_RSS_MB + BASE_RSS_MB + (CVXPY_RSS_MB if cvxpy else 0) + LAUNCHER_RSS_MB
+    processes = n + 3  # the nodes and this launcher
+    if own_router:
+        mb += ROUTER_RSS_MB
+        processes += 1
+    return processes, float(mb)
+
+
+def check_memory(scenario: Scenario, own_router: bool = True, available_mb: float | None = None) -> None:
+    """UsageError when the cluster's estimate exceeds MEMORY_SHARE of the available memory."""
+    available = mem_available_mb() if available_mb is None else available_mb
+    if available is None:
+        return  # nothing to compare with (not Linux): start
+    processes, need = memory_estimate(scenario, own_router)
+    if need > MEMORY_SHARE * available:
+        raise UsageError("team.n", f"{scenario.team.n} robots need about {processes} processes, "
+                                   f"{need / 1024:.1f} GB ({ROBOT_RSS_MB} MB per robot), more than "
+                                   f"{MEMORY_SHARE:.0%} of the {available / 1024:.1f} GB available "
+                                   f"(MemAvailable); use --force to start them anyway")
+
+
+# --- files ----------------------------------------------------------------------------------------
+def check_out(out: str | Path, flag: str = "--out") -> Path:
+    """The output folder, created; UsageError unless a file can be written in it."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(flag, f"{out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(flag, f"cannot create {out}: {exc.strerror or exc}") from None
+    probe = out / f".write-test-{os.getpid()}"
+    try:
+        with open(probe, "wb") as fh:  # a few pages: a file system that is full refuses them
+            fh.write(b"\0" * 16384)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        raise UsageError(flag, f"cannot write in {out}: {exc.strerror or exc}") from None
+    finally:
+        try:
+            probe.unlink()
+        except OSError:
+            pass
+    if (out / "run.sqlite").is_dir():
+        raise UsageError(flag, f"{out / 'run.sqlite'} is a directory; the run database cannot be written")
+    return out
+
+
+def check_file(path: str | Path, flag: str) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(flag, f"{path} is a directory, not a file")
+    if not path.exists():
+        raise UsageError(flag, f"{path}: no such file")
+    if not os.access(path, os.R_OK):
+        raise UsageError(flag, f"{path}: not readable")
+    return path
+
+
+def read_lines(path: str | Path, flag: str) -> list[str]:
+    """The non-empty lines of a text file, ``#`` comments removed."""
+    path = check_file(path, flag)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise UsageError(flag, f"{path}: not a text file (not UTF-8)") from None
+    except OSError as exc:
+        raise UsageError(flag, f"{path}: cannot be read: {exc.strerror or exc}") from None
+    lines = [line.split("#", 1)[0].strip() for line in text.splitlines()]
+    return [line for line in lines if line]
+
+
+def check_zenoh_config(path: str | Path) -> None:
+    """UsageError unless ``path`` is a Zenoh JSON5 configuration that Zenoh accepts."""
+    path = check_file(path, "--zenoh-config")
+    import zenoh
+
+    try:
+        zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh.ZError, or a panic surfaced as another exception
+        raise UsageError("--zenoh-config", f"{path}: not a valid Zenoh configuration: {zenoh_words(exc)}") from None
+
+
+# --- the network ----------------------------------------------------------------------------------
+def check_port(port: int | None) -> None:
+    """UsageError unless ``port`` (the launcher's own router on 127.0.0.1) is in range and free."""
+    if port is None:
+        return
+    if not isinstance(port, int) or not 1 <= port <= 65535:
+        raise UsageError("--port", f"{port!r} is not a TCP port (1-65535)")
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise UsageError("--port", f"{port} on 127.0.0.1 is not free: {exc.strerror or exc}") from None
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of an endpoint a TCP connection can probe (tcp, tls, ws), else None."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in IP_PROTOCOLS or proto in ("udp", "quic"):
+        return None
+    host, _, port = rest.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def reach(endpoints: Sequence[str], timeout: float, proc: subprocess.Popen | None = None) -> str | None:
+    """Retry a TCP connection to any of ``endpoints`` for up to ``timeout`` s: None once one
+    accepts (or none can be probed: udp, quic, unix sockets), else why not. With ``proc`` (a router
+    this launcher started), stop as soon as it has exited."""
+    addresses = [a for a in (_tcp_address(e) for e in endpoints) if a is not None]
+    if not addresses:
+        return None
+    deadline = time.monotonic() + timeout
+    why = "no answer"
+    while True:
+        for host, port in addresses:
+            try:
+                with socket.create_connection((host, port), timeout=max(0.05, min(1.0, deadline - time.monotonic()))):
+                    return None
+            except OSError as exc:
+                why = exc.strerror or str(exc) or type(exc).__name__
+        if proc is not None and proc.poll() is not None:
+            return f"the router exited with code {proc.returncode}"
+        if time.monotonic() >= deadline:
+            return f"{why} for {timeout:g} s"
+        time.sleep(0.05)
+
+
+def check_connect(endpoints: Sequence[str], timeout: float = CONNECT_TIMEOUT) -> None:
+    """UsageError unless every endpoint is well formed and one accepts a connection in time."""
+    for e in endpoints:
+        try:
+            check_endpoint(e)
+        except ValueError as exc:
+            raise UsageError("--connect", str(exc)) from None
+    why = reach(endpoints, timeout)
+    if why is not None:
+        raise UsageError("--connect", f"no router answers at {', '.join(endpoints)} ({why})")
+
+
+# --- everything the launcher is given ---------------------------------------------------------
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_cluster_options(scenario: Scenario, opts) -> None:
+    """Every :class:`orchestration.cluster.ClusterOptions` value that needs nothing started (the router's
+    reachability is :func:`check_connect`, run by the launcher)."""
+    from common.transport.linkemu import parse_link_spec
+
+    n = scenario.team.n
+    on_death = getattr(opts, "on_death", "continue")
+    if on_death not in ("continue", "restart", "abort"):
+        raise UsageError("--on-death", f"must be continue, restart or abort; got {on_death!r}")
+    max_restarts = getattr(opts, "max_restarts", 0)
+    if isinstance(max_restarts, bool) or not isinstance(max_restarts, int) or max_restarts < 0:
+        raise UsageError("--max-restarts", f"must be an integer >= 0; got {max_restarts!r}")
+    if opts.connect and opts.port is not None:
+        raise UsageError("--port", "is the port of the launcher's own router; with --connect there is none")
+    check_port(opts.port)
+    for e in opts.connect:
+        try:
+            check_endpoint(e)
+        except ValueError as exc:
+            raise UsageError("--connect", str(exc)) from None
+    for spec in opts.link_specs:
+        try:
+            parse_link_spec(spec, n)
+        except ValueError as exc:
+            raise UsageError("--link", str(exc)) from None
+    try:
+        check_log_level(opts.log_level)
+    except ValueError as exc:
+        raise UsageError("--node-log-level", str(exc)) from None
+    if not (_finite(opts.settle) and opts.settle >= 0):
+        raise UsageError("--settle", f"must be a number of seconds >= 0, got {opts.settle!r}")
+    if not (_finite(opts.stall_timeout) and opts.stall_timeout > 0):
+        raise UsageError("--stall-timeout", f"must be a number of seconds > 0, got {opts.stall_timeout!r}")
+    if not (_finite(opts.startup_timeout) and opts.startup_timeout > 0):
+        raise UsageError("startup_timeout", f"must be a number of seconds > 0, got {opts.startup_timeout!r}")
+    if not (isinstance(opts.garbage_rounds, int) and opts.garbage_rounds >= 0):
+        raise UsageError("--garbage", f"must be an integer >= 0, got {opts.garbage_rounds!r}")
+    chunks = str(opts.prefix).split("/")
+    if not opts.prefix or any(not c or any(ch in c for ch in "*$?#") for c in chunks):
+        raise UsageError("--prefix", f"{opts.prefix!r}: must be key chunks separated by '/', without "
+                                     "empty chunks or the characters * $ ? #")
+    if opts.zenoh_config:
+        if not opts.connect and (opts.auth or opts.tls):
+            # the launcher's router with per-run credentials: every node is given a generated
+            # config (its user, the ACL), which a user's file would have to be merged into
+            raise UsageError("--zenoh-config", "is not used with the launcher's own router and its per-run "
+                                               "credentials (each node gets a generated config); add --no-auth "
+                                               "(without --tls) to give every node this file, or --connect to "
+                                               "use your own router")
+        check_zenoh_config(opts.zenoh_config)
+    if opts.spawn and not getattr(opts, "force", False):
+        check_memory(scenario, own_router=not opts.connect)
+
+
+def free_port(low: int = 20000, high: int = 32000) -> int:
+    """A loopback TCP port below the ephemeral range (32768) that nobody is listening on."""
+    rng = random.Random(os.getpid() ^ time.monotonic_ns())
+    for _ in range(500):
+        port = rng.randrange(low, high)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free port below 32768")

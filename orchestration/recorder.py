@@ -1,0 +1,190 @@
+"""Recorder node: listens to everything and writes the run database; runs the centralized filter.
+
+Sans I/O like the other nodes. An epoch is written once its truth, every measurement and
+every heartbeat are in (or at :meth:`close`, with whatever arrived), in epoch order, so the
+centralized filter fuses each epoch's measurements exactly once and in order.
+
+Faults: a dead robot sends no heartbeat, so an epoch is also written once the truth of an epoch
+``FLUSH_WINDOW`` later is in; a heartbeat that comes after its epoch was written (a robot that
+was frozen) is still recorded, so no record is lost. In a run without faults neither happens.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from common.maths import kalman
+from common.maths.centralized import CentralizedFilter
+from common.scenario.config import Scenario
+from common.wire.keys import Keys
+from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Measurement, Plan, Truth
+from orchestration.rundb import RunDatabase, dumps
+from common.transport.base import Outgoing
+
+log = logging.getLogger(__name__)
+
+FLUSH_WINDOW = 10  # epochs
+
+
+class RecorderNode:
+    def __init__(self, scenario: Scenario, db: RunDatabase, keys: Keys | None = None, verifier=None):
+        self.scenario = scenario
+        self.verifier = verifier  # Plan -> bool (common.wire.signing): only the base station's plans are recorded
+        self.db = db
+        self.keys = keys or Keys()
+        self.n = scenario.team.n
+        self.H = scenario.sensing.H_matrix
+        self.central = CentralizedFilter(scenario.prior.x0, scenario.prior.P0_matrix, scenario.target.Q_matrix,
+                                         scenario.target.u, scenario.time.dt, scenario.target.model)
+        self.truth: dict[int, Truth] = {}
+        self.meas: dict[int, dict[int, Measurement]] = {}
+        self.hbs: dict[int, dict[int, Heartbeat]] = {}
+        self.next_k = 0
+        self.last_ack = -1
+        self.ended = False
+        self.plan_count = 0
+        self.event_count = 0
+        self.stats = {"ignored": 0, "late_heartbeats": 0, "flushed_incomplete": 0, "forged_plans": 0}
+        self._recent_truth: dict[int, Truth] = {}
+        self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
+        db.set_meta("scenario", scenario.to_json())
+        db.set_meta("n", self.n)
+        db.set_meta("T", scenario.time.T)
+
+    def subscriptions(self) -> list[str]:
+        k = self.keys
+        return [k.truth, k.all_measurements, k.all_heartbeats, k.plan, k.event, k.ack, k.control]
+
+    def on_message(self, key: str, msg, now: float) -> Outgoing:
+        try:
+            return self._on_message(msg, now)
+        except OverflowError as exc:  # a well-formed message whose numbers SQLite cannot hold (fuzzing)
+            self.stats["unrecordable"] = self.stats.get("unrecordable", 0) + 1
+            log.warning("recorder: dropped an unrecordable %s: %s", type(msg).__name__, exc)
+            return []
+
+    def _on_message(self, msg, now: float) -> Outgoing:
+        if getattr(msg, "k", 0) >= self.scenario.time.T and not isinstance(msg, (EventReport, Plan)):
+            self.stats["ignored"] += 1  # an epoch the scenario does not have (fuzzing, a forgery)
+            return []
+        if isinstance(msg, Heartbeat):
+            if 0 <= msg.robot < self.n and msg.k < self.next_k:
+                self._write_late_heartbeat(msg)
+            elif 0 <= msg.robot < self.n:
+                self.hbs.setdefault(msg.k, {})[msg.robot] = msg
+                self._last_hb_at[msg.k] = now
+        elif isinstance(msg, Measurement):
+            if 0 <= msg.robot < self.n:
+                self.meas.setdefault(msg.k, {})[msg.robot] = msg
+        elif isinstance(msg, Truth):
+            self.truth[msg.k] = msg
+        elif isinstance(msg, Plan) and self.verifier is not None and not self.verifier(msg):
+            self.stats["forged_plans"] += 1  # not the base station's: it must not overwrite a plan's row
+        elif isinstance(msg, Plan):
+            # reconfiguration latency as this node sees it: from the last heartbeat of the event's
+            # epoch (the one that let the base station close it) to the plan's arrival
+            seen = self._last_hb_at.get(msg.epoch)
+            self._write_plan(msg, None if seen is None else now - seen)
+        elif isinstance(msg, EventReport):
+            self._write_event(msg)
+        elif isinstance(msg, EpochAck):
+            self.last_ack = max(self.last_ack, msg.k)
+        elif isinstance(msg, Control):
+            if msg.command == "end":
+                self.ended = True
+        else:
+            self.stats["ignored"] += 1
+        self._flush_complete()
+        return []
+
+    def on_tick(self, now: float) -> Outgoing:
+        return []
+
+    @property
+    def epochs_written(self) -> int:
+        return self.next_k
+
+    def done(self) -> bool:
+        """Every epoch of the scenario is written and acknowledged by the base station."""
+        T = self.scenario.time.T
+        return self.next_k >= T and (self.last_ack >= T - 1 or self.ended)
+
+    # --- writing -----------------------------------------------------------------------
+    def _complete(self, k: int) -> bool:
+        return (k in self.truth and len(self.meas.get(k, {})) == self.n and len(self.hbs.get(k, {})) == self.n)
+
+    def _flush_complete(self) -> None:
+        while self._complete(self.next_k) or (self.next_k + FLUSH_WINDOW) in self.truth:
+            if not self._complete(self.next_k):
+                self.stats["flushed_incomplete"] += 1
+            self._write_epoch(self.next_k)
+
+    def close(self, counters: dict | None = None) -> None:
+        """Write what is left (incomplete epochs included, in order) and commit."""
+        last = max([self.next_k - 1, *self.truth, *self.meas, *self.hbs], default=-1)
+        while self.next_k <= last:
+            self._write_epoch(self.next_k)
+        if counters:
+            self.db.add_counters(counters)
+        self.db.commit()
+
+    def _write_epoch(self, k: int) -> None:
+        truth = self.truth.pop(k, None)
+        for done in [e for e in self._last_hb_at if e < k - 100]:  # plans come within an epoch or two
+            del self._last_hb_at[done]
+        meas = self.meas.pop(k, {})
+        hbs = self.hbs.pop(k, {})
+        db = self.db
+        x_true = None if truth is None else truth.x
+        if truth is not None:
+            db.write("INSERT INTO truth VALUES (?, ?, ?, ?, ?)", (k, dumps(truth.x), *map(float, truth.position)))
+        db.write_many("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
+                      [(k, i, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R)))
+                       for i, m in sorted(meas.items())])
+        if truth is not None:
+            self._recent_truth[k] = truth
+            self._recent_truth.pop(k - 4 * FLUSH_WINDOW, None)
+        rows = [self._estimate_row(hb, x_true) for _, hb in sorted(hbs.items())]
+        db.write_many("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+        if len(meas) == self.n:
+            x, P = self.central.step([(m.z, self.H, m.R) for _, m in sorted(meas.items()) if m.z is not None])
+            err = nees = None
+            if x_true is not None:
+                err = float(np.linalg.norm(x[:2] - x_true[:2]))
+                nees = kalman.nees(x, P, x_true)
+            db.write("INSERT INTO centralized VALUES (?, ?, ?, ?, ?, ?)", (k, dumps(x), dumps(P), float(np.trace(P)), err, nees))
+        self.next_k = k + 1
+        if k % 50 == 0:
+            self.db.commit()
+
+    @staticmethod
+    def _estimate_row(hb: Heartbeat, x_true) -> tuple:
+        err = nees = None
+        if x_true is not None:
+            err = float(np.linalg.norm(hb.x[:2] - x_true[:2]))
+            nees = kalman.nees(hb.x, hb.P, x_true)
+        return (hb.k, hb.robot, dumps(hb.x), dumps(hb.P), float(np.trace(hb.P)), err, nees, hb.trace_R,
+                int(hb.sensed), hb.plan_ver, *map(float, hb.pose), hb.missing)
+
+    def _write_late_heartbeat(self, hb: Heartbeat) -> None:
+        truth = self._recent_truth.get(hb.k)
+        self.db.write("INSERT OR REPLACE INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             self._estimate_row(hb, None if truth is None else truth.x))
+        self.stats["late_heartbeats"] += 1
+
+    def _write_plan(self, p: Plan, latency: float | None = None) -> None:
+        self.db.write("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             (p.ver, p.activate_at, p.epoch, p.robot, p.strategy, dumps(p.adjacency.astype(int)),
+                              dumps(p.weights), dumps(p.positions), latency))
+        self.plan_count += 1
+
+    def _write_event(self, e: EventReport) -> None:
+        self.db.write("INSERT OR REPLACE INTO events VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             (e.k, e.robot, e.trace_R_before, e.trace_R_after, e.strategy, e.status, e.plan_ver,
+                              None if np.isnan(e.objective) else e.objective, e.solve_time, e.message))
+        self.event_count += 1
+
+    def write_initial_plan(self, p: Plan) -> None:
+        self._write_plan(p)

@@ -1,0 +1,67 @@
+"""The Zenoh router shell: a Python session in router mode (zenohd is not installable here).
+
+    python -m orchestration.router --listen tcp/127.0.0.1:7447
+
+Every node is a client of it. It runs until SIGINT or SIGTERM, then closes its session and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import logging
+import os
+import sys
+from dataclasses import replace
+
+from common.transport.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
+
+log = logging.getLogger("router")
+
+
+def main(opts: ZenohOptions, stop: StopFlag | None = None, exit_with_parent: bool = False) -> int:
+    """Run the router until a signal (or, with ``exit_with_parent``, until the process that
+    started it is gone: a launcher killed with SIGKILL leaves no router behind)."""
+    from common.transport.zenoh_transport import open_session  # zenoh only once we run
+
+    stop = stop or StopFlag()
+    parent = os.getppid()
+    session = open_session(opts)
+    try:
+        log.info("router %s listening on %s", session.info.zid(), list(opts.effective_listen()))
+        while not stop.wait(0.2):
+            if exit_with_parent and os.getppid() != parent:
+                log.warning("router: the launcher (pid %d) is gone; stopping", parent)
+                break
+    finally:
+        faulthandler.dump_traceback_later(3.0, exit=True)  # a close that hangs must not keep us
+        session.close()
+        faulthandler.cancel_dump_traceback_later()
+    log.info("router stopped")
+    return 0
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = OneLineParser(prog="python -m orchestration.router", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_zenoh_args(parser, mode="router")
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="stop when the process that started this router exits")
+    return parser.parse_args(argv)
+
+
+if __name__ == "__main__":
+    args = parse_args()
+    setup_logging(args.log_level, "router")
+    try:
+        opts = zenoh_options(args)
+        if opts.mode != "router":
+            opts = replace(opts, mode="router")
+        code = main(opts, exit_with_parent=args.exit_with_parent)
+    except ValueError as exc:  # options or a Zenoh config that Zenoh refuses
+        print(f"router: bad configuration: {exc}", file=sys.stderr)
+        code = 2
+    except ConnectionError as exc:  # could not listen (the port is taken) within --open-timeout
+        print(f"router: {' '.join(str(exc).split())}", file=sys.stderr)
+        code = 1
+    sys.exit(code)

@@ -1,0 +1,107 @@
+"""The run summary, computed from the run database (so it always agrees with the record)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from orchestration.rundb import RunDatabase
+
+
+@dataclass
+class RunSummary:
+    epochs: int
+    n: int
+    final_max_trace_P: float
+    max_max_trace_P: float
+    mean_max_trace_P: float
+    max_error: float
+    final_max_error: float
+    centralized_mean_trace_P: float
+    ratio_to_centralized: float  # mean over epochs of max_i Tr(P_i) / Tr(P_central)
+    centralized_mean_nees: float
+    events: int
+    plans: int
+    plan_versions: list
+    event_statuses: dict
+    reconfig_latency_s: list  # per plan: last heartbeat of the event's epoch -> plan received (Zenoh runs)
+    #: per plan (ver > 0) that took effect: epochs from its activate_at to the last robot's first
+    #: heartbeat under it (0: on time on every robot), from the estimates table
+    plan_effect_delay: dict = None
+    late_plans: int = 0  # plans robots received after starting their activation epoch (their counter)
+    forged_plans: int = 0  # plans robots dropped for a missing or wrong signature (their counter)
+
+    def __post_init__(self):
+        if self.plan_effect_delay is None:
+            self.plan_effect_delay = {}
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def format(self) -> str:
+        lines = [
+            f"epochs: {self.epochs}   trackers: {self.n}",
+            f"max Tr(P) over trackers: final {self.final_max_trace_P:.4g}, worst {self.max_max_trace_P:.4g}, "
+            f"mean {self.mean_max_trace_P:.4g}",
+            f"centralized filter Tr(P): mean {self.centralized_mean_trace_P:.4g}  "
+            f"(team / centralized: {self.ratio_to_centralized:.3g}x)",
+            f"max position error: worst {self.max_error:.4g} m, final {self.final_max_error:.4g} m",
+            f"deterioration events handled: {self.events}  ({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",
+            f"plans published: {self.plans}   plan versions: {self.plan_versions}",
+        ]
+        if self.reconfig_latency_s:
+            lat = np.array(self.reconfig_latency_s) * 1e3
+            lines.append(f"reconfiguration latency (last heartbeat -> plan received): median {np.median(lat):.0f} ms, "
+                         f"max {np.max(lat):.0f} ms")
+        if self.plan_effect_delay or self.late_plans or self.forged_plans:
+            late = {v: d for v, d in self.plan_effect_delay.items() if d > 0}
+            lines.append(f"plans on time on every robot: {len(self.plan_effect_delay) - len(late)} of "
+                         f"{len(self.plan_effect_delay)}" + (f" (late by epochs: {late})" if late else "")
+                         + f"; late arrivals counted by the robots: {self.late_plans}; "
+                         f"forged plans dropped: {self.forged_plans}")
+        return "\n".join(lines)
+
+
+def summarize(db: RunDatabase) -> RunSummary:
+    tr = db.per_epoch("trace_P")
+    err = db.per_epoch("err")
+    max_tr = np.nanmax(tr, axis=1)
+    max_err = np.nanmax(err, axis=1)
+    ctr = db.centralized_column("trace_P")
+    cnees = db.centralized_column("nees")
+    m = min(len(ctr), len(max_tr))
+    events = db.events()
+    statuses: dict = {}
+    for e in events:
+        statuses[e["status"]] = statuses.get(e["status"], 0) + 1
+    plans = db.plans()
+    counters = db.counters()
+    return RunSummary(
+        epochs=int(tr.shape[0]), n=int(tr.shape[1]),
+        final_max_trace_P=float(max_tr[-1]), max_max_trace_P=float(np.max(max_tr)),
+        mean_max_trace_P=float(np.mean(max_tr)),
+        max_error=float(np.max(max_err)), final_max_error=float(max_err[-1]),
+        centralized_mean_trace_P=float(np.mean(ctr)) if len(ctr) else float("nan"),
+        ratio_to_centralized=float(np.mean(max_tr[:m] / ctr[:m])) if m else float("nan"),
+        centralized_mean_nees=float(np.mean(cnees)) if len(cnees) else float("nan"),
+        events=len(events), plans=sum(1 for p in plans if p["ver"] > 0),
+        plan_versions=[p["ver"] for p in plans], event_statuses=statuses,
+        reconfig_latency_s=[p["latency_time"] for p in plans if p["ver"] > 0 and p.get("latency_time")],
+        plan_effect_delay=plan_effect_delay(db), late_plans=int(counters.get("robot_late_plans", 0)),
+        forged_plans=int(counters.get("robot_forged_plan", 0)),
+    )
+
+
+def plan_effect_delay(db: RunDatabase) -> dict[int, int]:
+    """Per plan (ver > 0) that took effect on some robot: the largest number of epochs between its
+    ``activate_at`` and a robot's first heartbeat under it (or a later plan), over the robots that
+    ran epoch ``activate_at`` (one that was dead then picks the plan up when it comes back: not late)."""
+    out: dict[int, int] = {}
+    for ver, activate_at in db.conn.execute("SELECT ver, activate_at FROM plans WHERE ver > 0 ORDER BY ver"):
+        firsts = [k for (k,) in db.conn.execute(
+            "SELECT MIN(k) FROM estimates WHERE plan_ver >= ? AND robot IN "
+            "(SELECT robot FROM estimates WHERE k = ?) GROUP BY robot", (ver, activate_at))]
+        if firsts:
+            out[int(ver)] = int(max(firsts) - activate_at)
+    return out

@@ -1,0 +1,209 @@
+"""Watch a run in Rerun.
+
+    python -m orchestration.viewer live --connect tcp/10.0.0.1:7447 --scenario-json runs/x/scenario.json
+    python -m orchestration.viewer live ... --view web            # a web viewer; prints its URL
+    python -m orchestration.viewer live ... --view none --rrd runs/x/live.rrd   # record only
+    python -m orchestration.viewer view runs/20261216-061500      # a recorded run into runs/.../run.rrd
+    python -m orchestration.viewer view runs/x --out x.rrd --open # ... and open it in the native viewer
+
+``live`` is a Zenoh client like the robots (same --connect / --zenoh-config flags; with the
+launcher's credentials it is the read-only user ``viewer``). It joins a running cluster at any
+time and draws from then on; nobody waits for it. ``run_cluster.py --view`` / ``--rrd`` start
+it for you. It runs at a lower priority (nice 10) than the team. Rerun's usage analytics are
+off in everything this starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from common.transport.cli import StopFlag, add_zenoh_args, setup_logging, zenoh_options
+from common.errors import ConfigError
+
+log = logging.getLogger("orchestration.viewer")
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+VIEWERS = ("native", "web", "none")
+DRAIN_EVERY = 0.02  # s between the viewer's looks at what has arrived
+
+
+def viewer_token(prefix: str) -> str:
+    """The viewer process's liveliness token (outside ``alive/``: it is no team member)."""
+    return f"{prefix}/viewer/up"
+
+
+def live(args: argparse.Namespace) -> int:
+    from common.wire.keys import Keys
+    from common.transport.shell import scenario_from_shell_args
+    from common.transport.base import NodeHost, Presence
+    from orchestration.viewer import rerun_sink
+    from orchestration.viewer.node import ViewerNode
+
+    stop = StopFlag()
+    try:
+        scenario = scenario_from_shell_args(args)
+    except (ConfigError, ValueError) as exc:
+        print(f"viewer: bad configuration: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    problem = rerun_sink.no_display(args.view)
+    if problem:
+        print(f"viewer: {problem}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.view == "none" and not args.rrd:
+        print("viewer: --view none needs --rrd PATH (else nothing would be drawn)", file=sys.stderr)
+        return EXIT_USAGE
+    rerun_sink.analytics_off()
+    if args.nice:
+        os.nice(args.nice)  # an observer: on a busy host the team's processes go first
+    opts = zenoh_options(args)
+    keys = Keys(opts.prefix)
+    info: dict = {"pid": os.getpid()}
+    connect = None
+    if args.view != "none":
+        from orchestration.preflight import free_port
+
+        grpc_port = args.grpc_port or free_port()
+        web_port = args.web_port or (free_port() if args.view == "web" else None)
+        logs = Path(args.info).parent / "logs" if args.info else None  # the launcher's run folder
+        proc = rerun_sink.start_viewer(args.view, grpc_port, web_port,
+                                       logs / "rerun-viewer.log" if logs and logs.is_dir() else None)
+        connect = rerun_sink.grpc_url(grpc_port)
+        info.update(viewer_pid=proc.pid, grpc=connect)
+        if args.view == "web":
+            info["url"] = rerun_sink.web_url(web_port, grpc_port)
+            print(f"web viewer: {info['url']}", flush=True)
+    sink = rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect, wall_clock=True,
+                                name=f"{scenario.name} (live)")
+    node = ViewerNode(scenario, sink, keys)
+    if args.info:
+        _write_info(Path(args.info), info)
+    from common.transport.zenoh_transport import ZenohTransport
+
+    launcher = Presence()  # the launcher's token: .gone once it was seen and has vanished
+
+    def on_launcher(key: str, alive: bool) -> None:
+        launcher.update("launcher", alive)
+
+    code = EXIT_OK
+    try:
+        transport = ZenohTransport(opts, name="viewer")
+    except ConnectionError as exc:
+        print(f"viewer: {exc}", file=sys.stderr)
+        sink.close()
+        return EXIT_FAILED
+    try:
+        host = NodeHost(node, transport)
+        if args.exit_with_launcher:
+            transport.watch_liveliness(keys.alive("launcher", "*"), on_launcher)
+        for _, plan in transport.query(keys.plan, timeout=1.0):  # a late joiner: the plan in force
+            node.add_plan(plan)
+        transport.declare_liveliness(viewer_token(keys.prefix))  # the launcher may wait for this (bounded)
+        while not stop.wait(DRAIN_EVERY):  # woken per batch, not per message (a tenth of the CPU time)
+            transport.poll(0.0)
+            host.tick()
+            if launcher.gone:
+                log.warning("viewer: the launcher is gone; exiting")
+                break
+    except Exception:
+        log.exception("viewer failed")
+        code = EXIT_FAILED
+    finally:
+        faulthandler.dump_traceback_later(3.0, exit=True)
+        transport.close()
+        faulthandler.cancel_dump_traceback_later()
+        node.close()  # draws what is left and flushes the recording
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    info.update(epochs_drawn=node.epochs_drawn, cpu_s=round(r.ru_utime + r.ru_stime, 3), **node.stats)
+    print(f"viewer: {node.epochs_drawn} epochs drawn, {info['cpu_s']:.2f} s CPU, {node.stats}", flush=True)
+    if args.info:
+        _write_info(Path(args.info), info)
+    return code
+
+
+def _write_info(path: Path, info: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(info))
+    tmp.replace(path)
+
+
+def view(args: argparse.Namespace) -> int:
+    from orchestration.viewer import replay, rerun_sink
+
+    src = Path(args.run)
+    db = src / "run.sqlite" if src.is_dir() else src
+    if not db.exists():
+        print(f"viewer: {db}: no run database there", file=sys.stderr)
+        return EXIT_USAGE
+    out = Path(args.out) if args.out else db.with_suffix(".rrd")
+    t0 = time.perf_counter()
+    try:
+        node = replay.to_rrd(db, out)
+    except (KeyError, ValueError, ConfigError) as exc:
+        print(f"viewer: {db}: not a run database this version can read ({exc})", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"{out}: {node.epochs_drawn} epochs in {time.perf_counter() - t0:.1f} s")
+    if args.open:
+        import subprocess
+
+        subprocess.Popen([rerun_sink.rerun_executable(), str(out)], env=rerun_sink.analytics_off(dict(os.environ)),
+                         start_new_session=True, stdin=subprocess.DEVNULL)
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    from common.transport.shell import add_scenario_source_args
+
+    p = argparse.ArgumentParser(prog="python -m orchestration.viewer", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    lv = sub.add_parser("live", help="join a running cluster and draw it")
+    add_scenario_source_args(lv)
+    add_zenoh_args(lv)
+    lv.add_argument("--view", choices=VIEWERS, default="native",
+                    help="native viewer (default), web viewer (prints its URL) or none (with --rrd)")
+    lv.add_argument("--rrd", default=None, metavar="PATH", help="also record to this .rrd file")
+    lv.add_argument("--grpc-port", type=int, default=None, help="the viewer's gRPC port (default: a free one)")
+    lv.add_argument("--web-port", type=int, default=None, help="the web viewer's HTTP port (default: a free one)")
+    lv.add_argument("--info", default=None, metavar="FILE", help="write pid and viewer URL here (JSON)")
+    lv.add_argument("--nice", type=int, default=10,
+                    help="lower this process's priority by this much (default 10; 0: as the team's)")
+    lv.add_argument("--exit-with-launcher", action="store_true",
+                    help="exit when the cluster launcher's liveliness token vanishes")
+    vw = sub.add_parser("view", help="turn a recorded run database into an .rrd")
+    vw.add_argument("run", help="a run folder (with run.sqlite) or a run database")
+    vw.add_argument("--out", default=None, help="the .rrd to write (default: next to the database)")
+    vw.add_argument("--open", action="store_true", help="open it in the native viewer")
+    vw.add_argument("--log-level", default="WARNING")
+    args = p.parse_args(argv)
+    setup_logging(args.log_level, "viewer")
+    profile_dir = os.environ.get("RT_PROFILE_DIR")  # developer aid, as the node shells'
+    if profile_dir:
+        import cProfile
+
+        prof = cProfile.Profile()
+        prof.enable()
+    try:
+        return live(args) if args.command == "live" else view(args)
+    except RuntimeError as exc:  # rerun not installed
+        print(f"viewer: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except ImportError as exc:
+        print(f"viewer: {exc}; install the viewer extra: pip install -e '.[view]'", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        if profile_dir:
+            prof.disable()
+            prof.dump_stats(str(Path(profile_dir) / f"viewer_{args.command}.prof"))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

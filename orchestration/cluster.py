@@ -35,7 +35,6 @@ import json
 import logging
 import os
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -51,6 +50,10 @@ from common.errors import UsageError
 from common.wire.keys import Keys
 from orchestration.resolve import resolve
 from common.wire.messages import Control
+from orchestration.deaths import Deaths
+from orchestration.injector import Injector
+from orchestration.processes import (Abort, NodeProcess, node_argv, node_names, signal_group, spawn, stop_all,
+                                     write_state)
 from orchestration.recorder import RecorderNode
 from orchestration.rundb import RunDatabase
 from common.transport.shell import shell_key
@@ -58,11 +61,7 @@ from common.transport.base import NodeHost
 
 log = logging.getLogger(__name__)
 
-ROOT = Path(__file__).resolve().parents[1]
-STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
 DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has exited, during a run
-RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
-RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recent restart, capped
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
 ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
 LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
@@ -98,23 +97,6 @@ class ClusterOptions:
 
 
 @dataclass
-class NodeProcess:
-    name: str  # e.g. robot/3
-    argv: list[str]
-    log_path: Path
-    proc: subprocess.Popen | None = None
-    cpu: int | None = None  # the CPU it is pinned to (common.transport.placement), None: any
-    exit_code: int | None = None
-    stop_time: float | None = None  # seconds from SIGTERM to exit
-
-    def tail(self, lines: int = 20) -> str:
-        try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
-
-
-@dataclass
 class ClusterResult:
     db_path: Path
     epochs: int
@@ -137,35 +119,6 @@ class ClusterResult:
     @property
     def epoch_rate(self) -> float:
         return self.epochs / self.run_time if self.run_time > 0 else float("nan")
-
-
-def node_names(n: int) -> list[str]:
-    return ["target/0", "base/0"] + [f"robot/{i}" for i in range(n)]
-
-
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return env
-
-
-def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, python: str, log_level: str,
-              link_specs: tuple[str, ...] = (), plan_key: Path | None = None,
-              plan_pubkey: str | None = None) -> list[str]:
-    role, node_id = name.split("/")
-    pkg = {"target": "target_sim", "base": "base_station", "robot": "robot_agent"}[role]
-    argv = [python, "-m", pkg, "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
-            "--log-level", log_level, "--parent-pid", str(os.getpid())]
-    if role == "base" and plan_key is not None:
-        argv += ["--plan-key", str(plan_key)]
-    if role == "robot":
-        argv += ["--id", node_id]
-        for spec in link_specs:
-            argv += ["--link", spec]
-        if plan_pubkey:
-            argv += ["--plan-pubkey", plan_pubkey]
-    return argv
 
 
 def run_cluster(scenario: Scenario, opts: ClusterOptions,
@@ -253,13 +206,13 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     try:
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
-            _spawn(p)
+            spawn(p)
         if opts.view or opts.rrd:
             from orchestration.viewer import launch as viewer_launch
 
             viewer = viewer_launch.start(out, opts.python, scenario_json, opts_for("viewer"), opts.view, opts.rrd,
                                          opts.log_level)
-        _write_state(out, scenario, opts, connect, everything, creds)
+        write_state(out, scenario, opts, connect, everything, creds)
         from base_station.node import BaseStationNode
 
         recorder.write_initial_plan(BaseStationNode(scenario, keys).plan)
@@ -270,7 +223,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if router is not None:  # a router that cannot listen is reported now, not after the barrier
             why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
             if why is not None:
-                raise _Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
+                raise Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
@@ -298,9 +251,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
         monitor = faultlib.FaultMonitor(keys, n, scenario.time.T, verifier=plan_verifier)
         monitor_host = NodeHost(monitor, transport)
-        injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
+        injector = Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)
-        deaths = injector.deaths = _Deaths(opts, monitor, injector, faulted, token_gone)
+        deaths = injector.deaths = Deaths(opts, monitor, injector, faulted, token_gone)
 
         def exited(every: float = 0.0) -> list[NodeProcess]:
             """The processes that exited on their own (not by a fault of ours) and were not handled;
@@ -319,16 +272,15 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             transport.poll(0.05)
             gone = exited()
             if gone:
-                raise _Abort([f"{p.name} exited during start-up with code {p.proc.returncode}:\n{p.tail()}"
+                raise Abort([f"{p.name} exited during start-up with code {p.proc.returncode}:\n{p.tail()}"
                               for p in gone])
             if time.monotonic() > deadline:
-                raise _Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])
+                raise Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])
         if viewer is not None:
             viewer_launch.wait_up(viewer, transport, opts.prefix, opts.viewer_wait)
         settle_end = time.monotonic() + opts.settle
         while time.monotonic() < settle_end:
             transport.poll(0.02)
-        t_go = time.perf_counter()
         transport.publish(keys.control, Control("go"))
         last_go = run_start = time.monotonic()
         injector.t_go = run_start
@@ -384,7 +336,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     for key, _ in junk:
                         garbage_sent[key] = garbage_sent.get(key, 0) + 1
                 if db.failure is not None:  # disk full, read-only: nothing more can be recorded
-                    raise _Abort([f"the run database could not be written: {db.failure}"])
+                    raise Abort([f"the run database could not be written: {db.failure}"])
                 if recorder.done():
                     break
                 if recorder.ended and ended_at is None:
@@ -397,10 +349,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     transport.publish(keys.control, Control("go"))  # the target ignores a second go
                     last_go = now
                 if now - last_progress > opts.stall_timeout:
-                    raise _Abort([f"stalled at epoch {epochs_seen} of {scenario.time.T} for {opts.stall_timeout} s"])
+                    raise Abort([f"stalled at epoch {epochs_seen} of {scenario.time.T} for {opts.stall_timeout} s"])
                 if now - run_start > time_limit + deaths.target_down:
-                    raise _Abort([f"realtime run exceeded its time limit of {time_limit:.0f} s"])
-        except _Abort as exc:  # the run is over; the nodes' counters are still asked for below
+                    raise Abort([f"realtime run exceeded its time limit of {time_limit:.0f} s"])
+        except Abort as exc:  # the run is over; the nodes' counters are still asked for below
             failures.extend(exc.reasons)
         run_time = (last_progress if failures or ended_early else time.monotonic()) - run_start
         # a node that died as the run ended is a death like any other, not a failure to stop
@@ -429,7 +381,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             while time.monotonic() < end:
                 transport.poll(0.05)
         counters = _counters(stats, transport, garbage_sent)
-    except _Abort as exc:
+    except Abort as exc:
         failures.extend(exc.reasons)
         counters = _counters(stats, transport, {}) if transport is not None else {}
     finally:
@@ -439,14 +391,14 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             # nodes first (so they never see the launcher vanish), then this session, then the router
             for p in replaced:  # what a restart replaced is dead already; reap it quietly
                 if p.proc is not None and p.proc.poll() is None:
-                    _signal(p, signal.SIGKILL)
+                    signal_group(p, signal.SIGKILL)
                 if p.proc is not None:
                     p.proc.wait()
             for p in nodes:  # a frozen process cannot act on SIGTERM
                 if p.proc is not None and p.proc.poll() is None:
-                    _signal(p, signal.SIGCONT)
-            _stop_all([p for p in nodes if p.name not in faulted], failures)
-            _stop_all([p for p in nodes if p.name in faulted], [])
+                    signal_group(p, signal.SIGCONT)
+            stop_all([p for p in nodes if p.name not in faulted], failures)
+            stop_all([p for p in nodes if p.name in faulted], [])
             if viewer is not None:
                 viewer_launch.stop(viewer)
             if injector is not None:
@@ -454,7 +406,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if transport is not None:
                 transport.close()
             if router is not None:
-                _stop_all([router], [] if router.name in faulted else failures)
+                stop_all([router], [] if router.name in faulted else failures)
         finally:
             if not opts.keep_credentials:
                 _remove_credentials(out / "zenoh", failures)
@@ -494,12 +446,6 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     return result
 
 
-class _Abort(Exception):
-    def __init__(self, reasons: list[str]):
-        super().__init__("; ".join(reasons))
-        self.reasons = reasons
-
-
 def _abort_on_signals() -> dict:
     """SIGINT/SIGTERM abort the run through the normal path, so every child is still stopped."""
     import threading
@@ -508,7 +454,7 @@ def _abort_on_signals() -> dict:
         return {}
 
     def handler(signum, frame):
-        raise _Abort([f"interrupted by signal {signal.Signals(signum).name}"])
+        raise Abort([f"interrupted by signal {signal.Signals(signum).name}"])
 
     return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
@@ -537,55 +483,6 @@ def _counters(stats: dict, transport, garbage_sent: dict) -> dict:
     return c
 
 
-def _stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
-    """SIGTERM every running process group, wait up to STOP_GRACE s, SIGKILL what is left."""
-    t0 = time.monotonic()
-    for p in procs:
-        if p.proc is not None and p.proc.poll() is None:
-            try:
-                os.killpg(p.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    for p in procs:
-        if p.proc is None:
-            continue
-        try:
-            p.proc.wait(max(0.05, t0 + STOP_GRACE - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            failures.append(f"{p.name} did not exit within {STOP_GRACE} s of SIGTERM; killed:\n{p.tail()}")
-            try:
-                os.killpg(p.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.proc.wait()
-        p.stop_time = time.monotonic() - t0
-        p.exit_code = p.proc.returncode
-        if p.exit_code not in (0, -signal.SIGTERM) and not any(p.name in f for f in failures):
-            failures.append(f"{p.name} exited with code {p.exit_code}:\n{p.tail()}")
-        elif p.exit_code == -signal.SIGTERM:
-            failures.append(f"{p.name} was killed by SIGTERM instead of exiting cleanly:\n{p.tail()}")
-
-
-# --- processes and faults ------------------------------------------------------------------------
-def _spawn(p: NodeProcess) -> None:
-    # subprocess execs at once in the child (no Python runs there), so starting a node after this
-    # process opened its session (a restart) does not fork a live session
-    with open(p.log_path, "ab") as fh:
-        p.proc = subprocess.Popen(p.argv, cwd=ROOT, env=_env(), stdout=fh, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, start_new_session=True)
-    # set before the child has started any thread (it is still importing), so all of them inherit it
-    if p.cpu is not None and not placement_lib.pin(p.proc.pid, p.cpu):
-        log.warning("could not pin %s to CPU %d; the kernel places it", p.name, p.cpu)
-        p.cpu = None
-
-
-def _signal(p: NodeProcess, sig: int) -> None:
-    try:
-        os.killpg(p.proc.pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
-
-
 def _remove_credentials(folder: Path, failures: list[str]) -> None:
     """The run's passwords, client configs, TLS files and plan-signing key, gone with the run."""
     import shutil
@@ -597,340 +494,3 @@ def _remove_credentials(folder: Path, failures: list[str]) -> None:
             failures.append(f"could not remove the run's credentials in {folder}: {exc}")
 
 
-def _write_state(out: Path, scenario: Scenario, opts: ClusterOptions, connect, procs, creds) -> None:
-    """``<out>/cluster.json``: the process table the fault command line works from."""
-    state = {
-        "launcher_pid": os.getpid(), "n": scenario.team.n, "prefix": opts.prefix, "endpoints": list(connect),
-        "mode": scenario.run.mode,
-        "processes": {p.name: {"pid": p.proc.pid if p.proc else None, "argv": p.argv, "log": str(p.log_path),
-                               "cpu": p.cpu} for p in procs},
-        "credentials": creds.to_dict() if creds else None,
-        "operator_config": str(creds.node_configs["operator"]) if creds else opts.zenoh_config,
-    }
-    tmp = out / "cluster.json.tmp"
-    tmp.write_text(json.dumps(state, indent=1))
-    tmp.replace(out / "cluster.json")
-
-
-@dataclass
-class Death:
-    """A node process that exited on its own during a run: what the launcher knows of it."""
-
-    node: str
-    pid: int
-    exit_code: int  # the process's exit code; negative: the signal that ended it (Popen's convention)
-    wall_time: float  # time.time() when it was first noticed
-    epoch: int  # the last epoch whose truth the launcher had seen
-    noticed_by: str  # "liveliness" (its token vanished first) or "waitpid" (the launcher saw the exit first)
-    record: object  # its FaultRecord (the monitor times the repair plan on it)
-    action: str = ""  # continue | restart | abort | ended (the target lost for good)
-    restart_after_s: float | None = None  # the backoff before the restart
-    restarted_pid: int | None = None
-    restart: object = None  # the restart's FaultRecord (the monitor times the rejoin on it)
-
-    @property
-    def signal(self) -> str | None:
-        if self.exit_code >= 0:
-            return None
-        try:
-            return signal.Signals(-self.exit_code).name
-        except ValueError:
-            return f"signal {-self.exit_code}"
-
-    def describe(self) -> str:
-        how = self.signal or f"exit code {self.exit_code}"
-        return f"{self.node} (pid {self.pid}) died of {how} after epoch {self.epoch}"
-
-    def row(self) -> dict:
-        rec, rst = self.record, self.restart
-        return {"node": self.node, "pid": self.pid, "exit_code": self.exit_code, "signal": self.signal,
-                "wall_time": self.wall_time, "epoch": self.epoch, "noticed_by": self.noticed_by,
-                "action": self.action, "detected_time": rec.detected_s, "plan_ver": rec.plan_ver,
-                "repair_active_time": rec.active_s, "restart_after_time": self.restart_after_s,
-                "restarted_pid": self.restarted_pid,
-                "rejoin_plan_time": None if rst is None else rst.plan_s,
-                "rejoin_active_time": None if rst is None else rst.active_s}
-
-
-class _Deaths:
-    """What the launcher does when a node process exits on its own (``ClusterOptions.on_death``).
-
-    A death is recorded as a fault (a :class:`Death` and a ``FaultRecord`` with action ``died``,
-    so the monitor times the base station's repair as for an injected kill). ``continue``: the
-    node stays dead. ``restart``: it is started again (:meth:`_Injector.respawn`) after a backoff
-    that doubles with each restart in the last ``RESTART_WINDOW`` s, at most
-    ``opts.max_restarts`` of them; past that it stays dead. ``abort``: the run fails, as before
-    issue 14."""
-
-    def __init__(self, opts: ClusterOptions, monitor, injector: "_Injector", faulted: set[str],
-                 token_gone: dict[str, tuple[float, int]]):
-        self.opts, self.monitor, self.injector = opts, monitor, injector
-        self.faulted, self.token_gone = faulted, token_gone
-        self.records: list[Death] = []
-        self.notes: list[str] = []
-        self._due: dict[str, tuple[float, Death]] = {}  # node -> (when to restart, its death)
-        self._restarted_at: dict[str, list[float]] = {}
-        self._down_since: float | None = None
-        self._down = 0.0
-
-    def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
-              final: bool = False) -> str | None:
-        """Record every process in ``gone`` (all of them, before an abort is raised); returns why
-        the run cannot go on when the router is among them. ``final``: the run is over, so nothing
-        is restarted and nothing aborts."""
-        reason, abort = None, []
-        for p in gone:
-            if p is router:
-                self.faulted.add(p.name)
-                reason = f"the Zenoh router exited with code {p.proc.returncode} after epoch {self.monitor.epoch}"
-                continue
-            try:
-                self.died(p, now, final)
-            except _Abort as exc:
-                abort += exc.reasons
-        if abort:
-            raise _Abort(abort)
-        return reason
-
-    def cancel(self, name: str) -> None:
-        """A fault took over the node (killed or restarted it): no restart of ours is due."""
-        self._due.pop(name, None)
-
-    def died(self, p: NodeProcess, now: float, final: bool = False) -> None:
-        from orchestration.faults import Fault
-
-        gone_at, epoch = self.token_gone.pop(p.name, (None, self.monitor.epoch))
-        first = min(gone_at, now) if gone_at is not None else now
-        role, node_id = p.name.split("/")
-        robot = int(node_id) if role == "robot" else -1
-        rec = self.monitor.applied(Fault("died", (role, node_id), text=f"died: {p.name}"), first,
-                                   {"node": p.name, "pid": p.proc.pid, "exit_code": p.proc.returncode}, robot=robot)
-        rec.epoch = epoch
-        d = Death(p.name, p.proc.pid, p.proc.returncode, time.time() - (now - first), epoch,
-                  "liveliness" if gone_at is not None and gone_at < now else "waitpid", rec)
-        self.records.append(d)
-        self.faulted.add(p.name)
-        log.warning("%s", d.describe())
-        if p.name == "target/0":
-            self._down_since = first
-        if final:
-            d.action = "none (the run was ending)"
-            self.notes.append(f"{d.describe()}: {d.action}")
-            return
-        if self.opts.on_death == "abort":
-            d.action = "abort"
-            raise _Abort([f"{d.describe()}; --on-death abort:\n{p.tail()}"])
-        recent = [t for t in self._restarted_at.get(p.name, []) if now - t < RESTART_WINDOW]
-        if self.opts.on_death == "restart" and len(recent) < self.opts.max_restarts:
-            lo, hi = RESTART_BACKOFF
-            d.action = "restart"
-            d.restart_after_s = min(hi, lo * 2 ** len(recent))
-            self._due[p.name] = (now + d.restart_after_s, d)
-        else:
-            d.action = "continue" if self.opts.on_death == "continue" else "continue (restart cap reached)"
-            if p.name == "target/0":
-                d.action = "ended"
-        self.notes.append(f"{d.describe()}: {d.action}")
-
-    def restart_due(self, now: float) -> None:
-        from orchestration.faults import Fault
-
-        for name, (when, d) in list(self._due.items()):
-            if now < when:
-                continue
-            del self._due[name]
-            p = self.injector.by_name[name]
-            if p.proc is not None and p.proc.poll() is None:
-                continue  # running again already (a fault restarted it)
-            role, node_id = name.split("/")
-            d.restart = self.monitor.applied(Fault("restart", (role, node_id), text=f"restart after death: {name}"),
-                                             now, {"node": name}, robot=int(node_id) if role == "robot" else -1)
-            d.restarted_pid = self.injector.respawn(p)
-            self._restarted_at.setdefault(name, []).append(now)
-            log.warning("%s restarted (pid %d)", name, d.restarted_pid)
-            if name == "target/0" and self._down_since is not None:
-                self._down += now - self._down_since
-                self._down_since = None
-
-    def pending(self, name: str) -> bool:
-        return name in self._due
-
-    def outage(self, name: str, now: float) -> bool:
-        """Whether ``name`` is dead with a restart to come, or was restarted in the last 10 s."""
-        return name in self._due or any(now - t < 10.0 for t in self._restarted_at.get(name, []))
-
-    @property
-    def target_down(self) -> float:
-        """Seconds the target spent dead so far (a realtime run's time limit grows by as much)."""
-        return self._down + (0.0 if self._down_since is None else time.monotonic() - self._down_since) + \
-            5.0 * len(self._restarted_at.get("target/0", []))  # a restarted target's start-up
-
-
-class _Injector:
-    """Applies faults for the launcher (which owns the processes and a session)."""
-
-    def __init__(self, scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect, out,
-                 everything):
-        self.scenario, self.opts, self.keys, self.transport = scenario, opts, keys, transport
-        self.by_name, self.replaced, self.faulted, self.monitor = by_name, replaced, faulted, monitor
-        self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
-        self.restarts: dict[str, int] = {}
-        self.deaths: _Deaths | None = None  # set by the launcher once it follows deaths
-        self.t_go = time.monotonic()
-        self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
-
-    def publish_junk(self, pairs: list[tuple[str, bytes]]) -> None:
-        """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
-        the node whose key it is, as a member with a bug would (the launcher's own may not put on
-        the team's keys; ``orchestration.security``). Without credentials, from this session."""
-        from orchestration import security
-        from common.transport.zenoh_transport import ZenohTransport
-
-        owner = {}
-        if self.creds is not None:
-            for key, _ in pairs:
-                if key not in owner:
-                    name = security.owner_of(self.keys.prefix, key)
-                    owner[key] = name if name in self.creds.node_configs else "launcher"
-            fresh = False
-            for name in sorted(set(owner.values()) - {"launcher"} - set(self._members)):
-                member = ZenohOptions(connect=self.connect, config_file=str(self.creds.node_configs[name]),
-                                      prefix=self.opts.prefix, open_timeout=5.0)
-                self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
-                fresh = True
-            if fresh:  # let the new sessions learn the subscribers from the router (and keep recording)
-                end = time.monotonic() + 0.3
-                while time.monotonic() < end:
-                    self.transport.poll(0.02)
-        for idx, (key, data) in enumerate(pairs):
-            name = owner.get(key, "launcher")
-            (self.transport if name == "launcher" else self._members[name]).publish_raw(key, data)
-            if idx % 200 == 199:
-                self.transport.poll(0.005)  # let the burst drain (and keep recording)
-
-    def close(self) -> None:
-        for t in self._members.values():
-            t.close()
-        self._members.clear()
-
-    def request(self, msg) -> None:
-        from orchestration import faults as faultlib
-
-        spec = str(msg.args.get("spec", "")) if isinstance(msg, Control) and msg.command == "fault" else ""
-        try:
-            fault = faultlib.parse(spec, self.scenario.team.n)
-            rec = self.apply(fault)
-            answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
-        except Exception as exc:  # a bad request must not end the run
-            answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
-        self.transport.publish(faultlib.log_key(self.keys), Control("fault_done", args=answer))
-
-    def apply(self, fault):
-        from orchestration import faults as faultlib
-
-        log.warning("fault: %s", fault.text)
-        n = self.scenario.team.n
-        result: dict = {}
-        now = time.monotonic()
-        if fault.node is not None:
-            p = self.by_name.get(fault.node)
-            if p is None or p.proc is None:
-                raise ValueError(f"{fault.node}: not started by this launcher")
-            if fault.action in ("kill", "restart") and self.deaths is not None:
-                if p.proc.poll() is not None and p.name not in self.faulted:
-                    self.deaths.died(p, now)  # it had died on its own already: that is a death too
-                self.deaths.cancel(p.name)
-            if fault.action == "kill":
-                _signal(p, signal.SIGKILL)
-                p.proc.wait()
-                self.faulted.add(p.name)
-            elif fault.action == "stop":
-                _signal(p, signal.SIGSTOP)
-            elif fault.action == "cont":
-                _signal(p, signal.SIGCONT)
-            elif fault.action == "restart":
-                if p.proc.poll() is None:
-                    _signal(p, signal.SIGKILL)
-                    p.proc.wait()
-                now = time.monotonic()
-                result["pid"] = self.respawn(p)
-        elif fault.action in ("drop", "restore", "delay", "partition", "heal"):
-            self.transport.publish(faultlib.link_key(self.keys), faultlib.link_control(fault, n))
-        elif fault.action == "deteriorate":
-            scale = float(fault.args[1]) if len(fault.args) > 1 else 0.0
-            self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))
-        elif fault.action == "garbage":
-            junk = garbage.payloads(self.keys, n, s=len(self.scenario.prior.x0), seed=self.scenario.run.seed)
-            self.publish_junk(junk)
-            result["sent"] = len(junk)
-        elif fault.action == "fuzz":
-            from orchestration import fuzz
-
-            junk = fuzz.payloads(self.keys, n, int(fault.args[0]), s=len(self.scenario.prior.x0),
-                                 seed=self.scenario.run.seed + len(self.monitor.records))
-            self.publish_junk(junk)
-            result["sent"] = len(junk)
-        elif fault.action == "rogue":
-            result = self._rogue(fault.robot)
-        return self.monitor.applied(fault, now, result)
-
-    def respawn(self, p: NodeProcess) -> int:
-        """Start a dead node again: a robot with ``--rejoin``, the base station with ``--recover``,
-        the target with ``--resume-after`` the last epoch whose truth was seen. Returns the pid."""
-        self.replaced.append(NodeProcess(p.name, p.argv, p.log_path, p.proc, cpu=p.cpu))
-        count = self.restarts[p.name] = self.restarts.get(p.name, 0) + 1
-        role = p.name.split("/")[0]
-        argv = list(p.argv)
-        if "--resume-after" in argv:  # a target restarted before: the new epoch replaces the old
-            at = argv.index("--resume-after")
-            del argv[at:at + 2]
-        flag = {"robot": ["--rejoin"], "base": ["--recover"],
-                "target": ["--resume-after", str(self.monitor.epoch)]}.get(role, [])
-        p.argv = [a for a in argv if a not in ("--rejoin", "--recover")] + flag
-        p.log_path = p.log_path.with_name(f"{p.name.replace('/', '_')}.restart{count}.log")
-        if self.deaths is not None:
-            self.deaths.token_gone.pop(p.name, None)  # the old process's token, not the new one's
-        _spawn(p)
-        self.faulted.discard(p.name)
-        _write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
-        return p.proc.pid
-
-    def _rogue(self, robot: int) -> dict:
-        """A team member's forgeries, then a stranger without credentials (ACL and auth at work)."""
-        import numpy as np
-
-        from common.maths.graphs import complete_graph
-        from common.wire.messages import Heartbeat, Measurement, Plan
-        from common.transport.zenoh_transport import ZenohTransport
-
-        n = self.scenario.team.n
-        s = len(self.scenario.prior.x0)
-        result: dict = {"robot": robot}
-        config_file = str(self.creds.node_configs[f"robot/{robot}"]) if self.creds else self.opts.zenoh_config
-        member = ZenohOptions(connect=self.connect, config_file=config_file, prefix=self.opts.prefix, open_timeout=5.0)
-        other = (robot + 1) % n
-        forged = [
-            (self.keys.plan, Plan(ROGUE_PLAN_VER, 0, complete_graph(n).astype(bool), np.full((n, n), 1.0 / n),
-                                  None, "rogue", robot, 0)),
-            (self.keys.heartbeat(other), Heartbeat(0, other, 1.0, np.eye(s), np.zeros(s), np.eye(s), np.zeros(3),
-                                                   ROGUE_PLAN_VER, True)),
-            (self.keys.measurement(other), Measurement(10 ** 6, other, np.zeros(s), np.eye(s))),
-            (self.keys.control, Control("stop")),
-        ]
-        with ZenohTransport(member, name=f"rogue-{robot}") as t:
-            time.sleep(0.2)
-            for key, msg in forged:
-                t.publish(key, msg)
-            time.sleep(0.2)
-        result["forged"] = [k for k, _ in forged]
-        stranger = ZenohOptions(connect=self.connect, prefix=self.opts.prefix, open_timeout=0.3)
-        try:
-            with ZenohTransport(stranger, name="stranger") as t:
-                t.publish(self.keys.plan, forged[0][1])
-            result["anonymous_refused"] = False
-        except ConnectionError:
-            result["anonymous_refused"] = True
-        return result
-
-
-ROGUE_PLAN_VER = 10 ** 6  # the version of a forged plan: no base station ever reaches it

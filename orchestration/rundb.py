@@ -136,7 +136,7 @@ class RunDatabase:
         return dict(self.conn.execute("SELECT name, value FROM counters"))
 
     def write_deaths(self, rows: list[dict]) -> None:
-        """Node processes that died during the run (``orchestration.cluster.Death.row``)."""
+        """Node processes that died during the run (``orchestration.deaths.Death.row``)."""
         self.write_many(f"INSERT OR REPLACE INTO deaths VALUES ({', '.join('?' * len(DEATH_COLUMNS))})",
                         [tuple(r[c] for c in DEATH_COLUMNS) for r in rows])
 

@@ -324,7 +324,7 @@ def test_killed_robot_is_repaired_around_and_rejoins(robot_faults_run, baseline)
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_intruders_a_stranger_is_refused_and_a_members_forged_plan_never_arrives(robot_faults_run):
-    from orchestration.cluster import ROGUE_PLAN_VER
+    from orchestration.injector import ROGUE_PLAN_VER
     from orchestration.rundb import open_existing
 
     rogue = robot_faults_run.faults[2]["result"]

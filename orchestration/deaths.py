@@ -1,0 +1,170 @@
+"""Deaths of node processes during a run (issue 14): each one recorded, then the run goes on
+(``continue``), the node is started again after a backoff (``restart``) or the run fails (``abort``)."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from dataclasses import dataclass
+
+from orchestration.processes import Abort, NodeProcess
+
+log = logging.getLogger(__name__)
+
+RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
+RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recent restart, capped
+
+
+@dataclass
+class Death:
+    """A node process that exited on its own during a run: what the launcher knows of it."""
+
+    node: str
+    pid: int
+    exit_code: int  # the process's exit code; negative: the signal that ended it (Popen's convention)
+    wall_time: float  # time.time() when it was first noticed
+    epoch: int  # the last epoch whose truth the launcher had seen
+    noticed_by: str  # "liveliness" (its token vanished first) or "waitpid" (the launcher saw the exit first)
+    record: object  # its FaultRecord (the monitor times the repair plan on it)
+    action: str = ""  # continue | restart | abort | ended (the target lost for good)
+    restart_after_s: float | None = None  # the backoff before the restart
+    restarted_pid: int | None = None
+    restart: object = None  # the restart's FaultRecord (the monitor times the rejoin on it)
+
+    @property
+    def signal(self) -> str | None:
+        if self.exit_code >= 0:
+            return None
+        try:
+            return signal.Signals(-self.exit_code).name
+        except ValueError:
+            return f"signal {-self.exit_code}"
+
+    def describe(self) -> str:
+        how = self.signal or f"exit code {self.exit_code}"
+        return f"{self.node} (pid {self.pid}) died of {how} after epoch {self.epoch}"
+
+    def row(self) -> dict:
+        rec, rst = self.record, self.restart
+        return {"node": self.node, "pid": self.pid, "exit_code": self.exit_code, "signal": self.signal,
+                "wall_time": self.wall_time, "epoch": self.epoch, "noticed_by": self.noticed_by,
+                "action": self.action, "detected_time": rec.detected_s, "plan_ver": rec.plan_ver,
+                "repair_active_time": rec.active_s, "restart_after_time": self.restart_after_s,
+                "restarted_pid": self.restarted_pid,
+                "rejoin_plan_time": None if rst is None else rst.plan_s,
+                "rejoin_active_time": None if rst is None else rst.active_s}
+
+
+class Deaths:
+    """What the launcher does when a node process exits on its own (``ClusterOptions.on_death``).
+
+    A death is recorded as a fault (a :class:`Death` and a ``FaultRecord`` with action ``died``,
+    so the monitor times the base station's repair as for an injected kill). ``continue``: the
+    node stays dead. ``restart``: it is started again (:meth:`Injector.respawn`) after a backoff
+    that doubles with each restart in the last ``RESTART_WINDOW`` s, at most
+    ``opts.max_restarts`` of them; past that it stays dead. ``abort``: the run fails, as before
+    issue 14."""
+
+    def __init__(self, opts, monitor, injector, faulted: set[str],
+                 token_gone: dict[str, tuple[float, int]]):
+        self.opts, self.monitor, self.injector = opts, monitor, injector
+        self.faulted, self.token_gone = faulted, token_gone
+        self.records: list[Death] = []
+        self.notes: list[str] = []
+        self._due: dict[str, tuple[float, Death]] = {}  # node -> (when to restart, its death)
+        self._restarted_at: dict[str, list[float]] = {}
+        self._down_since: float | None = None
+        self._down = 0.0
+
+    def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
+              final: bool = False) -> str | None:
+        """Record every process in ``gone`` (all of them, before an abort is raised); returns why
+        the run cannot go on when the router is among them. ``final``: the run is over, so nothing
+        is restarted and nothing aborts."""
+        reason, abort = None, []
+        for p in gone:
+            if p is router:
+                self.faulted.add(p.name)
+                reason = f"the Zenoh router exited with code {p.proc.returncode} after epoch {self.monitor.epoch}"
+                continue
+            try:
+                self.died(p, now, final)
+            except Abort as exc:
+                abort += exc.reasons
+        if abort:
+            raise Abort(abort)
+        return reason
+
+    def cancel(self, name: str) -> None:
+        """A fault took over the node (killed or restarted it): no restart of ours is due."""
+        self._due.pop(name, None)
+
+    def died(self, p: NodeProcess, now: float, final: bool = False) -> None:
+        from orchestration.faults import Fault
+
+        gone_at, epoch = self.token_gone.pop(p.name, (None, self.monitor.epoch))
+        first = min(gone_at, now) if gone_at is not None else now
+        role, node_id = p.name.split("/")
+        robot = int(node_id) if role == "robot" else -1
+        rec = self.monitor.applied(Fault("died", (role, node_id), text=f"died: {p.name}"), first,
+                                   {"node": p.name, "pid": p.proc.pid, "exit_code": p.proc.returncode}, robot=robot)
+        rec.epoch = epoch
+        d = Death(p.name, p.proc.pid, p.proc.returncode, time.time() - (now - first), epoch,
+                  "liveliness" if gone_at is not None and gone_at < now else "waitpid", rec)
+        self.records.append(d)
+        self.faulted.add(p.name)
+        log.warning("%s", d.describe())
+        if p.name == "target/0":
+            self._down_since = first
+        if final:
+            d.action = "none (the run was ending)"
+            self.notes.append(f"{d.describe()}: {d.action}")
+            return
+        if self.opts.on_death == "abort":
+            d.action = "abort"
+            raise Abort([f"{d.describe()}; --on-death abort:\n{p.tail()}"])
+        recent = [t for t in self._restarted_at.get(p.name, []) if now - t < RESTART_WINDOW]
+        if self.opts.on_death == "restart" and len(recent) < self.opts.max_restarts:
+            lo, hi = RESTART_BACKOFF
+            d.action = "restart"
+            d.restart_after_s = min(hi, lo * 2 ** len(recent))
+            self._due[p.name] = (now + d.restart_after_s, d)
+        else:
+            d.action = "continue" if self.opts.on_death == "continue" else "continue (restart cap reached)"
+            if p.name == "target/0":
+                d.action = "ended"
+        self.notes.append(f"{d.describe()}: {d.action}")
+
+    def restart_due(self, now: float) -> None:
+        from orchestration.faults import Fault
+
+        for name, (when, d) in list(self._due.items()):
+            if now < when:
+                continue
+            del self._due[name]
+            p = self.injector.by_name[name]
+            if p.proc is not None and p.proc.poll() is None:
+                continue  # running again already (a fault restarted it)
+            role, node_id = name.split("/")
+            d.restart = self.monitor.applied(Fault("restart", (role, node_id), text=f"restart after death: {name}"),
+                                             now, {"node": name}, robot=int(node_id) if role == "robot" else -1)
+            d.restarted_pid = self.injector.respawn(p)
+            self._restarted_at.setdefault(name, []).append(now)
+            log.warning("%s restarted (pid %d)", name, d.restarted_pid)
+            if name == "target/0" and self._down_since is not None:
+                self._down += now - self._down_since
+                self._down_since = None
+
+    def pending(self, name: str) -> bool:
+        return name in self._due
+
+    def outage(self, name: str, now: float) -> bool:
+        """Whether ``name`` is dead with a restart to come, or was restarted in the last 10 s."""
+        return name in self._due or any(now - t < 10.0 for t in self._restarted_at.get(name, []))
+
+    @property
+    def target_down(self) -> float:
+        """Seconds the target spent dead so far (a realtime run's time limit grows by as much)."""
+        return self._down + (0.0 if self._down_since is None else time.monotonic() - self._down_since) + \
+            5.0 * len(self._restarted_at.get("target/0", []))  # a restarted target's start-up

@@ -1,0 +1,184 @@
+"""Faults applied by the launcher, which owns the processes and a session: kills, stops and
+restarts of node processes, link faults, deteriorations, garbage and fuzz, a rogue member."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+
+from common.transport.cli import ZenohOptions
+from common.wire.messages import Control
+from orchestration import garbage
+from orchestration.processes import NodeProcess, signal_group, spawn, write_state
+
+log = logging.getLogger(__name__)
+
+class Injector:
+    """Applies faults for the launcher (which owns the processes and a session)."""
+
+    def __init__(self, scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect, out,
+                 everything):
+        self.scenario, self.opts, self.keys, self.transport = scenario, opts, keys, transport
+        self.by_name, self.replaced, self.faulted, self.monitor = by_name, replaced, faulted, monitor
+        self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
+        self.restarts: dict[str, int] = {}
+        self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
+        self.t_go = time.monotonic()
+        self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
+
+    def publish_junk(self, pairs: list[tuple[str, bytes]]) -> None:
+        """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
+        the node whose key it is, as a member with a bug would (the launcher's own may not put on
+        the team's keys; ``orchestration.security``). Without credentials, from this session."""
+        from orchestration import security
+        from common.transport.zenoh_transport import ZenohTransport
+
+        owner = {}
+        if self.creds is not None:
+            for key, _ in pairs:
+                if key not in owner:
+                    name = security.owner_of(self.keys.prefix, key)
+                    owner[key] = name if name in self.creds.node_configs else "launcher"
+            fresh = False
+            for name in sorted(set(owner.values()) - {"launcher"} - set(self._members)):
+                member = ZenohOptions(connect=self.connect, config_file=str(self.creds.node_configs[name]),
+                                      prefix=self.opts.prefix, open_timeout=5.0)
+                self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
+                fresh = True
+            if fresh:  # let the new sessions learn the subscribers from the router (and keep recording)
+                end = time.monotonic() + 0.3
+                while time.monotonic() < end:
+                    self.transport.poll(0.02)
+        for idx, (key, data) in enumerate(pairs):
+            name = owner.get(key, "launcher")
+            (self.transport if name == "launcher" else self._members[name]).publish_raw(key, data)
+            if idx % 200 == 199:
+                self.transport.poll(0.005)  # let the burst drain (and keep recording)
+
+    def close(self) -> None:
+        for t in self._members.values():
+            t.close()
+        self._members.clear()
+
+    def request(self, msg) -> None:
+        from orchestration import faults as faultlib
+
+        spec = str(msg.args.get("spec", "")) if isinstance(msg, Control) and msg.command == "fault" else ""
+        try:
+            fault = faultlib.parse(spec, self.scenario.team.n)
+            rec = self.apply(fault)
+            answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
+        except Exception as exc:  # a bad request must not end the run
+            answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        self.transport.publish(faultlib.log_key(self.keys), Control("fault_done", args=answer))
+
+    def apply(self, fault):
+        from orchestration import faults as faultlib
+
+        log.warning("fault: %s", fault.text)
+        n = self.scenario.team.n
+        result: dict = {}
+        now = time.monotonic()
+        if fault.node is not None:
+            p = self.by_name.get(fault.node)
+            if p is None or p.proc is None:
+                raise ValueError(f"{fault.node}: not started by this launcher")
+            if fault.action in ("kill", "restart") and self.deaths is not None:
+                if p.proc.poll() is not None and p.name not in self.faulted:
+                    self.deaths.died(p, now)  # it had died on its own already: that is a death too
+                self.deaths.cancel(p.name)
+            if fault.action == "kill":
+                signal_group(p, signal.SIGKILL)
+                p.proc.wait()
+                self.faulted.add(p.name)
+            elif fault.action == "stop":
+                signal_group(p, signal.SIGSTOP)
+            elif fault.action == "cont":
+                signal_group(p, signal.SIGCONT)
+            elif fault.action == "restart":
+                if p.proc.poll() is None:
+                    signal_group(p, signal.SIGKILL)
+                    p.proc.wait()
+                now = time.monotonic()
+                result["pid"] = self.respawn(p)
+        elif fault.action in ("drop", "restore", "delay", "partition", "heal"):
+            self.transport.publish(faultlib.link_key(self.keys), faultlib.link_control(fault, n))
+        elif fault.action == "deteriorate":
+            scale = float(fault.args[1]) if len(fault.args) > 1 else 0.0
+            self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))
+        elif fault.action == "garbage":
+            junk = garbage.payloads(self.keys, n, s=len(self.scenario.prior.x0), seed=self.scenario.run.seed)
+            self.publish_junk(junk)
+            result["sent"] = len(junk)
+        elif fault.action == "fuzz":
+            from orchestration import fuzz
+
+            junk = fuzz.payloads(self.keys, n, int(fault.args[0]), s=len(self.scenario.prior.x0),
+                                 seed=self.scenario.run.seed + len(self.monitor.records))
+            self.publish_junk(junk)
+            result["sent"] = len(junk)
+        elif fault.action == "rogue":
+            result = self._rogue(fault.robot)
+        return self.monitor.applied(fault, now, result)
+
+    def respawn(self, p: NodeProcess) -> int:
+        """Start a dead node again: a robot with ``--rejoin``, the base station with ``--recover``,
+        the target with ``--resume-after`` the last epoch whose truth was seen. Returns the pid."""
+        self.replaced.append(NodeProcess(p.name, p.argv, p.log_path, p.proc, cpu=p.cpu))
+        count = self.restarts[p.name] = self.restarts.get(p.name, 0) + 1
+        role = p.name.split("/")[0]
+        argv = list(p.argv)
+        if "--resume-after" in argv:  # a target restarted before: the new epoch replaces the old
+            at = argv.index("--resume-after")
+            del argv[at:at + 2]
+        flag = {"robot": ["--rejoin"], "base": ["--recover"],
+                "target": ["--resume-after", str(self.monitor.epoch)]}.get(role, [])
+        p.argv = [a for a in argv if a not in ("--rejoin", "--recover")] + flag
+        p.log_path = p.log_path.with_name(f"{p.name.replace('/', '_')}.restart{count}.log")
+        if self.deaths is not None:
+            self.deaths.token_gone.pop(p.name, None)  # the old process's token, not the new one's
+        spawn(p)
+        self.faulted.discard(p.name)
+        write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
+        return p.proc.pid
+
+    def _rogue(self, robot: int) -> dict:
+        """A team member's forgeries, then a stranger without credentials (ACL and auth at work)."""
+        import numpy as np
+
+        from common.maths.graphs import complete_graph
+        from common.wire.messages import Heartbeat, Measurement, Plan
+        from common.transport.zenoh_transport import ZenohTransport
+
+        n = self.scenario.team.n
+        s = len(self.scenario.prior.x0)
+        result: dict = {"robot": robot}
+        config_file = str(self.creds.node_configs[f"robot/{robot}"]) if self.creds else self.opts.zenoh_config
+        member = ZenohOptions(connect=self.connect, config_file=config_file, prefix=self.opts.prefix, open_timeout=5.0)
+        other = (robot + 1) % n
+        forged = [
+            (self.keys.plan, Plan(ROGUE_PLAN_VER, 0, complete_graph(n).astype(bool), np.full((n, n), 1.0 / n),
+                                  None, "rogue", robot, 0)),
+            (self.keys.heartbeat(other), Heartbeat(0, other, 1.0, np.eye(s), np.zeros(s), np.eye(s), np.zeros(3),
+                                                   ROGUE_PLAN_VER, True)),
+            (self.keys.measurement(other), Measurement(10 ** 6, other, np.zeros(s), np.eye(s))),
+            (self.keys.control, Control("stop")),
+        ]
+        with ZenohTransport(member, name=f"rogue-{robot}") as t:
+            time.sleep(0.2)
+            for key, msg in forged:
+                t.publish(key, msg)
+            time.sleep(0.2)
+        result["forged"] = [k for k, _ in forged]
+        stranger = ZenohOptions(connect=self.connect, prefix=self.opts.prefix, open_timeout=0.3)
+        try:
+            with ZenohTransport(stranger, name="stranger") as t:
+                t.publish(self.keys.plan, forged[0][1])
+            result["anonymous_refused"] = False
+        except ConnectionError:
+            result["anonymous_refused"] = True
+        return result
+
+
+ROGUE_PLAN_VER = 10 ** 6  # the version of a forged plan: no base station ever reaches it

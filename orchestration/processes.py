@@ -1,0 +1,138 @@
+"""The launcher's node processes: their command lines, starting, signalling and stopping them, and
+the process table the fault command line reads (``<out>/cluster.json``)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common.transport import placement as placement_lib
+from common.transport.cli import ZenohOptions
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[1]
+STOP_GRACE = 5.0  # seconds a process gets after SIGTERM
+
+
+@dataclass
+class NodeProcess:
+    name: str  # e.g. robot/3
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    cpu: int | None = None  # the CPU it is pinned to (common.transport.placement), None: any
+    exit_code: int | None = None
+    stop_time: float | None = None  # seconds from SIGTERM to exit
+
+    def tail(self, lines: int = 20) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+class Abort(Exception):
+    def __init__(self, reasons: list[str]):
+        super().__init__("; ".join(reasons))
+        self.reasons = reasons
+
+
+
+def node_names(n: int) -> list[str]:
+    return ["target/0", "base/0"] + [f"robot/{i}" for i in range(n)]
+
+
+def env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, python: str, log_level: str,
+              link_specs: tuple[str, ...] = (), plan_key: Path | None = None,
+              plan_pubkey: str | None = None) -> list[str]:
+    role, node_id = name.split("/")
+    pkg = {"target": "target_sim", "base": "base_station", "robot": "robot_agent"}[role]
+    argv = [python, "-m", pkg, "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
+            "--log-level", log_level, "--parent-pid", str(os.getpid())]
+    if role == "base" and plan_key is not None:
+        argv += ["--plan-key", str(plan_key)]
+    if role == "robot":
+        argv += ["--id", node_id]
+        for spec in link_specs:
+            argv += ["--link", spec]
+        if plan_pubkey:
+            argv += ["--plan-pubkey", plan_pubkey]
+    return argv
+
+
+def spawn(p: NodeProcess) -> None:
+    # subprocess execs at once in the child (no Python runs there), so starting a node after this
+    # process opened its session (a restart) does not fork a live session
+    with open(p.log_path, "ab") as fh:
+        p.proc = subprocess.Popen(p.argv, cwd=ROOT, env=env(), stdout=fh, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, start_new_session=True)
+    # set before the child has started any thread (it is still importing), so all of them inherit it
+    if p.cpu is not None and not placement_lib.pin(p.proc.pid, p.cpu):
+        log.warning("could not pin %s to CPU %d; the kernel places it", p.name, p.cpu)
+        p.cpu = None
+
+
+def signal_group(p: NodeProcess, sig: int) -> None:
+    try:
+        os.killpg(p.proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
+    """SIGTERM every running process group, wait up to STOP_GRACE s, SIGKILL what is left."""
+    t0 = time.monotonic()
+    for p in procs:
+        if p.proc is not None and p.proc.poll() is None:
+            try:
+                os.killpg(p.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    for p in procs:
+        if p.proc is None:
+            continue
+        try:
+            p.proc.wait(max(0.05, t0 + STOP_GRACE - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            failures.append(f"{p.name} did not exit within {STOP_GRACE} s of SIGTERM; killed:\n{p.tail()}")
+            try:
+                os.killpg(p.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.proc.wait()
+        p.stop_time = time.monotonic() - t0
+        p.exit_code = p.proc.returncode
+        if p.exit_code not in (0, -signal.SIGTERM) and not any(p.name in f for f in failures):
+            failures.append(f"{p.name} exited with code {p.exit_code}:\n{p.tail()}")
+        elif p.exit_code == -signal.SIGTERM:
+            failures.append(f"{p.name} was killed by SIGTERM instead of exiting cleanly:\n{p.tail()}")
+
+
+
+def write_state(out: Path, scenario, opts, connect, procs, creds) -> None:
+    """``<out>/cluster.json``: the process table the fault command line works from."""
+    state = {
+        "launcher_pid": os.getpid(), "n": scenario.team.n, "prefix": opts.prefix, "endpoints": list(connect),
+        "mode": scenario.run.mode,
+        "processes": {p.name: {"pid": p.proc.pid if p.proc else None, "argv": p.argv, "log": str(p.log_path),
+                               "cpu": p.cpu} for p in procs},
+        "credentials": creds.to_dict() if creds else None,
+        "operator_config": str(creds.node_configs["operator"]) if creds else opts.zenoh_config,
+    }
+    tmp = out / "cluster.json.tmp"
+    tmp.write_text(json.dumps(state, indent=1))
+    tmp.replace(out / "cluster.json")

@@ -138,3 +138,47 @@ def test_no_import_circle_between_any_two_modules():
     assert len(graph) > 60
     assert _circles(graph) == []
     assert not [m for m, deps in graph.items() if "run_cluster" in deps], "run_cluster.py is the entry point only"
+
+
+def _floor(module: str) -> str:
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == "common" and len(parts) > 1 else parts[0]
+
+
+def package_graph() -> str:
+    """One line per package: what it imports of the project (README, "Architecture")."""
+    deps: dict[str, set[str]] = {}
+    for m, imported in _module_graph().items():
+        deps.setdefault(_floor(m), set()).update(_floor(x) for x in imported)
+    order = ["run_cluster", "orchestration", "base_station", "robot_agent", "target_sim", "common.transport",
+             "common.wire", "common.scenario", "common.maths", "common.errors"]
+    assert set(deps) <= set(order) | {"common"}, sorted(set(deps) - set(order))
+    lines = []
+    for pkg in order:
+        uses = [d for d in order if d in deps.get(pkg, set()) - {pkg}]
+        lines.append(f"{pkg:<17} -> {', '.join(uses) if uses else '-'}")
+    return "\n".join(lines)
+
+
+def test_the_readme_shows_the_package_graph_as_it_is():
+    readme = (ROOT / "README.md").read_text()
+    expected = package_graph()
+    assert expected in readme, "README's package graph is out of date; it is now:\n" + expected
+
+
+def test_the_readme_tour_names_every_module():
+    """Every module of the tree appears in the README's module tour, and the tour names no module
+    that does not exist."""
+    readme = (ROOT / "README.md").read_text()
+    tour = readme[readme.index("### Module tour"):]
+    tour = tour[:tour.index("\n## ")]
+    missing = []
+    for pkg in PACKAGES:
+        for p in (ROOT / pkg).rglob("*.py"):
+            if p.name in ("__init__.py", "__main__.py"):
+                continue
+            if f"`{p.stem}`" not in tour:
+                missing.append(str(p.relative_to(ROOT)))
+    assert not missing, f"modules missing from the README's tour: {missing}"
+    named = set(re.findall(r"`([a-z_]+/)`", tour))
+    assert all((ROOT / d).is_dir() for d in named), named

@@ -36,7 +36,7 @@ def _recover(transport, host) -> None:
     node = host.node
     if node.recovering:
         try:
-            for key, plan in transport.query(f"{node.keys.prefix}/robot/*/plan", timeout=1.0):
+            for key, plan in transport.query(node.keys.all_robot_plans, timeout=1.0):
                 host._deliver(key, plan)
         except Exception as exc:
             import logging

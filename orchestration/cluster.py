@@ -53,7 +53,6 @@ from orchestration.resolve import resolve
 from common.wire.messages import Control
 from orchestration.recorder import RecorderNode
 from orchestration.rundb import RunDatabase
-from common.transport.shell import shell_key
 from common.transport.base import NodeHost
 
 log = logging.getLogger(__name__)
@@ -278,7 +277,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         checked = {"at": 0.0}
 
         def on_alive(key: str, up: bool) -> None:
-            name = key[len(keys.prefix) + len("/alive/"):]
+            name = keys.node_of_token(key)
             (alive.add if up else alive.discard)(name)
             if up:
                 token_gone.pop(name, None)
@@ -292,10 +291,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 stats[f"{a.get('role')}/{a.get('id')}"] = a
 
         transport.watch_liveliness(keys.all_alive, on_alive)
-        transport.subscribe(f"{keys.prefix}/shell/stats/**", on_stats)
+        transport.subscribe(keys.all_stats, on_stats)
         requests: list[Control] = []
-        transport.subscribe(faultlib.request_key(keys), lambda k, m: requests.append(m))
-        host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
+        transport.subscribe(keys.fault_request, lambda k, m: requests.append(m))
+        host = NodeHost(recorder, transport, liveliness_key=keys.launcher_alive)
         monitor = faultlib.FaultMonitor(keys, n, scenario.time.T, verifier=plan_verifier)
         monitor_host = NodeHost(monitor, transport)
         injector = _Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
@@ -411,20 +410,20 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             transport.poll(0.02)
         # --- counters from every node ---------------------------------------------------------
         expected = {name for name in names if name not in faulted}
-        transport.publish(shell_key(keys), Control("report"))
+        transport.publish(keys.shell, Control("report"))
         report_end = time.monotonic() + (2.0 if failures or ended_early else 5.0)
         asked = time.monotonic()
         while not expected <= set(stats) and time.monotonic() < report_end:
             transport.poll(0.05)
             if time.monotonic() - asked > 1.0:  # a node restarted late may not have been listening
-                transport.publish(shell_key(keys), Control("report"))
+                transport.publish(keys.shell, Control("report"))
                 asked = time.monotonic()
         deaths.sweep(exited(), time.monotonic(), router, final=True)
         missing = expected - set(stats) - faulted
         if missing and not failures and not ended_early:
             failures.append(f"no counters from {sorted(missing)}")
         if not opts.spawn:
-            transport.publish(shell_key(keys), Control("exit"))
+            transport.publish(keys.shell, Control("exit"))
             end = time.monotonic() + 1.0
             while time.monotonic() < end:
                 transport.poll(0.05)
@@ -823,7 +822,7 @@ class _Injector:
             answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
         except Exception as exc:  # a bad request must not end the run
             answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
-        self.transport.publish(faultlib.log_key(self.keys), Control("fault_done", args=answer))
+        self.transport.publish(self.keys.fault_log, Control("fault_done", args=answer))
 
     def apply(self, fault):
         from orchestration import faults as faultlib
@@ -855,7 +854,7 @@ class _Injector:
                 now = time.monotonic()
                 result["pid"] = self.respawn(p)
         elif fault.action in ("drop", "restore", "delay", "partition", "heal"):
-            self.transport.publish(faultlib.link_key(self.keys), faultlib.link_control(fault, n))
+            self.transport.publish(self.keys.fault_link, faultlib.link_control(fault, n))
         elif fault.action == "deteriorate":
             scale = float(fault.args[1]) if len(fault.args) > 1 else 0.0
             self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))

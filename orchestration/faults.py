@@ -176,18 +176,6 @@ def link_control(fault: Fault, n: int) -> Control:
     return Control("link", args={"mode": mode, "pairs": pairs, "delay_ms": delay})
 
 
-def link_key(keys: Keys) -> str:
-    return f"{keys.prefix}/fault/link"
-
-
-def request_key(keys: Keys) -> str:
-    return f"{keys.prefix}/faultreq"
-
-
-def log_key(keys: Keys) -> str:
-    return f"{keys.prefix}/faultlog"
-
-
 # --- what follows a fault --------------------------------------------------------------------------
 #: a death is noticed by the launcher's waitpid or the token's vanishing, and the base station's
 #: report may come before either: reports up to this many seconds before the notice still count
@@ -330,9 +318,9 @@ def main(argv: list[str] | None = None) -> int:
                         prefix=state["prefix"], open_timeout=5.0)
     answers: list[Control] = []
     with ZenohTransport(opts, name="faults") as t:
-        t.subscribe(log_key(keys), lambda k, m: answers.append(m))
+        t.subscribe(keys.fault_log, lambda k, m: answers.append(m))
         time.sleep(0.3)  # let the subscription reach the router
-        t.publish(request_key(keys), Control("fault", args={"spec": text}))
+        t.publish(keys.fault_request, Control("fault", args={"spec": text}))
         end = time.monotonic() + args.timeout
         while time.monotonic() < end and not any(a.args.get("spec") == text for a in answers):
             t.poll(0.05)

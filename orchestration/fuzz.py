@@ -26,7 +26,7 @@ def templates(keys: Keys, n: int, s: int = 4) -> list[tuple[str, object]]:
     for i in range(n):
         out.append((keys.measurement(i), Measurement(3, i, np.ones(s), eye, 0)))
         out.append((keys.heartbeat(i), Heartbeat(3, i, 1.0, eye, np.zeros(s), eye, np.zeros(3), 0, True)))
-        out.append((f"{keys.prefix}/robot/{i}/plan", Plan(1, 2, adj, metropolis_weights(adj))))
+        out.append((keys.robot_plan(i), Plan(1, 2, adj, metropolis_weights(adj))))
         for j in range(n):
             if i != j:
                 out.append((keys.link(i, j), Consensus(0, 3, 0, i, j, eye, np.zeros(s))))

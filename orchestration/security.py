@@ -51,6 +51,8 @@ import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.wire.keys import Keys
+
 READ_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
 DELIVER_MESSAGES = ["put", "delete", "liveliness_token", "query", "reply", "declare_subscriber",
                     "declare_queryable", "declare_liveliness_subscriber", "liveliness_query"]
@@ -75,14 +77,15 @@ def user_of(name: str) -> str:
 
 
 def acl(prefix: str, n: int) -> dict:
-    """The router's access control (zenoh 1.x ``access_control`` section): default deny."""
-    p = prefix
+    """The router's access control (zenoh 1.x ``access_control`` section): default deny. Every
+    key expression comes from :class:`common.wire.keys.Keys`."""
+    k = Keys(prefix)
     team = [user_of(x) for x in ["target/0", "base/0", "launcher", "viewer", *[f"robot/{i}" for i in range(n)]]]
     rules = [
         {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": READ_MESSAGES,
-         "key_exprs": [f"{p}/**"]},
+         "key_exprs": [k.everything]},
         {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": DELIVER_MESSAGES,
-         "key_exprs": [f"{p}/**"]},
+         "key_exprs": [k.everything]},
     ]
     subjects = [{"id": "team", "usernames": team}]
     policies = [{"rules": ["read", "deliver"], "subjects": ["team"]}]
@@ -90,43 +93,44 @@ def acl(prefix: str, n: int) -> dict:
     def member(user: str, puts: list[str], token: str | None, serves: list[str] = (), asks: list[str] = ()) -> None:
         rid = f"own-{user}"
         rules.append({"id": rid + "-put", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-                      "key_exprs": [f"{p}/{k}" for k in puts]})
+                      "key_exprs": list(puts)})
         ids = [rid + "-put"]
         if token:
             rules.append({"id": rid + "-token", "permission": "allow", "flows": ["ingress"],
-                          "messages": ["liveliness_token"], "key_exprs": [f"{p}/{token}"]})
+                          "messages": ["liveliness_token"], "key_exprs": [token]})
             ids.append(rid + "-token")
         if serves:
             rules.append({"id": rid + "-serve", "permission": "allow", "flows": ["ingress"],
-                          "messages": ["declare_queryable", "reply"], "key_exprs": [f"{p}/{k}" for k in serves]})
+                          "messages": ["declare_queryable", "reply"], "key_exprs": list(serves)})
             ids.append(rid + "-serve")
         if asks:
             rules.append({"id": rid + "-ask", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-                          "key_exprs": [f"{p}/{k}" for k in asks]})
+                          "key_exprs": list(asks)})
             ids.append(rid + "-ask")
         subjects.append({"id": user, "usernames": [user]})
         policies.append({"rules": ids, "subjects": [user]})
 
     for i in range(n):
-        member(f"robot-{i}", [f"link/{i}/*", f"robot/{i}/heartbeat", f"shell/stats/robot/{i}"], f"alive/robot/{i}",
-               serves=[f"robot/{i}/plan"], asks=["plan"])
-    member("base-0", ["plan", "bs/**", "shell/stats/base/0"], "alive/base/0", serves=["plan"], asks=["robot/*/plan"])
-    member("target-0", ["target/**", "ctl", "shell/stats/target/0"], "alive/target/0")
-    member("launcher", ["ctl", "shell", "fault/link", "faultlog"], "alive/launcher/*")
+        member(f"robot-{i}", [k.links_from(i), k.heartbeat(i), k.stats("robot", i)], k.alive("robot", i),
+               serves=[k.robot_plan(i)], asks=[k.plan])
+    member("base-0", [k.plan, k.all_base_station, k.stats("base", 0)], k.alive("base", 0), serves=[k.plan],
+           asks=[k.all_robot_plans])
+    member("target-0", [k.all_target, k.control, k.stats("target", 0)], k.alive("target", 0))
+    member("launcher", [k.control, k.shell, k.fault_link, k.fault_log], k.all_launchers)
     rules.append({"id": "operator-put", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-                  "key_exprs": [f"{p}/faultreq"]})
+                  "key_exprs": [k.fault_request]})
     rules.append({"id": "operator-read", "permission": "allow", "flows": ["ingress"], "messages": READ_MESSAGES,
-                  "key_exprs": [f"{p}/faultlog"]})
+                  "key_exprs": [k.fault_log]})
     rules.append({"id": "operator-deliver", "permission": "allow", "flows": ["egress"], "messages": ["put"],
-                  "key_exprs": [f"{p}/faultlog"]})
+                  "key_exprs": [k.fault_log]})
     subjects.append({"id": "operator", "usernames": ["operator"]})
     policies.append({"rules": ["operator-put", "operator-read", "operator-deliver"], "subjects": ["operator"]})
     # the viewer (issue 17) reads as the team does (the "team" subject) and puts nothing: only its
     # token, which no team member follows, and the late joiner's question for the plan in force
     rules.append({"id": "viewer-token", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],
-                  "key_exprs": [f"{p}/viewer/up"]})
+                  "key_exprs": [k.viewer_up]})
     rules.append({"id": "viewer-ask", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-                  "key_exprs": [f"{p}/plan"]})
+                  "key_exprs": [k.plan]})
     subjects.append({"id": "viewer", "usernames": ["viewer"]})
     policies.append({"rules": ["viewer-token", "viewer-ask"], "subjects": ["viewer"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
@@ -134,15 +138,8 @@ def acl(prefix: str, n: int) -> dict:
 
 def owner_of(prefix: str, key: str) -> str:
     """The node whose credentials may put on ``key`` in :func:`acl` (``robot/3``, ``base/0``,
-    ``target/0``), or ``launcher`` for the launcher's keys and any other."""
-    parts = key[len(prefix) + 1:].split("/") if key.startswith(prefix + "/") else [""]
-    if parts[0] in ("link", "robot") and len(parts) >= 2 and parts[1].isdigit():
-        return f"robot/{int(parts[1])}"
-    if parts[0] in ("plan", "bs"):
-        return "base/0"
-    if parts[0] == "target":
-        return "target/0"
-    return "launcher"
+    ``target/0``), or ``launcher`` for the launcher's keys and any other (:meth:`Keys.owner_of`)."""
+    return Keys(prefix).owner_of(key)
 
 
 def _write(path: Path, text: str) -> None:

@@ -49,9 +49,7 @@ def _ask_for_plan(transport, host) -> None:
     """A late joiner asks the base station for the current plan instead of waiting for a push.
     Also listens for link faults (``orchestration.faults``), applied to this robot's link emulator."""
     keys = host.node.keys
-    from orchestration.faults import link_key
-
-    transport.subscribe(link_key(keys), lambda k, m: _link_faults.append(m))
+    transport.subscribe(keys.fault_link, lambda k, m: _link_faults.append(m))
     try:
         for key, plan in transport.query(keys.plan, timeout=0.5):
             host._deliver(key, plan)
@@ -64,10 +62,6 @@ def _ask_for_plan(transport, host) -> None:
 _served = {"ver": None}
 _asked = {"at": 0.0}
 REASK_EVERY = 1.0  # s: a robot that holds no plan message asks again (the base station may be restarting)
-
-
-def plan_key(keys, robot: int) -> str:
-    return f"{keys.prefix}/robot/{robot}/plan"
 
 
 def _apply_link_faults(transport, host) -> None:
@@ -103,7 +97,7 @@ def _serve_plan(transport, host) -> None:
             logging.getLogger("robot_agent").info("plan query failed: %s", exc)
     plan = node.latest_plan
     if plan is not None and _served["ver"] != plan.ver:
-        transport.serve(plan_key(host.node.keys, host.node.id), plan)
+        transport.serve(host.node.keys.robot_plan(host.node.id), plan)
         _served["ver"] = plan.ver
 
 

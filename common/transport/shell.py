@@ -37,14 +37,6 @@ EXIT_ORPHANED = 3
 CLOSE_WATCHDOG = 3.0  # seconds a session close may take before the process exits anyway
 
 
-def shell_key(keys: Keys) -> str:
-    return f"{keys.prefix}/shell"
-
-
-def stats_key(keys: Keys, role: str, node_id: int | str) -> str:
-    return f"{keys.prefix}/shell/stats/{role}/{node_id}"
-
-
 def rss_kb() -> int:
     """Resident set size of this process, from /proc (0 where unavailable)."""
     try:
@@ -112,8 +104,8 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     # which realtime deadlines cannot afford; see common.transport.zenoh_transport)
     transport = ZenohTransport(opts, name=name, link=link, channel=scenario.run.mode == "lockstep")
     try:
-        transport.subscribe(shell_key(keys), lambda k, m: commands.append(m))
-        transport.watch_liveliness(keys.alive("launcher", "*"), on_launcher)
+        transport.subscribe(keys.shell, lambda k, m: commands.append(m))
+        transport.watch_liveliness(keys.all_launchers, on_launcher)
         host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id))
         if after_open is not None:
             after_open(transport, host)
@@ -128,7 +120,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
             while commands:
                 cmd = commands.pop(0)
                 if isinstance(cmd, Control) and cmd.command == "report":
-                    transport.publish(stats_key(keys, role, node_id), _stats(role, node_id, node, transport))
+                    transport.publish(keys.stats(role, node_id), _stats(role, node_id, node, transport))
                 elif isinstance(cmd, Control) and cmd.command == "exit":
                     stop.set()
             if launcher.gone:

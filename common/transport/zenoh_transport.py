@@ -43,7 +43,6 @@ protocol message is ever dropped by congestion control.
 from __future__ import annotations
 
 import atexit
-import functools
 import heapq
 import itertools
 import json
@@ -61,17 +60,8 @@ from common.wire import codec
 
 from common.transport import placement
 from common.transport.cli import ZenohOptions, zenoh_words
-from common.wire.keys import DEFAULT_PREFIX
-from common.wire.messages import (
-    Consensus,
-    Control,
-    EpochAck,
-    EventReport,
-    Heartbeat,
-    Measurement,
-    Plan,
-    Truth,
-)
+from common.wire.keys import DEFAULT_PREFIX, message_rule, wake_key
+from common.wire.messages import Consensus
 from common.transport.base import Handler, LivelinessHandler, TransportStats
 
 log = logging.getLogger(__name__)
@@ -81,7 +71,6 @@ _LOG_FIRST = 20  # malformed messages logged per key before logging only every _
 _LOG_EVERY = 1000
 _TICK = 0.05  # the channel's longest blocking wait (s): stop flags, deadlines and signals are seen this often
 _CHANNEL_CAPACITY = 4096
-_WAKE = "_wake"
 _STAY_MAX = 256  # hot messages one poll(stay=True) dispatches at most before it returns
 
 
@@ -168,35 +157,7 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 
 
 # --- key / message consistency ----------------------------------------------------------------
-def _int_chunk(s: str) -> int | None:
-    return int(s) if s.isdigit() and (s == "0" or not s.startswith("0")) else None
-
-
-@functools.lru_cache(maxsize=4096)  # keys repeat (one per link and role); bounded against floods
-def _key_rule(key: str, prefix: str) -> tuple[type | None, tuple[tuple[str, int | None], ...]]:
-    """What belongs on ``key``: the expected message type (None: unchecked) and the ids it must carry."""
-    if not key.startswith(prefix + "/"):
-        return None, ()
-    parts = key[len(prefix) + 1:].split("/")
-    if parts == ["target", "truth"]:
-        return Truth, ()
-    if len(parts) == 3 and parts[:2] == ["target", "meas"]:
-        return Measurement, (("robot", _int_chunk(parts[2])),)
-    if len(parts) == 3 and parts[0] == "link":
-        return Consensus, (("sender", _int_chunk(parts[1])), ("receiver", _int_chunk(parts[2])))
-    if len(parts) == 3 and parts[0] == "robot" and parts[2] == "heartbeat":
-        return Heartbeat, (("robot", _int_chunk(parts[1])),)
-    if len(parts) == 3 and parts[0] == "robot" and parts[2] == "plan":
-        return Plan, ()  # a robot's answer to "which plan do you hold?"
-    if parts == ["plan"]:
-        return Plan, ()
-    if parts == ["bs", "ack"]:
-        return EpochAck, ()
-    if parts == ["bs", "event"]:
-        return EventReport, ()
-    if parts == ["ctl"]:
-        return Control, ()
-    return None, ()
+_key_rule = message_rule  # the key layout's parse (common.wire.keys), cached there
 
 
 def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
@@ -212,16 +173,6 @@ def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
     for name, value in ids:
         if value is None or getattr(msg, name) != value:
             raise codec.DecodeError(f"{name}={getattr(msg, name)} does not match key {key!r}")
-
-
-def wake_key(keyexpr: str) -> str | None:
-    """A key that ``keyexpr`` matches and no node publishes on: its first ``*`` or ``**`` chunk
-    replaced by ``_wake`` (None if it has no wildcard)."""
-    parts = keyexpr.split("/")
-    for i, chunk in enumerate(parts):
-        if chunk in ("*", "**"):
-            return "/".join(parts[:i] + [_WAKE] + parts[i + 1:])
-    return None
 
 
 # --- the transport --------------------------------------------------------------------------

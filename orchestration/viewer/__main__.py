@@ -34,11 +34,6 @@ VIEWERS = ("native", "web", "none")
 DRAIN_EVERY = 0.02  # s between the viewer's looks at what has arrived
 
 
-def viewer_token(prefix: str) -> str:
-    """The viewer process's liveliness token (outside ``alive/``: it is no team member)."""
-    return f"{prefix}/viewer/up"
-
-
 def live(args: argparse.Namespace) -> int:
     from common.wire.keys import Keys
     from common.transport.shell import scenario_from_shell_args
@@ -101,10 +96,10 @@ def live(args: argparse.Namespace) -> int:
     try:
         host = NodeHost(node, transport)
         if args.exit_with_launcher:
-            transport.watch_liveliness(keys.alive("launcher", "*"), on_launcher)
+            transport.watch_liveliness(keys.all_launchers, on_launcher)
         for _, plan in transport.query(keys.plan, timeout=1.0):  # a late joiner: the plan in force
             node.add_plan(plan)
-        transport.declare_liveliness(viewer_token(keys.prefix))  # the launcher may wait for this (bounded)
+        transport.declare_liveliness(keys.viewer_up)  # the launcher may wait for this (bounded)
         while not stop.wait(DRAIN_EVERY):  # woken per batch, not per message (a tenth of the CPU time)
             transport.poll(0.0)
             host.tick()

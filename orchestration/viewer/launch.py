@@ -85,7 +85,7 @@ def start(out: Path, python: str, scenario_json: Path, zopts: ZenohOptions, view
 
 def wait_up(vp: ViewerProcess, transport, prefix: str, wait: float = WAIT_FOR_VIEWER) -> None:
     """Poll ``transport`` until the viewer's token is there, it exited, or ``wait`` s passed."""
-    from orchestration.viewer.__main__ import viewer_token
+    from common.wire.keys import Keys
 
     def on_token(key: str, alive: bool) -> None:
         if alive:
@@ -93,7 +93,7 @@ def wait_up(vp: ViewerProcess, transport, prefix: str, wait: float = WAIT_FOR_VI
         elif vp.up:
             vp.lost = True
 
-    transport.watch_liveliness(viewer_token(prefix), on_token)
+    transport.watch_liveliness(Keys(prefix).viewer_up, on_token)
     end = time.monotonic() + wait
     while not vp.up and time.monotonic() < end and vp.proc.poll() is None:
         transport.poll(0.05)

@@ -57,6 +57,8 @@ log = logging.getLogger(__name__)
 _TRACE_TOL = 1e-12
 #: realtime: the part of an epoch a plan is given for its trip to the robots (see the module doc)
 REALTIME_MARGIN = 0.2
+#: seconds a restarted base station waits for the robots' answers to its plan question
+RECOVERY_QUERY_TIMEOUT = 1.0
 
 
 class BaseStationNode:
@@ -219,6 +221,21 @@ class BaseStationNode:
                     self.silent.add(i)
                     out += self._publish_repair(i, "robot_rejoined", 0.0)
             return out
+        return []
+
+    # --- serving and asking (common.transport.base: the host puts them to the transport) -------
+    _recovery_asked = False
+
+    def served(self, now: float) -> Outgoing:
+        """The current plan, for a late joiner's question (``Keys.plan``)."""
+        return [(self.keys.plan, self.plan)]
+
+    def queries(self, now: float) -> list[tuple[str, float]]:
+        """Restarted (``recover=True``), it asks once, as it starts, which plan every robot holds;
+        the answers come to :meth:`on_message` and the newest is adopted."""
+        if self.recovering and not self._recovery_asked:
+            self._recovery_asked = True
+            return [(self.keys.all_robot_plans, RECOVERY_QUERY_TIMEOUT)]
         return []
 
     def _live(self) -> list[int]:

@@ -56,7 +56,10 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     them, as over Zenoh (:mod:`common.wire.signing`; ``cryptography`` is imported here, not by the
     node logic). ``observers``:
     nodes that listen and publish nothing (the viewer, :mod:`orchestration.viewer`), hosted on the bus
-    after the team; each one's ``close()`` is called at the end.
+    after the team; each one's ``close()`` is called at the end. Every host is started as a node
+    shell starts it (each robot asks for the plan the base station serves, which changes nothing at
+    the start of a run) and serves what its node serves; ``InMemoryRun.bus`` answers queries after
+    the run as during it (the plan each live robot holds, the base station's).
     """
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
@@ -81,6 +84,8 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     hosts += [NodeHost(r, t, liveliness_key=keys.alive("robot", r.id) if deaths else None)
               for r, t in zip(robots, endpoints)]
     hosts += [NodeHost(o, bus.endpoint()) for o in observers]
+    for host in hosts:  # as in a node shell: the base station serves its plan, each robot asks for it
+        host.start()
     ctl = bus.endpoint()
     if deaths:
         pending = {int(k): list(v) for k, v in deaths.items()}
@@ -94,6 +99,8 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     written = 0
     while not bus.idle:
         bus.run_until_idle(max_messages=2000)
+        for host in hosts:  # what each node serves now (the plan it holds): the bus answers queries with it
+            host.serve()
         if db.failure is not None:  # disk full, read-only: the file keeps what was committed
             db.close()
             raise StorageError(f"the run database could not be written: {db.failure}")

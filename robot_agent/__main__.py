@@ -1,12 +1,12 @@
 """A tracker in its own process: ``python -m robot_agent --id 3 --scenario-json run/scenario.json
 --connect tcp/127.0.0.1:7447``. Never imports cvxpy (the solvers live in the base station).
+It asks for the current plan as it starts and serves the plan it holds (``RobotNode.queries``,
+``RobotNode.served``); the launcher's link faults go to its link emulator.
 With ``--plan-pubkey HEX`` it drops plans the base station did not sign (:mod:`common.wire.signing`)."""
 
 from __future__ import annotations
 
-import logging
 import sys
-import time
 
 from common.errors import UsageError
 from common.wire.keys import Keys
@@ -42,68 +42,8 @@ def _link(args, scenario, robot):
     return LinkEmulator.for_robot(scenario, robot, args.link)
 
 
-_link_faults: list = []
-
-
-def _ask_for_plan(transport, host) -> None:
-    """A late joiner asks the base station for the current plan instead of waiting for a push.
-    Also listens for link faults (``orchestration.faults``), applied to this robot's link emulator."""
-    keys = host.node.keys
-    transport.subscribe(keys.fault_link, lambda k, m: _link_faults.append(m))
-    try:
-        for key, plan in transport.query(keys.plan, timeout=0.5):
-            host._deliver(key, plan)
-    except Exception as exc:  # no base station yet: the pushes will come
-        import logging
-
-        logging.getLogger("robot_agent").info("plan query failed: %s", exc)
-
-
-_served = {"ver": None}
-_asked = {"at": 0.0}
-REASK_EVERY = 1.0  # s: a robot that holds no plan message asks again (the base station may be restarting)
-
-
-def _apply_link_faults(transport, host) -> None:
-    while _link_faults:
-        msg = _link_faults.pop(0)
-        if getattr(msg, "command", None) != "link":
-            continue
-        if transport.link is None:
-            from common.scenario.config import Link
-
-            transport.link = LinkEmulator(host.node.id, Link())
-        try:
-            transport.link.apply_fault(str(msg.args.get("mode")), msg.args.get("pairs", []),
-                                       float(msg.args.get("delay_ms", 0.0)))
-        except (TypeError, ValueError) as exc:
-            import logging
-
-            logging.getLogger("robot_agent").warning("bad link fault %s: %s", msg.args, exc)
-
-
-def _serve_plan(transport, host) -> None:
-    """Answer a restarted base station's question 'which plan do you hold?'; apply link faults. A
-    rejoining robot that has not received a plan yet asks for it again every ``REASK_EVERY`` s:
-    the plan it started with may no longer be the team's."""
-    _apply_link_faults(transport, host)
-    node = host.node
-    if node.rejoin and node.latest_plan is None and time.monotonic() - _asked["at"] >= REASK_EVERY:
-        _asked["at"] = time.monotonic()
-        try:
-            for key, plan in transport.query(node.keys.plan, timeout=0.2):
-                host._deliver(key, plan)
-        except Exception as exc:  # no base station yet: ask again later
-            logging.getLogger("robot_agent").info("plan query failed: %s", exc)
-    plan = node.latest_plan
-    if plan is not None and _served["ver"] != plan.ver:
-        transport.serve(host.node.keys.robot_plan(host.node.id), plan)
-        _served["ver"] = plan.ver
-
-
 def main(argv: list[str] | None = None) -> int:
-    return main_for("robot", _make, __doc__, extra_args=_extra, link_for=_link, after_open=_ask_for_plan,
-                    after_step=_serve_plan, argv=argv)
+    return main_for("robot", _make, __doc__, extra_args=_extra, link_for=_link, link_faults=True, argv=argv)
 
 
 if __name__ == "__main__":

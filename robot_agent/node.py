@@ -63,6 +63,9 @@ log = logging.getLogger(__name__)
 
 #: a rejoining robot that has heard no teammate by this many measurements starts from the prior
 _REJOIN_PATIENCE = 5
+#: the plan query (RobotNode.queries): seconds it waits for the answer as it starts, seconds
+#: between the questions of a rejoining robot without a plan, and seconds each of those waits
+PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
 
 
 @dataclass(frozen=True)
@@ -462,3 +465,22 @@ class RobotNode:
                        self.pose.copy(), self.plan.ver, self.sensed, self.missing)
         self.last_heartbeat = hb
         return [(self.keys.heartbeat(self.id), hb)]
+
+    # --- serving and asking (common.transport.base: the host puts them to the transport) -------
+    _plan_asked_at: float | None = None  # when it last asked for the plan (None: not yet)
+
+    def served(self, now: float) -> Outgoing:
+        """The plan it holds, for a restarted base station's question (``Keys.all_robot_plans``)."""
+        return [] if self.latest_plan is None else [(self.keys.robot_plan(self.id), self.latest_plan)]
+
+    def queries(self, now: float) -> list[tuple[str, float]]:
+        """A late joiner asks for the current plan as it starts instead of waiting for a push; a
+        rejoining robot that holds no plan yet asks again every ``PLAN_REASK_EVERY`` s (the plan
+        it started with may no longer be the team's; the base station may be restarting)."""
+        if self._plan_asked_at is None:
+            self._plan_asked_at = -float("inf")
+            return [(self.keys.plan, PLAN_QUERY_TIMEOUT)]
+        if self.rejoin and self.latest_plan is None and now - self._plan_asked_at >= PLAN_REASK_EVERY:
+            self._plan_asked_at = now
+            return [(self.keys.plan, PLAN_REASK_TIMEOUT)]
+        return []

@@ -22,6 +22,16 @@ Contract of a transport
 * ``poll(timeout)`` dispatches what has arrived, waiting at most ``timeout`` seconds for the
   first message; returns how many were dispatched.
 * ``now()`` is the transport's clock in seconds (virtual in memory, monotonic over a network).
+* ``serve(key, msg)`` answers queries on ``key`` with ``msg`` from now on (the latest one served);
+  ``query(selector, timeout)`` asks every server of a matching key and returns the (key, message)
+  replies that came within ``timeout`` seconds ([] if nobody serves). In memory a query is
+  answered at once, from what the bus's endpoints serve.
+
+A node may also serve and ask (a late joiner's question for the current plan, a restarted base
+station's question for the plans the robots hold): ``served(now)`` lists the (key, message)
+pairs it serves now and ``queries(now)`` the (selector, timeout) questions it asks now; its
+:class:`NodeHost` puts them to the transport when it starts and after every tick, and hands the
+replies to ``on_message`` as it does any message (:meth:`NodeHost.deliver`).
 """
 
 from __future__ import annotations
@@ -57,6 +67,12 @@ class Transport(Protocol):
         a transport may go on with its hot subscription's messages for a while (see ZenohTransport)."""
 
     def now(self) -> float: ...
+
+    def serve(self, key: str, msg: Any) -> None:
+        """Answer queries on ``key`` with ``msg`` from now on (replaces what was served there)."""
+
+    def query(self, selector: str, timeout: float = 1.0) -> list[tuple[str, Any]]:
+        """The (key, message) replies of every server on ``selector`` within ``timeout`` s."""
 
     def close(self) -> None: ...
 
@@ -106,12 +122,49 @@ class NodeHost:
         self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
 
     def start(self) -> None:
-        """Let the node publish what it publishes before any message arrives."""
+        """Let the node ask its first questions, serve what it serves and publish what it
+        publishes before any message arrives."""
+        self.ask()
+        self.serve()
         if hasattr(self.node, "on_start"):
             self._publish_all(self.node.on_start(self.transport.now()))  # type: ignore[attr-defined]
 
     def tick(self) -> None:
         self._publish_all(self.node.on_tick(self.transport.now()))
+        self.ask()
+        self.serve()
+
+    # --- serving and asking (the node's optional ``served`` and ``queries``) ------------------
+    _served: dict | None = None  # key -> the message served there last
+
+    def deliver(self, key: str, msg: Any) -> None:
+        """Hand the node a message that came another way than by its subscriptions (a reply)."""
+        self._publish_all(self.node.on_message(key, msg, self.transport.now()))
+
+    def ask(self) -> None:
+        """Put the node's questions of now to the transport and deliver the replies. A question
+        that fails (over a network: nobody reachable yet) is logged; the node may ask again."""
+        if not hasattr(self.node, "queries"):
+            return
+        for selector, timeout in self.node.queries(self.transport.now()):  # type: ignore[attr-defined]
+            try:
+                replies = self.transport.query(selector, timeout)
+            except Exception as exc:  # over zenoh: no router or server yet; its errors have no common type
+                log.info("query %s failed: %s", selector, exc)
+                continue
+            for key, msg in replies:
+                self.deliver(key, msg)
+
+    def serve(self) -> None:
+        """Serve what the node serves now; a key is served again only when its message changed."""
+        if not hasattr(self.node, "served"):
+            return
+        if self._served is None:
+            self._served = {}
+        for key, msg in self.node.served(self.transport.now()):  # type: ignore[attr-defined]
+            if self._served.get(key) is not msg:
+                self.transport.serve(key, msg)
+                self._served[key] = msg
 
 
 @dataclass
@@ -139,6 +192,7 @@ class InMemoryBus:
         self._route_cache: dict[str, list[tuple[Handler, Callable[[str, tuple], None] | None]]] = {}
         self._live_watch: list[tuple[str, LivelinessHandler]] = []
         self._alive: set[str] = set()
+        self._served: dict[str, tuple[InMemoryTransport, Any]] = {}  # key -> (server, message or bytes)
         self._queue: collections.deque = collections.deque()
         self.roundtrip = roundtrip
         self.clock = 0.0
@@ -199,6 +253,17 @@ class InMemoryBus:
     def idle(self) -> bool:
         return not self._queue
 
+    def _serve(self, server: "InMemoryTransport", key: str, msg: Any) -> None:
+        self._served[key] = (server, self._codec.encode(msg) if self.roundtrip else msg)
+
+    def _query(self, selector: str) -> list[tuple[str, Any]]:
+        """What every open endpoint serves on a key ``selector`` matches, in the order first served."""
+        out = []
+        for key, (server, msg) in self._served.items():
+            if not server.closed and key_matches(selector, key):
+                out.append((key, self._codec.decode(msg) if self.roundtrip else msg))
+        return out
+
 
 class InMemoryTransport:
     """One node's endpoint on an :class:`InMemoryBus`."""
@@ -234,6 +299,14 @@ class InMemoryTransport:
 
     def poll(self, timeout: float | None = 0.0, stay: bool = False) -> int:
         return self.bus.run_until_idle()
+
+    def serve(self, key: str, msg: Any) -> None:
+        if not self.closed:
+            self.bus._serve(self, key, msg)
+
+    def query(self, selector: str, timeout: float = 1.0) -> list[tuple[str, Any]]:
+        """Answered at once (``timeout`` is for networks): what the bus's open endpoints serve."""
+        return [] if self.closed else self.bus._query(selector)
 
     def now(self) -> float:
         return self.bus.clock

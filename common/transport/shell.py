@@ -37,6 +37,34 @@ EXIT_ORPHANED = 3
 CLOSE_WATCHDOG = 3.0  # seconds a session close may take before the process exits anyway
 
 
+class LinkFaults:
+    """The launcher's link faults (``Control('link')`` on ``Keys.fault_link``, from
+    ``orchestration.faults``) for one robot, applied to its transport's link emulator: a transport
+    without one gets a perfect one (the scenario's defaults) the first time. Messages are queued
+    as they arrive and applied by :meth:`apply`, in the shell's loop."""
+
+    def __init__(self, transport: Any, keys: Keys, robot: int):
+        self.transport = transport
+        self.robot = robot
+        self._pending: list = []
+        transport.subscribe(keys.fault_link, lambda k, m: self._pending.append(m))
+
+    def apply(self) -> None:
+        while self._pending:
+            msg = self._pending.pop(0)
+            if getattr(msg, "command", None) != "link":
+                continue
+            if self.transport.link is None:
+                from common.transport.linkemu import LinkEmulator
+
+                self.transport.link = LinkEmulator(self.robot, config.Link())
+            try:
+                self.transport.link.apply_fault(str(msg.args.get("mode")), msg.args.get("pairs", []),
+                                                float(msg.args.get("delay_ms", 0.0)))
+            except (TypeError, ValueError) as exc:
+                log.warning("robot %d: bad link fault %s: %s", self.robot, msg.args, exc)
+
+
 def rss_kb() -> int:
     """Resident set size of this process, from /proc (0 where unavailable)."""
     try:
@@ -83,11 +111,12 @@ def node_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
 
 
 def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts: ZenohOptions, *,
-             link: Any = None, stop: StopFlag | None = None,
-             after_open: Callable[[Any, NodeHost], None] | None = None,
-             after_step: Callable[[Any, NodeHost], None] | None = None, parent_pid: int | None = None) -> int:
+             link: Any = None, stop: StopFlag | None = None, link_faults: bool = False,
+             parent_pid: int | None = None) -> int:
     """Run ``node`` until a signal, an ``exit`` command or the launcher's disappearance (its token
-    vanishing; with ``parent_pid``, also this process's parent no longer being that process)."""
+    vanishing; with ``parent_pid``, also this process's parent no longer being that process).
+    The host serves and asks what the node serves and asks (``common.transport.base``);
+    ``link_faults`` (a robot): the launcher's link faults are applied to its link emulator."""
     from common.transport.zenoh_transport import ZenohTransport  # zenoh only in the shells
 
     stop = stop or StopFlag()
@@ -107,16 +136,15 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         transport.subscribe(keys.shell, lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.all_launchers, on_launcher)
         host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id))
-        if after_open is not None:
-            after_open(transport, host)
+        faults = LinkFaults(transport, keys, node_id) if link_faults else None
         host.start()
         timeout = 0.002 if scenario.run.mode == "realtime" else 0.05
         code = EXIT_OK
         while not stop.is_set():
             transport.poll(timeout, stay=True)  # hot messages do not return here one by one
             host.tick()
-            if after_step is not None:
-                after_step(transport, host)
+            if faults is not None:
+                faults.apply()
             while commands:
                 cmd = commands.pop(0)
                 if isinstance(cmd, Control) and cmd.command == "report":
@@ -167,7 +195,7 @@ def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
 def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario], tuple[int, Any]],
              doc: str | None, extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
              link_for: Callable[[argparse.Namespace, config.Scenario, int], Any] | None = None,
-             after_open=None, after_step=None, argv: list[str] | None = None) -> int:
+             link_faults: bool = False, argv: list[str] | None = None) -> int:
     """The ``__main__`` of a node package."""
     stop = StopFlag()  # first, so a signal during start-up is a clean exit too
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid>: stacks to the log
@@ -191,8 +219,8 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         prof = cProfile.Profile()
         prof.enable()
     try:
-        return run_node(role, node_id, node, scenario, opts, link=link, stop=stop,
-                        after_open=after_open, after_step=after_step, parent_pid=args.parent_pid)
+        return run_node(role, node_id, node, scenario, opts, link=link, stop=stop, link_faults=link_faults,
+                        parent_pid=args.parent_pid)
     except ConnectionError as exc:  # no router within --open-timeout
         print(f"{role}: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_FAILED

@@ -56,7 +56,6 @@ from orchestration.processes import (Abort, NodeProcess, node_argv, node_names, 
                                      write_state)
 from orchestration.recorder import RecorderNode
 from orchestration.rundb import RunDatabase
-from common.transport.shell import shell_key
 from common.transport.base import NodeHost
 
 log = logging.getLogger(__name__)
@@ -231,7 +230,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         checked = {"at": 0.0}
 
         def on_alive(key: str, up: bool) -> None:
-            name = key[len(keys.prefix) + len("/alive/"):]
+            name = keys.node_of_token(key)
             (alive.add if up else alive.discard)(name)
             if up:
                 token_gone.pop(name, None)
@@ -245,10 +244,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 stats[f"{a.get('role')}/{a.get('id')}"] = a
 
         transport.watch_liveliness(keys.all_alive, on_alive)
-        transport.subscribe(f"{keys.prefix}/shell/stats/**", on_stats)
+        transport.subscribe(keys.all_stats, on_stats)
         requests: list[Control] = []
-        transport.subscribe(faultlib.request_key(keys), lambda k, m: requests.append(m))
-        host = NodeHost(recorder, transport, liveliness_key=keys.alive("launcher", 0))
+        transport.subscribe(keys.fault_request, lambda k, m: requests.append(m))
+        host = NodeHost(recorder, transport, liveliness_key=keys.launcher_alive)
         monitor = faultlib.FaultMonitor(keys, n, scenario.time.T, verifier=plan_verifier)
         monitor_host = NodeHost(monitor, transport)
         injector = Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
@@ -363,20 +362,20 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             transport.poll(0.02)
         # --- counters from every node ---------------------------------------------------------
         expected = {name for name in names if name not in faulted}
-        transport.publish(shell_key(keys), Control("report"))
+        transport.publish(keys.shell, Control("report"))
         report_end = time.monotonic() + (2.0 if failures or ended_early else 5.0)
         asked = time.monotonic()
         while not expected <= set(stats) and time.monotonic() < report_end:
             transport.poll(0.05)
             if time.monotonic() - asked > 1.0:  # a node restarted late may not have been listening
-                transport.publish(shell_key(keys), Control("report"))
+                transport.publish(keys.shell, Control("report"))
                 asked = time.monotonic()
         deaths.sweep(exited(), time.monotonic(), router, final=True)
         missing = expected - set(stats) - faulted
         if missing and not failures and not ended_early:
             failures.append(f"no counters from {sorted(missing)}")
         if not opts.spawn:
-            transport.publish(shell_key(keys), Control("exit"))
+            transport.publish(keys.shell, Control("exit"))
             end = time.monotonic() + 1.0
             while time.monotonic() < end:
                 transport.poll(0.05)

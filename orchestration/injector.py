@@ -71,7 +71,7 @@ class Injector:
             answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
         except Exception as exc:  # a bad request must not end the run
             answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
-        self.transport.publish(faultlib.log_key(self.keys), Control("fault_done", args=answer))
+        self.transport.publish(self.keys.fault_log, Control("fault_done", args=answer))
 
     def apply(self, fault):
         from orchestration import faults as faultlib
@@ -103,7 +103,7 @@ class Injector:
                 now = time.monotonic()
                 result["pid"] = self.respawn(p)
         elif fault.action in ("drop", "restore", "delay", "partition", "heal"):
-            self.transport.publish(faultlib.link_key(self.keys), faultlib.link_control(fault, n))
+            self.transport.publish(self.keys.fault_link, faultlib.link_control(fault, n))
         elif fault.action == "deteriorate":
             scale = float(fault.args[1]) if len(fault.args) > 1 else 0.0
             self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))

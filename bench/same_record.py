@@ -34,18 +34,19 @@ CASES = {
 }
 
 
-def digest(db: Path) -> str:
+def digest(db: Path) -> dict[str, str]:
+    """Table -> sha256 of its deterministic rows."""
     conn = sqlite3.connect(db)
-    h = hashlib.sha256()
+    out = {}
     for name in TABLES:
         cols = [r[1] for r in conn.execute(f"PRAGMA table_info({name})") if not r[1].endswith("_time")]
         rows = conn.execute(f"SELECT {', '.join(cols)} FROM {name} ORDER BY 1, 2" if len(cols) > 1
                             else f"SELECT {cols[0]} FROM {name} ORDER BY 1").fetchall()
         if name == "meta":
             rows = [r for r in rows if not str(r[0]).startswith("wall_")]
-        h.update(json.dumps([name, rows]).encode())
+        out[name] = hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
     conn.close()
-    return h.hexdigest()
+    return out
 
 
 def main() -> int:
@@ -68,8 +69,9 @@ def main() -> int:
     print(json.dumps(hashes, indent=1))
     if args.against:
         before = json.loads(args.against.read_text())
-        bad = [k for k in hashes if before.get(k) != hashes[k]]
-        print("identical" if not bad else f"DIFFERENT: {bad}", file=sys.stderr)
+        bad = {k: [t for t in TABLES if before.get(k, {}).get(t) != hashes[k][t]] for k in hashes}
+        bad = {k: v for k, v in bad.items() if v}
+        print("identical" if not bad else f"DIFFERENT (run: tables): {bad}", file=sys.stderr)
         return 1 if bad else 0
     return 0
 

@@ -182,3 +182,9 @@ def test_the_readme_tour_names_every_module():
     assert not missing, f"modules missing from the README's tour: {missing}"
     named = set(re.findall(r"`([a-z_]+/)`", tour))
     assert all((ROOT / d).is_dir() for d in named), named
+
+
+def test_the_code_is_ruff_clean():
+    res = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "."], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stdout[-4000:]

@@ -52,6 +52,9 @@ Certificates (rigorous for any point on the path, not only at exact centering):
 
 Starting point: equal weights with weighted degrees <= min(1/4, (1 - eps)/2) are strictly
 inside every constraint but the connectivity LMI, for any eps < 1; eps = 1 forces A = I.
+
+Over 400 lines because it is one solver: the barrier, its two phases and the two certificates
+share the same factorizations and are checked together against cvxpy in the tests.
 """
 
 from __future__ import annotations
@@ -62,6 +65,8 @@ import contextlib
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf, dpotri as _potri
+
+from base_station.reconfig import ACCG, TCCG
 
 _BLAS_CONTROLS = None
 
@@ -101,7 +106,7 @@ def single_thread_blas():
     """Run the block with one OpenBLAS thread, then restore the previous count.
 
     The leaf works on matrices of size n <= ~50 and 4 x 4 blocks: BLAS threads only add
-    synchronisation, and on a loaded 2-core machine they made solves 5-10x slower (measured).
+    synchronisation, which made solves several times slower (BENCHMARKS.md).
     Affects other threads of the process during the block; a no-op when no OpenBLAS is found.
     """
     saved = []
@@ -135,11 +140,6 @@ def _inverse_from_cholesky(c: np.ndarray) -> np.ndarray:
         raise np.linalg.LinAlgError("potri failed")
     low = np.tril(X)
     return low + np.tril(low, -1).T
-
-
-ACCG = "accg"
-TCCG = "tccg"
-A_EDGE_MAX = 0.5  # every feasible a_e <= 1/2 (see the module docstring)
 
 
 @dataclass

@@ -18,7 +18,7 @@ import dataclasses
 
 import numpy as np
 
-from base_station.strategies import ReconfigRequest, ReconfigResult
+from base_station.reconfig import ReconfigRequest, ReconfigResult
 from common import graphs
 
 

@@ -15,12 +15,14 @@ Delta_j = sum_k A_jk Omega_k(0)   (eqn: team MISDP obj), (eqn:cons:compact versi
 either as one big LMI (form "big") or as n small LMIs [[P_j, I], [I, Delta_j]] >= 0 (form "small");
 by Lemma 1 and the Schur complement both equal (1/n) sum_j Tr(inv(Delta_j)) at the optimum.
 
-This module holds the formulations (compiled once per problem shape with cvxpy parameters),
-the result type, the reference enumeration and the ``accg``/``tccg`` strategies. The
-branch-and-bound is in :mod:`base_station.bnb`; by default its leaves are solved by the numpy
-barrier method of :mod:`base_station.laplacian` (the SDP for a fixed Pi written over the edge
-weights, A = I - L(a)), and the cvxpy formulations here are its oracle in the tests. cvxpy is imported here only: the base station
-may import this module, robot processes must not.
+This module holds the problem (:class:`Instance`, a view of the request), the objectives and the
+constraint check, the cvxpy formulations (compiled once per problem shape with parameters), the
+result type and the reference enumeration; it is over 400 lines because these are the one
+statement of the MISDP that both leaves, the search and the tests' oracle share. The strategy is
+:class:`base_station.strategies.MISDPStrategy`, the branch-and-bound :mod:`base_station.bnb`, its
+leaf solvers :mod:`base_station.leaves` (by default the numpy barrier of
+:mod:`base_station.laplacian`, with the cvxpy formulations here as its oracle in the tests).
+cvxpy is imported here: the base station may import this module, robot processes must not.
 
 The margin is a closed constraint. When mu sits exactly on a graph's best lambda_2 (e.g. a path
 on n robots with mu = tan^2(pi / 2n)), that graph's one extremal weighting meets the LMI with
@@ -31,7 +33,7 @@ support whose best lambda_2 lies in [mu - 1e-8, mu + 1e-9) to the cvxpy fallback
 meets the LMI within Clarabel's accuracy (~1e-9), far inside the checks' 1e-7 (:func:`violations`).
 Graphs just below the margin are INFEASIBLE for all of them.
 
-Inputs are checked before any solve (:func:`base_station.strategies.validate_request`): Omega_j
+Inputs are checked before any solve (:func:`base_station.reconfig.validate_request`): Omega_j
 finite, symmetric and positive definite for TCCG (so Delta_j >= eps Omega_j > 0 for every feasible
 A), positive semidefinite for ACCG; a bad request is an ERROR naming the field.
 """
@@ -45,13 +47,10 @@ from dataclasses import dataclass, field
 import cvxpy as cp
 import numpy as np
 
-from base_station import strategies
-from base_station.strategies import (ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, ReconfigRequest,
-                                     ReconfigResult, invalid_result, validate_request)
+from base_station.reconfig import (ACCG, ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, ReconfigRequest,
+                                   ReconfigResult)
 from common import graphs
 
-ACCG = "accg"
-TCCG = "tccg"
 _SOLVED = ("optimal", "optimal_inaccurate")
 _INFEASIBLE = ("infeasible", "infeasible_inaccurate")
 
@@ -61,41 +60,24 @@ _INFEASIBLE = ("infeasible", "infeasible_inaccurate")
 # ----------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
 class Instance:
-    """One configuration-generation problem.
+    """One configuration-generation problem: the MISDP ``kind`` posed by a request.
 
-    Attributes
-    ----------
-    kind : {"accg", "tccg"}
-    adjacency : (n, n) bool array
-        Previous unweighted adjacency Abar[f_p - 1] without its unit diagonal.
-    omega0 : (n, s, s) float array
-        Omega_j(0) of every robot at f_p, symmetric positive definite.
-    robot : int
-        The deteriorated robot i (used by ACCG only).
-    n_e : int
-        Edge budget.
-    mu, eps : float
-        Connectivity margin and lower bound on diag(A).
-
-    Choosing mu: the connectivity LMI is lambda_2(L) >= mu with lambda_max(L) <= 1 (A = I - L
-    PSD), and a path on n nodes reaches at most lambda_2 = tan^2(pi / 2n) ~ (pi / 2n)^2 under
-    that cap (9.9e-4 at n = 50). The default mu = 1e-3 (the paper only says mu << 1) is kept:
-    up to n = 49 every supergraph of the initial line graph is feasible; from n = 50 on the line
-    graph itself violates the margin and only additions that shorten the graph enough are
-    feasible (for larger n and small n_e the instance may be INFEASIBLE, which the solvers
-    report). A caller that wants every connected supergraph of the line graph to stay feasible
-    can pass mu <= tan^2(pi / 2n).
+    A view of the :class:`ReconfigRequest` (kept as ``request``) with what the solvers read,
+    derived here once: ``adjacency`` (bool copy, Abar[f_p - 1] without its unit diagonal),
+    ``omega0`` (n, s, s) symmetrized (it is symmetric up to round-off), ``robot`` (the
+    deteriorated robot i, used by ACCG only), ``n_e``, ``mu`` and ``eps`` as int and floats.
     """
 
-    kind: str
-    adjacency: np.ndarray
-    omega0: np.ndarray
-    robot: int = 0
-    n_e: int = 1
-    mu: float = 1e-3
-    eps: float = 1e-3
+    __slots__ = ("kind", "request", "adjacency", "omega0", "robot", "n_e", "mu", "eps")
+
+    def __init__(self, kind: str, request: ReconfigRequest):
+        om = np.asarray(request.omega0, float)
+        self.kind, self.request = kind, request
+        self.adjacency = np.array(request.adjacency, bool)
+        self.omega0 = (om + om.transpose(0, 2, 1)) / 2
+        self.robot, self.n_e = int(request.robot), int(request.n_e)
+        self.mu, self.eps = float(request.mu), float(request.eps)
 
     @property
     def n(self) -> int:
@@ -169,19 +151,6 @@ def violations(inst: Instance, A: np.ndarray, Pi: np.ndarray, tol: float = 1e-7)
     if graphs.edge_changes(inst.adjacency, Pi) > inst.n_e:
         out.append("edge budget exceeded")
     return out
-
-
-def clean_weights(A: np.ndarray, Pi: np.ndarray) -> np.ndarray:
-    """Symmetrize a solver's A, zero it outside Pi, and put the row-sum defect on the diagonal.
-
-    Removes the solver's round-off (about 1e-9) so that A has exactly Pi's support and unit row
-    sums; the diagonal absorbs the change. A : (n, n), Pi : (n, n) bool.
-    """
-    W = (A + A.T) / 2
-    W = np.where(Pi, np.maximum(W, 0.0), 0.0)
-    np.fill_diagonal(W, 0.0)
-    np.fill_diagonal(W, 1.0 - W.sum(axis=1))
-    return W
 
 
 # ----------------------------------------------------------------------------------------------
@@ -459,7 +428,7 @@ def finish(inst: Instance, status: str, A, Pi, bound: float, nodes: int, solves:
         return MISDPResult(status, bound=bound, nodes=nodes, solves=solves,
                            solve_time=time.perf_counter() - t0, message=message, method=method,
                            extra=extra or {})
-    W = clean_weights(A, Pi)
+    W = graphs.clean_weights(A, Pi)
     val = objective(inst, W)
     if status == OPTIMAL:
         bound = val if not np.isfinite(bound) else bound
@@ -516,96 +485,10 @@ def enumerate_solve(inst: Instance, form: str = "small", fresh: bool = True,
             return finish(inst, ERROR, None, None, float("nan"), solves, solves, t0, "enumerate",
                           message=sol.message)
         if sol.status == "optimal":
-            val = sign * objective(inst, clean_weights(sol.A, Pi))
+            val = sign * objective(inst, graphs.clean_weights(sol.A, Pi))
             if val < best[0] - tol * max(1.0, abs(best[0]) if np.isfinite(best[0]) else 1.0):
                 best = (val, sol.A, Pi)
     if best[1] is None:
         return finish(inst, INFEASIBLE, None, None, float("nan"), solves, solves, t0, "enumerate",
                       message=f"no connected graph within {inst.n_e} edge changes")
     return finish(inst, OPTIMAL, best[1], best[2], float("nan"), solves, solves, t0, "enumerate")
-
-
-# ----------------------------------------------------------------------------------------------
-# Strategies
-# ----------------------------------------------------------------------------------------------
-
-
-class MISDPStrategy:
-    """ACCG or TCCG as a base-station strategy.
-
-    Parameters
-    ----------
-    kind : {"accg", "tccg"}
-    method : {"bnb", "enumerate"}
-        Exact branch-and-bound (default) or brute-force enumeration.
-    time_limit : float
-        Seconds; the search stops with FEASIBLE (and its gap) when it runs out.
-    node_limit : int
-        Maximum search nodes (SDPs of the branch-and-bound).
-    tccg_form : {"small", "big"}
-        n small LMIs or one big LMI (TCCG only).
-    rel_tol : float
-        Relative optimality tolerance of the pruning.
-    leaf : {None, "barrier", "cvxpy"}
-        Fixed-support solver of the branch-and-bound: the numpy barrier of
-        :mod:`base_station.laplacian` (default for the small TCCG form and ACCG) or the compiled
-        cvxpy + Clarabel formulation (default for tccg_form="big").
-
-    The compiled formulations are kept per (n, s) shape inside the instance, so a base station
-    that keeps one strategy object pays the cvxpy compilation once per team size.
-    """
-
-    def __init__(self, kind: str, method: str = "bnb", time_limit: float = 30.0,
-                 node_limit: int = 100_000, tccg_form: str = "small", rel_tol: float = 1e-6,
-                 leaf: str | None = None):
-        if kind not in (ACCG, TCCG):
-            raise ValueError(f"unknown MISDP kind {kind!r}")
-        if method not in ("bnb", "enumerate"):
-            raise ValueError(f"unknown method {method!r}; use 'bnb' or 'enumerate'")
-        if tccg_form not in ("small", "big"):
-            raise ValueError(f"unknown tccg_form {tccg_form!r}; use 'small' or 'big'")
-        self.name = kind
-        self.kind, self.method, self.time_limit, self.node_limit = kind, method, time_limit, node_limit
-        self.tccg_form, self.rel_tol = tccg_form, rel_tol
-        if leaf not in (None, "barrier", "cvxpy"):
-            raise ValueError(f"unknown leaf solver {leaf!r}; use 'barrier' or 'cvxpy'")
-        self.leaf = leaf
-        self._solver = None
-
-    def instance(self, req: ReconfigRequest) -> Instance:
-        """The Instance of a valid request (Omega symmetrized: it is symmetric up to round-off)."""
-        om = np.asarray(req.omega0, float)
-        return Instance(self.kind, np.array(req.adjacency, bool), (om + om.transpose(0, 2, 1)) / 2,
-                        int(req.robot), int(req.n_e), float(req.mu), float(req.eps))
-
-    def solve(self, inst: Instance) -> MISDPResult:
-        if self.method == "enumerate":
-            return enumerate_solve(inst, self.tccg_form, fresh=False, time_limit=self.time_limit)
-        from base_station.bnb import BranchAndBound
-        if self._solver is None:
-            self._solver = BranchAndBound(self.tccg_form, leaf=self.leaf)
-        return self._solver.solve(inst, time_limit=self.time_limit, node_limit=self.node_limit,
-                                  rel_tol=self.rel_tol)
-
-    def reconfigure(self, req: ReconfigRequest) -> ReconfigResult:
-        problems = validate_request(req, positive_definite=self.kind == TCCG)
-        if problems:
-            return invalid_result(self.name, problems)
-        try:
-            inst = self.instance(req)
-            res = self.solve(inst)
-        except Exception as exc:  # a solver bug must not take the base station down
-            return ReconfigResult(ERROR, self.name, message=f"{type(exc).__name__}: {exc}")
-        return res.to_reconfig(self.name, inst.adjacency)
-
-
-def _accg(**options) -> MISDPStrategy:
-    return MISDPStrategy(ACCG, **options)
-
-
-def _tccg(**options) -> MISDPStrategy:
-    return MISDPStrategy(TCCG, **options)
-
-
-strategies.register(ACCG, _accg)
-strategies.register(TCCG, _tccg)

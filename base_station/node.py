@@ -43,7 +43,8 @@ import numpy as np
 
 from base_station import live_team
 from base_station import repair as graph_repair
-from base_station.strategies import ReconfigRequest, ReconfigResult, make_strategy
+from base_station.reconfig import ReconfigRequest, ReconfigResult
+from base_station.strategies import make_strategy
 from common import graphs
 from common.config import Scenario
 from common.keys import Keys

@@ -29,23 +29,6 @@ class Repair:
     connected: bool  # whether the robots in the graph form one component
 
 
-def _components(adj: np.ndarray, members: list[int]) -> list[list[int]]:
-    left = set(members)
-    comps = []
-    while left:
-        start = min(left)
-        stack, comp = [start], {start}
-        while stack:
-            u = stack.pop()
-            for v in np.flatnonzero(adj[u]).tolist():
-                if v in left and v not in comp:
-                    comp.add(v)
-                    stack.append(v)
-        left -= comp
-        comps.append(sorted(comp))
-    return comps
-
-
 def _distance(positions: np.ndarray | None, u: int, v: int) -> float:
     if positions is None:
         return float(abs(u - v))
@@ -71,7 +54,7 @@ def repair(adjacency: np.ndarray, out: set[int] | frozenset[int], positions: np.
         adj[:, i] = False
     members = [i for i in range(n) if i not in out]
     added: list[tuple[int, int]] = []
-    comps = _components(adj, members)
+    comps = graphs.components(adj, members)
     while len(comps) > 1 and len(added) < budget:
         # the shortest edge between two different components (Kruskal on components)
         best = None
@@ -85,7 +68,7 @@ def repair(adjacency: np.ndarray, out: set[int] | frozenset[int], positions: np.
         _, u, v = best
         adj[u, v] = adj[v, u] = True
         added.append((u, v))
-        comps = _components(adj, members)
+        comps = graphs.components(adj, members)
     return Repair(adj, graphs.metropolis_weights(adj), tuple(added), removed, len(comps) <= 1)
 
 
@@ -101,4 +84,4 @@ def rejoin(adjacency: np.ndarray, robot: int, out: set[int] | frozenset[int],
         adj[robot, j] = adj[j, robot] = True
         added = ((min(robot, j), max(robot, j)),)
     members = [i for i in range(n) if i not in out]
-    return Repair(adj, graphs.metropolis_weights(adj), added, (), len(_components(adj, members)) <= 1)
+    return Repair(adj, graphs.metropolis_weights(adj), added, (), len(graphs.components(adj, members)) <= 1)

@@ -1,8 +1,9 @@
 """Reconfiguration strategies: the plan interface of the base station.
 
 A strategy answers Problem 1 of the paper (configuration generation): given the configuration
-before a deterioration event and the team's information at the event, return a new graph and
-consensus weights. Strategies are pure: no transport, no clock, no global random state.
+before a deterioration event and the team's information at the event
+(:class:`base_station.reconfig.ReconfigRequest`), return a new graph and consensus weights.
+Strategies are pure: no transport, no clock, no global random state.
 
 ``none``    never changes the configuration (the base station does not call it).
 ``greedy``  the paper's baseline: one edge between the deteriorated robot and the robot with the
@@ -10,212 +11,21 @@ consensus weights. Strategies are pure: no transport, no clock, no global random
             ones with ``team.weights = "fastest"``).
 ``accg``    agent-centric MISDP, ``tccg`` team-centric MISDP (see :mod:`base_station.misdp`).
 
-Every strategy checks its request first (:func:`validate_request`) and answers ERROR with a
-message naming each bad field instead of solving: a solver fed an indefinite Omega or an
-asymmetric graph would otherwise return a confident wrong answer. No exception escapes
-``reconfigure``.
+Every strategy checks its request first (:func:`base_station.reconfig.validate_request`); no
+exception escapes ``reconfigure``. cvxpy is imported only when an MISDP is solved: robot
+processes may import this module.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import numpy as np
 
+from base_station.reconfig import (ACCG, ERROR, OPTIMAL, TCCG, UNCHANGED, ReconfigRequest,
+                                   ReconfigResult, invalid_result, validate_request)
 from common import graphs
-
-# Result statuses. Every strategy returns one of these, never a raw solver status.
-OPTIMAL = "optimal"  # proven optimal (exact solvers) or the rule's unique answer (greedy)
-FEASIBLE = "feasible"  # a valid configuration, optimality not proven (limits hit); see gap
-UNCHANGED = "unchanged"  # nothing to change (e.g. greedy with the robot already linked to all)
-INFEASIBLE = "infeasible"  # no connected configuration within the edge budget
-ERROR = "error"  # the solver failed; the message says why
-USABLE = (OPTIMAL, FEASIBLE)
-
-# Tolerances of validate_request, relative to the largest |entry| or eigenvalue of each Omega_j.
-_SYM_RTOL = 1e-8  # |Omega - Omega^T| (round-off of an information update is ~1e-16)
-_PSD_RTOL = 1e-10  # smallest eigenvalue >= -_PSD_RTOL * largest
-_PD_RTOL = 1e-12  # TCCG: smallest eigenvalue > _PD_RTOL * largest (inv(Delta_i) must exist)
-
-
-@dataclass(frozen=True)
-class ReconfigRequest:
-    """Everything a strategy may use, taken at the deterioration event f_p.
-
-    Attributes
-    ----------
-    robot : int
-        Label of the robot whose Tr(R) increased at f_p.
-    epoch : int
-        f_p.
-    adjacency : (n, n) bool array
-        Unweighted adjacency of C[f_p - 1], symmetric, False on the diagonal.
-    weights : (n, n) float array
-        Consensus weights of C[f_p - 1].
-    omega0 : (n, s, s) float array
-        Omega_j(0) of every robot at f_p (after its local update, before consensus).
-    trace_P_prev : (n,) float array
-        Tr(P_j) of every robot at f_p - 1 (after consensus).
-    n_e : int
-        Edge budget: at most n_e edges added or removed.
-    mu, eps : float
-        Connectivity margin of (1/n)11^T + (1 - mu) I >= A, and lower bound on diag(A).
-    """
-
-    robot: int
-    epoch: int
-    adjacency: np.ndarray
-    weights: np.ndarray
-    omega0: np.ndarray
-    trace_P_prev: np.ndarray
-    n_e: int = 1
-    mu: float = 1e-3
-    eps: float = 1e-3
-
-    @property
-    def n(self) -> int:
-        return self.adjacency.shape[0]
-
-
-@dataclass
-class ReconfigResult:
-    """A strategy's answer. ``adjacency`` and ``weights`` are set when ``status`` is usable."""
-
-    status: str
-    strategy: str
-    adjacency: np.ndarray | None = None
-    weights: np.ndarray | None = None
-    objective: float = float("nan")
-    bound: float = float("nan")
-    gap: float = float("nan")
-    nodes: int = 0
-    solve_time: float = 0.0
-    message: str = ""
-    extra: dict = field(default_factory=dict)
-
-    @property
-    def usable(self) -> bool:
-        return self.status in USABLE
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
-
-
-def _is_real(x) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
-
-
-def _numeric_array(x, name: str, problems: list[str]) -> np.ndarray | None:
-    """``x`` as a float array, or None with a problem when it is ragged or not numeric."""
-    try:
-        arr = np.asarray(x)
-    except (ValueError, TypeError):
-        problems.append(f"{name}: not a rectangular array")
-        return None
-    if arr.dtype == bool:
-        return arr.astype(float)
-    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
-        problems.append(f"{name}: not numeric (dtype {arr.dtype})")
-        return None
-    return arr.astype(float)
-
-
-def validate_request(req: ReconfigRequest, positive_definite: bool = False) -> list[str]:
-    """Problems of ``req`` as "field: reason" lines (empty when it is valid).
-
-    Checked: adjacency (n, n) with n >= 2, entries 0/1 (bool), symmetric, no self-loops; weights
-    (n, n) finite; omega0 (n, s, s) finite, each Omega_j symmetric and positive semidefinite, and
-    positive definite when ``positive_definite`` (TCCG, see below); trace_P_prev (n,) finite;
-    robot an integer in [0, n); n_e an integer >= 0; 0 <= mu < 1; 0 < eps <= 1.
-
-    TCCG needs every Omega_j positive definite: then for every feasible A (A_jj >= eps > 0,
-    A_jk >= 0) Delta_j = sum_k A_jk Omega_k(0) >= eps Omega_j(0) > 0, so every P_j(1) =
-    inv(Delta_j) exists and the objective is finite and smooth on the whole feasible set. A
-    singular Omega_j leaves Delta_j singular wherever robot j's neighbours do not cover its null
-    space, and the objective +inf there. ACCG only uses the traces and needs PSD only; greedy
-    does not use Omega but is held to the same request (PSD).
-
-    Cost: one batched eigvalsh of n small matrices, negligible next to a solve.
-    """
-    problems: list[str] = []
-    n = None
-    adj = _numeric_array(req.adjacency, "adjacency", problems)
-    if adj is not None:
-        if adj.ndim != 2 or adj.shape[0] != adj.shape[1]:
-            problems.append(f"adjacency: shape {adj.shape} is not square (n, n)")
-        elif adj.shape[0] < 2:
-            problems.append(f"adjacency: a team of {adj.shape[0]} robots; need at least 2")
-        else:
-            n = adj.shape[0]
-            if not np.all((adj == 0) | (adj == 1)):
-                problems.append("adjacency: entries other than 0/1 (not boolean)")
-            elif not np.array_equal(adj, adj.T):
-                bad = [(int(i), int(j)) for i, j in zip(*np.nonzero(np.triu(adj != adj.T, 1)))]
-                problems.append(f"adjacency: not symmetric at {bad[:5]}")
-            if np.any(np.diag(adj) != 0):
-                problems.append(f"adjacency: self-loops at robots {np.flatnonzero(np.diag(adj)).tolist()}")
-
-    if n is not None:
-        w = _numeric_array(req.weights, "weights", problems)
-        if w is not None and w.shape != (n, n):
-            problems.append(f"weights: shape {w.shape}, expected ({n}, {n})")
-        elif w is not None and not np.all(np.isfinite(w)):
-            problems.append("weights: not finite")
-
-        om = _numeric_array(req.omega0, "omega0", problems)
-        if om is not None:
-            if om.ndim != 3 or om.shape[0] != n or om.shape[1] != om.shape[2] or om.shape[1] < 1:
-                problems.append(f"omega0: shape {om.shape}, expected one (s, s) Omega per robot: ({n}, s, s)")
-            elif not np.all(np.isfinite(om)):
-                bad = np.flatnonzero(~np.isfinite(om).all(axis=(1, 2))).tolist()
-                problems.append(f"omega0: not finite for robots {bad}")
-            else:
-                scale = np.max(np.abs(om), axis=(1, 2))
-                asym = np.max(np.abs(om - om.transpose(0, 2, 1)), axis=(1, 2))
-                bad = np.flatnonzero(asym > _SYM_RTOL * np.maximum(scale, 1e-300)).tolist()
-                if bad:
-                    problems.append(f"omega0: not symmetric for robots {bad}")
-                else:
-                    lam = np.linalg.eigvalsh((om + om.transpose(0, 2, 1)) / 2)
-                    top = np.max(np.abs(lam), axis=1)
-                    if positive_definite:
-                        bad = np.flatnonzero(~(lam[:, 0] > _PD_RTOL * top)).tolist()
-                        what = "positive definite"
-                    else:
-                        bad = np.flatnonzero(lam[:, 0] < -_PSD_RTOL * top).tolist()
-                        what = "positive semidefinite"
-                    if bad:
-                        problems.append(f"omega0: not {what} for robots {bad} (smallest eigenvalues "
-                                        f"{', '.join(f'{lam[j, 0]:.3g}' for j in bad[:5])})")
-
-        tr = _numeric_array(req.trace_P_prev, "trace_P_prev", problems)
-        if tr is not None and tr.shape != (n,):
-            problems.append(f"trace_P_prev: shape {tr.shape}, expected ({n},)")
-        elif tr is not None and not np.all(np.isfinite(tr)):
-            problems.append("trace_P_prev: not finite")
-
-        if not _is_int(req.robot):
-            problems.append(f"robot: {req.robot!r} is not an integer")
-        elif not 0 <= req.robot < n:
-            problems.append(f"robot: {req.robot} is out of range [0, {n})")
-
-    if not _is_int(req.n_e):
-        problems.append(f"n_e: {req.n_e!r} is not an integer")
-    elif req.n_e < 0:
-        problems.append(f"n_e: {req.n_e} is negative")
-    if not _is_real(req.mu) or not np.isfinite(req.mu) or not 0.0 <= req.mu < 1.0:
-        problems.append(f"mu: {req.mu!r} is not in [0, 1)")
-    if not _is_real(req.eps) or not np.isfinite(req.eps) or not 0.0 < req.eps <= 1.0:
-        problems.append(f"eps: {req.eps!r} is not in (0, 1]")
-    return problems
-
-
-def invalid_result(strategy: str, problems: list[str]) -> ReconfigResult:
-    """The ERROR answer to a request with ``problems`` (from :func:`validate_request`)."""
-    return ReconfigResult(ERROR, strategy, message="invalid request: " + "; ".join(problems))
 
 
 class Strategy(Protocol):
@@ -274,19 +84,87 @@ class GreedyStrategy:
                               solve_time=time.perf_counter() - t0)
 
 
-_REGISTRY: dict[str, Callable[..., Strategy]] = {"greedy": GreedyStrategy}
+
+class MISDPStrategy:
+    """ACCG or TCCG as a base-station strategy.
+
+    Parameters
+    ----------
+    kind : {"accg", "tccg"}
+    method : {"bnb", "enumerate"}
+        Exact branch-and-bound (default) or brute-force enumeration.
+    time_limit : float
+        Seconds; the search stops with FEASIBLE (and its gap) when it runs out.
+    node_limit : int
+        Maximum search nodes (SDPs of the branch-and-bound).
+    tccg_form : {"small", "big"}
+        n small LMIs or one big LMI (TCCG only).
+    rel_tol : float
+        Relative optimality tolerance of the pruning.
+    leaf : {None, "barrier", "cvxpy"}
+        Fixed-support solver of the branch-and-bound (:mod:`base_station.leaves`): the numpy
+        barrier (default for the small TCCG form and ACCG) or the compiled cvxpy + Clarabel
+        formulation (default for tccg_form="big").
+
+    The compiled formulations are kept per (n, s) shape inside the instance, so a base station
+    that keeps one strategy object pays the cvxpy compilation once per team size.
+    """
+
+    def __init__(self, kind: str, method: str = "bnb", time_limit: float = 30.0,
+                 node_limit: int = 100_000, tccg_form: str = "small", rel_tol: float = 1e-6,
+                 leaf: str | None = None):
+        if kind not in (ACCG, TCCG):
+            raise ValueError(f"unknown MISDP kind {kind!r}")
+        if method not in ("bnb", "enumerate"):
+            raise ValueError(f"unknown method {method!r}; use 'bnb' or 'enumerate'")
+        if tccg_form not in ("small", "big"):
+            raise ValueError(f"unknown tccg_form {tccg_form!r}; use 'small' or 'big'")
+        self.name = kind
+        self.kind, self.method, self.time_limit, self.node_limit = kind, method, time_limit, node_limit
+        self.tccg_form, self.rel_tol = tccg_form, rel_tol
+        if leaf not in (None, "barrier", "cvxpy"):
+            raise ValueError(f"unknown leaf solver {leaf!r}; use 'barrier' or 'cvxpy'")
+        self.leaf = leaf
+        self._solver = None
+
+    def solve(self, inst):
+        """The :class:`base_station.misdp.MISDPResult` of an :class:`base_station.misdp.Instance`."""
+        if self.method == "enumerate":
+            from base_station.misdp import enumerate_solve
+
+            return enumerate_solve(inst, self.tccg_form, fresh=False, time_limit=self.time_limit)
+        if self._solver is None:
+            from base_station.bnb import BranchAndBound
+
+            self._solver = BranchAndBound(self.tccg_form, leaf=self.leaf)
+        return self._solver.solve(inst, time_limit=self.time_limit, node_limit=self.node_limit,
+                                  rel_tol=self.rel_tol)
+
+    def reconfigure(self, req: ReconfigRequest) -> ReconfigResult:
+        problems = validate_request(req, positive_definite=self.kind == TCCG)
+        if problems:
+            return invalid_result(self.name, problems)
+        try:
+            from base_station.misdp import Instance
+
+            inst = Instance(self.kind, req)
+            res = self.solve(inst)
+        except Exception as exc:  # a solver bug must not take the base station down
+            return ReconfigResult(ERROR, self.name, message=f"{type(exc).__name__}: {exc}")
+        return res.to_reconfig(self.name, inst.adjacency)
 
 
-def register(name: str, factory: Callable[..., Strategy]) -> None:
-    _REGISTRY[name] = factory
+_REGISTRY: dict[str, Callable[..., Strategy]] = {
+    "greedy": GreedyStrategy,
+    ACCG: lambda **options: MISDPStrategy(ACCG, **options),
+    TCCG: lambda **options: MISDPStrategy(TCCG, **options),
+}
 
 
 def make_strategy(name: str, **options) -> Strategy | None:
     """The strategy called ``name``; None for ``none``. Unknown names raise ValueError."""
     if name == "none":
         return None
-    if name in ("accg", "tccg") and name not in _REGISTRY:
-        from base_station import misdp  # noqa: F401  (registers accg and tccg)
     try:
         factory = _REGISTRY[name]
     except KeyError:

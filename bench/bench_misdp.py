@@ -27,14 +27,14 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from base_station import misdp  # noqa: E402
 from base_station.bnb import BranchAndBound  # noqa: E402
 from common import graphs  # noqa: E402
-from tests.test_misdp import random_omegas  # noqa: E402  (the tests' instance generator)
+from tests.test_misdp import instance as make_instance, random_omegas  # noqa: E402  (the tests' generators)
 
 
 def instance(kind: str, n: int, n_e: int, seed: int, mu: float = 1e-3) -> misdp.Instance:
     rng = np.random.default_rng([seed, n, n_e])
     bad = int(rng.integers(n))
-    return misdp.Instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=bad), robot=bad,
-                          n_e=n_e, mu=mu)
+    return make_instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=bad), robot=bad,
+                         n_e=n_e, mu=mu)
 
 
 def path_lambda2_max(n: int) -> float:

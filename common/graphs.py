@@ -60,19 +60,36 @@ def is_valid_adjacency(adj: np.ndarray) -> bool:
             and bool(np.all(adj == adj.T)) and not bool(np.any(np.diag(adj))))
 
 
+def _reach(adj: np.ndarray, start: int, free: np.ndarray) -> list[int]:
+    """Nodes reachable from ``start`` through ``free`` nodes, breadth-first (start first); marks
+    them not free."""
+    free[start] = False
+    seen, frontier = [start], [start]
+    while frontier:
+        nxt = np.flatnonzero(np.any(adj[frontier], axis=0) & free)
+        free[nxt] = False
+        frontier = nxt.tolist()
+        seen += frontier
+    return seen
+
+
 def is_connected(adj: np.ndarray) -> bool:
     """Breadth-first search from node 0."""
     n = adj.shape[0]
-    if n == 0:
-        return True
-    seen = np.zeros(n, dtype=bool)
-    seen[0] = True
-    frontier = [0]
-    while frontier:
-        nxt = np.flatnonzero(np.any(adj[frontier], axis=0) & ~seen)
-        seen[nxt] = True
-        frontier = nxt.tolist()
-    return bool(seen.all())
+    return n == 0 or len(_reach(adj, 0, np.ones(n, dtype=bool))) == n
+
+
+def components(adj: np.ndarray, members=None) -> list[list[int]]:
+    """Connected components of the graph induced by ``members`` (default: every node), each
+    sorted, in the order of their smallest node."""
+    n = adj.shape[0]
+    free = np.zeros(n, dtype=bool)
+    free[list(range(n)) if members is None else list(members)] = True
+    out = []
+    for start in range(n):
+        if free[start]:
+            out.append(sorted(_reach(adj, start, free)))
+    return out
 
 
 def edge_changes(old: np.ndarray, new: np.ndarray) -> int:

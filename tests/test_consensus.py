@@ -134,6 +134,26 @@ def test_connectivity_against_scipy(rng):
         assert graphs.is_connected(adj) == (ncomp == 1)
 
 
+def test_components_against_scipy(rng):
+    """Components of the graph induced by a random set of members (scipy on the subgraph)."""
+    for _ in range(200):
+        n = int(rng.integers(1, 12))
+        adj = np.triu(rng.random((n, n)) < 0.25, 1)
+        adj = adj | adj.T
+        members = sorted(rng.choice(n, size=int(rng.integers(0, n + 1)), replace=False).tolist())
+        for mem in (None, members):
+            idx = list(range(n)) if mem is None else mem
+            comps = graphs.components(adj, mem)
+            assert sorted(sum(comps, [])) == idx and [min(c) for c in comps] == sorted(min(c) for c in comps)
+            if not idx:
+                assert comps == []
+                continue
+            ncomp, label = connected_components(adj[np.ix_(idx, idx)].astype(int), directed=False)
+            assert len(comps) == ncomp
+            for c in comps:
+                assert c == sorted(c) and len({label[idx.index(v)] for v in c}) == 1
+
+
 def test_edge_changes_is_the_papers_frobenius_budget(rng):
     n = 6
     for _ in range(50):

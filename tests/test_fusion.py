@@ -259,15 +259,16 @@ def test_one_step_information_is_the_first_hybrid_round_and_linear_in_A():
 
 @pytest.mark.parametrize("kind", ["accg", "tccg"])
 def test_solver_optimizes_the_hybrid_one_step_information(kind):
-    from base_station import misdp
+    from base_station import misdp, strategies
+    from tests.test_misdp import instance
 
     rng = np.random.default_rng(10)
     n = 5
     po, do = _hybrid_design(n, rng)
     design = np.stack([fusion.design_information(p, d, float(n)) for p, d in zip(po, do)])
     adj = graphs.line_graph(n)
-    inst = misdp.Instance(kind, adj, design, robot=2, n_e=1)
-    res = misdp.MISDPStrategy(kind).solve(inst)
+    inst = instance(kind, adj, design, robot=2, n_e=1)
+    res = strategies.MISDPStrategy(kind).solve(inst)
     ref = misdp.enumerate_solve(inst)
     assert res.status == ref.status == "optimal"
     om1 = fusion.one_step_information(res.A, po, do, float(n))

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from base_station import live_team
-from base_station.misdp import MISDPStrategy, connectivity_margin
-from base_station.strategies import GreedyStrategy, ReconfigRequest
+from base_station.misdp import connectivity_margin
+from base_station.reconfig import ReconfigRequest
+from base_station.strategies import GreedyStrategy, MISDPStrategy
 from common import config, graphs
 from common.rundb import loads
 from common.runner import run_in_memory

@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from base_station import misdp, strategies
+from base_station import misdp, reconfig, strategies
 from base_station.bnb import BranchAndBound
 from common import graphs
 
@@ -44,6 +44,14 @@ def random_connected(rng: np.random.Generator, n: int) -> np.ndarray:
         p = rng.integers(len(i))
         adj[i[p], j[p]] = adj[j[p], i[p]] = True
     return adj
+
+
+def instance(kind: str, adjacency: np.ndarray, omega0: np.ndarray, robot: int = 0, n_e: int = 1,
+             mu: float = 1e-3, eps: float = 1e-3) -> misdp.Instance:
+    """The MISDP of a request with these fields (epoch 0, Metropolis weights, Tr(P) unused)."""
+    req = reconfig.ReconfigRequest(robot, 0, adjacency, graphs.metropolis_weights(adjacency), omega0,
+                                   np.zeros(adjacency.shape[0]), n_e, mu, eps)
+    return misdp.Instance(kind, req)
 
 
 def check_feasible(inst: misdp.Instance, A: np.ndarray, Pi: np.ndarray) -> None:
@@ -91,7 +99,7 @@ def test_bnb_equals_enumeration(solver, kind, n, n_e):
     rng = np.random.default_rng([n, n_e, kind == "tccg"])
     bad = int(rng.integers(n))
     adj = graphs.line_graph(n) if rng.random() < 0.4 else random_connected(rng, n)
-    inst = misdp.Instance(kind, adj, random_omegas(rng, n, bad=bad), robot=bad, n_e=n_e)
+    inst = instance(kind, adj, random_omegas(rng, n, bad=bad), robot=bad, n_e=n_e)
     ref = misdp.enumerate_solve(inst, fresh=False)
     res = solver.solve(inst, time_limit=60.0)
     assert ref.status == misdp.OPTIMAL and res.status == misdp.OPTIMAL, res.message
@@ -102,11 +110,28 @@ def test_bnb_equals_enumeration(solver, kind, n, n_e):
         assert r.objective == pytest.approx(recomputed(inst, r.A), rel=1e-10)
 
 
+@pytest.mark.parametrize("leaf", ["barrier", "cvxpy"])
+@pytest.mark.parametrize("kind", ["accg", "tccg"])
+@pytest.mark.parametrize("n,n_e", [(4, 2), (5, 1), (5, 2), (6, 1)])
+def test_each_leaf_equals_enumeration(kind, leaf, n, n_e):
+    """The one search with either leaf solver finds the brute-force optimum."""
+    rng = np.random.default_rng([41, n, n_e, kind == "tccg"])
+    bad = int(rng.integers(n))
+    inst = instance(kind, random_connected(rng, n), random_omegas(rng, n, bad=bad), robot=bad, n_e=n_e)
+    ref = misdp.enumerate_solve(inst, fresh=False)
+    res = BranchAndBound(leaf=leaf).solve(inst)
+    assert ref.status == res.status == misdp.OPTIMAL, res.message
+    assert res.objective == pytest.approx(ref.objective, rel=1e-5)
+    assert inst.minimize_sign() * (res.objective - res.bound) >= -1e-9 * abs(res.objective)
+    assert res.extra["candidates"] == n * (n - 1) // 2 - int(inst.adjacency.sum()) // 2
+    check_feasible(inst, res.A, res.Pi)
+
+
 def test_fresh_and_compiled_support_sdp_agree():
     rng = np.random.default_rng(7)
     n = 5
     for kind in ("accg", "tccg"):
-        inst = misdp.Instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=1), robot=1)
+        inst = instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=1), robot=1)
         form = misdp.Formulation(n, 4, kind)
         form.set_instance(inst)
         iu, ju = np.triu_indices(n, 1)
@@ -121,7 +146,7 @@ def test_fresh_and_compiled_support_sdp_agree():
 @pytest.mark.parametrize("n,n_e", [(4, 1), (5, 1), (5, 2)])
 def test_tccg_big_lmi_equals_small_lmis(n, n_e):
     rng = np.random.default_rng([11, n, n_e])
-    inst = misdp.Instance("tccg", graphs.line_graph(n), random_omegas(rng, n, bad=0), n_e=n_e)
+    inst = instance("tccg", graphs.line_graph(n), random_omegas(rng, n, bad=0), n_e=n_e)
     small = BranchAndBound("small").solve(inst)
     big = BranchAndBound("big").solve(inst)
     assert small.status == big.status == misdp.OPTIMAL
@@ -139,7 +164,7 @@ def test_connectivity_is_a_matrix_inequality():
     rng = np.random.default_rng(3)
     n = 5
     Pi = graphs.from_edges(n, [(0, 1), (1, 2), (3, 4)])
-    inst = misdp.Instance("tccg", Pi, random_omegas(rng, n))
+    inst = instance("tccg", Pi, random_omegas(rng, n))
     assert misdp.solve_fixed_fresh(inst, Pi).status == "infeasible"
     # Metropolis weights on it satisfy every elementwise constraint but not the LMI
     W = graphs.metropolis_weights(Pi)
@@ -151,11 +176,11 @@ def test_infeasible_when_budget_cannot_reconnect(solver):
     n = 6
     adj = graphs.from_edges(n, [(0, 1), (2, 3), (4, 5)])  # three components, needs two edges
     for kind in ("accg", "tccg"):
-        inst = misdp.Instance(kind, adj, random_omegas(rng, n), n_e=1)
+        inst = instance(kind, adj, random_omegas(rng, n), n_e=1)
         assert solver.solve(inst).status == misdp.INFEASIBLE
         assert misdp.enumerate_solve(inst, fresh=False).status == misdp.INFEASIBLE
     # with two edges it can, and must add exactly the bridging ones
-    inst = misdp.Instance("tccg", adj, random_omegas(rng, n), n_e=2)
+    inst = instance("tccg", adj, random_omegas(rng, n), n_e=2)
     res = solver.solve(inst)
     ref = misdp.enumerate_solve(inst, fresh=False)
     assert res.status == ref.status == misdp.OPTIMAL
@@ -166,7 +191,7 @@ def test_infeasible_when_budget_cannot_reconnect(solver):
 def test_limits_give_honest_status(solver):
     rng = np.random.default_rng(9)
     n = 7
-    inst = misdp.Instance("tccg", graphs.line_graph(n), random_omegas(rng, n, bad=3), n_e=2)
+    inst = instance("tccg", graphs.line_graph(n), random_omegas(rng, n, bad=3), n_e=2)
     res = solver.solve(inst, node_limit=3)
     assert res.status == misdp.FEASIBLE
     assert res.nodes == 3
@@ -177,11 +202,11 @@ def test_limits_give_honest_status(solver):
     assert res.bound <= full.objective * (1 + 1e-6) and full.objective <= res.objective * (1 + 1e-6)
 
 
-def _line_request(seed: int, robot: int, epoch: int, n_e: int, n: int = 6) -> strategies.ReconfigRequest:
+def _line_request(seed: int, robot: int, epoch: int, n_e: int, n: int = 6) -> reconfig.ReconfigRequest:
     """A reconfiguration request on a line of n robots with Metropolis weights, robot ``robot`` bad."""
     rng = np.random.default_rng(seed)
     adj = graphs.line_graph(n)
-    return strategies.ReconfigRequest(robot=robot, epoch=epoch, adjacency=adj, weights=graphs.metropolis_weights(adj),
+    return reconfig.ReconfigRequest(robot=robot, epoch=epoch, adjacency=adj, weights=graphs.metropolis_weights(adj),
                                       omega0=random_omegas(rng, n, bad=robot),
                                       trace_P_prev=rng.uniform(1, 2, n), n_e=n_e)
 
@@ -191,7 +216,7 @@ def test_strategy_interface(name):
     req = _line_request(seed=13, robot=4, epoch=10, n_e=1)
     strat = strategies.make_strategy(name, time_limit=10.0, tccg_form="small")
     out = strat.reconfigure(req)
-    assert out.status == strategies.OPTIMAL and out.usable
+    assert out.status == reconfig.OPTIMAL and out.usable
     assert out.adjacency.dtype == bool and not out.adjacency.diagonal().any()
     assert graphs.check_weights(out.weights, out.adjacency) == []
     assert graphs.edge_changes(req.adjacency, out.adjacency) == 1
@@ -199,13 +224,14 @@ def test_strategy_interface(name):
     assert out.objective == pytest.approx(enum.objective, rel=1e-5)
     # infeasible request: the result carries no plan
     bad = graphs.from_edges(req.n, [(0, 1), (2, 3), (4, 5)])
-    out = strat.reconfigure(strategies.ReconfigRequest(4, 10, bad, graphs.metropolis_weights(bad),
+    out = strat.reconfigure(reconfig.ReconfigRequest(4, 10, bad, graphs.metropolis_weights(bad),
                                                        req.omega0, req.trace_P_prev, n_e=1))
-    assert out.status == strategies.INFEASIBLE and out.adjacency is None and not out.usable
+    assert out.status == reconfig.INFEASIBLE and out.adjacency is None and not out.usable
 
 
 def test_common_does_not_import_cvxpy():
-    code = "import sys, common.graphs, base_station.strategies; assert 'cvxpy' not in sys.modules"
+    code = ("import sys, common.graphs, base_station.reconfig, base_station.strategies; "
+            "assert 'cvxpy' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -233,7 +259,7 @@ def test_barrier_leaf_matches_cvxpy(kind):
         n = int(rng.integers(4, 9))
         bad = int(rng.integers(n))
         Pi = random_support(rng, n, int(rng.integers(0, 4)))
-        inst = misdp.Instance(kind, Pi, random_omegas(rng, n, bad=bad), robot=bad)
+        inst = instance(kind, Pi, random_omegas(rng, n, bad=bad), robot=bad)
         ref = misdp.solve_fixed_fresh(inst, Pi)
         sol = LaplacianLeaf(kind, inst.omega0, bad, inst.mu, inst.eps).solve(Pi)
         assert ref.status == sol.status == "optimal", (trial, sol.message)
@@ -258,7 +284,7 @@ def test_barrier_certificate_bounds_other_supports(kind):
     for _ in range(3):
         bad = int(rng.integers(n))
         H = random_support(rng, n, 1)
-        inst = misdp.Instance(kind, H, random_omegas(rng, n, bad=bad), robot=bad)
+        inst = instance(kind, H, random_omegas(rng, n, bad=bad), robot=bad)
         leaf = LaplacianLeaf(kind, inst.omega0, bad, inst.mu, inst.eps)
         sol = leaf.solve(H)
         assert sol.status == "optimal"
@@ -282,14 +308,14 @@ def test_barrier_infeasibility_certificate():
     lam2_max = np.tan(np.pi / (2 * n)) ** 2  # best lambda_2 of a path with lambda_max <= 1
     iu, ju = np.triu_indices(n, 1)
     for kind in ("accg", "tccg"):
-        inst = misdp.Instance(kind, path, om, robot=2, mu=1.2 * lam2_max)
+        inst = instance(kind, path, om, robot=2, mu=1.2 * lam2_max)
         leaf = LaplacianLeaf(kind, om, 2, inst.mu, inst.eps)
         sol = leaf.solve(path)
         assert sol.status == "infeasible"
         assert misdp.solve_fixed_fresh(inst, path).status == "infeasible"
         assert sol.cert0 + 0.5 * np.maximum(0.0, sol.cert[path[iu, ju]]).sum() < 0
         # just below the path's limit it is feasible, and agrees with cvxpy
-        ok = misdp.Instance(kind, path, om, robot=2, mu=0.9 * lam2_max)
+        ok = instance(kind, path, om, robot=2, mu=0.9 * lam2_max)
         sol = LaplacianLeaf(kind, om, 2, ok.mu, ok.eps).solve(path)
         ref = misdp.solve_fixed_fresh(ok, path)
         assert sol.status == ref.status == "optimal"
@@ -306,13 +332,13 @@ def test_bnb_root_infeasible_by_margin(kind):
     n = 8
     mu = 1.3 * np.tan(np.pi / (2 * n)) ** 2
     om = random_omegas(rng, n, bad=5)
-    inst = misdp.Instance(kind, graphs.line_graph(n), om, robot=5, n_e=1, mu=mu)
+    inst = instance(kind, graphs.line_graph(n), om, robot=5, n_e=1, mu=mu)
     ref = misdp.enumerate_solve(inst, fresh=False)
     res = BranchAndBound().solve(inst)
     assert ref.status == res.status == misdp.OPTIMAL, res.message
     assert res.objective == pytest.approx(ref.objective, rel=1e-5)
     check_feasible(inst, res.A, res.Pi)
-    hard = misdp.Instance(kind, graphs.line_graph(n), om, robot=5, n_e=1, mu=0.3)
+    hard = instance(kind, graphs.line_graph(n), om, robot=5, n_e=1, mu=0.3)
     assert BranchAndBound().solve(hard).status == misdp.INFEASIBLE
     assert misdp.enumerate_solve(hard, fresh=False).status == misdp.INFEASIBLE
 
@@ -324,7 +350,7 @@ def test_barrier_bnb_equals_cvxpy_bnb(kind):
     for n_e in (1, 2):
         n = 8
         bad = int(rng.integers(n))
-        inst = misdp.Instance(kind, random_connected(rng, n), random_omegas(rng, n, bad=bad),
+        inst = instance(kind, random_connected(rng, n), random_omegas(rng, n, bad=bad),
                               robot=bad, n_e=n_e)
         a = BranchAndBound(leaf="barrier").solve(inst)
         b = BranchAndBound(leaf="cvxpy").solve(inst)
@@ -344,7 +370,7 @@ def test_bnb_n_e_1_equals_leaf_enumeration_larger_n():
     for n in (12, 16):
         bad = int(rng.integers(n))
         om = random_omegas(rng, n, bad=bad)
-        inst = misdp.Instance("tccg", graphs.line_graph(n), om, robot=bad, n_e=1)
+        inst = instance("tccg", graphs.line_graph(n), om, robot=bad, n_e=1)
         leaf = LaplacianLeaf("tccg", om, bad, inst.mu, inst.eps)
         best = min(leaf.solve(Pi).value for Pi in misdp.candidate_adjacencies(inst.adjacency, 1)
                    if graphs.edge_changes(inst.adjacency, Pi) == 1 and graphs.is_connected(Pi))
@@ -366,7 +392,7 @@ def test_strategy_leaf_option():
     req = _line_request(seed=27, robot=2, epoch=3, n_e=2)
     a = strategies.make_strategy("tccg", leaf="barrier").reconfigure(req)
     b = strategies.make_strategy("tccg", leaf="cvxpy").reconfigure(req)
-    assert a.status == b.status == strategies.OPTIMAL
+    assert a.status == b.status == reconfig.OPTIMAL
     assert a.objective == pytest.approx(b.objective, rel=1e-5)
     assert a.extra["method"] == "bnb" and a.gap <= 1e-5
     with pytest.raises(ValueError):

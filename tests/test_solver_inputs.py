@@ -12,23 +12,23 @@ import time
 import numpy as np
 import pytest
 
-from base_station import misdp, strategies
+from base_station import misdp, reconfig, strategies
 from base_station.bnb import BranchAndBound
 from base_station.laplacian import LaplacianLeaf, LeafSolution
 from common import graphs
-from tests.test_misdp import check_feasible, random_connected, random_omegas
+from tests.test_misdp import check_feasible, instance, random_connected, random_omegas
 
 NAMES = ["greedy", "accg", "tccg"]
 N = 5
 
 
-def good_request(seed: int = 1, n: int = N, **fields) -> strategies.ReconfigRequest:
+def good_request(seed: int = 1, n: int = N, **fields) -> reconfig.ReconfigRequest:
     rng = np.random.default_rng(seed)
     adj = graphs.line_graph(n)
     base = dict(robot=2, epoch=7, adjacency=adj, weights=graphs.metropolis_weights(adj),
                 omega0=random_omegas(rng, n, bad=2), trace_P_prev=rng.uniform(1.0, 2.0, n), n_e=1)
     base.update(fields)
-    return strategies.ReconfigRequest(**base)
+    return reconfig.ReconfigRequest(**base)
 
 
 def strategy(name):
@@ -91,7 +91,7 @@ BAD = [
 def test_bad_request_is_an_error_naming_the_field(name, case, fields, text):
     req = good_request(**fields)
     out = strategy(name).reconfigure(req)  # never raises
-    assert out.status == strategies.ERROR and not out.usable, (case, out.status, out.message)
+    assert out.status == reconfig.ERROR and not out.usable, (case, out.status, out.message)
     assert out.adjacency is None and out.weights is None
     assert out.message.startswith("invalid request: ")
     assert text in out.message, out.message
@@ -103,7 +103,7 @@ def test_the_reported_indefinite_omega_no_longer_gives_a_negative_optimum():
     for name in ("accg", "tccg"):
         for method in ("bnb", "enumerate"):
             out = strategies.make_strategy(name, method=method).reconfigure(req)
-            assert out.status == strategies.ERROR and "robots [2]" in out.message
+            assert out.status == reconfig.ERROR and "robots [2]" in out.message
 
 
 def test_tccg_needs_positive_definite_omegas_accg_and_greedy_semidefinite():
@@ -113,26 +113,26 @@ def test_tccg_needs_positive_definite_omegas_accg_and_greedy_semidefinite():
     om[3] = np.diag([1.0, 1.0, 1.0, 0.0])
     req = good_request(omega0=om)
     out = strategy("tccg").reconfigure(req)
-    assert out.status == strategies.ERROR
+    assert out.status == reconfig.ERROR
     assert "omega0: not positive definite for robots [3]" in out.message
     accg = strategy("accg").reconfigure(req)
     ref = strategies.make_strategy("accg", method="enumerate").reconfigure(req)
-    assert accg.status == ref.status == strategies.OPTIMAL
+    assert accg.status == ref.status == reconfig.OPTIMAL
     assert accg.objective == pytest.approx(ref.objective, rel=1e-5)
-    assert strategy("greedy").reconfigure(req).status == strategies.OPTIMAL
+    assert strategy("greedy").reconfigure(req).status == reconfig.OPTIMAL
 
 
 def test_greedy_keeps_the_edge_budget():
     out = strategy("greedy").reconfigure(good_request(n_e=0))
-    assert out.status == strategies.UNCHANGED and not out.usable and "n_e = 0" in out.message
+    assert out.status == reconfig.UNCHANGED and not out.usable and "n_e = 0" in out.message
     out = strategy("greedy").reconfigure(good_request(n_e=1))
-    assert out.status == strategies.OPTIMAL and graphs.edge_changes(graphs.line_graph(N), out.adjacency) == 1
+    assert out.status == reconfig.OPTIMAL and graphs.edge_changes(graphs.line_graph(N), out.adjacency) == 1
 
 
 def test_several_problems_are_all_named_and_a_valid_request_has_none():
-    assert strategies.validate_request(good_request()) == []
-    assert strategies.validate_request(good_request(), positive_definite=True) == []
-    problems = strategies.validate_request(good_request(n_e=-2, mu=2.0, eps=0.0, robot=9))
+    assert reconfig.validate_request(good_request()) == []
+    assert reconfig.validate_request(good_request(), positive_definite=True) == []
+    problems = reconfig.validate_request(good_request(n_e=-2, mu=2.0, eps=0.0, robot=9))
     assert [p.split(":")[0] for p in problems] == ["robot", "n_e", "mu", "eps"]
 
 
@@ -142,7 +142,7 @@ def test_garbage_never_escapes_reconfigure():
                    dict(robot=None), dict(adjacency=np.zeros((1, 1), bool))):
         for name in NAMES:
             out = strategy(name).reconfigure(good_request(**fields))
-            assert out.status == strategies.ERROR and out.message.startswith("invalid request: "), (fields, out)
+            assert out.status == reconfig.ERROR and out.message.startswith("invalid request: "), (fields, out)
 
 
 def test_near_symmetric_omega_is_accepted_and_symmetrized():
@@ -151,16 +151,16 @@ def test_near_symmetric_omega_is_accepted_and_symmetrized():
     om[1, 0, 1] *= 1.0 + 1e-13
     out = strategy("tccg").reconfigure(good_request(omega0=om))
     ref = strategy("tccg").reconfigure(good_request())
-    assert out.status == ref.status == strategies.OPTIMAL
+    assert out.status == ref.status == reconfig.OPTIMAL
     assert out.objective == pytest.approx(ref.objective, rel=1e-9)
 
 
 def test_validation_is_cheap():
     req = good_request(n=50)
-    strategies.validate_request(req, positive_definite=True)
+    reconfig.validate_request(req, positive_definite=True)
     t0 = time.perf_counter()
     for _ in range(20):
-        assert strategies.validate_request(req, positive_definite=True) == []
+        assert reconfig.validate_request(req, positive_definite=True) == []
     assert (time.perf_counter() - t0) / 20 < 0.01  # measured ~0.2 ms; a solve at n = 50 takes seconds
 
 
@@ -177,7 +177,7 @@ def test_large_eps_agrees_with_brute_force(kind, eps, n, n_e, seed):
     rng = np.random.default_rng([31, seed, int(100 * eps), kind == "tccg"])
     bad = int(rng.integers(n))
     adj = graphs.line_graph(n) if seed == 1 else random_connected(rng, n)
-    inst = misdp.Instance(kind, adj, random_omegas(rng, n, bad=bad), robot=bad, n_e=n_e, eps=eps)
+    inst = instance(kind, adj, random_omegas(rng, n, bad=bad), robot=bad, n_e=n_e, eps=eps)
     ref = misdp.enumerate_solve(inst, fresh=False)
     res = BranchAndBound().solve(inst, time_limit=30.0)
     assert ref.status == res.status == misdp.OPTIMAL, res.message
@@ -198,7 +198,7 @@ def test_eps_near_one_where_only_dense_graphs_meet_the_margin(kind):
     supports in the small form, and the enumeration then answers ERROR (honest, but no oracle)."""
     rng = np.random.default_rng([32, kind == "tccg"])
     n = 4
-    inst = misdp.Instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=1), robot=1, n_e=2,
+    inst = instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=1), robot=1, n_e=2,
                           eps=0.99, mu=4e-3)
     ref = misdp.enumerate_solve(inst, form="big", fresh=False)
     res = BranchAndBound().solve(inst)
@@ -212,12 +212,12 @@ def test_eps_near_one_where_only_dense_graphs_meet_the_margin(kind):
 def test_eps_one_is_infeasible_everywhere(kind):
     """eps = 1 forces A = I, whose lambda_2 = 0 < mu: INFEASIBLE from every solver and strategy."""
     rng = np.random.default_rng(33)
-    inst = misdp.Instance(kind, graphs.line_graph(N), random_omegas(rng, N), robot=0, n_e=1, eps=1.0)
+    inst = instance(kind, graphs.line_graph(N), random_omegas(rng, N), robot=0, n_e=1, eps=1.0)
     assert misdp.enumerate_solve(inst, fresh=False).status == misdp.INFEASIBLE
     assert BranchAndBound().solve(inst).status == misdp.INFEASIBLE
     assert BranchAndBound(leaf="cvxpy").solve(inst).status == misdp.INFEASIBLE
     out = strategies.make_strategy(kind).reconfigure(good_request(eps=1.0))
-    assert out.status == strategies.INFEASIBLE and not out.usable
+    assert out.status == reconfig.INFEASIBLE and not out.usable
 
 
 # ----------------------------------------------------------------------------------------------
@@ -238,7 +238,7 @@ def _raise(*args, **kwargs):
 def test_failing_leaf_falls_back_to_cvxpy(monkeypatch, kind, failure):
     rng = np.random.default_rng([34, kind == "tccg"])
     n = 5
-    inst = misdp.Instance(kind, random_connected(rng, n), random_omegas(rng, n, bad=3), robot=3, n_e=2)
+    inst = instance(kind, random_connected(rng, n), random_omegas(rng, n, bad=3), robot=3, n_e=2)
     ref = misdp.enumerate_solve(inst, fresh=False)
     calls = []
     real = LaplacianLeaf.solve_support
@@ -259,7 +259,7 @@ def test_failing_leaf_falls_back_to_cvxpy(monkeypatch, kind, failure):
 
 def test_every_leaf_failing_still_gives_the_brute_force_optimum(monkeypatch):
     rng = np.random.default_rng(35)
-    inst = misdp.Instance("tccg", graphs.line_graph(N), random_omegas(rng, N, bad=0), n_e=1)
+    inst = instance("tccg", graphs.line_graph(N), random_omegas(rng, N, bad=0), n_e=1)
     monkeypatch.setattr(LaplacianLeaf, "solve_support", lambda *a, **k: _raise())
     res = BranchAndBound().solve(inst)
     ref = misdp.enumerate_solve(inst, fresh=False)
@@ -280,7 +280,7 @@ def test_margin_on_the_bound_is_feasible_for_every_solver(kind, n, n_e):
     brute force agree, and the answer passes the eigenvalue checks."""
     rng = np.random.default_rng([36, n, n_e, kind == "tccg"])
     mu = float(np.tan(np.pi / (2 * n)) ** 2)
-    inst = misdp.Instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=1), robot=1, n_e=n_e, mu=mu)
+    inst = instance(kind, graphs.line_graph(n), random_omegas(rng, n, bad=1), robot=1, n_e=n_e, mu=mu)
     ref = misdp.enumerate_solve(inst, fresh=False)
     barrier = BranchAndBound().solve(inst)
     cvx = BranchAndBound(leaf="cvxpy").solve(inst)
@@ -302,7 +302,7 @@ def test_leaf_on_the_bound_asks_for_the_fallback_and_just_above_it_is_infeasible
     mu = float(np.tan(np.pi / (2 * n)) ** 2)
     on = LaplacianLeaf("tccg", om, 0, mu, 1e-3).solve(path)
     assert on.status == "error" and "margin" in on.message  # not "infeasible": the point is feasible
-    above = misdp.Instance("tccg", path, om, n_e=0, mu=mu * (1 + 1e-4))
+    above = instance("tccg", path, om, n_e=0, mu=mu * (1 + 1e-4))
     assert LaplacianLeaf("tccg", om, 0, above.mu, 1e-3).solve(path).status == "infeasible"
     assert misdp.enumerate_solve(above, fresh=False).status == misdp.INFEASIBLE
     assert BranchAndBound().solve(above).status == misdp.INFEASIBLE

@@ -3,7 +3,7 @@
 :class:`FormationPlanner` is the base station's formation step (Section IV.B, Fig. 2 "formation
 synthesis" after "configuration generation"): given the new graph and the heartbeats of the
 event's epoch f_p, it builds Problem 2 from the scenario and the team's state and solves it
-with :func:`base_station.formation.synthesize`:
+with :func:`base_station.annealing.synthesize`:
 
 * current positions: the poses in the heartbeats of f_p;
 * V_{f_p} (who must keep the target within d_sen): the trackers whose heartbeat of f_p says they
@@ -28,7 +28,7 @@ import logging
 
 import numpy as np
 
-from base_station import formation as fm
+from base_station import annealing, formation as fm
 from common import randomness
 from common.config import Scenario
 
@@ -103,7 +103,7 @@ class FormationPlanner:
             self.last_message = f"formation: no positions, the team state is unusable ({exc})"
             log.warning("epoch %d: %s", k, self.last_message)
             return None
-        result = fm.synthesize(problem, self.rng, steps=f.steps, max_restarts=f.max_restarts)
+        result = annealing.synthesize(problem, self.rng, steps=f.steps, max_restarts=f.max_restarts)
         self.results.append((k, result))
         if not result.feasible:
             self.last_message = f"formation infeasible, robots keep their goals: {result.message}"
@@ -147,7 +147,7 @@ def initial_formation_positions(scenario: Scenario) -> tuple[np.ndarray | None, 
         f = scenario.formation
         problem = problem_for(scenario, initial_adjacency(scenario),
                               _target_point(scenario, scenario.prior.x0[:2]), np.ones(n, dtype=bool), None)
-        result = fm.synthesize(problem, _initial_rng(scenario), steps=f.steps, max_restarts=f.max_restarts)
+        result = annealing.synthesize(problem, _initial_rng(scenario), steps=f.steps, max_restarts=f.max_restarts)
         if len(_INITIAL) > 16:
             _INITIAL.clear()
         _INITIAL[key] = (result.positions.copy() if result.feasible else None, result.message)

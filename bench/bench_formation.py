@@ -7,10 +7,11 @@ initial line graph plus one edge (a reconfiguration with n_e = 1); the first min
 must see the target; the robots start from a feasible formation of the line graph. For every n it
 times, in the same run and on the same random draws:
 
-* ``synthesize`` with the default method (what the base station calls, incl. the final check),
-* one annealing attempt with each O(n) delta: the plain-Python loop and the numpy loop,
-* the baseline: the same annealing with the full O(n^2) energy recomputed for every move
-  (two energy evaluations per step, since the hardness changes every step).
+* ``synthesize`` (what the base station calls, incl. the final check),
+* one annealing attempt (``annealing.anneal``: the O(n) move kernel),
+* the baseline, here: the same annealing on the same draws with the reference
+  ``formation.energy`` (O(n^2)) recomputed for every move (two energy evaluations per step,
+  since the hardness changes every step).
 """
 
 from __future__ import annotations
@@ -26,18 +27,34 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from base_station import annealing  # noqa: E402
 from base_station import formation as fm  # noqa: E402
 from common.graphs import line_graph  # noqa: E402
 
 
 def problem_for(n: int, rng: np.random.Generator) -> fm.FormationProblem:
-    start = fm.initial_formation(n, 5.0, 10.0, 20.0, [-100] * 3, [100] * 3, [0.0, 0.0, 0.0], rng,
+    start = annealing.initial_formation(n, 5.0, 10.0, 20.0, [-100] * 3, [100] * 3, [0.0, 0.0, 0.0], rng,
                                  must_see=np.arange(n) < 7, steps=20000)
     assert start.feasible, start.message
     adj = line_graph(n)
     adj[0, n // 2] = adj[n // 2, 0] = True
     return fm.FormationProblem(adj, 5.0, 10.0, 20.0, [-100] * 3, [100] * 3, [2.0, 1.0, 0.0],
                                np.arange(n) < 7, current=start.positions)
+
+
+def anneal_full(p: fm.FormationProblem, X0: np.ndarray, rng: np.random.Generator, steps: int) -> np.ndarray:
+    """Baseline: ``annealing.anneal`` with the full O(n^2) ``formation.energy`` per move (same
+    schedule, same draws; the box of this setting has no flat axis)."""
+    T, H = annealing.schedules(steps)
+    idx, axis, move, thr = annealing._draws(rng, p.n, steps, 0.1, T, np.arange(3))
+    X = np.array(X0, dtype=float)
+    L = p.length_scale
+    for i, c, dv, th, h in zip(idx.tolist(), axis.tolist(), move.tolist(), thr.tolist(), H.tolist()):
+        Y = X.copy()
+        Y[i, c] += dv * L
+        if fm.energy(p, Y, h) - fm.energy(p, X, h) < th:
+            X = Y
+    return X
 
 
 def timed(f, repeats: int) -> float:
@@ -53,20 +70,17 @@ def main(sizes=(7, 20, 50), steps: int = 20000, repeats: int = 3, full_steps: in
     rows = []
     for n in sizes:
         p = problem_for(n, np.random.default_rng(n))
-        res = fm.synthesize(p, np.random.default_rng(1), steps=steps)
-        t_syn = timed(lambda: fm.synthesize(p, np.random.default_rng(1), steps=steps), repeats)
+        res = annealing.synthesize(p, np.random.default_rng(1), steps=steps)
+        t_syn = timed(lambda: annealing.synthesize(p, np.random.default_rng(1), steps=steps), repeats)
         X0 = np.clip(p.current, p.box_min, p.box_max)
-        t_py = timed(lambda: fm.anneal(p, X0, np.random.default_rng(2), steps=steps, method="python"), repeats)
-        t_np = timed(lambda: fm.anneal(p, X0, np.random.default_rng(2), steps=steps, method="numpy"), repeats)
+        t_k = timed(lambda: annealing.anneal(p, X0, np.random.default_rng(2), steps=steps), repeats)
         fs = full_steps or steps
-        t_full = timed(lambda: fm.anneal(p, X0, np.random.default_rng(2), steps=fs, method="full"), 1) * steps / fs
-        best = min(t_py, t_np)
-        rows.append(dict(n=n, synth=t_syn, status=res.status, restarts=res.restarts, python=t_py, numpy=t_np,
-                         full=t_full, ratio=t_full / best, extrapolated=fs != steps))
+        t_full = timed(lambda: anneal_full(p, X0, np.random.default_rng(2), fs), 1) * steps / fs
+        rows.append(dict(n=n, synth=t_syn, status=res.status, restarts=res.restarts, kernel=t_k,
+                         full=t_full, ratio=t_full / t_k, extrapolated=fs != steps))
         print(f"n={n:3d}  synthesize {t_syn:7.3f} s ({res.status}, {res.restarts} restarts)  "
-              f"O(n) python {t_py:7.3f} s  O(n) numpy {t_np:7.3f} s  "
-              f"O(n^2) full {t_full:7.3f} s{' (extrapolated)' if fs != steps else ''}  "
-              f"full / best O(n) = {t_full / best:5.1f}x", flush=True)
+              f"anneal (O(n) kernel) {t_k:7.3f} s  O(n^2) reference energy {t_full:7.3f} s"
+              f"{' (extrapolated)' if fs != steps else ''}  ratio {t_full / t_k:5.1f}x", flush=True)
     return rows
 
 

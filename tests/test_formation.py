@@ -11,9 +11,10 @@ import math
 import numpy as np
 import pytest
 
+from base_station import annealing
 from base_station import formation as fm
-from base_station.formation import (FormationProblem, coverage, energy, is_feasible, move_delta,
-                                    synthesize, violations)
+from base_station.annealing import synthesize
+from base_station.formation import FormationProblem, coverage, energy, is_feasible, violations
 from common.graphs import line_graph, star_graph
 
 
@@ -98,47 +99,53 @@ def test_coverage_two_unequal_discs_and_no_overlap():
     assert coverage(p, far) == pytest.approx(math.pi * 10)  # the upper bound: no overlap at all
 
 
-# ---------------------------------------------------------------- O(n) delta vs the oracle
+# ---------------------------------------------------------------- the O(n) move kernel vs the reference
+
+
+def kernel_move(p: FormationProblem, X: np.ndarray, i: int, c: int, dv: float, H: float,
+                accept: bool = True) -> tuple[np.ndarray, float]:
+    """One move of robot i along axis c by dv through the annealer's kernel: (positions, dE)."""
+    L = p.length_scale
+    Xs, de = annealing._anneal_moves(annealing._scaled(p), X / L, np.array([i]), np.array([c]),
+                                     np.array([dv / L]), np.array([np.inf if accept else -np.inf]),
+                                     np.array([H]))
+    return Xs * L, de
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_move_delta_equals_full_recomputation(seed):
+def test_kernel_move_equals_full_recomputation(seed):
+    """Every move's energy change, from the kernel's cached distances, equals energy(X') - energy(X)."""
     rng = np.random.default_rng(seed)
     p, X = planted(rng, int(rng.integers(2, 12)), scale=float(rng.choice([1.0, 10.0])))
     X = X + rng.normal(size=X.shape) * p.d_mc  # include violated constraints
     for H in (1.0, 37.0, 1e3):
         for _ in range(20):
-            i = int(rng.integers(p.n))
-            new = X[i].copy()
-            new[int(rng.integers(3))] += rng.uniform(-0.1, 0.1) * p.d_mc
+            i, c = int(rng.integers(p.n)), int(rng.integers(3))
+            dv = rng.uniform(-0.1, 0.1) * p.d_mc
             Y = X.copy()
-            Y[i] = new
+            Y[i, c] += dv
             full = energy(p, Y, H) - energy(p, X, H)
             scale = 1.0 + abs(energy(p, X, H))
-            assert move_delta(p, X, i, new, H) == pytest.approx(full, abs=1e-9 * scale)
+            Xk, de = kernel_move(p, X, i, c, dv, H)
+            assert de == pytest.approx(full, abs=1e-9 * scale)
+            np.testing.assert_allclose(Xk, Y, rtol=1e-15, atol=1e-12 * p.d_mc)
+            same, zero = kernel_move(p, X, i, c, dv, H, accept=False)
+            np.testing.assert_allclose(same, X, rtol=1e-15, atol=1e-12 * p.d_mc)
+            assert zero == 0.0  # a rejected move changes nothing
             X = Y
 
 
-@pytest.mark.parametrize("method", ["python", "numpy", "full"])
-def test_annealing_loop_energy_bookkeeping(method):
+def test_annealing_loop_energy_bookkeeping():
     """With a constant hardness the accepted O(n) deltas sum to E(final) - E(start)."""
     rng = np.random.default_rng(11)
     p, X = planted(rng, 9)
     X0 = X + rng.normal(size=X.shape) * 0.3
-    steps = 300 if method == "full" else 1500
+    steps = 1500
     for H in (3.0, 1e3):
         sched = (np.geomspace(1.0, 1e-4, steps), np.full(steps, H))
-        Xf, total = fm.anneal(p, X0, np.random.default_rng(3), steps=steps, method=method, schedule=sched)
+        Xf, total = annealing.anneal(p, X0, np.random.default_rng(3), steps=steps, schedule=sched)
         full = energy(p, Xf, H) - energy(p, X0, H)
         assert total == pytest.approx(full, rel=1e-8, abs=1e-8 * (1 + abs(energy(p, X0, H))))
-
-
-def test_python_and_numpy_loops_take_the_same_path():
-    rng = np.random.default_rng(12)
-    p, X = planted(rng, 8)
-    a, _ = fm.anneal(p, X, np.random.default_rng(4), steps=3000, method="python")
-    b, _ = fm.anneal(p, X, np.random.default_rng(4), steps=3000, method="numpy")
-    np.testing.assert_allclose(a, b, atol=1e-9)
 
 
 # ---------------------------------------------------------------- feasibility on many instances
@@ -163,7 +170,7 @@ def test_feasible_on_many_random_instances():
 
 def test_paper_setting_initial_formation():
     """Section VI: d_s = 5, d_mc = 10, d_sen = 20, box +-100; initial line graph, all see the target."""
-    res = fm.initial_formation(7, 5.0, 10.0, 20.0, [-100] * 3, [100] * 3, [3.0, -2.0, 0.0],
+    res = annealing.initial_formation(7, 5.0, 10.0, 20.0, [-100] * 3, [100] * 3, [3.0, -2.0, 0.0],
                                np.random.default_rng(0))
     assert res.feasible, res.message
     X = res.positions
@@ -188,7 +195,7 @@ def test_coverage_beats_random_feasible_placements(seed):
     p, _ = planted(rng, int(rng.integers(3, 9)), extras=False)
     res = synthesize(p, rng, steps=20000)
     assert res.feasible, res.message
-    samples = [fm.constructive_placement(p, rng) for _ in range(K_RANDOM)]
+    samples = [annealing.constructive_placement(p, rng) for _ in range(K_RANDOM)]
     rand = np.array([coverage(p, Y) for Y in samples if is_feasible(p, Y)])
     assert rand.size >= 5
     upper = math.pi * float(np.sum(p.d_sen**2))
@@ -298,5 +305,5 @@ def test_reproducible_and_pure():
     np.testing.assert_array_equal(a.positions, b.positions)
     assert not p.adjacency.flags.writeable and not p.d_sen.flags.writeable
     X0 = X.copy()
-    fm.anneal(p, X, np.random.default_rng(0), steps=100)
+    annealing.anneal(p, X, np.random.default_rng(0), steps=100)
     np.testing.assert_array_equal(X, X0)

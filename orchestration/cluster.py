@@ -27,6 +27,11 @@ the operator's credentials) for ``python -m orchestration.faults``; the launcher
 ``ClusterOptions.faults`` on schedule and the ones the command line requests, and times what
 follows (``orchestration.faults.FaultMonitor``, in the run database's ``faults`` meta entry). A node a
 fault killed is not a failure of the run; one that dies on its own still is.
+
+Why one long function: :func:`run_cluster` is the run's phases in order (start, barrier, run,
+counters, stop), and they share the run's state (processes, session, recorder, deaths) and its
+one ``try/finally`` that stops every process whatever happens; the parts that stand alone live
+in :mod:`orchestration.processes`, :mod:`orchestration.deaths` and :mod:`orchestration.injector`.
 """
 
 from __future__ import annotations

@@ -130,8 +130,8 @@ def worker(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOpt
 def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: ZenohOptions, settle: float,
                 round_timeout: float) -> int:  # noqa: ARG001 - no deadline, as the raw loop
     """The raw loop plus the codec's and the maths' work of a robot's round, written out in one
-    function: each received message through ``codec.decode_flat`` and a key check, the round's
-    pairs through ``consensus.combine_flat``, the next round's messages through ``codec.encode``.
+    function: each received message through ``codec.decode`` and a key check, the round's
+    values through ``consensus.combine``, the next round's messages through ``codec.encode``.
     No ZenohTransport, no node logic: what a round costs with those layers gone (a ceiling)."""
     from common.wire import codec
     from common.maths import consensus
@@ -147,24 +147,25 @@ def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: Zen
         w = 1.0 / (len(nbrs) + 1)  # equal weights on the closed neighbourhood
         terms = [(j, w) for j in sorted([i, *nbrs])]
         info = tuple(float(x) for x in range(20))  # a flat pair of s = 4
+        layout = consensus.Layout((consensus.MATRIX, 4), (consensus.VECTOR, 4))
         early: dict[int, dict[int, tuple]] = {}
         need = len(nbrs)
         t_start = time.perf_counter()
-        decode_flat, encode, combine_flat = codec.decode_flat, codec.encode, consensus.combine_flat
+        decode, encode, combine = codec.decode, codec.encode, consensus.combine
         for r in range(warmup + rounds):
             if r == warmup:
                 t_start = time.perf_counter()
             for j, p in pubs:
-                p.put(encode(Consensus(0, 0, r, i, j, None, None, 0.0, info=info)))
+                p.put(encode(Consensus(0, 0, r, i, j, 4, info, 0.0)))
             got = early.pop(r, {})
             while len(got) < need:
                 sample = inbox.recv()
                 key = str(sample.key_expr)
-                f = decode_flat(sample.payload.to_bytes())
-                if type(f) is not tuple or sender_of.get(key) != f[3] or f[4] != i:
+                m = decode(sample.payload.to_bytes())
+                if type(m) is not Consensus or sender_of.get(key) != m.sender or m.receiver != i:
                     raise RuntimeError(f"worker {i}: unexpected message on {key}")
-                (got if f[2] == r else early.setdefault(f[2], {}))[f[3]] = f[6]
-            info = combine_flat(i, terms, info, got, 4)
+                (got if m.l == r else early.setdefault(m.l, {}))[m.sender] = m.value
+            info = combine(i, terms, info, got, layout)
         _report(session, i, rounds, time.perf_counter() - t_start)
         return 0
 
@@ -201,7 +202,7 @@ def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts
             if r == warmup:
                 t_start = time.perf_counter()
             for j, key in zip(nbrs, keys):
-                t.publish(key, Consensus(0, 0, r, i, j, None, None, info=info))
+                t.publish(key, Consensus(0, 0, r, i, j, 4, info))
             deadline = time.monotonic() + round_timeout
             while received.get(r, 0) < len(nbrs):
                 t.poll(0.1)

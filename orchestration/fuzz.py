@@ -29,7 +29,7 @@ def templates(keys: Keys, n: int, s: int = 4) -> list[tuple[str, object]]:
         out.append((f"{keys.prefix}/robot/{i}/plan", Plan(1, 2, adj, metropolis_weights(adj))))
         for j in range(n):
             if i != j:
-                out.append((keys.link(i, j), Consensus(0, 3, 0, i, j, eye, np.zeros(s))))
+                out.append((keys.link(i, j), Consensus.of_arrays(0, 3, 0, i, j, eye, np.zeros(s))))
     out += [(keys.plan, Plan(1, 2, adj, metropolis_weights(adj))), (keys.ack, EpochAck(3, 0)),
             (keys.event, EventReport(3, 0, 1.0, 2.0, "greedy", "optimal", 1, 0.5, 0.01, "")),
             (keys.control, Control("go"))]

@@ -65,11 +65,11 @@ def payloads(keys: Keys, n: int, s: int = 4, seed: int = 0) -> list[tuple[str, b
         for j in range(n):
             if i == j:
                 continue
-            c = Consensus(0, 0, 0, j, i, eye, np.zeros(s))
+            c = Consensus.of_arrays(0, 0, 0, j, i, eye, np.zeros(s))
             add(keys.link(j, i), codec.to_wire(c), "omega", "l", ack)
             spoof = (j + 1) % n if (j + 1) % n != i else (j + 2) % n
             if spoof != i:  # a consensus message whose sender is not the key's
-                out.append((keys.link(j, i), codec.encode(Consensus(0, 0, 0, spoof, i, eye, np.zeros(s)))))
+                out.append((keys.link(j, i), codec.encode(Consensus.of_arrays(0, 0, 0, spoof, i, eye, np.zeros(s)))))
     plan = Plan(0, 0, line_graph(n), np.full((n, n), 1.0 / n))
     add(keys.plan, codec.to_wire(plan), "weights", "ver", ack)
     add(keys.ack, codec.to_wire(ack), None, "k", Control("go"))

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.maths import consensus, dynamics, fusion, graphs, kalman
+from common.maths import consensus, dynamics, graphs, rules
 from common.scenario.config import Scenario
 from common.wire.keys import Keys
 from common.scenario.layout import initial_adjacency, initial_positions, initial_weights
@@ -88,16 +88,14 @@ class RobotNode:
         self.scenario = scenario
         self.keys = keys or Keys()
         self.L = scenario.team.L
-        self.hybrid = scenario.team.fusion == fusion.HYBRID
-        self.scale = scenario.team.measurement_scale
-        self.H = scenario.sensing.H_matrix
         self.Q = scenario.target.Q_matrix
         self.u = scenario.target.u
         self.model = scenario.target.model  # the prediction's covariance model: paper | ekf
         self.dt = scenario.time.dt
         self.x = np.array(scenario.prior.x0, dtype=float)
         self.s = len(self.x)  # state size: Omega is s x s
-        self._flat_len = self.s * self.s + self.s  # floats in a flat information pair
+        self.rule = rules.for_team(scenario.team.fusion, self.s, n, scenario.sensing.H_matrix,
+                                   scenario.team.measurement_scale)
         self.P = scenario.prior.P0_matrix.copy()
         self.team_pose = initial_positions(scenario).copy()  # (n, 3): every teammate, dead-reckoned
         self.pose = self.team_pose[robot_id].copy()
@@ -126,11 +124,7 @@ class RobotNode:
         self.k = -1  # last epoch started
         self.in_epoch = False
         self.l = 0
-        # the information pair of the round in progress: flat (Consensus.info) under the paper's
-        # rule, whose rounds run in plain Python (consensus.combine_flat); arrays under the hybrid rule
-        self.info: tuple | None = None
-        self.omega = self.q = None  # hybrid rule only
-        self.d_omega = self.d_q = self.indicator = None  # hybrid rule only
+        self.value: tuple | None = None  # the consensus value of the round in progress (the rule's, flat)
         self.omega0 = None
         self.trace_R = float("nan")
         self.sensed = False
@@ -140,8 +134,7 @@ class RobotNode:
         self._terms: list[tuple[int, float]] = []  # this epoch's nonzero (j, A_ij), for the rounds
         self._queued_measurements: dict[int, Measurement] = {}
         self._links: list[tuple[int, str]] = []
-        # (epoch, round) -> sender -> (plan version, flat pair; the message under the hybrid rule)
-        self._buffer: dict[tuple[int, int], dict[int, tuple]] = {}
+        self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}  # (epoch, round) -> sender -> message
         self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
@@ -301,22 +294,8 @@ class RobotNode:
         # with F or, under target.model = "ekf", the Jacobian of the step there (common.maths.dynamics)
         x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
         self.sensed = meas.z is not None
-        if self.hybrid:
-            # HCMCI (Battistelli et al. 2015): consensus on the prior information and, separately,
-            # on the new measurement information and the sensed indicator (common.maths.fusion)
-            self.omega, self.q = kalman.to_information(x, P)
-            self.d_omega, self.d_q = fusion.measurement_information(meas.z, self.H, meas.R, len(x))
-            self.indicator = fusion.sensed_indicator(self.id, self.n, self.sensed)
-            self.omega0 = fusion.design_information(self.omega, self.d_omega, float(self.n))
-        else:
-            if self.sensed:
-                # eqs. (4)-(6): local innovation
-                x, P = kalman.update(x, P, meas.z, self.H, meas.R)
-            omega, q = kalman.to_information(x, P)
-            self.info = consensus.to_flat(omega, q)
-            self.omega0 = omega
+        self.value, self.omega0, self.x, self.P = self.rule.start(self.id, x, P, meas.z, meas.R)
         self.trace_R = float(np.trace(meas.R))
-        self.x, self.P = x, P
         self.neigh = np.flatnonzero(self.plan.adjacency[self.id]).tolist()
         if self.refuse_long_links:
             here = self.team_pose[self.id]
@@ -339,36 +318,18 @@ class RobotNode:
 
     def _send_round(self, now: float) -> Outgoing:
         self.deadline = now + self.round_timeout
-        if self.hybrid:
-            return [(key, Consensus(self.plan.ver, self.k, self.l, self.id, j, self.omega, self.q, now,
-                                    self.d_omega, self.d_q, self.indicator))
-                    for j, key in self._links]
-        pv, k, l, i, info = self.plan.ver, self.k, self.l, self.id, self.info
-        return [(key, Consensus(pv, k, l, i, j, None, None, now, info=info)) for j, key in self._links]
+        pv, k, l, i, s, value = self.plan.ver, self.k, self.l, self.id, self.s, self.value  # noqa: E741
+        return [(key, Consensus(pv, k, l, i, j, s, value, now)) for j, key in self._links]
 
     def _on_consensus(self, msg: Consensus, now: float) -> Outgoing:
+        """A neighbour's round-l value of epoch k."""
         if msg.receiver != self.id:
             self.stats["wrong_receiver"] += 1
             return []
-        if not self._fits_rule(msg):
+        if not self.rule.fits(msg.s, msg.value):
             self.stats["wrong_rule"] += 1
             return []
-        return self._on_round_value(msg.plan_ver, msg.k, msg.l, msg.sender, msg if self.hybrid else msg.info, now)
-
-    def on_consensus_flat(self, fields: tuple, now: float) -> Outgoing:
-        """A paper-rule Consensus as its fields ``(plan_ver, k, l, sender, receiver, sent_at,
-        info)`` (``codec.decode_flat``): the same as :meth:`on_message` with the message."""
-        pv, k, l, sender, receiver, _, info = fields  # noqa: E741
-        if receiver != self.id:
-            self.stats["wrong_receiver"] += 1
-            return []
-        if self.hybrid or len(info) != self._flat_len:
-            self.stats["wrong_rule"] += 1
-            return []
-        return self._on_round_value(pv, k, l, sender, info, now)
-
-    def _on_round_value(self, plan_ver: int, k: int, l: int, sender: int, value, now: float) -> Outgoing:  # noqa: E741
-        """A neighbour's round-l value of epoch k: its flat pair (paper's rule) or its message (hybrid)."""
+        k, l, sender = msg.k, msg.l, msg.sender  # noqa: E741
         if k < self.k or (k == self.k and (l < self.l or not self.in_epoch)):
             self.stats["stale"] += 1
             return []
@@ -377,11 +338,11 @@ class RobotNode:
             if sender not in self.neigh:
                 self.stats["non_neighbour"] += 1
                 return []
-            if plan_ver != self.plan.ver:
+            if msg.plan_ver != self.plan.ver:
                 self.stats["wrong_plan"] += 1
                 return []
         slot = (k, l)
-        self._buffer.setdefault(slot, {})[sender] = (plan_ver, value)
+        self._buffer.setdefault(slot, {})[sender] = msg
         if k == self.k:
             if l == self.l:
                 return self._advance(now)
@@ -391,17 +352,7 @@ class RobotNode:
 
     def information(self) -> tuple[np.ndarray, np.ndarray]:
         """The information pair (Omega, q) of the round in progress (prior pair under the hybrid rule)."""
-        if self.hybrid:
-            return self.omega, self.q
-        return consensus.from_flat(self.info, self.s)
-
-    def _fits_rule(self, msg: Consensus) -> bool:
-        """Whether ``msg`` was built by this fusion rule, for this state size (the codec checks
-        only that a message agrees with itself)."""
-        if not self.hybrid:
-            return msg.d_omega is None and len(msg.info) == self._flat_len
-        return (msg.d_omega is not None and msg.indicator is not None and msg.indicator.shape == (self.n,)
-                and msg.q.shape == (self.s,))
+        return self.rule.information(self.value)
 
     def _advance(self, now: float, force: bool = False) -> Outgoing:
         """Run every round whose neighbour values are all in (or whose deadline has passed)."""
@@ -412,7 +363,7 @@ class RobotNode:
             if slot in self._early:
                 # validate what was buffered before this epoch's plan was known
                 self._early.discard(slot)
-                for j in [j for j, (ver, _) in got.items() if j not in self.neigh or ver != self.plan.ver]:
+                for j in [j for j, m in got.items() if j not in self.neigh or m.plan_ver != self.plan.ver]:
                     self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
                     del got[j]
             # every message in got is from a neighbour of this epoch's plan: all in when as many
@@ -427,16 +378,8 @@ class RobotNode:
                 self.missing += lost
                 self.stats["missing"] += lost
             force = False
-            if self.hybrid:
-                # eqs. (7)-(8) on the prior pair, the measurement pair and the indicator
-                received = {j: (m.omega, m.q, m.d_omega, m.d_q, m.indicator) for j, (_, m) in got.items()}
-                own = (self.omega, self.q, self.d_omega, self.d_q, self.indicator)
-                (self.omega, self.q, self.d_omega, self.d_q,
-                 self.indicator) = fusion.combine_hybrid(self.id, self.plan.weights[self.id], own, received)
-            else:
-                # eqs. (7)-(8), on the flat pairs
-                self.info = consensus.combine_flat(self.id, self._terms, self.info,
-                                                   {j: info for j, (_, info) in got.items()}, self.s)
+            # eqs. (7)-(8) on the rule's value
+            self.value = self.rule.combine(self.id, self._terms, self.value, {j: m.value for j, m in got.items()})
             self._buffer.pop(slot, None)
             self.l += 1
             if self.l < self.L:
@@ -451,13 +394,7 @@ class RobotNode:
     def _finish(self, now: float) -> Outgoing:
         self.in_epoch = False
         self.deadline = float("inf")
-        if self.hybrid:
-            # HCMCI read-out: Omega = Omega^p(L) + w dOmega(L), q likewise (common.maths.fusion)
-            w = fusion.measurement_scale(self.scale, self.n, self.indicator)
-            omega, q = fusion.hybrid_posterior((self.omega, self.q), (self.d_omega, self.d_q), w)
-            self.x, self.P = kalman.from_information(omega, q)
-        else:
-            self.x, self.P = kalman.from_information(*consensus.from_flat(self.info, self.s))
+        self.x, self.P = self.rule.posterior(self.value)
         hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
                        self.pose.copy(), self.plan.ver, self.sensed, self.missing)
         self.last_heartbeat = hb

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import struct
 
 import msgpack
 import numpy as np
@@ -46,8 +45,8 @@ def sample_messages(seed: int = 0) -> list:
         Measurement(k=3, robot=2, z=rng.standard_normal(4), R=_spd(rng, 4), plan_ver=1),
         Measurement(k=4, robot=0, z=None, R=_spd(rng, 4)),
         Measurement(k=4, robot=1, z=rng.standard_normal(2), R=_spd(rng, 2), plan_ver=-1),
-        Consensus(plan_ver=0, k=7, l=3, sender=1, receiver=2, omega=om, q=x, sent_at=12.25),
-        Consensus(plan_ver=-1, k=0, l=0, sender=0, receiver=1, omega=np.eye(1), q=np.zeros(1)),
+        Consensus.of_arrays(plan_ver=0, k=7, l=3, sender=1, receiver=2, omega=om, q=x, sent_at=12.25),
+        Consensus.of_arrays(plan_ver=-1, k=0, l=0, sender=0, receiver=1, omega=np.eye(1), q=np.zeros(1)),
         Heartbeat(k=9, robot=4, trace_R=3.5, omega0=_spd(rng, s), x=rng.standard_normal(s),
                   P=_spd(rng, s), pose=rng.standard_normal(3), plan_ver=2, sensed=True, missing=3),
         Heartbeat(k=0, robot=0, trace_R=0.0, omega0=np.eye(s), x=np.zeros(s), P=np.eye(s),
@@ -65,9 +64,9 @@ def sample_messages(seed: int = 0) -> list:
         Control(command="deteriorate", robot=2, value=4.0,
                 args={"scale": 2.5, "tags": ["a", 1, None, True], "nested": {"x": b"\x00"}}),
         # hybrid fusion rule: prior pair, measurement pair and the sensed indicator
-        Consensus(plan_ver=1, k=8, l=2, sender=3, receiver=4, omega=om, q=x, d_omega=_spd(rng, s) * 1e-300,
+        Consensus.of_arrays(plan_ver=1, k=8, l=2, sender=3, receiver=4, omega=om, q=x, d_omega=_spd(rng, s) * 1e-300,
                   d_q=-x, indicator=np.array([0.0, 0.25, -0.0, 1e-300, 0.5])),
-        Consensus(plan_ver=0, k=8, l=0, sender=0, receiver=1, omega=np.eye(s), q=np.zeros(s),
+        Consensus.of_arrays(plan_ver=0, k=8, l=0, sender=0, receiver=1, omega=np.eye(s), q=np.zeros(s),
                   d_omega=np.zeros((s, s)), d_q=np.zeros(s), indicator=np.zeros(2)),
     ]
 
@@ -75,6 +74,17 @@ def sample_messages(seed: int = 0) -> list:
 def field_names(cls) -> list[str]:
     """A message type's fields: the dataclass's, or Consensus.FIELDS (a plain class with slots)."""
     return list(cls.FIELDS) if cls is Consensus else [f.name for f in dataclasses.fields(cls)]
+
+
+def wire_names(cls) -> list[str]:
+    """A message type's fields on the wire: Consensus's value travels as its arrays."""
+    if cls is not Consensus:
+        return field_names(cls)
+    return ["plan_ver", "k", "l", "sender", "receiver", "omega", "q", "sent_at", "d_omega", "d_q", "indicator"]
+
+
+def arr(msg, name):
+    return msg.arrays()[name]
 
 
 # --- round trips ------------------------------------------------------------------------------
@@ -96,7 +106,8 @@ def test_every_message_type_has_a_sample():
 def test_schemas_match_the_dataclasses():
     for cls in MESSAGE_TYPES:
         tag, fields = codec._SCHEMAS[cls]
-        assert [name for name, _, _ in fields] == field_names(cls), cls
+        assert [name for name, _, _ in fields] == wire_names(cls), cls
+    assert set(wire_names(Consensus)) == set(Consensus.FIELDS) - {"s", "value"} | set(Consensus.ARRAYS)
 
 
 def test_nan_objective_of_an_event_report_round_trips():
@@ -113,20 +124,21 @@ def test_round_trip_random_values_bit_for_bit():
         bits = rng.integers(0, 2**63, size=s * s + s, dtype=np.uint64)
         vals = bits.view(np.float64)
         vals = np.where(np.isfinite(vals), vals, 1.0)
-        msg = Consensus(plan_ver=int(rng.integers(0, 9)), k=int(rng.integers(0, 10**9)),
+        msg = Consensus.of_arrays(plan_ver=int(rng.integers(0, 9)), k=int(rng.integers(0, 10**9)),
                         l=int(rng.integers(0, 20)), sender=0, receiver=1,
                         omega=vals[: s * s].reshape(s, s), q=vals[s * s:], sent_at=float(rng.random()))
         back = codec.decode(codec.encode(msg))
-        assert back.omega.tobytes() == msg.omega.tobytes() and back.q.tobytes() == msg.q.tobytes()
+        assert arr(back, "omega").tobytes() == vals[: s * s].tobytes() and arr(back, "q").tobytes() == vals[s * s:].tobytes()
+        assert back.s == s and codec.messages_equal(back, msg)
 
 
 def test_encoder_accepts_numpy_scalars_and_other_dtypes():
-    msg = Consensus(plan_ver=np.int64(1), k=np.int32(2), l=np.int64(0), sender=np.int64(3),
+    msg = Consensus.of_arrays(plan_ver=np.int64(1), k=np.int32(2), l=np.int64(0), sender=np.int64(3),
                     receiver=np.int64(4), omega=np.eye(2, dtype=np.float32), q=np.arange(2),
                     sent_at=np.float64(1.5))
     back = codec.decode(codec.encode(msg))
     assert type(back.k) is int and back.k == 2 and type(back.sent_at) is float
-    assert back.omega.dtype == np.float64 and np.array_equal(back.omega, np.eye(2))
+    assert arr(back, "omega").dtype == np.float64 and np.array_equal(arr(back, "omega"), np.eye(2))
 
 
 def test_encoder_rejects_non_messages_and_mistyped_fields():
@@ -143,7 +155,7 @@ def test_encoder_rejects_non_messages_and_mistyped_fields():
 
 # --- malformed input ---------------------------------------------------------------------------
 def _cons_wire(**over):
-    w = codec.to_wire(Consensus(plan_ver=0, k=1, l=0, sender=0, receiver=1, omega=np.eye(4), q=np.zeros(4)))
+    w = codec.to_wire(Consensus.of_arrays(plan_ver=0, k=1, l=0, sender=0, receiver=1, omega=np.eye(4), q=np.zeros(4)))
     w.update(over)
     return w
 
@@ -153,7 +165,7 @@ _COMPACT = ("t", "v") + tuple(name for name, _, _ in codec._SCHEMAS[Consensus][1
 
 def _cons_compact(**over):
     """The compact (array) form of a valid Consensus, with fields replaced by raw wire values."""
-    w = msgpack.unpackb(codec.encode(Consensus(plan_ver=0, k=1, l=0, sender=0, receiver=1, omega=np.eye(4),
+    w = msgpack.unpackb(codec.encode(Consensus.of_arrays(plan_ver=0, k=1, l=0, sender=0, receiver=1, omega=np.eye(4),
                                                q=np.zeros(4))), raw=False)
     for name, value in over.items():
         w[_COMPACT.index(name)] = value
@@ -366,7 +378,7 @@ def test_consensus_compact_form_agrees_with_the_map_form():
         s = int(rng.integers(1, 6))
         n = int(rng.integers(2, 9))
         hybrid = i % 2 == 1
-        msg = Consensus(plan_ver=int(rng.integers(-1, 5)), k=int(rng.integers(0, 1000)), l=int(rng.integers(0, 20)),
+        msg = Consensus.of_arrays(plan_ver=int(rng.integers(-1, 5)), k=int(rng.integers(0, 1000)), l=int(rng.integers(0, 20)),
                         sender=0, receiver=int(rng.integers(1, n)), omega=rng.standard_normal((s, s)),
                         q=rng.standard_normal(s), sent_at=float(rng.random()),
                         d_omega=rng.standard_normal((s, s)) if hybrid else None,
@@ -378,105 +390,116 @@ def test_consensus_compact_form_agrees_with_the_map_form():
         for data in (compact, mapped):  # both forms decode to the sender's message, bit for bit
             got = codec.decode(data)
             assert codec.messages_equal(got, msg)
-            assert got.omega.flags.writeable and got.q.flags.writeable
-            assert got.omega.shape == (s, s) and got.q.shape == (s,)
+            assert arr(got, "omega").flags.writeable and arr(got, "q").flags.writeable
+            assert arr(got, "omega").shape == (s, s) and arr(got, "q").shape == (s,)
+            assert (arr(got, "indicator") is not None) == hybrid
 
 
-def test_consensus_flat_and_array_views_agree_and_encode_alike():
+def test_consensus_value_is_its_arrays_flat_and_encodes_alike():
     rng = np.random.default_rng(11)
     for _ in range(100):
         s = int(rng.integers(1, 7))
         om, q = _spd(rng, s), rng.standard_normal(s)
-        arrays = Consensus(2, 9, 4, 1, 0, om, q, 0.25)
-        flat = Consensus(2, 9, 4, 1, 0, None, None, 0.25, info=arrays.info)
-        assert arrays.info == tuple(om.ravel().tolist() + q.tolist())
-        assert flat.omega.tobytes() == om.tobytes() and flat.q.tobytes() == q.tobytes()
+        arrays = Consensus.of_arrays(2, 9, 4, 1, 0, om, q, 0.25)
+        assert arrays.s == s and arrays.value == tuple(om.ravel().tolist() + q.tolist())
+        flat = Consensus(2, 9, 4, 1, 0, s, arrays.value, 0.25)
+        assert arr(flat, "omega").tobytes() == om.tobytes() and arr(flat, "q").tobytes() == q.tobytes()
         assert codec.encode(flat) == codec.encode(arrays)  # the same bytes on the wire
         back = codec.decode(codec.encode(flat))
-        assert back.has_info and back.info == arrays.info and codec.messages_equal(back, arrays)
+        assert back.value == arrays.value and codec.messages_equal(back, arrays)
+        n = int(rng.integers(2, 6))
+        d_om, d_q, ind = _spd(rng, s), rng.standard_normal(s), rng.random(n)
+        hybrid = Consensus.of_arrays(2, 9, 4, 1, 0, om, q, 0.25, d_om, d_q, ind)
+        assert hybrid.value == arrays.value + tuple(d_om.ravel().tolist() + d_q.tolist() + ind.tolist())
+        got = codec.decode(codec.encode(hybrid)).arrays()
+        assert [got[name].tobytes() for name in Consensus.ARRAYS] == [a.tobytes() for a in (om, q, d_om, d_q, ind)]
 
 
-def test_consensus_flat_encoder_refuses_what_is_not_a_flat_pair():
-    for info in [(1.0, 2.0, 3.0), (1.0,) * 5 + ("x",), [1.0, 2.0], (), (True,) * 6, (1,) * 6]:
-        with pytest.raises(EncodeError, match="info"):  # 3 floats fit no s; ints and bools are not floats
-            codec.encode(Consensus(0, 0, 0, 0, 1, None, None, info=info))
-    with pytest.raises(TypeError, match="omega and q, or info"):
-        Consensus(0, 0, 0, 0, 1)
-    with pytest.raises(TypeError, match="not both"):
-        Consensus(0, 0, 0, 0, 1, np.eye(1), np.zeros(1), info=(1.0, 0.0))
-    for odd in (Consensus(0, 0, 0, 0, 1, None, None, info=(1.0, 2.0, 3.0)),
-                Consensus(0, 0, 0, 0, 1, np.eye(2), np.float64(1.0))):
+def test_consensus_encoder_refuses_what_is_not_a_value():
+    for s, value in [(1, (1.0, 2.0, 3.0)), (2, (1.0,) * 5 + ("x",)), (1, [1.0, 2.0]), (1, ()), (2, (True,) * 6),
+                     (2, (1,) * 6), (2, (1.0,) * 7), (2, (1.0,) * 12), (0, ()), (1.0, (1.0, 2.0)), (None, (1.0, 0.0))]:
+        with pytest.raises(EncodeError, match="value|'s'"):  # 3 floats fit no pair of s = 1; ints are not floats
+            codec.encode(Consensus(0, 0, 0, 0, 1, s, value))
+    with pytest.raises(ValueError, match="all three"):
+        Consensus.of_arrays(0, 0, 0, 0, 1, np.eye(1), np.zeros(1), d_omega=np.eye(1))
+    with pytest.raises(ValueError, match="q"):
+        Consensus.of_arrays(0, 0, 0, 0, 1, np.eye(2), np.float64(1.0))
+    for odd in (Consensus(0, 0, 0, 0, 1, 1, (1.0, 2.0, 3.0)), Consensus(0, 0, 0, 0, 1, None, 7)):
         assert repr(odd).startswith("Consensus(plan_ver=0")  # never raises, whatever it holds
 
 
 def test_consensus_of_any_state_size_round_trips_flat():
     for s in (1, 2, 129, 130):
         om, q = np.arange(s * s, dtype=float).reshape(s, s), -np.arange(s, dtype=float)
-        back = codec.decode(codec.encode(Consensus(0, 1, 2, 0, 1, om, q)))
-        assert back.omega.tobytes() == om.tobytes() and back.q.tobytes() == q.tobytes()
-        assert codec.encode(back) == codec.encode(Consensus(0, 1, 2, 0, 1, om, q))
+        back = codec.decode(codec.encode(Consensus.of_arrays(0, 1, 2, 0, 1, om, q)))
+        assert arr(back, "omega").tobytes() == om.tobytes() and arr(back, "q").tobytes() == q.tobytes()
+        assert codec.encode(back) == codec.encode(Consensus.of_arrays(0, 1, 2, 0, 1, om, q))
 
 
 def test_consensus_decoder_finiteness_check_is_exact():
     # finite entries whose sum overflows are still finite: accepted; any NaN or inf is refused
     big = np.full((2, 2), 1.5e308)
-    back = codec.decode(codec.encode(Consensus(0, 0, 0, 0, 1, big, np.array([1.7e308, 1.7e308]))))
-    assert back.omega.tobytes() == big.tobytes()
+    back = codec.decode(codec.encode(Consensus.of_arrays(0, 0, 0, 0, 1, big, np.array([1.7e308, 1.7e308]))))
+    assert arr(back, "omega").tobytes() == big.tobytes()
     for bad in (np.nan, np.inf, -np.inf):
         q = np.array([1.0, bad])
-        wire = codec.encode(Consensus(0, 0, 0, 0, 1, np.eye(2), np.zeros(2)))
+        wire = codec.encode(Consensus.of_arrays(0, 0, 0, 0, 1, np.eye(2), np.zeros(2)))
         w = msgpack.unpackb(wire, raw=False)
         w[8] = q.tobytes()
         with pytest.raises(DecodeError, match="finite|NaN|nan|inf"):
             codec.decode(msgpack.packb(w, use_bin_type=True))
 
 
-def test_consensus_compact_encoder_checks_shapes():
-    # the compact form carries no shapes, so the encoder refuses arrays that do not fit q
-    with pytest.raises(EncodeError, match="omega"):
-        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(3), q=np.zeros(4)))
-    with pytest.raises(EncodeError, match="d_q"):
-        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2),
-                               d_omega=np.eye(2), d_q=np.zeros(3), indicator=np.ones(2)))
-    with pytest.raises(EncodeError, match="all three"):
-        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2),
-                               d_omega=np.eye(2)))
-    with pytest.raises(EncodeError, match="not numeric"):
-        codec.encode(Consensus(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.array([["a"]]), q=np.zeros(1)))
+def test_consensus_of_arrays_checks_shapes():
+    # the compact form carries no shapes, so arrays that do not fit q are refused when the message is built
+    with pytest.raises(ValueError, match="omega"):
+        Consensus.of_arrays(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(3), q=np.zeros(4))
+    with pytest.raises(ValueError, match="d_q"):
+        Consensus.of_arrays(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2),
+                            d_omega=np.eye(2), d_q=np.zeros(3), indicator=np.ones(2))
+    with pytest.raises(ValueError, match="all three"):
+        Consensus.of_arrays(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2),
+                            d_omega=np.eye(2))
+    with pytest.raises(ValueError, match="not numeric"):
+        Consensus.of_arrays(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.array([["a"]]), q=np.zeros(1))
     for over in ({"k": 2 ** 64}, {"plan_ver": -2 ** 63 - 1}, {"sent_at": 10 ** 400}):  # beyond msgpack and float64
         fields = dict(plan_ver=0, k=0, l=0, sender=0, receiver=1, omega=np.eye(2), q=np.zeros(2), sent_at=0.0)
         with pytest.raises(EncodeError):
-            codec.encode(Consensus(**{**fields, **over}))
+            codec.encode(Consensus.of_arrays(**{**fields, **over}))
 
 
-def _decoded_either_way(data: bytes):
-    """(what decode gives, what decode_flat gives): a message, a fields tuple, or the DecodeError text."""
-    out = []
-    for fn in (codec.decode, codec.decode_flat):
-        try:
-            out.append(fn(data))
-        except DecodeError as exc:
-            out.append(f"DecodeError: {exc}")
-    return out
+def _verdict(fn, data):
+    try:
+        return fn(data)
+    except DecodeError as exc:
+        return f"DecodeError: {exc}"
+
+
+def _by_map_decoder(data: bytes):
+    """The strict map decoder's verdict on a compact Consensus (the independent path)."""
+    w = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+    return codec.from_wire(codec._compact_to_map(w))
 
 
 def _agree(data: bytes) -> str:
-    full, fast = _decoded_either_way(data)
-    if isinstance(full, str):
-        assert fast == full  # rejected alike, with the same words
+    """The compact decoder's fast path and the map decoder agree on ``data``."""
+    full = _verdict(codec.decode, data)
+    try:
+        w = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+    except Exception:
+        assert isinstance(full, str)
         return "rejected"
-    if type(fast) is tuple:
-        # only a paper-rule Consensus comes back as its fields, and they are the message's
-        assert type(full) is Consensus and full.d_omega is None
-        assert fast[:6] == (full.plan_ver, full.k, full.l, full.sender, full.receiver, full.sent_at)
-        assert struct.pack(f"<{len(fast[6])}d", *fast[6]) == struct.pack(f"<{len(full.info)}d", *full.info)
-        return "flat"
-    assert not (type(full) is Consensus and full.d_omega is None)
-    assert codec.messages_equal(fast, full)
-    return "message"
+    if not (type(w) is list and w and w[0] == "cons"):
+        return "rejected" if isinstance(full, str) else "other"
+    ref = _verdict(_by_map_decoder, data)
+    if isinstance(full, str):
+        assert isinstance(ref, str)  # rejected alike
+        return "rejected"
+    assert type(full) is Consensus and codec.messages_equal(full, ref)
+    return "hybrid" if len(full.value) > full.s * full.s + full.s else "paper"
 
 
-def test_decode_flat_agrees_with_decode_on_valid_malformed_and_fuzzed_bytes():
+def test_compact_decoder_agrees_with_the_map_decoder_on_valid_malformed_and_fuzzed_bytes():
     rng = np.random.default_rng(77)
     seen = collections.Counter()
     for msg in sample_messages():
@@ -485,14 +508,14 @@ def test_decode_flat_agrees_with_decode_on_valid_malformed_and_fuzzed_bytes():
         assert _agree(data) == "rejected"
     seeds = [codec.encode(m) for m in sample_messages() if type(m) is Consensus]
     assert seeds
-    for _ in range(3000):  # mutations of consensus messages: whatever decode says, decode_flat says
+    for _ in range(3000):  # mutations of consensus messages: whatever the one decoder says, the other says
         data = bytearray(seeds[int(rng.integers(len(seeds)))])
         for _ in range(int(rng.integers(1, 4))):
             data[int(rng.integers(len(data)))] = int(rng.integers(256))
         seen[_agree(bytes(data))] += 1
     for s in (1, 4, 130):  # any state size; finite entries whose sum overflows are finite
         om = np.full((s, s), 1.5e308)
-        seen[_agree(codec.encode(Consensus(3, 7, 2, 1, 0, om, np.full(s, 1.7e308), 0.5)))] += 1
-    assert seen["flat"] >= 4 and seen["message"] >= 1 and seen["rejected"] >= 100
+        seen[_agree(codec.encode(Consensus.of_arrays(3, 7, 2, 1, 0, om, np.full(s, 1.7e308), 0.5)))] += 1
+    assert seen["paper"] >= 4 and seen["hybrid"] >= 1 and seen["rejected"] >= 100
     with pytest.raises(DecodeError, match="expected bytes"):
-        codec.decode_flat("not bytes")
+        codec.decode("not bytes")

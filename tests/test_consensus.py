@@ -5,7 +5,21 @@ import pytest
 from scipy.sparse.csgraph import connected_components
 
 from common.maths import consensus, graphs
+from common.maths.consensus import MATRIX, VECTOR, Layout
 from tests.conftest import random_connected_graph, random_spd
+from tests.reference import combine_pair
+
+
+def pair_layout(s):
+    return Layout((MATRIX, s), (VECTOR, s))
+
+
+def combine(i, weights_row, own, received):
+    """consensus.combine (flat, what the robots run) on (Omega, q) arrays."""
+    lay = pair_layout(len(own[1]))
+    out = consensus.combine(i, consensus.weight_terms(weights_row), lay.flat(*own),
+                            {j: lay.flat(*v) for j, v in received.items()}, lay)
+    return tuple(lay.arrays(out))
 
 
 def team_values(rng, n, s=4):
@@ -46,7 +60,7 @@ def test_complete_graph_uniform_weights_average_in_one_round(rng):
         np.testing.assert_allclose(q[i], qs.mean(axis=0), rtol=1e-12)
     # the per-tracker rule gives the same
     for i in range(n):
-        got = consensus.combine(i, A[i], (omegas[i], qs[i]), {j: (omegas[j], qs[j]) for j in range(n) if j != i})
+        got = combine(i, A[i], (omegas[i], qs[i]), {j: (omegas[j], qs[j]) for j in range(n) if j != i})
         np.testing.assert_allclose(got[0], omegas.mean(axis=0), rtol=1e-12)
 
 
@@ -58,7 +72,7 @@ def test_per_tracker_combine_equals_matrix_form(rng):
     om_m, q_m = consensus.consensus_rounds(A, omegas, qs, 1)
     for i in range(n):
         rec = {j: (omegas[j], qs[j]) for j in graphs.neighbours(adj, i)}
-        om_i, q_i = consensus.combine(i, A[i], (omegas[i], qs[i]), rec)
+        om_i, q_i = combine(i, A[i], (omegas[i], qs[i]), rec)
         np.testing.assert_allclose(om_i, om_m[i], rtol=1e-12)
         np.testing.assert_allclose(q_i, q_m[i], rtol=1e-12)
 
@@ -69,7 +83,7 @@ def test_missing_neighbour_moves_its_weight_to_the_diagonal(rng):
     A = graphs.metropolis_weights(adj)
     omegas, qs = team_values(rng, n)
     rec = {1: (omegas[1], qs[1]), 3: (omegas[3], qs[3])}  # 2 is missing
-    om, q = consensus.combine(0, A[0], (omegas[0], qs[0]), rec)
+    om, q = combine(0, A[0], (omegas[0], qs[0]), rec)
     w = A[0].copy()
     w[0] += w[2]
     w[2] = 0
@@ -78,38 +92,54 @@ def test_missing_neighbour_moves_its_weight_to_the_diagonal(rng):
 
 
 def test_flat_combine_is_bit_for_bit_the_array_combine(rng):
-    # the robots' rounds run on flat pairs in plain Python; the in-memory matrix code and the
-    # array combine must get the very same bits (random sizes, scales, weights, lost neighbours)
+    # the robots' rounds run on flat values in plain Python; the array form of the same sum
+    # (tests/reference.py) must get the very same bits (random sizes, scales, weights, lost neighbours)
     for trial in range(300):
         s, n = int(rng.integers(1, 7)), int(rng.integers(2, 9))
         i = int(rng.integers(n))
         adj = random_connected_graph(rng, n, 0.5)
-        terms = consensus.weight_terms(graphs.metropolis_weights(adj)[i])
+        row = graphs.metropolis_weights(adj)[i]
         scale = 10.0 ** rng.integers(-8, 8, size=n)
         vals = {j: (random_spd(rng, s) * scale[j], rng.standard_normal(s) * scale[j]) for j in range(n)}
         rec = {j: vals[j] for j in graphs.neighbours(adj, i) if rng.random() < 0.8}
-        om, q = consensus.combine_terms(i, terms, vals[i], rec)
-        flat = consensus.combine_flat(i, terms, consensus.to_flat(*vals[i]),
-                                      {j: consensus.to_flat(*v) for j, v in rec.items()}, s)
-        om_f, q_f = consensus.from_flat(flat, s)
-        assert all(type(x) is float for x in flat) and len(flat) == s * s + s
+        om, q = combine_pair(i, row, vals[i], rec)
+        lay = pair_layout(s)
+        flat = consensus.combine(i, consensus.weight_terms(row), lay.flat(*vals[i]),
+                                 {j: lay.flat(*v) for j, v in rec.items()}, lay)
+        om_f, q_f = lay.arrays(flat)
+        assert all(type(x) is float for x in flat) and len(flat) == s * s + s == lay.size
         assert om_f.tobytes() == om.tobytes() and q_f.tobytes() == q.tobytes(), trial
         assert np.array_equal(om_f, om_f.T)
 
 
-def test_flat_combine_refuses_a_pair_of_another_size(rng):
+def test_flat_combine_symmetrizes_every_matrix_of_a_layout(rng):
+    # two matrices and vectors in between (the hybrid rule's value): each matrix as combine_pair has it
+    s, m = 3, 5
+    lay = Layout((MATRIX, s), (VECTOR, s), (MATRIX, s), (VECTOR, s), (VECTOR, m))
+    row = np.array([0.5, 0.3, 0.2])
+    vals = {j: (rng.standard_normal((s, s)), rng.standard_normal(s), rng.standard_normal((s, s)),
+                rng.standard_normal(s), rng.random(m)) for j in range(3)}
+    out = lay.arrays(consensus.combine(0, consensus.weight_terms(row), lay.flat(*vals[0]),
+                                       {j: lay.flat(*vals[j]) for j in (1, 2)}, lay))
+    for a, b in ((0, 1), (2, 3)):
+        om, q = combine_pair(0, row, vals[0][a:b + 1], {j: vals[j][a:b + 1] for j in (1, 2)})
+        assert out[a].tobytes() == om.tobytes() and out[b].tobytes() == q.tobytes()
+    assert out[4].tobytes() == (0.5 * vals[0][4] + 0.3 * vals[1][4] + 0.2 * vals[2][4]).tobytes()
+
+
+def test_flat_combine_refuses_a_value_of_another_size(rng):
     terms = [(0, 0.5), (1, 0.5)]
-    own = consensus.to_flat(random_spd(rng, 2), rng.standard_normal(2))
-    for other in (consensus.to_flat(random_spd(rng, 3), rng.standard_normal(3)), own[:-1]):
+    own = pair_layout(2).flat(random_spd(rng, 2), rng.standard_normal(2))
+    for other in (pair_layout(3).flat(random_spd(rng, 3), rng.standard_normal(3)), own[:-1]):
         with pytest.raises(ValueError):
-            consensus.combine_flat(0, terms, own, {1: other}, 2)
+            consensus.combine(0, terms, own, {1: other}, pair_layout(2))
 
 
 def test_flat_form_is_omega_by_rows_then_q(rng):
     om, q = random_spd(rng, 3), rng.standard_normal(3)
-    flat = consensus.to_flat(om, q)
+    flat = pair_layout(3).flat(om, q)
     assert flat == tuple(om[0]) + tuple(om[1]) + tuple(om[2]) + tuple(q)
-    om2, q2 = consensus.from_flat(flat, 3)
+    om2, q2 = pair_layout(3).arrays(flat)
     assert om2.tobytes() == om.tobytes() and q2.tobytes() == q.tobytes() and om2.flags.writeable
 
 

@@ -71,7 +71,7 @@ def test_robot_does_not_wait_for_a_neighbour_whose_token_vanished():
     r.on_liveliness(keys.alive("robot", 2), True, 0.0)
     out = r.on_message(keys.measurement(1), _meas(0, 1, s), 0.0)
     assert {k for k, _ in out} == {keys.link(1, 0), keys.link(1, 2)}
-    c = Consensus(0, 0, 0, 0, 1, np.eye(4), np.zeros(4))
+    c = Consensus.of_arrays(0, 0, 0, 0, 1, np.eye(4), np.zeros(4))
     assert r.on_message(keys.link(0, 1), c, 0.0) == []  # still waiting for robot 2
     out = r.on_liveliness(keys.alive("robot", 2), False, 0.0)
     assert r.l == 1 and out  # the round went ahead without it

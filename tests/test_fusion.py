@@ -4,9 +4,10 @@ the hybrid rule's one-step information for ACCG/TCCG."""
 import numpy as np
 import pytest
 
-from common.maths import dynamics, fusion, graphs, kalman, metrics
+from common.maths import consensus, dynamics, fusion, graphs, kalman, metrics, rules
 from common.maths.centralized import CentralizedFilter
 from tests.conftest import random_connected_graph
+from tests import reference
 
 S = 4
 X0 = np.array([10.0, 0.0, np.pi / 2, 2.0])
@@ -125,6 +126,35 @@ def test_measurement_information_and_zero_without_measurement():
     np.testing.assert_allclose(Pb, Pu, rtol=1e-10)
 
 
+def combine_hybrid(i, weights_row, own, received):
+    """The hybrid rule's round (rules.HybridRule.combine, on flat values, what the robots run) on arrays."""
+    rule = rules.HybridRule(S, len(own[4]), H)
+    out = rule.combine(i, consensus.weight_terms(weights_row), rule.layout.flat(*own),
+                       {j: rule.layout.flat(*r) for j, r in received.items()})
+    return tuple(rule.layout.arrays(out))
+
+
+def test_hybrid_rule_round_is_the_array_form_bit_for_bit():
+    rng = np.random.default_rng(9)
+    for trial in range(100):
+        n = int(rng.integers(2, 8))
+        adj = random_connected_graph(rng, n, 0.5)
+        W = graphs.metropolis_weights(adj)
+        i = int(rng.integers(n))
+        vals = {}
+        for j in range(n):
+            M = rng.normal(size=(S, S))
+            sensed = bool(rng.random() < 0.6)
+            d_om, d_q = fusion.measurement_information(rng.normal(size=S) if sensed else None, H, R0)
+            vals[j] = (M @ M.T + np.eye(S), rng.normal(size=S), d_om, d_q, rng.random(n) * sensed)
+        rec = {j: vals[j] for j in graphs.neighbours(adj, i) if rng.random() < 0.8}
+        got, want = combine_hybrid(i, W[i], vals[i], rec), reference.combine_hybrid(i, W[i], vals[i], rec)
+        for a, b in zip(got[:4], want[:4]):
+            assert a.tobytes() == b.tobytes(), trial
+        # the indicator: equal (the array form sums from 0.0, so a -0.0 may come out as 0.0 there)
+        assert np.array_equal(got[4], want[4]), trial
+
+
 def test_combine_hybrid_matches_matrix_form_and_indicator_tracks_lost_messages():
     rng = np.random.default_rng(5)
     n, L = 5, 4
@@ -149,7 +179,7 @@ def test_combine_hybrid_matches_matrix_form_and_indicator_tracks_lost_messages()
                 if (l, j, i) in lost:  # its weight moves onto the diagonal
                     E[i, i] += E[i, j]
                     E[i, j] = 0.0
-            new.append(fusion.combine_hybrid(i, W[i], state[i], rec))
+            new.append(combine_hybrid(i, W[i], state[i], rec))
         state = new
         effective.append(E)
     prod = np.eye(n)
@@ -167,7 +197,7 @@ def test_combine_hybrid_matches_matrix_form_and_indicator_tracks_lost_messages()
     # without losses the per-tracker steps equal the matrix form
     state = list(vals)
     for _ in range(L):
-        state = [fusion.combine_hybrid(i, W[i], state[i], {j: state[j] for j in graphs.neighbours(adj, i)})
+        state = [combine_hybrid(i, W[i], state[i], {j: state[j] for j in graphs.neighbours(adj, i)})
                  for i in range(n)]
     for i in range(n):
         for m in range(4):
@@ -334,18 +364,18 @@ def test_robot_drops_consensus_messages_of_the_other_rule():
 
     s = config.load("paper-n5", {"team": {"fusion": "hybrid"}})
     r = RobotNode(1, s)
-    paper_msg = Consensus(0, 0, 0, 0, 1, np.eye(S), np.zeros(S))
+    paper_msg = Consensus.of_arrays(0, 0, 0, 0, 1, np.eye(S), np.zeros(S))
     assert r.on_message("x", paper_msg, 0.0) == [] and r.stats["wrong_rule"] == 1
-    short = Consensus(0, 0, 0, 0, 1, np.eye(S), np.zeros(S), 0.0, np.eye(S), np.zeros(S), np.zeros(3))
+    short = Consensus.of_arrays(0, 0, 0, 0, 1, np.eye(S), np.zeros(S), 0.0, np.eye(S), np.zeros(S), np.zeros(3))
     assert r.on_message("x", short, 0.0) == [] and r.stats["wrong_rule"] == 2
     p = RobotNode(1, config.load("paper-n5"))
-    hybrid_msg = Consensus(0, 0, 0, 0, 1, np.eye(S), np.zeros(S), 0.0, np.eye(S), np.zeros(S), np.zeros(5))
+    hybrid_msg = Consensus.of_arrays(0, 0, 0, 0, 1, np.eye(S), np.zeros(S), 0.0, np.eye(S), np.zeros(S), np.zeros(5))
     assert p.on_message("x", hybrid_msg, 0.0) == [] and p.stats["wrong_rule"] == 1
     # a pair of another state size (the codec only checks a message against itself): dropped too
     for s in (S - 1, S + 1):
-        other = Consensus(0, 0, 0, 0, 1, 2 * np.eye(s), np.ones(s))
+        other = Consensus.of_arrays(0, 0, 0, 0, 1, 2 * np.eye(s), np.ones(s))
         assert p.on_message("x", other, 0.0) == []
-        wide = Consensus(0, 0, 0, 0, 1, 2 * np.eye(s), np.ones(s), 0.0, np.eye(s), np.zeros(s), np.zeros(5))
+        wide = Consensus.of_arrays(0, 0, 0, 0, 1, 2 * np.eye(s), np.ones(s), 0.0, np.eye(s), np.zeros(s), np.zeros(5))
         assert r.on_message("x", wide, 0.0) == []
     assert p.stats["wrong_rule"] == 3 and r.stats["wrong_rule"] == 4
 

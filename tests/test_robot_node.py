@@ -19,7 +19,7 @@ def measurement(k, robot, plan_ver=-1, s=None):
 
 
 def cons(node, sender, l, k=0, ver=0, receiver=None):
-    return Consensus(ver, k, l, sender, node.id if receiver is None else receiver, np.eye(4), np.zeros(4))
+    return Consensus.of_arrays(ver, k, l, sender, node.id if receiver is None else receiver, np.eye(4), np.zeros(4))
 
 
 def test_robot_sends_only_to_neighbours_and_drops_non_neighbours():
@@ -58,7 +58,7 @@ def test_deadline_uses_own_value_for_a_missing_neighbour():
     node = RobotNode(1, realtime(L=1))
     node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
     om0 = node.information()[0].copy()
-    node.on_message(KEYS.link(0, 1), Consensus(0, 0, 0, 0, 1, 2 * np.eye(4), np.ones(4)), 0.01)
+    node.on_message(KEYS.link(0, 1), Consensus.of_arrays(0, 0, 0, 0, 1, 2 * np.eye(4), np.ones(4)), 0.01)
     assert node.on_tick(0.02) == []  # before the deadline nothing happens
     out = node.on_tick(0.06)
     hb = [m for _, m in out if isinstance(m, Heartbeat)][0]
@@ -78,20 +78,17 @@ def test_plan_activates_at_its_epoch_and_lockstep_waits_for_it():
     # epoch 0 needs plan 0 only
     out = node.on_message(KEYS.measurement(0), measurement(0, 0, plan_ver=0), 0.0)
     assert [k for k, _ in out] == [KEYS.link(0, 1)]
-    node.on_message(KEYS.link(1, 0), Consensus(0, 0, 0, 1, 0, np.eye(4), np.zeros(4)), 0.0)
+    node.on_message(KEYS.link(1, 0), Consensus.of_arrays(0, 0, 0, 1, 0, np.eye(4), np.zeros(4)), 0.0)
     # epoch 1 requires plan 1: the robot waits until it has it
     assert node.on_message(KEYS.measurement(0), measurement(1, 0, plan_ver=1), 0.0) == []
     out = node.on_message(KEYS.plan, plan, 0.0)
     assert node.plan.ver == 1 and sorted(k for k, _ in out) == [KEYS.link(0, 1), KEYS.link(0, 2)]
 
 
-def test_flat_fields_are_handled_as_the_message_they_come_from():
-    """on_consensus_flat (the Zenoh hot path) and on_message(Consensus) agree step by step,
-    on good, early, stale, misaddressed and odd-sized values alike."""
+def test_rounds_through_the_codec_are_handled_as_the_messages_sent():
+    """A neighbour's round decoded from bytes (the Zenoh path) and the message itself (in
+    memory) lead to the same steps, on good, early, stale, misaddressed and odd-sized values alike."""
     from common.wire import codec
-
-    def fields(m):
-        return codec.decode_flat(codec.encode(m))
 
     a, b = RobotNode(1, realtime(L=2)), RobotNode(1, realtime(L=2))
     rng = np.random.default_rng(3)
@@ -100,21 +97,18 @@ def test_flat_fields_are_handled_as_the_message_they_come_from():
         for l in range(2):
             for sender in (3, 0, 2):  # 3 is no neighbour of 1 on the line
                 om = np.eye(4) * (1 + rng.random())
-                steps.append(("cons", Consensus(0, k, l, sender, 1, om, rng.standard_normal(4), 0.5)))
-        steps.append(("cons", Consensus(0, k, 0, 0, 2, np.eye(4), np.zeros(4))))  # not for robot 1
-        steps.append(("cons", Consensus(0, k, 1, 2, 1, np.eye(3), np.zeros(3))))  # another state size
-        steps.append(("cons", Consensus(1, k, 1, 0, 1, np.eye(4), np.zeros(4))))  # another plan version
+                steps.append(("cons", Consensus.of_arrays(0, k, l, sender, 1, om, rng.standard_normal(4), 0.5)))
+        steps.append(("cons", Consensus.of_arrays(0, k, 0, 0, 2, np.eye(4), np.zeros(4))))  # not for robot 1
+        steps.append(("cons", Consensus.of_arrays(0, k, 1, 2, 1, np.eye(3), np.zeros(3))))  # another state size
+        steps.append(("cons", Consensus.of_arrays(1, k, 1, 0, 1, np.eye(4), np.zeros(4))))  # another plan version
         steps.append(("meas", measurement(k + 1, 1)))
     for kind, m in steps:
-        if kind == "meas":
-            out_a, out_b = a.on_message(KEYS.measurement(1), m, 0.0), b.on_message(KEYS.measurement(1), m, 0.0)
-        else:
-            out_a = a.on_message(KEYS.link(m.sender, 1), m, 0.0)
-            out_b = b.on_consensus_flat(fields(m), 0.0)
+        key = KEYS.measurement(1) if kind == "meas" else KEYS.link(m.sender, 1)
+        out_a, out_b = a.on_message(key, m, 0.0), b.on_message(key, codec.decode(codec.encode(m)), 0.0)
         assert [(key, codec.encode(x)) for key, x in out_a] == [(key, codec.encode(x)) for key, x in out_b]
     assert a.stats == b.stats
     assert a.stats["wrong_receiver"] == 3 and a.stats["wrong_rule"] == 3 and a.stats["non_neighbour"] > 0
     assert a.x.tobytes() == b.x.tobytes() and a.P.tobytes() == b.P.tobytes()
     hybrid = RobotNode(1, config.load(overrides={"team": {"n": 4, "L": 2, "fusion": "hybrid"}}))
-    assert hybrid.on_consensus_flat(fields(cons(hybrid, 0, 0)), 0.0) == []
+    assert hybrid.on_message(KEYS.link(0, 1), codec.decode(codec.encode(cons(hybrid, 0, 0))), 0.0) == []
     assert hybrid.stats["wrong_rule"] == 1

@@ -127,24 +127,26 @@ def test_distributed_team_equals_matrix_form_filter_on_the_same_measurements():
 
 
 def test_codec_roundtrip_bus_gives_the_same_run(monkeypatch):
-    """Through the codec the robots get their neighbours' rounds as fields (codec.decode_flat,
-    RobotNode.on_consensus_flat), as over Zenoh; in memory as messages: the same run."""
+    """Through the codec the robots get their neighbours' rounds decoded from bytes, as over
+    Zenoh; in memory as the very objects sent: the same run."""
     from common.wire.messages import Consensus
     from common.transport.base import InMemoryBus
     from robot_agent.node import RobotNode
 
     s = scenario(time={"T": 40}, deterioration={"every": 15})
     a = run_in_memory(s)
-    sent, flat = [], []
-    publish, on_flat = InMemoryBus._publish, RobotNode.on_consensus_flat
+    sent, got = [], []
+    publish, on_message = InMemoryBus._publish, RobotNode.on_message
     monkeypatch.setattr(InMemoryBus, "_publish", lambda bus, key, msg: (
-        sent.append(msg.sender) if type(msg) is Consensus else None, publish(bus, key, msg))[1])
-    monkeypatch.setattr(RobotNode, "on_consensus_flat", lambda node, fields, now: (
-        flat.append(fields[3]), on_flat(node, fields, now))[1])
+        sent.append(msg) if type(msg) is Consensus else None, publish(bus, key, msg))[1])
+    monkeypatch.setattr(RobotNode, "on_message", lambda node, key, msg, now: (
+        got.append(msg) if type(msg) is Consensus else None, on_message(node, key, msg, now))[1])
     b = run_in_memory(s, roundtrip=True)
     assert np.array_equal(a.db.estimates(), b.db.estimates())
     assert [p["ver"] for p in a.db.plans()] == [p["ver"] for p in b.db.plans()] and len(b.db.plans()) > 1
-    assert len(sent) > 1000 and sorted(flat) == sorted(sent)  # every consensus message went the flat way
+    # every consensus message reached its robot decoded from bytes, never as the object sent
+    assert len(sent) > 1000 and sorted(m.sender for m in got) == sorted(m.sender for m in sent)
+    assert not {id(m) for m in got} & {id(m) for m in sent}  # both lists hold theirs: no id reused
     for r in b.robots:
         assert r.stats["wrong_rule"] == r.stats["wrong_receiver"] == r.stats["non_neighbour"] == 0
 

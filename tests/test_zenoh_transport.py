@@ -104,7 +104,7 @@ def settle_subscription(a: ZenohTransport, b: ZenohTransport, key_b: str, got: l
 # --- pure checks --------------------------------------------------------------------------------
 def test_check_key_matches_layout():
     k = Keys("rt")
-    cons = Consensus(plan_ver=0, k=1, l=0, sender=2, receiver=3, omega=np.eye(2), q=np.zeros(2))
+    cons = Consensus.of_arrays(plan_ver=0, k=1, l=0, sender=2, receiver=3, omega=np.eye(2), q=np.zeros(2))
     check_key(k.link(2, 3), cons)
     with pytest.raises(codec.DecodeError, match="sender"):
         check_key(k.link(1, 3), cons)
@@ -175,7 +175,7 @@ def test_every_message_type_round_trips(pair):
     got.clear()
     b.subscribe(keys.links_to(1), lambda k, m: got.append((k, m)))
     settle_subscription(a, b, "raw/probe", got)
-    cons = Consensus(plan_ver=0, k=3, l=1, sender=0, receiver=1, omega=np.eye(4), q=np.ones(4))
+    cons = Consensus.of_arrays(plan_ver=0, k=3, l=1, sender=0, receiver=1, omega=np.eye(4), q=np.ones(4))
     a.publish(keys.link(0, 1), cons)
     assert poll_until([b], lambda: any(k == keys.link(0, 1) for k, _ in got))
     assert codec.messages_equal([m for k, m in got if k == keys.link(0, 1)][0], cons)
@@ -190,7 +190,7 @@ def test_malformed_bytes_are_counted_not_fatal(pair):
     for name, data in sorted(MALFORMED.items()):
         a.publish_raw(keys.link(0, 1), data)
     a.publish(keys.plan, EpochAck(k=1, plan_ver=0))  # valid message, wrong key
-    a.publish(keys.link(0, 1), Consensus(plan_ver=0, k=1, l=0, sender=2, receiver=1,
+    a.publish(keys.link(0, 1), Consensus.of_arrays(plan_ver=0, k=1, l=0, sender=2, receiver=1,
                                          omega=np.eye(2), q=np.zeros(2)))  # spoofed sender
     a.publish(keys.ack, EpochAck(k=9, plan_ver=1))  # and a good one afterwards
     expected = len(MALFORMED) + 2
@@ -383,7 +383,7 @@ def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
         b.subscribe("rt/link/*/3", lambda k, m: hot.append(m), hot=True)
         b.subscribe("rt/plan", lambda k, m: cold.append(m))
         assert b._channel is not None
-        probe = Consensus(plan_ver=0, k=0, l=0, sender=2, receiver=3, omega=np.eye(2), q=np.zeros(2))
+        probe = Consensus.of_arrays(plan_ver=0, k=0, l=0, sender=2, receiver=3, omega=np.eye(2), q=np.zeros(2))
         deadline = time.monotonic() + 5
         while not hot and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
             a.publish("rt/link/2/3", probe)
@@ -392,7 +392,7 @@ def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
         time.sleep(0.1)
         b.poll(0.0)
         hot.clear()
-        msgs = [Consensus(plan_ver=0, k=1, l=l, sender=2, receiver=3, omega=np.eye(2) * l, q=np.full(2, float(l)))
+        msgs = [Consensus.of_arrays(plan_ver=0, k=1, l=l, sender=2, receiver=3, omega=np.eye(2) * l, q=np.full(2, float(l)))
                 for l in range(50)]
         for m in msgs:
             a.publish("rt/link/2/3", m)
@@ -417,41 +417,38 @@ def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
         assert b.stats.malformed == 2 and len(hot) == 50
 
 
-def test_channel_hands_paper_rule_rounds_to_the_flat_handler(router):
-    """With a flat handler, a paper-rule Consensus on the hot key arrives as its fields; a
-    hybrid one, or any message while link emulation is on, as a message; one that does not fit
-    its key, or is malformed, is counted and dropped as on the message path."""
+def test_channel_hands_both_rules_rounds_to_the_handler_as_messages(router):
+    """On the hot key a Consensus of either rule arrives as the message sent, bit for bit, with
+    or without link emulation; one that does not fit its key, or is malformed, is counted and
+    dropped as on the callback path."""
     opts = ZenohOptions(connect=(router,))
     with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
-        msgs, fields = [], []
-        b.subscribe("rt/link/*/3", lambda k, m: msgs.append(m), hot=True, flat=lambda k, f: fields.append((k, f)))
-        probe = Consensus(0, 0, 0, 2, 3, np.eye(2), np.zeros(2))
+        msgs = []
+        b.subscribe("rt/link/*/3", lambda k, m: msgs.append((k, m)), hot=True)
+        probe = Consensus.of_arrays(0, 0, 0, 2, 3, np.eye(2), np.zeros(2))
         deadline = time.monotonic() + 5
-        while not fields and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
+        while not msgs and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
             a.publish("rt/link/2/3", probe)
             b.poll(0.05)
-        assert fields, "hot subscription never became live"
+        assert msgs, "hot subscription never became live"
         drain_quiet(b)
-        fields.clear()
-        rounds = [Consensus(4, 7, l, 2, 3, np.eye(2) * (l + 1), np.full(2, float(l)), 0.25) for l in range(5)]
-        for m in rounds:
+        msgs.clear()
+        rounds = [Consensus.of_arrays(4, 7, l, 2, 3, np.eye(2) * (l + 1), np.full(2, float(l)), 0.25) for l in range(5)]
+        hybrid = Consensus.of_arrays(4, 7, 0, 2, 3, np.eye(2), np.zeros(2), 0.0, np.eye(2), np.ones(2), np.ones(4))
+        for m in [*rounds, hybrid]:
             a.publish("rt/link/2/3", m)
-        hybrid = Consensus(4, 7, 0, 2, 3, np.eye(2), np.zeros(2), 0.0, np.eye(2), np.ones(2), np.ones(4))
-        a.publish("rt/link/2/3", hybrid)
-        a.publish_raw("rt/link/2/3", codec.encode(Consensus(4, 7, 0, 5, 3, np.eye(2), np.zeros(2))))  # 5 on 2->3
+        a.publish_raw("rt/link/2/3", codec.encode(Consensus.of_arrays(4, 7, 0, 5, 3, np.eye(2), np.zeros(2))))  # 5 on 2->3
         a.publish_raw("rt/link/2/3", b"\xc1 not msgpack")
-        assert poll_until([b], lambda: len(fields) == 5 and len(msgs) == 1 and b.stats.malformed == 2)
-        assert [k for k, _ in fields] == ["rt/link/2/3"] * 5
-        assert [f[:6] for _, f in fields] == [(4, 7, l, 2, 3, 0.25) for l in range(5)]
-        assert [f[6] for _, f in fields] == [m.info for m in rounds]
-        assert codec.messages_equal(msgs[0], hybrid)
+        assert poll_until([b], lambda: len(msgs) == 6 and b.stats.malformed == 2)
+        assert [k for k, _ in msgs] == ["rt/link/2/3"] * 6
+        assert all(type(m) is Consensus and codec.messages_equal(m, sent) for (_, m), sent in zip(msgs, [*rounds, hybrid]))
         reasons = [r for _, r in b.malformed_log]
         assert any("sender=5 does not match key" in r for r in reasons) and any("not msgpack" in r for r in reasons)
-        # link emulation decides on messages: then every round goes the message way
+        # link emulation decides on the same messages
         b.link = type("Perfect", (), {"decide": staticmethod(lambda key, msg: 0.0)})()
         a.publish("rt/link/2/3", rounds[0])
-        assert poll_until([b], lambda: len(msgs) == 2)
-        assert len(fields) == 5 and codec.messages_equal(msgs[1], rounds[0])
+        assert poll_until([b], lambda: len(msgs) == 7)
+        assert codec.messages_equal(msgs[6][1], rounds[0])
 
 
 def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(router):
@@ -464,7 +461,7 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         hot, cold = [], []
         b.subscribe("rt/link/*/3", lambda k, m: hot.append(m.l), hot=True)
         b.subscribe("rt/plan", lambda k, m: cold.append(m))
-        probe = Consensus(0, 0, 0, 2, 3, np.eye(2), np.zeros(2))
+        probe = Consensus.of_arrays(0, 0, 0, 2, 3, np.eye(2), np.zeros(2))
         deadline = time.monotonic() + 5
         while not hot and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
             a.publish("rt/link/2/3", probe)
@@ -478,7 +475,7 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         hot.clear()
         cold.clear()
         for l in range(40):
-            a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
+            a.publish("rt/link/2/3", Consensus.of_arrays(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
         time.sleep(0.2)  # all forty are in the channel
         t0 = time.monotonic()
         calls = []
@@ -488,7 +485,7 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         assert hot == list(range(40)) and sum(calls) == 40 and len(calls) <= 3
         assert time.monotonic() - t0 < 1.0  # about _TICK; far below the timeout on a loaded box
         for l in range(40, 45):
-            a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
+            a.publish("rt/link/2/3", Consensus.of_arrays(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
         a.publish("rt/plan", Plan(ver=2, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2)))
         assert poll_until([b], lambda: len(cold) == 1 and len(hot) == 45)
         assert hot == list(range(45))
@@ -498,7 +495,7 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         def stream() -> None:
             l = 100
             while not stop.is_set():
-                a.publish("rt/link/2/3", Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
+                a.publish("rt/link/2/3", Consensus.of_arrays(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
                 l += 1
                 time.sleep(0.003)  # _STAY_MAX of them take about a second
 
@@ -632,7 +629,7 @@ def test_channel_poll_zero_drains_what_the_channel_holds():
         def to_bytes(self):
             return self.data
 
-    good = [codec.encode(Consensus(0, 1, l, 2, 3, np.eye(2), np.zeros(2))) for l in range(3)]
+    good = [codec.encode(Consensus.of_arrays(0, 1, l, 2, 3, np.eye(2), np.zeros(2))) for l in range(3)]
     t._channel = _Held([_Sample(t._wake_key, b""), _Sample("rt/link/2/3", good[0]),
                         _Sample("rt/link/2/3", b"\xc1"), _Sample("rt/link/2/3", good[1]),
                         _Sample("rt/link/2/3", good[2])])

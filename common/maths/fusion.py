@@ -79,8 +79,6 @@ Pure functions over numpy arrays: no transport, no clock, no random state.
 
 from __future__ import annotations
 
-from typing import Mapping
-
 import numpy as np
 
 from common.maths import consensus, dynamics, kalman
@@ -174,36 +172,6 @@ def hybrid_posterior(prior: tuple[np.ndarray, np.ndarray], meas: tuple[np.ndarra
     """
     omega = prior[0] + w * meas[0]
     return 0.5 * (omega + omega.T), prior[1] + w * meas[1]
-
-
-def combine_hybrid(i: int, weights_row: np.ndarray, own: tuple, received: Mapping[int, tuple]) -> tuple:
-    """One tracker's consensus step on every hybrid quantity (eqs. 7-8 applied to each).
-
-    Parameters
-    ----------
-    own : (Omega^p, q^p, dOmega, dq, indicator)
-        Shapes (s, s), (s,), (s, s), (s,), (n,).
-    received : {j: tuple of the same five}
-        A neighbour missing at a deadline is replaced by ``own`` for *all* five, so the
-        indicator keeps track of the weights actually used.
-
-    Uses :func:`common.maths.consensus.combine` for every pair, so the summation order (and the bits)
-    are those of the paper's rule.
-    """
-    prior = consensus.combine(i, weights_row, (own[0], own[1]),
-                              {j: (r[0], r[1]) for j, r in received.items()})
-    meas = consensus.combine(i, weights_row, (own[2], own[3]),
-                             {j: (r[2], r[3]) for j, r in received.items()})
-    ind = _combine_vector(i, weights_row, own[4], {j: r[4] for j, r in received.items()})
-    return prior[0], prior[1], meas[0], meas[1], ind
-
-
-def _combine_vector(i: int, weights_row: np.ndarray, own: np.ndarray,
-                    received: Mapping[int, np.ndarray]) -> np.ndarray:
-    out = np.zeros_like(own)
-    for j in np.flatnonzero(weights_row).tolist():
-        out += weights_row[j] * (own if j == i else received.get(j, own))
-    return out
 
 
 def design_information(prior_omega: np.ndarray, d_omega: np.ndarray, w: float) -> np.ndarray:

@@ -43,10 +43,8 @@ Outgoing = list[tuple[str, Any]]
 class Transport(Protocol):
     def publish(self, key: str, msg: Any) -> None: ...
 
-    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
-                  flat: Callable[[str, tuple], None] | None = None) -> None:
-        """``hot``: the node's busiest key. ``flat``: a transport may hand that key's paper-rule
-        Consensus messages to it as their fields (``codec.decode_flat``) instead of to ``handler``."""
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
+        """``hot``: the node's busiest key (a transport may serve it on a faster path)."""
 
     def declare_liveliness(self, key: str) -> None: ...
 
@@ -80,11 +78,7 @@ class NodeHost:
         self.transport = transport
         hot = node.hot_subscription() if hasattr(node, "hot_subscription") else None
         for keyexpr in node.subscriptions():
-            if keyexpr == hot:
-                flat = self._deliver_flat if hasattr(node, "on_consensus_flat") else None
-                transport.subscribe(keyexpr, self._deliver, hot=True, flat=flat)
-            else:
-                transport.subscribe(keyexpr, self._deliver)
+            transport.subscribe(keyexpr, self._deliver, hot=keyexpr == hot)
         if watch is None and hasattr(node, "liveliness_watch"):
             watch = node.liveliness_watch()  # the tokens a node wants to follow (teammates' deaths)
         if watch is not None and hasattr(node, "on_liveliness"):
@@ -98,9 +92,6 @@ class NodeHost:
 
     def _deliver(self, key: str, msg: Any) -> None:
         self._publish_all(self.node.on_message(key, msg, self.transport.now()))
-
-    def _deliver_flat(self, key: str, fields: tuple) -> None:
-        self._publish_all(self.node.on_consensus_flat(fields, self.transport.now()))  # type: ignore[attr-defined]
 
     def _liveliness(self, key: str, alive: bool) -> None:
         self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
@@ -129,14 +120,12 @@ class InMemoryBus:
 
     Deliveries are queued in one FIFO in publish order and dispatched by :meth:`run_until_idle`
     (or any endpoint's ``poll``). With ``roundtrip=True`` every message goes through the wire
-    codec on the way, which proves it is encodable and costs about as much as a real network;
-    a subscription with a ``flat`` handler then gets a paper-rule Consensus as its fields
-    (``codec.decode_flat``), as the Zenoh transport's hot channel delivers it.
+    codec on the way, which proves it is encodable and costs about as much as a real network.
     """
 
     def __init__(self, roundtrip: bool = False):
-        self._subs: list[tuple[str, Handler, Callable[[str, tuple], None] | None]] = []
-        self._route_cache: dict[str, list[tuple[Handler, Callable[[str, tuple], None] | None]]] = {}
+        self._subs: list[tuple[str, Handler]] = []
+        self._route_cache: dict[str, list[Handler]] = {}
         self._live_watch: list[tuple[str, LivelinessHandler]] = []
         self._alive: set[str] = set()
         self._queue: collections.deque = collections.deque()
@@ -151,32 +140,22 @@ class InMemoryBus:
     def endpoint(self) -> "InMemoryTransport":
         return InMemoryTransport(self)
 
-    def _handlers(self, key: str) -> list[tuple[Handler, Callable[[str, tuple], None] | None]]:
+    def _handlers(self, key: str) -> list[Handler]:
         handlers = self._route_cache.get(key)
         if handlers is None:
-            handlers = [(h, flat) for keyexpr, h, flat in self._subs if key_matches(keyexpr, key)]
+            handlers = [h for keyexpr, h in self._subs if key_matches(keyexpr, key)]
             self._route_cache[key] = handlers
         return handlers
 
     def _publish(self, key: str, msg: Any) -> None:
         self.stats.published += 1
         handlers = self._handlers(key)
-        if not self.roundtrip:
-            for handler, _ in handlers:
-                self._queue.append((handler, key, msg))
-            return
-        data = self._codec.encode(msg)
-        decoded = fields = None
-        for handler, flat in handlers:
-            if flat is not None:
-                if fields is None:
-                    fields = self._codec.decode_flat(data)
-                if type(fields) is tuple:
-                    self._queue.append((flat, key, fields))
-                    continue
-            if decoded is None:
-                decoded = self._codec.decode(data)
-            self._queue.append((handler, key, decoded))
+        if self.roundtrip:
+            data = self._codec.encode(msg)
+            if handlers:
+                msg = self._codec.decode(data)
+        for handler in handlers:
+            self._queue.append((handler, key, msg))
 
     def _set_alive(self, key: str, alive: bool) -> None:
         if alive == (key in self._alive):
@@ -214,9 +193,8 @@ class InMemoryTransport:
         if not self.closed:
             self.bus._publish(key, msg)
 
-    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
-                  flat: Callable[[str, tuple], None] | None = None) -> None:
-        entry = (keyexpr, handler, flat)  # flat: used by a roundtrip bus only
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
+        entry = (keyexpr, handler)
         self._subs.append(entry)
         self.bus._subs.append(entry)
         self.bus._route_cache.clear()
@@ -250,7 +228,7 @@ class InMemoryTransport:
             mine = {id(e) for e in self._subs}
             self.bus._subs = [e for e in self.bus._subs if id(e) not in mine]
             self.bus._route_cache.clear()
-            handlers = {id(e[1]) for e in self._subs} | {id(e[2]) for e in self._subs if e[2] is not None}
+            handlers = {id(e[1]) for e in self._subs}
             self.bus._queue = collections.deque(item for item in self.bus._queue if id(item[0]) not in handlers)
             self._subs.clear()
 

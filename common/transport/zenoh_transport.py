@@ -53,7 +53,7 @@ import queue
 import threading
 import time
 import weakref
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
@@ -277,7 +277,6 @@ class ZenohTransport:
         self._channel_wanted = channel
         self._channel: Any = None  # the hot subscription's FIFO handler
         self._channel_handler: Handler | None = None
-        self._channel_flat: Callable[[str, tuple], None] | None = None
         self._wake_key: str | None = None
         self._sleeping = False  # poll is blocked (or about to block) on the channel
         self._tick_due = False  # the ticker ticked since poll began (ends a poll(stay=True))
@@ -316,16 +315,12 @@ class ZenohTransport:
         pub.put(data)
         self.stats.published += 1
 
-    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
-                  flat: Callable[[str, tuple], None] | None = None) -> None:
-        """``flat``, for the hot subscription: called instead of ``handler`` with the fields of
-        a paper-rule Consensus (:func:`codec.decode_flat`), when there is no link emulation."""
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
         wake = wake_key(keyexpr)
         if hot and self._channel_wanted and self._channel is None and wake is not None:
             sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(_CHANNEL_CAPACITY))
             self._subscribers.append(sub)
             self._channel, self._channel_handler, self._wake_key = sub.handler, handler, wake
-            self._channel_flat = flat
             self._ticker = threading.Thread(target=self._tick_loop, name=f"{self.name}-ticker", daemon=True)
             self._ticker.start()
             return
@@ -462,17 +457,14 @@ class ZenohTransport:
         data = sample.payload.to_bytes()
         if not data and key == self._wake_key:
             return 0
-        # a robot's rounds (no link emulation, which decides on messages): a paper-rule
-        # Consensus as its fields, without building a message
-        flat = self._channel_flat if self.link is None else None
-        msg = self._message_of(key, data, None if flat is None else codec.decode_flat)
+        msg = self._message_of(key, data)
         if msg is None:
             return 0
-        if type(msg) is tuple:
+        if self.link is None:  # a robot's rounds in lockstep: straight to the node
             self.stats.delivered += 1
-            flat(key, msg)
+            self._channel_handler(key, msg)
             return 1
-        return self._admit((0, self._channel_handler, key, msg, time.monotonic() if self.link is not None else 0.0))
+        return self._admit((0, self._channel_handler, key, msg, time.monotonic()))
 
     def _enqueue(self, item: tuple) -> None:
         """From a callback thread: queue a message for ``poll`` and wake a ``poll`` blocked on the channel."""
@@ -565,20 +557,11 @@ class ZenohTransport:
         return out
 
     # --- internals ------------------------------------------------------------------------------
-    def _message_of(self, key: str, data: bytes, decode: Callable[[bytes], Any] | None = None) -> Any:
+    def _message_of(self, key: str, data: bytes) -> Any:
         """The message in ``data`` if it is valid and fits ``key``; else None, counted and logged
-        as malformed. Never raises (it runs on zenoh's threads too). ``decode`` defaults to
-        ``codec.decode``; with ``codec.decode_flat``, a paper-rule Consensus that fits its key
-        comes back as its fields."""
+        as malformed. Never raises (it runs on zenoh's threads too)."""
         try:
-            msg = (decode or codec.decode)(data)
-            if type(msg) is tuple:
-                if not self.validate_keys:
-                    return msg
-                rule = _key_rule(key, self.opts.prefix)
-                if rule[0] is Consensus and msg[3] == rule[1][0][1] and msg[4] == rule[1][1][1]:
-                    return msg
-                msg = Consensus(*msg[:5], None, None, msg[5], info=msg[6])  # check_key words what is wrong
+            msg = codec.decode(data)
             if self.validate_keys:
                 check_key(key, msg, self.opts.prefix)
             return msg

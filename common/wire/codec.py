@@ -13,9 +13,9 @@ follow from ``q``: s entries, ``omega`` and ``d_omega`` s x s)::
 
     ["cons", 4, plan_ver, k, l, sender, receiver, omega, q, sent_at, d_omega, d_q, indicator]
 
-which encodes in about a third and decodes in a fifth of the time of the map; the map form of
-a Consensus is still accepted. The pair (omega, q) is written from and read into the flat form
-``Consensus.info`` with one ``struct`` call, without numpy (see ``Consensus``). Scalars are msgpack ints, floats,
+which is smaller and several times faster than the map (BENCHMARKS.md, issue 3); the map form
+of a Consensus is still accepted. The arrays are written from and read into the message's flat
+``value`` with one ``struct`` call, without numpy (see ``Consensus``). Scalars are msgpack ints, floats,
 bools and strings; a float field always travels as a msgpack float64. An array travels as a
 two-element list ``[shape, data]``: ``shape`` a list of positive ints and ``data`` the raw
 little-endian float64 bytes (uint8 0/1 for boolean arrays). So decoding returns the sender's
@@ -48,7 +48,6 @@ from common.wire.messages import (
     Measurement,
     Plan,
     Truth,
-    flat_size_of,
 )
 
 #: 2: Consensus carries the hybrid fusion rule's d_omega, d_q and indicator (nil under the paper's rule)
@@ -178,9 +177,21 @@ def to_wire(msg: Any) -> dict:
     except KeyError:
         raise EncodeError(f"{type(msg).__name__} is not a wire message type") from None
     out: dict[str, Any] = {"t": tag, "v": SCHEMA_VERSION}
+    source = _consensus_fields(msg) if type(msg) is Consensus else msg
     for name, kind, _ in fields:
-        out[name] = _enc_value(getattr(msg, name), kind, name)
+        value = source[name] if type(source) is dict else getattr(source, name)
+        out[name] = _enc_value(value, kind, name)
     return out
+
+
+def _consensus_fields(m: Consensus) -> dict:
+    """A Consensus's wire fields by name: its scalars and its value as arrays (the map form)."""
+    try:
+        arrays = m.arrays()
+    except (TypeError, ValueError) as exc:
+        raise EncodeError(f"field 'value': {exc}") from None
+    return {"plan_ver": m.plan_ver, "k": m.k, "l": m.l, "sender": m.sender, "receiver": m.receiver,
+            "sent_at": m.sent_at, **arrays}
 
 
 def pack(wire: Any) -> bytes:
@@ -188,20 +199,6 @@ def pack(wire: Any) -> bytes:
     return msgpack.packb(wire, use_bin_type=True)
 
 
-
-
-def _f64_bytes(a: Any, name: str, shape: tuple[int, ...] | None) -> bytes:
-    """Raw float64 bytes of an array field of the compact Consensus form. That form carries no
-    shapes, so the shape (None: any 1-d) is checked here, on the way out."""
-    if type(a) is not np.ndarray or a.dtype != _F64:
-        arr = np.asarray(a)
-        if arr.dtype.kind not in "fiu":
-            raise EncodeError(f"field {name!r}: array of dtype {arr.dtype} is not numeric")
-        a = arr.astype(_F64)
-    fits = a.shape == shape if shape is not None else (a.ndim == 1 and a.shape[0] >= 1)
-    if not fits:
-        raise EncodeError(f"field {name!r}: shape {a.shape}, expected {shape or '(m,) with m >= 1'}")
-    return a.tobytes()
 
 
 def _int_field(v: Any, name: str) -> int:
@@ -213,48 +210,46 @@ def _int_field(v: Any, name: str) -> int:
 
 
 @functools.lru_cache(maxsize=64)  # bounded: a flood of odd sizes must not grow it
-def _flat_structs(s: int) -> tuple[struct.Struct, struct.Struct, struct.Struct]:
-    """Little-endian float64 structs of Omega (s * s), q (s) and the flat pair (s * s + s)."""
-    return struct.Struct(f"<{s * s}d"), struct.Struct(f"<{s}d"), struct.Struct(f"<{s * s + s}d")
+def _floats(count: int) -> struct.Struct:
+    """The little-endian float64 struct of ``count`` floats."""
+    return struct.Struct(f"<{count}d")
 
 
-#: the flat pair packed last, ``(info, omega bytes, q bytes)``: a robot sends the same pair to
-#: each of its neighbours, so all but the first of a round's messages reuse the bytes. Holding
-#: the tuple keeps its identity from being reused; one slot replaced whole, so threads may share it.
-_last_packed: tuple = (None, b"", b"")
+#: the value packed last, ``(value, s, wire parts)``: a robot sends the same value to each of its
+#: neighbours, so all but the first of a round's messages reuse the bytes. Holding the tuple keeps
+#: its identity from being reused; one slot replaced whole, so threads may share it.
+_last_packed: tuple = (None, 0, ())
 
 
-def _pack_info(info: Any) -> tuple[bytes, bytes]:
-    """Omega's and q's bytes of a flat pair (``Consensus.info``), checked: a tuple of s * s + s floats."""
+def _pack_value(value: Any, s: Any) -> tuple:
+    """The compact form's five array fields of a Consensus value, checked: (omega, q, d_omega, d_q,
+    indicator) as float64 bytes, the last three None under the paper's rule."""
     global _last_packed
     last = _last_packed
-    if last[0] is info:
-        return last[1], last[2]
-    s = flat_size_of(len(info)) if type(info) is tuple else None
-    if s is None:
-        raise EncodeError(f"field 'info': expected a tuple of s * s + s floats, got {type(info).__name__}"
-                          f" of length {len(info) if hasattr(info, '__len__') else '?'}")
-    if set(map(type, info)) != _FLOAT_ONLY:  # struct would take ints and bools as well
-        raise EncodeError("field 'info': every entry must be a float")
-    om_struct, q_struct, _ = _flat_structs(s)
-    om_b, q_b = om_struct.pack(*info[: s * s]), q_struct.pack(*info[s * s:])
-    _last_packed = (info, om_b, q_b)
-    return om_b, q_b
+    if last[0] is value and last[1] == s:
+        return last[2]
+    if type(s) is not int or s < 1:
+        raise EncodeError(f"field 's': expected an int >= 1, got {s!r}"[:200])
+    pair = s * s + s
+    count = len(value) if type(value) is tuple else -1
+    if count != pair and count <= 2 * pair:
+        raise EncodeError(f"field 'value': expected a tuple of s * s + s floats (or more, hybrid rule) for s = {s}, "
+                          f"got {type(value).__name__} of length {len(value) if hasattr(value, '__len__') else '?'}")
+    if set(map(type, value)) != _FLOAT_ONLY:  # struct would take ints and bools as well
+        raise EncodeError("field 'value': every entry must be a float")
+    b = _floats(count).pack(*value)
+    m, p = 8 * s * s, 8 * pair
+    if count == pair:
+        parts = (b[:m], b[m:], None, None, None)
+    else:
+        parts = (b[:m], b[m:p], b[p:p + m], b[p + m:2 * p], b[2 * p:])
+    _last_packed = (value, s, parts)
+    return parts
 
 
 def _encode_consensus(m: Consensus) -> bytes:
     """The compact form of a Consensus (thousands per second; see the module docstring)."""
-    info = m._info  # noqa: SLF001 - the codec is Consensus's other half
-    if info is not None:
-        # the robots' hot path: the flat pair straight into bytes, no numpy
-        om_b, q_b = _pack_info(info)
-        s = len(q_b) >> 3
-    else:
-        q = m.q
-        s = q.shape[0] if type(q) is np.ndarray and q.ndim == 1 else np.size(q)
-        if s < 1:
-            raise EncodeError("field 'q': empty")
-        om_b, q_b = _f64_bytes(m.omega, "omega", (s, s)), _f64_bytes(q, "q", (s,))
+    om_b, q_b, d_om, d_q, ind = _pack_value(m.value, m.s)
     sa = m.sent_at
     if type(sa) is not float:
         if isinstance(sa, (bool, np.bool_)) or not isinstance(sa, (int, float, np.integer, np.floating)):
@@ -263,13 +258,6 @@ def _encode_consensus(m: Consensus) -> bytes:
             sa = float(sa)
         except OverflowError as exc:
             raise EncodeError(f"field 'sent_at': {exc}") from exc
-    if m.d_omega is None and m.d_q is None and m.indicator is None:
-        d_om = d_q = ind = None
-    elif m.d_omega is None or m.d_q is None or m.indicator is None:
-        raise EncodeError("fields 'd_omega', 'd_q', 'indicator': all three or none")
-    else:
-        d_om, d_q = _f64_bytes(m.d_omega, "d_omega", (s, s)), _f64_bytes(m.d_q, "d_q", (s,))
-        ind = _f64_bytes(m.indicator, "indicator", None)
     pv, k, l, snd, rcv = m.plan_ver, m.k, m.l, m.sender, m.receiver
     if not (type(pv) is int and type(k) is int and type(l) is int and type(snd) is int and type(rcv) is int):
         pv, k, l = _int_field(pv, "plan_ver"), _int_field(k, "k"), _int_field(l, "l")
@@ -458,11 +446,10 @@ _CHECKS: dict[str, Callable[[dict], None]] = {
 }
 
 
-def _decode_consensus(w: list, flat: bool = False) -> Any:
+def _decode_consensus(w: list) -> Consensus:
     """A Consensus from its compact form. Every check of the map form is made here too; the
-    common case takes a few microseconds and no numpy (the pair comes out flat, as
-    ``Consensus.info``), and anything unusual is reworded by the map decoder. ``flat``: a
-    paper-rule message comes back as its fields (see :func:`decode_flat`)."""
+    common case takes a few microseconds and no numpy (the arrays come out as the flat
+    ``value``), and anything unusual is reworded by the map decoder."""
     if len(w) == 13:
         _, v, pv, k, l, snd, rcv, om, q, sa, d_om, d_q, ind = w
         if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
@@ -472,21 +459,18 @@ def _decode_consensus(w: list, flat: bool = False) -> Any:
             nq = len(q)
             s = nq >> 3
             if s >= 1 and nq == 8 * s and len(om) == 8 * s * s:
-                info = _flat_structs(s)[2].unpack(om + q)
-                # the sum of finite floats is finite unless it overflows: then look at each
-                if _isfinite(sum(info)) or all(map(_isfinite, info)):
-                    if d_om is None and d_q is None and ind is None:
-                        if flat:
-                            return pv, k, l, snd, rcv, sa, info
-                        return Consensus(pv, k, l, snd, rcv, None, None, sa, info=info)
-                    if (type(d_om) is bytes and type(d_q) is bytes and type(ind) is bytes
-                            and len(d_om) == 8 * s * s and len(d_q) == nq and len(ind) >= 8 and len(ind) % 8 == 0
-                            and len(ind) > 8 * max(snd, rcv)):
-                        values = np.frombuffer(d_om + d_q + ind, dtype=_F64).copy()
-                        if np.isfinite(values).all():
-                            a, b = s * s, s * s + s
-                            return Consensus(pv, k, l, snd, rcv, None, None, sa, values[:a].reshape(s, s),
-                                             values[a:b], values[b:], info=info)
+                data = None
+                if d_om is None and d_q is None and ind is None:
+                    data = om + q
+                elif (type(d_om) is bytes and type(d_q) is bytes and type(ind) is bytes
+                        and len(d_om) == 8 * s * s and len(d_q) == nq and len(ind) >= 8 and len(ind) % 8 == 0
+                        and len(ind) > 8 * max(snd, rcv)):
+                    data = om + q + d_om + d_q + ind
+                if data is not None:
+                    value = _floats(len(data) >> 3).unpack(data)
+                    # the sum of finite floats is finite unless it overflows: then look at each
+                    if _isfinite(sum(value)) or all(map(_isfinite, value)):
+                        return Consensus(pv, k, l, snd, rcv, s, value, sa)
     return from_wire(_compact_to_map(w))
 
 
@@ -546,23 +530,13 @@ def from_wire(wire: Any) -> Any:
     check = _CHECKS.get(tag)
     if check is not None:
         check(values)
+    if cls is Consensus:
+        return Consensus.of_arrays(**values)
     return cls(**values)
 
 
 def decode(data: bytes) -> Any:
     """The message encoded in ``data``. Raises :class:`DecodeError` (and nothing else) if malformed."""
-    m = decode_flat(data)
-    if type(m) is tuple:
-        return Consensus(m[0], m[1], m[2], m[3], m[4], None, None, m[5], info=m[6])
-    return m
-
-
-def decode_flat(data: bytes) -> Any:
-    """:func:`decode` for a robot's hot subscription: a Consensus of the paper's fusion rule in
-    the compact form comes back as the tuple ``(plan_ver, k, l, sender, receiver, sent_at, info)``
-    of its fields (``info`` the flat pair, as ``Consensus.info``), without building the message;
-    anything else as :func:`decode` returns it. The same checks either way, and the same
-    :class:`DecodeError` for anything malformed."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise DecodeError(f"expected bytes, got {type(data).__name__}")
     try:
@@ -571,7 +545,7 @@ def decode_flat(data: bytes) -> Any:
         raise DecodeError(f"not msgpack: {type(exc).__name__}: {exc}"[:200]) from None
     try:
         if type(w) is list and w and w[0] == "cons":
-            return _decode_consensus(w, flat=True)
+            return _decode_consensus(w)
         return from_wire(w)
     except DecodeError:
         raise
@@ -583,7 +557,8 @@ def messages_equal(a: Any, b: Any) -> bool:
     """Whether two messages are equal field by field, arrays bit for bit (same dtype and shape)."""
     if type(a) is not type(b) or type(a) not in _SCHEMAS:
         return False
-    for name, _, _ in _SCHEMAS[type(a)][1]:
+    names = Consensus.FIELDS if type(a) is Consensus else [name for name, _, _ in _SCHEMAS[type(a)][1]]
+    for name in names:
         x, y = getattr(a, name), getattr(b, name)
         if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
             if not (isinstance(x, np.ndarray) and isinstance(y, np.ndarray)):
@@ -594,6 +569,9 @@ def messages_equal(a: Any, b: Any) -> bool:
             return False
         elif type(x) is float:
             if struct.pack("<d", x) != struct.pack("<d", y):  # bit for bit: NaN == NaN, 0.0 != -0.0
+                return False
+        elif type(x) is tuple and x and set(map(type, x)) == set(map(type, y)) == _FLOAT_ONLY:
+            if len(x) != len(y) or _floats(len(x)).pack(*x) != _floats(len(y)).pack(*y):  # a value, bit for bit
                 return False
         elif x != y:
             return False

@@ -5,13 +5,12 @@ These are the *types*; turning them into bytes and back (with validation) is the
 runs over the in-memory transport (which may pass the objects straight through) and over Zenoh
 (which encodes them).
 
-Arrays are numpy float64 arrays (Consensus may hold its pair as Python floats instead, see
-there). Every message carries a schema version through the codec.
+Arrays are numpy float64 arrays (Consensus holds its value as Python floats, see there). Every
+message carries a schema version through the codec.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,110 +41,82 @@ class Measurement:
     plan_ver: int = -1
 
 
-def flat_size_of(n: int) -> int | None:
-    """The state size s of a flat information pair of ``n = s * s + s`` floats, or None."""
-    s = (math.isqrt(4 * n + 1) - 1) // 2 if n > 0 else 0
-    return s if s >= 1 and s * s + s == n else None
-
-
-def flat_size(n: int) -> int:
-    """:func:`flat_size_of`, raising ValueError for a length that is no flat pair."""
-    s = flat_size_of(n)
-    if s is None:
-        raise ValueError(f"{n} floats are not a flat information pair (s * s + s for some s >= 1)")
-    return s
-
-
-def to_flat(omega: np.ndarray, q: np.ndarray) -> tuple:
-    """The flat form of an information pair: Omega row by row, then q, as Python floats."""
-    return tuple(np.asarray(omega, dtype=np.float64).ravel().tolist()
-                 + np.asarray(q, dtype=np.float64).ravel().tolist())
-
-
-def from_flat(info: tuple, s: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The arrays (Omega (s, s), q (s,)) of a flat pair (fresh, writeable)."""
-    if s is None:
-        s = flat_size(len(info))
-    a = np.array(info, dtype=np.float64)
-    return a[: s * s].reshape(s, s), a[s * s:]
-
-
 class Consensus:
-    """One consensus round's information pair (Omega, q) sent on the link sender -> receiver.
+    """One consensus round's value, sent on the link sender -> receiver.
 
-    ``l`` is the round index of the values carried: Omega_i(l), q_i(l). ``sent_at`` is the
-    sender's clock in seconds (used by link emulation to apply a delay); 0 in lockstep.
+    ``value`` is what the fusion rule combines in round ``l`` (:mod:`common.maths.rules`), flat: a
+    tuple of Python floats, Omega_i(l) (s x s, row by row) and q_i(l) (s), and under the hybrid
+    rule dOmega_i(l), dq_i(l) and the sensed indicator (n entries) after them. ``s`` is the state
+    size. ``sent_at`` is the sender's clock in seconds (link emulation delays from it); 0 in lockstep.
 
-    The pair is held either as arrays (``omega`` (s, s), ``q`` (s,)) or flat, as ``info``: a
-    tuple of s * s + s Python floats, Omega row by row and then q. Either view is built from the
-    other on first use. The robots' rounds work on the flat form (see
-    :func:`common.maths.consensus.combine_flat`), and the codec writes and reads it without numpy:
-    a round's work is a few dozen microseconds of Python that runs right after a process wakes
-    up, when its caches are cold, and there each numpy call on a 4 x 4 array costs 5-15 us
-    (BENCHMARKS.md, issue 3).
+    Flat, because a robot's round runs right after its process wakes up, caches cold, where each
+    numpy call costs more than the whole round in plain Python; the codec packs the tuple with one
+    ``struct`` call (BENCHMARKS.md, issue 3). :meth:`of_arrays` and :meth:`arrays` convert at the
+    edges (tools, tests, the codec's map form).
 
-    Under the hybrid fusion rule (:mod:`common.maths.fusion`) the pair is the *prior* information and
-    the message carries the measurement information ``d_omega``/``d_q`` and the sensed-indicator
-    vector as well (arrays); under the paper's rule those three are None.
-
-    A plain class with slots, not a frozen dataclass like the other messages: it is built
-    thousands of times per second. Treat it as immutable all the same.
+    A plain class with slots, built thousands of times per second: treat it as immutable.
     """
 
-    #: the wire fields, in the codec's order (a dataclass would list them in ``dataclasses.fields``)
-    FIELDS = ("plan_ver", "k", "l", "sender", "receiver", "omega", "q", "sent_at", "d_omega", "d_q", "indicator")
-    __slots__ = ("plan_ver", "k", "l", "sender", "receiver", "sent_at", "d_omega", "d_q", "indicator",
-                 "_omega", "_q", "_info")
+    FIELDS = ("plan_ver", "k", "l", "sender", "receiver", "s", "value", "sent_at")
+    #: the arrays of the value, in its order (the last three only under the hybrid rule)
+    ARRAYS = ("omega", "q", "d_omega", "d_q", "indicator")
+    __slots__ = FIELDS
 
-    def __init__(self, plan_ver: int, k: int, l: int, sender: int, receiver: int,  # noqa: E741
-                 omega: np.ndarray | None = None, q: np.ndarray | None = None, sent_at: float = 0.0,
-                 d_omega: np.ndarray | None = None, d_q: np.ndarray | None = None,
-                 indicator: np.ndarray | None = None, *, info: tuple | None = None):
-        if info is None and (omega is None or q is None):
-            raise TypeError("Consensus needs omega and q, or info")
-        if info is not None and (omega is not None or q is not None):
-            raise TypeError("Consensus takes omega and q, or info, not both (they could disagree)")
+    def __init__(self, plan_ver: int, k: int, l: int, sender: int, receiver: int, s: int,  # noqa: E741
+                 value: tuple, sent_at: float = 0.0):
         self.plan_ver = plan_ver
         self.k = k
         self.l = l
         self.sender = sender
         self.receiver = receiver
+        self.s = s
+        self.value = value
         self.sent_at = sent_at
-        self.d_omega = d_omega
-        self.d_q = d_q
-        self.indicator = indicator
-        self._omega = omega
-        self._q = q
-        self._info = info
 
-    @property
-    def omega(self) -> np.ndarray:
-        if self._omega is None:
-            self._omega, self._q = from_flat(self._info)
-        return self._omega
+    @classmethod
+    def of_arrays(cls, plan_ver: int, k: int, l: int, sender: int, receiver: int,  # noqa: E741
+                  omega, q, sent_at: float = 0.0, d_omega=None, d_q=None, indicator=None) -> "Consensus":
+        """A message from arrays (Omega (s, s), q (s,), and the hybrid rule's three, all or none).
+        Raises ValueError for arrays that do not fit together."""
+        parts = {"omega": omega, "q": q}
+        extra = {"d_omega": d_omega, "d_q": d_q, "indicator": indicator}
+        present = [v is not None for v in extra.values()]
+        if any(present) and not all(present):
+            raise ValueError("fields 'd_omega', 'd_q', 'indicator': all three or none")
+        if all(present):
+            parts.update(extra)
+        arrays = {}
+        for name, a in parts.items():
+            arr = np.asarray(a)
+            if arr.dtype.kind not in "fiu":
+                raise ValueError(f"field {name!r}: array of dtype {arr.dtype} is not numeric")
+            arrays[name] = arr.astype(np.float64)
+        s = arrays["q"].shape[0] if arrays["q"].ndim == 1 else 0
+        for name, arr in arrays.items():
+            want = (s, s) if name in ("omega", "d_omega") else (s,) if name != "indicator" else None
+            fits = arr.shape == want if want is not None else arr.ndim == 1 and arr.shape[0] >= 1
+            if s < 1 or not fits:
+                raise ValueError(f"field {name!r}: shape {arr.shape} does not fit q of shape {np.shape(q)}")
+        value = []
+        for arr in arrays.values():
+            value += arr.ravel().tolist()
+        return cls(plan_ver, k, l, sender, receiver, s, tuple(value), sent_at)
 
-    @property
-    def q(self) -> np.ndarray:
-        if self._q is None:
-            self._omega, self._q = from_flat(self._info)
-        return self._q
-
-    @property
-    def info(self) -> tuple:
-        """The pair flat: Omega row by row, then q, as Python floats."""
-        if self._info is None:
-            self._info = to_flat(self._omega, self._q)
-        return self._info
-
-    @property
-    def has_info(self) -> bool:
-        """Whether the flat form is at hand (the codec then writes it without numpy)."""
-        return self._info is not None
+    def arrays(self) -> dict:
+        """The value as fresh arrays by name (:attr:`ARRAYS`; the hybrid ones None under the paper's rule)."""
+        s = self.s
+        a = np.array(self.value, dtype=np.float64)
+        b = s * s + s
+        out = {"omega": a[: s * s].reshape(s, s), "q": a[s * s:b], "d_omega": None, "d_q": None, "indicator": None}
+        if len(a) > b:
+            c = b + s * s
+            out.update(d_omega=a[b:c].reshape(s, s), d_q=a[c:c + s], indicator=a[c + s:])
+        return out
 
     def __repr__(self) -> str:
-        s = flat_size_of(len(self._info)) if self._info is not None else np.shape(self._q)
-        return ("Consensus(" + ", ".join(f"{name}={getattr(self, name)!r}" for name in self.FIELDS[:5])
-                + f", s={s}, sent_at={self.sent_at!r}, hybrid={self.d_omega is not None})")
+        size = len(self.value) if hasattr(self.value, "__len__") else "?"
+        return ("Consensus(" + ", ".join(f"{name}={getattr(self, name)!r}" for name in self.FIELDS[:6])
+                + f", value=<{size} floats>, sent_at={self.sent_at!r})")
 
 
 @dataclass(frozen=True)

@@ -1,82 +1,62 @@
 """Robot (tracker) node logic: local Kalman update, then L consensus rounds with its neighbours.
 
 Sans I/O: handlers return the messages to publish, so the same code runs in memory and in its
-own process over Zenoh.
+own process over Zenoh. The node composes four parts and runs the epoch with them:
+
+* :class:`robot_agent.filter.TrackerFilter`: the estimate, the prediction, and the fusion rule
+  (:mod:`common.maths.rules`, paper or hybrid) that makes round 0 and reads the posterior out;
+* :class:`robot_agent.rounds.Rounds`: the consensus rounds (buffering, checks, deadlines);
+* :class:`robot_agent.plans.PlanBook`: the plans (checked, pending, adopted at their epoch);
+* :class:`robot_agent.motion.TeamMotion`: where every teammate is, dead-reckoned.
 
 Epoch k on tracker i
 --------------------
 1. Wait for its measurement of epoch k (``z`` may be None: the target is out of range). In
-   lockstep the measurement names a plan version; the epoch waits until that plan is known.
-2. Adopt the newest plan whose ``activate_at`` <= k; move one step toward its positions: at
-   most ``formation.max_speed * dt`` per epoch, straight toward the goal. A plan without
-   positions keeps the current goal (robots at rest stay where they are; robots still on their
-   way to a feasible formation finish the trip instead of stopping half-way). The pose in the
-   heartbeat of k is where the robot is after this move; the target senses k + 1 from it.
-   Every robot applies the same motion law to the whole team (same plans, same epochs, same
-   speed), so it knows where every teammate is without a message. With
-   ``formation.refuse_long_links`` a link longer than d_mc at this epoch carries nothing (a model
-   of the radio range): both ends see the same distance, so neither sends nor waits, and the
-   link's weight moves onto the diagonal as for a lost message (``consensus.combine``).
-3. Predict (eqs. 2-3, G at its own heading estimate; with ``target.model = "ekf"`` the covariance
-   with the Jacobian of the Dubins step at its estimate); update with z if there is one (eqs. 4-6).
-4. Omega_i(0) = P^-1, q_i(0) = P^-1 x. For l = 0 .. L-1: send (Omega_i(l), q_i(l)) on the link
-   to every neighbour, wait for every neighbour's round-l values (or the round's deadline, when
-   the robot's own value stands in), combine (eqs. 7-8).
-5. x = Omega(L)^-1 q(L), P = Omega(L)^-1; publish the heartbeat.
+   lockstep the measurement names a plan version; the epoch waits until that plan is known
+   (never beyond the round timeout).
+2. Adopt the newest plan whose ``activate_at`` <= k; move the team one step toward its positions.
+   The pose in the heartbeat of k is where the robot is after this move; the target senses
+   k + 1 from it. Links out of radio range (``formation.refuse_long_links``) carry nothing.
+3. Predict and make the rule's round-0 value: under the paper's rule the local posterior's
+   information pair (eqs. 4-6), under the hybrid rule the prior pair, the measurement pair and
+   the sensed indicator. The heartbeat's omega0 is the rule's Omega(0) (under the hybrid rule
+   Omega^p + n dOmega, its contribution to the one-step information ACCG/TCCG optimize).
+4. L rounds of eqs. (7)-(8) with the neighbours.
+5. The rule's posterior x, P from the last value; publish the heartbeat.
 
-With ``team.fusion = "hybrid"`` (HCMCI, :mod:`common.maths.fusion`) steps 3-5 change: round 0 holds
-the *prior* information P_pred^-1, P_pred^-1 x_pred, the measurement information H^T R^-1 H,
-H^T R^-1 z (zero when not sensed) and the sensed indicator; the rounds combine all of them with
-the same weights; the posterior is Omega = Omega^p(L) + w dOmega(L), q likewise. The heartbeat's
-omega0 is then Omega^p + n dOmega, the hybrid rule's contribution to the one-step information
-that ACCG/TCCG optimize.
-
-Messages are tagged (plan version, epoch, round, sender). Ones that arrive early are buffered;
-stale ones, ones from a non-neighbour, and ones for another plan version are dropped and
-counted.
-
-Plans (issue 14). A robot given a ``verifier`` (the base station's public key, built by the
-shell from ``--plan-pubkey``; :mod:`common.wire.signing`) drops a plan whose signature is missing or
-wrong before it is looked at any further (counted as ``forged_plan``, logged once): it never
-becomes pending, known or served. A plan that arrives after the robot has started its
-``activate_at`` epoch is *late* (counted as ``late_plans``): it takes effect at the next epoch
-the robot starts, never in the middle of an epoch's consensus rounds (every robot starts its
-epochs on the target's measurements, so the team switches at the same epoch unless a plan lands
-within the few milliseconds between their measurements).
+A robot started with ``rejoin=True`` (restarted mid-run) starts its filter from the first
+teammate heartbeat it hears (a neighbour's estimate) instead of the prior.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 
 import numpy as np
 
-from common.maths import consensus, dynamics, graphs, rules
+from common.maths import consensus, rules
 from common.scenario.config import Scenario
-from common.wire.keys import Keys
 from common.scenario.layout import initial_adjacency, initial_positions, initial_weights
-from common.wire.messages import Consensus, Control, Heartbeat, Measurement, Plan
 from common.transport.base import Outgoing, Presence
+from common.wire.keys import Keys
+from common.wire.messages import Consensus, Control, Heartbeat, Measurement, Plan
+from robot_agent.filter import TrackerFilter
+from robot_agent.motion import TeamMotion
+from robot_agent.plans import ActivePlan, PlanBook
+from robot_agent.rounds import Rounds
 
 log = logging.getLogger(__name__)
 
 #: a rejoining robot that has heard no teammate by this many measurements starts from the prior
 _REJOIN_PATIENCE = 5
 
-
-@dataclass(frozen=True)
-class ActivePlan:
-    ver: int
-    activate_at: int
-    adjacency: np.ndarray
-    weights: np.ndarray
-    positions: np.ndarray | None
+__all__ = ["ActivePlan", "RobotNode"]
 
 
 class RobotNode:
     """One tracker. ``rejoin=True`` for a robot restarted mid-run: it starts its filter from the
-    first teammate heartbeat it hears (a neighbour's estimate) instead of the prior."""
+    first teammate heartbeat it hears (a neighbour's estimate) instead of the prior.
+    ``verifier``: Plan -> whether the base station signed it (common.wire.signing)."""
 
     def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False,
                  verifier=None):
@@ -88,60 +68,54 @@ class RobotNode:
         self.scenario = scenario
         self.keys = keys or Keys()
         self.L = scenario.team.L
-        self.Q = scenario.target.Q_matrix
-        self.u = scenario.target.u
-        self.model = scenario.target.model  # the prediction's covariance model: paper | ekf
-        self.dt = scenario.time.dt
-        self.x = np.array(scenario.prior.x0, dtype=float)
-        self.s = len(self.x)  # state size: Omega is s x s
-        self.rule = rules.for_team(scenario.team.fusion, self.s, n, scenario.sensing.H_matrix,
-                                   scenario.team.measurement_scale)
-        self.P = scenario.prior.P0_matrix.copy()
-        self.team_pose = initial_positions(scenario).copy()  # (n, 3): every teammate, dead-reckoned
-        self.pose = self.team_pose[robot_id].copy()
-        self.team_goal: np.ndarray | None = None  # (n, 3) the planned positions being approached
-        self.max_step = scenario.formation.max_speed * scenario.time.dt  # metres per epoch
-        self.refuse_long_links = scenario.formation.refuse_long_links
-        self.d_mc = scenario.formation.d_mc
-        self.plan = ActivePlan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None)
-        self.pending_plans: dict[int, ActivePlan] = {}
-        self.known_ver = 0
         self.lockstep = scenario.run.mode == "lockstep"
         # lockstep rounds wait for every neighbour, but never beyond lockstep_timeout (a frozen one)
         self.round_timeout = scenario.run.lockstep_timeout if self.lockstep else scenario.run.round_timeout
-        self.latest_plan: Plan | None = None  # the newest plan message received (served to a new base station)
-        #: Plan -> whether the base station signed it (common.wire.signing); None: plans are not signed
-        self.verifier = verifier
-        self._forgery_logged = False
-        # fault tolerance: teammates whose liveliness token vanished, and neighbours that missed a
-        # deadline (not waited for again until they are heard from); both empty in a run without faults
-        self.presence = Presence()  # teammates' liveliness tokens: .gone is not waited for
-        self.silent: set[int] = set()
         self.rejoin = rejoin
         self.seeded = not rejoin
-        self._plan_wait_until: dict[int, float] = {}  # epoch -> when to stop waiting for its plan
-        # the epoch in progress
-        self.k = -1  # last epoch started
-        self.in_epoch = False
-        self.l = 0
-        self.value: tuple | None = None  # the consensus value of the round in progress (the rule's, flat)
-        self.omega0 = None
-        self.trace_R = float("nan")
-        self.sensed = False
-        self.deadline = float("inf")
-        self.missing = 0
-        self.neigh: list[int] = []
-        self._terms: list[tuple[int, float]] = []  # this epoch's nonzero (j, A_ij), for the rounds
-        self._queued_measurements: dict[int, Measurement] = {}
-        self._links: list[tuple[int, str]] = []
-        self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}  # (epoch, round) -> sender -> message
-        self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
                       "wrong_rule": 0, "heartbeats_repeated": 0, "forged_plan": 0, "late_plans": 0}
+        s = len(scenario.prior.x0)
+        self.rule = rules.for_team(scenario.team.fusion, s, n, scenario.sensing.H_matrix,
+                                   scenario.team.measurement_scale)
+        self.filter = TrackerFilter(scenario, self.rule)
+        self.motion = TeamMotion(robot_id, initial_positions(scenario), scenario.formation.max_speed * scenario.time.dt,
+                                 scenario.formation.d_mc, scenario.formation.refuse_long_links)
+        initial = ActivePlan(0, 0, initial_adjacency(scenario), initial_weights(scenario), None)
+        self.plans = PlanBook(robot_id, n, initial, self.stats, verifier, rejoin)
+        # fault tolerance: teammates whose liveliness token vanished are not waited for
+        self.presence = Presence()
+        self.rounds = Rounds(robot_id, self.L, self.rule, self.round_timeout, self.lockstep, self.stats,
+                             self.presence, self._end_epoch)
+        # the epoch in progress, for its heartbeat
+        self.omega0 = None
+        self.trace_R = float("nan")
+        self.sensed = False
         self.last_heartbeat: Heartbeat | None = None
-        self._plans_received = 0
+        self._queued_measurements: dict[int, Measurement] = {}
+        self._plan_wait_until: dict[int, float] = {}  # epoch -> when to stop waiting for its plan
 
+    # --- the parts' state, as the node's -----------------------------------------------
+    x = property(lambda self: self.filter.x, doc="the estimate (posterior after the last epoch)")
+    P = property(lambda self: self.filter.P)
+    k = property(lambda self: self.rounds.k, doc="the last epoch started")
+    l = property(lambda self: self.rounds.l, doc="the round in progress")  # noqa: E741
+    in_epoch = property(lambda self: self.rounds.in_epoch)
+    neigh = property(lambda self: self.rounds.neigh, doc="this epoch's neighbours")
+    silent = property(lambda self: self.rounds.silent)
+    plan = property(lambda self: self.plans.plan, doc="the active plan")
+    pending_plans = property(lambda self: self.plans.pending)
+    known_ver = property(lambda self: self.plans.known_ver)
+    latest_plan = property(lambda self: self.plans.latest,
+                           doc="the newest plan message received (served to a new base station)")
+    pose = property(lambda self: self.motion.pose)
+
+    def information(self) -> tuple[np.ndarray, np.ndarray]:
+        """The information pair (Omega, q) of the round in progress (prior pair under the hybrid rule)."""
+        return self.rule.information(self.rounds.value)
+
+    # --- subscriptions -------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
         subs = [self.keys.measurement(self.id), self.keys.links_to(self.id), self.keys.plan, self.keys.control]
         if self.rejoin:
@@ -155,20 +129,20 @@ class RobotNode:
     def liveliness_watch(self) -> str:
         return self.keys.alive("robot", "*")
 
+    # --- handlers ----------------------------------------------------------------------
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
         """A teammate's token came or went: a dead neighbour is not waited for (its weight moves
         onto the diagonal, as for a lost message) from the round in progress on."""
         j = self.keys.robot_of_token(key, self.n)
         if j is None or j == self.id:
             return []
-        if self.presence.update(j, alive) == "left" and self.in_epoch and j in self.neigh:
-            return self._advance(now)
+        if self.presence.update(j, alive) == "left":
+            return self.rounds.lost(j, now)
         return []
 
-    # --- handlers ----------------------------------------------------------------------
     def on_message(self, key: str, msg, now: float) -> Outgoing:
         if isinstance(msg, Consensus):
-            return self._on_consensus(msg, now)
+            return self.rounds.receive(msg, now)
         if isinstance(msg, Measurement):
             if msg.robot != self.id or msg.k <= self.k or msg.k >= self.scenario.time.T:
                 self.stats["ignored"] += 1
@@ -176,7 +150,7 @@ class RobotNode:
             self._queued_measurements[msg.k] = msg
             return self._try_start(now)
         if isinstance(msg, Plan):
-            return self._on_plan(msg, now)
+            return self._try_start(now) if self.plans.receive(msg, self.k) else []
         if isinstance(msg, Heartbeat):
             return self._on_teammate_heartbeat(msg, now)
         if isinstance(msg, Control):
@@ -189,9 +163,9 @@ class RobotNode:
         return []
 
     def on_tick(self, now: float) -> Outgoing:
-        if self.in_epoch and now >= self.deadline:
-            return self._advance(now, force=True)
-        if self._plan_wait_until and not self.in_epoch and now >= min(self._plan_wait_until.values()):
+        if self.rounds.in_epoch:
+            return self.rounds.tick(now)
+        if self._plan_wait_until and now >= min(self._plan_wait_until.values()):
             return self._try_start(now)  # a plan named by a measurement never came
         return []
 
@@ -199,44 +173,12 @@ class RobotNode:
         """Rejoining: start the filter from the first teammate's posterior, at its epoch."""
         if self.seeded or hb.robot == self.id or not 0 <= hb.robot < self.n or hb.x.shape != self.x.shape:
             return []
-        self.x, self.P = hb.x.copy(), hb.P.copy()
-        self.k = max(self.k, hb.k)
+        self.filter.x, self.filter.P = hb.x.copy(), hb.P.copy()
+        self.rounds.k = max(self.rounds.k, hb.k)
         self.seeded = True
         for k in [k for k in self._queued_measurements if k <= self.k]:
             del self._queued_measurements[k]
         log.info("robot %d: rejoined from robot %d's estimate of epoch %d", self.id, hb.robot, hb.k)
-        return self._try_start(now)
-
-    def _on_plan(self, msg: Plan, now: float) -> Outgoing:
-        if msg.ver <= self.plan.ver or msg.ver in self.pending_plans:
-            return []
-        if self.verifier is not None and not self.verifier(msg):
-            self.stats["forged_plan"] += 1
-            if not self._forgery_logged:  # once: a flood of forgeries must not flood the log
-                self._forgery_logged = True
-                log.warning("robot %d: plan %d is not signed by the base station, dropped (counted as "
-                            "forged_plan; further ones are not logged)", self.id, msg.ver)
-            return []
-        if msg.adjacency.shape != (self.n, self.n) or msg.weights.shape != (self.n, self.n):
-            self.stats["ignored"] += 1
-            log.warning("robot %d: plan %d has the wrong team size, dropped", self.id, msg.ver)
-            return []
-        if not graphs.is_valid_adjacency(msg.adjacency) or graphs.check_weights(msg.weights, msg.adjacency, tol=1e-6):
-            self.stats["bad_plan"] += 1
-            log.warning("robot %d: plan %d is not a valid configuration, dropped", self.id, msg.ver)
-            return []
-        if self.latest_plan is None or msg.ver > self.latest_plan.ver:
-            self.latest_plan = msg
-        first = self._plans_received == 0
-        self._plans_received += 1
-        if msg.activate_at <= self.k and not (self.rejoin and first):
-            # epoch activate_at has started without it: it takes effect at the next epoch started
-            # (a rejoining robot's first plan is the team's current one, asked for: not late)
-            self.stats["late_plans"] += 1
-            log.info("robot %d: plan %d for epoch %d arrived during epoch %d (late)", self.id, msg.ver,
-                     msg.activate_at, self.k)
-        self.pending_plans[msg.ver] = ActivePlan(msg.ver, msg.activate_at, msg.adjacency, msg.weights, msg.positions)
-        self.known_ver = max(self.known_ver, msg.ver)
         return self._try_start(now)
 
     # --- the epoch ---------------------------------------------------------------------
@@ -250,11 +192,11 @@ class RobotNode:
         while self._queued_measurements:
             k = min(self._queued_measurements)
             meas = self._queued_measurements[k]
-            if self.lockstep and meas.plan_ver > self.known_ver and now < self._plan_wait_until.setdefault(
+            if self.lockstep and meas.plan_ver > self.plans.known_ver and now < self._plan_wait_until.setdefault(
                     k, now + self.round_timeout):
                 break  # the plan this epoch needs is still on its way (but never wait beyond a deadline)
             self._plan_wait_until.pop(k, None)
-            if self.in_epoch:
+            if self.rounds.in_epoch:
                 # the next epoch is here (realtime; in lockstep only when this robot was frozen or
                 # a teammate died and the epoch was closed without it): close this one with what we have
                 self.stats["aborted_epochs"] += 1
@@ -263,139 +205,42 @@ class RobotNode:
             out += self._start_epoch(meas, now)
         return out
 
-    def _adopt_plan(self, k: int) -> None:
-        ready = [p for p in self.pending_plans.values() if p.activate_at <= k]
-        if not ready:
-            return
-        newest = max(ready, key=lambda p: p.ver)
-        self.plan = newest
-        if newest.positions is not None:
-            self.team_goal = np.array(newest.positions, dtype=float)
-        for ver in [v for v in self.pending_plans if v <= newest.ver]:
-            del self.pending_plans[ver]
-
-    def _move(self) -> None:
-        """One epoch's motion of every teammate: straight toward its goal, at most ``max_step``."""
-        if self.team_goal is None:
-            return
-        gap = self.team_goal - self.team_pose
-        dist = np.linalg.norm(gap, axis=1)
-        arrived = dist <= self.max_step
-        frac = np.where(arrived, 1.0, self.max_step / np.where(arrived, 1.0, dist))
-        self.team_pose = np.where(arrived[:, None], self.team_goal, self.team_pose + gap * frac[:, None])
-        self.pose = self.team_pose[self.id].copy()
-
     def _start_epoch(self, meas: Measurement, now: float) -> Outgoing:
         k = meas.k
-        self.k = k
-        self._adopt_plan(k)
-        self._move()
-        # eqs. (2)-(3): prediction with G at this tracker's own heading estimate; the covariance
-        # with F or, under target.model = "ekf", the Jacobian of the step there (common.maths.dynamics)
-        x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
+        adopted = self.plans.adopt(k)
+        if adopted is not None and adopted.positions is not None:
+            self.motion.set_goal(adopted.positions)
+        self.motion.move()
         self.sensed = meas.z is not None
-        self.value, self.omega0, self.x, self.P = self.rule.start(self.id, x, P, meas.z, meas.R)
+        start = self.filter.start(self.id, meas.z, meas.R)
+        self.omega0 = start.omega0
         self.trace_R = float(np.trace(meas.R))
-        self.neigh = np.flatnonzero(self.plan.adjacency[self.id]).tolist()
-        if self.refuse_long_links:
-            here = self.team_pose[self.id]
-            near = [j for j in self.neigh if float(np.linalg.norm(self.team_pose[j] - here)) <= self.d_mc]
-            self.stats["refused"] += len(self.neigh) - len(near)
-            self.neigh = near
-        self._terms = consensus.weight_terms(self.plan.weights[self.id])
-        self._links = [(j, self.keys.link(self.id, j)) for j in self.neigh]  # this epoch's (neighbour, key)
-        self.l = 0
-        self.missing = 0
-        self.in_epoch = True
-        # drop buffered messages of epochs that are over
-        for key in [key for key in self._buffer if key[0] < k]:
-            self.stats["stale"] += len(self._buffer.pop(key))
-            self._early.discard(key)
+        plan = self.plans.plan
+        neigh = np.flatnonzero(plan.adjacency[self.id]).tolist()
+        near = self.motion.in_range(neigh)
+        self.stats["refused"] += len(neigh) - len(near)
+        links = [(j, self.keys.link(self.id, j)) for j in near]  # this epoch's (neighbour, key)
+        self.rounds.begin(k, plan.ver, near, consensus.weight_terms(plan.weights[self.id]), links, start.value)
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch
-        out = self._send_round(now)
-        return out + self._advance(now)
+        out = self.rounds.send(now)
+        return out + self.rounds.advance(now)
 
-    def _send_round(self, now: float) -> Outgoing:
-        self.deadline = now + self.round_timeout
-        pv, k, l, i, s, value = self.plan.ver, self.k, self.l, self.id, self.s, self.value  # noqa: E741
-        return [(key, Consensus(pv, k, l, i, j, s, value, now)) for j, key in self._links]
-
-    def _on_consensus(self, msg: Consensus, now: float) -> Outgoing:
-        """A neighbour's round-l value of epoch k."""
-        if msg.receiver != self.id:
-            self.stats["wrong_receiver"] += 1
-            return []
-        if not self.rule.fits(msg.s, msg.value):
-            self.stats["wrong_rule"] += 1
-            return []
-        k, l, sender = msg.k, msg.l, msg.sender  # noqa: E741
-        if k < self.k or (k == self.k and (l < self.l or not self.in_epoch)):
-            self.stats["stale"] += 1
-            return []
-        self.silent.discard(sender)
-        if k == self.k:
-            if sender not in self.neigh:
-                self.stats["non_neighbour"] += 1
-                return []
-            if msg.plan_ver != self.plan.ver:
-                self.stats["wrong_plan"] += 1
-                return []
-        slot = (k, l)
-        self._buffer.setdefault(slot, {})[sender] = msg
-        if k == self.k:
-            if l == self.l:
-                return self._advance(now)
-        else:
-            self._early.add(slot)  # an epoch not started yet: checked against its plan when it starts
-        return []
-
-    def information(self) -> tuple[np.ndarray, np.ndarray]:
-        """The information pair (Omega, q) of the round in progress (prior pair under the hybrid rule)."""
-        return self.rule.information(self.value)
-
-    def _advance(self, now: float, force: bool = False) -> Outgoing:
-        """Run every round whose neighbour values are all in (or whose deadline has passed)."""
-        out: Outgoing = []
-        while self.in_epoch:
-            slot = (self.k, self.l)
-            got = self._buffer.get(slot, {})
-            if slot in self._early:
-                # validate what was buffered before this epoch's plan was known
-                self._early.discard(slot)
-                for j in [j for j, m in got.items() if j not in self.neigh or m.plan_ver != self.plan.ver]:
-                    self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
-                    del got[j]
-            # every message in got is from a neighbour of this epoch's plan: all in when as many
-            waiting = [] if len(got) == len(self.neigh) else [
-                j for j in self.neigh if j not in got and j not in self.presence.gone and j not in self.silent]
-            if waiting and not force:
-                break
-            if force and self.lockstep:
-                self.silent.update(waiting)  # a frozen neighbour: not waited for again until heard from
-            lost = len(self.neigh) - len(got)
-            if lost:
-                self.missing += lost
-                self.stats["missing"] += lost
-            force = False
-            # eqs. (7)-(8) on the rule's value
-            self.value = self.rule.combine(self.id, self._terms, self.value, {j: m.value for j, m in got.items()})
-            self._buffer.pop(slot, None)
-            self.l += 1
-            if self.l < self.L:
-                out += self._send_round(now)
-            else:
-                out += self._finish(now)
-                # a measurement may already be waiting (realtime, or buffered): go on with it
-                out += self._try_start(now)
-                break
-        return out
+    def _end_epoch(self, now: float) -> Outgoing:
+        """The last round is combined: the heartbeat, then the next epoch if its measurement is in
+        (realtime, or buffered)."""
+        out = self._finish(now)
+        return out + self._try_start(now)
 
     def _finish(self, now: float) -> Outgoing:
-        self.in_epoch = False
-        self.deadline = float("inf")
-        self.x, self.P = self.rule.posterior(self.value)
+        self.rounds.end()
+        self.filter.finish(self.rounds.value)
         hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
                        self.pose.copy(), self.plan.ver, self.sensed, self.missing)
         self.last_heartbeat = hb
         return [(self.keys.heartbeat(self.id), hb)]
+
+    @property
+    def missing(self) -> int:
+        """Neighbour values replaced by the robot's own at a deadline in the epoch in progress."""
+        return self.rounds.missing

@@ -1,0 +1,37 @@
+"""A tracker's filter: its estimate, the prediction, and the fusion rule's round 0 and read-out.
+
+Predict (eqs. 2-3, G at its own heading estimate; with ``target.model = "ekf"`` the covariance
+with the Jacobian of the Dubins step at its estimate, :mod:`common.maths.dynamics`); the rule
+(:mod:`common.maths.rules`) then makes the round-0 consensus value from the prediction and the
+measurement, and after the rounds reads the posterior out of the last value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.maths import dynamics
+from common.maths.rules import FusionRule, Start
+from common.scenario.config import Scenario
+
+
+class TrackerFilter:
+    def __init__(self, scenario: Scenario, rule: FusionRule):
+        self.rule = rule
+        self.x = np.array(scenario.prior.x0, dtype=float)
+        self.P = scenario.prior.P0_matrix.copy()
+        self.Q = scenario.target.Q_matrix
+        self.u = scenario.target.u
+        self.model = scenario.target.model  # the prediction's covariance model: paper | ekf
+        self.dt = scenario.time.dt
+
+    def start(self, i: int, z: np.ndarray | None, R: np.ndarray) -> Start:
+        """Epoch start of tracker i: predict, then the rule's round 0 with measurement z (None: not sensed)."""
+        x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
+        start = self.rule.start(i, x, P, z, R)
+        self.x, self.P = start.x, start.P
+        return start
+
+    def finish(self, value: tuple) -> None:
+        """The posterior from the last round's value."""
+        self.x, self.P = self.rule.posterior(value)

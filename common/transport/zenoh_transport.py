@@ -9,9 +9,10 @@ through the optional link emulation and dispatches them to the handlers.
 
 With ``channel=True`` one subscription, the node's hot one (a robot's links, the heartbeats at
 the base station and the target), is served without a Python callback thread: zenoh pushes its
-samples into a FIFO channel that ``poll`` drains and decodes in the caller's thread. That saves
-a thread hand-off (and a GIL hand-off) per message: +9 % epochs/s at n = 7 on a 2-core box,
-+25-30 % for the raw round loop (BENCHMARKS.md). zenoh's ``recv`` has no timeout, so while
+samples into a FIFO channel that ``poll`` drains and decodes in the caller's thread, which saves
+a thread (and GIL) hand-off per message (measured in BENCHMARKS.md, issue 3). Each message
+reaches the handler as the message decoded (a Consensus too: one path for every node, in memory
+and over Zenoh). zenoh's ``recv`` has no timeout, so while
 ``poll`` is blocked on the channel the other subscriptions' callbacks, and a ticker thread every
 ``_TICK`` seconds, wake it with an empty session-local put on a key of the hot subscription
 (``_wake`` in place of its first wildcard chunk); such a put never leaves the process, and none
@@ -103,8 +104,7 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
 #: Zenoh's runtimes with one worker thread each (``ZENOH_RUNTIME``, read when a process opens its
 #: first session). By default every session starts two rx, two app and two acceptor workers;
 #: a cluster is ten or more such processes on a few cores, where each extra thread is extra
-#: context switches (bench/bench_cluster.py: +6 % epochs/s at n = 7 on 2 cores). A
-#: ``ZENOH_RUNTIME`` set in the environment wins.
+#: context switches (BENCHMARKS.md, issue 3). A ``ZENOH_RUNTIME`` set in the environment wins.
 SMALL_RUNTIME = ("(app: (worker_threads: 1), tx: (worker_threads: 1), rx: (worker_threads: 1), "
                  "net: (worker_threads: 1), acc: (worker_threads: 1))")
 
@@ -119,9 +119,9 @@ def tune_runtime() -> None:
 #: the session's tx thread; as a normal thread it would preempt the very thread that called put
 #: (both on the same CPU when pinned, common.transport.placement), and that thread, mid-round, then waits
 #: behind everything else runnable on its CPU before it can go on. As batch threads they run as
-#: soon as the caller blocks for the next message, a few microseconds later: +8-12 % epochs/s at
-#: n = 7 on 2 CPUs (six paired runs; BENCHMARKS.md). rx threads stay normal: a message that
-#: arrives should wake its node at once. ``RT_SCHED_BATCH=0`` in the environment turns it off.
+#: soon as the caller blocks for the next message, a few microseconds later (BENCHMARKS.md,
+#: issue 3). rx threads stay normal: a message that arrives should wake its node at once.
+#: ``RT_SCHED_BATCH=0`` in the environment turns it off.
 #: Zenoh may start a thread only once its link to the router is up, after ``open`` has
 #: returned, so the transport looks again whenever it declares a publisher.
 BATCH_THREADS = ("tx-", "app-")

@@ -50,8 +50,6 @@ log = logging.getLogger(__name__)
 #: a rejoining robot that has heard no teammate by this many measurements starts from the prior
 _REJOIN_PATIENCE = 5
 
-__all__ = ["ActivePlan", "RobotNode"]
-
 
 class RobotNode:
     """One tracker. ``rejoin=True`` for a robot restarted mid-run: it starts its filter from the

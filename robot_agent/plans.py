@@ -20,7 +20,7 @@ import numpy as np
 from common.maths import graphs
 from common.wire.messages import Plan
 
-log = logging.getLogger("robot_agent.node")
+log = logging.getLogger("robot_agent.node")  # the robot's log, as before the node was split
 
 
 @dataclass(frozen=True)

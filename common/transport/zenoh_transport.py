@@ -9,9 +9,10 @@ through the optional link emulation and dispatches them to the handlers.
 
 With ``channel=True`` one subscription, the node's hot one (a robot's links, the heartbeats at
 the base station and the target), is served without a Python callback thread: zenoh pushes its
-samples into a FIFO channel that ``poll`` drains and decodes in the caller's thread. That saves
-a thread hand-off (and a GIL hand-off) per message: +9 % epochs/s at n = 7 on a 2-core box,
-+25-30 % for the raw round loop (BENCHMARKS.md). zenoh's ``recv`` has no timeout, so while
+samples into a FIFO channel that ``poll`` drains and decodes in the caller's thread, which saves
+a thread (and GIL) hand-off per message (measured in BENCHMARKS.md, issue 3). Each message
+reaches the handler as the message decoded (a Consensus too: one path for every node, in memory
+and over Zenoh). zenoh's ``recv`` has no timeout, so while
 ``poll`` is blocked on the channel the other subscriptions' callbacks, and a ticker thread every
 ``_TICK`` seconds, wake it with an empty session-local put on a key of the hot subscription
 (``_wake`` in place of its first wildcard chunk); such a put never leaves the process, and none
@@ -52,7 +53,7 @@ import queue
 import threading
 import time
 import weakref
-from typing import Any, Callable
+from typing import Any
 
 import zenoh
 
@@ -61,7 +62,6 @@ from common.wire import codec
 from common.transport import placement
 from common.transport.cli import ZenohOptions, zenoh_words
 from common.wire.keys import DEFAULT_PREFIX, message_rule, wake_key
-from common.wire.messages import Consensus
 from common.transport.base import Handler, LivelinessHandler, TransportStats
 
 log = logging.getLogger(__name__)
@@ -92,8 +92,7 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
 #: Zenoh's runtimes with one worker thread each (``ZENOH_RUNTIME``, read when a process opens its
 #: first session). By default every session starts two rx, two app and two acceptor workers;
 #: a cluster is ten or more such processes on a few cores, where each extra thread is extra
-#: context switches (bench/bench_cluster.py: +6 % epochs/s at n = 7 on 2 cores). A
-#: ``ZENOH_RUNTIME`` set in the environment wins.
+#: context switches (BENCHMARKS.md, issue 3). A ``ZENOH_RUNTIME`` set in the environment wins.
 SMALL_RUNTIME = ("(app: (worker_threads: 1), tx: (worker_threads: 1), rx: (worker_threads: 1), "
                  "net: (worker_threads: 1), acc: (worker_threads: 1))")
 
@@ -108,9 +107,9 @@ def tune_runtime() -> None:
 #: the session's tx thread; as a normal thread it would preempt the very thread that called put
 #: (both on the same CPU when pinned, common.transport.placement), and that thread, mid-round, then waits
 #: behind everything else runnable on its CPU before it can go on. As batch threads they run as
-#: soon as the caller blocks for the next message, a few microseconds later: +8-12 % epochs/s at
-#: n = 7 on 2 CPUs (six paired runs; BENCHMARKS.md). rx threads stay normal: a message that
-#: arrives should wake its node at once. ``RT_SCHED_BATCH=0`` in the environment turns it off.
+#: soon as the caller blocks for the next message, a few microseconds later (BENCHMARKS.md,
+#: issue 3). rx threads stay normal: a message that arrives should wake its node at once.
+#: ``RT_SCHED_BATCH=0`` in the environment turns it off.
 #: Zenoh may start a thread only once its link to the router is up, after ``open`` has
 #: returned, so the transport looks again whenever it declares a publisher.
 BATCH_THREADS = ("tx-", "app-")
@@ -228,7 +227,6 @@ class ZenohTransport:
         self._channel_wanted = channel
         self._channel: Any = None  # the hot subscription's FIFO handler
         self._channel_handler: Handler | None = None
-        self._channel_flat: Callable[[str, tuple], None] | None = None
         self._wake_key: str | None = None
         self._sleeping = False  # poll is blocked (or about to block) on the channel
         self._tick_due = False  # the ticker ticked since poll began (ends a poll(stay=True))
@@ -267,16 +265,12 @@ class ZenohTransport:
         pub.put(data)
         self.stats.published += 1
 
-    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False,
-                  flat: Callable[[str, tuple], None] | None = None) -> None:
-        """``flat``, for the hot subscription: called instead of ``handler`` with the fields of
-        a paper-rule Consensus (:func:`codec.decode_flat`), when there is no link emulation."""
+    def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
         wake = wake_key(keyexpr)
         if hot and self._channel_wanted and self._channel is None and wake is not None:
             sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.FifoChannel(_CHANNEL_CAPACITY))
             self._subscribers.append(sub)
             self._channel, self._channel_handler, self._wake_key = sub.handler, handler, wake
-            self._channel_flat = flat
             self._ticker = threading.Thread(target=self._tick_loop, name=f"{self.name}-ticker", daemon=True)
             self._ticker.start()
             return
@@ -413,17 +407,14 @@ class ZenohTransport:
         data = sample.payload.to_bytes()
         if not data and key == self._wake_key:
             return 0
-        # a robot's rounds (no link emulation, which decides on messages): a paper-rule
-        # Consensus as its fields, without building a message
-        flat = self._channel_flat if self.link is None else None
-        msg = self._message_of(key, data, None if flat is None else codec.decode_flat)
+        msg = self._message_of(key, data)
         if msg is None:
             return 0
-        if type(msg) is tuple:
+        if self.link is None:  # a robot's rounds in lockstep: straight to the node
             self.stats.delivered += 1
-            flat(key, msg)
+            self._channel_handler(key, msg)
             return 1
-        return self._admit((0, self._channel_handler, key, msg, time.monotonic() if self.link is not None else 0.0))
+        return self._admit((0, self._channel_handler, key, msg, time.monotonic()))
 
     def _enqueue(self, item: tuple) -> None:
         """From a callback thread: queue a message for ``poll`` and wake a ``poll`` blocked on the channel."""
@@ -516,20 +507,11 @@ class ZenohTransport:
         return out
 
     # --- internals ------------------------------------------------------------------------------
-    def _message_of(self, key: str, data: bytes, decode: Callable[[bytes], Any] | None = None) -> Any:
+    def _message_of(self, key: str, data: bytes) -> Any:
         """The message in ``data`` if it is valid and fits ``key``; else None, counted and logged
-        as malformed. Never raises (it runs on zenoh's threads too). ``decode`` defaults to
-        ``codec.decode``; with ``codec.decode_flat``, a paper-rule Consensus that fits its key
-        comes back as its fields."""
+        as malformed. Never raises (it runs on zenoh's threads too)."""
         try:
-            msg = (decode or codec.decode)(data)
-            if type(msg) is tuple:
-                if not self.validate_keys:
-                    return msg
-                rule = _key_rule(key, self.opts.prefix)
-                if rule[0] is Consensus and msg[3] == rule[1][0][1] and msg[4] == rule[1][1][1]:
-                    return msg
-                msg = Consensus(*msg[:5], None, None, msg[5], info=msg[6])  # check_key words what is wrong
+            msg = codec.decode(data)
             if self.validate_keys:
                 check_key(key, msg, self.opts.prefix)
             return msg

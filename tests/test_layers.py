@@ -180,8 +180,9 @@ def test_the_readme_tour_names_every_module():
             if f"`{p.stem}`" not in tour:
                 missing.append(str(p.relative_to(ROOT)))
     assert not missing, f"modules missing from the README's tour: {missing}"
-    named = set(re.findall(r"`([a-z_]+/)`", tour))
-    assert all((ROOT / d).is_dir() for d in named), named
+    named = set(re.findall(r"`([a-z_][a-z_/]*/)`", tour))
+    assert {"common/maths/", "orchestration/"} <= named
+    assert all((ROOT / d).is_dir() or (ROOT / "orchestration" / d).is_dir() for d in named), named
 
 
 def test_the_code_is_ruff_clean():

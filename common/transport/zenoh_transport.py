@@ -39,6 +39,10 @@ Publishing
 One publisher per key, declared on first use and cached, with ``CongestionControl.BLOCK``: in
 lockstep a dropped measurement, ack or consensus message would stall or change the run, so no
 protocol message is ever dropped by congestion control.
+
+Why it is long: :class:`ZenohTransport` is one object owning one session, its callbacks, its
+queue and hot channel, its held (delayed) messages and its publishers; their locking and
+shutdown order are one piece.
 """
 
 from __future__ import annotations

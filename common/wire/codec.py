@@ -27,6 +27,9 @@ indices) raises :class:`DecodeError` with a message that says what and where. De
 pure function and never raises anything else.
 
 This module is the only place that knows the wire layout; it imports msgpack and numpy only.
+Why it is long: the layout of every message type and the checks that reject what does not fit
+it are one schema, read and changed together; splitting them would put a field's encoding and
+its validation in two files.
 """
 
 from __future__ import annotations

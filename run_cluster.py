@@ -29,12 +29,11 @@ import sys
 import time
 from pathlib import Path
 
-from common.scenario import config
-
-from orchestration import preflight
-from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg
 from common.errors import ConfigError, StorageError, TrackingError, UsageError
+from common.scenario import config
 from common.scenario.flags import add_scenario_args, scenario_from_args
+from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg
+from orchestration import preflight
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
 
@@ -97,8 +96,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from tqdm import tqdm
 
     from orchestration.cluster import ClusterOptions, run_cluster
-    from orchestration.summary import summarize
     from orchestration.rundb import open_existing
+    from orchestration.summary import summarize
 
     out = Path(args.out) if args.out else default_out()
     opts = ClusterOptions(out=out, port=args.port, connect=tuple(args.connect), zenoh_config=args.zenoh_config,

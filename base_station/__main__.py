@@ -8,8 +8,8 @@ from __future__ import annotations
 import sys
 
 from base_station.node import BaseStationNode
-from common.wire.keys import Keys
 from common.transport.shell import main_for
+from common.wire.keys import Keys
 
 
 def _extra(p) -> None:

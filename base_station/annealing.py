@@ -35,8 +35,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from base_station.formation import (FEASIBLE, INFEASIBLE, Z_CAP, FormationProblem, FormationResult, coverage,
-                                    necessary_conditions, pairwise_distances, total_violation, violations)
+from base_station.formation import (
+    FEASIBLE,
+    INFEASIBLE,
+    Z_CAP,
+    FormationProblem,
+    FormationResult,
+    coverage,
+    necessary_conditions,
+    pairwise_distances,
+    total_violation,
+    violations,
+)
 
 _E_CAP = math.exp(Z_CAP)  # the penalty's value at the joint Z_CAP, where it continues linearly
 #: Below this exponent a penalty is < 1e-17 of a disc and is skipped in the move kernel.

@@ -28,7 +28,8 @@ import logging
 
 import numpy as np
 
-from base_station import annealing, formation as fm
+from base_station import annealing
+from base_station import formation as fm
 from common.maths import randomness
 from common.scenario.config import Scenario
 

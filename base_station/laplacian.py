@@ -59,12 +59,12 @@ share the same factorizations and are checked together against cvxpy in the test
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
-import contextlib
-
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _potrf, dpotri as _potri
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotri as _potri
 
 from base_station.reconfig import ACCG, TCCG
 

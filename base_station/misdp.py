@@ -47,8 +47,7 @@ from dataclasses import dataclass, field
 import cvxpy as cp
 import numpy as np
 
-from base_station.reconfig import (ACCG, ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, ReconfigRequest,
-                                   ReconfigResult)
+from base_station.reconfig import ACCG, ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, ReconfigRequest, ReconfigResult
 from common.maths import graphs
 
 _SOLVED = ("optimal", "optimal_inaccurate")

@@ -47,10 +47,10 @@ from base_station.reconfig import ReconfigRequest, ReconfigResult
 from base_station.strategies import make_strategy
 from common.maths import graphs
 from common.scenario.config import Scenario
-from common.wire.keys import Keys
 from common.scenario.layout import initial_adjacency, initial_weights
-from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Plan
 from common.transport.base import Outgoing, Presence
+from common.wire.keys import Keys
+from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Plan
 
 log = logging.getLogger(__name__)
 

@@ -19,12 +19,22 @@ processes may import this module.
 from __future__ import annotations
 
 import time
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
-from base_station.reconfig import (ACCG, ERROR, OPTIMAL, TCCG, UNCHANGED, ReconfigRequest,
-                                   ReconfigResult, invalid_result, validate_request)
+from base_station.reconfig import (
+    ACCG,
+    ERROR,
+    OPTIMAL,
+    TCCG,
+    UNCHANGED,
+    ReconfigRequest,
+    ReconfigResult,
+    invalid_result,
+    validate_request,
+)
 from common.maths import graphs
 
 

@@ -31,11 +31,9 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from common.wire import codec  # noqa: E402
-
-from common.scenario import config  # noqa: E402
-
 from common.maths import consensus  # noqa: E402
+from common.scenario import config  # noqa: E402
+from common.wire import codec  # noqa: E402
 from common.wire.messages import Consensus, Measurement  # noqa: E402
 from robot_agent.node import RobotNode  # noqa: E402
 from tests.reference import combine_pair  # noqa: E402

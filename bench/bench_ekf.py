@@ -36,9 +36,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.scenario import config  # noqa: E402
-
 from common.maths import metrics
+from common.scenario import config  # noqa: E402
 
 MODELS = ("paper", "ekf")
 RULES = ("paper", "hybrid")

@@ -21,10 +21,9 @@ if str(ROOT) not in sys.path:  # runnable from a checkout without installing, li
 
 import numpy as np  # noqa: E402
 
-from common.scenario import config  # noqa: E402
-
 from common.maths import graphs
 from common.maths.fusion import TeamFilter  # noqa: E402
+from common.scenario import config  # noqa: E402
 from orchestration.engine import run_in_memory  # noqa: E402
 
 

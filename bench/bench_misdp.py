@@ -27,7 +27,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from base_station import misdp  # noqa: E402
 from base_station.bnb import BranchAndBound  # noqa: E402
 from common.maths import graphs  # noqa: E402
-from tests.test_misdp import instance as make_instance, random_omegas  # noqa: E402  (the tests' generators)
+from tests.test_misdp import instance as make_instance  # noqa: E402  (the tests' generators)
+from tests.test_misdp import random_omegas
 
 
 def instance(kind: str, n: int, n_e: int, seed: int, mu: float = 1e-3) -> misdp.Instance:

@@ -133,8 +133,8 @@ def worker_lean(i: int, n: int, degree: int, rounds: int, warmup: int, opts: Zen
     function: each received message through ``codec.decode`` and a key check, the round's
     values through ``consensus.combine``, the next round's messages through ``codec.encode``.
     No ZenohTransport, no node logic: what a round costs with those layers gone (a ceiling)."""
-    from common.wire import codec
     from common.maths import consensus
+    from common.wire import codec
     from common.wire.messages import Consensus
 
     nbrs = neighbours(i, n, degree)
@@ -176,8 +176,8 @@ def worker_transport(i: int, n: int, degree: int, rounds: int, warmup: int, opts
     checks in the callback, dispatch in poll) and codec-encoded Consensus messages; no maths."""
     import numpy as np
 
-    from common.wire.messages import Consensus
     from common.transport.zenoh_transport import ZenohTransport
+    from common.wire.messages import Consensus
 
     stop = StopFlag()
     nbrs = neighbours(i, n, degree)

@@ -190,8 +190,8 @@ def main(argv=None) -> int:
                               "p99_error_m": b["p99_error_m"], "events": b["events"],
                               "events_reconfigured": b["events_reconfigured"]}
     elif args.baseline == "memory":
-        from orchestration.engine import run_in_memory
         from common.scenario import config
+        from orchestration.engine import run_in_memory
 
         sc = json.loads((out / "chaos" / "scenario.json").read_text())
         sc["run"]["mode"] = "lockstep"

@@ -42,26 +42,34 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
 
-from orchestration import garbage, preflight
-from orchestration.preflight import free_port
-from common.transport import placement as placement_lib
-from common.transport.cli import ZenohOptions
-from common.scenario.config import Scenario
 from common.errors import UsageError
+from common.scenario.config import Scenario
+from common.transport import placement as placement_lib
+from common.transport.base import NodeHost
+from common.transport.cli import ZenohOptions
 from common.wire.keys import Keys
-from orchestration.resolve import resolve
 from common.wire.messages import Control
+from orchestration import garbage, preflight
 from orchestration.deaths import Deaths
 from orchestration.injector import Injector
-from orchestration.processes import (Abort, NodeProcess, node_argv, node_names, signal_group, spawn, stop_all,
-                                     write_state)
+from orchestration.preflight import free_port
+from orchestration.processes import (
+    Abort,
+    NodeProcess,
+    node_argv,
+    node_names,
+    signal_group,
+    spawn,
+    stop_all,
+    write_state,
+)
 from orchestration.recorder import RecorderNode
+from orchestration.resolve import resolve
 from orchestration.rundb import RunDatabase
-from common.transport.base import NodeHost
 
 log = logging.getLogger(__name__)
 
@@ -127,9 +135,9 @@ class ClusterResult:
 
 def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 on_epoch: Callable[[int], None] | None = None) -> ClusterResult:
+    from common.transport.zenoh_transport import ZenohTransport  # zenoh only when a cluster runs
     from orchestration import faults as faultlib
     from orchestration import security
-    from common.transport.zenoh_transport import ZenohTransport  # zenoh only when a cluster runs
 
     # every option before anything starts (UsageError: one line, exit code 2)
     preflight.check_cluster_options(scenario, opts)

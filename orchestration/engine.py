@@ -7,20 +7,20 @@ ones that run in separate processes over Zenoh.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from base_station.node import BaseStationNode
-from common.scenario.config import Scenario
 from common.errors import StorageError, TrackingError
+from common.scenario.config import Scenario
+from common.transport.base import InMemoryBus, NodeHost
 from common.wire.keys import Keys
-from orchestration.resolve import resolve
 from common.wire.messages import Control
 from orchestration.recorder import RecorderNode
+from orchestration.resolve import resolve
 from orchestration.rundb import RunDatabase
 from orchestration.summary import RunSummary, summarize
-from common.transport.base import InMemoryBus, NodeHost
 from robot_agent.node import RobotNode
 from target_sim.node import TargetNode
 

@@ -48,9 +48,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.transport.base import Outgoing
 from common.wire.keys import Keys
 from common.wire.messages import Control, EventReport, Heartbeat, Plan, Truth
-from common.transport.base import Outgoing
 
 ACTIONS = ("kill", "stop", "cont", "restart", "drop", "restore", "delay", "partition", "heal", "deteriorate",
            "garbage", "fuzz", "rogue")

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.wire import codec
 from common.maths.graphs import line_graph, metropolis_weights
+from common.wire import codec
 from common.wire.keys import Keys
 from common.wire.messages import Consensus, Control, EpochAck, EventReport, Heartbeat, Measurement, Plan, Truth
 

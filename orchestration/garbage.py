@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.wire import codec
 from common.maths.graphs import line_graph
+from common.wire import codec
 from common.wire.keys import Keys
 from common.wire.messages import Consensus, Control, EpochAck, Heartbeat, Measurement, Plan, Truth
 

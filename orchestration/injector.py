@@ -31,8 +31,8 @@ class Injector:
         """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
         the node whose key it is, as a member with a bug would (the launcher's own may not put on
         the team's keys; ``orchestration.security``). Without credentials, from this session."""
-        from orchestration import security
         from common.transport.zenoh_transport import ZenohTransport
+        from orchestration import security
 
         owner = {}
         if self.creds is not None:
@@ -148,8 +148,8 @@ class Injector:
         import numpy as np
 
         from common.maths.graphs import complete_graph
-        from common.wire.messages import Heartbeat, Measurement, Plan
         from common.transport.zenoh_transport import ZenohTransport
+        from common.wire.messages import Heartbeat, Measurement, Plan
 
         n = self.scenario.team.n
         s = len(self.scenario.prior.x0)

@@ -22,12 +22,12 @@ import random
 import socket
 import subprocess
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
-from common.transport.cli import IP_PROTOCOLS, check_endpoint, check_log_level, zenoh_words
-from common.scenario.config import Scenario
 from common.errors import UsageError
+from common.scenario.config import Scenario
+from common.transport.cli import IP_PROTOCOLS, check_endpoint, check_log_level, zenoh_words
 
 # --- resident memory of each process (MB), measured ------------------------------------------------
 #: a robot shell: 48 MB at n = 7, 67-68 MB at n >= 20 (BENCHMARKS.md, "robot RSS MB (median / max)"

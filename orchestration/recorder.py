@@ -18,10 +18,10 @@ import numpy as np
 from common.maths import kalman
 from common.maths.centralized import CentralizedFilter
 from common.scenario.config import Scenario
+from common.transport.base import Outgoing
 from common.wire.keys import Keys
 from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Measurement, Plan, Truth
 from orchestration.rundb import RunDatabase, dumps
-from common.transport.base import Outgoing
 
 log = logging.getLogger(__name__)
 

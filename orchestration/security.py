@@ -148,7 +148,7 @@ def _write(path: Path, text: str) -> None:
         fh.write(text)
 
 
-def make_credentials(out: Path, prefix: str, n: int, tls: "TlsFiles | None" = None) -> Credentials:
+def make_credentials(out: Path, prefix: str, n: int, tls: TlsFiles | None = None) -> Credentials:
     """Fresh users, passwords, router config with the ACL, and one client config per node."""
     folder = Path(out) / "zenoh"
     folder.mkdir(parents=True, exist_ok=True)
@@ -221,7 +221,7 @@ def _tls_cryptography(files: TlsFiles, hostnames, ips) -> None:
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
 
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "resilient-tracking throwaway CA")])
     ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())

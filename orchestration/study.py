@@ -103,8 +103,8 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
 
 def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
     """Run one job unless its database is complete; return its per-epoch metrics."""
-    from orchestration.rundb import open_existing
     from orchestration.engine import run_in_memory
+    from orchestration.rundb import open_existing
 
     path = out / "runs" / f"{job.name}.sqlite"
     if path.exists():

@@ -9,9 +9,9 @@ from __future__ import annotations
 import sys
 
 from common.errors import UsageError
-from common.wire.keys import Keys
 from common.transport.linkemu import LinkEmulator
 from common.transport.shell import main_for
+from common.wire.keys import Keys
 from robot_agent.node import RobotNode
 
 

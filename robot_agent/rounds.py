@@ -13,7 +13,7 @@ heard from again.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from common.maths.rules import FusionRule
 from common.transport.base import Outgoing, Presence

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import sys
 
-from common.wire.keys import Keys
 from common.transport.shell import main_for
+from common.wire.keys import Keys
 from target_sim.node import TargetNode
 
 

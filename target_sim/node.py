@@ -27,10 +27,10 @@ import numpy as np
 
 from common.maths import dynamics, randomness, sensing
 from common.scenario.config import Scenario
-from common.wire.keys import Keys
 from common.scenario.layout import initial_positions
-from common.wire.messages import Control, EpochAck, Heartbeat, Measurement, Truth
 from common.transport.base import Outgoing, Presence
+from common.wire.keys import Keys
+from common.wire.messages import Control, EpochAck, Heartbeat, Measurement, Truth
 from target_sim.schedule import deterioration_events
 
 log = logging.getLogger(__name__)

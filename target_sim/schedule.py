@@ -8,7 +8,7 @@ mode ``random``, in epoch order), so runs and their databases are unchanged.
 
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 

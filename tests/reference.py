@@ -4,7 +4,7 @@ and sums in the same order, so the flat form must give these very bits."""
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 

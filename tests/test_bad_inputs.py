@@ -19,12 +19,11 @@ from pathlib import Path
 
 import pytest
 
+from common.errors import UsageError
 from common.scenario import config
-
 from orchestration import preflight
 from orchestration.cluster import ClusterOptions
 from orchestration.preflight import free_port
-from common.errors import UsageError
 
 ROOT = Path(__file__).resolve().parents[1]
 NODES = ("robot_agent", "base_station", "target_sim", "orchestration.router")

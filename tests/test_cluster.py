@@ -19,12 +19,12 @@ pytest.importorskip("zenoh")
 
 from common.scenario import config  # noqa: E402
 from common.transport import placement  # noqa: E402
-from orchestration.preflight import free_port  # noqa: E402
-from orchestration.cluster import ClusterOptions, node_argv, node_names, run_cluster  # noqa: E402
 from common.transport.cli import ZenohOptions  # noqa: E402
 from common.wire.keys import Keys, key_matches  # noqa: E402
-from orchestration.rundb import loads, open_existing  # noqa: E402
+from orchestration.cluster import ClusterOptions, node_argv, node_names, run_cluster  # noqa: E402
 from orchestration.engine import run_in_memory  # noqa: E402
+from orchestration.preflight import free_port  # noqa: E402
+from orchestration.rundb import loads, open_existing  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -172,8 +172,8 @@ def test_sigterm_mid_run_every_node_exits_within_5s(tmp_path):
             logs[name] = open(tmp_path / f"{name.replace('/', '_')}.log", "wb")
             procs[name] = subprocess.Popen(node_argv(name, sj, opts, sys.executable, "INFO"), cwd=ROOT, env=env,
                                            stdout=logs[name], stderr=subprocess.STDOUT, start_new_session=True)
-        from common.wire.messages import Control
         from common.transport.zenoh_transport import ZenohTransport
+        from common.wire.messages import Control
 
         keys = Keys()
         t = ZenohTransport(opts, name="test")
@@ -301,8 +301,8 @@ def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_fact
 
 # --- acceptance: malformed messages ---------------------------------------------------------------
 def test_malformed_messages_on_every_key_are_counted_and_change_nothing(tmp_path_factory, memory_run):
-    from orchestration import garbage
     from base_station.node import BaseStationNode
+    from orchestration import garbage
     from robot_agent.node import RobotNode
     from target_sim.node import TargetNode
 

@@ -9,9 +9,9 @@ import msgpack
 import numpy as np
 import pytest
 
+from common.maths.graphs import line_graph
 from common.wire import codec
 from common.wire.codec import DecodeError, EncodeError
-from common.maths.graphs import line_graph
 from common.wire.messages import (
     MESSAGE_TYPES,
     Consensus,

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from common.scenario import config
 from common.errors import ConfigError
+from common.scenario import config
 
 
 def test_presets_hold_the_papers_settings():

@@ -10,13 +10,12 @@ import json
 import numpy as np
 import pytest
 
-from common.scenario import config
-
+from common.errors import ConfigError
 from common.maths import dynamics, fusion, kalman, metrics
 from common.maths.centralized import CentralizedFilter
-from common.errors import ConfigError
-from orchestration.rundb import deterministic_contents
+from common.scenario import config
 from orchestration.engine import run_in_memory
+from orchestration.rundb import deterministic_contents
 from tests.conftest import random_spd
 
 

@@ -13,12 +13,12 @@ import pytest
 
 from base_station import repair
 from base_station.node import BaseStationNode
-from common.wire import codec
-from common.scenario import config
-from orchestration import faults, fuzz
 from common.maths import graphs
+from common.scenario import config
+from common.wire import codec
 from common.wire.keys import Keys, key_matches
 from common.wire.messages import Consensus, EpochAck, Heartbeat, Measurement, Plan
+from orchestration import faults, fuzz
 from robot_agent.node import RobotNode
 from target_sim.node import TargetNode
 

@@ -15,15 +15,15 @@ import pytest
 
 from base_station import formation as fm
 from base_station.formation_planner import FormationPlanner, initial_formation_positions
-from common.scenario import config
-from common.maths import graphs
 from common.errors import ConfigError
-from common.wire.keys import Keys
+from common.maths import graphs
+from common.scenario import config
 from common.scenario.layout import initial_positions, line_positions
+from common.wire.keys import Keys
 from common.wire.messages import Heartbeat, Measurement, Plan
-from orchestration.rundb import deterministic_contents, loads
 from orchestration.engine import run_in_memory
 from orchestration.resolve import resolve
+from orchestration.rundb import deterministic_contents, loads
 from robot_agent.node import RobotNode
 
 KEYS = Keys()

@@ -6,8 +6,8 @@ import pytest
 
 from common.maths import consensus, dynamics, fusion, graphs, kalman, metrics, rules
 from common.maths.centralized import CentralizedFilter
-from tests.conftest import random_connected_graph
 from tests import reference
+from tests.conftest import random_connected_graph
 
 S = 4
 X0 = np.array([10.0, 0.0, np.pi / 2, 2.0])
@@ -323,8 +323,8 @@ def test_engine_hybrid_team_equals_matrix_form_filter(scale, weights):
     """The message-passing nodes (in memory) against :class:`common.maths.fusion.TeamFilter` fed the
     recorded measurements and plans (greedy reconfigurations included)."""
     from common.scenario import config
-    from orchestration.rundb import loads
     from orchestration.engine import run_in_memory
+    from orchestration.rundb import loads
 
     s = config.load("paper-n5", {"time": {"T": 70}, "deterioration": {"every": 25},
                                  "team": {"fusion": "hybrid", "measurement_scale": scale, "weights": weights}})
@@ -384,8 +384,8 @@ def test_robot_drops_consensus_messages_of_the_other_rule():
 def test_heartbeat_omega0_is_the_hybrid_design_information():
     """What ACCG/TCCG receive: Omega^p_j + n dOmega_j of the epoch of the event."""
     from common.scenario import config
-    from orchestration.rundb import loads
     from orchestration.engine import run_in_memory
+    from orchestration.rundb import loads
 
     s = config.load("paper-n5", {"time": {"T": 30}, "deterioration": {"every": 20},
                                  "team": {"fusion": "hybrid"}, "reconfig": {"strategy": "accg"}})
@@ -411,8 +411,8 @@ def test_heartbeat_omega0_is_the_hybrid_design_information():
 
 
 def test_config_fusion_and_weights_fields():
-    from common.scenario import config, layout
     from common.errors import ConfigError
+    from common.scenario import config, layout
 
     s = config.load("paper-n5", {"team": {"fusion": "hybrid", "measurement_scale": "capped", "weights": "fastest"}})
     assert (s.team.fusion, s.team.measurement_scale, s.team.weights) == ("hybrid", "capped", "fastest")

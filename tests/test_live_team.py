@@ -10,10 +10,10 @@ from base_station import live_team
 from base_station.misdp import connectivity_margin
 from base_station.reconfig import ReconfigRequest
 from base_station.strategies import GreedyStrategy, MISDPStrategy
-from common.scenario import config
 from common.maths import graphs
-from orchestration.rundb import loads
+from common.scenario import config
 from orchestration.engine import run_in_memory
+from orchestration.rundb import loads
 
 VICTIM = 2
 EVENTS = [[100, 4], [150, 1]]

@@ -9,8 +9,8 @@ import numpy as np
 
 import base_station.node as base_node
 from base_station.node import BaseStationNode
-from common.scenario import config
 from common.maths import graphs
+from common.scenario import config
 from common.wire.keys import Keys
 from common.wire.messages import Heartbeat, Measurement, Plan
 from robot_agent.node import RobotNode

@@ -15,14 +15,13 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from common.scenario import config  # noqa: E402
-
-from common.wire import signing
-from common.transport.cli import ZenohOptions  # noqa: E402
-from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 from common.maths.graphs import complete_graph  # noqa: E402
+from common.scenario import config  # noqa: E402
+from common.transport.cli import ZenohOptions  # noqa: E402
+from common.wire import signing
 from common.wire.keys import Keys  # noqa: E402
 from common.wire.messages import Plan  # noqa: E402
+from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import summarize  # noqa: E402
 

@@ -9,10 +9,9 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from common.scenario import config
-
-from common.maths import randomness
 from common.errors import ConfigError
+from common.maths import randomness
+from common.scenario import config
 from common.wire.keys import Keys
 from common.wire.messages import Control, Measurement
 from target_sim.node import TargetNode

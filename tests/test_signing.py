@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from base_station.node import BaseStationNode
-from common.wire import codec, signing
-from common.scenario import config
 from common.maths import graphs
-from orchestration import security
+from common.scenario import config
+from common.wire import codec, signing
 from common.wire.keys import Keys, key_matches
 from common.wire.messages import Heartbeat, Plan
+from orchestration import security
 from robot_agent.node import RobotNode
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -2,11 +2,10 @@
 
 import numpy as np
 
-from common.scenario import config
-
 from common.maths import consensus, dynamics, graphs, kalman, metrics
-from orchestration.rundb import deterministic_contents, loads
+from common.scenario import config
 from orchestration.engine import run_in_memory
+from orchestration.rundb import deterministic_contents, loads
 
 
 def scenario(**overrides):
@@ -129,8 +128,8 @@ def test_distributed_team_equals_matrix_form_filter_on_the_same_measurements():
 def test_codec_roundtrip_bus_gives_the_same_run(monkeypatch):
     """Through the codec the robots get their neighbours' rounds decoded from bytes, as over
     Zenoh; in memory as the very objects sent: the same run."""
-    from common.wire.messages import Consensus
     from common.transport.base import InMemoryBus
+    from common.wire.messages import Consensus
     from robot_agent.node import RobotNode
 
     s = scenario(time={"T": 40}, deterioration={"every": 15})

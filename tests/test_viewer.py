@@ -14,8 +14,8 @@ import pytest
 
 from common.scenario import config
 from common.wire.messages import Plan
-from orchestration.rundb import RunDatabase, deterministic_contents, open_existing
 from orchestration.engine import run_in_memory
+from orchestration.rundb import RunDatabase, deterministic_contents, open_existing
 from orchestration.viewer import node as vn
 from orchestration.viewer.node import ListSink, ViewerNode, active_plan, position_ellipse, weight_colour
 
@@ -273,11 +273,11 @@ def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
     import sys
     import time
 
-    from orchestration import security
     from common.transport.cli import ZenohOptions
-    from orchestration.preflight import free_port
-    from common.wire.messages import Control
     from common.transport.zenoh_transport import ZenohTransport
+    from common.wire.messages import Control
+    from orchestration import security
+    from orchestration.preflight import free_port
 
     creds = security.make_credentials(tmp_path, "rt", 2)
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -16,11 +16,11 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from common.wire import codec  # noqa: E402
 from common.transport.cli import ZenohOptions  # noqa: E402
+from common.transport.zenoh_transport import ZenohTransport, check_key, open_session  # noqa: E402
+from common.wire import codec  # noqa: E402
 from common.wire.keys import Keys  # noqa: E402
 from common.wire.messages import Consensus, EpochAck, Measurement, Plan  # noqa: E402
-from common.transport.zenoh_transport import ZenohTransport, check_key, open_session  # noqa: E402
 from tests.test_codec import MALFORMED, sample_messages  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(60)]
@@ -365,8 +365,8 @@ def test_raw_bench_runs_and_leaves_nothing_behind(layer):
 
 # --- the hot channel (channel=True) -------------------------------------------------------------
 def test_wake_key_is_matched_by_its_key_expression():
-    from common.wire.keys import key_matches
     from common.transport.zenoh_transport import wake_key
+    from common.wire.keys import key_matches
 
     for keyexpr in ("rt/link/*/3", "rt/robot/*/heartbeat", "rt/**"):
         key = wake_key(keyexpr)

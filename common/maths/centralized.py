@@ -9,7 +9,7 @@ Omega = P_pred^-1 + sum_i H_i^T R_i^-1 H_i,   q = P_pred^-1 x_pred + sum_i H_i^T
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 

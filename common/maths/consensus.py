@@ -13,7 +13,7 @@ matrices and which are vectors); it is what the robots run, whatever the fusion 
 from __future__ import annotations
 
 import functools
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -70,7 +70,7 @@ class Layout:
         return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mirror(start: int, s: int) -> tuple[tuple[int, int], ...]:
     """(index, index of the transposed entry) of each entry of a row-major s x s matrix at ``start``."""
     return tuple((start + r * s + c, start + c * s + r) for r in range(s) for c in range(s))

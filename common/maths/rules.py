@@ -17,7 +17,8 @@ pair, the measurement pair and the sensed indicator, combined with the same weig
 
 from __future__ import annotations
 
-from typing import Mapping, NamedTuple, Protocol
+from collections.abc import Mapping
+from typing import NamedTuple, Protocol
 
 import numpy as np
 

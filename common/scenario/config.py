@@ -26,8 +26,20 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
-from common.scenario.sections import (MAX_EPOCHS, STATE_DIM, Clock, Deterioration, Formation, Link, Prior,  # noqa: F401
-                                      Reconfig, Run, Sensing, Target, Team)
+from common.scenario.sections import (  # noqa: F401
+    MAX_EPOCHS,
+    STATE_DIM,
+    Clock,
+    Deterioration,
+    Formation,
+    Link,
+    Prior,
+    Reconfig,
+    Run,
+    Sensing,
+    Target,
+    Team,
+)
 
 #: fields added after run databases were first recorded: left out of :meth:`Scenario.to_dict`
 #: (and so of the scenario stored in a run database's meta table) while at their default, so a
@@ -70,7 +82,7 @@ class Scenario:
 
     # --- conversions -------------------------------------------------------------------
     @classmethod
-    def from_dict(cls, data: dict, name: str = "custom", base: "Scenario | None" = None) -> "Scenario":
+    def from_dict(cls, data: dict, name: str = "custom", base: Scenario | None = None) -> Scenario:
         """Build from nested dicts; every key not given keeps the value of ``base``."""
         if not isinstance(data, dict):
             raise ConfigError("scenario", f"must be a table, got {type(data).__name__}")
@@ -110,7 +122,7 @@ class Scenario:
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
 
-    def replace(self, **sections: dict) -> "Scenario":
+    def replace(self, **sections: dict) -> Scenario:
         """A copy with some fields changed: ``s.replace(team={"n": 7}, run={"seed": 3})``."""
         return Scenario.from_dict(sections, name=self.name, base=self)
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.errors import ConfigError
 from common.maths import graphs
 from common.scenario.config import Scenario
-from common.errors import ConfigError
 
 GRAPHS = {"line": graphs.line_graph, "ring": graphs.ring_graph, "star": graphs.star_graph,
           "complete": graphs.complete_graph}

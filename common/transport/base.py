@@ -38,8 +38,9 @@ from __future__ import annotations
 
 import collections
 import logging
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Protocol
+from typing import Any, Protocol
 
 from common.wire.keys import key_matches
 
@@ -191,7 +192,7 @@ class InMemoryBus:
 
             self._codec = codec
 
-    def endpoint(self) -> "InMemoryTransport":
+    def endpoint(self) -> InMemoryTransport:
         return InMemoryTransport(self)
 
     def _handlers(self, key: str) -> list[Handler]:
@@ -232,7 +233,7 @@ class InMemoryBus:
     def idle(self) -> bool:
         return not self._queue
 
-    def _serve(self, server: "InMemoryTransport", key: str, msg: Any) -> None:
+    def _serve(self, server: InMemoryTransport, key: str, msg: Any) -> None:
         self._served[key] = (server, self._codec.encode(msg) if self.roundtrip else msg)
 
     def _query(self, selector: str) -> list[tuple[str, Any]]:

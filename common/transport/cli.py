@@ -24,8 +24,8 @@ import re
 import signal
 import sys
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 from common.wire.keys import DEFAULT_PREFIX
 

@@ -11,7 +11,8 @@ between robots I and J (both directions); links not named use the scenario's ``[
 
 from __future__ import annotations
 
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 
@@ -73,7 +74,7 @@ class LinkEmulator:
                 raise ValueError(f"link fault mode {mode!r}: expected drop, delay or restore")
 
     @classmethod
-    def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = ()) -> "LinkEmulator | None":
+    def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = ()) -> LinkEmulator | None:
         """The emulator of robot ``robot`` (None when every link is perfect)."""
         default = scenario.link
         per_link = dict(parse_link_spec(s, scenario.team.n) for s in specs)

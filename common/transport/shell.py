@@ -16,17 +16,17 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from common.scenario import config
-
-from common.transport import placement
-from common.transport.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
 from common.errors import ConfigError
+from common.scenario import config
+from common.transport import placement
+from common.transport.base import NodeHost, Presence
+from common.transport.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
 from common.wire.keys import Keys
 from common.wire.messages import Control
-from common.transport.base import NodeHost, Presence
 
 log = logging.getLogger(__name__)
 

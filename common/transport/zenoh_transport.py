@@ -61,12 +61,11 @@ from typing import Any
 
 import zenoh
 
-from common.wire import codec
-
 from common.transport import placement
-from common.transport.cli import ZenohOptions, zenoh_words
-from common.wire.keys import DEFAULT_PREFIX, message_rule, wake_key
 from common.transport.base import Handler, LivelinessHandler, TransportStats
+from common.transport.cli import ZenohOptions, zenoh_words
+from common.wire import codec
+from common.wire.keys import DEFAULT_PREFIX, message_rule, wake_key
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +178,7 @@ def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
 
 
 # --- the transport --------------------------------------------------------------------------
-_OPEN: "weakref.WeakSet[ZenohTransport]" = weakref.WeakSet()
+_OPEN: weakref.WeakSet[ZenohTransport] = weakref.WeakSet()
 
 
 @atexit.register
@@ -244,7 +243,7 @@ class ZenohTransport:
         _OPEN.add(self)
 
     # --- context manager -------------------------------------------------------------------
-    def __enter__(self) -> "ZenohTransport":
+    def __enter__(self) -> ZenohTransport:
         return self
 
     def __exit__(self, *exc) -> None:

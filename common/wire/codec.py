@@ -37,7 +37,8 @@ from __future__ import annotations
 import functools
 import math
 import struct
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import msgpack
 import numpy as np

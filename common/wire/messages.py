@@ -75,7 +75,7 @@ class Consensus:
 
     @classmethod
     def of_arrays(cls, plan_ver: int, k: int, l: int, sender: int, receiver: int,  # noqa: E741
-                  omega, q, sent_at: float = 0.0, d_omega=None, d_q=None, indicator=None) -> "Consensus":
+                  omega, q, sent_at: float = 0.0, d_omega=None, d_q=None, indicator=None) -> Consensus:
         """A message from arrays (Omega (s, s), q (s,), and the hybrid rule's three, all or none).
         Raises ValueError for arrays that do not fit together."""
         parts = {"omega": omega, "q": q}

@@ -69,7 +69,7 @@ class PlanSigner:
     def __call__(self, plan: Plan) -> Plan:
         return dataclasses.replace(plan, signature=self._key.sign(plan_bytes(plan)))
 
-    def verifier(self) -> "PlanVerifier":
+    def verifier(self) -> PlanVerifier:
         return PlanVerifier(self._key.public_key())
 
 

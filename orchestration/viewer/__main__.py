@@ -24,8 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-from common.transport.cli import StopFlag, add_zenoh_args, setup_logging, zenoh_options
 from common.errors import ConfigError
+from common.transport.cli import StopFlag, add_zenoh_args, setup_logging, zenoh_options
 
 log = logging.getLogger("orchestration.viewer")
 
@@ -35,9 +35,9 @@ DRAIN_EVERY = 0.02  # s between the viewer's looks at what has arrived
 
 
 def live(args: argparse.Namespace) -> int:
-    from common.wire.keys import Keys
-    from common.transport.shell import scenario_from_shell_args
     from common.transport.base import NodeHost, Presence
+    from common.transport.shell import scenario_from_shell_args
+    from common.wire.keys import Keys
     from orchestration.viewer import rerun_sink
     from orchestration.viewer.node import ViewerNode
 

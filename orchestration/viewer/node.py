@@ -47,10 +47,10 @@ import numpy as np
 
 from common.maths.centralized import CentralizedFilter
 from common.scenario.config import Scenario
-from common.wire.keys import Keys
 from common.scenario.layout import initial_adjacency, initial_weights
-from common.wire.messages import Control, EventReport, Heartbeat, Measurement, Plan, Truth
 from common.transport.base import Outgoing
+from common.wire.keys import Keys
+from common.wire.messages import Control, EventReport, Heartbeat, Measurement, Plan, Truth
 
 log = logging.getLogger(__name__)
 

@@ -207,13 +207,16 @@ def _death_lines(db_path) -> list[str]:
     lines = []
     for d in rows:
         how = d["signal"] or f"exit code {d['exit_code']}"
-        line = f"death: {d['node']} (pid {d['pid']}, {how}) after epoch {d['epoch']}, noticed by {d['noticed_by']}: {d['action']}"
+        line = (f"death: {d['node']} (pid {d['pid']}, {how}) after epoch {d['epoch']}, "
+                f"noticed by {d['noticed_by']}: {d['action']}")
         if d["node"].startswith("robot/"):
-            line += f"; repair plan {d['plan_ver']} after {ms(d['detected_time'])}, held by all after {ms(d['repair_active_time'])}"
+            line += (f"; repair plan {d['plan_ver']} after {ms(d['detected_time'])}, "
+                     f"held by all after {ms(d['repair_active_time'])}")
         if d["restarted_pid"] is not None:
             line += f"; restarted after {d['restart_after_time']:.2f} s as pid {d['restarted_pid']}"
             if d["node"].startswith("robot/"):
-                line += f", rejoin plan after {ms(d['rejoin_plan_time'])}, held by all after {ms(d['rejoin_active_time'])}"
+                line += (f", rejoin plan after {ms(d['rejoin_plan_time'])}, "
+                         f"held by all after {ms(d['rejoin_active_time'])}")
         lines.append(line)
     return lines
 

@@ -263,20 +263,25 @@ def violations(problem: FormationProblem, X: np.ndarray, tol: float = 1e-9) -> l
             d = D[i, j]
             if d < problem.d_s - tol:
                 kind = "linked" if adj[i, j] else "unlinked"
-                out.append(f"{kind} pair ({i}, {j}) is {d:.6g} apart, closer than d_s = {problem.d_s:g} (eq. con-collision)")
+                out.append(f"{kind} pair ({i}, {j}) is {d:.6g} apart, "
+                           f"closer than d_s = {problem.d_s:g} (eq. con-collision)")
             if adj[i, j] and d > problem.d_mc + tol:
-                out.append(f"linked pair ({i}, {j}) is {d:.6g} apart, farther than d_mc = {problem.d_mc:g} (eq. con-collision)")
+                out.append(f"linked pair ({i}, {j}) is {d:.6g} apart, "
+                           f"farther than d_mc = {problem.d_mc:g} (eq. con-collision)")
     axes = "xyz"
     for i in range(n):
         for c in range(3):
             if X[i, c] < problem.box_min[c] - tol:
-                out.append(f"robot {i} has {axes[c]} = {X[i, c]:.6g} below the box minimum {problem.box_min[c]:g} (eq. con-box)")
+                out.append(f"robot {i} has {axes[c]} = {X[i, c]:.6g} "
+                           f"below the box minimum {problem.box_min[c]:g} (eq. con-box)")
             if X[i, c] > problem.box_max[c] + tol:
-                out.append(f"robot {i} has {axes[c]} = {X[i, c]:.6g} above the box maximum {problem.box_max[c]:g} (eq. con-box)")
+                out.append(f"robot {i} has {axes[c]} = {X[i, c]:.6g} "
+                           f"above the box maximum {problem.box_max[c]:g} (eq. con-box)")
     dt = np.linalg.norm(X - problem.target, axis=1)
     for i in np.flatnonzero(problem.must_see):
         if dt[i] > problem.d_sen[i] + tol:
-            out.append(f"robot {i} saw the target but is {dt[i]:.6g} from it, beyond d_sen = {problem.d_sen[i]:g} (eq. dist2target)")
+            out.append(f"robot {i} saw the target but is {dt[i]:.6g} from it, "
+                       f"beyond d_sen = {problem.d_sen[i]:g} (eq. dist2target)")
     return out
 
 

@@ -28,9 +28,9 @@ In realtime the robots do not wait, so the epoch is chosen when the plan is read
 epoch clock the heartbeats show: the first heartbeat of epoch k0 arrived at t0, after k0 began,
 so by time t the robots have started at most epoch ``k0 + 1 + floor((t - t0) * rate_hz)``; the
 plan activates ``plan_lead`` epochs after the latest epoch they may have started by the time it
-is ready, counted with a fifth of an epoch more for the message's trip (:data:`REALTIME_MARGIN`). A solve that takes longer than an
-epoch (the formation synthesis, the MISDP strategies) thus pushes the activation back instead
-of making the plan late.
+is ready, counted with a fifth of an epoch more for the message's trip
+(:data:`REALTIME_MARGIN`). A solve that takes longer than an epoch (the formation synthesis, the
+MISDP strategies) thus pushes the activation back instead of making the plan late.
 """
 
 from __future__ import annotations
@@ -70,7 +70,8 @@ class BaseStationNode:
         self.n = scenario.team.n
         rc = scenario.reconfig
         self.strategy_name = rc.strategy
-        self.strategy = strategy if strategy is not None else make_strategy(rc.strategy, **_strategy_options(rc, scenario.team))
+        self.strategy = (strategy if strategy is not None
+                         else make_strategy(rc.strategy, **_strategy_options(rc, scenario.team)))
         #: optional formation synthesizer: callable(plan_adjacency, heartbeats, k) -> positions or None
         if formation is None and scenario.formation.synthesize:
             from base_station.formation_planner import FormationPlanner
@@ -355,7 +356,8 @@ class BaseStationNode:
                                  self.formation(result.adjacency, hbs, k, members=live, others=self.poses))
                 note = getattr(self.formation, "last_message", "")
                 if note:
-                    result = dataclasses.replace(result, message=f"{result.message}; {note}" if result.message else note)
+                    result = dataclasses.replace(result,
+                                                 message=f"{result.message}; {note}" if result.message else note)
                 weights = graphs.clean_weights(result.weights, result.adjacency)
                 self.plan = self._signed(Plan(max(self.plan.ver, self.ver_floor) + 1, self._activation_epoch(k),
                                               result.adjacency, weights, positions, self.strategy_name, robot, k))

@@ -3,9 +3,10 @@
 For each team size: Zenoh's raw consensus round rate on the same line graph (bench_zenoh_raw:
 publish/subscribe only, no codec, no filter), the same rounds through the project's transport
 layer (ZenohTransport + codec, still no filter), the raw loop plus a round's codec and combine
-work written out in one function (``--layer lean``: a ceiling for Python on this path), then a full lockstep run of the default scenario
-with n robots (one process each) and no deterioration, so that the graph stays the line graph, and the ratio (epochs/s x L) / raw rounds/s. Also the resident
-memory of the robot processes and whether any imported cvxpy.
+work written out in one function (``--layer lean``: a ceiling for Python on this path), then a
+full lockstep run of the default scenario with n robots (one process each) and no deterioration,
+so that the graph stays the line graph, and the ratio (epochs/s x L) / raw rounds/s. Also the
+resident memory of the robot processes and whether any imported cvxpy.
 
     python bench/bench_cluster.py --n 7 20 50
 """
@@ -58,15 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                     help="placement of every process on CPUs, for all three rates (common.transport.placement)")
     args = ap.parse_args(argv)
-    print("| n | epochs/s (lockstep, L = %d) | raw rounds/s (line graph) | ratio (epochs/s x L / raw) "
+    print(f"| n | epochs/s (lockstep, L = {args.L}) | raw rounds/s (line graph) | ratio (epochs/s x L / raw) "
           "| lean rounds/s (codec + combine, one function) | transport-layer rounds/s (codec, no maths) "
-          "| robot RSS MB (median / max) | cvxpy in robots |" % args.L)
+          "| robot RSS MB (median / max) | cvxpy in robots |")
     print("|---|---|---|---|---|---|---|---|")
     for n in args.n:
         T = args.T or (200 if n <= 10 else 80 if n <= 30 else 40)
         r = measure(n, T, args.L, pin_cpus=args.pin_cpus)
         print(f"| {n} | {r['epochs_per_s']:.1f} | {r['raw_rounds_per_s']:.0f} | {r['ratio']:.2f} | "
-              f"{r['lean_rounds_per_s']:.0f} | {r['transport_rounds_per_s']:.0f} | {r['rss_mb_median']:.0f} / {r['rss_mb_max']:.0f} | {'yes' if r['cvxpy_in_robots'] else 'no'} |",
+              f"{r['lean_rounds_per_s']:.0f} | {r['transport_rounds_per_s']:.0f} | "
+              f"{r['rss_mb_median']:.0f} / {r['rss_mb_max']:.0f} | {'yes' if r['cvxpy_in_robots'] else 'no'} |",
               flush=True)
     return 0
 

@@ -74,12 +74,12 @@ def node_rounds(L: int = 15, epochs: int = 200) -> float:
     value = tuple(np.eye(s).ravel().tolist()) + (0.0,) * s
 
     def epoch(k: int) -> None:
-        for key, msg in node.on_message("rt/target/meas/3", Measurement(k, 3, rng.standard_normal(m), R, 0), 0.0):
+        for _key, msg in node.on_message("rt/target/meas/3", Measurement(k, 3, rng.standard_normal(m), R, 0), 0.0):
             codec.encode(msg)
         for l in range(L):
             for j in (2, 4):
                 wire = codec.encode(Consensus(0, k, l, j, 3, s, value, 0.0))
-                for key, msg in node.on_message(f"rt/link/{j}/3", codec.decode(wire), 0.0):
+                for _key, msg in node.on_message(f"rt/link/{j}/3", codec.decode(wire), 0.0):
                     codec.encode(msg)
 
     for k in range(20):

@@ -71,11 +71,11 @@ def main(sizes=(7, 20, 50), steps: int = 20000, repeats: int = 3, full_steps: in
     for n in sizes:
         p = problem_for(n, np.random.default_rng(n))
         res = annealing.synthesize(p, np.random.default_rng(1), steps=steps)
-        t_syn = timed(lambda: annealing.synthesize(p, np.random.default_rng(1), steps=steps), repeats)
+        t_syn = timed(lambda p=p: annealing.synthesize(p, np.random.default_rng(1), steps=steps), repeats)
         X0 = np.clip(p.current, p.box_min, p.box_max)
-        t_k = timed(lambda: annealing.anneal(p, X0, np.random.default_rng(2), steps=steps), repeats)
+        t_k = timed(lambda p=p, X0=X0: annealing.anneal(p, X0, np.random.default_rng(2), steps=steps), repeats)
         fs = full_steps or steps
-        t_full = timed(lambda: anneal_full(p, X0, np.random.default_rng(2), fs), 1) * steps / fs
+        t_full = timed(lambda p=p, X0=X0, fs=fs: anneal_full(p, X0, np.random.default_rng(2), fs), 1) * steps / fs
         rows.append(dict(n=n, synth=t_syn, status=res.status, restarts=res.restarts, kernel=t_k,
                          full=t_full, ratio=t_full / t_k, extrapolated=fs != steps))
         print(f"n={n:3d}  synthesize {t_syn:7.3f} s ({res.status}, {res.restarts} restarts)  "

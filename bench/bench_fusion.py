@@ -81,7 +81,8 @@ def measure(n: int, seeds: int, rule: str, weights: str, T: int, L: int = 15, sc
     half = 1.96 * pooled.std(ddof=1) / np.sqrt(seeds) if seeds > 1 else float("nan")
     return {"n": n, "rule": rule, "weights": weights, "scale": scale if rule == "hybrid" else "-",
             "seeds": seeds, "T": T, "L": L, "strategy": strategy,
-            "ratio": float(ratios.mean()), "ratio_ci": float(1.96 * ratios.std(ddof=1) / np.sqrt(seeds)) if seeds > 1 else float("nan"),
+            "ratio": float(ratios.mean()),
+            "ratio_ci": float(1.96 * ratios.std(ddof=1) / np.sqrt(seeds)) if seeds > 1 else float("nan"),
             "ratio_max": float(ratios.max()),
             "band": (float(lo), float(hi)), "anees_per_tracker": per_tracker.round(3).tolist(),
             "anees_min": float(per_tracker.min()), "anees_max": float(per_tracker.max()),
@@ -96,7 +97,8 @@ def row(r: dict) -> str:
     return (f"| {r['n']} | {r['rule']} | {r['weights']} | {r['scale']} | {r['seeds']} | "
             f"{r['ratio']:.3f} ± {r['ratio_ci']:.3f} | {r['anees_min']:.2f} – {r['anees_max']:.2f} | "
             f"[{r['band'][0]:.2f}, {r['band'][1]:.2f}] | {'yes' if r['all_in_band'] else 'NO'} | "
-            f"{r['pooled_nees']:.2f} ± {r['pooled_nees_ci']:.2f} | {r['central_anees']:.2f} | {r['wall_per_run']:.1f} |")
+            f"{r['pooled_nees']:.2f} ± {r['pooled_nees_ci']:.2f} | {r['central_anees']:.2f} | "
+            f"{r['wall_per_run']:.1f} |")
 
 
 HEADER = ("| n | rule | weights | w | seeds | ratio max Tr(P) / central | ANEES per tracker (min – max) | "

@@ -1,8 +1,9 @@
 """In-memory engine speed: epochs per second for n = 7 and n = 50 with L = 15.
 
-Formation synthesis is off (it has its own benchmark). Baseline, measured in the same run: the same team filter written as matrix operations (one
-einsum per consensus round, no nodes, no messages). The ratio engine / baseline says what the
-node logic and message passing cost on top of the maths.
+Formation synthesis is off (it has its own benchmark). Baseline, measured in the same run: the
+same team filter written as matrix operations (one einsum per consensus round, no nodes, no
+messages). The ratio engine / baseline says what the node logic and message passing cost on top
+of the maths.
 
     python bench/bench_memory.py [--T 100]
 """
@@ -21,7 +22,7 @@ if str(ROOT) not in sys.path:  # runnable from a checkout without installing, li
 
 import numpy as np  # noqa: E402
 
-from common.maths import graphs
+from common.maths import graphs  # noqa: E402
 from common.maths.fusion import TeamFilter  # noqa: E402
 from common.scenario import config  # noqa: E402
 from orchestration.engine import run_in_memory  # noqa: E402

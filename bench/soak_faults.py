@@ -31,7 +31,8 @@ from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
 
 
-def schedule(minutes: float, n: int, seed: int, every: float = 30.0) -> tuple[list[str], list[tuple[int, float, float]]]:
+def schedule(minutes: float, n: int, seed: int,
+             every: float = 30.0) -> tuple[list[str], list[tuple[int, float, float]]]:
     rng = np.random.default_rng(seed)
     lines: list[str] = []
     windows: list[tuple[int, float, float]] = []  # (robot, from s, to s) without heartbeats expected
@@ -111,7 +112,8 @@ def main() -> int:
         "heartbeat_rows": len(rows), "heartbeat_rows_lost_outside_fault_windows": len(lost),
         "faults_applied": len(faults), "fault_lines": lines,
         "robot_kill_detect_s": [round(x, 3) for x in det], "repair_active_s": [round(x, 3) for x in act],
-        "max_err_m": float(err.max()) if err.size else None, "median_err_m": float(np.median(err)) if err.size else None,
+        "max_err_m": float(err.max()) if err.size else None,
+        "median_err_m": float(np.median(err)) if err.size else None,
         "recorder": recorder_stats,
         "exit_codes": {k: v["exit_code"] for k, v in res.processes.items()},
         "malformed_dropped": sum(v for k, v in res.counters.items() if k.startswith("malformed_")),

@@ -193,8 +193,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         plan_key, plan_pubkey = signing.make_keypair(out / "zenoh")
         plan_verifier = signing.verifier_from_hex(plan_pubkey)
     nodes = [NodeProcess(name, node_argv(name, scenario_json, opts_for(name), opts.python, opts.log_level,
-                                         opts.link_specs, plan_key, plan_pubkey), logs / f"{name.replace('/', '_')}.log",
-                         cpu=placement.get(name))
+                                         opts.link_specs, plan_key, plan_pubkey),
+                         logs / f"{name.replace('/', '_')}.log", cpu=placement.get(name))
              for name in names] if opts.spawn else []
     by_name = {p.name: p for p in nodes}
     replaced: list[NodeProcess] = []  # processes a restart took the place of
@@ -327,7 +327,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 if "target/0" in faulted and not deaths.pending("target/0"):
                     target_gone_at = target_gone_at or now
                     if now - target_gone_at > 2.0:
-                        ended_early = f"the target was lost after epoch {monitor.epoch} and not restarted; run ended there"
+                        ended_early = (f"the target was lost after epoch {monitor.epoch} and not restarted; "
+                                       "run ended there")
                         break
                 else:
                     target_gone_at = None

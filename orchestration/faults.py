@@ -171,7 +171,8 @@ def link_control(fault: Fault, n: int) -> Control:
         pairs = [[min(a, b), max(a, b)] for gi, g in enumerate(groups) for h in groups[gi + 1:] for a in g for b in h]
     else:  # heal
         pairs = [[i, j] for i in range(n) for j in range(i + 1, n)]
-    mode = {"drop": "drop", "partition": "drop", "restore": "restore", "heal": "restore", "delay": "delay"}[fault.action]
+    mode = {"drop": "drop", "partition": "drop", "restore": "restore", "heal": "restore",
+            "delay": "delay"}[fault.action]
     delay = float(fault.args[1]) if fault.action == "delay" else 0.0
     return Control("link", args={"mode": mode, "pairs": pairs, "delay_ms": delay})
 

@@ -106,7 +106,8 @@ def formation_figure(db_path: Path, path: Path, max_events: int = 3) -> Path:
             prev = next(q for q in reversed(plans) if q["ver"] < p["ver"])
             before_k = max(0, p["epoch"] - 1)
             after_k = min(T - 1, p["activate_at"] + 20)
-            stages = [(before_k, loads(prev["adjacency"]).astype(bool), f"before event at k = {p['epoch']} (robot {p['robot']})"),
+            stages = [(before_k, loads(prev["adjacency"]).astype(bool),
+                       f"before event at k = {p['epoch']} (robot {p['robot']})"),
                       (after_k, loads(p["adjacency"]).astype(bool), f"after: plan {p['ver']}, k = {after_k}")]
         else:
             stages = [(0, None, "k = 0"), (T - 1, None, f"k = {T - 1}")]

@@ -154,7 +154,8 @@ class RecorderNode:
             if x_true is not None:
                 err = float(np.linalg.norm(x[:2] - x_true[:2]))
                 nees = kalman.nees(x, P, x_true)
-            db.write("INSERT INTO centralized VALUES (?, ?, ?, ?, ?, ?)", (k, dumps(x), dumps(P), float(np.trace(P)), err, nees))
+            db.write("INSERT INTO centralized VALUES (?, ?, ?, ?, ?, ?)",
+                     (k, dumps(x), dumps(P), float(np.trace(P)), err, nees))
         self.next_k = k + 1
         if k % 50 == 0:
             self.db.commit()

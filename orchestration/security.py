@@ -197,7 +197,8 @@ def tls_available() -> str | None:
     return "openssl" if shutil.which("openssl") else None
 
 
-def make_tls(folder: Path, hostnames: tuple[str, ...] = ("localhost",), ips: tuple[str, ...] = ("127.0.0.1",)) -> TlsFiles:
+def make_tls(folder: Path, hostnames: tuple[str, ...] = ("localhost",),
+             ips: tuple[str, ...] = ("127.0.0.1",)) -> TlsFiles:
     """A throwaway CA and a router certificate signed by it (valid 2 days)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

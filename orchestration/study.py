@@ -64,7 +64,8 @@ class StudyConfig:
 
     @property
     def fusions(self) -> tuple:
-        return (self.fusion,) + ((self.compare_fusion,) if self.compare_fusion and self.compare_fusion != self.fusion else ())
+        return (self.fusion,) + ((self.compare_fusion,) if self.compare_fusion and self.compare_fusion != self.fusion
+                                 else ())
 
 
 @dataclass(frozen=True)
@@ -78,12 +79,14 @@ class Job:
 
     @property
     def name(self) -> str:
-        suffix = ("" if self.fusion == "paper" else f"-{self.fusion}") + ("" if self.model == "paper" else f"-{self.model}")
+        suffix = (("" if self.fusion == "paper" else f"-{self.fusion}")
+                  + ("" if self.model == "paper" else f"-{self.model}"))
         return f"n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}{suffix}"
 
 
 def jobs(cfg: StudyConfig) -> list[Job]:
-    return [Job(n, kind, seq, strat, fusion, cfg.model) for fusion in cfg.fusions for n in cfg.sizes for kind in cfg.kinds
+    return [Job(n, kind, seq, strat, fusion, cfg.model)
+            for fusion in cfg.fusions for n in cfg.sizes for kind in cfg.kinds
             for seq in range(cfg.sequences) for strat in cfg.strategies]
 
 
@@ -301,12 +304,14 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
     lines = ["# Simulation study (Section VI of the paper)", "",
              f"Team sizes {list(cfg.sizes)}, {cfg.sequences} deterioration sequences each, T = {cfg.T} epochs, "
              f"an event every f = {cfg.every} epochs, L = {cfg.L}, n_e = {cfg.n_e}, line graph at the start, "
-             f"fusion rule `{cfg.fusion}`, prediction model `{cfg.model}`. Every strategy sees the same sequences (paired). "
+             f"fusion rule `{cfg.fusion}`, prediction model `{cfg.model}`. "
+             "Every strategy sees the same sequences (paired). "
              f"{len(results)} runs, wall time {wall_time:.0f} s.", "",
              "## Mean improvement over no reconfiguration", "",
              "Ratio per sequence (none / strategy for max Tr(P) and max error, strategy / none for coverage: "
              "above 1 is better), averaged over epochs, then mean ± 95 % CI over sequences. For comparison, the "
-             "authors' journal version reports ACCG 2.012, TCCG 2.369 and greedy 1.884 on max Tr(P) in its own setting.", ""]
+             "authors' journal version reports ACCG 2.012, TCCG 2.369 and greedy 1.884 on max Tr(P) "
+             "in its own setting.", ""]
     for kind in cfg.kinds:
         if "none" not in cfg.strategies:
             break
@@ -329,7 +334,8 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
         a, b = cfg.fusions
         lines += ["", "## Fusion rules compared", "",
                   f"The same sequences under the `{a}` and the `{b}` fusion rule (`hybrid`: consensus on the prior "
-                  "and, separately, on the measurement information, Battistelli et al. 2015; see common/maths/fusion.py). "
+                  "and, separately, on the measurement information, Battistelli et al. 2015; "
+                  "see common/maths/fusion.py). "
                   "Ratio: max Tr(P) / Tr(P) of the centralized filter, averaged over the run, mean ± 95 % CI over "
                   "sequences. NEES: mean over trackers, epochs and sequences (4 for a consistent filter; the "
                   "centralized filter's, shown last, is the reference).", "",

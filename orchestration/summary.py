@@ -47,7 +47,8 @@ class RunSummary:
             f"centralized filter Tr(P): mean {self.centralized_mean_trace_P:.4g}  "
             f"(team / centralized: {self.ratio_to_centralized:.3g}x)",
             f"max position error: worst {self.max_error:.4g} m, final {self.final_max_error:.4g} m",
-            f"deterioration events handled: {self.events}  ({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",
+            f"deterioration events handled: {self.events}  "
+            f"({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",
             f"plans published: {self.plans}   plan versions: {self.plan_versions}",
         ]
         if self.reconfig_latency_s:

@@ -76,7 +76,8 @@ class TargetNode:
         self._next_epoch_at = 0.0
         rc = scenario.reconfig
         # twice the base station's own epoch deadline, so that it closes an epoch without a frozen robot first
-        self.ack_timeout = 2 * scenario.run.lockstep_timeout + (rc.time_limit if rc.strategy in ("accg", "tccg") else 0.0)
+        self.ack_timeout = (2 * scenario.run.lockstep_timeout
+                            + (rc.time_limit if rc.strategy in ("accg", "tccg") else 0.0))
         self._emitted_at = float("inf")
         self._hb_of_k: set[int] = set()  # robots whose heartbeat of epoch self.k is in
         self._acked_k, self._acked_at = -1, 0.0  # the base station's last ack of the current epoch

@@ -165,8 +165,8 @@ def test_sigterm_mid_run_every_node_exits_within_5s(tmp_path):
     logs = {}
     try:
         logs["router"] = open(tmp_path / "router.log", "wb")
-        procs["router"] = subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", endpoint], cwd=ROOT,
-                                           env=env, stdout=logs["router"], stderr=subprocess.STDOUT,
+        procs["router"] = subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", endpoint],
+                                           cwd=ROOT, env=env, stdout=logs["router"], stderr=subprocess.STDOUT,
                                            start_new_session=True)
         for name in node_names(5):
             logs[name] = open(tmp_path / f"{name.replace('/', '_')}.log", "wb")

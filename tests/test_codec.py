@@ -128,7 +128,8 @@ def test_round_trip_random_values_bit_for_bit():
                         l=int(rng.integers(0, 20)), sender=0, receiver=1,
                         omega=vals[: s * s].reshape(s, s), q=vals[s * s:], sent_at=float(rng.random()))
         back = codec.decode(codec.encode(msg))
-        assert arr(back, "omega").tobytes() == vals[: s * s].tobytes() and arr(back, "q").tobytes() == vals[s * s:].tobytes()
+        assert (arr(back, "omega").tobytes() == vals[: s * s].tobytes()
+                and arr(back, "q").tobytes() == vals[s * s:].tobytes())
         assert back.s == s and codec.messages_equal(back, msg)
 
 
@@ -378,9 +379,9 @@ def test_consensus_compact_form_agrees_with_the_map_form():
         s = int(rng.integers(1, 6))
         n = int(rng.integers(2, 9))
         hybrid = i % 2 == 1
-        msg = Consensus.of_arrays(plan_ver=int(rng.integers(-1, 5)), k=int(rng.integers(0, 1000)), l=int(rng.integers(0, 20)),
-                        sender=0, receiver=int(rng.integers(1, n)), omega=rng.standard_normal((s, s)),
-                        q=rng.standard_normal(s), sent_at=float(rng.random()),
+        msg = Consensus.of_arrays(plan_ver=int(rng.integers(-1, 5)), k=int(rng.integers(0, 1000)),
+                        l=int(rng.integers(0, 20)), sender=0, receiver=int(rng.integers(1, n)),
+                        omega=rng.standard_normal((s, s)), q=rng.standard_normal(s), sent_at=float(rng.random()),
                         d_omega=rng.standard_normal((s, s)) if hybrid else None,
                         d_q=rng.standard_normal(s) if hybrid else None,
                         indicator=rng.random(n) if hybrid else None)

@@ -174,7 +174,8 @@ def test_components_against_scipy(rng):
         for mem in (None, members):
             idx = list(range(n)) if mem is None else mem
             comps = graphs.components(adj, mem)
-            assert sorted(v for c in comps for v in c) == idx and [min(c) for c in comps] == sorted(min(c) for c in comps)
+            assert (sorted(v for c in comps for v in c) == idx
+                    and [min(c) for c in comps] == sorted(min(c) for c in comps))
             if not idx:
                 assert comps == []
                 continue

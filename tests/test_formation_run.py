@@ -51,7 +51,8 @@ def greedy_run():
 
 def test_formation_config_defaults_and_errors():
     f = config.load().formation  # the paper presets synthesize formations
-    assert (f.synthesize, f.initial, f.max_speed, f.steps, f.w_centroid, f.w_motion) == (True, "line", 5.0, 20000, 0.0, 0.0)
+    assert ((f.synthesize, f.initial, f.max_speed, f.steps, f.w_centroid, f.w_motion)
+            == (True, "line", 5.0, 20000, 0.0, 0.0))
     f = config.Scenario().formation  # the bare defaults do not
     assert (f.synthesize, f.initial) == (False, "line")
     for over, field in [({"initial": "circle"}, "formation.initial"), ({"max_speed": 0.0}, "formation.max_speed"),

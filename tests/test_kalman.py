@@ -67,7 +67,7 @@ def test_centralized_equals_batch_information_filter(rng):
     P0 = np.diag([4.0, 4.0, 0.5, 1.0])
     cf = CentralizedFilter(x0, P0, Q, u, 0.1)
     x_ref, P_ref = x0.copy(), P0.copy()
-    for k in range(30):
+    for _k in range(30):
         n_sensed = int(rng.integers(0, 5))
         meas = []
         for _ in range(n_sensed):

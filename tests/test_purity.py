@@ -4,14 +4,16 @@ never import cvxpy."""
 import subprocess
 import sys
 
-CORE = ["common.maths.kalman", "common.maths.consensus", "common.maths.graphs", "common.maths.dynamics", "common.maths.sensing",
-        "common.maths.centralized", "common.maths.metrics", "common.scenario.config", "common.transport.base", "orchestration.engine",
-        "robot_agent.node", "target_sim.node", "base_station.node", "base_station.strategies", "common.wire.signing"]
+CORE = ["common.maths.kalman", "common.maths.consensus", "common.maths.graphs", "common.maths.dynamics",
+        "common.maths.sensing", "common.maths.centralized", "common.maths.metrics", "common.scenario.config",
+        "common.transport.base", "orchestration.engine", "robot_agent.node", "target_sim.node", "base_station.node",
+        "base_station.strategies", "common.wire.signing"]
 
 
 def imported_after(modules):
     code = ("import sys\n" + "".join(f"import {m}\n" for m in modules)
-            + "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'cvxpy', 'cryptography'))))")
+            + "print(' '.join(sorted(m for m in sys.modules "
+            "if m.split('.')[0] in ('zenoh', 'msgpack', 'cvxpy', 'cryptography'))))")
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
 
 

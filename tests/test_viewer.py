@@ -74,7 +74,8 @@ def test_the_viewer_logic_imports_neither_zenoh_nor_rerun():
 
     code = ("import sys, orchestration.viewer.node, orchestration.viewer.replay, orchestration.viewer.launch\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'rerun', 'cvxpy')))")
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "[]"
 
 
 # --- the node against the run database (no Rerun) ------------------------------------------------

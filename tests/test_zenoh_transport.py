@@ -187,7 +187,7 @@ def test_malformed_bytes_are_counted_not_fatal(pair):
     got: list = []
     b.subscribe("rt/**", lambda k, m: got.append((k, m)))
     settle_subscription(a, b, keys.ack, got)
-    for name, data in sorted(MALFORMED.items()):
+    for _name, data in sorted(MALFORMED.items()):
         a.publish_raw(keys.link(0, 1), data)
     a.publish(keys.plan, EpochAck(k=1, plan_ver=0))  # valid message, wrong key
     a.publish(keys.link(0, 1), Consensus.of_arrays(plan_ver=0, k=1, l=0, sender=2, receiver=1,
@@ -392,7 +392,8 @@ def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
         time.sleep(0.1)
         b.poll(0.0)
         hot.clear()
-        msgs = [Consensus.of_arrays(plan_ver=0, k=1, l=l, sender=2, receiver=3, omega=np.eye(2) * l, q=np.full(2, float(l)))
+        msgs = [Consensus.of_arrays(plan_ver=0, k=1, l=l, sender=2, receiver=3, omega=np.eye(2) * l,
+                                    q=np.full(2, float(l)))
                 for l in range(50)]
         for m in msgs:
             a.publish("rt/link/2/3", m)
@@ -437,11 +438,13 @@ def test_channel_hands_both_rules_rounds_to_the_handler_as_messages(router):
         hybrid = Consensus.of_arrays(4, 7, 0, 2, 3, np.eye(2), np.zeros(2), 0.0, np.eye(2), np.ones(2), np.ones(4))
         for m in [*rounds, hybrid]:
             a.publish("rt/link/2/3", m)
-        a.publish_raw("rt/link/2/3", codec.encode(Consensus.of_arrays(4, 7, 0, 5, 3, np.eye(2), np.zeros(2))))  # 5 on 2->3
+        # 5 on 2->3
+        a.publish_raw("rt/link/2/3", codec.encode(Consensus.of_arrays(4, 7, 0, 5, 3, np.eye(2), np.zeros(2))))
         a.publish_raw("rt/link/2/3", b"\xc1 not msgpack")
         assert poll_until([b], lambda: len(msgs) == 6 and b.stats.malformed == 2)
         assert [k for k, _ in msgs] == ["rt/link/2/3"] * 6
-        assert all(type(m) is Consensus and codec.messages_equal(m, sent) for (_, m), sent in zip(msgs, [*rounds, hybrid]))
+        assert all(type(m) is Consensus and codec.messages_equal(m, sent)
+                   for (_, m), sent in zip(msgs, [*rounds, hybrid]))
         reasons = [r for _, r in b.malformed_log]
         assert any("sender=5 does not match key" in r for r in reasons) and any("not msgpack" in r for r in reasons)
         # link emulation decides on the same messages

@@ -10,8 +10,9 @@ paper's setting (Section VI). A wrong value raises :class:`ConfigError` naming t
 
 Presets ``paper-n5``, ``paper-n6`` (the default, ``paper``) and ``paper-n7`` are the paper's
 settings for those team sizes; ``unsensed`` is paper-n6 with a short sensing radius and the team
-held on its line, so the target goes unsensed for long stretches (issue 19). Values the paper does not give (dt, the target input, Q, R, the
-deterioration size, T and f) are chosen here and documented in the README.
+held on its line, so the target goes unsensed for long stretches (issue 19). Values the paper
+does not give (dt, the target input, Q, R, the deterioration size, T and f) are chosen here and
+documented in the README.
 """
 
 from __future__ import annotations

@@ -62,7 +62,8 @@ class Team:
     n: int = 6  # number of trackers
     L: int = 15  # consensus rounds per epoch
     initial_graph: str = "line"  # line | ring | star | complete
-    fusion: str = "paper"  # consensus fusion rule: paper (consensus on information) | hybrid (HCMCI, common.maths.fusion)
+    # consensus fusion rule: paper (consensus on information) | hybrid (HCMCI, common.maths.fusion)
+    fusion: str = "paper"
     measurement_scale: str = "n"  # hybrid rule: w_i = n | capped (1 / max_j c_ij, provably consistent)
     weights: str = "metropolis"  # consensus weights of the initial graph and of greedy plans: metropolis | fastest
     initial_weights: tuple = ()  # explicit (n x n) weights of the initial graph; the launcher fills it for "fastest"
@@ -230,7 +231,8 @@ class Reconfig:
     def validate(self) -> None:
         _require("reconfig.strategy", self.strategy in ("none", "greedy", "accg", "tccg"),
                  f"must be one of none, greedy, accg, tccg; got {self.strategy!r}")
-        _require("reconfig.n_e", isinstance(self.n_e, int) and self.n_e >= 1, f"must be an integer >= 1, got {self.n_e!r}")
+        _require("reconfig.n_e", isinstance(self.n_e, int) and self.n_e >= 1,
+                 f"must be an integer >= 1, got {self.n_e!r}")
         _require("reconfig.mu", _pos(self.mu) and self.mu < 1, f"must be in (0, 1), got {self.mu!r}")
         _require("reconfig.eps", _pos(self.eps) and self.eps < 1, f"must be in (0, 1), got {self.eps!r}")
         _require("reconfig.plan_lead", isinstance(self.plan_lead, int) and self.plan_lead >= 1,
@@ -271,15 +273,19 @@ class Formation:
         _require("formation.box_max", bool(np.all(hi > lo)), "must be greater than box_min in every coordinate")
         _require("formation.spacing", _pos(self.spacing) and self.d_s <= self.spacing <= self.d_mc,
                  f"must lie in [d_s, d_mc] = [{self.d_s}, {self.d_mc}], got {self.spacing!r}")
-        _require("formation.synthesize", isinstance(self.synthesize, bool), f"must be true or false, got {self.synthesize!r}")
+        _require("formation.synthesize", isinstance(self.synthesize, bool),
+                 f"must be true or false, got {self.synthesize!r}")
         _require("formation.refuse_long_links", isinstance(self.refuse_long_links, bool),
                  f"must be true or false, got {self.refuse_long_links!r}")
         _require("formation.initial", self.initial in ("line", "synthesized"),
                  f"must be line or synthesized; got {self.initial!r}")
-        _require("formation.max_speed", _pos(self.max_speed), f"must be a positive number, got {self.max_speed!r}")
-        _require("formation.steps", isinstance(self.steps, int) and not isinstance(self.steps, bool) and self.steps >= 1,
+        _require("formation.max_speed", _pos(self.max_speed),
+                 f"must be a positive number, got {self.max_speed!r}")
+        _require("formation.steps",
+                 isinstance(self.steps, int) and not isinstance(self.steps, bool) and self.steps >= 1,
                  f"must be an integer >= 1, got {self.steps!r}")
-        _require("formation.max_restarts", isinstance(self.max_restarts, int) and not isinstance(self.max_restarts, bool)
+        _require("formation.max_restarts",
+                 isinstance(self.max_restarts, int) and not isinstance(self.max_restarts, bool)
                  and self.max_restarts >= 0, f"must be an integer >= 0, got {self.max_restarts!r}")
         for name in ("w_centroid", "w_motion"):
             v = getattr(self, name)
@@ -301,10 +307,12 @@ class Run:
     lockstep_timeout: float = 5.0
 
     def validate(self) -> None:
-        _require("run.seed", isinstance(self.seed, int) and self.seed >= 0, f"must be an integer >= 0, got {self.seed!r}")
+        _require("run.seed", isinstance(self.seed, int) and self.seed >= 0,
+                 f"must be an integer >= 0, got {self.seed!r}")
         _require("run.mode", self.mode in ("lockstep", "realtime"), f"must be lockstep or realtime; got {self.mode!r}")
         _require("run.rate_hz", _pos(self.rate_hz), f"must be a positive number, got {self.rate_hz!r}")
-        _require("run.round_timeout", _pos(self.round_timeout), f"must be a positive number, got {self.round_timeout!r}")
+        _require("run.round_timeout", _pos(self.round_timeout),
+                 f"must be a positive number, got {self.round_timeout!r}")
         _require("run.lockstep_timeout", _pos(self.lockstep_timeout),
                  f"must be a positive number, got {self.lockstep_timeout!r}")
 
@@ -319,7 +327,8 @@ class Link:
 
     def validate(self) -> None:
         _require("link.delay_ms", _num(self.delay_ms) and self.delay_ms >= 0, f"must be >= 0, got {self.delay_ms!r}")
-        _require("link.jitter_ms", _num(self.jitter_ms) and self.jitter_ms >= 0, f"must be >= 0, got {self.jitter_ms!r}")
+        _require("link.jitter_ms", _num(self.jitter_ms) and self.jitter_ms >= 0,
+                 f"must be >= 0, got {self.jitter_ms!r}")
         _require("link.loss", _num(self.loss) and 0 <= self.loss < 1, f"must be in [0, 1), got {self.loss!r}")
 
     @property

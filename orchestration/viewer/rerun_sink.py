@@ -264,7 +264,8 @@ def web_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
     return f"http://{host}:{web_port}/?url={quote(grpc_url(grpc_port, host), safe='')}"
 
 
-def start_viewer(kind: str, grpc_port: int, web_port: int | None = None, log_path: Path | None = None) -> subprocess.Popen:
+def start_viewer(kind: str, grpc_port: int, web_port: int | None = None,
+                 log_path: Path | None = None) -> subprocess.Popen:
     """Start a Rerun viewer process of its own (``native``, or ``web``: a web viewer served on
     ``web_port``), detached from this one so that it outlives the run; analytics off."""
     argv = [rerun_executable(), "--port", str(grpc_port), "--bind", "127.0.0.1", "--memory-limit", "50%"]

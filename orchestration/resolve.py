@@ -4,18 +4,24 @@ base station's solvers, which robot and target processes never import.
 * ``team.weights = "fastest"``: the fastest-mixing weights of the initial graph (an SDP), into
   ``team.initial_weights``;
 * ``formation.initial = "synthesized"``: formation synthesis for the initial graph, every
-  tracker seeing the prior target, into ``formation.start_positions`` (the line when no
-  feasible formation is found, with a warning).
+  tracker seeing the prior target, into ``formation.start_positions`` (when no feasible
+  formation is found: ``formation.initial = "line"``, with a warning).
 
-Every node then reads the same numbers from the scenario it is given.
+Every node then reads the same numbers from the scenario it is given. For nodes started by hand
+(other hosts), write the resolved scenario once and give every process the file::
+
+    python -m orchestration.resolve --scenario paper-n5 > scenario.json
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import logging
+import sys
 
 from common.scenario.config import Scenario
-from common.scenario.layout import line_positions, needs_positions, needs_weights
+from common.scenario.layout import needs_positions, needs_weights
 
 log = logging.getLogger(__name__)
 
@@ -30,8 +36,22 @@ def resolve(scenario: Scenario) -> Scenario:
         from base_station.formation_planner import initial_formation_positions
 
         X, msg = initial_formation_positions(scenario)
-        if X is None:
+        if X is None:  # the line, as every node computes it (it may leave the box: the box binds formations)
             log.warning("initial formation: %s; starting from the line", msg)
-            X = line_positions(scenario)
+            return scenario.replace(formation={"initial": "line"})
         scenario = scenario.replace(formation={"start_positions": X.tolist()})
     return scenario
+
+
+def main(argv: list[str] | None = None) -> int:
+    from common.scenario.flags import add_scenario_args, scenario_from_args
+
+    ap = argparse.ArgumentParser(description="Print the resolved scenario as JSON (for --scenario-json).")
+    add_scenario_args(ap)
+    scenario = resolve(scenario_from_args(ap.parse_args(argv)))
+    print(json.dumps(scenario.to_dict(), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -257,3 +257,25 @@ def test_synthesized_formations_keep_every_link_in_range():
     run = run_in_memory(s)
     assert len(run.db.plans()) == 4 and all(p["positions"] is not None for p in run.db.plans()[1:])
     assert run.db.counters()["robot_refused"] == 0
+
+
+def test_resolve_falls_back_to_the_line_when_no_start_formation_is_found(monkeypatch, caplog):
+    import base_station.formation_planner as planner
+
+    s = config.load(overrides={"formation": {"initial": "synthesized"}, "team": {"n": 5}})
+    monkeypatch.setattr(planner, "initial_formation_positions", lambda scenario: (None, "no feasible formation"))
+    with caplog.at_level("WARNING"):
+        r = resolve(s)
+    assert r.formation.initial == "line" and not len(r.formation.start_positions)
+    np.testing.assert_array_equal(initial_positions(r), line_positions(s))  # every node starts on the line
+    assert "starting from the line" in caplog.text
+
+
+def test_resolve_prints_the_resolved_scenario_for_nodes_started_by_hand(capsys):
+    import json
+
+    from orchestration import resolve as resolve_mod
+
+    assert resolve_mod.main(["--scenario", "paper-n5", "--T", "30"]) == 0
+    s = config.Scenario.from_dict(json.loads(capsys.readouterr().out))
+    assert s.time.T == 30 and s.team.n == 5 and s == resolve(s)  # resolving again changes nothing

@@ -27,7 +27,7 @@ def lint(root: Path) -> subprocess.CompletedProcess:
 def test_the_import_contracts_hold():
     res = lint(ROOT)
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-2000:]
-    assert "5 kept, 0 broken" in res.stdout
+    assert "6 kept, 0 broken" in res.stdout
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +49,10 @@ def house(tmp_path_factory) -> Path:
     ("base_station/node.py", "import robot_agent.node", "Floors: orchestration"),
     ("common/maths/kalman.py", "from common.wire import messages", "common's floors"),
     ("common/maths/kalman.py", "from common.maths import fusion", "No import circles"),
+    ("robot_agent/rounds.py", "import zenoh", "Node logic, the wire and the scenario never touch Zenoh"),
+    ("common/wire/messages.py", "from common.transport import shell", "Node logic, the wire and the scenario"),
 ], ids=["robot->base", "target->cvxpy", "maths->zenoh", "maths->sqlite", "wire->orchestration",
-        "base->robot", "maths->wire", "circle"])
+        "base->robot", "maths->wire", "circle", "robot->zenoh", "wire->shell"])
 def test_a_forbidden_import_breaks_its_contract(house, module, line, contract):
     path = house / module
     before = path.read_text()
@@ -167,22 +169,27 @@ def test_the_readme_shows_the_package_graph_as_it_is():
 
 
 def test_the_readme_tour_names_every_module():
-    """Every module of the tree appears in the README's module tour, and the tour names no module
-    that does not exist."""
+    """Each row of the README's module tour names every module of its package, and nothing in
+    backticks that is not a module (or subpackage) of that package."""
     readme = (ROOT / "README.md").read_text()
     tour = readme[readme.index("### Module tour"):]
     tour = tour[:tour.index("\n## ")]
-    missing = []
-    for pkg in PACKAGES:
-        for p in (ROOT / pkg).rglob("*.py"):
-            if p.name in ("__init__.py", "__main__.py"):
-                continue
-            if f"`{p.stem}`" not in tour:
-                missing.append(str(p.relative_to(ROOT)))
-    assert not missing, f"modules missing from the README's tour: {missing}"
-    named = set(re.findall(r"`([a-z_][a-z_/]*/)`", tour))
-    assert {"common/maths/", "orchestration/"} <= named
-    assert all((ROOT / d).is_dir() or (ROOT / "orchestration" / d).is_dir() for d in named), named
+    rows = dict(re.findall(r"^\| `([a-z_/]+/)` \| (.*) \|$", tour, re.M))
+    assert {"orchestration/", "base_station/", "robot_agent/", "target_sim/", "common/maths/", "common/wire/",
+            "common/scenario/", "common/transport/", "common/"} <= set(rows)
+    problems = []
+    for folder, text in rows.items():
+        if folder == "bench/":
+            continue
+        root = ROOT / folder
+        files = root.rglob("*.py") if folder != "common/" else root.glob("*.py")
+        stems = {p.stem for p in files if p.name not in ("__init__.py", "__main__.py")}
+        subpackages = {f"{d.name}/" for d in root.iterdir() if (d / "__init__.py").exists()}
+        named = set(re.findall(r"`([a-z_]+/?)`", text))
+        problems += [f"{folder}: {m} not in the tour" for m in sorted(stems - named)]
+        problems += [f"{folder}: `{m}` is not one of its modules" for m in sorted(named - stems - subpackages)
+                     if folder != "common/" or m not in subpackages]
+    assert not problems, problems
 
 
 def test_the_code_is_ruff_clean():

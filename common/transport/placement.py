@@ -3,10 +3,9 @@
 A local cluster is n + 3 processes (n robots, the router, the target, the base station) plus
 the launcher, each with a few threads, and in lockstep they all wake up many times per
 consensus round. When there are more processes than CPUs the kernel moves them from CPU to
-CPU, and a process that lands on another CPU starts with a cold cache: a round's few dozen
-microseconds of Python then cost several times as much (BENCHMARKS.md, issue 3). Pinning each
-process to one CPU keeps its cache warm between wake-ups: +16 % epochs/s at n = 7 on a 2-CPU
-machine (seven paired runs, every one faster).
+CPU, and a process that lands on another CPU starts with a cold cache, where a round's few
+dozen microseconds of Python cost several times as much. Pinning each process to one CPU keeps
+its cache warm between wake-ups (the gain, measured paired, is in BENCHMARKS.md, issue 3).
 
 The plan keeps neighbours together: robots in contiguous label blocks, one block per CPU
 (on the line graph a robot's neighbours are its label neighbours, so most consensus messages

@@ -113,9 +113,8 @@ class RerunSink:
     ``wall`` timeline (the live view; a replay has no wall time to give).
 
     Rows are sent in columns (``send_columns``), per entity, every ``BATCH`` epochs, and to a
-    live viewer also every ``LATENCY`` seconds: one ``log`` call per entity and epoch cost ~0.2 ms
-    of Python each, 8 ms an epoch at n = 7, a fifth of the team's CPU time on this host, and each
-    ``send_columns`` ~1 ms whatever its length (BENCHMARKS.md).
+    live viewer also every ``LATENCY`` seconds: a ``log`` call per entity and epoch costs far
+    more Python than one ``send_columns`` of many rows (measured in BENCHMARKS.md, issue 17).
     Text entries and clears go out at once (after what is buffered for their entity).
     """
 

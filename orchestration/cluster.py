@@ -487,6 +487,9 @@ def _counters(stats: dict, transport, garbage_sent: dict) -> dict:
         c[f"robot_{k}"] = sum(int(a["node"].get(k, 0)) for a in robots)
     c["link_lost"] = sum(int(a.get("link_lost", 0)) for a in robots)
     c["link_delayed"] = sum(int(a.get("link_delayed", 0)) for a in robots)
+    by_distance = sum(int(a.get("link_lost_distance", 0)) for a in robots)
+    if by_distance:  # only with link.distance_model on: other runs record what they did before it existed
+        c["link_lost_distance"] = by_distance
     c["messages_published"] = sum(int(a["transport"]["published"]) for a in stats.values())
     for name, a in sorted(stats.items()):
         c[f"malformed_{name.replace('/', '_')}"] = int(a["transport"]["malformed"])

@@ -1,7 +1,8 @@
 """A tracker in its own process: ``python -m robot_agent --id 3 --scenario-json run/scenario.json
 --connect tcp/127.0.0.1:7447``. Never imports cvxpy (the solvers live in the base station).
 It asks for the current plan as it starts and serves the plan it holds (``RobotNode.queries``,
-``RobotNode.served``); the launcher's link faults go to its link emulator.
+``RobotNode.served``); the launcher's link faults go to its link emulator, whose distance model
+reads the node's dead-reckoned team (``TeamMotion.distance``).
 With ``--plan-pubkey HEX`` it drops plans the base station did not sign (:mod:`common.wire.signing`)."""
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ def _make(args, scenario):
     return args.id, RobotNode(args.id, scenario, Keys(args.prefix), rejoin=args.rejoin, verifier=verifier)
 
 
-def _link(args, scenario, robot):
-    return LinkEmulator.for_robot(scenario, robot, args.link)
+def _link(args, scenario, robot, node):
+    # the distance model reads this robot's dead-reckoned team (robot_agent.motion.TeamMotion)
+    return LinkEmulator.for_robot(scenario, robot, args.link, distance=node.motion.distance)
 
 
 def main(argv: list[str] | None = None) -> int:

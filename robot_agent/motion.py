@@ -40,6 +40,16 @@ class TeamMotion:
         self.team_pose = np.where(arrived[:, None], self.team_goal, self.team_pose + gap * frac[:, None])
         self.pose = self.team_pose[self.id].copy()
 
+    def distance(self, j: int) -> float:
+        """Metres between this robot and teammate ``j`` at the epoch in progress (dead-reckoned); the
+        link emulator's distance model reads it (:mod:`common.transport.linkemu`). One snapshot of
+        ``team_pose`` (replaced whole by :meth:`move`), so safe to call from a transport thread. A
+        label outside the team (a spoofed sender, which the node drops) is at distance 0."""
+        pose = self.team_pose
+        if not 0 <= j < len(pose):
+            return 0.0
+        return float(np.linalg.norm(pose[j] - pose[self.id]))
+
     def in_range(self, neighbours: list[int]) -> list[int]:
         """The neighbours whose link carries messages at this epoch (all unless long links are refused)."""
         if not self.refuse_long_links:

@@ -46,7 +46,9 @@ from common.scenario.sections import (  # noqa: F401
 #: (and so of the scenario stored in a run database's meta table) while at their default, so a
 #: run that does not use them records byte for byte what it recorded before they existed.
 #: ``from_dict`` fills a missing field with its default, so the round trip is exact.
-OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions"})
+OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "link.loss_model", "link.ge_p",
+                                "link.ge_r", "link.ge_loss_good", "link.ge_loss_bad", "link.distance_model",
+                                "link.distance_scale"})
 
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,

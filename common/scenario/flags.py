@@ -27,6 +27,11 @@ def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
     put("link", "delay_ms", getattr(args, "delay_ms", None))
     put("link", "jitter_ms", getattr(args, "jitter_ms", None))
     put("link", "loss", getattr(args, "loss", None))
+    put("link", "loss_model", getattr(args, "loss_model", None))
+    put("link", "ge_p", getattr(args, "ge_p", None))
+    put("link", "ge_r", getattr(args, "ge_r", None))
+    put("link", "distance_model", getattr(args, "distance_model", None))
+    put("link", "distance_scale", getattr(args, "distance_scale", None))
     return config.load(args.scenario, overrides)
 
 
@@ -47,3 +52,10 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--delay-ms", dest="delay_ms", type=float, help="emulated delay of every link")
     g.add_argument("--jitter-ms", dest="jitter_ms", type=float, help="emulated jitter (uniform +-) of every link")
     g.add_argument("--loss", type=float, help="emulated loss probability of every link")
+    g.add_argument("--loss-model", dest="loss_model", choices=["bernoulli", "gilbert_elliott"],
+                   help="emulated loss: independent per message (--loss) or bursty (--ge-p, --ge-r)")
+    g.add_argument("--ge-p", dest="ge_p", type=float, help="Gilbert-Elliott: P(Good -> Bad) per message")
+    g.add_argument("--ge-r", dest="ge_r", type=float, help="Gilbert-Elliott: P(Bad -> Good) per message")
+    g.add_argument("--distance-model", dest="distance_model", choices=["none", "smooth"],
+                   help="smooth: loss 1 - exp(-((d - d_mc) / scale)^2) on a link longer than d_mc")
+    g.add_argument("--distance-scale", dest="distance_scale", type=float, help="the smooth model's scale, metres")

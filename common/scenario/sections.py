@@ -319,22 +319,55 @@ class Run:
 
 @dataclass(frozen=True)
 class Link:
-    """Emulated link quality, applied by the receiving side."""
+    """Emulated link quality, applied by the receiving side (:mod:`common.transport.linkemu`).
+
+    Loss: ``loss_model = "bernoulli"`` drops each message with probability ``loss``;
+    ``"gilbert_elliott"`` runs a two-state chain per directed link (Good -> Bad with ``ge_p``,
+    Bad -> Good with ``ge_r``, loss ``ge_loss_good`` / ``ge_loss_bad`` in each state), and then
+    ``loss`` must be 0. ``distance_model = "smooth"`` adds an independent loss growing with the
+    distance d past ``formation.d_mc``: ``1 - exp(-((d - d_mc) / distance_scale)**2)``."""
 
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
     loss: float = 0.0
+    loss_model: str = "bernoulli"  # bernoulli | gilbert_elliott
+    ge_p: float = 0.05  # P(Good -> Bad) per message
+    ge_r: float = 0.5  # P(Bad -> Good) per message: mean stay in Bad 1 / ge_r messages
+    ge_loss_good: float = 0.0  # loss probability in Good
+    ge_loss_bad: float = 1.0  # loss probability in Bad
+    distance_model: str = "none"  # none | smooth
+    distance_scale: float = 5.0  # metres: the smooth model's width past d_mc
 
     def validate(self) -> None:
         _require("link.delay_ms", _num(self.delay_ms) and self.delay_ms >= 0, f"must be >= 0, got {self.delay_ms!r}")
         _require("link.jitter_ms", _num(self.jitter_ms) and self.jitter_ms >= 0,
                  f"must be >= 0, got {self.jitter_ms!r}")
         _require("link.loss", _num(self.loss) and 0 <= self.loss < 1, f"must be in [0, 1), got {self.loss!r}")
+        _require("link.loss_model", self.loss_model in ("bernoulli", "gilbert_elliott"),
+                 f"must be bernoulli or gilbert_elliott; got {self.loss_model!r}")
+        _require("link.ge_p", _num(self.ge_p) and 0 <= self.ge_p <= 1, f"must be in [0, 1], got {self.ge_p!r}")
+        _require("link.ge_r", _num(self.ge_r) and 0 < self.ge_r <= 1, f"must be in (0, 1], got {self.ge_r!r}")
+        for name in ("ge_loss_good", "ge_loss_bad"):
+            v = getattr(self, name)
+            _require(f"link.{name}", _num(v) and 0 <= v <= 1, f"must be in [0, 1], got {v!r}")
+        if self.loss_model == "gilbert_elliott":
+            _require("link.loss", self.loss == 0,
+                     f"must be 0 with loss_model = gilbert_elliott (the ge_* fields set the loss), got {self.loss!r}")
+        _require("link.distance_model", self.distance_model in ("none", "smooth"),
+                 f"must be none or smooth; got {self.distance_model!r}")
+        _require("link.distance_scale", _pos(self.distance_scale),
+                 f"must be a positive number (metres), got {self.distance_scale!r}")
+
+    @property
+    def bursty(self) -> bool:
+        """Whether loss follows the Gilbert-Elliott chain."""
+        return self.loss_model == "gilbert_elliott"
 
     @property
     def active(self) -> bool:
         """Whether the link is anything but perfect."""
-        return self.delay_ms > 0 or self.jitter_ms > 0 or self.loss > 0
+        return (self.delay_ms > 0 or self.jitter_ms > 0 or self.loss > 0 or self.bursty
+                or self.distance_model != "none")
 
 
 def _num(v: Any) -> bool:

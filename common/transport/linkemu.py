@@ -5,13 +5,28 @@ link it decides, with its own seeded generator, whether the message is lost and 
 long to hold it: ``delay + U(-jitter, +jitter)`` milliseconds after arrival (never negative).
 Other messages pass untouched. Pure: no transport, no clock.
 
+Loss has two independent parts; a message is delivered only if neither drops it:
+
+* the link's own loss: Bernoulli (``link.loss`` per message) or, with ``link.loss_model =
+  "gilbert_elliott"``, a :class:`GilbertElliott` chain per directed link, stepped once per
+  message on that link (bursts of loss: long-run rate ``pi_B k_bad + pi_G k_good``,
+  ``pi_B = p / (p + r)``; mean stay in Bad ``1 / r`` messages);
+* with ``link.distance_model = "smooth"``, the distance d between the two robots at the epoch in
+  progress (:func:`distance_loss`: 0 up to ``formation.d_mc``, then ``1 - exp(-((d - d_mc) /
+  distance_scale)**2)``). The receiver knows d from its dead-reckoned team (the robot shell
+  passes ``robot_agent.motion.TeamMotion.distance``), so link quality follows the robots as they
+  move and the formation the base station synthesizes shapes the network the team gets.
+
 Link specs on the command line: ``I-J=DELAY_MS[,JITTER_MS[,LOSS]]`` sets the undirected link
-between robots I and J (both directions); links not named use the scenario's ``[link]`` table.
+between robots I and J (both directions): its delay, jitter and Bernoulli loss (the scenario's
+Gilbert-Elliott chain does not apply to a named link; the distance model applies to every link).
+Links not named use the scenario's ``[link]`` table.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -42,16 +57,57 @@ def parse_link_spec(text: str, n: int | None = None) -> tuple[tuple[int, int], L
     return (min(i, j), max(i, j)), spec
 
 
+def distance_loss(d: float, d_mc: float, scale: float) -> float:
+    """Loss probability of a link of length ``d`` metres: 0 for ``d <= d_mc`` (in radio range), then
+    ``1 - exp(-((d - d_mc) / scale)**2)``: smooth at d_mc (value and slope 0), 63 % at
+    ``d_mc + scale``, 98 % at ``d_mc + 2 scale``. A soft version of ``formation.refuse_long_links``."""
+    if d <= d_mc:
+        return 0.0
+    return 1.0 - math.exp(-(((d - d_mc) / scale) ** 2))
+
+
+class GilbertElliott:
+    """The two-state (Good, Bad) bursty loss chain of one directed link, stepped once per message.
+
+    A step loses the message with probability ``k_good`` or ``k_bad`` (the current state's), then
+    moves Good -> Bad with probability ``p`` or Bad -> Good with probability ``r``. Starts in Good.
+    Two uniform draws per step, always, so the sequence of draws does not depend on the outcome."""
+
+    def __init__(self, p: float, r: float, k_good: float = 0.0, k_bad: float = 1.0, bad: bool = False):
+        self.p, self.r, self.k_good, self.k_bad = float(p), float(r), float(k_good), float(k_bad)
+        self.bad = bad
+
+    @classmethod
+    def of(cls, spec: Link) -> GilbertElliott:
+        return cls(spec.ge_p, spec.ge_r, spec.ge_loss_good, spec.ge_loss_bad)
+
+    def step(self, rng: np.random.Generator) -> bool:
+        """One message: whether it is lost."""
+        u_loss, u_move = rng.random(2)
+        lost = bool(u_loss < (self.k_bad if self.bad else self.k_good))
+        self.bad = bool(u_move >= self.r) if self.bad else bool(u_move < self.p)
+        return lost
+
+
 class LinkEmulator:
-    """The receiving side of every link into robot ``receiver``."""
+    """The receiving side of every link into robot ``receiver``.
+
+    ``distance(j)``: metres between sender j and this receiver now, read by the distance model
+    (``link.distance_model``); without it (None) that model drops nothing. ``d_mc``: where the
+    distance model's loss starts (``formation.d_mc``)."""
 
     def __init__(self, receiver: int, default: Link, per_link: dict[tuple[int, int], Link] | None = None,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, d_mc: float = 10.0,
+                 distance: Callable[[int], float] | None = None):
         self.receiver = receiver
         self.default = default
         self.per_link = dict(per_link or {})
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.d_mc = float(d_mc)
+        self.distance = distance
+        self.chains: dict[int, GilbertElliott] = {}  # sender -> the chain of link sender -> receiver
         self.lost = 0
+        self.lost_to_distance = 0  # of those, lost to distance alone (the link's own loss let them through)
         self.delayed = 0
         self.blocked: set[int] = set()  # senders whose links are cut by a fault (every message lost)
         self.fault_delay: dict[int, float] = {}  # sender -> extra delay (ms) set by a fault
@@ -74,18 +130,39 @@ class LinkEmulator:
                 raise ValueError(f"link fault mode {mode!r}: expected drop, delay or restore")
 
     @classmethod
-    def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = ()) -> LinkEmulator | None:
-        """The emulator of robot ``robot`` (None when every link is perfect)."""
+    def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = (),
+                  distance: Callable[[int], float] | None = None) -> LinkEmulator | None:
+        """The emulator of robot ``robot`` (None when every link is perfect); ``distance`` as in the class."""
         default = scenario.link
         per_link = dict(parse_link_spec(s, scenario.team.n) for s in specs)
         if not default.active and not any(s.active for s in per_link.values()):
             return None
         # one generator per receiver, spawned from the scenario's "links" stream
         rng = randomness.stream(scenario.run.seed, "links").spawn(scenario.team.n)[robot]
-        return cls(robot, default, per_link, rng)
+        return cls(robot, default, per_link, rng, d_mc=scenario.formation.d_mc, distance=distance)
 
     def spec(self, sender: int) -> Link:
         return self.per_link.get((min(sender, self.receiver), max(sender, self.receiver)), self.default)
+
+    def loss_at(self, sender: int) -> float:
+        """The distance model's loss probability on the link from ``sender`` now (0 when off)."""
+        if self.default.distance_model == "none" or self.distance is None:
+            return 0.0
+        return distance_loss(self.distance(sender), self.d_mc, self.default.distance_scale)
+
+    def _lost(self, sender: int, spec: Link) -> bool:
+        if spec.bursty:
+            chain = self.chains.get(sender)
+            if chain is None:
+                chain = self.chains[sender] = GilbertElliott.of(spec)
+            lost = chain.step(self.rng)
+        else:
+            lost = spec.loss > 0 and self.rng.random() < spec.loss
+        q = self.loss_at(sender)
+        if q > 0 and self.rng.random() < q and not lost:  # independent of the link's own loss
+            self.lost_to_distance += 1
+            lost = True
+        return lost
 
     def decide(self, key: str, msg: Any) -> float | None:
         """Seconds to hold ``msg`` (0: deliver now), or None to lose it."""
@@ -95,7 +172,7 @@ class LinkEmulator:
             self.lost += 1
             return None
         spec = self.spec(msg.sender)
-        if spec.loss > 0 and self.rng.random() < spec.loss:
+        if self._lost(msg.sender, spec):
             self.lost += 1
             return None
         delay = spec.delay_ms

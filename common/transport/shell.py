@@ -187,6 +187,7 @@ def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
                       "dropped": t.dropped, "delayed": t.delayed},
         "malformed_by_key": transport.malformed_by_key(),
         "link_lost": getattr(link, "lost", 0), "link_delayed": getattr(link, "delayed", 0),
+        "link_lost_distance": getattr(link, "lost_to_distance", 0),
         "time": time.time(),
     }
     return Control("stats", robot=node_id if role == "robot" else -1, args=args)
@@ -194,9 +195,10 @@ def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
 
 def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario], tuple[int, Any]],
              doc: str | None, extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
-             link_for: Callable[[argparse.Namespace, config.Scenario, int], Any] | None = None,
+             link_for: Callable[[argparse.Namespace, config.Scenario, int, Any], Any] | None = None,
              link_faults: bool = False, argv: list[str] | None = None) -> int:
-    """The ``__main__`` of a node package."""
+    """The ``__main__`` of a node package; ``link_for(args, scenario, node_id, node)`` builds the
+    transport's link emulator (a robot's: it reads the node's dead-reckoned distances)."""
     stop = StopFlag()  # first, so a signal during start-up is a clean exit too
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid>: stacks to the log
     p = node_parser(f"python -m {role}", doc)
@@ -208,7 +210,7 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         scenario = scenario_from_shell_args(args)
         node_id, node = make_node(args, scenario)
         opts = zenoh_options(args)
-        link = link_for(args, scenario, node_id) if link_for is not None else None
+        link = link_for(args, scenario, node_id, node) if link_for is not None else None
     except (ConfigError, ValueError) as exc:
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE

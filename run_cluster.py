@@ -122,7 +122,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     if c:
         malformed = sum(v for k, v in c.items() if k.startswith("malformed_"))
         print(f"messages: {c.get('messages_published', 0)} published, link emulation: "
-              f"{c.get('link_delayed', 0)} delayed, {c.get('link_lost', 0)} lost; "
+              f"{c.get('link_delayed', 0)} delayed, {c.get('link_lost', 0)} lost"
+              f"{f' ({d} to distance alone)' if (d := c.get('link_lost_distance')) else ''}; "
               f"replaced at deadlines: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
     if result.epochs and result.storage_error is None:
         db = open_existing(result.db_path)

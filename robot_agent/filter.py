@@ -3,7 +3,8 @@
 Predict (eqs. 2-3, G at its own heading estimate; with ``target.model = "ekf"`` the covariance
 with the Jacobian of the Dubins step at its estimate, :mod:`common.maths.dynamics`); the rule
 (:mod:`common.maths.rules`) then makes the round-0 consensus value from the prediction and the
-measurement, and after the rounds reads the posterior out of the last value.
+measurement, and after the rounds reads the posterior out of the last value (and of the estimate
+held through the rounds, which the authors' rule needs).
 """
 
 from __future__ import annotations
@@ -34,4 +35,4 @@ class TrackerFilter:
 
     def finish(self, value: tuple) -> None:
         """The posterior from the last round's value."""
-        self.x, self.P = self.rule.posterior(value)
+        self.x, self.P = self.rule.posterior(value, (self.x, self.P))

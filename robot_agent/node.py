@@ -4,7 +4,8 @@ Sans I/O: handlers return the messages to publish, so the same code runs in memo
 own process over Zenoh. The node composes four parts and runs the epoch with them:
 
 * :class:`robot_agent.filter.TrackerFilter`: the estimate, the prediction, and the fusion rule
-  (:mod:`common.maths.rules`, paper or hybrid) that makes round 0 and reads the posterior out;
+  (:mod:`common.maths.rules`: paper, hybrid, or authors to reproduce the authors' code) that
+  makes round 0, gives the round's coefficients and reads the posterior out;
 * :class:`robot_agent.rounds.Rounds`: the consensus rounds (buffering, checks, deadlines);
 * :class:`robot_agent.plans.PlanBook`: the plans (checked, pending, adopted at their epoch);
 * :class:`robot_agent.motion.TeamMotion`: where every teammate is, dead-reckoned.
@@ -21,7 +22,8 @@ Epoch k on tracker i
    information pair (eqs. 4-6), under the hybrid rule the prior pair, the measurement pair and
    the sensed indicator. The heartbeat's omega0 is the rule's Omega(0) (under the hybrid rule
    Omega^p + n dOmega, its contribution to the one-step information ACCG/TCCG optimize).
-4. L rounds of eqs. (7)-(8) with the neighbours.
+4. L rounds of eqs. (7)-(8) with the neighbours (the authors' rule: its in-place sum, with the
+   self-loop once the active plan is a reconfiguration).
 5. The rule's posterior x, P from the last value; publish the heartbeat.
 
 A robot started with ``rejoin=True`` (restarted mid-run) starts its filter from the first
@@ -34,7 +36,7 @@ import logging
 
 import numpy as np
 
-from common.maths import consensus, rules
+from common.maths import rules
 from common.scenario.config import Scenario
 from common.scenario.layout import initial_adjacency, initial_positions, initial_weights
 from common.transport.base import Outgoing, Presence
@@ -221,7 +223,8 @@ class RobotNode:
         near = self.motion.in_range(neigh)
         self.stats["refused"] += len(neigh) - len(near)
         links = [(j, self.keys.link(self.id, j)) for j in near]  # this epoch's (neighbour, key)
-        self.rounds.begin(k, plan.ver, near, consensus.weight_terms(plan.weights[self.id]), links, start.value)
+        terms = self.rule.terms(self.id, plan.weights[self.id], plan.ver > 0)  # ver > 0: a reconfiguration
+        self.rounds.begin(k, plan.ver, near, terms, links, start.value)
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch
         out = self.rounds.send(now)

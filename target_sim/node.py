@@ -54,6 +54,7 @@ class TargetNode:
         n = scenario.team.n
         seed = scenario.run.seed
         self.H = scenario.sensing.H_matrix
+        self.noise_free = scenario.sensing.noise_free
         self.R = [scenario.sensing.R0_matrix.copy() for _ in range(n)]
         self.d_sen = scenario.sensing.d_sen_vector(n)
         self.Q = scenario.target.Q_matrix
@@ -282,6 +283,8 @@ class TargetNode:
             # the noise is drawn whether or not the robot senses, so every robot's stream stays
             # aligned across runs whose formations differ
             z = sensing.measure(self.x, self.H, self.R[i], self._meas_rng[i])
+            if self.noise_free:
+                z = self.H @ self.x  # sensing.noise_free: the draw above is made all the same
             seen = sensing.in_range(self.poses[i], position, self.d_sen[i])
             out.append((self.keys.measurement(i), Measurement(k, i, z if seen else None, self.R[i].copy(), plan_ver)))
         return out

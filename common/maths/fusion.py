@@ -74,6 +74,12 @@ The one-step information used by ACCG/TCCG under the hybrid rule is linear in A 
 (:func:`one_step_information`), so the same exact MISDP solver applies when the heartbeat sends
 Omega^p_j + w dOmega_j in place of the paper's Omega_j(0).
 
+``authors`` (the authors' implementation, not the paper's method)
+    What the authors' code does (repository nicaless/distributed_phd_filter, branch
+    multi_target_refactor, ``DKFNode.py`` / ``DKFNetwork.py``), kept only to reproduce their
+    published numbers and to take them apart; no conclusion about the paper's method may be
+    drawn from it. See :func:`authors_terms` and :func:`authors_posterior`.
+
 Pure functions over numpy arrays: no transport, no clock, no random state.
 """
 
@@ -85,7 +91,9 @@ from common.maths import consensus, dynamics, kalman
 
 PAPER = "paper"
 HYBRID = "hybrid"
-RULES = (PAPER, HYBRID)
+RULES = (PAPER, HYBRID)  # the correct rules (and those of TeamFilter, the matrix form)
+#: the authors' implementation, reproduced (``authors`` below): never the default, not in RULES
+AUTHORS = "authors"
 
 #: measurement scaling of the hybrid rule: "n" (w_i = n) or "capped" (w_i = 1 / max_j c'_ij)
 SCALES = ("n", "capped")
@@ -182,6 +190,54 @@ def design_information(prior_omega: np.ndarray, d_omega: np.ndarray, w: float) -
     """
     out = prior_omega + w * d_omega
     return 0.5 * (out + out.T)
+
+
+# ----------------------------------------------------------------------------------------------
+# The authors' implementation (team.fusion = "authors")
+# ----------------------------------------------------------------------------------------------
+
+
+def authors_terms(i: int, weights_row: np.ndarray, self_loop: bool) -> list[tuple[int, float]]:
+    """The coefficients (j, c_ij) of the authors' consensus step for tracker i, label order.
+
+    Their round is an in-place sum with the robot's own value at weight 1:
+
+        Omega_i(l+1) = Omega_i(l) + sum_{j in N_i} A_ij Omega_j(l)
+                     + [self_loop] A_ii Omega_i(l),          q likewise,
+
+    so c_ij = A_ij for j != i and c_ii = 1 + A_ii when ``self_loop`` else 1. Every
+    reconfiguration of theirs rebuilds the graph from an adjacency with ones on the diagonal, so
+    after one the robot is its own neighbour and its own term is added once more with A_ii
+    (``self_loop``: the active plan is not the initial one). Rows are no longer stochastic
+    (they sum to 2 - A_ii, or 2 with the self-loop): the information grows by up to that factor
+    every round.
+    """
+    terms = [(j, float(weights_row[j])) for j in np.flatnonzero(weights_row).tolist() if j != i]
+    own = 1.0 + float(weights_row[i]) if self_loop else 1.0
+    return sorted(terms + [(i, own)])
+
+
+def authors_posterior(x_pred: np.ndarray, P_pred: np.ndarray, omega: np.ndarray, q: np.ndarray,
+                      n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The authors' read-out after the rounds, with their team-size scaling (the one place it is).
+
+    (Omega, q) is the consensus of the measurement information H^T H, H^T z (R = I) after L
+    rounds; x_pred, P_pred = F P F^T + Q the tracker's own prediction. Their prediction is scaled
+    by the team size, P_s = n (F P F^T + Q) (their eq. "42a": F (nP) F^T + nQ), the prior
+    information added after the rounds, and the covariance divided by n at the end:
+
+        Omega_post = P_s^-1 + Omega,   q_post = P_s^-1 x_pred + q,
+        x = Omega_post^-1 q_post,      P = Omega_post^-1 / n   (= (P_pred^-1 + n Omega)^-1).
+
+    Assumption: their read-out also estimates an unknown input through the input matrix
+    (their eqs. "42c-k", with a random perturbation of a Gram matrix, which is where their traces
+    go negative); it is left out here, leaving the information read-out above.
+    """
+    P_s = float(n) * np.asarray(P_pred, float)
+    omega_s = kalman.to_information(x_pred, P_s)
+    info = omega_s[0] + omega
+    x, P = kalman.from_information(0.5 * (info + info.T), omega_s[1] + q)
+    return x, P / float(n)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from common.scenario.sections import (  # noqa: F401
 #: (and so of the scenario stored in a run database's meta table) while at their default, so a
 #: run that does not use them records byte for byte what it recorded before they existed.
 #: ``from_dict`` fills a missing field with its default, so the round trip is exact.
-OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions"})
+OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "sensing.noise_free"})
 
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,

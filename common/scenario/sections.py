@@ -62,7 +62,9 @@ class Team:
     n: int = 6  # number of trackers
     L: int = 15  # consensus rounds per epoch
     initial_graph: str = "line"  # line | ring | star | complete
-    # consensus fusion rule: paper (consensus on information) | hybrid (HCMCI, common.maths.fusion)
+    # consensus fusion rule: paper (consensus on information) | hybrid (HCMCI, common.maths.fusion) |
+    # authors (reproduces the authors' implementation, common.maths.rules.AuthorsRule: never for
+    # conclusions about the paper's method)
     fusion: str = "paper"
     measurement_scale: str = "n"  # hybrid rule: w_i = n | capped (1 / max_j c_ij, provably consistent)
     weights: str = "metropolis"  # consensus weights of the initial graph and of greedy plans: metropolis | fastest
@@ -73,7 +75,8 @@ class Team:
         _require("team.L", isinstance(self.L, int) and self.L >= 0, f"must be an integer >= 0, got {self.L!r}")
         _require("team.initial_graph", self.initial_graph in ("line", "ring", "star", "complete"),
                  f"must be one of line, ring, star, complete; got {self.initial_graph!r}")
-        _require("team.fusion", self.fusion in ("paper", "hybrid"), f"must be 'paper' or 'hybrid'; got {self.fusion!r}")
+        _require("team.fusion", self.fusion in ("paper", "hybrid", "authors"),
+                 f"must be 'paper', 'hybrid' or 'authors'; got {self.fusion!r}")
         _require("team.measurement_scale", self.measurement_scale in ("n", "capped"),
                  f"must be 'n' or 'capped'; got {self.measurement_scale!r}")
         _require("team.L", not (self.fusion == "hybrid" and self.measurement_scale == "n" and self.L < 1),
@@ -137,6 +140,9 @@ class Sensing:
     H: Any = "identity"  # "identity" or an m x 4 matrix
     R0: tuple = (0.5, 0.5, 0.05, 0.2)  # initial measurement noise covariance (diagonal or m x m)
     d_sen: Any = 20.0  # sensing radius: one number or one per tracker
+    # z = H x exactly (the authors' simulations); the noise is still drawn, so every other stream
+    # and the R the robots report are those of the noisy run
+    noise_free: bool = False
 
     def validate(self, n: int) -> None:
         H = self.H_matrix

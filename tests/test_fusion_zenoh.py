@@ -1,4 +1,4 @@
-"""The hybrid fusion rule over Zenoh, one OS process per node, equals the in-memory run (issue 8).
+"""The hybrid and the authors fusion rules over Zenoh, one OS process per node, equal the in-memory run (issues 8, 16).
 
 Same harness as :mod:`tests.test_cluster`; the scenario adds the hybrid rule and the
 fastest-mixing weights (solved by the launcher, read by the robots from the scenario file).
@@ -25,3 +25,13 @@ def test_zenoh_hybrid_run_with_fastest_weights_equals_in_memory(tmp_path_factory
     assert_same_run(result.db_path, memory.db)
     for i in range(scen.n):
         assert result.stats[f"robot/{i}"]["cvxpy"] is False  # the weights came in the scenario
+
+
+def test_zenoh_authors_run_with_noise_free_sensing_equals_in_memory(tmp_path_factory):
+    """The authors' rule and sensing.noise_free reach every process through the scenario file."""
+    scen = scenario_n5(team={"fusion": "authors", "L": 10}, sensing={"noise_free": True})
+    memory = run_in_memory(scen)
+    assert len(memory.db.plans()) >= 3  # the self-loop is in use after the first plan
+    result = _run(tmp_path_factory, "authors", scen)
+    assert result.epochs == 60
+    assert_same_run(result.db_path, memory.db)

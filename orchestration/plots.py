@@ -19,18 +19,53 @@ LABELS = {"none": "no reconfiguration", "greedy": "greedy", "accg": "ACCG", "tcc
           "centralized": "centralized filter (limit)"}
 
 
-def study_figures(cfg, out: Path, series, db_path: Path) -> list[Path]:
+def study_figures(cfg, out: Path, series, db_path: Path, events=None, tables=None, table_ii=None) -> list[Path]:
     """Every figure of the study into ``out``: ``series(n, kind, strategy, metric)`` is a
-    (sequences, T) array of one metric; ``db_path`` the run drawn in the trajectory figures."""
+    (sequences, T) array of one metric; ``db_path`` the run drawn in the trajectory figures;
+    ``events(n, kind)`` the event epochs; ``tables`` the improvement tables per kind (with the
+    log improvement per event), ``table_ii`` the journal's Table II."""
     figs = []
     for kind in cfg.kinds:
-        figs.append(performance_figure(cfg, kind, out / f"performance_{kind}.png", series))
+        figs.append(performance_figure(cfg, kind, out / f"performance_{kind}.png", series, events))
+    for kind, table in (tables or {}).items():
+        if table:
+            figs.append(improvement_figure(cfg, kind, out / f"improvement_{kind}.png", table, table_ii or {}))
     figs.append(trajectory_figure(db_path, out / "trajectories.png"))
     figs.append(formation_figure(db_path, out / "formations.png"))
     return figs
 
 
-def performance_figure(cfg, kind: str, path: Path, series) -> Path:
+def improvement_figure(cfg, kind: str, path: Path, table: list[dict], table_ii: dict) -> Path:
+    """Improvement over no reconfiguration in Table II's unit (mean log ratio) per event window,
+    per strategy and team size, for max Tr(P) and the error; dotted: Table II's mean over events."""
+    sizes = cfg.sizes
+    fig, axes = plt.subplots(2, len(sizes), figsize=(4.2 * len(sizes), 6.0), squeeze=False, sharex=True)
+    for col, n in enumerate(sizes):
+        for row, (key, metric) in enumerate((("log_trace_P", "trace_P"), ("log_error", "error"))):
+            ax = axes[row, col]
+            for r in (r for r in table if r["n"] == n):
+                per = r[f"{key}_per_event"]
+                ax.plot(np.arange(1, len(per) + 1), per, "o-", ms=3, color=COLOURS[r["strategy"]],
+                        label=f"{LABELS[r['strategy']]} (mean {r[key][0]:.3f})", lw=1.2)
+                if r["strategy"] in table_ii.get(metric, {}):
+                    ax.axhline(table_ii[metric][r["strategy"]], color=COLOURS[r["strategy"]], ls=":", lw=1)
+            ax.axhline(0.0, color="0.6", lw=0.8)
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+            if col == 0:
+                ax.set_ylabel({"log_trace_P": "ln max Tr(P): none − strategy",
+                               "log_error": "mean ln error: none − strategy"}[key])
+        axes[0, col].set_title(f"n = {n}")
+        axes[1, col].set_xlabel("event window")
+    fig.suptitle(f"Improvement per event window, mean log ratio over {cfg.sequences} sequences ({kind})\n"
+                 "dotted: Table II of the authors' journal version (n = 7, their DKF)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def performance_figure(cfg, kind: str, path: Path, series, events=None) -> Path:
     """Max estimation error and max Tr(P) over time, per strategy and team size (Figs. 5, 6)."""
     sizes = cfg.sizes
     fig, axes = plt.subplots(2, len(sizes), figsize=(4.2 * len(sizes), 6.5), squeeze=False, sharex=True)
@@ -54,9 +89,10 @@ def performance_figure(cfg, kind: str, path: Path, series) -> Path:
             ax.grid(True, which="both", alpha=0.3)
             if col == 0:
                 ax.set_ylabel(ylabel)
-            for k in range(cfg.every, cfg.T, cfg.every):
+            for k in (events(n, kind) if events else range(cfg.every, cfg.T, cfg.every)):
                 ax.axvline(k, color="0.85", lw=0.8, zorder=0)
-        axes[1, col].set_xlabel("epoch k (dt = 0.1 s)")
+        axes[1, col].set_xlabel("epoch k (dt = 1 s)" if getattr(cfg, "preset", "paper") == "journal"
+                                else "epoch k (dt = 0.1 s)")
     axes[1, -1].legend(loc="upper left", fontsize=8)
     title = "random robot at each event" if kind == "random" else "the same robot at every event (worst case)"
     # two lines: one team size makes the figure narrower than the title on one line

@@ -22,6 +22,13 @@ Design
   every job (``target.model``: the paper's F, or the extended Kalman filter's Jacobian of the
   Dubins step). Jobs of the paper's model keep their file names; ``ekf`` jobs get an ``-ekf``
   suffix, so both can share one ``--out``.
+* Protocol (issue 16): ``preset`` ``paper`` (the paper's Section VI with this emulator's values)
+  or ``journal`` (``--journal``: the ``journal-n{5,6,7}`` presets, the authors' journal protocol:
+  T = 50, dt = 1, L = 10, their event schedule and deterioration draw, 10 sequences). Journal
+  jobs' names start with ``journal-``.
+* Two units of improvement (issue 16): the ratio of run means (``improvement_table``'s
+  ``trace_P``, ``error``, ``coverage``) and the journal's Table II unit, the mean log ratio over
+  event windows (:func:`log_improvement`; ``log_trace_P``, ``log_error``, ``log_coverage``).
 """
 
 from __future__ import annotations
@@ -45,6 +52,12 @@ from common.scenario import config
 STRATEGIES = ("none", "greedy", "accg", "tccg")
 LABEL = {"none": "none", "greedy": "greedy", "accg": "ACCG", "tccg": "TCCG"}
 KINDS = ("random", "same")
+PRESETS = ("paper", "journal")
+#: Table II of the authors' journal version: mean improvement over no reconfiguration in mean log
+#: ratio units (n = 7, four targets, 10 trials), per metric and strategy
+TABLE_II = {"trace_P": {"accg": 2.012, "tccg": 2.369, "greedy": 1.884},
+            "error": {"accg": 0.686, "tccg": 0.855, "greedy": 0.621},
+            "coverage": {"accg": 0.012, "tccg": 0.103, "greedy": -0.112}}
 
 
 @dataclass(frozen=True)
@@ -61,6 +74,7 @@ class StudyConfig:
     fusion: str = "paper"  # the rule of the tables and claims: paper | hybrid
     compare_fusion: str = ""  # a second rule run on the same sequences and compared in the report
     model: str = "paper"  # the filters' prediction model (target.model): paper | ekf
+    preset: str = "paper"  # paper (paper-n{n}, every / T / L as above) | journal (journal-n{n}'s schedule)
 
     @property
     def fusions(self) -> tuple:
@@ -76,23 +90,34 @@ class Job:
     strategy: str
     fusion: str = "paper"
     model: str = "paper"
+    preset: str = "paper"
 
     @property
     def name(self) -> str:
         suffix = (("" if self.fusion == "paper" else f"-{self.fusion}")
                   + ("" if self.model == "paper" else f"-{self.model}"))
-        return f"n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}{suffix}"
+        prefix = "" if self.preset == "paper" else f"{self.preset}-"
+        return f"{prefix}n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}{suffix}"
+
+    def meta(self) -> str:
+        """The job as recorded in its run database (``preset`` only when not the paper's, so a
+        paper job records what it recorded before presets existed)."""
+        d = asdict(self)
+        if self.preset == "paper":
+            del d["preset"]
+        return json.dumps(d)
 
 
 def jobs(cfg: StudyConfig) -> list[Job]:
-    return [Job(n, kind, seq, strat, fusion, cfg.model)
+    return [Job(n, kind, seq, strat, fusion, cfg.model, cfg.preset)
             for fusion in cfg.fusions for n in cfg.sizes for kind in cfg.kinds
             for seq in range(cfg.sequences) for strat in cfg.strategies]
 
 
 def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
     seed = cfg.base_seed + 100 * job.n + job.seq
-    det: dict = {"mode": job.kind, "every": cfg.every}
+    # the journal presets carry their own event schedule (first event at 1, every journal_every(n))
+    det: dict = {"mode": job.kind} if job.preset == "journal" else {"mode": job.kind, "every": cfg.every}
     if job.kind == "same":
         det["robot"] = int(np.random.default_rng(seed).integers(job.n))
     overrides = {"team": {"n": job.n, "L": cfg.L}, "time": {"T": cfg.T}, "deterioration": det,
@@ -101,7 +126,16 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
         overrides["team"]["fusion"] = job.fusion
     if job.model != "paper":
         overrides["target"] = {"model": job.model}
-    return config.load(f"paper-n{job.n}", overrides)
+    return config.load(f"{job.preset}-n{job.n}", overrides)
+
+
+def event_epochs(cfg: StudyConfig, n: int, kind: str) -> list[int]:
+    """The epochs of the deterioration events of (n, kind): the same for every sequence and
+    strategy (only the robots differ), read from the jobs' own schedule."""
+    from target_sim.schedule import deterioration_schedule
+
+    scenario = job_scenario(cfg, Job(n, kind, 0, "none", cfg.fusion, cfg.model, cfg.preset))
+    return sorted({k for k, _ in deterioration_schedule(scenario, np.random.default_rng(0))})
 
 
 def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
@@ -120,7 +154,7 @@ def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
     tmp = path.with_suffix(".partial")
     run = run_in_memory(job_scenario(cfg, job), tmp)
     run.db.set_meta("complete", "1")
-    run.db.set_meta("job", json.dumps(asdict(job)))
+    run.db.set_meta("job", job.meta())
     metrics = job_metrics(run.db)
     run.db.close()
     os.replace(tmp, path)
@@ -146,9 +180,13 @@ def coverage_series(db) -> np.ndarray:
 def job_metrics(db) -> dict:
     tr = db.per_epoch("trace_P")
     err = db.per_epoch("err")
+    with np.errstate(divide="ignore"):
+        log_err = np.log(err)
     return {
         "max_trace_P": np.nanmax(tr, axis=1).tolist(),
         "max_error": np.nanmax(err, axis=1).tolist(),
+        # exp of the per-robot mean of ln(error): ln of it is the authors' per-epoch error value
+        "gmean_error": np.exp(np.nanmean(log_err, axis=1)).tolist(),
         "central_trace_P": db.centralized_column("trace_P").tolist(),
         "mean_nees": np.nanmean(db.per_epoch("nees"), axis=1).tolist(),
         "central_nees": db.centralized_column("nees").tolist(),
@@ -206,7 +244,46 @@ def series(results: dict, cfg: StudyConfig, n: int, kind: str, strategy: str, me
            fusion: str | None = None) -> np.ndarray:
     """(sequences, T) array of one metric (of the study's fusion rule unless ``fusion`` is given)."""
     fusion = cfg.fusion if fusion is None else fusion
-    return np.array([results[Job(n, kind, s, strategy, fusion, cfg.model).name][metric] for s in range(cfg.sequences)])
+    return np.array([results[Job(n, kind, s, strategy, fusion, cfg.model, cfg.preset).name][metric]
+                     for s in range(cfg.sequences)])
+
+
+def event_windows(events, T: int) -> list[tuple[int, int]]:
+    """The event windows [start, stop) of a run of T epochs: from each event epoch to the next
+    one, and from the last to T. Epochs before the first event belong to no window."""
+    e = sorted({int(k) for k in events if 0 <= int(k) < T})
+    return list(zip(e, e[1:] + [T]))
+
+
+def log_improvement(none, strategy, events, higher_is_better: bool = False, at_window_end: bool = False) -> dict:
+    """The improvement of Table II of the authors' journal version: the mean log ratio.
+
+    ``none`` and ``strategy`` are paired (trials, T) series of one metric (trial s of both ran
+    on the same sequence), ``events`` the event epochs. Per trial, epoch and event window
+    (:func:`event_windows`), d = ln|none| - ln|strategy| (strategy minus none when
+    ``higher_is_better``: above 0 is better either way); d is pooled over the window's epochs
+    and the trials (every trial has the same windows), giving one mean per event, and the
+    improvement is the mean over events. ``at_window_end``: one value per window, at its last
+    epoch, instead of every epoch of it (coverage: the formation the event's plan led to).
+    As the authors' ``make_plots_dkf.py`` computes it, except that their windows stop at the
+    last event and this one also has the window from the last event to T.
+
+    Returns mean, ci (the half width of the 95 % t interval over the per-trial means over
+    events, whose mean is ``mean``), per_event (mean per window) and per_trial.
+    """
+    none, strategy = np.asarray(none, float), np.asarray(strategy, float)
+    d = np.log(np.abs(none)) - np.log(np.abs(strategy))
+    if higher_is_better:
+        d = -d
+    windows = event_windows(events, d.shape[1])
+    if not windows:
+        nan = float("nan")
+        return {"mean": nan, "ci": nan, "per_event": [], "per_trial": [nan] * d.shape[0]}
+    per = np.column_stack([d[:, b - 1] if at_window_end else d[:, a:b].mean(axis=1) for a, b in windows])
+    per_trial = per.mean(axis=1)
+    _, ci = _mean_ci(per_trial)
+    return {"mean": float(per.mean(axis=0).mean()), "ci": ci, "per_event": per.mean(axis=0).tolist(),
+            "per_trial": per_trial.tolist()}
 
 
 def fusion_table(results: dict, cfg: StudyConfig) -> list[dict]:
@@ -236,9 +313,13 @@ def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> 
 
     Per sequence: improvement = (mean over epochs of max Tr P without reconfiguration) / (the
     same with the strategy); likewise max error; coverage is strategy / none (higher is better).
+    In Table II's units (:func:`log_improvement`, ``log_*``): max Tr P; the error as the
+    per-robot mean of ln(error); coverage at the end of each event window.
     """
     rows = []
     for n in cfg.sizes:
+        events = event_epochs(cfg, n, kind)
+        ser = {m: series(results, cfg, n, kind, "none", m) for m in ("max_trace_P", "gmean_error", "coverage")}
         base_tr = series(results, cfg, n, kind, "none", "max_trace_P").mean(axis=1)
         base_err = series(results, cfg, n, kind, "none", "max_error").mean(axis=1)
         base_cov = series(results, cfg, n, kind, "none", "coverage").mean(axis=1)
@@ -248,10 +329,18 @@ def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> 
             tr = series(results, cfg, n, kind, strat, "max_trace_P").mean(axis=1)
             err = series(results, cfg, n, kind, strat, "max_error").mean(axis=1)
             cov = series(results, cfg, n, kind, strat, "coverage").mean(axis=1)
+            logs = {}
+            for key, metric in (("log_trace_P", "max_trace_P"), ("log_error", "gmean_error"),
+                                ("log_coverage", "coverage")):
+                cov_metric = metric == "coverage"
+                li = log_improvement(ser[metric], series(results, cfg, n, kind, strat, metric), events,
+                                     higher_is_better=cov_metric, at_window_end=cov_metric)
+                logs[key] = (li["mean"], li["ci"])
+                logs[f"{key}_per_event"] = li["per_event"]
             rows.append({"n": n, "kind": kind, "strategy": strat,
                          "trace_P": _mean_ci(base_tr / tr), "error": _mean_ci(base_err / err),
                          "coverage": _mean_ci(cov / base_cov),
-                         "mean_max_trace_P": float(tr.mean())})
+                         "mean_max_trace_P": float(tr.mean()), **logs})
     return rows
 
 
@@ -268,10 +357,16 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
             a = a[:, window[0]:window[1]]
         return float(a.mean())
 
-    def lowest(claim: str, winner: str, kind: str, window=None) -> dict:
+    def first_window(n: int, kind: str):
+        """Between the first and the second event (the first event window)."""
+        windows = event_windows(event_epochs(cfg, n, kind), cfg.T)
+        return windows[0] if windows else (0, cfg.T)
+
+    def lowest(claim: str, winner: str, kind: str, early: bool = False) -> dict:
         """Whether ``winner`` has the lowest mean max Tr(P) at every team size, and by how much not."""
         details, holds = [], True
         for n in cfg.sizes:
+            window = first_window(n, kind) if early else None
             vals = {s: mean_tr(n, kind, s, window) for s in present}
             best = min(vals, key=lambda s: (vals[s], s != winner))  # a tie goes to the winner
             holds &= best == winner
@@ -286,8 +381,7 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
         claims.append(lowest("TCCG has the lowest max Tr(P) for every team size", "tccg", "random"))
         # 2. greedy is best early (between the first and the second event)
         if "greedy" in present:
-            claims.append(lowest("greedy is best early in a run", "greedy", "random",
-                                 (cfg.every, min(2 * cfg.every, cfg.T))))
+            claims.append(lowest("greedy is best early in a run", "greedy", "random", early=True))
     # 3. TCCG is best in the single-robot worst case
     if "same" in cfg.kinds:
         claims.append(lowest("TCCG is best in the single-robot worst case", "tccg", "same"))
@@ -299,27 +393,48 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
 
     n = cfg.sizes[len(cfg.sizes) // 2]
     strat = "tccg" if "tccg" in cfg.strategies else cfg.strategies[-1]
-    drawn = out / "runs" / f"{Job(n, cfg.kinds[0], 0, strat, cfg.fusion, cfg.model).name}.sqlite"
-    figures = plots.study_figures(cfg, out, lambda n, kind, s, m: series(results, cfg, n, kind, s, m), drawn)
+    drawn = out / "runs" / f"{Job(n, cfg.kinds[0], 0, strat, cfg.fusion, cfg.model, cfg.preset).name}.sqlite"
+    tables = {kind: improvement_table(results, cfg, kind) for kind in cfg.kinds if "none" in cfg.strategies}
+    figures = plots.study_figures(cfg, out, lambda n, kind, s, m: series(results, cfg, n, kind, s, m), drawn,
+                                  lambda n, kind: event_epochs(cfg, n, kind), tables, TABLE_II)
+    if cfg.preset == "journal":
+        schedule = ("the authors' journal protocol (`journal-n{n}` presets: dt = 1 s, Q = I, R0 = I, one target, "
+                    "±30 field of view, R += M Mᵀ with M's entries U[0, 3)), the first event at epoch 1 and then "
+                    "every " + ", ".join(f"{config.journal_every(n)} (n = {n})" for n in cfg.sizes)
+                    + " epochs")
+    else:
+        schedule = f"an event every f = {cfg.every} epochs"
     lines = ["# Simulation study (Section VI of the paper)", "",
              f"Team sizes {list(cfg.sizes)}, {cfg.sequences} deterioration sequences each, T = {cfg.T} epochs, "
-             f"an event every f = {cfg.every} epochs, L = {cfg.L}, n_e = {cfg.n_e}, line graph at the start, "
+             f"{schedule}, L = {cfg.L}, n_e = {cfg.n_e}, line graph at the start, "
              f"fusion rule `{cfg.fusion}`, prediction model `{cfg.model}`. "
              "Every strategy sees the same sequences (paired). "
              f"{len(results)} runs, wall time {wall_time:.0f} s.", "",
              "## Mean improvement over no reconfiguration", "",
-             "Ratio per sequence (none / strategy for max Tr(P) and max error, strategy / none for coverage: "
-             "above 1 is better), averaged over epochs, then mean ± 95 % CI over sequences. For comparison, the "
-             "authors' journal version reports ACCG 2.012, TCCG 2.369 and greedy 1.884 on max Tr(P) "
-             "in its own setting.", ""]
-    for kind in cfg.kinds:
-        if "none" not in cfg.strategies:
-            break
-        lines += [f"### {kind} sequences", "", "| n | strategy | max Tr(P) | max error | coverage | mean max Tr(P) |",
-                  "|---|---|---|---|---|---|"]
-        for r in improvement_table(results, cfg, kind):
-            f = lambda mc: f"{mc[0]:.3f} ± {mc[1]:.3f}"  # noqa: E731
-            lines.append(f"| {r['n']} | {r['strategy']} | {f(r['trace_P'])} | {f(r['error'])} | {f(r['coverage'])} | "
+             "Two units, each mean ± 95 % CI over sequences; above 0 (log) or 1 (ratio) is better.", "",
+             "- **ratio**: per sequence, none / strategy of the run-averaged max Tr(P) and max error, "
+             "strategy / none of the run-averaged coverage.",
+             "- **log** (the unit of Table II of the authors' journal version, as their `make_plots_dkf.py` "
+             "computes it): per event window (from an event epoch to the next, the last to T), epoch and "
+             "sequence, ln max Tr(P) of none minus that of the strategy, and likewise the per-robot mean of "
+             "ln(error); for coverage, ln coverage of the strategy minus that of none at each window's last "
+             "epoch; pooled over the window's epochs and the sequences, averaged over events (their windows "
+             "stop at the last event; ours add the last one). A log "
+             "improvement of x is a factor e^x (Table II's 2.369 is ×10.7, not ×2.4).", "",
+             "Table II (n = 7, four targets, 10 trials, the authors' DKF), log units: "
+             + "; ".join(f"{m} " + ", ".join(f"{LABEL[s]} {v}" for s, v in TABLE_II[m].items())
+                         for m in ("trace_P", "error", "coverage")) + ".", ""]
+    for kind, table in tables.items():
+        f = lambda mc: f"{mc[0]:.3f} ± {mc[1]:.3f}"  # noqa: E731
+        lines += [f"### {kind} sequences", "",
+                  "| n | strategy | max Tr(P) ratio | max Tr(P) log | Table II | error ratio | error log | Table II "
+                  "| coverage ratio | coverage log | Table II | mean max Tr(P) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in table:
+            t2 = {m: TABLE_II[m].get(r["strategy"], float("nan")) for m in TABLE_II}
+            lines.append(f"| {r['n']} | {r['strategy']} | {f(r['trace_P'])} | {f(r['log_trace_P'])} | "
+                         f"{t2['trace_P']:.3f} | {f(r['error'])} | {f(r['log_error'])} | {t2['error']:.3f} | "
+                         f"{f(r['coverage'])} | {f(r['log_coverage'])} | {t2['coverage']:.3f} | "
                          f"{r['mean_max_trace_P']:.4g} |")
         lines.append("")
     lines += ["## The paper's claims, checked", ""]
@@ -352,8 +467,7 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
     path.write_text("\n".join(lines) + "\n")
     if len(cfg.fusions) > 1:
         (out / "fusion.json").write_text(json.dumps(fusion_table(results, cfg), indent=1))
-    (out / "table.json").write_text(json.dumps({k: improvement_table(results, cfg, k) for k in cfg.kinds
-                                                if "none" in cfg.strategies}, indent=1))
+    (out / "table.json").write_text(json.dumps(tables, indent=1))
     return path
 
 
@@ -365,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Reproduce the paper's simulation study.")
     p.add_argument("--out", default="runs/study")
     p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60")
+    p.add_argument("--journal", action="store_true",
+                   help="the authors' journal protocol: journal-n{5,6,7} presets, 10 sequences, T = 50, L = 10")
     p.add_argument("--sequences", type=int)
     p.add_argument("--sizes", type=int, nargs="+")
     p.add_argument("--T", type=int)
@@ -378,7 +494,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int)
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
-    cfg = StudyConfig(sizes=(5,), sequences=2, T=60, every=20) if args.smoke else StudyConfig()
+    if args.journal:
+        cfg = StudyConfig(preset="journal", sequences=2 if args.smoke else 10, T=config.JOURNAL_T, L=10,
+                          sizes=(5,) if args.smoke else (5, 6, 7))
+    else:
+        cfg = StudyConfig(sizes=(5,), sequences=2, T=60, every=20) if args.smoke else StudyConfig()
     changes = {k: v for k, v in {"sequences": args.sequences, "T": args.T, "every": args.every}.items() if v}
     if args.sizes:
         changes["sizes"] = tuple(args.sizes)
@@ -391,6 +511,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.model:
         changes["model"] = args.model
     cfg = StudyConfig(**{**asdict(cfg), **changes})
+    if cfg.preset == "journal" and not set(cfg.sizes) <= {5, 6, 7}:
+        p.error(f"--journal: the journal presets are n = 5, 6, 7; got --sizes {' '.join(map(str, cfg.sizes))}")
     out = Path(args.out)
     signal.signal(signal.SIGTERM, _interrupt)
     t0 = time.perf_counter()

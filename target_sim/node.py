@@ -267,12 +267,12 @@ class TargetNode:
         dt = self.scenario.time.dt
         # eq. (1) with the true heading
         self.x = dynamics.step(self.x, self.u, dt, self.Q, self._process_rng)
-        scale = self.scenario.deterioration.scale
+        scale, draw = self.scenario.deterioration.scale, self.scenario.deterioration.draw
         for r in self._scheduled_at(k):
-            self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, scale)
+            self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, scale, draw)
             self._deteriorated_k = k
         for r, s in self._injected:
-            self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, s)
+            self.R[r] = sensing.deteriorate(self.R[r], self._det_rng, s, draw)
             self._deteriorated_k = k
         self._injected.clear()
         position = dynamics.position3d(self.x, self.scenario.target.altitude)

@@ -17,8 +17,21 @@ def measure(x: np.ndarray, H: np.ndarray, R: np.ndarray, rng: np.random.Generato
     return H @ x + gaussian(rng, R)
 
 
-def deteriorate(R: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
-    """R <- R + M M^T with M random (entries N(0, scale^2)): Tr(R) strictly grows (a.s.)."""
-    M = rng.normal(0.0, scale, size=R.shape)
+DRAWS = ("gaussian", "uniform")
+
+
+def deteriorate(R: np.ndarray, rng: np.random.Generator, scale: float, draw: str = "gaussian") -> np.ndarray:
+    """R <- R + M M^T with M square and random: Tr(R) strictly grows (a.s.).
+
+    ``gaussian``: M's entries N(0, scale^2). ``uniform``: M's entries U[0, scale), the authors'
+    deterioration (their ``scipy.random.rand(m, m) * mult``), so E[(M M^T)_ii] = m scale^2 / 3
+    and E[(M M^T)_ij] = m scale^2 / 4 for i != j.
+    """
+    if draw == "uniform":
+        M = rng.uniform(0.0, scale, size=R.shape)
+    elif draw == "gaussian":
+        M = rng.normal(0.0, scale, size=R.shape)
+    else:
+        raise ValueError(f"unknown deterioration draw {draw!r}; known: {', '.join(DRAWS)}")
     R_new = R + M @ M.T
     return 0.5 * (R_new + R_new.T)

@@ -12,13 +12,15 @@ Presets ``paper-n5``, ``paper-n6`` (the default, ``paper``) and ``paper-n7`` are
 settings for those team sizes; ``unsensed`` is paper-n6 with a short sensing radius and the team
 held on its line, so the target goes unsensed for long stretches (issue 19). Values the paper
 does not give (dt, the target input, Q, R, the deterioration size, T and f) are chosen here and
-documented in the README.
+documented in the README. ``journal-n5``, ``journal-n6`` and ``journal-n7`` are the protocol of
+the authors' journal version (issue 16, :func:`_journal`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +48,7 @@ from common.scenario.sections import (  # noqa: F401
 #: (and so of the scenario stored in a run database's meta table) while at their default, so a
 #: run that does not use them records byte for byte what it recorded before they existed.
 #: ``from_dict`` fills a missing field with its default, so the round trip is exact.
-OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions"})
+OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "deterioration.draw"})
 
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,
@@ -182,6 +184,38 @@ def _paper(n: int) -> Scenario:
                               name=f"paper-n{n}")
 
 
+#: the authors' journal protocol (issue 16): T, and the half width of the square field of view
+JOURNAL_T = 50
+JOURNAL_FIELD = 30.0
+
+
+def journal_every(n: int, T: int = JOURNAL_T) -> int:
+    """The authors' event period: ceil(T / (n(n-1)/2 - n + 1)), T spread over as many events as
+    edges a line graph (n - 1 of them) lacks to be complete: 9, 5 and 4 epochs for n = 5, 6, 7."""
+    return math.ceil(T / (n * (n - 1) // 2 - n + 1))
+
+
+def _journal(n: int) -> Scenario:
+    # The protocol of the authors' journal code (issue 16) on this emulator's paper DKF: T = 50,
+    # dt = 1, Q = I, R0 = I, L = 10, a random robot deteriorates at epoch 1 and then every
+    # journal_every(n) epochs by R += M M^T with M's entries U[0, 3). Their ±30 square field of
+    # view: the formation box is the cube ±30 (the team's line, 7.5 m apart, fits for n <= 9)
+    # and d_sen = 90 >= the distance from any point of the box to any point of the ±30 square
+    # (sqrt(60² + 60² + 30²) = 90), so every robot senses the target anywhere in the field, as
+    # theirs see their whole field of view. One target (theirs track four), on the default 10 m
+    # circle; with Q = I its truth is noisy too (our Q is both the truth's and the filters').
+    # The formation is synthesized after every reconfiguration, as in the paper's preset.
+    f = JOURNAL_FIELD
+    return Scenario.from_dict({
+        "team": {"n": n, "L": 10},
+        "time": {"T": JOURNAL_T, "dt": 1.0},
+        "target": {"Q": [1.0, 1.0, 1.0, 1.0]},
+        "sensing": {"R0": [1.0, 1.0, 1.0, 1.0], "d_sen": 90.0},
+        "deterioration": {"mode": "random", "first": 1, "every": journal_every(n), "draw": "uniform", "scale": 3.0},
+        "formation": {"synthesize": True, "box_min": [-f, -f, -f], "box_max": [f, f, f]},
+    }, name=f"journal-n{n}")
+
+
 def _unsensed() -> Scenario:
     # issue 19: the paper's n = 6 scenario with a sensing radius of 8 m (6.2 m on the ground from
     # the robots' 5 m altitude) and no formation synthesis, so the team stays on its line over the
@@ -197,6 +231,9 @@ PRESETS = {
     "paper-n7": lambda: _paper(7),
     "paper": lambda: _paper(6),
     "unsensed": _unsensed,
+    "journal-n5": lambda: _journal(5),
+    "journal-n6": lambda: _journal(6),
+    "journal-n7": lambda: _journal(7),
 }
 
 

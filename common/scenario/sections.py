@@ -188,14 +188,20 @@ class Prior:
 
 @dataclass(frozen=True)
 class Deterioration:
-    """When and whose sensor deteriorates: R_i <- R_i + M M^T at each event."""
+    """When and whose sensor deteriorates: R_i <- R_i + M M^T at each event, M square (m x m).
+
+    ``draw`` is how M is drawn: ``gaussian`` (entries N(0, scale^2), this emulator's default) or
+    ``uniform`` (entries U[0, scale), the authors' ``rand(m, m) * mult`` of their journal code:
+    a positive-mean M, so R grows in every entry; E[(M M^T)_ii] = m scale^2 / 3).
+    """
 
     mode: str = "random"  # random | same | list | none
     every: int = 50  # f: an event every f epochs (random and same modes)
     first: int = 0  # epoch of the first event (0: at epoch f)
     robot: int = 0  # the robot for mode "same"
     events: tuple = ()  # mode "list": [[epoch, robot], ...]
-    scale: float = 1.0  # std of the entries of M
+    scale: float = 1.0  # gaussian: std of the entries of M; uniform: their upper bound
+    draw: str = "gaussian"  # gaussian | uniform: the distribution of M's entries
 
     def validate(self, n: int, T: int) -> None:
         _require("deterioration.mode", self.mode in ("random", "same", "list", "none"),
@@ -207,6 +213,8 @@ class Deterioration:
         _require("deterioration.robot", isinstance(self.robot, int) and 0 <= self.robot < n,
                  f"must be a robot label in [0, {n - 1}], got {self.robot!r}")
         _require("deterioration.scale", _pos(self.scale), f"must be a positive number, got {self.scale!r}")
+        _require("deterioration.draw", self.draw in ("gaussian", "uniform"),
+                 f"must be 'gaussian' or 'uniform'; got {self.draw!r}")
         for idx, ev in enumerate(self.events):
             name = f"deterioration.events[{idx}]"
             _require(name, isinstance(ev, (list, tuple)) and len(ev) == 2 and all(isinstance(v, int) for v in ev),

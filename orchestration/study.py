@@ -337,6 +337,9 @@ def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> 
                                      higher_is_better=cov_metric, at_window_end=cov_metric)
                 logs[key] = (li["mean"], li["ci"])
                 logs[f"{key}_per_event"] = li["per_event"]
+            # eq. (obj-coverage) is negative for dense teams, where ln|C| grows as C falls
+            logs["coverage_negative"] = bool((ser["coverage"] <= 0).any()
+                                             or (series(results, cfg, n, kind, strat, "coverage") <= 0).any())
             rows.append({"n": n, "kind": kind, "strategy": strat,
                          "trace_P": _mean_ci(base_tr / tr), "error": _mean_ci(base_err / err),
                          "coverage": _mean_ci(cov / base_cov),
@@ -436,6 +439,10 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
                          f"{t2['trace_P']:.3f} | {f(r['error'])} | {f(r['log_error'])} | {t2['error']:.3f} | "
                          f"{f(r['coverage'])} | {f(r['log_coverage'])} | {t2['coverage']:.3f} | "
                          f"{r['mean_max_trace_P']:.4g} |")
+        if any(r["coverage_negative"] for r in table):
+            lines += ["", "Coverage (eq. obj-coverage) is negative in some of these runs (dense teams: "
+                      "d_sen ≫ d_mc); there ln|C| grows as C falls, so the log unit's sign is reversed where C < 0 "
+                      "and the ratio compares negative numbers. Read coverage from the figures there."]
         lines.append("")
     lines += ["## The paper's claims, checked", ""]
     for c in check_claims(results, cfg):

@@ -22,10 +22,12 @@ def test_every_artefact_is_produced(smoke):
     cfg, out = smoke
     assert len(list((out / "runs").glob("*.sqlite"))) == len(study.jobs(cfg)) == 16
     report = (out / "report.md").read_text()
-    for name in ("performance_random.png", "performance_same.png", "trajectories.png", "formations.png"):
+    for name in ("performance_random.png", "performance_same.png", "improvement_random.png", "improvement_same.png",
+                 "trajectories.png", "formations.png"):
         assert (out / name).stat().st_size > 10_000
         assert f"({name})" in report
     assert "The paper's claims, checked" in report
+    assert "max Tr(P) log" in report and "TCCG 2.369" in report  # both units, beside Table II
     assert report.count("holds here") + report.count("does not hold here") == 3
 
 

@@ -312,9 +312,13 @@ def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> 
     """Mean improvement over no reconfiguration, per strategy and team size, with 95 % CIs.
 
     Per sequence: improvement = (mean over epochs of max Tr P without reconfiguration) / (the
-    same with the strategy); likewise max error; coverage is strategy / none (higher is better).
+    same with the strategy); likewise max error. Coverage C (eq. obj-coverage) is negative for
+    dense teams (every run of the paper's and the journal presets: d_sen > d_mc), where more
+    overlap is a more negative C: its ratio is |C_none| / |C_strategy| when both run means are
+    negative, C_strategy / C_none when both are positive (nan otherwise), above 1 better.
     In Table II's units (:func:`log_improvement`, ``log_*``): max Tr P; the error as the
-    per-robot mean of ln(error); coverage at the end of each event window.
+    per-robot mean of ln(error); ln|C| at the end of each event window, none minus strategy as
+    the authors take it (above 0 better while C < 0, reversed where C > 0: ``coverage_positive``).
     """
     rows = []
     for n in cfg.sizes:
@@ -332,19 +336,29 @@ def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> 
             logs = {}
             for key, metric in (("log_trace_P", "max_trace_P"), ("log_error", "gmean_error"),
                                 ("log_coverage", "coverage")):
-                cov_metric = metric == "coverage"
                 li = log_improvement(ser[metric], series(results, cfg, n, kind, strat, metric), events,
-                                     higher_is_better=cov_metric, at_window_end=cov_metric)
+                                     at_window_end=metric == "coverage")
                 logs[key] = (li["mean"], li["ci"])
                 logs[f"{key}_per_event"] = li["per_event"]
-            # eq. (obj-coverage) is negative for dense teams, where ln|C| grows as C falls
-            logs["coverage_negative"] = bool((ser["coverage"] <= 0).any()
-                                             or (series(results, cfg, n, kind, strat, "coverage") <= 0).any())
+            # ln|C| none minus strategy is an improvement while C < 0 only
+            logs["coverage_positive"] = bool((ser["coverage"] > 0).any()
+                                             or (series(results, cfg, n, kind, strat, "coverage") > 0).any())
             rows.append({"n": n, "kind": kind, "strategy": strat,
                          "trace_P": _mean_ci(base_tr / tr), "error": _mean_ci(base_err / err),
-                         "coverage": _mean_ci(cov / base_cov),
+                         "coverage": _mean_ci(_coverage_ratio(cov, base_cov)),
                          "mean_max_trace_P": float(tr.mean()), **logs})
     return rows
+
+
+def _coverage_ratio(cov: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Per sequence, how many times better the strategy's run-mean coverage is than none's:
+    |base| / |cov| where both are negative (less overlap), cov / base where both are positive."""
+    cov, base = np.asarray(cov, float), np.asarray(base, float)
+    out = np.full(cov.shape, np.nan)
+    neg, pos = (cov < 0) & (base < 0), (cov > 0) & (base > 0)
+    out[neg] = base[neg] / cov[neg]
+    out[pos] = cov[pos] / base[pos]
+    return out
 
 
 def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
@@ -415,14 +429,15 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
              f"{len(results)} runs, wall time {wall_time:.0f} s.", "",
              "## Mean improvement over no reconfiguration", "",
              "Two units, each mean ± 95 % CI over sequences; above 0 (log) or 1 (ratio) is better.", "",
-             "- **ratio**: per sequence, none / strategy of the run-averaged max Tr(P) and max error, "
-             "strategy / none of the run-averaged coverage.",
+             "- **ratio**: per sequence, none / strategy of the run-averaged max Tr(P) and max error; for "
+             "coverage C (eq. obj-coverage, negative here: overlap outweighs area when d_sen > d_mc, and more "
+             "overlap is a more negative C), |C_none| / |C_strategy| of the run averages.",
              "- **log** (the unit of Table II of the authors' journal version, as their `make_plots_dkf.py` "
              "computes it): per event window (from an event epoch to the next, the last to T), epoch and "
              "sequence, ln max Tr(P) of none minus that of the strategy, and likewise the per-robot mean of "
-             "ln(error); for coverage, ln coverage of the strategy minus that of none at each window's last "
-             "epoch; pooled over the window's epochs and the sequences, averaged over events (their windows "
-             "stop at the last event; ours add the last one). A log "
+             "ln(error); for coverage, ln|C| of none minus that of the strategy at each window's last "
+             "epoch (an improvement while C < 0); pooled over the window's epochs and the sequences, "
+             "averaged over events (their windows stop at the last event; ours add the last one). A log "
              "improvement of x is a factor e^x (Table II's 2.369 is ×10.7, not ×2.4).", "",
              "Table II (n = 7, four targets, 10 trials, the authors' DKF), log units: "
              + "; ".join(f"{m} " + ", ".join(f"{LABEL[s]} {v}" for s, v in TABLE_II[m].items())
@@ -439,10 +454,9 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
                          f"{t2['trace_P']:.3f} | {f(r['error'])} | {f(r['log_error'])} | {t2['error']:.3f} | "
                          f"{f(r['coverage'])} | {f(r['log_coverage'])} | {t2['coverage']:.3f} | "
                          f"{r['mean_max_trace_P']:.4g} |")
-        if any(r["coverage_negative"] for r in table):
-            lines += ["", "Coverage (eq. obj-coverage) is negative in some of these runs (dense teams: "
-                      "d_sen ≫ d_mc); there ln|C| grows as C falls, so the log unit's sign is reversed where C < 0 "
-                      "and the ratio compares negative numbers. Read coverage from the figures there."]
+        if any(r["coverage_positive"] for r in table):
+            lines += ["", "Coverage is positive in some of these runs: there the log unit's sign is reversed "
+                      "(ln|C| none minus strategy is below 0 when the strategy covers more)."]
         lines.append("")
     lines += ["## The paper's claims, checked", ""]
     for c in check_claims(results, cfg):

@@ -56,7 +56,7 @@ def test_the_log_ratio_equals_a_hand_computation_on_recorded_runs(recorded):
             # the authors' pooling: every (sequence, epoch) of the window in one list, then its mean
             pooled_tr = [math.log(base[s][0][k]) - math.log(mine[s][0][k]) for s in base for k in range(a, b)]
             pooled_err = [base[s][1][k] - mine[s][1][k] for s in base for k in range(a, b)]
-            at_end = [math.log(abs(mine[s][2][b - 1])) - math.log(abs(base[s][2][b - 1])) for s in base]
+            at_end = [math.log(abs(base[s][2][b - 1])) - math.log(abs(mine[s][2][b - 1])) for s in base]
             expect_tr.append(sum(pooled_tr) / len(pooled_tr))
             expect_err.append(sum(pooled_err) / len(pooled_err))
             expect_cov.append(sum(at_end) / len(at_end))
@@ -68,6 +68,10 @@ def test_the_log_ratio_equals_a_hand_computation_on_recorded_runs(recorded):
         # the ratio of the old table is still there, unchanged in meaning
         ratios = [np.mean(base[s][0]) / np.mean(mine[s][0]) for s in base]
         assert row["trace_P"][0] == pytest.approx(np.mean(ratios), rel=1e-12)
+        # coverage is negative here (overlap outweighs area): the ratio is |C_none| / |C_strategy|
+        assert max(max(base[s][2]) for s in base) < 0 and not row["coverage_positive"]
+        cov_ratios = [abs(np.mean(base[s][2])) / abs(np.mean(mine[s][2])) for s in base]
+        assert row["coverage"][0] == pytest.approx(np.mean(cov_ratios), rel=1e-12)
 
 
 def test_log_improvement_of_a_constant_factor_is_its_log():

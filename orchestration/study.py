@@ -52,7 +52,6 @@ from common.scenario import config
 STRATEGIES = ("none", "greedy", "accg", "tccg")
 LABEL = {"none": "none", "greedy": "greedy", "accg": "ACCG", "tccg": "TCCG"}
 KINDS = ("random", "same")
-PRESETS = ("paper", "journal")
 #: Table II of the authors' journal version: mean improvement over no reconfiguration in mean log
 #: ratio units (n = 7, four targets, 10 trials), per metric and strategy
 TABLE_II = {"trace_P": {"accg": 2.012, "tccg": 2.369, "greedy": 1.884},

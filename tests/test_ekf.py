@@ -285,14 +285,14 @@ def test_engine_team_equals_matrix_form_filter_under_ekf(rule):
 
 
 def test_the_study_runs_either_model_under_its_own_file_names():
-    from orchestration import study
+    from orchestration import study, study_runs
 
     for model in ("paper", "ekf"):
         cfg = study.StudyConfig(sizes=(5,), sequences=1, T=20, model=model, compare_fusion="hybrid")
-        jobs = study.jobs(cfg)
+        jobs = study_runs.jobs(cfg)
         assert {j.model for j in jobs} == {model} and len(jobs) == 16
         for job in jobs:
             assert job.name.endswith("-ekf") == (model == "ekf")
-            assert study.job_scenario(cfg, job).target.model == model
+            assert study_runs.job_scenario(cfg, job).target.model == model
     assert study.Job(5, "random", 0, "tccg", "hybrid", "ekf").name == "n5-random-s00-tccg-hybrid-ekf"
     assert study.Job(5, "random", 0, "tccg").name == "n5-random-s00-tccg"  # the paper's cache is reused

@@ -435,12 +435,12 @@ def test_config_fusion_and_weights_fields():
 
 
 def test_study_runs_both_rules_and_compares_them(tmp_path):
-    from orchestration import study
+    from orchestration import study, study_runs
 
     cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none", "greedy"), kinds=("random",),
                             T=30, every=12, compare_fusion="hybrid")
-    assert len(study.jobs(cfg)) == 4
-    assert {j.name for j in study.jobs(cfg)} >= {"n5-random-s00-none", "n5-random-s00-none-hybrid"}
+    assert len(study_runs.jobs(cfg)) == 4
+    assert {j.name for j in study_runs.jobs(cfg)} >= {"n5-random-s00-none", "n5-random-s00-none-hybrid"}
     results = study.run_all(cfg, tmp_path, workers=1, progress=False)
     rows = study.fusion_table(results, cfg)
     for r in rows:

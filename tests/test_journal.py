@@ -10,7 +10,7 @@ import pytest
 from common.errors import ConfigError
 from common.maths import randomness, sensing
 from common.scenario import config
-from orchestration import study
+from orchestration import study, study_runs, study_tables
 from orchestration.rundb import open_existing
 from target_sim.node import TargetNode
 from target_sim.schedule import deterioration_schedule
@@ -23,7 +23,7 @@ def recorded(tmp_path_factory):
     """One short in-memory run per strategy and sequence of journal-n5 (T = 20: events at 1, 10, 19)."""
     out = tmp_path_factory.mktemp("journal")
     (out / "runs").mkdir()
-    results = {job.name: study.run_job(SHORT, job, out) for job in study.jobs(SHORT)}
+    results = {job.name: study_runs.run_job(SHORT, job, out) for job in study_runs.jobs(SHORT)}
     return out, results
 
 
@@ -35,7 +35,7 @@ def _db_values(out, seq, strategy):
     T, n = tr.shape
     max_tr = [max(float(tr[k, i]) for i in range(n)) for k in range(T)]
     mean_log_err = [sum(math.log(float(err[k, i])) for i in range(n)) / n for k in range(T)]
-    cov = study.coverage_series(db).tolist()
+    cov = study_runs.coverage_series(db).tolist()
     events = sorted({e["k"] for e in db.events()})
     db.conn.close()
     return max_tr, mean_log_err, cov, events
@@ -78,23 +78,24 @@ def test_log_improvement_of_a_constant_factor_is_its_log():
     rng = np.random.default_rng(4)
     none = rng.uniform(0.5, 5.0, size=(7, 40))
     for c in (0.0, 0.3, 2.369):
-        out = study.log_improvement(none, none * math.exp(-c), [5, 17, 30])
+        out = study_tables.log_improvement(none, none * math.exp(-c), [5, 17, 30])
         assert out["mean"] == pytest.approx(c, abs=1e-12)
         assert out["per_event"] == pytest.approx([c] * 3, abs=1e-12)
         assert out["ci"] == pytest.approx(0.0, abs=1e-12)
         # higher is better (coverage): a strategy e^c times larger is +c
-        up = study.log_improvement(none, none * math.exp(c), [5, 17, 30], higher_is_better=True, at_window_end=True)
+        up = study_tables.log_improvement(none, none * math.exp(c), [5, 17, 30], higher_is_better=True,
+                                          at_window_end=True)
         assert up["mean"] == pytest.approx(c, abs=1e-12)
     # a negative trace (the authors' filter) counts by its absolute value
-    assert study.log_improvement(-none, none / 2, [3])["mean"] == pytest.approx(math.log(2))
-    assert study.event_windows([30, 5, 17, 99], 40) == [(5, 17), (17, 30), (30, 40)]
+    assert study_tables.log_improvement(-none, none / 2, [3])["mean"] == pytest.approx(math.log(2))
+    assert study_tables.event_windows([30, 5, 17, 99], 40) == [(5, 17), (17, 30), (30, 40)]
 
 
 def test_log_improvement_ci_is_the_t_interval_over_sequences():
     rng = np.random.default_rng(9)
     none = rng.uniform(1.0, 3.0, size=(5, 30))
     strategy = rng.uniform(1.0, 3.0, size=(5, 30))
-    out = study.log_improvement(none, strategy, [0, 10, 20])
+    out = study_tables.log_improvement(none, strategy, [0, 10, 20])
     d = np.log(none) - np.log(strategy)
     per_trial = np.mean([d[:, 0:10].mean(axis=1), d[:, 10:20].mean(axis=1), d[:, 20:30].mean(axis=1)], axis=0)
     assert out["per_trial"] == pytest.approx(per_trial.tolist())

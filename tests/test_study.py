@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from orchestration import study
+from orchestration import study, study_runs
 from orchestration.rundb import open_existing
 
 
@@ -20,7 +20,7 @@ def smoke(tmp_path_factory):
 
 def test_every_artefact_is_produced(smoke):
     cfg, out = smoke
-    assert len(list((out / "runs").glob("*.sqlite"))) == len(study.jobs(cfg)) == 16
+    assert len(list((out / "runs").glob("*.sqlite"))) == len(study_runs.jobs(cfg)) == 16
     report = (out / "report.md").read_text()
     for name in ("performance_random.png", "performance_same.png", "improvement_random.png", "improvement_same.png",
                  "trajectories.png", "formations.png"):

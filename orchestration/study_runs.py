@@ -1,0 +1,187 @@
+"""The study's jobs (orchestration.study): its configuration, one job per (n, kind, sequence,
+strategy[, rule, model]), each job's scenario and run, the metrics read back from its database,
+and the pool (or loop) that runs them with a cache (a complete database is not run again)."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.scenario import config
+
+STRATEGIES = ("none", "greedy", "accg", "tccg")
+LABEL = {"none": "none", "greedy": "greedy", "accg": "ACCG", "tccg": "TCCG"}
+KINDS = ("random", "same")
+
+@dataclass(frozen=True)
+class StudyConfig:
+    sizes: tuple = (5, 6, 7)
+    sequences: int = 20
+    strategies: tuple = STRATEGIES
+    kinds: tuple = KINDS
+    T: int = 300
+    every: int = 50
+    L: int = 15
+    n_e: int = 1
+    base_seed: int = 1000
+    fusion: str = "paper"  # the rule of the tables and claims: paper | hybrid
+    compare_fusion: str = ""  # a second rule run on the same sequences and compared in the report
+    model: str = "paper"  # the filters' prediction model (target.model): paper | ekf
+    preset: str = "paper"  # paper (paper-n{n}, every / T / L as above) | journal (journal-n{n}'s schedule)
+
+    @property
+    def fusions(self) -> tuple:
+        return (self.fusion,) + ((self.compare_fusion,) if self.compare_fusion and self.compare_fusion != self.fusion
+                                 else ())
+
+
+@dataclass(frozen=True)
+class Job:
+    n: int
+    kind: str
+    seq: int
+    strategy: str
+    fusion: str = "paper"
+    model: str = "paper"
+    preset: str = "paper"
+
+    @property
+    def name(self) -> str:
+        suffix = (("" if self.fusion == "paper" else f"-{self.fusion}")
+                  + ("" if self.model == "paper" else f"-{self.model}"))
+        prefix = "" if self.preset == "paper" else f"{self.preset}-"
+        return f"{prefix}n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}{suffix}"
+
+    def meta(self) -> str:
+        """The job as recorded in its run database (``preset`` only when not the paper's, so a
+        paper job records what it recorded before presets existed)."""
+        d = asdict(self)
+        if self.preset == "paper":
+            del d["preset"]
+        return json.dumps(d)
+
+
+def jobs(cfg: StudyConfig) -> list[Job]:
+    return [Job(n, kind, seq, strat, fusion, cfg.model, cfg.preset)
+            for fusion in cfg.fusions for n in cfg.sizes for kind in cfg.kinds
+            for seq in range(cfg.sequences) for strat in cfg.strategies]
+
+
+def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
+    seed = cfg.base_seed + 100 * job.n + job.seq
+    # the journal presets carry their own event schedule (first event at 1, every journal_every(n))
+    det: dict = {"mode": job.kind} if job.preset == "journal" else {"mode": job.kind, "every": cfg.every}
+    if job.kind == "same":
+        det["robot"] = int(np.random.default_rng(seed).integers(job.n))
+    overrides = {"team": {"n": job.n, "L": cfg.L}, "time": {"T": cfg.T}, "deterioration": det,
+                 "reconfig": {"strategy": job.strategy, "n_e": cfg.n_e}, "run": {"seed": seed}}
+    if job.fusion != "paper":
+        overrides["team"]["fusion"] = job.fusion
+    if job.model != "paper":
+        overrides["target"] = {"model": job.model}
+    return config.load(f"{job.preset}-n{job.n}", overrides)
+
+
+def event_epochs(cfg: StudyConfig, n: int, kind: str) -> list[int]:
+    """The epochs of the deterioration events of (n, kind): the same for every sequence and
+    strategy (only the robots differ), read from the jobs' own schedule."""
+    from target_sim.schedule import deterioration_schedule
+
+    scenario = job_scenario(cfg, Job(n, kind, 0, "none", cfg.fusion, cfg.model, cfg.preset))
+    return sorted({k for k, _ in deterioration_schedule(scenario, np.random.default_rng(0))})
+
+
+def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
+    """Run one job unless its database is complete; return its per-epoch metrics."""
+    from orchestration.engine import run_in_memory
+    from orchestration.rundb import open_existing
+
+    path = out / "runs" / f"{job.name}.sqlite"
+    if path.exists():
+        db = open_existing(path)
+        if db.meta().get("complete") == "1":
+            metrics = job_metrics(db)
+            db.conn.close()
+            return metrics
+        db.conn.close()
+    tmp = path.with_suffix(".partial")
+    run = run_in_memory(job_scenario(cfg, job), tmp)
+    run.db.set_meta("complete", "1")
+    run.db.set_meta("job", job.meta())
+    metrics = job_metrics(run.db)
+    run.db.close()
+    os.replace(tmp, path)
+    return metrics
+
+
+def coverage_series(db) -> np.ndarray:
+    """Coverage of eq. (obj-coverage) of the robots' poses at every epoch."""
+    from base_station.formation import FormationProblem, coverage
+
+    px, py, pz = db.per_epoch("px"), db.per_epoch("py"), db.per_epoch("pz")
+    scenario = json.loads(db.meta()["scenario"])
+    n = px.shape[1]
+    d_sen = scenario["sensing"]["d_sen"]
+    prob = FormationProblem(adjacency=np.zeros((n, n), bool), d_s=scenario["formation"]["d_s"],
+                            d_mc=scenario["formation"]["d_mc"], d_sen=np.broadcast_to(np.asarray(d_sen, float), (n,)),
+                            box_min=np.asarray(scenario["formation"]["box_min"], float),
+                            box_max=np.asarray(scenario["formation"]["box_max"], float),
+                            target=np.zeros(3), must_see=np.zeros(n, bool))
+    return np.array([coverage(prob, np.column_stack([px[k], py[k], pz[k]])) for k in range(px.shape[0])])
+
+
+def job_metrics(db) -> dict:
+    tr = db.per_epoch("trace_P")
+    err = db.per_epoch("err")
+    with np.errstate(divide="ignore"):
+        log_err = np.log(err)
+    return {
+        "max_trace_P": np.nanmax(tr, axis=1).tolist(),
+        "max_error": np.nanmax(err, axis=1).tolist(),
+        # exp of the per-robot mean of ln(error): ln of it is the authors' per-epoch error value
+        "gmean_error": np.exp(np.nanmean(log_err, axis=1)).tolist(),
+        "central_trace_P": db.centralized_column("trace_P").tolist(),
+        "mean_nees": np.nanmean(db.per_epoch("nees"), axis=1).tolist(),
+        "central_nees": db.centralized_column("nees").tolist(),
+        "coverage": coverage_series(db).tolist(),
+        "events": [(e["k"], e["robot"], e["status"]) for e in db.events()],
+        "solve_times": [e["solve_time"] for e in db.events()],
+    }
+
+
+def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True) -> dict:
+    """Run (or load) every job; returns {job name: metrics}."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "runs").mkdir(exist_ok=True)
+    todo = jobs(cfg)
+    results: dict = {}
+    workers = workers or os.cpu_count() or 1
+    with tqdm(total=len(todo), unit="run", desc="study", disable=not progress) as bar:
+        if workers == 1:
+            for job in todo:
+                results[job.name] = run_job(cfg, job, out)
+                bar.update(1)
+        else:
+            # spawn, not fork: a parent that has a Zenoh session open must never fork
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+            try:
+                futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
+                for fut in as_completed(futures):
+                    results[futures[fut].name] = fut.result()
+                    bar.update(1)
+            except BaseException:
+                # interrupted or a run failed: stop the workers now, keep what is cached
+                pool.shutdown(wait=False, cancel_futures=True)
+                for child in multiprocessing.active_children():
+                    child.terminate()
+                raise
+            pool.shutdown()
+    return results

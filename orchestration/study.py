@@ -150,8 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--T", type=int)
     p.add_argument("--every", type=int)
     p.add_argument("--strategies", nargs="+", choices=STRATEGIES)
-    p.add_argument("--fusion", choices=("paper", "hybrid"), help="fusion rule of the tables and claims")
-    p.add_argument("--compare-fusion", choices=("paper", "hybrid"),
+    p.add_argument("--fusion", choices=("paper", "hybrid", "authors"),
+                   help="fusion rule of the tables and claims (authors: their implementation, noise-free sensing)")
+    p.add_argument("--compare-fusion", choices=("paper", "hybrid", "authors"),
                    help="also run every job under this rule and compare the two in the report")
     p.add_argument("--model", choices=("paper", "ekf"),
                    help="the filters' prediction model (target.model): the paper's F or the extended KF's Jacobian")

@@ -83,6 +83,8 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
                  "reconfig": {"strategy": job.strategy, "n_e": cfg.n_e}, "run": {"seed": seed}}
     if job.fusion != "paper":
         overrides["team"]["fusion"] = job.fusion
+    if job.fusion == "authors":  # their protocol measures without noise (issue 16)
+        overrides["sensing"] = {"noise_free": True}
     if job.model != "paper":
         overrides["target"] = {"model": job.model}
     return config.load(f"{job.preset}-n{job.n}", overrides)

@@ -223,7 +223,7 @@ class RobotNode:
         near = self.motion.in_range(neigh)
         self.stats["refused"] += len(neigh) - len(near)
         links = [(j, self.keys.link(self.id, j)) for j in near]  # this epoch's (neighbour, key)
-        terms = self.rule.terms(self.id, plan.weights[self.id], plan.ver > 0)  # ver > 0: a reconfiguration
+        terms = self.rule.terms(self.id, plan.weights[self.id], self.plans.reconfigured)
         self.rounds.begin(k, plan.ver, near, terms, links, start.value)
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch

@@ -23,6 +23,10 @@ from common.wire.messages import Plan
 log = logging.getLogger("robot_agent.node")  # the robot's log, as before the node was split
 
 
+#: plan origins that are not a reconfiguration of the team (``Plan.strategy``)
+NOT_RECONFIGURATIONS = frozenset({"initial", "repair", "none", ""})
+
+
 @dataclass(frozen=True)
 class ActivePlan:
     ver: int
@@ -30,6 +34,7 @@ class ActivePlan:
     adjacency: np.ndarray
     weights: np.ndarray
     positions: np.ndarray | None
+    strategy: str = ""  # who made it: "initial", "repair" (around dead or rejoining robots), a strategy
 
 
 class PlanBook:
@@ -49,6 +54,10 @@ class PlanBook:
         self.stats = stats
         self._received = 0
         self._forgery_logged = False
+        #: whether a strategy's plan (not the initial one, not a repair) has been adopted: the authors'
+        #: fusion rule counts a robot's own term once more from then on. A robot restarted mid-run
+        #: learns it only from the plans it sees after its return (a repair plan does not say).
+        self.reconfigured = False
 
     def receive(self, msg: Plan, k: int) -> bool:
         """A plan message, while epoch ``k`` is the last one started. True if it is new and
@@ -80,7 +89,8 @@ class PlanBook:
             self.stats["late_plans"] += 1
             log.info("robot %d: plan %d for epoch %d arrived during epoch %d (late)", self.id, msg.ver,
                      msg.activate_at, k)
-        self.pending[msg.ver] = ActivePlan(msg.ver, msg.activate_at, msg.adjacency, msg.weights, msg.positions)
+        self.pending[msg.ver] = ActivePlan(msg.ver, msg.activate_at, msg.adjacency, msg.weights, msg.positions,
+                                           msg.strategy)
         self.known_ver = max(self.known_ver, msg.ver)
         return True
 
@@ -92,6 +102,8 @@ class PlanBook:
             return None
         newest = max(ready, key=lambda p: p.ver)
         self.plan = newest
+        # a strategy's plan among them (a skipped one too): the team has been reconfigured for good
+        self.reconfigured |= any(p.strategy not in NOT_RECONFIGURATIONS for p in ready)
         for ver in [v for v in self.pending if v <= newest.ver]:
             del self.pending[ver]
         return newest

@@ -180,3 +180,26 @@ def test_config_accepts_authors_and_noise_free_and_names_the_field_otherwise():
         config.load(overrides={"sensing": {"noise_free": "yes"}})
     with pytest.raises(ValueError, match="unknown fusion rule"):
         rules.for_team("garbage", S, N, H)
+
+
+def test_only_a_strategy_plan_starts_the_self_loop_and_a_repair_keeps_it():
+    """A repair plan (around a dead robot) is not a reconfiguration: the authors' self-loop starts
+    with the first strategy plan adopted and stays through later repairs."""
+    s = config.load(overrides={"team": {"n": 4, "L": 1, "fusion": "authors"}})
+    node = RobotNode(0, s)
+    R = np.eye(4)
+    line = graphs.line_graph(4)
+    W = graphs.metropolis_weights(line)
+
+    def epoch(k: int, plan: Plan | None) -> dict:
+        if plan is not None:
+            node.on_message(KEYS.plan, plan, 0.0)
+        node.on_message(KEYS.measurement(0), Measurement(k, 0, None, R, node.plans.known_ver), 0.0)
+        own = dict(node.rounds._terms)[0]
+        node.on_message(KEYS.link(1, 0), Consensus.of_arrays(node.plan.ver, k, 0, 1, 0, np.eye(4), np.zeros(4)), 0.0)
+        return {"reconfigured": node.plans.reconfigured, "own": own}
+
+    assert epoch(0, None) == {"reconfigured": False, "own": 1.0}
+    assert epoch(1, Plan(1, 1, line, W, None, "repair", 3, 0)) == {"reconfigured": False, "own": 1.0}
+    assert epoch(2, Plan(2, 2, line, W, None, "greedy", 2, 1)) == {"reconfigured": True, "own": 1.0 + W[0, 0]}
+    assert epoch(3, Plan(3, 3, line, W, None, "repair", 3, 2)) == {"reconfigured": True, "own": 1.0 + W[0, 0]}

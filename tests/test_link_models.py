@@ -258,8 +258,9 @@ def test_realtime_zenoh_run_with_distance_model_loses_only_on_the_long_link(tmp_
     assert res.ok, res.failures
     c = res.counters
     assert c["link_lost"] > 0 and c["link_lost_distance"] == c["link_lost"]
-    # 2 directed long links x 12 epochs x (L = 3 rounds) messages at most, 63 % of them lost
-    assert c["link_lost"] <= 2 * 12 * 3
+    # only the 15 m link 0-2 can lose (the others are 7.5 m <= d_mc): 2 directed links x 12 epochs
+    # x 3 rounds = 72 messages, each lost with q(15) = 1 - e^-1 = 0.63 (mean 45.5, sd 4.1)
+    assert 20 <= c["link_lost"] <= 2 * 12 * 3
 
 
 def test_decisions_are_reproducible_per_seed_and_receiver():

@@ -213,7 +213,7 @@ class RobotNode:
         adopted = self.plans.adopt(k)
         if adopted is not None and adopted.positions is not None:
             self.motion.set_goal(adopted.positions)
-        self.motion.move()
+        self.motion.move(k)
         self.sensed = meas.z is not None
         start = self.filter.start(self.id, meas.z, meas.R)
         self.omega0 = start.omega0

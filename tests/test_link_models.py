@@ -121,7 +121,7 @@ def test_distance_model_empirical_loss_matches_the_formula(d):
     d_mc, s, n = 10.0, 4.0, 20_000
     scen = config.load("paper-n5", {"link": {"distance_model": "smooth", "distance_scale": s},
                                     "formation": {"d_mc": d_mc}})
-    emu = LinkEmulator.for_robot(scen, 0, distance=lambda j: d)
+    emu = LinkEmulator.for_robot(scen, 0, distance=lambda j, k=None: d)
     assert emu.loss_at(1) == pytest.approx(0.0 if d <= d_mc else 1 - math.exp(-(((d - d_mc) / s) ** 2)))
     lost = sum(emu.decide("k", _msg(1)) is None for _ in range(n))
     q = emu.loss_at(1)
@@ -134,7 +134,7 @@ def test_distance_and_bernoulli_loss_are_independent():
     """Delivered only if neither drops it: rate 1 - (1 - loss)(1 - q(d))."""
     loss, d, n = 0.2, 14.0, 40_000
     scen = config.load("paper-n5", {"link": {"loss": loss, "distance_model": "smooth", "distance_scale": 5.0}})
-    emu = LinkEmulator.for_robot(scen, 0, distance=lambda j: d)
+    emu = LinkEmulator.for_robot(scen, 0, distance=lambda j, k=None: d)
     q = 1 - math.exp(-((4.0 / 5.0) ** 2))
     expected = 1 - (1 - loss) * (1 - q)
     lost = sum(emu.decide("k", _msg(2)) is None for _ in range(n))
@@ -156,6 +156,23 @@ def test_distance_follows_the_dead_reckoned_team():
     assert tm.distance(1) == pytest.approx(11.0)
     assert emu.loss_at(1) == pytest.approx(1 - math.exp(-((1.0 / 5.0) ** 2)))
     assert emu.loss_at(2) == pytest.approx(1 - math.exp(-16.0))
+
+
+def test_a_message_is_judged_at_the_distance_of_its_own_epoch():
+    """A round-0 message of epoch k + 1 can arrive before the receiver starts k + 1, and a late one
+    after: each is judged on the positions of its epoch (one step ahead for an epoch not started)."""
+    from robot_agent.motion import TeamMotion
+
+    tm = TeamMotion(0, np.array([[0.0, 0, 5], [9.0, 0, 5]]), max_step=2.0, d_mc=10.0)
+    tm.move(0)
+    tm.set_goal(np.array([[0.0, 0, 5], [30.0, 0, 5]]))
+    tm.move(1)  # robot 1 at 11 m
+    assert tm.distance(1, 0) == pytest.approx(9.0)  # a late message of epoch 0
+    assert tm.distance(1, 1) == pytest.approx(11.0) == tm.distance(1)
+    assert tm.distance(1, 2) == pytest.approx(13.0)  # epoch 2 not started here: one step ahead
+    for k in range(2, 6):
+        tm.move(k)
+    assert tm.distance(1, 0) == pytest.approx(tm.distance(1))  # forgotten: judged now
 
 
 def test_spoofed_sender_is_at_distance_zero():
@@ -268,7 +285,7 @@ def test_decisions_are_reproducible_per_seed_and_receiver():
                                              "distance_model": "smooth"}})
 
     def fates(robot, seed=0):
-        emu = LinkEmulator.for_robot(scen.replace(run={"seed": seed}), robot, distance=lambda j: 12.0)
+        emu = LinkEmulator.for_robot(scen.replace(run={"seed": seed}), robot, distance=lambda j, k=None: 12.0)
         return [emu.decide("k", _msg(s, robot)) is None for s in (1, 2, 3, 4) * 200]
 
     assert fates(0) == fates(0)

@@ -92,13 +92,13 @@ class GilbertElliott:
 class LinkEmulator:
     """The receiving side of every link into robot ``receiver``.
 
-    ``distance(j)``: metres between sender j and this receiver now, read by the distance model
+    ``distance(j, k)``: metres between sender j and this receiver at epoch k (None: now), read by the distance model
     (``link.distance_model``); without it (None) that model drops nothing. ``d_mc``: where the
     distance model's loss starts (``formation.d_mc``)."""
 
     def __init__(self, receiver: int, default: Link, per_link: dict[tuple[int, int], Link] | None = None,
                  rng: np.random.Generator | None = None, d_mc: float = 10.0,
-                 distance: Callable[[int], float] | None = None):
+                 distance: Callable[[int, int | None], float] | None = None):
         self.receiver = receiver
         self.default = default
         self.per_link = dict(per_link or {})
@@ -131,7 +131,7 @@ class LinkEmulator:
 
     @classmethod
     def for_robot(cls, scenario: Scenario, robot: int, specs: Iterable[str] = (),
-                  distance: Callable[[int], float] | None = None) -> LinkEmulator | None:
+                  distance: Callable[[int, int | None], float] | None = None) -> LinkEmulator | None:
         """The emulator of robot ``robot`` (None when every link is perfect); ``distance`` as in the class."""
         default = scenario.link
         per_link = dict(parse_link_spec(s, scenario.team.n) for s in specs)
@@ -144,13 +144,14 @@ class LinkEmulator:
     def spec(self, sender: int) -> Link:
         return self.per_link.get((min(sender, self.receiver), max(sender, self.receiver)), self.default)
 
-    def loss_at(self, sender: int) -> float:
-        """The distance model's loss probability on the link from ``sender`` now (0 when off)."""
+    def loss_at(self, sender: int, k: int | None = None) -> float:
+        """The distance model's loss probability on the link from ``sender`` at epoch ``k`` (default:
+        now; 0 when the model is off)."""
         if self.default.distance_model == "none" or self.distance is None:
             return 0.0
-        return distance_loss(self.distance(sender), self.d_mc, self.default.distance_scale)
+        return distance_loss(self.distance(sender, k), self.d_mc, self.default.distance_scale)
 
-    def _lost(self, sender: int, spec: Link) -> bool:
+    def _lost(self, sender: int, spec: Link, k: int | None = None) -> bool:
         if spec.bursty:
             chain = self.chains.get(sender)
             if chain is None:
@@ -158,7 +159,7 @@ class LinkEmulator:
             lost = chain.step(self.rng)
         else:
             lost = spec.loss > 0 and self.rng.random() < spec.loss
-        q = self.loss_at(sender)
+        q = self.loss_at(sender, k)
         if q > 0 and self.rng.random() < q and not lost:  # independent of the link's own loss
             self.lost_to_distance += 1
             lost = True
@@ -172,7 +173,7 @@ class LinkEmulator:
             self.lost += 1
             return None
         spec = self.spec(msg.sender)
-        if self._lost(msg.sender, spec):
+        if self._lost(msg.sender, spec, msg.k):
             self.lost += 1
             return None
         delay = spec.delay_ms

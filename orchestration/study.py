@@ -2,6 +2,7 @@
 
     python -m orchestration.study --out runs/study            # the whole study (in memory)
     python -m orchestration.study --smoke --out /tmp/s         # a few sequences, short T
+    python -m orchestration.study --scheduler tcp://host:8786 --out /shared/s   # on a Dask cluster
 
 Design
 ------
@@ -12,7 +13,10 @@ Design
   noise are identical and the comparison is paired.
 * One run database per (n, kind, sequence, strategy), in ``<out>/runs/``. A run whose database
   is marked complete is not run again: a rerun resumes.
-* Runs go to a process pool on the available cores.
+* Runs go to a process pool on the available cores, or (``--scheduler ADDRESS``) to an existing
+  Dask cluster (``dask.distributed``, the optional ``dask`` extra) for a study that outgrows one
+  machine: the same jobs, cache and resume; ``--out`` must then be a directory shared by every
+  worker at the same path, and the workers need this package installed.
 * Fusion rule (issue 8): ``fusion`` is the rule of the tables, claims and figures (the paper's by
   default, or ``hybrid``); ``compare_fusion`` runs every job again under a second rule on the same
   sequences, and the report gets a section comparing the two (max Tr(P), ratio to the
@@ -157,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", choices=("paper", "ekf"),
                    help="the filters' prediction model (target.model): the paper's F or the extended KF's Jacobian")
     p.add_argument("--workers", type=int)
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the jobs on an existing Dask cluster (e.g. tcp://host:8786); --out must be shared")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     if args.journal:
@@ -181,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     signal.signal(signal.SIGTERM, _interrupt)
     t0 = time.perf_counter()
-    results = run_all(cfg, out, args.workers, progress=not args.quiet)
+    results = run_all(cfg, out, args.workers, progress=not args.quiet, scheduler=args.scheduler)
     report = write_report(results, cfg, out, time.perf_counter() - t0)
     print(f"report: {report}")
     return 0

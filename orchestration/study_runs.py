@@ -1,6 +1,7 @@
 """The study's jobs (orchestration.study): its configuration, one job per (n, kind, sequence,
 strategy[, rule, model]), each job's scenario and run, the metrics read back from its database,
-and the pool (or loop) that runs them with a cache (a complete database is not run again)."""
+and the pool (or loop, or an existing Dask cluster) that runs them with a cache (a complete database
+is not run again)."""
 
 from __future__ import annotations
 
@@ -157,8 +158,11 @@ def job_metrics(db) -> dict:
     }
 
 
-def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True) -> dict:
-    """Run (or load) every job; returns {job name: metrics}."""
+def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True,
+            scheduler: str | None = None) -> dict:
+    """Run (or load) every job; returns {job name: metrics}. The jobs go to a local process pool
+    of ``workers`` (a plain loop for 1), or, with ``scheduler`` (a Dask scheduler's address), to
+    that existing cluster: see :func:`_run_on_cluster`."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
@@ -167,7 +171,9 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
     results: dict = {}
     workers = workers or os.cpu_count() or 1
     with tqdm(total=len(todo), unit="run", desc="study", disable=not progress) as bar:
-        if workers == 1:
+        if scheduler:
+            _run_on_cluster(cfg, todo, out, scheduler, results, bar)
+        elif workers == 1:
             for job in todo:
                 results[job.name] = run_job(cfg, job, out)
                 bar.update(1)
@@ -187,3 +193,30 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                 raise
             pool.shutdown()
     return results
+
+
+def _run_on_cluster(cfg: StudyConfig, todo: list[Job], out: Path, scheduler: str, results: dict, bar) -> None:
+    """The same jobs (``run_job``, hence the same cache and resume) on an existing Dask cluster
+    (``dask.distributed``) at ``scheduler``. ``out`` must be a path every worker sees as the same
+    directory (a shared file system mounted at the same place), and the workers need this
+    package installed, of the same version: each worker writes its job's
+    database there, and a complete one is not run again. On an interrupt or a failed job the
+    futures are cancelled (what is cached stays) and the client is closed. Dask is imported here
+    only, so nothing else needs it installed."""
+    from distributed import Client, as_completed
+
+    client = Client(scheduler)
+    futures: dict = {}
+    try:
+        # pure=False: a job is a run with side effects (its database), never deduplicated by key;
+        # the workers import run_job from their own installed copy of this package
+        futures = {client.submit(run_job, cfg, job, out.resolve(), pure=False): job
+                   for job in todo}
+        for fut in as_completed(futures):
+            results[futures[fut].name] = fut.result()
+            bar.update(1)
+    except BaseException:
+        client.cancel(list(futures))
+        raise
+    finally:
+        client.close()

@@ -1,5 +1,5 @@
-"""The numerical core and the node logic import no middleware (nor the signing library); robots
-never import cvxpy."""
+"""The numerical core and the node logic import no middleware (nor the signing library, nor Dask);
+robots never import cvxpy. The study imports Dask only when given a scheduler."""
 
 import subprocess
 import sys
@@ -13,7 +13,7 @@ CORE = ["common.maths.kalman", "common.maths.consensus", "common.maths.graphs", 
 def imported_after(modules):
     code = ("import sys\n" + "".join(f"import {m}\n" for m in modules)
             + "print(' '.join(sorted(m for m in sys.modules "
-            "if m.split('.')[0] in ('zenoh', 'msgpack', 'cvxpy', 'cryptography'))))")
+            "if m.split('.')[0] in ('zenoh', 'msgpack', 'cvxpy', 'cryptography', 'dask', 'distributed'))))")
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
 
 
@@ -23,3 +23,7 @@ def test_core_imports_neither_zenoh_nor_msgpack():
 
 def test_robot_logic_never_imports_cvxpy():
     assert not [m for m in imported_after(["robot_agent.node", "target_sim.node"]) if m.startswith("cvxpy")]
+
+
+def test_the_study_imports_dask_only_for_a_scheduler():
+    assert imported_after(["orchestration.study", "orchestration.study_runs"]) == []

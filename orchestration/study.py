@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import UsageError
 from common.scenario import config
 from orchestration.study_runs import LABEL, STRATEGIES, Job, StudyConfig, event_epochs, run_all
 from orchestration.study_tables import TABLE_II, check_claims, fusion_table, improvement_table, series
@@ -187,7 +188,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     signal.signal(signal.SIGTERM, _interrupt)
     t0 = time.perf_counter()
-    results = run_all(cfg, out, args.workers, progress=not args.quiet, scheduler=args.scheduler)
+    try:
+        results = run_all(cfg, out, args.workers, progress=not args.quiet, scheduler=args.scheduler)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     report = write_report(results, cfg, out, time.perf_counter() - t0)
     print(f"report: {report}")
     return 0

@@ -100,6 +100,41 @@ def event_epochs(cfg: StudyConfig, n: int, kind: str) -> list[int]:
     return sorted({k for k, _ in deterioration_schedule(scenario, np.random.default_rng(0))})
 
 
+def check_cache(cfg: StudyConfig, todo: list[Job], out: Path) -> None:
+    """A complete database in ``out`` is reused only for the scenario it was recorded for: one of
+    another study (another T, L, schedule, ...) raises :class:`~common.errors.UsageError` naming
+    the first field that differs, before anything runs, and nothing is overwritten."""
+    import json
+
+    from common.errors import UsageError
+    from orchestration.resolve import resolve
+    from orchestration.rundb import open_existing
+
+    for job in todo:
+        path = out / "runs" / f"{job.name}.sqlite"
+        if not path.exists():
+            continue
+        db = open_existing(path)
+        try:
+            meta = db.meta()
+        finally:
+            db.conn.close()
+        if meta.get("complete") != "1" or "scenario" not in meta:
+            continue
+        want = resolve(job_scenario(cfg, job)).to_dict()
+        have = json.loads(meta["scenario"])
+        for section in sorted(set(want) | set(have)):
+            a, b = have.get(section), want.get(section)
+            if a == b:
+                continue
+            fields = sorted(set(a or {}) | set(b or {})) if isinstance(a, dict) and isinstance(b, dict) else [""]
+            diff = next(f for f in fields if (a or {}).get(f) != (b or {}).get(f)) if fields != [""] else ""
+            name = f"{section}.{diff}" if diff else section
+            got = (a or {}).get(diff) if diff else a
+            raise UsageError("--out", f"{path} was recorded for another study ({name} = {got!r} there, "
+                             f"{(b or {}).get(diff) if diff else b!r} here): use another --out, or remove it")
+
+
 def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
     """Run one job unless its database is complete; return its per-epoch metrics."""
     from orchestration.engine import run_in_memory
@@ -168,6 +203,7 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
     out.mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(exist_ok=True)
     todo = jobs(cfg)
+    check_cache(cfg, todo, out)
     results: dict = {}
     workers = workers or os.cpu_count() or 1
     with tqdm(total=len(todo), unit="run", desc="study", disable=not progress) as bar:

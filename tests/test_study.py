@@ -62,3 +62,19 @@ def test_paired_sequences_share_schedule_and_noise(smoke):
         rows[strat] = (db.table("truth"), [(e["k"], e["robot"]) for e in db.events()])
         db.conn.close()
     assert all(v == rows["none"] for v in rows.values())
+
+
+def test_a_cache_of_another_study_is_refused_not_reused(tmp_path, capsys):
+    """Rerunning into the same --out with another T must not report the old runs as the new
+    study's: it stops before running anything, names the field, and overwrites nothing."""
+    out = tmp_path / "s"
+    args = ["--out", str(out), "--sizes", "5", "--sequences", "1", "--strategies", "none", "greedy", "--every", "10",
+            "--workers", "1", "--quiet"]
+    assert study.main(args + ["--T", "20"]) == 0
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")}
+    assert len(before) == 4
+    assert study.main(args + ["--T", "20"]) == 0  # the same study: resumed from the cache
+    assert study.main(args + ["--T", "25"]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "time.T = 20 there, 25 here" in err
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")} == before

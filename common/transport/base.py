@@ -93,9 +93,10 @@ class NodeHost:
                  watch: str | None = None):
         self.node = node
         self.transport = transport
+        self._served: dict[str, Any] = {}  # key -> the message served there last
         hot = node.hot_subscription() if hasattr(node, "hot_subscription") else None
         for keyexpr in node.subscriptions():
-            transport.subscribe(keyexpr, self._deliver, hot=keyexpr == hot)
+            transport.subscribe(keyexpr, self.deliver, hot=keyexpr == hot)
         if watch is None and hasattr(node, "liveliness_watch"):
             watch = node.liveliness_watch()  # the tokens a node wants to follow (teammates' deaths)
         if watch is not None and hasattr(node, "on_liveliness"):
@@ -106,9 +107,6 @@ class NodeHost:
     def _publish_all(self, out: Iterable[tuple[str, Any]] | None) -> None:
         for key, msg in out or ():
             self.transport.publish(key, msg)
-
-    def _deliver(self, key: str, msg: Any) -> None:
-        self._publish_all(self.node.on_message(key, msg, self.transport.now()))
 
     def _liveliness(self, key: str, alive: bool) -> None:
         self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
@@ -126,13 +124,11 @@ class NodeHost:
         self.ask()
         self.serve()
 
-    # --- serving and asking (the node's optional ``served`` and ``queries``) ------------------
-    _served: dict | None = None  # key -> the message served there last
-
     def deliver(self, key: str, msg: Any) -> None:
-        """Hand the node a message that came another way than by its subscriptions (a reply)."""
+        """Hand the node a message (from its subscriptions, or a reply to one of its questions)."""
         self._publish_all(self.node.on_message(key, msg, self.transport.now()))
 
+    # --- serving and asking (the node's optional ``served`` and ``queries``) ------------------
     def ask(self) -> None:
         """Put the node's questions of now to the transport and deliver the replies. A question
         that fails (over a network: nobody reachable yet) is logged; the node may ask again."""
@@ -151,8 +147,6 @@ class NodeHost:
         """Serve what the node serves now; a key is served again only when its message changed."""
         if not hasattr(self.node, "served"):
             return
-        if self._served is None:
-            self._served = {}
         for key, msg in self.node.served(self.transport.now()):  # type: ignore[attr-defined]
             if self._served.get(key) is not msg:
                 self.transport.serve(key, msg)

@@ -159,15 +159,12 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 
 
 # --- key / message consistency ----------------------------------------------------------------
-_key_rule = message_rule  # the key layout's parse (common.wire.keys), cached there
-
-
 def check_key(key: str, msg: Any, prefix: str = DEFAULT_PREFIX) -> None:
     """Raise :class:`codec.DecodeError` if ``msg`` does not belong on ``key`` of the key layout.
 
     Keys outside the run prefix, or not in the layout of :mod:`common.wire.keys`, are not checked.
     """
-    expected, ids = _key_rule(key, prefix)
+    expected, ids = message_rule(key, prefix)  # the key layout's parse (common.wire.keys), cached there
     if expected is None:
         return
     if type(msg) is not expected:

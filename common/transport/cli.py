@@ -19,7 +19,9 @@ Flags (every shell)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import re
 import signal
 import sys
@@ -211,3 +213,22 @@ class StopFlag:
 
     def wait(self, timeout: float | None = None) -> bool:
         return self._event.wait(timeout)
+
+
+@contextlib.contextmanager
+def profiled(name: str):
+    """A developer aid for every process shell: with ``RT_PROFILE_DIR`` set, cProfile what runs
+    inside and write ``<RT_PROFILE_DIR>/<name>.prof`` at the end (an exception included)."""
+    folder = os.environ.get("RT_PROFILE_DIR")
+    if not folder:
+        yield
+        return
+    import cProfile
+
+    prof = cProfile.Profile()
+    prof.enable()
+    try:
+        yield
+    finally:
+        prof.disable()
+        prof.dump_stats(os.path.join(folder, f"{name}.prof"))

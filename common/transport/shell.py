@@ -24,7 +24,15 @@ from common.errors import ConfigError
 from common.scenario import config
 from common.transport import placement
 from common.transport.base import NodeHost, Presence
-from common.transport.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
+from common.transport.cli import (
+    OneLineParser,
+    StopFlag,
+    ZenohOptions,
+    add_zenoh_args,
+    profiled,
+    setup_logging,
+    zenoh_options,
+)
 from common.wire.keys import Keys
 from common.wire.messages import Control
 
@@ -214,22 +222,13 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
     except (ConfigError, ValueError) as exc:
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    profile_dir = os.environ.get("RT_PROFILE_DIR")  # developer aid: cProfile every node process
-    if profile_dir:
-        import cProfile
-
-        prof = cProfile.Profile()
-        prof.enable()
     try:
-        return run_node(role, node_id, node, scenario, opts, link=link, stop=stop, link_faults=link_faults,
-                        parent_pid=args.parent_pid)
+        with profiled(f"{role}_{node_id}"):  # RT_PROFILE_DIR: a developer aid
+            return run_node(role, node_id, node, scenario, opts, link=link, stop=stop, link_faults=link_faults,
+                            parent_pid=args.parent_pid)
     except ConnectionError as exc:  # no router within --open-timeout
         print(f"{role}: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_FAILED
     except ValueError as exc:  # a Zenoh config that Zenoh refuses (common.transport.zenoh_transport.open_session)
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    finally:
-        if profile_dir:
-            prof.disable()
-            prof.dump_stats(str(Path(profile_dir) / f"{role}_{node_id}.prof"))

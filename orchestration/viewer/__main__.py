@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from common.errors import ConfigError
-from common.transport.cli import StopFlag, add_zenoh_args, setup_logging, zenoh_options
+from common.transport.cli import StopFlag, add_zenoh_args, profiled, setup_logging, zenoh_options
 
 log = logging.getLogger("orchestration.viewer")
 
@@ -180,24 +180,15 @@ def main(argv: list[str] | None = None) -> int:
     vw.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)
     setup_logging(args.log_level, "viewer")
-    profile_dir = os.environ.get("RT_PROFILE_DIR")  # developer aid, as the node shells'
-    if profile_dir:
-        import cProfile
-
-        prof = cProfile.Profile()
-        prof.enable()
     try:
-        return live(args) if args.command == "live" else view(args)
+        with profiled(f"viewer_{args.command}"):  # RT_PROFILE_DIR: a developer aid, as in the node shells
+            return live(args) if args.command == "live" else view(args)
     except RuntimeError as exc:  # rerun not installed
         print(f"viewer: {exc}", file=sys.stderr)
         return EXIT_FAILED
     except ImportError as exc:
         print(f"viewer: {exc}; install the viewer extra: pip install -e '.[view]'", file=sys.stderr)
         return EXIT_FAILED
-    finally:
-        if profile_dir:
-            prof.disable()
-            prof.dump_stats(str(Path(profile_dir) / f"viewer_{args.command}.prof"))
 
 
 if __name__ == "__main__":

@@ -23,13 +23,11 @@ def initial_positions(scenario: Scenario) -> np.ndarray:
     run: the launcher resolves them into ``formation.start_positions``
     (:func:`orchestration.resolve.resolve`) before any node starts.
     """
-    f = scenario.formation
-    if len(f.start_positions):
-        return np.array(f.start_positions, dtype=float)
-    if f.initial == "synthesized":
+    if needs_positions(scenario):
         raise ConfigError("formation.start_positions", "synthesized start positions are not resolved: the launcher "
                           "must fill them (orchestration.resolve) before the nodes start")
-    return line_positions(scenario)
+    f = scenario.formation
+    return np.array(f.start_positions, dtype=float) if len(f.start_positions) else line_positions(scenario)
 
 
 def line_positions(scenario: Scenario) -> np.ndarray:
@@ -52,12 +50,12 @@ def initial_weights(scenario: Scenario) -> np.ndarray:
     launcher resolves them into ``team.initial_weights`` (:func:`orchestration.resolve.resolve`)
     before any node starts, and every node reads the same matrix from the scenario.
     """
+    if needs_weights(scenario):
+        raise ConfigError("team.weights", "'fastest' weights are not resolved: the launcher must fill "
+                          "team.initial_weights (orchestration.resolve) before the nodes start")
     team = scenario.team
     if len(team.initial_weights):
         return np.array(team.initial_weights, dtype=float)
-    if team.weights == "fastest":
-        raise ConfigError("team.weights", "'fastest' weights are not resolved: the launcher must fill "
-                          "team.initial_weights (orchestration.resolve) before the nodes start")
     return graphs.metropolis_weights(initial_adjacency(scenario))
 
 

@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from orchestration.rundb import loads, open_existing  # noqa: E402
 
@@ -57,8 +58,10 @@ def improvement_figure(cfg, kind: str, path: Path, table: list[dict], table_ii: 
                                "log_error": "mean ln error: none − strategy"}[key])
         axes[0, col].set_title(f"n = {n}")
         axes[1, col].set_xlabel("event window")
-    fig.suptitle(f"Improvement per event window, mean log ratio over {cfg.sequences} sequences ({kind})\n"
-                 "dotted: Table II of the authors' journal version (n = 7, their DKF)")
+        axes[1, col].xaxis.set_major_locator(MaxNLocator(integer=True))  # windows are counted
+    # three lines: one team size makes the figure narrower than the title on two
+    fig.suptitle(f"Improvement per event window ({kind} sequences),\nmean log ratio over {cfg.sequences} "
+                 "sequences; dotted: Table II of\nthe authors' journal version (n = 7, their DKF)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

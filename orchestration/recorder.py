@@ -22,6 +22,7 @@ from common.transport.base import Outgoing
 from common.wire.keys import Keys
 from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Measurement, Plan, Truth
 from orchestration.rundb import RunDatabase, dumps
+from robot_agent.rounds import LATE, REPLACED, effective_rounds, parse_fates
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,9 @@ class RecorderNode:
         self.stats = {"ignored": 0, "late_heartbeats": 0, "flushed_incomplete": 0, "forged_plans": 0}
         self._recent_truth: dict[int, Truth] = {}
         self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
+        self.realtime = scenario.run.mode == "realtime"
+        if self.realtime:
+            db.add_realtime_tables()
         db.set_meta("scenario", scenario.to_json())
         db.set_meta("n", self.n)
         db.set_meta("T", scenario.time.T)
@@ -148,6 +152,9 @@ class RecorderNode:
             self._recent_truth.pop(k - 4 * FLUSH_WINDOW, None)
         rows = [self._estimate_row(hb, x_true) for _, hb in sorted(hbs.items())]
         db.write_many("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+        if self.realtime:
+            for _, hb in sorted(hbs.items()):
+                self._write_rounds(hb)
         if len(meas) == self.n:
             x, P = self.central.step([(m.z, self.H, m.R) for _, m in sorted(meas.items()) if m.z is not None])
             err = nees = None
@@ -174,6 +181,28 @@ class RecorderNode:
         self.db.write("INSERT OR REPLACE INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              self._estimate_row(hb, None if truth is None else truth.x))
         self.stats["late_heartbeats"] += 1
+        if self.realtime:
+            self._write_rounds(hb)
+
+    def _write_rounds(self, hb: Heartbeat) -> None:
+        """Realtime: the epoch's rounds and the fate of every neighbour value (``rounds``, ``fates``)."""
+        try:
+            fates = parse_fates(hb.fates)
+            if hb.rounds < 0 or any(len(f) != self.scenario.team.L for f in fates.values()):
+                raise ValueError(f"{hb.rounds} rounds, fates of lengths {sorted({len(f) for f in fates.values()})}")
+        except ValueError as exc:  # a heartbeat from a lockstep robot, or garbage: no rows
+            self.stats["bad_fates"] = self.stats.get("bad_fates", 0) + 1
+            log.warning("recorder: robot %d's fates of epoch %d dropped: %s", hb.robot, hb.k, exc)
+            return
+        replaced = sum(f.count(REPLACED) + f.count(LATE) for f in fates.values())
+        late = sum(f.count(LATE) for f in fates.values())
+        # ended after the next epoch was due, or cut short by its measurement (aborted_epochs)
+        overran = int(hb.epoch_time > self.scenario.run.period or hb.rounds < self.scenario.team.L)
+        self.db.write("INSERT OR REPLACE INTO rounds VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                      (hb.k, hb.robot, hb.rounds, effective_rounds(fates, hb.rounds), replaced, late, overran,
+                       hb.epoch_time))
+        self.db.write_many("INSERT OR REPLACE INTO fates VALUES (?, ?, ?, ?)",
+                           [(hb.k, hb.robot, j, f) for j, f in sorted(fates.items())])
 
     def _write_plan(self, p: Plan, latency: float | None = None) -> None:
         self.db.write("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",

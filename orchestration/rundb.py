@@ -40,6 +40,19 @@ CREATE TABLE IF NOT EXISTS deaths (
     action TEXT, detected_time REAL, plan_ver INTEGER, repair_active_time REAL, restart_after_time REAL,
     restarted_pid INTEGER, rejoin_plan_time REAL, rejoin_active_time REAL, PRIMARY KEY (node, pid));
 """
+#: realtime runs only (issue 18; a lockstep run's database has neither table): per robot and
+#: epoch, the rounds combined, L_eff (rounds with every neighbour's value), the values replaced
+#: and the late ones among them, whether the epoch ended after the next one was due, and its
+#: duration from the epoch's stamp; per link and epoch, the fate of its value in every round
+#: (robot_agent.rounds: D delivered in its round, R replaced, L replaced and came late, - not run)
+REALTIME_SCHEMA = """
+CREATE TABLE IF NOT EXISTS rounds (
+    k INTEGER, robot INTEGER, rounds INTEGER, l_eff INTEGER, replaced INTEGER, late INTEGER, overran INTEGER,
+    epoch_time REAL, PRIMARY KEY (k, robot));
+CREATE TABLE IF NOT EXISTS fates (
+    k INTEGER, receiver INTEGER, sender INTEGER, fates TEXT NOT NULL, PRIMARY KEY (k, receiver, sender));
+"""
+ROUNDS_COLUMNS = ("k", "robot", "rounds", "l_eff", "replaced", "late", "overran", "epoch_time")
 DEATH_COLUMNS = ("node", "pid", "exit_code", "signal", "wall_time", "epoch", "noticed_by", "action", "detected_time",
                  "plan_ver", "repair_active_time", "restart_after_time", "restarted_pid", "rejoin_plan_time",
                  "rejoin_active_time")
@@ -146,6 +159,29 @@ class RunDatabase:
         except sqlite3.OperationalError:  # a database written before issue 14
             return []
         return [dict(zip(DEATH_COLUMNS, r)) for r in rows]
+
+    def add_realtime_tables(self) -> None:
+        """The tables of :data:`REALTIME_SCHEMA` (the recorder of a realtime run)."""
+        self._guarded(lambda sql, _: self.conn.executescript(sql), REALTIME_SCHEMA, ())
+
+    def has_table(self, name: str) -> bool:
+        return self.conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?",
+                                 (name,)).fetchone() is not None
+
+    def rounds(self) -> list[dict]:
+        """The ``rounds`` table's rows by (k, robot) (a realtime run; [] for any other)."""
+        if not self.has_table("rounds"):
+            return []
+        rows = self.conn.execute(f"SELECT {', '.join(ROUNDS_COLUMNS)} FROM rounds ORDER BY k, robot").fetchall()
+        return [dict(zip(ROUNDS_COLUMNS, r)) for r in rows]
+
+    def fates(self) -> dict[tuple[int, int], dict[int, str]]:
+        """(k, receiver) -> sender -> the fate of its value in each round (a realtime run; {} otherwise)."""
+        out: dict[tuple[int, int], dict[int, str]] = {}
+        if self.has_table("fates"):
+            for k, i, j, f in self.conn.execute("SELECT k, receiver, sender, fates FROM fates ORDER BY k, receiver"):
+                out.setdefault((k, i), {})[j] = f
+        return out
 
     def commit(self) -> None:
         if self.failure is not None:

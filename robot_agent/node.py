@@ -36,6 +36,7 @@ import logging
 
 import numpy as np
 
+from common.errors import TrackingError
 from common.maths import rules
 from common.scenario.config import Scenario
 from common.scenario.layout import initial_adjacency, initial_positions, initial_weights
@@ -45,7 +46,7 @@ from common.wire.messages import Consensus, Control, Heartbeat, Measurement, Pla
 from robot_agent.filter import TrackerFilter
 from robot_agent.motion import TeamMotion
 from robot_agent.plans import ActivePlan, PlanBook
-from robot_agent.rounds import Rounds
+from robot_agent.rounds import Rounds, format_fates
 
 log = logging.getLogger(__name__)
 
@@ -59,10 +60,13 @@ PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
 class RobotNode:
     """One tracker. ``rejoin=True`` for a robot restarted mid-run: it starts its filter from the
     first teammate heartbeat it hears (a neighbour's estimate) instead of the prior.
-    ``verifier``: Plan -> whether the base station signed it (common.wire.signing)."""
+    ``verifier``: Plan -> whether the base station signed it (common.wire.signing).
+    ``replay`` (:mod:`orchestration.fates`): ``{k: (plan_ver, rounds, fates)}`` recorded for this
+    robot in a realtime run; a lockstep robot then adopts plan ``plan_ver`` at k and combines, in
+    its first ``rounds`` rounds, exactly the neighbour values whose fate was delivered."""
 
     def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False,
-                 verifier=None):
+                 verifier=None, replay: dict | None = None):
         n = scenario.team.n
         if not 0 <= robot_id < n:
             raise ValueError(f"robot id {robot_id} outside the team [0, {n - 1}]")
@@ -79,6 +83,11 @@ class RobotNode:
         self.stats = {"stale": 0, "non_neighbour": 0, "wrong_plan": 0, "wrong_receiver": 0,
                       "missing": 0, "ignored": 0, "aborted_epochs": 0, "refused": 0, "bad_plan": 0,
                       "wrong_rule": 0, "heartbeats_repeated": 0, "forged_plan": 0, "late_plans": 0}
+        self.replay = replay
+        if not self.lockstep or replay is not None:
+            # realtime only (a lockstep run's counters stay as they were): values that came after
+            # their round was combined, and rounds whose slot had ended before their value could go out
+            self.stats.update(late=0, unsent=0)
         s = len(scenario.prior.x0)
         self.rule = rules.for_team(scenario.team.fusion, s, n, scenario.sensing.H_matrix,
                                    scenario.team.measurement_scale)
@@ -90,7 +99,7 @@ class RobotNode:
         # fault tolerance: teammates whose liveliness token vanished are not waited for
         self.presence = Presence()
         self.rounds = Rounds(robot_id, self.L, self.rule, self.round_timeout, self.lockstep, self.stats,
-                             self.presence, self._end_epoch)
+                             self.presence, self._end_epoch, slot=scenario.run.slot(self.L))
         # the epoch in progress, for its heartbeat
         self.omega0 = None
         self.trace_R = float("nan")
@@ -98,6 +107,7 @@ class RobotNode:
         self.last_heartbeat: Heartbeat | None = None
         self._queued_measurements: dict[int, Measurement] = {}
         self._plan_wait_until: dict[int, float] = {}  # epoch -> when to stop waiting for its plan
+        self._stamp = 0.0  # realtime: the stamp of the epoch in progress
 
     # --- the parts' state, as the node's -----------------------------------------------
     x = property(lambda self: self.filter.x, doc="the estimate (posterior after the last epoch)")
@@ -199,6 +209,12 @@ class RobotNode:
                     k, now + self.round_timeout):
                 break  # the plan this epoch needs is still on its way (but never wait beyond a deadline)
             self._plan_wait_until.pop(k, None)
+            if self.rounds.in_epoch and not self.lockstep:
+                # realtime: first the rounds whose slot has ended (this robot woke up late), in order;
+                # the last one closes the epoch, and its _end_epoch starts the next one
+                out += self.rounds.tick(now)
+                if not self.rounds.in_epoch:
+                    continue
             if self.rounds.in_epoch:
                 # the next epoch is here (realtime; in lockstep only when this robot was frozen or
                 # a teammate died and the epoch was closed without it): close this one with what we have
@@ -210,7 +226,15 @@ class RobotNode:
 
     def _start_epoch(self, meas: Measurement, now: float) -> Outgoing:
         k = meas.k
-        adopted = self.plans.adopt(k)
+        script = None
+        if self.replay is not None:
+            if k not in self.replay:
+                raise TrackingError(f"replay: robot {self.id} has no record of epoch {k}")
+            ver, rounds, fates = self.replay[k]
+            script = (rounds, fates)
+            adopted = self.plans.adopt(k, ver)
+        else:
+            adopted = self.plans.adopt(k)
         if adopted is not None and adopted.positions is not None:
             self.motion.set_goal(adopted.positions)
         self.motion.move(k)
@@ -224,7 +248,11 @@ class RobotNode:
         self.stats["refused"] += len(neigh) - len(near)
         links = [(j, self.keys.link(self.id, j)) for j in near]  # this epoch's (neighbour, key)
         terms = self.rule.terms(self.id, plan.weights[self.id], self.plans.reconfigured)
-        self.rounds.begin(k, plan.ver, near, terms, links, start.value)
+        if script is not None and (set(script[1]) != set(near) or plan.ver != ver):
+            raise TrackingError(f"replay: robot {self.id} at epoch {k} holds plan {plan.ver} with neighbours {near}; "
+                                f"the record has plan {ver} and neighbours {sorted(script[1])}")
+        self.rounds.begin(k, plan.ver, near, terms, links, start.value, meas.stamp, script)
+        self._stamp = meas.stamp
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch
         out = self.rounds.send(now)
@@ -239,8 +267,12 @@ class RobotNode:
     def _finish(self, now: float) -> Outgoing:
         self.rounds.end()
         self.filter.finish(self.rounds.value)
+        extra = {}
+        if not self.lockstep:  # the epoch's rounds, for the run database (lockstep: the defaults)
+            extra = {"rounds": self.rounds.l, "fates": format_fates(self.rounds.fates),
+                     "epoch_time": now - self._stamp}
         hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
-                       self.pose.copy(), self.plan.ver, self.sensed, self.missing)
+                       self.pose.copy(), self.plan.ver, self.sensed, self.missing, **extra)
         self.last_heartbeat = hb
         return [(self.keys.heartbeat(self.id), hb)]
 

@@ -94,10 +94,15 @@ class PlanBook:
         self.known_ver = max(self.known_ver, msg.ver)
         return True
 
-    def adopt(self, k: int) -> ActivePlan | None:
+    def adopt(self, k: int, ver: int | None = None) -> ActivePlan | None:
         """At the start of epoch k: the newest pending plan whose ``activate_at`` <= k becomes the
-        active one (returned; None if none is due), older pending ones are dropped."""
-        ready = [p for p in self.pending.values() if p.activate_at <= k]
+        active one (returned; None if none is due), older pending ones are dropped. ``ver`` (a
+        replay, :mod:`orchestration.fates`): the version the recorded run had at k instead; the
+        plans up to it, whatever their ``activate_at``."""
+        if ver is not None:
+            ready = [p for p in self.pending.values() if p.ver <= ver]
+        else:
+            ready = [p for p in self.pending.values() if p.activate_at <= k]
         if not ready:
             return None
         newest = max(ready, key=lambda p: p.ver)

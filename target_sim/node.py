@@ -248,10 +248,13 @@ class TargetNode:
         if self.lockstep and self.k >= 0 and self._ack_required():
             self.stats["acks_awaited"] += 1
         self.k += 1
+        # realtime: the epoch's stamp is when it was due on this clock (t_0 + k / rate_hz, not when
+        # this tick came): the robots slot their rounds from it (robot_agent.rounds)
+        stamp = 0.0 if self.lockstep else self._next_epoch_at
         self._next_epoch_at += self.period
         self._emitted_at = now
         self._hb_of_k = set()
-        return self.emit_epoch(self.k)
+        return self.emit_epoch(self.k, stamp)
 
     def _scheduled_at(self, k: int) -> list[int]:
         """The robots whose sensor the schedule deteriorates at epoch k (in schedule order);
@@ -263,8 +266,9 @@ class TargetNode:
             self._next_event = next(self._events, None)
         return robots
 
-    def emit_epoch(self, k: int) -> Outgoing:
-        """Step the truth to epoch k, apply k's deterioration events, emit truth and measurements."""
+    def emit_epoch(self, k: int, stamp: float = 0.0) -> Outgoing:
+        """Step the truth to epoch k, apply k's deterioration events, emit truth and measurements
+        (stamped ``stamp``: realtime, the time epoch k was due)."""
         dt = self.scenario.time.dt
         # eq. (1) with the true heading
         self.x = dynamics.step(self.x, self.u, dt, self.Q, self._process_rng)
@@ -286,5 +290,6 @@ class TargetNode:
             if self.noise_free:
                 z = self.H @ self.x  # sensing.noise_free: the draw above is made all the same
             seen = sensing.in_range(self.poses[i], position, self.d_sen[i])
-            out.append((self.keys.measurement(i), Measurement(k, i, z if seen else None, self.R[i].copy(), plan_ver)))
+            out.append((self.keys.measurement(i), Measurement(k, i, z if seen else None, self.R[i].copy(), plan_ver,
+                                                                   stamp)))
         return out

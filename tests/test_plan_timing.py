@@ -34,7 +34,7 @@ def _plan(ver: int, activate_at: int) -> Plan:
 
 def _epoch(node: RobotNode, k: int, t: float) -> Heartbeat:
     """Epoch k on its own: the measurement at t, no neighbour answers, the round's deadline."""
-    out = node.on_message(KEYS.measurement(node.id), Measurement(k, node.id, None, np.eye(4)), t)
+    out = node.on_message(KEYS.measurement(node.id), Measurement(k, node.id, None, np.eye(4), -1, t), t)
     out += node.on_tick(t + 1.0)
     hbs = [m for _, m in out if isinstance(m, Heartbeat)]
     assert len(hbs) == 1 and hbs[0].k == k
@@ -54,7 +54,7 @@ def test_a_plan_that_arrives_after_its_epoch_began_is_late_and_takes_effect_at_t
     node = RobotNode(1, _scenario("realtime"), KEYS)
     _epoch(node, 0, 0.0)
     # epoch 1 in progress (its measurement in, the round not finished) when plan 1 for epoch 1 comes
-    node.on_message(KEYS.measurement(1), Measurement(1, 1, None, np.eye(4)), 0.1)
+    node.on_message(KEYS.measurement(1), Measurement(1, 1, None, np.eye(4), -1, 0.1), 0.1)  # stamped 0.1
     assert node.in_epoch and node.k == 1
     node.on_message(KEYS.plan, _plan(1, 1), 0.12)
     assert node.stats["late_plans"] == 1

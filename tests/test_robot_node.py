@@ -59,10 +59,12 @@ def test_deadline_uses_own_value_for_a_missing_neighbour():
     node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
     om0 = node.information()[0].copy()
     node.on_message(KEYS.link(0, 1), Consensus.of_arrays(0, 0, 0, 0, 1, 2 * np.eye(4), np.ones(4)), 0.01)
-    assert node.on_tick(0.02) == []  # before the deadline nothing happens
-    out = node.on_tick(0.06)
+    # the deadline is the end of round 0's slot: stamp 0 + run.consensus_budget (0.8) / rate_hz (10) / L (1)
+    assert node.on_tick(0.0799) == []  # before the deadline nothing happens
+    out = node.on_tick(0.0801)
     hb = [m for _, m in out if isinstance(m, Heartbeat)][0]
     assert hb.missing == 1 and node.stats["missing"] == 1
+    assert (hb.rounds, hb.fates) == (1, "0:D;2:R") and abs(hb.epoch_time - 0.0801) < 1e-12
     w = node.plan.weights[1]
     om_expected = (w[1] + w[2]) * om0 + w[0] * 2 * np.eye(4)
     np.testing.assert_allclose(np.linalg.inv(hb.P), om_expected, rtol=1e-10)

@@ -24,6 +24,7 @@ def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
     put("run", "mode", getattr(args, "mode", None))
     put("run", "rate_hz", getattr(args, "rate_hz", None))
     put("run", "round_timeout", getattr(args, "round_timeout", None))
+    put("run", "consensus_budget", getattr(args, "consensus_budget", None))
     put("link", "delay_ms", getattr(args, "delay_ms", None))
     put("link", "jitter_ms", getattr(args, "jitter_ms", None))
     put("link", "loss", getattr(args, "loss", None))
@@ -48,7 +49,9 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (default) or realtime")
     g.add_argument("--rate-hz", dest="rate_hz", type=float, help="realtime epoch rate")
     g.add_argument("--round-timeout", dest="round_timeout", type=float,
-                   help="realtime deadline of one consensus round, seconds")
+                   help="unused since slotted rounds (see --consensus-budget); kept for old command lines")
+    g.add_argument("--consensus-budget", dest="consensus_budget", type=float,
+                   help="realtime: share of the epoch period the L rounds may take, in (0, 1) (default 0.8)")
     g.add_argument("--delay-ms", dest="delay_ms", type=float, help="emulated delay of every link")
     g.add_argument("--jitter-ms", dest="jitter_ms", type=float, help="emulated jitter (uniform +-) of every link")
     g.add_argument("--loss", type=float, help="emulated loss probability of every link")

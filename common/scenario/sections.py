@@ -315,7 +315,13 @@ class Run:
     seed: int = 0
     mode: str = "lockstep"  # lockstep | realtime
     rate_hz: float = 10.0  # realtime epoch rate
-    round_timeout: float = 0.02  # realtime: deadline of one consensus round, seconds
+    # realtime, before slotted rounds (issue 18): the deadline of one round. Unused since: a round
+    # ends at its slot's end (consensus_budget); kept so that scenario files that set it still load
+    round_timeout: float = 0.02
+    # realtime: the share of the epoch period 1 / rate_hz that the L consensus rounds may take,
+    # split into L equal slots on the target's epoch clock (robot_agent.rounds); the rest of the
+    # period is the margin for the heartbeat and the next measurement
+    consensus_budget: float = 0.8
     # lockstep: deadline of a consensus round, of the base station's epoch and of the target's
     # wait for the ack; only a dead or frozen node ever reaches it (a round takes ~1 ms)
     lockstep_timeout: float = 5.0
@@ -329,6 +335,18 @@ class Run:
                  f"must be a positive number, got {self.round_timeout!r}")
         _require("run.lockstep_timeout", _pos(self.lockstep_timeout),
                  f"must be a positive number, got {self.lockstep_timeout!r}")
+        _require("run.consensus_budget", _num(self.consensus_budget) and 0 < self.consensus_budget < 1,
+                 f"must be a fraction of the epoch period in (0, 1) (the last round ends before the next "
+                 f"measurement is due), got {self.consensus_budget!r}")
+
+    @property
+    def period(self) -> float:
+        """Seconds between two realtime epochs."""
+        return 1.0 / self.rate_hz
+
+    def slot(self, L: int) -> float:
+        """Realtime: the length of one consensus round's slot, seconds (the budget split into L)."""
+        return self.consensus_budget * self.period / max(L, 1)
 
 
 @dataclass(frozen=True)

@@ -92,7 +92,7 @@ _SCHEMAS: dict[type, tuple[str, tuple[tuple[str, str, Any], ...]]] = {
     Truth: ("truth", (("k", "int", 0), ("x", "arr", 1), ("position", "arr", 1))),
     Measurement: ("meas", (
         ("k", "int", 0), ("robot", "int", 0), ("z", "arr?", 1), ("R", "arr", 2),
-        ("plan_ver", "int", -1),
+        ("plan_ver", "int", -1), ("stamp", "float", None),
     )),
     Consensus: ("cons", (
         ("plan_ver", "int", -1), ("k", "int", 0), ("l", "int", 0), ("sender", "int", 0),
@@ -102,7 +102,8 @@ _SCHEMAS: dict[type, tuple[str, tuple[tuple[str, str, Any], ...]]] = {
     Heartbeat: ("hb", (
         ("k", "int", 0), ("robot", "int", 0), ("trace_R", "float", None), ("omega0", "arr", 2),
         ("x", "arr", 1), ("P", "arr", 2), ("pose", "arr", 1), ("plan_ver", "int", -1),
-        ("sensed", "bool", None), ("missing", "int", 0),
+        ("sensed", "bool", None), ("missing", "int", 0), ("rounds", "int", -1), ("fates", "str", None),
+        ("epoch_time", "float", None),
     )),
     Plan: ("plan", (
         ("ver", "int", 0), ("activate_at", "int", 0), ("adjacency", "barr", 2),
@@ -424,6 +425,14 @@ def _check_heartbeat(f: dict) -> None:
         raise DecodeError(f"field 'P': shape {f['P'].shape} does not match omega0 {f['omega0'].shape}")
     if f["pose"].shape != (3,):
         raise DecodeError(f"field 'pose': shape {f['pose'].shape}, expected (3,)")
+    fates = f["fates"]
+    if len(fates) > _MAX_FATES or not _FATE_CHARS.issuperset(fates):
+        raise DecodeError(f"field 'fates': not a list of round fates ({len(fates)} characters)")
+
+
+#: a heartbeat's fates (robot_agent.rounds.format_fates): "j:DDRL-;..." and at most this long
+_FATE_CHARS = frozenset("0123456789:;DRL-")
+_MAX_FATES = 1 << 16
 
 
 def _check_plan(f: dict) -> None:

@@ -32,6 +32,8 @@ class Measurement:
     ``z`` is None when the target is outside the robot's sensing disc; ``R`` is always sent
     (the robot knows its own noise covariance, Section I of the paper). ``plan_ver`` is the plan
     version the robot must hold before it processes this epoch (lockstep mode), or -1 for none.
+    ``stamp`` (realtime) is the epoch's time on the target's clock: when epoch k was due, not
+    when the message went out; the robots slot their consensus rounds from it. 0 in lockstep.
     """
 
     k: int
@@ -39,6 +41,7 @@ class Measurement:
     z: np.ndarray | None  # (m,)
     R: np.ndarray  # (m, m)
     plan_ver: int = -1
+    stamp: float = 0.0
 
 
 class Consensus:
@@ -133,6 +136,12 @@ class Heartbeat:
     plan_ver: int
     sensed: bool  # whether the robot had a measurement at k
     missing: int = 0  # neighbour messages replaced by the robot's own value at a deadline
+    #: realtime only (lockstep: -1, "", 0.0): the rounds combined, the fate of every neighbour's
+    #: value in each round (robot_agent.rounds.format_fates), and the seconds from the epoch's stamp
+    #: to this heartbeat
+    rounds: int = -1
+    fates: str = ""
+    epoch_time: float = 0.0
 
 
 @dataclass(frozen=True)

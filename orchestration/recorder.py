@@ -22,7 +22,7 @@ from common.transport.base import Outgoing
 from common.wire.keys import Keys
 from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Measurement, Plan, Truth
 from orchestration.rundb import RunDatabase, dumps
-from robot_agent.rounds import LATE, REPLACED, effective_rounds, parse_fates
+from robot_agent.rounds import effective_rounds, fate_counts, format_tokens, parse_fates
 
 log = logging.getLogger(__name__)
 
@@ -194,15 +194,14 @@ class RecorderNode:
             self.stats["bad_fates"] = self.stats.get("bad_fates", 0) + 1
             log.warning("recorder: robot %d's fates of epoch %d dropped: %s", hb.robot, hb.k, exc)
             return
-        replaced = sum(f.count(REPLACED) + f.count(LATE) for f in fates.values())
-        late = sum(f.count(LATE) for f in fates.values())
+        counts = fate_counts(fates)
         # ended after the next epoch was due, or cut short by its measurement (aborted_epochs)
         overran = int(hb.epoch_time > self.scenario.run.period or hb.rounds < self.scenario.team.L)
         self.db.write("INSERT OR REPLACE INTO rounds VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                      (hb.k, hb.robot, hb.rounds, effective_rounds(fates, hb.rounds), replaced, late, overran,
-                       hb.epoch_time))
+                      (hb.k, hb.robot, hb.rounds, effective_rounds(fates, hb.rounds), counts["replaced"],
+                       counts["late"], overran, hb.epoch_time))
         self.db.write_many("INSERT OR REPLACE INTO fates VALUES (?, ?, ?, ?)",
-                           [(hb.k, hb.robot, j, f) for j, f in sorted(fates.items())])
+                           [(hb.k, hb.robot, j, format_tokens(f)) for j, f in sorted(fates.items())])
 
     def _write_plan(self, p: Plan, latency: float | None = None) -> None:
         self.db.write("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import StorageError
+from robot_agent.rounds import parse_fates
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -43,8 +44,9 @@ CREATE TABLE IF NOT EXISTS deaths (
 #: realtime runs only (issue 18; a lockstep run's database has neither table): per robot and
 #: epoch, the rounds combined, L_eff (rounds with every neighbour's value), the values replaced
 #: and the late ones among them, whether the epoch ended after the next one was due, and its
-#: duration from the epoch's stamp; per link and epoch, the fate of its value in every round
-#: (robot_agent.rounds: D delivered in its round, R replaced, L replaced and came late, - not run)
+#: duration from the epoch's stamp; per link and epoch, the fate of the sender's value in every
+#: round, comma-separated (robot_agent.rounds: the round whose value was combined, l itself when it
+#: was delivered in its round, an earlier one when used late; R replaced by the own value; - not run)
 REALTIME_SCHEMA = """
 CREATE TABLE IF NOT EXISTS rounds (
     k INTEGER, robot INTEGER, rounds INTEGER, l_eff INTEGER, replaced INTEGER, late INTEGER, overran INTEGER,
@@ -175,12 +177,13 @@ class RunDatabase:
         rows = self.conn.execute(f"SELECT {', '.join(ROUNDS_COLUMNS)} FROM rounds ORDER BY k, robot").fetchall()
         return [dict(zip(ROUNDS_COLUMNS, r)) for r in rows]
 
-    def fates(self) -> dict[tuple[int, int], dict[int, str]]:
-        """(k, receiver) -> sender -> the fate of its value in each round (a realtime run; {} otherwise)."""
-        out: dict[tuple[int, int], dict[int, str]] = {}
+    def fates(self) -> dict[tuple[int, int], dict[int, list[int]]]:
+        """(k, receiver) -> sender -> the fate token of each round (``robot_agent.rounds.parse_fates``;
+        a realtime run; {} for any other)."""
+        out: dict[tuple[int, int], dict[int, list[int]]] = {}
         if self.has_table("fates"):
             for k, i, j, f in self.conn.execute("SELECT k, receiver, sender, fates FROM fates ORDER BY k, receiver"):
-                out.setdefault((k, i), {})[j] = f
+                out.setdefault((k, i), {})[j] = parse_fates(f"{j}:{f}")[j]
         return out
 
     def commit(self) -> None:

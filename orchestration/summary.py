@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from orchestration.rundb import RunDatabase
+from robot_agent.rounds import fate_counts
 
 
 @dataclass
@@ -32,12 +34,26 @@ class RunSummary:
     late_plans: int = 0  # plans robots received after starting their activation epoch (their counter)
     forged_plans: int = 0  # plans robots dropped for a missing or wrong signature (their counter)
 
+    #: realtime runs only (None otherwise; left out of as_dict): the distribution of L_eff over
+    #: robot-epochs {L_eff: count}, the share of consensus values replaced, the robot-epochs that
+    #: ran into the next epoch, and the robot-epochs recorded
+    l_eff: dict | None = None
+    replaced_share: float | None = None
+    overran: int | None = None
+    robot_epochs: int | None = None
+    complete_share: float | None = None  # of robot-epochs, those with L_eff = L (every round complete)
+    late_share: float | None = None  # of consensus values, those used in a later round than their own
+
     def __post_init__(self):
         if self.plan_effect_delay is None:
             self.plan_effect_delay = {}
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        if self.l_eff is None:  # a lockstep run's summary is what it was before issue 18
+            for name in REALTIME_FIELDS:
+                del out[name]
+        return out
 
     def format(self) -> str:
         lines = [
@@ -61,7 +77,16 @@ class RunSummary:
                          f"{len(self.plan_effect_delay)}" + (f" (late by epochs: {late})" if late else "")
                          + f"; late arrivals counted by the robots: {self.late_plans}; "
                          f"forged plans dropped: {self.forged_plans}")
+        if self.l_eff is not None:
+            lines.append(f"effective rounds L_eff per robot-epoch: {dict(sorted(self.l_eff.items()))} "
+                         f"(every round complete: {100 * self.complete_share:.2f} %); "
+                         f"values replaced: {100 * self.replaced_share:.2f} %, used late: "
+                         f"{100 * self.late_share:.2f} %; "
+                         f"epochs that ran into the next: {self.overran} of {self.robot_epochs}")
         return "\n".join(lines)
+
+
+REALTIME_FIELDS = ("l_eff", "replaced_share", "overran", "robot_epochs", "complete_share", "late_share")
 
 
 def summarize(db: RunDatabase) -> RunSummary:
@@ -91,7 +116,28 @@ def summarize(db: RunDatabase) -> RunSummary:
         reconfig_latency_s=[p["latency_time"] for p in plans if p["ver"] > 0 and p.get("latency_time")],
         plan_effect_delay=plan_effect_delay(db), late_plans=int(counters.get("robot_late_plans", 0)),
         forged_plans=int(counters.get("robot_forged_plan", 0)),
+        **realtime_rounds(db),
     )
+
+
+def realtime_rounds(db: RunDatabase) -> dict:
+    """A realtime run's rounds (``rounds`` and ``fates`` tables): the L_eff distribution, the
+    replaced share of every neighbour value of every round run, the overruns; {} for another run."""
+    if not db.has_table("rounds"):
+        return {}
+    dist: dict[int, int] = {}
+    for l_eff, count in db.conn.execute("SELECT l_eff, COUNT(*) FROM rounds GROUP BY l_eff"):
+        dist[int(l_eff)] = int(count)
+    counts = {"delivered": 0, "late": 0, "replaced": 0}
+    for per_link in db.fates().values():
+        for name, c in fate_counts(per_link).items():
+            counts[name] += c
+    run = sum(counts.values())
+    overran, total = db.conn.execute("SELECT COALESCE(SUM(overran), 0), COUNT(*) FROM rounds").fetchone()
+    L = int(json.loads(db.meta()["scenario"])["team"]["L"])
+    return {"l_eff": dist, "replaced_share": counts["replaced"] / run if run else 0.0,
+            "late_share": counts["late"] / run if run else 0.0, "overran": int(overran),
+            "robot_epochs": int(total), "complete_share": dist.get(L, 0) / total if total else float("nan")}
 
 
 def plan_effect_delay(db: RunDatabase) -> dict[int, int]:

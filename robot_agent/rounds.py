@@ -23,19 +23,26 @@ an epoch never runs into the next, whatever the delays. A robot that wakes up la
 machine) closes every round whose slot has ended, in order, with what it holds, before it starts
 the next epoch; cutting an epoch short (``aborted_epochs``) is left to clocks that disagree.
 
-**A value that misses its round is replaced, never used later.** A neighbour's round-l value
-counts in round l only: if round l is combined without it, the robot's own value stands in (its
-weight moves onto the diagonal, as for a lost message), and when it comes afterwards it is
-dropped (``stale``, its fate marked late). So every round's step is the rule's convex
-combination of round-l values, a message is counted in at most one round (its own), and a
-replay needs one fate per value. The fates of an epoch (:func:`format_fates`), per neighbour and
-round: ``D`` delivered in its round, ``R`` replaced (never seen in the epoch), ``L`` replaced and
-it came late, ``-`` the round was not run (an epoch cut short). L_eff, the effective rounds of
-an epoch, is the number of rounds combined with every neighbour's value (:func:`effective_rounds`).
+**A value that misses its round is used late, once.** Round l combines each neighbour j's
+round-l value if it is in. If it is not, but a value of j from an earlier round of this epoch came
+after its own round was combined (late) and has not been used, the newest such value stands in
+for j in round l (a delay of a few slots then still carries j's information: with 20 ms links
+and 5 ms slots, a round-l value is used in round l + 4); failing that, the robot's own value
+stands in (its weight moves onto the diagonal, as for a lost message). A value is consumed when
+it is used, and an unused late value is dropped once a newer one from j is used, so **a message is
+counted in at most one round**: its own, or the first later one that lacks j's value. Every
+step stays a convex combination of the team's values, so the estimates stay in the hull of the
+round-0 values; late values slow the consensus down, they never count anything twice. The
+fates of an epoch (:func:`format_fates`), per neighbour, one token per round: the round whose
+value of j was combined (l itself: delivered in its round; m < l: j's round-m value, used late),
+``R`` (replaced by the robot's own) or ``-`` (the round was not run: an epoch cut short). L_eff,
+the effective rounds of an epoch, is the number of rounds combined with every neighbour's value
+of that very round (:func:`effective_rounds`).
 
 Replay (:mod:`orchestration.fates`): ``script`` gives, for an epoch, the fates recorded in a
 realtime run; the rounds then wait for every neighbour (lockstep) and combine exactly the values
-whose fate was ``D``, so the in-memory engine recomputes the run's estimates.
+the recorded run combined, each in the round it was used in, so the in-memory engine recomputes
+the run's estimates.
 """
 
 from __future__ import annotations
@@ -46,28 +53,47 @@ from common.maths.rules import FusionRule
 from common.transport.base import Outgoing, Presence
 from common.wire.messages import Consensus
 
-DELIVERED, REPLACED, LATE, NOT_RUN = "D", "R", "L", "-"
+REPLACED, NOT_RUN = -1, -2  # fate tokens besides a round number; written "R" and "-"
+_TOKEN = {REPLACED: "R", NOT_RUN: "-"}
 
 
-def format_fates(fates: dict[int, list[str]]) -> str:
-    """``{j: ['D', 'R', ...]}`` -> ``"j:DR...;..."`` (neighbours in increasing order)."""
-    return ";".join(f"{j}:{''.join(f)}" for j, f in sorted(fates.items()))
+def format_tokens(tokens: list[int]) -> str:
+    """One link's fates: ``[0, 1, REPLACED, 1, NOT_RUN]`` -> ``"0,1,R,1,-"``."""
+    return ",".join(_TOKEN.get(t) or str(t) for t in tokens)
 
 
-def parse_fates(text: str) -> dict[int, str]:
-    """The inverse of :func:`format_fates`; ValueError for text that is not one."""
-    out: dict[int, str] = {}
+def format_fates(fates: dict[int, list[int]]) -> str:
+    """``{j: [0, 1, REPLACED, 1, ...]}`` -> ``"j:0,1,R,1,...;..."`` (neighbours in increasing order)."""
+    return ";".join(f"{j}:{format_tokens(f)}" for j, f in sorted(fates.items()))
+
+
+def parse_fates(text: str) -> dict[int, list[int]]:
+    """The inverse of :func:`format_fates`; ValueError for text that is not one (a token that is
+    not R, -, or the number of this or an earlier round)."""
+    out: dict[int, list[int]] = {}
     for part in text.split(";") if text else []:
-        j, sep, f = part.partition(":")
-        if not sep or not j.isdigit() or not set(f) <= {DELIVERED, REPLACED, LATE, NOT_RUN}:
-            raise ValueError(f"not a fate list: {part!r}")
+        j, sep, tokens = part.partition(":")
+        if not sep or not j.isdigit():
+            raise ValueError(f"not a fate list: {part[:40]!r}")
+        f = [REPLACED if t == "R" else NOT_RUN if t == "-" else int(t) if t.isdigit() else None
+             for t in tokens.split(",")]
+        if any(t is None or t > l for l, t in enumerate(f)):  # noqa: E741
+            raise ValueError(f"not a fate list: {part[:40]!r}")
         out[int(j)] = f
     return out
 
 
-def effective_rounds(fates: dict[int, str], rounds: int) -> int:
-    """L_eff: of the ``rounds`` rounds run, those combined with every neighbour's value."""
-    return sum(1 for l in range(rounds) if all(f[l] == DELIVERED for f in fates.values()))  # noqa: E741
+def effective_rounds(fates: dict[int, list[int]], rounds: int) -> int:
+    """L_eff: of the ``rounds`` rounds run, those combined with every neighbour's value of that round."""
+    return sum(1 for l in range(rounds) if all(f[l] == l for f in fates.values()))  # noqa: E741
+
+
+def fate_counts(fates: dict[int, list[int]]) -> dict[str, int]:
+    """How the neighbour values of an epoch's rounds run fared: ``delivered`` in their round,
+    ``late`` (a value used in a later round than its own), ``replaced`` (the own value stood in)."""
+    tokens = [(l, t) for f in fates.values() for l, t in enumerate(f) if t != NOT_RUN]  # noqa: E741
+    return {"delivered": sum(t == l for l, t in tokens), "late": sum(0 <= t < l for l, t in tokens),
+            "replaced": sum(t == REPLACED for _, t in tokens)}
 
 
 class Rounds:
@@ -99,12 +125,16 @@ class Rounds:
         self.missing = 0
         self.deadline = float("inf")
         self.t0 = 0.0  # realtime: the epoch's stamp (its time on the target's clock)
-        #: realtime and replay: neighbour -> the fate of its value in each round of this epoch
-        self.fates: dict[int, list[str]] = {}
-        #: replay: the fates to follow this epoch (neighbour -> one letter per round), or None,
-        #: and how many rounds the recorded run combined (the rest leave the value as it is)
-        self.script: dict[int, str] | None = None
+        #: realtime and replay: neighbour -> the fate token of each round of this epoch
+        self.fates: dict[int, list[int]] = {}
+        #: realtime: neighbour -> its newest value of this epoch that came after its round was combined
+        self._late: dict[int, Consensus] = {}
+        #: replay: the fates to follow this epoch (neighbour -> one token per round), or None, how
+        #: many rounds the recorded run combined (the rest leave the value as it is), and the
+        #: neighbours' values of this epoch's rounds so far ((j, round) -> message)
+        self.script: dict[int, list[int]] | None = None
         self.script_rounds = 0
+        self._history: dict[tuple[int, int], Consensus] = {}
         self._terms: list[tuple[int, float]] = []  # this epoch's nonzero (j, A_ij)
         self._links: list[tuple[int, str]] = []  # this epoch's (neighbour, key)
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}  # (epoch, round) -> sender -> message
@@ -121,7 +151,7 @@ class Rounds:
 
     def begin(self, k: int, plan_ver: int, neigh: list[int], terms: list[tuple[int, float]],
               links: list[tuple[int, str]], value: tuple, t0: float = 0.0,
-              script: tuple[int, dict[int, str]] | None = None) -> None:
+              script: tuple[int, dict[int, list[int]]] | None = None) -> None:
         """Epoch k's rounds start from ``value``; buffered messages of earlier epochs are dropped.
         ``t0``: the epoch's stamp (realtime); ``script``: (rounds combined, fates) to follow (a replay)."""
         self.k = k
@@ -132,6 +162,8 @@ class Rounds:
         self.t0 = t0
         self.script_rounds, self.script = script if script is not None else (0, None)
         self.fates = {j: [NOT_RUN] * self.L for j in neigh} if self.recording else {}
+        self._late.clear()
+        self._history.clear()
         for key in [key for key in self._buffer if key[0] < k]:
             self.stats["stale"] += len(self._buffer.pop(key))
             self._early.discard(key)
@@ -163,11 +195,15 @@ class Rounds:
             return []
         k, l, sender = msg.k, msg.l, msg.sender  # noqa: E741
         if k < self.k or (k == self.k and (l < self.l or not self.in_epoch)):
-            self.stats["stale"] += 1
-            f = self.fates.get(sender) if k == self.k and self.in_epoch else None
-            if f is not None and l < len(f) and f[l] == REPLACED:
-                f[l] = LATE  # its round was combined without it
+            if (self.slot is not None and k == self.k and self.in_epoch and sender in self.neigh
+                    and msg.plan_ver == self.plan_ver):
+                # realtime: its round was combined without it; it may stand in for a later one (the newest does)
+                held = self._late.get(sender)
+                if held is None or held.l < l:
+                    self._late[sender] = msg
                 self.stats["late"] += 1
+                return []
+            self.stats["stale"] += 1
             return []
         self.silent.discard(sender)
         if k == self.k:
@@ -219,9 +255,13 @@ class Rounds:
             if force and self.lockstep:
                 self.silent.update(waiting)  # a frozen neighbour: not waited for again until heard from
             force = False
-            if self.script is None or self.l < self.script_rounds:
+            if self.script is None:
                 self._combine(got)
-            # else: a replay of an epoch cut short after script_rounds rounds: the value stays
+            else:
+                if self.l < self.script_rounds:
+                    self._replay_combine(got)
+                # else: a replay of an epoch cut short after script_rounds rounds: the value stays
+                self._history.update({(j, self.l): m for j, m in got.items()})
             self._buffer.pop(slot, None)
             self.l += 1
             if self.l < self.L:
@@ -232,15 +272,34 @@ class Rounds:
         return out
 
     def _combine(self, got: dict[int, Consensus]) -> None:
-        """Round l's step, eqs. (7)-(8) on the rule's value; a neighbour not in ``got`` is replaced."""
-        if self.script is not None:  # a replay: only the values the recorded run combined
-            l = self.l  # noqa: E741
-            got = {j: m for j, m in got.items() if self.script.get(j, "")[l:l + 1] == DELIVERED}
-        lost = len(self.neigh) - len(got)
+        """Round l's step, eqs. (7)-(8) on the rule's value: each neighbour's round-l value, else
+        (realtime) its newest late one, else the robot's own value stands in."""
+        values: dict[int, tuple] = {}
+        fates = self.fates
+        for j in self.neigh:
+            msg = got.get(j)
+            late = self._late.pop(j, None) if self.slot is not None else None  # superseded when msg is in
+            used = msg if msg is not None else late
+            if used is not None:
+                values[j] = used.value
+            if fates:
+                fates[j][self.l] = REPLACED if used is None else used.l
+        self._step(values)
+
+    def _replay_combine(self, got: dict[int, Consensus]) -> None:
+        """Round l's step as the recorded run took it: each neighbour's value of the round its
+        fate names (this one, an earlier one of this epoch), or none (replaced)."""
+        values: dict[int, tuple] = {}
+        for j in self.neigh:
+            t = self.script[j][self.l]
+            if t >= 0:
+                values[j] = (got[j] if t == self.l else self._history[(j, t)]).value
+            self.fates[j][self.l] = t if t >= 0 else REPLACED
+        self._step(values)
+
+    def _step(self, values: dict[int, tuple]) -> None:
+        lost = len(self.neigh) - len(values)
         if lost:
             self.missing += lost
             self.stats["missing"] += lost
-        if self.recording:
-            for j, f in self.fates.items():
-                f[self.l] = DELIVERED if j in got else REPLACED
-        self.value = self.rule.combine(self.id, self._terms, self.value, {j: m.value for j, m in got.items()})
+        self.value = self.rule.combine(self.id, self._terms, self.value, values)

@@ -64,7 +64,7 @@ def test_deadline_uses_own_value_for_a_missing_neighbour():
     out = node.on_tick(0.0801)
     hb = [m for _, m in out if isinstance(m, Heartbeat)][0]
     assert hb.missing == 1 and node.stats["missing"] == 1
-    assert (hb.rounds, hb.fates) == (1, "0:D;2:R") and abs(hb.epoch_time - 0.0801) < 1e-12
+    assert (hb.rounds, hb.fates) == (1, "0:0;2:R") and abs(hb.epoch_time - 0.0801) < 1e-12
     w = node.plan.weights[1]
     om_expected = (w[1] + w[2]) * om0 + w[0] * 2 * np.eye(4)
     np.testing.assert_allclose(np.linalg.inv(hb.P), om_expected, rtol=1e-10)

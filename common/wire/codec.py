@@ -430,8 +430,8 @@ def _check_heartbeat(f: dict) -> None:
         raise DecodeError(f"field 'fates': not a list of round fates ({len(fates)} characters)")
 
 
-#: a heartbeat's fates (robot_agent.rounds.format_fates): "j:DDRL-;..." and at most this long
-_FATE_CHARS = frozenset("0123456789:;DRL-")
+#: a heartbeat's fates (robot_agent.rounds.format_fates): "j:0,1,R,1,-;..." and at most this long
+_FATE_CHARS = frozenset("0123456789:;,R-")
 _MAX_FATES = 1 << 16
 
 

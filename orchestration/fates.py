@@ -1,0 +1,198 @@
+"""A realtime run replayed in memory from its record (issue 18): the network as the fates say.
+
+A realtime run's database holds the fate of every consensus value (``fates``: per epoch, receiver
+and sender, one token per round, :mod:`robot_agent.rounds`), the plan version every robot held at
+every epoch (``estimates.plan_ver``), every plan, the truth and every measurement. :func:`replay`
+runs the same robot nodes in memory, in lockstep, on those measurements (a :class:`RecordedTarget`
+publishes them epoch by epoch), with the recorded plans (published before the first epoch, each
+robot adopting at epoch k the version it held there: no base station runs), and each robot's
+rounds combine exactly the neighbour values the recorded run combined, each in the round it was
+used in (its own, or a later one when it came late; the others replaced by the robot's own value,
+the rounds of an epoch cut short not run). The estimates then equal the realtime run's
+(the same additions in the same order: to the last bit in practice, to 1e-9 in the tests): what a
+realtime run reports comes from what its network delivered, and nothing else.
+
+    python -m orchestration.fates RUN.sqlite [--out REPLAY.sqlite]
+
+prints the largest difference between the recorded and the replayed estimates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import TrackingError
+from common.scenario.config import Scenario
+from common.transport.base import InMemoryBus, NodeHost, Outgoing
+from common.wire.keys import Keys
+from common.wire.messages import Control, Heartbeat, Measurement, Plan, Truth
+from orchestration.recorder import RecorderNode
+from orchestration.rundb import RunDatabase, loads, open_existing
+from robot_agent.node import RobotNode
+
+
+@dataclass
+class Record:
+    """What a replay needs of a realtime run's database."""
+
+    scenario: Scenario  # the run's (realtime) scenario
+    epochs: int
+    truth: dict  # k -> Truth
+    measurements: dict  # k -> robot -> (z or None, R)
+    plans: list  # Plan, ver > 0
+    scripts: dict  # robot -> k -> (plan_ver, rounds, fates {sender: letters})
+
+
+def load_record(path: str | Path) -> Record:
+    """The record of the realtime run in ``path``; TrackingError naming what is missing."""
+    db = open_existing(path)
+    try:
+        scenario = Scenario.from_dict(json.loads(db.meta()["scenario"]))
+        if scenario.run.mode != "realtime" or not db.has_table("fates"):
+            raise TrackingError(f"{path}: not a realtime run's database (no consensus fates to replay)")
+        n, L = scenario.team.n, scenario.team.L
+        truth = {}
+        for k, state, px, py, pz in db.conn.execute("SELECT k, state, px, py, pz FROM truth ORDER BY k"):
+            truth[k] = Truth(k, loads(state), np.array([px, py, pz]))
+        meas: dict = {}
+        for k, i, sensed, z, R in db.conn.execute("SELECT k, robot, sensed, z, R FROM measurements"):
+            meas.setdefault(k, {})[i] = (loads(z) if sensed else None, loads(R))
+        plans = [Plan(p["ver"], p["activate_at"], loads(p["adjacency"]).astype(bool), loads(p["weights"]),
+                      loads(p["positions"]), p["strategy"], p["robot"], p["epoch"]) for p in db.plans() if p["ver"] > 0]
+        rounds = {(r["k"], r["robot"]): r["rounds"] for r in db.rounds()}
+        fates = db.fates()
+        scripts: dict = {i: {} for i in range(n)}
+        for k, i, ver in db.conn.execute("SELECT k, robot, plan_ver FROM estimates ORDER BY k, robot"):
+            if (k, i) not in rounds:
+                raise TrackingError(f"{path}: robot {i}'s rounds of epoch {k} are not recorded")
+            scripts[i][k] = (ver, rounds[(k, i)], fates.get((k, i), {}))
+        epochs = 1 + max((k for k in truth), default=-1)
+        for k in range(epochs):
+            missing = [i for i in range(n) if k not in scripts[i] or len(meas.get(k, {})) != n]
+            if k not in truth or missing:
+                raise TrackingError(f"{path}: epoch {k} is incomplete (truth, measurements or the estimates of "
+                                    f"robots {missing}): the run cannot be replayed")
+        if any(len(f) != L for per_k in fates.values() for f in per_k.values()):
+            raise TrackingError(f"{path}: fates of another length than L = {L}")
+        return Record(scenario, epochs, truth, meas, plans, scripts)
+    finally:
+        db.conn.close()
+
+
+class RecordedTarget:
+    """The target of a replay: the recorded truth and measurements of epoch k, published on the
+    launcher's ``go`` (k = 0) and once every robot's heartbeat of k - 1 is in; ``end`` after the last."""
+
+    def __init__(self, record: Record, keys: Keys):
+        self.record = record
+        self.keys = keys
+        self.n = record.scenario.team.n
+        self.k = -1
+        self._hb: set[int] = set()
+
+    def subscriptions(self) -> list[str]:
+        return [self.keys.control, self.keys.all_heartbeats]
+
+    def on_message(self, key: str, msg, now: float) -> Outgoing:
+        if isinstance(msg, Control) and msg.command == "go" and self.k < 0:
+            return self._next()
+        if isinstance(msg, Heartbeat) and msg.k == self.k:
+            self._hb.add(msg.robot)
+            if len(self._hb) == self.n:
+                return self._next()
+        return []
+
+    def on_tick(self, now: float) -> Outgoing:
+        return []
+
+    def _next(self) -> Outgoing:
+        self.k += 1
+        self._hb = set()
+        k = self.k
+        if k >= self.record.epochs:
+            return [(self.keys.control, Control("end", value=float(k - 1)))]
+        out: Outgoing = [(self.keys.truth, self.record.truth[k])]
+        for i, (z, R) in sorted(self.record.measurements[k].items()):
+            out.append((self.keys.measurement(i), Measurement(k, i, z, R)))
+        return out
+
+
+@dataclass
+class Replay:
+    record: Record
+    db: RunDatabase
+    robots: list
+    wall_time: float
+
+
+def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
+    """Replay the realtime run recorded in ``path`` in memory; its record goes to ``out``."""
+    t0 = time.perf_counter()
+    record = load_record(path)
+    scenario = record.scenario.replace(run={"mode": "lockstep"})
+    keys = Keys()
+    bus = InMemoryBus()
+    db = RunDatabase(out)
+    recorder = RecorderNode(scenario, db, keys)
+    robots = [RobotNode(i, scenario, keys, replay=record.scripts[i]) for i in range(scenario.team.n)]
+    hosts = [NodeHost(recorder, bus.endpoint()), NodeHost(RecordedTarget(record, keys), bus.endpoint())]
+    hosts += [NodeHost(r, bus.endpoint()) for r in robots]
+    for host in hosts:
+        host.start()
+    ctl = bus.endpoint()
+    for plan in record.plans:  # every plan before the first epoch: each robot adopts the recorded one
+        ctl.publish(keys.plan, plan)
+    bus.run_until_idle()
+    ctl.publish(keys.control, Control("go"))
+    while not bus.idle:
+        bus.run_until_idle(max_messages=2000)
+    recorder.close({f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats})
+    db.set_meta("replay_of", str(path))
+    db.commit()
+    if recorder.epochs_written != record.epochs:
+        raise TrackingError(f"replay stalled after {recorder.epochs_written} of {record.epochs} epochs")
+    return Replay(record, db, robots, time.perf_counter() - t0)
+
+
+def largest_difference(recorded: RunDatabase, replayed: RunDatabase) -> float:
+    """The largest absolute difference between two runs' estimates (states and covariances)."""
+    def rows(db):
+        return {(k, i): (np.array(json.loads(x)), np.array(json.loads(P)))
+                for k, i, x, P in db.conn.execute("SELECT k, robot, state, P FROM estimates")}
+
+    a, b = rows(recorded), rows(replayed)
+    if a.keys() != b.keys():
+        raise TrackingError(f"the runs have different (epoch, robot) rows: {sorted(a.keys() ^ b.keys())[:5]}")
+    return max((float(max(np.max(np.abs(a[key][0] - b[key][0])), np.max(np.abs(a[key][1] - b[key][1]))))
+                for key in a), default=0.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Replay a realtime run in memory from its consensus fates.")
+    ap.add_argument("db", type=Path, help="the realtime run's run.sqlite")
+    ap.add_argument("--out", default=":memory:", help="the replay's run database (default: in memory)")
+    args = ap.parse_args(argv)
+    try:
+        rep = replay(args.db, args.out)
+    except (TrackingError, FileNotFoundError) as exc:
+        print(f"replay: {exc}", file=sys.stderr)
+        return 2
+    recorded = open_existing(args.db)
+    try:
+        diff = largest_difference(recorded, rep.db)
+    finally:
+        recorded.conn.close()
+    print(f"replayed {rep.record.epochs} epochs of {rep.record.scenario.team.n} robots in {rep.wall_time:.2f} s; "
+          f"largest difference from the recorded estimates: {diff:.3g}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -212,8 +212,9 @@ class RobotNode:
             if self.rounds.in_epoch and not self.lockstep:
                 # realtime: first the rounds whose slot has ended (this robot woke up late), in order;
                 # the last one closes the epoch, and its _end_epoch starts the next one
+                running = self.rounds.k
                 out += self.rounds.tick(now)
-                if not self.rounds.in_epoch:
+                if not self.rounds.in_epoch or self.rounds.k != running:
                     continue
             if self.rounds.in_epoch:
                 # the next epoch is here (realtime; in lockstep only when this robot was frozen or

@@ -29,8 +29,9 @@ after its own round was combined (late) and has not been used, the newest such v
 for j in round l (a delay of a few slots then still carries j's information: with 20 ms links
 and 5 ms slots, a round-l value is used in round l + 4); failing that, the robot's own value
 stands in (its weight moves onto the diagonal, as for a lost message). A value is consumed when
-it is used, and an unused late value is dropped once a newer one from j is used, so **a message is
-counted in at most one round**: its own, or the first later one that lacks j's value. Every
+it is used, and a late value is dropped once a newer one from j has been used (nor is one older
+than that kept when it comes), so the rounds of j's values a robot combines only increase and **a
+message is counted in at most one round**: its own, or the first later one that lacks j's value. Every
 step stays a convex combination of the team's values, so the estimates stay in the hull of the
 round-0 values; late values slow the consensus down, they never count anything twice. The
 fates of an epoch (:func:`format_fates`), per neighbour, one token per round: the round whose
@@ -129,6 +130,7 @@ class Rounds:
         self.fates: dict[int, list[int]] = {}
         #: realtime: neighbour -> its newest value of this epoch that came after its round was combined
         self._late: dict[int, Consensus] = {}
+        self._used: dict[int, int] = {}  # realtime: neighbour -> the round of its newest value combined
         #: replay: the fates to follow this epoch (neighbour -> one token per round), or None, how
         #: many rounds the recorded run combined (the rest leave the value as it is), and the
         #: neighbours' values of this epoch's rounds so far ((j, round) -> message)
@@ -163,6 +165,7 @@ class Rounds:
         self.script_rounds, self.script = script if script is not None else (0, None)
         self.fates = {j: [NOT_RUN] * self.L for j in neigh} if self.recording else {}
         self._late.clear()
+        self._used.clear()
         self._history.clear()
         for key in [key for key in self._buffer if key[0] < k]:
             self.stats["stale"] += len(self._buffer.pop(key))
@@ -199,7 +202,7 @@ class Rounds:
                     and msg.plan_ver == self.plan_ver):
                 # realtime: its round was combined without it; it may stand in for a later one (the newest does)
                 held = self._late.get(sender)
-                if held is None or held.l < l:
+                if (held is None or held.l < l) and l > self._used.get(sender, -1):  # newer than any used
                     self._late[sender] = msg
                 self.stats["late"] += 1
                 return []
@@ -282,6 +285,7 @@ class Rounds:
             used = msg if msg is not None else late
             if used is not None:
                 values[j] = used.value
+                self._used[j] = used.l
             if fates:
                 fates[j][self.l] = REPLACED if used is None else used.l
         self._step(values)

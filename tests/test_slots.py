@@ -1,0 +1,207 @@
+"""Issue 18: time-budgeted, slotted consensus rounds in realtime mode, and the replay of a realtime
+run from its record. Sans I/O (tests/realtime_sim.py: the real nodes on a simulated clock), so
+what is asserted holds on a loaded machine; the Zenoh runs are in tests/test_slots_cluster.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.errors import ConfigError
+from common.scenario import config
+from common.wire import codec
+from common.wire.keys import Keys
+from common.wire.messages import Heartbeat, Measurement
+from orchestration.engine import run_in_memory
+from orchestration.fates import largest_difference, replay
+from orchestration.rundb import open_existing
+from robot_agent.node import RobotNode
+from robot_agent.rounds import NOT_RUN, REPLACED, effective_rounds, format_fates, parse_fates
+from tests.realtime_sim import Sim
+
+KEYS = Keys()
+L = 15
+
+
+def realtime(n=5, T=20, **over) -> config.Scenario:
+    base = {"time": {"T": T}, "team": {"L": L}, "run": {"mode": "realtime"}}
+    for k, v in over.items():
+        base.setdefault(k, {}).update(v)
+    return config.load(f"paper-n{n}", base)
+
+
+# --- the scenario field -----------------------------------------------------------------------------
+def test_consensus_budget_is_validated_and_left_out_of_the_stored_scenario_at_its_default():
+    s = config.load()
+    assert s.run.consensus_budget == 0.8 and "consensus_budget" not in s.to_dict()["run"]
+    t = s.replace(run={"consensus_budget": 0.5})
+    assert t.to_dict()["run"]["consensus_budget"] == 0.5
+    assert t.run.slot(10) == pytest.approx(0.5 * 0.1 / 10)
+    for bad in (0.0, 1.0, 1.5, -0.1, "half", float("nan")):
+        with pytest.raises(ConfigError, match="run.consensus_budget"):
+            s.replace(run={"consensus_budget": bad})
+
+
+# --- the slots -----------------------------------------------------------------------------------------
+def test_every_robot_slots_the_rounds_from_the_epochs_stamp_not_from_when_its_measurement_came():
+    s = realtime(n=5, T=5)
+    slot = 0.8 * 0.1 / L
+    ends = []
+    for arrival in (1.0004, 1.0031):  # the same epoch (stamped 1.0), measurements delayed differently
+        node = RobotNode(1, s)
+        node.on_message(KEYS.measurement(1), Measurement(3, 1, None, np.eye(4), -1, 1.0), arrival)
+        ends.append([node.rounds.round_end(l) for l in range(L)])  # noqa: E741
+        assert node.rounds.deadline == pytest.approx(1.0 + slot)
+    assert ends[0] == ends[1]
+    assert ends[0][-1] == pytest.approx(1.0 + 0.08) and ends[0][-1] < 1.0 + 0.1  # before the next epoch
+
+
+def test_a_robot_that_wakes_up_after_its_slots_closes_the_rounds_in_order_instead_of_cutting_the_epoch():
+    s = realtime(n=5, T=5)
+    node = RobotNode(1, s)
+    node.on_message(KEYS.measurement(1), Measurement(0, 1, None, np.eye(4), -1, 0.0), 0.0)
+    # no tick for 0.15 s (a loaded machine); then epoch 1's measurement comes
+    out = node.on_message(KEYS.measurement(1), Measurement(1, 1, None, np.eye(4), -1, 0.1), 0.15)
+    hbs = [m for _, m in out if isinstance(m, Heartbeat)]
+    assert [hb.k for hb in hbs] == [0] and hbs[0].rounds == L and node.k == 1
+    assert node.stats["aborted_epochs"] == 0 and hbs[0].missing == 2 * L  # both neighbours replaced, every round
+    # epoch 1 (stamped 0.1) starts at 0.15, when its slots 0-8 are over (slot 8 ends at 0.1 + 9 * 0.08 / 15 =
+    # 0.148): they are closed at once, and round 9 (until 0.1533) goes out
+    assert node.in_epoch and node.l == 9
+    # rounds whose slot was over, to each of the two neighbours: epoch 0's rounds 1-14, epoch 1's rounds 0-8
+    assert node.stats["unsent"] == 2 * (L - 1) + 2 * 9
+    assert sorted(m.l for _, m in out if not isinstance(m, Heartbeat)) == [9, 9]
+
+
+def test_fates_format_round_trips_and_rejects_what_is_not_one():
+    fates = {0: [0, 0, REPLACED, 3, NOT_RUN], 2: [0, 1, 2, REPLACED, NOT_RUN]}
+    text = format_fates(fates)
+    assert text == "0:0,0,R,3,-;2:0,1,2,R,-"
+    assert parse_fates(text) == fates and effective_rounds(fates, 4) == 1
+    for bad in ("0:1", "0:0,2,1,3", "x:0", "0:0;", "0:0,Q"):  # a round before its value was sent, junk
+        with pytest.raises(ValueError):
+            parse_fates(bad)
+    hb = Heartbeat(0, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 0, True, 0, 4, text, 0.08)
+    assert codec.decode(codec.encode(hb)).fates == text
+    wire = codec.to_wire(hb)
+    wire["fates"] = "0:0,1;DROP TABLE"
+    with pytest.raises(codec.DecodeError, match="fates"):
+        codec.from_wire(wire)
+
+
+def _expected_tokens(arrivals: dict[int, float], closed: dict[int, float]) -> list:
+    """The rule written out for one link and epoch, from the arrival time of the sender's value of
+    each round and the time the receiver combined each round: round r takes the round-r value if it
+    arrived by then; else the newest value that missed its own round, arrived by then and is newer
+    than the last one used; else the own value (R)."""
+    tokens, last = [], -1
+    for r in range(L):
+        if r in arrivals and arrivals[r] <= closed[r]:
+            tokens.append(r)
+            last = r
+            continue
+        # (a value that came after a newer one was used is never used: the rounds used only increase)
+        late = [m for m, a in arrivals.items() if last < m < r and closed[m] < a <= closed[r]]
+        if late:
+            tokens.append(max(late))
+            last = max(late)
+        else:
+            tokens.append(REPLACED)
+    return tokens
+
+
+def test_under_jitter_slots_agree_and_a_message_is_counted_in_at_most_one_round():
+    """Delay 6 ms +- 5 ms with 5 % loss against slots of 5.3 ms: values come in their round, in the
+    next one or two, or never. Every robot combines round l by the end of its slot (the same instant
+    for all), and what it combined is exactly what the written-out rule says from the arrival times."""
+    s = realtime(n=6, T=12)
+    sim = Sim(s, delay=0.006, jitter=0.005, loss=0.05, seed=4)
+    sim.run()
+    slot = s.run.slot(L)
+    stamps = {k: k * s.run.period for k in range(s.time.T)}
+    arrivals: dict = {}
+    for t, m in sim.delivered:
+        arrivals.setdefault((m.k, m.receiver, m.sender), {})[m.l] = t
+    for t, m in sim.sent:  # a value goes out in its own slot, never after it
+        assert stamps[m.k] <= t < stamps[m.k] + (m.l + 1) * slot
+    fates = sim.db.fates()
+    assert len(fates) == s.team.n * s.time.T
+    seen = {"in_round": 0, "late": 0, "replaced": 0}
+    for (k, i), per_link in fates.items():
+        closed = sim.closed[(k, i)]
+        for l in range(L):  # noqa: E741  every robot combines round l within its slot on the target's clock
+            assert stamps[k] <= closed[l] <= stamps[k] + (l + 1) * slot + sim.tick
+        for j, tokens in per_link.items():
+            used = [t for t in tokens if t >= 0]
+            assert used == sorted(set(used))  # strictly increasing: no value counted twice
+            assert tokens == _expected_tokens(arrivals.get((k, i, j), {}), closed)
+            seen["in_round"] += sum(t == r for r, t in enumerate(tokens))
+            seen["late"] += sum(0 <= t < r for r, t in enumerate(tokens))
+            seen["replaced"] += tokens.count(REPLACED)
+    assert min(seen.values()) > 50  # the three fates all occur: the test exercises each rule
+    rows = sim.db.rounds()
+    assert sum(r["replaced"] for r in rows) == seen["replaced"] and sum(r["late"] for r in rows) == seen["late"]
+    assert all(r["rounds"] == L and r["overran"] == 0 for r in rows)
+
+
+def test_no_epoch_overruns_into_the_next_with_50_ms_delay():
+    """50 ms +- 5 ms links, ten times a slot: every robot ends every epoch by t_k + budget (80 ms)
+    without cutting one short, and the late values still carry the neighbours' information."""
+    s = realtime(n=5, T=20)
+    sim = Sim(s, delay=0.05, jitter=0.005, seed=2)
+    sim.run()
+    budget = s.run.consensus_budget * s.run.period
+    assert len(sim.heartbeats) == s.team.n * s.time.T
+    for t, hb in sim.heartbeats:
+        assert t <= hb.k * s.run.period + budget + sim.tick < (hb.k + 1) * s.run.period
+        assert hb.rounds == L
+    assert sum(r.stats["aborted_epochs"] for r in sim.robots) == 0
+    rows = sim.db.rounds()
+    assert len(rows) == s.team.n * s.time.T and all(r["overran"] == 0 for r in rows)
+    assert sum(r["late"] for r in rows) > 0 and all(r["l_eff"] == 0 for r in rows)
+    # a round-l value goes out as round l-1's slot ends and takes 45 to 55 ms, 8.4 to 10.3 slots:
+    # it comes during slot l + 7.4 .. l + 9.3 and is used when that slot ends, 8 to 10 rounds late
+    lags = {r - t for per_link in sim.db.fates().values() for f in per_link.values()
+            for r, t in enumerate(f) if t >= 0}
+    assert lags == {8, 9, 10}
+
+
+def test_replay_of_a_simulated_realtime_run_gives_its_estimates(tmp_path):
+    """20 ms +- 5 ms, 5 % loss, a greedy base station and deteriorations (plans at their epochs):
+    the replay from the record equals the run to 1e-9, and a replay that ignores one fate does not."""
+    s = realtime(n=5, T=40, deterioration={"first": 5, "every": 10}, reconfig={"strategy": "greedy"})
+    path = tmp_path / "rt.sqlite"
+    sim = Sim(s, db_path=path, delay=0.02, jitter=0.005, loss=0.05, seed=7)
+    sim.run()
+    sim.db.close()
+    recorded = open_existing(path)
+    try:
+        assert len(recorded.plans()) > 1  # the base station reconfigured the team
+        rep = replay(path)
+        assert largest_difference(recorded, rep.db) <= 1e-9
+        assert rep.db.per_epoch("missing").tolist() == recorded.per_epoch("missing").tolist()
+        # the fates matter: every value delivered (a lockstep run of the scenario) is far from the run
+        lockstep = run_in_memory(s.replace(run={"mode": "lockstep"}), sign=False)
+        assert largest_difference(recorded, lockstep.db) > 1e-3
+    finally:
+        recorded.conn.close()
+    # one changed fate (a value used in its round instead of replaced) changes the replay
+    conn = open_existing(path).conn
+    k, i, j, f = conn.execute("SELECT k, receiver, sender, fates FROM fates WHERE fates LIKE 'R,%' "
+                              "ORDER BY k LIMIT 1").fetchone()
+    conn.execute("UPDATE fates SET fates = ? WHERE k = ? AND receiver = ? AND sender = ?", ("0" + f[1:], k, i, j))
+    conn.commit()
+    conn.close()
+    changed = replay(path)
+    recorded = open_existing(path)
+    try:
+        assert largest_difference(recorded, changed.db) > 1e-12
+    finally:
+        recorded.conn.close()
+
+
+def test_a_lockstep_run_has_no_realtime_tables():
+    run = run_in_memory(config.load("paper-n5", {"time": {"T": 5}}))
+    assert not run.db.has_table("rounds") and not run.db.has_table("fates")
+    assert run.db.rounds() == [] and run.db.fates() == {}
+    assert "l_eff" not in run.summary().as_dict()

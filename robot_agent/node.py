@@ -55,6 +55,8 @@ _REJOIN_PATIENCE = 5
 #: the plan query (RobotNode.queries): seconds it waits for the answer as it starts, seconds
 #: between the questions of a rejoining robot without a plan, and seconds each of those waits
 PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
+#: realtime: an epoch stamp this many seconds away from the robot's clock is another host's clock
+UNSYNCED_CLOCK = 10.0
 
 
 class RobotNode:
@@ -87,7 +89,7 @@ class RobotNode:
         if not self.lockstep or replay is not None:
             # realtime only (a lockstep run's counters stay as they were): values that came after
             # their round was combined, and rounds whose slot had ended before their value could go out
-            self.stats.update(late=0, unsent=0)
+            self.stats.update(late=0, unsent=0, unsynced_clock=0)
         s = len(scenario.prior.x0)
         self.rule = rules.for_team(scenario.team.fusion, s, n, scenario.sensing.H_matrix,
                                    scenario.team.measurement_scale)
@@ -252,8 +254,13 @@ class RobotNode:
         if script is not None and (set(script[1]) != set(near) or plan.ver != ver):
             raise TrackingError(f"replay: robot {self.id} at epoch {k} holds plan {plan.ver} with neighbours {near}; "
                                 f"the record has plan {ver} and neighbours {sorted(script[1])}")
-        self.rounds.begin(k, plan.ver, near, terms, links, start.value, meas.stamp, script)
-        self._stamp = meas.stamp
+        stamp = meas.stamp
+        if not self.lockstep and abs(now - stamp) > UNSYNCED_CLOCK:
+            # the target's clock is not this robot's (another host): slot from the arrival instead
+            self.stats["unsynced_clock"] += 1
+            stamp = now
+        self.rounds.begin(k, plan.ver, near, terms, links, start.value, stamp, script)
+        self._stamp = stamp
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch
         out = self.rounds.send(now)

@@ -67,13 +67,12 @@ class Sim:
                 if isinstance(msg, Consensus):
                     if self.loss and self.rng.random() < self.loss:
                         continue
-                    at = t + max(0.0, self.delay + (self.rng.uniform(-self.jitter, self.jitter) if self.jitter else 0.0))
+                    wobble = self.rng.uniform(-self.jitter, self.jitter) if self.jitter else 0.0
+                    at = t + max(0.0, self.delay + wobble)
                 else:
                     at = t + self.hop
                 heapq.heappush(self.queue, (at, next(self.seq), node, key, msg))
 
-    def _call(self, node, fn, t: float) -> None:
-        self.publish(fn(), t)
 
     def _watch(self, robot: RobotNode) -> None:
         """Log the time at which each round is combined (the node's own step, wrapped)."""
@@ -96,12 +95,12 @@ class Sim:
                 self.now = t
                 if isinstance(msg, Consensus):
                     self.delivered.append((t, msg))
-                self._call(node, lambda: node.on_message(key, msg, t), t)
+                self.publish(node.on_message(key, msg, t), t)
             else:
                 if next_tick > until:
                     break
                 t = self.now = next_tick
                 for node in self.nodes:
-                    self._call(node, lambda node=node: node.on_tick(t), t)
+                    self.publish(node.on_tick(t), t)
                 next_tick += self.tick
         self.recorder.close()

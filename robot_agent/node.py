@@ -23,8 +23,11 @@ Epoch k on tracker i
    the sensed indicator. The heartbeat's omega0 is the rule's Omega(0) (under the hybrid rule
    Omega^p + n dOmega, its contribution to the one-step information ACCG/TCCG optimize).
 4. L rounds of eqs. (7)-(8) with the neighbours (the authors' rule: its in-place sum, with the
-   self-loop once the active plan is a reconfiguration).
-5. The rule's posterior x, P from the last value; publish the heartbeat.
+   self-loop once the active plan is a reconfiguration). In realtime the rounds are slotted on the
+   measurement's stamp, within ``run.consensus_budget`` of the period (:mod:`robot_agent.rounds`);
+   a robot that is still in epoch k when k + 1's measurement comes first closes k's overdue rounds.
+5. The rule's posterior x, P from the last value; publish the heartbeat (in realtime with the
+   rounds run, the fate of every neighbour value and the time since the stamp).
 
 A robot started with ``rejoin=True`` (restarted mid-run) starts its filter from the first
 teammate heartbeat it hears (a neighbour's estimate) instead of the prior.

@@ -15,6 +15,7 @@ from common.wire.messages import Heartbeat, Measurement
 from orchestration.engine import run_in_memory
 from orchestration.fates import largest_difference, replay
 from orchestration.rundb import open_existing
+from orchestration.summary import summarize
 from robot_agent.node import RobotNode
 from robot_agent.rounds import NOT_RUN, REPLACED, effective_rounds, format_fates, parse_fates
 from tests.realtime_sim import Sim
@@ -142,6 +143,13 @@ def test_under_jitter_slots_agree_and_a_message_is_counted_in_at_most_one_round(
     rows = sim.db.rounds()
     assert sum(r["replaced"] for r in rows) == seen["replaced"] and sum(r["late"] for r in rows) == seen["late"]
     assert all(r["rounds"] == L and r["overran"] == 0 for r in rows)
+    summary = summarize(sim.db)  # the summary's shares and L_eff distribution, from the same fates
+    total = sum(seen.values())
+    assert summary.replaced_share == pytest.approx(seen["replaced"] / total)
+    assert summary.late_share == pytest.approx(seen["late"] / total)
+    assert sum(summary.l_eff.values()) == summary.robot_epochs == len(rows)
+    assert summary.l_eff == {v: sum(r["l_eff"] == v for r in rows) for v in {r["l_eff"] for r in rows}}
+    assert "L_eff" in summary.format() and "used late" in summary.format()
 
 
 def test_no_epoch_overruns_into_the_next_with_50_ms_delay():

@@ -13,9 +13,13 @@ heard from again.
 Realtime: slotted rounds (issue 18)
 -----------------------------------
 The epoch's consensus has a time budget, ``run.consensus_budget`` of the period 1 / rate_hz
-(default 0.8), split into L equal slots on the *target's epoch clock*: epoch k's measurement is
-stamped t_k, the time the epoch was due, and round l's slot ends at t_k + (l + 1) * budget / L
-(:meth:`Rounds.round_end`, a function of (t_k, l) only), the same instant on every robot. A round
+(default 0.8), cut into L + 1 equal slots of length d = budget / (L + 1) on the *target's epoch
+clock*: epoch k's measurement is stamped t_k, the time the epoch was due; the first slot is the
+measurements' way to the robots (and their local update), and round l's slot ends at
+t_k + (l + 2) * d (:meth:`Rounds.round_end`, a function of (t_k, l) only), the same instant on
+every robot. (With L slots, round 0 would end 5.3 ms after t_k at 10 Hz and L = 15, about when
+the measurements reach the robots of a loaded machine: round 0 lost a neighbour's value in most
+robot-epochs of an n = 7 run.) A round
 is combined as soon as every neighbour's value of that round is in, and at the latest when its
 slot ends; the next round's value goes out at once (none goes out for a round whose slot is
 already over: nobody on time would use it). The last slot ends at t_k + budget, before t_{k+1}:
@@ -27,7 +31,7 @@ the next epoch; cutting an epoch short (``aborted_epochs``) is left to clocks th
 round-l value if it is in. If it is not, but a value of j from an earlier round of this epoch came
 after its own round was combined (late) and has not been used, the newest such value stands in
 for j in round l (a delay of a few slots then still carries j's information: with 20 ms links
-and 5 ms slots, a round-l value is used in round l + 4); failing that, the robot's own value
+and 5 ms slots, a round-l value is used in round l + 3 or l + 4); failing that, the robot's own value
 stands in (its weight moves onto the diagonal, as for a lost message). A value is consumed when
 it is used, and a late value is dropped once a newer one from j has been used (nor is one older
 than that kept when it comes), so the rounds of j's values a robot combines only increase and **a
@@ -148,8 +152,8 @@ class Rounds:
         return self.slot is not None or self.script is not None
 
     def round_end(self, l: int) -> float:  # noqa: E741
-        """Realtime: when round l's slot ends, t_k + (l + 1) * slot, on the target's clock."""
-        return self.t0 + (l + 1) * self.slot
+        """Realtime: when round l's slot ends, t_k + (l + 2) * slot, on the target's clock."""
+        return self.t0 + (l + 2) * self.slot
 
     def begin(self, k: int, plan_ver: int, neigh: list[int], terms: list[tuple[int, float]],
               links: list[tuple[int, str]], value: tuple, t0: float = 0.0,

@@ -37,7 +37,7 @@ def test_consensus_budget_is_validated_and_left_out_of_the_stored_scenario_at_it
     assert s.run.consensus_budget == 0.8 and "consensus_budget" not in s.to_dict()["run"]
     t = s.replace(run={"consensus_budget": 0.5})
     assert t.to_dict()["run"]["consensus_budget"] == 0.5
-    assert t.run.slot(10) == pytest.approx(0.5 * 0.1 / 10)
+    assert t.run.slot(10) == pytest.approx(0.5 * 0.1 / 11)  # L + 1 slots: the first for the measurements
     for bad in (0.0, 1.0, 1.5, -0.1, "half", float("nan")):
         with pytest.raises(ConfigError, match="run.consensus_budget"):
             s.replace(run={"consensus_budget": bad})
@@ -46,13 +46,13 @@ def test_consensus_budget_is_validated_and_left_out_of_the_stored_scenario_at_it
 # --- the slots -----------------------------------------------------------------------------------------
 def test_every_robot_slots_the_rounds_from_the_epochs_stamp_not_from_when_its_measurement_came():
     s = realtime(n=5, T=5)
-    slot = 0.8 * 0.1 / L
+    slot = 0.8 * 0.1 / (L + 1)  # the budget in L + 1 slots; round l ends with slot l + 1
     ends = []
     for arrival in (1.0004, 1.0031):  # the same epoch (stamped 1.0), measurements delayed differently
         node = RobotNode(1, s)
         node.on_message(KEYS.measurement(1), Measurement(3, 1, None, np.eye(4), -1, 1.0), arrival)
         ends.append([node.rounds.round_end(l) for l in range(L)])  # noqa: E741
-        assert node.rounds.deadline == pytest.approx(1.0 + slot)
+        assert node.rounds.deadline == pytest.approx(1.0 + 2 * slot)
     assert ends[0] == ends[1]
     assert ends[0][-1] == pytest.approx(1.0 + 0.08) and ends[0][-1] < 1.0 + 0.1  # before the next epoch
 
@@ -61,13 +61,13 @@ def test_a_robot_that_wakes_up_after_its_slots_closes_the_rounds_in_order_instea
     s = realtime(n=5, T=5)
     node = RobotNode(1, s)
     node.on_message(KEYS.measurement(1), Measurement(0, 1, None, np.eye(4), -1, 0.0), 0.0)
-    # no tick for 0.15 s (a loaded machine); then epoch 1's measurement comes
-    out = node.on_message(KEYS.measurement(1), Measurement(1, 1, None, np.eye(4), -1, 0.1), 0.15)
+    # no tick for 0.152 s (a loaded machine); then epoch 1's measurement comes
+    out = node.on_message(KEYS.measurement(1), Measurement(1, 1, None, np.eye(4), -1, 0.1), 0.152)
     hbs = [m for _, m in out if isinstance(m, Heartbeat)]
     assert [hb.k for hb in hbs] == [0] and hbs[0].rounds == L and node.k == 1
     assert node.stats["aborted_epochs"] == 0 and hbs[0].missing == 2 * L  # both neighbours replaced, every round
-    # epoch 1 (stamped 0.1) starts at 0.15, when its slots 0-8 are over (slot 8 ends at 0.1 + 9 * 0.08 / 15 =
-    # 0.148): they are closed at once, and round 9 (until 0.1533) goes out
+    # epoch 1 (stamped 0.1) starts at 0.152, when its rounds 0-8 are over (round 8 ends at 0.1 + 10 * 0.08 / 16
+    # = 0.15): they are closed at once, and round 9 (until 0.155) goes out
     assert node.in_epoch and node.l == 9
     # rounds whose slot was over, to each of the two neighbours: epoch 0's rounds 1-14, epoch 1's rounds 0-8
     assert node.stats["unsent"] == 2 * (L - 1) + 2 * 9
@@ -112,26 +112,26 @@ def _expected_tokens(arrivals: dict[int, float], closed: dict[int, float]) -> li
 
 
 def test_under_jitter_slots_agree_and_a_message_is_counted_in_at_most_one_round():
-    """Delay 6 ms +- 5 ms with 5 % loss against slots of 5.3 ms: values come in their round, in the
+    """Delay 6 ms +- 5 ms with 5 % loss against slots of 5 ms: values come in their round, in the
     next one or two, or never. Every robot combines round l by the end of its slot (the same instant
     for all), and what it combined is exactly what the written-out rule says from the arrival times."""
     s = realtime(n=6, T=12)
     sim = Sim(s, delay=0.006, jitter=0.005, loss=0.05, seed=4)
     sim.run()
-    slot = s.run.slot(L)
+    slot = 0.8 * 0.1 / (L + 1)
     stamps = {k: k * s.run.period for k in range(s.time.T)}
     arrivals: dict = {}
     for t, m in sim.delivered:
         arrivals.setdefault((m.k, m.receiver, m.sender), {})[m.l] = t
     for t, m in sim.sent:  # a value goes out in its own slot, never after it
-        assert stamps[m.k] <= t < stamps[m.k] + (m.l + 1) * slot
+        assert stamps[m.k] <= t < stamps[m.k] + (m.l + 2) * slot
     fates = sim.db.fates()
     assert len(fates) == s.team.n * s.time.T
     seen = {"in_round": 0, "late": 0, "replaced": 0}
     for (k, i), per_link in fates.items():
         closed = sim.closed[(k, i)]
         for l in range(L):  # noqa: E741  every robot combines round l within its slot on the target's clock
-            assert stamps[k] <= closed[l] <= stamps[k] + (l + 1) * slot + sim.tick
+            assert stamps[k] <= closed[l] <= stamps[k] + (l + 2) * slot + sim.tick
         for j, tokens in per_link.items():
             used = [t for t in tokens if t >= 0]
             assert used == sorted(set(used))  # strictly increasing: no value counted twice
@@ -153,7 +153,7 @@ def test_under_jitter_slots_agree_and_a_message_is_counted_in_at_most_one_round(
 
 
 def test_no_epoch_overruns_into_the_next_with_50_ms_delay():
-    """50 ms +- 5 ms links, ten times a slot: every robot ends every epoch by t_k + budget (80 ms)
+    """50 ms +- 5 ms links, ten times a slot (5 ms): every robot ends every epoch by t_k + budget (80 ms)
     without cutting one short, and the late values still carry the neighbours' information."""
     s = realtime(n=5, T=20)
     sim = Sim(s, delay=0.05, jitter=0.005, seed=2)
@@ -167,8 +167,8 @@ def test_no_epoch_overruns_into_the_next_with_50_ms_delay():
     rows = sim.db.rounds()
     assert len(rows) == s.team.n * s.time.T and all(r["overran"] == 0 for r in rows)
     assert sum(r["late"] for r in rows) > 0 and all(r["l_eff"] == 0 for r in rows)
-    # a round-l value goes out as round l-1's slot ends and takes 45 to 55 ms, 8.4 to 10.3 slots:
-    # it comes during slot l + 7.4 .. l + 9.3 and is used when that slot ends, 8 to 10 rounds late
+    # a round-l value goes out as round l-1 ends (t_k + (l + 1) slots) and takes 45 to 55 ms, 9 to 11
+    # slots of 5 ms: it comes before round l + 7 .. l + 9 ends and is used then, 8 to 10 rounds late
     lags = {r - t for per_link in sim.db.fates().values() for f in per_link.values()
             for r, t in enumerate(f) if t >= 0}
     assert lags == {8, 9, 10}

@@ -52,7 +52,7 @@ def test_replay_of_a_realtime_run_with_20_ms_delay_and_5_percent_loss_equals_its
     recorded = open_existing(res.db_path)
     try:
         s = summarize(recorded)
-        # the network shaped the run: 20 ms is about four 5.3 ms slots, so values come late or not at all
+        # the network shaped the run: 20 ms is four 5 ms slots, so values come late or not at all
         assert s.robot_epochs == 5 * 30 and s.late_share > 0.2 and s.replaced_share > 0.05
         rep = replay(res.db_path)
         assert largest_difference(recorded, rep.db) <= 1e-9
@@ -73,7 +73,7 @@ def test_no_epoch_runs_into_the_next_with_50_ms_delay(tmp_path):
     try:
         rows = db.rounds()
         assert len(rows) == 5 * 30 and all(r["rounds"] == L for r in rows)
-        assert all(r["l_eff"] == 0 for r in rows)  # no value comes within its 5.3 ms round
+        assert all(r["l_eff"] == 0 for r in rows)  # no value comes within its 5 ms round
         assert sum(r["late"] for r in rows) > 0  # but late ones do, and they are used
         times = sorted(r["epoch_time"] for r in rows)
         assert 0.08 <= times[len(times) // 2] < 0.1

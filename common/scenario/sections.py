@@ -319,8 +319,8 @@ class Run:
     # ends at its slot's end (consensus_budget); kept so that scenario files that set it still load
     round_timeout: float = 0.02
     # realtime: the share of the epoch period 1 / rate_hz that the L consensus rounds may take,
-    # split into L equal slots on the target's epoch clock (robot_agent.rounds); the rest of the
-    # period is the margin for the heartbeat and the next measurement
+    # cut into L + 1 equal slots on the target's epoch clock (the first for the measurements to
+    # arrive, robot_agent.rounds); the rest of the period is the margin for the heartbeat
     consensus_budget: float = 0.8
     # lockstep: deadline of a consensus round, of the base station's epoch and of the target's
     # wait for the ack; only a dead or frozen node ever reaches it (a round takes ~1 ms)
@@ -345,8 +345,9 @@ class Run:
         return 1.0 / self.rate_hz
 
     def slot(self, L: int) -> float:
-        """Realtime: the length of one consensus round's slot, seconds (the budget split into L)."""
-        return self.consensus_budget * self.period / max(L, 1)
+        """Realtime: the length of one slot, seconds: the budget cut into L + 1 (the first is the
+        measurements' way to the robots, round l ends with slot l + 1; robot_agent.rounds)."""
+        return self.consensus_budget * self.period / (L + 1)
 
 
 @dataclass(frozen=True)

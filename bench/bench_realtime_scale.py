@@ -1,0 +1,77 @@
+"""Realtime scale (issue 18, item 5): how many robot-epochs complete every round at 10 Hz, L = 15.
+
+For each team size, a realtime Zenoh run of the default scenario with n robots (one process each),
+no emulated impairment and no deterioration (the line graph throughout), and from its run
+database: the share of robot-epochs whose L rounds all combined every neighbour's value of that
+very round (L_eff = L; the goal at n = 20 is >= 99.9 %), the L_eff distribution, the shares of
+consensus values used late and replaced, the robot-epochs that ran into the next epoch, and the
+median and 99th percentile of an epoch's duration from its stamp. The machine's load average
+(1 min) is printed before and after each run: measure on a quiet machine.
+
+    python bench/bench_realtime_scale.py --n 20 30 50 --T 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from common.scenario import config  # noqa: E402
+from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
+from orchestration.preflight import free_port  # noqa: E402
+from orchestration.rundb import open_existing  # noqa: E402
+from orchestration.summary import summarize  # noqa: E402
+
+
+def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = "auto") -> dict:
+    scenario = config.load(overrides={"team": {"n": n, "L": L}, "time": {"T": T}, "deterioration": {"mode": "none"},
+                                      "run": {"mode": "realtime", "rate_hz": rate_hz}})
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus))
+        if not res.ok:
+            raise RuntimeError("; ".join(res.failures))
+        db = open_existing(res.db_path)
+        try:
+            s = summarize(db)
+            times = sorted(r["epoch_time"] for r in db.rounds())
+        finally:
+            db.conn.close()
+    return {"n": n, "T": T, "complete": s.complete_share, "l_eff": s.l_eff, "late": s.late_share,
+            "replaced": s.replaced_share, "overran": s.overran, "robot_epochs": s.robot_epochs,
+            "median_ms": 1e3 * times[len(times) // 2],
+            "p99_ms": 1e3 * times[min(len(times) - 1, int(0.99 * len(times)))],
+            "aborted": int(res.counters.get("robot_aborted_epochs", 0)), "load_before": load_before,
+            "load_after": os.getloadavg()[0], "ratio": s.ratio_to_centralized}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[20, 30, 50])
+    ap.add_argument("--T", type=int, default=100)
+    ap.add_argument("--L", type=int, default=15)
+    ap.add_argument("--rate-hz", type=float, default=10.0)
+    ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto")
+    args = ap.parse_args(argv)
+    print(f"| n | robot-epochs with every round complete (L_eff = {args.L}) | L_eff distribution | values used late "
+          "| values replaced | epochs into the next / cut short | epoch duration median / p99 (ms) "
+          "| team / centralized | load (1 min) before / after |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for n in args.n:
+        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus)
+        dist = ", ".join(f"{k}: {v}" for k, v in sorted(r["l_eff"].items(), reverse=True))
+        print(f"| {n} | {100 * r['complete']:.2f} % of {r['robot_epochs']} | {dist} | {100 * r['late']:.2f} % | "
+              f"{100 * r['replaced']:.2f} % | {r['overran']} / {r['aborted']} | {r['median_ms']:.1f} / "
+              f"{r['p99_ms']:.1f} | {r['ratio']:.3g}x | {r['load_before']:.2f} / {r['load_after']:.2f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

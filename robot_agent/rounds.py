@@ -93,6 +93,15 @@ def effective_rounds(fates: dict[int, list[int]], rounds: int) -> int:
     return sum(1 for l in range(rounds) if all(f[l] == l for f in fates.values()))  # noqa: E741
 
 
+def value_fates(tokens: list[int]) -> list[str]:
+    """One link's fates by value: for the sender's value of each round, ``delivered`` (combined in
+    its round), ``late`` (combined in a later one) or ``replaced`` (never combined: the receiver's
+    own value stood in; lost, too late, or superseded). When every round ran, as many values are
+    replaced as there are R tokens: each round combines one value of the sender or none, none twice."""
+    used = {t: r for r, t in enumerate(tokens) if t >= 0}
+    return ["replaced" if m not in used else "delivered" if used[m] == m else "late" for m in range(len(tokens))]
+
+
 def fate_counts(fates: dict[int, list[int]]) -> dict[str, int]:
     """How the neighbour values of an epoch's rounds run fared: ``delivered`` in their round,
     ``late`` (a value used in a later round than its own), ``replaced`` (the own value stood in)."""

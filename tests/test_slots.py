@@ -17,7 +17,7 @@ from orchestration.fates import largest_difference, replay
 from orchestration.rundb import open_existing
 from orchestration.summary import summarize
 from robot_agent.node import RobotNode
-from robot_agent.rounds import NOT_RUN, REPLACED, effective_rounds, format_fates, parse_fates
+from robot_agent.rounds import NOT_RUN, REPLACED, effective_rounds, format_fates, parse_fates, value_fates
 from tests.realtime_sim import Sim
 
 KEYS = Keys()
@@ -136,6 +136,9 @@ def test_under_jitter_slots_agree_and_a_message_is_counted_in_at_most_one_round(
             used = [t for t in tokens if t >= 0]
             assert used == sorted(set(used))  # strictly increasing: no value counted twice
             assert tokens == _expected_tokens(arrivals.get((k, i, j), {}), closed)
+            by_value = value_fates(tokens)  # the same fates told by value: as many replaced as R tokens
+            assert by_value.count("replaced") == tokens.count(REPLACED)
+            assert by_value.count("late") == sum(0 <= t < r for r, t in enumerate(tokens))
             seen["in_round"] += sum(t == r for r, t in enumerate(tokens))
             seen["late"] += sum(0 <= t < r for r, t in enumerate(tokens))
             seen["replaced"] += tokens.count(REPLACED)

@@ -192,7 +192,9 @@ class RecorderNode:
                 raise ValueError(f"{hb.rounds} rounds, fates of lengths {sorted({len(f) for f in fates.values()})}")
         except ValueError as exc:  # a heartbeat from a lockstep robot, or garbage: no rows
             self.stats["bad_fates"] = self.stats.get("bad_fates", 0) + 1
-            log.warning("recorder: robot %d's fates of epoch %d dropped: %s", hb.robot, hb.k, exc)
+            if self.stats["bad_fates"] == 1:  # once: a flood of them must not flood the log
+                log.warning("recorder: robot %d's fates of epoch %d dropped (counted as bad_fates; further ones "
+                            "are not logged): %s", hb.robot, hb.k, exc)
             return
         counts = fate_counts(fates)
         # ended after the next epoch was due, or cut short by its measurement (aborted_epochs)

@@ -216,3 +216,18 @@ def test_a_lockstep_run_has_no_realtime_tables():
     assert not run.db.has_table("rounds") and not run.db.has_table("fates")
     assert run.db.rounds() == [] and run.db.fates() == {}
     assert "l_eff" not in run.summary().as_dict()
+
+
+def test_the_recorder_drops_fates_that_do_not_fit_and_counts_them():
+    from orchestration.recorder import RecorderNode
+    from orchestration.rundb import RunDatabase
+
+    s = realtime(n=5, T=3)
+    rec = RecorderNode(s, RunDatabase())
+    good = ",".join(str(l) for l in range(L))  # noqa: E741
+    for fates, rounds in ((f"0:{good}", L), ("0:0,1", L), (f"0:{good}", -1), ("7:0;", L)):
+        rec._write_rounds(Heartbeat(0, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 0, True, 0,
+                                    rounds, fates, 0.05))
+    assert rec.stats["bad_fates"] == 3
+    assert rec.db.fates() == {(0, 1): {0: list(range(L))}}
+    assert rec.db.rounds()[0]["l_eff"] == L and rec.db.rounds()[0]["overran"] == 0

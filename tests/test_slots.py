@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.errors import ConfigError
+from common.errors import ConfigError, TrackingError
 from common.scenario import config
 from common.wire import codec
 from common.wire.keys import Keys
@@ -211,11 +211,27 @@ def test_replay_of_a_simulated_realtime_run_gives_its_estimates(tmp_path):
         recorded.conn.close()
 
 
-def test_a_lockstep_run_has_no_realtime_tables():
-    run = run_in_memory(config.load("paper-n5", {"time": {"T": 5}}))
+def test_a_lockstep_run_has_no_realtime_tables_and_cannot_be_replayed(tmp_path):
+    run = run_in_memory(config.load("paper-n5", {"time": {"T": 5}}), db_path=tmp_path / "ls.sqlite")
     assert not run.db.has_table("rounds") and not run.db.has_table("fates")
     assert run.db.rounds() == [] and run.db.fates() == {}
     assert "l_eff" not in run.summary().as_dict()
+    run.db.close()
+    with pytest.raises(TrackingError, match="not a realtime run"):
+        replay(tmp_path / "ls.sqlite")
+
+
+def test_the_realtime_target_stamps_each_epoch_with_when_it_was_due_not_when_its_tick_came():
+    from common.wire.messages import Control
+    from target_sim.node import TargetNode
+
+    target = TargetNode(realtime(n=5, T=5), KEYS)
+    stamps = {}
+    for t, out in [(1.0, target.on_message(KEYS.control, Control("go"), 1.0))] + [
+            (t, target.on_tick(t)) for t in (1.05, 1.1003, 1.1501, 1.2051, 1.3102)]:
+        stamps.update({m.k: (m.stamp, t) for _, m in out if isinstance(m, Measurement)})
+    assert {k: v[0] for k, v in stamps.items()} == pytest.approx({0: 1.0, 1: 1.1, 2: 1.2, 3: 1.3})
+    assert [v[1] for v in stamps.values()] == [1.0, 1.1003, 1.2051, 1.3102]  # emitted late, stamped on time
 
 
 def test_the_recorder_drops_fates_that_do_not_fit_and_counts_them():

@@ -1,7 +1,8 @@
 """The in-memory engine: a whole scenario with every node in one process.
 
 Deterministic for a seed: one FIFO bus, lockstep epochs, no clock. The nodes are exactly the
-ones that run in separate processes over Zenoh.
+ones that run in separate processes over Zenoh. A realtime run is not run here but replayed, from
+its run database's record of what its network delivered: :func:`orchestration.fates.replay`.
 """
 
 from __future__ import annotations
@@ -62,7 +63,8 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     the run as during it (the plan each live robot holds, the base station's).
     """
     if scenario.run.mode != "lockstep":
-        raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep')")
+        raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep'); a recorded "
+                            "realtime run is replayed with python -m orchestration.fates RUN.sqlite")
     t0 = time.perf_counter()
     scenario = resolve(scenario)  # fastest-mixing weights, synthesized start positions: once, for every node
     keys = Keys()

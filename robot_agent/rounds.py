@@ -15,34 +15,37 @@ Realtime: slotted rounds (issue 18)
 The epoch's consensus has a time budget, ``run.consensus_budget`` of the period 1 / rate_hz
 (default 0.8), cut into L + 1 equal slots of length d = budget / (L + 1) on the *target's epoch
 clock*: epoch k's measurement is stamped t_k, the time the epoch was due; the first slot is the
-measurements' way to the robots (and their local update), and round l's slot ends at
-t_k + (l + 2) * d (:meth:`Rounds.round_end`, a function of (t_k, l) only), the same instant on
-every robot. (With L slots, round 0 would end 5.3 ms after t_k at 10 Hz and L = 15, about when
-the measurements reach the robots of a loaded machine: round 0 lost a neighbour's value in most
-robot-epochs of an n = 7 run.) A round
-is combined as soon as every neighbour's value of that round is in, and at the latest when its
-slot ends; the next round's value goes out at once (none goes out for a round whose slot is
-already over: nobody on time would use it). The last slot ends at t_k + budget, before t_{k+1}:
-an epoch never runs into the next, whatever the delays. A robot that wakes up late (a loaded
-machine) closes every round whose slot has ended, in order, with what it holds, before it starts
-the next epoch; cutting an epoch short (``aborted_epochs``) is left to clocks that disagree.
+measurements' way to the robots (and their local update), and round l ends at t_k + (l + 2) * d
+(:meth:`Rounds.round_end`, a function of (t_k, l) only), the same instant on every robot. (With
+L slots, round 0 would end 5.3 ms after t_k at 10 Hz and L = 15, about when the measurements
+reach the robots of a loaded machine: most links missed round 0's value in an n = 7 run.)
+
+A round is combined as soon as every neighbour's value of that round is in, and at the latest
+when its slot ends; the next round's value goes out at once (none goes out for a round whose
+slot is already over: nobody on time would use it, counted as ``unsent``). The last round ends
+at t_k + budget, before t_{k+1}: an epoch never runs into the next, whatever the delays. A robot
+that wakes up late (a loaded machine) closes every round whose slot has ended, in order, with
+what it holds, before it starts the next epoch; cutting an epoch short (``aborted_epochs``) is
+left to clocks that disagree.
 
 **A value that misses its round is used late, once.** Round l combines each neighbour j's
-round-l value if it is in. If it is not, but a value of j from an earlier round of this epoch came
-after its own round was combined (late) and has not been used, the newest such value stands in
-for j in round l (a delay of a few slots then still carries j's information: with 20 ms links
-and 5 ms slots, a round-l value is used in round l + 3 or l + 4); failing that, the robot's own value
-stands in (its weight moves onto the diagonal, as for a lost message). A value is consumed when
-it is used, and a late value is dropped once a newer one from j has been used (nor is one older
-than that kept when it comes), so the rounds of j's values a robot combines only increase and **a
-message is counted in at most one round**: its own, or the first later one that lacks j's value. Every
-step stays a convex combination of the team's values, so the estimates stay in the hull of the
-round-0 values; late values slow the consensus down, they never count anything twice. The
-fates of an epoch (:func:`format_fates`), per neighbour, one token per round: the round whose
-value of j was combined (l itself: delivered in its round; m < l: j's round-m value, used late),
-``R`` (replaced by the robot's own) or ``-`` (the round was not run: an epoch cut short). L_eff,
-the effective rounds of an epoch, is the number of rounds combined with every neighbour's value
-of that very round (:func:`effective_rounds`).
+round-l value if it is in. If it is not, but a value of j from an earlier round of this epoch
+came after its own round was combined (late, counted as ``late``) and has not been used, the
+newest such value stands in for j in round l (so a delay of a few slots still carries j's
+information: with 20 ms links and 5 ms slots a value is used two to five rounds after its own,
+mostly three or four); failing that, the robot's own value stands in (its weight moves onto the
+diagonal, as for a lost message). A value is consumed when it is used, and a late value is
+dropped once a newer one from j has been used (nor is one older than that kept when it comes),
+so the rounds of j's values a robot combines only increase and **a message is counted in at
+most one round**: its own, or the first later one that lacks j's value. Each step is the rule's
+own step on values of this epoch (a convex combination under the paper's and the hybrid rule):
+late values slow the consensus down, they never count anything twice.
+
+The fates of an epoch (:func:`format_fates`), per neighbour, one token per round: the round
+whose value of j was combined (l itself: delivered in its round; m < l: j's round-m value, used
+late), ``R`` (replaced by the robot's own) or ``-`` (the round was not run: an epoch cut short).
+L_eff, the effective rounds of an epoch, is the number of rounds combined with every neighbour's
+value of that very round (:func:`effective_rounds`).
 
 Replay (:mod:`orchestration.fates`): ``script`` gives, for an epoch, the fates recorded in a
 realtime run; the rounds then wait for every neighbour (lockstep) and combine exactly the values

@@ -12,6 +12,7 @@ from common.scenario import config
 from common.wire import codec
 from common.wire.keys import Keys
 from common.wire.messages import Heartbeat, Measurement
+from orchestration import fates
 from orchestration.engine import run_in_memory
 from orchestration.fates import largest_difference, replay
 from orchestration.rundb import open_existing
@@ -177,7 +178,7 @@ def test_no_epoch_overruns_into_the_next_with_50_ms_delay():
     assert lags == {8, 9, 10}
 
 
-def test_replay_of_a_simulated_realtime_run_gives_its_estimates(tmp_path):
+def test_replay_of_a_simulated_realtime_run_gives_its_estimates(tmp_path, capsys):
     """20 ms +- 5 ms, 5 % loss, a greedy base station and deteriorations (plans at their epochs):
     the replay from the record equals the run to 1e-9, and a replay that ignores one fate does not."""
     s = realtime(n=5, T=40, deterioration={"first": 5, "every": 10}, reconfig={"strategy": "greedy"})
@@ -196,6 +197,8 @@ def test_replay_of_a_simulated_realtime_run_gives_its_estimates(tmp_path):
         assert largest_difference(recorded, lockstep.db) > 1e-3
     finally:
         recorded.conn.close()
+    assert fates.main([str(path)]) == 0  # the command line says the same
+    assert "40 epochs of 5 robots" in capsys.readouterr().out
     # one changed fate (a value used in its round instead of replaced) changes the replay
     conn = open_existing(path).conn
     k, i, j, f = conn.execute("SELECT k, receiver, sender, fates FROM fates WHERE fates LIKE 'R,%' "
@@ -241,9 +244,9 @@ def test_the_recorder_drops_fates_that_do_not_fit_and_counts_them():
     s = realtime(n=5, T=3)
     rec = RecorderNode(s, RunDatabase())
     good = ",".join(str(l) for l in range(L))  # noqa: E741
-    for fates, rounds in ((f"0:{good}", L), ("0:0,1", L), (f"0:{good}", -1), ("7:0;", L)):
+    for text, rounds in ((f"0:{good}", L), ("0:0,1", L), (f"0:{good}", -1), ("7:0;", L)):
         rec._write_rounds(Heartbeat(0, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 0, True, 0,
-                                    rounds, fates, 0.05))
+                                    rounds, text, 0.05))
     assert rec.stats["bad_fates"] == 3
     assert rec.db.fates() == {(0, 1): {0: list(range(L))}}
     assert rec.db.rounds()[0]["l_eff"] == L and rec.db.rounds()[0]["overran"] == 0

@@ -30,9 +30,9 @@ from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import summarize  # noqa: E402
 
 
-def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = "auto") -> dict:
+def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = "auto", budget: float = 0.8) -> dict:
     scenario = config.load(overrides={"team": {"n": n, "L": L}, "time": {"T": T}, "deterioration": {"mode": "none"},
-                                      "run": {"mode": "realtime", "rate_hz": rate_hz}})
+                                      "run": {"mode": "realtime", "rate_hz": rate_hz, "consensus_budget": budget}})
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus))
@@ -59,13 +59,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--L", type=int, default=15)
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto")
+    ap.add_argument("--budget", type=float, default=0.8, help="run.consensus_budget")
     args = ap.parse_args(argv)
+    print(f"L = {args.L}, {args.rate_hz:g} Hz, consensus_budget {args.budget:g} "
+          f"(slots of {1e3 * args.budget / args.rate_hz / (args.L + 1):.1f} ms)")
     print(f"| n | robot-epochs with every round complete (L_eff = {args.L}) | L_eff distribution | values used late "
           "| values replaced | epochs into the next / cut short | epoch duration median / p99 (ms) "
           "| team / centralized | load (1 min) before / after |")
     print("|---|---|---|---|---|---|---|---|---|")
     for n in args.n:
-        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus)
+        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget)
         dist = ", ".join(f"{k}: {v}" for k, v in sorted(r["l_eff"].items(), reverse=True))
         print(f"| {n} | {100 * r['complete']:.2f} % of {r['robot_epochs']} | {dist} | {100 * r['late']:.2f} % | "
               f"{100 * r['replaced']:.2f} % | {r['overran']} / {r['aborted']} | {r['median_ms']:.1f} / "

@@ -9,6 +9,11 @@ from common.scenario import config
 
 
 def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
+    return config.load(args.scenario, scenario_overrides(args))
+
+
+def scenario_overrides(args: argparse.Namespace) -> dict:
+    """The scenario fields the flags set (section -> field -> value), nothing for a flag not given."""
     overrides: dict = {}
 
     def put(section: str, key: str, value) -> None:
@@ -32,7 +37,7 @@ def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
     put("link", "ge_r", getattr(args, "ge_r", None))
     put("link", "distance_model", getattr(args, "distance_model", None))
     put("link", "distance_scale", getattr(args, "distance_scale", None))
-    return config.load(args.scenario, overrides)
+    return overrides
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,211 @@
+"""The impairment study (issue 18): how much network the team can take.
+
+    python bench/impairment.py --out runs/impairment              # the whole grid, 2 seeds
+    python bench/impairment.py --out /tmp/imp --delays 0 20 --losses 0 0.2 --seeds 0 \\
+        --strategies none tccg --rules paper                      # a corner of it
+
+Every cell is one real run: ``run_cluster.py --mode realtime --rate-hz 10`` over Zenoh (one OS
+process per node), n = 7, L = 15, the paper's scenario with deterioration events at epochs 10, 30
+and 50 of T = 60. The grid: emulated delay per link in ``--delays`` (ms, jitter a quarter of the
+delay), loss in ``--losses`` under two models, Bernoulli (independent per message) and bursty
+(Gilbert–Elliott with the same long-run loss and a mean burst of ``--burst`` messages: r = 1 /
+burst, p = loss r / (1 - loss), loss 0 in Good and 1 in Bad); strategies none, greedy and tccg;
+both correct fusion rules (paper, hybrid); paired seeds (the same seed is the same target path,
+measurements and deterioration sequence in every cell). A lockstep run of each (strategy, rule,
+seed) is the reference: the team as it tracks with a perfect network.
+
+A cell whose run directory holds a summary is not run again (a rerun resumes). ``--report``
+only reads what is there and writes ``impairment.json`` and the figures
+``impairment_<rule>.png`` (team max Tr(P) / centralized, max error and the effective rounds
+L_eff against delay; one curve per loss level and strategy, Bernoulli solid, bursty dashed).
+
+Metrics per run, from its database: ``ratio`` the team's max Tr(P) over the centralized
+filter's Tr(P), averaged over the epochs after the first 5; ``max_error`` the worst position error
+over trackers and epochs; ``L_eff`` the mean over robot-epochs of the rounds a robot completed
+with every neighbour's value; ``replaced`` the share of neighbour values replaced by the robot's
+own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common.scenario import config  # noqa: E402
+from orchestration.rundb import loads, open_existing  # noqa: E402
+
+STRATEGIES = ("none", "greedy", "tccg")
+RULES = ("paper", "hybrid")
+N, L, T, RATE, WARMUP = 7, 15, 60, 10.0, 5
+
+
+def scenario(c: dict, burst: float) -> config.Scenario:
+    """The cell's whole scenario (mode, rate and link model included: it is given as --scenario-json)."""
+    link: dict = {"delay_ms": c["delay"], "jitter_ms": c["delay"] / 4}
+    if c["loss"] and c["model"] == "bursty":
+        r = 1.0 / burst
+        link.update(loss_model="gilbert_elliott", ge_r=r, ge_p=c["loss"] * r / (1 - c["loss"]))
+    elif c["loss"]:
+        link["loss"] = c["loss"]
+    return config.load("paper-n7", {"team": {"L": L, "fusion": c["rule"]}, "time": {"T": T},
+                                    "deterioration": {"first": 10, "every": 20},
+                                    "reconfig": {"strategy": c["strategy"]},
+                                    "run": {"seed": c["seed"], "mode": c["mode"], "rate_hz": RATE},
+                                    "link": link if c["mode"] == "realtime" else {}})
+
+
+def cells(args) -> list[dict]:
+    out = []
+    for rule, strategy, seed in itertools.product(args.rules, args.strategies, args.seeds):
+        out.append(dict(rule=rule, strategy=strategy, seed=seed, mode="lockstep", delay=0.0, loss=0.0,
+                        model="none"))
+        for delay, loss in itertools.product(args.delays, args.losses):
+            for model in (("bernoulli", "bursty") if loss else ("bernoulli",)):
+                out.append(dict(rule=rule, strategy=strategy, seed=seed, mode="realtime", delay=float(delay),
+                                loss=float(loss), model=model))
+    return out
+
+
+def name(c: dict) -> str:
+    net = "lockstep" if c["mode"] == "lockstep" else f"d{c['delay']:g}-l{c['loss']:g}-{c['model']}"
+    return f"{c['rule']}-{c['strategy']}-s{c['seed']}-{net}"
+
+
+def run_cell(c: dict, out: Path, burst: float) -> float:
+    d = out / "runs" / name(c)
+    if (d / "summary.json").exists():
+        return 0.0
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "in.json").write_text(scenario(c, burst).to_json())
+    argv = [sys.executable, str(ROOT / "run_cluster.py"), "--quiet", "--out", str(d), "--scenario-json",
+            str(d / "in.json")]
+    t0 = time.monotonic()
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)
+    if proc.returncode != 0:
+        (d / "failed.txt").write_text(proc.stdout[-4000:] + proc.stderr[-4000:])
+        raise RuntimeError(f"{name(c)}: exit {proc.returncode}, see {d / 'failed.txt'}")
+    return time.monotonic() - t0
+
+
+def metrics(run_dir: Path) -> dict:
+    db = open_existing(run_dir / "run.sqlite")
+    try:
+        trace = db.per_epoch("trace_P")  # (epochs, robots)
+        central = db.centralized_column("trace_P")
+        err = db.per_epoch("err")
+        missing = db.per_epoch("missing")
+        plan_deg = _degrees(db)
+        rounds = db.per_epoch("rounds_done") if "rounds_done" in db.columns("estimates") else None
+    finally:
+        db.close()
+    k = slice(WARMUP, None)
+    expected = plan_deg[k] * L
+    out = {"ratio": float(np.mean(trace[k].max(axis=1) / central[k])),
+           "max_error": float(np.nanmax(err[k])),
+           "replaced": float(missing[k].sum() / max(expected.sum(), 1))}
+    if rounds is not None:
+        out["L_eff"] = float(np.mean(rounds[k]))
+    return out
+
+
+def _degrees(db) -> np.ndarray:
+    """(epochs, robots): each robot's neighbour count under the plan it used at each epoch."""
+    plans = {p["ver"]: np.asarray(loads(p["weights"])) for p in db.plans()}
+    vers = db.per_epoch("plan_ver").astype(int)
+    deg = np.zeros(vers.shape)
+    for (e, i), v in np.ndenumerate(vers):
+        W = plans.get(v)
+        deg[e, i] = 0 if W is None else np.count_nonzero(W[i]) - (W[i, i] != 0)
+    return deg
+
+
+def report(args, out: Path) -> dict:
+    rows = []
+    for c in cells(args):
+        d = out / "runs" / name(c)
+        if (d / "summary.json").exists():
+            rows.append({**c, **metrics(d)})
+    (out / "impairment.json").write_text(json.dumps(rows, indent=1))
+    figures(rows, args, out)
+    return {"rows": len(rows)}
+
+
+def figures(rows: list[dict], args, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [("ratio", "team max Tr(P) / centralized"), ("max_error", "max position error (m)"),
+            ("L_eff", "effective rounds L_eff")]
+    colours = {"none": "tab:grey", "greedy": "tab:blue", "tccg": "tab:red"}
+    for rule in args.rules:
+        fig, axes = plt.subplots(len(args.losses), 3, figsize=(13, 3.2 * len(args.losses)), squeeze=False)
+        for r, loss in enumerate(args.losses):
+            for cidx, (key, label) in enumerate(keys):
+                ax = axes[r, cidx]
+                for strategy in args.strategies:
+                    for model, style in (("bernoulli", "-"), ("bursty", "--")):
+                        pts = [(x["delay"], x[key]) for x in rows
+                               if x["rule"] == rule and x["strategy"] == strategy and x["mode"] == "realtime"
+                               and x["loss"] == loss and x["model"] == model and key in x]
+                        if not pts:
+                            continue
+                        ds = sorted({p[0] for p in pts})
+                        ys = [np.mean([p[1] for p in pts if p[0] == dl]) for dl in ds]
+                        ax.plot(ds, ys, style, marker="o", ms=3, color=colours.get(strategy),
+                                label=f"{strategy} {model}" if (r, cidx) == (0, 0) else None)
+                    ref = [x[key] for x in rows if x["rule"] == rule and x["strategy"] == strategy
+                           and x["mode"] == "lockstep" and key in x]
+                    if ref and key != "L_eff":
+                        ax.axhline(np.mean(ref), color=colours.get(strategy), lw=0.8, ls=":")
+                ax.set_xscale("symlog", linthresh=2)
+                ax.set_xlabel("delay per link (ms)")
+                ax.set_ylabel(label)
+                ax.set_title(f"loss {loss:.0%}", fontsize=9)
+                if key == "ratio":
+                    ax.set_yscale("log")
+        fig.legend(loc="upper center", ncol=6, fontsize=8)
+        fig.suptitle(f"Impairment, {rule} rule: n = {N}, {RATE:g} Hz, L = {L} (dotted: lockstep)", y=1.0)
+        fig.tight_layout(rect=(0, 0, 1, 0.95))
+        fig.savefig(out / f"impairment_{rule}.png", dpi=110)
+        plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("runs/impairment"))
+    ap.add_argument("--delays", type=float, nargs="+", default=[0, 2, 5, 10, 20, 50])
+    ap.add_argument("--losses", type=float, nargs="+", default=[0, 0.05, 0.2])
+    ap.add_argument("--strategies", nargs="+", choices=STRATEGIES, default=list(STRATEGIES))
+    ap.add_argument("--rules", nargs="+", choices=RULES, default=list(RULES))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--burst", type=float, default=4.0, help="bursty loss: mean burst length, messages")
+    ap.add_argument("--report", action="store_true", help="only read the runs there and write the figures")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if not args.report:
+        todo = cells(args)
+        t0 = time.monotonic()
+        for i, c in enumerate(todo):
+            dt = run_cell(c, args.out, args.burst)
+            if dt:
+                print(f"[{i + 1}/{len(todo)}] {name(c)} {dt:.1f} s  load {os.getloadavg()[0]:.2f}", flush=True)
+        print(f"{len(todo)} cells in {time.monotonic() - t0:.0f} s")
+    print(report(args, args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

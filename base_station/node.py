@@ -345,13 +345,15 @@ class BaseStationNode:
             result = ReconfigResult("error", self.strategy_name, message=f"{type(exc).__name__}: {exc}")
         out: Outgoing = []
         plan_ver = -1
-        if result.usable and not _same_configuration(result, self.plan):
+        # ``keep`` (an ablation) sends the current configuration again, without positions
+        resend = getattr(self.strategy, "sends_unchanged", False)
+        if result.usable and (resend or not _same_configuration(result, self.plan)):
             problems = _plan_problems(result, self.plan.adjacency, rc.n_e, live)
             if problems:
                 result = ReconfigResult("error", self.strategy_name, message="rejected plan: " + "; ".join(problems))
             else:
                 positions = None
-                if self.formation is not None:
+                if self.formation is not None and not resend:
                     positions = (self.formation(result.adjacency, hbs, k) if len(live) == self.n else
                                  self.formation(result.adjacency, hbs, k, members=live, others=self.poses))
                 note = getattr(self.formation, "last_message", "")

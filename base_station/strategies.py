@@ -10,6 +10,9 @@ Strategies are pure: no transport, no clock, no global random state.
             lowest Tr(P) at f_p - 1, Metropolis weights on the new graph (or the fastest-mixing
             ones with ``team.weights = "fastest"``).
 ``accg``    agent-centric MISDP, ``tccg`` team-centric MISDP (see :mod:`base_station.misdp`).
+``keep``    an ablation, not a strategy of the paper (issue 16): at every event a plan of the current
+            graph and weights, sent as a reconfiguration (no positions), so that under the
+            authors' fusion rule only the self-loop of their rebuilt graph changes.
 
 Every strategy checks its request first (:func:`base_station.reconfig.validate_request`); no
 exception escapes ``reconfigure``. cvxpy is imported only when an MISDP is solved: robot
@@ -94,6 +97,25 @@ class GreedyStrategy:
                               solve_time=time.perf_counter() - t0)
 
 
+class KeepStrategy:
+    """The current configuration, returned as a usable plan (``keep``, an ablation of issue 16).
+
+    The base station sends it as a new plan (:attr:`sends_unchanged`) without positions, and the
+    robots adopt it as a strategy's plan (``PlanBook.reconfigured``): under the authors' fusion
+    rule the only change is the self-loop their rebuilt graph gets; under the other rules it
+    changes nothing at all.
+    """
+
+    name = "keep"
+    sends_unchanged = True  # a plan equal to the current one is sent all the same
+
+    def reconfigure(self, req: ReconfigRequest) -> ReconfigResult:
+        problems = validate_request(req)
+        if problems:
+            return invalid_result(self.name, problems)
+        return ReconfigResult(OPTIMAL, self.name, np.array(req.adjacency, dtype=bool),
+                              np.array(req.weights, dtype=float), message="kept the current graph and weights")
+
 
 class MISDPStrategy:
     """ACCG or TCCG as a base-station strategy.
@@ -166,6 +188,7 @@ class MISDPStrategy:
 
 _REGISTRY: dict[str, Callable[..., Strategy]] = {
     "greedy": GreedyStrategy,
+    "keep": KeepStrategy,
     ACCG: lambda **options: MISDPStrategy(ACCG, **options),
     TCCG: lambda **options: MISDPStrategy(TCCG, **options),
 }

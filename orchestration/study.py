@@ -49,12 +49,19 @@ import numpy as np
 
 from common.errors import UsageError
 from common.scenario import config
-from orchestration.study_runs import LABEL, STRATEGIES, Job, StudyConfig, event_epochs, run_all
-from orchestration.study_tables import TABLE_II, check_claims, fusion_table, improvement_table, series
+from orchestration.study_runs import LABEL, STRATEGIES, Job, StudyConfig, event_epochs, jobs, run_all
+from orchestration.study_tables import (
+    TABLE_II,
+    check_claims,
+    claims_in_both_units,
+    fusion_table,
+    improvement_table,
+    series,
+)
 
 
-def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -> Path:
-    from orchestration import plots
+def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, ablations: bool = False) -> Path:
+    from orchestration import plots, study_ablation
 
     n = cfg.sizes[len(cfg.sizes) // 2]
     strat = "tccg" if "tccg" in cfg.strategies else cfg.strategies[-1]
@@ -110,6 +117,7 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
     for c in check_claims(results, cfg):
         lines.append(f"- **{c['claim']}**: {'holds' if c['holds'] else 'does not hold'} here.")
         lines += [f"  - {d}" for d in c["details"]]
+    lines += study_ablation.claims_lines(results, cfg)
     solve = [t for r in results.values() for t in r["solve_times"] if t]
     if solve:
         lines += ["", f"Strategy solve time per event: median {np.median(solve) * 1e3:.1f} ms, "
@@ -131,12 +139,18 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float) -
                          f"{rb['mean_max_trace_P']:.4g} | {ra['ratio'][0]:.3f} ± {ra['ratio'][1]:.3f} | "
                          f"{rb['ratio'][0]:.3f} ± {rb['ratio'][1]:.3f} | {ra['nees']:.2f} | {rb['nees']:.2f} | "
                          f"{ra['central_nees']:.2f} |")
+    if ablations:
+        ablation = study_ablation.ablation_table(results, cfg)
+        lines += [""] + study_ablation.ablation_lines(ablation)
+        (out / "ablations.json").write_text(json.dumps(ablation, indent=1))
     lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     if len(cfg.fusions) > 1:
         (out / "fusion.json").write_text(json.dumps(fusion_table(results, cfg), indent=1))
     (out / "table.json").write_text(json.dumps(tables, indent=1))
+    claims = {f: claims_in_both_units(results, cfg, f) for f in cfg.fusions}
+    (out / "claims.json").write_text(json.dumps(claims, indent=1))
     return path
 
 
@@ -150,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60")
     p.add_argument("--journal", action="store_true",
                    help="the authors' journal protocol: journal-n{5,6,7} presets, 10 sequences, T = 50, L = 10")
+    p.add_argument("--ablations", action="store_true",
+                   help="with --journal: also the ablations of the authors' effect (orchestration.study_ablation); "
+                        "the tables' rule is then authors, compared with paper, unless --fusion is given")
     p.add_argument("--sequences", type=int)
     p.add_argument("--sizes", type=int, nargs="+")
     p.add_argument("--T", type=int)
@@ -176,6 +193,10 @@ def main(argv: list[str] | None = None) -> int:
         changes["sizes"] = tuple(args.sizes)
     if args.strategies:
         changes["strategies"] = tuple(args.strategies)
+    if args.ablations and not args.journal:
+        p.error("--ablations needs --journal (the ablations are of the authors' protocol)")
+    if args.ablations and not args.fusion:
+        changes.update(fusion="authors", compare_fusion=args.compare_fusion or "paper")
     if args.fusion:
         changes["fusion"] = args.fusion
     if args.compare_fusion:
@@ -189,11 +210,16 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     t0 = time.perf_counter()
     try:
-        results = run_all(cfg, out, args.workers, progress=not args.quiet, scheduler=args.scheduler)
+        todo = None
+        if args.ablations:
+            from orchestration.study_ablation import ablation_jobs
+
+            todo = list({j.name: j for j in jobs(cfg) + ablation_jobs(cfg)}.values())
+        results = run_all(cfg, out, args.workers, progress=not args.quiet, scheduler=args.scheduler, todo=todo)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    report = write_report(results, cfg, out, time.perf_counter() - t0)
+    report = write_report(results, cfg, out, time.perf_counter() - t0, args.ablations)
     print(f"report: {report}")
     return 0
 

@@ -42,6 +42,14 @@ class StudyConfig:
                                  else ())
 
 
+#: scenario changes a job may carry (``Job.variant``, issue 16's ablations), on top of its preset's
+VARIANTS = {
+    "noloop": {"team": {"authors_self_loop": "never"}},  # the authors' rule without its self-loop
+    "nosynth": {"formation": {"synthesize": False}},  # no formation synthesis after a reconfiguration
+    "complete": {"team": {"initial_graph": "complete"}},  # a complete graph from the start
+}
+
+
 @dataclass(frozen=True)
 class Job:
     n: int
@@ -51,11 +59,13 @@ class Job:
     fusion: str = "paper"
     model: str = "paper"
     preset: str = "paper"
+    variant: str = ""  # a key of VARIANTS, or "" (none)
 
     @property
     def name(self) -> str:
         suffix = (("" if self.fusion == "paper" else f"-{self.fusion}")
-                  + ("" if self.model == "paper" else f"-{self.model}"))
+                  + ("" if self.model == "paper" else f"-{self.model}")
+                  + (f"-{self.variant}" if self.variant else ""))
         prefix = "" if self.preset == "paper" else f"{self.preset}-"
         return f"{prefix}n{self.n}-{self.kind}-s{self.seq:02d}-{self.strategy}{suffix}"
 
@@ -65,6 +75,8 @@ class Job:
         d = asdict(self)
         if self.preset == "paper":
             del d["preset"]
+        if not self.variant:
+            del d["variant"]
         return json.dumps(d)
 
 
@@ -88,6 +100,8 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
         overrides["sensing"] = {"noise_free": True}
     if job.model != "paper":
         overrides["target"] = {"model": job.model}
+    for section, fields in (VARIANTS[job.variant] if job.variant else {}).items():
+        overrides[section] = {**overrides.get(section, {}), **fields}
     return config.load(f"{job.preset}-n{job.n}", overrides)
 
 
@@ -194,15 +208,15 @@ def job_metrics(db) -> dict:
 
 
 def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True,
-            scheduler: str | None = None) -> dict:
-    """Run (or load) every job; returns {job name: metrics}. The jobs go to a local process pool
-    of ``workers`` (a plain loop for 1), or, with ``scheduler`` (a Dask scheduler's address), to
-    that existing cluster: see :func:`_run_on_cluster`."""
+            scheduler: str | None = None, todo: list[Job] | None = None) -> dict:
+    """Run (or load) every job (of ``cfg``, or those of ``todo``); returns {job name: metrics}.
+    The jobs go to a local process pool of ``workers`` (a plain loop for 1), or, with
+    ``scheduler`` (a Dask scheduler's address), to that existing cluster: see :func:`_run_on_cluster`."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(exist_ok=True)
-    todo = jobs(cfg)
+    todo = jobs(cfg) if todo is None else todo
     check_cache(cfg, todo, out)
     results: dict = {}
     workers = workers or os.cpu_count() or 1

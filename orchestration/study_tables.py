@@ -191,3 +191,60 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
     if "same" in cfg.kinds:
         claims.append(lowest("TCCG is best in the single-robot worst case", "tccg", "same"))
     return claims
+
+
+def claims_in_both_units(results: dict, cfg: StudyConfig, fusion: str | None = None) -> list[dict]:
+    """The paper's three claims as improvements over no reconfiguration (max Tr(P)), in both units.
+
+    Claims 1 and 3 (TCCG best on ``random`` / ``same`` sequences) take the whole run, claim 2
+    (greedy best early) the first event window. ``ratio``: the mean over sequences of none's run
+    (or window) mean of max Tr(P) over the strategy's, as :func:`improvement_table`; ``log``:
+    :func:`log_improvement`'s mean (or its first window's mean). A claim holds in a unit when its
+    strategy's improvement is above every other's by more than a relative 1e-9 at every team
+    size: a tie fails. Each unit gets ``holds``, ``details`` (one line per n) and ``values``.
+    Needs ``none`` and TCCG and another strategy; [] otherwise.
+    """
+    fusion = cfg.fusion if fusion is None else fusion
+    present = [s for s in ("greedy", "accg", "tccg") if s in cfg.strategies]
+    if "none" not in cfg.strategies or "tccg" not in present or len(present) < 2:
+        return []
+
+    def improvements(n: int, kind: str, early: bool) -> tuple[dict, tuple]:
+        events = event_epochs(cfg, n, kind)
+        windows = event_windows(events, cfg.T)
+        a, b = windows[0] if early and windows else (0, cfg.T)
+        base = series(results, cfg, n, kind, "none", "max_trace_P", fusion)
+        out: dict = {"ratio": {}, "log": {}}
+        for s in present:
+            tr = series(results, cfg, n, kind, s, "max_trace_P", fusion)
+            li = log_improvement(base, tr, events)
+            out["ratio"][s] = float(np.mean(base[:, a:b].mean(axis=1) / tr[:, a:b].mean(axis=1)))
+            out["log"][s] = li["per_event"][0] if early and li["per_event"] else li["mean"]
+        return out, (a, b)
+
+    def claim(text: str, winner: str, kind: str, early: bool = False) -> dict:
+        per_n = {n: improvements(n, kind, early) for n in cfg.sizes}
+        res: dict = {"claim": text, "kind": kind, "fusion": fusion}
+        for unit in ("ratio", "log"):
+            holds, details = True, []
+            for n, (vals, (a, b)) in per_n.items():
+                v = vals[unit]
+                rival = max((s for s in v if s != winner), key=lambda s: v[s])
+                ok = v[winner] > v[rival] + 1e-9 * max(abs(v[winner]), abs(v[rival]))
+                holds &= ok
+                gap = abs(v[winner] - v[rival]) <= 1e-9 * max(abs(v[winner]), abs(v[rival]))
+                note = ("" if ok else f" (a tie with {LABEL[rival]})" if gap else f" ({LABEL[rival]} is better)")
+                span = f", epochs {a}-{b - 1}" if early else ""
+                details.append(f"n={n}{span}: " + ", ".join(f"{LABEL[s]} {x:.4g}" for s, x in v.items()) + note)
+            res[unit] = {"holds": bool(holds), "details": details,
+                         "values": {n: vals[unit] for n, (vals, _) in per_n.items()}}
+        return res
+
+    claims = []
+    if "random" in cfg.kinds:
+        claims.append(claim("TCCG has the lowest max Tr(P) for every team size", "tccg", "random"))
+        if "greedy" in present:
+            claims.append(claim("greedy is best early in a run", "greedy", "random", early=True))
+    if "same" in cfg.kinds:
+        claims.append(claim("TCCG is best in the single-robot worst case", "tccg", "same"))
+    return claims

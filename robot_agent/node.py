@@ -81,7 +81,7 @@ class RobotNode:
                       "wrong_rule": 0, "heartbeats_repeated": 0, "forged_plan": 0, "late_plans": 0}
         s = len(scenario.prior.x0)
         self.rule = rules.for_team(scenario.team.fusion, s, n, scenario.sensing.H_matrix,
-                                   scenario.team.measurement_scale)
+                                   scenario.team.measurement_scale, scenario.team.authors_self_loop)
         self.filter = TrackerFilter(scenario, self.rule)
         self.motion = TeamMotion(robot_id, initial_positions(scenario), scenario.formation.max_speed * scenario.time.dt,
                                  scenario.formation.d_mc, scenario.formation.refuse_long_links)

@@ -203,3 +203,65 @@ def test_only_a_strategy_plan_starts_the_self_loop_and_a_repair_keeps_it():
     assert epoch(1, Plan(1, 1, line, W, None, "repair", 3, 0)) == {"reconfigured": False, "own": 1.0}
     assert epoch(2, Plan(2, 2, line, W, None, "greedy", 2, 1)) == {"reconfigured": True, "own": 1.0 + W[0, 0]}
     assert epoch(3, Plan(3, 3, line, W, None, "repair", 3, 2)) == {"reconfigured": True, "own": 1.0 + W[0, 0]}
+
+
+@pytest.mark.parametrize("switch", ["after_reconfiguration", "never", "always"])
+def test_the_self_loop_switch_gives_the_written_out_step(switch):
+    """team.authors_self_loop (issue 16's ablations): the step against the written-out rule with
+    the self-loop on exactly when the switch says (after a reconfiguration: when the plan is one)."""
+    rng = np.random.default_rng(1617)
+    rule = rules.for_team("authors", S, N, H, self_loop=switch)
+    for reconfigured in (False, True):
+        loop = {"never": False, "always": True}.get(switch, reconfigured)
+        W = graphs.metropolis_weights(random_connected_graph(rng, N))
+        omegas = [random_spd(rng, S) for _ in range(N)]
+        qs = [rng.standard_normal(S) for _ in range(N)]
+        flat = [rule.layout.flat(omegas[j], qs[j]) for j in range(N)]
+        want_om, want_q = authors_step_reference(W, omegas, qs, loop)
+        for i in range(N):
+            received = {j: flat[j] for j in range(N) if j != i and W[i, j] > 0}
+            om, q = rule.layout.arrays(rule.combine(i, rule.terms(i, W[i], reconfigured), flat[i], received))
+            np.testing.assert_allclose(om, want_om[i], rtol=1e-13, atol=1e-13)
+            np.testing.assert_allclose(q, want_q[i], rtol=1e-13, atol=1e-13)
+    with pytest.raises(ValueError, match="self_loop"):
+        rules.for_team("authors", S, N, H, self_loop="sometimes")
+
+
+def test_the_self_loop_switch_is_omitted_at_its_default_and_checked():
+    s = config.load(overrides={"team": {"fusion": "authors", "authors_self_loop": "never"}})
+    assert s.to_dict()["team"]["authors_self_loop"] == "never"
+    assert config.Scenario.from_dict(s.to_dict()) == s
+    assert "authors_self_loop" not in config.load(overrides={"team": {"fusion": "authors"}}).to_dict()["team"]
+    assert RobotNode(0, s).rule.self_loop == "never"
+    with pytest.raises(ConfigError, match="team.authors_self_loop"):
+        config.load(overrides={"team": {"fusion": "authors", "authors_self_loop": "sometimes"}})
+    with pytest.raises(ConfigError, match="team.authors_self_loop.*only the authors"):
+        config.load(overrides={"team": {"authors_self_loop": "always"}})
+
+
+def test_the_keep_strategy_resends_the_plan_and_only_turns_the_self_loop_on():
+    """Ablation b: strategy keep sends, at every event, a plan of the initial graph and weights
+    without positions; the robots adopt it as a reconfiguration, so the authors' own term gains
+    A_ii and nothing else changes (formation synthesis on, yet no positions)."""
+    s = _authors(reconfig={"strategy": "keep"}, formation={"synthesize": True})
+    run = run_in_memory(s)
+    plans = run.db.plans()
+    events = run.db.events()
+    assert len(events) >= 3 and len(plans) == len(events) + 1  # the initial plan, then one per event
+    first, sent = plans[0], plans[1:]
+    for p in sent:
+        assert p["strategy"] == "keep" and p["positions"] in (None, "null")
+        assert json.loads(p["adjacency"]) == json.loads(first["adjacency"])
+        np.testing.assert_allclose(json.loads(p["weights"]), json.loads(first["weights"]), atol=1e-12)
+    W = np.array(json.loads(first["weights"]))
+    for robot in run.robots:
+        assert robot.plans.reconfigured and robot.plan.ver == len(sent)
+        terms = dict(robot.rule.terms(robot.id, robot.plan.weights[robot.id], robot.plans.reconfigured))
+        assert terms == pytest.approx({j: (1 + W[robot.id, j] if j == robot.id else W[robot.id, j])
+                                       for j in np.flatnonzero(W[robot.id])})
+    # the same sequence under none: no plan, and the robots never count themselves twice
+    none = run_in_memory(s.replace(reconfig={"strategy": "none"}))
+    assert len(none.db.plans()) == 1 and not any(r.plans.reconfigured for r in none.robots)
+    k = events[0]["k"] + 1  # the first plan's epoch: the same runs before it, more information after
+    keep_tr, none_tr = run.db.per_epoch("trace_P"), none.db.per_epoch("trace_P")
+    assert np.all(keep_tr[:k] == none_tr[:k]) and np.all(keep_tr[k:] < none_tr[k:])

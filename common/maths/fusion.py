@@ -94,6 +94,9 @@ HYBRID = "hybrid"
 RULES = (PAPER, HYBRID)  # the correct rules (and those of TeamFilter, the matrix form)
 #: the authors' implementation, reproduced (``authors`` below): never the default, not in RULES
 AUTHORS = "authors"
+#: when the authors' rule adds a robot's own term once more (``team.authors_self_loop``, issue 16's
+#: ablations): after the first reconfiguration (their code, the default), never, or always
+SELF_LOOPS = ("after_reconfiguration", "never", "always")
 
 #: measurement scaling of the hybrid rule: "n" (w_i = n) or "capped" (w_i = 1 / max_j c'_ij)
 SCALES = ("n", "capped")

@@ -136,6 +136,8 @@ class AuthorsRule(_Rule):
     * each round is their in-place sum with own weight 1 (:func:`common.maths.fusion.authors_terms`):
       Omega_i(l+1) = Omega_i(l) + sum_{j in N_i} A_ij Omega_j(l) + s A_ii Omega_i(l), q likewise,
       s = 1 once the active plan is a reconfiguration (their rebuilt graph has self-loops), else 0;
+      ``self_loop`` (``team.authors_self_loop``, an ablation) sets s = 0 (``never``) or s = 1
+      (``always``) whatever the plans instead;
     * the read-out adds the team-size-scaled prediction after the rounds and divides by n
       (:func:`common.maths.fusion.authors_posterior`): P = (P_pred^-1 + n Omega_i(L))^-1.
 
@@ -154,9 +156,12 @@ class AuthorsRule(_Rule):
 
     name = fusion.AUTHORS
 
-    def __init__(self, s: int, n: int, H: np.ndarray):
+    def __init__(self, s: int, n: int, H: np.ndarray, self_loop: str = fusion.SELF_LOOPS[0]):
         super().__init__(s, H, consensus.Layout((MATRIX, s), (VECTOR, s)))
+        if self_loop not in fusion.SELF_LOOPS:
+            raise ValueError(f"unknown self_loop {self_loop!r}; use one of {', '.join(fusion.SELF_LOOPS)}")
         self.n = n
+        self.self_loop = self_loop
         self.R_filter = np.eye(H.shape[0])  # the R their filter uses, whatever the sensor's
 
     def start(self, i: int, x: np.ndarray, P: np.ndarray, z: np.ndarray | None, R: np.ndarray) -> Start:
@@ -165,7 +170,8 @@ class AuthorsRule(_Rule):
         return Start(self.layout.flat(d_omega, d_q), omega0, x, P)
 
     def terms(self, i: int, weights_row: np.ndarray, reconfigured: bool) -> list[tuple[int, float]]:
-        return fusion.authors_terms(i, weights_row, reconfigured)
+        loop = {"never": False, "always": True}.get(self.self_loop, reconfigured)
+        return fusion.authors_terms(i, weights_row, loop)
 
     def combine(self, i: int, terms: list[tuple[int, float]], own: tuple, received: Mapping[int, tuple]) -> tuple:
         """One in-place sum; a neighbour with no value (lost, late) adds nothing."""
@@ -180,12 +186,15 @@ class AuthorsRule(_Rule):
         return fusion.authors_posterior(held[0], held[1], omega, q, self.n)
 
 
-def for_team(rule: str, s: int, n: int, H: np.ndarray, scale: str = fusion.DEFAULT_SCALE) -> FusionRule:
-    """The rule named ``rule`` (``team.fusion``) for state size s, a team of n and sensing matrix H."""
+def for_team(rule: str, s: int, n: int, H: np.ndarray, scale: str = fusion.DEFAULT_SCALE,
+             self_loop: str = fusion.SELF_LOOPS[0]) -> FusionRule:
+    """The rule named ``rule`` (``team.fusion``) for state size s, a team of n and sensing matrix H
+    (``scale``: the hybrid rule's ``team.measurement_scale``; ``self_loop``: the authors' rule's
+    ``team.authors_self_loop``)."""
     if rule == fusion.PAPER:
         return PaperRule(s, H)
     if rule == fusion.HYBRID:
         return HybridRule(s, n, H, scale)
     if rule == fusion.AUTHORS:
-        return AuthorsRule(s, n, H)
+        return AuthorsRule(s, n, H, self_loop)
     raise ValueError(f"unknown fusion rule {rule!r}; use one of {', '.join(fusion.RULES + (fusion.AUTHORS,))}")

@@ -50,7 +50,8 @@ from common.scenario.sections import (  # noqa: F401
 #: ``from_dict`` fills a missing field with its default, so the round trip is exact.
 OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "sensing.noise_free", "deterioration.draw",
                                 "link.loss_model", "link.ge_p", "link.ge_r", "link.ge_loss_good", "link.ge_loss_bad",
-                                "link.distance_model", "link.distance_scale"})
+                                "link.distance_model", "link.distance_scale",
+                                "team.authors_self_loop"})
 
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,

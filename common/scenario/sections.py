@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
+from common.maths.fusion import SELF_LOOPS
 
 STATE_DIM = 4
 MAX_EPOCHS = 2 ** 63 - 1  # an epoch is a 64-bit signed integer on the wire (msgpack) and in SQLite
@@ -69,6 +70,10 @@ class Team:
     measurement_scale: str = "n"  # hybrid rule: w_i = n | capped (1 / max_j c_ij, provably consistent)
     weights: str = "metropolis"  # consensus weights of the initial graph and of greedy plans: metropolis | fastest
     initial_weights: tuple = ()  # explicit (n x n) weights of the initial graph; the launcher fills it for "fastest"
+    # authors rule only (issue 16's ablations): when a robot's own term is added once more, as their
+    # rebuilt graph's self-loop: after_reconfiguration (their code: from the first strategy's plan
+    # on) | never | always
+    authors_self_loop: str = "after_reconfiguration"
 
     def validate(self) -> None:
         _require("team.n", isinstance(self.n, int) and self.n >= 2, f"must be an integer >= 2, got {self.n!r}")
@@ -82,6 +87,11 @@ class Team:
         _require("team.L", not (self.fusion == "hybrid" and self.measurement_scale == "n" and self.L < 1),
                  "the hybrid rule with measurement_scale 'n' needs L >= 1 (with no consensus round it would "
                  "count the robot's own measurement n times); use measurement_scale 'capped'")
+        _require("team.authors_self_loop", self.authors_self_loop in SELF_LOOPS,
+                 f"must be one of {', '.join(SELF_LOOPS)}; got {self.authors_self_loop!r}")
+        _require("team.authors_self_loop", self.fusion == "authors" or self.authors_self_loop == SELF_LOOPS[0],
+                 f"only the authors' fusion rule has a self-loop (team.fusion is {self.fusion!r}); "
+                 f"leave it at {SELF_LOOPS[0]!r}")
         _require("team.weights", self.weights in ("metropolis", "fastest"),
                  f"must be 'metropolis' or 'fastest'; got {self.weights!r}")
         if len(self.initial_weights):
@@ -233,7 +243,7 @@ class Deterioration:
 
 @dataclass(frozen=True)
 class Reconfig:
-    strategy: str = "greedy"  # none | greedy | accg | tccg
+    strategy: str = "greedy"  # none | greedy | accg | tccg | keep (an ablation: the current plan again)
     n_e: int = 1  # edge budget
     mu: float = 1e-3  # connectivity margin of (1/n)11^T + (1 - mu) I >= A
     eps: float = 1e-3  # lower bound on the diagonal of A
@@ -243,8 +253,8 @@ class Reconfig:
     repair_budget: int = 2  # edges a repair plan may add to reconnect the team around a dead robot
 
     def validate(self) -> None:
-        _require("reconfig.strategy", self.strategy in ("none", "greedy", "accg", "tccg"),
-                 f"must be one of none, greedy, accg, tccg; got {self.strategy!r}")
+        _require("reconfig.strategy", self.strategy in ("none", "greedy", "accg", "tccg", "keep"),
+                 f"must be one of none, greedy, accg, tccg, keep; got {self.strategy!r}")
         _require("reconfig.n_e", isinstance(self.n_e, int) and self.n_e >= 1,
                  f"must be an integer >= 1, got {self.n_e!r}")
         _require("reconfig.mu", _pos(self.mu) and self.mu < 1, f"must be in (0, 1), got {self.mu!r}")

@@ -201,7 +201,9 @@ def claims_in_both_units(results: dict, cfg: StudyConfig, fusion: str | None = N
     (or window) mean of max Tr(P) over the strategy's, as :func:`improvement_table`; ``log``:
     :func:`log_improvement`'s mean (or its first window's mean). A claim holds in a unit when its
     strategy's improvement is above every other's by more than a relative 1e-9 at every team
-    size: a tie fails. Each unit gets ``holds``, ``details`` (one line per n) and ``values``.
+    size: a tie fails. Each unit gets ``holds``, ``details`` (one line per n), ``values`` and
+    ``margin``: per n, the winner's improvement minus its best rival's, paired by sequence
+    (mean, 95 % CI half width), which says whether a holds or fails is more than noise.
     Needs ``none`` and TCCG and another strategy; [] otherwise.
     """
     fusion = cfg.fusion if fusion is None else fusion
@@ -215,29 +217,38 @@ def claims_in_both_units(results: dict, cfg: StudyConfig, fusion: str | None = N
         a, b = windows[0] if early and windows else (0, cfg.T)
         base = series(results, cfg, n, kind, "none", "max_trace_P", fusion)
         out: dict = {"ratio": {}, "log": {}}
+        per_seq: dict = {"ratio": {}, "log": {}}  # per sequence, for the paired margin
         for s in present:
             tr = series(results, cfg, n, kind, s, "max_trace_P", fusion)
             li = log_improvement(base, tr, events)
-            out["ratio"][s] = float(np.mean(base[:, a:b].mean(axis=1) / tr[:, a:b].mean(axis=1)))
+            per_seq["ratio"][s] = base[:, a:b].mean(axis=1) / tr[:, a:b].mean(axis=1)
+            per_seq["log"][s] = ((np.log(base[:, a:b]) - np.log(tr[:, a:b])).mean(axis=1) if early
+                                 else np.asarray(li["per_trial"]))
+            out["ratio"][s] = float(np.mean(per_seq["ratio"][s]))
             out["log"][s] = li["per_event"][0] if early and li["per_event"] else li["mean"]
-        return out, (a, b)
+        return out, (a, b), per_seq
 
     def claim(text: str, winner: str, kind: str, early: bool = False) -> dict:
         per_n = {n: improvements(n, kind, early) for n in cfg.sizes}
         res: dict = {"claim": text, "kind": kind, "fusion": fusion}
         for unit in ("ratio", "log"):
             holds, details = True, []
-            for n, (vals, (a, b)) in per_n.items():
+            margins = {}
+            for n, (vals, (a, b), per_seq) in per_n.items():
                 v = vals[unit]
                 rival = max((s for s in v if s != winner), key=lambda s: v[s])
                 ok = v[winner] > v[rival] + 1e-9 * max(abs(v[winner]), abs(v[rival]))
                 holds &= ok
                 gap = abs(v[winner] - v[rival]) <= 1e-9 * max(abs(v[winner]), abs(v[rival]))
                 note = ("" if ok else f" (a tie with {LABEL[rival]})" if gap else f" ({LABEL[rival]} is better)")
+                # the winner's margin over its best rival, paired by sequence, with its 95 % CI
+                margins[n] = _mean_ci(per_seq[unit][winner] - per_seq[unit][rival])
                 span = f", epochs {a}-{b - 1}" if early else ""
-                details.append(f"n={n}{span}: " + ", ".join(f"{LABEL[s]} {x:.4g}" for s, x in v.items()) + note)
-            res[unit] = {"holds": bool(holds), "details": details,
-                         "values": {n: vals[unit] for n, (vals, _) in per_n.items()}}
+                details.append(f"n={n}{span}: " + ", ".join(f"{LABEL[s]} {x:.4g}" for s, x in v.items()) + note
+                               + f"; {LABEL[winner]} − {LABEL[rival]} {margins[n][0]:.4g} ± {margins[n][1]:.2g} "
+                               "(paired, 95 % CI)")
+            res[unit] = {"holds": bool(holds), "details": details, "margin": margins,
+                         "values": {n: vals[unit] for n, (vals, _, _) in per_n.items()}}
         return res
 
     claims = []

@@ -146,3 +146,24 @@ def test_claims_in_both_units_hold_fail_and_a_tie_fails():
     results.update({Job(5, "random", s, "accg", "authors", preset="journal").name: tie for s in range(2)})
     c1 = study_tables.claims_in_both_units(results, cfg)[0]
     assert not c1["ratio"]["holds"] and not c1["log"]["holds"] and "a tie with ACCG" in c1["log"]["details"][0]
+
+
+def test_the_claims_margin_is_the_paired_difference():
+    cfg = StudyConfig(preset="journal", sizes=(5,), sequences=3, T=20, L=10,
+                      strategies=("none", "greedy", "tccg"), kinds=("random",), fusion="authors")
+    rng = np.random.default_rng(3)
+    results = {Job(5, "random", s, st, "authors", preset="journal").name:
+               {"max_trace_P": rng.uniform(1, 2, 20).tolist()} for s in range(3) for st in ("none", "greedy", "tccg")}
+    c1 = study_tables.claims_in_both_units(results, cfg)[0]
+
+    def tr(s, st):
+        return np.array(results[Job(5, "random", s, st, "authors", preset="journal").name]["max_trace_P"])
+
+    diffs = [np.mean(tr(s, "none")) / np.mean(tr(s, "tccg")) - np.mean(tr(s, "none")) / np.mean(tr(s, "greedy"))
+             for s in range(3)]
+    assert c1["ratio"]["margin"][5][0] == pytest.approx(np.mean(diffs), rel=1e-12)
+    sd = np.std(diffs, ddof=1)
+    assert c1["ratio"]["margin"][5][1] == pytest.approx(4.302653 * sd / math.sqrt(3), rel=1e-6)
+    logs = [_hand_log([tr(s, "none")], [tr(s, "tccg")], WINDOWS)
+            - _hand_log([tr(s, "none")], [tr(s, "greedy")], WINDOWS) for s in range(3)]
+    assert c1["log"]["margin"][5][0] == pytest.approx(np.mean(logs), rel=1e-10)

@@ -173,12 +173,15 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
         for n in cfg.sizes:
             window = first_window(n, kind) if early else None
             vals = {s: mean_tr(n, kind, s, window) for s in present}
-            best = min(vals, key=lambda s: (vals[s], s != winner))  # a tie goes to the winner
-            holds &= best == winner
+            rival = min((s for s in vals if s != winner), key=lambda s: vals[s])
+            # a tie (within a relative 1e-9) fails: the claim is that the winner is better
+            ok = vals[winner] < vals[rival] * (1 - 1e-9)
+            holds &= ok
             span = "" if window is None else f", epochs {window[0]}-{window[1] - 1}"
+            tie = abs(vals[winner] - vals[rival]) <= 1e-9 * vals[rival]
+            above = f" ({LABEL[winner]} {100 * (vals[winner] / vals[rival] - 1):.1f} % above {LABEL[rival]})"
             details.append(f"n={n}{span}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
-                           + ("" if best == winner else
-                              f" ({LABEL[winner]} {100 * (vals[winner] / vals[best] - 1):.1f} % above {LABEL[best]})"))
+                           + ("" if ok else f" (a tie with {LABEL[rival]})" if tie else above))
         return {"claim": claim, "holds": holds, "details": details}
 
     if "random" in cfg.kinds:

@@ -146,6 +146,8 @@ def test_claims_in_both_units_hold_fail_and_a_tie_fails():
     results.update({Job(5, "random", s, "accg", "authors", preset="journal").name: tie for s in range(2)})
     c1 = study_tables.claims_in_both_units(results, cfg)[0]
     assert not c1["ratio"]["holds"] and not c1["log"]["holds"] and "a tie with ACCG" in c1["log"]["details"][0]
+    level = study_tables.check_claims(results, cfg)[0]  # the mean max Tr(P) itself: a tie fails there too
+    assert not level["holds"] and "a tie with ACCG" in level["details"][0]
 
 
 def test_the_claims_margin_is_the_paired_difference():

@@ -173,12 +173,15 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
         for n in cfg.sizes:
             window = first_window(n, kind) if early else None
             vals = {s: mean_tr(n, kind, s, window) for s in present}
-            best = min(vals, key=lambda s: (vals[s], s != winner))  # a tie goes to the winner
-            holds &= best == winner
+            rival = min((s for s in vals if s != winner), key=lambda s: vals[s])
+            # a tie (within a relative 1e-9) fails: the claim is that the winner is better
+            ok = vals[winner] < vals[rival] * (1 - 1e-9)
+            holds &= ok
             span = "" if window is None else f", epochs {window[0]}-{window[1] - 1}"
+            tie = abs(vals[winner] - vals[rival]) <= 1e-9 * vals[rival]
+            above = f" ({LABEL[winner]} {100 * (vals[winner] / vals[rival] - 1):.1f} % above {LABEL[rival]})"
             details.append(f"n={n}{span}: " + ", ".join(f"{s} {v:.4g}" for s, v in vals.items())
-                           + ("" if best == winner else
-                              f" ({LABEL[winner]} {100 * (vals[winner] / vals[best] - 1):.1f} % above {LABEL[best]})"))
+                           + ("" if ok else f" (a tie with {LABEL[rival]})" if tie else above))
         return {"claim": claim, "holds": holds, "details": details}
 
     if "random" in cfg.kinds:
@@ -190,4 +193,72 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
     # 3. TCCG is best in the single-robot worst case
     if "same" in cfg.kinds:
         claims.append(lowest("TCCG is best in the single-robot worst case", "tccg", "same"))
+    return claims
+
+
+def claims_in_both_units(results: dict, cfg: StudyConfig, fusion: str | None = None) -> list[dict]:
+    """The paper's three claims as improvements over no reconfiguration (max Tr(P)), in both units.
+
+    Claims 1 and 3 (TCCG best on ``random`` / ``same`` sequences) take the whole run, claim 2
+    (greedy best early) the first event window. ``ratio``: the mean over sequences of none's run
+    (or window) mean of max Tr(P) over the strategy's, as :func:`improvement_table`; ``log``:
+    :func:`log_improvement`'s mean (or its first window's mean). A claim holds in a unit when its
+    strategy's improvement is above every other's by more than a relative 1e-9 at every team
+    size: a tie fails. Each unit gets ``holds``, ``details`` (one line per n), ``values`` and
+    ``margin``: per n, the winner's improvement minus its best rival's, paired by sequence
+    (mean, 95 % CI half width), which says whether a holds or fails is more than noise.
+    Needs ``none`` and TCCG and another strategy; [] otherwise.
+    """
+    fusion = cfg.fusion if fusion is None else fusion
+    present = [s for s in ("greedy", "accg", "tccg") if s in cfg.strategies]
+    if "none" not in cfg.strategies or "tccg" not in present or len(present) < 2:
+        return []
+
+    def improvements(n: int, kind: str, early: bool) -> tuple[dict, tuple]:
+        events = event_epochs(cfg, n, kind)
+        windows = event_windows(events, cfg.T)
+        a, b = windows[0] if early and windows else (0, cfg.T)
+        base = series(results, cfg, n, kind, "none", "max_trace_P", fusion)
+        out: dict = {"ratio": {}, "log": {}}
+        per_seq: dict = {"ratio": {}, "log": {}}  # per sequence, for the paired margin
+        for s in present:
+            tr = series(results, cfg, n, kind, s, "max_trace_P", fusion)
+            li = log_improvement(base, tr, events)
+            per_seq["ratio"][s] = base[:, a:b].mean(axis=1) / tr[:, a:b].mean(axis=1)
+            per_seq["log"][s] = ((np.log(base[:, a:b]) - np.log(tr[:, a:b])).mean(axis=1) if early
+                                 else np.asarray(li["per_trial"]))
+            out["ratio"][s] = float(np.mean(per_seq["ratio"][s]))
+            out["log"][s] = li["per_event"][0] if early and li["per_event"] else li["mean"]
+        return out, (a, b), per_seq
+
+    def claim(text: str, winner: str, kind: str, early: bool = False) -> dict:
+        per_n = {n: improvements(n, kind, early) for n in cfg.sizes}
+        res: dict = {"claim": text, "kind": kind, "fusion": fusion}
+        for unit in ("ratio", "log"):
+            holds, details = True, []
+            margins = {}
+            for n, (vals, (a, b), per_seq) in per_n.items():
+                v = vals[unit]
+                rival = max((s for s in v if s != winner), key=lambda s: v[s])
+                ok = v[winner] > v[rival] + 1e-9 * max(abs(v[winner]), abs(v[rival]))
+                holds &= ok
+                gap = abs(v[winner] - v[rival]) <= 1e-9 * max(abs(v[winner]), abs(v[rival]))
+                note = ("" if ok else f" (a tie with {LABEL[rival]})" if gap else f" ({LABEL[rival]} is better)")
+                # the winner's margin over its best rival, paired by sequence, with its 95 % CI
+                margins[n] = _mean_ci(per_seq[unit][winner] - per_seq[unit][rival])
+                span = f", epochs {a}-{b - 1}" if early else ""
+                details.append(f"n={n}{span}: " + ", ".join(f"{LABEL[s]} {x:.4g}" for s, x in v.items()) + note
+                               + f"; {LABEL[winner]} − {LABEL[rival]} {margins[n][0]:.4g} ± {margins[n][1]:.2g} "
+                               "(paired, 95 % CI)")
+            res[unit] = {"holds": bool(holds), "details": details, "margin": margins,
+                         "values": {n: vals[unit] for n, (vals, _, _) in per_n.items()}}
+        return res
+
+    claims = []
+    if "random" in cfg.kinds:
+        claims.append(claim("TCCG has the lowest max Tr(P) for every team size", "tccg", "random"))
+        if "greedy" in present:
+            claims.append(claim("greedy is best early in a run", "greedy", "random", early=True))
+    if "same" in cfg.kinds:
+        claims.append(claim("TCCG is best in the single-robot worst case", "tccg", "same"))
     return claims

@@ -95,7 +95,7 @@ class RobotNode:
             self.stats.update(late=0, unsent=0, unsynced_clock=0)
         s = len(scenario.prior.x0)
         self.rule = rules.for_team(scenario.team.fusion, s, n, scenario.sensing.H_matrix,
-                                   scenario.team.measurement_scale)
+                                   scenario.team.measurement_scale, scenario.team.authors_self_loop)
         self.filter = TrackerFilter(scenario, self.rule)
         self.motion = TeamMotion(robot_id, initial_positions(scenario), scenario.formation.max_speed * scenario.time.dt,
                                  scenario.formation.d_mc, scenario.formation.refuse_long_links)

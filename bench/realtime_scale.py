@@ -5,8 +5,11 @@
 
 Each run is ``run_cluster.py --mode realtime --rate-hz 10 --L 15`` over Zenoh with no emulated
 impairment, strategy none (the line graph throughout). A robot-epoch is *complete* when the robot
-combined every neighbour's value in every one of its L rounds (the ``missing`` column of the run
-database is 0). Printed per run: the complete share of robot-epochs (the goal at n = 20: at
+combined every neighbour's value in every one of its L rounds, each in its own round: L_eff = L in
+the run database's ``rounds`` table (slotted rounds, issue 18 item 1; a value used late or an epoch
+cut short is not complete). A database without that table falls back on its ``missing`` column
+being 0, which does not see epochs cut short (``aborted`` in the row). (``bench/bench_realtime_scale.py``
+prints the same runs' L_eff distribution and epoch durations.) Printed per run: the complete share of robot-epochs (the goal at n = 20: at
 least 99.9 %), the values replaced, the epoch rate achieved, the load average before the run and
 the robots' CPU seconds per epoch (from the nodes' own counts), which says what limits a team on
 this machine.
@@ -48,7 +51,9 @@ def one(n: int, T: int, L: int, rate: float, extra: list[str]) -> dict:
         summary = json.loads((Path(tmp) / "summary.json").read_text())
     done = missing[~np.isnan(missing)]
     cpu = sum(v.get("cpu_s", 0.0) for k, v in stats.items() if k.startswith("robot/"))
-    return {"n": n, "T": T, "robot_epochs": int(done.size), "complete_share": float(np.mean(done == 0)),
+    complete = summary.get("complete_share", float(np.mean(done == 0)))  # slotted rounds: L_eff = L
+    return {"n": n, "T": T, "robot_epochs": int(done.size), "complete_share": complete,
+            "late_share": summary.get("late_share"), "aborted": int(counters.get("robot_aborted_epochs", 0)),
             "replaced": int(counters.get("robot_missing", 0)), "epochs": summary["epochs"],
             "load_before": round(load, 2), "robot_cpu_s_per_epoch": round(cpu / max(summary["epochs"], 1), 4),
             "ratio_to_centralized": summary["ratio_to_centralized"]}

@@ -10,8 +10,9 @@ the run database's ``rounds`` table (slotted rounds, issue 18 item 1; a value us
 cut short is not complete). A database without that table falls back on its ``missing`` column
 being 0, which does not see epochs cut short (``aborted`` in the row).
 (``bench/bench_realtime_scale.py`` prints the L_eff distribution and the epoch durations too.)
-Printed per run: the complete share of robot-epochs (the goal at n = 20: at least 99.9 %), the values replaced, the epoch rate achieved, the load average before the run and
-the robots' CPU seconds per epoch (from the nodes' own counts), which says what limits a team on
+Printed per run: the complete share of robot-epochs (the goal at n = 20: at least 99.9 %), the
+values replaced, the epoch rate achieved, the load average before the run and the robots' CPU
+seconds per epoch (from the nodes' own counts), which says what limits a team on
 this machine.
 """
 

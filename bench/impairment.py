@@ -22,8 +22,8 @@ L_eff against delay; one curve per loss level and strategy, Bernoulli solid, bur
 Metrics per run, from its database: ``ratio`` the team's max Tr(P) over the centralized
 filter's Tr(P), averaged over the epochs after the first 5; ``max_error`` the worst position error
 over trackers and epochs; ``L_eff`` the mean over robot-epochs of the rounds a robot completed
-with every neighbour's value; ``replaced`` the share of neighbour values replaced by the robot's
-own.
+with every neighbour's value of that round (the ``rounds`` table); ``replaced`` the share of
+neighbour values replaced by the robot's own, ``late`` those used in a later round than their own.
 """
 
 from __future__ import annotations
@@ -106,7 +106,8 @@ def metrics(run_dir: Path) -> dict:
         err = db.per_epoch("err")
         missing = db.per_epoch("missing")
         plan_deg = _degrees(db)
-        rounds = db.per_epoch("rounds_done") if "rounds_done" in db.columns("estimates") else None
+        # slotted realtime rounds (issue 18 item 1): L_eff per robot-epoch in the ``rounds`` table
+        rounds = [r for r in db.rounds() if r["k"] >= WARMUP]
     finally:
         db.close()
     k = slice(WARMUP, None)
@@ -114,8 +115,9 @@ def metrics(run_dir: Path) -> dict:
     out = {"ratio": float(np.mean(trace[k].max(axis=1) / central[k])),
            "max_error": float(np.nanmax(err[k])),
            "replaced": float(missing[k].sum() / max(expected.sum(), 1))}
-    if rounds is not None:
-        out["L_eff"] = float(np.mean(rounds[k]))
+    if rounds:
+        out["L_eff"] = float(np.mean([r["l_eff"] for r in rounds]))
+        out["late"] = float(sum(r["late"] for r in rounds) / max(expected.sum(), 1))
     return out
 
 

@@ -171,3 +171,46 @@ def formation_figure(db_path: Path, path: Path, max_events: int = 3) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def grid_figure(path: Path, panels: list[dict], sizes, Ls, title: str) -> Path:
+    """Heat maps of the topology grid (:mod:`orchestration.study_grid`): one column per panel
+    (a strategy with or without formation synthesis, or the complete-graph bound), a row for max
+    Tr(P) and one for the max error; in each, x is the team size n and y the consensus rounds L.
+    Each ``panels`` entry has a ``title`` and (len(Ls), len(sizes)) arrays ``log_<metric>`` (the
+    colour: Table II's mean log ratio, 0 white, blue better, red worse, one symmetric scale per row)
+    and ``<metric>`` (the ratio of run means), both written in the cell; nan: not run (grey)."""
+    rows = (("trace_P", "max Tr(P)"), ("error", "max error"))
+    fig, axes = plt.subplots(len(rows), len(panels), figsize=(2.7 * len(panels) + 1.2, 2.9 * len(rows) + 0.9),
+                             squeeze=False)
+    cmap = plt.get_cmap("RdBu").with_extremes(bad="0.85")
+    for r, (key, label) in enumerate(rows):
+        logs = np.array([p[f"log_{key}"] for p in panels])
+        vmax = max(0.02, float(np.nanmax(np.abs(logs))) if np.isfinite(logs).any() else 0.02)
+        for c, panel in enumerate(panels):
+            ax = axes[r, c]
+            log, ratio = np.asarray(panel[f"log_{key}"], float), np.asarray(panel[key], float)
+            im = ax.imshow(np.ma.masked_invalid(log), cmap=cmap, vmin=-vmax, vmax=vmax, origin="lower", aspect="auto")
+            for i in range(len(Ls)):
+                for j in range(len(sizes)):
+                    if np.isfinite(log[i, j]):
+                        dark = abs(log[i, j]) > 0.6 * vmax
+                        ax.text(j, i, f"×{ratio[i, j]:.2f}\n{log[i, j]:+.2f}", ha="center", va="center",
+                                fontsize=7, color="w" if dark else "k")
+                    else:
+                        ax.text(j, i, "not run", ha="center", va="center", fontsize=7)
+            ax.set_xticks(range(len(sizes)), [str(n) for n in sizes])
+            ax.set_yticks(range(len(Ls)), [str(L) for L in Ls])
+            if r == len(rows) - 1:
+                ax.set_xlabel("team size n")
+            if c == 0:
+                ax.set_ylabel(f"{label}\nconsensus rounds L")
+            if r == 0:
+                ax.set_title(panel["title"], fontsize=9)
+        fig.colorbar(im, ax=list(axes[r]), fraction=0.025, pad=0.01,
+                     label=f"log improvement ({label})")
+    fig.suptitle(title + "\ncell: ratio of run means (×) and Table II's mean log ratio; colour: the log ratio "
+                 "(blue: better than none)", fontsize=9)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

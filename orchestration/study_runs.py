@@ -67,6 +67,11 @@ class Job:
             del d["preset"]
         return json.dumps(d)
 
+    def scenario_overrides(self) -> dict:
+        """Scenario sections this job sets on top of :func:`job_scenario`'s (a subclass's extra
+        factors, e.g. :class:`orchestration.study_grid.GridJob`): none for the study's jobs."""
+        return {}
+
 
 def jobs(cfg: StudyConfig) -> list[Job]:
     return [Job(n, kind, seq, strat, fusion, cfg.model, cfg.preset)
@@ -88,6 +93,8 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
         overrides["sensing"] = {"noise_free": True}
     if job.model != "paper":
         overrides["target"] = {"model": job.model}
+    for section, fields in job.scenario_overrides().items():
+        overrides.setdefault(section, {}).update(fields)
     return config.load(f"{job.preset}-n{job.n}", overrides)
 
 
@@ -194,15 +201,16 @@ def job_metrics(db) -> dict:
 
 
 def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True,
-            scheduler: str | None = None) -> dict:
-    """Run (or load) every job; returns {job name: metrics}. The jobs go to a local process pool
+            scheduler: str | None = None, todo: list[Job] | None = None) -> dict:
+    """Run (or load) every job (``todo``, by default :func:`jobs` of ``cfg``); returns {job name:
+    metrics}. The jobs go to a local process pool
     of ``workers`` (a plain loop for 1), or, with ``scheduler`` (a Dask scheduler's address), to
     that existing cluster: see :func:`_run_on_cluster`."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(exist_ok=True)
-    todo = jobs(cfg)
+    todo = jobs(cfg) if todo is None else todo
     check_cache(cfg, todo, out)
     results: dict = {}
     workers = workers or os.cpu_count() or 1

@@ -36,6 +36,14 @@ def series(results: dict, cfg: StudyConfig, n: int, kind: str, strategy: str, me
                      for s in range(cfg.sequences)])
 
 
+def ratio_improvement(none, strategy) -> tuple[float, float]:
+    """The improvement as a ratio of run means: per trial (row of the paired (trials, T) series),
+    none's mean over epochs divided by the strategy's; mean over trials and the half width of its
+    95 % t interval. Above 1 is better for a metric where lower is better (max Tr P, max error)."""
+    none, strategy = np.asarray(none, float), np.asarray(strategy, float)
+    return _mean_ci(none.mean(axis=1) / strategy.mean(axis=1))
+
+
 def event_windows(events, T: int) -> list[tuple[int, int]]:
     """The event windows [start, stop) of a run of T epochs: from each event epoch to the next
     one, and from the last to T. Epochs before the first event belong to no window."""
@@ -112,14 +120,14 @@ def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> 
     for n in cfg.sizes:
         events = event_epochs(cfg, n, kind)
         ser = {m: series(results, cfg, n, kind, "none", m) for m in ("max_trace_P", "gmean_error", "coverage")}
-        base_tr = series(results, cfg, n, kind, "none", "max_trace_P").mean(axis=1)
-        base_err = series(results, cfg, n, kind, "none", "max_error").mean(axis=1)
+        base_tr = series(results, cfg, n, kind, "none", "max_trace_P")
+        base_err = series(results, cfg, n, kind, "none", "max_error")
         base_cov = series(results, cfg, n, kind, "none", "coverage").mean(axis=1)
         for strat in cfg.strategies:
             if strat == "none":
                 continue
-            tr = series(results, cfg, n, kind, strat, "max_trace_P").mean(axis=1)
-            err = series(results, cfg, n, kind, strat, "max_error").mean(axis=1)
+            tr = series(results, cfg, n, kind, strat, "max_trace_P")
+            err = series(results, cfg, n, kind, strat, "max_error")
             cov = series(results, cfg, n, kind, strat, "coverage").mean(axis=1)
             logs = {}
             for key, metric in (("log_trace_P", "max_trace_P"), ("log_error", "gmean_error"),
@@ -132,9 +140,9 @@ def improvement_table(results: dict, cfg: StudyConfig, kind: str = "random") -> 
             logs["coverage_positive"] = bool((ser["coverage"] > 0).any()
                                              or (series(results, cfg, n, kind, strat, "coverage") > 0).any())
             rows.append({"n": n, "kind": kind, "strategy": strat,
-                         "trace_P": _mean_ci(base_tr / tr), "error": _mean_ci(base_err / err),
+                         "trace_P": ratio_improvement(base_tr, tr), "error": ratio_improvement(base_err, err),
                          "coverage": _mean_ci(_coverage_ratio(cov, base_cov)),
-                         "mean_max_trace_P": float(tr.mean()), **logs})
+                         "mean_max_trace_P": float(tr.mean(axis=1).mean()), **logs})
     return rows
 
 

@@ -9,8 +9,9 @@ paper's setting (Section VI). A wrong value raises :class:`ConfigError` naming t
     strategy = "tccg"
 
 Presets ``paper-n5``, ``paper-n6`` (the default, ``paper``) and ``paper-n7`` are the paper's
-settings for those team sizes; ``unsensed`` is paper-n6 with a short sensing radius and the team
-held on its line, so the target goes unsensed for long stretches (issue 19). Values the paper
+settings for those team sizes (``paper-n10`` and ``paper-n20``: the same for larger teams, for
+the topology grid); ``unsensed`` is paper-n6 with a short sensing radius and the team held on
+its line, so the target goes unsensed for long stretches (issue 19). Values the paper
 does not give (dt, the target input, Q, R, the deterioration size, T and f) are chosen here and
 documented in the README. ``journal-n5``, ``journal-n6`` and ``journal-n7`` are the protocol of
 the authors' journal version (issue 16, :func:`_journal`).
@@ -231,6 +232,8 @@ PRESETS = {
     "paper-n5": lambda: _paper(5),
     "paper-n6": lambda: _paper(6),
     "paper-n7": lambda: _paper(7),
+    "paper-n10": lambda: _paper(10),
+    "paper-n20": lambda: _paper(20),
     "paper": lambda: _paper(6),
     "unsensed": _unsensed,
     "journal-n5": lambda: _journal(5),

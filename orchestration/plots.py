@@ -180,11 +180,14 @@ def grid_figure(path: Path, panels: list[dict], sizes, Ls, title: str) -> Path:
     Each ``panels`` entry has a ``title`` and (len(Ls), len(sizes)) arrays ``log_<metric>`` (the
     colour: Table II's mean log ratio, 0 white, blue better, red worse, one symmetric scale per row)
     and ``<metric>`` (the ratio of run means), both written in the cell; nan: not run (grey)."""
-    rows = (("trace_P", "max Tr(P)"), ("error", "max error"))
+    # the error's two units are the study's: the ratio of run means of the max error, the log
+    # ratio of the per-robot mean of ln error (the authors'), so the two may differ in sign
+    rows = (("trace_P", "max Tr(P)", "max Tr(P)"), ("error", "error (×: max error,\nlog: robots' mean ln error)",
+                                                     "error"))
     fig, axes = plt.subplots(len(rows), len(panels), figsize=(2.7 * len(panels) + 1.2, 2.9 * len(rows) + 0.9),
                              squeeze=False)
     cmap = plt.get_cmap("RdBu").with_extremes(bad="0.85")
-    for r, (key, label) in enumerate(rows):
+    for r, (key, label, short) in enumerate(rows):
         logs = np.array([p[f"log_{key}"] for p in panels])
         vmax = max(0.02, float(np.nanmax(np.abs(logs))) if np.isfinite(logs).any() else 0.02)
         for c, panel in enumerate(panels):
@@ -208,9 +211,10 @@ def grid_figure(path: Path, panels: list[dict], sizes, Ls, title: str) -> Path:
             if r == 0:
                 ax.set_title(panel["title"], fontsize=9)
         fig.colorbar(im, ax=list(axes[r]), fraction=0.025, pad=0.01,
-                     label=f"log improvement ({label})")
-    fig.suptitle(title + "\ncell: ratio of run means (×) and Table II's mean log ratio; colour: the log ratio "
-                 "(blue: better than none)", fontsize=9)
+                     label=f"log improvement ({short})")
+    fig.suptitle(title + "\ncell: ratio of run means over the whole run (×) and Table II's mean log ratio over "
+                 "the event windows (from the first event on); colour: the log ratio (blue: better than none)",
+                 fontsize=9)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path

@@ -48,7 +48,7 @@ from orchestration.study_tables import log_improvement, ratio_improvement
 PANELS = (("greedy", False), ("greedy", True), ("tccg", False), ("tccg", True), ("complete", False))
 PANEL_TITLE = {("greedy", False): "greedy, no synthesis", ("greedy", True): "greedy + synthesis",
                ("tccg", False): "TCCG, no synthesis", ("tccg", True): "TCCG + synthesis",
-               ("complete", False): "complete graph (bound)"}
+               ("complete", False): "complete graph, none (bound)"}
 #: per metric: (key of the ratio, key of the log unit, the job metric of each)
 METRICS = {"trace_P": ("max_trace_P", "max_trace_P"), "error": ("max_error", "gmean_error")}
 
@@ -153,9 +153,10 @@ def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float) ->
         panels = [{"title": PANEL_TITLE[p],
                    **{k: heatmap(cells, cfg, fusion, p, k) for k in ("trace_P", "log_trace_P", "error", "log_error")}}
                   for p in PANELS]
+        rule = "`hybrid` (measurement_scale n)" if fusion == "hybrid" else f"`{fusion}`"
         figures.append(plots.grid_figure(out / f"grid_{fusion}.png", panels, cfg.sizes, cfg.Ls,
                                          f"Improvement over no reconfiguration on the line graph, fusion rule "
-                                         f"`{fusion}`\n{caption}"))
+                                         f"{rule}\n{caption}"))
     f = lambda mc: f"{mc[0]:.3f} ± {mc[1]:.3f}"  # noqa: E731
     lines = ["# Where topology matters: the grid (issue 16, item 5)", "",
              f"Team sizes {list(cfg.sizes)}, L in {list(cfg.Ls)}, fusion rules {list(cfg.fusions)}, formation "

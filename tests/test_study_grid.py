@@ -92,9 +92,9 @@ def test_the_heat_map_numbers_are_the_study_metrics():
 
 def test_a_tiny_grid_runs_end_to_end(tmp_path):
     out = tmp_path / "grid"
-    assert study_grid.main(["--smoke", "--T", "40", "--every", "15", "--out", str(out), "--workers", "1",
+    assert study_grid.main(["--smoke", "--T", "24", "--every", "8", "--out", str(out), "--workers", "1",
                             "--quiet"]) == 0
-    cfg = GridConfig(sizes=(5,), Ls=(1, 3), sequences=1, T=40, every=15)
+    cfg = GridConfig(sizes=(5,), Ls=(1, 3), sequences=1, T=24, every=8)
     assert len(list((out / "runs").glob("*.sqlite"))) == len(study_grid.grid_jobs(cfg)) == 2 * 2 * 6
     report = (out / "report.md").read_text()
     for fusion in ("paper", "hybrid"):
@@ -114,3 +114,11 @@ def test_a_tiny_grid_runs_end_to_end(tmp_path):
     assert on.name != base.name
     got = study_runs.run_job(cfg, on, out)
     assert got["max_trace_P"] == results[base.name]["max_trace_P"] and got["coverage"] == results[base.name]["coverage"]
+
+
+@pytest.mark.parametrize("args, field", [(["--sizes", "5", "8"], "--sizes"), (["--L", "0"], "--L")])
+def test_a_bad_grid_option_is_refused_naming_it(tmp_path, capsys, args, field):
+    with pytest.raises(SystemExit) as exc:
+        study_grid.main(["--out", str(tmp_path / "g"), "--quiet"] + args)
+    assert exc.value.code == 2 and field in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()  # nothing ran

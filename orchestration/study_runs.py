@@ -79,6 +79,12 @@ class Job:
             del d["variant"]
         return json.dumps(d)
 
+    def scenario_overrides(self) -> dict:
+        """Scenario sections this job sets on top of :func:`job_scenario`'s: its ablation
+        variant's (:data:`VARIANTS`), or a subclass's extra factors
+        (:class:`orchestration.study_grid.GridJob`); none for the study's own jobs."""
+        return VARIANTS[self.variant] if self.variant else {}
+
 
 def jobs(cfg: StudyConfig) -> list[Job]:
     return [Job(n, kind, seq, strat, fusion, cfg.model, cfg.preset)
@@ -100,7 +106,7 @@ def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
         overrides["sensing"] = {"noise_free": True}
     if job.model != "paper":
         overrides["target"] = {"model": job.model}
-    for section, fields in (VARIANTS[job.variant] if job.variant else {}).items():
+    for section, fields in job.scenario_overrides().items():
         overrides[section] = {**overrides.get(section, {}), **fields}
     return config.load(f"{job.preset}-n{job.n}", overrides)
 

@@ -67,7 +67,7 @@ def scenario(c: dict, burst: float) -> config.Scenario:
 
 def cells(args) -> list[dict]:
     out = []
-    for rule, strategy, seed in itertools.product(args.rules, args.strategies, args.seeds):
+    for seed, rule, strategy in itertools.product(args.seeds, args.rules, args.strategies):  # seed by seed
         out.append(dict(rule=rule, strategy=strategy, seed=seed, mode="lockstep", delay=0.0, loss=0.0,
                         model="none"))
         for delay, loss in itertools.product(args.delays, args.losses):
@@ -118,6 +118,9 @@ def metrics(run_dir: Path) -> dict:
     if rounds:
         out["L_eff"] = float(np.mean([r["l_eff"] for r in rounds]))
         out["late"] = float(sum(r["late"] for r in rounds) / max(expected.sum(), 1))
+        out["replaced"] = float(sum(r["replaced"] for r in rounds) / max(expected.sum(), 1))
+        out["complete"] = float(np.mean([r["l_eff"] == L for r in rounds]))
+        out["overran"] = int(sum(bool(r["overran"]) for r in rounds))
     return out
 
 

@@ -44,6 +44,8 @@ def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = 
             times = sorted(r["epoch_time"] for r in db.rounds())
         finally:
             db.conn.close()
+    if not times:
+        raise RuntimeError(f"n = {n}: the run recorded no rounds (no robot's heartbeat reached the recorder)")
     return {"n": n, "T": T, "complete": s.complete_share, "l_eff": s.l_eff, "late": s.late_share,
             "replaced": s.replaced_share, "overran": s.overran, "robot_epochs": s.robot_epochs,
             "median_ms": 1e3 * times[len(times) // 2],
@@ -61,10 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto")
     ap.add_argument("--budget", type=float, default=0.8, help="run.consensus_budget")
     args = ap.parse_args(argv)
+    run = config.load(overrides={"run": {"rate_hz": args.rate_hz, "consensus_budget": args.budget}}).run
     print(f"L = {args.L}, {args.rate_hz:g} Hz, consensus_budget {args.budget:g} "
-          f"(slots of {1e3 * args.budget / args.rate_hz / (args.L + 1):.1f} ms)")
+          f"(slots of {1e3 * run.slot(args.L):.1f} ms)")
     print(f"| n | robot-epochs with every round complete (L_eff = {args.L}) | L_eff distribution | values used late "
-          "| values replaced | epochs into the next / cut short | epoch duration median / p99 (ms) "
+          "| values replaced | epochs into the next or cut short / cut short | epoch duration median / p99 (ms) "
           "| team / centralized | load (1 min) before / after |")
     print("|---|---|---|---|---|---|---|---|---|")
     for n in args.n:

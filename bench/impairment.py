@@ -19,11 +19,14 @@ only reads what is there and writes ``impairment.json`` and the figures
 ``impairment_<rule>.png`` (team max Tr(P) / centralized, max error and the effective rounds
 L_eff against delay; one curve per loss level and strategy, Bernoulli solid, bursty dashed).
 
-Metrics per run, from its database: ``ratio`` the team's max Tr(P) over the centralized
-filter's Tr(P), averaged over the epochs after the first 5; ``max_error`` the worst position error
-over trackers and epochs; ``L_eff`` the mean over robot-epochs of the rounds a robot completed
-with every neighbour's value of that round (the ``rounds`` table); ``replaced`` the share of
-neighbour values replaced by the robot's own, ``late`` those used in a later round than their own.
+Metrics per run, from its database, from epoch 5 on: ``ratio`` the team's max Tr(P) over the
+centralized filter's Tr(P), averaged over the epochs; ``max_error`` the worst position error over
+trackers and epochs; and as the run summary counts them (``orchestration.summary.realtime_rounds``,
+every neighbour value of every round run): ``L_eff`` the mean over robot-epochs of the rounds
+combined with every neighbour's value of that round, ``complete`` the share of robot-epochs with
+L_eff = L, ``late`` the share of values used in a later round than their own, ``replaced`` the
+share for which the robot's own value stood in, ``overran`` the robot-epochs that ended after the
+next was due or were cut short.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common.scenario import config  # noqa: E402
-from orchestration.rundb import loads, open_existing  # noqa: E402
+from orchestration.rundb import open_existing  # noqa: E402
+from orchestration.summary import realtime_rounds  # noqa: E402
 
 STRATEGIES = ("none", "greedy", "tccg")
 RULES = ("paper", "hybrid")
@@ -99,40 +103,25 @@ def run_cell(c: dict, out: Path, burst: float) -> float:
 
 
 def metrics(run_dir: Path) -> dict:
+    """The cell's metrics from epoch WARMUP on; the rounds' shares as the run summary counts them
+    (:func:`orchestration.summary.realtime_rounds`: every neighbour value of every round run)."""
     db = open_existing(run_dir / "run.sqlite")
     try:
         trace = db.per_epoch("trace_P")  # (epochs, robots)
         central = db.centralized_column("trace_P")
         err = db.per_epoch("err")
-        missing = db.per_epoch("missing")
-        plan_deg = _degrees(db)
-        # slotted realtime rounds (issue 18 item 1): L_eff per robot-epoch in the ``rounds`` table
-        rounds = [r for r in db.rounds() if r["k"] >= WARMUP]
+        rounds = realtime_rounds(db, k_min=WARMUP)  # {} for a lockstep run
     finally:
         db.close()
     k = slice(WARMUP, None)
-    expected = plan_deg[k] * L
-    out = {"ratio": float(np.mean(trace[k].max(axis=1) / central[k])),
-           "max_error": float(np.nanmax(err[k])),
-           "replaced": float(missing[k].sum() / max(expected.sum(), 1))}
+    out = {"ratio": float(np.mean(trace[k].max(axis=1) / central[k])), "max_error": float(np.nanmax(err[k])),
+           "replaced": 0.0}
     if rounds:
-        out["L_eff"] = float(np.mean([r["l_eff"] for r in rounds]))
-        out["late"] = float(sum(r["late"] for r in rounds) / max(expected.sum(), 1))
-        out["replaced"] = float(sum(r["replaced"] for r in rounds) / max(expected.sum(), 1))
-        out["complete"] = float(np.mean([r["l_eff"] == L for r in rounds]))
-        out["overran"] = int(sum(bool(r["overran"]) for r in rounds))
+        dist = rounds["l_eff"]
+        out.update(L_eff=sum(l * c for l, c in dist.items()) / max(sum(dist.values()), 1),
+                   late=rounds["late_share"], replaced=rounds["replaced_share"],
+                   complete=rounds["complete_share"], overran=rounds["overran"])
     return out
-
-
-def _degrees(db) -> np.ndarray:
-    """(epochs, robots): each robot's neighbour count under the plan it used at each epoch."""
-    plans = {p["ver"]: np.asarray(loads(p["weights"])) for p in db.plans()}
-    vers = db.per_epoch("plan_ver").astype(int)
-    deg = np.zeros(vers.shape)
-    for (e, i), v in np.ndenumerate(vers):
-        W = plans.get(v)
-        deg[e, i] = 0 if W is None else np.count_nonzero(W[i]) - (W[i, i] != 0)
-    return deg
 
 
 def report(args, out: Path) -> dict:
@@ -199,6 +188,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--burst", type=float, default=4.0, help="bursty loss: mean burst length, messages")
     ap.add_argument("--report", action="store_true", help="only read the runs there and write the figures")
     args = ap.parse_args(argv)
+    if not all(0 <= x < 1 for x in args.losses):
+        ap.error(f"--losses: each must be in [0, 1); got {args.losses}")
+    if args.burst < 1 or any(x * (1 / args.burst) / (1 - x) > 1 for x in args.losses):
+        ap.error(f"--burst: a mean burst of {args.burst} messages cannot give a loss of {max(args.losses)} "
+                 "(Gilbert-Elliott p = loss r / (1 - loss) must be at most 1, r = 1 / burst <= 1)")
+    if any(d < 0 for d in args.delays):
+        ap.error(f"--delays: each must be >= 0 ms; got {args.delays}")
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.report:
         todo = cells(args)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sqlite3
 import sys
 import time
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import TrackingError
+from common.errors import ConfigError, StorageError, TrackingError
 from common.scenario.config import Scenario
 from common.transport.base import InMemoryBus, NodeHost, Outgoing
 from common.wire.keys import Keys
@@ -181,8 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         rep = replay(args.db, args.out)
-    except (TrackingError, FileNotFoundError) as exc:
-        print(f"replay: {exc}", file=sys.stderr)
+    except (TrackingError, StorageError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
+        # not a run database, one without its scenario, a stored scenario that no longer loads, ...
+        print(f"replay: {args.db}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
     recorded = open_existing(args.db)
     try:

@@ -188,8 +188,11 @@ class RecorderNode:
         """Realtime: the epoch's rounds and the fate of every neighbour value (``rounds``, ``fates``)."""
         try:
             fates = parse_fates(hb.fates)
-            if hb.rounds < 0 or any(len(f) != self.scenario.team.L for f in fates.values()):
+            L, n = self.scenario.team.L, self.scenario.team.n
+            if not 0 <= hb.rounds <= L or any(len(f) != L for f in fates.values()):
                 raise ValueError(f"{hb.rounds} rounds, fates of lengths {sorted({len(f) for f in fates.values()})}")
+            if any(j == hb.robot or j >= n for j in fates):
+                raise ValueError(f"fates of senders {sorted(fates)} for robot {hb.robot} of {n}")
         except ValueError as exc:  # a heartbeat from a lockstep robot, or garbage: no rows
             self.stats["bad_fates"] = self.stats.get("bad_fates", 0) + 1
             if self.stats["bad_fates"] == 1:  # once: a flood of them must not flood the log

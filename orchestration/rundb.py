@@ -42,9 +42,10 @@ CREATE TABLE IF NOT EXISTS deaths (
     restarted_pid INTEGER, rejoin_plan_time REAL, rejoin_active_time REAL, PRIMARY KEY (node, pid));
 """
 #: realtime runs only (issue 18; a lockstep run's database has neither table): per robot and
-#: epoch, the rounds combined, L_eff (rounds with every neighbour's value), the values replaced
-#: and the late ones among them, whether the epoch ended after the next one was due, and its
-#: duration from the epoch's stamp; per link and epoch, the fate of the sender's value in every
+#: epoch, the rounds combined, L_eff (rounds with every neighbour's value), the values replaced by
+#: the own value and (a separate count) the values used late, ``overran``: whether the epoch ended
+#: after the next one was due or was cut short by it (fewer rounds than L), and its duration from
+#: the epoch's stamp; per link and epoch, the fate of the sender's value in every
 #: round, comma-separated (robot_agent.rounds: the round whose value was combined, l itself when it
 #: was delivered in its round, an earlier one when used late; R replaced by the own value; - not run)
 REALTIME_SCHEMA = """

@@ -36,7 +36,7 @@ class RunSummary:
 
     #: realtime runs only (None otherwise; left out of as_dict): the distribution of L_eff over
     #: robot-epochs {L_eff: count}, the share of consensus values replaced, the robot-epochs that
-    #: ran into the next epoch, and the robot-epochs recorded
+    #: ran into the next epoch or were cut short by it, and the robot-epochs recorded
     l_eff: dict | None = None
     replaced_share: float | None = None
     overran: int | None = None
@@ -82,7 +82,7 @@ class RunSummary:
                          f"(every round complete: {100 * self.complete_share:.2f} %); "
                          f"values replaced: {100 * self.replaced_share:.2f} %, used late: "
                          f"{100 * self.late_share:.2f} %; "
-                         f"epochs that ran into the next: {self.overran} of {self.robot_epochs}")
+                         f"epochs that ran into the next or were cut short: {self.overran} of {self.robot_epochs}")
         return "\n".join(lines)
 
 
@@ -120,20 +120,23 @@ def summarize(db: RunDatabase) -> RunSummary:
     )
 
 
-def realtime_rounds(db: RunDatabase) -> dict:
-    """A realtime run's rounds (``rounds`` and ``fates`` tables): the L_eff distribution, the
-    replaced share of every neighbour value of every round run, the overruns; {} for another run."""
+def realtime_rounds(db: RunDatabase, k_min: int = 0) -> dict:
+    """A realtime run's rounds (``rounds`` and ``fates`` tables) from epoch ``k_min`` on: the L_eff
+    distribution, the replaced and late shares of every neighbour value of every round run, the
+    overruns; {} for another run."""
     if not db.has_table("rounds"):
         return {}
     dist: dict[int, int] = {}
-    for l_eff, count in db.conn.execute("SELECT l_eff, COUNT(*) FROM rounds GROUP BY l_eff"):
+    for l_eff, count in db.conn.execute("SELECT l_eff, COUNT(*) FROM rounds WHERE k >= ? GROUP BY l_eff", (k_min,)):
         dist[int(l_eff)] = int(count)
     counts = {"delivered": 0, "late": 0, "replaced": 0}
-    for per_link in db.fates().values():
-        for name, c in fate_counts(per_link).items():
-            counts[name] += c
+    for (k, _), per_link in db.fates().items():
+        if k >= k_min:
+            for name, c in fate_counts(per_link).items():
+                counts[name] += c
     run = sum(counts.values())
-    overran, total = db.conn.execute("SELECT COALESCE(SUM(overran), 0), COUNT(*) FROM rounds").fetchone()
+    overran, total = db.conn.execute("SELECT COALESCE(SUM(overran), 0), COUNT(*) FROM rounds WHERE k >= ?",
+                                     (k_min,)).fetchone()
     L = int(json.loads(db.meta()["scenario"])["team"]["L"])
     return {"l_eff": dist, "replaced_share": counts["replaced"] / run if run else 0.0,
             "late_share": counts["late"] / run if run else 0.0, "overran": int(overran),

@@ -58,7 +58,8 @@ _REJOIN_PATIENCE = 5
 #: the plan query (RobotNode.queries): seconds it waits for the answer as it starts, seconds
 #: between the questions of a rejoining robot without a plan, and seconds each of those waits
 PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
-#: realtime: an epoch stamp this many seconds away from the robot's clock is another host's clock
+#: realtime: an epoch stamp this many seconds before the robot's clock (or any later than its
+#: clock by more than a slot) is another host's clock
 UNSYNCED_CLOCK = 10.0
 
 
@@ -68,7 +69,8 @@ class RobotNode:
     ``verifier``: Plan -> whether the base station signed it (common.wire.signing).
     ``replay`` (:mod:`orchestration.fates`): ``{k: (plan_ver, rounds, fates)}`` recorded for this
     robot in a realtime run; a lockstep robot then adopts plan ``plan_ver`` at k and combines, in
-    its first ``rounds`` rounds, exactly the neighbour values whose fate was delivered."""
+    its first ``rounds`` rounds, exactly the neighbour values the recorded run combined, each in
+    the round it was used in (its own, or a later one for a value used late)."""
 
     def __init__(self, robot_id: int, scenario: Scenario, keys: Keys | None = None, rejoin: bool = False,
                  verifier=None, replay: dict | None = None):
@@ -258,8 +260,9 @@ class RobotNode:
             raise TrackingError(f"replay: robot {self.id} at epoch {k} holds plan {plan.ver} with neighbours {near}; "
                                 f"the record has plan {ver} and neighbours {sorted(script[1])}")
         stamp = meas.stamp
-        if not self.lockstep and abs(now - stamp) > UNSYNCED_CLOCK:
-            # the target's clock is not this robot's (another host): slot from the arrival instead
+        if not self.lockstep and (now - stamp > UNSYNCED_CLOCK or stamp > now + self.rounds.slot):
+            # the target's clock is not this robot's (another host: on one host a stamp, the time the
+            # epoch was due, is never later than its arrival): slot from the arrival instead
             self.stats["unsynced_clock"] += 1
             stamp = now
         self.rounds.begin(k, plan.ver, near, terms, links, start.value, stamp, script)

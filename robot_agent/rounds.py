@@ -57,6 +57,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from common.errors import TrackingError
 from common.maths.rules import FusionRule
 from common.transport.base import Outgoing, Presence
 from common.wire.messages import Consensus
@@ -77,16 +78,22 @@ def format_fates(fates: dict[int, list[int]]) -> str:
 
 def parse_fates(text: str) -> dict[int, list[int]]:
     """The inverse of :func:`format_fates`; ValueError for text that is not one (a token that is
-    not R, -, or the number of this or an earlier round)."""
+    not R, -, or the number of this or an earlier round; rounds used that do not increase, which
+    would count a value twice; a neighbour listed twice)."""
     out: dict[int, list[int]] = {}
     for part in text.split(";") if text else []:
         j, sep, tokens = part.partition(":")
         if not sep or not j.isdigit():
             raise ValueError(f"not a fate list: {part[:40]!r}")
         f = [REPLACED if t == "R" else NOT_RUN if t == "-" else int(t) if t.isdigit() else None
-             for t in tokens.split(",")]
+             for t in (tokens.split(",") if tokens else [])]  # "" is the empty list (L = 0)
         if any(t is None or t > l for l, t in enumerate(f)):  # noqa: E741
             raise ValueError(f"not a fate list: {part[:40]!r}")
+        used = [t for t in f if t >= 0]
+        if any(b <= a for a, b in zip(used, used[1:])):  # a value used twice, or an older one after a newer
+            raise ValueError(f"not a fate list (the rounds used must increase): {part[:40]!r}")
+        if int(j) in out:
+            raise ValueError(f"not a fate list (neighbour {j} twice): {text[:40]!r}")
         out[int(j)] = f
     return out
 
@@ -313,7 +320,11 @@ class Rounds:
         for j in self.neigh:
             t = self.script[j][self.l]
             if t >= 0:
-                values[j] = (got[j] if t == self.l else self._history[(j, t)]).value
+                msg = got.get(j) if t == self.l else self._history.get((j, t))
+                if msg is None:  # the replay ran a round without the value the record says it combined
+                    raise TrackingError(f"replay: robot {self.id}, epoch {self.k}, round {self.l}: the recorded "
+                                        f"fate uses robot {j}'s round-{t} value, which this replay does not hold")
+                values[j] = msg.value
             self.fates[j][self.l] = t if t >= 0 else REPLACED
         self._step(values)
 

@@ -76,3 +76,22 @@ def test_cli_reports_a_bad_configuration(capsys):
 
     assert run_cluster.main(["--in-memory", "--n", "1", "--quiet"]) == 2
     assert "team.n" in capsys.readouterr().err
+
+
+def test_every_strategy_the_scenario_accepts_is_one_the_base_station_makes_and_the_flag_offers():
+    """One list of strategy names (common.scenario.sections.STRATEGIES) for the scenario's check, the
+    --strategy flag and the base station's registry."""
+    import argparse
+
+    from base_station import strategies
+    from common.scenario.flags import add_scenario_args
+    from common.scenario.sections import STRATEGIES
+
+    assert set(strategies._REGISTRY) | {"none"} == set(STRATEGIES)
+    p = argparse.ArgumentParser()
+    add_scenario_args(p)
+    for name in STRATEGIES:
+        assert p.parse_args(["--strategy", name]).strategy == name
+        assert config.load("paper-n5", {"reconfig": {"strategy": name}}).reconfig.strategy == name
+    with pytest.raises(ConfigError, match="reconfig.strategy"):
+        config.load("paper-n5", {"reconfig": {"strategy": "best"}})

@@ -59,7 +59,8 @@ def test_deadline_uses_own_value_for_a_missing_neighbour():
     node.on_message(KEYS.measurement(1), measurement(0, 1), 0.0)
     om0 = node.information()[0].copy()
     node.on_message(KEYS.link(0, 1), Consensus.of_arrays(0, 0, 0, 0, 1, 2 * np.eye(4), np.ones(4)), 0.01)
-    # the deadline is the end of round 0's slot: stamp 0 + run.consensus_budget (0.8) / rate_hz (10) / L (1)
+    # the deadline is the end of round 0's slot: stamp 0 + (0 + 2) slots of consensus_budget (0.8) / rate_hz (10)
+    # / (L + 1) = 0.04 s each, with L = 1
     assert node.on_tick(0.0799) == []  # before the deadline nothing happens
     out = node.on_tick(0.0801)
     hb = [m for _, m in out if isinstance(m, Heartbeat)][0]

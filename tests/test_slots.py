@@ -4,6 +4,8 @@ what is asserted holds on a loaded machine; the Zenoh runs are in tests/test_slo
 
 from __future__ import annotations
 
+import sqlite3
+
 import numpy as np
 import pytest
 
@@ -58,6 +60,19 @@ def test_every_robot_slots_the_rounds_from_the_epochs_stamp_not_from_when_its_me
     assert ends[0][-1] == pytest.approx(1.0 + 0.08) and ends[0][-1] < 1.0 + 0.1  # before the next epoch
 
 
+def test_a_stamp_from_another_clock_is_counted_and_the_rounds_slot_from_the_arrival():
+    """On one host a stamp (when the epoch was due) is never later than its arrival, nor far
+    behind it: a stamp a slot or more ahead, or 10 s behind, is another host's clock."""
+    s = realtime(n=5, T=5)
+    slot = 0.8 * 0.1 / (L + 1)
+    for stamp, arrival, unsynced in ((5.0, 5.0 + 0.5 * slot, 0), (5.0, 5.0 - 0.5 * slot, 0),
+                                     (5.0, 5.0 - 1.5 * slot, 1), (5.0, 5.0 + 11.0, 1), (5.0, 5.0 + 3.0, 0)):
+        node = RobotNode(1, s)
+        node.on_message(KEYS.measurement(1), Measurement(0, 1, None, np.eye(4), -1, stamp), arrival)
+        assert node.stats["unsynced_clock"] == unsynced, (stamp, arrival)
+        assert node.rounds.round_end(0) == pytest.approx((arrival if unsynced else stamp) + 2 * slot)
+
+
 def test_a_robot_that_wakes_up_after_its_slots_closes_the_rounds_in_order_instead_of_cutting_the_epoch():
     s = realtime(n=5, T=5)
     node = RobotNode(1, s)
@@ -76,11 +91,12 @@ def test_a_robot_that_wakes_up_after_its_slots_closes_the_rounds_in_order_instea
 
 
 def test_fates_format_round_trips_and_rejects_what_is_not_one():
-    fates = {0: [0, 0, REPLACED, 3, NOT_RUN], 2: [0, 1, 2, REPLACED, NOT_RUN]}
+    fates = {0: [0, REPLACED, 1, 3, NOT_RUN], 2: [0, 1, 2, REPLACED, NOT_RUN]}
     text = format_fates(fates)
-    assert text == "0:0,0,R,3,-;2:0,1,2,R,-"
+    assert text == "0:0,R,1,3,-;2:0,1,2,R,-"
     assert parse_fates(text) == fates and effective_rounds(fates, 4) == 1
-    for bad in ("0:1", "0:0,2,1,3", "x:0", "0:0;", "0:0,Q"):  # a round before its value was sent, junk
+    # a round before its value was sent, a value used twice or after a newer one, junk, a neighbour twice
+    for bad in ("0:1", "0:0,2,1,3", "0:0,0", "0:0,1,1", "x:0", "0:0;", "0:0,Q", "0:0;0:0"):
         with pytest.raises(ValueError):
             parse_fates(bad)
     hb = Heartbeat(0, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 0, True, 0, 4, text, 0.08)
@@ -201,8 +217,9 @@ def test_replay_of_a_simulated_realtime_run_gives_its_estimates(tmp_path, capsys
     assert "40 epochs of 5 robots" in capsys.readouterr().out
     # one changed fate (a value used in its round instead of replaced) changes the replay
     conn = open_existing(path).conn
-    k, i, j, f = conn.execute("SELECT k, receiver, sender, fates FROM fates WHERE fates LIKE 'R,%' "
-                              "ORDER BY k LIMIT 1").fetchone()
+    # (round 0 replaced, and round 0's value not used later: the fates stay a valid list)
+    k, i, j, f = next(row for row in conn.execute("SELECT k, receiver, sender, fates FROM fates WHERE fates LIKE 'R,%' "
+                                                  "ORDER BY k") if "0" not in row[3].split(","))
     conn.execute("UPDATE fates SET fates = ? WHERE k = ? AND receiver = ? AND sender = ?", ("0" + f[1:], k, i, j))
     conn.commit()
     conn.close()
@@ -244,9 +261,25 @@ def test_the_recorder_drops_fates_that_do_not_fit_and_counts_them():
     s = realtime(n=5, T=3)
     rec = RecorderNode(s, RunDatabase())
     good = ",".join(str(l) for l in range(L))  # noqa: E741
-    for text, rounds in ((f"0:{good}", L), ("0:0,1", L), (f"0:{good}", -1), ("7:0;", L)):
+    same = ",".join("0" for _ in range(L))  # round 0's value used in every round: counted L times
+    bad = (("0:0,1", L), (f"0:{good}", -1), ("7:0;", L), (f"0:{good}", L + 1), ("", 2 ** 60), (f"1:{good}", L),
+           (f"9:{good}", L), (f"0:{same}", L), (f"0:{good};0:{good}", L))
+    for text, rounds in ((f"0:{good}", L), *bad):
         rec._write_rounds(Heartbeat(0, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 0, True, 0,
                                     rounds, text, 0.05))
-    assert rec.stats["bad_fates"] == 3
+    assert rec.stats["bad_fates"] == len(bad)
     assert rec.db.fates() == {(0, 1): {0: list(range(L))}}
     assert rec.db.rounds()[0]["l_eff"] == L and rec.db.rounds()[0]["overran"] == 0
+
+
+def test_the_replay_command_line_refuses_what_is_not_a_realtime_run_in_one_line(tmp_path, capsys):
+    from orchestration import fates
+
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"not a database, " * 100)
+    empty = tmp_path / "empty.sqlite"
+    sqlite3.connect(empty).execute("CREATE TABLE x (a)").connection.commit()
+    for path in (junk, empty, tmp_path / "missing.sqlite"):
+        assert fates.main([str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("replay: ") and err.count("\n") == 1 and "Traceback" not in err

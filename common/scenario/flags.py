@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from common.scenario import config
+from common.scenario.sections import STRATEGIES
 
 
 def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
@@ -48,7 +49,7 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--n", type=int, help="team size")
     g.add_argument("--L", type=int, help="consensus rounds per epoch")
     g.add_argument("--T", type=int, help="epochs")
-    g.add_argument("--strategy", choices=["none", "greedy", "accg", "tccg"])
+    g.add_argument("--strategy", choices=STRATEGIES, help="keep: an ablation, the current plan again at each event")
     g.add_argument("--n-e", dest="n_e", type=int, help="edge budget")
     g.add_argument("--seed", type=int)
     g.add_argument("--mode", choices=["lockstep", "realtime"], help="lockstep (default) or realtime")

@@ -241,6 +241,10 @@ class Deterioration:
             _require("deterioration.events", len(self.events) > 0, "mode 'list' needs at least one event")
 
 
+#: every reconfiguration strategy (base_station.strategies makes them; ``keep``, an ablation of
+#: issue 16, sends the current plan again)
+STRATEGIES = ("none", "greedy", "accg", "tccg", "keep")
+
 @dataclass(frozen=True)
 class Reconfig:
     strategy: str = "greedy"  # none | greedy | accg | tccg | keep (an ablation: the current plan again)
@@ -253,8 +257,8 @@ class Reconfig:
     repair_budget: int = 2  # edges a repair plan may add to reconnect the team around a dead robot
 
     def validate(self) -> None:
-        _require("reconfig.strategy", self.strategy in ("none", "greedy", "accg", "tccg", "keep"),
-                 f"must be one of none, greedy, accg, tccg, keep; got {self.strategy!r}")
+        _require("reconfig.strategy", self.strategy in STRATEGIES,
+                 f"must be one of {', '.join(STRATEGIES)}; got {self.strategy!r}")
         _require("reconfig.n_e", isinstance(self.n_e, int) and self.n_e >= 1,
                  f"must be an integer >= 1, got {self.n_e!r}")
         _require("reconfig.mu", _pos(self.mu) and self.mu < 1, f"must be in (0, 1), got {self.mu!r}")

@@ -1,6 +1,6 @@
 """Wire codec: every :mod:`common.wire.messages` message to msgpack bytes and back, with validation.
 
-Wire format (schema version 4)
+Wire format (schema version 5)
 ------------------------------
 A message is one msgpack *map*::
 
@@ -57,7 +57,8 @@ from common.wire.messages import (
 #: 2: Consensus carries the hybrid fusion rule's d_omega, d_q and indicator (nil under the paper's rule)
 #: 3: Consensus is written in the compact array form (the map form is still read)
 #: 4: Plan carries its signature (common.wire.signing)
-SCHEMA_VERSION = 4
+#: 5: Measurement carries its stamp, Heartbeat its rounds, fates and epoch time (slotted realtime rounds)
+SCHEMA_VERSION = 5
 
 #: the lengths a plan's signature may have on the wire: unsigned, or Ed25519
 _SIGNATURE_SIZES = (0, 64)

@@ -182,6 +182,12 @@ class RobotNode:
         self.stats["ignored"] += 1
         return []
 
+    def wake_at(self) -> float | None:
+        """The time of the next timed action of :meth:`on_tick` (a round's deadline, a plan's wait), or None."""
+        if self.rounds.in_epoch:
+            return self.rounds.deadline if self.rounds.deadline != float("inf") else None
+        return min(self._plan_wait_until.values()) if self._plan_wait_until else None
+
     def on_tick(self, now: float) -> Outgoing:
         if self.rounds.in_epoch:
             return self.rounds.tick(now)

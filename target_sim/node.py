@@ -211,6 +211,13 @@ class TargetNode:
             out += self._advance(now)
         return out
 
+    def wake_at(self) -> float | None:
+        """The time of :meth:`on_tick`'s next timed action: realtime, the next epoch; else None
+        (lockstep, and a resume waiting for answers: the shell's own pace serves its timeouts)."""
+        if self.running and not self.lockstep and not self.resuming:
+            return self._next_epoch_at
+        return None
+
     def on_tick(self, now: float) -> Outgoing:
         if self.resuming:
             return self._resume(now)

@@ -283,3 +283,26 @@ def test_the_replay_command_line_refuses_what_is_not_a_realtime_run_in_one_line(
         assert fates.main([str(path)]) == 2
         err = capsys.readouterr().err
         assert err.startswith("replay: ") and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_the_nodes_say_when_they_must_be_woken_so_a_realtime_shell_need_not_poll_every_2_ms():
+    """NodeHost.wake_in: a robot in its rounds wakes for the round's deadline (the slot end), one
+    between epochs only on a message (at most the cap); the realtime target for its next epoch."""
+    from common.transport.base import InMemoryBus, NodeHost
+    from target_sim.node import TargetNode
+
+    s = realtime(n=5, T=5)
+    bus = InMemoryBus()
+    node = RobotNode(1, s)
+    host = NodeHost(node, bus.transport("robot"))
+    assert host.wake_in(0.02) == 0.02  # nothing timed yet
+    bus.now = 1.0
+    node.on_message(KEYS.measurement(1), Measurement(0, 1, None, np.eye(4), -1, 1.0), 1.0)
+    assert node.rounds.in_epoch
+    assert host.wake_in(0.02) == pytest.approx(node.rounds.deadline - 1.0) and host.wake_in(0.001) == 0.001
+    bus.now = node.rounds.deadline + 1.0
+    assert host.wake_in(0.02) == 0.0  # overdue: at once
+    target = TargetNode(s)
+    assert target.wake_at() is None  # not running
+    target.on_message(target.keys.control, Control("go"), 2.0)
+    assert target.wake_at() == pytest.approx(2.0 + s.run.period)

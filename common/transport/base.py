@@ -119,6 +119,14 @@ class NodeHost:
         if hasattr(self.node, "on_start"):
             self._publish_all(self.node.on_start(self.transport.now()))  # type: ignore[attr-defined]
 
+    def wake_in(self, cap: float) -> float | None:
+        """Seconds until the node's next timed action (``node.wake_at()``, an absolute time, None
+        for none), at most ``cap``; None for a node that does not say (then poll at a fixed pace)."""
+        if not hasattr(self.node, "wake_at"):
+            return None
+        at = self.node.wake_at()  # type: ignore[attr-defined]
+        return cap if at is None else min(cap, max(0.0, at - self.transport.now()))
+
     def tick(self) -> None:
         self._publish_all(self.node.on_tick(self.transport.now()))
         self.ask()

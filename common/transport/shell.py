@@ -146,9 +146,13 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id))
         faults = LinkFaults(transport, keys, node_id) if link_faults else None
         host.start()
-        timeout = 0.002 if scenario.run.mode == "realtime" else 0.05
+        realtime = scenario.run.mode == "realtime"
         code = EXIT_OK
         while not stop.is_set():
+            # realtime: wake for the node's next deadline (a slot end, the next epoch), or within
+            # 20 ms for the shell's own checks; a node that does not say is polled every 2 ms
+            wake = host.wake_in(0.02) if realtime else None
+            timeout = 0.05 if not realtime else 0.002 if wake is None else wake
             transport.poll(timeout, stay=True)  # hot messages do not return here one by one
             host.tick()
             if faults is not None:

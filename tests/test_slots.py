@@ -13,7 +13,7 @@ from common.errors import ConfigError, TrackingError
 from common.scenario import config
 from common.wire import codec
 from common.wire.keys import Keys
-from common.wire.messages import Heartbeat, Measurement
+from common.wire.messages import Control, Heartbeat, Measurement
 from orchestration import fates
 from orchestration.engine import run_in_memory
 from orchestration.fates import largest_difference, replay
@@ -294,13 +294,13 @@ def test_the_nodes_say_when_they_must_be_woken_so_a_realtime_shell_need_not_poll
     s = realtime(n=5, T=5)
     bus = InMemoryBus()
     node = RobotNode(1, s)
-    host = NodeHost(node, bus.transport("robot"))
+    host = NodeHost(node, bus.endpoint())
     assert host.wake_in(0.02) == 0.02  # nothing timed yet
-    bus.now = 1.0
+    bus.clock = 1.0
     node.on_message(KEYS.measurement(1), Measurement(0, 1, None, np.eye(4), -1, 1.0), 1.0)
     assert node.rounds.in_epoch
     assert host.wake_in(0.02) == pytest.approx(node.rounds.deadline - 1.0) and host.wake_in(0.001) == 0.001
-    bus.now = node.rounds.deadline + 1.0
+    bus.clock = node.rounds.deadline + 1.0
     assert host.wake_in(0.02) == 0.0  # overdue: at once
     target = TargetNode(s)
     assert target.wake_at() is None  # not running

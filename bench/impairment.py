@@ -136,44 +136,51 @@ def report(args, out: Path) -> dict:
 
 
 def figures(rows: list[dict], args, out: Path) -> None:
+    """Per fusion rule: rows the loss model (loss 0 in both), columns the three metrics against
+    delay; colour the strategy, line style the loss level; dotted: the strategy in lockstep."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     keys = [("ratio", "team max Tr(P) / centralized"), ("max_error", "max position error (m)"),
-            ("L_eff", "effective rounds L_eff")]
+            ("L_eff", f"effective rounds L_eff (of {L})")]
     colours = {"none": "tab:grey", "greedy": "tab:blue", "tccg": "tab:red"}
+    styles = dict(zip(sorted(args.losses), ("-", "--", ":", "-.")))
+    delays = sorted(args.delays)
+    xs = range(len(delays))  # the delays evenly spaced, labelled with their values
+    seeds = len(args.seeds)
     for rule in args.rules:
-        fig, axes = plt.subplots(len(args.losses), 3, figsize=(13, 3.2 * len(args.losses)), squeeze=False)
-        for r, loss in enumerate(args.losses):
+        fig, axes = plt.subplots(2, 3, figsize=(13, 7), squeeze=False)
+        for r, model in enumerate(("bernoulli", "bursty")):
             for cidx, (key, label) in enumerate(keys):
                 ax = axes[r, cidx]
                 for strategy in args.strategies:
-                    for model, style in (("bernoulli", "-"), ("bursty", "--")):
-                        pts = [(x["delay"], x[key]) for x in rows
-                               if x["rule"] == rule and x["strategy"] == strategy and x["mode"] == "realtime"
-                               and x["loss"] == loss and x["model"] == model and key in x]
-                        if not pts:
-                            continue
-                        ds = sorted({p[0] for p in pts})
-                        ys = [np.mean([p[1] for p in pts if p[0] == dl]) for dl in ds]
-                        ax.plot(ds, ys, style, marker="o", ms=3, color=colours.get(strategy),
-                                label=f"{strategy} {model}" if (r, cidx) == (0, 0) else None)
+                    for loss in sorted(args.losses):
+                        m = "bernoulli" if loss == 0 else model
+                        ys = [np.mean([x[key] for x in rows if x["rule"] == rule and x["strategy"] == strategy
+                                       and x["mode"] == "realtime" and x["loss"] == loss and x["model"] == m
+                                       and x["delay"] == d and key in x] or [np.nan]) for d in delays]
+                        ax.plot(xs, ys, styles[loss], marker="o", ms=3, color=colours.get(strategy), lw=1.2)
                     ref = [x[key] for x in rows if x["rule"] == rule and x["strategy"] == strategy
                            and x["mode"] == "lockstep" and key in x]
                     if ref and key != "L_eff":
-                        ax.axhline(np.mean(ref), color=colours.get(strategy), lw=0.8, ls=":")
-                ax.set_xscale("symlog", linthresh=2)
-                ax.set_xlabel("delay per link (ms)")
+                        ax.axhline(np.mean(ref), color=colours.get(strategy), lw=3, alpha=0.25)
+                ax.set_xticks(list(xs), [f"{d:g}" for d in delays])
+                ax.set_xlabel("delay per link (ms), jitter ± a quarter")
                 ax.set_ylabel(label)
-                ax.set_title(f"loss {loss:.0%}", fontsize=9)
-                if key == "ratio":
-                    ax.set_yscale("log")
-        fig.legend(loc="upper center", ncol=6, fontsize=8)
-        fig.suptitle(f"Impairment, {rule} rule: n = {N}, {RATE:g} Hz, L = {L} (dotted: lockstep)", y=1.0)
-        fig.tight_layout(rect=(0, 0, 1, 0.95))
-        fig.savefig(out / f"impairment_{rule}.png", dpi=110)
+                ax.set_title(f"{model} loss" + (f" (bursts of {args.burst:g} messages)" if model == "bursty" else ""),
+                             fontsize=9)
+                ax.grid(alpha=0.3)
+        handles = ([Line2D([], [], color=c, lw=2, label=s) for s, c in colours.items() if s in args.strategies]
+                   + [Line2D([], [], color="k", ls=styles[x], label=f"loss {x:.0%}") for x in sorted(args.losses)]
+                   + [Line2D([], [], color="k", lw=3, alpha=0.25, label="lockstep")])
+        fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=8, bbox_to_anchor=(0.5, 0.955))
+        fig.suptitle(f"Impairment over Zenoh, {rule} fusion rule: n = {N}, {RATE:g} Hz realtime, L = {L}, T = {T}, "
+                     f"events at 10, 30, 50; mean of {seeds} paired seed{'s' if seeds > 1 else ''}", y=0.995)
+        fig.tight_layout(rect=(0, 0, 1, 0.92))
+        fig.savefig(out / f"impairment_{rule}.png", dpi=100)
         plt.close(fig)
 
 

@@ -157,6 +157,17 @@ def _coverage_ratio(cov: np.ndarray, base: np.ndarray) -> np.ndarray:
     return out
 
 
+#: the paper's three claims: (text, the strategy that should win, sequence kind, first window only)
+PAPER_CLAIMS = (("TCCG has the lowest max Tr(P) for every team size", "tccg", "random", False),
+                ("greedy is best early in a run", "greedy", "random", True),  # between the first and second event
+                ("TCCG is best in the single-robot worst case", "tccg", "same", False))
+
+
+def paper_claims(cfg: StudyConfig, present: list[str]) -> list[tuple]:
+    """The claims the study can check: those whose sequence kind it ran and whose winner it has."""
+    return [c for c in PAPER_CLAIMS if c[2] in cfg.kinds and c[1] in present]
+
+
 def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
     """The paper's three claims, measured."""
     claims = []
@@ -192,16 +203,7 @@ def check_claims(results: dict, cfg: StudyConfig) -> list[dict]:
                            + ("" if ok else f" (a tie with {LABEL[rival]})" if tie else above))
         return {"claim": claim, "holds": holds, "details": details}
 
-    if "random" in cfg.kinds:
-        # 1. TCCG has the lowest max Tr(P) for every team size (random sequences, whole run)
-        claims.append(lowest("TCCG has the lowest max Tr(P) for every team size", "tccg", "random"))
-        # 2. greedy is best early (between the first and the second event)
-        if "greedy" in present:
-            claims.append(lowest("greedy is best early in a run", "greedy", "random", early=True))
-    # 3. TCCG is best in the single-robot worst case
-    if "same" in cfg.kinds:
-        claims.append(lowest("TCCG is best in the single-robot worst case", "tccg", "same"))
-    return claims
+    return [lowest(*c) for c in paper_claims(cfg, present)]
 
 
 def claims_in_both_units(results: dict, cfg: StudyConfig, fusion: str | None = None) -> list[dict]:
@@ -262,11 +264,4 @@ def claims_in_both_units(results: dict, cfg: StudyConfig, fusion: str | None = N
                          "values": {n: vals[unit] for n, (vals, _, _) in per_n.items()}}
         return res
 
-    claims = []
-    if "random" in cfg.kinds:
-        claims.append(claim("TCCG has the lowest max Tr(P) for every team size", "tccg", "random"))
-        if "greedy" in present:
-            claims.append(claim("greedy is best early in a run", "greedy", "random", early=True))
-    if "same" in cfg.kinds:
-        claims.append(claim("TCCG is best in the single-robot worst case", "tccg", "same"))
-    return claims
+    return [claim(*c) for c in paper_claims(cfg, present)]

@@ -45,17 +45,22 @@ def test_consensus_step_equals_the_written_out_rule(self_loop):
     rng = np.random.default_rng(1616 + self_loop)
     rule = rules.for_team("authors", S, N, H)
     for _ in range(5):
-        W = graphs.metropolis_weights(random_connected_graph(rng, N))
-        omegas = [random_spd(rng, S) for _ in range(N)]
-        qs = [rng.standard_normal(S) for _ in range(N)]
-        flat = [rule.layout.flat(omegas[j], qs[j]) for j in range(N)]
-        want_om, want_q = authors_step_reference(W, omegas, qs, self_loop)
-        for i in range(N):
-            received = {j: flat[j] for j in range(N) if j != i and W[i, j] > 0}
-            out = rule.combine(i, rule.terms(i, W[i], self_loop), flat[i], received)
-            om, q = rule.layout.arrays(out)
-            np.testing.assert_allclose(om, want_om[i], rtol=1e-13, atol=1e-13)
-            np.testing.assert_allclose(q, want_q[i], rtol=1e-13, atol=1e-13)
+        _check_step_on_random_team(rng, rule, reconfigured=self_loop, self_loop=self_loop)
+
+
+def _check_step_on_random_team(rng, rule, reconfigured: bool, self_loop: bool) -> None:
+    """Every robot's step of ``rule`` (its terms for a ``reconfigured`` plan) on a random team and
+    random data equals :func:`authors_step_reference` with or without the ``self_loop``."""
+    W = graphs.metropolis_weights(random_connected_graph(rng, N))
+    omegas = [random_spd(rng, S) for _ in range(N)]
+    qs = [rng.standard_normal(S) for _ in range(N)]
+    flat = [rule.layout.flat(omegas[j], qs[j]) for j in range(N)]
+    want_om, want_q = authors_step_reference(W, omegas, qs, self_loop)
+    for i in range(N):
+        received = {j: flat[j] for j in range(N) if j != i and W[i, j] > 0}
+        om, q = rule.layout.arrays(rule.combine(i, rule.terms(i, W[i], reconfigured), flat[i], received))
+        np.testing.assert_allclose(om, want_om[i], rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(q, want_q[i], rtol=1e-13, atol=1e-13)
 
 
 def test_the_step_is_not_an_average_and_a_missing_neighbour_adds_nothing():
@@ -213,16 +218,7 @@ def test_the_self_loop_switch_gives_the_written_out_step(switch):
     rule = rules.for_team("authors", S, N, H, self_loop=switch)
     for reconfigured in (False, True):
         loop = {"never": False, "always": True}.get(switch, reconfigured)
-        W = graphs.metropolis_weights(random_connected_graph(rng, N))
-        omegas = [random_spd(rng, S) for _ in range(N)]
-        qs = [rng.standard_normal(S) for _ in range(N)]
-        flat = [rule.layout.flat(omegas[j], qs[j]) for j in range(N)]
-        want_om, want_q = authors_step_reference(W, omegas, qs, loop)
-        for i in range(N):
-            received = {j: flat[j] for j in range(N) if j != i and W[i, j] > 0}
-            om, q = rule.layout.arrays(rule.combine(i, rule.terms(i, W[i], reconfigured), flat[i], received))
-            np.testing.assert_allclose(om, want_om[i], rtol=1e-13, atol=1e-13)
-            np.testing.assert_allclose(q, want_q[i], rtol=1e-13, atol=1e-13)
+        _check_step_on_random_team(rng, rule, reconfigured=reconfigured, self_loop=loop)
     with pytest.raises(ValueError, match="self_loop"):
         rules.for_team("authors", S, N, H, self_loop="sometimes")
 

@@ -21,15 +21,15 @@ from common.scenario import config  # noqa: E402
 from common.transport import placement  # noqa: E402
 from common.transport.cli import ZenohOptions  # noqa: E402
 from common.wire.keys import Keys, key_matches  # noqa: E402
-from orchestration.cluster import ClusterOptions, node_argv, node_names, run_cluster  # noqa: E402
+from orchestration.cluster import node_argv, node_names  # noqa: E402
 from orchestration.engine import run_in_memory  # noqa: E402
 from orchestration.preflight import free_port  # noqa: E402
 from orchestration.rundb import loads, open_existing  # noqa: E402
+from tests.cluster_runs import leftover_nodes, run_or_fail  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
 
 ROOT = Path(__file__).resolve().parents[1]
-NODE_PATTERN = "robot_agent|base_station|target_sim|orchestration.router"
 
 
 def scenario_n5(**over) -> config.Scenario:
@@ -39,22 +39,8 @@ def scenario_n5(**over) -> config.Scenario:
     return config.load("paper-n5", base)
 
 
-def _ours(tag: str) -> list[str]:
-    """Command lines of processes still running that belong to run folder ``tag``."""
-    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if "pgrep" not in line and any(
-        p in line for p in NODE_PATTERN.split("|"))]
-
-
 def _run(tmp_path_factory, name: str, scenario: config.Scenario, **opts):
-    out = tmp_path_factory.mktemp(name)
-    result = run_cluster(scenario, ClusterOptions(out=out, **opts))
-    if not result.ok:
-        logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
-                         for p in sorted((out / "logs").glob("*.log")))
-        pytest.fail("cluster run failed:\n" + "\n".join(result.failures) + "\n" + logs)
-    assert _ours(str(out)) == []
-    return result
+    return run_or_fail(scenario, tmp_path_factory.mktemp(name), **opts)
 
 
 @pytest.fixture(scope="module")
@@ -226,12 +212,12 @@ def test_run_cluster_sigterm_stops_every_child(tmp_path):
             time.sleep(0.1)
         time.sleep(4.0)  # well into the run
         assert proc.poll() is None, proc.communicate()[0]
-        assert len(_ours(str(out))) >= 7
+        assert len(leftover_nodes(str(out))) >= 7
         os.kill(proc.pid, signal.SIGTERM)
         outs = proc.communicate(timeout=15)[0]
         assert proc.returncode == 1, outs  # interrupted: a failed run, but a clean stop
         assert b"interrupted by signal SIGTERM" in outs
-        assert _ours(str(out)) == []
+        assert leftover_nodes(str(out)) == []
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -252,16 +238,16 @@ def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path):
 
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(_ours(str(out))) < 7:
+        while time.monotonic() < deadline and len(leftover_nodes(str(out))) < 7:
             time.sleep(0.2)
         time.sleep(2.0)
         assert proc.poll() is None and len(routers()) == 1
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and (_ours(str(out)) or routers()):
+        while time.monotonic() < deadline and (leftover_nodes(str(out)) or routers()):
             time.sleep(0.2)
-        assert _ours(str(out)) == []
+        assert leftover_nodes(str(out)) == []
         assert routers() == []
     finally:
         if proc.poll() is None:
@@ -411,7 +397,7 @@ def test_cluster_across_network_namespaces_matches_in_memory(tmp_path, memory_ru
 def test_no_node_process_left_behind(tmp_path_factory):
     """Runs last in this module: nothing started by these tests (their run folders are all under
     this session's base temp) is still running."""
-    assert _ours(str(tmp_path_factory.getbasetemp())) == []
+    assert leftover_nodes(str(tmp_path_factory.getbasetemp())) == []
 
 
 def test_robot_shell_imports_neither_cvxpy_nor_the_solvers():

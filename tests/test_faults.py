@@ -241,22 +241,10 @@ def _cluster_scenario(**over) -> config.Scenario:
     return scen(time={"T": 300}, run={"lockstep_timeout": 1.0}, **over)
 
 
-def _ours(tag: str) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if "pgrep" not in line and any(
-        p in line for p in ("robot_agent", "base_station", "target_sim", "orchestration.router"))]
-
-
 def _fault_run(tmp_path_factory, name: str, scenario: config.Scenario, fault_lines: list[str], **opts):
-    from orchestration.cluster import ClusterOptions, run_cluster
+    from tests.cluster_runs import run_or_fail
 
-    out = tmp_path_factory.mktemp(name)
-    result = run_cluster(scenario, ClusterOptions(out=out, faults=tuple(fault_lines), **opts))
-    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
-                     for p in sorted((out / "logs").glob("*.log")))
-    if not result.ok:
-        pytest.fail("cluster run failed:\n" + "\n".join(result.failures) + "\n" + logs)
-    assert _ours(str(out)) == [], logs
+    result = run_or_fail(scenario, tmp_path_factory.mktemp(name), faults=tuple(fault_lines), **opts)
     assert len(result.faults) == len(fault_lines)
     return result
 

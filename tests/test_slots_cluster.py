@@ -4,23 +4,20 @@ record, and a run with 50 ms links in which no epoch runs into the next. Both sh
 
 from __future__ import annotations
 
-import subprocess
-
 import numpy as np
 import pytest
 
 pytest.importorskip("zenoh")
 
 from common.scenario import config  # noqa: E402
-from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 from orchestration.fates import largest_difference, replay  # noqa: E402
 from orchestration.preflight import free_port  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import summarize  # noqa: E402
+from tests.cluster_runs import run_or_fail  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(120)]
 
-NODE_PATTERN = ("robot_agent", "base_station", "target_sim", "orchestration.router")
 L = 15
 
 
@@ -30,20 +27,8 @@ def _scenario(**link) -> config.Scenario:
         "deterioration": {"first": 5, "every": 10}, "reconfig": {"strategy": "greedy"}, "link": link})
 
 
-def _ours(tag: str) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if "pgrep" not in line and any(p in line for p in NODE_PATTERN)]
-
-
 def _run(tmp_path, name: str, scenario: config.Scenario):
-    out = tmp_path / name
-    result = run_cluster(scenario, ClusterOptions(out=out, port=free_port()))
-    if not result.ok:
-        logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
-                         for p in sorted((out / "logs").glob("*.log")))
-        pytest.fail("cluster run failed:\n" + "\n".join(result.failures) + "\n" + logs)
-    assert _ours(str(out)) == []
-    return result
+    return run_or_fail(scenario, tmp_path / name, port=free_port())
 
 
 def test_replay_of_a_realtime_run_with_20_ms_delay_and_5_percent_loss_equals_its_estimates(tmp_path):

@@ -1,0 +1,36 @@
+"""What the Zenoh cluster tests share: a run that fails the test with its nodes' logs, and the
+node processes a run left behind (there must be none)."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+#: what a node process's command line holds
+NODE_PATTERNS = ("robot_agent", "base_station", "target_sim", "orchestration.router")
+
+
+def leftover_nodes(tag: str) -> list[str]:
+    """Command lines of node processes still running that belong to run folder ``tag``."""
+    out = subprocess.run(["pgrep", "-af", tag], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "pgrep" not in line and any(p in line for p in NODE_PATTERNS)]
+
+
+def node_logs(out: Path) -> str:
+    """The tail of every node's log of the run in ``out``."""
+    return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+                     for p in sorted((out / "logs").glob("*.log")))
+
+
+def run_or_fail(scenario, out: Path, **opts):
+    """Run a local cluster into ``out``; a failed run fails the test with its nodes' logs, and no
+    node process may be left when it returns."""
+    from orchestration.cluster import ClusterOptions, run_cluster
+
+    result = run_cluster(scenario, ClusterOptions(out=out, **opts))
+    if not result.ok:
+        pytest.fail("cluster run failed:\n" + "\n".join(result.failures) + "\n" + node_logs(out))
+    assert leftover_nodes(str(out)) == [], node_logs(out)
+    return result

@@ -39,17 +39,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import time
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from common.errors import UsageError
 from common.scenario import config
-from orchestration.study_runs import LABEL, STRATEGIES, Job, StudyConfig, event_epochs, jobs, run_all
+from orchestration.study_runs import LABEL, STRATEGIES, Job, StudyConfig, event_epochs, jobs, run_from_cli
 from orchestration.study_tables import (
     TABLE_II,
     check_claims,
@@ -154,10 +151,6 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
     return path
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Reproduce the paper's simulation study.")
     p.add_argument("--out", default="runs/study")
@@ -207,19 +200,15 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.preset == "journal" and not set(cfg.sizes) <= {5, 6, 7}:
         p.error(f"--journal: the journal presets are n = 5, 6, 7; got --sizes {' '.join(map(str, cfg.sizes))}")
     out = Path(args.out)
-    signal.signal(signal.SIGTERM, _interrupt)
-    t0 = time.perf_counter()
-    try:
-        todo = None
-        if args.ablations:
-            from orchestration.study_ablation import ablation_jobs
+    todo = None
+    if args.ablations:
+        from orchestration.study_ablation import ablation_jobs
 
-            todo = list({j.name: j for j in jobs(cfg) + ablation_jobs(cfg)}.values())
-        results = run_all(cfg, out, args.workers, progress=not args.quiet, scheduler=args.scheduler, todo=todo)
-    except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        todo = list({j.name: j for j in jobs(cfg) + ablation_jobs(cfg)}.values())
+    ran = run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, todo)
+    if ran is None:
         return 2
-    report = write_report(results, cfg, out, time.perf_counter() - t0, args.ablations)
+    report = write_report(ran[0], cfg, out, ran[1], args.ablations)
     print(f"report: {report}")
     return 0
 

@@ -30,17 +30,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from common.errors import UsageError
 from common.scenario import config
-from orchestration.study_runs import Job, StudyConfig, event_epochs, run_all
+from orchestration.study_runs import Job, StudyConfig, event_epochs, run_from_cli
 from orchestration.study_tables import log_improvement, ratio_improvement
 
 #: the heat maps' panels: (strategy, formation synthesis); "complete" is strategy none on the
@@ -192,10 +189,6 @@ def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float) ->
     return path
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Where topology matters: the study over n, L, fusion rule and synthesis.")
     p.add_argument("--out", default="runs/grid")
@@ -223,15 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     if any(L < 1 for L in cfg.Ls):
         p.error("--L: the grid's consensus rounds must be >= 1 (the hybrid rule needs a round)")
     out = Path(args.out)
-    signal.signal(signal.SIGTERM, _interrupt)
-    t0 = time.perf_counter()
-    try:
-        results = run_all(cfg, out, args.workers, progress=not args.quiet, scheduler=args.scheduler,
-                          todo=grid_jobs(cfg))
-    except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    ran = run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, grid_jobs(cfg))
+    if ran is None:
         return 2
-    report = write_report(results, cfg, out, time.perf_counter() - t0)
+    report = write_report(ran[0], cfg, out, ran[1])
     print(f"report: {report}")
     return 0
 

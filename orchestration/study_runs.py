@@ -276,3 +276,28 @@ def _run_on_cluster(cfg: StudyConfig, todo: list[Job], out: Path, scheduler: str
         raise
     finally:
         client.close()
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, scheduler: str | None,
+                 todo: list[Job] | None = None) -> tuple[dict, float] | None:
+    """What the study command lines (orchestration.study, orchestration.study_grid) share: SIGTERM
+    stops the runs as Ctrl-C does (complete databases stay, a rerun resumes), :func:`run_all`, and
+    its wall time. None after printing a usage error (a cache of another study, a bad scheduler)."""
+    import signal
+    import sys
+    import time
+
+    from common.errors import UsageError
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    t0 = time.perf_counter()
+    try:
+        results = run_all(cfg, out, workers, progress=not quiet, scheduler=scheduler, todo=todo)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
+    return results, time.perf_counter() - t0

@@ -441,7 +441,7 @@ def test_study_runs_both_rules_and_compares_them(tmp_path):
                             T=30, every=12, compare_fusion="hybrid")
     assert len(study_runs.jobs(cfg)) == 4
     assert {j.name for j in study_runs.jobs(cfg)} >= {"n5-random-s00-none", "n5-random-s00-none-hybrid"}
-    results = study.run_all(cfg, tmp_path, workers=1, progress=False)
+    results = study_runs.run_all(cfg, tmp_path, workers=1, progress=False)
     rows = study.fusion_table(results, cfg)
     for r in rows:
         assert r["paper"]["ratio"][0] > 1.5 and r["hybrid"]["ratio"][0] < 1.1

@@ -49,7 +49,7 @@ def test_table_agrees_with_the_run_databases(smoke):
 def test_rerun_resumes_from_the_cache(smoke):
     cfg, out = smoke
     before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")}
-    results = study.run_all(cfg, out, workers=1, progress=False)
+    results = study_runs.run_all(cfg, out, workers=1, progress=False)
     assert len(results) == 16
     assert {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")} == before
 

@@ -105,7 +105,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
                           faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
-                          pin_cpus=args.pin_cpus, on_death=args.on_death, max_restarts=args.max_restarts,
+                          pin_cpus=args.pin_cpus, cpu_latency=args.cpu_latency, on_death=args.on_death,
+                          max_restarts=args.max_restarts,
                           keep_credentials=args.keep_credentials, force=args.force,
                           view=args.view or ("none" if args.rrd else None), rrd=args.rrd)
     preflight.check_cluster_options(scenario, opts)  # run_cluster checks again; here: before the bar
@@ -118,6 +119,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     print(f"engine: zenoh ({scenario.team.n + 2} node processes)   mode: {scenario.run.mode}   "
           f"strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
           f"run time: {result.run_time:.2f} s ({result.epoch_rate:.1f} epochs/s), wall {result.wall_time:.1f} s")
+    if result.cpu_latency:
+        print(f"CPU wake-up latency request: {result.cpu_latency['why']}")
     c = result.counters
     if c:
         malformed = sum(v for k, v in c.items() if k.startswith("malformed_"))
@@ -244,6 +247,10 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                    help="pin each local process to one CPU, neighbours together (auto: only when there are "
                         "more processes than CPUs, where it is faster; see common/transport/placement.py)")
+    z.add_argument("--cpu-latency", choices=["auto", "on", "off"], default="auto",
+                   help="hold this host's CPUs out of deep idle states while the run lasts (Linux PM QoS, "
+                        "/dev/cpu_dma_latency; root only): wake-ups answer in tens of microseconds instead of "
+                        "hundreds, at the cost of power (auto: where permitted; see common/transport/wakeup.py)")
     z.add_argument("--link", action="append", default=[], metavar="I-J=DELAY_MS[,JITTER_MS[,LOSS]]",
                    help="emulated quality of one link (repeatable); others use --delay-ms/--jitter-ms/--loss")
     z.add_argument("--settle", type=float, default=0.5, help="seconds between the startup barrier and 'go'")

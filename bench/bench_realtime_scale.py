@@ -30,12 +30,14 @@ from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import summarize  # noqa: E402
 
 
-def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = "auto", budget: float = 0.8) -> dict:
+def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = "auto", budget: float = 0.8,
+            cpu_latency: str = "auto") -> dict:
     scenario = config.load(overrides={"team": {"n": n, "L": L}, "time": {"T": T}, "deterioration": {"mode": "none"},
                                       "run": {"mode": "realtime", "rate_hz": rate_hz, "consensus_budget": budget}})
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
-        res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus))
+        res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus,
+                                                         cpu_latency=cpu_latency))
         if not res.ok:
             raise RuntimeError("; ".join(res.failures))
         db = open_existing(res.db_path)
@@ -62,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto")
     ap.add_argument("--budget", type=float, default=0.8, help="run.consensus_budget")
+    ap.add_argument("--cpu-latency", choices=["auto", "on", "off"], default="auto",
+                    help="the launcher's CPU wake-up latency request (common.transport.wakeup)")
     args = ap.parse_args(argv)
     run = config.load(overrides={"run": {"rate_hz": args.rate_hz, "consensus_budget": args.budget}}).run
     print(f"L = {args.L}, {args.rate_hz:g} Hz, consensus_budget {args.budget:g} "
@@ -71,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
           "| team / centralized | load (1 min) before / after |")
     print("|---|---|---|---|---|---|---|---|---|")
     for n in args.n:
-        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget)
+        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget, args.cpu_latency)
         dist = ", ".join(f"{k}: {v}" for k, v in sorted(r["l_eff"].items(), reverse=True))
         print(f"| {n} | {100 * r['complete']:.2f} % of {r['robot_epochs']} | {dist} | {100 * r['late']:.2f} % | "
               f"{100 * r['replaced']:.2f} % | {r['overran']} / {r['aborted']} | {r['median_ms']:.1f} / "

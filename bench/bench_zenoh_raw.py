@@ -252,15 +252,27 @@ def _sigterm_interrupts() -> None:
 
 def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100, port: int = 17447,
               settle: float = 0.5, timeout: float = 300.0, round_timeout: float = 10.0,
-              quiet: bool = True, layer: str = "raw", pin_cpus: str = "auto") -> dict:
+              quiet: bool = True, layer: str = "raw", pin_cpus: str = "auto", cpu_latency: str = "auto") -> dict:
     """Start a router and n clients, run the rounds, return {'rounds_per_s', ...}; kills everything.
 
     ``pin_cpus``: the processes are placed on CPUs as the cluster places its own
-    (common.transport.placement: worker i where robot i goes), so both rates are measured alike."""
+    (common.transport.placement: worker i where robot i goes), and ``cpu_latency`` is the
+    cluster's wake-up latency request (common.transport.wakeup), so both rates are measured alike."""
     import zenoh
 
-    from common.transport import placement
+    from common.transport import placement, wakeup
     from common.transport.zenoh_transport import open_session
+
+    latency = wakeup.request(cpu_latency)
+    try:
+        return _run_bench(n, degree, rounds, warmup, port, settle, timeout, round_timeout, quiet, layer, pin_cpus,
+                          zenoh, placement, open_session)
+    finally:
+        latency.release()
+
+
+def _run_bench(n, degree, rounds, warmup, port, settle, timeout, round_timeout, quiet, layer, pin_cpus,
+               zenoh, placement, open_session) -> dict:
 
     cpus = placement.available_cpus()
     plan = placement.cpu_plan(n, cpus, pin_cpus)
@@ -362,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
                          "and the codec with Consensus messages, no maths")
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                     help="place the processes on CPUs as the cluster does (common.transport.placement)")
+    ap.add_argument("--cpu-latency", choices=["auto", "on", "off"], default="auto",
+                    help="the cluster's CPU wake-up latency request (common.transport.wakeup)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -370,7 +384,8 @@ def main(argv: list[str] | None = None) -> int:
         fn = {"raw": worker, "lean": worker_lean, "transport": worker_transport}[args.layer]
         return fn(args.worker, args.n, args.degree, args.rounds, args.warmup, opts, args.settle, args.round_timeout)
     res = run_bench(args.n, args.degree, args.rounds, args.warmup, args.port, args.settle,
-                    round_timeout=args.round_timeout, layer=args.layer, pin_cpus=args.pin_cpus)
+                    round_timeout=args.round_timeout, layer=args.layer, pin_cpus=args.pin_cpus,
+                    cpu_latency=args.cpu_latency)
     if args.json:
         print(json.dumps(res))
     else:

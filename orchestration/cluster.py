@@ -49,6 +49,7 @@ from pathlib import Path
 from common.errors import UsageError
 from common.scenario.config import Scenario
 from common.transport import placement as placement_lib
+from common.transport import wakeup
 from common.transport.base import NodeHost
 from common.transport.cli import ZenohOptions
 from common.wire.keys import Keys
@@ -98,6 +99,9 @@ class ClusterOptions:
     tls: bool = False  # TLS on the router's endpoint (own router only; needs cryptography or openssl)
     faults: tuple[str, ...] = ()  # fault lines (orchestration.faults), e.g. "at=5s kill robot 3"
     pin_cpus: str = "auto"  # one CPU per process (common.transport.placement): auto (when oversubscribed), on, off
+    #: CPU wake-up latency request for this host while the run lasts (common.transport.wakeup):
+    #: auto (where the device may be written), on (required), off
+    cpu_latency: str = "auto"
     on_death: str = "continue"  # a node process that exits on its own: continue | restart | abort
     max_restarts: int = 5  # restart: at most this many restarts of one node within RESTART_WINDOW s
     keep_credentials: bool = False  # keep <out>/zenoh (passwords, configs, plan-signing key) after the run
@@ -123,6 +127,7 @@ class ClusterResult:
     ended_early: str | None = None  # why the run could not go on (target lost for good, router died): exit 3
     storage_error: str | None = None  # the run database could not be written: the run stopped there
     viewer: dict = field(default_factory=dict)  # the viewer process, when there was one (never a failure)
+    cpu_latency: dict = field(default_factory=dict)  # the wake-up latency request (common.transport.wakeup)
 
     @property
     def ok(self) -> bool:
@@ -215,6 +220,11 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     launcher_cpus = placement_lib.available_cpus()
     launcher_pinned = False
     injector = None
+    # before any process starts, so that start-up (the barrier) runs with the CPUs awake too
+    try:
+        latency = wakeup.request(opts.cpu_latency)
+    except OSError as exc:  # "on" where it cannot be held (preflight checked the device already)
+        raise UsageError("--cpu-latency", str(exc)) from None
     try:
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
@@ -425,6 +435,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 _remove_credentials(out / "zenoh", failures)
             if launcher_pinned:
                 placement_lib.pin_threads(launcher_cpus)
+            latency.release()
             _restore_signals(previous_handlers)
     recorder.close(counters)
     processes = {p.name: {"pid": p.proc.pid if p.proc else None, "exit_code": p.exit_code,
@@ -435,6 +446,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("wall_processes", processes)
     db.set_meta("wall_node_stats", stats)
     db.set_meta("launcher_pid", os.getpid())
+    db.set_meta("cpu_latency", latency.record())
     db.set_meta("endpoints", list(connect))
     db.set_meta("failures", failures)
     fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
@@ -454,7 +466,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
                            failures, stats, processes, counters, fault_records, notes, ended_early,
-                           storage_error=db.failure, viewer=viewer.summary() if viewer is not None else {})
+                           storage_error=db.failure, viewer=viewer.summary() if viewer is not None else {},
+                           cpu_latency=latency.record())
     db.close()
     return result
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from common.errors import UsageError
 from common.scenario.config import Scenario
+from common.transport import wakeup
 from common.transport.cli import IP_PROTOCOLS, check_endpoint, check_log_level, zenoh_words
 
 # --- resident memory of each process (MB), measured ------------------------------------------------
@@ -243,6 +244,12 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         check_log_level(opts.log_level)
     except ValueError as exc:
         raise UsageError("--node-log-level", str(exc)) from None
+    cpu_latency = getattr(opts, "cpu_latency", "off")
+    if cpu_latency not in wakeup.MODES:
+        raise UsageError("--cpu-latency", f"must be one of {', '.join(wakeup.MODES)}; got {cpu_latency!r}")
+    if cpu_latency == "on" and not os.access(wakeup.DEVICE, os.W_OK):
+        raise UsageError("--cpu-latency", f"'on' needs {wakeup.DEVICE} writable (Linux, as root); "
+                                          "use auto to run without it")
     if not (_finite(opts.settle) and opts.settle >= 0):
         raise UsageError("--settle", f"must be a number of seconds >= 0, got {opts.settle!r}")
     if not (_finite(opts.stall_timeout) and opts.stall_timeout > 0):

@@ -124,6 +124,23 @@ def test_processes_run_on_the_cpus_of_the_placement(lockstep_run):
             pass  # a thread that ended meanwhile
 
 
+def test_the_run_held_the_cpu_wakeup_request_and_let_it_go(lockstep_run):
+    """common.transport.wakeup: held for the run where this machine allows it, recorded, released."""
+    from common.transport import wakeup
+
+    allowed = os.access(wakeup.DEVICE, os.W_OK) and wakeup.current_bound() is not None
+    rec = lockstep_run.cpu_latency
+    assert rec["held"] is allowed, rec
+    z = open_existing(lockstep_run.db_path)
+    try:
+        assert json.loads(z.meta()["cpu_latency"]) == rec
+    finally:
+        z.conn.close()
+    if allowed:
+        assert rec["bound_us"] == 0
+        assert wakeup.current_bound() != 0  # nobody holds it now (the launcher closed its file)
+
+
 def test_robot_processes_never_import_cvxpy_and_report_their_memory(lockstep_run):
     for i in range(5):
         s = lockstep_run.stats[f"robot/{i}"]

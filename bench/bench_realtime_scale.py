@@ -31,9 +31,10 @@ from orchestration.summary import summarize  # noqa: E402
 
 
 def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = "auto", budget: float = 0.8,
-            cpu_latency: str = "auto") -> dict:
+            cpu_latency: str = "auto", first_slot: float = 0.0) -> dict:
     scenario = config.load(overrides={"team": {"n": n, "L": L}, "time": {"T": T}, "deterioration": {"mode": "none"},
-                                      "run": {"mode": "realtime", "rate_hz": rate_hz, "consensus_budget": budget}})
+                                      "run": {"mode": "realtime", "rate_hz": rate_hz, "consensus_budget": budget,
+                                              "first_slot": first_slot}})
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus,
@@ -64,18 +65,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto")
     ap.add_argument("--budget", type=float, default=0.8, help="run.consensus_budget")
+    ap.add_argument("--first-slot", type=float, default=0.0,
+                    help="run.first_slot: the measurements' share of the budget (0: a slot like the rounds')")
     ap.add_argument("--cpu-latency", choices=["auto", "on", "off"], default="auto",
                     help="the launcher's CPU wake-up latency request (common.transport.wakeup)")
     args = ap.parse_args(argv)
-    run = config.load(overrides={"run": {"rate_hz": args.rate_hz, "consensus_budget": args.budget}}).run
-    print(f"L = {args.L}, {args.rate_hz:g} Hz, consensus_budget {args.budget:g} "
-          f"(slots of {1e3 * run.slot(args.L):.1f} ms)")
+    run = config.load(overrides={"run": {"rate_hz": args.rate_hz, "consensus_budget": args.budget,
+                                         "first_slot": args.first_slot}}).run
+    print(f"L = {args.L}, {args.rate_hz:g} Hz, consensus_budget {args.budget:g} (first slot "
+          f"{1e3 * run.first_slot_length(args.L):.1f} ms, round slots {1e3 * run.slot(args.L):.1f} ms)")
     print(f"| n | robot-epochs with every round complete (L_eff = {args.L}) | L_eff distribution | values used late "
           "| values replaced | epochs into the next or cut short / cut short | epoch duration median / p99 (ms) "
           "| team / centralized | load (1 min) before / after |")
     print("|---|---|---|---|---|---|---|---|---|")
     for n in args.n:
-        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget, args.cpu_latency)
+        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget, args.cpu_latency, args.first_slot)
         dist = ", ".join(f"{k}: {v}" for k, v in sorted(r["l_eff"].items(), reverse=True))
         print(f"| {n} | {100 * r['complete']:.2f} % of {r['robot_epochs']} | {dist} | {100 * r['late']:.2f} % | "
               f"{100 * r['replaced']:.2f} % | {r['overran']} / {r['aborted']} | {r['median_ms']:.1f} / "

@@ -106,7 +106,8 @@ class RobotNode:
         # fault tolerance: teammates whose liveliness token vanished are not waited for
         self.presence = Presence()
         self.rounds = Rounds(robot_id, self.L, self.rule, self.round_timeout, self.lockstep, self.stats,
-                             self.presence, self._end_epoch, slot=scenario.run.slot(self.L))
+                             self.presence, self._end_epoch, slot=scenario.run.slot(self.L),
+                             first=scenario.run.first_slot_length(self.L))
         # the epoch in progress, for its heartbeat
         self.omega0 = None
         self.trace_R = float("nan")

@@ -13,12 +13,15 @@ heard from again.
 Realtime: slotted rounds (issue 18)
 -----------------------------------
 The epoch's consensus has a time budget, ``run.consensus_budget`` of the period 1 / rate_hz
-(default 0.8), cut into L + 1 equal slots of length d = budget / (L + 1) on the *target's epoch
-clock*: epoch k's measurement is stamped t_k, the time the epoch was due; the first slot is the
-measurements' way to the robots (and their local update), and round l ends at t_k + (l + 2) * d
-(:meth:`Rounds.round_end`, a function of (t_k, l) only), the same instant on every robot. (With
-L slots, round 0 would end 5.3 ms after t_k at 10 Hz and L = 15, about when the measurements
-reach the robots of a loaded machine: most links missed round 0's value in an n = 7 run.)
+(default 0.8), cut into slots on the *target's epoch clock*: epoch k's measurement is stamped t_k,
+the time the epoch was due; the first slot, of length f, is the measurements' way to the robots
+(and their local update), the L rounds share the rest equally (slots of length d), and round l
+ends at t_k + f + (l + 1) * d (:meth:`Rounds.round_end`, a function of (t_k, l) only), the same
+instant on every robot. By default f = d = budget / (L + 1); ``run.first_slot`` gives the first
+slot a share of its own (a team of 20 on two cores needs about 20 ms for its 20 local updates,
+BENCHMARKS.md). (With L slots and no first one, round 0 would end 5.3 ms after t_k at 10 Hz and
+L = 15, about when the measurements reach the robots of a loaded machine: most links missed
+round 0's value in an n = 7 run.)
 
 A round is combined as soon as every neighbour's value of that round is in, and at the latest
 when its slot ends; the next round's value goes out at once (none goes out for a round whose
@@ -123,18 +126,20 @@ def fate_counts(fates: dict[int, list[int]]) -> dict[str, int]:
 class Rounds:
     """The round state machine. ``on_done(now)`` is called when the last round of an epoch is
     combined and returns what to publish then (the heartbeat, and whatever comes next).
-    ``slot`` (realtime): the length of one round's slot, seconds (``Run.slot``); None in lockstep,
+    ``slot`` (realtime): the length of one round's slot, seconds (``Run.slot``), and ``first`` that
+    of the first slot (``Run.first_slot_length``; default: ``slot``); None in lockstep,
     where a round's deadline is ``round_timeout`` after its value went out."""
 
     def __init__(self, robot_id: int, L: int, rule: FusionRule, round_timeout: float, lockstep: bool,
                  stats: dict, presence: Presence, on_done: Callable[[float], Outgoing],
-                 slot: float | None = None):
+                 slot: float | None = None, first: float | None = None):
         self.id = robot_id
         self.L = L
         self.rule = rule
         self.round_timeout = round_timeout
         self.lockstep = lockstep
         self.slot = None if lockstep else slot
+        self.first = slot if first is None else first  # realtime: the first slot's length (the measurements')
         self.stats = stats
         self.presence = presence  # teammates' liveliness tokens: .gone is not waited for
         self.on_done = on_done
@@ -171,8 +176,8 @@ class Rounds:
         return self.slot is not None or self.script is not None
 
     def round_end(self, l: int) -> float:  # noqa: E741
-        """Realtime: when round l's slot ends, t_k + (l + 2) * slot, on the target's clock."""
-        return self.t0 + (l + 2) * self.slot
+        """Realtime: when round l's slot ends, t_k + first + (l + 1) * slot, on the target's clock."""
+        return self.t0 + self.first + (l + 1) * self.slot
 
     def begin(self, k: int, plan_ver: int, neigh: list[int], terms: list[tuple[int, float]],
               links: list[tuple[int, str]], value: tuple, t0: float = 0.0,

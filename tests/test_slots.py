@@ -306,3 +306,26 @@ def test_the_nodes_say_when_they_must_be_woken_so_a_realtime_shell_need_not_poll
     assert target.wake_at() is None  # not running
     target.on_message(target.keys.control, Control("go"), 2.0)
     assert target.wake_at() == pytest.approx(2.0 + s.run.period)
+
+
+def test_a_first_slot_of_its_own_moves_round_0s_end_and_keeps_the_last_at_the_budget():
+    """run.first_slot: the measurements' share of the budget; the L rounds share the rest equally."""
+    s = realtime(n=5, T=5)
+    budget = 0.8 * 0.1
+    assert s.run.first_slot == 0.0 and "first_slot" not in s.to_dict()["run"]
+    assert s.run.first_slot_length(L) == pytest.approx(s.run.slot(L)) == pytest.approx(budget / (L + 1))
+    t = s.replace(run={"first_slot": 0.25})
+    assert t.to_dict()["run"]["first_slot"] == 0.25
+    assert t.run.first_slot_length(L) == pytest.approx(0.25 * budget)
+    assert t.run.slot(L) == pytest.approx(0.75 * budget / L)
+    node = RobotNode(2, t)
+    node.on_message(KEYS.measurement(2), Measurement(3, 2, None, np.eye(4), -1, 1.0), 1.0007)
+    ends = [node.rounds.round_end(l) for l in range(L)]  # noqa: E741
+    assert ends[0] == pytest.approx(1.0 + 0.25 * budget + 0.75 * budget / L)
+    assert node.rounds.deadline == pytest.approx(ends[0])
+    assert all(b - a == pytest.approx(0.75 * budget / L) for a, b in zip(ends, ends[1:]))
+    assert ends[-1] == pytest.approx(1.0 + budget)  # the last round still ends with the budget
+    assert t.replace(team={"L": 0}).run.slot(0) == pytest.approx(budget)  # no rounds: no division by zero
+    for bad in (1.0, -0.1, "a quarter", float("nan")):
+        with pytest.raises(ConfigError, match="run.first_slot"):
+            s.replace(run={"first_slot": bad})

@@ -52,7 +52,7 @@ from common.scenario.sections import (  # noqa: F401
 OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "sensing.noise_free", "deterioration.draw",
                                 "link.loss_model", "link.ge_p", "link.ge_r", "link.ge_loss_good", "link.ge_loss_bad",
                                 "link.distance_model", "link.distance_scale",
-                                "team.authors_self_loop", "run.consensus_budget"})
+                                "team.authors_self_loop", "run.consensus_budget", "run.first_slot"})
 
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,

@@ -31,6 +31,7 @@ def scenario_overrides(args: argparse.Namespace) -> dict:
     put("run", "rate_hz", getattr(args, "rate_hz", None))
     put("run", "round_timeout", getattr(args, "round_timeout", None))
     put("run", "consensus_budget", getattr(args, "consensus_budget", None))
+    put("run", "first_slot", getattr(args, "first_slot", None))
     put("link", "delay_ms", getattr(args, "delay_ms", None))
     put("link", "jitter_ms", getattr(args, "jitter_ms", None))
     put("link", "loss", getattr(args, "loss", None))
@@ -58,6 +59,9 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
                    help="unused since slotted rounds (see --consensus-budget); kept for old command lines")
     g.add_argument("--consensus-budget", dest="consensus_budget", type=float,
                    help="realtime: share of the epoch period the L rounds may take, in (0, 1) (default 0.8)")
+    g.add_argument("--first-slot", dest="first_slot", type=float,
+                   help="realtime: share of that budget for the measurements' way and the local updates, in "
+                        "[0, 1); the rounds share the rest (default 0: a slot like the rounds', 1 / (L + 1))")
     g.add_argument("--delay-ms", dest="delay_ms", type=float, help="emulated delay of every link")
     g.add_argument("--jitter-ms", dest="jitter_ms", type=float, help="emulated jitter (uniform +-) of every link")
     g.add_argument("--loss", type=float, help="emulated loss probability of every link")

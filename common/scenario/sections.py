@@ -336,6 +336,10 @@ class Run:
     # cut into L + 1 equal slots on the target's epoch clock (the first for the measurements to
     # arrive, robot_agent.rounds); the rest of the period is the margin for the heartbeat
     consensus_budget: float = 0.8
+    # realtime: the share of that budget given to the first slot (the measurements' way to the
+    # robots and their local update); the L rounds share the rest equally. 0: a slot like the
+    # others, budget / (L + 1). A big team on few cores needs more for its n local updates
+    first_slot: float = 0.0
     # lockstep: deadline of a consensus round, of the base station's epoch and of the target's
     # wait for the ack; only a dead or frozen node ever reaches it (a round takes ~1 ms)
     lockstep_timeout: float = 5.0
@@ -352,16 +356,30 @@ class Run:
         _require("run.consensus_budget", _num(self.consensus_budget) and 0 < self.consensus_budget < 1,
                  f"must be a fraction of the epoch period in (0, 1) (the last round ends before the next "
                  f"measurement is due), got {self.consensus_budget!r}")
+        _require("run.first_slot", _num(self.first_slot) and 0 <= self.first_slot < 1,
+                 f"must be a share of the consensus budget in [0, 1) (0: a slot like the rounds'), "
+                 f"got {self.first_slot!r}")
 
     @property
     def period(self) -> float:
         """Seconds between two realtime epochs."""
         return 1.0 / self.rate_hz
 
+    def first_share(self, L: int) -> float:
+        """Realtime: the first slot's share of the consensus budget (``first_slot``, or 1 / (L + 1))."""
+        return self.first_slot if self.first_slot > 0 else 1.0 / (L + 1)
+
+    def first_slot_length(self, L: int) -> float:
+        """Realtime: seconds from an epoch's stamp to the end of its first slot (the measurements')."""
+        return self.consensus_budget * self.period * self.first_share(L)
+
     def slot(self, L: int) -> float:
-        """Realtime: the length of one slot, seconds: the budget cut into L + 1 (the first is the
-        measurements' way to the robots, round l ends with slot l + 1; robot_agent.rounds)."""
-        return self.consensus_budget * self.period / (L + 1)
+        """Realtime: the length of one round's slot, seconds: what the first slot leaves of the
+        budget, cut into L (round l ends with slot l + 1; robot_agent.rounds). At the default,
+        the budget cut into L + 1 equal slots."""
+        if L == 0:
+            return self.consensus_budget * self.period
+        return self.consensus_budget * self.period * (1.0 - self.first_share(L)) / L
 
 
 @dataclass(frozen=True)

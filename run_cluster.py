@@ -32,6 +32,7 @@ from pathlib import Path
 from common.errors import ConfigError, StorageError, TrackingError, UsageError
 from common.scenario import config
 from common.scenario.flags import add_scenario_args, scenario_from_args, scenario_overrides
+from common.transport import wakeup
 from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg
 from orchestration import preflight
 
@@ -247,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                    help="pin each local process to one CPU, neighbours together (auto: only when there are "
                         "more processes than CPUs, where it is faster; see common/transport/placement.py)")
-    z.add_argument("--cpu-latency", choices=["auto", "on", "off"], default="auto",
+    z.add_argument("--cpu-latency", choices=wakeup.MODES, default="auto",
                    help="hold this host's CPUs out of deep idle states while the run lasts (Linux PM QoS, "
                         "/dev/cpu_dma_latency; root only): wake-ups answer in tens of microseconds instead of "
                         "hundreds, at the cost of power (auto: where permitted; see common/transport/wakeup.py)")

@@ -24,6 +24,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from common.scenario import config  # noqa: E402
+from common.transport import wakeup  # noqa: E402
 from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 from orchestration.preflight import free_port  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=float, default=0.8, help="run.consensus_budget")
     ap.add_argument("--first-slot", type=float, default=0.0,
                     help="run.first_slot: the measurements' share of the budget (0: a slot like the rounds')")
-    ap.add_argument("--cpu-latency", choices=["auto", "on", "off"], default="auto",
+    ap.add_argument("--cpu-latency", choices=wakeup.MODES, default="auto",
                     help="the launcher's CPU wake-up latency request (common.transport.wakeup)")
     args = ap.parse_args(argv)
     run = config.load(overrides={"run": {"rate_hz": args.rate_hz, "consensus_budget": args.budget,

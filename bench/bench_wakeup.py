@@ -34,32 +34,39 @@ from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 
 
 def pingpong(exchanges: int = 2000, pause: float = 0.002) -> dict:
-    """Round trips (us) of one byte between this process on CPU 0 and a child on CPU 1."""
+    """Round trips (us) of one byte between this process on one CPU and a child on another."""
+    mine = sorted(os.sched_getaffinity(0))
+    if len(mine) < 2:
+        raise SystemExit("the ping-pong needs two CPUs")
     r1, w1 = os.pipe()
     r2, w2 = os.pipe()
-    pid = os.fork()  # no zenoh session in this process yet
+    pid = os.fork()  # no zenoh session in this process yet (run_cluster opens them later)
     if pid == 0:
         try:
-            os.sched_setaffinity(0, {1})
+            os.close(w1)
+            os.close(r2)
+            os.sched_setaffinity(0, {mine[1]})
             while os.read(r1, 1) == b"x":
                 os.write(w2, b"x")
         finally:
             os._exit(0)
+    os.close(r1)
+    os.close(w2)  # a child that dies ends the parent's read (EOF) instead of blocking it
+    lat = []
     try:
-        os.sched_setaffinity(0, {0})
-        lat = []
+        os.sched_setaffinity(0, {mine[0]})
         for _ in range(exchanges):
             t = time.perf_counter()
             os.write(w1, b"x")
-            os.read(r2, 1)
+            if os.read(r2, 1) != b"x":
+                raise RuntimeError("the ping-pong child ended")
             lat.append(1e6 * (time.perf_counter() - t))
             time.sleep(pause)
     finally:
-        os.write(w1, b"q")
+        os.close(w1)  # the child reads EOF and exits
         os.waitpid(pid, 0)
-        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
-        for fd in (r1, w1, r2, w2):
-            os.close(fd)
+        os.close(r2)
+        os.sched_setaffinity(0, set(mine))
     lat.sort()
     return {q: lat[int(p * len(lat))] for q, p in (("median", 0.5), ("p90", 0.9), ("p99", 0.99))}
 

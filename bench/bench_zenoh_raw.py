@@ -258,21 +258,19 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
     ``pin_cpus``: the processes are placed on CPUs as the cluster places its own
     (common.transport.placement: worker i where robot i goes), and ``cpu_latency`` is the
     cluster's wake-up latency request (common.transport.wakeup), so both rates are measured alike."""
+    from common.transport import wakeup
+
+    with wakeup.request(cpu_latency):
+        return _run_bench(n, degree, rounds, warmup, port, settle, timeout, round_timeout, quiet, layer, pin_cpus)
+
+
+def _run_bench(n: int, degree: int, rounds: int, warmup: int, port: int, settle: float, timeout: float,
+               round_timeout: float, quiet: bool, layer: str, pin_cpus: str) -> dict:
+    """:func:`run_bench` under its wake-up latency request."""
     import zenoh
 
-    from common.transport import placement, wakeup
+    from common.transport import placement
     from common.transport.zenoh_transport import open_session
-
-    latency = wakeup.request(cpu_latency)
-    try:
-        return _run_bench(n, degree, rounds, warmup, port, settle, timeout, round_timeout, quiet, layer, pin_cpus,
-                          zenoh, placement, open_session)
-    finally:
-        latency.release()
-
-
-def _run_bench(n, degree, rounds, warmup, port, settle, timeout, round_timeout, quiet, layer, pin_cpus,
-               zenoh, placement, open_session) -> dict:
 
     cpus = placement.available_cpus()
     plan = placement.cpu_plan(n, cpus, pin_cpus)
@@ -374,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
                          "and the codec with Consensus messages, no maths")
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                     help="place the processes on CPUs as the cluster does (common.transport.placement)")
-    ap.add_argument("--cpu-latency", choices=["auto", "on", "off"], default="auto",
+    ap.add_argument("--cpu-latency", choices=("auto", "on", "off"), default="auto",
                     help="the cluster's CPU wake-up latency request (common.transport.wakeup)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)

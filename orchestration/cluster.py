@@ -220,12 +220,13 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     launcher_cpus = placement_lib.available_cpus()
     launcher_pinned = False
     injector = None
-    # before any process starts, so that start-up (the barrier) runs with the CPUs awake too
+    latency = wakeup.LatencyRequest(None, "not asked")
     try:
-        latency = wakeup.request(opts.cpu_latency)
-    except OSError as exc:  # "on" where it cannot be held (preflight checked the device already)
-        raise UsageError("--cpu-latency", str(exc)) from None
-    try:
+        # before any process starts, so that start-up (the barrier) runs with the CPUs awake too
+        try:
+            latency = wakeup.request(opts.cpu_latency)
+        except OSError as exc:  # "on" where it cannot be held (preflight checked the device already)
+            raise Abort([f"--cpu-latency on: {exc}"]) from None
         # every process is started before this process opens a session (never fork after open)
         for p in everything:
             spawn(p)
@@ -410,6 +411,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     finally:
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)
+        latency.release()  # first: nothing below may keep the host's CPUs polling
         try:
             # nodes first (so they never see the launcher vanish), then this session, then the router
             for p in replaced:  # what a restart replaced is dead already; reap it quietly
@@ -435,7 +437,6 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 _remove_credentials(out / "zenoh", failures)
             if launcher_pinned:
                 placement_lib.pin_threads(launcher_cpus)
-            latency.release()
             _restore_signals(previous_handlers)
     recorder.close(counters)
     processes = {p.name: {"pid": p.proc.pid if p.proc else None, "exit_code": p.exit_code,

@@ -59,7 +59,7 @@ _REJOIN_PATIENCE = 5
 #: between the questions of a rejoining robot without a plan, and seconds each of those waits
 PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
 #: realtime: an epoch stamp this many seconds before the robot's clock (or any later than its
-#: clock by more than a slot) is another host's clock
+#: clock by more than the first slot) is another host's clock
 UNSYNCED_CLOCK = 10.0
 
 
@@ -267,7 +267,7 @@ class RobotNode:
             raise TrackingError(f"replay: robot {self.id} at epoch {k} holds plan {plan.ver} with neighbours {near}; "
                                 f"the record has plan {ver} and neighbours {sorted(script[1])}")
         stamp = meas.stamp
-        if not self.lockstep and (now - stamp > UNSYNCED_CLOCK or stamp > now + self.rounds.slot):
+        if not self.lockstep and (now - stamp > UNSYNCED_CLOCK or stamp > now + self.rounds.first):
             # the target's clock is not this robot's (another host: on one host a stamp, the time the
             # epoch was due, is never later than its arrival): slot from the arrival instead
             self.stats["unsynced_clock"] += 1

@@ -24,12 +24,12 @@ def node_logs(out: Path) -> str:
                      for p in sorted((out / "logs").glob("*.log")))
 
 
-def run_or_fail(scenario, out: Path, **opts):
-    """Run a local cluster into ``out``; a failed run fails the test with its nodes' logs, and no
-    node process may be left when it returns."""
+def run_or_fail(scenario, out: Path, on_epoch=None, **opts):
+    """Run a local cluster into ``out`` (``on_epoch``: run_cluster's callback); a failed run fails
+    the test with its nodes' logs, and no node process may be left when it returns."""
     from orchestration.cluster import ClusterOptions, run_cluster
 
-    result = run_cluster(scenario, ClusterOptions(out=out, **opts))
+    result = run_cluster(scenario, ClusterOptions(out=out, **opts), on_epoch=on_epoch)
     if not result.ok:
         pytest.fail("cluster run failed:\n" + "\n".join(result.failures) + "\n" + node_logs(out))
     assert leftover_nodes(str(out)) == [], node_logs(out)

@@ -51,7 +51,13 @@ def memory_run():
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory):
     # pinned whatever the machine (on a big one "auto" would not pin): the equivalence holds pinned
-    return _run(tmp_path_factory, "lockstep", scenario_n5(), pin_cpus="on")
+    from common.transport import wakeup
+
+    bounds: list[int | None] = []  # the kernel's CPU wake-up latency bound, read as epochs come in
+    result = _run(tmp_path_factory, "lockstep", scenario_n5(), pin_cpus="on",
+                  on_epoch=lambda k: bounds.append(wakeup.current_bound()) if k % 20 == 0 else None)
+    result.bounds_during_run = bounds
+    return result
 
 
 def assert_same_run(zenoh_db_path: Path, memory_db, tol: float = 1e-9) -> None:
@@ -130,7 +136,7 @@ def test_the_run_held_the_cpu_wakeup_request_and_let_it_go(lockstep_run):
 
     allowed = os.access(wakeup.DEVICE, os.W_OK) and wakeup.current_bound() is not None
     rec = lockstep_run.cpu_latency
-    assert rec["held"] is allowed, rec
+    assert rec["granted"] is allowed, rec
     z = open_existing(lockstep_run.db_path)
     try:
         assert json.loads(z.meta()["cpu_latency"]) == rec
@@ -138,7 +144,14 @@ def test_the_run_held_the_cpu_wakeup_request_and_let_it_go(lockstep_run):
         z.conn.close()
     if allowed:
         assert rec["bound_us"] == 0
-        assert wakeup.current_bound() != 0  # nobody holds it now (the launcher closed its file)
+        assert len(lockstep_run.bounds_during_run) == 3 and set(lockstep_run.bounds_during_run) == {0}  # in force
+    held_here = []  # the launcher ran in this process: none of its files may still be the device
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            held_here += [fd] if os.readlink(f"/proc/self/fd/{fd}") == wakeup.DEVICE else []
+        except OSError:
+            pass  # closed meanwhile
+    assert held_here == []
 
 
 def test_robot_processes_never_import_cvxpy_and_report_their_memory(lockstep_run):

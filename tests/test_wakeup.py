@@ -25,6 +25,8 @@ needs_device = pytest.mark.skipif(not REAL, reason=f"{wakeup.DEVICE} is not writ
 
 
 def _open_fds() -> set[str]:
+    if not os.path.isdir("/proc/self/fd"):
+        pytest.skip("no /proc/self/fd (not Linux)")
     return set(os.listdir("/proc/self/fd"))
 
 
@@ -36,11 +38,11 @@ def test_a_request_writes_the_bound_as_a_native_int32_and_holds_the_file_open(tm
     assert req.held and req.bound_us == 25
     assert dev.read_bytes() == struct.pack("=i", 25)
     assert len(_open_fds() - before) == 1  # held while the request lives
-    assert req.record() == {"held": True, "bound_us": 25, "why": f"held: {dev} <= 25 us"}
+    assert req.record() == {"granted": True, "bound_us": 25, "why": f"held: {dev} <= 25 us"}
     req.release()
     req.release()  # idempotent
     assert not req.held and _open_fds() - before == set()
-    assert req.record()["held"] is True  # the record says what the run had
+    assert req.record()["granted"] is True  # the record says what the run had
     with wakeup.request("on", 0, device=str(dev)) as req2:
         assert req2.held and dev.read_bytes() == struct.pack("=i", 0)
     assert not req2.held
@@ -49,10 +51,10 @@ def test_a_request_writes_the_bound_as_a_native_int32_and_holds_the_file_open(tm
 def test_auto_goes_on_without_where_it_may_not_and_on_refuses(tmp_path):
     missing = tmp_path / "no-such-device"
     req = wakeup.request("auto", device=str(missing))
-    assert not req.held and str(missing) in req.why and req.record()["bound_us"] is None
+    assert not req.held and not req.granted and str(missing) in req.why and req.record()["bound_us"] is None
     with pytest.raises(OSError, match="cannot request CPU wake-up latency"):
         wakeup.request("on", device=str(missing))
-    assert wakeup.request("off", device=str(missing)).record() == {"held": False, "bound_us": None, "why": "off"}
+    assert wakeup.request("off", device=str(missing)).record() == {"granted": False, "bound_us": None, "why": "off"}
 
 
 def test_bad_modes_and_bounds_are_refused_by_name():
@@ -72,6 +74,9 @@ def test_on_where_the_device_cannot_be_written_is_refused_before_anything_starts
     with pytest.raises(UsageError, match="use auto"):
         preflight.check_cluster_options(scen, ClusterOptions(out=tmp_path / "out", cpu_latency="on"))
     preflight.check_cluster_options(scen, ClusterOptions(out=tmp_path / "out", cpu_latency="auto"))  # fine
+    assert not wakeup.request("auto").granted  # the module's device, read when asked
+    with pytest.raises(OSError):
+        wakeup.request("on")
     proc = subprocess.run([sys.executable, "run_cluster.py", "--cpu-latency", "never", "--out", str(tmp_path / "x")],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--cpu-latency" in proc.stderr
@@ -81,6 +86,8 @@ def test_on_where_the_device_cannot_be_written_is_refused_before_anything_starts
 def test_the_kernel_holds_the_bound_while_the_request_lives():
     """The kernel's own answer: reading the device gives the bound in force."""
     before = wakeup.current_bound()
+    if before == 0:
+        pytest.skip("another process holds a 0 us request: this one cannot be seen")
     with wakeup.request("on", 0) as req:
         assert req.held
         assert wakeup.current_bound() == 0
@@ -91,6 +98,8 @@ def test_the_kernel_holds_the_bound_while_the_request_lives():
 def test_a_holder_killed_with_sigkill_leaves_no_request_behind():
     """However the launcher dies, the kernel drops its request with its file."""
     before = wakeup.current_bound()
+    if before == 0:
+        pytest.skip("another process holds a 0 us request: this one cannot be seen")
     code = ("import sys, time; from common.transport import wakeup; r = wakeup.request('on', 0); "
             "print('held', flush=True); time.sleep(60)")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)

@@ -33,11 +33,12 @@ MODES = ("auto", "on", "off")
 
 
 class LatencyRequest:
-    """A held (or not held) request; ``why``: what happened, for the run's record."""
+    """A request: ``granted`` (the kernel took it), ``held`` (still held), ``why`` (what
+    happened, for the run's record)."""
 
     def __init__(self, fd: int | None, why: str, bound_us: int = 0):
         self.fd = fd
-        self.granted = fd is not None  # held from the start (``held``: still held)
+        self.granted = fd is not None
         self.why = why
         self.bound_us = bound_us
 
@@ -56,7 +57,7 @@ class LatencyRequest:
 
     def record(self) -> dict:
         """What was asked and granted (the same before and after :meth:`release`)."""
-        return {"held": self.granted, "bound_us": self.bound_us if self.granted else None, "why": self.why}
+        return {"granted": self.granted, "bound_us": self.bound_us if self.granted else None, "why": self.why}
 
     def __enter__(self) -> LatencyRequest:
         return self
@@ -65,38 +66,37 @@ class LatencyRequest:
         self.release()
 
 
-def request(mode: str = "auto", bound_us: int = 0, device: str = DEVICE) -> LatencyRequest:
-    """Ask for CPU wake-ups within ``bound_us`` microseconds while the returned request is held.
+def request(mode: str = "auto", bound_us: int = 0, device: str | None = None) -> LatencyRequest:
+    """Ask for CPU wake-ups within ``bound_us`` microseconds while the returned request is held
+    (``device``: :data:`DEVICE` unless given).
 
     ``mode``: ``off`` asks nothing; ``auto`` asks where the device may be written and otherwise
-    returns a request that is not held (``why`` says why); ``on`` raises PermissionError
-    (or OSError) when it cannot be held."""
+    returns a request that is not granted (``why`` says why); ``on`` raises OSError when it
+    cannot be granted."""
     if mode not in MODES:
         raise ValueError(f"CPU wake-up latency mode {mode!r}: expected one of {', '.join(MODES)}")
     if not 0 <= bound_us <= 2**31 - 1:
         raise ValueError(f"CPU wake-up latency bound {bound_us} us: expected 0 .. 2^31 - 1")
     if mode == "off":
         return LatencyRequest(None, "off")
+    device = device or DEVICE
+    fd = None
     try:
         fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)  # not inherited: the nodes hold nothing
+        os.write(fd, struct.pack("=i", bound_us))
     except OSError as exc:
+        if fd is not None:
+            os.close(fd)
         if mode == "on":
             raise OSError(exc.errno, f"cannot request CPU wake-up latency on {device}: {exc.strerror}") from None
         return LatencyRequest(None, f"not held: {device}: {exc.strerror}")
-    try:
-        os.write(fd, struct.pack("=i", bound_us))
-    except OSError as exc:
-        os.close(fd)
-        if mode == "on":
-            raise OSError(exc.errno, f"cannot request CPU wake-up latency on {device}: {exc.strerror}") from None
-        return LatencyRequest(None, f"not held: writing {device}: {exc.strerror}")
     return LatencyRequest(fd, f"held: {device} <= {bound_us} us", bound_us)
 
 
-def current_bound(device: str = DEVICE) -> int | None:
+def current_bound(device: str | None = None) -> int | None:
     """The bound in force (us; the kernel's default, 2e9, when nobody asks), or None if unreadable."""
     try:
-        with open(device, "rb") as fh:
+        with open(device or DEVICE, "rb") as fh:
             data = fh.read(4)
     except OSError:
         return None

@@ -116,3 +116,31 @@ def test_a_holder_killed_with_sigkill_leaves_no_request_behind():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@needs_device
+def test_a_node_shell_on_a_host_without_launcher_holds_it_while_it_runs():
+    """``python -m robot_agent --cpu-latency on``: held while the node runs (here: while it waits
+    for a router that is not there), gone when it exits; a bad mode is a usage error."""
+    from orchestration.preflight import free_port
+
+    before = wakeup.current_bound()
+    if before == 0:
+        pytest.skip("another process holds a 0 us request: this one cannot be seen")
+    base = [sys.executable, "-m", "robot_agent", "--scenario", "paper-n5", "--id", "0",
+            "--connect", f"tcp/127.0.0.1:{free_port()}"]
+    bad = subprocess.run(base + ["--cpu-latency", "sometimes"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--cpu-latency" in bad.stderr
+    proc = subprocess.Popen(base + ["--cpu-latency", "on", "--open-timeout", "4"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 15
+        while wakeup.current_bound() != 0 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert wakeup.current_bound() == 0  # held by the waiting node
+        assert proc.wait(timeout=30) == 1  # no router within --open-timeout
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert wakeup.current_bound() == before

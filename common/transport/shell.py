@@ -22,7 +22,7 @@ from typing import Any
 
 from common.errors import ConfigError
 from common.scenario import config
-from common.transport import placement
+from common.transport import placement, wakeup
 from common.transport.base import NodeHost, Presence
 from common.transport.cli import (
     OneLineParser,
@@ -115,6 +115,10 @@ def node_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
                    help="exit (code 3) once this process's parent is no longer PID, even if this node never "
                         "saw the launcher's liveliness token (a launcher killed during start-up)")
+    p.add_argument("--cpu-latency", choices=wakeup.MODES, default="off",
+                   help="hold this host's CPUs out of deep idle states while the node runs (Linux PM QoS, root; "
+                        "common/transport/wakeup.py): for a node on a host without a launcher of run_cluster.py, "
+                        "which holds it for its own host (default off)")
     return p
 
 
@@ -227,7 +231,14 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        with profiled(f"{role}_{node_id}"):  # RT_PROFILE_DIR: a developer aid
+        latency = wakeup.request(args.cpu_latency)
+    except OSError as exc:  # "on" where it cannot be held
+        print(f"{role}: bad configuration: --cpu-latency: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.cpu_latency == "auto" and not latency.granted:
+        log.warning("%s/%s: CPU wake-up latency request %s", role, node_id, latency.why)
+    try:
+        with latency, profiled(f"{role}_{node_id}"):  # RT_PROFILE_DIR: a developer aid
             return run_node(role, node_id, node, scenario, opts, link=link, stop=stop, link_faults=link_faults,
                             parent_pid=args.parent_pid)
     except ConnectionError as exc:  # no router within --open-timeout

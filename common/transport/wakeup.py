@@ -18,9 +18,9 @@ force, the smallest of all requests held.
 
 The cost is power: the CPUs poll instead of sleeping while the run lasts. The device is root's
 only (mode 0600), so for other users ``auto`` goes on without it and says so. It affects the
-whole host, so it is the launcher's to hold, for a local cluster; nodes on other hosts get
-their host's idle behaviour (hold it there with any PM QoS tool, e.g. ``tuned``'s
-latency-performance profile).
+whole host, so it is the launcher's to hold, for a local cluster (``--cpu-latency``); a node on
+another host holds it there with the same flag of its shell (default off), or with any PM QoS
+tool (e.g. ``tuned``'s latency-performance profile).
 """
 
 from __future__ import annotations

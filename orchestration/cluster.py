@@ -78,6 +78,9 @@ DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has ex
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
 ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
 LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
+#: Control('report').value of the end-of-run request: the answers echo it (``reply_to``), a
+#: node's periodic reports (common.transport.shell.STATS_EVERY) carry none
+REPORT_REQUEST = 1.0
 
 
 @dataclass
@@ -119,7 +122,7 @@ class ClusterResult:
     run_time: float  # seconds from 'go' to the last epoch recorded
     wall_time: float  # everything, start-up and shutdown included
     failures: list[str] = field(default_factory=list)
-    stats: dict = field(default_factory=dict)  # node name -> its counters (from 'report')
+    stats: dict = field(default_factory=dict)  # node name -> its counters (its latest report)
     processes: dict = field(default_factory=dict)  # node name -> {pid, exit_code, stop_time}
     counters: dict = field(default_factory=dict)
     faults: list = field(default_factory=list)  # FaultRecord.as_dict() of every fault applied (deaths too)
@@ -128,6 +131,9 @@ class ClusterResult:
     storage_error: str | None = None  # the run database could not be written: the run stopped there
     viewer: dict = field(default_factory=dict)  # the viewer process, when there was one (never a failure)
     cpu_latency: dict = field(default_factory=dict)  # the wake-up latency request (common.transport.wakeup)
+    #: node name -> pid -> the last report of that process: a node restarted, or killed, keeps
+    #: what its earlier processes reported (every STATS_EVERY s, common.transport.shell)
+    lives: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -210,6 +216,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db = RunDatabase(out / "run.sqlite")
     recorder = RecorderNode(scenario, db, keys, verifier=plan_verifier)
     stats: dict[str, dict] = {}
+    lives: dict[str, dict] = {}  # node -> pid -> that process's last report
+    fresh: set[str] = set()  # the nodes that answered the end-of-run report request
     notes: list[str] = []
     monitor = None
     epochs_seen = 0
@@ -265,7 +273,11 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         def on_stats(key: str, msg) -> None:
             if isinstance(msg, Control) and msg.command == "stats":
                 a = msg.args
-                stats[f"{a.get('role')}/{a.get('id')}"] = a
+                name = f"{a.get('role')}/{a.get('id')}"
+                stats[name] = a
+                lives.setdefault(name, {})[a.get("pid")] = a
+                if a.get("reply_to") == REPORT_REQUEST:
+                    fresh.add(name)
 
         transport.watch_liveliness(keys.all_alive, on_alive)
         transport.subscribe(keys.all_stats, on_stats)
@@ -387,16 +399,16 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             transport.poll(0.02)
         # --- counters from every node ---------------------------------------------------------
         expected = {name for name in names if name not in faulted}
-        transport.publish(keys.shell, Control("report"))
+        transport.publish(keys.shell, Control("report", value=REPORT_REQUEST))
         report_end = time.monotonic() + (2.0 if failures or ended_early else 5.0)
         asked = time.monotonic()
-        while not expected <= set(stats) and time.monotonic() < report_end:
+        while not expected <= fresh and time.monotonic() < report_end:
             transport.poll(0.05)
             if time.monotonic() - asked > 1.0:  # a node restarted late may not have been listening
-                transport.publish(keys.shell, Control("report"))
+                transport.publish(keys.shell, Control("report", value=REPORT_REQUEST))
                 asked = time.monotonic()
         deaths.sweep(exited(), time.monotonic(), router, final=True)
-        missing = expected - set(stats) - faulted
+        missing = expected - fresh - faulted
         if missing and not failures and not ended_early:
             failures.append(f"no counters from {sorted(missing)}")
         if not opts.spawn:
@@ -404,10 +416,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             end = time.monotonic() + 1.0
             while time.monotonic() < end:
                 transport.poll(0.05)
-        counters = _counters(stats, transport, garbage_sent)
+        counters = _counters(lives, transport, garbage_sent)
     except Abort as exc:
         failures.extend(exc.reasons)
-        counters = _counters(stats, transport, {}) if transport is not None else {}
+        counters = _counters(lives, transport, {}) if transport is not None else {}
     finally:
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)
@@ -446,6 +458,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("wall_run_time", run_time)
     db.set_meta("wall_processes", processes)
     db.set_meta("wall_node_stats", stats)
+    earlier = {name: sorted(int(pid) for pid in per if pid != stats[name].get("pid"))
+               for name, per in lives.items() if len(per) > 1}
+    if earlier:  # only when a node had more than one process: other runs record what they did before
+        db.set_meta("wall_node_earlier_pids", earlier)
     db.set_meta("launcher_pid", os.getpid())
     db.set_meta("cpu_latency", latency.record())
     db.set_meta("endpoints", list(connect))
@@ -467,6 +483,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
                            failures, stats, processes, counters, fault_records, notes, ended_early,
+                           lives=lives,
                            storage_error=db.failure, viewer=viewer.summary() if viewer is not None else {},
                            cpu_latency=latency.record())
     db.close()
@@ -491,11 +508,13 @@ def _restore_signals(previous: dict) -> None:
         signal.signal(s, h)
 
 
-def _counters(stats: dict, transport, garbage_sent: dict) -> dict:
+def _counters(lives: dict, transport, garbage_sent: dict) -> dict:
     """The run record's counters: robot node counters summed (as in memory), link emulation,
-    malformed messages per node and the messages published."""
+    malformed messages per node and the messages published; over every process of a node (a
+    killed or restarted one's last report counts too: ``lives``, node -> pid -> report)."""
     c: dict[str, int] = {}
-    robots = [a for name, a in stats.items() if name.startswith("robot/")]
+    reports = [(name, a) for name, per in sorted(lives.items()) for a in per.values()]
+    robots = [a for name, a in reports if name.startswith("robot/")]
     names = sorted({k for a in robots for k in a.get("node", {})})
     for k in names:
         c[f"robot_{k}"] = sum(int(a["node"].get(k, 0)) for a in robots)
@@ -504,9 +523,10 @@ def _counters(stats: dict, transport, garbage_sent: dict) -> dict:
     by_distance = sum(int(a.get("link_lost_distance", 0)) for a in robots)
     if by_distance:  # only with link.distance_model on: other runs record what they did before it existed
         c["link_lost_distance"] = by_distance
-    c["messages_published"] = sum(int(a["transport"]["published"]) for a in stats.values())
-    for name, a in sorted(stats.items()):
-        c[f"malformed_{name.replace('/', '_')}"] = int(a["transport"]["malformed"])
+    c["messages_published"] = sum(int(a["transport"]["published"]) for _, a in reports)
+    for name, a in reports:
+        key = f"malformed_{name.replace('/', '_')}"
+        c[key] = c.get(key, 0) + int(a["transport"]["malformed"])
     if transport is not None:
         c["malformed_launcher"] = int(transport.stats.malformed)
     c["garbage_sent"] = sum(garbage_sent.values())

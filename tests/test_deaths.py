@@ -201,6 +201,12 @@ def test_restart_every_kind_of_node_comes_back_and_the_run_completes(tmp_path, m
             assert _epochs_of(c, i) == list(range(T)) if mode == "lockstep" else len(_epochs_of(c, i)) >= T - 3
         back = [k for k in _epochs_of(c, 2) if k > deaths["robot/2"]["epoch"] + 5]
         assert back and back[-1] >= T - 3  # the restarted robot tracked again to the end
+        meta = dict(c.execute("SELECT key, value FROM meta").fetchall())
+    # what the killed processes counted is kept (their last periodic report), beside their successors'
+    earlier = json.loads(meta["wall_node_earlier_pids"])
+    assert {node: pids for node, pids in earlier.items()} == {node: [pid] for node, pid in run.killed.items()}
+    final = json.loads(meta["wall_node_stats"])
+    assert all(final[node]["pid"] == deaths[node]["restarted_pid"] for node in run.killed)
     assert stdout.count("restarted after") == 3
 
 

@@ -2,9 +2,10 @@
 
 Used by ``python -m robot_agent``, ``python -m base_station`` and ``python -m target_sim``.
 Besides the node's own keys, a shell listens on ``{p}/shell`` for the launcher's commands
-(``report``: publish this process's counters on ``{p}/shell/stats/{role}/{id}``; ``exit``:
-stop), and watches the launcher's liveliness: a node whose launcher has vanished exits instead
-of lingering. SIGINT and SIGTERM end the loop; the session is always closed.
+(``report``: publish this process's counters on ``{p}/shell/stats/{role}/{id}``, which it also
+does by itself every ``STATS_EVERY`` s; ``exit``: stop), and watches the launcher's liveliness:
+a node whose launcher has vanished exits instead of lingering. SIGINT and SIGTERM end the loop;
+the session is always closed.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_ORPHANED = 3
 CLOSE_WATCHDOG = 3.0  # seconds a session close may take before the process exits anyway
+#: seconds between a node's own reports of its counters (besides the launcher's ``report``), so
+#: that what a process counted survives its SIGKILL but for the last few seconds
+STATS_EVERY = 2.0
 
 
 class LinkFaults:
@@ -138,8 +142,12 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     parent_check = 0.0
     launcher = Presence()  # the launcher's token: .gone once it was seen and has vanished
 
+    report_at = [time.monotonic() + STATS_EVERY]  # this process's next report of its counters
+
     def on_launcher(key: str, alive: bool) -> None:
         launcher.update("launcher", alive)
+        if alive:  # a launcher that just came listens already (it subscribes before its token): report now
+            report_at[0] = 0.0
 
     # lockstep: the hot subscription through a FIFO channel (polls may return up to 50 ms late,
     # which realtime deadlines cannot afford; see common.transport.zenoh_transport)
@@ -163,10 +171,13 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
                 faults.apply()
             while commands:
                 cmd = commands.pop(0)
-                if isinstance(cmd, Control) and cmd.command == "report":
-                    transport.publish(keys.stats(role, node_id), _stats(role, node_id, node, transport))
+                if isinstance(cmd, Control) and cmd.command == "report":  # the answer names the request
+                    transport.publish(keys.stats(role, node_id), _stats(role, node_id, node, transport, cmd.value))
                 elif isinstance(cmd, Control) and cmd.command == "exit":
                     stop.set()
+            if time.monotonic() >= report_at[0]:
+                report_at[0] = time.monotonic() + STATS_EVERY
+                transport.publish(keys.stats(role, node_id), _stats(role, node_id, node, transport))
             if launcher.gone:
                 log.warning("%s: the launcher is gone; exiting", name)
                 code = EXIT_ORPHANED
@@ -189,7 +200,8 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         faulthandler.cancel_dump_traceback_later()
 
 
-def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
+def _stats(role: str, node_id: int, node: Any, transport: Any, reply_to: float | None = None) -> Control:
+    """This process's counters; ``reply_to``: the launcher's request it answers (None: periodic)."""
     t = transport.stats
     node_stats = {k: int(v) for k, v in getattr(node, "stats", {}).items()}
     link = transport.link
@@ -205,6 +217,7 @@ def _stats(role: str, node_id: int, node: Any, transport: Any) -> Control:
         "link_lost": getattr(link, "lost", 0), "link_delayed": getattr(link, "delayed", 0),
         "link_lost_distance": getattr(link, "lost_to_distance", 0),
         "time": time.time(),
+        "reply_to": reply_to,
     }
     return Control("stats", robot=node_id if role == "robot" else -1, args=args)
 

@@ -9,7 +9,8 @@
    again if the first epoch does not appear).
 5. Run until the recorder has every epoch (lockstep) or the target has ended and the stragglers
    are in (realtime). Fail on a dead node, a stall, or the time limit.
-6. Ask every node for its counters (``report`` on ``{p}/shell``), SIGTERM every process group,
+6. Ask every node for its counters (``report`` on ``{p}/shell``; the answers name the request,
+   and the nodes' own reports, every 2 s, keep what a killed process counted), SIGTERM every process group,
    wait at most 5 s each (then SIGKILL, a failure), stop the router last.
 
 Security (issue 7): when the launcher starts the router it generates fresh credentials and an
@@ -131,8 +132,8 @@ class ClusterResult:
     storage_error: str | None = None  # the run database could not be written: the run stopped there
     viewer: dict = field(default_factory=dict)  # the viewer process, when there was one (never a failure)
     cpu_latency: dict = field(default_factory=dict)  # the wake-up latency request (common.transport.wakeup)
-    #: node name -> pid -> the last report of that process: a node restarted, or killed, keeps
-    #: what its earlier processes reported (every STATS_EVERY s, common.transport.shell)
+    #: node name -> zenoh session id -> the last report of that process: a node restarted, or
+    #: killed, keeps what its earlier processes reported (every STATS_EVERY s, common.transport.shell)
     lives: dict = field(default_factory=dict)
 
     @property
@@ -216,7 +217,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db = RunDatabase(out / "run.sqlite")
     recorder = RecorderNode(scenario, db, keys, verifier=plan_verifier)
     stats: dict[str, dict] = {}
-    lives: dict[str, dict] = {}  # node -> pid -> that process's last report
+    lives: dict[str, dict] = {}  # node -> zenoh session id (one per process) -> that process's last report
     fresh: set[str] = set()  # the nodes that answered the end-of-run report request
     notes: list[str] = []
     monitor = None
@@ -274,8 +275,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if isinstance(msg, Control) and msg.command == "stats":
                 a = msg.args
                 name = f"{a.get('role')}/{a.get('id')}"
-                stats[name] = a
-                lives.setdefault(name, {})[a.get("pid")] = a
+                if name not in stats or a.get("time", 0) >= stats[name].get("time", 0):  # never an older one
+                    stats[name] = a
+                lives.setdefault(name, {})[str(a.get("zid"))] = a
                 if a.get("reply_to") == REPORT_REQUEST:
                     fresh.add(name)
 
@@ -458,10 +460,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("wall_run_time", run_time)
     db.set_meta("wall_processes", processes)
     db.set_meta("wall_node_stats", stats)
-    earlier = {name: sorted(int(pid) for pid in per if pid != stats[name].get("pid"))
+    earlier = {name: [a for zid, a in per.items() if zid != str(stats[name].get("zid"))]
                for name, per in lives.items() if len(per) > 1}
     if earlier:  # only when a node had more than one process: other runs record what they did before
-        db.set_meta("wall_node_earlier_pids", earlier)
+        db.set_meta("wall_node_earlier_stats", earlier)
     db.set_meta("launcher_pid", os.getpid())
     db.set_meta("cpu_latency", latency.record())
     db.set_meta("endpoints", list(connect))
@@ -511,7 +513,7 @@ def _restore_signals(previous: dict) -> None:
 def _counters(lives: dict, transport, garbage_sent: dict) -> dict:
     """The run record's counters: robot node counters summed (as in memory), link emulation,
     malformed messages per node and the messages published; over every process of a node (a
-    killed or restarted one's last report counts too: ``lives``, node -> pid -> report)."""
+    killed or restarted one's last report counts too: ``lives``, node -> session id -> report)."""
     c: dict[str, int] = {}
     reports = [(name, a) for name, per in sorted(lives.items()) for a in per.values()]
     robots = [a for name, a in reports if name.startswith("robot/")]

@@ -202,11 +202,19 @@ def test_restart_every_kind_of_node_comes_back_and_the_run_completes(tmp_path, m
         back = [k for k in _epochs_of(c, 2) if k > deaths["robot/2"]["epoch"] + 5]
         assert back and back[-1] >= T - 3  # the restarted robot tracked again to the end
         meta = dict(c.execute("SELECT key, value FROM meta").fetchall())
-    # what the killed processes counted is kept (their last periodic report), beside their successors'
-    earlier = json.loads(meta["wall_node_earlier_pids"])
-    assert {node: pids for node, pids in earlier.items()} == {node: [pid] for node, pid in run.killed.items()}
+        counters = dict(c.execute("SELECT name, value FROM counters").fetchall())
+    # what the killed processes counted is kept (their last report), beside their successors', and
+    # the run's counters are the sum over both processes of every node
+    earlier = json.loads(meta["wall_node_earlier_stats"])
+    assert {node: [a["pid"] for a in reports] for node, reports in earlier.items()} == \
+        {node: [pid] for node, pid in run.killed.items()}
     final = json.loads(meta["wall_node_stats"])
     assert all(final[node]["pid"] == deaths[node]["restarted_pid"] for node in run.killed)
+    published = sum(a["transport"]["published"] for a in final.values()) + \
+        sum(a["transport"]["published"] for reports in earlier.values() for a in reports)
+    assert counters["messages_published"] == published
+    assert counters["robot_missing"] == sum(a["node"]["missing"] for a in [*final.values(), *earlier["robot/2"]]
+                                            if a["role"] == "robot")
     assert stdout.count("restarted after") == 3
 
 

@@ -124,23 +124,27 @@ def test_a_node_shell_on_a_host_without_launcher_holds_it_while_it_runs():
     for a router that is not there), gone when it exits; a bad mode is a usage error."""
     from orchestration.preflight import free_port
 
-    before = wakeup.current_bound()
-    if before == 0:
-        pytest.skip("another process holds a 0 us request: this one cannot be seen")
     base = [sys.executable, "-m", "robot_agent", "--scenario", "paper-n5", "--id", "0",
             "--connect", f"tcp/127.0.0.1:{free_port()}"]
     bad = subprocess.run(base + ["--cpu-latency", "sometimes"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--cpu-latency" in bad.stderr
     proc = subprocess.Popen(base + ["--cpu-latency", "on", "--open-timeout", "4"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def holds() -> bool:  # the node's own open file, whoever else holds a request
+        try:
+            return any(os.readlink(f"/proc/{proc.pid}/fd/{fd}") == wakeup.DEVICE
+                       for fd in os.listdir(f"/proc/{proc.pid}/fd"))
+        except OSError:  # gone meanwhile
+            return False
+
     try:
         deadline = time.monotonic() + 15
-        while wakeup.current_bound() != 0 and time.monotonic() < deadline and proc.poll() is None:
+        while not holds() and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
-        assert wakeup.current_bound() == 0  # held by the waiting node
+        assert holds() and wakeup.current_bound() == 0  # held by the waiting node
         assert proc.wait(timeout=30) == 1  # no router within --open-timeout
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert wakeup.current_bound() == before

@@ -2,10 +2,11 @@
 
 Used by ``python -m robot_agent``, ``python -m base_station`` and ``python -m target_sim``.
 Besides the node's own keys, a shell listens on ``{p}/shell`` for the launcher's commands
-(``report``: publish this process's counters on ``{p}/shell/stats/{role}/{id}``, which it also
-does by itself every ``STATS_EVERY`` s; ``exit``: stop), and watches the launcher's liveliness:
-a node whose launcher has vanished exits instead of lingering. SIGINT and SIGTERM end the loop;
-the session is always closed.
+(``report``: publish this process's counters on ``{p}/shell/stats/{role}/{id}``, the answer
+naming the request, ``reply_to``; the shell also reports by itself when the launcher's token
+appears and every ``STATS_EVERY`` s, so what a killed process counted is not lost; ``exit``:
+stop), and watches the launcher's liveliness: a node whose launcher has vanished exits instead
+of lingering. SIGINT and SIGTERM end the loop; the session is always closed.
 """
 
 from __future__ import annotations
@@ -158,6 +159,19 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id))
         faults = LinkFaults(transport, keys, node_id) if link_faults else None
         host.start()
+        zid = str(transport.session.info.zid())
+        reports = [0]  # the reports this process sent: not among the messages it counts as published
+
+        def report(reply_to: float | None = None) -> None:
+            """Publish this process's counters (a failure is logged: a node never dies of its report)."""
+            report_at[0] = time.monotonic() + STATS_EVERY
+            try:
+                transport.publish(keys.stats(role, node_id),
+                                  _stats(role, node_id, node, transport, zid, reply_to, reports[0]))
+                reports[0] += 1
+            except Exception as exc:
+                log.warning("%s: could not report its counters: %s", name, exc)
+
         realtime = scenario.run.mode == "realtime"
         code = EXIT_OK
         while not stop.is_set():
@@ -172,12 +186,11 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
             while commands:
                 cmd = commands.pop(0)
                 if isinstance(cmd, Control) and cmd.command == "report":  # the answer names the request
-                    transport.publish(keys.stats(role, node_id), _stats(role, node_id, node, transport, cmd.value))
+                    report(cmd.value)
                 elif isinstance(cmd, Control) and cmd.command == "exit":
                     stop.set()
             if time.monotonic() >= report_at[0]:
-                report_at[0] = time.monotonic() + STATS_EVERY
-                transport.publish(keys.stats(role, node_id), _stats(role, node_id, node, transport))
+                report()
             if launcher.gone:
                 log.warning("%s: the launcher is gone; exiting", name)
                 code = EXIT_ORPHANED
@@ -200,18 +213,20 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         faulthandler.cancel_dump_traceback_later()
 
 
-def _stats(role: str, node_id: int, node: Any, transport: Any, reply_to: float | None = None) -> Control:
-    """This process's counters; ``reply_to``: the launcher's request it answers (None: periodic)."""
+def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_to: float | None = None,
+           own_reports: int = 0) -> Control:
+    """This process's counters; ``reply_to``: the launcher's request it answers (None: periodic);
+    ``own_reports``: the reports it published before, left out of its published messages."""
     t = transport.stats
     node_stats = {k: int(v) for k, v in getattr(node, "stats", {}).items()}
     link = transport.link
     args = {
-        "role": role, "id": node_id, "pid": os.getpid(), "zid": str(transport.session.info.zid()),
+        "role": role, "id": node_id, "pid": os.getpid(), "zid": zid,
         "rss_kb": rss_kb(), "cpu_s": _cpu_seconds(),
         "cpus": placement.available_cpus(),  # the launcher may have pinned it (common.transport.placement)
-        "cvxpy": any(m.split(".")[0] == "cvxpy" for m in sys.modules),
+        "cvxpy": "cvxpy" in sys.modules,  # a submodule imports its package first
         "node": node_stats,
-        "transport": {"published": t.published, "delivered": t.delivered, "malformed": t.malformed,
+        "transport": {"published": t.published - own_reports, "delivered": t.delivered, "malformed": t.malformed,
                       "dropped": t.dropped, "delayed": t.delayed},
         "malformed_by_key": transport.malformed_by_key(),
         "link_lost": getattr(link, "lost", 0), "link_delayed": getattr(link, "delayed", 0),

@@ -70,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="run.first_slot: the measurements' share of the budget (0: a slot like the rounds')")
     ap.add_argument("--cpu-latency", choices=wakeup.MODES, default="auto",
                     help="the launcher's CPU wake-up latency request (common.transport.wakeup)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs of each n, one row each, then the range of the complete share (runs of one "
+                         "setting minutes apart differ a lot on a shared 2-core host)")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error(f"--repeat must be >= 1, got {args.repeat}")
     run = config.load(overrides={"run": {"rate_hz": args.rate_hz, "consensus_budget": args.budget,
                                          "first_slot": args.first_slot}}).run
     print(f"L = {args.L}, {args.rate_hz:g} Hz, consensus_budget {args.budget:g} (first slot "
@@ -79,12 +84,21 @@ def main(argv: list[str] | None = None) -> int:
           "| values replaced | epochs into the next or cut short / cut short | epoch duration median / p99 (ms) "
           "| team / centralized | load (1 min) before / after |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for n in args.n:
-        r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget, args.cpu_latency, args.first_slot)
-        dist = ", ".join(f"{k}: {v}" for k, v in sorted(r["l_eff"].items(), reverse=True))
-        print(f"| {n} | {100 * r['complete']:.2f} % of {r['robot_epochs']} | {dist} | {100 * r['late']:.2f} % | "
-              f"{100 * r['replaced']:.2f} % | {r['overran']} / {r['aborted']} | {r['median_ms']:.1f} / "
-              f"{r['p99_ms']:.1f} | {r['ratio']:.3g}x | {r['load_before']:.2f} / {r['load_after']:.2f} |", flush=True)
+    shares: dict[int, list[float]] = {}
+    for _ in range(args.repeat):  # round-robin over n, so a drift of the host falls on every n alike
+        for n in args.n:
+            r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget, args.cpu_latency,
+                        args.first_slot)
+            shares.setdefault(n, []).append(r["complete"])
+            dist = ", ".join(f"{k}: {v}" for k, v in sorted(r["l_eff"].items(), reverse=True))
+            print(f"| {n} | {100 * r['complete']:.2f} % of {r['robot_epochs']} | {dist} | {100 * r['late']:.2f} % | "
+                  f"{100 * r['replaced']:.2f} % | {r['overran']} / {r['aborted']} | {r['median_ms']:.1f} / "
+                  f"{r['p99_ms']:.1f} | {r['ratio']:.3g}x | {r['load_before']:.2f} / {r['load_after']:.2f} |",
+                  flush=True)
+    if args.repeat > 1:
+        for n, got in shares.items():
+            print(f"n = {n}: every round complete in {100 * min(got):.2f} .. {100 * max(got):.2f} % of robot-epochs "
+                  f"over {len(got)} runs (median {100 * sorted(got)[len(got) // 2]:.2f} %)")
     return 0
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import StorageError
-from robot_agent.rounds import parse_fates
+from robot_agent.rounds import parse_tokens
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -179,12 +179,12 @@ class RunDatabase:
         return [dict(zip(ROUNDS_COLUMNS, r)) for r in rows]
 
     def fates(self) -> dict[tuple[int, int], dict[int, list[int]]]:
-        """(k, receiver) -> sender -> the fate token of each round (``robot_agent.rounds.parse_fates``;
+        """(k, receiver) -> sender -> the fate token of each round (``robot_agent.rounds.parse_tokens``;
         a realtime run; {} for any other)."""
         out: dict[tuple[int, int], dict[int, list[int]]] = {}
         if self.has_table("fates"):
             for k, i, j, f in self.conn.execute("SELECT k, receiver, sender, fates FROM fates ORDER BY k, receiver"):
-                out.setdefault((k, i), {})[j] = parse_fates(f"{j}:{f}")[j]
+                out.setdefault((k, i), {})[j] = parse_tokens(f)
         return out
 
     def commit(self) -> None:

@@ -79,25 +79,31 @@ def format_fates(fates: dict[int, list[int]]) -> str:
     return ";".join(f"{j}:{format_tokens(f)}" for j, f in sorted(fates.items()))
 
 
-def parse_fates(text: str) -> dict[int, list[int]]:
-    """The inverse of :func:`format_fates`; ValueError for text that is not one (a token that is
+def parse_tokens(tokens: str) -> list[int]:
+    """The inverse of :func:`format_tokens`; ValueError for text that is not one (a token that is
     not R, -, or the number of this or an earlier round; rounds used that do not increase, which
-    would count a value twice; a neighbour listed twice)."""
+    would count a value twice)."""
+    f = [REPLACED if t == "R" else NOT_RUN if t == "-" else int(t) if t.isdigit() else None
+         for t in (tokens.split(",") if tokens else [])]  # "" is the empty list (L = 0)
+    if any(t is None or t > l for l, t in enumerate(f)):  # noqa: E741
+        raise ValueError(f"not a fate list: {tokens[:40]!r}")
+    used = [t for t in f if t >= 0]
+    if any(b <= a for a, b in zip(used, used[1:])):  # a value used twice, or an older one after a newer
+        raise ValueError(f"not a fate list (the rounds used must increase): {tokens[:40]!r}")
+    return f
+
+
+def parse_fates(text: str) -> dict[int, list[int]]:
+    """The inverse of :func:`format_fates`; ValueError for text that is not one (a link's tokens
+    that :func:`parse_tokens` refuses, a neighbour listed twice)."""
     out: dict[int, list[int]] = {}
     for part in text.split(";") if text else []:
         j, sep, tokens = part.partition(":")
         if not sep or not j.isdigit():
             raise ValueError(f"not a fate list: {part[:40]!r}")
-        f = [REPLACED if t == "R" else NOT_RUN if t == "-" else int(t) if t.isdigit() else None
-             for t in (tokens.split(",") if tokens else [])]  # "" is the empty list (L = 0)
-        if any(t is None or t > l for l, t in enumerate(f)):  # noqa: E741
-            raise ValueError(f"not a fate list: {part[:40]!r}")
-        used = [t for t in f if t >= 0]
-        if any(b <= a for a, b in zip(used, used[1:])):  # a value used twice, or an older one after a newer
-            raise ValueError(f"not a fate list (the rounds used must increase): {part[:40]!r}")
         if int(j) in out:
             raise ValueError(f"not a fate list (neighbour {j} twice): {text[:40]!r}")
-        out[int(j)] = f
+        out[int(j)] = parse_tokens(tokens)
     return out
 
 

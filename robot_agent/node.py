@@ -115,7 +115,6 @@ class RobotNode:
         self.last_heartbeat: Heartbeat | None = None
         self._queued_measurements: dict[int, Measurement] = {}
         self._plan_wait_until: dict[int, float] = {}  # epoch -> when to stop waiting for its plan
-        self._stamp = 0.0  # realtime: the stamp of the epoch in progress
 
     # --- the parts' state, as the node's -----------------------------------------------
     x = property(lambda self: self.filter.x, doc="the estimate (posterior after the last epoch)")
@@ -273,7 +272,6 @@ class RobotNode:
             self.stats["unsynced_clock"] += 1
             stamp = now
         self.rounds.begin(k, plan.ver, near, terms, links, start.value, stamp, script)
-        self._stamp = stamp
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch
         out = self.rounds.send(now)
@@ -291,7 +289,7 @@ class RobotNode:
         extra = {}
         if not self.lockstep:  # the epoch's rounds, for the run database (lockstep: the defaults)
             extra = {"rounds": self.rounds.l, "fates": format_fates(self.rounds.fates),
-                     "epoch_time": now - self._stamp}
+                     "epoch_time": now - self.rounds.t0}
         hb = Heartbeat(self.k, self.id, self.trace_R, self.omega0, self.x.copy(), self.P.copy(),
                        self.pose.copy(), self.plan.ver, self.sensed, self.missing, **extra)
         self.last_heartbeat = hb

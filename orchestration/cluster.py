@@ -216,7 +216,6 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     transport = None
     db = RunDatabase(out / "run.sqlite")
     recorder = RecorderNode(scenario, db, keys, verifier=plan_verifier)
-    stats: dict[str, dict] = {}
     lives: dict[str, dict] = {}  # node -> zenoh session id (one per process) -> that process's last report
     fresh: set[str] = set()  # the nodes that answered the end-of-run report request
     notes: list[str] = []
@@ -275,9 +274,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if isinstance(msg, Control) and msg.command == "stats":
                 a = msg.args
                 name = f"{a.get('role')}/{a.get('id')}"
-                if name not in stats or a.get("time", 0) >= stats[name].get("time", 0):  # never an older one
-                    stats[name] = a
-                lives.setdefault(name, {})[str(a.get("zid"))] = a
+                lives.setdefault(name, {})[str(a.get("zid"))] = a  # a process keeps its place: the newest is last
                 if a.get("reply_to") == REPORT_REQUEST:
                     fresh.add(name)
 
@@ -459,13 +456,14 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("wall_time", time.perf_counter() - t_wall)
     db.set_meta("wall_run_time", run_time)
     db.set_meta("wall_processes", processes)
+    stats = {name: list(per.values())[-1] for name, per in lives.items()}  # each node's newest process
     db.set_meta("wall_node_stats", stats)
-    earlier = {name: [a for zid, a in per.items() if zid != str(stats[name].get("zid"))]
-               for name, per in lives.items() if len(per) > 1}
+    earlier = {name: list(per.values())[:-1] for name, per in lives.items() if len(per) > 1}
     if earlier:  # only when a node had more than one process: other runs record what they did before
         db.set_meta("wall_node_earlier_stats", earlier)
     db.set_meta("launcher_pid", os.getpid())
-    db.set_meta("cpu_latency", latency.record())
+    latency_record = latency.record()
+    db.set_meta("cpu_latency", latency_record)
     db.set_meta("endpoints", list(connect))
     db.set_meta("failures", failures)
     fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
@@ -487,7 +485,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                            failures, stats, processes, counters, fault_records, notes, ended_early,
                            lives=lives,
                            storage_error=db.failure, viewer=viewer.summary() if viewer is not None else {},
-                           cpu_latency=latency.record())
+                           cpu_latency=latency_record)
     db.close()
     return result
 

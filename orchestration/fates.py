@@ -165,8 +165,8 @@ def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
 def largest_difference(recorded: RunDatabase, replayed: RunDatabase) -> float:
     """The largest absolute difference between two runs' estimates (states and covariances)."""
     def rows(db):
-        return {(k, i): (np.array(json.loads(x)), np.array(json.loads(P)))
-                for k, i, x, P in db.conn.execute("SELECT k, robot, state, P FROM estimates")}
+        query = "SELECT k, robot, state, P FROM estimates"
+        return {(k, i): (loads(x), loads(P)) for k, i, x, P in db.conn.execute(query)}
 
     a, b = rows(recorded), rows(replayed)
     if a.keys() != b.keys():

@@ -333,8 +333,8 @@ class Run:
     # ends at its slot's end (consensus_budget); kept so that scenario files that set it still load
     round_timeout: float = 0.02
     # realtime: the share of the epoch period 1 / rate_hz that the L consensus rounds may take,
-    # cut into L + 1 equal slots on the target's epoch clock (the first for the measurements to
-    # arrive, robot_agent.rounds); the rest of the period is the margin for the heartbeat
+    # cut into slots on the target's epoch clock (the first for the measurements to arrive, see
+    # first_slot; robot_agent.rounds); the rest of the period is the margin for the heartbeat
     consensus_budget: float = 0.8
     # realtime: the share of that budget given to the first slot (the measurements' way to the
     # robots and their local update); the L rounds share the rest equally. 0: a slot like the

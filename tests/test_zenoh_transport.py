@@ -518,6 +518,49 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         assert 0.19 <= time.monotonic() - t0 < 0.2 + 1.0
 
 
+def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tick(router):
+    """Link emulation holds a hot message back by 2 ms: a poll blocked on the channel is woken
+    when it is due (the ticker sets out for that time), not at the ticker's next 50 ms tick; and
+    a poll that gets nothing returns at its timeout's end, not at the tick after it."""
+    opts = ZenohOptions(connect=(router,))
+    with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
+        hot: list = []
+        b.subscribe("rt/link/*/3", lambda k, m: hot.append(time.monotonic()), hot=True)
+        probe = Consensus.of_arrays(0, 0, 0, 2, 3, np.eye(2), np.zeros(2))
+        deadline = time.monotonic() + 5
+        while not hot and time.monotonic() < deadline:  # joining is racy (DESIGN.md)
+            a.publish("rt/link/2/3", probe)
+            b.poll(0.05)
+        assert hot
+        drain_quiet(b)
+
+        class Delay:
+            def decide(self, key, msg):
+                return 0.002
+
+        b.link = Delay()
+        waits = []
+        for l in range(12):
+            hot.clear()
+            time.sleep(0.013 * l % 0.05)  # published at different phases of the ticker's period
+            t0 = time.monotonic()
+            a.publish("rt/link/2/3", Consensus.of_arrays(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
+            while not hot and time.monotonic() < t0 + 1.0:
+                b.poll(1.0)
+            assert hot, f"message {l} never came"
+            waits.append(hot[0] - t0)
+        assert b.stats.delayed == 12
+        assert min(waits) >= 0.002  # held for its delay
+        # due at 2 ms plus the trip: at the next tick instead, the median would be about 25 ms
+        assert sorted(waits)[len(waits) // 2] < 0.012, waits
+        late = []
+        for _ in range(5):
+            t0 = time.monotonic()
+            assert b.poll(0.12) == 0
+            late.append(time.monotonic() - t0 - 0.12)
+        assert min(late) >= -1e-3 and sorted(late)[2] < 0.02, late  # the tick after it: up to 50 ms
+
+
 class _FakeSample:
     def __init__(self, key: str, data: bytes):
         self.key_expr, self.payload = key, self

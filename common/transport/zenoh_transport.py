@@ -13,11 +13,13 @@ samples into a FIFO channel that ``poll`` drains and decodes in the caller's thr
 a thread (and GIL) hand-off per message (measured in BENCHMARKS.md, issue 3). Each message
 reaches the handler as the message decoded (a Consensus too: one path for every node, in memory
 and over Zenoh). zenoh's ``recv`` has no timeout, so while
-``poll`` is blocked on the channel the other subscriptions' callbacks, and a ticker thread every
-``_TICK`` seconds, wake it with an empty session-local put on a key of the hot subscription
-(``_wake`` in place of its first wildcard chunk); such a put never leaves the process, and none
-is made while ``poll`` runs, so wake-ups never pile up in the channel. ``poll(timeout)`` may
-then return up to ``_TICK`` late, which is why the shells use the channel only in lockstep mode.
+``poll`` is blocked on the channel the other subscriptions' callbacks and a ticker thread wake it
+with an empty session-local put on a key of the hot subscription (``_wake`` in place of its
+first wildcard chunk); such a put never leaves the process, and none is made while ``poll``
+runs, so wake-ups never pile up in the channel. The ticker wakes it every ``_TICK`` seconds, at
+the end of ``poll``'s timeout, and when the first message held back by link emulation is due
+(a held message used to wait for the next tick: a 1 ms emulated delay made lockstep 15 times
+slower). The shells use the channel only in lockstep mode; realtime keeps the callbacks.
 
 Validation
 ----------
@@ -75,6 +77,7 @@ _LOG_EVERY = 1000
 _TICK = 0.05  # the channel's longest blocking wait (s): stop flags, deadlines and signals are seen this often
 _CHANNEL_CAPACITY = 4096
 _STAY_MAX = 256  # hot messages one poll(stay=True) dispatches at most before it returns
+_NEVER = float("inf")
 
 
 # --- configuration --------------------------------------------------------------------------
@@ -231,6 +234,11 @@ class ZenohTransport:
         self._sleeping = False  # poll is blocked (or about to block) on the channel
         self._tick_due = False  # the ticker ticked since poll began (ends a poll(stay=True))
         self._ticker: threading.Thread | None = None
+        # poll -> ticker: wake poll by _wake_by (its timeout's end, the first held message's due
+        # time); _ticker_at is when the ticker wakes by itself (-inf while it is awake)
+        self._tick_cond = threading.Condition()
+        self._wake_by = _NEVER
+        self._ticker_at = -_NEVER
         if session is None:
             self.session = open_session(self.opts)
             self._own_session = True
@@ -356,12 +364,12 @@ class ZenohTransport:
 
     def _poll_channel(self, timeout: float | None, stay: bool = False) -> int:
         """:meth:`poll` with a hot channel: dispatch what the callbacks queued, else take the
-        next sample of the channel, blocking for it (a cold message or the ticker wakes it
-        within ``_TICK``). A blocking ``recv`` on a channel that holds samples returns at once,
-        so while it waits for messages it makes no ``try_recv`` that comes back empty; only a
-        poll whose time is up drains the channel with ``try_recv``. Runs once per message or
-        so, so it makes no call it does not need (the time is read only while nothing was
-        dispatched)."""
+        next sample of the channel, blocking for it (a cold message wakes it, and the ticker at
+        the timeout's end, when a held message is due, and every ``_TICK``). A blocking
+        ``recv`` on a channel that holds samples returns at once, so while it waits for
+        messages it makes no ``try_recv`` that comes back empty; only a poll whose time is up
+        drains the channel with ``try_recv``. Runs once per message or so, so it makes no call
+        it does not need (the time is read while nothing was dispatched, or messages are held)."""
         channel, pending, take = self._channel, self._queue, self._take
         end = None
         done = 0
@@ -387,10 +395,16 @@ class ZenohTransport:
                         sample = channel.try_recv()
                     return done
             # Block on the channel. Callbacks and the ticker wake it only while _sleeping is set,
-            # so wake-ups never pile up in the channel; the queue is checked again after setting
-            # it, so an item queued since the drain above is never left waiting for a tick.
+            # so wake-ups never pile up in the channel; the queue and the time are checked again
+            # after setting it, so an item queued (or a time come) since the checks above is
+            # never left waiting for a tick.
+            wake_by = self._held[0][0] if self._held else _NEVER
+            if end is not None and not done and end < wake_by:
+                wake_by = end
+            if wake_by != _NEVER:
+                self._wake_at(wake_by)
             self._sleeping = True
-            if not pending.empty():
+            if not pending.empty() or (wake_by != _NEVER and time.monotonic() >= wake_by):
                 self._sleeping = False
                 continue
             try:
@@ -428,11 +442,33 @@ class ZenohTransport:
         except Exception:  # closing
             pass
 
+    def _wake_at(self, t: float) -> None:
+        """Have the ticker wake a poll blocked on the channel at time ``t`` (monotonic)."""
+        with self._tick_cond:
+            self._wake_by = t
+            if t < self._ticker_at:  # the ticker sleeps beyond t: it sets out again
+                self._tick_cond.notify()
+
     def _tick_loop(self) -> None:
+        cond = self._tick_cond
+        next_tick = time.monotonic() + _TICK
         while not self._closed:
-            time.sleep(_TICK)
-            self._tick_due = True  # a poll(stay=True) returns at its next message
-            if self._sleeping and not self._closed:
+            with cond:
+                now = time.monotonic()
+                target = min(next_tick, self._wake_by)
+                if target > now:
+                    self._ticker_at = target
+                    cond.wait(target - now)
+                    self._ticker_at = -_NEVER
+                    now = time.monotonic()
+                due = self._wake_by <= now
+                if due:
+                    self._wake_by = _NEVER  # poll asks again before it blocks again
+            if now >= next_tick:
+                next_tick = now + _TICK
+                self._tick_due = True  # a poll(stay=True) returns at its next message
+                due = True
+            if due and self._sleeping and not self._closed:
                 self._wake()
 
     def close(self) -> None:
@@ -461,6 +497,8 @@ class ZenohTransport:
                 log.debug("%s: undeclare failed: %s", self.name, exc)
         del channel
         if self._ticker is not None and self._ticker is not threading.current_thread():
+            with self._tick_cond:
+                self._tick_cond.notify()
             self._ticker.join(timeout=2 * _TICK)
         if self._own_session:
             try:

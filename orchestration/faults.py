@@ -30,7 +30,9 @@ an epoch (``40``). Actions:
 
 The launcher (``orchestration.cluster``) owns the processes, so it applies every fault, from its
 schedule or from a request of this command line (a :class:`Control` on ``{p}/faultreq``, sent
-with the ``operator`` credentials named in ``<run>/cluster.json``). Link faults travel as
+with the ``operator`` credentials named in ``<run>/cluster.json``, and repeated under its id
+every ``REQUEST_AGAIN`` s until the answer on ``{p}/faultlog`` comes: the launcher applies an id
+once and answers each repeat). Link faults travel as
 ``Control('link')`` on ``{p}/fault/link`` to the robots' link emulators. The
 :class:`FaultMonitor` (sans I/O, in the launcher) times what follows each fault: when the base
 station reported a lost robot, when the repaired plan was held by every survivor.
@@ -277,6 +279,10 @@ def state_path(run: Path) -> Path:
     return Path(run) / "cluster.json"
 
 
+#: seconds between the command line's repeats of a request that has no answer yet
+REQUEST_AGAIN = 0.5
+
+
 def read_state(run: Path) -> dict:
     return json.loads(state_path(run).read_text())
 
@@ -318,14 +324,20 @@ def main(argv: list[str] | None = None) -> int:
     opts = ZenohOptions(connect=tuple(state["endpoints"]), config_file=state.get("operator_config"),
                         prefix=state["prefix"], open_timeout=5.0)
     answers: list[Control] = []
+    rid = f"{os.getpid()}-{time.time_ns()}"  # this request's id: the launcher applies it once
     with ZenohTransport(opts, name="faults") as t:
         t.subscribe(keys.fault_log, lambda k, m: answers.append(m))
-        time.sleep(0.3)  # let the subscription reach the router
-        t.publish(keys.fault_request, Control("fault", args={"spec": text}))
         end = time.monotonic() + args.timeout
-        while time.monotonic() < end and not any(a.args.get("spec") == text for a in answers):
+        sent_at = -REQUEST_AGAIN
+        while time.monotonic() < end and not any(a.args.get("id") == rid for a in answers):
+            if time.monotonic() - sent_at >= REQUEST_AGAIN:
+                # again and again until answered: a put made before this new session has learnt of
+                # the launcher's subscriber, or an answer made before it has learnt of this one's,
+                # is lost; the launcher answers a repeated request without applying it again
+                t.publish(keys.fault_request, Control("fault", args={"spec": text, "id": rid}))
+                sent_at = time.monotonic()
             t.poll(0.05)
-    mine = [a for a in answers if a.args.get("spec") == text]
+    mine = [a for a in answers if a.args.get("id") == rid]
     if not mine:
         print(f"no answer from the launcher (pid {state['launcher_pid']}) within {args.timeout} s", file=sys.stderr)
         return 1

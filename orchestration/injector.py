@@ -26,6 +26,7 @@ class Injector:
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
+        self._answered: dict[str, dict] = {}  # request id -> its answer (requests: repeats are answered again)
 
     def publish_junk(self, pairs: list[tuple[str, bytes]]) -> None:
         """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
@@ -62,15 +63,25 @@ class Injector:
         self._members.clear()
 
     def request(self, msg) -> None:
+        """A fault asked for by ``python -m orchestration.faults``: applied, and answered on
+        ``Keys.fault_log``. The command line repeats a request until it hears the answer, so a
+        request whose id was answered before is answered again and not applied again."""
         from orchestration import faults as faultlib
 
-        spec = str(msg.args.get("spec", "")) if isinstance(msg, Control) and msg.command == "fault" else ""
-        try:
-            fault = faultlib.parse(spec, self.scenario.team.n)
-            rec = self.apply(fault)
-            answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
-        except Exception as exc:  # a bad request must not end the run
-            answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        ok = isinstance(msg, Control) and msg.command == "fault"
+        spec = str(msg.args.get("spec", "")) if ok else ""
+        rid = msg.args.get("id") if ok else None
+        answer = self._answered.get(rid) if isinstance(rid, str) else None
+        if answer is None:
+            try:
+                fault = faultlib.parse(spec, self.scenario.team.n)
+                rec = self.apply(fault)
+                answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
+            except Exception as exc:  # a bad request must not end the run
+                answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            if isinstance(rid, str):
+                answer["id"] = rid
+                self._answered[rid] = answer
         self.transport.publish(self.keys.fault_log, Control("fault_done", args=answer))
 
     def apply(self, fault):

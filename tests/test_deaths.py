@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from common.scenario import config
+from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Truth
 from orchestration.engine import run_in_memory
 from target_sim.node import TargetNode
@@ -285,3 +286,67 @@ def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path):
     finally:
         router.terminate()
         router.wait(10)
+
+
+def _fault_cli(out: Path, *fault: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "orchestration.faults", "--run", str(out), "--timeout", "20", *fault],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+
+def test_fault_commands_from_another_shell_in_quick_succession_are_each_applied_once(tmp_path):
+    """``python -m orchestration.faults`` as an operator uses it, against a running lockstep
+    cluster: a partition, then at once a heal, a link fault and a deterioration, each its own
+    process started as the previous one returned, while the team waits out the partition's lost
+    rounds. Each is answered and applied exactly once. (A request used to be put once, 0.3 s
+    after the session opened: a heal right after a partition was lost, never applied, and the
+    command line said "no answer" after 10 s. Now it is repeated under its id until answered.)"""
+    out = tmp_path / "run"
+    run = Launch(out, ["--n", "5", "--T", "100000", "--strategy", "none", "--seed", "2"])
+    try:
+        end = time.monotonic() + 60
+        while _last_epoch(out / "run.sqlite") < 30:
+            assert run.proc.poll() is None and time.monotonic() < end, run.finish()
+            time.sleep(0.05)
+        faults = ["partition 0,1/2,3,4", "heal", "delay 0-1 2", "restore 0-1", "deteriorate 2 3.0"]
+        for f in faults:
+            res = _fault_cli(out, *f.split())
+            assert res.returncode == 0, (f, res.stdout, res.stderr)
+            answer = json.loads(res.stdout)
+            assert answer["ok"] and answer["spec"] == f
+        os.killpg(run.proc.pid, signal.SIGINT)  # the operator ends the run
+        run.finish()
+        with run.db() as c:
+            records = json.loads(c.execute("SELECT value FROM meta WHERE key = 'faults'").fetchone()[0])
+        applied = [r["fault"] for r in records]
+        assert applied == faults  # each once, in order
+    finally:
+        if run.proc.poll() is None:
+            os.killpg(run.proc.pid, signal.SIGKILL)
+            run.proc.wait()
+
+
+def test_the_launcher_applies_a_repeated_request_once_and_answers_every_repeat():
+    """The command line repeats a request under one id until it hears the answer: the launcher
+    applies it the first time and sends the same answer for every repeat."""
+    from orchestration.injector import Injector
+
+    published, applied = [], []
+
+    class Transport:
+        def publish(self, key, msg):
+            published.append((key, msg))
+
+    class Rec:
+        epoch, result = 7, {}
+
+    keys = Keys()
+    inj = Injector(config.load(), None, keys, Transport(), {}, [], set(), None, None, (), None, [])
+    inj.apply = lambda fault: applied.append(fault.text) or Rec()
+    for _ in range(3):
+        inj.request(Control("fault", args={"spec": "heal", "id": "42-1"}))
+    inj.request(Control("fault", args={"spec": "heal", "id": "42-2"}))  # another request: applied again
+    inj.request(Control("fault", args={"spec": "explode", "id": "42-3"}))  # refused, and said why
+    assert applied == ["heal", "heal"]
+    answers = [m.args for k, m in published if k == keys.fault_log]
+    assert answers[:3] == [{"spec": "heal", "ok": True, "epoch": 7, "result": {}, "id": "42-1"}] * 3
+    assert answers[3]["id"] == "42-2" and answers[4]["id"] == "42-3" and not answers[4]["ok"]

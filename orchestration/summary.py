@@ -61,7 +61,7 @@ class RunSummary:
             f"max Tr(P) over trackers: final {self.final_max_trace_P:.4g}, worst {self.max_max_trace_P:.4g}, "
             f"mean {self.mean_max_trace_P:.4g}",
             f"centralized filter Tr(P): mean {self.centralized_mean_trace_P:.4g}  "
-            f"(team / centralized: {self.ratio_to_centralized:.3g}x)",
+            f"(team / centralized: {self.ratio_to_centralized:.3f}x)",  # .3g printed 1.004 as 1x
             f"max position error: worst {self.max_error:.4g} m, final {self.final_max_error:.4g} m",
             f"deterioration events handled: {self.events}  "
             f"({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",

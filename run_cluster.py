@@ -52,6 +52,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
     from orchestration.engine import run_in_memory
 
+    preflight.check_rrd(args.rrd)
     out = preflight.check_out(Path(args.out) if args.out else default_out())
     db_path = out / "run.sqlite"
     observers = _memory_viewer(args, scenario)

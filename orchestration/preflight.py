@@ -4,7 +4,7 @@ naming the flag and the reason (``run_cluster.py`` prints it on one line and exi
 Besides the options' own ranges and formats it checks what the world has to offer:
 
 * ``--out``: a directory this process can create and write a file in (not an existing file, a
-  read-only or a full file system);
+  read-only or a full file system); ``--rrd``: a file path (not a directory) in such a directory;
 * ``--port``: in range and free on 127.0.0.1; ``--connect``: well-formed endpoints, and a router
   that accepts a TCP connection within ``connect_timeout`` (2 s) instead of a session that
   retries for the 90 s of the startup barrier;
@@ -92,6 +92,27 @@ def check_memory(scenario: Scenario, own_router: bool = True, available_mb: floa
 # --- files ----------------------------------------------------------------------------------------
 def check_out(out: str | Path, flag: str = "--out") -> Path:
     """The output folder, created; UsageError unless a file can be written in it."""
+    out = writable_folder(out, flag)
+    if (out / "run.sqlite").is_dir():
+        raise UsageError(flag, f"{out / 'run.sqlite'} is a directory; the run database cannot be written")
+    return out
+
+
+def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:
+    """UsageError unless ``path`` is a file the viewer can write: not a directory, in a folder that
+    can be created and written in (as ``--out``); the folder is created."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(flag, f"{path} is a directory; give the path of the .rrd file to write")
+    writable_folder(path.parent, flag)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise UsageError(flag, f"{path} exists and cannot be written")
+
+
+def writable_folder(out: str | Path, flag: str) -> Path:
+    """``out``, created; UsageError unless a file can be written in it."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UsageError(flag, f"{out} exists and is not a directory")
@@ -112,8 +133,6 @@ def check_out(out: str | Path, flag: str = "--out") -> Path:
             probe.unlink()
         except OSError:
             pass
-    if (out / "run.sqlite").is_dir():
-        raise UsageError(flag, f"{out / 'run.sqlite'} is a directory; the run database cannot be written")
     return out
 
 
@@ -273,6 +292,7 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         check_zenoh_config(opts.zenoh_config)
     if opts.spawn and not getattr(opts, "force", False):
         check_memory(scenario, own_router=not opts.connect)
+    check_rrd(getattr(opts, "rrd", None))  # last: it creates the file's folder
 
 
 def free_port(low: int = 20000, high: int = 32000) -> int:

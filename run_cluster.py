@@ -23,10 +23,12 @@ written): what was recorded is kept and summarized, the reason on one line.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from common.errors import ConfigError, StorageError, TrackingError, UsageError
@@ -44,7 +46,30 @@ def _fault_file(path: str | None) -> list[str]:
 
 
 def default_out() -> Path:
-    return Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    """A new folder runs/<time>, made here; runs/<time>-2, -3, ... when a run that started in the
+    same second has it (mkdir is the claim: of two runs racing for a name, one gets the next)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    runs = preflight.writable_folder("runs", "--out")
+    for k in itertools.count(1):
+        out = runs / (stamp if k == 1 else f"{stamp}-{k}")
+        try:
+            out.mkdir()
+            return out
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise UsageError("--out", f"cannot create {out}: {exc.strerror or exc}") from None
+
+
+def out_folder(args: argparse.Namespace) -> Path:
+    """The run's folder, checked, once every other option is: the one --out names, refused when it
+    holds an earlier run unless --overwrite (which removes that run's files), else a new runs/<time>."""
+    if not args.out:
+        return preflight.check_out(default_out())
+    out = preflight.check_out(args.out)
+    inputs = (args.scenario_json, args.scenario, args.faults_file, args.zenoh_config)
+    preflight.check_earlier_run(out, args.overwrite, keep=[i for i in inputs if i and Path(i).exists()])
+    return out
 
 
 def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
@@ -53,7 +78,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from orchestration.engine import run_in_memory
 
     preflight.check_rrd(args.rrd)
-    out = preflight.check_out(Path(args.out) if args.out else default_out())
+    out = out_folder(args)
     db_path = out / "run.sqlite"
     observers = _memory_viewer(args, scenario)
     try:
@@ -101,9 +126,10 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from orchestration.rundb import open_existing
     from orchestration.summary import summarize
 
-    out = Path(args.out) if args.out else default_out()
-    opts = ClusterOptions(out=out, port=args.port, connect=tuple(args.connect), zenoh_config=args.zenoh_config,
-                          spawn=not args.no_spawn, prefix=args.prefix, link_specs=tuple(args.link),
+    # out: settled (and made) once the other options are checked, below
+    opts = ClusterOptions(out=Path(args.out or "runs"), port=args.port, connect=tuple(args.connect),
+                          zenoh_config=args.zenoh_config, spawn=not args.no_spawn, prefix=args.prefix,
+                          link_specs=tuple(args.link),
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
                           faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
@@ -114,7 +140,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     preflight.check_cluster_options(scenario, opts)  # run_cluster checks again; here: before the bar
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
-    preflight.check_out(out)
+    out = out_folder(args)
+    opts = replace(opts, out=out)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
@@ -231,7 +258,12 @@ def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_args(p)
     p.add_argument("--in-memory", action="store_true", help="run every node in this process (deterministic)")
-    p.add_argument("--out", help="output folder for the run database and summary (default runs/<time>)")
+    p.add_argument("--out", help="output folder for the run database, summary and node logs (default: a new "
+                                 "runs/<time>); refused when it holds an earlier run, unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="let --out be a folder that holds an earlier run: that run's files (run.sqlite, "
+                        "summary.json, scenario.json, cluster.json, viewer.json, zenoh/, the node logs in logs/) "
+                        "are removed first; other files stay")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true")
     w = p.add_argument_group("watching (issue 17; needs the view extra: pip install -e '.[view]')")

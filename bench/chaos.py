@@ -51,8 +51,9 @@ def scenario_args(args) -> list[str]:
 
 
 def launch(out: Path, extra: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "run_cluster.py", "--out", str(out), "--quiet", *extra], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # --overwrite: a second chaos run into the same --out replaces the first
+    return subprocess.Popen([sys.executable, "run_cluster.py", "--out", str(out), "--overwrite", "--quiet", *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
 def chaos(args, out: Path) -> tuple[subprocess.Popen, list[dict], str, str]:

@@ -92,7 +92,8 @@ def run_cell(c: dict, out: Path, burst: float) -> float:
         return 0.0
     d.mkdir(parents=True, exist_ok=True)
     (d / "in.json").write_text(scenario(c, burst).to_json())
-    argv = [sys.executable, str(ROOT / "run_cluster.py"), "--quiet", "--out", str(d), "--scenario-json",
+    # --overwrite: a cell whose run failed before (no summary.json) is run again in its folder
+    argv = [sys.executable, str(ROOT / "run_cluster.py"), "--quiet", "--out", str(d), "--overwrite", "--scenario-json",
             str(d / "in.json")]
     t0 = time.monotonic()
     proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True)

@@ -63,8 +63,9 @@ def main() -> int:
             f = args.out / f"{name}.toml"
             f.write_text(toml)
             extra = ["--scenario", str(f)]
+        # --overwrite: the usage above runs this twice into the same --out (before and after a change)
         subprocess.run([sys.executable, str(ROOT / "run_cluster.py"), "--in-memory", "--quiet", "--out", str(out),
-                        *extra, *flags], check=True, stdout=subprocess.DEVNULL)
+                        "--overwrite", *extra, *flags], check=True, stdout=subprocess.DEVNULL)
         hashes[name] = digest(out / "run.sqlite")
     print(json.dumps(hashes, indent=1))
     if args.against:

@@ -4,7 +4,8 @@ naming the flag and the reason (``run_cluster.py`` prints it on one line and exi
 Besides the options' own ranges and formats it checks what the world has to offer:
 
 * ``--out``: a directory this process can create and write a file in (not an existing file, a
-  read-only or a full file system); ``--rrd``: a file path (not a directory) in such a directory;
+  read-only or a full file system), that holds no earlier run (:func:`check_earlier_run`: unless
+  ``--overwrite``, which removes that run's files); ``--rrd``: a file path (not a directory) in such a directory;
 * ``--port``: in range and free on 127.0.0.1; ``--connect``: well-formed endpoints, and a router
   that accepts a TCP connection within ``connect_timeout`` (2 s) instead of a session that
   retries for the 90 s of the startup barrier;
@@ -19,6 +20,8 @@ from __future__ import annotations
 import math
 import os
 import random
+import re
+import shutil
 import socket
 import subprocess
 import time
@@ -96,6 +99,55 @@ def check_out(out: str | Path, flag: str = "--out") -> Path:
     if (out / "run.sqlite").is_dir():
         raise UsageError(flag, f"{out / 'run.sqlite'} is a directory; the run database cannot be written")
     return out
+
+
+#: the files a run leaves in its folder (run_cluster.py, the launcher, the viewer beside it) ...
+RUN_FILES = ("run.sqlite", "run.sqlite-journal", "summary.json", "cluster.json", "cluster.json.tmp",
+             "viewer.json", "scenario.json")
+#: ... its folder of credentials (left with --keep-credentials) ...
+RUN_FOLDERS = ("zenoh",)
+#: ... and its node logs, in logs/ (a restarted process writes <node>.restart<k>.log)
+NODE_LOG = re.compile(r"(router|viewer|(robot|base|target)_\d+)(\.restart\d+)?\.log")
+
+
+def earlier_run(out: str | Path) -> list[Path]:
+    """The files of an earlier run in ``out``: those the launcher writes, nothing else."""
+    out = Path(out)
+    found = [out / name for name in RUN_FILES + RUN_FOLDERS if (out / name).exists()]
+    logs = out / "logs"
+    if logs.is_dir():
+        found += sorted(p for p in logs.iterdir() if NODE_LOG.fullmatch(p.name) and p.is_file())
+    return found
+
+
+def check_earlier_run(out: str | Path, overwrite: bool, keep: Sequence[str | Path] = (), flag: str = "--out") -> None:
+    """A run never writes into a folder that holds another run (the database would be replaced,
+    the node logs appended to, a restart's log left): UsageError, unless ``overwrite``, which
+    removes that run's files (:func:`earlier_run`) and nothing else. ``keep``: this run's inputs
+    (``--scenario-json`` may be an earlier run's ``scenario.json``), left in place; a
+    ``scenario.json`` alone is no run (it may be such an input)."""
+    out = Path(out)
+    kept = {Path(k).resolve() for k in keep if k}
+    files = [p for p in earlier_run(out) if p.resolve() not in kept]
+    if not overwrite:
+        marks = [p for p in files if p.name != "scenario.json"]
+        if marks:
+            names = ", ".join(str(p.relative_to(out)) for p in marks[:3]) + (", ..." if len(marks) > 3 else "")
+            raise UsageError(flag, f"{out} already holds a run ({names}); give another folder, or add "
+                                   "--overwrite to replace that run")
+        return
+    for p in files:
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        except OSError as exc:
+            raise UsageError("--overwrite", f"cannot remove {p} of the earlier run: {exc.strerror or exc}") from None
+    try:
+        (out / "logs").rmdir()  # when nothing else is in it
+    except OSError:
+        pass
 
 
 def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:

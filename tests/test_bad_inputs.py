@@ -68,6 +68,10 @@ def files(tmp_path_factory) -> dict:
     (d / "list.json").write_text("[1, 2, 3]")
     (d / "a-file").write_text("not a folder")
     (d / "has-db-folder" / "run.sqlite").mkdir(parents=True)
+    (d / "has-run").mkdir()
+    (d / "has-run" / "run.sqlite").write_bytes(b"")
+    (d / "has-logs" / "logs").mkdir(parents=True)
+    (d / "has-logs" / "logs" / "base_0.log").write_text("a line of an earlier run\n")
     (d / "zenoh.json5").write_text("{mode: 'client'}")
     good = config.load("paper-n5", {"time": {"T": 5}})
     (d / "good.json").write_text(json.dumps(good.to_dict()))
@@ -94,6 +98,9 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "out unwritable": (["--out", "/proc/no-such-folder/run"], "--out"),
         "out holds a folder run.sqlite": (["--out", str(d / "has-db-folder")], "--out"),
         "out is a file, in memory": (["--in-memory", "--out", str(d / "a-file")], "--out"),
+        "out holds a run": (["--out", str(d / "has-run")], "--out"),
+        "out holds a run, in memory": (["--in-memory", "--out", str(d / "has-run")], "--out"),
+        "out holds node logs": (["--out", str(d / "has-logs")], "--out"),
         "rrd is a directory": (["--rrd", str(d / "folder"), *out], "--rrd"),
         "rrd is a directory, in memory": (["--in-memory", "--rrd", str(d / "folder"), *out], "--rrd"),
         "rrd below a file": (["--rrd", str(d / "a-file" / "x.rrd"), *out], "--rrd"),

@@ -1,5 +1,5 @@
-"""What ``run_cluster.py`` leaves and prints, as a user runs it: the summary's ratios are printed
-with their digits."""
+"""What ``run_cluster.py`` leaves and prints, as a user runs it: a reused ``--out`` never mixes two
+runs; the summary's ratios are printed with their digits."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -42,6 +43,89 @@ def _assert_summary_complete(out: Path, mode: str) -> None:
         assert record.pop("deaths") == [] and record.pop("ended_early") is None
     assert record["epochs"] == 30
     assert json.dumps(record, sort_keys=True) == json.dumps(expected, sort_keys=True)
+
+
+# --- 3. a reused --out ----------------------------------------------------------------------------
+def test_a_folder_that_holds_a_run_is_refused_and_left_as_it_was(tmp_path):
+    out = tmp_path / "run"
+    first = _run(_argv("memory", out))
+    assert first.returncode == 0, first.stderr
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    for mode in ("memory", "zenoh"):
+        again = _run(_argv(mode, out))
+        assert again.returncode == 2, again.stderr
+        lines = again.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in again.stderr, again.stderr
+        assert lines[0].startswith("bad option: --out: ") and "already holds a run" in lines[0], lines[0]
+        assert "--overwrite" in lines[0]
+        assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert not (out / "logs").exists()  # the Zenoh attempt started nothing
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_overwrite_replaces_the_earlier_run_and_keeps_other_files(tmp_path):
+    """--overwrite: the earlier run's files are gone (no log appended to, no restart log left),
+    a file the launcher never writes stays."""
+    out = tmp_path / "run"
+    first = _run(_argv("zenoh", out, "--fault", "at=10 restart robot 3"))
+    assert first.returncode == 0, first.stdout + first.stderr
+    first_base = (out / "logs" / "base_0.log").read_text()
+    assert "robot 3" in first_base  # the base station logged the restart (WARNING)
+    assert (out / "logs" / "robot_3.restart1.log").exists()
+    (out / "notes.txt").write_text("mine")
+    (out / "logs" / "notes.txt").write_text("mine too")
+    second = _run(_argv("zenoh", out, "--overwrite", "--seed", "1"))
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert "Traceback" not in second.stderr
+    assert not (out / "logs" / "robot_3.restart1.log").exists()
+    assert first_base not in (out / "logs" / "base_0.log").read_text()
+    assert (out / "notes.txt").read_text() == "mine" and (out / "logs" / "notes.txt").read_text() == "mine too"
+    assert json.loads((out / "scenario.json").read_text())["run"]["seed"] == 1
+    _assert_summary_complete(out, "zenoh")
+    db = open_existing(out / "run.sqlite")
+    try:
+        assert db.deaths() == [] and json.loads(db.meta()["scenario"])["run"]["seed"] == 1
+    finally:
+        db.close()
+
+
+def test_overwrite_in_memory_removes_what_the_zenoh_run_left(tmp_path):
+    """A Zenoh run's files that an in-memory run does not write (logs, cluster.json) go too: the
+    folder then holds one run only; an input inside it (--scenario-json) is kept."""
+    out = tmp_path / "run"
+    (out / "logs").mkdir(parents=True)
+    for name in ("run.sqlite", "summary.json", "cluster.json", "viewer.json", "logs/base_0.log",
+                 "logs/robot_3.restart1.log", "logs/router.log", "zenoh/passwords.txt"):
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text("from an earlier run")
+    from common.scenario import config
+
+    (out / "scenario.json").write_text(json.dumps(config.load("paper-n5", {"time": {"T": 30}}).to_dict()))
+    res = _run([sys.executable, str(ROOT / "run_cluster.py"), "--quiet", "--in-memory", "--overwrite",
+                "--scenario-json", str(out / "scenario.json"), "--out", str(out)])
+    assert res.returncode == 0, res.stderr
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    assert left == ["run.sqlite", "scenario.json", "summary.json"], left
+    _assert_summary_complete(out, "memory")
+
+
+def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path, monkeypatch, capsys):
+    """The default runs/<time>: a second run in the same second gets runs/<time>-2, not the first's."""
+    import run_cluster
+
+    monkeypatch.chdir(tmp_path)
+    real = time.strftime
+    stamp = "%Y%m%d-%H%M%S"
+    monkeypatch.setattr(time, "strftime", lambda fmt, *a: "20270101-120000" if fmt == stamp else real(fmt, *a))
+    for _ in range(3):
+        assert run_cluster.main(["--in-memory", "--T", "10", "--quiet"]) == 0
+    capsys.readouterr()
+    folders = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert folders == ["20270101-120000", "20270101-120000-2", "20270101-120000-3"]
+    for f in folders:
+        assert json.loads((tmp_path / "runs" / f / "summary.json").read_text())["epochs"] == 10
 
 
 # --- 4. the summary's ratios ----------------------------------------------------------------------

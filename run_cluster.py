@@ -26,6 +26,7 @@ import argparse
 import itertools
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import replace
@@ -39,6 +40,21 @@ from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg
 from orchestration import preflight
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
+
+
+def say(*values, file=None) -> None:
+    """print(), flushed, for what the launcher reports: a reader that has gone (stdout or stderr a
+    pipe its reader closed, ``run_cluster.py | head -1``) ends the report, never the run. That
+    stream goes to /dev/null from then on (so the interpreter's flush at exit has nothing to
+    complain about) and the exit code stays the run's own; every file of the run is written before
+    it is reported."""
+    stream = sys.stdout if file is None else file
+    try:
+        print(*values, file=stream, flush=True)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, stream.fileno())
+        os.close(devnull)
 
 
 def _fault_file(path: str | None) -> list[str]:
@@ -89,12 +105,12 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     except StorageError as exc:
         return _stopped(str(exc), db_path)
     summary = run.summary()
-    print(f"engine: in memory   strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
-          f"wall time: {run.wall_time:.2f} s ({scenario.time.T / run.wall_time:.0f} epochs/s)")
-    print(summary.format())
-    print(f"run database: {db_path}")
-    (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
+    (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))  # before any of it is printed
     run.db.close()
+    say(f"engine: in memory   strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
+        f"wall time: {run.wall_time:.2f} s ({scenario.time.T / run.wall_time:.0f} epochs/s)")
+    say(summary.format())
+    say(f"run database: {db_path}")
     return 0
 
 
@@ -113,8 +129,8 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
         proc = rerun_sink.start_viewer(args.view, grpc_port, web_port)
         connect = rerun_sink.grpc_url(grpc_port)
         if args.view == "web":
-            print(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (pid {proc.pid}; it stays up after the run)",
-                  file=sys.stderr, flush=True)
+            say(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (pid {proc.pid}; it stays up after the run)",
+                file=sys.stderr)
     return (ViewerNode(scenario, rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect,
                                                       name=f"{scenario.name} (in memory)")),)
 
@@ -145,18 +161,18 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
-    print(f"engine: zenoh ({scenario.team.n + 2} node processes)   mode: {scenario.run.mode}   "
-          f"strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
-          f"run time: {result.run_time:.2f} s ({result.epoch_rate:.1f} epochs/s), wall {result.wall_time:.1f} s")
+    say(f"engine: zenoh ({scenario.team.n + 2} node processes)   mode: {scenario.run.mode}   "
+        f"strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
+        f"run time: {result.run_time:.2f} s ({result.epoch_rate:.1f} epochs/s), wall {result.wall_time:.1f} s")
     if result.cpu_latency:
-        print(f"CPU wake-up latency request: {result.cpu_latency['why']}")
+        say(f"CPU wake-up latency request: {result.cpu_latency['why']}")
     c = result.counters
     if c:
         malformed = sum(v for k, v in c.items() if k.startswith("malformed_"))
-        print(f"messages: {c.get('messages_published', 0)} published, link emulation: "
-              f"{c.get('link_delayed', 0)} delayed, {c.get('link_lost', 0)} lost"
-              f"{f' ({d} to distance alone)' if (d := c.get('link_lost_distance')) else ''}; "
-              f"replaced at deadlines: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
+        say(f"messages: {c.get('messages_published', 0)} published, link emulation: "
+            f"{c.get('link_delayed', 0)} delayed, {c.get('link_lost', 0)} lost"
+            f"{f' ({d} to distance alone)' if (d := c.get('link_lost_distance')) else ''}; "
+            f"replaced at deadlines: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
     if result.epochs and result.storage_error is None:
         db = open_existing(result.db_path)
         # an interrupted run may hold truth but no estimate yet: nothing to summarize
@@ -164,33 +180,33 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         summary = summarize(db) if has_estimates else None
         db.close()
         if summary is not None:
-            print(summary.format())
             record = summary.as_dict()
             record["deaths"] = _deaths_of(result.db_path)
             record["ended_early"] = result.ended_early
             (out / "summary.json").write_text(json.dumps(record, indent=2))
+            say(summary.format())
     for rec in result.faults:
         if rec["action"] == "died" or rec["fault"].startswith("restart after death"):
             continue  # listed with the deaths below
         times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
-        print(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
+        say(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
     for line in _death_lines(result.db_path):
-        print(line)
+        say(line)
     for note in result.notes:
         if not note.startswith(("robot/", "base/", "target/")):  # deaths are listed above
-            print(note)
+            say(note)
     for note in result.viewer.get("notes", []):
-        print(note, file=sys.stderr)
+        say(note, file=sys.stderr)
     if result.viewer.get("url"):
-        print(f"web viewer (still serving, pid {result.viewer.get('viewer_pid')}): {result.viewer['url']}")
-    print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
+        say(f"web viewer (still serving, pid {result.viewer.get('viewer_pid')}): {result.viewer['url']}")
+    say(f"run database: {result.db_path}   node logs: {out / 'logs'}")
     if result.storage_error is not None:
         return _stopped(f"the run database could not be written: {result.storage_error}", result.db_path)
     if not result.ok:
-        print("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
+        say("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
         return 1
     if result.ended_early:
-        print(f"run ended early: {result.ended_early}", file=sys.stderr)
+        say(f"run ended early: {result.ended_early}", file=sys.stderr)
         return EXIT_STOPPED
     return 0
 
@@ -207,13 +223,13 @@ def _stopped(reason: str, db_path: Path) -> int:
             epochs = db.conn.execute("SELECT COUNT(*) FROM truth").fetchone()[0]
             robots = db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0]
             if robots:
-                print(summarize(db).format())
+                say(summarize(db).format())
         finally:
             db.conn.close()
-        print(f"recorded before the stop: {epochs} epochs, {robots} tracker estimates in {db_path}")
+        say(f"recorded before the stop: {epochs} epochs, {robots} tracker estimates in {db_path}")
     except Exception as exc:  # the summary is a courtesy; the reason below is what matters
-        print(f"nothing readable was recorded in {db_path}: {exc}")
-    print(f"run stopped: {reason}", file=sys.stderr)
+        say(f"nothing readable was recorded in {db_path}: {exc}")
+    say(f"run stopped: {reason}", file=sys.stderr)
     return EXIT_STOPPED
 
 
@@ -321,45 +337,45 @@ def main(argv: list[str] | None = None) -> int:
             given = [f"--{key.replace('_', '-')}" for section in scenario_overrides(args).values() for key in section]
             if args.scenario or given:
                 # the file is the exact scenario: a flag beside it would be silently ignored
-                print(f"bad option: --scenario-json is the exact scenario; {', '.join(given or ['--scenario'])} "
-                      "cannot be combined with it (put the values in the file)", file=sys.stderr)
+                say(f"bad option: --scenario-json is the exact scenario; {', '.join(given or ['--scenario'])} "
+                    "cannot be combined with it (put the values in the file)", file=sys.stderr)
                 return EXIT_USAGE
             scenario = config.load_json(args.scenario_json, "--scenario-json")
         else:
             scenario = scenario_from_args(args)
     except ConfigError as exc:
-        print(f"bad configuration: {exc}", file=sys.stderr)
+        say(f"bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if args.view == "native":
         from orchestration.viewer.rerun_sink import no_display
 
         if no_display(args.view):
-            print(f"bad option: {no_display(args.view)}", file=sys.stderr)
+            say(f"bad option: {no_display(args.view)}", file=sys.stderr)
             return EXIT_USAGE
     try:
         if args.in_memory:
             return run_memory(args, scenario)
         return run_zenoh(args, scenario)
     except UsageError as exc:
-        print(f"bad option: {exc}", file=sys.stderr)
+        say(f"bad option: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except ConfigError as exc:
-        print(f"bad configuration: {exc}", file=sys.stderr)
+        say(f"bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except StorageError as exc:  # the database could not even be created
-        print(f"run stopped: {exc}", file=sys.stderr)
+        say(f"run stopped: {exc}", file=sys.stderr)
         return EXIT_STOPPED
     except TrackingError as exc:
-        print(f"run failed: {exc}", file=sys.stderr)
+        say(f"run failed: {exc}", file=sys.stderr)
         return EXIT_FAILED
     except ConnectionError as exc:  # this process's session (the router listens, yet refuses it)
-        print(f"run failed: {' '.join(str(exc).split())}", file=sys.stderr)
+        say(f"run failed: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_FAILED
     except ValueError as exc:  # a fault line that does not parse
-        print(f"bad option: {exc}", file=sys.stderr)
+        say(f"bad option: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:  # a file the launcher writes besides the database (cluster.json, logs)
-        print(f"run failed: {exc}", file=sys.stderr)
+        say(f"run failed: {exc}", file=sys.stderr)
         return EXIT_FAILED
 
 

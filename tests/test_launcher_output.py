@@ -1,5 +1,6 @@
-"""What ``run_cluster.py`` leaves and prints, as a user runs it: a reused ``--out`` never mixes two
-runs; the summary's ratios are printed with their digits."""
+"""What ``run_cluster.py`` leaves and prints, as a user runs it: a reader of its output that goes
+early (``| head -1``) loses none of the run's files; a reused ``--out`` never mixes two runs; the
+summary's ratios are printed with their digits."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import pytest
 
 from orchestration.rundb import open_existing
 from orchestration.summary import summarize
+from tests.cluster_runs import leftover_nodes
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")  # every print a write, as in a shell that sets it
@@ -43,6 +45,39 @@ def _assert_summary_complete(out: Path, mode: str) -> None:
         assert record.pop("deaths") == [] and record.pop("ended_early") is None
     assert record["epochs"] == 30
     assert json.dumps(record, sort_keys=True) == json.dumps(expected, sort_keys=True)
+
+
+# --- 1. a reader that goes early ------------------------------------------------------------------
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("mode", ["memory", ZENOH])
+@pytest.mark.parametrize("reader", ["after one line", "before anything"])
+def test_a_reader_that_goes_early_loses_nothing(tmp_path, mode, reader):
+    """``run_cluster.py | head -1``: the run's files are all written, the exit code is the run's
+    own (0), and nothing complains about the closed pipe."""
+    out = tmp_path / "run"
+    if reader == "after one line":  # head -1: reads a line, closes
+        proc = subprocess.Popen(_argv(mode, out), cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)
+        first = proc.stdout.readline()
+        proc.stdout.close()
+        assert first.startswith(b"engine: "), first
+    else:  # a reader gone before the run prints anything: every write to stdout fails (EPIPE)
+        r, w = os.pipe()
+        os.close(r)
+        proc = subprocess.Popen(_argv(mode, out), cwd=ROOT, env=ENV, stdout=w, stderr=subprocess.PIPE)
+        os.close(w)
+    try:
+        stderr = proc.stderr.read().decode()
+        rc = proc.wait(timeout=150)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 0, stderr
+    assert "Traceback" not in stderr and "Broken pipe" not in stderr and "BrokenPipeError" not in stderr, stderr
+    assert stderr.strip() == "", stderr
+    _assert_summary_complete(out, mode)
+    assert leftover_nodes(str(tmp_path)) == []
 
 
 # --- 3. a reused --out ----------------------------------------------------------------------------

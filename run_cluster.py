@@ -101,7 +101,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
         with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
                   disable=args.quiet or None) as bar:
             run = run_in_memory(scenario, db_path, on_epoch=lambda k: bar.update(1),
-                                observers=observers)
+                                observers=observers, links=tuple(args.link))
     except StorageError as exc:
         return _stopped(str(exc), db_path)
     summary = run.summary()
@@ -172,7 +172,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         say(f"messages: {c.get('messages_published', 0)} published, link emulation: "
             f"{c.get('link_delayed', 0)} delayed, {c.get('link_lost', 0)} lost"
             f"{f' ({d} to distance alone)' if (d := c.get('link_lost_distance')) else ''}; "
-            f"replaced at deadlines: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
+            f"values replaced by the robot's own: {c.get('robot_missing', 0)}; malformed dropped: {malformed}")
     if result.epochs and result.storage_error is None:
         db = open_existing(result.db_path)
         # an interrupted run may hold truth but no estimate yet: nothing to summarize

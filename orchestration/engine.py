@@ -15,7 +15,8 @@ from pathlib import Path
 from base_station.node import BaseStationNode
 from common.errors import StorageError, TrackingError
 from common.scenario.config import Scenario
-from common.transport.base import InMemoryBus, NodeHost
+from common.transport.base import InMemoryBus, InMemoryTransport, NodeHost
+from common.transport.linkemu import LinkEmulator
 from common.wire.keys import Keys
 from common.wire.messages import Control
 from orchestration.recorder import RecorderNode
@@ -44,7 +45,7 @@ class InMemoryRun:
 def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtrip: bool = False,
                   on_epoch: Callable[[int], None] | None = None, strategy=None, formation=None,
                   deaths: dict[int, list[int]] | None = None, sign: bool = True,
-                  observers: tuple = ()) -> InMemoryRun:
+                  observers: tuple = (), links: tuple[str, ...] = ()) -> InMemoryRun:
     """Run ``scenario`` to the end in this process and record it into ``db_path``.
 
     ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
@@ -55,7 +56,10 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     follow (a run without deaths declares none, so its record is unchanged). ``sign``: the base
     station signs its plans with a key made for this run and the robots and the recorder check
     them, as over Zenoh (:mod:`common.wire.signing`; ``cryptography`` is imported here, not by the
-    node logic). ``observers``:
+    node logic). ``links``: link specs (``I-J=DELAY_MS[,JITTER_MS[,LOSS]]``) beside the
+    scenario's ``[link]`` table; a robot's link emulator loses values as over Zenoh, and its
+    rounds go on without them (delays are not emulated: lockstep's estimates do not depend on
+    them). ``observers``:
     nodes that listen and publish nothing (the viewer, :mod:`orchestration.viewer`), hosted on the bus
     after the team; each one's ``close()`` is called at the end. Every host is started as a node
     shell starts it (each robot asks for the plan the base station serves, which changes nothing at
@@ -82,7 +86,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     robots = [RobotNode(i, scenario, keys, verifier=verifier) for i in range(scenario.team.n)]
     recorder.write_initial_plan(base.plan)
     hosts = [NodeHost(recorder, bus.endpoint()), NodeHost(base, bus.endpoint()), NodeHost(target, bus.endpoint())]
-    endpoints = [bus.endpoint() for _ in robots]
+    # each robot's link emulator, as its shell builds it (lost values, not delays: virtual time)
+    endpoints = [InMemoryTransport(bus, LinkEmulator.for_robot(scenario, r.id, links, distance=r.motion.distance))
+                 for r in robots]
     hosts += [NodeHost(r, t, liveliness_key=keys.alive("robot", r.id) if deaths else None)
               for r, t in zip(robots, endpoints)]
     hosts += [NodeHost(o, bus.endpoint()) for o in observers]
@@ -112,6 +118,8 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
                 written += 1
     counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
     counters["messages_published"] = bus.stats.published
+    if any(e.link is not None for e in endpoints):  # as over Zenoh; a perfect network's counters are as they were
+        counters["link_lost"] = sum(e.dropped for e in endpoints)
     recorder.close(counters)
     for o in observers:
         o.close()

@@ -182,6 +182,18 @@ class RobotNode:
         self.stats["ignored"] += 1
         return []
 
+    def on_lost(self, key: str, msg, now: float) -> Outgoing:
+        """Link emulation lost ``msg`` on its way here (``common.transport.base``). In lockstep a
+        neighbour's value that was lost is not waited for: its round goes on without it (its
+        weight moves onto the diagonal, as at a deadline), at once instead of after
+        ``lockstep_timeout``, so a lossy lockstep run is as fast as its network allows and the
+        same every time. A lockstep round waits for every value anyway, so knowing of a loss is
+        that mode's idealization; a realtime robot learns of it only when the round's slot ends,
+        as over a real network."""
+        if self.lockstep and isinstance(msg, Consensus):
+            return self.rounds.lost_value(msg, now)
+        return []
+
     def wake_at(self) -> float | None:
         """The time of the next timed action of :meth:`on_tick` (a round's deadline, a plan's wait), or None."""
         if self.rounds.in_epoch:

@@ -8,7 +8,8 @@ Messages are tagged (plan version, epoch, round, sender). Ones that arrive early
 (checked against their epoch's plan when it starts); stale ones, ones from a non-neighbour,
 and ones for another plan version are dropped and counted. A neighbour whose liveliness token
 has vanished is not waited for, nor (in lockstep) one that missed a deadline, until it is
-heard from again.
+heard from again. In lockstep a value that link emulation lost is not waited for either
+(:meth:`Rounds.lost_value`): its round goes on without it, as at a deadline.
 
 Realtime: slotted rounds (issue 18)
 -----------------------------------
@@ -175,6 +176,8 @@ class Rounds:
         self._links: list[tuple[int, str]] = []  # this epoch's (neighbour, key)
         self._buffer: dict[tuple[int, int], dict[int, Consensus]] = {}  # (epoch, round) -> sender -> message
         self._early: set[tuple[int, int]] = set()  # buffer slots filled before their epoch started
+        #: lockstep: (epoch, round) -> sender -> plan version of its value that link emulation lost
+        self._lost: dict[tuple[int, int], dict[int, int]] = {}
 
     @property
     def recording(self) -> bool:
@@ -204,6 +207,8 @@ class Rounds:
         for key in [key for key in self._buffer if key[0] < k]:
             self.stats["stale"] += len(self._buffer.pop(key))
             self._early.discard(key)
+        for key in [key for key in self._lost if key[0] < k]:
+            del self._lost[key]
 
     def end(self) -> None:
         self.in_epoch = False
@@ -259,6 +264,19 @@ class Rounds:
             self._early.add(slot)  # an epoch not started yet: checked against its plan when it starts
         return []
 
+    def lost_value(self, msg: Consensus, now: float) -> Outgoing:
+        """Lockstep: a neighbour's round-l value of epoch k was lost on its way (link emulation,
+        :meth:`robot_agent.node.RobotNode.on_lost`): that round does not wait for it."""
+        k, l, sender = msg.k, msg.l, msg.sender  # noqa: E741
+        if (msg.receiver != self.id or k < self.k or (k == self.k and (l < self.l or not self.in_epoch))
+                or self.slot is not None):
+            return []
+        self.silent.discard(sender)  # alive: its value was on its way
+        self._lost.setdefault((k, l), {})[sender] = msg.plan_ver
+        if k == self.k and l == self.l:
+            return self.advance(now)
+        return []
+
     def lost(self, j: int, now: float) -> Outgoing:
         """Teammate j's token vanished: if it is a neighbour, the round in progress stops waiting for it."""
         if self.in_epoch and j in self.neigh:
@@ -284,8 +302,10 @@ class Rounds:
                     self.stats["non_neighbour" if j not in self.neigh else "wrong_plan"] += 1
                     del got[j]
             # every message in got is from a neighbour of this epoch's plan: all in when as many
+            lost = self._lost.get(slot)
             waiting = [] if len(got) == len(self.neigh) else [
-                j for j in self.neigh if j not in got and j not in self.presence.gone and j not in self.silent]
+                j for j in self.neigh if j not in got and j not in self.presence.gone and j not in self.silent
+                and not (lost and lost.get(j) == self.plan_ver)]
             overdue = self.slot is not None and now >= self.deadline  # realtime: the slot has ended
             if waiting and not force and not overdue:
                 break
@@ -300,6 +320,8 @@ class Rounds:
                 # else: a replay of an epoch cut short after script_rounds rounds: the value stays
                 self._history.update({(j, self.l): m for j, m in got.items()})
             self._buffer.pop(slot, None)
+            if lost is not None:
+                del self._lost[slot]
             self.l += 1
             if self.l < self.L:
                 out += self.send(now)

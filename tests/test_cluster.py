@@ -89,6 +89,22 @@ def test_zenoh_run_equals_in_memory_run(lockstep_run, memory_run):
     assert_same_run(lockstep_run.db_path, memory_run.db)
 
 
+def test_lockstep_with_loss_over_zenoh_equals_in_memory_and_never_waits_out_a_lost_value(tmp_path_factory):
+    """10 % Bernoulli loss on every link, lockstep: each robot's link emulator tells its rounds of
+    every value it loses, so they go on at once (a lost value used to be waited out for
+    lockstep_timeout, 5 s: 0.3 epochs/s). Each directed link has its own generator, so the same
+    values are lost as in the in-memory engine, whose robots emulate the same links: the runs
+    are equal."""
+    s = scenario_n5(link={"loss": 0.1})
+    result = _run(tmp_path_factory, "lossy", s)
+    memory = run_in_memory(s)
+    assert result.epochs == 60 and result.run_time < 60
+    lost = result.counters["link_lost"]
+    assert lost == result.counters["robot_missing"] == dict(memory.db.conn.execute(
+        "SELECT name, value FROM counters"))["link_lost"] > 0  # each lost value replaced once, none waited out
+    assert_same_run(result.db_path, memory.db)
+
+
 @pytest.mark.slow
 def test_default_scenario_over_zenoh_equals_in_memory(tmp_path_factory):
     """The README's main job (paper-n6, T = 300, formations synthesized) equals its in-memory run.

@@ -89,6 +89,40 @@ def test_robot_round_deadline_in_lockstep_and_a_silent_neighbour_is_not_waited_f
     assert any(k == keys.heartbeat(0) for k, _ in out)  # the rest of the epoch ran at once
 
 
+def test_lockstep_robot_goes_on_without_a_value_link_emulation_lost_and_realtime_waits_for_the_deadline():
+    """A neighbour's value lost on its way (``RobotNode.on_lost``, told by link emulation) is
+    replaced at once in lockstep, as at a deadline but without waiting lockstep_timeout, and the
+    neighbour is not taken for frozen; a loss for a round to come is kept until that round. A
+    realtime robot is told nothing: it learns of a loss at the slot's end, as over a network."""
+    s = scen(run={"lockstep_timeout": 5.0})
+    keys = Keys()
+    r = RobotNode(1, s, keys)  # line graph: neighbours 0 and 2
+    r.on_message(keys.measurement(1), _meas(0, 1, s), 0.0)
+    v = (np.eye(4), np.zeros(4))
+
+    def value(j, l, k=0):  # noqa: E741
+        return Consensus.of_arrays(0, k, l, j, 1, *v)
+
+    assert r.on_message(keys.link(0, 1), value(0, 0), 0.01) == [] and r.l == 0  # waits for robot 2
+    out = r.on_lost(keys.link(2, 1), value(2, 0), 0.02)
+    assert r.l == 1 and r.missing == 1 and 2 not in r.silent  # replaced at once, not silent
+    assert {k for k, _ in out} == {keys.link(1, 0), keys.link(1, 2)}  # round 1's value goes out
+    assert r.on_lost(keys.link(0, 1), value(0, 3), 0.03) == [] and r.l == 1  # round 3: kept for later
+    r.on_message(keys.link(0, 1), value(0, 1), 0.04)
+    r.on_message(keys.link(2, 1), value(2, 1), 0.04)
+    r.on_message(keys.link(0, 1), value(0, 2), 0.05)
+    r.on_message(keys.link(2, 1), value(2, 2), 0.05)
+    assert r.l == 3
+    r.on_message(keys.link(2, 1), value(2, 3), 0.06)  # robot 0's round-3 value was lost: not waited for
+    assert r.l == 4 and r.missing == 2
+    assert r.on_lost(keys.link(2, 1), value(2, 0), 0.07) == [] and r.missing == 2  # a stale round: ignored
+    assert r.stats["missing"] == 2
+    rt = scen(run={"mode": "realtime", "rate_hz": 10.0})
+    q = RobotNode(1, rt, keys)
+    q.on_message(keys.measurement(1), Measurement(0, 1, None, np.eye(4) * 0.5, 0, stamp=0.0), 0.0)
+    assert q.on_lost(keys.link(2, 1), value(2, 0), 0.001) == [] and q.l == 0 and q.missing == 0
+
+
 def test_robot_ignores_a_plan_that_is_not_a_valid_configuration():
     s = scen()
     r = RobotNode(0, s, Keys())

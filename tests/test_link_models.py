@@ -75,6 +75,45 @@ def test_gilbert_elliott_state_is_per_directed_link():
     assert emu.lost > 0
 
 
+@pytest.mark.parametrize("model", ["bernoulli", "gilbert_elliott"])
+def test_each_link_draws_from_its_own_generator_whatever_the_order_of_arrivals(model):
+    """The n-th message on a link meets the same fate and the same jitter however the messages
+    of the other links are interleaved with it (one generator per directed link), so a lockstep
+    run, whose messages on each link come in round order, loses the same values every time."""
+    loss = {"loss": 0.3} if model == "bernoulli" else {"loss_model": model, "ge_p": 0.2, "ge_r": 0.3}
+    scen = config.load("paper-n5", {"link": {"jitter_ms": 2.0, "delay_ms": 3.0, **loss}})
+    rng = np.random.default_rng(8)
+    fates = []
+    for order in ([1, 2, 3] * 40, [3] * 40 + [1] * 40 + [2] * 40, list(rng.permutation([1, 2, 3] * 40))):
+        emu = LinkEmulator.for_robot(scen, 0)
+        per_link: dict[int, list] = {1: [], 2: [], 3: []}
+        for j in order:
+            per_link[int(j)].append(emu.decide("k", _msg(int(j))))
+        fates.append(per_link)
+    assert fates[0] == fates[1] == fates[2]
+    assert any(d is None for d in fates[0][1]) and any(d is not None for d in fates[0][1])
+    assert fates[0][1] != fates[0][2]  # links have generators of their own, not copies of one
+
+
+def test_in_memory_lockstep_with_loss_replaces_each_lost_value_once_and_is_the_same_every_time():
+    """The in-memory engine emulates the scenario's loss as a robot shell does: every value its
+    emulators lose is replaced by the robot's own exactly once, the run is the same run each
+    time, and a perfect network gives the perfect-link run."""
+    from orchestration.engine import run_in_memory
+
+    lossy = config.load("paper-n5", {"time": {"T": 30}, "link": {"loss": 0.1}})
+    a, b = run_in_memory(lossy), run_in_memory(lossy)
+    missing = sum(r.stats["missing"] for r in a.robots)
+    lost = dict(a.db.conn.execute("SELECT name, value FROM counters"))["link_lost"]
+    assert missing == lost > 0 and missing == sum(r.stats["missing"] for r in b.robots)
+    assert lost == pytest.approx(0.1 * 30 * 15 * 2 * 4, rel=0.3)  # T epochs x L rounds x 2 x 4 links of the line
+    assert np.array_equal(a.db.estimates(), b.db.estimates())
+    perfect = run_in_memory(config.load("paper-n5", {"time": {"T": 30}}))
+    assert sum(r.stats["missing"] for r in perfect.robots) == 0
+    assert "link_lost" not in dict(perfect.db.conn.execute("SELECT name, value FROM counters"))
+    assert not np.array_equal(a.db.estimates(), perfect.db.estimates())  # the losses did change the run
+
+
 def test_gilbert_elliott_through_the_emulator_matches_the_closed_form():
     p, r = 0.1, 0.4
     scen = config.load("paper-n5", {"link": {"loss_model": "gilbert_elliott", "ge_p": p, "ge_r": r,

@@ -22,6 +22,12 @@ Contract of a transport
 * ``poll(timeout)`` dispatches what has arrived, waiting at most ``timeout`` seconds for the
   first message; returns how many were dispatched.
 * ``now()`` is the transport's clock in seconds (virtual in memory, monotonic over a network).
+* A transport that emulates link loss (``ZenohTransport`` with a link emulator) calls its
+  ``on_lost(key, msg)``, when set, for each message the emulation drops; :class:`NodeHost` sets
+  it to a node's ``on_lost(key, msg, now)`` (a lockstep robot's rounds then stop waiting for
+  that value). :class:`InMemoryTransport` emulates loss the same way when it is given a link
+  emulator before its node subscribes (in virtual time a held message is delivered at once:
+  lockstep's estimates do not depend on delays).
 * ``serve(key, msg)`` answers queries on ``key`` with ``msg`` from now on (the latest one served);
   ``query(selector, timeout)`` asks every server of a matching key and returns the (key, message)
   replies that came within ``timeout`` seconds ([] if nobody serves). In memory a query is
@@ -103,6 +109,11 @@ class NodeHost:
             transport.watch_liveliness(watch, self._liveliness)
         if liveliness_key is not None:
             transport.declare_liveliness(liveliness_key)
+        if hasattr(node, "on_lost") and hasattr(transport, "on_lost"):
+            transport.on_lost = self._lost
+
+    def _lost(self, key: str, msg: Any) -> None:
+        self._publish_all(self.node.on_lost(key, msg, self.transport.now()))  # type: ignore[attr-defined]
 
     def _publish_all(self, out: Iterable[tuple[str, Any]] | None) -> None:
         for key, msg in out or ():
@@ -248,24 +259,44 @@ class InMemoryBus:
 
 
 class InMemoryTransport:
-    """One node's endpoint on an :class:`InMemoryBus`."""
+    """One node's endpoint on an :class:`InMemoryBus`. ``link``: a link emulator
+    (``common.transport.linkemu``) for the subscriptions made from then on: a message it loses is
+    not delivered but handed to ``on_lost`` (delays are not emulated: virtual time)."""
 
-    def __init__(self, bus: InMemoryBus):
+    def __init__(self, bus: InMemoryBus, link: Any = None):
         self.bus = bus
         self._tokens: list[str] = []
         self._subs: list[tuple] = []
         self._watches: list[tuple] = []
         self.closed = False
+        self.link = link
+        self.on_lost: Handler | None = None
+        self.dropped = 0
 
     def publish(self, key: str, msg: Any) -> None:
         if not self.closed:
             self.bus._publish(key, msg)
 
     def subscribe(self, keyexpr: str, handler: Handler, hot: bool = False) -> None:
+        if self.link is not None:
+            handler = self._through_link(handler)
         entry = (keyexpr, handler)
         self._subs.append(entry)
         self.bus._subs.append(entry)
         self.bus._route_cache.clear()
+
+    def _through_link(self, handler: Handler) -> Handler:
+        link = self.link
+
+        def deliver(key: str, msg: Any) -> None:
+            if link.decide(key, msg) is not None:
+                handler(key, msg)
+                return
+            self.dropped += 1
+            if self.on_lost is not None:
+                self.on_lost(key, msg)
+
+        return deliver
 
     def declare_liveliness(self, key: str) -> None:
         self._tokens.append(key)

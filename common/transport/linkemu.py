@@ -1,9 +1,11 @@
 """Per-link delay and loss, applied by the receiving robot in the application (no netem here).
 
 A :class:`LinkEmulator` belongs to one receiver. For every consensus message that arrives on a
-link it decides, with its own seeded generator, whether the message is lost and otherwise how
-long to hold it: ``delay + U(-jitter, +jitter)`` milliseconds after arrival (never negative).
-Other messages pass untouched. Pure: no transport, no clock.
+link it decides, with that directed link's own seeded generator, whether the message is lost and
+otherwise how long to hold it: ``delay + U(-jitter, +jitter)`` milliseconds after arrival (never
+negative). Other messages pass untouched. Pure: no transport, no clock. One generator per link,
+so the n-th message on a link meets the same draws whatever the other links carry and in
+whichever order their messages arrive: a lockstep run with loss is the same run every time.
 
 Loss has two independent parts; a message is delivered only if neither drops it:
 
@@ -103,6 +105,8 @@ class LinkEmulator:
         self.default = default
         self.per_link = dict(per_link or {})
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self._seed = int(self.rng.integers(2**63))  # each link's generator: (this, sender)
+        self._rngs: dict[int, np.random.Generator] = {}  # sender -> the generator of its link
         self.d_mc = float(d_mc)
         self.distance = distance
         self.chains: dict[int, GilbertElliott] = {}  # sender -> the chain of link sender -> receiver
@@ -137,7 +141,7 @@ class LinkEmulator:
         per_link = dict(parse_link_spec(s, scenario.team.n) for s in specs)
         if not default.active and not any(s.active for s in per_link.values()):
             return None
-        # one generator per receiver, spawned from the scenario's "links" stream
+        # one generator per receiver, spawned from the scenario's "links" stream (each link's from it)
         rng = randomness.stream(scenario.run.seed, "links").spawn(scenario.team.n)[robot]
         return cls(robot, default, per_link, rng, d_mc=scenario.formation.d_mc, distance=distance)
 
@@ -151,16 +155,24 @@ class LinkEmulator:
             return 0.0
         return distance_loss(self.distance(sender, k), self.d_mc, self.default.distance_scale)
 
+    def link_rng(self, sender: int) -> np.random.Generator:
+        """The generator of the link from ``sender`` (made the first time it is needed)."""
+        rng = self._rngs.get(sender)
+        if rng is None:
+            rng = self._rngs[sender] = np.random.default_rng((self._seed, sender))
+        return rng
+
     def _lost(self, sender: int, spec: Link, k: int | None = None) -> bool:
+        rng = self.link_rng(sender)
         if spec.bursty:
             chain = self.chains.get(sender)
             if chain is None:
                 chain = self.chains[sender] = GilbertElliott.of(spec)
-            lost = chain.step(self.rng)
+            lost = chain.step(rng)
         else:
-            lost = spec.loss > 0 and self.rng.random() < spec.loss
+            lost = spec.loss > 0 and rng.random() < spec.loss
         q = self.loss_at(sender, k)
-        if q > 0 and self.rng.random() < q and not lost:  # independent of the link's own loss
+        if q > 0 and rng.random() < q and not lost:  # independent of the link's own loss
             self.lost_to_distance += 1
             lost = True
         return lost
@@ -178,7 +190,7 @@ class LinkEmulator:
             return None
         delay = spec.delay_ms
         if spec.jitter_ms > 0:
-            delay += self.rng.uniform(-spec.jitter_ms, spec.jitter_ms)
+            delay += self.link_rng(msg.sender).uniform(-spec.jitter_ms, spec.jitter_ms)
         delay += self.fault_delay.get(msg.sender, 0.0)
         if delay <= 0:
             return 0.0

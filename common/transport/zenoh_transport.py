@@ -237,6 +237,8 @@ class ZenohTransport:
         # poll -> ticker: wake poll by _wake_by (its timeout's end, the first held message's due
         # time); _ticker_at is when the ticker wakes by itself (-inf while it is awake)
         self._tick_cond = threading.Condition()
+        #: link emulation's losses, told to whoever asks (NodeHost: a node's ``on_lost``)
+        self.on_lost: Handler | None = None
         self._wake_by = _NEVER
         self._ticker_at = -_NEVER
         if session is None:
@@ -579,7 +581,10 @@ class ZenohTransport:
             delay = self.link.decide(key, payload)
             if delay is None:
                 self.stats.dropped += 1
-                return 0
+                if self.on_lost is None:
+                    return 0
+                self.on_lost(key, payload)
+                return 1
             if delay > 0:
                 self.stats.delayed += 1
                 heapq.heappush(self._held, (arrival + delay, next(self._seq), handler, key, payload))

@@ -15,6 +15,11 @@ class ConfigError(TrackingError, ValueError):
         self.reason = reason
         super().__init__(f"{field}: {reason}")
 
+    def __reduce__(self):
+        # rebuilt from (field, reason), not from Exception.args (the one joined message): a study
+        # worker's error crosses the process pool pickled, and must arrive as itself
+        return type(self), (self.field, self.reason), self.__dict__
+
 
 class ProtocolError(TrackingError, ValueError):
     """A message that decodes but does not fit the receiver's state (wrong team size, ...)."""

@@ -332,3 +332,28 @@ def test_full_disk_mid_run_on_zenoh_stops_the_nodes_and_keeps_the_database(tmp_p
         assert epochs < 100000
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+# --- the other command lines: the study, resolve, the viewer, faults -----------------------------
+def test_config_errors_survive_pickling():
+    """A study worker's ConfigError crosses the process pool pickled: it must come back as itself
+    (its field, its reason, its message), not as a TypeError that breaks the pool."""
+    import pickle
+
+    from common.errors import ConfigError
+
+    for cls in (ConfigError, UsageError):
+        exc = pickle.loads(pickle.dumps(cls("team.n", "must be an integer >= 2, got 1")))
+        assert type(exc) is cls
+        assert (exc.field, exc.reason, str(exc)) == ("team.n", "must be an integer >= 2, got 1",
+                                                     "team.n: must be an integer >= 2, got 1")
+
+
+def test_a_config_error_in_a_pool_worker_comes_back_as_itself(tmp_path):
+    """Not BrokenProcessPool: the worker's own error, for the study to report."""
+    from common.errors import ConfigError
+    from orchestration import study_runs
+
+    cfg = study_runs.StudyConfig(sizes=(4,), sequences=1, T=10, every=5, strategies=("none",), kinds=("random",))
+    with pytest.raises(ConfigError, match="paper-n4"):
+        study_runs.run_all(cfg, tmp_path / "s", workers=2, progress=False)

@@ -37,7 +37,6 @@ Design
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from dataclasses import asdict
@@ -45,8 +44,19 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import ConfigError
 from common.scenario import config
-from orchestration.study_runs import LABEL, STRATEGIES, Job, StudyConfig, event_epochs, jobs, run_from_cli
+from common.transport.cli import OneLineParser
+from orchestration.study_runs import (
+    LABEL,
+    STRATEGIES,
+    Job,
+    StudyConfig,
+    check_study,
+    event_epochs,
+    jobs,
+    run_from_cli,
+)
 from orchestration.study_tables import (
     TABLE_II,
     check_claims,
@@ -152,7 +162,7 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Reproduce the paper's simulation study.")
+    p = OneLineParser(prog="python -m orchestration.study", description="Reproduce the paper's simulation study.")
     p.add_argument("--out", default="runs/study")
     p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60")
     p.add_argument("--journal", action="store_true",
@@ -181,7 +191,11 @@ def main(argv: list[str] | None = None) -> int:
                           sizes=(5,) if args.smoke else (5, 6, 7))
     else:
         cfg = StudyConfig(sizes=(5,), sequences=2, T=60, every=20) if args.smoke else StudyConfig()
-    changes = {k: v for k, v in {"sequences": args.sequences, "T": args.T, "every": args.every}.items() if v}
+    # an explicit value is the user's, even 0 (refused below), never the default
+    changes = {k: v for k, v in {"sequences": args.sequences, "T": args.T, "every": args.every}.items()
+               if v is not None}
+    if args.journal and args.every is not None:
+        p.error("--every: the journal protocol (--journal) has its own event schedule; it cannot be combined")
     if args.sizes:
         changes["sizes"] = tuple(args.sizes)
     if args.strategies:
@@ -197,8 +211,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.model:
         changes["model"] = args.model
     cfg = StudyConfig(**{**asdict(cfg), **changes})
-    if cfg.preset == "journal" and not set(cfg.sizes) <= {5, 6, 7}:
-        p.error(f"--journal: the journal presets are n = 5, 6, 7; got --sizes {' '.join(map(str, cfg.sizes))}")
+    try:
+        check_study(cfg, args.workers)
+    except ConfigError as exc:
+        p.error(str(exc))
     out = Path(args.out)
     todo = None
     if args.ablations:

@@ -28,7 +28,6 @@ Design
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from dataclasses import asdict, dataclass
@@ -36,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.scenario import config
-from orchestration.study_runs import Job, StudyConfig, event_epochs, run_from_cli
+from common.errors import ConfigError
+from common.transport.cli import OneLineParser
+from orchestration.study_runs import Job, StudyConfig, check_study, event_epochs, run_from_cli
 from orchestration.study_tables import log_improvement, ratio_improvement
 
 #: the heat maps' panels: (strategy, formation synthesis); "complete" is strategy none on the
@@ -190,7 +190,8 @@ def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Where topology matters: the study over n, L, fusion rule and synthesis.")
+    p = OneLineParser(prog="python -m orchestration.study_grid",
+                      description="Where topology matters: the study over n, L, fusion rule and synthesis.")
     p.add_argument("--out", default="runs/grid")
     p.add_argument("--smoke", action="store_true", help="n = 5, L in {1, 3}, 1 sequence, T = 60, an event every 20")
     p.add_argument("--sequences", type=int)
@@ -204,15 +205,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     cfg = GridConfig(sizes=(5,), Ls=(1, 3), sequences=1, T=60, every=20) if args.smoke else GridConfig()
-    changes = {k: v for k, v in {"sequences": args.sequences, "T": args.T, "every": args.every}.items() if v}
+    changes = {k: v for k, v in {"sequences": args.sequences, "T": args.T, "every": args.every}.items()
+               if v is not None}  # an explicit 0 is refused below, never the default
     if args.sizes:
         changes["sizes"] = tuple(args.sizes)
     if args.Ls:
         changes["Ls"] = tuple(args.Ls)
     cfg = GridConfig(**{**asdict(cfg), **changes})
-    bad = [n for n in cfg.sizes if f"paper-n{n}" not in config.PRESETS]
-    if bad:
-        p.error(f"--sizes: no preset paper-n{bad[0]} (the grid's team sizes are 5, 6, 7, 10, 20)")
+    try:
+        check_study(cfg, args.workers)
+    except ConfigError as exc:
+        p.error(str(exc))
     if any(L < 1 for L in cfg.Ls):
         p.error("--L: the grid's consensus rounds must be >= 1 (the hybrid rule needs a round)")
     out = Path(args.out)

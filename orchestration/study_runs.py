@@ -120,6 +120,41 @@ def event_epochs(cfg: StudyConfig, n: int, kind: str) -> list[int]:
     return sorted({k for k, _ in deterioration_schedule(scenario, np.random.default_rng(0))})
 
 
+def supported_sizes(preset: str = "paper") -> tuple[int, ...]:
+    """The team sizes a study of ``preset`` can run: a job's scenario is the preset
+    ``{preset}-n{n}`` (:func:`job_scenario`), and only these exist."""
+    import re
+
+    return tuple(sorted(int(m.group(1)) for name in config.PRESETS if (m := re.fullmatch(rf"{preset}-n(\d+)", name))))
+
+
+def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
+    """:class:`~common.errors.UsageError` naming the option of a study that cannot run, or whose
+    report would be empty, before any job starts (a worker's error would come only after the
+    pool started): counts below 1, team sizes without a preset (:func:`supported_sizes`), and a
+    T that ends before the first deterioration event (no event window: every improvement in the
+    log unit would be nan)."""
+    from common.errors import UsageError
+
+    for flag, v in (("--sequences", cfg.sequences), ("--T", cfg.T), ("--every", cfg.every), ("--workers", workers)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise UsageError(flag, f"must be an integer >= 1, got {v!r}")
+    sizes = supported_sizes(cfg.preset)
+    bad = [n for n in cfg.sizes if n not in sizes]
+    if bad:
+        raise UsageError("--sizes", f"no preset {cfg.preset}-n{bad[0]} (each job's scenario is its preset): the "
+                                    f"{cfg.preset} presets are n = {', '.join(map(str, sizes))}")
+    for n in cfg.sizes:
+        for kind in cfg.kinds:
+            if not event_epochs(cfg, n, kind):
+                det = job_scenario(cfg, Job(n, kind, 0, "none", cfg.fusion, cfg.model, cfg.preset)).deterioration
+                first = det.first or det.every
+                how = f"--every {cfg.every}" if cfg.preset == "paper" else f"the {cfg.preset} schedule"
+                raise UsageError("--T", f"{cfg.T} ends before the first deterioration event (epoch {first}, "
+                                        f"{how}): no event to measure; give --T > {first}"
+                                        + (" or a smaller --every" if cfg.preset == "paper" else ""))
+
+
 def check_cache(cfg: StudyConfig, todo: list[Job], out: Path) -> None:
     """A complete database in ``out`` is reused only for the scenario it was recorded for: one of
     another study (another T, L, schedule, ...) raises :class:`~common.errors.UsageError` naming

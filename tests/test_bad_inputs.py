@@ -357,3 +357,45 @@ def test_a_config_error_in_a_pool_worker_comes_back_as_itself(tmp_path):
     cfg = study_runs.StudyConfig(sizes=(4,), sequences=1, T=10, every=5, strategies=("none",), kinds=("random",))
     with pytest.raises(ConfigError, match="paper-n4"):
         study_runs.run_all(cfg, tmp_path / "s", workers=2, progress=False)
+
+
+def _study_cases(d: Path) -> dict[str, tuple[list[str], tuple[str, ...]]]:
+    """name -> (orchestration.study arguments, what the one line must name); each has its own
+    --out, which must not exist afterwards (nothing ran, nothing was written)."""
+    def study(name, *args):
+        return ["-m", "orchestration.study", "--quiet", "--out", str(d / name), *args]
+
+    return {
+        "sizes 1, pool": (study("sizes1", "--smoke", "--sizes", "1"), ("--sizes", "5, 6, 7, 10, 20")),
+        "sizes 4, pool": (study("sizes4", "--smoke", "--sizes", "4"), ("--sizes", "5, 6, 7, 10, 20")),
+        "sizes 4, one worker": (study("sizes4w", "--smoke", "--sizes", "4", "--workers", "1"), ("--sizes",)),
+        "journal sizes 10": (study("journal10", "--journal", "--smoke", "--sizes", "10"), ("--sizes", "5, 6, 7")),
+        "sequences 0": (study("seq0", "--smoke", "--sequences", "0"), ("--sequences",)),
+        "T 0": (study("T0", "--smoke", "--T", "0"), ("--T",)),
+        "every 0": (study("every0", "--smoke", "--every", "0"), ("--every",)),
+        "workers 0": (study("workers0", "--smoke", "--workers", "0"), ("--workers",)),
+        "T without an event": (study("T40", "--smoke", "--T", "40", "--every", "50"), ("--T", "--every")),
+        "every with journal": (study("jevery", "--journal", "--smoke", "--every", "5"), ("--every", "--journal")),
+    }
+
+
+STUDY_CASES = list(_study_cases(Path(".")))
+
+
+@pytest.fixture(scope="module")
+def study_outcomes(tmp_path_factory) -> tuple[Path, dict[str, Outcome]]:
+    d = tmp_path_factory.mktemp("study")
+    with ThreadPoolExecutor(2) as pool:
+        futures = {name: pool.submit(_run, argv, 120) for name, (argv, _) in _study_cases(d).items()}
+        return d, {name: fut.result() for name, fut in futures.items()}
+
+
+@pytest.mark.parametrize("case", STUDY_CASES)
+def test_study_bad_input_is_one_line_and_exit_2(case, study_outcomes):
+    d, outcomes = study_outcomes
+    argv, names = _study_cases(d)[case]
+    o = outcomes[case]
+    assert o.code == 2, (o.code, o.stderr[-3000:])
+    for name in names:
+        _assert_one_line(o, name)
+    assert not Path(argv[argv.index("--out") + 1]).exists()  # nothing ran, nothing written

@@ -116,7 +116,9 @@ def test_a_tiny_grid_runs_end_to_end(tmp_path):
     assert got["max_trace_P"] == results[base.name]["max_trace_P"] and got["coverage"] == results[base.name]["coverage"]
 
 
-@pytest.mark.parametrize("args, field", [(["--sizes", "5", "8"], "--sizes"), (["--L", "0"], "--L")])
+@pytest.mark.parametrize("args, field", [(["--sizes", "5", "8"], "--sizes"), (["--L", "0"], "--L"),
+                                         (["--sequences", "0"], "--sequences"), (["--workers", "0"], "--workers"),
+                                         (["--smoke", "--T", "20"], "--T")])
 def test_a_bad_grid_option_is_refused_naming_it(tmp_path, capsys, args, field):
     with pytest.raises(SystemExit) as exc:
         study_grid.main(["--out", str(tmp_path / "g"), "--quiet"] + args)

@@ -252,51 +252,74 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
             scheduler: str | None = None, todo: list[Job] | None = None) -> dict:
     """Run (or load) every job (of ``cfg``, or those of ``todo``); returns {job name: metrics}.
     The jobs go to a local process pool of ``workers`` (a plain loop for 1), or, with
-    ``scheduler`` (a Dask scheduler's address), to that existing cluster: see :func:`_run_on_cluster`."""
+    ``scheduler`` (a Dask scheduler's address), to that existing cluster: see :func:`_run_on_cluster`.
+    An ``out`` that cannot be a folder, or a scheduler that does not answer, is a
+    :class:`~common.errors.UsageError` before anything is written."""
     from tqdm import tqdm
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "runs").mkdir(exist_ok=True)
+    from orchestration.preflight import check_out
+
     todo = jobs(cfg) if todo is None else todo
-    check_cache(cfg, todo, out)
-    results: dict = {}
-    workers = workers or os.cpu_count() or 1
-    with tqdm(total=len(todo), unit="run", desc="study", disable=not progress) as bar:
-        if scheduler:
-            _run_on_cluster(cfg, todo, out, scheduler, results, bar)
-        elif workers == 1:
-            for job in todo:
-                results[job.name] = run_job(cfg, job, out)
-                bar.update(1)
-        else:
-            # spawn, not fork: a parent that has a Zenoh session open must never fork
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-            try:
-                futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
-                for fut in as_completed(futures):
-                    results[futures[fut].name] = fut.result()
+    client = _client(scheduler) if scheduler else None  # first: a scheduler nobody answers at leaves nothing
+    try:
+        check_out(out)
+        (out / "runs").mkdir(exist_ok=True)
+        check_cache(cfg, todo, out)
+        results: dict = {}
+        workers = workers or os.cpu_count() or 1
+        with tqdm(total=len(todo), unit="run", desc="study", disable=not progress) as bar:
+            if client is not None:
+                _run_on_cluster(cfg, todo, out, client, results, bar)
+            elif workers == 1:
+                for job in todo:
+                    results[job.name] = run_job(cfg, job, out)
                     bar.update(1)
-            except BaseException:
-                # interrupted or a run failed: stop the workers now, keep what is cached
-                pool.shutdown(wait=False, cancel_futures=True)
-                for child in multiprocessing.active_children():
-                    child.terminate()
-                raise
-            pool.shutdown()
+            else:
+                # spawn, not fork: a parent that has a Zenoh session open must never fork
+                pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+                try:
+                    futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
+                    for fut in as_completed(futures):
+                        results[futures[fut].name] = fut.result()
+                        bar.update(1)
+                except BaseException:
+                    # interrupted or a run failed: stop the workers now, keep what is cached
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for child in multiprocessing.active_children():
+                        child.terminate()
+                    raise
+                pool.shutdown()
+    finally:
+        if client is not None:
+            client.close()
     return results
 
 
-def _run_on_cluster(cfg: StudyConfig, todo: list[Job], out: Path, scheduler: str, results: dict, bar) -> None:
+def _client(scheduler: str):
+    """A client of the Dask scheduler at ``scheduler``, or UsageError naming ``--scheduler`` (not
+    installed, not an address, nobody answers within Dask's connect timeout, 30 s by default).
+    Dask is imported here only, so nothing else needs it installed."""
+    from common.errors import UsageError
+
+    try:
+        from distributed import Client
+    except ImportError:
+        raise UsageError("--scheduler", "needs dask.distributed, the dask extra: pip install -e '.[dask]'") from None
+    try:
+        return Client(scheduler)
+    except (OSError, ValueError) as exc:  # OSError: a timeout, a refused connection; ValueError: no address
+        raise UsageError("--scheduler", f"cannot reach the Dask scheduler at {scheduler} ({exc})") from None
+
+
+def _run_on_cluster(cfg: StudyConfig, todo: list[Job], out: Path, client, results: dict, bar) -> None:
     """The same jobs (``run_job``, hence the same cache and resume) on an existing Dask cluster
-    (``dask.distributed``) at ``scheduler``. ``out`` must be a path every worker sees as the same
+    (``dask.distributed``) through ``client``. ``out`` must be a path every worker sees as the same
     directory (a shared file system mounted at the same place), and the workers need this
     package installed, of the same version: each worker writes its job's
     database there, and a complete one is not run again. On an interrupt or a failed job the
-    futures are cancelled (what is cached stays) and the client is closed. Dask is imported here
-    only, so nothing else needs it installed."""
-    from distributed import Client, as_completed
+    futures are cancelled (what is cached stays); the caller closes the client."""
+    from distributed import as_completed
 
-    client = Client(scheduler)
     futures: dict = {}
     try:
         # pure=False: a job is a run with side effects (its database), never deduplicated by key;
@@ -309,8 +332,6 @@ def _run_on_cluster(cfg: StudyConfig, todo: list[Job], out: Path, scheduler: str
     except BaseException:
         client.cancel(list(futures))
         raise
-    finally:
-        client.close()
 
 
 def _interrupt(signum, frame):
@@ -321,18 +342,19 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
                  todo: list[Job] | None = None) -> tuple[dict, float] | None:
     """What the study command lines (orchestration.study, orchestration.study_grid) share: SIGTERM
     stops the runs as Ctrl-C does (complete databases stay, a rerun resumes), :func:`run_all`, and
-    its wall time. None after printing a usage error (a cache of another study, a bad scheduler)."""
+    its wall time. None after printing a usage error (an --out that is a file, a cache of another
+    study, a scheduler nobody answers at) or a job's scenario error, on one line."""
     import signal
     import sys
     import time
 
-    from common.errors import UsageError
+    from common.errors import ConfigError
 
     signal.signal(signal.SIGTERM, _interrupt)
     t0 = time.perf_counter()
     try:
         results = run_all(cfg, out, workers, progress=not quiet, scheduler=scheduler, todo=todo)
-    except UsageError as exc:
+    except ConfigError as exc:  # UsageError among them
         print(f"error: {exc}", file=sys.stderr)
         return None
     return results, time.perf_counter() - t0

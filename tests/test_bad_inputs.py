@@ -399,3 +399,25 @@ def test_study_bad_input_is_one_line_and_exit_2(case, study_outcomes):
     for name in names:
         _assert_one_line(o, name)
     assert not Path(argv[argv.index("--out") + 1]).exists()  # nothing ran, nothing written
+
+
+def test_study_out_on_a_file_is_one_line_and_the_file_is_kept(tmp_path):
+    f = tmp_path / "a-file"
+    f.write_text("mine")
+    o = _run(["-m", "orchestration.study", "--smoke", "--quiet", "--out", str(f)])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "--out")
+    assert f.read_text() == "mine"
+
+
+@pytest.mark.slow  # Dask's own connect timeout: 30 s
+@pytest.mark.timeout(90)
+def test_study_scheduler_nobody_listens_on_is_one_line(tmp_path):
+    pytest.importorskip("distributed")
+    address = f"tcp://127.0.0.1:{free_port()}"
+    o = _run(["-m", "orchestration.study", "--smoke", "--quiet", "--out", str(tmp_path / "s"), "--scheduler", address],
+             timeout=80)
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "--scheduler")
+    assert f"cannot reach the Dask scheduler at {address}" in o.stderr
+    assert not (tmp_path / "s").exists()

@@ -15,7 +15,6 @@ Every node then reads the same numbers from the scenario it is given. For nodes 
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -44,11 +43,18 @@ def resolve(scenario: Scenario) -> Scenario:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from common.errors import ConfigError
     from common.scenario.flags import add_scenario_args, scenario_from_args
+    from common.transport.cli import OneLineParser
 
-    ap = argparse.ArgumentParser(description="Print the resolved scenario as JSON (for --scenario-json).")
+    ap = OneLineParser(prog="python -m orchestration.resolve",
+                       description="Print the resolved scenario as JSON (for --scenario-json).")
     add_scenario_args(ap)
-    scenario = resolve(scenario_from_args(ap.parse_args(argv)))
+    try:
+        scenario = resolve(scenario_from_args(ap.parse_args(argv)))
+    except ConfigError as exc:  # as run_cluster.py says it: one line, exit code 2, nothing printed to stdout
+        print(f"bad configuration: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(scenario.to_dict(), indent=1))
     return 0
 

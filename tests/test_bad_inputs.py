@@ -421,3 +421,12 @@ def test_study_scheduler_nobody_listens_on_is_one_line(tmp_path):
     _assert_one_line(o, "--scheduler")
     assert f"cannot reach the Dask scheduler at {address}" in o.stderr
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("args, names", [(["--scenario", "nonexist"], "scenario"), (["--n", "1"], "team.n"),
+                                         (["--T", "x"], "--T")])
+def test_resolve_bad_input_is_one_line_and_exit_2(args, names):
+    o = _run(["-m", "orchestration.resolve", *args])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, names)
+    assert o.stdout == ""

@@ -430,3 +430,25 @@ def test_resolve_bad_input_is_one_line_and_exit_2(args, names):
     assert o.code == 2, o.stderr
     _assert_one_line(o, names)
     assert o.stdout == ""
+
+
+def _not_run_databases(d: Path) -> dict[str, Path]:
+    (d / "text.sqlite").write_text("hello, not a database\n")
+    (d / "empty.sqlite").write_bytes(b"")
+    conn = sqlite3.connect(d / "other.sqlite")
+    conn.execute("CREATE TABLE x (a)")
+    conn.commit()
+    conn.close()
+    return {name: d / f"{name}.sqlite" for name in ("text", "empty", "other")}
+
+
+@pytest.mark.parametrize("name", ["text", "empty", "other"])
+def test_viewer_view_of_a_file_that_is_no_run_database_is_one_line(tmp_path, name):
+    pytest.importorskip("rerun")
+    path = _not_run_databases(tmp_path)[name]
+    before = path.read_bytes()
+    o = _run(["-m", "orchestration.viewer", "view", str(path)])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, str(path))
+    assert "not a run database" in o.stderr
+    assert path.read_bytes() == before and not path.with_suffix(".rrd").exists()

@@ -20,12 +20,13 @@ import faulthandler
 import json
 import logging
 import os
+import sqlite3
 import sys
 import time
 from pathlib import Path
 
 from common.errors import ConfigError
-from common.transport.cli import StopFlag, add_zenoh_args, profiled, setup_logging, zenoh_options
+from common.transport.cli import OneLineParser, StopFlag, add_zenoh_args, profiled, setup_logging, zenoh_options
 
 log = logging.getLogger("orchestration.viewer")
 
@@ -142,9 +143,11 @@ def view(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         node = replay.to_rrd(db, out)
-    except (KeyError, ValueError, ConfigError) as exc:
-        print(f"viewer: {db}: not a run database this version can read ({exc})", file=sys.stderr)
-        return EXIT_FAILED
+    except (KeyError, ValueError, ConfigError, sqlite3.DatabaseError) as exc:
+        # a bad input, like a missing file: not SQLite, no run tables, no scenario, another version's
+        why = "an empty file" if db.stat().st_size == 0 else str(exc)
+        print(f"viewer: {db}: not a run database this version can read ({why})", file=sys.stderr)
+        return EXIT_USAGE
     print(f"{out}: {node.epochs_drawn} epochs in {time.perf_counter() - t0:.1f} s")
     if args.open:
         import subprocess
@@ -157,8 +160,8 @@ def view(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     from common.transport.shell import add_scenario_source_args
 
-    p = argparse.ArgumentParser(prog="python -m orchestration.viewer", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog="python -m orchestration.viewer", description=__doc__,
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
     lv = sub.add_parser("live", help="join a running cluster and draw it")
     add_scenario_source_args(lv)

@@ -87,8 +87,8 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
         proc = rerun_sink.start_viewer(args.view, grpc_port, web_port)
         connect = rerun_sink.grpc_url(grpc_port)
         if args.view == "web":
-            print(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (pid {proc.pid}; it stays up after the run)",
-                  file=sys.stderr, flush=True)
+            print(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (process group {proc.pid}; it stays up "
+                  f"after the run; stop it with: {rerun_sink.stop_command(proc.pid)})", file=sys.stderr, flush=True)
     return (ViewerNode(scenario, rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect,
                                                       name=f"{scenario.name} (in memory)")),)
 
@@ -154,7 +154,10 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     for note in result.viewer.get("notes", []):
         print(note, file=sys.stderr)
     if result.viewer.get("url"):
-        print(f"web viewer (still serving, pid {result.viewer.get('viewer_pid')}): {result.viewer['url']}")
+        from orchestration.viewer.rerun_sink import stop_command
+
+        print(f"web viewer (still serving; stop it with: {stop_command(result.viewer['viewer_pid'])}): "
+              f"{result.viewer['url']}")
     print(f"run database: {result.db_path}   node logs: {out / 'logs'}")
     if result.storage_error is not None:
         return _stopped(f"the run database could not be written: {result.storage_error}", result.db_path)

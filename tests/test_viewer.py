@@ -8,6 +8,7 @@ import json
 import math
 import os
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -217,6 +218,43 @@ def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
     RunDatabase(tmp_path / "run.sqlite").close()  # a database without a scenario: a bad input too
     assert main(["view", str(tmp_path)]) == 2
     assert "not a run database" in capsys.readouterr().err
+
+
+@needs_rerun
+@pytest.mark.timeout(120)
+def test_the_stop_command_printed_for_the_web_viewer_stops_all_of_it(tmp_path):
+    """The web viewer outlives the run; the line that gives its URL says how to stop it, and that
+    command stops every process of it (``rerun`` is a wrapper whose child serves the web page)."""
+    import re
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parents[1]
+    o = subprocess.run([sys.executable, "run_cluster.py", "--in-memory", "--view", "web", "--T", "5", "--quiet",
+                        "--out", str(tmp_path / "run")], cwd=root, capture_output=True, text=True, timeout=100,
+                       env=dict(os.environ, PYTHONPATH=str(root)))
+    assert o.returncode == 0, o.stderr
+    line = next(line for line in o.stderr.splitlines() if line.startswith("web viewer:"))
+    port = int(re.search(r"http://127\.0\.0\.1:(\d+)/", line).group(1))
+    group = int(re.search(r"(?:pid|process group) (\d+)", line).group(1))
+    try:
+        stop = re.search(r"stop it with: (kill [^)]*)\)", line)
+        subprocess.run(stop.group(1) if stop else f"kill {group}", shell=True, check=True)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) != 0:
+                    break  # nobody serves the web viewer any more
+            time.sleep(0.1)
+        else:
+            pytest.fail(f"the web viewer still serves on port {port} after: {stop.group(1) if stop else 'kill'}")
+    finally:
+        try:
+            os.killpg(group, signal.SIGKILL)  # whatever is left of it
+        except ProcessLookupError:
+            pass
 
 
 # --- over Zenoh: a viewer process next to the cluster --------------------------------------------

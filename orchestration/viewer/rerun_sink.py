@@ -282,6 +282,13 @@ def start_viewer(kind: str, grpc_port: int, web_port: int | None = None,
     return proc
 
 
+def stop_command(pid: int) -> str:
+    """The command that stops a viewer :func:`start_viewer` started as ``pid``: a kill of its
+    process group (its own session), since ``rerun`` may be a wrapper (the SDK's Python entry point)
+    whose child serves, and a kill of the wrapper's pid alone leaves that child serving."""
+    return f"kill -- -{pid}"
+
+
 # --- reading an .rrd back ------------------------------------------------------------------------
 def read_rrd(path: str | Path) -> dict[str, dict]:
     """Entity path -> {epoch: [its rows' values]} of the temporal data of a recording (static

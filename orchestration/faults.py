@@ -281,9 +281,28 @@ def read_state(run: Path) -> dict:
     return json.loads(state_path(run).read_text())
 
 
+def not_running(state: dict) -> str | None:
+    """Why the cluster a run folder's ``cluster.json`` describes is not running, else None. The
+    file stays after the run; what goes is the launcher's process and the operator's credentials
+    (``<run>/zenoh/``, removed when the run ends unless kept)."""
+    pid = state.get("launcher_pid")
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return f"its launcher (pid {pid}) has exited: the run has ended"
+    except (OSError, TypeError):
+        pass  # alive under another user, or no pid recorded: the credentials below tell
+    config = state.get("operator_config")
+    if config and not Path(config).exists():
+        return f"the operator's credentials ({config}) are gone: the run has ended"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m orchestration.faults", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    from common.transport.cli import OneLineParser
+
+    p = OneLineParser(prog="python -m orchestration.faults", description=__doc__,
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True, help="the run folder of a running cluster (holds cluster.json)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the launcher's answer")
     p.add_argument("fault", nargs="+", help="a fault line, e.g. 'kill robot 3', or 'status'")
@@ -311,14 +330,23 @@ def main(argv: list[str] | None = None) -> int:
     except FaultError as exc:
         print(exc, file=sys.stderr)
         return 2
-    from common.transport.cli import ZenohOptions
+    why = not_running(state)
+    if why:
+        print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
+        return 2
+    from common.transport.cli import ZenohOptions, zenoh_words
     from common.transport.zenoh_transport import ZenohTransport
 
     keys = Keys(state["prefix"])
     opts = ZenohOptions(connect=tuple(state["endpoints"]), config_file=state.get("operator_config"),
                         prefix=state["prefix"], open_timeout=5.0)
     answers: list[Control] = []
-    with ZenohTransport(opts, name="faults") as t:
+    try:
+        transport = ZenohTransport(opts, name="faults")
+    except (ConnectionError, ValueError) as exc:  # the router does not answer; a config that cannot be read
+        print(f"cannot reach the cluster of {args.run}: {zenoh_words(exc)}", file=sys.stderr)
+        return 1
+    with transport as t:
         t.subscribe(keys.fault_log, lambda k, m: answers.append(m))
         time.sleep(0.3)  # let the subscription reach the router
         t.publish(keys.fault_request, Control("fault", args={"spec": text}))

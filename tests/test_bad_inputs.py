@@ -452,3 +452,28 @@ def test_viewer_view_of_a_file_that_is_no_run_database_is_one_line(tmp_path, nam
     _assert_one_line(o, str(path))
     assert "not a run database" in o.stderr
     assert path.read_bytes() == before and not path.with_suffix(".rrd").exists()
+
+
+def _ended_run(d: Path) -> Path:
+    """A run folder as a run leaves it: cluster.json (its launcher's pid, now gone; the operator's
+    config in zenoh/, which the launcher removed at the end)."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    (d / "cluster.json").write_text(json.dumps({
+        "launcher_pid": gone.pid, "n": 6, "prefix": "rt", "endpoints": [f"tcp/127.0.0.1:{free_port()}"],
+        "mode": "lockstep", "processes": {"robot/1": {"pid": None}}, "credentials": None,
+        "operator_config": str(d / "zenoh" / "operator.json5")}))
+    return d
+
+
+def test_faults_against_a_run_that_has_ended_is_one_line(tmp_path):
+    run = _ended_run(tmp_path)
+    o = _run(["-m", "orchestration.faults", "--run", str(run), "kill", "robot", "1"])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, f"no running cluster in {run}: its launcher")
+    # its pid taken by another process since: the credentials, removed at the end, tell
+    state = json.loads((run / "cluster.json").read_text())
+    (run / "cluster.json").write_text(json.dumps({**state, "launcher_pid": os.getpid()}))
+    o = _run(["-m", "orchestration.faults", "--run", str(run), "kill", "robot", "1"])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "the operator's credentials")

@@ -112,7 +112,7 @@ def parse(text: str, n: int | None = None) -> Fault:
 
     def robot_ok(s: str) -> None:
         if not s.isdigit() or (n is not None and int(s) >= n):
-            raise FaultError(f"{text!r}: robot {s!r} is not a label in [0, {'n' if n is None else n}-1]")
+            raise FaultError(f"{text!r}: robot {s!r} is not a label in [0, {'n-1' if n is None else n - 1}]")
 
     if action in _NODE_ACTIONS:
         if not args or args[0] not in ("robot", "base", "target") or (args[0] == "robot") != (len(args) == 2) \

@@ -107,6 +107,7 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "n not a number": (["--n", "many", *out], "--n"),
         "T too large": (["--T", str(2 ** 63), *out], "time.T"),
         "fault line": (["--fault", "at=5 explode robot 1", *out], "--fault"),
+        "fault robot out of range": (["--n", "6", "--fault", "at=5s kill robot 9", *out], "[0, 5]"),
     }
 
 

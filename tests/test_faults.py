@@ -179,6 +179,8 @@ def test_fault_lines_parse_and_bad_ones_say_why():
     for bad in ("explode robot 1", "kill robot 9", "stop target", "drop 1-1", "partition 0,1", "at=x kill base"):
         with pytest.raises(faults.FaultError):
             faults.parse(bad, 5)
+    with pytest.raises(faults.FaultError, match=r"robot '9' is not a label in \[0, 4\]"):
+        faults.parse("kill robot 9", 5)  # the range worked out, not [0, 5-1]
     c = faults.link_control(faults.parse("partition 0,1/2"), 3)
     assert c.args["pairs"] == [[0, 2], [1, 2]] and c.args["mode"] == "drop"
 

@@ -129,8 +129,8 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
         proc = rerun_sink.start_viewer(args.view, grpc_port, web_port)
         connect = rerun_sink.grpc_url(grpc_port)
         if args.view == "web":
-            say(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (pid {proc.pid}; it stays up after the run)",
-                file=sys.stderr)
+            say(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (process group {proc.pid}; it stays up "
+                f"after the run; stop it with: {rerun_sink.stop_command(proc.pid)})", file=sys.stderr)
     return (ViewerNode(scenario, rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect,
                                                       name=f"{scenario.name} (in memory)")),)
 
@@ -198,7 +198,10 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     for note in result.viewer.get("notes", []):
         say(note, file=sys.stderr)
     if result.viewer.get("url"):
-        say(f"web viewer (still serving, pid {result.viewer.get('viewer_pid')}): {result.viewer['url']}")
+        from orchestration.viewer.rerun_sink import stop_command
+
+        say(f"web viewer (still serving; stop it with: {stop_command(result.viewer['viewer_pid'])}): "
+            f"{result.viewer['url']}")
     say(f"run database: {result.db_path}   node logs: {out / 'logs'}")
     if result.storage_error is not None:
         return _stopped(f"the run database could not be written: {result.storage_error}", result.db_path)

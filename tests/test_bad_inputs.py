@@ -119,6 +119,7 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "n not a number": (["--n", "many", *out], "--n"),
         "T too large": (["--T", str(2 ** 63), *out], "time.T"),
         "fault line": (["--fault", "at=5 explode robot 1", *out], "--fault"),
+        "fault robot out of range": (["--n", "6", "--fault", "at=5s kill robot 9", *out], "[0, 5]"),
     }
 
 
@@ -344,3 +345,148 @@ def test_full_disk_mid_run_on_zenoh_stops_the_nodes_and_keeps_the_database(tmp_p
         assert epochs < 100000
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+# --- the other command lines: the study, resolve, the viewer, faults -----------------------------
+def test_config_errors_survive_pickling():
+    """A study worker's ConfigError crosses the process pool pickled: it must come back as itself
+    (its field, its reason, its message), not as a TypeError that breaks the pool."""
+    import pickle
+
+    from common.errors import ConfigError
+
+    for cls in (ConfigError, UsageError):
+        exc = pickle.loads(pickle.dumps(cls("team.n", "must be an integer >= 2, got 1")))
+        assert type(exc) is cls
+        assert (exc.field, exc.reason, str(exc)) == ("team.n", "must be an integer >= 2, got 1",
+                                                     "team.n: must be an integer >= 2, got 1")
+
+
+def test_a_config_error_in_a_pool_worker_comes_back_as_itself(tmp_path):
+    """Not BrokenProcessPool: the worker's own error, for the study to report."""
+    from common.errors import ConfigError
+    from orchestration import study_runs
+
+    cfg = study_runs.StudyConfig(sizes=(4,), sequences=1, T=10, every=5, strategies=("none",), kinds=("random",))
+    with pytest.raises(ConfigError, match="paper-n4"):
+        study_runs.run_all(cfg, tmp_path / "s", workers=2, progress=False)
+
+
+def _study_cases(d: Path) -> dict[str, tuple[list[str], tuple[str, ...]]]:
+    """name -> (orchestration.study arguments, what the one line must name); each has its own
+    --out, which must not exist afterwards (nothing ran, nothing was written)."""
+    def study(name, *args):
+        return ["-m", "orchestration.study", "--quiet", "--out", str(d / name), *args]
+
+    return {
+        "sizes 1, pool": (study("sizes1", "--smoke", "--sizes", "1"), ("--sizes", "5, 6, 7, 10, 20")),
+        "sizes 4, pool": (study("sizes4", "--smoke", "--sizes", "4"), ("--sizes", "5, 6, 7, 10, 20")),
+        "sizes 4, one worker": (study("sizes4w", "--smoke", "--sizes", "4", "--workers", "1"), ("--sizes",)),
+        "journal sizes 10": (study("journal10", "--journal", "--smoke", "--sizes", "10"), ("--sizes", "5, 6, 7")),
+        "sequences 0": (study("seq0", "--smoke", "--sequences", "0"), ("--sequences",)),
+        "T 0": (study("T0", "--smoke", "--T", "0"), ("--T",)),
+        "every 0": (study("every0", "--smoke", "--every", "0"), ("--every",)),
+        "workers 0": (study("workers0", "--smoke", "--workers", "0"), ("--workers",)),
+        "T without an event": (study("T40", "--smoke", "--T", "40", "--every", "50"), ("--T", "--every")),
+        "every with journal": (study("jevery", "--journal", "--smoke", "--every", "5"), ("--every", "--journal")),
+    }
+
+
+STUDY_CASES = list(_study_cases(Path(".")))
+
+
+@pytest.fixture(scope="module")
+def study_outcomes(tmp_path_factory) -> tuple[Path, dict[str, Outcome]]:
+    d = tmp_path_factory.mktemp("study")
+    with ThreadPoolExecutor(2) as pool:
+        futures = {name: pool.submit(_run, argv, 120) for name, (argv, _) in _study_cases(d).items()}
+        return d, {name: fut.result() for name, fut in futures.items()}
+
+
+@pytest.mark.parametrize("case", STUDY_CASES)
+def test_study_bad_input_is_one_line_and_exit_2(case, study_outcomes):
+    d, outcomes = study_outcomes
+    argv, names = _study_cases(d)[case]
+    o = outcomes[case]
+    assert o.code == 2, (o.code, o.stderr[-3000:])
+    for name in names:
+        _assert_one_line(o, name)
+    assert not Path(argv[argv.index("--out") + 1]).exists()  # nothing ran, nothing written
+
+
+def test_study_out_on_a_file_is_one_line_and_the_file_is_kept(tmp_path):
+    f = tmp_path / "a-file"
+    f.write_text("mine")
+    o = _run(["-m", "orchestration.study", "--smoke", "--quiet", "--out", str(f)])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "--out")
+    assert f.read_text() == "mine"
+
+
+@pytest.mark.slow  # Dask's own connect timeout: 30 s
+@pytest.mark.timeout(90)
+def test_study_scheduler_nobody_listens_on_is_one_line(tmp_path):
+    pytest.importorskip("distributed")
+    address = f"tcp://127.0.0.1:{free_port()}"
+    o = _run(["-m", "orchestration.study", "--smoke", "--quiet", "--out", str(tmp_path / "s"), "--scheduler", address],
+             timeout=80)
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "--scheduler")
+    assert f"cannot reach the Dask scheduler at {address}" in o.stderr
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("args, names", [(["--scenario", "nonexist"], "scenario"), (["--n", "1"], "team.n"),
+                                         (["--T", "x"], "--T")])
+def test_resolve_bad_input_is_one_line_and_exit_2(args, names):
+    o = _run(["-m", "orchestration.resolve", *args])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, names)
+    assert o.stdout == ""
+
+
+def _not_run_databases(d: Path) -> dict[str, Path]:
+    (d / "text.sqlite").write_text("hello, not a database\n")
+    (d / "empty.sqlite").write_bytes(b"")
+    conn = sqlite3.connect(d / "other.sqlite")
+    conn.execute("CREATE TABLE x (a)")
+    conn.commit()
+    conn.close()
+    return {name: d / f"{name}.sqlite" for name in ("text", "empty", "other")}
+
+
+@pytest.mark.parametrize("name", ["text", "empty", "other"])
+def test_viewer_view_of_a_file_that_is_no_run_database_is_one_line(tmp_path, name):
+    pytest.importorskip("rerun")
+    path = _not_run_databases(tmp_path)[name]
+    before = path.read_bytes()
+    o = _run(["-m", "orchestration.viewer", "view", str(path)])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, str(path))
+    assert "not a run database" in o.stderr
+    assert path.read_bytes() == before and not path.with_suffix(".rrd").exists()
+
+
+def _ended_run(d: Path) -> Path:
+    """A run folder as a run leaves it: cluster.json (its launcher's pid, now gone; the operator's
+    config in zenoh/, which the launcher removed at the end)."""
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    (d / "cluster.json").write_text(json.dumps({
+        "launcher_pid": gone.pid, "n": 6, "prefix": "rt", "endpoints": [f"tcp/127.0.0.1:{free_port()}"],
+        "mode": "lockstep", "processes": {"robot/1": {"pid": None}}, "credentials": None,
+        "operator_config": str(d / "zenoh" / "operator.json5")}))
+    return d
+
+
+def test_faults_against_a_run_that_has_ended_is_one_line(tmp_path):
+    run = _ended_run(tmp_path)
+    o = _run(["-m", "orchestration.faults", "--run", str(run), "kill", "robot", "1"])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, f"no running cluster in {run}: its launcher")
+    # its pid taken by another process since: the credentials, removed at the end, tell
+    state = json.loads((run / "cluster.json").read_text())
+    (run / "cluster.json").write_text(json.dumps({**state, "launcher_pid": os.getpid()}))
+    o = _run(["-m", "orchestration.faults", "--run", str(run), "kill", "robot", "1"])
+    assert o.code == 2, o.stderr
+    _assert_one_line(o, "the operator's credentials")

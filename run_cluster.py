@@ -94,6 +94,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from orchestration.engine import run_in_memory
 
     preflight.check_rrd(args.rrd)
+    preflight.check_links(args.link, scenario.team.n)
     out = out_folder(args)
     db_path = out / "run.sqlite"
     observers = _memory_viewer(args, scenario)

@@ -543,7 +543,7 @@ class LaplacianLeaf:
         scale = nu / max(abs(f0), 1e-12)
         try:
             u = np.linalg.solve(H, gf)
-            t = float(-((g - gf) @ u) / (gf @ u))
+            t = -float((g - gf) @ u) / float(gf @ u)  # Python floats: 0/0 raises, numpy's would warn
         except (np.linalg.LinAlgError, ZeroDivisionError):
             t = scale
         if not np.isfinite(t):

@@ -47,7 +47,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from common.errors import UsageError
 from common.scenario.config import Scenario
 from common.transport import placement as placement_lib
 from common.transport import wakeup
@@ -156,10 +155,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
     preflight.check_out(opts.out)
-    try:
-        schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]
-    except ValueError as exc:
-        raise UsageError("--fault", str(exc)) from None
+    schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]  # checked by check_cluster_options
 
     t_wall = time.perf_counter()
     out = Path(opts.out)

@@ -17,6 +17,7 @@ No zenoh import at module level (only :func:`check_zenoh_config` builds a Zenoh 
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import random
@@ -103,11 +104,11 @@ def check_out(out: str | Path, flag: str = "--out") -> Path:
 
 #: the files a run leaves in its folder (run_cluster.py, the launcher, the viewer beside it) ...
 RUN_FILES = ("run.sqlite", "run.sqlite-journal", "summary.json", "cluster.json", "cluster.json.tmp",
-             "viewer.json", "scenario.json")
+             "viewer.json", "scenario.json", "run.rrd")
 #: ... its folder of credentials (left with --keep-credentials) ...
 RUN_FOLDERS = ("zenoh",)
 #: ... and its node logs, in logs/ (a restarted process writes <node>.restart<k>.log)
-NODE_LOG = re.compile(r"(router|viewer|(robot|base|target)_\d+)(\.restart\d+)?\.log")
+NODE_LOG = re.compile(r"(router|viewer|rerun-viewer|(robot|base|target)_\d+)(\.restart\d+)?\.log")
 
 
 def earlier_run(out: str | Path) -> list[Path]:
@@ -129,6 +130,10 @@ def check_earlier_run(out: str | Path, overwrite: bool, keep: Sequence[str | Pat
     out = Path(out)
     kept = {Path(k).resolve() for k in keep if k}
     files = [p for p in earlier_run(out) if p.resolve() not in kept]
+    live = _live_launcher(out)
+    if live is not None:
+        raise UsageError(flag, f"{out} holds a run that is still going (its launcher, pid {live}, is running); "
+                               "give another folder")
     if not overwrite:
         marks = [p for p in files if p.name != "scenario.json"]
         if marks:
@@ -137,6 +142,9 @@ def check_earlier_run(out: str | Path, overwrite: bool, keep: Sequence[str | Pat
                                    "--overwrite to replace that run")
         return
     for p in files:
+        if p.is_dir() and not p.is_symlink() and (p.name not in RUN_FOLDERS or any(k.is_relative_to(p.resolve())
+                                                                                   for k in kept)):
+            continue  # a folder by a run file's name is not one; a folder that holds an input of this run stays
         try:
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
@@ -148,6 +156,23 @@ def check_earlier_run(out: str | Path, overwrite: bool, keep: Sequence[str | Pat
         (out / "logs").rmdir()  # when nothing else is in it
     except OSError:
         pass
+
+
+def _live_launcher(out: Path) -> int | None:
+    """The pid of the launcher of the run in ``out`` (its ``cluster.json``) if that process is running."""
+    try:
+        pid = int(json.loads((out / "cluster.json").read_text()).get("launcher_pid"))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+    if pid <= 0 or pid == os.getpid():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:  # another user's process by that pid: running
+        return pid
+    return pid
 
 
 def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:
@@ -286,11 +311,20 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def check_cluster_options(scenario: Scenario, opts) -> None:
-    """Every :class:`orchestration.cluster.ClusterOptions` value that needs nothing started (the router's
-    reachability is :func:`check_connect`, run by the launcher)."""
+def check_links(specs, n: int) -> None:
+    """``--link`` specs (``I-J=DELAY_MS[,JITTER_MS[,LOSS]]``) of a team of n: UsageError naming the flag."""
     from common.transport.linkemu import parse_link_spec
 
+    for spec in specs:
+        try:
+            parse_link_spec(spec, n)
+        except ValueError as exc:
+            raise UsageError("--link", str(exc)) from None
+
+
+def check_cluster_options(scenario: Scenario, opts) -> None:
+    """Every :class:`orchestration.cluster.ClusterOptions` value that needs nothing started (the router's
+    reachability is :func:`check_connect`, run by the launcher), the fault lines included."""
     n = scenario.team.n
     on_death = getattr(opts, "on_death", "continue")
     if on_death not in ("continue", "restart", "abort"):
@@ -306,11 +340,14 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
             check_endpoint(e)
         except ValueError as exc:
             raise UsageError("--connect", str(exc)) from None
-    for spec in opts.link_specs:
+    check_links(opts.link_specs, n)
+    from orchestration import faults as faultlib  # the fault lines: checked here, before any folder is touched
+
+    for line in getattr(opts, "faults", ()):
         try:
-            parse_link_spec(spec, n)
+            faultlib.parse(line, n)
         except ValueError as exc:
-            raise UsageError("--link", str(exc)) from None
+            raise UsageError("--fault", str(exc)) from None
     try:
         check_log_level(opts.log_level)
     except ValueError as exc:

@@ -178,3 +178,62 @@ def test_the_ratio_to_centralized_is_printed_with_its_digits(tmp_path):
     near = dataclasses.replace(summary, ratio_to_centralized=1.004)
     assert "team / centralized: 1.004x" in near.format()
     assert near.as_dict()["ratio_to_centralized"] == 1.004  # the record's number is untouched
+
+
+def _earlier_run(out: Path) -> dict[str, bytes]:
+    out.mkdir()
+    (out / "run.sqlite").write_bytes(b"an earlier run's database")
+    (out / "summary.json").write_text("{}")
+    return {p.name: p.read_bytes() for p in out.iterdir()}
+
+
+def test_overwrite_with_a_bad_option_removes_nothing(tmp_path):
+    """--overwrite removes the earlier run only once every other option is good: a typo in a
+    fault line or a link spec (checked for the in-memory engine too) leaves the folder as it was
+    and makes no database."""
+    out = tmp_path / "run"
+    before = _earlier_run(out)
+    for mode, extra in (("zenoh", ["--fault", "explode everything"]), ("zenoh", ["--link", "0-9=5"]),
+                        ("memory", ["--link", "0-9=5"]), ("memory", ["--link", "0-1=x"])):
+        res = _run(_argv(mode, out, "--overwrite", *extra))
+        flag = extra[0]
+        assert res.returncode == 2 and f"bad option: {flag}:" in res.stderr and "Traceback" not in res.stderr, res
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_a_folder_whose_run_is_still_going_is_refused_even_with_overwrite(tmp_path):
+    """The run in --out is still going (its cluster.json names a launcher that runs): refused,
+    --overwrite or not, and nothing of it is touched (its database is being written)."""
+    out = tmp_path / "run"
+    _earlier_run(out)
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / "cluster.json").write_text(json.dumps({"launcher_pid": live.pid}))
+        before = {p.name: p.read_bytes() for p in out.iterdir()}
+        for extra in ([], ["--overwrite"]):
+            res = _run(_argv("memory", out, *extra))
+            assert res.returncode == 2 and f"pid {live.pid}" in res.stderr and "still going" in res.stderr, res
+            assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    finally:
+        live.kill()
+        live.wait()
+    res = _run(_argv("memory", out, "--overwrite"))  # its launcher has gone: the run is over, replaced
+    assert res.returncode == 0 and not (out / "cluster.json").exists(), res.stderr
+
+
+def test_overwrite_leaves_a_folder_named_like_a_run_file_and_one_that_holds_an_input(tmp_path):
+    """--overwrite removes files of a run, not folders that happen to bear such a name, nor the
+    credentials folder when this run's --scenario file lives in it."""
+    out = tmp_path / "run"
+    _earlier_run(out)
+    (out / "viewer.json").mkdir()
+    (out / "viewer.json" / "mine.txt").write_text("not a run's")
+    (out / "zenoh").mkdir()
+    (out / "zenoh" / "old.json5").write_text("{}")
+    scenario = out / "zenoh" / "mine.toml"
+    scenario.write_text('preset = "paper-n5"\n')
+    res = _run(_argv("memory", out, "--overwrite", "--scenario", str(scenario)))
+    assert res.returncode == 0, res.stderr
+    assert (out / "viewer.json" / "mine.txt").read_text() == "not a run's"
+    assert scenario.exists() and (out / "zenoh" / "old.json5").exists()
+    assert json.loads((out / "summary.json").read_text())["epochs"] == 30

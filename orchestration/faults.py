@@ -367,7 +367,9 @@ def main(argv: list[str] | None = None) -> int:
             t.poll(0.05)
     mine = [a for a in answers if a.args.get("id") == rid]
     if not mine:
-        print(f"no answer from the launcher (pid {state['launcher_pid']}) within {args.timeout} s", file=sys.stderr)
+        print(f"no answer from the launcher (pid {state['launcher_pid']}) within {args.timeout} s; it may have "
+              "applied the fault all the same (its log, the run's summary): asking again applies it again",
+              file=sys.stderr)
         return 1
     print(json.dumps(mine[0].args, indent=1))
     return 0 if mine[0].args.get("ok") else 1

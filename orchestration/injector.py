@@ -14,6 +14,10 @@ from orchestration.processes import NodeProcess, signal_group, spawn, write_stat
 
 log = logging.getLogger(__name__)
 
+#: requests whose answers the launcher keeps to answer their repeats (the command line repeats one
+#: for at most its --timeout, a few seconds, so the newest few hundred are plenty)
+ANSWERS_KEPT = 256
+
 class Injector:
     """Applies faults for the launcher (which owns the processes and a session)."""
 
@@ -82,6 +86,8 @@ class Injector:
             if isinstance(rid, str):
                 answer["id"] = rid
                 self._answered[rid] = answer
+                while len(self._answered) > ANSWERS_KEPT:  # the oldest: its command line has long had its answer
+                    del self._answered[next(iter(self._answered))]
         self.transport.publish(self.keys.fault_log, Control("fault_done", args=answer))
 
     def apply(self, fault):

@@ -123,8 +123,14 @@ def acl(prefix: str, n: int) -> dict:
                   "key_exprs": [k.fault_log]})
     rules.append({"id": "operator-deliver", "permission": "allow", "flows": ["egress"], "messages": ["put"],
                   "key_exprs": [k.fault_log]})
+    # the launcher's subscriber on the requests' key, made known to the operator's session: a
+    # client's publisher that never learns of a subscriber stops sending once its interest is
+    # answered (zenoh's write-side filtering), so without it a request put a little late was lost
+    rules.append({"id": "operator-see", "permission": "allow", "flows": ["egress"], "messages": ["declare_subscriber"],
+                  "key_exprs": [k.fault_request]})
     subjects.append({"id": "operator", "usernames": ["operator"]})
-    policies.append({"rules": ["operator-put", "operator-read", "operator-deliver"], "subjects": ["operator"]})
+    policies.append({"rules": ["operator-put", "operator-read", "operator-deliver", "operator-see"],
+                     "subjects": ["operator"]})
     # the viewer (issue 17) reads as the team does (the "team" subject) and puts nothing: only its
     # token, which no team member follows, and the late joiner's question for the plan in force
     rules.append({"id": "viewer-token", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],

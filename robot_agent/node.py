@@ -182,6 +182,11 @@ class RobotNode:
         self.stats["ignored"] += 1
         return []
 
+    @property
+    def hears_losses(self) -> bool:
+        """Whether its host hands it link emulation's losses (:meth:`on_lost`): lockstep only."""
+        return self.lockstep
+
     def on_lost(self, key: str, msg, now: float) -> Outgoing:
         """Link emulation lost ``msg`` on its way here (``common.transport.base``). In lockstep a
         neighbour's value that was lost is not waited for: its round goes on without it (its

@@ -295,11 +295,11 @@ def _fault_cli(out: Path, *fault: str) -> subprocess.CompletedProcess:
 
 def test_fault_commands_from_another_shell_in_quick_succession_are_each_applied_once(tmp_path):
     """``python -m orchestration.faults`` as an operator uses it, against a running lockstep
-    cluster: a partition, then at once a heal, a link fault and a deterioration, each its own
-    process started as the previous one returned, while the team waits out the partition's lost
-    rounds. Each is answered and applied exactly once. (A request used to be put once, 0.3 s
-    after the session opened: a heal right after a partition was lost, never applied, and the
-    command line said "no answer" after 10 s. Now it is repeated under its id until answered.)"""
+    cluster: a partition, then at once a heal, a link fault and a deterioration, each its own process
+    started as the previous one returned. Each is answered and applied exactly once. (A request
+    used to be put once, 0.3 s after the session opened: a heal right after a partition was lost,
+    never applied, and the command line said "no answer" after 10 s. Now it is repeated under its
+    id until answered.)"""
     out = tmp_path / "run"
     run = Launch(out, ["--n", "5", "--T", "100000", "--strategy", "none", "--seed", "2"])
     try:
@@ -307,6 +307,22 @@ def test_fault_commands_from_another_shell_in_quick_succession_are_each_applied_
         while _last_epoch(out / "run.sqlite") < 30:
             assert run.proc.poll() is None and time.monotonic() < end, run.finish()
             time.sleep(0.05)
+        # the operator's session learns of the launcher's subscriber on the requests' key (the ACL
+        # lets its declaration through): without that, zenoh's write-side filtering dropped every
+        # put of a request made once the session's interest had been answered
+        from common.transport.cli import ZenohOptions
+        from common.transport.zenoh_transport import ZenohTransport
+
+        state = json.loads((out / "cluster.json").read_text())
+        opts = ZenohOptions(connect=tuple(state["endpoints"]), config_file=state["operator_config"],
+                            prefix=state["prefix"], open_timeout=5.0)
+        with ZenohTransport(opts, name="probe") as probe:
+            pub = probe.session.declare_publisher(Keys(state["prefix"]).fault_request)
+            seen = time.monotonic() + 5.0
+            while not pub.matching_status.matching and time.monotonic() < seen:
+                time.sleep(0.01)
+            assert pub.matching_status.matching
+            pub.undeclare()
         faults = ["partition 0,1/2,3,4", "heal", "delay 0-1 2", "restore 0-1", "deteriorate 2 3.0"]
         for f in faults:
             res = _fault_cli(out, *f.split())

@@ -16,6 +16,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
+from common.transport import zenoh_transport  # noqa: E402
 from common.transport.cli import ZenohOptions  # noqa: E402
 from common.transport.zenoh_transport import ZenohTransport, check_key, open_session  # noqa: E402
 from common.wire import codec  # noqa: E402
@@ -540,7 +541,7 @@ def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tic
 
         b.link = Delay()
         waits = []
-        for l in range(12):
+        for l in range(20):
             hot.clear()
             time.sleep(0.013 * l % 0.05)  # published at different phases of the ticker's period
             t0 = time.monotonic()
@@ -549,16 +550,20 @@ def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tic
                 b.poll(1.0)
             assert hot, f"message {l} never came"
             waits.append(hot[0] - t0)
-        assert b.stats.delayed == 12
+        assert b.stats.delayed == 20
         assert min(waits) >= 0.002  # held for its delay
-        # due at 2 ms plus the trip: at the next tick instead, the median would be about 25 ms
-        assert sorted(waits)[len(waits) // 2] < 0.012, waits
+        # due at 2 ms plus the trip; released at the next tick instead, the median would be about
+        # _TICK / 2 + 2 ms (27 ms): 0.4 _TICK leaves a loaded machine room on both sides
+        tick = zenoh_transport._TICK
+        assert sorted(waits)[len(waits) // 2] < 0.4 * tick, waits
         late = []
-        for _ in range(5):
+        for i in range(9):
+            time.sleep(0.011 * i % 0.05)
             t0 = time.monotonic()
             assert b.poll(0.12) == 0
             late.append(time.monotonic() - t0 - 0.12)
-        assert min(late) >= -1e-3 and sorted(late)[2] < 0.02, late  # the tick after it: up to 50 ms
+        # returned at its timeout's end, not at the tick after it (then about _TICK / 2 late)
+        assert min(late) >= -1e-3 and sorted(late)[len(late) // 2] < 0.4 * tick, late
 
 
 class _FakeSample:

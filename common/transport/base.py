@@ -23,11 +23,11 @@ Contract of a transport
   first message; returns how many were dispatched.
 * ``now()`` is the transport's clock in seconds (virtual in memory, monotonic over a network).
 * A transport that emulates link loss (``ZenohTransport`` with a link emulator) calls its
-  ``on_lost(key, msg)``, when set, for each message the emulation drops; :class:`NodeHost` sets
-  it to a node's ``on_lost(key, msg, now)`` (a lockstep robot's rounds then stop waiting for
-  that value). :class:`InMemoryTransport` emulates loss the same way when it is given a link
-  emulator before its node subscribes (in virtual time a held message is delivered at once:
-  lockstep's estimates do not depend on delays).
+  ``on_lost(key, msg)``, when set, for each message the emulation drops; :class:`NodeHost` sets it
+  to a node's ``on_lost(key, msg, now)`` when the node ``hears_losses`` (a lockstep robot: its
+  rounds then stop waiting for that value). :class:`InMemoryTransport` emulates loss the same way
+  when it is given a link emulator before its node subscribes (in virtual time a held message is
+  delivered at once: lockstep's estimates do not depend on delays).
 * ``serve(key, msg)`` answers queries on ``key`` with ``msg`` from now on (the latest one served);
   ``query(selector, timeout)`` asks every server of a matching key and returns the (key, message)
   replies that came within ``timeout`` seconds ([] if nobody serves). In memory a query is
@@ -109,7 +109,7 @@ class NodeHost:
             transport.watch_liveliness(watch, self._liveliness)
         if liveliness_key is not None:
             transport.declare_liveliness(liveliness_key)
-        if hasattr(node, "on_lost") and hasattr(transport, "on_lost"):
+        if getattr(node, "hears_losses", False) and hasattr(transport, "on_lost"):
             transport.on_lost = self._lost
 
     def _lost(self, key: str, msg: Any) -> None:

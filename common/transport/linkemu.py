@@ -172,7 +172,10 @@ class LinkEmulator:
         else:
             lost = spec.loss > 0 and rng.random() < spec.loss
         q = self.loss_at(sender, k)
-        if q > 0 and rng.random() < q and not lost:  # independent of the link's own loss
+        # independent of the link's own loss; drawn whether or not q > 0, so that the link's
+        # later draws do not depend on its distances (a dead-reckoned guess for an early value)
+        u = rng.random() if self.default.distance_model != "none" and self.distance is not None else 1.0
+        if u < q and not lost:
             self.lost_to_distance += 1
             lost = True
         return lost

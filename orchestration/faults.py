@@ -127,11 +127,13 @@ def parse(text: str, n: int | None = None) -> Fault:
     elif action in ("drop", "restore"):
         if len(args) != 1:
             raise FaultError(f"{text!r}: expected '{action} I-J'")
-        _pair(args[0])
+        for i in _pair(args[0]):
+            robot_ok(str(i))
     elif action == "delay":
         if len(args) != 2:
             raise FaultError(f"{text!r}: expected 'delay I-J MS'")
-        _pair(args[0])
+        for i in _pair(args[0]):
+            robot_ok(str(i))
         try:
             if float(args[1]) < 0:
                 raise ValueError
@@ -141,6 +143,11 @@ def parse(text: str, n: int | None = None) -> Fault:
         groups = args[0].split("/") if len(args) == 1 else []
         if len(groups) < 2 or not all(re.fullmatch(r"\d+(,\d+)*", g) for g in groups):
             raise FaultError(f"{text!r}: expected 'partition 0,1/2,3,4'")
+        labels = [v for g in groups for v in g.split(",")]
+        for v in labels:
+            robot_ok(v)
+        if len({int(v) for v in labels}) != len(labels):
+            raise FaultError(f"{text!r}: a robot in two groups (or twice in one)")
     elif action in ("heal", "garbage"):
         if args:
             raise FaultError(f"{text!r}: '{action}' takes no arguments")

@@ -210,7 +210,8 @@ def test_fault_lines_parse_and_bad_ones_say_why():
     f = faults.parse("at=5s kill robot 3", 5)
     assert (f.action, f.node, f.at_s) == ("kill", "robot/3", 5.0)
     assert faults.parse("at=40 restart base").at_epoch == 40
-    for bad in ("explode robot 1", "kill robot 9", "stop target", "drop 1-1", "partition 0,1", "at=x kill base"):
+    for bad in ("explode robot 1", "kill robot 9", "stop target", "drop 1-1", "partition 0,1", "at=x kill base",
+                "drop 0-9", "delay 7-1 5", "partition 0,1/2,9", "partition 0,1/1,2"):  # labels of a team of 5
         with pytest.raises(faults.FaultError):
             faults.parse(bad, 5)
     with pytest.raises(faults.FaultError, match=r"robot '9' is not a label in \[0, 4\]"):

@@ -756,3 +756,20 @@ def test_two_subscriptions_on_one_key_expression_share_one_decode(pair, monkeypa
         a.publish("rt/plan", Plan(ver=ver, activate_at=0, adjacency=np.zeros((2, 2), dtype=bool), weights=np.eye(2)))
     assert poll_until([b], lambda: len(first) == 5 and len(second) == 5)
     assert first == second == [2, 3, 4, 5, 6] and len(probes) == 5
+
+
+def test_a_burst_of_malformed_messages_on_many_keys_is_counted_in_full_and_logged_in_a_few_lines(caplog):
+    """A fuzz burst puts bad payloads on every key: each one is counted (per key and in all), but
+    the log gets at most _LOG_TOTAL lines of them and one saying so, not twenty per key."""
+    zt = zenoh_transport
+    t = ZenohTransport(session=_Session(), own_session=False, name="burst")
+    try:
+        with caplog.at_level("WARNING", logger=zt.__name__):
+            for i in range(2000):
+                assert t._message_of(f"rt/robot/{i % 50}/heartbeat", b"\xc1") is None
+        assert t.stats.malformed == 2000 and sum(t.malformed_by_key().values()) == 2000
+        lines = [r.getMessage() for r in caplog.records if r.name == zt.__name__]
+        assert zt._LOG_TOTAL <= len(lines) <= zt._LOG_TOTAL + 1
+        assert sum("more are counted" in line for line in lines) == 1
+    finally:
+        t.close()

@@ -74,6 +74,7 @@ log = logging.getLogger(__name__)
 _MAX_WAIT = 0.1  # longest single blocking wait inside poll, so a stop flag is seen promptly
 _LOG_FIRST = 20  # malformed messages logged per key before logging only every _LOG_EVERY-th
 _LOG_EVERY = 1000
+_LOG_TOTAL = 60  # malformed messages logged in all (a fuzz burst hits every key) before only the counts are kept
 _TICK = 0.05  # the channel's longest blocking wait (s): stop flags, deadlines and signals are seen this often
 _CHANNEL_CAPACITY = 4096
 _STAY_MAX = 256  # hot messages one poll(stay=True) dispatches at most before it returns
@@ -226,6 +227,7 @@ class ZenohTransport:
         self._queryables: dict[str, Any] = {}
         self._replies: dict[str, bytes] = {}
         self._malformed_per_key: dict[str, int] = {}
+        self._malformed_logged = 0  # log lines of malformed messages so far (at most about _LOG_TOTAL)
         self._closed = False
         self._channel_wanted = channel
         self._channel: Any = None  # the hot subscription's FIFO handler
@@ -569,8 +571,12 @@ class ZenohTransport:
             self._malformed_per_key[key] = n
             self.malformed_log.append((key, reason))
             del self.malformed_log[:-100]
-        if n <= _LOG_FIRST or n % _LOG_EVERY == 0:
+        if n % _LOG_EVERY == 0 or (n <= _LOG_FIRST and self._malformed_logged < _LOG_TOTAL):
+            self._malformed_logged += 1
             log.warning("%s: dropped malformed message #%d on %s: %s", self.name, n, key, reason)
+            if self._malformed_logged == _LOG_TOTAL:
+                log.warning("%s: %d malformed messages logged; more are counted (the run's malformed_* "
+                            "counters), one in %d per key logged", self.name, _LOG_TOTAL, _LOG_EVERY)
 
     def _admit(self, item: tuple) -> int:
         kind, handler, key, payload, arrival = item

@@ -139,9 +139,10 @@ def test_options_defaults_and_argv_round_trip():
 # --- over a router ------------------------------------------------------------------------------
 def test_open_fails_clearly_without_router(endpoint):
     t0 = time.monotonic()
-    with pytest.raises(ConnectionError, match="could not open"):
+    with pytest.raises(ConnectionError, match="could not open") as err:
         ZenohTransport(ZenohOptions(connect=(endpoint,), open_timeout=0.3))
     assert time.monotonic() - t0 < 5
+    assert ".rs:" not in str(err.value) and "Unable to connect" in str(err.value)  # zenoh's words, not its source
 
 
 def test_client_waits_for_a_late_router(endpoint):

@@ -157,7 +157,8 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
             if time.monotonic() + delay > deadline:
                 raise ConnectionError(
                     f"could not open a zenoh session ({opts.mode}, connect={list(opts.effective_connect())}, "
-                    f"listen={list(opts.effective_listen())}) within {opts.open_timeout} s: {exc}") from exc
+                    f"listen={list(opts.effective_listen())}) within {opts.open_timeout} s: "
+                    f"{zenoh_words(exc)}") from exc
             time.sleep(delay)
             delay = min(delay * 2, 0.5)
 

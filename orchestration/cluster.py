@@ -159,6 +159,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
     t_wall = time.perf_counter()
     out = Path(opts.out)
+    # what <out>/zenoh holds before this run (an input of it, e.g. a --zenoh-config copied there):
+    # kept when the run's own credentials are removed at its end
+    inputs = {p.resolve() for p in (out / "zenoh").rglob("*")} if (out / "zenoh").is_dir() else set()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     scenario_json = out / "scenario.json"
@@ -441,7 +444,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 stop_all([router], [] if router.name in faulted else failures)
         finally:
             if not opts.keep_credentials:
-                _remove_credentials(out / "zenoh", failures)
+                _remove_credentials(out / "zenoh", failures, keep=inputs)
             if launcher_pinned:
                 placement_lib.pin_threads(launcher_cpus)
             _restore_signals(previous_handlers)
@@ -529,14 +532,26 @@ def _counters(lives: dict, transport, garbage_sent: dict) -> dict:
     return c
 
 
-def _remove_credentials(folder: Path, failures: list[str]) -> None:
-    """The run's passwords, client configs, TLS files and plan-signing key, gone with the run."""
+def _remove_credentials(folder: Path, failures: list[str], keep: set[Path] = frozenset()) -> None:
+    """The run's passwords, client configs, TLS files and plan-signing key, gone with the run;
+    ``keep``: what the folder held before the run (its inputs), left with the folders holding it."""
     import shutil
 
-    if folder.exists():
-        try:
+    if not folder.exists():
+        return
+    try:
+        if not keep:
             shutil.rmtree(folder)
-        except OSError as exc:
-            failures.append(f"could not remove the run's credentials in {folder}: {exc}")
+            return
+        for p in sorted(folder.rglob("*"), key=lambda p: len(p.parts), reverse=True):  # deepest first
+            if p.resolve() in keep:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                if not any(p.iterdir()):
+                    p.rmdir()
+            else:
+                p.unlink()
+    except OSError as exc:
+        failures.append(f"could not remove the run's credentials in {folder}: {exc}")
 
 

@@ -132,8 +132,8 @@ def check_earlier_run(out: str | Path, overwrite: bool, keep: Sequence[str | Pat
     files = [p for p in earlier_run(out) if p.resolve() not in kept]
     live = _live_launcher(out)
     if live is not None:
-        raise UsageError(flag, f"{out} holds a run that is still going (its launcher, pid {live}, is running); "
-                               "give another folder")
+        raise UsageError(flag, f"{out} holds a run that is still going (its cluster.json names launcher pid {live}, "
+                               "which is running); give another folder")
     if not overwrite:
         marks = [p for p in files if p.name != "scenario.json"]
         if marks:

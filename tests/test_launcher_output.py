@@ -237,3 +237,21 @@ def test_overwrite_leaves_a_folder_named_like_a_run_file_and_one_that_holds_an_i
     assert (out / "viewer.json" / "mine.txt").read_text() == "not a run's"
     assert scenario.exists() and (out / "zenoh" / "old.json5").exists()
     assert json.loads((out / "summary.json").read_text())["epochs"] == 30
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_zenoh_run_keeps_an_input_it_was_given_in_the_credentials_folder(tmp_path):
+    """A node config copied into <out>/zenoh (the README's way across machines) and given with
+    --zenoh-config is this run's input: --overwrite leaves it, and so does the end of the run,
+    which removes the credentials and signing key the run made there and nothing else."""
+    out = tmp_path / "run"
+    (out / "zenoh").mkdir(parents=True)
+    mine = out / "zenoh" / "mine.json5"
+    mine.write_text("{}\n")
+    res = _run(_argv("zenoh", out, "--overwrite", "--no-auth", "--zenoh-config", str(mine)))
+    assert res.returncode == 0, res.stderr
+    assert mine.read_text() == "{}\n"
+    assert sorted(p.name for p in (out / "zenoh").iterdir()) == ["mine.json5"]  # the run's own files are gone
+    assert leftover_nodes(str(out)) == []

@@ -95,6 +95,23 @@ def test_each_link_draws_from_its_own_generator_whatever_the_order_of_arrivals(m
     assert fates[0][1] != fates[0][2]  # links have generators of their own, not copies of one
 
 
+def test_a_links_later_draws_do_not_depend_on_the_distances_of_its_earlier_messages():
+    """With the distance model, a link's distance is the receiver's dead-reckoned guess, which for
+    a value that comes early may differ from run to run. Whatever it was for some messages, every
+    later message on the link meets the same draws: its fate and jitter are as they would be."""
+    scen = config.load("paper-n5", {"link": {"loss": 0.1, "jitter_ms": 2.0, "delay_ms": 3.0,
+                                             "distance_model": "smooth", "distance_scale": 2.0}})
+    far = {0, 7, 30, 31}  # the guess put the sender out of range at these epochs only
+
+    def fates(guess_far: bool) -> list:
+        emu = LinkEmulator.for_robot(scen, 0, distance=lambda j, k=None: 14.0 if guess_far and k in far else 10.5)
+        return [emu.decide("k", _msg(1, k=k)) for k in range(400)]
+
+    near, out_of_range = fates(False), fates(True)
+    assert sum(d is None for d in out_of_range) > sum(d is None for d in near)  # the guess did matter there
+    assert [d for k, d in enumerate(near) if k not in far] == [d for k, d in enumerate(out_of_range) if k not in far]
+
+
 def test_in_memory_lockstep_with_loss_replaces_each_lost_value_once_and_is_the_same_every_time():
     """The in-memory engine emulates the scenario's loss as a robot shell does: every value its
     emulators lose is replaced by the robot's own exactly once, the run is the same run each

@@ -188,12 +188,14 @@ class LinkEmulator:
             self.lost += 1
             return None
         spec = self.spec(msg.sender)
-        if self._lost(msg.sender, spec, msg.k):
+        lost = self._lost(msg.sender, spec, msg.k)
+        # the jitter is drawn for a lost message too: a link's n-th message meets the same draws
+        # whether or not an earlier one was lost (to the distance model's guess, say)
+        jitter = self.link_rng(msg.sender).uniform(-spec.jitter_ms, spec.jitter_ms) if spec.jitter_ms > 0 else 0.0
+        if lost:
             self.lost += 1
             return None
-        delay = spec.delay_ms
-        if spec.jitter_ms > 0:
-            delay += self.link_rng(msg.sender).uniform(-spec.jitter_ms, spec.jitter_ms)
+        delay = spec.delay_ms + jitter
         delay += self.fault_delay.get(msg.sender, 0.0)
         if delay <= 0:
             return 0.0

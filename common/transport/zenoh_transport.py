@@ -572,10 +572,13 @@ class ZenohTransport:
             self._malformed_per_key[key] = n
             self.malformed_log.append((key, reason))
             del self.malformed_log[:-100]
-        if n % _LOG_EVERY == 0 or (n <= _LOG_FIRST and self._malformed_logged < _LOG_TOTAL):
-            self._malformed_logged += 1
+            say = n % _LOG_EVERY == 0 or (n <= _LOG_FIRST and self._malformed_logged < _LOG_TOTAL)
+            if say:  # counted under the lock: callbacks of several subscriptions run on their own threads
+                self._malformed_logged += 1
+            last = say and self._malformed_logged == _LOG_TOTAL
+        if say:
             log.warning("%s: dropped malformed message #%d on %s: %s", self.name, n, key, reason)
-            if self._malformed_logged == _LOG_TOTAL:
+            if last:
                 log.warning("%s: %d malformed messages logged; more are counted (the run's malformed_* "
                             "counters), one in %d per key logged", self.name, _LOG_TOTAL, _LOG_EVERY)
 

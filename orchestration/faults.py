@@ -298,13 +298,10 @@ def not_running(state: dict) -> str | None:
     """Why the cluster a run folder's ``cluster.json`` describes is not running, else None. The
     file stays after the run; what goes is the launcher's process and the operator's credentials
     (``<run>/zenoh/``, removed when the run ends unless kept)."""
-    pid = state.get("launcher_pid")
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return f"its launcher (pid {pid}) has exited: the run has ended"
-    except (OSError, TypeError):
-        pass  # alive under another user, or no pid recorded: the credentials below tell
+    from orchestration.processes import launcher_alive
+
+    if launcher_alive(state) is False:  # exited, or its pid now another process's
+        return f"its launcher (pid {state.get('launcher_pid')}) has exited: the run has ended"
     config = state.get("operator_config")
     if config and not Path(config).exists():
         return f"the operator's credentials ({config}) are gone: the run has ended"

@@ -159,20 +159,17 @@ def check_earlier_run(out: str | Path, overwrite: bool, keep: Sequence[str | Pat
 
 
 def _live_launcher(out: Path) -> int | None:
-    """The pid of the launcher of the run in ``out`` (its ``cluster.json``) if that process is running."""
+    """The pid of the launcher of the run in ``out`` (its ``cluster.json``) if that process is
+    running (:func:`orchestration.processes.launcher_alive`: a reused pid is not it)."""
+    from orchestration.processes import launcher_alive
+
     try:
-        pid = int(json.loads((out / "cluster.json").read_text()).get("launcher_pid"))
-    except (OSError, ValueError, TypeError, AttributeError):
+        state = json.loads((out / "cluster.json").read_text())
+    except (OSError, ValueError):
         return None
-    if pid <= 0 or pid == os.getpid():
+    if not isinstance(state, dict) or state.get("launcher_pid") == os.getpid() or not launcher_alive(state):
         return None
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return None
-    except PermissionError:  # another user's process by that pid: running
-        return pid
-    return pid
+    return state["launcher_pid"]
 
 
 def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:

@@ -123,10 +123,40 @@ def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
 
 
 
+def start_time(pid: int) -> int | None:
+    """When process ``pid`` started (clock ticks since boot, ``/proc/<pid>/stat`` field 22), None
+    where that cannot be read (another OS, the process gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return int(stat[stat.rindex(")") + 2:].split()[19])  # the fields after the name start at field 3
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def launcher_alive(state: dict) -> bool | None:
+    """Whether the launcher a ``cluster.json`` names (``state``) is running: False once its pid has
+    exited or belongs to a process started at another time than the launcher (the file stays after
+    the run, and pids are reused); None when this cannot be told (no pid recorded)."""
+    pid = state.get("launcher_pid")
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: its start time still tells
+        pass
+    except OSError:
+        return None
+    started, now = state.get("launcher_start"), start_time(pid)
+    return not (isinstance(started, int) and now is not None and now != started)
+
+
 def write_state(out: Path, scenario, opts, connect, procs, creds) -> None:
     """``<out>/cluster.json``: the process table the fault command line works from."""
     state = {
-        "launcher_pid": os.getpid(), "n": scenario.team.n, "prefix": opts.prefix, "endpoints": list(connect),
+        "launcher_pid": os.getpid(), "launcher_start": start_time(os.getpid()),  # a reused pid is not it
+        "n": scenario.team.n, "prefix": opts.prefix, "endpoints": list(connect),
         "mode": scenario.run.mode,
         "processes": {p.name: {"pid": p.proc.pid if p.proc else None, "argv": p.argv, "log": str(p.log_path),
                                "cpu": p.cpu} for p in procs},

@@ -214,6 +214,16 @@ def test_a_folder_whose_run_is_still_going_is_refused_even_with_overwrite(tmp_pa
             res = _run(_argv("memory", out, *extra))
             assert res.returncode == 2 and f"pid {live.pid}" in res.stderr and "still going" in res.stderr, res
             assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+        # the same pid, but a process started at another time than the launcher: a pid reused after
+        # the run, whose folder --overwrite replaces
+        from orchestration.processes import start_time
+
+        reused = out.parent / "reused"
+        _earlier_run(reused)
+        (reused / "cluster.json").write_text(json.dumps({"launcher_pid": live.pid,
+                                                         "launcher_start": start_time(live.pid) - 1}))
+        res = _run(_argv("memory", reused, "--overwrite"))
+        assert res.returncode == 0 and not (reused / "cluster.json").exists(), res.stderr
     finally:
         live.kill()
         live.wait()

@@ -159,9 +159,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
     t_wall = time.perf_counter()
     out = Path(opts.out)
-    # what <out>/zenoh holds before this run (an input of it, e.g. a --zenoh-config copied there):
-    # kept when the run's own credentials are removed at its end
-    inputs = {p.resolve() for p in (out / "zenoh").rglob("*")} if (out / "zenoh").is_dir() else set()
+    # an input of this run in <out>/zenoh (a --zenoh-config copied there): kept when the run's own
+    # credentials are removed at its end (those of an earlier run there, overwritten, are not)
+    inputs = {Path(opts.zenoh_config).resolve()} if opts.zenoh_config else set()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     scenario_json = out / "scenario.json"
@@ -534,11 +534,12 @@ def _counters(lives: dict, transport, garbage_sent: dict) -> dict:
 
 def _remove_credentials(folder: Path, failures: list[str], keep: set[Path] = frozenset()) -> None:
     """The run's passwords, client configs, TLS files and plan-signing key, gone with the run;
-    ``keep``: what the folder held before the run (its inputs), left with the folders holding it."""
+    ``keep``: this run's inputs in it, left with the folders holding them."""
     import shutil
 
     if not folder.exists():
         return
+    keep = {k for k in keep if k.is_relative_to(folder.resolve())}
     try:
         if not keep:
             shutil.rmtree(folder)

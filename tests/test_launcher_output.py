@@ -264,4 +264,8 @@ def test_a_zenoh_run_keeps_an_input_it_was_given_in_the_credentials_folder(tmp_p
     assert res.returncode == 0, res.stderr
     assert mine.read_text() == "{}\n"
     assert sorted(p.name for p in (out / "zenoh").iterdir()) == ["mine.json5"]  # the run's own files are gone
+    (out / "zenoh" / "plan-signing.key").write_text("an earlier run's key")  # overwritten by the next run
+    res = _run(_argv("zenoh", out, "--overwrite", "--no-auth", "--zenoh-config", str(mine)))
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in (out / "zenoh").iterdir()) == ["mine.json5"]  # an old key, rewritten, goes too
     assert leftover_nodes(str(out)) == []

@@ -119,7 +119,7 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
     counters["messages_published"] = bus.stats.published
     if any(e.link is not None for e in endpoints):  # as over Zenoh; a perfect network's counters are as they were
-        counters["link_lost"] = sum(e.dropped for e in endpoints)
+        counters["link_lost"] = sum(e.link.lost for e in endpoints if e.link is not None)
     recorder.close(counters)
     for o in observers:
         o.close()

@@ -271,7 +271,6 @@ class InMemoryTransport:
         self.closed = False
         self.link = link
         self.on_lost: Handler | None = None
-        self.dropped = 0
 
     def publish(self, key: str, msg: Any) -> None:
         if not self.closed:
@@ -292,8 +291,7 @@ class InMemoryTransport:
             if link.decide(key, msg) is not None:
                 handler(key, msg)
                 return
-            self.dropped += 1
-            if self.on_lost is not None:
+            if self.on_lost is not None:  # the emulator counts it (link.lost)
                 self.on_lost(key, msg)
 
         return deliver

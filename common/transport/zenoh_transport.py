@@ -406,7 +406,7 @@ class ZenohTransport:
             wake_by = self._held[0][0] if self._held else _NEVER
             if end is not None and not done and end < wake_by:
                 wake_by = end
-            if wake_by != _NEVER:
+            if wake_by != _NEVER and wake_by != self._wake_by:  # the same time asked again: no lock
                 self._wake_at(wake_by)
             self._sleeping = True
             if not pending.empty() or (wake_by != _NEVER and time.monotonic() >= wake_by):

@@ -195,9 +195,7 @@ class RobotNode:
         same every time. A lockstep round waits for every value anyway, so knowing of a loss is
         that mode's idealization; a realtime robot learns of it only when the round's slot ends,
         as over a real network."""
-        if self.lockstep and isinstance(msg, Consensus):
-            return self.rounds.lost_value(msg, now)
-        return []
+        return self.rounds.lost_value(msg, now) if isinstance(msg, Consensus) else []  # realtime: Rounds ignores it
 
     def wake_at(self) -> float | None:
         """The time of the next timed action of :meth:`on_tick` (a round's deadline, a plan's wait), or None."""

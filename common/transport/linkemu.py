@@ -104,8 +104,8 @@ class LinkEmulator:
         self.receiver = receiver
         self.default = default
         self.per_link = dict(per_link or {})
-        self.rng = rng if rng is not None else np.random.default_rng(0)
-        self._seed = int(self.rng.integers(2**63))  # each link's generator: (this, sender)
+        # each link's generator is seeded with (this, sender); ``rng`` (the receiver's) gives this
+        self._seed = int((rng if rng is not None else np.random.default_rng(0)).integers(2**63))
         self._rngs: dict[int, np.random.Generator] = {}  # sender -> the generator of its link
         self.d_mc = float(d_mc)
         self.distance = distance
@@ -162,8 +162,7 @@ class LinkEmulator:
             rng = self._rngs[sender] = np.random.default_rng((self._seed, sender))
         return rng
 
-    def _lost(self, sender: int, spec: Link, k: int | None = None) -> bool:
-        rng = self.link_rng(sender)
+    def _lost(self, sender: int, spec: Link, rng: np.random.Generator, k: int | None = None) -> bool:
         if spec.bursty:
             chain = self.chains.get(sender)
             if chain is None:
@@ -171,11 +170,10 @@ class LinkEmulator:
             lost = chain.step(rng)
         else:
             lost = spec.loss > 0 and rng.random() < spec.loss
-        q = self.loss_at(sender, k)
         # independent of the link's own loss; drawn whether or not q > 0, so that the link's
         # later draws do not depend on its distances (a dead-reckoned guess for an early value)
-        u = rng.random() if self.default.distance_model != "none" and self.distance is not None else 1.0
-        if u < q and not lost:
+        if self.default.distance_model != "none" and self.distance is not None and (
+                rng.random() < self.loss_at(sender, k) and not lost):
             self.lost_to_distance += 1
             lost = True
         return lost
@@ -188,10 +186,11 @@ class LinkEmulator:
             self.lost += 1
             return None
         spec = self.spec(msg.sender)
-        lost = self._lost(msg.sender, spec, msg.k)
+        rng = self.link_rng(msg.sender)
+        lost = self._lost(msg.sender, spec, rng, msg.k)
         # the jitter is drawn for a lost message too: a link's n-th message meets the same draws
         # whether or not an earlier one was lost (to the distance model's guess, say)
-        jitter = self.link_rng(msg.sender).uniform(-spec.jitter_ms, spec.jitter_ms) if spec.jitter_ms > 0 else 0.0
+        jitter = rng.uniform(-spec.jitter_ms, spec.jitter_ms) if spec.jitter_ms > 0 else 0.0
         if lost:
             self.lost += 1
             return None

@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from common.transport import wakeup  # noqa: E402
 from common.transport.cli import StopFlag, ZenohOptions  # noqa: E402
 
 PREFIX = "bench"
@@ -258,8 +259,6 @@ def run_bench(n: int = 7, degree: int = 2, rounds: int = 2000, warmup: int = 100
     ``pin_cpus``: the processes are placed on CPUs as the cluster places its own
     (common.transport.placement: worker i where robot i goes), and ``cpu_latency`` is the
     cluster's wake-up latency request (common.transport.wakeup), so both rates are measured alike."""
-    from common.transport import wakeup
-
     with wakeup.request(cpu_latency):
         return _run_bench(n, degree, rounds, warmup, port, settle, timeout, round_timeout, quiet, layer, pin_cpus)
 
@@ -372,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
                          "and the codec with Consensus messages, no maths")
     ap.add_argument("--pin-cpus", choices=["auto", "on", "off"], default="auto",
                     help="place the processes on CPUs as the cluster does (common.transport.placement)")
-    ap.add_argument("--cpu-latency", choices=("auto", "on", "off"), default="auto",
+    ap.add_argument("--cpu-latency", choices=wakeup.MODES, default="auto",
                     help="the cluster's CPU wake-up latency request (common.transport.wakeup)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON line")
     ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)

@@ -88,6 +88,24 @@ def out_folder(args: argparse.Namespace) -> Path:
     return out
 
 
+#: the options only a Zenoh cluster reads (``--in-memory`` refuses them rather than ignore them)
+CLUSTER_ONLY = ("port", "connect", "zenoh_config", "no_spawn", "prefix", "pin_cpus", "cpu_latency", "settle",
+                "stall_timeout", "garbage", "node_log_level", "force", "fault", "faults_file", "on_death",
+                "max_restarts", "no_auth", "tls", "keep_credentials")
+
+
+def check_in_memory(args: argparse.Namespace, parser: argparse.ArgumentParser, scenario: config.Scenario) -> None:
+    """UsageError for what the in-memory engine would silently ignore: a cluster's option given
+    (a value other than its default), or a realtime scenario."""
+    given = [f"--{d.replace('_', '-')}" for d in CLUSTER_ONLY if getattr(args, d) != parser.get_default(d)]
+    if given:
+        raise UsageError(", ".join(given), "only a Zenoh cluster uses " + ("it" if len(given) == 1 else "them")
+                         + "; --in-memory runs without (leave --in-memory out to run a cluster)")
+    if scenario.run.mode != "lockstep":
+        raise UsageError("--mode", "the in-memory engine runs lockstep only; a recorded realtime run is replayed "
+                                   "with python -m orchestration.fates RUN.sqlite")
+
+
 def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from tqdm import tqdm
 
@@ -358,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_USAGE
     try:
         if args.in_memory:
+            check_in_memory(args, p, scenario)
             return run_memory(args, scenario)
         return run_zenoh(args, scenario)
     except UsageError as exc:

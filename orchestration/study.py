@@ -63,6 +63,7 @@ from orchestration.study_tables import (
     claims_in_both_units,
     fusion_table,
     improvement_table,
+    mean_ci_text,
     series,
 )
 
@@ -105,7 +106,7 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
              + "; ".join(f"{m} " + ", ".join(f"{LABEL[s]} {v}" for s, v in TABLE_II[m].items())
                          for m in ("trace_P", "error", "coverage")) + ".", ""]
     for kind, table in tables.items():
-        f = lambda mc: f"{mc[0]:.3f} ± {mc[1]:.3f}"  # noqa: E731
+        f = mean_ci_text
         lines += [f"### {kind} sequences", "",
                   "| n | strategy | max Tr(P) ratio | max Tr(P) log | Table II | error ratio | error log | Table II "
                   "| coverage ratio | coverage log | Table II | mean max Tr(P) |",
@@ -143,8 +144,8 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
         for r in fusion_table(results, cfg):
             ra, rb = r[a], r[b]
             lines.append(f"| {r['n']} | {r['kind']} | {r['strategy']} | {ra['mean_max_trace_P']:.4g} | "
-                         f"{rb['mean_max_trace_P']:.4g} | {ra['ratio'][0]:.3f} ± {ra['ratio'][1]:.3f} | "
-                         f"{rb['ratio'][0]:.3f} ± {rb['ratio'][1]:.3f} | {ra['nees']:.2f} | {rb['nees']:.2f} | "
+                         f"{rb['mean_max_trace_P']:.4g} | {mean_ci_text(ra['ratio'])} | "
+                         f"{mean_ci_text(rb['ratio'])} | {ra['nees']:.2f} | {rb['nees']:.2f} | "
                          f"{ra['central_nees']:.2f} |")
     if ablations:
         ablation = study_ablation.ablation_table(results, cfg)

@@ -31,13 +31,19 @@ that strategy (Table II is n = 7: at other team sizes the share is against the n
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from orchestration.study_runs import LABEL, Job, StudyConfig, event_epochs
-from orchestration.study_tables import TABLE_II, _coverage_ratio, _mean_ci, claims_in_both_units, log_improvement
+from orchestration.study_tables import (
+    TABLE_II,
+    _coverage_ratio,
+    _mean_ci,
+    claims_in_both_units,
+    log_improvement,
+    mean_ci_text,
+)
 
 
 @dataclass(frozen=True)
@@ -128,11 +134,6 @@ def ablation_table(results: dict, cfg: StudyConfig) -> dict:
             "rows": rows}
 
 
-def _f(mc) -> str:
-    m, c = mc
-    return f"{m:.3f}" if math.isnan(c) else f"{m:.3f} ± {c:.3f}"
-
-
 def ablation_lines(table: dict) -> list[str]:
     """The report's section of the ablation table (markdown lines)."""
     abl = table["ablations"]
@@ -153,8 +154,8 @@ def ablation_lines(table: dict) -> list[str]:
         lines += [f"### {title}", "", head, rule]
         for r in table["rows"]:
             lines.append(f"| {r['n']} | {LABEL[r['strategy']]} | "
-                         + " | ".join(f"{_f(r['cells'][a['key']][f'log_{m}'])} / {_f(r['cells'][a['key']][m])}"
-                                      for a in abl) + " |")
+                         + " | ".join(f"{mean_ci_text(cell[f'log_{m}'])} / {mean_ci_text(cell[m])}"
+                                      for cell in (r["cells"][a["key"]] for a in abl)) + " |")
         lines.append("")
     lines += ["### Share of the published effect that survives", "",
               "Each column's log improvement divided by Table II's value for the strategy (n = 7: "

@@ -38,7 +38,7 @@ import numpy as np
 from common.errors import ConfigError
 from common.transport.cli import OneLineParser
 from orchestration.study_runs import Job, StudyConfig, check_study, event_epochs, run_from_cli
-from orchestration.study_tables import log_improvement, ratio_improvement
+from orchestration.study_tables import log_improvement, mean_ci_text, ratio_improvement
 
 #: the heat maps' panels: (strategy, formation synthesis); "complete" is strategy none on the
 #: complete graph (synthesis does not apply: none never reconfigures)
@@ -154,7 +154,7 @@ def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float) ->
         figures.append(plots.grid_figure(out / f"grid_{fusion}.png", panels, cfg.sizes, cfg.Ls,
                                          f"Improvement over no reconfiguration on the line graph, fusion rule "
                                          f"{rule}\n{caption}"))
-    f = lambda mc: f"{mc[0]:.3f} ± {mc[1]:.3f}"  # noqa: E731
+    f = mean_ci_text
     lines = ["# Where topology matters: the grid (issue 16, item 5)", "",
              f"Team sizes {list(cfg.sizes)}, L in {list(cfg.Ls)}, fusion rules {list(cfg.fusions)}, formation "
              f"synthesis off and on; {caption}; presets `paper-n{{n}}`, prediction model `{cfg.model}`. "

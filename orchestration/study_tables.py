@@ -28,6 +28,12 @@ def _mean_ci(values: np.ndarray) -> tuple[float, float]:
     return float(values.mean()), float(half)
 
 
+def mean_ci_text(mc: tuple[float, float], fmt: str = ".3f", ci_fmt: str | None = None) -> str:
+    """``mean ± half width`` of :func:`_mean_ci`; the mean alone when there is no interval (one sequence)."""
+    m, c = mc
+    return f"{m:{fmt}}" if math.isnan(c) else f"{m:{fmt}} ± {c:{ci_fmt or fmt}}"
+
+
 def series(results: dict, cfg: StudyConfig, n: int, kind: str, strategy: str, metric: str,
            fusion: str | None = None) -> np.ndarray:
     """(sequences, T) array of one metric (of the study's fusion rule unless ``fusion`` is given)."""
@@ -258,7 +264,7 @@ def claims_in_both_units(results: dict, cfg: StudyConfig, fusion: str | None = N
                 margins[n] = _mean_ci(per_seq[unit][winner] - per_seq[unit][rival])
                 span = f", epochs {a}-{b - 1}" if early else ""
                 details.append(f"n={n}{span}: " + ", ".join(f"{LABEL[s]} {x:.4g}" for s, x in v.items()) + note
-                               + f"; {LABEL[winner]} − {LABEL[rival]} {margins[n][0]:.4g} ± {margins[n][1]:.2g} "
+                               + f"; {LABEL[winner]} − {LABEL[rival]} {mean_ci_text(margins[n], '.4g', '.2g')} "
                                "(paired, 95 % CI)")
             res[unit] = {"holds": bool(holds), "details": details, "margin": margins,
                          "values": {n: vals[unit] for n, (vals, _, _) in per_n.items()}}

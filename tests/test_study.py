@@ -71,6 +71,8 @@ def test_a_cache_of_another_study_is_refused_not_reused(tmp_path, capsys):
     args = ["--out", str(out), "--sizes", "5", "--sequences", "1", "--strategies", "none", "greedy", "--every", "10",
             "--workers", "1", "--quiet"]
     assert study.main(args + ["--T", "20"]) == 0
+    report = (out / "report.md").read_text()  # one sequence: means without an interval, never "± nan"
+    assert "| greedy |" in report and "nan" not in report, report
     before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")}
     assert len(before) == 4
     assert study.main(args + ["--T", "20"]) == 0  # the same study: resumed from the cache

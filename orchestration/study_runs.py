@@ -295,19 +295,30 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
     return results
 
 
+#: seconds a Dask scheduler has to answer (Dask's own default is 30)
+SCHEDULER_TIMEOUT = 10.0
+
+
 def _client(scheduler: str):
     """A client of the Dask scheduler at ``scheduler``, or UsageError naming ``--scheduler`` (not
-    installed, not an address, nobody answers within Dask's connect timeout, 30 s by default).
-    Dask is imported here only, so nothing else needs it installed."""
+    installed, not an address, a TCP address where nothing listens: at once; nobody answers within
+    ``SCHEDULER_TIMEOUT``). Dask is imported here only, so nothing else needs it installed."""
+    import socket
+
     from common.errors import UsageError
 
     try:
         from distributed import Client
+        from distributed.comm import parse_address, parse_host_port
     except ImportError:
         raise UsageError("--scheduler", "needs dask.distributed, the dask extra: pip install -e '.[dask]'") from None
     try:
-        return Client(scheduler)
-    except (OSError, ValueError) as exc:  # OSError: a timeout, a refused connection; ValueError: no address
+        scheme, where = parse_address(scheduler)
+        if scheme in ("tcp", "tls"):  # a refused connection is known at once; Dask would retry for its timeout
+            socket.create_connection(parse_host_port(where), timeout=SCHEDULER_TIMEOUT).close()
+        return Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+    except Exception as exc:  # OSError: a timeout, a refused connection; ValueError: no address; whatever
+        # Dask makes of a port where another service answers
         raise UsageError("--scheduler", f"cannot reach the Dask scheduler at {scheduler} ({exc})") from None
 
 

@@ -428,13 +428,15 @@ def test_study_out_on_a_file_is_one_line_and_the_file_is_kept(tmp_path):
     assert f.read_text() == "mine"
 
 
-@pytest.mark.slow  # Dask's own connect timeout: 30 s
 @pytest.mark.timeout(90)
-def test_study_scheduler_nobody_listens_on_is_one_line(tmp_path):
+def test_study_scheduler_nobody_listens_on_is_one_line_at_once(tmp_path):
+    """A refused connection is known at once: not after Dask's connect timeout (30 s)."""
     pytest.importorskip("distributed")
     address = f"tcp://127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
     o = _run(["-m", "orchestration.study", "--smoke", "--quiet", "--out", str(tmp_path / "s"), "--scheduler", address],
              timeout=80)
+    assert time.monotonic() - t0 < 15, "waited for a connect timeout"
     assert o.code == 2, o.stderr
     _assert_one_line(o, "--scheduler")
     assert f"cannot reach the Dask scheduler at {address}" in o.stderr

@@ -345,3 +345,22 @@ def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
     finally:
         os.killpg(router.pid, signal.SIGTERM)
         router.wait(10)
+
+
+@needs_rerun
+@pytest.mark.timeout(60)
+def test_live_with_rrd_alone_records_only_and_needs_no_display(tmp_path, capsys, monkeypatch):
+    """``viewer live --rrd PATH`` records without a viewer, as ``run_cluster.py --rrd`` does; without
+    --rrd the native viewer is the default, refused at once where there is no display."""
+    from orchestration.preflight import free_port
+    from orchestration.viewer.__main__ import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    dead = ["--connect", f"tcp/127.0.0.1:{free_port()}", "--open-timeout", "1", "--nice", "0"]
+    assert main(["live", *dead]) == 2
+    assert "no display" in capsys.readouterr().err
+    code = main(["live", *dead, "--rrd", str(tmp_path / "live.rrd")])
+    err = capsys.readouterr().err
+    assert "no display" not in err and "--view" not in err, err
+    assert code == 1 and "127.0.0.1" in err, (code, err)  # it went on to the network, where nobody listens

@@ -2,7 +2,7 @@
 
     python -m orchestration.viewer live --connect tcp/10.0.0.1:7447 --scenario-json runs/x/scenario.json
     python -m orchestration.viewer live ... --view web            # a web viewer; prints its URL
-    python -m orchestration.viewer live ... --view none --rrd runs/x/live.rrd   # record only
+    python -m orchestration.viewer live ... --rrd runs/x/live.rrd  # record only (--view native: draw too)
     python -m orchestration.viewer view runs/20261216-061500      # a recorded run into runs/.../run.rrd
     python -m orchestration.viewer view runs/x --out x.rrd --open # ... and open it in the native viewer
 
@@ -48,6 +48,8 @@ def live(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"viewer: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.view is None:  # --rrd alone records only, as run_cluster.py's --rrd does
+        args.view = "none" if args.rrd else "native"
     problem = rerun_sink.no_display(args.view)
     if problem:
         print(f"viewer: {problem}", file=sys.stderr)
@@ -166,8 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     lv = sub.add_parser("live", help="join a running cluster and draw it")
     add_scenario_source_args(lv)
     add_zenoh_args(lv)
-    lv.add_argument("--view", choices=VIEWERS, default="native",
-                    help="native viewer (default), web viewer (prints its URL) or none (with --rrd)")
+    lv.add_argument("--view", choices=VIEWERS, default=None,
+                    help="native viewer (the default without --rrd), web viewer (prints its URL) or none "
+                         "(the default with --rrd: record only)")
     lv.add_argument("--rrd", default=None, metavar="PATH", help="also record to this .rrd file")
     lv.add_argument("--grpc-port", type=int, default=None, help="the viewer's gRPC port (default: a free one)")
     lv.add_argument("--web-port", type=int, default=None, help="the web viewer's HTTP port (default: a free one)")

@@ -61,6 +61,23 @@ def one_run(args: tuple) -> dict:
     return out
 
 
+def stretch_halves(unsensed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The unsensed epochs in the first and in the second half of their stretch (a run of
+    consecutive unsensed epochs; an odd stretch's middle epoch goes to the second half)."""
+    first = np.zeros_like(unsensed)
+    k = 0
+    while k < len(unsensed):
+        if not unsensed[k]:
+            k += 1
+            continue
+        end = k
+        while end < len(unsensed) and unsensed[end]:
+            end += 1
+        first[k:k + (end - k) // 2] = True
+        k = end
+    return first, unsensed & ~first
+
+
 def measure(seeds: int, T: int, pool=None) -> dict:
     """Every (model, rule) over seeds 0..seeds-1; returns the ANEES table and the raw series."""
     keys = [(m, r) for m in MODELS for r in RULES]
@@ -70,6 +87,7 @@ def measure(seeds: int, T: int, pool=None) -> dict:
     lo, hi = metrics.nees_band(4, seeds)
     sensed = np.array([r["sensed"] for r in by[keys[0]]], bool)  # (seeds, T, n): the same for every job
     unsensed = ~sensed.any(axis=(0, 2))
+    early, late = stretch_halves(unsensed)
     rows = []
     for model in MODELS:
         central = [np.array([r["central_nees"] for r in by[(model, rule)]]) for rule in RULES]
@@ -83,6 +101,10 @@ def measure(seeds: int, T: int, pool=None) -> dict:
                          "central": metrics.anees(central[0]), "central_unsensed": metrics.anees(central[0], unsensed),
                          "worst": float(whole.max()), "best": float(whole.min()),
                          "worst_unsensed": float(stretch.max()), "best_unsensed": float(stretch.min()),
+                         # how the worst tracker's consistency moves along a stretch: a conservative rule's
+                         # surplus covariance from the sensed epochs wears off as the prediction goes on
+                         "worst_unsensed_first_half": float(metrics.anees(nees, early).max()),
+                         "worst_unsensed_second_half": float(metrics.anees(nees, late).max()),
                          "wall_per_run": float(np.mean([r["wall"] for r in by[(model, rule)]]))})
     return {"rows": rows}
 
@@ -92,13 +114,15 @@ def _in(v: float, band) -> str:
 
 
 HEADER = ("| model | fusion rule | centralized, whole run | centralized, unsensed | worst tracker, whole run | "
-          "worst tracker, unsensed | best tracker, unsensed | s/run |\n|---|---|---|---|---|---|---|---|")
+          "worst tracker, unsensed | best tracker, unsensed | worst tracker, first / second half of the "
+          "stretches | s/run |\n|---|---|---|---|---|---|---|---|---|")
 
 
 def row(r: dict) -> str:
     b = r["band"]
     return (f"| {r['model']} | {r['rule']} | {_in(r['central'], b)} | {_in(r['central_unsensed'], b)} | "
             f"{_in(r['worst'], b)} | {_in(r['worst_unsensed'], b)} | {_in(r['best_unsensed'], b)} | "
+            f"{_in(r['worst_unsensed_first_half'], b)} / {_in(r['worst_unsensed_second_half'], b)} | "
             f"{r['wall_per_run']:.1f} |")
 
 

@@ -364,3 +364,23 @@ def test_live_with_rrd_alone_records_only_and_needs_no_display(tmp_path, capsys,
     err = capsys.readouterr().err
     assert "no display" not in err and "--view" not in err, err
     assert code == 1 and "127.0.0.1" in err, (code, err)  # it went on to the network, where nobody listens
+    assert "--zenoh-config" in err  # the hint: a launcher's router wants the viewer's credentials
+    assert not (tmp_path / "live.rrd").exists()  # a cluster it cannot join leaves no recording
+
+
+@needs_rerun
+def test_live_and_view_refuse_bad_paths_in_one_line(tmp_path, capsys):
+    """A --zenoh-config that is gone (the launcher removes its credentials at the run's end), an
+    --rrd or an --out that is a directory: one line, exit code 2, before anything starts."""
+    from orchestration.viewer.__main__ import main
+
+    gone = str(tmp_path / "zenoh" / "viewer.json5")
+    assert main(["live", "--view", "none", "--rrd", str(tmp_path / "x.rrd"), "--zenoh-config", gone]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--zenoh-config" in err and "Traceback" not in err, err
+    assert main(["live", "--rrd", str(tmp_path)]) == 2
+    assert "--rrd" in capsys.readouterr().err
+    RunDatabase(tmp_path / "run.sqlite").close()
+    assert main(["view", str(tmp_path), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--out" in err and "directory" in err, err

@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from common.errors import ConfigError
+from common.errors import ConfigError, UsageError
 from common.transport.cli import OneLineParser, StopFlag, add_zenoh_args, profiled, setup_logging, zenoh_options
 
 log = logging.getLogger("orchestration.viewer")
@@ -36,11 +36,9 @@ DRAIN_EVERY = 0.02  # s between the viewer's looks at what has arrived
 
 
 def live(args: argparse.Namespace) -> int:
-    from common.transport.base import NodeHost, Presence
     from common.transport.shell import scenario_from_shell_args
     from common.wire.keys import Keys
     from orchestration.viewer import rerun_sink
-    from orchestration.viewer.node import ViewerNode
 
     stop = StopFlag()
     try:
@@ -57,12 +55,43 @@ def live(args: argparse.Namespace) -> int:
     if args.view == "none" and not args.rrd:
         print("viewer: --view none needs --rrd PATH (else nothing would be drawn)", file=sys.stderr)
         return EXIT_USAGE
+    from orchestration import preflight
+
+    try:  # before a viewer starts or a recording is begun
+        if args.zenoh_config:
+            preflight.check_zenoh_config(args.zenoh_config)
+        preflight.check_rrd(args.rrd)
+    except UsageError as exc:
+        print(f"viewer: bad option: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     rerun_sink.analytics_off()
     if args.nice:
         os.nice(args.nice)  # an observer: on a busy host the team's processes go first
     opts = zenoh_options(args)
     keys = Keys(opts.prefix)
     info: dict = {"pid": os.getpid()}
+    from common.transport.zenoh_transport import ZenohTransport
+
+    try:  # first: a cluster it cannot join starts no viewer and leaves no recording
+        transport = ZenohTransport(opts, name="viewer")
+    except (ConnectionError, ValueError) as exc:
+        hint = ("" if args.zenoh_config else "; a launcher's router with credentials needs --zenoh-config "
+                "<out>/zenoh/viewer.json5 (kept after the run with --keep-credentials)")
+        print(f"viewer: {' '.join(str(exc).split())}{hint}", file=sys.stderr)
+        return EXIT_FAILED
+    try:
+        node, info = _start_drawing(args, scenario, keys, info)
+    except BaseException:
+        transport.close()
+        raise
+    return _draw(args, node, transport, keys, info, stop)
+
+
+def _start_drawing(args: argparse.Namespace, scenario, keys, info: dict):
+    """The viewer process (unless --view none) and the node that draws into it and/or the recording."""
+    from orchestration.viewer import rerun_sink
+    from orchestration.viewer.node import ViewerNode
+
     connect = None
     if args.view != "none":
         from orchestration.preflight import free_port
@@ -82,7 +111,12 @@ def live(args: argparse.Namespace) -> int:
     node = ViewerNode(scenario, sink, keys)
     if args.info:
         _write_info(Path(args.info), info)
-    from common.transport.zenoh_transport import ZenohTransport
+    return node, info
+
+
+def _draw(args: argparse.Namespace, node, transport, keys, info: dict, stop) -> int:
+    """Draw what the cluster publishes until a signal or (--exit-with-launcher) the launcher's end."""
+    from common.transport.base import NodeHost, Presence
 
     launcher = Presence()  # the launcher's token: .gone once it was seen and has vanished
 
@@ -90,12 +124,6 @@ def live(args: argparse.Namespace) -> int:
         launcher.update("launcher", alive)
 
     code = EXIT_OK
-    try:
-        transport = ZenohTransport(opts, name="viewer")
-    except ConnectionError as exc:
-        print(f"viewer: {exc}", file=sys.stderr)
-        sink.close()
-        return EXIT_FAILED
     try:
         host = NodeHost(node, transport)
         if args.exit_with_launcher:
@@ -142,6 +170,13 @@ def view(args: argparse.Namespace) -> int:
         print(f"viewer: {db}: no run database there", file=sys.stderr)
         return EXIT_USAGE
     out = Path(args.out) if args.out else db.with_suffix(".rrd")
+    from orchestration.preflight import check_rrd
+
+    try:
+        check_rrd(out, "--out")
+    except UsageError as exc:
+        print(f"viewer: bad option: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     t0 = time.perf_counter()
     try:
         node = replay.to_rrd(db, out)

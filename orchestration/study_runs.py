@@ -131,7 +131,8 @@ def supported_sizes(preset: str = "paper") -> tuple[int, ...]:
 def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
     """:class:`~common.errors.UsageError` naming the option of a study that cannot run, or whose
     report would be empty, before any job starts (a worker's error would come only after the
-    pool started): counts below 1, team sizes without a preset (:func:`supported_sizes`), and a
+    pool started): counts below 1, strategies without ``none`` (the baseline of every improvement),
+    team sizes without a preset (:func:`supported_sizes`), and a
     T that ends before the first deterioration event (no event window: every improvement in the
     log unit would be nan)."""
     from common.errors import UsageError
@@ -139,6 +140,9 @@ def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
     for flag, v in (("--sequences", cfg.sequences), ("--T", cfg.T), ("--every", cfg.every), ("--workers", workers)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise UsageError(flag, f"must be an integer >= 1, got {v!r}")
+    if "none" not in cfg.strategies:
+        raise UsageError("--strategies", "every improvement is measured against none (no reconfiguration), "
+                                         f"which {' '.join(cfg.strategies)} leaves out: add none")
     sizes = supported_sizes(cfg.preset)
     bad = [n for n in cfg.sizes if n not in sizes]
     if bad:

@@ -394,6 +394,8 @@ def _study_cases(d: Path) -> dict[str, tuple[list[str], tuple[str, ...]]]:
         "workers 0": (study("workers0", "--smoke", "--workers", "0"), ("--workers",)),
         "T without an event": (study("T40", "--smoke", "--T", "40", "--every", "50"), ("--T", "--every")),
         "every with journal": (study("jevery", "--journal", "--smoke", "--every", "5"), ("--every", "--journal")),
+        "strategies without none": (study("nonone", "--smoke", "--strategies", "greedy", "tccg"),
+                                    ("--strategies", "add none")),
     }
 
 

@@ -31,10 +31,13 @@ def test_toml_file_overrides_a_preset(tmp_path):
 
 @pytest.mark.parametrize("overrides,field,words", [
     ({"team": {"n": 1}}, "team.n", ">= 2"),
-    ({"team": {"n": "six"}}, "team.n", "type int"),
+    ({"team": {"n": "six"}}, "team.n", "an integer"),
+    ({"deterioration": {"events": "x"}}, "deterioration.events", "an array"),
     ({"team": {"L": -1}}, "team.L", ">= 0"),
     ({"team": {"colour": 1}}, "team.colour", "unknown field"),
     ({"teams": {}}, "teams", "unknown section"),
+    ({"seed": 3}, "seed", "a field of [run]"),  # a field put outside its table: where it belongs
+    ({"preset": "paper"}, "preset", "--scenario my.toml"),  # a preset in an exact scenario
     ({"time": {"dt": 0}}, "time.dt", "positive"),
     ({"target": {"Q": [1, 2, 3]}}, "target.Q", "4 entries"),
     ({"target": {"Q": [[1, 2, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}}, "target.Q", "symmetric"),

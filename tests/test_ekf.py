@@ -104,7 +104,7 @@ def test_every_filter_takes_the_model():
 
 
 # --- configuration ---------------------------------------------------------------------------
-@pytest.mark.parametrize("value,words", [("ukf", "'paper' or 'ekf'"), (3, "type str")])
+@pytest.mark.parametrize("value,words", [("ukf", "'paper' or 'ekf'"), (3, "a string")])
 def test_a_bad_model_names_the_field(value, words):
     with pytest.raises(ConfigError) as exc:
         config.load(overrides={"target": {"model": value}})

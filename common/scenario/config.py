@@ -61,6 +61,17 @@ SECTIONS = {
 }
 
 
+def _unknown_section(key: str) -> str:
+    """Why ``key`` is not a scenario section, with what the user probably meant."""
+    if key == "preset":
+        return ("unknown section: a preset is named in a scenario file (--scenario my.toml); an exact scenario "
+                "(--scenario-json, as run_cluster writes it) gives every section itself")
+    homes = [s for s, cls in SECTIONS.items() if key in {f.name for f in dataclasses.fields(cls)}]
+    if homes:
+        return f"unknown section: a field of [{'] or ['.join(homes)}] (write it under that table)"
+    return f"unknown section; known: {', '.join(SECTIONS)}"
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str = "paper-n6"
@@ -97,7 +108,7 @@ class Scenario:
         sections = {}
         for key in data:
             if key not in SECTIONS and key != "name":
-                raise ConfigError(key, f"unknown section; known: {', '.join(SECTIONS)}")
+                raise ConfigError(key, _unknown_section(key))
         for sname, scls in SECTIONS.items():
             current = getattr(base, sname)
             given = data.get(sname, {})
@@ -161,7 +172,10 @@ def _typed(name: str, value: Any, default: Any) -> Any:
     else:
         ok = True
     if not ok:
-        raise ConfigError(name, f"must be of type {type(default).__name__}, got {type(value).__name__} {value!r}")
+        # in the words of a scenario file (TOML, JSON): an array, a number, a string
+        want = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+                tuple: "an array, e.g. [1, 2]"}[type(default)]
+        raise ConfigError(name, f"must be {want}, got {type(value).__name__} {value!r}")
     return value
 
 

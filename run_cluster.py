@@ -330,7 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--garbage", type=int, default=0, metavar="ROUNDS",
                    help="publish malformed messages on every node key ROUNDS times during the run (a test)")
     z.add_argument("--scenario-json", default=None, metavar="FILE",
-                   help="the exact scenario as JSON (as written to <out>/scenario.json); overrides --scenario")
+                   help="the exact scenario as JSON (as written to <out>/scenario.json); not with --scenario or a "
+                        "scenario flag (put the values in the file)")
     z.add_argument("--node-log-level", default="WARNING", type=log_level_arg, help="log level of the node processes")
     z.add_argument("--force", action="store_true",
                    help="start the team even when its estimated memory exceeds what this machine has available")

@@ -122,7 +122,7 @@ class ZenohOptions:
         if self.mode not in MODES:
             raise ValueError(f"zenoh mode {self.mode!r}: expected one of {MODES}")
         if self.open_timeout < 0:
-            raise ValueError("open_timeout must be >= 0")
+            raise ValueError(f"--open-timeout: must be a number of seconds >= 0, got {self.open_timeout!r}")
         for endpoint in self.connect + self.listen:
             check_endpoint(endpoint)
 

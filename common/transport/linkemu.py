@@ -45,11 +45,13 @@ def parse_link_spec(text: str, n: int | None = None) -> tuple[tuple[int, int], L
         pair, _, values = text.partition("=")
         i, j = (int(v) for v in pair.split("-"))
         nums = [float(v) for v in values.split(",")] if values else []
-        if not 1 <= len(nums) <= 3 or i == j or min(i, j) < 0:
+        if not 1 <= len(nums) <= 3 or min(i, j) < 0:
             raise ValueError
         spec = Link(*nums)
     except (ValueError, TypeError):
         raise ValueError(f"link spec {text!r}: expected I-J=DELAY_MS[,JITTER_MS[,LOSS]]") from None
+    if i == j:
+        raise ValueError(f"link spec {text!r}: a link joins two robots; {i}-{j} names one")
     try:
         spec.validate()  # a ConfigError names link.delay_ms, link.jitter_ms or link.loss
     except ValueError as exc:

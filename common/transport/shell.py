@@ -237,6 +237,10 @@ def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_t
     return Control("stats", robot=node_id if role == "robot" else -1, args=args)
 
 
+#: the package a node role is started from (``python -m robot_agent``)
+PACKAGE_OF = {"robot": "robot_agent", "base": "base_station", "target": "target_sim"}
+
+
 def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario], tuple[int, Any]],
              doc: str | None, extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
              link_for: Callable[[argparse.Namespace, config.Scenario, int, Any], Any] | None = None,
@@ -245,7 +249,7 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
     transport's link emulator (a robot's: it reads the node's dead-reckoned distances)."""
     stop = StopFlag()  # first, so a signal during start-up is a clean exit too
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid>: stacks to the log
-    p = node_parser(f"python -m {role}", doc)
+    p = node_parser(f"python -m {PACKAGE_OF.get(role, role)}", doc)
     if extra_args is not None:
         extra_args(p)
     args = p.parse_args(argv)

@@ -177,14 +177,22 @@ def largest_difference(recorded: RunDatabase, replayed: RunDatabase) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Replay a realtime run in memory from its consensus fates.")
-    ap.add_argument("db", type=Path, help="the realtime run's run.sqlite")
-    ap.add_argument("--out", default=":memory:", help="the replay's run database (default: in memory)")
+    ap.add_argument("db", type=Path, help="the realtime run's run.sqlite, or its run folder")
+    ap.add_argument("--out", default=":memory:", help="the replay's run database, a new file (default: in memory)")
     args = ap.parse_args(argv)
+    if args.db.is_dir():
+        args.db = args.db / "run.sqlite"
+    if not args.db.is_file():
+        print(f"replay: {args.db}: no run database there", file=sys.stderr)
+        return 2
+    if args.out != ":memory:" and Path(args.out).exists():
+        print(f"replay: bad option: --out: {args.out} exists; give the path of a new file", file=sys.stderr)
+        return 2
     try:
         rep = replay(args.db, args.out)
     except (TrackingError, StorageError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
         # not a run database, one without its scenario, a stored scenario that no longer loads, ...
-        print(f"replay: {args.db}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"replay: {args.db}: {exc}", file=sys.stderr)
         return 2
     recorded = open_existing(args.db)
     try:

@@ -279,10 +279,13 @@ def test_the_replay_command_line_refuses_what_is_not_a_realtime_run_in_one_line(
     junk.write_bytes(b"not a database, " * 100)
     empty = tmp_path / "empty.sqlite"
     sqlite3.connect(empty).execute("CREATE TABLE x (a)").connection.commit()
-    for path in (junk, empty, tmp_path / "missing.sqlite"):
+    for path in (junk, empty, tmp_path / "missing.sqlite", tmp_path):
         assert fates.main([str(path)]) == 2
         err = capsys.readouterr().err
         assert err.startswith("replay: ") and err.count("\n") == 1 and "Traceback" not in err
+        assert "Error" not in err, err  # the reason, not Python's exception class
+    assert fates.main([str(junk), "--out", str(empty)]) == 2  # a replay never overwrites a file
+    assert "--out" in capsys.readouterr().err
 
 
 def test_the_nodes_say_when_they_must_be_woken_so_a_realtime_shell_need_not_poll_every_2_ms():

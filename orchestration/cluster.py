@@ -155,6 +155,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
     preflight.check_out(opts.out)
+    opts = absolute_paths(opts)
     schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]  # checked by check_cluster_options
 
     t_wall = time.perf_counter()
@@ -487,6 +488,19 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                            cpu_latency=latency_record)
     db.close()
     return result
+
+
+def absolute_paths(opts: ClusterOptions) -> ClusterOptions:
+    """``opts`` with every path a child process is handed made absolute, against this process's
+    working directory (the one the paths were given in): the children run in the repository
+    (:func:`orchestration.processes.spawn`), and the process table (``cluster.json``) is read from
+    anywhere. Everything the run derives from them (``<out>/scenario.json``, the logs, the
+    credentials, the plan-signing key) is then absolute too."""
+    def absolute(path: str | None) -> str | None:
+        return None if path is None else os.path.abspath(path)
+
+    return replace(opts, out=Path(os.path.abspath(opts.out)), zenoh_config=absolute(opts.zenoh_config),
+                   rrd=absolute(opts.rrd))
 
 
 def _abort_on_signals() -> dict:

@@ -269,3 +269,40 @@ def test_a_zenoh_run_keeps_an_input_it_was_given_in_the_credentials_folder(tmp_p
     assert res.returncode == 0, res.stderr
     assert sorted(p.name for p in (out / "zenoh").iterdir()) == ["mine.json5"]  # an old key, rewritten, goes too
     assert leftover_nodes(str(out)) == []
+
+
+# --- 5. started from another folder -------------------------------------------------------------
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_zenoh_run_started_outside_the_repository_takes_its_paths_from_there(tmp_path):
+    """The node processes run in the repository; the paths a user gives are relative to the folder
+    they run run_cluster.py in: the default runs/<time>, a relative --out, --scenario FILE,
+    --scenario-json and --zenoh-config (with --no-auth) all work from there."""
+    here = tmp_path / "elsewhere"
+    here.mkdir()
+    (here / "mine.toml").write_text('preset = "paper"\n[time]\nT = 20\n')
+    (here / "mine.json5").write_text("{}\n")
+    script = [sys.executable, str(ROOT / "run_cluster.py"), "--quiet"]
+
+    def run(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run([*script, *argv], cwd=here, env=ENV, capture_output=True, text=True, timeout=120)
+
+    res = run("--scenario", "mine.toml")  # the default folder: runs/<time> under the working directory
+    assert res.returncode == 0, res.stdout + res.stderr
+    (first,) = (here / "runs").iterdir()
+    assert {"run.sqlite", "summary.json", "scenario.json"} <= {p.name for p in first.iterdir()}
+    assert json.loads((first / "summary.json").read_text())["epochs"] == 20
+
+    scenario_json = str((first / "scenario.json").relative_to(here))
+    res = run("--scenario-json", scenario_json, "--out", "again", "--no-auth", "--zenoh-config", "mine.json5")
+    assert res.returncode == 0, res.stdout + res.stderr
+    out = here / "again"
+    assert json.loads((out / "summary.json").read_text())["epochs"] == 20
+    assert (out / "logs" / "robot_0.log").exists() and (out / "logs" / "router.log").exists()
+    state = json.loads((out / "cluster.json").read_text())  # read by the fault command line, from anywhere
+    assert state["operator_config"] == str(here / "mine.json5")
+    assert all(Path(a).is_absolute() for p in state["processes"].values() for a in p["argv"]
+               if a.endswith((".json", ".json5")))
+    assert not (ROOT / "again").exists() and leftover_nodes(str(here)) == []
+

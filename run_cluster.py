@@ -180,9 +180,12 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))
+    # a run that failed before its first epoch has no rate (nor a run time worth the name)
+    ran = (f"run time: {result.run_time:.2f} s ({result.epoch_rate:.1f} epochs/s)" if result.epochs
+           else "no epoch ran")
     say(f"engine: zenoh ({scenario.team.n + 2} node processes)   mode: {scenario.run.mode}   "
         f"strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
-        f"run time: {result.run_time:.2f} s ({result.epoch_rate:.1f} epochs/s), wall {result.wall_time:.1f} s")
+        f"{ran}, wall {result.wall_time:.1f} s")
     if result.cpu_latency:
         say(f"CPU wake-up latency request: {result.cpu_latency['why']}")
     c = result.counters

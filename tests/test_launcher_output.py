@@ -293,6 +293,7 @@ def test_a_zenoh_run_started_outside_the_repository_takes_its_paths_from_there(t
     (first,) = (here / "runs").iterdir()
     assert {"run.sqlite", "summary.json", "scenario.json"} <= {p.name for p in first.iterdir()}
     assert json.loads((first / "summary.json").read_text())["epochs"] == 20
+    assert "epochs/s" in res.stdout and "nan" not in res.stdout
 
     scenario_json = str((first / "scenario.json").relative_to(here))
     res = run("--scenario-json", scenario_json, "--out", "again", "--no-auth", "--zenoh-config", "mine.json5")
@@ -306,3 +307,18 @@ def test_a_zenoh_run_started_outside_the_repository_takes_its_paths_from_there(t
                if a.endswith((".json", ".json5")))
     assert not (ROOT / "again").exists() and leftover_nodes(str(here)) == []
 
+
+def test_a_run_that_failed_before_its_first_epoch_prints_no_rate(tmp_path, monkeypatch, capsys):
+    """Its one line says no epoch ran (not "0.00 s (nan epochs/s)"); the cause comes first."""
+    import run_cluster
+    from orchestration import cluster
+
+    def failed(scenario, opts, on_epoch=None):
+        return cluster.ClusterResult(opts.out / "run.sqlite", 0, 0.0, 1.5,
+                                     failures=["the router did not listen on tcp/127.0.0.1:1: it exited"])
+
+    monkeypatch.setattr(cluster, "run_cluster", failed)
+    assert run_cluster.main(["--T", "10", "--quiet", "--no-auth", "--out", str(tmp_path / "run")]) == 1
+    printed = capsys.readouterr()
+    assert "no epoch ran, wall 1.5 s" in printed.out and "nan" not in printed.out and "0.00 s" not in printed.out
+    assert printed.err == "run FAILED:\n  the router did not listen on tcp/127.0.0.1:1: it exited\n"

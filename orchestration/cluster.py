@@ -254,7 +254,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if router is not None:  # a router that cannot listen is reported now, not after the barrier
             why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
             if why is not None:
-                raise Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
+                raise Abort([router.with_tail(f"the router did not listen on {connect[0]}: {why}")])
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
@@ -306,7 +306,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             transport.poll(0.05)
             gone = exited()
             if gone:
-                raise Abort([f"{p.name} exited during start-up with code {p.proc.returncode}:\n{p.tail()}"
+                raise Abort([p.with_tail(f"{p.name} exited during start-up with code {p.proc.returncode}")
                               for p in gone])
             if time.monotonic() > deadline:
                 raise Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])

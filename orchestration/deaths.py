@@ -123,7 +123,7 @@ class Deaths:
             return
         if self.opts.on_death == "abort":
             d.action = "abort"
-            raise Abort([f"{d.describe()}; --on-death abort:\n{p.tail()}"])
+            raise Abort([p.with_tail(f"{d.describe()}; --on-death abort")])
         recent = [t for t in self._restarted_at.get(p.name, []) if now - t < RESTART_WINDOW]
         if self.opts.on_death == "restart" and len(recent) < self.opts.max_restarts:
             lo, hi = RESTART_BACKOFF

@@ -32,10 +32,17 @@ class NodeProcess:
     stop_time: float | None = None  # seconds from SIGTERM to exit
 
     def tail(self, lines: int = 20) -> str:
+        """The last ``lines`` lines of its log that are not blank ("" when it wrote none)."""
         try:
-            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+            text = self.log_path.read_text(errors="replace")
         except OSError:
             return ""
+        return "\n".join([line for line in text.splitlines() if line.strip()][-lines:])
+
+    def with_tail(self, line: str, lines: int = 20) -> str:
+        """``line``, then the end of this process's log on the lines below it, when it wrote any."""
+        tail = self.tail(lines)
+        return f"{line}:\n{tail}" if tail else line
 
 
 class Abort(Exception):
@@ -94,7 +101,16 @@ def signal_group(p: NodeProcess, sig: int) -> None:
 
 
 def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
-    """SIGTERM every running process group, wait up to STOP_GRACE s, SIGKILL what is left."""
+    """SIGTERM every running process group, wait up to STOP_GRACE s, SIGKILL what is left.
+
+    What is a failure, appended to ``failures``: a process that had to be killed, one that exited
+    with a code other than 0 (unless a failure names it already), one that SIGTERM killed instead
+    of ending it cleanly. When the run is failing already (``failures`` holds its cause) the
+    launcher stops the processes because of that, some still starting (their SIGTERM handler not
+    yet installed): the ones SIGTERM killed then are named on one line after the cause, not
+    reported as failures of their own."""
+    failing = bool(failures)
+    cut_short: list[str] = []
     t0 = time.monotonic()
     for p in procs:
         if p.proc is not None and p.proc.poll() is None:
@@ -108,7 +124,7 @@ def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
         try:
             p.proc.wait(max(0.05, t0 + STOP_GRACE - time.monotonic()))
         except subprocess.TimeoutExpired:
-            failures.append(f"{p.name} did not exit within {STOP_GRACE} s of SIGTERM; killed:\n{p.tail()}")
+            failures.append(p.with_tail(f"{p.name} did not exit within {STOP_GRACE} s of SIGTERM; killed"))
             try:
                 os.killpg(p.proc.pid, signal.SIGKILL)
             except ProcessLookupError:
@@ -117,10 +133,15 @@ def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
         p.stop_time = time.monotonic() - t0
         p.exit_code = p.proc.returncode
         if p.exit_code not in (0, -signal.SIGTERM) and not any(p.name in f for f in failures):
-            failures.append(f"{p.name} exited with code {p.exit_code}:\n{p.tail()}")
+            failures.append(p.with_tail(f"{p.name} exited with code {p.exit_code}"))
         elif p.exit_code == -signal.SIGTERM:
-            failures.append(f"{p.name} was killed by SIGTERM instead of exiting cleanly:\n{p.tail()}")
-
+            if failing:
+                cut_short.append(p.name)
+            else:
+                failures.append(p.with_tail(f"{p.name} was killed by SIGTERM instead of exiting cleanly"))
+    if cut_short:
+        failures.append(f"stopped because of the above before {'it' if len(cut_short) == 1 else 'they'} "
+                        f"could exit cleanly (SIGTERM): {', '.join(cut_short)}")
 
 
 def start_time(pid: int) -> int | None:

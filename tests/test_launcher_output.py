@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from orchestration.processes import NodeProcess, spawn, stop_all
 from orchestration.rundb import open_existing
 from orchestration.summary import summarize
 from tests.cluster_runs import leftover_nodes
@@ -306,6 +307,35 @@ def test_a_zenoh_run_started_outside_the_repository_takes_its_paths_from_there(t
     assert all(Path(a).is_absolute() for p in state["processes"].values() for a in p["argv"]
                if a.endswith((".json", ".json5")))
     assert not (ROOT / "again").exists() and leftover_nodes(str(here)) == []
+
+
+# --- 6. the failure report ------------------------------------------------------------------------
+def _started(tmp_path: Path, name: str, code: str) -> NodeProcess:
+    p = NodeProcess(name, [sys.executable, "-c", code], tmp_path / f"{name.replace('/', '_')}.log")
+    spawn(p)
+    return p
+
+
+def test_a_failing_run_reports_its_cause_not_the_nodes_it_stopped_because_of_it(tmp_path):
+    """Nodes still starting when the run fails die of the launcher's SIGTERM: one line after the
+    cause names them, with no empty line; a node that failed on its own is still reported."""
+    sleeper = "import time; time.sleep(60)"  # no SIGTERM handler: a node still importing
+    procs = [_started(tmp_path, f"robot/{i}", sleeper) for i in range(3)]
+    procs.append(_started(tmp_path, "base/0", "print('base: bad configuration: x', flush=True); print(); "
+                                              "raise SystemExit(2)"))
+    procs[-1].proc.wait()
+    failures = ["the router did not listen on tcp/127.0.0.1:1: it exited"]
+    stop_all(procs, failures)
+    assert failures == ["the router did not listen on tcp/127.0.0.1:1: it exited",
+                        "base/0 exited with code 2:\nbase: bad configuration: x",
+                        "stopped because of the above before they could exit cleanly (SIGTERM): "
+                        "robot/0, robot/1, robot/2"]
+
+
+def test_a_node_sigterm_kills_in_a_run_that_went_well_is_a_failure_without_an_empty_line(tmp_path):
+    failures: list[str] = []
+    stop_all([_started(tmp_path, "robot/0", "import time; time.sleep(60)")], failures)
+    assert failures == ["robot/0 was killed by SIGTERM instead of exiting cleanly"]
 
 
 def test_a_run_that_failed_before_its_first_epoch_prints_no_rate(tmp_path, monkeypatch, capsys):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import subprocess
 import time
@@ -132,7 +133,7 @@ def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
             p.proc.wait()
         p.stop_time = time.monotonic() - t0
         p.exit_code = p.proc.returncode
-        if p.exit_code not in (0, -signal.SIGTERM) and not any(p.name in f for f in failures):
+        if p.exit_code not in (0, -signal.SIGTERM) and not any(_names(f, p.name) for f in failures):
             failures.append(p.with_tail(f"{p.name} exited with code {p.exit_code}"))
         elif p.exit_code == -signal.SIGTERM:
             if failing:
@@ -142,6 +143,11 @@ def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
     if cut_short:
         failures.append(f"stopped because of the above before {'it' if len(cut_short) == 1 else 'they'} "
                         f"could exit cleanly (SIGTERM): {', '.join(cut_short)}")
+
+
+def _names(text: str, name: str) -> bool:
+    """Whether ``text`` names node ``name`` (robot/1 is not named by "robot/10 exited ...")."""
+    return re.search(rf"(?<![\w/]){re.escape(name)}(?![\w/])", text) is not None
 
 
 def start_time(pid: int) -> int | None:

@@ -352,3 +352,11 @@ def test_a_run_that_failed_before_its_first_epoch_prints_no_rate(tmp_path, monke
     printed = capsys.readouterr()
     assert "no epoch ran, wall 1.5 s" in printed.out and "nan" not in printed.out and "0.00 s" not in printed.out
     assert printed.err == "run FAILED:\n  the router did not listen on tcp/127.0.0.1:1: it exited\n"
+
+
+def test_a_node_that_failed_is_reported_though_a_failure_names_a_node_whose_name_starts_like_its(tmp_path):
+    failures = ["robot/10 (pid 1) died of SIGKILL after epoch 3; --on-death abort"]
+    p = _started(tmp_path, "robot/1", "raise SystemExit(2)")
+    p.proc.wait()
+    stop_all([p], failures)
+    assert failures[1:] == ["robot/1 exited with code 2"]

@@ -155,6 +155,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
     preflight.check_out(opts.out)
+    opts = absolute_paths(opts)
     schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]  # checked by check_cluster_options
 
     t_wall = time.perf_counter()
@@ -253,7 +254,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if router is not None:  # a router that cannot listen is reported now, not after the barrier
             why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
             if why is not None:
-                raise Abort([f"the router did not listen on {connect[0]}: {why}:\n{router.tail()}"])
+                raise Abort([router.with_tail(f"the router did not listen on {connect[0]}: {why}")])
         transport = ZenohTransport(node_opts, name="launcher")
         alive: set[str] = set()
 
@@ -305,7 +306,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             transport.poll(0.05)
             gone = exited()
             if gone:
-                raise Abort([f"{p.name} exited during start-up with code {p.proc.returncode}:\n{p.tail()}"
+                raise Abort([p.with_tail(f"{p.name} exited during start-up with code {p.proc.returncode}")
                               for p in gone])
             if time.monotonic() > deadline:
                 raise Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])
@@ -487,6 +488,19 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                            cpu_latency=latency_record)
     db.close()
     return result
+
+
+def absolute_paths(opts: ClusterOptions) -> ClusterOptions:
+    """``opts`` with every path a child process is handed made absolute, against this process's
+    working directory (the one the paths were given in): the children run in the repository
+    (:func:`orchestration.processes.spawn`), and the process table (``cluster.json``) is read from
+    anywhere. Everything the run derives from them (``<out>/scenario.json``, the logs, the
+    credentials, the plan-signing key) is then absolute too."""
+    def absolute(path: str | None) -> str | None:
+        return None if path is None else os.path.abspath(path)
+
+    return replace(opts, out=Path(os.path.abspath(opts.out)), zenoh_config=absolute(opts.zenoh_config),
+                   rrd=absolute(opts.rrd))
 
 
 def _abort_on_signals() -> dict:

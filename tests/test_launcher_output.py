@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from orchestration.processes import NodeProcess, spawn, stop_all
 from orchestration.rundb import open_existing
 from orchestration.summary import summarize
 from tests.cluster_runs import leftover_nodes
@@ -269,3 +270,93 @@ def test_a_zenoh_run_keeps_an_input_it_was_given_in_the_credentials_folder(tmp_p
     assert res.returncode == 0, res.stderr
     assert sorted(p.name for p in (out / "zenoh").iterdir()) == ["mine.json5"]  # an old key, rewritten, goes too
     assert leftover_nodes(str(out)) == []
+
+
+# --- 5. started from another folder -------------------------------------------------------------
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_zenoh_run_started_outside_the_repository_takes_its_paths_from_there(tmp_path):
+    """The node processes run in the repository; the paths a user gives are relative to the folder
+    they run run_cluster.py in: the default runs/<time>, a relative --out, --scenario FILE,
+    --scenario-json and --zenoh-config (with --no-auth) all work from there."""
+    here = tmp_path / "elsewhere"
+    here.mkdir()
+    (here / "mine.toml").write_text('preset = "paper"\n[time]\nT = 20\n')
+    (here / "mine.json5").write_text("{}\n")
+    script = [sys.executable, str(ROOT / "run_cluster.py"), "--quiet"]
+
+    def run(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run([*script, *argv], cwd=here, env=ENV, capture_output=True, text=True, timeout=120)
+
+    res = run("--scenario", "mine.toml")  # the default folder: runs/<time> under the working directory
+    assert res.returncode == 0, res.stdout + res.stderr
+    (first,) = (here / "runs").iterdir()
+    assert {"run.sqlite", "summary.json", "scenario.json"} <= {p.name for p in first.iterdir()}
+    assert json.loads((first / "summary.json").read_text())["epochs"] == 20
+    assert "epochs/s" in res.stdout and "nan" not in res.stdout
+
+    scenario_json = str((first / "scenario.json").relative_to(here))
+    res = run("--scenario-json", scenario_json, "--out", "again", "--no-auth", "--zenoh-config", "mine.json5")
+    assert res.returncode == 0, res.stdout + res.stderr
+    out = here / "again"
+    assert json.loads((out / "summary.json").read_text())["epochs"] == 20
+    assert (out / "logs" / "robot_0.log").exists() and (out / "logs" / "router.log").exists()
+    state = json.loads((out / "cluster.json").read_text())  # read by the fault command line, from anywhere
+    assert state["operator_config"] == str(here / "mine.json5")
+    assert all(Path(a).is_absolute() for p in state["processes"].values() for a in p["argv"]
+               if a.endswith((".json", ".json5")))
+    assert not (ROOT / "again").exists() and leftover_nodes(str(here)) == []
+
+
+# --- 6. the failure report ------------------------------------------------------------------------
+def _started(tmp_path: Path, name: str, code: str) -> NodeProcess:
+    p = NodeProcess(name, [sys.executable, "-c", code], tmp_path / f"{name.replace('/', '_')}.log")
+    spawn(p)
+    return p
+
+
+def test_a_failing_run_reports_its_cause_not_the_nodes_it_stopped_because_of_it(tmp_path):
+    """Nodes still starting when the run fails die of the launcher's SIGTERM: one line after the
+    cause names them, with no empty line; a node that failed on its own is still reported."""
+    sleeper = "import time; time.sleep(60)"  # no SIGTERM handler: a node still importing
+    procs = [_started(tmp_path, f"robot/{i}", sleeper) for i in range(3)]
+    procs.append(_started(tmp_path, "base/0", "print('base: bad configuration: x', flush=True); print(); "
+                                              "raise SystemExit(2)"))
+    procs[-1].proc.wait()
+    failures = ["the router did not listen on tcp/127.0.0.1:1: it exited"]
+    stop_all(procs, failures)
+    assert failures == ["the router did not listen on tcp/127.0.0.1:1: it exited",
+                        "base/0 exited with code 2:\nbase: bad configuration: x",
+                        "stopped because of the above before they could exit cleanly (SIGTERM): "
+                        "robot/0, robot/1, robot/2"]
+
+
+def test_a_node_sigterm_kills_in_a_run_that_went_well_is_a_failure_without_an_empty_line(tmp_path):
+    failures: list[str] = []
+    stop_all([_started(tmp_path, "robot/0", "import time; time.sleep(60)")], failures)
+    assert failures == ["robot/0 was killed by SIGTERM instead of exiting cleanly"]
+
+
+def test_a_run_that_failed_before_its_first_epoch_prints_no_rate(tmp_path, monkeypatch, capsys):
+    """Its one line says no epoch ran (not "0.00 s (nan epochs/s)"); the cause comes first."""
+    import run_cluster
+    from orchestration import cluster
+
+    def failed(scenario, opts, on_epoch=None):
+        return cluster.ClusterResult(opts.out / "run.sqlite", 0, 0.0, 1.5,
+                                     failures=["the router did not listen on tcp/127.0.0.1:1: it exited"])
+
+    monkeypatch.setattr(cluster, "run_cluster", failed)
+    assert run_cluster.main(["--T", "10", "--quiet", "--no-auth", "--out", str(tmp_path / "run")]) == 1
+    printed = capsys.readouterr()
+    assert "no epoch ran, wall 1.5 s" in printed.out and "nan" not in printed.out and "0.00 s" not in printed.out
+    assert printed.err == "run FAILED:\n  the router did not listen on tcp/127.0.0.1:1: it exited\n"
+
+
+def test_a_node_that_failed_is_reported_though_a_failure_names_a_node_whose_name_starts_like_its(tmp_path):
+    failures = ["robot/10 (pid 1) died of SIGKILL after epoch 3; --on-death abort"]
+    p = _started(tmp_path, "robot/1", "raise SystemExit(2)")
+    p.proc.wait()
+    stop_all([p], failures)
+    assert failures[1:] == ["robot/1 exited with code 2"]

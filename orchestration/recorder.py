@@ -5,8 +5,12 @@ every heartbeat are in (or at :meth:`close`, with whatever arrived), in epoch or
 centralized filter fuses each epoch's measurements exactly once and in order.
 
 Faults: a dead robot sends no heartbeat, so an epoch is also written once the truth of an epoch
-``FLUSH_WINDOW`` later is in; a heartbeat that comes after its epoch was written (a robot that
-was frozen) is still recorded, so no record is lost. In a run without faults neither happens.
+``FLUSH_WINDOW`` later is in; a heartbeat that comes after its epoch was written without it (a
+robot that was frozen) is still recorded, so no record is lost. In a run without faults neither
+happens. A robot's heartbeat for an epoch is recorded once, the first to arrive: another one for
+the same robot and epoch, whether its epoch is written or still pending, never replaces it; it is
+counted as ``duplicate_heartbeats`` and dropped. Those are the robots' repeats for a restarted
+target (``Control('resume')``: the same heartbeat once more) or a fuzzed or forged message.
 """
 
 from __future__ import annotations
@@ -47,7 +51,8 @@ class RecorderNode:
         self.ended = False
         self.plan_count = 0
         self.event_count = 0
-        self.stats = {"ignored": 0, "late_heartbeats": 0, "flushed_incomplete": 0, "forged_plans": 0}
+        self.stats = {"ignored": 0, "late_heartbeats": 0, "duplicate_heartbeats": 0, "flushed_incomplete": 0,
+                      "forged_plans": 0}
         self._recent_truth: dict[int, Truth] = {}
         self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
         self.realtime = scenario.run.mode == "realtime"
@@ -76,6 +81,8 @@ class RecorderNode:
         if isinstance(msg, Heartbeat):
             if 0 <= msg.robot < self.n and msg.k < self.next_k:
                 self._write_late_heartbeat(msg)
+            elif 0 <= msg.robot < self.n and msg.robot in self.hbs.get(msg.k, {}):
+                self.stats["duplicate_heartbeats"] += 1  # the first one stays
             elif 0 <= msg.robot < self.n:
                 self.hbs.setdefault(msg.k, {})[msg.robot] = msg
                 self._last_hb_at[msg.k] = now
@@ -177,9 +184,14 @@ class RecorderNode:
                 int(hb.sensed), hb.plan_ver, *map(float, hb.pose), hb.missing)
 
     def _write_late_heartbeat(self, hb: Heartbeat) -> None:
+        """A heartbeat for an epoch already written: recorded if its epoch was written without this
+        robot (it was frozen or slow), dropped as a duplicate if the robot's row is there."""
+        if self.db.has_estimate(hb.k, hb.robot):
+            self.stats["duplicate_heartbeats"] += 1
+            return
         truth = self._recent_truth.get(hb.k)
-        self.db.write("INSERT OR REPLACE INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                             self._estimate_row(hb, None if truth is None else truth.x))
+        self.db.write("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                      self._estimate_row(hb, None if truth is None else truth.x))
         self.stats["late_heartbeats"] += 1
         if self.realtime:
             self._write_rounds(hb)

@@ -171,6 +171,10 @@ class RunDatabase:
         return self.conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?",
                                  (name,)).fetchone() is not None
 
+    def has_estimate(self, k: int, robot: int) -> bool:
+        """Whether the ``estimates`` table has the row of robot ``robot`` at epoch ``k``."""
+        return self.conn.execute("SELECT 1 FROM estimates WHERE k = ? AND robot = ?", (k, robot)).fetchone() is not None
+
     def rounds(self) -> list[dict]:
         """The ``rounds`` table's rows by (k, robot) (a realtime run; [] for any other)."""
         if not self.has_table("rounds"):

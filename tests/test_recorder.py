@@ -1,0 +1,133 @@
+"""The recorder node and the run summary: a heartbeat is recorded once per robot and epoch (a
+fuzzed, replayed or forged one for the same robot and epoch never replaces it), a late one for an
+epoch written without its robot is still recorded, and the summary copes with epochs that have no
+value."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.scenario import config
+from common.wire.keys import Keys
+from common.wire.messages import Heartbeat, Measurement, Truth
+from orchestration.recorder import FLUSH_WINDOW, RecorderNode
+from orchestration.rundb import RunDatabase
+
+N = 3
+KEYS = Keys()
+
+
+def _scenario(T: int = 30) -> config.Scenario:
+    return config.load("paper-n5", {"time": {"T": T}, "team": {"n": N}, "deterioration": {"mode": "none"}})
+
+
+def _truth(k: int) -> Truth:
+    return Truth(k, np.array([1.0, 2.0, 0.0, 0.5]), np.array([1.0, 2.0, 0.0]))
+
+
+def _hb(k: int, robot: int, x: float = 1.0, trace: float = 0.1) -> Heartbeat:
+    return Heartbeat(k, robot, 1.0, np.eye(4), np.array([x, 2.0, 0.0, 0.5]), np.eye(4) * trace / 4,
+                     np.zeros(3), 0, True)
+
+
+def _feed(rec: RecorderNode, msgs, now: float = 0.0) -> None:
+    for m in msgs:
+        key = {Truth: KEYS.truth, Measurement: KEYS.measurement(getattr(m, "robot", 0)),
+               Heartbeat: KEYS.heartbeat(getattr(m, "robot", 0))}[type(m)]
+        rec.on_message(key, m, now)
+
+
+def _epoch(k: int, robots=range(N), truth: bool = True) -> list:
+    out = [_truth(k)] if truth else []
+    out += [Measurement(k, i, None, np.eye(4)) for i in range(N)]
+    return out + [_hb(k, i) for i in robots]
+
+
+def _row(db: RunDatabase, k: int, robot: int):
+    return db.conn.execute("SELECT * FROM estimates WHERE k = ? AND robot = ?", (k, robot)).fetchone()
+
+
+# the fuzzer's template heartbeat (orchestration.fuzz.templates): epoch 3, state 0, P = I
+FUZZ = Heartbeat(3, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 0, True)
+
+
+def test_a_second_heartbeat_for_a_written_epoch_does_not_change_its_row():
+    rec = RecorderNode(_scenario(), RunDatabase())
+    for k in range(5):
+        _feed(rec, _epoch(k))
+    assert rec.epochs_written == 5
+    before = _row(rec.db, 3, 1)
+    assert before[4] == pytest.approx(0.1) and before[5] == pytest.approx(0.0)  # Tr P, error
+    _feed(rec, [FUZZ, _hb(3, 1, x=11.0)])
+    assert _row(rec.db, 3, 1) == before  # the first one stays
+    assert rec.stats["duplicate_heartbeats"] == 2 and rec.stats["late_heartbeats"] == 0
+    assert rec.db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0] == 5 * N
+
+
+def test_a_second_heartbeat_for_a_pending_epoch_does_not_replace_the_first():
+    rec = RecorderNode(_scenario(), RunDatabase())
+    _feed(rec, _epoch(0))
+    _feed(rec, [_truth(1), _hb(1, 1), Heartbeat(1, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 0, True)])
+    _feed(rec, [Measurement(1, i, None, np.eye(4)) for i in range(N)] + [_hb(1, 0), _hb(1, 2)])
+    assert rec.epochs_written == 2
+    assert _row(rec.db, 1, 1)[4] == pytest.approx(0.1) and _row(rec.db, 1, 1)[5] == pytest.approx(0.0)
+    assert rec.stats["duplicate_heartbeats"] == 1
+
+
+def test_a_late_heartbeat_for_an_epoch_written_without_its_robot_is_recorded_once():
+    """A frozen robot (SIGSTOP, then SIGCONT): its epochs are written without it once the truth of
+    FLUSH_WINDOW epochs later is in; its heartbeats, when they come, are recorded with their error."""
+    rec = RecorderNode(_scenario(), RunDatabase())
+    for k in range(FLUSH_WINDOW + 1):
+        _feed(rec, _epoch(k, robots=(0, 1) if k == 0 else range(N)))
+    assert rec.epochs_written == FLUSH_WINDOW + 1 and rec.stats["flushed_incomplete"] == 1
+    assert _row(rec.db, 0, 2) is None
+    _feed(rec, [_hb(0, 2, x=1.5)])  # robot 2 thaws
+    assert rec.stats["late_heartbeats"] == 1
+    row = _row(rec.db, 0, 2)
+    assert row is not None and row[5] == pytest.approx(0.5)  # its error against epoch 0's truth
+    _feed(rec, [_hb(0, 2, x=9.0)])  # and once only
+    assert _row(rec.db, 0, 2) == row and rec.stats["duplicate_heartbeats"] == 1 and rec.stats["late_heartbeats"] == 1
+
+
+def test_fuzzed_heartbeats_to_the_recorder_leave_the_estimates_as_in_a_run_without_them(monkeypatch):
+    """An in-memory run whose recorder alone also gets every fuzzed heartbeat that decodes (the
+    fuzzer's payloads on the heartbeat keys, its template unmutated too), each robot's just after
+    the robot's own heartbeat of epochs 3 (pending or written) and 20 (epoch 3 long written): the
+    robots never see them, so they could change the record only through the database."""
+    from common.transport.zenoh_transport import check_key
+    from common.wire import codec
+    from orchestration import engine, fuzz
+
+    scen = config.load("paper-n5", {"time": {"T": 40}, "deterioration": {"mode": "none"}})
+    n = scen.team.n
+    forged: list[Heartbeat] = []
+    for key, data in fuzz.payloads(KEYS, n, 40, seed=3):
+        if "/heartbeat" in key:
+            try:
+                msg = codec.decode(data)
+                check_key(key, msg, KEYS.prefix)
+            except codec.DecodeError:
+                continue
+            if isinstance(msg, Heartbeat):
+                forged.append(msg)
+    forged += [m for _, m in fuzz.templates(KEYS, n) if isinstance(m, Heartbeat)]
+    assert len({m.robot for m in forged}) == n and sum(m.k == 3 for m in forged) > n
+
+    class FuzzedRecorder(RecorderNode):
+        def on_message(self, key, msg, now):
+            out = super().on_message(key, msg, now)
+            if isinstance(msg, Heartbeat) and msg.k in (3, 20):
+                for m in forged:
+                    if m.robot == msg.robot:
+                        super().on_message(KEYS.heartbeat(m.robot), m, now)
+            return out
+
+    plain = engine.run_in_memory(scen)
+    monkeypatch.setattr(engine, "RecorderNode", FuzzedRecorder)
+    fuzzed = engine.run_in_memory(scen)
+    assert isinstance(fuzzed.recorder, FuzzedRecorder)
+    a, b = (r.db.conn.execute("SELECT * FROM estimates ORDER BY k, robot").fetchall() for r in (plain, fuzzed))
+    assert len(a) == 40 * n and a == b
+    assert fuzzed.recorder.stats["duplicate_heartbeats"] > 2 * n

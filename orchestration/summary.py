@@ -56,13 +56,15 @@ class RunSummary:
         return out
 
     def format(self) -> str:
+        """The summary as the launcher prints it; a number the record does not have (NaN: no
+        epoch with a value, e.g. no truth to measure the errors against) is printed as n/a."""
         lines = [
             f"epochs: {self.epochs}   trackers: {self.n}",
-            f"max Tr(P) over trackers: final {self.final_max_trace_P:.4g}, worst {self.max_max_trace_P:.4g}, "
-            f"mean {self.mean_max_trace_P:.4g}",
-            f"centralized filter Tr(P): mean {self.centralized_mean_trace_P:.4g}  "
-            f"(team / centralized: {self.ratio_to_centralized:.3f}x)",  # .3g printed 1.004 as 1x
-            f"max position error: worst {self.max_error:.4g} m, final {self.final_max_error:.4g} m",
+            f"max Tr(P) over trackers: final {_num(self.final_max_trace_P)}, worst {_num(self.max_max_trace_P)}, "
+            f"mean {_num(self.mean_max_trace_P)}",
+            f"centralized filter Tr(P): mean {_num(self.centralized_mean_trace_P)}  "
+            f"(team / centralized: {_num(self.ratio_to_centralized, '.3f')}x)",  # .3g printed 1.004 as 1x
+            f"max position error: worst {_num(self.max_error)} m, final {_num(self.final_max_error)} m",
             f"deterioration events handled: {self.events}  "
             f"({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",
             f"plans published: {self.plans}   plan versions: {self.plan_versions}",
@@ -79,11 +81,32 @@ class RunSummary:
                          f"forged plans dropped: {self.forged_plans}")
         if self.l_eff is not None:
             lines.append(f"effective rounds L_eff per robot-epoch: {dict(sorted(self.l_eff.items()))} "
-                         f"(every round complete: {100 * self.complete_share:.2f} %); "
+                         f"(every round complete: {_num(100 * self.complete_share, '.2f')} %); "
                          f"values replaced: {100 * self.replaced_share:.2f} %, used late: "
                          f"{100 * self.late_share:.2f} %; "
                          f"epochs that ran into the next or were cut short: {self.overran} of {self.robot_epochs}")
         return "\n".join(lines)
+
+
+def _num(value: float, spec: str = ".4g") -> str:
+    """``value`` formatted with ``spec``, or n/a when it is NaN (nothing recorded to compute it from)."""
+    return "n/a" if np.isnan(value) else format(value, spec)
+
+
+def _row_max(a: np.ndarray) -> np.ndarray:
+    """Per row (epoch) the largest value, NaN for a row without any (no tracker has a value that
+    epoch); ``np.nanmax`` without its RuntimeWarning for such a row."""
+    out = np.full(a.shape[0], np.nan)
+    has = ~np.all(np.isnan(a), axis=1)
+    if has.any():
+        out[has] = np.max(np.where(np.isnan(a[has]), -np.inf, a[has]), axis=1)
+    return out
+
+
+def _nan_stat(f, a: np.ndarray) -> float:
+    """``f`` (np.max, np.mean) over the values of ``a`` that are not NaN; NaN when there is none."""
+    a = a[~np.isnan(a)]
+    return float(f(a)) if a.size else float("nan")
 
 
 REALTIME_FIELDS = ("l_eff", "replaced_share", "overran", "robot_epochs", "complete_share", "late_share")
@@ -92,10 +115,10 @@ REALTIME_FIELDS = ("l_eff", "replaced_share", "overran", "robot_epochs", "comple
 def summarize(db: RunDatabase) -> RunSummary:
     tr = db.per_epoch("trace_P")
     err = db.per_epoch("err")
-    max_tr = np.nanmax(tr, axis=1)
-    max_err = np.nanmax(err, axis=1)
+    max_tr = _row_max(tr)  # NaN for an epoch without any value (every tracker missing; no truth for err)
+    max_err = _row_max(err)
     ctr = db.centralized_column("trace_P")
-    cnees = db.centralized_column("nees")
+    cnees = np.asarray(db.centralized_column("nees"), dtype=float)  # NULL (an epoch without truth): NaN
     m = min(len(ctr), len(max_tr))
     events = db.events()
     statuses: dict = {}
@@ -105,12 +128,12 @@ def summarize(db: RunDatabase) -> RunSummary:
     counters = db.counters()
     return RunSummary(
         epochs=int(tr.shape[0]), n=int(tr.shape[1]),
-        final_max_trace_P=float(max_tr[-1]), max_max_trace_P=float(np.max(max_tr)),
-        mean_max_trace_P=float(np.mean(max_tr)),
-        max_error=float(np.max(max_err)), final_max_error=float(max_err[-1]),
-        centralized_mean_trace_P=float(np.mean(ctr)) if len(ctr) else float("nan"),
-        ratio_to_centralized=float(np.mean(max_tr[:m] / ctr[:m])) if m else float("nan"),
-        centralized_mean_nees=float(np.mean(cnees)) if len(cnees) else float("nan"),
+        final_max_trace_P=float(max_tr[-1]), max_max_trace_P=_nan_stat(np.max, max_tr),
+        mean_max_trace_P=_nan_stat(np.mean, max_tr),
+        max_error=_nan_stat(np.max, max_err), final_max_error=float(max_err[-1]),
+        centralized_mean_trace_P=_nan_stat(np.mean, ctr),
+        ratio_to_centralized=_nan_stat(np.mean, max_tr[:m] / ctr[:m]),
+        centralized_mean_nees=_nan_stat(np.mean, cnees),
         events=len(events), plans=sum(1 for p in plans if p["ver"] > 0),
         plan_versions=[p["ver"] for p in plans], event_statuses=statuses,
         reconfig_latency_s=[p["latency_time"] for p in plans if p["ver"] > 0 and p.get("latency_time")],

@@ -131,3 +131,32 @@ def test_fuzzed_heartbeats_to_the_recorder_leave_the_estimates_as_in_a_run_witho
     a, b = (r.db.conn.execute("SELECT * FROM estimates ORDER BY k, robot").fetchall() for r in (plain, fuzzed))
     assert len(a) == 40 * n and a == b
     assert fuzzed.recorder.stats["duplicate_heartbeats"] > 2 * n
+
+
+# --- the summary of epochs without a value ------------------------------------------------------------
+def _recorded(truth_from: int, T: int = 6) -> RunDatabase:
+    """A run database of T epochs whose truth is missing before epoch ``truth_from`` and at the last
+    epoch (written at close, without it): those epochs have no error."""
+    rec = RecorderNode(_scenario(T), RunDatabase())
+    for k in range(T):
+        _feed(rec, _epoch(k, truth=truth_from <= k < T - 1))
+    rec.close()
+    return rec.db
+
+
+def test_the_summary_of_epochs_without_errors_warns_of_nothing_and_prints_no_nan():
+    import warnings
+
+    from orchestration.summary import summarize
+
+    for truth_from, worst in ((0, "0 m"), (99, "n/a m")):  # the last epoch's truth missing; every epoch's
+        db = _recorded(truth_from)
+        assert db.conn.execute("SELECT COUNT(*) FROM estimates WHERE err IS NULL").fetchone()[0] > 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # numpy's "All-NaN slice encountered" among them
+            summary = summarize(db)
+        text = summary.format()
+        assert "nan" not in text.lower(), text
+        assert f"max position error: worst {worst}, final n/a m" in text, text
+        assert "max Tr(P) over trackers: final 0.1, worst 0.1, mean 0.1" in text, text
+        assert np.isnan(summary.final_max_error) and summary.max_max_trace_P == pytest.approx(0.1)

@@ -1,13 +1,21 @@
-"""The run summary, computed from the run database (so it always agrees with the record)."""
+"""The run summary, computed from the run database (so it always agrees with the record).
+
+``python -m orchestration.summary RUN`` prints a recorded run's summary as ``run_cluster.py``
+printed it at the end of the run; RUN is a run folder (with ``run.sqlite``) or a run database.
+A missing file or one that is not a run database is refused on one line, exit code 2.
+"""
 
 from __future__ import annotations
 
 import json
+import sqlite3
+import sys
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
-from orchestration.rundb import RunDatabase
+from orchestration.rundb import RunDatabase, open_existing
 from robot_agent.rounds import fate_counts
 
 
@@ -178,3 +186,38 @@ def plan_effect_delay(db: RunDatabase) -> dict[int, int]:
         if firsts:
             out[int(ver)] = int(max(firsts) - activate_at)
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from common.transport.cli import OneLineParser
+
+    p = OneLineParser(prog="python -m orchestration.summary",
+                      description="Print a recorded run's summary, as run_cluster.py printed it.",
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", type=Path, help="a run folder (with run.sqlite) or a run database")
+    args = p.parse_args(argv)
+    path = args.run / "run.sqlite" if args.run.is_dir() else args.run
+    if not path.is_file():
+        print(f"summary: {path}: no run database there", file=sys.stderr)
+        return 2
+    db = open_existing(path)
+    try:
+        if db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0] == 0:
+            print(f"summary: {path}: no tracker estimate recorded, nothing to summarize", file=sys.stderr)
+            return 1
+        summary = summarize(db)
+    except (sqlite3.DatabaseError, KeyError, ValueError, TypeError) as exc:
+        # not SQLite, no run tables, no scenario in meta, another version's layout
+        why = "an empty file" if path.stat().st_size == 0 else f"{type(exc).__name__}: {exc}"
+        print(f"summary: {path}: not a run database this version can read ({why})", file=sys.stderr)
+        return 2
+    finally:
+        db.conn.close()
+    print(summary.format())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -180,6 +180,30 @@ def test_the_ratio_to_centralized_is_printed_with_its_digits(tmp_path):
     assert near.as_dict()["ratio_to_centralized"] == 1.004  # the record's number is untouched
 
 
+def test_the_summary_command_prints_a_past_runs_summary_as_the_run_did(tmp_path, capsys):
+    """``python -m orchestration.summary RUN``: a run folder or its run.sqlite; the lines the
+    launcher printed at the end of the run; a missing file or not a run database: one line, 2."""
+    import sqlite3
+
+    from orchestration import summary
+
+    res = _run(_argv("memory", tmp_path / "run"))
+    assert res.returncode == 0, res.stderr
+    for given in (tmp_path / "run", tmp_path / "run" / "run.sqlite"):
+        shown = _run([sys.executable, "-m", "orchestration.summary", str(given)], timeout=60)
+        assert shown.returncode == 0 and shown.stderr == "", shown.stderr
+        assert shown.stdout.startswith("epochs: 30") and shown.stdout in res.stdout, (shown.stdout, res.stdout)
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"not a database, " * 100)
+    (tmp_path / "empty.sqlite").write_bytes(b"")
+    sqlite3.connect(tmp_path / "other.sqlite").execute("CREATE TABLE x (a)").connection.commit()
+    (tmp_path / "nothing").mkdir()
+    for bad in ("missing.sqlite", "nothing", "junk.sqlite", "empty.sqlite", "other.sqlite"):
+        assert summary.main([str(tmp_path / bad)]) == 2, bad
+        out, err = capsys.readouterr()
+        assert out == "" and err.startswith("summary: ") and err.count("\n") == 1 and "Traceback" not in err, err
+
+
 def _earlier_run(out: Path) -> dict[str, bytes]:
     out.mkdir()
     (out / "run.sqlite").write_bytes(b"an earlier run's database")

@@ -5,7 +5,7 @@
     python run_cluster.py --fault "at=5s kill robot 3" --fault "at=12s restart robot 3"
 
 A fault is one line, ``[at=WHEN] ACTION ARGS``; WHEN is seconds after 'go' (``5s``, ``2.5s``) or
-an epoch (``40``). Actions:
+an epoch (``40``), never negative. Actions:
 
 ===============================  ==============================================================
 ``kill robot I|base|target``     SIGKILL the node's process group
@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -108,6 +109,10 @@ def parse(text: str, n: int | None = None) -> Fault:
                 at_epoch = int(when)
         except ValueError:
             raise FaultError(f"{text!r}: 'at=' takes seconds (5s) or an epoch (40), got {when!r}") from None
+        at = at_s if at_s is not None else at_epoch
+        if not math.isfinite(at) or at < 0:  # -5 would fire at once, nan and inf never
+            raise FaultError(f"{text!r}: 'at=' takes seconds >= 0 after 'go' (5s) or an epoch >= 0 (40), "
+                             f"got {when!r}")
     if not words or words[0] not in ACTIONS:
         raise FaultError(f"{text!r}: expected one of {', '.join(ACTIONS)}")
     action, args = words[0], tuple(words[1:])
@@ -169,6 +174,32 @@ def parse(text: str, n: int | None = None) -> Fault:
             raise FaultError(f"{text!r}: expected 'rogue I'")
         robot_ok(args[0])
     return Fault(action, args, at_s, at_epoch, text.strip())
+
+
+def check_schedule(schedule: list[Fault], T: int) -> None:
+    """:class:`FaultError` for the first fault of a launcher's schedule that can never fire: one at
+    an epoch at or beyond ``T`` (the run's epochs are 0 to T-1), or one at an epoch after an
+    epoch-timed ``kill target`` with no ``restart target`` before it (the epochs stop while the
+    target is dead, so an epoch-timed restart of it never comes either). A time in seconds fires
+    whatever the epochs do, so a schedule with a ``restart target`` in seconds is not judged on
+    the second count, and a fault in seconds is not judged against T (what did not fire by the
+    run's end is reported then)."""
+    for f in schedule:
+        if f.at_epoch is not None and f.at_epoch >= T:
+            raise FaultError(f"{f.text!r}: epoch {f.at_epoch} is never reached: the run's epochs are 0 to {T - 1} "
+                             f"(time.T = {T})")
+    if any(f.action == "restart" and f.node == "target/0" and f.at_epoch is None for f in schedule):
+        return
+    killed = None  # the epoch-timed 'kill target' the epochs stopped at, with no restart since
+    # in epoch order, listing order within an epoch: the order the launcher applies them in
+    for f in sorted((f for f in schedule if f.at_epoch is not None), key=lambda f: f.at_epoch):
+        if killed is not None and f.at_epoch > killed.at_epoch:
+            raise FaultError(f"{f.text!r}: epoch {f.at_epoch} is never reached: {killed.text!r} stops the epochs "
+                             "(there are none while the target is dead) and no 'restart target' comes before it; "
+                             "give it a time in seconds after 'go' instead "
+                             f"('at=<N>s {' '.join(f.text.split()[1:])}'), which fires whatever the epochs do")
+        if f.node == "target/0":
+            killed = f if f.action == "kill" else None
 
 
 def link_control(fault: Fault, n: int) -> Control:

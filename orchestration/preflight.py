@@ -340,11 +340,19 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
     check_links(opts.link_specs, n)
     from orchestration import faults as faultlib  # the fault lines: checked here, before any folder is touched
 
+    schedule = []
     for line in getattr(opts, "faults", ()):
         try:
-            faultlib.parse(line, n)
+            schedule.append(faultlib.parse(line, n))
         except ValueError as exc:
             raise UsageError("--fault", str(exc)) from None
+        if not opts.spawn and schedule[-1].node is not None:
+            raise UsageError("--fault", f"{line.strip()!r}: with --no-spawn the launcher starts no node, so it "
+                                        f"cannot {schedule[-1].action} one")
+    try:  # what can never fire is refused here, not left to be found missing at the run's end
+        faultlib.check_schedule(schedule, scenario.time.T)
+    except ValueError as exc:
+        raise UsageError("--fault", str(exc)) from None
     try:
         check_log_level(opts.log_level)
     except ValueError as exc:

@@ -125,6 +125,14 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "T too large": (["--T", str(2 ** 63), *out], "time.T"),
         "fault line": (["--fault", "at=5 explode robot 1", *out], "--fault"),
         "fault robot out of range": (["--n", "6", "--fault", "at=5s kill robot 9", *out], "[0, 5]"),
+        # faults that could never fire
+        "fault at a negative epoch": (["--fault", "at=-5 kill robot 1", *out], "--fault: 'at=-5 kill robot 1'"),
+        "fault at a negative time": (["--fault", "at=-1s kill base", *out], "--fault: 'at=-1s kill base'"),
+        "fault at an epoch beyond T": (["--T", "5", "--fault", "at=500 kill robot 1", *out], "time.T = 5"),
+        "fault at epoch T": (["--T", "5", "--fault", "at=5 kill robot 1", *out], "epoch 5 is never reached"),
+        "fault after the target's kill": (["--T", "150", "--fault", "at=110 kill target", "--fault",
+                                           "at=111 restart target", *out], "'at=<N>s restart target'"),
+        "node fault without the nodes": (["--no-spawn", "--fault", "at=2s stop base", *out], "--no-spawn"),
     }
 
 

@@ -220,6 +220,57 @@ def test_fault_lines_parse_and_bad_ones_say_why():
     assert c.args["pairs"] == [[0, 2], [1, 2]] and c.args["mode"] == "drop"
 
 
+def _schedule_refusal(lines: list[str], T: int = 150, **opts) -> str | None:
+    """check_cluster_options on a schedule: the UsageError's one line, or None when accepted."""
+    from common.errors import UsageError
+    from orchestration import preflight
+    from orchestration.cluster import ClusterOptions
+
+    try:
+        preflight.check_cluster_options(scen(time={"T": T}), ClusterOptions(out=Path("unused"), faults=tuple(lines),
+                                                                            force=True, **opts))
+    except UsageError as exc:
+        assert exc.field == "--fault" and "\n" not in str(exc)
+        return str(exc)
+    return None
+
+
+def test_a_fault_at_a_negative_time_is_refused():
+    for line in ("at=-5 kill robot 1", "at=-1s kill base", "at=nans kill base", "at=infs kill base"):
+        why = _schedule_refusal([line])
+        assert why is not None and ">= 0" in why and line in why, why
+    assert _schedule_refusal(["at=0 kill robot 1", "at=0s kill base"]) is None
+
+
+def test_a_fault_at_an_epoch_at_or_beyond_T_is_refused():
+    why = _schedule_refusal(["at=500 kill robot 1"], T=5)
+    assert why is not None and "epoch 500 is never reached" in why and "time.T = 5" in why, why
+    assert _schedule_refusal(["at=5 kill robot 1"], T=5) is not None  # epochs are 0 to T-1
+    assert _schedule_refusal(["at=4 kill robot 1"], T=5) is None
+    assert _schedule_refusal(["at=500s kill robot 1"], T=5) is None  # seconds: not judged against T
+
+
+def test_an_epoch_timed_fault_after_an_epoch_timed_kill_of_the_target_is_refused():
+    why = _schedule_refusal(["at=110 kill target", "at=111 restart target"])
+    assert why is not None and "'at=111 restart target'" in why and "'at=110 kill target'" in why, why
+    assert "at=<N>s restart target" in why  # seconds are suggested: they fire while the target is dead
+    assert _schedule_refusal(["at=120 kill robot 1", "at=110 kill target"]) is not None  # listing order aside
+    assert _schedule_refusal(["at=110 kill target", "at=115 restart target", "at=120 kill robot 1"]) is not None
+    # what does fire: the same epoch (applied in listing order), a restart before, seconds
+    assert _schedule_refusal(["at=110 kill target", "at=110 restart target", "at=120 kill robot 1"]) is None
+    assert _schedule_refusal(["at=90 kill target", "at=90 restart target", "at=100 kill target",
+                              "at=100 kill robot 1"]) is None
+    assert _schedule_refusal(["at=110 kill target", "at=30s restart target", "at=120 kill robot 1"]) is None
+    assert _schedule_refusal(["at=110 kill target", "at=20s kill robot 1"]) is None
+    assert _schedule_refusal(["at=110 kill target", "at=100 kill robot 1"]) is None
+
+
+def test_a_node_fault_without_the_launchers_nodes_is_refused():
+    why = _schedule_refusal(["at=5s kill robot 1"], spawn=False)
+    assert why is not None and "--no-spawn" in why, why
+    assert _schedule_refusal(["at=5s drop 0-1"], spawn=False) is None  # a link fault needs no process
+
+
 # --- fuzzing ---------------------------------------------------------------------------------------
 def test_fuzz_10000_messages_on_every_key_no_node_crashes():
     """10 000 random or mutated payloads on every key, through the codec, the key check and every

@@ -10,13 +10,18 @@ import time
 from common.transport.cli import ZenohOptions
 from common.wire.messages import Control
 from orchestration import garbage
-from orchestration.processes import NodeProcess, signal_group, spawn, write_state
+from orchestration.processes import Abort, NodeProcess, signal_group, spawn, write_state
 
 log = logging.getLogger(__name__)
 
 #: requests whose answers the launcher keeps to answer their repeats (the command line repeats one
 #: for at most its --timeout, a few seconds, so the newest few hundred are plenty)
 ANSWERS_KEPT = 256
+
+def reason(exc: BaseException) -> str:
+    """Why a fault was not applied, in words: the message alone (no exception class names)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
 
 class Injector:
     """Applies faults for the launcher (which owns the processes and a session)."""
@@ -82,7 +87,7 @@ class Injector:
                 rec = self.apply(fault)
                 answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
             except Exception as exc:  # a bad request must not end the run
-                answer = {"spec": spec, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+                answer = {"spec": spec, "ok": False, "error": reason(exc)}
             if isinstance(rid, str):
                 answer["id"] = rid
                 self._answered[rid] = answer
@@ -91,9 +96,21 @@ class Injector:
         self.transport.publish(self.keys.fault_log, Control("fault_done", args=answer))
 
     def apply(self, fault):
+        """Apply ``fault`` now and record it (:class:`FaultMonitor`); what cannot be applied (a node
+        this launcher did not start, a restart that cannot spawn) raises, and is logged as refused."""
+        try:
+            rec = self._apply(fault)
+        except Abort:  # the node had died on its own, and --on-death abort: the run fails
+            raise
+        except Exception as exc:
+            log.warning("fault refused: %s (%s)", fault.text, reason(exc))
+            raise
+        log.warning("fault: %s", fault.text)
+        return rec
+
+    def _apply(self, fault):
         from orchestration import faults as faultlib
 
-        log.warning("fault: %s", fault.text)
         n = self.scenario.team.n
         result: dict = {}
         now = time.monotonic()

@@ -271,6 +271,28 @@ def test_a_node_fault_without_the_launchers_nodes_is_refused():
     assert _schedule_refusal(["at=5s drop 0-1"], spawn=False) is None  # a link fault needs no process
 
 
+def test_a_refused_fault_is_logged_as_refused_and_answered_without_an_exception_class(caplog):
+    from common.wire.messages import Control
+    from orchestration.injector import Injector
+
+    class Sink:
+        def __init__(self):
+            self.sent = []
+
+        def publish(self, key, msg):
+            self.sent.append((key, msg))
+
+    sink, keys = Sink(), Keys()
+    injector = Injector(scen(), None, keys, sink, {}, [], set(), faults.FaultMonitor(keys, 5), None, (), None, [])
+    with caplog.at_level("WARNING", logger="orchestration.injector"):
+        injector.request(Control("fault", args={"spec": "kill robot 1", "id": "a"}))
+    (key, answer), = sink.sent
+    assert key == keys.fault_log and answer.args["ok"] is False
+    assert answer.args["error"] == "robot/1: not started by this launcher"
+    assert "fault refused: kill robot 1 (robot/1: not started by this launcher)" in caplog.text
+    assert "fault: kill robot 1" not in caplog.text
+
+
 # --- fuzzing ---------------------------------------------------------------------------------------
 def test_fuzz_10000_messages_on_every_key_no_node_crashes():
     """10 000 random or mutated payloads on every key, through the codec, the key check and every

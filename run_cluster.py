@@ -202,6 +202,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
             record = summary.as_dict()
             record["deaths"] = _deaths_of(result.db_path)
             record["ended_early"] = result.ended_early
+            record["faults_not_applied"] = result.faults_not_applied
             (out / "summary.json").write_text(json.dumps(record, indent=2))
             say(summary.format())
     for rec in result.faults:
@@ -209,6 +210,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
             continue  # listed with the deaths below
         times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
         say(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
+    for rec in result.faults_not_applied:
+        say(f"fault not applied: {rec['fault']} ({rec['why']})")
     for line in _death_lines(result.db_path):
         say(line)
     for note in result.notes:

@@ -57,6 +57,7 @@ from common.wire.messages import Control
 from orchestration import garbage, preflight
 from orchestration.deaths import Deaths
 from orchestration.injector import Injector
+from orchestration.injector import reason as injector_reason
 from orchestration.preflight import free_port
 from orchestration.processes import (
     Abort,
@@ -134,6 +135,8 @@ class ClusterResult:
     #: node name -> zenoh session id -> the last report of that process: a node restarted, or
     #: killed, keeps what its earlier processes reported (every STATS_EVERY s, common.transport.shell)
     lives: dict = field(default_factory=dict)
+    #: scheduled faults that were not applied, {fault: its line, why}: refused when due, or never due
+    faults_not_applied: list = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -156,6 +159,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         preflight.check_connect(opts.connect, opts.connect_timeout)
     preflight.check_out(opts.out)
     schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]  # checked by check_cluster_options
+    not_applied: list[dict] = []  # scheduled faults refused when due ({fault, why}); those never due join at the end
 
     t_wall = time.perf_counter()
     out = Path(opts.out)
@@ -338,7 +342,12 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                           or (f.at_epoch is not None and monitor.epoch >= f.at_epoch)
                           or (f.at_s is None and f.at_epoch is None)]:
                     schedule.remove(f)
-                    injector.apply(f)
+                    try:
+                        injector.apply(f)
+                    except Abort:
+                        raise
+                    except Exception as exc:  # refused (the injector logged it): reported as not applied
+                        not_applied.append({"fault": f.text, "why": f"refused: {injector_reason(exc)}"})
                 while requests:
                     injector.request(requests.pop(0))
                 ended_early = deaths.sweep(exited(every=DEAD_CHECK_EVERY), now, router)
@@ -467,6 +476,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     db.set_meta("failures", failures)
     fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
     db.set_meta("faults", fault_records)
+    not_applied += [{"fault": f.text, "why": "the run ended before it was due"} for f in schedule]
+    db.set_meta("faults_not_applied", not_applied)
     if deaths is not None:
         notes.extend(deaths.notes)
     db.set_meta("fault_notes", notes)
@@ -482,7 +493,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
                            failures, stats, processes, counters, fault_records, notes, ended_early,
-                           lives=lives,
+                           lives=lives, faults_not_applied=not_applied,
                            storage_error=db.failure, viewer=viewer.summary() if viewer is not None else {},
                            cpu_latency=latency_record)
     db.close()

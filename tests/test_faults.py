@@ -493,6 +493,26 @@ def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
 
 
 @pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_a_fault_due_after_the_run_has_ended_is_reported_as_not_applied(tmp_path):
+    """A time in seconds cannot be checked against T up front: the run's output and summary.json say so."""
+    pytest.importorskip("zenoh")
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, "run_cluster.py", "--quiet", "--T", "5", "--out", str(out),
+                          "--fault", "at=500s kill robot 1", "--fault", "at=0 deteriorate 2"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=110)
+    assert res.returncode == 0, res.stderr
+    assert "fault at epoch 0: at=0 deteriorate 2" in res.stdout
+    assert "fault not applied: at=500s kill robot 1 (the run ended before it was due)" in res.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["faults_not_applied"] == [{"fault": "at=500s kill robot 1",
+                                              "why": "the run ended before it was due"}]
+    from tests.cluster_runs import leftover_nodes
+
+    assert leftover_nodes(str(out)) == []
+
+
+@pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_tls_cluster_run(tmp_path_factory):

@@ -220,6 +220,79 @@ def test_fault_lines_parse_and_bad_ones_say_why():
     assert c.args["pairs"] == [[0, 2], [1, 2]] and c.args["mode"] == "drop"
 
 
+def _schedule_refusal(lines: list[str], T: int = 150, **opts) -> str | None:
+    """check_cluster_options on a schedule: the UsageError's one line, or None when accepted."""
+    from common.errors import UsageError
+    from orchestration import preflight
+    from orchestration.cluster import ClusterOptions
+
+    try:
+        preflight.check_cluster_options(scen(time={"T": T}), ClusterOptions(out=Path("unused"), faults=tuple(lines),
+                                                                            force=True, **opts))
+    except UsageError as exc:
+        assert exc.field == "--fault" and "\n" not in str(exc)
+        return str(exc)
+    return None
+
+
+def test_a_fault_at_a_negative_time_is_refused():
+    for line in ("at=-5 kill robot 1", "at=-1s kill base", "at=nans kill base", "at=infs kill base"):
+        why = _schedule_refusal([line])
+        assert why is not None and ">= 0" in why and line in why, why
+    assert _schedule_refusal(["at=0 kill robot 1", "at=0s kill base"]) is None
+
+
+def test_a_fault_at_an_epoch_at_or_beyond_T_is_refused():
+    why = _schedule_refusal(["at=500 kill robot 1"], T=5)
+    assert why is not None and "epoch 500 is never reached" in why and "time.T = 5" in why, why
+    assert _schedule_refusal(["at=5 kill robot 1"], T=5) is not None  # epochs are 0 to T-1
+    assert _schedule_refusal(["at=4 kill robot 1"], T=5) is None
+    assert _schedule_refusal(["at=500s kill robot 1"], T=5) is None  # seconds: not judged against T
+
+
+def test_an_epoch_timed_fault_after_an_epoch_timed_kill_of_the_target_is_refused():
+    why = _schedule_refusal(["at=110 kill target", "at=111 restart target"])
+    assert why is not None and "'at=111 restart target'" in why and "'at=110 kill target'" in why, why
+    assert "at=<N>s restart target" in why  # seconds are suggested: they fire while the target is dead
+    assert _schedule_refusal(["at=120 kill robot 1", "at=110 kill target"]) is not None  # listing order aside
+    assert _schedule_refusal(["at=110 kill target", "at=115 restart target", "at=120 kill robot 1"]) is not None
+    # what does fire: the same epoch (applied in listing order), a restart before, seconds
+    assert _schedule_refusal(["at=110 kill target", "at=110 restart target", "at=120 kill robot 1"]) is None
+    assert _schedule_refusal(["at=90 kill target", "at=90 restart target", "at=100 kill target",
+                              "at=100 kill robot 1"]) is None
+    assert _schedule_refusal(["at=110 kill target", "at=30s restart target", "at=120 kill robot 1"]) is None
+    assert _schedule_refusal(["at=110 kill target", "at=20s kill robot 1"]) is None
+    assert _schedule_refusal(["at=110 kill target", "at=100 kill robot 1"]) is None
+
+
+def test_a_node_fault_without_the_launchers_nodes_is_refused():
+    why = _schedule_refusal(["at=5s kill robot 1"], spawn=False)
+    assert why is not None and "--no-spawn" in why, why
+    assert _schedule_refusal(["at=5s drop 0-1"], spawn=False) is None  # a link fault needs no process
+
+
+def test_a_refused_fault_is_logged_as_refused_and_answered_without_an_exception_class(caplog):
+    from common.wire.messages import Control
+    from orchestration.injector import Injector
+
+    class Sink:
+        def __init__(self):
+            self.sent = []
+
+        def publish(self, key, msg):
+            self.sent.append((key, msg))
+
+    sink, keys = Sink(), Keys()
+    injector = Injector(scen(), None, keys, sink, {}, [], set(), faults.FaultMonitor(keys, 5), None, (), None, [])
+    with caplog.at_level("WARNING", logger="orchestration.injector"):
+        injector.request(Control("fault", args={"spec": "kill robot 1", "id": "a"}))
+    (key, answer), = sink.sent
+    assert key == keys.fault_log and answer.args["ok"] is False
+    assert answer.args["error"] == "robot/1: not started by this launcher"
+    assert "fault refused: kill robot 1 (robot/1: not started by this launcher)" in caplog.text
+    assert "fault: kill robot 1" not in caplog.text
+
+
 # --- fuzzing ---------------------------------------------------------------------------------------
 def test_fuzz_10000_messages_on_every_key_no_node_crashes():
     """10 000 random or mutated payloads on every key, through the codec, the key check and every
@@ -417,6 +490,26 @@ def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
     err = _max_err(res.db_path)
     print(f"realtime link faults: max error {err:.3f} m")
     assert err < 3.0
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_a_fault_due_after_the_run_has_ended_is_reported_as_not_applied(tmp_path):
+    """A time in seconds cannot be checked against T up front: the run's output and summary.json say so."""
+    pytest.importorskip("zenoh")
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, "run_cluster.py", "--quiet", "--T", "5", "--out", str(out),
+                          "--fault", "at=500s kill robot 1", "--fault", "at=0 deteriorate 2"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=110)
+    assert res.returncode == 0, res.stderr
+    assert "fault at epoch 0: at=0 deteriorate 2" in res.stdout
+    assert "fault not applied: at=500s kill robot 1 (the run ended before it was due)" in res.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["faults_not_applied"] == [{"fault": "at=500s kill robot 1",
+                                              "why": "the run ended before it was due"}]
+    from tests.cluster_runs import leftover_nodes
+
+    assert leftover_nodes(str(out)) == []
 
 
 @pytest.mark.zenoh

@@ -44,6 +44,7 @@ def _assert_summary_complete(out: Path, mode: str) -> None:
         db.close()
     if mode == "zenoh":
         assert record.pop("deaths") == [] and record.pop("ended_early") is None
+        assert record.pop("faults_not_applied") == []
     assert record["epochs"] == 30
     assert json.dumps(record, sort_keys=True) == json.dumps(expected, sort_keys=True)
 

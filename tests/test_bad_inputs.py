@@ -133,6 +133,7 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "fault after the target's kill": (["--T", "150", "--fault", "at=110 kill target", "--fault",
                                            "at=111 restart target", *out], "'at=<N>s restart target'"),
         "node fault without the nodes": (["--no-spawn", "--fault", "at=2s stop base", *out], "--no-spawn"),
+        "no-spawn without a router to share": (["--no-spawn", *out], "--connect"),
     }
 
 

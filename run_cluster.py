@@ -227,7 +227,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
         say(f"web viewer (still serving; stop it with: {stop_command(result.viewer['viewer_pid'])}): "
             f"{result.viewer['url']}")
-    say(f"run database: {result.db_path}   node logs: {result.db_path.parent / 'logs'}")
+    say(f"run database: {result.db_path}"  # nodes started elsewhere (--no-spawn) log there
+        + (f"   node logs: {result.db_path.parent / 'logs'}" if opts.spawn else ""))
     if result.storage_error is not None:
         return _stopped(f"the run database could not be written: {result.storage_error}", result.db_path)
     if not result.ok:

@@ -277,12 +277,17 @@ def _death_lines(db_path) -> list[str]:
 
     lines = []
     for d in rows:
-        how = d["signal"] or f"exit code {d['exit_code']}"
+        how = d["signal"] or (f"exit code {d['exit_code']}" if d["exit_code"] is not None
+                              else "not started by this launcher: exit not known")
         line = (f"death: {d['node']} (pid {d['pid']}, {how}) after epoch {d['epoch']}, "
                 f"noticed by {d['noticed_by']}: {d['action']}")
         if d["node"].startswith("robot/"):
-            line += (f"; repair plan {d['plan_ver']} after {ms(d['detected_time'])}, "
-                     f"held by all after {ms(d['repair_active_time'])}")
+            if d["plan_ver"] is None:
+                line += "; no repair plan seen"
+            else:
+                line += f"; repair plan {d['plan_ver']} after {ms(d['detected_time'])}, " + (
+                    "not held by all" if d["repair_active_time"] is None
+                    else f"held by all after {ms(d['repair_active_time'])}")
         if d["restarted_pid"] is not None:
             line += f"; restarted after {d['restart_after_time']:.2f} s as pid {d['restarted_pid']}"
             if d["node"].startswith("robot/"):

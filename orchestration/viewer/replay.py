@@ -66,8 +66,8 @@ def replay(db_path: str | Path, sink: Sink) -> ViewerNode:
             if k in truth:
                 node.on_message("truth", truth[k], 0.0)
             for d in deaths.get(k, []):
-                node.note(f"{d['node']} (pid {d['pid']}) died ({d['signal'] or 'exit code ' + str(d['exit_code'])}): "
-                          f"{d['action']}", "ERROR", at=k)
+                how = d["signal"] or ("liveliness lost" if d["exit_code"] is None else f"exit code {d['exit_code']}")
+                node.note(f"{d['node']} (pid {d['pid']}) died ({how}): {d['action']}", "ERROR", at=k)
             for m in meas.get(k, []):
                 node.on_message("meas", m, 0.0)
             for hb in hbs.get(k, []):

@@ -27,7 +27,9 @@ Faults (issue 7): ``<out>/cluster.json`` holds the process table (pids, argv, en
 the operator's credentials) for ``python -m orchestration.faults``; the launcher applies the faults of
 ``ClusterOptions.faults`` on schedule and the ones the command line requests, and times what
 follows (``orchestration.faults.FaultMonitor``, in the run database's ``faults`` meta entry). A node a
-fault killed is not a failure of the run; one that dies on its own still is.
+fault killed is not a failure of the run; one that dies on its own is recorded as a death
+(``orchestration.deaths``), and one the team lost otherwise (frozen, or its liveliness gone) owes
+no final counters; one alive by every sign that does not answer the report request fails the run.
 
 Why one long function: :func:`run_cluster` is the run's phases in order (start, barrier, run,
 counters, stop), and they share the run's state (processes, session, recorder, deaths) and its
@@ -78,6 +80,9 @@ DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has ex
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
 ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
 LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
+#: s the nodes have to exit on their own once the router died (their sessions lose it at once, then close
+#: their session within common.transport.shell.CLOSE_WATCHDOG s)
+ORPHAN_GRACE = 5.0
 #: Control('report').value of the end-of-run request: the answers echo it (``reply_to``), a
 #: node's periodic reports (common.transport.shell.STATS_EVERY) carry none
 REPORT_REQUEST = 1.0
@@ -265,6 +270,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             (alive.add if up else alive.discard)(name)
             if up:
                 token_gone.pop(name, None)
+                if name in names and name not in by_name:  # a node started elsewhere is back (by hand)
+                    faulted.discard(name)
             else:
                 token_gone.setdefault(name, (time.monotonic(), monitor.epoch if monitor is not None else -1))
                 checked["at"] = 0.0  # look at the processes at once
@@ -287,6 +294,14 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         injector = Injector(scenario, opts, keys, transport, by_name, replaced, faulted, monitor, creds, connect,
                              out, everything)
         deaths = injector.deaths = Deaths(opts, monitor, injector, faulted, token_gone)
+
+        unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only
+
+        def vanished(now: float, final: bool = False) -> None:
+            """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished)."""
+            if not deaths.router_died and any(name in token_gone and name not in faulted for name in unspawned):
+                pids = {name: list(per.values())[-1].get("pid") for name, per in lives.items()}
+                deaths.vanished(unspawned, now, pids, final)
 
         def exited(every: float = 0.0) -> list[NodeProcess]:
             """The processes that exited on their own (not by a fault of ours) and were not handled;
@@ -344,6 +359,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 ended_early = deaths.sweep(exited(every=DEAD_CHECK_EVERY), now, router)
                 if ended_early:
                     break
+                vanished(now)
                 deaths.restart_due(now)
                 if "target/0" in faulted and not deaths.pending("target/0"):
                     target_gone_at = target_gone_at or now
@@ -391,12 +407,28 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         run_time = (last_progress if failures or ended_early else time.monotonic()) - run_start
         # a node that died as the run ended is a death like any other, not a failure to stop
         ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
+        vanished(time.monotonic(), final=True)
         # let the stragglers in (heartbeats of the last epoch in realtime, acks)
         tail_end = time.monotonic() + (0.5 if realtime and not failures else 0.0)
         while time.monotonic() < tail_end:
             transport.poll(0.02)
         # --- counters from every node ---------------------------------------------------------
-        expected = {name for name in names if name not in faulted}
+        def gone_why(name: str) -> str | None:
+            """Why the team has lost ``name`` though no death of it was recorded, or None: it is
+            alive as far as anybody can tell, and owes the launcher its final counters."""
+            if name in injector.stopped:
+                return "frozen by a stop fault"
+            p = by_name.get(name)
+            if p is not None and p.proc is not None and _frozen(p.proc.pid):
+                return "frozen (stopped by a signal from outside)"
+            if name not in alive:
+                return "its liveliness token is gone"
+            role, node_id = name.split("/")
+            if role == "robot" and int(node_id) in monitor.out:
+                return "the base station took it out of the team"
+            return None
+
+        expected = {name for name in names if name not in faulted and gone_why(name) is None}
         transport.publish(keys.shell, Control("report", value=REPORT_REQUEST))
         report_end = time.monotonic() + (2.0 if failures or ended_early else 5.0)
         asked = time.monotonic()
@@ -406,9 +438,29 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 transport.publish(keys.shell, Control("report", value=REPORT_REQUEST))
                 asked = time.monotonic()
         deaths.sweep(exited(), time.monotonic(), router, final=True)
+        if deaths.router_died:  # every node exits (EXIT_ORPHANED) once it notices: let them, then list them
+            orphan_end = time.monotonic() + ORPHAN_GRACE
+            while time.monotonic() < orphan_end and any(p.proc is not None and p.proc.poll() is None
+                                                        for p in nodes if p.name not in faulted):
+                time.sleep(0.05)
+            deaths.sweep(exited(), time.monotonic(), router, final=True)
+        vanished(time.monotonic(), final=True)
+        # a node the team has lost (and no death of it recorded) owes no final report: its last
+        # periodic one counts (every STATS_EVERY s); one alive by every sign that does not answer does
+        end_time = time.time()
+        for name in sorted(set(names) - fresh - faulted):
+            why = gone_why(name)
+            if why is None:
+                continue
+            expected.discard(name)
+            last = list(lives.get(name, {}).values())[-1:]
+            notes.append(f"no final counters from {name} (gone: {why}): " + (
+                f"its last periodic report, {end_time - float(last[0].get('time', end_time)):.1f} s before the end, "
+                "counts" if last else "it never reported"))
         missing = expected - fresh - faulted
         if missing and not failures and not ended_early:
-            failures.append(f"no counters from {sorted(missing)}")
+            failures.append(f"no counters from {sorted(missing)} (alive: liveliness token present, not frozen, "
+                            "yet no answer to the report request)")
         if not opts.spawn:
             transport.publish(keys.shell, Control("exit"))
             end = time.monotonic() + 1.0
@@ -468,7 +520,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
     db.set_meta("faults", fault_records)
     if deaths is not None:
-        notes.extend(deaths.notes)
+        notes[:0] = deaths.final_notes()  # the deaths first, as they happened
     db.set_meta("fault_notes", notes)
     db.set_meta("recorder_stats", recorder.stats)
     if viewer is not None:
@@ -487,6 +539,16 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                            cpu_latency=latency_record)
     db.close()
     return result
+
+
+def _frozen(pid: int) -> bool:
+    """Whether process ``pid`` is stopped (SIGSTOP, SIGTSTP: state T in /proc; Linux only)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    fields = stat[stat.rfind(")") + 2:].split()
+    return bool(fields) and fields[0] in ("T", "t")
 
 
 def _abort_on_signals() -> dict:

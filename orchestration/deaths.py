@@ -10,6 +10,10 @@ from dataclasses import dataclass
 
 from orchestration.processes import Abort, NodeProcess
 
+#: a node's exit code when it saw its launcher vanish (common.transport.shell.EXIT_ORPHANED): after
+#: the router died, what every node does; not a death of its own
+EXIT_ORPHANED = 3
+
 log = logging.getLogger(__name__)
 
 RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
@@ -21,8 +25,10 @@ class Death:
     """A node process that exited on its own during a run: what the launcher knows of it."""
 
     node: str
-    pid: int
-    exit_code: int  # the process's exit code; negative: the signal that ended it (Popen's convention)
+    pid: int | None  # None: a node this launcher did not start that never reported its pid
+    #: the process's exit code; negative: the signal that ended it (Popen's convention); None: a
+    #: node this launcher did not start (``--no-spawn``), known gone by its liveliness alone
+    exit_code: int | None
     wall_time: float  # time.time() when it was first noticed
     epoch: int  # the last epoch whose truth the launcher had seen
     noticed_by: str  # "liveliness" (its token vanished first) or "waitpid" (the launcher saw the exit first)
@@ -34,14 +40,12 @@ class Death:
 
     @property
     def signal(self) -> str | None:
-        if self.exit_code >= 0:
-            return None
-        try:
-            return signal.Signals(-self.exit_code).name
-        except ValueError:
-            return f"signal {-self.exit_code}"
+        return signal_name(self.exit_code)
 
     def describe(self) -> str:
+        if self.exit_code is None:
+            return (f"{self.node} (pid {self.pid}) is gone after epoch {self.epoch}: its liveliness token vanished "
+                    "(not started by this launcher: how it ended is not known here)")
         how = self.signal or f"exit code {self.exit_code}"
         return f"{self.node} (pid {self.pid}) died of {how} after epoch {self.epoch}"
 
@@ -54,6 +58,23 @@ class Death:
                 "restarted_pid": self.restarted_pid,
                 "rejoin_plan_time": None if rst is None else rst.plan_s,
                 "rejoin_active_time": None if rst is None else rst.active_s}
+
+
+def signal_name(exit_code: int | None) -> str | None:
+    """The signal that ended a process from its (Popen) exit code, e.g. ``SIGKILL`` for -9; None
+    for a process that exited."""
+    if exit_code is None or exit_code >= 0:
+        return None
+    try:
+        return signal.Signals(-exit_code).name
+    except ValueError:
+        return f"signal {-exit_code}"
+
+
+def how_it_ended(exit_code: int) -> str:
+    """``died of SIGKILL`` or ``exited with code 1``."""
+    name = signal_name(exit_code)
+    return f"died of {name}" if name else f"exited with code {exit_code}"
 
 
 class Deaths:
@@ -76,17 +97,31 @@ class Deaths:
         self._restarted_at: dict[str, list[float]] = {}
         self._down_since: float | None = None
         self._down = 0.0
+        self.router_died = False
+        self.orphans: list[str] = []  # nodes that exited (EXIT_ORPHANED) once the router was gone
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
         """Record every process in ``gone`` (all of them, before an abort is raised); returns why
         the run cannot go on when the router is among them. ``final``: the run is over, so nothing
-        is restarted and nothing aborts."""
+        is restarted and nothing aborts. Once the router has died, a node that exits with
+        ``EXIT_ORPHANED`` (it lost the router, and with it the launcher) is no death of its own:
+        it is listed in one note (:meth:`final_notes`)."""
         reason, abort = None, []
+        if router is not None and router in gone:  # first: the nodes' exits that follow are its doing
+            self.faulted.add(router.name)
+            self.router_died = True
+            reason = (f"the Zenoh router (pid {router.proc.pid}) {how_it_ended(router.proc.returncode)} "
+                      f"after epoch {self.monitor.epoch}")
+            log.warning("%s", reason)
         for p in gone:
             if p is router:
+                continue
+            if self.router_died and p.proc.returncode == EXIT_ORPHANED:
                 self.faulted.add(p.name)
-                reason = f"the Zenoh router exited with code {p.proc.returncode} after epoch {self.monitor.epoch}"
+                self.token_gone.pop(p.name, None)
+                self.cancel(p.name)
+                self.orphans.append(p.name)
                 continue
             try:
                 self.died(p, now, final)
@@ -96,26 +131,47 @@ class Deaths:
             raise Abort(abort)
         return reason
 
+    def final_notes(self) -> list[str]:
+        """The notes of the run: one per death, and one line for the nodes the router's death took along."""
+        if not self.orphans:
+            return list(self.notes)
+        return self.notes + [f"after the router died, {len(self.orphans)} node processes exited because it was gone "
+                             f"(exit code {EXIT_ORPHANED}, not deaths of their own): {', '.join(self.orphans)}"]
+
     def cancel(self, name: str) -> None:
         """A fault took over the node (killed or restarted it): no restart of ours is due."""
         self._due.pop(name, None)
 
     def died(self, p: NodeProcess, now: float, final: bool = False) -> None:
+        """A process this launcher started has exited on its own."""
+        self._record(p.name, p.proc.pid, p.proc.returncode, now, final, p.tail)
+
+    def vanished(self, names, now: float, pids: dict[str, int], final: bool = False) -> None:
+        """Nodes this launcher did not start (``--no-spawn``) whose liveliness token vanished (in
+        ``token_gone``, not yet recorded): deaths as far as the launcher can tell, with the pid of
+        their last report (``pids``) and no exit code; nothing restarts them. One whose token
+        comes back is the launcher's to take off ``faulted`` again (a node restarted by hand)."""
+        for name in names:
+            if name in self.token_gone and name not in self.faulted:
+                self._record(name, pids.get(name), None, now, final, None)
+
+    def _record(self, name: str, pid: int | None, exit_code: int | None, now: float, final: bool,
+                tail) -> None:
         from orchestration.faults import Fault
 
-        gone_at, epoch = self.token_gone.pop(p.name, (None, self.monitor.epoch))
+        gone_at, epoch = self.token_gone.pop(name, (None, self.monitor.epoch))
         first = min(gone_at, now) if gone_at is not None else now
-        role, node_id = p.name.split("/")
+        role, node_id = name.split("/")
         robot = int(node_id) if role == "robot" else -1
-        rec = self.monitor.applied(Fault("died", (role, node_id), text=f"died: {p.name}"), first,
-                                   {"node": p.name, "pid": p.proc.pid, "exit_code": p.proc.returncode}, robot=robot)
+        rec = self.monitor.applied(Fault("died", (role, node_id), text=f"died: {name}"), first,
+                                   {"node": name, "pid": pid, "exit_code": exit_code}, robot=robot)
         rec.epoch = epoch
-        d = Death(p.name, p.proc.pid, p.proc.returncode, time.time() - (now - first), epoch,
+        d = Death(name, pid, exit_code, time.time() - (now - first), epoch,
                   "liveliness" if gone_at is not None and gone_at < now else "waitpid", rec)
         self.records.append(d)
-        self.faulted.add(p.name)
+        self.faulted.add(name)
         log.warning("%s", d.describe())
-        if p.name == "target/0":
+        if name == "target/0":
             self._down_since = first
         if final:
             d.action = "none (the run was ending)"
@@ -123,16 +179,18 @@ class Deaths:
             return
         if self.opts.on_death == "abort":
             d.action = "abort"
-            raise Abort([f"{d.describe()}; --on-death abort:\n{p.tail()}"])
-        recent = [t for t in self._restarted_at.get(p.name, []) if now - t < RESTART_WINDOW]
-        if self.opts.on_death == "restart" and len(recent) < self.opts.max_restarts:
+            raise Abort([f"{d.describe()}; --on-death abort" + (f":\n{tail()}" if tail is not None else "")])
+        recent = [t for t in self._restarted_at.get(name, []) if now - t < RESTART_WINDOW]
+        if tail is None:  # not ours to start again
+            d.action = "ended" if name == "target/0" else "continue (not started by this launcher)"
+        elif self.opts.on_death == "restart" and len(recent) < self.opts.max_restarts:
             lo, hi = RESTART_BACKOFF
             d.action = "restart"
             d.restart_after_s = min(hi, lo * 2 ** len(recent))
-            self._due[p.name] = (now + d.restart_after_s, d)
+            self._due[name] = (now + d.restart_after_s, d)
         else:
             d.action = "continue" if self.opts.on_death == "continue" else "continue (restart cap reached)"
-            if p.name == "target/0":
+            if name == "target/0":
                 d.action = "ended"
         self.notes.append(f"{d.describe()}: {d.action}")
 

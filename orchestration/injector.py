@@ -27,6 +27,7 @@ class Injector:
         self.by_name, self.replaced, self.faulted, self.monitor = by_name, replaced, faulted, monitor
         self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
         self.restarts: dict[str, int] = {}
+        self.stopped: set[str] = set()  # nodes a stop fault froze and no cont, kill or restart thawed
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
@@ -105,6 +106,7 @@ class Injector:
                 if p.proc.poll() is not None and p.name not in self.faulted:
                     self.deaths.died(p, now)  # it had died on its own already: that is a death too
                 self.deaths.cancel(p.name)
+            (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)
             if fault.action == "kill":
                 signal_group(p, signal.SIGKILL)
                 p.proc.wait()

@@ -244,10 +244,102 @@ def test_the_router_dies_the_run_cannot_go_on_exit_3(tmp_path):
     run.kill_at("router", 20)
     rc, stdout, stderr = run.finish()
     assert rc == 3, stdout + stderr
-    assert "run ended early: the Zenoh router exited with code -9" in stderr
+    # worded as the other deaths are (it used to say "exited with code -9")
+    assert f"run ended early: the Zenoh router (pid {run.killed['router']}) died of SIGKILL after epoch" in stderr
     assert "run FAILED" not in stderr
+    # the nodes then exited because their router was gone (code 3): one line, not 7 deaths (which
+    # used to say "repair plan None after -, held by all after -")
+    assert "death:" not in stdout and "None after" not in stdout, stdout
+    assert "after the router died, 7 node processes exited because it was gone (exit code 3" in stdout, stdout
     with run.db() as c:
         assert c.execute("SELECT max(k) FROM truth").fetchone()[0] >= 20
+        assert _deaths(c) == {}
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(180)
+def test_a_robot_stopped_and_never_continued_is_gone_not_a_failure(tmp_path):
+    """SIGSTOP (the stop fault) with no cont: the base station takes the robot out once its lease
+    ends, every epoch runs, and the frozen robot's missing end-of-run report is no failure (it
+    used to end the run with "run FAILED: no counters from ['robot/1']", exit code 1)."""
+    run = Launch(tmp_path / "run", ["--n", "5", "--T", "60", "--strategy", "greedy", "--seed", "4",
+                                    "--fault", "at=30 stop robot 1"])
+    rc, stdout, stderr = run.finish(timeout=150)
+    assert rc == 0, stdout + stderr
+    assert "no counters" not in stderr and "run FAILED" not in stderr
+    assert "no final counters from robot/1 (gone: frozen by a stop fault): its last periodic report" in stdout
+    with run.db() as c:
+        assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(60))
+        assert _deaths(c) == {}  # frozen, not dead
+        final = json.loads(c.execute("SELECT value FROM meta WHERE key = 'wall_node_stats'").fetchone()[0])
+    assert final["robot/1"]["reply_to"] is None  # what it reported on its own before the stop counts
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(180)
+def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_completes(tmp_path):
+    """Nodes started by hand (``--no-spawn``), one of them SIGKILLed from here: the launcher, which
+    has no process of it, knows the death by its liveliness token alone and records it so; the
+    team repairs itself and the run completes with exit code 0 (it used to fail with "no counters
+    from ['robot/3']", an empty deaths table and no "death:" line)."""
+    from common.transport.cli import ZenohOptions
+    from orchestration.preflight import free_port
+    from orchestration.processes import node_argv
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "run"
+    out.mkdir()
+    sj = tmp_path / "scenario.json"
+    sj.write_text(subprocess.run([sys.executable, "-m", "orchestration.resolve", "--n", "5", "--T", "60",
+                                  "--strategy", "greedy", "--seed", "4"], cwd=ROOT, capture_output=True,
+                                 text=True, check=True).stdout)
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []
+
+    def start(name: str, argv: list[str]) -> None:
+        fh = open(tmp_path / f"{name.replace('/', '_')}.log", "wb")
+        logs.append(fh)
+        procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+
+    try:
+        start("router", [sys.executable, "-m", "orchestration.router", "--listen", endpoint])
+        opts = ZenohOptions(connect=(endpoint,), open_timeout=30)
+        for name in ["target/0", "base/0", *(f"robot/{i}" for i in range(5))]:
+            start(name, node_argv(name, sj, opts, sys.executable, "WARNING"))
+        launcher = subprocess.Popen([sys.executable, "run_cluster.py", "--scenario-json", str(sj), "--connect",
+                                     endpoint, "--no-spawn", "--out", str(out), "--quiet"], cwd=ROOT,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        end = time.monotonic() + 90
+        while _last_epoch(out / "run.sqlite") < 20:
+            assert launcher.poll() is None and time.monotonic() < end, launcher.communicate()
+            time.sleep(0.05)
+        victim = procs["robot/3"].pid
+        os.kill(victim, signal.SIGKILL)  # from outside, by pid: the launcher has no process of it
+        stdout, stderr = launcher.communicate(timeout=120)
+        assert launcher.returncode == 0, stdout + stderr
+        assert "Traceback" not in stderr and "no counters" not in stderr, stderr
+        assert f"death: robot/3 (pid {victim}, not started by this launcher: exit not known) after epoch" in stdout
+        with sqlite3.connect(out / "run.sqlite") as c:
+            deaths = _deaths(c)
+            assert set(deaths) == {"robot/3"}
+            d = deaths["robot/3"]
+            assert (d["pid"], d["exit_code"], d["signal"], d["noticed_by"]) == (victim, None, None, "liveliness")
+            assert d["action"] == "continue (not started by this launcher)" and d["plan_ver"] >= 1
+            assert 18 <= d["epoch"] <= 40
+            assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(60))
+            for i in (0, 1, 2, 4):
+                assert _epochs_of(c, i) == list(range(60))
+        for name, p in procs.items():  # the launcher told the others to exit
+            if name not in ("router", "robot/3"):
+                p.wait(10)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        for fh in logs:
+            fh.close()
 
 
 @pytest.mark.zenoh

@@ -222,6 +222,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     recorder = RecorderNode(scenario, db, keys, verifier=plan_verifier)
     lives: dict[str, dict] = {}  # node -> zenoh session id (one per process) -> that process's last report
     fresh: set[str] = set()  # the nodes that answered the end-of-run report request
+    lost: set[str] = set()  # nodes the team lost without a death (frozen, liveliness gone): excused at the end
     notes: list[str] = []
     monitor = None
     epochs_seen = 0
@@ -453,6 +454,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if why is None:
                 continue
             expected.discard(name)
+            lost.add(name)
             last = list(lives.get(name, {}).values())[-1:]
             notes.append(f"no final counters from {name} (gone: {why}): " + (
                 f"its last periodic report, {end_time - float(last[0].get('time', end_time)):.1f} s before the end, "
@@ -484,8 +486,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             for p in nodes:  # a frozen process cannot act on SIGTERM
                 if p.proc is not None and p.proc.poll() is None:
                     signal_group(p, signal.SIGCONT)
-            stop_all([p for p in nodes if p.name not in faulted], failures)
-            stop_all([p for p in nodes if p.name in faulted], [])
+            # a node the team lost may exit as it thaws (code 3: it finds its launcher gone): no failure
+            stop_all([p for p in nodes if p.name not in faulted and p.name not in lost], failures)
+            stop_all([p for p in nodes if p.name in faulted or p.name in lost], [])
             if viewer is not None:
                 viewer_launch.stop(viewer)
             if injector is not None:

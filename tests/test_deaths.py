@@ -326,7 +326,8 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
             d = deaths["robot/3"]
             assert (d["pid"], d["exit_code"], d["signal"], d["noticed_by"]) == (victim, None, None, "liveliness")
             assert d["action"] == "continue (not started by this launcher)" and d["plan_ver"] >= 1
-            assert 18 <= d["epoch"] <= 40
+            # the database is committed every second: the kill comes some epochs after epoch 20
+            assert d["epoch"] >= 20 and d["epoch"] - 2 <= max(_epochs_of(c, 3)) <= d["epoch"] + 2
             assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(60))
             for i in (0, 1, 2, 4):
                 assert _epochs_of(c, i) == list(range(60))

@@ -266,9 +266,10 @@ def test_an_epoch_timed_fault_after_an_epoch_timed_kill_of_the_target_is_refused
 
 
 def test_a_node_fault_without_the_launchers_nodes_is_refused():
-    why = _schedule_refusal(["at=5s kill robot 1"], spawn=False)
+    elsewhere = {"spawn": False, "connect": ("tcp/127.0.0.1:7447",)}  # --no-spawn goes with --connect
+    why = _schedule_refusal(["at=5s kill robot 1"], **elsewhere)
     assert why is not None and "--no-spawn" in why, why
-    assert _schedule_refusal(["at=5s drop 0-1"], spawn=False) is None  # a link fault needs no process
+    assert _schedule_refusal(["at=5s drop 0-1"], **elsewhere) is None  # a link fault needs no process
 
 
 def test_a_refused_fault_is_logged_as_refused_and_answered_without_an_exception_class(caplog):

@@ -434,10 +434,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 return "frozen (stopped by a signal from outside)"
             if name not in alive:
                 return "its liveliness token is gone"
-            role, node_id = name.split("/")
-            if role == "robot" and int(node_id) in monitor.out:
-                return "the base station took it out of the team"
-            return None
+            return None  # a hung process whose session keeps its token alive still fails the run
 
         expected = {name for name in names if name not in faulted and gone_why(name) is None}
         transport.publish(keys.shell, Control("report", value=REPORT_REQUEST))
@@ -448,13 +445,14 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if time.monotonic() - asked > 1.0:  # a node restarted late may not have been listening
                 transport.publish(keys.shell, Control("report", value=REPORT_REQUEST))
                 asked = time.monotonic()
-        deaths.sweep(exited(), time.monotonic(), router, final=True)
+        ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
         if deaths.router_died:  # every node exits (EXIT_ORPHANED) once it notices: let them, then list them
             orphan_end = time.monotonic() + ORPHAN_GRACE
-            while time.monotonic() < orphan_end and any(p.proc is not None and p.proc.poll() is None
-                                                        for p in nodes if p.name not in faulted):
+            while time.monotonic() < orphan_end and any(
+                    p.proc is not None and p.proc.poll() is None and not _frozen(p.proc.pid)  # a frozen one never exits
+                    for p in nodes if p.name not in faulted and p.name not in injector.stopped):
                 time.sleep(0.05)
-            deaths.sweep(exited(), time.monotonic(), router, final=True)
+            ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
         vanished(time.monotonic(), final=True)
         # a node the team has lost (and no death of it recorded) owes no final report: its last
         # periodic one counts (every STATS_EVERY s); one alive by every sign that does not answer does

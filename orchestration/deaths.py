@@ -144,19 +144,26 @@ class Deaths:
 
     def died(self, p: NodeProcess, now: float, final: bool = False) -> None:
         """A process this launcher started has exited on its own."""
-        self._record(p.name, p.proc.pid, p.proc.returncode, now, final, p.tail)
+        self._record(p.name, p.proc.pid, p.proc.returncode, now, final, p)
 
     def vanished(self, names, now: float, pids: dict[str, int], final: bool = False) -> None:
         """Nodes this launcher did not start (``--no-spawn``) whose liveliness token vanished (in
         ``token_gone``, not yet recorded): deaths as far as the launcher can tell, with the pid of
         their last report (``pids``) and no exit code; nothing restarts them. One whose token
         comes back is the launcher's to take off ``faulted`` again (a node restarted by hand)."""
-        for name in names:
+        abort: list[str] = []
+        for name in names:  # every one recorded, then one abort naming them all (as sweep does)
             if name in self.token_gone and name not in self.faulted:
-                self._record(name, pids.get(name), None, now, final, None)
+                try:
+                    self._record(name, pids.get(name), None, now, final, None)
+                except Abort as exc:
+                    abort += exc.reasons
+        if abort:
+            raise Abort(abort)
 
     def _record(self, name: str, pid: int | None, exit_code: int | None, now: float, final: bool,
-                tail) -> None:
+                p: NodeProcess | None) -> None:
+        """One death; ``p``: the process, when this launcher started it (None: a node started elsewhere)."""
         from orchestration.faults import Fault
 
         gone_at, epoch = self.token_gone.pop(name, (None, self.monitor.epoch))
@@ -179,10 +186,10 @@ class Deaths:
             return
         if self.opts.on_death == "abort":
             d.action = "abort"
-            text = tail() if tail is not None else ""
-            raise Abort([f"{d.describe()}; --on-death abort" + (f":\n{text}" if text else "")])
+            line = f"{d.describe()}; --on-death abort"
+            raise Abort([p.with_tail(line) if p is not None else line])
         recent = [t for t in self._restarted_at.get(name, []) if now - t < RESTART_WINDOW]
-        if tail is None:  # not ours to start again
+        if p is None:  # not ours to start again
             d.action = "ended" if name == "target/0" else "continue (not started by this launcher)"
         elif self.opts.on_death == "restart" and len(recent) < self.opts.max_restarts:
             lo, hi = RESTART_BACKOFF

@@ -384,11 +384,12 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
                                                "(without --tls) to give every node this file, or --connect to "
                                                "use your own router")
         check_zenoh_config(opts.zenoh_config)
-    if not opts.spawn and not opts.connect:
-        # the launcher's own router would listen on a port of its choosing, with credentials of its
-        # making: nodes started elsewhere could neither find nor join it
+    if not opts.spawn and not opts.connect and (opts.port is None or opts.auth or opts.tls):
+        # the launcher's own router would listen on a port of its choosing, or with credentials of
+        # its making: nodes started elsewhere could not find it, or not join it
         raise UsageError("--no-spawn", "the nodes started elsewhere need a router they can reach: give it with "
-                                       "--connect ENDPOINT (README, 'Running across machines')")
+                                       "--connect ENDPOINT, or let the launcher's own one listen on --port P "
+                                       "with --no-auth (README, 'Running across machines')")
     if opts.spawn and not getattr(opts, "force", False):
         check_memory(scenario, own_router=not opts.connect)
     check_rrd(getattr(opts, "rrd", None))  # last: it creates the file's folder

@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = summarize(db)
     except (sqlite3.DatabaseError, KeyError, ValueError, TypeError) as exc:
         # not SQLite, no run tables, no scenario in meta, another version's layout
-        why = "an empty file" if path.stat().st_size == 0 else f"{type(exc).__name__}: {exc}"
+        why = "an empty file" if path.stat().st_size == 0 else str(exc)
         print(f"summary: {path}: not a run database this version can read ({why})", file=sys.stderr)
         return 2
     finally:

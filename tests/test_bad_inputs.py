@@ -132,8 +132,10 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "fault at epoch T": (["--T", "5", "--fault", "at=5 kill robot 1", *out], "epoch 5 is never reached"),
         "fault after the target's kill": (["--T", "150", "--fault", "at=110 kill target", "--fault",
                                            "at=111 restart target", *out], "'at=<N>s restart target'"),
-        "node fault without the nodes": (["--no-spawn", "--fault", "at=2s stop base", *out], "--no-spawn"),
+        "node fault without the nodes": (["--no-spawn", "--connect", "tcp/127.0.0.1:1", "--fault", "at=2s stop base",
+                                          *out], "cannot stop one"),
         "no-spawn without a router to share": (["--no-spawn", *out], "--connect"),
+        "no-spawn, own router with credentials": (["--no-spawn", "--port", "24999", *out], "--no-auth"),
     }
 
 

@@ -535,3 +535,45 @@ def test_fault_command_line_status_reads_the_state_file(tmp_path):
     out = subprocess.run([sys.executable, "-m", "orchestration.faults", "--run", str(tmp_path), "explode"], cwd=ROOT,
                          capture_output=True, text=True)
     assert out.returncode == 2 and "expected one of" in out.stderr
+
+
+def test_a_restart_clears_an_earlier_stop_and_a_failed_one_is_not_a_death_of_its_own(tmp_path, monkeypatch):
+    """The injector on a real process: ``stop`` then ``restart`` leaves a new process that nobody
+    froze (the end of the run must not excuse its missing report as "frozen by a stop fault");
+    a restart whose start fails leaves the node killed by us (``faulted``), so the launcher does
+    not take our SIGKILL for a death of its own."""
+    import sys
+
+    from common.wire.messages import Control
+    from orchestration import injector as injector_mod
+    from orchestration.cluster import ClusterOptions
+    from orchestration.injector import Injector
+    from orchestration.processes import NodeProcess, spawn
+
+    class Sink:
+        def publish(self, key, msg):
+            pass
+
+    keys = Keys()
+    p = NodeProcess("robot/1", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "r1.log")
+    spawn(p)
+    by_name, faulted = {"robot/1": p}, set()
+    injector = Injector(scen(), ClusterOptions(out=tmp_path), keys, Sink(), by_name, [], faulted,
+                        faults.FaultMonitor(keys, 5), None, ("tcp/127.0.0.1:1",), tmp_path, [p])
+    try:
+        for spec in ("stop robot 1", "restart robot 1"):
+            injector.request(Control("fault", args={"spec": spec, "id": spec}))
+        assert p.proc.poll() is None and "robot/1" not in injector.stopped and "robot/1" not in faulted
+        first = p.proc.pid
+
+        def no_start(_p):
+            raise OSError("no such file")
+
+        monkeypatch.setattr(injector_mod, "spawn", no_start)
+        injector.request(Control("fault", args={"spec": "restart robot 1", "id": "again"}))
+        assert p.proc.pid == first and p.proc.poll() is not None  # killed, and not started again
+        assert "robot/1" in faulted
+    finally:
+        if p.proc.poll() is None:
+            p.proc.kill()
+            p.proc.wait()

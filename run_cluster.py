@@ -26,7 +26,6 @@ import argparse
 import itertools
 import json
 import logging
-import os
 import sys
 import time
 from dataclasses import replace
@@ -36,25 +35,10 @@ from common.errors import ConfigError, StorageError, TrackingError, UsageError
 from common.scenario import config
 from common.scenario.flags import add_scenario_args, scenario_from_args, scenario_overrides
 from common.transport import wakeup
-from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg
+from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg, say
 from orchestration import preflight
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
-
-
-def say(*values, file=None) -> None:
-    """print(), flushed, for what the launcher reports: a reader that has gone (stdout or stderr a
-    pipe its reader closed, ``run_cluster.py | head -1``) ends the report, never the run. That
-    stream goes to /dev/null from then on (so the interpreter's flush at exit has nothing to
-    complain about) and the exit code stays the run's own; every file of the run is written before
-    it is reported."""
-    stream = sys.stdout if file is None else file
-    try:
-        print(*values, file=stream, flush=True)
-    except BrokenPipeError:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, stream.fileno())
-        os.close(devnull)
 
 
 def _fault_file(path: str | None) -> list[str]:

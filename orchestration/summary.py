@@ -191,7 +191,7 @@ def plan_effect_delay(db: RunDatabase) -> dict[int, int]:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    from common.transport.cli import OneLineParser
+    from common.transport.cli import OneLineParser, say
 
     p = OneLineParser(prog="python -m orchestration.summary",
                       description="Print a recorded run's summary, as run_cluster.py printed it.",
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         db.conn.close()
-    print(summary.format())
+    say(summary.format())  # a reader that has gone (| head) ends the output, not with a traceback
     return 0
 
 

@@ -195,6 +195,14 @@ def test_the_summary_command_prints_a_past_runs_summary_as_the_run_did(tmp_path,
         shown = _run([sys.executable, "-m", "orchestration.summary", str(given)], timeout=60)
         assert shown.returncode == 0 and shown.stderr == "", shown.stderr
         assert shown.stdout.startswith("epochs: 30") and shown.stdout in res.stdout, (shown.stdout, res.stdout)
+    # a reader that has gone before a line came (| head): no traceback, exit code 0
+    gone = subprocess.Popen([sys.executable, "-m", "orchestration.summary", str(tmp_path / "run")], cwd=ROOT, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    gone.stdout.close()
+    assert gone.wait(timeout=60) == 0
+    err = gone.stderr.read().decode()
+    gone.stderr.close()
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"not a database, " * 100)
     (tmp_path / "empty.sqlite").write_bytes(b"")

@@ -98,6 +98,21 @@ def endpoint_arg(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def say(*values, file=None) -> None:
+    """print(), flushed, for what a command line reports (the launcher, ``orchestration.summary``):
+    a reader that has gone (stdout or stderr a pipe its reader closed, ``run_cluster.py | head -1``)
+    ends the report, never the run. That stream goes to /dev/null from then on (so the
+    interpreter's flush at exit has nothing to complain about) and the exit code stays the run's
+    own; every file of the run is written before it is reported."""
+    stream = sys.stdout if file is None else file
+    try:
+        print(*values, file=stream, flush=True)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, stream.fileno())
+        os.close(devnull)
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An argparse parser whose errors are one line on stderr (``prog: error: ...``), exit code 2,
     instead of the usage block followed by the error."""

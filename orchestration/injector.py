@@ -87,6 +87,11 @@ class Injector:
                 fault = faultlib.parse(spec, self.scenario.team.n)
                 rec = self.apply(fault)
                 answer = {"spec": spec, "ok": True, "epoch": rec.epoch, "result": rec.result}
+            except Abort as exc:  # the node had died on its own and --on-death abort: the run ends, answered
+                self.transport.publish(self.keys.fault_log, Control("fault_done", args={
+                    "spec": spec, "ok": False, "error": "the run is ending: " + "; ".join(exc.reasons),
+                    **({"id": rid} if isinstance(rid, str) else {})}))
+                raise
             except Exception as exc:  # a bad request must not end the run
                 answer = {"spec": spec, "ok": False, "error": reason(exc)}
             if isinstance(rid, str):

@@ -577,3 +577,41 @@ def test_a_restart_clears_an_earlier_stop_and_a_failed_one_is_not_a_death_of_its
         if p.proc.poll() is None:
             p.proc.kill()
             p.proc.wait()
+
+
+def test_a_request_that_finds_its_node_dead_under_on_death_abort_ends_the_run_and_is_answered(tmp_path):
+    """``faults kill robot 1`` on a robot that had died on its own, with ``--on-death abort``: the
+    death aborts the run (the request does not swallow it), and the command line hears why."""
+    import sys
+
+    from common.wire.messages import Control
+    from orchestration.cluster import ClusterOptions
+    from orchestration.injector import Injector
+    from orchestration.processes import Abort, NodeProcess, spawn
+
+    class Sink:
+        def __init__(self):
+            self.sent = []
+
+        def publish(self, key, msg):
+            self.sent.append((key, msg))
+
+    class AbortingDeaths:  # Deaths under --on-death abort, reduced to what the injector calls
+        def died(self, p, now):
+            raise Abort([f"{p.name} died; --on-death abort"])
+
+        def cancel(self, name):
+            pass
+
+    keys, sink = Keys(), Sink()
+    p = NodeProcess("robot/1", [sys.executable, "-c", "pass"], tmp_path / "r1.log")
+    spawn(p)
+    p.proc.wait()  # it died on its own
+    injector = Injector(scen(), ClusterOptions(out=tmp_path, on_death="abort"), keys, sink, {"robot/1": p}, [], set(),
+                        faults.FaultMonitor(keys, 5), None, (), tmp_path, [p])
+    injector.deaths = AbortingDeaths()
+    with pytest.raises(Abort, match="robot/1 died"):
+        injector.request(Control("fault", args={"spec": "kill robot 1", "id": "k"}))
+    (key, answer), = sink.sent
+    assert key == keys.fault_log and answer.args["ok"] is False and answer.args["id"] == "k"
+    assert answer.args["error"].startswith("the run is ending: robot/1 died")

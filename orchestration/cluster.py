@@ -64,6 +64,7 @@ from orchestration.preflight import free_port
 from orchestration.processes import (
     Abort,
     NodeProcess,
+    frozen,
     node_argv,
     node_names,
     signal_group,
@@ -430,7 +431,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if name in injector.stopped:
                 return "frozen by a stop fault"
             p = by_name.get(name)
-            if p is not None and p.proc is not None and _frozen(p.proc.pid):
+            if p is not None and p.proc is not None and frozen(p.proc.pid):
                 return "frozen (stopped by a signal from outside)"
             if name not in alive:
                 return "its liveliness token is gone"
@@ -449,7 +450,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if deaths.router_died:  # every node exits (EXIT_ORPHANED) once it notices: let them, then list them
             orphan_end = time.monotonic() + ORPHAN_GRACE
             while time.monotonic() < orphan_end and any(
-                    p.proc is not None and p.proc.poll() is None and not _frozen(p.proc.pid)  # a frozen one never exits
+                    p.proc is not None and p.proc.poll() is None and not frozen(p.proc.pid)  # a frozen one never exits
                     for p in nodes if p.name not in faulted and p.name not in injector.stopped):
                 time.sleep(0.05)
             ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
@@ -565,16 +566,6 @@ def absolute_paths(opts: ClusterOptions) -> ClusterOptions:
 
     return replace(opts, out=Path(os.path.abspath(opts.out)), zenoh_config=absolute(opts.zenoh_config),
                    rrd=absolute(opts.rrd))
-
-
-def _frozen(pid: int) -> bool:
-    """Whether process ``pid`` is stopped (SIGSTOP, SIGTSTP: state T in /proc; Linux only)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    fields = stat[stat.rfind(")") + 2:].split()
-    return bool(fields) and fields[0] in ("T", "t")
 
 
 def _abort_on_signals() -> dict:

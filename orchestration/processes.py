@@ -150,14 +150,29 @@ def _names(text: str, name: str) -> bool:
     return re.search(rf"(?<![\w/]){re.escape(name)}(?![\w/])", text) is not None
 
 
+def _stat(pid: int) -> list[str]:
+    """The fields of ``/proc/<pid>/stat`` after the process's name (so index 0 is field 3, the
+    state); [] where that cannot be read (another OS, the process gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return []
+    return stat[stat.rfind(")") + 2:].split()
+
+
 def start_time(pid: int) -> int | None:
     """When process ``pid`` started (clock ticks since boot, ``/proc/<pid>/stat`` field 22), None
     where that cannot be read (another OS, the process gone)."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        return int(stat[stat.rindex(")") + 2:].split()[19])  # the fields after the name start at field 3
-    except (OSError, ValueError, IndexError):
+        return int(_stat(pid)[19])
+    except (ValueError, IndexError):
         return None
+
+
+def frozen(pid: int) -> bool:
+    """Whether process ``pid`` is stopped (SIGSTOP, SIGTSTP: state T in /proc; Linux only)."""
+    fields = _stat(pid)
+    return bool(fields) and fields[0] in ("T", "t")
 
 
 def launcher_alive(state: dict) -> bool | None:

@@ -8,11 +8,8 @@ import signal
 import time
 from dataclasses import dataclass
 
+from common.transport.shell import EXIT_ORPHANED  # after the router died, what every node exits with
 from orchestration.processes import Abort, NodeProcess
-
-#: a node's exit code when it saw its launcher vanish (common.transport.shell.EXIT_ORPHANED): after
-#: the router died, what every node does; not a death of its own
-EXIT_ORPHANED = 3
 
 log = logging.getLogger(__name__)
 

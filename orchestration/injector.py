@@ -128,13 +128,11 @@ class Injector:
                 if p.proc.poll() is not None and p.name not in self.faulted:
                     self.deaths.died(p, now)  # it had died on its own already: that is a death too
                 self.deaths.cancel(p.name)
-            if fault.action in ("stop", "cont"):  # a kill or restart is answered in respawn, and below
-                (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)
+            (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)
             if fault.action == "kill":
                 signal_group(p, signal.SIGKILL)
                 p.proc.wait()
                 self.faulted.add(p.name)
-                self.stopped.discard(p.name)
             elif fault.action == "stop":
                 signal_group(p, signal.SIGSTOP)
             elif fault.action == "cont":
@@ -184,7 +182,7 @@ class Injector:
             self.deaths.token_gone.pop(p.name, None)  # the old process's token, not the new one's
         spawn(p)
         self.faulted.discard(p.name)
-        self.stopped.discard(p.name)  # a new process: whatever froze the old one is gone with it
+        self.stopped.discard(p.name)  # a restart after a death of its own (Deaths.restart_due) too
         write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
         return p.proc.pid
 

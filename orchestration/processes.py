@@ -15,6 +15,7 @@ from pathlib import Path
 
 from common.transport import placement as placement_lib
 from common.transport.cli import ZenohOptions
+from common.transport.shell import PACKAGE_OF
 
 log = logging.getLogger(__name__)
 
@@ -68,8 +69,7 @@ def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, pytho
               link_specs: tuple[str, ...] = (), plan_key: Path | None = None,
               plan_pubkey: str | None = None) -> list[str]:
     role, node_id = name.split("/")
-    pkg = {"target": "target_sim", "base": "base_station", "robot": "robot_agent"}[role]
-    argv = [python, "-m", pkg, "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
+    argv = [python, "-m", PACKAGE_OF[role], "--scenario-json", str(scenario_json), *endpoint_opts.to_argv(),
             "--log-level", log_level, "--parent-pid", str(os.getpid())]
     if role == "base" and plan_key is not None:
         argv += ["--plan-key", str(plan_key)]

@@ -249,7 +249,7 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
     transport's link emulator (a robot's: it reads the node's dead-reckoned distances)."""
     stop = StopFlag()  # first, so a signal during start-up is a clean exit too
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 <pid>: stacks to the log
-    p = node_parser(f"python -m {PACKAGE_OF.get(role, role)}", doc)
+    p = node_parser(f"python -m {PACKAGE_OF[role]}", doc)
     if extra_args is not None:
         extra_args(p)
     args = p.parse_args(argv)

@@ -182,8 +182,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     if result.epochs and result.storage_error is None:
         db = open_existing(result.db_path)
         # an interrupted run may hold truth but no estimate yet: nothing to summarize
-        has_estimates = db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0] > 0
-        summary = summarize(db) if has_estimates else None
+        summary = summarize(db) if db.has_estimates() else None
         db.close()
         if summary is not None:
             record = summary.as_dict()

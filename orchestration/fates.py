@@ -35,7 +35,7 @@ from common.transport.base import InMemoryBus, NodeHost, Outgoing
 from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Measurement, Plan, Truth
 from orchestration.recorder import RecorderNode
-from orchestration.rundb import RunDatabase, loads, open_existing
+from orchestration.rundb import RunDatabase, loads, open_existing, run_database
 from robot_agent.node import RobotNode
 
 
@@ -180,8 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("db", type=Path, help="the realtime run's run.sqlite, or its run folder")
     ap.add_argument("--out", default=":memory:", help="the replay's run database, a new file (default: in memory)")
     args = ap.parse_args(argv)
-    if args.db.is_dir():
-        args.db = args.db / "run.sqlite"
+    args.db = run_database(args.db)
     if not args.db.is_file():
         print(f"replay: {args.db}: no run database there", file=sys.stderr)
         return 2

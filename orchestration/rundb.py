@@ -171,6 +171,10 @@ class RunDatabase:
         return self.conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?",
                                  (name,)).fetchone() is not None
 
+    def has_estimates(self) -> bool:
+        """Whether any tracker estimate is recorded (a run stopped before its first epoch has none)."""
+        return self.conn.execute("SELECT 1 FROM estimates LIMIT 1").fetchone() is not None
+
     def has_estimate(self, k: int, robot: int) -> bool:
         """Whether the ``estimates`` table has the row of robot ``robot`` at epoch ``k``."""
         return self.conn.execute("SELECT 1 FROM estimates WHERE k = ? AND robot = ?", (k, robot)).fetchone() is not None
@@ -268,6 +272,11 @@ def deterministic_contents(path: str | Path) -> dict:
     finally:
         db.conn.close()
     return out
+
+
+def run_database(path: Path) -> Path:
+    """The run database a command line is given: a run folder's ``run.sqlite``, or the file itself."""
+    return path / "run.sqlite" if path.is_dir() else path
 
 
 def open_existing(path: str | Path) -> RunDatabase:

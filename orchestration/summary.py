@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestration.rundb import RunDatabase, open_existing
+from orchestration.rundb import RunDatabase, open_existing, run_database
 from robot_agent.rounds import fate_counts
 
 
@@ -198,13 +198,13 @@ def main(argv: list[str] | None = None) -> int:
                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", type=Path, help="a run folder (with run.sqlite) or a run database")
     args = p.parse_args(argv)
-    path = args.run / "run.sqlite" if args.run.is_dir() else args.run
+    path = run_database(args.run)
     if not path.is_file():
         print(f"summary: {path}: no run database there", file=sys.stderr)
         return 2
     db = open_existing(path)
     try:
-        if db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0] == 0:
+        if not db.has_estimates():
             print(f"summary: {path}: no tracker estimate recorded, nothing to summarize", file=sys.stderr)
             return 1
         summary = summarize(db)

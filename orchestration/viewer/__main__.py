@@ -162,10 +162,10 @@ def _write_info(path: Path, info: dict) -> None:
 
 
 def view(args: argparse.Namespace) -> int:
+    from orchestration.rundb import run_database
     from orchestration.viewer import replay, rerun_sink
 
-    src = Path(args.run)
-    db = src / "run.sqlite" if src.is_dir() else src
+    db = run_database(Path(args.run))
     if not db.exists():
         print(f"viewer: {db}: no run database there", file=sys.stderr)
         return EXIT_USAGE

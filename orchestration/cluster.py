@@ -306,9 +306,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
         def vanished(now: float, final: bool = False) -> None:
             """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished)."""
-            if not deaths.router_died and any(name in token_gone and name not in faulted for name in unspawned):
+            gone = [name for name in unspawned if name in token_gone and name not in faulted]
+            if gone and not deaths.router_died:
                 pids = {name: list(per.values())[-1].get("pid") for name, per in lives.items()}
-                deaths.vanished(unspawned, now, pids, final)
+                deaths.vanished(gone, now, pids, final)
 
         def exited(every: float = 0.0) -> list[NodeProcess]:
             """The processes that exited on their own (not by a fault of ours) and were not handled;

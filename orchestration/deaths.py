@@ -144,17 +144,17 @@ class Deaths:
         self._record(p.name, p.proc.pid, p.proc.returncode, now, final, p)
 
     def vanished(self, names, now: float, pids: dict[str, int], final: bool = False) -> None:
-        """Nodes this launcher did not start (``--no-spawn``) whose liveliness token vanished (in
-        ``token_gone``, not yet recorded): deaths as far as the launcher can tell, with the pid of
-        their last report (``pids``) and no exit code; nothing restarts them. One whose token
-        comes back is the launcher's to take off ``faulted`` again (a node restarted by hand)."""
+        """Nodes this launcher did not start (``--no-spawn``) whose liveliness token vanished (the
+        caller gives those in ``token_gone`` and not yet recorded): deaths as far as the launcher can
+        tell, with the pid of their last report (``pids``) and no exit code; nothing restarts them.
+        One whose token comes back is the launcher's to take off ``faulted`` again (a node
+        restarted by hand)."""
         abort: list[str] = []
         for name in names:  # every one recorded, then one abort naming them all (as sweep does)
-            if name in self.token_gone and name not in self.faulted:
-                try:
-                    self._record(name, pids.get(name), None, now, final, None)
-                except Abort as exc:
-                    abort += exc.reasons
+            try:
+                self._record(name, pids.get(name), None, now, final, None)
+            except Abort as exc:
+                abort += exc.reasons
         if abort:
             raise Abort(abort)
 

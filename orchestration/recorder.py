@@ -79,13 +79,15 @@ class RecorderNode:
             self.stats["ignored"] += 1  # an epoch the scenario does not have (fuzzing, a forgery)
             return []
         if isinstance(msg, Heartbeat):
-            if 0 <= msg.robot < self.n and msg.k < self.next_k:
-                self._write_late_heartbeat(msg)
-            elif 0 <= msg.robot < self.n and msg.robot in self.hbs.get(msg.k, {}):
-                self.stats["duplicate_heartbeats"] += 1  # the first one stays
-            elif 0 <= msg.robot < self.n:
-                self.hbs.setdefault(msg.k, {})[msg.robot] = msg
-                self._last_hb_at[msg.k] = now
+            if 0 <= msg.robot < self.n:
+                pending = self.hbs.setdefault(msg.k, {}) if msg.k >= self.next_k else None
+                if pending is None:
+                    self._write_late_heartbeat(msg)
+                elif msg.robot in pending:
+                    self.stats["duplicate_heartbeats"] += 1  # the first one stays
+                else:
+                    pending[msg.robot] = msg
+                    self._last_hb_at[msg.k] = now
         elif isinstance(msg, Measurement):
             if 0 <= msg.robot < self.n:
                 self.meas.setdefault(msg.k, {})[msg.robot] = msg

@@ -82,6 +82,9 @@ DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has ex
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
 ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
 LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
+#: malformed messages the launcher's recorder logs to the terminal before only counting them (the
+#: summary gives the count; each node's log holds its own first lines, common.transport.zenoh_transport)
+LAUNCHER_MALFORMED_LINES = 5
 #: s the nodes have to exit on their own once the router died (their sessions lose it at once, then close
 #: their session within common.transport.shell.CLOSE_WATCHDOG s)
 ORPHAN_GRACE = 5.0
@@ -266,7 +269,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             why = preflight.reach(connect, ROUTER_LISTEN_TIMEOUT, router.proc)
             if why is not None:
                 raise Abort([router.with_tail(f"the router did not listen on {connect[0]}: {why}")])
-        transport = ZenohTransport(node_opts, name="launcher")
+        transport = ZenohTransport(node_opts, name="launcher", log_malformed=LAUNCHER_MALFORMED_LINES)
         alive: set[str] = set()
 
         token_gone: dict[str, tuple[float, int]] = {}  # node -> when its token vanished, and the epoch then

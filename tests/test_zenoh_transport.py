@@ -774,3 +774,22 @@ def test_a_burst_of_malformed_messages_on_many_keys_is_counted_in_full_and_logge
         assert sum("more are counted" in line for line in lines) == 1
     finally:
         t.close()
+
+
+def test_the_launchers_transport_logs_five_malformed_messages_then_only_counts(caplog):
+    """The launcher's log is the user's terminal: its recorder logs LAUNCHER_MALFORMED_LINES of a
+    burst and one line saying so, and still counts every message."""
+    from orchestration.cluster import LAUNCHER_MALFORMED_LINES
+
+    zt = zenoh_transport
+    t = ZenohTransport(session=_Session(), own_session=False, name="launcher", log_malformed=LAUNCHER_MALFORMED_LINES)
+    try:
+        with caplog.at_level("WARNING", logger=zt.__name__):
+            for i in range(300):
+                assert t._message_of(f"rt/robot/{i % 6}/heartbeat", b"\xc1") is None
+        assert t.stats.malformed == 300
+        lines = [r.getMessage() for r in caplog.records if r.name == zt.__name__]
+        assert len(lines) == LAUNCHER_MALFORMED_LINES + 1 == 6
+        assert lines[-1].startswith("launcher: 5 malformed messages logged; more are counted")
+    finally:
+        t.close()

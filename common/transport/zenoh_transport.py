@@ -206,11 +206,13 @@ class ZenohTransport:
     validate_keys : check that each message fits its key (:func:`check_key`).
     channel : serve the first ``subscribe(..., hot=True)`` through a FIFO channel drained by
         ``poll`` (see the module docstring).
+    log_malformed : malformed messages logged in all before only the counts are kept (and one
+        in ``_LOG_EVERY`` per key); the launcher, whose log is the user's terminal, logs fewer.
     """
 
     def __init__(self, opts: ZenohOptions | None = None, *, session: zenoh.Session | None = None,
                  own_session: bool = True, name: str = "node", link: Any = None,
-                 validate_keys: bool = True, channel: bool = False):
+                 validate_keys: bool = True, channel: bool = False, log_malformed: int = _LOG_TOTAL):
         self.opts = opts or ZenohOptions()
         self.name = name
         self.link = link
@@ -228,7 +230,8 @@ class ZenohTransport:
         self._queryables: dict[str, Any] = {}
         self._replies: dict[str, bytes] = {}
         self._malformed_per_key: dict[str, int] = {}
-        self._malformed_logged = 0  # log lines of malformed messages so far (at most about _LOG_TOTAL)
+        self._malformed_logged = 0  # log lines of malformed messages so far (at most about log_malformed)
+        self._log_malformed = log_malformed
         self._closed = False
         self._channel_wanted = channel
         self._channel: Any = None  # the hot subscription's FIFO handler
@@ -572,15 +575,15 @@ class ZenohTransport:
             self._malformed_per_key[key] = n
             self.malformed_log.append((key, reason))
             del self.malformed_log[:-100]
-            say = n % _LOG_EVERY == 0 or (n <= _LOG_FIRST and self._malformed_logged < _LOG_TOTAL)
+            say = n % _LOG_EVERY == 0 or (n <= _LOG_FIRST and self._malformed_logged < self._log_malformed)
             if say:  # counted under the lock: callbacks of several subscriptions run on their own threads
                 self._malformed_logged += 1
-            last = say and self._malformed_logged == _LOG_TOTAL
+            last = say and self._malformed_logged == self._log_malformed
         if say:
             log.warning("%s: dropped malformed message #%d on %s: %s", self.name, n, key, reason)
             if last:
                 log.warning("%s: %d malformed messages logged; more are counted (the run's malformed_* "
-                            "counters), one in %d per key logged", self.name, _LOG_TOTAL, _LOG_EVERY)
+                            "counters), one in %d per key logged", self.name, self._log_malformed, _LOG_EVERY)
 
     def _admit(self, item: tuple) -> int:
         kind, handler, key, payload, arrival = item

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -320,10 +321,28 @@ def _client(scheduler: str):
         scheme, where = parse_address(scheduler)
         if scheme in ("tcp", "tls"):  # a refused connection is known at once; Dask would retry for its timeout
             socket.create_connection(parse_host_port(where), timeout=SCHEDULER_TIMEOUT).close()
-        return Client(scheduler, timeout=SCHEDULER_TIMEOUT)
-    except Exception as exc:  # OSError: a timeout, a refused connection; ValueError: no address; whatever
-        # Dask makes of a port where another service answers
+    except Exception as exc:  # OSError: a timeout, a refused connection; ValueError: no address
         raise UsageError("--scheduler", f"cannot reach the Dask scheduler at {scheduler} ({exc})") from None
+    # Dask's timeout bounds the connection, not the handshake: a service that accepts and never
+    # answers (another program's port) would hold Client() for ever, so it is built on a thread
+    # of its own (a daemon: a hung one does not hold the interpreter at exit) and waited for
+    made: dict = {}
+
+    def connect() -> None:
+        try:
+            made["client"] = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+        except Exception as exc:  # whatever Dask makes of a port where another service answers
+            made["error"] = exc
+
+    thread = threading.Thread(target=connect, name="dask-connect", daemon=True)
+    thread.start()
+    thread.join(SCHEDULER_TIMEOUT + 2.0)
+    if "client" in made:
+        return made["client"]
+    if "error" in made:
+        raise UsageError("--scheduler", f"cannot reach the Dask scheduler at {scheduler} ({made['error']})") from None
+    raise UsageError("--scheduler", f"nothing at {scheduler} answered as a Dask scheduler within "
+                                    f"{SCHEDULER_TIMEOUT:.0f} s (another service's port?)")
 
 
 def _run_on_cluster(cfg: StudyConfig, todo: list[Job], out: Path, client, results: dict, bar) -> None:

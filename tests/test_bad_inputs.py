@@ -459,6 +459,49 @@ def test_study_scheduler_nobody_listens_on_is_one_line_at_once(tmp_path):
     assert not (tmp_path / "s").exists()
 
 
+@pytest.mark.timeout(60)
+def test_study_scheduler_on_a_port_that_accepts_and_never_answers_is_refused_after_the_timeout(monkeypatch):
+    """Another service's port (it accepts, and says nothing): Dask's own timeout bounds the
+    connection, not the handshake, and used to hang for as long as the peer kept the socket."""
+    pytest.importorskip("distributed")
+    import socket
+    import threading
+
+    from common.errors import UsageError
+    from orchestration import study_runs
+
+    monkeypatch.setattr(study_runs, "SCHEDULER_TIMEOUT", 1.0)
+    server = socket.create_server(("127.0.0.1", 0))
+    accepted: list[socket.socket] = []
+    stop = threading.Event()
+
+    def serve() -> None:
+        server.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                accepted.append(server.accept()[0])
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(UsageError) as err:
+            study_runs._client(address)
+        assert time.monotonic() - t0 < 10, "waited for the peer instead of the timeout"
+        assert accepted, "the test's server never saw the client"
+        assert err.value.field == "--scheduler"
+        assert f"nothing at {address} answered as a Dask scheduler within 1 s" in str(err.value)
+    finally:
+        stop.set()
+        thread.join(2)
+        for c in accepted:
+            c.close()
+        server.close()
+
+
 @pytest.mark.parametrize("args, names", [(["--scenario", "nonexist"], "scenario"), (["--n", "1"], "team.n"),
                                          (["--T", "x"], "--T")])
 def test_resolve_bad_input_is_one_line_and_exit_2(args, names):

@@ -26,6 +26,7 @@ import argparse
 import itertools
 import json
 import logging
+import signal
 import sys
 import time
 from dataclasses import replace
@@ -100,6 +101,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     out = out_folder(args)
     db_path = out / "run.sqlite"
     observers = _memory_viewer(args, scenario)
+    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
                   disable=args.quiet or None) as bar:
@@ -107,6 +109,11 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
                                 observers=observers, links=tuple(args.link))
     except StorageError as exc:
         return _stopped(str(exc), db_path)
+    except Interrupted as exc:  # what was recorded is committed (the engine), summarized here
+        return _stopped(str(exc), db_path, EXIT_FAILED)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
     summary = run.summary()
     (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))  # before any of it is printed
     run.db.close()
@@ -223,9 +230,17 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     return 0
 
 
-def _stopped(reason: str, db_path: Path) -> int:
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM during an in-memory run (a KeyboardInterrupt, so the engine keeps what it recorded)."""
+
+
+def _interrupt(signum, frame) -> None:
+    raise Interrupted(f"interrupted by signal {signal.Signals(signum).name}")
+
+
+def _stopped(reason: str, db_path: Path, code: int = EXIT_STOPPED) -> int:
     """A run that could not go on: what the database holds (it is consistent: every write since
-    the last commit was rolled back), then the reason on one line; exit code 3."""
+    the last commit was rolled back), then the reason on one line; exit code 3 (1: interrupted)."""
     from orchestration.rundb import open_existing
     from orchestration.summary import summarize
 
@@ -241,8 +256,8 @@ def _stopped(reason: str, db_path: Path) -> int:
         say(f"recorded before the stop: {epochs} epochs, {robots} tracker estimates in {db_path}")
     except Exception as exc:  # the summary is a courtesy; the reason below is what matters
         say(f"nothing readable was recorded in {db_path}: {exc}")
-    say(f"run stopped: {reason}", file=sys.stderr)
-    return EXIT_STOPPED
+    say(f"run {'stopped' if code == EXIT_STOPPED else 'failed'}: {reason}", file=sys.stderr)
+    return code
 
 
 def _deaths_of(db_path) -> list[dict]:

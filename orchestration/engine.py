@@ -105,17 +105,23 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
         ctl.subscribe(keys.truth, on_truth)
     ctl.publish(keys.control, Control("go"))
     written = 0
-    while not bus.idle:
-        bus.run_until_idle(max_messages=2000)
-        for host in hosts:  # what each node serves now (the plan it holds): the bus answers queries with it
-            host.serve()
-        if db.failure is not None:  # disk full, read-only: the file keeps what was committed
-            db.close()
-            raise StorageError(f"the run database could not be written: {db.failure}")
-        if on_epoch is not None:
-            while written < recorder.epochs_written:
-                on_epoch(written)
-                written += 1
+    try:
+        while not bus.idle:
+            bus.run_until_idle(max_messages=2000)
+            for host in hosts:  # what each node serves now (the plan it holds): the bus answers queries with it
+                host.serve()
+            if db.failure is not None:  # disk full, read-only: the file keeps what was committed
+                db.close()
+                raise StorageError(f"the run database could not be written: {db.failure}")
+            if on_epoch is not None:
+                while written < recorder.epochs_written:
+                    on_epoch(written)
+                    written += 1
+    except (KeyboardInterrupt, SystemExit):  # an interrupt (run_cluster: SIGINT, SIGTERM): what was recorded is kept
+        if db.failure is None:
+            db.commit()
+        db.close()
+        raise
     counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
     counters["messages_published"] = bus.stats.published
     if any(e.link is not None for e in endpoints):  # as over Zenoh; a perfect network's counters are as they were

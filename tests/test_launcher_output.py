@@ -393,3 +393,40 @@ def test_a_node_that_failed_is_reported_though_a_failure_names_a_node_whose_name
     p.proc.wait()
     stop_all([p], failures)
     assert failures[1:] == ["robot/1 exited with code 2"]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_an_in_memory_run_interrupted_keeps_what_it_recorded_and_says_so_on_one_line(tmp_path, sig):
+    """Ctrl-C (or a SIGTERM from another shell) during an in-memory run: the epochs recorded so far
+    are committed (no journal left, the database opens), summarized, and the reason is one line
+    on stderr with exit code 1, as for a cluster; it used to die of the signal with a traceback."""
+    import signal
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "run_cluster.py"), "--in-memory", "--quiet", "--T", "100000",
+                             "--out", str(out)], cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "run.sqlite").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(2.0)  # some epochs in
+        proc.send_signal(getattr(signal, sig))
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, (proc.returncode, stderr)
+    assert "Traceback" not in stdout + stderr, stderr
+    assert stderr.strip().splitlines() == [f"run failed: interrupted by signal {sig}"]
+    assert not (out / "run.sqlite-journal").exists()
+    db = open_existing(out / "run.sqlite")
+    try:
+        epochs = db.conn.execute("SELECT COUNT(*) FROM truth").fetchone()[0]
+        assert epochs > 0
+        assert db.meta().get("complete") != "1"
+    finally:
+        db.conn.close()
+    assert f"recorded before the stop: {epochs} epochs" in stdout

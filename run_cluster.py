@@ -309,9 +309,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder for the run database, summary and node logs (default: a new "
                                  "runs/<time>); refused when it holds an earlier run, unless --overwrite")
     p.add_argument("--overwrite", action="store_true",
-                   help="let --out be a folder that holds an earlier run: that run's files (run.sqlite, "
-                        "summary.json, scenario.json, cluster.json, viewer.json, zenoh/, the node logs in logs/) "
-                        "are removed first; other files stay")
+                   help="let --out be a folder that holds an earlier run: that run's files (run.sqlite and its "
+                        "journal, summary.json, scenario.json, cluster.json, viewer.json, run.rrd, zenoh/, the node "
+                        "logs in logs/) are removed first; other files stay")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true")
     w = p.add_argument_group("watching (issue 17; needs the view extra: pip install -e '.[view]')")

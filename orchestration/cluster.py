@@ -8,7 +8,8 @@
 4. Startup barrier: every node's liveliness token, then a settle, then ``Control('go')`` (sent
    again if the first epoch does not appear).
 5. Run until the recorder has every epoch (lockstep) or the target has ended and the stragglers
-   are in (realtime). Fail on a dead node, a stall, or the time limit.
+   are in (realtime). Fail on a stall, the time limit, or (``on_death="abort"``) a node's death;
+   by default a death is recorded and the team goes on (``on_death``, below).
 6. Ask every node for its counters (``report`` on ``{p}/shell``; the answers name the request,
    and the nodes' own reports, every 2 s, keep what a killed process counted), SIGTERM every process group,
    wait at most 5 s each (then SIGKILL, a failure), stop the router last.

@@ -126,6 +126,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     counters["messages_published"] = bus.stats.published
     if any(e.link is not None for e in endpoints):  # as over Zenoh; a perfect network's counters are as they were
         counters["link_lost"] = sum(e.link.lost for e in endpoints if e.link is not None)
+        by_distance = sum(getattr(e.link, "lost_to_distance", 0) for e in endpoints if e.link is not None)
+        if by_distance:  # only with link.distance_model on, as over Zenoh (orchestration.cluster)
+            counters["link_lost_distance"] = by_distance
     recorder.close(counters)
     for o in observers:
         o.close()

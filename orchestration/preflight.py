@@ -388,8 +388,9 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         # the launcher's own router would listen on a port of its choosing, or with credentials of
         # its making: nodes started elsewhere could not find it, or not join it
         raise UsageError("--no-spawn", "the nodes started elsewhere need a router they can reach: give it with "
-                                       "--connect ENDPOINT, or let the launcher's own one listen on --port P "
-                                       "with --no-auth (README, 'Running across machines')")
+                                       "--connect ENDPOINT, or (nodes on this host only: it listens on 127.0.0.1) "
+                                       "let the launcher's own one listen on --port P with --no-auth (README, "
+                                       "'Running across machines')")
     if opts.spawn and not getattr(opts, "force", False):
         check_memory(scenario, own_router=not opts.connect)
     check_rrd(getattr(opts, "rrd", None))  # last: it creates the file's folder

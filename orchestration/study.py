@@ -18,10 +18,10 @@ Design
   machine: the same jobs, cache and resume; ``--out`` must then be a directory shared by every
   worker at the same path, and the workers need this package installed.
 * Fusion rule (issue 8): ``fusion`` is the rule of the tables, claims and figures (the paper's by
-  default, or ``hybrid``); ``compare_fusion`` runs every job again under a second rule on the same
-  sequences, and the report gets a section comparing the two (max Tr(P), ratio to the
-  centralized filter, NEES). Jobs of the paper's rule keep their file names, so a cache of a
-  paper-only study is reused.
+  default, ``hybrid``, or ``authors``: the authors' implementation, which ``--ablations`` uses);
+  ``compare_fusion`` runs every job again under a second rule on the same sequences, and the
+  report gets a section comparing the two (max Tr(P), ratio to the centralized filter, NEES).
+  Jobs of the paper's rule keep their file names, so a cache of a paper-only study is reused.
 * Prediction model (issue 19): ``model`` (``--model paper|ekf``) is the filters' prediction for
   every job (``target.model``: the paper's F, or the extended Kalman filter's Jacobian of the
   Dubins step). Jobs of the paper's model keep their file names; ``ekf`` jobs get an ``-ekf``

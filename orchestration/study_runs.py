@@ -32,7 +32,7 @@ class StudyConfig:
     L: int = 15
     n_e: int = 1
     base_seed: int = 1000
-    fusion: str = "paper"  # the rule of the tables and claims: paper | hybrid
+    fusion: str = "paper"  # the rule of the tables and claims: paper | hybrid | authors
     compare_fusion: str = ""  # a second rule run on the same sequences and compared in the report
     model: str = "paper"  # the filters' prediction model (target.model): paper | ekf
     preset: str = "paper"  # paper (paper-n{n}, every / T / L as above) | journal (journal-n{n}'s schedule)

@@ -336,6 +336,21 @@ def test_realtime_zenoh_run_with_distance_model_loses_only_on_the_long_link(tmp_
     assert 20 <= c["link_lost"] <= 2 * 12 * 3
 
 
+def test_in_memory_runs_count_the_losses_to_distance_as_the_cluster_does():
+    """The same triangle in lockstep in memory: every loss is on the 15 m link 0-2, and the run's
+    counters say so (``link_lost_distance``), as a Zenoh run's do."""
+    from orchestration.engine import run_in_memory
+
+    scen = config.load("paper-n5", {
+        "team": {"n": 3, "L": 3, "initial_graph": "ring"}, "time": {"T": 12}, "deterioration": {"every": 100},
+        "formation": {"synthesize": False}, "link": {"distance_model": "smooth", "distance_scale": 5.0}})
+    run = run_in_memory(scen)
+    c = run.db.counters()
+    run.db.close()
+    assert c["link_lost"] > 0 and c["link_lost_distance"] == c["link_lost"]
+    assert 20 <= c["link_lost"] <= 2 * 12 * 3  # 72 messages on link 0-2, each lost with probability 0.63
+
+
 def test_decisions_are_reproducible_per_seed_and_receiver():
     scen = config.load("paper-n5", {"link": {"loss_model": "gilbert_elliott", "ge_p": 0.2, "ge_r": 0.3,
                                              "distance_model": "smooth"}})

@@ -197,7 +197,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         endpoint = f"{'tls' if tls else 'tcp'}/{'localhost' if tls else '127.0.0.1'}:{port}"
         connect = (endpoint,)
         router_argv = [opts.python, "-m", "orchestration.router", "--listen", endpoint, "--log-level", opts.log_level,
-                       "--exit-with-parent"]
+                       "--parent-pid", str(os.getpid())]
         if opts.auth or tls:
             creds = security.make_credentials(out, opts.prefix, n, tls)
             router_argv += ["--zenoh-config", str(creds.router_config)]

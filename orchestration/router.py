@@ -19,18 +19,24 @@ from common.transport.cli import OneLineParser, StopFlag, ZenohOptions, add_zeno
 log = logging.getLogger("router")
 
 
-def main(opts: ZenohOptions, stop: StopFlag | None = None, exit_with_parent: bool = False) -> int:
-    """Run the router until a signal (or, with ``exit_with_parent``, until the process that
-    started it is gone: a launcher killed with SIGKILL leaves no router behind)."""
+def main(opts: ZenohOptions, stop: StopFlag | None = None, exit_with_parent: bool = False,
+         parent_pid: int | None = None) -> int:
+    """Run the router until a signal, or, with ``parent_pid`` (or ``exit_with_parent``: the
+    parent it has now), until this process's parent is no longer that process: a launcher killed
+    with SIGKILL leaves no router behind, even one killed while the router was still starting
+    (the launcher passes its pid, so a parent gone before this process read it is seen too)."""
     from common.transport.zenoh_transport import open_session  # zenoh only once we run
 
     stop = stop or StopFlag()
-    parent = os.getppid()
+    parent = parent_pid if parent_pid is not None else os.getppid() if exit_with_parent else None
+    if parent is not None and os.getppid() != parent:
+        log.warning("router: the launcher (pid %d) is gone before the router started; not starting", parent)
+        return 0
     session = open_session(opts)
     try:
         log.info("router %s listening on %s", session.info.zid(), list(opts.effective_listen()))
         while not stop.wait(0.2):
-            if exit_with_parent and os.getppid() != parent:
+            if parent is not None and os.getppid() != parent:
                 log.warning("router: the launcher (pid %d) is gone; stopping", parent)
                 break
     finally:
@@ -47,6 +53,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add_zenoh_args(parser, mode="router")
     parser.add_argument("--exit-with-parent", action="store_true",
                         help="stop when the process that started this router exits")
+    parser.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                        help="stop when this process's parent is no longer PID (the launcher passes its own: "
+                             "a launcher gone while the router starts is seen too)")
     return parser.parse_args(argv)
 
 
@@ -57,7 +66,7 @@ if __name__ == "__main__":
         opts = zenoh_options(args)
         if opts.mode != "router":
             opts = replace(opts, mode="router")
-        code = main(opts, exit_with_parent=args.exit_with_parent)
+        code = main(opts, exit_with_parent=args.exit_with_parent, parent_pid=args.parent_pid)
     except ValueError as exc:  # options or a Zenoh config that Zenoh refuses
         print(f"router: bad configuration: {exc}", file=sys.stderr)
         code = 2

@@ -301,6 +301,40 @@ def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path):
             proc.wait()
 
 
+def test_launcher_killed_while_its_router_starts_leaves_no_router_behind(tmp_path):
+    """A SIGKILL of the launcher as soon as its router process exists, while the router is still
+    importing: the router used to take its parent after its imports (init by then) and stay up
+    for ever; it is given the launcher's pid and sees it gone."""
+    out = tmp_path / "run"
+    port = free_port()
+    router = f"orchestration.router --listen tcp/127.0.0.1:{port} "
+    proc = subprocess.Popen([sys.executable, "run_cluster.py", "--scenario", "paper-n5", "--T", "100000",
+                             "--out", str(out), "--quiet", "--port", str(port)], cwd=ROOT, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def routers() -> list[str]:
+        return subprocess.run(["pgrep", "-f", router], capture_output=True, text=True).stdout.split()
+
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not routers():
+            time.sleep(0.01)
+        assert routers(), "the launcher started no router"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and (leftover_nodes(str(out)) or routers()):
+            time.sleep(0.2)
+        assert routers() == []
+        assert leftover_nodes(str(out)) == []
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        for pid in routers():  # the old behaviour: do not leave it running
+            os.kill(int(pid), signal.SIGKILL)
+
+
 # --- acceptance: delay and loss -------------------------------------------------------------------
 def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_factory):
     """Realtime, 20 ms +- 5 ms on every link, 5 % loss.

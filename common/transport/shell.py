@@ -134,7 +134,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     vanishing; with ``parent_pid``, also this process's parent no longer being that process).
     The host serves and asks what the node serves and asks (``common.transport.base``);
     ``link_faults`` (a robot): the launcher's link faults are applied to its link emulator."""
-    from common.transport.zenoh_transport import ZenohTransport  # zenoh only in the shells
+    from common.transport.zenoh_transport import Abandoned, ZenohTransport  # zenoh only in the shells
 
     stop = stop or StopFlag()
     keys = Keys(opts.prefix)
@@ -152,7 +152,16 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
 
     # lockstep: the hot subscription through a FIFO channel (polls may return up to 50 ms late,
     # which realtime deadlines cannot afford; see common.transport.zenoh_transport)
-    transport = ZenohTransport(opts, name=name, link=link, channel=scenario.run.mode == "lockstep")
+    def orphaned() -> str | None:  # a launcher gone before this node reached its router: no 90 s wait
+        gone = parent_pid is not None and os.getppid() != parent_pid
+        return f"the process that started it (pid {parent_pid}) is gone" if gone else None
+
+    try:
+        transport = ZenohTransport(opts, name=name, link=link, channel=scenario.run.mode == "lockstep",
+                                   give_up=orphaned)
+    except Abandoned as exc:
+        log.warning("%s: %s; exiting", name, exc)
+        return EXIT_ORPHANED
     try:
         transport.subscribe(keys.shell, lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.all_launchers, on_launcher)

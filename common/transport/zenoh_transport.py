@@ -59,6 +59,7 @@ import queue
 import threading
 import time
 import weakref
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -138,8 +139,14 @@ def batch_sender_threads() -> int:
     return changed
 
 
-def open_session(opts: ZenohOptions) -> zenoh.Session:
-    """Open a session, retrying for ``opts.open_timeout`` seconds while the router is not up yet."""
+class Abandoned(ConnectionError):
+    """:func:`open_session` stopped retrying because its ``give_up`` said why (a node whose
+    launcher is gone does not wait out ``--open-timeout`` for a router that will never come)."""
+
+
+def open_session(opts: ZenohOptions, give_up: Callable[[], str | None] | None = None) -> zenoh.Session:
+    """Open a session, retrying for ``opts.open_timeout`` seconds while the router is not up yet;
+    ``give_up()``, asked before each retry, ends the wait with :class:`Abandoned` when it returns a reason."""
     tune_runtime()
     try:  # a config that cannot be built is wrong input, not a router that is not up yet
         make_config(opts)
@@ -154,6 +161,9 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
             batch_sender_threads()  # its runtimes' threads exist once it is open
             return session
         except zenoh.ZError as exc:
+            why = give_up() if give_up is not None else None
+            if why is not None:
+                raise Abandoned(f"stopped waiting for the router: {why}") from exc
             if time.monotonic() + delay > deadline:
                 raise ConnectionError(
                     f"could not open a zenoh session ({opts.mode}, connect={list(opts.effective_connect())}, "
@@ -208,11 +218,13 @@ class ZenohTransport:
         ``poll`` (see the module docstring).
     log_malformed : malformed messages logged in all before only the counts are kept (and one
         in ``_LOG_EVERY`` per key); the launcher, whose log is the user's terminal, logs fewer.
+    give_up : while the session cannot be opened yet, asked before each retry (:func:`open_session`).
     """
 
     def __init__(self, opts: ZenohOptions | None = None, *, session: zenoh.Session | None = None,
                  own_session: bool = True, name: str = "node", link: Any = None,
-                 validate_keys: bool = True, channel: bool = False, log_malformed: int = _LOG_TOTAL):
+                 validate_keys: bool = True, channel: bool = False, log_malformed: int = _LOG_TOTAL,
+                 give_up: Callable[[], str | None] | None = None):
         self.opts = opts or ZenohOptions()
         self.name = name
         self.link = link
@@ -248,7 +260,7 @@ class ZenohTransport:
         self._wake_by = _NEVER
         self._ticker_at = -_NEVER
         if session is None:
-            self.session = open_session(self.opts)
+            self.session = open_session(self.opts, give_up)
             self._own_session = True
         else:
             self.session = session

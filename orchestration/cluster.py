@@ -167,6 +167,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     preflight.check_cluster_options(scenario, opts)
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
+        preflight.check_router(opts.connect, opts.prefix, opts.zenoh_config, opts.spawn, opts.python)
     preflight.check_out(opts.out)
     opts = absolute_paths(opts)
     schedule = [faultlib.parse(f, scenario.team.n) for f in opts.faults]  # checked by check_cluster_options

@@ -303,6 +303,47 @@ def check_connect(endpoints: Sequence[str], timeout: float = CONNECT_TIMEOUT) ->
         raise UsageError("--connect", f"no router answers at {', '.join(endpoints)} ({why})")
 
 
+#: seconds the probe of a ``--connect`` router has to open its session there (a router answers in
+#: about 50 ms; a service that is no Zenoh router never does)
+PROBE_TIMEOUT = 5.0
+
+
+def check_router(endpoints: Sequence[str], prefix: str, zenoh_config: str | None, spawn: bool, python: str,
+                 timeout: float = PROBE_TIMEOUT) -> None:
+    """UsageError unless a Zenoh session opens at ``endpoints`` and the run's prefix is free
+    there: with the launcher's nodes (``spawn``), no node of any run may be alive under it (two
+    runs on one prefix record each other's messages); with nodes started elsewhere, those are
+    expected, and only another launcher may not be. The look is ``python -m orchestration.probe``,
+    a process of its own: the launcher opens no session before its nodes are started."""
+    from common.wire.keys import Keys
+
+    argv = [python, "-m", "orchestration.probe", "--prefix", prefix, "--open-timeout", f"{timeout:g}"]
+    for e in endpoints:
+        argv += ["--connect", e]
+    if zenoh_config:
+        argv += ["--zenoh-config", str(zenoh_config)]
+    where = ", ".join(endpoints)
+    try:
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout + 30,
+                             cwd=Path(__file__).resolve().parents[1])
+    except subprocess.TimeoutExpired:
+        raise UsageError("--connect", f"no Zenoh session opened at {where} within {timeout:g} s") from None
+    last = (res.stderr.strip().splitlines() or [""])[-1]
+    if res.returncode == 2:
+        raise UsageError("--zenoh-config", last.removeprefix("probe: bad configuration: "))
+    if res.returncode != 0:
+        raise UsageError("--connect", f"{where} accepts connections, but no Zenoh session opened there within "
+                                      f"{timeout:g} s (is it a Zenoh router?): {last}")
+    keys = Keys(prefix)
+    names = [keys.node_of_token(t) for t in json.loads(res.stdout)["tokens"]]
+    busy = names if spawn else [n for n in names if n.startswith("launcher/")]
+    if busy:
+        shown = ", ".join(busy[:4]) + (f" and {len(busy) - 4} more" if len(busy) > 4 else "")
+        raise UsageError("--prefix", f"{prefix!r} is in use at {where}: {shown} "
+                                     f"{'is' if len(busy) == 1 else 'are'} alive there (another run?); two runs on "
+                                     "one prefix would record each other's messages: give this one its own --prefix")
+
+
 # --- everything the launcher is given ---------------------------------------------------------
 def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

@@ -150,7 +150,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
     from orchestration.cluster import ClusterOptions, run_cluster
     from orchestration.rundb import open_existing
-    from orchestration.summary import summarize
+    from orchestration.summary import death_lines, summarize
 
     # out: settled (and made) once the other options are checked, below
     opts = ClusterOptions(out=Path(args.out or "runs"), port=args.port, connect=tuple(args.connect),
@@ -196,6 +196,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
             record["deaths"] = _deaths_of(result.db_path)
             record["ended_early"] = result.ended_early
             record["faults_not_applied"] = result.faults_not_applied
+            record["failures"] = result.failures  # empty when the run went well (result.ok)
             (out / "summary.json").write_text(json.dumps(record, indent=2))
             say(summary.format())
     for rec in result.faults:
@@ -205,7 +206,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         say(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
     for rec in result.faults_not_applied:
         say(f"fault not applied: {rec['fault']} ({rec['why']})")
-    for line in _death_lines(result.db_path):
+    for line in death_lines(_deaths_of(result.db_path)):
         say(line)
     for note in result.notes:
         if not note.startswith(("robot/", "base/", "target/")):  # deaths are listed above
@@ -271,35 +272,6 @@ def _deaths_of(db_path) -> list[dict]:
         return db.deaths()
     finally:
         db.conn.close()
-
-
-def _death_lines(db_path) -> list[str]:
-    """One line per node process that died during the run, and what followed."""
-    rows = _deaths_of(db_path)
-
-    def ms(v):
-        return "-" if v is None else f"{v * 1e3:.0f} ms"
-
-    lines = []
-    for d in rows:
-        how = d["signal"] or (f"exit code {d['exit_code']}" if d["exit_code"] is not None
-                              else "not started by this launcher: exit not known")
-        line = (f"death: {d['node']} (pid {d['pid']}, {how}) after epoch {d['epoch']}, "
-                f"noticed by {d['noticed_by']}: {d['action']}")
-        if d["node"].startswith("robot/"):
-            if d["plan_ver"] is None:
-                line += "; no repair plan seen"
-            else:
-                line += f"; repair plan {d['plan_ver']} after {ms(d['detected_time'])}, " + (
-                    "not held by all" if d["repair_active_time"] is None
-                    else f"held by all after {ms(d['repair_active_time'])}")
-        if d["restarted_pid"] is not None:
-            line += f"; restarted after {d['restart_after_time']:.2f} s as pid {d['restarted_pid']}"
-            if d["node"].startswith("robot/"):
-                line += (f", rejoin plan after {ms(d['rejoin_plan_time'])}, "
-                         f"held by all after {ms(d['rejoin_active_time'])}")
-        lines.append(line)
-    return lines
 
 
 def main(argv: list[str] | None = None) -> int:

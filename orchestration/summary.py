@@ -188,6 +188,60 @@ def plan_effect_delay(db: RunDatabase) -> dict[int, int]:
     return out
 
 
+def death_lines(deaths: list[dict]) -> list[str]:
+    """One line per node process that died during the run (``RunDatabase.deaths``), and what followed."""
+    def ms(v):
+        return "-" if v is None else f"{v * 1e3:.0f} ms"
+
+    lines = []
+    for d in deaths:
+        how = d["signal"] or (f"exit code {d['exit_code']}" if d["exit_code"] is not None
+                              else "not started by this launcher: exit not known")
+        line = (f"death: {d['node']} (pid {d['pid']}, {how}) after epoch {d['epoch']}, "
+                f"noticed by {d['noticed_by']}: {d['action']}")
+        if d["node"].startswith("robot/"):
+            if d["plan_ver"] is None:
+                line += "; no repair plan seen"
+            else:
+                line += f"; repair plan {d['plan_ver']} after {ms(d['detected_time'])}, " + (
+                    "not held by all" if d["repair_active_time"] is None
+                    else f"held by all after {ms(d['repair_active_time'])}")
+        if d["restarted_pid"] is not None:
+            line += f"; restarted after {d['restart_after_time']:.2f} s as pid {d['restarted_pid']}"
+            if d["node"].startswith("robot/"):
+                line += (f", rejoin plan after {ms(d['rejoin_plan_time'])}, "
+                         f"held by all after {ms(d['rejoin_active_time'])}")
+        lines.append(line)
+    return lines
+
+
+def end_lines(db: RunDatabase, epochs: int) -> list[str]:
+    """How a recorded run ended, as the launcher told it (its record in the meta table): the
+    faults not applied, the deaths, then a failure or an early end; a Zenoh run whose launcher left
+    no end record (killed) is said to be incomplete. ``epochs``: those the summary counted."""
+    meta = db.meta()
+    lines = [f"fault not applied: {r.get('fault')} ({r.get('why')})" for r in _json(meta, "faults_not_applied", [])]
+    lines += death_lines(db.deaths())
+    T = _json(meta, "scenario", {}).get("time", {}).get("T")
+    if meta.get("engine") == "zenoh":
+        failures, early = _json(meta, "failures", []), _json(meta, "ended_early", None)
+        if failures:
+            lines.append("run FAILED:\n  " + "\n  ".join(str(f).replace("\n", "\n    ") for f in failures))
+        elif early:
+            lines.append(f"run ended early: {early}")
+    elif meta.get("engine") is None and T is not None and epochs < T:
+        lines.append(f"run incomplete: {epochs} of {T} epochs recorded, and no record of how it ended (its "
+                     "launcher was killed or interrupted, or the run is still going)")
+    return lines
+
+
+def _json(meta: dict, key: str, default):
+    try:
+        return json.loads(meta[key]) if key in meta else default
+    except (TypeError, ValueError):
+        return default
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -208,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"summary: {path}: no tracker estimate recorded, nothing to summarize", file=sys.stderr)
             return 1
         summary = summarize(db)
+        ending = end_lines(db, summary.epochs)
     except (sqlite3.DatabaseError, KeyError, ValueError, TypeError) as exc:
         # not SQLite, no run tables, no scenario in meta, another version's layout
         why = "an empty file" if path.stat().st_size == 0 else str(exc)
@@ -216,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         db.conn.close()
     say(summary.format())  # a reader that has gone (| head) ends the output, not with a traceback
+    for line in ending:
+        say(line)
     return 0
 
 

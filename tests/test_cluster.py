@@ -264,6 +264,12 @@ def test_run_cluster_sigterm_stops_every_child(tmp_path):
         assert proc.returncode == 1, outs  # interrupted: a failed run, but a clean stop
         assert b"interrupted by signal SIGTERM" in outs
         assert leftover_nodes(str(out)) == []
+        # the record says how it ended: summary.json, and the summary command of the past run
+        assert json.loads((out / "summary.json").read_text())["failures"] == ["interrupted by signal SIGTERM"]
+        shown = subprocess.run([sys.executable, "-m", "orchestration.summary", str(out)], cwd=ROOT,
+                               capture_output=True, text=True, timeout=60)
+        assert shown.returncode == 0, shown.stderr
+        assert shown.stdout.rstrip().endswith("run FAILED:\n  interrupted by signal SIGTERM"), shown.stdout
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)

@@ -44,7 +44,7 @@ def _assert_summary_complete(out: Path, mode: str) -> None:
         db.close()
     if mode == "zenoh":
         assert record.pop("deaths") == [] and record.pop("ended_early") is None
-        assert record.pop("faults_not_applied") == []
+        assert record.pop("faults_not_applied") == [] and record.pop("failures") == []
     assert record["epochs"] == 30
     assert json.dumps(record, sort_keys=True) == json.dumps(expected, sort_keys=True)
 
@@ -430,3 +430,8 @@ def test_an_in_memory_run_interrupted_keeps_what_it_recorded_and_says_so_on_one_
     finally:
         db.conn.close()
     assert f"recorded before the stop: {epochs} epochs" in stdout
+    # the summary command of that run says it is incomplete, not a clean 'epochs: N'
+    shown = _run([sys.executable, "-m", "orchestration.summary", str(out)], timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    last = shown.stdout.rstrip().splitlines()[-1]  # the epochs with estimates: the interrupt may fall between
+    assert re.match(r"run incomplete: \d+ of 100000 epochs recorded, and no record of how it ended", last), last

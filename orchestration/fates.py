@@ -14,7 +14,12 @@ realtime run reports comes from what its network delivered, and nothing else.
 
     python -m orchestration.fates RUN.sqlite [--out REPLAY.sqlite]
 
-prints the largest difference between the recorded and the replayed estimates.
+prints the largest difference between the recorded and the replayed estimates (exit code 0). A
+replay runs every robot through every epoch from the prior, so a run that lost or restarted a
+robot (a kill, a death, a restart: its record has a gap, or a rejoin from a teammate's estimate)
+or a lockstep run (no fates) is a run database it cannot reproduce: one line saying why, exit
+code 1 (:class:`NotReplayable`). Bad input, a missing file, one that is not a run database or an
+``--out`` that exists, is one line and exit code 2.
 """
 
 from __future__ import annotations
@@ -39,6 +44,43 @@ from orchestration.rundb import RunDatabase, loads, open_existing, run_database
 from robot_agent.node import RobotNode
 
 
+class NotReplayable(TrackingError):
+    """A run database whose run a replay cannot reproduce (the command line's exit code 1)."""
+
+
+#: the fault actions (``orchestration.faults``; ``died``: a death, ``orchestration.deaths``) after
+#: which a robot's record cannot be replayed: it stopped, or started again from a teammate's estimate
+_LOSSES = {"kill": "killed", "died": "died", "restart": "restarted"}
+
+
+def lost_robots(meta: dict) -> list[str]:
+    """The robots a run lost or restarted, from the faults its launcher recorded (``meta``'s
+    ``faults``): ``robot 2 killed at epoch 20``, ...; none for a run without faults."""
+    try:
+        records = json.loads(meta.get("faults") or "[]")
+    except (TypeError, ValueError):
+        return []
+    return [f"robot {r['robot']} {_LOSSES[r['action']]} at epoch {r.get('epoch')}" for r in records
+            if isinstance(r, dict) and r.get("action") in _LOSSES
+            and isinstance(r.get("robot"), int) and r["robot"] >= 0]
+
+
+def _gaps(missing: dict[int, list[int]], epochs: int) -> str:
+    """``robot 2 has no estimate from epoch 20 on`` (or ``at epochs 20-25``) for each robot of ``missing``."""
+    out = []
+    for i, ks in sorted(missing.items()):
+        first, last = ks[0], ks[-1]
+        if len(ks) == 1:
+            out.append(f"robot {i} has no estimate at epoch {first}")
+        elif len(ks) != last - first + 1:
+            out.append(f"robot {i} has no estimate at {len(ks)} epochs from epoch {first}")
+        elif last == epochs - 1:
+            out.append(f"robot {i} has no estimate from epoch {first} on")
+        else:
+            out.append(f"robot {i} has no estimate at epochs {first}-{last}")
+    return "; ".join(out)
+
+
 @dataclass
 class Record:
     """What a replay needs of a realtime run's database."""
@@ -52,12 +94,18 @@ class Record:
 
 
 def load_record(path: str | Path) -> Record:
-    """The record of the realtime run in ``path``; TrackingError naming what is missing."""
+    """The record of the realtime run in ``path``; :class:`NotReplayable` saying why there is none
+    to replay (a lockstep run, a robot lost or restarted, an epoch incomplete)."""
     db = open_existing(path)
     try:
-        scenario = Scenario.from_dict(json.loads(db.meta()["scenario"]))
+        meta = db.meta()
+        scenario = Scenario.from_dict(json.loads(meta["scenario"]))
         if scenario.run.mode != "realtime" or not db.has_table("fates"):
-            raise TrackingError(f"{path}: not a realtime run's database (no consensus fates to replay)")
+            raise NotReplayable("not a realtime run's database (no consensus fates to replay)")
+        lost = lost_robots(meta)
+        if lost:
+            raise NotReplayable(f"the run lost or restarted a node ({'; '.join(lost)}), which a replay cannot "
+                                "reproduce (it runs every robot through every epoch)")
         n, L = scenario.team.n, scenario.team.L
         truth = {}
         for k, state, px, py, pz in db.conn.execute("SELECT k, state, px, py, pz FROM truth ORDER BY k"):
@@ -72,16 +120,22 @@ def load_record(path: str | Path) -> Record:
         scripts: dict = {i: {} for i in range(n)}
         for k, i, ver in db.conn.execute("SELECT k, robot, plan_ver FROM estimates ORDER BY k, robot"):
             if (k, i) not in rounds:
-                raise TrackingError(f"{path}: robot {i}'s rounds of epoch {k} are not recorded")
+                raise NotReplayable(f"robot {i}'s rounds of epoch {k} are not recorded")
             scripts[i][k] = (ver, rounds[(k, i)], fates.get((k, i), {}))
         epochs = 1 + max((k for k in truth), default=-1)
+        gaps: dict[int, list[int]] = {}  # robot -> the epochs without its estimate
         for k in range(epochs):
-            missing = [i for i in range(n) if k not in scripts[i] or len(meas.get(k, {})) != n]
-            if k not in truth or missing:
-                raise TrackingError(f"{path}: epoch {k} is incomplete (truth, measurements or the estimates of "
-                                    f"robots {missing}): the run cannot be replayed")
+            if k not in truth or len(meas.get(k, {})) != n:
+                raise NotReplayable(f"epoch {k} has no {'truth' if k not in truth else 'measurements'} recorded "
+                                    "(the target was lost there), which a replay cannot reproduce")
+            for i in range(n):
+                if k not in scripts[i]:
+                    gaps.setdefault(i, []).append(k)
+        if gaps:  # a robot frozen, or lost by a launcher that did not record it (--no-spawn)
+            raise NotReplayable(f"{_gaps(gaps, epochs)}: the run lost, froze or restarted it, which a replay "
+                                "cannot reproduce (it runs every robot through every epoch)")
         if any(len(f) != L for per_k in fates.values() for f in per_k.values()):
-            raise TrackingError(f"{path}: fates of another length than L = {L}")
+            raise NotReplayable(f"fates of another length than L = {L}")
         return Record(scenario, epochs, truth, meas, plans, scripts)
     finally:
         db.conn.close()
@@ -158,7 +212,7 @@ def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
     db.set_meta("replay_of", str(path))
     db.commit()
     if recorder.epochs_written != record.epochs:
-        raise TrackingError(f"replay stalled after {recorder.epochs_written} of {record.epochs} epochs")
+        raise NotReplayable(f"replay stalled after {recorder.epochs_written} of {record.epochs} epochs")
     return Replay(record, db, robots, time.perf_counter() - t0)
 
 
@@ -189,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         rep = replay(args.db, args.out)
+    except NotReplayable as exc:  # a run database, of a run a replay cannot reproduce
+        print(f"replay: {args.db}: cannot be replayed: {exc}", file=sys.stderr)
+        return 1
     except (TrackingError, StorageError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
         # not a run database, one without its scenario, a stored scenario that no longer loads, ...
         print(f"replay: {args.db}: {exc}", file=sys.stderr)

@@ -288,6 +288,72 @@ def test_the_replay_command_line_refuses_what_is_not_a_realtime_run_in_one_line(
     assert "--out" in capsys.readouterr().err
 
 
+@pytest.fixture(scope="module")
+def recorded_realtime_run(tmp_path_factory):
+    """A realtime run's database (simulated clock, 20 epochs of 5 robots) that replays exactly."""
+    path = tmp_path_factory.mktemp("rt") / "run.sqlite"
+    sim = Sim(realtime(n=5, T=20), db_path=path, delay=0.02, jitter=0.005, seed=3)
+    sim.run()
+    sim.db.close()
+    return path
+
+
+def _as_a_cluster_records_it(src, dst, robot=2, first=10, last=None, action=None):
+    """A copy of ``src`` whose robot has no record from epoch ``first`` to ``last`` (None: the end),
+    as a cluster records a robot it lost (a kill, a death) or restarted, and with ``action`` the
+    launcher's record of that fault in ``meta`` (``orchestration.faults.FaultRecord``)."""
+    import json
+    import shutil
+
+    shutil.copy(src, dst)
+    conn = sqlite3.connect(dst)
+    last = 10 ** 9 if last is None else last
+    for table in ("estimates", "rounds", "fates"):
+        who = "receiver" if table == "fates" else "robot"
+        conn.execute(f"DELETE FROM {table} WHERE {who} = ? AND k BETWEEN ? AND ?", (robot, first, last))
+    if action:
+        record = {"fault": f"at={first} {action} robot {robot}", "action": action, "robot": robot, "t": 1.0,
+                  "epoch": first, "detected_s": 0.02, "plan_ver": 1, "plan_s": 0.02, "active_s": 0.2,
+                  "activate_at": first + 2, "result": {}}
+        conn.execute("INSERT OR REPLACE INTO meta VALUES ('faults', ?)", (json.dumps([record]),))
+    conn.commit()
+    conn.close()
+    return dst
+
+
+@pytest.mark.parametrize("action, last, words", [
+    ("kill", None, "the run lost or restarted a node (robot 2 killed at epoch 10)"),
+    ("died", None, "the run lost or restarted a node (robot 2 died at epoch 10)"),
+    ("restart", 14, "the run lost or restarted a node (robot 2 restarted at epoch 10)"),
+    (None, None, "robot 2 has no estimate from epoch 10 on: the run lost, froze or restarted it"),
+    (None, 14, "robot 2 has no estimate at epochs 10-14: the run lost, froze or restarted it"),
+])
+def test_a_run_that_lost_or_restarted_a_robot_cannot_be_replayed_and_says_why_once(
+        recorded_realtime_run, tmp_path, capsys, action, last, words):
+    """The replay runs every robot through every epoch: a run that lost or restarted one is a run
+    database it cannot reproduce, not bad input: exit code 1, one line naming the path once and
+    the robot, the epoch and what happened (it said "epoch 10 is incomplete", the path twice, code 2)."""
+    assert fates.main([str(recorded_realtime_run)]) == 0  # the record itself replays
+    capsys.readouterr()
+    path = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "lost.sqlite", last=last, action=action)
+    assert fates.main([str(path)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"replay: {path}: cannot be replayed: ") and err.count(str(path)) == 1, err
+    assert words in err and "which a replay cannot reproduce" in err, err
+    with pytest.raises(fates.NotReplayable, match="robot 2"):
+        replay(path)
+
+
+def test_a_lockstep_run_database_is_not_bad_input_to_the_replay_command_line(tmp_path, capsys):
+    """A run database, of a run without fates: the replay cannot do it (exit code 1), as the module says."""
+    run_in_memory(config.load("paper-n5", {"time": {"T": 5}}), db_path=tmp_path / "run.sqlite").db.close()
+    assert fates.main([str(tmp_path)]) == 1  # the run folder, or its run.sqlite
+    err = capsys.readouterr().err
+    assert err == f"replay: {tmp_path / 'run.sqlite'}: cannot be replayed: not a realtime run's database " \
+                  "(no consensus fates to replay)\n"
+
+
 def test_the_nodes_say_when_they_must_be_woken_so_a_realtime_shell_need_not_poll_every_2_ms():
     """NodeHost.wake_in: a robot in its rounds wakes for the round's deadline (the slot end), one
     between epochs only on a message (at most the cap); the realtime target for its next epoch."""

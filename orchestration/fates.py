@@ -24,7 +24,6 @@ code 1 (:class:`NotReplayable`). Bad input, a missing file, one that is not a ru
 
 from __future__ import annotations
 
-import argparse
 import json
 import sqlite3
 import sys
@@ -37,6 +36,7 @@ import numpy as np
 from common.errors import ConfigError, StorageError, TrackingError
 from common.scenario.config import Scenario
 from common.transport.base import InMemoryBus, NodeHost, Outgoing
+from common.transport.cli import OneLineParser
 from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Measurement, Plan, Truth
 from orchestration.recorder import RecorderNode
@@ -230,7 +230,8 @@ def largest_difference(recorded: RunDatabase, replayed: RunDatabase) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="Replay a realtime run in memory from its consensus fates.")
+    ap = OneLineParser(prog="python -m orchestration.fates",
+                       description="Replay a realtime run in memory from its consensus fates.")
     ap.add_argument("db", type=Path, help="the realtime run's run.sqlite, or its run folder")
     ap.add_argument("--out", default=":memory:", help="the replay's run database, a new file (default: in memory)")
     args = ap.parse_args(argv)

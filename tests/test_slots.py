@@ -354,6 +354,18 @@ def test_a_lockstep_run_database_is_not_bad_input_to_the_replay_command_line(tmp
                   "(no consensus fates to replay)\n"
 
 
+def test_the_replay_command_line_names_itself_as_it_is_run(capsys):
+    with pytest.raises(SystemExit) as exc:
+        fates.main(["--help"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.startswith("usage: python -m orchestration.fates ")
+    with pytest.raises(SystemExit) as exc:
+        fates.main([])  # no database: one line naming the command, exit code 2
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("python -m orchestration.fates: error: ") and err.count("\n") == 1, err
+
+
 def test_the_nodes_say_when_they_must_be_woken_so_a_realtime_shell_need_not_poll_every_2_ms():
     """NodeHost.wake_in: a robot in its rounds wakes for the round's deadline (the slot end), one
     between epochs only on a message (at most the cap); the realtime target for its next epoch."""

@@ -73,6 +73,7 @@ def files(tmp_path_factory) -> dict:
     (d / "has-logs" / "logs").mkdir(parents=True)
     (d / "has-logs" / "logs" / "base_0.log").write_text("a line of an earlier run\n")
     (d / "zenoh.json5").write_text("{mode: 'client'}")
+    (d / "events.toml").write_text("[deterioration]\nevents = [[10, 2]]\n")  # without mode = "list"
     good = config.load("paper-n5", {"time": {"T": 5}})
     (d / "good.json").write_text(json.dumps(good.to_dict()))
     return {"dir": d, "out": str(d / "out")}
@@ -93,6 +94,13 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "scenario-json with --scenario": (["--scenario-json", str(d / "good.json"), "--scenario", "paper", *out],
                                           "--scenario"),
         "faults-file missing": (["--faults-file", str(d / "nope.txt"), *out], "--faults-file"),
+        # a scenario value another field's value leaves unread: refused, not silently ignored
+        "events without mode list": (["--scenario", str(d / "events.toml"), *out],
+                                     'deterioration.events: only read with deterioration.mode = "list" '
+                                     '(mode is "random")'),
+        "ge-p without gilbert_elliott": (["--ge-p", "0.1", *out], "link.ge_p: only read with link.loss_model"),
+        "ge-r without gilbert_elliott, in memory": (["--in-memory", "--ge-r", "0.2", *out], "link.ge_r"),
+        "distance-scale without a distance model": (["--distance-scale", "2", *out], "link.distance_scale"),
         "out is a file": (["--out", str(d / "a-file")], "--out"),
         "out below a file": (["--out", str(d / "a-file" / "run")], "--out"),
         "out unwritable": (["--out", "/proc/no-such-folder/run"], "--out"),

@@ -98,3 +98,73 @@ def test_every_strategy_the_scenario_accepts_is_one_the_base_station_makes_and_t
         assert config.load("paper-n5", {"reconfig": {"strategy": name}}).reconfig.strategy == name
     with pytest.raises(ConfigError, match="reconfig.strategy"):
         config.load("paper-n5", {"reconfig": {"strategy": "best"}})
+
+
+# --- a field read only under another field's value: refused when set without it ---------------------
+@pytest.mark.parametrize("overrides, field, why", [
+    ({"deterioration": {"events": [[10, 2]]}}, "deterioration.events",
+     'only read with deterioration.mode = "list" (mode is "random")'),
+    ({"deterioration": {"mode": "none", "events": [[10, 2]]}}, "deterioration.events", '(mode is "none")'),
+    ({"team": {"measurement_scale": "capped"}}, "team.measurement_scale",
+     'only read with team.fusion = "hybrid" (fusion is "paper")'),
+    ({"team": {"fusion": "authors", "measurement_scale": "capped"}}, "team.measurement_scale", '(fusion is "authors")'),
+    ({"link": {"ge_p": 0.1}}, "link.ge_p",
+     'only read with link.loss_model = "gilbert_elliott" (loss_model is "bernoulli")'),
+    ({"link": {"ge_r": 0.2}}, "link.ge_r", "only read with link.loss_model"),
+    ({"link": {"loss": 0.1, "ge_loss_good": 0.1}}, "link.ge_loss_good", "only read with link.loss_model"),
+    ({"link": {"ge_loss_bad": 0.5}}, "link.ge_loss_bad", "only read with link.loss_model"),
+    ({"link": {"distance_scale": 2.0}}, "link.distance_scale",
+     'only read with link.distance_model = "smooth" (distance_model is "none")'),
+])
+def test_a_value_that_another_field_leaves_unread_is_refused_not_ignored(overrides, field, why, tmp_path):
+    """Each of these was accepted and changed nothing (``events`` without mode "list": "deterioration
+    events handled: 0"); as team.authors_self_loop without the authors rule, it is refused, naming it."""
+    with pytest.raises(ConfigError) as exc:
+        config.load("paper-n5", overrides)
+    assert exc.value.field == field and why in exc.value.reason, str(exc.value)
+    section, fields = next(iter(overrides.items()))  # the same from a scenario file
+    f = tmp_path / "s.toml"
+    f.write_text(f"[{section}]\n" + "".join(f"{k} = {_toml(v)}\n" for k, v in fields.items()))
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        config.load(f)
+
+
+def _toml(v) -> str:
+    import json
+
+    return json.dumps(v)  # numbers, strings and arrays of numbers are written alike in TOML
+
+
+def test_those_fields_are_accepted_at_their_defaults_and_with_the_field_that_reads_them():
+    """A default is never refused, given or not (a resolved scenario.json writes every field), and
+    each field loads with the value that reads it; the presets and their stored form load again."""
+    at_defaults = {"deterioration": {"events": []}, "team": {"measurement_scale": "n"},
+                   "link": {"ge_p": 0.05, "ge_r": 0.5, "ge_loss_good": 0.0, "ge_loss_bad": 1.0, "distance_scale": 5.0}}
+    s = config.load("paper-n5", at_defaults)
+    assert config.Scenario.from_dict(s.to_dict(), name=s.name) == s
+    read = config.load("paper-n5", {"deterioration": {"mode": "list", "events": [[10, 2]]},
+                                    "team": {"fusion": "hybrid", "measurement_scale": "capped"},
+                                    "link": {"loss_model": "gilbert_elliott", "ge_p": 0.1, "ge_r": 0.2,
+                                             "ge_loss_good": 0.01, "ge_loss_bad": 0.9,
+                                             "distance_model": "smooth", "distance_scale": 2.0}})
+    assert config.Scenario.from_dict(read.to_dict(), name=read.name) == read
+    assert (read.deterioration.events, read.team.measurement_scale, read.link.ge_p, read.link.distance_scale) == (
+        ((10, 2),), "capped", 0.1, 2.0)
+    for name in config.PRESETS:
+        p = config.load(name)
+        assert config.Scenario.from_dict(p.to_dict(), name=p.name) == p
+    # kept on purpose: values a scenario holds for another run (README, "Scenarios")
+    kept = config.load("journal-n5", {"deterioration": {"mode": "list", "events": [[3, 1]]},  # its every, first
+                                      "reconfig": {"strategy": "none", "n_e": 2},  # a baseline keeps its n_e
+                                      "run": {"consensus_budget": 0.5, "first_slot": 0.3, "rate_hz": 5.0}})
+    assert kept.run.mode == "lockstep" and kept.deterioration.every == 9
+
+
+def test_flags_that_set_such_a_field_are_refused_without_the_one_that_reads_it(capsys, tmp_path):
+    import run_cluster
+
+    for argv, field in ((["--ge-p", "0.1"], "link.ge_p"), (["--ge-r", "0.2"], "link.ge_r"),
+                        (["--distance-scale", "2"], "link.distance_scale")):
+        assert run_cluster.main(["--in-memory", "--quiet", "--T", "5", "--out", str(tmp_path / "run"), *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"bad configuration: {field}: only read with") and err.count("\n") == 1, err

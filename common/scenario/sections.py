@@ -87,6 +87,9 @@ class Team:
         _require("team.L", not (self.fusion == "hybrid" and self.measurement_scale == "n" and self.L < 1),
                  "the hybrid rule with measurement_scale 'n' needs L >= 1 (with no consensus round it would "
                  "count the robot's own measurement n times); use measurement_scale 'capped'")
+        _require("team.measurement_scale", self.fusion == "hybrid" or self.measurement_scale == "n",
+                 f"only read with team.fusion = \"hybrid\" (fusion is \"{self.fusion}\"): the {self.fusion} rule "
+                 f"has no measurement scale; leave it at \"n\"")
         _require("team.authors_self_loop", self.authors_self_loop in SELF_LOOPS,
                  f"must be one of {', '.join(SELF_LOOPS)}; got {self.authors_self_loop!r}")
         _require("team.authors_self_loop", self.fusion == "authors" or self.authors_self_loop == SELF_LOOPS[0],
@@ -239,6 +242,10 @@ class Deterioration:
             _require(name, 0 <= ev[1] < n, f"robot must be in [0, {n - 1}], got {ev[1]}")
         if self.mode == "list":
             _require("deterioration.events", len(self.events) > 0, "mode 'list' needs at least one event")
+        else:
+            _require("deterioration.events", not len(self.events),
+                     f"only read with deterioration.mode = \"list\" (mode is \"{self.mode}\"); set mode = \"list\" "
+                     f"or leave events out")
 
 
 #: every reconfiguration strategy (base_station.strategies makes them; ``keep``, an ablation of
@@ -418,10 +425,20 @@ class Link:
         if self.loss_model == "gilbert_elliott":
             _require("link.loss", self.loss == 0,
                      f"must be 0 with loss_model = gilbert_elliott (the ge_* fields set the loss), got {self.loss!r}")
+        else:  # the chain's fields are read only by the chain: one set without it is a mistake
+            for name in ("ge_p", "ge_r", "ge_loss_good", "ge_loss_bad"):
+                _require(f"link.{name}", getattr(self, name) == getattr(Link, name),
+                         f"only read with link.loss_model = \"gilbert_elliott\" (loss_model is "
+                         f"\"{self.loss_model}\"); set loss_model = \"gilbert_elliott\" (--loss-model) or leave "
+                         f"{name} at its default {getattr(Link, name)!r}")
         _require("link.distance_model", self.distance_model in ("none", "smooth"),
                  f"must be none or smooth; got {self.distance_model!r}")
         _require("link.distance_scale", _pos(self.distance_scale),
                  f"must be a positive number (metres), got {self.distance_scale!r}")
+        _require("link.distance_scale", self.distance_model == "smooth" or self.distance_scale == Link.distance_scale,
+                 f"only read with link.distance_model = \"smooth\" (distance_model is \"{self.distance_model}\"); "
+                 f"set distance_model = \"smooth\" (--distance-model) or leave distance_scale at its default "
+                 f"{Link.distance_scale!r}")
 
     @property
     def bursty(self) -> bool:

@@ -34,7 +34,7 @@ from pathlib import Path
 
 from common.errors import ConfigError, StorageError, TrackingError, UsageError
 from common.scenario import config
-from common.scenario.flags import add_scenario_args, scenario_from_args, scenario_overrides
+from common.scenario.flags import add_scenario_args, check_exact, scenario_from_args
 from common.transport import wakeup
 from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg, say
 from orchestration import preflight
@@ -367,11 +367,10 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         if getattr(args, "scenario_json", None):
-            given = [f"--{key.replace('_', '-')}" for section in scenario_overrides(args).values() for key in section]
-            if args.scenario or given:
-                # the file is the exact scenario: a flag beside it would be silently ignored
-                say(f"bad option: --scenario-json is the exact scenario; {', '.join(given or ['--scenario'])} "
-                    "cannot be combined with it (put the values in the file)", file=sys.stderr)
+            try:  # the file is the exact scenario: a flag beside it would be silently ignored
+                check_exact(args)
+            except UsageError as exc:
+                say(f"bad option: {exc}", file=sys.stderr)
                 return EXIT_USAGE
             scenario = config.load_json(args.scenario_json, "--scenario-json")
         else:

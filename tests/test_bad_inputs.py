@@ -159,6 +159,14 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "robot self-link": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-0=3,1"], "joins two robots"),
         "robot open timeout": (["-m", "robot_agent", *sj, "--id", "0", "--open-timeout", "-1"], "--open-timeout"),
         "robot usage": (["-m", "robot_agent", *sj, "--id", "x"], "python -m robot_agent"),
+        # the exact scenario and a flag that would be silently ignored beside it, as the launcher refuses them
+        # (a router nobody runs, so a node that starts exits at once: code 1)
+        "robot scenario-json with a scenario flag": (["-m", "robot_agent", *sj, "--id", "0", "--n", "9",
+                                                      "--connect", "tcp/127.0.0.1:1", "--open-timeout", "1"],
+                                                     "--n: cannot be combined with --scenario-json"),
+        "base scenario-json with --scenario": (["-m", "base_station", *sj, "--scenario", "paper-n7", "--T", "9",
+                                                "--connect", "tcp/127.0.0.1:1", "--open-timeout", "1"],
+                                               "--scenario, --T: cannot be combined with --scenario-json"),
         "base scenario-json broken": (["-m", "base_station", "--scenario-json", str(d / "broken.json")],
                                       "--scenario-json"),
         "base log level": (["-m", "base_station", *sj, "--log-level", "LOUD"], "--log-level"),

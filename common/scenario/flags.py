@@ -5,12 +5,25 @@ from __future__ import annotations
 
 import argparse
 
+from common.errors import UsageError
 from common.scenario import config
 from common.scenario.sections import STRATEGIES
 
 
 def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
     return config.load(args.scenario, scenario_overrides(args))
+
+
+def check_exact(args: argparse.Namespace) -> None:
+    """With ``--scenario-json`` (the exact scenario), :class:`~common.errors.UsageError` naming
+    ``--scenario`` and every scenario flag given beside it: the file would silently win over them."""
+    if not getattr(args, "scenario_json", None):
+        return
+    given = (["--scenario"] if args.scenario else []) + [
+        f"--{key.replace('_', '-')}" for section in scenario_overrides(args).values() for key in section]
+    if given:
+        raise UsageError(", ".join(given), "cannot be combined with --scenario-json, the exact scenario "
+                                           "(put the values in the file)")
 
 
 def scenario_overrides(args: argparse.Namespace) -> dict:

@@ -102,14 +102,18 @@ def add_scenario_source_args(p: argparse.ArgumentParser) -> None:
 
     add_scenario_args(p)
     p.add_argument("--scenario-json", default=None, metavar="FILE",
-                   help="the exact scenario (as written by run_cluster); overrides the flags above")
+                   help="the exact scenario (as written by run_cluster); not with --scenario or a scenario "
+                        "flag above (put the values in the file)")
 
 
 def scenario_from_shell_args(args: argparse.Namespace) -> config.Scenario:
+    """The scenario of ``--scenario-json``, or of the scenario flags: a flag beside the file is
+    refused (:func:`common.scenario.flags.check_exact`), as the launcher refuses it."""
+    from common.scenario.flags import check_exact, scenario_from_args
+
+    check_exact(args)
     if args.scenario_json:
         return config.load_json(args.scenario_json, "--scenario-json")
-    from common.scenario.flags import scenario_from_args
-
     return scenario_from_args(args)
 
 

@@ -73,6 +73,7 @@ def files(tmp_path_factory) -> dict:
     (d / "has-logs" / "logs").mkdir(parents=True)
     (d / "has-logs" / "logs" / "base_0.log").write_text("a line of an earlier run\n")
     (d / "zenoh.json5").write_text("{mode: 'client'}")
+    (d / "events.toml").write_text("[deterioration]\nevents = [[10, 2]]\n")  # without mode = "list"
     good = config.load("paper-n5", {"time": {"T": 5}})
     (d / "good.json").write_text(json.dumps(good.to_dict()))
     return {"dir": d, "out": str(d / "out")}
@@ -93,6 +94,13 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "scenario-json with --scenario": (["--scenario-json", str(d / "good.json"), "--scenario", "paper", *out],
                                           "--scenario"),
         "faults-file missing": (["--faults-file", str(d / "nope.txt"), *out], "--faults-file"),
+        # a scenario value another field's value leaves unread: refused, not silently ignored
+        "events without mode list": (["--scenario", str(d / "events.toml"), *out],
+                                     'deterioration.events: only read with deterioration.mode = "list" '
+                                     '(mode is "random")'),
+        "ge-p without gilbert_elliott": (["--ge-p", "0.1", *out], "link.ge_p: only read with link.loss_model"),
+        "ge-r without gilbert_elliott, in memory": (["--in-memory", "--ge-r", "0.2", *out], "link.ge_r"),
+        "distance-scale without a distance model": (["--distance-scale", "2", *out], "link.distance_scale"),
         "out is a file": (["--out", str(d / "a-file")], "--out"),
         "out below a file": (["--out", str(d / "a-file" / "run")], "--out"),
         "out unwritable": (["--out", "/proc/no-such-folder/run"], "--out"),
@@ -151,6 +159,14 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "robot self-link": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-0=3,1"], "joins two robots"),
         "robot open timeout": (["-m", "robot_agent", *sj, "--id", "0", "--open-timeout", "-1"], "--open-timeout"),
         "robot usage": (["-m", "robot_agent", *sj, "--id", "x"], "python -m robot_agent"),
+        # the exact scenario and a flag that would be silently ignored beside it, as the launcher refuses them
+        # (a router nobody runs, so a node that starts exits at once: code 1)
+        "robot scenario-json with a scenario flag": (["-m", "robot_agent", *sj, "--id", "0", "--n", "9",
+                                                      "--connect", "tcp/127.0.0.1:1", "--open-timeout", "1"],
+                                                     "--n: cannot be combined with --scenario-json"),
+        "base scenario-json with --scenario": (["-m", "base_station", *sj, "--scenario", "paper-n7", "--T", "9",
+                                                "--connect", "tcp/127.0.0.1:1", "--open-timeout", "1"],
+                                               "--scenario, --T: cannot be combined with --scenario-json"),
         "base scenario-json broken": (["-m", "base_station", "--scenario-json", str(d / "broken.json")],
                                       "--scenario-json"),
         "base log level": (["-m", "base_station", *sj, "--log-level", "LOUD"], "--log-level"),

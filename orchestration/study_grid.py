@@ -37,7 +37,7 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.transport.cli import OneLineParser
-from orchestration.study_runs import Job, StudyConfig, check_study, event_epochs, run_from_cli
+from orchestration.study_runs import Job, StudyConfig, check_distinct, check_study, event_epochs, run_from_cli
 from orchestration.study_tables import log_improvement, mean_ci_text, ratio_improvement
 
 #: the heat maps' panels: (strategy, formation synthesis); "complete" is strategy none on the
@@ -214,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = GridConfig(**{**asdict(cfg), **changes})
     try:
         check_study(cfg, args.workers)
+        check_distinct("--L", cfg.Ls)
     except ConfigError as exc:
         p.error(str(exc))
     if any(L < 1 for L in cfg.Ls):

@@ -133,7 +133,8 @@ def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
     """:class:`~common.errors.UsageError` naming the option of a study that cannot run, or whose
     report would be empty, before any job starts (a worker's error would come only after the
     pool started): counts below 1, strategies without ``none`` (the baseline of every improvement),
-    team sizes without a preset (:func:`supported_sizes`), and a
+    a value given twice in a list option (:func:`check_distinct`), team sizes without a preset
+    (:func:`supported_sizes`), and a
     T that ends before the first deterioration event (no event window: every improvement in the
     log unit would be nan)."""
     from common.errors import UsageError
@@ -141,6 +142,8 @@ def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
     for flag, v in (("--sequences", cfg.sequences), ("--T", cfg.T), ("--every", cfg.every), ("--workers", workers)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise UsageError(flag, f"must be an integer >= 1, got {v!r}")
+    check_distinct("--sizes", cfg.sizes)
+    check_distinct("--strategies", cfg.strategies)
     if "none" not in cfg.strategies:
         raise UsageError("--strategies", "every improvement is measured against none (no reconfiguration), "
                                          f"which {' '.join(cfg.strategies)} leaves out: add none")
@@ -158,6 +161,18 @@ def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
                 raise UsageError("--T", f"{cfg.T} ends before the first deterioration event (epoch {first}, "
                                         f"{how}): no event to measure; give --T > {first}"
                                         + (" or a smaller --every" if cfg.preset == "paper" else ""))
+
+
+def check_distinct(flag: str, values) -> None:
+    """:class:`~common.errors.UsageError` naming ``flag`` when one of its ``values`` is given more
+    than once: two jobs of the same name would write the same cache file at the same time."""
+    from collections import Counter
+
+    from common.errors import UsageError
+
+    for value, count in Counter(values).items():
+        if count > 1:
+            raise UsageError(flag, f"{value} given {'twice' if count == 2 else f'{count} times'}: give each value once")
 
 
 def check_cache(cfg: StudyConfig, todo: list[Job], out: Path) -> None:

@@ -1,12 +1,25 @@
 """The study's smoke version: every artefact is produced and the table agrees with the runs."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from orchestration import study, study_runs
 from orchestration.rundb import open_existing
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """The study's command line as a user runs it (short runs, two workers)."""
+    return subprocess.run([sys.executable, "-m", "orchestration.study", *args], cwd=ROOT, env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -80,3 +93,18 @@ def test_a_cache_of_another_study_is_refused_not_reused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--out" in err and "time.T = 20 there, 25 here" in err
     assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")} == before
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--sizes", "5", "5"], "--sizes: 5 given twice"),
+    (["--strategies", "none", "greedy", "greedy"], "--strategies: greedy given twice")])
+def test_a_value_given_twice_is_refused_before_anything_runs(tmp_path, args, said):
+    """Two jobs of one name would write the same cache file at once (it ended in "attempt to write
+    a readonly database" tracebacks and no report): refused on one line naming the flag."""
+    out = tmp_path / "s"
+    proc = _cli("--smoke", "--T", "24", "--every", "8", "--sequences", "1", "--workers", "2", "--quiet",
+                "--out", str(out), *args)
+    assert proc.returncode == 2, proc.stderr
+    assert said in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()  # nothing ran

@@ -3,6 +3,10 @@ same sequences; its heat-map numbers are the study's two metrics; a tiny grid ru
 
 import itertools
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,3 +128,17 @@ def test_a_bad_grid_option_is_refused_naming_it(tmp_path, capsys, args, field):
         study_grid.main(["--out", str(tmp_path / "g"), "--quiet"] + args)
     assert exc.value.code == 2 and field in capsys.readouterr().err
     assert not (tmp_path / "g").exists()  # nothing ran
+
+
+@pytest.mark.parametrize("args, said", [(["--L", "1", "1"], "--L: 1 given twice"),
+                                        (["--sizes", "5", "5"], "--sizes: 5 given twice")])
+def test_a_grid_value_given_twice_is_refused_before_anything_runs(tmp_path, args, said):
+    """The grid's list options: a value twice made two workers write one cache file at once."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "g"
+    proc = subprocess.run([sys.executable, "-m", "orchestration.study_grid", "--smoke", "--T", "24", "--every", "8",
+                           "--workers", "2", "--quiet", "--out", str(out), *args], cwd=root,
+                          env=dict(os.environ, PYTHONPATH=str(root)), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert said in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not out.exists()  # nothing ran

@@ -222,12 +222,8 @@ def main(argv: list[str] | None = None) -> int:
         from orchestration.study_ablation import ablation_jobs
 
         todo = list({j.name: j for j in jobs(cfg) + ablation_jobs(cfg)}.values())
-    ran = run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, todo)
-    if ran is None:
-        return 2
-    report = write_report(ran[0], cfg, out, ran[1], args.ablations)
-    print(f"report: {report}")
-    return 0
+    return run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, todo,
+                        lambda results, wall_time: write_report(results, cfg, out, wall_time, args.ablations))
 
 
 if __name__ == "__main__":

@@ -220,12 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     if any(L < 1 for L in cfg.Ls):
         p.error("--L: the grid's consensus rounds must be >= 1 (the hybrid rule needs a round)")
     out = Path(args.out)
-    ran = run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, grid_jobs(cfg))
-    if ran is None:
-        return 2
-    report = write_report(ran[0], cfg, out, ran[1])
-    print(f"report: {report}")
-    return 0
+    return run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, grid_jobs(cfg),
+                        lambda results, wall_time: write_report(results, cfg, out, wall_time))
 
 
 if __name__ == "__main__":

@@ -5,9 +5,12 @@ is not run again)."""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import multiprocessing
 import os
+import signal
 import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -229,6 +232,10 @@ def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
     run.db.set_meta("job", job.meta())
     metrics = job_metrics(run.db)
     run.db.close()
+    if run.db.failure is not None:  # "complete" not written: never cached as complete
+        from common.errors import StorageError
+
+        raise StorageError(f"the run database could not be written at the end of the run: {run.db.failure}")
     os.replace(tmp, path)
     return metrics
 
@@ -298,21 +305,41 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                 # spawn, not fork: a parent that has a Zenoh session open must never fork
                 pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
                 try:
-                    futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
+                    with _workers_ignore_sigint():  # the workers are started by the first submits
+                        futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
                     for fut in as_completed(futures):
                         results[futures[fut].name] = fut.result()
                         bar.update(1)
                 except BaseException:
                     # interrupted or a run failed: stop the workers now, keep what is cached
                     pool.shutdown(wait=False, cancel_futures=True)
-                    for child in multiprocessing.active_children():
+                    children = multiprocessing.active_children()
+                    for child in children:
                         child.terminate()
+                    for child in children:  # gone before the caller says so: no orphan left running
+                        child.join(10)
                     raise
                 pool.shutdown()
     finally:
         if client is not None:
             client.close()
     return results
+
+
+@contextlib.contextmanager
+def _workers_ignore_sigint():
+    """SIGINT ignored while the pool's workers are started, so that they inherit it ignored: a
+    Ctrl-C reaches the terminal's whole process group, and the parent alone ends the study (it
+    stops the workers), without a KeyboardInterrupt traceback of each worker. Only on the main
+    thread (the only one that may set a handler); the parent's handler is back at the end."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 #: seconds a Dask scheduler has to answer (Dask's own default is 30)
@@ -387,23 +414,52 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+#: errno of an OSError that means the disk cannot take the study's files (full, quota, read-only, too big)
+STORAGE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG)
+
+
+def cached(todo: list[Job], out: Path) -> int:
+    """How many of ``todo`` have their complete database in ``out`` (a run's file gets its name
+    only once complete: :func:`run_job`)."""
+    return sum((out / "runs" / f"{job.name}.sqlite").exists() for job in todo)
+
+
 def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, scheduler: str | None,
-                 todo: list[Job] | None = None) -> tuple[dict, float] | None:
-    """What the study command lines (orchestration.study, orchestration.study_grid) share: SIGTERM
-    stops the runs as Ctrl-C does (complete databases stay, a rerun resumes), :func:`run_all`, and
-    its wall time. None after printing a usage error (an --out that is a file, a cache of another
-    study, a scheduler nobody answers at) or a job's scenario error, on one line."""
-    import signal
+                 todo: list[Job] | None, report) -> int:
+    """What the study command lines (orchestration.study, orchestration.study_grid) share:
+    :func:`run_all`, then ``report(results, wall_time)`` (it writes the report and returns its
+    path, printed); the exit code. Every way it can end short is one line on stderr: a usage
+    error (an --out that is a file, a cache of another study, a scheduler nobody answers at) or
+    a job's scenario error, exit 2; Ctrl-C or SIGTERM, exit 1, and a disk that cannot take the
+    runs or the report (full, read-only), exit 3: the workers stopped, the complete runs kept
+    (a rerun resumes from them) and counted."""
     import sys
     import time
 
-    from common.errors import ConfigError
+    from common.errors import ConfigError, StorageError
 
-    signal.signal(signal.SIGTERM, _interrupt)
+    todo = jobs(cfg) if todo is None else todo
+    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     t0 = time.perf_counter()
     try:
         results = run_all(cfg, out, workers, progress=not quiet, scheduler=scheduler, todo=todo)
+        path = report(results, time.perf_counter() - t0)
     except ConfigError as exc:  # UsageError among them
         print(f"error: {exc}", file=sys.stderr)
-        return None
-    return results, time.perf_counter() - t0
+        return 2
+    except KeyboardInterrupt:
+        print(f"study interrupted: {cached(todo, out)} of {len(todo)} runs cached in {out}; "
+              "run the same command again to resume", file=sys.stderr)
+        return 1
+    except (StorageError, OSError) as exc:
+        if isinstance(exc, OSError) and exc.errno not in STORAGE_ERRNOS:
+            raise
+        reason = (str(exc) if isinstance(exc, StorageError)
+                  else f"{exc.strerror} ({exc.filename})" if exc.filename else f"{exc.strerror} (writing in {out})")
+        print(f"study stopped: {reason}; {cached(todo, out)} of {len(todo)} runs cached in {out}", file=sys.stderr)
+        return 3
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    print(f"report: {path}")
+    return 0

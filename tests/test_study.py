@@ -2,8 +2,11 @@
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -108,3 +111,92 @@ def test_a_value_given_twice_is_refused_before_anything_runs(tmp_path, args, sai
     assert said in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists()  # nothing ran
+
+
+def _complete_runs(out: Path) -> list[Path]:
+    """The cached runs in ``out``, each checked complete (a complete database is all a rerun reuses)."""
+    paths = sorted((out / "runs").glob("*.sqlite"))
+    for path in paths:
+        db = open_existing(path)
+        try:
+            assert db.meta().get("complete") == "1", path
+        finally:
+            db.conn.close()
+    return paths
+
+
+def _running_in_group(pgid: int) -> list[str]:
+    """Processes of the process group still running (zombies left to an init that does not reap are not)."""
+    ps = subprocess.run(["ps", "-g", str(pgid), "-o", "stat=,pid=,args="], capture_output=True, text=True).stdout
+    return [line for line in ps.splitlines() if line.strip() and not line.strip().startswith("Z")]
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("sig, command", [
+    ("SIGINT", ["orchestration.study", "--smoke", "--sequences", "6", "--sizes", "5", "6"]),  # 96 runs
+    ("SIGTERM", ["orchestration.study", "--smoke", "--sequences", "6", "--sizes", "5", "6"]),
+    ("SIGINT", ["orchestration.study_grid", "--smoke", "--sequences", "4"])])  # 96 runs as well
+def test_an_interrupted_study_says_what_it_kept_on_one_line_and_stops_its_workers(tmp_path, sig, command):
+    """Ctrl-C (SIGINT to the terminal's whole process group: the study and its pool's workers) or a
+    SIGTERM to the study: one line saying how many runs are cached and how to resume, exit 1, no
+    worker left running, the cached runs complete. It was a KeyboardInterrupt traceback, exit 130;
+    the same for the grid, which runs its jobs the same way."""
+    out = tmp_path / "s"
+    proc = subprocess.Popen([sys.executable, "-m", *command, "--workers", "2", "--quiet", "--out", str(out)],
+                            cwd=ROOT, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            # as in a terminal, whatever the test runner's own SIGINT disposition
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "runs").glob("*.sqlite")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        if sig == "SIGINT":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    time.sleep(0.5)
+    left = _running_in_group(proc.pid)
+    if left:
+        os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1, (proc.returncode, stderr)
+    assert "Traceback" not in stdout + stderr, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    got = re.fullmatch(rf"study interrupted: (\d+) of 96 runs cached in {re.escape(str(out))}; "
+                       "run the same command again to resume", lines[0])
+    assert got, lines[0]
+    assert 0 < int(got.group(1)) == len(_complete_runs(out)) < 96
+    assert left == []  # the workers are stopped, not orphans
+
+
+@pytest.mark.timeout(300)
+def test_a_full_disk_stops_the_study_on_one_line_keeping_what_was_cached(tmp_path):
+    """A real full file system (a 1 MB tmpfs: root only, skipped where mount is refused): one line
+    "study stopped: ...", exit 3, the runs cached before it complete. It was two chained tracebacks
+    (the worker's StorageError and the pool's), exit 1."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
+    try:
+        proc = _cli("--smoke", "--workers", "2", "--quiet", "--out", str(disk))
+        assert proc.returncode == 3, proc.stderr
+        assert "Traceback" not in proc.stdout + proc.stderr, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("study stopped: "), proc.stderr
+        assert "disk is full" in lines[0] or "No space left" in lines[0], lines[0]
+        kept = _complete_runs(disk)
+        assert lines[0].endswith(f"; {len(kept)} of 16 runs cached in {disk}"), lines[0]
+        assert not (disk / "report.md").exists()
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)

@@ -67,6 +67,16 @@ from orchestration.study_tables import (
     series,
 )
 
+#: one sentence per fusion rule, for the report's comparison of two (common/maths/fusion.py says more)
+RULE_TEXT = {
+    "paper": "`paper`: the paper's consensus on information (Section III.A), after which every tracker holds a "
+             "convex combination of the team's local posteriors, roughly the information of one sensor.",
+    "hybrid": "`hybrid`: consensus on the prior and, separately, on the measurement information, the latter "
+              "scaled back up (Battistelli et al. 2015).",
+    "authors": "`authors`: the authors' implementation (their code, not the paper's method), with noise-free "
+               "measurements, kept to reproduce their published numbers.",
+}
+
 
 def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, ablations: bool = False) -> Path:
     from orchestration import plots, study_ablation
@@ -133,9 +143,8 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
     if len(cfg.fusions) > 1:
         a, b = cfg.fusions
         lines += ["", "## Fusion rules compared", "",
-                  f"The same sequences under the `{a}` and the `{b}` fusion rule (`hybrid`: consensus on the prior "
-                  "and, separately, on the measurement information, Battistelli et al. 2015; "
-                  "see common/maths/fusion.py). "
+                  f"The same sequences under the `{a}` and the `{b}` fusion rule. "
+                  + " ".join(RULE_TEXT[rule] for rule in (a, b)) + " (See common/maths/fusion.py.) "
                   "Ratio: max Tr(P) / Tr(P) of the centralized filter, averaged over the run, mean ± 95 % CI over "
                   "sequences. NEES: mean over trackers, epochs and sequences (4 for a consistent filter; the "
                   "centralized filter's, shown last, is the reference).", "",

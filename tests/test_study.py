@@ -200,3 +200,19 @@ def test_a_full_disk_stops_the_study_on_one_line_keeping_what_was_cached(tmp_pat
         assert not (disk / "report.md").exists()
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_the_fusion_comparison_describes_the_rules_compared(tmp_path):
+    """--fusion authors --compare-fusion paper (what --journal --ablations compares): the report's
+    comparison says what each of the two rules is, one sentence each, and nothing of a rule not
+    compared (it explained hybrid, Battistelli's, whatever the two rules were)."""
+    out = tmp_path / "s"
+    proc = _cli("--journal", "--smoke", "--sequences", "1", "--T", "20", "--strategies", "none", "greedy",
+                "--fusion", "authors", "--compare-fusion", "paper", "--workers", "2", "--quiet", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    report = (out / "report.md").read_text()
+    section = report.split("## Fusion rules compared", 1)[1].split("\n|", 1)[0]
+    assert "under the `authors` and the `paper` fusion rule" in section
+    assert "hybrid" not in section and "Battistelli" not in section, section
+    assert section.count("`authors`: the authors' implementation") == 1, section
+    assert section.count("`paper`: the paper's consensus on information") == 1, section

@@ -221,6 +221,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.model:
         changes["model"] = args.model
     cfg = StudyConfig(**{**asdict(cfg), **changes})
+    if args.compare_fusion and cfg.compare_fusion == cfg.fusion:
+        how = "--fusion" if args.fusion else "the default of --ablations" if args.ablations else "the default --fusion"
+        p.error(f"--compare-fusion: {cfg.fusion} is already the rule of the tables ({how}): nothing to compare it "
+                f"with; give another rule than {cfg.fusion}")
     try:
         check_study(cfg, args.workers)
     except ConfigError as exc:

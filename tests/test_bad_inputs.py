@@ -410,6 +410,11 @@ def _study_cases(d: Path) -> dict[str, tuple[list[str], tuple[str, ...]]]:
         "every with journal": (study("jevery", "--journal", "--smoke", "--every", "5"), ("--every", "--journal")),
         "strategies without none": (study("nonone", "--smoke", "--strategies", "greedy", "tccg"),
                                     ("--strategies", "add none")),
+        # a second rule that is the first: the report used to get no comparison, silently
+        "compare-fusion the default rule": (study("cfdefault", "--smoke", "--compare-fusion", "paper"),
+                                            ("--compare-fusion", "paper is already the rule of the tables")),
+        "compare-fusion the same rule": (study("cfsame", "--smoke", "--fusion", "hybrid", "--compare-fusion", "hybrid"),
+                                         ("--compare-fusion", "hybrid is already the rule of the tables")),
     }
 
 

@@ -14,8 +14,10 @@ both correct fusion rules (paper, hybrid); paired seeds (the same seed is the sa
 measurements and deterioration sequence in every cell). A lockstep run of each (strategy, rule,
 seed) is the reference: the team as it tracks with a perfect network.
 
-A cell whose run directory holds a summary is not run again (a rerun resumes). ``--report``
-only reads what is there and writes ``impairment.json`` and the figures
+A cell whose run directory holds a summary is not run again (a rerun resumes); a relative
+``--out`` is against the working directory it is started in. ``--report`` only reads what is
+there (none of the cells finished there: one line, exit code 2, nothing written) and writes
+``impairment.json`` and the figures
 ``impairment_<rule>.png`` (team max Tr(P) / centralized, max error and the effective rounds
 L_eff against delay; one curve per loss level and strategy, Bernoulli solid, bursty dashed).
 
@@ -46,6 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common.scenario import config  # noqa: E402
+from common.transport.cli import OneLineParser  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import realtime_rounds  # noqa: E402
 
@@ -87,7 +90,8 @@ def name(c: dict) -> str:
 
 
 def run_cell(c: dict, out: Path, burst: float) -> float:
-    d = out / "runs" / name(c)
+    # absolute against the user's working directory: run_cluster.py runs in the repository (cwd=ROOT)
+    d = (out / "runs" / name(c)).absolute()
     if (d / "summary.json").exists():
         return 0.0
     d.mkdir(parents=True, exist_ok=True)
@@ -186,7 +190,7 @@ def figures(rows: list[dict], args, out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("runs/impairment"))
     ap.add_argument("--delays", type=float, nargs="+", default=[0, 2, 5, 10, 20, 50])
     ap.add_argument("--losses", type=float, nargs="+", default=[0, 0.05, 0.2])
@@ -203,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
                  "(Gilbert-Elliott p = loss r / (1 - loss) must be at most 1, r = 1 / burst <= 1)")
     if any(d < 0 for d in args.delays):
         ap.error(f"--delays: each must be >= 0 ms; got {args.delays}")
+    if args.report and not any((args.out / "runs" / name(c) / "summary.json").exists() for c in cells(args)):
+        ap.error(f"--out: nothing to report in {args.out}: no run of these cells has finished there "
+                 "(run them first, without --report)")
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.report:
         todo = cells(args)

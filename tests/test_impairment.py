@@ -1,0 +1,72 @@
+"""The impairment study's command line (bench/impairment.py) as a user runs it from anywhere: a
+relative --out is the user's (the cells' runs execute in the repository), and --report on a folder
+without finished runs says so instead of writing empty figures. Without its 61-minute runs: the
+run of a cell is replaced by a stand-in that reads its paths as run_cluster.py does."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _impairment():
+    spec = importlib.util.spec_from_file_location("impairment", ROOT / "bench" / "impairment.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_relative_out_is_the_users_though_the_cell_runs_in_the_repository(tmp_path, monkeypatch):
+    """From a folder outside the repository, --out imp: run_cluster.py (started with cwd = the
+    repository) must find the cell's in.json and write its run where the user asked. It was given
+    the relative paths and failed: "in.json: no such file", a RuntimeError traceback."""
+    imp = _impairment()
+    seen = []
+
+    def run_cluster(argv, cwd, **kwargs):  # reads its paths against its own working directory
+        seen.append((argv, cwd))
+        scenario = Path(cwd, argv[argv.index("--scenario-json") + 1])
+        if not scenario.is_file():
+            return subprocess.CompletedProcess(argv, 2, "", f"bad configuration: --scenario-json: {scenario}: "
+                                                            "no such file")
+        Path(cwd, argv[argv.index("--out") + 1], "summary.json").write_text("{}")
+        return subprocess.CompletedProcess(argv, 0, "", "")
+
+    monkeypatch.setattr(imp.subprocess, "run", run_cluster)
+    monkeypatch.chdir(tmp_path)
+    cell = imp.cells(argparse.Namespace(seeds=[0], rules=["paper"], strategies=["none"], delays=[0.0],
+                                        losses=[0.0]))[0]
+    imp.run_cell(cell, Path("imp"), 4.0)
+    (argv, cwd), = seen
+    assert Path(cwd) == imp.ROOT
+    d = tmp_path / "imp" / "runs" / imp.name(cell)
+    assert (d / "in.json").is_file() and (d / "summary.json").is_file()  # where the user asked
+    assert not (imp.ROOT / "imp").exists()
+
+
+def _report(cwd: Path, out: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "bench" / "impairment.py"), "--report", "--out", out],
+                          cwd=cwd, env=ENV, capture_output=True, text=True, timeout=120)
+
+
+def test_report_where_nothing_ran_says_so_and_creates_nothing(tmp_path):
+    """--report --out a folder that does not exist: it created it, wrote empty figures, printed
+    {'rows': 0} and exited 0. Now one line naming --out, exit 2, nothing created; the same for a
+    folder that exists but holds no finished run (nothing written into it)."""
+    proc = _report(tmp_path, "not-there")
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--out: nothing to report in not-there" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "empty").mkdir()
+    proc = _report(tmp_path, "empty")
+    assert proc.returncode == 2 and "--out: nothing to report in empty" in proc.stderr, proc.stderr
+    assert list((tmp_path / "empty").iterdir()) == []

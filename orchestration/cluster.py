@@ -295,6 +295,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 lives.setdefault(name, {})[str(a.get("zid"))] = a  # a process keeps its place: the newest is last
                 if a.get("reply_to") == REPORT_REQUEST:
                     fresh.add(name)
+                if name in unspawned and a.get("scenario") not in (None, digest):
+                    other_scenario.add(name)  # started elsewhere with another scenario than this run's
 
         transport.watch_liveliness(keys.all_alive, on_alive)
         transport.subscribe(keys.all_stats, on_stats)
@@ -308,6 +310,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         deaths = injector.deaths = Deaths(opts, monitor, injector, faulted, token_gone)
 
         unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only
+        digest, other_scenario = scenario.digest(), set()
 
         def vanished(now: float, final: bool = False) -> None:
             """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished)."""
@@ -329,14 +332,25 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
         # --- startup barrier -------------------------------------------------------------
         deadline = time.monotonic() + opts.startup_timeout
-        while not set(names) <= alive:
+        # every node's token; a node started elsewhere also reports (it does once it sees this
+        # launcher's token) the scenario it runs, which must be this run's
+        def check_scenarios() -> None:
+            if other_scenario:
+                raise Abort([f"{', '.join(sorted(other_scenario))} {'runs' if len(other_scenario) == 1 else 'run'} "
+                             f"another scenario than this launcher's: start every node with the launcher's "
+                             f"--scenario-json {scenario_json} (python -m orchestration.resolve writes one)"])
+
+        while not set(names) <= alive or not all(name in lives for name in unspawned):
+            check_scenarios()
             transport.poll(0.05)
             gone = exited()
             if gone:
                 raise Abort([p.with_tail(f"{p.name} exited during start-up with code {p.proc.returncode}")
                               for p in gone])
             if time.monotonic() > deadline:
-                raise Abort([f"startup barrier: missing {sorted(set(names) - alive)} after {opts.startup_timeout} s"])
+                missing = sorted(set(names) - alive) or sorted(set(unspawned) - set(lives))
+                raise Abort([f"startup barrier: missing {missing} after {opts.startup_timeout} s"])
+        check_scenarios()
         if viewer is not None:
             viewer_launch.wait_up(viewer, transport, opts.prefix, opts.viewer_wait)
         settle_end = time.monotonic() + opts.settle
@@ -534,7 +548,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     latency_record = latency.record()
     db.set_meta("cpu_latency", latency_record)
     db.set_meta("endpoints", list(connect))
-    db.set_meta("failures", failures)
+    if not failures and not ended_early and recorder.epochs_written < scenario.time.T:
+        failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
+    db.set_meta("failures", failures)  # the record says what the launcher says
     fault_records = [r.as_dict() for r in monitor.records] if monitor is not None else []
     db.set_meta("faults", fault_records)
     not_applied += [{"fault": f.text, "why": "the run ended before it was due"} for f in schedule]
@@ -550,8 +566,6 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     if deaths is not None:
         db.write_deaths([d.row() for d in deaths.records])
     db.commit()
-    if not failures and not ended_early and recorder.epochs_written < scenario.time.T:
-        failures.append(f"only {recorder.epochs_written} of {scenario.time.T} epochs recorded")
     result = ClusterResult(out / "run.sqlite", recorder.epochs_written, run_time, time.perf_counter() - t_wall,
                            failures, stats, processes, counters, fault_records, notes, ended_early,
                            lives=lives, faults_not_applied=not_applied,

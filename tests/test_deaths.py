@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -350,6 +351,56 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(120)
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(tmp_path):
+    """Nodes started by hand from a realtime scenario of 60 epochs, the launcher from a lockstep
+    one of 80: it used to record the realtime run as lockstep (no rounds, no fates) and end with
+    "only 60 of 80 epochs recorded"; each node reports the scenario it runs (its digest), and the
+    launcher refuses to start the run, naming them."""
+    from common.transport.cli import ZenohOptions
+    from orchestration.preflight import free_port
+    from orchestration.processes import node_argv
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "run"
+
+    def resolved(*flags: str) -> Path:
+        path = tmp_path / f"scenario{len(flags)}.json"
+        path.write_text(subprocess.run([sys.executable, "-m", "orchestration.resolve", "--n", "5", *flags], cwd=ROOT,
+                                       capture_output=True, text=True, check=True).stdout)
+        return path
+
+    nodes_sj, launcher_sj = resolved("--mode", "realtime", "--T", "60"), resolved("--T", "80")
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []
+    try:
+        for name, argv in [("router", [sys.executable, "-m", "orchestration.router", "--listen", endpoint]),
+                           *((name, node_argv(name, nodes_sj, ZenohOptions(connect=(endpoint,), open_timeout=30),
+                                              sys.executable, "WARNING"))
+                             for name in ["target/0", "base/0", *(f"robot/{i}" for i in range(5))])]:
+            logs.append(open(tmp_path / f"{name.replace('/', '_')}.log", "wb"))
+            procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=logs[-1], stderr=subprocess.STDOUT,
+                                           start_new_session=True)
+        res = subprocess.run([sys.executable, "run_cluster.py", "--scenario-json", str(launcher_sj), "--connect",
+                              endpoint, "--no-spawn", "--out", str(out), "--quiet"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=100)
+        assert res.returncode == 1, res.stdout + res.stderr
+        assert "Traceback" not in res.stderr
+        # named as their reports come (the launcher stops at the first)
+        assert re.search(r"(base|robot|target)/\d(, (base|robot|target)/\d)* runs? another scenario than this "
+                         r"launcher's: start every node with the launcher's --scenario-json", res.stderr), res.stderr
+        with sqlite3.connect(out / "run.sqlite") as c:
+            assert c.execute("SELECT COUNT(*) FROM truth").fetchone()[0] == 0  # no epoch ran
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        for fh in logs:
+            fh.close()
+
+
 def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path):
     """A launcher SIGKILLed during start-up leaves nodes that never saw its token: with
     --parent-pid (which the launcher passes) they exit instead of waiting for ever."""

@@ -20,6 +20,7 @@ the authors' journal version (issue 16, :func:`_journal`).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import tomllib
@@ -139,6 +140,11 @@ class Scenario:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
+
+    def digest(self) -> str:
+        """A short fingerprint of every value (:meth:`to_json`): the launcher compares it with the one
+        each node started elsewhere reports, so a node given another scenario is caught at start-up."""
+        return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
     def replace(self, **sections: dict) -> Scenario:
         """A copy with some fields changed: ``s.replace(team={"n": 7}, run={"seed": 3})``."""

@@ -174,13 +174,14 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         host.start()
         zid = str(transport.session.info.zid())
         reports = [0]  # the reports this process sent: not among the messages it counts as published
+        digest = scenario.digest()
 
         def report(reply_to: float | None = None) -> None:
             """Publish this process's counters (a failure is logged: a node never dies of its report)."""
             report_at[0] = time.monotonic() + STATS_EVERY
             try:
                 transport.publish(keys.stats(role, node_id),
-                                  _stats(role, node_id, node, transport, zid, reply_to, reports[0]))
+                                  _stats(role, node_id, node, transport, zid, reply_to, reports[0], digest))
                 reports[0] += 1
             except Exception as exc:
                 log.warning("%s: could not report its counters: %s", name, exc)
@@ -227,7 +228,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
 
 
 def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_to: float | None = None,
-           own_reports: int = 0) -> Control:
+           own_reports: int = 0, digest: str | None = None) -> Control:
     """This process's counters; ``reply_to``: the launcher's request it answers (None: periodic);
     ``own_reports``: the reports it published before, left out of its published messages."""
     t = transport.stats
@@ -246,6 +247,7 @@ def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_t
         "link_lost_distance": getattr(link, "lost_to_distance", 0),
         "time": time.time(),
         "reply_to": reply_to,
+        "scenario": digest,  # the scenario it runs (Scenario.digest): the launcher checks nodes started elsewhere
     }
     return Control("stats", robot=node_id if role == "robot" else -1, args=args)
 

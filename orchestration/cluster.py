@@ -467,7 +467,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 transport.publish(keys.shell, Control("report", value=REPORT_REQUEST))
                 asked = time.monotonic()
         ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
-        if deaths.router_died:  # every node exits (EXIT_ORPHANED) once it notices: let them, then list them
+        if deaths.router_died or deaths.launcher_lost:  # every node exits (EXIT_ORPHANED) once it notices: let them
             orphan_end = time.monotonic() + ORPHAN_GRACE
             while time.monotonic() < orphan_end and any(
                     p.proc is not None and p.proc.poll() is None and not frozen(p.proc.pid)  # a frozen one never exits

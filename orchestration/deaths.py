@@ -95,15 +95,18 @@ class Deaths:
         self._down_since: float | None = None
         self._down = 0.0
         self.router_died = False
-        self.orphans: list[str] = []  # nodes that exited (EXIT_ORPHANED) once the router was gone
+        self.orphans: list[str] = []  # nodes that exited (EXIT_ORPHANED): they lost the router, or this launcher
+        self.launcher_lost = False  # nodes exited so while the router lived: they lost this launcher
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
         """Record every process in ``gone`` (all of them, before an abort is raised); returns why
         the run cannot go on when the router is among them. ``final``: the run is over, so nothing
-        is restarted and nothing aborts. Once the router has died, a node that exits with
-        ``EXIT_ORPHANED`` (it lost the router, and with it the launcher) is no death of its own:
-        it is listed in one note (:meth:`final_notes`)."""
+        is restarted and nothing aborts. A node that exits with ``EXIT_ORPHANED`` lost the
+        launcher: with the router (once the router has died), or alone, when this process was cut
+        off from the router longer than the session lease (suspended: Ctrl-Z, SIGSTOP). That is no
+        death of its own: it is listed in one note (:meth:`final_notes`), and in the second case
+        the run cannot go on either (the reason returned)."""
         reason, abort = None, []
         if router is not None and router in gone:  # first: the nodes' exits that follow are its doing
             self.faulted.add(router.name)
@@ -114,7 +117,13 @@ class Deaths:
         for p in gone:
             if p is router:
                 continue
-            if self.router_died and p.proc.returncode == EXIT_ORPHANED:
+            if p.proc.returncode == EXIT_ORPHANED:
+                if not self.router_died and not self.launcher_lost:
+                    self.launcher_lost = True
+                    reason = reason or (f"the nodes lost this launcher after epoch {self.monitor.epoch} ({p.name} "
+                                        "first): its liveliness token vanished from the router, so this process "
+                                        "was cut off from it longer than the session lease (suspended?)")
+                    log.warning("%s", reason)
                 self.faulted.add(p.name)
                 self.token_gone.pop(p.name, None)
                 self.cancel(p.name)
@@ -132,7 +141,8 @@ class Deaths:
         """The notes of the run: one per death, and one line for the nodes the router's death took along."""
         if not self.orphans:
             return list(self.notes)
-        return self.notes + [f"after the router died, {len(self.orphans)} node processes exited because it was gone "
+        why = "after the router died" if self.router_died else "after they lost this launcher"
+        return self.notes + [f"{why}, {len(self.orphans)} node processes exited because it was gone "
                              f"(exit code {EXIT_ORPHANED}, not deaths of their own): {', '.join(self.orphans)}"]
 
     def cancel(self, name: str) -> None:

@@ -352,6 +352,40 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
 @pytest.mark.zenoh
 @pytest.mark.timeout(120)
 @pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths(tmp_path):
+    """Ctrl-Z (SIGSTOP) of the launcher for 14 s, then SIGCONT: its token vanished from the router,
+    so every node exits (EXIT_ORPHANED). That is the launcher's doing: one line says the nodes
+    lost it and ended the run (exit 3), with no "death:" line; it used to list 8 deaths and blame
+    the target."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "run_cluster.py", "--T", "100000", "--quiet", "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        end = time.monotonic() + 60
+        while _last_epoch(out / "run.sqlite") < 20:
+            assert proc.poll() is None and time.monotonic() < end, proc.communicate()
+            time.sleep(0.1)
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(14.0)
+        os.kill(proc.pid, signal.SIGCONT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 3, stdout + stderr
+    assert "death:" not in stdout and "Traceback" not in stderr, stdout + stderr
+    assert re.search(r"run ended early: the nodes lost this launcher after epoch \d+", stderr), stderr
+    assert re.search(r"after they lost this launcher, 8 node processes exited because it was gone \(exit code 3, "
+                     r"not deaths of their own\)", stdout), stdout
+    with sqlite3.connect(out / "run.sqlite") as c:
+        assert _deaths(c) == {}
+
+
+@pytest.mark.zenoh
 @pytest.mark.timeout(120)
 def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(tmp_path):
     """Nodes started by hand from a realtime scenario of 60 epochs, the launcher from a lockstep

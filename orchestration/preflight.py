@@ -379,6 +379,16 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         except ValueError as exc:
             raise UsageError("--connect", str(exc)) from None
     check_links(opts.link_specs, n)
+    if not opts.spawn:  # what only acts on the processes the launcher starts
+        for flag, given, why in (
+                ("--on-death", on_death == "restart", "restarts the nodes it started: with --no-spawn it starts "
+                                                      "none (continue and abort still apply)"),
+                ("--pin-cpus", getattr(opts, "pin_cpus", "auto") == "on", "pins the processes it starts: with "
+                                                                         "--no-spawn it starts none"),
+                ("--link", bool(opts.link_specs), "is handed to the robots the launcher starts: with --no-spawn "
+                                                  "give it to each robot (python -m robot_agent --link ...)")):
+            if given:
+                raise UsageError(flag, why)
     from orchestration import faults as faultlib  # the fault lines: checked here, before any folder is touched
 
     schedule = []

@@ -143,6 +143,12 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "node fault without the nodes": (["--no-spawn", "--connect", "tcp/127.0.0.1:1", "--fault", "at=2s stop base",
                                           *out], "cannot stop one"),
         "no-spawn without a router to share": (["--no-spawn", *out], "--connect"),
+        # what acts only on the processes the launcher starts, with none started
+        "no-spawn restart": (["--no-spawn", "--connect", "tcp/127.0.0.1:1", "--on-death", "restart", *out],
+                             "--on-death: restarts the nodes it started"),
+        "no-spawn pinned": (["--no-spawn", "--connect", "tcp/127.0.0.1:1", "--pin-cpus", "on", *out], "--pin-cpus"),
+        "no-spawn link": (["--no-spawn", "--connect", "tcp/127.0.0.1:1", "--link", "0-1=40", *out],
+                          "--link: is handed to the robots the launcher starts"),
         "no-spawn, own router with credentials": (["--no-spawn", "--port", "24999", *out], "--no-auth"),
     }
 

@@ -116,11 +116,13 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
             signal.signal(s, h)
     summary = run.summary()
     (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))  # before any of it is printed
+    # the exact scenario run (resolved), as a cluster run leaves it: --scenario-json of a rerun
+    (out / "scenario.json").write_text(json.dumps(run.scenario.to_dict(), indent=1))
     run.db.close()
     say(f"engine: in memory   strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
         f"wall time: {run.wall_time:.2f} s ({scenario.time.T / run.wall_time:.0f} epochs/s)")
     say(summary.format())
-    say(f"run database: {db_path}")
+    say(f"run database: {db_path.resolve()}")
     return 0
 
 

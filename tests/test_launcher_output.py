@@ -435,3 +435,16 @@ def test_an_in_memory_run_interrupted_keeps_what_it_recorded_and_says_so_on_one_
     assert shown.returncode == 0, shown.stderr
     last = shown.stdout.rstrip().splitlines()[-1]  # the epochs with estimates: the interrupt may fall between
     assert re.match(r"run incomplete: \d+ of 100000 epochs recorded, and no record of how it ended", last), last
+
+
+def test_an_in_memory_run_leaves_its_exact_scenario_and_an_absolute_database_path(tmp_path):
+    """As a cluster run does: <out>/scenario.json is the scenario run, so a rerun from it gives
+    the same numbers; the database path printed is absolute (it was relative to the cwd)."""
+    first = _run(_argv("memory", tmp_path / "a", "--seed", "3"))
+    assert first.returncode == 0, first.stderr
+    again = _run([sys.executable, str(ROOT / "run_cluster.py"), "--quiet", "--in-memory", "--out", str(tmp_path / "b"),
+                  "--scenario-json", str(tmp_path / "a" / "scenario.json")])
+    assert again.returncode == 0, again.stderr
+    a, b = (json.loads((tmp_path / x / "summary.json").read_text()) for x in "ab")
+    assert a == b and a["epochs"] == 30
+    assert f"run database: {(tmp_path / 'a' / 'run.sqlite').resolve()}" in first.stdout

@@ -18,6 +18,9 @@ import numpy as np
 from orchestration.rundb import RunDatabase, open_existing, run_database
 from robot_agent.rounds import fate_counts
 
+#: a realtime run that replaced more than this share of its consensus values gets a note saying so
+REPLACED_NOTE = 0.5
+
 
 @dataclass
 class RunSummary:
@@ -93,6 +96,10 @@ class RunSummary:
                          f"values replaced: {100 * self.replaced_share:.2f} %, used late: "
                          f"{100 * self.late_share:.2f} %; "
                          f"epochs that ran into the next or were cut short: {self.overran} of {self.robot_epochs}")
+            if self.replaced_share > REPLACED_NOTE:  # the numbers above are the network's (or the CPU's), not the DKF's
+                lines.append(f"note: {100 * self.replaced_share:.0f} % of the consensus values were replaced by the "
+                             "robot's own: the links' delay, or this machine, do not keep up with the rate and slots "
+                             "(run.rate_hz, run.consensus_budget); the team then hardly runs consensus")
         return "\n".join(lines)
 
 

@@ -448,3 +448,19 @@ def test_an_in_memory_run_leaves_its_exact_scenario_and_an_absolute_database_pat
     a, b = (json.loads((tmp_path / x / "summary.json").read_text()) for x in "ab")
     assert a == b and a["epochs"] == 30
     assert f"run database: {(tmp_path / 'a' / 'run.sqlite').resolve()}" in first.stdout
+
+
+@pytest.mark.parametrize("replaced, noted", [(0.9, True), (0.5, False), (0.02, False)])
+def test_a_realtime_summary_that_replaced_most_values_says_the_team_hardly_ran_consensus(tmp_path, replaced, noted):
+    """--rate-hz 1000 replaced every value and exited 0 with nothing but the numbers to tell."""
+    from common.scenario import config
+    from orchestration.engine import run_in_memory
+
+    run = run_in_memory(config.load("paper-n5", {"time": {"T": 5}}))
+    base = run.summary()
+    run.db.close()
+    realtime = dataclasses.replace(base, l_eff={0: 25}, replaced_share=replaced, overran=0, robot_epochs=25,
+                                   complete_share=0.0, late_share=0.0)
+    text = realtime.format()
+    assert ("note: 90 % of the consensus values were replaced by the robot's own" in text) is noted
+    assert "note:" not in base.format()

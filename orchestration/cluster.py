@@ -396,7 +396,11 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 if "target/0" in faulted and not deaths.pending("target/0"):
                     target_gone_at = target_gone_at or now
                     if now - target_gone_at > 2.0:
-                        ended_early = (f"the target was lost after epoch {monitor.epoch} and not restarted; "
+                        own = [d for d in deaths.records if d.node == "target/0"]  # none: a fault killed it
+                        why = (f"it died: {own[-1].action}" if own else
+                               "killed by a fault; --on-death acts on deaths of a node's own, a 'restart target' "
+                               "fault brings it back")
+                        ended_early = (f"the target was lost after epoch {monitor.epoch} and not restarted ({why}); "
                                        "run ended there")
                         break
                 else:

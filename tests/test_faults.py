@@ -487,6 +487,8 @@ def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
                       "at=40 delay 1-2 50", "at=50 deteriorate 2 3.0", "at=60 kill target"])
     assert res.counters["link_lost"] > 0 and res.counters["link_delayed"] > 0
     assert res.ended_early and "target was lost" in res.ended_early
+    # killed by a fault, not dead of its own: the reason says what brings it back
+    assert "not restarted (killed by a fault; --on-death acts on deaths of a node's own" in res.ended_early
     assert 55 <= res.epochs <= 75
     err = _max_err(res.db_path)
     print(f"realtime link faults: max error {err:.3f} m")

@@ -351,7 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         state = read_state(Path(args.run))
     except (OSError, ValueError) as exc:
-        print(f"no running cluster in {args.run}: {exc}", file=sys.stderr)
+        why = ("no cluster.json there (is it the run folder of a cluster?)" if isinstance(exc, FileNotFoundError)
+               else exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc))
+        print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
         return 2
     text = " ".join(args.fault)
     if text == "status":

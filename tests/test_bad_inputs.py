@@ -65,6 +65,7 @@ def files(tmp_path_factory) -> dict:
     (d / "binary.toml").write_bytes(bytes(range(256)) * 4)
     (d / "folder").mkdir()
     (d / "broken.json").write_text('{"team": {"n": 5')
+    (d / "broken.toml").write_text('{mode: "client"\n')
     (d / "list.json").write_text("[1, 2, 3]")
     (d / "a-file").write_text("not a folder")
     (d / "has-db-folder" / "run.sqlite").mkdir(parents=True)
@@ -180,6 +181,9 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "target zenoh-config broken": (["-m", "target_sim", *sj, "--zenoh-config", str(d / "broken.json")],
                                        "zenoh configuration"),
         "router listen unparsable": (["-m", "orchestration.router", "--listen", "tcp/:x"], "--listen"),
+        # zenoh's TOML parser speaks in a Rust debug form: its message only
+        "robot zenoh-config toml broken": (["-m", "robot_agent", *sj, "--id", "0", "--zenoh-config",
+                                            str(d / "broken.toml")], "TOML parsing error: invalid key-value pair"),
     }
 
 

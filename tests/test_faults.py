@@ -617,3 +617,12 @@ def test_a_request_that_finds_its_node_dead_under_on_death_abort_ends_the_run_an
     (key, answer), = sink.sent
     assert key == keys.fault_log and answer.args["ok"] is False and answer.args["id"] == "k"
     assert answer.args["error"].startswith("the run is ending: robot/1 died")
+
+
+def test_the_fault_command_on_a_folder_without_a_cluster_says_so_in_words(tmp_path):
+    """Not "[Errno 2] No such file or directory: '.../cluster.json'"."""
+    res = subprocess.run([sys.executable, "-m", "orchestration.faults", "--run", str(tmp_path / "nowhere"), "status"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"no running cluster in {tmp_path / 'nowhere'}: no cluster.json there "
+                                  "(is it the run folder of a cluster?)")

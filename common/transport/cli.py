@@ -79,6 +79,11 @@ def zenoh_words(exc: Exception) -> str:
     said = [line.strip()[2:] for line in text.splitlines() if line.strip().startswith("= ")]
     words = said[0] if said else (text.splitlines()[0] if text else type(exc).__name__)
     words = re.sub(r"\s+at\s+\S+\.rs:\d+\.?$", "", words)
+    # a parser's Rust debug form (a TOML file: 'TOML parsing error: Error { message: "...", ... }'): its message
+    debug = re.search(r'Error \{ message: "((?:[^"\\]|\\.)*)"', words)
+    if debug:
+        head = words[:debug.start()].rstrip(": ")
+        words = f"{head}: {debug.group(1)}" if head else debug.group(1)
     return words + (f" (at line:column {where.group(1)})" if where else "")
 
 

@@ -435,6 +435,10 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
                                                "(without --tls) to give every node this file, or --connect to "
                                                "use your own router")
         check_zenoh_config(opts.zenoh_config)
+    if not opts.spawn and not opts.connect and opts.tls and opts.port is not None and not opts.auth:
+        raise UsageError("--tls", "with --no-spawn the launcher's own router would use certificates of its own "
+                                  "making, which nodes started elsewhere could not know: leave --tls out, or give "
+                                  "--connect ENDPOINT to a router of yours")
     if not opts.spawn and not opts.connect and (opts.port is None or opts.auth or opts.tls):
         # the launcher's own router would listen on a port of its choosing, or with credentials of
         # its making: nodes started elsewhere could not find it, or not join it

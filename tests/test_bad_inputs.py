@@ -151,6 +151,8 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "no-spawn link": (["--no-spawn", "--connect", "tcp/127.0.0.1:1", "--link", "0-1=40", *out],
                           "--link: is handed to the robots the launcher starts"),
         "no-spawn, own router with credentials": (["--no-spawn", "--port", "24999", *out], "--no-auth"),
+        "no-spawn, own router with tls": (["--no-spawn", "--port", "24999", "--no-auth", "--tls", *out],
+                                          "--tls: with --no-spawn the launcher's own router would use certificates"),
     }
 
 

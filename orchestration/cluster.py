@@ -83,6 +83,7 @@ DEAD_CHECK_EVERY = 0.2  # seconds between looks at whether a node process has ex
 COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a crash would keep)
 ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
 LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
+STARTUP_WAITING = 10.0  # s after which a launcher waiting for nodes started elsewhere says whom it waits for
 #: malformed messages the launcher's recorder logs to the terminal before only counting them (the
 #: summary gives the count; each node's log holds its own first lines, common.transport.zenoh_transport)
 LAUNCHER_MALFORMED_LINES = 5
@@ -340,6 +341,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                              f"another scenario than this launcher's: start every node with the launcher's "
                              f"--scenario-json {scenario_json} (python -m orchestration.resolve writes one)"])
 
+        def missing() -> list[str]:
+            return sorted(set(names) - alive) or sorted(set(unspawned) - set(lives))
+
+        say_waiting = time.monotonic() + STARTUP_WAITING  # nodes started elsewhere may be slow to come: say so
         while not set(names) <= alive or not all(name in lives for name in unspawned):
             check_scenarios()
             transport.poll(0.05)
@@ -347,9 +352,14 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if gone:
                 raise Abort([p.with_tail(f"{p.name} exited during start-up with code {p.proc.returncode}")
                               for p in gone])
-            if time.monotonic() > deadline:
-                missing = sorted(set(names) - alive) or sorted(set(unspawned) - set(lives))
-                raise Abort([f"startup barrier: missing {missing} after {opts.startup_timeout} s"])
+            now = time.monotonic()
+            if now > deadline:
+                raise Abort([f"startup barrier: missing {missing()} after {opts.startup_timeout} s"])
+            if unspawned and now > say_waiting:
+                say_waiting = float("inf")
+                log.warning("start-up: still waiting for %s at %s (started elsewhere: with this run's scenario.json, "
+                            "--connect and --prefix %s?); giving up %.0f s from now", ", ".join(missing()),
+                            ", ".join(connect), opts.prefix, deadline - now)
         check_scenarios()
         if viewer is not None:
             viewer_launch.wait_up(viewer, transport, opts.prefix, opts.viewer_wait)

@@ -113,3 +113,21 @@ def test_a_port_that_accepts_connections_but_is_no_zenoh_router_is_bad_input_bef
     finally:
         web.terminate()
         web.wait(10)
+
+
+@pytest.mark.timeout(120)
+def test_a_launcher_waiting_for_nodes_started_elsewhere_says_whom_it_waits_for(router, tmp_path, monkeypatch, caplog):
+    """It said nothing for the 90 s of its start-up barrier."""
+    from common.scenario import config
+    from orchestration import cluster
+
+    monkeypatch.setattr(cluster, "STARTUP_WAITING", 0.5)
+    with caplog.at_level("WARNING", logger="orchestration.cluster"):
+        res = cluster.run_cluster(config.load("paper-n5", {"time": {"T": 5}}),
+                                  cluster.ClusterOptions(out=tmp_path / "run", connect=(router,), spawn=False,
+                                                         startup_timeout=3.0))
+    assert not res.ok and res.failures[0].startswith("startup barrier: missing ['base/0', 'robot/0'")
+    waiting = [r.getMessage() for r in caplog.records if "still waiting for" in r.getMessage()]
+    assert len(waiting) == 1
+    assert waiting[0].startswith(f"start-up: still waiting for base/0, robot/0, robot/1, robot/2, robot/3, robot/4, "
+                                 f"target/0 at {router} (started elsewhere")

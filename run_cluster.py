@@ -166,8 +166,9 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           keep_credentials=args.keep_credentials, force=args.force,
                           view=args.view or ("none" if args.rrd else None), rrd=args.rrd)
     preflight.check_cluster_options(scenario, opts)  # run_cluster checks again; here: before the bar
-    if opts.connect:
+    if opts.connect:  # and before --overwrite removes an earlier run: a refused run must leave it
         preflight.check_connect(opts.connect, opts.connect_timeout)
+        preflight.check_router(opts.connect, opts.prefix, opts.zenoh_config, opts.spawn, opts.python)
     out = out_folder(args)
     opts = replace(opts, out=out)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
@@ -238,6 +239,8 @@ class Interrupted(KeyboardInterrupt):
 
 
 def _interrupt(signum, frame) -> None:
+    for s in (signal.SIGINT, signal.SIGTERM):  # a second Ctrl-C must not cut short what the first began
+        signal.signal(s, signal.SIG_IGN)
     raise Interrupted(f"interrupted by signal {signal.Signals(signum).name}")
 
 

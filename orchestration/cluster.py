@@ -84,6 +84,9 @@ COMMIT_EVERY = 1.0  # s between commits of the run database during a run (what a
 ROUTER_LISTEN_TIMEOUT = 15.0  # s for the launcher's own router to listen (it does in ~0.3 s when idle)
 LAUNCHER_OPEN_TIMEOUT = 10.0  # s for this process's session, opened once the router listens
 STARTUP_WAITING = 10.0  # s after which a launcher waiting for nodes started elsewhere says whom it waits for
+#: s of a pause of the launcher's loop (it takes ~20 ms a turn) that counts as having been suspended: half
+#: zenoh's 10 s session lease, past which the nodes find its liveliness token gone and exit (EXIT_ORPHANED)
+SUSPENDED_GAP = 5.0
 #: malformed messages the launcher's recorder logs to the terminal before only counting them (the
 #: summary gives the count; each node's log holds its own first lines, common.transport.zenoh_transport)
 LAUNCHER_MALFORMED_LINES = 5
@@ -289,6 +292,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 token_gone.setdefault(name, (time.monotonic(), monitor.epoch if monitor is not None else -1))
                 checked["at"] = 0.0  # look at the processes at once
 
+        unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only
+        digest, other_scenario = scenario.digest(), set()
+
         def on_stats(key: str, msg) -> None:
             if isinstance(msg, Control) and msg.command == "stats":
                 a = msg.args
@@ -310,12 +316,13 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                              out, everything)
         deaths = injector.deaths = Deaths(opts, monitor, injector, faulted, token_gone)
 
-        unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only
-        digest, other_scenario = scenario.digest(), set()
 
-        def vanished(now: float, final: bool = False) -> None:
-            """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished)."""
+        def vanished(now: float, final: bool = False) -> str | None:
+            """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished),
+            unless they lost this launcher (a pause of its own: the reason the run ends, returned)."""
             gone = [name for name in unspawned if name in token_gone and name not in faulted]
+            if gone and deaths.pause is not None:
+                return deaths.lost_with_launcher(gone)
             if gone and not deaths.router_died:
                 pids = {name: list(per.values())[-1].get("pid") for name, per in lives.items()}
                 deaths.vanished(gone, now, pids, final)
@@ -342,7 +349,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                              f"--scenario-json {scenario_json} (python -m orchestration.resolve writes one)"])
 
         def missing() -> list[str]:
-            return sorted(set(names) - alive) or sorted(set(unspawned) - set(lives))
+            silent = sorted(set(unspawned) - set(lives))  # alive, but never reported (the scenario it runs unknown)
+            return sorted(set(names) - alive) or [f"{name} (alive, but no report)" for name in silent]
 
         say_waiting = time.monotonic() + STARTUP_WAITING  # nodes started elsewhere may be slow to come: say so
         while not set(names) <= alive or not all(name in lives for name in unspawned):
@@ -380,12 +388,16 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         last_progress = last_commit = time.monotonic()
         ended_at = None
         target_gone_at = None
+        loop_at = time.monotonic()
         try:
             while True:
                 transport.poll(0.02)
                 host.tick()
                 monitor_host.tick()
                 now = time.monotonic()
+                if now - loop_at > SUSPENDED_GAP:  # this process did not run (Ctrl-Z): the nodes may lose it
+                    deaths.paused(now - loop_at, monitor.epoch)
+                loop_at = now
                 for f in [f for f in schedule if (f.at_s is not None and now - run_start >= f.at_s)
                           or (f.at_epoch is not None and monitor.epoch >= f.at_epoch)
                           or (f.at_s is None and f.at_epoch is None)]:
@@ -401,7 +413,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 ended_early = deaths.sweep(exited(every=DEAD_CHECK_EVERY), now, router)
                 if ended_early:
                     break
-                vanished(now)
+                ended_early = vanished(now)
+                if ended_early:
+                    break
                 deaths.restart_due(now)
                 if "target/0" in faulted and not deaths.pending("target/0"):
                     target_gone_at = target_gone_at or now
@@ -453,7 +467,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         run_time = (last_progress if failures or ended_early else time.monotonic()) - run_start
         # a node that died as the run ended is a death like any other, not a failure to stop
         ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
-        vanished(time.monotonic(), final=True)
+        ended_early = vanished(time.monotonic(), final=True) or ended_early
         # let the stragglers in (heartbeats of the last epoch in realtime, acks)
         tail_end = time.monotonic() + (0.5 if realtime and not failures else 0.0)
         while time.monotonic() < tail_end:
@@ -488,7 +502,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     for p in nodes if p.name not in faulted and p.name not in injector.stopped):
                 time.sleep(0.05)
             ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
-        vanished(time.monotonic(), final=True)
+        ended_early = vanished(time.monotonic(), final=True) or ended_early
         # a node the team has lost (and no death of it recorded) owes no final report: its last
         # periodic one counts (every STATS_EVERY s); one alive by every sign that does not answer does
         end_time = time.time()

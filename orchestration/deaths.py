@@ -8,7 +8,7 @@ import signal
 import time
 from dataclasses import dataclass
 
-from common.transport.shell import EXIT_ORPHANED  # after the router died, what every node exits with
+from common.transport.shell import EXIT_ORPHANED  # what a node exits with once it has lost the launcher
 from orchestration.processes import Abort, NodeProcess
 
 log = logging.getLogger(__name__)
@@ -96,17 +96,21 @@ class Deaths:
         self._down = 0.0
         self.router_died = False
         self.orphans: list[str] = []  # nodes that exited (EXIT_ORPHANED): they lost the router, or this launcher
-        self.launcher_lost = False  # nodes exited so while the router lived: they lost this launcher
+        self.launcher_lost = False  # nodes exited so after this process had not run for a lease: they lost it
+        #: (seconds, epoch) of the longest pause of the launcher's loop past SUSPENDED_GAP (Ctrl-Z, SIGSTOP),
+        #: set by the launcher (:meth:`paused`): the evidence that code-3 exits after it are the launcher's doing
+        self.pause: tuple[float, int] | None = None
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
         """Record every process in ``gone`` (all of them, before an abort is raised); returns why
         the run cannot go on when the router is among them. ``final``: the run is over, so nothing
-        is restarted and nothing aborts. A node that exits with ``EXIT_ORPHANED`` lost the
-        launcher: with the router (once the router has died), or alone, when this process was cut
-        off from the router longer than the session lease (suspended: Ctrl-Z, SIGSTOP). That is no
-        death of its own: it is listed in one note (:meth:`final_notes`), and in the second case
-        the run cannot go on either (the reason returned)."""
+        is restarted and nothing aborts. A node that exits with ``EXIT_ORPHANED`` after the router
+        died, or after this launcher did not run for a while (:meth:`paused`: suspended past the
+        session lease), lost the launcher: no death of its own. It is listed in one note
+        (:meth:`final_notes`), and in the second case the run cannot go on either (the reason
+        returned). Without such evidence a code-3 exit is a death like any other (a node frozen
+        past its lease exits so as it thaws, finding the launcher's token gone)."""
         reason, abort = None, []
         if router is not None and router in gone:  # first: the nodes' exits that follow are its doing
             self.faulted.add(router.name)
@@ -117,17 +121,9 @@ class Deaths:
         for p in gone:
             if p is router:
                 continue
-            if p.proc.returncode == EXIT_ORPHANED:
-                if not self.router_died and not self.launcher_lost:
-                    self.launcher_lost = True
-                    reason = reason or (f"the nodes lost this launcher after epoch {self.monitor.epoch} ({p.name} "
-                                        "first): its liveliness token vanished from the router, so this process "
-                                        "was cut off from it longer than the session lease (suspended?)")
-                    log.warning("%s", reason)
-                self.faulted.add(p.name)
-                self.token_gone.pop(p.name, None)
-                self.cancel(p.name)
-                self.orphans.append(p.name)
+            if p.proc.returncode == EXIT_ORPHANED and (self.router_died or self.pause is not None):
+                reason = reason or self._lost_launcher(p.name)
+                self._orphan(p.name)
                 continue
             try:
                 self.died(p, now, final)
@@ -136,6 +132,40 @@ class Deaths:
         if abort:
             raise Abort(abort)
         return reason
+
+    def paused(self, seconds: float, epoch: int) -> None:
+        """The launcher's loop did not run for ``seconds`` (more than SUSPENDED_GAP) after ``epoch``."""
+        if self.pause is None or seconds > self.pause[0]:
+            self.pause = (seconds, epoch)
+        log.warning("this launcher did not run for %.1f s after epoch %d (suspended?)", seconds, epoch)
+
+    def lost_with_launcher(self, names) -> str | None:
+        """Nodes started elsewhere whose tokens vanished after this launcher's pause: they exited
+        because they lost it, as the processes it started do (no deaths of their own); the reason
+        the run cannot go on, or None when there was no such pause (they are deaths)."""
+        if self.pause is None or self.router_died:
+            return None
+        reason = self._lost_launcher(names[0])
+        for name in names:
+            self._orphan(name)
+        return reason
+
+    def _lost_launcher(self, first: str) -> str | None:
+        """The reason the run ends, the first time nodes are found to have lost this launcher."""
+        if self.router_died or self.launcher_lost:
+            return None
+        self.launcher_lost = True
+        seconds, epoch = self.pause
+        reason = (f"the nodes lost this launcher ({first} first): it did not run for {seconds:.0f} s after epoch "
+                  f"{epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
+        log.warning("%s", reason)
+        return reason
+
+    def _orphan(self, name: str) -> None:
+        self.faulted.add(name)
+        self.token_gone.pop(name, None)
+        self.cancel(name)
+        self.orphans.append(name)
 
     def final_notes(self) -> list[str]:
         """The notes of the run: one per death, and one line for the nodes the router's death took along."""

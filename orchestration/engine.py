@@ -7,6 +7,7 @@ its run database's record of what its network delivered: :func:`orchestration.fa
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ from orchestration.rundb import RunDatabase
 from orchestration.summary import RunSummary, summarize
 from robot_agent.node import RobotNode
 from target_sim.node import TargetNode
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -117,10 +120,15 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
                 while written < recorder.epochs_written:
                     on_epoch(written)
                     written += 1
-    except (KeyboardInterrupt, SystemExit):  # an interrupt (run_cluster: SIGINT, SIGTERM): what was recorded is kept
-        if db.failure is None:
-            db.commit()
-        db.close()
+    except (KeyboardInterrupt, SystemExit):  # an interrupt (run_cluster: SIGINT, SIGTERM): what was committed is kept
+        # rolled back to the last whole epoch the recorder committed (every 50): consistent, no journal left
+        db.conn.rollback()
+        db.conn.close()
+        for o in observers:  # a recording (--rrd) is closed as a finished run's is
+            try:
+                o.close()
+            except Exception as exc:
+                log.warning("closing %s after the interrupt failed: %s", type(o).__name__, exc)
         raise
     counters = {f"robot_{name}": sum(r.stats[name] for r in robots) for name in robots[0].stats}
     counters["messages_published"] = bus.stats.published

@@ -305,7 +305,7 @@ def check_connect(endpoints: Sequence[str], timeout: float = CONNECT_TIMEOUT) ->
 
 #: seconds the probe of a ``--connect`` router has to open its session there (a router answers in
 #: about 50 ms; a service that is no Zenoh router never does)
-PROBE_TIMEOUT = 5.0
+PROBE_TIMEOUT = 10.0
 
 
 def check_router(endpoints: Sequence[str], prefix: str, zenoh_config: str | None, spawn: bool, python: str,
@@ -320,8 +320,8 @@ def check_router(endpoints: Sequence[str], prefix: str, zenoh_config: str | None
     argv = [python, "-m", "orchestration.probe", "--prefix", prefix, "--open-timeout", f"{timeout:g}"]
     for e in endpoints:
         argv += ["--connect", e]
-    if zenoh_config:
-        argv += ["--zenoh-config", str(zenoh_config)]
+    if zenoh_config:  # the probe runs in the repository: the path as the user gave it, from where they are
+        argv += ["--zenoh-config", os.path.abspath(zenoh_config)]
     where = ", ".join(endpoints)
     try:
         res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout + 30,
@@ -333,9 +333,15 @@ def check_router(endpoints: Sequence[str], prefix: str, zenoh_config: str | None
         raise UsageError("--zenoh-config", last.removeprefix("probe: bad configuration: "))
     if res.returncode != 0:
         raise UsageError("--connect", f"{where} accepts connections, but no Zenoh session opened there within "
-                                      f"{timeout:g} s (is it a Zenoh router?): {last}")
+                                      f"{timeout:g} s (is it a Zenoh router? does it need credentials: "
+                                      f"--zenoh-config?): {last}")
+    try:
+        found = json.loads((res.stdout.strip().splitlines() or [""])[-1])["tokens"]
+    except (ValueError, KeyError, TypeError):
+        raise UsageError("--connect", f"the look at {where} gave no answer to read: "
+                                      f"{res.stdout.strip()[-200:]!r}") from None
     keys = Keys(prefix)
-    names = [keys.node_of_token(t) for t in json.loads(res.stdout)["tokens"]]
+    names = [keys.node_of_token(t) for t in found]
     busy = names if spawn else [n for n in names if n.startswith("launcher/")]
     if busy:
         shown = ", ".join(busy[:4]) + (f" and {len(busy) - 4} more" if len(busy) > 4 else "")

@@ -231,7 +231,7 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     lines += death_lines(db.deaths())
     T = _json(meta, "scenario", {}).get("time", {}).get("T")
     if meta.get("engine") == "zenoh":
-        failures, early = _json(meta, "failures", []), _json(meta, "ended_early", None)
+        failures, early = _json(meta, "failures", []), meta.get("ended_early")  # a string, kept as it is
         if failures:
             lines.append("run FAILED:\n  " + "\n  ".join(str(f).replace("\n", "\n    ") for f in failures))
         elif early:

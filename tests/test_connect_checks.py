@@ -107,9 +107,17 @@ def test_a_port_that_accepts_connections_but_is_no_zenoh_router_is_bad_input_bef
         out = tmp_path / "run"
         t0 = time.monotonic()
         line = _one_line(_launch(out, "--connect", f"tcp/127.0.0.1:{port}"), "--connect")
-        assert time.monotonic() - t0 < 30
-        assert "accepts connections, but no Zenoh session opened there within 5 s (is it a Zenoh router?)" in line
+        assert time.monotonic() - t0 < 40
+        assert ("accepts connections, but no Zenoh session opened there within 10 s (is it a Zenoh router? does it "
+                "need credentials: --zenoh-config?)") in line
         assert leftover_nodes(str(out)) == [] and not (out / "run.sqlite").exists()
+        # refused before --overwrite removes anything: the earlier run in that folder stays
+        earlier = tmp_path / "earlier"
+        earlier.mkdir()
+        (earlier / "run.sqlite").write_bytes(b"an earlier run")
+        (earlier / "summary.json").write_text("{}")
+        _one_line(_launch(earlier, "--connect", f"tcp/127.0.0.1:{port}", "--overwrite"), "--connect")
+        assert (earlier / "run.sqlite").read_bytes() == b"an earlier run" and (earlier / "summary.json").exists()
     finally:
         web.terminate()
         web.wait(10)
@@ -131,3 +139,14 @@ def test_a_launcher_waiting_for_nodes_started_elsewhere_says_whom_it_waits_for(r
     assert len(waiting) == 1
     assert waiting[0].startswith(f"start-up: still waiting for base/0, robot/0, robot/1, robot/2, robot/3, robot/4, "
                                  f"target/0 at {router} (started elsewhere")
+
+
+@pytest.mark.timeout(60)
+def test_a_relative_zenoh_config_is_read_from_where_the_user_is(router, tmp_path, monkeypatch):
+    """The probe runs in the repository; the path the user gave is theirs (README: paths are taken
+    relative to the folder you run in)."""
+    from orchestration import preflight
+
+    (tmp_path / "mine.json5").write_text('{mode: "client"}')
+    monkeypatch.chdir(tmp_path)
+    preflight.check_router((router,), "rt", "mine.json5", spawn=True, python=sys.executable)

@@ -351,8 +351,6 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
 
 
 @pytest.mark.zenoh
-@pytest.mark.timeout(120)
-@pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths(tmp_path):
@@ -379,7 +377,8 @@ def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths
             proc.wait()
     assert proc.returncode == 3, stdout + stderr
     assert "death:" not in stdout and "Traceback" not in stderr, stdout + stderr
-    assert re.search(r"run ended early: the nodes lost this launcher after epoch \d+", stderr), stderr
+    assert re.search(r"run ended early: the nodes lost this launcher \((base|robot|target)/\d first\): it did not "
+                     r"run for 1\d s after epoch \d+ \(suspended\?\)", stderr), stderr
     assert re.search(r"after they lost this launcher, 8 node processes exited because it was gone \(exit code 3, "
                      r"not deaths of their own\)", stdout), stdout
     with sqlite3.connect(out / "run.sqlite") as c:
@@ -436,6 +435,8 @@ def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(t
             fh.close()
 
 
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
 def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path):
     """A launcher SIGKILLed during start-up leaves nodes that never saw its token: with
     --parent-pid (which the launcher passes) they exit instead of waiting for ever."""
@@ -550,3 +551,30 @@ def test_the_launcher_applies_a_repeated_request_once_and_answers_every_repeat()
     answers = [m.args for k, m in published if k == keys.fault_log]
     assert answers[:3] == [{"spec": "heal", "ok": True, "epoch": 7, "result": {}, "id": "42-1"}] * 3
     assert answers[3]["id"] == "42-2" and answers[4]["id"] == "42-3" and not answers[4]["ok"]
+
+
+def _sweep_one_exit_3(paused: bool) -> tuple:
+    """A Deaths of a launcher (a real FaultMonitor), one robot process that exited with code 3."""
+    from types import SimpleNamespace
+
+    from orchestration.deaths import EXIT_ORPHANED, Deaths
+    from orchestration.faults import FaultMonitor
+
+    monitor = FaultMonitor(Keys(), 5, 100)
+    deaths = Deaths(SimpleNamespace(on_death="continue", max_restarts=5), monitor, None, set(), {})
+    if paused:
+        deaths.paused(14.0, 30)
+    proc = SimpleNamespace(returncode=EXIT_ORPHANED, pid=4242)
+    node = SimpleNamespace(name="robot/1", proc=proc, with_tail=lambda line: line)
+    return deaths, deaths.sweep([node], time.monotonic(), None)
+
+
+def test_a_code_3_exit_without_a_pause_of_the_launcher_is_a_death_not_the_launchers_doing():
+    """A robot frozen past its lease (a stop fault, SIGSTOP from outside) exits with code 3 as it
+    thaws, finding the launcher's token gone: a death like any other, and the run goes on. Only
+    after the launcher's own loop stood still (suspended) are such exits its doing."""
+    deaths, reason = _sweep_one_exit_3(paused=False)
+    assert reason is None and [d.node for d in deaths.records] == ["robot/1"] and deaths.orphans == []
+    deaths, reason = _sweep_one_exit_3(paused=True)
+    assert deaths.records == [] and deaths.orphans == ["robot/1"]
+    assert reason.startswith("the nodes lost this launcher (robot/1 first): it did not run for 14 s after epoch 30")

@@ -158,6 +158,10 @@ def test_continue_a_robot_and_the_base_station_die_the_run_goes_on_then_the_targ
     assert rc == 3, stdout + stderr  # a run that cannot go on: ended early, cleanly
     assert "run ended early: the target was lost after epoch" in stderr
     assert "and not restarted (it died: ended)" in stderr  # its own death, under --on-death continue
+    shown = subprocess.run([sys.executable, "-m", "orchestration.summary", str(tmp_path / "run")], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)  # the past run tells the same end
+    assert shown.returncode == 0 and "run ended early: the target was lost after epoch" in shown.stdout, shown
+    assert shown.stdout.count("death: ") == 3
     assert "epochs:" in stdout and "nan epochs/s" not in stdout  # a complete summary of what was recorded
     with run.db() as c:
         deaths = _deaths(c)

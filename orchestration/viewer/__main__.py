@@ -123,7 +123,10 @@ def _draw(args: argparse.Namespace, node, transport, keys, info: dict, stop) -> 
     def on_launcher(key: str, alive: bool) -> None:
         launcher.update("launcher", alive)
 
+    from orchestration.viewer.rerun_sink import RecordingError
+
     code = EXIT_OK
+    failure = None
     try:
         host = NodeHost(node, transport)
         if args.exit_with_launcher:
@@ -137,19 +140,26 @@ def _draw(args: argparse.Namespace, node, transport, keys, info: dict, stop) -> 
             if launcher.gone:
                 log.warning("viewer: the launcher is gone; exiting")
                 break
-    except Exception:
+    except Exception as exc:
         log.exception("viewer failed")
-        code = EXIT_FAILED
+        code, failure = EXIT_FAILED, " ".join(str(exc).split()) or "an error without a message (see above)"
     finally:
         faulthandler.dump_traceback_later(3.0, exit=True)
         transport.close()
         faulthandler.cancel_dump_traceback_later()
-        node.close()  # draws what is left and flushes the recording
+        try:
+            node.close()  # draws what is left and flushes the recording
+        except RecordingError as exc:  # a full disk: what was written stays, cut where the writer stopped
+            code, failure = EXIT_FAILED, failure or str(exc)
+            info["recording_error"] = exc.reason
     import resource
 
     r = resource.getrusage(resource.RUSAGE_SELF)
     info.update(epochs_drawn=node.epochs_drawn, cpu_s=round(r.ru_utime + r.ru_stime, 3), **node.stats)
     print(f"viewer: {node.epochs_drawn} epochs drawn, {info['cpu_s']:.2f} s CPU, {node.stats}", flush=True)
+    if failure is not None:
+        info["error"] = failure
+        print(f"viewer: {failure}", flush=True)  # the log's last line: the launcher notes it
     if args.info:
         _write_info(Path(args.info), info)
     return code
@@ -165,6 +175,12 @@ def view(args: argparse.Namespace) -> int:
     from orchestration.rundb import run_database
     from orchestration.viewer import replay, rerun_sink
 
+    if args.open:  # before anything is written: the native viewer needs a display
+        problem = rerun_sink.no_display("native", "--open", "leave --open out and watch the recording where "
+                                                            "there is a display (rerun PATH)")
+        if problem:
+            print(f"viewer: bad option: {problem}", file=sys.stderr)
+            return EXIT_USAGE
     db = run_database(Path(args.run))
     if not db.exists():
         print(f"viewer: {db}: no run database there", file=sys.stderr)
@@ -189,8 +205,9 @@ def view(args: argparse.Namespace) -> int:
     if args.open:
         import subprocess
 
-        subprocess.Popen([rerun_sink.rerun_executable(), str(out)], env=rerun_sink.analytics_off(dict(os.environ)),
-                         start_new_session=True, stdin=subprocess.DEVNULL)
+        subprocess.Popen([rerun_sink.rerun_executable(), "--bind", "127.0.0.1", str(out)],  # its server: loopback
+                         env=rerun_sink.analytics_off(dict(os.environ)), start_new_session=True,
+                         stdin=subprocess.DEVNULL)
     return EXIT_OK
 
 

@@ -3,7 +3,8 @@
 The viewer is a Zenoh client process like the nodes (``python -m orchestration.viewer live``), with
 the read-only user ``viewer`` when the launcher makes credentials. It is *not* a team member:
 not in the startup barrier, not watched for deaths, not asked for counters, and whatever
-happens to it (slow, killed, never up) is logged and never fails the run or changes its
+happens to it (slow, killed, never up, exiting with an error such as a full disk under its
+recording) is noted, with its exit code and reason, and never fails the run or changes its
 database. The launcher waits for its token at most ``wait`` seconds before 'go', so that a
 viewer started with the run sees it from epoch 0; one that is not up by then joins late.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -39,6 +41,7 @@ class ViewerProcess:
     lost: bool = False  # its token vanished during the run (killed, or its session dropped by the router)
     exit_code: int | None = None
     notes: list[str] = field(default_factory=list)
+    rrd: str | None = None  # the recording it writes, when there is one
 
     @property
     def pid(self) -> int | None:
@@ -73,7 +76,8 @@ def start(out: Path, python: str, scenario_json: Path, zopts: ZenohOptions, view
     logs.mkdir(parents=True, exist_ok=True)
     info = Path(out) / "viewer.json"
     info.unlink(missing_ok=True)
-    vp = ViewerProcess(viewer_argv(python, scenario_json, zopts, view, rrd, info, log_level), logs / "viewer.log", info)
+    vp = ViewerProcess(viewer_argv(python, scenario_json, zopts, view, rrd, info, log_level), logs / "viewer.log", info,
+                       rrd=str(Path(rrd).resolve()) if rrd else None)
     env = analytics_off(dict(os.environ))
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("PYTHONUNBUFFERED", "1")
@@ -98,9 +102,10 @@ def wait_up(vp: ViewerProcess, transport, prefix: str, wait: float = WAIT_FOR_VI
     while not vp.up and time.monotonic() < end and vp.proc.poll() is None:
         transport.poll(0.05)
     if not vp.up:
-        why = f"exited with code {vp.proc.returncode}" if vp.proc.poll() is not None else f"not up after {wait:.0f} s"
-        vp.notes.append(f"viewer {why}; the run goes on without it (see {vp.log_path})")
-        log.warning("%s", vp.notes[-1])
+        code = vp.proc.poll()
+        why = f"exited with code {code} ({reason(vp, code)})" if code is not None else f"not up after {wait:.0f} s"
+        vp.notes.append(f"viewer: {why}; the run goes on without it (see {vp.log_path})")
+        log.info("%s", vp.notes[-1])  # the launcher prints the notes
     url = vp.info().get("url")
     if url:
         print(f"web viewer: {url}", file=sys.stderr, flush=True)
@@ -114,9 +119,10 @@ def stop(vp: ViewerProcess) -> None:
         return
     if p.poll() is not None:
         vp.exit_code = p.returncode
-        vp.notes.append(f"viewer (pid {p.pid}) exited during the run with code {p.returncode}; "
-                        "the run was not affected")
-        log.warning("%s", vp.notes[-1])
+        if vp.up:  # one that never came up is noted already (wait_up)
+            vp.notes.append(f"viewer (pid {p.pid}) exited during the run with code {p.returncode} "
+                            f"({reason(vp, p.returncode)}){_incomplete(vp)}; the run was not affected")
+            log.info("%s", vp.notes[-1])  # the launcher prints the notes
         return
     try:
         os.killpg(p.pid, signal.SIGTERM)
@@ -126,10 +132,44 @@ def stop(vp: ViewerProcess) -> None:
         p.wait(STOP_GRACE)
     except subprocess.TimeoutExpired:
         vp.notes.append(f"viewer (pid {p.pid}) did not exit within {STOP_GRACE} s of SIGTERM; killed")
-        log.warning("%s", vp.notes[-1])
+        log.info("%s", vp.notes[-1])  # the launcher prints the notes
         try:
             os.killpg(p.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
         p.wait()
     vp.exit_code = p.returncode
+    if p.returncode not in (0, -signal.SIGKILL) and (vp.up or not vp.notes):  # killed after the grace: noted
+        vp.notes.append(f"viewer: exited with code {p.returncode} ({reason(vp, p.returncode)}){_incomplete(vp)}")
+        log.info("%s", vp.notes[-1])  # the launcher prints the notes
+
+
+def _incomplete(vp: ViewerProcess) -> str:
+    return f"; the recording {vp.rrd} is incomplete" if vp.rrd else ""
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_RUST_LOG = re.compile(r"^\S+Z\s+(?:ERROR|WARN|INFO|DEBUG|TRACE)\s+\S+?:\s+")
+
+
+def reason(vp: ViewerProcess, code: int | None) -> str:
+    """Why the viewer exited with ``code``: the signal that killed it, what it wrote in its info
+    file (the recording's problem, e.g. a full disk), else its log's last line."""
+    if code is not None and code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    info = vp.info()
+    why = info.get("recording_error") or info.get("error")
+    if not why:
+        try:
+            with open(vp.log_path, "rb") as fh:
+                fh.seek(max(0, fh.seek(0, os.SEEK_END) - 4096))
+                lines = [_ANSI.sub("", ln).strip() for ln in fh.read().decode(errors="replace").splitlines()]
+        except OSError:
+            lines = []
+        last = next((ln for ln in reversed(lines) if ln), "")
+        why = _RUST_LOG.sub("", last).removeprefix("viewer: ")
+    why = " ".join(str(why).split())
+    return (why[:157] + "...") if len(why) > 160 else (why or f"nothing in {vp.log_path}")

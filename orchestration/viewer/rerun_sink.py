@@ -54,10 +54,11 @@ def analytics_off(env: dict | None = None) -> dict:
     return env
 
 
-def no_display(view: str | None) -> str | None:
+def no_display(view: str | None, flag: str = "--view native",
+               instead: str = "use --view web or --rrd PATH") -> str | None:
     """Why ``view`` cannot open here (the native viewer without a display), else None."""
     if view == "native" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        return "--view native: no display here (DISPLAY is not set); use --view web or --rrd PATH"
+        return f"{flag}: no display here (neither DISPLAY nor WAYLAND_DISPLAY is set); {instead}"
     return None
 
 
@@ -105,6 +106,36 @@ def blueprint(n: int):
 
 
 # --- the sink ------------------------------------------------------------------------------------
+class RecordingError(RuntimeError):
+    """The recording (or the stream to a viewer) could not be written: ``reason`` says why, in a
+    few words (the file system's own, e.g. "No space left on device", when a probe finds it)."""
+
+    def __init__(self, what: str, reason: str, rrd: str | Path | None = None):
+        self.what, self.reason, self.rrd = what, reason, None if rrd is None else str(rrd)
+        super().__init__(f"{what} is incomplete ({reason})")
+
+
+def write_problem(path: str | Path) -> str | None:
+    """Why ``path`` cannot be written now (the OS's reason: a full disk, a read-only or a removed
+    folder), probed by appending 64 KiB to it, which are then cut off again; None if it can.
+    Rerun's file writer says only that it shut down; what it met, it logs but does not raise."""
+    try:
+        with open(path, "ab") as fh:
+            size = fh.tell()
+            try:
+                fh.write(b"\0" * 65536)
+                fh.flush()
+                os.fsync(fh.fileno())
+            finally:
+                try:
+                    fh.truncate(size)
+                except OSError:
+                    pass
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
 class RerunSink:
     """Draws a :class:`~orchestration.viewer.node.ViewerNode`'s calls into one Rerun recording.
 
@@ -119,6 +150,7 @@ class RerunSink:
     """
 
     BATCH = 64  # epochs
+    CLOSE_TIMEOUT = 30.0  # s: Rerun's flush may wait for ever on a writer that failed in it
     LATENCY = 1.0  # s: a live view lags at most this much behind what the viewer node has drawn
 
     def __init__(self, n: int, *, rrd: str | Path | None = None, connect: str | None = None,
@@ -130,6 +162,7 @@ class RerunSink:
         self.wall_clock = wall_clock
         self.latency = self.LATENCY if connect is not None else float("inf")  # a file alone: no hurry
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+        self.rrd, self.connect = rrd, connect
         sinks = []
         if rrd is not None:
             Path(rrd).parent.mkdir(parents=True, exist_ok=True)
@@ -138,7 +171,10 @@ class RerunSink:
             sinks.append(rr.GrpcSink(connect))
         if not sinks:
             raise ValueError("RerunSink needs an rrd path, a viewer to connect to, or both")
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(n))
+        try:  # the recording's start is written here: a file that cannot take it fails at once
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint(n))
+        except RuntimeError as exc:
+            raise self._failure(exc) from None
         if name:
             self.rec.send_recording_name(name)
         self.epoch = 0
@@ -199,9 +235,27 @@ class RerunSink:
         self._since = None
 
     def close(self) -> None:
-        self.flush()
-        self.rec.flush()
+        """Send what is buffered and wait until it is written; :class:`RecordingError` when it
+        could not be (the recording is cut where its writer stopped)."""
+        try:
+            self.flush()
+            self.rec.flush(timeout_sec=self.CLOSE_TIMEOUT)
+        except RuntimeError as exc:  # Rerun's writer died on the way (a full disk): it raises only here
+            failure = self._failure(exc)
+            # its disconnect may wait for ever on that writer too: bounded, in a thread of its own
+            import threading
+
+            t = threading.Thread(target=self.rec.disconnect, name="rerun-disconnect", daemon=True)
+            t.start()
+            t.join(self.CLOSE_TIMEOUT)
+            raise failure from None
         self.rec.disconnect()
+
+    def _failure(self, exc: Exception) -> RecordingError:
+        said = " ".join(str(exc).split()) or "its writer stopped"
+        if self.rrd is not None:
+            return RecordingError(f"the recording {self.rrd}", write_problem(self.rrd) or said, self.rrd)
+        return RecordingError(f"the stream to the viewer at {self.connect}", said)
 
     # --- columns ---------------------------------------------------------------------------------
     def _set_time(self, k: int, wall: float) -> None:

@@ -12,7 +12,8 @@
 The local cluster is one router, the target, the base station and n robots, each its own OS
 process with its own Zenoh session; this process records the run (see orchestration/cluster.py).
 
-Exit codes: 0 the run completed (node deaths survived included); 1 the run failed (a stall, a time
+Exit codes: 0 the run completed (node deaths survived included; a viewer that failed is a note,
+not a failure); 1 the run failed (a stall, a time
 limit, interrupted, a node's death with --on-death abort);
 2 bad input (an option, the scenario, a file, a port, an unreachable --connect, a team too big
 for this machine without --force), reported on one line before anything starts; 3 the run could
@@ -100,7 +101,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     preflight.check_links(args.link, scenario.team.n)
     out = out_folder(args)
     db_path = out / "run.sqlite"
-    observers = _memory_viewer(args, scenario)
+    observers, notes = _memory_viewer(args, scenario)
     previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
@@ -120,14 +121,18 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     say(f"engine: in memory   strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
         f"wall time: {run.wall_time:.2f} s ({scenario.time.T / run.wall_time:.0f} epochs/s)")
     say(summary.format())
+    for note in notes + run.notes:  # a viewer that failed: the run is not failed for it (as over Zenoh)
+        say(note, file=sys.stderr)
     say(f"run database: {db_path}")
     return 0
 
 
-def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple:
-    """The viewer node of an in-memory run (issue 17), in this process: ``--rrd`` and/or ``--view``."""
+def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple[tuple, list[str]]:
+    """The viewer node of an in-memory run (issue 17), in this process: ``--rrd`` and/or ``--view``;
+    and a note when it could not start (a recording whose start cannot be written): the run goes
+    on without it."""
     if not (args.view or args.rrd):
-        return ()
+        return (), []
     from orchestration.viewer import rerun_sink
     from orchestration.viewer.node import ViewerNode
 
@@ -141,8 +146,11 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
         if args.view == "web":
             say(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (process group {proc.pid}; it stays up "
                 f"after the run; stop it with: {rerun_sink.stop_command(proc.pid)})", file=sys.stderr)
-    return (ViewerNode(scenario, rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect,
-                                                      name=f"{scenario.name} (in memory)")),)
+    try:
+        sink = rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect, name=f"{scenario.name} (in memory)")
+    except rerun_sink.RecordingError as exc:
+        return (), [f"viewer failed at the start: {exc}; the run goes on without it"]
+    return (ViewerNode(scenario, sink),), []
 
 
 def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:

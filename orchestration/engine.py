@@ -7,9 +7,10 @@ its run database's record of what its network delivered: :func:`orchestration.fa
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from base_station.node import BaseStationNode
@@ -26,6 +27,50 @@ from orchestration.summary import RunSummary, summarize
 from robot_agent.node import RobotNode
 from target_sim.node import TargetNode
 
+log = logging.getLogger(__name__)
+
+
+class Observed:
+    """An observer hosted so that its errors end its part in the run, never the run: the first
+    exception any of its calls raises (during the run, or at its ``close()``) is noted in
+    ``notes`` (one line, with the observer's ``name``), and the observer is called no more (its
+    ``close()`` still is, once, so that it keeps what it drew)."""
+
+    def __init__(self, node, notes: list[str]):
+        self._node, self._notes = node, notes
+        self.name = getattr(node, "name", None) or "an observer"
+        self.failed = False
+
+    def _fail(self, exc: Exception, closing: bool) -> None:
+        if self.failed:
+            return
+        self.failed = True
+        why = " ".join(str(exc).split()) or "an error without a message (see the log)"
+        self._notes.append(f"{self.name} failed{' at the end' if closing else ' during the run'}: {why}; "
+                           "the run is not affected")
+        log.info("%s", self._notes[-1], exc_info=exc)
+
+    def __getattr__(self, name: str):
+        attr = getattr(self._node, name)
+        if not callable(attr):
+            return attr
+
+        def call(*args, **kwargs):
+            if self.failed:
+                return ()
+            try:
+                return attr(*args, **kwargs)
+            except Exception as exc:
+                self._fail(exc, closing=False)
+                return ()
+        return call
+
+    def close(self) -> None:
+        try:
+            self._node.close()
+        except Exception as exc:
+            self._fail(exc, closing=True)
+
 
 @dataclass
 class InMemoryRun:
@@ -37,6 +82,7 @@ class InMemoryRun:
     recorder: RecorderNode
     bus: InMemoryBus
     wall_time: float = 0.0
+    notes: list[str] = field(default_factory=list)  # observers that failed (the run went on without them)
 
     def summary(self) -> RunSummary:
         return summarize(self.db)
@@ -61,7 +107,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     rounds go on without them (delays are not emulated: lockstep's estimates do not depend on
     them). ``observers``:
     nodes that listen and publish nothing (the viewer, :mod:`orchestration.viewer`), hosted on the bus
-    after the team; each one's ``close()`` is called at the end. Every host is started as a node
+    after the team; each one's ``close()`` is called at the end. An observer that raises (a full
+    disk under its recording) is called no more and noted in ``InMemoryRun.notes`` (and the
+    database's ``wall_observers``); the run goes on, as over Zenoh. Every host is started as a node
     shell starts it (each robot asks for the plan the base station serves, which changes nothing at
     the start of a run) and serves what its node serves; ``InMemoryRun.bus`` answers queries after
     the run as during it (the plan each live robot holds, the base station's).
@@ -91,6 +139,8 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
                  for r in robots]
     hosts += [NodeHost(r, t, liveliness_key=keys.alive("robot", r.id) if deaths else None)
               for r, t in zip(robots, endpoints)]
+    notes: list[str] = []
+    observers = tuple(Observed(o, notes) for o in observers)
     hosts += [NodeHost(o, bus.endpoint()) for o in observers]
     for host in hosts:  # as in a node shell: the base station serves its plan, each robot asks for it
         host.start()
@@ -135,7 +185,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     if db.failure is not None:
         db.close()
         raise StorageError(f"the run database could not be written at the end of the run: {db.failure}")
-    run = InMemoryRun(scenario, db, target, base, robots, recorder, bus, time.perf_counter() - t0)
+    run = InMemoryRun(scenario, db, target, base, robots, recorder, bus, time.perf_counter() - t0, notes)
+    if observers:  # wall_: not part of the run's deterministic record
+        db.set_meta("wall_observers", notes)
     db.set_meta("wall_time", run.wall_time)
     db.set_meta("engine", "in-memory")
     db.commit()

@@ -163,6 +163,8 @@ def active_plan(plans: dict[int, Plan], k: int) -> Plan | None:
 
 
 class ViewerNode:
+    name = "viewer"  # in the notes of a run it failed in (orchestration.engine.Observed)
+
     def __init__(self, scenario: Scenario, sink: Sink, keys: Keys | None = None):
         self.scenario = scenario
         self.sink = sink

@@ -97,6 +97,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
     from orchestration.engine import run_in_memory
 
+    preflight.check_earlier_rrd(args.rrd, args.overwrite)
     preflight.check_rrd(args.rrd)
     preflight.check_links(args.link, scenario.team.n)
     out = out_folder(args)
@@ -171,6 +172,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           max_restarts=args.max_restarts,
                           keep_credentials=args.keep_credentials, force=args.force,
                           view=args.view or ("none" if args.rrd else None), rrd=args.rrd)
+    preflight.check_earlier_rrd(args.rrd, args.overwrite)
     preflight.check_cluster_options(scenario, opts)  # run_cluster checks again; here: before the bar
     if opts.connect:
         preflight.check_connect(opts.connect, opts.connect_timeout)
@@ -319,13 +321,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overwrite", action="store_true",
                    help="let --out be a folder that holds an earlier run: that run's files (run.sqlite and its "
                         "journal, summary.json, scenario.json, cluster.json, viewer.json, run.rrd, zenoh/, the node "
-                        "logs in logs/) are removed first; other files stay")
+                        "logs in logs/) are removed first; other files stay; and let --rrd replace a recording")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true")
     w = p.add_argument_group("watching (issue 17; needs the view extra: pip install -e '.[view]')")
     w.add_argument("--view", nargs="?", const="native", choices=["native", "web"], default=None,
                    help="watch the run in Rerun: the native viewer (default) or 'web' (prints the URL)")
-    w.add_argument("--rrd", default=None, metavar="PATH", help="record the run for replay to this .rrd file")
+    w.add_argument("--rrd", default=None, metavar="PATH",
+                   help="record the run for replay to this .rrd file (its folder is created, as --out's); "
+                        "refused when the file exists, unless --overwrite")
     z = p.add_argument_group("zenoh cluster")
     z.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one below 32768)")
     z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,

@@ -5,7 +5,8 @@ Besides the options' own ranges and formats it checks what the world has to offe
 
 * ``--out``: a directory this process can create and write a file in (not an existing file, a
   read-only or a full file system), that holds no earlier run (:func:`check_earlier_run`: unless
-  ``--overwrite``, which removes that run's files); ``--rrd``: a file path (not a directory) in such a directory;
+  ``--overwrite``, which removes that run's files); ``--rrd``: a file path (not a directory) in such a directory,
+  not an earlier recording unless ``--overwrite`` (:func:`check_earlier_rrd`);
 * ``--port``: in range and free on 127.0.0.1; ``--connect``: well-formed endpoints, and a router
   that accepts a TCP connection within ``connect_timeout`` (2 s) instead of a session that
   retries for the 90 s of the startup barrier;
@@ -183,6 +184,17 @@ def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:
     writable_folder(path.parent, flag)
     if path.exists() and not os.access(path, os.W_OK):
         raise UsageError(flag, f"{path} exists and cannot be written")
+
+
+def check_earlier_rrd(path: str | Path | None, overwrite: bool, flag: str = "--rrd") -> None:
+    """A recording is never replaced silently (as a run's folder is not, ``--out``): UsageError
+    when ``path`` is a file with something in it, unless ``overwrite``."""
+    if path is None or overwrite:
+        return
+    path = Path(path)
+    if path.is_file() and path.stat().st_size > 0:
+        raise UsageError(flag, f"{path} exists (an earlier recording); give another path, or add --overwrite "
+                               "to replace it")
 
 
 def writable_folder(out: str | Path, flag: str) -> Path:

@@ -237,3 +237,29 @@ def test_view_open_without_a_display_is_refused_before_anything_is_written(tmp_p
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--open" in err and "no display" in err, err
     assert not (tmp_path / "vo.rrd").exists()
+
+
+# --- --rrd never replaces a recording silently ---------------------------------------------------
+@pytest.mark.parametrize("engine", [["--in-memory"], []], ids=["in memory", "cluster"])
+def test_an_earlier_recording_is_refused_unless_overwrite(tmp_path, capsys, engine):
+    """It was overwritten without a word (given as a path outside a run folder)."""
+    import run_cluster
+
+    rrd = tmp_path / "earlier.rrd"
+    rrd.write_bytes(b"an earlier run's recording")
+    out = tmp_path / "run"
+    assert run_cluster.main([*engine, "--T", "5", "--rrd", str(rrd), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--rrd" in err and "--overwrite" in err, err
+    assert rrd.read_bytes() == b"an earlier run's recording" and not (out / "run.sqlite").exists()
+
+
+@needs_rerun
+def test_overwrite_lets_rrd_replace_a_recording(tmp_path, capsys):
+    import run_cluster
+
+    rrd = tmp_path / "earlier.rrd"
+    rrd.write_bytes(b"an earlier run's recording")
+    argv = ["--in-memory", "--T", "5", "--rrd", str(rrd), "--out", str(tmp_path / "run"), "--quiet", "--overwrite"]
+    assert run_cluster.main(argv) == 0, capsys.readouterr().err
+    assert rrd.read_bytes()[:4] != b"an e" and rrd.stat().st_size > 1000

@@ -12,7 +12,8 @@
 The local cluster is one router, the target, the base station and n robots, each its own OS
 process with its own Zenoh session; this process records the run (see orchestration/cluster.py).
 
-Exit codes: 0 the run completed (node deaths survived included); 1 the run failed (a stall, a time
+Exit codes: 0 the run completed (node deaths survived included; a viewer that failed is a note,
+not a failure); 1 the run failed (a stall, a time
 limit, interrupted, a node's death with --on-death abort);
 2 bad input (an option, the scenario, a file, a port, an unreachable --connect, a team too big
 for this machine without --force), reported on one line before anything starts; 3 the run could
@@ -96,11 +97,12 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
     from orchestration.engine import run_in_memory
 
+    preflight.check_earlier_rrd(args.rrd, args.overwrite)
     preflight.check_rrd(args.rrd)
     preflight.check_links(args.link, scenario.team.n)
     out = out_folder(args)
     db_path = out / "run.sqlite"
-    observers = _memory_viewer(args, scenario)
+    observers, notes = _memory_viewer(args, scenario)
     previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
@@ -122,14 +124,18 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     say(f"engine: in memory   strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
         f"wall time: {run.wall_time:.2f} s ({scenario.time.T / run.wall_time:.0f} epochs/s)")
     say(summary.format())
+    for note in notes + run.notes:  # a viewer that failed: the run is not failed for it (as over Zenoh)
+        say(note, file=sys.stderr)
     say(f"run database: {db_path.resolve()}")
     return 0
 
 
-def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple:
-    """The viewer node of an in-memory run (issue 17), in this process: ``--rrd`` and/or ``--view``."""
+def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple[tuple, list[str]]:
+    """The viewer node of an in-memory run (issue 17), in this process: ``--rrd`` and/or ``--view``;
+    and a note when it could not start (a recording whose start cannot be written): the run goes
+    on without it."""
     if not (args.view or args.rrd):
-        return ()
+        return (), []
     from orchestration.viewer import rerun_sink
     from orchestration.viewer.node import ViewerNode
 
@@ -143,8 +149,11 @@ def _memory_viewer(args: argparse.Namespace, scenario: config.Scenario) -> tuple
         if args.view == "web":
             say(f"web viewer: {rerun_sink.web_url(web_port, grpc_port)} (process group {proc.pid}; it stays up "
                 f"after the run; stop it with: {rerun_sink.stop_command(proc.pid)})", file=sys.stderr)
-    return (ViewerNode(scenario, rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect,
-                                                      name=f"{scenario.name} (in memory)")),)
+    try:
+        sink = rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect, name=f"{scenario.name} (in memory)")
+    except rerun_sink.RecordingError as exc:
+        return (), [f"viewer failed at the start: {exc}; the run goes on without it"]
+    return (ViewerNode(scenario, sink),), []
 
 
 def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
@@ -165,6 +174,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           max_restarts=args.max_restarts,
                           keep_credentials=args.keep_credentials, force=args.force,
                           view=args.view or ("none" if args.rrd else None), rrd=args.rrd)
+    preflight.check_earlier_rrd(args.rrd, args.overwrite)
     preflight.check_cluster_options(scenario, opts)  # run_cluster checks again; here: before the bar
     if opts.connect:  # and before --overwrite removes an earlier run: a refused run must leave it
         preflight.check_connect(opts.connect, opts.connect_timeout)
@@ -288,13 +298,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overwrite", action="store_true",
                    help="let --out be a folder that holds an earlier run: that run's files (run.sqlite and its "
                         "journal, summary.json, scenario.json, cluster.json, viewer.json, run.rrd, zenoh/, the node "
-                        "logs in logs/) are removed first; other files stay")
+                        "logs in logs/) are removed first; other files stay; and let --rrd replace a recording")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true")
     w = p.add_argument_group("watching (issue 17; needs the view extra: pip install -e '.[view]')")
     w.add_argument("--view", nargs="?", const="native", choices=["native", "web"], default=None,
                    help="watch the run in Rerun: the native viewer (default) or 'web' (prints the URL)")
-    w.add_argument("--rrd", default=None, metavar="PATH", help="record the run for replay to this .rrd file")
+    w.add_argument("--rrd", default=None, metavar="PATH",
+                   help="record the run for replay to this .rrd file (its folder is created, as --out's); "
+                        "refused when the file exists, unless --overwrite")
     z = p.add_argument_group("zenoh cluster")
     z.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one below 32768)")
     z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,

@@ -276,8 +276,13 @@ def test_run_cluster_sigterm_stops_every_child(tmp_path):
             proc.wait()
 
 
-def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path):
-    """Nodes watch the launcher's liveliness token and the router its parent: both go away."""
+@pytest.mark.parametrize("when", ["mid-run", "while its router starts"])
+def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path, when):
+    """Nodes watch the launcher's liveliness token and the router its parent: both go away. Also
+    when the SIGKILL comes as soon as the router process exists, while it is still importing: the
+    router used to take its parent after its imports (init by then) and stay up for ever, and the
+    nodes waited out their 90 s --open-timeout; the router is given the launcher's pid, and the
+    nodes stop retrying once their starter is gone."""
     out = tmp_path / "run"
     port = free_port()
     router = f"orchestration.router --listen tcp/127.0.0.1:{port} "
@@ -290,54 +295,27 @@ def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path):
 
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(leftover_nodes(str(out))) < 7:
-            time.sleep(0.2)
-        time.sleep(2.0)
-        assert proc.poll() is None and len(routers()) == 1
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and (leftover_nodes(str(out)) or routers()):
-            time.sleep(0.2)
-        assert leftover_nodes(str(out)) == []
-        assert routers() == []
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-
-
-def test_launcher_killed_while_its_router_starts_leaves_no_router_behind(tmp_path):
-    """A SIGKILL of the launcher as soon as its router process exists, while the router is still
-    importing: the router used to take its parent after its imports (init by then) and stay up
-    for ever; it is given the launcher's pid and sees it gone."""
-    out = tmp_path / "run"
-    port = free_port()
-    router = f"orchestration.router --listen tcp/127.0.0.1:{port} "
-    proc = subprocess.Popen([sys.executable, "run_cluster.py", "--scenario", "paper-n5", "--T", "100000",
-                             "--out", str(out), "--quiet", "--port", str(port)], cwd=ROOT, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-    def routers() -> list[str]:
-        return subprocess.run(["pgrep", "-f", router], capture_output=True, text=True).stdout.split()
-
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not routers():
-            time.sleep(0.01)
-        assert routers(), "the launcher started no router"
+        if when == "mid-run":
+            while time.monotonic() < deadline and len(leftover_nodes(str(out))) < 7:
+                time.sleep(0.2)
+            time.sleep(2.0)
+            assert proc.poll() is None and len(routers()) == 1
+        else:
+            while time.monotonic() < deadline and not routers():
+                time.sleep(0.01)
+            assert routers(), "the launcher started no router"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         deadline = time.monotonic() + 15
         while time.monotonic() < deadline and (leftover_nodes(str(out)) or routers()):
             time.sleep(0.2)
-        assert routers() == []
         assert leftover_nodes(str(out)) == []
+        assert routers() == []
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-        for pid in routers():  # the old behaviour: do not leave it running
+        for pid in routers():  # a router left by a failure: not left running
             os.kill(int(pid), signal.SIGKILL)
 
 

@@ -63,6 +63,13 @@ def test_a_prefix_another_runs_node_is_alive_under_is_refused_before_anything_st
         line = _one_line(_launch(out, "--connect", router), "--prefix")
         assert f"'rt' is in use at {router}: robot/0 is alive there" in line
         assert leftover_nodes(str(out)) == [] and not (out / "run.sqlite").exists()
+        # refused before --overwrite removes anything: the earlier run in that folder stays
+        earlier = tmp_path / "earlier"
+        earlier.mkdir()
+        (earlier / "run.sqlite").write_bytes(b"an earlier run")
+        (earlier / "summary.json").write_text("{}")
+        _one_line(_launch(earlier, "--connect", router, "--overwrite"), "--prefix")
+        assert (earlier / "run.sqlite").read_bytes() == b"an earlier run" and (earlier / "summary.json").exists()
         # with a prefix of its own the same run goes ahead, on the same router
         res = _launch(tmp_path / "own", "--connect", router, "--prefix", "mine")
         assert res.returncode == 0, res.stderr
@@ -111,13 +118,6 @@ def test_a_port_that_accepts_connections_but_is_no_zenoh_router_is_bad_input_bef
         assert ("accepts connections, but no Zenoh session opened there within 10 s (is it a Zenoh router? does it "
                 "need credentials: --zenoh-config?)") in line
         assert leftover_nodes(str(out)) == [] and not (out / "run.sqlite").exists()
-        # refused before --overwrite removes anything: the earlier run in that folder stays
-        earlier = tmp_path / "earlier"
-        earlier.mkdir()
-        (earlier / "run.sqlite").write_bytes(b"an earlier run")
-        (earlier / "summary.json").write_text("{}")
-        _one_line(_launch(earlier, "--connect", f"tcp/127.0.0.1:{port}", "--overwrite"), "--connect")
-        assert (earlier / "run.sqlite").read_bytes() == b"an earlier run" and (earlier / "summary.json").exists()
     finally:
         web.terminate()
         web.wait(10)

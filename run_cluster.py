@@ -180,7 +180,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         preflight.check_connect(opts.connect, opts.connect_timeout)
         preflight.check_router(opts.connect, opts.prefix, opts.zenoh_config, opts.spawn, opts.python)
     out = out_folder(args)
-    opts = replace(opts, out=out)
+    opts = replace(opts, out=out, router_checked=True)
     with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} on zenoh ({scenario.run.mode})",
               disable=args.quiet or None) as bar:
         result = run_cluster(scenario, opts, on_epoch=lambda k: bar.update(1))

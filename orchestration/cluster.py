@@ -125,6 +125,9 @@ class ClusterOptions:
     keep_credentials: bool = False  # keep <out>/zenoh (passwords, configs, plan-signing key) after the run
     force: bool = False  # start even when the team looks too big for this machine's memory (orchestration.preflight)
     connect_timeout: float = preflight.CONNECT_TIMEOUT  # s for an external router (connect) to answer
+    #: the connect router was already looked at (preflight.check_connect and check_router, by the
+    #: command line before --overwrite): not again
+    router_checked: bool = False
     view: str | None = None  # a viewer process (issue 17): native | web | none (records only, with rrd)
     rrd: str | None = None  # the viewer records the run to this .rrd
     viewer_wait: float = 15.0  # s the launcher waits for the viewer before 'go' (then it joins late)
@@ -169,7 +172,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
     # every option before anything starts (UsageError: one line, exit code 2)
     preflight.check_cluster_options(scenario, opts)
-    if opts.connect:
+    if opts.connect and not opts.router_checked:
         preflight.check_connect(opts.connect, opts.connect_timeout)
         preflight.check_router(opts.connect, opts.prefix, opts.zenoh_config, opts.spawn, opts.python)
     preflight.check_out(opts.out)

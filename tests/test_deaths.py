@@ -582,3 +582,27 @@ def test_a_code_3_exit_without_a_pause_of_the_launcher_is_a_death_not_the_launch
     deaths, reason = _sweep_one_exit_3(paused=True)
     assert deaths.records == [] and deaths.orphans == ["robot/1"]
     assert reason.startswith("the nodes lost this launcher (robot/1 first): it did not run for 14 s after epoch 30")
+
+
+def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_not_deaths():
+    """--no-spawn: the launcher knows its nodes by their tokens only. Tokens that vanish after its
+    own loop stood still (suspended past the lease) went with it: no deaths, one reason the run
+    ends; without such a pause they are deaths (Deaths.vanished), as before."""
+    from types import SimpleNamespace
+
+    from orchestration.deaths import Deaths
+    from orchestration.faults import FaultMonitor
+
+    def deaths() -> Deaths:
+        return Deaths(SimpleNamespace(on_death="continue", max_restarts=5), FaultMonitor(Keys(), 5, 100), None,
+                      set(), {})
+
+    calm = deaths()
+    assert calm.lost_with_launcher(["robot/0", "base/0"]) is None and calm.orphans == []
+    paused = deaths()
+    paused.paused(14.0, 30)
+    reason = paused.lost_with_launcher(["robot/0", "base/0"])
+    assert reason.startswith("the nodes lost this launcher (robot/0 first): it did not run for 14 s after epoch 30")
+    assert paused.records == [] and paused.orphans == ["robot/0", "base/0"] and paused.faulted == {"robot/0", "base/0"}
+    assert paused.lost_with_launcher(["robot/1"]) is None  # the run's end is given once
+    assert paused.final_notes()[-1].startswith("after they lost this launcher, 3 node processes exited")

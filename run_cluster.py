@@ -111,8 +111,9 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
                                 observers=observers, links=tuple(args.link))
     except StorageError as exc:
         return _stopped(str(exc), db_path)
-    except Interrupted as exc:  # what was recorded is committed (the engine), summarized here
-        return _stopped(str(exc), db_path, EXIT_FAILED)
+    except Interrupted as exc:  # the signals stay ignored (_interrupt) until this process has exited
+        previous = {}
+        return _interrupted(str(exc), out, db_path)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -254,6 +255,33 @@ def _interrupt(signum, frame) -> None:
     raise Interrupted(f"interrupted by signal {signal.Signals(signum).name}")
 
 
+def _interrupted(reason: str, out: Path, db_path: Path) -> int:
+    """An in-memory run interrupted: its folder says so as an interrupted cluster run's does (the
+    meta's failures, summary.json with them, scenario.json), then :func:`_stopped`'s lines; exit 1.
+    The engine rolled the database back to the last epoch it committed."""
+    from orchestration.rundb import open_existing
+    from orchestration.summary import summarize
+
+    try:
+        db = open_existing(db_path)
+        try:
+            db.set_meta("failures", [reason])
+            db.set_meta("engine", "in-memory")
+            db.commit()
+            meta = db.meta()
+            if "scenario" in meta:
+                (out / "scenario.json").write_text(json.dumps(json.loads(meta["scenario"]), indent=1))
+            if db.has_estimates():
+                record = summarize(db).as_dict()
+                record["failures"] = [reason]
+                (out / "summary.json").write_text(json.dumps(record, indent=2))
+        finally:
+            db.close()
+    except Exception as exc:  # the record is a courtesy; the reason (below) is what matters
+        say(f"the record of the interrupt could not be written: {exc}")
+    return _stopped(reason, db_path, EXIT_FAILED)
+
+
 def _stopped(reason: str, db_path: Path, code: int = EXIT_STOPPED) -> int:
     """A run that could not go on: what the database holds (it is consistent: every write since
     the last commit was rolled back), then the reason on one line; exit code 3 (1: interrupted)."""
@@ -269,9 +297,9 @@ def _stopped(reason: str, db_path: Path, code: int = EXIT_STOPPED) -> int:
                 say(summarize(db).format())
         finally:
             db.conn.close()
-        say(f"recorded before the stop: {epochs} epochs, {robots} tracker estimates in {db_path}")
+        say(f"recorded before the stop: {epochs} epochs, {robots} tracker estimates in {db_path.resolve()}")
     except Exception as exc:  # the summary is a courtesy; the reason below is what matters
-        say(f"nothing readable was recorded in {db_path}: {exc}")
+        say(f"nothing readable was recorded in {db_path.resolve()}: {exc}")
     say(f"run {'stopped' if code == EXIT_STOPPED else 'failed'}: {reason}", file=sys.stderr)
     return code
 

@@ -230,12 +230,11 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     lines = [f"fault not applied: {r.get('fault')} ({r.get('why')})" for r in _json(meta, "faults_not_applied", [])]
     lines += death_lines(db.deaths())
     T = _json(meta, "scenario", {}).get("time", {}).get("T")
-    if meta.get("engine") == "zenoh":
-        failures, early = _json(meta, "failures", []), meta.get("ended_early")  # a string, kept as it is
-        if failures:
-            lines.append("run FAILED:\n  " + "\n  ".join(str(f).replace("\n", "\n    ") for f in failures))
-        elif early:
-            lines.append(f"run ended early: {early}")
+    failures, early = _json(meta, "failures", []), meta.get("ended_early")  # ended_early: a string, as it is
+    if failures:  # a cluster run's, or an in-memory run's interrupt
+        lines.append("run FAILED:\n  " + "\n  ".join(str(f).replace("\n", "\n    ") for f in failures))
+    elif early:
+        lines.append(f"run ended early: {early}")
     elif meta.get("engine") is None and T is not None and epochs < T:
         lines.append(f"run incomplete: {epochs} of {T} epochs recorded, and no record of how it ended (its "
                      "launcher was killed or interrupted, or the run is still going)")

@@ -396,11 +396,14 @@ def test_a_node_that_failed_is_reported_though_a_failure_names_a_node_whose_name
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_an_in_memory_run_interrupted_keeps_what_it_recorded_and_says_so_on_one_line(tmp_path, sig):
-    """Ctrl-C (or a SIGTERM from another shell) during an in-memory run: the epochs recorded so far
-    are committed (no journal left, the database opens), summarized, and the reason is one line
-    on stderr with exit code 1, as for a cluster; it used to die of the signal with a traceback."""
+@pytest.mark.parametrize("sig, twice", [("SIGINT", False), ("SIGTERM", False), ("SIGTERM", True)])
+def test_an_in_memory_run_interrupted_keeps_what_it_recorded_and_says_so_on_one_line(tmp_path, sig, twice):
+    """Ctrl-C (or a SIGTERM from another shell) during an in-memory run: the epochs committed so
+    far are kept (no journal left, the database opens), summarized, and the reason is one line
+    on stderr with exit code 1, as for a cluster; it used to die of the signal with a traceback.
+    Its folder says so as an interrupted cluster run's does (summary.json with the failure,
+    scenario.json, the summary command). A second signal on the heels of the first is ignored
+    (it killed the process as the handlers were put back, exit 143)."""
     import signal
 
     out = tmp_path / "run"
@@ -413,6 +416,9 @@ def test_an_in_memory_run_interrupted_keeps_what_it_recorded_and_says_so_on_one_
             time.sleep(0.1)
         time.sleep(2.0)  # some epochs in
         proc.send_signal(getattr(signal, sig))
+        if twice:
+            time.sleep(0.07)
+            proc.send_signal(getattr(signal, sig))
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -429,12 +435,13 @@ def test_an_in_memory_run_interrupted_keeps_what_it_recorded_and_says_so_on_one_
         assert db.meta().get("complete") != "1"
     finally:
         db.conn.close()
-    assert f"recorded before the stop: {epochs} epochs" in stdout
-    # the summary command of that run says it is incomplete, not a clean 'epochs: N'
+    assert f"recorded before the stop: {epochs} epochs, " in stdout and str((out / "run.sqlite").resolve()) in stdout
+    assert json.loads((out / "summary.json").read_text())["failures"] == [f"interrupted by signal {sig}"]
+    assert json.loads((out / "scenario.json").read_text())["time"]["T"] == 100000
+    # the summary command of that run says how it ended, not a clean 'epochs: N'
     shown = _run([sys.executable, "-m", "orchestration.summary", str(out)], timeout=60)
     assert shown.returncode == 0, shown.stderr
-    last = shown.stdout.rstrip().splitlines()[-1]  # the epochs with estimates: the interrupt may fall between
-    assert re.match(r"run incomplete: \d+ of 100000 epochs recorded, and no record of how it ended", last), last
+    assert shown.stdout.rstrip().endswith(f"run FAILED:\n  interrupted by signal {sig}"), shown.stdout
 
 
 def test_an_in_memory_run_leaves_its_exact_scenario_and_an_absolute_database_path(tmp_path):
@@ -464,3 +471,26 @@ def test_a_realtime_summary_that_replaced_most_values_says_the_team_hardly_ran_c
     text = realtime.format()
     assert ("note: 90 % of the consensus values were replaced by the robot's own" in text) is noted
     assert "note:" not in base.format()
+
+
+def test_the_summary_of_a_run_with_no_end_record_says_it_is_incomplete(tmp_path):
+    """A launcher SIGKILLed mid-run leaves epochs but no end record (no engine, no failures in the
+    meta): the summary command says so instead of a clean 'epochs: N'."""
+    from common.scenario import config
+    from orchestration.engine import run_in_memory
+    from orchestration.summary import end_lines
+
+    run = run_in_memory(config.load("paper-n5", {"time": {"T": 5}}), tmp_path / "run.sqlite")
+    run.db.close()
+    db = open_existing(tmp_path / "run.sqlite")
+    try:
+        assert end_lines(db, 5) == []  # a run that ended well
+        db.conn.execute("DELETE FROM meta WHERE key = 'engine'")
+        db.conn.execute("DELETE FROM estimates WHERE k >= 3")  # what a killed launcher had not written yet
+        db.commit()
+        epochs = summarize(db).epochs
+        assert epochs == 3
+        assert end_lines(db, epochs) == ["run incomplete: 3 of 5 epochs recorded, and no record of how it ended "
+                                         "(its launcher was killed or interrupted, or the run is still going)"]
+    finally:
+        db.conn.close()

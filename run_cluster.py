@@ -188,7 +188,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     # a run that failed before its first epoch has no rate (nor a run time worth the name)
     ran = (f"run time: {result.run_time:.2f} s ({result.epoch_rate:.1f} epochs/s)" if result.epochs
            else "no epoch ran")
-    say(f"engine: zenoh ({scenario.team.n + 2} node processes)   mode: {scenario.run.mode}   "
+    started = "" if opts.spawn else ", started elsewhere"
+    say(f"engine: zenoh ({scenario.team.n + 2} node processes{started})   mode: {scenario.run.mode}   "
         f"strategy: {scenario.reconfig.strategy}   seed: {scenario.run.seed}   "
         f"{ran}, wall {result.wall_time:.1f} s")
     if result.cpu_latency:

@@ -296,7 +296,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 checked["at"] = 0.0  # look at the processes at once
 
         unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only
-        digest, other_scenario = scenario.digest(), set()
+        digest, other_scenario, other_since = scenario.digest(), set(), []
 
         def on_stats(key: str, msg) -> None:
             if isinstance(msg, Control) and msg.command == "stats":
@@ -307,6 +307,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     fresh.add(name)
                 if name in unspawned and a.get("scenario") not in (None, digest):
                     other_scenario.add(name)  # started elsewhere with another scenario than this run's
+                    other_since.append(time.monotonic())
 
         transport.watch_liveliness(keys.all_alive, on_alive)
         transport.subscribe(keys.all_stats, on_stats)
@@ -345,8 +346,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         deadline = time.monotonic() + opts.startup_timeout
         # every node's token; a node started elsewhere also reports (it does once it sees this
         # launcher's token) the scenario it runs, which must be this run's
-        def check_scenarios() -> None:
-            if other_scenario:
+        def check_scenarios(waited: float = 0.0) -> None:
+            """Abort when nodes run another scenario: once every node has reported, or ``waited``
+            seconds after the first such report (so that the others' reports name them too)."""
+            if other_scenario and time.monotonic() - other_since[0] >= waited:
                 raise Abort([f"{', '.join(sorted(other_scenario))} {'runs' if len(other_scenario) == 1 else 'run'} "
                              f"another scenario than this launcher's: start every node with the launcher's "
                              f"--scenario-json {scenario_json} (python -m orchestration.resolve writes one)"])
@@ -357,7 +360,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
         say_waiting = time.monotonic() + STARTUP_WAITING  # nodes started elsewhere may be slow to come: say so
         while not set(names) <= alive or not all(name in lives for name in unspawned):
-            check_scenarios()
+            check_scenarios(waited=2.0)
             transport.poll(0.05)
             gone = exited()
             if gone:
@@ -365,7 +368,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                               for p in gone])
             now = time.monotonic()
             if now > deadline:
-                raise Abort([f"startup barrier: missing {missing()} after {opts.startup_timeout} s"])
+                raise Abort([f"startup barrier: missing {', '.join(missing())} after {opts.startup_timeout} s"])
             if unspawned and now > say_waiting:
                 say_waiting = float("inf")
                 log.warning("start-up: still waiting for %s at %s (started elsewhere: with this run's scenario.json, "

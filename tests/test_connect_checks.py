@@ -134,7 +134,7 @@ def test_a_launcher_waiting_for_nodes_started_elsewhere_says_whom_it_waits_for(r
         res = cluster.run_cluster(config.load("paper-n5", {"time": {"T": 5}}),
                                   cluster.ClusterOptions(out=tmp_path / "run", connect=(router,), spawn=False,
                                                          startup_timeout=3.0))
-    assert not res.ok and res.failures[0].startswith("startup barrier: missing ['base/0', 'robot/0'")
+    assert not res.ok and res.failures[0].startswith("startup barrier: missing base/0, robot/0, ")
     waiting = [r.getMessage() for r in caplog.records if "still waiting for" in r.getMessage()]
     assert len(waiting) == 1
     assert waiting[0].startswith(f"start-up: still waiting for base/0, robot/0, robot/1, robot/2, robot/3, robot/4, "

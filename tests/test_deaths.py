@@ -425,9 +425,9 @@ def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(t
                              text=True, timeout=100)
         assert res.returncode == 1, res.stdout + res.stderr
         assert "Traceback" not in res.stderr
-        # named as their reports come (the launcher stops at the first)
-        assert re.search(r"(base|robot|target)/\d(, (base|robot|target)/\d)* runs? another scenario than this "
-                         r"launcher's: start every node with the launcher's --scenario-json", res.stderr), res.stderr
+        # every one named: the launcher waits for all their reports (2 s at most after the first)
+        assert ("base/0, robot/0, robot/1, robot/2, robot/3, robot/4, target/0 run another scenario than this "
+                "launcher's: start every node with the launcher's --scenario-json") in res.stderr, res.stderr
         with sqlite3.connect(out / "run.sqlite") as c:
             assert c.execute("SELECT COUNT(*) FROM truth").fetchone()[0] == 0  # no epoch ran
     finally:

@@ -206,7 +206,8 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
             if time.monotonic() >= report_at[0]:
                 report()
             if launcher.gone:
-                log.warning("%s: the launcher is gone; exiting", name)
+                log.warning("%s: the launcher's liveliness token is gone (the launcher ended, or this process was "
+                            "frozen past its session lease); exiting", name)
                 code = EXIT_ORPHANED
                 break
             if parent_pid is not None and time.monotonic() >= parent_check:

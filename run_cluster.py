@@ -113,7 +113,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
         return _stopped(str(exc), db_path)
     except Interrupted as exc:  # the signals stay ignored (_interrupt) until this process has exited
         previous = {}
-        return _interrupted(str(exc), out, db_path)
+        return _stopped(str(exc), db_path, EXIT_FAILED, record_in=out)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -162,7 +162,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
     from orchestration.cluster import ClusterOptions, run_cluster
     from orchestration.rundb import open_existing
-    from orchestration.summary import death_lines, summarize
+    from orchestration.summary import death_lines, failed_text, not_applied_line, summarize
 
     # out: settled (and made) once the other options are checked, below
     opts = ClusterOptions(out=Path(args.out or "runs"), port=args.port, connect=tuple(args.connect),
@@ -220,7 +220,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
         say(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
     for rec in result.faults_not_applied:
-        say(f"fault not applied: {rec['fault']} ({rec['why']})")
+        say(not_applied_line(rec))
     for line in death_lines(_deaths_of(result.db_path)):
         say(line)
     for note in result.notes:
@@ -238,7 +238,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     if result.storage_error is not None:
         return _stopped(f"the run database could not be written: {result.storage_error}", result.db_path)
     if not result.ok:
-        say("run FAILED:\n  " + "\n  ".join(f.replace("\n", "\n    ") for f in result.failures), file=sys.stderr)
+        say(failed_text(result.failures), file=sys.stderr)
         return 1
     if result.ended_early:
         say(f"run ended early: {result.ended_early}", file=sys.stderr)
@@ -256,46 +256,32 @@ def _interrupt(signum, frame) -> None:
     raise Interrupted(f"interrupted by signal {signal.Signals(signum).name}")
 
 
-def _interrupted(reason: str, out: Path, db_path: Path) -> int:
-    """An in-memory run interrupted: its folder says so as an interrupted cluster run's does (the
-    meta's failures, summary.json with them, scenario.json), then :func:`_stopped`'s lines; exit 1.
-    The engine rolled the database back to the last epoch it committed."""
-    from orchestration.rundb import open_existing
-    from orchestration.summary import summarize
-
-    try:
-        db = open_existing(db_path)
-        try:
-            db.set_meta("failures", [reason])
-            db.set_meta("engine", "in-memory")
-            db.commit()
-            meta = db.meta()
-            if "scenario" in meta:
-                (out / "scenario.json").write_text(json.dumps(json.loads(meta["scenario"]), indent=1))
-            if db.has_estimates():
-                record = summarize(db).as_dict()
-                record["failures"] = [reason]
-                (out / "summary.json").write_text(json.dumps(record, indent=2))
-        finally:
-            db.close()
-    except Exception as exc:  # the record is a courtesy; the reason (below) is what matters
-        say(f"the record of the interrupt could not be written: {exc}")
-    return _stopped(reason, db_path, EXIT_FAILED)
-
-
-def _stopped(reason: str, db_path: Path, code: int = EXIT_STOPPED) -> int:
+def _stopped(reason: str, db_path: Path, code: int = EXIT_STOPPED, record_in: Path | None = None) -> int:
     """A run that could not go on: what the database holds (it is consistent: every write since
-    the last commit was rolled back), then the reason on one line; exit code 3 (1: interrupted)."""
+    the last commit was rolled back), then the reason on one line; exit code 3 (1: interrupted).
+    ``record_in`` (an in-memory run interrupted): its folder then says so as an interrupted cluster
+    run's does (the meta's failures, summary.json with them, scenario.json)."""
     from orchestration.rundb import open_existing
     from orchestration.summary import summarize
 
     try:
         db = open_existing(db_path)
         try:
+            if record_in is not None:
+                db.set_meta("failures", [reason])
+                db.set_meta("engine", "in-memory")
+                db.commit()
+                meta = db.meta()
+                if "scenario" in meta:
+                    (record_in / "scenario.json").write_text(json.dumps(json.loads(meta["scenario"]), indent=1))
             epochs = db.conn.execute("SELECT COUNT(*) FROM truth").fetchone()[0]
             robots = db.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0]
             if robots:
-                say(summarize(db).format())
+                summary = summarize(db)
+                if record_in is not None:
+                    (record_in / "summary.json").write_text(json.dumps({**summary.as_dict(), "failures": [reason]},
+                                                                       indent=2))
+                say(summary.format())
         finally:
             db.conn.close()
         say(f"recorded before the stop: {epochs} epochs, {robots} tracker estimates in {db_path.resolve()}")

@@ -320,7 +320,6 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                              out, everything)
         deaths = injector.deaths = Deaths(opts, monitor, injector, faulted, token_gone)
 
-
         def vanished(now: float, final: bool = False) -> str | None:
             """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished),
             unless they lost this launcher (a pause of its own: the reason the run ends, returned)."""

@@ -18,6 +18,7 @@ log = logging.getLogger(__name__)
 #: for at most its --timeout, a few seconds, so the newest few hundred are plenty)
 ANSWERS_KEPT = 256
 
+
 def reason(exc: BaseException) -> str:
     """Why a fault was not applied, in words: the message alone (no exception class names)."""
     return " ".join(str(exc).split()) or type(exc).__name__

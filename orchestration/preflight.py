@@ -328,6 +328,7 @@ def check_router(endpoints: Sequence[str], prefix: str, zenoh_config: str | None
     expected, and only another launcher may not be. The look is ``python -m orchestration.probe``,
     a process of its own: the launcher opens no session before its nodes are started."""
     from common.wire.keys import Keys
+    from orchestration.processes import ROOT  # where the nodes run, too
 
     argv = [python, "-m", "orchestration.probe", "--prefix", prefix, "--open-timeout", f"{timeout:g}"]
     for e in endpoints:
@@ -336,8 +337,7 @@ def check_router(endpoints: Sequence[str], prefix: str, zenoh_config: str | None
         argv += ["--zenoh-config", os.path.abspath(zenoh_config)]
     where = ", ".join(endpoints)
     try:
-        res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout + 30,
-                             cwd=Path(__file__).resolve().parents[1])
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=timeout + 30, cwd=ROOT)
     except subprocess.TimeoutExpired:
         raise UsageError("--connect", f"no Zenoh session opened at {where} within {timeout:g} s") from None
     last = (res.stderr.strip().splitlines() or [""])[-1]

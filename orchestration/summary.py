@@ -222,17 +222,28 @@ def death_lines(deaths: list[dict]) -> list[str]:
     return lines
 
 
+def not_applied_line(rec: dict) -> str:
+    """A scheduled fault that was not applied (``{fault, why}``), as the launcher reports it."""
+    return f"fault not applied: {rec.get('fault')} ({rec.get('why')})"
+
+
+def failed_text(failures: list) -> str:
+    """A failed run's reasons, as the launcher reports them: one per line, indented."""
+    return "run FAILED:\n  " + "\n  ".join(str(f).replace("\n", "\n    ") for f in failures)
+
+
 def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     """How a recorded run ended, as the launcher told it (its record in the meta table): the
-    faults not applied, the deaths, then a failure or an early end; a Zenoh run whose launcher left
-    no end record (killed) is said to be incomplete. ``epochs``: those the summary counted."""
+    faults not applied, the deaths, then a failure (an in-memory run's interrupt too) or an early
+    end; a run that left no record of its end (its launcher killed) is said to be incomplete.
+    ``epochs``: those the summary counted."""
     meta = db.meta()
-    lines = [f"fault not applied: {r.get('fault')} ({r.get('why')})" for r in _json(meta, "faults_not_applied", [])]
+    lines = [not_applied_line(r) for r in _json(meta, "faults_not_applied", [])]
     lines += death_lines(db.deaths())
     T = _json(meta, "scenario", {}).get("time", {}).get("T")
     failures, early = _json(meta, "failures", []), meta.get("ended_early")  # ended_early: a string, as it is
     if failures:  # a cluster run's, or an in-memory run's interrupt
-        lines.append("run FAILED:\n  " + "\n  ".join(str(f).replace("\n", "\n    ") for f in failures))
+        lines.append(failed_text(failures))
     elif early:
         lines.append(f"run ended early: {early}")
     elif meta.get("engine") is None and T is not None and epochs < T:

@@ -286,6 +286,16 @@ def test_a_robot_stopped_and_never_continued_is_gone_not_a_failure(tmp_path):
     assert final["robot/1"]["reply_to"] is None  # what it reported on its own before the stop counts
 
 
+def _kill_all(procs, logs) -> None:
+    """A test's own processes (started in sessions of their own), SIGKILLed if still running, and their logs closed."""
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    for fh in logs:
+        fh.close()
+
+
 @pytest.mark.zenoh
 @pytest.mark.timeout(180)
 def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_completes(tmp_path):
@@ -346,12 +356,7 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
             if name not in ("router", "robot/3"):
                 p.wait(10)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-        for fh in logs:
-            fh.close()
+        _kill_all(procs.values(), logs)
 
 
 @pytest.mark.zenoh
@@ -431,12 +436,7 @@ def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(t
         with sqlite3.connect(out / "run.sqlite") as c:
             assert c.execute("SELECT COUNT(*) FROM truth").fetchone()[0] == 0  # no epoch ran
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-        for fh in logs:
-            fh.close()
+        _kill_all(procs.values(), logs)
 
 
 @pytest.mark.zenoh

@@ -155,11 +155,10 @@ _RUST_LOG = re.compile(r"^\S+Z\s+(?:ERROR|WARN|INFO|DEBUG|TRACE)\s+\S+?:\s+")
 def reason(vp: ViewerProcess, code: int | None) -> str:
     """Why the viewer exited with ``code``: the signal that killed it, what it wrote in its info
     file (the recording's problem, e.g. a full disk), else its log's last line."""
+    from orchestration.deaths import signal_name
+
     if code is not None and code < 0:
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
+        return f"killed by {signal_name(code)}"
     info = vp.info()
     why = info.get("recording_error") or info.get("error")
     if not why:

@@ -441,24 +441,29 @@ def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(t
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(120)
-def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path):
+@pytest.mark.parametrize("router_up", [True, False], ids=["router-up", "no-router-yet"])
+def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path, router_up):
     """A launcher SIGKILLed during start-up leaves nodes that never saw its token: with
-    --parent-pid (which the launcher passes) they exit instead of waiting for ever."""
+    --parent-pid (which the launcher passes) they exit instead of waiting for ever, whether they
+    had reached their router (the shell's loop notices) or were still waiting for it (the
+    session's retries notice), with one wording."""
     from orchestration.preflight import free_port
 
     port = free_port()
     sc = tmp_path / "scenario.json"
     sc.write_text(json.dumps(config.load("paper").to_dict()))
     router = subprocess.Popen([sys.executable, "-m", "orchestration.router", "--listen", f"tcp/127.0.0.1:{port}"],
-                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True) if router_up else None
     try:
         starter = subprocess.run(
             [sys.executable, "-c",
-             "import os, subprocess, sys; p = subprocess.Popen(sys.argv[1:] + [str(os.getpid())]); print(p.pid)",
+             "import os, subprocess, sys; p = subprocess.Popen(sys.argv[1:] + [str(os.getpid())]); "
+             "print(p.pid, os.getpid())",
              sys.executable, "-m", "robot_agent", "--id", "0", "--scenario-json", str(sc),
              "--connect", f"tcp/127.0.0.1:{port}", "--parent-pid"],
             cwd=ROOT, capture_output=True, text=True, timeout=30)
-        pid = int(starter.stdout.strip().splitlines()[0])  # the starter has exited: the robot is an orphan
+        pid, starter_pid = map(int, starter.stdout.split())  # the starter has exited: the robot is an orphan
         end = time.monotonic() + 30
         while time.monotonic() < end:
             try:  # gone, or a zombie that nobody reaps (the orphan's new parent may not)
@@ -470,11 +475,15 @@ def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path):
         else:
             os.kill(pid, signal.SIGKILL)
             pytest.fail("the orphaned robot did not exit")
-        # (run() returned once the robot closed the pipes it inherited, i.e. when it exited)
-        assert "the process that started it is gone" in starter.stderr, starter.stderr
+        # (run() returned once the robot closed the pipes it inherited, i.e. when it exited); one
+        # wording whether the robot noticed before or after it reached the router
+        assert f"the process that started it (pid {starter_pid}) is gone" in starter.stderr, starter.stderr
+        if not router_up:  # (with a router up, either path may notice first: a slow router start)
+            assert "stopped waiting for the router" in starter.stderr, starter.stderr
     finally:
-        router.terminate()
-        router.wait(10)
+        if router is not None:
+            router.terminate()
+            router.wait(10)
 
 
 def _fault_cli(out: Path, *fault: str) -> subprocess.CompletedProcess:

@@ -212,8 +212,9 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
                 break
             if parent_pid is not None and time.monotonic() >= parent_check:
                 parent_check = time.monotonic() + 0.5
-                if os.getppid() != parent_pid:
-                    log.warning("%s: the process that started it is gone; exiting", name)
+                why = orphaned()
+                if why:
+                    log.warning("%s: %s; exiting", name, why)
                     code = EXIT_ORPHANED
                     break
         return code

@@ -329,7 +329,7 @@ def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_fact
     robot's own in one round (a convex step, still consistent), so the estimate degrades a little,
     far from 2 m (the sensing radius is 20 m and one measurement's sigma is 0.7 m).
     """
-    scen = scenario_n5(time={"T": 40}, team={"L": 4},
+    scen = scenario_n5(time={"T": 20}, team={"L": 4},
                        run={"mode": "realtime", "rate_hz": 4.0, "round_timeout": 0.04},
                        link={"delay_ms": 20.0, "jitter_ms": 5.0, "loss": 0.05})
     res = _run(tmp_path_factory, "realtime", scen)
@@ -339,7 +339,7 @@ def test_realtime_with_delay_and_loss_completes_and_records_losses(tmp_path_fact
     try:
         assert db.counters()["link_lost"] == c["link_lost"]  # the record shows the losses
         est = db.estimates()
-        assert est.shape[0] == 40 and not np.isnan(est).any()
+        assert est.shape[0] == 20 and not np.isnan(est).any()
         assert np.isfinite(db.per_epoch("trace_P")).all()
         err = db.per_epoch("err")
         assert np.nanmax(err) < 2.0

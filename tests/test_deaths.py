@@ -138,6 +138,15 @@ REALTIME = ["--n", "5", "--T", "120", "--L", "4", "--strategy", "greedy", "--see
             "--rate-hz", "10", "--round-timeout", "0.02"]
 
 
+def _short_lease(tmp_path: Path) -> list[str]:
+    """Launcher flags that give every session a 3 s lease instead of zenoh's 10 s, so that a test
+    of a node (or launcher) frozen past its lease waits 7 s less; the behaviour is the lease's, not
+    its length's."""
+    conf = tmp_path / "lease.json5"
+    conf.write_text("{ transport: { link: { tx: { lease: 3000 } } } }\n")
+    return ["--zenoh-config", str(conf), "--no-auth"]
+
+
 def _memory_truth(out: Path) -> dict[int, str]:
     sc = config.Scenario.from_dict(json.loads((out / "scenario.json").read_text()))
     if sc.run.mode != "lockstep":
@@ -150,7 +159,8 @@ def _memory_truth(out: Path) -> dict[int, str]:
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_continue_a_robot_and_the_base_station_die_the_run_goes_on_then_the_target_ends_it(tmp_path, mode):
-    run = Launch(tmp_path / "run", LOCKSTEP if mode == "lockstep" else REALTIME)
+    # (realtime at 20 Hz: nothing here waits for a restart, so the kills need epochs, not seconds)
+    run = Launch(tmp_path / "run", LOCKSTEP if mode == "lockstep" else REALTIME + ["--rate-hz", "20"])
     run.kill_at("robot/3", 20)
     run.kill_at("base/0", 50)
     run.kill_at("target/0", 80)
@@ -274,7 +284,7 @@ def test_a_robot_stopped_and_never_continued_is_gone_not_a_failure(tmp_path):
     ends, every epoch runs, and the frozen robot's missing end-of-run report is no failure (it
     used to end the run with "run FAILED: no counters from ['robot/1']", exit code 1)."""
     run = Launch(tmp_path / "run", ["--n", "5", "--T", "60", "--strategy", "greedy", "--seed", "4",
-                                    "--fault", "at=30 stop robot 1"])
+                                    "--fault", "at=30 stop robot 1", *_short_lease(tmp_path)])
     rc, stdout, stderr = run.finish(timeout=150)
     assert rc == 0, stdout + stderr
     assert "no counters" not in stderr and "run FAILED" not in stderr
@@ -363,12 +373,13 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths(tmp_path):
-    """Ctrl-Z (SIGSTOP) of the launcher for 14 s, then SIGCONT: its token vanished from the router,
-    so every node exits (EXIT_ORPHANED). That is the launcher's doing: one line says the nodes
-    lost it and ended the run (exit 3), with no "death:" line; it used to list 8 deaths and blame
-    the target."""
+    """Ctrl-Z (SIGSTOP) of the launcher for 8 s, past its 3 s lease, then SIGCONT: its token
+    vanished from the router, so every node exits (EXIT_ORPHANED). That is the launcher's doing:
+    one line says the nodes lost it and ended the run (exit 3), with no "death:" line; it used to
+    list 8 deaths and blame the target."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "run_cluster.py", "--T", "100000", "--quiet", "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "run_cluster.py", "--T", "100000", "--quiet", "--out", str(out),
+                             *_short_lease(tmp_path)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
@@ -377,7 +388,7 @@ def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths
             assert proc.poll() is None and time.monotonic() < end, proc.communicate()
             time.sleep(0.1)
         os.kill(proc.pid, signal.SIGSTOP)
-        time.sleep(14.0)
+        time.sleep(8.0)
         os.kill(proc.pid, signal.SIGCONT)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
@@ -387,7 +398,7 @@ def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths
     assert proc.returncode == 3, stdout + stderr
     assert "death:" not in stdout and "Traceback" not in stderr, stdout + stderr
     assert re.search(r"run ended early: the nodes lost this launcher \((base|robot|target)/\d first\): it did not "
-                     r"run for 1\d s after epoch \d+ \(suspended\?\)", stderr), stderr
+                     r"run for [89] s after epoch \d+ \(suspended\?\)", stderr), stderr
     assert re.search(r"after they lost this launcher, 8 node processes exited because it was gone \(exit code 3, "
                      r"not deaths of their own\)", stdout), stdout
     with sqlite3.connect(out / "run.sqlite") as c:

@@ -481,7 +481,7 @@ def test_base_station_dies_team_keeps_tracking_restart_recovers_plan_version(tmp
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
-    scenario = scen(time={"T": 80}, team={"L": 4}, run={"mode": "realtime", "rate_hz": 10.0, "round_timeout": 0.03})
+    scenario = scen(time={"T": 80}, team={"L": 4}, run={"mode": "realtime", "rate_hz": 20.0, "round_timeout": 0.03})
     res = _fault_run(tmp_path_factory, "linkfaults", scenario,
                      ["at=10 drop 0-1", "at=20 restore 0-1", "at=25 partition 0,1/2,3,4", "at=35 heal",
                       "at=40 delay 1-2 50", "at=50 deteriorate 2 3.0", "at=60 kill target"])

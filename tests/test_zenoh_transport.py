@@ -338,7 +338,8 @@ def test_router_shell_and_client_exit_cleanly_on_signal(endpoint, sig):
                     _stop(p, signal.SIGKILL)
                 pytest.fail("child never came alive:\n" + "\n".join(
                     repr(p.communicate()[0]) for p in procs))
-            assert _stop(procs[1], sig) < 5
+            # (10 s: a zenoh close on a loaded machine once took longer than 5 s, in a full CI run)
+            assert _stop(procs[1], sig, timeout=10) < 10
             assert procs[1].returncode == 0, procs[1].communicate()[0]
             assert poll_until([watcher], lambda: ("x/alive/child", False) in events)
         finally:

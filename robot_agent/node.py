@@ -63,6 +63,12 @@ PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
 UNSYNCED_CLOCK = 10.0
 
 
+def stat_names(robots) -> list[str]:
+    """The counters any of these robots keeps, in the order first seen (some exist only once
+    what they count happened)."""
+    return list(dict.fromkeys(name for r in robots for name in r.stats))
+
+
 class RobotNode:
     """One tracker. ``rejoin=True`` for a robot restarted mid-run: it starts its filter from the
     first teammate heartbeat it hears (a neighbour's estimate) instead of the prior.
@@ -115,6 +121,9 @@ class RobotNode:
         self.last_heartbeat: Heartbeat | None = None
         self._queued_measurements: dict[int, Measurement] = {}
         self._plan_wait_until: dict[int, float] = {}  # epoch -> when to stop waiting for its plan
+        #: the newest plan version a measurement named that did not come within the wait: not
+        #: waited for again (a base station's ack corrupted on its way, a plan lost to this robot)
+        self._plan_given_up = 0
 
     # --- the parts' state, as the node's -----------------------------------------------
     x = property(lambda self: self.filter.x, doc="the estimate (posterior after the last epoch)")
@@ -233,9 +242,10 @@ class RobotNode:
         while self._queued_measurements:
             k = min(self._queued_measurements)
             meas = self._queued_measurements[k]
-            if self.lockstep and meas.plan_ver > self.plans.known_ver and now < self._plan_wait_until.setdefault(
-                    k, now + self.round_timeout):
-                break  # the plan this epoch needs is still on its way (but never wait beyond a deadline)
+            if self.lockstep and meas.plan_ver > max(self.plans.known_ver, self._plan_given_up):
+                if now < self._plan_wait_until.setdefault(k, now + self.round_timeout):
+                    break  # the plan this epoch needs is still on its way (but never wait beyond a deadline)
+                self._give_up_plan(k, meas.plan_ver)
             self._plan_wait_until.pop(k, None)
             if self.rounds.in_epoch and not self.lockstep:
                 # realtime: first the rounds whose slot has ended (this robot woke up late), in order;
@@ -252,6 +262,17 @@ class RobotNode:
             del self._queued_measurements[k]
             out += self._start_epoch(meas, now)
         return out
+
+    def _give_up_plan(self, k: int, ver: int) -> None:
+        """The plan version epoch k's measurement named never came in time: epoch k goes on with
+        the plan this robot has, and no later epoch waits for that version again (one named by an
+        ack the target got corrupted, say, would otherwise cost every epoch a full wait). The
+        counter ``plan_waits_expired`` exists once it happened (runs without it record what they did)."""
+        self._plan_given_up = ver
+        self.stats["plan_waits_expired"] = self.stats.get("plan_waits_expired", 0) + 1
+        log.warning("robot %d: plan version %d, named by the measurement of epoch %d, did not come within %.3g s "
+                    "(this robot has %d); not waited for again", self.id, ver, k, self.round_timeout,
+                    self.plans.known_ver)
 
     def _start_epoch(self, meas: Measurement, now: float) -> Outgoing:
         k = meas.k

@@ -143,7 +143,8 @@ class TargetNode:
         if isinstance(msg, Control):
             return self._on_control(msg, now)
         if isinstance(msg, EpochAck):
-            self.plan_ver = max(self.plan_ver, msg.plan_ver)
+            if msg.k == self.k:  # an ack of another epoch names no version (a stale or corrupted one)
+                self.plan_ver = max(self.plan_ver, msg.plan_ver)
             self.base_silent = False
             if self.lockstep and self.running and msg.k == self.k:
                 self._acked_k, self._acked_at = msg.k, now

@@ -3,6 +3,7 @@ node processes a run left behind (there must be none)."""
 
 from __future__ import annotations
 
+import sqlite3
 import subprocess
 from pathlib import Path
 
@@ -10,6 +11,16 @@ import pytest
 
 #: what a node process's command line holds
 NODE_PATTERNS = ("robot_agent", "base_station", "target_sim", "orchestration.router")
+
+
+def last_epoch(db_path: Path) -> int:
+    """The newest epoch a run's database holds (-1: none yet, or not there)."""
+    try:
+        with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=0.2) as c:
+            row = c.execute("SELECT max(k) FROM truth").fetchone()
+        return -1 if row is None or row[0] is None else int(row[0])
+    except sqlite3.Error:
+        return -1
 
 
 def leftover_nodes(tag: str) -> list[str]:

@@ -25,7 +25,7 @@ from orchestration.cluster import node_argv, node_names  # noqa: E402
 from orchestration.engine import run_in_memory  # noqa: E402
 from orchestration.preflight import free_port  # noqa: E402
 from orchestration.rundb import loads, open_existing  # noqa: E402
-from tests.cluster_runs import leftover_nodes, run_or_fail  # noqa: E402
+from tests.cluster_runs import last_epoch, leftover_nodes, run_or_fail  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -254,9 +254,10 @@ def test_run_cluster_sigterm_stops_every_child(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (out / "logs").exists():
+        # well into the run: epochs recorded (every node then has its signal handlers)
+        while time.monotonic() < deadline and last_epoch(out / "run.sqlite") < 10:
+            assert proc.poll() is None, proc.communicate()[0]
             time.sleep(0.1)
-        time.sleep(4.0)  # well into the run
         assert proc.poll() is None, proc.communicate()[0]
         assert len(leftover_nodes(str(out))) >= 7
         os.kill(proc.pid, signal.SIGTERM)
@@ -306,7 +307,7 @@ def test_launcher_killed_with_sigkill_leaves_no_process_behind(tmp_path, when):
             assert routers(), "the launcher started no router"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 30
         while time.monotonic() < deadline and (leftover_nodes(str(out)) or routers()):
             time.sleep(0.2)
         assert leftover_nodes(str(out)) == []

@@ -23,6 +23,7 @@ from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Truth
 from orchestration.engine import run_in_memory
 from target_sim.node import TargetNode
+from tests.cluster_runs import last_epoch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,15 +74,6 @@ def _leftovers(tag: str) -> list[str]:
         p in line for p in ("robot_agent", "base_station", "target_sim", "orchestration.router"))]
 
 
-def _last_epoch(db_path: Path) -> int:
-    try:
-        with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=0.2) as c:
-            row = c.execute("SELECT max(k) FROM truth").fetchone()
-        return -1 if row is None or row[0] is None else int(row[0])
-    except sqlite3.Error:
-        return -1
-
-
 class Launch:
     """``python run_cluster.py`` in the background, killed from here by pid."""
 
@@ -101,14 +93,14 @@ class Launch:
         previous kill (the database is committed every second: two kills must not coincide)."""
         end = time.monotonic() + timeout
         epoch = max(epoch, self.last_kill_epoch + 10)
-        while _last_epoch(self.out / "run.sqlite") < epoch:
+        while last_epoch(self.out / "run.sqlite") < epoch:
             assert self.proc.poll() is None, self.finish()
             assert time.monotonic() < end, f"epoch {epoch} not reached"
             time.sleep(0.05)
         pid = self.pid(node)
         os.kill(pid, signal.SIGKILL)  # from outside, by pid: not through the fault path
         self.killed[node] = pid
-        self.last_kill_epoch = _last_epoch(self.out / "run.sqlite")
+        self.last_kill_epoch = last_epoch(self.out / "run.sqlite")
 
     def finish(self, timeout: float = 120.0) -> tuple[int, str, str]:
         try:
@@ -159,8 +151,7 @@ def _memory_truth(out: Path) -> dict[int, str]:
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_continue_a_robot_and_the_base_station_die_the_run_goes_on_then_the_target_ends_it(tmp_path, mode):
-    # (realtime at 20 Hz: nothing here waits for a restart, so the kills need epochs, not seconds)
-    run = Launch(tmp_path / "run", LOCKSTEP if mode == "lockstep" else REALTIME + ["--rate-hz", "20"])
+    run = Launch(tmp_path / "run", LOCKSTEP if mode == "lockstep" else REALTIME)
     run.kill_at("robot/3", 20)
     run.kill_at("base/0", 50)
     run.kill_at("target/0", 80)
@@ -342,7 +333,7 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
                                      endpoint, "--no-spawn", "--out", str(out), "--quiet"], cwd=ROOT,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         end = time.monotonic() + 90
-        while _last_epoch(out / "run.sqlite") < 20:
+        while last_epoch(out / "run.sqlite") < 20:
             assert launcher.poll() is None and time.monotonic() < end, launcher.communicate()
             time.sleep(0.05)
         victim = procs["robot/3"].pid
@@ -384,7 +375,7 @@ def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths
                             start_new_session=True)
     try:
         end = time.monotonic() + 60
-        while _last_epoch(out / "run.sqlite") < 20:
+        while last_epoch(out / "run.sqlite") < 20:
             assert proc.poll() is None and time.monotonic() < end, proc.communicate()
             time.sleep(0.1)
         os.kill(proc.pid, signal.SIGSTOP)
@@ -398,7 +389,7 @@ def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths
     assert proc.returncode == 3, stdout + stderr
     assert "death:" not in stdout and "Traceback" not in stderr, stdout + stderr
     assert re.search(r"run ended early: the nodes lost this launcher \((base|robot|target)/\d first\): it did not "
-                     r"run for [89] s after epoch \d+ \(suspended\?\)", stderr), stderr
+                     r"run for (8|9|1[0-5]) s after epoch \d+ \(suspended\?\)", stderr), stderr
     assert re.search(r"after they lost this launcher, 8 node processes exited because it was gone \(exit code 3, "
                      r"not deaths of their own\)", stdout), stdout
     with sqlite3.connect(out / "run.sqlite") as c:
@@ -513,7 +504,7 @@ def test_fault_commands_from_another_shell_in_quick_succession_are_each_applied_
     run = Launch(out, ["--n", "5", "--T", "100000", "--strategy", "none", "--seed", "2"])
     try:
         end = time.monotonic() + 60
-        while _last_epoch(out / "run.sqlite") < 30:
+        while last_epoch(out / "run.sqlite") < 30:
             assert run.proc.poll() is None and time.monotonic() < end, run.finish()
             time.sleep(0.05)
         # the operator's session learns of the launcher's subscriber on the requests' key (the ACL

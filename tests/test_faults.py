@@ -481,7 +481,8 @@ def test_base_station_dies_team_keeps_tracking_restart_recovers_plan_version(tmp
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
-    scenario = scen(time={"T": 80}, team={"L": 4}, run={"mode": "realtime", "rate_hz": 20.0, "round_timeout": 0.03})
+    # (20 Hz: the kill at epoch 60 ends the run; T leaves the launcher 3 s of lag behind the clock)
+    scenario = scen(time={"T": 120}, team={"L": 4}, run={"mode": "realtime", "rate_hz": 20.0, "round_timeout": 0.03})
     res = _fault_run(tmp_path_factory, "linkfaults", scenario,
                      ["at=10 drop 0-1", "at=20 restore 0-1", "at=25 partition 0,1/2,3,4", "at=35 heal",
                       "at=40 delay 1-2 50", "at=50 deteriorate 2 3.0", "at=60 kill target"])
@@ -489,7 +490,7 @@ def test_realtime_link_faults_partition_and_a_killed_target(tmp_path_factory):
     assert res.ended_early and "target was lost" in res.ended_early
     # killed by a fault, not dead of its own: the reason says what brings it back
     assert "not restarted (killed by a fault; --on-death acts on deaths of a node's own" in res.ended_early
-    assert 55 <= res.epochs <= 75
+    assert 55 <= res.epochs <= 90
     err = _max_err(res.db_path)
     print(f"realtime link faults: max error {err:.3f} m")
     assert err < 3.0

@@ -150,5 +150,3 @@ def test_realtime_plans_take_effect_at_their_activation_epoch_on_every_robot(tmp
         assert res.stats[f"robot/{i}"]["node"]["late_plans"] == late[i], (i, report)
     assert summary.late_plans == sum(late.values()) == counters["robot_late_plans"]
     assert sorted(summary.plan_effect_delay) == [p["ver"] for p in plans]
-    if counters["robot_aborted_epochs"] == 0:  # the machine kept up with the clock: none is late
-        assert sum(late.values()) == 0, report

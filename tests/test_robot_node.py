@@ -115,3 +115,49 @@ def test_rounds_through_the_codec_are_handled_as_the_messages_sent():
     hybrid = RobotNode(1, config.load(overrides={"team": {"n": 4, "L": 2, "fusion": "hybrid"}}))
     assert hybrid.on_message(KEYS.link(0, 1), codec.decode(codec.encode(cons(hybrid, 0, 0))), 0.0) == []
     assert hybrid.stats["wrong_rule"] == 1
+
+
+def test_a_plan_version_that_never_comes_is_waited_for_once_not_every_epoch():
+    """A measurement naming a plan this robot never gets (the target took the version from an ack
+    corrupted on its way: seen after a fuzz burst, when every later epoch of the team then waited
+    the full lockstep timeout, 1 epoch/s): epoch k waits the timeout, later epochs naming that
+    version start at once; a newer version is waited for again, and a plan that does come is
+    adopted as ever."""
+    s = config.load(overrides={"team": {"n": 4, "L": 1}, "run": {"lockstep_timeout": 1.0}})
+    node = RobotNode(0, s)
+    link = KEYS.link(0, 1)
+
+    def finish_round(k, ver=0):
+        return node.on_message(KEYS.link(1, 0), Consensus.of_arrays(ver, k, 0, 1, 0, np.eye(4), np.zeros(4)), 0.0)
+
+    assert [k for k, _ in node.on_message(KEYS.measurement(0), measurement(0, 0, plan_ver=0), 0.0)] == [link]
+    finish_round(0)
+    assert node.on_message(KEYS.measurement(0), measurement(1, 0, plan_ver=2 ** 31), 10.0) == []  # waits
+    assert node.on_tick(10.99) == []
+    out = node.on_tick(11.0)  # the wait ran out: epoch 1 goes on with plan 0
+    assert [k for k, _ in out] == [link] and node.stats["plan_waits_expired"] == 1 and node.plan.ver == 0
+    finish_round(1)
+    for k in (2, 3):  # the same version named again: no wait
+        assert [key for key, _ in node.on_message(KEYS.measurement(0), measurement(k, 0, plan_ver=2 ** 31),
+                                                  20.0 + k)] == [link]
+        finish_round(k)
+    assert node.stats["plan_waits_expired"] == 1
+    # a version newer than the one given up is waited for, and adopted when it comes
+    assert node.on_message(KEYS.measurement(0), measurement(4, 0, plan_ver=2 ** 31 + 1), 30.0) == []
+    adj = np.array([[0, 1, 1, 0], [1, 0, 1, 0], [1, 1, 0, 1], [0, 0, 1, 0]], bool)
+    from common.maths import graphs
+
+    out = node.on_message(KEYS.plan, Plan(2 ** 31 + 1, 4, adj, graphs.metropolis_weights(adj), None, "greedy", 0, 0),
+                          30.1)
+    assert node.plan.ver == 2 ** 31 + 1 and sorted(k for k, _ in out) == [KEYS.link(0, 1), KEYS.link(0, 2)]
+    assert node.stats["plan_waits_expired"] == 1
+
+
+def test_a_lockstep_robot_keeps_the_counters_it_always_kept():
+    """Counters that exist only once what they count happened are not in a normal run's record
+    (a lockstep run database records what it recorded before)."""
+    from orchestration.engine import run_in_memory
+
+    res = run_in_memory(config.load("paper-n5", {"time": {"T": 20}}))
+    names = {k for (k,) in res.db.conn.execute("SELECT name FROM counters") if k.startswith("robot_")}
+    assert "robot_plan_waits_expired" not in names and "robot_late_plans" in names

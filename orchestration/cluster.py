@@ -376,6 +376,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         check_scenarios()
         if viewer is not None:
             viewer_launch.wait_up(viewer, transport, opts.prefix, opts.viewer_wait)
+        if opts.garbage_rounds or any(f.action in ("garbage", "fuzz") for f in schedule):
+            injector.prepare_junk()
         settle_end = time.monotonic() + opts.settle
         while time.monotonic() < settle_end:
             transport.poll(0.02)

@@ -39,29 +39,44 @@ class Injector:
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
         self._answered: dict[str, dict] = {}  # request id -> its answer (requests: repeats are answered again)
 
+    def prepare_junk(self) -> None:
+        """Open, before the run starts, the sessions that :meth:`publish_junk` puts with (a
+        ``garbage`` or ``fuzz`` fault is scheduled): opened when the fault fired, they held it back
+        0.4-0.6 s, and a lockstep team ran on 25-80 epochs past the fault's epoch meanwhile."""
+        from orchestration import fuzz
+
+        self._owners([key for key, _ in fuzz.templates(self.keys, self.scenario.team.n, len(self.scenario.prior.x0))])
+
+    def _owners(self, keys: list[str]) -> dict[str, str]:
+        """Key -> the node whose credentials put on it ("launcher": this session), with a session
+        open for each (the first time, waiting for it to learn the subscribers)."""
+        from common.transport.zenoh_transport import ZenohTransport
+        from orchestration import security
+
+        owner: dict[str, str] = {}
+        if self.creds is None:
+            return owner
+        for key in keys:
+            if key not in owner:
+                name = security.owner_of(self.keys.prefix, key)
+                owner[key] = name if name in self.creds.node_configs else "launcher"
+        fresh = False
+        for name in sorted(set(owner.values()) - {"launcher"} - set(self._members)):
+            member = ZenohOptions(connect=self.connect, config_file=str(self.creds.node_configs[name]),
+                                  prefix=self.opts.prefix, open_timeout=5.0)
+            self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
+            fresh = True
+        if fresh:  # let the new sessions learn the subscribers from the router (and keep recording)
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end:
+                self.transport.poll(0.02)
+        return owner
+
     def publish_junk(self, pairs: list[tuple[str, bytes]]) -> None:
         """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
         the node whose key it is, as a member with a bug would (the launcher's own may not put on
         the team's keys; ``orchestration.security``). Without credentials, from this session."""
-        from common.transport.zenoh_transport import ZenohTransport
-        from orchestration import security
-
-        owner = {}
-        if self.creds is not None:
-            for key, _ in pairs:
-                if key not in owner:
-                    name = security.owner_of(self.keys.prefix, key)
-                    owner[key] = name if name in self.creds.node_configs else "launcher"
-            fresh = False
-            for name in sorted(set(owner.values()) - {"launcher"} - set(self._members)):
-                member = ZenohOptions(connect=self.connect, config_file=str(self.creds.node_configs[name]),
-                                      prefix=self.opts.prefix, open_timeout=5.0)
-                self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
-                fresh = True
-            if fresh:  # let the new sessions learn the subscribers from the router (and keep recording)
-                end = time.monotonic() + 0.3
-                while time.monotonic() < end:
-                    self.transport.poll(0.02)
+        owner = self._owners([key for key, _ in pairs])
         for idx, (key, data) in enumerate(pairs):
             name = owner.get(key, "launcher")
             (self.transport if name == "launcher" else self._members[name]).publish_raw(key, data)

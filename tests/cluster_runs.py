@@ -1,10 +1,12 @@
-"""What the Zenoh cluster tests share: a run that fails the test with its nodes' logs, and the
-node processes a run left behind (there must be none)."""
+"""What the Zenoh cluster tests share: a run that fails the test with its nodes' logs, the node
+processes a run left behind (there must be none), and the wait for a session to know of another
+session's subscriber before it puts."""
 
 from __future__ import annotations
 
 import sqlite3
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -45,3 +47,23 @@ def run_or_fail(scenario, out: Path, on_epoch=None, **opts):
         pytest.fail("cluster run failed:\n" + "\n".join(result.failures) + "\n" + node_logs(out))
     assert leftover_nodes(str(out)) == [], node_logs(out)
     return result
+
+
+def sees_remote_subscriber(session, key: str, timeout: float = 10.0) -> bool:
+    """Whether the zenoh ``session`` learns, within ``timeout`` s, of a subscriber on ``key`` in
+    another session: the matching status of a publisher that leaves local subscribers out. A put
+    made before that may never leave the session (zenoh's write-side filtering), which a session
+    just opened on a busy host can take a while to get past. Zenoh's routes are the session's,
+    not the publisher's: a publisher declared on ``key`` later sends too."""
+    import zenoh
+
+    pub = session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE)
+    try:
+        end = time.monotonic() + timeout
+        while not pub.matching_status.matching:
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.01)
+        return True
+    finally:
+        pub.undeclare()

@@ -24,6 +24,7 @@ from common.wire.messages import Plan  # noqa: E402
 from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import summarize  # noqa: E402
+from tests.cluster_runs import sees_remote_subscriber  # noqa: E402
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -68,12 +69,20 @@ def _forge(out: Path, next_ver: int, activate_at: int) -> None:
                                                   prefix=state["prefix"], open_timeout=5.0), name=f"forger-{who}"))
                 for who in FORGERS]
     try:
-        time.sleep(1.0)  # let the sessions learn the subscribers from the router (a busy host is slow to)
+        # each session first learns of the plan's subscribers (the robots', the recorder's) from
+        # the router, else its puts might never leave it (tests.cluster_runs.sees_remote_subscriber):
+        # the base station's user must reach them, and the others' puts must reach the router
+        # for its ACL to drop them. Not the operator's: the ACL shows it no subscriber but the
+        # launcher's on the fault requests, so its puts never leave its session.
+        end = time.monotonic() + 10.0
+        for who, t in sessions:
+            if who != "operator":
+                assert sees_remote_subscriber(t.session, keys.plan, max(0.0, end - time.monotonic())), who
         for who, t in sessions:
             t.publish(keys.plan, forged(next_ver, who))
             t.publish(keys.plan, forged(888, who))
             t.publish(keys.plan, own_key(forged(889, who)))
-        time.sleep(0.3)
+        time.sleep(1.0)  # (the puts leave before the sessions close)
     finally:
         for _, t in sessions:
             t.close()

@@ -317,6 +317,7 @@ def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
     from common.wire.messages import Control
     from orchestration import security
     from orchestration.preflight import free_port
+    from tests.cluster_runs import sees_remote_subscriber
 
     creds = security.make_credentials(tmp_path, "rt", 2)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -332,13 +333,19 @@ def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
             got = {"viewer": [], "launcher": []}
             viewer.subscribe("rt/ctl", lambda k, m: got["viewer"].append(m.command))
             launcher.subscribe("rt/ctl", lambda k, m: got["launcher"].append(m.command))
-            time.sleep(0.5)
+            # each session knows of the other's subscriber before it puts: else its put might
+            # never leave it (tests.cluster_runs.sees_remote_subscriber), and the viewer's would
+            # pass the test without the router's ACL ever seeing it
+            end = time.monotonic() + 10.0
+            assert sees_remote_subscriber(launcher.session, "rt/ctl", end - time.monotonic())
+            assert sees_remote_subscriber(viewer.session, "rt/ctl", max(0.0, end - time.monotonic()))
             launcher.publish("rt/ctl", Control("from-launcher"))
             viewer.publish("rt/ctl", Control("from-viewer"))  # the router drops it
-            end = time.monotonic() + 3.0
-            while time.monotonic() < end and not got["viewer"]:
+            end = time.monotonic() + 10.0
+            while time.monotonic() < end and "from-launcher" not in got["viewer"]:
                 viewer.poll(0.05), launcher.poll(0.05)
-            for _ in range(10):
+            end = time.monotonic() + 1.0  # time for the viewer's put (made after it) to come, were it let through
+            while time.monotonic() < end:
                 viewer.poll(0.05), launcher.poll(0.05)
         assert "from-launcher" in got["viewer"]  # (its own put it sees locally, inside its session)
         assert got["launcher"] == ["from-launcher"]  # never the viewer's: the router dropped it

@@ -297,6 +297,28 @@ def _kill_all(procs, logs) -> None:
         fh.close()
 
 
+def _watcher(endpoint: str):
+    """A session on the router at ``endpoint``, opened once the router listens (up to 30 s)."""
+    from common.transport.cli import ZenohOptions
+    from common.transport.zenoh_transport import ZenohTransport
+
+    return ZenohTransport(ZenohOptions(connect=(endpoint,), open_timeout=30), name="watcher")
+
+
+def _wait_for_tokens(watcher, names: list[str], procs: dict[str, subprocess.Popen], timeout: float = 30.0) -> None:
+    """Wait until every node in ``names`` (started by hand) has its liveliness token up: the
+    launcher started after that sees them all at once, not as they come on a busy host."""
+    keys = Keys()
+    want = {keys.alive(*name.split("/")): name for name in names}
+    alive: set[str] = set()
+    watcher.watch_liveliness(keys.all_alive, lambda k, up: (alive.add if up else alive.discard)(k))
+    end = time.monotonic() + timeout
+    while not set(want) <= alive and time.monotonic() < end:
+        watcher.poll(0.05)
+    missing = sorted(name for key, name in want.items() if key not in alive)
+    assert not missing, ("tokens missing", missing, {n: procs[n].poll() for n in missing})
+
+
 @pytest.mark.zenoh
 @pytest.mark.timeout(180)
 def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_completes(tmp_path):
@@ -327,8 +349,11 @@ def test_no_spawn_a_robot_killed_by_pid_from_outside_is_a_death_and_the_run_comp
     try:
         start("router", [sys.executable, "-m", "orchestration.router", "--listen", endpoint])
         opts = ZenohOptions(connect=(endpoint,), open_timeout=30)
-        for name in ["target/0", "base/0", *(f"robot/{i}" for i in range(5))]:
-            start(name, node_argv(name, sj, opts, sys.executable, "WARNING"))
+        names = ["target/0", "base/0", *(f"robot/{i}" for i in range(5))]
+        with _watcher(endpoint) as watcher:  # the router listens
+            for name in names:
+                start(name, node_argv(name, sj, opts, sys.executable, "WARNING"))
+            _wait_for_tokens(watcher, names, procs)
         launcher = subprocess.Popen([sys.executable, "run_cluster.py", "--scenario-json", str(sj), "--connect",
                                      endpoint, "--no-spawn", "--out", str(out), "--quiet"], cwd=ROOT,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -419,14 +444,23 @@ def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(t
     nodes_sj, launcher_sj = resolved("--mode", "realtime", "--T", "60"), resolved("--T", "80")
     procs: dict[str, subprocess.Popen] = {}
     logs = []
+    names = ["target/0", "base/0", *(f"robot/{i}" for i in range(5))]
+
+    def start(name: str, argv: list[str]) -> None:
+        logs.append(open(tmp_path / f"{name.replace('/', '_')}.log", "wb"))
+        procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=logs[-1], stderr=subprocess.STDOUT,
+                                       start_new_session=True)
+
     try:
-        for name, argv in [("router", [sys.executable, "-m", "orchestration.router", "--listen", endpoint]),
-                           *((name, node_argv(name, nodes_sj, ZenohOptions(connect=(endpoint,), open_timeout=30),
-                                              sys.executable, "WARNING"))
-                             for name in ["target/0", "base/0", *(f"robot/{i}" for i in range(5))])]:
-            logs.append(open(tmp_path / f"{name.replace('/', '_')}.log", "wb"))
-            procs[name] = subprocess.Popen(argv, cwd=ROOT, stdout=logs[-1], stderr=subprocess.STDOUT,
-                                           start_new_session=True)
+        start("router", [sys.executable, "-m", "orchestration.router", "--listen", endpoint])
+        # the router listens and every node is up before the launcher starts: it names the nodes
+        # that report another scenario within 2 s of the first such report, so they must all be
+        # there to see its token at once (on a busy host, nodes started with it could come later)
+        with _watcher(endpoint) as watcher:
+            for name in names:
+                start(name, node_argv(name, nodes_sj, ZenohOptions(connect=(endpoint,), open_timeout=30),
+                                      sys.executable, "WARNING"))
+            _wait_for_tokens(watcher, names, procs)
         res = subprocess.run([sys.executable, "run_cluster.py", "--scenario-json", str(launcher_sj), "--connect",
                               endpoint, "--no-spawn", "--out", str(out), "--quiet"], cwd=ROOT, capture_output=True,
                              text=True, timeout=100)

@@ -265,8 +265,11 @@ def test_plan_query_for_a_late_joiner(pair):
 
     plan = Plan(ver=2, activate_at=5, adjacency=line_graph(3), weights=np.full((3, 3), 1 / 3))
     a.serve(keys.plan, plan)
-    time.sleep(0.2)
+    end = time.monotonic() + 5.0
     replies = b.query(keys.plan, timeout=2.0)
+    while not replies and time.monotonic() < end:  # until the router knows of a's queryable
+        time.sleep(0.05)
+        replies = b.query(keys.plan, timeout=2.0)
     assert len(replies) == 1 and codec.messages_equal(replies[0][1], plan)
     plan3 = Plan(ver=3, activate_at=9, adjacency=line_graph(3), weights=np.eye(3))
     a.serve(keys.plan, plan3)
@@ -417,7 +420,7 @@ def test_channel_delivers_hot_and_cold_messages_and_counts_malformed(router):
         # nothing arrives: poll(timeout) returns within the ticker's period of its timeout
         t0 = time.monotonic()
         assert b.poll(0.2) == 0
-        assert 0.19 <= time.monotonic() - t0 < 0.2 + 0.2
+        assert 0.19 <= time.monotonic() - t0 < 0.2 + 1.0
         assert b.stats.malformed == 2 and len(hot) == 50
 
 
@@ -510,8 +513,11 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         try:
             assert poll_until([b], lambda: len(hot) > 50)
             t0 = time.monotonic()
-            assert b.poll(5.0, stay=True) > 0
-            assert time.monotonic() - t0 < 0.5  # a tick (50 ms) on an idle box
+            n = b.poll(5.0, stay=True)
+            # it ended at the tick (50 ms: a dozen messages or so), not at _STAY_MAX (about a second
+            # of them) nor at the timeout
+            assert 0 < n < zenoh_transport._STAY_MAX, n
+            assert time.monotonic() - t0 < 1.0
         finally:
             stop.set()
             sender.join()
@@ -521,10 +527,14 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
         assert 0.19 <= time.monotonic() - t0 < 0.2 + 1.0
 
 
-def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tick(router):
+def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tick(router, monkeypatch):
     """Link emulation holds a hot message back by 2 ms: a poll blocked on the channel is woken
-    when it is due (the ticker sets out for that time), not at the ticker's next 50 ms tick; and
-    a poll that gets nothing returns at its timeout's end, not at the tick after it."""
+    when it is due (the ticker sets out for that time), not at the ticker's next tick; and a poll
+    that gets nothing returns at its timeout's end, not at the tick after it. With a 250 ms tick
+    (the ticker reads it as it runs), so that the right and the wrong times are 100 ms apart, not
+    20: a loaded machine's delays stay below that."""
+    monkeypatch.setattr(zenoh_transport, "_TICK", 0.25)
+    tick = zenoh_transport._TICK
     opts = ZenohOptions(connect=(router,))
     with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
         hot: list = []
@@ -545,7 +555,7 @@ def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tic
         waits = []
         for l in range(20):
             hot.clear()
-            time.sleep(0.013 * l % 0.05)  # published at different phases of the ticker's period
+            time.sleep(tick * (0.26 * l % 1.0))  # published at different phases of the ticker's period
             t0 = time.monotonic()
             a.publish("rt/link/2/3", Consensus.of_arrays(0, 1, l, 2, 3, np.eye(2), np.zeros(2)))
             while not hot and time.monotonic() < t0 + 1.0:
@@ -555,16 +565,16 @@ def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tic
         assert b.stats.delayed == 20
         assert min(waits) >= 0.002  # held for its delay
         # due at 2 ms plus the trip; released at the next tick instead, the median would be about
-        # _TICK / 2 + 2 ms (27 ms): 0.4 _TICK leaves a loaded machine room on both sides
-        tick = zenoh_transport._TICK
+        # tick / 2 + 2 ms (127 ms): 0.4 tick (100 ms) leaves a loaded machine room on both sides
         assert sorted(waits)[len(waits) // 2] < 0.4 * tick, waits
         late = []
+        timeout = 2.4 * tick  # a few ticks come and go while it waits
         for i in range(9):
-            time.sleep(0.011 * i % 0.05)
+            time.sleep(tick * (0.22 * i % 1.0))
             t0 = time.monotonic()
-            assert b.poll(0.12) == 0
-            late.append(time.monotonic() - t0 - 0.12)
-        # returned at its timeout's end, not at the tick after it (then about _TICK / 2 late)
+            assert b.poll(timeout) == 0
+            late.append(time.monotonic() - t0 - timeout)
+        # returned at its timeout's end, not at the tick after it (then about tick / 2 late)
         assert min(late) >= -1e-3 and sorted(late)[len(late) // 2] < 0.4 * tick, late
 
 

@@ -53,7 +53,7 @@ LAUNCHER_RSS_MB = 64
 #: start only when the estimate is below this share of MemAvailable (the rest: page cache, peaks)
 MEMORY_SHARE = 0.9
 
-#: s an external router has to accept a TCP connection (the report comes within 5 s, start-up included)
+#: s an external router has to accept a TCP connection (the report comes about 2.5 s after start, start-up included)
 CONNECT_TIMEOUT = 2.0
 
 

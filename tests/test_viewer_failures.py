@@ -167,7 +167,10 @@ def test_a_viewer_that_exits_with_an_error_when_stopped_is_noted_with_its_reason
     from orchestration.viewer import launch
 
     vp = stand_in(tmp_path, STOPS_WITH_1, {"pid": 1, "recording_error": "No space left on device"})
-    time.sleep(0.5)  # its handler is in place
+    end = time.monotonic() + 10.0
+    while "up" not in vp.log_path.read_text().splitlines():  # it prints it once its handler is in place
+        assert vp.proc.poll() is None and time.monotonic() < end, vp.log_path.read_text()
+        time.sleep(0.02)
     launch.stop(vp)
     assert vp.exit_code == 1
     assert vp.notes == [f"viewer: exited with code 1 (No space left on device); the recording {vp.rrd} is "

@@ -530,10 +530,10 @@ def test_channel_poll_stay_dispatches_rounds_until_a_cold_message_or_a_tick(rout
 def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tick(router, monkeypatch):
     """Link emulation holds a hot message back by 2 ms: a poll blocked on the channel is woken
     when it is due (the ticker sets out for that time), not at the ticker's next tick; and a poll
-    that gets nothing returns at its timeout's end, not at the tick after it. With a 250 ms tick
-    (the ticker reads it as it runs), so that the right and the wrong times are 100 ms apart, not
-    20: a loaded machine's delays stay below that."""
-    monkeypatch.setattr(zenoh_transport, "_TICK", 0.25)
+    that gets nothing returns at its timeout's end, not at the tick after it. With a 120 ms tick
+    (the ticker reads it as it runs), so that a loaded machine has 48 ms of room, not 20, below
+    the threshold that tells the right time from the wrong one."""
+    monkeypatch.setattr(zenoh_transport, "_TICK", 0.12)
     tick = zenoh_transport._TICK
     opts = ZenohOptions(connect=(router,))
     with ZenohTransport(opts, name="sender") as a, ZenohTransport(opts, name="hot", channel=True) as b:
@@ -565,7 +565,7 @@ def test_channel_poll_releases_a_held_message_when_it_is_due_not_at_the_next_tic
         assert b.stats.delayed == 20
         assert min(waits) >= 0.002  # held for its delay
         # due at 2 ms plus the trip; released at the next tick instead, the median would be about
-        # tick / 2 + 2 ms (127 ms): 0.4 tick (100 ms) leaves a loaded machine room on both sides
+        # tick / 2 + 2 ms (62 ms): 0.4 tick (48 ms) leaves a loaded machine room on both sides
         assert sorted(waits)[len(waits) // 2] < 0.4 * tick, waits
         late = []
         timeout = 2.4 * tick  # a few ticks come and go while it waits

@@ -162,7 +162,7 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
 
     from orchestration.cluster import ClusterOptions, run_cluster
     from orchestration.rundb import open_existing
-    from orchestration.summary import death_lines, failed_text, not_applied_line, summarize
+    from orchestration.summary import death_lines, failed_text, fault_lines, not_applied_line, summarize
 
     # out: settled (and made) once the other options are checked, below
     opts = ClusterOptions(out=Path(args.out or "runs"), port=args.port, connect=tuple(args.connect),
@@ -214,11 +214,8 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
             record["failures"] = result.failures  # empty when the run went well (result.ok)
             (out / "summary.json").write_text(json.dumps(record, indent=2))
             say(summary.format())
-    for rec in result.faults:
-        if rec["action"] == "died" or rec["fault"].startswith("restart after death"):
-            continue  # listed with the deaths below
-        times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
-        say(f"fault at epoch {rec['epoch']}: {rec['fault']}" + (f" ({times})" if times else ""))
+    for line in fault_lines(result.faults):  # (deaths and their restarts are listed below)
+        say(line)
     for rec in result.faults_not_applied:
         say(not_applied_line(rec))
     for line in death_lines(_deaths_of(result.db_path)):

@@ -399,6 +399,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         try:
             while True:
                 transport.poll(0.02)
+                injector.pump_junk()  # a garbage or fuzz burst, a slice a turn
                 host.tick()
                 monitor_host.tick()
                 now = time.monotonic()

@@ -259,11 +259,13 @@ class FaultMonitor:
     def subscriptions(self) -> list[str]:
         return [self.keys.truth, self.keys.all_heartbeats, self.keys.event, self.keys.plan]
 
-    def applied(self, fault: Fault, now: float, result: dict | None = None, robot: int | None = None) -> FaultRecord:
-        """Record a fault applied at ``now`` (a death: when it was first noticed, which may be after
-        the base station's report of it arrived; that report is matched here)."""
-        rec = FaultRecord(fault.text, fault.action, fault.robot if robot is None else robot, now, self.epoch,
-                          result=dict(result or {}))
+    def applied(self, fault: Fault, now: float, result: dict | None = None, robot: int | None = None,
+                epoch: int | None = None) -> FaultRecord:
+        """Record a fault applied at ``now`` and ``epoch`` (default: the newest epoch seen; a death:
+        when it was first noticed, which may be after the base station's report of it arrived;
+        that report is matched here)."""
+        rec = FaultRecord(fault.text, fault.action, fault.robot if robot is None else robot, now,
+                          self.epoch if epoch is None else epoch, result=dict(result or {}))
         self.records.append(rec)
         for t, report in self._repairs:
             if t >= now - _REPORT_BEFORE_NOTICE and self._match(rec, report, t):

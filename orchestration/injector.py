@@ -3,6 +3,7 @@ restarts of node processes, link faults, deteriorations, garbage and fuzz, a rog
 
 from __future__ import annotations
 
+import collections
 import logging
 import signal
 import time
@@ -24,6 +25,10 @@ def reason(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
+#: junk payloads (garbage, fuzz) the launcher puts per turn of its loop (about 20 ms each)
+JUNK_PER_TURN = 400
+
+
 class Injector:
     """Applies faults for the launcher (which owns the processes and a session)."""
 
@@ -37,6 +42,8 @@ class Injector:
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
+        #: junk still to put (publish_junk): (transport, key, payload, the counts to add it to)
+        self._junk: collections.deque = collections.deque()
         self._answered: dict[str, dict] = {}  # request id -> its answer (requests: repeats are answered again)
 
     def prepare_junk(self) -> None:
@@ -72,18 +79,35 @@ class Injector:
                 self.transport.poll(0.02)
         return owner
 
-    def publish_junk(self, pairs: list[tuple[str, bytes]]) -> None:
+    def publish_junk(self, pairs: list[tuple[str, bytes]], counts: dict | None = None) -> None:
         """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
         the node whose key it is, as a member with a bug would (the launcher's own may not put on
-        the team's keys; ``orchestration.security``). Without credentials, from this session."""
+        the team's keys; ``orchestration.security``). Without credentials, from this session.
+        They are queued: :meth:`pump_junk` puts them a slice per turn of the launcher's loop, so a
+        large burst neither holds back the faults due after it nor stops the loop (``fuzz 2000``
+        took 5-6 s in one go, which the loop took for being suspended). ``counts["sent"]`` grows as
+        they go out."""
         owner = self._owners([key for key, _ in pairs])
-        for idx, (key, data) in enumerate(pairs):
+        for key, data in pairs:
             name = owner.get(key, "launcher")
-            (self.transport if name == "launcher" else self._members[name]).publish_raw(key, data)
-            if idx % 200 == 199:
+            self._junk.append((self.transport if name == "launcher" else self._members[name], key, data, counts))
+        self.pump_junk()
+
+    def pump_junk(self, budget: int = JUNK_PER_TURN) -> int:
+        """Put up to ``budget`` queued payloads (:meth:`publish_junk`); returns how many."""
+        done = 0
+        while self._junk and done < budget:
+            transport, key, data, counts = self._junk.popleft()
+            transport.publish_raw(key, data)
+            if counts is not None:
+                counts["sent"] = counts.get("sent", 0) + 1
+            done += 1
+            if done % 200 == 0:
                 self.transport.poll(0.005)  # let the burst drain (and keep recording)
+        return done
 
     def close(self) -> None:
+        self._junk.clear()  # the run is over: what was not put yet is not (the records count what was)
         for t in self._members.values():
             t.close()
         self._members.clear()
@@ -136,14 +160,20 @@ class Injector:
         n = self.scenario.team.n
         result: dict = {}
         now = time.monotonic()
+        epoch = self.monitor.epoch  # the epoch it is applied at (a burst takes a while to put)
         if fault.node is not None:
             p = self.by_name.get(fault.node)
             if p is None or p.proc is None:
                 raise ValueError(f"{fault.node}: not started by this launcher")
+            gone = p.proc.poll() is not None
             if fault.action in ("kill", "restart") and self.deaths is not None:
-                if p.proc.poll() is not None and p.name not in self.faulted:
+                if gone and p.name not in self.faulted:
                     self.deaths.died(p, now)  # it had died on its own already: that is a death too
                 self.deaths.cancel(p.name)
+            if gone and fault.action in ("kill", "stop", "cont"):
+                how = ("killed by an earlier fault" if p.name in self.faulted
+                       else f"exited with code {p.proc.returncode}")
+                raise ValueError(f"{fault.node} is not running ({how}): nothing to {fault.action}")
             (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)
             if fault.action == "kill":
                 signal_group(p, signal.SIGKILL)
@@ -167,18 +197,20 @@ class Injector:
             self.transport.publish(self.keys.control, Control("deteriorate", robot=fault.robot, value=scale))
         elif fault.action == "garbage":
             junk = garbage.payloads(self.keys, n, s=len(self.scenario.prior.x0), seed=self.scenario.run.seed)
-            self.publish_junk(junk)
-            result["sent"] = len(junk)
+            result["queued"] = len(junk)
         elif fault.action == "fuzz":
             from orchestration import fuzz
 
             junk = fuzz.payloads(self.keys, n, int(fault.args[0]), s=len(self.scenario.prior.x0),
                                  seed=self.scenario.run.seed + len(self.monitor.records))
-            self.publish_junk(junk)
-            result["sent"] = len(junk)
+            result["queued"] = len(junk)
         elif fault.action == "rogue":
             result = self._rogue(fault.robot)
-        return self.monitor.applied(fault, now, result)
+        rec = self.monitor.applied(fault, now, result, epoch=epoch)
+        if fault.action in ("garbage", "fuzz"):
+            rec.result["sent"] = 0
+            self.publish_junk(junk, rec.result)  # counted in the record as it goes out
+        return rec
 
     def respawn(self, p: NodeProcess) -> int:
         """Start a dead node again: a robot with ``--rejoin``, the base station with ``--recover``,

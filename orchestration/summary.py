@@ -232,13 +232,26 @@ def failed_text(failures: list) -> str:
     return "run FAILED:\n  " + "\n  ".join(str(f).replace("\n", "\n    ") for f in failures)
 
 
+def fault_lines(records: list[dict]) -> list[str]:
+    """One line per fault applied (the meta table's ``faults``, the launcher's records), with the
+    base station's timings of a repair; deaths and their restarts are listed with the deaths."""
+    lines = []
+    for rec in records:
+        if rec.get("action") == "died" or str(rec.get("fault", "")).startswith("restart after death"):
+            continue
+        times = ", ".join(f"{k} {rec[k]:.3f} s" for k in ("detected_s", "plan_s", "active_s") if rec.get(k) is not None)
+        lines.append(f"fault at epoch {rec.get('epoch')}: {rec.get('fault')}" + (f" ({times})" if times else ""))
+    return lines
+
+
 def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     """How a recorded run ended, as the launcher told it (its record in the meta table): the
-    faults not applied, the deaths, then a failure (an in-memory run's interrupt too) or an early
-    end; a run that left no record of its end (its launcher killed) is said to be incomplete.
-    ``epochs``: those the summary counted."""
+    faults applied and those not applied, the deaths, then a failure (an in-memory run's interrupt
+    too) or an early end; a run that left no record of its end (its launcher killed) is said to be
+    incomplete. ``epochs``: those the summary counted."""
     meta = db.meta()
-    lines = [not_applied_line(r) for r in _json(meta, "faults_not_applied", [])]
+    lines = fault_lines(_json(meta, "faults", []))
+    lines += [not_applied_line(r) for r in _json(meta, "faults_not_applied", [])]
     lines += death_lines(db.deaths())
     T = _json(meta, "scenario", {}).get("time", {}).get("T")
     failures, early = _json(meta, "failures", []), meta.get("ended_early")  # ended_early: a string, as it is

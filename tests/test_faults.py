@@ -511,6 +511,12 @@ def test_a_fault_due_after_the_run_has_ended_is_reported_as_not_applied(tmp_path
     summary = json.loads((out / "summary.json").read_text())
     assert summary["faults_not_applied"] == [{"fault": "at=500s kill robot 1",
                                               "why": "the run ended before it was due"}]
+    # the past run's summary tells the same faults (it used to leave out the ones applied)
+    shown = subprocess.run([sys.executable, "-m", "orchestration.summary", str(out)], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    assert "fault at epoch 0: at=0 deteriorate 2" in shown.stdout
+    assert "fault not applied: at=500s kill robot 1 (the run ended before it was due)" in shown.stdout
     from tests.cluster_runs import leftover_nodes
 
     assert leftover_nodes(str(out)) == []
@@ -627,3 +633,72 @@ def test_the_fault_command_on_a_folder_without_a_cluster_says_so_in_words(tmp_pa
     assert res.returncode == 2
     assert res.stderr.strip() == (f"no running cluster in {tmp_path / 'nowhere'}: no cluster.json there "
                                   "(is it the run folder of a cluster?)")
+
+
+# --- the injector on its own (no cluster) -----------------------------------------------------------
+class _CountingTransport:
+    """The launcher's transport as the injector uses it: puts counted; each poll lets the team
+    (the monitor's clock) move on one epoch, as the recorder sees epochs during a burst."""
+
+    def __init__(self, monitor):
+        self.monitor, self.raw = monitor, []
+
+    def publish_raw(self, key, data):
+        self.raw.append(key)
+
+    def publish(self, key, msg):
+        self.raw.append(key)
+
+    def poll(self, timeout):
+        self.monitor.epoch += 1
+
+
+def _injector(tmp_path, by_name=None):
+    from orchestration.cluster import ClusterOptions
+    from orchestration.injector import Injector
+
+    sc = scen()
+    monitor = faults.FaultMonitor(Keys(), sc.team.n, sc.time.T)
+    transport = _CountingTransport(monitor)
+    inj = Injector(sc, ClusterOptions(out=tmp_path), Keys(), transport, by_name or {}, [], set(), monitor, None,
+                   ("tcp/127.0.0.1:1",), tmp_path, [])
+    return inj, monitor, transport
+
+
+def test_a_junk_burst_is_put_a_slice_per_turn_and_recorded_at_the_epoch_it_was_applied(tmp_path):
+    """A fuzz burst put in one go held the launcher's loop 5-6 s (fuzz 2000), which took itself
+    for suspended, held back the faults due after it, and its record named the epoch after the
+    burst; now it goes out JUNK_PER_TURN payloads a turn, and is recorded where it was applied."""
+    from orchestration.injector import JUNK_PER_TURN
+
+    inj, monitor, transport = _injector(tmp_path)
+    monitor.epoch = 60
+    rec = inj.apply(faults.parse("at=60 fuzz 100", 5))
+    total = 100 * len(fuzz.templates(Keys(), 5))
+    assert rec.epoch == 60 and rec.result == {"queued": total, "sent": JUNK_PER_TURN} == {"queued": total,
+                                                                                           "sent": len(transport.raw)}
+    turns = 1
+    while inj.pump_junk():
+        turns += 1
+    assert rec.result["sent"] == len(transport.raw) == total and turns == -(-total // JUNK_PER_TURN)
+    inj.close()
+
+
+def test_kill_stop_or_cont_of_a_node_that_is_not_running_is_refused_not_recorded(tmp_path):
+    """A second 'kill robot 4' was answered ok and recorded, with timings of the first kill's
+    repair; stop and cont of a dead node were 'ok' too."""
+    import subprocess
+    import sys
+
+    from orchestration.processes import NodeProcess
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    node = NodeProcess("robot/4", [], tmp_path / "robot_4.log", dead)
+    inj, monitor, _ = _injector(tmp_path, {"robot/4": node})
+    inj.faulted.add("robot/4")  # killed by an earlier fault
+    for action in ("kill", "stop", "cont"):
+        with pytest.raises(ValueError, match=rf"robot/4 is not running \(killed by an earlier fault\): nothing to "
+                                             rf"{action}"):
+            inj.apply(faults.parse(f"{action} robot 4", 5))
+    assert monitor.records == []

@@ -386,7 +386,7 @@ zenoh_cluster = [pytest.mark.zenoh, pytest.mark.slow, pytest.mark.timeout(240)]
 def robot_faults_run(tmp_path_factory):
     pytest.importorskip("zenoh")
     return _fault_run(tmp_path_factory, "robotfaults", _cluster_scenario(),
-                      ["at=20 kill robot 2", "at=60 restart robot 2", "at=230 rogue 1", "at=240 fuzz 100"])
+                      ["at=20 kill robot 2", "at=60 restart robot 2", "at=150 rogue 1", "at=160 fuzz 100"])
 
 
 @pytest.mark.zenoh

@@ -5,7 +5,9 @@
     python run_cluster.py --fault "at=5s kill robot 3" --fault "at=12s restart robot 3"
 
 A fault is one line, ``[at=WHEN] ACTION ARGS``; WHEN is seconds after 'go' (``5s``, ``2.5s``) or
-an epoch (``40``), never negative. Actions:
+an epoch (``40``), never negative, and only in a schedule given at launch (``run_cluster.py
+--fault``, ``--faults-file``): this command line applies a fault when it is sent, so it refuses
+``at=``. Numbers are written in ASCII digits (no ``nan``, ``inf`` or ``1_0``). Actions:
 
 ===============================  ==============================================================
 ``kill robot I|base|target``     SIGKILL the node's process group
@@ -88,8 +90,28 @@ class Fault:
         return -1
 
 
+#: an integer of the fault language: ASCII digits only (``str.isdigit`` takes '²', ``int`` takes
+#: '٣' and '1_0')
+_INT = r"[0-9]+"
+#: a number of the fault language: ASCII decimal, optionally signed and with an exponent (``float``
+#: takes 'nan', 'inf', '1_0' and non-ASCII digits)
+_NUMBER = r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?"
+
+
+def _is_int(s: str) -> bool:
+    return re.fullmatch(_INT, s) is not None
+
+
+def _number(s: str) -> float | None:
+    """``s`` as a finite float when it is a plain decimal number, else None."""
+    if re.fullmatch(_NUMBER, s) is None:
+        return None
+    x = float(s)
+    return x if math.isfinite(x) else None  # '1e999' is inf
+
+
 def _pair(text: str) -> tuple[int, int]:
-    m = re.fullmatch(r"(\d+)-(\d+)", text)
+    m = re.fullmatch(rf"({_INT})-({_INT})", text)
     if not m or m.group(1) == m.group(2):
         raise FaultError(f"link {text!r}: expected I-J with I != J")
     i, j = int(m.group(1)), int(m.group(2))
@@ -102,23 +124,32 @@ def parse(text: str, n: int | None = None) -> Fault:
     at_s = at_epoch = None
     if words and words[0].startswith("at="):
         when = words.pop(0)[3:]
-        try:
-            if when.endswith("s"):
-                at_s = float(when[:-1])
-            else:
-                at_epoch = int(when)
-        except ValueError:
-            raise FaultError(f"{text!r}: 'at=' takes seconds (5s) or an epoch (40), got {when!r}") from None
-        at = at_s if at_s is not None else at_epoch
-        if not math.isfinite(at) or at < 0:  # -5 would fire at once, nan and inf never
+        if when.endswith("s"):
+            at_s = _number(when[:-1])
+            ok = at_s is not None and at_s >= 0
+        else:
+            at_epoch = int(when) if _is_int(when) else None
+            ok = at_epoch is not None
+        if not ok:  # -5 would fire at once, nan and inf never; 1_0 and '٣' are not written as numbers
             raise FaultError(f"{text!r}: 'at=' takes seconds >= 0 after 'go' (5s) or an epoch >= 0 (40), "
                              f"got {when!r}")
     if not words or words[0] not in ACTIONS:
-        raise FaultError(f"{text!r}: expected one of {', '.join(ACTIONS)}")
+        hint = ""
+        if words and words[0].lower().startswith("at="):
+            hint = f" (a time is written in lower case: 'at={words[0][3:]}')"
+        elif words and words[0].lower().startswith("at"):
+            hint = " (a time is written 'at=5s' or 'at=40', first)"
+        raise FaultError(f"{text!r}: expected one of {', '.join(ACTIONS)}{hint}")
     action, args = words[0], tuple(words[1:])
 
+    def pair(s: str) -> tuple[int, int]:
+        try:
+            return _pair(s)
+        except FaultError as exc:
+            raise FaultError(f"{text!r}: {exc}") from None
+
     def robot_ok(s: str) -> None:
-        if not s.isdigit() or (n is not None and int(s) >= n):
+        if not _is_int(s) or (n is not None and int(s) >= n):
             raise FaultError(f"{text!r}: robot {s!r} is not a label in [0, {'n-1' if n is None else n - 1}]")
 
     if action in _NODE_ACTIONS:
@@ -132,21 +163,19 @@ def parse(text: str, n: int | None = None) -> Fault:
     elif action in ("drop", "restore"):
         if len(args) != 1:
             raise FaultError(f"{text!r}: expected '{action} I-J'")
-        for i in _pair(args[0]):
+        for i in pair(args[0]):
             robot_ok(str(i))
     elif action == "delay":
         if len(args) != 2:
             raise FaultError(f"{text!r}: expected 'delay I-J MS'")
-        for i in _pair(args[0]):
+        for i in pair(args[0]):
             robot_ok(str(i))
-        try:
-            if float(args[1]) < 0:
-                raise ValueError
-        except ValueError:
-            raise FaultError(f"{text!r}: delay must be milliseconds >= 0") from None
+        ms = _number(args[1])
+        if ms is None or ms < 0:  # nan and inf too: every node would drop the message as malformed
+            raise FaultError(f"{text!r}: delay must be a finite number of milliseconds >= 0, got {args[1]!r}")
     elif action == "partition":
         groups = args[0].split("/") if len(args) == 1 else []
-        if len(groups) < 2 or not all(re.fullmatch(r"\d+(,\d+)*", g) for g in groups):
+        if len(groups) < 2 or not all(re.fullmatch(rf"{_INT}(,{_INT})*", g) for g in groups):
             raise FaultError(f"{text!r}: expected 'partition 0,1/2,3,4'")
         labels = [v for g in groups for v in g.split(",")]
         for v in labels:
@@ -161,14 +190,14 @@ def parse(text: str, n: int | None = None) -> Fault:
             raise FaultError(f"{text!r}: expected 'deteriorate I [SCALE]'")
         robot_ok(args[0])
         if len(args) == 2:
-            try:
-                if float(args[1]) <= 0:
-                    raise ValueError
-            except ValueError:
-                raise FaultError(f"{text!r}: scale must be a positive number") from None
+            scale = _number(args[1])
+            if scale is None or scale <= 0:  # nan and inf too: the target would drop the message
+                raise FaultError(f"{text!r}: scale must be a finite number > 0, got {args[1]!r}")
     elif action == "fuzz":
-        if len(args) != 1 or not args[0].isdigit():
+        if len(args) != 1:
             raise FaultError(f"{text!r}: expected 'fuzz COUNT'")
+        if not _is_int(args[0]):
+            raise FaultError(f"{text!r}: COUNT must be a whole number >= 0 in digits 0-9, got {args[0]!r}")
     elif action == "rogue":
         if len(args) != 1:
             raise FaultError(f"{text!r}: expected 'rogue I'")
@@ -325,6 +354,49 @@ def read_state(run: Path) -> dict:
     return json.loads(state_path(run).read_text())
 
 
+#: what the command line reads of a ``cluster.json``: field -> (what it must be, the check)
+_STATE_FIELDS = {
+    "n": ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)),
+    "prefix": ("a string", lambda v: isinstance(v, str)),
+    "endpoints": ("a list of strings", lambda v: isinstance(v, list) and all(isinstance(e, str) for e in v)),
+    "processes": ("an object", lambda v: isinstance(v, dict) and all(isinstance(p, dict) for p in v.values())),
+}
+
+
+def state_problem(state: Any, fields: tuple[str, ...] = tuple(_STATE_FIELDS)) -> str | None:
+    """What is wrong with a ``cluster.json``'s content for the command line (a field missing or of
+    the wrong kind), else None."""
+    if not isinstance(state, dict):
+        return f"its cluster.json holds {type(state).__name__}, not an object (the launcher writes one)"
+    missing = [f for f in fields if f not in state]
+    if missing:
+        return f"its cluster.json has no {', '.join(repr(f) for f in missing)} (the launcher writes them)"
+    for f in fields:
+        kind, ok = _STATE_FIELDS[f]
+        if not ok(state[f]):
+            return f"its cluster.json's {f!r} is not {kind}: {state[f]!r:.60}"
+    return None
+
+
+def process_state(pid: Any) -> str:
+    """``running``, ``stopped`` (SIGSTOP, SIGTSTP: state T in /proc) or ``not running`` (gone, a
+    zombie), for a pid of a process table."""
+    from orchestration.processes import _stat
+
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return "not running"
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return "not running"
+    except PermissionError:  # another user's: it exists
+        pass
+    except OSError:
+        return "not running"
+    state = (_stat(pid) or ["?"])[0]  # '?' where /proc cannot tell (another OS)
+    return "stopped" if state in ("T", "t") else "not running" if state in ("Z", "X") else "running"
+
+
 def not_running(state: dict) -> str | None:
     """Why the cluster a run folder's ``cluster.json`` describes is not running, else None. The
     file stays after the run; what goes is the launcher's process and the operator's credentials
@@ -345,9 +417,13 @@ def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="python -m orchestration.faults", description=__doc__,
                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True, help="the run folder of a running cluster (holds cluster.json)")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the launcher's answer")
-    p.add_argument("fault", nargs="+", help="a fault line, e.g. 'kill robot 3', or 'status'")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the launcher's answer (> 0)")
+    p.add_argument("fault", nargs="+", help="a fault line without 'at=' (it is applied when sent), "
+                                            "e.g. 'kill robot 3', or 'status'")
     args = p.parse_args(argv)
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        p.error(f"--timeout: must be a finite number of seconds > 0, got {args.timeout!r}")
+    text = " ".join(args.fault)
     try:
         state = read_state(Path(args.run))
     except (OSError, ValueError) as exc:
@@ -355,23 +431,29 @@ def main(argv: list[str] | None = None) -> int:
                else exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc))
         print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
         return 2
-    text = " ".join(args.fault)
-    if text == "status":
+    status = text == "status"
+    why = state_problem(state, ("processes", "prefix", "endpoints") if status else tuple(_STATE_FIELDS))
+    if why:
+        print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
+        return 2
+    if status:
+        why = not_running(state)
+        if why:  # the pids of an ended run may be other processes' by now
+            print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
+            return 2
         for name, proc in sorted(state["processes"].items()):
-            alive = False
-            if proc.get("pid"):
-                try:
-                    os.kill(proc["pid"], 0)
-                    alive = True
-                except OSError:
-                    pass
-            print(f"{name:10s} pid {proc.get('pid')}  {'running' if alive else 'not running'}")
-        print(f"router {state['endpoints']}  prefix {state['prefix']}  launcher pid {state['launcher_pid']}")
+            print(f"{name:10s} pid {proc.get('pid')}  {process_state(proc.get('pid'))}")
+        print(f"router {state['endpoints']}  prefix {state['prefix']}  launcher pid {state.get('launcher_pid')}")
         return 0
     try:
-        parse(text, state["n"])
+        fault = parse(text, state["n"])
     except FaultError as exc:
         print(exc, file=sys.stderr)
+        return 2
+    if fault.at_s is not None or fault.at_epoch is not None:
+        print(f"{text!r}: 'at=' is for a schedule given at launch (run_cluster.py --fault {text!r}); "
+              f"a request here is applied when it is sent: give it without 'at=' "
+              f"({' '.join(text.split()[1:])!r}) at the time you want", file=sys.stderr)
         return 2
     why = not_running(state)
     if why:
@@ -404,7 +486,7 @@ def main(argv: list[str] | None = None) -> int:
             t.poll(0.05)
     mine = [a for a in answers if a.args.get("id") == rid]
     if not mine:
-        print(f"no answer from the launcher (pid {state['launcher_pid']}) within {args.timeout} s; it may have "
+        print(f"no answer from the launcher (pid {state.get('launcher_pid')}) within {args.timeout} s; it may have "
               "applied the fault all the same (its log, the run's summary): asking again applies it again",
               file=sys.stderr)
         return 1

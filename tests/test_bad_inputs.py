@@ -592,3 +592,64 @@ def test_faults_against_a_run_that_has_ended_is_one_line(tmp_path):
     o = _run(["-m", "orchestration.faults", "--run", str(run), "kill", "robot", "1"])
     assert o.code == 2, o.stderr
     _assert_one_line(o, "the operator's credentials")
+
+
+def _fault_cli(argv: list[str], capsys) -> tuple[int, str]:
+    """``orchestration.faults`` in this process: its exit code and its stderr (argparse's errors
+    exit through SystemExit)."""
+    from orchestration import faults
+
+    try:
+        code = faults.main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    out, err = capsys.readouterr()
+    assert len(err.strip().splitlines()) == 1 and out == "", (out, err)
+    return code, err.strip()
+
+
+def test_faults_on_a_cluster_json_without_its_fields_is_one_line(tmp_path, capsys):
+    """Not ``KeyError: 'n'`` (a fault line) or ``KeyError: 'processes'`` (status)."""
+    for content, names in (("{}", "has no 'n'"), ("[]", "not an object"), ('{"n": "6", "prefix": "rt", '
+                           '"endpoints": [], "processes": {}}', "'n' is not an integer")):
+        (tmp_path / "cluster.json").write_text(content)
+        code, err = _fault_cli(["--run", str(tmp_path), "kill", "robot", "1"], capsys)
+        assert code == 2 and err.startswith(f"no running cluster in {tmp_path}: its cluster.json") and names in err
+    (tmp_path / "cluster.json").write_text("{}")
+    code, err = _fault_cli(["--run", str(tmp_path), "status"], capsys)
+    assert code == 2 and "its cluster.json has no 'processes'" in err, err
+
+
+def _live_run(d: Path) -> Path:
+    """A run folder whose launcher is alive (this process), its router nowhere."""
+    (d / "cluster.json").write_text(json.dumps({
+        "launcher_pid": os.getpid(), "n": 6, "prefix": "rt", "endpoints": [f"tcp/127.0.0.1:{free_port()}"],
+        "processes": {"robot/1": {"pid": None}}}))
+    return d
+
+
+def test_faults_timeout_must_be_a_finite_number_of_seconds_above_0(tmp_path, capsys):
+    """Not "no answer from the launcher ... within -1.0 s" with no request sent."""
+    run = _live_run(tmp_path)
+    for timeout in ("-1", "0", "nan", "inf"):
+        code, err = _fault_cli(["--run", str(run), "--timeout", timeout, "kill", "robot", "1"], capsys)
+        assert code == 2 and "--timeout: must be a finite number of seconds > 0" in err, err
+
+
+def test_faults_refuses_at_a_request_is_applied_when_sent(tmp_path, capsys):
+    """``at=`` used to be accepted and ignored (the fault applied at once, answered ok)."""
+    run = _live_run(tmp_path)
+    for line in ("at=5 kill robot 1", "at=2s partition 0,1/2,3,4,5"):
+        code, err = _fault_cli(["--run", str(run), *line.split()], capsys)
+        assert code == 2 and err.startswith(repr(line)), err
+        assert "applied when it is sent" in err and "--fault" in err, err
+    code, err = _fault_cli(["--run", str(run), "kill", "robot", "²"], capsys)  # was a ValueError traceback
+    assert code == 2 and err == "'kill robot ²': robot '²' is not a label in [0, 5]", err
+
+
+def test_faults_status_of_a_run_that_has_ended_says_so(tmp_path, capsys):
+    """Not exit 0 and every process "not running" (pids an ended run names may be others' by now):
+    one line, nothing on stdout."""
+    run = _ended_run(tmp_path)
+    code, err = _fault_cli(["--run", str(run), "status"], capsys)
+    assert code == 2 and err.startswith(f"no running cluster in {run}: its launcher") and "has ended" in err, err

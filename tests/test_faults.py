@@ -4,8 +4,10 @@ short cluster runs with faults injected on schedule (the same code as ``python -
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -218,6 +220,35 @@ def test_fault_lines_parse_and_bad_ones_say_why():
         faults.parse("kill robot 9", 5)  # the range worked out, not [0, 5-1]
     c = faults.link_control(faults.parse("partition 0,1/2"), 3)
     assert c.args["pairs"] == [[0, 2], [1, 2]] and c.args["mode"] == "drop"
+
+
+def test_fault_numbers_are_finite_and_written_in_ascii_digits():
+    """NaN and infinity passed ``float(x) < 0``, '²' passed ``isdigit()`` (then ``int`` raised, or
+    the fault was refused only when due), ``int`` took '1_0' as 10 and '٣' as 3: each refused now,
+    on a line naming the fault line and the field."""
+    for line, field in (("delay 0-1 nan", "delay"), ("delay 0-1 inf", "delay"), ("delay 0-1 -inf", "delay"),
+                        ("delay 0-1 1e999", "delay"), ("delay 0-1 1_0", "delay"),
+                        ("deteriorate 2 nan", "scale"), ("deteriorate 2 inf", "scale"),
+                        ("deteriorate 2 1_0", "scale"),
+                        ("fuzz ²", "COUNT"), ("fuzz 1_0", "COUNT"), ("fuzz ٣", "COUNT"),
+                        ("kill robot ²", "robot"), ("stop robot ٣", "robot"), ("rogue ²", "robot"),
+                        ("deteriorate ² 2", "robot"), ("drop ٣-1", "link"), ("delay 0-² 5", "link"),
+                        ("partition 0,٣/1", "partition"),
+                        ("at=1_0 kill base", "at="), ("at=٣ kill base", "at="), ("at=1_0s kill base", "at="),
+                        ("at=²s kill base", "at=")):
+        with pytest.raises(faults.FaultError) as exc:
+            faults.parse(line, 5)
+        assert str(exc.value).startswith(repr(line)) and field in str(exc.value), (line, str(exc.value))
+    assert faults.parse("delay 0-1 2.5", 5).args == ("0-1", "2.5")
+    assert faults.parse("deteriorate 2 3e0", 5).args == ("2", "3e0")
+    assert faults.parse("at=2.5s fuzz 10", 5).at_s == 2.5
+
+
+def test_an_upper_case_at_is_hinted_at():
+    with pytest.raises(faults.FaultError, match=r"expected one of kill.*lower case: 'at=5'"):
+        faults.parse("AT=5 kill robot 1", 5)
+    with pytest.raises(faults.FaultError, match=r"expected one of kill.*'at=5s' or 'at=40'"):
+        faults.parse("at 5 kill robot 1", 5)
 
 
 def _schedule_refusal(lines: list[str], T: int = 150, **opts) -> str | None:
@@ -618,6 +649,31 @@ def test_a_request_that_finds_its_node_dead_under_on_death_abort_ends_the_run_an
     (key, answer), = sink.sent
     assert key == keys.fault_log and answer.args["ok"] is False and answer.args["id"] == "k"
     assert answer.args["error"].startswith("the run is ending: robot/1 died")
+
+
+def test_fault_command_line_status_tells_a_stopped_node(tmp_path, capsys):
+    """Not "running" for a SIGSTOPped node: the pid exists, but its state in /proc is T."""
+    import signal
+
+    from orchestration.processes import frozen as is_frozen
+
+    frozen = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        frozen.send_signal(signal.SIGSTOP)
+        for _ in range(100):  # the stop is delivered asynchronously
+            if is_frozen(frozen.pid):
+                break
+            time.sleep(0.01)
+        (tmp_path / "cluster.json").write_text(json.dumps({
+            "launcher_pid": os.getpid(), "n": 2, "prefix": "rt", "endpoints": ["tcp/127.0.0.1:1"],
+            "processes": {"robot/0": {"pid": frozen.pid}, "robot/1": {"pid": os.getpid()}, "base/0": {"pid": None}}}))
+        assert faults.main(["--run", str(tmp_path), "status"]) == 0
+        table = dict(line.split(maxsplit=1) for line in capsys.readouterr().out.splitlines()[:-1])
+        assert table == {"base/0": "pid None  not running", "robot/0": f"pid {frozen.pid}  stopped",
+                         "robot/1": f"pid {os.getpid()}  running"}
+    finally:
+        frozen.kill()
+        frozen.wait()
 
 
 def test_the_fault_command_on_a_folder_without_a_cluster_says_so_in_words(tmp_path):

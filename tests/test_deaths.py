@@ -287,6 +287,155 @@ def test_a_robot_stopped_and_never_continued_is_gone_not_a_failure(tmp_path):
     assert final["robot/1"]["reply_to"] is None  # what it reported on its own before the stop counts
 
 
+
+def _plan_degrees(c: sqlite3.Connection) -> list[tuple[int, str, int, int]]:
+    """(ver, strategy, edges, fewest neighbours of a robot) of every plan, by version."""
+    out = []
+    for ver, strategy, adj in c.execute("SELECT ver, strategy, adjacency FROM plans ORDER BY ver"):
+        a = np.array(json.loads(adj))
+        out.append((ver, strategy, int(a.sum()) // 2, int(a.sum(axis=1).min())))
+    return out
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_a_base_station_stopped_past_its_lease_then_continued_cuts_no_robot_out_of_the_plan(tmp_path):
+    """SIGSTOP of the base station for 5 s, past its 3 s lease, then SIGCONT: the router closed its
+    session, so as it thaws its liveliness subscriber reports every robot's token gone (and, once
+    the session reconnects, back). It used to repair around all of them within 10 ms (one signed
+    plan per robot, the last with no edge at all) and then exit (its launcher's token gone too):
+    the robots ran the rest of the run alone. Now its host holds the changes that follow a
+    stand-still, checks the launcher first and tells the node only the net changes: no repair."""
+    run = Launch(tmp_path / "run", [*REALTIME, "--fault", "at=3s stop base", "--fault", "at=8s cont base",
+                                    *_short_lease(tmp_path)])
+    rc, stdout, stderr = run.finish(timeout=100)
+    with run.db() as c:
+        plans = _plan_degrees(c)
+        assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(120))
+        assert _deaths(c) == {} or set(_deaths(c)) == {"base/0"}  # it exits (code 3) if its session stays cut
+    assert [p for p in plans if p[1] == "repair"] == [], plans
+    assert all(fewest >= 1 for *_, fewest in plans), plans  # every robot keeps a neighbour
+    assert all(b[2] >= a[2] for a, b in zip(plans, plans[1:])), plans  # greedy only adds edges
+    worst = float(re.search(r"max position error: worst ([\d.]+) m", stdout).group(1))
+    assert worst < 0.8, stdout  # 0.43 m, as without the stop; robots left out of the plan: 1.1 to 1.5 m
+    log = (run.out / "logs" / "base_0.log").read_text()
+    assert "robot_lost" not in log and "robot_rejoined" not in log, log
+    assert re.search(r"this process did not run for \d+\.\d s \(frozen\?\): liveliness changes are held", log), log
+    assert rc == 0, stdout + stderr
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class _Watched:
+    """A transport stand-in that only keeps the liveliness handler, and a node that records changes."""
+
+    def __init__(self) -> None:
+        self.handler = None
+        self.published: list = []
+
+    def subscribe(self, keyexpr, handler, hot=False) -> None:
+        pass
+
+    def watch_liveliness(self, keyexpr, handler) -> None:
+        self.handler = handler
+
+    def declare_liveliness(self, key) -> None:
+        pass
+
+    def publish(self, key, msg) -> None:
+        self.published.append((key, msg))
+
+    def now(self) -> float:
+        return 0.0
+
+
+class _Told:
+    def __init__(self) -> None:
+        self.told: list[tuple[str, bool]] = []
+
+    def subscriptions(self) -> list[str]:
+        return []
+
+    def liveliness_watch(self) -> str:
+        return "rt/alive/robot/*"
+
+    def on_liveliness(self, key, alive, now):
+        self.told.append((key, alive))
+        return [("rt/plan", key)]
+
+    def on_tick(self, now):
+        return []
+
+
+def _host(monkeypatch, frozen_gap):
+    from common.transport import base
+
+    clock = _Clock()
+    monkeypatch.setattr(base.time, "monotonic", clock)
+    node, transport = _Told(), _Watched()
+    host = base.NodeHost(node, transport, frozen_gap=frozen_gap, settle=1.0)
+    return clock, node, transport, host
+
+
+def test_liveliness_changes_after_a_stand_still_are_held_and_only_net_changes_reach_the_node(monkeypatch):
+    clock, node, transport, host = _host(monkeypatch, frozen_gap=2.0)
+    keys = [f"rt/alive/robot/{i}" for i in range(3)]
+    for k in keys:
+        transport.handler(k, True)
+    host.tick()
+    clock.t += 0.05
+    transport.handler(keys[0], False)  # a death in a normal turn: told at once
+    assert node.told[-1] == (keys[0], False) and not host.holding
+    transport.handler(keys[0], True)
+    host.tick()
+    clock.t += 12.0  # frozen inside poll: the first change after it is already held
+    for k in keys:
+        transport.handler(k, False)
+    assert host.holding and host.held == 3 and len(node.told) == 5
+    host.tick()  # the first turn after the thaw: still holding
+    clock.t += 0.3
+    transport.handler(keys[0], True)  # the session reconnected: two tokens come back
+    transport.handler(keys[1], True)
+    host.settle()
+    assert host.holding and len(node.told) == 5 and len(transport.published) == 5
+    clock.t += 0.8
+    assert not host.holding
+    host.settle()  # the shell checked its launcher: the net change only (robot 2 died meanwhile)
+    assert node.told[5:] == [(keys[2], False)] and host.held == 0
+    assert transport.published[-1] == ("rt/plan", keys[2])
+    host.tick()
+    clock.t += 0.02
+    transport.handler(keys[2], True)  # after the hold: told at once again
+    assert node.told[-1] == (keys[2], True) and not host.holding
+
+
+def test_a_loop_that_was_busy_then_turns_again_holds_only_for_the_settle_time(monkeypatch):
+    clock, node, transport, host = _host(monkeypatch, frozen_gap=2.0)
+    host.tick()
+    clock.t += 2.5  # a turn that took 2.5 s (frozen or a long solve: the same to the host)
+    host.tick()
+    assert host.holding
+    transport.handler("rt/alive/robot/1", True)
+    assert node.told == []
+    clock.t += 1.0
+    host.settle()
+    assert node.told == [("rt/alive/robot/1", True)] and not host.holding
+
+
+def test_a_host_without_frozen_gap_hands_every_change_over_at_once(monkeypatch):
+    """In-memory runs (virtual time) and the launcher's hosts: no holding, whatever the clock does."""
+    clock, node, transport, host = _host(monkeypatch, frozen_gap=None)
+    host.tick()
+    clock.t += 60.0
+    transport.handler("rt/alive/robot/1", False)
+    assert node.told == [("rt/alive/robot/1", False)] and not host.holding
+
 def _kill_all(procs, logs) -> None:
     """A test's own processes (started in sessions of their own), SIGKILLed if still running, and their logs closed."""
     for p in procs:

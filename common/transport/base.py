@@ -38,12 +38,23 @@ station's question for the plans the robots hold): ``served(now)`` lists the (ke
 pairs it serves now and ``queries(now)`` the (selector, timeout) questions it asks now; its
 :class:`NodeHost` puts them to the transport when it starts and after every tick, and hands the
 replies to ``on_message`` as it does any message (:meth:`NodeHost.deliver`).
+
+A process frozen (SIGSTOP, a stop fault) past its session's lease finds, as it thaws, that the
+router closed its session: its liveliness subscriptions report every token gone at once (and,
+if the session reconnects, back again), although nobody left. A :class:`NodeHost` given
+``frozen_gap`` (the node shells' hosts; never an in-memory run) therefore notices when its own
+loop did not turn for longer than that (:meth:`NodeHost.tick` not called, wall time) and *holds*
+the liveliness changes that come from then on for ``settle`` seconds instead of handing them to
+the node: :meth:`NodeHost.holding` tells its shell, which checks the launcher's token first (gone:
+the session was cut, the process exits without the node acting), and :meth:`NodeHost.settle`
+then hands the node only the net changes (a token gone and back is no change).
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -96,10 +107,19 @@ class NodeHost:
     """Binds a sans-I/O node to a transport: routes messages in and publishes what comes out."""
 
     def __init__(self, node: Node, transport: Transport, liveliness_key: str | None = None,
-                 watch: str | None = None):
+                 watch: str | None = None, frozen_gap: float | None = None, settle: float = 1.0):
         self.node = node
         self.transport = transport
         self._served: dict[str, Any] = {}  # key -> the message served there last
+        # frozen_gap (wall seconds, None: off): a loop that did not turn for longer was frozen; the
+        # liveliness changes that follow are held for settle s (module doc)
+        self.frozen_gap, self.settle_s = frozen_gap, settle
+        self._turn_at = time.monotonic()  # the last tick (wall, monotonic)
+        self._hold_until: float | None = None  # holding liveliness changes until then
+        self._hold_from = self._held_last = 0.0  # when the hold began, when its last change came
+        self._held: dict[str, bool] = {}  # key -> its latest state while holding, in order of its latest change
+        self._told: dict[str, bool] = {}  # key -> the state the node was last told
+        self.frozen_for = 0.0  # the longest stand-still seen (seconds)
         hot = node.hot_subscription() if hasattr(node, "hot_subscription") else None
         for keyexpr in node.subscriptions():
             transport.subscribe(keyexpr, self.deliver, hot=keyexpr == hot)
@@ -120,7 +140,54 @@ class NodeHost:
             self.transport.publish(key, msg)
 
     def _liveliness(self, key: str, alive: bool) -> None:
+        if self.frozen_gap is not None:
+            self._check_gap(time.monotonic())
+            if self._hold_until is not None:
+                self._held.pop(key, None)  # ordered by its latest change
+                self._held[key] = alive
+                self._held_last = t = time.monotonic()
+                # a burst still coming (the reconnected session's tokens) is held whole
+                self._hold_until = max(self._hold_until, t + self.settle_s / 4)
+                return
+            self._told[key] = alive
         self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
+
+    def _check_gap(self, t: float) -> None:
+        """Start holding when the loop has not turned for more than ``frozen_gap`` s by ``t``."""
+        gap = t - self._turn_at
+        if gap > self.frozen_gap:  # type: ignore[operator]
+            self._turn_at = t  # the hold starts once per stand-still
+            self.frozen_for = max(self.frozen_for, gap)
+            if self._hold_until is None:
+                log.warning("this process did not run for %.1f s (frozen?): liveliness changes are held for "
+                            "%.1f s, its launcher's token checked first", gap, self.settle_s)
+            self._hold_from = self._held_last = t
+            self._hold_until = t + self.settle_s
+
+    @property
+    def holding(self) -> bool:
+        """Liveliness changes are being held (the loop stood still less than ``settle`` s ago);
+        once False, :meth:`settle` hands over what was held."""
+        return self._hold_until is not None and time.monotonic() < self._hold_until
+
+    @property
+    def held(self) -> int:
+        """The liveliness changes held and not yet handed to the node."""
+        return len(self._held)
+
+    def settle(self) -> None:
+        """Once the hold is over, hand the node the net liveliness changes it held (a token that
+        went and came back while held: nothing); the shell calls it after it checked the launcher."""
+        if self._hold_until is None or time.monotonic() < self._hold_until:
+            return
+        held, self._held, self._hold_until = self._held, {}, None
+        changes = [(k, alive) for k, alive in held.items() if self._told.get(k) != alive]
+        log.warning("hold over: %d tokens changed while held (the last %.3f s after the hold began), %d of them "
+                    "net changes handed to the node%s", len(held), self._held_last - self._hold_from,
+                    len(changes), "".join(f"; {k} {'back' if a else 'gone'}" for k, a in changes))
+        for key, alive in changes:
+            self._told[key] = alive
+            self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
 
     def start(self) -> None:
         """Let the node ask its first questions, serve what it serves and publish what it
@@ -139,9 +206,13 @@ class NodeHost:
         return cap if at is None else min(cap, max(0.0, at - self.transport.now()))
 
     def tick(self) -> None:
+        if self.frozen_gap is not None:
+            self._check_gap(time.monotonic())
         self._publish_all(self.node.on_tick(self.transport.now()))
         self.ask()
         self.serve()
+        if self.frozen_gap is not None:
+            self._turn_at = time.monotonic()  # the node's own work is no stand-still of the loop
 
     def deliver(self, key: str, msg: Any) -> None:
         """Hand the node a message (from its subscriptions, or a reply to one of its questions)."""

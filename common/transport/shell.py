@@ -44,6 +44,12 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_ORPHANED = 3
+#: seconds the loop may stand still before the process counts as having been frozen (normal turns
+#: take at most 50 ms, a node's question 1 s; a session's lease is 10 s): the liveliness changes
+#: that follow are held for FROZEN_SETTLE s, the launcher's token checked before the node is told
+#: (common.transport.base.NodeHost)
+FROZEN_GAP = 2.0
+FROZEN_SETTLE = 1.0
 CLOSE_WATCHDOG = 3.0  # seconds a session close may take before the process exits anyway
 #: seconds between a node's own reports of its counters (besides the launcher's ``report``), so
 #: that what a process counted survives its SIGKILL but for the last few seconds
@@ -169,7 +175,8 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     try:
         transport.subscribe(keys.shell, lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.all_launchers, on_launcher)
-        host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id))
+        host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id), frozen_gap=FROZEN_GAP,
+                        settle=FROZEN_SETTLE)
         faults = LinkFaults(transport, keys, node_id) if link_faults else None
         host.start()
         zid = str(transport.session.info.zid())
@@ -205,11 +212,16 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
                     stop.set()
             if time.monotonic() >= report_at[0]:
                 report()
-            if launcher.gone:
+            # after a stand-still (this process frozen), the launcher's token is judged once the hold
+            # is over: a session cut and reconnected takes it away and back (common.transport.base)
+            if launcher.gone and not host.holding:
                 log.warning("%s: the launcher's liveliness token is gone (the launcher ended, or this process was "
-                            "frozen past its session lease); exiting", name)
+                            "frozen past its session lease); exiting%s", name,
+                            f" (after a stand-still of {host.frozen_for:.1f} s; the node was not told the "
+                            f"{host.held} liveliness changes that followed it)" if host.held else "")
                 code = EXIT_ORPHANED
                 break
+            host.settle()  # the launcher is there: the node is told the net changes it held
             if parent_pid is not None and time.monotonic() >= parent_check:
                 parent_check = time.monotonic() + 0.5
                 why = orphaned()

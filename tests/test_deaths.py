@@ -436,6 +436,29 @@ def test_a_host_without_frozen_gap_hands_every_change_over_at_once(monkeypatch):
     transport.handler("rt/alive/robot/1", False)
     assert node.told == [("rt/alive/robot/1", False)] and not host.holding
 
+
+def test_a_long_handling_of_a_message_is_no_stand_still(monkeypatch):
+    """A base station's solve takes seconds inside the handling of a heartbeat: the loop did
+    turn, so a death right after it is told at once (and no 'frozen?' warning is logged); a
+    freeze before a message is still found by that message."""
+    clock, node, transport, host = _host(monkeypatch, frozen_gap=2.0)
+
+    def solve(key, msg, now):
+        clock.t += 3.0
+        return []
+
+    node.on_message = solve
+    host.tick()
+    clock.t += 0.01
+    host.deliver("rt/robot/0/heartbeat", object())
+    transport.handler("rt/alive/robot/1", False)
+    assert node.told == [("rt/alive/robot/1", False)] and not host.holding
+    clock.t += 12.0  # frozen, then a message first
+    host.deliver("rt/robot/0/heartbeat", object())
+    transport.handler("rt/alive/robot/2", False)
+    assert host.holding and host.held == 1
+
+
 def _kill_all(procs, logs) -> None:
     """A test's own processes (started in sessions of their own), SIGKILLed if still running, and their logs closed."""
     for p in procs:

@@ -216,7 +216,12 @@ class NodeHost:
 
     def deliver(self, key: str, msg: Any) -> None:
         """Hand the node a message (from its subscriptions, or a reply to one of its questions)."""
+        if self.frozen_gap is None:
+            self._publish_all(self.node.on_message(key, msg, self.transport.now()))
+            return
+        self._check_gap(time.monotonic())  # the first message after a freeze finds the stand-still
         self._publish_all(self.node.on_message(key, msg, self.transport.now()))
+        self._turn_at = time.monotonic()  # a long handling (a base station's solve) is no stand-still
 
     # --- serving and asking (the node's optional ``served`` and ``queries``) ------------------
     def ask(self) -> None:

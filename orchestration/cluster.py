@@ -389,7 +389,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         garbage_at = sorted({int(scenario.time.T * (g + 1) / (opts.garbage_rounds + 1))
                              for g in range(opts.garbage_rounds)})
         junk = garbage.payloads(keys, n, s=len(scenario.prior.x0), seed=scenario.run.seed) if garbage_at else []
-        garbage_sent: dict[str, int] = {}
+        garbage_rounds: list[dict] = []  # each --garbage round's counts (publish_junk: "sent")
         realtime = scenario.run.mode == "realtime"
         time_limit = (scenario.time.T / scenario.run.rate_hz + 60.0) if realtime else float("inf")
         last_progress = last_commit = time.monotonic()
@@ -450,9 +450,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     last_commit = now
                 while garbage_at and epochs_seen >= garbage_at[0]:
                     garbage_at.pop(0)
-                    injector.publish_junk(junk)
-                    for key, _ in junk:
-                        garbage_sent[key] = garbage_sent.get(key, 0) + 1
+                    garbage_rounds.append({})
+                    injector.publish_junk(junk, garbage_rounds[-1])  # counted as it goes out
                 if db.failure is not None:  # disk full, read-only: nothing more can be recorded
                     raise Abort([f"the run database could not be written: {db.failure}"])
                 if recorder.done():
@@ -533,10 +532,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             end = time.monotonic() + 1.0
             while time.monotonic() < end:
                 transport.poll(0.05)
-        counters = _counters(lives, transport, garbage_sent)
+        counters = _counters(lives, transport, sum(r.get("sent", 0) for r in garbage_rounds))
     except Abort as exc:
         failures.extend(exc.reasons)
-        counters = _counters(lives, transport, {}) if transport is not None else {}
+        counters = _counters(lives, transport, 0) if transport is not None else {}
     finally:
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)
@@ -642,7 +641,7 @@ def _restore_signals(previous: dict) -> None:
         signal.signal(s, h)
 
 
-def _counters(lives: dict, transport, garbage_sent: dict) -> dict:
+def _counters(lives: dict, transport, garbage_sent: int) -> dict:
     """The run record's counters: robot node counters summed (as in memory), link emulation,
     malformed messages per node and the messages published; over every process of a node (a
     killed or restarted one's last report counts too: ``lives``, node -> session id -> report)."""
@@ -663,7 +662,7 @@ def _counters(lives: dict, transport, garbage_sent: dict) -> dict:
         c[key] = c.get(key, 0) + int(a["transport"]["malformed"])
     if transport is not None:
         c["malformed_launcher"] = int(transport.stats.malformed)
-    c["garbage_sent"] = sum(garbage_sent.values())
+    c["garbage_sent"] = garbage_sent
     return c
 
 

@@ -49,10 +49,16 @@ class Injector:
     def prepare_junk(self) -> None:
         """Open, before the run starts, the sessions that :meth:`publish_junk` puts with (a
         ``garbage`` or ``fuzz`` fault is scheduled): opened when the fault fired, they held it back
-        0.4-0.6 s, and a lockstep team ran on 25-80 epochs past the fault's epoch meanwhile."""
+        0.4-0.6 s, and a lockstep team ran on 25-80 epochs past the fault's epoch meanwhile. A
+        session that cannot be opened now is logged; the fault tries again when due (and is
+        refused then if it still cannot)."""
         from orchestration import fuzz
 
-        self._owners([key for key, _ in fuzz.templates(self.keys, self.scenario.team.n, len(self.scenario.prior.x0))])
+        try:
+            self._owners([key for key, _ in fuzz.templates(self.keys, self.scenario.team.n,
+                                                           len(self.scenario.prior.x0))])
+        except Exception as exc:
+            log.warning("the sessions for junk faults could not be opened ahead: %s", reason(exc))
 
     def _owners(self, keys: list[str]) -> dict[str, str]:
         """Key -> the node whose credentials put on it ("launcher": this session), with a session
@@ -98,7 +104,14 @@ class Injector:
         done = 0
         while self._junk and done < budget:
             transport, key, data, counts = self._junk.popleft()
-            transport.publish_raw(key, data)
+            try:
+                transport.publish_raw(key, data)
+            except Exception as exc:  # a member's session gone bad: the rest of its bursts is dropped
+                left = [j for j in self._junk if j[0] is transport]
+                self._junk = collections.deque(j for j in self._junk if j[0] is not transport)
+                log.warning("junk not put on %s: %s; %d more payloads of that session dropped", key,
+                            reason(exc), len(left))
+                continue
             if counts is not None:
                 counts["sent"] = counts.get("sent", 0) + 1
             done += 1
@@ -107,7 +120,10 @@ class Injector:
         return done
 
     def close(self) -> None:
-        self._junk.clear()  # the run is over: what was not put yet is not (the records count what was)
+        if self._junk:  # the run is over: what was not put yet is not (the records count what was)
+            log.warning("the run ended with %d junk payloads not put yet (dropped; a fault's record counts "
+                        "what was sent)", len(self._junk))
+        self._junk.clear()
         for t in self._members.values():
             t.close()
         self._members.clear()
@@ -166,14 +182,18 @@ class Injector:
             if p is None or p.proc is None:
                 raise ValueError(f"{fault.node}: not started by this launcher")
             gone = p.proc.poll() is not None
+            if gone and fault.action in ("kill", "stop", "cont"):
+                # refused before anything else: a restart --on-death scheduled for it stays scheduled
+                if self.deaths is not None and p.name not in self.faulted:
+                    self.deaths.died(p, now)  # it died on its own, not swept yet: that is a death
+                own = self.deaths is not None and any(d.node == p.name and d.pid == p.proc.pid
+                                                      for d in self.deaths.records)
+                how = f"it died on its own, exit code {p.proc.returncode}" if own else "killed by an earlier fault"
+                raise ValueError(f"{fault.node} is not running ({how}): nothing to {fault.action}")
             if fault.action in ("kill", "restart") and self.deaths is not None:
                 if gone and p.name not in self.faulted:
                     self.deaths.died(p, now)  # it had died on its own already: that is a death too
                 self.deaths.cancel(p.name)
-            if gone and fault.action in ("kill", "stop", "cont"):
-                how = ("killed by an earlier fault" if p.name in self.faulted
-                       else f"exited with code {p.proc.returncode}")
-                raise ValueError(f"{fault.node} is not running ({how}): nothing to {fault.action}")
             (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)
             if fault.action == "kill":
                 signal_group(p, signal.SIGKILL)

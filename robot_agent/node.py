@@ -121,9 +121,9 @@ class RobotNode:
         self.last_heartbeat: Heartbeat | None = None
         self._queued_measurements: dict[int, Measurement] = {}
         self._plan_wait_until: dict[int, float] = {}  # epoch -> when to stop waiting for its plan
-        #: the newest plan version a measurement named that did not come within the wait: not
-        #: waited for again (a base station's ack corrupted on its way, a plan lost to this robot)
-        self._plan_given_up = 0
+        #: plan versions a measurement named that did not come within the wait: not waited for
+        #: again (a base station's ack corrupted on its way, a plan lost to this robot)
+        self._plans_given_up: set[int] = set()
 
     # --- the parts' state, as the node's -----------------------------------------------
     x = property(lambda self: self.filter.x, doc="the estimate (posterior after the last epoch)")
@@ -242,7 +242,8 @@ class RobotNode:
         while self._queued_measurements:
             k = min(self._queued_measurements)
             meas = self._queued_measurements[k]
-            if self.lockstep and meas.plan_ver > max(self.plans.known_ver, self._plan_given_up):
+            if (self.lockstep and meas.plan_ver > self.plans.known_ver
+                    and meas.plan_ver not in self._plans_given_up):
                 if now < self._plan_wait_until.setdefault(k, now + self.round_timeout):
                     break  # the plan this epoch needs is still on its way (but never wait beyond a deadline)
                 self._give_up_plan(k, meas.plan_ver)
@@ -268,7 +269,7 @@ class RobotNode:
         the plan this robot has, and no later epoch waits for that version again (one named by an
         ack the target got corrupted, say, would otherwise cost every epoch a full wait). The
         counter ``plan_waits_expired`` exists once it happened (runs without it record what they did)."""
-        self._plan_given_up = ver
+        self._plans_given_up.add(ver)
         self.stats["plan_waits_expired"] = self.stats.get("plan_waits_expired", 0) + 1
         log.warning("robot %d: plan version %d, named by the measurement of epoch %d, did not come within %.3g s "
                     "(this robot has %d); not waited for again", self.id, ver, k, self.round_timeout,

@@ -70,6 +70,7 @@ class TargetNode:
         self._injected: list[tuple[int, float]] = []  # operator-requested deteriorations
         self.k = -1  # last epoch emitted
         self.plan_ver = 0
+        self._version_k = -1  # the epoch of the last ack whose plan version was taken
         self.running = False
         self.finished = False
         self.lockstep = scenario.run.mode == "lockstep"
@@ -143,7 +144,8 @@ class TargetNode:
         if isinstance(msg, Control):
             return self._on_control(msg, now)
         if isinstance(msg, EpochAck):
-            if msg.k == self.k:  # an ack of another epoch names no version (a stale or corrupted one)
+            if self._version_k < msg.k <= self.k:  # acks come in epoch order: a stale or corrupted one names none
+                self._version_k = msg.k
                 self.plan_ver = max(self.plan_ver, msg.plan_ver)
             self.base_silent = False
             if self.lockstep and self.running and msg.k == self.k:
@@ -155,8 +157,8 @@ class TargetNode:
                 self.poses[msg.robot] = msg.pose
                 self._unposed.discard(msg.robot)
                 if self.resuming:
-                    self.plan_ver = max(self.plan_ver, msg.plan_ver)
-                    if msg.k == self.k:
+                    if msg.k == self.k:  # the answers to its question (not a stale or corrupted heartbeat)
+                        self.plan_ver = max(self.plan_ver, msg.plan_ver)
                         self._hb_of_k.add(msg.robot)
                     return self._resume(now)
                 if msg.k == self.k:

@@ -258,6 +258,7 @@ def test_run_cluster_sigterm_stops_every_child(tmp_path):
         while time.monotonic() < deadline and last_epoch(out / "run.sqlite") < 10:
             assert proc.poll() is None, proc.communicate()[0]
             time.sleep(0.1)
+        assert last_epoch(out / "run.sqlite") >= 10, "the run did not reach epoch 10 in 60 s"
         assert proc.poll() is None, proc.communicate()[0]
         assert len(leftover_nodes(str(out))) >= 7
         os.kill(proc.pid, signal.SIGTERM)

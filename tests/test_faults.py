@@ -758,3 +758,29 @@ def test_kill_stop_or_cont_of_a_node_that_is_not_running_is_refused_not_recorded
                                              rf"{action}"):
             inj.apply(faults.parse(f"{action} robot 4", 5))
     assert monitor.records == []
+
+
+def test_a_refused_kill_of_a_node_that_died_on_its_own_keeps_its_restart(tmp_path):
+    """Under --on-death restart, 'kill robot 4' of a robot that had died on its own (not swept
+    yet) is refused, says so, and records that death with its restart still due: the refusal
+    used to come after the restart was cancelled (a target so treated ended the run, 'killed
+    by a fault; not restarted')."""
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from orchestration.deaths import Deaths
+    from orchestration.processes import NodeProcess
+
+    dead = subprocess.Popen([sys.executable, "-c", "raise SystemExit(7)"])
+    dead.wait()
+    node = NodeProcess("robot/4", [], tmp_path / "robot_4.log", dead)
+    inj, monitor, _ = _injector(tmp_path, {"robot/4": node})
+    inj.deaths = Deaths(SimpleNamespace(on_death="restart", max_restarts=5), monitor, inj, inj.faulted, {})
+    with pytest.raises(ValueError, match=r"robot/4 is not running \(it died on its own, exit code 7\): nothing "
+                                         r"to kill"):
+        inj.apply(faults.parse("kill robot 4", 5))
+    assert [d.node for d in inj.deaths.records] == ["robot/4"] and inj.deaths.pending("robot/4")
+    with pytest.raises(ValueError, match=r"it died on its own, exit code 7"):  # swept now: the same answer
+        inj.apply(faults.parse("stop robot 4", 5))
+    assert inj.deaths.pending("robot/4")

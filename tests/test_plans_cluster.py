@@ -159,3 +159,5 @@ def test_realtime_plans_take_effect_at_their_activation_epoch_on_every_robot(tmp
         assert res.stats[f"robot/{i}"]["node"]["late_plans"] == late[i], (i, report)
     assert summary.late_plans == sum(late.values()) == counters["robot_late_plans"]
     assert sorted(summary.plan_effect_delay) == [p["ver"] for p in plans]
+    # on time, with a slow machine's margin: at most one robot-plan of the 12 late (none here, idle)
+    assert sum(late.values()) <= 1, report

@@ -80,23 +80,27 @@ def test_the_ack_is_awaited_only_after_an_epoch_that_a_plan_may_follow():
     assert node.stats["acks_awaited"] == 5
 
 
-
-def test_an_ack_of_another_epoch_names_no_plan_version():
-    """A corrupted ack (a fuzz burst's, stale epoch, plan version 2**31) used to set the version
-    every later measurement named, so every robot waited the full timeout for a plan that never
-    came, every epoch; only the ack of the epoch in progress names the version."""
+def test_only_acks_in_epoch_order_name_a_plan_version():
+    """The base station acks every epoch it closes, in order. A corrupted ack (a fuzz burst's:
+    a stale epoch, plan version 2**31) used to set the version every later measurement named,
+    so every robot waited the full timeout for a plan that never came, every epoch. Now an ack
+    names a version only if it is newer than the last one taken and not ahead of the target's
+    epoch; a late ack of the epoch before still does (the target had moved on without it)."""
     s = config.load(overrides={"team": {"n": 3}, "deterioration": {"mode": "none"}})
     node = TargetNode(s)
     node.on_message(KEYS.control, Control("go"), 0.0)
-    out = _run_epoch(node, 0, 3, 0.1)
-    assert epochs(out) == [1]
-    node.on_message(KEYS.ack, EpochAck(0, 2 ** 31), 0.15)  # epoch 0's ack, once the target is at 1
-    node.on_message(KEYS.ack, EpochAck(-7, 2 ** 31), 0.16)
+    assert epochs(_run_epoch(node, 0, 3, 0.1)) == [1]
+    node.on_message(KEYS.ack, EpochAck(0, 1), 0.15)  # epoch 0's ack, once the target is at 1: taken
+    node.on_message(KEYS.ack, EpochAck(0, 2 ** 31), 0.16)  # the same epoch again: a stale one
+    node.on_message(KEYS.ack, EpochAck(10 ** 6, 2 ** 31), 0.17)  # ahead of the target
+    node.on_message(KEYS.ack, EpochAck(-7, 2 ** 31), 0.18)
     out = _run_epoch(node, 1, 3, 0.2)
-    assert {m.plan_ver for _, m in out if isinstance(m, Measurement)} == {0}
-    node.on_message(KEYS.ack, EpochAck(2, 1), 0.25)  # the ack of the epoch in progress does
-    out = _run_epoch(node, 2, 3, 0.3)
     assert {m.plan_ver for _, m in out if isinstance(m, Measurement)} == {1}
+    node.on_message(KEYS.ack, EpochAck(2, 2), 0.25)  # the ack of the epoch in progress
+    node.on_message(KEYS.ack, EpochAck(1, 2 ** 31), 0.26)  # older than the last taken
+    out = _run_epoch(node, 2, 3, 0.3)
+    assert {m.plan_ver for _, m in out if isinstance(m, Measurement)} == {2}
+
 
 def test_gaussian_draws_equal_numpys_multivariate_normal_bit_for_bit():
     """The target's fast noise (one cached SVD factor per covariance) is numpy's draw exactly,

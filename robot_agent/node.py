@@ -220,8 +220,13 @@ class RobotNode:
         return []
 
     def _on_teammate_heartbeat(self, hb: Heartbeat, now: float) -> Outgoing:
-        """Rejoining: start the filter from the first teammate's posterior, at its epoch."""
+        """Rejoining: start the filter from the first teammate's posterior, at its epoch (one whose
+        estimate is no usable posterior of this model, a corrupted heartbeat's, is not taken)."""
         if self.seeded or hb.robot == self.id or not 0 <= hb.robot < self.n or hb.x.shape != self.x.shape:
+            return []
+        if (hb.P.shape != self.P.shape or not (np.isfinite(hb.x).all() and np.isfinite(hb.P).all())
+                or hb.k < 0 or hb.k >= self.scenario.time.T):
+            self.stats["ignored"] += 1
             return []
         self.filter.x, self.filter.P = hb.x.copy(), hb.P.copy()
         self.rounds.k = max(self.rounds.k, hb.k)

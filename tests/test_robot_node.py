@@ -161,3 +161,22 @@ def test_a_lockstep_robot_keeps_the_counters_it_always_kept():
     res = run_in_memory(config.load("paper-n5", {"time": {"T": 20}}))
     names = {k for (k,) in res.db.conn.execute("SELECT name FROM counters") if k.startswith("robot_")}
     assert "robot_plan_waits_expired" not in names and "robot_late_plans" in names
+
+
+def test_a_rejoining_robot_does_not_seed_from_a_corrupted_heartbeat():
+    """A restarted robot starts its filter from the first teammate heartbeat it hears; one whose
+    covariance is of another size, or not finite (a fuzz burst's), or whose epoch is past the run,
+    is ignored and counted, not taken (a 3x3 P would break every later update)."""
+    s = config.load(overrides={"team": {"n": 4, "L": 1}})
+    node = RobotNode(2, s, rejoin=True)
+    pose = np.array([0.0, 0.0, 5.0])
+    bad = [Heartbeat(5, 1, 1.0, np.eye(4), np.zeros(4), np.eye(3), pose, 0, True),
+           Heartbeat(5, 1, 1.0, np.eye(4), np.zeros(4), np.full((4, 4), np.nan), pose, 0, True),
+           Heartbeat(5, 1, 1.0, np.eye(4), np.full(4, np.inf), np.eye(4), pose, 0, True),
+           Heartbeat(10 ** 6, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), pose, 0, True)]
+    for hb in bad:
+        node.on_message(KEYS.heartbeat(1), hb, 0.0)
+    assert not node.seeded and node.stats["ignored"] == len(bad)
+    good = Heartbeat(5, 1, 1.0, np.eye(4), np.arange(4.0), 2 * np.eye(4), pose, 0, True)
+    node.on_message(KEYS.heartbeat(1), good, 0.0)
+    assert node.seeded and np.array_equal(node.x, np.arange(4.0)) and np.array_equal(node.P, 2 * np.eye(4))

@@ -226,6 +226,8 @@ class Injector:
             result["queued"] = len(junk)
         elif fault.action == "rogue":
             result = self._rogue(fault.robot)
+        if fault.action in ("garbage", "fuzz"):
+            self._owners([key for key, _ in junk])  # its sessions open (or refused, unrecorded) first
         rec = self.monitor.applied(fault, now, result, epoch=epoch)
         if fault.action in ("garbage", "fuzz"):
             rec.result["sent"] = 0

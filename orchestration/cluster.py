@@ -91,7 +91,7 @@ SUSPENDED_GAP = 5.0
 #: summary gives the count; each node's log holds its own first lines, common.transport.zenoh_transport)
 LAUNCHER_MALFORMED_LINES = 5
 #: s the nodes have to exit on their own once the router died (their sessions lose it at once, then close
-#: their session within common.transport.shell.CLOSE_WATCHDOG s)
+#: their session within common.transport.cli.CLOSE_WATCHDOG s)
 ORPHAN_GRACE = 5.0
 #: Control('report').value of the end-of-run request: the answers echo it (``reply_to``), a
 #: node's periodic reports (common.transport.shell.STATS_EVERY) carry none
@@ -551,8 +551,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 if p.proc is not None and p.proc.poll() is None:
                     signal_group(p, signal.SIGCONT)
             # a node the team lost may exit as it thaws (code 3: it finds its launcher gone): no failure
-            stop_all([p for p in nodes if p.name not in faulted and p.name not in lost], failures)
-            stop_all([p for p in nodes if p.name in faulted or p.name in lost], [])
+            stop_all([p for p in nodes if p.name not in faulted and p.name not in lost], failures, notes)
+            stop_all([p for p in nodes if p.name in faulted or p.name in lost], [], notes)
             if viewer is not None:
                 viewer_launch.stop(viewer)
             if injector is not None:
@@ -560,7 +560,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if transport is not None:
                 transport.close()
             if router is not None:
-                stop_all([router], [] if router.name in faulted else failures)
+                stop_all([router], [] if router.name in faulted else failures, notes)
         finally:
             if not opts.keep_credentials:
                 _remove_credentials(out / "zenoh", failures, keep=inputs)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.transport import placement as placement_lib
-from common.transport.cli import ZenohOptions
+from common.transport.cli import CLOSE_HUNG_SIGNAL, CLOSE_WATCHDOG, ZenohOptions
 from common.transport.shell import PACKAGE_OF
 
 log = logging.getLogger(__name__)
@@ -101,7 +101,7 @@ def signal_group(p: NodeProcess, sig: int) -> None:
         pass
 
 
-def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
+def stop_all(procs: list[NodeProcess], failures: list[str], notes: list[str] | None = None) -> None:
     """SIGTERM every running process group, wait up to STOP_GRACE s, SIGKILL what is left.
 
     What is a failure, appended to ``failures``: a process that had to be killed, one that exited
@@ -133,7 +133,11 @@ def stop_all(procs: list[NodeProcess], failures: list[str]) -> None:
             p.proc.wait()
         p.stop_time = time.monotonic() - t0
         p.exit_code = p.proc.returncode
-        if p.exit_code not in (0, -signal.SIGTERM) and not any(_names(f, p.name) for f in failures):
+        if p.exit_code == -CLOSE_HUNG_SIGNAL and notes is not None:  # its work done, zenoh's close hung
+            notes.append(f"the zenoh session of {p.name} did not close within {CLOSE_WATCHDOG:g} s of the end: its "
+                         f"watchdog ended it ({signal.Signals(CLOSE_HUNG_SIGNAL).name}; every thread's stack is in "
+                         f"{p.log_path}); what the run recorded is complete")
+        elif p.exit_code not in (0, -signal.SIGTERM) and not any(_names(f, p.name) for f in failures):
             failures.append(p.with_tail(f"{p.name} exited with code {p.exit_code}"))
         elif p.exit_code == -signal.SIGTERM:
             if failing:

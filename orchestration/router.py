@@ -8,13 +8,20 @@ Every node is a client of it. It runs until SIGINT or SIGTERM, then closes its s
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import logging
 import os
 import sys
 from dataclasses import replace
 
-from common.transport.cli import OneLineParser, StopFlag, ZenohOptions, add_zenoh_args, setup_logging, zenoh_options
+from common.transport.cli import (
+    OneLineParser,
+    StopFlag,
+    ZenohOptions,
+    add_zenoh_args,
+    close_watchdog,
+    setup_logging,
+    zenoh_options,
+)
 
 log = logging.getLogger("router")
 
@@ -40,9 +47,8 @@ def main(opts: ZenohOptions, stop: StopFlag | None = None, exit_with_parent: boo
                 log.warning("router: the launcher (pid %d) is gone; stopping", parent)
                 break
     finally:
-        faulthandler.dump_traceback_later(3.0, exit=True)  # a close that hangs must not keep us
-        session.close()
-        faulthandler.cancel_dump_traceback_later()
+        with close_watchdog():  # a close that hangs must not keep us
+            session.close()
     log.info("router stopped")
     return 0
 

@@ -804,3 +804,58 @@ def test_the_launchers_transport_logs_five_malformed_messages_then_only_counts(c
         assert lines[-1].startswith("launcher: 5 malformed messages logged; more are counted")
     finally:
         t.close()
+
+
+# --- a close that hangs ---------------------------------------------------------------------------
+_HANGING_CLOSE = """
+import sys, time
+from common.transport.cli import close_watchdog
+print("closing", flush=True)
+with close_watchdog(0.3):
+    time.sleep(30)  # a zenoh close that never returns
+print("never", flush=True)
+"""
+
+
+def test_a_close_that_hangs_dumps_the_stacks_then_ends_with_its_own_signal():
+    """faulthandler alone exited with code 1 (a failure of the run, to the launcher); now the
+    stacks at the watchdog's time, then SIGALRM 1 s later, from the kernel, whatever Python does."""
+    from common.transport.cli import CLOSE_HUNG_SIGNAL
+
+    t0 = time.monotonic()
+    res = subprocess.run([sys.executable, "-c", _HANGING_CLOSE], cwd=ROOT, capture_output=True, text=True, timeout=20)
+    took = time.monotonic() - t0
+    assert res.returncode == -CLOSE_HUNG_SIGNAL, (res.returncode, res.stderr)
+    assert "Timeout (0:00:00.300000)!" in res.stderr and "time.sleep(30)" not in res.stdout
+    assert "never" not in res.stdout and took < 10
+
+
+def test_a_close_in_time_leaves_no_timer_behind():
+    from common.transport.cli import close_watchdog
+
+    before = signal.getsignal(signal.SIGALRM)
+    with close_watchdog(0.2):
+        pass
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0) and signal.getsignal(signal.SIGALRM) == before
+    time.sleep(1.5)  # no alarm comes 1.2 s on (it would end this test run)
+
+
+def test_the_launcher_notes_a_node_whose_close_hung_and_fails_nothing(tmp_path):
+    """A node ended by its close watchdog after the run's work was done is a note, not a failure."""
+    from common.transport.cli import CLOSE_HUNG_SIGNAL
+    from orchestration.processes import NodeProcess, stop_all
+
+    script = ("import signal, time\n"
+              f"signal.signal(signal.SIGTERM, lambda *a: signal.raise_signal({int(CLOSE_HUNG_SIGNAL)}))\n"
+              "print('up', flush=True)\n"
+              "time.sleep(30)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, start_new_session=True)
+    assert proc.stdout.readline().strip() == "up"
+    node = NodeProcess("robot/1", [], tmp_path / "robot_1.log", proc)
+    failures, notes = [], []
+    stop_all([node], failures, notes)
+    proc.stdout.close()
+    assert failures == [] and node.exit_code == -CLOSE_HUNG_SIGNAL
+    assert notes == [f"the zenoh session of robot/1 did not close within 3 s of the end: its watchdog ended it "
+                     f"(SIGALRM; every thread's stack is in {tmp_path / 'robot_1.log'}); what the run recorded is "
+                     "complete"]

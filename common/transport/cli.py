@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import faulthandler
 import logging
 import os
 import re
@@ -252,3 +253,28 @@ def profiled(name: str):
     finally:
         prof.disable()
         prof.dump_stats(os.path.join(folder, f"{name}.prof"))
+
+
+CLOSE_WATCHDOG = 3.0  # seconds a session close may take before its stacks are dumped (close_watchdog)
+#: the signal that ends a process whose close hung 1 s past CLOSE_WATCHDOG: the launcher tells
+#: it from a failure (the run's work was done; orchestration.processes.stop_all notes it)
+CLOSE_HUNG_SIGNAL = signal.SIGALRM
+
+
+@contextlib.contextmanager
+def close_watchdog(seconds: float = CLOSE_WATCHDOG):
+    """Around a zenoh session's close, which once took more than 5 s on a loaded CI machine and
+    must never keep the process: at ``seconds`` faulthandler (C, without the GIL) dumps every
+    thread's stack to the log, and 1 s later the kernel ends the process with
+    :data:`CLOSE_HUNG_SIGNAL` (a real-time timer whose default action, not a Python handler).
+    It used to exit with code 1 (faulthandler's own exit), which the launcher took for a failure
+    of the run. Main thread only."""
+    faulthandler.dump_traceback_later(seconds, exit=False)
+    previous = signal.signal(CLOSE_HUNG_SIGNAL, signal.SIG_DFL)
+    signal.setitimer(signal.ITIMER_REAL, seconds + 1.0)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(CLOSE_HUNG_SIGNAL, previous)
+        faulthandler.cancel_dump_traceback_later()

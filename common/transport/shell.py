@@ -31,6 +31,7 @@ from common.transport.cli import (
     StopFlag,
     ZenohOptions,
     add_zenoh_args,
+    close_watchdog,
     profiled,
     setup_logging,
     zenoh_options,
@@ -50,7 +51,6 @@ EXIT_ORPHANED = 3
 #: (common.transport.base.NodeHost)
 FROZEN_GAP = 2.0
 FROZEN_SETTLE = 1.0
-CLOSE_WATCHDOG = 3.0  # seconds a session close may take before the process exits anyway
 #: seconds between a node's own reports of its counters (besides the launcher's ``report``), so
 #: that what a process counted survives its SIGKILL but for the last few seconds
 STATS_EVERY = 2.0
@@ -234,11 +234,8 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         log.exception("%s failed", name)
         return EXIT_FAILED
     finally:
-        # A zenoh close that never returns must not keep the process: faulthandler's watchdog
-        # runs in C without the GIL, dumps every stack to the log and exits (code 1).
-        faulthandler.dump_traceback_later(CLOSE_WATCHDOG, exit=True)
-        transport.close()
-        faulthandler.cancel_dump_traceback_later()
+        with close_watchdog():  # a zenoh close that never returns must not keep the process
+            transport.close()
 
 
 def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_to: float | None = None,

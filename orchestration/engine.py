@@ -24,7 +24,7 @@ from orchestration.recorder import RecorderNode
 from orchestration.resolve import resolve
 from orchestration.rundb import RunDatabase
 from orchestration.summary import RunSummary, summarize
-from robot_agent.node import RobotNode, stat_names
+from robot_agent.node import RobotNode, robot_counters
 from target_sim.node import TargetNode
 
 log = logging.getLogger(__name__)
@@ -63,6 +63,7 @@ class Observed:
             except Exception as exc:
                 self._fail(exc, closing=False)
                 return ()
+        self.__dict__[name] = call  # wrapped once: later lookups do not come here (one per message)
         return call
 
     def close(self) -> None:
@@ -174,7 +175,7 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
         for o in observers:  # a recording (--rrd) is closed as a finished run's is (an error of its: a note)
             o.close()
         raise
-    counters = {f"robot_{name}": sum(r.stats.get(name, 0) for r in robots) for name in stat_names(robots)}
+    counters = robot_counters(robots)
     counters["messages_published"] = bus.stats.published
     if any(e.link is not None for e in endpoints):  # as over Zenoh; a perfect network's counters are as they were
         counters["link_lost"] = sum(e.link.lost for e in endpoints if e.link is not None)

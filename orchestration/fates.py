@@ -41,7 +41,7 @@ from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Measurement, Plan, Truth
 from orchestration.recorder import RecorderNode
 from orchestration.rundb import RunDatabase, loads, open_existing, run_database
-from robot_agent.node import RobotNode, stat_names
+from robot_agent.node import RobotNode, robot_counters
 
 
 class NotReplayable(TrackingError):
@@ -208,7 +208,7 @@ def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
     ctl.publish(keys.control, Control("go"))
     while not bus.idle:
         bus.run_until_idle(max_messages=2000)
-    recorder.close({f"robot_{name}": sum(r.stats.get(name, 0) for r in robots) for name in stat_names(robots)})
+    recorder.close(robot_counters(robots))
     db.set_meta("replay_of", str(path))
     db.commit()
     if recorder.epochs_written != record.epochs:

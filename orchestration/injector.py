@@ -85,15 +85,16 @@ class Injector:
                 self.transport.poll(0.02)
         return owner
 
-    def publish_junk(self, pairs: list[tuple[str, bytes]], counts: dict | None = None) -> None:
+    def publish_junk(self, pairs: list[tuple[str, bytes]], counts: dict | None = None,
+                     owner: dict[str, str] | None = None) -> None:
         """Malformed or fuzzed payloads (``garbage``, ``fuzz``), each put with the credentials of
         the node whose key it is, as a member with a bug would (the launcher's own may not put on
         the team's keys; ``orchestration.security``). Without credentials, from this session.
         They are queued: :meth:`pump_junk` puts them a slice per turn of the launcher's loop, so a
         large burst neither holds back the faults due after it nor stops the loop (``fuzz 2000``
         took 5-6 s in one go, which the loop took for being suspended). ``counts["sent"]`` grows as
-        they go out."""
-        owner = self._owners([key for key, _ in pairs])
+        they go out. ``owner``: :meth:`_owners` of these keys, when the caller has it already."""
+        owner = self._owners([key for key, _ in pairs]) if owner is None else owner
         for key, data in pairs:
             name = owner.get(key, "launcher")
             self._junk.append((self.transport if name == "launcher" else self._members[name], key, data, counts))
@@ -175,6 +176,7 @@ class Injector:
 
         n = self.scenario.team.n
         result: dict = {}
+        junk: list[tuple[str, bytes]] | None = None  # garbage, fuzz: the payloads to put
         now = time.monotonic()
         epoch = self.monitor.epoch  # the epoch it is applied at (a burst takes a while to put)
         if fault.node is not None:
@@ -226,12 +228,12 @@ class Injector:
             result["queued"] = len(junk)
         elif fault.action == "rogue":
             result = self._rogue(fault.robot)
-        if fault.action in ("garbage", "fuzz"):
-            self._owners([key for key, _ in junk])  # its sessions open (or refused, unrecorded) first
+        # a burst's sessions open first (one that cannot: refused, not recorded)
+        owner = self._owners([key for key, _ in junk]) if junk is not None else None
         rec = self.monitor.applied(fault, now, result, epoch=epoch)
-        if fault.action in ("garbage", "fuzz"):
+        if junk is not None:
             rec.result["sent"] = 0
-            self.publish_junk(junk, rec.result)  # counted in the record as it goes out
+            self.publish_junk(junk, rec.result, owner)  # counted in the record as it goes out
         return rec
 
     def respawn(self, p: NodeProcess) -> int:

@@ -63,10 +63,11 @@ PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
 UNSYNCED_CLOCK = 10.0
 
 
-def stat_names(robots) -> list[str]:
-    """The counters any of these robots keeps, in the order first seen (some exist only once
-    what they count happened)."""
-    return list(dict.fromkeys(name for r in robots for name in r.stats))
+def robot_counters(robots) -> dict[str, int]:
+    """A run's ``robot_*`` counters: every counter any of these robots keeps (some exist only once
+    what they count happened), summed over them, in the order first seen."""
+    names = dict.fromkeys(name for r in robots for name in r.stats)
+    return {f"robot_{name}": sum(r.stats.get(name, 0) for r in robots) for name in names}
 
 
 class RobotNode:

@@ -206,22 +206,25 @@ class NodeHost:
         return cap if at is None else min(cap, max(0.0, at - self.transport.now()))
 
     def tick(self) -> None:
-        if self.frozen_gap is not None:
+        watch = self.frozen_gap is not None
+        if watch and time.monotonic() - self._turn_at > self.frozen_gap:
             self._check_gap(time.monotonic())
         self._publish_all(self.node.on_tick(self.transport.now()))
         self.ask()
         self.serve()
-        if self.frozen_gap is not None:
+        if watch:
             self._turn_at = time.monotonic()  # the node's own work is no stand-still of the loop
 
     def deliver(self, key: str, msg: Any) -> None:
-        """Hand the node a message (from its subscriptions, or a reply to one of its questions)."""
-        if self.frozen_gap is None:
-            self._publish_all(self.node.on_message(key, msg, self.transport.now()))
-            return
-        self._check_gap(time.monotonic())  # the first message after a freeze finds the stand-still
+        """Hand the node a message (from its subscriptions, or a reply to one of its questions).
+        Watching for a stand-still (``frozen_gap``), the first message after a freeze finds it,
+        and a long handling (a base station's solve) is none."""
+        watch = self.frozen_gap is not None
+        if watch and time.monotonic() - self._turn_at > self.frozen_gap:
+            self._check_gap(time.monotonic())
         self._publish_all(self.node.on_message(key, msg, self.transport.now()))
-        self._turn_at = time.monotonic()  # a long handling (a base station's solve) is no stand-still
+        if watch:
+            self._turn_at = time.monotonic()
 
     # --- serving and asking (the node's optional ``served`` and ``queries``) ------------------
     def ask(self) -> None:

@@ -16,7 +16,6 @@ off in everything this starts.
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import json
 import logging
 import os
@@ -26,7 +25,15 @@ import time
 from pathlib import Path
 
 from common.errors import ConfigError, UsageError
-from common.transport.cli import OneLineParser, StopFlag, add_zenoh_args, profiled, setup_logging, zenoh_options
+from common.transport.cli import (
+    OneLineParser,
+    StopFlag,
+    add_zenoh_args,
+    close_watchdog,
+    profiled,
+    setup_logging,
+    zenoh_options,
+)
 
 log = logging.getLogger("orchestration.viewer")
 
@@ -144,9 +151,8 @@ def _draw(args: argparse.Namespace, node, transport, keys, info: dict, stop) -> 
         log.exception("viewer failed")
         code, failure = EXIT_FAILED, " ".join(str(exc).split()) or "an error without a message (see above)"
     finally:
-        faulthandler.dump_traceback_later(3.0, exit=True)
-        transport.close()
-        faulthandler.cancel_dump_traceback_later()
+        with close_watchdog():  # a zenoh close that hangs must not keep the viewer
+            transport.close()
         try:
             node.close()  # draws what is left and flushes the recording
         except RecordingError as exc:  # a full disk: what was written stays, cut where the writer stopped

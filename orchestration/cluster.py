@@ -296,7 +296,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 checked["at"] = 0.0  # look at the processes at once
 
         unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only
-        digest, other_scenario, other_since = scenario.digest(), set(), []
+        digest = scenario.digest()
+        other_scenario: dict[str, float] = {}  # node started elsewhere with another scenario -> when first told
 
         def on_stats(key: str, msg) -> None:
             if isinstance(msg, Control) and msg.command == "stats":
@@ -306,8 +307,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 if a.get("reply_to") == REPORT_REQUEST:
                     fresh.add(name)
                 if name in unspawned and a.get("scenario") not in (None, digest):
-                    other_scenario.add(name)  # started elsewhere with another scenario than this run's
-                    other_since.append(time.monotonic())
+                    other_scenario.setdefault(name, time.monotonic())  # started elsewhere with another scenario
 
         transport.watch_liveliness(keys.all_alive, on_alive)
         transport.subscribe(keys.all_stats, on_stats)
@@ -324,11 +324,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished),
             unless they lost this launcher (a pause of its own: the reason the run ends, returned)."""
             gone = [name for name in unspawned if name in token_gone and name not in faulted]
-            if gone and deaths.pause is not None:
-                return deaths.lost_with_launcher(gone)
-            if gone and not deaths.router_died:
-                pids = {name: list(per.values())[-1].get("pid") for name, per in lives.items()}
-                deaths.vanished(gone, now, pids, final)
+            if not gone:
+                return None
+            pids = {name: list(per.values())[-1].get("pid") for name, per in lives.items()}
+            return deaths.vanished(gone, now, pids, final)
 
         def exited(every: float = 0.0) -> list[NodeProcess]:
             """The processes that exited on their own (not by a fault of ours) and were not handled;
@@ -348,7 +347,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         def check_scenarios(waited: float = 0.0) -> None:
             """Abort when nodes run another scenario: once every node has reported, or ``waited``
             seconds after the first such report (so that the others' reports name them too)."""
-            if other_scenario and time.monotonic() - other_since[0] >= waited:
+            if other_scenario and time.monotonic() - min(other_scenario.values()) >= waited:
                 raise Abort([f"{', '.join(sorted(other_scenario))} {'runs' if len(other_scenario) == 1 else 'run'} "
                              f"another scenario than this launcher's: start every node with the launcher's "
                              f"--scenario-json {scenario_json} (python -m orchestration.resolve writes one)"])

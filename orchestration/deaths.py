@@ -41,7 +41,8 @@ class Death:
 
     def describe(self) -> str:
         if self.exit_code is None:
-            return (f"{self.node} (pid {self.pid}) is gone after epoch {self.epoch}: its liveliness token vanished "
+            pid = f"pid {self.pid}" if self.pid is not None else "its pid never reported"
+            return (f"{self.node} ({pid}) is gone after epoch {self.epoch}: its liveliness token vanished "
                     "(not started by this launcher: how it ended is not known here)")
         how = self.signal or f"exit code {self.exit_code}"
         return f"{self.node} (pid {self.pid}) died of {how} after epoch {self.epoch}"
@@ -139,17 +140,6 @@ class Deaths:
             self.pause = (seconds, epoch)
         log.warning("this launcher did not run for %.1f s after epoch %d (suspended?)", seconds, epoch)
 
-    def lost_with_launcher(self, names) -> str | None:
-        """Nodes started elsewhere whose tokens vanished after this launcher's pause: they exited
-        because they lost it, as the processes it started do (no deaths of their own); the reason
-        the run cannot go on, or None when there was no such pause (they are deaths)."""
-        if self.pause is None or self.router_died:
-            return None
-        reason = self._lost_launcher(names[0])
-        for name in names:
-            self._orphan(name)
-        return reason
-
     def _lost_launcher(self, first: str) -> str | None:
         """The reason the run ends, the first time nodes are found to have lost this launcher."""
         if self.router_died or self.launcher_lost:
@@ -183,12 +173,22 @@ class Deaths:
         """A process this launcher started has exited on its own."""
         self._record(p.name, p.proc.pid, p.proc.returncode, now, final, p)
 
-    def vanished(self, names, now: float, pids: dict[str, int], final: bool = False) -> None:
+    def vanished(self, names, now: float, pids: dict[str, int], final: bool = False) -> str | None:
         """Nodes this launcher did not start (``--no-spawn``) whose liveliness token vanished (the
-        caller gives those in ``token_gone`` and not yet recorded): deaths as far as the launcher can
-        tell, with the pid of their last report (``pids``) and no exit code; nothing restarts them.
-        One whose token comes back is the launcher's to take off ``faulted`` again (a node
-        restarted by hand)."""
+        caller gives those in ``token_gone`` and not yet recorded). After a pause of this launcher
+        (:meth:`paused`) they exited because they lost it, as the processes it started do: no
+        deaths of their own, and the reason the run cannot go on is returned (once). Otherwise
+        they are deaths as far as the launcher can tell, with the pid of their last report
+        (``pids``) and no exit code; nothing restarts them. One whose token comes back is the
+        launcher's to take off ``faulted`` again (a node restarted by hand). Nothing is recorded
+        once the router died (the run ends with it)."""
+        if self.router_died:
+            return None
+        if self.pause is not None:
+            reason = self._lost_launcher(names[0])
+            for name in names:
+                self._orphan(name)
+            return reason
         abort: list[str] = []
         for name in names:  # every one recorded, then one abort naming them all (as sweep does)
             try:
@@ -197,6 +197,7 @@ class Deaths:
                 abort += exc.reasons
         if abort:
             raise Abort(abort)
+        return None
 
     def _record(self, name: str, pid: int | None, exit_code: int | None, now: float, final: bool,
                 p: NodeProcess | None) -> None:

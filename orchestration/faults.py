@@ -56,6 +56,7 @@ from typing import Any
 from common.transport.base import Outgoing
 from common.wire.keys import Keys
 from common.wire.messages import Control, EventReport, Heartbeat, Plan, Truth
+from orchestration.processes import launcher_alive, process_state
 
 ACTIONS = ("kill", "stop", "cont", "restart", "drop", "restore", "delay", "partition", "heal", "deteriorate",
            "garbage", "fuzz", "rogue")
@@ -110,10 +111,11 @@ def _number(s: str) -> float | None:
     return x if math.isfinite(x) else None  # '1e999' is inf
 
 
-def _pair(text: str) -> tuple[int, int]:
+def _pair(text: str, line: str | None = None) -> tuple[int, int]:
+    """``I-J`` -> (min, max); ``line``: the fault line it came from, named in the error."""
     m = re.fullmatch(rf"({_INT})-({_INT})", text)
     if not m or m.group(1) == m.group(2):
-        raise FaultError(f"link {text!r}: expected I-J with I != J")
+        raise FaultError(f"{f'{line!r}: ' if line is not None else ''}link {text!r}: expected I-J with I != J")
     i, j = int(m.group(1)), int(m.group(2))
     return min(i, j), max(i, j)
 
@@ -142,12 +144,6 @@ def parse(text: str, n: int | None = None) -> Fault:
         raise FaultError(f"{text!r}: expected one of {', '.join(ACTIONS)}{hint}")
     action, args = words[0], tuple(words[1:])
 
-    def pair(s: str) -> tuple[int, int]:
-        try:
-            return _pair(s)
-        except FaultError as exc:
-            raise FaultError(f"{text!r}: {exc}") from None
-
     def robot_ok(s: str) -> None:
         if not _is_int(s) or (n is not None and int(s) >= n):
             raise FaultError(f"{text!r}: robot {s!r} is not a label in [0, {'n-1' if n is None else n - 1}]")
@@ -163,12 +159,12 @@ def parse(text: str, n: int | None = None) -> Fault:
     elif action in ("drop", "restore"):
         if len(args) != 1:
             raise FaultError(f"{text!r}: expected '{action} I-J'")
-        for i in pair(args[0]):
+        for i in _pair(args[0], text):
             robot_ok(str(i))
     elif action == "delay":
         if len(args) != 2:
             raise FaultError(f"{text!r}: expected 'delay I-J MS'")
-        for i in pair(args[0]):
+        for i in _pair(args[0], text):
             robot_ok(str(i))
         ms = _number(args[1])
         if ms is None or ms < 0:  # nan and inf too: every node would drop the message as malformed
@@ -380,31 +376,10 @@ def state_problem(state: Any, fields: tuple[str, ...] = tuple(_STATE_FIELDS)) ->
     return None
 
 
-def process_state(pid: Any) -> str:
-    """``running``, ``stopped`` (SIGSTOP, SIGTSTP: state T in /proc) or ``not running`` (gone, a
-    zombie), for a pid of a process table."""
-    from orchestration.processes import _stat
-
-    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
-        return "not running"
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return "not running"
-    except PermissionError:  # another user's: it exists
-        pass
-    except OSError:
-        return "not running"
-    state = (_stat(pid) or ["?"])[0]  # '?' where /proc cannot tell (another OS)
-    return "stopped" if state in ("T", "t") else "not running" if state in ("Z", "X") else "running"
-
-
 def not_running(state: dict) -> str | None:
     """Why the cluster a run folder's ``cluster.json`` describes is not running, else None. The
     file stays after the run; what goes is the launcher's process and the operator's credentials
     (``<run>/zenoh/``, removed when the run ends unless kept)."""
-    from orchestration.processes import launcher_alive
-
     if launcher_alive(state) is False:  # exited, or its pid now another process's
         return f"its launcher (pid {state.get('launcher_pid')}) has exited: the run has ended"
     config = state.get("operator_config")

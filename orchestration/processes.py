@@ -12,6 +12,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from common.transport import placement as placement_lib
 from common.transport.cli import CLOSE_HUNG_SIGNAL, CLOSE_WATCHDOG, ZenohOptions
@@ -179,6 +180,31 @@ def frozen(pid: int) -> bool:
     return bool(fields) and fields[0] in ("T", "t")
 
 
+def _exists(pid: Any) -> bool | None:
+    """Whether ``pid`` (a value read from a process table) names a process: True (another user's
+    too), False (gone, or not a pid), None where the probe itself fails."""
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: it exists
+        return True
+    except OSError:
+        return None
+    return True
+
+
+def process_state(pid: Any) -> str:
+    """``running``, ``stopped`` (SIGSTOP, SIGTSTP: state T in /proc) or ``not running`` (gone, a
+    zombie, not a pid), for a pid of a process table."""
+    if not _exists(pid):
+        return "not running"
+    state = (_stat(pid) or ["?"])[0]  # '?' where /proc cannot tell (another OS)
+    return "stopped" if state in ("T", "t") else "not running" if state in ("Z", "X") else "running"
+
+
 def launcher_alive(state: dict) -> bool | None:
     """Whether the launcher a ``cluster.json`` names (``state``) is running: False once its pid has
     exited or belongs to a process started at another time than the launcher (the file stays after
@@ -186,15 +212,10 @@ def launcher_alive(state: dict) -> bool | None:
     pid = state.get("launcher_pid")
     if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
         return None
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process: its start time still tells
-        pass
-    except OSError:
-        return None
-    started, now = state.get("launcher_start"), start_time(pid)
+    exists = _exists(pid)
+    if not exists:
+        return exists  # False: exited; None: cannot tell
+    started, now = state.get("launcher_start"), start_time(pid)  # another user's too: its start time tells
     return not (isinstance(started, int) and now is not None and now != started)
 
 

@@ -815,11 +815,17 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
                       set(), {})
 
     calm = deaths()
-    assert calm.lost_with_launcher(["robot/0", "base/0"]) is None and calm.orphans == []
+    assert calm.vanished(["robot/0", "base/0"], 5.0, {"robot/0": 4321}) is None and calm.orphans == []
+    assert [(d.node, d.pid) for d in calm.records] == [("robot/0", 4321), ("base/0", None)]
+    assert [d.describe().split(" is gone")[0] for d in calm.records] == ["robot/0 (pid 4321)",
+                                                                         "base/0 (its pid never reported)"]
     paused = deaths()
     paused.paused(14.0, 30)
-    reason = paused.lost_with_launcher(["robot/0", "base/0"])
+    reason = paused.vanished(["robot/0", "base/0"], 5.0, {})
     assert reason.startswith("the nodes lost this launcher (robot/0 first): it did not run for 14 s after epoch 30")
     assert paused.records == [] and paused.orphans == ["robot/0", "base/0"] and paused.faulted == {"robot/0", "base/0"}
-    assert paused.lost_with_launcher(["robot/1"]) is None  # the run's end is given once
+    assert paused.vanished(["robot/1"], 6.0, {}) is None and paused.records == []  # the run's end is given once
+    gone_router = deaths()
+    gone_router.router_died = True
+    assert gone_router.vanished(["robot/0"], 5.0, {}) is None and gone_router.records == []
     assert paused.final_notes()[-1].startswith("after they lost this launcher, 3 node processes exited")

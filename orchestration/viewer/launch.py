@@ -53,6 +53,11 @@ class ViewerProcess:
         except (OSError, ValueError):
             return {}
 
+    def note(self, text: str) -> None:
+        """A note for the run's end (the launcher prints the notes), logged as it is made."""
+        self.notes.append(text)
+        log.info("%s", text)
+
     def summary(self) -> dict:
         return {"pid": self.pid, "up": self.up, "lost": self.lost, "exit_code": self.exit_code, "notes": self.notes,
                 **self.info()}
@@ -104,8 +109,7 @@ def wait_up(vp: ViewerProcess, transport, prefix: str, wait: float = WAIT_FOR_VI
     if not vp.up:
         code = vp.proc.poll()
         why = f"exited with code {code} ({reason(vp, code)})" if code is not None else f"not up after {wait:.0f} s"
-        vp.notes.append(f"viewer: {why}; the run goes on without it (see {vp.log_path})")
-        log.info("%s", vp.notes[-1])  # the launcher prints the notes
+        vp.note(f"viewer: {why}; the run goes on without it (see {vp.log_path})")
     url = vp.info().get("url")
     if url:
         print(f"web viewer: {url}", file=sys.stderr, flush=True)
@@ -120,9 +124,8 @@ def stop(vp: ViewerProcess) -> None:
     if p.poll() is not None:
         vp.exit_code = p.returncode
         if vp.up:  # one that never came up is noted already (wait_up)
-            vp.notes.append(f"viewer (pid {p.pid}) exited during the run with code {p.returncode} "
-                            f"({reason(vp, p.returncode)}){_incomplete(vp)}; the run was not affected")
-            log.info("%s", vp.notes[-1])  # the launcher prints the notes
+            vp.note(f"viewer (pid {p.pid}) exited during the run with code {p.returncode} "
+                    f"({reason(vp, p.returncode)}){_incomplete(vp)}; the run was not affected")
         return
     try:
         os.killpg(p.pid, signal.SIGTERM)
@@ -131,8 +134,7 @@ def stop(vp: ViewerProcess) -> None:
     try:
         p.wait(STOP_GRACE)
     except subprocess.TimeoutExpired:
-        vp.notes.append(f"viewer (pid {p.pid}) did not exit within {STOP_GRACE} s of SIGTERM; killed")
-        log.info("%s", vp.notes[-1])  # the launcher prints the notes
+        vp.note(f"viewer (pid {p.pid}) did not exit within {STOP_GRACE} s of SIGTERM; killed")
         try:
             os.killpg(p.pid, signal.SIGKILL)
         except ProcessLookupError:
@@ -140,8 +142,7 @@ def stop(vp: ViewerProcess) -> None:
         p.wait()
     vp.exit_code = p.returncode
     if p.returncode not in (0, -signal.SIGKILL) and (vp.up or not vp.notes):  # killed after the grace: noted
-        vp.notes.append(f"viewer: exited with code {p.returncode} ({reason(vp, p.returncode)}){_incomplete(vp)}")
-        log.info("%s", vp.notes[-1])  # the launcher prints the notes
+        vp.note(f"viewer: exited with code {p.returncode} ({reason(vp, p.returncode)}){_incomplete(vp)}")
 
 
 def _incomplete(vp: ViewerProcess) -> str:

@@ -50,7 +50,7 @@ from common.scenario.config import Scenario
 from common.scenario.layout import initial_adjacency, initial_weights
 from common.transport.base import Outgoing, Presence
 from common.wire.keys import Keys
-from common.wire.messages import Control, EpochAck, EventReport, Heartbeat, Plan
+from common.wire.messages import PLAN_VER_LIMIT, Control, EpochAck, EventReport, Heartbeat, Plan
 
 log = logging.getLogger(__name__)
 
@@ -270,10 +270,11 @@ class BaseStationNode:
         self.silent.discard(hb.robot)
         self._heard.add(hb.robot)
         if hb.plan_ver > max(self.plan.ver, self.ver_floor):
-            if self._learning_versions:
+            if self._learning_versions and hb.plan_ver < PLAN_VER_LIMIT:
                 self.ver_floor = hb.plan_ver  # a restarted station learns what the team runs
             else:
-                # this station authored every version since it started: a higher one is forged
+                # this station authored every version since it started (or no plan has such a
+                # version): a higher one is forged or corrupt
                 self.stats["unknown_plan_ver"] += 1
         if hb.k > self.max_k_seen:
             self.max_k_seen, self._max_k_seen_at = hb.k, now

@@ -53,6 +53,24 @@ def test_a_restarted_station_learns_the_teams_version_and_never_goes_below_it():
     assert plan.ver == 4
 
 
+def test_a_restarted_station_does_not_take_up_a_version_no_plan_can_have():
+    """A corrupt heartbeat (a fuzz fault: a member's credentials, random fields) naming 2^63 - 1 or
+    2^64 - 1 during a recovery: taken up, the next plan, ack and event report could not be encoded
+    or signed (int64), and the team would wait for acks that never come."""
+    from common.wire import codec, signing
+
+    for bad in (2 ** 62, 2 ** 63 - 1, 2 ** 64 - 1):
+        node = BaseStationNode(scenario(), recover=True)
+        close_epoch(node, 40, [1, 1, 1, 1], plan_vers=[3, bad, 3, 3])
+        assert node.stats["unknown_plan_ver"] == 1
+        out = close_epoch(node, 41, [1, 1, 9, 1], plan_vers=[3, 3, 3, 3])
+        (plan,) = [m for _, m in out if isinstance(m, Plan)]
+        assert plan.ver == 4
+        for _, m in out:
+            codec.encode(m)
+        signing.plan_bytes(plan)
+
+
 def test_a_restarted_station_reconfigures_the_survivors_of_a_death_it_never_saw():
     """Robot 3 died before the base station was restarted: the new station never sees its token,
     so it cannot see it vanish; an event must still be solved over the three robots it hears."""

@@ -210,3 +210,8 @@ class Control:
 
 
 MESSAGE_TYPES = (Truth, Measurement, Consensus, Heartbeat, Plan, EpochAck, EventReport, Control)
+
+#: plan versions count the plans of a run, from 0; the signature packs them as int64
+#: (common.wire.signing). A version at or above this bound is nobody's plan: a restarted base
+#: station does not take it up from a heartbeat (its next versions would not fit the wire).
+PLAN_VER_LIMIT = 2 ** 62

@@ -377,6 +377,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             viewer_launch.wait_up(viewer, transport, opts.prefix, opts.viewer_wait)
         if opts.garbage_rounds or any(f.action in ("garbage", "fuzz") for f in schedule):
             injector.prepare_junk()
+        rogues = sorted({f.robot for f in schedule if f.action == "rogue"})
+        if rogues:
+            injector.prepare_rogue(rogues)
         settle_end = time.monotonic() + opts.settle
         while time.monotonic() < settle_end:
             transport.poll(0.02)

@@ -41,7 +41,8 @@ class Injector:
         self.stopped: set[str] = set()  # nodes a stop fault froze and no cont, kill or restart thawed
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
-        self._members: dict[str, object] = {}  # node name -> a session with its credentials (publish_junk)
+        self._members: dict[str, object] = {}  # node name -> a session with its credentials (junk, rogue)
+        self._opened: dict[str, object] = {}  # "stranger" -> a session without credentials, or None: refused
         #: junk still to put (publish_junk): (transport, key, payload, the counts to add it to)
         self._junk: collections.deque = collections.deque()
         self._answered: dict[str, dict] = {}  # request id -> its answer (requests: repeats are answered again)
@@ -63,7 +64,6 @@ class Injector:
     def _owners(self, keys: list[str]) -> dict[str, str]:
         """Key -> the node whose credentials put on it ("launcher": this session), with a session
         open for each (the first time, waiting for it to learn the subscribers)."""
-        from common.transport.zenoh_transport import ZenohTransport
         from orchestration import security
 
         owner: dict[str, str] = {}
@@ -73,16 +73,9 @@ class Injector:
             if key not in owner:
                 name = security.owner_of(self.keys.prefix, key)
                 owner[key] = name if name in self.creds.node_configs else "launcher"
-        fresh = False
-        for name in sorted(set(owner.values()) - {"launcher"} - set(self._members)):
-            member = ZenohOptions(connect=self.connect, config_file=str(self.creds.node_configs[name]),
-                                  prefix=self.opts.prefix, open_timeout=5.0)
-            self._members[name] = ZenohTransport(member, name=f"junk-{name.replace('/', '-')}")
-            fresh = True
-        if fresh:  # let the new sessions learn the subscribers from the router (and keep recording)
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end:
-                self.transport.poll(0.02)
+        fresh = [self._session_as(name) for name in sorted(set(owner.values()) - {"launcher"})]
+        if any(fresh):
+            self._learn_subscribers()
         return owner
 
     def publish_junk(self, pairs: list[tuple[str, bytes]], counts: dict | None = None,
@@ -125,9 +118,11 @@ class Injector:
             log.warning("the run ended with %d junk payloads not put yet (dropped; a fault's record counts "
                         "what was sent)", len(self._junk))
         self._junk.clear()
-        for t in self._members.values():
-            t.close()
+        for t in [*self._members.values(), *self._opened.values()]:
+            if t is not None:
+                t.close()
         self._members.clear()
+        self._opened.clear()
 
     def request(self, msg) -> None:
         """A fault asked for by ``python -m orchestration.faults``: applied, and answered on
@@ -258,19 +253,60 @@ class Injector:
         write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
         return p.proc.pid
 
+    def prepare_rogue(self, robots: list[int]) -> None:
+        """Open, before the run starts, the sessions a ``rogue`` fault puts with: each robot's (its
+        credentials) and a stranger's (none). Opened when the fault fired, with the waits for
+        them to learn the subscribers, they held the launcher's loop about 1 s, and a lockstep
+        team ran on some 50 epochs meanwhile, past the faults due after it. One that cannot be
+        opened now is logged; the fault opens it when due."""
+        try:
+            fresh = [self._session_as(f"robot/{robot}") for robot in robots]
+            self._stranger()
+            if any(fresh):
+                self._learn_subscribers()
+        except Exception as exc:
+            log.warning("the sessions for rogue faults could not be opened ahead: %s", reason(exc))
+
+    def _session_as(self, name: str) -> bool:
+        """A session with node ``name``'s credentials (without credentials: the run's Zenoh
+        configuration) in ``_members``; True when it was opened now."""
+        from common.transport.zenoh_transport import ZenohTransport
+
+        if name in self._members:
+            return False
+        config_file = str(self.creds.node_configs[name]) if self.creds else self.opts.zenoh_config
+        member = ZenohOptions(connect=self.connect, config_file=config_file, prefix=self.opts.prefix, open_timeout=5.0)
+        self._members[name] = ZenohTransport(member, name=f"as-{name.replace('/', '-')}")
+        return True
+
+    def _stranger(self):
+        """A session without credentials, opened once; None when the router refused it (auth at work)."""
+        from common.transport.zenoh_transport import ZenohTransport
+
+        if "stranger" not in self._opened:
+            stranger = ZenohOptions(connect=self.connect, prefix=self.opts.prefix, open_timeout=0.3)
+            try:
+                self._opened["stranger"] = ZenohTransport(stranger, name="stranger")
+            except ConnectionError:
+                self._opened["stranger"] = None
+        return self._opened["stranger"]
+
+    def _learn_subscribers(self) -> None:
+        """Let sessions opened just now learn the subscribers from the router (and keep recording)."""
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            self.transport.poll(0.02)
+
     def _rogue(self, robot: int) -> dict:
         """A team member's forgeries, then a stranger without credentials (ACL and auth at work)."""
         import numpy as np
 
         from common.maths.graphs import complete_graph
-        from common.transport.zenoh_transport import ZenohTransport
         from common.wire.messages import Heartbeat, Measurement, Plan
 
         n = self.scenario.team.n
         s = len(self.scenario.prior.x0)
         result: dict = {"robot": robot}
-        config_file = str(self.creds.node_configs[f"robot/{robot}"]) if self.creds else self.opts.zenoh_config
-        member = ZenohOptions(connect=self.connect, config_file=config_file, prefix=self.opts.prefix, open_timeout=5.0)
         other = (robot + 1) % n
         forged = [
             (self.keys.plan, Plan(ROGUE_PLAN_VER, 0, complete_graph(n).astype(bool), np.full((n, n), 1.0 / n),
@@ -280,19 +316,16 @@ class Injector:
             (self.keys.measurement(other), Measurement(10 ** 6, other, np.zeros(s), np.eye(s))),
             (self.keys.control, Control("stop")),
         ]
-        with ZenohTransport(member, name=f"rogue-{robot}") as t:
-            time.sleep(0.2)
-            for key, msg in forged:
-                t.publish(key, msg)
-            time.sleep(0.2)
+        if self._session_as(f"robot/{robot}"):  # not prepared (a fault asked for during the run)
+            self._learn_subscribers()
+        member = self._members[f"robot/{robot}"]
+        for key, msg in forged:
+            member.publish(key, msg)
         result["forged"] = [k for k, _ in forged]
-        stranger = ZenohOptions(connect=self.connect, prefix=self.opts.prefix, open_timeout=0.3)
-        try:
-            with ZenohTransport(stranger, name="stranger") as t:
-                t.publish(self.keys.plan, forged[0][1])
-            result["anonymous_refused"] = False
-        except ConnectionError:
-            result["anonymous_refused"] = True
+        stranger = self._stranger()
+        if stranger is not None:
+            stranger.publish(self.keys.plan, forged[0][1])
+        result["anonymous_refused"] = stranger is None
         return result
 
 

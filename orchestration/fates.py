@@ -19,11 +19,13 @@ replay runs every robot through every epoch from the prior, so a run that lost o
 robot (a kill, a death, a restart: its record has a gap, or a rejoin from a teammate's estimate)
 or a lockstep run (no fates) is a run database it cannot reproduce: one line saying why, exit
 code 1 (:class:`NotReplayable`). Bad input, a missing file, one that is not a run database or an
-``--out`` that exists, is one line and exit code 2.
+``--out`` that exists, is one line and exit code 2; an ``--out`` that cannot be written (a full or
+read-only disk) is one line and exit code 3. A replay that ends short leaves no ``--out`` behind.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import sys
@@ -206,11 +208,16 @@ def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
         ctl.publish(keys.plan, plan)
     bus.run_until_idle()
     ctl.publish(keys.control, Control("go"))
-    while not bus.idle:
+    while not bus.idle and db.failure is None:
         bus.run_until_idle(max_messages=2000)
-    recorder.close(robot_counters(robots))
-    db.set_meta("replay_of", str(path))
-    db.commit()
+    if db.failure is None:
+        recorder.close(robot_counters(robots))
+        db.set_meta("replay_of", str(path))
+        db.commit()
+    if db.failure is not None:  # a full disk, a file size limit: the rows written were rolled back
+        db.conn.close()
+        raise StorageError(f"the replay's database {out} could not be written: "
+                           f"{db.failure.removesuffix(f' ({db.path})')}")
     if recorder.epochs_written != record.epochs:
         raise NotReplayable(f"replay stalled after {recorder.epochs_written} of {record.epochs} epochs")
     return Replay(record, db, robots, time.perf_counter() - t0)
@@ -229,6 +236,16 @@ def largest_difference(recorded: RunDatabase, replayed: RunDatabase) -> float:
                 for key in a), default=0.0)
 
 
+def _remove_new(out: str) -> None:
+    """The incomplete replay database ``out`` (a file this command created: ``--out`` is refused
+    when it exists) and its journal, so that the same command can run again."""
+    if out != ":memory:":
+        for p in (Path(out), Path(f"{out}-journal")):
+            if p.is_file():
+                with contextlib.suppress(OSError):  # a read-only disk: there is nothing of it there
+                    p.unlink()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = OneLineParser(prog="python -m orchestration.fates",
                        description="Replay a realtime run in memory from its consensus fates.")
@@ -245,9 +262,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rep = replay(args.db, args.out)
     except NotReplayable as exc:  # a run database, of a run a replay cannot reproduce
+        _remove_new(args.out)
         print(f"replay: {args.db}: cannot be replayed: {exc}", file=sys.stderr)
         return 1
-    except (TrackingError, StorageError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
+    except StorageError as exc:  # --out cannot take the replay (full, read-only, a size limit)
+        _remove_new(args.out)
+        print(f"replay: --out: {exc}", file=sys.stderr)
+        return 3
+    except (TrackingError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
         # not a run database, one without its scenario, a stored scenario that no longer loads, ...
         print(f"replay: {args.db}: {exc}", file=sys.stderr)
         return 2

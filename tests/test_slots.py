@@ -345,6 +345,28 @@ def test_a_run_that_lost_or_restarted_a_robot_cannot_be_replayed_and_says_why_on
         replay(path)
 
 
+def test_a_replay_whose_out_fills_up_is_one_line_and_leaves_no_partial_file(recorded_realtime_run, tmp_path,
+                                                                           capsys, monkeypatch):
+    """An --out on a disk that fills up mid-replay (SQLite's max_page_count stands in for a full
+    disk): one line naming --out and the reason, exit code 3, and the incomplete replay removed so
+    that the same command runs again once there is room. It was a traceback (the replay's rows
+    rolled back, then "the runs have different (epoch, robot) rows")."""
+    from orchestration.rundb import RunDatabase
+
+    class Small(RunDatabase):
+        def __init__(self, path):
+            super().__init__(path)
+            self.conn.execute("PRAGMA max_page_count = 14")
+
+    monkeypatch.setattr(fates, "RunDatabase", Small)
+    out = tmp_path / "replay.sqlite"
+    assert fates.main([str(recorded_realtime_run), "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("replay: --out: ") and str(out) in err and "disk is full" in err, err
+    assert not out.exists() and not out.with_name(out.name + "-journal").exists()
+
+
 def test_a_lockstep_run_database_is_not_bad_input_to_the_replay_command_line(tmp_path, capsys):
     """A run database, of a run without fates: the replay cannot do it (exit code 1), as the module says."""
     run_in_memory(config.load("paper-n5", {"time": {"T": 5}}), db_path=tmp_path / "run.sqlite").db.close()

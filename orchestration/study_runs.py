@@ -11,6 +11,7 @@ import json
 import multiprocessing
 import os
 import signal
+import sqlite3
 import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -195,6 +196,10 @@ def check_cache(cfg: StudyConfig, todo: list[Job], out: Path) -> None:
         db = open_existing(path)
         try:
             meta = db.meta()
+        except sqlite3.DatabaseError as exc:  # truncated, empty, not SQLite: never overwritten unasked
+            why = "an empty file" if path.stat().st_size == 0 else str(exc)
+            raise UsageError("--out", f"{path} is not a run database this version can read ({why}): remove it "
+                                      "to run its job again, or use another --out") from None
         finally:
             db.conn.close()
         if meta.get("complete") != "1" or "scenario" not in meta:

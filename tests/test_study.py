@@ -98,6 +98,25 @@ def test_a_cache_of_another_study_is_refused_not_reused(tmp_path, capsys):
     assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")} == before
 
 
+@pytest.mark.parametrize("content", [b"", b"SQLite format 3\0" + b"\x01" * 4000, b"not a database " * 100])
+def test_a_cached_run_that_is_not_a_run_database_is_refused_on_one_line_and_kept(tmp_path, capsys, content):
+    """A file in runs/ under a job's name that SQLite cannot read (truncated, empty, another file):
+    one line naming it, exit code 2, before anything runs, the file left as it was. It was a
+    traceback (sqlite3.DatabaseError from the cache check)."""
+    out = tmp_path / "s"
+    (out / "runs").mkdir(parents=True)
+    bad = out / "runs" / f"{study.Job(5, 'random', 0, 'greedy').name}.sqlite"
+    bad.write_bytes(content)
+    code = study.main(["--out", str(out), "--sizes", "5", "--sequences", "1", "--strategies", "none", "greedy",
+                       "--T", "20", "--every", "10", "--workers", "1", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"error: --out: {bad} ") and "not a run database" in err, err
+    assert bad.read_bytes() == content
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [bad.name]  # nothing ran
+
+
 @pytest.mark.parametrize("args, said", [
     (["--sizes", "5", "5"], "--sizes: 5 given twice"),
     (["--strategies", "none", "greedy", "greedy"], "--strategies: greedy given twice")])

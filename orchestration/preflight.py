@@ -174,8 +174,9 @@ def _live_launcher(out: Path) -> int | None:
 
 
 def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:
-    """UsageError unless ``path`` is a file the viewer can write: not a directory, in a folder that
-    can be created and written in (as ``--out``); the folder is created."""
+    """UsageError unless ``path`` is a file the viewer can write: not a directory, not a SQLite
+    database (a run's, which a recording would replace), in a folder that can be created and
+    written in (as ``--out``); the folder is created."""
     if path is None:
         return
     path = Path(path)
@@ -184,14 +185,31 @@ def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:
     writable_folder(path.parent, flag)
     if path.exists() and not os.access(path, os.W_OK):
         raise UsageError(flag, f"{path} exists and cannot be written")
+    _not_a_database(path, flag)
+
+
+def _not_a_database(path: Path, flag: str) -> None:
+    """UsageError when the file at ``path`` is a SQLite database (a run's): a recording written
+    there would replace it, and ``--overwrite`` replaces recordings, never these."""
+    try:
+        with open(path, "rb") as fh:
+            sqlite = fh.read(16) == b"SQLite format 3\0"
+    except OSError:  # not there, or not a file: nothing to replace
+        return
+    if sqlite:
+        raise UsageError(flag, f"{path} is a SQLite database (a run database?), not a recording; give the path "
+                               "of the .rrd file to write")
 
 
 def check_earlier_rrd(path: str | Path | None, overwrite: bool, flag: str = "--rrd") -> None:
     """A recording is never replaced silently (as a run's folder is not, ``--out``): UsageError
     when ``path`` is a file with something in it, unless ``overwrite``."""
-    if path is None or overwrite:
+    if path is None:
         return
     path = Path(path)
+    _not_a_database(path, flag)
+    if overwrite:
+        return
     if path.is_file() and path.stat().st_size > 0:
         raise UsageError(flag, f"{path} exists (an earlier recording); give another path, or add --overwrite "
                                "to replace it")

@@ -569,6 +569,28 @@ def test_viewer_view_of_a_file_that_is_no_run_database_is_one_line(tmp_path, nam
     assert path.read_bytes() == before and not path.with_suffix(".rrd").exists()
 
 
+def test_a_recording_path_that_is_a_run_database_is_refused_and_the_database_kept(tmp_path, capsys):
+    """``viewer view RUN --out RUN/run.sqlite`` (or ``run_cluster.py --rrd`` onto another run's
+    database, even with --overwrite, which replaces recordings): one line naming the option, exit
+    code 2, the database as it was. The recording was written over the run database."""
+    import run_cluster
+    from orchestration.engine import run_in_memory
+    from orchestration.viewer.__main__ import main as viewer
+
+    run = tmp_path / "run"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), db_path=run / "run.sqlite", sign=False).db.close()
+    db = run / "run.sqlite"
+    before = db.read_bytes()
+    new = ["--in-memory", "--quiet", "--T", "3", "--out", str(tmp_path / "new"), "--rrd", str(db)]
+    for argv, main in ((["view", str(run), "--out", str(db)], viewer), (new, run_cluster.main),
+                       (new + ["--overwrite"], run_cluster.main)):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert ("--out" if main is viewer else "--rrd") in err and "SQLite database" in err, err
+        assert db.read_bytes() == before
+
+
 def _ended_run(d: Path) -> Path:
     """A run folder as a run leaves it: cluster.json (its launcher's pid, now gone; the operator's
     config in zenoh/, which the launcher removed at the end)."""

@@ -240,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     vw = sub.add_parser("view", help="turn a recorded run database into an .rrd")
     vw.add_argument("run", help="a run folder (with run.sqlite) or a run database")
     vw.add_argument("--out", default=None, help="the .rrd to write (default: next to the database; its folder is "
-                                                "created, as run_cluster.py's --rrd's; an existing file is replaced)")
+                                                "created, as run_cluster.py's --rrd's; an existing recording is "
+                                                "replaced, a SQLite database such as run.sqlite is refused)")
     vw.add_argument("--open", action="store_true", help="open it in the native viewer")
     vw.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)

@@ -21,7 +21,6 @@ runs record the same centralized NEES, then reports it once per model.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -110,6 +109,8 @@ def measure(seeds: int, T: int, pool=None) -> dict:
 
 
 def _in(v: float, band) -> str:
+    if np.isnan(v):  # no epoch to average over (a T too short for an unsensed stretch)
+        return "n/a"
     return f"{v:.2f}" + ("" if band[0] <= v <= band[1] else (" (above)" if v > band[1] else " (below)"))
 
 
@@ -136,12 +137,26 @@ def machine() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from common.errors import UsageError
+    from common.transport.cli import OneLineParser
+    from orchestration.preflight import writable_folder
+
+    p = OneLineParser(prog="python bench/bench_ekf.py", description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--T", type=int, default=300)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--json", default=None, help="write the results here")
+    p.add_argument("--json", default=None, help="write the results here (its folder is created)")
     args = p.parse_args(argv)
+    for flag, v in (("--seeds", args.seeds), ("--T", args.T), ("--workers", args.workers)):
+        if v < 1:
+            p.error(f"{flag}: must be an integer >= 1, got {v}")
+    if args.json:  # before the runs, not after them
+        if Path(args.json).is_dir():
+            p.error(f"--json: {args.json} is a directory; give the path of the file to write")
+        try:
+            writable_folder(Path(args.json).parent, "--json")
+        except UsageError as exc:
+            p.error(str(exc))
     t0 = time.perf_counter()
     if args.workers > 1:
         with ProcessPoolExecutor(max_workers=args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:

@@ -36,11 +36,13 @@ def anees(nees: np.ndarray, epochs: np.ndarray | None = None) -> float | np.ndar
     epochs : (T,) bool array, optional
         The epochs to average over (default: all).
 
-    Returns a float, or an (n,) array per tracker. Averaging over the runs first keeps the
-    samples independent; compare with :func:`nees_band` (dim, runs).
+    Returns a float, or an (n,) array per tracker (NaN where ``epochs`` selects none). Averaging
+    over the runs first keeps the samples independent; compare with :func:`nees_band` (dim, runs).
     """
     per_epoch = np.asarray(nees, float).mean(axis=0)
     if epochs is not None:
         per_epoch = per_epoch[np.asarray(epochs, bool)]
+    if per_epoch.shape[0] == 0:  # no epoch to average over: NaN, without numpy's warning
+        return np.full(per_epoch.shape[1:], np.nan) if per_epoch.ndim > 1 else float("nan")
     out = per_epoch.mean(axis=0)
     return float(out) if np.ndim(out) == 0 else out

@@ -14,7 +14,9 @@ realtime run reports comes from what its network delivered, and nothing else.
 
     python -m orchestration.fates RUN.sqlite [--out REPLAY.sqlite]
 
-prints the largest difference between the recorded and the replayed estimates (exit code 0). A
+prints the largest difference between the recorded and the replayed estimates (exit code 0); a
+run cut short (interrupted, or still being recorded) is replayed up to its last epoch with any
+robot's estimate, and the line names the epochs left out (their truth, but no estimate). A
 replay runs every robot through every epoch from the prior, so a run that lost or restarted a
 robot (a kill, a death, a restart: its record has a gap, or a rejoin from a teammate's estimate)
 or a lockstep run (no fates) is a run database it cannot reproduce: one line saying why, exit
@@ -93,6 +95,9 @@ class Record:
     measurements: dict  # k -> robot -> (z or None, R)
     plans: list  # Plan, ver > 0
     scripts: dict  # robot -> k -> (plan_ver, rounds, fates {sender: letters})
+    #: epochs at the end with the truth but no robot's estimate (the epoch in progress when the run
+    #: was interrupted, or is still being recorded), left out of the replay
+    cut: int = 0
 
 
 def load_record(path: str | Path) -> Record:
@@ -124,7 +129,12 @@ def load_record(path: str | Path) -> Record:
             if (k, i) not in rounds:
                 raise NotReplayable(f"robot {i}'s rounds of epoch {k} are not recorded")
             scripts[i][k] = (ver, rounds[(k, i)], fates.get((k, i), {}))
-        epochs = 1 + max((k for k in truth), default=-1)
+        # the epochs the team recorded: the truth of the epoch in progress when the run was cut
+        # short (Ctrl-C, a database still being written) is there without any robot's estimate
+        epochs = 1 + max((k for per_robot in scripts.values() for k in per_robot), default=-1)
+        if epochs == 0:
+            raise NotReplayable("no tracker estimate recorded: nothing to replay")
+        cut = max(0, 1 + max(truth, default=-1) - epochs)
         gaps: dict[int, list[int]] = {}  # robot -> the epochs without its estimate
         for k in range(epochs):
             if k not in truth or len(meas.get(k, {})) != n:
@@ -138,7 +148,7 @@ def load_record(path: str | Path) -> Record:
                                 "cannot reproduce (it runs every robot through every epoch)")
         if any(len(f) != L for per_k in fates.values() for f in per_k.values()):
             raise NotReplayable(f"fates of another length than L = {L}")
-        return Record(scenario, epochs, truth, meas, plans, scripts)
+        return Record(scenario, epochs, truth, meas, plans, scripts, cut)
     finally:
         db.conn.close()
 
@@ -278,8 +288,12 @@ def main(argv: list[str] | None = None) -> int:
         diff = largest_difference(recorded, rep.db)
     finally:
         recorded.conn.close()
+    first, cut = rep.record.epochs, rep.record.cut
+    left_out = ("" if not cut else f" (epoch {first} has" if cut == 1 else f" (epochs {first}-{first + cut - 1} have")
+    if cut:
+        left_out += " the truth but no robot's estimate: the run was cut short there, or is still being recorded)"
     print(f"replayed {rep.record.epochs} epochs of {rep.record.scenario.team.n} robots in {rep.wall_time:.2f} s; "
-          f"largest difference from the recorded estimates: {diff:.3g}")
+          f"largest difference from the recorded estimates: {diff:.3g}{left_out}")
     return 0
 
 

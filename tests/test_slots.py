@@ -367,6 +367,32 @@ def test_a_replay_whose_out_fills_up_is_one_line_and_leaves_no_partial_file(reco
     assert not out.exists() and not out.with_name(out.name + "-journal").exists()
 
 
+def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(recorded_realtime_run, tmp_path, capsys):
+    """Ctrl-C in a realtime cluster run (or a run still going) leaves the truth and measurements
+    of the epoch in progress without any robot's estimate: the replay goes up to the last epoch
+    with estimates and says what it left out. It refused, saying of every robot "has no estimate
+    at epoch 19: the run lost, froze or restarted it", which it had not."""
+    cut = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "cut.sqlite", first=19)
+    conn = sqlite3.connect(cut)
+    for table in ("estimates", "rounds", "fates"):
+        conn.execute(f"DELETE FROM {table} WHERE k = 19")
+    conn.commit()
+    conn.close()
+    assert fates.main([str(cut)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("replayed 19 epochs of 5 robots ") and "largest difference from the recorded " \
+        "estimates: 0" in out, out
+    assert "epoch 19 has the truth but no robot's estimate" in out, out
+    none = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "none.sqlite", first=0)
+    conn = sqlite3.connect(none)
+    conn.execute("DELETE FROM estimates")
+    conn.commit()
+    conn.close()
+    assert fates.main([str(none)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no tracker estimate recorded" in err, err
+
+
 def test_a_lockstep_run_database_is_not_bad_input_to_the_replay_command_line(tmp_path, capsys):
     """A run database, of a run without fates: the replay cannot do it (exit code 1), as the module says."""
     run_in_memory(config.load("paper-n5", {"time": {"T": 5}}), db_path=tmp_path / "run.sqlite").db.close()

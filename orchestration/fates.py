@@ -14,16 +14,20 @@ realtime run reports comes from what its network delivered, and nothing else.
 
     python -m orchestration.fates RUN.sqlite [--out REPLAY.sqlite]
 
-prints the largest difference between the recorded and the replayed estimates (exit code 0). A
+prints the largest difference between the recorded and the replayed estimates (exit code 0); a
+run cut short (interrupted, or still being recorded) is replayed up to its last epoch with any
+robot's estimate, and the line names the epochs left out (their truth, but no estimate). A
 replay runs every robot through every epoch from the prior, so a run that lost or restarted a
 robot (a kill, a death, a restart: its record has a gap, or a rejoin from a teammate's estimate)
 or a lockstep run (no fates) is a run database it cannot reproduce: one line saying why, exit
 code 1 (:class:`NotReplayable`). Bad input, a missing file, one that is not a run database or an
-``--out`` that exists, is one line and exit code 2.
+``--out`` that exists, is one line and exit code 2; an ``--out`` that cannot be written (a full or
+read-only disk) is one line and exit code 3. A replay that ends short leaves no ``--out`` behind.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import sys
@@ -91,6 +95,9 @@ class Record:
     measurements: dict  # k -> robot -> (z or None, R)
     plans: list  # Plan, ver > 0
     scripts: dict  # robot -> k -> (plan_ver, rounds, fates {sender: letters})
+    #: epochs at the end with the truth but no robot's estimate (the epoch in progress when the run
+    #: was interrupted, or is still being recorded), left out of the replay
+    cut: int = 0
 
 
 def load_record(path: str | Path) -> Record:
@@ -122,7 +129,12 @@ def load_record(path: str | Path) -> Record:
             if (k, i) not in rounds:
                 raise NotReplayable(f"robot {i}'s rounds of epoch {k} are not recorded")
             scripts[i][k] = (ver, rounds[(k, i)], fates.get((k, i), {}))
-        epochs = 1 + max((k for k in truth), default=-1)
+        # the epochs the team recorded: the truth of the epoch in progress when the run was cut
+        # short (Ctrl-C, a database still being written) is there without any robot's estimate
+        epochs = 1 + max((k for per_robot in scripts.values() for k in per_robot), default=-1)
+        if epochs == 0:
+            raise NotReplayable("no tracker estimate recorded: nothing to replay")
+        cut = max(0, 1 + max(truth, default=-1) - epochs)
         gaps: dict[int, list[int]] = {}  # robot -> the epochs without its estimate
         for k in range(epochs):
             if k not in truth or len(meas.get(k, {})) != n:
@@ -136,7 +148,7 @@ def load_record(path: str | Path) -> Record:
                                 "cannot reproduce (it runs every robot through every epoch)")
         if any(len(f) != L for per_k in fates.values() for f in per_k.values()):
             raise NotReplayable(f"fates of another length than L = {L}")
-        return Record(scenario, epochs, truth, meas, plans, scripts)
+        return Record(scenario, epochs, truth, meas, plans, scripts, cut)
     finally:
         db.conn.close()
 
@@ -206,11 +218,16 @@ def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
         ctl.publish(keys.plan, plan)
     bus.run_until_idle()
     ctl.publish(keys.control, Control("go"))
-    while not bus.idle:
+    while not bus.idle and db.failure is None:
         bus.run_until_idle(max_messages=2000)
-    recorder.close(robot_counters(robots))
-    db.set_meta("replay_of", str(path))
-    db.commit()
+    if db.failure is None:
+        recorder.close(robot_counters(robots))
+        db.set_meta("replay_of", str(path))
+        db.commit()
+    if db.failure is not None:  # a full disk, a file size limit: the rows written were rolled back
+        db.conn.close()
+        raise StorageError(f"the replay's database {out} could not be written: "
+                           f"{db.failure.removesuffix(f' ({db.path})')}")
     if recorder.epochs_written != record.epochs:
         raise NotReplayable(f"replay stalled after {recorder.epochs_written} of {record.epochs} epochs")
     return Replay(record, db, robots, time.perf_counter() - t0)
@@ -229,6 +246,16 @@ def largest_difference(recorded: RunDatabase, replayed: RunDatabase) -> float:
                 for key in a), default=0.0)
 
 
+def _remove_new(out: str) -> None:
+    """The incomplete replay database ``out`` (a file this command created: ``--out`` is refused
+    when it exists) and its journal, so that the same command can run again."""
+    if out != ":memory:":
+        for p in (Path(out), Path(f"{out}-journal")):
+            if p.is_file():
+                with contextlib.suppress(OSError):  # a read-only disk: there is nothing of it there
+                    p.unlink()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = OneLineParser(prog="python -m orchestration.fates",
                        description="Replay a realtime run in memory from its consensus fates.")
@@ -245,9 +272,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rep = replay(args.db, args.out)
     except NotReplayable as exc:  # a run database, of a run a replay cannot reproduce
+        _remove_new(args.out)
         print(f"replay: {args.db}: cannot be replayed: {exc}", file=sys.stderr)
         return 1
-    except (TrackingError, StorageError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
+    except StorageError as exc:  # --out cannot take the replay (full, read-only, a size limit)
+        _remove_new(args.out)
+        print(f"replay: --out: {exc}", file=sys.stderr)
+        return 3
+    except (TrackingError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
         # not a run database, one without its scenario, a stored scenario that no longer loads, ...
         print(f"replay: {args.db}: {exc}", file=sys.stderr)
         return 2
@@ -256,8 +288,12 @@ def main(argv: list[str] | None = None) -> int:
         diff = largest_difference(recorded, rep.db)
     finally:
         recorded.conn.close()
+    first, cut = rep.record.epochs, rep.record.cut
+    left_out = ("" if not cut else f" (epoch {first} has" if cut == 1 else f" (epochs {first}-{first + cut - 1} have")
+    if cut:
+        left_out += " the truth but no robot's estimate: the run was cut short there, or is still being recorded)"
     print(f"replayed {rep.record.epochs} epochs of {rep.record.scenario.team.n} robots in {rep.wall_time:.2f} s; "
-          f"largest difference from the recorded estimates: {diff:.3g}")
+          f"largest difference from the recorded estimates: {diff:.3g}{left_out}")
     return 0
 
 

@@ -633,6 +633,8 @@ def _abort_on_signals() -> dict:
         return {}
 
     def handler(signum, frame):
+        for s in (signal.SIGINT, signal.SIGTERM):  # once: a second Ctrl-C neither cuts short the
+            signal.signal(s, signal.SIG_IGN)       # stopping the first began nor is a second failure
         raise Abort([f"interrupted by signal {signal.Signals(signum).name}"])
 
     return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}

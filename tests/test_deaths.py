@@ -829,3 +829,22 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
     gone_router.router_died = True
     assert gone_router.vanished(["robot/0"], 5.0, {}) is None and gone_router.records == []
     assert paused.final_notes()[-1].startswith("after they lost this launcher, 3 node processes exited")
+
+
+def test_a_second_interrupt_is_not_a_second_failure():
+    """The launcher's first SIGINT/SIGTERM aborts the run through its normal path; one that comes
+    while it stops (a second Ctrl-C, a `timeout` forwarding its signal) used to raise again, so
+    'interrupted by signal SIGINT' stood twice in the run's failures."""
+    from orchestration.cluster import Abort, _abort_on_signals, _restore_signals
+
+    previous = _abort_on_signals()
+    try:
+        with pytest.raises(Abort) as first:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)  # the handler runs at once; never reached
+        assert first.value.reasons == ["interrupted by signal SIGINT"]
+        os.kill(os.getpid(), signal.SIGTERM)  # ignored now: nothing raised
+        os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        _restore_signals(previous)
+    assert signal.getsignal(signal.SIGINT) is previous[signal.SIGINT]

@@ -293,8 +293,10 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
 
     todo = jobs(cfg) if todo is None else todo
     client = _client(scheduler) if scheduler else None  # first: a scheduler nobody answers at leaves nothing
+    lock = None
     try:
         check_out(out)
+        lock = _lock_out(out)
         (out / "runs").mkdir(exist_ok=True)
         check_cache(cfg, todo, out)
         results: dict = {}
@@ -317,18 +319,52 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                         bar.update(1)
                 except BaseException:
                     # interrupted or a run failed: stop the workers now, keep what is cached
-                    pool.shutdown(wait=False, cancel_futures=True)
                     children = multiprocessing.active_children()
                     for child in children:
                         child.terminate()
                     for child in children:  # gone before the caller says so: no orphan left running
                         child.join(10)
+                    # then the pool, waiting for its manager thread (it sees its workers gone and
+                    # ends): left running (shutdown(wait=False)), it raced the interpreter's exit
+                    # hook on their wake-up pipe, and a loaded machine printed 'Exception ignored
+                    # in threading._shutdown ... OSError: handle is closed' after the study's line
+                    pool.shutdown(wait=True, cancel_futures=True)
                     raise
                 pool.shutdown()
     finally:
+        if lock is not None:
+            lock.close()  # the lock goes with it (and with the process, however it ends)
         if client is not None:
             client.close()
     return results
+
+
+LOCK_FILE = ".study.lock"
+
+
+def _lock_out(out: Path):
+    """Hold ``out`` for this study (an exclusive ``flock`` on ``out/.study.lock``, which the
+    kernel releases when the process ends, however it ends). A second study (or grid) on the same
+    ``out`` while one runs is a UsageError: it would rewrite the run files the first is writing
+    (a run database is replaced when it is opened) and the report."""
+    import fcntl
+
+    from common.errors import UsageError
+
+    fh = open(out / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:  # held: say by whom
+        fh.seek(0)
+        holder = fh.read().strip()
+        fh.close()
+        raise UsageError("--out", f"{out} is in use by another study{f' (pid {holder})' if holder else ''}: "
+                                  "wait for it to end, or give another --out") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh
 
 
 @contextlib.contextmanager

@@ -98,6 +98,29 @@ def test_a_cache_of_another_study_is_refused_not_reused(tmp_path, capsys):
     assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")} == before
 
 
+def test_a_second_study_on_the_same_out_while_one_runs_is_refused(tmp_path, capsys):
+    """Two studies on one --out at once: the second used to replace the run database the first
+    was writing (a run database is recreated when opened) and rewrite its report. Now it is
+    refused on one line naming --out and the holder's pid, before writing anything; the lock
+    goes with the first study's process however it ends (flock), so a later study runs."""
+    import fcntl
+
+    out = tmp_path / "s"
+    out.mkdir()
+    args = ["--out", str(out), "--sizes", "5", "--sequences", "1", "--strategies", "none", "--T", "10",
+            "--every", "5", "--workers", "1", "--quiet"]
+    with open(out / study_runs.LOCK_FILE, "a+") as held:  # a study running: it holds the lock
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.write(f"{os.getpid()}\n")
+        held.flush()
+        assert study.main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "--out" in err and f"in use by another study (pid {os.getpid()})" in err
+        assert not (out / "runs").exists() and not (out / "report.md").exists()
+    assert study.main(args) == 0  # released: the study runs
+    assert (out / "report.md").exists()
+
+
 @pytest.mark.parametrize("content", [b"", b"SQLite format 3\0" + b"\x01" * 4000, b"not a database " * 100])
 def test_a_cached_run_that_is_not_a_run_database_is_refused_on_one_line_and_kept(tmp_path, capsys, content):
     """A file in runs/ under a job's name that SQLite cannot read (truncated, empty, another file):

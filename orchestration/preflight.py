@@ -369,13 +369,12 @@ def _finite(v) -> bool:
 
 def check_links(specs, n: int) -> None:
     """``--link`` specs (``I-J=DELAY_MS[,JITTER_MS[,LOSS]]``) of a team of n: UsageError naming the flag."""
-    from common.transport.linkemu import parse_link_spec
+    from common.transport.linkemu import parse_link_specs
 
-    for spec in specs:
-        try:
-            parse_link_spec(spec, n)
-        except ValueError as exc:
-            raise UsageError("--link", str(exc)) from None
+    try:
+        parse_link_specs(specs, n)
+    except ValueError as exc:
+        raise UsageError("--link", str(exc)) from None
 
 
 def check_cluster_options(scenario: Scenario, opts) -> None:

@@ -255,6 +255,36 @@ def test_flags_set_the_link_models():
         scenario_from_args(p.parse_args(["--ge-r", "0"]))
 
 
+def test_a_link_named_twice_is_refused_naming_both_specs(tmp_path):
+    """``--link 0-1=5 --link 1-0=50`` names one (undirected) link twice: the last spec used to win
+    silently (the run got 50 ms where the user also asked for 5). Now the launcher, the engine and
+    a robot's emulator refuse it, naming both specs; distinct links still each get their own."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from common.errors import UsageError
+    from orchestration import preflight
+
+    with pytest.raises(UsageError) as exc:
+        preflight.check_links(["0-1=5", "1-0=50"], 6)
+    assert str(exc.value).startswith("--link") and "'0-1=5'" in str(exc.value) and "'1-0=50'" in str(exc.value)
+    scen = config.load("paper-n5", {"link": {"delay_ms": 1.0}})
+    with pytest.raises(ValueError, match="already set by '0-1=5'"):
+        LinkEmulator.for_robot(scen, 0, ["0-1=5", "0-1=5,1"])
+    emu = LinkEmulator.for_robot(scen, 1, ["0-1=5", "1-2=7"])
+    assert (emu.spec(0).delay_ms, emu.spec(2).delay_ms, emu.spec(3).delay_ms) == (5.0, 7.0, 1.0)
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, str(root / "run_cluster.py"), "--in-memory", "--quiet", "--T", "3",
+                           "--link", "2-3=5", "--link", "3-2=50", "--out", str(tmp_path / "x")],
+                          cwd=root, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert proc.stderr.strip().splitlines() == [
+        "bad option: --link: link spec '3-2=50': link 2-3 is already set by '2-3=5' (a link is both directions); "
+        "give each link once"]
+    assert not (tmp_path / "x").exists()
+
+
 def test_no_model_no_emulator_and_defaults_are_not_recorded():
     scen = config.load("paper-n5")
     assert LinkEmulator.for_robot(scen, 0) is None

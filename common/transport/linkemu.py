@@ -22,7 +22,7 @@ Loss has two independent parts; a message is delivered only if neither drops it:
 Link specs on the command line: ``I-J=DELAY_MS[,JITTER_MS[,LOSS]]`` sets the undirected link
 between robots I and J (both directions): its delay, jitter and Bernoulli loss (the scenario's
 Gilbert-Elliott chain does not apply to a named link; the distance model applies to every link).
-Links not named use the scenario's ``[link]`` table.
+Links not named use the scenario's ``[link]`` table; a link named twice is refused.
 """
 
 from __future__ import annotations
@@ -59,6 +59,20 @@ def parse_link_spec(text: str, n: int | None = None) -> tuple[tuple[int, int], L
     if n is not None and max(i, j) >= n:
         raise ValueError(f"link spec {text!r}: robot {max(i, j)} is not in the team (labels 0-{n - 1})")
     return (min(i, j), max(i, j)), spec
+
+
+def parse_link_specs(specs: Iterable[str], n: int | None = None) -> dict[tuple[int, int], Link]:
+    """Every ``--link`` spec (:func:`parse_link_spec`), by link; a link named twice (``0-1=5`` and
+    ``1-0=50``: one undirected link) is a ValueError naming both, not the last one silently kept."""
+    out: dict[tuple[int, int], Link] = {}
+    given: dict[tuple[int, int], str] = {}
+    for text in specs:
+        pair, spec = parse_link_spec(text, n)
+        if pair in given:
+            raise ValueError(f"link spec {text!r}: link {pair[0]}-{pair[1]} is already set by {given[pair]!r} "
+                             "(a link is both directions); give each link once")
+        out[pair], given[pair] = spec, text
+    return out
 
 
 def distance_loss(d: float, d_mc: float, scale: float) -> float:
@@ -140,7 +154,7 @@ class LinkEmulator:
                   distance: Callable[[int, int | None], float] | None = None) -> LinkEmulator | None:
         """The emulator of robot ``robot`` (None when every link is perfect); ``distance`` as in the class."""
         default = scenario.link
-        per_link = dict(parse_link_spec(s, scenario.team.n) for s in specs)
+        per_link = parse_link_specs(specs, scenario.team.n)
         if not default.active and not any(s.active for s in per_link.values()):
             return None
         # one generator per receiver, spawned from the scenario's "links" stream (each link's from it)

@@ -53,6 +53,10 @@ LAUNCHER_RSS_MB = 64
 #: start only when the estimate is below this share of MemAvailable (the rest: page cache, peaks)
 MEMORY_SHARE = 0.9
 
+#: realtime: --stall-timeout must be longer than this many epoch periods (1 / run.rate_hz), the
+#: time between two recorded epochs of a run that goes well
+STALL_PERIODS = 2
+
 #: s an external router has to accept a TCP connection (the report comes about 2.5 s after start, start-up included)
 CONNECT_TIMEOUT = 2.0
 
@@ -435,6 +439,12 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         raise UsageError("--settle", f"must be a number of seconds >= 0, got {opts.settle!r}")
     if not (_finite(opts.stall_timeout) and opts.stall_timeout > 0):
         raise UsageError("--stall-timeout", f"must be a number of seconds > 0, got {opts.stall_timeout!r}")
+    if scenario.run.mode == "realtime" and opts.stall_timeout <= STALL_PERIODS * scenario.run.period:
+        # a realtime epoch comes once a period: a stall timeout within it fails every run at its second epoch
+        raise UsageError("--stall-timeout", f"{opts.stall_timeout:g} s would stop every realtime run at "
+                                            f"run.rate_hz = {scenario.run.rate_hz:g} (an epoch every "
+                                            f"{scenario.run.period:g} s): give more than {STALL_PERIODS} epoch "
+                                            f"periods ({STALL_PERIODS * scenario.run.period:g} s), or a higher rate")
     if not (_finite(opts.startup_timeout) and opts.startup_timeout > 0):
         raise UsageError("startup_timeout", f"must be a number of seconds > 0, got {opts.startup_timeout!r}")
     if not (isinstance(opts.garbage_rounds, int) and opts.garbage_rounds >= 0):

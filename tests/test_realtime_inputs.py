@@ -1,0 +1,35 @@
+"""Realtime and link-emulation inputs a user gets wrong (the README's "Bad input" rule: one line
+naming the field and the reason, before anything starts). No cluster is run: each case is
+refused by the launcher's checks or the scenario's."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from common.errors import UsageError
+from common.scenario import config
+from orchestration import preflight
+from orchestration.cluster import ClusterOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _realtime(rate_hz: float) -> config.Scenario:
+    return config.load("paper-n5", {"run": {"mode": "realtime", "rate_hz": rate_hz}, "time": {"T": 4}})
+
+
+def test_a_stall_timeout_within_the_realtime_period_is_refused(tmp_path):
+    """--mode realtime --rate-hz 0.2 --stall-timeout 3: an epoch comes every 5 s, so the run
+    started, ran epoch 0 and failed ('run FAILED: stalled at epoch 1 of 4 for 3.0 s', exit 1).
+    Now refused up front naming --stall-timeout; a timeout beyond two periods, and lockstep
+    (no period), still pass."""
+    opts = ClusterOptions(out=tmp_path, stall_timeout=3.0, force=True)
+    with pytest.raises(UsageError) as exc:
+        preflight.check_cluster_options(_realtime(0.2), opts)
+    assert str(exc.value).startswith("--stall-timeout: 3 s would stop every realtime run at run.rate_hz = 0.2")
+    with pytest.raises(UsageError, match="--stall-timeout"):  # the default 60 s at one epoch a minute
+        preflight.check_cluster_options(_realtime(1 / 60), ClusterOptions(out=tmp_path, force=True))
+    preflight.check_cluster_options(_realtime(0.2), ClusterOptions(out=tmp_path, stall_timeout=10.5, force=True))
+    preflight.check_cluster_options(config.load("paper-n5", {"run": {"rate_hz": 0.2}}), opts)  # lockstep

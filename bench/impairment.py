@@ -140,6 +140,12 @@ def report(args, out: Path) -> dict:
     return {"rows": len(rows)}
 
 
+def line_style(i: int):
+    """The line style of the i-th loss level: solid, dashed, dotted, dash-dot, then dashes followed
+    by i - 2 dots (one of its own for every level, however many --losses gives)."""
+    return ("-", "--", ":", "-.")[i] if i < 4 else (0, (4, 1.5) + (1, 1.5) * (i - 2))
+
+
 def figures(rows: list[dict], args, out: Path) -> None:
     """Per fusion rule: rows the loss model (loss 0 in both), columns the three metrics against
     delay; colour the strategy, line style the loss level; dotted: the strategy in lockstep."""
@@ -152,7 +158,7 @@ def figures(rows: list[dict], args, out: Path) -> None:
     keys = [("ratio", "team max Tr(P) / centralized"), ("max_error", "max position error (m)"),
             ("L_eff", f"effective rounds L_eff (of {L})")]
     colours = {"none": "tab:grey", "greedy": "tab:blue", "tccg": "tab:red"}
-    styles = dict(zip(sorted(args.losses), ("-", "--", ":", "-.")))
+    styles = {loss: line_style(i) for i, loss in enumerate(sorted(args.losses))}
     delays = sorted(args.delays)
     xs = range(len(delays))  # the delays evenly spaced, labelled with their values
     seeds = len(args.seeds)
@@ -167,7 +173,7 @@ def figures(rows: list[dict], args, out: Path) -> None:
                         ys = [np.mean([x[key] for x in rows if x["rule"] == rule and x["strategy"] == strategy
                                        and x["mode"] == "realtime" and x["loss"] == loss and x["model"] == m
                                        and x["delay"] == d and key in x] or [np.nan]) for d in delays]
-                        ax.plot(xs, ys, styles[loss], marker="o", ms=3, color=colours.get(strategy), lw=1.2)
+                        ax.plot(xs, ys, ls=styles[loss], marker="o", ms=3, color=colours.get(strategy), lw=1.2)
                     ref = [x[key] for x in rows if x["rule"] == rule and x["strategy"] == strategy
                            and x["mode"] == "lockstep" and key in x]
                     if ref and key != "L_eff":

@@ -70,3 +70,18 @@ def test_report_where_nothing_ran_says_so_and_creates_nothing(tmp_path):
     proc = _report(tmp_path, "empty")
     assert proc.returncode == 2 and "--out: nothing to report in empty" in proc.stderr, proc.stderr
     assert list((tmp_path / "empty").iterdir()) == []
+
+
+def test_report_draws_any_number_of_loss_levels_each_in_a_style_of_its_own(tmp_path):
+    """--losses with five levels: the figures had four line styles, so --report (and the end of a
+    run of the grid) died with a KeyError traceback after every cell had run. Each level now has
+    a style of its own, the figure is written."""
+    imp = _impairment()
+    losses = [0.0, 0.05, 0.1, 0.15, 0.2, 0.3]
+    args = argparse.Namespace(seeds=[0], rules=["paper"], strategies=["none"], delays=[0.0, 5.0],
+                              losses=losses, burst=4.0)
+    rows = [{**c, "ratio": 2.0, "max_error": 0.5, "L_eff": 14.0} for c in imp.cells(args)]
+    imp.figures(rows, args, tmp_path)
+    assert (tmp_path / "impairment_paper.png").stat().st_size > 0
+    styles = [imp.line_style(i) for i in range(len(losses))]
+    assert len({str(s) for s in styles}) == len(losses)

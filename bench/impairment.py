@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import os
 import subprocess
 import sys
@@ -47,6 +48,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common.errors import ConfigError  # noqa: E402
 from common.scenario import config  # noqa: E402
 from common.transport.cli import OneLineParser  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
@@ -206,13 +208,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--burst", type=float, default=4.0, help="bursty loss: mean burst length, messages")
     ap.add_argument("--report", action="store_true", help="only read the runs there and write the figures")
     args = ap.parse_args(argv)
+    for flag in ("delays", "losses", "strategies", "rules", "seeds"):  # a value twice: a cell run and counted twice
+        values = getattr(args, flag)
+        if len(set(values)) != len(values):
+            ap.error(f"--{flag}: a value is given twice; got {values}")
     if not all(0 <= x < 1 for x in args.losses):
         ap.error(f"--losses: each must be in [0, 1); got {args.losses}")
-    if args.burst < 1 or any(x * (1 / args.burst) / (1 - x) > 1 for x in args.losses):
+    if not (math.isfinite(args.burst) and args.burst >= 1):
+        ap.error(f"--burst: must be a number of messages >= 1; got {args.burst}")
+    if any(x * (1 / args.burst) / (1 - x) > 1 for x in args.losses):
         ap.error(f"--burst: a mean burst of {args.burst} messages cannot give a loss of {max(args.losses)} "
                  "(Gilbert-Elliott p = loss r / (1 - loss) must be at most 1, r = 1 / burst <= 1)")
-    if any(d < 0 for d in args.delays):
-        ap.error(f"--delays: each must be >= 0 ms; got {args.delays}")
+    if not all(math.isfinite(d) and d >= 0 for d in args.delays):
+        ap.error(f"--delays: each must be a finite number of ms >= 0; got {args.delays}")
+    if any(x < 0 for x in args.seeds):
+        ap.error(f"--seeds: each must be an integer >= 0; got {args.seeds}")
+    if args.out.exists() and not args.out.is_dir():
+        ap.error(f"--out: {args.out} is a file, not a folder")
+    try:  # every cell's scenario, checked before the first run (a bad one used to stop the grid midway)
+        for c in cells(args):
+            scenario(c, args.burst)
+    except ConfigError as exc:
+        ap.error(f"a cell's scenario: {exc}")
     if args.report and not any((args.out / "runs" / name(c) / "summary.json").exists() for c in cells(args)):
         ap.error(f"--out: nothing to report in {args.out}: no run of these cells has finished there "
                  "(run them first, without --report)")

@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
@@ -85,3 +87,32 @@ def test_report_draws_any_number_of_loss_levels_each_in_a_style_of_its_own(tmp_p
     assert (tmp_path / "impairment_paper.png").stat().st_size > 0
     styles = [imp.line_style(i) for i in range(len(losses))]
     assert len({str(s) for s in styles}) == len(losses)
+
+
+def _impairment_cli(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "bench" / "impairment.py"), *args], cwd=cwd, env=ENV,
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--seeds", "-1"], "--seeds: each must be an integer >= 0"),
+    (["--delays", "0", "nan"], "--delays: each must be a finite number of ms >= 0"),
+    (["--delays", "inf"], "--delays: each must be a finite number of ms >= 0"),
+    (["--burst", "nan", "--losses", "0.1"], "--burst: must be a number of messages >= 1"),
+    (["--burst", "inf", "--losses", "0.1"], "--burst: must be a number of messages >= 1"),
+    (["--seeds", "0", "0"], "--seeds: a value is given twice"),
+    (["--losses", "0.05", "0.05"], "--losses: a value is given twice"),
+    (["--out", "afile"], "--out: afile is a file, not a folder"),
+])
+def test_bad_options_are_one_line_before_any_cell_runs(tmp_path, args, says):
+    """--seeds -1 ran nothing but died with a ConfigError traceback (run.seed) after making the
+    cell's folder; --delays 0 nan and --burst nan/inf passed the checks (NaN compares false) and
+    died the same way at the first realtime cell, after the lockstep cells had run (a real cluster
+    each); a seed given twice ran and counted it twice; --out a file was a FileExistsError."""
+    (tmp_path / "afile").write_text("x")
+    base = ["--strategies", "none", "--rules", "paper", "--delays", "0", "--losses", "0"]
+    proc = _impairment_cli(tmp_path, *base, *(["--out", "imp"] if "--out" not in args else []), *args)
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and says in lines[0], proc.stderr
+    assert proc.stdout == "" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]

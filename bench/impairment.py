@@ -14,7 +14,8 @@ both correct fusion rules (paper, hybrid); paired seeds (the same seed is the sa
 measurements and deterioration sequence in every cell). A lockstep run of each (strategy, rule,
 seed) is the reference: the team as it tracks with a perfect network.
 
-A cell whose run directory holds a summary is not run again (a rerun resumes); a relative
+A cell whose run directory holds a summary is not run again (a rerun resumes), unless it was run
+with another scenario (its ``in.json``: another ``--burst``), which is refused; a relative
 ``--out`` is against the working directory it is started in. ``--report`` only reads what is
 there (none of the cells finished there: one line, exit code 2, nothing written) and writes
 ``impairment.json`` and the figures
@@ -89,6 +90,19 @@ def cells(args) -> list[dict]:
 def name(c: dict) -> str:
     net = "lockstep" if c["mode"] == "lockstep" else f"d{c['delay']:g}-l{c['loss']:g}-{c['model']}"
     return f"{c['rule']}-{c['strategy']}-s{c['seed']}-{net}"
+
+
+def other_run(c: dict, out: Path, burst: float) -> Path | None:
+    """The cell's run folder when it holds a finished run of another scenario than the cell's (a
+    bursty cell run with another ``--burst``: the burst is not in the cell's name), else None."""
+    d = out / "runs" / name(c)
+    if not (d / "summary.json").exists() or not (d / "in.json").is_file():
+        return None
+    try:
+        ran = config.load_json(d / "in.json", "in.json").digest()
+    except ConfigError:
+        return d
+    return None if ran == scenario(c, burst).digest() else d
 
 
 def run_cell(c: dict, out: Path, burst: float) -> float:
@@ -230,6 +244,10 @@ def main(argv: list[str] | None = None) -> int:
             scenario(c, args.burst)
     except ConfigError as exc:
         ap.error(f"a cell's scenario: {exc}")
+    other = next((d for c in cells(args) if (d := other_run(c, args.out, args.burst))), None)
+    if other is not None:  # resumed or reported, it would stand for this cell under this cell's name
+        ap.error(f"--out: {other} holds a finished run of another scenario than this cell's (its in.json: "
+                 "another --burst?); give another --out, or the options it was run with")
     if args.report and not any((args.out / "runs" / name(c) / "summary.json").exists() for c in cells(args)):
         ap.error(f"--out: nothing to report in {args.out}: no run of these cells has finished there "
                  "(run them first, without --report)")

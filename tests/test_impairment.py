@@ -116,3 +116,26 @@ def test_bad_options_are_one_line_before_any_cell_runs(tmp_path, args, says):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and says in lines[0], proc.stderr
     assert proc.stdout == "" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_a_finished_bursty_cell_of_another_burst_is_refused_not_reused(tmp_path, monkeypatch, capsys):
+    """The burst is not in a cell's name: --burst 8 over a folder whose bursty cells were run with
+    the default 4 skipped them as finished and reported them as bursts of 8 (the figure's title
+    says so). Now refused on one line naming --out, before any cell runs."""
+    imp = _impairment()
+    opts = ["--out", str(tmp_path), "--delays", "0", "--losses", "0.1", "--seeds", "0", "--strategies", "none",
+            "--rules", "paper"]
+    args = argparse.Namespace(seeds=[0], rules=["paper"], strategies=["none"], delays=[0.0], losses=[0.1])
+    bursty = [c for c in imp.cells(args) if c["model"] == "bursty"][0]
+    d = tmp_path / "runs" / imp.name(bursty)
+    d.mkdir(parents=True)
+    (d / "in.json").write_text(imp.scenario(bursty, 4.0).to_json())
+    (d / "summary.json").write_text("{}")
+    ran = []
+    monkeypatch.setattr(imp.subprocess, "run", lambda argv, **kw: ran.append(argv))
+    with pytest.raises(SystemExit) as exc:
+        imp.main([*opts, "--burst", "8"])
+    assert exc.value.code == 2 and ran == []
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--out: {d} holds a finished run of another scenario" in err[0], err
+    assert imp.other_run(bursty, tmp_path, 4.0) is None  # the burst it was run with: resumed, as before

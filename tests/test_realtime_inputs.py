@@ -33,3 +33,25 @@ def test_a_stall_timeout_within_the_realtime_period_is_refused(tmp_path):
         preflight.check_cluster_options(_realtime(1 / 60), ClusterOptions(out=tmp_path, force=True))
     preflight.check_cluster_options(_realtime(0.2), ClusterOptions(out=tmp_path, stall_timeout=10.5, force=True))
     preflight.check_cluster_options(config.load("paper-n5", {"run": {"rate_hz": 0.2}}), opts)  # lockstep
+
+
+def test_in_memory_refuses_a_realtime_scenario_naming_where_realtime_came_from(tmp_path, capsys):
+    """--in-memory with a realtime scenario file (--scenario-json, --scenario) was refused naming
+    '--mode', a flag the user never gave; now the field and its file, or --mode when given."""
+    import json
+
+    import run_cluster
+
+    scen = _realtime(10.0)
+    sj = tmp_path / "rt.json"
+    sj.write_text(json.dumps(scen.to_dict()))
+    toml = tmp_path / "rt.toml"
+    toml.write_text('[run]\nmode = "realtime"\n')
+    for argv, named in ((["--scenario-json", str(sj)], f"run.mode (of {sj})"),
+                        (["--scenario", str(toml)], f"run.mode (of {toml})"),
+                        (["--mode", "realtime"], "--mode")):
+        code = run_cluster.main(["--in-memory", "--quiet", "--out", str(tmp_path / "x"), *argv])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, (code, err)
+        assert err[0].startswith(f"bad option: {named}: is 'realtime': the in-memory engine runs lockstep only"), err
+    assert not (tmp_path / "x").exists()

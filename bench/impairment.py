@@ -14,7 +14,8 @@ both correct fusion rules (paper, hybrid); paired seeds (the same seed is the sa
 measurements and deterioration sequence in every cell). A lockstep run of each (strategy, rule,
 seed) is the reference: the team as it tracks with a perfect network.
 
-A cell whose run directory holds a summary is not run again (a rerun resumes); a relative
+A cell whose run directory holds a summary is not run again (a rerun resumes), unless it was run
+with another scenario (its ``in.json``: another ``--burst``), which is refused; a relative
 ``--out`` is against the working directory it is started in. ``--report`` only reads what is
 there (none of the cells finished there: one line, exit code 2, nothing written) and writes
 ``impairment.json`` and the figures
@@ -36,6 +37,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import os
 import subprocess
 import sys
@@ -47,6 +49,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common.errors import ConfigError  # noqa: E402
 from common.scenario import config  # noqa: E402
 from common.transport.cli import OneLineParser  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
@@ -87,6 +90,19 @@ def cells(args) -> list[dict]:
 def name(c: dict) -> str:
     net = "lockstep" if c["mode"] == "lockstep" else f"d{c['delay']:g}-l{c['loss']:g}-{c['model']}"
     return f"{c['rule']}-{c['strategy']}-s{c['seed']}-{net}"
+
+
+def other_run(c: dict, out: Path, burst: float) -> Path | None:
+    """The cell's run folder when it holds a finished run of another scenario than the cell's (a
+    bursty cell run with another ``--burst``: the burst is not in the cell's name), else None."""
+    d = out / "runs" / name(c)
+    if not (d / "summary.json").exists() or not (d / "in.json").is_file():
+        return None
+    try:
+        ran = config.load_json(d / "in.json", "in.json").digest()
+    except ConfigError:
+        return d
+    return None if ran == scenario(c, burst).digest() else d
 
 
 def run_cell(c: dict, out: Path, burst: float) -> float:
@@ -140,6 +156,12 @@ def report(args, out: Path) -> dict:
     return {"rows": len(rows)}
 
 
+def line_style(i: int):
+    """The line style of the i-th loss level: solid, dashed, dotted, dash-dot, then dashes followed
+    by i - 2 dots (one of its own for every level, however many --losses gives)."""
+    return ("-", "--", ":", "-.")[i] if i < 4 else (0, (4, 1.5) + (1, 1.5) * (i - 2))
+
+
 def figures(rows: list[dict], args, out: Path) -> None:
     """Per fusion rule: rows the loss model (loss 0 in both), columns the three metrics against
     delay; colour the strategy, line style the loss level; dotted: the strategy in lockstep."""
@@ -152,7 +174,7 @@ def figures(rows: list[dict], args, out: Path) -> None:
     keys = [("ratio", "team max Tr(P) / centralized"), ("max_error", "max position error (m)"),
             ("L_eff", f"effective rounds L_eff (of {L})")]
     colours = {"none": "tab:grey", "greedy": "tab:blue", "tccg": "tab:red"}
-    styles = dict(zip(sorted(args.losses), ("-", "--", ":", "-.")))
+    styles = {loss: line_style(i) for i, loss in enumerate(sorted(args.losses))}
     delays = sorted(args.delays)
     xs = range(len(delays))  # the delays evenly spaced, labelled with their values
     seeds = len(args.seeds)
@@ -167,7 +189,7 @@ def figures(rows: list[dict], args, out: Path) -> None:
                         ys = [np.mean([x[key] for x in rows if x["rule"] == rule and x["strategy"] == strategy
                                        and x["mode"] == "realtime" and x["loss"] == loss and x["model"] == m
                                        and x["delay"] == d and key in x] or [np.nan]) for d in delays]
-                        ax.plot(xs, ys, styles[loss], marker="o", ms=3, color=colours.get(strategy), lw=1.2)
+                        ax.plot(xs, ys, ls=styles[loss], marker="o", ms=3, color=colours.get(strategy), lw=1.2)
                     ref = [x[key] for x in rows if x["rule"] == rule and x["strategy"] == strategy
                            and x["mode"] == "lockstep" and key in x]
                     if ref and key != "L_eff":
@@ -200,13 +222,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--burst", type=float, default=4.0, help="bursty loss: mean burst length, messages")
     ap.add_argument("--report", action="store_true", help="only read the runs there and write the figures")
     args = ap.parse_args(argv)
+    for flag in ("delays", "losses", "strategies", "rules", "seeds"):  # a value twice: a cell run and counted twice
+        values = getattr(args, flag)
+        if len(set(values)) != len(values):
+            ap.error(f"--{flag}: a value is given twice; got {values}")
     if not all(0 <= x < 1 for x in args.losses):
         ap.error(f"--losses: each must be in [0, 1); got {args.losses}")
-    if args.burst < 1 or any(x * (1 / args.burst) / (1 - x) > 1 for x in args.losses):
+    if not (math.isfinite(args.burst) and args.burst >= 1):
+        ap.error(f"--burst: must be a number of messages >= 1; got {args.burst}")
+    if any(x * (1 / args.burst) / (1 - x) > 1 for x in args.losses):
         ap.error(f"--burst: a mean burst of {args.burst} messages cannot give a loss of {max(args.losses)} "
                  "(Gilbert-Elliott p = loss r / (1 - loss) must be at most 1, r = 1 / burst <= 1)")
-    if any(d < 0 for d in args.delays):
-        ap.error(f"--delays: each must be >= 0 ms; got {args.delays}")
+    if not all(math.isfinite(d) and d >= 0 for d in args.delays):
+        ap.error(f"--delays: each must be a finite number of ms >= 0; got {args.delays}")
+    if any(x < 0 for x in args.seeds):
+        ap.error(f"--seeds: each must be an integer >= 0; got {args.seeds}")
+    if args.out.exists() and not args.out.is_dir():
+        ap.error(f"--out: {args.out} is a file, not a folder")
+    try:  # every cell's scenario, checked before the first run (a bad one used to stop the grid midway)
+        for c in cells(args):
+            scenario(c, args.burst)
+    except ConfigError as exc:
+        ap.error(f"a cell's scenario: {exc}")
+    other = next((d for c in cells(args) if (d := other_run(c, args.out, args.burst))), None)
+    if other is not None:  # resumed or reported, it would stand for this cell under this cell's name
+        ap.error(f"--out: {other} holds a finished run of another scenario than this cell's (its in.json: "
+                 "another --burst?); give another --out, or the options it was run with")
     if args.report and not any((args.out / "runs" / name(c) / "summary.json").exists() for c in cells(args)):
         ap.error(f"--out: nothing to report in {args.out}: no run of these cells has finished there "
                  "(run them first, without --report)")

@@ -399,6 +399,28 @@ def check_links(specs, n: int) -> None:
         raise UsageError("--link", str(exc)) from None
 
 
+def check_lockstep_delays(scenario: Scenario, specs) -> None:
+    """Lockstep over Zenoh: UsageError when a link holds its values (delay + jitter) for
+    ``run.lockstep_timeout`` or longer. Every such value would come after its round's deadline,
+    the round would go on without it, and its sender would not be waited for again (a neighbour
+    that missed a deadline is taken for frozen): a run with almost no consensus and no warning."""
+    from common.transport.linkemu import parse_link_specs
+
+    if scenario.run.mode != "lockstep":
+        return
+    limit = 1e3 * scenario.run.lockstep_timeout
+    held = [("link.delay_ms + link.jitter_ms (--delay-ms, --jitter-ms)",
+             scenario.link.delay_ms + scenario.link.jitter_ms)]
+    held += [(f"--link {i}-{j}", spec.delay_ms + spec.jitter_ms) for (i, j), spec in
+             parse_link_specs(specs, scenario.team.n).items()]
+    for what, ms in held:
+        if ms >= limit:
+            raise UsageError(what, f"holds values up to {ms:g} ms, as long as run.lockstep_timeout "
+                                   f"({scenario.run.lockstep_timeout:g} s) or longer: in lockstep every such value "
+                                   "would miss its round and its sender would not be waited for again; give less "
+                                   "delay, or a longer run.lockstep_timeout")
+
+
 def check_cluster_options(scenario: Scenario, opts) -> None:
     """Every :class:`orchestration.cluster.ClusterOptions` value that needs nothing started (the router's
     reachability is :func:`check_connect`, run by the launcher), the fault lines included."""
@@ -418,6 +440,7 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         except ValueError as exc:
             raise UsageError("--connect", str(exc)) from None
     check_links(opts.link_specs, n)
+    check_lockstep_delays(scenario, opts.link_specs)
     if not opts.spawn:  # what only acts on the processes the launcher starts
         for flag, given, why in (
                 ("--on-death", on_death == "restart", "restarts the nodes it started: with --no-spawn it starts "

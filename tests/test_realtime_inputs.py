@@ -55,3 +55,25 @@ def test_in_memory_refuses_a_realtime_scenario_naming_where_realtime_came_from(t
         assert code == 2 and len(err) == 1, (code, err)
         assert err[0].startswith(f"bad option: {named}: is 'realtime': the in-memory engine runs lockstep only"), err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_lockstep_delay_as_long_as_the_lockstep_timeout_is_refused(tmp_path):
+    """Lockstep over Zenoh with --delay-ms 6000 (or a --link of 4000 ms ± 1500) ran: every value
+    came after its round's 5 s deadline, the round went on without it, and its sender was taken
+    for frozen and not waited for again, so the run had almost no consensus and said nothing. Now
+    refused up front naming where the delay came from; shorter delays, a longer
+    run.lockstep_timeout and realtime (slots, not this timeout) pass."""
+    lockstep = config.load("paper-n5", {"link": {"delay_ms": 4000.0, "jitter_ms": 1000.0}, "time": {"T": 4}})
+    with pytest.raises(UsageError) as exc:
+        preflight.check_cluster_options(lockstep, ClusterOptions(out=tmp_path, force=True))
+    assert str(exc.value).startswith("link.delay_ms + link.jitter_ms (--delay-ms, --jitter-ms): holds values up "
+                                     "to 5000 ms, as long as run.lockstep_timeout (5 s)")
+    plain = config.load("paper-n5", {"time": {"T": 4}})
+    with pytest.raises(UsageError, match=r"^--link 0-1: holds values up to 5500 ms"):
+        preflight.check_cluster_options(plain, ClusterOptions(out=tmp_path, force=True,
+                                                              link_specs=("1-0=4000,1500",)))
+    preflight.check_cluster_options(plain, ClusterOptions(out=tmp_path, force=True, link_specs=("1-0=400,150",)))
+    longer = config.load("paper-n5", {"link": {"delay_ms": 6000.0}, "run": {"lockstep_timeout": 8.0}})
+    preflight.check_cluster_options(longer, ClusterOptions(out=tmp_path, force=True))
+    realtime = config.load("paper-n5", {"link": {"delay_ms": 6000.0}, "run": {"mode": "realtime"}})
+    preflight.check_cluster_options(realtime, ClusterOptions(out=tmp_path, force=True))

@@ -168,3 +168,13 @@ def test_flags_that_set_such_a_field_are_refused_without_the_one_that_reads_it(c
         assert run_cluster.main(["--in-memory", "--quiet", "--T", "5", "--out", str(tmp_path / "run"), *argv]) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"bad configuration: {field}: only read with") and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize("text", ['preset = ["paper"]\n', "preset = {a = 1}\n", "preset = 5\n"])
+def test_a_preset_that_is_not_a_name_is_refused_naming_it(tmp_path, text):
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        config.load(f)
+    assert exc.value.field == "preset"
+    assert "must be a preset name" in str(exc.value)

@@ -278,6 +278,9 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError("scenario", f"{path}: not valid TOML: {exc}") from None
         preset = data.pop("preset", "paper")
+        if not isinstance(preset, str):  # an array or a table is not hashable: no lookup before this
+            raise ConfigError("preset", f"must be a preset name (a string; known: {', '.join(PRESETS)}), "
+                                        f"got {type(preset).__name__} {preset!r}")
         if preset not in PRESETS:
             raise ConfigError("preset", f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
         scenario = Scenario.from_dict(data, name=data.get("name", path.stem), base=PRESETS[preset]())

@@ -178,3 +178,36 @@ def test_a_preset_that_is_not_a_name_is_refused_naming_it(tmp_path, text):
         config.load(f)
     assert exc.value.field == "preset"
     assert "must be a preset name" in str(exc.value)
+
+
+BEYOND_A_FLOAT = 10 ** 400  # TOML and JSON integers have no size limit in Python's parsers
+
+
+@pytest.mark.parametrize("section,key,value", [
+    ("target", "v", BEYOND_A_FLOAT), ("time", "dt", BEYOND_A_FLOAT), ("run", "rate_hz", BEYOND_A_FLOAT),
+    ("link", "loss", BEYOND_A_FLOAT), ("target", "Q", [BEYOND_A_FLOAT, 1, 1, 1]),
+    ("sensing", "R0", [1, BEYOND_A_FLOAT, 1, 1]), ("formation", "box_min", [-BEYOND_A_FLOAT, 0, 0]),
+    ("sensing", "H", [[BEYOND_A_FLOAT, 0, 0, 0]]), ("sensing", "d_sen", BEYOND_A_FLOAT),
+    ("sensing", "d_sen", [BEYOND_A_FLOAT] * 6), ("team", "initial_weights", [[BEYOND_A_FLOAT]]),
+])
+def test_a_number_too_large_for_a_float_is_refused_naming_the_field(section, key, value):
+    with pytest.raises(ConfigError) as exc:
+        config.load(overrides={section: {key: value}})
+    assert exc.value.field == f"{section}.{key}"
+    assert "finite" in str(exc.value)
+
+
+def test_an_integer_beyond_64_bits_where_a_float_fits_is_a_number():
+    # 1e23 m: larger than numpy's int64, not than a float (np.isfinite refused the integer itself)
+    s = config.load(overrides={"sensing": {"d_sen": 10 ** 23}})
+    assert s.sensing.d_sen_vector(s.n)[0] == 1e23
+
+
+def test_an_integer_of_more_digits_than_python_parses_is_not_valid_toml_or_json(tmp_path):
+    toml, js = tmp_path / "s.toml", tmp_path / "s.json"
+    toml.write_text("[team]\nL = " + "9" * 5000 + "\n")
+    js.write_text('{"team": {"L": ' + "9" * 5000 + "}}")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config.load(toml)
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        config.load_json(js)

@@ -34,6 +34,7 @@ from common.errors import ConfigError
 from common.scenario.sections import (  # noqa: F401
     MAX_EPOCHS,
     STATE_DIM,
+    TOO_LARGE,
     Clock,
     Deterioration,
     Formation,
@@ -170,7 +171,10 @@ def _typed(name: str, value: Any, default: Any) -> Any:
     elif isinstance(default, float):
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         if ok:
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:
+                raise ConfigError(name, TOO_LARGE) from None
     elif isinstance(default, str):
         ok = isinstance(value, str)
     elif isinstance(default, tuple):
@@ -275,7 +279,7 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
             raise ConfigError("scenario", f"{source!r} is neither a preset ({', '.join(PRESETS)}) nor a file")
         try:
             data = tomllib.loads(_read_text("scenario", path))
-        except tomllib.TOMLDecodeError as exc:
+        except (tomllib.TOMLDecodeError, ValueError) as exc:  # ValueError: an integer of more than 4300 digits
             raise ConfigError("scenario", f"{path}: not valid TOML: {exc}") from None
         preset = data.pop("preset", "paper")
         if not isinstance(preset, str):  # an array or a table is not hashable: no lookup before this
@@ -296,7 +300,7 @@ def load_json(path: str | Path, field: str = "scenario-json") -> Scenario:
     text = _read_text(field, Path(path))
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except ValueError as exc:  # JSONDecodeError, or an integer of more than 4300 digits
         raise ConfigError(field, f"{path}: not valid JSON: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError(field, f"{path}: must hold a JSON object of sections, got {type(data).__name__}")

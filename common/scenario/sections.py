@@ -4,6 +4,7 @@ assembles them into a :class:`~common.scenario.config.Scenario`)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,10 +17,16 @@ STATE_DIM = 4
 MAX_EPOCHS = 2 ** 63 - 1  # an epoch is a 64-bit signed integer on the wire (msgpack) and in SQLite
 
 
+#: what a number that no float holds is told (TOML and JSON integers have no size limit in Python)
+TOO_LARGE = "must be finite (an integer too large for a float, beyond about 1.8e308)"
+
+
 def _matrix(name: str, value: Any, shape: tuple[int, int], spd: bool = False, psd: bool = False) -> np.ndarray:
     """A matrix given as a full nested list or as its diagonal."""
     try:
         arr = np.asarray(value, dtype=float)
+    except OverflowError:
+        raise ConfigError(name, TOO_LARGE) from None
     except (TypeError, ValueError):
         raise ConfigError(name, f"must be a list of numbers or a matrix, got {value!r}") from None
     if arr.ndim == 1:
@@ -44,6 +51,8 @@ def _matrix(name: str, value: Any, shape: tuple[int, int], spd: bool = False, ps
 def _vector(name: str, value: Any, length: int) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
+    except OverflowError:
+        raise ConfigError(name, TOO_LARGE) from None
     except (TypeError, ValueError):
         raise ConfigError(name, f"must be a list of {length} numbers, got {value!r}") from None
     if arr.shape != (length,):
@@ -171,6 +180,8 @@ class Sensing:
             return np.eye(STATE_DIM)
         try:
             H = np.asarray(self.H, dtype=float)
+        except OverflowError:
+            raise ConfigError("sensing.H", TOO_LARGE) from None
         except (TypeError, ValueError):
             raise ConfigError("sensing.H", f"must be 'identity' or a matrix, got {self.H!r}") from None
         _require("sensing.H", H.ndim == 2 and H.shape[1] == STATE_DIM and H.shape[0] >= 1,
@@ -187,7 +198,9 @@ class Sensing:
         if isinstance(self.d_sen, (list, tuple)):
             _require("sensing.d_sen", len(self.d_sen) == n, f"must be one number or {n} numbers, got {len(self.d_sen)}")
             return _vector("sensing.d_sen", self.d_sen, n)
-        _require("sensing.d_sen", _num(self.d_sen), f"must be a number or a list, got {self.d_sen!r}")
+        _require("sensing.d_sen", _num(self.d_sen) or _too_large(self.d_sen),
+                 f"must be a number or a list, got {self.d_sen!r}")
+        _require("sensing.d_sen", not _too_large(self.d_sen), TOO_LARGE)
         return np.full(n, float(self.d_sen))
 
 
@@ -453,7 +466,18 @@ class Link:
 
 
 def _num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+    """A finite number (an integer too large for a float is not: :func:`_too_large`)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _too_large(v: Any) -> bool:
+    """An integer no float holds (a scenario file may give one: its integers have no size limit)."""
+    return isinstance(v, int) and not isinstance(v, bool) and not _num(v)
 
 
 def _pos(v: Any) -> bool:

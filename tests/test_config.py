@@ -211,3 +211,21 @@ def test_an_integer_of_more_digits_than_python_parses_is_not_valid_toml_or_json(
         config.load(toml)
     with pytest.raises(ConfigError, match="not valid JSON"):
         config.load_json(js)
+
+
+def test_a_team_of_any_size_is_validated_without_arrays_of_its_size():
+    # the launcher's memory check (orchestration.preflight.check_memory) refuses it with a reason;
+    # validation must get it there: an n-vector of sensing radii was numpy's 'Maximum allowed
+    # dimension exceeded' at n = 10**20, a MemoryError at 10**12 and 8 GB at 10**9
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        s = config.load(overrides={"team": {"n": 10 ** 12}})
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert s.n == 10 ** 12 and peak < 50e6
+    assert config.load(overrides={"team": {"n": 10 ** 20}}).n == 10 ** 20
+    with pytest.raises(ConfigError, match="6 numbers"):
+        config.load(overrides={"sensing": {"d_sen": [1.0, 2.0]}})  # a list is still checked against n

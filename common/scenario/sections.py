@@ -170,7 +170,9 @@ class Sensing:
         H = self.H_matrix
         m = H.shape[0]
         _matrix("sensing.R0", self.R0, (m, m), spd=True)
-        d = self.d_sen_vector(n)
+        # one radius for the team is checked as one number: a vector of n of them would be allocated
+        # for a team of any size, before the launcher's memory check (team.n = 10**20: numpy's own error)
+        d = self.d_sen_vector(n) if isinstance(self.d_sen, (list, tuple)) else self.d_sen_vector(1)
         _require("sensing.d_sen", bool(np.all(d > 0)), "must be positive")
 
     @property

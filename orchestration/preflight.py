@@ -34,6 +34,7 @@ from common.errors import UsageError
 from common.scenario.config import Scenario
 from common.transport import wakeup
 from common.transport.cli import IP_PROTOCOLS, check_endpoint, check_log_level, zenoh_words
+from common.wire.keys import check_prefix
 
 # --- resident memory of each process (MB), measured ------------------------------------------------
 #: a robot shell: 48 MB at n = 7, 67-68 MB at n >= 20 (BENCHMARKS.md, "robot RSS MB (median / max)"
@@ -440,10 +441,10 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         raise UsageError("startup_timeout", f"must be a number of seconds > 0, got {opts.startup_timeout!r}")
     if not (isinstance(opts.garbage_rounds, int) and opts.garbage_rounds >= 0):
         raise UsageError("--garbage", f"must be an integer >= 0, got {opts.garbage_rounds!r}")
-    chunks = str(opts.prefix).split("/")
-    if not opts.prefix or any(not c or any(ch in c for ch in "*$?#") for c in chunks):
-        raise UsageError("--prefix", f"{opts.prefix!r}: must be key chunks separated by '/', without "
-                                     "empty chunks or the characters * $ ? #")
+    try:
+        check_prefix(opts.prefix)
+    except ValueError as exc:
+        raise UsageError("--prefix", str(exc)) from None
     if opts.zenoh_config:
         if not opts.connect and (opts.auth or opts.tls):
             # the launcher's router with per-run credentials: every node is given a generated

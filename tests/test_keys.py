@@ -61,3 +61,22 @@ def test_wake_key_replaces_the_first_wildcard():
     assert wake_key("rt/link/*/3") == "rt/link/_wake/3"
     assert wake_key("rt/**") == "rt/_wake"
     assert wake_key("rt/plan") is None
+
+
+@pytest.mark.parametrize("prefix", ["a?b", "a#b", "a$b", "a//b", "a/*", "", "/a", "a/"])
+def test_a_prefix_zenoh_would_refuse_is_refused_by_keys(prefix):
+    # '?', '#', a lone '$' and an empty chunk passed, and a node shell then died with zenoh's
+    # traceback on its first subscription, after it had reached the router
+    with pytest.raises(ValueError, match="key chunks separated by '/'"):
+        Keys(prefix)
+
+
+@pytest.mark.parametrize("package", ["robot_agent", "base_station", "target_sim"])
+def test_a_node_shell_refuses_such_a_prefix_on_one_line_before_any_session(package, capfd):
+    import importlib
+
+    main = importlib.import_module(f"{package}.__main__").main
+    extra = ["--id", "0"] if package == "robot_agent" else []
+    assert main([*extra, "--prefix", "a?b", "--connect", "tcp/127.0.0.1:1", "--open-timeout", "0"]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad configuration: --prefix: 'a?b'" in err[0], err

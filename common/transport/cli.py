@@ -30,7 +30,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from common.wire.keys import DEFAULT_PREFIX
+from common.wire.keys import DEFAULT_PREFIX, check_prefix
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("client", "peer", "router")
@@ -146,6 +146,10 @@ class ZenohOptions:
             raise ValueError(f"--open-timeout: must be a number of seconds >= 0, got {self.open_timeout!r}")
         for endpoint in self.connect + self.listen:
             check_endpoint(endpoint)
+        try:
+            check_prefix(self.prefix)
+        except ValueError as exc:
+            raise ValueError(f"--prefix: {exc}") from None
 
     def effective_connect(self) -> tuple[str, ...]:
         """Connect endpoints, with the local default router for a client given nothing else."""

@@ -282,8 +282,8 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
     setup_logging(args.log_level, role)
     try:  # every bad input: one line naming it, exit code 2 (ConfigError is a ValueError)
         scenario = scenario_from_shell_args(args)
+        opts = zenoh_options(args)  # before the node: its keys are made of --prefix
         node_id, node = make_node(args, scenario)
-        opts = zenoh_options(args)
         link = link_for(args, scenario, node_id, node) if link_for is not None else None
     except (ConfigError, ValueError) as exc:
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)

@@ -39,13 +39,25 @@ DEFAULT_PREFIX = "rt"
 WAKE = "_wake"  # a chunk no node publishes under (see wake_key)
 
 
+def check_prefix(prefix: str) -> str:
+    """``prefix`` if Zenoh takes it as the start of a concrete key; else ValueError saying why
+    (the flags' checks name the flag: ``--prefix``). Zenoh forbids '?', '#', a '$' and empty
+    chunks in every key; '*' would make the run's keys wildcards."""
+    chunks = str(prefix).split("/")
+    if not prefix or any(not c or any(ch in c for ch in "*$?#") for c in chunks):
+        raise ValueError(f"{prefix!r}: must be key chunks separated by '/', without empty chunks or the "
+                         "characters * $ ? #")
+    return prefix
+
+
 class Keys:
     """Key expressions for one run prefix."""
 
     def __init__(self, prefix: str = DEFAULT_PREFIX):
-        if not prefix or "*" in prefix or prefix.startswith("/") or prefix.endswith("/"):
-            raise ValueError(f"key prefix {prefix!r}: must be a non-empty relative key without wildcards")
-        self.prefix = prefix
+        try:
+            self.prefix = check_prefix(prefix)
+        except ValueError as exc:
+            raise ValueError(f"key prefix {exc}") from None
 
     # --- concrete keys -----------------------------------------------------------------
     @property

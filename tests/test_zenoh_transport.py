@@ -859,3 +859,12 @@ def test_the_launcher_notes_a_node_whose_close_hung_and_fails_nothing(tmp_path):
     assert notes == [f"the zenoh session of robot/1 did not close within 3 s of the end: its watchdog ended it "
                      f"(SIGALRM; every thread's stack is in {tmp_path / 'robot_1.log'}); what the run recorded is "
                      "complete"]
+
+
+@pytest.mark.parametrize("value", [float("nan"), -1.0])
+def test_an_open_timeout_that_is_not_a_number_of_seconds_is_refused(value):
+    # NaN passed the '< 0' check and made the retry deadline one that never comes: a node given
+    # --open-timeout nan waited for its router forever
+    with pytest.raises(ValueError, match="--open-timeout"):
+        ZenohOptions(open_timeout=value)
+

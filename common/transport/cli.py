@@ -142,7 +142,7 @@ class ZenohOptions:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"zenoh mode {self.mode!r}: expected one of {MODES}")
-        if self.open_timeout < 0:
+        if not self.open_timeout >= 0:  # NaN too: its deadline would never come
             raise ValueError(f"--open-timeout: must be a number of seconds >= 0, got {self.open_timeout!r}")
         for endpoint in self.connect + self.listen:
             check_endpoint(endpoint)

@@ -868,3 +868,16 @@ def test_an_open_timeout_that_is_not_a_number_of_seconds_is_refused(value):
     with pytest.raises(ValueError, match="--open-timeout"):
         ZenohOptions(open_timeout=value)
 
+
+def test_a_node_stopped_while_it_waits_for_its_router_stops_at_once(endpoint):
+    """SIGINT or SIGTERM (the StopFlag) during the retries ends them: it was seen only once the
+    session was open, so Ctrl-C on a node started before its router waited out --open-timeout."""
+    from common.scenario import config
+    from common.transport.cli import StopFlag
+    from common.transport.shell import EXIT_OK, run_node
+
+    stop = StopFlag(signals=())
+    stop.set()  # as the handler does; the flag is asked before each retry
+    t0 = time.monotonic()
+    code = run_node("robot", 0, None, config.load(), ZenohOptions(connect=(endpoint,), open_timeout=20), stop=stop)
+    assert code == EXIT_OK and time.monotonic() - t0 < 5

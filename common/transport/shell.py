@@ -166,12 +166,15 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         gone = parent_pid is not None and os.getppid() != parent_pid
         return f"the process that started it (pid {parent_pid}) is gone" if gone else None
 
+    def given_up() -> str | None:  # asked before each retry of reaching the router
+        return "stopped by a signal" if stop.is_set() else orphaned()
+
     try:
         transport = ZenohTransport(opts, name=name, link=link, channel=scenario.run.mode == "lockstep",
-                                   give_up=orphaned)
+                                   give_up=given_up)
     except Abandoned as exc:
         log.warning("%s: %s; exiting", name, exc)
-        return EXIT_ORPHANED
+        return EXIT_OK if stop.is_set() else EXIT_ORPHANED
     try:
         transport.subscribe(keys.shell, lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.all_launchers, on_launcher)

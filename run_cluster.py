@@ -76,7 +76,7 @@ def out_folder(args: argparse.Namespace) -> Path:
 
 #: the options only a Zenoh cluster reads (``--in-memory`` refuses them rather than ignore them)
 CLUSTER_ONLY = ("port", "connect", "zenoh_config", "no_spawn", "prefix", "pin_cpus", "cpu_latency", "settle",
-                "stall_timeout", "garbage", "node_log_level", "force", "fault", "faults_file", "on_death",
+                "stall_timeout", "garbage", "node_log_level", "fault", "faults_file", "on_death",
                 "max_restarts", "no_auth", "tls", "keep_credentials")
 
 
@@ -90,6 +90,8 @@ def check_in_memory(args: argparse.Namespace, parser: argparse.ArgumentParser, s
     if scenario.run.mode != "lockstep":
         raise UsageError("--mode", "the in-memory engine runs lockstep only; a recorded realtime run is replayed "
                                    "with python -m orchestration.fates RUN.sqlite")
+    if not args.force:
+        preflight.check_memory(scenario, in_memory=True)
 
 
 def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
@@ -345,7 +347,8 @@ def main(argv: list[str] | None = None) -> int:
                         "scenario flag (put the values in the file)")
     z.add_argument("--node-log-level", default="WARNING", type=log_level_arg, help="log level of the node processes")
     z.add_argument("--force", action="store_true",
-                   help="start the team even when its estimated memory exceeds what this machine has available")
+                   help="start the team even when its estimated memory exceeds what this machine has available "
+                        "(in memory too)")
     f = p.add_argument_group("faults and security (issue 7)")
     f.add_argument("--fault", action="append", default=[], metavar="LINE",
                    help="a fault to inject, e.g. 'at=5s kill robot 3', 'at=40 restart base' (repeatable; "

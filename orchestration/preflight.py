@@ -51,6 +51,9 @@ CVXPY_RSS_MB = 90
 ROUTER_RSS_MB = 48
 #: run_cluster.py itself (recorder, its session, the base station's imports): 59 MB at n = 5
 LAUNCHER_RSS_MB = 64
+#: the in-memory engine: every robot holds the team's n x n weights, about 9 n^3 bytes in all beside
+#: the launcher's own (one process; n = 200: 131 MB, n = 400: 638 MB, --strategy none --T 2, 2026-12-17)
+IN_MEMORY_BYTES_PER_N3 = 9
 #: start only when the estimate is below this share of MemAvailable (the rest: page cache, peaks)
 MEMORY_SHARE = 0.9
 
@@ -69,11 +72,14 @@ def mem_available_mb(meminfo: str | Path = "/proc/meminfo") -> float | None:
     return None
 
 
-def memory_estimate(scenario: Scenario, own_router: bool = True) -> tuple[int, float]:
+def memory_estimate(scenario: Scenario, own_router: bool = True, in_memory: bool = False) -> tuple[int, float]:
     """(processes, MB) a local cluster of ``scenario`` needs: n robots, the target, the base
-    station (with cvxpy when its strategy or weights need it), the router and this launcher."""
+    station (with cvxpy when its strategy or weights need it), the router and this launcher;
+    ``in_memory``: the in-memory engine, every node in this one process."""
     n = scenario.team.n
     cvxpy = scenario.reconfig.strategy in ("accg", "tccg") or scenario.team.weights == "fastest"
+    if in_memory:
+        return 1, LAUNCHER_RSS_MB + (CVXPY_RSS_MB if cvxpy else 0) + IN_MEMORY_BYTES_PER_N3 * float(n) ** 3 / 2 ** 20
     mb = n * ROBOT_RSS_MB + TARGET_RSS_MB + BASE_RSS_MB + (CVXPY_RSS_MB if cvxpy else 0) + LAUNCHER_RSS_MB
     processes = n + 3  # the nodes and this launcher
     if own_router:
@@ -82,17 +88,21 @@ def memory_estimate(scenario: Scenario, own_router: bool = True) -> tuple[int, f
     return processes, float(mb)
 
 
-def check_memory(scenario: Scenario, own_router: bool = True, available_mb: float | None = None) -> None:
-    """UsageError when the cluster's estimate exceeds MEMORY_SHARE of the available memory."""
+def check_memory(scenario: Scenario, own_router: bool = True, available_mb: float | None = None,
+                 in_memory: bool = False) -> None:
+    """UsageError when the estimate (of the cluster, or of the ``in_memory`` engine) exceeds
+    MEMORY_SHARE of the available memory."""
     available = mem_available_mb() if available_mb is None else available_mb
     if available is None:
         return  # nothing to compare with (not Linux): start
-    processes, need = memory_estimate(scenario, own_router)
+    processes, need = memory_estimate(scenario, own_router, in_memory)
+    n = scenario.team.n
     if need > MEMORY_SHARE * available:
-        raise UsageError("team.n", f"{scenario.team.n} robots need about {processes} processes, "
-                                   f"{need / 1024:.1f} GB ({ROBOT_RSS_MB} MB per robot), more than "
-                                   f"{MEMORY_SHARE:.0%} of the {available / 1024:.1f} GB available "
-                                   f"(MemAvailable); use --force to start them anyway")
+        what = (f"about {need / 1024:.1f} GB in this process (each robot holds the team's {n} x {n} weights)"
+                if in_memory else f"about {processes} processes, {need / 1024:.1f} GB ({ROBOT_RSS_MB} MB per robot)")
+        raise UsageError("team.n", f"{n} robots need {what}, more than {MEMORY_SHARE:.0%} of the "
+                                   f"{available / 1024:.1f} GB available (MemAvailable); use --force to start "
+                                   f"them anyway")
 
 
 # --- files ----------------------------------------------------------------------------------------

@@ -327,6 +327,32 @@ def test_memory_estimate_refuses_a_team_this_machine_cannot_hold():
         preflight.check_cluster_options(big, ClusterOptions(out=Path("unused")))
 
 
+def test_in_memory_a_team_this_machine_cannot_hold_is_refused_before_anything_starts(tmp_path, monkeypatch, capsys):
+    """Every robot of the in-memory engine holds the team's n x n weights: about 9 n^3 bytes in
+    one process. --n 100000 --in-memory went to the engine unchecked (a 9 GB adjacency matrix,
+    then a MemoryError traceback or a machine out of memory); --force, no longer cluster-only,
+    skips the check as on a cluster."""
+    import run_cluster
+
+    scen = config.load("paper-n6")
+    mb = preflight.memory_estimate(scen, in_memory=True)[1]
+    assert preflight.memory_estimate(scen.replace(team={"n": 400}), in_memory=True)[1] > 500  # 638 MB measured
+    preflight.check_memory(scen, available_mb=2 * mb, in_memory=True)
+    with pytest.raises(UsageError, match="--force") as exc:
+        preflight.check_memory(scen, available_mb=mb, in_memory=True)
+    assert exc.value.field == "team.n" and "in this process" in str(exc.value)
+    out = tmp_path / "run"
+    assert run_cluster.main(["--in-memory", "--n", "100000", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("bad option: team.n: 100000 robots") and "--force" in err[0], err
+    assert not out.exists()
+    checked = []
+    monkeypatch.setattr(preflight, "check_memory", lambda *a, **k: checked.append(a))
+    monkeypatch.setattr(run_cluster, "run_memory", lambda args, scenario: 0)
+    assert run_cluster.main(["--in-memory", "--force", "--out", str(out), "--quiet"]) == 0
+    assert checked == []
+
+
 def test_mem_available_is_read_from_proc_meminfo(tmp_path):
     f = tmp_path / "meminfo"
     f.write_text("MemTotal:       24683520 kB\nMemFree:        2000000 kB\nMemAvailable:   20480000 kB\n")

@@ -32,14 +32,18 @@ def main(opts: ZenohOptions, stop: StopFlag | None = None, exit_with_parent: boo
     parent it has now), until this process's parent is no longer that process: a launcher killed
     with SIGKILL leaves no router behind, even one killed while the router was still starting
     (the launcher passes its pid, so a parent gone before this process read it is seen too)."""
-    from common.transport.zenoh_transport import open_session  # zenoh only once we run
+    from common.transport.zenoh_transport import Abandoned, open_session  # zenoh only once we run
 
     stop = stop or StopFlag()
     parent = parent_pid if parent_pid is not None else os.getppid() if exit_with_parent else None
     if parent is not None and os.getppid() != parent:
         log.warning("router: the launcher (pid %d) is gone before the router started; not starting", parent)
         return 0
-    session = open_session(opts)
+    try:  # a signal while it retries to listen (its port taken) ends the retries, as a node's (common.transport.shell)
+        session = open_session(opts, give_up=lambda: "stopped by a signal" if stop.is_set() else None)
+    except Abandoned as exc:
+        log.warning("router: %s; exiting", exc)
+        return 0
     try:
         log.info("router %s listening on %s", session.info.zid(), list(opts.effective_listen()))
         while not stop.wait(0.2):

@@ -881,3 +881,20 @@ def test_a_node_stopped_while_it_waits_for_its_router_stops_at_once(endpoint):
     t0 = time.monotonic()
     code = run_node("robot", 0, None, config.load(), ZenohOptions(connect=(endpoint,), open_timeout=20), stop=stop)
     assert code == EXIT_OK and time.monotonic() - t0 < 5
+
+
+def test_a_router_stopped_while_its_port_is_taken_stops_at_once():
+    """As a node: a signal during the router's retries to listen ends them (it waited out
+    --open-timeout, then said it could not open a session, exit 1)."""
+    from common.transport.cli import StopFlag
+    from orchestration.router import main
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        stop = StopFlag(signals=())
+        stop.set()
+        t0 = time.monotonic()
+        code = main(ZenohOptions(mode="router", listen=(f"tcp/127.0.0.1:{busy.getsockname()[1]}",), open_timeout=20),
+                    stop=stop)
+    assert code == 0 and time.monotonic() - t0 < 5

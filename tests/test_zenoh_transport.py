@@ -859,3 +859,42 @@ def test_the_launcher_notes_a_node_whose_close_hung_and_fails_nothing(tmp_path):
     assert notes == [f"the zenoh session of robot/1 did not close within 3 s of the end: its watchdog ended it "
                      f"(SIGALRM; every thread's stack is in {tmp_path / 'robot_1.log'}); what the run recorded is "
                      "complete"]
+
+
+@pytest.mark.parametrize("value", [float("nan"), -1.0])
+def test_an_open_timeout_that_is_not_a_number_of_seconds_is_refused(value):
+    # NaN passed the '< 0' check and made the retry deadline one that never comes: a node given
+    # --open-timeout nan waited for its router forever
+    with pytest.raises(ValueError, match="--open-timeout"):
+        ZenohOptions(open_timeout=value)
+
+
+def test_a_node_stopped_while_it_waits_for_its_router_stops_at_once(endpoint):
+    """SIGINT or SIGTERM (the StopFlag) during the retries ends them: it was seen only once the
+    session was open, so Ctrl-C on a node started before its router waited out --open-timeout."""
+    from common.scenario import config
+    from common.transport.cli import StopFlag
+    from common.transport.shell import EXIT_OK, run_node
+
+    stop = StopFlag(signals=())
+    stop.set()  # as the handler does; the flag is asked before each retry
+    t0 = time.monotonic()
+    code = run_node("robot", 0, None, config.load(), ZenohOptions(connect=(endpoint,), open_timeout=20), stop=stop)
+    assert code == EXIT_OK and time.monotonic() - t0 < 5
+
+
+def test_a_router_stopped_while_its_port_is_taken_stops_at_once():
+    """As a node: a signal during the router's retries to listen ends them (it waited out
+    --open-timeout, then said it could not open a session, exit 1)."""
+    from common.transport.cli import StopFlag
+    from orchestration.router import main
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        stop = StopFlag(signals=())
+        stop.set()
+        t0 = time.monotonic()
+        code = main(ZenohOptions(mode="router", listen=(f"tcp/127.0.0.1:{busy.getsockname()[1]}",), open_timeout=20),
+                    stop=stop)
+    assert code == 0 and time.monotonic() - t0 < 5

@@ -166,12 +166,15 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         gone = parent_pid is not None and os.getppid() != parent_pid
         return f"the process that started it (pid {parent_pid}) is gone" if gone else None
 
+    def given_up() -> str | None:  # asked before each retry of reaching the router
+        return "stopped by a signal" if stop.is_set() else orphaned()
+
     try:
         transport = ZenohTransport(opts, name=name, link=link, channel=scenario.run.mode == "lockstep",
-                                   give_up=orphaned)
+                                   give_up=given_up)
     except Abandoned as exc:
         log.warning("%s: %s; exiting", name, exc)
-        return EXIT_ORPHANED
+        return EXIT_OK if stop.is_set() else EXIT_ORPHANED
     try:
         transport.subscribe(keys.shell, lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.all_launchers, on_launcher)
@@ -282,8 +285,8 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
     setup_logging(args.log_level, role)
     try:  # every bad input: one line naming it, exit code 2 (ConfigError is a ValueError)
         scenario = scenario_from_shell_args(args)
+        opts = zenoh_options(args)  # before the node: its keys are made of --prefix
         node_id, node = make_node(args, scenario)
-        opts = zenoh_options(args)
         link = link_for(args, scenario, node_id, node) if link_for is not None else None
     except (ConfigError, ValueError) as exc:
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)

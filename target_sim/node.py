@@ -63,7 +63,7 @@ class TargetNode:
         self.poses = initial_positions(scenario)
         self._process_rng = randomness.stream(seed, "process")
         self._det_rng = randomness.stream(seed, "deterioration")
-        self._meas_rng = [randomness.robot_stream(seed, i) for i in range(n)]
+        self._meas_rng = randomness.robot_streams(seed, n)
         # drawn as the epochs come (memory does not grow with T); the next event is held here
         self._events = deterioration_events(scenario, randomness.stream(seed, "schedule"))
         self._next_event: tuple[int, int] | None = next(self._events, None)

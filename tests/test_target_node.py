@@ -127,3 +127,25 @@ def test_presence_says_what_a_liveliness_change_means():
     assert p.update("3", False) == "left" and p.gone == {"3"}
     assert p.update("3", False) is None  # already gone
     assert p.update("3", True) == "returned" and not p.gone
+
+
+def test_the_measurement_streams_are_the_seed_children_of_each_robot_and_made_in_linear_time():
+    """Robot i's measurement noise comes from child 6 + i of SeedSequence(seed), whatever n; the
+    target used to spawn those children once per robot (i + 7 spawns for robot i: quadratic in n),
+    so a target node of n = 100 000 hung in its constructor for minutes."""
+    import time
+
+    from common.maths import randomness
+
+    def reference(seed, i):  # the per-robot spawn the streams were made with
+        idx = len(randomness._STREAMS) + i
+        return np.random.default_rng(np.random.SeedSequence(seed).spawn(idx + 1)[idx])
+
+    for seed in (0, 7):
+        streams = randomness.robot_streams(seed, 9)
+        assert [g.standard_normal(3).tolist() for g in streams] == \
+            [reference(seed, i).standard_normal(3).tolist() for i in range(9)]
+    assert randomness.robot_streams(3, 40)[5].random() == randomness.robot_streams(3, 6)[5].random()
+    t0 = time.perf_counter()
+    assert len(randomness.robot_streams(0, 20_000)) == 20_000
+    assert time.perf_counter() - t0 < 5.0  # the per-robot spawn: 60 s for the first 5 400 robots here

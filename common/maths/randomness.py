@@ -20,9 +20,11 @@ def stream(seed: int, name: str) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed).spawn(idx + 1)[idx])
 
 
-def robot_stream(seed: int, robot: int) -> np.random.Generator:
-    idx = _FIRST_ROBOT + robot
-    return np.random.default_rng(np.random.SeedSequence(seed).spawn(idx + 1)[idx])
+def robot_streams(seed: int, n: int) -> list[np.random.Generator]:
+    """The measurement-noise streams of robots 0..n-1: one spawn of the seed's children (a child
+    is the same whatever the spawn's length, so robot i's stream never depends on n)."""
+    children = np.random.SeedSequence(seed).spawn(_FIRST_ROBOT + n)[_FIRST_ROBOT:]
+    return [np.random.default_rng(child) for child in children]
 
 
 # --- Gaussian draws ------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ from common.errors import UsageError
 from common.scenario.config import Scenario
 from common.transport import wakeup
 from common.transport.cli import IP_PROTOCOLS, check_endpoint, check_log_level, zenoh_words
+from common.transport.placement import mem_available_mb
 from common.wire.keys import check_prefix
 
 # --- resident memory of each process (MB), measured ------------------------------------------------
@@ -63,17 +64,6 @@ STALL_PERIODS = 2
 
 #: s an external router has to accept a TCP connection (the report comes about 2.5 s after start, start-up included)
 CONNECT_TIMEOUT = 2.0
-
-
-def mem_available_mb(meminfo: str | Path = "/proc/meminfo") -> float | None:
-    """``MemAvailable`` in MB (None where /proc/meminfo does not say)."""
-    try:
-        for line in Path(meminfo).read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
 
 
 def memory_estimate(scenario: Scenario, own_router: bool = True, in_memory: bool = False) -> tuple[int, float]:

@@ -1,4 +1,4 @@
-"""Which CPU each process of a local cluster runs on.
+"""Which CPU each process of a local cluster runs on (and the host's available memory).
 
 A local cluster is n + 3 processes (n robots, the router, the target, the base station) plus
 the launcher, each with a few threads, and in lockstep they all wake up many times per
@@ -21,6 +21,7 @@ wrap ``os.sched_setaffinity``. :func:`threads` lists a process's own threads (al
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 MODES = ("auto", "on", "off")
 
@@ -100,3 +101,14 @@ def pin_to(pid: int, cpus: list[int]) -> bool:
         return True
     except (AttributeError, OSError):
         return False
+
+
+def mem_available_mb(meminfo: str | Path = "/proc/meminfo") -> float | None:
+    """``MemAvailable`` in MB (None where /proc/meminfo does not say)."""
+    try:
+        for line in Path(meminfo).read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return None

@@ -270,6 +270,19 @@ def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_t
 PACKAGE_OF = {"robot": "robot_agent", "base": "base_station", "target": "target_sim"}
 
 
+_TOO_MANY = "a team of {n} robots does not fit in this machine's memory (a node holds the team's n x n weights)"
+
+
+def _fits(n: int) -> None:
+    """ConfigError when one n x n matrix of floats (which every node holds: the consensus
+    weights) exceeds the host's available memory: refused at once, before the node allocates
+    (a base station of n = 100 000 reached 19.5 GB before its MemoryError; the launcher checks
+    its whole cluster first, a node started by hand has only this)."""
+    available = placement.mem_available_mb()
+    if available is not None and 8.0 * n * n / 2 ** 20 > available:
+        raise ConfigError("team.n", _TOO_MANY.format(n=n))
+
+
 def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario], tuple[int, Any]],
              doc: str | None, extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
              link_for: Callable[[argparse.Namespace, config.Scenario, int, Any], Any] | None = None,
@@ -286,10 +299,14 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
     try:  # every bad input: one line naming it, exit code 2 (ConfigError is a ValueError)
         scenario = scenario_from_shell_args(args)
         opts = zenoh_options(args)  # before the node: its keys are made of --prefix
+        _fits(scenario.team.n)
         node_id, node = make_node(args, scenario)
         link = link_for(args, scenario, node_id, node) if link_for is not None else None
     except (ConfigError, ValueError) as exc:
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except MemoryError:  # past _fits' lower bound: the allocation itself failed
+        print(f"{role}: bad configuration: team.n: {_TOO_MANY.format(n=scenario.team.n)}", file=sys.stderr)
         return EXIT_USAGE
     try:
         latency = wakeup.request(args.cpu_latency)

@@ -180,6 +180,20 @@ def test_a_preset_that_is_not_a_name_is_refused_naming_it(tmp_path, text):
     assert "must be a preset name" in str(exc.value)
 
 
+@pytest.mark.parametrize("text, field, says", [
+    ('[deterioration]\nmode = "list"\nevents = [[true, 1]]\n', "deterioration.events[0]", "two integers"),
+    ('[deterioration]\nmode = "list"\nevents = [[5, false]]\n', "deterioration.events[0]", "two integers"),
+    ("name = 5\n", "name", "must be a string"),
+    ("name = [\"a\"]\n", "name", "must be a string")])
+def test_a_boolean_event_or_a_name_that_is_not_a_string_is_refused(tmp_path, text, field, says):
+    """true was read as epoch 1 (a bool is an int in Python) and name = 5 became "5"."""
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        config.load(f)
+    assert exc.value.field == field and says in str(exc.value)
+
+
 BEYOND_A_FLOAT = 10 ** 400  # TOML and JSON integers have no size limit in Python's parsers
 
 

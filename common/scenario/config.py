@@ -128,7 +128,10 @@ class Scenario:
                 sections[sname] = scls(**values)
             except TypeError as exc:  # pragma: no cover - guarded above
                 raise ConfigError(sname, str(exc)) from None
-        return cls(name=str(data.get("name", name)), **sections)
+        given_name = data.get("name", name)
+        if not isinstance(given_name, str):
+            raise ConfigError("name", f"must be a string, got {type(given_name).__name__} {given_name!r}")
+        return cls(name=given_name, **sections)
 
     def to_dict(self) -> dict:
         """Nested dicts of every field, except a field of :data:`OMITTED_AT_DEFAULT` at its default."""

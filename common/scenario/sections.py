@@ -251,8 +251,9 @@ class Deterioration:
                  f"must be 'gaussian' or 'uniform'; got {self.draw!r}")
         for idx, ev in enumerate(self.events):
             name = f"deterioration.events[{idx}]"
-            _require(name, isinstance(ev, (list, tuple)) and len(ev) == 2 and all(isinstance(v, int) for v in ev),
-                     f"must be [epoch, robot], got {ev!r}")
+            _require(name, isinstance(ev, (list, tuple)) and len(ev) == 2
+                     and all(isinstance(v, int) and not isinstance(v, bool) for v in ev),
+                     f"must be [epoch, robot] (two integers), got {ev!r}")
             _require(name, 1 <= ev[0] < T, f"epoch must be in [1, {T - 1}], got {ev[0]}")
             _require(name, 0 <= ev[1] < n, f"robot must be in [0, {n - 1}], got {ev[1]}")
         if self.mode == "list":

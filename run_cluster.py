@@ -39,6 +39,7 @@ from common.scenario.flags import add_scenario_args, check_exact, scenario_from_
 from common.transport import wakeup
 from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg, say
 from orchestration import preflight
+from orchestration.processes import Interrupted, interrupt
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
 
@@ -106,7 +107,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     out = out_folder(args)
     db_path = out / "run.sqlite"
     observers, notes = _memory_viewer(args, scenario)
-    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
                   disable=args.quiet or None) as bar:
@@ -114,7 +115,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
                                 observers=observers, links=tuple(args.link))
     except StorageError as exc:
         return _stopped(str(exc), db_path)
-    except Interrupted as exc:  # the signals stay ignored (_interrupt) until this process has exited
+    except Interrupted as exc:  # the signals stay ignored (interrupt) until this process has exited
         previous = {}
         return _stopped(str(exc), db_path, EXIT_FAILED, record_in=out)
     finally:
@@ -245,15 +246,6 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
         return EXIT_STOPPED
     return 0
 
-
-class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM during an in-memory run (a KeyboardInterrupt, so the engine keeps what it recorded)."""
-
-
-def _interrupt(signum, frame) -> None:
-    for s in (signal.SIGINT, signal.SIGTERM):  # a second Ctrl-C must not cut short what the first began
-        signal.signal(s, signal.SIG_IGN)
-    raise Interrupted(f"interrupted by signal {signal.Signals(signum).name}")
 
 
 def _stopped(reason: str, db_path: Path, code: int = EXIT_STOPPED, record_in: Path | None = None) -> int:

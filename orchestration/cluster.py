@@ -64,8 +64,10 @@ from orchestration.injector import reason as injector_reason
 from orchestration.preflight import free_port
 from orchestration.processes import (
     Abort,
+    Interrupted,
     NodeProcess,
     frozen,
+    interrupt,
     node_argv,
     node_names,
     signal_group,
@@ -471,7 +473,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     raise Abort([f"stalled at epoch {epochs_seen} of {scenario.time.T} for {opts.stall_timeout} s"])
                 if now - run_start > time_limit + deaths.target_down:
                     raise Abort([f"realtime run exceeded its time limit of {time_limit:.0f} s"])
-        except Abort as exc:  # the run is over; the nodes' counters are still asked for below
+        except (Abort, Interrupted) as exc:  # the run is over; the nodes' counters are still asked for below
             failures.extend(exc.reasons)
         run_time = (last_progress if failures or ended_early else time.monotonic()) - run_start
         # a node that died as the run ended is a death like any other, not a failure to stop
@@ -535,7 +537,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             while time.monotonic() < end:
                 transport.poll(0.05)
         counters = _counters(lives, transport, sum(r.get("sent", 0) for r in garbage_rounds))
-    except Abort as exc:
+    except (Abort, Interrupted) as exc:
         failures.extend(exc.reasons)
         counters = _counters(lives, transport, 0) if transport is not None else {}
     finally:
@@ -632,12 +634,7 @@ def _abort_on_signals() -> dict:
     if threading.current_thread() is not threading.main_thread():
         return {}
 
-    def handler(signum, frame):
-        for s in (signal.SIGINT, signal.SIGTERM):  # once: a second Ctrl-C neither cuts short the
-            signal.signal(s, signal.SIG_IGN)       # stopping the first began nor is a second failure
-        raise Abort([f"interrupted by signal {signal.Signals(signum).name}"])
-
-    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    return {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
 
 
 def _restore_signals(previous: dict) -> None:

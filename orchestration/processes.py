@@ -54,6 +54,25 @@ class Abort(Exception):
         self.reasons = reasons
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM to the launcher (:func:`interrupt`): a cluster run ends as by an
+    :class:`Abort`, an in-memory one keeps what its engine committed. A KeyboardInterrupt, so it
+    passes every ``except Exception`` on its way (a signal lands anywhere: in a junk burst, in a
+    transport's handler) and is never swallowed."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reasons = [reason]
+
+
+def interrupt(signum, frame) -> None:
+    """The launcher's SIGINT/SIGTERM handler: raises :class:`Interrupted` once, and ignores both
+    signals from then on (a second Ctrl-C neither cuts short the stopping the first began nor is
+    a second failure)."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    raise Interrupted(f"interrupted by signal {signal.Signals(signum).name}")
+
 
 def node_names(n: int) -> list[str]:
     return ["target/0", "base/0"] + [f"robot/{i}" for i in range(n)]

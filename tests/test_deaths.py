@@ -831,17 +831,23 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
     assert paused.final_notes()[-1].startswith("after they lost this launcher, 3 node processes exited")
 
 
-def test_a_second_interrupt_is_not_a_second_failure():
+def test_a_second_interrupt_is_not_a_second_failure_and_the_first_is_never_swallowed():
     """The launcher's first SIGINT/SIGTERM aborts the run through its normal path; one that comes
     while it stops (a second Ctrl-C, a `timeout` forwarding its signal) used to raise again, so
-    'interrupted by signal SIGINT' stood twice in the run's failures."""
-    from orchestration.cluster import Abort, _abort_on_signals, _restore_signals
+    'interrupted by signal SIGINT' stood twice in the run's failures. Since the second is ignored,
+    the first must never be caught by an `except Exception` on its way (a junk burst's, a
+    transport handler's): it would have left the run going with Ctrl-C ignored to its end."""
+    from orchestration.cluster import _abort_on_signals, _restore_signals
+    from orchestration.processes import Interrupted
 
     previous = _abort_on_signals()
     try:
-        with pytest.raises(Abort) as first:
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(1)  # the handler runs at once; never reached
+        with pytest.raises(Interrupted) as first:
+            try:  # as in a junk burst or a transport's handler: the interrupt is not swallowed
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1)  # the handler runs at once; never reached
+            except Exception:
+                pytest.fail("the interrupt was taken for an ordinary error")
         assert first.value.reasons == ["interrupted by signal SIGINT"]
         os.kill(os.getpid(), signal.SIGTERM)  # ignored now: nothing raised
         os.kill(os.getpid(), signal.SIGINT)

@@ -520,3 +520,24 @@ def test_compact_decoder_agrees_with_the_map_decoder_on_valid_malformed_and_fuzz
     assert seen["paper"] >= 4 and seen["hybrid"] >= 1 and seen["rejected"] >= 100
     with pytest.raises(DecodeError, match="expected bytes"):
         codec.decode("not bytes")
+
+
+@pytest.mark.parametrize("big", [2 ** 63, 2 ** 64 - 1])
+def test_an_int_beyond_64_bit_signed_is_refused_in_every_message_and_in_the_compact_consensus(big):
+    """msgpack carries integers up to 2^64 - 1, which no epoch, label or plan version can be: a
+    fuzzed heartbeat naming plan version 2^64 - 1 was decoded, and the recorder's write of its
+    epoch failed in SQLite (OverflowError), losing every robot's estimate of that epoch."""
+    hb = Heartbeat(3, 1, 1.0, np.eye(4), np.zeros(4), np.eye(4), np.zeros(3), 2, True)
+    wire = codec.to_wire(hb)
+    for field in ("k", "plan_ver"):
+        bad = dict(wire, **{field: big})
+        with pytest.raises(DecodeError, match=f"field '{field}': {big} is above the largest 64-bit signed integer"):
+            codec.decode(codec.pack(bad))
+    assert codec.decode(codec.pack(dict(wire, plan_ver=2 ** 63 - 1))).plan_ver == 2 ** 63 - 1
+    cons = Consensus.of_arrays(2, 5, 1, 0, 1, np.eye(4), np.ones(4), 0.5)
+    compact = msgpack.unpackb(codec.encode(cons), raw=False)
+    for idx in (2, 3):  # plan_ver, k
+        bad = list(compact)
+        bad[idx] = big
+        with pytest.raises(DecodeError, match="above the largest 64-bit signed integer"):
+            codec.decode(msgpack.packb(bad, use_bin_type=True))

@@ -63,6 +63,9 @@ SCHEMA_VERSION = 5
 #: the lengths a plan's signature may have on the wire: unsigned, or Ed25519
 _SIGNATURE_SIZES = (0, 64)
 
+#: the largest int a message may carry: epochs, labels and plan versions are 64-bit signed integers
+#: on the wire's other side (SQLite, the plan signature), and msgpack would carry up to 2^64 - 1
+INT_MAX = 2 ** 63 - 1
 _F64 = np.dtype("<f8")
 _isfinite = math.isfinite
 _FLOAT_ONLY = {float}
@@ -320,6 +323,8 @@ def _dec_value(value: Any, kind: str, arg: Any, name: str) -> Any:
             raise DecodeError(f"field {name!r}: expected an int, got {type(value).__name__}")
         if value < arg:
             raise DecodeError(f"field {name!r}: {value} is below the minimum {arg}")
+        if value > INT_MAX:  # a run database or a signature could not hold it
+            raise DecodeError(f"field {name!r}: {value} is above the largest 64-bit signed integer")
         return value
     if kind == "float" or kind == "float~":
         if type(value) is not float:
@@ -468,7 +473,9 @@ def _decode_consensus(w: list) -> Consensus:
         _, v, pv, k, l, snd, rcv, om, q, sa, d_om, d_q, ind = w
         if (type(v) is int and v == SCHEMA_VERSION and type(pv) is int and type(k) is int and type(l) is int
                 and type(snd) is int and type(rcv) is int and pv >= -1 and k >= 0 and l >= 0 and snd >= 0
-                and rcv >= 0 and snd != rcv and type(sa) is float and math.isfinite(sa)
+                and rcv >= 0 and snd != rcv and pv <= INT_MAX and k <= INT_MAX and l <= INT_MAX
+                and snd <= INT_MAX and rcv <= INT_MAX
+                and type(sa) is float and math.isfinite(sa)
                 and type(om) is bytes and type(q) is bytes):
             nq = len(q)
             s = nq >> 3

@@ -88,7 +88,9 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
     d = f["dir"]
     out = ["--out", f["out"]]
     return {
-        "scenario binary": (["--scenario", str(d / "binary.toml"), *out], "scenario"),
+        # the reading's own words, not wrapped in "not valid TOML: ..." (a ValueError caught too widely)
+        "scenario binary": (["--scenario", str(d / "binary.toml"), *out],
+                            f"bad configuration: scenario: {d / 'binary.toml'}: not a text file"),
         "scenario directory": (["--scenario", str(d / "folder"), *out], "scenario"),
         "scenario-json missing": (["--scenario-json", str(d / "nope.json"), *out], "--scenario-json"),
         "scenario-json broken": (["--scenario-json", str(d / "broken.json"), *out], "--scenario-json"),

@@ -280,9 +280,10 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
         path = Path(source)
         if not path.exists():
             raise ConfigError("scenario", f"{source!r} is neither a preset ({', '.join(PRESETS)}) nor a file")
+        text = _read_text("scenario", path)  # its own errors name the file (not a text file, a folder)
         try:
-            data = tomllib.loads(_read_text("scenario", path))
-        except (tomllib.TOMLDecodeError, ValueError) as exc:  # ValueError: an integer of more than 4300 digits
+            data = tomllib.loads(text)
+        except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
             raise ConfigError("scenario", f"{path}: not valid TOML: {exc}") from None
         preset = data.pop("preset", "paper")
         if not isinstance(preset, str):  # an array or a table is not hashable: no lookup before this

@@ -8,11 +8,13 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
+import logging
 import multiprocessing
 import os
 import signal
 import sqlite3
 import threading
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,6 +26,9 @@ from common.scenario import config
 STRATEGIES = ("none", "greedy", "accg", "tccg")
 LABEL = {"none": "none", "greedy": "greedy", "accg": "ACCG", "tccg": "TCCG"}
 KINDS = ("random", "same")
+
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class StudyConfig:
@@ -281,8 +286,10 @@ def job_metrics(db) -> dict:
 
 
 def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True,
-            scheduler: str | None = None, todo: list[Job] | None = None) -> dict:
+            scheduler: str | None = None, todo: list[Job] | None = None,
+            then: Callable[[dict], None] | None = None) -> dict:
     """Run (or load) every job (of ``cfg``, or those of ``todo``); returns {job name: metrics}.
+    ``then(results)`` is called before ``out`` is released (:func:`_lock_out`): the report.
     The jobs go to a local process pool of ``workers`` (a plain loop for 1), or, with
     ``scheduler`` (a Dask scheduler's address), to that existing cluster: see :func:`_run_on_cluster`.
     An ``out`` that cannot be a folder, or a scheduler that does not answer, is a
@@ -331,6 +338,8 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                     pool.shutdown(wait=True, cancel_futures=True)
                     raise
                 pool.shutdown()
+        if then is not None:
+            then(results)
     finally:
         if lock is not None:
             lock.close()  # the lock goes with it (and with the process, however it ends)
@@ -354,8 +363,12 @@ def _lock_out(out: Path):
     fh = open(out / LOCK_FILE, "a+")
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:  # held: say by whom
-        fh.seek(0)
+    except OSError as exc:
+        if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):  # a file system without locks: go on unguarded
+            log.warning("%s cannot be locked (%s): a second study on this --out would not be refused",
+                        out / LOCK_FILE, exc.strerror)
+            return fh
+        fh.seek(0)  # held: say by whom
         holder = fh.read().strip()
         fh.close()
         raise UsageError("--out", f"{out} is in use by another study{f' (pid {holder})' if holder else ''}: "
@@ -483,8 +496,10 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
     previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     t0 = time.perf_counter()
     try:
-        results = run_all(cfg, out, workers, progress=not quiet, scheduler=scheduler, todo=todo)
-        path = report(results, time.perf_counter() - t0)
+        written: list = []  # the report's path, written while out is still this study's
+        run_all(cfg, out, workers, progress=not quiet, scheduler=scheduler, todo=todo,
+                then=lambda results: written.append(report(results, time.perf_counter() - t0)))
+        path = written[0]
     except ConfigError as exc:  # UsageError among them
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.errors import UsageError
 from orchestration import study, study_runs
 from orchestration.rundb import open_existing
 
@@ -119,6 +120,18 @@ def test_a_second_study_on_the_same_out_while_one_runs_is_refused(tmp_path, caps
         assert not (out / "runs").exists() and not (out / "report.md").exists()
     assert study.main(args) == 0  # released: the study runs
     assert (out / "report.md").exists()
+    # the report is written while the study still holds out (run_all's then), and only then released
+    held_while_reporting = []
+
+    def report(results):
+        with pytest.raises(UsageError, match="in use by another study"):
+            study_runs._lock_out(out)
+        held_while_reporting.append(len(results))
+
+    cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none",), T=10, every=5)
+    study_runs.run_all(cfg, out, workers=1, progress=False, then=report)
+    assert held_while_reporting == [2]
+    study_runs._lock_out(out).close()  # free again
 
 
 @pytest.mark.parametrize("content", [b"", b"SQLite format 3\0" + b"\x01" * 4000, b"not a database " * 100])

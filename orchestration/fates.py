@@ -15,8 +15,9 @@ realtime run reports comes from what its network delivered, and nothing else.
     python -m orchestration.fates RUN.sqlite [--out REPLAY.sqlite]
 
 prints the largest difference between the recorded and the replayed estimates (exit code 0); a
-run cut short (interrupted, or still being recorded) is replayed up to its last epoch with any
-robot's estimate, and the line names the epochs left out (their truth, but no estimate). A
+run cut short (interrupted, or still being recorded) is replayed up to its last epoch with every
+robot's estimate, and the line names the epochs left out at the end (at most :data:`CUT_TAIL`:
+their truth, but not every estimate). A
 replay runs every robot through every epoch from the prior, so a run that lost or restarted a
 robot (a kill, a death, a restart: its record has a gap, or a rejoin from a teammate's estimate)
 or a lockstep run (no fates) is a run database it cannot reproduce: one line saying why, exit
@@ -85,6 +86,11 @@ def _gaps(missing: dict[int, list[int]], epochs: int) -> str:
     return "; ".join(out)
 
 
+#: epochs at the end of a record that may lack some robots' estimates because the run was cut
+#: short there (the epoch in progress, and the one before whose last heartbeats were on their way)
+CUT_TAIL = 2
+
+
 @dataclass
 class Record:
     """What a replay needs of a realtime run's database."""
@@ -95,7 +101,7 @@ class Record:
     measurements: dict  # k -> robot -> (z or None, R)
     plans: list  # Plan, ver > 0
     scripts: dict  # robot -> k -> (plan_ver, rounds, fates {sender: letters})
-    #: epochs at the end with the truth but no robot's estimate (the epoch in progress when the run
+    #: epochs at the end with the truth but not every robot's estimate (the epoch in progress when the run
     #: was interrupted, or is still being recorded), left out of the replay
     cut: int = 0
 
@@ -129,9 +135,14 @@ def load_record(path: str | Path) -> Record:
             if (k, i) not in rounds:
                 raise NotReplayable(f"robot {i}'s rounds of epoch {k} are not recorded")
             scripts[i][k] = (ver, rounds[(k, i)], fates.get((k, i), {}))
-        # the epochs the team recorded: the truth of the epoch in progress when the run was cut
-        # short (Ctrl-C, a database still being written) is there without any robot's estimate
+        # the epochs the team recorded. When the run was cut short (Ctrl-C, a database still being
+        # written), the epochs in progress have their truth and some robots' estimates, or none:
+        # left out (at most CUT_TAIL of them; a robot missing from more is a gap, below)
         epochs = 1 + max((k for per_robot in scripts.values() for k in per_robot), default=-1)
+        tail = 0
+        while tail < CUT_TAIL and epochs - tail > 0 and any(epochs - 1 - tail not in scripts[i] for i in range(n)):
+            tail += 1
+        epochs -= tail
         if epochs == 0:
             raise NotReplayable("no tracker estimate recorded: nothing to replay")
         cut = max(0, 1 + max(truth, default=-1) - epochs)
@@ -229,15 +240,18 @@ def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
         raise StorageError(f"the replay's database {out} could not be written: "
                            f"{db.failure.removesuffix(f' ({db.path})')}")
     if recorder.epochs_written != record.epochs:
+        db.conn.close()  # the command line removes the file it was writing
         raise NotReplayable(f"replay stalled after {recorder.epochs_written} of {record.epochs} epochs")
     return Replay(record, db, robots, time.perf_counter() - t0)
 
 
-def largest_difference(recorded: RunDatabase, replayed: RunDatabase) -> float:
-    """The largest absolute difference between two runs' estimates (states and covariances)."""
+def largest_difference(recorded: RunDatabase, replayed: RunDatabase, epochs: int | None = None) -> float:
+    """The largest absolute difference between two runs' estimates (states and covariances), over
+    their first ``epochs`` epochs (None: all; a replay leaves out the epochs a run was cut short in)."""
     def rows(db):
-        query = "SELECT k, robot, state, P FROM estimates"
-        return {(k, i): (loads(x), loads(P)) for k, i, x, P in db.conn.execute(query)}
+        query = "SELECT k, robot, state, P FROM estimates WHERE k < ?"
+        return {(k, i): (loads(x), loads(P)) for k, i, x, P in db.conn.execute(query, (epochs if epochs is not None
+                                                                                        else 2 ** 63 - 1,))}
 
     a, b = rows(recorded), rows(replayed)
     if a.keys() != b.keys():
@@ -285,13 +299,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     recorded = open_existing(args.db)
     try:
-        diff = largest_difference(recorded, rep.db)
+        diff = largest_difference(recorded, rep.db, rep.record.epochs)
     finally:
         recorded.conn.close()
     first, cut = rep.record.epochs, rep.record.cut
-    left_out = ("" if not cut else f" (epoch {first} has" if cut == 1 else f" (epochs {first}-{first + cut - 1} have")
+    left_out = ""
     if cut:
-        left_out += " the truth but no robot's estimate: the run was cut short there, or is still being recorded)"
+        which = f"epoch {first} has" if cut == 1 else f"epochs {first}-{first + cut - 1} have"
+        left_out = (f" ({which} the truth but not every robot's estimate: the run was cut short there, or is "
+                    "still being recorded)")
     print(f"replayed {rep.record.epochs} epochs of {rep.record.scenario.team.n} robots in {rep.wall_time:.2f} s; "
           f"largest difference from the recorded estimates: {diff:.3g}{left_out}")
     return 0

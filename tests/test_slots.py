@@ -382,7 +382,26 @@ def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(record
     out = capsys.readouterr().out
     assert out.startswith("replayed 19 epochs of 5 robots ") and "largest difference from the recorded " \
         "estimates: 0" in out, out
-    assert "epoch 19 has the truth but no robot's estimate" in out, out
+    assert "epoch 19 has the truth but not every robot's estimate" in out, out
+    # the epoch in progress with some robots' heartbeats in (the recorder writes what it has at
+    # its close): cut too; it was refused as 'robot 2 ... the run lost, froze or restarted it'
+    some = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "some.sqlite", first=19)
+    conn = sqlite3.connect(some)
+    for table, who in (("estimates", "robot"), ("rounds", "robot"), ("fates", "receiver")):
+        conn.execute(f"DELETE FROM {table} WHERE k = 19 AND {who} IN (2, 3)")
+    conn.commit()
+    conn.close()
+    assert fates.main([str(some)]) == 0
+    assert "replayed 19 epochs" in capsys.readouterr().out
+    # a robot missing from more than the epochs in progress is a gap, as before: not replayable
+    frozen = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "frozen.sqlite", first=19)
+    conn = sqlite3.connect(frozen)
+    for table, who in (("estimates", "robot"), ("rounds", "robot"), ("fates", "receiver")):
+        conn.execute(f"DELETE FROM {table} WHERE k >= 15 AND {who} = 2")
+    conn.commit()
+    conn.close()
+    assert fates.main([str(frozen)]) == 1
+    assert "robot 2" in capsys.readouterr().err
     none = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "none.sqlite", first=0)
     conn = sqlite3.connect(none)
     conn.execute("DELETE FROM estimates")

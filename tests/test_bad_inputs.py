@@ -175,9 +175,10 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "robot usage": (["-m", "robot_agent", *sj, "--id", "x"], "python -m robot_agent"),
         # a team no host holds: refused before the node allocates (a base station of n = 100 000
         # reached 19.5 GB and took 52 s to fail; a robot's was numpy's traceback)
-        "robot team too large": (["-m", "robot_agent", "--n", "100000", "--id", "0"], "team.n: a team of 100000"),
-        "base team too large": (["-m", "base_station", "--n", "100000"], "team.n: a team of 100000"),
-        "target team too large": (["-m", "target_sim", "--n", "100000"], "team.n: a team of 100000"),
+        "robot team too large": (["-m", "robot_agent", "--n", "10000000000", "--id", "0"],
+                                 "team.n: a team of 10000000000 robots does not fit"),
+        "base team too large": (["-m", "base_station", "--n", "10000000000"], "a base node holds the team's n x n"),
+        "target team too large": (["-m", "target_sim", "--n", "10000000000"], "a target node holds a random stream"),
         # the exact scenario and a flag that would be silently ignored beside it, as the launcher refuses them
         # (a router nobody runs, so a node that starts exits at once: code 1)
         "robot scenario-json with a scenario flag": (["-m", "robot_agent", *sj, "--id", "0", "--n", "9",

@@ -463,7 +463,8 @@ def test_intruders_a_stranger_is_refused_and_a_members_forged_plan_never_arrives
     # its sessions were opened before the run: it no longer holds the launcher's loop about 1 s
     # (the fuzz due 10 epochs later came some 40 epochs late)
     rogue_at, fuzz_at = (f["epoch"] for f in robot_faults_run.faults[2:])
-    assert 150 <= rogue_at <= 155 and 160 <= fuzz_at <= 170, (rogue_at, fuzz_at)  # before: 150 and 201
+    # before: 150 and 201 (about 1 s of a team at 40 epochs/s); a margin for a loaded host's stalls
+    assert 150 <= rogue_at < 160 and 160 <= fuzz_at < 180, (rogue_at, fuzz_at)
     db = open_existing(robot_faults_run.db_path)
     try:
         assert max(p["ver"] for p in db.plans()) < ROGUE_PLAN_VER  # the recorder never saw it

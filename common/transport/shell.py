@@ -270,17 +270,25 @@ def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_t
 PACKAGE_OF = {"robot": "robot_agent", "base": "base_station", "target": "target_sim"}
 
 
-_TOO_MANY = "a team of {n} robots does not fit in this machine's memory (a node holds the team's n x n weights)"
+#: the least a node of a team of n holds, by role, and what (the launcher estimates its whole
+#: cluster first; a node started by hand has only this): a robot and the base station hold the
+#: team's n x n weights; the target a random stream per robot (about 1.4 kB each, measured at n = 10^5)
+_HOLDS = {"robot": (lambda n: 8.0 * n * n, "the team's n x n weights"),
+          "base": (lambda n: 8.0 * n * n, "the team's n x n weights"),
+          "target": (lambda n: 1500.0 * n, "a random stream per robot")}
 
 
-def _fits(n: int) -> None:
-    """ConfigError when one n x n matrix of floats (which every node holds: the consensus
-    weights) exceeds the host's available memory: refused at once, before the node allocates
-    (a base station of n = 100 000 reached 19.5 GB before its MemoryError; the launcher checks
-    its whole cluster first, a node started by hand has only this)."""
+def _too_many(role: str, n) -> str:
+    return f"a team of {n} robots does not fit in this machine's memory (a {role} node holds {_HOLDS[role][1]})"
+
+
+def _fits(role: str, n: int) -> None:
+    """ConfigError when what a node of ``role`` holds at least for a team of n exceeds the host's
+    available memory: refused at once, before the node allocates (a base station of n = 100 000
+    reached 19.5 GB and 52 s before its MemoryError)."""
     available = placement.mem_available_mb()
-    if available is not None and 8.0 * n * n / 2 ** 20 > available:
-        raise ConfigError("team.n", _TOO_MANY.format(n=n))
+    if available is not None and _HOLDS[role][0](n) / 2 ** 20 > available:
+        raise ConfigError("team.n", _too_many(role, n))
 
 
 def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario], tuple[int, Any]],
@@ -296,17 +304,19 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         extra_args(p)
     args = p.parse_args(argv)
     setup_logging(args.log_level, role)
+    scenario = None
     try:  # every bad input: one line naming it, exit code 2 (ConfigError is a ValueError)
         scenario = scenario_from_shell_args(args)
         opts = zenoh_options(args)  # before the node: its keys are made of --prefix
-        _fits(scenario.team.n)
+        _fits(role, scenario.team.n)
         node_id, node = make_node(args, scenario)
         link = link_for(args, scenario, node_id, node) if link_for is not None else None
     except (ConfigError, ValueError) as exc:
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except MemoryError:  # past _fits' lower bound: the allocation itself failed
-        print(f"{role}: bad configuration: team.n: {_TOO_MANY.format(n=scenario.team.n)}", file=sys.stderr)
+        n = scenario.team.n if scenario is not None else args.n  # a MemoryError while the scenario was read
+        print(f"{role}: bad configuration: team.n: {_too_many(role, n)}", file=sys.stderr)
         return EXIT_USAGE
     try:
         latency = wakeup.request(args.cpu_latency)

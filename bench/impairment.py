@@ -49,10 +49,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.errors import ConfigError  # noqa: E402
+from common.errors import ConfigError, UsageError  # noqa: E402
 from common.scenario import config  # noqa: E402
 from common.transport.cli import OneLineParser  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
+from orchestration.study_runs import check_distinct  # noqa: E402
 from orchestration.summary import realtime_rounds  # noqa: E402
 
 STRATEGIES = ("none", "greedy", "tccg")
@@ -92,9 +93,10 @@ def name(c: dict) -> str:
     return f"{c['rule']}-{c['strategy']}-s{c['seed']}-{net}"
 
 
-def other_run(c: dict, out: Path, burst: float) -> Path | None:
+def other_run(c: dict, out: Path, sc: config.Scenario) -> Path | None:
     """The cell's run folder when it holds a finished run of another scenario than the cell's (a
-    bursty cell run with another ``--burst``: the burst is not in the cell's name), else None."""
+    bursty cell run with another ``--burst``: the burst is not in the cell's name), else None.
+    ``sc``: the cell's scenario (:func:`scenario`)."""
     d = out / "runs" / name(c)
     if not (d / "summary.json").exists() or not (d / "in.json").is_file():
         return None
@@ -102,16 +104,18 @@ def other_run(c: dict, out: Path, burst: float) -> Path | None:
         ran = config.load_json(d / "in.json", "in.json").digest()
     except ConfigError:
         return d
-    return None if ran == scenario(c, burst).digest() else d
+    return None if ran == sc.digest() else d
 
 
-def run_cell(c: dict, out: Path, burst: float) -> float:
+def run_cell(c: dict, out: Path, sc: config.Scenario) -> float:
+    """Run the cell (its scenario ``sc``) in its folder under ``out``, unless it finished there;
+    the seconds it took (0: it had finished)."""
     # absolute against the user's working directory: run_cluster.py runs in the repository (cwd=ROOT)
     d = (out / "runs" / name(c)).absolute()
     if (d / "summary.json").exists():
         return 0.0
     d.mkdir(parents=True, exist_ok=True)
-    (d / "in.json").write_text(scenario(c, burst).to_json())
+    (d / "in.json").write_text(sc.to_json())
     # --overwrite: a cell whose run failed before (no summary.json) is run again in its folder
     argv = [sys.executable, str(ROOT / "run_cluster.py"), "--quiet", "--out", str(d), "--overwrite", "--scenario-json",
             str(d / "in.json")]
@@ -223,9 +227,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", action="store_true", help="only read the runs there and write the figures")
     args = ap.parse_args(argv)
     for flag in ("delays", "losses", "strategies", "rules", "seeds"):  # a value twice: a cell run and counted twice
-        values = getattr(args, flag)
-        if len(set(values)) != len(values):
-            ap.error(f"--{flag}: a value is given twice; got {values}")
+        try:
+            check_distinct(f"--{flag}", getattr(args, flag))
+        except UsageError as exc:
+            ap.error(str(exc))
     if not all(0 <= x < 1 for x in args.losses):
         ap.error(f"--losses: each must be in [0, 1); got {args.losses}")
     if not (math.isfinite(args.burst) and args.burst >= 1):
@@ -239,24 +244,23 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--seeds: each must be an integer >= 0; got {args.seeds}")
     if args.out.exists() and not args.out.is_dir():
         ap.error(f"--out: {args.out} is a file, not a folder")
-    try:  # every cell's scenario, checked before the first run (a bad one used to stop the grid midway)
-        for c in cells(args):
-            scenario(c, args.burst)
+    todo = cells(args)
+    try:  # every cell's scenario, built once and checked before the first run (a bad one stopped the grid midway)
+        scenarios = {name(c): scenario(c, args.burst) for c in todo}
     except ConfigError as exc:
         ap.error(f"a cell's scenario: {exc}")
-    other = next((d for c in cells(args) if (d := other_run(c, args.out, args.burst))), None)
+    other = next((d for c in todo if (d := other_run(c, args.out, scenarios[name(c)]))), None)
     if other is not None:  # resumed or reported, it would stand for this cell under this cell's name
         ap.error(f"--out: {other} holds a finished run of another scenario than this cell's (its in.json: "
                  "another --burst?); give another --out, or the options it was run with")
-    if args.report and not any((args.out / "runs" / name(c) / "summary.json").exists() for c in cells(args)):
+    if args.report and not any((args.out / "runs" / name(c) / "summary.json").exists() for c in todo):
         ap.error(f"--out: nothing to report in {args.out}: no run of these cells has finished there "
                  "(run them first, without --report)")
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.report:
-        todo = cells(args)
         t0 = time.monotonic()
         for i, c in enumerate(todo):
-            dt = run_cell(c, args.out, args.burst)
+            dt = run_cell(c, args.out, scenarios[name(c)])
             if dt:
                 print(f"[{i + 1}/{len(todo)}] {name(c)} {dt:.1f} s  load {os.getloadavg()[0]:.2f}", flush=True)
         print(f"{len(todo)} cells in {time.monotonic() - t0:.0f} s")

@@ -42,7 +42,7 @@ class Injector:
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (junk, rogue)
-        self._opened: dict[str, object] = {}  # "stranger" -> a session without credentials, or None: refused
+        self._stranger_session: object = None  # rogue: a session without credentials (False: refused)
         #: junk still to put (publish_junk): (transport, key, payload, the counts to add it to)
         self._junk: collections.deque = collections.deque()
         self._answered: dict[str, dict] = {}  # request id -> its answer (requests: repeats are answered again)
@@ -118,11 +118,11 @@ class Injector:
             log.warning("the run ended with %d junk payloads not put yet (dropped; a fault's record counts "
                         "what was sent)", len(self._junk))
         self._junk.clear()
-        for t in [*self._members.values(), *self._opened.values()]:
-            if t is not None:
+        for t in [*self._members.values(), self._stranger_session]:
+            if t:
                 t.close()
         self._members.clear()
-        self._opened.clear()
+        self._stranger_session = None
 
     def request(self, msg) -> None:
         """A fault asked for by ``python -m orchestration.faults``: applied, and answered on
@@ -283,13 +283,13 @@ class Injector:
         """A session without credentials, opened once; None when the router refused it (auth at work)."""
         from common.transport.zenoh_transport import ZenohTransport
 
-        if "stranger" not in self._opened:
+        if self._stranger_session is None:
             stranger = ZenohOptions(connect=self.connect, prefix=self.opts.prefix, open_timeout=0.3)
             try:
-                self._opened["stranger"] = ZenohTransport(stranger, name="stranger")
+                self._stranger_session = ZenohTransport(stranger, name="stranger")
             except ConnectionError:
-                self._opened["stranger"] = None
-        return self._opened["stranger"]
+                self._stranger_session = False
+        return self._stranger_session or None
 
     def _learn_subscribers(self) -> None:
         """Let sessions opened just now learn the subscribers from the router (and keep recording)."""

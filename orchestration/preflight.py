@@ -390,30 +390,29 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def check_links(specs, n: int) -> None:
-    """``--link`` specs (``I-J=DELAY_MS[,JITTER_MS[,LOSS]]``) of a team of n: UsageError naming the flag."""
+def check_links(specs, n: int) -> dict:
+    """``--link`` specs (``I-J=DELAY_MS[,JITTER_MS[,LOSS]]``) of a team of n, by link; UsageError
+    naming the flag."""
     from common.transport.linkemu import parse_link_specs
 
     try:
-        parse_link_specs(specs, n)
+        return parse_link_specs(specs, n)
     except ValueError as exc:
         raise UsageError("--link", str(exc)) from None
 
 
-def check_lockstep_delays(scenario: Scenario, specs) -> None:
-    """Lockstep over Zenoh: UsageError when a link holds its values (delay + jitter) for
+def check_lockstep_delays(scenario: Scenario, links: dict) -> None:
+    """Lockstep over Zenoh: UsageError when a link (the scenario's, or one of ``links``: the
+    ``--link`` specs by link, :func:`check_links`) holds its values (delay + jitter) for
     ``run.lockstep_timeout`` or longer. Every such value would come after its round's deadline,
     the round would go on without it, and its sender would not be waited for again (a neighbour
     that missed a deadline is taken for frozen): a run with almost no consensus and no warning."""
-    from common.transport.linkemu import parse_link_specs
-
     if scenario.run.mode != "lockstep":
         return
     limit = 1e3 * scenario.run.lockstep_timeout
     held = [("link.delay_ms + link.jitter_ms (--delay-ms, --jitter-ms)",
              scenario.link.delay_ms + scenario.link.jitter_ms)]
-    held += [(f"--link {i}-{j}", spec.delay_ms + spec.jitter_ms) for (i, j), spec in
-             parse_link_specs(specs, scenario.team.n).items()]
+    held += [(f"--link {i}-{j}", spec.delay_ms + spec.jitter_ms) for (i, j), spec in links.items()]
     for what, ms in held:
         if ms >= limit:
             raise UsageError(what, f"holds values up to {ms:g} ms, as long as run.lockstep_timeout "
@@ -440,8 +439,7 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
             check_endpoint(e)
         except ValueError as exc:
             raise UsageError("--connect", str(exc)) from None
-    check_links(opts.link_specs, n)
-    check_lockstep_delays(scenario, opts.link_specs)
+    check_lockstep_delays(scenario, check_links(opts.link_specs, n))
     if not opts.spawn:  # what only acts on the processes the launcher starts
         for flag, given, why in (
                 ("--on-death", on_death == "restart", "restarts the nodes it started: with --no-spawn it starts "

@@ -45,7 +45,7 @@ def test_a_relative_out_is_the_users_though_the_cell_runs_in_the_repository(tmp_
     monkeypatch.chdir(tmp_path)
     cell = imp.cells(argparse.Namespace(seeds=[0], rules=["paper"], strategies=["none"], delays=[0.0],
                                         losses=[0.0]))[0]
-    imp.run_cell(cell, Path("imp"), 4.0)
+    imp.run_cell(cell, Path("imp"), imp.scenario(cell, 4.0))
     (argv, cwd), = seen
     assert Path(cwd) == imp.ROOT
     d = tmp_path / "imp" / "runs" / imp.name(cell)
@@ -100,8 +100,8 @@ def _impairment_cli(cwd: Path, *args: str) -> subprocess.CompletedProcess:
     (["--delays", "inf"], "--delays: each must be a finite number of ms >= 0"),
     (["--burst", "nan", "--losses", "0.1"], "--burst: must be a number of messages >= 1"),
     (["--burst", "inf", "--losses", "0.1"], "--burst: must be a number of messages >= 1"),
-    (["--seeds", "0", "0"], "--seeds: a value is given twice"),
-    (["--losses", "0.05", "0.05"], "--losses: a value is given twice"),
+    (["--seeds", "0", "0"], "--seeds: 0 given twice: give each value once"),
+    (["--losses", "0.05", "0.05"], "--losses: 0.05 given twice: give each value once"),
     (["--out", "afile"], "--out: afile is a file, not a folder"),
 ])
 def test_bad_options_are_one_line_before_any_cell_runs(tmp_path, args, says):
@@ -138,4 +138,4 @@ def test_a_finished_bursty_cell_of_another_burst_is_refused_not_reused(tmp_path,
     assert exc.value.code == 2 and ran == []
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"--out: {d} holds a finished run of another scenario" in err[0], err
-    assert imp.other_run(bursty, tmp_path, 4.0) is None  # the burst it was run with: resumed, as before
+    assert imp.other_run(bursty, tmp_path, imp.scenario(bursty, 4.0)) is None  # the burst it was run with: resumed

@@ -89,8 +89,8 @@ def check_in_memory(args: argparse.Namespace, parser: argparse.ArgumentParser, s
         raise UsageError(", ".join(given), "only a Zenoh cluster uses " + ("it" if len(given) == 1 else "them")
                          + "; --in-memory runs without (leave --in-memory out to run a cluster)")
     if scenario.run.mode != "lockstep":  # named as the user gave it: the flag, or the scenario's field
-        given = "--mode" if args.mode else f"run.mode (of {args.scenario_json or args.scenario})"
-        raise UsageError(given, f"is {scenario.run.mode!r}: the in-memory engine runs lockstep only; a recorded "
+        source = "--mode" if args.mode else f"run.mode (of {args.scenario_json or args.scenario})"
+        raise UsageError(source, f"is {scenario.run.mode!r}: the in-memory engine runs lockstep only; a recorded "
                                 "realtime run is replayed with python -m orchestration.fates RUN.sqlite")
     if not args.force:
         preflight.check_memory(scenario, in_memory=True)

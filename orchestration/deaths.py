@@ -101,6 +101,10 @@ class Deaths:
         #: (seconds, epoch) of the longest pause of the launcher's loop past SUSPENDED_GAP (Ctrl-Z, SIGSTOP),
         #: set by the launcher (:meth:`paused`): the evidence that code-3 exits after it are the launcher's doing
         self.pause: tuple[float, int] | None = None
+        #: the epoch after which this launcher's own liveliness token vanished at the router (the
+        #: router frozen or out of reach past the session lease: :meth:`token_lost`), the other
+        #: evidence that code-3 exits after it are no deaths of the nodes' own
+        self.lost_token_at: int | None = None
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
@@ -108,9 +112,10 @@ class Deaths:
         the run cannot go on when the router is among them. ``final``: the run is over, so nothing
         is restarted and nothing aborts. A node that exits with ``EXIT_ORPHANED`` after the router
         died, or after this launcher did not run for a while (:meth:`paused`: suspended past the
-        session lease), lost the launcher: no death of its own. It is listed in one note
-        (:meth:`final_notes`), and in the second case the run cannot go on either (the reason
-        returned). Without such evidence a code-3 exit is a death like any other (a node frozen
+        session lease) or its own token vanished at the router (:meth:`token_lost`), lost the
+        launcher: no death of its own. It is listed in one note (:meth:`final_notes`), and in the
+        later cases the run cannot go on either (the reason returned). Without such evidence a
+        code-3 exit is a death like any other (a node frozen
         past its lease exits so as it thaws, finding the launcher's token gone)."""
         reason, abort = None, []
         if router is not None and router in gone:  # first: the nodes' exits that follow are its doing
@@ -122,7 +127,7 @@ class Deaths:
         for p in gone:
             if p is router:
                 continue
-            if p.proc.returncode == EXIT_ORPHANED and (self.router_died or self.pause is not None):
+            if p.proc.returncode == EXIT_ORPHANED and (self.router_died or self._lost_it()):
                 reason = reason or self._lost_launcher(p.name)
                 self._orphan(p.name)
                 continue
@@ -140,14 +145,31 @@ class Deaths:
             self.pause = (seconds, epoch)
         log.warning("this launcher did not run for %.1f s after epoch %d (suspended?)", seconds, epoch)
 
+    def token_lost(self, epoch: int) -> None:
+        """This launcher's own liveliness token vanished at the router after ``epoch``: every node
+        sees it gone too, and exits (EXIT_ORPHANED). Its session outlived a lease without the router
+        (a router frozen by SIGSTOP, a link cut), or the launcher was suspended (:meth:`paused`)."""
+        if self.lost_token_at is None:
+            self.lost_token_at = epoch
+            log.warning("this launcher's liveliness token vanished at the router after epoch %d", epoch)
+
+    def _lost_it(self) -> bool:
+        """Whether there is evidence that the nodes lost this launcher: a pause of its own, or its token gone."""
+        return self.pause is not None or self.lost_token_at is not None
+
     def _lost_launcher(self, first: str) -> str | None:
         """The reason the run ends, the first time nodes are found to have lost this launcher."""
         if self.router_died or self.launcher_lost:
             return None
         self.launcher_lost = True
-        seconds, epoch = self.pause
-        reason = (f"the nodes lost this launcher ({first} first): it did not run for {seconds:.0f} s after epoch "
-                  f"{epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
+        if self.pause is not None:
+            seconds, epoch = self.pause
+            reason = (f"the nodes lost this launcher ({first} first): it did not run for {seconds:.0f} s after "
+                      f"epoch {epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
+        else:
+            reason = (f"the nodes lost this launcher ({first} first): its liveliness token vanished at the router "
+                      f"after epoch {self.lost_token_at}, though this launcher ran (the router frozen, or out of "
+                      "reach, longer than the session lease?)")
         log.warning("%s", reason)
         return reason
 
@@ -184,7 +206,7 @@ class Deaths:
         once the router died (the run ends with it)."""
         if self.router_died:
             return None
-        if self.pause is not None:
+        if self._lost_it():
             reason = self._lost_launcher(names[0])
             for name in names:
                 self._orphan(name)

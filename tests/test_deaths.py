@@ -594,6 +594,40 @@ def test_a_launcher_suspended_past_the_session_lease_ends_the_run_without_deaths
 
 
 @pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_router_frozen_past_the_session_lease_ends_the_run_without_deaths(tmp_path):
+    """SIGSTOP of the router from outside for 5 s, past the 3 s lease, then SIGCONT: as it thaws it
+    drops every session, so every node finds the launcher's token gone and exits (EXIT_ORPHANED).
+    That is not six deaths of their own: the launcher saw its own token vanish too, and one line
+    says the nodes lost it (exit 3). It used to record every node as dead of exit code 3 and end
+    the run with "the target was lost ... (it died: ended)"."""
+    out = tmp_path / "run"
+    run = Launch(out, ["--n", "3", "--T", "100000", *_short_lease(tmp_path)])
+    try:
+        end = time.monotonic() + 60
+        while last_epoch(out / "run.sqlite") < 20:
+            assert run.proc.poll() is None and time.monotonic() < end, run.finish()
+            time.sleep(0.05)
+        router = run.pid("router")
+        os.kill(router, signal.SIGSTOP)
+        time.sleep(5.0)
+        os.kill(router, signal.SIGCONT)
+        code, stdout, stderr = run.finish(timeout=60)
+    finally:
+        if run.proc.poll() is None:
+            os.killpg(run.proc.pid, signal.SIGKILL)
+            run.proc.wait()
+    assert code == 3, stdout + stderr
+    assert "death:" not in stdout, stdout
+    assert re.search(r"run ended early: the nodes lost this launcher \((base|robot|target)/\d first\): its "
+                     r"liveliness token vanished at the router after epoch \d+", stderr), stderr
+    assert "after they lost this launcher, 5 node processes exited because it was gone" in stdout, stdout
+    with sqlite3.connect(out / "run.sqlite") as c:
+        assert _deaths(c) == {}
+
+
+@pytest.mark.zenoh
 @pytest.mark.timeout(120)
 def test_no_spawn_nodes_started_with_another_scenario_fail_the_run_at_start_up(tmp_path):
     """Nodes started by hand from a realtime scenario of 60 epochs, the launcher from a lockstep
@@ -774,7 +808,7 @@ def test_the_launcher_applies_a_repeated_request_once_and_answers_every_repeat()
     assert answers[3]["id"] == "42-2" and answers[4]["id"] == "42-3" and not answers[4]["ok"]
 
 
-def _sweep_one_exit_3(paused: bool) -> tuple:
+def _sweep_one_exit_3(paused: bool, token_lost: bool = False) -> tuple:
     """A Deaths of a launcher (a real FaultMonitor), one robot process that exited with code 3."""
     from types import SimpleNamespace
 
@@ -785,6 +819,8 @@ def _sweep_one_exit_3(paused: bool) -> tuple:
     deaths = Deaths(SimpleNamespace(on_death="continue", max_restarts=5), monitor, None, set(), {})
     if paused:
         deaths.paused(14.0, 30)
+    if token_lost:
+        deaths.token_lost(31)
     proc = SimpleNamespace(returncode=EXIT_ORPHANED, pid=4242)
     node = SimpleNamespace(name="robot/1", proc=proc, with_tail=lambda line: line)
     return deaths, deaths.sweep([node], time.monotonic(), None)
@@ -799,6 +835,18 @@ def test_a_code_3_exit_without_a_pause_of_the_launcher_is_a_death_not_the_launch
     deaths, reason = _sweep_one_exit_3(paused=True)
     assert deaths.records == [] and deaths.orphans == ["robot/1"]
     assert reason.startswith("the nodes lost this launcher (robot/1 first): it did not run for 14 s after epoch 30")
+
+
+def test_code_3_exits_after_the_launchers_own_token_vanished_are_not_deaths():
+    """The router frozen past the lease (SIGSTOP from outside) drops every session as it thaws,
+    the launcher's too, though the launcher itself ran: its own token vanishing is the evidence
+    that the nodes' code-3 exits are its loss, not deaths (Deaths.token_lost)."""
+    deaths, reason = _sweep_one_exit_3(paused=False, token_lost=True)
+    assert deaths.records == [] and deaths.orphans == ["robot/1"]
+    assert reason.startswith("the nodes lost this launcher (robot/1 first): its liveliness token vanished at the "
+                             "router after epoch 31")
+    deaths, reason = _sweep_one_exit_3(paused=True, token_lost=True)  # suspended: the pause is the reason
+    assert reason.startswith("the nodes lost this launcher (robot/1 first): it did not run for 14 s")
 
 
 def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_not_deaths():

@@ -86,6 +86,7 @@ def node_argv(name: str, scenario_json: Path, endpoint_opts: ZenohOptions, pytho
 def spawn(p: NodeProcess) -> None:
     # subprocess execs at once in the child (no Python runs there), so starting a node after this
     # process opened its session (a restart) does not fork a live session
+    p.log_path.parent.mkdir(parents=True, exist_ok=True)  # the logs folder may have been removed mid-run
     with open(p.log_path, "ab") as fh:
         p.proc = subprocess.Popen(p.argv, cwd=ROOT, env=env(), stdout=fh, stderr=subprocess.STDOUT,
                                   stdin=subprocess.DEVNULL, start_new_session=True)

@@ -232,6 +232,30 @@ def test_restart_every_kind_of_node_comes_back_and_the_run_completes(tmp_path, m
 
 
 @pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_a_restart_after_the_logs_folder_was_removed_starts_the_node(tmp_path):
+    """The run's logs folder removed from outside mid-run (rm -rf RUN/logs), then a robot killed
+    with --on-death restart: the restart makes the folder again and the run completes. It used
+    to fail the run at the restart ('run failed: [Errno 2] No such file or directory: ...
+    robot_1.restart1.log', exit 1), with no deaths and no record of how it ended in the database."""
+    import shutil
+
+    run = Launch(tmp_path / "run", ["--n", "3", "--T", "200", "--on-death", "restart"])
+    while last_epoch(run.out / "run.sqlite") < 20:
+        assert run.proc.poll() is None, run.finish()
+        time.sleep(0.05)
+    shutil.rmtree(run.out / "logs")
+    run.kill_at("robot/1", 20)
+    rc, stdout, stderr = run.finish()
+    assert rc == 0, stdout + stderr
+    assert (run.out / "logs" / "robot_1.restart1.log").exists()
+    with run.db() as c:
+        d = _deaths(c)["robot/1"]
+        assert d["action"] == "restart" and d["restarted_pid"] not in (None, run.killed["robot/1"])
+        assert json.loads(dict(c.execute("SELECT key, value FROM meta").fetchall())["failures"]) == []
+
+
+@pytest.mark.zenoh
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])

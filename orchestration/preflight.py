@@ -11,7 +11,9 @@ Besides the options' own ranges and formats it checks what the world has to offe
   that accepts a TCP connection within ``connect_timeout`` (2 s) instead of a session that
   retries for the 90 s of the startup barrier;
 * ``--n``: the processes of the team fit in this machine's available memory
-  (:func:`memory_estimate` against ``MemAvailable`` of ``/proc/meminfo``), unless forced.
+  (:func:`memory_estimate` against ``MemAvailable`` of ``/proc/meminfo``), unless forced, and
+  this process may open the files the router (which inherits its limit) holds for such a team
+  (:func:`check_open_files`: ``ulimit -n``).
 
 No zenoh import at module level (only :func:`check_zenoh_config` builds a Zenoh config).
 """
@@ -58,6 +60,13 @@ IN_MEMORY_BYTES_PER_N3 = 9
 #: start only when the estimate is below this share of MemAvailable (the rest: page cache, peaks)
 MEMORY_SHARE = 0.9
 
+#: open files (RLIMIT_NOFILE) a process of a run may need: the router holds 30 at n = 2 and 38 at n = 6
+#: (zenoh's runtimes, then one socket per session), a node 18, the launcher 23 (/proc/<pid>/fd,
+#: 2026-12-17); the fault injector opens a session per member beside. Below this zenoh panicked
+#: opening the launcher's session (ulimit -n 20), or the router refused sessions (32)
+OPEN_FILES_BASE = 64
+OPEN_FILES_PER_ROBOT = 2
+
 #: realtime: --stall-timeout must be longer than this many epoch periods (1 / run.rate_hz), the
 #: time between two recorded epochs of a run that goes well
 STALL_PERIODS = 2
@@ -97,6 +106,24 @@ def check_memory(scenario: Scenario, own_router: bool = True, available_mb: floa
         raise UsageError("team.n", f"{n} robots need {what}, more than {MEMORY_SHARE:.0%} of the "
                                    f"{available / 1024:.1f} GB available (MemAvailable); use --force to start "
                                    f"them anyway")
+
+
+def check_open_files(n: int) -> None:
+    """UsageError when the open-file limit (``ulimit -n``) is below what a team of ``n`` needs
+    (OPEN_FILES_BASE + OPEN_FILES_PER_ROBOT n, for the router: every process started inherits the
+    limit); a soft limit below it that the hard limit allows is raised to it instead."""
+    import resource
+
+    need = OPEN_FILES_BASE + OPEN_FILES_PER_ROBOT * n
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= need:
+        return
+    if hard == resource.RLIM_INFINITY or hard >= need:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (need, hard))
+        return
+    raise UsageError("ulimit -n", f"{hard} open files per process are too few for a team of {n} (the router "
+                                  f"needs about {need}: zenoh's runtimes and a socket per session); raise the "
+                                  f"limit (ulimit -n {need} or more)")
 
 
 # --- files ----------------------------------------------------------------------------------------
@@ -517,6 +544,8 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
                                        "'Running across machines')")
     if opts.spawn and not getattr(opts, "force", False):
         check_memory(scenario, own_router=not opts.connect)
+    if not getattr(opts, "force", False):
+        check_open_files(n)
     check_rrd(getattr(opts, "rrd", None))  # last: it creates the file's folder
 
 

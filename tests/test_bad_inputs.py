@@ -391,6 +391,30 @@ def _check_stopped_run(o: Outcome, db_path: Path, n: int, tag: str) -> int:
     return epochs
 
 
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_too_few_open_files_is_one_line_before_anything_starts(tmp_path):
+    """`ulimit -n 20` (soft and hard) for the launcher: zenoh panicked opening its session (a Rust
+    backtrace, then a Python traceback, exit 1); at 32 the router could not take every node's
+    session and the launcher waited out the 90 s startup barrier. Now one line, exit 2, nothing
+    started; a soft limit below the need is raised to it where the hard limit allows, and the run goes on."""
+    def limit(n: int, hard: int | None = None):
+        return lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (n, n if hard is None else hard))
+
+    for n in (20, 32):
+        out = tmp_path / f"run{n}"
+        o = _run(["run_cluster.py", "--quiet", "--n", "4", "--T", "20", "--out", str(out)], timeout=60,
+                 preexec_fn=limit(n))
+        assert o.code == 2, o.stdout + o.stderr
+        _assert_one_line(o, "ulimit -n")
+        assert f"{n} open files" in o.stderr, o.stderr
+        assert not (out / "run.sqlite").exists() and _leftovers(str(out)) == []
+    out = tmp_path / "raised"
+    o = _run(["run_cluster.py", "--quiet", "--n", "3", "--T", "20", "--out", str(out)], timeout=60,
+             preexec_fn=limit(20, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
+    assert o.code == 0, o.stdout + o.stderr
+
+
 def test_file_size_limit_mid_run_in_memory(tmp_path):
     """RLIMIT_FSIZE in the child (portable, no root): SQLite's write fails mid-run."""
     out = tmp_path / "run"

@@ -540,6 +540,12 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     except Abort as exc:
         failures.extend(exc.reasons)
         counters = _counters(lives, transport, 0) if transport is not None else {}
+    except (RuntimeError, MemoryError, OSError) as exc:
+        why = out_of_resources(exc)
+        if why is None:
+            raise
+        failures.append(why)  # the run's record is still written below, as for any failure
+        counters = {}
     finally:
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)
@@ -612,6 +618,21 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                            cpu_latency=latency_record)
     db.close()
     return result
+
+
+def out_of_resources(exc: BaseException) -> str | None:
+    """The failure line for an error that says this process ran out of what the system gives it
+    (a thread, memory, a process, a file), naming the limits to look at; None for any other error."""
+    import errno
+
+    limits = "a virtual memory (ulimit -v), process (ulimit -u) or open-file (ulimit -n) limit?"
+    if isinstance(exc, RuntimeError) and "can't start new thread" in str(exc):
+        return f"this launcher could not start a thread ({exc}): {limits}"
+    if isinstance(exc, MemoryError):
+        return f"this launcher ran out of memory: {limits}"
+    if isinstance(exc, OSError) and exc.errno in (errno.EAGAIN, errno.ENOMEM, errno.EMFILE, errno.ENFILE):
+        return f"this launcher could not get a system resource ({os.strerror(exc.errno)}): {limits}"
+    return None
 
 
 def absolute_paths(opts: ClusterOptions) -> ClusterOptions:

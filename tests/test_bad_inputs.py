@@ -415,6 +415,27 @@ def test_too_few_open_files_is_one_line_before_anything_starts(tmp_path):
     assert o.code == 0, o.stdout + o.stderr
 
 
+@pytest.mark.zenoh
+@pytest.mark.timeout(120)
+def test_a_launcher_that_cannot_start_a_thread_fails_the_run_on_one_line_with_its_record(tmp_path):
+    """`ulimit -v 1000000` (1 GB of address space) for the launcher: zenoh cannot start the threads
+    of the launcher's session. That was a traceback (RuntimeError: can't start new thread), exit 1,
+    and a run database left with a hot journal and no record of how the run ended. Now the run
+    fails on one line naming the limits to look at, its record written, nothing left running."""
+    out = tmp_path / "run"
+    gb = 1_000_000 * 1024
+
+    o = _run(["run_cluster.py", "--quiet", "--n", "3", "--T", "20", "--out", str(out)], timeout=60,
+             preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (gb, gb)))
+    assert o.code == 1, o.stdout + o.stderr
+    assert "Traceback" not in o.stderr + o.stdout, o.stderr
+    assert "run FAILED" in o.stderr and "ulimit -v" in o.stderr, o.stderr
+    assert _leftovers(str(out)) == [] and not (out / "run.sqlite-journal").exists()
+    with sqlite3.connect(out / "run.sqlite") as c:
+        failures = json.loads(dict(c.execute("SELECT key, value FROM meta").fetchall())["failures"])
+    assert any("could not start a thread" in f for f in failures), failures
+
+
 def test_file_size_limit_mid_run_in_memory(tmp_path):
     """RLIMIT_FSIZE in the child (portable, no root): SQLite's write fails mid-run."""
     out = tmp_path / "run"

@@ -108,10 +108,11 @@ def stop_all(procs: list[NodeProcess], failures: list[str], notes: list[str] | N
 
     What is a failure, appended to ``failures``: a process that had to be killed, one that exited
     with a code other than 0 (unless a failure names it already), one that SIGTERM killed instead
-    of ending it cleanly. When the run is failing already (``failures`` holds its cause) the
-    launcher stops the processes because of that, some still starting (their SIGTERM handler not
-    yet installed): the ones SIGTERM killed then are named on one line after the cause, not
-    reported as failures of their own."""
+    of ending it cleanly. A SIGKILL this function did not send (kill -9 from outside, the OOM
+    killer, once the run's last epoch is recorded) is a note, as a hung zenoh close is. When the
+    run is failing already (``failures`` holds its cause) the launcher stops the processes
+    because of that, some still starting (their SIGTERM handler not yet installed): the ones
+    SIGTERM killed then are named on one line after the cause, not reported as failures of their own."""
     failing = bool(failures)
     cut_short: list[str] = []
     t0 = time.monotonic()
@@ -135,11 +136,17 @@ def stop_all(procs: list[NodeProcess], failures: list[str], notes: list[str] | N
             p.proc.wait()
         p.stop_time = time.monotonic() - t0
         p.exit_code = p.proc.returncode
+        named = any(_names(f, p.name) for f in failures)  # a SIGKILL of this launcher's (above) is named
         if p.exit_code == -CLOSE_HUNG_SIGNAL and notes is not None:  # its work done, zenoh's close hung
             notes.append(f"the zenoh session of {p.name} did not close within {CLOSE_WATCHDOG:g} s of the end: its "
                          f"watchdog ended it ({signal.Signals(CLOSE_HUNG_SIGNAL).name}; every thread's stack is in "
                          f"{p.log_path}); what the run recorded is complete")
-        elif p.exit_code not in (0, -signal.SIGTERM) and not any(_names(f, p.name) for f in failures):
+        elif p.exit_code == -signal.SIGKILL and not named and notes is not None:
+            # killed from outside (kill -9, the OOM killer) after the run's last look at its processes:
+            # what it did for the run is recorded (the launcher stops the router once every node is stopped)
+            notes.append(f"{p.name} (pid {p.proc.pid}) was killed by SIGKILL, not by this launcher, as the run was "
+                         "being stopped; what the run recorded is complete")
+        elif p.exit_code not in (0, -signal.SIGTERM) and not named:
             failures.append(p.with_tail(f"{p.name} exited with code {p.exit_code}"))
         elif p.exit_code == -signal.SIGTERM:
             if failing:

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -369,6 +370,26 @@ def test_a_node_sigterm_kills_in_a_run_that_went_well_is_a_failure_without_an_em
     failures: list[str] = []
     stop_all([_started(tmp_path, "robot/0", "import time; time.sleep(60)")], failures)
     assert failures == ["robot/0 was killed by SIGTERM instead of exiting cleanly"]
+
+
+def test_a_process_sigkilled_from_outside_as_the_run_is_stopped_is_a_note_not_a_failure(tmp_path):
+    """The router SIGKILLed by pid from another shell after the run's last epoch, the nodes being
+    stopped: the run had recorded every epoch, yet it failed ('run FAILED: router exited with code
+    -9', exit 1). What a SIGKILL the launcher did not send cuts short as the run ends is a note;
+    another exit code (a crash at close) is still a failure."""
+    router = _started(tmp_path, "router", "import time; time.sleep(60)")
+    os.kill(router.proc.pid, signal.SIGKILL)
+    router.proc.wait()
+    failures: list[str] = []
+    notes: list[str] = []
+    stop_all([router], failures, notes)
+    assert failures == [] and router.exit_code == -signal.SIGKILL
+    assert notes == [f"router (pid {router.proc.pid}) was killed by SIGKILL, not by this launcher, as the run "
+                     "was being stopped; what the run recorded is complete"]
+    crashed = _started(tmp_path, "robot/0", "raise SystemExit(1)")
+    crashed.proc.wait()
+    stop_all([crashed], failures, notes)
+    assert failures == ["robot/0 exited with code 1"]
 
 
 def test_a_run_that_failed_before_its_first_epoch_prints_no_rate(tmp_path, monkeypatch, capsys):

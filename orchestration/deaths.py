@@ -168,8 +168,8 @@ class Deaths:
                       f"epoch {epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
         else:
             reason = (f"the nodes lost this launcher ({first} first): its liveliness token vanished at the router "
-                      f"after epoch {self.lost_token_at}, though this launcher ran (the router frozen, or out of "
-                      "reach, longer than the session lease?)")
+                      f"after epoch {self.lost_token_at}, though this launcher ran (a router of yours that died, "
+                      "or a router frozen or out of reach longer than the session lease?)")
         log.warning("%s", reason)
         return reason
 

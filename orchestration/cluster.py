@@ -296,6 +296,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             else:
                 token_gone.setdefault(name, (time.monotonic(), monitor.epoch if monitor is not None else -1))
                 checked["at"] = 0.0  # look at the processes at once
+                if name == "launcher/0" and deaths is not None:  # the router lost this session: so did every node
+                    deaths.token_lost(monitor.epoch)
 
         unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only
         digest = scenario.digest()
@@ -540,6 +542,12 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     except (Abort, Interrupted) as exc:
         failures.extend(exc.reasons)
         counters = _counters(lives, transport, 0) if transport is not None else {}
+    except (RuntimeError, MemoryError, OSError) as exc:
+        why = out_of_resources(exc)
+        if why is None:
+            raise
+        failures.append(why)  # the run's record is still written below, as for any failure
+        counters = {}
     finally:
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)
@@ -612,6 +620,21 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                            cpu_latency=latency_record)
     db.close()
     return result
+
+
+def out_of_resources(exc: BaseException) -> str | None:
+    """The failure line for an error that says this process ran out of what the system gives it
+    (a thread, memory, a process, a file), naming the limits to look at; None for any other error."""
+    import errno
+
+    limits = "a virtual memory (ulimit -v), process (ulimit -u) or open-file (ulimit -n) limit?"
+    if isinstance(exc, RuntimeError) and "can't start new thread" in str(exc):
+        return f"this launcher could not start a thread ({exc}): {limits}"
+    if isinstance(exc, MemoryError):
+        return f"this launcher ran out of memory: {limits}"
+    if isinstance(exc, OSError) and exc.errno in (errno.EAGAIN, errno.ENOMEM, errno.EMFILE, errno.ENFILE):
+        return f"this launcher could not get a system resource ({os.strerror(exc.errno)}): {limits}"
+    return None
 
 
 def absolute_paths(opts: ClusterOptions) -> ClusterOptions:

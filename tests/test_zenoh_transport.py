@@ -840,6 +840,26 @@ def test_a_close_in_time_leaves_no_timer_behind():
     time.sleep(1.5)  # no alarm comes 1.2 s on (it would end this test run)
 
 
+def test_a_close_watchdog_without_its_dump_thread_still_guards_the_close(monkeypatch, caplog):
+    """Under a memory limit (ulimit -v) faulthandler cannot start its thread: close_watchdog raised
+    'RuntimeError: unable to start watchdog thread' before the session's close, so the node left
+    its session open, hung at exit and was SIGKILLed after the launcher's grace, its traceback in
+    the run's failure lines. Now the timer alone guards the close, and it says so in the log."""
+    import faulthandler
+
+    from common.transport import cli
+
+    def no_thread(*args, **kwargs):
+        raise RuntimeError("unable to start watchdog thread")
+
+    monkeypatch.setattr(faulthandler, "dump_traceback_later", no_thread)
+    with caplog.at_level("WARNING"):
+        with cli.close_watchdog(5.0):
+            assert 5.0 < signal.getitimer(signal.ITIMER_REAL)[0] <= 6.0  # the kernel's timer is set
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)
+    assert "no stack dump if the close hangs: unable to start watchdog thread" in caplog.text
+
+
 def test_the_launcher_notes_a_node_whose_close_hung_and_fails_nothing(tmp_path):
     """A node ended by its close watchdog after the run's work was done is a note, not a failure."""
     from common.transport.cli import CLOSE_HUNG_SIGNAL

@@ -272,8 +272,13 @@ def close_watchdog(seconds: float = CLOSE_WATCHDOG):
     thread's stack to the log, and 1 s later the kernel ends the process with
     :data:`CLOSE_HUNG_SIGNAL` (a real-time timer whose default action, not a Python handler).
     It used to exit with code 1 (faulthandler's own exit), which the launcher took for a failure
-    of the run. Main thread only."""
-    faulthandler.dump_traceback_later(seconds, exit=False)
+    of the run. Main thread only. Where faulthandler cannot start its thread (a process at its
+    memory or thread limit: ``ulimit -v``) the stacks are not dumped, and the timer still ends a
+    hung close."""
+    try:
+        faulthandler.dump_traceback_later(seconds, exit=False)
+    except RuntimeError as exc:  # "unable to start watchdog thread": the close is guarded all the same
+        logging.getLogger(__name__).warning("no stack dump if the close hangs: %s", exc)
     previous = signal.signal(CLOSE_HUNG_SIGNAL, signal.SIG_DFL)
     signal.setitimer(signal.ITIMER_REAL, seconds + 1.0)
     try:

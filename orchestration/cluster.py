@@ -564,7 +564,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                     signal_group(p, signal.SIGCONT)
             # a node the team lost may exit as it thaws (code 3: it finds its launcher gone): no failure
             stop_all([p for p in nodes if p.name not in faulted and p.name not in lost], failures, notes)
-            stop_all([p for p in nodes if p.name in faulted or p.name in lost], [], notes)
+            # those already dead or lost: their ends are recorded (deaths, faults), no notes of their own
+            stop_all([p for p in nodes if p.name in faulted or p.name in lost], [], None)
             if viewer is not None:
                 viewer_launch.stop(viewer)
             if injector is not None:
@@ -572,7 +573,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             if transport is not None:
                 transport.close()
             if router is not None:
-                stop_all([router], [] if router.name in faulted else failures, notes)
+                stop_all([router], *(([], None) if router.name in faulted else (failures, notes)))
         finally:
             if not opts.keep_credentials:
                 _remove_credentials(out / "zenoh", failures, keep=inputs)

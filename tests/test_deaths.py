@@ -180,6 +180,9 @@ def test_continue_a_robot_and_the_base_station_die_the_run_goes_on_then_the_targ
             assert got[:last] == list(range(last)), (i, got[-5:])
         assert deaths["robot/3"]["epoch"] - 2 <= max(_epochs_of(c, 3)) <= deaths["robot/3"]["epoch"] + 2
     assert "death: robot/3" in stdout and "death: target/0" in stdout
+    with run.db() as c:  # their ends are deaths, not notes of a kill from outside at the stop
+        notes = json.loads(dict(c.execute("SELECT key, value FROM meta").fetchall()).get("fault_notes", "[]"))
+    assert not any("not by this launcher" in note for note in notes), notes
     if mode == "realtime":  # a replay cannot reproduce a run that lost a robot, and says so (exit code 1)
         res = subprocess.run([sys.executable, "-m", "orchestration.fates", str(run.out)], capture_output=True,
                              text=True, timeout=60, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))

@@ -547,7 +547,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if why is None:
             raise
         failures.append(why)  # the run's record is still written below, as for any failure
-        counters = {}
+        counters = _counters(lives, transport, 0) if transport is not None else {}
     finally:
         for sig in previous_handlers:  # cleanup is bounded (STOP_GRACE): let nothing interrupt it
             signal.signal(sig, signal.SIG_IGN)

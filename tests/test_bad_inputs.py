@@ -421,15 +421,25 @@ def test_too_few_open_files_is_one_line_before_anything_starts(tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(120)
 def test_a_launcher_that_cannot_start_a_thread_fails_the_run_on_one_line_with_its_record(tmp_path):
-    """`ulimit -v 1000000` (1 GB of address space) for the launcher: zenoh cannot start the threads
-    of the launcher's session. That was a traceback (RuntimeError: can't start new thread), exit 1,
-    and a run database left with a hot journal and no record of how the run ended. Now the run
-    fails on one line naming the limits to look at, its record written, nothing left running."""
+    """A launcher at its thread or memory limit (`ulimit -v 1000000` on this 2-core machine):
+    zenoh cannot start the threads of the launcher's session. That was a traceback
+    (RuntimeError: can't start new thread), exit 1, and a run database left with a hot journal and
+    no record of how the run ended. Now the run fails on one line naming the limits to look at,
+    its record written, nothing left running. The error is raised where zenoh raised it, in the
+    launcher's process only (a real limit is inherited by the nodes, and where it bites first
+    depends on the host's cores)."""
     out = tmp_path / "run"
-    gb = 1_000_000 * 1024
-
-    o = _run(["run_cluster.py", "--quiet", "--n", "3", "--T", "20", "--out", str(out)], timeout=60,
-             preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (gb, gb)))
+    code = ("import sys\n"
+            "from common.transport import zenoh_transport\n"
+            "real = zenoh_transport.ZenohTransport.__init__\n"
+            "def init(self, opts, name='', **kw):\n"
+            "    if name == 'launcher':\n"
+            "        raise RuntimeError(\"can't start new thread\")\n"
+            "    real(self, opts, name=name, **kw)\n"
+            "zenoh_transport.ZenohTransport.__init__ = init\n"
+            "import run_cluster\n"
+            "sys.exit(run_cluster.main(sys.argv[1:]))\n")
+    o = _run(["-c", code, "--quiet", "--n", "3", "--T", "20", "--out", str(out)], timeout=60)
     assert o.code == 1, o.stdout + o.stderr
     assert "Traceback" not in o.stderr + o.stdout, o.stderr
     assert "run FAILED" in o.stderr and "ulimit -v" in o.stderr, o.stderr

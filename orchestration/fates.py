@@ -139,8 +139,12 @@ def load_record(path: str | Path) -> Record:
         # written), the epochs in progress have their truth and some robots' estimates, or none:
         # left out (at most CUT_TAIL of them; a robot missing from more is a gap, below)
         epochs = 1 + max((k for per_robot in scripts.values() for k in per_robot), default=-1)
+        # a run that ended cleanly (every epoch's truth, no failure) was not cut short: a robot
+        # missing from its last epochs is a gap like any other
+        ended = 1 + max(truth, default=-1) == scenario.time.T and not json.loads(meta.get("failures") or "[]")
         tail = 0
-        while tail < CUT_TAIL and epochs - tail > 0 and any(epochs - 1 - tail not in scripts[i] for i in range(n)):
+        while (not ended and tail < CUT_TAIL and epochs - tail > 0
+               and any(epochs - 1 - tail not in scripts[i] for i in range(n))):
             tail += 1
         epochs -= tail
         if epochs == 0:

@@ -108,13 +108,14 @@ def check_memory(scenario: Scenario, own_router: bool = True, available_mb: floa
                                    f"them anyway")
 
 
-def check_open_files(n: int) -> None:
+def check_open_files(n: int, own_router: bool = True) -> None:
     """UsageError when the open-file limit (``ulimit -n``) is below what a team of ``n`` needs
-    (OPEN_FILES_BASE + OPEN_FILES_PER_ROBOT n, for the router: every process started inherits the
-    limit); a soft limit below it that the hard limit allows is raised to it instead."""
+    (OPEN_FILES_BASE + OPEN_FILES_PER_ROBOT n for this launcher's own router, which inherits the
+    limit; OPEN_FILES_BASE with ``--connect``, where no process of this launcher holds a socket
+    per robot); a soft limit below it that the hard limit allows is raised to it instead."""
     import resource
 
-    need = OPEN_FILES_BASE + OPEN_FILES_PER_ROBOT * n
+    need = OPEN_FILES_BASE + (OPEN_FILES_PER_ROBOT * n if own_router else 0)
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft == resource.RLIM_INFINITY or soft >= need:
         return
@@ -543,7 +544,7 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
     if opts.spawn and not getattr(opts, "force", False):
         check_memory(scenario, own_router=not opts.connect)
     if not getattr(opts, "force", False):
-        check_open_files(n)
+        check_open_files(n, own_router=not opts.connect)
     check_rrd(getattr(opts, "rrd", None))  # last: it creates the file's folder
 
 

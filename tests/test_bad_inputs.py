@@ -418,6 +418,15 @@ def test_too_few_open_files_is_one_line_before_anything_starts(tmp_path):
     assert o.code == 0, o.stdout + o.stderr
 
 
+def test_the_open_file_need_is_the_own_routers(monkeypatch):
+    """With --connect no process of the launcher holds a socket per robot: a hard limit of 1024
+    refused n >= 481 for a run against a router of one's own that worked."""
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (1024, 1024))
+    preflight.check_open_files(2000, own_router=False)
+    with pytest.raises(preflight.UsageError, match="1024 open files per process are too few for a team of 2000"):
+        preflight.check_open_files(2000)
+
+
 @pytest.mark.zenoh
 @pytest.mark.timeout(120)
 def test_a_launcher_that_cannot_start_a_thread_fails_the_run_on_one_line_with_its_record(tmp_path):

@@ -389,10 +389,19 @@ def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(record
     conn = sqlite3.connect(some)
     for table, who in (("estimates", "robot"), ("rounds", "robot"), ("fates", "receiver")):
         conn.execute(f"DELETE FROM {table} WHERE k = 19 AND {who} IN (2, 3)")
+    conn.execute("INSERT OR REPLACE INTO meta VALUES ('failures', ?)", ('["interrupted by signal SIGINT"]',))
     conn.commit()
     conn.close()
     assert fates.main([str(some)]) == 0
     assert "replayed 19 epochs" in capsys.readouterr().out
+    # the same record of a run that ended cleanly (no failure): robots 2 and 3 missing from its last
+    # epoch is a gap, not a cut (it was replayed, said to be 'cut short there')
+    conn = sqlite3.connect(some)
+    conn.execute("DELETE FROM meta WHERE key = 'failures'")
+    conn.commit()
+    conn.close()
+    assert fates.main([str(some)]) == 1
+    assert "robot 2" in capsys.readouterr().err
     # a robot missing from more than the epochs in progress is a gap, as before: not replayable
     frozen = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "frozen.sqlite", first=19)
     conn = sqlite3.connect(frozen)

@@ -315,8 +315,10 @@ def main_for(role: str, make_node: Callable[[argparse.Namespace, config.Scenario
         print(f"{role}: bad configuration: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except MemoryError:  # past _fits' lower bound: the allocation itself failed
-        n = scenario.team.n if scenario is not None else args.n  # a MemoryError while the scenario was read
-        print(f"{role}: bad configuration: team.n: {_too_many(role, n)}", file=sys.stderr)
+        if scenario is None:  # a MemoryError while the scenario was read
+            print(f"{role}: bad configuration: the scenario does not fit in this machine's memory", file=sys.stderr)
+        else:
+            print(f"{role}: bad configuration: team.n: {_too_many(role, scenario.team.n)}", file=sys.stderr)
         return EXIT_USAGE
     try:
         latency = wakeup.request(args.cpu_latency)

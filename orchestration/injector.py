@@ -306,6 +306,7 @@ class Injector:
 
         n = self.scenario.team.n
         s = len(self.scenario.prior.x0)
+        t0 = time.monotonic()
         result: dict = {"robot": robot}
         other = (robot + 1) % n
         forged = [
@@ -326,6 +327,7 @@ class Injector:
         if stranger is not None:
             stranger.publish(self.keys.plan, forged[0][1])
         result["anonymous_refused"] = stranger is None
+        result["held_s"] = round(time.monotonic() - t0, 4)  # the launcher's loop waited this long
         return result
 
 

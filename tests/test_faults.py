@@ -462,9 +462,9 @@ def test_intruders_a_stranger_is_refused_and_a_members_forged_plan_never_arrives
     assert "rt/plan" in rogue["forged"]
     # its sessions were opened before the run: it no longer holds the launcher's loop about 1 s
     # (the fuzz due 10 epochs later came some 40 epochs late)
-    rogue_at, fuzz_at = (f["epoch"] for f in robot_faults_run.faults[2:])
-    # before: 150 and 201 (about 1 s of a team at 40 epochs/s); a margin for a loaded host's stalls
-    assert 150 <= rogue_at < 160 and 160 <= fuzz_at < 180, (rogue_at, fuzz_at)
+    # (it held the loop about 1 s: opening two sessions, 0.4 s of sleeps, a stranger's 0.3 s
+    # refusal; the fuzz due 10 epochs after it came at 201 instead of 160)
+    assert rogue["held_s"] < 0.25, rogue
     db = open_existing(robot_faults_run.db_path)
     try:
         assert max(p["ver"] for p in db.plans()) < ROGUE_PLAN_VER  # the recorder never saw it

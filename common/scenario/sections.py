@@ -21,14 +21,20 @@ MAX_EPOCHS = 2 ** 63 - 1  # an epoch is a 64-bit signed integer on the wire (msg
 TOO_LARGE = "must be finite (an integer too large for a float, beyond about 1.8e308)"
 
 
-def _matrix(name: str, value: Any, shape: tuple[int, int], spd: bool = False, psd: bool = False) -> np.ndarray:
-    """A matrix given as a full nested list or as its diagonal."""
+def _floats(name: str, value: Any, what: str) -> np.ndarray:
+    """``value`` as a float array; ConfigError naming ``name``: a number no float holds
+    (:data:`TOO_LARGE`), or anything else that is not numbers (``what`` it must be)."""
     try:
-        arr = np.asarray(value, dtype=float)
+        return np.asarray(value, dtype=float)
     except OverflowError:
         raise ConfigError(name, TOO_LARGE) from None
     except (TypeError, ValueError):
-        raise ConfigError(name, f"must be a list of numbers or a matrix, got {value!r}") from None
+        raise ConfigError(name, f"must be {what}, got {value!r}") from None
+
+
+def _matrix(name: str, value: Any, shape: tuple[int, int], spd: bool = False, psd: bool = False) -> np.ndarray:
+    """A matrix given as a full nested list or as its diagonal."""
+    arr = _floats(name, value, "a list of numbers or a matrix")
     if arr.ndim == 1:
         if arr.shape[0] != shape[0]:
             raise ConfigError(name, f"diagonal must have {shape[0]} entries, got {arr.shape[0]}")
@@ -49,12 +55,7 @@ def _matrix(name: str, value: Any, shape: tuple[int, int], spd: bool = False, ps
 
 
 def _vector(name: str, value: Any, length: int) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except OverflowError:
-        raise ConfigError(name, TOO_LARGE) from None
-    except (TypeError, ValueError):
-        raise ConfigError(name, f"must be a list of {length} numbers, got {value!r}") from None
+    arr = _floats(name, value, f"a list of {length} numbers")
     if arr.shape != (length,):
         raise ConfigError(name, f"must be a list of {length} numbers, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -180,12 +181,7 @@ class Sensing:
         if isinstance(self.H, str):
             _require("sensing.H", self.H == "identity", f"must be 'identity' or a matrix, got {self.H!r}")
             return np.eye(STATE_DIM)
-        try:
-            H = np.asarray(self.H, dtype=float)
-        except OverflowError:
-            raise ConfigError("sensing.H", TOO_LARGE) from None
-        except (TypeError, ValueError):
-            raise ConfigError("sensing.H", f"must be 'identity' or a matrix, got {self.H!r}") from None
+        H = _floats("sensing.H", self.H, "'identity' or a matrix")
         _require("sensing.H", H.ndim == 2 and H.shape[1] == STATE_DIM and H.shape[0] >= 1,
                  f"must be an m x {STATE_DIM} matrix, got shape {H.shape}")
         _require("sensing.H", bool(np.all(np.isfinite(H))), "must be finite")

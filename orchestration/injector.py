@@ -73,9 +73,7 @@ class Injector:
             if key not in owner:
                 name = security.owner_of(self.keys.prefix, key)
                 owner[key] = name if name in self.creds.node_configs else "launcher"
-        fresh = [self._session_as(name) for name in sorted(set(owner.values()) - {"launcher"})]
-        if any(fresh):
-            self._learn_subscribers()
+        self._open_as(sorted(set(owner.values()) - {"launcher"}))
         return owner
 
     def publish_junk(self, pairs: list[tuple[str, bytes]], counts: dict | None = None,
@@ -179,17 +177,15 @@ class Injector:
             if p is None or p.proc is None:
                 raise ValueError(f"{fault.node}: not started by this launcher")
             gone = p.proc.poll() is not None
+            if gone and self.deaths is not None and p.name not in self.faulted:
+                self.deaths.died(p, now)  # it died on its own, not swept yet: that is a death
             if gone and fault.action in ("kill", "stop", "cont"):
-                # refused before anything else: a restart --on-death scheduled for it stays scheduled
-                if self.deaths is not None and p.name not in self.faulted:
-                    self.deaths.died(p, now)  # it died on its own, not swept yet: that is a death
+                # refused before the cancel below: a restart --on-death scheduled for it stays scheduled
                 own = self.deaths is not None and any(d.node == p.name and d.pid == p.proc.pid
                                                       for d in self.deaths.records)
                 how = f"it died on its own, exit code {p.proc.returncode}" if own else "killed by an earlier fault"
                 raise ValueError(f"{fault.node} is not running ({how}): nothing to {fault.action}")
             if fault.action in ("kill", "restart") and self.deaths is not None:
-                if gone and p.name not in self.faulted:
-                    self.deaths.died(p, now)  # it had died on its own already: that is a death too
                 self.deaths.cancel(p.name)
             (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)
             if fault.action == "kill":
@@ -260,24 +256,25 @@ class Injector:
         team ran on some 50 epochs meanwhile, past the faults due after it. One that cannot be
         opened now is logged; the fault opens it when due."""
         try:
-            fresh = [self._session_as(f"robot/{robot}") for robot in robots]
+            self._open_as([f"robot/{robot}" for robot in robots])
             self._stranger()
-            if any(fresh):
-                self._learn_subscribers()
         except Exception as exc:
             log.warning("the sessions for rogue faults could not be opened ahead: %s", reason(exc))
 
-    def _session_as(self, name: str) -> bool:
-        """A session with node ``name``'s credentials (without credentials: the run's Zenoh
-        configuration) in ``_members``; True when it was opened now."""
+    def _open_as(self, names: list[str]) -> None:
+        """A session in ``_members`` for each of the nodes ``names``, with its credentials (without
+        credentials: the run's Zenoh configuration); those opened now are given the time to learn
+        the subscribers from the router (:meth:`_learn_subscribers`), once for all of them."""
         from common.transport.zenoh_transport import ZenohTransport
 
-        if name in self._members:
-            return False
-        config_file = str(self.creds.node_configs[name]) if self.creds else self.opts.zenoh_config
-        member = ZenohOptions(connect=self.connect, config_file=config_file, prefix=self.opts.prefix, open_timeout=5.0)
-        self._members[name] = ZenohTransport(member, name=f"as-{name.replace('/', '-')}")
-        return True
+        fresh = [name for name in names if name not in self._members]
+        for name in fresh:
+            config_file = str(self.creds.node_configs[name]) if self.creds else self.opts.zenoh_config
+            member = ZenohOptions(connect=self.connect, config_file=config_file, prefix=self.opts.prefix,
+                                  open_timeout=5.0)
+            self._members[name] = ZenohTransport(member, name=f"as-{name.replace('/', '-')}")
+        if fresh:
+            self._learn_subscribers()
 
     def _stranger(self):
         """A session without credentials, opened once; None when the router refused it (auth at work)."""
@@ -317,8 +314,7 @@ class Injector:
             (self.keys.measurement(other), Measurement(10 ** 6, other, np.zeros(s), np.eye(s))),
             (self.keys.control, Control("stop")),
         ]
-        if self._session_as(f"robot/{robot}"):  # not prepared (a fault asked for during the run)
-            self._learn_subscribers()
+        self._open_as([f"robot/{robot}"])  # opened here only when not prepared (asked for during the run)
         member = self._members[f"robot/{robot}"]
         for key, msg in forged:
             member.publish(key, msg)

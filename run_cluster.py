@@ -247,7 +247,6 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     return 0
 
 
-
 def _stopped(reason: str, db_path: Path, code: int = EXIT_STOPPED, record_in: Path | None = None) -> int:
     """A run that could not go on: what the database holds (it is consistent: every write since
     the last commit was rolled back), then the reason on one line; exit code 3 (1: interrupted).

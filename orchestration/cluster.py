@@ -326,7 +326,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
 
         def vanished(now: float, final: bool = False) -> str | None:
             """Record the nodes started elsewhere whose liveliness token vanished (Deaths.vanished),
-            unless they lost this launcher (a pause of its own: the reason the run ends, returned)."""
+            unless they lost this launcher (a pause of its own, or its own token gone at the router:
+            the reason the run ends, returned)."""
             gone = [name for name in unspawned if name in token_gone and name not in faulted]
             if not gone:
                 return None

@@ -198,7 +198,8 @@ class Deaths:
     def vanished(self, names, now: float, pids: dict[str, int], final: bool = False) -> str | None:
         """Nodes this launcher did not start (``--no-spawn``) whose liveliness token vanished (the
         caller gives those in ``token_gone`` and not yet recorded). After a pause of this launcher
-        (:meth:`paused`) they exited because they lost it, as the processes it started do: no
+        (:meth:`paused`), or once its own token vanished at the router (:meth:`token_lost`), they
+        exited because they lost it, as the processes it started do: no
         deaths of their own, and the reason the run cannot go on is returned (once). Otherwise
         they are deaths as far as the launcher can tell, with the pid of their last report
         (``pids``) and no exit code; nothing restarts them. One whose token comes back is the

@@ -253,9 +253,9 @@ def largest_difference(recorded: RunDatabase, replayed: RunDatabase, epochs: int
     """The largest absolute difference between two runs' estimates (states and covariances), over
     their first ``epochs`` epochs (None: all; a replay leaves out the epochs a run was cut short in)."""
     def rows(db):
-        query = "SELECT k, robot, state, P FROM estimates WHERE k < ?"
-        return {(k, i): (loads(x), loads(P)) for k, i, x, P in db.conn.execute(query, (epochs if epochs is not None
-                                                                                        else 2 ** 63 - 1,))}
+        query = "SELECT k, robot, state, P FROM estimates"
+        return {(k, i): (loads(x), loads(P)) for k, i, x, P in db.conn.execute(query)
+                if epochs is None or k < epochs}
 
     a, b = rows(recorded), rows(replayed)
     if a.keys() != b.keys():

@@ -299,13 +299,16 @@ def recorded_realtime_run(tmp_path_factory):
 
 
 def _as_a_cluster_records_it(src, dst, robot=2, first=10, last=None, action=None):
-    """A copy of ``src`` whose robot has no record from epoch ``first`` to ``last`` (None: the end),
+    """A copy of ``src`` (``src`` itself when ``dst`` is it) whose robot has no record from epoch
+    ``first`` to ``last`` (None: the end),
     as a cluster records a robot it lost (a kill, a death) or restarted, and with ``action`` the
     launcher's record of that fault in ``meta`` (``orchestration.faults.FaultRecord``)."""
     import json
+    import os
     import shutil
 
-    shutil.copy(src, dst)
+    if os.path.abspath(src) != os.path.abspath(dst):  # dst itself: one more robot's record taken out of it
+        shutil.copy(src, dst)
     conn = sqlite3.connect(dst)
     last = 10 ** 9 if last is None else last
     for table in ("estimates", "rounds", "fates"):
@@ -385,10 +388,9 @@ def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(record
     assert "epoch 19 has the truth but not every robot's estimate" in out, out
     # the epoch in progress with some robots' heartbeats in (the recorder writes what it has at
     # its close): cut too; it was refused as 'robot 2 ... the run lost, froze or restarted it'
-    some = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "some.sqlite", first=19)
+    some = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "some.sqlite", first=19)  # robot 2 ...
+    _as_a_cluster_records_it(some, some, robot=3, first=19)  # ... and robot 3 have no record of epoch 19
     conn = sqlite3.connect(some)
-    for table, who in (("estimates", "robot"), ("rounds", "robot"), ("fates", "receiver")):
-        conn.execute(f"DELETE FROM {table} WHERE k = 19 AND {who} IN (2, 3)")
     conn.execute("INSERT OR REPLACE INTO meta VALUES ('failures', ?)", ('["interrupted by signal SIGINT"]',))
     conn.commit()
     conn.close()
@@ -403,12 +405,7 @@ def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(record
     assert fates.main([str(some)]) == 1
     assert "robot 2" in capsys.readouterr().err
     # a robot missing from more than the epochs in progress is a gap, as before: not replayable
-    frozen = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "frozen.sqlite", first=19)
-    conn = sqlite3.connect(frozen)
-    for table, who in (("estimates", "robot"), ("rounds", "robot"), ("fates", "receiver")):
-        conn.execute(f"DELETE FROM {table} WHERE k >= 15 AND {who} = 2")
-    conn.commit()
-    conn.close()
+    frozen = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "frozen.sqlite", first=15)
     assert fates.main([str(frozen)]) == 1
     assert "robot 2" in capsys.readouterr().err
     none = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "none.sqlite", first=0)

@@ -167,9 +167,12 @@ class Deaths:
             reason = (f"the nodes lost this launcher ({first} first): it did not run for {seconds:.0f} s after "
                       f"epoch {epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
         else:
+            # its own router's death is found first (sweep), so only a freeze is left to suspect there
+            guess = ("its router frozen longer than the session lease?" if not self.opts.connect
+                     else "a router of yours that died, or a router frozen or out of reach longer than the "
+                          "session lease?")
             reason = (f"the nodes lost this launcher ({first} first): its liveliness token vanished at the router "
-                      f"after epoch {self.lost_token_at}, though this launcher ran (a router of yours that died, "
-                      "or a router frozen or out of reach longer than the session lease?)")
+                      f"after epoch {self.lost_token_at}, though this launcher ran ({guess})")
         log.warning("%s", reason)
         return reason
 

@@ -907,6 +907,25 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
     assert paused.final_notes()[-1].startswith("after they lost this launcher, 3 node processes exited")
 
 
+def test_a_lost_token_names_a_freeze_of_the_launchers_own_router_and_more_for_one_of_yours():
+    """The launcher's token vanished though it ran: with its own router (whose death is found
+    first) only a freeze is left to suspect; with --connect, the user's router may also have died."""
+    from types import SimpleNamespace
+
+    from orchestration.deaths import Deaths
+    from orchestration.faults import FaultMonitor
+
+    def reason(connect: tuple) -> str:
+        d = Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=connect),
+                   FaultMonitor(Keys(), 5, 100), None, set(), {})
+        d.token_lost(40)
+        return d.vanished(["robot/0"], 5.0, {})
+
+    own, theirs = reason(()), reason(("tcp/10.0.0.1:7447",))
+    assert own.endswith("after epoch 40, though this launcher ran (its router frozen longer than the session lease?)")
+    assert "a router of yours that died" in theirs and "a router of yours" not in own
+
+
 def test_a_second_interrupt_is_not_a_second_failure_and_the_first_is_never_swallowed():
     """The launcher's first SIGINT/SIGTERM aborts the run through its normal path; one that comes
     while it stops (a second Ctrl-C, a `timeout` forwarding its signal) used to raise again, so

@@ -10,8 +10,15 @@ class TrackingError(Exception):
 class ConfigError(TrackingError, ValueError):
     """A scenario value is wrong. ``field`` names it (``section.key``), ``reason`` says why."""
 
+    #: a reason longer than this (a refused value of thousands of digits, a whole file pasted into
+    #: a field) keeps its start and its end, and says how much of the middle it left out
+    MAX_REASON = 1000
+
     def __init__(self, field: str, reason: str):
         self.field = field
+        if len(reason) > self.MAX_REASON:
+            head, tail = reason[:700], reason[-200:]
+            reason = f"{head} ... [{len(reason) - len(head) - len(tail)} characters left out] ... {tail}"
         self.reason = reason
         super().__init__(f"{field}: {reason}")
 

@@ -243,3 +243,14 @@ def test_a_team_of_any_size_is_validated_without_arrays_of_its_size():
     assert config.load(overrides={"team": {"n": 10 ** 20}}).n == 10 ** 20
     with pytest.raises(ConfigError, match="6 numbers"):
         config.load(overrides={"sensing": {"d_sen": [1.0, 2.0]}})  # a list is still checked against n
+
+
+def test_a_refused_value_of_thousands_of_digits_is_shown_by_its_ends_not_in_full():
+    # a 4000-digit integer is a valid TOML/JSON number; its refusal used to print every digit
+    with pytest.raises(ConfigError) as exc:
+        config.load(overrides={"team": {"n": -(10 ** 4000)}})
+    text = str(exc.value)
+    assert exc.value.field == "team.n" and text.startswith("team.n: must be an integer >= 2, got -1000")
+    assert len(text) < 1100 and "characters left out" in text and text.endswith("000")
+    short = ConfigError("team.n", "must be an integer >= 2, got 1")  # a usual one is untouched
+    assert str(short) == "team.n: must be an integer >= 2, got 1"

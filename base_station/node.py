@@ -344,6 +344,9 @@ class BaseStationNode:
         except Exception as exc:  # a solver bug must not take the base station down
             log.exception("strategy %s failed", self.strategy_name)
             result = ReconfigResult("error", self.strategy_name, message=f"{type(exc).__name__}: {exc}")
+        if not isinstance(result, ReconfigResult):
+            result = ReconfigResult("error", self.strategy_name,
+                                    message=f"the strategy returned a {type(result).__name__}, not a ReconfigResult")
         out: Outgoing = []
         plan_ver = -1
         # ``keep`` (an ablation) sends the current configuration again, without positions
@@ -353,6 +356,7 @@ class BaseStationNode:
             if problems:
                 result = ReconfigResult("error", self.strategy_name, message="rejected plan: " + "; ".join(problems))
             else:
+                result = dataclasses.replace(result, adjacency=np.array(result.adjacency, dtype=bool))
                 positions = None
                 if self.formation is not None and not resend:
                     positions = (self.formation(result.adjacency, hbs, k) if len(live) == self.n else
@@ -386,16 +390,23 @@ def _strategy_options(rc, team) -> dict:
 
 
 def _same_configuration(result: ReconfigResult, plan: Plan) -> bool:
-    return bool(np.array_equal(result.adjacency, plan.adjacency) and np.allclose(result.weights, plan.weights))
+    """The plan's graph and weights; False for matrices of another shape (a strategy's bug,
+    which :func:`_plan_problems` names)."""
+    return bool(np.shape(result.adjacency) == np.shape(plan.adjacency)
+                and np.shape(result.weights) == np.shape(plan.weights)
+                and np.array_equal(result.adjacency, plan.adjacency) and np.allclose(result.weights, plan.weights))
 
 
 def _plan_problems(result: ReconfigResult, previous: np.ndarray, n_e: int, live: list[int]) -> list[str]:
     """Why a strategy's configuration must not be sent (empty when it is fine): over the ``live``
     robots it must be connected and change at most ``n_e`` edges; every other robot isolated."""
     adj = np.asarray(result.adjacency)
+    n = np.shape(previous)[0]
+    if adj.shape != (n, n):
+        return [f"adjacency: shape {adj.shape}, expected ({n}, {n})"]
     if not graphs.is_valid_adjacency(adj):
-        return ["adjacency is not a symmetric boolean matrix without self loops"]
-    problems = graphs.check_weights(result.weights, adj, tol=1e-6)
+        return ["adjacency: not a symmetric boolean matrix without self loops"]
+    problems = [f"weights: {p}" for p in graphs.check_weights(result.weights, adj, tol=1e-6)]
     idx = np.ix_(live, live)
     dead = [j for j in range(adj.shape[0]) if j not in live]
     if dead and adj[dead].any():

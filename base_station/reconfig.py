@@ -80,7 +80,10 @@ class ReconfigRequest:
 
 @dataclass
 class ReconfigResult:
-    """A strategy's answer. ``adjacency`` and ``weights`` are set when ``status`` is usable."""
+    """A strategy's answer. ``adjacency`` ((n, n) bool) and ``weights`` ((n, n) float) are set when
+    ``status`` is usable; the base station checks them before it sends a plan (shape, a symmetric
+    graph without self-loops, weights doubly stochastic on it, connected, at most n_e edges
+    changed) and makes a configuration that fails an ``error`` event naming why."""
 
     status: str
     strategy: str

@@ -1,6 +1,7 @@
 """Base-station node logic on its own: events, plans and plan versions."""
 
 import numpy as np
+import pytest
 
 from base_station.node import BaseStationNode
 from common.scenario import config
@@ -91,3 +92,69 @@ def test_a_restarted_station_reconfigures_the_survivors_of_a_death_it_never_saw(
     assert plan.ver == 6 and not plan.adjacency[3].any() and plan.weights[3, 3] == 1.0
     assert plan.adjacency[0, 2]  # robot 0 linked to the survivor it was not linked to (not to 3)
     assert [e.status for e in node.events] == ["optimal"]
+
+
+class _Fixed:
+    """A strategy of a contributor's: the same answer at every event, whatever it is."""
+
+    name = "fixed"
+
+    def __init__(self, answer):
+        self.answer = answer
+
+    def reconfigure(self, req):
+        return self.answer(req) if callable(self.answer) else self.answer
+
+
+def _answer(adjacency, weights):
+    from base_station.reconfig import OPTIMAL, ReconfigResult
+
+    return lambda req: ReconfigResult(OPTIMAL, "fixed", adjacency(req), weights(req))
+
+
+def _current_adjacency(req):
+    return np.array(req.adjacency, dtype=bool)
+
+
+@pytest.mark.parametrize("answer, why", [
+    (_answer(lambda r: None, lambda r: None), "adjacency: shape (), expected (4, 4)"),
+    (_answer(lambda r: np.zeros((3, 3), bool), lambda r: np.eye(3)), "adjacency: shape (3, 3), expected (4, 4)"),
+    (_answer(_current_adjacency, lambda r: None), "weights: shape () is not (4, 4)"),
+    (_answer(_current_adjacency, lambda r: np.eye(3)), "weights: shape (3, 3) is not (4, 4)"),
+    (_answer(lambda r: np.array(r.adjacency, int) + np.eye(4, k=2, dtype=int) + np.eye(4, k=-2, dtype=int),
+             lambda r: np.array(r.weights)), "adjacency: not a symmetric boolean"),
+    (_answer(_current_adjacency, lambda r: np.full((4, 4), np.nan)), "weights: not finite"),
+    (lambda req: (req.adjacency, req.weights), "the strategy returned a tuple, not a ReconfigResult"),
+])
+def test_a_strategy_answer_of_the_wrong_shape_or_type_is_an_error_event_not_a_dead_base_station(answer, why):
+    """A usable answer whose matrices are not (n, n) (or no ReconfigResult at all) used to raise in the
+    base station's heartbeat handler (IndexError, broadcasting ValueError, TypeError, AttributeError):
+    the base-station process died of a strategy's bug. Now the event says what was wrong and the plan stays."""
+    node = BaseStationNode(scenario(), strategy=_Fixed(answer))
+    close_epoch(node, 0, [1, 1, 1, 1])
+    out = close_epoch(node, 1, [1, 5, 1, 1])
+    assert not [m for _, m in out if isinstance(m, Plan)]
+    assert [m for _, m in out if isinstance(m, EpochAck)] == [EpochAck(1, 0)]
+    assert node.events[-1].status == "error" and why in node.events[-1].message
+    assert node.plan.ver == 0
+
+
+def test_a_strategy_answering_with_lists_gives_plans_of_arrays_and_the_next_event_is_solved():
+    """Lists pass the plan's checks (they are read as arrays), but the plan kept them: the next event's
+    request failed (``'list' object has no attribute 'shape'``) and so did every later one."""
+    from base_station.reconfig import OPTIMAL, ReconfigResult
+    from common.maths.graphs import metropolis_weights
+
+    def add_edge_to_robot_0(req):
+        adj = np.array(req.adjacency, dtype=bool)
+        j = next(j for j in range(1, req.n) if not adj[0, j])
+        adj[0, j] = adj[j, 0] = True
+        return ReconfigResult(OPTIMAL, "fixed", adj.tolist(), metropolis_weights(adj).tolist())
+
+    node = BaseStationNode(scenario(), strategy=_Fixed(add_edge_to_robot_0))
+    close_epoch(node, 0, [1, 1, 1, 1])
+    close_epoch(node, 1, [1, 5, 1, 1])
+    close_epoch(node, 2, [1, 5, 9, 1])
+    assert [e.status for e in node.events] == ["optimal", "optimal"]
+    assert node.plan.ver == 2 and isinstance(node.plan.adjacency, np.ndarray)
+    assert node.plan.adjacency[0].tolist() == [False, True, True, True]

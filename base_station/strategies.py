@@ -15,8 +15,14 @@ Strategies are pure: no transport, no clock, no global random state.
             authors' fusion rule only the self-loop of their rebuilt graph changes.
 
 Every strategy checks its request first (:func:`base_station.reconfig.validate_request`); no
-exception escapes ``reconfigure``. cvxpy is imported only when an MISDP is solved: robot
-processes may import this module.
+exception escapes ``reconfigure``. cvxpy is imported only when an MISDP (or greedy's fastest-mixing
+weights) is solved: a base station running none, greedy or keep never loads it.
+
+A new strategy: a class with ``name`` and ``reconfigure(req) -> ReconfigResult`` here, its factory
+in ``_REGISTRY`` (:func:`make_strategy`), its name in ``common.scenario.sections.STRATEGIES`` (the
+scenario's check and ``--strategy``; ``tests/test_config.py`` checks that the two lists agree), and
+any scenario options it takes in ``base_station.node._strategy_options``. The base station checks
+every usable answer before it sends a plan (:class:`base_station.reconfig.ReconfigResult`).
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.errors import TrackingError
 from common.maths import dynamics
 from common.maths.rules import FusionRule, Start
 from common.scenario.config import Scenario
@@ -30,6 +31,11 @@ class TrackerFilter:
         """Epoch start of tracker i: predict, then the rule's round 0 with measurement z (None: not sensed)."""
         x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
         start = self.rule.start(i, x, P, z, R)
+        if not self.rule.fits(self.rule.s, start.value):
+            # a rule's own bug: its neighbours would drop every value (``wrong_rule``), and a
+            # lockstep round in memory, where no deadline ends it, would wait for them for ever
+            raise TrackingError(f"fusion rule {self.rule.name!r}: its round-0 value has {len(start.value)} "
+                                f"entries, its layout {self.rule.layout.size} (common.maths.rules)")
         self.x, self.P = start.x, start.P
         return start
 

@@ -66,3 +66,27 @@ def test_rules_fit_only_their_own_values(rng):
     assert not hybrid.fits(S, hv[:-1])  # an indicator of another team size
     with pytest.raises(ValueError, match="fusion rule"):
         rules.for_team("median", S, N, H)
+
+
+class _ForgetsQ(rules.PaperRule):
+    """A contributor's rule with a bug: its round-0 value leaves out the last entry of q."""
+
+    name = "forgets-q"
+
+    def start(self, i, x, P, z, R):
+        st = super().start(i, x, P, z, R)
+        return rules.Start(st.value[:-1], st.omega0, st.x, st.P)
+
+
+def test_a_rule_whose_round_0_value_does_not_fit_its_layout_is_named_not_a_stalled_run(monkeypatch):
+    """Every neighbour drops such a value (``wrong_rule``), so a lockstep run in memory waited for
+    them for ever and ended as 'in-memory run stalled after 1 of 4 epochs', saying nothing of the rule."""
+    from common.errors import TrackingError
+    from common.scenario import config
+    from orchestration.engine import run_in_memory
+
+    monkeypatch.setattr(rules, "for_team", lambda rule, s, n, H, *a: _ForgetsQ(s, H))
+    scenario = config.load("paper-n5", {"time": {"T": 4}, "formation": {"synthesize": False}})
+    why = r"fusion rule 'forgets-q': its round-0 value has 19 entries, its layout 20"
+    with pytest.raises(TrackingError, match=why):
+        run_in_memory(scenario)

@@ -11,7 +11,14 @@ A rule gives the robot node all it needs, so the node never asks which rule it r
 * :meth:`FusionRule.posterior`: (x, P) after the last round (from the value, and the estimate
   ``Start`` held when the rule needs it);
 * :meth:`FusionRule.fits`: whether a neighbour's value was built by this rule, for this state
-  size (the codec checks only that a message agrees with itself).
+  size (the codec checks only that a message agrees with itself);
+* :meth:`FusionRule.information`: the pair (Omega, q) a value holds (``RobotNode.information``).
+
+A new rule: a class here (``_Rule`` gives ``terms``, ``combine``, ``information`` and ``fits`` for a
+rule whose rounds are eqs. 7-8 on its whole value), its name in :func:`for_team`, and in the
+scenario's check of ``team.fusion`` (``common.scenario.sections.Team``); the study's ``--fusion``
+choices are ``orchestration.study``'s. A round-0 value that does not fit the rule's own layout is
+a ``TrackingError`` naming the rule (``robot_agent.filter``).
 
 ``paper``: the value is the local posterior's pair (Omega, q). ``hybrid`` (HCMCI): the prior
 pair, the measurement pair and the sensed indicator, combined with the same weights.

@@ -7,7 +7,7 @@ import argparse
 
 from common.errors import UsageError
 from common.scenario import config
-from common.scenario.sections import STRATEGIES
+from common.scenario.sections import DISTANCE_MODELS, LOSS_MODELS, STRATEGIES
 
 
 def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
@@ -78,10 +78,10 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--delay-ms", dest="delay_ms", type=float, help="emulated delay of every link")
     g.add_argument("--jitter-ms", dest="jitter_ms", type=float, help="emulated jitter (uniform +-) of every link")
     g.add_argument("--loss", type=float, help="emulated loss probability of every link")
-    g.add_argument("--loss-model", dest="loss_model", choices=["bernoulli", "gilbert_elliott"],
+    g.add_argument("--loss-model", dest="loss_model", choices=LOSS_MODELS,
                    help="emulated loss: independent per message (--loss) or bursty (--ge-p, --ge-r)")
     g.add_argument("--ge-p", dest="ge_p", type=float, help="Gilbert-Elliott: P(Good -> Bad) per message")
     g.add_argument("--ge-r", dest="ge_r", type=float, help="Gilbert-Elliott: P(Bad -> Good) per message")
-    g.add_argument("--distance-model", dest="distance_model", choices=["none", "smooth"],
+    g.add_argument("--distance-model", dest="distance_model", choices=DISTANCE_MODELS,
                    help="smooth: loss 1 - exp(-((d - d_mc) / scale)^2) on a link longer than d_mc")
     g.add_argument("--distance-scale", dest="distance_scale", type=float, help="the smooth model's scale, metres")

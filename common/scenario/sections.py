@@ -401,6 +401,11 @@ class Run:
         return self.consensus_budget * self.period * (1.0 - self.first_share(L)) / L
 
 
+#: the link's own loss (common.transport.linkemu emulates each), and the loss by distance
+LOSS_MODELS = ("bernoulli", "gilbert_elliott")
+DISTANCE_MODELS = ("none", "smooth")
+
+
 @dataclass(frozen=True)
 class Link:
     """Emulated link quality, applied by the receiving side (:mod:`common.transport.linkemu`).
@@ -427,8 +432,8 @@ class Link:
         _require("link.jitter_ms", _num(self.jitter_ms) and self.jitter_ms >= 0,
                  f"must be >= 0, got {self.jitter_ms!r}")
         _require("link.loss", _num(self.loss) and 0 <= self.loss < 1, f"must be in [0, 1), got {self.loss!r}")
-        _require("link.loss_model", self.loss_model in ("bernoulli", "gilbert_elliott"),
-                 f"must be bernoulli or gilbert_elliott; got {self.loss_model!r}")
+        _require("link.loss_model", self.loss_model in LOSS_MODELS,
+                 f"must be {' or '.join(LOSS_MODELS)}; got {self.loss_model!r}")
         _require("link.ge_p", _num(self.ge_p) and 0 <= self.ge_p <= 1, f"must be in [0, 1], got {self.ge_p!r}")
         _require("link.ge_r", _num(self.ge_r) and 0 < self.ge_r <= 1, f"must be in (0, 1], got {self.ge_r!r}")
         for name in ("ge_loss_good", "ge_loss_bad"):
@@ -443,8 +448,8 @@ class Link:
                          f"only read with link.loss_model = \"gilbert_elliott\" (loss_model is "
                          f"\"{self.loss_model}\"); set loss_model = \"gilbert_elliott\" (--loss-model) or leave "
                          f"{name} at its default {getattr(Link, name)!r}")
-        _require("link.distance_model", self.distance_model in ("none", "smooth"),
-                 f"must be none or smooth; got {self.distance_model!r}")
+        _require("link.distance_model", self.distance_model in DISTANCE_MODELS,
+                 f"must be {' or '.join(DISTANCE_MODELS)}; got {self.distance_model!r}")
         _require("link.distance_scale", _pos(self.distance_scale),
                  f"must be a positive number (metres), got {self.distance_scale!r}")
         _require("link.distance_scale", self.distance_model == "smooth" or self.distance_scale == Link.distance_scale,

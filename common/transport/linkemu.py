@@ -23,6 +23,13 @@ Link specs on the command line: ``I-J=DELAY_MS[,JITTER_MS[,LOSS]]`` sets the und
 between robots I and J (both directions): its delay, jitter and Bernoulli loss (the scenario's
 Gilbert-Elliott chain does not apply to a named link; the distance model applies to every link).
 Links not named use the scenario's ``[link]`` table; a link named twice is refused.
+
+A new loss model: its name in ``common.scenario.sections.LOSS_MODELS`` (the scenario's check of
+``link.loss_model`` and the ``--loss-model`` choices), its fields and their checks in
+``sections.Link`` (and in ``Link.active``, or a link with only that loss is taken for perfect and
+gets no emulator), and its draw in :meth:`LinkEmulator._lost`, which takes every model that is not
+the chain for Bernoulli; a new distance model likewise (``DISTANCE_MODELS``, :meth:`LinkEmulator.loss_at`).
+Keep the draws per message fixed in number, whatever the outcome (see ``_lost``).
 """
 
 from __future__ import annotations

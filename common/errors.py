@@ -21,10 +21,6 @@ class ConfigError(TrackingError, ValueError):
         return type(self), (self.field, self.reason), self.__dict__
 
 
-class ProtocolError(TrackingError, ValueError):
-    """A message that decodes but does not fit the receiver's state (wrong team size, ...)."""
-
-
 class UsageError(ConfigError):
     """A command-line option is wrong: ``field`` names the flag (``--port``), ``reason`` says why.
     The launcher and the node shells exit with code 2 on it."""

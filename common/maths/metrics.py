@@ -1,19 +1,11 @@
-"""Tracking metrics: max Tr(P) over trackers, max position error, NEES and its chi-square band."""
+"""Tracking metrics: the chi-square band of an average NEES, and the Monte-Carlo ANEES (the NEES
+of one epoch is :func:`common.maths.kalman.nees`; the recorder writes each epoch's Tr(P), position
+error and NEES into the run database, :mod:`orchestration.summary` takes their maxima)."""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy import stats
-
-
-def max_trace(P: np.ndarray) -> float:
-    """max_i Tr(P_i) for P of shape (n, s, s)."""
-    return float(np.max(np.trace(P, axis1=1, axis2=2)))
-
-
-def position_errors(x_est: np.ndarray, x_true: np.ndarray) -> np.ndarray:
-    """Euclidean (x, y) error of each tracker: x_est (n, s), x_true (s,)."""
-    return np.linalg.norm(np.asarray(x_est)[:, :2] - np.asarray(x_true)[:2], axis=1)
 
 
 def nees_band(dim: int, samples: int, confidence: float = 0.95) -> tuple[float, float]:

@@ -6,7 +6,10 @@ deadline has passed (realtime). Closing epoch k:
 1. For every robot i (in label order) with Tr(R_i[k]) > Tr(R_i[k-1]) — a deterioration event
    at f_p = k — ask the strategy for a new configuration from the current one, Omega_j(0) at k
    and Tr(P_j) at k-1. A usable answer becomes plan ``ver + 1`` with ``activate_at = k +
-   plan_lead``; an unusable one (infeasible, error) keeps the current plan and says why.
+   plan_lead``; an unusable one (infeasible, error), or a usable one that fails the plan's
+   checks (:func:`_plan_problems`: shape, graph, weights, connectivity, edge budget), keeps the
+   current plan and says why; so does the answer of the current configuration (none is sent,
+   except by ``keep``).
 2. Publish an :class:`EventReport` per event and an :class:`EpochAck` for k.
 
 Faults (issue 7). The base station follows the robots' liveliness tokens. A robot whose token

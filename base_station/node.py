@@ -40,13 +40,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import numbers
 import time
 
 import numpy as np
 
 from base_station import live_team
 from base_station import repair as graph_repair
-from base_station.reconfig import ReconfigRequest, ReconfigResult
+from base_station.reconfig import STATUSES, ReconfigRequest, ReconfigResult
 from base_station.strategies import make_strategy
 from common.maths import graphs
 from common.scenario.config import Scenario
@@ -347,9 +348,9 @@ class BaseStationNode:
         except Exception as exc:  # a solver bug must not take the base station down
             log.exception("strategy %s failed", self.strategy_name)
             result = ReconfigResult("error", self.strategy_name, message=f"{type(exc).__name__}: {exc}")
-        if not isinstance(result, ReconfigResult):
-            result = ReconfigResult("error", self.strategy_name,
-                                    message=f"the strategy returned a {type(result).__name__}, not a ReconfigResult")
+        unreadable = _answer_problem(result)
+        if unreadable:
+            result = ReconfigResult("error", self.strategy_name, message=unreadable)
         out: Outgoing = []
         plan_ver = -1
         # ``keep`` (an ablation) sends the current configuration again, without positions
@@ -390,6 +391,23 @@ def _strategy_options(rc, team) -> dict:
     if rc.strategy == "greedy":
         return {"weights": team.weights}
     return {}
+
+
+def _answer_problem(result) -> str:
+    """Why a strategy's answer cannot even be reported ('' when it can): not a ReconfigResult, a
+    status not in ``reconfig.STATUSES``, an objective or solve time that is not a number, a message
+    that is not a str (the event report carries them; a base station must not die of them)."""
+    if not isinstance(result, ReconfigResult):
+        return f"the strategy returned a {type(result).__name__}, not a ReconfigResult"
+    if not isinstance(result.status, str) or result.status not in STATUSES:
+        return f"the strategy's status {result.status!r} is not one of {', '.join(STATUSES)}"
+    for name in ("objective", "solve_time"):
+        value = getattr(result, name)
+        if not isinstance(value, numbers.Real) or isinstance(value, bool):
+            return f"the strategy's {name} {value!r} is not a number"
+    if not isinstance(result.message, str):
+        return f"the strategy's message {result.message!r} is not a str"
+    return ""
 
 
 def _same_configuration(result: ReconfigResult, plan: Plan) -> bool:

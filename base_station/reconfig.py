@@ -23,6 +23,7 @@ UNCHANGED = "unchanged"  # nothing to change (e.g. greedy with the robot already
 INFEASIBLE = "infeasible"  # no connected configuration within the edge budget
 ERROR = "error"  # the solver failed; the message says why
 USABLE = (OPTIMAL, FEASIBLE)
+STATUSES = (OPTIMAL, FEASIBLE, UNCHANGED, INFEASIBLE, ERROR)
 
 # Tolerances of validate_request, relative to the largest |entry| or eigenvalue of each Omega_j.
 _SYM_RTOL = 1e-8  # |Omega - Omega^T| (round-off of an information update is ~1e-16)
@@ -83,7 +84,9 @@ class ReconfigResult:
     """A strategy's answer. ``adjacency`` ((n, n) bool) and ``weights`` ((n, n) float) are set when
     ``status`` is usable; the base station checks them before it sends a plan (shape, a symmetric
     graph without self-loops, weights doubly stochastic on it, connected, at most n_e edges
-    changed) and makes a configuration that fails an ``error`` event naming why."""
+    changed) and makes a configuration that fails an ``error`` event naming why; likewise an
+    answer whose status is not one of :data:`STATUSES`, whose ``objective`` or ``solve_time`` is
+    not a number or whose ``message`` is not a str."""
 
     status: str
     strategy: str

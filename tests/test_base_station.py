@@ -112,6 +112,19 @@ def _answer(adjacency, weights):
     return lambda req: ReconfigResult(OPTIMAL, "fixed", adjacency(req), weights(req))
 
 
+def _with_edge(**fields):
+    """A good answer (edge 0-2 added, Metropolis weights) but for ``fields``."""
+    from base_station.reconfig import OPTIMAL, ReconfigResult
+    from common.maths.graphs import metropolis_weights
+
+    def answer(req):
+        adj = np.array(req.adjacency, dtype=bool)
+        adj[0, 2] = adj[2, 0] = True
+        return ReconfigResult(**{"status": OPTIMAL, "strategy": "fixed", "adjacency": adj,
+                                 "weights": metropolis_weights(adj), **fields})
+    return answer
+
+
 def _current_adjacency(req):
     return np.array(req.adjacency, dtype=bool)
 
@@ -125,11 +138,16 @@ def _current_adjacency(req):
              lambda r: np.array(r.weights)), "adjacency: not a symmetric boolean"),
     (_answer(_current_adjacency, lambda r: np.full((4, 4), np.nan)), "weights: not finite"),
     (lambda req: (req.adjacency, req.weights), "the strategy returned a tuple, not a ReconfigResult"),
+    (_with_edge(objective=None), "the strategy's objective None is not a number"),
+    (_with_edge(solve_time="1 s"), "the strategy's solve_time '1 s' is not a number"),
+    (_with_edge(message=None), "the strategy's message None is not a str"),
+    (_with_edge(status="ok"), "the strategy's status 'ok' is not one of optimal, feasible, unchanged"),
 ])
 def test_a_strategy_answer_of_the_wrong_shape_or_type_is_an_error_event_not_a_dead_base_station(answer, why):
-    """A usable answer whose matrices are not (n, n) (or no ReconfigResult at all) used to raise in the
-    base station's heartbeat handler (IndexError, broadcasting ValueError, TypeError, AttributeError):
-    the base-station process died of a strategy's bug. Now the event says what was wrong and the plan stays."""
+    """A usable answer whose matrices are not (n, n) (or no ReconfigResult at all, or one whose objective
+    is None) used to raise in the base station's heartbeat handler (IndexError, broadcasting ValueError,
+    TypeError, AttributeError; a message of None failed the event report's encoding): the base-station
+    process died of a strategy's bug. Now the event says what was wrong and the plan stays."""
     node = BaseStationNode(scenario(), strategy=_Fixed(answer))
     close_epoch(node, 0, [1, 1, 1, 1])
     out = close_epoch(node, 1, [1, 5, 1, 1])

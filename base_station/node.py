@@ -6,7 +6,10 @@ deadline has passed (realtime). Closing epoch k:
 1. For every robot i (in label order) with Tr(R_i[k]) > Tr(R_i[k-1]) — a deterioration event
    at f_p = k — ask the strategy for a new configuration from the current one, Omega_j(0) at k
    and Tr(P_j) at k-1. A usable answer becomes plan ``ver + 1`` with ``activate_at = k +
-   plan_lead``; an unusable one (infeasible, error) keeps the current plan and says why.
+   plan_lead``; an unusable one (infeasible, error), or a usable one that fails the plan's
+   checks (:func:`_plan_problems`: shape, graph, weights, connectivity, edge budget), keeps the
+   current plan and says why; so does the answer of the current configuration (none is sent,
+   except by ``keep``).
 2. Publish an :class:`EventReport` per event and an :class:`EpochAck` for k.
 
 Faults (issue 7). The base station follows the robots' liveliness tokens. A robot whose token
@@ -37,13 +40,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import numbers
 import time
 
 import numpy as np
 
 from base_station import live_team
 from base_station import repair as graph_repair
-from base_station.reconfig import ReconfigRequest, ReconfigResult
+from base_station.reconfig import STATUSES, ReconfigRequest, ReconfigResult
 from base_station.strategies import make_strategy
 from common.maths import graphs
 from common.scenario.config import Scenario
@@ -344,6 +348,9 @@ class BaseStationNode:
         except Exception as exc:  # a solver bug must not take the base station down
             log.exception("strategy %s failed", self.strategy_name)
             result = ReconfigResult("error", self.strategy_name, message=f"{type(exc).__name__}: {exc}")
+        unreadable = _answer_problem(result)
+        if unreadable:
+            result = ReconfigResult("error", self.strategy_name, message=unreadable)
         out: Outgoing = []
         plan_ver = -1
         # ``keep`` (an ablation) sends the current configuration again, without positions
@@ -353,6 +360,7 @@ class BaseStationNode:
             if problems:
                 result = ReconfigResult("error", self.strategy_name, message="rejected plan: " + "; ".join(problems))
             else:
+                result = dataclasses.replace(result, adjacency=np.array(result.adjacency, dtype=bool))
                 positions = None
                 if self.formation is not None and not resend:
                     positions = (self.formation(result.adjacency, hbs, k) if len(live) == self.n else
@@ -385,17 +393,41 @@ def _strategy_options(rc, team) -> dict:
     return {}
 
 
+def _answer_problem(result) -> str:
+    """Why a strategy's answer cannot even be reported ('' when it can): not a ReconfigResult, a
+    status not in ``reconfig.STATUSES``, an objective or solve time that is not a number, a message
+    that is not a str (the event report carries them; a base station must not die of them)."""
+    if not isinstance(result, ReconfigResult):
+        return f"the strategy returned a {type(result).__name__}, not a ReconfigResult"
+    if not isinstance(result.status, str) or result.status not in STATUSES:
+        return f"the strategy's status {result.status!r} is not one of {', '.join(STATUSES)}"
+    for name in ("objective", "solve_time"):
+        value = getattr(result, name)
+        if not isinstance(value, numbers.Real) or isinstance(value, bool):
+            return f"the strategy's {name} {value!r} is not a number"
+    if not isinstance(result.message, str):
+        return f"the strategy's message {result.message!r} is not a str"
+    return ""
+
+
 def _same_configuration(result: ReconfigResult, plan: Plan) -> bool:
-    return bool(np.array_equal(result.adjacency, plan.adjacency) and np.allclose(result.weights, plan.weights))
+    """The plan's graph and weights; False for matrices of another shape (a strategy's bug,
+    which :func:`_plan_problems` names)."""
+    return bool(np.shape(result.adjacency) == np.shape(plan.adjacency)
+                and np.shape(result.weights) == np.shape(plan.weights)
+                and np.array_equal(result.adjacency, plan.adjacency) and np.allclose(result.weights, plan.weights))
 
 
 def _plan_problems(result: ReconfigResult, previous: np.ndarray, n_e: int, live: list[int]) -> list[str]:
     """Why a strategy's configuration must not be sent (empty when it is fine): over the ``live``
     robots it must be connected and change at most ``n_e`` edges; every other robot isolated."""
     adj = np.asarray(result.adjacency)
+    n = np.shape(previous)[0]
+    if adj.shape != (n, n):
+        return [f"adjacency: shape {adj.shape}, expected ({n}, {n})"]
     if not graphs.is_valid_adjacency(adj):
-        return ["adjacency is not a symmetric boolean matrix without self loops"]
-    problems = graphs.check_weights(result.weights, adj, tol=1e-6)
+        return ["adjacency: not a symmetric boolean matrix without self loops"]
+    problems = [f"weights: {p}" for p in graphs.check_weights(result.weights, adj, tol=1e-6)]
     idx = np.ix_(live, live)
     dead = [j for j in range(adj.shape[0]) if j not in live]
     if dead and adj[dead].any():

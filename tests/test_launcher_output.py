@@ -512,6 +512,7 @@ def test_the_summary_of_a_run_with_no_end_record_says_it_is_incomplete(tmp_path)
         epochs = summarize(db).epochs
         assert epochs == 3
         assert end_lines(db, epochs) == ["run incomplete: 3 of 5 epochs recorded, and no record of how it ended "
-                                         "(its launcher was killed or interrupted, or the run is still going)"]
+                                         "(its launcher was killed or interrupted, its disk filled up, or the run "
+                                         "is still going)"]
     finally:
         db.conn.close()

@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="watch the run in Rerun: the native viewer (default) or 'web' (prints the URL)")
     w.add_argument("--rrd", default=None, metavar="PATH",
                    help="record the run for replay to this .rrd file (its folder is created, as --out's); "
-                        "refused when the file exists, unless --overwrite")
+                        "refused when the file exists, unless --overwrite and it is a recording")
     z = p.add_argument_group("zenoh cluster")
     z.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one below 32768)")
     z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,

@@ -207,9 +207,9 @@ def _live_launcher(out: Path) -> int | None:
 
 
 def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:
-    """UsageError unless ``path`` is a file the viewer can write: not a directory, not a SQLite
-    database (a run's, which a recording would replace), in a folder that can be created and
-    written in (as ``--out``); the folder is created."""
+    """UsageError unless ``path`` is a file the viewer can write: not a directory, nothing but a
+    recording (not a SQLite database, a run's, nor any other file, which a recording would
+    replace), in a folder that can be created and written in (as ``--out``); the folder is created."""
     if path is None:
         return
     path = Path(path)
@@ -218,20 +218,29 @@ def check_rrd(path: str | Path | None, flag: str = "--rrd") -> None:
     writable_folder(path.parent, flag)
     if path.exists() and not os.access(path, os.W_OK):
         raise UsageError(flag, f"{path} exists and cannot be written")
-    _not_a_database(path, flag)
+    _not_a_recording(path, flag)
 
 
-def _not_a_database(path: Path, flag: str) -> None:
-    """UsageError when the file at ``path`` is a SQLite database (a run's): a recording written
-    there would replace it, and ``--overwrite`` replaces recordings, never these."""
+#: how every Rerun recording begins (RRF0, RRF1, RRF2, ...: the format's version)
+RRD_MAGIC = b"RRF"
+
+
+def _not_a_recording(path: Path, flag: str) -> None:
+    """UsageError when the file at ``path`` has something in it that is not a Rerun recording (a
+    run database, a run's summary.json, a note): a recording written there would replace it, and
+    ``--overwrite`` (run_cluster.py's; the viewer's ``view --out`` and ``live --rrd`` without
+    asking) replaces recordings, never these."""
     try:
         with open(path, "rb") as fh:
-            sqlite = fh.read(16) == b"SQLite format 3\0"
+            head = fh.read(16)
     except OSError:  # not there, or not a file: nothing to replace
         return
-    if sqlite:
+    if head == b"SQLite format 3\0":
         raise UsageError(flag, f"{path} is a SQLite database (a run database?), not a recording; give the path "
                                "of the .rrd file to write")
+    if head and not head.startswith(RRD_MAGIC):
+        raise UsageError(flag, f"{path} exists and is not a Rerun recording (a recording written there would "
+                               "replace it); give the path of the .rrd file to write")
 
 
 def check_earlier_rrd(path: str | Path | None, overwrite: bool, flag: str = "--rrd") -> None:
@@ -240,7 +249,7 @@ def check_earlier_rrd(path: str | Path | None, overwrite: bool, flag: str = "--r
     if path is None:
         return
     path = Path(path)
-    _not_a_database(path, flag)
+    _not_a_recording(path, flag)
     if overwrite:
         return
     if path.is_file() and path.stat().st_size > 0:

@@ -689,6 +689,29 @@ def test_a_recording_path_that_is_a_run_database_is_refused_and_the_database_kep
         assert db.read_bytes() == before
 
 
+def test_a_recording_path_that_is_another_file_is_refused_and_the_file_kept(tmp_path, capsys):
+    """``viewer view RUN --out RUN/summary.json`` (a slip of the shell's completion), ``viewer live
+    --rrd`` onto it, ``run_cluster.py --rrd`` onto it with --overwrite (which replaces recordings):
+    one line naming the option, exit code 2, the file as it was. view and live wrote their
+    recording over it without a word."""
+    import run_cluster
+    from orchestration.engine import run_in_memory
+    from orchestration.viewer.__main__ import main as viewer
+
+    run = tmp_path / "run"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), db_path=run / "run.sqlite", sign=False).db.close()
+    summary = run / "summary.json"
+    summary.write_text('{"epochs": 3}')
+    new = ["--in-memory", "--quiet", "--T", "3", "--out", str(tmp_path / "new"), "--rrd", str(summary), "--overwrite"]
+    for argv, main, flag in ((["view", str(run), "--out", str(summary)], viewer, "--out"),
+                             (["live", "--rrd", str(summary)], viewer, "--rrd"), (new, run_cluster.main, "--rrd")):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert flag in err and "is not a Rerun recording" in err, err
+        assert summary.read_text() == '{"epochs": 3}'
+
+
 def _ended_run(d: Path) -> Path:
     """A run folder as a run leaves it: cluster.json (its launcher's pid, now gone; the operator's
     config in zenoh/, which the launcher removed at the end)."""

@@ -249,12 +249,12 @@ def test_an_earlier_recording_is_refused_unless_overwrite(tmp_path, capsys, engi
     import run_cluster
 
     rrd = tmp_path / "earlier.rrd"
-    rrd.write_bytes(b"an earlier run's recording")
+    rrd.write_bytes(b"RRF2 an earlier run's recording")
     out = tmp_path / "run"
     assert run_cluster.main([*engine, "--T", "5", "--rrd", str(rrd), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--rrd" in err and "--overwrite" in err, err
-    assert rrd.read_bytes() == b"an earlier run's recording" and not (out / "run.sqlite").exists()
+    assert rrd.read_bytes() == b"RRF2 an earlier run's recording" and not (out / "run.sqlite").exists()
 
 
 @needs_rerun
@@ -262,7 +262,7 @@ def test_overwrite_lets_rrd_replace_a_recording(tmp_path, capsys):
     import run_cluster
 
     rrd = tmp_path / "earlier.rrd"
-    rrd.write_bytes(b"an earlier run's recording")
+    rrd.write_bytes(b"RRF2 an earlier run's recording")
     argv = ["--in-memory", "--T", "5", "--rrd", str(rrd), "--out", str(tmp_path / "run"), "--quiet", "--overwrite"]
     assert run_cluster.main(argv) == 0, capsys.readouterr().err
-    assert rrd.read_bytes()[:4] != b"an e" and rrd.stat().st_size > 1000
+    assert b"an earlier" not in rrd.read_bytes() and rrd.stat().st_size > 1000

@@ -229,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     lv.add_argument("--view", choices=VIEWERS, default=None,
                     help="native viewer (the default without --rrd), web viewer (prints its URL) or none "
                          "(the default with --rrd: record only)")
-    lv.add_argument("--rrd", default=None, metavar="PATH", help="also record to this .rrd file")
+    lv.add_argument("--rrd", default=None, metavar="PATH",
+                    help="also record to this .rrd file (an earlier recording there is replaced, never another file)")
     lv.add_argument("--grpc-port", type=int, default=None, help="the viewer's gRPC port (default: a free one)")
     lv.add_argument("--web-port", type=int, default=None, help="the web viewer's HTTP port (default: a free one)")
     lv.add_argument("--info", default=None, metavar="FILE", help="write pid and viewer URL here (JSON)")
@@ -241,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     vw.add_argument("run", help="a run folder (with run.sqlite) or a run database")
     vw.add_argument("--out", default=None, help="the .rrd to write (default: next to the database; its folder is "
                                                 "created, as run_cluster.py's --rrd's; an existing recording is "
-                                                "replaced, a SQLite database such as run.sqlite is refused)")
+                                                "replaced; any other file, such as run.sqlite, is refused)")
     vw.add_argument("--open", action="store_true", help="open it in the native viewer")
     vw.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)

@@ -221,6 +221,32 @@ def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
 
 
 @needs_rerun
+def test_view_of_a_database_it_cannot_read_begins_no_recording(tmp_path, capsys, watched):
+    """An older run database (its estimates without the ``missing`` column): refused on one line,
+    no run.rrd left next to it, an earlier recording at --out as it was. A recording of the
+    blueprint alone (130 kB) was left, or written over the earlier one."""
+    import shutil
+    import sqlite3
+
+    from orchestration.viewer.__main__ import main
+
+    old = tmp_path / "old"
+    old.mkdir()
+    shutil.copy(watched[3], old / "run.sqlite")
+    with sqlite3.connect(old / "run.sqlite") as conn:
+        conn.execute("ALTER TABLE estimates DROP COLUMN missing")
+    conn.close()
+    earlier = tmp_path / "earlier.rrd"
+    earlier.write_bytes(b"RRF2 an earlier recording")
+    for argv in (["view", str(old)], ["view", str(old), "--out", str(earlier)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "not a run database this version can read" in err, err
+    assert not (old / "run.rrd").exists()
+    assert earlier.read_bytes() == b"RRF2 an earlier recording"
+
+
+@needs_rerun
 @pytest.mark.timeout(120)
 def test_the_stop_command_printed_for_the_web_viewer_stops_all_of_it(tmp_path):
     """The web viewer outlives the run; the line that gives its URL says how to stop it, and that

@@ -25,12 +25,13 @@ def scenario_of(db) -> Scenario:
     return Scenario.from_dict(data, name=data.get("name", "recorded"))
 
 
-def replay(db_path: str | Path, sink: Sink) -> ViewerNode:
-    """Feed the run database at ``db_path`` through a viewer node drawing into ``sink``; closes it."""
+def read_run(db_path: str | Path) -> tuple[Scenario, dict]:
+    """The run's scenario and the messages of the run database at ``db_path``, per kind and epoch:
+    read whole before anything is drawn, so that a database this version cannot read (another
+    version's layout) fails before a recording is begun."""
     db = open_existing(db_path)
     try:
         scenario = scenario_of(db)
-        node = ViewerNode(scenario, sink)
         c = db.conn
         truth = {k: Truth(k, loads(st), np.array([px, py, pz], float))
                  for k, st, px, py, pz in c.execute("SELECT k, state, px, py, pz FROM truth ORDER BY k")}
@@ -61,34 +62,42 @@ def replay(db_path: str | Path, sink: Sink) -> ViewerNode:
         deaths: dict[int, list] = {}
         for d in db.deaths():
             deaths.setdefault(int(d["epoch"]), []).append(d)
-        last = max([*truth, *meas, *hbs, *plans, *events, *deaths], default=-1)
-        for k in range(last + 1):
-            if k in truth:
-                node.on_message("truth", truth[k], 0.0)
-            for d in deaths.get(k, []):
-                how = d["signal"] or ("liveliness lost" if d["exit_code"] is None else f"exit code {d['exit_code']}")
-                node.note(f"{d['node']} (pid {d['pid']}) died ({how}): {d['action']}", "ERROR", at=k)
-            for m in meas.get(k, []):
-                node.on_message("meas", m, 0.0)
-            for hb in hbs.get(k, []):
-                node.on_message("heartbeat", hb, 0.0)
-            for e in events.get(k, []):
-                node.on_message("event", e, 0.0)
-            for p in plans.get(k, []):
-                node.on_message("plan", p, 0.0)
-        node.close()
-        return node
     finally:
         db.conn.close()
+    return scenario, {"truth": truth, "meas": meas, "hbs": hbs, "plans": plans, "events": events, "deaths": deaths}
+
+
+def draw(scenario: Scenario, rows: dict, sink: Sink) -> ViewerNode:
+    """The messages of :func:`read_run` through a viewer node drawing into ``sink``, in epoch order; closes it."""
+    node = ViewerNode(scenario, sink)
+    truth, meas, hbs, plans, events, deaths = (rows[k] for k in ("truth", "meas", "hbs", "plans", "events", "deaths"))
+    last = max([*truth, *meas, *hbs, *plans, *events, *deaths], default=-1)
+    for k in range(last + 1):
+        if k in truth:
+            node.on_message("truth", truth[k], 0.0)
+        for d in deaths.get(k, []):
+            how = d["signal"] or ("liveliness lost" if d["exit_code"] is None else f"exit code {d['exit_code']}")
+            node.note(f"{d['node']} (pid {d['pid']}) died ({how}): {d['action']}", "ERROR", at=k)
+        for m in meas.get(k, []):
+            node.on_message("meas", m, 0.0)
+        for hb in hbs.get(k, []):
+            node.on_message("heartbeat", hb, 0.0)
+        for e in events.get(k, []):
+            node.on_message("event", e, 0.0)
+        for p in plans.get(k, []):
+            node.on_message("plan", p, 0.0)
+    node.close()
+    return node
+
+
+def replay(db_path: str | Path, sink: Sink) -> ViewerNode:
+    """Feed the run database at ``db_path`` through a viewer node drawing into ``sink``; closes it."""
+    return draw(*read_run(db_path), sink)
 
 
 def to_rrd(db_path: str | Path, rrd_path: str | Path) -> ViewerNode:
     """The run database at ``db_path`` as the recording ``rrd_path``."""
     from orchestration.viewer.rerun_sink import RerunSink
 
-    db = open_existing(db_path)
-    try:
-        n = scenario_of(db).team.n
-    finally:
-        db.conn.close()
-    return replay(db_path, RerunSink(n, rrd=rrd_path, name=f"run {Path(db_path).parent.name}"))
+    scenario, rows = read_run(db_path)  # first: a database it cannot read begins no recording
+    return draw(scenario, rows, RerunSink(scenario.team.n, rrd=rrd_path, name=f"run {Path(db_path).parent.name}"))

@@ -45,7 +45,7 @@ from common.transport.cli import OneLineParser
 from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Measurement, Plan, Truth
 from orchestration.recorder import RecorderNode
-from orchestration.rundb import RunDatabase, loads, open_existing, run_database
+from orchestration.rundb import RunDatabase, loads, open_existing, run_database, unreadable
 from robot_agent.node import RobotNode, robot_counters
 
 
@@ -297,8 +297,11 @@ def main(argv: list[str] | None = None) -> int:
         _remove_new(args.out)
         print(f"replay: --out: {exc}", file=sys.stderr)
         return 3
-    except (TrackingError, ConfigError, OSError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
+    except (ConfigError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
         # not a run database, one without its scenario, a stored scenario that no longer loads, ...
+        print(f"replay: {args.db}: {unreadable(args.db, exc)}", file=sys.stderr)
+        return 2
+    except (TrackingError, OSError) as exc:
         print(f"replay: {args.db}: {exc}", file=sys.stderr)
         return 2
     recorded = open_existing(args.db)

@@ -274,6 +274,18 @@ def deterministic_contents(path: str | Path) -> dict:
     return out
 
 
+def unreadable(path: Path, exc: BaseException) -> str:
+    """The tools' words (summary, viewer view, fates) for a file that is not a run database they
+    can read: not SQLite, no run tables, no scenario recorded, another version's layout."""
+    if path.stat().st_size == 0:
+        why = "an empty file"
+    elif isinstance(exc, KeyError) and exc.args:  # a key the run database's meta or scenario lacks
+        why = f"no {exc.args[0]!r} recorded"
+    else:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+    return f"not a run database this version can read ({why})"
+
+
 def run_database(path: Path) -> Path:
     """The run database a command line is given: a run folder's ``run.sqlite``, or the file itself."""
     return path / "run.sqlite" if path.is_dir() else path

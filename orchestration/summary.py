@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestration.rundb import RunDatabase, open_existing, run_database
+from orchestration.rundb import RunDatabase, open_existing, run_database, unreadable
 from robot_agent.rounds import fate_counts
 
 #: a realtime run that replaced more than this share of its consensus values gets a note saying so
@@ -295,8 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         ending = end_lines(db, summary.epochs)
     except (sqlite3.DatabaseError, KeyError, ValueError, TypeError) as exc:
         # not SQLite, no run tables, no scenario in meta, another version's layout
-        why = "an empty file" if path.stat().st_size == 0 else str(exc)
-        print(f"summary: {path}: not a run database this version can read ({why})", file=sys.stderr)
+        print(f"summary: {path}: {unreadable(path, exc)}", file=sys.stderr)
         return 2
     finally:
         db.conn.close()

@@ -17,7 +17,7 @@ from common.wire.messages import Control, Heartbeat, Measurement
 from orchestration import fates
 from orchestration.engine import run_in_memory
 from orchestration.fates import largest_difference, replay
-from orchestration.rundb import open_existing
+from orchestration.rundb import RunDatabase, open_existing
 from orchestration.summary import summarize
 from robot_agent.node import RobotNode
 from robot_agent.rounds import NOT_RUN, REPLACED, effective_rounds, format_fates, parse_fates, value_fates
@@ -279,11 +279,19 @@ def test_the_replay_command_line_refuses_what_is_not_a_realtime_run_in_one_line(
     junk.write_bytes(b"not a database, " * 100)
     empty = tmp_path / "empty.sqlite"
     sqlite3.connect(empty).execute("CREATE TABLE x (a)").connection.commit()
-    for path in (junk, empty, tmp_path / "missing.sqlite", tmp_path):
+    nothing = tmp_path / "nothing.sqlite"
+    nothing.write_bytes(b"")
+    unscened = tmp_path / "unscened.sqlite"  # a run database without its scenario
+    RunDatabase(unscened).close()
+    why = {junk: "file is not a database", empty: "no such table: meta", nothing: "an empty file",
+           unscened: "no 'scenario' recorded"}
+    for path in (junk, empty, tmp_path / "missing.sqlite", tmp_path, nothing, unscened):
         assert fates.main([str(path)]) == 2
         err = capsys.readouterr().err
         assert err.startswith("replay: ") and err.count("\n") == 1 and "Traceback" not in err
         assert "Error" not in err, err  # the reason, not Python's exception class
+        if path in why:  # the words of summary and viewer view; it was SQLite's alone, or 'scenario'
+            assert f"not a run database this version can read ({why[path]})" in err, err
     assert fates.main([str(junk), "--out", str(empty)]) == 2  # a replay never overwrites a file
     assert "--out" in capsys.readouterr().err
 

@@ -216,8 +216,8 @@ def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
     assert main(["view", str(tmp_path)]) == 2
     assert "no run database" in capsys.readouterr().err
     RunDatabase(tmp_path / "run.sqlite").close()  # a database without a scenario: a bad input too
-    assert main(["view", str(tmp_path)]) == 2
-    assert "not a run database" in capsys.readouterr().err
+    assert main(["view", str(tmp_path)]) == 2  # it said ('scenario')
+    assert "not a run database this version can read (no 'scenario' recorded)" in capsys.readouterr().err
 
 
 @needs_rerun

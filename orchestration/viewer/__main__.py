@@ -178,7 +178,7 @@ def _write_info(path: Path, info: dict) -> None:
 
 
 def view(args: argparse.Namespace) -> int:
-    from orchestration.rundb import run_database
+    from orchestration.rundb import run_database, unreadable
     from orchestration.viewer import replay, rerun_sink
 
     if args.open:  # before anything is written: the native viewer needs a display
@@ -204,8 +204,7 @@ def view(args: argparse.Namespace) -> int:
         node = replay.to_rrd(db, out)
     except (KeyError, ValueError, ConfigError, sqlite3.DatabaseError) as exc:
         # a bad input, like a missing file: not SQLite, no run tables, no scenario, another version's
-        why = "an empty file" if db.stat().st_size == 0 else str(exc)
-        print(f"viewer: {db}: not a run database this version can read ({why})", file=sys.stderr)
+        print(f"viewer: {db}: {unreadable(db, exc)}", file=sys.stderr)
         return EXIT_USAGE
     print(f"{out}: {node.epochs_drawn} epochs in {time.perf_counter() - t0:.1f} s")
     if args.open:

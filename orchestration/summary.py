@@ -253,7 +253,8 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     lines = fault_lines(_json(meta, "faults", []))
     lines += [not_applied_line(r) for r in _json(meta, "faults_not_applied", [])]
     lines += death_lines(db.deaths())
-    T = _json(meta, "scenario", {}).get("time", {}).get("T")
+    time = _json(meta, "scenario", {}).get("time")
+    T = time.get("T") if isinstance(time, dict) else None
     failures, early = _json(meta, "failures", []), meta.get("ended_early")  # ended_early: a string, as it is
     if failures:  # a cluster run's, or an in-memory run's interrupt
         lines.append(failed_text(failures))
@@ -266,10 +267,13 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
 
 
 def _json(meta: dict, key: str, default):
+    """The meta table's JSON value of ``key``; ``default`` when it is missing, not JSON or not of
+    the default's type (another program's ``meta`` table)."""
     try:
-        return json.loads(meta[key]) if key in meta else default
+        value = json.loads(meta[key]) if key in meta else default
     except (TypeError, ValueError):
         return default
+    return value if isinstance(value, type(default)) else default
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,7 @@ summary's ratios are printed with their digits."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import os
 import re
@@ -213,6 +214,42 @@ def test_the_summary_command_prints_a_past_runs_summary_as_the_run_did(tmp_path,
         assert summary.main([str(tmp_path / bad)]) == 2, bad
         out, err = capsys.readouterr()
         assert out == "" and err.startswith("summary: ") and err.count("\n") == 1 and "Traceback" not in err, err
+
+
+def test_a_recorded_scenario_that_is_not_a_table_is_no_traceback(tmp_path, capsys):
+    """A meta table whose scenario is JSON but not a table (another program's database): summary
+    prints what it can (it needs no scenario; exit 0), viewer view refuses it on one line (exit 2),
+    as it does a NULL where a number is. Each ended in a traceback (AttributeError: 'list' object
+    has no attribute 'get'; TypeError: float() argument must be ... not 'NoneType')."""
+    import sqlite3
+
+    from common.scenario import config
+    from orchestration import summary
+    from orchestration.engine import run_in_memory
+
+    db = tmp_path / "run.sqlite"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), db_path=db, sign=False).db.close()
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE meta SET value = '[1, 2]' WHERE key = 'scenario'")
+    conn.close()
+    assert summary.main([str(db)]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("epochs: 3 ") and err == "", err
+    if importlib.util.find_spec("rerun") is not None:
+        from orchestration.viewer.__main__ import main as viewer
+
+        assert viewer(["view", str(db)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "scenario: must be a table" in err, err
+        assert not (tmp_path / "run.rrd").exists()
+        with sqlite3.connect(db) as conn:  # a good scenario, a NULL where a number is (TypeError: a traceback)
+            conn.execute("UPDATE meta SET value = ? WHERE key = 'scenario'",
+                         (json.dumps(config.load("paper-n5", {"time": {"T": 3}}).to_dict()),))
+            conn.execute("UPDATE estimates SET trace_R = NULL WHERE k = 1")
+        conn.close()
+        assert viewer(["view", str(db)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "not a run database this version can read" in err, err
 
 
 def _earlier_run(out: Path) -> dict[str, bytes]:

@@ -202,8 +202,9 @@ def view(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         node = replay.to_rrd(db, out)
-    except (KeyError, ValueError, ConfigError, sqlite3.DatabaseError) as exc:
+    except (KeyError, ValueError, TypeError, ConfigError, sqlite3.DatabaseError) as exc:
         # a bad input, like a missing file: not SQLite, no run tables, no scenario, another version's
+        # (TypeError: a NULL where a run database has a number, as summary's)
         print(f"viewer: {db}: {unreadable(db, exc)}", file=sys.stderr)
         return EXIT_USAGE
     print(f"{out}: {node.epochs_drawn} epochs in {time.perf_counter() - t0:.1f} s")

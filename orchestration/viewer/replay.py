@@ -21,8 +21,8 @@ from orchestration.viewer.node import Sink, ViewerNode
 
 def scenario_of(db) -> Scenario:
     meta = db.meta()
-    data = json.loads(meta["scenario"])
-    return Scenario.from_dict(data, name=data.get("name", "recorded"))
+    data = json.loads(meta["scenario"])  # not a table: from_dict says so
+    return Scenario.from_dict(data, name=data.get("name", "recorded") if isinstance(data, dict) else "recorded")
 
 
 def read_run(db_path: str | Path) -> tuple[Scenario, dict]:

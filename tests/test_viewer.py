@@ -137,6 +137,31 @@ def test_a_late_viewer_draws_from_where_it_joined_without_a_centralized_filter()
     assert any("joined at epoch 12" in f["text"] for _, p, _, f in sink.calls if p == vn.EVENTS)
 
 
+def test_a_message_that_does_not_fit_the_team_is_counted_and_dropped(watched, caplog):
+    """A plan for 4 robots, a heartbeat with a 1-value state, a measurement with a 1 x 1 R (each
+    well-formed on the wire: a fuzzer, a forgery, or the viewer given another run's scenario, the
+    default n = 6 beside a team of 5): counted, logged, dropped; every epoch is drawn. Each ended
+    the viewer when its epoch was drawn (IndexError: index 4 is out of bounds for axis 1 with
+    size 4, live and again at its close)."""
+    from common.maths.graphs import line_graph, metropolis_weights
+    from common.wire.messages import Heartbeat, Measurement
+    from orchestration.viewer.replay import draw, read_run
+
+    sc, rows = read_run(watched[3])
+    four = line_graph(4)
+    rows["plans"].setdefault(2, []).append(Plan(99, 3, four, metropolis_weights(four)))
+    rows["hbs"][4][1] = Heartbeat(4, 1, 1.0, np.eye(1), np.zeros(1), np.eye(1), np.zeros(3), 0, False)
+    rows["meas"][5][1] = Measurement(5, 1, np.zeros(1), np.eye(1))
+    sink = ListSink()
+    with caplog.at_level("WARNING", logger="orchestration.viewer.node"):
+        viewer = draw(sc, rows, sink)
+    assert sink.epochs(vn.TARGET) == list(range(T)) and viewer.epochs_drawn == T
+    assert viewer.stats["malformed"] == 3 and 99 not in viewer.plans
+    assert "Plan for 4 robots; the scenario has 5 (is --scenario-json the run's?)" in caplog.text, caplog.text
+    viewer.add_plan(Plan(100, 3, four, metropolis_weights(four)))  # a late joiner's query for the plan in force
+    assert viewer.stats["malformed"] == 4 and 100 not in viewer.plans
+
+
 def test_deaths_are_logged_and_every_epoch_still_drawn():
     sc = scenario(deterioration={"every": 100})
     sink = ListSink()

@@ -4,7 +4,9 @@ Sans I/O like every node: it subscribes to truth, measurements, heartbeats, plan
 follows the liveliness tokens (deaths and rejoins), and publishes nothing. An epoch is drawn
 once its truth, every measurement and every live robot's heartbeat are in, or once the truth of
 an epoch ``FLUSH_WINDOW`` later is (the recorder's rule: a dead robot sends no heartbeat), so a
-slow viewer is late, never wrong; what arrives after its epoch was drawn is counted and dropped.
+slow viewer is late, never wrong; what arrives after its epoch was drawn is counted and dropped,
+as is a message that does not fit the scenario's team (a plan for another team size, a state or
+an R of another size: a forgery, or another run's scenario), with a warning.
 
 It draws through a :class:`Sink` (``set_epoch``, ``log(path, kind, **fields)``, ``close``), so
 the mapping is tested without Rerun (:class:`ListSink`); :class:`orchestration.viewer.rerun_sink.RerunSink`
@@ -186,7 +188,7 @@ class ViewerNode:
         self.ended = False
         self._planned_drawn = False
         self.epochs_drawn = 0
-        self.stats = {"late": 0, "flushed_incomplete": 0, "ignored": 0}
+        self.stats = {"late": 0, "flushed_incomplete": 0, "ignored": 0, "malformed": 0}
 
     # --- the node interface ----------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
@@ -198,6 +200,8 @@ class ViewerNode:
 
     def on_message(self, key: str, msg, now: float) -> Outgoing:
         T = self.scenario.time.T
+        if self._dropped(msg):
+            return []
         if isinstance(msg, Truth) and 0 <= msg.k < T:
             if self.next_k is None:
                 self._start(msg.k)
@@ -220,6 +224,27 @@ class ViewerNode:
             self.stats["ignored"] += 1
         self._flush_complete()
         return []
+
+    def _dropped(self, msg) -> bool:
+        """Whether ``msg`` was dropped for not fitting the team (well-formed on the wire: drawing it
+        would fail; fuzzing, a forgery, another run's scenario): counted and logged."""
+        misfit = self._misfit(msg)
+        if misfit:
+            self.stats["malformed"] += 1
+            log.warning("viewer: dropped a %s %s (is --scenario-json the run's?)", type(msg).__name__, misfit)
+        return misfit is not None
+
+    def _misfit(self, msg) -> str | None:
+        """Why ``msg`` does not fit the scenario's team and state (the codec checks each message
+        against itself only), or None: a plan for another team size, a state or noise of another size."""
+        s, m = len(self.scenario.prior.x0), self.H.shape[0]
+        if isinstance(msg, Plan) and np.shape(msg.adjacency) != (self.n, self.n):
+            return f"for {np.shape(msg.adjacency)[0]} robots; the scenario has {self.n}"
+        if isinstance(msg, (Truth, Heartbeat)) and np.shape(msg.x) != (s,):
+            return f"with a state of {np.size(msg.x)} values; the scenario's has {s}"
+        if isinstance(msg, Measurement) and np.shape(msg.R) != (m, m):
+            return f"with R of shape {np.shape(msg.R)}; the scenario's is ({m}, {m})"
+        return None
 
     def on_tick(self, now: float) -> Outgoing:
         return []
@@ -249,7 +274,7 @@ class ViewerNode:
 
     # --- what the node is told besides messages (the replay uses these too) -------------------------
     def add_plan(self, p: Plan) -> None:
-        if p.ver in self.plans and p.ver != 0:
+        if (p.ver in self.plans and p.ver != 0) or self._dropped(p):  # the live viewer's query calls this too
             return
         self.plans[p.ver] = p
         edges = int(np.triu(np.asarray(p.adjacency, bool), 1).sum())

@@ -276,7 +276,12 @@ def deterministic_contents(path: str | Path) -> dict:
 
 def unreadable(path: Path, exc: BaseException) -> str:
     """The tools' words (summary, viewer view, fates) for a file that is not a run database they
-    can read: not SQLite, no run tables, no scenario recorded, another version's layout."""
+    can read: not SQLite, no run tables, no scenario recorded, another version's layout; or one
+    that cannot be read where it is (a run cut short left its journal, on a read-only file system)."""
+    if getattr(exc, "sqlite_errorname", None) == "SQLITE_READONLY_ROLLBACK":
+        return (f"a run database whose run was cut short as it wrote: its journal {path.name}-journal must be "
+                "rolled back before it can be read, and this file system cannot be written; copy the run folder "
+                "somewhere it can (journal included) and read it there")
     if path.stat().st_size == 0:
         why = "an empty file"
     elif isinstance(exc, KeyError) and exc.args:  # a key the run database's meta or scenario lacks

@@ -216,6 +216,45 @@ def test_the_summary_command_prints_a_past_runs_summary_as_the_run_did(tmp_path,
         assert out == "" and err.startswith("summary: ") and err.count("\n") == 1 and "Traceback" not in err, err
 
 
+def test_a_run_cut_short_as_it_wrote_on_a_read_only_file_system_is_named_so(tmp_path, capsys, monkeypatch):
+    """A run database with a hot journal (its writer killed in a transaction, as a SIGKILL of the
+    launcher between the recorder's commits) where SQLite cannot roll it back (a read-only file
+    system, emulated by opening it read-only): summary, fates and viewer view say so and what to
+    do, on one line, exit code 2. They said 'not a run database this version can read (attempt
+    to write a readonly database)'."""
+    import sqlite3
+
+    from common.scenario import config
+    from orchestration import fates, rundb, summary
+    from orchestration.engine import run_in_memory
+
+    db = tmp_path / "run.sqlite"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 20}}), db_path=db, sign=False).db.close()
+    killed = subprocess.run([sys.executable, "-c", (
+        "import os, signal, sqlite3\n"
+        f"c = sqlite3.connect({str(db)!r})\n"
+        "c.execute('PRAGMA cache_size = 1')\n"  # the changed pages go to the file before the commit
+        "c.execute('BEGIN')\n"
+        "c.execute('DELETE FROM estimates WHERE k > 2')\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n")], timeout=60)
+    assert killed.returncode == -signal.SIGKILL and (tmp_path / "run.sqlite-journal").is_file()
+    connect = sqlite3.connect
+    monkeypatch.setattr(rundb.sqlite3, "connect", lambda path, *a, **kw: connect(
+        f"file:{path}?mode=ro", uri=True) if str(path) != ":memory:" else connect(path, *a, **kw))
+    mains = [summary.main, fates.main]
+    if importlib.util.find_spec("rerun") is not None:
+        from orchestration.viewer.__main__ import main as viewer
+
+        mains.append(lambda argv: viewer(["view", *argv]))
+    for main in mains:
+        assert main([str(tmp_path)]) == 2
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert "run.sqlite-journal must be rolled back" in err and "copy the run folder" in err, err
+    monkeypatch.undo()  # where it can be written, the journal is rolled back: the run as it was committed
+    assert summary.main([str(tmp_path)]) == 0 and capsys.readouterr().out.startswith("epochs: 20 ")
+
+
 def test_a_recorded_scenario_that_is_not_a_table_is_no_traceback(tmp_path, capsys):
     """A meta table whose scenario is JSON but not a table (another program's database): summary
     prints what it can (it needs no scenario; exit 0), viewer view refuses it on one line (exit 2),

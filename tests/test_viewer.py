@@ -438,6 +438,12 @@ def test_live_and_view_refuse_bad_paths_in_one_line(tmp_path, capsys):
     assert err.count("\n") == 1 and "--zenoh-config" in err and "Traceback" not in err, err
     assert main(["live", "--rrd", str(tmp_path)]) == 2
     assert "--rrd" in capsys.readouterr().err
+    for info in (tmp_path, tmp_path / "x.rrd" / "info.json"):  # a directory; in a folder that is a file
+        (tmp_path / "x.rrd").write_bytes(b"RRF2")
+        assert main(["live", "--view", "none", "--rrd", str(tmp_path / "y.rrd"), "--info", str(info),
+                     "--connect", "tcp/127.0.0.1:1", "--open-timeout", "0.5"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "bad option: --info:" in err, err
     RunDatabase(tmp_path / "run.sqlite").close()
     assert main(["view", str(tmp_path), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err

@@ -68,6 +68,10 @@ def live(args: argparse.Namespace) -> int:
         if args.zenoh_config:
             preflight.check_zenoh_config(args.zenoh_config)
         preflight.check_rrd(args.rrd)
+        if args.info:  # written once the viewer runs: a directory there was a traceback, the viewer left up
+            if Path(args.info).is_dir():
+                raise UsageError("--info", f"{args.info} is a directory; give the path of the JSON file to write")
+            preflight.writable_folder(Path(args.info).parent, "--info")
     except UsageError as exc:
         print(f"viewer: bad option: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -407,6 +407,34 @@ def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
 
 @needs_rerun
 @pytest.mark.timeout(60)
+def test_the_web_viewer_of_viewer_live_says_how_to_stop_it(capsys):
+    """``viewer live --view web`` by hand starts a web viewer that stays up after it exits (as
+    run_cluster.py's): its line says so and gives the command that stops it. It gave the URL
+    alone, and the page served on after the viewer had gone, with nothing to say how to stop it."""
+    import argparse
+    import re
+    import subprocess
+
+    from orchestration.viewer.__main__ import _start_drawing
+
+    args = argparse.Namespace(view="web", grpc_port=None, web_port=None, info=None, rrd=None)
+    node, info = _start_drawing(args, scenario(), None, {})
+    try:
+        node.sink.close()  # this viewer has gone; the web viewer serves on
+        line = capsys.readouterr().out
+        stop = re.search(r"stop it with: (kill -- -(\d+))\)", line)
+        assert line.startswith("web viewer: http://127.0.0.1:") and "stays up" in line and stop, line
+        assert int(stop.group(2)) == info["viewer_pid"]
+        subprocess.run(stop.group(1), shell=True, check=True)
+    finally:
+        try:
+            os.killpg(info["viewer_pid"], signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@needs_rerun
+@pytest.mark.timeout(60)
 def test_live_with_rrd_alone_records_only_and_needs_no_display(tmp_path, capsys, monkeypatch):
     """``viewer live --rrd PATH`` records without a viewer, as ``run_cluster.py --rrd`` does; without
     --rrd the native viewer is the default, refused at once where there is no display."""

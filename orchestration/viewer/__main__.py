@@ -1,7 +1,7 @@
 """Watch a run in Rerun.
 
     python -m orchestration.viewer live --connect tcp/10.0.0.1:7447 --scenario-json runs/x/scenario.json
-    python -m orchestration.viewer live ... --view web            # a web viewer; prints its URL
+    python -m orchestration.viewer live ... --view web            # a web viewer; prints its URL and how to stop it
     python -m orchestration.viewer live ... --rrd runs/x/live.rrd  # record only (--view native: draw too)
     python -m orchestration.viewer view runs/20261216-061500      # a recorded run into runs/.../run.rrd
     python -m orchestration.viewer view runs/x --out x.rrd --open # ... and open it in the native viewer
@@ -116,7 +116,9 @@ def _start_drawing(args: argparse.Namespace, scenario, keys, info: dict):
         info.update(viewer_pid=proc.pid, grpc=connect)
         if args.view == "web":
             info["url"] = rerun_sink.web_url(web_port, grpc_port)
-            print(f"web viewer: {info['url']}", flush=True)
+            # the words of run_cluster.py --view web: the page outlives this process, which the user must know
+            print(f"web viewer: {info['url']} (process group {proc.pid}; it stays up after this viewer exits; "
+                  f"stop it with: {rerun_sink.stop_command(proc.pid)})", flush=True)
     sink = rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect, wall_clock=True,
                                 name=f"{scenario.name} (live)")
     node = ViewerNode(scenario, sink, keys)
@@ -231,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     add_scenario_source_args(lv)
     add_zenoh_args(lv)
     lv.add_argument("--view", choices=VIEWERS, default=None,
-                    help="native viewer (the default without --rrd), web viewer (prints its URL) or none "
+                    help="native viewer (the default without --rrd), web viewer (prints its URL; it stays up) or none "
                          "(the default with --rrd: record only)")
     lv.add_argument("--rrd", default=None, metavar="PATH",
                     help="also record to this .rrd file (an earlier recording there is replaced, never another file)")

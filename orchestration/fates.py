@@ -21,9 +21,10 @@ their truth, but not every estimate). A
 replay runs every robot through every epoch from the prior, so a run that lost or restarted a
 robot (a kill, a death, a restart: its record has a gap, or a rejoin from a teammate's estimate)
 or a lockstep run (no fates) is a run database it cannot reproduce: one line saying why, exit
-code 1 (:class:`NotReplayable`). Bad input, a missing file, one that is not a run database or an
-``--out`` that exists, is one line and exit code 2; an ``--out`` that cannot be written (a full or
-read-only disk) is one line and exit code 3. A replay that ends short leaves no ``--out`` behind.
+code 1 (:class:`NotReplayable`; an interrupt, Ctrl-C, too). Bad input, a missing file, one that
+is not a run database or an ``--out`` that exists, is one line and exit code 2; an ``--out`` that
+cannot be written (a full or read-only disk) is one line and exit code 3. A replay that ends short
+or is interrupted leaves no ``--out`` behind.
 """
 
 from __future__ import annotations
@@ -297,6 +298,11 @@ def main(argv: list[str] | None = None) -> int:
         _remove_new(args.out)
         print(f"replay: --out: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:  # Ctrl-C: as a replay that ends short, no --out left to refuse the next one
+        _remove_new(args.out)
+        print("replay: interrupted" + ("" if args.out == ":memory:" else f"; the incomplete {args.out} removed"),
+              file=sys.stderr)
+        return 1
     except (ConfigError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
         # not a run database, one without its scenario, a stored scenario that no longer loads, ...
         print(f"replay: {args.db}: {unreadable(args.db, exc)}", file=sys.stderr)

@@ -378,6 +378,29 @@ def test_a_replay_whose_out_fills_up_is_one_line_and_leaves_no_partial_file(reco
     assert not out.exists() and not out.with_name(out.name + "-journal").exists()
 
 
+def test_a_replay_interrupted_by_ctrl_c_is_one_line_and_leaves_no_partial_file(recorded_realtime_run, tmp_path,
+                                                                             capsys, monkeypatch):
+    """Ctrl-C during a replay with --out: one line, exit code 1, the incomplete replay removed so
+    that the same command runs again. It was a KeyboardInterrupt traceback and a partial --out,
+    which the next run of the command refused ('exists; give the path of a new file')."""
+    next_epoch = fates.RecordedTarget._next
+
+    def interrupted(self):
+        if self.k == 5:
+            raise KeyboardInterrupt
+        return next_epoch(self)
+
+    monkeypatch.setattr(fates.RecordedTarget, "_next", interrupted)
+    out = tmp_path / "replay.sqlite"
+    try:
+        assert fates.main([str(recorded_realtime_run), "--out", str(out)]) == 1
+    except KeyboardInterrupt:  # not out of the test session
+        pytest.fail("the interrupt escaped the command line (a traceback)")
+    err = capsys.readouterr().err
+    assert err == f"replay: interrupted; the incomplete {out} removed\n", err
+    assert not out.exists() and not out.with_name(out.name + "-journal").exists()
+
+
 def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(recorded_realtime_run, tmp_path, capsys):
     """Ctrl-C in a realtime cluster run (or a run still going) leaves the truth and measurements
     of the epoch in progress without any robot's estimate: the replay goes up to the last epoch

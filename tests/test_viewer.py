@@ -272,6 +272,29 @@ def test_view_of_a_database_it_cannot_read_begins_no_recording(tmp_path, capsys,
 
 
 @needs_rerun
+def test_view_interrupted_by_ctrl_c_is_one_line_and_leaves_no_recording(tmp_path, capsys, monkeypatch, watched):
+    """Ctrl-C during ``viewer view``: one line, exit code 1, the incomplete recording removed. It
+    was a KeyboardInterrupt traceback and a recording cut at the epoch it was drawing."""
+    from orchestration.viewer.__main__ import main
+
+    draw_epoch = ViewerNode._draw_epoch
+
+    def interrupted(self, k):
+        if k == 5:
+            raise KeyboardInterrupt
+        return draw_epoch(self, k)
+
+    monkeypatch.setattr(ViewerNode, "_draw_epoch", interrupted)
+    out = tmp_path / "cut.rrd"
+    try:
+        assert main(["view", str(watched[3]), "--out", str(out)]) == 1
+    except KeyboardInterrupt:  # not out of the test session
+        pytest.fail("the interrupt escaped the command line (a traceback)")
+    assert capsys.readouterr().err == f"viewer: interrupted; the incomplete recording {out} removed\n"
+    assert not out.exists()
+
+
+@needs_rerun
 @pytest.mark.timeout(120)
 def test_the_stop_command_printed_for_the_web_viewer_stops_all_of_it(tmp_path):
     """The web viewer outlives the run; the line that gives its URL says how to stop it, and that

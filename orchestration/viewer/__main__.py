@@ -213,6 +213,10 @@ def view(args: argparse.Namespace) -> int:
         # (TypeError: a NULL where a run database has a number, as summary's)
         print(f"viewer: {db}: {unreadable(db, exc)}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # Ctrl-C: a recording cut anywhere is no recording of the run
+        out.unlink(missing_ok=True)
+        print(f"viewer: interrupted; the incomplete recording {out} removed", file=sys.stderr)
+        return EXIT_FAILED
     print(f"{out}: {node.epochs_drawn} epochs in {time.perf_counter() - t0:.1f} s")
     if args.open:
         import subprocess

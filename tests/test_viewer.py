@@ -240,6 +240,10 @@ def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
 
     assert main(["view", str(tmp_path)]) == 2
     assert "no run database" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as bad:  # it was a traceback (ValueError), as live's is not
+        main(["view", str(tmp_path), "--log-level", "LOUD"])
+    err = capsys.readouterr().err
+    assert bad.value.code == 2 and err.count("\n") == 1 and "argument --log-level: log level 'LOUD'" in err, err
     RunDatabase(tmp_path / "run.sqlite").close()  # a database without a scenario: a bad input too
     assert main(["view", str(tmp_path)]) == 2  # it said ('scenario')
     assert "not a run database this version can read (no 'scenario' recorded)" in capsys.readouterr().err

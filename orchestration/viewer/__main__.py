@@ -30,6 +30,7 @@ from common.transport.cli import (
     StopFlag,
     add_zenoh_args,
     close_watchdog,
+    log_level_arg,
     profiled,
     setup_logging,
     zenoh_options,
@@ -254,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
                                                 "created, as run_cluster.py's --rrd's; an existing recording is "
                                                 "replaced; any other file, such as run.sqlite, is refused)")
     vw.add_argument("--open", action="store_true", help="open it in the native viewer")
-    vw.add_argument("--log-level", default="WARNING")
+    vw.add_argument("--log-level", default="WARNING", type=log_level_arg,
+                    help="logging level: CRITICAL, ERROR, WARNING, INFO, DEBUG (default WARNING)")
     args = p.parse_args(argv)
     setup_logging(args.log_level, "viewer")
     try:

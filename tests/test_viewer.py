@@ -503,3 +503,7 @@ def test_live_and_view_refuse_bad_paths_in_one_line(tmp_path, capsys):
     assert main(["view", str(tmp_path), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--out" in err and "directory" in err, err
+    (tmp_path / "run.rrd").mkdir()  # the default recording's path, not given (a read-only run folder likewise)
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err  # it said "bad option: --out: ..." alone, to a user who gave no --out
+    assert err.count("\n") == 1 and "is where the recording goes without --out; give --out another path" in err, err

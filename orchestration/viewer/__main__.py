@@ -203,8 +203,9 @@ def view(args: argparse.Namespace) -> int:
 
     try:
         check_rrd(out, "--out")
-    except UsageError as exc:
-        print(f"viewer: bad option: {exc}", file=sys.stderr)
+    except UsageError as exc:  # without --out, the user gave no path: say which one it was, and the way out
+        hint = "" if args.out else f" ({out} is where the recording goes without --out; give --out another path)"
+        print(f"viewer: bad option: {exc}{hint}", file=sys.stderr)
         return EXIT_USAGE
     t0 = time.perf_counter()
     try:

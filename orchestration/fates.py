@@ -288,6 +288,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.out != ":memory:" and Path(args.out).exists():
         print(f"replay: bad option: --out: {args.out} exists; give the path of a new file", file=sys.stderr)
         return 2
+    # a path through a file is bad input, not a storage failure (it was exit 3, 'cannot be created: File exists')
+    not_folder = next((p for p in Path(args.out).parents if p.exists() and not p.is_dir()), None)
+    if args.out != ":memory:" and not_folder is not None:
+        print(f"replay: bad option: --out: {not_folder} is not a directory; give the path of a new file",
+              file=sys.stderr)
+        return 2
     try:
         rep = replay(args.db, args.out)
     except NotReplayable as exc:  # a run database, of a run a replay cannot reproduce

@@ -378,6 +378,16 @@ def test_a_replay_whose_out_fills_up_is_one_line_and_leaves_no_partial_file(reco
     assert not out.exists() and not out.with_name(out.name + "-journal").exists()
 
 
+def test_a_replay_out_through_a_file_is_bad_input(recorded_realtime_run, tmp_path, capsys):
+    """--out runs/x/scenario.json/replay.sqlite: bad input, one line naming the file, exit code 2.
+    It was exit code 3, as for a full disk, with 'cannot be created: File exists'."""
+    note = tmp_path / "notes.txt"
+    note.write_text("a file")
+    assert fates.main([str(recorded_realtime_run), "--out", str(note / "sub" / "replay.sqlite")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"replay: bad option: --out: {note} is not a directory; give the path of a new file\n", err
+
+
 def test_a_replay_interrupted_by_ctrl_c_is_one_line_and_leaves_no_partial_file(recorded_realtime_run, tmp_path,
                                                                              capsys, monkeypatch):
     """Ctrl-C during a replay with --out: one line, exit code 1, the incomplete replay removed so

@@ -278,6 +278,9 @@ def unreadable(path: Path, exc: BaseException) -> str:
     """The tools' words (summary, viewer view, fates) for a file that is not a run database they
     can read: not SQLite, no run tables, no scenario recorded, another version's layout; or one
     that cannot be read where it is (a run cut short left its journal, on a read-only file system)."""
+    if str(getattr(exc, "sqlite_errorname", "")).startswith("SQLITE_BUSY"):  # a run database, not readable now
+        return ("a run database that another process holds locked (one writing it, a sqlite3 shell with a "
+                "transaction open) longer than SQLite waits (5 s); try again once it lets go")
     if getattr(exc, "sqlite_errorname", None) == "SQLITE_READONLY_ROLLBACK":
         return (f"a run database whose run was cut short as it wrote: its journal {path.name}-journal must be "
                 "rolled back before it can be read, and this file system cannot be written; copy the run folder "

@@ -255,6 +255,38 @@ def test_a_run_cut_short_as_it_wrote_on_a_read_only_file_system_is_named_so(tmp_
     assert summary.main([str(tmp_path)]) == 0 and capsys.readouterr().out.startswith("epochs: 20 ")
 
 
+def test_a_run_database_another_process_holds_locked_is_named_so(tmp_path, capsys, monkeypatch):
+    """A run database locked by another process past SQLite's wait (a sqlite3 shell with a
+    transaction open): summary, fates and viewer view say it is locked, one line, exit code 2.
+    They said 'not a run database this version can read (database is locked)'."""
+    import sqlite3
+
+    from common.scenario import config
+    from orchestration import fates, rundb, summary
+    from orchestration.engine import run_in_memory
+
+    db = tmp_path / "run.sqlite"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), db_path=db, sign=False).db.close()
+    holder = sqlite3.connect(db, isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")
+    connect = sqlite3.connect
+    monkeypatch.setattr(rundb.sqlite3, "connect", lambda path, *a, **kw: connect(path, timeout=0.05))  # not 5 s
+    mains = [summary.main, fates.main]
+    if importlib.util.find_spec("rerun") is not None:
+        from orchestration.viewer.__main__ import main as viewer
+
+        mains.append(lambda argv: viewer(["view", *argv]))
+    try:
+        for main in mains:
+            assert main([str(db)]) == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and "a run database that another process holds locked" in err, err
+    finally:
+        holder.close()
+    monkeypatch.undo()
+    assert summary.main([str(db)]) == 0 and capsys.readouterr().out.startswith("epochs: 3 ")
+
+
 def test_a_recorded_scenario_that_is_not_a_table_is_no_traceback(tmp_path, capsys):
     """A meta table whose scenario is JSON but not a table (another program's database): summary
     prints what it can (it needs no scenario; exit 0), viewer view refuses it on one line (exit 2),

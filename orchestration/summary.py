@@ -248,7 +248,7 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     """How a recorded run ended, as the launcher told it (its record in the meta table): the
     faults applied and those not applied, the deaths, then a failure (an in-memory run's interrupt
     too) or an early end; a run that left no record of its end (its launcher killed) is said to be
-    incomplete. ``epochs``: those the summary counted."""
+    incomplete, a replay of a run cut short (``fates --out``) to be one. ``epochs``: those the summary counted."""
     meta = db.meta()
     lines = fault_lines(_json(meta, "faults", []))
     lines += [not_applied_line(r) for r in _json(meta, "faults_not_applied", [])]
@@ -260,6 +260,9 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
         lines.append(failed_text(failures))
     elif early:
         lines.append(f"run ended early: {early}")
+    elif meta.get("replay_of") is not None and T is not None and epochs < T:  # orchestration.fates --out
+        lines.append(f"replay of {meta['replay_of']}: {epochs} of {T} epochs, as far as that run recorded every "
+                     "robot's estimate")
     elif meta.get("engine") is None and T is not None and epochs < T:
         lines.append(f"run incomplete: {epochs} of {T} epochs recorded, and no record of how it ended (its "
                      "launcher was killed or interrupted, or the run is still going)")

@@ -427,6 +427,14 @@ def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(record
     assert out.startswith("replayed 19 epochs of 5 robots ") and "largest difference from the recorded " \
         "estimates: 0" in out, out
     assert "epoch 19 has the truth but not every robot's estimate" in out, out
+    from orchestration import summary  # the replay's database is said to be one, not a run whose launcher died
+
+    assert fates.main([str(cut), "--out", str(tmp_path / "replay.sqlite")]) == 0
+    capsys.readouterr()
+    assert summary.main([str(tmp_path / "replay.sqlite")]) == 0
+    out = capsys.readouterr().out
+    assert out.endswith(f"replay of {cut}: 19 of 20 epochs, as far as that run recorded every robot's estimate\n"), out
+    assert "run incomplete" not in out, out  # '... its launcher was killed or interrupted, or the run is still going'
     # the epoch in progress with some robots' heartbeats in (the recorder writes what it has at
     # its close): cut too; it was refused as 'robot 2 ... the run lost, froze or restarted it'
     some = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "some.sqlite", first=19)  # robot 2 ...

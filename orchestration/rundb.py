@@ -274,6 +274,26 @@ def deterministic_contents(path: str | Path) -> dict:
     return out
 
 
+def unreadable(path: Path, exc: BaseException) -> str:
+    """The tools' words (summary, viewer view, fates) for a file that is not a run database they
+    can read: not SQLite, no run tables, no scenario recorded, another version's layout; or one
+    that cannot be read where it is (a run cut short left its journal, on a read-only file system)."""
+    if str(getattr(exc, "sqlite_errorname", "")).startswith("SQLITE_BUSY"):  # a run database, not readable now
+        return ("a run database that another process holds locked (one writing it, a sqlite3 shell with a "
+                "transaction open) longer than SQLite waits (5 s); try again once it lets go")
+    if getattr(exc, "sqlite_errorname", None) == "SQLITE_READONLY_ROLLBACK":
+        return (f"a run database whose run was cut short as it wrote: its journal {path.name}-journal must be "
+                "rolled back before it can be read, and this file system cannot be written; copy the run folder "
+                "somewhere it can (journal included) and read it there")
+    if path.stat().st_size == 0:
+        why = "an empty file"
+    elif isinstance(exc, KeyError) and exc.args:  # a key the run database's meta or scenario lacks
+        why = f"no {exc.args[0]!r} recorded"
+    else:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+    return f"not a run database this version can read ({why})"
+
+
 def run_database(path: Path) -> Path:
     """The run database a command line is given: a run folder's ``run.sqlite``, or the file itself."""
     return path / "run.sqlite" if path.is_dir() else path

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestration.rundb import RunDatabase, open_existing, run_database
+from orchestration.rundb import RunDatabase, open_existing, run_database, unreadable
 from robot_agent.rounds import fate_counts
 
 #: a realtime run that replaced more than this share of its consensus values gets a note saying so
@@ -248,17 +248,22 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     """How a recorded run ended, as the launcher told it (its record in the meta table): the
     faults applied and those not applied, the deaths, then a failure (an in-memory run's interrupt
     too) or an early end; a run that left no record of its end (its launcher killed, its disk
-    full) is said to be incomplete. ``epochs``: those the summary counted."""
+    full) is said to be incomplete, a replay of a run cut short (``fates --out``) to be one.
+    ``epochs``: those the summary counted."""
     meta = db.meta()
     lines = fault_lines(_json(meta, "faults", []))
     lines += [not_applied_line(r) for r in _json(meta, "faults_not_applied", [])]
     lines += death_lines(db.deaths())
-    T = _json(meta, "scenario", {}).get("time", {}).get("T")
+    time = _json(meta, "scenario", {}).get("time")
+    T = time.get("T") if isinstance(time, dict) else None
     failures, early = _json(meta, "failures", []), meta.get("ended_early")  # ended_early: a string, as it is
     if failures:  # a cluster run's, or an in-memory run's interrupt
         lines.append(failed_text(failures))
     elif early:
         lines.append(f"run ended early: {early}")
+    elif meta.get("replay_of") is not None and T is not None and epochs < T:  # orchestration.fates --out
+        lines.append(f"replay of {meta['replay_of']}: {epochs} of {T} epochs, as far as that run recorded every "
+                     "robot's estimate")
     elif meta.get("engine") is None and T is not None and epochs < T:
         lines.append(f"run incomplete: {epochs} of {T} epochs recorded, and no record of how it ended (its "
                      "launcher was killed or interrupted, its disk filled up, or the run is still going)")
@@ -266,10 +271,13 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
 
 
 def _json(meta: dict, key: str, default):
+    """The meta table's JSON value of ``key``; ``default`` when it is missing, not JSON or not of
+    the default's type (another program's ``meta`` table)."""
     try:
-        return json.loads(meta[key]) if key in meta else default
+        value = json.loads(meta[key]) if key in meta else default
     except (TypeError, ValueError):
         return default
+    return value if isinstance(value, type(default)) else default
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -295,8 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         ending = end_lines(db, summary.epochs)
     except (sqlite3.DatabaseError, KeyError, ValueError, TypeError) as exc:
         # not SQLite, no run tables, no scenario in meta, another version's layout
-        why = "an empty file" if path.stat().st_size == 0 else str(exc)
-        print(f"summary: {path}: not a run database this version can read ({why})", file=sys.stderr)
+        print(f"summary: {path}: {unreadable(path, exc)}", file=sys.stderr)
         return 2
     finally:
         db.conn.close()

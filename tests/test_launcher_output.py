@@ -5,6 +5,7 @@ summary's ratios are printed with their digits."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import os
 import re
@@ -213,6 +214,113 @@ def test_the_summary_command_prints_a_past_runs_summary_as_the_run_did(tmp_path,
         assert summary.main([str(tmp_path / bad)]) == 2, bad
         out, err = capsys.readouterr()
         assert out == "" and err.startswith("summary: ") and err.count("\n") == 1 and "Traceback" not in err, err
+
+
+def test_a_run_cut_short_as_it_wrote_on_a_read_only_file_system_is_named_so(tmp_path, capsys, monkeypatch):
+    """A run database with a hot journal (its writer killed in a transaction, as a SIGKILL of the
+    launcher between the recorder's commits) where SQLite cannot roll it back (a read-only file
+    system, emulated by opening it read-only): summary, fates and viewer view say so and what to
+    do, on one line, exit code 2. They said 'not a run database this version can read (attempt
+    to write a readonly database)'."""
+    import sqlite3
+
+    from common.scenario import config
+    from orchestration import fates, rundb, summary
+    from orchestration.engine import run_in_memory
+
+    db = tmp_path / "run.sqlite"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 20}}), db_path=db, sign=False).db.close()
+    killed = subprocess.run([sys.executable, "-c", (
+        "import os, signal, sqlite3\n"
+        f"c = sqlite3.connect({str(db)!r})\n"
+        "c.execute('PRAGMA cache_size = 1')\n"  # the changed pages go to the file before the commit
+        "c.execute('BEGIN')\n"
+        "c.execute('DELETE FROM estimates WHERE k > 2')\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n")], timeout=60)
+    assert killed.returncode == -signal.SIGKILL and (tmp_path / "run.sqlite-journal").is_file()
+    connect = sqlite3.connect
+    monkeypatch.setattr(rundb.sqlite3, "connect", lambda path, *a, **kw: connect(
+        f"file:{path}?mode=ro", uri=True) if str(path) != ":memory:" else connect(path, *a, **kw))
+    mains = [summary.main, fates.main]
+    if importlib.util.find_spec("rerun") is not None:
+        from orchestration.viewer.__main__ import main as viewer
+
+        mains.append(lambda argv: viewer(["view", *argv]))
+    for main in mains:
+        assert main([str(tmp_path)]) == 2
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert "run.sqlite-journal must be rolled back" in err and "copy the run folder" in err, err
+    monkeypatch.undo()  # where it can be written, the journal is rolled back: the run as it was committed
+    assert summary.main([str(tmp_path)]) == 0 and capsys.readouterr().out.startswith("epochs: 20 ")
+
+
+def test_a_run_database_another_process_holds_locked_is_named_so(tmp_path, capsys, monkeypatch):
+    """A run database locked by another process past SQLite's wait (a sqlite3 shell with a
+    transaction open): summary, fates and viewer view say it is locked, one line, exit code 2.
+    They said 'not a run database this version can read (database is locked)'."""
+    import sqlite3
+
+    from common.scenario import config
+    from orchestration import fates, rundb, summary
+    from orchestration.engine import run_in_memory
+
+    db = tmp_path / "run.sqlite"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), db_path=db, sign=False).db.close()
+    holder = sqlite3.connect(db, isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")
+    connect = sqlite3.connect
+    monkeypatch.setattr(rundb.sqlite3, "connect", lambda path, *a, **kw: connect(path, timeout=0.05))  # not 5 s
+    mains = [summary.main, fates.main]
+    if importlib.util.find_spec("rerun") is not None:
+        from orchestration.viewer.__main__ import main as viewer
+
+        mains.append(lambda argv: viewer(["view", *argv]))
+    try:
+        for main in mains:
+            assert main([str(db)]) == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and "a run database that another process holds locked" in err, err
+    finally:
+        holder.close()
+    monkeypatch.undo()
+    assert summary.main([str(db)]) == 0 and capsys.readouterr().out.startswith("epochs: 3 ")
+
+
+def test_a_recorded_scenario_that_is_not_a_table_is_no_traceback(tmp_path, capsys):
+    """A meta table whose scenario is JSON but not a table (another program's database): summary
+    prints what it can (it needs no scenario; exit 0), viewer view refuses it on one line (exit 2),
+    as it does a NULL where a number is. Each ended in a traceback (AttributeError: 'list' object
+    has no attribute 'get'; TypeError: float() argument must be ... not 'NoneType')."""
+    import sqlite3
+
+    from common.scenario import config
+    from orchestration import summary
+    from orchestration.engine import run_in_memory
+
+    db = tmp_path / "run.sqlite"
+    run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), db_path=db, sign=False).db.close()
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE meta SET value = '[1, 2]' WHERE key = 'scenario'")
+    conn.close()
+    assert summary.main([str(db)]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("epochs: 3 ") and err == "", err
+    if importlib.util.find_spec("rerun") is not None:
+        from orchestration.viewer.__main__ import main as viewer
+
+        assert viewer(["view", str(db)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "scenario: must be a table" in err, err
+        assert not (tmp_path / "run.rrd").exists()
+        with sqlite3.connect(db) as conn:  # a good scenario, a NULL where a number is (TypeError: a traceback)
+            conn.execute("UPDATE meta SET value = ? WHERE key = 'scenario'",
+                         (json.dumps(config.load("paper-n5", {"time": {"T": 3}}).to_dict()),))
+            conn.execute("UPDATE estimates SET trace_R = NULL WHERE k = 1")
+        conn.close()
+        assert viewer(["view", str(db)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "not a run database this version can read" in err, err
 
 
 def _earlier_run(out: Path) -> dict[str, bytes]:

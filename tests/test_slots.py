@@ -17,7 +17,7 @@ from common.wire.messages import Control, Heartbeat, Measurement
 from orchestration import fates
 from orchestration.engine import run_in_memory
 from orchestration.fates import largest_difference, replay
-from orchestration.rundb import open_existing
+from orchestration.rundb import RunDatabase, open_existing
 from orchestration.summary import summarize
 from robot_agent.node import RobotNode
 from robot_agent.rounds import NOT_RUN, REPLACED, effective_rounds, format_fates, parse_fates, value_fates
@@ -279,11 +279,19 @@ def test_the_replay_command_line_refuses_what_is_not_a_realtime_run_in_one_line(
     junk.write_bytes(b"not a database, " * 100)
     empty = tmp_path / "empty.sqlite"
     sqlite3.connect(empty).execute("CREATE TABLE x (a)").connection.commit()
-    for path in (junk, empty, tmp_path / "missing.sqlite", tmp_path):
+    nothing = tmp_path / "nothing.sqlite"
+    nothing.write_bytes(b"")
+    unscened = tmp_path / "unscened.sqlite"  # a run database without its scenario
+    RunDatabase(unscened).close()
+    why = {junk: "file is not a database", empty: "no such table: meta", nothing: "an empty file",
+           unscened: "no 'scenario' recorded"}
+    for path in (junk, empty, tmp_path / "missing.sqlite", tmp_path, nothing, unscened):
         assert fates.main([str(path)]) == 2
         err = capsys.readouterr().err
         assert err.startswith("replay: ") and err.count("\n") == 1 and "Traceback" not in err
         assert "Error" not in err, err  # the reason, not Python's exception class
+        if path in why:  # the words of summary and viewer view; it was SQLite's alone, or 'scenario'
+            assert f"not a run database this version can read ({why[path]})" in err, err
     assert fates.main([str(junk), "--out", str(empty)]) == 2  # a replay never overwrites a file
     assert "--out" in capsys.readouterr().err
 
@@ -370,6 +378,39 @@ def test_a_replay_whose_out_fills_up_is_one_line_and_leaves_no_partial_file(reco
     assert not out.exists() and not out.with_name(out.name + "-journal").exists()
 
 
+def test_a_replay_out_through_a_file_is_bad_input(recorded_realtime_run, tmp_path, capsys):
+    """--out runs/x/scenario.json/replay.sqlite: bad input, one line naming the file, exit code 2.
+    It was exit code 3, as for a full disk, with 'cannot be created: File exists'."""
+    note = tmp_path / "notes.txt"
+    note.write_text("a file")
+    assert fates.main([str(recorded_realtime_run), "--out", str(note / "sub" / "replay.sqlite")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"replay: bad option: --out: {note} is not a directory; give the path of a new file\n", err
+
+
+def test_a_replay_interrupted_by_ctrl_c_is_one_line_and_leaves_no_partial_file(recorded_realtime_run, tmp_path,
+                                                                             capsys, monkeypatch):
+    """Ctrl-C during a replay with --out: one line, exit code 1, the incomplete replay removed so
+    that the same command runs again. It was a KeyboardInterrupt traceback and a partial --out,
+    which the next run of the command refused ('exists; give the path of a new file')."""
+    next_epoch = fates.RecordedTarget._next
+
+    def interrupted(self):
+        if self.k == 5:
+            raise KeyboardInterrupt
+        return next_epoch(self)
+
+    monkeypatch.setattr(fates.RecordedTarget, "_next", interrupted)
+    out = tmp_path / "replay.sqlite"
+    try:
+        assert fates.main([str(recorded_realtime_run), "--out", str(out)]) == 1
+    except KeyboardInterrupt:  # not out of the test session
+        pytest.fail("the interrupt escaped the command line (a traceback)")
+    err = capsys.readouterr().err
+    assert err == f"replay: interrupted; the incomplete {out} removed\n", err
+    assert not out.exists() and not out.with_name(out.name + "-journal").exists()
+
+
 def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(recorded_realtime_run, tmp_path, capsys):
     """Ctrl-C in a realtime cluster run (or a run still going) leaves the truth and measurements
     of the epoch in progress without any robot's estimate: the replay goes up to the last epoch
@@ -386,6 +427,14 @@ def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(record
     assert out.startswith("replayed 19 epochs of 5 robots ") and "largest difference from the recorded " \
         "estimates: 0" in out, out
     assert "epoch 19 has the truth but not every robot's estimate" in out, out
+    from orchestration import summary  # the replay's database is said to be one, not a run whose launcher died
+
+    assert fates.main([str(cut), "--out", str(tmp_path / "replay.sqlite")]) == 0
+    capsys.readouterr()
+    assert summary.main([str(tmp_path / "replay.sqlite")]) == 0
+    out = capsys.readouterr().out
+    assert out.endswith(f"replay of {cut}: 19 of 20 epochs, as far as that run recorded every robot's estimate\n"), out
+    assert "run incomplete" not in out, out  # '... its launcher was killed or interrupted, or the run is still going'
     # the epoch in progress with some robots' heartbeats in (the recorder writes what it has at
     # its close): cut too; it was refused as 'robot 2 ... the run lost, froze or restarted it'
     some = _as_a_cluster_records_it(recorded_realtime_run, tmp_path / "some.sqlite", first=19)  # robot 2 ...

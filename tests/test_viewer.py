@@ -137,6 +137,31 @@ def test_a_late_viewer_draws_from_where_it_joined_without_a_centralized_filter()
     assert any("joined at epoch 12" in f["text"] for _, p, _, f in sink.calls if p == vn.EVENTS)
 
 
+def test_a_message_that_does_not_fit_the_team_is_counted_and_dropped(watched, caplog):
+    """A plan for 4 robots, a heartbeat with a 1-value state, a measurement with a 1 x 1 R (each
+    well-formed on the wire: a fuzzer, a forgery, or the viewer given another run's scenario, the
+    default n = 6 beside a team of 5): counted, logged, dropped; every epoch is drawn. Each ended
+    the viewer when its epoch was drawn (IndexError: index 4 is out of bounds for axis 1 with
+    size 4, live and again at its close)."""
+    from common.maths.graphs import line_graph, metropolis_weights
+    from common.wire.messages import Heartbeat, Measurement
+    from orchestration.viewer.replay import draw, read_run
+
+    sc, rows = read_run(watched[3])
+    four = line_graph(4)
+    rows["plans"].setdefault(2, []).append(Plan(99, 3, four, metropolis_weights(four)))
+    rows["hbs"][4][1] = Heartbeat(4, 1, 1.0, np.eye(1), np.zeros(1), np.eye(1), np.zeros(3), 0, False)
+    rows["meas"][5][1] = Measurement(5, 1, np.zeros(1), np.eye(1))
+    sink = ListSink()
+    with caplog.at_level("WARNING", logger="orchestration.viewer.node"):
+        viewer = draw(sc, rows, sink)
+    assert sink.epochs(vn.TARGET) == list(range(T)) and viewer.epochs_drawn == T
+    assert viewer.stats["malformed"] == 3 and 99 not in viewer.plans
+    assert "Plan for 4 robots; the scenario has 5 (is --scenario-json the run's?)" in caplog.text, caplog.text
+    viewer.add_plan(Plan(100, 3, four, metropolis_weights(four)))  # a late joiner's query for the plan in force
+    assert viewer.stats["malformed"] == 4 and 100 not in viewer.plans
+
+
 def test_deaths_are_logged_and_every_epoch_still_drawn():
     sc = scenario(deterioration={"every": 100})
     sink = ListSink()
@@ -215,9 +240,62 @@ def test_view_says_what_is_wrong_in_one_line(tmp_path, capsys):
 
     assert main(["view", str(tmp_path)]) == 2
     assert "no run database" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as bad:  # it was a traceback (ValueError), as live's is not
+        main(["view", str(tmp_path), "--log-level", "LOUD"])
+    err = capsys.readouterr().err
+    assert bad.value.code == 2 and err.count("\n") == 1 and "argument --log-level: log level 'LOUD'" in err, err
     RunDatabase(tmp_path / "run.sqlite").close()  # a database without a scenario: a bad input too
-    assert main(["view", str(tmp_path)]) == 2
-    assert "not a run database" in capsys.readouterr().err
+    assert main(["view", str(tmp_path)]) == 2  # it said ('scenario')
+    assert "not a run database this version can read (no 'scenario' recorded)" in capsys.readouterr().err
+
+
+@needs_rerun
+def test_view_of_a_database_it_cannot_read_begins_no_recording(tmp_path, capsys, watched):
+    """An older run database (its estimates without the ``missing`` column): refused on one line,
+    no run.rrd left next to it, an earlier recording at --out as it was. A recording of the
+    blueprint alone (130 kB) was left, or written over the earlier one."""
+    import shutil
+    import sqlite3
+
+    from orchestration.viewer.__main__ import main
+
+    old = tmp_path / "old"
+    old.mkdir()
+    shutil.copy(watched[3], old / "run.sqlite")
+    with sqlite3.connect(old / "run.sqlite") as conn:
+        conn.execute("ALTER TABLE estimates DROP COLUMN missing")
+    conn.close()
+    earlier = tmp_path / "earlier.rrd"
+    earlier.write_bytes(b"RRF2 an earlier recording")
+    for argv in (["view", str(old)], ["view", str(old), "--out", str(earlier)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "not a run database this version can read" in err, err
+    assert not (old / "run.rrd").exists()
+    assert earlier.read_bytes() == b"RRF2 an earlier recording"
+
+
+@needs_rerun
+def test_view_interrupted_by_ctrl_c_is_one_line_and_leaves_no_recording(tmp_path, capsys, monkeypatch, watched):
+    """Ctrl-C during ``viewer view``: one line, exit code 1, the incomplete recording removed. It
+    was a KeyboardInterrupt traceback and a recording cut at the epoch it was drawing."""
+    from orchestration.viewer.__main__ import main
+
+    draw_epoch = ViewerNode._draw_epoch
+
+    def interrupted(self, k):
+        if k == 5:
+            raise KeyboardInterrupt
+        return draw_epoch(self, k)
+
+    monkeypatch.setattr(ViewerNode, "_draw_epoch", interrupted)
+    out = tmp_path / "cut.rrd"
+    try:
+        assert main(["view", str(watched[3]), "--out", str(out)]) == 1
+    except KeyboardInterrupt:  # not out of the test session
+        pytest.fail("the interrupt escaped the command line (a traceback)")
+    assert capsys.readouterr().err == f"viewer: interrupted; the incomplete recording {out} removed\n"
+    assert not out.exists()
 
 
 @needs_rerun
@@ -356,6 +434,34 @@ def test_the_viewer_user_reads_everything_and_puts_nothing(tmp_path):
 
 @needs_rerun
 @pytest.mark.timeout(60)
+def test_the_web_viewer_of_viewer_live_says_how_to_stop_it(capsys):
+    """``viewer live --view web`` by hand starts a web viewer that stays up after it exits (as
+    run_cluster.py's): its line says so and gives the command that stops it. It gave the URL
+    alone, and the page served on after the viewer had gone, with nothing to say how to stop it."""
+    import argparse
+    import re
+    import subprocess
+
+    from orchestration.viewer.__main__ import _start_drawing
+
+    args = argparse.Namespace(view="web", grpc_port=None, web_port=None, info=None, rrd=None)
+    node, info = _start_drawing(args, scenario(), None, {})
+    try:
+        node.sink.close()  # this viewer has gone; the web viewer serves on
+        line = capsys.readouterr().out
+        stop = re.search(r"stop it with: (kill -- -(\d+))\)", line)
+        assert line.startswith("web viewer: http://127.0.0.1:") and "stays up" in line and stop, line
+        assert int(stop.group(2)) == info["viewer_pid"]
+        subprocess.run(stop.group(1), shell=True, check=True)
+    finally:
+        try:
+            os.killpg(info["viewer_pid"], signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@needs_rerun
+@pytest.mark.timeout(60)
 def test_live_with_rrd_alone_records_only_and_needs_no_display(tmp_path, capsys, monkeypatch):
     """``viewer live --rrd PATH`` records without a viewer, as ``run_cluster.py --rrd`` does; without
     --rrd the native viewer is the default, refused at once where there is no display."""
@@ -387,7 +493,17 @@ def test_live_and_view_refuse_bad_paths_in_one_line(tmp_path, capsys):
     assert err.count("\n") == 1 and "--zenoh-config" in err and "Traceback" not in err, err
     assert main(["live", "--rrd", str(tmp_path)]) == 2
     assert "--rrd" in capsys.readouterr().err
+    for info in (tmp_path, tmp_path / "x.rrd" / "info.json"):  # a directory; in a folder that is a file
+        (tmp_path / "x.rrd").write_bytes(b"RRF2")
+        assert main(["live", "--view", "none", "--rrd", str(tmp_path / "y.rrd"), "--info", str(info),
+                     "--connect", "tcp/127.0.0.1:1", "--open-timeout", "0.5"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "bad option: --info:" in err, err
     RunDatabase(tmp_path / "run.sqlite").close()
     assert main(["view", str(tmp_path), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--out" in err and "directory" in err, err
+    (tmp_path / "run.rrd").mkdir()  # the default recording's path, not given (a read-only run folder likewise)
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err  # it said "bad option: --out: ..." alone, to a user who gave no --out
+    assert err.count("\n") == 1 and "is where the recording goes without --out; give --out another path" in err, err

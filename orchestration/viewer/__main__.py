@@ -1,7 +1,7 @@
 """Watch a run in Rerun.
 
     python -m orchestration.viewer live --connect tcp/10.0.0.1:7447 --scenario-json runs/x/scenario.json
-    python -m orchestration.viewer live ... --view web            # a web viewer; prints its URL
+    python -m orchestration.viewer live ... --view web            # a web viewer; prints its URL and how to stop it
     python -m orchestration.viewer live ... --rrd runs/x/live.rrd  # record only (--view native: draw too)
     python -m orchestration.viewer view runs/20261216-061500      # a recorded run into runs/.../run.rrd
     python -m orchestration.viewer view runs/x --out x.rrd --open # ... and open it in the native viewer
@@ -30,6 +30,7 @@ from common.transport.cli import (
     StopFlag,
     add_zenoh_args,
     close_watchdog,
+    log_level_arg,
     profiled,
     setup_logging,
     zenoh_options,
@@ -68,6 +69,10 @@ def live(args: argparse.Namespace) -> int:
         if args.zenoh_config:
             preflight.check_zenoh_config(args.zenoh_config)
         preflight.check_rrd(args.rrd)
+        if args.info:  # written once the viewer runs: a directory there was a traceback, the viewer left up
+            if Path(args.info).is_dir():
+                raise UsageError("--info", f"{args.info} is a directory; give the path of the JSON file to write")
+            preflight.writable_folder(Path(args.info).parent, "--info")
     except UsageError as exc:
         print(f"viewer: bad option: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -112,7 +117,9 @@ def _start_drawing(args: argparse.Namespace, scenario, keys, info: dict):
         info.update(viewer_pid=proc.pid, grpc=connect)
         if args.view == "web":
             info["url"] = rerun_sink.web_url(web_port, grpc_port)
-            print(f"web viewer: {info['url']}", flush=True)
+            # the words of run_cluster.py --view web: the page outlives this process, which the user must know
+            print(f"web viewer: {info['url']} (process group {proc.pid}; it stays up after this viewer exits; "
+                  f"stop it with: {rerun_sink.stop_command(proc.pid)})", flush=True)
     sink = rerun_sink.RerunSink(scenario.team.n, rrd=args.rrd, connect=connect, wall_clock=True,
                                 name=f"{scenario.name} (live)")
     node = ViewerNode(scenario, sink, keys)
@@ -178,7 +185,7 @@ def _write_info(path: Path, info: dict) -> None:
 
 
 def view(args: argparse.Namespace) -> int:
-    from orchestration.rundb import run_database
+    from orchestration.rundb import run_database, unreadable
     from orchestration.viewer import replay, rerun_sink
 
     if args.open:  # before anything is written: the native viewer needs a display
@@ -196,17 +203,22 @@ def view(args: argparse.Namespace) -> int:
 
     try:
         check_rrd(out, "--out")
-    except UsageError as exc:
-        print(f"viewer: bad option: {exc}", file=sys.stderr)
+    except UsageError as exc:  # without --out, the user gave no path: say which one it was, and the way out
+        hint = "" if args.out else f" ({out} is where the recording goes without --out; give --out another path)"
+        print(f"viewer: bad option: {exc}{hint}", file=sys.stderr)
         return EXIT_USAGE
     t0 = time.perf_counter()
     try:
         node = replay.to_rrd(db, out)
-    except (KeyError, ValueError, ConfigError, sqlite3.DatabaseError) as exc:
+    except (KeyError, ValueError, TypeError, ConfigError, sqlite3.DatabaseError) as exc:
         # a bad input, like a missing file: not SQLite, no run tables, no scenario, another version's
-        why = "an empty file" if db.stat().st_size == 0 else str(exc)
-        print(f"viewer: {db}: not a run database this version can read ({why})", file=sys.stderr)
+        # (TypeError: a NULL where a run database has a number, as summary's)
+        print(f"viewer: {db}: {unreadable(db, exc)}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # Ctrl-C: a recording cut anywhere is no recording of the run
+        out.unlink(missing_ok=True)
+        print(f"viewer: interrupted; the incomplete recording {out} removed", file=sys.stderr)
+        return EXIT_FAILED
     print(f"{out}: {node.epochs_drawn} epochs in {time.perf_counter() - t0:.1f} s")
     if args.open:
         import subprocess
@@ -227,9 +239,10 @@ def main(argv: list[str] | None = None) -> int:
     add_scenario_source_args(lv)
     add_zenoh_args(lv)
     lv.add_argument("--view", choices=VIEWERS, default=None,
-                    help="native viewer (the default without --rrd), web viewer (prints its URL) or none "
+                    help="native viewer (the default without --rrd), web viewer (prints its URL; it stays up) or none "
                          "(the default with --rrd: record only)")
-    lv.add_argument("--rrd", default=None, metavar="PATH", help="also record to this .rrd file")
+    lv.add_argument("--rrd", default=None, metavar="PATH",
+                    help="also record to this .rrd file (an earlier recording there is replaced, never another file)")
     lv.add_argument("--grpc-port", type=int, default=None, help="the viewer's gRPC port (default: a free one)")
     lv.add_argument("--web-port", type=int, default=None, help="the web viewer's HTTP port (default: a free one)")
     lv.add_argument("--info", default=None, metavar="FILE", help="write pid and viewer URL here (JSON)")
@@ -241,9 +254,10 @@ def main(argv: list[str] | None = None) -> int:
     vw.add_argument("run", help="a run folder (with run.sqlite) or a run database")
     vw.add_argument("--out", default=None, help="the .rrd to write (default: next to the database; its folder is "
                                                 "created, as run_cluster.py's --rrd's; an existing recording is "
-                                                "replaced, a SQLite database such as run.sqlite is refused)")
+                                                "replaced; any other file, such as run.sqlite, is refused)")
     vw.add_argument("--open", action="store_true", help="open it in the native viewer")
-    vw.add_argument("--log-level", default="WARNING")
+    vw.add_argument("--log-level", default="WARNING", type=log_level_arg,
+                    help="logging level: CRITICAL, ERROR, WARNING, INFO, DEBUG (default WARNING)")
     args = p.parse_args(argv)
     setup_logging(args.log_level, "viewer")
     try:

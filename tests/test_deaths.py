@@ -844,7 +844,7 @@ def _sweep_one_exit_3(paused: bool, token_lost: bool = False) -> tuple:
     from orchestration.faults import FaultMonitor
 
     monitor = FaultMonitor(Keys(), 5, 100)
-    deaths = Deaths(SimpleNamespace(on_death="continue", max_restarts=5), monitor, None, set(), {})
+    deaths = Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()), monitor, None, set(), {})
     if paused:
         deaths.paused(14.0, 30)
     if token_lost:
@@ -887,7 +887,7 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
     from orchestration.faults import FaultMonitor
 
     def deaths() -> Deaths:
-        return Deaths(SimpleNamespace(on_death="continue", max_restarts=5), FaultMonitor(Keys(), 5, 100), None,
+        return Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()), FaultMonitor(Keys(), 5, 100), None,
                       set(), {})
 
     calm = deaths()

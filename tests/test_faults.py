@@ -781,7 +781,7 @@ def test_a_refused_kill_of_a_node_that_died_on_its_own_keeps_its_restart(tmp_pat
     dead.wait()
     node = NodeProcess("robot/4", [], tmp_path / "robot_4.log", dead)
     inj, monitor, _ = _injector(tmp_path, {"robot/4": node})
-    inj.deaths = Deaths(SimpleNamespace(on_death="restart", max_restarts=5), monitor, inj, inj.faulted, {})
+    inj.deaths = Deaths(SimpleNamespace(on_death="restart", max_restarts=5, connect=()), monitor, inj, inj.faulted, {})
     with pytest.raises(ValueError, match=r"robot/4 is not running \(it died on its own, exit code 7\): nothing "
                                          r"to kill"):
         inj.apply(faults.parse("kill robot 4", 5))

@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -918,3 +919,30 @@ def test_a_router_stopped_while_its_port_is_taken_stops_at_once():
         code = main(ZenohOptions(mode="router", listen=(f"tcp/127.0.0.1:{busy.getsockname()[1]}",), open_timeout=20),
                     stop=stop)
     assert code == 0 and time.monotonic() - t0 < 5
+
+
+def test_a_node_started_by_hand_whose_id_is_alive_already_is_refused(router, capfd):
+    """A second ``python -m robot_agent --id 0`` on one router and prefix (robots started by hand,
+    one id typed twice) ran beside the first: both published robot 0's heartbeats and consensus
+    values, the launcher counted one node and the run's figures changed with nothing said. It is
+    refused on one line (exit code 2) before it declares a token; a node the launcher started
+    (``parent_pid``) is not asked."""
+    from common.scenario import config
+    from common.transport.cli import StopFlag
+    from common.transport.shell import EXIT_USAGE, run_node
+
+    first = ZenohTransport(ZenohOptions(connect=(router,)), name="first")
+    stop = StopFlag(signals=())
+    timer = threading.Timer(5.0, stop.set)  # a node that runs (as it did) is stopped, not waited on forever
+    try:
+        first.declare_liveliness(Keys("rt").alive("robot", 0))
+        timer.start()
+        t0 = time.monotonic()
+        code = run_node("robot", 0, None, config.load(), ZenohOptions(connect=(router,), open_timeout=5), stop=stop)
+        assert code == EXIT_USAGE and time.monotonic() - t0 < 3
+        err = capfd.readouterr().err.strip().splitlines()
+        assert len(err) == 1
+        assert err[0].startswith(f"robot: bad configuration: --id: robot/0 is alive already at {router}"), err
+    finally:
+        timer.cancel()
+        first.close()

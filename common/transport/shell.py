@@ -143,7 +143,9 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     """Run ``node`` until a signal, an ``exit`` command or the launcher's disappearance (its token
     vanishing; with ``parent_pid``, also this process's parent no longer being that process).
     The host serves and asks what the node serves and asks (``common.transport.base``);
-    ``link_faults`` (a robot): the launcher's link faults are applied to its link emulator."""
+    ``link_faults`` (a robot): the launcher's link faults are applied to its link emulator.
+    Without ``parent_pid`` (a node started by hand), a node whose liveliness token another
+    process holds already is refused (EXIT_USAGE, one line on stderr) before it declares its own."""
     from common.transport.zenoh_transport import Abandoned, ZenohTransport  # zenoh only in the shells
 
     stop = stop or StopFlag()
@@ -176,6 +178,13 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         log.warning("%s: %s; exiting", name, exc)
         return EXIT_OK if stop.is_set() else EXIT_ORPHANED
     try:
+        if parent_pid is None:  # started by hand: a second process of one node would corrupt the run
+            if _taken(transport, keys.alive(role, node_id)):
+                print(f"{role}: bad configuration: {'--id: ' if role == 'robot' else ''}{name} is alive already at "
+                      f"{', '.join(opts.connect) or 'the router'} under --prefix {opts.prefix} (another process "
+                      f"runs it: start each node once; one lost with its host keeps its token up to the 10 s "
+                      f"session lease)", file=sys.stderr)
+                return EXIT_USAGE
         transport.subscribe(keys.shell, lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.all_launchers, on_launcher)
         host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id), frozen_gap=FROZEN_GAP,
@@ -239,6 +248,12 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     finally:
         with close_watchdog():  # a zenoh close that never returns must not keep the process
             transport.close()
+
+
+def _taken(transport: Any, key: str, timeout: float = 1.0) -> bool:
+    """Whether another session holds the liveliness token ``key`` on the router (asked before this
+    node declares its own)."""
+    return any(reply.ok is not None for reply in transport.session.liveliness().get(key, timeout=timeout))
 
 
 def _stats(role: str, node_id: int, node: Any, transport: Any, zid: str, reply_to: float | None = None,

@@ -71,6 +71,14 @@ def test_a_prefix_zenoh_would_refuse_is_refused_by_keys(prefix):
         Keys(prefix)
 
 
+def test_a_prefix_that_is_not_utf8_is_refused_by_keys():
+    # argv bytes that are not UTF-8 (a Latin-1 terminal) arrive as surrogates: a node shell died
+    # with a UnicodeEncodeError traceback once it had reached the router, and the launcher started
+    # its processes and then failed the run (its router could not read its JSON config)
+    with pytest.raises(ValueError, match="must be valid UTF-8"):
+        Keys(b"r\xc3".decode("utf-8", "surrogateescape"))
+
+
 @pytest.mark.parametrize("package", ["robot_agent", "base_station", "target_sim"])
 def test_a_node_shell_refuses_such_a_prefix_on_one_line_before_any_session(package, capfd):
     import importlib

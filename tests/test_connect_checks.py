@@ -150,3 +150,18 @@ def test_a_relative_zenoh_config_is_read_from_where_the_user_is(router, tmp_path
     (tmp_path / "mine.json5").write_text('{mode: "client"}')
     monkeypatch.chdir(tmp_path)
     preflight.check_router((router,), "rt", "mine.json5", spawn=True, python=sys.executable)
+
+
+def test_an_endpoint_that_is_not_utf8_is_refused_naming_the_flag():
+    """argv bytes that are not UTF-8 arrive as surrogates: the launcher said only "bad option:
+    encoding with 'idna' codec failed (...)", naming no flag, and a node shell or the router
+    "zenoh configuration: Json5Err(...)"; the endpoint check refuses it, for every process."""
+    from common.errors import UsageError
+    from orchestration import preflight
+
+    bad = b"tcp/h\xc3:7447".decode("utf-8", "surrogateescape")
+    with pytest.raises(UsageError) as exc:
+        preflight.check_connect([bad])
+    assert str(exc.value).startswith("--connect: endpoint ") and "must be valid UTF-8" in str(exc.value), exc.value
+    with pytest.raises(ValueError, match="must be valid UTF-8"):
+        ZenohOptions(connect=(bad,))

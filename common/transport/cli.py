@@ -52,6 +52,10 @@ def check_endpoint(text: str) -> str:
     address = rest.split("?", 1)[0].split("#", 1)[0]
     if not slash or not address:
         raise ValueError(f"endpoint {text!r}: {form}")
+    try:  # argv bytes that are not UTF-8 come as surrogates, which neither a host name nor Zenoh's JSON takes
+        str(text).encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError(f"endpoint {text!r}: must be valid UTF-8 text") from None
     if proto in OTHER_PROTOCOLS:
         return text
     if proto not in IP_PROTOCOLS:

@@ -52,7 +52,8 @@ class RecorderNode:
         self.plan_count = 0
         self.event_count = 0
         self.stats = {"ignored": 0, "late_heartbeats": 0, "duplicate_heartbeats": 0, "flushed_incomplete": 0,
-                      "forged_plans": 0}
+                      "forged_plans": 0, "duplicate_plans": 0}
+        self._plan_vers: set[int] = set()  # the versions recorded: the first plan of a version stays
         self._recent_truth: dict[int, Truth] = {}
         self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
         self.realtime = scenario.run.mode == "realtime"
@@ -223,6 +224,16 @@ class RecorderNode:
                            [(hb.k, hb.robot, j, format_tokens(f)) for j, f in sorted(fates.items())])
 
     def _write_plan(self, p: Plan, latency: float | None = None) -> None:
+        """A plan's row, once per version, the first to arrive, as the robots adopt it: a later plan of
+        that version (a base station restarted by hand without ``--recover`` numbers its plans from
+        1 again, and the robots drop them) is counted as ``duplicate_plans`` and not recorded."""
+        if p.ver in self._plan_vers:
+            if not self.stats["duplicate_plans"]:
+                log.warning("plan %d came again (made at epoch %d): the first plan %d stays recorded; a base station "
+                            "restarted without --recover?", p.ver, p.epoch, p.ver)
+            self.stats["duplicate_plans"] += 1
+            return
+        self._plan_vers.add(p.ver)
         self.db.write("INSERT OR REPLACE INTO plans VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              (p.ver, p.activate_at, p.epoch, p.robot, p.strategy, dumps(p.adjacency.astype(int)),
                               dumps(p.weights), dumps(p.positions), latency))

@@ -75,6 +75,23 @@ def test_a_second_heartbeat_for_a_pending_epoch_does_not_replace_the_first():
     assert rec.stats["duplicate_heartbeats"] == 1
 
 
+def test_a_second_plan_of_a_recorded_version_does_not_replace_the_first():
+    """A base station restarted by hand without --recover numbers its plans from 1 again; the
+    robots, which hold a newer version, drop them, but the recorder replaced its rows of plans 1
+    and 2 with them (the database showed plan 1 activating at epoch 201, a plan no robot ran)."""
+    from common.maths.graphs import line_graph, metropolis_weights, ring_graph
+    from common.wire.messages import Plan
+
+    rec = RecorderNode(_scenario(), RunDatabase())
+    line, ring = line_graph(N), ring_graph(N)
+    first = Plan(1, 11, line, metropolis_weights(line), None, "greedy", epoch=10)
+    rec.on_message(KEYS.plan, first, 0.0)
+    rec.on_message(KEYS.plan, Plan(1, 201, ring, metropolis_weights(ring), None, "greedy", epoch=200), 1.0)
+    rows = rec.db.plans()
+    assert [(r["ver"], r["activate_at"], r["epoch"]) for r in rows] == [(1, 11, 10)]
+    assert rec.stats["duplicate_plans"] == 1
+
+
 def test_a_late_heartbeat_for_an_epoch_written_without_its_robot_is_recorded_once():
     """A frozen robot (SIGSTOP, then SIGCONT): its epochs are written without it once the truth of
     FLUSH_WINDOW epochs later is in; its heartbeats, when they come, are recorded with their error."""

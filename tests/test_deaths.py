@@ -887,8 +887,8 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
     from orchestration.faults import FaultMonitor
 
     def deaths() -> Deaths:
-        return Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()), FaultMonitor(Keys(), 5, 100), None,
-                      set(), {})
+        return Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()), FaultMonitor(Keys(), 5, 100),
+                      None, set(), {})
 
     calm = deaths()
     assert calm.vanished(["robot/0", "base/0"], 5.0, {"robot/0": 4321}) is None and calm.orphans == []

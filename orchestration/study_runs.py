@@ -198,6 +198,9 @@ def check_cache(cfg: StudyConfig, todo: list[Job], out: Path) -> None:
         path = out / "runs" / f"{job.name}.sqlite"
         if not path.exists():
             continue
+        if path.is_dir():  # sqlite3 cannot open it: a traceback from the connect, not from meta()
+            raise UsageError("--out", f"{path} is a directory, not a run database: remove it to run its job "
+                                      "again, or use another --out")
         db = open_existing(path)
         try:
             meta = db.meta()
@@ -303,6 +306,11 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
     lock = None
     try:
         check_out(out)
+        if (out / "runs").exists() and not (out / "runs").is_dir():  # mkdir's FileExistsError was a traceback
+            from common.errors import UsageError
+
+            raise UsageError("--out", f"{out / 'runs'} is not a directory: the study keeps its runs there; remove "
+                                      "it, or use another --out")
         lock = _lock_out(out)
         (out / "runs").mkdir(exist_ok=True)
         check_cache(cfg, todo, out)

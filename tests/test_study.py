@@ -153,6 +153,29 @@ def test_a_cached_run_that_is_not_a_run_database_is_refused_on_one_line_and_kept
     assert sorted(p.name for p in (out / "runs").iterdir()) == [bad.name]  # nothing ran
 
 
+@pytest.mark.parametrize("where, said", [("runs", "is not a directory: the study keeps its runs there"),
+                                         ("runs/n5-random-s00-greedy.sqlite", "is a directory, not a run database")])
+def test_a_path_of_the_wrong_kind_in_out_is_refused_on_one_line_before_anything_runs(tmp_path, capsys, where, said):
+    """--out holding a file named runs (where the cache goes), or a directory under a job's
+    database name: one line naming it, exit code 2, nothing run, the path left as it was. They
+    were tracebacks (mkdir's FileExistsError; sqlite3's "unable to open database file")."""
+    out = tmp_path / "s"
+    bad = out / where
+    if where == "runs":
+        out.mkdir()
+        bad.write_text("mine")
+    else:
+        bad.mkdir(parents=True)
+    code = study.main(["--out", str(out), "--sizes", "5", "--sequences", "1", "--strategies", "none", "greedy",
+                       "--T", "20", "--every", "10", "--workers", "1", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"error: --out: {bad} {said}"), err
+    assert (bad.read_text() == "mine") if where == "runs" else (list(bad.iterdir()) == [])
+    assert [p.name for p in out.rglob("*") if p.is_file() and p != bad] in ([], [study_runs.LOCK_FILE])  # nothing ran
+
+
 @pytest.mark.parametrize("args, said", [
     (["--sizes", "5", "5"], "--sizes: 5 given twice"),
     (["--strategies", "none", "greedy", "greedy"], "--strategies: greedy given twice")])

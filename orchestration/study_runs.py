@@ -478,6 +478,8 @@ def _interrupt(signum, frame):
 
 #: errno of an OSError that means the disk cannot take the study's files (full, quota, read-only, too big)
 STORAGE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG)
+#: ... and that means a directory stands where the report writes a file (report.md, a figure)
+WRITE_ERRNOS = STORAGE_ERRNOS + (errno.EISDIR,)
 
 
 def cached(todo: list[Job], out: Path) -> int:
@@ -493,8 +495,8 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
     path, printed); the exit code. Every way it can end short is one line on stderr: a usage
     error (an --out that is a file, a cache of another study, a scheduler nobody answers at) or
     a job's scenario error, exit 2; Ctrl-C or SIGTERM, exit 1, and a disk that cannot take the
-    runs or the report (full, read-only), exit 3: the workers stopped, the complete runs kept
-    (a rerun resumes from them) and counted."""
+    runs or the report (full, read-only, a directory in the place of one of its files), exit 3: the
+    workers stopped, the complete runs kept (a rerun resumes from them) and counted."""
     import sys
     import time
 
@@ -516,7 +518,7 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
               "run the same command again to resume", file=sys.stderr)
         return 1
     except (StorageError, OSError) as exc:
-        if isinstance(exc, OSError) and exc.errno not in STORAGE_ERRNOS:
+        if isinstance(exc, OSError) and exc.errno not in WRITE_ERRNOS:
             raise
         reason = (str(exc) if isinstance(exc, StorageError)
                   else f"{exc.strerror} ({exc.filename})" if exc.filename else f"{exc.strerror} (writing in {out})")

@@ -176,6 +176,28 @@ def test_a_path_of_the_wrong_kind_in_out_is_refused_on_one_line_before_anything_
     assert [p.name for p in out.rglob("*") if p.is_file() and p != bad] in ([], [study_runs.LOCK_FILE])  # nothing ran
 
 
+def test_a_directory_where_the_report_writes_a_file_stops_the_study_on_one_line(tmp_path, capsys):
+    """A directory in --out under the name of a file of the report: "study stopped: ...", exit 3,
+    the runs cached, the directory kept. It was an IsADirectoryError traceback, exit 1, after
+    every run. (The report here writes report.md only: the figures take seconds.)"""
+    out = tmp_path / "s"
+    (out / "report.md").mkdir(parents=True)
+    cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none",), T=10, every=5)
+
+    def report(results, wall_time):
+        (out / "report.md").write_text(f"{len(results)} runs\n")
+        return out / "report.md"
+
+    code = study_runs.run_from_cli(cfg, out, 1, True, None, None, report)
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert err == f"study stopped: Is a directory ({out / 'report.md'}); 2 of 2 runs cached in {out}\n", err
+    assert (out / "report.md").is_dir()
+    (out / "report.md").rmdir()
+    assert study_runs.run_from_cli(cfg, out, 1, True, None, None, report) == 0
+    assert (out / "report.md").read_text() == "2 runs\n"
+
+
 @pytest.mark.parametrize("args, said", [
     (["--sizes", "5", "5"], "--sizes: 5 given twice"),
     (["--strategies", "none", "greedy", "greedy"], "--strategies: greedy given twice")])

@@ -132,7 +132,11 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
                       "(ln|C| none minus strategy is below 0 when the strategy covers more)."]
         lines.append("")
     lines += ["## The paper's claims, checked", ""]
-    for c in check_claims(results, cfg):
+    claims = check_claims(results, cfg)
+    if not claims:  # the heading stood alone, with nothing under it
+        lines.append("Not checked: each claim compares TCCG with greedy or ACCG, and this study's strategies "
+                     f"are {', '.join(LABEL[s] for s in cfg.strategies)}.")
+    for c in claims:
         lines.append(f"- **{c['claim']}**: {'holds' if c['holds'] else 'does not hold'} here.")
         lines += [f"  - {d}" for d in c["details"]]
     lines += study_ablation.claims_lines(results, cfg)

@@ -90,6 +90,10 @@ def test_a_cache_of_another_study_is_refused_not_reused(tmp_path, capsys):
     assert study.main(args + ["--T", "20"]) == 0
     report = (out / "report.md").read_text()  # one sequence: means without an interval, never "± nan"
     assert "| greedy |" in report and "nan" not in report, report
+    # no TCCG, no claim to check: the section says so (its heading stood alone)
+    claims = report.split("## The paper's claims, checked\n\n", 1)[1].split("\n", 1)[0]
+    assert claims == "Not checked: each claim compares TCCG with greedy or ACCG, and this study's strategies are " \
+                     "none, greedy.", claims
     before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")}
     assert len(before) == 4
     assert study.main(args + ["--T", "20"]) == 0  # the same study: resumed from the cache

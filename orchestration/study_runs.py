@@ -325,7 +325,7 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                     bar.update(1)
             else:
                 # spawn, not fork: a parent that has a Zenoh session open must never fork
-                pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+                pool = _pool(workers)
                 try:
                     with _workers_ignore_sigint():  # the workers are started by the first submits
                         futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
@@ -386,6 +386,28 @@ def _lock_out(out: Path):
     fh.write(f"{os.getpid()}\n")
     fh.flush()
     return fh
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """The study's process pool: spawned workers (a parent that has a Zenoh session open must
+    never fork), each of which ends when the study's process is gone (:func:`_exit_with_parent`)."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_exit_with_parent, initargs=(os.getpid(),))
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Pool initializer: a thread that ends this worker (exit code 1, its job's ``.partial`` left
+    for the rerun to replace) once its parent, the study, is gone. A study killed outright
+    (SIGKILL, the OOM killer) cannot stop its workers, and they waited for their next job for
+    ever: each holds both ends of the pool's queue, so it never sees an end of file."""
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="study-parent-watch", daemon=True).start()
 
 
 @contextlib.contextmanager

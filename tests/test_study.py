@@ -280,6 +280,42 @@ def test_an_interrupted_study_says_what_it_kept_on_one_line_and_stops_its_worker
     assert left == []  # the workers are stopped, not orphans
 
 
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, dead and not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def test_the_pools_workers_end_when_the_study_is_killed_outright():
+    """A study killed with SIGKILL (from another shell, or the OOM killer) cannot stop its
+    workers: they waited for a next job for ever, orphans (each holds both ends of the pool's
+    queue). Now each ends within about a second of its parent (the pool's initializer)."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", "import os, time\n"
+         "from orchestration import study_runs\n"
+         "pool = study_runs._pool(1)\n"
+         "print(pool.submit(os.getpid).result(), flush=True)\n"
+         "pool.submit(time.sleep, 60)\n"
+         "time.sleep(60)\n"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE, text=True)
+    worker = None
+    try:
+        worker = int(parent.stdout.readline())
+        assert _alive(worker)
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 5
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(worker), "the worker outlived the study"
+    finally:
+        parent.kill()
+        parent.wait(10)
+        if worker is not None and _alive(worker):
+            os.kill(worker, signal.SIGKILL)
+
+
 @pytest.mark.timeout(300)
 def test_a_full_disk_stops_the_study_on_one_line_keeping_what_was_cached(tmp_path):
     """A real full file system (a 1 MB tmpfs: root only, skipped where mount is refused): one line

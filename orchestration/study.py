@@ -132,7 +132,11 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
                       "(ln|C| none minus strategy is below 0 when the strategy covers more)."]
         lines.append("")
     lines += ["## The paper's claims, checked", ""]
-    for c in check_claims(results, cfg):
+    claims = check_claims(results, cfg)
+    if not claims:  # the heading stood alone, with nothing under it
+        lines.append("Not checked: each claim compares TCCG with greedy or ACCG, and this study's strategies "
+                     f"are {', '.join(LABEL[s] for s in cfg.strategies)}.")
+    for c in claims:
         lines.append(f"- **{c['claim']}**: {'holds' if c['holds'] else 'does not hold'} here.")
         lines += [f"  - {d}" for d in c["details"]]
     lines += study_ablation.claims_lines(results, cfg)
@@ -174,7 +178,7 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="python -m orchestration.study", description="Reproduce the paper's simulation study.")
     p.add_argument("--out", default="runs/study")
-    p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60")
+    p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60, an event every 20")
     p.add_argument("--journal", action="store_true",
                    help="the authors' journal protocol: journal-n{5,6,7} presets, 10 sequences, T = 50, L = 10")
     p.add_argument("--ablations", action="store_true",

@@ -198,6 +198,9 @@ def check_cache(cfg: StudyConfig, todo: list[Job], out: Path) -> None:
         path = out / "runs" / f"{job.name}.sqlite"
         if not path.exists():
             continue
+        if path.is_dir():  # sqlite3 cannot open it: a traceback from the connect, not from meta()
+            raise UsageError("--out", f"{path} is a directory, not a run database: remove it to run its job "
+                                      "again, or use another --out")
         db = open_existing(path)
         try:
             meta = db.meta()
@@ -303,6 +306,11 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
     lock = None
     try:
         check_out(out)
+        if (out / "runs").exists() and not (out / "runs").is_dir():  # mkdir's FileExistsError was a traceback
+            from common.errors import UsageError
+
+            raise UsageError("--out", f"{out / 'runs'} is not a directory: the study keeps its runs there; remove "
+                                      "it, or use another --out")
         lock = _lock_out(out)
         (out / "runs").mkdir(exist_ok=True)
         check_cache(cfg, todo, out)
@@ -317,7 +325,7 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                     bar.update(1)
             else:
                 # spawn, not fork: a parent that has a Zenoh session open must never fork
-                pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+                pool = _pool(workers)
                 try:
                     with _workers_ignore_sigint():  # the workers are started by the first submits
                         futures = {pool.submit(run_job, cfg, job, out): job for job in todo}
@@ -378,6 +386,28 @@ def _lock_out(out: Path):
     fh.write(f"{os.getpid()}\n")
     fh.flush()
     return fh
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """The study's process pool: spawned workers (a parent that has a Zenoh session open must
+    never fork), each of which ends when the study's process is gone (:func:`_exit_with_parent`)."""
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_exit_with_parent, initargs=(os.getpid(),))
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Pool initializer: a thread that ends this worker (exit code 1, its job's ``.partial`` left
+    for the rerun to replace) once its parent, the study, is gone. A study killed outright
+    (SIGKILL, the OOM killer) cannot stop its workers, and they waited for their next job for
+    ever: each holds both ends of the pool's queue, so it never sees an end of file."""
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="study-parent-watch", daemon=True).start()
 
 
 @contextlib.contextmanager
@@ -470,6 +500,8 @@ def _interrupt(signum, frame):
 
 #: errno of an OSError that means the disk cannot take the study's files (full, quota, read-only, too big)
 STORAGE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG)
+#: ... and that means a directory stands where the report writes a file (report.md, a figure)
+WRITE_ERRNOS = STORAGE_ERRNOS + (errno.EISDIR,)
 
 
 def cached(todo: list[Job], out: Path) -> int:
@@ -485,8 +517,8 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
     path, printed); the exit code. Every way it can end short is one line on stderr: a usage
     error (an --out that is a file, a cache of another study, a scheduler nobody answers at) or
     a job's scenario error, exit 2; Ctrl-C or SIGTERM, exit 1, and a disk that cannot take the
-    runs or the report (full, read-only), exit 3: the workers stopped, the complete runs kept
-    (a rerun resumes from them) and counted."""
+    runs or the report (full, read-only, a directory in the place of one of its files), exit 3: the
+    workers stopped, the complete runs kept (a rerun resumes from them) and counted."""
     import sys
     import time
 
@@ -508,7 +540,7 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
               "run the same command again to resume", file=sys.stderr)
         return 1
     except (StorageError, OSError) as exc:
-        if isinstance(exc, OSError) and exc.errno not in STORAGE_ERRNOS:
+        if isinstance(exc, OSError) and exc.errno not in WRITE_ERRNOS:
             raise
         reason = (str(exc) if isinstance(exc, StorageError)
                   else f"{exc.strerror} ({exc.filename})" if exc.filename else f"{exc.strerror} (writing in {out})")

@@ -90,6 +90,10 @@ def test_a_cache_of_another_study_is_refused_not_reused(tmp_path, capsys):
     assert study.main(args + ["--T", "20"]) == 0
     report = (out / "report.md").read_text()  # one sequence: means without an interval, never "± nan"
     assert "| greedy |" in report and "nan" not in report, report
+    # no TCCG, no claim to check: the section says so (its heading stood alone)
+    claims = report.split("## The paper's claims, checked\n\n", 1)[1].split("\n", 1)[0]
+    assert claims == "Not checked: each claim compares TCCG with greedy or ACCG, and this study's strategies are " \
+                     "none, greedy.", claims
     before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.sqlite")}
     assert len(before) == 4
     assert study.main(args + ["--T", "20"]) == 0  # the same study: resumed from the cache
@@ -151,6 +155,51 @@ def test_a_cached_run_that_is_not_a_run_database_is_refused_on_one_line_and_kept
     assert err.startswith(f"error: --out: {bad} ") and "not a run database" in err, err
     assert bad.read_bytes() == content
     assert sorted(p.name for p in (out / "runs").iterdir()) == [bad.name]  # nothing ran
+
+
+@pytest.mark.parametrize("where, said", [("runs", "is not a directory: the study keeps its runs there"),
+                                         ("runs/n5-random-s00-greedy.sqlite", "is a directory, not a run database")])
+def test_a_path_of_the_wrong_kind_in_out_is_refused_on_one_line_before_anything_runs(tmp_path, capsys, where, said):
+    """--out holding a file named runs (where the cache goes), or a directory under a job's
+    database name: one line naming it, exit code 2, nothing run, the path left as it was. They
+    were tracebacks (mkdir's FileExistsError; sqlite3's "unable to open database file")."""
+    out = tmp_path / "s"
+    bad = out / where
+    if where == "runs":
+        out.mkdir()
+        bad.write_text("mine")
+    else:
+        bad.mkdir(parents=True)
+    code = study.main(["--out", str(out), "--sizes", "5", "--sequences", "1", "--strategies", "none", "greedy",
+                       "--T", "20", "--every", "10", "--workers", "1", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"error: --out: {bad} {said}"), err
+    assert (bad.read_text() == "mine") if where == "runs" else (list(bad.iterdir()) == [])
+    assert [p.name for p in out.rglob("*") if p.is_file() and p != bad] in ([], [study_runs.LOCK_FILE])  # nothing ran
+
+
+def test_a_directory_where_the_report_writes_a_file_stops_the_study_on_one_line(tmp_path, capsys):
+    """A directory in --out under the name of a file of the report: "study stopped: ...", exit 3,
+    the runs cached, the directory kept. It was an IsADirectoryError traceback, exit 1, after
+    every run. (The report here writes report.md only: the figures take seconds.)"""
+    out = tmp_path / "s"
+    (out / "report.md").mkdir(parents=True)
+    cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none",), T=10, every=5)
+
+    def report(results, wall_time):
+        (out / "report.md").write_text(f"{len(results)} runs\n")
+        return out / "report.md"
+
+    code = study_runs.run_from_cli(cfg, out, 1, True, None, None, report)
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert err == f"study stopped: Is a directory ({out / 'report.md'}); 2 of 2 runs cached in {out}\n", err
+    assert (out / "report.md").is_dir()
+    (out / "report.md").rmdir()
+    assert study_runs.run_from_cli(cfg, out, 1, True, None, None, report) == 0
+    assert (out / "report.md").read_text() == "2 runs\n"
 
 
 @pytest.mark.parametrize("args, said", [
@@ -229,6 +278,42 @@ def test_an_interrupted_study_says_what_it_kept_on_one_line_and_stops_its_worker
     assert got, lines[0]
     assert 0 < int(got.group(1)) == len(_complete_runs(out)) < 96
     assert left == []  # the workers are stopped, not orphans
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, dead and not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def test_the_pools_workers_end_when_the_study_is_killed_outright():
+    """A study killed with SIGKILL (from another shell, or the OOM killer) cannot stop its
+    workers: they waited for a next job for ever, orphans (each holds both ends of the pool's
+    queue). Now each ends within about a second of its parent (the pool's initializer)."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", "import os, time\n"
+         "from orchestration import study_runs\n"
+         "pool = study_runs._pool(1)\n"
+         "print(pool.submit(os.getpid).result(), flush=True)\n"
+         "pool.submit(time.sleep, 60)\n"
+         "time.sleep(60)\n"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE, text=True)
+    worker = None
+    try:
+        worker = int(parent.stdout.readline())
+        assert _alive(worker)
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 5
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(worker), "the worker outlived the study"
+    finally:
+        parent.kill()
+        parent.wait(10)
+        if worker is not None and _alive(worker):
+            os.kill(worker, signal.SIGKILL)
 
 
 @pytest.mark.timeout(300)

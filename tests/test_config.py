@@ -33,7 +33,8 @@ def test_toml_file_overrides_a_preset(tmp_path):
     ({"team": {"n": 1}}, "team.n", ">= 2"),
     ({"team": {"n": "six"}}, "team.n", "an integer"),
     ({"deterioration": {"events": "x"}}, "deterioration.events", "an array"),
-    ({"team": {"L": -1}}, "team.L", ">= 0"),
+    ({"team": {"L": -1}}, "team.L", "[0, 2**63 - 1]"),
+    ({"team": {"L": 10 ** 21}}, "team.L", "64-bit"),  # a round past int64 could not be sent
     ({"team": {"colour": 1}}, "team.colour", "unknown field"),
     ({"teams": {}}, "teams", "unknown section"),
     ({"seed": 3}, "seed", "a field of [run]"),  # a field put outside its table: where it belongs

@@ -87,7 +87,8 @@ class Team:
 
     def validate(self) -> None:
         _require("team.n", isinstance(self.n, int) and self.n >= 2, f"must be an integer >= 2, got {self.n!r}")
-        _require("team.L", isinstance(self.L, int) and self.L >= 0, f"must be an integer >= 0, got {self.L!r}")
+        _require("team.L", isinstance(self.L, int) and 0 <= self.L <= MAX_EPOCHS,
+                 f"must be an integer in [0, 2**63 - 1] (rounds are 64-bit integers in messages), got {self.L!r}")
         _require("team.initial_graph", self.initial_graph in ("line", "ring", "star", "complete"),
                  f"must be one of line, ring, star, complete; got {self.initial_graph!r}")
         _require("team.fusion", self.fusion in ("paper", "hybrid", "authors"),

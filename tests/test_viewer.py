@@ -299,6 +299,45 @@ def test_view_interrupted_by_ctrl_c_is_one_line_and_leaves_no_recording(tmp_path
 
 
 @needs_rerun
+def test_view_interrupted_while_it_reads_keeps_an_earlier_recording(tmp_path, capsys, monkeypatch, watched):
+    """Ctrl-C before the recording begins (the database still being read): the earlier recording
+    at --out was never touched, so it stays; the interrupt's cleanup used to remove it."""
+    from orchestration.viewer import replay
+    from orchestration.viewer.__main__ import main
+
+    def interrupted(db_path):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(replay, "read_run", interrupted)
+    earlier = tmp_path / "earlier.rrd"
+    earlier.write_bytes(b"RRF2 an earlier recording")
+    assert main(["view", str(watched[3]), "--out", str(earlier)]) == 1
+    assert capsys.readouterr().err == f"viewer: interrupted while reading {watched[3]}; nothing written\n"
+    assert earlier.read_bytes() == b"RRF2 an earlier recording"
+
+
+@needs_rerun
+def test_a_drawing_bug_is_its_traceback_not_a_bad_database_and_leaves_no_recording(tmp_path, monkeypatch, watched):
+    """An error while drawing (a bug of ours, not the database's): its own exception, and the
+    recording cut where it struck removed; it was 'not a run database this version can read (...)',
+    exit code 2, beside a partial recording."""
+    from orchestration.viewer.__main__ import main
+
+    draw_epoch = ViewerNode._draw_epoch
+
+    def broken(self, k):
+        if k == 3:
+            raise ValueError("a drawing bug")
+        return draw_epoch(self, k)
+
+    monkeypatch.setattr(ViewerNode, "_draw_epoch", broken)
+    out = tmp_path / "cut.rrd"
+    with pytest.raises(ValueError, match="a drawing bug"):
+        main(["view", str(watched[3]), "--out", str(out)])
+    assert not out.exists()
+
+
+@needs_rerun
 @pytest.mark.timeout(120)
 def test_the_stop_command_printed_for_the_web_viewer_stops_all_of_it(tmp_path):
     """The web viewer outlives the run; the line that gives its URL says how to stop it, and that

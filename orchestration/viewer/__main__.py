@@ -208,17 +208,25 @@ def view(args: argparse.Namespace) -> int:
         print(f"viewer: bad option: {exc}{hint}", file=sys.stderr)
         return EXIT_USAGE
     t0 = time.perf_counter()
-    try:
-        node = replay.to_rrd(db, out)
+    try:  # the whole database first: nothing is written at --out until it is read
+        run = replay.read_run(db)
     except (KeyError, ValueError, TypeError, ConfigError, sqlite3.DatabaseError) as exc:
         # a bad input, like a missing file: not SQLite, no run tables, no scenario, another version's
         # (TypeError: a NULL where a run database has a number, as summary's)
         print(f"viewer: {db}: {unreadable(db, exc)}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"viewer: interrupted while reading {db}; nothing written", file=sys.stderr)
+        return EXIT_FAILED
+    try:
+        node = replay.to_rrd(db, out, run)
     except KeyboardInterrupt:  # Ctrl-C: a recording cut anywhere is no recording of the run
         out.unlink(missing_ok=True)
         print(f"viewer: interrupted; the incomplete recording {out} removed", file=sys.stderr)
         return EXIT_FAILED
+    except BaseException:  # a bug of the drawing: its traceback, and no recording cut where it struck
+        out.unlink(missing_ok=True)
+        raise
     print(f"{out}: {node.epochs_drawn} epochs in {time.perf_counter() - t0:.1f} s")
     if args.open:
         import subprocess

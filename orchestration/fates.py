@@ -215,10 +215,11 @@ class Replay:
     wall_time: float
 
 
-def replay(path: str | Path, out: str | Path = ":memory:") -> Replay:
-    """Replay the realtime run recorded in ``path`` in memory; its record goes to ``out``."""
+def replay(path: str | Path, out: str | Path = ":memory:", record: Record | None = None) -> Replay:
+    """Replay the realtime run recorded in ``path`` in memory; its record goes to ``out``.
+    ``record``: :func:`load_record` of ``path`` already (the command line reads it first)."""
     t0 = time.perf_counter()
-    record = load_record(path)
+    record = record if record is not None else load_record(path)
     scenario = record.scenario.replace(run={"mode": "lockstep"})
     keys = Keys()
     bus = InMemoryBus()
@@ -294,9 +295,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"replay: bad option: --out: {not_folder} is not a directory; give the path of a new file",
               file=sys.stderr)
         return 2
-    try:
-        rep = replay(args.db, args.out)
+    try:  # the record first: what goes wrong here is the input's, and nothing is written yet
+        record = load_record(args.db)
     except NotReplayable as exc:  # a run database, of a run a replay cannot reproduce
+        print(f"replay: {args.db}: cannot be replayed: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"replay: interrupted while reading {args.db}; nothing written", file=sys.stderr)
+        return 1
+    except (ConfigError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
+        # not a run database, one without its scenario, a stored scenario that no longer loads, ...
+        print(f"replay: {args.db}: {unreadable(args.db, exc)}", file=sys.stderr)
+        return 2
+    except (TrackingError, OSError) as exc:
+        print(f"replay: {args.db}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rep = replay(args.db, args.out, record)
+    except NotReplayable as exc:  # the replay stalled
         _remove_new(args.out)
         print(f"replay: {args.db}: cannot be replayed: {exc}", file=sys.stderr)
         return 1
@@ -309,13 +325,9 @@ def main(argv: list[str] | None = None) -> int:
         print("replay: interrupted" + ("" if args.out == ":memory:" else f"; the incomplete {args.out} removed"),
               file=sys.stderr)
         return 1
-    except (ConfigError, sqlite3.DatabaseError, KeyError, ValueError) as exc:
-        # not a run database, one without its scenario, a stored scenario that no longer loads, ...
-        print(f"replay: {args.db}: {unreadable(args.db, exc)}", file=sys.stderr)
-        return 2
-    except (TrackingError, OSError) as exc:
-        print(f"replay: {args.db}: {exc}", file=sys.stderr)
-        return 2
+    except BaseException:  # a bug of the replay, not the input's: its traceback, and no --out left behind
+        _remove_new(args.out)
+        raise
     recorded = open_existing(args.db)
     try:
         diff = largest_difference(recorded, rep.db, rep.record.epochs)

@@ -411,6 +411,33 @@ def test_a_replay_interrupted_by_ctrl_c_is_one_line_and_leaves_no_partial_file(r
     assert not out.exists() and not out.with_name(out.name + "-journal").exists()
 
 
+def test_a_replay_bug_is_its_traceback_not_a_bad_database_and_leaves_no_out(recorded_realtime_run, tmp_path,
+                                                                            monkeypatch, capsys):
+    """An error in the replay itself (a bug of ours, once the record was read): its own exception
+    and no --out left to refuse the next run; it was 'not a run database this version can read
+    (...)', exit code 2, and the partial --out stayed. Ctrl-C while the record is read says that
+    nothing was written."""
+    next_epoch = fates.RecordedTarget._next
+
+    def broken(self):
+        if self.k == 5:
+            raise ValueError("a bug in the replay")
+        return next_epoch(self)
+
+    monkeypatch.setattr(fates.RecordedTarget, "_next", broken)
+    out = tmp_path / "replay.sqlite"
+    with pytest.raises(ValueError, match="a bug in the replay"):
+        fates.main([str(recorded_realtime_run), "--out", str(out)])
+    assert not out.exists()
+
+    def interrupted(path):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fates, "load_record", interrupted)
+    assert fates.main([str(recorded_realtime_run), "--out", str(out)]) == 1
+    assert capsys.readouterr().err == f"replay: interrupted while reading {recorded_realtime_run}; nothing written\n"
+
+
 def test_a_run_cut_short_by_an_interrupt_replays_up_to_its_last_estimates(recorded_realtime_run, tmp_path, capsys):
     """Ctrl-C in a realtime cluster run (or a run still going) leaves the truth and measurements
     of the epoch in progress without any robot's estimate: the replay goes up to the last epoch

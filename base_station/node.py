@@ -407,6 +407,12 @@ def _answer_problem(result) -> str:
             return f"the strategy's {name} {value!r} is not a number"
     if not isinstance(result.message, str):
         return f"the strategy's message {result.message!r} is not a str"
+    if result.usable:  # its matrices are compared and checked next: they must at least be arrays
+        for name, dtype in (("adjacency", None), ("weights", float)):
+            try:
+                np.asarray(getattr(result, name), dtype)
+            except (ValueError, TypeError) as exc:  # ragged rows, text, a mapping
+                return f"the strategy's {name} is not a matrix of numbers ({exc})"
     return ""
 
 

@@ -16,7 +16,8 @@ Strategies are pure: no transport, no clock, no global random state.
 
 Every strategy checks its request first (:func:`base_station.reconfig.validate_request`); no
 exception escapes ``reconfigure``. cvxpy is imported only when an MISDP (or greedy's fastest-mixing
-weights) is solved: a base station running none, greedy or keep never loads it.
+weights, ``team.weights = "fastest"``) is solved: a base station running none, keep, or greedy with
+Metropolis weights never loads it.
 
 A new strategy: a class with ``name`` and ``reconfigure(req) -> ReconfigResult`` here, its factory
 in ``_REGISTRY`` (:func:`make_strategy`), its name in ``common.scenario.sections.STRATEGIES`` (the

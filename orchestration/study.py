@@ -178,7 +178,8 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
 def main(argv: list[str] | None = None) -> int:
     p = OneLineParser(prog="python -m orchestration.study", description="Reproduce the paper's simulation study.")
     p.add_argument("--out", default="runs/study")
-    p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60, an event every 20")
+    p.add_argument("--smoke", action="store_true", help="2 sequences, n = 5 only, T = 60, an event every 20 "
+                                                            "(with --journal: T = 50 and its own schedule)")
     p.add_argument("--journal", action="store_true",
                    help="the authors' journal protocol: journal-n{5,6,7} presets, 10 sequences, T = 50, L = 10")
     p.add_argument("--ablations", action="store_true",

@@ -937,9 +937,8 @@ def test_a_node_started_by_hand_whose_id_is_alive_already_is_refused(router, cap
     try:
         first.declare_liveliness(Keys("rt").alive("robot", 0))
         timer.start()
-        t0 = time.monotonic()
         code = run_node("robot", 0, None, config.load(), ZenohOptions(connect=(router,), open_timeout=5), stop=stop)
-        assert code == EXIT_USAGE and time.monotonic() - t0 < 3
+        assert code == EXIT_USAGE  # a node that ran until the timer stopped it exits otherwise (no timing: load)
         err = capfd.readouterr().err.strip().splitlines()
         assert len(err) == 1
         assert err[0].startswith(f"robot: bad configuration: --id: robot/0 is alive already at {router}"), err

@@ -145,7 +145,8 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     The host serves and asks what the node serves and asks (``common.transport.base``);
     ``link_faults`` (a robot): the launcher's link faults are applied to its link emulator.
     Without ``parent_pid`` (a node started by hand), a node whose liveliness token another
-    process holds already is refused (EXIT_USAGE, one line on stderr) before it declares its own."""
+    process holds already is refused (EXIT_USAGE, one line on stderr) before it declares its own
+    (a look, not a lock: two processes of one id started at the same instant can both pass)."""
     from common.transport.zenoh_transport import Abandoned, ZenohTransport  # zenoh only in the shells
 
     stop = stop or StopFlag()

@@ -115,6 +115,9 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     the start of a run) and serves what its node serves; ``InMemoryRun.bus`` answers queries after
     the run as during it (the plan each live robot holds, the base station's).
     """
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario: must be a Scenario (common.scenario.config.load(NAME_OR_FILE)), "
+                        f"got {type(scenario).__name__} {scenario!r:.60}")
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep'); a recorded "
                             "realtime run is replayed with python -m orchestration.fates RUN.sqlite")

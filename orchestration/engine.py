@@ -118,6 +118,14 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario: must be a Scenario (common.scenario.config.load(NAME_OR_FILE)), "
                         f"got {type(scenario).__name__} {scenario!r:.60}")
+    if strategy is not None and not callable(getattr(strategy, "reconfigure", None)):
+        raise TypeError(f"strategy: must be a strategy object with reconfigure(request) "
+                        f"(base_station.strategies.make_strategy(NAME)), "
+                        f"got {type(strategy).__name__} {strategy!r:.60}; "
+                        f"to choose one by name: scenario.replace(reconfig={{'strategy': NAME}})")
+    if formation is not None and not callable(formation):
+        raise TypeError(f"formation: must be a callable (adjacency, heartbeats, k) -> positions or None "
+                        f"(base_station.formation_planner.FormationPlanner), got {type(formation).__name__}")
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep'); a recorded "
                             "realtime run is replayed with python -m orchestration.fates RUN.sqlite")

@@ -3,6 +3,7 @@ line naming the argument, before anything runs."""
 
 import pytest
 
+from common.scenario import config
 from orchestration.engine import run_in_memory
 
 
@@ -10,3 +11,12 @@ from orchestration.engine import run_in_memory
 def test_run_in_memory_refuses_what_is_not_a_scenario(scenario):
     with pytest.raises(TypeError, match=r"^scenario: must be a Scenario .*config\.load"):
         run_in_memory(scenario)
+
+
+def test_run_in_memory_refuses_a_strategy_given_by_name():
+    # it ran the scenario's greedy base station with every event an AttributeError, and said nothing
+    s = config.load("paper-n5", {"time": {"T": 3}})
+    with pytest.raises(TypeError, match=r"^strategy: must be a strategy object .*reconfig=\{'strategy': NAME\}"):
+        run_in_memory(s, strategy="tccg")
+    with pytest.raises(TypeError, match=r"^formation: must be a callable"):
+        run_in_memory(s, formation="synthesized")

@@ -126,6 +126,14 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     if formation is not None and not callable(formation):
         raise TypeError(f"formation: must be a callable (adjacency, heartbeats, k) -> positions or None "
                         f"(base_station.formation_planner.FormationPlanner), got {type(formation).__name__}")
+    if deaths:
+        if not isinstance(deaths, dict):
+            raise TypeError(f"deaths: must be a dict {{epoch: [robot, ...]}}, got {type(deaths).__name__}")
+        n = scenario.team.n
+        for k, robots in deaths.items():
+            for i in robots:  # a negative label would index from the end: robot n - 1 would die instead
+                if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < n:
+                    raise ValueError(f"deaths: at epoch {k}: robot {i!r} is not in the team (labels 0-{n - 1})")
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep'); a recorded "
                             "realtime run is replayed with python -m orchestration.fates RUN.sqlite")

@@ -20,3 +20,11 @@ def test_run_in_memory_refuses_a_strategy_given_by_name():
         run_in_memory(s, strategy="tccg")
     with pytest.raises(TypeError, match=r"^formation: must be a callable"):
         run_in_memory(s, formation="synthesized")
+
+
+@pytest.mark.parametrize("robot", [-1, 5, "1"])
+def test_run_in_memory_refuses_a_death_of_a_robot_not_in_the_team(robot):
+    # -1 killed robot 4 of the five (a list index from the end), 5 was an IndexError
+    s = config.load("paper-n5", {"time": {"T": 3}})
+    with pytest.raises(ValueError, match=rf"^deaths: at epoch 2: robot {robot!r} is not in the team \(labels 0-4\)$"):
+        run_in_memory(s, deaths={2: [robot]})

@@ -28,3 +28,17 @@ def test_run_in_memory_refuses_a_death_of_a_robot_not_in_the_team(robot):
     s = config.load("paper-n5", {"time": {"T": 3}})
     with pytest.raises(ValueError, match=rf"^deaths: at epoch 2: robot {robot!r} is not in the team \(labels 0-4\)$"):
         run_in_memory(s, deaths={2: [robot]})
+
+
+def test_numpy_values_in_overrides_are_their_python_values():
+    # an ndarray was refused as "must be an array, e.g. [1, 2], got ndarray", an np.int64 team size as
+    # "must be an integer", and a list of np.float32 loaded but could not be written (to_json)
+    import numpy as np
+
+    given = config.load(overrides={"team": {"n": np.int64(7)}, "sensing": {"R0": np.array([1.0, 1.0, 0.5, 0.25])},
+                                   "target": {"Q": [np.float32(0.5)] * 4},
+                                   "deterioration": {"mode": "list", "events": np.array([[40, 2]])}})
+    plain = config.load(overrides={"team": {"n": 7}, "sensing": {"R0": [1.0, 1.0, 0.5, 0.25]},
+                                   "target": {"Q": [0.5] * 4}, "deterioration": {"mode": "list", "events": [[40, 2]]}})
+    assert given == plain and given.to_json() == plain.to_json()
+    assert type(given.team.n) is int

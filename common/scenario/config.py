@@ -167,6 +167,10 @@ def _typed(name: str, value: Any, default: Any) -> Any:
     """Type check against the default's type, accepting ints where floats are expected."""
     if name in _FREE_TYPED:  # checked by the section's own validate()
         return value
+    if isinstance(value, np.generic):  # a numpy scalar (a sweep's np.arange, an array's item): as Python's
+        value = value.item()
+    elif isinstance(value, np.ndarray):  # an array is an array: frozen into tuples by _freeze
+        value = value.tolist()
     if isinstance(default, bool):
         ok = isinstance(value, bool)
     elif isinstance(default, int):
@@ -197,6 +201,8 @@ def _freeze(v: Any) -> Any:
         return tuple(_freeze(x) for x in v)
     if isinstance(v, np.ndarray):
         return _freeze(v.tolist())
+    if isinstance(v, np.generic):  # a numpy number in a list: Python's, so that to_json() can write it
+        return v.item()
     return v
 
 

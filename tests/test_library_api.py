@@ -42,3 +42,12 @@ def test_numpy_values_in_overrides_are_their_python_values():
                                    "target": {"Q": [0.5] * 4}, "deterioration": {"mode": "list", "events": [[40, 2]]}})
     assert given == plain and given.to_json() == plain.to_json()
     assert type(given.team.n) is int
+
+
+def test_a_runs_scenario_json_given_as_a_toml_scenario_says_how_to_load_it(tmp_path):
+    path = tmp_path / "scenario.json"
+    path.write_text(config.load("paper-n5").to_json())
+    with pytest.raises(config.ConfigError, match=r"not valid TOML: .*looks like JSON.*--scenario-json.*load_json\)$"):
+        config.load(path)
+    assert config.load_json(path) == config.load("paper-n5")
+

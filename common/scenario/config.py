@@ -290,7 +290,11 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
         try:
             data = tomllib.loads(text)
         except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
-            raise ConfigError("scenario", f"{path}: not valid TOML: {exc}") from None
+            hint = ""
+            if text.lstrip().startswith("{"):  # a run's scenario.json given where a TOML file goes
+                hint = ("; it looks like JSON, the exact scenario a run writes (scenario.json): give it with "
+                        "--scenario-json (in Python: common.scenario.config.load_json)")
+            raise ConfigError("scenario", f"{path}: not valid TOML: {exc}{hint}") from None
         preset = data.pop("preset", "paper")
         if not isinstance(preset, str):  # an array or a table is not hashable: no lookup before this
             raise ConfigError("preset", f"must be a preset name (a string; known: {', '.join(PRESETS)}), "

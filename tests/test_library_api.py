@@ -51,3 +51,10 @@ def test_a_runs_scenario_json_given_as_a_toml_scenario_says_how_to_load_it(tmp_p
         config.load(path)
     assert config.load_json(path) == config.load("paper-n5")
 
+
+@pytest.mark.parametrize("source, overrides", [(6, None), ({"team": {"n": 7}}, None), (None, [("team", {"n": 7})])])
+def test_load_refuses_arguments_of_the_wrong_type_naming_them(source, overrides):
+    # a pathlib TypeError (expected str, bytes or os.PathLike object, not int) or Scenario.replace's
+    # (argument after ** must be a mapping), naming neither argument
+    with pytest.raises(TypeError, match=r"^(source|overrides): must be a "):
+        config.load(source, overrides)

@@ -23,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -278,6 +279,12 @@ PRESETS = {
 
 def load(source: str | Path | None = None, overrides: dict | None = None) -> Scenario:
     """A scenario from a preset name or a TOML file (None: the default preset), plus overrides."""
+    if source is not None and not isinstance(source, (str, os.PathLike)):
+        raise TypeError(f"source: must be a preset name or the path of a TOML file, got {type(source).__name__} "
+                        f"{source!r:.60}" + ("; sections are given as overrides=" if isinstance(source, dict) else ""))
+    if overrides is not None and not isinstance(overrides, dict):
+        raise TypeError(f"overrides: must be a dict of sections, e.g. {{'team': {{'n': 7}}}}, "
+                        f"got {type(overrides).__name__}")
     if source is None:
         scenario = PRESETS["paper"]()
     elif str(source) in PRESETS:

@@ -1,6 +1,8 @@
 """The project used as a library, as a notebook uses it: wrong argument types are refused on one
 line naming the argument, before anything runs."""
 
+import json
+
 import pytest
 
 from common.scenario import config
@@ -58,3 +60,19 @@ def test_load_refuses_arguments_of_the_wrong_type_naming_them(source, overrides)
     # (argument after ** must be a mapping), naming neither argument
     with pytest.raises(TypeError, match=r"^(source|overrides): must be a "):
         config.load(source, overrides)
+
+
+@pytest.mark.parametrize("change", [{"team": {"weights": "metropolis"}}, {"team": {"initial_graph": "ring"}},
+                                    {"formation": {"initial": "line"}}, {"run": {"seed": 3}}])
+def test_a_resolved_scenario_changed_by_replace_is_resolved_again(change):
+    # a run's scenario.json holds the weights and start positions resolve() computed: changed by
+    # replace(), it kept them (metropolis asked, the line's fastest weights run; initial = "line"
+    # asked, the synthesized positions used), unlike the same settings resolved from the preset
+    from orchestration.resolve import resolve
+
+    settings = {"team": {"weights": "fastest"}, "formation": {"initial": "synthesized"}}
+    exact = config.Scenario.from_dict(json.loads(resolve(config.load("paper-n5", settings)).to_json()),
+                                      name="paper-n5")  # as config.load_json reads a run's scenario.json
+    want = {s: {**settings.get(s, {}), **change.get(s, {})} for s in {**settings, **change}}
+    assert resolve(exact.replace(**change)) == resolve(config.load("paper-n5", want))
+    assert resolve(exact.replace(time={"T": 7})) == exact.replace(time={"T": 7})  # nothing they come from: kept

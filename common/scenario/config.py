@@ -57,6 +57,16 @@ OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "se
                                 "link.distance_model", "link.distance_scale",
                                 "team.authors_self_loop", "run.consensus_budget", "run.first_slot"})
 
+#: the values orchestration.resolve computes, each with the setting it is computed under and what
+#: it is computed from (a field, or a whole section): :meth:`Scenario.replace` drops one whose
+#: inputs it changes, so that a run's scenario.json changed by replace() is resolved again
+#: rather than run with the weights or start positions of the scenario it was before
+RESOLVED = {
+    "team.initial_weights": (("team", "weights", "fastest"), {"team.n", "team.initial_graph", "team.weights"}),
+    "formation.start_positions": (("formation", "initial", "synthesized"),
+                                  {"team", "formation", "sensing", "prior", "target", "run.seed"}),
+}
+
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,
     "deterioration": Deterioration, "reconfig": Reconfig, "formation": Formation, "run": Run,
@@ -152,7 +162,21 @@ class Scenario:
         return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
     def replace(self, **sections: dict) -> Scenario:
-        """A copy with some fields changed: ``s.replace(team={"n": 7}, run={"seed": 3})``."""
+        """A copy with some fields changed: ``s.replace(team={"n": 7}, run={"seed": 3})``.
+
+        A value :func:`orchestration.resolve.resolve` computed (:data:`RESOLVED`: a run's
+        ``scenario.json`` holds them) is dropped, to be computed again for the copy, when the
+        change touches what it was computed from and does not give the value itself."""
+        changed = {f"{sname}.{key}" for sname, given in sections.items()
+                   if sname in SECTIONS and isinstance(given, dict)
+                   for key, v in given.items() if _freeze(v) != getattr(getattr(self, sname), key, object())}
+        for name, ((sname, key, setting), inputs) in RESOLVED.items():
+            home, fname = name.split(".")
+            given = sections.get(home, {})
+            if (getattr(getattr(self, sname), key) == setting and len(getattr(getattr(self, home), fname))
+                    and isinstance(given, dict) and fname not in given
+                    and any(c in inputs or c.split(".")[0] in inputs for c in changed)):
+                sections = {**sections, home: {**given, fname: ()}}
         return Scenario.from_dict(sections, name=self.name, base=self)
 
     # --- derived quantities ------------------------------------------------------------

@@ -258,7 +258,8 @@ class RunDatabase:
 
 
 def deterministic_contents(path: str | Path) -> dict:
-    """Every table's rows with wall-clock columns left out: equal for equal scenario and seed."""
+    """Every table's rows with wall-clock columns left out: equal for equal scenario and seed.
+    ``path``: a run folder or its run database (:func:`open_existing`); table name -> rows."""
     db = open_existing(path)
     out = {}
     try:
@@ -300,8 +301,11 @@ def run_database(path: Path) -> Path:
 
 
 def open_existing(path: str | Path) -> RunDatabase:
-    """Open a finished run database for reading (without wiping it)."""
-    if not Path(path).exists():
+    """Open a finished run database for reading (without wiping it): ``path`` is a run folder (its
+    ``run.sqlite``, as the command-line tools take it) or the database file itself. Raises
+    FileNotFoundError when there is none; read with the :class:`RunDatabase` readers or ``.conn``."""
+    path = run_database(Path(path))
+    if not path.exists():
         raise FileNotFoundError(path)
     db = RunDatabase.__new__(RunDatabase)
     db.path = str(path)

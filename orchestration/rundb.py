@@ -232,8 +232,10 @@ class RunDatabase:
         return out
 
     def estimates(self) -> np.ndarray:
-        """(T, n, s) state estimates."""
+        """(T, n, s) state estimates, NaN where a tracker has no row (empty with none recorded)."""
         rows = self.conn.execute("SELECT k, robot, state FROM estimates ORDER BY k, robot").fetchall()
+        if not rows:  # as per_epoch: a run stopped before its first epoch
+            return np.zeros((0, 0, 0))
         T = max(r[0] for r in rows) + 1
         n = max(r[1] for r in rows) + 1
         s = len(json.loads(rows[0][2]))
@@ -243,6 +245,9 @@ class RunDatabase:
         return out
 
     def centralized_column(self, column: str) -> np.ndarray:
+        """(T,) a ``centralized`` column by epoch."""
+        if column not in self.columns("centralized"):
+            raise ValueError(f"unknown centralized column {column!r}")
         return np.array([r[0] for r in self.conn.execute(f"SELECT {column} FROM centralized ORDER BY k")])
 
     def truth_states(self) -> np.ndarray:

@@ -75,6 +75,9 @@ class Observed:
 
 @dataclass
 class InMemoryRun:
+    """A finished in-memory run (:func:`run_in_memory`): the resolved scenario, the open run
+    database, the nodes as they ended, the bus (it still answers queries) and the wall time."""
+
     scenario: Scenario
     db: RunDatabase
     target: TargetNode
@@ -94,6 +97,17 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
                   deaths: dict[int, list[int]] | None = None, sign: bool = True,
                   observers: tuple = (), links: tuple[str, ...] = ()) -> InMemoryRun:
     """Run ``scenario`` to the end in this process and record it into ``db_path``.
+
+    ``scenario``: a lockstep :class:`~common.scenario.config.Scenario`
+    (:func:`common.scenario.config.load`); it is resolved here (:mod:`orchestration.resolve`).
+    ``db_path``: the run database's file (an existing file there is replaced; its folder is
+    created) or ``":memory:"``. Returns the :class:`InMemoryRun`: its ``db`` (the
+    :class:`~orchestration.rundb.RunDatabase`, open), ``summary()``, the nodes and ``scenario``
+    as resolved. Raises TypeError or ValueError for arguments of the wrong type or out of the
+    team, :class:`~common.errors.TrackingError` for a realtime scenario or a run that stalls,
+    :class:`~common.errors.StorageError` when the database cannot be created or written.
+    The same scenario gives the same database (:func:`orchestration.rundb.deterministic_contents`),
+    however many runs this process made before.
 
     ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
     each epoch is written (for progress bars). ``strategy`` / ``formation`` override the base

@@ -97,6 +97,9 @@ class RunDatabase:
     failure: str | None = None  # why the database can no longer be written (None: it can)
 
     def __init__(self, path: str | Path = ":memory:"):
+        """A new, empty run database at ``path`` (``":memory:"``: none on disk). An existing file there
+        is replaced, so never open a finished run with this: :func:`open_existing` reads one.
+        StorageError when it cannot be created."""
         self.path = str(path)
         try:
             if self.path != ":memory:":

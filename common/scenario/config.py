@@ -302,7 +302,14 @@ PRESETS = {
 
 
 def load(source: str | Path | None = None, overrides: dict | None = None) -> Scenario:
-    """A scenario from a preset name or a TOML file (None: the default preset), plus overrides."""
+    """A scenario from a preset name or a TOML file (None: the default preset), plus overrides.
+
+    ``source``: a name of :data:`PRESETS` or the path of a TOML scenario file (a run's exact
+    ``scenario.json`` is read by :func:`load_json`). ``overrides``: sections of fields to change,
+    as a scenario file's tables, e.g. ``{"team": {"n": 7}, "run": {"seed": 3}}``. Returns the
+    validated, frozen :class:`Scenario`; change it with :meth:`Scenario.replace`. A bad value,
+    an unknown section or field, or a file that cannot be read is a :class:`ConfigError` naming
+    the field; a source or overrides of the wrong type a TypeError."""
     if source is not None and not isinstance(source, (str, os.PathLike)):
         raise TypeError(f"source: must be a preset name or the path of a TOML file, got {type(source).__name__} "
                         f"{source!r:.60}" + ("; sections are given as overrides=" if isinstance(source, dict) else ""))

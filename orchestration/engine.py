@@ -140,6 +140,8 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     if formation is not None and not callable(formation):
         raise TypeError(f"formation: must be a callable (adjacency, heartbeats, k) -> positions or None "
                         f"(base_station.formation_planner.FormationPlanner), got {type(formation).__name__}")
+    if isinstance(links, str):  # a str is iterable: its characters were taken for specs ('0', '-', ...)
+        raise TypeError(f"links: must be a tuple of link specs, e.g. ({links!r:.40},), got a str")
     if deaths:
         if not isinstance(deaths, dict):
             raise TypeError(f"deaths: must be a dict {{epoch: [robot, ...]}}, got {type(deaths).__name__}")

@@ -76,3 +76,9 @@ def test_a_resolved_scenario_changed_by_replace_is_resolved_again(change):
     want = {s: {**settings.get(s, {}), **change.get(s, {})} for s in {**settings, **change}}
     assert resolve(exact.replace(**change)) == resolve(config.load("paper-n5", want))
     assert resolve(exact.replace(time={"T": 7})) == exact.replace(time={"T": 7})  # nothing they come from: kept
+
+
+def test_run_in_memory_refuses_one_link_spec_given_as_a_str():
+    # its characters were taken for specs: "link spec '0': expected I-J=DELAY_MS[,JITTER_MS[,LOSS]]"
+    with pytest.raises(TypeError, match=r"^links: must be a tuple of link specs, e\.g\. \('0-1=5',\), got a str$"):
+        run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), links="0-1=5")

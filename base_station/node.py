@@ -73,7 +73,8 @@ class BaseStationNode:
         self.keys = keys or Keys()
         self.n = scenario.team.n
         rc = scenario.reconfig
-        self.strategy_name = rc.strategy
+        given = getattr(strategy, "name", None)  # a strategy given for an experiment is recorded as itself
+        self.strategy_name = given if strategy is not None and isinstance(given, str) and given else rc.strategy
         self.strategy = (strategy if strategy is not None
                          else make_strategy(rc.strategy, **_strategy_options(rc, scenario.team)))
         #: optional formation synthesizer: callable(plan_adjacency, heartbeats, k) -> positions or None

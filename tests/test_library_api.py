@@ -82,3 +82,13 @@ def test_run_in_memory_refuses_one_link_spec_given_as_a_str():
     # its characters were taken for specs: "link spec '0': expected I-J=DELAY_MS[,JITTER_MS[,LOSS]]"
     with pytest.raises(TypeError, match=r"^links: must be a tuple of link specs, e\.g\. \('0-1=5',\), got a str$"):
         run_in_memory(config.load("paper-n5", {"time": {"T": 3}}), links="0-1=5")
+
+
+def test_a_strategy_given_to_run_in_memory_is_the_one_its_events_and_plans_record():
+    # they recorded the scenario's reconfig.strategy ('greedy') whatever strategy answered
+    from base_station.strategies import make_strategy
+
+    s = config.load("paper-n5", {"time": {"T": 5}, "deterioration": {"every": 2}})
+    db = run_in_memory(s, strategy=make_strategy("keep")).db
+    assert [e["strategy"] for e in db.events()] == ["keep", "keep"]
+    assert [p["strategy"] for p in db.plans()] == ["initial", "keep", "keep"]

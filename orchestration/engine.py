@@ -75,6 +75,9 @@ class Observed:
 
 @dataclass
 class InMemoryRun:
+    """A finished in-memory run (:func:`run_in_memory`): the resolved scenario, the open run
+    database, the nodes as they ended, the bus (it still answers queries) and the wall time."""
+
     scenario: Scenario
     db: RunDatabase
     target: TargetNode
@@ -94,6 +97,17 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
                   deaths: dict[int, list[int]] | None = None, sign: bool = True,
                   observers: tuple = (), links: tuple[str, ...] = ()) -> InMemoryRun:
     """Run ``scenario`` to the end in this process and record it into ``db_path``.
+
+    ``scenario``: a lockstep :class:`~common.scenario.config.Scenario`
+    (:func:`common.scenario.config.load`); it is resolved here (:mod:`orchestration.resolve`).
+    ``db_path``: the run database's file (an existing file there is replaced; its folder is
+    created) or ``":memory:"``. Returns the :class:`InMemoryRun`: its ``db`` (the
+    :class:`~orchestration.rundb.RunDatabase`, open), ``summary()``, the nodes and ``scenario``
+    as resolved. Raises TypeError or ValueError for arguments of the wrong type or out of the
+    team, :class:`~common.errors.TrackingError` for a realtime scenario or a run that stalls,
+    :class:`~common.errors.StorageError` when the database cannot be created or written.
+    The same scenario gives the same database (:func:`orchestration.rundb.deterministic_contents`),
+    however many runs this process made before.
 
     ``roundtrip`` sends every message through the wire codec. ``on_epoch(k)`` is called after
     each epoch is written (for progress bars). ``strategy`` / ``formation`` override the base
@@ -115,6 +129,27 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
     the start of a run) and serves what its node serves; ``InMemoryRun.bus`` answers queries after
     the run as during it (the plan each live robot holds, the base station's).
     """
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario: must be a Scenario (common.scenario.config.load(NAME_OR_FILE)), "
+                        f"got {type(scenario).__name__} {scenario!r:.60}")
+    if strategy is not None and not callable(getattr(strategy, "reconfigure", None)):
+        raise TypeError(f"strategy: must be a strategy object with reconfigure(request) "
+                        f"(base_station.strategies.make_strategy(NAME)), "
+                        f"got {type(strategy).__name__} {strategy!r:.60}; "
+                        f"to choose one by name: scenario.replace(reconfig={{'strategy': NAME}})")
+    if formation is not None and not callable(formation):
+        raise TypeError(f"formation: must be a callable (adjacency, heartbeats, k) -> positions or None "
+                        f"(base_station.formation_planner.FormationPlanner), got {type(formation).__name__}")
+    if isinstance(links, str):  # a str is iterable: its characters were taken for specs ('0', '-', ...)
+        raise TypeError(f"links: must be a tuple of link specs, e.g. ({links!r:.40},), got a str")
+    if deaths:
+        if not isinstance(deaths, dict):
+            raise TypeError(f"deaths: must be a dict {{epoch: [robot, ...]}}, got {type(deaths).__name__}")
+        n = scenario.team.n
+        for k, robots in deaths.items():
+            for i in robots:  # a negative label would index from the end: robot n - 1 would die instead
+                if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < n:
+                    raise ValueError(f"deaths: at epoch {k}: robot {i!r} is not in the team (labels 0-{n - 1})")
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep'); a recorded "
                             "realtime run is replayed with python -m orchestration.fates RUN.sqlite")

@@ -97,6 +97,9 @@ class RunDatabase:
     failure: str | None = None  # why the database can no longer be written (None: it can)
 
     def __init__(self, path: str | Path = ":memory:"):
+        """A new, empty run database at ``path`` (``":memory:"``: none on disk). An existing file there
+        is replaced, so never open a finished run with this: :func:`open_existing` reads one.
+        StorageError when it cannot be created."""
         self.path = str(path)
         try:
             if self.path != ":memory:":
@@ -232,8 +235,10 @@ class RunDatabase:
         return out
 
     def estimates(self) -> np.ndarray:
-        """(T, n, s) state estimates."""
+        """(T, n, s) state estimates, NaN where a tracker has no row (empty with none recorded)."""
         rows = self.conn.execute("SELECT k, robot, state FROM estimates ORDER BY k, robot").fetchall()
+        if not rows:  # as per_epoch: a run stopped before its first epoch
+            return np.zeros((0, 0, 0))
         T = max(r[0] for r in rows) + 1
         n = max(r[1] for r in rows) + 1
         s = len(json.loads(rows[0][2]))
@@ -243,6 +248,9 @@ class RunDatabase:
         return out
 
     def centralized_column(self, column: str) -> np.ndarray:
+        """(T,) a ``centralized`` column by epoch."""
+        if column not in self.columns("centralized"):
+            raise ValueError(f"unknown centralized column {column!r}")
         return np.array([r[0] for r in self.conn.execute(f"SELECT {column} FROM centralized ORDER BY k")])
 
     def truth_states(self) -> np.ndarray:
@@ -258,7 +266,8 @@ class RunDatabase:
 
 
 def deterministic_contents(path: str | Path) -> dict:
-    """Every table's rows with wall-clock columns left out: equal for equal scenario and seed."""
+    """Every table's rows with wall-clock columns left out: equal for equal scenario and seed.
+    ``path``: a run folder or its run database (:func:`open_existing`); table name -> rows."""
     db = open_existing(path)
     out = {}
     try:
@@ -300,8 +309,11 @@ def run_database(path: Path) -> Path:
 
 
 def open_existing(path: str | Path) -> RunDatabase:
-    """Open a finished run database for reading (without wiping it)."""
-    if not Path(path).exists():
+    """Open a finished run database for reading (without wiping it): ``path`` is a run folder (its
+    ``run.sqlite``, as the command-line tools take it) or the database file itself. Raises
+    FileNotFoundError when there is none; read with the :class:`RunDatabase` readers or ``.conn``."""
+    path = run_database(Path(path))
+    if not path.exists():
         raise FileNotFoundError(path)
     db = RunDatabase.__new__(RunDatabase)
     db.path = str(path)

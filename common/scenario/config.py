@@ -23,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,16 @@ OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "se
                                 "link.loss_model", "link.ge_p", "link.ge_r", "link.ge_loss_good", "link.ge_loss_bad",
                                 "link.distance_model", "link.distance_scale",
                                 "team.authors_self_loop", "run.consensus_budget", "run.first_slot"})
+
+#: the values orchestration.resolve computes, each with the setting it is computed under and what
+#: it is computed from (a field, or a whole section): :meth:`Scenario.replace` drops one whose
+#: inputs it changes, so that a run's scenario.json changed by replace() is resolved again
+#: rather than run with the weights or start positions of the scenario it was before
+RESOLVED = {
+    "team.initial_weights": (("team", "weights", "fastest"), {"team.n", "team.initial_graph", "team.weights"}),
+    "formation.start_positions": (("formation", "initial", "synthesized"),
+                                  {"team", "formation", "sensing", "prior", "target", "run.seed"}),
+}
 
 SECTIONS = {
     "team": Team, "time": Clock, "target": Target, "sensing": Sensing, "prior": Prior,
@@ -151,7 +162,21 @@ class Scenario:
         return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
     def replace(self, **sections: dict) -> Scenario:
-        """A copy with some fields changed: ``s.replace(team={"n": 7}, run={"seed": 3})``."""
+        """A copy with some fields changed: ``s.replace(team={"n": 7}, run={"seed": 3})``.
+
+        A value :func:`orchestration.resolve.resolve` computed (:data:`RESOLVED`: a run's
+        ``scenario.json`` holds them) is dropped, to be computed again for the copy, when the
+        change touches what it was computed from and does not give the value itself."""
+        changed = {f"{sname}.{key}" for sname, given in sections.items()
+                   if sname in SECTIONS and isinstance(given, dict)
+                   for key, v in given.items() if _freeze(v) != getattr(getattr(self, sname), key, object())}
+        for name, ((sname, key, setting), inputs) in RESOLVED.items():
+            home, fname = name.split(".")
+            given = sections.get(home, {})
+            if (getattr(getattr(self, sname), key) == setting and len(getattr(getattr(self, home), fname))
+                    and isinstance(given, dict) and fname not in given
+                    and any(c in inputs or c.split(".")[0] in inputs for c in changed)):
+                sections = {**sections, home: {**given, fname: ()}}
         return Scenario.from_dict(sections, name=self.name, base=self)
 
     # --- derived quantities ------------------------------------------------------------
@@ -167,6 +192,10 @@ def _typed(name: str, value: Any, default: Any) -> Any:
     """Type check against the default's type, accepting ints where floats are expected."""
     if name in _FREE_TYPED:  # checked by the section's own validate()
         return value
+    if isinstance(value, np.generic):  # a numpy scalar (a sweep's np.arange, an array's item): as Python's
+        value = value.item()
+    elif isinstance(value, np.ndarray):  # an array is an array: frozen into tuples by _freeze
+        value = value.tolist()
     if isinstance(default, bool):
         ok = isinstance(value, bool)
     elif isinstance(default, int):
@@ -197,6 +226,8 @@ def _freeze(v: Any) -> Any:
         return tuple(_freeze(x) for x in v)
     if isinstance(v, np.ndarray):
         return _freeze(v.tolist())
+    if isinstance(v, np.generic):  # a numpy number in a list: Python's, so that to_json() can write it
+        return v.item()
     return v
 
 
@@ -271,7 +302,20 @@ PRESETS = {
 
 
 def load(source: str | Path | None = None, overrides: dict | None = None) -> Scenario:
-    """A scenario from a preset name or a TOML file (None: the default preset), plus overrides."""
+    """A scenario from a preset name or a TOML file (None: the default preset), plus overrides.
+
+    ``source``: a name of :data:`PRESETS` or the path of a TOML scenario file (a run's exact
+    ``scenario.json`` is read by :func:`load_json`). ``overrides``: sections of fields to change,
+    as a scenario file's tables, e.g. ``{"team": {"n": 7}, "run": {"seed": 3}}``. Returns the
+    validated, frozen :class:`Scenario`; change it with :meth:`Scenario.replace`. A bad value,
+    an unknown section or field, or a file that cannot be read is a :class:`ConfigError` naming
+    the field; a source or overrides of the wrong type a TypeError."""
+    if source is not None and not isinstance(source, (str, os.PathLike)):
+        raise TypeError(f"source: must be a preset name or the path of a TOML file, got {type(source).__name__} "
+                        f"{source!r:.60}" + ("; sections are given as overrides=" if isinstance(source, dict) else ""))
+    if overrides is not None and not isinstance(overrides, dict):
+        raise TypeError(f"overrides: must be a dict of sections, e.g. {{'team': {{'n': 7}}}}, "
+                        f"got {type(overrides).__name__}")
     if source is None:
         scenario = PRESETS["paper"]()
     elif str(source) in PRESETS:
@@ -284,7 +328,11 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
         try:
             data = tomllib.loads(text)
         except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
-            raise ConfigError("scenario", f"{path}: not valid TOML: {exc}") from None
+            hint = ""
+            if text.lstrip().startswith("{"):  # a run's scenario.json given where a TOML file goes
+                hint = ("; it looks like JSON, the exact scenario a run writes (scenario.json): give it with "
+                        "--scenario-json (in Python: common.scenario.config.load_json)")
+            raise ConfigError("scenario", f"{path}: not valid TOML: {exc}{hint}") from None
         preset = data.pop("preset", "paper")
         if not isinstance(preset, str):  # an array or a table is not hashable: no lookup before this
             raise ConfigError("preset", f"must be a preset name (a string; known: {', '.join(PRESETS)}), "

@@ -227,6 +227,22 @@ def check_schedule(schedule: list[Fault], T: int) -> None:
             killed = f if f.action == "kill" else None
 
 
+def check_lockstep_delay(fault: Fault, scenario, links: dict | None = None) -> None:
+    """:class:`FaultError` for a ``delay`` fault that, in lockstep, holds its link's values (the
+    fault's MS on top of the link's own delay + jitter: the scenario's, or ``links[(i, j)]``, a
+    ``--link``) for ``run.lockstep_timeout`` or longer: every such value would miss its round,
+    as for ``--delay-ms`` or ``--link`` (``orchestration.preflight.check_lockstep_delays``)."""
+    if fault.action != "delay" or scenario.run.mode != "lockstep":
+        return
+    link = (links or {}).get(_pair(fault.args[0]), scenario.link)
+    ms = float(fault.args[1]) + link.delay_ms + link.jitter_ms
+    limit = scenario.run.lockstep_timeout
+    if ms >= 1e3 * limit:
+        raise FaultError(f"{fault.text!r}: holds the link's values up to {ms:g} ms, as long as run.lockstep_timeout "
+                         f"({limit:g} s) or longer: in lockstep every such value would miss its round and its "
+                         "sender would not be waited for again; give less delay, or drop the link")
+
+
 def link_control(fault: Fault, n: int) -> Control:
     """The ``Control('link')`` a link fault sends to the robots' link emulators."""
     if fault.action in ("drop", "restore", "delay"):

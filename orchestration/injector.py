@@ -204,6 +204,10 @@ class Injector:
                 now = time.monotonic()
                 result["pid"] = self.respawn(p)
         elif fault.action in ("drop", "restore", "delay", "partition", "heal"):
+            from common.transport.linkemu import parse_link_specs
+
+            # a request of the command line (a schedule's was checked before the run started)
+            faultlib.check_lockstep_delay(fault, self.scenario, parse_link_specs(self.opts.link_specs, n))
             self.transport.publish(self.keys.fault_link, faultlib.link_control(fault, n))
         elif fault.action == "deteriorate":
             scale = float(fault.args[1]) if len(fault.args) > 1 else 0.0

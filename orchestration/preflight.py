@@ -476,7 +476,8 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
             check_endpoint(e)
         except ValueError as exc:
             raise UsageError("--connect", str(exc)) from None
-    check_lockstep_delays(scenario, check_links(opts.link_specs, n))
+    links = check_links(opts.link_specs, n)
+    check_lockstep_delays(scenario, links)
     if not opts.spawn:  # what only acts on the processes the launcher starts
         for flag, given, why in (
                 ("--on-death", on_death == "restart", "restarts the nodes it started: with --no-spawn it starts "
@@ -500,6 +501,8 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
                                         f"cannot {schedule[-1].action} one")
     try:  # what can never fire is refused here, not left to be found missing at the run's end
         faultlib.check_schedule(schedule, scenario.time.T)
+        for fault in schedule:  # a 'delay' fault adds to its link's own delay, as --link's would be
+            faultlib.check_lockstep_delay(fault, scenario, links)
     except ValueError as exc:
         raise UsageError("--fault", str(exc)) from None
     try:

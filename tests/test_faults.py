@@ -303,6 +303,39 @@ def test_a_node_fault_without_the_launchers_nodes_is_refused():
     assert _schedule_refusal(["at=5s drop 0-1"], **elsewhere) is None  # a link fault needs no process
 
 
+def test_a_delay_fault_as_long_as_the_lockstep_timeout_is_refused_as_the_delay_options_are():
+    """A lockstep 'delay' fault of 5 s or more (with its link's own delay) missed every round, as a
+    --delay-ms or --link of that length would, which are refused: it was accepted and applied."""
+    why = _schedule_refusal(["at=5 delay 0-1 6000"])
+    assert why is not None and "6000 ms" in why and "run.lockstep_timeout (5 s)" in why, why
+    assert _schedule_refusal(["at=5 delay 0-1 3000"], link_specs=("1-0=2000",)) is not None  # 3 s on top of 2 s
+    assert _schedule_refusal(["at=5 delay 0-1 3000"], link_specs=("2-3=2000",)) is None  # another link's
+    assert _schedule_refusal(["at=5 delay 0-1 4999"]) is None
+
+
+def test_a_delay_request_as_long_as_the_lockstep_timeout_is_answered_refused():
+    from common.wire.messages import Control
+    from orchestration.cluster import ClusterOptions
+    from orchestration.injector import Injector
+
+    class Sink:
+        def __init__(self):
+            self.sent = []
+
+        def publish(self, key, msg):
+            self.sent.append((key, msg))
+
+    sink, keys = Sink(), Keys()
+    injector = Injector(scen(), ClusterOptions(out=Path("unused")), keys, sink, {}, [], set(),
+                        faults.FaultMonitor(keys, 5), None, (), None, [])
+    injector.request(Control("fault", args={"spec": "delay 0-1 6000", "id": "a"}))
+    injector.request(Control("fault", args={"spec": "delay 0-1 20", "id": "b"}))
+    answers = [m.args for k, m in sink.sent if k == keys.fault_log]
+    assert answers[0]["ok"] is False and "run.lockstep_timeout" in answers[0]["error"], answers
+    assert answers[1]["ok"] is True, answers
+    assert [m.args["delay_ms"] for k, m in sink.sent if k == keys.fault_link] == [20.0]
+
+
 def test_a_refused_fault_is_logged_as_refused_and_answered_without_an_exception_class(caplog):
     from common.wire.messages import Control
     from orchestration.injector import Injector

@@ -185,6 +185,8 @@ class TargetNode:
         of k whatever the order in which the ack and the heartbeats arrive (they travel different
         paths). A robot whose heartbeat misses the grace after the ack is not waited for again
         until heard from."""
+        if not self.running:  # a 'stop' came (or the run is over): no epoch follows, whatever comes
+            return []
         waiting = self._live_robots() - self._unposed - self._hb_of_k
         if waiting and not force:
             return []
@@ -244,6 +246,9 @@ class TargetNode:
             self._injected.append((msg.robot, msg.value if msg.value > 0 else self.scenario.deterioration.scale))
             return []
         if msg.command == "stop":
+            if self.running:  # no part of the run sends one: a rogue's, put without an ACL (--no-auth)
+                log.warning("target: told to stop after epoch %d (a 'stop' on %s): no epoch follows", self.k,
+                            self.keys.control)
             self.running = False
             return []
         self.stats["ignored"] += 1

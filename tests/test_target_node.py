@@ -149,3 +149,18 @@ def test_the_measurement_streams_are_the_seed_children_of_each_robot_and_made_in
     t0 = time.perf_counter()
     assert len(randomness.robot_streams(0, 20_000)) == 20_000
     assert time.perf_counter() - t0 < 5.0  # the per-robot spawn: 60 s for the first 5 400 robots here
+
+
+def test_a_stop_stops_the_lockstep_epochs_at_once_and_is_logged(caplog):
+    """A 'stop' (a rogue's, without an ACL) stopped only the epochs that waited for an ack: the
+    heartbeat-paced ones went on, and a --no-auth run with 'rogue 2' at epoch 5 ran to epoch 51
+    and stalled there with nothing logged."""
+    s = config.load(overrides={"team": {"n": 3}, "deterioration": {"mode": "none"}})
+    node = TargetNode(s)
+    node.on_message(KEYS.control, Control("go"), 0.0)
+    assert epochs(_run_epoch(node, 0, 3, 0.1)) == [1]
+    with caplog.at_level("WARNING", logger="target_sim.node"):
+        assert node.on_message(KEYS.control, Control("stop"), 0.15) == []
+    assert "target: told to stop after epoch 1" in caplog.text
+    assert epochs(_run_epoch(node, 1, 3, 0.2)) == []  # the heartbeats of 1 are in: still no epoch 2
+    assert epochs(node.on_tick(60.0)) == []

@@ -11,7 +11,7 @@ import time
 from common.transport.cli import ZenohOptions
 from common.wire.messages import Control
 from orchestration import garbage
-from orchestration.processes import Abort, NodeProcess, signal_group, spawn, write_state
+from orchestration.processes import Abort, NodeProcess, process_state, signal_group, spawn, write_state
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +185,12 @@ class Injector:
                                                       for d in self.deaths.records)
                 how = f"it died on its own, exit code {p.proc.returncode}" if own else "killed by an earlier fault"
                 raise ValueError(f"{fault.node} is not running ({how}): nothing to {fault.action}")
+            frozen = p.name in self.stopped or process_state(p.proc.pid) == "stopped"
+            if fault.action == "stop" and frozen:  # a no-op, and its record would take the first stop's timings
+                how = "by an earlier fault" if p.name in self.stopped else "by a signal from outside"
+                raise ValueError(f"{fault.node} is stopped already ({how}): nothing to stop")
+            if fault.action == "cont" and not frozen:  # its record would take a later rejoin's timings
+                raise ValueError(f"{fault.node} is not stopped: nothing to cont")
             if fault.action in ("kill", "restart") and self.deaths is not None:
                 self.deaths.cancel(p.name)
             (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)

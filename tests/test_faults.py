@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -796,6 +797,42 @@ def test_kill_stop_or_cont_of_a_node_that_is_not_running_is_refused_not_recorded
                                              rf"{action}"):
             inj.apply(faults.parse(f"{action} robot 4", 5))
     assert monitor.records == []
+
+
+def test_a_stop_of_a_stopped_node_and_a_cont_of_a_running_one_are_refused_not_recorded(tmp_path):
+    """'at=20 stop robot 2' twice was applied and recorded twice, the repair's timings on the
+    second, no-op one; a cont of a running node was recorded too (and could take a later
+    rejoin's timings)."""
+    import sys
+
+    from orchestration.processes import NodeProcess, process_state, signal_group, spawn
+
+    p = NodeProcess("robot/2", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "r2.log")
+    spawn(p)
+    inj, monitor, _ = _injector(tmp_path, {"robot/2": p})
+    try:
+        with pytest.raises(ValueError, match=r"robot/2 is not stopped: nothing to cont"):
+            inj.apply(faults.parse("cont robot 2", 5))
+        inj.apply(faults.parse("stop robot 2", 5))
+        with pytest.raises(ValueError, match=r"robot/2 is stopped already \(by an earlier fault\): nothing to stop"):
+            inj.apply(faults.parse("stop robot 2", 5))
+        inj.apply(faults.parse("cont robot 2", 5))
+        for _ in range(100):  # SIGCONT is delivered asynchronously
+            if process_state(p.proc.pid) == "running":
+                break
+            time.sleep(0.01)
+        signal_group(p, signal.SIGSTOP)  # from another shell
+        for _ in range(100):
+            if process_state(p.proc.pid) == "stopped":
+                break
+            time.sleep(0.01)
+        with pytest.raises(ValueError, match=r"stopped already \(by a signal from outside\)"):
+            inj.apply(faults.parse("stop robot 2", 5))
+        inj.apply(faults.parse("cont robot 2", 5))  # one stopped from outside is thawed
+        assert [r.fault for r in monitor.records] == ["stop robot 2", "cont robot 2", "cont robot 2"]
+    finally:
+        signal_group(p, signal.SIGKILL)
+        p.proc.wait()
 
 
 def test_a_refused_kill_of_a_node_that_died_on_its_own_keeps_its_restart(tmp_path):

@@ -63,6 +63,12 @@ ACTIONS = ("kill", "stop", "cont", "restart", "drop", "restore", "delay", "parti
 _NODE_ACTIONS = ("kill", "stop", "cont", "restart")
 
 
+#: the most payloads one ``fuzz`` fault makes (COUNT x the team's keys): they are made at once, in
+#: the launcher's loop, and held until put (about 300 bytes each; fuzz 1000000 at n = 6 would take
+#: some 16 GB and several minutes)
+FUZZ_MAX_PAYLOADS = 1_000_000
+
+
 class FaultError(ValueError):
     """A fault line that does not parse."""
 
@@ -194,6 +200,11 @@ def parse(text: str, n: int | None = None) -> Fault:
             raise FaultError(f"{text!r}: expected 'fuzz COUNT'")
         if not _is_int(args[0]):
             raise FaultError(f"{text!r}: COUNT must be a whole number >= 0 in digits 0-9, got {args[0]!r}")
+        keys = n * n + 2 * n + 5 if n is not None else 1  # len(fuzz.templates): every key of a team of n
+        if int(args[0]) * keys > FUZZ_MAX_PAYLOADS:
+            # every payload is made at once and held in the launcher until put (about 300 bytes each)
+            raise FaultError(f"{text!r}: COUNT {args[0]} on each of the {keys} keys is more than "
+                             f"{FUZZ_MAX_PAYLOADS:,} payloads; give at most {FUZZ_MAX_PAYLOADS // keys}")
     elif action == "rogue":
         if len(args) != 1:
             raise FaultError(f"{text!r}: expected 'rogue I'")

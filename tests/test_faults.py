@@ -245,6 +245,20 @@ def test_fault_numbers_are_finite_and_written_in_ascii_digits():
     assert faults.parse("at=2.5s fuzz 10", 5).at_s == 2.5
 
 
+def test_a_fuzz_burst_too_large_to_make_is_refused():
+    """'fuzz 1000000' was accepted: the launcher would have made 53 million payloads at n = 6 at
+    once, in its loop (some 16 GB, minutes)."""
+    for n in (2, 6):
+        keys = len(fuzz.templates(Keys(), n))
+        most = faults.FUZZ_MAX_PAYLOADS // keys
+        assert faults.parse(f"fuzz {most}", n).args == (str(most),)
+        with pytest.raises(faults.FaultError, match=rf"'fuzz {most + 1}': COUNT {most + 1} on each of the {keys} keys "
+                                                    rf"is more than 1,000,000 payloads; give at most {most}"):
+            faults.parse(f"fuzz {most + 1}", n)
+    why = _schedule_refusal(["at=5 fuzz 1000000"])
+    assert why is not None and "give at most" in why, why
+
+
 def test_an_upper_case_at_is_hinted_at():
     with pytest.raises(faults.FaultError, match=r"expected one of kill.*lower case: 'at=5'"):
         faults.parse("AT=5 kill robot 1", 5)

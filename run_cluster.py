@@ -333,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     z.add_argument("--settle", type=float, default=0.5, help="seconds between the startup barrier and 'go'")
     z.add_argument("--stall-timeout", type=float, default=60.0, help="fail after this long without a new epoch")
     z.add_argument("--garbage", type=int, default=0, metavar="ROUNDS",
-                   help="publish malformed messages on every node key ROUNDS times during the run (a test)")
+                   help="publish malformed messages on every node key ROUNDS times during the run, at most once "
+                        "an epoch (a test)")
     z.add_argument("--scenario-json", default=None, metavar="FILE",
                    help="the exact scenario as JSON (as written to <out>/scenario.json); not with --scenario or a "
                         "scenario flag (put the values in the file)")

@@ -393,9 +393,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         injector.t_go = run_start
 
         # --- the run -----------------------------------------------------------------------
-        garbage_at = sorted({int(scenario.time.T * (g + 1) / (opts.garbage_rounds + 1))
-                             for g in range(opts.garbage_rounds)})
-        junk = garbage.payloads(keys, n, s=len(scenario.prior.x0), seed=scenario.run.seed) if garbage_at else []
+        garbage_epochs = garbage.round_epochs(scenario.time.T, opts.garbage_rounds)
+        garbage_due = next(garbage_epochs, None)  # the epoch of the next --garbage round (None: no more)
+        junk = garbage.payloads(keys, n, s=len(scenario.prior.x0), seed=scenario.run.seed) \
+            if garbage_due is not None else []
         garbage_rounds: list[dict] = []  # each --garbage round's counts (publish_junk: "sent")
         realtime = scenario.run.mode == "realtime"
         time_limit = (scenario.time.T / scenario.run.rate_hz + 60.0) if realtime else float("inf")
@@ -455,8 +456,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 if now - last_commit >= COMMIT_EVERY:
                     db.commit()  # a crash of this process keeps what was recorded up to here
                     last_commit = now
-                while garbage_at and epochs_seen >= garbage_at[0]:
-                    garbage_at.pop(0)
+                while garbage_due is not None and epochs_seen >= garbage_due:
+                    garbage_due = next(garbage_epochs, None)
                     garbage_rounds.append({})
                     injector.publish_junk(junk, garbage_rounds[-1])  # counted as it goes out
                 if db.failure is not None:  # disk full, read-only: nothing more can be recorded

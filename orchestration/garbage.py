@@ -75,3 +75,17 @@ def payloads(keys: Keys, n: int, s: int = 4, seed: int = 0) -> list[tuple[str, b
     add(keys.ack, codec.to_wire(ack), None, "k", Control("go"))
     add(keys.control, codec.to_wire(Control("go")), None, "robot", ack)
     return out
+
+
+def round_epochs(T: int, rounds: int):
+    """The epochs ``--garbage ROUNDS`` puts its set at, in order, as they are asked for: evenly
+    spread over 0..T-1, ``int(T (g + 1) / (rounds + 1))`` for round g, rounds on one epoch as one
+    (``rounds`` <= T, :func:`orchestration.preflight.check_cluster_options`). Made all at once,
+    a large ROUNDS held the launcher before its first epoch (``--garbage 100000000``: 44 s)."""
+    last = None
+    for g in range(rounds):
+        k = int(T * (g + 1) / (rounds + 1))
+        if k != last:
+            yield k
+            last = k
+

@@ -529,6 +529,9 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
         raise UsageError("startup_timeout", f"must be a number of seconds > 0, got {opts.startup_timeout!r}")
     if not (isinstance(opts.garbage_rounds, int) and opts.garbage_rounds >= 0):
         raise UsageError("--garbage", f"must be an integer >= 0, got {opts.garbage_rounds!r}")
+    if opts.garbage_rounds > scenario.time.T:  # more would fall on epochs that have one already
+        raise UsageError("--garbage", f"{opts.garbage_rounds} rounds in a run of {scenario.time.T} epochs: at most "
+                                      "one round an epoch (time.T)")
     try:
         check_prefix(opts.prefix)
     except ValueError as exc:

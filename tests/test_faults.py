@@ -351,6 +351,29 @@ def test_a_delay_request_as_long_as_the_lockstep_timeout_is_answered_refused():
     assert [m.args["delay_ms"] for k, m in sink.sent if k == keys.fault_link] == [20.0]
 
 
+def test_garbage_rounds_are_made_as_they_come_and_no_more_than_one_an_epoch():
+    """--garbage 100000000 held the launcher 44 s before its first epoch, making every round's
+    epoch at once (and rounds beyond T fell on epochs that had one, silently)."""
+    import itertools
+
+    from common.errors import UsageError
+    from orchestration import preflight
+    from orchestration.cluster import ClusterOptions
+    from orchestration.garbage import round_epochs
+
+    for T, R in ((5, 0), (5, 3), (5, 5), (300, 7), (301, 300)):
+        assert list(round_epochs(T, R)) == sorted({int(T * (g + 1) / (R + 1)) for g in range(R)}), (T, R)
+    t0 = time.monotonic()
+    assert list(itertools.islice(round_epochs(2 ** 62, 10 ** 12), 2)) == [int(2 ** 62 * g / (10 ** 12 + 1))
+                                                                             for g in (1, 2)]
+    assert time.monotonic() - t0 < 0.5
+    with pytest.raises(UsageError, match=r"--garbage: 151 rounds in a run of 150 epochs: at most one round an epoch"):
+        preflight.check_cluster_options(scen(time={"T": 150}), ClusterOptions(out=Path("unused"), garbage_rounds=151,
+                                                                              force=True))
+    preflight.check_cluster_options(scen(time={"T": 150}), ClusterOptions(out=Path("unused"), garbage_rounds=150,
+                                                                          force=True))
+
+
 def test_a_refused_fault_is_logged_as_refused_and_answered_without_an_exception_class(caplog):
     from common.wire.messages import Control
     from orchestration.injector import Injector

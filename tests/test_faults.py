@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -244,6 +245,20 @@ def test_fault_numbers_are_finite_and_written_in_ascii_digits():
     assert faults.parse("at=2.5s fuzz 10", 5).at_s == 2.5
 
 
+def test_a_fuzz_burst_too_large_to_make_is_refused():
+    """'fuzz 1000000' was accepted: the launcher would have made 53 million payloads at n = 6 at
+    once, in its loop (some 16 GB, minutes)."""
+    for n in (2, 6):
+        keys = len(fuzz.templates(Keys(), n))
+        most = faults.FUZZ_MAX_PAYLOADS // keys
+        assert faults.parse(f"fuzz {most}", n).args == (str(most),)
+        with pytest.raises(faults.FaultError, match=rf"'fuzz {most + 1}': COUNT {most + 1} on each of the {keys} keys "
+                                                    rf"is more than 1,000,000 payloads; give at most {most}"):
+            faults.parse(f"fuzz {most + 1}", n)
+    why = _schedule_refusal(["at=5 fuzz 1000000"])
+    assert why is not None and "give at most" in why, why
+
+
 def test_an_upper_case_at_is_hinted_at():
     with pytest.raises(faults.FaultError, match=r"expected one of kill.*lower case: 'at=5'"):
         faults.parse("AT=5 kill robot 1", 5)
@@ -301,6 +316,62 @@ def test_a_node_fault_without_the_launchers_nodes_is_refused():
     why = _schedule_refusal(["at=5s kill robot 1"], **elsewhere)
     assert why is not None and "--no-spawn" in why, why
     assert _schedule_refusal(["at=5s drop 0-1"], **elsewhere) is None  # a link fault needs no process
+
+
+def test_a_delay_fault_as_long_as_the_lockstep_timeout_is_refused_as_the_delay_options_are():
+    """A lockstep 'delay' fault of 5 s or more (with its link's own delay) missed every round, as a
+    --delay-ms or --link of that length would, which are refused: it was accepted and applied."""
+    why = _schedule_refusal(["at=5 delay 0-1 6000"])
+    assert why is not None and "6000 ms" in why and "run.lockstep_timeout (5 s)" in why, why
+    assert _schedule_refusal(["at=5 delay 0-1 3000"], link_specs=("1-0=2000",)) is not None  # 3 s on top of 2 s
+    assert _schedule_refusal(["at=5 delay 0-1 3000"], link_specs=("2-3=2000",)) is None  # another link's
+    assert _schedule_refusal(["at=5 delay 0-1 4999"]) is None
+
+
+def test_a_delay_request_as_long_as_the_lockstep_timeout_is_answered_refused():
+    from common.wire.messages import Control
+    from orchestration.cluster import ClusterOptions
+    from orchestration.injector import Injector
+
+    class Sink:
+        def __init__(self):
+            self.sent = []
+
+        def publish(self, key, msg):
+            self.sent.append((key, msg))
+
+    sink, keys = Sink(), Keys()
+    injector = Injector(scen(), ClusterOptions(out=Path("unused")), keys, sink, {}, [], set(),
+                        faults.FaultMonitor(keys, 5), None, (), None, [])
+    injector.request(Control("fault", args={"spec": "delay 0-1 6000", "id": "a"}))
+    injector.request(Control("fault", args={"spec": "delay 0-1 20", "id": "b"}))
+    answers = [m.args for k, m in sink.sent if k == keys.fault_log]
+    assert answers[0]["ok"] is False and "run.lockstep_timeout" in answers[0]["error"], answers
+    assert answers[1]["ok"] is True, answers
+    assert [m.args["delay_ms"] for k, m in sink.sent if k == keys.fault_link] == [20.0]
+
+
+def test_garbage_rounds_are_made_as_they_come_and_no_more_than_one_an_epoch():
+    """--garbage 100000000 held the launcher 44 s before its first epoch, making every round's
+    epoch at once (and rounds beyond T fell on epochs that had one, silently)."""
+    import itertools
+
+    from common.errors import UsageError
+    from orchestration import preflight
+    from orchestration.cluster import ClusterOptions
+    from orchestration.garbage import round_epochs
+
+    for T, R in ((5, 0), (5, 3), (5, 5), (300, 7), (301, 300)):
+        assert list(round_epochs(T, R)) == sorted({int(T * (g + 1) / (R + 1)) for g in range(R)}), (T, R)
+    t0 = time.monotonic()
+    assert list(itertools.islice(round_epochs(2 ** 62, 10 ** 12), 2)) == [int(2 ** 62 * g / (10 ** 12 + 1))
+                                                                             for g in (1, 2)]
+    assert time.monotonic() - t0 < 0.5
+    with pytest.raises(UsageError, match=r"--garbage: 151 rounds in a run of 150 epochs: at most one round an epoch"):
+        preflight.check_cluster_options(scen(time={"T": 150}), ClusterOptions(out=Path("unused"), garbage_rounds=151,
+                                                                              force=True))
+    preflight.check_cluster_options(scen(time={"T": 150}), ClusterOptions(out=Path("unused"), garbage_rounds=150,
+                                                                          force=True))
 
 
 def test_a_refused_fault_is_logged_as_refused_and_answered_without_an_exception_class(caplog):
@@ -763,6 +834,42 @@ def test_kill_stop_or_cont_of_a_node_that_is_not_running_is_refused_not_recorded
                                              rf"{action}"):
             inj.apply(faults.parse(f"{action} robot 4", 5))
     assert monitor.records == []
+
+
+def test_a_stop_of_a_stopped_node_and_a_cont_of_a_running_one_are_refused_not_recorded(tmp_path):
+    """'at=20 stop robot 2' twice was applied and recorded twice, the repair's timings on the
+    second, no-op one; a cont of a running node was recorded too (and could take a later
+    rejoin's timings)."""
+    import sys
+
+    from orchestration.processes import NodeProcess, process_state, signal_group, spawn
+
+    p = NodeProcess("robot/2", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "r2.log")
+    spawn(p)
+    inj, monitor, _ = _injector(tmp_path, {"robot/2": p})
+    try:
+        with pytest.raises(ValueError, match=r"robot/2 is not stopped: nothing to cont"):
+            inj.apply(faults.parse("cont robot 2", 5))
+        inj.apply(faults.parse("stop robot 2", 5))
+        with pytest.raises(ValueError, match=r"robot/2 is stopped already \(by an earlier fault\): nothing to stop"):
+            inj.apply(faults.parse("stop robot 2", 5))
+        inj.apply(faults.parse("cont robot 2", 5))
+        for _ in range(100):  # SIGCONT is delivered asynchronously
+            if process_state(p.proc.pid) == "running":
+                break
+            time.sleep(0.01)
+        signal_group(p, signal.SIGSTOP)  # from another shell
+        for _ in range(100):
+            if process_state(p.proc.pid) == "stopped":
+                break
+            time.sleep(0.01)
+        with pytest.raises(ValueError, match=r"stopped already \(by a signal from outside\)"):
+            inj.apply(faults.parse("stop robot 2", 5))
+        inj.apply(faults.parse("cont robot 2", 5))  # one stopped from outside is thawed
+        assert [r.fault for r in monitor.records] == ["stop robot 2", "cont robot 2", "cont robot 2"]
+    finally:
+        signal_group(p, signal.SIGKILL)
+        p.proc.wait()
 
 
 def test_a_refused_kill_of_a_node_that_died_on_its_own_keeps_its_restart(tmp_path):

@@ -316,6 +316,22 @@ def test_view_interrupted_while_it_reads_keeps_an_earlier_recording(tmp_path, ca
     assert earlier.read_bytes() == b"RRF2 an earlier recording"
 
 
+def test_view_without_the_viewer_extra_keeps_an_earlier_recording(tmp_path, capsys, monkeypatch, watched):
+    """rerun missing (the viewer extra not installed): one line saying to install it, and the
+    earlier recording at --out as it was; the drawing's cleanup used to remove it."""
+    import sys
+
+    from orchestration.viewer.__main__ import main
+
+    monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun: ImportError
+    monkeypatch.delitem(sys.modules, "orchestration.viewer.rerun_sink", raising=False)
+    earlier = tmp_path / "earlier.rrd"
+    earlier.write_bytes(b"RRF2 an earlier recording")
+    assert main(["view", str(watched[3]), "--out", str(earlier)]) == 1
+    assert "install the viewer extra" in capsys.readouterr().err
+    assert earlier.read_bytes() == b"RRF2 an earlier recording"
+
+
 @needs_rerun
 def test_a_drawing_bug_is_its_traceback_not_a_bad_database_and_leaves_no_recording(tmp_path, monkeypatch, watched):
     """An error while drawing (a bug of ours, not the database's): its own exception, and the

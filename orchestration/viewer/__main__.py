@@ -218,8 +218,13 @@ def view(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print(f"viewer: interrupted while reading {db}; nothing written", file=sys.stderr)
         return EXIT_FAILED
+    try:  # rerun is imported here: without the viewer extra, an earlier recording at --out stays as it was
+        sink = replay.rrd_sink(db, out, run[0])
+    except KeyboardInterrupt:
+        print("viewer: interrupted before the recording began", file=sys.stderr)
+        return EXIT_FAILED
     try:
-        node = replay.to_rrd(db, out, run)
+        node = replay.draw(*run, sink)
     except KeyboardInterrupt:  # Ctrl-C: a recording cut anywhere is no recording of the run
         out.unlink(missing_ok=True)
         print(f"viewer: interrupted; the incomplete recording {out} removed", file=sys.stderr)

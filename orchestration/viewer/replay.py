@@ -95,11 +95,10 @@ def replay(db_path: str | Path, sink: Sink) -> ViewerNode:
     return draw(*read_run(db_path), sink)
 
 
-def to_rrd(db_path: str | Path, rrd_path: str | Path, run: tuple | None = None) -> ViewerNode:
-    """The run database at ``db_path`` as the recording ``rrd_path``; ``run``: what
-    :func:`read_run` gave for it already (the viewer reads it first, so that a database it cannot
-    read begins no recording, and an interrupt while it reads leaves an earlier one as it was)."""
+def rrd_sink(db_path: str | Path, rrd_path: str | Path, scenario):
+    """The sink that records the run database at ``db_path`` into ``rrd_path`` (rerun is imported
+    here: without the viewer extra, an ImportError before anything is written)."""
     from orchestration.viewer.rerun_sink import RerunSink
 
-    scenario, rows = run if run is not None else read_run(db_path)
-    return draw(scenario, rows, RerunSink(scenario.team.n, rrd=rrd_path, name=f"run {Path(db_path).parent.name}"))
+    return RerunSink(scenario.team.n, rrd=rrd_path, name=f"run {Path(db_path).parent.name}")
+

@@ -8,10 +8,13 @@ its run database's record of what its network delivered: :func:`orchestration.fa
 from __future__ import annotations
 
 import logging
+import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from base_station.node import BaseStationNode
 from common.errors import StorageError, TrackingError
@@ -147,8 +150,12 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
             raise TypeError(f"deaths: must be a dict {{epoch: [robot, ...]}}, got {type(deaths).__name__}")
         n = scenario.team.n
         for k, robots in deaths.items():
+            if not isinstance(robots, (list, tuple, set, frozenset, np.ndarray)):
+                raise TypeError(f"deaths: at epoch {k}: must be a list of robot labels, got "
+                                f"{type(robots).__name__} {robots!r:.40}")
             for i in robots:  # a negative label would index from the end: robot n - 1 would die instead
-                if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < n:
+                # an integer, numpy's too (a notebook's np.array of labels); never a bool
+                if isinstance(i, (bool, np.bool_)) or not isinstance(i, numbers.Integral) or not 0 <= i < n:
                     raise ValueError(f"deaths: at epoch {k}: robot {i!r} is not in the team (labels 0-{n - 1})")
     if scenario.run.mode != "lockstep":
         raise TrackingError("the in-memory engine runs lockstep scenarios only (run.mode = 'lockstep'); a recorded "
@@ -182,7 +189,7 @@ def run_in_memory(scenario: Scenario, db_path: str | Path = ":memory:", roundtri
         host.start()
     ctl = bus.endpoint()
     if deaths:
-        pending = {int(k): list(v) for k, v in deaths.items()}
+        pending = {int(k): [int(i) for i in v] for k, v in deaths.items()}
 
         def on_truth(key: str, msg) -> None:
             for i in pending.pop(getattr(msg, "k", -1), []):

@@ -7,6 +7,7 @@ import pytest
 
 from common.scenario import config
 from orchestration.engine import run_in_memory
+from orchestration.rundb import deterministic_contents
 
 
 @pytest.mark.parametrize("scenario", ["paper", None, {"team": {"n": 6}}])
@@ -30,6 +31,21 @@ def test_run_in_memory_refuses_a_death_of_a_robot_not_in_the_team(robot):
     s = config.load("paper-n5", {"time": {"T": 3}})
     with pytest.raises(ValueError, match=rf"^deaths: at epoch 2: robot {robot!r} is not in the team \(labels 0-4\)$"):
         run_in_memory(s, deaths={2: [robot]})
+
+
+def test_deaths_given_with_numpy_labels_are_those_robots_and_a_bare_label_is_named(tmp_path):
+    # np.int64 labels (a notebook's np.array) ran before the label check, and must again: the same
+    # record as plain ints; a bare int where the list goes said only "'int' object is not iterable"
+    import numpy as np
+
+    s = config.load("paper-n5", {"time": {"T": 6}})
+    for name, deaths in (("plain", {3: [1]}), ("given", {3: np.array([1])})):
+        run_in_memory(s, tmp_path / f"{name}.sqlite", deaths=deaths).db.close()
+    assert deterministic_contents(tmp_path / "given.sqlite") == deterministic_contents(tmp_path / "plain.sqlite")
+    with pytest.raises(ValueError, match="robot np.True_ is not in the team|robot True is not in the team"):
+        run_in_memory(s, deaths={3: [np.bool_(True)]})
+    with pytest.raises(TypeError, match=r"^deaths: at epoch 3: must be a list of robot labels, got int 1$"):
+        run_in_memory(s, deaths={3: 1})
 
 
 def test_numpy_values_in_overrides_are_their_python_values():

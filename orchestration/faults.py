@@ -201,7 +201,8 @@ def parse(text: str, n: int | None = None) -> Fault:
         if not _is_int(args[0]):
             raise FaultError(f"{text!r}: COUNT must be a whole number >= 0 in digits 0-9, got {args[0]!r}")
         keys = n * n + 2 * n + 5 if n is not None else 1  # len(fuzz.templates): every key of a team of n
-        if int(args[0]) * keys > FUZZ_MAX_PAYLOADS:
+        # by its digits first: int() refuses more than 4300 of them with its own ValueError
+        if len(args[0].lstrip("0")) > len(str(FUZZ_MAX_PAYLOADS)) or int(args[0]) * keys > FUZZ_MAX_PAYLOADS:
             # every payload is made at once and held in the launcher until put (about 300 bytes each)
             raise FaultError(f"{text!r}: COUNT {args[0]} on each of the {keys} keys is more than "
                              f"{FUZZ_MAX_PAYLOADS:,} payloads; give at most {FUZZ_MAX_PAYLOADS // keys}")

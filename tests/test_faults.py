@@ -257,6 +257,9 @@ def test_a_fuzz_burst_too_large_to_make_is_refused():
             faults.parse(f"fuzz {most + 1}", n)
     why = _schedule_refusal(["at=5 fuzz 1000000"])
     assert why is not None and "give at most" in why, why
+    with pytest.raises(faults.FaultError, match="give at most"):  # beyond int()'s 4300 digits: no ValueError of its own
+        faults.parse("fuzz " + "9" * 5000, 6)
+    assert faults.parse("fuzz 000000000007", 6).args == ("000000000007",)  # leading zeros are no size
 
 
 def test_an_upper_case_at_is_hinted_at():

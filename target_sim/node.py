@@ -213,7 +213,8 @@ class TargetNode:
             self._unposed |= set(range(len(self.R))) - present
             self._next_epoch_at = now
             log.warning("target: resumed after epoch %d (%d robots answered)", self.k, len(self._hb_of_k))
-            out += self._advance(now)
+            if self.running:  # a 'stop' while it resumed: no epoch follows
+                out += self._advance(now)
         return out
 
     def wake_at(self) -> float | None:

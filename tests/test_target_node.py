@@ -164,3 +164,12 @@ def test_a_stop_stops_the_lockstep_epochs_at_once_and_is_logged(caplog):
     assert "target: told to stop after epoch 1" in caplog.text
     assert epochs(_run_epoch(node, 1, 3, 0.2)) == []  # the heartbeats of 1 are in: still no epoch 2
     assert epochs(node.on_tick(60.0)) == []
+
+
+def test_a_stop_while_the_target_resumes_starts_no_epoch():
+    """A restarted target resuming after epoch K advanced to K + 1 once its grace was over, though
+    a 'stop' had come meanwhile and the log said no epoch follows."""
+    s = config.load(overrides={"team": {"n": 3}, "deterioration": {"mode": "none"}})
+    node = TargetNode(s, resume_after=2)
+    node.on_message(KEYS.control, Control("stop"), 0.0)
+    assert epochs(node.on_tick(0.0) + node.on_tick(60.0)) == [] and node.k == 2

@@ -92,6 +92,10 @@ def test_a_resolved_scenario_changed_by_replace_is_resolved_again(change):
     want = {s: {**settings.get(s, {}), **change.get(s, {})} for s in {**settings, **change}}
     assert resolve(exact.replace(**change)) == resolve(config.load("paper-n5", want))
     assert resolve(exact.replace(time={"T": 7})) == exact.replace(time={"T": 7})  # nothing they come from: kept
+    # nor what the synthesis does not read: the positions given stay (they were dropped for any change
+    # in the team, formation, sensing, prior or target sections)
+    for other in ({"team": {"L": 20}}, {"sensing": {"R0": [1.0, 1.0, 0.5, 0.5]}}, {"formation": {"max_speed": 3.0}}):
+        assert exact.replace(**other).formation.start_positions == exact.formation.start_positions, other
 
 
 def test_run_in_memory_refuses_one_link_spec_given_as_a_str():

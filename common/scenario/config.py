@@ -63,8 +63,12 @@ OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "se
 #: rather than run with the weights or start positions of the scenario it was before
 RESOLVED = {
     "team.initial_weights": (("team", "weights", "fastest"), {"team.n", "team.initial_graph", "team.weights"}),
+    # what base_station.formation_planner.initial_formation_positions reads
     "formation.start_positions": (("formation", "initial", "synthesized"),
-                                  {"team", "formation", "sensing", "prior", "target", "run.seed"}),
+                                  {"team.n", "team.initial_graph", "formation.initial", "formation.d_s",
+                                   "formation.d_mc", "formation.box_min", "formation.box_max",
+                                   "formation.w_centroid", "formation.steps", "formation.max_restarts",
+                                   "sensing.d_sen", "prior.x0", "target.altitude", "run.seed"}),
 }
 
 SECTIONS = {

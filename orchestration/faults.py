@@ -247,12 +247,20 @@ def check_lockstep_delay(fault: Fault, scenario, links: dict | None = None) -> N
     if fault.action != "delay" or scenario.run.mode != "lockstep":
         return
     link = (links or {}).get(_pair(fault.args[0]), scenario.link)
-    ms = float(fault.args[1]) + link.delay_ms + link.jitter_ms
-    limit = scenario.run.lockstep_timeout
-    if ms >= 1e3 * limit:
-        raise FaultError(f"{fault.text!r}: holds the link's values up to {ms:g} ms, as long as run.lockstep_timeout "
-                         f"({limit:g} s) or longer: in lockstep every such value would miss its round and its "
-                         "sender would not be waited for again; give less delay, or drop the link")
+    why = held_past_lockstep(float(fault.args[1]) + link.delay_ms + link.jitter_ms, scenario.run.lockstep_timeout)
+    if why:
+        raise FaultError(f"{fault.text!r}: {why}")
+
+
+def held_past_lockstep(ms: float, timeout_s: float) -> str:
+    """Why a link that holds its values up to ``ms`` cannot run in lockstep under a
+    ``run.lockstep_timeout`` of ``timeout_s`` ('' when it can): a delay fault's, ``--delay-ms``'s
+    and ``--link``'s refusals (``orchestration.preflight.check_lockstep_delays``) say it alike."""
+    if ms < 1e3 * timeout_s:
+        return ""
+    return (f"holds values up to {ms:g} ms, as long as run.lockstep_timeout ({timeout_s:g} s) or longer: in "
+            "lockstep every such value would miss its round and its sender would not be waited for again; give "
+            "less delay, or a longer run.lockstep_timeout")
 
 
 def link_control(fault: Fault, n: int) -> Control:

@@ -446,16 +446,15 @@ def check_lockstep_delays(scenario: Scenario, links: dict) -> None:
     that missed a deadline is taken for frozen): a run with almost no consensus and no warning."""
     if scenario.run.mode != "lockstep":
         return
-    limit = 1e3 * scenario.run.lockstep_timeout
+    from orchestration.faults import held_past_lockstep
+
     held = [("link.delay_ms + link.jitter_ms (--delay-ms, --jitter-ms)",
              scenario.link.delay_ms + scenario.link.jitter_ms)]
     held += [(f"--link {i}-{j}", spec.delay_ms + spec.jitter_ms) for (i, j), spec in links.items()]
     for what, ms in held:
-        if ms >= limit:
-            raise UsageError(what, f"holds values up to {ms:g} ms, as long as run.lockstep_timeout "
-                                   f"({scenario.run.lockstep_timeout:g} s) or longer: in lockstep every such value "
-                                   "would miss its round and its sender would not be waited for again; give less "
-                                   "delay, or a longer run.lockstep_timeout")
+        why = held_past_lockstep(ms, scenario.run.lockstep_timeout)
+        if why:
+            raise UsageError(what, why)
 
 
 def check_cluster_options(scenario: Scenario, opts) -> None:

@@ -413,7 +413,7 @@ def _answer_problem(result) -> str:
             try:
                 np.asarray(getattr(result, name), dtype)
             except (ValueError, TypeError) as exc:  # ragged rows, text, a mapping
-                return f"the strategy's {name} is not a matrix of numbers ({exc})"
+                return f"the strategy's {name}: not a matrix of numbers ({exc})"
     return ""
 
 

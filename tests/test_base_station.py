@@ -142,10 +142,10 @@ def _current_adjacency(req):
     (_with_edge(solve_time="1 s"), "the strategy's solve_time '1 s' is not a number"),
     (_with_edge(message=None), "the strategy's message None is not a str"),
     (_with_edge(status="ok"), "the strategy's status 'ok' is not one of optimal, feasible, unchanged"),
-    (_with_edge(weights=[[1.0, 0.0], [1.0]]), "the strategy's weights is not a matrix of numbers"),
-    (_with_edge(weights="abc"), "the strategy's weights is not a matrix of numbers"),
-    (_with_edge(weights={}), "the strategy's weights is not a matrix of numbers"),
-    (_with_edge(adjacency=[[False, True], [True]]), "the strategy's adjacency is not a matrix of numbers"),
+    (_with_edge(weights=[[1.0, 0.0], [1.0]]), "the strategy's weights: not a matrix of numbers"),
+    (_with_edge(weights="abc"), "the strategy's weights: not a matrix of numbers"),
+    (_with_edge(weights={}), "the strategy's weights: not a matrix of numbers"),
+    (_with_edge(adjacency=[[False, True], [True]]), "the strategy's adjacency: not a matrix of numbers"),
 ])
 def test_a_strategy_answer_of_the_wrong_shape_or_type_is_an_error_event_not_a_dead_base_station(answer, why):
     """A usable answer whose matrices are not (n, n) (or no ReconfigResult at all, or one whose objective

@@ -857,15 +857,16 @@ def test_a_stop_of_a_stopped_node_and_a_cont_of_a_running_one_are_refused_not_re
         with pytest.raises(ValueError, match=r"robot/2 is stopped already \(by an earlier fault\): nothing to stop"):
             inj.apply(faults.parse("stop robot 2", 5))
         inj.apply(faults.parse("cont robot 2", 5))
-        for _ in range(100):  # SIGCONT is delivered asynchronously
-            if process_state(p.proc.pid) == "running":
-                break
-            time.sleep(0.01)
+
+        def reach(state: str) -> None:  # signals are delivered asynchronously: a loaded machine takes its time
+            deadline = time.monotonic() + 10
+            while process_state(p.proc.pid) != state and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert process_state(p.proc.pid) == state
+
+        reach("running")
         signal_group(p, signal.SIGSTOP)  # from another shell
-        for _ in range(100):
-            if process_state(p.proc.pid) == "stopped":
-                break
-            time.sleep(0.01)
+        reach("stopped")
         with pytest.raises(ValueError, match=r"stopped already \(by a signal from outside\)"):
             inj.apply(faults.parse("stop robot 2", 5))
         inj.apply(faults.parse("cont robot 2", 5))  # one stopped from outside is thawed

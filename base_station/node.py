@@ -73,7 +73,11 @@ class BaseStationNode:
         self.keys = keys or Keys()
         self.n = scenario.team.n
         rc = scenario.reconfig
-        given = getattr(strategy, "name", None)  # a strategy given for an experiment is recorded as itself
+        # a strategy given for an experiment is recorded as itself. Its name travels in the plans:
+        # "initial", "repair" and "none" mean no reconfiguration to the robots (robot_agent.plans,
+        # the authors' self-loop) and "repair" a repair to the fault monitor, so a strategy of
+        # one's own takes a name of its own
+        given = getattr(strategy, "name", None)
         self.strategy_name = given if strategy is not None and isinstance(given, str) and given else rc.strategy
         self.strategy = (strategy if strategy is not None
                          else make_strategy(rc.strategy, **_strategy_options(rc, scenario.team)))

@@ -23,19 +23,27 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from common.errors import ConfigError  # noqa: E402
 from common.scenario import config  # noqa: E402
 from common.transport import wakeup  # noqa: E402
+from common.transport.cli import OneLineParser  # noqa: E402
 from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
 from orchestration.preflight import free_port  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import summarize  # noqa: E402
 
 
+def scenario_for(n: int, T: int, L: int = 15, rate_hz: float = 10.0, budget: float = 0.8,
+                 first_slot: float = 0.0) -> config.Scenario:
+    """The measured scenario: the default one, realtime, n robots, no deterioration (ConfigError on a bad value)."""
+    return config.load(overrides={"team": {"n": n, "L": L}, "time": {"T": T}, "deterioration": {"mode": "none"},
+                                  "run": {"mode": "realtime", "rate_hz": rate_hz, "consensus_budget": budget,
+                                          "first_slot": first_slot}})
+
+
 def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = "auto", budget: float = 0.8,
             cpu_latency: str = "auto", first_slot: float = 0.0) -> dict:
-    scenario = config.load(overrides={"team": {"n": n, "L": L}, "time": {"T": T}, "deterioration": {"mode": "none"},
-                                      "run": {"mode": "realtime", "rate_hz": rate_hz, "consensus_budget": budget,
-                                              "first_slot": first_slot}})
+    scenario = scenario_for(n, T, L, rate_hz, budget, first_slot)
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus,
@@ -59,7 +67,8 @@ def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(prog="python bench/bench_realtime_scale.py", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[20, 30, 50])
     ap.add_argument("--T", type=int, default=100)
     ap.add_argument("--L", type=int, default=15)
@@ -76,8 +85,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.repeat < 1:
         ap.error(f"--repeat must be >= 1, got {args.repeat}")
-    run = config.load(overrides={"run": {"rate_hz": args.rate_hz, "consensus_budget": args.budget,
-                                         "first_slot": args.first_slot}}).run
+    try:  # every team's scenario before the first run: a bad value is one line, not a traceback later
+        run = [scenario_for(n, args.T, args.L, args.rate_hz, args.budget, args.first_slot) for n in args.n][0].run
+    except ConfigError as exc:
+        ap.error(str(exc))
     print(f"L = {args.L}, {args.rate_hz:g} Hz, consensus_budget {args.budget:g} (first slot "
           f"{1e3 * run.first_slot_length(args.L):.1f} ms, round slots {1e3 * run.slot(args.L):.1f} ms)")
     print(f"| n | robot-epochs with every round complete (L_eff = {args.L}) | L_eff distribution | values used late "

@@ -1,0 +1,34 @@
+"""bench/bench_realtime_scale.py's command line, as a user runs it: a bad value of the measured
+scenario (--budget 1.0, --first-slot 1.0, --rate-hz 0, --n 1, --L -1) is one line naming the
+scenario field, before any run (it was a ConfigError traceback, and --L -1 a ZeroDivisionError)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_realtime_scale", ROOT / "bench" / "bench_realtime_scale.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--budget", "1.0"], "run.consensus_budget"), (["--budget", "0"], "run.consensus_budget"),
+    (["--first-slot", "1.0"], "run.first_slot"), (["--rate-hz", "0"], "run.rate_hz"),
+    (["--n", "4", "1"], "team.n"), (["--L", "-1"], "team.L"), (["--T", "0"], "time.T"),
+    (["--repeat", "0"], "--repeat")])
+def test_a_bad_value_is_one_line_before_anything_runs(capsys, monkeypatch, args, said):
+    bench = _bench()
+    monkeypatch.setattr(bench, "measure", lambda *a, **k: pytest.fail("ran with a bad value"))
+    with pytest.raises(SystemExit) as exc:
+        bench.main(args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and said in err, err

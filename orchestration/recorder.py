@@ -6,11 +6,13 @@ centralized filter fuses each epoch's measurements exactly once and in order.
 
 Faults: a dead robot sends no heartbeat, so an epoch is also written once the truth of an epoch
 ``FLUSH_WINDOW`` later is in; a heartbeat that comes after its epoch was written without it (a
-robot that was frozen) is still recorded, so no record is lost. In a run without faults neither
-happens. A robot's heartbeat for an epoch is recorded once, the first to arrive: another one for
-the same robot and epoch, whether its epoch is written or still pending, never replaces it; it is
-counted as ``duplicate_heartbeats`` and dropped. Those are the robots' repeats for a restarted
-target (``Control('resume')``: the same heartbeat once more) or a fuzzed or forged message.
+robot that was frozen) is still recorded, and so is a measurement (``late_measurements``: a
+realtime target far ahead of this recorder), so no record is lost. In a run without faults that
+keeps up with its rate none of this happens. A robot's heartbeat for an epoch is recorded once,
+the first to arrive: another one for the same robot and epoch, whether its epoch is written or
+still pending, never replaces it; it is counted as ``duplicate_heartbeats`` and dropped. Those
+are the robots' repeats for a restarted target (``Control('resume')``: the same heartbeat once
+more) or a fuzzed or forged message.
 """
 
 from __future__ import annotations
@@ -51,8 +53,8 @@ class RecorderNode:
         self.ended = False
         self.plan_count = 0
         self.event_count = 0
-        self.stats = {"ignored": 0, "late_heartbeats": 0, "duplicate_heartbeats": 0, "flushed_incomplete": 0,
-                      "forged_plans": 0, "duplicate_plans": 0}
+        self.stats = {"ignored": 0, "late_heartbeats": 0, "late_measurements": 0, "duplicate_heartbeats": 0,
+                      "flushed_incomplete": 0, "forged_plans": 0, "duplicate_plans": 0}
         self._plan_vers: set[int] = set()  # the versions recorded: the first plan of a version stays
         self._recent_truth: dict[int, Truth] = {}
         self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
@@ -90,7 +92,9 @@ class RecorderNode:
                     pending[msg.robot] = msg
                     self._last_hb_at[msg.k] = now
         elif isinstance(msg, Measurement):
-            if 0 <= msg.robot < self.n:
+            if 0 <= msg.robot < self.n and msg.k < self.next_k:
+                self._write_late_measurement(msg)
+            elif 0 <= msg.robot < self.n:
                 self.meas.setdefault(msg.k, {})[msg.robot] = msg
         elif isinstance(msg, Truth):
             self.truth[msg.k] = msg
@@ -185,6 +189,16 @@ class RecorderNode:
             nees = kalman.nees(hb.x, hb.P, x_true)
         return (hb.k, hb.robot, dumps(hb.x), dumps(hb.P), float(np.trace(hb.P)), err, nees, hb.trace_R,
                 int(hb.sensed), hb.plan_ver, *map(float, hb.pose), hb.missing)
+
+    def _write_late_measurement(self, m: Measurement) -> None:
+        """A measurement for an epoch already written (the recorder fell ``FLUSH_WINDOW`` epochs
+        behind the truth): recorded if its row is not there, as a late heartbeat is; the centralized
+        filter, past that epoch, does not fuse it. It was kept in memory, never written, uncounted."""
+        if self.db.conn.execute("SELECT 1 FROM measurements WHERE k = ? AND robot = ?", (m.k, m.robot)).fetchone():
+            return  # the first one stays (a repeat, a fuzzed or forged message)
+        self.db.write("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
+                      (m.k, m.robot, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R))))
+        self.stats["late_measurements"] += 1
 
     def _write_late_heartbeat(self, hb: Heartbeat) -> None:
         """A heartbeat for an epoch already written: recorded if its epoch was written without this

@@ -108,6 +108,26 @@ def test_a_late_heartbeat_for_an_epoch_written_without_its_robot_is_recorded_onc
     assert _row(rec.db, 0, 2) == row and rec.stats["duplicate_heartbeats"] == 1 and rec.stats["late_heartbeats"] == 1
 
 
+def test_a_late_measurement_for_a_written_epoch_is_recorded_once_and_not_kept():
+    """A realtime target far ahead of the recorder (--rate-hz 2000 on 2 cores): epoch 0 is written
+    without robot 2's measurement once the truth of FLUSH_WINDOW epochs later is in. When the
+    measurement comes it is recorded, once, and not held in memory (it was kept for the rest of the
+    run and never written: 49 of 60 epochs lacked measurements in such a run, uncounted)."""
+    rec = RecorderNode(_scenario(), RunDatabase())
+    for k in range(FLUSH_WINDOW + 1):
+        _feed(rec, [m for m in _epoch(k) if not (k == 0 and isinstance(m, Measurement) and m.robot == 2)])
+    assert rec.epochs_written == FLUSH_WINDOW + 1 and rec.stats["flushed_incomplete"] == 1
+
+    def rows():
+        return rec.db.conn.execute("SELECT trace_R FROM measurements WHERE k = 0 AND robot = 2").fetchall()
+    assert rows() == []
+    _feed(rec, [Measurement(0, 2, None, 2 * np.eye(4))])
+    assert rows() == [(8.0,)] and rec.stats["late_measurements"] == 1 and 0 not in rec.meas
+    _feed(rec, [Measurement(0, 2, None, 5 * np.eye(4)), Measurement(1, 0, None, 5 * np.eye(4))])  # the first stays
+    assert rows() == [(8.0,)] and rec.stats["late_measurements"] == 1 and not rec.meas
+    assert rec.db.conn.execute("SELECT trace_R FROM measurements WHERE k = 1 AND robot = 0").fetchall() == [(4.0,)]
+
+
 def test_fuzzed_heartbeats_to_the_recorder_leave_the_estimates_as_in_a_run_without_them(monkeypatch):
     """An in-memory run whose recorder alone also gets every fuzzed heartbeat that decodes (the
     fuzzer's payloads on the heartbeat keys, its template unmutated too), each robot's just after

@@ -134,7 +134,11 @@ def summarize(db: RunDatabase) -> RunSummary:
     max_err = _row_max(err)
     ctr = db.centralized_column("trace_P")
     cnees = np.asarray(db.centralized_column("nees"), dtype=float)  # NULL (an epoch without truth): NaN
-    m = min(len(ctr), len(max_tr))
+    # the centralized Tr(P) by epoch, NaN where it has no row (an epoch without every measurement:
+    # the target lost, a recorder behind a fast realtime target), so each epoch is divided by its own
+    ctr_k = np.full(len(max_tr), np.nan)
+    for k, v in db.conn.execute("SELECT k, trace_P FROM centralized WHERE k < ?", (len(max_tr),)):
+        ctr_k[k] = np.nan if v is None else v
     events = db.events()
     statuses: dict = {}
     for e in events:
@@ -147,7 +151,7 @@ def summarize(db: RunDatabase) -> RunSummary:
         mean_max_trace_P=_nan_stat(np.mean, max_tr),
         max_error=_nan_stat(np.max, max_err), final_max_error=float(max_err[-1]),
         centralized_mean_trace_P=_nan_stat(np.mean, ctr),
-        ratio_to_centralized=_nan_stat(np.mean, max_tr[:m] / ctr[:m]),
+        ratio_to_centralized=_nan_stat(np.mean, max_tr / ctr_k),
         centralized_mean_nees=_nan_stat(np.mean, cnees),
         events=len(events), plans=sum(1 for p in plans if p["ver"] > 0),
         plan_versions=[p["ver"] for p in plans], event_statuses=statuses,

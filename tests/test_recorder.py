@@ -128,6 +128,25 @@ def test_a_late_measurement_for_a_written_epoch_is_recorded_once_and_not_kept():
     assert rec.db.conn.execute("SELECT trace_R FROM measurements WHERE k = 1 AND robot = 0").fetchall() == [(4.0,)]
 
 
+def test_the_summary_divides_each_epoch_by_its_own_centralized_trace():
+    """An epoch written without every measurement has no centralized row; the team / centralized
+    ratio divided the i-th epoch by the i-th centralized row, so every epoch after the gap by the
+    next epoch's (a --rate-hz 2000 run printed 240.4x; by epoch it was 23.1x). The oracle: SQL's
+    join of the two tables on k."""
+    from orchestration.summary import summarize
+
+    rec = RecorderNode(_scenario(), RunDatabase())
+    for k in range(FLUSH_WINDOW + 6):
+        meas = [Measurement(k, i, None, np.eye(4)) for i in range(N) if (k, i) != (2, 1)]
+        _feed(rec, [_truth(k), *meas] + [_hb(k, i, trace=0.1 * (k + 1)) for i in range(N)])  # Tr P grows with k
+    rec.close()
+    db = rec.db
+    assert db.conn.execute("SELECT COUNT(*) FROM centralized").fetchone()[0] == FLUSH_WINDOW + 5  # epoch 2 lacks it
+    joined = db.conn.execute("SELECT AVG(m / c.trace_P) FROM (SELECT k, MAX(trace_P) AS m FROM estimates GROUP BY k) "
+                             "JOIN centralized AS c USING (k)").fetchone()[0]
+    assert summarize(db).ratio_to_centralized == pytest.approx(joined, rel=1e-12)
+
+
 def test_fuzzed_heartbeats_to_the_recorder_leave_the_estimates_as_in_a_run_without_them(monkeypatch):
     """An in-memory run whose recorder alone also gets every fuzzed heartbeat that decodes (the
     fuzzer's payloads on the heartbeat keys, its template unmutated too), each robot's just after

@@ -49,7 +49,7 @@ def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = 
         res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus,
                                                          cpu_latency=cpu_latency))
         if not res.ok:
-            raise RuntimeError("; ".join(res.failures))
+            raise RuntimeError(f"n = {n}: the run failed: " + "; ".join(res.failures))
         db = open_existing(res.db_path)
         try:
             s = summarize(db)
@@ -98,8 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     shares: dict[int, list[float]] = {}
     for _ in range(args.repeat):  # round-robin over n, so a drift of the host falls on every n alike
         for n in args.n:
-            r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget, args.cpu_latency,
-                        args.first_slot)
+            try:
+                r = measure(n, args.T, args.L, args.rate_hz, args.pin_cpus, args.budget, args.cpu_latency,
+                            args.first_slot)
+            except RuntimeError as exc:  # a run that failed (Ctrl-C, a stall) or recorded nothing: one line
+                print(f"{ap.prog}: {exc}", file=sys.stderr)
+                return 1
             shares.setdefault(n, []).append(r["complete"])
             dist = ", ".join(f"{k}: {v}" for k, v in sorted(r["l_eff"].items(), reverse=True))
             print(f"| {n} | {100 * r['complete']:.2f} % of {r['robot_epochs']} | {dist} | {100 * r['late']:.2f} % | "

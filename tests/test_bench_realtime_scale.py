@@ -32,3 +32,15 @@ def test_a_bad_value_is_one_line_before_anything_runs(capsys, monkeypatch, args,
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err and said in err, err
+
+
+def test_a_run_that_fails_is_one_line_and_exit_code_1(capsys, monkeypatch):
+    """A run that fails (Ctrl-C, a stall) was a RuntimeError traceback ending in 'interrupted by signal SIGINT'."""
+    bench = _bench()
+
+    class Failed:
+        ok, failures = False, ["interrupted by signal SIGINT"]
+    monkeypatch.setattr(bench, "run_cluster", lambda *a, **k: Failed())
+    assert bench.main(["--n", "3", "--T", "5"]) == 1
+    err = capsys.readouterr().err
+    assert err == "python bench/bench_realtime_scale.py: n = 3: the run failed: interrupted by signal SIGINT\n", err

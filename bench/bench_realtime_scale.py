@@ -28,7 +28,7 @@ from common.scenario import config  # noqa: E402
 from common.transport import wakeup  # noqa: E402
 from common.transport.cli import OneLineParser  # noqa: E402
 from orchestration.cluster import ClusterOptions, run_cluster  # noqa: E402
-from orchestration.preflight import free_port  # noqa: E402
+from orchestration.preflight import STALL_PERIODS, free_port  # noqa: E402
 from orchestration.rundb import open_existing  # noqa: E402
 from orchestration.summary import summarize  # noqa: E402
 
@@ -46,8 +46,10 @@ def measure(n: int, T: int, L: int = 15, rate_hz: float = 10.0, pin_cpus: str = 
     scenario = scenario_for(n, T, L, rate_hz, budget, first_slot)
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
+        # a stall is no new epoch for the default 60 s, or for STALL_PERIODS + 1 periods at a rate that slow
+        stall = max(ClusterOptions.stall_timeout, (STALL_PERIODS + 1) * scenario.run.period)
         res = run_cluster(scenario, ClusterOptions(out=Path(tmp), port=free_port(), pin_cpus=pin_cpus,
-                                                         cpu_latency=cpu_latency))
+                                                         cpu_latency=cpu_latency, stall_timeout=stall))
         if not res.ok:
             raise RuntimeError(f"n = {n}: the run failed: " + "; ".join(res.failures))
         db = open_existing(res.db_path)

@@ -44,3 +44,22 @@ def test_a_run_that_fails_is_one_line_and_exit_code_1(capsys, monkeypatch):
     assert bench.main(["--n", "3", "--T", "5"]) == 1
     err = capsys.readouterr().err
     assert err == "python bench/bench_realtime_scale.py: n = 3: the run failed: interrupted by signal SIGINT\n", err
+
+
+def test_a_slow_rate_gets_a_stall_timeout_the_launcher_accepts(capsys, monkeypatch):
+    """At --rate-hz 0.02 (an epoch every 50 s) the launcher's default 60 s stall timeout was refused,
+    a UsageError traceback naming --stall-timeout, a flag the bench does not have."""
+    from orchestration import preflight
+    bench = _bench()
+    seen = []
+
+    def run_cluster(scenario, opts):
+        preflight.check_cluster_options(scenario, opts)
+        seen.append(opts.stall_timeout)
+
+        class Failed:
+            ok, failures = False, ["stopped by the test"]
+        return Failed()
+    monkeypatch.setattr(bench, "run_cluster", run_cluster)
+    assert bench.main(["--n", "3", "--T", "2", "--rate-hz", "0.02"]) == 1
+    assert seen == [150.0] and "stopped by the test" in capsys.readouterr().err

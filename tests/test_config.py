@@ -35,6 +35,9 @@ def test_toml_file_overrides_a_preset(tmp_path):
     ({"deterioration": {"events": "x"}}, "deterioration.events", "an array"),
     ({"team": {"L": -1}}, "team.L", "[0, 2**63 - 1]"),
     ({"team": {"L": 10 ** 21}}, "team.L", "64-bit"),  # a round past int64 could not be sent
+    # an activation epoch k + plan_lead past int64 could not be signed or sent (a struct.error)
+    ({"reconfig": {"plan_lead": 2 ** 63 - 1}}, "reconfig.plan_lead", "64-bit"),
+    ({"reconfig": {"plan_lead": 2 ** 63 - 300}}, "reconfig.plan_lead", "at most 2**63 - 1 - time.T"),
     ({"team": {"colour": 1}}, "team.colour", "unknown field"),
     ({"teams": {}}, "teams", "unknown section"),
     ({"seed": 3}, "seed", "a field of [run]"),  # a field put outside its table: where it belongs

@@ -111,6 +111,13 @@ class Scenario:
         self.prior.validate()
         self.deterioration.validate(self.team.n, self.time.T)
         self.reconfig.validate()
+        # a plan made at epoch k < T (a repair: after T - 1) activates at k + plan_lead, which is
+        # signed and sent as a 64-bit integer: a lead past that was a struct.error at the first event
+        lead_max = MAX_EPOCHS - self.time.T
+        if self.reconfig.plan_lead > lead_max:
+            raise ConfigError("reconfig.plan_lead",
+                              f"must be at most 2**63 - 1 - time.T = {lead_max} (a plan's activation epoch, up to "
+                              f"T + plan_lead, is a 64-bit integer in messages), got {self.reconfig.plan_lead!r}")
         self.formation.validate(self.team.n)
         self.run.validate()
         self.link.validate()

@@ -258,3 +258,28 @@ def test_a_refused_value_of_thousands_of_digits_is_shown_by_its_ends_not_in_full
     assert len(text) < 1100 and "characters left out" in text and text.endswith("000")
     short = ConfigError("team.n", "must be an integer >= 2, got 1")  # a usual one is untouched
     assert str(short) == "team.n: must be an integer >= 2, got 1"
+
+
+def test_the_readmes_annotated_scenario_file_parses_equals_its_preset_and_lists_every_field(tmp_path):
+    """README, "Scenarios": the annotated file, copied to a .toml, loads; it gives its preset's values
+    (every default as the README states it); and it names every field of every section (commented
+    out where the launcher resolves the value)."""
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    text = re.search(r"^## Scenarios\n.*?^```toml\n(.*?)^```", readme, re.S | re.M).group(1)
+    (tmp_path / "annotated.toml").write_text(text, encoding="utf-8")
+    s = config.load(tmp_path / "annotated.toml")
+    preset = config.load(re.search(r'^preset = "([^"]+)"', text, re.M).group(1))
+    assert dataclasses.replace(s, name=preset.name) == preset
+    listed, section = set(), None
+    for line in text.splitlines():
+        if m := re.match(r"\[(\w+)\]", line):
+            section = m.group(1)
+        elif section and (m := re.match(r"#?\s*(\w+)\s*=", line)):
+            listed.add(f"{section}.{m.group(1)}")
+    fields = {f"{name}.{f.name}" for name, cls in config.SECTIONS.items() for f in dataclasses.fields(cls)}
+    assert fields - listed == set(), "fields the README's scenario file does not list"
+    assert listed - fields == set(), "fields the README's scenario file lists that do not exist"

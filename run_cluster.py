@@ -363,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        if getattr(args, "scenario_json", None):
+        if getattr(args, "scenario_json", None) is not None:  # given empty: refused by load_json, not ignored
             try:  # the file is the exact scenario: a flag beside it would be silently ignored
                 check_exact(args)
             except UsageError as exc:

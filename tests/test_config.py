@@ -283,3 +283,25 @@ def test_the_readmes_annotated_scenario_file_parses_equals_its_preset_and_lists_
     fields = {f"{name}.{f.name}" for name, cls in config.SECTIONS.items() for f in dataclasses.fields(cls)}
     assert fields - listed == set(), "fields the README's scenario file does not list"
     assert listed - fields == set(), "fields the README's scenario file lists that do not exist"
+
+
+def test_an_empty_scenario_path_is_refused_not_read_as_the_current_folder_or_ignored(tmp_path, capsys):
+    """``--scenario "$F"`` / ``--scenario-json "$F"`` with F unset: ``--scenario-json ""`` ran the
+    default scenario as if it were not given (launcher and node shells), ``--scenario ""`` said
+    "scenario: . is a directory". Both now say the value is empty."""
+    import argparse
+
+    import run_cluster
+    from common.transport.shell import add_scenario_source_args, scenario_from_shell_args
+
+    with pytest.raises(ConfigError, match="scenario: is empty: give a preset"):
+        config.load("")
+    with pytest.raises(ConfigError, match="--scenario-json: is empty"):
+        config.load_json("", "--scenario-json")
+    assert run_cluster.main(["--in-memory", "--quiet", "--scenario-json", "", "--out", str(tmp_path / "r")]) == 2
+    assert "--scenario-json: is empty" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    p = argparse.ArgumentParser()
+    add_scenario_source_args(p)
+    with pytest.raises(ConfigError, match="--scenario-json: is empty"):
+        scenario_from_shell_args(p.parse_args(["--scenario-json", ""]))

@@ -327,6 +327,8 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
     if overrides is not None and not isinstance(overrides, dict):
         raise TypeError(f"overrides: must be a dict of sections, e.g. {{'team': {{'n': 7}}}}, "
                         f"got {type(overrides).__name__}")
+    if source == "":  # Path("") is ".", the folder it is run in: say what was given
+        raise ConfigError("scenario", f"is empty: give a preset ({', '.join(PRESETS)}) or the path of a TOML file")
     if source is None:
         scenario = PRESETS["paper"]()
     elif str(source) in PRESETS:
@@ -360,6 +362,8 @@ def load_json(path: str | Path, field: str = "scenario-json") -> Scenario:
     """The exact scenario a launcher wrote (``<out>/scenario.json``): one JSON object of sections.
     Every problem (missing, unreadable, not JSON, not an object, a bad value) is a
     :class:`ConfigError` naming ``field``."""
+    if path == "":  # Path("") is ".", the folder it is run in: say what was given
+        raise ConfigError(field, "is empty: give the path of a scenario.json (as a run writes it)")
     text = _read_text(field, Path(path))
     try:
         data = json.loads(text)

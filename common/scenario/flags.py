@@ -17,9 +17,9 @@ def scenario_from_args(args: argparse.Namespace) -> config.Scenario:
 def check_exact(args: argparse.Namespace) -> None:
     """With ``--scenario-json`` (the exact scenario), :class:`~common.errors.UsageError` naming
     ``--scenario`` and every scenario flag given beside it: the file would silently win over them."""
-    if not getattr(args, "scenario_json", None):
+    if getattr(args, "scenario_json", None) is None:
         return
-    given = (["--scenario"] if args.scenario else []) + [
+    given = (["--scenario"] if args.scenario is not None else []) + [
         f"--{key.replace('_', '-')}" for section in scenario_overrides(args).values() for key in section]
     if given:
         raise UsageError(", ".join(given), "cannot be combined with --scenario-json, the exact scenario "

@@ -118,7 +118,7 @@ def scenario_from_shell_args(args: argparse.Namespace) -> config.Scenario:
     from common.scenario.flags import check_exact, scenario_from_args
 
     check_exact(args)
-    if args.scenario_json:
+    if args.scenario_json is not None:  # given empty: refused by load_json, not ignored
         return config.load_json(args.scenario_json, "--scenario-json")
     return scenario_from_args(args)
 

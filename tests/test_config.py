@@ -305,3 +305,14 @@ def test_an_empty_scenario_path_is_refused_not_read_as_the_current_folder_or_ign
     add_scenario_source_args(p)
     with pytest.raises(ConfigError, match="--scenario-json: is empty"):
         scenario_from_shell_args(p.parse_args(["--scenario-json", ""]))
+
+
+def test_a_scenario_file_with_a_byte_order_mark_loads(tmp_path):
+    """A Windows editor's UTF-8 byte-order mark: tomllib refused it as "Invalid statement (at line 1,
+    column 1)", json as "Unexpected UTF-8 BOM"; both files now load."""
+    toml = tmp_path / "bom.toml"
+    toml.write_bytes(b"\xef\xbb\xbf[team]\nn = 5\n")
+    assert config.load(toml).team.n == 5
+    exact = tmp_path / "scenario.json"
+    exact.write_bytes(b"\xef\xbb\xbf" + config.load("paper-n7").to_json().encode())
+    assert config.load_json(exact) == config.load("paper-n7")

@@ -380,7 +380,9 @@ def _read_text(field: str, path: Path) -> str:
     if path.is_dir():
         raise ConfigError(field, f"{path} is a directory, not a file")
     try:
-        return path.read_text(encoding="utf-8")
+        # utf-8-sig: a byte-order mark (Windows editors write one) is dropped; tomllib and json refuse it
+        # (TOML: "Invalid statement (at line 1, column 1)" for a first line that reads right)
+        return path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise ConfigError(field, f"{path}: no such file") from None
     except UnicodeDecodeError:

@@ -52,6 +52,9 @@ def test_toml_file_overrides_a_preset(tmp_path):
     ({"reconfig": {"n_e": 0}}, "reconfig.n_e", ">= 1"),
     ({"formation": {"d_mc": 1.0}}, "formation.d_mc", ">= d_s"),
     ({"formation": {"box_max": [-200, 0, 0]}}, "formation.box_max", "greater than box_min"),
+    # nan was taken: the line at z = nan, no robot ever sensed the target, the run went on as if fine
+    ({"formation": {"altitude": float("nan")}}, "formation.altitude", "must be a number"),
+    ({"formation": {"altitude": float("inf")}}, "formation.altitude", "must be a number"),
     ({"deterioration": {"mode": "list"}}, "deterioration.events", "at least one"),
     ({"deterioration": {"mode": "list", "events": [[500, 1]]}}, "deterioration.events[0]", "epoch"),
     ({"deterioration": {"robot": 9}}, "deterioration.robot", "robot label"),

@@ -319,6 +319,7 @@ class Formation:
         lo = _vector("formation.box_min", self.box_min, 3)
         hi = _vector("formation.box_max", self.box_max, 3)
         _require("formation.box_max", bool(np.all(hi > lo)), "must be greater than box_min in every coordinate")
+        _require("formation.altitude", _num(self.altitude), f"must be a number, got {self.altitude!r}")
         _require("formation.spacing", _pos(self.spacing) and self.d_s <= self.spacing <= self.d_mc,
                  f"must lie in [d_s, d_mc] = [{self.d_s}, {self.d_mc}], got {self.spacing!r}")
         _require("formation.synthesize", isinstance(self.synthesize, bool),

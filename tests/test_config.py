@@ -310,6 +310,21 @@ def test_an_empty_scenario_path_is_refused_not_read_as_the_current_folder_or_ign
         scenario_from_shell_args(p.parse_args(["--scenario-json", ""]))
 
 
+def test_a_toml_scenario_given_as_the_exact_scenario_is_told_where_it_goes(tmp_path):
+    """--scenario-json my.toml said only 'not valid JSON: Expecting value'; a scenario.json given to
+    --scenario already got the converse hint."""
+    toml = tmp_path / "my.toml"
+    toml.write_text('preset = "paper-n7"\n[team]\nL = 10\n')
+    with pytest.raises(ConfigError, match="not valid JSON: .*it is a TOML scenario file.*--scenario "):
+        config.load_json(toml, "--scenario-json")
+    for text in ("[team\n", ""):  # neither, or an empty file: no hint
+        garbage = tmp_path / "garbage.json"
+        garbage.write_text(text)
+        with pytest.raises(ConfigError) as exc:
+            config.load_json(garbage, "--scenario-json")
+        assert "TOML" not in str(exc.value)
+
+
 def test_a_scenario_file_with_a_byte_order_mark_loads(tmp_path):
     """A Windows editor's UTF-8 byte-order mark: tomllib refused it as "Invalid statement (at line 1,
     column 1)", json as "Unexpected UTF-8 BOM"; both files now load."""

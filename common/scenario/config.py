@@ -368,7 +368,14 @@ def load_json(path: str | Path, field: str = "scenario-json") -> Scenario:
     try:
         data = json.loads(text)
     except ValueError as exc:  # JSONDecodeError, or an integer of more than 4300 digits
-        raise ConfigError(field, f"{path}: not valid JSON: {exc}") from None
+        hint = ""
+        try:  # a TOML scenario file given where the exact scenario goes (as load() says of the converse)
+            if tomllib.loads(text):  # an empty file is not one
+                hint = ("; it is a TOML scenario file (a preset and changes to it): give it with --scenario "
+                        "(in Python: common.scenario.config.load)")
+        except ValueError:
+            pass
+        raise ConfigError(field, f"{path}: not valid JSON: {exc}{hint}") from None
     if not isinstance(data, dict):
         raise ConfigError(field, f"{path}: must hold a JSON object of sections, got {type(data).__name__}")
     return Scenario.from_dict(data, name=str(data.get("name", "custom")))

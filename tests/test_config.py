@@ -35,6 +35,9 @@ def test_toml_file_overrides_a_preset(tmp_path):
     ({"deterioration": {"events": "x"}}, "deterioration.events", "an array"),
     ({"team": {"L": -1}}, "team.L", "[0, 2**63 - 1]"),
     ({"team": {"L": 10 ** 21}}, "team.L", "64-bit"),  # a round past int64 could not be sent
+    # an activation epoch k + plan_lead past int64 could not be signed or sent (a struct.error)
+    ({"reconfig": {"plan_lead": 2 ** 63 - 1}}, "reconfig.plan_lead", "64-bit"),
+    ({"reconfig": {"plan_lead": 2 ** 63 - 300}}, "reconfig.plan_lead", "at most 2**63 - 1 - time.T"),
     ({"team": {"colour": 1}}, "team.colour", "unknown field"),
     ({"teams": {}}, "teams", "unknown section"),
     ({"seed": 3}, "seed", "a field of [run]"),  # a field put outside its table: where it belongs
@@ -49,6 +52,9 @@ def test_toml_file_overrides_a_preset(tmp_path):
     ({"reconfig": {"n_e": 0}}, "reconfig.n_e", ">= 1"),
     ({"formation": {"d_mc": 1.0}}, "formation.d_mc", ">= d_s"),
     ({"formation": {"box_max": [-200, 0, 0]}}, "formation.box_max", "greater than box_min"),
+    # nan was taken: the line at z = nan, no robot ever sensed the target, the run went on as if fine
+    ({"formation": {"altitude": float("nan")}}, "formation.altitude", "must be a number"),
+    ({"formation": {"altitude": float("inf")}}, "formation.altitude", "must be a number"),
     ({"deterioration": {"mode": "list"}}, "deterioration.events", "at least one"),
     ({"deterioration": {"mode": "list", "events": [[500, 1]]}}, "deterioration.events[0]", "epoch"),
     ({"deterioration": {"robot": 9}}, "deterioration.robot", "robot label"),
@@ -255,3 +261,76 @@ def test_a_refused_value_of_thousands_of_digits_is_shown_by_its_ends_not_in_full
     assert len(text) < 1100 and "characters left out" in text and text.endswith("000")
     short = ConfigError("team.n", "must be an integer >= 2, got 1")  # a usual one is untouched
     assert str(short) == "team.n: must be an integer >= 2, got 1"
+
+
+def test_the_readmes_annotated_scenario_file_parses_equals_its_preset_and_lists_every_field(tmp_path):
+    """README, "Scenarios": the annotated file, copied to a .toml, loads; it gives its preset's values
+    (every default as the README states it); and it names every field of every section (commented
+    out where the launcher resolves the value)."""
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    text = re.search(r"^## Scenarios\n.*?^```toml\n(.*?)^```", readme, re.S | re.M).group(1)
+    (tmp_path / "annotated.toml").write_text(text, encoding="utf-8")
+    s = config.load(tmp_path / "annotated.toml")
+    preset = config.load(re.search(r'^preset = "([^"]+)"', text, re.M).group(1))
+    assert dataclasses.replace(s, name=preset.name) == preset
+    listed, section = set(), None
+    for line in text.splitlines():
+        if m := re.match(r"\[(\w+)\]", line):
+            section = m.group(1)
+        elif section and (m := re.match(r"#?\s*(\w+)\s*=", line)):
+            listed.add(f"{section}.{m.group(1)}")
+    fields = {f"{name}.{f.name}" for name, cls in config.SECTIONS.items() for f in dataclasses.fields(cls)}
+    assert fields - listed == set(), "fields the README's scenario file does not list"
+    assert listed - fields == set(), "fields the README's scenario file lists that do not exist"
+
+
+def test_an_empty_scenario_path_is_refused_not_read_as_the_current_folder_or_ignored(tmp_path, capsys):
+    """``--scenario "$F"`` / ``--scenario-json "$F"`` with F unset: ``--scenario-json ""`` ran the
+    default scenario as if it were not given (launcher and node shells), ``--scenario ""`` said
+    "scenario: . is a directory". Both now say the value is empty."""
+    import argparse
+
+    import run_cluster
+    from common.transport.shell import add_scenario_source_args, scenario_from_shell_args
+
+    with pytest.raises(ConfigError, match="scenario: is empty: give a preset"):
+        config.load("")
+    with pytest.raises(ConfigError, match="--scenario-json: is empty"):
+        config.load_json("", "--scenario-json")
+    assert run_cluster.main(["--in-memory", "--quiet", "--scenario-json", "", "--out", str(tmp_path / "r")]) == 2
+    assert "--scenario-json: is empty" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    p = argparse.ArgumentParser()
+    add_scenario_source_args(p)
+    with pytest.raises(ConfigError, match="--scenario-json: is empty"):
+        scenario_from_shell_args(p.parse_args(["--scenario-json", ""]))
+
+
+def test_a_toml_scenario_given_as_the_exact_scenario_is_told_where_it_goes(tmp_path):
+    """--scenario-json my.toml said only 'not valid JSON: Expecting value'; a scenario.json given to
+    --scenario already got the converse hint."""
+    toml = tmp_path / "my.toml"
+    toml.write_text('preset = "paper-n7"\n[team]\nL = 10\n')
+    with pytest.raises(ConfigError, match="not valid JSON: .*it is a TOML scenario file.*--scenario "):
+        config.load_json(toml, "--scenario-json")
+    for text in ("[team\n", ""):  # neither, or an empty file: no hint
+        garbage = tmp_path / "garbage.json"
+        garbage.write_text(text)
+        with pytest.raises(ConfigError) as exc:
+            config.load_json(garbage, "--scenario-json")
+        assert "TOML" not in str(exc.value)
+
+
+def test_a_scenario_file_with_a_byte_order_mark_loads(tmp_path):
+    """A Windows editor's UTF-8 byte-order mark: tomllib refused it as "Invalid statement (at line 1,
+    column 1)", json as "Unexpected UTF-8 BOM"; both files now load."""
+    toml = tmp_path / "bom.toml"
+    toml.write_bytes(b"\xef\xbb\xbf[team]\nn = 5\n")
+    assert config.load(toml).team.n == 5
+    exact = tmp_path / "scenario.json"
+    exact.write_bytes(b"\xef\xbb\xbf" + config.load("paper-n7").to_json().encode())
+    assert config.load_json(exact) == config.load("paper-n7")

@@ -111,6 +111,13 @@ class Scenario:
         self.prior.validate()
         self.deterioration.validate(self.team.n, self.time.T)
         self.reconfig.validate()
+        # a plan made at epoch k < T (a repair: after T - 1) activates at k + plan_lead, which is
+        # signed and sent as a 64-bit integer: a lead past that was a struct.error at the first event
+        lead_max = MAX_EPOCHS - self.time.T
+        if self.reconfig.plan_lead > lead_max:
+            raise ConfigError("reconfig.plan_lead",
+                              f"must be at most 2**63 - 1 - time.T = {lead_max} (a plan's activation epoch, up to "
+                              f"T + plan_lead, is a 64-bit integer in messages), got {self.reconfig.plan_lead!r}")
         self.formation.validate(self.team.n)
         self.run.validate()
         self.link.validate()
@@ -320,6 +327,8 @@ def load(source: str | Path | None = None, overrides: dict | None = None) -> Sce
     if overrides is not None and not isinstance(overrides, dict):
         raise TypeError(f"overrides: must be a dict of sections, e.g. {{'team': {{'n': 7}}}}, "
                         f"got {type(overrides).__name__}")
+    if source == "":  # Path("") is ".", the folder it is run in: say what was given
+        raise ConfigError("scenario", f"is empty: give a preset ({', '.join(PRESETS)}) or the path of a TOML file")
     if source is None:
         scenario = PRESETS["paper"]()
     elif str(source) in PRESETS:
@@ -353,11 +362,20 @@ def load_json(path: str | Path, field: str = "scenario-json") -> Scenario:
     """The exact scenario a launcher wrote (``<out>/scenario.json``): one JSON object of sections.
     Every problem (missing, unreadable, not JSON, not an object, a bad value) is a
     :class:`ConfigError` naming ``field``."""
+    if path == "":  # Path("") is ".", the folder it is run in: say what was given
+        raise ConfigError(field, "is empty: give the path of a scenario.json (as a run writes it)")
     text = _read_text(field, Path(path))
     try:
         data = json.loads(text)
     except ValueError as exc:  # JSONDecodeError, or an integer of more than 4300 digits
-        raise ConfigError(field, f"{path}: not valid JSON: {exc}") from None
+        hint = ""
+        try:  # a TOML scenario file given where the exact scenario goes (as load() says of the converse)
+            if tomllib.loads(text):  # an empty file is not one
+                hint = ("; it is a TOML scenario file (a preset and changes to it): give it with --scenario "
+                        "(in Python: common.scenario.config.load)")
+        except ValueError:
+            pass
+        raise ConfigError(field, f"{path}: not valid JSON: {exc}{hint}") from None
     if not isinstance(data, dict):
         raise ConfigError(field, f"{path}: must hold a JSON object of sections, got {type(data).__name__}")
     return Scenario.from_dict(data, name=str(data.get("name", "custom")))
@@ -369,7 +387,9 @@ def _read_text(field: str, path: Path) -> str:
     if path.is_dir():
         raise ConfigError(field, f"{path} is a directory, not a file")
     try:
-        return path.read_text(encoding="utf-8")
+        # utf-8-sig: a byte-order mark (Windows editors write one) is dropped; tomllib and json refuse it
+        # (TOML: "Invalid statement (at line 1, column 1)" for a first line that reads right)
+        return path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise ConfigError(field, f"{path}: no such file") from None
     except UnicodeDecodeError:

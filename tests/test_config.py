@@ -37,7 +37,7 @@ def test_toml_file_overrides_a_preset(tmp_path):
     ({"team": {"L": 10 ** 21}}, "team.L", "64-bit"),  # a round past int64 could not be sent
     # an activation epoch k + plan_lead past int64 could not be signed or sent (a struct.error)
     ({"reconfig": {"plan_lead": 2 ** 63 - 1}}, "reconfig.plan_lead", "64-bit"),
-    ({"reconfig": {"plan_lead": 2 ** 63 - 300}}, "reconfig.plan_lead", "at most 2**63 - 1 - time.T"),
+    ({"reconfig": {"plan_lead": 2 ** 63 - 299}}, "reconfig.plan_lead", "at most 2**63 - time.T = 9223372036854775508"),
     ({"team": {"colour": 1}}, "team.colour", "unknown field"),
     ({"teams": {}}, "teams", "unknown section"),
     ({"seed": 3}, "seed", "a field of [run]"),  # a field put outside its table: where it belongs
@@ -334,3 +334,8 @@ def test_a_scenario_file_with_a_byte_order_mark_loads(tmp_path):
     exact = tmp_path / "scenario.json"
     exact.write_bytes(b"\xef\xbb\xbf" + config.load("paper-n7").to_json().encode())
     assert config.load_json(exact) == config.load("paper-n7")
+
+
+def test_the_longest_plan_lead_that_fits_a_64_bit_activation_epoch_loads():
+    assert config.load(overrides={"reconfig": {"plan_lead": 2 ** 63 - 300}}).reconfig.plan_lead == 2 ** 63 - 300
+    assert config.load(overrides={"time": {"T": 2 ** 63 - 1}}).reconfig.plan_lead == 1  # the longest run, default lead

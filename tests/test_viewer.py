@@ -323,8 +323,9 @@ def test_view_without_the_viewer_extra_keeps_an_earlier_recording(tmp_path, caps
 
     from orchestration.viewer.__main__ import main
 
-    monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun: ImportError
-    monkeypatch.delitem(sys.modules, "orchestration.viewer.rerun_sink", raising=False)
+    # import rerun: ImportError (the sink imports it when it is made; its module stays as it is, for
+    # a second copy of it would leave later tests patching one class while the run uses the other)
+    monkeypatch.setitem(sys.modules, "rerun", None)
     earlier = tmp_path / "earlier.rrd"
     earlier.write_bytes(b"RRF2 an earlier recording")
     assert main(["view", str(watched[3]), "--out", str(earlier)]) == 1

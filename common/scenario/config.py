@@ -111,13 +111,14 @@ class Scenario:
         self.prior.validate()
         self.deterioration.validate(self.team.n, self.time.T)
         self.reconfig.validate()
-        # a plan made at epoch k < T (a repair: after T - 1) activates at k + plan_lead, which is
-        # signed and sent as a 64-bit integer: a lead past that was a struct.error at the first event
-        lead_max = MAX_EPOCHS - self.time.T
+        # a plan made at epoch k < T activates at k + plan_lead, which is signed and sent as a
+        # 64-bit integer: a lead past that was a struct.error at the first event. (T - 1, not T:
+        # time.T = 2**63 - 1 stays legal with the default lead of 1)
+        lead_max = MAX_EPOCHS - (self.time.T - 1)
         if self.reconfig.plan_lead > lead_max:
             raise ConfigError("reconfig.plan_lead",
-                              f"must be at most 2**63 - 1 - time.T = {lead_max} (a plan's activation epoch, up to "
-                              f"T + plan_lead, is a 64-bit integer in messages), got {self.reconfig.plan_lead!r}")
+                              f"must be at most 2**63 - time.T = {lead_max} (a plan's activation epoch, up to "
+                              f"T - 1 + plan_lead, is a 64-bit integer in messages), got {self.reconfig.plan_lead!r}")
         self.formation.validate(self.team.n)
         self.run.validate()
         self.link.validate()

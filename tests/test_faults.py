@@ -331,19 +331,22 @@ def test_a_delay_fault_as_long_as_the_lockstep_timeout_is_refused_as_the_delay_o
     assert _schedule_refusal(["at=5 delay 0-1 4999"]) is None
 
 
+class _Sink:
+    """A transport stand-in that keeps what the injector publishes."""
+
+    def __init__(self):
+        self.sent = []
+
+    def publish(self, key, msg):
+        self.sent.append((key, msg))
+
+
 def test_a_delay_request_as_long_as_the_lockstep_timeout_is_answered_refused():
     from common.wire.messages import Control
     from orchestration.cluster import ClusterOptions
     from orchestration.injector import Injector
 
-    class Sink:
-        def __init__(self):
-            self.sent = []
-
-        def publish(self, key, msg):
-            self.sent.append((key, msg))
-
-    sink, keys = Sink(), Keys()
+    sink, keys = _Sink(), Keys()
     injector = Injector(scen(), ClusterOptions(out=Path("unused")), keys, sink, {}, [], set(),
                         faults.FaultMonitor(keys, 5), None, (), None, [])
     injector.request(Control("fault", args={"spec": "delay 0-1 6000", "id": "a"}))
@@ -381,14 +384,7 @@ def test_a_refused_fault_is_logged_as_refused_and_answered_without_an_exception_
     from common.wire.messages import Control
     from orchestration.injector import Injector
 
-    class Sink:
-        def __init__(self):
-            self.sent = []
-
-        def publish(self, key, msg):
-            self.sent.append((key, msg))
-
-    sink, keys = Sink(), Keys()
+    sink, keys = _Sink(), Keys()
     injector = Injector(scen(), None, keys, sink, {}, [], set(), faults.FaultMonitor(keys, 5), None, (), None, [])
     with caplog.at_level("WARNING", logger="orchestration.injector"):
         injector.request(Control("fault", args={"spec": "kill robot 1", "id": "a"}))

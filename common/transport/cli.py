@@ -30,7 +30,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from common.wire.keys import DEFAULT_PREFIX, check_prefix
+from common.wire.keys import DEFAULT_PREFIX, check_prefix, is_utf8
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("client", "peer", "router")
@@ -52,10 +52,8 @@ def check_endpoint(text: str) -> str:
     address = rest.split("?", 1)[0].split("#", 1)[0]
     if not slash or not address:
         raise ValueError(f"endpoint {text!r}: {form}")
-    try:  # argv bytes that are not UTF-8 come as surrogates, which neither a host name nor Zenoh's JSON takes
-        str(text).encode("utf-8")
-    except UnicodeEncodeError:
-        raise ValueError(f"endpoint {text!r}: must be valid UTF-8 text") from None
+    if not is_utf8(text):
+        raise ValueError(f"endpoint {text!r}: must be valid UTF-8 text")
     if proto in OTHER_PROTOCOLS:
         return text
     if proto not in IP_PROTOCOLS:

@@ -47,11 +47,19 @@ def check_prefix(prefix: str) -> str:
     if not prefix or any(not c or any(ch in c for ch in "*$?#") for c in chunks):
         raise ValueError(f"{prefix!r}: must be key chunks separated by '/', without empty chunks or the "
                          "characters * $ ? #")
-    try:  # bytes of argv that are not UTF-8 come as surrogates, which no key (nor a JSON config) can hold
-        str(prefix).encode("utf-8")
-    except UnicodeEncodeError:
-        raise ValueError(f"{prefix!r}: must be valid UTF-8 text (Zenoh keys are)") from None
+    if not is_utf8(prefix):
+        raise ValueError(f"{prefix!r}: must be valid UTF-8 text (Zenoh keys are)")
     return prefix
+
+
+def is_utf8(text: str) -> bool:
+    """Whether ``text`` encodes as UTF-8: argv bytes that are not (a Latin-1 terminal's) come as
+    surrogates, which no Zenoh key, endpoint or JSON config can hold."""
+    try:
+        str(text).encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 class Keys:

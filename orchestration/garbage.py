@@ -88,4 +88,3 @@ def round_epochs(T: int, rounds: int):
         if k != last:
             yield k
             last = k
-

@@ -57,8 +57,8 @@ OMITTED_AT_DEFAULT = frozenset({"target.model", "formation.start_positions", "se
                                 "link.distance_model", "link.distance_scale",
                                 "team.authors_self_loop", "run.consensus_budget", "run.first_slot"})
 
-#: the values orchestration.resolve computes, each with the setting it is computed under and what
-#: it is computed from (a field, or a whole section): :meth:`Scenario.replace` drops one whose
+#: the values orchestration.resolve computes, each with the setting it is computed under and the
+#: fields it is computed from: :meth:`Scenario.replace` drops one whose
 #: inputs it changes, so that a run's scenario.json changed by replace() is resolved again
 #: rather than run with the weights or start positions of the scenario it was before
 RESOLVED = {
@@ -187,7 +187,7 @@ class Scenario:
             given = sections.get(home, {})
             if (getattr(getattr(self, sname), key) == setting and len(getattr(getattr(self, home), fname))
                     and isinstance(given, dict) and fname not in given
-                    and any(c in inputs or c.split(".")[0] in inputs for c in changed)):
+                    and changed & inputs):
                 sections = {**sections, home: {**given, fname: ()}}
         return Scenario.from_dict(sections, name=self.name, base=self)
 

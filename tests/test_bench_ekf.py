@@ -5,19 +5,13 @@ for those columns, without warnings (it printed "nan (below)")."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import bench_script
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_ekf", ROOT / "bench" / "bench_ekf.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return bench_script("bench_ekf")
 
 
 @pytest.mark.parametrize("args, said", [

@@ -4,19 +4,13 @@ scenario field, before any run (it was a ConfigError traceback, and --L -1 a Zer
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import bench_script
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_realtime_scale", ROOT / "bench" / "bench_realtime_scale.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return bench_script("bench_realtime_scale")
 
 
 @pytest.mark.parametrize("args, said", [

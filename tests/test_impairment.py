@@ -6,7 +6,6 @@ run of a cell is replaced by a stand-in that reads its paths as run_cluster.py d
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import subprocess
 import sys
@@ -14,15 +13,14 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import bench_script
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 
 
 def _impairment():
-    spec = importlib.util.spec_from_file_location("impairment", ROOT / "bench" / "impairment.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return bench_script("impairment")
 
 
 def test_a_relative_out_is_the_users_though_the_cell_runs_in_the_repository(tmp_path, monkeypatch):

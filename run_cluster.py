@@ -27,7 +27,6 @@ import argparse
 import itertools
 import json
 import logging
-import signal
 import sys
 import time
 from dataclasses import replace
@@ -39,7 +38,7 @@ from common.scenario.flags import add_scenario_args, check_exact, scenario_from_
 from common.transport import wakeup
 from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg, say
 from orchestration import preflight
-from orchestration.processes import Interrupted, interrupt
+from orchestration.processes import Interrupted, on_signals, restore_signals
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
 
@@ -107,7 +106,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
     out = out_folder(args)
     db_path = out / "run.sqlite"
     observers, notes = _memory_viewer(args, scenario)
-    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = on_signals()
     try:
         with tqdm(total=scenario.time.T, unit="epoch", desc=f"{scenario.name} in memory",
                   disable=args.quiet or None) as bar:
@@ -119,8 +118,7 @@ def run_memory(args: argparse.Namespace, scenario: config.Scenario) -> int:
         previous = {}
         return _stopped(str(exc), db_path, EXIT_FAILED, record_in=out)
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+        restore_signals(previous)
     summary = run.summary()
     (out / "summary.json").write_text(json.dumps(summary.as_dict(), indent=2))  # before any of it is printed
     # the exact scenario run (resolved), as a cluster run leaves it: --scenario-json of a rerun

@@ -67,9 +67,10 @@ from orchestration.processes import (
     Interrupted,
     NodeProcess,
     frozen,
-    interrupt,
     node_argv,
     node_names,
+    on_signals,
+    restore_signals,
     signal_group,
     spawn,
     stop_all,
@@ -249,7 +250,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
     run_time = 0.0
     ended_early: str | None = None
     deaths = None
-    previous_handlers = _abort_on_signals()
+    previous_handlers = on_signals()
     launcher_cpus = placement_lib.available_cpus()
     launcher_pinned = False
     injector = None
@@ -581,7 +582,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 _remove_credentials(out / "zenoh", failures, keep=inputs)
             if launcher_pinned:
                 placement_lib.pin_threads(launcher_cpus)
-            _restore_signals(previous_handlers)
+            restore_signals(previous_handlers)
     recorder.close(counters)
     processes = {p.name: {"pid": p.proc.pid if p.proc else None, "exit_code": p.exit_code,
                           "stop_time": p.stop_time, "cpu": p.cpu} for p in everything}
@@ -651,21 +652,6 @@ def absolute_paths(opts: ClusterOptions) -> ClusterOptions:
 
     return replace(opts, out=Path(os.path.abspath(opts.out)), zenoh_config=absolute(opts.zenoh_config),
                    rrd=absolute(opts.rrd))
-
-
-def _abort_on_signals() -> dict:
-    """SIGINT/SIGTERM abort the run through the normal path, so every child is still stopped."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-
-    return {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
-
-
-def _restore_signals(previous: dict) -> None:
-    for s, h in previous.items():
-        signal.signal(s, h)
 
 
 def _counters(lives: dict, transport, garbage_sent: int) -> dict:

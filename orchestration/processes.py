@@ -74,6 +74,23 @@ def interrupt(signum, frame) -> None:
     raise Interrupted(f"interrupted by signal {signal.Signals(signum).name}")
 
 
+def on_signals() -> dict:
+    """SIGINT/SIGTERM to :func:`interrupt` (so a run ends through its normal path, every child still
+    stopped); the handlers they had, for :func:`restore_signals`. Off the main thread, where no
+    handler can be set, nothing is changed."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def restore_signals(previous: dict) -> None:
+    """The handlers :func:`on_signals` replaced, back."""
+    for s, h in previous.items():
+        signal.signal(s, h)
+
+
 def node_names(n: int) -> list[str]:
     return ["target/0", "base/0"] + [f"robot/{i}" for i in range(n)]
 

@@ -932,10 +932,9 @@ def test_a_second_interrupt_is_not_a_second_failure_and_the_first_is_never_swall
     'interrupted by signal SIGINT' stood twice in the run's failures. Since the second is ignored,
     the first must never be caught by an `except Exception` on its way (a junk burst's, a
     transport handler's): it would have left the run going with Ctrl-C ignored to its end."""
-    from orchestration.cluster import _abort_on_signals, _restore_signals
-    from orchestration.processes import Interrupted
+    from orchestration.processes import Interrupted, on_signals, restore_signals
 
-    previous = _abort_on_signals()
+    previous = on_signals()
     try:
         with pytest.raises(Interrupted) as first:
             try:  # as in a junk burst or a transport's handler: the interrupt is not swallowed
@@ -947,5 +946,5 @@ def test_a_second_interrupt_is_not_a_second_failure_and_the_first_is_never_swall
         os.kill(os.getpid(), signal.SIGTERM)  # ignored now: nothing raised
         os.kill(os.getpid(), signal.SIGINT)
     finally:
-        _restore_signals(previous)
+        restore_signals(previous)
     assert signal.getsignal(signal.SIGINT) is previous[signal.SIGINT]

@@ -46,7 +46,7 @@ from common.transport.cli import OneLineParser
 from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Measurement, Plan, Truth
 from orchestration.recorder import RecorderNode
-from orchestration.rundb import RunDatabase, loads, open_existing, run_database, unreadable
+from orchestration.rundb import RunDatabase, loads, meta_json, open_existing, run_database, unreadable
 from robot_agent.node import RobotNode, robot_counters
 
 
@@ -62,10 +62,7 @@ _LOSSES = {"kill": "killed", "died": "died", "restart": "restarted"}
 def lost_robots(meta: dict) -> list[str]:
     """The robots a run lost or restarted, from the faults its launcher recorded (``meta``'s
     ``faults``): ``robot 2 killed at epoch 20``, ...; none for a run without faults."""
-    try:
-        records = json.loads(meta.get("faults") or "[]")
-    except (TypeError, ValueError):
-        return []
+    records = meta_json(meta, "faults", [])
     return [f"robot {r['robot']} {_LOSSES[r['action']]} at epoch {r.get('epoch')}" for r in records
             if isinstance(r, dict) and r.get("action") in _LOSSES
             and isinstance(r.get("robot"), int) and r["robot"] >= 0]
@@ -142,7 +139,8 @@ def load_record(path: str | Path) -> Record:
         epochs = 1 + max((k for per_robot in scripts.values() for k in per_robot), default=-1)
         # a run that ended cleanly (every epoch's truth, no failure) was not cut short: a robot
         # missing from its last epochs is a gap like any other
-        ended = 1 + max(truth, default=-1) == scenario.time.T and not json.loads(meta.get("failures") or "[]")
+        recorded = 1 + max(truth, default=-1)  # the epochs with a truth
+        ended = recorded == scenario.time.T and not meta_json(meta, "failures", [])
         tail = 0
         while (not ended and tail < CUT_TAIL and epochs - tail > 0
                and any(epochs - 1 - tail not in scripts[i] for i in range(n))):
@@ -150,7 +148,7 @@ def load_record(path: str | Path) -> Record:
         epochs -= tail
         if epochs == 0:
             raise NotReplayable("no tracker estimate recorded: nothing to replay")
-        cut = max(0, 1 + max(truth, default=-1) - epochs)
+        cut = max(0, recorded - epochs)
         gaps: dict[int, list[int]] = {}  # robot -> the epochs without its estimate
         for k in range(epochs):
             if k not in truth or len(meas.get(k, {})) != n:

@@ -283,6 +283,16 @@ def deterministic_contents(path: str | Path) -> dict:
     return out
 
 
+def meta_json(meta: dict, key: str, default):
+    """The meta table's JSON value of ``key``; ``default`` when it is missing, not JSON or not of
+    the default's type (another program's ``meta`` table)."""
+    try:
+        value = json.loads(meta[key]) if key in meta else default
+    except (TypeError, ValueError):
+        return default
+    return value if isinstance(value, type(default)) else default
+
+
 def unreadable(path: Path, exc: BaseException) -> str:
     """The tools' words (summary, viewer view, fates) for a file that is not a run database they
     can read: not SQLite, no run tables, no scenario recorded, another version's layout; or one

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestration.rundb import RunDatabase, open_existing, run_database, unreadable
+from orchestration.rundb import RunDatabase, meta_json, open_existing, run_database, unreadable
 from robot_agent.rounds import fate_counts
 
 #: a realtime run that replaced more than this share of its consensus values gets a note saying so
@@ -255,12 +255,12 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
     full) is said to be incomplete, a replay of a run cut short (``fates --out``) to be one.
     ``epochs``: those the summary counted."""
     meta = db.meta()
-    lines = fault_lines(_json(meta, "faults", []))
-    lines += [not_applied_line(r) for r in _json(meta, "faults_not_applied", [])]
+    lines = fault_lines(meta_json(meta, "faults", []))
+    lines += [not_applied_line(r) for r in meta_json(meta, "faults_not_applied", [])]
     lines += death_lines(db.deaths())
-    time = _json(meta, "scenario", {}).get("time")
+    time = meta_json(meta, "scenario", {}).get("time")
     T = time.get("T") if isinstance(time, dict) else None
-    failures, early = _json(meta, "failures", []), meta.get("ended_early")  # ended_early: a string, as it is
+    failures, early = meta_json(meta, "failures", []), meta.get("ended_early")  # ended_early: a string, as it is
     if failures:  # a cluster run's, or an in-memory run's interrupt
         lines.append(failed_text(failures))
     elif early:
@@ -272,16 +272,6 @@ def end_lines(db: RunDatabase, epochs: int) -> list[str]:
         lines.append(f"run incomplete: {epochs} of {T} epochs recorded, and no record of how it ended (its "
                      "launcher was killed or interrupted, its disk filled up, or the run is still going)")
     return lines
-
-
-def _json(meta: dict, key: str, default):
-    """The meta table's JSON value of ``key``; ``default`` when it is missing, not JSON or not of
-    the default's type (another program's ``meta`` table)."""
-    try:
-        value = json.loads(meta[key]) if key in meta else default
-    except (TypeError, ValueError):
-        return default
-    return value if isinstance(value, type(default)) else default
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -297,7 +297,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
             else:
                 token_gone.setdefault(name, (time.monotonic(), monitor.epoch if monitor is not None else -1))
                 checked["at"] = 0.0  # look at the processes at once
-                if name == "launcher/0" and deaths is not None:  # the router lost this session: so did every node
+                if key == keys.launcher_alive and deaths is not None:  # the router lost this session: so did every node
                     deaths.token_lost(monitor.epoch)
 
         unspawned = [name for name in names if name not in by_name]  # --no-spawn: known by liveliness only

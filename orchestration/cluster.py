@@ -430,7 +430,7 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 ended_early = deaths.sweep(exited(every=DEAD_CHECK_EVERY), now, router)
                 if ended_early:
                     break
-                ended_early = vanished(now)
+                ended_early = vanished(now) or deaths.token_verdict(now)
                 if ended_early:
                     break
                 deaths.restart_due(now)

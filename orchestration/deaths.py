@@ -15,6 +15,9 @@ log = logging.getLogger(__name__)
 
 RESTART_WINDOW = 60.0  # s: restarts of one node counted against max_restarts (older ones forgotten)
 RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recent restart, capped
+#: s after this launcher's own token vanished at the router before it ends the run itself: the
+#: nodes' code-3 exits, which name the first of them in the reason, usually come well before
+TOKEN_GRACE = 2.0
 
 
 @dataclass
@@ -105,6 +108,7 @@ class Deaths:
         #: router frozen or out of reach past the session lease: :meth:`token_lost`), the other
         #: evidence that code-3 exits after it are no deaths of the nodes' own
         self.lost_token_at: int | None = None
+        self._lost_token_since: float | None = None  # when (monotonic) it vanished
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
@@ -151,27 +155,44 @@ class Deaths:
         (a router frozen by SIGSTOP, a link cut), or the launcher was suspended (:meth:`paused`)."""
         if self.lost_token_at is None:
             self.lost_token_at = epoch
+            self._lost_token_since = time.monotonic()
             log.warning("this launcher's liveliness token vanished at the router after epoch %d", epoch)
+
+    def token_verdict(self, now: float) -> str | None:
+        """The reason the run ends once this launcher's own token vanished at the router
+        ``TOKEN_GRACE`` ago and no node's exit has ended the run yet (None before, and after).
+
+        Whether a node exits then is a race: one whose session came back (and the launcher's token
+        with it) before its loop looked at the token stays. Some exit, some stay, or none does;
+        the launcher cannot tell which of them still holds a whole team, so it ends the run itself
+        (the nodes that stayed are stopped), always the same way, rather than go on only if
+        no node happened to look in time."""
+        if (self._lost_token_since is None or self.router_died or self.launcher_lost
+                or now - self._lost_token_since < TOKEN_GRACE):
+            return None
+        return self._lost_launcher(None)
 
     def _lost_it(self) -> bool:
         """Whether there is evidence that the nodes lost this launcher: a pause of its own, or its token gone."""
         return self.pause is not None or self.lost_token_at is not None
 
-    def _lost_launcher(self, first: str) -> str | None:
-        """The reason the run ends, the first time nodes are found to have lost this launcher."""
+    def _lost_launcher(self, first: str | None) -> str | None:
+        """The reason the run ends, the first time nodes are found to have lost this launcher
+        (``first``: the node found first, None when none has exited yet)."""
         if self.router_died or self.launcher_lost:
             return None
         self.launcher_lost = True
+        first = f"{first} first" if first else f"none had exited {TOKEN_GRACE:.0f} s later"
         if self.pause is not None:
             seconds, epoch = self.pause
-            reason = (f"the nodes lost this launcher ({first} first): it did not run for {seconds:.0f} s after "
+            reason = (f"the nodes lost this launcher ({first}): it did not run for {seconds:.0f} s after "
                       f"epoch {epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
         else:
             # its own router's death is found first (sweep), so only a freeze is left to suspect there
             guess = ("its router frozen longer than the session lease?" if not self.opts.connect
                      else "a router of yours that died, or a router frozen or out of reach longer than the "
                           "session lease?")
-            reason = (f"the nodes lost this launcher ({first} first): its liveliness token vanished at the router "
+            reason = (f"the nodes lost this launcher ({first}): its liveliness token vanished at the router "
                       f"after epoch {self.lost_token_at}, though this launcher ran ({guess})")
         log.warning("%s", reason)
         return reason

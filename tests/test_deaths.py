@@ -647,10 +647,13 @@ def test_a_router_frozen_past_the_session_lease_ends_the_run_without_deaths(tmp_
             run.proc.wait()
     assert code == 3, stdout + stderr
     assert "death:" not in stdout, stdout
-    assert re.search(r"run ended early: the nodes lost this launcher \((base|robot|target)/\d first\): its "
-                     r"liveliness token vanished at the router after epoch \d+", stderr), stderr
-    # most or all of the 5 nodes (one whose session came back before it looked may stay, and is stopped)
-    assert re.search(r"after they lost this launcher, [2-5] node processes exited because it was gone", stdout), stdout
+    assert re.search(r"run ended early: the nodes lost this launcher \(((base|robot|target)/\d first|none had "
+                     r"exited 2 s later)\): its liveliness token vanished at the router after epoch \d+", stderr), stderr
+    # most or all of the 5 nodes, or none (one whose session came back before it looked stays, and is
+    # stopped: Deaths.token_verdict); each one that exited is named on one line, not as a death
+    if "none had exited" not in stderr:
+        assert re.search(r"after they lost this launcher, [1-5] node processes exited because it was gone",
+                         stdout), stdout
     with sqlite3.connect(out / "run.sqlite") as c:
         assert _deaths(c) == {}
 
@@ -875,6 +878,46 @@ def test_code_3_exits_after_the_launchers_own_token_vanished_are_not_deaths():
                              "router after epoch 31")
     deaths, reason = _sweep_one_exit_3(paused=True, token_lost=True)  # suspended: the pause is the reason
     assert reason.startswith("the nodes lost this launcher (robot/1 first): it did not run for 14 s")
+
+
+def test_the_launcher_ends_the_run_itself_when_its_token_vanished_and_no_node_exited(monkeypatch):
+    """Whether a node exits once the router dropped every session is a race: one whose session
+    came back, the launcher's token with it, before its loop looked stays. On CI every node once
+    stayed and the run went on (T = 100000) until the test gave up, where the README says the
+    launcher ends it: it does so itself TOKEN_GRACE after its token vanished, exits or not."""
+    from types import SimpleNamespace
+
+    from orchestration import deaths as deathslib
+    from orchestration.faults import FaultMonitor
+
+    clock = [100.0]
+    monkeypatch.setattr(deathslib.time, "monotonic", lambda: clock[0])
+
+    def deaths(connect: tuple = ()) -> deathslib.Deaths:
+        return deathslib.Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=connect),
+                                FaultMonitor(Keys(), 5, 100), None, set(), {})
+
+    calm = deaths()
+    assert calm.token_verdict(1e9) is None  # no token lost: the run goes on, however long
+    d = deaths()
+    d.token_lost(31)
+    assert d.token_verdict(100.0 + deathslib.TOKEN_GRACE - 0.01) is None  # the nodes' exits come first
+    reason = d.token_verdict(100.0 + deathslib.TOKEN_GRACE)
+    assert reason == ("the nodes lost this launcher (none had exited 2 s later): its liveliness token vanished at "
+                      "the router after epoch 31, though this launcher ran (its router frozen longer than the "
+                      "session lease?)")
+    assert d.launcher_lost and d.records == [] and d.token_verdict(1e9) is None  # given once
+    # a code-3 exit within the grace ends the run by the sweep, naming the node; no second reason
+    d = deaths()
+    d.token_lost(31)
+    node = SimpleNamespace(name="robot/1", proc=SimpleNamespace(returncode=deathslib.EXIT_ORPHANED, pid=4242),
+                           with_tail=lambda line: line)
+    assert d.sweep([node], 100.5, None).startswith("the nodes lost this launcher (robot/1 first): its liveliness")
+    assert d.token_verdict(1e9) is None and d.orphans == ["robot/1"]
+    gone_router = deaths()  # the router's death is the reason: the token's loss is its doing
+    gone_router.token_lost(31)
+    gone_router.router_died = True
+    assert gone_router.token_verdict(1e9) is None
 
 
 def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_not_deaths():

@@ -108,6 +108,11 @@ class Launch:
         except subprocess.TimeoutExpired:
             os.killpg(self.proc.pid, signal.SIGKILL)
             stdout, stderr = self.proc.communicate()
+            end = time.monotonic() + 5.0  # its nodes exit on their own once it is gone (--parent-pid)
+            while _leftovers(str(self.out)) and time.monotonic() < end:
+                time.sleep(0.1)
+            raise AssertionError(f"the launcher did not end within {timeout:.0f} s (killed):\n{stdout[-3000:]}"
+                                 f"\n{stderr[-3000:]}")
         assert "Traceback" not in stderr, stderr
         assert _leftovers(str(self.out)) == []
         return self.proc.returncode, stdout, stderr

@@ -112,7 +112,7 @@ class Launch:
             while _leftovers(str(self.out)) and time.monotonic() < end:
                 time.sleep(0.1)
             raise AssertionError(f"the launcher did not end within {timeout:.0f} s (killed):\n{stdout[-3000:]}"
-                                 f"\n{stderr[-3000:]}")
+                                 f"\n{stderr[-3000:]}") from None
         assert "Traceback" not in stderr, stderr
         assert _leftovers(str(self.out)) == []
         return self.proc.returncode, stdout, stderr
@@ -653,7 +653,8 @@ def test_a_router_frozen_past_the_session_lease_ends_the_run_without_deaths(tmp_
     assert code == 3, stdout + stderr
     assert "death:" not in stdout, stdout
     assert re.search(r"run ended early: the nodes lost this launcher \(((base|robot|target)/\d first|none had "
-                     r"exited 2 s later)\): its liveliness token vanished at the router after epoch \d+", stderr), stderr
+                     r"exited 2 s later)\): its liveliness token vanished at the router after epoch \d+",
+                     stderr), stderr
     # most or all of the 5 nodes, or none (one whose session came back before it looked stays, and is
     # stopped: Deaths.token_verdict); each one that exited is named on one line, not as a death
     if "none had exited" not in stderr:

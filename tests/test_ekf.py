@@ -4,8 +4,10 @@ Oracles: a finite-difference Jacobian of the project's own Dubins step; the chi-
 a Monte-Carlo ANEES; run databases recorded by the code before the option existed.
 """
 
-import hashlib
 import json
+import lzma
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -129,30 +131,88 @@ def test_unsensed_preset_leaves_the_target_unsensed_for_long_stretches():
 
 
 # --- the paper's model records exactly what it recorded before --------------------------------
-#: sha256 of json.dumps(deterministic_contents) of these runs, recorded by the code of commit
-#: 74461ed (main before issue 19 was merged) on this machine (CPython 3.11.7, numpy 2.4.6,
-#: OpenBLAS). 9feeae5, where issue 19 branched off, recorded the same tables except two counters
-#: that came later (robot_late_plans, robot_forged_plan); its hashes were equal on the branch too.
+#: the deterministic contents of these runs, recorded by the code of commit 74461ed (main before
+#: issue 19 was merged) on an AMD EPYC machine (AVX2; numpy 2.4.6 with OpenBLAS 0.3.31, whose
+#: Haswell kernels it picks there). Recorded so, because a hash of them is not portable: the
+#: same code gave other hashes on the Intel machine of that session (AVX-512 kernels), and with
+#: OPENBLAS_CORETYPE=Sandybridge on the AMD one, where the floats differ from these by at most
+#: 1.4e-13 relative (measured 2026-12-17); a newer numpy may pick other kernels again. Made with
+#: a worktree of 74461ed, ``common.runner.run_in_memory(common.config.load(preset, overrides),
+#: path)`` and ``common.rundb.deterministic_contents(path)`` of each case, json.dumps and xz.
+BEFORE_ISSUE_19_DATA = Path(__file__).with_name("data") / "before_issue_19.json.xz"
 BEFORE_ISSUE_19 = {
-    "paper-greedy": ("paper-n5", {"time": {"T": 60}, "deterioration": {"every": 20}, "run": {"seed": 3}},
-                     "9c220862b075ed9914ac633692e067648bb3f02fcdf65a72b0ea1b32b8314658"),
+    "paper-greedy": ("paper-n5", {"time": {"T": 60}, "deterioration": {"every": 20}, "run": {"seed": 3}}),
     "hybrid-tccg": ("paper-n5", {"time": {"T": 40}, "team": {"fusion": "hybrid"}, "deterioration": {"every": 15},
                                  "reconfig": {"strategy": "tccg"}, "formation": {"synthesize": False},
-                                 "run": {"seed": 7}},
-                    "4edb9e311ee7f21680ebe6cb2178e0c4780174f7ef5f190a72cefc783d54a31c"),
+                                 "run": {"seed": 7}}),
     "unsensed-line": ("paper-n6", {"time": {"T": 80}, "sensing": {"d_sen": 8.0}, "formation": {"synthesize": False},
-                                   "run": {"seed": 11}},
-                      "252c6da1eddf3cea0367c7c8fc6500d008fb8952d4a4e2e1a49d6d84016d8363"),
+                                   "run": {"seed": 11}}),
 }
+#: what other BLAS kernels may change in a float (relative to max(1, |value|)): 1.4e-13 measured
+KERNEL_RTOL = 1e-9
+
+
+def _before_issue_19() -> dict:
+    return json.loads(lzma.decompress(BEFORE_ISSUE_19_DATA.read_bytes()))
+
+
+def _far_apart(got, want, where: str, rtol: float) -> list[str]:
+    """Where ``got`` and ``want`` (JSON values; strings that hold JSON are compared as JSON)
+    differ other than by floats within ``rtol``: the structure, every integer and text exact."""
+    if isinstance(got, str) and isinstance(want, str) and got != want:
+        try:
+            got, want = json.loads(got), json.loads(want)
+        except ValueError:
+            return [f"{where}: {got[:80]!r} != {want[:80]!r}"]
+        where += "(json)"
+    if isinstance(got, list) and isinstance(want, list):
+        if len(got) != len(want):
+            return [f"{where}: {len(got)} items != {len(want)}"]
+        return [d for i, (g, w) in enumerate(zip(got, want)) for d in _far_apart(g, w, f"{where}[{i}]", rtol)]
+    if isinstance(got, dict) and isinstance(want, dict):
+        if got.keys() != want.keys():
+            return [f"{where}: keys {sorted(got)} != {sorted(want)}"]
+        return [d for k in got for d in _far_apart(got[k], want[k], f"{where}.{k}" if where else k, rtol)]
+    if isinstance(got, float) and isinstance(want, float):
+        return [] if abs(got - want) <= rtol * max(1.0, abs(got), abs(want)) else [f"{where}: {got!r} != {want!r}"]
+    return [] if type(got) is type(want) and got == want else [f"{where}: {got!r} != {want!r}"]
+
+
+def test_the_comparison_with_the_recording_catches_a_change_and_forgives_only_the_kernels():
+    """The oracle's own check: the recording equals itself; a float moved by 1e-13 passes (other
+    kernels), by 1e-6 fails, as does one integer changed or a row left out."""
+    want = _before_issue_19()["unsensed-line"]
+    assert _far_apart(want, want, "", 0.0) == []
+    row = want["centralized"][40]
+    at = next(i for i, v in enumerate(row) if isinstance(v, float) and abs(v) > 1e-3)
+    for nudge, apart in ((1 + 1e-13, False), (1 + 1e-6, True)):
+        got = json.loads(json.dumps(want))
+        got["centralized"][40][at] = row[at] * nudge
+        assert bool(_far_apart(got, want, "", KERNEL_RTOL)) is apart
+    got = json.loads(json.dumps(want))
+    got["measurements"][7][0] += 1
+    assert _far_apart(got, want, "", KERNEL_RTOL)
+    got = json.loads(json.dumps(want))
+    del got["estimates"][-1]
+    assert _far_apart(got, want, "", KERNEL_RTOL) == ["estimates: 479 items != 480"]
 
 
 @pytest.mark.parametrize("case", sorted(BEFORE_ISSUE_19))
 def test_paper_model_run_database_is_byte_identical_to_before(case, tmp_path):
-    preset, overrides, digest = BEFORE_ISSUE_19[case]
+    """Byte for byte where the BLAS kernels are those of the recording (checked there: the current
+    code's contents equal the recording's, and so do 74461ed's with Sandybridge kernels against
+    the current code's with them); elsewhere equal to KERNEL_RTOL, and a warning says so."""
+    preset, overrides = BEFORE_ISSUE_19[case]
     path = tmp_path / "run.sqlite"
     run_in_memory(config.load(preset, overrides), path).db.close()
     contents = deterministic_contents(path)
-    assert hashlib.sha256(json.dumps(contents).encode()).hexdigest() == digest
+    got, want = json.loads(json.dumps(contents)), _before_issue_19()[case]
+    if got != want:
+        apart = _far_apart(got, want, case, KERNEL_RTOL)
+        assert not apart, f"{len(apart)} differences, first: {apart[:5]}"
+        warnings.warn(f"{case}: the paper model's run database equals the recording before issue 19 to "
+                      f"{KERNEL_RTOL:g}, not byte for byte: this machine's BLAS kernels are not the recording's",
+                      stacklevel=1)
     if case == "unsensed-line":
         # the same run under ekf differs (it is a real option), in the filters only
         path = tmp_path / "ekf.sqlite"

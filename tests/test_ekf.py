@@ -4,8 +4,14 @@ Oracles: a finite-difference Jacobian of the project's own Dubins step; the chi-
 a Monte-Carlo ANEES; run databases recorded by the code before the option existed.
 """
 
+import contextlib
 import json
 import lzma
+import os
+import platform
+import re
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -132,13 +138,13 @@ def test_unsensed_preset_leaves_the_target_unsensed_for_long_stretches():
 
 # --- the paper's model records exactly what it recorded before --------------------------------
 #: the deterministic contents of these runs, recorded by the code of commit 74461ed (main before
-#: issue 19 was merged) on an AMD EPYC machine (AVX2; numpy 2.4.6 with OpenBLAS 0.3.31, whose
-#: Haswell kernels it picks there). Recorded so, because a hash of them is not portable: the
-#: same code gave other hashes on the Intel machine of that session (AVX-512 kernels), and with
-#: OPENBLAS_CORETYPE=Sandybridge on the AMD one, where the floats differ from these by at most
-#: 1.4e-13 relative (measured 2026-12-17); a newer numpy may pick other kernels again. Made with
-#: a worktree of 74461ed, ``common.runner.run_in_memory(common.config.load(preset, overrides),
-#: path)`` and ``common.rundb.deterministic_contents(path)`` of each case, json.dumps and xz.
+#: issue 19 was merged) on an AMD EPYC machine (AVX2; numpy 2.4.6 and OpenBLAS 0.3.31, which
+#: picks its Haswell kernels there). Not a hash: the same code gave other bytes on the Intel
+#: machine of an earlier session (AVX-512 kernels), and with OPENBLAS_CORETYPE=Sandybridge on the
+#: AMD one, where every float moved by at most 4.3e-13 relative and nothing else changed
+#: (measured 2026-12-17); another numpy may bring other kernels. Made in a worktree of 74461ed:
+#: ``common.runner.run_in_memory(common.config.load(preset, overrides), path)``, then
+#: ``common.rundb.deterministic_contents(path)`` of each case, json.dumps and xz.
 BEFORE_ISSUE_19_DATA = Path(__file__).with_name("data") / "before_issue_19.json.xz"
 BEFORE_ISSUE_19 = {
     "paper-greedy": ("paper-n5", {"time": {"T": 60}, "deterioration": {"every": 20}, "run": {"seed": 3}}),
@@ -148,78 +154,152 @@ BEFORE_ISSUE_19 = {
     "unsensed-line": ("paper-n6", {"time": {"T": 80}, "sensing": {"d_sen": 8.0}, "formation": {"synthesize": False},
                                    "run": {"seed": 11}}),
 }
-#: what other BLAS kernels may change in a float (relative to max(1, |value|)): 1.4e-13 measured
-KERNEL_RTOL = 1e-9
+#: a float written by json (a point or an exponent): all the kernels may change
+FLOAT = re.compile(r"-?\d+\.\d+(?:[eE][-+]?\d+)?|-?\d+[eE][-+]?\d+")
+KERNEL_RTOL, KERNEL_ATOL = 1e-10, 1e-15  # 4.3e-13 relative measured between two kernels
 
 
-def _before_issue_19() -> dict:
-    return json.loads(lzma.decompress(BEFORE_ISSUE_19_DATA.read_bytes()))
+def _text(contents) -> str:
+    return json.dumps(contents, separators=(",", ":"))
 
 
-def _far_apart(got, want, where: str, rtol: float) -> list[str]:
-    """Where ``got`` and ``want`` (JSON values; strings that hold JSON are compared as JSON)
-    differ other than by floats within ``rtol``: the structure, every integer and text exact."""
-    if isinstance(got, str) and isinstance(want, str) and got != want:
-        try:
-            got, want = json.loads(got), json.loads(want)
-        except ValueError:
-            return [f"{where}: {got[:80]!r} != {want[:80]!r}"]
-        where += "(json)"
-    if isinstance(got, list) and isinstance(want, list):
-        if len(got) != len(want):
-            return [f"{where}: {len(got)} items != {len(want)}"]
-        return [d for i, (g, w) in enumerate(zip(got, want)) for d in _far_apart(g, w, f"{where}[{i}]", rtol)]
-    if isinstance(got, dict) and isinstance(want, dict):
-        if got.keys() != want.keys():
-            return [f"{where}: keys {sorted(got)} != {sorted(want)}"]
-        return [d for k in got for d in _far_apart(got[k], want[k], f"{where}.{k}" if where else k, rtol)]
-    if isinstance(got, float) and isinstance(want, float):
-        return [] if abs(got - want) <= rtol * max(1.0, abs(got), abs(want)) else [f"{where}: {got!r} != {want!r}"]
-    return [] if type(got) is type(want) and got == want else [f"{where}: {got!r} != {want!r}"]
+def _before_issue_19() -> dict[str, str]:
+    """Case -> the recording's contents as JSON text."""
+    return {case: _text(c) for case, c in json.loads(lzma.decompress(BEFORE_ISSUE_19_DATA.read_bytes())).items()}
+
+
+def _far_apart(got: str, want: str) -> list[str]:
+    """Where two contents' JSON texts differ other than by floats within KERNEL_RTOL (relative,
+    beside KERNEL_ATOL): everything else (every integer, text, key and its order, whether a
+    value is written as an integer or a float, a float inside a stored JSON string) exact."""
+    if FLOAT.split(got) != FLOAT.split(want):
+        at = next(i for i, (a, b) in enumerate(zip(got, want)) if a != b) if got[:len(want)] != want[:len(got)] \
+            else min(len(got), len(want))
+        return [f"not only floats: at character {at}, {got[max(0, at - 40):at + 40]!r} != "
+                f"{want[max(0, at - 40):at + 40]!r}"]
+    return [f"float {i}: {a} != {b}" for i, (a, b) in enumerate(zip(FLOAT.findall(got), FLOAT.findall(want)))
+            if abs(float(a) - float(b)) > KERNEL_RTOL * max(abs(float(a)), abs(float(b))) + KERNEL_ATOL]
 
 
 def test_the_comparison_with_the_recording_catches_a_change_and_forgives_only_the_kernels():
-    """The oracle's own check: the recording equals itself; a float moved by 1e-13 passes (other
-    kernels), by 1e-6 fails, as does one integer changed or a row left out."""
+    """The oracle's own check: a float moved by 1e-13 relative passes (other kernels), by 1e-8 or
+    from 0 to 1e-12 fails, wherever it is (a column or inside a stored JSON string); an integer
+    changed, an integer written as a float, a key reordered inside a stored string, a row left
+    out: each fails."""
     want = _before_issue_19()["unsensed-line"]
-    assert _far_apart(want, want, "", 0.0) == []
-    row = want["centralized"][40]
-    at = next(i for i, v in enumerate(row) if isinstance(v, float) and abs(v) > 1e-3)
-    for nudge, apart in ((1 + 1e-13, False), (1 + 1e-6, True)):
-        got = json.loads(json.dumps(want))
-        got["centralized"][40][at] = row[at] * nudge
-        assert bool(_far_apart(got, want, "", KERNEL_RTOL)) is apart
-    got = json.loads(json.dumps(want))
+    c = json.loads(want)
+    assert _far_apart(want, want) == []
+    column = next(i for i, v in enumerate(c["centralized"][40]) if isinstance(v, float) and abs(v) > 1e-3)
+
+    def nudged(factor: float = 1.0, inside: bool = False, zero_to: float | None = None) -> str:
+        got = json.loads(want)
+        row = got["centralized"][40]
+        if inside:  # the estimate is a stored JSON string: its first float
+            x = json.loads(row[1])
+            x[0] *= factor
+            row[1] = json.dumps(x)
+        elif zero_to is not None:
+            cov = json.loads(row[2])
+            assert cov[0][1] == 0.0
+            cov[0][1] = zero_to
+            row[2] = json.dumps(cov)
+        else:
+            row[column] *= factor
+        return _text(got)
+
+    assert _far_apart(nudged(1 + 1e-13), want) == [] and _far_apart(nudged(1 + 1e-13, inside=True), want) == []
+    assert _far_apart(nudged(1 + 1e-8), want) and _far_apart(nudged(1 + 1e-8, inside=True), want)
+    assert _far_apart(nudged(zero_to=1e-12), want)
+    got = json.loads(want)
     got["measurements"][7][0] += 1
-    assert _far_apart(got, want, "", KERNEL_RTOL)
-    got = json.loads(json.dumps(want))
+    assert _far_apart(_text(got), want)
+    got = json.loads(want)
+    got["measurements"][7][0] = float(got["measurements"][7][0])  # 1 -> 1.0: equal in Python, not here
+    assert got == json.loads(want) and _far_apart(_text(got), want)
+    got = json.loads(want)
+    meta = dict(got["meta"])
+    key = next(k for k, v in meta.items() if str(v).startswith("{"))
+    at = next(i for i, r in enumerate(got["meta"]) if r[0] == key)
+    got["meta"][at][1] = json.dumps(dict(reversed(list(json.loads(meta[key]).items()))))
+    assert _far_apart(_text(got), want)
+    got = json.loads(want)
     del got["estimates"][-1]
-    assert _far_apart(got, want, "", KERNEL_RTOL) == ["estimates: 479 items != 480"]
+    assert _far_apart(_text(got), want)
+
+
+def _pinned_kernels() -> dict[str, str]:
+    """The environment for a run with the recording's kernels where this CPU runs them (x86-64
+    with AVX2 and FMA): OpenBLAS's Haswell ones, and numpy's own SIMD loops at X86_V3 (no
+    AVX-512), as numpy 2.4 and OpenBLAS 0.3.31 picked them on the recording's machine."""
+    flags: set[str] = set()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    env = dict(os.environ)
+    if platform.machine() in ("x86_64", "AMD64") and {"avx2", "fma"} <= flags:
+        env["OPENBLAS_CORETYPE"] = "Haswell"
+        env["NPY_DISABLE_CPU_FEATURES"] = "X86_V4 AVX512_ICL AVX512_SPR"
+    return env
+
+
+RUN_CASES = """
+import json, sys
+from common.scenario import config
+from orchestration.engine import run_in_memory
+from orchestration.rundb import deterministic_contents
+folder, cases = sys.argv[1], json.loads(sys.argv[2])
+out = {}
+for case, (preset, overrides) in cases.items():
+    path = f"{folder}/{case}.sqlite"
+    run_in_memory(config.load(preset, overrides), path).db.close()
+    out[case] = deterministic_contents(path)
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def paper_runs(tmp_path_factory) -> tuple[dict[str, str], str | None]:
+    """Case -> this code's contents as JSON text, run in a process with the recording's kernels
+    pinned where the CPU allows; and the pinned core type (None: this machine's own)."""
+    env = _pinned_kernels()
+    res = subprocess.run([sys.executable, "-c", RUN_CASES, str(tmp_path_factory.mktemp("paper")),
+                          json.dumps(BEFORE_ISSUE_19)], cwd=Path(__file__).resolve().parents[1], env=env,
+                         capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr
+    return {case: _text(c) for case, c in json.loads(res.stdout).items()}, env.get("OPENBLAS_CORETYPE")
 
 
 @pytest.mark.parametrize("case", sorted(BEFORE_ISSUE_19))
-def test_paper_model_run_database_is_byte_identical_to_before(case, tmp_path):
-    """Byte for byte where the BLAS kernels are those of the recording (checked there: the current
-    code's contents equal the recording's, and so do 74461ed's with Sandybridge kernels against
-    the current code's with them); elsewhere equal to KERNEL_RTOL, and a warning says so."""
-    preset, overrides = BEFORE_ISSUE_19[case]
-    path = tmp_path / "run.sqlite"
-    run_in_memory(config.load(preset, overrides), path).db.close()
-    contents = deterministic_contents(path)
-    got, want = json.loads(json.dumps(contents)), _before_issue_19()[case]
+def test_paper_model_run_database_is_byte_identical_to_before(case, paper_runs):
+    """Byte for byte where the run gets the recording's kernels (here: 74461ed's code and this
+    one gave the same bytes, with Haswell kernels and, against each other, with Sandybridge ones).
+    Where it cannot (another CPU, another numpy, where pinning the kernels is not enough), every float to
+    KERNEL_RTOL and everything else exact, and a warning says so: a hard byte check there would
+    fail CI for the machine, not for the code."""
+    runs, pinned = paper_runs
+    got, want = runs[case], _before_issue_19()[case]
     if got != want:
-        apart = _far_apart(got, want, case, KERNEL_RTOL)
+        apart = _far_apart(got, want)
         assert not apart, f"{len(apart)} differences, first: {apart[:5]}"
-        warnings.warn(f"{case}: the paper model's run database equals the recording before issue 19 to "
-                      f"{KERNEL_RTOL:g}, not byte for byte: this machine's BLAS kernels are not the recording's",
-                      stacklevel=1)
-    if case == "unsensed-line":
-        # the same run under ekf differs (it is a real option), in the filters only
-        path = tmp_path / "ekf.sqlite"
-        run_in_memory(config.load(preset, {**overrides, "target": {"model": "ekf"}}), path).db.close()
-        ekf = deterministic_contents(path)
-        assert ekf["truth"] == contents["truth"] and ekf["measurements"] == contents["measurements"]
-        assert ekf["centralized"] != contents["centralized"] and ekf["estimates"] != contents["estimates"]
+        warnings.warn(f"{case}: the paper model's run database equals the recording before issue 19 in every "
+                      f"float to {KERNEL_RTOL:g} relative, the rest exactly, but not byte for byte "
+                      f"({'kernels pinned to ' + pinned if pinned else 'kernels not pinned on this CPU'}: "
+                      "this machine's floating point is not the recording's)", stacklevel=1)
+
+
+def test_the_ekf_model_changes_the_filters_only(tmp_path):
+    """The same run under ekf differs (it is a real option), in the filters only."""
+    preset, overrides = BEFORE_ISSUE_19["unsensed-line"]
+    contents = {}
+    for model in ("paper", "ekf"):
+        path = tmp_path / f"{model}.sqlite"
+        run_in_memory(config.load(preset, {**overrides, "target": {"model": model}}), path).db.close()
+        contents[model] = deterministic_contents(path)
+    paper, ekf = contents["paper"], contents["ekf"]
+    assert ekf["truth"] == paper["truth"] and ekf["measurements"] == paper["measurements"]
+    assert ekf["centralized"] != paper["centralized"] and ekf["estimates"] != paper["estimates"]
 
 
 # --- consistency where nobody senses the target ---------------------------------------------

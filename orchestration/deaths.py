@@ -18,6 +18,8 @@ RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recen
 #: s after this launcher's own token vanished at the router before it ends the run itself: the
 #: nodes' code-3 exits, which name the first of them in the reason, usually come well before
 TOKEN_GRACE = 2.0
+#: s between the end of a pause of this launcher and its token's loss within which the pause is its cause
+PAUSE_NEAR = 5.0
 
 
 @dataclass
@@ -109,6 +111,7 @@ class Deaths:
         #: evidence that code-3 exits after it are no deaths of the nodes' own
         self.lost_token_at: int | None = None
         self._lost_token_since: float | None = None  # when (monotonic) it vanished
+        self._pauses: list[tuple[float, int, float]] = []  # (seconds, epoch, when it ended) of each pause
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
@@ -147,6 +150,7 @@ class Deaths:
         """The launcher's loop did not run for ``seconds`` (more than SUSPENDED_GAP) after ``epoch``."""
         if self.pause is None or seconds > self.pause[0]:
             self.pause = (seconds, epoch)
+        self._pauses.append((seconds, epoch, time.monotonic()))
         log.warning("this launcher did not run for %.1f s after epoch %d (suspended?)", seconds, epoch)
 
     def token_lost(self, epoch: int) -> None:
@@ -176,15 +180,26 @@ class Deaths:
         """Whether there is evidence that the nodes lost this launcher: a pause of its own, or its token gone."""
         return self.pause is not None or self.lost_token_at is not None
 
+    def _cause_pause(self) -> tuple[float, int] | None:
+        """The pause of this launcher that lost it the nodes: the longest one, unless its own token
+        vanished, then the longest of those that ended within PAUSE_NEAR of that (the session cut
+        comes to light as the launcher thaws); None: the token vanished though the launcher ran,
+        as with a router frozen well after a pause too short to lose the session."""
+        if self._lost_token_since is None:
+            return self.pause
+        near = [(sec, k) for sec, k, ended in self._pauses if abs(ended - self._lost_token_since) <= PAUSE_NEAR]
+        return max(near) if near else None
+
     def _lost_launcher(self, first: str | None) -> str | None:
         """The reason the run ends, the first time nodes are found to have lost this launcher
         (``first``: the node found first, None when none has exited yet)."""
         if self.router_died or self.launcher_lost:
             return None
         self.launcher_lost = True
-        first = f"{first} first" if first else f"none had exited {TOKEN_GRACE:.0f} s later"
-        if self.pause is not None:
-            seconds, epoch = self.pause
+        first = f"{first} first" if first else f"none had exited within {TOKEN_GRACE:.0f} s"
+        pause = self._cause_pause()
+        if pause is not None:
+            seconds, epoch = pause
             reason = (f"the nodes lost this launcher ({first}): it did not run for {seconds:.0f} s after "
                       f"epoch {epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
         else:

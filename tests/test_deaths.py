@@ -653,7 +653,7 @@ def test_a_router_frozen_past_the_session_lease_ends_the_run_without_deaths(tmp_
     assert code == 3, stdout + stderr
     assert "death:" not in stdout, stdout
     assert re.search(r"run ended early: the nodes lost this launcher \(((base|robot|target)/\d first|none had "
-                     r"exited 2 s later)\): its liveliness token vanished at the router after epoch \d+",
+                     r"exited within 2 s)\): its liveliness token vanished at the router after epoch \d+",
                      stderr), stderr
     # most or all of the 5 nodes, or none (one whose session came back before it looked stays, and is
     # stopped: Deaths.token_verdict); each one that exited is named on one line, not as a death
@@ -909,7 +909,7 @@ def test_the_launcher_ends_the_run_itself_when_its_token_vanished_and_no_node_ex
     d.token_lost(31)
     assert d.token_verdict(100.0 + deathslib.TOKEN_GRACE - 0.01) is None  # the nodes' exits come first
     reason = d.token_verdict(100.0 + deathslib.TOKEN_GRACE)
-    assert reason == ("the nodes lost this launcher (none had exited 2 s later): its liveliness token vanished at "
+    assert reason == ("the nodes lost this launcher (none had exited within 2 s): its liveliness token vanished at "
                       "the router after epoch 31, though this launcher ran (its router frozen longer than the "
                       "session lease?)")
     assert d.launcher_lost and d.records == [] and d.token_verdict(1e9) is None  # given once
@@ -924,6 +924,46 @@ def test_the_launcher_ends_the_run_itself_when_its_token_vanished_and_no_node_ex
     gone_router.token_lost(31)
     gone_router.router_died = True
     assert gone_router.token_verdict(1e9) is None
+
+
+def test_a_token_lost_long_after_a_pause_of_the_launcher_is_not_blamed_on_the_pause(monkeypatch):
+    """A pause of 6 s (past SUSPENDED_GAP, within zenoh's 10 s lease: the session survives it) at
+    epoch 10, then a router frozen past the lease at epoch 400: the reason used to say the
+    launcher "did not run for 6 s after epoch 10". The pause counts only if it ended near the
+    token's loss, as when the launcher itself was suspended past the lease."""
+    from types import SimpleNamespace
+
+    from orchestration import deaths as deathslib
+    from orchestration.faults import FaultMonitor
+
+    clock = [100.0]
+    monkeypatch.setattr(deathslib.time, "monotonic", lambda: clock[0])
+
+    def deaths() -> deathslib.Deaths:
+        return deathslib.Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()),
+                                FaultMonitor(Keys(), 5, 100), None, set(), {})
+
+    early = deaths()
+    early.paused(6.0, 10)
+    clock[0] = 160.0
+    early.token_lost(400)
+    assert early.token_verdict(165.0).startswith("the nodes lost this launcher (none had exited within 2 s): its "
+                                                 "liveliness token vanished at the router after epoch 400")
+    suspended = deaths()
+    suspended.paused(2.5 + 5.0, 10)  # a shorter pause long before, then the one that lost the session
+    clock[0] = 300.0
+    suspended.paused(14.0, 250)
+    clock[0] = 300.1
+    suspended.token_lost(250)
+    assert suspended.token_verdict(303.0).startswith("the nodes lost this launcher (none had exited within 2 s): it "
+                                                     "did not run for 14 s after epoch 250")
+    no_token = deaths()  # code-3 exits after a pause, the token's loss not seen: the longest pause
+    no_token.paused(9.0, 10)
+    no_token.paused(6.0, 50)
+    node = SimpleNamespace(name="robot/1", proc=SimpleNamespace(returncode=deathslib.EXIT_ORPHANED, pid=4242),
+                           with_tail=lambda line: line)
+    assert no_token.sweep([node], 400.0, None).startswith("the nodes lost this launcher (robot/1 first): it did "
+                                                          "not run for 9 s after epoch 10")
 
 
 def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_not_deaths():

@@ -263,10 +263,16 @@ print(json.dumps(out))
 def paper_runs(tmp_path_factory) -> tuple[dict[str, str], str | None]:
     """Case -> this code's contents as JSON text, run in a process with the recording's kernels
     pinned where the CPU allows; and the pinned core type (None: this machine's own)."""
+    def run(env: dict[str, str]) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", RUN_CASES, str(tmp_path_factory.mktemp("paper")),
+                               json.dumps(BEFORE_ISSUE_19)], cwd=Path(__file__).resolve().parents[1], env=env,
+                              capture_output=True, text=True, timeout=240)
+
     env = _pinned_kernels()
-    res = subprocess.run([sys.executable, "-c", RUN_CASES, str(tmp_path_factory.mktemp("paper")),
-                          json.dumps(BEFORE_ISSUE_19)], cwd=Path(__file__).resolve().parents[1], env=env,
-                         capture_output=True, text=True, timeout=240)
+    res = run(env)
+    if res.returncode != 0 and "OPENBLAS_CORETYPE" in env:  # a numpy that refuses the cap, say: unpinned
+        env = dict(os.environ)
+        res = run(env)
     assert res.returncode == 0, res.stderr
     return {case: _text(c) for case, c in json.loads(res.stdout).items()}, env.get("OPENBLAS_CORETYPE")
 

@@ -62,6 +62,9 @@ log = logging.getLogger(__name__)
 _TRACE_TOL = 1e-12
 #: realtime: the part of an epoch a plan is given for its trip to the robots (see the module doc)
 REALTIME_MARGIN = 0.2
+#: s a deterioration waits for the heartbeat of every live robot (a restarted robot is live from
+#: its token on, and its first heartbeat comes about 1.5 s after its death) before it is given up
+DEFER_LIMIT = 10.0
 #: seconds a restarted base station waits for the robots' answers to its plan question
 RECOVERY_QUERY_TIMEOUT = 1.0
 
@@ -115,6 +118,9 @@ class BaseStationNode:
         self.poses = np.zeros((self.n, 3))
         self._first_seen: dict[int, float] = {}
         self.events: list[EventReport] = []
+        #: robot -> (its trace of R before, the epoch, when): deteriorations that wait for every live
+        #: robot's heartbeat (a robot restarted after a death), solved at the first epoch that has them
+        self._deferred: dict[int, tuple[float, int, float]] = {}
         self.latencies: list[float] = []  # seconds from the heartbeat that closed an epoch to its plan
         self.stats = {"ignored": 0, "late": 0, "closed_at_deadline": 0, "repairs": 0, "recovered_ver": 0,
                       "unknown_plan_ver": 0, "forged_plan": 0}
@@ -310,10 +316,12 @@ class BaseStationNode:
         self.closed_k = k
         out: Outgoing = []
         for i in sorted(hbs):
-            before = self.last_trace_R.get(i)
+            before = self._deferred[i][0] if i in self._deferred else self.last_trace_R.get(i)
             after = hbs[i].trace_R
             if before is not None and after > before * (1 + _TRACE_TOL):
                 out += self._handle_event(k, i, before, after, hbs)
+            else:
+                self._deferred.pop(i, None)  # back to where it was: nothing left to solve
         for i, hb in hbs.items():
             self.last_trace_R[i] = hb.trace_R
             self.last_trace_P[i] = float(np.trace(hb.P))
@@ -331,15 +339,28 @@ class BaseStationNode:
         # the live team: robots whose token has not vanished (a dead robot is isolated in the plan)
         live = self._live()
         problem = None
+        now = self._clock[0]
         if robot not in live:
             problem = f"robot {robot} is not alive: configuration kept"
         elif len(live) < 2:
             problem = "fewer than two live robots: configuration kept"
         elif not set(live) <= set(hbs):
-            problem = (f"only {len([j for j in live if j in hbs])} of the {len(live)} live robots' heartbeats: "
-                       "configuration kept")
+            waiting = self._deferred.get(robot)
+            missing = sorted(set(live) - set(hbs))
+            if waiting is None:
+                self._deferred[robot] = (before, k, now)
+                log.warning("event at %d for robot %d deferred: no heartbeat yet of live robot(s) %s (restarted?); "
+                            "solved at the first epoch with every live robot's", k, robot, missing)
+                return []
+            if now - waiting[2] < DEFER_LIMIT:
+                return []
+            problem = (f"only {len(live) - len(missing)} of the {len(live)} live robots' heartbeats "
+                       f"{DEFER_LIMIT:g} s after the event: configuration kept")
+        deferred = self._deferred.pop(robot, None)
+        since = f"deferred from epoch {deferred[1]} (waiting for every live robot's heartbeat): " if deferred else ""
         if problem is not None:
-            report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0, problem)
+            report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0,
+                                 since + problem)
             self.events.append(report)
             log.warning("event at %d for robot %d: %s", k, robot, report.message)
             return [(self.keys.event, report)]
@@ -384,7 +405,7 @@ class BaseStationNode:
         if plan_ver < 0:
             log.info("event at %d for robot %d: %s (%s); configuration kept", k, robot, result.status, result.message)
         report = EventReport(k, robot, before, after, self.strategy_name, result.status, plan_ver,
-                             float(result.objective), float(result.solve_time), result.message)
+                             float(result.objective), float(result.solve_time), since + result.message)
         self.events.append(report)
         out.append((self.keys.event, report))
         return out

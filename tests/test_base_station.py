@@ -180,3 +180,65 @@ def test_a_strategy_answering_with_lists_gives_plans_of_arrays_and_the_next_even
     assert [e.status for e in node.events] == ["optimal", "optimal"]
     assert node.plan.ver == 2 and isinstance(node.plan.adjacency, np.ndarray)
     assert node.plan.adjacency[0].tolist() == [False, True, True, True]
+
+
+def _team_with_robot_3_restarted(node):
+    """Every robot's token seen; robot 3 dies (its token gone: a repair plan) and is restarted (its
+    token back: a rejoin plan); it is live from then on, its first heartbeat still to come."""
+    for i in range(4):
+        node.on_liveliness(KEYS.alive("robot", i), True, 0.0)
+    close_epoch(node, 0, [1, 1, 1, 1])
+    node.on_liveliness(KEYS.alive("robot", 3), False, 0.1)
+    node.on_liveliness(KEYS.alive("robot", 3), True, 0.2)
+    assert [p.strategy for p in node.plans] == ["initial", "repair", "repair"]
+
+
+def _three_heartbeats(node, k, traces, now, plan_ver=2):
+    out = []
+    for i in range(3):
+        out += node.on_message(KEYS.heartbeat(i), heartbeat(k, i, traces[i], plan_ver), now)
+    return out
+
+
+def test_a_deterioration_while_a_restarted_robot_has_not_reported_yet_is_solved_once_it_has():
+    """A robot's sensor deteriorates while a restarted robot is live (its token back) but has not
+    sent its first heartbeat: the event used to be an error ("only 3 of the 4 live robots'
+    heartbeats: configuration kept") and was never looked at again, so the team ran on with the
+    deteriorated sensor (seen in a T = 1000 run with robot/2 killed by pid). It waits for the first
+    epoch with every live robot's heartbeat, and is solved there."""
+    node = BaseStationNode(scenario())
+    _team_with_robot_3_restarted(node)
+    out = _three_heartbeats(node, 1, [1, 5, 1], 1.0)  # robot 3 not waited for (silent until heard)
+    assert [m for _, m in out if isinstance(m, Plan)] == [] and [e for e in node.events if e.strategy == "greedy"] == []
+    assert [type(m) for _, m in out] == [EpochAck]
+    out = node.on_message(KEYS.heartbeat(3), heartbeat(2, 3, 1.0, 2), 1.1)  # its first: waited for from now on
+    out += _three_heartbeats(node, 2, [1, 5, 1], 1.1)
+    (plan,) = [m for _, m in out if isinstance(m, Plan)]
+    assert plan.strategy == "greedy" and plan.robot == 1 and plan.ver == 3 and plan.epoch == 2
+    event = node.events[-1]
+    assert (event.k, event.robot, event.trace_R_before, event.trace_R_after) == (2, 1, 1.0, 5.0)
+    assert event.status == "optimal" and event.message.startswith("deferred from epoch 1 (waiting for every live")
+
+
+def test_a_deferred_deterioration_is_given_up_after_the_limit_or_dropped_once_it_is_gone():
+    from base_station import node as station
+
+    node = BaseStationNode(scenario())
+    _team_with_robot_3_restarted(node)
+    _three_heartbeats(node, 1, [1, 5, 1], 1.0)
+    _three_heartbeats(node, 2, [1, 5, 1], 1.0 + station.DEFER_LIMIT - 0.1)
+    assert [e.status for e in node.events if e.strategy == "greedy"] == []  # still waiting
+    _three_heartbeats(node, 3, [1, 5, 1], 1.0 + station.DEFER_LIMIT)
+    (event,) = [e for e in node.events if e.strategy == "greedy"]
+    assert event.status == "error" and event.plan_ver == -1 and event.message == (
+        "deferred from epoch 1 (waiting for every live robot's heartbeat): only 3 of the 4 live robots' "
+        "heartbeats 10 s after the event: configuration kept")
+    _three_heartbeats(node, 4, [1, 5, 1], 20.0)
+    assert len([e for e in node.events if e.strategy == "greedy"]) == 1  # given up once, not again
+    # a sensor back to what it was before the event comes to light leaves nothing to solve
+    node = BaseStationNode(scenario())
+    _team_with_robot_3_restarted(node)
+    _three_heartbeats(node, 1, [1, 5, 1], 1.0)
+    _three_heartbeats(node, 2, [1, 1, 1], 1.1)
+    out = node.on_message(KEYS.heartbeat(3), heartbeat(3, 3, 1.0, 2), 1.2) + _three_heartbeats(node, 3, [1, 1, 1], 1.2)
+    assert [m for _, m in out if isinstance(m, Plan)] == [] and node._deferred == {}

@@ -1,5 +1,20 @@
+import compileall
+from pathlib import Path
+
 import numpy as np
 import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def pytest_sessionstart(session):
+    """Compile the project's modules to bytecode once, before any test starts a process. Where
+    PYTHONDONTWRITEBYTECODE is set (it is on these machines) no import writes it, so each of the
+    hundreds of node processes the suite starts compiled every module again: 12 % of the wall
+    time of test_deaths.py's abort tests (28-32 s against 32-36 s, measured 2026-12-17). Nothing
+    is written where the tree cannot be (quiet, as an import would be)."""
+    for package in ("common", "robot_agent", "base_station", "target_sim", "orchestration"):
+        compileall.compile_dir(ROOT / package, quiet=2)  # run_cluster.py, a script, is compiled anyway
 
 
 @pytest.fixture

@@ -5,11 +5,15 @@ deadline has passed (realtime). Closing epoch k:
 
 1. For every robot i (in label order) with Tr(R_i[k]) > Tr(R_i[k-1]) — a deterioration event
    at f_p = k — ask the strategy for a new configuration from the current one, Omega_j(0) at k
-   and Tr(P_j) at k-1. A usable answer becomes plan ``ver + 1`` with ``activate_at = k +
-   plan_lead``; an unusable one (infeasible, error), or a usable one that fails the plan's
-   checks (:func:`_plan_problems`: shape, graph, weights, connectivity, edge budget), keeps the
-   current plan and says why; so does the answer of the current configuration (none is sent,
-   except by ``keep``).
+   and Tr(P_j) at k-1. Where a live robot's heartbeat of k is missing (one restarted after a
+   death, not heard from yet; in realtime, one late past the deadline) the event waits for
+   the first epoch k' that has every live robot's, and is solved and reported at k' (its
+   message says from which epoch it waited); it is an error event once an epoch closes
+   ``DEFER_LIMIT`` s later still without one, or its robot is lost, or the run ends. A usable
+   answer becomes plan ``ver + 1`` with ``activate_at = k + plan_lead``; an unusable one
+   (infeasible, error), or a usable one that fails the plan's checks (:func:`_plan_problems`:
+   shape, graph, weights, connectivity, edge budget), keeps the current plan and says why; so
+   does the answer of the current configuration (none is sent, except by ``keep``).
 2. Publish an :class:`EventReport` per event and an :class:`EpochAck` for k.
 
 Faults (issue 7). The base station follows the robots' liveliness tokens. A robot whose token
@@ -144,6 +148,8 @@ class BaseStationNode:
         if isinstance(msg, Control):
             if msg.command == "end":
                 self.ended = True  # the team is going home: no more repairs
+                return [self._given_up(i, "the run ended before it had every live robot's heartbeat")
+                        for i in sorted(self._deferred)]
             return []
         self.stats["ignored"] += 1
         return []
@@ -172,9 +178,21 @@ class BaseStationNode:
             self.silent.add(i)  # expected again from its first heartbeat on
             return self._publish_repair(i, "robot_rejoined", now)
         if change == "left":
-            out = self._publish_repair(i, "robot_lost", now)
+            out = [self._given_up(i, f"robot {i} is not alive")] if i in self._deferred else []
+            out += self._publish_repair(i, "robot_lost", now)
             return out + self._close_ready(now)
         return []
+
+    def _given_up(self, robot: int, why: str) -> tuple[str, EventReport]:
+        """The error event of a deferred deterioration that will not be solved (its robot lost,
+        the run's end), at the epoch it came at: every deterioration has its event."""
+        before, k, _ = self._deferred.pop(robot)
+        report = EventReport(k, robot, before, self.last_trace_R.get(robot, before), self.strategy_name, "error", -1,
+                             float("nan"), 0.0, f"deferred (waiting for every live robot's heartbeat): {why}: "
+                             "configuration kept")
+        self.events.append(report)
+        log.warning("event at %d for robot %d: %s", k, robot, report.message)
+        return (self.keys.event, report)
 
     def _isolated(self, i: int) -> bool:
         """Robot i has no link in the current plan (a repair took it out)."""
@@ -349,8 +367,9 @@ class BaseStationNode:
             missing = sorted(set(live) - set(hbs))
             if waiting is None:
                 self._deferred[robot] = (before, k, now)
-                log.warning("event at %d for robot %d deferred: no heartbeat yet of live robot(s) %s (restarted?); "
-                            "solved at the first epoch with every live robot's", k, robot, missing)
+                log.warning("event at %d for robot %d deferred: no heartbeat of epoch %d from live robot(s) %s "
+                            "(restarted, or late); solved at the first epoch with every live robot's", k, robot, k,
+                            missing)
                 return []
             if now - waiting[2] < DEFER_LIMIT:
                 return []

@@ -235,10 +235,39 @@ def test_a_deferred_deterioration_is_given_up_after_the_limit_or_dropped_once_it
         "heartbeats 10 s after the event: configuration kept")
     _three_heartbeats(node, 4, [1, 5, 1], 20.0)
     assert len([e for e in node.events if e.strategy == "greedy"]) == 1  # given up once, not again
-    # a sensor back to what it was before the event comes to light leaves nothing to solve
+    # a sensor back to what it was leaves nothing to solve: a later rise waits afresh, from its own epoch
     node = BaseStationNode(scenario())
     _team_with_robot_3_restarted(node)
     _three_heartbeats(node, 1, [1, 5, 1], 1.0)
     _three_heartbeats(node, 2, [1, 1, 1], 1.1)
-    out = node.on_message(KEYS.heartbeat(3), heartbeat(3, 3, 1.0, 2), 1.2) + _three_heartbeats(node, 3, [1, 1, 1], 1.2)
-    assert [m for _, m in out if isinstance(m, Plan)] == [] and node._deferred == {}
+    _three_heartbeats(node, 3, [1, 6, 1], 1.0 + station.DEFER_LIMIT + 1)  # deferred anew, not given up
+    assert [e for e in node.events if e.strategy == "greedy"] == []
+    out = node.on_message(KEYS.heartbeat(3), heartbeat(4, 3, 1.0, 2), 12.0)
+    out += _three_heartbeats(node, 4, [1, 6, 1], 12.0)
+    (plan,) = [m for _, m in out if isinstance(m, Plan)]
+    (event,) = [e for e in node.events if e.strategy == "greedy"]
+    assert (event.k, event.trace_R_before, event.trace_R_after, event.status) == (4, 1.0, 6.0, "optimal")
+    assert event.message.startswith("deferred from epoch 3 ")
+
+
+def test_a_deferred_deterioration_has_its_error_event_when_its_robot_is_lost_or_the_run_ends():
+    """Every deterioration has an event: one that waits is an error event (at the epoch it came)
+    once its own robot is lost, or when the run ends before it could be solved."""
+    from common.wire.messages import Control, EventReport
+
+    node = BaseStationNode(scenario())
+    _team_with_robot_3_restarted(node)
+    _three_heartbeats(node, 1, [1, 5, 1], 1.0)
+    out = node.on_liveliness(KEYS.alive("robot", 1), False, 2.0)
+    reports = [m for _, m in out if isinstance(m, EventReport)]
+    assert [(r.k, r.robot, r.status) for r in reports] == [(1, 1, "error"), (2, 1, "robot_lost")]
+    assert (reports[0].trace_R_before, reports[0].trace_R_after) == (1.0, 5.0)
+    assert reports[0].message == ("deferred (waiting for every live robot's heartbeat): robot 1 is not alive: "
+                                  "configuration kept")
+    node = BaseStationNode(scenario())
+    _team_with_robot_3_restarted(node)
+    _three_heartbeats(node, 1, [1, 5, 1], 1.0)
+    _three_heartbeats(node, 2, [5, 5, 1], 1.1)  # robot 0 too, while robot 3 is still to come
+    out = node.on_message(KEYS.control, Control("end"), 1.2)
+    assert [(m.k, m.robot, m.status) for _, m in out] == [(2, 0, "error"), (1, 1, "error")]
+    assert all("the run ended before it had every live robot's heartbeat" in m.message for _, m in out)

@@ -103,15 +103,14 @@ class Deaths:
         self.router_died = False
         self.orphans: list[str] = []  # nodes that exited (EXIT_ORPHANED): they lost the router, or this launcher
         self.launcher_lost = False  # nodes exited so after this process had not run for a lease: they lost it
-        #: (seconds, epoch) of the longest pause of the launcher's loop past SUSPENDED_GAP (Ctrl-Z, SIGSTOP),
-        #: set by the launcher (:meth:`paused`): the evidence that code-3 exits after it are the launcher's doing
-        self.pause: tuple[float, int] | None = None
+        #: (seconds, epoch, when it ended) of each pause of the launcher's loop past SUSPENDED_GAP (Ctrl-Z,
+        #: SIGSTOP), told by the launcher (:meth:`paused`): the evidence that code-3 exits after one are its doing
+        self._pauses: list[tuple[float, int, float]] = []
         #: the epoch after which this launcher's own liveliness token vanished at the router (the
         #: router frozen or out of reach past the session lease: :meth:`token_lost`), the other
         #: evidence that code-3 exits after it are no deaths of the nodes' own
         self.lost_token_at: int | None = None
         self._lost_token_since: float | None = None  # when (monotonic) it vanished
-        self._pauses: list[tuple[float, int, float]] = []  # (seconds, epoch, when it ended) of each pause
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
@@ -148,8 +147,6 @@ class Deaths:
 
     def paused(self, seconds: float, epoch: int) -> None:
         """The launcher's loop did not run for ``seconds`` (more than SUSPENDED_GAP) after ``epoch``."""
-        if self.pause is None or seconds > self.pause[0]:
-            self.pause = (seconds, epoch)
         self._pauses.append((seconds, epoch, time.monotonic()))
         log.warning("this launcher did not run for %.1f s after epoch %d (suspended?)", seconds, epoch)
 
@@ -178,17 +175,19 @@ class Deaths:
 
     def _lost_it(self) -> bool:
         """Whether there is evidence that the nodes lost this launcher: a pause of its own, or its token gone."""
-        return self.pause is not None or self.lost_token_at is not None
+        return bool(self._pauses) or self.lost_token_at is not None
 
     def _cause_pause(self) -> tuple[float, int] | None:
         """The pause of this launcher that lost it the nodes: the longest one, unless its own token
         vanished, then the longest of those that ended within PAUSE_NEAR of that (the session cut
         comes to light as the launcher thaws); None: the token vanished though the launcher ran,
         as with a router frozen well after a pause too short to lose the session."""
-        if self._lost_token_since is None:
-            return self.pause
-        near = [(sec, k) for sec, k, ended in self._pauses if abs(ended - self._lost_token_since) <= PAUSE_NEAR]
-        return max(near) if near else None
+        since = self._lost_token_since
+        pauses = [p for p in self._pauses if since is None or abs(p[2] - since) <= PAUSE_NEAR]
+        if not pauses:
+            return None
+        seconds, epoch, _ = max(pauses, key=lambda p: p[0])
+        return seconds, epoch
 
     def _lost_launcher(self, first: str | None) -> str | None:
         """The reason the run ends, the first time nodes are found to have lost this launcher

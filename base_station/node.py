@@ -187,11 +187,14 @@ class BaseStationNode:
         """The error event of a deferred deterioration that will not be solved (its robot lost,
         the run's end), at the epoch it came at: every deterioration has its event."""
         before, k, _ = self._deferred.pop(robot)
-        report = EventReport(k, robot, before, self.last_trace_R.get(robot, before), self.strategy_name, "error", -1,
-                             float("nan"), 0.0, f"deferred (waiting for every live robot's heartbeat): {why}: "
-                             "configuration kept")
+        return self._error_event(k, robot, before, self.last_trace_R.get(robot, before),
+                                 f"deferred (waiting for every live robot's heartbeat): {why}: configuration kept")
+
+    def _error_event(self, k: int, robot: int, before: float, after: float, message: str) -> tuple[str, EventReport]:
+        """An event that keeps the configuration without asking the strategy, recorded and logged."""
+        report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0, message)
         self.events.append(report)
-        log.warning("event at %d for robot %d: %s", k, robot, report.message)
+        log.warning("event at %d for robot %d: %s", k, robot, message)
         return (self.keys.event, report)
 
     def _isolated(self, i: int) -> bool:
@@ -378,11 +381,7 @@ class BaseStationNode:
         deferred = self._deferred.pop(robot, None)
         since = f"deferred from epoch {deferred[1]} (waiting for every live robot's heartbeat): " if deferred else ""
         if problem is not None:
-            report = EventReport(k, robot, before, after, self.strategy_name, "error", -1, float("nan"), 0.0,
-                                 since + problem)
-            self.events.append(report)
-            log.warning("event at %d for robot %d: %s", k, robot, report.message)
-            return [(self.keys.event, report)]
+            return [self._error_event(k, robot, before, after, since + problem)]
         s = hbs[robot].omega0.shape[0]
         omega0 = np.stack([hbs[j].omega0 if j in hbs else np.zeros((s, s)) for j in range(self.n)])
         rc = self.scenario.reconfig

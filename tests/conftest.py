@@ -40,9 +40,8 @@ def random_connected_graph(rng, n, p=0.4):
 def bench_script(name: str):
     """``bench/<name>.py`` loaded as a module (the bench scripts are run by hand, not installed)."""
     import importlib.util
-    from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "bench" / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

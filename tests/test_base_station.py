@@ -19,10 +19,11 @@ def scenario():
     return config.load(overrides={"team": {"n": 4}, "formation": {"synthesize": False}})
 
 
-def close_epoch(node, k, traces, plan_vers=None):
+def close_epoch(node, k, traces, plan_vers=None, now=0.0):
+    """Robots 0..len(traces)-1 send their heartbeats of epoch k, at ``now``."""
     out = []
-    for i in range(4):
-        out += node.on_message(KEYS.heartbeat(i), heartbeat(k, i, traces[i], (plan_vers or [0] * 4)[i]), 0.0)
+    for i in range(len(traces)):
+        out += node.on_message(KEYS.heartbeat(i), heartbeat(k, i, traces[i], (plan_vers or [0] * 4)[i]), now)
     return out
 
 
@@ -193,11 +194,9 @@ def _team_with_robot_3_restarted(node):
     assert [p.strategy for p in node.plans] == ["initial", "repair", "repair"]
 
 
-def _three_heartbeats(node, k, traces, now, plan_ver=2):
-    out = []
-    for i in range(3):
-        out += node.on_message(KEYS.heartbeat(i), heartbeat(k, i, traces[i], plan_ver), now)
-    return out
+def _three_heartbeats(node, k, traces, now):
+    """Robots 0-2 report epoch k (robot 3's first is still to come), holding plan 2 (the rejoin)."""
+    return close_epoch(node, k, traces, [2] * 3, now)
 
 
 def test_a_deterioration_while_a_restarted_robot_has_not_reported_yet_is_solved_once_it_has():

@@ -22,6 +22,7 @@ from common.scenario import config
 from common.wire.keys import Keys
 from common.wire.messages import Control, Heartbeat, Truth
 from orchestration.engine import run_in_memory
+from orchestration.processes import process_state
 from target_sim.node import TargetNode
 from tests.cluster_runs import last_epoch
 
@@ -745,10 +746,7 @@ def test_a_node_whose_starter_died_before_it_saw_a_launcher_exits(tmp_path, rout
         pid, starter_pid = map(int, starter.stdout.split())  # the starter has exited: the robot is an orphan
         end = time.monotonic() + 30
         while time.monotonic() < end:
-            try:  # gone, or a zombie that nobody reaps (the orphan's new parent may not)
-                if Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z":
-                    break
-            except (FileNotFoundError, ProcessLookupError):
+            if process_state(pid) == "not running":  # gone, or a zombie nobody reaps (its new parent may not)
                 break
             time.sleep(0.1)
         else:
@@ -845,22 +843,45 @@ def test_the_launcher_applies_a_repeated_request_once_and_answers_every_repeat()
     assert answers[3]["id"] == "42-2" and answers[4]["id"] == "42-3" and not answers[4]["ok"]
 
 
-def _sweep_one_exit_3(paused: bool, token_lost: bool = False) -> tuple:
-    """A Deaths of a launcher (a real FaultMonitor), one robot process that exited with code 3."""
+def _new_deaths(connect: tuple = ()):
+    """A launcher's Deaths (a real FaultMonitor of 5 robots, 100 epochs), with no process of its own."""
     from types import SimpleNamespace
 
-    from orchestration.deaths import EXIT_ORPHANED, Deaths
+    from orchestration.deaths import Deaths
     from orchestration.faults import FaultMonitor
 
-    monitor = FaultMonitor(Keys(), 5, 100)
-    deaths = Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()), monitor, None, set(), {})
+    return Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=connect), FaultMonitor(Keys(), 5, 100),
+                  None, set(), {})
+
+
+def _orphaned(name: str = "robot/1"):
+    """A node process that exited with code 3 (EXIT_ORPHANED)."""
+    from types import SimpleNamespace
+
+    from orchestration.deaths import EXIT_ORPHANED
+
+    return SimpleNamespace(name=name, proc=SimpleNamespace(returncode=EXIT_ORPHANED, pid=4242),
+                           with_tail=lambda line: line)
+
+
+@pytest.fixture
+def deaths_clock(monkeypatch) -> list[float]:
+    """orchestration.deaths' monotonic clock, at 100.0 until the test moves it (``clock[0] = t``)."""
+    from orchestration import deaths as deathslib
+
+    clock = [100.0]
+    monkeypatch.setattr(deathslib.time, "monotonic", lambda: clock[0])
+    return clock
+
+
+def _sweep_one_exit_3(paused: bool, token_lost: bool = False) -> tuple:
+    """A Deaths of a launcher (a real FaultMonitor), one robot process that exited with code 3."""
+    deaths = _new_deaths()
     if paused:
         deaths.paused(14.0, 30)
     if token_lost:
         deaths.token_lost(31)
-    proc = SimpleNamespace(returncode=EXIT_ORPHANED, pid=4242)
-    node = SimpleNamespace(name="robot/1", proc=proc, with_tail=lambda line: line)
-    return deaths, deaths.sweep([node], time.monotonic(), None)
+    return deaths, deaths.sweep([_orphaned()], time.monotonic(), None)
 
 
 def test_a_code_3_exit_without_a_pause_of_the_launcher_is_a_death_not_the_launchers_doing():
@@ -886,26 +907,16 @@ def test_code_3_exits_after_the_launchers_own_token_vanished_are_not_deaths():
     assert reason.startswith("the nodes lost this launcher (robot/1 first): it did not run for 14 s")
 
 
-def test_the_launcher_ends_the_run_itself_when_its_token_vanished_and_no_node_exited(monkeypatch):
+def test_the_launcher_ends_the_run_itself_when_its_token_vanished_and_no_node_exited(deaths_clock):
     """Whether a node exits once the router dropped every session is a race: one whose session
     came back, the launcher's token with it, before its loop looked stays. On CI every node once
     stayed and the run went on (T = 100000) until the test gave up, where the README says the
     launcher ends it: it does so itself TOKEN_GRACE after its token vanished, exits or not."""
-    from types import SimpleNamespace
-
     from orchestration import deaths as deathslib
-    from orchestration.faults import FaultMonitor
 
-    clock = [100.0]
-    monkeypatch.setattr(deathslib.time, "monotonic", lambda: clock[0])
-
-    def deaths(connect: tuple = ()) -> deathslib.Deaths:
-        return deathslib.Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=connect),
-                                FaultMonitor(Keys(), 5, 100), None, set(), {})
-
-    calm = deaths()
+    calm = _new_deaths()
     assert calm.token_verdict(1e9) is None  # no token lost: the run goes on, however long
-    d = deaths()
+    d = _new_deaths()
     d.token_lost(31)
     assert d.token_verdict(100.0 + deathslib.TOKEN_GRACE - 0.01) is None  # the nodes' exits come first
     reason = d.token_verdict(100.0 + deathslib.TOKEN_GRACE)
@@ -914,42 +925,30 @@ def test_the_launcher_ends_the_run_itself_when_its_token_vanished_and_no_node_ex
                       "session lease?)")
     assert d.launcher_lost and d.records == [] and d.token_verdict(1e9) is None  # given once
     # a code-3 exit within the grace ends the run by the sweep, naming the node; no second reason
-    d = deaths()
+    d = _new_deaths()
     d.token_lost(31)
-    node = SimpleNamespace(name="robot/1", proc=SimpleNamespace(returncode=deathslib.EXIT_ORPHANED, pid=4242),
-                           with_tail=lambda line: line)
-    assert d.sweep([node], 100.5, None).startswith("the nodes lost this launcher (robot/1 first): its liveliness")
+    reason = d.sweep([_orphaned()], 100.5, None)
+    assert reason.startswith("the nodes lost this launcher (robot/1 first): its liveliness")
     assert d.token_verdict(1e9) is None and d.orphans == ["robot/1"]
-    gone_router = deaths()  # the router's death is the reason: the token's loss is its doing
+    gone_router = _new_deaths()  # the router's death is the reason: the token's loss is its doing
     gone_router.token_lost(31)
     gone_router.router_died = True
     assert gone_router.token_verdict(1e9) is None
 
 
-def test_a_token_lost_long_after_a_pause_of_the_launcher_is_not_blamed_on_the_pause(monkeypatch):
+def test_a_token_lost_long_after_a_pause_of_the_launcher_is_not_blamed_on_the_pause(deaths_clock):
     """A pause of 6 s (past SUSPENDED_GAP, within zenoh's 10 s lease: the session survives it) at
     epoch 10, then a router frozen past the lease at epoch 400: the reason used to say the
     launcher "did not run for 6 s after epoch 10". The pause counts only if it ended near the
     token's loss, as when the launcher itself was suspended past the lease."""
-    from types import SimpleNamespace
-
-    from orchestration import deaths as deathslib
-    from orchestration.faults import FaultMonitor
-
-    clock = [100.0]
-    monkeypatch.setattr(deathslib.time, "monotonic", lambda: clock[0])
-
-    def deaths() -> deathslib.Deaths:
-        return deathslib.Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()),
-                                FaultMonitor(Keys(), 5, 100), None, set(), {})
-
-    early = deaths()
+    clock = deaths_clock
+    early = _new_deaths()
     early.paused(6.0, 10)
     clock[0] = 160.0
     early.token_lost(400)
     assert early.token_verdict(165.0).startswith("the nodes lost this launcher (none had exited within 2 s): its "
                                                  "liveliness token vanished at the router after epoch 400")
-    suspended = deaths()
+    suspended = _new_deaths()
     suspended.paused(2.5 + 5.0, 10)  # a shorter pause long before, then the one that lost the session
     clock[0] = 300.0
     suspended.paused(14.0, 250)
@@ -957,12 +956,10 @@ def test_a_token_lost_long_after_a_pause_of_the_launcher_is_not_blamed_on_the_pa
     suspended.token_lost(250)
     assert suspended.token_verdict(303.0).startswith("the nodes lost this launcher (none had exited within 2 s): it "
                                                      "did not run for 14 s after epoch 250")
-    no_token = deaths()  # code-3 exits after a pause, the token's loss not seen: the longest pause
+    no_token = _new_deaths()  # code-3 exits after a pause, the token's loss not seen: the longest pause
     no_token.paused(9.0, 10)
     no_token.paused(6.0, 50)
-    node = SimpleNamespace(name="robot/1", proc=SimpleNamespace(returncode=deathslib.EXIT_ORPHANED, pid=4242),
-                           with_tail=lambda line: line)
-    assert no_token.sweep([node], 400.0, None).startswith("the nodes lost this launcher (robot/1 first): it did "
+    assert no_token.sweep([_orphaned()], 400.0, None).startswith("the nodes lost this launcher (robot/1 first): it did "
                                                           "not run for 9 s after epoch 10")
 
 
@@ -970,27 +967,18 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
     """--no-spawn: the launcher knows its nodes by their tokens only. Tokens that vanish after its
     own loop stood still (suspended past the lease) went with it: no deaths, one reason the run
     ends; without such a pause they are deaths (Deaths.vanished), as before."""
-    from types import SimpleNamespace
-
-    from orchestration.deaths import Deaths
-    from orchestration.faults import FaultMonitor
-
-    def deaths() -> Deaths:
-        return Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=()), FaultMonitor(Keys(), 5, 100),
-                      None, set(), {})
-
-    calm = deaths()
+    calm = _new_deaths()
     assert calm.vanished(["robot/0", "base/0"], 5.0, {"robot/0": 4321}) is None and calm.orphans == []
     assert [(d.node, d.pid) for d in calm.records] == [("robot/0", 4321), ("base/0", None)]
     assert [d.describe().split(" is gone")[0] for d in calm.records] == ["robot/0 (pid 4321)",
                                                                          "base/0 (its pid never reported)"]
-    paused = deaths()
+    paused = _new_deaths()
     paused.paused(14.0, 30)
     reason = paused.vanished(["robot/0", "base/0"], 5.0, {})
     assert reason.startswith("the nodes lost this launcher (robot/0 first): it did not run for 14 s after epoch 30")
     assert paused.records == [] and paused.orphans == ["robot/0", "base/0"] and paused.faulted == {"robot/0", "base/0"}
     assert paused.vanished(["robot/1"], 6.0, {}) is None and paused.records == []  # the run's end is given once
-    gone_router = deaths()
+    gone_router = _new_deaths()
     gone_router.router_died = True
     assert gone_router.vanished(["robot/0"], 5.0, {}) is None and gone_router.records == []
     assert paused.final_notes()[-1].startswith("after they lost this launcher, 3 node processes exited")
@@ -999,14 +987,8 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
 def test_a_lost_token_names_a_freeze_of_the_launchers_own_router_and_more_for_one_of_yours():
     """The launcher's token vanished though it ran: with its own router (whose death is found
     first) only a freeze is left to suspect; with --connect, the user's router may also have died."""
-    from types import SimpleNamespace
-
-    from orchestration.deaths import Deaths
-    from orchestration.faults import FaultMonitor
-
     def reason(connect: tuple) -> str:
-        d = Deaths(SimpleNamespace(on_death="continue", max_restarts=5, connect=connect),
-                   FaultMonitor(Keys(), 5, 100), None, set(), {})
+        d = _new_deaths(connect)
         d.token_lost(40)
         return d.vanished(["robot/0"], 5.0, {})
 

@@ -5,6 +5,7 @@ a Monte-Carlo ANEES; run databases recorded by the code before the option existe
 """
 
 import contextlib
+import functools
 import json
 import lzma
 import os
@@ -163,8 +164,9 @@ def _text(contents) -> str:
     return json.dumps(contents, separators=(",", ":"))
 
 
+@functools.cache
 def _before_issue_19() -> dict[str, str]:
-    """Case -> the recording's contents as JSON text."""
+    """Case -> the recording's contents as JSON text (read once)."""
     return {case: _text(c) for case, c in json.loads(lzma.decompress(BEFORE_ISSUE_19_DATA.read_bytes())).items()}
 
 
@@ -173,8 +175,7 @@ def _far_apart(got: str, want: str) -> list[str]:
     beside KERNEL_ATOL): everything else (every integer, text, key and its order, whether a
     value is written as an integer or a float, a float inside a stored JSON string) exact."""
     if FLOAT.split(got) != FLOAT.split(want):
-        at = next(i for i, (a, b) in enumerate(zip(got, want)) if a != b) if got[:len(want)] != want[:len(got)] \
-            else min(len(got), len(want))
+        at = len(os.path.commonprefix((got, want)))
         return [f"not only floats: at character {at}, {got[max(0, at - 40):at + 40]!r} != "
                 f"{want[max(0, at - 40):at + 40]!r}"]
     return [f"float {i}: {a} != {b}" for i, (a, b) in enumerate(zip(FLOAT.findall(got), FLOAT.findall(want)))

@@ -665,15 +665,11 @@ def test_a_restart_clears_an_earlier_stop_and_a_failed_one_is_not_a_death_of_its
     from orchestration.injector import Injector
     from orchestration.processes import NodeProcess, spawn
 
-    class Sink:
-        def publish(self, key, msg):
-            pass
-
     keys = Keys()
     p = NodeProcess("robot/1", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "r1.log")
     spawn(p)
     by_name, faulted = {"robot/1": p}, set()
-    injector = Injector(scen(), ClusterOptions(out=tmp_path), keys, Sink(), by_name, [], faulted,
+    injector = Injector(scen(), ClusterOptions(out=tmp_path), keys, _Sink(), by_name, [], faulted,
                         faults.FaultMonitor(keys, 5), None, ("tcp/127.0.0.1:1",), tmp_path, [p])
     try:
         for spec in ("stop robot 1", "restart robot 1"):
@@ -704,13 +700,6 @@ def test_a_request_that_finds_its_node_dead_under_on_death_abort_ends_the_run_an
     from orchestration.injector import Injector
     from orchestration.processes import Abort, NodeProcess, spawn
 
-    class Sink:
-        def __init__(self):
-            self.sent = []
-
-        def publish(self, key, msg):
-            self.sent.append((key, msg))
-
     class AbortingDeaths:  # Deaths under --on-death abort, reduced to what the injector calls
         def died(self, p, now):
             raise Abort([f"{p.name} died; --on-death abort"])
@@ -718,7 +707,7 @@ def test_a_request_that_finds_its_node_dead_under_on_death_abort_ends_the_run_an
         def cancel(self, name):
             pass
 
-    keys, sink = Keys(), Sink()
+    keys, sink = Keys(), _Sink()
     p = NodeProcess("robot/1", [sys.executable, "-c", "pass"], tmp_path / "r1.log")
     spawn(p)
     p.proc.wait()  # it died on its own

@@ -282,10 +282,9 @@ def test_an_interrupted_study_says_what_it_kept_on_one_line_and_stops_its_worker
 
 def _alive(pid: int) -> bool:
     """Whether ``pid`` runs (a zombie, dead and not yet reaped, does not)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, ProcessLookupError):
-        return False
+    from orchestration.processes import process_state
+
+    return process_state(pid) != "not running"
 
 
 def test_the_pools_workers_end_when_the_study_is_killed_outright():

@@ -92,10 +92,11 @@ class RecorderNode:
                     pending[msg.robot] = msg
                     self._last_hb_at[msg.k] = now
         elif isinstance(msg, Measurement):
-            if 0 <= msg.robot < self.n and msg.k < self.next_k:
-                self._write_late_measurement(msg)
-            elif 0 <= msg.robot < self.n:
-                self.meas.setdefault(msg.k, {})[msg.robot] = msg
+            if 0 <= msg.robot < self.n:
+                if msg.k < self.next_k:
+                    self._write_late_measurement(msg)
+                else:
+                    self.meas.setdefault(msg.k, {})[msg.robot] = msg
         elif isinstance(msg, Truth):
             self.truth[msg.k] = msg
         elif isinstance(msg, Plan) and self.verifier is not None and not self.verifier(msg):
@@ -159,8 +160,7 @@ class RecorderNode:
         if truth is not None:
             db.write("INSERT INTO truth VALUES (?, ?, ?, ?, ?)", (k, dumps(truth.x), *map(float, truth.position)))
         db.write_many("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
-                      [(k, i, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R)))
-                       for i, m in sorted(meas.items())])
+                      [self._measurement_row(m) for _, m in sorted(meas.items())])
         if truth is not None:
             self._recent_truth[k] = truth
             self._recent_truth.pop(k - 4 * FLUSH_WINDOW, None)
@@ -196,9 +196,12 @@ class RecorderNode:
         filter, past that epoch, does not fuse it. It was kept in memory, never written, uncounted."""
         if self.db.conn.execute("SELECT 1 FROM measurements WHERE k = ? AND robot = ?", (m.k, m.robot)).fetchone():
             return  # the first one stays (a repeat, a fuzzed or forged message)
-        self.db.write("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
-                      (m.k, m.robot, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R))))
+        self.db.write("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)", self._measurement_row(m))
         self.stats["late_measurements"] += 1
+
+    @staticmethod
+    def _measurement_row(m: Measurement) -> tuple:
+        return (m.k, m.robot, int(m.z is not None), dumps(m.z), dumps(m.R), float(np.trace(m.R)))
 
     def _write_late_heartbeat(self, hb: Heartbeat) -> None:
         """A heartbeat for an epoch already written: recorded if its epoch was written without this

@@ -66,7 +66,6 @@ from orchestration.processes import (
     Abort,
     Interrupted,
     NodeProcess,
-    frozen,
     node_argv,
     node_names,
     on_signals,
@@ -492,11 +491,10 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         def gone_why(name: str) -> str | None:
             """Why the team has lost ``name`` though no death of it was recorded, or None: it is
             alive as far as anybody can tell, and owes the launcher its final counters."""
-            if name in injector.stopped:
-                return "frozen by a stop fault"
             p = by_name.get(name)
-            if p is not None and p.proc is not None and frozen(p.proc.pid):
-                return "frozen (stopped by a signal from outside)"
+            how = injector.frozen(p) if p is not None and p.proc is not None else None
+            if how is not None:
+                return "frozen by a stop fault" if how == "fault" else "frozen (stopped by a signal from outside)"
             if name not in alive:
                 return "its liveliness token is gone"
             return None  # a hung process whose session keeps its token alive still fails the run
@@ -514,8 +512,8 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
         if deaths.router_died or deaths.launcher_lost:  # every node exits (EXIT_ORPHANED) once it notices: let them
             orphan_end = time.monotonic() + ORPHAN_GRACE
             while time.monotonic() < orphan_end and any(
-                    p.proc is not None and p.proc.poll() is None and not frozen(p.proc.pid)  # a frozen one never exits
-                    for p in nodes if p.name not in faulted and p.name not in injector.stopped):
+                    p.proc is not None and p.proc.poll() is None and injector.frozen(p) is None  # frozen: never exits
+                    for p in nodes if p.name not in faulted):
                 time.sleep(0.05)
             ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
         ended_early = vanished(time.monotonic(), final=True) or ended_early

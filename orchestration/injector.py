@@ -27,6 +27,9 @@ def reason(exc: BaseException) -> str:
 
 #: junk payloads (garbage, fuzz) the launcher puts per turn of its loop (about 20 ms each)
 JUNK_PER_TURN = 400
+#: s after a stop fault's SIGSTOP during which its record alone says the node is frozen: the
+#: process has to be scheduled to take the signal before /proc shows it stopped
+STOP_SETTLE = 0.5
 
 
 class Injector:
@@ -38,7 +41,9 @@ class Injector:
         self.by_name, self.replaced, self.faulted, self.monitor = by_name, replaced, faulted, monitor
         self.creds, self.connect, self.out, self.everything = creds, connect, out, everything
         self.restarts: dict[str, int] = {}
-        self.stopped: set[str] = set()  # nodes a stop fault froze and no cont, kill or restart thawed
+        #: node -> when (monotonic) a stop fault froze it, and no cont, kill or restart thawed it since
+        #: (nor a SIGCONT from another shell: :meth:`frozen`)
+        self.stopped: dict[str, float] = {}
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (junk, rogue)
@@ -46,6 +51,26 @@ class Injector:
         #: junk still to put (publish_junk): (transport, key, payload, the counts to add it to)
         self._junk: collections.deque = collections.deque()
         self._answered: dict[str, dict] = {}  # request id -> its answer (requests: repeats are answered again)
+
+    def frozen(self, p: NodeProcess) -> str | None:
+        """Whether node process ``p`` is frozen: ``"fault"`` (by a stop fault of this launcher),
+        ``"outside"`` (SIGSTOP or SIGTSTP from another shell) or None (it runs, or has exited).
+        /proc has the last word where it can tell: a node a stop fault froze and someone
+        continued from another shell (``kill -CONT``) runs again, and the stop is forgotten, so a
+        later stop fault is applied and a cont fault refused. Within STOP_SETTLE of the stop, or
+        where /proc cannot tell, the stop's record counts."""
+        state = process_state(p.proc.pid)
+        since = self.stopped.get(p.name)
+        if state == "stopped":
+            return "fault" if since is not None else "outside"
+        if since is None:
+            return None
+        if state == "unknown" or (state == "running" and time.monotonic() - since < STOP_SETTLE):
+            return "fault"
+        del self.stopped[p.name]
+        if state == "running":
+            log.warning("%s was continued from outside after a stop fault froze it: it runs again", p.name)
+        return None
 
     def prepare_junk(self) -> None:
         """Open, before the run starts, the sessions that :meth:`publish_junk` puts with (a
@@ -185,15 +210,17 @@ class Injector:
                                                       for d in self.deaths.records)
                 how = f"it died on its own, exit code {p.proc.returncode}" if own else "killed by an earlier fault"
                 raise ValueError(f"{fault.node} is not running ({how}): nothing to {fault.action}")
-            frozen = p.name in self.stopped or process_state(p.proc.pid) == "stopped"
+            frozen = self.frozen(p)
             if fault.action == "stop" and frozen:  # a no-op, and its record would take the first stop's timings
-                how = "by an earlier fault" if p.name in self.stopped else "by a signal from outside"
+                how = "by an earlier fault" if frozen == "fault" else "by a signal from outside"
                 raise ValueError(f"{fault.node} is stopped already ({how}): nothing to stop")
             if fault.action == "cont" and not frozen:  # its record would take a later rejoin's timings
                 raise ValueError(f"{fault.node} is not stopped: nothing to cont")
             if fault.action in ("kill", "restart") and self.deaths is not None:
                 self.deaths.cancel(p.name)
-            (self.stopped.add if fault.action == "stop" else self.stopped.discard)(p.name)
+            self.stopped.pop(p.name, None)
+            if fault.action == "stop":
+                self.stopped[p.name] = time.monotonic()
             if fault.action == "kill":
                 signal_group(p, signal.SIGKILL)
                 p.proc.wait()
@@ -255,7 +282,7 @@ class Injector:
             self.deaths.token_gone.pop(p.name, None)  # the old process's token, not the new one's
         spawn(p)
         self.faulted.discard(p.name)
-        self.stopped.discard(p.name)  # a restart after a death of its own (Deaths.restart_due) too
+        self.stopped.pop(p.name, None)  # a restart after a death of its own (Deaths.restart_due) too
         write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
         return p.proc.pid
 

@@ -218,12 +218,6 @@ def start_time(pid: int) -> int | None:
         return None
 
 
-def frozen(pid: int) -> bool:
-    """Whether process ``pid`` is stopped (SIGSTOP, SIGTSTP: state T in /proc; Linux only)."""
-    fields = _stat(pid)
-    return bool(fields) and fields[0] in ("T", "t")
-
-
 def _exists(pid: Any) -> bool | None:
     """Whether ``pid`` (a value read from a process table) names a process: True (another user's
     too), False (gone, or not a pid), None where the probe itself fails."""
@@ -241,12 +235,14 @@ def _exists(pid: Any) -> bool | None:
 
 
 def process_state(pid: Any) -> str:
-    """``running``, ``stopped`` (SIGSTOP, SIGTSTP: state T in /proc) or ``not running`` (gone, a
-    zombie, not a pid), for a pid of a process table."""
+    """``running``, ``stopped`` (SIGSTOP, SIGTSTP: state T in /proc), ``not running`` (gone, a
+    zombie, not a pid) or ``unknown`` (it exists, and /proc cannot tell: another OS), for a pid of
+    a process table."""
     if not _exists(pid):
         return "not running"
-    state = (_stat(pid) or ["?"])[0]  # '?' where /proc cannot tell (another OS)
-    return "stopped" if state in ("T", "t") else "not running" if state in ("Z", "X") else "running"
+    state = (_stat(pid) or ["?"])[0]
+    return ("stopped" if state in ("T", "t") else "not running" if state in ("Z", "X")
+            else "unknown" if state == "?" else "running")
 
 
 def launcher_alive(state: dict) -> bool | None:

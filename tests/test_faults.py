@@ -725,13 +725,13 @@ def test_fault_command_line_status_tells_a_stopped_node(tmp_path, capsys):
     """Not "running" for a SIGSTOPped node: the pid exists, but its state in /proc is T."""
     import signal
 
-    from orchestration.processes import frozen as is_frozen
+    from orchestration.processes import process_state
 
     frozen = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         frozen.send_signal(signal.SIGSTOP)
         for _ in range(100):  # the stop is delivered asynchronously
-            if is_frozen(frozen.pid):
+            if process_state(frozen.pid) == "stopped":
                 break
             time.sleep(0.01)
         (tmp_path / "cluster.json").write_text(json.dumps({
@@ -859,6 +859,64 @@ def test_a_stop_of_a_stopped_node_and_a_cont_of_a_running_one_are_refused_not_re
     finally:
         signal_group(p, signal.SIGKILL)
         p.proc.wait()
+
+
+def test_a_node_a_stop_fault_froze_and_someone_continued_from_another_shell_runs_again(tmp_path, monkeypatch):
+    """'stop robot 2', then `kill -CONT <pid>` from another shell: the injector trusted its own
+    record over /proc, so a later 'stop robot 2' was refused ("stopped already by an earlier
+    fault"), a 'cont' was applied to a running node and recorded, and at the run's end the node
+    was taken for frozen (no final counters expected of it)."""
+    import sys
+
+    from orchestration import injector as injectorlib
+    from orchestration.processes import NodeProcess, process_state, spawn
+
+    monkeypatch.setattr(injectorlib, "STOP_SETTLE", 0.0)  # the test waits for /proc itself
+    p = NodeProcess("robot/2", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "r2.log")
+    spawn(p)
+    inj, monitor, _ = _injector(tmp_path, {"robot/2": p})
+
+    def reach(state: str) -> None:  # signals are delivered asynchronously
+        deadline = time.monotonic() + 10
+        while process_state(p.proc.pid) != state and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert process_state(p.proc.pid) == state
+
+    try:
+        inj.apply(faults.parse("stop robot 2", 5))
+        reach("stopped")
+        assert inj.frozen(p) == "fault"
+        os.kill(p.proc.pid, signal.SIGCONT)  # from another shell, by pid
+        reach("running")
+        assert inj.frozen(p) is None and "robot/2" not in inj.stopped
+        with pytest.raises(ValueError, match=r"robot/2 is not stopped: nothing to cont"):
+            inj.apply(faults.parse("cont robot 2", 5))
+        inj.apply(faults.parse("stop robot 2", 5))  # applied: it was running
+        reach("stopped")
+        assert [r.fault for r in monitor.records] == ["stop robot 2", "stop robot 2"]
+    finally:
+        _kill_group(p)
+
+
+def test_a_stop_faults_record_counts_until_proc_can_show_it(tmp_path):
+    """Right after the SIGSTOP /proc may still show the node running (it has to be scheduled
+    to take the signal): within STOP_SETTLE the stop's record alone says frozen, so two stop
+    faults in one turn of the launcher are not both applied."""
+    from types import SimpleNamespace
+
+    inj, _, _ = _injector(tmp_path, {})
+    me = SimpleNamespace(name="robot/2", proc=SimpleNamespace(pid=os.getpid()))  # running, by /proc
+    inj.stopped["robot/2"] = time.monotonic()
+    assert inj.frozen(me) == "fault"
+    inj.stopped["robot/2"] = time.monotonic() - 1.0  # long enough: /proc has the last word
+    assert inj.frozen(me) is None and inj.stopped == {}
+
+
+def _kill_group(p) -> None:
+    from orchestration.processes import signal_group
+
+    signal_group(p, signal.SIGKILL)
+    p.proc.wait()
 
 
 def test_a_refused_kill_of_a_node_that_died_on_its_own_keeps_its_restart(tmp_path):

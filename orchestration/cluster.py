@@ -92,8 +92,9 @@ SUSPENDED_GAP = 5.0
 #: malformed messages the launcher's recorder logs to the terminal before only counting them (the
 #: summary gives the count; each node's log holds its own first lines, common.transport.zenoh_transport)
 LAUNCHER_MALFORMED_LINES = 5
-#: s the nodes have to exit on their own once the router died (their sessions lose it at once, then close
-#: their session within common.transport.cli.CLOSE_WATCHDOG s)
+#: s the nodes have to exit on their own once the router died or they lost this launcher, counted from
+#: that loss (Deaths.lost_at: their sessions lose it at once, then close within
+#: common.transport.cli.CLOSE_WATCHDOG s)
 ORPHAN_GRACE = 5.0
 #: Control('report').value of the end-of-run request: the answers echo it (``reply_to``), a
 #: node's periodic reports (common.transport.shell.STATS_EVERY) carry none
@@ -510,7 +511,9 @@ def run_cluster(scenario: Scenario, opts: ClusterOptions,
                 asked = time.monotonic()
         ended_early = deaths.sweep(exited(), time.monotonic(), router, final=True) or ended_early
         if deaths.router_died or deaths.launcher_lost:  # every node exits (EXIT_ORPHANED) once it notices: let them
-            orphan_end = time.monotonic() + ORPHAN_GRACE
+            # counted from the loss: a node that stayed (its session came back before it looked) never
+            # exits, and the ones that noticed did so at once
+            orphan_end = (deaths.lost_at if deaths.lost_at is not None else time.monotonic()) + ORPHAN_GRACE
             while time.monotonic() < orphan_end and any(
                     p.proc is not None and p.proc.poll() is None and injector.frozen(p) is None  # frozen: never exits
                     for p in nodes if p.name not in faulted):

@@ -111,6 +111,9 @@ class Deaths:
         #: evidence that code-3 exits after it are no deaths of the nodes' own
         self.lost_token_at: int | None = None
         self._lost_token_since: float | None = None  # when (monotonic) it vanished
+        #: when (monotonic) the team lost the router (its death found) or this launcher (its token's
+        #: loss, else the end of the pause that lost it): the nodes' own exits are counted from there
+        self.lost_at: float | None = None
 
     def sweep(self, gone: list[NodeProcess], now: float, router: NodeProcess | None,
               final: bool = False) -> str | None:
@@ -127,6 +130,7 @@ class Deaths:
         if router is not None and router in gone:  # first: the nodes' exits that follow are its doing
             self.faulted.add(router.name)
             self.router_died = True
+            self.lost_at = now
             reason = (f"the Zenoh router (pid {router.proc.pid}) {how_it_ended(router.proc.returncode)} "
                       f"after epoch {self.monitor.epoch}")
             log.warning("%s", reason)
@@ -177,7 +181,7 @@ class Deaths:
         """Whether there is evidence that the nodes lost this launcher: a pause of its own, or its token gone."""
         return bool(self._pauses) or self.lost_token_at is not None
 
-    def _cause_pause(self) -> tuple[float, int] | None:
+    def _cause_pause(self) -> tuple[float, int, float] | None:
         """The pause of this launcher that lost it the nodes: the longest one, unless its own token
         vanished, then the longest of those that ended within PAUSE_NEAR of that (the session cut
         comes to light as the launcher thaws); None: the token vanished though the launcher ran,
@@ -186,8 +190,7 @@ class Deaths:
         pauses = [p for p in self._pauses if since is None or abs(p[2] - since) <= PAUSE_NEAR]
         if not pauses:
             return None
-        seconds, epoch, _ = max(pauses, key=lambda p: p[0])
-        return seconds, epoch
+        return max(pauses, key=lambda p: p[0])
 
     def _lost_launcher(self, first: str | None) -> str | None:
         """The reason the run ends, the first time nodes are found to have lost this launcher
@@ -197,8 +200,10 @@ class Deaths:
         self.launcher_lost = True
         first = f"{first} first" if first else f"none had exited within {TOKEN_GRACE:.0f} s"
         pause = self._cause_pause()
+        self.lost_at = (self._lost_token_since if self._lost_token_since is not None
+                        else pause[2] if pause is not None else time.monotonic())
         if pause is not None:
-            seconds, epoch = pause
+            seconds, epoch, _ = pause
             reason = (f"the nodes lost this launcher ({first}): it did not run for {seconds:.0f} s after "
                       f"epoch {epoch} (suspended?), longer than the session lease, so its liveliness token vanished")
         else:

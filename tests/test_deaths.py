@@ -963,6 +963,29 @@ def test_a_token_lost_long_after_a_pause_of_the_launcher_is_not_blamed_on_the_pa
                                                           "not run for 9 s after epoch 10")
 
 
+def test_the_nodes_own_exits_are_awaited_from_the_loss_not_from_the_verdict(deaths_clock):
+    """After the team lost the router or this launcher the launcher waits ORPHAN_GRACE for the
+    nodes to exit on their own. It used to count it from the end of the report phase, so a run
+    whose nodes stayed (the token verdict: their sessions came back) waited 5 s more for exits
+    that never come. Deaths.lost_at is the loss: the token's, the pause's end, the router's death."""
+    from types import SimpleNamespace
+
+    clock = deaths_clock
+    by_token = _new_deaths()
+    by_token.token_lost(31)
+    clock[0] = 102.5
+    assert by_token.token_verdict(102.5) and by_token.lost_at == 100.0
+    by_pause = _new_deaths()
+    clock[0] = 200.0
+    by_pause.paused(14.0, 30)  # the launcher thawed at 200.0; the nodes' exits come to light at 203.0
+    assert by_pause.sweep([_orphaned()], 203.0, None) and by_pause.lost_at == 200.0
+    router = SimpleNamespace(name="router", proc=SimpleNamespace(returncode=-9, pid=77))
+    by_router = _new_deaths()
+    assert by_router.sweep([router], 250.0, router).startswith("the Zenoh router (pid 77) died of SIGKILL")
+    assert by_router.lost_at == 250.0
+    assert _new_deaths().lost_at is None
+
+
 def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_not_deaths():
     """--no-spawn: the launcher knows its nodes by their tokens only. Tokens that vanish after its
     own loop stood still (suspended past the lease) went with it: no deaths, one reason the run

@@ -56,6 +56,7 @@ from base_station.strategies import make_strategy
 from common.maths import graphs
 from common.scenario.config import Scenario
 from common.scenario.layout import initial_adjacency, initial_weights
+from common.scenario.sections import MAX_EPOCHS
 from common.transport.base import Outgoing, Presence
 from common.wire.keys import Keys
 from common.wire.messages import PLAN_VER_LIMIT, Control, EpochAck, EventReport, Heartbeat, Plan
@@ -208,11 +209,16 @@ class BaseStationNode:
         the latest one the robots may have started by the time it reaches them (module doc)."""
         lead = self.scenario.reconfig.plan_lead
         if self.lockstep:
-            return (k if k is not None else self.closed_k + 1) + lead
-        now, perf = self._clock
-        elapsed = 0.0 if self.max_k_seen < 0 else max(0.0, now + (time.perf_counter() - perf) - self._max_k_seen_at)
-        started = max(self.closed_k, self.max_k_seen) + 1 + int(elapsed * self.scenario.run.rate_hz + REALTIME_MARGIN)
-        return started + lead
+            started = k if k is not None else self.closed_k + 1
+        else:
+            now, perf = self._clock
+            elapsed = 0.0 if self.max_k_seen < 0 else max(0.0, now + (time.perf_counter() - perf) - self._max_k_seen_at)
+            started = (max(self.closed_k, self.max_k_seen) + 1
+                       + int(elapsed * self.scenario.run.rate_hz + REALTIME_MARGIN))
+        # reconfig.plan_lead is bounded so that k + plan_lead fits for k < T; a repair after the last
+        # epoch, or a realtime clock past T, could still go a few epochs beyond: such a plan never
+        # takes effect in this run, and is sent all the same
+        return min(started + lead, MAX_EPOCHS)
 
     def _signed(self, plan: Plan) -> Plan:
         return self.signer(plan) if self.signer is not None else plan

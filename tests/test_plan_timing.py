@@ -91,12 +91,12 @@ class _SlowStrategy:
         return self.inner.reconfigure(req)
 
 
-def _event_plan(mode: str, solve_s: float, monkeypatch) -> Plan:
+def _event_plan(mode: str, solve_s: float, monkeypatch, **over) -> Plan:
     """Heartbeats of epoch e arrive at 0.1 e + 0.03 (every epoch starts at 0.1 e); robot 1's
     sensor deteriorates at epoch 1; the strategy takes ``solve_s``."""
     clock = _Clock()
     monkeypatch.setattr(base_node, "time", types.SimpleNamespace(perf_counter=clock.perf_counter))
-    scen = _scenario(mode)
+    scen = _scenario(mode, **over)
     node = BaseStationNode(scen, KEYS)
     node.strategy = _SlowStrategy(node.strategy, clock, solve_s)
     out = []
@@ -123,3 +123,16 @@ def test_realtime_activation_is_after_every_epoch_started_by_the_time_the_plan_i
 def test_lockstep_activation_stays_k_plus_plan_lead_whatever_the_solve_takes(monkeypatch):
     for solve_s in (0.0, 3.0):
         assert _event_plan("lockstep", solve_s, monkeypatch).activate_at == 1 + 1
+
+
+def test_the_longest_plan_lead_gives_an_activation_epoch_a_message_can_carry(monkeypatch):
+    """reconfig.plan_lead may be as long as 2**63 - T (config): a realtime plan ready 2 s after
+    its event (20 epochs on) activated past 2**63 - 1, and could not be encoded."""
+    from common.scenario.sections import MAX_EPOCHS
+    from common.wire import codec
+
+    lead = MAX_EPOCHS - (10 - 1)
+    for mode in ("realtime", "lockstep"):
+        plan = _event_plan(mode, 2.0, monkeypatch, time={"T": 10}, reconfig={"plan_lead": lead})
+        assert plan.activate_at == (MAX_EPOCHS if mode == "realtime" else 1 + lead)
+        assert codec.decode(codec.encode(plan)).activate_at == plan.activate_at

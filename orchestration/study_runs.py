@@ -138,14 +138,23 @@ def supported_sizes(preset: str = "paper") -> tuple[int, ...]:
     return tuple(sorted(int(m.group(1)) for name in config.PRESETS if (m := re.fullmatch(rf"{preset}-n(\d+)", name))))
 
 
+#: runs a study may hold: the paper study's 480 take about 7 min on two workers here, so this is
+#: about a day; a --sequences past it (a typo, an extra 0) used to build the job list until memory ran out
+MAX_RUNS = 100_000
+
+
+def run_count(cfg: StudyConfig) -> int:
+    """How many runs :func:`jobs` gives for ``cfg``, without making them."""
+    return len(cfg.fusions) * len(cfg.sizes) * len(cfg.kinds) * cfg.sequences * len(cfg.strategies)
+
+
 def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
     """:class:`~common.errors.UsageError` naming the option of a study that cannot run, or whose
     report would be empty, before any job starts (a worker's error would come only after the
-    pool started): counts below 1, strategies without ``none`` (the baseline of every improvement),
-    a value given twice in a list option (:func:`check_distinct`), team sizes without a preset
-    (:func:`supported_sizes`), and a
-    T that ends before the first deterioration event (no event window: every improvement in the
-    log unit would be nan)."""
+    pool started): counts below 1, more than MAX_RUNS runs, strategies without ``none`` (the
+    baseline of every improvement), a value given twice in a list option (:func:`check_distinct`),
+    team sizes without a preset (:func:`supported_sizes`), and a T that ends before the first
+    deterioration event (no event window: every improvement in the log unit would be nan)."""
     from common.errors import UsageError
 
     for flag, v in (("--sequences", cfg.sequences), ("--T", cfg.T), ("--every", cfg.every), ("--workers", workers)):
@@ -153,6 +162,13 @@ def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
             raise UsageError(flag, f"must be an integer >= 1, got {v!r}")
     check_distinct("--sizes", cfg.sizes)
     check_distinct("--strategies", cfg.strategies)
+    runs = run_count(cfg)
+    if runs > MAX_RUNS:
+        rules = f"{len(cfg.fusions)} fusion rule" + ("s" if len(cfg.fusions) > 1 else "")
+        raise UsageError("--sequences", f"{cfg.sequences} make {runs} runs ({len(cfg.sizes)} sizes × {len(cfg.kinds)} "
+                                        f"kinds × {len(cfg.strategies)} strategies × {rules}), more than the "
+                                        f"{MAX_RUNS} a study holds: give at most "
+                                        f"{max(1, cfg.sequences * MAX_RUNS // runs)}")
     if "none" not in cfg.strategies:
         raise UsageError("--strategies", "every improvement is measured against none (no reconfiguration), "
                                          f"which {' '.join(cfg.strategies)} leaves out: add none")

@@ -532,6 +532,9 @@ def _study_cases(d: Path) -> dict[str, tuple[list[str], tuple[str, ...]]]:
         "sizes 4, one worker": (study("sizes4w", "--smoke", "--sizes", "4", "--workers", "1"), ("--sizes",)),
         "journal sizes 10": (study("journal10", "--journal", "--smoke", "--sizes", "10"), ("--sizes", "5, 6, 7")),
         "sequences 0": (study("seq0", "--smoke", "--sequences", "0"), ("--sequences",)),
+        # an extra 0 or two: the job list used to be built until memory ran out (2.4e9 runs here)
+        "sequences past a study": (study("seqbig", "--sequences", "100000000"),
+                                   ("--sequences", "2400000000 runs", "give at most 4166")),
         "T 0": (study("T0", "--smoke", "--T", "0"), ("--T",)),
         "every 0": (study("every0", "--smoke", "--every", "0"), ("--every",)),
         "workers 0": (study("workers0", "--smoke", "--workers", "0"), ("--workers",)),

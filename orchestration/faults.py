@@ -425,7 +425,7 @@ def not_running(state: dict) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from common.transport.cli import OneLineParser
+    from common.transport.cli import OneLineParser, say
 
     p = OneLineParser(prog="python -m orchestration.faults", description=__doc__,
                       formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -442,35 +442,35 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:
         why = ("no cluster.json there (is it the run folder of a cluster?)" if isinstance(exc, FileNotFoundError)
                else exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc))
-        print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
+        say(f"no running cluster in {args.run}: {why}", file=sys.stderr)
         return 2
     status = text == "status"
     why = state_problem(state, ("processes", "prefix", "endpoints") if status else tuple(_STATE_FIELDS))
     if why:
-        print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
+        say(f"no running cluster in {args.run}: {why}", file=sys.stderr)
         return 2
     if status:
         why = not_running(state)
         if why:  # the pids of an ended run may be other processes' by now
-            print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
+            say(f"no running cluster in {args.run}: {why}", file=sys.stderr)
             return 2
         for name, proc in sorted(state["processes"].items()):
-            print(f"{name:10s} pid {proc.get('pid')}  {process_state(proc.get('pid'))}")
-        print(f"router {state['endpoints']}  prefix {state['prefix']}  launcher pid {state.get('launcher_pid')}")
+            say(f"{name:10s} pid {proc.get('pid')}  {process_state(proc.get('pid'))}")
+        say(f"router {state['endpoints']}  prefix {state['prefix']}  launcher pid {state.get('launcher_pid')}")
         return 0
     try:
         fault = parse(text, state["n"])
     except FaultError as exc:
-        print(exc, file=sys.stderr)
+        say(exc, file=sys.stderr)
         return 2
     if fault.at_s is not None or fault.at_epoch is not None:
-        print(f"{text!r}: 'at=' is for a schedule given at launch (run_cluster.py --fault {text!r}); "
+        say(f"{text!r}: 'at=' is for a schedule given at launch (run_cluster.py --fault {text!r}); "
               f"a request here is applied when it is sent: give it without 'at=' "
               f"({' '.join(text.split()[1:])!r}) at the time you want", file=sys.stderr)
         return 2
     why = not_running(state)
     if why:
-        print(f"no running cluster in {args.run}: {why}", file=sys.stderr)
+        say(f"no running cluster in {args.run}: {why}", file=sys.stderr)
         return 2
     from common.transport.cli import ZenohOptions, zenoh_words
     from common.transport.zenoh_transport import ZenohTransport
@@ -483,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         transport = ZenohTransport(opts, name="faults")
     except (ConnectionError, ValueError) as exc:  # the router does not answer; a config that cannot be read
-        print(f"cannot reach the cluster of {args.run}: {zenoh_words(exc)}", file=sys.stderr)
+        say(f"cannot reach the cluster of {args.run}: {zenoh_words(exc)}", file=sys.stderr)
         return 1
     with transport as t:
         t.subscribe(keys.fault_log, lambda k, m: answers.append(m))
@@ -499,11 +499,11 @@ def main(argv: list[str] | None = None) -> int:
             t.poll(0.05)
     mine = [a for a in answers if a.args.get("id") == rid]
     if not mine:
-        print(f"no answer from the launcher (pid {state.get('launcher_pid')}) within {args.timeout} s; it may have "
+        say(f"no answer from the launcher (pid {state.get('launcher_pid')}) within {args.timeout} s; it may have "
               "applied the fault all the same (its log, the run's summary): asking again applies it again",
               file=sys.stderr)
         return 1
-    print(json.dumps(mine[0].args, indent=1))
+    say(json.dumps(mine[0].args, indent=1))
     return 0 if mine[0].args.get("ok") else 1
 
 

@@ -746,6 +746,23 @@ def test_fault_command_line_status_tells_a_stopped_node(tmp_path, capsys):
         frozen.wait()
 
 
+def test_the_fault_command_whose_reader_went_early_keeps_its_exit_code(tmp_path):
+    """`python -m orchestration.faults --run R status | head -1`: a BrokenPipeError traceback and
+    exit code 1, which also means "the launcher did not answer" (a script would send a fault it
+    applied again). Its report ends where the reader went; the exit code is its own."""
+    (tmp_path / "cluster.json").write_text(json.dumps({
+        "launcher_pid": os.getpid(), "n": 2, "prefix": "rt", "endpoints": ["tcp/127.0.0.1:1"],
+        "processes": {f"robot/{i}": {"pid": os.getpid()} for i in range(40)}}))
+    r, w = os.pipe()
+    os.close(r)  # the reader has gone before the first line
+    try:
+        res = subprocess.run([sys.executable, "-m", "orchestration.faults", "--run", str(tmp_path), "status"],
+                             cwd=ROOT, stdout=w, stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        os.close(w)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+
+
 def test_the_fault_command_on_a_folder_without_a_cluster_says_so_in_words(tmp_path):
     """Not "[Errno 2] No such file or directory: '.../cluster.json'"."""
     res = subprocess.run([sys.executable, "-m", "orchestration.faults", "--run", str(tmp_path / "nowhere"), "status"],

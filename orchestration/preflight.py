@@ -128,11 +128,25 @@ def check_open_files(n: int, own_router: bool = True) -> None:
 
 
 # --- files ----------------------------------------------------------------------------------------
+#: what a run writes in its folder, and what each is (a directory by a file's name, or a file by
+#: a folder's, is refused before anything starts: the run used to fail at its end, or at its start
+#: with a bare errno, and a directory named scenario.json made it fail after its database was written)
+OUT_FILES = {"run.sqlite": "the run database", "summary.json": "the run's summary",
+             "scenario.json": "the scenario run", "cluster.json": "the process table"}
+OUT_FOLDERS = {"logs": "the node logs", "zenoh": "the run's credentials"}
+
+
 def check_out(out: str | Path, flag: str = "--out") -> Path:
-    """The output folder, created; UsageError unless a file can be written in it."""
+    """The output folder, created; UsageError unless a file can be written in it, and unless one
+    of the names a run writes there (OUT_FILES, OUT_FOLDERS) is taken by something else."""
     out = writable_folder(out, flag)
-    if (out / "run.sqlite").is_dir():
-        raise UsageError(flag, f"{out / 'run.sqlite'} is a directory; the run database cannot be written")
+    for name, what in OUT_FILES.items():
+        if (out / name).is_dir():
+            raise UsageError(flag, f"{out / name} is a directory; {what} cannot be written there "
+                                   "(--overwrite removes no directory of yours)")
+    for name, what in OUT_FOLDERS.items():
+        if (out / name).exists() and not (out / name).is_dir():
+            raise UsageError(flag, f"{out / name} is not a directory; {what} cannot be written in it")
     return out
 
 

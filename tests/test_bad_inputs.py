@@ -75,6 +75,9 @@ def files(tmp_path_factory) -> dict:
     (d / "has-run").mkdir()
     (d / "has-run" / "run.sqlite").write_bytes(b"")
     (d / "has-logs" / "logs").mkdir(parents=True)
+    (d / "logs-a-file").mkdir()
+    (d / "logs-a-file" / "logs").write_text("a file of the user's")
+    (d / "scenario-json-folder" / "scenario.json").mkdir(parents=True)
     (d / "has-logs" / "logs" / "base_0.log").write_text("a line of an earlier run\n")
     (d / "zenoh.json5").write_text("{mode: 'client'}")
     (d / "events.toml").write_text("[deterioration]\nevents = [[10, 2]]\n")  # without mode = "list"
@@ -111,6 +114,13 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "out below a file": (["--out", str(d / "a-file" / "run")], "--out"),
         "out unwritable": (["--out", "/proc/no-such-folder/run"], "--out"),
         "out holds a folder run.sqlite": (["--out", str(d / "has-db-folder")], "--out"),
+        # a bare "[Errno 17] File exists", exit 1, even with --overwrite
+        "out holds a file logs": (["--out", str(d / "logs-a-file"), "--overwrite"],
+                                  f"--out: {d / 'logs-a-file' / 'logs'} is not a directory"),
+        # the in-memory run was made and recorded, then "[Errno 21] Is a directory", exit 1
+        "out holds a folder scenario.json, in memory": (["--in-memory", "--out", str(d / "scenario-json-folder")],
+                                                        f"--out: {d / 'scenario-json-folder' / 'scenario.json'} is "
+                                                        "a directory"),
         "out is a file, in memory": (["--in-memory", "--out", str(d / "a-file")], "--out"),
         "out holds a run": (["--out", str(d / "has-run")], "--out"),
         "out holds a run, in memory": (["--in-memory", "--out", str(d / "has-run")], "--out"),

@@ -27,9 +27,13 @@ class TrackerFilter:
         self.model = scenario.target.model  # the prediction's covariance model: paper | ekf
         self.dt = scenario.time.dt
 
-    def start(self, i: int, z: np.ndarray | None, R: np.ndarray) -> Start:
-        """Epoch start of tracker i: predict, then the rule's round 0 with measurement z (None: not sensed)."""
-        x, P = dynamics.predict(self.x, self.P, self.u, self.dt, self.Q, self.model)
+    def start(self, i: int, z: np.ndarray | None, R: np.ndarray, steps: int = 1) -> Start:
+        """Epoch start of tracker i: predict, then the rule's round 0 with measurement z (None: not
+        sensed). ``steps``: the epochs since its last posterior; more than one when it missed
+        epochs (frozen, its measurements lost), each a prediction without a measurement."""
+        x, P = self.x, self.P
+        for _ in range(steps):
+            x, P = dynamics.predict(x, P, self.u, self.dt, self.Q, self.model)
         start = self.rule.start(i, x, P, z, R)
         if not self.rule.fits(self.rule.s, start.value):
             # a rule's own bug: its neighbours would drop every value (``wrong_rule``), and a

@@ -180,3 +180,24 @@ def test_a_rejoining_robot_does_not_seed_from_a_corrupted_heartbeat():
     good = Heartbeat(5, 1, 1.0, np.eye(4), np.arange(4.0), 2 * np.eye(4), pose, 0, True)
     node.on_message(KEYS.heartbeat(1), good, 0.0)
     assert node.seeded and np.array_equal(node.x, np.arange(4.0)) and np.array_equal(node.P, 2 * np.eye(4))
+
+
+def test_a_robot_that_missed_epochs_predicts_through_them():
+    """A robot frozen past its lease and continued (SIGSTOP, a paused VM) takes the next
+    measurement 120 epochs on. It predicted one step from its old posterior, with that
+    posterior's covariance, and joined the team's consensus at 2 m of error claiming Tr(P) = 0.06
+    (every teammate dragged off with it). Each missed epoch is a prediction without a measurement:
+    with F = diag(1, 1, 1, 0) the covariance after m steps is F P F + (m - 1) F Q F + Q (closed
+    form), whatever the mean did."""
+    s = config.load(overrides={"team": {"n": 4, "L": 0}, "run": {"mode": "lockstep"}})
+    node = RobotNode(1, s)
+    for k in range(3):
+        node.on_message(KEYS.measurement(1), Measurement(k, 1, None, np.eye(4), -1), 0.0)
+    assert node.k == 2 and "missed_epochs" not in node.stats
+    P2 = node.P.copy()
+    F, Q = np.diag([1.0, 1.0, 1.0, 0.0]), s.target.Q_matrix
+    m = 120
+    node.on_message(KEYS.measurement(1), Measurement(2 + m, 1, None, np.eye(4), -1), 0.0)
+    assert node.k == 2 + m and node.stats["missed_epochs"] == m - 1
+    np.testing.assert_allclose(node.P, F @ P2 @ F + (m - 1) * F @ Q @ F + Q, rtol=1e-12, atol=1e-12)
+    assert np.trace(node.P) > np.trace(P2) + (m - 1) * np.trace(F @ Q @ F) * 0.99

@@ -118,6 +118,7 @@ class BaseStationNode:
         # it has closed its first epoch; later, a version it did not issue is counted, not believed
         self._learning_versions = recover
         self.max_k_seen = -1
+        self._latest_k: dict[int, int] = {}  # robot -> the latest epoch of its heartbeats
         self._max_k_seen_at = 0.0  # when the first heartbeat of epoch max_k_seen arrived
         self._clock = (0.0, 0.0)  # (now, perf_counter()) at the start of the handler at work
         self.poses = np.zeros((self.n, 3))
@@ -165,7 +166,7 @@ class BaseStationNode:
                     self.silent.update(i for i in range(self.n) if i not in self.heartbeats[k])
                     self.stats["closed_at_deadline"] += 1
                 out += self._close_epoch(k, now)
-        return out
+        return out + self._close_ready(now)  # the complete ones behind it, at once
 
     # --- faults -----------------------------------------------------------------------------
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
@@ -297,13 +298,23 @@ class BaseStationNode:
         return {i for i in range(self.n) if i not in self.presence.gone and i not in self.silent}
 
     def _close_ready(self, now: float) -> Outgoing:
-        """Close the next epochs whose expected heartbeats are all in."""
+        """Close the next epochs whose expected heartbeats are all in (:meth:`_closable`)."""
         out: Outgoing = []
-        k = self.closed_k + 1
-        while k in self.heartbeats and self._expected() <= set(self.heartbeats[k]):
-            out += self._close_epoch(k, now)
-            k += 1
+        while self._closable(self.closed_k + 1):
+            out += self._close_epoch(self.closed_k + 1, now)
         return out
+
+    def _closable(self, k: int) -> bool:
+        """Whether epoch k can close: every expected heartbeat of it is in, or each expected robot
+        whose heartbeat of k is missing has sent one of a later epoch. A robot's heartbeats come
+        in epoch order, so that one will never come: the robot skipped k (its measurement never
+        reached it, the target's session cut as it thawed from a freeze). Such an epoch used to
+        wait for its deadline (``run.lockstep_timeout``), and every later one with it: the base
+        station stayed 5 s behind the team for the rest of the run, its plans 50 epochs late."""
+        if k > self.max_k_seen:
+            return False  # nothing of k or later yet
+        got = self.heartbeats.get(k, {})
+        return all(i in got or self._latest_k.get(i, -1) > k for i in self._expected())
 
     def _on_heartbeat(self, hb: Heartbeat, now: float) -> Outgoing:
         if not 0 <= hb.robot < self.n or hb.omega0.shape[0] != hb.P.shape[0] or hb.k >= self.scenario.time.T:
@@ -320,6 +331,7 @@ class BaseStationNode:
                 self.stats["unknown_plan_ver"] += 1
         if hb.k > self.max_k_seen:
             self.max_k_seen, self._max_k_seen_at = hb.k, now
+        self._latest_k[hb.robot] = max(self._latest_k.get(hb.robot, -1), hb.k)
         self.poses[hb.robot] = hb.pose
         if self.recovering:
             # a restarted base station: the team is at epoch hb.k; take up from there
@@ -330,10 +342,9 @@ class BaseStationNode:
             return []
         self.heartbeats.setdefault(hb.k, {})[hb.robot] = hb
         self._first_seen.setdefault(hb.k, now)
-        if hb.k == self.closed_k + 1:
-            # close this epoch and any later complete ones, in order
-            return self._close_ready(now)
-        return []
+        # close the next epoch and any later closable ones, in order (a heartbeat of a later
+        # epoch can be what lets the next one close: :meth:`_closable`)
+        return self._close_ready(now)
 
     # --- closing an epoch --------------------------------------------------------------
     def _close_epoch(self, k: int, now: float) -> Outgoing:

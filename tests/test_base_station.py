@@ -270,3 +270,40 @@ def test_a_deferred_deterioration_has_its_error_event_when_its_robot_is_lost_or_
     out = node.on_message(KEYS.control, Control("end"), 1.2)
     assert [(m.k, m.robot, m.status) for _, m in out] == [(2, 0, "error"), (1, 1, "error")]
     assert all("the run ended before it had every live robot's heartbeat" in m.message for _, m in out)
+
+
+def test_an_epoch_the_whole_team_skipped_closes_with_the_next_one_not_at_its_deadline():
+    """A target frozen past its lease loses the measurements of an epoch as it thaws (its session
+    cut): no robot sends a heartbeat of it, and the robots go on with the next. The base station
+    waited for that epoch's deadline (lockstep_timeout, 5 s), and every later epoch closed at its
+    own deadline too: 5 s behind the team to the end of the run, every plan 50-145 epochs late. A
+    robot's heartbeats come in epoch order, so one of a later epoch says the missing one will
+    never come."""
+    node = BaseStationNode(scenario())
+    close_epoch(node, 0, [1, 1, 1, 1], now=0.0)
+    out = close_epoch(node, 2, [1, 5, 1, 1], now=0.1)  # epoch 1 never reached anybody
+    acks = [m.k for _, m in out if isinstance(m, EpochAck)]
+    plans = [m for _, m in out if isinstance(m, Plan)]
+    assert acks == [1, 2] and node.closed_k == 2 and node.stats["closed_at_deadline"] == 0
+    assert len(plans) == 1 and plans[0].epoch == 2 and plans[0].robot == 1
+    # one robot skipped epoch 3 (its measurement lost): the epoch closes once its heartbeat of 4 is in
+    for i in (0, 1, 3):
+        assert node.on_message(KEYS.heartbeat(i), heartbeat(3, i, [1, 5, 1, 1][i]), 0.2) == []
+    out = node.on_message(KEYS.heartbeat(2), heartbeat(4, 2), 0.3)
+    assert [m.k for _, m in out if isinstance(m, EpochAck)] == [3] and node.closed_k == 3
+    assert close_epoch(node, 4, [1, 5, 1, 1], now=0.3)[-1][1] == EpochAck(4, plans[0].ver)
+    assert node.on_tick(10.0) == [] and node.stats["closed_at_deadline"] == 0
+
+
+def test_after_an_epoch_closed_at_its_deadline_the_complete_ones_behind_it_close_at_once():
+    """A robot frozen (SIGSTOP) in lockstep, its token still there: epoch 1 closes at its deadline
+    without it, and the robot is not waited for again until heard from. Epochs 2 and 3, complete
+    without it by then, close with it, not each at its own deadline after its first heartbeat."""
+    node = BaseStationNode(scenario())
+    close_epoch(node, 0, [1, 1, 1, 1], now=0.0)
+    close_epoch(node, 1, [1, 1, 1], now=0.1)  # robot 3 frozen
+    close_epoch(node, 2, [1, 1, 1], now=4.0)
+    close_epoch(node, 3, [1, 1, 1], now=4.1)
+    out = node.on_tick(5.2)
+    assert [m.k for _, m in out if isinstance(m, EpochAck)] == [1, 2, 3]
+    assert node.closed_k == 3 and node.stats["closed_at_deadline"] == 1

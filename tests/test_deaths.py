@@ -321,6 +321,67 @@ def test_a_robot_stopped_and_never_continued_is_gone_not_a_failure(tmp_path):
 
 
 
+@pytest.mark.zenoh
+@pytest.mark.timeout(150)
+def test_a_robot_stopped_past_its_lease_then_continued_rejoins_without_dragging_the_team_off(tmp_path):
+    """SIGSTOP of a robot for 6 s, past its 3 s lease, then SIGCONT: its session comes back and
+    the base station links it in again (robot_rejoined), but the robot predicted one step from
+    its posterior of about a hundred epochs before, with that posterior's small covariance, and
+    pulled every teammate metres off (a user's run: 18.8 m of error against 0.4 m). It now
+    predicts through the epochs it missed: the team's error after the rejoin stays that of a run
+    without the fault (the in-memory run of the same scenario), within a margin."""
+    run = Launch(tmp_path / "run", ["--n", "5", "--T", "300", "--strategy", "greedy", "--seed", "4",
+                                    "--fault", "at=2s stop robot 1", "--fault", "at=8s cont robot 1",
+                                    *_short_lease(tmp_path)])
+    rc, stdout, stderr = run.finish(timeout=120)
+    assert rc == 0, stdout + stderr
+    with run.db() as c:
+        ks = [k for (k,) in c.execute("SELECT k FROM estimates WHERE robot = 1 ORDER BY k")]
+        gap = [(a, b) for a, b in zip(ks, ks[1:]) if b > a + 1]
+        assert len(gap) == 1 and gap[0][1] - gap[0][0] > 30, gap  # frozen, then back
+        back = gap[0][1]
+        after = max(e for (e,) in c.execute("SELECT err FROM estimates WHERE k >= ?", (back,)))
+        missed = dict(c.execute("SELECT name, value FROM counters")).get("robot_missed_epochs", 0)
+        statuses = [s for (s,) in c.execute("SELECT status FROM events ORDER BY k")]
+    assert "robot_lost" in statuses and "robot_rejoined" in statuses, statuses
+    sc = config.Scenario.from_dict(json.loads((tmp_path / "run" / "scenario.json").read_text()))
+    calm = max(e for (e,) in run_in_memory(sc).db.conn.execute("SELECT err FROM estimates"))
+    assert after < 2 * calm + 0.2, (after, calm)
+    assert missed >= (gap[0][1] - gap[0][0]) // 2  # predicted through (some of its epochs went unrecorded)
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(150)
+def test_a_target_stopped_past_its_lease_then_continued_leaves_the_plans_on_time(tmp_path):
+    """SIGSTOP of the target from another shell for 5 s, past its 3 s lease, then SIGCONT: the
+    measurements of the epoch it emitted as its session came back reached nobody, so no robot sent
+    a heartbeat of that epoch. The base station waited for it until its deadline, and stayed
+    lockstep_timeout (5 s) behind the team for the rest of the run: every later plan came about 5 s
+    after its event, 50-145 epochs late at the robots (a user's run: 3 of 6 plans on time). Now
+    the epoch closes once every robot's heartbeat of a later one is in."""
+    out = tmp_path / "run"
+    run = Launch(out, ["--n", "4", "--T", "260", *_short_lease(tmp_path)])
+    try:
+        end = time.monotonic() + 60
+        while last_epoch(out / "run.sqlite") < 20:
+            assert run.proc.poll() is None and time.monotonic() < end, run.finish()
+            time.sleep(0.05)
+        target = run.pid("target/0")
+        os.kill(target, signal.SIGSTOP)
+        time.sleep(5.0)
+        os.kill(target, signal.SIGCONT)
+        rc, stdout, stderr = run.finish(timeout=120)
+    finally:
+        if run.proc.poll() is None:
+            os.killpg(run.proc.pid, signal.SIGKILL)
+            run.proc.wait()
+    assert rc == 0, stdout + stderr
+    with run.db() as c:
+        assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(260))
+        plans = c.execute("SELECT COUNT(*) FROM plans WHERE ver > 0").fetchone()[0]
+    assert plans >= 2 and f"plans on time on every robot: {plans} of {plans};" in stdout, stdout
+
+
 def _plan_degrees(c: sqlite3.Connection) -> list[tuple[int, str, int, int]]:
     """(ver, strategy, edges, fewest neighbours of a robot) of every plan, by version."""
     out = []
@@ -459,6 +520,31 @@ def test_a_loop_that_was_busy_then_turns_again_holds_only_for_the_settle_time(mo
     clock.t += 1.0
     host.settle()
     assert node.told == [("rt/alive/robot/1", True)] and not host.holding
+
+
+def test_what_a_node_puts_during_the_hold_after_a_stand_still_is_put_when_the_hold_is_over(monkeypatch):
+    """A target frozen past its lease emitted its next epoch on the first turn after the thaw,
+    while its session was still reconnecting: the epoch's measurements reached no robot (and its
+    truth no recorder). What the node puts while its host holds is held too, and put in order
+    once the hold is over, before the net liveliness changes are told."""
+    clock, node, transport, host = _host(monkeypatch, frozen_gap=2.0)
+    node.on_tick = lambda now: [("rt/measurement/0", clock.t)]
+    host.tick()
+    clock.t += 0.05
+    host.tick()
+    assert [m for _, m in transport.published] == [100.0, 100.05]
+    clock.t += 12.0  # frozen
+    host.tick()  # the first turn after the thaw: holding, its output held
+    clock.t += 0.5
+    transport.handler("rt/alive/robot/1", True)  # a token back, held; told after the held puts
+    host.tick()
+    assert host.holding and len(transport.published) == 2
+    clock.t += 0.6
+    host.settle()  # the shell checked its launcher
+    assert [m for _, m in transport.published[:4]] == pytest.approx([100.0, 100.05, 112.05, 112.55])
+    assert transport.published[4:] == [("rt/plan", "rt/alive/robot/1")]  # the node told of the token after
+    host.tick()
+    assert transport.published[-1][1] == pytest.approx(113.15)  # at once again
 
 
 def test_a_host_without_frozen_gap_hands_every_change_over_at_once(monkeypatch):

@@ -47,7 +47,9 @@ loop did not turn for longer than that (:meth:`NodeHost.tick` not called, wall t
 the liveliness changes that come from then on for ``settle`` seconds instead of handing them to
 the node: :meth:`NodeHost.holding` tells its shell, which checks the launcher's token first (gone:
 the session was cut, the process exits without the node acting), and :meth:`NodeHost.settle`
-then hands the node only the net changes (a token gone and back is no change).
+then hands the node only the net changes (a token gone and back is no change). What the node puts
+during the hold (it goes on handling messages and ticks) is held too, and put by
+:meth:`NodeHost.settle` before those changes: put while the cut session reconnects, it was lost.
 """
 
 from __future__ import annotations
@@ -119,6 +121,7 @@ class NodeHost:
         self._hold_from = self._held_last = 0.0  # when the hold began, when its last change came
         self._held: dict[str, bool] = {}  # key -> its latest state while holding, in order of its latest change
         self._told: dict[str, bool] = {}  # key -> the state the node was last told
+        self._outbox: list[tuple[str, Any]] = []  # what the node put while holding, in order
         self.frozen_for = 0.0  # the longest stand-still seen (seconds)
         hot = node.hot_subscription() if hasattr(node, "hot_subscription") else None
         for keyexpr in node.subscriptions():
@@ -136,6 +139,13 @@ class NodeHost:
         self._publish_all(self.node.on_lost(key, msg, self.transport.now()))  # type: ignore[attr-defined]
 
     def _publish_all(self, out: Iterable[tuple[str, Any]] | None) -> None:
+        if self._hold_until is not None:
+            # after a stand-still the session the freeze cut may still be reconnecting: what the node
+            # puts now would be lost (a target thawed past its lease emitted its next epoch at once,
+            # whose measurements reached no robot and whose truth no recorder), so it is held with
+            # the liveliness changes and put when the hold is over (:meth:`settle`), in order
+            self._outbox.extend(out or ())
+            return
         for key, msg in out or ():
             self.transport.publish(key, msg)
 
@@ -181,10 +191,13 @@ class NodeHost:
         if self._hold_until is None or time.monotonic() < self._hold_until:
             return
         held, self._held, self._hold_until = self._held, {}, None
+        outbox, self._outbox = self._outbox, []
         changes = [(k, alive) for k, alive in held.items() if self._told.get(k) != alive]
         log.warning("hold over: %d tokens changed while held (the last %.3f s after the hold began), %d of them "
-                    "net changes handed to the node%s", len(held), self._held_last - self._hold_from,
-                    len(changes), "".join(f"; {k} {'back' if a else 'gone'}" for k, a in changes))
+                    "net changes handed to the node%s; %d messages it put meanwhile sent", len(held),
+                    self._held_last - self._hold_from, len(changes),
+                    "".join(f"; {k} {'back' if a else 'gone'}" for k, a in changes), len(outbox))
+        self._publish_all(outbox)
         for key, alive in changes:
             self._told[key] = alive
             self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]

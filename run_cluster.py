@@ -16,9 +16,10 @@ Exit codes: 0 the run completed (node deaths survived included; a viewer that fa
 not a failure); 1 the run failed (a stall, a time
 limit, interrupted, a node's death with --on-death abort);
 2 bad input (an option, the scenario, a file, a port, an unreachable --connect, a team too big
-for this machine without --force), reported on one line before anything starts; 3 the run could
-not go on (the target died and was not restarted, the router died, or the run database could not be
-written): what was recorded is kept and summarized, the reason on one line.
+for this machine without --force, too low a ulimit -n), reported on one line before anything
+starts; 3 the run could not go on (the target died and was not restarted, the router died, the
+nodes lost this launcher, or the run database could not be written): what was recorded is kept
+and summarized, the reason on one line.
 """
 
 from __future__ import annotations
@@ -43,8 +44,20 @@ from orchestration.processes import Interrupted, on_signals, restore_signals
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
 
 
-def _fault_file(path: str | None) -> list[str]:
-    return preflight.read_lines(path, "--faults-file") if path else []
+def _fault_file(path: str | None, scenario: config.Scenario) -> list[str]:
+    """The fault lines of ``--faults-file``, each checked on its own here so that a bad one is named
+    by its file and line (with the ``--fault`` lines the launcher checks the schedule again)."""
+    if not path:
+        return []
+    from orchestration import faults as faultlib
+
+    lines = preflight.read_numbered_lines(path, "--faults-file")
+    for no, line in lines:
+        try:
+            faultlib.check_schedule([faultlib.parse(line, scenario.team.n)], scenario.time.T)
+        except ValueError as exc:
+            raise UsageError("--faults-file", f"{path}, line {no}: {exc}") from None
+    return [line for _, line in lines]
 
 
 def default_out() -> Path:
@@ -172,9 +185,9 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
                           link_specs=tuple(args.link),
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
-                          faults=tuple(args.fault) + tuple(_fault_file(args.faults_file)),
+                          faults=tuple(args.fault) + tuple(_fault_file(args.faults_file, scenario)),
                           pin_cpus=args.pin_cpus, cpu_latency=args.cpu_latency, on_death=args.on_death,
-                          max_restarts=args.max_restarts,
+                          **({} if args.max_restarts is None else {"max_restarts": args.max_restarts}),
                           keep_credentials=args.keep_credentials, force=args.force,
                           view=args.view or ("none" if args.rrd else None), rrd=args.rrd)
     preflight.check_earlier_rrd(args.rrd, args.overwrite)
@@ -342,14 +355,15 @@ def main(argv: list[str] | None = None) -> int:
                         "(in memory too)")
     f = p.add_argument_group("faults and security (issue 7)")
     f.add_argument("--fault", action="append", default=[], metavar="LINE",
-                   help="a fault to inject, e.g. 'at=5s kill robot 3', 'at=40 restart base' (repeatable; "
+                   help="a fault to inject, e.g. 'at=5s kill robot 3', 'at=40 restart base'; without at= it is "
+                        "applied as the run starts, before epoch 0 (recorded at epoch -1) (repeatable; "
                         "see python -m orchestration.faults --help)")
     f.add_argument("--faults-file", default=None, metavar="FILE", help="fault lines, one per line (# comments)")
     f.add_argument("--on-death", choices=["continue", "restart", "abort"], default="continue",
                    help="what a node process that exits on its own (a crash, a kill from outside) leads to: the "
                         "team goes on without it (default), it is started again (rejoin, recover, resume), or "
                         "the run fails")
-    f.add_argument("--max-restarts", type=int, default=5, metavar="N",
+    f.add_argument("--max-restarts", type=int, default=None, metavar="N",
                    help="with --on-death restart: at most N restarts of one node per minute (default 5)")
     f.add_argument("--no-auth", action="store_true",
                    help="no per-run credentials and ACL on the launcher's router (on by default)")
@@ -383,6 +397,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.in_memory:
             check_in_memory(args, p, scenario)
             return run_memory(args, scenario)
+        if args.max_restarts is not None and args.on_death != "restart":  # refused, not silently unread
+            raise UsageError("--max-restarts", f"only read with --on-death restart (this run is --on-death "
+                                               f"{args.on_death})")
         return run_zenoh(args, scenario)
     except UsageError as exc:
         say(f"bad option: {exc}", file=sys.stderr)

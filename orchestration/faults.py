@@ -38,6 +38,11 @@ once and answers each repeat). Link faults travel as
 ``Control('link')`` on ``{p}/fault/link`` to the robots' link emulators. The
 :class:`FaultMonitor` (sans I/O, in the launcher) times what follows each fault: when the base
 station reported a lost robot, when the repaired plan was held by every survivor.
+
+Exit codes of this command line: 0 the launcher applied the fault (its answer printed); 1 no
+answer from the router or the launcher (it may have been applied: asking again applies it
+again); 2 bad input (a line that does not parse, ``at=``, no running cluster there), on one
+line; 3 the launcher answered that it did not apply it (``"ok": false``, with the reason).
 """
 
 from __future__ import annotations
@@ -424,6 +429,11 @@ def not_running(state: dict) -> str | None:
     return None
 
 
+#: the command line's exit code for a request the launcher answered and did not apply ("ok": false);
+#: 1 is for no answer (it may have been applied), 2 for bad input
+EXIT_REFUSED = 3
+
+
 def main(argv: list[str] | None = None) -> int:
     from common.transport.cli import OneLineParser, say
 
@@ -504,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 1
     say(json.dumps(mine[0].args, indent=1))
-    return 0 if mine[0].args.get("ok") else 1
+    return 0 if mine[0].args.get("ok") else EXIT_REFUSED
 
 
 if __name__ == "__main__":

@@ -309,6 +309,11 @@ def check_file(path: str | Path, flag: str) -> Path:
 
 def read_lines(path: str | Path, flag: str) -> list[str]:
     """The non-empty lines of a text file, ``#`` comments removed."""
+    return [line for _, line in read_numbered_lines(path, flag)]
+
+
+def read_numbered_lines(path: str | Path, flag: str) -> list[tuple[int, str]]:
+    """(line number from 1, line) of the non-empty lines of a text file, ``#`` comments removed."""
     path = check_file(path, flag)
     try:
         text = path.read_text(encoding="utf-8")
@@ -316,8 +321,8 @@ def read_lines(path: str | Path, flag: str) -> list[str]:
         raise UsageError(flag, f"{path}: not a text file (not UTF-8)") from None
     except OSError as exc:
         raise UsageError(flag, f"{path}: cannot be read: {exc.strerror or exc}") from None
-    lines = [line.split("#", 1)[0].strip() for line in text.splitlines()]
-    return [line for line in lines if line]
+    lines = [(no, line.split("#", 1)[0].strip()) for no, line in enumerate(text.splitlines(), 1)]
+    return [(no, line) for no, line in lines if line]
 
 
 def check_zenoh_config(path: str | Path) -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from common.errors import UsageError
+from common.errors import ConfigError, UsageError
 from common.transport.linkemu import LinkEmulator
 from common.transport.shell import main_for
 from common.wire.keys import Keys
@@ -41,7 +41,12 @@ def _make(args, scenario):
 
 def _link(args, scenario, robot, node):
     # the distance model reads this robot's dead-reckoned team (robot_agent.motion.TeamMotion)
-    return LinkEmulator.for_robot(scenario, robot, args.link, distance=node.motion.distance)
+    try:
+        return LinkEmulator.for_robot(scenario, robot, args.link, distance=node.motion.distance)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # a spec that does not parse: named by its flag, as the launcher does
+        raise ValueError(f"--link: {exc}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -80,6 +80,7 @@ def files(tmp_path_factory) -> dict:
     (d / "scenario-json-folder" / "scenario.json").mkdir(parents=True)
     (d / "has-logs" / "logs" / "base_0.log").write_text("a line of an earlier run\n")
     (d / "zenoh.json5").write_text("{mode: 'client'}")
+    (d / "typo-faults.txt").write_text("# a schedule\nat=45 kill robot 1  # past T = 40\nat=50 kil robot 1\n")
     (d / "events.toml").write_text("[deterioration]\nevents = [[10, 2]]\n")  # without mode = "list"
     good = config.load("paper-n5", {"time": {"T": 5}})
     (d / "good.json").write_text(json.dumps(good.to_dict()))
@@ -103,6 +104,16 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "scenario-json with --scenario": (["--scenario-json", str(d / "good.json"), "--scenario", "paper", *out],
                                           "--scenario"),
         "faults-file missing": (["--faults-file", str(d / "nope.txt"), *out], "--faults-file"),
+        # a bad line was blamed on --fault, with neither the file nor the line
+        "faults-file with a typo": (["--faults-file", str(d / "typo-faults.txt"), *out],
+                                    f"--faults-file: {d / 'typo-faults.txt'}, line 3: 'at=50 kil robot 1'"),
+        "faults-file past T": (["--T", "40", "--faults-file", str(d / "typo-faults.txt"), *out],
+                               f"--faults-file: {d / 'typo-faults.txt'}, line 2: "),
+        # read only by --on-death restart: it was silently unread
+        "max-restarts without restart": (["--max-restarts", "3", *out],
+                                         "--max-restarts: only read with --on-death restart"),
+        "max-restarts with its default, in memory": (["--in-memory", "--max-restarts", "5", *out],
+                                                     "--max-restarts"),
         # a scenario value another field's value leaves unread: refused, not silently ignored
         "events without mode list": (["--scenario", str(d / "events.toml"), *out],
                                      'deterioration.events: only read with deterioration.mode = "list" '
@@ -178,9 +189,11 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "robot id out of range": (["-m", "robot_agent", *sj, "--id", "9"], "--id"),
         "robot scenario-json missing": (["-m", "robot_agent", "--scenario-json", str(d / "nope.json"), "--id", "0"],
                                         "--scenario-json"),
-        "robot link out of range": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-9=5"], "0-9=5"),
+        # the launcher names the flag; the robot's own shell did not
+        "robot link out of range": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-9=5"],
+                                    "--link: link spec '0-9=5'"),
         "robot connect unparsable": (["-m", "robot_agent", *sj, "--id", "0", "--connect", "garbage"], "--connect"),
-        "robot self-link": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-0=3,1"], "joins two robots"),
+        "robot self-link": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-0=3,1"], "--link: "),
         "robot open timeout": (["-m", "robot_agent", *sj, "--id", "0", "--open-timeout", "-1"], "--open-timeout"),
         "robot usage": (["-m", "robot_agent", *sj, "--id", "x"], "python -m robot_agent"),
         # a team no host holds: refused before the node allocates (a base station of n = 100 000

@@ -890,6 +890,10 @@ def test_fault_commands_from_another_shell_in_quick_succession_are_each_applied_
             assert res.returncode == 0, (f, res.stdout, res.stderr)
             answer = json.loads(res.stdout)
             assert answer["ok"] and answer["spec"] == f
+        # answered and not applied: its own exit code (it was 1, as for no answer, after which a
+        # script would ask again)
+        res = _fault_cli(out, "cont", "robot", "1")
+        assert res.returncode == 3 and not json.loads(res.stdout)["ok"], (res.stdout, res.stderr)
         os.killpg(run.proc.pid, signal.SIGINT)  # the operator ends the run
         run.finish()
         with run.db() as c:

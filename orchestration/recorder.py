@@ -169,8 +169,14 @@ class RecorderNode:
         if self.realtime:
             for _, hb in sorted(hbs.items()):
                 self._write_rounds(hb)
-        if len(meas) == self.n:
-            x, P = self.central.step([(m.z, self.H, m.R) for _, m in sorted(meas.items()) if m.z is not None])
+        fused = [(m.z, self.H, m.R) for _, m in sorted(meas.items()) if m.z is not None]
+        if len(meas) < self.n:
+            # no centralized row for an epoch without every measurement, but the filter steps through
+            # it with those that came: it used to predict the next epoch one step from a posterior of
+            # two epochs before
+            self.central.step(fused)
+        else:
+            x, P = self.central.step(fused)
             err = nees = None
             if x_true is not None:
                 err = float(np.linalg.norm(x[:2] - x_true[:2]))

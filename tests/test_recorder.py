@@ -5,6 +5,8 @@ value."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -216,3 +218,27 @@ def test_the_summary_of_epochs_without_errors_warns_of_nothing_and_prints_no_nan
         assert f"max position error: worst {worst}, final n/a m" in text, text
         assert "max Tr(P) over trackers: final 0.1, worst 0.1, mean 0.1" in text, text
         assert np.isnan(summary.final_max_error) and summary.max_max_trace_P == pytest.approx(0.1)
+
+
+def test_the_centralized_filter_steps_through_an_epoch_without_every_measurement():
+    """An epoch written without one robot's measurement (a realtime recorder behind its target)
+    has no centralized row, and the filter skipped it: the next epoch was predicted one step from
+    the posterior of two epochs before. It now steps through it with the measurements that came.
+    The oracle: the centralized filter stepped by hand, epoch by epoch."""
+    from common.maths.centralized import CentralizedFilter
+
+    sc = _scenario()
+    rec = RecorderNode(sc, RunDatabase())
+    rng = np.random.default_rng(3)
+    ref = CentralizedFilter(sc.prior.x0, sc.prior.P0_matrix, sc.target.Q_matrix, sc.target.u, sc.time.dt)
+    H = sc.sensing.H_matrix
+    expected = {}
+    for k in range(FLUSH_WINDOW + 6):
+        meas = [Measurement(k, i, rng.normal(size=4), np.eye(4) * (1 + i)) for i in range(N) if (k, i) != (2, 1)]
+        _feed(rec, [_truth(k), *meas] + [_hb(k, i) for i in range(N)])
+        expected[k] = ref.step([(m.z, H, m.R) for m in meas])
+    rec.close()
+    rows = dict(rec.db.conn.execute("SELECT k, state FROM centralized").fetchall())
+    assert 2 not in rows and len(rows) == FLUSH_WINDOW + 5
+    for k, state in rows.items():
+        np.testing.assert_allclose(np.array(json.loads(state)), expected[k][0], rtol=1e-12, atol=1e-12)

@@ -324,30 +324,34 @@ def test_a_robot_stopped_and_never_continued_is_gone_not_a_failure(tmp_path):
 @pytest.mark.zenoh
 @pytest.mark.timeout(150)
 def test_a_robot_stopped_past_its_lease_then_continued_rejoins_without_dragging_the_team_off(tmp_path):
-    """SIGSTOP of a robot for 6 s, past its 3 s lease, then SIGCONT: its session comes back and
+    """SIGSTOP of a robot past its 3 s lease, then SIGCONT: its session comes back and
     the base station links it in again (robot_rejoined), but the robot predicted one step from
     its posterior of about a hundred epochs before, with that posterior's small covariance, and
     pulled every teammate metres off (a user's run: 18.8 m of error against 0.4 m). It now
     predicts through the epochs it missed: the team's error after the rejoin stays that of a run
     without the fault (the in-memory run of the same scenario), within a margin."""
+    # by epoch: the team waits for the frozen robot until its lease ends, so the freeze always
+    # outlasts the lease, whatever the machine's pace (3 s, then 80 epochs without it)
     run = Launch(tmp_path / "run", ["--n", "5", "--T", "300", "--strategy", "greedy", "--seed", "4",
-                                    "--fault", "at=2s stop robot 1", "--fault", "at=8s cont robot 1",
+                                    "--fault", "at=40 stop robot 1", "--fault", "at=120 cont robot 1",
                                     *_short_lease(tmp_path)])
     rc, stdout, stderr = run.finish(timeout=120)
     assert rc == 0, stdout + stderr
     with run.db() as c:
         ks = [k for (k,) in c.execute("SELECT k FROM estimates WHERE robot = 1 ORDER BY k")]
-        gap = [(a, b) for a, b in zip(ks, ks[1:]) if b > a + 1]
-        assert len(gap) == 1 and gap[0][1] - gap[0][0] > 30, gap  # frozen, then back
-        back = gap[0][1]
-        after = max(e for (e,) in c.execute("SELECT err FROM estimates WHERE k >= ?", (back,)))
+        gaps = [(a, b) for a, b in zip(ks, ks[1:]) if b > a + 1]
+        gone, back = max(gaps, key=lambda g: g[1] - g[0], default=(0, 0))
+        assert back - gone > 30, gaps  # frozen, then back
+        # the teammates from its return on, and itself once it had 20 epochs to converge
+        team = max(e for (e,) in c.execute("SELECT err FROM estimates WHERE k >= ? AND robot != 1", (back,)))
+        itself = max(e for (e,) in c.execute("SELECT err FROM estimates WHERE k >= ? AND robot = 1", (back + 20,)))
         missed = dict(c.execute("SELECT name, value FROM counters")).get("robot_missed_epochs", 0)
         statuses = [s for (s,) in c.execute("SELECT status FROM events ORDER BY k")]
     assert "robot_lost" in statuses and "robot_rejoined" in statuses, statuses
     sc = config.Scenario.from_dict(json.loads((tmp_path / "run" / "scenario.json").read_text()))
     calm = max(e for (e,) in run_in_memory(sc).db.conn.execute("SELECT err FROM estimates"))
-    assert after < 2 * calm + 0.2, (after, calm)
-    assert missed >= (gap[0][1] - gap[0][0]) // 2  # predicted through (some of its epochs went unrecorded)
+    assert team < 2 * calm + 0.2 and itself < 2 * calm + 0.2, (team, itself, calm)
+    assert missed >= (back - gone) // 2  # predicted through (some of its epochs may go unrecorded)
 
 
 @pytest.mark.zenoh
@@ -467,13 +471,13 @@ class _Told:
         return []
 
 
-def _host(monkeypatch, frozen_gap):
+def _host(monkeypatch, frozen_gap, cut_after=None):
     from common.transport import base
 
     clock = _Clock()
     monkeypatch.setattr(base.time, "monotonic", clock)
     node, transport = _Told(), _Watched()
-    host = base.NodeHost(node, transport, frozen_gap=frozen_gap, settle=1.0)
+    host = base.NodeHost(node, transport, frozen_gap=frozen_gap, settle=1.0, cut_after=cut_after)
     return clock, node, transport, host
 
 
@@ -525,9 +529,11 @@ def test_a_loop_that_was_busy_then_turns_again_holds_only_for_the_settle_time(mo
 def test_what_a_node_puts_during_the_hold_after_a_stand_still_is_put_when_the_hold_is_over(monkeypatch):
     """A target frozen past its lease emitted its next epoch on the first turn after the thaw,
     while its session was still reconnecting: the epoch's measurements reached no robot (and its
-    truth no recorder). What the node puts while its host holds is held too, and put in order
-    once the hold is over, before the net liveliness changes are told."""
-    clock, node, transport, host = _host(monkeypatch, frozen_gap=2.0)
+    truth no recorder). After a stand-still that may have cut the session (half its lease), what
+    the node puts while its host holds is held too, and put in order once the hold is over, before
+    the net liveliness changes are told. After a shorter one nothing is held back (its session is
+    whole; a lockstep robot's values held a second would miss their neighbours' timeout)."""
+    clock, node, transport, host = _host(monkeypatch, frozen_gap=2.0, cut_after=5.0)
     node.on_tick = lambda now: [("rt/measurement/0", clock.t)]
     host.tick()
     clock.t += 0.05
@@ -545,6 +551,9 @@ def test_what_a_node_puts_during_the_hold_after_a_stand_still_is_put_when_the_ho
     assert transport.published[4:] == [("rt/plan", "rt/alive/robot/1")]  # the node told of the token after
     host.tick()
     assert transport.published[-1][1] == pytest.approx(113.15)  # at once again
+    clock.t += 4.5  # stopped 4.5 s: within the lease, the session whole
+    host.tick()
+    assert host.holding and transport.published[-1][1] == pytest.approx(117.65) and host.unsent == 0
 
 
 def test_a_host_without_frozen_gap_hands_every_change_over_at_once(monkeypatch):

@@ -47,7 +47,8 @@ loop did not turn for longer than that (:meth:`NodeHost.tick` not called, wall t
 the liveliness changes that come from then on for ``settle`` seconds instead of handing them to
 the node: :meth:`NodeHost.holding` tells its shell, which checks the launcher's token first (gone:
 the session was cut, the process exits without the node acting), and :meth:`NodeHost.settle`
-then hands the node only the net changes (a token gone and back is no change). What the node puts
+then hands the node only the net changes (a token gone and back is no change). After a
+stand-still that may have cut the session (``cut_after``: half its lease), what the node puts
 during the hold (it goes on handling messages and ticks) is held too, and put by
 :meth:`NodeHost.settle` before those changes: put while the cut session reconnects, it was lost.
 """
@@ -109,13 +110,18 @@ class NodeHost:
     """Binds a sans-I/O node to a transport: routes messages in and publishes what comes out."""
 
     def __init__(self, node: Node, transport: Transport, liveliness_key: str | None = None,
-                 watch: str | None = None, frozen_gap: float | None = None, settle: float = 1.0):
+                 watch: str | None = None, frozen_gap: float | None = None, settle: float = 1.0,
+                 cut_after: float | None = None):
         self.node = node
         self.transport = transport
         self._served: dict[str, Any] = {}  # key -> the message served there last
         # frozen_gap (wall seconds, None: off): a loop that did not turn for longer was frozen; the
         # liveliness changes that follow are held for settle s (module doc)
         self.frozen_gap, self.settle_s = frozen_gap, settle
+        # a stand-still at least cut_after s long (half the session's lease) may have cut the session:
+        # what the node puts during that hold is held too (None: never)
+        self.cut_after = cut_after
+        self._hold_output = False
         self._turn_at = time.monotonic()  # the last tick (wall, monotonic)
         self._hold_until: float | None = None  # holding liveliness changes until then
         self._hold_from = self._held_last = 0.0  # when the hold began, when its last change came
@@ -139,11 +145,13 @@ class NodeHost:
         self._publish_all(self.node.on_lost(key, msg, self.transport.now()))  # type: ignore[attr-defined]
 
     def _publish_all(self, out: Iterable[tuple[str, Any]] | None) -> None:
-        if self._hold_until is not None:
-            # after a stand-still the session the freeze cut may still be reconnecting: what the node
-            # puts now would be lost (a target thawed past its lease emitted its next epoch at once,
-            # whose measurements reached no robot and whose truth no recorder), so it is held with
-            # the liveliness changes and put when the hold is over (:meth:`settle`), in order
+        if self._hold_until is not None and self._hold_output:
+            # after a stand-still that may have cut the session (cut_after), it may still be
+            # reconnecting: what the node puts now would be lost (a target thawed past its lease
+            # emitted its next epoch at once, whose measurements reached no robot and whose truth no
+            # recorder), so it is held with the liveliness changes and put when the hold is over
+            # (:meth:`settle`), in order. A shorter one holds nothing back: its session is whole,
+            # and a second's delay would make a lockstep neighbour's values miss their timeout
             self._outbox.extend(out or ())
             return
         for key, msg in out or ():
@@ -161,6 +169,8 @@ class NodeHost:
                 return
             self._told[key] = alive
         self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
+        if self.frozen_gap is not None:
+            self._turn_at = time.monotonic()  # a long handling (a repair, then a solve) is no stand-still
 
     def _check_gap(self, t: float) -> None:
         """Start holding when the loop has not turned for more than ``frozen_gap`` s by ``t``."""
@@ -173,6 +183,7 @@ class NodeHost:
                             "%.1f s, its launcher's token checked first", gap, self.settle_s)
             self._hold_from = self._held_last = t
             self._hold_until = t + self.settle_s
+            self._hold_output = self.cut_after is not None and gap >= self.cut_after
 
     @property
     def holding(self) -> bool:
@@ -184,6 +195,11 @@ class NodeHost:
     def held(self) -> int:
         """The liveliness changes held and not yet handed to the node."""
         return len(self._held)
+
+    @property
+    def unsent(self) -> int:
+        """The messages the node put during a hold, not yet put (dropped if the process exits now)."""
+        return len(self._outbox)
 
     def settle(self) -> None:
         """Once the hold is over, hand the node the net liveliness changes it held (a token that
@@ -201,6 +217,7 @@ class NodeHost:
         for key, alive in changes:
             self._told[key] = alive
             self._publish_all(self.node.on_liveliness(key, alive, self.transport.now()))  # type: ignore[attr-defined]
+        self._turn_at = time.monotonic()  # the node's handling of them is no stand-still
 
     def start(self) -> None:
         """Let the node ask its first questions, serve what it serves and publish what it

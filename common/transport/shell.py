@@ -147,7 +147,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     Without ``parent_pid`` (a node started by hand), a node whose liveliness token another
     process holds already is refused (EXIT_USAGE, one line on stderr) before it declares its own
     (a look, not a lock: two processes of one id started at the same instant can both pass)."""
-    from common.transport.zenoh_transport import Abandoned, ZenohTransport  # zenoh only in the shells
+    from common.transport.zenoh_transport import Abandoned, ZenohTransport, session_lease  # zenoh only here
 
     stop = stop or StopFlag()
     keys = Keys(opts.prefix)
@@ -178,6 +178,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
     except Abandoned as exc:
         log.warning("%s: %s; exiting", name, exc)
         return EXIT_OK if stop.is_set() else EXIT_ORPHANED
+    host = None
     try:
         if parent_pid is None:  # started by hand: a second process of one node would corrupt the run
             if _taken(transport, keys.alive(role, node_id)):
@@ -189,7 +190,7 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         transport.subscribe(keys.shell, lambda k, m: commands.append(m))
         transport.watch_liveliness(keys.all_launchers, on_launcher)
         host = NodeHost(node, transport, liveliness_key=keys.alive(role, node_id), frozen_gap=FROZEN_GAP,
-                        settle=FROZEN_SETTLE)
+                        settle=FROZEN_SETTLE, cut_after=session_lease(opts) / 2)
         faults = LinkFaults(transport, keys, node_id) if link_faults else None
         host.start()
         zid = str(transport.session.info.zid())
@@ -247,6 +248,8 @@ def run_node(role: str, node_id: int, node: Any, scenario: config.Scenario, opts
         log.exception("%s failed", name)
         return EXIT_FAILED
     finally:
+        if host is not None and host.unsent:  # exiting during a hold (the launcher gone, a stop)
+            log.warning("%s: %d messages it put during the hold after a stand-still were not sent", name, host.unsent)
         with close_watchdog():  # a zenoh close that never returns must not keep the process
             transport.close()
 

@@ -97,6 +97,15 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
     return conf
 
 
+def session_lease(opts: ZenohOptions) -> float:
+    """Seconds of the session lease ``opts`` gives (``transport/link/tx/lease``; zenoh's default
+    10 s): a peer not heard from for that long is dropped by the router."""
+    try:
+        return float(json.loads(make_config(opts).get_json("transport/link/tx/lease"))) / 1000.0
+    except Exception:  # a config zenoh reads differently: its default
+        return 10.0
+
+
 #: Zenoh's runtimes with one worker thread each (``ZENOH_RUNTIME``, read when a process opens its
 #: first session). By default every session starts two rx, two app and two acceptor workers;
 #: a cluster is ten or more such processes on a few cores, where each extra thread is extra

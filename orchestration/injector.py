@@ -27,9 +27,10 @@ def reason(exc: BaseException) -> str:
 
 #: junk payloads (garbage, fuzz) the launcher puts per turn of its loop (about 20 ms each)
 JUNK_PER_TURN = 400
-#: s after a stop fault's SIGSTOP during which its record alone says the node is frozen: the
-#: process has to be scheduled to take the signal before /proc shows it stopped
-STOP_SETTLE = 0.5
+#: s after a stop fault's SIGSTOP during which its record alone says the node is frozen unless
+#: /proc has shown it stopped: the process has to be scheduled to take the signal first (a loaded
+#: host, a process in D state)
+STOP_SETTLE = 5.0
 
 
 class Injector:
@@ -44,6 +45,7 @@ class Injector:
         #: node -> when (monotonic) a stop fault froze it, and no cont, kill or restart thawed it since
         #: (nor a SIGCONT from another shell: :meth:`frozen`)
         self.stopped: dict[str, float] = {}
+        self._seen_stopped: set[str] = set()  # of those, the ones /proc has shown stopped since
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (junk, rogue)
@@ -57,17 +59,21 @@ class Injector:
         ``"outside"`` (SIGSTOP or SIGTSTP from another shell) or None (it runs, or has exited).
         /proc has the last word where it can tell: a node a stop fault froze and someone
         continued from another shell (``kill -CONT``) runs again, and the stop is forgotten, so a
-        later stop fault is applied and a cont fault refused. Within STOP_SETTLE of the stop, or
-        where /proc cannot tell, the stop's record counts."""
+        later stop fault is applied and a cont fault refused. Until /proc has shown it stopped
+        (within STOP_SETTLE of the stop), or where /proc cannot tell, the stop's record counts."""
         state = process_state(p.proc.pid)
         since = self.stopped.get(p.name)
         if state == "stopped":
+            if since is not None:
+                self._seen_stopped.add(p.name)
             return "fault" if since is not None else "outside"
         if since is None:
             return None
-        if state == "unknown" or (state == "running" and time.monotonic() - since < STOP_SETTLE):
+        if state == "unknown" or (state == "running" and p.name not in self._seen_stopped
+                                  and time.monotonic() - since < STOP_SETTLE):
             return "fault"
         del self.stopped[p.name]
+        self._seen_stopped.discard(p.name)
         if state == "running":
             log.warning("%s was continued from outside after a stop fault froze it: it runs again", p.name)
         return None

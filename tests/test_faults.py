@@ -878,17 +878,15 @@ def test_a_stop_of_a_stopped_node_and_a_cont_of_a_running_one_are_refused_not_re
         p.proc.wait()
 
 
-def test_a_node_a_stop_fault_froze_and_someone_continued_from_another_shell_runs_again(tmp_path, monkeypatch):
+def test_a_node_a_stop_fault_froze_and_someone_continued_from_another_shell_runs_again(tmp_path):
     """'stop robot 2', then `kill -CONT <pid>` from another shell: the injector trusted its own
     record over /proc, so a later 'stop robot 2' was refused ("stopped already by an earlier
     fault"), a 'cont' was applied to a running node and recorded, and at the run's end the node
     was taken for frozen (no final counters expected of it)."""
     import sys
 
-    from orchestration import injector as injectorlib
     from orchestration.processes import NodeProcess, process_state, spawn
 
-    monkeypatch.setattr(injectorlib, "STOP_SETTLE", 0.0)  # the test waits for /proc itself
     p = NodeProcess("robot/2", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "r2.log")
     spawn(p)
     inj, monitor, _ = _injector(tmp_path, {"robot/2": p})
@@ -917,15 +915,18 @@ def test_a_node_a_stop_fault_froze_and_someone_continued_from_another_shell_runs
 
 def test_a_stop_faults_record_counts_until_proc_can_show_it(tmp_path):
     """Right after the SIGSTOP /proc may still show the node running (it has to be scheduled
-    to take the signal): within STOP_SETTLE the stop's record alone says frozen, so two stop
-    faults in one turn of the launcher are not both applied."""
+    to take the signal, on a loaded host): until /proc has shown it stopped, within STOP_SETTLE,
+    the stop's record alone says frozen, so two stop faults in one turn of the launcher are not
+    both applied."""
     from types import SimpleNamespace
+
+    from orchestration import injector as injectorlib
 
     inj, _, _ = _injector(tmp_path, {})
     me = SimpleNamespace(name="robot/2", proc=SimpleNamespace(pid=os.getpid()))  # running, by /proc
-    inj.stopped["robot/2"] = time.monotonic()
+    inj.stopped["robot/2"] = time.monotonic() - injectorlib.STOP_SETTLE / 2
     assert inj.frozen(me) == "fault"
-    inj.stopped["robot/2"] = time.monotonic() - 1.0  # long enough: /proc has the last word
+    inj.stopped["robot/2"] = time.monotonic() - injectorlib.STOP_SETTLE - 1.0  # never seen stopped, long since
     assert inj.frozen(me) is None and inj.stopped == {}
 
 

@@ -93,9 +93,9 @@ SUSPENDED_GAP = 5.0
 #: summary gives the count; each node's log holds its own first lines, common.transport.zenoh_transport)
 LAUNCHER_MALFORMED_LINES = 5
 #: s the nodes have to exit on their own once the router died or they lost this launcher, counted from
-#: that loss (Deaths.lost_at: their sessions lose it at once, then close within
-#: common.transport.cli.CLOSE_WATCHDOG s)
-ORPHAN_GRACE = 5.0
+#: that loss (Deaths.lost_at): a node thawed with the launcher (a paused VM) holds for
+#: common.transport.shell.FROZEN_SETTLE s first, then its close may take CLOSE_WATCHDOG s and 1 s more
+ORPHAN_GRACE = 7.0
 #: Control('report').value of the end-of-run request: the answers echo it (``reply_to``), a
 #: node's periodic reports (common.transport.shell.STATS_EVERY) carry none
 REPORT_REQUEST = 1.0

@@ -145,7 +145,7 @@ def check_out(out: str | Path, flag: str = "--out") -> Path:
             raise UsageError(flag, f"{out / name} is a directory; {what} cannot be written there "
                                    "(--overwrite removes no directory of yours)")
     for name, what in OUT_FOLDERS.items():
-        if (out / name).exists() and not (out / name).is_dir():
+        if ((out / name).exists() or (out / name).is_symlink()) and not (out / name).is_dir():  # a dangling link too
             raise UsageError(flag, f"{out / name} is not a directory; {what} cannot be written in it")
     return out
 

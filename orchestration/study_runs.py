@@ -164,11 +164,15 @@ def check_study(cfg: StudyConfig, workers: int | None = None) -> None:
     check_distinct("--strategies", cfg.strategies)
     runs = run_count(cfg)
     if runs > MAX_RUNS:
-        rules = f"{len(cfg.fusions)} fusion rule" + ("s" if len(cfg.fusions) > 1 else "")
-        raise UsageError("--sequences", f"{cfg.sequences} make {runs} runs ({len(cfg.sizes)} sizes × {len(cfg.kinds)} "
-                                        f"kinds × {len(cfg.strategies)} strategies × {rules}), more than the "
-                                        f"{MAX_RUNS} a study holds: give at most "
-                                        f"{max(1, cfg.sequences * MAX_RUNS // runs)}")
+        def many(count: int, one: str, more: str) -> str:
+            return f"{count} {one if count == 1 else more}"
+
+        per = runs // cfg.sequences
+        parts = " × ".join([many(len(cfg.sizes), "size", "sizes"), many(len(cfg.kinds), "kind", "kinds"),
+                            many(len(cfg.strategies), "strategy", "strategies"),
+                            many(len(cfg.fusions), "fusion rule", "fusion rules")])
+        raise UsageError("--sequences", f"{cfg.sequences} make {runs} runs ({parts}: {per} runs a sequence), more "
+                                        f"than the {MAX_RUNS} a study holds: give at most {MAX_RUNS // per}")
     if "none" not in cfg.strategies:
         raise UsageError("--strategies", "every improvement is measured against none (no reconfiguration), "
                                          f"which {' '.join(cfg.strategies)} leaves out: add none")

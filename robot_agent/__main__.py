@@ -46,6 +46,8 @@ def _link(args, scenario, robot, node):
     except ConfigError:
         raise
     except ValueError as exc:  # a spec that does not parse: named by its flag, as the launcher does
+        if not args.link:
+            raise
         raise ValueError(f"--link: {exc}") from None
 
 

@@ -103,6 +103,24 @@ class Launch:
         self.killed[node] = pid
         self.last_kill_epoch = last_epoch(self.out / "run.sqlite")
 
+    def freeze(self, node: str, seconds: float, after_epoch: int = 20, timeout: float = 120.0) -> tuple[int, str, str]:
+        """SIGSTOP ``node``'s pid from outside once the database holds ``after_epoch``, SIGCONT
+        ``seconds`` later; then the run's end (:meth:`finish`), the launcher killed if it fails."""
+        try:
+            end = time.monotonic() + 60
+            while last_epoch(self.out / "run.sqlite") < after_epoch:
+                assert self.proc.poll() is None and time.monotonic() < end, self.finish()
+                time.sleep(0.05)
+            pid = self.pid(node)
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(seconds)
+            os.kill(pid, signal.SIGCONT)
+            return self.finish(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+
     def finish(self, timeout: float = 120.0) -> tuple[int, str, str]:
         try:
             stdout, stderr = self.proc.communicate(timeout=timeout)
@@ -338,7 +356,7 @@ def test_a_robot_stopped_past_its_lease_then_continued_rejoins_without_dragging_
     rc, stdout, stderr = run.finish(timeout=120)
     assert rc == 0, stdout + stderr
     with run.db() as c:
-        ks = [k for (k,) in c.execute("SELECT k FROM estimates WHERE robot = 1 ORDER BY k")]
+        ks = _epochs_of(c, 1)
         gaps = [(a, b) for a, b in zip(ks, ks[1:]) if b > a + 1]
         gone, back = max(gaps, key=lambda g: g[1] - g[0], default=(0, 0))
         assert back - gone > 30, gaps  # frozen, then back
@@ -363,22 +381,8 @@ def test_a_target_stopped_past_its_lease_then_continued_leaves_the_plans_on_time
     lockstep_timeout (5 s) behind the team for the rest of the run: every later plan came about 5 s
     after its event, 50-145 epochs late at the robots (a user's run: 3 of 6 plans on time). Now
     the epoch closes once every robot's heartbeat of a later one is in."""
-    out = tmp_path / "run"
-    run = Launch(out, ["--n", "4", "--T", "260", *_short_lease(tmp_path)])
-    try:
-        end = time.monotonic() + 60
-        while last_epoch(out / "run.sqlite") < 20:
-            assert run.proc.poll() is None and time.monotonic() < end, run.finish()
-            time.sleep(0.05)
-        target = run.pid("target/0")
-        os.kill(target, signal.SIGSTOP)
-        time.sleep(5.0)
-        os.kill(target, signal.SIGCONT)
-        rc, stdout, stderr = run.finish(timeout=120)
-    finally:
-        if run.proc.poll() is None:
-            os.killpg(run.proc.pid, signal.SIGKILL)
-            run.proc.wait()
+    run = Launch(tmp_path / "run", ["--n", "4", "--T", "260", *_short_lease(tmp_path)])
+    rc, stdout, stderr = run.freeze("target/0", 5.0)
     assert rc == 0, stdout + stderr
     with run.db() as c:
         assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(260))
@@ -732,20 +736,7 @@ def test_a_router_frozen_past_the_session_lease_ends_the_run_without_deaths(tmp_
     the run with "the target was lost ... (it died: ended)"."""
     out = tmp_path / "run"
     run = Launch(out, ["--n", "3", "--T", "100000", *_short_lease(tmp_path)])
-    try:
-        end = time.monotonic() + 60
-        while last_epoch(out / "run.sqlite") < 20:
-            assert run.proc.poll() is None and time.monotonic() < end, run.finish()
-            time.sleep(0.05)
-        router = run.pid("router")
-        os.kill(router, signal.SIGSTOP)
-        time.sleep(5.0)
-        os.kill(router, signal.SIGCONT)
-        code, stdout, stderr = run.finish(timeout=60)
-    finally:
-        if run.proc.poll() is None:
-            os.killpg(run.proc.pid, signal.SIGKILL)
-            run.proc.wait()
+    code, stdout, stderr = run.freeze("router", 5.0, timeout=60)
     assert code == 3, stdout + stderr
     assert "death:" not in stdout, stdout
     assert re.search(r"run ended early: the nodes lost this launcher \(((base|robot|target)/\d first|none had "

@@ -17,6 +17,7 @@ more) or a fuzzed or forged message.
 
 from __future__ import annotations
 
+import json
 import logging
 
 import numpy as np
@@ -216,11 +217,19 @@ class RecorderNode:
             self.stats["duplicate_heartbeats"] += 1
             return
         truth = self._recent_truth.get(hb.k)
+        x_true = truth.x if truth is not None else self._recorded_truth(hb.k)
         self.db.write("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                      self._estimate_row(hb, None if truth is None else truth.x))
+                      self._estimate_row(hb, x_true))
         self.stats["late_heartbeats"] += 1
         if self.realtime:
             self._write_rounds(hb)
+
+    def _recorded_truth(self, k: int) -> np.ndarray | None:
+        """The truth of epoch k from the run database, for a heartbeat later than the truths kept
+        in memory (4 FLUSH_WINDOW epochs): one 55 epochs late (its robot frozen, then continued)
+        was recorded without its error and NEES, which the summary then left out."""
+        row = self.db.conn.execute("SELECT state FROM truth WHERE k = ?", (k,)).fetchone()
+        return None if row is None else np.array(json.loads(row[0]), dtype=float)
 
     def _write_rounds(self, hb: Heartbeat) -> None:
         """Realtime: the epoch's rounds and the fate of every neighbour value (``rounds``, ``fates``)."""

@@ -242,3 +242,18 @@ def test_the_centralized_filter_steps_through_an_epoch_without_every_measurement
     assert 2 not in rows and len(rows) == FLUSH_WINDOW + 5
     for k, state in rows.items():
         np.testing.assert_allclose(np.array(json.loads(state)), expected[k][0], rtol=1e-12, atol=1e-12)
+
+
+def test_a_heartbeat_later_than_the_truths_kept_in_memory_still_gets_its_error():
+    """A robot frozen past its lease and continued sends its heartbeats 55 epochs late, past the
+    4 FLUSH_WINDOW epochs of truth the recorder keeps in memory: they were recorded with a NULL
+    error and NEES, which the summary's max error then silently left out. The truth is in the
+    run database."""
+    rec = RecorderNode(_scenario(T=200), RunDatabase())
+    late = 4 * FLUSH_WINDOW + 15
+    for k in range(late + 1):
+        _feed(rec, _epoch(k, robots=(0, 1) if k == 0 else range(N)))
+    assert 0 not in rec._recent_truth and _row(rec.db, 0, 2) is None
+    _feed(rec, [_hb(0, 2, x=1.5)])
+    row = _row(rec.db, 0, 2)
+    assert row is not None and row[5] == pytest.approx(0.5) and row[6] is not None  # error and NEES

@@ -37,6 +37,9 @@ log = logging.getLogger(__name__)
 
 #: after a node comes or goes, this many epochs wait for the base station's ack as well
 _CAUTIOUS_EPOCHS = 3
+#: realtime: s the epoch clock may fall behind before it resumes from now instead of catching up
+#: (this process frozen, or not scheduled): the world the target simulates paused with it
+CATCH_UP_LIMIT = 1.0
 
 
 class TargetNode:
@@ -228,6 +231,15 @@ class TargetNode:
         if self.resuming:
             return self._resume(now)
         if self.running and not self.lockstep and now >= self._next_epoch_at:
+            behind = now - self._next_epoch_at
+            if behind > CATCH_UP_LIMIT:
+                # the epochs due meanwhile would go out in a burst, one a turn (at 10 Hz a 5 s freeze
+                # was 50 epochs within milliseconds: no consensus round in any, the recorder writing
+                # them before their measurements came)
+                log.warning("target: its epoch clock was %.1f s behind after epoch %d (frozen, or not scheduled): "
+                            "the epochs resume from now", behind, self.k)
+                self.stats["clock_resumed"] = self.stats.get("clock_resumed", 0) + 1
+                self._next_epoch_at = now
             return self._advance(now)
         if self.running and self.lockstep and self._acked_k == self.k and now >= self._acked_at + self.pose_grace:
             return self._advance_when_posed(now, force=True)

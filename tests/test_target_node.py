@@ -173,3 +173,24 @@ def test_a_stop_while_the_target_resumes_starts_no_epoch():
     node = TargetNode(s, resume_after=2)
     node.on_message(KEYS.control, Control("stop"), 0.0)
     assert epochs(node.on_tick(0.0) + node.on_tick(60.0)) == [] and node.k == 2
+
+
+def test_a_realtime_target_frozen_for_seconds_resumes_its_clock_instead_of_a_burst():
+    """A realtime target frozen for 5 s (SIGSTOP, then SIGCONT) emitted the 50 epochs due
+    meanwhile one a turn of its loop, within milliseconds: no consensus round could run in any,
+    and the recorder wrote them before their measurements came. Its clock resumes from now (the
+    world it simulates paused with it); a lag within CATCH_UP_LIMIT is still caught up."""
+    from target_sim import node as targetlib
+
+    s = config.load(overrides={"team": {"n": 3}, "run": {"mode": "realtime", "rate_hz": 10.0}})
+    node = TargetNode(s)
+    node.on_message(KEYS.control, Control("go"), 0.0)
+    for k in range(1, 5):
+        assert epochs(node.on_tick(0.1 * k)) == [k]
+    late = node.on_tick(0.4 + 0.3)  # 0.3 s late: caught up, one epoch a turn
+    assert epochs(late) == [5] and epochs(node.on_tick(0.701)) == [6] and "clock_resumed" not in node.stats
+    thawed = 5.7 + targetlib.CATCH_UP_LIMIT  # frozen for seconds
+    out = node.on_tick(thawed)
+    assert epochs(out) == [7] and [m.stamp for _, m in out if isinstance(m, Measurement)][0] == thawed
+    assert node.on_tick(thawed + 0.01) == [] and node.stats["clock_resumed"] == 1  # no burst
+    assert epochs(node.on_tick(thawed + 0.1)) == [8]

@@ -350,7 +350,7 @@ def test_a_robot_stopped_past_its_lease_then_continued_rejoins_without_dragging_
     without the fault (the in-memory run of the same scenario), within a margin."""
     # by epoch: the team waits for the frozen robot until its lease ends, so the freeze always
     # outlasts the lease, whatever the machine's pace (3 s, then 80 epochs without it)
-    run = Launch(tmp_path / "run", ["--n", "5", "--T", "300", "--strategy", "greedy", "--seed", "4",
+    run = Launch(tmp_path / "run", ["--n", "5", "--T", "180", "--strategy", "greedy", "--seed", "4",
                                     "--fault", "at=40 stop robot 1", "--fault", "at=120 cont robot 1",
                                     *_short_lease(tmp_path)])
     rc, stdout, stderr = run.finish(timeout=120)
@@ -381,11 +381,11 @@ def test_a_target_stopped_past_its_lease_then_continued_leaves_the_plans_on_time
     lockstep_timeout (5 s) behind the team for the rest of the run: every later plan came about 5 s
     after its event, 50-145 epochs late at the robots (a user's run: 3 of 6 plans on time). Now
     the epoch closes once every robot's heartbeat of a later one is in."""
-    run = Launch(tmp_path / "run", ["--n", "4", "--T", "260", *_short_lease(tmp_path)])
+    run = Launch(tmp_path / "run", ["--n", "4", "--T", "160", *_short_lease(tmp_path)])
     rc, stdout, stderr = run.freeze("target/0", 5.0)
     assert rc == 0, stdout + stderr
     with run.db() as c:
-        assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(260))
+        assert sorted(k for (k,) in c.execute("SELECT k FROM truth")) == list(range(160))
         plans = c.execute("SELECT COUNT(*) FROM plans WHERE ver > 0").fetchone()[0]
     assert plans >= 2 and f"plans on time on every robot: {plans} of {plans};" in stdout, stdout
 

@@ -45,7 +45,7 @@ class Injector:
         #: node -> when (monotonic) a stop fault froze it, and no cont, kill or restart thawed it since
         #: (nor a SIGCONT from another shell: :meth:`frozen`)
         self.stopped: dict[str, float] = {}
-        self._seen_stopped: set[str] = set()  # of those, the ones /proc has shown stopped since
+        self._seen_stopped: set[str] = set()  # of those, the ones /proc has shown stopped since (:meth:`_unstop`)
         self.deaths = None  # orchestration.deaths.Deaths, set by the launcher once it follows deaths
         self.t_go = time.monotonic()
         self._members: dict[str, object] = {}  # node name -> a session with its credentials (junk, rogue)
@@ -72,11 +72,17 @@ class Injector:
         if state == "unknown" or (state == "running" and p.name not in self._seen_stopped
                                   and time.monotonic() - since < STOP_SETTLE):
             return "fault"
-        del self.stopped[p.name]
-        self._seen_stopped.discard(p.name)
+        self._unstop(p.name)
         if state == "running":
             log.warning("%s was continued from outside after a stop fault froze it: it runs again", p.name)
         return None
+
+    def _unstop(self, name: str) -> None:
+        """Forget a stop fault's record of ``name`` (a cont, kill or restart; a continue from
+        outside), and that /proc showed it stopped: a later stop starts afresh. A 'seen stopped'
+        kept from an earlier stop took a new stop not yet delivered for a continue from outside."""
+        self.stopped.pop(name, None)
+        self._seen_stopped.discard(name)
 
     def prepare_junk(self) -> None:
         """Open, before the run starts, the sessions that :meth:`publish_junk` puts with (a
@@ -224,7 +230,7 @@ class Injector:
                 raise ValueError(f"{fault.node} is not stopped: nothing to cont")
             if fault.action in ("kill", "restart") and self.deaths is not None:
                 self.deaths.cancel(p.name)
-            self.stopped.pop(p.name, None)
+            self._unstop(p.name)
             if fault.action == "stop":
                 self.stopped[p.name] = time.monotonic()
             if fault.action == "kill":
@@ -288,7 +294,7 @@ class Injector:
             self.deaths.token_gone.pop(p.name, None)  # the old process's token, not the new one's
         spawn(p)
         self.faulted.discard(p.name)
-        self.stopped.pop(p.name, None)  # a restart after a death of its own (Deaths.restart_due) too
+        self._unstop(p.name)  # a restart after a death of its own (Deaths.restart_due) too
         write_state(self.out, self.scenario, self.opts, self.connect, self.everything, self.creds)
         return p.proc.pid
 

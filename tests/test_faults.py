@@ -928,6 +928,11 @@ def test_a_stop_faults_record_counts_until_proc_can_show_it(tmp_path):
     assert inj.frozen(me) == "fault"
     inj.stopped["robot/2"] = time.monotonic() - injectorlib.STOP_SETTLE - 1.0  # never seen stopped, long since
     assert inj.frozen(me) is None and inj.stopped == {}
+    # a stop, seen stopped, then a cont fault: a new stop not yet delivered is still its record's
+    inj.stopped["robot/2"], inj._seen_stopped = time.monotonic(), {"robot/2"}
+    inj._unstop("robot/2")
+    inj.stopped["robot/2"] = time.monotonic()
+    assert inj.frozen(me) == "fault"
 
 
 def _kill_group(p) -> None:

@@ -300,10 +300,10 @@ class RobotNode:
         # older estimate): predicted through, so its covariance says how stale it is. Predicting
         # one step from a posterior of 120 epochs before, with that posterior's covariance, took a
         # thawed robot into the team at 2 m of error claiming Tr(P) = 0.06
-        missed = k - self.rounds.k - 1
-        if missed > 0:
-            self.stats["missed_epochs"] = self.stats.get("missed_epochs", 0) + missed
-        start = self.filter.start(self.id, meas.z, meas.R, steps=max(1, k - self.rounds.k))
+        steps = k - self.rounds.k  # the epochs since its last posterior
+        if steps > 1:
+            self.stats["missed_epochs"] = self.stats.get("missed_epochs", 0) + steps - 1
+        start = self.filter.start(self.id, meas.z, meas.R, steps=max(1, steps))
         self.omega0 = start.omega0
         self.trace_R = float(np.trace(meas.R))
         plan = self.plans.plan

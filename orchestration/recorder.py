@@ -57,7 +57,6 @@ class RecorderNode:
         self.stats = {"ignored": 0, "late_heartbeats": 0, "late_measurements": 0, "duplicate_heartbeats": 0,
                       "flushed_incomplete": 0, "forged_plans": 0, "duplicate_plans": 0}
         self._plan_vers: set[int] = set()  # the versions recorded: the first plan of a version stays
-        self._recent_truth: dict[int, Truth] = {}
         self._last_hb_at: dict[int, float] = {}  # epoch -> arrival time of its latest heartbeat
         self.realtime = scenario.run.mode == "realtime"
         if self.realtime:
@@ -162,9 +161,6 @@ class RecorderNode:
             db.write("INSERT INTO truth VALUES (?, ?, ?, ?, ?)", (k, dumps(truth.x), *map(float, truth.position)))
         db.write_many("INSERT INTO measurements VALUES (?, ?, ?, ?, ?, ?)",
                       [self._measurement_row(m) for _, m in sorted(meas.items())])
-        if truth is not None:
-            self._recent_truth[k] = truth
-            self._recent_truth.pop(k - 4 * FLUSH_WINDOW, None)
         rows = [self._estimate_row(hb, x_true) for _, hb in sorted(hbs.items())]
         db.write_many("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
         if self.realtime:
@@ -216,18 +212,16 @@ class RecorderNode:
         if self.db.has_estimate(hb.k, hb.robot):
             self.stats["duplicate_heartbeats"] += 1
             return
-        truth = self._recent_truth.get(hb.k)
-        x_true = truth.x if truth is not None else self._recorded_truth(hb.k)
         self.db.write("INSERT INTO estimates VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                      self._estimate_row(hb, x_true))
+                      self._estimate_row(hb, self._recorded_truth(hb.k)))
         self.stats["late_heartbeats"] += 1
         if self.realtime:
             self._write_rounds(hb)
 
     def _recorded_truth(self, k: int) -> np.ndarray | None:
-        """The truth of epoch k from the run database, for a heartbeat later than the truths kept
-        in memory (4 FLUSH_WINDOW epochs): one 55 epochs late (its robot frozen, then continued)
-        was recorded without its error and NEES, which the summary then left out."""
+        """The truth of epoch k from the run database, for a heartbeat of an epoch written already
+        (the truths were also kept in memory for 40 epochs: one 55 epochs late, its robot frozen
+        and then continued, was recorded without its error and NEES)."""
         row = self.db.conn.execute("SELECT state FROM truth WHERE k = ?", (k,)).fetchone()
         return None if row is None else np.array(json.loads(row[0]), dtype=float)
 

@@ -253,7 +253,7 @@ def test_a_heartbeat_later_than_the_truths_kept_in_memory_still_gets_its_error()
     late = 4 * FLUSH_WINDOW + 15
     for k in range(late + 1):
         _feed(rec, _epoch(k, robots=(0, 1) if k == 0 else range(N)))
-    assert 0 not in rec._recent_truth and _row(rec.db, 0, 2) is None
+    assert _row(rec.db, 0, 2) is None
     _feed(rec, [_hb(0, 2, x=1.5)])
     row = _row(rec.db, 0, 2)
     assert row is not None and row[5] == pytest.approx(0.5) and row[6] is not None  # error and NEES

@@ -102,8 +102,27 @@ def jobs(cfg: StudyConfig) -> list[Job]:
             for seq in range(cfg.sequences) for strat in cfg.strategies]
 
 
+#: sequences below this keep the seed ``base + 100 n + seq`` that every recorded study used
+SEQ_BLOCK = 100
+#: where the seeds of sequences >= SEQ_BLOCK start above the base, clear of every ``100 n + seq``
+HIGH_SEEDS = 10**9
+
+
+def job_seed(base: int, n: int, seq: int) -> int:
+    """The scenario seed of sequence ``seq`` of team size ``n``: distinct for every (n, seq).
+
+    ``base + 100 n + seq`` alone would give (n, 100) the seed of (n + 1, 0), so two team sizes
+    would share a deterioration sequence. It is kept below :data:`SEQ_BLOCK` sequences (the
+    recorded studies' seeds stay what they were); sequences from it on take seeds of their own,
+    ``base + HIGH_SEEDS + n * 10**6 + seq`` (``seq`` < 10**6: the study's run count bounds it).
+    """
+    if seq < SEQ_BLOCK:
+        return base + SEQ_BLOCK * n + seq
+    return base + HIGH_SEEDS + n * 10**6 + seq
+
+
 def job_scenario(cfg: StudyConfig, job: Job) -> config.Scenario:
-    seed = cfg.base_seed + 100 * job.n + job.seq
+    seed = job_seed(cfg.base_seed, job.n, job.seq)
     # the journal presets carry their own event schedule (first event at 1, every journal_every(n))
     det: dict = {"mode": job.kind} if job.preset == "journal" else {"mode": job.kind, "every": cfg.every}
     if job.kind == "same":

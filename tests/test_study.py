@@ -355,3 +355,15 @@ def test_the_fusion_comparison_describes_the_rules_compared(tmp_path):
     assert "hybrid" not in section and "Battistelli" not in section, section
     assert section.count("`authors`: the authors' implementation") == 1, section
     assert section.count("`paper`: the paper's consensus on information") == 1, section
+
+
+def test_every_team_size_and_sequence_gets_its_own_seed():
+    # 100 n + seq alone gave (n, 100) the seed of (n + 1, 0): two sizes on one deterioration
+    # sequence. The recorded studies (fewer than 100 sequences) keep the seeds they had.
+    cfg = study_runs.StudyConfig(sizes=(5, 6, 7), sequences=250)
+    seeds = [study_runs.job_scenario(cfg, study_runs.Job(n, "random", seq, "none")).run.seed
+             for n in (5, 6) for seq in (0, 1, 99, 100, 101, 249)]
+    assert len(set(seeds)) == len(seeds)
+    assert seeds[:3] == [cfg.base_seed + 500, cfg.base_seed + 501, cfg.base_seed + 599]
+    everyone = {study_runs.job_seed(cfg.base_seed, n, seq) for n in range(1, 60) for seq in range(1500)}
+    assert len(everyone) == 59 * 1500

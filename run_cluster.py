@@ -44,20 +44,13 @@ from orchestration.processes import Interrupted, on_signals, restore_signals
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_STOPPED = 0, 1, 2, 3
 
 
-def _fault_file(path: str | None, scenario: config.Scenario) -> list[str]:
-    """The fault lines of ``--faults-file``, each checked on its own here so that a bad one is named
-    by its file and line (with the ``--fault`` lines the launcher checks the schedule again)."""
+def _fault_file(path: str | None) -> tuple[list[str], list[str]]:
+    """The fault lines of ``--faults-file`` and where each came from ("PATH, line N"): the
+    launcher's preflight checks them with the ``--fault`` lines and names a bad one by its line."""
     if not path:
-        return []
-    from orchestration import faults as faultlib
-
+        return [], []
     lines = preflight.read_numbered_lines(path, "--faults-file")
-    for no, line in lines:
-        try:
-            faultlib.check_schedule([faultlib.parse(line, scenario.team.n)], scenario.time.T)
-        except ValueError as exc:
-            raise UsageError("--faults-file", f"{path}, line {no}: {exc}") from None
-    return [line for _, line in lines]
+    return [line for _, line in lines], [f"{path}, line {no}" for no, _ in lines]
 
 
 def default_out() -> Path:
@@ -179,13 +172,15 @@ def run_zenoh(args: argparse.Namespace, scenario: config.Scenario) -> int:
     from orchestration.rundb import open_existing
     from orchestration.summary import death_lines, failed_text, fault_lines, not_applied_line, summarize
 
+    file_faults, file_origins = _fault_file(args.faults_file)
     # out: settled (and made) once the other options are checked, below
     opts = ClusterOptions(out=Path(args.out or "runs"), port=args.port, connect=tuple(args.connect),
                           zenoh_config=args.zenoh_config, spawn=not args.no_spawn, prefix=args.prefix,
                           link_specs=tuple(args.link),
                           settle=args.settle, garbage_rounds=args.garbage, log_level=args.node_log_level,
                           stall_timeout=args.stall_timeout, auth=not args.no_auth, tls=args.tls,
-                          faults=tuple(args.fault) + tuple(_fault_file(args.faults_file, scenario)),
+                          faults=tuple(args.fault) + tuple(file_faults),
+                          fault_origins=("",) * len(args.fault) + tuple(file_origins),
                           pin_cpus=args.pin_cpus, cpu_latency=args.cpu_latency, on_death=args.on_death,
                           **({} if args.max_restarts is None else {"max_restarts": args.max_restarts}),
                           keep_credentials=args.keep_credentials, force=args.force,

@@ -119,6 +119,9 @@ class ClusterOptions:
     auth: bool = True  # per-run usrpwd credentials and a default-deny router ACL (own router only)
     tls: bool = False  # TLS on the router's endpoint (own router only; needs cryptography or openssl)
     faults: tuple[str, ...] = ()  # fault lines (orchestration.faults), e.g. "at=5s kill robot 3"
+    #: where each of ``faults`` came from, for the errors that name it: "" for a --fault line,
+    #: "PATH, line N" for a --faults-file line (missing ones count as --fault)
+    fault_origins: tuple[str, ...] = ()
     pin_cpus: str = "auto"  # one CPU per process (common.transport.placement): auto (when oversubscribed), on, off
     #: CPU wake-up latency request for this host while the run lasts (common.transport.wakeup):
     #: auto (where the device may be written), on (required), off

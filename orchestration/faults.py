@@ -75,7 +75,12 @@ FUZZ_MAX_PAYLOADS = 1_000_000
 
 
 class FaultError(ValueError):
-    """A fault line that does not parse."""
+    """A fault line that does not parse, or a schedule's fault that can never fire (``fault``:
+    that one, so that a launcher can name the line it came from)."""
+
+    def __init__(self, message: str, fault: Fault | None = None):
+        super().__init__(message)
+        self.fault = fault
 
 
 @dataclass(frozen=True)
@@ -229,7 +234,7 @@ def check_schedule(schedule: list[Fault], T: int) -> None:
     for f in schedule:
         if f.at_epoch is not None and f.at_epoch >= T:
             raise FaultError(f"{f.text!r}: epoch {f.at_epoch} is never reached: the run's epochs are 0 to {T - 1} "
-                             f"(time.T = {T})")
+                             f"(time.T = {T})", f)
     if any(f.action == "restart" and f.node == "target/0" and f.at_epoch is None for f in schedule):
         return
     killed = None  # the epoch-timed 'kill target' the epochs stopped at, with no restart since
@@ -239,7 +244,7 @@ def check_schedule(schedule: list[Fault], T: int) -> None:
             raise FaultError(f"{f.text!r}: epoch {f.at_epoch} is never reached: {killed.text!r} stops the epochs "
                              "(there are none while the target is dead) and no 'restart target' comes before it; "
                              "give it a time in seconds after 'go' instead "
-                             f"('at=<N>s {' '.join(f.text.split()[1:])}'), which fires whatever the epochs do")
+                             f"('at=<N>s {' '.join(f.text.split()[1:])}'), which fires whatever the epochs do", f)
         if f.node == "target/0":
             killed = f if f.action == "kill" else None
 
@@ -254,7 +259,7 @@ def check_lockstep_delay(fault: Fault, scenario, links: dict | None = None) -> N
     link = (links or {}).get(_pair(fault.args[0]), scenario.link)
     why = held_past_lockstep(float(fault.args[1]) + link.delay_ms + link.jitter_ms, scenario.run.lockstep_timeout)
     if why:
-        raise FaultError(f"{fault.text!r}: {why}")
+        raise FaultError(f"{fault.text!r}: {why}", fault)
 
 
 def held_past_lockstep(ms: float, timeout_s: float) -> str:

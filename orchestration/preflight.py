@@ -508,21 +508,29 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
                 raise UsageError(flag, why)
     from orchestration import faults as faultlib  # the fault lines: checked here, before any folder is touched
 
+    origins = getattr(opts, "fault_origins", ())
+
+    def refused(index: int, message: str) -> UsageError:  # named by the flag (and file line) it came from
+        origin = origins[index] if index < len(origins) else ""
+        return UsageError("--faults-file", f"{origin}: {message}") if origin else UsageError("--fault", message)
+
     schedule = []
-    for line in getattr(opts, "faults", ()):
-        try:
+    for index, line in enumerate(getattr(opts, "faults", ())):
+        try:  # each line on its own first (the first bad line is the one named), then the schedule
             schedule.append(faultlib.parse(line, n))
+            faultlib.check_schedule(schedule[-1:], scenario.time.T)
         except ValueError as exc:
-            raise UsageError("--fault", str(exc)) from None
+            raise refused(index, str(exc)) from None
         if not opts.spawn and schedule[-1].node is not None:
-            raise UsageError("--fault", f"{line.strip()!r}: with --no-spawn the launcher starts no node, so it "
-                                        f"cannot {schedule[-1].action} one")
+            raise refused(index, f"{line.strip()!r}: with --no-spawn the launcher starts no node, so it "
+                                 f"cannot {schedule[-1].action} one")
     try:  # what can never fire is refused here, not left to be found missing at the run's end
         faultlib.check_schedule(schedule, scenario.time.T)
         for fault in schedule:  # a 'delay' fault adds to its link's own delay, as --link's would be
             faultlib.check_lockstep_delay(fault, scenario, links)
-    except ValueError as exc:
-        raise UsageError("--fault", str(exc)) from None
+    except faultlib.FaultError as exc:
+        index = next((i for i, f in enumerate(schedule) if f is exc.fault), len(schedule))
+        raise refused(index, str(exc)) from None
     try:
         check_log_level(opts.log_level)
     except ValueError as exc:

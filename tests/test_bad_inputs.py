@@ -81,6 +81,7 @@ def files(tmp_path_factory) -> dict:
     (d / "has-logs" / "logs" / "base_0.log").write_text("a line of an earlier run\n")
     (d / "zenoh.json5").write_text("{mode: 'client'}")
     (d / "typo-faults.txt").write_text("# a schedule\nat=45 kill robot 1  # past T = 40\nat=50 kil robot 1\n")
+    (d / "cross-faults.txt").write_text("at=100 kill target\n\n# then\nat=120 kill robot 1\n")
     (d / "events.toml").write_text("[deterioration]\nevents = [[10, 2]]\n")  # without mode = "list"
     good = config.load("paper-n5", {"time": {"T": 5}})
     (d / "good.json").write_text(json.dumps(good.to_dict()))
@@ -109,6 +110,9 @@ def _launcher_cases(f: dict) -> dict[str, tuple[list[str], str]]:
                                     f"--faults-file: {d / 'typo-faults.txt'}, line 3: 'at=50 kil robot 1'"),
         "faults-file past T": (["--T", "40", "--faults-file", str(d / "typo-faults.txt"), *out],
                                f"--faults-file: {d / 'typo-faults.txt'}, line 2: "),
+        # a line wrong only with an earlier one (after an epoch-timed kill of the target) was named --fault
+        "faults-file across lines": (["--fault", "at=5s stop base", "--faults-file", str(d / "cross-faults.txt"), *out],
+                                     f"--faults-file: {d / 'cross-faults.txt'}, line 4: 'at=120 kill robot 1'"),
         # read only by --on-death restart: it was silently unread
         "max-restarts without restart": (["--max-restarts", "3", *out],
                                          "--max-restarts: only read with --on-death restart"),

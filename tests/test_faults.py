@@ -331,6 +331,33 @@ def test_a_delay_fault_as_long_as_the_lockstep_timeout_is_refused_as_the_delay_o
     assert _schedule_refusal(["at=5 delay 0-1 4999"]) is None
 
 
+def test_a_refused_line_of_a_faults_file_is_named_by_its_file_and_line_whatever_the_check():
+    """Errors that need the other lines (after an epoch-timed kill of the target), the scenario (a
+    lockstep delay) or the options (--no-spawn) were named --fault, with neither file nor line."""
+    from common.errors import UsageError
+    from orchestration import preflight
+    from orchestration.cluster import ClusterOptions
+
+    def refusal(lines, origins, **opts):
+        with pytest.raises(UsageError) as got:
+            preflight.check_cluster_options(scen(time={"T": 150}), ClusterOptions(
+                out=Path("unused"), faults=tuple(lines), fault_origins=tuple(origins), force=True, **opts))
+        return got.value
+
+    cli, f = ["at=110 kill target"], ["at=3s stop base", "at=120 kill robot 1"]
+    origins = ["", "f.txt, line 2", "f.txt, line 7"]
+    exc = refusal(cli + f, origins)
+    assert exc.field == "--faults-file" and str(exc).startswith("--faults-file: f.txt, line 7: 'at=120 kill robot 1'")
+    exc = refusal(["at=5 delay 0-1 6000"], ["f.txt, line 3"])
+    assert str(exc).startswith("--faults-file: f.txt, line 3: 'at=5 delay 0-1 6000'"), exc
+    exc = refusal(["at=5s drop 0-1", "at=5s kill robot 1"], ["f.txt, line 1", "f.txt, line 2"],
+                  spawn=False, connect=("tcp/127.0.0.1:7447",))
+    assert str(exc).startswith("--faults-file: f.txt, line 2: ") and "--no-spawn" in str(exc), exc
+    # the file's line before the --fault line that is wrong with it: the --fault line is named
+    exc = refusal(["at=120 kill robot 1", "at=110 kill target"], ["", "f.txt, line 1"])
+    assert exc.field == "--fault" and "'at=120 kill robot 1'" in str(exc), exc
+
+
 class _Sink:
     """A transport stand-in that keeps what the injector publishes."""
 

@@ -533,10 +533,6 @@ def _run_on_cluster(cfg: StudyConfig, todo: list[Job], out: Path, client, result
         raise
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 #: errno of an OSError that means the disk cannot take the study's files (full, quota, read-only, too big)
 STORAGE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG)
 #: ... and that means a directory stands where the report writes a file (report.md, a figure)
@@ -562,9 +558,10 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
     import time
 
     from common.errors import ConfigError, StorageError
+    from orchestration.processes import on_signals, restore_signals
 
     todo = jobs(cfg) if todo is None else todo
-    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = on_signals()  # the launcher's: SIGINT/SIGTERM interrupt once, a second one is ignored
     t0 = time.perf_counter()
     try:
         written: list = []  # the report's path, written while out is still this study's
@@ -586,7 +583,6 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
         print(f"study stopped: {reason}; {cached(todo, out)} of {len(todo)} runs cached in {out}", file=sys.stderr)
         return 3
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+        restore_signals(previous)
     print(f"report: {path}")
     return 0

@@ -74,7 +74,8 @@ class RunSummary:
             f"max Tr(P) over trackers: final {_num(self.final_max_trace_P)}, worst {_num(self.max_max_trace_P)}, "
             f"mean {_num(self.mean_max_trace_P)}",
             f"centralized filter Tr(P): mean {_num(self.centralized_mean_trace_P)}  "
-            f"(team / centralized: {_num(self.ratio_to_centralized, '.3f')}x)",  # .3g printed 1.004 as 1x
+            # the mean of the per-epoch ratios, not the ratio of the two means beside it (.3f: .3g printed 1.004 as 1x)
+            f"(team / centralized: {_num(self.ratio_to_centralized, '.3f')}x, mean over epochs of their ratio)",
             f"max position error: worst {_num(self.max_error)} m, final {_num(self.final_max_error)} m",
             f"deterioration events handled: {self.events}  "
             f"({', '.join(f'{k}: {v}' for k, v in sorted(self.event_statuses.items())) or 'none'})",

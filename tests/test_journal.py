@@ -163,11 +163,19 @@ def test_the_gaussian_draw_is_the_default_and_unchanged():
     ({"deterioration": {"draw": 3}}, "deterioration.draw"),
     ({"deterioration": {"scale": -3.0, "draw": "uniform"}}, "deterioration.scale"),
     ({"deterioration": {"first": -1}}, "deterioration.first"),
+    # a first event past the run: accepted, and the run had none (as events past T are refused)
+    ({"deterioration": {"first": 50}}, "deterioration.first"),
+    ({"deterioration": {"first": 400, "mode": "same", "robot": 1}, "time": {"T": 300}}, "deterioration.first"),
 ])
 def test_bad_deterioration_values_name_the_field(overrides, field):
     with pytest.raises(ConfigError) as exc:
         config.load("journal-n7", overrides)
     assert exc.value.field == field
+
+
+def test_a_first_event_within_the_run_or_without_events_is_accepted():
+    assert config.load("journal-n7", {"deterioration": {"first": 49}}).time.T == 50
+    assert config.load("journal-n7", {"deterioration": {"first": 50, "mode": "none"}}).deterioration.mode == "none"
 
 
 def test_the_journal_flag_refuses_sizes_without_a_preset(capsys):

@@ -241,6 +241,10 @@ class Deterioration:
                  f"must be an integer >= 1, got {self.every!r}")
         _require("deterioration.first", isinstance(self.first, int) and self.first >= 0,
                  f"must be an integer >= 0, got {self.first!r}")
+        # as an events epoch past T is: a first event the run never reaches is a run without any
+        _require("deterioration.first", self.mode not in ("random", "same") or self.first < T,
+                 f"epoch {self.first} is never reached: the run's epochs are 0 to {T - 1} (time.T = {T}); "
+                 "give an earlier first event, or mode = \"none\" for a run without one")
         _require("deterioration.robot", isinstance(self.robot, int) and 0 <= self.robot < n,
                  f"must be a robot label in [0, {n - 1}], got {self.robot!r}")
         _require("deterioration.scale", _pos(self.scale), f"must be a positive number, got {self.scale!r}")

@@ -86,7 +86,8 @@ def _unknown_section(key: str) -> str:
     homes = [s for s, cls in SECTIONS.items() if key in {f.name for f in dataclasses.fields(cls)}]
     if homes:
         return f"unknown section: a field of [{'] or ['.join(homes)}] (write it under that table)"
-    return f"unknown section; known: {', '.join(SECTIONS)}"
+    return (f"unknown section or key; the sections: {', '.join(SECTIONS)}; the keys above them: name, and "
+            "preset in a scenario file")
 
 
 @dataclass(frozen=True)

@@ -198,7 +198,7 @@ class Sensing:
             _require("sensing.d_sen", len(self.d_sen) == n, f"must be one number or {n} numbers, got {len(self.d_sen)}")
             return _vector("sensing.d_sen", self.d_sen, n)
         _require("sensing.d_sen", _num(self.d_sen) or _too_large(self.d_sen),
-                 f"must be a number or a list, got {self.d_sen!r}")
+                 f"must be a finite number or a list, got {self.d_sen!r}")
         _require("sensing.d_sen", not _too_large(self.d_sen), TOO_LARGE)
         return np.full(n, float(self.d_sen))
 

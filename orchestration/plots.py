@@ -12,12 +12,21 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from orchestration.files import write_whole  # noqa: E402
 from orchestration.rundb import loads, open_existing  # noqa: E402
 
 COLOURS = {"none": "0.5", "greedy": "tab:orange", "accg": "tab:blue", "tccg": "tab:green",
            "centralized": "k"}
 LABELS = {"none": "no reconfiguration", "greedy": "greedy", "accg": "ACCG", "tccg": "TCCG",
           "centralized": "centralized filter (limit)"}
+
+
+def _save(fig, path: Path, **kw) -> None:
+    """The figure into ``path`` whole or not at all (a full disk left a truncated PNG), then closed."""
+    try:
+        write_whole(Path(path), lambda tmp: fig.savefig(tmp, **kw))
+    finally:
+        plt.close(fig)
 
 
 def study_figures(cfg, out: Path, series, db_path: Path, events=None, tables=None, table_ii=None) -> list[Path]:
@@ -63,8 +72,7 @@ def improvement_figure(cfg, kind: str, path: Path, table: list[dict], table_ii: 
     fig.suptitle(f"Improvement per event window ({kind} sequences),\nmean log ratio over {cfg.sequences} "
                  "sequences; dotted: Table II of\nthe authors' journal version (n = 7, their DKF)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, dpi=110)
     return path
 
 
@@ -101,8 +109,7 @@ def performance_figure(cfg, kind: str, path: Path, series, events=None) -> Path:
     # two lines: one team size makes the figure narrower than the title on one line
     fig.suptitle(f"Mean over {cfg.sequences} sequences (band: inter-quartile range)\n{title}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, dpi=110)
     return path
 
 
@@ -123,8 +130,7 @@ def trajectory_figure(db_path: Path, path: Path) -> Path:
     ax.legend(fontsize=8, loc="upper right")
     ax.set_title(f"True and estimated target trajectories ({db_path.stem})")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, dpi=110)
     return path
 
 
@@ -168,8 +174,7 @@ def formation_figure(db_path: Path, path: Path, max_events: int = 3) -> Path:
             ax.set_title(title, fontsize=9)
     fig.suptitle("Formations before and after deterioration events (red: deteriorated robot, ★: target)")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(fig, path, dpi=100)
     return path
 
 
@@ -215,6 +220,5 @@ def grid_figure(path: Path, panels: list[dict], sizes, Ls, title: str) -> Path:
     fig.suptitle(title + "\ncell: ratio of run means over the whole run (×) and Table II's mean log ratio over "
                  "the event windows (from the first event on); colour: the log ratio (blue: better than none)",
                  fontsize=9)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    _save(fig, path, dpi=110, bbox_inches="tight")
     return path

@@ -56,6 +56,7 @@ from orchestration.study_runs import (
     event_epochs,
     jobs,
     run_from_cli,
+    runs_line,
 )
 from orchestration.study_tables import (
     TABLE_II,
@@ -78,8 +79,10 @@ RULE_TEXT = {
 }
 
 
-def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, ablations: bool = False) -> Path:
+def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, ablations: bool = False,
+                 from_cache: int = 0) -> Path:
     from orchestration import plots, study_ablation
+    from orchestration.files import write_text
 
     n = cfg.sizes[len(cfg.sizes) // 2]
     strat = "tccg" if "tccg" in cfg.strategies else cfg.strategies[-1]
@@ -99,7 +102,7 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
              f"{schedule}, L = {cfg.L}, n_e = {cfg.n_e}, line graph at the start, "
              f"fusion rule `{cfg.fusion}`, prediction model `{cfg.model}`. "
              "Every strategy sees the same sequences (paired). "
-             f"{len(results)} runs, wall time {wall_time:.0f} s.", "",
+             f"{runs_line(len(results), from_cache, wall_time)}.", "",
              "## Mean improvement over no reconfiguration", "",
              "Two units, each mean ± 95 % CI over sequences; above 0 (log) or 1 (ratio) is better.", "",
              "- **ratio**: per sequence, none / strategy of the run-averaged max Tr(P) and max error; for "
@@ -163,15 +166,15 @@ def write_report(results: dict, cfg: StudyConfig, out: Path, wall_time: float, a
     if ablations:
         ablation = study_ablation.ablation_table(results, cfg)
         lines += [""] + study_ablation.ablation_lines(ablation)
-        (out / "ablations.json").write_text(json.dumps(ablation, indent=1))
+        write_text(out / "ablations.json", json.dumps(ablation, indent=1))
     lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures]
     path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
     if len(cfg.fusions) > 1:
-        (out / "fusion.json").write_text(json.dumps(fusion_table(results, cfg), indent=1))
-    (out / "table.json").write_text(json.dumps(tables, indent=1))
+        write_text(out / "fusion.json", json.dumps(fusion_table(results, cfg), indent=1))
+    write_text(out / "table.json", json.dumps(tables, indent=1))
     claims = {f: claims_in_both_units(results, cfg, f) for f in cfg.fusions}
-    (out / "claims.json").write_text(json.dumps(claims, indent=1))
+    write_text(out / "claims.json", json.dumps(claims, indent=1))
     return path
 
 
@@ -241,7 +244,9 @@ def main(argv: list[str] | None = None) -> int:
 
         todo = list({j.name: j for j in jobs(cfg) + ablation_jobs(cfg)}.values())
     return run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, todo,
-                        lambda results, wall_time: write_report(results, cfg, out, wall_time, args.ablations))
+                        lambda results, wall_time, from_cache: write_report(results, cfg, out, wall_time,
+                                                                            args.ablations, from_cache),
+                        identity={"study": "orchestration.study", "config": asdict(cfg), "ablations": args.ablations})
 
 
 if __name__ == "__main__":

@@ -37,7 +37,15 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.transport.cli import OneLineParser
-from orchestration.study_runs import Job, StudyConfig, check_distinct, check_study, event_epochs, run_from_cli
+from orchestration.study_runs import (
+    Job,
+    StudyConfig,
+    check_distinct,
+    check_study,
+    event_epochs,
+    run_from_cli,
+    runs_line,
+)
 from orchestration.study_tables import log_improvement, mean_ci_text, ratio_improvement
 
 #: the heat maps' panels: (strategy, formation synthesis); "complete" is strategy none on the
@@ -139,8 +147,9 @@ def heatmap(cells: list[dict], cfg: GridConfig, fusion: str, panel: tuple, key: 
     return out
 
 
-def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float) -> Path:
+def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float, from_cache: int = 0) -> Path:
     from orchestration import plots
+    from orchestration.files import write_text
 
     cells = grid_cells(results, cfg)
     caption = (f"{cfg.sequences} paired random-robot sequences per cell, T = {cfg.T} epochs (dt = 0.1 s), "
@@ -160,7 +169,7 @@ def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float) ->
              f"synthesis off and on; {caption}; presets `paper-n{{n}}`, prediction model `{cfg.model}`. "
              "Baseline: strategy none on the line graph (it never reconfigures, so synthesis does not apply); "
              "`complete`: none on the complete graph from the start, on the same sequences. "
-             f"{len(results)} runs, wall time {wall_time:.0f} s.", "",
+             f"{runs_line(len(results), from_cache, wall_time)}.", "",
              "Improvement over the baseline, mean ± 95 % CI over sequences: **ratio** (per sequence, the "
              "baseline's run mean over the strategy's; above 1 is better) and **log** (Table II's unit: ln of "
              "the baseline minus ln of the strategy per event window, epoch and sequence, averaged over events; "
@@ -183,9 +192,8 @@ def write_report(results: dict, cfg: GridConfig, out: Path, wall_time: float) ->
     lines += [f"Strategy statuses at events: {', '.join(statuses)}.", ""]
     lines += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures]
     path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    (out / "grid.json").write_text(json.dumps({"config": asdict(cfg), "wall_time": wall_time, "cells": cells},
-                                              indent=1))
+    write_text(path, "\n".join(lines) + "\n")
+    write_text(out / "grid.json", json.dumps({"config": asdict(cfg), "wall_time": wall_time, "cells": cells}, indent=1))
     return path
 
 
@@ -221,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--L: the grid's consensus rounds must be >= 1 (the hybrid rule needs a round)")
     out = Path(args.out)
     return run_from_cli(cfg, out, args.workers, args.quiet, args.scheduler, grid_jobs(cfg),
-                        lambda results, wall_time: write_report(results, cfg, out, wall_time))
+                        lambda results, wall_time, from_cache: write_report(results, cfg, out, wall_time, from_cache),
+                        identity={"study": "orchestration.study_grid", "config": asdict(cfg)})
 
 
 if __name__ == "__main__":

@@ -279,17 +279,40 @@ def run_job(cfg: StudyConfig, job: Job, out: Path) -> dict:
             return metrics
         db.conn.close()
     tmp = path.with_suffix(".partial")
-    run = run_in_memory(job_scenario(cfg, job), tmp)
-    run.db.set_meta("complete", "1")
-    run.db.set_meta("job", job.meta())
-    metrics = job_metrics(run.db)
-    run.db.close()
-    if run.db.failure is not None:  # "complete" not written: never cached as complete
-        from common.errors import StorageError
+    try:
+        run = run_in_memory(job_scenario(cfg, job), tmp)
+        run.db.set_meta("complete", "1")
+        run.db.set_meta("job", job.meta())
+        metrics = job_metrics(run.db)
+        run.db.close()
+        if run.db.failure is not None:  # "complete" not written: never cached as complete
+            from common.errors import StorageError
 
-        raise StorageError(f"the run database could not be written at the end of the run: {run.db.failure}")
-    os.replace(tmp, path)
+            raise StorageError(f"the run database could not be written at the end of the run: {run.db.failure}")
+        os.replace(tmp, path)
+    except BaseException:  # interrupted, a full disk: the half-written run goes (on a full disk it holds space)
+        _remove_partial(out, job)
+        raise
     return metrics
+
+
+def _remove_partial(out: Path, job: Job) -> None:
+    """A job's half-written run database and its SQLite journal, if any."""
+    base = out / "runs" / f"{job.name}.partial"
+    for path in (base, base.with_name(base.name + "-journal"), base.with_name(base.name + "-wal")):
+        try:
+            path.unlink(missing_ok=True)
+        except OSError:
+            pass
+
+
+def runs_line(runs: int, cached: int, wall_time: float) -> str:
+    """The report's count of runs and its wall time, which covers only the runs this command ran:
+    a resumed study loads ``cached`` of them from the cache of an earlier one."""
+    if not cached:
+        return f"{runs} runs, wall time {wall_time:.0f} s"
+    return (f"{runs} runs: {runs - cached} run by this command in a wall time of {wall_time:.0f} s, "
+            f"{cached} from the cache of an earlier one")
 
 
 def coverage_series(db) -> np.ndarray:
@@ -329,13 +352,15 @@ def job_metrics(db) -> dict:
 
 def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: bool = True,
             scheduler: str | None = None, todo: list[Job] | None = None,
-            then: Callable[[dict], None] | None = None) -> dict:
+            then: Callable[[dict], None] | None = None, identity: dict | None = None) -> dict:
     """Run (or load) every job (of ``cfg``, or those of ``todo``); returns {job name: metrics}.
     ``then(results)`` is called before ``out`` is released (:func:`_lock_out`): the report.
     The jobs go to a local process pool of ``workers`` (a plain loop for 1), or, with
     ``scheduler`` (a Dask scheduler's address), to that existing cluster: see :func:`_run_on_cluster`.
     An ``out`` that cannot be a folder, or a scheduler that does not answer, is a
-    :class:`~common.errors.UsageError` before anything is written."""
+    :class:`~common.errors.UsageError` before anything is written. ``identity`` (what made the
+    report: the command and its configuration) is checked against the one of a report already in
+    ``out`` (:func:`check_report_of`) and written with the report, after ``then``."""
     from tqdm import tqdm
 
     from orchestration.preflight import check_out
@@ -353,6 +378,8 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
         lock = _lock_out(out)
         (out / "runs").mkdir(exist_ok=True)
         check_cache(cfg, todo, out)
+        if identity is not None:
+            check_report_of(out, identity)
         results: dict = {}
         workers = workers or os.cpu_count() or 1
         with tqdm(total=len(todo), unit="run", desc="study", disable=not progress) as bar:
@@ -378,6 +405,8 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                         child.terminate()
                     for child in children:  # gone before the caller says so: no orphan left running
                         child.join(10)
+                    for job in todo:  # what the stopped workers had half written (their own cleanup never ran)
+                        _remove_partial(out, job)
                     # then the pool, waiting for its manager thread (it sees its workers gone and
                     # ends): left running (shutdown(wait=False)), it raced the interpreter's exit
                     # hook on their wake-up pipe, and a loaded machine printed 'Exception ignored
@@ -387,6 +416,10 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
                 pool.shutdown()
         if then is not None:
             then(results)
+        if identity is not None:
+            from orchestration.files import write_text
+
+            write_text(out / REPORT_OF, json.dumps(identity, indent=1) + "\n")
     finally:
         if lock is not None:
             lock.close()  # the lock goes with it (and with the process, however it ends)
@@ -396,6 +429,37 @@ def run_all(cfg: StudyConfig, out: Path, workers: int | None = None, progress: b
 
 
 LOCK_FILE = ".study.lock"
+#: what made the report in an ``out`` folder: {"study": its command, "config": its configuration, ...}
+REPORT_OF = "study.json"
+
+
+def check_report_of(out: Path, identity: dict) -> None:
+    """:class:`~common.errors.UsageError` when ``out`` holds the report of another study (another
+    command, or the same with another configuration): its report, tables and figures would be
+    replaced, or mixed with this one's (a grid's report.md beside a study's claims.json), with no
+    word. The same study again (a resume) goes on; so does an ``out`` without a record."""
+    from common.errors import UsageError
+
+    try:
+        have = json.loads((out / REPORT_OF).read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # none (a new out, an earlier version's), or unreadable: nothing to keep
+        return
+    want = json.loads(json.dumps(identity))  # tuples as the record has them: lists
+    if not isinstance(have, dict) or have == want:
+        return
+    if have.get("study") != want.get("study"):
+        what = f"of {have.get('study')!r}, not {want.get('study')!r}"
+    else:
+        a, b = have.get("config") or {}, want.get("config") or {}
+        diff = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        if diff:
+            what = f"of another study ({diff[0]} = {a.get(diff[0])!r} there, {b.get(diff[0])!r} here)"
+        else:
+            key = next(k for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k))
+            what = f"of another study ({key} = {have.get(key)!r} there, {want.get(key)!r} here)"
+    raise UsageError("--out", f"{out} holds the report {what}, which this one would replace: use another "
+                              f"--out (copy its runs/ there to reuse the runs they share), or remove "
+                              f"{out / REPORT_OF} to replace that report")
 
 
 def _lock_out(out: Path):
@@ -546,14 +610,16 @@ def cached(todo: list[Job], out: Path) -> int:
 
 
 def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, scheduler: str | None,
-                 todo: list[Job] | None, report) -> int:
+                 todo: list[Job] | None, report, identity: dict | None = None) -> int:
     """What the study command lines (orchestration.study, orchestration.study_grid) share:
-    :func:`run_all`, then ``report(results, wall_time)`` (it writes the report and returns its
-    path, printed); the exit code. Every way it can end short is one line on stderr: a usage
-    error (an --out that is a file, a cache of another study, a scheduler nobody answers at) or
-    a job's scenario error, exit 2; Ctrl-C or SIGTERM, exit 1, and a disk that cannot take the
-    runs or the report (full, read-only, a directory in the place of one of its files), exit 3: the
-    workers stopped, the complete runs kept (a rerun resumes from them) and counted."""
+    :func:`run_all`, then ``report(results, wall_time, from_cache)`` (it writes the report and
+    returns its path, printed; ``from_cache``: how many runs came from the cache, which the wall
+    time does not cover); ``identity``: see :func:`run_all`; the exit code. Every way it can end
+    short is one line on stderr: a usage error (an --out that is a file, a cache of another study,
+    the report of another study, a scheduler nobody answers at) or a job's scenario error, exit 2;
+    Ctrl-C or SIGTERM, exit 1, and a disk that cannot take the runs or the report (full,
+    read-only, a directory in the place of one of its files), exit 3: the workers stopped, the
+    complete runs kept (a rerun resumes from them) and counted."""
     import sys
     import time
 
@@ -563,10 +629,11 @@ def run_from_cli(cfg: StudyConfig, out: Path, workers: int | None, quiet: bool, 
     todo = jobs(cfg) if todo is None else todo
     previous = on_signals()  # the launcher's: SIGINT/SIGTERM interrupt once, a second one is ignored
     t0 = time.perf_counter()
+    from_cache = cached(todo, out)
     try:
         written: list = []  # the report's path, written while out is still this study's
-        run_all(cfg, out, workers, progress=not quiet, scheduler=scheduler, todo=todo,
-                then=lambda results: written.append(report(results, time.perf_counter() - t0)))
+        run_all(cfg, out, workers, progress=not quiet, scheduler=scheduler, todo=todo, identity=identity,
+                then=lambda results: written.append(report(results, time.perf_counter() - t0, from_cache)))
         path = written[0]
     except ConfigError as exc:  # UsageError among them
         print(f"error: {exc}", file=sys.stderr)

@@ -1,5 +1,7 @@
 """The study's smoke version: every artefact is produced and the table agrees with the runs."""
 
+import dataclasses
+import errno
 import json
 import os
 import re
@@ -188,7 +190,7 @@ def test_a_directory_where_the_report_writes_a_file_stops_the_study_on_one_line(
     (out / "report.md").mkdir(parents=True)
     cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none",), T=10, every=5)
 
-    def report(results, wall_time):
+    def report(results, wall_time, from_cache):
         (out / "report.md").write_text(f"{len(results)} runs\n")
         return out / "report.md"
 
@@ -200,6 +202,71 @@ def test_a_directory_where_the_report_writes_a_file_stops_the_study_on_one_line(
     (out / "report.md").rmdir()
     assert study_runs.run_from_cli(cfg, out, 1, True, None, None, report) == 0
     assert (out / "report.md").read_text() == "2 runs\n"
+
+
+def test_a_study_into_a_folder_with_another_studys_report_is_refused_and_the_same_one_resumes(tmp_path, capsys):
+    """A second study into the same --out replaced report.md with no word, and left the first's
+    tables and figures beside it (a grid's report beside a study's claims.json): refused on one
+    line naming what differs. The same study again resumes, and its report says that the wall
+    time covers only the runs it ran."""
+    out = tmp_path / "s"
+    cfg = study.StudyConfig(sizes=(5,), sequences=1, strategies=("none",), T=10, every=5)
+
+    def report(results, wall_time, from_cache):
+        (out / "report.md").write_text(study_runs.runs_line(len(results), from_cache, wall_time) + "\n")
+        return out / "report.md"
+
+    mine = {"study": "orchestration.study", "config": dataclasses.asdict(cfg)}
+    assert study_runs.run_from_cli(cfg, out, 1, True, None, None, report, mine) == 0
+    assert re.fullmatch(r"2 runs, wall time \d+ s\n", (out / "report.md").read_text())
+    assert json.loads((out / study_runs.REPORT_OF).read_text())["study"] == "orchestration.study"
+    capsys.readouterr()
+    for other, said in (({**mine, "study": "orchestration.study_grid"}, "'orchestration.study', not "
+                                                                         "'orchestration.study_grid'"),
+                        ({**mine, "config": {**mine["config"], "model": "ekf"}}, "model = 'paper' there, 'ekf' here"),
+                        ({**mine, "ablations": True}, "ablations = None there, True here")):
+        before = (out / "report.md").read_text()
+        assert study_runs.run_from_cli(cfg, out, 1, True, None, None, report, other) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: --out: {out} holds the report ") and said in err and err.count("\n") == 1, err
+        assert (out / "report.md").read_text() == before
+    assert study_runs.run_from_cli(cfg, out, 1, True, None, None, report, mine) == 0  # a resume
+    assert re.fullmatch(r"2 runs: 0 run by this command in a wall time of \d+ s, 2 from the cache of an earlier "
+                        r"one\n", (out / "report.md").read_text())
+
+
+def test_the_study_command_lines_record_what_made_the_report(smoke):
+    cfg, out = smoke
+    record = json.loads((out / study_runs.REPORT_OF).read_text())
+    assert record == json.loads(json.dumps({"study": "orchestration.study", "config": dataclasses.asdict(cfg),
+                                            "ablations": False}))
+    from orchestration import study_grid
+
+    assert study_grid.main(["--smoke", "--quiet", "--out", str(out)]) == 2  # refused before any run
+    assert not list((out / "runs").glob("*-L1*"))
+
+
+def test_a_report_file_is_written_whole_or_not_at_all_on_a_full_disk(tmp_path):
+    """A disk that filled while a figure was written left a truncated PNG, and the error named no
+    file. A real full file system (a small tmpfs: root only)."""
+    from orchestration.files import write_text
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(disk)], capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
+    try:
+        write_text(disk / "report.md", "the earlier report\n")
+        with pytest.raises(OSError) as got:
+            write_text(disk / "report.md", "x" * 200_000)
+        assert got.value.errno == errno.ENOSPC and got.value.filename == str(disk / "report.md")
+        assert (disk / "report.md").read_text() == "the earlier report\n"
+        assert sorted(p.name for p in disk.iterdir()) == ["report.md"]  # no partial file left
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
 @pytest.mark.parametrize("args, said", [
@@ -278,6 +345,7 @@ def test_an_interrupted_study_says_what_it_kept_on_one_line_and_stops_its_worker
     assert got, lines[0]
     assert 0 < int(got.group(1)) == len(_complete_runs(out)) < 96
     assert left == []  # the workers are stopped, not orphans
+    assert not list((out / "runs").glob("*.partial*"))  # nor their half-written runs (a full disk needs the space)
 
 
 def _alive(pid: int) -> bool:
@@ -337,6 +405,7 @@ def test_a_full_disk_stops_the_study_on_one_line_keeping_what_was_cached(tmp_pat
         kept = _complete_runs(disk)
         assert lines[0].endswith(f"; {len(kept)} of 16 runs cached in {disk}"), lines[0]
         assert not (disk / "report.md").exists()
+        assert not list((disk / "runs").glob("*.partial*"))  # the space the stopped runs held is given back
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 

@@ -175,6 +175,11 @@ class BaseStationNode:
             return []
         self._clock = (now, time.perf_counter())
         change = self.presence.update(i, alive)
+        if self._before_the_run():
+            # a robot restarted (or a router) before the first epoch: the run starts from plan 0 as
+            # in memory. A plan put now reached robots before the recorder listened, so the team ran
+            # on a graph the run database never had; who is still gone is repaired at the first heartbeat
+            return []
         if change == "returned" or (change == "joined" and self._isolated(i)):
             # back after a death; or, to a restarted base station, present but out of the plan it holds
             self.silent.add(i)  # expected again from its first heartbeat on
@@ -184,6 +189,10 @@ class BaseStationNode:
             out += self._publish_repair(i, "robot_lost", now)
             return out + self._close_ready(now)
         return []
+
+    def _before_the_run(self) -> bool:
+        """No heartbeat yet, and not restarted mid-run: the team has not begun its first epoch."""
+        return self.max_k_seen < 0 and not self.restarted
 
     def _given_up(self, robot: int, why: str) -> tuple[str, EventReport]:
         """The error event of a deferred deterioration that will not be solved (its robot lost,
@@ -329,8 +338,13 @@ class BaseStationNode:
                 # this station authored every version since it started (or no plan has such a
                 # version): a higher one is forged or corrupt
                 self.stats["unknown_plan_ver"] += 1
+        first = self._before_the_run()
         if hb.k > self.max_k_seen:
             self.max_k_seen, self._max_k_seen_at = hb.k, now
+        out: Outgoing = []
+        if first:  # the first heartbeat: a robot lost before the run is repaired now
+            for i in sorted(self.presence.gone):
+                out += self._publish_repair(i, "robot_lost", now)
         self._latest_k[hb.robot] = max(self._latest_k.get(hb.robot, -1), hb.k)
         self.poses[hb.robot] = hb.pose
         if self.recovering:
@@ -339,12 +353,12 @@ class BaseStationNode:
             self.closed_k = max(self.closed_k, hb.k - 1)
         if hb.k <= self.closed_k:
             self.stats["late"] += 1
-            return []
+            return out
         self.heartbeats.setdefault(hb.k, {})[hb.robot] = hb
         self._first_seen.setdefault(hb.k, now)
         # close the next epoch and any later closable ones, in order (a heartbeat of a later
         # epoch can be what lets the next one close: :meth:`_closable`)
-        return self._close_ready(now)
+        return out + self._close_ready(now)
 
     # --- closing an epoch --------------------------------------------------------------
     def _close_epoch(self, k: int, now: float) -> Outgoing:

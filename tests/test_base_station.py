@@ -307,3 +307,27 @@ def test_after_an_epoch_closed_at_its_deadline_the_complete_ones_behind_it_close
     out = node.on_tick(5.2)
     assert [m.k for _, m in out if isinstance(m, EpochAck)] == [1, 2, 3]
     assert node.closed_k == 3 and node.stats["closed_at_deadline"] == 1
+
+
+def test_a_robot_restarted_before_the_first_epoch_changes_no_plan_and_one_still_gone_is_repaired_then():
+    """Robots started by hand, robot 3 killed and started again (or the router restarted) before the
+    launcher's 'go': the station published a repair and a rejoin plan before the run, which reached
+    the robots before the recorder listened. The team ran on plan versions the run database never
+    had, and not the run of the in-memory engine. Before the first heartbeat, presence is only noted."""
+    node = BaseStationNode(scenario())
+    for i in range(4):
+        assert node.on_liveliness(KEYS.alive("robot", i), True, 0.0) == []
+    assert node.on_liveliness(KEYS.alive("robot", 3), False, 0.1) == []
+    assert node.on_liveliness(KEYS.alive("robot", 3), True, 0.2) == []  # back before the run: as if never gone
+    assert node.on_liveliness(KEYS.alive("robot", 2), False, 0.3) == []  # gone, and not back by the first epoch
+    assert [p.ver for p in node.plans] == [0]
+    out = []
+    for i in (0, 1, 3):  # the first epoch's heartbeats: robot 2 sends none
+        out += node.on_message(KEYS.heartbeat(i), heartbeat(0, i), 1.0)
+    plans = [m for _, m in out if isinstance(m, Plan)]
+    assert [(p.ver, p.strategy, p.robot) for p in plans] == [(1, "repair", 2)]
+    assert not plans[0].adjacency[2].any() and plans[0].weights[2, 2] == 1.0
+    assert [e.status for e in node.events] == ["robot_lost"]
+    # from the first heartbeat on, a death is repaired at once, as before
+    out = node.on_liveliness(KEYS.alive("robot", 1), False, 1.5)
+    assert [(m.strategy, m.robot) for _, m in out if isinstance(m, Plan)] == [("repair", 1)]

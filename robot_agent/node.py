@@ -59,8 +59,13 @@ _REJOIN_PATIENCE = 5
 #: between the questions of a rejoining robot without a plan, and seconds each of those waits
 PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
 #: realtime: an epoch stamp this many seconds before the robot's clock (or any later than its
-#: clock by more than the first slot) is another host's clock
+#: clock by more than the first slot) is another host's clock ...
 UNSYNCED_CLOCK = 10.0
+#: ... and so are the stamps of this many epochs in a row that each came more than a period after
+#: it: on one host a measurement comes within milliseconds of its stamp, a burst of lateness on a
+#: loaded machine ends. A clock a few seconds ahead put every slot in the past: L_eff 0 on every
+#: epoch of that robot and its neighbours, with nothing counted
+UNSYNCED_STREAK = 3
 
 
 def robot_counters(robots) -> dict[str, int]:
@@ -102,6 +107,7 @@ class RobotNode:
             # realtime only (a lockstep run's counters stay as they were): values that came after
             # their round was combined, and rounds whose slot had ended before their value could go out
             self.stats.update(late=0, unsent=0, unsynced_clock=0)
+        self._late_stamps = 0  # realtime: epochs in a row whose stamp came more than a period before it
         s = len(scenario.prior.x0)
         self.rule = rules.for_team(scenario.team.fusion, s, n, scenario.sensing.H_matrix,
                                    scenario.team.measurement_scale, scenario.team.authors_self_loop)
@@ -316,11 +322,15 @@ class RobotNode:
             raise TrackingError(f"replay: robot {self.id} at epoch {k} holds plan {plan.ver} with neighbours {near}; "
                                 f"the record has plan {ver} and neighbours {sorted(script[1])}")
         stamp = meas.stamp
-        if not self.lockstep and (now - stamp > UNSYNCED_CLOCK or stamp > now + self.rounds.first):
-            # the target's clock is not this robot's (another host: on one host a stamp, the time the
-            # epoch was due, is never later than its arrival): slot from the arrival instead
-            self.stats["unsynced_clock"] += 1
-            stamp = now
+        if not self.lockstep:
+            self._late_stamps = self._late_stamps + 1 if now - stamp > self.scenario.run.period else 0
+            if (now - stamp > UNSYNCED_CLOCK or stamp > now + self.rounds.first
+                    or self._late_stamps >= UNSYNCED_STREAK):
+                # the target's clock is not this robot's (another host: on one host a stamp, the time
+                # the epoch was due, is never later than its arrival, nor long before): slot from the
+                # arrival instead
+                self.stats["unsynced_clock"] += 1
+                stamp = now
         self.rounds.begin(k, plan.ver, near, terms, links, start.value, stamp, script)
         if self.L == 0:
             return self._finish(now)  # the caller (_try_start) goes on with the next epoch

@@ -19,7 +19,7 @@ from orchestration.engine import run_in_memory
 from orchestration.fates import largest_difference, replay
 from orchestration.rundb import RunDatabase, open_existing
 from orchestration.summary import summarize
-from robot_agent.node import RobotNode
+from robot_agent.node import UNSYNCED_STREAK, RobotNode
 from robot_agent.rounds import NOT_RUN, REPLACED, effective_rounds, format_fates, parse_fates, value_fates
 from tests.realtime_sim import Sim
 
@@ -71,6 +71,30 @@ def test_a_stamp_from_another_clock_is_counted_and_the_rounds_slot_from_the_arri
         node.on_message(KEYS.measurement(1), Measurement(0, 1, None, np.eye(4), -1, stamp), arrival)
         assert node.stats["unsynced_clock"] == unsynced, (stamp, arrival)
         assert node.rounds.round_end(0) == pytest.approx((arrival if unsynced else stamp) + 2 * slot)
+
+
+def test_a_clock_seconds_ahead_is_taken_for_another_hosts_after_a_few_epochs_and_a_late_burst_is_not():
+    """A robot whose clock ran 3 s ahead of the target's (another host) had every slot in the past:
+    L_eff 0 on all its epochs and its neighbours', and nothing counted (only 10 s was caught). A
+    few epochs in a row each a period late are another clock; one or two late ones a loaded host."""
+    s = realtime(n=5, T=10)
+    slot = 0.8 * 0.1 / (L + 1)
+    node = RobotNode(1, s)
+    for k in range(4):
+        stamp = 1.0 + 0.1 * k
+        node.on_message(KEYS.measurement(1), Measurement(k, 1, None, np.eye(4), -1, stamp), stamp + 3.0)
+        if k < UNSYNCED_STREAK - 1:
+            assert node.stats["unsynced_clock"] == 0 and node.k == k  # slotted from the stamp: over at once
+        else:
+            assert node.stats["unsynced_clock"] == k - UNSYNCED_STREAK + 2
+            assert node.rounds.round_end(0) == pytest.approx(stamp + 3.0 + 2 * slot)
+            node.on_tick(stamp + 3.0 + 0.09)  # its rounds end (no neighbour heard): the next epoch can begin
+    burst = RobotNode(1, s)
+    for k, late in enumerate([0.3] * (UNSYNCED_STREAK - 1) + [0.001, 0.3]):
+        stamp = 1.0 + 0.1 * k
+        burst.on_message(KEYS.measurement(1), Measurement(k, 1, None, np.eye(4), -1, stamp), stamp + late)
+        burst.on_tick(stamp + late + 0.09)
+    assert burst.stats["unsynced_clock"] == 0 and burst.k == UNSYNCED_STREAK  # every epoch begun, none unsynced
 
 
 def test_a_robot_that_wakes_up_after_its_slots_closes_the_rounds_in_order_instead_of_cutting_the_epoch():

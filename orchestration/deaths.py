@@ -20,6 +20,10 @@ RESTART_BACKOFF = (0.25, 4.0)  # s: the first restart's delay, doubled per recen
 TOKEN_GRACE = 2.0
 #: s between the end of a pause of this launcher and its token's loss within which the pause is its cause
 PAUSE_NEAR = 5.0
+#: s a node started elsewhere (--no-spawn) has been gone before it is judged dead: its token's loss
+#: can come a moment before the launcher's own (a router SIGKILLed: every token vanishes at
+#: once), and was taken for a death of its own
+VANISH_GRACE = 1.0
 
 
 @dataclass
@@ -247,7 +251,8 @@ class Deaths:
         they are deaths as far as the launcher can tell, with the pid of their last report
         (``pids``) and no exit code; nothing restarts them. One whose token comes back is the
         launcher's to take off ``faulted`` again (a node restarted by hand). Nothing is recorded
-        once the router died (the run ends with it)."""
+        once the router died (the run ends with it). A node gone less than ``VANISH_GRACE`` is
+        judged at a later call (unless ``final``), when the evidence of a lost launcher is in."""
         if self.router_died:
             return None
         if self._lost_it():
@@ -255,6 +260,8 @@ class Deaths:
             for name in names:
                 self._orphan(name)
             return reason
+        names = [name for name in names if final or name not in self.token_gone
+                 or now - self.token_gone[name][0] >= VANISH_GRACE]
         abort: list[str] = []
         for name in names:  # every one recorded, then one abort naming them all (as sweep does)
             try:

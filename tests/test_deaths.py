@@ -1097,6 +1097,30 @@ def test_nodes_started_elsewhere_that_vanish_after_a_pause_of_the_launcher_are_n
     assert paused.final_notes()[-1].startswith("after they lost this launcher, 3 node processes exited")
 
 
+def test_a_node_started_elsewhere_is_judged_only_a_moment_after_its_token_vanished():
+    """A router SIGKILLed under a --no-spawn run: a robot's token loss came a moment before the
+    launcher's own, and the robot was recorded as a death (2 runs of 3). It is judged once it has
+    been gone VANISH_GRACE, by which time the launcher's own loss is known; a real death still is one,
+    dated when its token went."""
+    from orchestration.deaths import VANISH_GRACE
+
+    router_gone = _new_deaths(("tcp/10.0.0.1:7447",))
+    router_gone.token_gone["robot/4"] = (100.0, 150)
+    assert router_gone.vanished(["robot/4"], 100.0 + 0.1 * VANISH_GRACE, {}) is None and router_gone.records == []
+    router_gone.token_lost(150)
+    reason = router_gone.vanished(["robot/4"], 100.0 + 1.5 * VANISH_GRACE, {})
+    assert reason.startswith("the nodes lost this launcher (robot/4 first)") and router_gone.records == []
+    dead = _new_deaths()
+    dead.token_gone["robot/4"] = (100.0, 150)
+    assert dead.vanished(["robot/4"], 100.0 + 0.1 * VANISH_GRACE, {}) is None and dead.records == []
+    assert dead.vanished(["robot/4"], 100.0 + 1.5 * VANISH_GRACE, {"robot/4": 99}) is None
+    assert [(d.node, d.pid, d.epoch) for d in dead.records] == [("robot/4", 99, 150)]
+    at_the_end = _new_deaths()
+    at_the_end.token_gone["robot/2"] = (100.0, 90)
+    at_the_end.vanished(["robot/2"], 100.01, {}, final=True)  # the run's end: no later call to wait for
+    assert [d.node for d in at_the_end.records] == ["robot/2"]
+
+
 def test_a_lost_token_names_a_freeze_of_the_launchers_own_router_and_more_for_one_of_yours():
     """The launcher's token vanished though it ran: with its own router (whose death is found
     first) only a freeze is left to suspect; with --connect, the user's router may also have died."""

@@ -72,6 +72,12 @@ REALTIME_MARGIN = 0.2
 DEFER_LIMIT = 10.0
 #: seconds a restarted base station waits for the robots' answers to its plan question
 RECOVERY_QUERY_TIMEOUT = 1.0
+#: realtime: a robot whose latest heartbeat is this many seconds of epochs behind the team's is
+#: taken out of the plan (``robot_silent``) until it is heard again, well before its session lease
+#: runs out. Its neighbours kept sending it 15 values an epoch: the router's queue to the frozen
+#: process filled, and when the router closed its session at the lease, every put of the team
+#: waited until the process thawed (the whole team stood still from the lease to the thaw)
+SILENT_AFTER = 2.0
 
 
 class BaseStationNode:
@@ -109,6 +115,10 @@ class BaseStationNode:
         # deadline (not waited for until their next heartbeat); empty in a run without faults
         self.presence = Presence()  # robots' liveliness tokens; .gone: the robots lost
         self.silent: set[int] = set()
+        self.cut: set[int] = set()  # realtime: robots out of the plan for their silence (SILENT_AFTER)
+        #: realtime: the epoch each robot's silence is counted from: its latest heartbeat's, or the
+        #: team's latest when it rejoined (its first heartbeat is still to come)
+        self._heard_k: dict[int, int] = {}
         self.recovering = recover
         self.restarted = recover  # for good: robots it never saw (dead before it started) are not live
         self._heard: set[int] = set()  # robots whose heartbeat a restarted station has had
@@ -166,7 +176,23 @@ class BaseStationNode:
                     self.silent.update(i for i in range(self.n) if i not in self.heartbeats[k])
                     self.stats["closed_at_deadline"] += 1
                 out += self._close_epoch(k, now)
-        return out + self._close_ready(now)  # the complete ones behind it, at once
+        out += self._close_ready(now)  # the complete ones behind it, at once
+        return out + self._cut_the_silent(now)
+
+    def _cut_the_silent(self, now: float) -> Outgoing:
+        """Realtime: take out of the plan each robot whose heartbeats stopped ``SILENT_AFTER`` of
+        epochs before the team's latest (a frozen or starved process whose token is still there)."""
+        if self.lockstep or self.ended or self.max_k_seen < 0:
+            return []
+        behind = self._silent_epochs()
+        out: Outgoing = []
+        for i, k in sorted(self._heard_k.items()):
+            if (self.max_k_seen - k >= behind and i not in self.cut and i not in self.presence.gone
+                    and not self._isolated(i)):
+                self.cut.add(i)
+                log.warning("robot %d silent since epoch %d (the team is at %d)", i, k, self.max_k_seen)
+                out += self._publish_repair(i, "robot_silent", now)
+        return out
 
     # --- faults -----------------------------------------------------------------------------
     def on_liveliness(self, key: str, alive: bool, now: float) -> Outgoing:
@@ -183,12 +209,18 @@ class BaseStationNode:
         if change == "returned" or (change == "joined" and self._isolated(i)):
             # back after a death; or, to a restarted base station, present but out of the plan it holds
             self.silent.add(i)  # expected again from its first heartbeat on
+            self._heard_k[i] = max(self._heard_k.get(i, -1), self.max_k_seen)  # its silence counts from now
             return self._publish_repair(i, "robot_rejoined", now)
         if change == "left":
+            self.cut.discard(i)  # out of the plan already; lost now (the repair below records it)
             out = [self._given_up(i, f"robot {i} is not alive")] if i in self._deferred else []
             out += self._publish_repair(i, "robot_lost", now)
             return out + self._close_ready(now)
         return []
+
+    def _silent_epochs(self) -> int:
+        """Realtime: SILENT_AFTER in epochs."""
+        return max(1, round(SILENT_AFTER * self.scenario.run.rate_hz))
 
     def _before_the_run(self) -> bool:
         """No heartbeat yet, and not restarted mid-run: the team has not begun its first epoch."""
@@ -235,7 +267,7 @@ class BaseStationNode:
 
     def _publish_repair(self, robot: int, status: str, now: float) -> Outgoing:
         t0 = time.perf_counter()
-        if status == "robot_lost":
+        if status in ("robot_lost", "robot_silent"):
             r = graph_repair.repair(self.plan.adjacency, self._out(), self.poses,
                                     self.scenario.reconfig.repair_budget)
         else:
@@ -295,7 +327,7 @@ class BaseStationNode:
     def _live(self) -> list[int]:
         """Robots whose token has not vanished; to a restarted station, only those whose token or
         heartbeat it has seen (a robot that died before it started never has a token to vanish)."""
-        return [i for i in range(self.n) if i not in self.presence.gone
+        return [i for i in range(self.n) if i not in self.presence.gone and i not in self.cut
                 and (not self.restarted or i in self.presence.seen or i in self._heard)]
 
     def _out(self) -> set[int]:
@@ -304,7 +336,8 @@ class BaseStationNode:
     def _expected(self) -> set[int]:
         """The heartbeats an epoch waits for (a robot a restarted station never heard of is waited
         for once, until the epoch deadline makes it silent)."""
-        return {i for i in range(self.n) if i not in self.presence.gone and i not in self.silent}
+        return {i for i in range(self.n) if i not in self.presence.gone and i not in self.silent
+                and i not in self.cut}
 
     def _close_ready(self, now: float) -> Outgoing:
         """Close the next epochs whose expected heartbeats are all in (:meth:`_closable`)."""
@@ -331,6 +364,13 @@ class BaseStationNode:
             return []
         self.silent.discard(hb.robot)
         self._heard.add(hb.robot)
+        back: Outgoing = []
+        if hb.k > self.max_k_seen - self._silent_epochs():  # a heartbeat of now, not one queued while it stood still
+            self._heard_k[hb.robot] = max(self._heard_k.get(hb.robot, -1), hb.k)
+            if hb.robot in self.cut:
+                self.cut.discard(hb.robot)  # heard again: back in the plan (one whose token went rejoins by it)
+                if hb.robot not in self.presence.gone and not self.ended:
+                    back = self._publish_repair(hb.robot, "robot_rejoined", now)
         if hb.plan_ver > max(self.plan.ver, self.ver_floor):
             if self._learning_versions and hb.plan_ver < PLAN_VER_LIMIT:
                 self.ver_floor = hb.plan_ver  # a restarted station learns what the team runs
@@ -341,7 +381,7 @@ class BaseStationNode:
         first = self._before_the_run()
         if hb.k > self.max_k_seen:
             self.max_k_seen, self._max_k_seen_at = hb.k, now
-        out: Outgoing = []
+        out: Outgoing = back
         if first:  # the first heartbeat: a robot lost before the run is repaired now
             for i in sorted(self.presence.gone):
                 out += self._publish_repair(i, "robot_lost", now)

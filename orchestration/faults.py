@@ -74,6 +74,11 @@ _NODE_ACTIONS = ("kill", "stop", "cont", "restart")
 FUZZ_MAX_PAYLOADS = 1_000_000
 
 
+#: the repair statuses that take a robot out of the plan: its token gone, or (realtime) its
+#: heartbeats stopped while its token stayed (base_station.node.SILENT_AFTER)
+OUT_OF_PLAN = ("robot_lost", "robot_silent")
+
+
 class FaultError(ValueError):
     """A fault line that does not parse, or a schedule's fault that can never fire (``fault``:
     that one, so that a launcher can name the line it came from)."""
@@ -345,7 +350,7 @@ class FaultMonitor:
 
     def _match(self, rec: FaultRecord, msg: EventReport, now: float) -> bool:
         """Time ``rec`` on the base station's repair report ``msg`` if it is the one that follows it."""
-        wanted = ("kill", "stop", "died") if msg.status.startswith("robot_lost") else ("restart", "cont")
+        wanted = ("kill", "stop", "died") if msg.status.startswith(OUT_OF_PLAN) else ("restart", "cont")
         if rec.robot != msg.robot or rec.action not in wanted or rec.detected_s is not None:
             return False
         rec.detected_s = max(0.0, now - rec.t)
@@ -363,7 +368,7 @@ class FaultMonitor:
             if self.verifier is None or self.verifier(msg):
                 self.plans.setdefault(msg.ver, (now, msg))
         elif isinstance(msg, EventReport) and msg.strategy == "repair":
-            if msg.status.startswith("robot_lost"):
+            if msg.status.startswith(OUT_OF_PLAN):
                 self.out.add(msg.robot)
             elif msg.status.startswith("robot_rejoined"):
                 self.out.discard(msg.robot)

@@ -31,7 +31,7 @@ CREATE TABLE IF NOT EXISTS centralized (
     k INTEGER PRIMARY KEY, state TEXT NOT NULL, P TEXT NOT NULL, trace_P REAL, err REAL, nees REAL);
 CREATE TABLE IF NOT EXISTS events (
     k INTEGER, robot INTEGER, trace_R_before REAL, trace_R_after REAL, strategy TEXT, status TEXT,
-    plan_ver INTEGER, objective REAL, solve_time REAL, message TEXT, PRIMARY KEY (k, robot));
+    plan_ver INTEGER, objective REAL, solve_time REAL, message TEXT, PRIMARY KEY (k, robot, status));
 CREATE TABLE IF NOT EXISTS plans (
     ver INTEGER PRIMARY KEY, activate_at INTEGER, epoch INTEGER, robot INTEGER, strategy TEXT,
     adjacency TEXT, weights TEXT, positions TEXT, latency_time REAL);
@@ -262,7 +262,7 @@ class RunDatabase:
 
     def events(self) -> list[dict]:
         cols = self.columns("events")
-        return [dict(zip(cols, r)) for r in self.table("events", "k, robot")]
+        return [dict(zip(cols, r)) for r in self.table("events", "k, robot, status")]
 
 
 def deterministic_contents(path: str | Path) -> dict:
@@ -273,8 +273,10 @@ def deterministic_contents(path: str | Path) -> dict:
     try:
         for name in TABLES:
             cols = [c for c in db.columns(name) if not c.endswith("_time")]
-            rows = db.conn.execute(f"SELECT {', '.join(cols)} FROM {name} ORDER BY 1, 2").fetchall() \
-                if len(cols) > 1 else db.conn.execute(f"SELECT {cols[0]} FROM {name} ORDER BY 1").fetchall()
+            # every column in the order: two events of one robot at one epoch (a rejoin and a
+            # deterioration seen with its first heartbeat) come in one order whatever the insertion's
+            order = ", ".join(str(i + 1) for i in range(len(cols)))
+            rows = db.conn.execute(f"SELECT {', '.join(cols)} FROM {name} ORDER BY {order}").fetchall()
             if name == "meta":
                 rows = [r for r in rows if not str(r[0]).startswith("wall_")]
             out[name] = rows

@@ -331,3 +331,76 @@ def test_a_robot_restarted_before_the_first_epoch_changes_no_plan_and_one_still_
     # from the first heartbeat on, a death is repaired at once, as before
     out = node.on_liveliness(KEYS.alive("robot", 1), False, 1.5)
     assert [(m.strategy, m.robot) for _, m in out if isinstance(m, Plan)] == [("repair", 1)]
+
+
+def _realtime(mode: str = "realtime"):
+    return config.load(overrides={"team": {"n": 4}, "formation": {"synthesize": False},
+                                  "run": {"mode": mode, "rate_hz": 10.0}})
+
+
+def _epochs(node, ks, robots, t0=0.0):
+    """Heartbeats of ``robots`` for each epoch of ``ks``, an epoch every 0.1 s, each followed by a
+    tick past its deadline; what the node put."""
+    out = []
+    for k in ks:
+        now = t0 + 0.1 * k
+        for i in robots:
+            out += node.on_message(KEYS.heartbeat(i), heartbeat(k, i), now)
+        out += node.on_tick(now + 0.15)
+    return out
+
+
+def test_a_realtime_robot_silent_while_its_token_stays_is_cut_out_of_the_plan_until_heard_again():
+    """A robot frozen (SIGSTOP) in realtime: its token stays until its lease ends, and its
+    neighbours kept sending it 15 values an epoch. The router's queue to it filled, and when the
+    router closed its session at the lease every put of the team waited until it thawed: the whole
+    team stood still from the lease to the thaw (10 s in a user's run, plans 70 epochs late). It is
+    now taken out of the plan after SILENT_AFTER of epochs, and linked in again once heard."""
+    from base_station.node import SILENT_AFTER
+
+    node = BaseStationNode(_realtime())
+    for i in range(4):
+        node.on_liveliness(KEYS.alive("robot", i), True, 0.0)
+    behind = round(SILENT_AFTER * 10.0)
+    out = _epochs(node, range(0, 5), range(4))  # robot 3's last heartbeat: epoch 4
+    out += _epochs(node, range(5, 4 + behind), range(3))
+    assert [m for _, m in out if isinstance(m, Plan)] == []  # not yet: 19 epochs behind
+    out = _epochs(node, [4 + behind], range(3))
+    (cut,) = [m for _, m in out if isinstance(m, Plan)]
+    assert cut.strategy == "repair" and cut.robot == 3 and not cut.adjacency[3].any() and cut.weights[3, 3] == 1.0
+    assert cut.adjacency[2].any()  # its neighbour linked to the others instead
+    assert [e.status for e in node.events] == ["robot_silent"]
+    out = _epochs(node, range(5 + behind, 40), range(3))
+    assert [m for _, m in out if isinstance(m, Plan)] == []  # cut once
+    # a heartbeat it queued before it stood still, delivered as it thaws: not a return
+    assert [m for _, m in node.on_message(KEYS.heartbeat(3), heartbeat(5, 3), 4.0) if isinstance(m, Plan)] == []
+    out = node.on_message(KEYS.heartbeat(3), heartbeat(40, 3), 4.01)  # one of now: back in
+    (back,) = [m for _, m in out if isinstance(m, Plan)]
+    assert back.robot == 3 and back.adjacency[3].any() and [e.status for e in node.events][-1] == "robot_rejoined"
+    out = _epochs(node, range(41, 70), range(4))
+    assert [m for _, m in out if isinstance(m, Plan)] == []  # no cut again right after (its silence counted anew)
+
+
+def test_a_silent_robot_whose_token_then_goes_is_lost_and_rejoins_by_its_token_without_a_second_cut():
+    node = BaseStationNode(_realtime())
+    for i in range(4):
+        node.on_liveliness(KEYS.alive("robot", i), True, 0.0)
+    _epochs(node, range(0, 5), range(4))
+    _epochs(node, range(5, 60), range(3))
+    lost = node.on_liveliness(KEYS.alive("robot", 3), False, 6.0)  # its lease ran out
+    assert [(m.strategy, m.robot) for _, m in lost if isinstance(m, Plan)] == [("repair", 3)]
+    _epochs(node, range(60, 100), range(3))
+    node.on_liveliness(KEYS.alive("robot", 3), True, 10.0)  # thawed: its session back, first heartbeat to come
+    out = _epochs(node, range(100, 115), range(3))  # its first heartbeats are late: not silent again yet
+    assert [m for _, m in out if isinstance(m, Plan)] == []
+    assert [e.status for e in node.events] == ["robot_silent", "robot_lost", "robot_rejoined"]
+
+
+def test_lockstep_cuts_no_silent_robot_out_of_the_plan():
+    """In lockstep the team waits for a silent robot (run.lockstep_timeout), then not again until
+    it is heard: no plan for its silence."""
+    node = BaseStationNode(_realtime("lockstep"))
+    for i in range(4):
+        node.on_liveliness(KEYS.alive("robot", i), True, 0.0)
+    out = _epochs(node, range(0, 5), range(4)) + _epochs(node, range(5, 60), range(3))
+    assert [m for _, m in out if isinstance(m, Plan)] == []

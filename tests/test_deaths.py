@@ -374,6 +374,30 @@ def test_a_robot_stopped_past_its_lease_then_continued_rejoins_without_dragging_
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(150)
+def test_a_realtime_robot_stopped_past_its_lease_does_not_stop_the_team(tmp_path):
+    """Realtime, SIGSTOP of a robot past its 3 s lease, then SIGCONT 6 s after the stop: its
+    neighbours' values filled the router's queue to it, and when the router closed its session at
+    the lease every put of the team waited for the thaw (the target's too: no epoch for 3 s here,
+    10 s in a user's run; plans 70 epochs late). The base station now cuts it out of the plan after
+    SILENT_AFTER (2 s) of silence: the team keeps its pace through the freeze."""
+    run = Launch(tmp_path / "run", ["--n", "5", "--T", "150", "--mode", "realtime", "--strategy", "none",
+                                    "--fault", "at=3s stop robot 2", "--fault", "at=9s cont robot 2",
+                                    *_short_lease(tmp_path)])
+    rc, stdout, stderr = run.finish(timeout=120)
+    assert rc == 0, stdout + stderr
+    with run.db() as c:
+        statuses = [s for (s,) in c.execute("SELECT status FROM events WHERE strategy = 'repair' ORDER BY k")]
+        stalls = c.execute("SELECT k, robot, epoch_time FROM rounds WHERE robot != 2 AND epoch_time > 0.5").fetchall()
+        faults = json.loads(dict(c.execute("SELECT key, value FROM meta"))["faults"])
+    assert statuses[:2] == ["robot_silent", "robot_lost"] and statuses[-1] == "robot_rejoined", statuses
+    assert stalls == []  # no epoch of the others held past half a second (it was 3 s, for every robot)
+    stop, cont = (f for f in faults if f["action"] in ("stop", "cont"))
+    assert stop["detected_s"] < 3.0  # cut for its silence before its lease ran out
+    assert cont["epoch"] - stop["epoch"] >= 50  # the epochs went on at 10 Hz through the freeze (6 s)
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(150)
 def test_a_target_stopped_past_its_lease_then_continued_leaves_the_plans_on_time(tmp_path):
     """SIGSTOP of the target from another shell for 5 s, past its 3 s lease, then SIGCONT: the
     measurements of the epoch it emitted as its session came back reached nobody, so no robot sent

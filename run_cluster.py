@@ -37,7 +37,7 @@ from common.errors import ConfigError, StorageError, TrackingError, UsageError
 from common.scenario import config
 from common.scenario.flags import add_scenario_args, check_exact, scenario_from_args
 from common.transport import wakeup
-from common.transport.cli import OneLineParser, endpoint_arg, log_level_arg, say
+from common.transport.cli import OneLineParser, connect_arg, log_level_arg, say
 from orchestration import preflight
 from orchestration.processes import Interrupted, on_signals, restore_signals
 
@@ -321,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
                         "refused when the file exists, unless --overwrite and it is a recording")
     z = p.add_argument_group("zenoh cluster")
     z.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one below 32768)")
-    z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,
+    z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=connect_arg,
                    help="use this (external) router instead of starting one; repeatable")
     z.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config for every node")
     z.add_argument("--no-spawn", action="store_true",

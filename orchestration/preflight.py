@@ -386,7 +386,7 @@ def check_connect(endpoints: Sequence[str], timeout: float = CONNECT_TIMEOUT) ->
     """UsageError unless every endpoint is well formed and one accepts a connection in time."""
     for e in endpoints:
         try:
-            check_endpoint(e)
+            check_endpoint(e, connect=True)
         except ValueError as exc:
             raise UsageError("--connect", str(exc)) from None
     why = reach(endpoints, timeout)
@@ -491,7 +491,7 @@ def check_cluster_options(scenario: Scenario, opts) -> None:
     check_port(opts.port)
     for e in opts.connect:
         try:
-            check_endpoint(e)
+            check_endpoint(e, connect=True)
         except ValueError as exc:
             raise UsageError("--connect", str(exc)) from None
     links = check_links(opts.link_specs, n)

@@ -199,6 +199,12 @@ def _node_cases(f: dict) -> dict[str, tuple[list[str], str]]:
         "robot connect unparsable": (["-m", "robot_agent", *sj, "--id", "0", "--connect", "garbage"], "--connect"),
         "robot self-link": (["-m", "robot_agent", *sj, "--id", "0", "--link", "0-0=3,1"], "--link: "),
         "robot open timeout": (["-m", "robot_agent", *sj, "--id", "0", "--open-timeout", "-1"], "--open-timeout"),
+        # accepted: the node then exited 3 saying its parent (pid -5) was gone
+        "robot parent pid": (["-m", "robot_agent", *sj, "--id", "0", "--parent-pid", "-5"],
+                             "--parent-pid: '-5' is not a process id"),
+        # accepted, then a session that never opened: port 0 is a listener's any free port
+        "robot connect to port 0": (["-m", "robot_agent", *sj, "--id", "0", "--connect", "tcp/127.0.0.1:0"],
+                                    "port 0 (any free port) is for listening"),
         "robot usage": (["-m", "robot_agent", *sj, "--id", "x"], "python -m robot_agent"),
         # a team no host holds: refused before the node allocates (a base station of n = 100 000
         # reached 19.5 GB and took 52 s to fail; a robot's was numpy's traceback)

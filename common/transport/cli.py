@@ -40,9 +40,10 @@ OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
 LOG_LEVELS = ("CRITICAL", "ERROR", "WARNING", "INFO", "DEBUG")
 
 
-def check_endpoint(text: str) -> str:
+def check_endpoint(text: str, connect: bool = False) -> str:
     """``text`` if it is a Zenoh endpoint ``<protocol>/<address>[?<metadata>][#<config>]`` whose
-    address fits its protocol (``host:port``, port 0-65535, for the IP ones); else ValueError.
+    address fits its protocol (``host:port``, port 0-65535, for the IP ones; 1-65535 to
+    ``connect`` to: port 0 means any free port, which only a listener can take); else ValueError.
 
     Zenoh itself checks only the ``<protocol>/`` part when a config is built, so a typo such as
     ``tcp/127.0.0.1`` or ``tcp/host:99999`` would otherwise surface as a session that never
@@ -64,6 +65,9 @@ def check_endpoint(text: str) -> str:
         raise ValueError(f"endpoint {text!r}: {form}")
     if not (port.isdigit() and 0 <= int(port) <= 65535):
         raise ValueError(f"endpoint {text!r}: port {port!r} is not a number in 0-65535")
+    if connect and int(port) == 0:
+        raise ValueError(f"endpoint {text!r}: port 0 (any free port) is for listening; a router to connect to "
+                         "listens on a port in 1-65535")
     return text
 
 
@@ -99,9 +103,17 @@ def log_level_arg(text: str) -> str:
 
 
 def endpoint_arg(text: str) -> str:
-    """argparse ``type`` of an endpoint flag (``--connect``, ``--listen``)."""
+    """argparse ``type`` of ``--listen``."""
     try:
         return check_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def connect_arg(text: str) -> str:
+    """argparse ``type`` of ``--connect``: an endpoint with a port to connect to."""
+    try:
+        return check_endpoint(text, connect=True)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -146,7 +158,9 @@ class ZenohOptions:
             raise ValueError(f"zenoh mode {self.mode!r}: expected one of {MODES}")
         if not self.open_timeout >= 0:  # NaN too: its deadline would never come
             raise ValueError(f"--open-timeout: must be a number of seconds >= 0, got {self.open_timeout!r}")
-        for endpoint in self.connect + self.listen:
+        for endpoint in self.connect:
+            check_endpoint(endpoint, connect=True)
+        for endpoint in self.listen:
             check_endpoint(endpoint)
         try:
             check_prefix(self.prefix)
@@ -182,7 +196,7 @@ def add_zenoh_args(parser: argparse.ArgumentParser, mode: str = "client") -> arg
     g = parser.add_argument_group("zenoh")
     g.add_argument("--zenoh-mode", dest="zenoh_mode", choices=MODES, default=mode,
                    help=f"Zenoh mode (default {mode})")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=connect_arg,
                    help=f"endpoint to connect to, repeatable (client default {DEFAULT_ENDPOINT})")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint_arg,
                    help=f"endpoint to listen on, repeatable (router default {DEFAULT_ENDPOINT})")

@@ -123,11 +123,22 @@ def scenario_from_shell_args(args: argparse.Namespace) -> config.Scenario:
     return scenario_from_args(args)
 
 
+def _pid(text: str) -> int:
+    """argparse ``type`` of ``--parent-pid``: a process id (an integer >= 1)."""
+    try:
+        pid = int(text)
+    except ValueError:
+        pid = 0
+    if pid < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a process id (an integer >= 1)")
+    return pid
+
+
 def node_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_source_args(p)
     add_zenoh_args(p)
-    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+    p.add_argument("--parent-pid", type=_pid, default=None, metavar="PID",
                    help="exit (code 3) once this process's parent is no longer PID, even if this node never "
                         "saw the launcher's liveliness token (a launcher killed during start-up)")
     p.add_argument("--cpu-latency", choices=wakeup.MODES, default="off",

@@ -166,7 +166,7 @@ def open_session(opts: ZenohOptions, give_up: Callable[[], str | None] | None = 
     delay = 0.02
     while True:
         try:
-            session = zenoh.open(make_config(opts))
+            session = zenoh.open(_bounded(make_config(opts), deadline))
             batch_sender_threads()  # its runtimes' threads exist once it is open
             return session
         except zenoh.ZError as exc:
@@ -180,6 +180,24 @@ def open_session(opts: ZenohOptions, give_up: Callable[[], str | None] | None = 
                     f"{zenoh_words(exc)}") from exc
             time.sleep(delay)
             delay = min(delay * 2, 0.5)
+
+
+#: ms the handshake of one attempt to open a session is given at least, however near the deadline
+MIN_HANDSHAKE_MS = 200
+
+
+def _bounded(conf: zenoh.Config, deadline: float) -> zenoh.Config:
+    """``conf`` with its handshake timeout (``transport/unicast/open_timeout``, zenoh's default
+    10 s) cut to the time left before ``deadline``: a port that accepts TCP and never answers as
+    a router held ``--open-timeout 1`` for 10.7 s, which then said "within 1.0 s"."""
+    try:
+        given = float(json.loads(conf.get_json("transport/unicast/open_timeout")))
+    except Exception:  # a config zenoh reads differently: left as it is
+        return conf
+    left = max(MIN_HANDSHAKE_MS, int(1000 * (deadline - time.monotonic())))
+    if left < given:
+        conf.insert_json5("transport/unicast/open_timeout", json.dumps(left))
+    return conf
 
 
 # --- key / message consistency ----------------------------------------------------------------

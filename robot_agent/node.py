@@ -62,9 +62,11 @@ PLAN_QUERY_TIMEOUT, PLAN_REASK_EVERY, PLAN_REASK_TIMEOUT = 0.5, 1.0, 0.2
 #: clock by more than the first slot) is another host's clock ...
 UNSYNCED_CLOCK = 10.0
 #: ... and so are the stamps of this many epochs in a row that each came more than a period after
-#: it: on one host a measurement comes within milliseconds of its stamp, a burst of lateness on a
-#: loaded machine ends. A clock a few seconds ahead put every slot in the past: L_eff 0 on every
-#: epoch of that robot and its neighbours, with nothing counted
+#: it, each about as late as the one before (within half a period): a clock offset is constant.
+#: On one host a measurement comes within milliseconds of its stamp, and a backlog (a robot that
+#: stood still, a stalled host) is late by a period less at each epoch it catches up on. A clock a
+#: few seconds ahead put every slot in the past: L_eff 0 on every epoch of that robot and its
+#: neighbours, with nothing counted
 UNSYNCED_STREAK = 3
 
 
@@ -108,6 +110,7 @@ class RobotNode:
             # their round was combined, and rounds whose slot had ended before their value could go out
             self.stats.update(late=0, unsent=0, unsynced_clock=0)
         self._late_stamps = 0  # realtime: epochs in a row whose stamp came more than a period before it
+        self._lateness = 0.0  # ... and how long before it the last one's came
         s = len(scenario.prior.x0)
         self.rule = rules.for_team(scenario.team.fusion, s, n, scenario.sensing.H_matrix,
                                    scenario.team.measurement_scale, scenario.team.authors_self_loop)
@@ -323,7 +326,14 @@ class RobotNode:
                                 f"the record has plan {ver} and neighbours {sorted(script[1])}")
         stamp = meas.stamp
         if not self.lockstep:
-            self._late_stamps = self._late_stamps + 1 if now - stamp > self.scenario.run.period else 0
+            period, lateness = self.scenario.run.period, now - stamp
+            if lateness <= period:
+                self._late_stamps = 0
+            elif self._late_stamps and abs(lateness - self._lateness) < 0.5 * period:
+                self._late_stamps += 1  # as late as the last: another clock
+            else:
+                self._late_stamps = 1  # late, but not as the last was (a backlog's lateness falls)
+            self._lateness = lateness
             if (now - stamp > UNSYNCED_CLOCK or stamp > now + self.rounds.first
                     or self._late_stamps >= UNSYNCED_STREAK):
                 # the target's clock is not this robot's (another host: on one host a stamp, the time

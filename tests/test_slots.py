@@ -95,6 +95,13 @@ def test_a_clock_seconds_ahead_is_taken_for_another_hosts_after_a_few_epochs_and
         burst.on_message(KEYS.measurement(1), Measurement(k, 1, None, np.eye(4), -1, stamp), stamp + late)
         burst.on_tick(stamp + late + 0.09)
     assert burst.stats["unsynced_clock"] == 0 and burst.k == UNSYNCED_STREAK  # every epoch begun, none unsynced
+    # a backlog on one host (the robot stood still 1.4 s, its measurements queued): each a period
+    # less late than the one before, caught up on in order from the stamps, none taken for another clock
+    backlog = RobotNode(1, s)
+    backlog.on_message(KEYS.measurement(1), Measurement(0, 1, None, np.eye(4), -1, 0.0), 0.0)
+    for k in range(1, 15):
+        backlog.on_message(KEYS.measurement(1), Measurement(k, 1, None, np.eye(4), -1, 0.1 * k), 1.5)
+    assert backlog.stats["unsynced_clock"] == 0 and backlog.stats["aborted_epochs"] == 0
 
 
 def test_a_robot_that_wakes_up_after_its_slots_closes_the_rounds_in_order_instead_of_cutting_the_epoch():

@@ -77,7 +77,7 @@ RECOVERY_QUERY_TIMEOUT = 1.0
 #: runs out. Its neighbours kept sending it 15 values an epoch: the router's queue to the frozen
 #: process filled, and when the router closed its session at the lease, every put of the team
 #: waited until the process thawed (the whole team stood still from the lease to the thaw)
-SILENT_AFTER = 2.0
+SILENT_AFTER = 1.0
 
 
 class BaseStationNode:
@@ -206,10 +206,11 @@ class BaseStationNode:
             # in memory. A plan put now reached robots before the recorder listened, so the team ran
             # on a graph the run database never had; who is still gone is repaired at the first heartbeat
             return []
+        if alive:
+            self._silence_counts_from_now(i)  # present: silent from here on if no heartbeat comes
         if change == "returned" or (change == "joined" and self._isolated(i)):
             # back after a death; or, to a restarted base station, present but out of the plan it holds
             self.silent.add(i)  # expected again from its first heartbeat on
-            self._heard_k[i] = max(self._heard_k.get(i, -1), self.max_k_seen)  # its silence counts from now
             return self._publish_repair(i, "robot_rejoined", now)
         if change == "left":
             self.cut.discard(i)  # out of the plan already; lost now (the repair below records it)
@@ -217,6 +218,13 @@ class BaseStationNode:
             out += self._publish_repair(i, "robot_lost", now)
             return out + self._close_ready(now)
         return []
+
+    def _silence_counts_from_now(self, i: int) -> None:
+        """Realtime: robot i's silence is counted from the team's latest epoch (it joined or was
+        linked in again; its first heartbeat is still to come). Before any heartbeat the first one
+        sets it for every robot present (:meth:`_on_heartbeat`)."""
+        if self.max_k_seen >= 0:
+            self._heard_k[i] = max(self._heard_k.get(i, -1), self.max_k_seen)
 
     def _silent_epochs(self) -> int:
         """Realtime: SILENT_AFTER in epochs."""
@@ -305,6 +313,7 @@ class BaseStationNode:
             for i in sorted(self.presence.seen - self.presence.gone):
                 if self._isolated(i):
                     self.silent.add(i)
+                    self._silence_counts_from_now(i)
                     out += self._publish_repair(i, "robot_rejoined", 0.0)
             return out
         return []
@@ -364,6 +373,7 @@ class BaseStationNode:
             return []
         self.silent.discard(hb.robot)
         self._heard.add(hb.robot)
+        self.poses[hb.robot] = hb.pose  # before a repair below picks the nearest teammates
         back: Outgoing = []
         if hb.k > self.max_k_seen - self._silent_epochs():  # a heartbeat of now, not one queued while it stood still
             self._heard_k[hb.robot] = max(self._heard_k.get(hb.robot, -1), hb.k)
@@ -379,6 +389,9 @@ class BaseStationNode:
                 # version): a higher one is forged or corrupt
                 self.stats["unknown_plan_ver"] += 1
         first = self._before_the_run()
+        if self.max_k_seen < 0:  # the first heartbeat (restarted or not): every robot present is expected from now
+            for i in self.presence.seen - self.presence.gone:
+                self._heard_k.setdefault(i, hb.k)
         if hb.k > self.max_k_seen:
             self.max_k_seen, self._max_k_seen_at = hb.k, now
         out: Outgoing = back
@@ -386,7 +399,6 @@ class BaseStationNode:
             for i in sorted(self.presence.gone):
                 out += self._publish_repair(i, "robot_lost", now)
         self._latest_k[hb.robot] = max(self._latest_k.get(hb.robot, -1), hb.k)
-        self.poses[hb.robot] = hb.pose
         if self.recovering:
             # a restarted base station: the team is at epoch hb.k; take up from there
             self.recovering = False

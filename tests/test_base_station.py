@@ -382,6 +382,8 @@ def test_a_realtime_robot_silent_while_its_token_stays_is_cut_out_of_the_plan_un
 
 
 def test_a_silent_robot_whose_token_then_goes_is_lost_and_rejoins_by_its_token_without_a_second_cut():
+    from base_station.node import SILENT_AFTER
+
     node = BaseStationNode(_realtime())
     for i in range(4):
         node.on_liveliness(KEYS.alive("robot", i), True, 0.0)
@@ -391,7 +393,8 @@ def test_a_silent_robot_whose_token_then_goes_is_lost_and_rejoins_by_its_token_w
     assert [(m.strategy, m.robot) for _, m in lost if isinstance(m, Plan)] == [("repair", 3)]
     _epochs(node, range(60, 100), range(3))
     node.on_liveliness(KEYS.alive("robot", 3), True, 10.0)  # thawed: its session back, first heartbeat to come
-    out = _epochs(node, range(100, 115), range(3))  # its first heartbeats are late: not silent again yet
+    behind = round(SILENT_AFTER * 10.0)
+    out = _epochs(node, range(100, 100 + behind - 1), range(3))  # its first heartbeats are late: not silent again yet
     assert [m for _, m in out if isinstance(m, Plan)] == []
     assert [e.status for e in node.events] == ["robot_silent", "robot_lost", "robot_rejoined"]
 
@@ -404,3 +407,30 @@ def test_lockstep_cuts_no_silent_robot_out_of_the_plan():
         node.on_liveliness(KEYS.alive("robot", i), True, 0.0)
     out = _epochs(node, range(0, 5), range(4)) + _epochs(node, range(5, 60), range(3))
     assert [m for _, m in out if isinstance(m, Plan)] == []
+
+
+def test_a_robot_silent_from_the_start_or_linked_in_by_a_restarted_station_is_cut_too():
+    """The silence was counted only from a robot's heartbeats: one that never sent any (frozen
+    before its first), or one a restarted station linked in again, was never cut, and the stall
+    came back. A restarted station with no heartbeat yet must not date anyone's silence at -1."""
+    from base_station.node import SILENT_AFTER
+    from common.maths.graphs import line_graph, metropolis_weights
+
+    behind = round(SILENT_AFTER * 10.0)
+    never = BaseStationNode(_realtime())
+    for i in range(4):
+        never.on_liveliness(KEYS.alive("robot", i), True, 0.0)
+    out = _epochs(never, range(0, behind + 1), range(3))  # robot 3: token, no heartbeat ever
+    assert [(m.robot, e.status) for (_, m), e in zip([o for o in out if isinstance(o[1], Plan)], never.events)] \
+        == [(3, "robot_silent")]
+    restarted = BaseStationNode(_realtime(), recover=True)
+    adj = line_graph(4)
+    adj[3, :] = adj[:, 3] = False  # the plan the team holds: robot 3 out of it
+    for i in range(4):
+        restarted.on_liveliness(KEYS.alive("robot", i), True, 0.0)  # before any heartbeat
+    restarted.on_message(KEYS.plan, Plan(5, 30, adj, metropolis_weights(adj), None, "repair", 3, 29), 0.0)
+    assert [e.status for e in restarted.events] == ["robot_rejoined"]
+    out = _epochs(restarted, range(200, 205), range(4), t0=-20.0)  # all four heard: nobody cut
+    assert [m for _, m in out if isinstance(m, Plan)] == []
+    out = _epochs(restarted, range(205, 205 + behind), range(3), t0=-20.0)  # then robot 3 stops
+    assert [e.status for e in restarted.events] == ["robot_rejoined", "robot_silent"]

@@ -379,7 +379,7 @@ def test_a_realtime_robot_stopped_past_its_lease_does_not_stop_the_team(tmp_path
     neighbours' values filled the router's queue to it, and when the router closed its session at
     the lease every put of the team waited for the thaw (the target's too: no epoch for 3 s here,
     10 s in a user's run; plans 70 epochs late). The base station now cuts it out of the plan after
-    SILENT_AFTER (2 s) of silence: the team keeps its pace through the freeze."""
+    SILENT_AFTER (1 s) of silence: the team keeps its pace through the freeze."""
     run = Launch(tmp_path / "run", ["--n", "5", "--T", "150", "--mode", "realtime", "--strategy", "none",
                                     "--fault", "at=3s stop robot 2", "--fault", "at=9s cont robot 2",
                                     *_short_lease(tmp_path)])

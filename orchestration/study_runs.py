@@ -450,7 +450,8 @@ def check_report_of(out: Path, identity: dict) -> None:
     if have.get("study") != want.get("study"):
         what = f"of {have.get('study')!r}, not {want.get('study')!r}"
     else:
-        a, b = have.get("config") or {}, want.get("config") or {}
+        a, b = have.get("config"), want.get("config") or {}
+        a = a if isinstance(a, dict) else {"config": a}  # a record edited by hand: another study's
         diff = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
         if diff:
             what = f"of another study ({diff[0]} = {a.get(diff[0])!r} there, {b.get(diff[0])!r} here)"

@@ -241,7 +241,8 @@ class Deterioration:
                  f"must be an integer >= 1, got {self.every!r}")
         _require("deterioration.first", isinstance(self.first, int) and self.first >= 0,
                  f"must be an integer >= 0, got {self.first!r}")
-        # as an events epoch past T is: a first event the run never reaches is a run without any
+        # as an events epoch past T is: a first event given explicitly that the run never reaches
+        # (first = 0, "at epoch f", with f >= T is a short run of a preset, and is accepted)
         _require("deterioration.first", self.mode not in ("random", "same") or self.first < T,
                  f"epoch {self.first} is never reached: the run's epochs are 0 to {T - 1} (time.T = {T}); "
                  "give an earlier first event, or mode = \"none\" for a run without one")

@@ -166,7 +166,7 @@ def open_session(opts: ZenohOptions, give_up: Callable[[], str | None] | None = 
     delay = 0.02
     while True:
         try:
-            session = zenoh.open(_bounded(make_config(opts), deadline))
+            session = zenoh.open(_bounded(make_config(opts), deadline, opts.open_timeout))
             batch_sender_threads()  # its runtimes' threads exist once it is open
             return session
         except zenoh.ZError as exc:
@@ -183,19 +183,22 @@ def open_session(opts: ZenohOptions, give_up: Callable[[], str | None] | None = 
 
 
 #: ms the handshake of one attempt to open a session is given at least, however near the deadline
-MIN_HANDSHAKE_MS = 200
+#: (the session keeps it for its reconnections: a router restarted, authentication on a loaded host)
+MIN_HANDSHAKE_MS = 1000
 
 
-def _bounded(conf: zenoh.Config, deadline: float) -> zenoh.Config:
+def _bounded(conf: zenoh.Config, deadline: float, open_timeout: float) -> zenoh.Config:
     """``conf`` with its handshake timeout (``transport/unicast/open_timeout``, zenoh's default
-    10 s) cut to the time left before ``deadline``: a port that accepts TCP and never answers as
-    a router held ``--open-timeout 1`` for 10.7 s, which then said "within 1.0 s"."""
+    10 s) cut to the time left before ``deadline`` when the ``open_timeout`` asked for is shorter
+    than it (at least MIN_HANDSHAKE_MS): a port that accepts TCP and never answers as a router held
+    ``--open-timeout 1`` for 10.7 s, which then said "within 1.0 s". A longer open timeout (the
+    default 10 s) leaves the config as it is."""
     try:
         given = float(json.loads(conf.get_json("transport/unicast/open_timeout")))
     except Exception:  # a config zenoh reads differently: left as it is
         return conf
     left = max(MIN_HANDSHAKE_MS, int(1000 * (deadline - time.monotonic())))
-    if left < given:
+    if 1000 * open_timeout < given and left < given:
         conf.insert_json5("transport/unicast/open_timeout", json.dumps(left))
     return conf
 

@@ -78,6 +78,10 @@ RECOVERY_QUERY_TIMEOUT = 1.0
 #: process filled, and when the router closed its session at the lease, every put of the team
 #: waited until the process thawed (the whole team stood still from the lease to the thaw)
 SILENT_AFTER = 1.0
+#: realtime: seconds more a robot present but not heard yet is given before its silence counts (it
+#: just joined or came back: its first heartbeat comes about 1.5 s after its session does); with
+#: SILENT_AFTER alone a thawed robot was cut again 1 s after its rejoin, and linked in again 0.2 s later
+JOIN_GRACE = 2.0
 
 
 class BaseStationNode:
@@ -119,6 +123,7 @@ class BaseStationNode:
         #: realtime: the epoch each robot's silence is counted from: its latest heartbeat's, or the
         #: team's latest when it rejoined (its first heartbeat is still to come)
         self._heard_k: dict[int, int] = {}
+        self._grace: dict[int, int] = {}  # realtime: robot -> the epoch before which it is not cut (JOIN_GRACE)
         self.recovering = recover
         self.restarted = recover  # for good: robots it never saw (dead before it started) are not live
         self._heard: set[int] = set()  # robots whose heartbeat a restarted station has had
@@ -187,10 +192,11 @@ class BaseStationNode:
         behind = self._silent_epochs()
         out: Outgoing = []
         for i, k in sorted(self._heard_k.items()):
-            if (self.max_k_seen - k >= behind and i not in self.cut and i not in self.presence.gone
+            since = max(k, self._grace.get(i, -1))  # not heard since it joined: from the end of its grace
+            if (self.max_k_seen - since >= behind and i not in self.cut and i not in self.presence.gone
                     and not self._isolated(i)):
                 self.cut.add(i)
-                log.warning("robot %d silent since epoch %d (the team is at %d)", i, k, self.max_k_seen)
+                log.warning("robot %d silent since epoch %d (the team is at %d)", i, since, self.max_k_seen)
                 out += self._publish_repair(i, "robot_silent", now)
         return out
 
@@ -225,6 +231,11 @@ class BaseStationNode:
         sets it for every robot present (:meth:`_on_heartbeat`)."""
         if self.max_k_seen >= 0:
             self._heard_k[i] = max(self._heard_k.get(i, -1), self.max_k_seen)
+            self._grace[i] = self.max_k_seen + self._join_grace()
+
+    def _join_grace(self) -> int:
+        """Realtime: JOIN_GRACE in epochs."""
+        return round(JOIN_GRACE * self.scenario.run.rate_hz)
 
     def _silent_epochs(self) -> int:
         """Realtime: SILENT_AFTER in epochs."""
@@ -377,6 +388,7 @@ class BaseStationNode:
         back: Outgoing = []
         if hb.k > self.max_k_seen - self._silent_epochs():  # a heartbeat of now, not one queued while it stood still
             self._heard_k[hb.robot] = max(self._heard_k.get(hb.robot, -1), hb.k)
+            self._grace.pop(hb.robot, None)  # heard: its silence counts from its heartbeats alone
             if hb.robot in self.cut:
                 self.cut.discard(hb.robot)  # heard again: back in the plan (one whose token went rejoins by it)
                 if hb.robot not in self.presence.gone and not self.ended:
@@ -391,7 +403,8 @@ class BaseStationNode:
         first = self._before_the_run()
         if self.max_k_seen < 0:  # the first heartbeat (restarted or not): every robot present is expected from now
             for i in self.presence.seen - self.presence.gone:
-                self._heard_k.setdefault(i, hb.k)
+                if i not in self._heard_k:
+                    self._heard_k[i], self._grace[i] = hb.k, hb.k + self._join_grace()
         if hb.k > self.max_k_seen:
             self.max_k_seen, self._max_k_seen_at = hb.k, now
         out: Outgoing = back

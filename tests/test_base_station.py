@@ -382,7 +382,7 @@ def test_a_realtime_robot_silent_while_its_token_stays_is_cut_out_of_the_plan_un
 
 
 def test_a_silent_robot_whose_token_then_goes_is_lost_and_rejoins_by_its_token_without_a_second_cut():
-    from base_station.node import SILENT_AFTER
+    from base_station.node import JOIN_GRACE, SILENT_AFTER
 
     node = BaseStationNode(_realtime())
     for i in range(4):
@@ -393,10 +393,13 @@ def test_a_silent_robot_whose_token_then_goes_is_lost_and_rejoins_by_its_token_w
     assert [(m.strategy, m.robot) for _, m in lost if isinstance(m, Plan)] == [("repair", 3)]
     _epochs(node, range(60, 100), range(3))
     node.on_liveliness(KEYS.alive("robot", 3), True, 10.0)  # thawed: its session back, first heartbeat to come
-    behind = round(SILENT_AFTER * 10.0)
-    out = _epochs(node, range(100, 100 + behind - 1), range(3))  # its first heartbeats are late: not silent again yet
+    wait = round((SILENT_AFTER + JOIN_GRACE) * 10.0)  # it was cut again 1 s after its rejoin, then rejoined
+    # back while the team was at epoch 99: its first heartbeats are late, not silent again yet
+    out = _epochs(node, range(100, 99 + wait), range(3))
     assert [m for _, m in out if isinstance(m, Plan)] == []
     assert [e.status for e in node.events] == ["robot_silent", "robot_lost", "robot_rejoined"]
+    _epochs(node, [99 + wait], range(3))  # and then it is, if none came
+    assert [e.status for e in node.events][-1] == "robot_silent"
 
 
 def test_lockstep_cuts_no_silent_robot_out_of_the_plan():
@@ -413,14 +416,16 @@ def test_a_robot_silent_from_the_start_or_linked_in_by_a_restarted_station_is_cu
     """The silence was counted only from a robot's heartbeats: one that never sent any (frozen
     before its first), or one a restarted station linked in again, was never cut, and the stall
     came back. A restarted station with no heartbeat yet must not date anyone's silence at -1."""
-    from base_station.node import SILENT_AFTER
+    from base_station.node import JOIN_GRACE, SILENT_AFTER
     from common.maths.graphs import line_graph, metropolis_weights
 
-    behind = round(SILENT_AFTER * 10.0)
+    behind = round((SILENT_AFTER + JOIN_GRACE) * 10.0)  # present, never heard: given the join's grace too
     never = BaseStationNode(_realtime())
     for i in range(4):
         never.on_liveliness(KEYS.alive("robot", i), True, 0.0)
-    out = _epochs(never, range(0, behind + 1), range(3))  # robot 3: token, no heartbeat ever
+    out = _epochs(never, range(0, behind), range(3))
+    assert [m for _, m in out if isinstance(m, Plan)] == []
+    out = _epochs(never, [behind], range(3))  # robot 3: token, no heartbeat ever
     assert [(m.robot, e.status) for (_, m), e in zip([o for o in out if isinstance(o[1], Plan)], never.events)] \
         == [(3, "robot_silent")]
     restarted = BaseStationNode(_realtime(), recover=True)
@@ -432,5 +437,5 @@ def test_a_robot_silent_from_the_start_or_linked_in_by_a_restarted_station_is_cu
     assert [e.status for e in restarted.events] == ["robot_rejoined"]
     out = _epochs(restarted, range(200, 205), range(4), t0=-20.0)  # all four heard: nobody cut
     assert [m for _, m in out if isinstance(m, Plan)] == []
-    out = _epochs(restarted, range(205, 205 + behind), range(3), t0=-20.0)  # then robot 3 stops
+    out = _epochs(restarted, range(205, 205 + round(SILENT_AFTER * 10.0)), range(3), t0=-20.0)  # then robot 3 stops
     assert [e.status for e in restarted.events] == ["robot_rejoined", "robot_silent"]

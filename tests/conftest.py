@@ -1,4 +1,9 @@
 import compileall
+import contextlib
+import os
+import socket
+import subprocess
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +20,50 @@ def pytest_sessionstart(session):
     is written where the tree cannot be (quiet, as an import would be)."""
     for package in ("common", "robot_agent", "base_station", "target_sim", "orchestration"):
         compileall.compile_dir(ROOT / package, quiet=2)  # run_cluster.py, a script, is compiled anyway
+
+
+@contextlib.contextmanager
+def small_tmpfs(path: Path, size: str):
+    """A real small file system mounted at ``path`` (made here) for the test's full disk (root
+    only: skipped elsewhere, or where mount is refused), unmounted at the end."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    path.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+@contextlib.contextmanager
+def silent_listener():
+    """A TCP port on loopback that accepts connections and never says a word (another program's
+    port): yields (port, the connections accepted so far); all closed at the end."""
+    server = socket.create_server(("127.0.0.1", 0))
+    accepted: list[socket.socket] = []
+    stop = threading.Event()
+
+    def serve() -> None:
+        server.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                accepted.append(server.accept()[0])
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield server.getsockname()[1], accepted
+    finally:
+        stop.set()
+        thread.join(2)
+        for c in accepted:
+            c.close()
+        server.close()
 
 
 @pytest.fixture

@@ -24,6 +24,7 @@ from common.scenario import config
 from orchestration import preflight
 from orchestration.cluster import ClusterOptions
 from orchestration.preflight import free_port
+from tests.conftest import silent_listener, small_tmpfs
 
 ROOT = Path(__file__).resolve().parents[1]
 NODES = ("robot_agent", "base_station", "target_sim", "orchestration.router")
@@ -510,22 +511,13 @@ def test_file_size_limit_mid_run_in_memory(tmp_path):
 def test_full_disk_mid_run_on_zenoh_stops_the_nodes_and_keeps_the_database(tmp_path):
     """A real full file system: a 512 KiB tmpfs (root only; skipped where mount is refused)."""
     pytest.importorskip("zenoh")
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs needs root")
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(disk)], capture_output=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
-    try:
+    with small_tmpfs(tmp_path / "disk", "512k") as disk:
         out = disk / "run"
         o = _run(["run_cluster.py", "--quiet", "--scenario", "paper-n5", "--T", "100000", "--out", str(out)],
                  timeout=100)
         assert "disk is full" in o.stderr, o.stderr
         epochs = _check_stopped_run(o, out / "run.sqlite", 5, str(tmp_path))
         assert epochs < 100000
-    finally:
-        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
 # --- the other command lines: the study, resolve, the viewer, faults -----------------------------
@@ -634,29 +626,13 @@ def test_study_scheduler_on_a_port_that_accepts_and_never_answers_is_refused_aft
     """Another service's port (it accepts, and says nothing): Dask's own timeout bounds the
     connection, not the handshake, and used to hang for as long as the peer kept the socket."""
     pytest.importorskip("distributed")
-    import socket
-    import threading
 
     from common.errors import UsageError
     from orchestration import study_runs
 
     monkeypatch.setattr(study_runs, "SCHEDULER_TIMEOUT", 1.0)
-    server = socket.create_server(("127.0.0.1", 0))
-    accepted: list[socket.socket] = []
-    stop = threading.Event()
-
-    def serve() -> None:
-        server.settimeout(0.1)
-        while not stop.is_set():
-            try:
-                accepted.append(server.accept()[0])
-            except OSError:
-                continue
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
-    try:
+    with silent_listener() as (port, accepted):
+        address = f"tcp://127.0.0.1:{port}"
         t0 = time.monotonic()
         with pytest.raises(UsageError) as err:
             study_runs._client(address)
@@ -664,12 +640,6 @@ def test_study_scheduler_on_a_port_that_accepts_and_never_answers_is_refused_aft
         assert accepted, "the test's server never saw the client"
         assert err.value.field == "--scheduler"
         assert f"nothing at {address} answered as a Dask scheduler within 1 s" in str(err.value)
-    finally:
-        stop.set()
-        thread.join(2)
-        for c in accepted:
-            c.close()
-        server.close()
 
 
 @pytest.mark.parametrize("args, names", [(["--scenario", "nonexist"], "scenario"), (["--n", "1"], "team.n"),

@@ -17,6 +17,7 @@ import pytest
 from common.errors import UsageError
 from orchestration import study, study_runs
 from orchestration.rundb import open_existing
+from tests.conftest import small_tmpfs
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -251,22 +252,13 @@ def test_a_report_file_is_written_whole_or_not_at_all_on_a_full_disk(tmp_path):
     file. A real full file system (a small tmpfs: root only)."""
     from orchestration.files import write_text
 
-    if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs needs root")
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(disk)], capture_output=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
-    try:
+    with small_tmpfs(tmp_path / "disk", "64k") as disk:
         write_text(disk / "report.md", "the earlier report\n")
         with pytest.raises(OSError) as got:
             write_text(disk / "report.md", "x" * 200_000)
         assert got.value.errno == errno.ENOSPC and got.value.filename == str(disk / "report.md")
         assert (disk / "report.md").read_text() == "the earlier report\n"
         assert sorted(p.name for p in disk.iterdir()) == ["report.md"]  # no partial file left
-    finally:
-        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
 @pytest.mark.parametrize("args, said", [
@@ -388,14 +380,7 @@ def test_a_full_disk_stops_the_study_on_one_line_keeping_what_was_cached(tmp_pat
     """A real full file system (a 1 MB tmpfs: root only, skipped where mount is refused): one line
     "study stopped: ...", exit 3, the runs cached before it complete. It was two chained tracebacks
     (the worker's StorageError and the pool's), exit 1."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs needs root")
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)], capture_output=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
-    try:
+    with small_tmpfs(tmp_path / "disk", "1m") as disk:
         proc = _cli("--smoke", "--workers", "2", "--quiet", "--out", str(disk))
         assert proc.returncode == 3, proc.stderr
         assert "Traceback" not in proc.stdout + proc.stderr, proc.stderr
@@ -406,8 +391,6 @@ def test_a_full_disk_stops_the_study_on_one_line_keeping_what_was_cached(tmp_pat
         assert lines[0].endswith(f"; {len(kept)} of 16 runs cached in {disk}"), lines[0]
         assert not (disk / "report.md").exists()
         assert not list((disk / "runs").glob("*.partial*"))  # the space the stopped runs held is given back
-    finally:
-        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
 
 def test_the_fusion_comparison_describes_the_rules_compared(tmp_path):

@@ -950,32 +950,11 @@ def test_a_node_started_by_hand_whose_id_is_alive_already_is_refused(router, cap
 def test_the_open_timeout_bounds_a_port_that_accepts_and_never_answers():
     """A port that accepts TCP and stays silent (another program's) held --open-timeout 1 for
     10.7 s, zenoh's own handshake timeout, and then said "within 1.0 s"."""
-    listener = socket.socket()
-    listener.bind(("127.0.0.1", 0))
-    listener.listen(8)
-    port = listener.getsockname()[1]
-    accepted = []
-    stop = threading.Event()
+    from tests.conftest import silent_listener
 
-    def accept() -> None:
-        listener.settimeout(0.2)
-        while not stop.is_set():
-            try:
-                accepted.append(listener.accept()[0])
-            except OSError:
-                pass
-
-    thread = threading.Thread(target=accept, daemon=True)
-    thread.start()
-    try:
+    with silent_listener() as (port, accepted):
         t0 = time.monotonic()
         with pytest.raises(ConnectionError, match=r"within 1\.0 s"):
             open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), open_timeout=1.0))
         took = time.monotonic() - t0
-    finally:
-        stop.set()
-        thread.join(2)
-        for c in accepted:
-            c.close()
-        listener.close()
-    assert accepted and took < 3.0, took  # it did connect, and gave up about when it said
+        assert accepted and took < 3.0, took  # it did connect, and gave up about when it said

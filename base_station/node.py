@@ -189,7 +189,7 @@ class BaseStationNode:
         epochs before the team's latest (a frozen or starved process whose token is still there)."""
         if self.lockstep or self.ended or self.max_k_seen < 0:
             return []
-        behind = self._silent_epochs()
+        behind = self._epochs_in(SILENT_AFTER)
         out: Outgoing = []
         for i, k in sorted(self._heard_k.items()):
             since = max(k, self._grace.get(i, -1))  # not heard since it joined: from the end of its grace
@@ -231,15 +231,11 @@ class BaseStationNode:
         sets it for every robot present (:meth:`_on_heartbeat`)."""
         if self.max_k_seen >= 0:
             self._heard_k[i] = max(self._heard_k.get(i, -1), self.max_k_seen)
-            self._grace[i] = self.max_k_seen + self._join_grace()
+            self._grace[i] = self.max_k_seen + self._epochs_in(JOIN_GRACE)
 
-    def _join_grace(self) -> int:
-        """Realtime: JOIN_GRACE in epochs."""
-        return round(JOIN_GRACE * self.scenario.run.rate_hz)
-
-    def _silent_epochs(self) -> int:
-        """Realtime: SILENT_AFTER in epochs."""
-        return max(1, round(SILENT_AFTER * self.scenario.run.rate_hz))
+    def _epochs_in(self, seconds: float) -> int:
+        """Realtime: how many epochs ``seconds`` hold (SILENT_AFTER, JOIN_GRACE), at least one."""
+        return max(1, round(seconds * self.scenario.run.rate_hz))
 
     def _before_the_run(self) -> bool:
         """No heartbeat yet, and not restarted mid-run: the team has not begun its first epoch."""
@@ -386,7 +382,8 @@ class BaseStationNode:
         self._heard.add(hb.robot)
         self.poses[hb.robot] = hb.pose  # before a repair below picks the nearest teammates
         back: Outgoing = []
-        if hb.k > self.max_k_seen - self._silent_epochs():  # a heartbeat of now, not one queued while it stood still
+        # a heartbeat of now, not one queued while it stood still
+        if hb.k > self.max_k_seen - self._epochs_in(SILENT_AFTER):
             self._heard_k[hb.robot] = max(self._heard_k.get(hb.robot, -1), hb.k)
             self._grace.pop(hb.robot, None)  # heard: its silence counts from its heartbeats alone
             if hb.robot in self.cut:
@@ -404,7 +401,7 @@ class BaseStationNode:
         if self.max_k_seen < 0:  # the first heartbeat (restarted or not): every robot present is expected from now
             for i in self.presence.seen - self.presence.gone:
                 if i not in self._heard_k:
-                    self._heard_k[i], self._grace[i] = hb.k, hb.k + self._join_grace()
+                    self._heard_k[i], self._grace[i] = hb.k, hb.k + self._epochs_in(JOIN_GRACE)
         if hb.k > self.max_k_seen:
             self.max_k_seen, self._max_k_seen_at = hb.k, now
         out: Outgoing = back
